@@ -1,0 +1,62 @@
+"""The bundled agents and datasets in ``assets/<env id>/``.
+
+Each folder holds ``agent.zip``, ``training.parquet`` (episodes recorded while the agent trained),
+``frozen.parquet`` (the final agent) and ``manifest.json``. They are rebuilt by
+``python benchmarks/build_assets.py`` (see docs/ASSETS.md). ``XRL_ASSETS`` points elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from xrl_core.envs import get_env_spec
+from xrl_core.errors import AssetNotFoundError
+
+DATASET_KINDS = ("training", "frozen")
+REBUILD_HINT = "rebuild them with `python benchmarks/build_assets.py` (docs/ASSETS.md)"
+
+
+def assets_root() -> Path:
+    env = os.environ.get("XRL_ASSETS")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "assets"
+
+
+@dataclass(frozen=True)
+class BundledAssets:
+    env_id: str
+    folder: Path
+
+    @property
+    def agent(self) -> Path:
+        return self._existing(self.folder / "agent.zip")
+
+    def dataset(self, kind: str = "training") -> Path:
+        if kind not in DATASET_KINDS:
+            raise AssetNotFoundError(f"unknown bundled dataset kind {kind!r}; choose one of {', '.join(DATASET_KINDS)}")
+        return self._existing(self.folder / f"{kind}.parquet")
+
+    @property
+    def manifest(self) -> dict:
+        path = self.folder / "manifest.json"
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    def _existing(self, path: Path) -> Path:
+        if not path.exists():
+            raise AssetNotFoundError(f"bundled asset {path} is missing for {self.env_id}; {REBUILD_HINT}")
+        return path
+
+
+def bundled(env_id: str) -> BundledAssets:
+    get_env_spec(env_id)
+    return BundledAssets(env_id, assets_root() / env_id)
+
+
+def resolve_agent(env_id: str, agent: str | os.PathLike | None) -> Path:
+    return Path(agent) if agent else bundled(env_id).agent
+
+
+def resolve_dataset(env_id: str, dataset: str | os.PathLike | None, kind: str = "training") -> Path:
+    return Path(dataset) if dataset else bundled(env_id).dataset(kind)

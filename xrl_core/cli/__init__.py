@@ -1,0 +1,1 @@
+"""The ``xrl`` command line: a thin layer over xrl_core."""

@@ -1,0 +1,75 @@
+"""Helpers shared by the subcommands: option groups, loading, output, progress."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from contextlib import contextmanager
+
+from xrl_core.assets import resolve_agent, resolve_dataset
+
+
+def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: bool = True, env_required: bool = True) -> None:
+    p.add_argument("--env", required=env_required, metavar="ID", help="environment id (see `xrl envs`)")
+    if agent:
+        p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
+        p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm of --agent (default: read from the file)")
+    if dataset:
+        p.add_argument("--dataset", metavar="FILE", help="dataset .parquet (default: the bundled during-training dataset)")
+        p.add_argument("--dataset-kind", choices=["training", "frozen"], default="training",
+                       help="which bundled dataset to use when --dataset is not given (default: training)")
+
+
+def add_json_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+
+
+def load_agent_arg(args):
+    from xrl_core.agents import load_agent
+
+    return load_agent(resolve_agent(args.env, getattr(args, "agent", None)), args.env, getattr(args, "algo", None))
+
+
+def load_dataset_arg(args):
+    from xrl_core.dataset import load_dataset
+
+    path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
+    return load_dataset(path, env_id=args.env)
+
+
+def print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2, default=_json_default)
+    sys.stdout.write("\n")
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+@contextmanager
+def progress_bar(total: int, desc: str, unit: str = "it", quiet: bool = False):
+    """A tqdm bar on stderr; yields a ``(done, total)`` callback."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True)
+    last = [0]
+
+    def update(done: int, total_now: int | None = None) -> None:
+        if total_now is not None and total_now != bar.total:
+            bar.total = total_now
+        bar.update(done - last[0])
+        last[0] = done
+
+    try:
+        yield update
+    finally:
+        bar.close()

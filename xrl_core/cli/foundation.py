@@ -1,0 +1,137 @@
+"""``xrl envs``, ``xrl collect``, ``xrl info``, ``xrl train``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from xrl_core.cli.common import add_json_option, print_json, progress_bar
+
+
+def register(sub) -> None:
+    p = sub.add_parser("envs", help="list the supported environments")
+    add_json_option(p)
+    p.set_defaults(func=cmd_envs)
+
+    p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
+    p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
+    p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm (default: read from the file)")
+    p.add_argument("--env", required=True, metavar="ID")
+    p.add_argument("--episodes", type=int, default=100, metavar="N")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mode")
+    p.add_argument("--out", required=True, metavar="FILE.parquet")
+    p.add_argument("--verify", action="store_true", help="replay every episode after writing and check it")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("info", help="summarize a dataset file, or the bundled assets of an env")
+    p.add_argument("file", nargs="?", metavar="FILE", help="a dataset .parquet")
+    p.add_argument("--env", metavar="ID", help="summarize the bundled agent and datasets of this env")
+    add_json_option(p)
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("train", help="train PPO and record its episodes throughout training")
+    p.add_argument("env_id", metavar="ENV_ID")
+    p.add_argument("--timesteps", type=int, required=True, metavar="N")
+    p.add_argument("--seed", type=int, default=0, metavar="S")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--record-every", type=int, default=1, metavar="K", help="record every K-th training episode")
+    p.add_argument("--frozen-episodes", type=int, default=100, metavar="N",
+                   help="episodes of the final agent for frozen.parquet (0: none)")
+    p.add_argument("--eval-episodes", type=int, default=20, metavar="N")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_envs(args) -> int:
+    from xrl_core.envs import ENVS
+
+    specs = [spec.to_dict() for _, spec in ENVS.items()]
+    if args.json:
+        print_json(specs)
+        return 0
+    for s in specs:
+        kind = f"{s['action_kind']}, {s['n_actions']} actions" + (" (grid)" if s["action_kind"] == "continuous" else "")
+        print(f"{s['id']:<26} {kind:<28} limit {s['max_episode_steps']:<5} {s['description']}")
+    return 0
+
+
+def cmd_collect(args) -> int:
+    from xrl_core.assets import resolve_agent
+    from xrl_core.agents import load_agent
+    from xrl_core.collect import collect
+    from xrl_core.dataset import save_dataset
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.io import check_writable
+    from xrl_core.replay import verify_replay
+
+    if args.episodes < 1:
+        raise InvalidParameterError("--episodes must be at least 1")
+    check_writable(args.out)
+    agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo)
+    with progress_bar(args.episodes, "collecting", unit="episode") as update:
+        ds = collect(agent, args.episodes, seed=args.seed, stochastic=args.stochastic, progress=update)
+    path = save_dataset(ds, args.out)
+    if args.verify:
+        with progress_bar(len(ds), "verifying replay", unit="episode") as update:
+            for i, traj in enumerate(ds.trajectories):
+                verify_replay(traj, ds.env_id)
+                update(i + 1)
+    r = ds.returns()
+    print(f"wrote {path}: {len(ds)} episodes, {ds.total_steps} steps, mean return {r.mean():.1f}", file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from xrl_core.dataset import load_dataset
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.summary import dataset_summary, format_summary
+
+    if bool(args.file) == bool(args.env):
+        raise InvalidParameterError("give either a dataset FILE or --env ID (for the bundled assets)")
+    if args.file:
+        s = dataset_summary(load_dataset(args.file))
+        print_json(s) if args.json else print(format_summary(s))
+        return 0
+    from xrl_core.assets import bundled
+    from xrl_core.agents import load_agent
+
+    b = bundled(args.env)
+    agent = load_agent(b.agent, args.env)
+    datasets = []
+    for kind in ("training", "frozen"):
+        s = dataset_summary(load_dataset(b.dataset(kind), env_id=args.env))
+        s["kind"] = kind
+        datasets.append(s)
+    manifest = b.manifest
+    out = {
+        "env_id": args.env,
+        "agent": {"path": str(b.agent), "algorithm": agent.algorithm, "sha256": agent.sha256,
+                  "final_evaluation": manifest.get("final_evaluation"), "timesteps": manifest.get("timesteps_done")},
+        "datasets": datasets,
+    }
+    if args.json:
+        print_json(out)
+        return 0
+    a = out["agent"]
+    ev = a["final_evaluation"] or {}
+    print(f"{args.env}: agent {a['path']} ({a['algorithm']}, {a['timesteps']} training steps;"
+          f" evaluation mean return {ev.get('mean_return', float('nan')):.1f} over {ev.get('episodes', '?')} episodes)")
+    for s in datasets:
+        print(format_summary(s))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from xrl_core.training import train
+
+    with progress_bar(args.timesteps, f"training PPO on {args.env_id}", unit="step") as update:
+        result = train(
+            args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,
+            frozen_episodes=args.frozen_episodes, eval_episodes=args.eval_episodes, progress=update,
+        )
+    m = result.manifest
+    ev = m.get("final_evaluation") or {}
+    state = "interrupted; kept" if m["interrupted"] else "done"
+    print(f"{state}: {result.agent_path}, {m['episodes_recorded']} recorded episodes in {result.training_dataset}"
+          f" ({m['wall_time_s']} s); evaluation mean return {ev.get('mean_return', float('nan')):.1f}", file=sys.stderr)
+    return 130 if m["interrupted"] else 0

@@ -1,0 +1,162 @@
+"""Recording episodes: from a frozen agent (``collect``) or while an agent trains (``EpisodeRecorder``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrl_core.agents import Agent, Policy
+from xrl_core.dataset import Dataset
+from xrl_core.envs import get_env_spec, make_env
+from xrl_core.trajectory import FROZEN_POLICY, Trajectory
+
+ProgressFn = Callable[[int, int], None]  # (done, total)
+
+# Seeds training draws for its episodes lie below TRAIN_SEED_LIMIT; evaluation and frozen
+# collection use seeds at or above it, so they never repeat a training episode.
+TRAIN_SEED_LIMIT = 2**30
+EVAL_SEED_BASE = TRAIN_SEED_LIMIT
+FROZEN_SEED_BASE = TRAIN_SEED_LIMIT + 10_000
+
+
+def run_episodes(
+    policy: Policy,
+    env_id: str,
+    seeds: list[int],
+    deterministic: bool = True,
+    rng_seed: int = 0,
+    first_episode_id: int = 0,
+    batch: int = 16,
+    progress: ProgressFn | None = None,
+) -> list[Trajectory]:
+    """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick."""
+    rng = np.random.default_rng(rng_seed)
+    out: list[Trajectory | None] = [None] * len(seeds)
+    pending = list(range(len(seeds)))[::-1]
+    live: dict[int, tuple] = {}  # slot -> (episode index, env, obs list, act list, rew list)
+    envs = [make_env(env_id) for _ in range(min(batch, len(seeds)))]
+    done_count = 0
+    try:
+        while pending or live:
+            for slot, env in enumerate(envs):
+                if slot not in live and pending:
+                    i = pending.pop()
+                    obs, _ = env.reset(seed=int(seeds[i]))
+                    live[slot] = (i, env, [obs], [], [])
+            slots = sorted(live)
+            obs_batch = np.stack([live[s][2][-1] for s in slots])
+            actions = policy.act(obs_batch, deterministic=deterministic, rng=rng)
+            for s, action in zip(slots, actions):
+                i, env, obs_l, act_l, rew_l = live[s]
+                obs, reward, terminated, truncated, _ = env.step(action)
+                obs_l.append(obs)
+                act_l.append(action)
+                rew_l.append(float(reward))
+                if terminated or truncated:
+                    out[i] = Trajectory(
+                        episode_id=first_episode_id + i,
+                        seed=int(seeds[i]),
+                        observations=np.asarray(obs_l, dtype=np.float32),
+                        actions=np.asarray(act_l),
+                        rewards=np.asarray(rew_l, dtype=np.float64),
+                        terminated=bool(terminated),
+                        truncated=bool(truncated),
+                        collected_at_timestep=FROZEN_POLICY,
+                    )
+                    del live[s]
+                    done_count += 1
+                    if progress:
+                        progress(done_count, len(seeds))
+    finally:
+        for env in envs:
+            env.close()
+    return [t for t in out if t is not None]
+
+
+def collect(
+    agent: Agent,
+    episodes: int,
+    seed: int = 0,
+    stochastic: bool = False,
+    progress: ProgressFn | None = None,
+    kind: str = "collected",
+) -> Dataset:
+    """A dataset of ``episodes`` episodes of ``agent``; episode i is reset with seed ``seed + i``."""
+    seeds = [seed + i for i in range(episodes)]
+    trajs = run_episodes(agent, agent.env_id, seeds, deterministic=not stochastic, rng_seed=seed, progress=progress)
+    return Dataset(
+        env_id=agent.env_id,
+        trajectories=trajs,
+        kind=kind,
+        agent_sha256=agent.sha256,
+        extra={"policy": "stochastic" if stochastic else "deterministic", "first_seed": seed},
+    )
+
+
+@dataclass
+class EpisodeSink:
+    """Shared by every recorder of one training run: the clock, the id counter, the episodes."""
+
+    record_every: int = 1
+    timestep: int = 0
+    next_index: int = 0
+    episodes: list[Trajectory] = field(default_factory=list)
+
+    def claim(self) -> tuple[int, bool]:
+        index = self.next_index
+        self.next_index += 1
+        return index, index % self.record_every == 0
+
+
+def make_recorder(env, sink: EpisodeSink, seed: int):
+    """Wrap ``env`` so every (or every k-th) episode is recorded with an explicit reset seed.
+
+    A reset without a seed (SB3's auto-reset) draws one from this recorder's own generator and
+    passes it to the env, so each recorded episode replays from its seed and actions.
+    """
+    import gymnasium as gym
+
+    class EpisodeRecorder(gym.Wrapper):
+        def __init__(self, inner):
+            super().__init__(inner)
+            self._rng = np.random.default_rng(seed)
+            self._buf = None
+
+        def reset(self, *, seed=None, options=None):
+            if seed is None:
+                seed = int(self._rng.integers(0, TRAIN_SEED_LIMIT))
+            obs, info = self.env.reset(seed=int(seed), options=options)
+            index, keep = sink.claim()
+            self._buf = (index, int(seed), sink.timestep, [obs], [], []) if keep else None
+            return obs, info
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if self._buf is not None:
+                index, ep_seed, t0, obs_l, act_l, rew_l = self._buf
+                obs_l.append(obs)
+                act_l.append(np.array(action, copy=True))
+                rew_l.append(float(reward))
+                if terminated or truncated:
+                    sink.episodes.append(
+                        Trajectory(
+                            episode_id=index,
+                            seed=ep_seed,
+                            observations=np.asarray(obs_l, dtype=np.float32),
+                            actions=np.asarray(act_l),
+                            rewards=np.asarray(rew_l, dtype=np.float64),
+                            terminated=bool(terminated),
+                            truncated=bool(truncated),
+                            collected_at_timestep=int(t0),
+                        )
+                    )
+                    self._buf = None
+            return obs, reward, terminated, truncated, info
+
+    return EpisodeRecorder(env)
+
+
+def check_env_spec(env_id: str) -> None:
+    get_env_spec(env_id)

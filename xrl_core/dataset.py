@@ -1,0 +1,352 @@
+"""Trajectory datasets: one Parquet file per dataset, one row per episode.
+
+Schema (version 1), one row per episode:
+
+=========================  ==========================  ===========================================
+column                     Arrow type                  meaning
+=========================  ==========================  ===========================================
+episode_id                 int64                       unique within the file
+seed                       int64                       the seed ``env.reset(seed=...)`` was given
+observations               list<list<float32>>         o_0..o_T, T+1 rows of obs_dim
+actions                    list<int64> or              a_0..a_{T-1} as the env took them
+                           list<list<float32>>         (continuous: the clipped action vector)
+rewards                    list<float64>               r_0..r_{T-1}
+terminated, truncated      bool                        how the episode ended
+return                     float64                     sum of rewards
+length                     int64                       T
+collected_at_timestep      int64                       training timestep at the episode's start,
+                                                       -1 for the frozen (final) policy
+=========================  ==========================  ===========================================
+
+File metadata under the key ``xrl`` (JSON): ``schema_version``, ``env_id``, ``kind``
+("training", "frozen" or "collected"), ``obs_dim``, ``action_kind``, ``action_dim``,
+``gymnasium_version``, ``sb3_version``, ``xrl_version``, ``agent_sha256`` and free ``extra``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xrl_core.errors import DatasetError, TrajectoryNotFoundError
+from xrl_core.io import atomic_path, check_writable
+from xrl_core.trajectory import Trajectory
+
+SCHEMA_VERSION = 1
+METADATA_KEY = b"xrl"
+COLUMNS = (
+    "episode_id",
+    "seed",
+    "observations",
+    "actions",
+    "rewards",
+    "terminated",
+    "truncated",
+    "return",
+    "length",
+    "collected_at_timestep",
+)
+
+
+def library_versions() -> dict[str, str]:
+    import gymnasium
+    import stable_baselines3
+
+    from xrl_core import __version__
+
+    return {
+        "gymnasium_version": gymnasium.__version__,
+        "sb3_version": stable_baselines3.__version__,
+        "xrl_version": __version__,
+    }
+
+
+@dataclass
+class Dataset:
+    """Many trajectories of one env, with file-level metadata."""
+
+    env_id: str
+    trajectories: list[Trajectory]
+    kind: str = "collected"
+    agent_sha256: str | None = None
+    extra: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)  # as read from a file; rebuilt on save
+    path: Path | None = None
+
+    def __len__(self) -> int:
+        return len(self.trajectories)
+
+    def __iter__(self):
+        return iter(self.trajectories)
+
+    def __repr__(self) -> str:
+        return f"Dataset(env_id={self.env_id!r}, kind={self.kind!r}, episodes={len(self)}, steps={self.total_steps})"
+
+    @property
+    def total_steps(self) -> int:
+        return int(sum(t.length for t in self.trajectories))
+
+    def by_id(self, episode_id: int) -> Trajectory:
+        for traj in self.trajectories:
+            if traj.episode_id == int(episode_id):
+                return traj
+        ids = [t.episode_id for t in self.trajectories]
+        span = f"{min(ids)}..{max(ids)}" if ids else "none"
+        raise TrajectoryNotFoundError(
+            f"episode {episode_id} is not in this dataset ({len(ids)} episodes, ids {span});"
+            " list them with `xrl rank` or `xrl info`"
+        )
+
+    def returns(self) -> np.ndarray:
+        return np.array([t.episode_return for t in self.trajectories], dtype=np.float64)
+
+    def lengths(self) -> np.ndarray:
+        return np.array([t.length for t in self.trajectories], dtype=np.int64)
+
+    def content_key(self) -> str:
+        """A hash of the episodes' content, for caches."""
+        import hashlib
+
+        h = hashlib.sha256(self.env_id.encode())
+        for t in self.trajectories:
+            h.update(np.int64([t.episode_id, t.seed, t.length]).tobytes())
+            h.update(np.ascontiguousarray(t.actions).tobytes())
+            h.update(np.ascontiguousarray(t.observations).tobytes())
+        return h.hexdigest()[:16]
+
+
+def _nested_float_lists(arrays: Sequence[np.ndarray], dtype) -> "pa.Array":
+    import pyarrow as pa
+
+    inner_dim = arrays[0].shape[1] if arrays and arrays[0].ndim == 2 else None
+    offsets = np.zeros(len(arrays) + 1, dtype=np.int32)
+    offsets[1:] = np.cumsum([len(a) for a in arrays])
+    if inner_dim is None:
+        flat = np.concatenate(arrays).astype(dtype) if arrays else np.zeros(0, dtype)
+        return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat))
+    flat = np.concatenate(arrays).astype(dtype) if arrays else np.zeros((0, 1), dtype)
+    rows = pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)), inner_dim)
+    # Plain list<list<>> for readers that do not know fixed-size lists.
+    rows = rows.cast(pa.list_(pa.from_numpy_dtype(np.dtype(dtype))))
+    return pa.ListArray.from_arrays(pa.array(offsets), rows)
+
+
+def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
+    """Write ``dataset`` to ``path`` atomically (temp file, then rename)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(dataset.env_id)
+    path = check_writable(path)
+    trajs = dataset.trajectories
+    if not trajs:
+        raise DatasetError("refusing to write an empty dataset: collect at least one episode")
+    obs_dim = int(trajs[0].observations.shape[1])
+    ids = [t.episode_id for t in trajs]
+    if len(set(ids)) != len(ids):
+        raise DatasetError("episode ids must be unique within a dataset")
+    if spec.is_continuous:
+        actions = _nested_float_lists([np.asarray(t.actions, np.float32).reshape(t.length, -1) for t in trajs], np.float32)
+        action_dim = int(np.asarray(trajs[0].actions).reshape(trajs[0].length, -1).shape[1])
+    else:
+        actions = _nested_float_lists([np.asarray(t.actions, np.int64) for t in trajs], np.int64)
+        action_dim = 1
+    table = pa.table(
+        {
+            "episode_id": pa.array(ids, pa.int64()),
+            "seed": pa.array([t.seed for t in trajs], pa.int64()),
+            "observations": _nested_float_lists([t.observations for t in trajs], np.float32),
+            "actions": actions,
+            "rewards": _nested_float_lists([np.asarray(t.rewards, np.float64) for t in trajs], np.float64),
+            "terminated": pa.array([bool(t.terminated) for t in trajs], pa.bool_()),
+            "truncated": pa.array([bool(t.truncated) for t in trajs], pa.bool_()),
+            "return": pa.array([t.episode_return for t in trajs], pa.float64()),
+            "length": pa.array([t.length for t in trajs], pa.int64()),
+            "collected_at_timestep": pa.array([t.collected_at_timestep for t in trajs], pa.int64()),
+        }
+    )
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "env_id": dataset.env_id,
+        "kind": dataset.kind,
+        "obs_dim": obs_dim,
+        "action_kind": spec.action_kind,
+        "action_dim": action_dim,
+        "agent_sha256": dataset.agent_sha256,
+        **library_versions(),
+        "extra": dataset.extra,
+    }
+    table = table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", compression_level=9)
+    dataset.metadata = meta
+    dataset.path = path
+    return path
+
+
+def _split_lists(col, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Values and row offsets of a list<...> column (chunks combined)."""
+    import pyarrow as pa
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    offsets = arr.offsets.to_numpy()
+    return arr.values, offsets
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The ``xrl`` file metadata, refusing files that are not xrl datasets."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"dataset {path} does not exist; check the path or run `xrl collect`")
+    if path.is_dir():
+        raise DatasetError(f"dataset {path} is a folder; give the .parquet file")
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises several types for a bad file
+        raise DatasetError(
+            f"{path} is not a readable Parquet file ({type(exc).__name__}); it may be corrupt or truncated."
+            " Re-collect it with `xrl collect`"
+        ) from None
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        raise DatasetError(
+            f"{path} is a Parquet file but not an xrl dataset (no 'xrl' metadata); write datasets with `xrl collect`"
+        )
+    try:
+        meta = json.loads(raw)
+    except ValueError:
+        raise DatasetError(f"{path}: the xrl metadata is not valid JSON; the file is corrupt") from None
+    version = meta.get("schema_version")
+    if not isinstance(version, int):
+        raise DatasetError(f"{path}: the xrl metadata has no schema_version; the file is corrupt")
+    if version > SCHEMA_VERSION:
+        raise DatasetError(
+            f"{path} uses dataset schema version {version}, newer than this xrl reads ({SCHEMA_VERSION});"
+            " upgrade xrl (pip install -U xrl) to read it"
+        )
+    if version < 1:
+        raise DatasetError(f"{path}: unknown dataset schema version {version}")
+    return meta
+
+
+def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
+    """Read and validate a dataset; refuse it whole if anything does not fit.
+
+    ``env_id``, if given, must match the env the dataset was collected on.
+    """
+    import pyarrow.parquet as pq
+
+    from xrl_core.envs import get_env_spec
+
+    path = Path(path)
+    meta = read_metadata(path)
+    file_env = meta.get("env_id")
+    if env_id is not None and file_env != env_id:
+        raise DatasetError(
+            f"{path} holds episodes of {file_env}, not {env_id}; pass a dataset for {env_id} or use --env {file_env}"
+        )
+    try:
+        spec = get_env_spec(file_env)
+    except Exception:
+        raise DatasetError(f"{path} is for env {file_env!r}, which this xrl does not support") from None
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:
+        raise DatasetError(f"{path} could not be read whole ({type(exc).__name__}); it is corrupt or truncated") from None
+    missing = [c for c in COLUMNS if c not in table.column_names]
+    if missing:
+        raise DatasetError(f"{path} lacks the columns {missing}; it was not written by xrl schema {SCHEMA_VERSION}")
+
+    n = table.num_rows
+    obs_dim = int(meta.get("obs_dim", 0))
+    expected_obs = get_env_obs_dim(file_env)
+    if obs_dim != expected_obs:
+        raise DatasetError(f"{path}: observations have {obs_dim} values, {file_env} has {expected_obs}")
+    try:
+        rows_values, ep_offsets = _split_lists(table.column("observations"), n)
+        obs_flat = rows_values.values.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+        row_offsets = rows_values.offsets.to_numpy()
+        if not np.all(np.diff(row_offsets) == obs_dim):
+            raise DatasetError(f"{path}: some observation rows do not have {obs_dim} values")
+        obs_all = obs_flat.reshape(-1, obs_dim)
+        act_values, act_offsets = _split_lists(table.column("actions"), n)
+        if spec.is_continuous:
+            action_dim = int(meta.get("action_dim", 0))
+            act_all = act_values.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, action_dim)
+        else:
+            act_all = act_values.to_numpy(zero_copy_only=False).astype(np.int64)
+        rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
+        rew_all = rew_values.to_numpy(zero_copy_only=False).astype(np.float64)
+        cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS if c not in ("observations", "actions", "rewards")}
+    except DatasetError:
+        raise
+    except Exception as exc:
+        raise DatasetError(f"{path}: columns have unexpected types ({exc}); the file is not an xrl dataset") from None
+
+    trajectories = []
+    for i in range(n):
+        obs = obs_all[ep_offsets[i] : ep_offsets[i + 1]]
+        acts = act_all[act_offsets[i] : act_offsets[i + 1]]
+        rews = rew_all[rew_offsets[i] : rew_offsets[i + 1]]
+        ep = int(cols["episode_id"][i])
+        length = int(cols["length"][i])
+        if len(acts) != length or len(rews) != length or len(obs) != length + 1:
+            raise DatasetError(
+                f"{path}: episode {ep} has {len(obs)} observations, {len(acts)} actions, {len(rews)} rewards"
+                f" but length {length} (expected length+1, length, length); the file is corrupt"
+            )
+        if not np.isclose(float(np.sum(rews)), float(cols["return"][i]), rtol=1e-9, atol=1e-6):
+            raise DatasetError(f"{path}: episode {ep}'s return does not equal the sum of its rewards; the file is corrupt")
+        if not spec.is_continuous and len(acts) and (acts.min() < 0 or acts.max() >= spec.n_actions):
+            raise DatasetError(f"{path}: episode {ep} has actions outside 0..{spec.n_actions - 1}")
+        trajectories.append(
+            Trajectory(
+                episode_id=ep,
+                seed=int(cols["seed"][i]),
+                observations=obs,
+                actions=acts,
+                rewards=rews,
+                terminated=bool(cols["terminated"][i]),
+                truncated=bool(cols["truncated"][i]),
+                collected_at_timestep=int(cols["collected_at_timestep"][i]),
+            )
+        )
+    if len({t.episode_id for t in trajectories}) != n:
+        raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
+    return Dataset(
+        env_id=file_env,
+        trajectories=trajectories,
+        kind=meta.get("kind", "collected"),
+        agent_sha256=meta.get("agent_sha256"),
+        extra=meta.get("extra", {}),
+        metadata=meta,
+        path=path,
+    )
+
+
+_OBS_DIMS: dict[str, int] = {}
+
+
+def get_env_obs_dim(env_id: str) -> int:
+    if env_id not in _OBS_DIMS:
+        from xrl_core.envs import make_env
+
+        env = make_env(env_id)
+        _OBS_DIMS[env_id] = int(np.prod(env.observation_space.shape))
+        env.close()
+    return _OBS_DIMS[env_id]
+
+
+def concat_datasets(datasets: Iterable[Dataset], kind: str | None = None) -> Dataset:
+    datasets = list(datasets)
+    trajs = [t for d in datasets for t in d.trajectories]
+    return Dataset(env_id=datasets[0].env_id, trajectories=trajs, kind=kind or datasets[0].kind)

@@ -1,0 +1,190 @@
+"""The environment registry: every fact the rest of the project needs about a supported env.
+
+Adding an environment is one :func:`register_env` call with an :class:`EnvSpec`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrl_core.registry import Registry
+
+# Offscreen rendering: pygame must pick the dummy video driver before it is first imported.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+OutcomeFn = Callable[[bool, bool, float], str]
+
+
+def default_action_grid(action_dim: int, levels: tuple[float, ...] = (-1.0, 0.0, 1.0)) -> np.ndarray:
+    """All combinations of ``levels`` per dimension, shape (len(levels) ** action_dim, action_dim)."""
+    return np.array(list(itertools.product(levels, repeat=action_dim)), dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Facts about one supported Gymnasium environment.
+
+    ``action_names`` name the discrete actions, or the points of ``action_grid`` for continuous
+    actions, in the order the metrics and counterfactuals use them.
+    """
+
+    id: str
+    action_kind: str  # "discrete" or "continuous"
+    action_names: tuple[str, ...]
+    max_episode_steps: int
+    success_threshold: float | None  # a return at or above it is a success
+    shorter_is_better: bool  # Acrobot: reaching the goal sooner is better
+    state_route: str  # the fastest exact-state route that works, see xrl_core.replay
+    outcome: OutcomeFn = field(repr=False, compare=False)
+    action_grid: np.ndarray | None = field(default=None, repr=False, compare=False)
+    description: str = ""
+    make_kwargs: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_actions(self) -> int:
+        """K: the number of discrete actions, or of grid points for continuous actions."""
+        return len(self.action_names)
+
+    @property
+    def is_continuous(self) -> bool:
+        return self.action_kind == "continuous"
+
+    def is_success(self, episode_return: float, terminated: bool) -> bool:
+        if self.success_threshold is not None:
+            return bool(episode_return >= self.success_threshold)
+        return bool(terminated)
+
+    def grid_index(self, action) -> int:
+        """Index of the action in the env's action set, or of the grid point nearest it."""
+        if not self.is_continuous:
+            return int(action)
+        a = np.asarray(action, dtype=np.float64).reshape(1, -1)
+        dist = np.linalg.norm(self.action_grid.astype(np.float64) - a, axis=1)
+        return int(np.argmin(dist))
+
+    def env_action(self, index: int):
+        """The action the env takes for action-set or grid index ``index``."""
+        if not self.is_continuous:
+            return int(index)
+        return self.action_grid[int(index)].copy()
+
+    def to_dict(self) -> dict:
+        d = {
+            "id": self.id,
+            "action_kind": self.action_kind,
+            "n_actions": self.n_actions,
+            "action_names": list(self.action_names),
+            "max_episode_steps": self.max_episode_steps,
+            "success_threshold": self.success_threshold,
+            "shorter_is_better": self.shorter_is_better,
+            "state_route": self.state_route,
+            "description": self.description,
+        }
+        if self.action_grid is not None:
+            d["action_grid"] = self.action_grid.tolist()
+        return d
+
+
+ENVS: Registry[EnvSpec] = Registry("environment id")
+
+
+def register_env(spec: EnvSpec) -> EnvSpec:
+    return ENVS.register(spec.id, spec)
+
+
+def get_env_spec(env_id: str) -> EnvSpec:
+    """The spec of a supported env; an unknown id raises with the supported ones listed."""
+    return ENVS[env_id]
+
+
+def make_env(env_id: str, render_mode: str | None = None):
+    """A fresh Gymnasium env for a supported id (with its standard time limit)."""
+    import gymnasium as gym
+
+    spec = get_env_spec(env_id)
+    try:
+        return gym.make(spec.id, render_mode=render_mode, **spec.make_kwargs)
+    except gym.error.DependencyNotInstalled as exc:  # pragma: no cover - depends on the install
+        from xrl_core.errors import MissingDependencyError
+
+        raise MissingDependencyError(
+            f"{env_id} needs Box2D: pip install 'gymnasium[box2d]' ({exc})"
+        ) from exc
+
+
+def _acrobot_outcome(terminated: bool, truncated: bool, last_reward: float) -> str:
+    if terminated:
+        return "goal reached"
+    return "time limit" if truncated else "running"
+
+
+def _lander_outcome(terminated: bool, truncated: bool, last_reward: float) -> str:
+    if terminated:
+        # LunarLander gives +100 on coming to rest and -100 on a crash or leaving the screen.
+        return "landed" if last_reward > 0 else "crashed"
+    return "time limit" if truncated else "running"
+
+
+def _continuous_lander_names(grid: np.ndarray) -> tuple[str, ...]:
+    names = []
+    for main, lateral in grid:
+        # The main engine fires only for main > 0; a lateral booster only for |lateral| > 0.5.
+        main_txt = "main engine full" if main > 0 else "main engine off"
+        if lateral < -0.5:
+            side_txt = "left booster"
+        elif lateral > 0.5:
+            side_txt = "right booster"
+        else:
+            side_txt = "no booster"
+        names.append(f"{main_txt}, {side_txt} [{main:+.0f},{lateral:+.0f}]")
+    return tuple(names)
+
+
+register_env(
+    EnvSpec(
+        id="Acrobot-v1",
+        action_kind="discrete",
+        action_names=("torque -1", "no torque", "torque +1"),
+        max_episode_steps=500,
+        success_threshold=None,
+        shorter_is_better=True,
+        state_route="acrobot_state",
+        outcome=_acrobot_outcome,
+        description="Swing the tip of a two-link pendulum above the bar; -1 per step.",
+    )
+)
+register_env(
+    EnvSpec(
+        id="LunarLander-v3",
+        action_kind="discrete",
+        action_names=("do nothing", "fire left engine", "fire main engine", "fire right engine"),
+        max_episode_steps=1000,
+        success_threshold=200.0,
+        shorter_is_better=False,
+        state_route="replay",
+        outcome=_lander_outcome,
+        description="Land between the flags; solved at a return of 200.",
+    )
+)
+_LLC_GRID = default_action_grid(2)
+register_env(
+    EnvSpec(
+        id="LunarLanderContinuous-v3",
+        action_kind="continuous",
+        action_names=_continuous_lander_names(_LLC_GRID),
+        max_episode_steps=1000,
+        success_threshold=200.0,
+        shorter_is_better=False,
+        state_route="replay",
+        outcome=_lander_outcome,
+        action_grid=_LLC_GRID,
+        description="LunarLander with throttles in [-1, 1]; actions read through a 3x3 grid.",
+    )
+)

@@ -1,0 +1,63 @@
+"""Summaries of datasets, shared by ``xrl info`` and the dashboard."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xrl_core.dataset import Dataset
+from xrl_core.envs import get_env_spec
+from xrl_core.trajectory import FROZEN_POLICY
+
+
+def _distribution(x: np.ndarray) -> dict:
+    if len(x) == 0:
+        return {}
+    q = np.percentile(x, [0, 25, 50, 75, 100])
+    return {"mean": float(np.mean(x)), "std": float(np.std(x)), "min": float(q[0]), "p25": float(q[1]),
+            "median": float(q[2]), "p75": float(q[3]), "max": float(q[4])}
+
+
+def dataset_summary(ds: Dataset) -> dict:
+    spec = get_env_spec(ds.env_id)
+    returns, lengths = ds.returns(), ds.lengths()
+    ts = np.array([t.collected_at_timestep for t in ds.trajectories])
+    training = ts[ts != FROZEN_POLICY]
+    success = [spec.is_success(t.episode_return, t.terminated) for t in ds.trajectories]
+    return {
+        "path": str(ds.path) if ds.path else None,
+        "env_id": ds.env_id,
+        "kind": ds.kind,
+        "episodes": len(ds),
+        "steps": ds.total_steps,
+        "return": _distribution(returns),
+        "length": _distribution(lengths.astype(float)),
+        "success_rate": float(np.mean(success)) if success else 0.0,
+        "terminated": int(sum(t.terminated for t in ds.trajectories)),
+        "truncated": int(sum(t.truncated for t in ds.trajectories)),
+        "sources": {
+            "frozen_policy": int(np.sum(ts == FROZEN_POLICY)),
+            "during_training": int(len(training)),
+            "training_timesteps": [int(training.min()), int(training.max())] if len(training) else None,
+        },
+        "schema_version": ds.metadata.get("schema_version"),
+        "agent_sha256": ds.agent_sha256,
+        "versions": {k: ds.metadata.get(k) for k in ("gymnasium_version", "sb3_version", "xrl_version")},
+    }
+
+
+def format_summary(s: dict) -> str:
+    r, l = s["return"], s["length"]
+    src = s["sources"]
+    lines = [
+        f"{s['path'] or '(in memory)'}: {s['env_id']}, {s['kind']} dataset",
+        f"  episodes {s['episodes']}, steps {s['steps']}, success rate {s['success_rate']:.0%}"
+        f" (terminated {s['terminated']}, truncated {s['truncated']})",
+        f"  return  mean {r['mean']:.1f} ± {r['std']:.1f}  min {r['min']:.1f}  median {r['median']:.1f}  max {r['max']:.1f}",
+        f"  length  mean {l['mean']:.1f}  min {l['min']:.0f}  median {l['median']:.0f}  max {l['max']:.0f}",
+    ]
+    if src["during_training"]:
+        lo, hi = src["training_timesteps"]
+        lines.append(f"  from training: {src['during_training']} episodes, started at timesteps {lo}..{hi}")
+    if src["frozen_policy"]:
+        lines.append(f"  from the frozen policy: {src['frozen_policy']} episodes")
+    return "\n".join(lines)

@@ -1,0 +1,176 @@
+"""Training PPO while recording the episodes it plays, so a dataset holds good and bad behaviour.
+
+``train`` writes into ``out_dir``: ``agent.zip`` (the final agent), ``training.parquet`` (the
+episodes recorded during training), ``frozen.parquet`` (the final agent, deterministic, on fresh
+seeds) and ``manifest.json``. Ctrl-C stops training early and still writes the agent and the
+episodes recorded so far, atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xrl_core.collect import EVAL_SEED_BASE, FROZEN_SEED_BASE, EpisodeSink, make_recorder, run_episodes
+from xrl_core.dataset import Dataset, library_versions, save_dataset
+from xrl_core.envs import get_env_spec, make_env
+from xrl_core.io import atomic_path, atomic_write_text, check_writable, file_sha256
+
+# The paper used SB3's PPO defaults. They are kept for Acrobot; LunarLander uses the tuned
+# values of the RL Baselines3 Zoo, which reach the solved threshold within about 1M steps.
+PAPER_DEFAULTS = dict(n_steps=2048, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=10, learning_rate=3e-4, ent_coef=0.0)
+HYPERPARAMS: dict[str, dict] = {
+    "Acrobot-v1": dict(n_envs=1, **PAPER_DEFAULTS),
+    "LunarLander-v3": dict(n_envs=16, n_steps=1024, batch_size=64, gamma=0.999, gae_lambda=0.98, n_epochs=4, learning_rate=3e-4, ent_coef=0.01),
+    "LunarLanderContinuous-v3": dict(n_envs=16, n_steps=1024, batch_size=64, gamma=0.999, gae_lambda=0.98, n_epochs=4, learning_rate=3e-4, ent_coef=0.01),
+}
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    agent_path: Path
+    training_dataset: Path
+    frozen_dataset: Path | None
+    manifest: dict = field(default_factory=dict)
+
+
+def evaluate(agent, episodes: int = 20, seed_base: int = EVAL_SEED_BASE) -> dict:
+    """Mean return of deterministic episodes on seeds training never used."""
+    seeds = [seed_base + i for i in range(episodes)]
+    trajs = run_episodes(agent, agent.env_id, seeds, deterministic=True)
+    returns = np.array([t.episode_return for t in trajs])
+    lengths = np.array([t.length for t in trajs])
+    spec = agent.spec
+    return {
+        "episodes": episodes,
+        "seeds": f"{seeds[0]}..{seeds[-1]}",
+        "deterministic": True,
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "min_return": float(returns.min()),
+        "mean_length": float(lengths.mean()),
+        "success_rate": float(np.mean([spec.is_success(t.episode_return, t.terminated) for t in trajs])),
+    }
+
+
+def _save_model_atomic(model, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        zipped = tmp.with_suffix(".zip")
+        model.save(zipped)
+        os.replace(zipped, tmp)
+
+
+def train(
+    env_id: str,
+    timesteps: int,
+    seed: int,
+    out_dir: str | os.PathLike,
+    record_every: int = 1,
+    frozen_episodes: int = 100,
+    eval_episodes: int = 20,
+    hyperparams: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    checkpoint_every: int = 100_000,
+    torch_threads: int = 1,
+) -> TrainResult:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from xrl_core.agents import load_agent
+
+    get_env_spec(env_id)
+    out = Path(out_dir)
+    check_writable(out / "manifest.json")
+    torch.set_num_threads(torch_threads)
+    hp = dict(HYPERPARAMS.get(env_id, dict(n_envs=4, **PAPER_DEFAULTS)))
+    hp.update(hyperparams or {})
+    n_envs = int(hp.pop("n_envs"))
+    sink = EpisodeSink(record_every=max(1, int(record_every)))
+
+    def factory(i: int):
+        return lambda: Monitor(make_recorder(make_env(env_id), sink, seed=seed * 1000 + i))
+
+    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    venv.seed(seed)
+    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
+    agent_path = out / "agent.zip"
+    training_path = out / "training.parquet"
+
+    def write_partial() -> None:
+        _save_model_atomic(model, agent_path)
+        if sink.episodes:
+            save_dataset(_training_dataset(env_id, sink, agent_path, complete=False), training_path)
+
+    class Clock(BaseCallback):
+        def _on_step(self) -> bool:
+            sink.timestep = self.num_timesteps
+            if progress:
+                progress(self.num_timesteps, timesteps)
+            if checkpoint_every and self.num_timesteps % checkpoint_every < n_envs:
+                write_partial()
+            return True
+
+    started = time.time()
+    interrupted = False
+    try:
+        model.learn(total_timesteps=timesteps, callback=Clock())
+    except KeyboardInterrupt:
+        interrupted = True
+    wall = time.time() - started
+    _save_model_atomic(model, agent_path)
+    dataset = _training_dataset(env_id, sink, agent_path, complete=not interrupted)
+    save_dataset(dataset, training_path)
+
+    agent = load_agent(agent_path, env_id)
+    evaluation = evaluate(agent, eval_episodes) if not interrupted else None
+    frozen_path = None
+    if frozen_episodes and not interrupted:
+        seeds = [FROZEN_SEED_BASE + i for i in range(frozen_episodes)]
+        trajs = run_episodes(agent, env_id, seeds, deterministic=True)
+        frozen = Dataset(env_id=env_id, trajectories=trajs, kind="frozen", agent_sha256=agent.sha256,
+                         extra={"policy": "deterministic", "first_seed": seeds[0]})
+        frozen_path = save_dataset(frozen, out / "frozen.parquet")
+    manifest = {
+        "command": " ".join(shlex.quote(a) for a in sys.argv) if sys.argv else "",
+        "env_id": env_id,
+        "algorithm": "PPO",
+        "timesteps_requested": timesteps,
+        "timesteps_done": int(model.num_timesteps),
+        "interrupted": interrupted,
+        "seed": seed,
+        "n_envs": n_envs,
+        "hyperparameters": hp,
+        "record_every": sink.record_every,
+        "episodes_played": sink.next_index,
+        "episodes_recorded": len(dataset),
+        "wall_time_s": round(wall, 1),
+        "final_evaluation": evaluation,
+        "agent_sha256": file_sha256(agent_path),
+        "versions": {**library_versions(), "torch": torch.__version__, "python": sys.version.split()[0]},
+        "files": {"agent": "agent.zip", "training": "training.parquet", "frozen": frozen_path.name if frozen_path else None},
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return TrainResult(out, agent_path, training_path, frozen_path, manifest)
+
+
+def _training_dataset(env_id: str, sink: EpisodeSink, agent_path: Path, complete: bool) -> Dataset:
+    episodes = sorted(sink.episodes, key=lambda t: t.episode_id)
+    return Dataset(
+        env_id=env_id,
+        trajectories=episodes,
+        kind="training",
+        agent_sha256=file_sha256(agent_path) if agent_path.exists() else None,
+        extra={"record_every": sink.record_every, "complete": complete, "timesteps": sink.timestep},
+    )

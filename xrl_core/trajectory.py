@@ -1,0 +1,58 @@
+"""One recorded episode, as a frozen dataclass whose repr prints shapes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FROZEN_POLICY = -1  # collected_at_timestep of an episode played by the final, frozen agent
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """An episode: ``observations`` o_0..o_T (T+1 rows), ``actions`` a_0..a_{T-1}, ``rewards`` r_0..r_{T-1}.
+
+    ``collected_at_timestep`` is the training timestep at which the episode began, or
+    ``FROZEN_POLICY`` (-1) for an episode of the final agent.
+    """
+
+    episode_id: int
+    seed: int
+    observations: np.ndarray = field(repr=False)
+    actions: np.ndarray = field(repr=False)
+    rewards: np.ndarray = field(repr=False)
+    terminated: bool
+    truncated: bool
+    collected_at_timestep: int = FROZEN_POLICY
+
+    def __post_init__(self) -> None:
+        T = len(self.actions)
+        if self.observations.shape[0] != T + 1:
+            raise ValueError(
+                f"episode {self.episode_id}: {self.observations.shape[0]} observations for {T} actions"
+                " (expected T+1)"
+            )
+        if self.rewards.shape != (T,):
+            raise ValueError(f"episode {self.episode_id}: rewards shape {self.rewards.shape}, expected ({T},)")
+
+    @property
+    def length(self) -> int:
+        return int(len(self.actions))
+
+    @property
+    def episode_return(self) -> float:
+        return float(np.sum(self.rewards, dtype=np.float64))
+
+    @property
+    def source(self) -> str:
+        if self.collected_at_timestep == FROZEN_POLICY:
+            return "frozen policy"
+        return f"training step {self.collected_at_timestep}"
+
+    def __repr__(self) -> str:
+        return (
+            f"Trajectory(episode_id={self.episode_id}, seed={self.seed}, length={self.length}, "
+            f"return={self.episode_return:.2f}, terminated={self.terminated}, truncated={self.truncated}, "
+            f"observations={self.observations.shape}, actions={self.actions.shape}, source={self.source!r})"
+        )
