@@ -139,8 +139,19 @@ class Agent:
         return self.model.policy.get_distribution(obs_t)
 
     # -- public batched API --------------------------------------------------------------------
-    def act(self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Env actions for a batch: (N,) ints for discrete envs, (N, dim) float32 (clipped) for continuous."""
+    def act(
+        self,
+        obs: np.ndarray,
+        deterministic: bool = True,
+        rng: np.random.Generator | None = None,
+        noise: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Env actions for a batch: (N,) ints for discrete envs, (N, dim) float32 (clipped) for continuous.
+
+        Sampling uses ``noise`` if given (uniforms of shape (N,) for discrete actions, standard
+        normals of shape (N, dim) for continuous ones), else draws it from ``rng``. Passing noise
+        drawn per episode makes a sampled episode independent of what else is in the batch.
+        """
         import torch
 
         with torch.no_grad():
@@ -149,10 +160,14 @@ class Agent:
                 q = self.model.q_net(obs_t).cpu().numpy()
                 actions = q.argmax(axis=1)
                 if not deterministic:
-                    rng = rng or np.random.default_rng()
+                    # epsilon-greedy with the agent's final exploration rate; one uniform per row
+                    # decides both whether to explore and which action to take.
+                    if noise is None:
+                        noise = (rng or np.random.default_rng()).random(len(actions))
+                    u = np.asarray(noise, dtype=np.float64)
                     eps = float(getattr(self.model, "exploration_final_eps", 0.05))
-                    explore = rng.random(len(actions)) < eps
-                    actions = np.where(explore, rng.integers(0, q.shape[1], len(actions)), actions)
+                    random_action = np.minimum((u / max(eps, 1e-12) * q.shape[1]).astype(np.int64), q.shape[1] - 1)
+                    actions = np.where(u < eps, random_action, actions)
                 return actions.astype(np.int64)
             dist = self._distribution(obs_t)
             if self.spec.is_continuous:
@@ -160,16 +175,18 @@ class Agent:
                 if deterministic:
                     actions = mean
                 else:
-                    rng = rng or np.random.default_rng()
                     std = dist.distribution.stddev.cpu().numpy()
-                    actions = mean + std * rng.standard_normal(mean.shape)
+                    if noise is None:
+                        noise = (rng or np.random.default_rng()).standard_normal(mean.shape)
+                    actions = mean + std * np.asarray(noise).reshape(mean.shape)
                 low, high = self.model.action_space.low, self.model.action_space.high
                 return np.clip(actions, low, high).astype(np.float32)
             probs = dist.distribution.probs.cpu().numpy().astype(np.float64)
             if deterministic:
                 return probs.argmax(axis=1).astype(np.int64)
-            rng = rng or np.random.default_rng()
-            u = rng.random((len(probs), 1))
+            if noise is None:
+                noise = (rng or np.random.default_rng()).random(len(probs))
+            u = np.asarray(noise, dtype=np.float64).reshape(-1, 1)
             cum = np.cumsum(probs / probs.sum(axis=1, keepdims=True), axis=1)
             return np.minimum((u > cum).sum(axis=1), probs.shape[1] - 1).astype(np.int64)
 

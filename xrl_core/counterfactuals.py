@@ -1,0 +1,539 @@
+"""Counterfactual branches: from a state of a trajectory, force another action, let the agent play on.
+
+For a trajectory and a set of branch steps, every alternative action a' != a_t (continuous: every
+grid action except the grid cell nearest a_t) is forced at step t (held for ``hold`` steps), then
+the agent's policy plays until the episode terminates or reaches the env's time limit counted
+from the episode's start. Each branch is restored to the exact state at t through
+:mod:`xrl_core.replay` and checked against the recorded observation.
+
+Speed: all branches of a worker run in lockstep, one batched policy call per tick for every live
+branch, and the branches are split over worker processes (``os.fork``, so workers share the loaded
+agent without reloading it).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from xrl_core.agents import Agent
+from xrl_core.envs import EnvSpec
+from xrl_core.errors import InvalidParameterError, SpaceMismatchError
+from xrl_core.replay import check_step, restore_state
+from xrl_core.trajectory import Trajectory
+
+ProgressFn = Callable[[int, int], None]
+ImportanceFn = Callable[[Trajectory], float]
+
+
+@dataclass(frozen=True)
+class CounterfactualConfig:
+    """What to branch and how. ``branch_steps``: "all", "top:M" (needs step importance) or steps."""
+
+    branch_steps: str | tuple[int, ...] = "all"
+    alternatives: str | tuple[int, ...] = "all"  # action (or grid) indices to force
+    hold: int = 1
+    stochastic: bool = False
+    samples: int = 1
+    seed: int = 0
+    equal_tol: float = 1e-6  # returns closer than this count as equal
+
+    def validate(self) -> None:
+        if self.hold < 1:
+            raise InvalidParameterError(f"hold must be at least 1 step, got {self.hold}")
+        if self.samples < 1:
+            raise InvalidParameterError(f"samples must be at least 1, got {self.samples}")
+        if not self.stochastic and self.samples != 1:
+            raise InvalidParameterError("samples > 1 needs a stochastic policy (--stochastic)")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("branch_steps", "alternatives"):
+            if isinstance(d[k], (tuple, list)):
+                d[k] = [int(x) for x in d[k]]
+        return d
+
+
+def parse_branch_steps(text: str) -> str | tuple[int, ...]:
+    """``all``, ``top:M`` or ``t1,t2,...`` from the command line."""
+    text = text.strip()
+    if text == "all":
+        return "all"
+    if text.startswith("top:"):
+        try:
+            m = int(text[4:])
+        except ValueError:
+            raise InvalidParameterError(f"--branch-steps {text!r}: write top:M with an integer M") from None
+        if m < 1:
+            raise InvalidParameterError("--branch-steps top:M needs M >= 1")
+        return f"top:{m}"
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise InvalidParameterError(f"--branch-steps {text!r}: use all, top:M or a list like 10,42,97") from None
+
+
+def resolve_branch_steps(traj: Trajectory, branch_steps, step_importance: np.ndarray | None = None) -> list[int]:
+    """The sorted steps to branch from, each checked to lie inside the trajectory."""
+    if branch_steps == "all":
+        return list(range(traj.length))
+    if isinstance(branch_steps, str) and branch_steps.startswith("top:"):
+        m = int(branch_steps[4:])
+        if step_importance is None:
+            raise InvalidParameterError("branch steps top:M need the step importance of a metric")
+        imp = np.nan_to_num(np.asarray(step_importance, dtype=np.float64), nan=-np.inf)
+        if imp.shape != (traj.length,):
+            raise InvalidParameterError(f"step importance has shape {imp.shape}, expected ({traj.length},)")
+        order = np.argsort(-imp, kind="stable")[:m]
+        return sorted(int(t) for t in order)
+    steps = sorted({check_step(traj, int(t)) for t in branch_steps})
+    if not steps:
+        raise InvalidParameterError("no branch steps given")
+    return steps
+
+
+def alternative_indices(spec: EnvSpec, taken_action, alternatives="all") -> list[int]:
+    """Action (or grid) indices to force instead of ``taken_action``: all but the one taken."""
+    taken = spec.grid_index(taken_action)
+    if alternatives == "all":
+        return [k for k in range(spec.n_actions) if k != taken]
+    out = []
+    for k in alternatives:
+        if not 0 <= int(k) < spec.n_actions:
+            raise InvalidParameterError(
+                f"action {k} is not in {spec.id}'s action set (0..{spec.n_actions - 1}: {', '.join(spec.action_names)})"
+            )
+        out.append(int(k))
+    return out
+
+
+@dataclass
+class Branch:
+    """One counterfactual path; ``actions`` and ``rewards`` cover the whole episode from step 0."""
+
+    step: int
+    action_index: int
+    action_name: str
+    action: int | list[float]  # as the env takes it
+    sample: int
+    actions: np.ndarray = field(repr=False)
+    rewards: np.ndarray = field(repr=False)
+    terminated: bool
+    truncated: bool
+    outcome: str
+    success: bool
+    importance: float | None = None
+
+    @property
+    def episode_return(self) -> float:
+        return float(np.sum(self.rewards, dtype=np.float64))
+
+    @property
+    def length(self) -> int:
+        return int(len(self.actions))
+
+    def to_dict(self, with_actions: bool = False) -> dict:
+        d = {
+            "step": self.step,
+            "action": self.action,
+            "action_index": self.action_index,
+            "action_name": self.action_name,
+            "sample": self.sample,
+            "return": self.episode_return,
+            "length": self.length,
+            "terminated": self.terminated,
+            "truncated": self.truncated,
+            "outcome": self.outcome,
+            "success": self.success,
+            "importance": self.importance,
+        }
+        if with_actions:
+            d["actions"] = np.asarray(self.actions).tolist()
+            d["rewards"] = np.asarray(self.rewards).tolist()
+        return d
+
+
+@dataclass
+class CounterfactualResult:
+    env_id: str
+    episode_id: int
+    seed: int
+    original: dict
+    branches: list[Branch]
+    summary: dict
+    verdict: str
+    config: dict
+    branch_steps: list[int]
+    elapsed_s: float = 0.0
+    branch_env_steps: int = 0  # env steps simulated after the branch points (forced + policy)
+    replay_env_steps: int = 0  # env steps spent restoring states by replay
+
+    def to_dict(self, with_actions: bool = False) -> dict:
+        return {
+            "env_id": self.env_id,
+            "episode_id": self.episode_id,
+            "seed": self.seed,
+            "original": self.original,
+            "branches": [b.to_dict(with_actions) for b in self.branches],
+            "summary": self.summary,
+            "verdict": self.verdict,
+            "config": self.config,
+            "branch_steps": self.branch_steps,
+            "elapsed_s": self.elapsed_s,
+            "branch_env_steps": self.branch_env_steps,
+            "replay_env_steps": self.replay_env_steps,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, spec: EnvSpec) -> CounterfactualResult:
+        branches = []
+        for b in d["branches"]:
+            act_dtype = np.float32 if spec.is_continuous else np.int64
+            branches.append(
+                Branch(
+                    step=b["step"], action_index=b["action_index"], action_name=b["action_name"], action=b["action"],
+                    sample=b["sample"], actions=np.asarray(b["actions"], dtype=act_dtype),
+                    rewards=np.asarray(b["rewards"], dtype=np.float64), terminated=b["terminated"],
+                    truncated=b["truncated"], outcome=b["outcome"], success=b["success"], importance=b["importance"],
+                )
+            )
+        fields = {k: d[k] for k in ("env_id", "episode_id", "seed", "original", "summary", "verdict", "config",
+                                    "branch_steps", "elapsed_s", "branch_env_steps", "replay_env_steps")}
+        return cls(branches=branches, **fields)
+
+    def branches_at(self, step: int) -> list[Branch]:
+        return [b for b in self.branches if b.step == step]
+
+
+# -- the engine --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Job:
+    index: int
+    step: int
+    action_index: int
+    sample: int
+
+
+def _branch_noise_seed(seed: int, job: _Job) -> list[int]:
+    # One generator per branch, so a sampled branch does not depend on batching or worker count.
+    return [int(seed), job.step, job.action_index, job.sample]
+
+
+def _run_jobs(agent: Agent, traj: Trajectory, jobs: Sequence[_Job], config: CounterfactualConfig,
+              progress: ProgressFn | None = None, batch: int = 256) -> list[dict]:
+    """Run branches in lockstep, at most ``batch`` live at once. Returns raw results per job."""
+    spec = agent.spec
+    results: list[dict] = []
+    pending = list(jobs)[::-1]
+    live: list[dict] = []
+    done = 0
+    while pending or live:
+        while pending and len(live) < batch:
+            job = pending.pop()
+            env, obs = restore_state(traj, job.step, spec.id)
+            live.append({"job": job, "env": env, "obs": obs, "acts": [], "rews": [], "obs_l": [],
+                         "forced": 0, "rng": np.random.default_rng(_branch_noise_seed(config.seed, job)),
+                         "terminated": False, "truncated": False})
+        # Forced actions first (no policy call), then one batched call for the rest.
+        policy_rows = [b for b in live if b["forced"] >= config.hold]
+        if policy_rows:
+            obs_batch = _pad_rows(np.stack([b["obs"] for b in policy_rows]), batch)
+            noise = None
+            if config.stochastic:
+                if spec.is_continuous:
+                    dim = spec.action_grid.shape[1]
+                    noise = np.stack([b["rng"].standard_normal(dim) for b in policy_rows])
+                else:
+                    noise = np.array([b["rng"].random() for b in policy_rows])
+                noise = _pad_rows(noise, batch)
+            chosen = agent.act(obs_batch, deterministic=not config.stochastic, noise=noise)[: len(policy_rows)]
+            for b, a in zip(policy_rows, chosen):
+                b["next"] = a
+        still = []
+        for b in live:
+            if b["forced"] < config.hold:
+                action = spec.env_action(b["job"].action_index)
+                b["forced"] += 1
+            else:
+                action = b.pop("next")
+            obs, reward, terminated, truncated, _ = b["env"].step(action)
+            b["acts"].append(action)
+            b["rews"].append(float(reward))
+            b["obs_l"].append(obs)
+            b["obs"] = obs
+            if terminated or truncated:
+                b["env"].close()
+                b["terminated"], b["truncated"] = bool(terminated), bool(truncated)
+                results.append({"job": b["job"], "acts": np.asarray(b["acts"]), "rews": np.asarray(b["rews"]),
+                                "obs": np.asarray(b["obs_l"], dtype=np.float32),
+                                "terminated": b["terminated"], "truncated": b["truncated"]})
+                done += 1
+                if progress:
+                    progress(done, len(jobs))
+            else:
+                still.append(b)
+        live = still
+    return results
+
+
+def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
+    """Pad a batch to a fixed number of rows.
+
+    A matrix product's rounding can depend on the batch size, which would make a branch depend on
+    how many other branches are live; with a fixed size every tick runs the same kernel.
+    """
+    if len(x) >= rows:
+        return x
+    pad = np.zeros((rows - len(x),) + x.shape[1:], dtype=x.dtype)
+    return np.concatenate([x, pad])
+
+
+def _worker(agent, traj, jobs, config, conn) -> None:  # pragma: no cover - runs in a child process
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        out = _run_jobs(agent, traj, jobs, config, progress=lambda d, n: conn.send(("progress", d)))
+        conn.send(("done", out))
+    except BaseException as exc:  # the parent re-raises it
+        conn.send(("error", exc))
+    finally:
+        conn.close()
+        os._exit(0)
+
+
+def _run_parallel(agent, traj, jobs, config, workers: int, progress: ProgressFn | None) -> list[dict]:
+    import multiprocessing as mp
+
+    # Interleave by step so each worker gets short and long prefixes alike.
+    shards = [jobs[i::workers] for i in range(workers)]
+    ctx = mp.get_context("fork")
+    procs, conns = [], []
+    for shard in shards:
+        parent, child = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_worker, args=(agent, traj, shard, config, child), daemon=True)
+        p.start()
+        child.close()
+        procs.append(p)
+        conns.append(parent)
+    done_per = [0] * workers
+    results: list[dict] = []
+    open_conns = dict(enumerate(conns))
+    error = None
+    from multiprocessing.connection import wait
+
+    while open_conns:
+        for conn in wait(list(open_conns.values())):
+            i = next(k for k, c in open_conns.items() if c is conn)
+            try:
+                kind, payload = conn.recv()
+            except EOFError:
+                error = error or RuntimeError("a counterfactual worker died; rerun with workers=1 to see why")
+                del open_conns[i]
+                continue
+            if kind == "progress":
+                done_per[i] = payload
+                if progress:
+                    progress(sum(done_per), len(jobs))
+            elif kind == "done":
+                results.extend(payload)
+                del open_conns[i]
+            else:
+                error = payload
+                del open_conns[i]
+    for p in procs:
+        p.join(timeout=5)
+    if error is not None:
+        raise error
+    return results
+
+
+def _run_in_process(agent, traj, jobs, config, progress):
+    import torch
+
+    # Small batches run faster on one thread than spread over busy cores.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_jobs(agent, traj, jobs, config, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def default_workers() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def generate_counterfactuals(
+    agent: Agent,
+    traj: Trajectory,
+    config: CounterfactualConfig = CounterfactualConfig(),
+    step_importance: np.ndarray | None = None,
+    importance_fn: ImportanceFn | None = None,
+    original_importance: float | None = None,
+    workers: int | None = None,
+    progress: ProgressFn | None = None,
+) -> CounterfactualResult:
+    """Play every branch of ``traj`` under ``config`` and compare it with the original.
+
+    ``step_importance`` (T,) is needed for ``branch_steps="top:M"``; ``importance_fn`` scores a
+    branch as a whole trajectory under the chosen metric.
+    """
+    config.validate()
+    spec = agent.spec
+    if traj.length == 0:
+        raise InvalidParameterError(f"episode {traj.episode_id} has no steps to branch from")
+    if traj.observations.shape[1:] != agent.model.observation_space.shape:
+        raise SpaceMismatchError(
+            f"the agent observes shape {agent.model.observation_space.shape}, the trajectory has"
+            f" {traj.observations.shape[1:]}; use the agent the dataset was collected for"
+        )
+    steps = resolve_branch_steps(traj, config.branch_steps, step_importance)
+    jobs: list[_Job] = []
+    for t in steps:
+        for k in alternative_indices(spec, traj.actions[t], config.alternatives):
+            for s in range(config.samples):
+                jobs.append(_Job(len(jobs), t, k, s))
+    started = time.perf_counter()
+    workers = default_workers() if workers is None else max(1, int(workers))
+    if workers > 1 and len(jobs) >= 4 * workers and hasattr(os, "fork"):
+        raw = _run_parallel(agent, traj, jobs, config, min(workers, len(jobs)), progress)
+    else:
+        raw = _run_in_process(agent, traj, jobs, config, progress)
+    raw.sort(key=lambda r: r["job"].index)
+
+    branches = []
+    for r in raw:
+        job = r["job"]
+        t = job.step
+        actions = np.concatenate([np.asarray(traj.actions[:t]).reshape((t,) + np.shape(r["acts"])[1:]), r["acts"]])
+        rewards = np.concatenate([traj.rewards[:t], r["rews"]])
+        ret = float(np.sum(rewards))
+        branch = Branch(
+            step=t, action_index=job.action_index, action_name=spec.action_names[job.action_index],
+            action=_as_json_action(spec.env_action(job.action_index)), sample=job.sample,
+            actions=actions, rewards=rewards, terminated=r["terminated"], truncated=r["truncated"],
+            outcome=spec.outcome(r["terminated"], r["truncated"], float(rewards[-1])),
+            success=spec.is_success(ret, r["terminated"]),
+        )
+        if importance_fn is not None:
+            branch_traj = Trajectory(
+                episode_id=traj.episode_id, seed=traj.seed,
+                observations=np.concatenate([traj.observations[: t + 1], r["obs"]]),
+                actions=actions, rewards=rewards, terminated=r["terminated"], truncated=r["truncated"],
+                collected_at_timestep=traj.collected_at_timestep,
+            )
+            branch.importance = float(importance_fn(branch_traj))
+        branches.append(branch)
+    elapsed = time.perf_counter() - started
+
+    original = {
+        "return": traj.episode_return,
+        "length": traj.length,
+        "terminated": traj.terminated,
+        "truncated": traj.truncated,
+        "success": spec.is_success(traj.episode_return, traj.terminated),
+        "outcome": spec.outcome(traj.terminated, traj.truncated, float(traj.rewards[-1])),
+        "importance": original_importance if original_importance is not None
+        else (float(importance_fn(traj)) if importance_fn is not None else None),
+    }
+    summary = contrastive_summary(original, branches, spec, config.equal_tol)
+    return CounterfactualResult(
+        env_id=spec.id, episode_id=traj.episode_id, seed=traj.seed, original=original, branches=branches,
+        summary=summary, verdict=verdict(original, branches, summary, spec), config=config.to_dict(),
+        branch_steps=steps, elapsed_s=round(elapsed, 3),
+        branch_env_steps=int(sum(len(r["acts"]) for r in raw)),
+        replay_env_steps=int(sum(r["job"].step for r in raw)) if spec.state_route == "replay" else 0,
+    )
+
+
+def _as_json_action(action):
+    return [float(x) for x in np.asarray(action).ravel()] if np.ndim(action) else int(action)
+
+
+def _compare(values: np.ndarray, reference: float, tol: float, higher_is_better: bool) -> dict:
+    diff = values - reference if higher_is_better else reference - values
+    return {"worse": int(np.sum(diff < -tol)), "equal": int(np.sum(np.abs(diff) <= tol)), "better": int(np.sum(diff > tol))}
+
+
+def contrastive_summary(original: dict, branches: Sequence[Branch], spec: EnvSpec, equal_tol: float = 1e-6) -> dict:
+    """How many branches end worse, equal, better than the original: by return; by length too
+    where shorter is better (Acrobot)."""
+    returns = np.array([b.episode_return for b in branches], dtype=np.float64)
+    summary = _compare(returns, float(original["return"]), equal_tol, higher_is_better=True)
+    summary["total"] = len(branches)
+    summary["by"] = "return"
+    if spec.shorter_is_better:
+        lengths = np.array([b.length for b in branches], dtype=np.float64)
+        summary["by_length"] = _compare(lengths, float(original["length"]), 0.5, higher_is_better=False)
+    if len(branches):
+        summary["best_return"] = float(returns.max())
+        summary["worst_return"] = float(returns.min())
+        summary["mean_return"] = float(returns.mean())
+    return summary
+
+
+def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: EnvSpec) -> str:
+    """One sentence a stakeholder can read."""
+    n = summary["total"]
+    if n == 0:
+        return "No alternative actions were tried."
+    worse, equal, better = summary["worse"], summary["equal"], summary["better"]
+    steps = sorted({b.step for b in branches})
+    where = f"at {len(steps)} decision point{'s' if len(steps) != 1 else ''}"
+    head = (f"Of {n} alternative path{'s' if n != 1 else ''} tried {where}, {worse} ({worse / n:.0%}) ended worse"
+            f" than what the agent did, {equal} the same and {better} better (by total reward)")
+    if better == 0:
+        return head + ": every deviation we tried would not have helped, so the agent's path was the best available here."
+    best = max(branches, key=lambda b: b.episode_return)
+    gain = best.episode_return - float(original["return"])
+    tail = (f"; the best alternative, '{best.action_name}' at step {best.step}, would have scored"
+            f" {best.episode_return:.1f} instead of {float(original['return']):.1f} ({gain:+.1f})")
+    if better / n > 0.25:
+        return head + tail + ", so this path is not the agent's best and deserves a closer look."
+    return head + tail + "; the agent's path was better than most alternatives."
+
+
+def step_statistics(result: CounterfactualResult) -> list[dict]:
+    """Per branch step: how many alternatives were worse, equal, better, and the return spread."""
+    orig = float(result.original["return"])
+    tol = float(result.config.get("equal_tol", 1e-6))
+    out = []
+    for t in result.branch_steps:
+        bs = result.branches_at(t)
+        if not bs:
+            continue
+        r = np.array([b.episode_return for b in bs])
+        c = _compare(r, orig, tol, True)
+        out.append({"step": t, **c, "min_return": float(r.min()), "max_return": float(r.max()),
+                    "mean_return": float(r.mean()), "regret": float(orig - r.mean())})
+    return out
+
+
+def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfig, steps_key, metric_key) -> str:
+    from xrl_core import __version__
+    from xrl_core.cache import content_key
+
+    return content_key("counterfactuals", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
+                       np.ascontiguousarray(traj.actions), np.ascontiguousarray(traj.observations[:1]),
+                       config.to_dict(), steps_key, metric_key)
+
+
+def cached_counterfactuals(agent: Agent, traj: Trajectory, config: CounterfactualConfig = CounterfactualConfig(),
+                           metric_key=None, **kwargs) -> CounterfactualResult:
+    """:func:`generate_counterfactuals`, cached on disk by content (agent, trajectory, config, metric)."""
+    from xrl_core.cache import cached_json
+
+    steps_key = None
+    if kwargs.get("step_importance") is not None:
+        steps_key = np.asarray(kwargs["step_importance"], dtype=np.float64)
+    key = result_cache_key(agent, traj, config, steps_key, metric_key)
+    d = cached_json("counterfactuals", key,
+                    lambda: generate_counterfactuals(agent, traj, config, **kwargs).to_dict(with_actions=True))
+    return CounterfactualResult.from_dict(d, agent.spec)
