@@ -18,6 +18,8 @@ def check_writable(path: str | os.PathLike) -> Path:
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise OutputPathError(f"cannot write {path}: it is a directory; give a file name")
+    if parent.exists() and not parent.is_dir():
+        raise OutputPathError(f"cannot write {path}: {parent} is a file, not a folder; choose another path")
     if not parent.exists():
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -33,7 +35,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temp path beside ``path``; on success rename it over ``path``, on failure remove it."""
     path = check_writable(path)
     # The temp name keeps the suffix, so writers that infer the format from it still work.
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    except OSError as exc:
+        raise OutputPathError(f"cannot write {path}: {exc.strerror}; choose another path") from exc
     os.close(fd)
     tmp_path = Path(tmp)
     try:

@@ -1,0 +1,43 @@
+"""Shared fixtures: an isolated cache per test session and tiny real agents trained on the spot."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import pytest
+
+from xrl_core.envs import ENVS
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path_factory, monkeypatch):
+    """Point the disk cache at a temp dir so tests never see each other's (or a user's) results."""
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "xrl_cache"))
+
+
+_TINY = {}
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """``tiny_run(env_id)``: a real PPO trained for 2048 steps, with its training and frozen datasets.
+
+    Trained once per env per session; returns the ``TrainResult`` (agent_path, training_dataset,
+    frozen_dataset, manifest).
+    """
+    from xrl_core.training import train
+
+    def make(env_id: str):
+        if env_id not in _TINY:
+            out = tmp_path_factory.mktemp(env_id.replace("-", "_"))
+            _TINY[env_id] = train(env_id, timesteps=2048, seed=0, out_dir=out, record_every=1,
+                                  frozen_episodes=4, eval_episodes=2, hyperparams={"n_steps": 512, "n_epochs": 1},
+                                  checkpoint_every=0)
+        return _TINY[env_id]
+
+    return make
+
+
+ENV_IDS = ENVS.names()

@@ -1,0 +1,128 @@
+"""Dataset round trip and refusal of corrupt, foreign, future or mismatched files."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from xrl_core.dataset import COLUMNS, METADATA_KEY, SCHEMA_VERSION, Dataset, load_dataset, save_dataset
+from xrl_core.errors import DatasetError, OutputPathError, TrajectoryNotFoundError
+from xrl_core.trajectory import Trajectory
+
+
+def make_traj(episode_id, T, obs_dim=6, continuous=False, seed=0):
+    rng = np.random.default_rng(episode_id)
+    actions = rng.uniform(-1, 1, (T, 2)).astype(np.float32) if continuous else rng.integers(0, 3, T)
+    return Trajectory(
+        episode_id=episode_id, seed=seed + episode_id,
+        observations=rng.normal(size=(T + 1, obs_dim)).astype(np.float32), actions=actions,
+        rewards=rng.normal(size=T), terminated=bool(episode_id % 2), truncated=not bool(episode_id % 2),
+        collected_at_timestep=1000 * episode_id,
+    )
+
+
+def test_round_trip_keeps_every_bit(tmp_path):
+    ds = Dataset("Acrobot-v1", [make_traj(i, T) for i, T in enumerate([1, 5, 40])], kind="training", agent_sha256="abc")
+    path = save_dataset(ds, tmp_path / "d.parquet")
+    back = load_dataset(path, env_id="Acrobot-v1")
+    assert back.kind == "training" and back.agent_sha256 == "abc"
+    assert back.metadata["schema_version"] == SCHEMA_VERSION
+    assert {"gymnasium_version", "sb3_version"} <= set(back.metadata)
+    for a, b in zip(ds.trajectories, back.trajectories):
+        assert np.array_equal(a.observations, b.observations) and a.observations.dtype == b.observations.dtype
+        assert np.array_equal(a.actions, b.actions)
+        assert np.array_equal(a.rewards, b.rewards)
+        assert (a.seed, a.terminated, a.truncated, a.collected_at_timestep) == (b.seed, b.terminated, b.truncated, b.collected_at_timestep)
+    assert set(COLUMNS) <= set(pq.read_schema(path).names)
+
+
+def test_continuous_round_trip(tmp_path):
+    ds = Dataset("LunarLanderContinuous-v3", [make_traj(i, 7, obs_dim=8, continuous=True) for i in range(3)])
+    back = load_dataset(save_dataset(ds, tmp_path / "c.parquet"))
+    assert back.trajectories[1].actions.shape == (7, 2)
+    assert np.array_equal(back.trajectories[1].actions, ds.trajectories[1].actions)
+
+
+def test_columns_are_plain_nested_lists(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), tmp_path / "d.parquet")
+    row = pq.read_table(path).to_pylist()[0]
+    assert len(row["observations"]) == 5 and len(row["observations"][0]) == 6
+    assert row["return"] == pytest.approx(sum(row["rewards"]))
+
+
+def test_another_env_is_refused(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), tmp_path / "d.parquet")
+    with pytest.raises(DatasetError, match="holds episodes of Acrobot-v1, not LunarLander-v3"):
+        load_dataset(path, env_id="LunarLander-v3")
+
+
+def test_corrupt_file_is_refused(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [make_traj(0, 40)]), tmp_path / "d.parquet")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="not a readable Parquet file"):
+        load_dataset(path)
+    (tmp_path / "junk.parquet").write_text("hello")
+    with pytest.raises(DatasetError):
+        load_dataset(tmp_path / "junk.parquet")
+
+
+def test_foreign_parquet_is_refused(tmp_path):
+    pq.write_table(pa.table({"x": [1, 2]}), tmp_path / "f.parquet")
+    with pytest.raises(DatasetError, match="not an xrl dataset"):
+        load_dataset(tmp_path / "f.parquet")
+
+
+def test_future_schema_is_refused(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), tmp_path / "d.parquet")
+    table = pq.read_table(path)
+    meta = json.loads(table.schema.metadata[METADATA_KEY])
+    meta["schema_version"] = SCHEMA_VERSION + 1
+    pq.write_table(table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()}), path)
+    with pytest.raises(DatasetError, match="upgrade xrl"):
+        load_dataset(path)
+
+
+def test_inconsistent_rows_are_refused(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), tmp_path / "d.parquet")
+    table = pq.read_table(path)
+    bad = table.set_column(COLUMNS.index("length"), "length", pa.array([5], pa.int64()))
+    pq.write_table(bad, path)
+    with pytest.raises(DatasetError, match="corrupt"):
+        load_dataset(path)
+
+
+def test_unwritable_output_loses_nothing(tmp_path):
+    target = tmp_path / "keep.parquet"
+    save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), target)
+    before = target.read_bytes()
+    with pytest.raises(OutputPathError):
+        save_dataset(Dataset("Acrobot-v1", [make_traj(1, 4)]), tmp_path)  # a directory
+    # A path under a regular file cannot be created, even by root.
+    with pytest.raises(OutputPathError):
+        save_dataset(Dataset("Acrobot-v1", [make_traj(1, 4)]), target / "x.parquet")
+    assert target.read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp.parquet")]
+
+
+def test_failed_write_leaves_the_old_file(tmp_path, monkeypatch):
+    target = tmp_path / "keep.parquet"
+    save_dataset(Dataset("Acrobot-v1", [make_traj(0, 4)]), target)
+    before = target.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(pq, "write_table", boom)
+    with pytest.raises(OSError):
+        save_dataset(Dataset("Acrobot-v1", [make_traj(1, 9)]), target)
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.parquet"]
+
+
+def test_unknown_episode_id_says_so():
+    ds = Dataset("Acrobot-v1", [make_traj(0, 4), make_traj(3, 4)])
+    with pytest.raises(TrajectoryNotFoundError, match="episode 7 is not in this dataset"):
+        ds.by_id(7)
