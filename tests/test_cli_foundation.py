@@ -1,0 +1,80 @@
+"""The xrl command: envs, collect, info; each bad input is one line on stderr and a non-zero exit."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from xrl_core.cli.main import main
+from xrl_core.dataset import load_dataset
+from xrl_core.replay import verify_replay
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_envs_json(capsys):
+    code, out, _ = run(capsys, "envs", "--json")
+    envs = json.loads(out)
+    assert code == 0 and {e["id"] for e in envs} == {"Acrobot-v1", "LunarLander-v3", "LunarLanderContinuous-v3"}
+    llc = next(e for e in envs if e["id"] == "LunarLanderContinuous-v3")
+    assert len(llc["action_grid"]) == 9
+
+
+def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
+    run_ = tiny_run("LunarLander-v3")
+    out_file = tmp_path / "d.parquet"
+    code, _, err = run(capsys, "collect", "--agent", str(run_.agent_path), "--env", "LunarLander-v3",
+                       "--episodes", "3", "--seed", "9", "--out", str(out_file))
+    assert code == 0 and "wrote" in err
+    ds = load_dataset(out_file, env_id="LunarLander-v3")
+    assert len(ds) == 3
+    for traj in ds.trajectories:
+        verify_replay(traj, "LunarLander-v3")
+    code, out, _ = run(capsys, "info", str(out_file), "--json")
+    info = json.loads(out)
+    assert code == 0 and info["episodes"] == 3 and info["sources"]["frozen_policy"] == 3
+    assert info["steps"] == ds.total_steps
+    code, out, _ = run(capsys, "info", str(out_file))
+    assert "episodes 3" in out
+
+
+@pytest.mark.parametrize(
+    "argv_fn, message",
+    [
+        (lambda r, t: ["collect", "--agent", str(t / "nope.zip"), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "does not exist"),
+        (lambda r, t: ["collect", "--agent", str(r.training_dataset), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "not a stable-baselines3 agent"),
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLanderContinuous-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "trained for another env"),
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "CartPole-v1", "--episodes", "1", "--out", str(t / "o.parquet")], "unknown environment id"),
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(r.agent_path / "o.parquet")], "cannot write"),
+        (lambda r, t: ["info", str(r.agent_path)], "not a readable Parquet file"),
+    ],
+)
+def test_bad_input_is_one_clear_line(tiny_run, tmp_path, capsys, argv_fn, message):
+    code, out, err = run(capsys, *argv_fn(tiny_run("LunarLander-v3"), tmp_path))
+    assert code == 2
+    assert message in err and "Traceback" not in err
+    assert err.startswith("error: ") and err.strip().count("\n") == 0
+    assert not (tmp_path / "o.parquet").exists()
+
+
+def test_dataset_for_another_env_via_cli(tiny_run, capsys):
+    acro = tiny_run("Acrobot-v1")
+    from argparse import Namespace
+
+    from xrl_core.cli.common import load_dataset_arg
+    from xrl_core.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="not LunarLander-v3"):
+        load_dataset_arg(Namespace(env="LunarLander-v3", dataset=str(acro.training_dataset), dataset_kind="training"))
+
+
+def test_console_script_runs_as_a_process():
+    proc = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "envs"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "Acrobot-v1" in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "info", "/no/such.parquet"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "does not exist" in proc.stderr
