@@ -1,0 +1,158 @@
+"""The counterfactual engine: exactness, determinism, time limits, alternatives, summaries."""
+
+import numpy as np
+import pytest
+
+from xrl_core.agents import load_agent
+from xrl_core.collect import run_episodes
+from xrl_core.counterfactuals import (
+    Branch,
+    CounterfactualConfig,
+    alternative_indices,
+    cached_counterfactuals,
+    contrastive_summary,
+    generate_counterfactuals,
+    parse_branch_steps,
+    resolve_branch_steps,
+    verdict,
+)
+from xrl_core.envs import get_env_spec
+from xrl_core.errors import InvalidParameterError, StepOutOfRangeError
+
+
+@pytest.fixture(scope="module")
+def lander(tiny_run):
+    run = tiny_run("LunarLander-v3")
+    agent = load_agent(run.agent_path, "LunarLander-v3")
+    traj = run_episodes(agent, "LunarLander-v3", seeds=[123])[0]
+    return agent, traj
+
+
+@pytest.fixture(scope="module")
+def acrobot(tiny_run):
+    run = tiny_run("Acrobot-v1")
+    agent = load_agent(run.agent_path, "Acrobot-v1")
+    traj = run_episodes(agent, "Acrobot-v1", seeds=[5])[0]
+    return agent, traj
+
+
+def test_forcing_the_action_taken_reproduces_the_original(lander):
+    agent, traj = lander
+    t = traj.length // 3
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(t,), alternatives=(int(traj.actions[t]),)), workers=1)
+    (b,) = res.branches
+    assert np.array_equal(b.actions, traj.actions)
+    assert np.array_equal(b.rewards, traj.rewards)
+    assert (b.terminated, b.truncated) == (traj.terminated, traj.truncated)
+    assert res.summary["equal"] == 1
+
+
+def test_branches_are_deterministic_and_independent_of_workers(lander):
+    agent, traj = lander
+    cfg = CounterfactualConfig(branch_steps=tuple(range(0, traj.length, max(1, traj.length // 6))))
+    one = generate_counterfactuals(agent, traj, cfg, workers=1)
+    two = generate_counterfactuals(agent, traj, cfg, workers=2)
+    again = generate_counterfactuals(agent, traj, cfg, workers=2)
+    for a, b, c in zip(one.branches, two.branches, again.branches):
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(b.actions, c.actions)
+        assert a.episode_return == b.episode_return == c.episode_return
+    assert len(one.branches) == 3 * len(one.branch_steps)
+
+
+def test_stochastic_branches_repeat_with_their_seed(lander):
+    agent, traj = lander
+    cfg = CounterfactualConfig(branch_steps=(1, 2), stochastic=True, samples=2, seed=4)
+    a = generate_counterfactuals(agent, traj, cfg, workers=1)
+    b = generate_counterfactuals(agent, traj, cfg, workers=2)
+    assert len(a.branches) == 2 * 3 * 2
+    assert [x.episode_return for x in a.branches] == [x.episode_return for x in b.branches]
+
+
+def test_branch_starts_from_the_exact_state_and_respects_the_time_limit(acrobot):
+    agent, traj = acrobot
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0, traj.length - 1)), workers=1)
+    spec = get_env_spec("Acrobot-v1")
+    for b in res.branches:
+        assert np.array_equal(b.actions[: b.step], traj.actions[: b.step])
+        assert b.actions[b.step] == b.action_index != traj.actions[b.step]
+        # The whole episode, prefix included, never exceeds the env's own limit.
+        assert b.length <= spec.max_episode_steps
+        assert b.truncated == (b.length == spec.max_episode_steps and not b.terminated)
+        assert b.episode_return == pytest.approx(float(np.sum(b.rewards)))
+
+
+def test_hold_repeats_the_forced_action(acrobot):
+    agent, traj = acrobot
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(2,), hold=5), workers=1)
+    for b in res.branches:
+        n = min(5, b.length - 2)
+        assert np.all(b.actions[2 : 2 + n] == b.action_index)
+
+
+def test_continuous_grid_excludes_the_nearest_cell():
+    spec = get_env_spec("LunarLanderContinuous-v3")
+    alts = alternative_indices(spec, np.array([0.8, -0.9], np.float32))
+    nearest = spec.grid_index(np.array([1.0, -1.0]))
+    assert len(alts) == 8 and nearest not in alts
+    assert alternative_indices(get_env_spec("LunarLander-v3"), 2) == [0, 1, 3]
+
+
+def test_summary_counts_on_a_hand_built_case():
+    spec = get_env_spec("Acrobot-v1")
+
+    def branch(ret, length):
+        rewards = np.full(length, ret / length)
+        return Branch(step=0, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(length, int),
+                      rewards=rewards, terminated=True, truncated=False, outcome="goal reached", success=True)
+
+    original = {"return": -80.0, "length": 81}
+    branches = [branch(-100, 101), branch(-80, 81), branch(-60, 61), branch(-120, 121), branch(-80.0000001, 81)]
+    s = contrastive_summary(original, branches, spec)
+    assert (s["worse"], s["equal"], s["better"], s["total"]) == (2, 2, 1, 5)
+    assert s["by_length"] == {"worse": 2, "equal": 2, "better": 1}
+    text = verdict(original, branches, s, spec)
+    assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text and "better" in text
+    all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
+    assert "best available" in verdict(original, branches[:1], all_worse, spec)
+
+
+def test_branch_step_parsing_and_bad_input(lander):
+    agent, traj = lander
+    assert parse_branch_steps("all") == "all"
+    assert parse_branch_steps("top:3") == "top:3"
+    assert parse_branch_steps("1,5,2") == (1, 5, 2)
+    with pytest.raises(InvalidParameterError):
+        parse_branch_steps("top:x")
+    imp = np.zeros(traj.length)
+    imp[[4, 9, 2]] = [3, 2, 1]
+    assert resolve_branch_steps(traj, "top:2", imp) == [4, 9]
+    with pytest.raises(StepOutOfRangeError, match="outside episode"):
+        generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(traj.length,)))
+    with pytest.raises(InvalidParameterError, match="not in LunarLander-v3's action set"):
+        generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,), alternatives=(7,)))
+    with pytest.raises(InvalidParameterError, match="stochastic"):
+        generate_counterfactuals(agent, traj, CounterfactualConfig(samples=3))
+
+
+def test_importance_of_each_branch_is_scored(lander):
+    agent, traj = lander
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(3,)), workers=1,
+                                   importance_fn=lambda t: float(t.length))
+    assert res.original["importance"] == traj.length
+    assert [b.importance for b in res.branches] == [float(b.length) for b in res.branches]
+
+
+def test_cache_serves_identical_results_and_changes_with_input(lander, monkeypatch):
+    agent, traj = lander
+    cfg = CounterfactualConfig(branch_steps=(1,))
+    a = cached_counterfactuals(agent, traj, cfg, workers=1)
+    calls = []
+    import xrl_core.counterfactuals as cf
+
+    real = cf.generate_counterfactuals
+    monkeypatch.setattr(cf, "generate_counterfactuals", lambda *x, **k: calls.append(1) or real(*x, **k))
+    b = cached_counterfactuals(agent, traj, cfg, workers=1)
+    assert not calls and [x.episode_return for x in a.branches] == [x.episode_return for x in b.branches]
+    assert np.array_equal(a.branches[0].actions, b.branches[0].actions)
+    cached_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(2,)), workers=1)
+    assert calls == [1]
