@@ -41,6 +41,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise OutputPathError(f"cannot write {path}: {exc.strerror}; choose another path") from exc
     os.close(fd)
     tmp_path = Path(tmp)
+    # mkstemp creates 0600; the result should get the permissions an ordinary file would.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
