@@ -1,0 +1,127 @@
+"""Counterfactual engine speed against a naive loop and the raw env step rate.
+
+On the top LunarLander-v3 trajectory of the bundled during-training dataset (the paper's
+selection under the v_goal metric), every step a branch point, every alternative action:
+
+- engine: ``generate_counterfactuals`` (lockstep batches, forked workers);
+- naive: one branch at a time, prefix replay, one ``model.predict`` call per step (measured on
+  a sample of branch points, its rate is steps per second of branch play);
+- raw: env steps per second with random actions on one core.
+
+Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from xrl_core.agents import load_agent  # noqa: E402
+from xrl_core.assets import bundled  # noqa: E402
+from xrl_core.counterfactuals import CounterfactualConfig, alternative_indices, default_workers, generate_counterfactuals  # noqa: E402
+from xrl_core.dataset import load_dataset  # noqa: E402
+from xrl_core.envs import make_env  # noqa: E402
+
+
+def pick_trajectory(agent, ds, metric: str):
+    try:
+        from xrl_core.metrics import explain_target  # the paper's selection rule
+    except ImportError:
+        explain_target = None
+    if explain_target is not None:
+        return explain_target(agent, ds, metric=metric)
+    return max(ds.trajectories, key=lambda t: (t.episode_return, -t.length))
+
+
+def raw_env_rate(env_id: str, steps: int = 20_000) -> float:
+    env = make_env(env_id)
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    started = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - started)
+
+
+def naive_rate(agent, traj, branch_steps) -> tuple[float, int]:
+    """One branch at a time: reset + prefix replay, then one predict call per step."""
+    spec = agent.spec
+    steps = 0
+    started = time.perf_counter()
+    for t in branch_steps:
+        for k in alternative_indices(spec, traj.actions[t]):
+            env = make_env(spec.id)
+            obs, _ = env.reset(seed=traj.seed)
+            for a in traj.actions[:t]:
+                obs, *_ = env.step(a)
+            obs, _, term, trunc, _ = env.step(spec.env_action(k))
+            steps += 1
+            while not (term or trunc):
+                action, _ = agent.model.predict(obs, deterministic=True)
+                obs, _, term, trunc, _ = env.step(action)
+                steps += 1
+            env.close()
+    return steps / (time.perf_counter() - started), steps
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="LunarLander-v3")
+    p.add_argument("--metric", default="v_goal")
+    p.add_argument("--naive-branches", type=int, default=12, help="branch points sampled for the naive loop")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+
+    b = bundled(args.env)
+    agent = load_agent(b.agent, args.env)
+    ds = load_dataset(b.dataset("training"), env_id=args.env)
+    traj = pick_trajectory(agent, ds, args.metric)
+
+    raw = raw_env_rate(args.env)
+    started = time.perf_counter()
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps="all"))
+    engine_wall = time.perf_counter() - started
+    engine_rate = res.branch_env_steps / engine_wall
+    sample = np.linspace(0, traj.length - 1, args.naive_branches).astype(int)
+    naive, naive_steps = naive_rate(agent, traj, sample)
+    workers = default_workers()
+    out = {
+        "env_id": args.env,
+        "episode_id": traj.episode_id,
+        "trajectory_length": traj.length,
+        "trajectory_return": traj.episode_return,
+        "branches": len(res.branches),
+        "branch_env_steps": res.branch_env_steps,
+        "replay_env_steps": res.replay_env_steps,
+        "engine_wall_s": round(engine_wall, 2),
+        "engine_steps_per_s": round(engine_rate, 1),
+        "naive_steps_per_s": round(naive, 1),
+        "naive_sampled_steps": naive_steps,
+        "raw_env_steps_per_s": round(raw, 1),
+        "cores": os.cpu_count(),
+        "workers": workers,
+        "speedup": round(engine_rate / naive, 2),
+        "fraction_of_raw_times_cores": round(engine_rate / (raw * (os.cpu_count() or 1)), 3),
+        "targets": {"speedup >= 5": engine_rate / naive >= 5,
+                    "engine >= 0.5 * raw * cores": engine_rate >= 0.5 * raw * (os.cpu_count() or 1)},
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for k, v in out.items():
+            print(f"{k:>28}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
