@@ -1,0 +1,182 @@
+"""Offscreen frames of a path: replay its actions from the seed in an ``rgb_array`` env.
+
+The frame at step t shows o_t, the state before a_t; step T (the path's length) is the final state.
+Frames are deterministic: the same path gives the same pixels, because the env is reset with the
+path's seed and every random draw it makes (terrain, engine particles) comes from that seed.
+
+LunarLander's frames depend on more than the state: exhaust particles fade a little on every
+``render()`` call. A frame at step t is defined as the frame of an env rendered at every step
+from 0, so steps that are not wanted still advance the particles (cheaply, without drawing).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+
+import numpy as np
+
+from xrl_core.envs import make_env
+from xrl_core.errors import ReplayMismatchError
+from xrl_core.render.paths import RenderPath, as_render_path
+
+Frame = np.ndarray  # H x W x 3, uint8
+
+
+def _fade_particles(env) -> None:
+    # What LunarLander.render() does besides drawing (gymnasium 1.x): age each particle and drop
+    # the expired ones. tests/test_render.py checks that skipping this way equals rendering.
+    lander = env.unwrapped
+    for particle in lander.particles:
+        particle.ttl -= 0.15
+    lander._clean_particles(False)
+
+
+def _render_and_drop(env) -> None:
+    env.render()
+
+
+def _nothing(env) -> None:
+    pass
+
+
+# How to advance an env past a step whose frame is not wanted. Unlisted envs pay for a full render,
+# which is always correct.
+SKIP_FRAME: dict[str, Callable] = {
+    "Acrobot-v1": _nothing,  # its frame is a pure function of the state
+    "LunarLander-v3": _fade_particles,
+    "LunarLanderContinuous-v3": _fade_particles,
+}
+
+
+def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+
+def _surface_to_array(surface) -> Frame:
+    import pygame
+
+    w, h = surface.get_size()
+    return np.frombuffer(pygame.image.tobytes(surface, "RGB"), dtype=np.uint8).reshape(h, w, 3)
+
+
+def _scale_surface(surface, scale: float):
+    import pygame
+
+    return pygame.transform.smoothscale(surface, scaled_size(*surface.get_size(), scale))
+
+
+def scale_frame(frame: Frame, scale: float) -> Frame:
+    """``frame`` resized by ``scale``, exactly as the renderer scales panel frames."""
+    if scale == 1.0:
+        return frame
+    import pygame
+
+    surface = pygame.surfarray.make_surface(np.ascontiguousarray(np.asarray(frame, np.uint8).transpose(1, 0, 2)))
+    return _surface_to_array(_scale_surface(surface, scale))
+
+
+# Envs whose render(), in a mode other than "human" and "rgb_array", draws onto this attribute of
+# the unwrapped env and returns nothing. Grabbing (and scaling) that surface directly skips
+# rgb_array's full-size copy, the slowest part of a frame. tests/test_render.py checks that the
+# result equals the public route, scale_frame(env.render(), scale).
+DRAWN_SURFACE = {
+    "Acrobot-v1": "screen",
+    "LunarLander-v3": "surf",
+    "LunarLanderContinuous-v3": "surf",
+}
+_DRAW_ONLY_MODE = "xrl_offscreen"
+
+
+def grab_frame(env, env_id: str, scale: float = 1.0) -> Frame:
+    """The frame of ``env`` (made with render_mode="rgb_array") in its current state, scaled."""
+    attr = DRAWN_SURFACE.get(env_id)
+    if attr is None or scale == 1.0:
+        return scale_frame(np.asarray(env.render(), dtype=np.uint8), scale)
+    inner = env.unwrapped
+    mode = inner.render_mode
+    inner.render_mode = _DRAW_ONLY_MODE
+    try:
+        inner.render()
+    finally:
+        inner.render_mode = mode
+    return _surface_to_array(_scale_surface(getattr(inner, attr), scale))
+
+
+def _check_reward(path: RenderPath, t: int, reward: float) -> None:
+    # float32 tolerance: a caller may have stored rewards as float32; a divergence is far larger.
+    if np.float32(reward) != np.float32(path.rewards[t]):
+        raise ReplayMismatchError(
+            f"replaying path {path.label!r} from seed {path.seed}: the reward at step {t} is {reward},"
+            f" the path says {path.rewards[t]}; its actions do not reproduce it (another env version?)"
+        )
+
+
+def iter_frames_at(env_id: str, path, steps: Iterable[int], scale: float = 1.0) -> Iterator[tuple[int, Frame]]:
+    """``(step, frame)`` for each of ``steps`` (ascending, each in 0..T), from one replay of ``path``.
+
+    The replay is checked against the path's rewards and ending; a difference raises
+    :class:`ReplayMismatchError`.
+    """
+    path = as_render_path(path)
+    wanted = sorted({path.check_step(int(s)) for s in steps})
+    if not wanted:
+        return
+    skip = SKIP_FRAME.get(env_id, _render_and_drop)
+    env = make_env(env_id, render_mode="rgb_array")
+    try:
+        env.reset(seed=path.seed)
+        queue = iter(wanted)
+        next_step = next(queue)
+        t = 0
+        while True:
+            if t == next_step:
+                yield t, grab_frame(env, env_id, scale)
+                next_step = next(queue, None)
+                if next_step is None:
+                    return
+            else:
+                skip(env)
+            _, reward, terminated, truncated, _ = env.step(path.actions[t])
+            _check_reward(path, t, reward)
+            t += 1
+            ended = bool(terminated or truncated)
+            if ended and t < path.length:
+                raise ReplayMismatchError(
+                    f"replaying path {path.label!r} from seed {path.seed}: the env ended at step {t},"
+                    f" but the path has {path.length} actions"
+                )
+            if t == path.length and (bool(terminated), bool(truncated)) != (path.terminated, path.truncated) and (
+                path.terminated or path.truncated
+            ):
+                raise ReplayMismatchError(
+                    f"replaying path {path.label!r} from seed {path.seed}: it ended terminated={bool(terminated)},"
+                    f" truncated={bool(truncated)}, the path says terminated={path.terminated},"
+                    f" truncated={path.truncated}"
+                )
+    finally:
+        env.close()
+
+
+def render_frames(env_id: str, path, start: int = 0, stop: int | None = None, every: int = 1,
+                  scale: float = 1.0) -> list[Frame]:
+    """Frames of ``path`` at steps ``range(start, stop, every)``; ``stop`` defaults to T + 1.
+
+    ``path`` is a :class:`RenderPath`, a Trajectory or any object with seed, actions, rewards,
+    terminated and truncated. Each frame is H x W x 3 uint8 (LunarLander 400 x 600, Acrobot
+    500 x 500 at ``scale`` 1).
+    """
+    path = as_render_path(path)
+    path.check_step(start)
+    stop = path.length + 1 if stop is None else min(int(stop), path.length + 1)
+    if every < 1:
+        from xrl_core.errors import InvalidParameterError
+
+        raise InvalidParameterError(f"every must be >= 1, got {every}")
+    return [frame for _, frame in iter_frames_at(env_id, path, range(start, stop, every), scale)]
+
+
+def render_frame(env_id: str, path, step: int, scale: float = 1.0) -> Frame:
+    """The frame at one step (0..T)."""
+    path = as_render_path(path)
+    path.check_step(step)
+    return next(iter_frames_at(env_id, path, [step], scale))[1]
