@@ -64,3 +64,7 @@ class MissingDependencyError(XRLError, ImportError):
 
 class AssetNotFoundError(XRLError):
     """A bundled agent or dataset is missing; the message names the command that rebuilds it."""
+
+
+class UnsupportedFormatError(XRLError, ValueError):
+    """An output file format that xrl cannot write; the message lists the ones it can."""
