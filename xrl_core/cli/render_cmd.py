@@ -1,0 +1,126 @@
+"""``xrl render``: a frame, or the original and its counterfactual branches side by side as video."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from xrl_core.cli.common import add_env_options, load_agent_arg, load_dataset_arg, progress_bar
+from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
+
+OUTPUT_SUFFIXES = (".mp4", ".gif", ".png")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "render",
+        help="render a frame (.png) or the original and its branches side by side (.mp4, .gif)",
+        description="For .png: the frame at step T of the episode. For .mp4/.gif: the original episode and one"
+        " counterfactual branch per chosen action forced at step T (the agent plays on until the episode ends"
+        " or reaches the env's time limit), side by side, starting a few steps before T.",
+    )
+    add_env_options(p)
+    p.add_argument("--trajectory", required=True, type=int, metavar="EPISODE_ID", help="episode id in the dataset")
+    p.add_argument("--step", required=True, type=int, metavar="T", help="the branch step (or the frame for .png)")
+    p.add_argument("--actions", default="all", metavar="all|A1,A2",
+                   help="actions to force at T: all (every action but the one taken) or indices/names, comma-separated")
+    p.add_argument("--fps", type=float, default=30.0, metavar="F", help="video frames per second (default 30; GIF caps at 15)")
+    p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
+    p.add_argument("--scale", type=float, default=None, metavar="S",
+                   help="panel size relative to the env's frame (default 0.5; 1 for .png)")
+    p.add_argument("--lead-in", type=int, default=10, metavar="N", help="start the video N steps before T (default 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--out", required=True, metavar="FILE.mp4|FILE.gif|FILE.png")
+    p.set_defaults(func=cmd_render)
+
+
+def output_kind(out: str) -> str:
+    suffix = Path(out).suffix.lower()
+    if suffix not in OUTPUT_SUFFIXES:
+        raise UnsupportedFormatError(
+            f"cannot write {out}: {suffix or 'no suffix'} is not a supported output; use .mp4 (H.264 video),"
+            " .gif (animated) or .png (the frame at --step)"
+        )
+    return suffix[1:]
+
+
+def _action_index(piece: str, spec) -> int | None:
+    if piece.isdigit():
+        k = int(piece)
+        return k if k < spec.n_actions else None
+    for k, name in enumerate(spec.action_names):
+        if name.lower() == piece.lower():
+            return k
+    return None
+
+
+def parse_actions(text: str, spec) -> str | tuple[int, ...]:
+    """``all``, or action indices/names separated by commas (names may contain commas themselves)."""
+    text = text.strip()
+    if text.lower() == "all":
+        return "all"
+    tokens = text.split(",")
+    chosen: list[int] = []
+    i = 0
+    while i < len(tokens):
+        # Longest match first, so "main engine full, left booster [+1,-1]" stays one name.
+        match = next(((k, j) for j in range(len(tokens), i, -1)
+                      if (k := _action_index(",".join(tokens[i:j]).strip(), spec)) is not None), None)
+        if match is None:
+            valid = "; ".join(f"{k}: {name}" for k, name in enumerate(spec.action_names))
+            raise InvalidParameterError(
+                f"--actions {text!r}: {tokens[i].strip()!r} is not an action of {spec.id}; use all, or indices"
+                f" or names from: {valid}"
+            )
+        chosen.append(match[0])
+        i = match[1]
+    return tuple(dict.fromkeys(chosen))
+
+
+def cmd_render(args) -> int:
+    from xrl_core.envs import get_env_spec
+    from xrl_core.io import check_writable
+    from xrl_core.replay import check_step
+
+    kind = output_kind(args.out)
+    check_writable(args.out)
+    spec = get_env_spec(args.env)
+    dataset = load_dataset_arg(args)
+    traj = dataset.by_id(args.trajectory)
+
+    if kind == "png":
+        from xrl_core.render import frame_png
+
+        step = check_step(traj, args.step, allow_final=True)
+        out = frame_png(args.env, traj, step, args.out, scale=args.scale or 1.0)
+        print(f"wrote {out}: episode {traj.episode_id}, step {step} of {traj.length}", file=sys.stderr)
+        return 0
+
+    from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
+    from xrl_core.render import compose_grid_video
+    from xrl_core.render.paths import as_render_path, counterfactual_paths
+    from xrl_core.render.video import require_ffmpeg
+
+    step = check_step(traj, args.step)
+    alternatives = parse_actions(args.actions, spec)
+    if args.fps <= 0:
+        raise InvalidParameterError(f"--fps must be positive, got {args.fps}")
+    if kind == "mp4":
+        require_ffmpeg()  # before the branches are played, not after
+    agent = load_agent_arg(args)
+    config = CounterfactualConfig(branch_steps=(step,), alternatives=alternatives, hold=args.hold)
+    n_alt = spec.n_actions - 1 if alternatives == "all" else len(alternatives)
+    with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
+        result = cached_counterfactuals(agent, traj, config, progress=update)
+    paths = counterfactual_paths(result, traj, step)
+    taken = spec.action_names[spec.grid_index(traj.actions[step])]
+    paths[0] = as_render_path(paths[0], label=f"original (agent: {taken})")
+    title = f"{args.env} · episode {traj.episode_id} · forced at step {step}" + (
+        f" for {args.hold} steps" if args.hold > 1 else "")
+    total = max(p.length for p in paths)
+    with progress_bar(total, "rendering", unit="frame", quiet=args.quiet) as update:
+        out = compose_grid_video(args.env, paths, step, args.out, fps=args.fps, panel_scale=args.scale,
+                                 title=title, lead_in=args.lead_in, progress=update)
+    print(f"wrote {out}: {len(paths)} panels (original + {len(paths) - 1} branches from step {step})",
+          file=sys.stderr)
+    return 0
