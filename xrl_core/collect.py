@@ -30,6 +30,7 @@ def run_episodes(
     first_episode_id: int = 0,
     batch: int = 16,
     progress: ProgressFn | None = None,
+    collected_at_timestep: int = FROZEN_POLICY,
 ) -> list[Trajectory]:
     """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick."""
     rng = np.random.default_rng(rng_seed)
@@ -63,7 +64,8 @@ def run_episodes(
                         rewards=np.asarray(rew_l, dtype=np.float64),
                         terminated=bool(terminated),
                         truncated=bool(truncated),
-                        collected_at_timestep=FROZEN_POLICY,
+                        collected_at_timestep=collected_at_timestep,
+                        policy="deterministic" if deterministic else "stochastic",
                     )
                     del live[s]
                     done_count += 1
@@ -150,6 +152,7 @@ def make_recorder(env, sink: EpisodeSink, seed: int):
                             terminated=bool(terminated),
                             truncated=bool(truncated),
                             collected_at_timestep=int(t0),
+                            policy="stochastic",
                         )
                     )
                     self._buf = None

@@ -16,6 +16,9 @@ return                     float64                     sum of rewards
 length                     int64                       T
 collected_at_timestep      int64                       training timestep at the episode's start,
                                                        -1 for the frozen (final) policy
+policy                     string                      "stochastic" (sampled, e.g. training
+                                                       rollouts) or "deterministic"; optional
+                                                       on read ("unknown" when absent)
 =========================  ==========================  ===========================================
 
 File metadata under the key ``xrl`` (JSON): ``schema_version``, ``env_id``, ``kind``
@@ -170,6 +173,7 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
             "return": pa.array([t.episode_return for t in trajs], pa.float64()),
             "length": pa.array([t.length for t in trajs], pa.int64()),
             "collected_at_timestep": pa.array([t.collected_at_timestep for t in trajs], pa.int64()),
+            "policy": pa.array([t.policy for t in trajs], pa.string()),
         }
     )
     meta = {
@@ -287,6 +291,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
         rew_all = rew_values.to_numpy(zero_copy_only=False).astype(np.float64)
         cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS if c not in ("observations", "actions", "rewards")}
+        policies = table.column("policy").to_pylist() if "policy" in table.column_names else ["unknown"] * n
     except DatasetError:
         raise
     except Exception as exc:
@@ -318,6 +323,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
                 terminated=bool(cols["terminated"][i]),
                 truncated=bool(cols["truncated"][i]),
                 collected_at_timestep=int(cols["collected_at_timestep"][i]),
+                policy=str(policies[i] or "unknown"),
             )
         )
     if len({t.episode_id for t in trajectories}) != n:

@@ -8,6 +8,7 @@ episodes recorded so far, atomically.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.collect import EVAL_SEED_BASE, FROZEN_SEED_BASE, EpisodeSink, make_recorder, run_episodes
+from xrl_core.collect import EVAL_SEED_BASE, FROZEN_SEED_BASE, TRAIN_SEED_LIMIT, EpisodeSink, make_recorder, run_episodes
 from xrl_core.dataset import Dataset, library_versions, save_dataset
 from xrl_core.envs import get_env_spec, make_env
 from xrl_core.io import atomic_path, atomic_write_text, check_writable, file_sha256
@@ -81,6 +82,8 @@ def train(
     progress: Callable[[int, int], None] | None = None,
     checkpoint_every: int = 100_000,
     torch_threads: int = 1,
+    eval_every: int = 50_000,
+    eval_checkpoint_episodes: int = 8,
 ) -> TrainResult:
     import torch
     from stable_baselines3 import PPO
@@ -113,11 +116,28 @@ def train(
         if sink.episodes:
             save_dataset(_training_dataset(env_id, sink, agent_path, complete=False), training_path)
 
+    seed_rng = np.random.default_rng([seed, 7])
+    spec = get_env_spec(env_id)
+
+    def record_checkpoint_episodes() -> None:
+        # The deterministic policy of this checkpoint, on fresh training-range seeds: the sampled
+        # rollouts alone rarely show how well the agent can already do (LunarLander's stochastic
+        # policy hovers long after its mode lands).
+        from xrl_core.agents import Agent
+
+        seeds = [int(s) for s in seed_rng.integers(0, TRAIN_SEED_LIMIT, eval_checkpoint_episodes)]
+        agent = Agent(model=model, spec=spec, algorithm="PPO")
+        for traj in run_episodes(agent, env_id, seeds, deterministic=True, collected_at_timestep=sink.timestep):
+            index, _ = sink.claim()
+            sink.episodes.append(dataclasses.replace(traj, episode_id=index))
+
     class Clock(BaseCallback):
         def _on_step(self) -> bool:
             sink.timestep = self.num_timesteps
             if progress:
                 progress(self.num_timesteps, timesteps)
+            if eval_every and eval_checkpoint_episodes and self.num_timesteps % eval_every < n_envs:
+                record_checkpoint_episodes()
             if checkpoint_every and self.num_timesteps % checkpoint_every < n_envs:
                 write_partial()
             return True
@@ -153,6 +173,7 @@ def train(
         "n_envs": n_envs,
         "hyperparameters": hp,
         "record_every": sink.record_every,
+        "checkpoint_evaluation": {"every": eval_every, "episodes": eval_checkpoint_episodes, "deterministic": True},
         "episodes_played": sink.next_index,
         "episodes_recorded": len(dataset),
         "wall_time_s": round(wall, 1),

@@ -25,6 +25,7 @@ class Trajectory:
     terminated: bool
     truncated: bool
     collected_at_timestep: int = FROZEN_POLICY
+    policy: str = "unknown"  # "stochastic" (sampled actions, e.g. training rollouts) or "deterministic"
 
     def __post_init__(self) -> None:
         T = len(self.actions)
@@ -54,5 +55,6 @@ class Trajectory:
         return (
             f"Trajectory(episode_id={self.episode_id}, seed={self.seed}, length={self.length}, "
             f"return={self.episode_return:.2f}, terminated={self.terminated}, truncated={self.truncated}, "
-            f"observations={self.observations.shape}, actions={self.actions.shape}, source={self.source!r})"
+            f"observations={self.observations.shape}, actions={self.actions.shape}, source={self.source!r},"
+            f" policy={self.policy!r})"
         )
