@@ -2,7 +2,7 @@
 
 Each folder holds ``agent.zip``, ``training.parquet`` (episodes recorded while the agent trained),
 ``frozen.parquet`` (the final agent) and ``manifest.json``. They are rebuilt by
-``python benchmarks/build_assets.py`` (see docs/ASSETS.md). ``XRL_ASSETS`` points elsewhere.
+``python assets/build.py`` (see docs/ASSETS.md). ``XRL_ASSETS`` points elsewhere.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from xrl_core.envs import get_env_spec
 from xrl_core.errors import AssetNotFoundError
 
 DATASET_KINDS = ("training", "frozen")
-REBUILD_HINT = "rebuild them with `python benchmarks/build_assets.py` (docs/ASSETS.md)"
+REBUILD_HINT = "rebuild them with `python assets/build.py` (docs/ASSETS.md)"
 
 
 def assets_root() -> Path:
