@@ -24,7 +24,7 @@ def register(sub) -> None:
     p.add_argument("--step", required=True, type=int, metavar="T", help="the branch step (or the frame for .png)")
     p.add_argument("--actions", default="all", metavar="all|A1,A2",
                    help="actions to force at T: all (every action but the one taken) or indices/names, comma-separated")
-    p.add_argument("--fps", type=float, default=30.0, metavar="F", help="video frames per second (default 30; GIF caps at 15)")
+    p.add_argument("--fps", type=float, default=30.0, metavar="F", help="video frames per second (default 30; GIF caps at 10)")
     p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
     p.add_argument("--scale", type=float, default=None, metavar="S",
                    help="panel size relative to the env's frame (default 0.5; 1 for .png)")

@@ -32,7 +32,8 @@ DEFAULT_FPS = 30
 DEFAULT_PANEL_SCALE = 0.5
 DEFAULT_LEAD_IN = 10
 GIF_MAX_WIDTH = 640
-GIF_MAX_FPS = 15
+# GIF frame delays are whole centiseconds: 10 fps (100 ms) keeps the clip at its real speed.
+GIF_MAX_FPS = 10
 # Below this many frames in total, starting worker processes costs more than it saves.
 PARALLEL_MIN_FRAMES = 400
 ProgressFn = Callable[[int, int], None]
