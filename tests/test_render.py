@@ -24,6 +24,7 @@ from xrl_core.render import (
     compose_grid_video,
     filmstrip,
     frame_png,
+    grid_frame,
     iter_grid_frames,
     plan_grid_video,
     render_frame,
@@ -180,6 +181,9 @@ def test_parallel_workers_give_the_same_frames():
     parallel = list(iter_grid_frames(plan, workers=2))
     assert len(serial) == len(parallel) == plan.n_frames
     assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))
+    # A single frame (a dashboard slider) equals the same frame of the stream.
+    for k in (0, min(plan.split_frames), plan.n_frames - 1):
+        assert np.array_equal(grid_frame(plan, k), serial[k])
 
 
 def test_branches_must_share_the_original_prefix():

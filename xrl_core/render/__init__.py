@@ -6,11 +6,12 @@ rendering is replay. See docs/RENDERING.md.
 
 from xrl_core.render.frames import Frame, iter_frames_at, render_frame, render_frames, scale_frame
 from xrl_core.render.layout import GridLayout
-from xrl_core.render.paths import ORIGINAL_LABEL, RenderPath, action_label, as_render_path
+from xrl_core.render.paths import ORIGINAL_LABEL, RenderPath, action_label, as_render_path, counterfactual_paths
 from xrl_core.render.stills import filmstrip, filmstrip_image, frame_png
 from xrl_core.render.video import (
     GridPlan,
     compose_grid_video,
+    grid_frame,
     iter_grid_frames,
     plan_grid_video,
     video_format,
@@ -19,6 +20,6 @@ from xrl_core.render.video import (
 
 __all__ = [
     "Frame", "GridLayout", "GridPlan", "ORIGINAL_LABEL", "RenderPath", "action_label", "as_render_path",
-    "compose_grid_video", "filmstrip", "filmstrip_image", "frame_png", "iter_frames_at", "iter_grid_frames",
+    "compose_grid_video", "counterfactual_paths", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
     "plan_grid_video", "render_frame", "render_frames", "scale_frame", "video_format", "write_grid_video",
 ]

@@ -6,8 +6,9 @@ shows every ``every``-th step up to the end of the longest path, freezes the spl
 for ``hold_end_s`` seconds. Panel i at timeline step s shows path i at step min(s, T_i): a path that
 ended early holds its final frame, with its outcome badge, until the longest one ends.
 
-Panels render in worker processes when there is enough work (one replay per path, frames
-streamed back in chunks), so memory stays bounded by a few chunks, not by the video's length.
+Frames are streamed: each panel is one replay that yields its frames as the video advances, so
+memory stays bounded by one frame per panel, not by the video's length. With cores to spare the
+panels render in worker processes that stream their frames back in chunks.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ GIF_MAX_WIDTH = 640
 GIF_MAX_FPS = 10
 # Below this many frames in total, starting worker processes costs more than it saves.
 PARALLEL_MIN_FRAMES = 400
+# Render workers pay off only with cores to spare: ffmpeg already takes one while the main process
+# renders, and shipping frames between processes costs about as much as drawing them. On the 2-core
+# reference machine one process was faster (docs/RENDERING.md).
+PARALLEL_MIN_CPUS = 4
 ProgressFn = Callable[[int, int], None]
 
 
@@ -301,9 +306,10 @@ def _assign(paths: Sequence[RenderPath], workers: int) -> list[list[int]]:
 
 def default_workers(plan: GridPlan) -> int:
     total = sum(len(plan.panel_steps(i)) for i in range(len(plan.paths)))
-    if len(plan.paths) < 2 or total < PARALLEL_MIN_FRAMES:
+    cpus = os.cpu_count() or 1
+    if len(plan.paths) < 2 or total < PARALLEL_MIN_FRAMES or cpus < PARALLEL_MIN_CPUS:
         return 1
-    return max(1, min(os.cpu_count() or 1, len(plan.paths)))
+    return max(1, min(cpus - 2, len(plan.paths)))
 
 
 def _panel_frames(plan: GridPlan, workers: int | None) -> Iterator[list]:
@@ -405,6 +411,18 @@ def iter_grid_frames(plan: GridPlan, workers: int | None = None) -> Iterator[np.
             if frame is not None:
                 current[i] = frame
         yield compositor.frame(k, current)
+
+
+def grid_frame(plan: GridPlan, k: int) -> np.ndarray:
+    """Frame ``k`` of ``plan`` alone (e.g. for a slider), equal to the k-th of :func:`iter_grid_frames`."""
+    if not isinstance(k, (int, np.integer)) or not 0 <= k < plan.n_frames:
+        from xrl_core.errors import StepOutOfRangeError
+
+        raise StepOutOfRangeError(f"frame {k} is outside the video, which has frames 0..{plan.n_frames - 1}")
+    from xrl_core.render.frames import render_frame
+
+    panels = [render_frame(plan.env_id, p, plan.panel_step(i, int(k)), plan.panel_scale) for i, p in enumerate(plan.paths)]
+    return _Compositor(plan).frame(int(k), panels)
 
 
 # -- encoding -------------------------------------------------------------------------------------
