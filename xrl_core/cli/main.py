@@ -12,6 +12,8 @@ from xrl_core.errors import XRLError
 # Each module defines register(subparsers); each subcommand sets func=callable(args) -> int.
 COMMAND_MODULES = [
     "xrl_core.cli.foundation",
+    "xrl_core.cli.analysis",
+    "xrl_core.cli.explain_cmd",
     "xrl_core.cli.render_cmd",
 ]
 

@@ -1,0 +1,67 @@
+"""``xrl explain`` end to end on a small real agent and dataset."""
+
+import json
+
+import pytest
+
+from xrl_core.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def lander_files(tiny_run):
+    run = tiny_run("LunarLander-v3")
+    return ["--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset", str(run.frozen_dataset)]
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_explain_json_shape(lander_files, capsys):
+    code, out, _ = run(capsys, "explain", *lander_files, "--metric", "v_goal", "--branch-steps", "top:2", "--json")
+    assert code == 0
+    d = json.loads(out)
+    assert {"episode_id", "original", "branches", "summary"} <= set(d)
+    assert {"return", "length"} <= set(d["original"])
+    assert len(d["branches"]) == 2 * 3
+    for b in d["branches"]:
+        assert {"step", "action", "return", "length", "terminated", "truncated"} <= set(b)
+        assert isinstance(b["action"], int)
+    s = d["summary"]
+    assert s["worse"] + s["equal"] + s["better"] == len(d["branches"])
+
+
+def test_explain_given_trajectory_and_steps(lander_files, capsys):
+    code, out, _ = run(capsys, "explain", *lander_files, "--trajectory", "1", "--branch-steps", "0,3", "--actions", "0", "--json")
+    d = json.loads(out)
+    assert code == 0 and d["episode_id"] == 1
+    assert [(b["step"], b["action"]) for b in d["branches"]] == [(0, 0), (3, 0)]
+
+
+def test_compare_two_metrics(lander_files, capsys):
+    code, out, _ = run(capsys, "explain", *lander_files, "--compare", "v_goal,classic", "--branch-steps", "top:1", "--json")
+    d = json.loads(out)
+    assert code == 0 and set(d["compare"]) == {"v_goal", "classic"}
+
+
+def test_continuous_actions_are_lists(tiny_run, capsys):
+    r = tiny_run("LunarLanderContinuous-v3")
+    code, out, _ = run(capsys, "explain", "--env", "LunarLanderContinuous-v3", "--agent", str(r.agent_path),
+                       "--dataset", str(r.frozen_dataset), "--branch-steps", "0", "--json")
+    d = json.loads(out)
+    assert code == 0 and len(d["branches"]) == 8
+    assert all(isinstance(b["action"], list) and len(b["action"]) == 2 for b in d["branches"])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--trajectory", "999"], "episode 999 is not in this dataset"),
+    (["--trajectory", "0", "--branch-steps", "5000"], "outside episode"),
+    (["--branch-steps", "0", "--actions", "9"], "not in LunarLander-v3's action set"),
+    (["--metric", "vgoal"], "Did you mean 'v_goal'"),
+    (["--q-estimator", "tabularr"], "unknown"),
+])
+def test_bad_input(lander_files, capsys, extra, message):
+    code, _, err = run(capsys, "explain", *lander_files, *extra)
+    assert code == 2 and message in err and "Traceback" not in err

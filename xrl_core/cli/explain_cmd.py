@@ -1,0 +1,93 @@
+"""``xrl explain``: counterfactual branches of a trajectory and their contrastive verdict."""
+
+from __future__ import annotations
+
+import sys
+
+from xrl_core.cli.common import add_env_options, add_json_option, load_agent_arg, load_dataset_arg, print_json, progress_bar
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "explain",
+        help="branch a trajectory: force every alternative action at chosen steps and compare outcomes",
+        description="Without --trajectory, explains the trajectory the paper's rule picks: the best outcome"
+        " (highest return, then shortest) among the top-k under --metric.",
+    )
+    add_env_options(p)
+    p.add_argument("--metric", default="v_goal", help="radical term, e.g. v_goal, classic, kl:gaussian (default v_goal)")
+    p.add_argument("--q-estimator", default="tabular", help="tabular (default), lookahead or native")
+    p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to explain (default: the paper's pick)")
+    p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
+    p.add_argument("--branch-steps", default="all", metavar="all|top:M|t1,t2,...", help="branch points (default all)")
+    p.add_argument("--actions", default="all", metavar="all|a1,a2", help="alternative action (or grid) indices to force")
+    p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
+    p.add_argument("--stochastic", action="store_true", help="let the policy sample after the forced action")
+    p.add_argument("--samples", type=int, default=1, metavar="N", help="stochastic samples per branch")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the stochastic samples")
+    p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
+    p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
+    p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
+    p.add_argument("--with-actions", action="store_true", help="include every branch's full action sequence in --json")
+    add_json_option(p)
+    p.set_defaults(func=cmd_explain)
+
+
+def _config(args):
+    from xrl_core.counterfactuals import CounterfactualConfig, parse_branch_steps
+
+    alternatives = "all" if args.actions == "all" else parse_branch_steps(args.actions)
+    if alternatives == "all" or isinstance(alternatives, tuple):
+        pass
+    else:
+        from xrl_core.errors import InvalidParameterError
+
+        raise InvalidParameterError(f"--actions {args.actions!r}: use all or a list of action indices like 0,2")
+    return CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
+                                hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed)
+
+
+def _public(d: dict, with_actions: bool) -> dict:
+    keep = ("step", "action", "action_name", "return", "length", "terminated", "truncated", "outcome", "success",
+            "importance", "sample")
+    out = dict(d)
+    out["branches"] = [{k: b[k] for k in keep + (("actions", "rewards") if with_actions else ()) if k in b}
+                       for b in d["branches"]]
+    return out
+
+
+def cmd_explain(args) -> int:
+    from xrl_core.metrics import Scorer
+    from xrl_core.pipeline import explain
+
+    config = _config(args)
+    agent = load_agent_arg(args)
+    dataset = load_dataset_arg(args)
+    scorer = Scorer(agent, dataset, args.q_estimator)
+    metrics = [m.strip() for m in args.compare.split(",")] if args.compare else [args.metric]
+    explanations = {}
+    for metric in metrics:
+        with progress_bar(len(dataset), f"scoring ({metric})", unit="episode") as update:
+            scores = scorer.score_dataset(metric, progress=update)
+        with progress_bar(0, f"branching ({metric})", unit="branch") as update:
+            ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
+                         branch_importance=False if args.no_branch_importance else None, workers=args.workers,
+                         progress=update)
+        explanations[ex.metric.label] = ex
+    if args.json:
+        payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}
+        print_json({"compare": payloads} if args.compare else next(iter(payloads.values())))
+        return 0
+    for label, ex in explanations.items():
+        r = ex.result
+        o = r.original
+        print(f"[{label}] episode {ex.episode_id} (rank {ex.rank}, {ex.to_dict()['selected_by']}): "
+              f"return {o['return']:.1f}, length {o['length']}, {o['outcome']}")
+        s = r.summary
+        print(f"  {s['total']} branches from {len(r.branch_steps)} steps: worse {s['worse']}, equal {s['equal']},"
+              f" better {s['better']}" + (f"; by length {s['by_length']}" if "by_length" in s else ""))
+        if r.branches:
+            print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
+        print(f"  {r.verdict}")
+    print(f"({sum(ex.result.elapsed_s for ex in explanations.values()):.1f} s of branching)", file=sys.stderr)
+    return 0
