@@ -368,7 +368,8 @@ class LookaheadQ(QEstimator):
     Routes: ``fork`` (a lean worker process walks the trajectory and forks one child per action at
     each step; Box2D worlds cannot be copied otherwise), ``restore`` (xrl_core.replay's exact-state
     route per branch: Acrobot sets its state directly, other envs replay the action prefix, which
-    is O(T^2)). ``auto`` picks ``fork`` where ``os.fork`` exists. Every route checks the state
+    is O(T^2)). ``auto`` picks ``restore`` where the env has a direct state route (Acrobot), else
+    ``fork`` where ``os.fork`` exists, else ``restore``. Every route checks the state
     against the recorded observation. The branch steps (r, o', terminated) depend on the env only,
     so they are cached on disk per trajectory.
     """
@@ -423,7 +424,10 @@ class LookaheadQ(QEstimator):
     def _route(self) -> str:
         route = self.params["route"]
         if route == "auto":
-            return "fork" if hasattr(os, "fork") else "restore"
+            # A direct state route (Acrobot) costs less per branch than a fork; replay costs O(t).
+            if self.spec.state_route != "replay" or not hasattr(os, "fork"):
+                return "restore"
+            return "fork"
         if route == "fork" and not hasattr(os, "fork"):
             raise InvalidParameterError("the fork route needs os.fork, which this platform lacks; use route=restore")
         return route
@@ -435,7 +439,10 @@ class LookaheadQ(QEstimator):
 
     def _branch_all(self, traj: Trajectory, progress=None):
         if self._route() == "fork":
-            return _fork_branches(self.spec, traj, self._skip(traj), self.params["workers"])
+            out = _fork_branches(self.spec, traj, self._skip(traj), self.params["workers"])
+            if progress is not None:
+                progress(traj.length, traj.length)
+            return out
         return _restore_branches(self.spec, traj, self._skip(traj), progress)
 
 
