@@ -13,7 +13,6 @@ from xrl_core.errors import XRLError
 COMMAND_MODULES = [
     "xrl_core.cli.foundation",
     "xrl_core.cli.analysis",
-    "xrl_core.cli.analysis",
     "xrl_core.cli.explain_cmd",
     "xrl_core.cli.render_cmd",
 ]
