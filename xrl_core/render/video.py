@@ -486,7 +486,10 @@ def compose_grid_video(
     from xrl_core.io import atomic_path, check_writable
 
     if out_path is not None:
-        fmt = video_format(out_path, fmt) if fmt is None else video_format(None, fmt)
+        suffix_fmt = video_format(out_path)
+        if fmt is not None and video_format(None, fmt) != suffix_fmt:
+            raise InvalidParameterError(f"fmt={fmt!r} contradicts the suffix of {out_path}; give one or make them agree")
+        fmt = suffix_fmt
         check_writable(out_path)
     else:
         fmt = video_format(None, fmt or "mp4")
@@ -509,9 +512,15 @@ def compose_grid_video(
             tmp.write_bytes(cached.read_bytes())
         return Path(out_path)
     if out_path is None:
+        import tempfile
+
         from xrl_core.cache import cache_dir
 
-        out_path = cache_dir() / "render" / f"uncached-{os.getpid()}.{fmt}"
+        folder = cache_dir() / "render"
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix="uncached-", suffix=f".{fmt}", dir=folder)
+        os.close(fd)
+        out_path = Path(name)
     with atomic_path(out_path) as tmp:
         produce(tmp)
     return Path(out_path)
