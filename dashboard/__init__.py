@@ -1,0 +1,1 @@
+"""The Streamlit dashboard: a thin presentation layer over xrl_core."""

@@ -1,0 +1,159 @@
+"""Running and showing counterfactuals: shared by the Counterfactuals page and the guided demo."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import streamlit as st
+
+from dashboard import charts, state
+from xrl_core import explain
+from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, cached_counterfactuals, step_statistics
+
+
+@dataclass
+class CFEntry:
+    """A finished run kept in the session: the result and the videos rendered for it, by branch step."""
+
+    key: str
+    episode_id: int
+    focus_step: int
+    result: CounterfactualResult
+    videos: dict[int, str] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+
+
+def run_key(ctx: state.Context, episode_id: int, config: CounterfactualConfig) -> str:
+    return json.dumps([ctx.agent_key, ctx.dataset_key, int(episode_id), config.to_dict(), ctx.choice_json], sort_keys=True)
+
+
+def stored(key: str) -> CFEntry | None:
+    return st.session_state.get("cf_results", {}).get(key)
+
+
+def store(entry: CFEntry) -> None:
+    results = dict(st.session_state.get("cf_results", {}))
+    results[entry.key] = entry
+    # Keep the session small: the last few runs only.
+    while len(results) > 6:
+        results.pop(next(iter(results)))
+    st.session_state["cf_results"] = results
+    st.session_state["cf_last"] = entry.key
+
+
+def last_entry() -> CFEntry | None:
+    key = st.session_state.get("cf_last")
+    return stored(key) if key else None
+
+
+def _branch_importance_fn(ctx: state.Context):
+    # Lookahead Q would branch every step of every counterfactual again; too slow for an interactive run.
+    return None if ctx.choice.q_estimator == "lookahead" else ctx.scorer.trajectory_importance
+
+
+def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step: int) -> CFEntry:
+    """Play the branches (with a progress bar), then render the video at ``focus_step``."""
+    steps = ctx.scores.steps[traj.episode_id]
+    started = time.perf_counter()
+    with st.status("Generating counterfactuals…", expanded=True) as status:
+        bar = st.progress(0.0, text="Playing the alternative paths to the end…")
+
+        def on_branch(done: int, total: int) -> None:
+            bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
+
+        with state.user_errors(where=st):
+            result = cached_counterfactuals(
+                ctx.agent, traj, config, metric_key=ctx.choice_json,
+                step_importance=steps.importance if isinstance(config.branch_steps, str) and
+                config.branch_steps.startswith("top:") else None,
+                importance_fn=_branch_importance_fn(ctx),
+                original_importance=ctx.scores.importance_of(traj.episode_id),
+                progress=on_branch,
+            )
+        bar.progress(1.0, text=f"{len(result.branches)} alternative paths played to the end")
+        if focus_step not in result.branch_steps:
+            focus_step = result.branch_steps[0]
+        entry = CFEntry(run_key(ctx, traj.episode_id, config), traj.episode_id, focus_step, result)
+        render_video(ctx, traj, entry, focus_step)
+        entry.elapsed_s = time.perf_counter() - started
+        status.update(label=f"Counterfactuals and video ready in {entry.elapsed_s:.1f} s", state="complete",
+                      expanded=False)
+    store(entry)
+    return entry
+
+
+def render_video(ctx: state.Context, traj, entry: CFEntry, step: int) -> str:
+    """The side-by-side MP4 of the original and its branches from ``step`` (cached on disk by content)."""
+    if step in entry.videos and Path(entry.videos[step]).exists():
+        return entry.videos[step]
+    from xrl_core.render import compose_grid_video
+    from xrl_core.render.paths import counterfactual_paths
+
+    bar = st.progress(0.0, text="Rendering the side-by-side video…")
+
+    def on_frame(done: int, total: int) -> None:
+        if done == total or done % 20 == 0:
+            bar.progress(min(1.0, done / max(total, 1)), text=f"Rendering the side-by-side video: frame {done} / {total}")
+
+    with state.user_errors(where=st):
+        path = compose_grid_video(ctx.spec.id, counterfactual_paths(entry.result, traj, step), step, progress=on_frame)
+    bar.progress(1.0, text="Video ready")
+    entry.videos[step] = str(path)
+    return str(path)
+
+
+def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
+    steps = entry.result.branch_steps
+    step = entry.focus_step
+    if len(steps) > 1:
+        step = st.selectbox("Video of the branches from step", steps, index=steps.index(entry.focus_step), key=key,
+                            help="Each branch step has its own side-by-side video; it is rendered when first shown.")
+    path = render_video(ctx, traj, entry, step)
+    st.video(path, format="video/mp4")
+    st.caption(f"Left to right: the original episode, then one panel per alternative action forced at step {step}; "
+               "each panel shows the step, the return so far and, at the end, how it ended.")
+
+
+def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> None:
+    """Verdict, video, outcome table and the distributions of branch returns and lengths."""
+    result = entry.result
+    s = result.summary
+    (st.success if s["better"] == 0 else st.warning)(result.verdict)
+    cols = st.columns(4)
+    cols[0].metric("Alternatives tried", s["total"])
+    cols[1].metric("Ended worse", s["worse"])
+    cols[2].metric("Ended the same", s["equal"])
+    cols[3].metric("Ended better", s["better"])
+    if "by_length" in s:
+        bl = s["by_length"]
+        st.caption(f"By length (shorter is better here): {bl['worse']} longer, {bl['equal']} as long, "
+                   f"{bl['better']} shorter than the original's {result.original['length']} steps.")
+    show_video(ctx, traj, entry, f"{key_prefix}_video_step")
+
+    st.markdown("**Outcome of every alternative path**")
+    rows = explain.branch_records(result)
+    st.dataframe(rows, hide_index=True, column_config={
+        "step": st.column_config.NumberColumn("branch step"),
+        "action_name": st.column_config.TextColumn("forced action"),
+        "return": st.column_config.NumberColumn(format="%.1f"),
+        "return_change": st.column_config.NumberColumn("Δ return", format="%+.1f"),
+        "length_change": st.column_config.NumberColumn("Δ length", format="%+d"),
+        "importance": st.column_config.NumberColumn("I_tau", format="%.4g"),
+        "compared": st.column_config.TextColumn("vs original"),
+    })
+    st.caption(f"Original: return {result.original['return']:.1f}, {result.original['length']} steps, "
+               f"{result.original['outcome']}.")
+    dist = explain.distribution_records(result)
+    left, right = st.columns(2)
+    with left:
+        st.markdown("**Returns** (red: the original)")
+        st.altair_chart(charts.branch_distribution(dist, "return", "episode return"), width="stretch")
+    with right:
+        st.markdown("**Lengths** (red: the original)")
+        st.altair_chart(charts.branch_distribution(dist, "length", "episode length (steps)"), width="stretch")
+    if len(result.branch_steps) > 1:
+        st.markdown("**Per branch step**")
+        st.dataframe(step_statistics(result), hide_index=True)

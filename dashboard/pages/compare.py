@@ -1,0 +1,48 @@
+"""Metric comparison: the paper's tables for the chosen dataset, and which trajectories each metric picks."""
+
+from __future__ import annotations
+
+import json
+
+import streamlit as st
+
+from dashboard import charts, state
+
+st.title("Metric comparison")
+ctx = state.load_context()
+sel = ctx.selection
+st.caption(f"Every radical term over the {len(ctx.dataset)} episodes of this dataset, with the "
+           f"**{ctx.choice.q_estimator}** Q-estimator and top-k = {sel.top_k}. The paper's Tables 1 and 2 report "
+           "the top-5 mean length and return; the paper's own figures are shown beside ours where it has them.")
+with state.user_errors():
+    comparison = state.cached_comparison(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key,
+                                         ctx.choice.q_estimator, json.dumps(ctx.choice.q_params_dict, sort_keys=True),
+                                         sel.top_k, ctx.choice.aggregate)
+k = sel.top_k
+st.dataframe(comparison.rows, hide_index=True, column_order=(
+    "metric", "top_k_mean_return", "top_k_mean_length", "top_k_success_rate", "spearman_importance_return",
+    "chosen_episode", "chosen_return", "chosen_length", "paper_top5_mean_return", "paper_top5_mean_length"),
+    column_config={
+        "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
+        "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
+        "top_k_success_rate": st.column_config.ProgressColumn(f"top-{k} success", min_value=0.0, max_value=1.0,
+                                                              format="percent"),
+        "spearman_importance_return": st.column_config.NumberColumn("Spearman(I_tau, return)", format="%.2f",
+                                                                    help="over the whole dataset"),
+        "chosen_episode": st.column_config.NumberColumn("explained episode", help="best outcome among the top-k"),
+        "chosen_return": st.column_config.NumberColumn("its return", format="%.1f"),
+        "chosen_length": st.column_config.NumberColumn("its length"),
+        "paper_top5_mean_return": st.column_config.NumberColumn("paper: top-5 return", format="%.2f"),
+        "paper_top5_mean_length": st.column_config.NumberColumn("paper: top-5 length", format="%.1f"),
+    })
+if ctx.spec.id == "LunarLander-v3":
+    st.caption("The paper's LunarLander numbers are for LunarLander-v2 and its own training run; ours are what this "
+               "dataset gives. A difference is reported, not tuned away.")
+
+picks = comparison.picks()
+st.subheader("Which trajectories each metric picks")
+st.caption(f"Every episode's return, one row per metric: blue are its top {k}, orange the one it explains.")
+st.altair_chart(charts.metric_picks(picks, k), width="stretch")
+st.subheader("Trajectory importance against return")
+st.caption("One panel per metric (each with its own I_tau scale).")
+st.altair_chart(charts.importance_vs_return(picks), width="content")

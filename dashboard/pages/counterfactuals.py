@@ -1,0 +1,81 @@
+"""Counterfactuals: force another action at a critical state (or any step), let the agent play on."""
+
+from __future__ import annotations
+
+import streamlit as st
+
+from dashboard import cf_view, state
+from xrl_core import explain
+from xrl_core.counterfactuals import CounterfactualConfig
+
+CRITICAL_SHOWN = 10
+
+st.title("Counterfactuals")
+st.caption("From a state of the trajectory, every other action is forced once; then the agent plays on to the end "
+           "of the episode. Each branch starts from the exact recorded state (replayed from the episode's seed).")
+
+ctx = state.load_context()
+episode = state.episode_picker(ctx, key="cf_episode")
+traj = ctx.trajectory(episode)
+steps = ctx.scores.steps[episode]
+critical = explain.critical_steps(steps.importance, min(CRITICAL_SHOWN, traj.length))
+step_rows = explain.step_records(traj, steps, ctx.spec, critical)
+
+# Widget values left over from another episode may not fit this one.
+if st.session_state.get("cf_critical") not in critical:
+    st.session_state.pop("cf_critical", None)
+if not 0 <= st.session_state.get("cf_step", 0) < traj.length:
+    st.session_state.pop("cf_step", None)
+
+left, right = st.columns([3, 2])
+with left:
+    mode = st.radio("Branch from", ["a critical state", "any step"], horizontal=True, key="cf_mode",
+                    help="Critical states are the steps with the highest I(s,a) under the chosen metric.")
+    if mode == "a critical state":
+        step = st.selectbox(
+            "Critical state", critical, key="cf_critical",
+            format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {steps.importance[t]:.4g} · "
+                                  f"the agent chose '{step_rows[t]['action']}'",
+        )
+    else:
+        step = st.slider("Step", 0, traj.length - 1, value=critical[0] if critical else 0, key="cf_step")
+    scope = st.radio("Which steps to branch", ["all alternatives at this step", "top-M critical steps"],
+                     horizontal=True, key="cf_scope",
+                     help="One step gives a handful of branches (fast); top-M branches at each of the M most "
+                          "important steps.")
+    top_m = None
+    if scope == "top-M critical steps":
+        top_m = int(st.number_input("M (critical steps)", min_value=1, max_value=50, value=3, step=1, key="cf_top_m"))
+with right:
+    with st.expander("Options"):
+        hold = int(st.number_input("Hold the forced action for n steps", min_value=1, max_value=100, value=1,
+                                   step=1, key="cf_hold"))
+        stochastic = st.checkbox("Stochastic policy after the branch", value=False, key="cf_stochastic",
+                                 help="Sample the agent's actions instead of taking the most likely one.")
+        samples = int(st.number_input("Samples per branch", min_value=1, max_value=10, value=1, step=1,
+                                      key="cf_samples", disabled=not stochastic))
+        seed = int(st.number_input("Seed for sampling", min_value=0, value=0, step=1, key="cf_seed",
+                                   disabled=not stochastic))
+    n_alt = ctx.spec.n_actions - 1
+    n_steps = top_m or 1
+    st.metric("Branches to play", n_alt * min(n_steps, traj.length) * (samples if stochastic else 1))
+
+config = CounterfactualConfig(
+    branch_steps=f"top:{top_m}" if top_m else (int(step),),
+    hold=hold, stochastic=stochastic, samples=samples if stochastic else 1, seed=seed,
+)
+focus = int(step) if not top_m else int(critical[0])
+key = cf_view.run_key(ctx, episode, config)
+clicked = st.button("Generate counterfactuals", type="primary", key="cf_generate", icon=":material/call_split:")
+entry = cf_view.stored(key)
+if clicked:
+    with state.user_errors():
+        config.validate()
+    entry = cf_view.generate(ctx, traj, config, focus)
+if entry is None:
+    st.info("Choose a state and press **Generate counterfactuals**. With the default options at one step this "
+            f"plays {n_alt} alternative paths and renders them side by side.")
+else:
+    cf_view.show_result(ctx, traj, entry, "cf")
+    st.page_link(state.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",
+                 icon=":material/download:")

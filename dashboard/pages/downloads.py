@@ -1,0 +1,51 @@
+"""Downloads: the ranking, the counterfactual results (CSV and JSON) and the video (MP4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import streamlit as st
+
+from dashboard import cf_view, state
+from xrl_core import explain
+
+st.title("Downloads")
+ctx = state.load_context()
+sel = ctx.selection
+stem = f"{ctx.spec.id}-{sel.source}-{ctx.choice.label.replace(':', '-')}"
+
+st.subheader("Ranking")
+st.caption(f"{len(ctx.rows)} trajectories ranked by {ctx.choice.label} ({ctx.choice.q_estimator} Q), "
+           f"with the paper's pick among the top {sel.top_k}.")
+cols = st.columns(2)
+cols[0].download_button("Rankings (CSV)", explain.records_csv(ctx.rows, explain.RANKING_COLUMNS),
+                        file_name=f"{stem}-ranking.csv", mime="text/csv", key="dl_ranking_csv",
+                        icon=":material/table_view:")
+cols[1].download_button("Rankings (JSON)", explain.to_json_bytes(explain.ranking_export(ctx.dataset, ctx.scores, sel.top_k)),
+                        file_name=f"{stem}-ranking.json", mime="application/json", key="dl_ranking_json",
+                        icon=":material/data_object:")
+
+st.subheader("Counterfactuals")
+entry = cf_view.last_entry()
+if entry is None:
+    st.info("No counterfactuals yet in this session. Generate some first.")
+    st.page_link(state.PAGES["counterfactuals"], label="Go to Counterfactuals", icon=":material/call_split:")
+else:
+    result = entry.result
+    st.caption(f"Episode {result.episode_id} of {result.env_id}: {result.summary['total']} branches from "
+               f"step{'s' if len(result.branch_steps) > 1 else ''} {', '.join(map(str, result.branch_steps))}. "
+               f"{result.verdict}")
+    cf_stem = f"{result.env_id}-episode{result.episode_id}-counterfactuals"
+    cols = st.columns(3)
+    cols[0].download_button("Counterfactual results (CSV)", explain.records_csv(explain.branch_records(result)),
+                            file_name=f"{cf_stem}.csv", mime="text/csv", key="dl_cf_csv", icon=":material/table_view:")
+    cols[1].download_button("Counterfactual results (JSON)", explain.to_json_bytes(result.to_dict(with_actions=True)),
+                            file_name=f"{cf_stem}.json", mime="application/json", key="dl_cf_json",
+                            icon=":material/data_object:")
+    videos = {step: path for step, path in entry.videos.items() if Path(path).exists()}
+    if videos:
+        step = entry.focus_step if entry.focus_step in videos else next(iter(videos))
+        cols[2].download_button("Video (MP4)", Path(videos[step]).read_bytes(), file_name=f"{cf_stem}-step{step}.mp4",
+                                mime="video/mp4", key="dl_cf_video", icon=":material/movie:")
+    else:
+        cols[2].caption("No video rendered for this run.")

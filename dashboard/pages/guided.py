@@ -1,0 +1,65 @@
+"""Guided demo: the best trajectory, its most critical state and what would have happened otherwise,
+in words for people who do not work on reinforcement learning."""
+
+from __future__ import annotations
+
+import streamlit as st
+
+from dashboard import cf_view, state
+from xrl_core import explain
+from xrl_core.counterfactuals import CounterfactualConfig
+
+st.title("Why this path and not another?")
+ctx = state.load_context()
+spec = ctx.spec
+pick = ctx.pick
+traj = ctx.trajectory(pick["episode_id"])
+steps = ctx.scores.steps[traj.episode_id]
+critical_step = explain.critical_steps(steps.importance, 1)[0]
+step_rows = explain.step_records(traj, steps, spec, [critical_step])
+chosen_action = step_rows[critical_step]["action"]
+
+st.markdown(f"**1. The task.** In *{spec.id}*, {explain.env_story(spec.id)} An AI agent learned this task by "
+            "trial and error; we recorded its attempts (episodes).")
+
+st.markdown(f"**2. The best trajectory.** {explain.pick_sentence(pick, len(ctx.dataset), ctx.selection.top_k, spec)}")
+
+st.markdown(
+    f"**3. Its most critical moment** is step **{critical_step}** of {traj.length}. There, the agent's own estimate "
+    f"of how well things would go depended most on what it did next. It chose **{chosen_action}**."
+)
+img, text = st.columns([2, 3])
+with img:
+    from xrl_core.render import frame_png
+
+    with state.user_errors(stop=False):
+        st.image(str(frame_png(spec.id, traj, critical_step, scale=0.75)),
+                 caption=f"Step {critical_step}: the agent is about to {chosen_action}.")
+with text:
+    st.markdown(
+        "How we measure *critical*: at every step we ask the agent how good each possible action would be. "
+        "Where the best and the worst choice differ a lot, the decision matters. We weigh that by how close "
+        f"the agent felt to its final outcome (the **{ctx.choice.label}** metric) and take the step where the "
+        "product is largest."
+    )
+
+st.markdown(f"**4. What would have happened otherwise.** We went back to exactly that moment, made the agent take "
+            f"each of the other {spec.n_actions - 1} actions once, and let it carry on by itself.")
+config = CounterfactualConfig(branch_steps=(critical_step,))
+key = cf_view.run_key(ctx, traj.episode_id, config)
+entry = cf_view.stored(key) or cf_view.generate(ctx, traj, config, critical_step)
+result = entry.result
+cf_view.show_video(ctx, traj, entry, "guided_video_step")
+for sentence in explain.what_if_sentences(result, spec, critical_step):
+    st.markdown(f"- {sentence}")
+st.markdown(f"In reality it ended **{result.original['outcome']}** after {result.original['length']} steps with a "
+            f"score of {result.original['return']:.0f}.")
+(st.success if result.summary["better"] == 0 else st.warning)(result.verdict)
+
+st.divider()
+st.markdown("Go further:")
+links = st.columns(3)
+links[0].page_link(state.PAGES["counterfactuals"], label="Try other moments", icon=":material/call_split:")
+links[1].page_link(state.PAGES["trajectory"], label="See every step's importance", icon=":material/timeline:")
+links[2].page_link(state.PAGES["compare"], label="Why this metric?", icon=":material/table_chart:")
+state.set_chosen_episode(traj.episode_id)

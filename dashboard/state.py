@@ -1,0 +1,369 @@
+"""What every page shares: the sidebar selection, cached loaders and the way errors are shown.
+
+Agents are cached with ``st.cache_resource`` (loaded once, never mutated); datasets, scores and
+comparisons with ``st.cache_data``, keyed by the widget values passed in as arguments. Objects
+that cannot be hashed (the agent, the dataset) go in as ``_``-prefixed arguments next to a
+content key that stands for them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import streamlit as st
+
+from xrl_core import explain
+from xrl_core.envs import ENVS, get_env_spec
+from xrl_core.errors import (
+    AgentLoadError,
+    AssetNotFoundError,
+    DatasetError,
+    InvalidParameterError,
+    MissingDependencyError,
+    ReplayMismatchError,
+    SpaceMismatchError,
+    StepOutOfRangeError,
+    TrajectoryNotFoundError,
+    UnknownNameError,
+    UnsupportedFormatError,
+    UnsupportedSpaceError,
+    XRLError,
+)
+
+DEFAULT_ENV = "LunarLander-v3"
+AGENT_UPLOAD_LIMIT_MB = 50
+DATASET_UPLOAD_LIMIT_MB = 150
+SOURCES = ("training", "frozen", "own")
+SOURCE_LABELS = {
+    "training": "Bundled: recorded during training",
+    "frozen": "Bundled: the final agent (frozen)",
+    "own": "Your own (from Bring your own)",
+}
+PAGES = {
+    "overview": "pages/overview.py",
+    "guided": "pages/guided.py",
+    "compare": "pages/compare.py",
+    "ranking": "pages/ranking.py",
+    "trajectory": "pages/trajectory.py",
+    "counterfactuals": "pages/counterfactuals.py",
+    "byo": "pages/bring_your_own.py",
+    "downloads": "pages/downloads.py",
+}
+
+HINTS: list[tuple[type, str]] = [
+    (SpaceMismatchError, "Pick the environment the agent was trained on in the sidebar, or upload an agent for this one."),
+    (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save() (PPO, A2C or DQN)."),
+    (TrajectoryNotFoundError, "Pick an episode from the Ranked trajectories page; ids are listed there."),
+    (DatasetError, "Use a Parquet dataset written by `xrl collect` or collected on the Bring your own page."),
+    (AssetNotFoundError, "Choose another dataset in the sidebar, or rebuild the bundled assets (docs/ASSETS.md)."),
+    (StepOutOfRangeError, "Choose a step between 0 and the trajectory's length minus one."),
+    (InvalidParameterError, "Change the value in the sidebar or the form above; the limits are in the help text."),
+    (UnknownNameError, "Choose one of the names offered in the sidebar."),
+    (UnsupportedSpaceError, "Choose another Q-estimator (tabular works for every agent)."),
+    (ReplayMismatchError, "The dataset was recorded with another environment version; re-collect it on Bring your own."),
+    (MissingDependencyError, "Install the package named above into the app's Python environment."),
+    (UnsupportedFormatError, "Use one of the formats listed above."),
+]
+
+
+def hint_for(exc: BaseException) -> str:
+    for cls, hint in HINTS:
+        if isinstance(exc, cls):
+            return hint
+    return "Check the selection in the sidebar and try again."
+
+
+def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
+    """A user-caused error as ``st.error`` with a hint; never a traceback."""
+    where.error(str(exc) or type(exc).__name__, icon=":material/error:")
+    where.caption(f"Hint: {hint or hint_for(exc)}")
+
+
+@contextmanager
+def user_errors(hint: str | None = None, stop: bool = True, where=st):
+    """Show an :class:`XRLError` raised inside the block with a hint, then stop the page (or carry on)."""
+    try:
+        yield
+    except XRLError as exc:
+        show_error(exc, hint, where)
+        if stop:
+            st.stop()
+
+
+# -- cached loaders ------------------------------------------------------------------------------
+@st.cache_resource(show_spinner="Loading the agent…", max_entries=8)
+def cached_agent(path: str, env_id: str, sha256: str):
+    """``sha256`` keys the cache by file content, so a re-uploaded file with the same name reloads."""
+    from xrl_core.agents import load_agent
+
+    return load_agent(path, env_id)
+
+
+@st.cache_data(show_spinner="Reading the dataset…", max_entries=8)
+def cached_dataset(path: str, env_id: str, mtime_ns: int, size: int):
+    from xrl_core.dataset import load_dataset
+
+    return load_dataset(path, env_id)
+
+
+@st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)
+def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, choice_json: str):
+    return explain.Scorer.fit(_agent, _dataset, choice_from_json(choice_json))
+
+
+@st.cache_data(show_spinner="Scoring every trajectory…", max_entries=16)
+def cached_scores(_scorer, agent_key: str, dataset_key: str, choice_json: str):
+    return _scorer.score_dataset()
+
+
+@st.cache_data(show_spinner="Scoring the dataset with every metric…", max_entries=8)
+def cached_comparison(_agent, _dataset, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str,
+                      top_k: int, aggregate: str):
+    return explain.compare_metrics(_agent, _dataset, q_estimator, json.loads(q_params_json), top_k, aggregate)
+
+
+@st.cache_data(show_spinner=False, max_entries=64)
+def file_sha256(path: str, mtime_ns: int, size: int) -> str:
+    from xrl_core.io import file_sha256 as sha
+
+    return sha(path)
+
+
+def choice_to_json(choice: explain.MetricChoice) -> str:
+    return json.dumps(choice.to_dict(), sort_keys=True)
+
+
+def choice_from_json(text: str) -> explain.MetricChoice:
+    d = json.loads(text)
+    return explain.MetricChoice.make(d["metric"], d["metric_params"], d["q_estimator"], d["q_params"], d["aggregate"])
+
+
+def _stat(path: str) -> tuple[int, int]:
+    st_ = os.stat(path)
+    return st_.st_mtime_ns, st_.st_size
+
+
+# -- the sidebar ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Selection:
+    env_id: str
+    source: str
+    metric: str
+    metric_values: tuple  # (name, raw widget value) pairs
+    q_estimator: str
+    q_values: tuple
+    top_k: int
+
+    def choice(self) -> explain.MetricChoice:
+        """The validated metric choice; bad parameter values raise InvalidParameterError."""
+        return explain.MetricChoice.make(self.metric, _clean(self.metric_values), self.q_estimator, _clean(self.q_values))
+
+
+def _clean(values: tuple) -> dict:
+    # Empty text boxes mean "derived from the data" (None) for optional parameters.
+    return {k: (None if isinstance(v, str) and not v.strip() else v) for k, v in values}
+
+
+def _float_step(default) -> float:
+    x = abs(float(default)) if default else 1.0
+    return float(f"{x / 10:.1g}") if x < 1 else 0.1 if x < 10 else 1.0
+
+
+def param_widget(spec: dict, key: str, where) -> object:
+    """One widget drawn from a parameter declaration (xrl_core.metrics.params.ParamSpec.to_dict())."""
+    kind, name, help_ = spec["kind"], spec["name"], spec.get("help") or None
+    default = spec["default"]
+    if kind == "choice":
+        choices = list(spec["choices"])
+        return where.selectbox(name, choices, index=choices.index(default), key=key, help=help_)
+    if kind == "int":
+        return where.number_input(name, min_value=None if spec["min"] is None else int(spec["min"]),
+                                  max_value=None if spec["max"] is None else int(spec["max"]),
+                                  value=int(default), step=1, key=key, help=help_)
+    if kind == "float":
+        return where.number_input(name, min_value=None if spec["min"] is None else float(spec["min"]),
+                                  max_value=None if spec["max"] is None else float(spec["max"]),
+                                  value=float(default), step=_float_step(default), format="%g", key=key, help=help_)
+    # optional_float and float_pair: free text, checked by the declaration; empty means the default.
+    shown = "" if default is None else (",".join(str(x) for x in default) if isinstance(default, (list, tuple)) else str(default))
+    placeholder = "auto (from the data)" if kind == "optional_float" else "low,high (empty: auto)"
+    return where.text_input(name, value=shown, placeholder=placeholder, key=key, help=help_)
+
+
+def sidebar() -> Selection:
+    """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
+    sb = st.sidebar
+    if st.session_state.pop("switch_to_own", False):
+        st.session_state["dataset_source"] = "own"
+    envs = ENVS.names()
+    sb.selectbox("Environment", envs, index=envs.index(DEFAULT_ENV), key="env",
+                 help="The Gymnasium environment; each has a bundled agent and datasets.")
+    env_id = st.session_state["env"]
+    sb.radio("Dataset", SOURCES, format_func=SOURCE_LABELS.get, key="dataset_source",
+             help="Episodes recorded while the agent learned (good and bad behaviour), the final agent's episodes,"
+                  " or a dataset you collected or uploaded.")
+    decls = {d["name"]: d for d in explain.metric_declarations()}
+    names = list(decls)
+    sb.selectbox("Metric (radical term R)", names, index=names.index(explain.DEFAULT_METRIC), key="metric",
+                 format_func=lambda n: f"{n} · {decls[n]['title']}" if decls[n]["title"] else n,
+                 help="State importance I(s,a) = dQ(s) x R(s,a); the trajectory's importance is its mean.")
+    metric = st.session_state["metric"]
+    decl = decls[metric]
+    sb.caption(f"R(s,a) = {decl['formula']}")
+    metric_values = []
+    if decl["params"]:
+        with sb.expander(f"{metric} parameters", expanded=bool(decl.get("primary"))):
+            for p in decl["params"]:
+                metric_values.append((p["name"], param_widget(p, f"metric.{metric}.{p['name']}", st)))
+    q_decls = {d["name"]: d for d in explain.q_estimator_declarations()}
+    q_names = list(q_decls)
+    sb.selectbox("Q-estimator", q_names, index=q_names.index(explain.DEFAULT_Q_ESTIMATOR), key="q_estimator",
+                 help="tabular: the paper's binned Q-table from the critic; lookahead: exact one-step branching"
+                      " (slow, small datasets only); native: a DQN's own Q-network.")
+    q_name = st.session_state["q_estimator"]
+    q_values = []
+    if q_decls[q_name]["params"]:
+        with sb.expander(f"{q_name} parameters"):
+            for p in q_decls[q_name]["params"]:
+                q_values.append((p["name"], param_widget(p, f"q.{q_name}.{p['name']}", st)))
+    sb.number_input("Top-k", min_value=1, max_value=100, value=explain.DEFAULT_TOP_K, step=1, key="top_k",
+                    help="The paper explains the best-outcome trajectory among the k most important ones.")
+    spec = get_env_spec(env_id)
+    if spec.is_continuous:
+        with sb.expander("Action grid (continuous actions)"):
+            st.caption("Max/min over actions, probabilities and counterfactual alternatives use these grid points.")
+            st.dataframe([{"index": i, "action": list(map(float, a)), "name": n}
+                          for i, (a, n) in enumerate(zip(spec.action_grid, spec.action_names))], hide_index=True)
+    return Selection(env_id, st.session_state["dataset_source"], metric, tuple(metric_values), q_name,
+                     tuple(q_values), int(st.session_state["top_k"]))
+
+
+def selection() -> Selection:
+    return st.session_state["_selection"]
+
+
+# -- the loaded context every analysis page needs ------------------------------------------------
+@dataclass
+class Context:
+    selection: Selection
+    choice: explain.MetricChoice
+    spec: object
+    agent: object
+    dataset: object
+    agent_key: str
+    dataset_key: str
+    scorer: explain.Scorer
+    scores: explain.DatasetScores
+    rows: list[dict]
+    pick: dict
+
+    @property
+    def choice_json(self) -> str:
+        return choice_to_json(self.choice)
+
+    def trajectory(self, episode_id: int):
+        return self.dataset.by_id(int(episode_id))
+
+
+def own_data(env_id: str) -> dict | None:
+    return st.session_state.get("own_data", {}).get(env_id)
+
+
+def set_own_data(env_id: str, agent_path: str, dataset_path: str, label: str) -> None:
+    own = dict(st.session_state.get("own_data", {}))
+    own[env_id] = {"agent_path": agent_path, "dataset_path": dataset_path, "label": label}
+    st.session_state["own_data"] = own
+
+
+def resolve_paths(sel: Selection) -> tuple[str, str]:
+    from xrl_core.assets import bundled
+
+    if sel.source == "own":
+        own = own_data(sel.env_id)
+        if own is None:
+            raise DatasetError(f"you have no dataset of your own for {sel.env_id} yet")
+        return own["agent_path"], own["dataset_path"]
+    assets = bundled(sel.env_id)
+    return str(assets.agent), str(assets.dataset(sel.source))
+
+
+def load_context() -> Context:
+    """Agent, dataset and scores for the sidebar selection; a user error is shown and stops the page."""
+    sel = selection()
+    hint = None
+    if sel.source == "own" and own_data(sel.env_id) is None:
+        hint = "Upload an agent and collect a dataset (or upload one) on the Bring your own page."
+    with user_errors(hint):
+        choice = sel.choice()
+        agent_path, dataset_path = resolve_paths(sel)
+        agent_sha = file_sha256(agent_path, *_stat(agent_path))
+        agent = cached_agent(agent_path, sel.env_id, agent_sha)
+        dataset = cached_dataset(dataset_path, sel.env_id, *_stat(dataset_path))
+        dataset_key = f"{dataset_path}:{dataset.content_key()}"
+        cj = choice_to_json(choice)
+        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, cj)
+        scores = cached_scores(scorer, agent_sha, dataset_key, cj)
+        rows = explain.ranking_records(dataset, scores)
+        pick = explain.paper_pick(rows, sel.top_k, agent.spec)
+    if sel.source == "own" and own_data(sel.env_id) is None:
+        st.page_link(PAGES["byo"], label="Go to Bring your own", icon=":material/upload:")
+    return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)
+
+
+# -- the trajectory the pages talk about -----------------------------------------------------------
+def chosen_episode(ctx: Context) -> int:
+    """The episode the user last picked (on any page), else the paper's pick."""
+    ids = {r["episode_id"] for r in ctx.rows}
+    ep = st.session_state.get("chosen_episode")
+    return int(ep) if ep in ids else int(ctx.pick["episode_id"])
+
+
+def set_chosen_episode(episode_id: int) -> None:
+    st.session_state["chosen_episode"] = int(episode_id)
+
+
+def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
+    """A selectbox over the ranked episodes that remembers the choice across pages.
+
+    A deep link ``?episode=ID`` picks an episode too; an id the dataset does not hold is shown as an error.
+    """
+    wanted = st.query_params.get("episode")
+    if wanted is not None and st.session_state.get("_applied_episode_param") != wanted:
+        st.session_state["_applied_episode_param"] = wanted
+        try:
+            ctx.trajectory(int(wanted))
+            set_chosen_episode(int(wanted))
+            st.session_state.pop(key, None)
+        except ValueError:
+            show_error(TrajectoryNotFoundError(f"episode {wanted!r} is not a number"))
+        except TrajectoryNotFoundError as exc:
+            show_error(exc)
+    by_id = {r["episode_id"]: r for r in ctx.rows}
+    ids = [r["episode_id"] for r in ctx.rows]
+    current = chosen_episode(ctx)
+    if st.session_state.get(key) not in by_id:
+        st.session_state.pop(key, None)
+
+    def fmt(ep: int) -> str:
+        r = by_id[ep]
+        star = " · paper's pick" if ep == ctx.pick["episode_id"] else ""
+        return f"#{r['rank']}  episode {ep} · return {r['return']:.1f} · {r['length']} steps · {r['outcome']}{star}"
+
+    ep = st.selectbox(label, ids, index=ids.index(current), key=key, format_func=fmt,
+                      help="Ranked by importance (most important first).")
+    set_chosen_episode(ep)
+    return int(ep)
+
+
+def session_dir() -> Path:
+    """A private temp folder per browser session for uploads and collected datasets."""
+    d = st.session_state.get("_session_dir")
+    if d is None or not Path(d).is_dir():
+        d = tempfile.mkdtemp(prefix="xrl-dashboard-")
+        st.session_state["_session_dir"] = d
+    return Path(d)
