@@ -31,13 +31,11 @@ from xrl_core.envs import make_env  # noqa: E402
 
 
 def pick_trajectory(agent, ds, metric: str):
-    try:
-        from xrl_core.metrics import explain_target  # the paper's selection rule
-    except ImportError:
-        explain_target = None
-    if explain_target is not None:
-        return explain_target(agent, ds, metric=metric)
-    return max(ds.trajectories, key=lambda t: (t.episode_return, -t.length))
+    """The paper's pick: the best outcome among the top-5 under ``metric``."""
+    from xrl_core.metrics import Scorer
+
+    pick = Scorer(agent, ds, "tabular").score_dataset(metric).select(5)
+    return ds.by_id(pick.episode_id)
 
 
 def raw_env_rate(env_id: str, steps: int = 20_000) -> float:
