@@ -1,0 +1,188 @@
+"""``xrl rank``, ``xrl inspect``, ``xrl reproduce`` on a tiny real agent posing as the bundled one."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from xrl_core.cli.main import main
+from xrl_core.metrics import report_metrics
+
+ENV = "Acrobot-v1"
+
+
+@pytest.fixture(scope="module")
+def bundled(tiny_run, tmp_path_factory):
+    """An assets folder holding a 2048-step PPO and its datasets for Acrobot only."""
+    run = tiny_run(ENV)
+    root = tmp_path_factory.mktemp("assets")
+    folder = root / ENV
+    folder.mkdir()
+    shutil.copy(run.agent_path, folder / "agent.zip")
+    shutil.copy(run.training_dataset, folder / "training.parquet")
+    shutil.copy(run.frozen_dataset, folder / "frozen.parquet")
+    return root
+
+
+@pytest.fixture
+def xrl(bundled, monkeypatch, capsys):
+    monkeypatch.setenv("XRL_ASSETS", str(bundled))
+
+    def run(*argv):
+        code = main(list(argv))
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run
+
+
+def _episode_ids(bundled):
+    from xrl_core.dataset import load_dataset
+
+    return [t.episode_id for t in load_dataset(bundled / ENV / "training.parquet").trajectories]
+
+
+def test_rank_json_sorted_by_importance(xrl, bundled):
+    code, out, _ = xrl("rank", "--env", ENV, "--metric", "v_goal", "--top", "0", "--json")
+    assert code == 0
+    data = json.loads(out)
+    rows = data["trajectories"]
+    assert len(rows) == len(_episode_ids(bundled))
+    for row in rows:
+        assert {"episode_id", "importance", "return", "length"} <= set(row)
+        assert np.isfinite(row["importance"])
+    imp = [r["importance"] for r in rows]
+    assert imp == sorted(imp, reverse=True)
+    assert data["q_estimator"]["name"] == "tabular" and "gamma" in data["q_estimator"]["params"]
+    assert data["selected"]["episode_id"] in [r["episode_id"] for r in rows[:5]]
+
+
+def test_rank_top_and_text(xrl):
+    code, out, _ = xrl("rank", "--env", ENV, "--metric", "kl:gaussian", "--top", "2", "--json")
+    assert code == 0 and len(json.loads(out)["trajectories"]) <= 2
+    code, out, _ = xrl("rank", "--env", ENV, "--metric", "naive", "--q-param", "bins=4")
+    assert code == 0 and "paper's pick" in out and "naive" in out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--metric", "vgoal"], "Did you mean 'v_goal'"),
+    (["--q-estimator", "tabluar"], "Valid names: tabular"),
+    (["--q-estimator", "native"], "tabular or lookahead"),
+    (["--param", "eps=-1"], "at least"),
+    (["--param", "eps"], "NAME=VALUE"),
+    (["--q-param", "bins=0"], "at least 1"),
+])
+def test_rank_bad_input_is_one_line_exit_2(xrl, argv, needle):
+    code, out, err = xrl("rank", "--env", ENV, *argv)
+    assert code == 2 and needle in err and "Traceback" not in err
+
+
+def test_inspect_json_steps(xrl, bundled):
+    eid = _episode_ids(bundled)[0]
+    code, out, _ = xrl("inspect", "--env", ENV, "--trajectory", str(eid), "--metric", "v_goal", "--json")
+    assert code == 0
+    data = json.loads(out)
+    steps = data["steps"]
+    assert steps and [s["t"] for s in steps] == list(range(len(steps)))
+    for s in steps:
+        assert {"t", "action", "reward", "value", "probs", "q", "delta_q", "radical", "importance"} <= set(s)
+        assert len(s["q"]) == 3 and len(s["probs"]) == 3
+        assert s["importance"] == pytest.approx(s["delta_q"] * s["radical"])
+    assert data["importance"] == pytest.approx(np.mean([s["importance"] for s in steps]))
+
+
+def test_inspect_unknown_trajectory(xrl):
+    code, _, err = xrl("inspect", "--env", ENV, "--trajectory", "987654", "--metric", "v_goal")
+    assert code == 2 and "episode 987654 is not in this dataset" in err
+
+
+def test_inspect_lookahead_text(xrl, bundled):
+    from xrl_core.dataset import load_dataset
+
+    ds = load_dataset(bundled / ENV / "frozen.parquet")
+    shortest = min(ds.trajectories, key=lambda t: t.length)
+    code, out, _ = xrl("inspect", "--env", ENV, "--dataset-kind", "frozen", "--trajectory", str(shortest.episode_id),
+                       "--metric", "bellman", "--q-estimator", "lookahead")
+    assert code == 0 and f"episode {shortest.episode_id}" in out and len(out.splitlines()) == shortest.length + 2
+
+
+def test_reproduce_env_json_shape(xrl):
+    code, out, err = xrl("reproduce", "--env", ENV, "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert set(data) == {"metrics"}
+    assert list(data["metrics"]) == [s.label for s in report_metrics()]
+    for row in data["metrics"].values():
+        assert set(row) == {"top5_mean_length", "top5_mean_return", "top5_success_rate", "spearman"}
+        assert row["spearman"] is None or -1.0 <= row["spearman"] <= 1.0
+        assert 0.0 <= row["top5_success_rate"] <= 1.0
+
+
+def test_reproduce_all_envs_skips_missing_assets_and_writes_nothing(xrl, tmp_path):
+    target = tmp_path / "RESULTS.md"
+    code, out, err = xrl("reproduce", "--json", "--results", str(target))
+    assert code == 0
+    data = json.loads(out)
+    assert set(data["envs"]) == {ENV} and set(data["envs"][ENV]) == {"training", "frozen"}
+    assert "LunarLander-v3" in err and not target.exists()
+
+
+def test_reproduce_agent_without_env_is_an_error(xrl):
+    code, _, err = xrl("reproduce", "--agent", "x.zip")
+    assert code == 2 and "--env" in err
+
+
+# -- docs/RESULTS.md -------------------------------------------------------------------------------
+def test_results_page_from_small_data_keeps_the_reading(tmp_path):
+    from _metrics_fakes import FakeAgent, tiny_dataset
+
+    from xrl_core.metrics.report import READING_END, READING_START, reproduce, write_results
+
+    ds = tiny_dataset()
+    result = reproduce(FakeAgent(gamma=0.5), ds, "training")
+    frozen = reproduce(FakeAgent(gamma=0.5), ds, "frozen")
+    path = write_results([result, frozen], tmp_path / "RESULTS.md", "xrl reproduce")
+    text = path.read_text()
+    assert "Generated by `xrl reproduce`" in text
+    assert "## Acrobot-v1: trajectories recorded during training" in text and "## Acrobot-v1: the frozen (final) policy" in text
+    assert "Paper: Table 1 (Acrobot-v1)" in text
+    # the paper's numbers stand beside ours in the during-training table only, and KL has none
+    assert "| v_goal | " in text and "| 68.8 | -67.80 |" in text and "| kl:beta |" in text
+    assert text.count("paper length") == 1
+    # a hand-written reading survives regeneration
+    edited = text.replace("_No reading written yet._", "We agree on Acrobot, not on LunarLander.")
+    path.write_text(edited)
+    text2 = write_results([result], path, "xrl reproduce").read_text()
+    assert f"{READING_START}\nWe agree on Acrobot, not on LunarLander.\n{READING_END}" in text2
+
+
+def test_spearman_is_never_nan():
+    from xrl_core.metrics.report import spearman
+
+    assert spearman(np.array([1.0, 1.0, 1.0]), np.array([1.0, 2.0, 3.0])) is None
+    assert spearman(np.array([1.0]), np.array([2.0])) is None
+    assert spearman(np.array([1.0, 2.0, 3.0]), np.array([3.0, 2.0, 1.0])) == pytest.approx(-1.0)
+    assert spearman(np.array([1.0, 2.0, 2.0, 4.0]), np.array([1.0, 3.0, 2.0, 4.0])) == pytest.approx(0.9486832980505138)
+
+
+@pytest.mark.slow
+def test_reproduce_writes_results_for_all_envs(tiny_run, tmp_path, monkeypatch, capsys):
+    from xrl_core.envs import ENVS
+
+    for env_id in ENVS.names():
+        run = tiny_run(env_id)
+        folder = tmp_path / "assets" / env_id
+        folder.mkdir(parents=True)
+        shutil.copy(run.agent_path, folder / "agent.zip")
+        shutil.copy(run.training_dataset, folder / "training.parquet")
+        shutil.copy(run.frozen_dataset, folder / "frozen.parquet")
+    monkeypatch.setenv("XRL_ASSETS", str(tmp_path / "assets"))
+    target = tmp_path / "RESULTS.md"
+    assert main(["reproduce", "--results", str(target)]) == 0
+    text = target.read_text()
+    for env_id in ENVS.names():
+        assert f"## {env_id}: trajectories recorded during training" in text
+        assert f"## {env_id}: the frozen (final) policy" in text
