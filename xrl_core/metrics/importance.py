@@ -9,6 +9,7 @@ or one trajectory, from the dataset or new, e.g. a counterfactual branch
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -123,6 +124,11 @@ class StepInputs:
     gamma: float
     v_range: tuple[float, float]  # V over the whole dataset, for v_norm
 
+    @functools.cached_property
+    def delta_q(self) -> np.ndarray:
+        """dQ(s_t) = max_k Q - min_k Q, shape (T,); the same for every metric, so computed once."""
+        return delta_q(self.q_t)
+
     @property
     def T(self) -> int:
         return int(self.q_t.shape[0])
@@ -196,9 +202,10 @@ class TrajectoryScore:
 def score_inputs(inputs: StepInputs, metric: "MetricSpec | str" = DEFAULT_METRIC, params: Mapping | None = None,
                  aggregate: str = "mean") -> tuple[MetricSpec, np.ndarray, np.ndarray, np.ndarray, float]:
     """(metric, dQ, R, I, I_tau) for one trajectory's arrays; pure, no agent needed."""
-    spec = MetricSpec.parse(metric, params)
-    dq = delta_q(inputs.q_t)
-    radical = np.asarray(spec.term(inputs, spec.param_dict), np.float64)
+    # A MetricSpec is already resolved; re-validating it for each of thousands of trajectories costs.
+    spec = metric if isinstance(metric, MetricSpec) and not params else MetricSpec.parse(metric, params)
+    dq = inputs.delta_q
+    radical = np.asarray(spec.term(inputs, spec.params, resolved=True), np.float64)
     if radical.shape != dq.shape:
         raise RuntimeError(f"metric {spec.name} returned shape {radical.shape}, expected {dq.shape}")
     importance = dq * radical
@@ -322,12 +329,13 @@ class Scorer:
         self.agent = agent
         self.dataset = dataset
         self.spec = get_env_spec(dataset.env_id)
+        self._dataset_key = dataset.content_key()
         sha = getattr(agent, "sha256", None)
         cache_key = None
         if sha:
             from xrl_core.cache import content_key
 
-            cache_key = content_key("agent-outputs", sha, dataset.content_key(), self.spec.n_actions,
+            cache_key = content_key("agent-outputs", sha, self._dataset_key, self.spec.n_actions,
                                     self.spec.action_grid)
         self.outputs: AgentOutputs = compute_agent_outputs(agent, dataset.trajectories, cache_key=cache_key)
         if isinstance(q_estimator, QEstimator):
@@ -354,7 +362,7 @@ class Scorer:
         return {
             "env_id": self.spec.id,
             "agent_sha256": getattr(self.agent, "sha256", None),
-            "dataset": self.dataset.content_key(),
+            "dataset": self._dataset_key,
             "dataset_path": str(self.dataset.path) if getattr(self.dataset, "path", None) else None,
             "q_estimator": self.estimator.record(),
             "v_range": list(self.v_range),

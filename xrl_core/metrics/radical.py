@@ -20,6 +20,7 @@ finite values; the degenerate cases are written in each docstring and in docs/ME
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -203,6 +204,12 @@ def reference_distribution(name: str, K: int, sigma: float = 1.0, rate: float = 
     For continuous envs the indices are those of the action grid (itertools.product order; for the
     3x3 LunarLanderContinuous grid the middle index 4 is the action (0, 0)).
     """
+    # Rebuilt for every trajectory otherwise; the copy keeps the cached array safe from callers.
+    return _reference(name, int(K), float(sigma), float(rate), float(alpha), float(beta_a), float(beta_b)).copy()
+
+
+@functools.lru_cache(maxsize=256)
+def _reference(name: str, K: int, sigma: float, rate: float, alpha: float, beta_a: float, beta_b: float) -> np.ndarray:
     if name not in KL_REFERENCES:
         from xrl_core.errors import UnknownNameError
 
@@ -247,9 +254,12 @@ class RadicalTerm:
     def resolve(self, params: dict | None) -> dict:
         return resolve_params(self.params, params, f"metric {self.name!r}")
 
-    def __call__(self, inputs, params: dict | None = None) -> np.ndarray:
-        """R for every step of ``inputs`` (anything with the attributes of :data:`INPUT_NAMES`)."""
-        values = self.resolve(params)
+    def __call__(self, inputs, params: dict | None = None, resolved: bool = False) -> np.ndarray:
+        """R for every step of ``inputs`` (anything with the attributes of :data:`INPUT_NAMES`).
+
+        ``resolved=True`` says ``params`` are already complete and checked (skips validation).
+        """
+        values = dict(params) if resolved else self.resolve(params)
         args = {name: getattr(inputs, name) for name in self.inputs}
         return self.fn(**args, **values)
 
