@@ -11,7 +11,10 @@ import streamlit as st
 
 from dashboard import charts, state
 from xrl_core import explain
-from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, cached_counterfactuals, step_statistics
+from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, step_statistics
+
+
+VIDEO_WIDTH = 760  # px; the grid video is about 620 px wide, so it is shown near its own size
 
 
 @dataclass
@@ -49,14 +52,13 @@ def last_entry() -> CFEntry | None:
     return stored(key) if key else None
 
 
-def _branch_importance_fn(ctx: state.Context):
-    # Lookahead Q would branch every step of every counterfactual again; too slow for an interactive run.
-    return None if ctx.choice.q_estimator == "lookahead" else ctx.scorer.trajectory_importance
-
-
 def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step: int) -> CFEntry:
-    """Play the branches (with a progress bar), then render the video at ``focus_step``."""
-    steps = ctx.scores.steps[traj.episode_id]
+    """Play the branches (with a progress bar), then render the video at ``focus_step``.
+
+    Goes through :func:`xrl_core.pipeline.explain`, as ``xrl explain`` does, so both share one disk cache.
+    """
+    from xrl_core.pipeline import explain as explain_pipeline
+
     started = time.perf_counter()
     with st.status("Generating counterfactuals…", expanded=True) as status:
         bar = st.progress(0.0, text="Playing the alternative paths to the end…")
@@ -65,14 +67,8 @@ def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
 
         with state.user_errors(where=st):
-            result = cached_counterfactuals(
-                ctx.agent, traj, config, metric_key=ctx.choice_json,
-                step_importance=steps.importance if isinstance(config.branch_steps, str) and
-                config.branch_steps.startswith("top:") else None,
-                importance_fn=_branch_importance_fn(ctx),
-                original_importance=ctx.scores.importance_of(traj.episode_id),
-                progress=on_branch,
-            )
+            result = explain_pipeline(ctx.scorer, ctx.choice.metric, episode_id=traj.episode_id, config=config,
+                                      top_k=ctx.selection.top_k, scores=ctx.scores, progress=on_branch).result
         bar.progress(1.0, text=f"{len(result.branches)} alternative paths played to the end")
         if focus_step not in result.branch_steps:
             focus_step = result.branch_steps[0]
@@ -112,9 +108,9 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
         step = st.selectbox("Video of the branches from step", steps, index=steps.index(entry.focus_step), key=key,
                             help="Each branch step has its own side-by-side video; it is rendered when first shown.")
     path = render_video(ctx, traj, entry, step)
-    st.video(path, format="video/mp4")
-    st.caption(f"Left to right: the original episode, then one panel per alternative action forced at step {step}; "
-               "each panel shows the step, the return so far and, at the end, how it ended.")
+    st.video(path, format="video/mp4", width=VIDEO_WIDTH)
+    st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "
+               "Each panel shows the step, the return so far and, at the end, how it ended.")
 
 
 def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> None:

@@ -9,6 +9,7 @@ ORIGINAL_RED = "#d62728"
 PICK_COLOR = "#ff7f0e"
 TOP_COLOR = "#1f77b4"
 OTHER_COLOR = "#c7c7c7"
+TIMELINE_WIDTH = 760  # px; concatenated charts cannot follow the container's width
 
 
 def metric_picks(picks: list[dict], top_k: int) -> alt.Chart:
@@ -45,7 +46,7 @@ def importance_vs_return(picks: list[dict], columns: int = 4) -> alt.Chart:
         size=alt.condition("datum.picked != 'other'", alt.value(70), alt.value(14)),
         tooltip=["metric", "episode_id", "rank", alt.Tooltip("importance:Q", format=".4g"),
                  alt.Tooltip("return:Q", format=".1f"), "length"],
-    ).properties(width=210, height=150)
+    ).properties(width=165, height=130)
     return chart.facet(facet=alt.Facet("metric:N", title=None, sort=list(dict.fromkeys(df["metric"]))),
                        columns=columns).resolve_scale(y="independent")
 
@@ -72,7 +73,7 @@ def importance_timeline(steps: list[dict], critical: list[int], selected: int | 
         if selected is not None:
             layers.append(alt.Chart(pd.DataFrame({"step": [selected]})).mark_rule(
                 color="black", strokeDash=[4, 3]).encode(x="step:Q"))
-        rows.append(alt.layer(*layers).properties(height=120))
+        rows.append(alt.layer(*layers).properties(height=120, width=TIMELINE_WIDTH))
     return alt.vconcat(*rows).resolve_scale(x="shared")
 
 

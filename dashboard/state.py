@@ -112,19 +112,24 @@ def cached_dataset(path: str, env_id: str, mtime_ns: int, size: int):
 
 
 @st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)
-def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, choice_json: str):
-    return explain.Scorer.fit(_agent, _dataset, choice_from_json(choice_json))
+def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str):
+    """The fitted Q-estimator for the dataset; shared by every metric, so changing the metric does not refit."""
+    choice = explain.MetricChoice.make(q_estimator=q_estimator, q_params=json.loads(q_params_json))
+    scorer = explain.make_scorer(_agent, _dataset, choice)
+    if _dataset.trajectories:
+        scorer.inputs(_dataset.trajectories[0])  # fill its per-trajectory arrays now, before sessions share it
+    return scorer
 
 
 @st.cache_data(show_spinner="Scoring every trajectory…", max_entries=16)
 def cached_scores(_scorer, agent_key: str, dataset_key: str, choice_json: str):
-    return _scorer.score_dataset()
+    return explain.score_choice(_scorer, choice_from_json(choice_json))
 
 
 @st.cache_data(show_spinner="Scoring the dataset with every metric…", max_entries=8)
-def cached_comparison(_agent, _dataset, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str,
+def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str,
                       top_k: int, aggregate: str):
-    return explain.compare_metrics(_agent, _dataset, q_estimator, json.loads(q_params_json), top_k, aggregate)
+    return explain.compare_metrics(_scorer, top_k, aggregate)
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
@@ -139,8 +144,7 @@ def choice_to_json(choice: explain.MetricChoice) -> str:
 
 
 def choice_from_json(text: str) -> explain.MetricChoice:
-    d = json.loads(text)
-    return explain.MetricChoice.make(d["metric"], d["metric_params"], d["q_estimator"], d["q_params"], d["aggregate"])
+    return explain.MetricChoice.from_dict(json.loads(text))
 
 
 def _stat(path: str) -> tuple[int, int]:
@@ -257,14 +261,22 @@ class Context:
     dataset: object
     agent_key: str
     dataset_key: str
-    scorer: explain.Scorer
-    scores: explain.DatasetScores
+    scorer: object  # xrl_core.metrics.Scorer
+    scores: object  # xrl_core.metrics.DatasetScores
     rows: list[dict]
     pick: dict
 
     @property
     def choice_json(self) -> str:
         return choice_to_json(self.choice)
+
+    @property
+    def q_params_json(self) -> str:
+        return json.dumps(self.choice.q_params_dict, sort_keys=True)
+
+    def score_of(self, episode_id: int):
+        """The per-step scores (xrl_core.metrics.TrajectoryScore) of one episode."""
+        return self.scores.by_id(int(episode_id))
 
     def trajectory(self, episode_id: int):
         return self.dataset.by_id(int(episode_id))
@@ -306,10 +318,11 @@ def load_context() -> Context:
         dataset = cached_dataset(dataset_path, sel.env_id, *_stat(dataset_path))
         dataset_key = f"{dataset_path}:{dataset.content_key()}"
         cj = choice_to_json(choice)
-        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, cj)
+        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
+                               json.dumps(choice.q_params_dict, sort_keys=True))
         scores = cached_scores(scorer, agent_sha, dataset_key, cj)
         rows = explain.ranking_records(dataset, scores)
-        pick = explain.paper_pick(rows, sel.top_k, agent.spec)
+        pick = explain.pick_record(rows, scores, sel.top_k)
     if sel.source == "own" and own_data(sel.env_id) is None:
         st.page_link(PAGES["byo"], label="Go to Bring your own", icon=":material/upload:")
     return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import streamlit as st
 
 from dashboard import charts, state
@@ -15,13 +13,12 @@ st.caption(f"Every radical term over the {len(ctx.dataset)} episodes of this dat
            f"**{ctx.choice.q_estimator}** Q-estimator and top-k = {sel.top_k}. The paper's Tables 1 and 2 report "
            "the top-5 mean length and return; the paper's own figures are shown beside ours where it has them.")
 with state.user_errors():
-    comparison = state.cached_comparison(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key,
-                                         ctx.choice.q_estimator, json.dumps(ctx.choice.q_params_dict, sort_keys=True),
-                                         sel.top_k, ctx.choice.aggregate)
+    comparison = state.cached_comparison(ctx.scorer, ctx.agent_key, ctx.dataset_key, ctx.choice.q_estimator,
+                                         ctx.q_params_json, sel.top_k, ctx.choice.aggregate)
 k = sel.top_k
-st.dataframe(comparison.rows, hide_index=True, column_order=(
-    "metric", "top_k_mean_return", "top_k_mean_length", "top_k_success_rate", "spearman_importance_return",
-    "chosen_episode", "chosen_return", "chosen_length", "paper_top5_mean_return", "paper_top5_mean_length"),
+st.dataframe(comparison.rows, hide_index=True, height=36 * (len(comparison.rows) + 1) + 4, column_order=(
+    "metric", "top_k_mean_return", "paper_top5_mean_return", "top_k_mean_length", "paper_top5_mean_length",
+    "top_k_success_rate", "spearman_importance_return", "chosen_episode", "chosen_return", "chosen_length"),
     column_config={
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
         "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
@@ -35,9 +32,11 @@ st.dataframe(comparison.rows, hide_index=True, column_order=(
         "paper_top5_mean_return": st.column_config.NumberColumn("paper: top-5 return", format="%.2f"),
         "paper_top5_mean_length": st.column_config.NumberColumn("paper: top-5 length", format="%.1f"),
     })
-if ctx.spec.id == "LunarLander-v3":
-    st.caption("The paper's LunarLander numbers are for LunarLander-v2 and its own training run; ours are what this "
-               "dataset gives. A difference is reported, not tuned away.")
+if comparison.paper_table:
+    st.caption(f"Paper columns: its {comparison.paper_table} results (top-5, its own training run); ours are what "
+               "this dataset gives. A difference is reported, not tuned away (docs/RESULTS.md).")
+elif sel.top_k != 5:
+    st.caption("The paper's columns are shown for top-k = 5 only.")
 
 picks = comparison.picks()
 st.subheader("Which trajectories each metric picks")

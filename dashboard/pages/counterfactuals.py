@@ -17,8 +17,8 @@ st.caption("From a state of the trajectory, every other action is forced once; t
 ctx = state.load_context()
 episode = state.episode_picker(ctx, key="cf_episode")
 traj = ctx.trajectory(episode)
-steps = ctx.scores.steps[episode]
-critical = explain.critical_steps(steps.importance, min(CRITICAL_SHOWN, traj.length))
+steps = ctx.score_of(episode)
+critical = explain.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))
 step_rows = explain.step_records(traj, steps, ctx.spec, critical)
 
 # Widget values left over from another episode may not fit this one.

@@ -14,8 +14,8 @@ ctx = state.load_context()
 spec = ctx.spec
 pick = ctx.pick
 traj = ctx.trajectory(pick["episode_id"])
-steps = ctx.scores.steps[traj.episode_id]
-critical_step = explain.critical_steps(steps.importance, 1)[0]
+steps = ctx.score_of(traj.episode_id)
+critical_step = explain.critical_steps(steps, 1)[0]
 step_rows = explain.step_records(traj, steps, spec, [critical_step])
 chosen_action = step_rows[critical_step]["action"]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pandas as pd
 import streamlit as st
 
 from dashboard import state
@@ -14,8 +15,13 @@ st.markdown(
     "trajectories by their mean, and replays the alternatives."
 )
 
-st.page_link(state.PAGES["guided"], label="**Start the guided demo**: the best trajectory, its most critical "
-             "moment, and what would have happened otherwise", icon=":material/play_circle:")
+with st.container(border=True):
+    left, right = st.columns([3, 1], vertical_alignment="center")
+    left.markdown("**New here?** The guided demo shows the best trajectory, its most critical moment, and what "
+                  "would have happened otherwise, in plain words and on video.")
+    if right.button("Start the guided demo", type="primary", icon=":material/play_circle:", key="start_guided",
+                    width="stretch"):
+        st.switch_page(state.PAGES["guided"])
 
 ctx = state.load_context()
 summary = dataset_summary(ctx.dataset)
@@ -28,7 +34,7 @@ cols[1].metric("Steps", f"{summary['steps']:,}")
 cols[2].metric("Mean return", f"{summary['return']['mean']:.1f}")
 cols[3].metric("Success rate", f"{summary['success_rate']:.0%}")
 src = summary["sources"]
-cols[4].metric("Recorded", "during training" if src["during_training"] else "final agent",
+cols[4].metric("Recorded", "training" if src["during_training"] else "final agent",
                help=(f"training timesteps {src['training_timesteps'][0]:,}..{src['training_timesteps'][1]:,}"
                      if src["training_timesteps"] else "all episodes from the frozen, final policy"))
 
@@ -46,12 +52,11 @@ links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfa
 links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
 st.markdown(f"**Top {sel.top_k} by importance**")
-top = [{k: r[k] for k in ("rank", "episode_id", "importance", "return", "length", "outcome", "source")}
-       for r in ctx.rows[: sel.top_k]]
-st.dataframe(top, hide_index=True, column_config={
-    "importance": st.column_config.NumberColumn("I_tau", format="%.4g"),
-    "return": st.column_config.NumberColumn(format="%.1f"),
-})
+top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
+                     "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
+                     "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
+                    for r in ctx.rows[: sel.top_k]])
+st.table(top.set_index("rank"))
 
 with st.expander("How the scores are made"):
     st.markdown(
@@ -61,4 +66,4 @@ with st.expander("How the scores are made"):
         "- **I_tau** is the mean of ΔQ × R over the trajectory's steps; trajectories are ranked by it.\n"
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
-    st.json(ctx.scores.q_record, expanded=False)
+    st.json(ctx.scores.record, expanded=False)

@@ -11,7 +11,7 @@ st.title("One trajectory")
 ctx = state.load_context()
 episode = state.episode_picker(ctx, key="traj_episode")
 traj = ctx.trajectory(episode)
-steps = ctx.scores.steps[episode]
+steps = ctx.score_of(episode)
 row = next(r for r in ctx.rows if r["episode_id"] == episode)
 
 cols = st.columns(6)
@@ -24,7 +24,7 @@ cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t
 
 m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5, traj.length), key="traj_critical_m",
               help="The steps with the highest I(s,a).")
-critical = explain.critical_steps(steps.importance, m)
+critical = explain.critical_steps(steps, m)
 records = explain.step_records(traj, steps, ctx.spec, critical)
 
 if st.session_state.get("traj_step", 0) > traj.length:
@@ -57,7 +57,8 @@ with right:
                     f"return so far {r['return_so_far']:.1f}.")
         st.markdown(f"V(s) = {r['value']:.3f} · ΔQ = {r['delta_q']:.4g} · R = {r['radical']:.4g} · "
                     f"**I = {r['importance']:.4g}**")
-        st.dataframe([{"action": name, "Q(s,a)": float(steps.q[step, k]), "pi(a|s)": float(steps.probs[step, k])}
+        st.dataframe([{"action": name, "Q(s,a)": float(steps.inputs.q_t[step, k]),
+                       "pi(a|s)": float(steps.inputs.probs_t[step, k])}
                       for k, name in enumerate(ctx.spec.action_names)], hide_index=True,
                      column_config={"Q(s,a)": st.column_config.NumberColumn(format="%.3f"),
                                     "pi(a|s)": st.column_config.ProgressColumn(min_value=0.0, max_value=1.0,

@@ -1,0 +1,225 @@
+"""The dashboard in a real browser: Debian's Chromium driven by Playwright, against `streamlit run`.
+
+Walks the main flow from the default page to a playing counterfactual video, saves screenshots to
+tests/screenshots/ and writes the measured timings to benchmarks/out/browser_timings.json (printed
+too; they are measured, not asserted). Without /usr/bin/chromium the test is skipped, except on CI
+(CI=true), where it fails.
+
+Run alone: ``python -m pytest tests/test_browser.py -m browser -s``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = Path("/usr/bin/chromium")
+SHOTS = ROOT / "tests" / "screenshots"
+TIMINGS = ROOT / "benchmarks" / "out" / "browser_timings.json"
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync",
+    "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1, EXCLUDE localhost",
+    "--autoplay-policy=no-user-gesture-required",
+]
+TARGETS = {"first_page_interactive_s": 5.0, "counterfactuals_and_video_s": 15.0}
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"streamlit exited with code {proc.returncode} before it was healthy")
+        try:
+            with urllib.request.urlopen(url + "/_stcore/health", timeout=2) as r:
+                if r.read().decode().strip() == "ok":
+                    return
+        except OSError:
+            pass
+        time.sleep(0.1)  # polling the health endpoint, not waiting for page content
+    raise RuntimeError(f"streamlit was not healthy within {timeout:.0f} s")
+
+
+@pytest.fixture
+def chromium_path() -> Path:
+    if not CHROMIUM.exists():
+        message = f"{CHROMIUM} is missing; install it with `apt-get install -y --no-install-recommends chromium`"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    pytest.importorskip("playwright.sync_api", reason="the playwright Python package is not installed")
+    return CHROMIUM
+
+
+@pytest.fixture
+def server(tmp_path):
+    """`streamlit run dashboard/app.py` on a free port with a fresh cache, stopped by PID at the end."""
+    port = _free_port()
+    env = dict(os.environ)
+    env["XRL_CACHE_DIR"] = str(tmp_path / "xrl_cache")  # cold caches: timings include the real work
+    env.setdefault("SDL_VIDEODRIVER", "dummy")
+    log = open(tmp_path / "streamlit.log", "w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "streamlit", "run", "dashboard/app.py", "--server.headless", "true",
+         "--server.address", "127.0.0.1", "--server.port", str(port), "--browser.gatherUsageStats", "false",
+         "--server.fileWatcherType", "none"],
+        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        _wait_healthy(url, proc)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+        log.close()
+        print((tmp_path / "streamlit.log").read_text()[-3000:])
+
+
+def _settled(page, expect, timeout_ms: int = 120_000) -> None:
+    """The rerun has finished: Streamlit's running indicator is gone."""
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=timeout_ms)
+
+
+def _video_ready(page, timeout_ms: int) -> dict:
+    page.wait_for_function(
+        "() => { const v = document.querySelector('video'); return v && v.currentSrc && v.readyState >= 2; }",
+        timeout=timeout_ms,
+    )
+    return page.evaluate("() => { const v = document.querySelector('video');"
+                         " return {src: v.currentSrc, readyState: v.readyState, duration: v.duration,"
+                         " width: v.videoWidth, height: v.videoHeight}; }")
+
+
+def _play(page) -> float:
+    page.evaluate("() => { const v = document.querySelector('video'); v.muted = true; return v.play(); }")
+    page.wait_for_function("() => document.querySelector('video').currentTime > 0", timeout=20_000)
+    return float(page.evaluate("() => document.querySelector('video').currentTime"))
+
+
+def _shot(page, name: str) -> None:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+
+
+def _open_page(page, expect, title: str, heading: str, last_text: str) -> None:
+    """Click a page in the sidebar and wait for its heading, then for text drawn late on that page."""
+    page.get_by_test_id("stSidebarNav").get_by_text(title, exact=True).click()
+    expect(page.get_by_role("heading", name=heading).first).to_be_visible(timeout=120_000)
+    expect(page.get_by_text(last_text).first).to_be_visible(timeout=120_000)
+    _settled(page, expect)
+    _charts_drawn(page, expect)
+
+
+def _charts_drawn(page, expect) -> None:
+    """Vega charts and data grids draw after their element appears; wait until each has drawn."""
+    # Elements inside a collapsed expander are not drawn at all; only the visible ones count.
+    for chart in page.get_by_test_id("stVegaLiteChart").filter(visible=True).all():
+        expect(chart.locator("canvas, svg").first).to_be_visible(timeout=30_000)
+    for grid in page.get_by_test_id("stDataFrame").filter(visible=True).all():
+        expect(grid.locator("canvas").first).to_be_attached(timeout=30_000)
+
+
+def test_main_flow_to_a_playing_counterfactual_video(chromium_path, server, tmp_path):
+    from playwright.sync_api import expect, sync_playwright
+
+    timings: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+                     "targets_s": TARGETS, "cache": "cold (fresh XRL_CACHE_DIR)"}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch_persistent_context(
+            user_data_dir=tempfile.mkdtemp(prefix="xrl-chromium-", dir=tmp_path),
+            executable_path=str(chromium_path), headless=True, args=CHROMIUM_ARGS,
+            # Tall: Streamlit scrolls inside its own container, so a screenshot shows one viewport.
+            viewport={"width": 1400, "height": 2000},
+        )
+        try:
+            page = browser.pages[0] if browser.pages else browser.new_page()
+            # 1. The default page, with nothing set up: bundled LunarLander-v3, training data, v_goal.
+            started = time.perf_counter()
+            page.goto(server)
+            expect(page.get_by_text("The paper's pick")).to_be_visible(timeout=120_000)
+            _settled(page, expect)
+            timings["first_page_interactive_s"] = round(time.perf_counter() - started, 2)
+            _charts_drawn(page, expect)
+            sidebar = page.get_by_test_id("stSidebar")
+            expect(sidebar.get_by_role("combobox").first).to_have_value("LunarLander-v3")
+            expect(sidebar.get_by_role("combobox", name="Metric (radical term R)")).to_have_value(re.compile("^v_goal"))
+            _shot(page, "01_overview")
+
+            # 2. One click to the guided demo: best trajectory, critical moment, what would have happened.
+            started = time.perf_counter()
+            page.get_by_role("button", name="Start the guided demo").click()
+            expect(page.get_by_role("heading", name="Why this path and not another?")).to_be_visible(timeout=60_000)
+            _settled(page, expect)
+            info = _video_ready(page, 120_000)
+            timings["guided_demo_with_video_s"] = round(time.perf_counter() - started, 2)
+            expect(page.get_by_text("What would have happened otherwise")).to_be_visible()
+            _shot(page, "02_guided_demo")
+
+            # 3. Counterfactuals at another critical state (not cached by the guided demo).
+            _open_page(page, expect, "Counterfactuals", "Counterfactuals", "Branches to play")
+            combo = page.get_by_role("combobox", name="Critical state")
+            combo.click()
+            page.get_by_role("option").nth(1).click()
+            _settled(page, expect)
+            chosen_state = combo.input_value()
+            expect(page.locator("video")).to_have_count(0)
+            started = time.perf_counter()
+            page.get_by_role("button", name="Generate counterfactuals").click()
+            _video_ready(page, 120_000)
+            timings["counterfactuals_and_video_s"] = round(time.perf_counter() - started, 2)
+            _settled(page, expect)
+            info = _video_ready(page, 30_000)  # the element of the finished run, not of a partial one
+            timings["counterfactual_state"] = chosen_state
+            timings["video"] = {k: info[k] for k in ("readyState", "duration", "width", "height")}
+            assert info["src"], "the <video> element has no source"
+            played_to = _play(page)
+            timings["video"]["played_to_s"] = round(played_to, 2)
+            expect(page.get_by_text("Outcome of every alternative path")).to_be_visible()
+            page.locator("video").scroll_into_view_if_needed()
+            _shot(page, "03_counterfactuals")
+
+            # 4. The other pages render without an exception box.
+            for title, last_text, name in (
+                ("Metric comparison", "Trajectory importance against return", "04_metric_comparison"),
+                ("Ranked trajectories", "The paper's pick is episode", "05_ranked"),
+                ("One trajectory", "Filmstrip of the critical states", "06_one_trajectory"),
+                ("Bring your own", "Upload a dataset", "07_bring_your_own"),
+                ("Downloads", "Counterfactual results (CSV)", "08_downloads"),
+            ):
+                started = time.perf_counter()
+                _open_page(page, expect, title, title, last_text)
+                timings[f"page_{name[3:]}_s"] = round(time.perf_counter() - started, 2)
+                expect(page.get_by_test_id("stException")).to_have_count(0)
+                _shot(page, name)
+            expect(page.get_by_role("button", name="Video (MP4)")).to_be_visible()
+        finally:
+            browser.close()
+
+    TIMINGS.parent.mkdir(parents=True, exist_ok=True)
+    TIMINGS.write_text(json.dumps(timings, indent=2) + "\n")
+    print("\nbrowser timings:", json.dumps(timings, indent=2))
