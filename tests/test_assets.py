@@ -1,0 +1,54 @@
+"""The bundled agents and datasets: present, loadable, matching their env, replaying exactly."""
+
+import numpy as np
+import pytest
+
+from xrl_core.agents import load_agent
+from xrl_core.assets import assets_root, bundled
+from xrl_core.dataset import load_dataset
+from xrl_core.envs import ENVS, get_env_spec
+from xrl_core.errors import AssetNotFoundError
+from xrl_core.replay import verify_replay
+
+
+@pytest.mark.parametrize("env_id", ENVS.names())
+def test_bundled_agent_loads_and_fits_its_env(env_id):
+    agent = load_agent(bundled(env_id).agent, env_id)
+    assert agent.algorithm == "PPO"
+    manifest = bundled(env_id).manifest
+    assert manifest["env_id"] == env_id and manifest["agent_sha256"] == agent.sha256
+
+
+@pytest.mark.parametrize("env_id", ENVS.names())
+@pytest.mark.parametrize("kind", ["training", "frozen"])
+def test_bundled_datasets_replay_exactly(env_id, kind):
+    ds = load_dataset(bundled(env_id).dataset(kind), env_id=env_id)
+    assert ds.kind == kind
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(ds), size=min(4, len(ds)), replace=False):
+        verify_replay(ds.trajectories[int(i)], env_id)
+
+
+@pytest.mark.parametrize("env_id", ENVS.names())
+def test_training_dataset_spans_training_and_holds_good_and_bad(env_id):
+    ds = load_dataset(bundled(env_id).dataset("training"), env_id=env_id)
+    ts = np.array([t.collected_at_timestep for t in ds.trajectories])
+    assert ts.min() == 0 and ts.max() > 100_000
+    r = ds.returns()
+    if get_env_spec(env_id).success_threshold is not None:  # the LunarLanders
+        assert (r < 0).sum() > 0 and (r >= 200).sum() >= 50
+    else:
+        assert r.min() <= -400 and r.max() >= -100
+    frozen = load_dataset(bundled(env_id).dataset("frozen"), env_id=env_id)
+    assert len(frozen) == 100 and all(t.collected_at_timestep == -1 for t in frozen.trajectories)
+
+
+def test_assets_stay_small():
+    total = sum(f.stat().st_size for f in assets_root().rglob("*") if f.is_file())
+    assert total <= 30 * 2**20
+
+
+def test_missing_assets_name_the_rebuild_command(tmp_path, monkeypatch):
+    monkeypatch.setenv("XRL_ASSETS", str(tmp_path))
+    with pytest.raises(AssetNotFoundError, match="assets/build.py"):
+        bundled("Acrobot-v1").agent
