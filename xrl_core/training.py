@@ -163,7 +163,7 @@ def train(
                          extra={"policy": "deterministic", "first_seed": seeds[0]})
         frozen_path = save_dataset(frozen, out / "frozen.parquet")
     manifest = {
-        "command": " ".join(shlex.quote(a) for a in sys.argv) if sys.argv else "",
+        "command": _command_line(),
         "env_id": env_id,
         "algorithm": "PPO",
         "timesteps_requested": timesteps,
@@ -184,6 +184,13 @@ def train(
     }
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return TrainResult(out, agent_path, training_path, frozen_path, manifest)
+
+
+def _command_line() -> str:
+    argv = list(sys.argv)
+    if argv and (argv[0].endswith(("xrl", os.path.join("cli", "main.py")))):
+        argv[0] = "xrl"  # the console script, however it was launched
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def _training_dataset(env_id: str, sink: EpisodeSink, agent_path: Path, complete: bool) -> Dataset:
