@@ -253,6 +253,8 @@ def _run_jobs(agent: Agent, traj: Trajectory, jobs: Sequence[_Job], config: Coun
                     noise = np.array([b["rng"].random() for b in policy_rows])
                 noise = _pad_rows(noise, batch)
             chosen = agent.act(obs_batch, deterministic=not config.stochastic, noise=noise)[: len(policy_rows)]
+            if not spec.is_continuous:
+                chosen = chosen.tolist()  # plain ints: the env's action check is cheaper for them
             for b, a in zip(policy_rows, chosen):
                 b["next"] = a
         still = []

@@ -68,8 +68,10 @@ class ReplayRoute:
     def restore(self, env_id: str, traj: Trajectory, t: int, render_mode: str | None = None):
         env = make_env(env_id, render_mode=render_mode)
         obs, _ = env.reset(seed=traj.seed)
-        for i in range(t):
-            obs, *_ = env.step(traj.actions[i])
+        # Discrete actions as plain ints: the env's action check is cheaper for them.
+        prefix = traj.actions[:t].tolist() if traj.actions.ndim == 1 else traj.actions[:t]
+        for action in prefix:
+            obs, *_ = env.step(action)
         return env, obs
 
 
