@@ -103,6 +103,9 @@ def main() -> int:
         "replay_env_steps": res.replay_env_steps,
         "engine_wall_s": round(engine_wall, 2),
         "engine_steps_per_s": round(engine_rate, 1),
+        # With the env steps spent replaying prefixes to restore exact states (LunarLander has no
+        # faster exact route), which the branch rate above leaves out.
+        "engine_total_env_steps_per_s": round((res.branch_env_steps + res.replay_env_steps) / engine_wall, 1),
         "naive_steps_per_s": round(naive, 1),
         "naive_sampled_steps": naive_steps,
         "raw_env_steps_per_s": round(raw, 1),
