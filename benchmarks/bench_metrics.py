@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 TARGET_S = 10.0
@@ -81,11 +83,14 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     agent = load_agent(resolve_agent(env_id, agent_path), env_id)
     traj = max(dataset.trajectories, key=lambda t: (t.length, -t.episode_id))
     est = make_q_estimator("lookahead", {"route": "fork", "workers": workers}).fit(agent)
-    v_t = agent.values(traj.observations)
+    v_t = agent.values(np.array(traj.observations))
     close_workers()
     # The first call also starts the branching processes; both figures are reported.
     _, t_first = _timed(lambda: est.q_trajectory(traj, v_t))
     _, t_second = _timed(lambda: est.q_trajectory(traj, v_t))
+    from xrl_core.metrics import q_estimators
+
+    cpu = q_estimators.LAST_BRANCH_CPU_S
     K = agent.spec.n_actions
     forks = traj.length * (K if agent.spec.is_continuous else K - 1)
     return {
@@ -97,6 +102,8 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
         "lookahead_trajectory_s": round(t_second, 3),
         "lookahead_first_call_s": round(t_first, 3),
         "forks_per_s": round(forks / t_second, 1),
+        "branch_cpu_s": round(cpu, 3),
+        "cpu_ms_per_fork": round(1000 * cpu / forks, 3),
         "target_s": TARGET_S,
         "meets_target": t_second < TARGET_S,
     }
@@ -139,7 +146,8 @@ def main(argv=None) -> int:
         la = out["lookahead"]
         print(f"lookahead Q, one {la['env_id']} trajectory of {la['trajectory_steps']} steps ({la['forks']} forks,"
               f" {la['workers']} workers): {la['lookahead_trajectory_s']:.2f} s ({la['forks_per_s']:.0f} forks/s;"
-              f" first call {la['lookahead_first_call_s']:.2f} s) (target < {TARGET_S:.0f} s:"
+              f" first call {la['lookahead_first_call_s']:.2f} s; {la['branch_cpu_s']:.1f} CPU s in the branching"
+              f" processes, {la['cpu_ms_per_fork']:.2f} ms per fork) (target < {TARGET_S:.0f} s:"
               f" {'met' if la['meets_target'] else 'MISSED'})")
     return 0
 

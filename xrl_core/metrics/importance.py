@@ -413,7 +413,7 @@ class Scorer:
         if traj.observations.shape[1:] != self.outputs.observations.shape[1:]:
             raise DatasetError(f"episode {traj.episode_id} has observations of shape {traj.observations.shape[1:]},"
                                f" not those of {self.spec.id}")
-        obs = np.asarray(traj.observations, np.float32)
+        obs = np.array(traj.observations, np.float32)  # a copy: torch warns on read-only (Arrow) buffers
         v = np.asarray(self.agent.values(obs), np.float64).reshape(-1)
         probs = np.asarray(self.agent.action_probs(obs), np.float64)
         return self._build(traj, v, probs, progress=progress)

@@ -13,9 +13,14 @@ Messages on stdin/stdout are length-prefixed pickles (trusted: both ends are thi
 from __future__ import annotations
 
 import os
+import sys
+
+if __name__ == "__main__" and sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+    # Run as a script, this folder would head sys.path; its modules must not shadow anything.
+    del sys.path[0]
+
 import pickle
 import struct
-import sys
 from collections import deque
 
 import numpy as np
@@ -106,13 +111,47 @@ class _Brancher:
         return self.done
 
 
+def make_branch_env(env_id: str):
+    """The env as ``gym.make`` builds it (entry point, kwargs, time limit), loaded lean when possible.
+
+    Every fork copies this process's page tables, so its size sets the cost of a branch. Importing
+    ``gymnasium.envs.box2d.lunar_lander`` normally runs the box2d package's ``__init__``, which
+    imports CarRacing and with it pygame and SDL: about half the mappings of this process, for
+    nothing. So the entry point's module file is loaded on its own, under a private name. Where
+    that is not possible the env comes from ``make_env``. Either way the walker checks every
+    observation against the recorded one, so a difference could not pass unnoticed.
+    """
+    import importlib.util
+    from pathlib import Path
+
+    import gymnasium as gym
+    from gymnasium.wrappers import TimeLimit
+
+    from xrl_core.envs import get_env_spec, make_env
+
+    try:
+        spec = gym.spec(env_id)
+        module_name, _, attr = str(spec.entry_point).partition(":")
+        top, *rest = module_name.split(".")
+        root = Path(importlib.import_module(top).__file__).parent
+        path = root.joinpath(*rest[:-1], rest[-1] + ".py") if rest else None
+        if path is None or not path.is_file() or not attr:
+            return make_env(env_id)
+        loader_spec = importlib.util.spec_from_file_location(f"_xrl_branch_{rest[-1]}", path)
+        module = importlib.util.module_from_spec(loader_spec)
+        loader_spec.loader.exec_module(module)
+        env = getattr(module, attr)(**{**spec.kwargs, **get_env_spec(env_id).make_kwargs})
+        return TimeLimit(env, spec.max_episode_steps) if spec.max_episode_steps else env
+    except Exception:
+        return make_env(env_id)
+
+
 def run_request(req: dict) -> dict:
     """Branch every action of ``req['branch_actions']`` at steps ``start..stop-1``.
 
     ``skip[t]`` is an action index whose branch the caller already knows (-1: none).
     """
-    from xrl_core.envs import make_env
-
+    clock = os.times()
     observations = req["observations"]
     actions = req["actions"]
     branch_actions = req["branch_actions"]
@@ -125,7 +164,8 @@ def run_request(req: dict) -> dict:
     terminated = np.zeros((n, K), bool)
     truncated = np.zeros((n, K), bool)
     brancher = _Brancher(d)
-    env = make_env(req["env_id"])
+    # A fresh env per request, as replay uses: a reset Box2D world keeps its broad-phase history.
+    env = make_branch_env(req["env_id"])
     try:
         obs, _ = env.reset(seed=int(req["seed"]))
         for t in range(stop):
@@ -143,7 +183,11 @@ def run_request(req: dict) -> dict:
     finally:
         brancher.collect_all()
         env.close()
-    return {"rewards": rewards, "next_obs": next_obs, "terminated": terminated, "truncated": truncated}
+    now = os.times()
+    # CPU seconds of this walker and its children: a figure other load on the machine does not change.
+    cpu = (now.user - clock.user) + (now.system - clock.system) + (now.children_user - clock.children_user) + (
+        now.children_system - clock.children_system)
+    return {"rewards": rewards, "next_obs": next_obs, "terminated": terminated, "truncated": truncated, "cpu_s": cpu}
 
 
 def main() -> None:
@@ -164,4 +208,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # Run by file path (not -m), so the xrl_core.metrics package and its imports stay out of this process.
     main()

@@ -479,8 +479,10 @@ class _Worker:
         root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        # The walker does no linear algebra; BLAS threads would only make each fork heavier.
+        env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", "from xrl_core.metrics.lookahead_worker import main; main()"],
+            [sys.executable, str(Path(__file__).with_name("lookahead_worker.py"))],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
         )
 
@@ -496,6 +498,7 @@ class _Worker:
 
 
 _POOL: list[_Worker] = []
+LAST_BRANCH_CPU_S = 0.0  # CPU seconds the branching processes spent on the last fork request (benchmarks)
 _POOL_LOCK = threading.Lock()
 _REQUEST_LOCK = threading.Lock()
 
@@ -558,6 +561,8 @@ def _fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: i
                 f" than recorded at step {reply['mismatch']}; the dataset was recorded with another env version"
             )
         parts.append(reply)
+    global LAST_BRANCH_CPU_S
+    LAST_BRANCH_CPU_S = float(sum(p.get("cpu_s", 0.0) for p in parts))
     rewards = np.concatenate([p["rewards"] for p in parts])
     next_obs = np.concatenate([p["next_obs"] for p in parts])
     terminated = np.concatenate([p["terminated"] for p in parts])
