@@ -1,7 +1,9 @@
 """xrl dashboard: `streamlit run dashboard/app.py` (from the repository root).
 
 A thin entry: the shared sidebar, then the page the user chose. Each page is one file under
-``dashboard/pages/``; all analysis lives in ``xrl_core`` (mostly ``xrl_core.explain``).
+``dashboard/views/``; all analysis lives in ``xrl_core``. The folder is not called ``pages/``: Streamlit
+treats a ``pages/`` folder next to the entry script as its older multipage layout, and then reruns
+a page without this entry script (so without the sidebar), which fights ``st.navigation``.
 """
 
 from __future__ import annotations

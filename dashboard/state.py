@@ -45,14 +45,14 @@ SOURCE_LABELS = {
     "own": "Your own (from Bring your own)",
 }
 PAGES = {
-    "overview": "pages/overview.py",
-    "guided": "pages/guided.py",
-    "compare": "pages/compare.py",
-    "ranking": "pages/ranking.py",
-    "trajectory": "pages/trajectory.py",
-    "counterfactuals": "pages/counterfactuals.py",
-    "byo": "pages/bring_your_own.py",
-    "downloads": "pages/downloads.py",
+    "overview": "views/overview.py",
+    "guided": "views/guided.py",
+    "compare": "views/compare.py",
+    "ranking": "views/ranking.py",
+    "trajectory": "views/trajectory.py",
+    "counterfactuals": "views/counterfactuals.py",
+    "byo": "views/bring_your_own.py",
+    "downloads": "views/downloads.py",
 }
 
 HINTS: list[tuple[type, str]] = [

@@ -1,0 +1,414 @@
+"""The dashboard, headless: every page through Streamlit's AppTest, including the error paths.
+
+Most tests run on tiny real assets (a PPO trained for 2048 steps per env, see conftest.tiny_run) put
+where the bundled ones would be (``XRL_ASSETS``), so they are fast and do not depend on the bundled
+files; one test opens the real bundled LunarLander-v3 assets. Widgets are set by key.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("streamlit")
+from streamlit.testing.v1 import AppTest  # noqa: E402
+
+from xrl_core import explain  # noqa: E402
+from xrl_core.metrics import RADICALS, report_metrics  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+APP = str(ROOT / "dashboard" / "app.py")
+TIMEOUT = 120
+
+
+@pytest.fixture(scope="session")
+def tiny_assets(tiny_run, tmp_path_factory):
+    """An assets root laid out like ``assets/``: ``<env id>/agent.zip, training.parquet, frozen.parquet``."""
+    root = tmp_path_factory.mktemp("dashboard_assets")
+
+    def make(env_id: str) -> Path:
+        folder = root / env_id
+        if not folder.exists():
+            run = tiny_run(env_id)
+            folder.mkdir()
+            for name in ("agent.zip", "training.parquet", "frozen.parquet", "manifest.json"):
+                src = run.out_dir / name
+                if src.exists():
+                    shutil.copy(src, folder / name)
+        return root
+
+    return make
+
+
+@pytest.fixture
+def lander_assets(tiny_assets, monkeypatch):
+    root = tiny_assets("LunarLander-v3")
+    monkeypatch.setenv("XRL_ASSETS", str(root))
+    return root / "LunarLander-v3"
+
+
+def app() -> AppTest:
+    return AppTest.from_file(APP, default_timeout=TIMEOUT)
+
+
+def ok(at: AppTest) -> AppTest:
+    """No traceback and no error box."""
+    assert not at.exception, [e.value for e in at.exception]
+    assert not at.error, [e.value for e in at.error]
+    return at
+
+
+def errors(at: AppTest) -> list[str]:
+    assert not at.exception, [e.value for e in at.exception]
+    return [e.value for e in at.error]
+
+
+def text(at: AppTest) -> str:
+    parts = [m.value for m in at.markdown] + [c.value for c in at.caption] + [t.value for t in at.title]
+    parts += [s.value for s in at.subheader] + [s.value for s in at.success] + [w.value for w in at.warning]
+    parts += [i.value for i in at.info]
+    return "\n".join(parts)
+
+
+def goto(at: AppTest, page: str) -> AppTest:
+    return at.switch_page(f"views/{page}.py").run()
+
+
+# -- the default page ------------------------------------------------------------------------------
+def test_default_page_opens_on_lunarlander_training_data_with_v_goal(lander_assets):
+    at = ok(app().run())
+    assert at.selectbox(key="env").value == "LunarLander-v3"
+    assert at.radio(key="dataset_source").value == "training"
+    assert at.selectbox(key="metric").value == "v_goal"
+    assert at.selectbox(key="q_estimator").value == "tabular"
+    assert at.number_input(key="top_k").value == 5
+    assert "The paper's pick" in text(at)
+    assert at.button(key="start_guided").label == "Start the guided demo"
+    assert len(at.table) == 1  # the top-k
+
+
+def test_default_page_on_the_real_bundled_assets(monkeypatch):
+    if not (ROOT / "assets" / "LunarLander-v3" / "training.parquet").exists():
+        pytest.skip("the bundled LunarLander-v3 assets are not in this checkout yet")
+    monkeypatch.delenv("XRL_ASSETS", raising=False)
+    at = ok(app().run())
+    assert "LunarLander-v3" in text(at) and "v_goal" in text(at)
+
+
+def test_missing_bundled_assets_are_an_error_with_a_hint(tmp_path, monkeypatch):
+    monkeypatch.setenv("XRL_ASSETS", str(tmp_path))
+    found = errors(app().run())
+    assert found and "missing" in found[0] and "build" in found[0]
+
+
+# -- the sidebar -----------------------------------------------------------------------------------
+def test_every_metric_draws_its_parameter_widgets_from_its_declaration(lander_assets):
+    at = ok(app().run())
+    for name, term in RADICALS.items():
+        at.selectbox(key="metric").set_value(name).run()
+        ok(at)
+        for p in term.params:
+            key = f"metric.{name}.{p.name}"
+            widgets = [w for w in (*at.number_input, *at.selectbox, *at.text_input) if w.key == key]
+            assert len(widgets) == 1, f"no widget for {key}"
+        assert f"Metric {name}" in text(at).replace("**", "")
+
+
+def test_a_choice_parameter_changes_the_metric(lander_assets):
+    at = ok(app().run())
+    at.selectbox(key="metric").set_value("kl").run()
+    at.selectbox(key="metric.kl.reference").set_value("gaussian").run()
+    assert "kl:gaussian" in text(ok(at))
+
+
+def test_a_bad_parameter_value_is_an_error_not_a_traceback(lander_assets):
+    at = ok(app().run())
+    at.selectbox(key="metric").set_value("v_norm").run()
+    at.text_input(key="metric.v_norm.v_min").input("not a number").run()
+    found = errors(at)
+    assert found and "v_min" in found[0]
+    assert any("Hint" in c.value for c in at.caption)
+
+
+def test_native_q_for_a_ppo_agent_is_an_error_with_a_hint(lander_assets):
+    at = ok(app().run())
+    at.selectbox(key="q_estimator").set_value("native").run()
+    found = errors(at)
+    assert found and "DQN" in found[0] and "tabular" in found[0]
+
+
+def test_q_estimator_parameters_are_widgets(lander_assets):
+    at = ok(app().run())
+    at.number_input(key="q.tabular.bins").set_value(4).run()
+    ok(at)
+    at.number_input(key="top_k").set_value(3).run()
+    assert "Top 3 by importance" in text(ok(at))
+
+
+def test_own_dataset_without_one_says_where_to_get_it(lander_assets):
+    at = app().run()
+    at.radio(key="dataset_source").set_value("own").run()
+    found = errors(at)
+    assert found and "no dataset of your own" in found[0]
+    assert any("Bring your own" in c.value for c in at.caption)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", ["Acrobot-v1", "LunarLanderContinuous-v3"])
+def test_other_envs_open(env_id, tiny_assets, monkeypatch):
+    monkeypatch.setenv("XRL_ASSETS", str(tiny_assets(env_id)))
+    at = app().run()
+    at.selectbox(key="env").set_value(env_id).run()
+    ok(at)
+    assert env_id in text(at)
+    goto(at, "counterfactuals")
+    at.button(key="cf_generate").click().run()
+    ok(at)
+    assert len(at.get("video")) == 1
+
+
+# -- analysis pages --------------------------------------------------------------------------------
+def test_metric_comparison_has_a_row_per_metric_and_both_charts(lander_assets):
+    at = ok(goto(app().run(), "compare"))
+    table = at.dataframe[0].value
+    assert list(table["metric"]) == [m.label for m in report_metrics()]
+    for column in ("top_k_mean_return", "top_k_mean_length", "top_k_success_rate", "spearman_importance_return"):
+        assert column in table.columns
+    assert len(at.get("vega_lite_chart")) == 2
+
+
+def test_ranked_trajectories_table_is_sorted_and_filters_to_top_k(lander_assets):
+    at = ok(goto(app().run(), "ranking"))
+    table = at.dataframe[0].value
+    assert {"rank", "episode_id", "importance", "return", "length", "success", "training timestep"} <= set(table.columns)
+    assert list(table["importance"]) == sorted(table["importance"], reverse=True)
+    at.toggle(key="ranking_top_only").set_value(True).run()
+    assert len(ok(at).dataframe[0].value) == 5
+
+
+def test_one_trajectory_timeline_frame_and_step_slider(lander_assets):
+    at = ok(goto(app().run(), "trajectory"))
+    assert len(at.get("vega_lite_chart")) == 1
+    assert len(at.get("image")) >= 1
+    episodes = at.selectbox(key="traj_episode").options
+    at.selectbox(key="traj_episode").set_value(at.selectbox(key="traj_episode").value).run()
+    at.slider(key="traj_step").set_value(0).run()
+    assert "**Step 0" in text(ok(at))
+    at.slider(key="traj_critical_m").set_value(2).run()
+    assert len(ok(at).dataframe[1].value) == 2
+    assert episodes
+
+
+def test_one_trajectory_unknown_episode_is_an_error(lander_assets):
+    at = app()
+    at.query_params["episode"] = "987654"
+    at.run()
+    goto(at, "trajectory")
+    found = errors(at)
+    assert found and "987654" in found[0] and "not in this dataset" in found[0]
+    assert at.selectbox(key="traj_episode").value is not None  # falls back to the paper's pick
+
+
+def test_one_trajectory_episode_that_is_not_a_number_is_an_error(lander_assets):
+    at = app()
+    at.query_params["episode"] = "abc"
+    at.run()
+    found = errors(goto(at, "ranking"))
+    assert not found  # only pages with a trajectory picker read it
+    found = errors(goto(at, "trajectory"))
+    assert found and "not a number" in found[0]
+
+
+# -- counterfactuals -------------------------------------------------------------------------------
+def test_counterfactuals_at_a_critical_state(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    assert at.button(key="cf_generate").label == "Generate counterfactuals"
+    assert not at.get("video")
+    at.button(key="cf_generate").click().run()
+    ok(at)
+    assert len(at.get("video")) == 1
+    branches = at.dataframe[0].value
+    assert len(branches) == 3  # every other LunarLander action once
+    assert {"return", "return_change", "length", "outcome", "compared"} <= set(branches.columns)
+    assert len(at.get("vega_lite_chart")) == 2  # returns and lengths, original marked
+    assert any("alternative path" in m.value for m in (*at.success, *at.warning))  # the verdict
+    # It stays after a rerun that does not press the button.
+    at.run()
+    assert len(ok(at).get("video")) == 1
+
+
+def test_counterfactuals_at_any_step(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.radio(key="cf_mode").set_value("any step").run()
+    at.slider(key="cf_step").set_value(1).run()
+    at.button(key="cf_generate").click().run()
+    branches = ok(at).dataframe[0].value
+    assert set(branches["step"]) == {1}
+
+
+@pytest.mark.slow
+def test_counterfactuals_at_the_top_m_critical_steps(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.radio(key="cf_scope").set_value("top-M critical steps").run()
+    at.number_input(key="cf_top_m").set_value(2).run()
+    at.button(key="cf_generate").click().run()
+    ok(at)
+    branches = at.dataframe[0].value
+    assert len(set(branches["step"])) == 2 and len(branches) == 6
+    assert at.selectbox(key="cf_video_step").options  # one video per branch step
+    assert len(at.dataframe) == 2  # branches, then per-step statistics
+
+
+def test_counterfactuals_with_a_stochastic_policy_and_samples(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.checkbox(key="cf_stochastic").check().run()
+    at.number_input(key="cf_samples").set_value(2).run()
+    assert [m.value for m in ok(at).metric if m.label == "Branches to play"] == ["6"]
+    at.button(key="cf_generate").click().run()
+    assert len(ok(at).dataframe[0].value) == 6
+
+
+# -- the guided demo ---------------------------------------------------------------------------------
+def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
+    at = ok(app().run())
+    at.button(key="start_guided").click().run()
+    ok(at)
+    assert at.title[0].value == "Why this path and not another?"
+    assert len(at.get("video")) == 1
+    words = text(at)
+    assert "The best trajectory" in words and "most critical moment" in words
+    assert "Had it chosen" in words
+    assert any("alternative path" in m.value for m in (*at.success, *at.warning))
+
+
+# -- bring your own ----------------------------------------------------------------------------------
+def test_bring_your_own_warns_that_an_agent_zip_runs_code(lander_assets):
+    at = ok(goto(app().run(), "bring_your_own"))
+    assert "runs code" in at.warning[0].value
+    assert at.file_uploader(key="byo_agent").allowed_type == [".zip"]
+    assert at.file_uploader(key="byo_dataset").allowed_type == [".parquet"]
+
+
+def test_upload_an_agent_and_collect_a_dataset(lander_assets):
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_agent").upload("mine.zip", (lander_assets / "agent.zip").read_bytes(), "application/zip")
+    at.run()
+    assert any("PPO agent" in s.value for s in ok(at).success)
+    at.number_input(key="byo_episodes").set_value(2).run()
+    at.button(key="byo_collect").click().run()
+    ok(at)
+    assert at.radio(key="dataset_source").value == "own"
+    assert any("Collected 2 episodes" in s.value for s in at.success)
+    at = ok(goto(at, "overview"))
+    assert "your own" in text(at) and "Episodes" in [m.label for m in at.metric]
+    assert [m.value for m in at.metric if m.label == "Episodes"] == ["2"]
+
+
+def test_upload_a_zip_that_is_not_an_agent(lander_assets):
+    at = ok(goto(app().run(), "bring_your_own"))
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("hello.txt", "not an agent")
+    at.file_uploader(key="byo_agent").upload("fake.zip", buf.getvalue(), "application/zip")
+    found = errors(at.run())
+    assert found and "not a stable-baselines3 agent" in found[0]
+
+
+def test_upload_an_agent_for_another_env(lander_assets, tiny_assets):
+    acrobot = tiny_assets("Acrobot-v1") / "Acrobot-v1" / "agent.zip"
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_agent").upload("acrobot.zip", acrobot.read_bytes(), "application/zip")
+    found = errors(at.run())
+    assert found and "another env" in found[0]
+    assert any("Hint" in c.value for c in at.caption)
+
+
+def test_upload_a_dataset(lander_assets):
+    at = ok(goto(app().run(), "bring_your_own"))
+    data = (lander_assets / "frozen.parquet").read_bytes()
+    at.file_uploader(key="byo_dataset").upload("frozen.parquet", data, "application/octet-stream")
+    at.run()
+    at.button(key="byo_use_dataset").click().run()
+    ok(at)
+    assert at.radio(key="dataset_source").value == "own"
+    at = ok(goto(at, "ranking"))
+    assert len(at.dataframe[0].value) == 4  # tiny_run's frozen episodes
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("data.parquet", b"\x80\x04\x95pickle bytes, never loaded", "does not look like a Parquet"),
+    ("data.parquet", b"PAR1 truncated", "does not look like a Parquet"),
+])
+def test_upload_a_bad_dataset(lander_assets, name, content, message):
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_dataset").upload(name, content, "application/octet-stream")
+    found = errors(at.run())
+    assert found and message in found[0]
+
+
+def test_upload_a_corrupt_parquet_dataset(lander_assets):
+    data = (lander_assets / "frozen.parquet").read_bytes()
+    corrupt = data[:4] + b"\0" * 64 + data[68:]
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_dataset").upload("corrupt.parquet", corrupt, "application/octet-stream")
+    found = errors(at.run())
+    assert found
+
+
+def test_upload_a_dataset_of_another_env(lander_assets, tiny_assets):
+    acrobot = tiny_assets("Acrobot-v1") / "Acrobot-v1" / "frozen.parquet"
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_dataset").upload("acrobot.parquet", acrobot.read_bytes(), "application/octet-stream")
+    found = errors(at.run())
+    assert found and "Acrobot-v1" in found[0] and "choose Acrobot-v1" in found[0]
+
+
+# -- downloads ---------------------------------------------------------------------------------------
+def test_downloads_before_and_after_counterfactuals(lander_assets):
+    at = ok(goto(app().run(), "downloads"))
+    labels = [b.label for b in at.get("download_button")]
+    assert labels == ["Rankings (CSV)", "Rankings (JSON)"]
+    goto(at, "counterfactuals")
+    at.button(key="cf_generate").click().run()
+    at = ok(goto(ok(at), "downloads"))
+    labels = [b.label for b in at.get("download_button")]
+    assert labels == ["Rankings (CSV)", "Rankings (JSON)", "Counterfactual results (CSV)",
+                      "Counterfactual results (JSON)", "Video (MP4)"]
+
+
+# -- the exports behind the downloads ------------------------------------------------------------------
+def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
+    import pandas as pd
+
+    from xrl_core.agents import load_agent
+    from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
+    from xrl_core.dataset import load_dataset
+
+    agent = load_agent(lander_assets / "agent.zip", "LunarLander-v3")
+    dataset = load_dataset(lander_assets / "training.parquet", "LunarLander-v3")
+    choice = explain.MetricChoice.make()
+    scores = explain.score_choice(explain.make_scorer(agent, dataset, choice), choice)
+    rows = explain.ranking_records(dataset, scores)
+    table = pd.read_csv(io.BytesIO(explain.records_csv(rows, explain.RANKING_COLUMNS)))
+    assert list(table.columns) == list(explain.RANKING_COLUMNS) and len(table) == len(dataset)
+    exported = json.loads(explain.to_json_bytes(explain.ranking_export(dataset, scores, choice, 5)))
+    assert exported["trajectories"][0]["rank"] == 1 and exported["choice"]["metric"] == "v_goal"
+    traj = dataset.by_id(rows[0]["episode_id"])
+    result = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,)))
+    branch_table = pd.read_csv(io.BytesIO(explain.records_csv(explain.branch_records(result))))
+    assert len(branch_table) == 3 and set(branch_table["compared"]) <= {"worse", "equal", "better"}
+
+
+def test_upload_checks():
+    from xrl_core.errors import DatasetError, InvalidParameterError
+
+    explain.check_parquet_bytes("a.parquet", b"PAR1" + b"x" * 16 + b"PAR1")
+    with pytest.raises(DatasetError, match="Parquet only"):
+        explain.check_parquet_bytes("a.pkl", b"PAR1" + b"x" * 16 + b"PAR1")
+    with pytest.raises(InvalidParameterError, match="limit"):
+        explain.check_upload_size("big.zip", 3 * 1024 * 1024, 2)
