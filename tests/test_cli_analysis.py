@@ -186,3 +186,17 @@ def test_reproduce_writes_results_for_all_envs(tiny_run, tmp_path, monkeypatch, 
     for env_id in ENVS.names():
         assert f"## {env_id}: trajectories recorded during training" in text
         assert f"## {env_id}: the frozen (final) policy" in text
+
+
+def test_results_page_flags_a_reading_written_for_other_agents(tmp_path):
+    from _metrics_fakes import FakeAgent, tiny_dataset
+
+    from xrl_core.metrics.report import reproduce, results_markdown
+
+    agent = FakeAgent(gamma=0.5)
+    agent.sha256 = "a" * 64
+    result = reproduce(agent, tiny_dataset(), "training")
+    fresh = "Fine. <!-- reading:written-for Acrobot-v1=aaaaaaaaaaaa -->"
+    old = "Old. <!-- reading:written-for Acrobot-v1=bbbbbbbbbbbb -->"
+    assert "Stale reading" not in results_markdown([result], "xrl reproduce", fresh)
+    assert "Stale reading:** the bundled agents of Acrobot-v1 changed" in results_markdown([result], "xrl reproduce", old)

@@ -40,6 +40,9 @@ PAPER_TABLE_NAME = {"Acrobot-v1": "Table 1", "LunarLander-v2": "Table 2"}
 
 READING_START = "<!-- reading:start -->"
 READING_END = "<!-- reading:end -->"
+# Inside the reading: the agents (first 12 hex digits of their sha256) it was written about, e.g.
+# <!-- reading:written-for Acrobot-v1=a8dbe65663b3 LunarLander-v3=f209a6a95f84 -->
+READING_FOR = re.compile(r"<!-- reading:written-for (.*?) -->")
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float | None:
@@ -191,8 +194,9 @@ def observations(result: ReproduceResult) -> list[str]:
     if not rows:
         return out
     d = result.dataset
-    best_return = max(rows.values(), key=lambda r: r.top5_mean_return)
-    out.append(f"Highest top-5 mean return: `{best_return.metric}` ({best_return.top5_mean_return:.1f});"
+    best = max(r.top5_mean_return for r in rows.values())
+    leaders = [f"`{r.metric}`" for r in rows.values() if r.top5_mean_return == best]
+    out.append(f"Highest top-5 mean return: {', '.join(leaders)} ({best:.1f});"
                f" the dataset's mean return is {d['mean_return']:.1f}.")
     if "v_goal" in rows and "classic" in rows:
         vg, cl = rows["v_goal"], rows["classic"]
@@ -201,10 +205,10 @@ def observations(result: ReproduceResult) -> list[str]:
         out.append(f"`v_goal` top-5: return {vg.top5_mean_return:.1f}, length {vg.top5_mean_length:.1f},"
                    f" success {vg.top5_success_rate:.0%}; `classic`: return {cl.top5_mean_return:.1f},"
                    f" length {cl.top5_mean_length:.1f}, success {cl.top5_success_rate:.0%}; v_goal is {verdict} classic.")
-    order = sorted(rows.values(), key=lambda r: -r.top5_mean_return)
-    place = next((i + 1 for i, r in enumerate(order) if r.metric == "v_goal"), None)
-    if place is not None:
-        out.append(f"`v_goal` places {place} of {len(order)} metrics by top-5 mean return.")
+    if "v_goal" in rows:
+        vg = rows["v_goal"].top5_mean_return
+        above = sum(r.top5_mean_return > vg for r in rows.values())
+        out.append(f"{above} of the other {len(rows) - 1} metrics have a higher top-5 mean return than `v_goal`.")
     rhos = [(r.metric, r.spearman) for r in rows.values() if r.spearman is not None]
     if rhos:
         hi = max(rhos, key=lambda x: x[1])
@@ -235,6 +239,10 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         READING_END,
         "",
     ]
+    stale = stale_reading_envs(reading, results)
+    if stale:
+        lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
+                  " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
     for r in results:
         paper_env = PAPER_TABLE_FOR.get(r.env_id)
         title = {"training": "trajectories recorded during training", "frozen": "the frozen (final) policy"}.get(r.kind, r.kind)
@@ -246,6 +254,16 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         lines += ["", f"Computed in {r.seconds:.1f} s. Agent sha256 `{(r.record.get('agent_sha256') or '')[:12]}`,"
                       f" dataset key `{r.record.get('dataset')}`.", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def stale_reading_envs(reading: str | None, results: Sequence[ReproduceResult]) -> list[str]:
+    """Envs whose agent differs from the one the reading says it was written about."""
+    m = READING_FOR.search(reading or "")
+    if not m:
+        return []
+    written = dict(part.split("=", 1) for part in m.group(1).split() if "=" in part)
+    current = {r.env_id: (r.record.get("agent_sha256") or "")[:12] for r in results}
+    return sorted(env for env, sha in written.items() if env in current and current[env] != sha)
 
 
 def existing_reading(path: Path) -> str | None:
