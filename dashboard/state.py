@@ -304,28 +304,99 @@ def resolve_paths(sel: Selection) -> tuple[str, str]:
     return str(assets.agent), str(assets.dataset(sel.source))
 
 
+def _require_own_data(sel: Selection) -> None:
+    if sel.source == "own" and own_data(sel.env_id) is None:
+        show_error(DatasetError(f"you have no dataset of your own for {sel.env_id} yet"),
+                   "Upload an agent and collect a dataset (or upload one) on the Bring your own page.")
+        st.page_link(PAGES["byo"], label="Go to Bring your own", icon=":material/upload:")
+        st.stop()
+
+
+def _inputs(sel: Selection):
+    """The validated choice, the file paths and what keys them (agent file hash, dataset content)."""
+    choice = sel.choice()
+    agent_path, dataset_path = resolve_paths(sel)
+    agent_sha = file_sha256(agent_path, *_stat(agent_path))
+    dataset = cached_dataset(dataset_path, sel.env_id, *_stat(dataset_path))
+    return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{dataset.content_key()}"
+
+
 def load_context() -> Context:
     """Agent, dataset and scores for the sidebar selection; a user error is shown and stops the page."""
     sel = selection()
-    hint = None
-    if sel.source == "own" and own_data(sel.env_id) is None:
-        hint = "Upload an agent and collect a dataset (or upload one) on the Bring your own page."
-    with user_errors(hint):
-        choice = sel.choice()
-        agent_path, dataset_path = resolve_paths(sel)
-        agent_sha = file_sha256(agent_path, *_stat(agent_path))
+    _require_own_data(sel)
+    with user_errors():
+        choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
         agent = cached_agent(agent_path, sel.env_id, agent_sha)
-        dataset = cached_dataset(dataset_path, sel.env_id, *_stat(dataset_path))
-        dataset_key = f"{dataset_path}:{dataset.content_key()}"
-        cj = choice_to_json(choice)
         scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
                                json.dumps(choice.q_params_dict, sort_keys=True))
-        scores = cached_scores(scorer, agent_sha, dataset_key, cj)
+        scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
         rows = explain.ranking_records(dataset, scores)
-        pick = explain.pick_record(rows, scores, sel.top_k)
-    if sel.source == "own" and own_data(sel.env_id) is None:
-        st.page_link(PAGES["byo"], label="Go to Bring your own", icon=":material/upload:")
+        pick = explain.pick_record(rows, sel.top_k)
     return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)
+
+
+@dataclass
+class RankingView:
+    """What the Overview and the ranking need: no agent, when the ranking was computed before."""
+
+    selection: Selection
+    choice: explain.MetricChoice
+    spec: object
+    dataset: object
+    rows: list[dict]
+    pick: dict
+    record: dict
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def _stored_ranking(key: str) -> dict | None:
+    return explain.stored_ranking(key)
+
+
+def load_ranking() -> RankingView:
+    """The ranking of the sidebar selection, from the disk cache when it was computed before.
+
+    A stored ranking needs neither torch nor the agent, so the first page is quick on a relaunch; a
+    page then calls :func:`warm_up` at its end to load the agent in the background for the next page.
+    """
+    sel = selection()
+    _require_own_data(sel)
+    with user_errors():
+        choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+        key = explain.ranking_cache_key(agent_sha, dataset.content_key(), choice)
+        stored = _stored_ranking(key)
+        if stored is None or not stored.get("rows"):
+            ctx = load_context()
+            stored = explain.cached_ranking(key, lambda: {"rows": ctx.rows, "record": ctx.scores.record})
+            _stored_ranking.clear()
+        rows = stored["rows"]
+        pick = explain.pick_record(rows, sel.top_k)
+    return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}))
+
+
+_WARMED: set = set()
+
+
+def warm_up(sel: Selection) -> None:
+    """Load the agent and fit the scorer in a background thread (once per selection and process)."""
+    import threading
+
+    key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
+    if key in _WARMED:
+        return
+    _WARMED.add(key)
+
+    def work() -> None:
+        try:
+            choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+            agent = cached_agent(agent_path, sel.env_id, agent_sha)
+            cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
+                          json.dumps(choice.q_params_dict, sort_keys=True))
+        except Exception:  # the page that needs it will load it again and show the error there
+            _WARMED.discard(key)
+
+    threading.Thread(target=work, name="xrl-warm-up", daemon=True).start()
 
 
 # -- the trajectory the pages talk about -----------------------------------------------------------

@@ -10,6 +10,7 @@ Run alone: ``python -m pytest tests/test_browser.py -m browser -s``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -71,33 +72,32 @@ def chromium_path() -> Path:
     return CHROMIUM
 
 
-@pytest.fixture
-def server(tmp_path):
-    """`streamlit run dashboard/app.py` on a free port with a fresh cache, stopped by PID at the end."""
+@contextlib.contextmanager
+def running_server(log_path: Path, cache_dir: Path):
+    """`streamlit run dashboard/app.py` on a free port, yielding its URL once healthy; stopped by PID."""
     port = _free_port()
     env = dict(os.environ)
-    env["XRL_CACHE_DIR"] = str(tmp_path / "xrl_cache")  # cold caches: timings include the real work
+    env["XRL_CACHE_DIR"] = str(cache_dir)
     env.setdefault("SDL_VIDEODRIVER", "dummy")
-    log = open(tmp_path / "streamlit.log", "w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "streamlit", "run", "dashboard/app.py", "--server.headless", "true",
-         "--server.address", "127.0.0.1", "--server.port", str(port), "--browser.gatherUsageStats", "false",
-         "--server.fileWatcherType", "none"],
-        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        _wait_healthy(url, proc)
-        yield url
-    finally:
-        proc.terminate()
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "streamlit", "run", "dashboard/app.py", "--server.headless", "true",
+             "--server.address", "127.0.0.1", "--server.port", str(port), "--browser.gatherUsageStats", "false",
+             "--server.fileWatcherType", "none"],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )
         try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-        log.close()
-        print((tmp_path / "streamlit.log").read_text()[-3000:])
+            url = f"http://127.0.0.1:{port}"
+            _wait_healthy(url, proc)
+            yield url
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+    print(log_path.read_text()[-2000:])
 
 
 def _settled(page, expect, timeout_ms: int = 120_000) -> None:
@@ -144,26 +144,39 @@ def _charts_drawn(page, expect) -> None:
         expect(grid.locator("canvas").first).to_be_attached(timeout=30_000)
 
 
-def test_main_flow_to_a_playing_counterfactual_video(chromium_path, server, tmp_path):
+def _browser(pw, chromium_path: Path, tmp_path: Path):
+    return pw.chromium.launch_persistent_context(
+        user_data_dir=tempfile.mkdtemp(prefix="xrl-chromium-", dir=tmp_path),
+        executable_path=str(chromium_path), headless=True, args=CHROMIUM_ARGS,
+        # Tall: Streamlit scrolls inside its own container, so a screenshot shows one viewport.
+        viewport={"width": 1400, "height": 2000},
+    )
+
+
+def _first_page(page, expect, url: str) -> float:
+    """Seconds from navigating to the default page until it has its content and its run has finished."""
+    started = time.perf_counter()
+    page.goto(url)
+    expect(page.get_by_text("The paper's pick")).to_be_visible(timeout=120_000)
+    _settled(page, expect)
+    return round(time.perf_counter() - started, 2)
+
+
+def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
     from playwright.sync_api import expect, sync_playwright
 
-    timings: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-                     "targets_s": TARGETS, "cache": "cold (fresh XRL_CACHE_DIR)"}
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch_persistent_context(
-            user_data_dir=tempfile.mkdtemp(prefix="xrl-chromium-", dir=tmp_path),
-            executable_path=str(chromium_path), headless=True, args=CHROMIUM_ARGS,
-            # Tall: Streamlit scrolls inside its own container, so a screenshot shows one viewport.
-            viewport={"width": 1400, "height": 2000},
-        )
+    timings: dict = {"machine": {"cpus": os.cpu_count(), "load_average": list(os.getloadavg()),
+                                 "python": platform.python_version()},
+                     "targets_s": TARGETS,
+                     "note": "first_page_interactive_s: fresh server and empty XRL_CACHE_DIR (nothing computed yet);"
+                             " first_page_relaunch_s: a new server on the same cache dir"}
+    cache_dir = tmp_path / "xrl_cache"
+    with sync_playwright() as pw, running_server(tmp_path / "streamlit.log", cache_dir) as server:
+        browser = _browser(pw, chromium_path, tmp_path)
         try:
             page = browser.pages[0] if browser.pages else browser.new_page()
             # 1. The default page, with nothing set up: bundled LunarLander-v3, training data, v_goal.
-            started = time.perf_counter()
-            page.goto(server)
-            expect(page.get_by_text("The paper's pick")).to_be_visible(timeout=120_000)
-            _settled(page, expect)
-            timings["first_page_interactive_s"] = round(time.perf_counter() - started, 2)
+            timings["first_page_interactive_s"] = _first_page(page, expect, server)
             _charts_drawn(page, expect)
             sidebar = page.get_by_test_id("stSidebar")
             expect(sidebar.get_by_role("combobox").first).to_have_value("LunarLander-v3")
@@ -217,6 +230,19 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, server, tmp_
                 expect(page.get_by_test_id("stException")).to_have_count(0)
                 _shot(page, name)
             expect(page.get_by_role("button", name="Video (MP4)")).to_be_visible()
+        finally:
+            browser.close()
+
+    # 5. A relaunch: a new server process on the same disk cache.
+    with sync_playwright() as pw, running_server(tmp_path / "streamlit2.log", cache_dir) as server:
+        browser = _browser(pw, chromium_path, tmp_path)
+        try:
+            page = browser.pages[0] if browser.pages else browser.new_page()
+            timings["first_page_relaunch_s"] = _first_page(page, expect, server)
+            started = time.perf_counter()
+            page.get_by_role("button", name="Start the guided demo").click()
+            _video_ready(page, 120_000)
+            timings["guided_demo_after_relaunch_s"] = round(time.perf_counter() - started, 2)
         finally:
             browser.close()
 

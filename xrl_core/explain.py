@@ -26,9 +26,11 @@ from xrl_core.metrics import (
     DEFAULT_TOP_K,
     DatasetScores,
     MetricSpec,
+    RankedTrajectory,
     Scorer,
     TrajectoryScore,
     rank_order,
+    select_best,
 )
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
 
@@ -140,10 +142,44 @@ def ranking_records(dataset, scores: DatasetScores) -> list[dict]:
     return rows
 
 
-def pick_record(rows: Sequence[dict], scores: DatasetScores, top_k: int) -> dict:
-    """The row of the trajectory the paper explains (``DatasetScores.select``: best outcome among the top-k)."""
-    chosen = scores.select(int(top_k)).episode_id
+def pick_record(rows: Sequence[dict], top_k: int) -> dict:
+    """The row of the trajectory the paper explains: ``select_best`` (best outcome among the top-k) on the rows."""
+    ranked = [RankedTrajectory(rank=r["rank"], episode_id=r["episode_id"], importance=r["importance"],
+                               episode_return=r["return"], length=r["length"], success=r["success"],
+                               collected_at_timestep=r["collected_at_timestep"]) for r in rows]
+    chosen = select_best(ranked, int(top_k)).episode_id
     return next(r for r in rows if r["episode_id"] == chosen)
+
+
+def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: MetricChoice) -> str:
+    """Everything a ranking depends on: the agent file, the episodes, the metric choice, the xrl version."""
+    from xrl_core import __version__
+    from xrl_core.cache import content_key
+
+    return content_key("ranking", __version__, agent_sha256, dataset_content_key, choice.to_dict())
+
+
+def stored_ranking(key: str) -> dict | None:
+    """A ranking stored by :func:`cached_ranking`, or None."""
+    from xrl_core.cache import cache_dir, cache_enabled
+
+    path = cache_dir() / "rankings" / f"{key}.json"
+    if not cache_enabled() or not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        return None
+
+
+def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
+    """``compute()`` (``{"rows": ranking_records(...), "record": scores.record}``) once per key, on disk.
+
+    Lets a UI show a ranking it computed before without loading the agent again.
+    """
+    from xrl_core.cache import cached_json
+
+    return cached_json("rankings", key, lambda: json.loads(to_json_bytes(compute())))
 
 
 def critical_steps(score: TrajectoryScore, m: int) -> list[int]:
@@ -356,7 +392,7 @@ def ranking_export(dataset, scores: DatasetScores, choice: MetricChoice, top_k: 
     rows = ranking_records(dataset, scores)
     return {"env_id": dataset.env_id, "dataset": str(dataset.path) if dataset.path else None,
             "choice": choice.to_dict(), "metric": scores.metric.to_dict(), "scoring": scores.record, "top_k": top_k,
-            "chosen": pick_record(rows, scores, top_k) if rows else None, "trajectories": rows}
+            "chosen": pick_record(rows, top_k) if rows else None, "trajectories": rows}
 
 
 # -- uploads -----------------------------------------------------------------------------------

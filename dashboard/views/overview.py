@@ -23,7 +23,7 @@ with st.container(border=True):
                     width="stretch"):
         st.switch_page(state.PAGES["guided"])
 
-ctx = state.load_context()
+ctx = state.load_ranking()
 summary = dataset_summary(ctx.dataset)
 sel = ctx.selection
 
@@ -66,4 +66,7 @@ with st.expander("How the scores are made"):
         "- **I_tau** is the mean of ΔQ × R over the trajectory's steps; trajectories are ranked by it.\n"
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
-    st.json(ctx.scores.record, expanded=False)
+    st.json(ctx.record, expanded=False)
+
+# The ranking may have come from the disk cache without the agent; load it now for the next page.
+state.warm_up(sel)

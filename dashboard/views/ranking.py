@@ -8,7 +8,7 @@ from dashboard import state
 from xrl_core import explain
 
 st.title("Ranked trajectories")
-ctx = state.load_context()
+ctx = state.load_ranking()
 sel = ctx.selection
 st.caption(f"{len(ctx.rows)} episodes of {ctx.spec.id}, ranked by I_tau under **{ctx.choice.label}** "
            f"({ctx.choice.q_estimator} Q). Click a column header to sort; select a row to open it.")
