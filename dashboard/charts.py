@@ -17,7 +17,7 @@ def metric_picks(picks: list[dict], top_k: int) -> alt.Chart:
     df = pd.DataFrame(picks)
     df["picked"] = df.apply(lambda r: "explained (paper's pick)" if r["chosen"] else
                             (f"top {top_k}" if r["in_top_k"] else "other"), axis=1)
-    color = alt.Color("picked:N", title=None, scale=alt.Scale(
+    color = alt.Color("picked:N", title=None, legend=alt.Legend(orient="bottom"), scale=alt.Scale(
         domain=["explained (paper's pick)", f"top {top_k}", "other"], range=[PICK_COLOR, TOP_COLOR, OTHER_COLOR]))
     order = list(dict.fromkeys(df["metric"]))
     base = alt.Chart(df).encode(
@@ -37,7 +37,7 @@ def importance_vs_return(picks: list[dict], columns: int = 4) -> alt.Chart:
     df = pd.DataFrame(picks)
     df["picked"] = df.apply(lambda r: "explained (paper's pick)" if r["chosen"] else
                             ("top-k" if r["in_top_k"] else "other"), axis=1)
-    color = alt.Color("picked:N", title=None, scale=alt.Scale(
+    color = alt.Color("picked:N", title=None, legend=alt.Legend(orient="bottom"), scale=alt.Scale(
         domain=["explained (paper's pick)", "top-k", "other"], range=[PICK_COLOR, TOP_COLOR, OTHER_COLOR]))
     chart = alt.Chart(df).mark_circle(opacity=0.8).encode(
         x=alt.X("return:Q", title="return"),
@@ -46,7 +46,7 @@ def importance_vs_return(picks: list[dict], columns: int = 4) -> alt.Chart:
         size=alt.condition("datum.picked != 'other'", alt.value(70), alt.value(14)),
         tooltip=["metric", "episode_id", "rank", alt.Tooltip("importance:Q", format=".4g"),
                  alt.Tooltip("return:Q", format=".1f"), "length"],
-    ).properties(width=165, height=130)
+    ).properties(width=150, height=120)
     return chart.facet(facet=alt.Facet("metric:N", title=None, sort=list(dict.fromkeys(df["metric"]))),
                        columns=columns).resolve_scale(y="independent")
 

@@ -101,8 +101,10 @@ def running_server(log_path: Path, cache_dir: Path):
 
 
 def _settled(page, expect, timeout_ms: int = 120_000) -> None:
-    """The rerun has finished: Streamlit's running indicator is gone."""
+    """The rerun has finished (Streamlit's running indicator is gone) and every element has drawn:
+    element code loads lazily, and until it has, an element shows as a grey skeleton."""
     expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=timeout_ms)
+    expect(page.get_by_test_id("stSkeleton")).to_have_count(0, timeout=timeout_ms)
 
 
 def _video_ready(page, timeout_ms: int) -> dict:
@@ -158,6 +160,7 @@ def _first_page(page, expect, url: str) -> float:
     started = time.perf_counter()
     page.goto(url)
     expect(page.get_by_text("The paper's pick")).to_be_visible(timeout=120_000)
+    expect(page.get_by_text("How the scores are made")).to_be_visible(timeout=120_000)  # the page's last element
     _settled(page, expect)
     return round(time.perf_counter() - started, 2)
 

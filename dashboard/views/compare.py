@@ -18,19 +18,18 @@ with state.user_errors():
 k = sel.top_k
 st.dataframe(comparison.rows, hide_index=True, height=36 * (len(comparison.rows) + 1) + 4, column_order=(
     "metric", "top_k_mean_return", "paper_top5_mean_return", "top_k_mean_length", "paper_top5_mean_length",
-    "top_k_success_rate", "spearman_importance_return", "chosen_episode", "chosen_return", "chosen_length"),
+    "top_k_success_rate", "spearman_importance_return", "chosen_episode", "chosen_return"),
     column_config={
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
         "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
         "top_k_success_rate": st.column_config.ProgressColumn(f"top-{k} success", min_value=0.0, max_value=1.0,
                                                               format="percent"),
-        "spearman_importance_return": st.column_config.NumberColumn("Spearman(I_tau, return)", format="%.2f",
-                                                                    help="over the whole dataset"),
-        "chosen_episode": st.column_config.NumberColumn("explained episode", help="best outcome among the top-k"),
+        "spearman_importance_return": st.column_config.NumberColumn("Spearman", format="%.2f",
+                                                                    help="Spearman(I_tau, return) over the whole dataset"),
+        "chosen_episode": st.column_config.NumberColumn("explained", help="the episode explained: best outcome among the top-k"),
         "chosen_return": st.column_config.NumberColumn("its return", format="%.1f"),
-        "chosen_length": st.column_config.NumberColumn("its length"),
-        "paper_top5_mean_return": st.column_config.NumberColumn("paper: top-5 return", format="%.2f"),
-        "paper_top5_mean_length": st.column_config.NumberColumn("paper: top-5 length", format="%.1f"),
+        "paper_top5_mean_return": st.column_config.NumberColumn("paper: return", format="%.2f", help="the paper's top-5 mean return"),
+        "paper_top5_mean_length": st.column_config.NumberColumn("paper: length", format="%.1f", help="the paper's top-5 mean length"),
     })
 if comparison.paper_table:
     st.caption(f"Paper columns: its {comparison.paper_table} results (top-5, its own training run); ours are what "

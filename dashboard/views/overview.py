@@ -56,7 +56,7 @@ top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]])
-st.table(top.set_index("rank"))
+st.table(top, hide_index=True)
 
 with st.expander("How the scores are made"):
     st.markdown(
