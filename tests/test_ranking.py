@@ -210,3 +210,16 @@ def test_lookahead_scorer_on_real_acrobot_steps():
     assert len(scores.ranking()) == 2 and np.all(np.isfinite(scores.importance))
     direct = scorer.estimator.q_trajectory(ds.trajectories[0], agent.values(ds.trajectories[0].observations))
     np.testing.assert_allclose(scores.scores[0].inputs.q_t, direct)
+
+
+def test_a_torn_cache_file_is_recomputed_not_trusted(tmp_path, monkeypatch):
+    from xrl_core.cache import cache_dir
+
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
+    agent = FakeAgent(gamma=0.5)
+    agent.sha256 = "e" * 64
+    first = Scorer(agent, tiny_dataset()).score_dataset("v_goal").importance
+    for f in (cache_dir() / "agent_outputs").glob("*.npz"):
+        f.write_bytes(b"not an npz")
+    again = Scorer(agent, tiny_dataset()).score_dataset("v_goal").importance
+    np.testing.assert_array_equal(first, again)

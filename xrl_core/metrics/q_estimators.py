@@ -113,13 +113,24 @@ def compute_agent_outputs(agent, trajectories, cache_key: str | None = None, bat
             np.savez(tmp, values=v, probs=p)
 
         path = cached_file("agent_outputs", cache_key, ".npz", produce)
-        with np.load(path) as z:
-            values, probs = z["values"], z["probs"]
-        if len(values) != len(obs):  # a foreign file under our key: recompute, never trust it
+        loaded = _load_npz(path, ("values", "probs"))
+        if loaded is None or len(loaded[0]) != len(obs):  # torn or foreign: recompute, never trust it
             values, probs = compute()
+        else:
+            values, probs = loaded
     _check_finite(values, "V(o)")
     _check_finite(probs, "pi(.|o)")
     return AgentOutputs(observations=obs, values=values, probs=probs, offsets=offsets)
+
+
+def _load_npz(path: Path, names: tuple[str, ...]) -> tuple | None:
+    """The named arrays of a cached .npz, or None (and the file removed) if it cannot be read."""
+    try:
+        with np.load(path) as z:
+            return tuple(z[n] for n in names)
+    except Exception:
+        path.unlink(missing_ok=True)
+        return None
 
 
 def _check_finite(x: np.ndarray, what: str) -> None:
@@ -418,8 +429,10 @@ class LookaheadQ(QEstimator):
             r, o, term = self._branch_all(traj, progress)
             np.savez(tmp, rewards=r, next_obs=o, terminated=term)
 
-        with np.load(cached_file("lookahead", key, ".npz", produce)) as z:
-            return z["rewards"], z["next_obs"], z["terminated"]
+        loaded = _load_npz(cached_file("lookahead", key, ".npz", produce), ("rewards", "next_obs", "terminated"))
+        if loaded is None or loaded[0].shape != (traj.length, spec.n_actions):
+            return self._branch_all(traj, progress)
+        return loaded
 
     def _route(self) -> str:
         route = self.params["route"]
