@@ -9,7 +9,7 @@ ORIGINAL_RED = "#d62728"
 PICK_COLOR = "#ff7f0e"
 TOP_COLOR = "#1f77b4"
 OTHER_COLOR = "#c7c7c7"
-TIMELINE_WIDTH = 760  # px; concatenated charts cannot follow the container's width
+TIMELINE_WIDTH = 780  # px; concatenated charts cannot follow the container's width
 
 
 def metric_picks(picks: list[dict], top_k: int) -> alt.Chart:
@@ -59,7 +59,8 @@ def importance_timeline(steps: list[dict], critical: list[int], selected: int | 
     crit = pd.DataFrame({"step": list(critical), "label": [f"critical #{i + 1}" for i in range(len(critical))]})
     rows = []
     for i, (field, title) in enumerate((("delta_q", "ΔQ(s)"), ("radical", "R(s,a)"), ("importance", "I = ΔQ × R"))):
-        base = alt.Chart(df).encode(x=alt.X("step:Q", title="step t" if i == 2 else None))
+        base = alt.Chart(df).encode(x=alt.X("step:Q", title="step t" if i == 2 else None,
+                                            scale=alt.Scale(domain=[0, max(len(df), 1)], nice=False)))
         line = base.mark_line(interpolate="step-after", color=TOP_COLOR if field != "importance" else "#2ca02c").encode(
             y=alt.Y(f"{field}:Q", title=title),
             tooltip=["step", "action", alt.Tooltip("reward:Q", format=".2f"), alt.Tooltip(f"{field}:Q", format=".4g")],

@@ -146,6 +146,16 @@ def _charts_drawn(page, expect) -> None:
         expect(grid.locator("canvas").first).to_be_attached(timeout=30_000)
 
 
+def _click_the_timeline(page, expect) -> None:
+    """Clicking the importance timeline moves the step slider (and so the rendered frame) there."""
+    step_slider = page.get_by_role("slider").nth(1)  # after "Critical states to mark"
+    before = step_slider.input_value()
+    box = page.get_by_test_id("stVegaLiteChart").first.bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.8)  # in the I row
+    expect(step_slider).not_to_have_value(before, timeout=30_000)
+    _settled(page, expect)
+
+
 def _browser(pw, chromium_path: Path, tmp_path: Path):
     return pw.chromium.launch_persistent_context(
         user_data_dir=tempfile.mkdtemp(prefix="xrl-chromium-", dir=tmp_path),
@@ -231,6 +241,8 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
                 _open_page(page, expect, title, title, last_text)
                 timings[f"page_{name[3:]}_s"] = round(time.perf_counter() - started, 2)
                 expect(page.get_by_test_id("stException")).to_have_count(0)
+                if title == "One trajectory":
+                    _click_the_timeline(page, expect)
                 _shot(page, name)
             expect(page.get_by_role("button", name="Video (MP4)")).to_be_visible()
         finally:

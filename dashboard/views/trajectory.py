@@ -20,7 +20,8 @@ cols[1].metric("I_tau", f"{row['importance']:.4g}")
 cols[2].metric("Return", f"{row['return']:.1f}")
 cols[3].metric("Length", row["length"])
 cols[4].metric("Outcome", row["outcome"])
-cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t={row['collected_at_timestep']:,}")
+cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t={row['collected_at_timestep'] / 1000:.0f}k",
+               help="the training timestep at which the episode started")
 
 m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5, traj.length), key="traj_critical_m",
               help="The steps with the highest I(s,a).")
@@ -30,7 +31,7 @@ records = explain.step_records(traj, steps, ctx.spec, critical)
 if st.session_state.get("traj_step", 0) > traj.length:
     st.session_state.pop("traj_step", None)
 event = st.altair_chart(charts.importance_timeline(records, critical, st.session_state.get("traj_step")),
-                        width="stretch", on_select="rerun", key=f"traj_chart_{episode}", selection_mode="step_pick")
+                        width="content", on_select="rerun", key=f"traj_chart_{episode}", selection_mode="step_pick")
 picked = (event.selection.get("step_pick") or []) if event is not None else []
 if picked and picked[0].get("step") is not None:
     clicked = int(picked[0]["step"])
@@ -38,6 +39,7 @@ if picked and picked[0].get("step") is not None:
     if st.session_state.get("_traj_clicked") != (episode, clicked):
         st.session_state["_traj_clicked"] = (episode, clicked)
         st.session_state["traj_step"] = clicked
+        st.rerun()  # redraw the chart with the new step marked
 st.caption("Orange: critical states (most important first in the list below). Click the I row to jump to a step.")
 
 initial = {} if "traj_step" in st.session_state else {"value": critical[0] if critical else 0}
