@@ -412,3 +412,11 @@ def test_upload_checks():
         explain.check_parquet_bytes("a.pkl", b"PAR1" + b"x" * 16 + b"PAR1")
     with pytest.raises(InvalidParameterError, match="limit"):
         explain.check_upload_size("big.zip", 3 * 1024 * 1024, 2)
+
+
+def test_lookahead_on_a_dataset_too_large_to_rank_interactively(lander_assets, monkeypatch):
+    monkeypatch.setattr(explain, "LOOKAHEAD_STEP_LIMIT", 10)
+    at = app()
+    at.session_state["q_estimator"] = "lookahead"
+    found = errors(at.run())
+    assert found and "lookahead" in found[0] and "tabular" in found[0]
