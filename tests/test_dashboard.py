@@ -420,3 +420,21 @@ def test_lookahead_on_a_dataset_too_large_to_rank_interactively(lander_assets, m
     at.session_state["q_estimator"] = "lookahead"
     found = errors(at.run())
     assert found and "lookahead" in found[0] and "tabular" in found[0]
+
+
+@pytest.fixture(autouse=True)
+def _restore_main_module():
+    """AppTest installs the app as ``__main__``; put the real one back so later tests' spawned
+    processes do not re-import the app."""
+    import sys
+
+    main = sys.modules.get("__main__")
+    yield
+    sys.modules["__main__"] = main
+
+
+def test_spawned_workers_importing_the_app_do_not_build_it():
+    import runpy
+
+    namespace = runpy.run_path(APP, run_name="__mp_main__")
+    assert callable(namespace["main"])  # defined, not run: no Streamlit calls outside a session
