@@ -438,3 +438,17 @@ def test_spawned_workers_importing_the_app_do_not_build_it():
 
     namespace = runpy.run_path(APP, run_name="__mp_main__")
     assert callable(namespace["main"])  # defined, not run: no Streamlit calls outside a session
+
+
+@pytest.mark.slow
+def test_counterfactual_video_with_spawned_render_workers(lander_assets, monkeypatch):
+    """Bigger machines render panels in spawned processes, which re-import the app as __mp_main__."""
+    from xrl_core.render import video
+
+    monkeypatch.setattr(video, "default_workers", lambda plan: 2)
+    monkeypatch.setenv("XRL_NO_CACHE", "1")
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.radio(key="cf_mode").set_value("any step").run()
+    at.slider(key="cf_step").set_value(2).run()
+    at.button(key="cf_generate").click().run()
+    assert len(ok(at).get("video")) == 1
