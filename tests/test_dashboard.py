@@ -255,11 +255,12 @@ def test_counterfactuals_at_any_step(lander_assets):
 def test_counterfactuals_at_the_top_m_critical_steps(lander_assets):
     at = ok(goto(app().run(), "counterfactuals"))
     at.radio(key="cf_scope").set_value("top-M critical steps").run()
-    at.number_input(key="cf_top_m").set_value(2).run()
+    # 3 steps x 3 alternatives = 9 branches: enough for the engine to fork its workers inside the app.
+    at.number_input(key="cf_top_m").set_value(3).run()
     at.button(key="cf_generate").click().run()
     ok(at)
     branches = at.dataframe[0].value
-    assert len(set(branches["step"])) == 2 and len(branches) == 6
+    assert len(set(branches["step"])) == 3 and len(branches) == 9
     assert at.selectbox(key="cf_video_step").options  # one video per branch step
     assert len(at.dataframe) == 2  # branches, then per-step statistics
 
