@@ -401,7 +401,8 @@ def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
     assert exported["trajectories"][0]["rank"] == 1 and exported["choice"]["metric"] == "v_goal"
     traj = dataset.by_id(rows[0]["episode_id"])
     result = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,)))
-    branch_table = pd.read_csv(io.BytesIO(explain.records_csv(explain.branch_records(result))))
+    branch_table = pd.read_csv(io.BytesIO(explain.records_csv(explain.branch_records(result), explain.BRANCH_COLUMNS)))
+    assert list(branch_table.columns) == list(explain.BRANCH_COLUMNS)
     assert len(branch_table) == 3 and set(branch_table["compared"]) <= {"worse", "equal", "better"}
 
 

@@ -269,7 +269,7 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
 
 
 # -- counterfactuals ---------------------------------------------------------------------------
-BRANCH_COLUMNS = ("step", "action_name", "return", "return_change", "length", "length_change", "outcome",
+BRANCH_COLUMNS = ("step", "action_name", "sample", "return", "return_change", "length", "length_change", "outcome",
                   "success", "importance", "compared")
 
 
