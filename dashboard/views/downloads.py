@@ -38,7 +38,8 @@ else:
     cf_stem = f"{result.env_id}-episode{result.episode_id}-counterfactuals"
     cols = st.columns(3)
     branches_csv = explain.records_csv(explain.branch_records(result), explain.BRANCH_COLUMNS)
-    cols[0].download_button("Counterfactual results (CSV)", branches_csv, file_name=f"{cf_stem}.csv", mime="text/csv", key="dl_cf_csv", icon=":material/table_view:")
+    cols[0].download_button("Counterfactual results (CSV)", branches_csv, file_name=f"{cf_stem}.csv", mime="text/csv",
+                            key="dl_cf_csv", icon=":material/table_view:")
     cols[1].download_button("Counterfactual results (JSON)", explain.to_json_bytes(result.to_dict(with_actions=True)),
                             file_name=f"{cf_stem}.json", mime="application/json", key="dl_cf_json",
                             icon=":material/data_object:")
