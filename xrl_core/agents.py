@@ -105,6 +105,40 @@ def check_spaces(model_obs, model_act, env, env_id: str) -> None:
         )
 
 
+class InferenceOnlyOptimizer:
+    """Stands in for the policy's optimizer: xrl never trains a loaded agent.
+
+    Building the real one (Adam) imports ``torch._dynamo``, which costs over a second and a half
+    on every load, most of a cold dashboard start.
+    """
+
+    def __init__(self, params=None, lr: float = 0.0, **kwargs) -> None:
+        self.param_groups: list = []
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict, strict: bool = True) -> None:
+        pass  # the saved optimizer state only matters for further training
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        pass
+
+    def step(self, closure=None):
+        raise RuntimeError("agents loaded by xrl are for inference only; load with stable_baselines3 to train")
+
+
+def _inference_objects(path: Path) -> dict:
+    """``custom_objects`` for ``load``: constant schedules and the stand-in optimizer."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=CUSTOM_OBJECTS, load_data=True)
+    policy_kwargs = dict((data or {}).get("policy_kwargs") or {})
+    policy_kwargs["optimizer_class"] = InferenceOnlyOptimizer
+    policy_kwargs.pop("optimizer_kwargs", None)
+    return {**CUSTOM_OBJECTS, "policy_kwargs": policy_kwargs}
+
+
 @dataclass
 class Agent:
     """An SB3 model bound to one supported env."""
@@ -250,7 +284,7 @@ def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = Non
     algo = ALGORITHMS[algorithm.upper()] if algorithm else detect_algorithm(data)
     cls = getattr(sb3, algo)
     try:
-        model = cls.load(path, device="cpu", custom_objects=CUSTOM_OBJECTS)
+        model = cls.load(path, device="cpu", custom_objects=_inference_objects(path))
     except Exception as exc:
         raise AgentLoadError(
             f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]});"
