@@ -2,15 +2,19 @@
 
     python assets/build.py                 # all three envs (about 12 min each on 2 cores)
     python assets/build.py --env Acrobot-v1
+    python assets/build.py --rankings       # only the shipped rankings (after a change of metric code)
 
 Each run trains in ``runs/<env>/`` (gitignored) with the settings below and copies
 ``agent.zip``, ``training.parquet``, ``frozen.parquet`` and ``manifest.json`` into
-``assets/<env>/``. Then ``python assets/evaluate.py`` measures the agents (docs/ASSETS.md).
+``assets/<env>/``, then stores the ranking of each bundled dataset under the default metric in
+``assets/rankings/`` (keyed by content: the dashboard's first page reads it instead of loading
+torch and the agent). Then ``python assets/evaluate.py`` measures the agents (docs/ASSETS.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -40,15 +44,37 @@ def build(env_id: str, seed: int) -> None:
     for name in FILES:
         shutil.copy2(run_dir / name, dest / name)
     print(f"copied {', '.join(FILES)} to {dest}", flush=True)
+    build_rankings(env_id)
+
+
+def build_rankings(env_id: str) -> None:
+    sys.path.insert(0, str(ROOT))
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.explain import bundled_ranking
+    from xrl_core.io import atomic_write_text
+
+    b = bundled(env_id)
+    agent = load_agent(b.agent, env_id)
+    folder = ROOT / "assets" / "rankings"
+    for kind in ("training", "frozen"):
+        key, payload = bundled_ranking(agent, load_dataset(b.dataset(kind), env_id=env_id))
+        atomic_write_text(folder / f"{key}.json", json.dumps(payload, separators=(",", ":")))
+        print(f"ranking of {env_id} {kind} -> assets/rankings/{key}.json", flush=True)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", choices=list(PLAN), action="append", help="only these envs (repeatable)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rankings", action="store_true", help="only rebuild assets/rankings/ from the bundled files")
     args = p.parse_args()
+    if args.rankings:
+        for old in (ROOT / "assets" / "rankings").glob("*.json"):
+            old.unlink()
     for env_id in args.env or PLAN:
-        build(env_id, args.seed)
+        build_rankings(env_id) if args.rankings else build(env_id, args.seed)
     return 0
 
 

@@ -52,3 +52,21 @@ def test_missing_assets_name_the_rebuild_command(tmp_path, monkeypatch):
     monkeypatch.setenv("XRL_ASSETS", str(tmp_path))
     with pytest.raises(AssetNotFoundError, match="assets/build.py"):
         bundled("Acrobot-v1").agent
+
+
+@pytest.mark.parametrize("env_id", ENVS.names())
+@pytest.mark.parametrize("kind", ["training", "frozen"])
+def test_shipped_rankings_are_current(env_id, kind):
+    """The first page reads assets/rankings/ by content key: each must exist for the code as it is
+    (else `python assets/build.py --rankings`) and equal a fresh computation."""
+    import json
+
+    from xrl_core.explain import bundled_ranking
+
+    b = bundled(env_id)
+    key, fresh = bundled_ranking(load_agent(b.agent, env_id), load_dataset(b.dataset(kind), env_id=env_id))
+    shipped = assets_root() / "rankings" / f"{key}.json"
+    assert shipped.exists(), "stale shipped rankings: run `python assets/build.py --rankings`"
+    stored = json.loads(shipped.read_text())
+    assert [r["episode_id"] for r in stored["rows"]] == [r["episode_id"] for r in fresh["rows"]]
+    assert np.allclose([r["importance"] for r in stored["rows"]], [r["importance"] for r in fresh["rows"]])

@@ -160,16 +160,38 @@ def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: Metri
 
 
 def stored_ranking(key: str) -> dict | None:
-    """A ranking stored by :func:`cached_ranking`, or None."""
+    """A ranking stored by :func:`cached_ranking`, or shipped with the bundled assets, or None.
+
+    ``assets/rankings/`` holds the rankings of the bundled datasets under the default metric,
+    made by ``python assets/build.py --rankings``; they are found by the same content key, so a
+    changed agent, dataset, metric or xrl version never uses them.
+    """
+    from xrl_core.assets import assets_root
     from xrl_core.cache import cache_dir, cache_enabled
 
-    path = cache_dir() / "rankings" / f"{key}.json"
-    if not cache_enabled() or not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except ValueError:
-        return None
+    places = [cache_dir() / "rankings" / f"{key}.json"] if cache_enabled() else []
+    places.append(assets_root() / "rankings" / f"{key}.json")
+    for path in places:
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except ValueError:
+                continue
+    return None
+
+
+def ranking_payload(dataset, scores: DatasetScores) -> dict:
+    """What :func:`cached_ranking` stores: the ranking rows and how the scores were made."""
+    return json.loads(to_json_bytes({"rows": ranking_records(dataset, scores), "record": scores.record}))
+
+
+def bundled_ranking(agent, dataset, choice: "MetricChoice | None" = None) -> tuple[str, dict]:
+    """(key, payload) of a dataset's ranking under ``choice`` (default metric), to ship with the assets."""
+    choice = choice or MetricChoice.make()
+    scores = score_choice(make_scorer(agent, dataset, choice), choice)
+    payload = ranking_payload(dataset, scores)
+    payload["record"]["dataset_path"] = None  # a path on the machine that built it means nothing elsewhere
+    return ranking_cache_key(agent.sha256, dataset.content_key(), choice), payload
 
 
 def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
