@@ -114,6 +114,9 @@ def test_summary_counts_on_a_hand_built_case():
     assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text and "better" in text
     all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
     assert "best available" in verdict(original, branches[:1], all_worse, spec)
+    assert "Note" not in text  # no training step recorded: nothing to warn about
+    during_training = {**original, "collected_at_timestep": 5000}
+    assert "played at training step 5000" in verdict(during_training, branches, s, spec)
 
 
 def test_branch_step_parsing_and_bad_input(lander):

@@ -24,7 +24,7 @@ from xrl_core.agents import Agent
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
 from xrl_core.replay import check_step, restore_state
-from xrl_core.trajectory import Trajectory
+from xrl_core.trajectory import FROZEN_POLICY, Trajectory
 
 ProgressFn = Callable[[int, int], None]
 ImportanceFn = Callable[[Trajectory], float]
@@ -444,6 +444,8 @@ def generate_counterfactuals(
         "outcome": spec.outcome(traj.terminated, traj.truncated, float(traj.rewards[-1])),
         "importance": original_importance if original_importance is not None
         else (float(importance_fn(traj)) if importance_fn is not None else None),
+        "collected_at_timestep": traj.collected_at_timestep,
+        "policy": traj.policy,
     }
     summary = contrastive_summary(original, branches, spec, config.equal_tol)
     return CounterfactualResult(
@@ -491,15 +493,21 @@ def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: Env
     where = f"at {len(steps)} decision point{'s' if len(steps) != 1 else ''}"
     head = (f"Of {n} alternative path{'s' if n != 1 else ''} tried {where}, {worse} ({worse / n:.0%}) ended worse"
             f" than what the agent did, {equal} the same and {better} better (by total reward)")
+    note = ""
+    played_at = original.get("collected_at_timestep", FROZEN_POLICY)
+    if played_at is not None and played_at != FROZEN_POLICY:
+        # The branches follow the agent as it is now, not the policy that played the episode.
+        note = (f" Note: this episode was played at training step {played_at} and the branches follow the"
+                " final agent, so 'better' also shows how much the agent improved since.")
     if better == 0:
-        return head + ": every deviation we tried would not have helped, so the agent's path was the best available here."
+        return head + ": every deviation we tried would not have helped, so the agent's path was the best available here." + note
     best = max(branches, key=lambda b: b.episode_return)
     gain = best.episode_return - float(original["return"])
     tail = (f"; the best alternative, '{best.action_name}' at step {best.step}, would have scored"
             f" {best.episode_return:.1f} instead of {float(original['return']):.1f} ({gain:+.1f})")
     if better / n > 0.25:
-        return head + tail + ", so this path is not the agent's best and deserves a closer look."
-    return head + tail + "; the agent's path was better than most alternatives."
+        return head + tail + ", so this path is not the agent's best and deserves a closer look." + note
+    return head + tail + "; the agent's path was better than most alternatives." + note
 
 
 def step_statistics(result: CounterfactualResult) -> list[dict]:
@@ -522,7 +530,8 @@ def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfi
     from xrl_core import __version__
     from xrl_core.cache import content_key
 
-    return content_key("counterfactuals", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
+    # "v2": results carry the training-step note in their verdict; older cached ones do not.
+    return content_key("counterfactuals-v2", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
                        np.ascontiguousarray(traj.actions), np.ascontiguousarray(traj.observations[:1]),
                        config.to_dict(), steps_key, metric_key)
 
