@@ -78,3 +78,25 @@ def test_console_script_runs_as_a_process():
     assert proc.returncode == 0 and "Acrobot-v1" in proc.stdout
     proc = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "info", "/no/such.parquet"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "does not exist" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["collect", "--env", "Acrobot-v1", "--episodes", "1", "--seed", "-1"], "--seed must be 0 or more"),
+        (["train", "Acrobot-v1", "--timesteps", "0"], "--timesteps must be at least 1"),
+        (["train", "Acrobot-v1", "--timesteps", "64", "--seed", "-1"], "--seed must be at least 0"),
+        (["train", "Acrobot-v1", "--timesteps", "64", "--record-every", "0"], "--record-every must be at least 1"),
+        (["train", "Acrobot-v1", "--timesteps", "64", "--frozen-episodes", "-2"], "--frozen-episodes must be at least 0"),
+        (["train", "Acrobot-v1", "--timesteps", "64", "--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+        (["train", "Acrobt-v1", "--timesteps", "64"], "Did you mean 'Acrobot-v1'"),
+    ],
+)
+def test_bad_collect_and_train_numbers_fail_before_any_work(tmp_path, capsys, argv, message):
+    # A negative seed was a numpy traceback; --timesteps 0 and --eval-episodes 0 crashed after training had
+    # already written agent.zip. Now each is one line and nothing is written.
+    out = tmp_path / ("run" if argv[0] == "train" else "d.parquet")
+    code, _, err = run(capsys, *argv, "--out", str(out))
+    assert code == 2
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()

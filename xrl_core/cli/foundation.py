@@ -16,11 +16,11 @@ def register(sub) -> None:
     p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
     p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
     p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm (default: read from the file)")
-    p.add_argument("--env", required=True, metavar="ID")
-    p.add_argument("--episodes", type=int, default=100, metavar="N")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i")
+    p.add_argument("--env", required=True, metavar="ID", help="environment id (see `xrl envs`)")
+    p.add_argument("--episodes", type=int, default=100, metavar="N", help="how many episodes (default 100)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i (default 0)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mode")
-    p.add_argument("--out", required=True, metavar="FILE.parquet")
+    p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write")
     p.add_argument("--verify", action="store_true", help="replay every episode after writing and check it")
     p.set_defaults(func=cmd_collect)
 
@@ -32,13 +32,16 @@ def register(sub) -> None:
 
     p = sub.add_parser("train", help="train PPO and record its episodes throughout training")
     p.add_argument("env_id", metavar="ENV_ID")
-    p.add_argument("--timesteps", type=int, required=True, metavar="N")
-    p.add_argument("--seed", type=int, default=0, metavar="S")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--timesteps", type=int, required=True, metavar="N",
+                   help="environment steps to train for (PPO rounds up to whole rollouts)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json")
     p.add_argument("--record-every", type=int, default=1, metavar="K", help="record every K-th training episode")
     p.add_argument("--frozen-episodes", type=int, default=100, metavar="N",
                    help="episodes of the final agent for frozen.parquet (0: none)")
-    p.add_argument("--eval-episodes", type=int, default=20, metavar="N")
+    p.add_argument("--eval-episodes", type=int, default=20, metavar="N",
+                   help="deterministic episodes on unseen seeds for the final evaluation (default 20)")
     p.set_defaults(func=cmd_train)
 
 
@@ -66,6 +69,8 @@ def cmd_collect(args) -> int:
 
     if args.episodes < 1:
         raise InvalidParameterError("--episodes must be at least 1")
+    if args.seed < 0:
+        raise InvalidParameterError(f"--seed must be 0 or more (env.reset takes non-negative seeds), got {args.seed}")
     check_writable(args.out)
     agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo)
     with progress_bar(args.episodes, "collecting", unit="episode") as update:
@@ -122,8 +127,17 @@ def cmd_info(args) -> int:
 
 
 def cmd_train(args) -> int:
+    from xrl_core.envs import get_env_spec
+    from xrl_core.errors import InvalidParameterError
     from xrl_core.training import train
 
+    # Checked before training starts, so a bad value neither wastes a run nor leaves a half-filled --out.
+    get_env_spec(args.env_id)
+    for flag, value, least in (("--timesteps", args.timesteps, 1), ("--seed", args.seed, 0),
+                               ("--record-every", args.record_every, 1), ("--frozen-episodes", args.frozen_episodes, 0),
+                               ("--eval-episodes", args.eval_episodes, 1)):
+        if value < least:
+            raise InvalidParameterError(f"{flag} must be at least {least}, got {value}")
     with progress_bar(args.timesteps, f"training PPO on {args.env_id}", unit="step") as update:
         result = train(
             args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,
