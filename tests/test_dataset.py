@@ -126,3 +126,24 @@ def test_unknown_episode_id_says_so():
     ds = Dataset("Acrobot-v1", [make_traj(0, 4), make_traj(3, 4)])
     with pytest.raises(TrajectoryNotFoundError, match="episode 7 is not in this dataset"):
         ds.by_id(7)
+
+
+def test_flipped_bytes_in_a_data_page_are_refused(tmp_path):
+    # Before page checksums, most corruptions inside a data page still decoded, to other numbers.
+    ds = Dataset("Acrobot-v1", [make_traj(i, 60) for i in range(4)])
+    path = save_dataset(ds, tmp_path / "d.parquet")
+    good = path.read_bytes()
+    footer = int.from_bytes(good[-8:-4], "little") + 8
+    silent = 0
+    for start in range(4, len(good) - footer - 16, 97):
+        bad = bytearray(good)
+        for i in range(start, start + 16):
+            bad[i] ^= 0x5A
+        path.write_bytes(bytes(bad))
+        try:
+            back = load_dataset(path)
+        except DatasetError:
+            continue
+        silent += not all(np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
+                          for a, b in zip(ds.trajectories, back.trajectories))
+    assert silent == 0

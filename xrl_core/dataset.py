@@ -193,8 +193,10 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
         floats = ["observations.list.element.list.element", "rewards.list.element"]
         if spec.is_continuous:
             floats.append("actions.list.element.list.element")
+        # Page checksums (CRC32) let load_dataset refuse a file whose bytes changed on disk or in transit;
+        # without them most flipped bytes in a data page decode to silently different observations.
         pq.write_table(table, tmp, compression="zstd", compression_level=9, use_compliant_nested_type=True,
-                       use_byte_stream_split=floats, use_dictionary=["policy"])
+                       use_byte_stream_split=floats, use_dictionary=["policy"], write_page_checksum=True)
     dataset.metadata = meta
     dataset.path = path
     return path
@@ -268,7 +270,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
     except Exception:
         raise DatasetError(f"{path} is for env {file_env!r}, which this xrl does not support") from None
     try:
-        table = pq.read_table(path)
+        table = pq.read_table(path, page_checksum_verification=True)  # a no-op for files written without them
     except Exception as exc:
         raise DatasetError(f"{path} could not be read whole ({type(exc).__name__}); it is corrupt or truncated") from None
     missing = [c for c in COLUMNS if c not in table.column_names]
