@@ -61,7 +61,38 @@ def test_continuous_actions_are_lists(tiny_run, capsys):
     (["--branch-steps", "0", "--actions", "9"], "not in LunarLander-v3's action set"),
     (["--metric", "vgoal"], "Did you mean 'v_goal'"),
     (["--q-estimator", "tabularr"], "unknown"),
+    # These used to fail only after the whole dataset was scored, or named the wrong option.
+    (["--branch-steps", "0", "--actions", "foo"], "--actions 'foo'"),
+    (["--branch-steps", "0", "--actions", "-1"], "not in LunarLander-v3's action set"),
+    (["--hold", "0"], "--hold must be at least 1"),
+    (["--samples", "0"], "--samples must be at least 1"),
+    (["--samples", "3"], "needs a stochastic policy"),
+    (["--top", "0"], "--top must be at least 1"),
+    (["--workers", "0"], "--workers must be at least 1"),
+    (["--compare", "v_goal,clasic"], "Did you mean 'classic'"),
 ])
 def test_bad_input(lander_files, capsys, extra, message):
     code, _, err = run(capsys, "explain", *lander_files, *extra)
     assert code == 2 and message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("extra", [
+    ["--metric", "vgoal"], ["--trajectory", "999"], ["--trajectory", "0", "--branch-steps", "5000"],
+    ["--hold", "0"], ["--top", "0"], ["--compare", "v_goal,clasic"], ["--branch-steps", "0", "--actions", "9"],
+])
+def test_bad_input_fails_before_scoring(lander_files, capsys, monkeypatch, extra):
+    from xrl_core.metrics import Scorer
+
+    def no_scoring(*a, **k):
+        raise AssertionError("the dataset was scored before the input was checked")
+
+    monkeypatch.setattr(Scorer, "score_dataset", no_scoring)
+    code, _, err = run(capsys, "explain", *lander_files, *extra)
+    assert code == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
+
+
+def test_text_counts_by_length_are_words_not_a_dict(tiny_run, capsys):
+    r = tiny_run("Acrobot-v1")
+    code, out, _ = run(capsys, "explain", "--env", "Acrobot-v1", "--agent", str(r.agent_path),
+                       "--dataset", str(r.frozen_dataset), "--trajectory", "0", "--branch-steps", "0")
+    assert code == 0 and "; by length worse " in out and "{" not in out

@@ -35,16 +35,31 @@ def register(sub) -> None:
 
 def _config(args):
     from xrl_core.counterfactuals import CounterfactualConfig, parse_branch_steps
+    from xrl_core.errors import InvalidParameterError
 
-    alternatives = "all" if args.actions == "all" else parse_branch_steps(args.actions)
-    if alternatives == "all" or isinstance(alternatives, tuple):
-        pass
+    text = args.actions.strip()
+    if text == "all":
+        alternatives = "all"
     else:
-        from xrl_core.errors import InvalidParameterError
+        try:
+            alternatives = tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            alternatives = ()
+        if not alternatives:
+            raise InvalidParameterError(f"--actions {args.actions!r}: use all or a list of action indices like 0,2")
+    for flag, value in (("--hold", args.hold), ("--samples", args.samples), ("--top", args.top)):
+        if value < 1:
+            raise InvalidParameterError(f"{flag} must be at least 1, got {value}")
+    if args.workers is not None and args.workers < 1:
+        raise InvalidParameterError(f"--workers must be at least 1, got {args.workers}")
+    config = CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
+                                  hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed)
+    config.validate()
+    return config
 
-        raise InvalidParameterError(f"--actions {args.actions!r}: use all or a list of action indices like 0,2")
-    return CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
-                                hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed)
+
+def _counts(d: dict) -> str:
+    return f"worse {d['worse']}, equal {d['equal']}, better {d['better']}"
 
 
 def _public(d: dict, with_actions: bool) -> dict:
@@ -57,14 +72,25 @@ def _public(d: dict, with_actions: bool) -> dict:
 
 
 def cmd_explain(args) -> int:
-    from xrl_core.metrics import Scorer
+    from xrl_core.counterfactuals import alternative_indices, resolve_branch_steps
+    from xrl_core.envs import get_env_spec
+    from xrl_core.metrics import MetricSpec, Scorer
     from xrl_core.pipeline import explain
 
     config = _config(args)
+    metrics = [m.strip() for m in args.compare.split(",")] if args.compare else [args.metric]
+    for metric in metrics:  # a misspelt name fails now, not after the dataset is scored
+        MetricSpec.parse(metric)
+    if isinstance(config.alternatives, tuple):
+        spec = get_env_spec(args.env)
+        alternative_indices(spec, spec.env_action(0), config.alternatives)  # raises on an index out of range
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
     scorer = Scorer(agent, dataset, args.q_estimator)
-    metrics = [m.strip() for m in args.compare.split(",")] if args.compare else [args.metric]
+    if args.trajectory is not None:
+        traj = dataset.by_id(args.trajectory)
+        if isinstance(config.branch_steps, tuple):
+            resolve_branch_steps(traj, config.branch_steps)
     explanations = {}
     for metric in metrics:
         with progress_bar(len(dataset), f"scoring ({metric})", unit="episode") as update:
@@ -84,8 +110,8 @@ def cmd_explain(args) -> int:
         print(f"[{label}] episode {ex.episode_id} (rank {ex.rank}, {ex.to_dict()['selected_by']}): "
               f"return {o['return']:.1f}, length {o['length']}, {o['outcome']}")
         s = r.summary
-        print(f"  {s['total']} branches from {len(r.branch_steps)} steps: worse {s['worse']}, equal {s['equal']},"
-              f" better {s['better']}" + (f"; by length {s['by_length']}" if "by_length" in s else ""))
+        print(f"  {s['total']} branches from {len(r.branch_steps)} steps: {_counts(s)}"
+              + (f"; by length {_counts(s['by_length'])}" if "by_length" in s else ""))
         if r.branches:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
         print(f"  {r.verdict}")
