@@ -315,7 +315,16 @@ def test_cli_render_png_video_and_errors(tiny_run, tmp_path, capsys):
         (["--step", str(step), "--out", str(tmp_path / "v.avi")], ".mp4"),
         (["--step", str(traj.length + 5), "--out", str(tmp_path / "v.mp4")], "outside episode"),
         (["--step", str(step), "--actions", "jump", "--out", str(tmp_path / "v.mp4")], "not an action"),
+        # Once silently taken as the default (0), a 1-pixel PNG (-1), or an error naming panel_scale /
+        # lead_in after the branches were played.
+        (["--step", str(step), "--scale", "0", "--out", str(tmp_path / "v.mp4")], "--scale must lie in 0.05..2"),
+        (["--step", str(step), "--scale", "-1", "--out", str(tmp_path / "s.png")], "--scale must lie in 0.05..2"),
+        (["--step", str(step), "--scale", "100", "--out", str(tmp_path / "s.png")], "--scale must lie in 0.05..2"),
+        (["--step", str(step), "--lead-in", "-5", "--out", str(tmp_path / "v.mp4")], "--lead-in must be 0 or more"),
+        (["--step", str(step), "--hold", "0", "--out", str(tmp_path / "v.mp4")], "--hold must be at least 1"),
     ]:
         assert main(base + extra) == 2
         err = capsys.readouterr().err
         assert err.startswith("error:") and message in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s.png").exists()

@@ -27,7 +27,7 @@ def register(sub) -> None:
     p.add_argument("--fps", type=float, default=30.0, metavar="F", help="video frames per second (default 30; GIF caps at 10)")
     p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
     p.add_argument("--scale", type=float, default=None, metavar="S",
-                   help="panel size relative to the env's frame (default 0.5; 1 for .png)")
+                   help="panel size relative to the env's frame, 0.05..2 (default 0.5; 1 for .png)")
     p.add_argument("--lead-in", type=int, default=10, metavar="N", help="start the video N steps before T (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="FILE.mp4|FILE.gif|FILE.png")
@@ -83,6 +83,16 @@ def cmd_render(args) -> int:
     from xrl_core.replay import check_step
 
     kind = output_kind(args.out)
+    # Checked before any work, under the option's own name (the renderer would say panel_scale, or
+    # write a degenerate 1-pixel PNG for a negative scale, or take 0 as the default).
+    if args.scale is not None and not 0.05 <= args.scale <= 2.0:
+        raise InvalidParameterError(f"--scale must lie in 0.05..2, got {args.scale}")
+    if args.lead_in < 0:
+        raise InvalidParameterError(f"--lead-in must be 0 or more, got {args.lead_in}")
+    if args.hold < 1:
+        raise InvalidParameterError(f"--hold must be at least 1, got {args.hold}")
+    if args.fps <= 0:
+        raise InvalidParameterError(f"--fps must be positive, got {args.fps}")
     check_writable(args.out)
     spec = get_env_spec(args.env)
     dataset = load_dataset_arg(args)
@@ -92,7 +102,7 @@ def cmd_render(args) -> int:
         from xrl_core.render import frame_png
 
         step = check_step(traj, args.step, allow_final=True)
-        out = frame_png(args.env, traj, step, args.out, scale=args.scale or 1.0)
+        out = frame_png(args.env, traj, step, args.out, scale=1.0 if args.scale is None else args.scale)
         print(f"wrote {out}: episode {traj.episode_id}, step {step} of {traj.length}", file=sys.stderr)
         return 0
 
@@ -103,8 +113,6 @@ def cmd_render(args) -> int:
 
     step = check_step(traj, args.step)
     alternatives = parse_actions(args.actions, spec)
-    if args.fps <= 0:
-        raise InvalidParameterError(f"--fps must be positive, got {args.fps}")
     if kind == "mp4":
         require_ffmpeg()  # before the branches are played, not after
     agent = load_agent_arg(args)
