@@ -100,3 +100,13 @@ def test_bad_collect_and_train_numbers_fail_before_any_work(tmp_path, capsys, ar
     assert code == 2
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_success_rate_reads_100_percent_only_when_every_episode_succeeded():
+    # `xrl info --env Acrobot-v1` said "success rate 100% (terminated 1244, truncated 5)": 1244/1249 rounded.
+    from xrl_core.summary import format_share
+
+    assert format_share(1244 / 1249) == "99.6%"
+    assert format_share(1.0) == "100%" and format_share(0.0) == "0%" and format_share(0.5) == "50%"
+    assert format_share(0.003) == "0.3%"
+    assert format_share(99999 / 100000) == ">99.9%" and format_share(1 / 100000) == "<0.1%"

@@ -45,12 +45,22 @@ def dataset_summary(ds: Dataset) -> dict:
     }
 
 
+def format_share(x: float) -> str:
+    """A share as a percentage that reads 0% or 100% only when it is exactly that (99.6% is not 100%)."""
+    text = f"{x:.0%}"
+    if text in ("0%", "100%") and x not in (0.0, 1.0):
+        text = f"{x:.1%}"
+        if text in ("0.0%", "100.0%"):
+            text = "<0.1%" if x < 0.5 else ">99.9%"
+    return text
+
+
 def format_summary(s: dict) -> str:
     r, l = s["return"], s["length"]
     src = s["sources"]
     lines = [
         f"{s['path'] or '(in memory)'}: {s['env_id']}, {s['kind']} dataset",
-        f"  episodes {s['episodes']}, steps {s['steps']}, success rate {s['success_rate']:.0%}"
+        f"  episodes {s['episodes']}, steps {s['steps']}, success rate {format_share(s['success_rate'])}"
         f" (terminated {s['terminated']}, truncated {s['truncated']})",
         f"  return  mean {r['mean']:.1f} ± {r['std']:.1f}  min {r['min']:.1f}  median {r['median']:.1f}  max {r['max']:.1f}",
         f"  length  mean {l['mean']:.1f}  min {l['min']:.0f}  median {l['median']:.0f}  max {l['max']:.0f}",

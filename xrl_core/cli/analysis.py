@@ -212,9 +212,11 @@ def cmd_reproduce(args) -> int:
 
 
 def _print_result(result) -> None:
+    from xrl_core.summary import format_share
+
     d = result.dataset
     print(f"\n{result.env_id} ({result.kind}): {d['episodes']} episodes, mean return {d['mean_return']:.1f},"
-          f" success {d['success_rate']:.0%}")
+          f" success {format_share(d['success_rate'])}")
     print(f"{'metric':<16} {'top5 length':>11} {'top5 return':>11} {'top5 success':>12} {'spearman':>9}  pick")
     for label, row in result.rows.items():
         rho = "n/a" if row.spearman is None else f"{row.spearman:.2f}"
