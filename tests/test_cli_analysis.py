@@ -130,6 +130,14 @@ def test_reproduce_all_envs_skips_missing_assets_and_writes_nothing(xrl, tmp_pat
     assert "LunarLander-v3" in err and not target.exists()
 
 
+def test_reproduce_results_with_env_is_an_error_not_ignored(xrl, tmp_path):
+    # `xrl reproduce --env ID --results F.md` used to run, say nothing of F.md and write nothing.
+    target = tmp_path / "R.md"
+    code, out, err = xrl("reproduce", "--env", ENV, "--results", str(target))
+    assert code == 2 and "--results" in err and "drop --env" in err and out == ""
+    assert not target.exists()
+
+
 def test_reproduce_agent_without_env_is_an_error(xrl):
     code, _, err = xrl("reproduce", "--agent", "x.zip")
     assert code == 2 and "--env" in err

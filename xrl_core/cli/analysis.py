@@ -158,6 +158,9 @@ def cmd_reproduce(args) -> int:
     _check_choices(args)
     q_params = parse_assignments(args.q_param, "--q-param")
     if args.env is not None:
+        if args.results:
+            raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
+                                        " (or drop --results to print this env's table)")
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         kind = "custom" if args.dataset else args.dataset_kind
         with progress_bar(0, f"metrics on {args.env} ({kind})", unit="metric") as update:
