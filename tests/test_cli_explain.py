@@ -96,3 +96,13 @@ def test_text_counts_by_length_are_words_not_a_dict(tiny_run, capsys):
     code, out, _ = run(capsys, "explain", "--env", "Acrobot-v1", "--agent", str(r.agent_path),
                        "--dataset", str(r.frozen_dataset), "--trajectory", "0", "--branch-steps", "0")
     assert code == 0 and "; by length worse " in out and "{" not in out
+
+
+def test_explain_takes_the_same_metric_options_as_rank(lander_files, capsys):
+    code, out, _ = run(capsys, "explain", *lander_files, "--param", "eps=0.01", "--q-param", "bins=5",
+                       "--aggregate", "max", "--branch-steps", "top:1", "--json")
+    d = json.loads(out)
+    assert code == 0 and d["metric"]["params"]["eps"] == 0.01
+    assert d["scoring"]["q_estimator"]["params"]["bins"] == 5
+    code, _, err = run(capsys, "explain", *lander_files, "--compare", "v_goal,classic", "--param", "eps=0.1")
+    assert code == 2 and "--param applies to one --metric" in err

@@ -52,6 +52,7 @@ def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "CartPole-v1", "--episodes", "1", "--out", str(t / "o.parquet")], "unknown environment id"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(r.agent_path / "o.parquet")], "cannot write"),
         (lambda r, t: ["info", str(r.agent_path)], "not a readable Parquet file"),
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.csv")], "ending in .parquet"),
     ],
 )
 def test_bad_input_is_one_clear_line(tiny_run, tmp_path, capsys, argv_fn, message):

@@ -50,11 +50,12 @@ def explain(
     scores: DatasetScores | None = None,
     branch_importance: bool | None = None,
     workers: int | None = None,
+    aggregate: str = "mean",
     progress: ProgressFn | None = None,
 ) -> Explanation:
     """Explain ``episode_id`` (default: the paper's pick among the top-k under ``metric``)."""
     spec = MetricSpec.parse(metric)
-    scores = scores if scores is not None else scorer.score_dataset(spec)
+    scores = scores if scores is not None else scorer.score_dataset(spec, aggregate=aggregate)
     ranking = scores.ranking()
     chosen = scores.select(top_k) if episode_id is None else None
     eid = chosen.episode_id if chosen is not None else int(episode_id)
@@ -63,8 +64,10 @@ def explain(
     own = scores.by_id(eid)
     if branch_importance is None:
         branch_importance = branch_importance_default(scorer)
-    importance_fn = (lambda t: scorer.score_trajectory(t, spec).trajectory_importance) if branch_importance else None
-    metric_key = {"metric": spec.to_dict(), "scoring": scores.record, "branch_importance": bool(branch_importance)}
+    importance_fn = ((lambda t: scorer.score_trajectory(t, spec, aggregate=aggregate).trajectory_importance)
+                     if branch_importance else None)
+    metric_key = {"metric": spec.to_dict(), "aggregate": aggregate, "scoring": scores.record,
+                  "branch_importance": bool(branch_importance)}
     result = cached_counterfactuals(
         scorer.agent, traj, config, metric_key=metric_key, step_importance=own.importance,
         importance_fn=importance_fn, original_importance=own.trajectory_importance, workers=workers,

@@ -4,30 +4,22 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import add_env_options, add_json_option, load_agent_arg, load_dataset_arg, print_json, progress_bar
-
-METRIC_HELP = ("radical term: classic, naive, bellman, entropy, v_norm, v_goal, kl; a parameter may follow,"
-               " e.g. kl:gaussian or v_goal:eps=0.01 (default: v_goal)")
-
-
-def _add_metric_options(p, metric: bool = True) -> None:
-    if metric:
-        p.add_argument("--metric", default="v_goal", metavar="M", help=METRIC_HELP)
-        p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
-        p.add_argument("--aggregate", choices=["mean", "sum", "max"], default="mean",
-                       help="how step importances add up to I_tau (default: mean)")
-    p.add_argument("--q-estimator", default="tabular", metavar="Q",
-                   help="tabular (default), lookahead (exact one-step branching) or native (DQN only)")
-    p.add_argument("--q-param", action="append", metavar="NAME=VALUE",
-                   help="a Q-estimator parameter (repeatable), e.g. bins=8 or gamma=0.99")
-
+from xrl_core.cli.common import (
+    add_env_options,
+    add_json_option,
+    add_metric_options,
+    load_agent_arg,
+    load_dataset_arg,
+    print_json,
+    progress_bar,
+)
 
 def register(sub) -> None:
     p = sub.add_parser("rank", help="rank a dataset's trajectories by importance",
                        description="Score every trajectory of the dataset under a metric and list them by"
                                    " trajectory importance I_tau, descending, with the paper's pick.")
     add_env_options(p)
-    _add_metric_options(p)
+    add_metric_options(p)
     p.add_argument("--top", type=int, default=10, metavar="K", help="how many to list (default 10; 0 lists all)")
     p.add_argument("--pick-from", type=int, default=5, metavar="K",
                    help="the paper's rule picks the best outcome among the top K (default 5)")
@@ -37,7 +29,7 @@ def register(sub) -> None:
     p = sub.add_parser("inspect", help="per-step Q, dQ, radical term and importance of one trajectory")
     add_env_options(p)
     p.add_argument("--trajectory", type=int, required=True, metavar="EPISODE_ID", help="episode id in the dataset")
-    _add_metric_options(p)
+    add_metric_options(p)
     add_json_option(p)
     p.set_defaults(func=cmd_inspect)
 
@@ -45,7 +37,7 @@ def register(sub) -> None:
                        description="Every metric (and kl with each reference) on the bundled datasets. Without --env"
                                    " it covers all envs, during-training and frozen datasets, and writes docs/RESULTS.md.")
     add_env_options(p, env_required=False)
-    _add_metric_options(p, metric=False)
+    add_metric_options(p, metric=False)
     p.add_argument("--top", type=int, default=5, metavar="K", help="size of the top group (default 5, as the paper)")
     p.add_argument("--results", metavar="FILE.md", help="where to write the results page (default: docs/RESULTS.md)")
     p.add_argument("--no-write", action="store_true", help="do not write the results page")

@@ -21,6 +21,22 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
                        help="which bundled dataset to use when --dataset is not given (default: training)")
 
 
+METRIC_HELP = ("radical term: classic, naive, bellman, entropy, v_norm, v_goal, kl; a parameter may follow,"
+               " e.g. kl:gaussian or v_goal:eps=0.01 (default: v_goal)")
+
+
+def add_metric_options(p, metric: bool = True) -> None:
+    if metric:
+        p.add_argument("--metric", default="v_goal", metavar="M", help=METRIC_HELP)
+        p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
+        p.add_argument("--aggregate", choices=["mean", "sum", "max"], default="mean",
+                       help="how step importances add up to I_tau (default: mean)")
+    p.add_argument("--q-estimator", default="tabular", metavar="Q",
+                   help="tabular (default), lookahead (exact one-step branching) or native (DQN only)")
+    p.add_argument("--q-param", action="append", metavar="NAME=VALUE",
+                   help="a Q-estimator parameter (repeatable), e.g. bins=8 or gamma=0.99")
+
+
 def add_json_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
 

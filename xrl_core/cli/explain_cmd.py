@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import add_env_options, add_json_option, load_agent_arg, load_dataset_arg, print_json, progress_bar
+from xrl_core.cli.common import (
+    add_env_options,
+    add_json_option,
+    add_metric_options,
+    load_agent_arg,
+    load_dataset_arg,
+    print_json,
+    progress_bar,
+)
 
 
 def register(sub) -> None:
@@ -15,12 +23,13 @@ def register(sub) -> None:
         " (highest return, then shortest) among the top-k under --metric.",
     )
     add_env_options(p)
-    p.add_argument("--metric", default="v_goal", help="radical term, e.g. v_goal, classic, kl:gaussian (default v_goal)")
-    p.add_argument("--q-estimator", default="tabular", help="tabular (default), lookahead or native")
+    add_metric_options(p)
     p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to explain (default: the paper's pick)")
     p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
     p.add_argument("--branch-steps", default="all", metavar="all|top:M|t1,t2,...", help="branch points (default all)")
-    p.add_argument("--actions", default="all", metavar="all|a1,a2", help="alternative action (or grid) indices to force")
+    p.add_argument("--actions", default="all", metavar="all|a1,a2",
+                   help="action (or grid) indices to force (default all: every action but the one taken; an explicit"
+                        " list may include the action taken, a control branch that reproduces the original)")
     p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
     p.add_argument("--stochastic", action="store_true", help="let the policy sample after the forced action")
     p.add_argument("--samples", type=int, default=1, metavar="N", help="stochastic samples per branch")
@@ -74,31 +83,36 @@ def _public(d: dict, with_actions: bool) -> dict:
 def cmd_explain(args) -> int:
     from xrl_core.counterfactuals import alternative_indices, resolve_branch_steps
     from xrl_core.envs import get_env_spec
+    from xrl_core.errors import InvalidParameterError
     from xrl_core.metrics import MetricSpec, Scorer
+    from xrl_core.metrics.params import parse_assignments
     from xrl_core.pipeline import explain
 
     config = _config(args)
     metrics = [m.strip() for m in args.compare.split(",")] if args.compare else [args.metric]
-    for metric in metrics:  # a misspelt name fails now, not after the dataset is scored
-        MetricSpec.parse(metric)
+    if args.compare and args.param:
+        raise InvalidParameterError("--param applies to one --metric; with --compare write each metric's"
+                                    " parameters into its name, e.g. --compare v_goal:eps=0.01,classic")
+    # A misspelt name or a bad parameter fails now, not after the dataset is scored.
+    specs = [MetricSpec.parse(m, parse_assignments(args.param, "--param")) for m in metrics]
     if isinstance(config.alternatives, tuple):
         spec = get_env_spec(args.env)
         alternative_indices(spec, spec.env_action(0), config.alternatives)  # raises on an index out of range
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
-    scorer = Scorer(agent, dataset, args.q_estimator)
+    scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
         if isinstance(config.branch_steps, tuple):
             resolve_branch_steps(traj, config.branch_steps)
     explanations = {}
-    for metric in metrics:
-        with progress_bar(len(dataset), f"scoring ({metric})", unit="episode") as update:
-            scores = scorer.score_dataset(metric, progress=update)
-        with progress_bar(0, f"branching ({metric})", unit="branch") as update:
+    for metric in specs:
+        with progress_bar(len(dataset), f"scoring ({metric.label})", unit="episode") as update:
+            scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
+        with progress_bar(0, f"branching ({metric.label})", unit="branch") as update:
             ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
                          branch_importance=False if args.no_branch_importance else None, workers=args.workers,
-                         progress=update)
+                         aggregate=args.aggregate, progress=update)
         explanations[ex.metric.label] = ex
     if args.json:
         payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}

@@ -71,6 +71,8 @@ def cmd_collect(args) -> int:
         raise InvalidParameterError("--episodes must be at least 1")
     if args.seed < 0:
         raise InvalidParameterError(f"--seed must be 0 or more (env.reset takes non-negative seeds), got {args.seed}")
+    if not str(args.out).endswith(".parquet"):
+        raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
     check_writable(args.out)
     agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo)
     with progress_bar(args.episodes, "collecting", unit="episode") as update:
