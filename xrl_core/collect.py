@@ -9,7 +9,7 @@ import numpy as np
 
 from xrl_core.agents import Agent, Policy
 from xrl_core.dataset import Dataset
-from xrl_core.envs import get_env_spec, make_env
+from xrl_core.envs import make_env
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
 
 ProgressFn = Callable[[int, int], None]  # (done, total)
@@ -159,7 +159,3 @@ def make_recorder(env, sink: EpisodeSink, seed: int):
             return obs, reward, terminated, truncated, info
 
     return EpisodeRecorder(env)
-
-
-def check_env_spec(env_id: str) -> None:
-    get_env_spec(env_id)

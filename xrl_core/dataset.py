@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -357,9 +357,3 @@ def get_env_obs_dim(env_id: str) -> int:
         _OBS_DIMS[env_id] = int(np.prod(env.observation_space.shape))
         env.close()
     return _OBS_DIMS[env_id]
-
-
-def concat_datasets(datasets: Iterable[Dataset], kind: str | None = None) -> Dataset:
-    datasets = list(datasets)
-    trajs = [t for d in datasets for t in d.trajectories]
-    return Dataset(env_id=datasets[0].env_id, trajectories=trajs, kind=kind or datasets[0].kind)

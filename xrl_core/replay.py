@@ -45,11 +45,6 @@ def _time_limit(env):
     return None
 
 
-def elapsed_steps(env) -> int:
-    tl = _time_limit(env)
-    return int(tl._elapsed_steps) if tl is not None else 0
-
-
 def _verify(env_id: str, traj: Trajectory, t: int, obs: np.ndarray, route: str) -> None:
     if not np.array_equal(np.asarray(obs, np.float32), traj.observations[t]):
         raise ReplayMismatchError(
