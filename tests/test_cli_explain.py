@@ -106,3 +106,14 @@ def test_explain_takes_the_same_metric_options_as_rank(lander_files, capsys):
     assert d["scoring"]["q_estimator"]["params"]["bins"] == 5
     code, _, err = run(capsys, "explain", *lander_files, "--compare", "v_goal,classic", "--param", "eps=0.1")
     assert code == 2 and "--param applies to one --metric" in err
+
+
+def test_equal_tolerance_moves_near_ties_to_equal(lander_files, capsys):
+    base = ["explain", *lander_files, "--trajectory", "0", "--branch-steps", "0,1", "--json"]
+    _, out, _ = run(capsys, *base)
+    strict = json.loads(out)["summary"]
+    _, out, _ = run(capsys, *base, "--equal-tol", "1e9")
+    loose = json.loads(out)["summary"]
+    assert loose["equal"] == loose["total"] == strict["total"]
+    code, _, err = run(capsys, *base, "--equal-tol", "-1")
+    assert code == 2 and "equal_tol" in err

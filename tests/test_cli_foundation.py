@@ -111,3 +111,11 @@ def test_success_rate_reads_100_percent_only_when_every_episode_succeeded():
     assert format_share(1.0) == "100%" and format_share(0.0) == "0%" and format_share(0.5) == "50%"
     assert format_share(0.003) == "0.3%"
     assert format_share(99999 / 100000) == ">99.9%" and format_share(1 / 100000) == "<0.1%"
+
+
+def test_info_file_with_env_checks_the_env(tiny_run, capsys):
+    acro = tiny_run("Acrobot-v1")
+    code, out, _ = run(capsys, "info", str(acro.training_dataset), "--env", "Acrobot-v1", "--json")
+    assert code == 0 and json.loads(out)["env_id"] == "Acrobot-v1"
+    code, _, err = run(capsys, "info", str(acro.training_dataset), "--env", "LunarLander-v3")
+    assert code == 2 and "not LunarLander-v3" in err

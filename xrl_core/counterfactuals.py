@@ -47,6 +47,8 @@ class CounterfactualConfig:
             raise InvalidParameterError(f"hold must be at least 1 step, got {self.hold}")
         if self.samples < 1:
             raise InvalidParameterError(f"samples must be at least 1, got {self.samples}")
+        if not self.equal_tol >= 0:
+            raise InvalidParameterError(f"equal_tol must be 0 or more, got {self.equal_tol}")
         if not self.stochastic and self.samples != 1:
             raise InvalidParameterError("samples > 1 needs a stochastic policy (--stochastic)")
 

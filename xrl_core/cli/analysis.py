@@ -84,8 +84,12 @@ def cmd_rank(args) -> int:
     pick = scores.select(args.pick_from)
     if args.json:
         print_json({
+            "env_id": dataset.env_id,
+            "dataset": str(dataset.path) if dataset.path else None,
+            "episodes": len(dataset),
             "trajectories": [{"episode_id": r.episode_id, "importance": r.importance, "return": r.episode_return,
-                              "length": r.length, "success": r.success} for r in shown],
+                              "length": r.length, "success": r.success, "rank": r.rank,
+                              "collected_at_timestep": r.collected_at_timestep} for r in shown],
             "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {args.pick_from}"},
             "metric": metric.to_dict(),
             "aggregate": args.aggregate,

@@ -34,6 +34,9 @@ def register(sub) -> None:
     p.add_argument("--stochastic", action="store_true", help="let the policy sample after the forced action")
     p.add_argument("--samples", type=int, default=1, metavar="N", help="stochastic samples per branch")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the stochastic samples")
+    p.add_argument("--equal-tol", type=float, default=1e-6, metavar="X",
+                   help="returns within X of the original's count as equal (default 1e-6; LunarLander returns"
+                        " of a trained agent often differ by a point or two)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
@@ -62,7 +65,8 @@ def _config(args):
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1, got {args.workers}")
     config = CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
-                                  hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed)
+                                  hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed,
+                                  equal_tol=args.equal_tol)
     config.validate()
     return config
 

@@ -93,10 +93,10 @@ def cmd_info(args) -> int:
     from xrl_core.errors import InvalidParameterError
     from xrl_core.summary import dataset_summary, format_summary
 
-    if bool(args.file) == bool(args.env):
-        raise InvalidParameterError("give either a dataset FILE or --env ID (for the bundled assets)")
+    if not args.file and not args.env:
+        raise InvalidParameterError("give a dataset FILE, or --env ID for the bundled assets")
     if args.file:
-        s = dataset_summary(load_dataset(args.file))
+        s = dataset_summary(load_dataset(args.file, env_id=args.env))  # with --env: refuse another env's file
         print_json(s) if args.json else print(format_summary(s))
         return 0
     from xrl_core.assets import bundled
