@@ -72,7 +72,7 @@ def _json_default(o):
 
 
 @contextmanager
-def progress_bar(total: int, desc: str, unit: str = "it", quiet: bool = False):
+def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = False):
     """A tqdm bar on stderr; yields a ``(done, total)`` callback."""
     from tqdm import tqdm
 

@@ -125,8 +125,8 @@ def cmd_render(args) -> int:
     paths[0] = as_render_path(paths[0], label=f"original (agent: {taken})")
     title = f"{args.env} · episode {traj.episode_id} · forced at step {step}" + (
         f" for {args.hold} steps" if args.hold > 1 else "")
-    total = max(p.length for p in paths)
-    with progress_bar(total, "rendering", unit="frame", quiet=args.quiet) as update:
+    # The video's frame count is known once it is planned; the callback sets it.
+    with progress_bar(None, "rendering", unit="frame", quiet=args.quiet) as update:
         out = compose_grid_video(args.env, paths, step, args.out, fps=args.fps, panel_scale=args.scale,
                                  title=title, lead_in=args.lead_in, progress=update)
     print(f"wrote {out}: {len(paths)} panels (original + {len(paths) - 1} branches from step {step})",
