@@ -251,6 +251,14 @@ def test_counterfactuals_at_any_step(lander_assets):
     assert set(branches["step"]) == {1}
 
 
+def test_counterfactuals_equal_tolerance_counts_near_ties_as_equal(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.number_input(key="cf_equal_tol").set_value(1e9).run()
+    at.button(key="cf_generate").click().run()
+    branches = ok(at).dataframe[0].value
+    assert set(branches["compared"]) == {"equal"}
+
+
 @pytest.mark.slow
 def test_counterfactuals_at_the_top_m_critical_steps(lander_assets):
     at = ok(goto(app().run(), "counterfactuals"))

@@ -56,13 +56,18 @@ with right:
                                       key="cf_samples", disabled=not stochastic))
         seed = int(st.number_input("Seed for sampling", min_value=0, value=0, step=1, key="cf_seed",
                                    disabled=not stochastic))
+        equal_tol = float(st.number_input(
+            "Count returns this close to the original's as equal", min_value=0.0, value=1e-6, step=1.0,
+            format="%g", key="cf_equal_tol",
+            help="A trained LunarLander agent's alternatives often differ by a point or two; raise this to"
+                 " count such near-ties as equal."))
     n_alt = ctx.spec.n_actions - 1
     n_steps = top_m or 1
     st.metric("Branches to play", n_alt * min(n_steps, traj.length) * (samples if stochastic else 1))
 
 config = CounterfactualConfig(
     branch_steps=f"top:{top_m}" if top_m else (int(step),),
-    hold=hold, stochastic=stochastic, samples=samples if stochastic else 1, seed=seed,
+    hold=hold, stochastic=stochastic, samples=samples if stochastic else 1, seed=seed, equal_tol=equal_tol,
 )
 focus = int(step) if not top_m else int(critical[0])
 key = cf_view.run_key(ctx, episode, config)
