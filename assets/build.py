@@ -1,14 +1,17 @@
 """Rebuild the bundled agents and datasets: train PPO per env, keep what the dashboard opens on.
 
-    python assets/build.py                 # all three envs (about 12 min each on 2 cores)
+    python assets/build.py                          # all three envs, seed 0
     python assets/build.py --env Acrobot-v1
-    python assets/build.py --rankings       # only the shipped rankings (after a change of metric code)
+    python assets/build.py --seeds 0,1,2 --jobs 2   # three seeds, two trainings at a time; seed 0 is bundled
+    python assets/build.py --rankings               # only the shipped rankings (after a change of metric code)
 
-Each run trains in ``runs/<env>/`` (gitignored) with the settings below and copies
-``agent.zip``, ``training.parquet``, ``frozen.parquet`` and ``manifest.json`` into
-``assets/<env>/``, then stores the ranking of each bundled dataset under the default metric in
-``assets/rankings/`` (keyed by content: the dashboard's first page reads it instead of loading
-torch and the agent). Then ``python assets/evaluate.py`` measures the agents (docs/ASSETS.md).
+Each run trains in ``runs/<env>/seed<S>/`` (gitignored) with the settings of ``PLAN`` and, for the
+first seed given, copies ``agent.zip``, ``training.parquet``, ``checkpoints.npz``,
+``frozen.parquet`` and ``manifest.json`` into ``assets/<env>/``, then stores the ranking of each
+bundled dataset under the default metric in ``assets/rankings/`` (keyed by content: the
+dashboard's first page reads it instead of loading torch and the agent). The other seeds stay in
+``runs/`` for the tables across seeds (docs/RESULTS.md). Then ``python assets/evaluate.py``
+measures the agents (docs/ASSETS.md).
 """
 
 from __future__ import annotations
@@ -18,33 +21,48 @@ import json
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# timesteps and record-every per env: the paper trained about 320k steps on Acrobot; LunarLander
-# with the Zoo's tuned PPO settings (xrl_core/training.py) lands reliably after about 1M.
+# Acrobot and LunarLanderContinuous follow the paper's recipe at its budgets (about 317k and 837k
+# steps; xrl_core/training.py, PRESETS["paper"]). LunarLander-v3 keeps the RL Zoo's tuned values
+# (PRESETS["zoo"]), which land reliably within 1M steps, so the two recipes can be compared.
+# record_every counts rollouts: the episodes that begin in every k-th rollout are recorded.
+# multi_seed: whether the seeds after the first are trained too (for the tables across seeds).
 PLAN = {
-    "Acrobot-v1": {"timesteps": 320_000, "record_every": 3},
-    "LunarLander-v3": {"timesteps": 1_000_000, "record_every": 5},
-    "LunarLanderContinuous-v3": {"timesteps": 1_000_000, "record_every": 5},
+    "Acrobot-v1": {"preset": "paper", "timesteps": 317_000, "record_every": 3, "multi_seed": True},
+    "LunarLander-v3": {"preset": "zoo", "timesteps": 1_000_000, "record_every": 5, "multi_seed": False},
+    "LunarLanderContinuous-v3": {"preset": "paper", "timesteps": 837_000, "record_every": 4, "multi_seed": True},
 }
-FILES = ("agent.zip", "training.parquet", "frozen.parquet", "manifest.json")
+FILES = ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json")
 
 
-def build(env_id: str, seed: int) -> None:
+def run_dir(env_id: str, seed: int) -> Path:
+    return ROOT / "runs" / env_id / f"seed{seed}"
+
+
+def train_run(env_id: str, seed: int) -> Path:
     plan = PLAN[env_id]
-    run_dir = ROOT / "runs" / env_id
-    cmd = [sys.executable, "-m", "xrl_core.cli.main", "train", env_id, "--timesteps", str(plan["timesteps"]),
-           "--seed", str(seed), "--record-every", str(plan["record_every"]), "--out", str(run_dir)]
+    out = run_dir(env_id, seed)
+    cmd = [sys.executable, "-m", "xrl_core.cli.main", "train", env_id, "--preset", plan["preset"],
+           "--timesteps", str(plan["timesteps"]), "--seed", str(seed), "--record-every", str(plan["record_every"]),
+           "--out", str(out)]
     print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "train.log", "w") as log:
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    print(f"done: {out}", flush=True)
+    return out
+
+
+def bundle(env_id: str, seed: int) -> None:
     dest = ROOT / "assets" / env_id
     dest.mkdir(parents=True, exist_ok=True)
     for name in FILES:
-        shutil.copy2(run_dir / name, dest / name)
-    print(f"copied {', '.join(FILES)} to {dest}", flush=True)
-    build_rankings(env_id)
+        shutil.copy2(run_dir(env_id, seed) / name, dest / name)
+    print(f"copied {', '.join(FILES)} of seed {seed} to {dest}", flush=True)
 
 
 def build_rankings(env_id: str) -> None:
@@ -67,14 +85,32 @@ def build_rankings(env_id: str) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", choices=list(PLAN), action="append", help="only these envs (repeatable)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default="0", help="training seeds, comma-separated; the first is bundled (default 0)")
+    p.add_argument("--jobs", type=int, default=1, help="trainings run at the same time (default 1)")
+    p.add_argument("--no-rankings", action="store_true", help="do not rebuild assets/rankings/ after bundling")
     p.add_argument("--rankings", action="store_true", help="only rebuild assets/rankings/ from the bundled files")
     args = p.parse_args()
+    envs = args.env or list(PLAN)
     if args.rankings:
         for old in (ROOT / "assets" / "rankings").glob("*.json"):
             old.unlink()
-    for env_id in args.env or PLAN:
-        build_rankings(env_id) if args.rankings else build(env_id, args.seed)
+        for env_id in envs:
+            build_rankings(env_id)
+        return 0
+    seeds = [int(s) for s in args.seeds.split(",")]
+    runs = [(e, s) for s in seeds for e in envs if s == seeds[0] or PLAN[e]["multi_seed"]]
+    # The bundled seed first (it is copied into assets/ as soon as it is done), then longest first.
+    runs.sort(key=lambda r: (r[1] != seeds[0], -PLAN[r[0]]["timesteps"]))
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        futures = {pool.submit(train_run, e, s): (e, s) for e, s in runs}
+        for future in as_completed(futures):
+            future.result()
+            env_id, seed = futures[future]
+            if seed == seeds[0]:
+                bundle(env_id, seed)
+    if not args.no_rankings:
+        for env_id in envs:
+            build_rankings(env_id)
     return 0
 
 

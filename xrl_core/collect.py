@@ -31,8 +31,12 @@ def run_episodes(
     batch: int = 16,
     progress: ProgressFn | None = None,
     collected_at_timestep: int = FROZEN_POLICY,
+    checkpoint_id: int | None = None,
 ) -> list[Trajectory]:
-    """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick."""
+    """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick.
+
+    ``checkpoint_id`` names the training checkpoint ``policy`` is, if it is one.
+    """
     rng = np.random.default_rng(rng_seed)
     out: list[Trajectory | None] = [None] * len(seeds)
     pending = list(range(len(seeds)))[::-1]
@@ -66,6 +70,8 @@ def run_episodes(
                         truncated=bool(truncated),
                         collected_at_timestep=collected_at_timestep,
                         policy="deterministic" if deterministic else "stochastic",
+                        checkpoint_ids=() if checkpoint_id is None else (int(checkpoint_id),),
+                        checkpoint_starts=() if checkpoint_id is None else (0,),
                     )
                     del live[s]
                     done_count += 1
@@ -99,24 +105,40 @@ def collect(
 
 @dataclass
 class EpisodeSink:
-    """Shared by every recorder of one training run: the clock, the id counter, the episodes."""
+    """Shared by every recorder of one training run: the clock, the rollout, the id counter, the episodes.
+
+    Episodes are recorded when they begin in a recorded rollout (every ``record_every``-th), so
+    only those rollouts' checkpoints (and the next one, for episodes that run across a rollout
+    boundary) need saving; ``needed`` collects the checkpoint ids the recorded episodes name.
+    """
 
     record_every: int = 1
     timestep: int = 0
+    rollout: int = -1  # the training rollout being collected (the checkpoint id of the acting weights)
     next_index: int = 0
     episodes: list[Trajectory] = field(default_factory=list)
+    needed: set[int] = field(default_factory=set)
 
-    def claim(self) -> tuple[int, bool]:
+    def claim(self) -> int:
         index = self.next_index
         self.next_index += 1
-        return index, index % self.record_every == 0
+        return index
+
+    @property
+    def recording(self) -> bool:
+        return self.rollout >= 0 and self.rollout % self.record_every == 0
+
+    def add(self, traj: Trajectory) -> None:
+        self.episodes.append(traj)
+        self.needed.update(int(i) for i in traj.checkpoint_ids)
 
 
 def make_recorder(env, sink: EpisodeSink, seed: int):
-    """Wrap ``env`` so every (or every k-th) episode is recorded with an explicit reset seed.
+    """Wrap ``env`` so the episodes that begin in recorded rollouts are kept with an explicit reset seed.
 
     A reset without a seed (SB3's auto-reset) draws one from this recorder's own generator and
-    passes it to the env, so each recorded episode replays from its seed and actions.
+    passes it to the env, so each recorded episode replays from its seed and actions. Each step
+    notes the rollout (checkpoint) whose weights chose its action.
     """
     import gymnasium as gym
 
@@ -130,32 +152,43 @@ def make_recorder(env, sink: EpisodeSink, seed: int):
             if seed is None:
                 seed = int(self._rng.integers(0, TRAIN_SEED_LIMIT))
             obs, info = self.env.reset(seed=int(seed), options=options)
-            index, keep = sink.claim()
-            self._buf = (index, int(seed), sink.timestep, [obs], [], []) if keep else None
+            # Whether to keep it is decided at its first step: SB3 resets inside the last step of
+            # the previous episode, possibly one rollout before the first action is chosen.
+            self._buf = {"index": sink.claim(), "seed": int(seed), "t0": sink.timestep, "obs": [obs], "act": [],
+                         "rew": [], "ids": [], "starts": [], "keep": None}
             return obs, info
 
         def step(self, action):
             obs, reward, terminated, truncated, info = self.env.step(action)
-            if self._buf is not None:
-                index, ep_seed, t0, obs_l, act_l, rew_l = self._buf
-                obs_l.append(obs)
-                act_l.append(np.array(action, copy=True))
-                rew_l.append(float(reward))
+            buf = self._buf
+            if buf is not None and buf["keep"] is None:
+                buf["keep"] = sink.recording
+                buf["t0"] = sink.timestep
+            if buf is not None and buf["keep"]:
+                if not buf["ids"] or buf["ids"][-1] != sink.rollout:
+                    buf["ids"].append(int(sink.rollout))
+                    buf["starts"].append(len(buf["act"]))
+                buf["obs"].append(obs)
+                buf["act"].append(np.array(action, copy=True))
+                buf["rew"].append(float(reward))
                 if terminated or truncated:
-                    sink.episodes.append(
+                    sink.add(
                         Trajectory(
-                            episode_id=index,
-                            seed=ep_seed,
-                            observations=np.asarray(obs_l, dtype=np.float32),
-                            actions=np.asarray(act_l),
-                            rewards=np.asarray(rew_l, dtype=np.float64),
+                            episode_id=buf["index"],
+                            seed=buf["seed"],
+                            observations=np.asarray(buf["obs"], dtype=np.float32),
+                            actions=np.asarray(buf["act"]),
+                            rewards=np.asarray(buf["rew"], dtype=np.float64),
                             terminated=bool(terminated),
                             truncated=bool(truncated),
-                            collected_at_timestep=int(t0),
+                            collected_at_timestep=int(buf["t0"]),
                             policy="stochastic",
+                            checkpoint_ids=tuple(buf["ids"]),
+                            checkpoint_starts=tuple(buf["starts"]),
                         )
                     )
-                    self._buf = None
+            if terminated or truncated:
+                self._buf = None
             return obs, reward, terminated, truncated, info
 
     return EpisodeRecorder(env)

@@ -1,6 +1,6 @@
 """Trajectory datasets: one Parquet file per dataset, one row per episode.
 
-Schema (version 1), one row per episode:
+Schema (version 2), one row per episode:
 
 =========================  ==========================  ===========================================
 column                     Arrow type                  meaning
@@ -19,11 +19,18 @@ collected_at_timestep      int64                       training timestep at the 
 policy                     string                      "stochastic" (sampled, e.g. training
                                                        rollouts) or "deterministic"; optional
                                                        on read ("unknown" when absent)
+checkpoint_ids             list<int64>                 (v2) the training checkpoints that played
+                                                       the episode; empty when none is known
+checkpoint_starts          list<int64>                 (v2) the step from which each of them acted
 =========================  ==========================  ===========================================
+
+Version 2 added the checkpoint columns and the ``checkpoints`` metadata entry
+(``{"file": "checkpoints.npz", "run_id": ...}``, see :mod:`xrl_core.checkpoints`); version 1
+files still load, with no checkpoints.
 
 File metadata under the key ``xrl`` (JSON): ``schema_version``, ``env_id``, ``kind``
 ("training", "frozen" or "collected"), ``obs_dim``, ``action_kind``, ``action_dim``,
-``gymnasium_version``, ``sb3_version``, ``xrl_version``, ``agent_sha256`` and free ``extra``.
+``gymnasium_version``, ``sb3_version``, ``xrl_version``, ``agent_sha256``, ``checkpoints`` and free ``extra``.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from xrl_core.errors import DatasetError, TrajectoryNotFoundError
 from xrl_core.io import atomic_path, check_writable
 from xrl_core.trajectory import Trajectory
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 METADATA_KEY = b"xrl"
 COLUMNS = (
     "episode_id",
@@ -80,6 +87,11 @@ class Dataset:
     extra: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)  # as read from a file; rebuilt on save
     path: Path | None = None
+    checkpoints: dict | None = None  # {"file": name beside the dataset, "run_id": ...} of a training run
+
+    @property
+    def has_checkpoints(self) -> bool:
+        return bool(self.checkpoints) and any(t.checkpoint_ids for t in self.trajectories)
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -174,6 +186,8 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
             "length": pa.array([t.length for t in trajs], pa.int64()),
             "collected_at_timestep": pa.array([t.collected_at_timestep for t in trajs], pa.int64()),
             "policy": pa.array([t.policy for t in trajs], pa.string()),
+            "checkpoint_ids": pa.array([list(t.checkpoint_ids) for t in trajs], pa.list_(pa.int64())),
+            "checkpoint_starts": pa.array([list(t.checkpoint_starts) for t in trajs], pa.list_(pa.int64())),
         }
     )
     meta = {
@@ -184,6 +198,7 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
         "action_kind": spec.action_kind,
         "action_dim": action_dim,
         "agent_sha256": dataset.agent_sha256,
+        "checkpoints": dataset.checkpoints,
         **library_versions(),
         "extra": dataset.extra,
     }
@@ -260,6 +275,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
 
     path = Path(path)
     meta = read_metadata(path)
+    version = int(meta["schema_version"])
     file_env = meta.get("env_id")
     if env_id is not None and file_env != env_id:
         raise DatasetError(
@@ -299,6 +315,11 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         rew_all = rew_values.to_numpy(zero_copy_only=False).astype(np.float64)
         cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS if c not in ("observations", "actions", "rewards")}
         policies = table.column("policy").to_pylist() if "policy" in table.column_names else ["unknown"] * n
+        if version >= 2:
+            ckpt_ids = table.column("checkpoint_ids").to_pylist()
+            ckpt_starts = table.column("checkpoint_starts").to_pylist()
+        else:
+            ckpt_ids = ckpt_starts = [[]] * n
     except DatasetError:
         raise
     except Exception as exc:
@@ -320,8 +341,8 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
             raise DatasetError(f"{path}: episode {ep}'s return does not equal the sum of its rewards; the file is corrupt")
         if not spec.is_continuous and len(acts) and (acts.min() < 0 or acts.max() >= spec.n_actions):
             raise DatasetError(f"{path}: episode {ep} has actions outside 0..{spec.n_actions - 1}")
-        trajectories.append(
-            Trajectory(
+        try:
+            traj = Trajectory(
                 episode_id=ep,
                 seed=int(cols["seed"][i]),
                 observations=obs,
@@ -331,8 +352,12 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
                 truncated=bool(cols["truncated"][i]),
                 collected_at_timestep=int(cols["collected_at_timestep"][i]),
                 policy=str(policies[i] or "unknown"),
+                checkpoint_ids=tuple(int(x) for x in ckpt_ids[i] or ()),
+                checkpoint_starts=tuple(int(x) for x in ckpt_starts[i] or ()),
             )
-        )
+        except (ValueError, TypeError) as exc:
+            raise DatasetError(f"{path}: {exc}; the file is corrupt") from None
+        trajectories.append(traj)
     if len({t.episode_id for t in trajectories}) != n:
         raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
     return Dataset(
@@ -343,7 +368,17 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         extra=meta.get("extra", {}),
         metadata=meta,
         path=path,
+        checkpoints=_checkpoint_meta(path, meta.get("checkpoints")),
     )
+
+
+def _checkpoint_meta(path: Path, value) -> dict | None:
+    if value is None:
+        return None
+    if not (isinstance(value, dict) and isinstance(value.get("file"), str) and isinstance(value.get("run_id"), str)
+            and Path(value["file"]).name == value["file"]):
+        raise DatasetError(f"{path}: the checkpoints entry of its metadata is malformed; the file is corrupt")
+    return {"file": value["file"], "run_id": value["run_id"]}
 
 
 _OBS_DIMS: dict[str, int] = {}

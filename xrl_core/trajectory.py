@@ -26,6 +26,10 @@ class Trajectory:
     truncated: bool
     collected_at_timestep: int = FROZEN_POLICY
     policy: str = "unknown"  # "stochastic" (sampled actions, e.g. training rollouts) or "deterministic"
+    # The training checkpoints that played it: checkpoint_ids[i] chose the actions from step
+    # checkpoint_starts[i] on (the weights change between rollouts, so a long episode may span two).
+    checkpoint_ids: tuple[int, ...] = ()
+    checkpoint_starts: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         T = len(self.actions)
@@ -36,6 +40,18 @@ class Trajectory:
             )
         if self.rewards.shape != (T,):
             raise ValueError(f"episode {self.episode_id}: rewards shape {self.rewards.shape}, expected ({T},)")
+        ids, starts = tuple(self.checkpoint_ids), tuple(self.checkpoint_starts)
+        if len(ids) != len(starts) or (starts and (starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:]))
+                                                   or starts[-1] >= max(T, 1))):
+            raise ValueError(f"episode {self.episode_id}: checkpoint starts {starts} do not fit {len(ids)} checkpoints"
+                             f" over {T} steps")
+
+    def checkpoint_at(self, t: int) -> int | None:
+        """The checkpoint that chose action a_t, or None when the episode names none."""
+        if not self.checkpoint_ids:
+            return None
+        i = int(np.searchsorted(np.asarray(self.checkpoint_starts), int(t), side="right")) - 1
+        return int(self.checkpoint_ids[max(i, 0)])
 
     @property
     def length(self) -> int:

@@ -37,7 +37,12 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json")
-    p.add_argument("--record-every", type=int, default=1, metavar="K", help="record every K-th training episode")
+    p.add_argument("--preset", default="paper", metavar="NAME",
+                   help="training recipe: paper (SB3 PPO defaults, 1 env, the training rollouts recorded; default)"
+                        " or zoo (RL Zoo's tuned PPO, 16 envs, plus deterministic episodes every 50k steps)")
+    p.add_argument("--record-every", type=int, default=1, metavar="K",
+                   help="record the episodes that begin in every K-th rollout (default 1: all); the weights of"
+                        " those rollouts are saved in checkpoints.npz")
     p.add_argument("--frozen-episodes", type=int, default=100, metavar="N",
                    help="episodes of the final agent for frozen.parquet (0: none)")
     p.add_argument("--eval-episodes", type=int, default=20, metavar="N",
@@ -131,8 +136,9 @@ def cmd_info(args) -> int:
 def cmd_train(args) -> int:
     from xrl_core.envs import get_env_spec
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.training import train
+    from xrl_core.training import get_preset, train
 
+    get_preset(args.preset)
     # Checked before training starts, so a bad value neither wastes a run nor leaves a half-filled --out.
     get_env_spec(args.env_id)
     for flag, value, least in (("--timesteps", args.timesteps, 1), ("--seed", args.seed, 0),
@@ -144,6 +150,7 @@ def cmd_train(args) -> int:
         result = train(
             args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,
             frozen_episodes=args.frozen_episodes, eval_episodes=args.eval_episodes, progress=update,
+            preset=args.preset,
         )
     m = result.manifest
     ev = m.get("final_evaluation") or {}
