@@ -114,9 +114,20 @@ def test_summary_counts_on_a_hand_built_case():
     assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text and "better" in text
     all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
     assert "best available" in verdict(original, branches[:1], all_worse, spec)
-    assert "Note" not in text  # no training step recorded: nothing to warn about
-    during_training = {**original, "collected_at_timestep": 5000}
-    assert "played at training step 5000" in verdict(during_training, branches, s, spec)
+    assert "played by" not in text  # nobody named: nothing said
+    assert verdict(original, branches, s, spec, "Branches are played by X.").endswith(" Branches are played by X.")
+
+
+def test_policy_record_warns_when_the_loaded_agent_branches_a_training_episode(lander):
+    import dataclasses
+
+    from xrl_core.counterfactuals import policy_record
+
+    _, traj = lander
+    assert "improved since" not in policy_record(None, traj, [0])["description"]
+    during_training = dataclasses.replace(traj, collected_at_timestep=5000)
+    record = policy_record(None, during_training, [0])
+    assert record["kind"] == "agent" and "training step 5,000" in record["description"]
 
 
 def test_branch_step_parsing_and_bad_input(lander):

@@ -6,14 +6,13 @@ the agent's policy plays until the episode terminates or reaches the env's time 
 from the episode's start. Each branch is restored to the exact state at t through
 :mod:`xrl_core.replay` and checked against the recorded observation.
 
-Speed: all branches of a worker run in lockstep, one batched policy call per tick for every live
-branch, and the branches are split over worker processes (``os.fork``, so workers share the loaded
-agent without reloading it).
+Who plays the branches is a choice (:mod:`xrl_core.policies`): by default the policy that played
+the episode (its training checkpoint), else the loaded agent. The branches run on the lockstep
+engine of :mod:`xrl_core.rollouts`.
 """
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -23,8 +22,9 @@ import numpy as np
 from xrl_core.agents import Agent
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
-from xrl_core.replay import check_step, restore_state
-from xrl_core.trajectory import FROZEN_POLICY, Trajectory
+from xrl_core.replay import check_step
+from xrl_core.rollouts import BranchSpec, default_workers, run_branches  # noqa: F401  (default_workers: re-export)
+from xrl_core.trajectory import Trajectory
 
 ProgressFn = Callable[[int, int], None]
 ImportanceFn = Callable[[Trajectory], float]
@@ -173,6 +173,7 @@ class CounterfactualResult:
     elapsed_s: float = 0.0
     branch_env_steps: int = 0  # env steps simulated after the branch points (forced + policy)
     replay_env_steps: int = 0  # env steps spent restoring states by replay
+    played_by: dict = field(default_factory=dict)  # who played the branches (policy_record)
 
     def to_dict(self, with_actions: bool = False) -> dict:
         return {
@@ -188,6 +189,7 @@ class CounterfactualResult:
             "elapsed_s": self.elapsed_s,
             "branch_env_steps": self.branch_env_steps,
             "replay_env_steps": self.replay_env_steps,
+            "played_by": self.played_by,
         }
 
     @classmethod
@@ -204,174 +206,12 @@ class CounterfactualResult:
                 )
             )
         fields = {k: d[k] for k in ("env_id", "episode_id", "seed", "original", "summary", "verdict", "config",
-                                    "branch_steps", "elapsed_s", "branch_env_steps", "replay_env_steps")}
+                                    "branch_steps", "elapsed_s", "branch_env_steps", "replay_env_steps",
+                                    "played_by")}
         return cls(branches=branches, **fields)
 
     def branches_at(self, step: int) -> list[Branch]:
         return [b for b in self.branches if b.step == step]
-
-
-# -- the engine --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Job:
-    index: int
-    step: int
-    action_index: int
-    sample: int
-
-
-def _branch_noise_seed(seed: int, job: _Job) -> list[int]:
-    # One generator per branch, so a sampled branch does not depend on batching or worker count.
-    return [int(seed), job.step, job.action_index, job.sample]
-
-
-def _run_jobs(agent: Agent, traj: Trajectory, jobs: Sequence[_Job], config: CounterfactualConfig,
-              progress: ProgressFn | None = None, batch: int = 256) -> list[dict]:
-    """Run branches in lockstep, at most ``batch`` live at once. Returns raw results per job."""
-    spec = agent.spec
-    results: list[dict] = []
-    pending = list(jobs)[::-1]
-    live: list[dict] = []
-    done = 0
-    while pending or live:
-        while pending and len(live) < batch:
-            job = pending.pop()
-            env, obs = restore_state(traj, job.step, spec.id)
-            live.append({"job": job, "env": env, "obs": obs, "acts": [], "rews": [], "obs_l": [],
-                         "forced": 0, "rng": np.random.default_rng(_branch_noise_seed(config.seed, job)),
-                         "terminated": False, "truncated": False})
-        # Forced actions first (no policy call), then one batched call for the rest.
-        policy_rows = [b for b in live if b["forced"] >= config.hold]
-        if policy_rows:
-            obs_batch = _pad_rows(np.stack([b["obs"] for b in policy_rows]), batch)
-            noise = None
-            if config.stochastic:
-                if spec.is_continuous:
-                    dim = spec.action_grid.shape[1]
-                    noise = np.stack([b["rng"].standard_normal(dim) for b in policy_rows])
-                else:
-                    noise = np.array([b["rng"].random() for b in policy_rows])
-                noise = _pad_rows(noise, batch)
-            chosen = agent.act(obs_batch, deterministic=not config.stochastic, noise=noise)[: len(policy_rows)]
-            if not spec.is_continuous:
-                chosen = chosen.tolist()  # plain ints: the env's action check is cheaper for them
-            for b, a in zip(policy_rows, chosen):
-                b["next"] = a
-        still = []
-        for b in live:
-            if b["forced"] < config.hold:
-                action = spec.env_action(b["job"].action_index)
-                b["forced"] += 1
-            else:
-                action = b.pop("next")
-            obs, reward, terminated, truncated, _ = b["env"].step(action)
-            b["acts"].append(action)
-            b["rews"].append(float(reward))
-            b["obs_l"].append(obs)
-            b["obs"] = obs
-            if terminated or truncated:
-                b["env"].close()
-                b["terminated"], b["truncated"] = bool(terminated), bool(truncated)
-                results.append({"job": b["job"], "acts": np.asarray(b["acts"]), "rews": np.asarray(b["rews"]),
-                                "obs": np.asarray(b["obs_l"], dtype=np.float32),
-                                "terminated": b["terminated"], "truncated": b["truncated"]})
-                done += 1
-                if progress:
-                    progress(done, len(jobs))
-            else:
-                still.append(b)
-        live = still
-    return results
-
-
-def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
-    """Pad a batch to a fixed number of rows.
-
-    A matrix product's rounding can depend on the batch size, which would make a branch depend on
-    how many other branches are live; with a fixed size every tick runs the same kernel.
-    """
-    if len(x) >= rows:
-        return x
-    pad = np.zeros((rows - len(x),) + x.shape[1:], dtype=x.dtype)
-    return np.concatenate([x, pad])
-
-
-def _worker(agent, traj, jobs, config, conn) -> None:  # pragma: no cover - runs in a child process
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        out = _run_jobs(agent, traj, jobs, config, progress=lambda d, n: conn.send(("progress", d)))
-        conn.send(("done", out))
-    except BaseException as exc:  # the parent re-raises it
-        conn.send(("error", exc))
-    finally:
-        conn.close()
-        os._exit(0)
-
-
-def _run_parallel(agent, traj, jobs, config, workers: int, progress: ProgressFn | None) -> list[dict]:
-    import multiprocessing as mp
-
-    # Interleave by step so each worker gets short and long prefixes alike.
-    shards = [jobs[i::workers] for i in range(workers)]
-    ctx = mp.get_context("fork")
-    procs, conns = [], []
-    for shard in shards:
-        parent, child = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_worker, args=(agent, traj, shard, config, child), daemon=True)
-        p.start()
-        child.close()
-        procs.append(p)
-        conns.append(parent)
-    done_per = [0] * workers
-    results: list[dict] = []
-    open_conns = dict(enumerate(conns))
-    error = None
-    from multiprocessing.connection import wait
-
-    while open_conns:
-        for conn in wait(list(open_conns.values())):
-            i = next(k for k, c in open_conns.items() if c is conn)
-            try:
-                kind, payload = conn.recv()
-            except EOFError:
-                error = error or RuntimeError("a counterfactual worker died; rerun with workers=1 to see why")
-                del open_conns[i]
-                continue
-            if kind == "progress":
-                done_per[i] = payload
-                if progress:
-                    progress(sum(done_per), len(jobs))
-            elif kind == "done":
-                results.extend(payload)
-                del open_conns[i]
-            else:
-                error = payload
-                del open_conns[i]
-    for p in procs:
-        p.join(timeout=5)
-    if error is not None:
-        raise error
-    return results
-
-
-def _run_in_process(agent, traj, jobs, config, progress):
-    import torch
-
-    # Small batches run faster on one thread than spread over busy cores.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _run_jobs(agent, traj, jobs, config, progress)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
 
 
 def generate_counterfactuals(
@@ -383,11 +223,13 @@ def generate_counterfactuals(
     original_importance: float | None = None,
     workers: int | None = None,
     progress: ProgressFn | None = None,
+    policies=None,
 ) -> CounterfactualResult:
     """Play every branch of ``traj`` under ``config`` and compare it with the original.
 
     ``step_importance`` (T,) is needed for ``branch_steps="top:M"``; ``importance_fn`` scores a
-    branch as a whole trajectory under the chosen metric.
+    branch as a whole trajectory under the chosen metric. ``policies`` (from
+    :func:`xrl_core.policies.resolve_policy_source`) says who plays the branches; None: ``agent``.
     """
     config.validate()
     spec = agent.spec
@@ -399,43 +241,37 @@ def generate_counterfactuals(
             f" {traj.observations.shape[1:]}; use the agent the dataset was collected for"
         )
     steps = resolve_branch_steps(traj, config.branch_steps, step_importance)
-    jobs: list[_Job] = []
-    for t in steps:
-        for k in alternative_indices(spec, traj.actions[t], config.alternatives):
-            for s in range(config.samples):
-                jobs.append(_Job(len(jobs), t, k, s))
+    specs = [BranchSpec.hold(t, k, config.hold, s)
+             for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
+             for s in range(config.samples)]
     started = time.perf_counter()
-    workers = default_workers() if workers is None else max(1, int(workers))
-    if workers > 1 and len(jobs) >= 4 * workers and hasattr(os, "fork"):
-        raw = _run_parallel(agent, traj, jobs, config, min(workers, len(jobs)), progress)
-    else:
-        raw = _run_in_process(agent, traj, jobs, config, progress)
-    raw.sort(key=lambda r: r["job"].index)
+    raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
+                       workers=workers, progress=progress)
 
     branches = []
     for r in raw:
-        job = r["job"]
-        t = job.step
-        actions = np.concatenate([np.asarray(traj.actions[:t]).reshape((t,) + np.shape(r["acts"])[1:]), r["acts"]])
-        rewards = np.concatenate([traj.rewards[:t], r["rews"]])
+        t, k = r.spec.step, r.spec.first_forced
+        actions = np.concatenate([np.asarray(traj.actions[:t]).reshape((t,) + np.shape(r.actions)[1:]), r.actions])
+        rewards = np.concatenate([traj.rewards[:t], r.rewards])
         ret = float(np.sum(rewards))
         branch = Branch(
-            step=t, action_index=job.action_index, action_name=spec.action_names[job.action_index],
-            action=_as_json_action(spec.env_action(job.action_index)), sample=job.sample,
-            actions=actions, rewards=rewards, terminated=r["terminated"], truncated=r["truncated"],
-            outcome=spec.outcome(r["terminated"], r["truncated"], float(rewards[-1])),
-            success=spec.is_success(ret, r["terminated"]),
+            step=t, action_index=k, action_name=spec.action_names[k],
+            action=_as_json_action(spec.env_action(k)), sample=r.spec.sample,
+            actions=actions, rewards=rewards, terminated=r.terminated, truncated=r.truncated,
+            outcome=spec.outcome(r.terminated, r.truncated, float(rewards[-1])),
+            success=spec.is_success(ret, r.terminated),
         )
         if importance_fn is not None:
             branch_traj = Trajectory(
                 episode_id=traj.episode_id, seed=traj.seed,
-                observations=np.concatenate([traj.observations[: t + 1], r["obs"]]),
-                actions=actions, rewards=rewards, terminated=r["terminated"], truncated=r["truncated"],
+                observations=np.concatenate([traj.observations[: t + 1], r.observations]),
+                actions=actions, rewards=rewards, terminated=r.terminated, truncated=r.truncated,
                 collected_at_timestep=traj.collected_at_timestep,
             )
             branch.importance = float(importance_fn(branch_traj))
         branches.append(branch)
     elapsed = time.perf_counter() - started
+    played_by = policy_record(policies, traj, steps)
 
     original = {
         "return": traj.episode_return,
@@ -452,11 +288,31 @@ def generate_counterfactuals(
     summary = contrastive_summary(original, branches, spec, config.equal_tol)
     return CounterfactualResult(
         env_id=spec.id, episode_id=traj.episode_id, seed=traj.seed, original=original, branches=branches,
-        summary=summary, verdict=verdict(original, branches, summary, spec), config=config.to_dict(),
-        branch_steps=steps, elapsed_s=round(elapsed, 3),
-        branch_env_steps=int(sum(len(r["acts"]) for r in raw)),
-        replay_env_steps=int(sum(r["job"].step for r in raw)) if spec.state_route == "replay" else 0,
+        summary=summary, verdict=verdict(original, branches, summary, spec, played_by["description"]),
+        config=config.to_dict(), branch_steps=steps, elapsed_s=round(elapsed, 3),
+        branch_env_steps=int(sum(r.length for r in raw)),
+        replay_env_steps=int(sum(r.spec.step for r in raw)) if spec.state_route == "replay" else 0,
+        played_by=played_by,
     )
+
+
+def policy_record(policies, traj: Trajectory, steps: Sequence[int]) -> dict:
+    """Who played the branches: kind, checkpoints and their training steps, and a sentence."""
+    if policies is None:
+        from xrl_core.trajectory import FROZEN_POLICY
+
+        text = ("Branches are played by the loaded agent." if traj.collected_at_timestep == FROZEN_POLICY else
+                f"Branches are played by the loaded agent, while this episode was played at training step"
+                f" {traj.collected_at_timestep:,}: 'better' also measures how much the agent improved since.")
+        return {"kind": "agent", "description": text, "checkpoints": [], "weights_sha256": []}
+    source = policies.source
+    ckpts = sorted({c for t in steps if (c := traj.checkpoint_at(t)) is not None}) if source.kind == "episode" else []
+    return {
+        "kind": source.kind,
+        "description": policies.describe(steps[0] if len(ckpts) > 1 else None),
+        "checkpoints": [{"id": c, "training_step": source.store.timestep(c)} for c in ckpts],
+        "weights_sha256": sorted({policies.key(t) for t in steps}),
+    }
 
 
 def _as_json_action(action):
@@ -485,8 +341,8 @@ def contrastive_summary(original: dict, branches: Sequence[Branch], spec: EnvSpe
     return summary
 
 
-def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: EnvSpec) -> str:
-    """One sentence a stakeholder can read."""
+def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: EnvSpec, played_by: str = "") -> str:
+    """One sentence a stakeholder can read, then who played the branches."""
     n = summary["total"]
     if n == 0:
         return "No alternative actions were tried."
@@ -495,12 +351,7 @@ def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: Env
     where = f"at {len(steps)} decision point{'s' if len(steps) != 1 else ''}"
     head = (f"Of {n} alternative path{'s' if n != 1 else ''} tried {where}, {worse} ({worse / n:.0%}) ended worse"
             f" than what the agent did, {equal} the same and {better} better (by total reward)")
-    note = ""
-    played_at = original.get("collected_at_timestep", FROZEN_POLICY)
-    if played_at is not None and played_at != FROZEN_POLICY:
-        # The branches follow the agent as it is now, not the policy that played the episode.
-        note = (f" Note: this episode was played at training step {played_at} and the branches follow the"
-                " final agent, so 'better' also shows how much the agent improved since.")
+    note = f" {played_by}" if played_by else ""
     if better == 0:
         return head + ": every deviation we tried would not have helped, so the agent's path was the best available here." + note
     best = max(branches, key=lambda b: b.episode_return)
@@ -528,14 +379,15 @@ def step_statistics(result: CounterfactualResult) -> list[dict]:
     return out
 
 
-def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfig, steps_key, metric_key) -> str:
+def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfig, steps_key, metric_key,
+                     policy_key=None) -> str:
     from xrl_core import __version__
     from xrl_core.cache import content_key
 
-    # "v2": results carry the training-step note in their verdict; older cached ones do not.
-    return content_key("counterfactuals-v2", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
+    # "v3": results name who played the branches (played_by).
+    return content_key("counterfactuals-v3", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
                        np.ascontiguousarray(traj.actions), np.ascontiguousarray(traj.observations[:1]),
-                       config.to_dict(), steps_key, metric_key)
+                       config.to_dict(), steps_key, metric_key, policy_key)
 
 
 def cached_counterfactuals(agent: Agent, traj: Trajectory, config: CounterfactualConfig = CounterfactualConfig(),
@@ -546,7 +398,12 @@ def cached_counterfactuals(agent: Agent, traj: Trajectory, config: Counterfactua
     steps_key = None
     if kwargs.get("step_importance") is not None:
         steps_key = np.asarray(kwargs["step_importance"], dtype=np.float64)
-    key = result_cache_key(agent, traj, config, steps_key, metric_key)
+    policies = kwargs.get("policies")
+    policy_key = None
+    if policies is not None:
+        steps = resolve_branch_steps(traj, config.branch_steps, kwargs.get("step_importance"))
+        policy_key = [policies.source.kind, sorted({policies.key(t) for t in steps})]
+    key = result_cache_key(agent, traj, config, steps_key, metric_key, policy_key)
     d = cached_json("counterfactuals", key,
                     lambda: generate_counterfactuals(agent, traj, config, **kwargs).to_dict(with_actions=True))
     return CounterfactualResult.from_dict(d, agent.spec)
