@@ -84,10 +84,11 @@ def save_checkpoints(path: str | os.PathLike, env_id: str, algorithm: str, run_i
 
 @dataclass
 class CheckpointStore:
-    """A loaded ``checkpoints.npz``: verified on open, weights read on demand."""
+    """A loaded ``checkpoints.npz``: every checkpoint read and checked against its checksum on open."""
 
     path: Path
     meta: dict
+    states: dict[int, dict[str, np.ndarray]]
 
     @property
     def run_id(self) -> str:
@@ -104,23 +105,32 @@ class CheckpointStore:
         return str(self.meta["sha256"][str(int(ckpt_id))])
 
     def state(self, ckpt_id: int) -> dict[str, np.ndarray]:
-        ckpt_id = int(ckpt_id)
-        if ckpt_id not in self.ids:
+        if int(ckpt_id) not in self.states:
             raise CheckpointError(f"{self.path} has no checkpoint {ckpt_id} (it holds {len(self.ids)});"
                                   " it belongs to another run: pass the run's own checkpoints.npz")
-        try:
-            with np.load(self.path, allow_pickle=False) as z:
-                state = {name: np.array(z[f"c{ckpt_id}/{name}"]) for name in self.meta["params"]}
-        except (KeyError, ValueError, OSError, zipfile.BadZipFile) as exc:
-            raise CheckpointError(f"{self.path}: checkpoint {ckpt_id} could not be read ({type(exc).__name__});"
-                                  " the file is corrupt: copy it again from the training run") from None
-        for name, shape in self.meta["params"].items():
-            if list(state[name].shape) != list(shape):
-                raise CheckpointError(f"{self.path}: checkpoint {ckpt_id} parameter {name} has the wrong shape")
-        if weights_sha256(state) != self.sha256(ckpt_id):
-            raise CheckpointError(f"{self.path}: checkpoint {ckpt_id} does not match its checksum; the file is"
-                                  " corrupt: copy it again from the training run")
-        return state
+        return self.states[int(ckpt_id)]
+
+
+def _read_states(path: Path, meta: dict) -> dict[int, dict[str, np.ndarray]]:
+    corrupt = f"{path}: the checkpoints could not be read whole; the file is corrupt: copy it again from the training run"
+    try:
+        ids = [int(i) for i in meta["ids"]]
+        params = {str(k): [int(x) for x in v] for k, v in meta["params"].items()}
+        if len(meta["timesteps"]) != len(ids) or set(meta["sha256"]) != {str(i) for i in ids}:
+            raise ValueError("ids, timesteps and checksums disagree")
+        states = {}
+        with np.load(path, allow_pickle=False) as z:
+            for i in ids:
+                states[i] = {name: np.array(z[f"c{i}/{name}"]) for name in params}
+    except (KeyError, ValueError, TypeError, AttributeError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise CheckpointError(f"{corrupt} ({type(exc).__name__})") from None
+    for i, state in states.items():
+        if any(list(state[name].shape) != shape or state[name].dtype != np.float32 for name, shape in params.items()):
+            raise CheckpointError(f"{path}: checkpoint {i} has parameters of the wrong shape; the file is corrupt")
+        if weights_sha256(state) != str(meta["sha256"][str(i)]):
+            raise CheckpointError(f"{path}: checkpoint {i} does not match its checksum; the file is corrupt:"
+                                  " copy it again from the training run")
+    return states
 
 
 def open_checkpoints(path: str | os.PathLike, env_id: str | None = None, run_id: str | None = None) -> CheckpointStore:
@@ -146,4 +156,4 @@ def open_checkpoints(path: str | os.PathLike, env_id: str | None = None, run_id:
     if run_id is not None and meta.get("run_id") != run_id:
         raise CheckpointError(f"{path} belongs to training run {meta.get('run_id')}, but the dataset was recorded"
                               f" by run {run_id}; pass that run's {FILE_NAME} (--checkpoints FILE)")
-    return CheckpointStore(path=path, meta=meta)
+    return CheckpointStore(path=path, meta=meta, states=_read_states(path, meta))

@@ -304,12 +304,19 @@ def policy_record(policies, traj: Trajectory, steps: Sequence[int]) -> dict:
         text = ("Branches are played by the loaded agent." if traj.collected_at_timestep == FROZEN_POLICY else
                 f"Branches are played by the loaded agent, while this episode was played at training step"
                 f" {traj.collected_at_timestep:,}: 'better' also measures how much the agent improved since.")
-        return {"kind": "agent", "description": text, "checkpoints": [], "weights_sha256": []}
+        return {"kind": "agent", "description": text, "short": "the loaded agent", "checkpoints": [],
+                "weights_sha256": []}
     source = policies.source
     ckpts = sorted({c for t in steps if (c := traj.checkpoint_at(t)) is not None}) if source.kind == "episode" else []
+    if ckpts:
+        short = ", ".join(f"checkpoint {c} (training step {source.store.timestep(c):,})" for c in ckpts)
+    else:
+        short = {"file": f"agent {source.other.path.name}" if source.other else "another agent"}.get(
+            source.kind, "the final agent")
     return {
         "kind": source.kind,
-        "description": policies.describe(steps[0] if len(ckpts) > 1 else None),
+        "short": short,
+        "description": policies.describe(steps),
         "checkpoints": [{"id": c, "training_step": source.store.timestep(c)} for c in ckpts],
         "weights_sha256": sorted({policies.key(t) for t in steps}),
     }

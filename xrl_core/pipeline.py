@@ -52,8 +52,13 @@ def explain(
     workers: int | None = None,
     aggregate: str = "mean",
     progress: ProgressFn | None = None,
+    policy=None,
 ) -> Explanation:
-    """Explain ``episode_id`` (default: the paper's pick among the top-k under ``metric``)."""
+    """Explain ``episode_id`` (default: the paper's pick among the top-k under ``metric``).
+
+    ``policy`` (a :class:`xrl_core.policies.PolicySource`) says who plays the branches; None: the
+    scorer's agent.
+    """
     spec = MetricSpec.parse(metric)
     scores = scores if scores is not None else scorer.score_dataset(spec, aggregate=aggregate)
     ranking = scores.ranking()
@@ -71,7 +76,7 @@ def explain(
     result = cached_counterfactuals(
         scorer.agent, traj, config, metric_key=metric_key, step_importance=own.importance,
         importance_fn=importance_fn, original_importance=own.trajectory_importance, workers=workers,
-        progress=progress,
+        progress=progress, policies=policy.for_trajectory(traj) if policy is not None else None,
     )
     return Explanation(metric=spec, scores=scores, episode_id=eid, selected_by_rule=chosen is not None, rank=rank,
                        result=result)

@@ -64,8 +64,8 @@ class BranchPolicies:
         """What identifies the acting weights, for cache keys."""
         return str(self.for_step(t).sha256)
 
-    def describe(self, t: int | None = None) -> str:
-        return self.source.describe(self.traj, t)
+    def describe(self, steps=None) -> str:
+        return self.source.describe(self.traj, steps)
 
 
 @dataclass
@@ -115,8 +115,8 @@ class PolicySource:
             self._loaded[ckpt] = checkpoint_agent(self.agent, self.store, ckpt)
         return self._loaded[ckpt]
 
-    def describe(self, traj: Trajectory, t: int | None = None) -> str:
-        """A plain sentence naming who plays the branches of ``traj`` (from step ``t``)."""
+    def describe(self, traj: Trajectory, steps=None) -> str:
+        """A plain sentence naming who plays the branches of ``traj`` (from ``steps``; default: all)."""
         played_in_training = traj.collected_at_timestep != FROZEN_POLICY
         if self.kind == "file":
             return f"Branches are played by another agent, {self.other.path.name}."
@@ -125,13 +125,16 @@ class PolicySource:
                 return (f"Branches are played by the final agent, while this episode was played at training step"
                         f" {traj.collected_at_timestep:,}: 'better' also measures how much the agent improved since.")
             return "Branches are played by the final agent, which also played this episode."
-        ckpt = traj.checkpoint_at(0 if t is None else t)
-        if ckpt is None:
+        steps = range(traj.length) if steps is None else steps
+        ckpts = sorted({c for t in steps if (c := traj.checkpoint_at(t)) is not None})
+        if not ckpts:
             return "Branches are played by the final agent, which also played this episode."
-        step = self.store.timestep(ckpt)
-        switch = f" from step {t}" if t is not None and len(traj.checkpoint_ids) > 1 else ""
-        return (f"Branches{switch} are played by the policy that played this episode: its training checkpoint"
-                f" {ckpt} (weights at training step {step:,}).")
+        if len(ckpts) == 1:
+            return (f"Branches are played by the policy that played this episode: its training checkpoint"
+                    f" {ckpts[0]} (weights at training step {self.store.timestep(ckpts[0]):,}).")
+        named = " and ".join(f"{c} (training step {self.store.timestep(c):,})" for c in ckpts)
+        return ("Branches are played by the policies that played this episode: from each branch step, the"
+                f" checkpoint that chose the action there (checkpoints {named}).")
 
     def summary(self) -> dict:
         return {"policy": self.kind, "checkpoints": str(self.store.path) if self.store else None,

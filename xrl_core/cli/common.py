@@ -37,6 +37,22 @@ def add_metric_options(p, metric: bool = True) -> None:
                    help="a Q-estimator parameter (repeatable), e.g. bins=8 or gamma=0.99")
 
 
+def add_policy_option(p: argparse.ArgumentParser) -> None:
+    from xrl_core.policies import POLICY_HELP
+
+    p.add_argument("--policy", metavar="episode|final|ZIP", help=POLICY_HELP)
+    p.add_argument("--checkpoints", metavar="FILE",
+                   help="the training run's checkpoints.npz (default: the one the dataset names, beside it)")
+
+
+def policy_source_arg(args, agent, dataset):
+    """The checked ``--policy`` choice for ``dataset`` (fails before any work)."""
+    from xrl_core.policies import resolve_policy_source
+
+    return resolve_policy_source(agent, dataset, getattr(args, "policy", None), getattr(args, "checkpoints", None),
+                                 trust=bool(getattr(args, "trust_agent", False)))
+
+
 def add_json_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
 

@@ -8,8 +8,10 @@ from xrl_core.cli.common import (
     add_env_options,
     add_json_option,
     add_metric_options,
+    add_policy_option,
     load_agent_arg,
     load_dataset_arg,
+    policy_source_arg,
     print_json,
     progress_bar,
 )
@@ -24,6 +26,7 @@ def register(sub) -> None:
     )
     add_env_options(p)
     add_metric_options(p)
+    add_policy_option(p)
     p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to explain (default: the paper's pick)")
     p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
     p.add_argument("--branch-steps", default="all", metavar="all|top:M|t1,t2,...", help="branch points (default all)")
@@ -104,9 +107,11 @@ def cmd_explain(args) -> int:
         alternative_indices(spec, spec.env_action(0), config.alternatives)  # raises on an index out of range
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
+    policy = policy_source_arg(args, agent, dataset)
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
+        policy.check(traj)
         if isinstance(config.branch_steps, tuple):
             resolve_branch_steps(traj, config.branch_steps)
     explanations = {}
@@ -116,7 +121,7 @@ def cmd_explain(args) -> int:
         with progress_bar(0, f"branching ({metric.label})", unit="branch") as update:
             ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
                          branch_importance=False if args.no_branch_importance else None, workers=args.workers,
-                         aggregate=args.aggregate, progress=update)
+                         aggregate=args.aggregate, progress=update, policy=policy)
         explanations[ex.metric.label] = ex
     if args.json:
         payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from xrl_core.cli.common import add_env_options, load_agent_arg, load_dataset_arg, progress_bar
+from xrl_core.cli.common import add_env_options, add_policy_option, load_agent_arg, load_dataset_arg, policy_source_arg, progress_bar
 from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
 
 OUTPUT_SUFFIXES = (".mp4", ".gif", ".png")
@@ -20,6 +20,7 @@ def register(sub) -> None:
         " or reaches the env's time limit), side by side, starting a few steps before T.",
     )
     add_env_options(p)
+    add_policy_option(p)
     p.add_argument("--trajectory", required=True, type=int, metavar="EPISODE_ID", help="episode id in the dataset")
     p.add_argument("--step", required=True, type=int, metavar="T", help="the branch step (or the frame for .png)")
     p.add_argument("--actions", default="all", metavar="all|A1,A2",
@@ -116,19 +117,20 @@ def cmd_render(args) -> int:
     if kind == "mp4":
         require_ffmpeg()  # before the branches are played, not after
     agent = load_agent_arg(args)
+    policies = policy_source_arg(args, agent, dataset).for_trajectory(traj)
     config = CounterfactualConfig(branch_steps=(step,), alternatives=alternatives, hold=args.hold)
     n_alt = spec.n_actions - 1 if alternatives == "all" else len(alternatives)
     with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
-        result = cached_counterfactuals(agent, traj, config, progress=update)
+        result = cached_counterfactuals(agent, traj, config, progress=update, policies=policies)
     paths = counterfactual_paths(result, traj, step)
     taken = spec.action_names[spec.grid_index(traj.actions[step])]
     paths[0] = as_render_path(paths[0], label=f"original (agent: {taken})")
     title = f"{args.env} · episode {traj.episode_id} · forced at step {step}" + (
-        f" for {args.hold} steps" if args.hold > 1 else "")
+        f" for {args.hold} steps" if args.hold > 1 else "") + f" · branches: {result.played_by.get('short', 'agent')}"
     # The video's frame count is known once it is planned; the callback sets it.
     with progress_bar(None, "rendering", unit="frame", quiet=args.quiet) as update:
         out = compose_grid_video(args.env, paths, step, args.out, fps=args.fps, panel_scale=args.scale,
                                  title=title, lead_in=args.lead_in, progress=update)
-    print(f"wrote {out}: {len(paths)} panels (original + {len(paths) - 1} branches from step {step})",
-          file=sys.stderr)
+    print(f"wrote {out}: {len(paths)} panels (original + {len(paths) - 1} branches from step {step}). "
+          f"{result.played_by['description']}", file=sys.stderr)
     return 0
