@@ -29,8 +29,25 @@ class CFEntry:
     elapsed_s: float = 0.0
 
 
-def run_key(ctx: state.Context, episode_id: int, config: CounterfactualConfig) -> str:
-    return json.dumps([ctx.agent_key, ctx.dataset_key, int(episode_id), config.to_dict(), ctx.choice_json], sort_keys=True)
+POLICY_LABELS = {"episode": "the policy that played the episode", "final": "the final agent"}
+POLICY_HELP = ("A counterfactual asks: had this agent acted otherwise here, would it have done better? For an episode"
+               " recorded during training, 'this agent' is the training checkpoint that played it. The final agent"
+               " answers another question: how much better the agent has become since.")
+
+
+def policy_choice(ctx: state.Context) -> str:
+    """The toggle of who plays the branches (shared by every page that branches, through its key)."""
+    if not ctx.dataset.has_checkpoints:
+        st.caption(":material/smart_toy: Branches are played by the loaded agent: this dataset names no training"
+                   " checkpoints.")
+        return "final"
+    return st.radio("Branches played by", list(POLICY_LABELS), format_func=POLICY_LABELS.get, horizontal=True,
+                    key="branch_policy", help=POLICY_HELP)
+
+
+def run_key(ctx: state.Context, episode_id: int, config: CounterfactualConfig, policy: str = "final") -> str:
+    return json.dumps([ctx.agent_key, ctx.dataset_key, int(episode_id), config.to_dict(), ctx.choice_json, policy],
+                      sort_keys=True)
 
 
 def stored(key: str) -> CFEntry | None:
@@ -52,7 +69,7 @@ def last_entry() -> CFEntry | None:
     return stored(key) if key else None
 
 
-def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step: int) -> CFEntry:
+def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step: int, policy: str = "final") -> CFEntry:
     """Play the branches (with a progress bar), then render the video at ``focus_step``.
 
     Goes through :func:`xrl_core.pipeline.explain`, as ``xrl explain`` does, so both share one disk cache.
@@ -67,12 +84,14 @@ def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
 
         with state.user_errors(where=st):
+            source = state.policy_source(ctx, policy)
             result = explain_pipeline(ctx.scorer, ctx.choice.metric, episode_id=traj.episode_id, config=config,
-                                      top_k=ctx.selection.top_k, scores=ctx.scores, progress=on_branch).result
+                                      top_k=ctx.selection.top_k, scores=ctx.scores, progress=on_branch,
+                                      policy=source).result
         bar.progress(1.0, text=f"{len(result.branches)} alternative paths played to the end")
         if focus_step not in result.branch_steps:
             focus_step = result.branch_steps[0]
-        entry = CFEntry(run_key(ctx, traj.episode_id, config), traj.episode_id, focus_step, result)
+        entry = CFEntry(run_key(ctx, traj.episode_id, config, policy), traj.episode_id, focus_step, result)
         render_video(ctx, traj, entry, focus_step)
         entry.elapsed_s = time.perf_counter() - started
         status.update(label=f"Counterfactuals and video ready in {entry.elapsed_s:.1f} s", state="complete",
@@ -108,9 +127,13 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
         step = st.selectbox("Video of the branches from step", steps, index=steps.index(entry.focus_step), key=key,
                             help="Each branch step has its own side-by-side video; it is rendered when first shown.")
     path = render_video(ctx, traj, entry, step)
+    played_by = entry.result.played_by or {}
+    if played_by.get("short"):
+        st.markdown(f":material/smart_toy: **Branches played by {played_by['short']}**")
     st.video(path, format="video/mp4", width=VIDEO_WIDTH)
     st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "
-               "Each panel shows the step, the return so far and, at the end, how it ended.")
+               "Each panel shows the step, the return so far and, at the end, how it ended. "
+               + played_by.get("description", ""))
 
 
 def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> None:

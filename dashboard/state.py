@@ -18,6 +18,7 @@ from pathlib import Path
 import streamlit as st
 
 from xrl_core import explain
+from xrl_core.checkpoints import CheckpointError
 from xrl_core.envs import ENVS, get_env_spec
 from xrl_core.errors import (
     AgentLoadError,
@@ -59,6 +60,9 @@ HINTS: list[tuple[type, str]] = [
     (SpaceMismatchError, "Pick the environment the agent was trained on in the sidebar, or upload an agent for this one."),
     (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save() (PPO, A2C or DQN)."),
     (TrajectoryNotFoundError, "Pick an episode from the Ranked trajectories page; ids are listed there."),
+    # Before DatasetError, its base class, so the more precise hint wins.
+    (CheckpointError, "Choose 'the final agent' to play the branches, or keep the training run's checkpoints.npz"
+                      " beside its dataset."),
     (DatasetError, "Use a Parquet dataset written by `xrl collect` or collected on the Bring your own page."),
     (AssetNotFoundError, "Choose another dataset in the sidebar, or rebuild the bundled assets (docs/ASSETS.md)."),
     (StepOutOfRangeError, "Choose a step between 0 and the trajectory's length minus one."),
@@ -69,6 +73,7 @@ HINTS: list[tuple[type, str]] = [
     (MissingDependencyError, "Install the package named above into the app's Python environment."),
     (UnsupportedFormatError, "Use one of the formats listed above."),
 ]
+
 
 
 def hint_for(exc: BaseException) -> str:
@@ -133,6 +138,27 @@ def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: st
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
+@st.cache_resource(show_spinner=False, max_entries=8)
+def cached_policy_source(_agent, _dataset, agent_key: str, dataset_key: str, checkpoints_key: str, choice: str):
+    """Who plays the branches (xrl_core.policies), checked against the dataset once per choice."""
+    from xrl_core.policies import resolve_policy_source
+
+    return resolve_policy_source(_agent, _dataset, choice)
+
+
+def policy_source(ctx: Context, choice: str | None):
+    """The checked policy choice for the context's dataset; None: the default (episode where it can)."""
+    from xrl_core.checkpoints import FILE_NAME
+
+    checkpoints_key = "none"
+    if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
+        path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)
+        if path.exists():
+            checkpoints_key = file_sha256(str(path), *_stat(str(path)))
+    return cached_policy_source(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key, checkpoints_key,
+                                choice or ("episode" if ctx.dataset.has_checkpoints else "final"))
+
+
 def file_sha256(path: str, mtime_ns: int, size: int) -> str:
     from xrl_core.io import file_sha256 as sha
 

@@ -36,7 +36,7 @@ def tiny_assets(tiny_run, tmp_path_factory):
         if not folder.exists():
             run = tiny_run(env_id)
             folder.mkdir()
-            for name in ("agent.zip", "training.parquet", "frozen.parquet", "manifest.json"):
+            for name in ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json"):
                 src = run.out_dir / name
                 if src.exists():
                     shutil.copy(src, folder / name)
@@ -240,6 +240,28 @@ def test_counterfactuals_at_a_critical_state(lander_assets):
     # It stays after a rerun that does not press the button.
     at.run()
     assert len(ok(at).get("video")) == 1
+
+
+def test_counterfactuals_say_which_policy_plays_and_the_toggle_switches_it(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    assert at.radio(key="branch_policy").value == "episode"  # the training data has checkpoints
+    at.button(key="cf_generate").click().run()
+    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative path" in m.value)
+    assert "the policy that played this episode: its training checkpoint" in verdict
+    assert "Branches played by checkpoint" in text(at)  # beside the video
+    at.radio(key="branch_policy").set_value("final").run()
+    at.button(key="cf_generate").click().run()
+    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative path" in m.value)
+    assert "played by the final agent" in verdict and "improved since" in verdict
+    assert "Branches played by the final agent" in text(at)
+
+
+def test_counterfactuals_on_data_without_checkpoints_name_the_loaded_agent(lander_assets):
+    at = app().run()
+    at.radio(key="dataset_source").set_value("frozen").run()
+    at = ok(goto(at, "counterfactuals"))
+    assert not at.get("radio") or all(r.key != "branch_policy" for r in at.radio)
+    assert "names no training checkpoints" in text(at)
 
 
 def test_counterfactuals_at_any_step(lander_assets):

@@ -70,13 +70,14 @@ config = CounterfactualConfig(
     hold=hold, stochastic=stochastic, samples=samples if stochastic else 1, seed=seed, equal_tol=equal_tol,
 )
 focus = int(step) if not top_m else int(critical[0])
-key = cf_view.run_key(ctx, episode, config)
+policy = cf_view.policy_choice(ctx)
+key = cf_view.run_key(ctx, episode, config, policy)
 clicked = st.button("Generate counterfactuals", type="primary", key="cf_generate", icon=":material/call_split:")
 entry = cf_view.stored(key)
 if clicked:
     with state.user_errors():
         config.validate()
-    entry = cf_view.generate(ctx, traj, config, focus)
+    entry = cf_view.generate(ctx, traj, config, focus, policy)
 if entry is None:
     st.info("Choose a state and press **Generate counterfactuals**. With the default options at one step this "
             f"plays {n_alt} alternative paths and renders them side by side.")

@@ -45,9 +45,10 @@ with text:
 
 st.markdown(f"**4. What would have happened otherwise.** We went back to exactly that moment, made the agent take "
             f"each of the other {spec.n_actions - 1} actions once, and let it carry on by itself.")
+policy = cf_view.policy_choice(ctx)
 config = CounterfactualConfig(branch_steps=(critical_step,))
-key = cf_view.run_key(ctx, traj.episode_id, config)
-entry = cf_view.stored(key) or cf_view.generate(ctx, traj, config, critical_step)
+key = cf_view.run_key(ctx, traj.episode_id, config, policy)
+entry = cf_view.stored(key) or cf_view.generate(ctx, traj, config, critical_step, policy)
 result = entry.result
 cf_view.show_video(ctx, traj, entry, "guided_video_step")
 for sentence in explain.what_if_sentences(result, spec, critical_step):
