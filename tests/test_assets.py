@@ -43,9 +43,44 @@ def test_training_dataset_spans_training_and_holds_good_and_bad(env_id):
     assert len(frozen) == 100 and all(t.collected_at_timestep == -1 for t in frozen.trajectories)
 
 
+@pytest.mark.parametrize("env_id", ENVS.names())
+def test_bundled_training_episodes_are_replayed_by_the_checkpoints_that_played_them(env_id):
+    """Every episode names bundled checkpoints; a deterministic one is reproduced exactly by its
+    checkpoint's mode, a sampled one's actions are all possible under its checkpoint."""
+    from xrl_core.collect import run_episodes
+    from xrl_core.policies import resolve_policy_source
+
+    b = bundled(env_id)
+    ds = load_dataset(b.dataset("training"), env_id=env_id)
+    source = resolve_policy_source(load_agent(b.agent, env_id), ds)
+    assert source.kind == "episode" and all(t.checkpoint_ids for t in ds.trajectories)
+    rng = np.random.default_rng(1)
+    det = [t for t in ds.trajectories if t.policy == "deterministic"]
+    for i in rng.choice(len(det), size=min(3, len(det)), replace=False) if det else []:
+        traj = det[int(i)]
+        again = run_episodes(source.for_trajectory(traj).for_step(0), env_id, [traj.seed], deterministic=True)[0]
+        assert np.array_equal(again.actions, traj.actions), traj.episode_id
+    sampled = [t for t in ds.trajectories if t.policy == "stochastic"]
+    spec = get_env_spec(env_id)
+    for i in rng.choice(len(sampled), size=3, replace=False):
+        traj = sampled[int(i)]
+        policies = source.for_trajectory(traj)
+        for t in range(0, traj.length, 25):
+            policy = policies.for_step(t)
+            if spec.is_continuous:  # a Gaussian's density is positive everywhere: check it is finite
+                import torch
+
+                with torch.no_grad():
+                    dist = policy.model.policy.get_distribution(policy._obs_tensor(traj.observations[t]))
+                    logp = dist.log_prob(torch.as_tensor(traj.actions[t:t + 1])).item()
+                assert np.isfinite(logp)
+            else:
+                assert policy.action_probs(traj.observations[t:t + 1])[0, int(traj.actions[t])] > 0
+
+
 def test_assets_stay_small():
     total = sum(f.stat().st_size for f in assets_root().rglob("*") if f.is_file())
-    assert total <= 30 * 2**20
+    assert total <= 40 * 2**20
 
 
 def test_missing_assets_name_the_rebuild_command(tmp_path, monkeypatch):

@@ -170,3 +170,34 @@ def test_cache_serves_identical_results_and_changes_with_input(lander, monkeypat
     assert np.array_equal(a.branches[0].actions, b.branches[0].actions)
     cached_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(2,)), workers=1)
     assert calls == [1]
+
+
+@pytest.mark.parametrize("env_id", ["LunarLander-v3", "LunarLanderContinuous-v3"])
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_the_fork_server_engine_gives_the_inline_engines_branches_bit_for_bit(tiny_run, env_id, stochastic):
+    from xrl_core.rollouts import BranchSpec, run_branches
+
+    agent = load_agent(tiny_run(env_id).agent_path, env_id)
+    traj = run_episodes(agent, env_id, seeds=[77])[0]
+    steps = sorted({0, 1, traj.length // 2, traj.length - 1})
+    specs = [BranchSpec.hold(t, k, 2) for t in steps for k in alternative_indices(agent.spec, traj.actions[t])[:3]]
+    inline = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="inline", workers=1)
+    served = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="server")
+    for a, b in zip(inline, served):
+        assert a.spec == b.spec and a.terminated == b.terminated and a.truncated == b.truncated
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.rewards, b.rewards)
+        assert np.array_equal(a.observations, b.observations)
+
+
+def test_the_fork_server_refuses_an_episode_that_does_not_replay(lander):
+    import dataclasses
+
+    from xrl_core.errors import ReplayMismatchError
+    from xrl_core.rollouts import BranchSpec, run_branches
+
+    agent, traj = lander
+    obs = traj.observations.copy()
+    obs[3, 0] += 1e-3
+    bad = dataclasses.replace(traj, observations=obs)
+    with pytest.raises(ReplayMismatchError, match="step 3"):
+        run_branches(agent, bad, [BranchSpec.hold(5, 0)], engine="server")

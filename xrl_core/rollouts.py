@@ -7,11 +7,20 @@ absolute step listed in ``forced`` it takes that action (or grid) index, elsewhe
 action. Counterfactuals force one action (held for some steps); fidelity tests force windows of
 random actions or scattered steps.
 
-Speed: all live branches of a worker advance in lockstep with one batched policy call per tick
-and per acting policy, and the branches are split over forked worker processes (which share the
-loaded agent without reloading it). Results do not depend on the batch or the worker count:
-batches are padded to a fixed size and sampled branches draw their noise from their own
-generator.
+Speed: all live branches advance in lockstep with one batched policy call per tick and per acting
+policy. Two engines, with bit-identical results:
+
+- ``inline``: each branch restores its state through the env's exact-state route (replay, or a
+  direct state route such as Acrobot's), in this process; the branches are split over forked
+  worker processes (which share the loaded agent without reloading it).
+- ``server``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker replays
+  the episode once and forks a copy of the env at each branch step (:mod:`xrl_core.rollout_server`),
+  so the O(T^2) prefix replay of branching every step becomes O(T); the slot processes step on all
+  cores while this process chooses the actions.
+
+``auto`` takes the server where replay would cost more than starting it. Results do not depend on
+the engine, the batch or the worker count: batches are padded to a fixed size and sampled
+branches draw their noise from their own generator.
 """
 
 from __future__ import annotations
@@ -27,6 +36,12 @@ from xrl_core.trajectory import Trajectory
 
 ProgressFn = Callable[[int, int], None]
 BATCH = 256
+SERVER_SLOTS = 128  # branches live at once in the server engine (one process each)
+# ``auto`` picks the server only when there is at least this much prefix replay to save. Measured on
+# a busy machine (load 6 on 2 cores) the server was 3-6x slower than the inline engine: a tick waits
+# for every slot process to be scheduled. Until it is measured on a quiet one it is opt-in.
+SERVER_MIN_REPLAY_STEPS: int | None = None
+ENGINES = ("auto", "inline", "server")
 
 
 @dataclass(frozen=True)
@@ -179,6 +194,61 @@ def _run(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], polic
     return out
 
 
+def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool,
+                seed: int, progress: ProgressFn | None = None) -> list[tuple[int, BranchRollout]]:
+    """The ``server`` engine: states copied by fork from one walker, actions chosen here in lockstep."""
+    from xrl_core.errors import ReplayMismatchError
+    from xrl_core.rollout_server import RolloutServer
+
+    spec_env = agent.spec
+    policies = policies or _StepPolicies(agent)
+    act_dim = spec_env.action_grid.shape[1] if spec_env.is_continuous else 1
+    pending = sorted(items, key=lambda it: (it[1].step, it[0]))[::-1]  # the walker only moves forward
+    capacity = min(SERVER_SLOTS, len(items))
+    free = list(range(capacity))[::-1]
+    live: dict[int, _Live] = {}
+    out: list[tuple[int, BranchRollout]] = []
+    server = RolloutServer(spec_env.id, traj, capacity, not spec_env.is_continuous, act_dim)
+    try:
+        while pending or live:
+            requests = []
+            while pending and free:
+                index, spec = pending.pop()
+                slot = free.pop()
+                live[slot] = _Live(index, spec, policies.for_step(spec.step), None, traj.observations[spec.step],
+                                   dict(spec.forced),
+                                   np.random.default_rng(_noise_seed(seed, spec)) if stochastic else None)
+                requests.append((slot, spec.step))
+            if requests and (bad := server.fork(requests)) is not None:
+                raise ReplayMismatchError(
+                    f"replay of episode {traj.episode_id} of {spec_env.id} gave a different observation than recorded"
+                    f" at step {bad}; the dataset was recorded with another env version or its actions were not the"
+                    " ones the env took (see docs: exact replay)")
+            policy_rows = [b for b in live.values() if b.t not in b.forced]
+            if policy_rows:
+                _choose_actions(policy_rows, spec_env, stochastic, BATCH)
+            actions = {}
+            for slot, b in live.items():
+                k = b.forced.get(b.t)
+                actions[slot] = spec_env.env_action(k) if k is not None else b.next_action
+            for slot, (obs, reward, terminated, truncated) in server.step(actions).items():
+                b = live[slot]
+                b.acts.append(actions[slot])
+                b.rews.append(reward)
+                b.obs_l.append(obs)
+                b.obs = obs
+                if terminated or truncated:
+                    out.append((b.index, BranchRollout(b.spec, np.asarray(b.acts), np.asarray(b.rews, dtype=np.float64),
+                                                       np.asarray(b.obs_l, dtype=np.float32), terminated, truncated)))
+                    del live[slot]
+                    free.append(slot)
+                    if progress:
+                        progress(len(out), len(items))
+    finally:
+        server.close()
+    return out
+
+
 def _worker(agent, traj, items, policies, stochastic, seed, conn) -> None:  # pragma: no cover - child process
     try:
         import torch
@@ -242,18 +312,38 @@ def default_workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
+def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto") -> str:
+    """``inline`` or ``server`` for these branches (see the module's docstring)."""
+    from xrl_core.errors import InvalidParameterError
+
+    if engine not in ENGINES:
+        raise InvalidParameterError(f"unknown rollout engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    forkable = agent.spec.state_route == "replay" and hasattr(os, "fork")
+    if engine == "server":
+        return "server" if forkable else "inline"
+    if engine == "inline" or not forkable:
+        return "inline"
+    if SERVER_MIN_REPLAY_STEPS is None:
+        return "inline"
+    return "server" if sum(s.step for s in specs) >= SERVER_MIN_REPLAY_STEPS else "inline"
+
+
 def run_branches(agent, traj: Trajectory, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False,
-                 seed: int = 0, workers: int | None = None, progress: ProgressFn | None = None) -> list[BranchRollout]:
+                 seed: int = 0, workers: int | None = None, progress: ProgressFn | None = None,
+                 engine: str = "auto") -> list[BranchRollout]:
     """Play every branch of ``specs`` from ``traj``; results in the order of ``specs``.
 
     ``policies.for_step(t)`` is the policy that plays a branch starting at step t (default:
     ``agent`` for all). ``stochastic`` samples the policy with each branch's own seeded noise.
+    ``engine``: ``auto``, ``inline`` or ``server`` (same results; see the module's docstring).
     """
     items = list(enumerate(specs))
     if not items:
         return []
     workers = default_workers() if workers is None else max(1, int(workers))
-    if workers > 1 and len(items) >= 4 * workers and hasattr(os, "fork"):
+    if choose_engine(agent, specs, engine) == "server":
+        raw = _run_server(agent, traj, items, policies, stochastic, seed, progress)
+    elif workers > 1 and len(items) >= 4 * workers and hasattr(os, "fork"):
         raw = _run_parallel(agent, traj, items, policies, stochastic, seed, min(workers, len(items)), progress)
     else:
         import torch
