@@ -76,6 +76,32 @@ def test_v_goal_and_its_guard():
     np.testing.assert_allclose(R.v_goal([1.0, 2.0, 1e-9], eps=0.5), [2.0, 4.0])
 
 
+def test_v_goal_denominators():
+    v = [4.0, -8.0, 2.0, 0.01]  # o_0..o_3; o_3 terminal
+    np.testing.assert_allclose(R.v_goal(v), [400.0, 800.0, 200.0])  # default: o_T
+    np.testing.assert_allclose(R.v_goal(v, final="last"), [400.0, 800.0, 200.0])
+    # last_nonterminal: o_{T-1} = 2 for a terminated episode; o_T itself after a truncation
+    np.testing.assert_allclose(R.v_goal(v, terminated=True, final="last_nonterminal"), [2.0, 4.0, 1.0])
+    np.testing.assert_allclose(R.v_goal(v, terminated=False, final="last_nonterminal"), [400.0, 800.0, 200.0])
+    # a terminated episode of one step has o_{T-1} = o_0
+    np.testing.assert_allclose(R.v_goal([3.0, 0.0], terminated=True, final="last_nonterminal"), [1.0])
+    # median_success: the dataset's constant, whatever this trajectory's own end
+    np.testing.assert_allclose(R.v_goal(v, v_final_success_median=-4.0, final="median_success"), [1.0, 2.0, 0.5])
+    np.testing.assert_allclose(R.v_goal(v, v_final_success_median=0.0, final="median_success", eps=0.5), [8.0, 16.0, 4.0])
+    with pytest.raises(ValueError, match="median"):
+        R.v_goal(v, final="median_success")
+    assert R.v_goal_denominator(v, True, "last_nonterminal") == 2.0
+
+
+def test_v_goal_final_parameter_and_labels():
+    assert MetricSpec.parse("v_goal:final=median_success").label == "v_goal:final=median_success"
+    assert MetricSpec.parse("v_goal:final=last").label == "v_goal"
+    with pytest.raises(InvalidParameterError, match="last, last_nonterminal, median_success"):
+        MetricSpec.parse("v_goal:final=first")
+    labels = [m.label for m in report_metrics()]
+    assert "v_goal:final=last_nonterminal" in labels and "v_goal:final=median_success" in labels
+
+
 def test_kl_uniform():
     # KL(delta || uniform) = log 3; uniform -> 0; (1/2, 1/2, 0) -> log(3/2)
     np.testing.assert_allclose(R.kl(P, "uniform"), [math.log(3), 0.0, math.log(1.5)], atol=1e-12)
@@ -125,7 +151,8 @@ def _inputs(T: int, K: int, seed: int, degenerate: bool = False):
         probs[:, 0] = 1.0  # deterministic policy with zeros in it
         v[-1] = 0.0  # V(s_final) = 0
     return SimpleNamespace(q_t=q, a_t=rng.integers(0, K, T), r_t=rng.normal(size=T), v_t=v, probs_t=probs,
-                           terminated=bool(seed % 2), gamma=0.99, v_range=(float(v.min()), float(v.max())))
+                           terminated=bool(seed % 2), gamma=0.99, v_range=(float(v.min()), float(v.max())),
+                           v_final_success_median=0.0 if degenerate else float(np.abs(v).mean()))
 
 
 @pytest.mark.parametrize("name", RADICALS.names())

@@ -8,10 +8,12 @@ from xrl_core.cli.common import (
     add_env_options,
     add_json_option,
     add_metric_options,
+    add_sample_options,
     load_agent_arg,
     load_dataset_arg,
     print_json,
     progress_bar,
+    sample_filters,
 )
 
 def register(sub) -> None:
@@ -22,7 +24,9 @@ def register(sub) -> None:
     add_metric_options(p)
     p.add_argument("--top", type=int, default=10, metavar="K", help="how many to list (default 10; 0 lists all)")
     p.add_argument("--pick-from", type=int, default=5, metavar="K",
-                   help="the paper's rule picks the best outcome among the top K (default 5)")
+                   help="the paper's rule picks the best outcome among the top K (default 5); the top-k figures,"
+                        " chance and oracle are for this K")
+    add_sample_options(p)
     add_json_option(p)
     p.set_defaults(func=cmd_rank)
 
@@ -41,6 +45,7 @@ def register(sub) -> None:
     p.add_argument("--top", type=int, default=5, metavar="K", help="size of the top group (default 5, as the paper)")
     p.add_argument("--results", metavar="FILE.md", help="where to write the results page (default: docs/RESULTS.md)")
     p.add_argument("--no-write", action="store_true", help="do not write the results page")
+    add_sample_options(p)
     add_json_option(p)
     p.set_defaults(func=cmd_reproduce)
 
@@ -68,42 +73,114 @@ def _check_choices(args) -> None:
         _metric(args)
 
 
-def cmd_rank(args) -> int:
+def _check_draws(args) -> None:
     from xrl_core.errors import InvalidParameterError
+    from xrl_core.metrics.intervals import MAX_DRAWS
+
+    if not 0 <= args.draws <= MAX_DRAWS:
+        raise InvalidParameterError(f"--draws must be between 0 (no intervals) and {MAX_DRAWS}; got {args.draws}")
+
+
+def cmd_rank(args) -> int:
+    from xrl_core.episode_filter import describe, filter_dataset
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.metrics.intervals import half_sample_intervals
+    from xrl_core.metrics.report import ranking_summary, v_final_columns
 
     if args.top < 0 or args.pick_from < 1:
         raise InvalidParameterError("--top must be 0 or more and --pick-from at least 1")
     _check_choices(args)
+    _check_draws(args)
+    filters = sample_filters(args)
     metric = _metric(args)
     agent, dataset = load_agent_arg(args), load_dataset_arg(args)
+    total = len(dataset)
+    dataset = filter_dataset(dataset, filters)
     scorer = _scorer(args, agent, dataset)
     with progress_bar(len(dataset), f"scoring {metric.label}", unit="episode", quiet=scorer.estimator.obs_only) as update:
         scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
+    intervals = None
+    if args.draws:
+        with progress_bar(args.draws, "half-sample draws", unit="draw") as update:
+            intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
+                                              aggregate=args.aggregate, progress=update)
+    summary = ranking_summary(scorer, scores, args.pick_from, intervals)
     ranked = scores.ranking()
     shown = ranked if args.top == 0 else ranked[: args.top]
     pick = scores.select(args.pick_from)
+    v_final = v_final_columns(scores)
     if args.json:
         print_json({
             "env_id": dataset.env_id,
             "dataset": str(dataset.path) if dataset.path else None,
             "episodes": len(dataset),
+            "filter": filters or None,
+            "episodes_before_filter": total,
             "trajectories": [{"episode_id": r.episode_id, "importance": r.importance, "return": r.episode_return,
                               "length": r.length, "success": r.success, "rank": r.rank,
-                              "collected_at_timestep": r.collected_at_timestep} for r in shown],
+                              "collected_at_timestep": r.collected_at_timestep,
+                              "v_final_abs": v_final[r.episode_id][0],
+                              "v_final_percentile": v_final[r.episode_id][1]} for r in shown],
             "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {args.pick_from}"},
             "metric": metric.to_dict(),
             "aggregate": args.aggregate,
             "q_estimator": scorer.estimator.record(),
+            **summary,
         })
         return 0
-    print(f"{dataset.env_id}: {len(dataset)} episodes ranked by {metric.label} ({args.aggregate}),"
+    subset = f" (filter {describe(filters)}: {len(dataset)} of {total})" if filters else ""
+    print(f"{dataset.env_id}: {len(dataset)} episodes{subset} ranked by {metric.label} ({args.aggregate}),"
           f" Q-estimator {scorer.estimator.name}")
-    print(f"{'rank':>4} {'episode':>8} {'importance':>12} {'return':>9} {'length':>6}  success")
+    print(f"{'rank':>4} {'episode':>8} {'importance':>12} {'return':>9} {'length':>6} {'|V(o_T)|':>9} {'pct':>6}  success")
     for r in shown:
-        print(f"{r.rank:>4} {r.episode_id:>8} {r.importance:>12.5g} {r.episode_return:>9.1f} {r.length:>6}  {'yes' if r.success else 'no'}")
+        vf, pct = v_final[r.episode_id]
+        print(f"{r.rank:>4} {r.episode_id:>8} {r.importance:>12.5g} {r.episode_return:>9.1f} {r.length:>6}"
+              f" {vf:>9.3g} {pct:>5.1f}%  {'yes' if r.success else 'no'}")
     print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick.episode_id}"
           f" (rank {pick.rank}, return {pick.episode_return:.1f}, length {pick.length})")
+    for line in summary_lines(summary):
+        print(line)
     return 0
+
+
+def _interval(ranges: dict | None, figure: str, digits: int = 1) -> str:
+    r = (ranges or {}).get(figure)
+    return "" if not r else f" [5-95%: {r[0]:.{digits}f} to {r[1]:.{digits}f}]"
+
+
+def summary_lines(summary: dict) -> list[str]:
+    """Plain lines for a ranking's top-k figures, baselines, diagnostics and warning."""
+    top, base = summary["top_k"], summary["baselines"]
+    chance, oracle = base["chance"], base["oracle"]
+    iv = summary.get("intervals") or {}
+    k = base["k"]
+    lines = [
+        f"top {k}: {top['success_count']:.0f} successes{_interval(iv.get('top_k'), 'success_count')}"
+        f" (chance {chance['success_count']:.2f}, oracle {oracle['success_count']:.0f});"
+        f" mean return {top['mean_return']:.1f}{_interval(iv.get('top_k'), 'mean_return')}"
+        f" (chance {chance['mean_return']:.1f}, oracle {oracle['mean_return']:.1f});"
+        f" mean length {top['mean_length']:.1f}{_interval(iv.get('top_k'), 'mean_length')}"
+        f" (chance {chance['mean_length']:.1f}, oracle {oracle['mean_length']:.1f}; oracle = best {k} by {base['oracle_by']})",
+    ]
+    if iv:
+        lines.append(f"intervals: {iv['draws']} draws of {iv['episodes_per_draw']} episodes (half, without replacement),"
+                     f" seed {iv['seed']}, Q-estimator refitted on each")
+    vf = summary["v_final"]
+    rho = vf["spearman_inverse"]
+    lines.append(f"Spearman(I_tau, 1/|V(s_final)|) = {'n/a' if rho is None else f'{rho:.2f}'};"
+                 f" {vf['top_k_in_lowest']} of the top {k} lie in the lowest {vf['low_percent']:g}% of |V(s_final)|")
+    trend = summary["diagnostics"]["value_along_successes"]
+    if trend["episodes"]:
+        rho_t = trend["mean_spearman_v_t"]
+        lines.append(f"V along the {trend['episodes']} successful episodes: {trend['direction'] or 'n/a'}"
+                     f" (mean V at start {trend['mean_v_start']:.1f}, at the last non-terminal step"
+                     f" {trend['mean_v_last_nonterminal']:.1f}, at o_T {trend['mean_v_final']:.1f};"
+                     f" mean Spearman(V(o_t), t) {'n/a' if rho_t is None else f'{rho_t:.2f}'})")
+    else:
+        lines.append("V along successful episodes: no successful episode to measure")
+    if summary.get("warning"):
+        lines.append(f"WARNING: {summary['warning']}")
+    return lines
 
 
 def cmd_inspect(args) -> int:
@@ -145,13 +222,16 @@ def cmd_inspect(args) -> int:
 
 def cmd_reproduce(args) -> int:
     from xrl_core.envs import ENVS
-    from xrl_core.errors import AssetNotFoundError, InvalidParameterError
+    from xrl_core.errors import AssetNotFoundError, DatasetError, InvalidParameterError
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.metrics.report import default_results_path, reproduce, write_results
 
     if args.top < 1:
         raise InvalidParameterError("--top must be at least 1")
     _check_choices(args)
+    _check_draws(args)
+    filters = sample_filters(args)
+    sample = {"draws": args.draws, "seed": args.seed, "filters": filters}
     q_params = parse_assignments(args.q_param, "--q-param")
     if args.env is not None:
         if args.results:
@@ -160,7 +240,7 @@ def cmd_reproduce(args) -> int:
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         kind = "custom" if args.dataset else args.dataset_kind
         with progress_bar(0, f"metrics on {args.env} ({kind})", unit="metric") as update:
-            result = reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top, progress=update)
+            result = reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top, progress=update, **sample)
         if args.json:
             print_json(result.metrics_json())
         else:
@@ -184,7 +264,10 @@ def cmd_reproduce(args) -> int:
                 missing.append(f"{env_id} {kind}: {exc}")
                 update(j + 1)
                 continue
-            results.append(reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top))
+            try:
+                results.append(reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top, **sample))
+            except DatasetError as exc:  # a filter that leaves none of this dataset's episodes
+                missing.append(f"{env_id} {kind}: {exc}")
             update(j + 1)
     if args.json:
         out: dict = {"envs": {}}
@@ -204,7 +287,9 @@ def cmd_reproduce(args) -> int:
         print("not writing the results page: some bundled assets are missing (see above)", file=sys.stderr)
         return 0
     command = "xrl reproduce" + (f" --q-estimator {args.q_estimator}" if args.q_estimator != "tabular" else "") + "".join(
-        f" --q-param {p}" for p in (args.q_param or [])) + (f" --top {args.top}" if args.top != 5 else "")
+        f" --q-param {p}" for p in (args.q_param or [])) + (f" --top {args.top}" if args.top != 5 else "") + (
+        f" --draws {args.draws} --seed {args.seed}" if args.draws else "") + "".join(
+        f" --filter {k}={v}" for k, v in filters.items())
     path = write_results(results, args.results or default_results_path(), command)
     print(f"wrote {path}", file=sys.stderr)
     return 0
@@ -214,10 +299,43 @@ def _print_result(result) -> None:
     from xrl_core.summary import format_share
 
     d = result.dataset
-    print(f"\n{result.env_id} ({result.kind}): {d['episodes']} episodes, mean return {d['mean_return']:.1f},"
+    k = result.baselines.get("k", 5)
+    subset = f", filter {', '.join(f'{a}={b}' for a, b in result.filters.items())}" if result.filters else ""
+    print(f"\n{result.env_id} ({result.kind}{subset}): {d['episodes']} episodes, mean return {d['mean_return']:.1f},"
           f" success {format_share(d['success_rate'])}")
-    print(f"{'metric':<16} {'top5 length':>11} {'top5 return':>11} {'top5 success':>12} {'spearman':>9}  pick")
+    iv = result.intervals
+
+    def cell(value: float, label: str, figure: str, width: int, digits: int = 1) -> str:
+        text = f"{value:.{digits}f}"
+        if iv is not None:
+            r = iv.range_of(label, figure)
+            if r is not None:
+                text += f" [{r[0]:.{digits}f},{r[1]:.{digits}f}]"
+        return f"{text:>{width}}"
+
+    w = 24 if iv is not None else 11
+    print(f"{'metric':<30} {f'top{k} length':>{w}} {f'top{k} return':>{w}} {f'top{k} succ.':>{w}} {'spearman':>9}"
+          f" {'rho(1/|V_T|)':>12}  pick")
+    for name in ("chance", "oracle"):
+        f = result.baselines[name]
+        title = name if name == "chance" else f"oracle (by {result.baselines['oracle_by']})"
+        print(f"{title:<30} {cell(f['mean_length'], name, 'mean_length', w)} {cell(f['mean_return'], name, 'mean_return', w)}"
+              f" {cell(f['success_count'], name, 'success_count', w, 2 if name == 'chance' else 0)} {'':>9} {'':>12}")
     for label, row in result.rows.items():
         rho = "n/a" if row.spearman is None else f"{row.spearman:.2f}"
-        print(f"{label:<16} {row.top5_mean_length:>11.1f} {row.top5_mean_return:>11.1f} {row.top5_success_rate:>12.0%}"
-              f" {rho:>9}  #{row.selected_episode_id}")
+        inv = row.v_final.get("spearman_inverse")
+        inv = "n/a" if inv is None else f"{inv:.2f}"
+        flag = "  !" if row.warning else ""
+        print(f"{label:<30} {cell(row.top5_mean_length, label, 'mean_length', w)}"
+              f" {cell(row.top5_mean_return, label, 'mean_return', w)}"
+              f" {cell(row.top_k_success_count, label, 'success_count', w, 0)} {rho:>9} {inv:>12}"
+              f"  #{row.selected_episode_id}{flag}")
+    if iv is not None:
+        print(f"[5-95%] over {iv.draws} half-samples of {iv.half} episodes (seed {iv.seed}), Q-estimator refitted on each")
+    trend = result.diagnostics.get("value_along_successes", {})
+    if trend.get("episodes"):
+        print(f"V along the {trend['episodes']} successful episodes {trend['direction'] or 'n/a'}: mean V at start"
+              f" {trend['mean_v_start']:.1f}, last non-terminal {trend['mean_v_last_nonterminal']:.1f},"
+              f" o_T {trend['mean_v_final']:.1f}")
+    for label, warning in result.warnings.items():
+        print(f"WARNING ({label}): {warning}")

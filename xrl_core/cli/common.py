@@ -53,6 +53,30 @@ def policy_source_arg(args, agent, dataset):
                                  trust=bool(getattr(args, "trust_agent", False)))
 
 
+def add_sample_options(p: argparse.ArgumentParser) -> None:
+    """--filter (which episodes) and --draws/--seed (half-sample intervals), shared by rank and reproduce."""
+    from xrl_core.episode_filter import FILTER_HELP
+
+    p.add_argument("--filter", action="append", metavar="NAME=VALUE",
+                   help=f"use only the episodes that match (repeatable, all must hold): {FILTER_HELP}."
+                        " The Q-estimator is fitted on the episodes kept")
+    p.add_argument("--policy-filter", choices=["stochastic", "deterministic"],
+                   help="shorthand for --filter policy=VALUE")
+    p.add_argument("--draws", type=int, default=0, metavar="N",
+                   help="half-sample intervals: N draws of half the episodes, Q-estimator refitted on each;"
+                        " 5-95%% ranges of the top-k figures (default 0: none)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws (default 0)")
+
+
+def sample_filters(args) -> dict:
+    from xrl_core.episode_filter import parse_filters
+
+    items = list(getattr(args, "filter", None) or [])
+    if getattr(args, "policy_filter", None):
+        items.append(f"policy={args.policy_filter}")
+    return parse_filters(items)
+
+
 def add_json_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
 

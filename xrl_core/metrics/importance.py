@@ -97,7 +97,8 @@ class MetricSpec:
 
 
 def report_metrics() -> list[MetricSpec]:
-    """Every registered metric at its defaults, and ``kl`` once per reference distribution."""
+    """Every registered metric at its defaults, ``kl`` once per reference distribution, and each
+    term's declared ``report_variants`` (``v_goal:final=last_nonterminal``, ``v_goal:final=median_success``)."""
     specs = []
     for name, term in RADICALS.items():
         choices = next((p.choices for p in term.params if p.name == term.primary and p.choices), None)
@@ -105,6 +106,7 @@ def report_metrics() -> list[MetricSpec]:
             specs.extend(MetricSpec.of(name, {term.primary: c}) for c in choices)
         else:
             specs.append(MetricSpec.of(name))
+        specs.extend(MetricSpec.of(name, variant) for variant in term.report_variants)
     return specs
 
 
@@ -123,6 +125,8 @@ class StepInputs:
     truncated: bool
     gamma: float
     v_range: tuple[float, float]  # V over the whole dataset, for v_norm
+    # median |V(o_T)| over the dataset's successful episodes, for v_goal:final=median_success
+    v_final_success_median: float = float("nan")
 
     @functools.cached_property
     def delta_q(self) -> np.ndarray:
@@ -309,17 +313,37 @@ class DatasetScores:
         return select_best(self.ranking(), k)
 
 
+# -- dataset-level V(s_final) ------------------------------------------------------------------
+def v_final_reference(spec: EnvSpec, trajectories, outputs: AgentOutputs) -> dict:
+    """The dataset-level denominator of ``v_goal:final=median_success``, and where it came from.
+
+    ``success_median`` is the median of |V(o_T)| over the dataset's successful episodes
+    (``EnvSpec.is_success``). A dataset without a success falls back to the median |V(o_T)| over all
+    its episodes (``source`` says which), and an empty one to 1.
+    """
+    trajectories = list(trajectories)
+    if not trajectories:
+        return {"success_median": 1.0, "source": "empty dataset", "successes": 0}
+    v_final = np.abs(outputs.values[np.asarray(outputs.offsets[1:]) - 1])
+    success = np.array([spec.is_success(t.episode_return, t.terminated) for t in trajectories], bool)
+    if success.any():
+        return {"success_median": float(np.median(v_final[success])), "source": "successful episodes",
+                "successes": int(success.sum())}
+    return {"success_median": float(np.median(v_final)), "source": "all episodes (no successful one)", "successes": 0}
+
+
 # -- the scorer -------------------------------------------------------------------------------
 class Scorer:
     """An agent, a dataset and a fitted Q-estimator, ready to score any metric.
 
     ``q_estimator`` is a registered name (``tabular``, ``lookahead``, ``native``) or an estimator
     instance (fitted here). V and pi of every dataset observation come from one batched agent pass,
-    cached on disk per (agent file hash, dataset content key) when the agent has a file hash.
+    cached on disk per (agent file hash, dataset content key) when the agent has a file hash, or
+    are given as ``outputs`` (rows in the dataset's order; the half-sample intervals reuse one pass).
     """
 
     def __init__(self, agent, dataset, q_estimator: "str | QEstimator" = "tabular", q_params: Mapping | None = None,
-                 progress: ProgressFn | None = None) -> None:
+                 progress: ProgressFn | None = None, outputs: AgentOutputs | None = None) -> None:
         agent_env = getattr(getattr(agent, "spec", None), "id", None)
         if agent_env != dataset.env_id:
             raise SpaceMismatchError(
@@ -330,14 +354,19 @@ class Scorer:
         self.dataset = dataset
         self.spec = get_env_spec(dataset.env_id)
         self._dataset_key = dataset.content_key()
-        sha = getattr(agent, "sha256", None)
-        cache_key = None
-        if sha:
-            from xrl_core.cache import content_key
+        if outputs is None:
+            sha = getattr(agent, "sha256", None)
+            cache_key = None
+            if sha:
+                from xrl_core.cache import content_key
 
-            cache_key = content_key("agent-outputs", sha, self._dataset_key, self.spec.n_actions,
-                                    self.spec.action_grid)
-        self.outputs: AgentOutputs = compute_agent_outputs(agent, dataset.trajectories, cache_key=cache_key)
+                cache_key = content_key("agent-outputs", sha, self._dataset_key, self.spec.n_actions,
+                                        self.spec.action_grid)
+            outputs = compute_agent_outputs(agent, dataset.trajectories, cache_key=cache_key)
+        elif len(outputs.offsets) != len(dataset.trajectories) + 1:
+            raise ValueError("outputs do not match the dataset's trajectories")
+        self.outputs: AgentOutputs = outputs
+        self.v_final = v_final_reference(self.spec, dataset.trajectories, self.outputs)
         if isinstance(q_estimator, QEstimator):
             if q_params:
                 raise InvalidParameterError("give q_params to make_q_estimator, not with an estimator instance")
@@ -366,6 +395,7 @@ class Scorer:
             "dataset_path": str(self.dataset.path) if getattr(self.dataset, "path", None) else None,
             "q_estimator": self.estimator.record(),
             "v_range": list(self.v_range),
+            "v_final": self.v_final,
             "action_grid": self.spec.action_grid.tolist() if self.spec.action_grid is not None else None,
         }
 
@@ -434,6 +464,7 @@ class Scorer:
             truncated=bool(traj.truncated),
             gamma=self.gamma,
             v_range=self.v_range,
+            v_final_success_median=self.v_final["success_median"],
         )
 
     # -- scoring -----------------------------------------------------------------------------

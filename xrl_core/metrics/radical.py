@@ -14,6 +14,10 @@ v_t        (T+1,)    V(o_t) for o_0..o_T; v_t[-1] is V(s_final)
 probs_t    (T, K)    pi(k | o_t)
 ========== ========= ==========================================================================
 
+Dataset-level inputs (the same for every trajectory a scorer scores): ``v_range`` (min and max V
+over the dataset's observations, for ``v_norm``) and ``v_final_success_median`` (the median
+|V(o_T)| over the dataset's successful episodes, for ``v_goal:final=median_success``).
+
 Each term declares its parameters as :class:`ParamSpec` data. For finite inputs every term returns
 finite values; the degenerate cases are written in each docstring and in docs/METRICS.md.
 """
@@ -147,15 +151,45 @@ def v_norm(v_t, v_range, v_min: float | None = None, v_max: float | None = None)
     return (v[:-1] - lo) / width
 
 
-def v_goal(v_t, eps: float = 1e-3) -> np.ndarray:
-    """R(s_t) = |V(s_t) / V(s_final)|, s_final = o_T, the trajectory's last observation.
+V_GOAL_FINALS = ("last", "last_nonterminal", "median_success")
 
-    The denominator is max(|V(o_T)|, eps), so a final value near zero gives a large but finite R.
+
+def v_goal_denominator(v_t, terminated: bool = False, final: str = "last",
+                       v_final_success_median: float = float("nan")) -> float:
+    """|V(s_final)| before the eps guard, for the reading of s_final that ``final`` names.
+
+    - ``last`` (the paper's literal reading, the default): o_T, the trajectory's last observation.
+    - ``last_nonterminal``: the last observation the critic was trained on. For a terminated
+      episode that is o_{T-1} (PPO never bootstraps from a terminal o_T); a truncated or cut-off
+      episode's o_T is not terminal, so it stays. An episode without steps has only o_0.
+    - ``median_success``: a dataset-level constant, ``v_final_success_median`` (the median
+      |V(o_T)| over the dataset's successful episodes; see Scorer). Any constant denominator ranks
+      exactly like mean_t(dQ * |V(s_t)|).
     """
     v = _as_1d("v_t", v_t)
     if v.shape[0] < 1:
         raise ValueError("v_t needs at least V(o_0)")
-    return np.abs(v[:-1]) / max(abs(float(v[-1])), float(eps))
+    if final == "last":
+        return abs(float(v[-1]))
+    if final == "last_nonterminal":
+        return abs(float(v[-2] if terminated and v.shape[0] >= 2 else v[-1]))
+    if final == "median_success":
+        c = float(v_final_success_median)
+        if not math.isfinite(c):
+            raise ValueError("v_goal:final=median_success needs the dataset's median |V(o_T)| (score through a Scorer)")
+        return abs(c)
+    raise ValueError(f"unknown v_goal final {final!r}; valid: {', '.join(V_GOAL_FINALS)}")
+
+
+def v_goal(v_t, terminated: bool = False, v_final_success_median: float = float("nan"), eps: float = 1e-3,
+           final: str = "last") -> np.ndarray:
+    """R(s_t) = |V(s_t) / V(s_final)|; s_final as ``final`` says (default o_T, see :func:`v_goal_denominator`).
+
+    The denominator is max(|V(s_final)|, eps), so a final value near zero gives a large but finite R.
+    """
+    v = _as_1d("v_t", v_t)
+    denominator = v_goal_denominator(v, terminated, final, v_final_success_median)
+    return np.abs(v[:-1]) / max(denominator, float(eps))
 
 
 def kl(probs_t, reference: str = "uniform", eps: float = 1e-12, sigma: float = 1.0, rate: float = 1.0,
@@ -236,7 +270,7 @@ def _reference(name: str, K: int, sigma: float, rate: float, alpha: float, beta_
 
 
 # -- registry ---------------------------------------------------------------------------------
-INPUT_NAMES = ("q_t", "a_t", "r_t", "v_t", "probs_t", "terminated", "gamma", "v_range")
+INPUT_NAMES = ("q_t", "a_t", "r_t", "v_t", "probs_t", "terminated", "gamma", "v_range", "v_final_success_median")
 
 
 @dataclass(frozen=True)
@@ -250,6 +284,8 @@ class RadicalTerm:
     title: str = ""
     formula: str = ""
     primary: str | None = None  # the parameter ``name:value`` sets, e.g. kl:gaussian
+    # Parameter sets `xrl reproduce` scores besides the defaults (kl's references come from ``primary``).
+    report_variants: tuple[dict, ...] = ()
 
     def resolve(self, params: dict | None) -> dict:
         return resolve_params(self.params, params, f"metric {self.name!r}")
@@ -265,7 +301,8 @@ class RadicalTerm:
 
     def to_dict(self) -> dict:
         return {"name": self.name, "title": self.title, "formula": self.formula, "inputs": list(self.inputs),
-                "params": [p.to_dict() for p in self.params], "primary": self.primary}
+                "params": [p.to_dict() for p in self.params], "primary": self.primary,
+                "report_variants": [dict(v) for v in self.report_variants]}
 
 
 RADICALS: Registry[RadicalTerm] = Registry("metric")
@@ -298,10 +335,15 @@ register_radical(RadicalTerm(
     title="V-normalization", formula="(V(s) - V_min) / (V_max - V_min)",
 ))
 register_radical(RadicalTerm(
-    "v_goal", v_goal, ("v_t",),
+    "v_goal", v_goal, ("v_t", "terminated", "v_final_success_median"),
     params=(ParamSpec("eps", "float", 1e-3, min=1e-12, max=1e6,
-                      help="|V(s_final)| is floored at eps so a final value near 0 stays finite"),),
+                      help="|V(s_final)| is floored at eps so a final value near 0 stays finite"),
+            ParamSpec("final", "choice", "last", choices=V_GOAL_FINALS,
+                      help="s_final: last = o_T (the paper's reading); last_nonterminal = o_{T-1} of a terminated"
+                           " episode; median_success = the median |V(o_T)| over the dataset's successful episodes"
+                           " (a constant: ranks like mean(dQ |V|))")),
     title="V-goal", formula="|V(s) / V(s_final)|",
+    report_variants=({"final": "last_nonterminal"}, {"final": "median_success"}),
 ))
 register_radical(RadicalTerm(
     "kl", kl, ("probs_t",),

@@ -1,8 +1,10 @@
 """The paper's tables, reproduced: per metric, what its top-5 trajectories look like.
 
-For every metric on a dataset: the top-5 trajectories' mean length, mean return and success rate
+For every metric on a dataset: the top-5 trajectories' mean length, mean return and success count
 (paper Tables 1 and 2 report the first two), the Spearman rank correlation between I_tau and the
-return over the whole dataset, and the trajectory the paper's selection rule picks.
+return over the whole dataset, and the trajectory the paper's selection rule picks. Beside them:
+chance and oracle (:mod:`xrl_core.metrics.baselines`), half-sample intervals on request
+(:mod:`xrl_core.metrics.intervals`), and the V(s_final) diagnostics.
 :func:`write_results` writes docs/RESULTS.md beside the paper's numbers.
 """
 
@@ -17,7 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from xrl_core.metrics import baselines as B
+from xrl_core.metrics.baselines import spearman  # noqa: F401  (re-exported)
 from xrl_core.metrics.importance import DEFAULT_TOP_K, DatasetScores, MetricSpec, Scorer, report_metrics
+from xrl_core.metrics.intervals import Intervals, half_sample_intervals
 
 ProgressFn = Callable[[int, int], None]
 
@@ -45,19 +50,6 @@ READING_END = "<!-- reading:end -->"
 READING_FOR = re.compile(r"<!-- reading:written-for (.*?) -->")
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float | None:
-    """Spearman's rank correlation (average ranks for ties); ``None`` where it is undefined
-    (fewer than two trajectories, or either side constant), never NaN."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return None
-    from scipy.stats import rankdata
-
-    rx, ry = rankdata(x), rankdata(y)
-    rho = float(np.corrcoef(rx, ry)[0, 1])
-    return rho if np.isfinite(rho) else None
-
-
 @dataclass(frozen=True)
 class MetricRow:
     """One metric's line of the table."""
@@ -72,16 +64,35 @@ class MetricRow:
     selected_episode_id: int
     selected_return: float
     selected_length: int
+    top_k_success_count: int = 0
+    v_final: dict = field(default_factory=dict)  # baselines.v_final_diagnostics of this ranking
+
+    @property
+    def warning(self) -> str | None:
+        return self.v_final.get("warning")
 
     def table_json(self) -> dict:
-        """The four numbers of ``xrl reproduce --json``."""
+        """One metric's entry of ``xrl reproduce --json`` (intervals are added by the result)."""
         return {"top5_mean_length": self.top5_mean_length, "top5_mean_return": self.top5_mean_return,
-                "top5_success_rate": self.top5_success_rate, "spearman": self.spearman}
+                "top5_success_rate": self.top5_success_rate, "spearman": self.spearman, "top_k": self.top_k,
+                "top_k_success_count": self.top_k_success_count,
+                "spearman_inverse_v_final": self.v_final.get("spearman_inverse"),
+                "top_k_in_lowest_v_final": self.v_final.get("top_k_in_lowest"),
+                "top_k_v_final_percentiles": self.v_final.get("top_k_percentiles"),
+                "warning": self.warning}
 
 
-def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K) -> MetricRow:
+def scores_v_final(scores: DatasetScores) -> np.ndarray:
+    """|V(o_T)| of every scored trajectory, in dataset order."""
+    return np.array([abs(float(s.inputs.v_t[-1])) for s in scores.scores], np.float64)
+
+
+def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K, v_final: np.ndarray | None = None) -> MetricRow:
     top = scores.top(k)
     pick = scores.select(k)
+    v_final = scores_v_final(scores) if v_final is None else v_final
+    index = {int(e): i for i, e in enumerate(scores.episode_ids)}
+    top_idx = [index[r.episode_id] for r in top]
     return MetricRow(
         metric=scores.metric.label,
         top5_mean_length=float(np.mean([r.length for r in top])),
@@ -93,6 +104,8 @@ def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K) -> MetricRow:
         selected_episode_id=pick.episode_id,
         selected_return=pick.episode_return,
         selected_length=pick.length,
+        top_k_success_count=int(sum(r.success for r in top)),
+        v_final=B.v_final_diagnostics(v_final, scores.importance, top_idx),
     )
 
 
@@ -101,8 +114,9 @@ def metric_rows(scorer: Scorer, metrics: Sequence | None = None, k: int = DEFAUL
     """One :class:`MetricRow` per metric (default: every metric, and kl per reference), by label."""
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     rows = {}
+    v_final = B.v_final_abs(scorer.outputs)
     for j, spec in enumerate(specs):
-        rows[spec.label] = metric_row(scorer.score_dataset(spec, aggregate=aggregate), k)
+        rows[spec.label] = metric_row(scorer.score_dataset(spec, aggregate=aggregate), k, v_final)
         if progress is not None:
             progress(j + 1, len(specs))
     return rows
@@ -118,9 +132,30 @@ class ReproduceResult:
     dataset: dict  # episodes, steps, return/length means, success rate, path
     record: dict = field(repr=False)  # Scorer.record(): agent, dataset key, Q-estimator
     seconds: float = 0.0
+    baselines: dict = field(default_factory=dict)  # baselines.baselines(): k, chance, oracle, oracle_by
+    diagnostics: dict = field(default_factory=dict)  # V(s_final) and V along successful episodes
+    intervals: Intervals | None = None
+    filters: dict = field(default_factory=dict)
+
+    @property
+    def warnings(self) -> dict[str, str]:
+        """Metric label -> the V(s_final) warning, for the metrics that have one."""
+        return {label: row.warning for label, row in self.rows.items() if row.warning}
 
     def metrics_json(self) -> dict:
-        return {"metrics": {label: row.table_json() for label, row in self.rows.items()}}
+        """``xrl reproduce --json`` for one dataset."""
+        metrics = {}
+        for label, row in self.rows.items():
+            metrics[label] = row.table_json()
+            if self.intervals is not None:
+                metrics[label]["intervals"] = self.intervals.ranges(label)
+        base = dict(self.baselines)
+        if self.intervals is not None:
+            base["intervals"] = {name: self.intervals.ranges(name) for name in ("chance", "oracle")}
+        return {"metrics": metrics, "baselines": base, "diagnostics": self.diagnostics,
+                "intervals": None if self.intervals is None else {
+                    k: v for k, v in self.intervals.to_dict().items() if k != "ranges"},
+                "filter": self.filters or None, "dataset": self.dataset, "warnings": self.warnings}
 
 
 def dataset_facts(dataset) -> dict:
@@ -141,14 +176,83 @@ def dataset_facts(dataset) -> dict:
     }
 
 
+def dataset_arrays(scorer: Scorer) -> dict:
+    """Returns, lengths, success flags and episode ids of the scorer's dataset (dataset order)."""
+    trajs = scorer.dataset.trajectories
+    return {"returns": scorer.dataset.returns(), "lengths": scorer.dataset.lengths(),
+            "success": np.array([scorer.spec.is_success(t.episode_return, t.terminated) for t in trajs], bool),
+            "episode_ids": np.array([t.episode_id for t in trajs], np.int64),
+            "terminated": [bool(t.terminated) for t in trajs]}
+
+
+def dataset_baselines(scorer: Scorer, k: int = DEFAULT_TOP_K) -> dict:
+    """Chance and oracle of the scorer's dataset for the top k."""
+    a = dataset_arrays(scorer)
+    return B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k)
+
+
+def v_diagnostics(scorer: Scorer) -> dict:
+    """Dataset-level V diagnostics: |V(o_T)| distribution, v_goal's constant, V along successful episodes."""
+    a = dataset_arrays(scorer)
+    return {"v_final": B.v_final_summary(B.v_final_abs(scorer.outputs), a["success"]),
+            "v_final_reference": scorer.v_final,
+            "value_along_successes": B.value_trend(scorer.outputs, a["success"], a["terminated"])}
+
+
+def ranking_summary(scorer: Scorer, scores: DatasetScores, k: int = DEFAULT_TOP_K,
+                    intervals: Intervals | None = None) -> dict:
+    """What ``xrl rank --json`` says about one ranking beside the list: its top-k figures with
+    chance and oracle, the V(s_final) diagnostics (with the warning), and intervals if given."""
+    a = dataset_arrays(scorer)
+    ranked = scores.ranking()
+    index = {int(e): i for i, e in enumerate(scores.episode_ids)}
+    top_idx = [index[r.episode_id] for r in ranked[:k]]
+    v_final = scores_v_final(scores)
+    out = {
+        "top_k": B.top_k_figures(a["returns"], a["lengths"], a["success"], top_idx).to_dict(),
+        "baselines": B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k),
+        "v_final": B.v_final_diagnostics(v_final, scores.importance, top_idx),
+        "diagnostics": v_diagnostics(scorer),
+        "intervals": None,
+    }
+    if intervals is not None:
+        label = scores.metric.label
+        out["intervals"] = {**{key: v for key, v in intervals.to_dict().items() if key != "ranges"},
+                            "top_k": intervals.ranges(label), "chance": intervals.ranges("chance"),
+                            "oracle": intervals.ranges("oracle")}
+    out["warning"] = out["v_final"]["warning"]
+    return out
+
+
+def v_final_columns(scores: DatasetScores) -> dict[int, tuple[float, float]]:
+    """Episode id -> (|V(o_T)|, its percentile in the dataset)."""
+    v = scores_v_final(scores)
+    pct = B.percentile_in(v)
+    return {int(e): (float(x), float(q)) for e, x, q in zip(scores.episode_ids, v, pct)}
+
+
 def reproduce(agent, dataset, kind: str = "training", q_estimator: str = "tabular", q_params: Mapping | None = None,
-              metrics: Sequence | None = None, k: int = DEFAULT_TOP_K, progress: ProgressFn | None = None) -> ReproduceResult:
-    """The table for one agent and dataset."""
+              metrics: Sequence | None = None, k: int = DEFAULT_TOP_K, progress: ProgressFn | None = None,
+              draws: int = 0, seed: int = 0, filters: Mapping | None = None) -> ReproduceResult:
+    """The table for one agent and dataset; ``draws`` > 0 adds half-sample intervals (``seed``);
+    ``filters`` (xrl_core.episode_filter) restrict the dataset first."""
+    from xrl_core.episode_filter import filter_dataset
+
     start = time.perf_counter()
+    dataset = filter_dataset(dataset, filters or {})
     scorer = Scorer(agent, dataset, q_estimator, q_params)
-    rows = metric_rows(scorer, metrics, k, progress=progress)
+    specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
+    total = len(specs) + max(int(draws), 0)
+    rows = metric_rows(scorer, specs, k, progress=None if progress is None else (lambda j, _n: progress(j, total)))
+    intervals = None
+    if draws:
+        intervals = half_sample_intervals(
+            scorer, specs, k, draws, seed,
+            progress=None if progress is None else (lambda j, _n: progress(len(specs) + j, total)))
     return ReproduceResult(env_id=dataset.env_id, kind=kind, rows=rows, dataset=dataset_facts(dataset),
-                           record=scorer.record(), seconds=time.perf_counter() - start)
+                           record=scorer.record(), seconds=time.perf_counter() - start,
+                           baselines=dataset_baselines(scorer, k), diagnostics=v_diagnostics(scorer),
+                           intervals=intervals, filters=dict(filters or {}))
 
 
 # -- docs/RESULTS.md --------------------------------------------------------------------------
@@ -156,24 +260,83 @@ def _num(x, digits: int = 1) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
 
 
+def _with_range(value: float, iv: Intervals | None, label: str, figure: str, digits: int = 1) -> str:
+    text = f"{value:.{digits}f}"
+    r = iv.range_of(label, figure) if iv is not None else None
+    return text + (f" [{r[0]:.{digits}f}, {r[1]:.{digits}f}]" if r is not None else "")
+
+
 def _table(result: ReproduceResult) -> list[str]:
     paper_env = PAPER_TABLE_FOR.get(result.env_id)
     paper = PAPER_TABLES.get(paper_env, {})
     show_paper = result.kind == "training" and bool(paper)
-    head = "| metric | top-5 mean length | top-5 mean return | top-5 success | Spearman(I_tau, return) | picked (return, length) |"
-    sep = "|---|---:|---:|---:|---:|---|"
+    k = result.baselines.get("k", DEFAULT_TOP_K)
+    iv = result.intervals
+    rng = " [5-95%]" if iv is not None else ""
+    head = (f"| metric | top-{k} mean length{rng} | top-{k} mean return{rng} | top-{k} successes{rng} |"
+            f" Spearman(I_tau, return) | Spearman(I_tau, 1/\\|V(s_final)\\|) | top {k} in lowest 5% of \\|V(s_final)\\| |"
+            " picked (return, length) |")
+    sep = "|---|---:|---:|---:|---:|---:|---:|---|"
     if show_paper:
         head += " paper length | paper return |"
         sep += "---:|---:|"
     lines = [head, sep]
+    blank_paper = " | |" if show_paper else ""
+    for name in ("chance", "oracle"):
+        f = result.baselines.get(name)
+        if not f:
+            continue
+        title = "_chance_ (random k)" if name == "chance" else f"_oracle_ (best k by {result.baselines['oracle_by']})"
+        lines.append(f"| {title} | {_with_range(f['mean_length'], iv, name, 'mean_length')} |"
+                     f" {_with_range(f['mean_return'], iv, name, 'mean_return')} |"
+                     f" {_with_range(f['success_count'], iv, name, 'success_count', 2 if name == 'chance' else 0)} |"
+                     f" | | | |{blank_paper}")
     for label, row in result.rows.items():
-        line = (f"| {label} | {row.top5_mean_length:.1f} | {row.top5_mean_return:.1f} | {row.top5_success_rate:.0%} |"
-                f" {_num(row.spearman, 2)} | #{row.selected_episode_id} ({row.selected_return:.1f}, {row.selected_length}) |")
+        low = row.v_final.get("top_k_in_lowest")
+        flag = f"**{low}/{row.top_k}** (warning)" if row.warning else (f"{low}/{row.top_k}" if low is not None else "n/a")
+        line = (f"| {label} | {_with_range(row.top5_mean_length, iv, label, 'mean_length')} |"
+                f" {_with_range(row.top5_mean_return, iv, label, 'mean_return')} |"
+                f" {_with_range(row.top_k_success_count, iv, label, 'success_count', 0)} |"
+                f" {_num(row.spearman, 2)} | {_num(row.v_final.get('spearman_inverse'), 2)} | {flag} |"
+                f" #{row.selected_episode_id} ({row.selected_return:.1f}, {row.selected_length}) |")
         if show_paper:
             p = paper.get(label)
             line += f" {p[0]:.1f} | {p[1]:.2f} |" if p else " — | — |"
         lines.append(line)
     return lines
+
+
+def _diagnostics_lines(result: ReproduceResult) -> list[str]:
+    """The V(s_final) and V-along-successes diagnostics of one dataset, as bullet points."""
+    out = []
+    d = result.diagnostics
+    vf = d.get("v_final", {})
+    ref = d.get("v_final_reference", {})
+    if vf.get("all"):
+        a, succ = vf["all"], vf.get("successful")
+        text = f"|V(o_T)| over all episodes: median {a['median']:.3g} (5-95%: {a['p5']:.3g} to {a['p95']:.3g})"
+        if succ:
+            text += f"; over the {succ['n']} successful ones: median {succ['median']:.3g} ({succ['p5']:.3g} to {succ['p95']:.3g})"
+        out.append(text + ".")
+    if ref:
+        out.append(f"`v_goal:final=median_success` divides by {ref['success_median']:.3g} (median |V(o_T)| over"
+                   f" {ref['source']}).")
+    trend = d.get("value_along_successes", {})
+    if trend.get("episodes"):
+        rho = trend["mean_spearman_v_t"]
+        out.append(f"V along the {trend['episodes']} successful episodes **{trend['direction'] or 'n/a'}**: mean V(o_0)"
+                   f" {trend['mean_v_start']:.1f}, at the last non-terminal step {trend['mean_v_last_nonterminal']:.1f},"
+                   f" V(o_T) {trend['mean_v_final']:.1f}; mean Spearman(V(o_t), t) {_num(rho, 2)}.")
+    elif trend:
+        out.append("No successful episode with 3 or more steps: whether V rises toward the goal is not measured.")
+    for label, warning in result.warnings.items():
+        out.append(f"**Warning, `{label}`:** {warning}.")
+    if result.intervals is not None:
+        iv = result.intervals
+        out.append(f"Intervals: 5-95% over {iv.draws} draws (seed {iv.seed}) of {iv.half} episodes each, half the"
+                   " dataset without replacement, the Q-estimator refitted on each half and every metric ranked"
+                   " again; chance and oracle are those of the same halves.")
+    return out
 
 
 def _facts_line(result: ReproduceResult) -> str:
@@ -182,9 +345,11 @@ def _facts_line(result: ReproduceResult) -> str:
     params = q.get("params", {})
     fitted = q.get("fitted_on", {})
     extra = f", {fitted['cells']} cells seen" if "cells" in fitted else ""
+    subset = (f" Filter {', '.join(f'`{a}={b}`' for a, b in result.filters.items())} (the Q-estimator is fitted on"
+              " these episodes only)." if result.filters else "")
     return (f"{d['episodes']} episodes, {d['steps']} steps; mean return {d['mean_return']:.1f} (best {d['max_return']:.1f}),"
             f" mean length {d['mean_length']:.1f} (shortest {d['min_length']}), success rate {d['success_rate']:.0%}."
-            f" Q-estimator `{q.get('name')}` ({', '.join(f'{k}={v}' for k, v in params.items())}{extra}).")
+            f" Q-estimator `{q.get('name')}` ({', '.join(f'{k}={v}' for k, v in params.items())}{extra})." + subset)
 
 
 def observations(result: ReproduceResult) -> list[str]:
@@ -205,6 +370,13 @@ def observations(result: ReproduceResult) -> list[str]:
         out.append(f"`v_goal` top-5: return {vg.top5_mean_return:.1f}, length {vg.top5_mean_length:.1f},"
                    f" success {vg.top5_success_rate:.0%}; `classic`: return {cl.top5_mean_return:.1f},"
                    f" length {cl.top5_mean_length:.1f}, success {cl.top5_success_rate:.0%}; v_goal is {verdict} classic.")
+    base = result.baselines
+    if "v_goal" in rows and base:
+        vg = rows["v_goal"]
+        out.append(f"`v_goal`'s top {vg.top_k}: {vg.top_k_success_count} successes against chance"
+                   f" {base['chance']['success_count']:.2f} and oracle {base['oracle']['success_count']:.0f};"
+                   f" mean return {vg.top5_mean_return:.1f} against chance {base['chance']['mean_return']:.1f}"
+                   f" and oracle {base['oracle']['mean_return']:.1f}.")
     if "v_goal" in rows:
         vg = rows["v_goal"].top5_mean_return
         above = sum(r.top5_mean_return > vg for r in rows.values())
@@ -226,11 +398,16 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         "this file; the section \"Reading\" is kept across runs, everything else is rewritten.",
         "",
         "Per metric, the five trajectories with the highest trajectory importance I_tau (mean over steps of",
-        "dQ(s) * R(s,a)) and their mean length, mean return and success rate, the Spearman rank correlation",
-        "of I_tau with the return over the whole dataset, and the trajectory the paper's rule picks (best",
-        "outcome among the top 5). The paper's numbers (Table 1: Acrobot-v1; Table 2: LunarLander-v2,",
-        "continuous actions) stand beside the during-training tables; the paper reports no frozen-policy",
-        "tables and no KL rows. Definitions: docs/METRICS.md.",
+        "dQ(s) * R(s,a)) and their mean length, mean return and number of successes, the Spearman rank",
+        "correlation of I_tau with the return over the whole dataset, and the trajectory the paper's rule",
+        "picks (best outcome among the top 5). Each table starts with two baselines: _chance_ (k episodes",
+        "drawn at random: k x the success rate, the dataset's mean return and length) and _oracle_ (the k",
+        "best episodes by return, or by length where shorter is better). The V(s_final) columns show how",
+        "much the ranking follows 1/|V(o_T)| and how many of the top 5 lie in the dataset's lowest 5% of",
+        "|V(o_T)|. Ranges in brackets, where shown, are 5-95% over half-samples of the dataset with the",
+        "Q-estimator refitted on each (`--draws`). The paper's numbers (Table 1: Acrobot-v1; Table 2:",
+        "LunarLander-v2, continuous actions) stand beside the during-training tables; the paper reports no",
+        "frozen-policy tables and no KL rows. Definitions: docs/METRICS.md.",
         "",
         "## Reading",
         "",
@@ -251,6 +428,7 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
             lines += [f"Paper: {PAPER_TABLE_NAME[paper_env]} ({paper_env}).", ""]
         lines += [_facts_line(r), "", *_table(r), ""]
         lines += [f"- {s}" for s in observations(r)]
+        lines += [f"- {s}" for s in _diagnostics_lines(r)]
         lines += ["", f"Computed in {r.seconds:.1f} s. Agent sha256 `{(r.record.get('agent_sha256') or '')[:12]}`,"
                       f" dataset key `{r.record.get('dataset')}`.", ""]
     return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,72 @@
+"""Episode filters: rank or tabulate a subset of a dataset (``--filter policy=stochastic``).
+
+Each filter is declared as data (:class:`~xrl_core.metrics.params.ParamSpec`), so the CLI help
+lists them with no per-filter code. Several filters combine with AND. The filtered episodes form
+a dataset of their own: the Q-estimator is fitted on them, and chance, oracle and the dataset-level
+constants are theirs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+from xrl_core.errors import DatasetError
+from xrl_core.metrics.params import ParamSpec, parse_assignments, resolve_params
+from xrl_core.trajectory import FROZEN_POLICY
+
+FILTERS: tuple[ParamSpec, ...] = (
+    ParamSpec("policy", "choice", None, choices=("stochastic", "deterministic", "unknown"),
+              help="how the actions were chosen: sampled (training rollouts) or the policy's mode"),
+    ParamSpec("source", "choice", None, choices=("training", "frozen"),
+              help="recorded during training, or by the frozen final policy"),
+    ParamSpec("success", "choice", None, choices=("yes", "no"), help="whether the episode succeeded"),
+    ParamSpec("min_timestep", "int", None, min=0, help="training timestep at which the episode began, at least"),
+    ParamSpec("max_timestep", "int", None, min=0, help="training timestep at which the episode began, at most"),
+)
+FILTER_HELP = "; ".join(f"{p.name}=" + ("|".join(p.choices) if p.choices else "N") for p in FILTERS)
+
+
+def parse_filters(items: Sequence[str] | None) -> dict:
+    """``["policy=stochastic"]`` as checked values; unknown names list the valid ones."""
+    given = parse_assignments(items, "--filter")
+    if not given:
+        return {}
+    resolved = resolve_params(FILTERS, given, "--filter")
+    return {name: value for name, value in resolved.items() if name in given}
+
+
+def _keeps(traj, spec, filters: Mapping) -> bool:
+    for name, value in filters.items():
+        if name == "policy" and traj.policy != value:
+            return False
+        if name == "source" and (traj.collected_at_timestep == FROZEN_POLICY) != (value == "frozen"):
+            return False
+        if name == "success" and spec.is_success(traj.episode_return, traj.terminated) != (value == "yes"):
+            return False
+        if name == "min_timestep" and not (traj.collected_at_timestep != FROZEN_POLICY and traj.collected_at_timestep >= value):
+            return False
+        if name == "max_timestep" and not (traj.collected_at_timestep != FROZEN_POLICY and traj.collected_at_timestep <= value):
+            return False
+    return True
+
+
+def describe(filters: Mapping) -> str:
+    return ", ".join(f"{k}={v}" for k, v in filters.items())
+
+
+def filter_dataset(dataset, filters: Mapping):
+    """The dataset's episodes that pass every filter, as a dataset (the same object when there are none)."""
+    if not filters:
+        return dataset
+    from xrl_core.dataset import Dataset
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(dataset.env_id)
+    kept = [t for t in dataset.trajectories if _keeps(t, spec, filters)]
+    if not kept:
+        policies = sorted({t.policy for t in dataset.trajectories})
+        raise DatasetError(f"the filter {describe(filters)} leaves none of the {len(dataset)} episodes"
+                           f" (their policy values: {', '.join(policies)}); loosen or drop --filter")
+    extra = {**dataset.extra, "filter": dict(filters)}
+    return Dataset(env_id=dataset.env_id, trajectories=kept, kind=dataset.kind, agent_sha256=dataset.agent_sha256,
+                   extra=extra, metadata=dict(dataset.metadata), path=dataset.path)

@@ -1,0 +1,131 @@
+"""Half-sample intervals of the top-k figures: how much of a table is the luck of one dataset.
+
+What is resampled, exactly, in each of N draws (``numpy.random.default_rng(seed)``, draws in order):
+
+1. floor(n/2) of the dataset's n episodes, drawn without replacement (whole episodes);
+2. the Q-estimator is refitted on that half alone (for ``tabular``: observation ranges from the
+   half's percentiles, a new table from the half's transitions), and the dataset-level constants
+   are recomputed from the half (V range for ``v_norm``, median |V(o_T)| of successes for
+   ``v_goal:final=median_success``);
+3. every metric ranks the half, and its top-k figures (success count, mean return, mean length)
+   are recorded, as are the half's chance and oracle figures.
+
+The agent's V(o) and pi(.|o) depend on the observation only, so they are computed once for all
+observations and reused (not resampled). The 5-95 % range of each figure over the N draws is
+reported (``numpy.percentile``, linear interpolation). Same seed, same numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrl_core.errors import InvalidParameterError
+from xrl_core.metrics.baselines import FIGURES, baselines, top_k_figures
+from xrl_core.metrics.importance import MetricSpec, Scorer, rank_order, report_metrics
+from xrl_core.metrics.q_estimators import AgentOutputs, make_q_estimator
+
+ProgressFn = Callable[[int, int], None]
+LOW, HIGH = 5.0, 95.0
+MAX_DRAWS = 10_000
+
+
+@dataclass
+class Intervals:
+    """Per metric label (and ``chance``, ``oracle``) and figure: the values over the draws."""
+
+    draws: int
+    seed: int
+    half: int  # episodes per draw
+    k: int
+    values: dict[str, dict[str, list[float]]] = field(repr=False)
+
+    def range_of(self, label: str, figure: str) -> tuple[float, float] | None:
+        xs = self.values.get(label, {}).get(figure)
+        if not xs:
+            return None
+        lo, hi = np.percentile(np.asarray(xs, np.float64), [LOW, HIGH])
+        return float(lo), float(hi)
+
+    def ranges(self, label: str) -> dict[str, list[float]]:
+        """``{figure: [p5, p95]}`` for one metric label (or ``chance``, ``oracle``)."""
+        out = {}
+        for figure in FIGURES:
+            r = self.range_of(label, figure)
+            if r is not None:
+                out[figure] = list(r)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"draws": self.draws, "seed": self.seed, "episodes_per_draw": self.half, "k": self.k,
+                "percentiles": [LOW, HIGH],
+                "resampled": "half of the episodes without replacement per draw; Q-estimator refitted on the half;"
+                             " agent V and pi reused",
+                "ranges": {label: self.ranges(label) for label in self.values}}
+
+
+def subset_outputs(outputs: AgentOutputs, indices: Sequence[int]) -> AgentOutputs:
+    """The agent outputs of the trajectories at ``indices`` (in that order), without calling the agent."""
+    idx = np.asarray(indices, np.int64)
+    starts, stops = outputs.offsets[idx], outputs.offsets[idx + 1]
+    rows = np.concatenate([np.arange(a, b) for a, b in zip(starts, stops)]) if idx.size else np.zeros(0, np.int64)
+    offsets = np.zeros(idx.size + 1, np.int64)
+    offsets[1:] = np.cumsum(stops - starts)
+    return AgentOutputs(observations=outputs.observations[rows], values=outputs.values[rows],
+                        probs=outputs.probs[rows], offsets=offsets)
+
+
+def subset_dataset(dataset, indices: Sequence[int]):
+    """A dataset of the trajectories at ``indices``, same env and metadata."""
+    from xrl_core.dataset import Dataset
+
+    return Dataset(env_id=dataset.env_id, trajectories=[dataset.trajectories[int(i)] for i in indices],
+                   kind=dataset.kind, agent_sha256=dataset.agent_sha256, extra=dict(dataset.extra),
+                   metadata=dict(dataset.metadata), path=dataset.path)
+
+
+def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int = 5, draws: int = 20,
+                          seed: int = 0, aggregate: str = "mean", progress: ProgressFn | None = None) -> Intervals:
+    """The top-k figures of every metric over ``draws`` half-samples of the scorer's dataset (module doc)."""
+    draws, seed, k = int(draws), int(seed), int(k)
+    if not 1 <= draws <= MAX_DRAWS:
+        raise InvalidParameterError(f"--draws must be between 1 and {MAX_DRAWS}; got {draws}")
+    if k < 1:
+        raise InvalidParameterError(f"k must be at least 1; got {k}")
+    dataset = scorer.dataset
+    n = len(dataset)
+    half = n // 2
+    if half < 1:
+        raise InvalidParameterError(f"half-sample intervals need at least 2 episodes; the dataset has {n}")
+    specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
+    estimator = scorer.estimator
+    obs_range = getattr(estimator, "obs_range", None)
+    rng = np.random.default_rng(seed)
+    values: dict[str, dict[str, list[float]]] = {}
+
+    def add(label: str, figures) -> None:
+        slot = values.setdefault(label, {f: [] for f in FIGURES})
+        for f in FIGURES:
+            slot[f].append(float(figures[f] if isinstance(figures, dict) else getattr(figures, f)))
+
+    for d in range(draws):
+        idx = np.sort(rng.choice(n, size=half, replace=False))
+        sub = subset_dataset(dataset, idx)
+        est = make_q_estimator(estimator.name, estimator.params)
+        if obs_range is not None:
+            est.obs_range = obs_range
+        sub_scorer = Scorer(scorer.agent, sub, est, outputs=subset_outputs(scorer.outputs, idx))
+        returns, lengths, ids = sub.returns(), sub.lengths(), np.array([t.episode_id for t in sub.trajectories])
+        success = np.array([scorer.spec.is_success(t.episode_return, t.terminated) for t in sub.trajectories], bool)
+        base = baselines(scorer.spec, returns, lengths, success, ids, k)
+        add("chance", base["chance"])
+        add("oracle", base["oracle"])
+        for spec in specs:
+            imp = sub_scorer.score_dataset(spec, aggregate=aggregate).importance
+            order = rank_order(imp, ids)
+            add(spec.label, top_k_figures(returns, lengths, success, order[:k]))
+        if progress is not None:
+            progress(d + 1, draws)
+    return Intervals(draws=draws, seed=seed, half=half, k=min(k, half), values=values)
