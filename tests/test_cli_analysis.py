@@ -113,12 +113,100 @@ def test_reproduce_env_json_shape(xrl):
     code, out, err = xrl("reproduce", "--env", ENV, "--json")
     assert code == 0
     data = json.loads(out)
-    assert set(data) == {"metrics"}
+    assert {"metrics", "baselines", "diagnostics", "intervals", "filter", "warnings"} <= set(data)
+    assert data["intervals"] is None and data["filter"] is None
     assert list(data["metrics"]) == [s.label for s in report_metrics()]
     for row in data["metrics"].values():
-        assert set(row) == {"top5_mean_length", "top5_mean_return", "top5_success_rate", "spearman"}
+        assert {"top5_mean_length", "top5_mean_return", "top5_success_rate", "spearman", "top_k_success_count",
+                "spearman_inverse_v_final", "top_k_in_lowest_v_final", "warning"} <= set(row)
         assert row["spearman"] is None or -1.0 <= row["spearman"] <= 1.0
         assert 0.0 <= row["top5_success_rate"] <= 1.0
+        assert row["top_k_success_count"] == round(row["top5_success_rate"] * row["top_k"])
+    base = data["baselines"]
+    assert base["oracle_by"] == "length"  # Acrobot: shorter is better
+    assert base["chance"]["success_count"] == pytest.approx(base["k"] * data["dataset"]["success_rate"])
+    assert {"v_final", "v_final_reference", "value_along_successes"} <= set(data["diagnostics"])
+
+
+def test_reproduce_env_with_draws_and_a_filter(xrl):
+    argv = ("reproduce", "--env", ENV, "--json", "--draws", "3", "--seed", "1", "--filter", "policy=stochastic")
+    code, out, _ = xrl(*argv)
+    assert code == 0
+    data = json.loads(out)
+    assert data["intervals"]["draws"] == 3 and data["intervals"]["seed"] == 1
+    assert data["filter"] == {"policy": "stochastic"}
+    for label, row in data["metrics"].items():
+        for figure in ("success_count", "mean_return", "mean_length"):
+            lo, hi = row["intervals"][figure]
+            assert lo <= hi
+    assert set(data["baselines"]["intervals"]) == {"chance", "oracle"}
+    code, again, _ = xrl(*argv)
+    assert json.loads(again)["metrics"] == data["metrics"]  # same seed, same numbers
+    code, text, _ = xrl("reproduce", "--env", ENV, "--draws", "2")
+    assert code == 0 and "chance" in text and "oracle (by length)" in text and "half-samples" in text
+
+
+def test_rank_json_baselines_diagnostics_and_v_final_columns(xrl, bundled):
+    code, out, _ = xrl("rank", "--env", ENV, "--metric", "v_goal", "--top", "0", "--json")
+    assert code == 0
+    data = json.loads(out)
+    rows = data["trajectories"]
+    for row in rows:
+        assert row["v_final_abs"] >= 0 and 0 < row["v_final_percentile"] <= 100
+    top = rows[:5]
+    assert data["top_k"]["success_count"] == sum(r["success"] for r in top)
+    assert data["top_k"]["mean_return"] == pytest.approx(np.mean([r["return"] for r in top]))
+    k = min(5, len(rows))  # the tiny run may hold fewer than 5 episodes
+    assert data["baselines"]["k"] == k and data["baselines"]["oracle_by"] == "length"
+    shortest = sorted(r["length"] for r in rows)[:k]
+    assert data["baselines"]["oracle"]["mean_length"] == pytest.approx(np.mean(shortest))
+    v = data["v_final"]
+    assert v["top_k_percentiles"] == [r["v_final_percentile"] for r in top]
+    assert (data["warning"] is not None) == all(p <= 5 for p in v["top_k_percentiles"])
+    assert data["intervals"] is None
+    assert "value_along_successes" in data["diagnostics"]
+
+
+def test_rank_draws_are_deterministic_given_the_seed(xrl):
+    def ranges(seed):
+        code, out, _ = xrl("rank", "--env", ENV, "--json", "--draws", "4", "--seed", str(seed))
+        assert code == 0
+        return json.loads(out)["intervals"]
+
+    # Every episode of this tiny run ends alike, so a different seed cannot change the figures here;
+    # test_baselines.py shows that it does on varied data.
+    a, b = ranges(0), ranges(0)
+    assert a == b and a["top_k"] and a["chance"] and a["oracle"]
+    assert a["draws"] == 4 and a["episodes_per_draw"] >= 1 and a["seed"] == 0
+
+
+def test_rank_filter_ranks_a_subset(xrl, bundled):
+    from xrl_core.dataset import load_dataset
+
+    trajs = load_dataset(bundled / ENV / "training.parquet").trajectories
+    for policy in ("stochastic", "deterministic"):
+        wanted = {t.episode_id for t in trajs if t.policy == policy}
+        if not wanted:
+            continue
+        for argv in (("--filter", f"policy={policy}"), ("--policy-filter", policy)):
+            code, out, _ = xrl("rank", "--env", ENV, "--top", "0", "--json", *argv)
+            assert code == 0
+            data = json.loads(out)
+            assert {r["episode_id"] for r in data["trajectories"]} == wanted
+            assert data["filter"] == {"policy": policy} and data["episodes_before_filter"] == len(trajs)
+    code, out, _ = xrl("rank", "--env", ENV, "--filter", "policy=stochastic", "--top", "3")
+    assert code == 0 and "filter policy=stochastic" in out and "chance" in out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--filter", "colour=red"], "its parameters: policy"),
+    (["--filter", "policy"], "NAME=VALUE"),
+    (["--filter", "source=frozen"], "leaves none"),
+    (["--draws", "-1"], "--draws"),
+])
+def test_rank_bad_filter_or_draws_is_one_line_exit_2(xrl, argv, needle):
+    code, out, err = xrl("rank", "--env", ENV, *argv)
+    assert code == 2 and needle in err and "Traceback" not in err
 
 
 def test_reproduce_all_envs_skips_missing_assets_and_writes_nothing(xrl, tmp_path):

@@ -1,0 +1,232 @@
+"""Chance, oracle, percentiles, V(s_final) diagnostics, half-sample intervals and episode filters.
+
+Known answers on hand-made arrays first; then the Scorer end to end on fakes and on a tiny real run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from _metrics_fakes import FakeAgent, make_traj
+from xrl_core.dataset import Dataset
+from xrl_core.envs import get_env_spec
+from xrl_core.errors import DatasetError, InvalidParameterError
+from xrl_core.metrics import Scorer, rank_order
+from xrl_core.metrics import baselines as B
+from xrl_core.metrics.intervals import half_sample_intervals, subset_outputs
+from xrl_core.metrics.q_estimators import AgentOutputs, compute_agent_outputs
+
+RETURNS = np.array([10.0, 250.0, -50.0, 250.0, 210.0])
+LENGTHS = np.array([100, 300, 80, 200, 400])
+SUCCESS = RETURNS >= 200
+IDS = np.array([7, 3, 9, 5, 1])
+
+
+# -- chance and oracle --------------------------------------------------------------------------
+def test_chance_is_k_times_the_success_rate_and_the_dataset_means():
+    f = B.chance_figures(RETURNS, LENGTHS, SUCCESS, 2)
+    assert f.k == 2
+    assert f.success_count == pytest.approx(2 * 3 / 5)
+    assert f.mean_return == pytest.approx(134.0)  # (10 + 250 - 50 + 250 + 210) / 5
+    assert f.mean_length == pytest.approx(216.0)
+    assert B.chance_figures(RETURNS, LENGTHS, SUCCESS, 50).k == 5  # k above n is n
+
+
+def test_oracle_by_return_ties_go_to_the_shorter():
+    order = B.oracle_order(RETURNS, LENGTHS, IDS)
+    # 250 twice: index 3 (200 steps) before index 1 (300 steps); then 210, 10, -50
+    np.testing.assert_array_equal(order, [3, 1, 4, 0, 2])
+    f = B.oracle_figures(RETURNS, LENGTHS, SUCCESS, IDS, 2)
+    assert (f.success_count, f.mean_return, f.mean_length) == (2.0, 250.0, 250.0)
+
+
+def test_oracle_by_length_where_shorter_is_better():
+    order = B.oracle_order(RETURNS, LENGTHS, IDS, shorter_is_better=True)
+    np.testing.assert_array_equal(order, [2, 0, 3, 1, 4])
+    base = B.baselines(get_env_spec("Acrobot-v1"), RETURNS, LENGTHS, SUCCESS, IDS, 2)
+    assert base["oracle_by"] == "length" and base["oracle"]["mean_length"] == 90.0
+    assert B.baselines(get_env_spec("LunarLander-v3"), RETURNS, LENGTHS, SUCCESS, IDS, 2)["oracle_by"] == "return"
+
+
+def test_top_k_figures_of_given_indices():
+    f = B.top_k_figures(RETURNS, LENGTHS, SUCCESS, [1, 2])
+    assert (f.k, f.success_count, f.mean_return, f.mean_length) == (2, 1.0, 100.0, 190.0)
+    assert B.top_k_figures(RETURNS, LENGTHS, SUCCESS, []).k == 0
+
+
+# -- percentiles and V(s_final) -----------------------------------------------------------------
+def test_percentile_counts_ties_and_the_value_itself():
+    np.testing.assert_allclose(B.percentile_in([3.0, 1.0, 2.0, 2.0]), [100.0, 25.0, 75.0, 75.0])
+    np.testing.assert_allclose(B.percentile_in(np.arange(100.0))[:3], [1.0, 2.0, 3.0])
+    assert B.percentile_in([]).size == 0
+
+
+def test_v_final_warning_only_when_all_top_k_are_in_the_lowest_5_percent():
+    v = np.arange(1.0, 101.0)  # |V(o_T)| = 1..100: the lowest 5 % are the values 1..5
+    importance = 1.0 / v  # ranks exactly like 1/|V(o_T)|
+    d = B.v_final_diagnostics(v, importance, top_indices=[0, 1, 2, 3, 4])
+    assert d["top_k_in_lowest"] == 5 and d["top_k_percentiles"] == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert d["spearman_inverse"] == pytest.approx(1.0)
+    assert d["warning"] and "lowest 5%" in d["warning"]
+    d = B.v_final_diagnostics(v, importance, top_indices=[0, 1, 2, 3, 5])  # one at 6 %
+    assert d["top_k_in_lowest"] == 4 and d["warning"] is None
+    # a zero |V(o_T)| is floored like v_goal's guard, so the correlation stays defined
+    assert B.v_final_diagnostics([0.0, 1.0, 2.0], [3.0, 2.0, 1.0], [0])["spearman_inverse"] == pytest.approx(1.0)
+
+
+def _outputs(values_per_episode) -> AgentOutputs:
+    values = np.concatenate([np.asarray(v, np.float64) for v in values_per_episode])
+    offsets = np.zeros(len(values_per_episode) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(v) for v in values_per_episode])
+    return AgentOutputs(np.zeros((len(values), 1), np.float32), values, np.zeros((len(values), 2)), offsets)
+
+
+def test_value_trend_over_successful_episodes():
+    out = _outputs([[5.0, 4.0, 3.0, 2.0, 99.0], [6.0, 4.0, 2.0, -7.0], [0.0, 1.0, 2.0, 3.0]])
+    # episodes 0 and 1 succeed and terminated: o_T left out, V falls from 5.5 to 2 on average
+    trend = B.value_trend(out, [True, True, False], terminated=[True, True, True])
+    assert trend["episodes"] == 2 and trend["direction"] == "falls"
+    assert trend["mean_spearman_v_t"] == pytest.approx(-1.0)
+    assert (trend["mean_v_start"], trend["mean_v_last_nonterminal"], trend["mean_v_final"]) == (5.5, 2.0, 46.0)
+    rises = B.value_trend(out, [False, False, True], terminated=[True, True, False])  # truncated: o_T kept
+    assert rises["direction"] == "rises" and rises["mean_v_last_nonterminal"] == 3.0
+    assert B.value_trend(out, [False, False, False], [True] * 3)["direction"] is None
+
+
+def test_v_final_summary():
+    s = B.v_final_summary([-1.0, 2.0, 3.0, -4.0], [True, False, True, False])
+    assert s["all"]["median"] == 2.5 and s["successful"]["median"] == 2.0 and s["successful"]["n"] == 2
+    assert B.v_final_summary([1.0], [False])["successful"] is None
+
+
+# -- the Scorer's dataset constant and the constant-denominator identity ------------------------
+def _lander_dataset(n: int = 12) -> Dataset:
+    """LunarLander-shaped episodes (8-dim observations, 4 actions); every third one lands (return 250)."""
+    rng = np.random.default_rng(1)
+    trajs = []
+    for i in range(n):
+        T = 3 + i % 4
+        first = rng.uniform(-1, 1, T + 1)
+        rewards = np.full(T, 250.0 / T) if i % 3 == 0 else rng.normal(0, 10, T)
+        traj = make_traj(i, first, rng.integers(0, 4, T), rewards, terminated=True, obs_dim=8,
+                         collected_at_timestep=1000 * i)
+        trajs.append(replace(traj, policy="stochastic" if i % 2 else "deterministic"))
+    return Dataset(env_id="LunarLander-v3", trajectories=trajs, kind="training")
+
+
+def test_scorer_median_success_constant_and_its_fallback():
+    ds = _lander_dataset()
+    agent = FakeAgent("LunarLander-v3")
+    scorer = Scorer(agent, ds)
+    v_final = np.abs(10.0 * np.array([t.observations[-1, 0] for t in ds.trajectories]))
+    landed = [t.episode_return >= 200 for t in ds.trajectories]
+    assert scorer.v_final["source"] == "successful episodes" and scorer.v_final["successes"] == sum(landed)
+    assert scorer.v_final["success_median"] == pytest.approx(np.median(v_final[landed]), rel=1e-6)
+    none = Dataset(env_id="LunarLander-v3", trajectories=[t for t, ok in zip(ds.trajectories, landed) if not ok])
+    fallback = Scorer(agent, none).v_final
+    assert fallback["source"].startswith("all episodes") and fallback["successes"] == 0
+    assert fallback["success_median"] == pytest.approx(np.median(v_final[~np.array(landed)]), rel=1e-6)
+
+
+def _mean_dq_abs_v(scorer: Scorer) -> np.ndarray:
+    out = []
+    for t in scorer.dataset.trajectories:
+        inp = scorer.inputs(t)
+        out.append(float(np.mean(inp.delta_q * np.abs(inp.v_t[:-1]))) if inp.T else 0.0)
+    return np.array(out)
+
+
+def test_a_constant_denominator_ranks_exactly_like_mean_dq_times_abs_v_on_a_real_dataset(tiny_run):
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+    from xrl_core.metrics.report import spearman
+
+    run = tiny_run("Acrobot-v1")  # a real PPO and the episodes it played while it learned
+    dataset = load_dataset(run.training_dataset)
+    scorer = Scorer(load_agent(run.agent_path, "Acrobot-v1"), dataset)
+    scores = scorer.score_dataset("v_goal:final=median_success")
+    baseline = _mean_dq_abs_v(scorer)
+    ids = scores.episode_ids
+    np.testing.assert_array_equal(rank_order(scores.importance, ids), rank_order(baseline, ids))
+    np.testing.assert_allclose(scores.importance * max(scorer.v_final["success_median"], 1e-3), baseline, rtol=1e-9)
+    # the default (o_T) does not: its order is another one
+    default = scorer.score_dataset("v_goal")
+    assert spearman(default.importance, baseline) < 0.999
+
+
+# -- intervals ------------------------------------------------------------------------------------
+def test_subset_outputs_equal_a_fresh_agent_pass_on_the_subset():
+    ds = _lander_dataset()
+    agent = FakeAgent("LunarLander-v3")
+    full = compute_agent_outputs(agent, ds.trajectories)
+    idx = [1, 4, 5, 9]
+    sub = subset_outputs(full, idx)
+    fresh = compute_agent_outputs(agent, [ds.trajectories[i] for i in idx])
+    np.testing.assert_array_equal(sub.offsets, fresh.offsets)
+    np.testing.assert_allclose(sub.values, fresh.values)
+    np.testing.assert_array_equal(sub.observations, fresh.observations)
+
+
+def test_intervals_are_deterministic_given_the_seed_and_refit_on_each_half(monkeypatch):
+    from xrl_core.metrics import intervals as I
+
+    ds = _lander_dataset(30)
+    scorer = Scorer(FakeAgent("LunarLander-v3"), ds)
+    fitted_on = []
+    real_scorer = I.Scorer
+
+    def spy(agent, dataset, estimator, outputs=None):
+        s = real_scorer(agent, dataset, estimator, outputs=outputs)
+        fitted_on.append(s.estimator.record()["fitted_on"]["transitions"])
+        return s
+
+    monkeypatch.setattr(I, "Scorer", spy)
+    metrics = ["v_goal", "classic", "v_goal:final=median_success"]
+    a = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=4)
+    assert len(fitted_on) == 8 and all(n < ds.total_steps for n in fitted_on)  # a refit on each half
+    monkeypatch.setattr(I, "Scorer", real_scorer)
+    b = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=4)
+    c = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=5)
+    assert a.values == b.values
+    assert a.values != c.values
+    assert a.half == 15 and set(a.values) == {"chance", "oracle", *metrics}
+    lo, hi = a.range_of("v_goal", "mean_return")
+    assert lo <= hi
+    xs = np.array(a.values["v_goal"]["mean_return"])
+    assert (lo, hi) == pytest.approx(tuple(np.percentile(xs, [5, 95])))
+    d = a.to_dict()
+    assert d["draws"] == 8 and d["seed"] == 4 and d["ranges"]["oracle"]["success_count"]
+
+
+def test_intervals_refuse_bad_input():
+    ds = _lander_dataset(4)
+    scorer = Scorer(FakeAgent("LunarLander-v3"), ds)
+    with pytest.raises(InvalidParameterError, match="draws"):
+        half_sample_intervals(scorer, ["v_goal"], draws=0)
+    one = Dataset(env_id="LunarLander-v3", trajectories=ds.trajectories[:1])
+    with pytest.raises(InvalidParameterError, match="at least 2 episodes"):
+        half_sample_intervals(Scorer(FakeAgent("LunarLander-v3"), one), ["v_goal"], draws=2)
+
+
+# -- episode filters --------------------------------------------------------------------------------
+def test_episode_filters():
+    from xrl_core.episode_filter import filter_dataset, parse_filters
+
+    ds = _lander_dataset()
+    kept = filter_dataset(ds, parse_filters(["policy=stochastic"]))
+    assert len(kept) == 6 and {t.policy for t in kept.trajectories} == {"stochastic"}
+    assert kept.extra["filter"] == {"policy": "stochastic"}
+    both = filter_dataset(ds, parse_filters(["policy=deterministic", "success=yes"]))
+    assert [t.episode_id for t in both.trajectories] == [0, 6]
+    late = filter_dataset(ds, parse_filters(["min_timestep=5000", "max_timestep=7000"]))
+    assert [t.episode_id for t in late.trajectories] == [5, 6, 7]
+    assert filter_dataset(ds, {}) is ds
+    with pytest.raises(InvalidParameterError, match="its parameters: policy, source"):
+        parse_filters(["colour=red"])
+    with pytest.raises(InvalidParameterError, match="stochastic, deterministic"):
+        parse_filters(["policy=greedy"])
+    with pytest.raises(DatasetError, match="leaves none"):
+        filter_dataset(ds, parse_filters(["source=frozen"]))
