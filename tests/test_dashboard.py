@@ -13,6 +13,7 @@ import shutil
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("streamlit")
@@ -176,10 +177,63 @@ def test_other_envs_open(env_id, tiny_assets, monkeypatch):
 def test_metric_comparison_has_a_row_per_metric_and_both_charts(lander_assets):
     at = ok(goto(app().run(), "compare"))
     table = at.dataframe[0].value
-    assert list(table["metric"]) == [m.label for m in report_metrics()]
-    for column in ("top_k_mean_return", "top_k_mean_length", "top_k_success_rate", "spearman_importance_return"):
+    assert list(table["metric"]) == ["chance (random k)", "oracle (best k by return)"] + [m.label for m in report_metrics()]
+    for column in ("top_k_mean_return", "top_k_mean_length", "top_k_success_rate", "top_k_success_count",
+                   "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final"):
         assert column in table.columns
     assert len(at.get("vega_lite_chart")) == 2
+    assert "Is V a goal proximity here?" in text(at)
+
+
+def test_metric_comparison_chance_and_oracle_and_intervals(lander_assets):
+    from xrl_core.dataset import load_dataset
+
+    ds = load_dataset(lander_assets / "training.parquet")
+    at = ok(goto(app().run(), "compare"))
+    table = at.dataframe[0].value
+    chance, oracle = table.iloc[0], table.iloc[1]
+    k = min(5, len(ds))
+    rate = np.mean([t.episode_return >= 200 for t in ds.trajectories])
+    assert chance["top_k_success_count"] == pytest.approx(k * rate)
+    assert chance["top_k_mean_return"] == pytest.approx(ds.returns().mean())
+    assert oracle["top_k_mean_return"] == pytest.approx(np.sort(ds.returns())[::-1][:k].mean())
+    assert "return_range" not in table.columns
+    at.number_input(key="compare_draws").set_value(3).run()
+    at.button(key="compare_intervals").click().run()
+    table = ok(at).dataframe[0].value
+    assert {"return_range", "length_range", "success_range"} <= set(table.columns)
+    assert table["return_range"].notna().all()
+    assert any("Computed: 3 draws" in c.value for c in at.caption)
+
+
+def test_overview_shows_chance_oracle_and_intervals_on_request(lander_assets):
+    at = ok(app().run())
+    figures = at.dataframe[0].value
+    assert list(figures["figure"]) == ["successes", "mean return", "mean length"]
+    assert {"top_k", "chance", "oracle"} <= set(figures.columns) and "top_k_range" not in figures.columns
+    at.number_input(key="overview_draws").set_value(2).run()
+    at.button(key="overview_intervals").click().run()
+    figures = ok(at).dataframe[0].value
+    assert figures["top_k_range"].notna().all() and figures["oracle_range"].notna().all()
+    assert "Spearman(I_tau, 1/|V(s_final)|)" in text(at)
+
+
+def test_v_final_warning_is_shown_on_both_pages(lander_assets, monkeypatch):
+    """The tiny run's top k need not sit in its lowest 5% of |V(s_final)|; a threshold of 100% puts
+    every episode there, so the warning must show (caches cleared: they hold results made at 5%)."""
+    import streamlit as st
+
+    from xrl_core.metrics import baselines
+
+    monkeypatch.setattr(baselines, "LOW_V_FINAL_PERCENT", 100.0)
+    st.cache_data.clear()
+    try:
+        at = ok(app().run())
+        assert any("lowest 100%" in w.value for w in at.warning)
+        at = ok(goto(at, "compare"))
+        assert any("lowest 100%" in w.value and "v_goal" in w.value for w in at.warning)
+    finally:
+        st.cache_data.clear()  # later tests must not see the 100% results
 
 
 def test_ranked_trajectories_table_is_sorted_and_filters_to_top_k(lander_assets):

@@ -124,7 +124,9 @@ def score_choice(scorer: Scorer, choice: MetricChoice) -> DatasetScores:
 
 # -- ranking -----------------------------------------------------------------------------------
 RANKING_COLUMNS = ("rank", "episode_id", "importance", "return", "length", "success", "outcome",
-                   "collected_at_timestep", "source", "seed")
+                   "collected_at_timestep", "source", "seed", "policy", "v_final", "v_final_percentile")
+# Bumped when the rows of a stored ranking change shape, so rankings stored before are not used.
+RANKING_FORMAT = 2
 
 
 def _outcome(spec: EnvSpec, t: Trajectory) -> str:
@@ -132,14 +134,57 @@ def _outcome(spec: EnvSpec, t: Trajectory) -> str:
 
 
 def ranking_records(dataset, scores: DatasetScores) -> list[dict]:
-    """One flat row per trajectory, most important first, with how it ended and where it came from."""
+    """One flat row per trajectory, most important first, with how it ended, where it came from, and
+    |V(o_T)| (``v_final``) with its percentile in the dataset."""
+    from xrl_core.metrics.report import v_final_columns
+
     spec = get_env_spec(dataset.env_id)
     by_id = {t.episode_id: t for t in dataset.trajectories}
+    v_final = v_final_columns(scores)
     rows = []
     for r in scores.ranking():
         t = by_id[r.episode_id]
-        rows.append({**r.to_dict(), "outcome": _outcome(spec, t), "source": t.source, "seed": t.seed})
+        vf, pct = v_final[r.episode_id]
+        rows.append({**r.to_dict(), "outcome": _outcome(spec, t), "source": t.source, "seed": t.seed,
+                     "policy": t.policy, "v_final": vf, "v_final_percentile": pct})
     return rows
+
+
+def top_k_report(spec: EnvSpec, rows: Sequence[dict], top_k: int) -> dict:
+    """From ranking rows alone (no agent): the top-k figures beside chance and oracle, and the
+    V(s_final) diagnostics with their warning (``None`` for rows stored without ``v_final``)."""
+    from xrl_core.metrics import baselines as B
+
+    returns = np.array([r["return"] for r in rows], np.float64)
+    lengths = np.array([r["length"] for r in rows], np.int64)
+    success = np.array([r["success"] for r in rows], bool)
+    ids = np.array([r["episode_id"] for r in rows], np.int64)
+    k = min(int(top_k), len(rows))
+    top = np.arange(k)  # rows are sorted by importance
+    out = {"top_k": B.top_k_figures(returns, lengths, success, top).to_dict(),
+           "baselines": B.baselines(spec, returns, lengths, success, ids, k), "v_final": None}
+    if rows and all("v_final" in r for r in rows):
+        importance = np.array([r["importance"] for r in rows], np.float64)
+        out["v_final"] = B.v_final_diagnostics([r["v_final"] for r in rows], importance, top)
+    return out
+
+
+FIGURE_TITLES = {"success_count": "successes", "mean_return": "mean return", "mean_length": "mean length"}
+
+
+def top_k_table(report: dict, intervals=None, label: str | None = None) -> list[dict]:
+    """One row per top-k figure: the top k's value, chance, oracle, and the 5-95% ranges if computed."""
+    base = report["baselines"]
+    out = []
+    for figure, title in FIGURE_TITLES.items():
+        row = {"figure": title, "top_k": report["top_k"][figure], "chance": base["chance"][figure],
+               "oracle": base["oracle"][figure]}
+        if intervals is not None:
+            for name, key in ((label, "top_k_range"), ("chance", "chance_range"), ("oracle", "oracle_range")):
+                r = intervals.range_of(name, figure)
+                row[key] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
+        out.append(row)
+    return out
 
 
 def pick_record(rows: Sequence[dict], top_k: int) -> dict:
@@ -156,7 +201,7 @@ def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: Metri
     from xrl_core import __version__
     from xrl_core.cache import content_key
 
-    return content_key("ranking", __version__, agent_sha256, dataset_content_key, choice.to_dict())
+    return content_key("ranking", RANKING_FORMAT, __version__, agent_sha256, dataset_content_key, choice.to_dict())
 
 
 def stored_ranking(key: str) -> dict | None:
@@ -239,6 +284,25 @@ class Comparison:
     lengths: np.ndarray = field(repr=False)
     top_k: int = DEFAULT_TOP_K
     paper_table: str | None = None  # which of the paper's tables the rows are read against
+    baselines: dict = field(default_factory=dict)  # chance and oracle of the dataset (baselines.baselines)
+    diagnostics: dict = field(default_factory=dict)  # report.v_diagnostics: |V(o_T)|, V along successes
+
+    @property
+    def warnings(self) -> dict[str, str]:
+        return {row["metric"]: row["warning"] for row in self.rows if row.get("warning")}
+
+    def baseline_rows(self) -> list[dict]:
+        """Chance and oracle in the shape of :attr:`rows`, to stand above them in a table."""
+        out = []
+        for name in ("chance", "oracle"):
+            f = self.baselines.get(name)
+            if not f:
+                continue
+            title = "chance (random k)" if name == "chance" else f"oracle (best k by {self.baselines['oracle_by']})"
+            out.append({"metric": title, "top_k_mean_length": f["mean_length"], "top_k_mean_return": f["mean_return"],
+                        "top_k_success_count": f["success_count"],
+                        "top_k_success_rate": f["success_count"] / max(self.baselines["k"], 1)})
+        return out
 
     def picks(self) -> list[dict]:
         """Long form (metric, episode_id, return, length, importance, rank, in_top_k, chosen) for charts."""
@@ -260,7 +324,8 @@ class Comparison:
 def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str = "mean",
                     progress: ProgressFn | None = None) -> Comparison:
     """Every metric (kl once per reference) over the scorer's dataset: the paper's top-k table and more."""
-    from xrl_core.metrics.report import PAPER_TABLE_FOR, PAPER_TABLES, metric_row
+    from xrl_core.metrics.baselines import v_final_abs
+    from xrl_core.metrics.report import PAPER_TABLE_FOR, PAPER_TABLES, dataset_baselines, metric_row, v_diagnostics
 
     env_id = scorer.dataset.env_id
     paper_env = PAPER_TABLE_FOR.get(env_id)
@@ -268,14 +333,19 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
     all_scores = scorer.score_metrics(aggregate=aggregate, progress=progress)
     rows, importance = [], {}
     first = None
+    v_final = v_final_abs(scorer.outputs)
     for label, scores in all_scores.items():
         first = first or scores
-        r = metric_row(scores, top_k)
+        r = metric_row(scores, top_k, v_final)
         row = {
             "metric": label,
             "top_k_mean_length": r.top5_mean_length,
             "top_k_mean_return": r.top5_mean_return,
             "top_k_success_rate": r.top5_success_rate,
+            "top_k_success_count": r.top_k_success_count,
+            "spearman_inverse_v_final": r.v_final.get("spearman_inverse"),
+            "top_k_in_lowest_v_final": r.v_final.get("top_k_in_lowest"),
+            "warning": r.warning,
             "spearman_importance_return": r.spearman,
             "chosen_episode": r.selected_episode_id,
             "chosen_return": r.selected_return,
@@ -287,7 +357,8 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
             row["paper_top5_mean_length"], row["paper_top5_mean_return"] = paper[label]
         rows.append(row)
         importance[label] = scores.importance
-    return Comparison(rows, importance, first.episode_ids, first.returns, first.lengths, top_k, paper_env)
+    return Comparison(rows, importance, first.episode_ids, first.returns, first.lengths, top_k, paper_env,
+                      baselines=dataset_baselines(scorer, top_k), diagnostics=v_diagnostics(scorer))
 
 
 # -- counterfactuals ---------------------------------------------------------------------------

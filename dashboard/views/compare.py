@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import charts, state
+from dashboard import baselines_view, charts, state
 
 st.title("Metric comparison")
 ctx = state.load_context()
@@ -16,26 +16,79 @@ with state.user_errors():
     comparison = state.cached_comparison(ctx.scorer, ctx.agent_key, ctx.dataset_key, ctx.choice.q_estimator,
                                          ctx.q_params_json, sel.top_k, ctx.choice.aggregate)
 k = sel.top_k
-st.dataframe(comparison.rows, hide_index=True, height=36 * (len(comparison.rows) + 1) + 4, column_order=(
+for label, warning in comparison.warnings.items():
+    baselines_view.v_final_warning(label, {"warning": warning})
+
+
+def _intervals(draws: int, seed: int, progress):
+    from xrl_core.metrics.intervals import half_sample_intervals
+
+    with state.user_errors():
+        return half_sample_intervals(ctx.scorer, [r["metric"] for r in comparison.rows], k, draws, seed,
+                                     aggregate=ctx.choice.aggregate, progress=progress)
+
+
+table_slot = st.empty()
+iv_key = f"{ctx.agent_key}:{ctx.dataset_key}:{ctx.choice.q_estimator}:{ctx.q_params_json}:{k}:{ctx.choice.aggregate}"
+intervals = baselines_view.intervals_controls("compare", iv_key, _intervals)
+rows = [dict(r) for r in (*comparison.baseline_rows(), *comparison.rows)]
+range_columns = ()
+if intervals is not None:
+    names = {r["metric"]: n for r, n in zip(comparison.baseline_rows(), ("chance", "oracle"))}
+    for row in rows:
+        label = names.get(row["metric"], row["metric"])
+        for figure, column in (("mean_return", "return_range"), ("mean_length", "length_range"),
+                               ("success_count", "success_range")):
+            r = intervals.range_of(label, figure)
+            row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
+    range_columns = ("return_range", "length_range", "success_range")
+table_slot.dataframe(rows, hide_index=True, height=36 * (len(rows) + 1) + 4, column_order=(
     "metric", "top_k_mean_return", "paper_top5_mean_return", "top_k_mean_length", "paper_top5_mean_length",
-    "top_k_success_rate", "spearman_importance_return", "chosen_episode", "chosen_return"),
+    "top_k_success_count", "top_k_success_rate", *range_columns, "spearman_importance_return",
+    "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode", "chosen_return"),
     column_config={
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
         "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
+        "top_k_success_count": st.column_config.NumberColumn(f"top-{k} successes", format="%.2f",
+                                                             help="chance gives an expected count: k x the success rate"),
         "top_k_success_rate": st.column_config.ProgressColumn(f"top-{k} success", min_value=0.0, max_value=1.0,
                                                               format="percent"),
+        "return_range": st.column_config.TextColumn("return, 5-95%"),
+        "length_range": st.column_config.TextColumn("length, 5-95%"),
+        "success_range": st.column_config.TextColumn("successes, 5-95%"),
         "spearman_importance_return": st.column_config.NumberColumn("Spearman", format="%.2f",
                                                                     help="Spearman(I_tau, return) over the whole dataset"),
+        "spearman_inverse_v_final": st.column_config.NumberColumn(
+            "ρ(I, 1/|V_T|)", format="%.2f", help="Spearman(I_tau, 1/|V(s_final)|): how much the ranking follows the"
+                                                 " inverse of the last observation's value"),
+        "top_k_in_lowest_v_final": st.column_config.NumberColumn(
+            f"top-{k} in lowest 5% |V_T|", help="how many of the top k have |V(s_final)| in the dataset's lowest 5%"),
         "chosen_episode": st.column_config.NumberColumn("explained", help="the episode explained: best outcome among the top-k"),
         "chosen_return": st.column_config.NumberColumn("its return", format="%.1f"),
         "paper_top5_mean_return": st.column_config.NumberColumn("paper: return", format="%.2f", help="the paper's top-5 mean return"),
         "paper_top5_mean_length": st.column_config.NumberColumn("paper: length", format="%.1f", help="the paper's top-5 mean length"),
     })
+st.caption("The first two rows are baselines for every top-k figure: **chance**, k episodes drawn at random"
+           " (k x the success rate, the dataset's mean return and length), and the **oracle**, the k best"
+           f" episodes by {comparison.baselines.get('oracle_by', 'return')}.")
 if comparison.paper_table:
     st.caption(f"Paper columns: its {comparison.paper_table} results (top-5, its own training run); ours are what "
                "this dataset gives. A difference is reported, not tuned away (docs/RESULTS.md).")
 elif sel.top_k != 5:
     st.caption("The paper's columns are shown for top-k = 5 only.")
+trend = comparison.diagnostics.get("value_along_successes", {})
+if trend.get("episodes"):
+    rho = trend["mean_spearman_v_t"]
+    st.markdown(f"**Is V a goal proximity here?** Along the {trend['episodes']} successful episodes V "
+                f"**{trend['direction'] or 'n/a'}**: mean V(o_0) {trend['mean_v_start']:.1f}, at the last non-terminal"
+                f" step {trend['mean_v_last_nonterminal']:.1f}, V(o_T) {trend['mean_v_final']:.1f}; mean"
+                f" Spearman(V(o_t), t) {'n/a' if rho is None else f'{rho:.2f}'}.")
+else:
+    st.markdown("**Is V a goal proximity here?** No successful episode to measure it on.")
+ref = comparison.diagnostics.get("v_final_reference", {})
+if ref:
+    st.caption(f"`v_goal:final=median_success` divides by {ref['success_median']:.3g}, the median |V(o_T)| over "
+               f"{ref['source']}; any constant denominator ranks like mean(ΔQ·|V|).")
 
 picks = comparison.picks()
 st.subheader("Which trajectories each metric picks")

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pandas as pd
 import streamlit as st
 
-from dashboard import state
+from dashboard import baselines_view, state
+from xrl_core import explain
 from xrl_core.summary import dataset_summary
 
 st.title("Know your trajectory")
@@ -54,9 +55,48 @@ links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":
 st.markdown(f"**Top {sel.top_k} by importance**")
 top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
+                     "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]])
 st.table(top, hide_index=True)
+
+st.markdown(f"**The top {sel.top_k} against chance and the oracle**")
+report = explain.top_k_report(ctx.spec, ctx.rows, sel.top_k)
+base = report["baselines"]
+baselines_view.v_final_warning(ctx.choice.label, report["v_final"])
+
+
+def _intervals(draws: int, seed: int, progress):
+    from xrl_core.metrics.intervals import half_sample_intervals
+
+    full = state.load_context()
+    with state.user_errors():
+        return half_sample_intervals(full.scorer, [full.choice.metric], sel.top_k, draws, seed,
+                                     aggregate=full.choice.aggregate, progress=progress)
+
+
+iv_key = f"{ctx.dataset.content_key()}:{state.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
+table_slot = st.empty()
+intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
+figures = explain.top_k_table(report, intervals, ctx.choice.label)
+table_slot.dataframe(figures, hide_index=True, column_config={
+    "figure": st.column_config.TextColumn("figure"),
+    "top_k": st.column_config.NumberColumn(f"top {base['k']} by importance", format="%.1f"),
+    "chance": st.column_config.NumberColumn("chance", format="%.2f",
+                                            help=f"{base['k']} episodes drawn at random: {base['k']} x the success rate,"
+                                                 " the dataset's mean return and length"),
+    "oracle": st.column_config.NumberColumn("oracle", format="%.1f",
+                                            help=f"the {base['k']} best episodes by {base['oracle_by']}"),
+    "top_k_range": st.column_config.TextColumn("top k, 5-95%"),
+    "chance_range": st.column_config.TextColumn("chance, 5-95%"),
+    "oracle_range": st.column_config.TextColumn("oracle, 5-95%"),
+})
+vf = report["v_final"]
+if vf is not None:
+    rho = vf["spearman_inverse"]
+    st.caption(f"|V(s_final)| of the top {base['k']}: percentiles "
+               f"{', '.join(f'{p:.1f}%' for p in vf['top_k_percentiles'])} in this dataset;"
+               f" Spearman(I_tau, 1/|V(s_final)|) = {'n/a' if rho is None else f'{rho:.2f}'}.")
 
 with st.expander("How the scores are made"):
     st.markdown(

@@ -117,15 +117,16 @@ def v_final_abs(outputs) -> np.ndarray:
     return np.abs(np.asarray(outputs.values)[np.asarray(outputs.offsets[1:]) - 1])
 
 
-def v_final_diagnostics(v_final, importance, top_indices, low_percent: float = LOW_V_FINAL_PERCENT) -> dict:
+def v_final_diagnostics(v_final, importance, top_indices, low_percent: float | None = None) -> dict:
     """How much |V(o_T)| drives a ranking.
 
     - ``spearman_inverse``: Spearman(I_tau, 1 / max(|V(o_T)|, 1e-3)) over the dataset (``None``
       where undefined);
     - ``top_k_percentiles``: the percentile of each top-k trajectory's |V(o_T)| in the dataset;
-    - ``top_k_in_lowest``: how many of them lie at or below ``low_percent``;
+    - ``top_k_in_lowest``: how many of them lie at or below ``low_percent`` (default 5);
     - ``warning``: a sentence when all of them do (else ``None``).
     """
+    low_percent = LOW_V_FINAL_PERCENT if low_percent is None else float(low_percent)
     v = np.abs(np.asarray(v_final, np.float64))
     pct = percentile_in(v)
     top = np.asarray(top_indices, np.int64)

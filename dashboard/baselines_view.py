@@ -1,0 +1,52 @@
+"""Shared by the Overview and the Metric comparison: half-sample intervals on request, and the
+V(s_final) warning. The computing lives in xrl_core.metrics.intervals and xrl_core.explain."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import streamlit as st
+
+DEFAULT_DRAWS = 20
+
+
+def intervals_controls(prefix: str, key: str, compute: Callable[[int, int, Callable[[int, int], None]], object]):
+    """Draws and seed inputs and a button; the intervals computed for ``key`` (the selection), or None.
+
+    ``compute(draws, seed, progress)`` returns an :class:`xrl_core.metrics.intervals.Intervals`; it
+    runs only when the button is pressed, with an ``st.progress`` bar, and its result is kept in the
+    session until the selection changes.
+    """
+    with st.container(border=True):
+        st.markdown("**Intervals** (5-95% over half-samples of the dataset, the Q-estimator refitted on each half)")
+        cols = st.columns([1, 1, 2], vertical_alignment="bottom")
+        draws = int(cols[0].number_input("Draws", min_value=2, max_value=500, value=DEFAULT_DRAWS, step=1,
+                                         key=f"{prefix}_draws",
+                                         help="How many times half the episodes are drawn without replacement."))
+        seed = int(cols[1].number_input("Seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key=f"{prefix}_seed",
+                                        help="Same seed, same draws, same numbers."))
+        wanted = (key, draws, seed)
+        if cols[2].button("Compute intervals", key=f"{prefix}_intervals", icon=":material/bar_chart:"):
+            bar = st.progress(0.0, text=f"Draw 0 of {draws}")
+
+            def progress(done: int, total: int) -> None:
+                bar.progress(done / max(total, 1), text=f"Draw {done} of {total}")
+
+            result = compute(draws, seed, progress)
+            bar.empty()
+            st.session_state[f"{prefix}_result"] = (wanted, result)
+        stored = st.session_state.get(f"{prefix}_result")
+        if stored is not None and stored[0] == wanted:
+            iv = stored[1]
+            st.caption(f"Computed: {iv.draws} draws of {iv.half} episodes each (seed {iv.seed}). The figures of a half"
+                       " are those of its own top k, so they need not bracket the whole dataset's figure; compare"
+                       " them with the chance and oracle ranges of the same halves.")
+            return iv
+        st.caption("Not computed for this selection yet.")
+        return None
+
+
+def v_final_warning(label: str, v_final: dict | None) -> None:
+    """``st.warning`` when the top k all lie in the lowest 5% of |V(s_final)|."""
+    if v_final and v_final.get("warning"):
+        st.warning(f"**{label}**: {v_final['warning']}.", icon=":material/warning:")
