@@ -32,8 +32,8 @@ table_slot = st.empty()
 iv_key = f"{ctx.agent_key}:{ctx.dataset_key}:{ctx.choice.q_estimator}:{ctx.q_params_json}:{k}:{ctx.choice.aggregate}"
 intervals = baselines_view.intervals_controls("compare", iv_key, _intervals)
 rows = [dict(r) for r in (*comparison.baseline_rows(), *comparison.rows)]
-range_columns = ()
-if intervals is not None:
+have_ranges = intervals is not None
+if have_ranges:
     names = {r["metric"]: n for r, n in zip(comparison.baseline_rows(), ("chance", "oracle"))}
     for row in rows:
         label = names.get(row["metric"], row["metric"])
@@ -41,12 +41,14 @@ if intervals is not None:
                                ("success_count", "success_range")):
             r = intervals.range_of(label, figure)
             row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
-    range_columns = ("return_range", "length_range", "success_range")
 table_slot.dataframe(rows, hide_index=True, height=36 * (len(rows) + 1) + 4, column_order=(
-    "metric", "top_k_mean_return", "paper_top5_mean_return", "top_k_mean_length", "paper_top5_mean_length",
-    "top_k_success_count", "top_k_success_rate", *range_columns, "spearman_importance_return",
-    "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode", "chosen_return"),
+    "metric", "top_k_mean_return", *(("return_range",) if have_ranges else ()), "paper_top5_mean_return",
+    "top_k_mean_length", *(("length_range",) if have_ranges else ()), "paper_top5_mean_length",
+    "top_k_success_count", *(("success_range",) if have_ranges else ()), "top_k_success_rate",
+    "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
+    "chosen_return"),
     column_config={
+        "metric": st.column_config.TextColumn("metric", width="medium"),
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
         "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
         "top_k_success_count": st.column_config.NumberColumn(f"top-{k} successes", format="%.2f",

@@ -87,7 +87,7 @@ table_slot.dataframe(figures, hide_index=True, column_config={
                                                  " the dataset's mean return and length"),
     "oracle": st.column_config.NumberColumn("oracle", format="%.1f",
                                             help=f"the {base['k']} best episodes by {base['oracle_by']}"),
-    "top_k_range": st.column_config.TextColumn("top k, 5-95%"),
+    "top_k_range": st.column_config.TextColumn(f"top {base['k']}, 5-95%"),
     "chance_range": st.column_config.TextColumn("chance, 5-95%"),
     "oracle_range": st.column_config.TextColumn("oracle, 5-95%"),
 })
