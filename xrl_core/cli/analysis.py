@@ -253,7 +253,7 @@ def cmd_reproduce(args) -> int:
         raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
     from argparse import Namespace
 
-    results, missing = [], []
+    results, missing, emptied = [], [], []
     jobs = [(env_id, kind) for env_id in ENVS.names() for kind in ("training", "frozen")]
     with progress_bar(len(jobs), "reproducing", unit="table") as update:
         for j, (env_id, kind) in enumerate(jobs):
@@ -267,7 +267,7 @@ def cmd_reproduce(args) -> int:
             try:
                 results.append(reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top, **sample))
             except DatasetError as exc:  # a filter that leaves none of this dataset's episodes
-                missing.append(f"{env_id} {kind}: {exc}")
+                emptied.append(f"{env_id} {kind}: {exc}")
             update(j + 1)
     if args.json:
         out: dict = {"envs": {}}
@@ -275,16 +275,21 @@ def cmd_reproduce(args) -> int:
             out["envs"].setdefault(r.env_id, {})[r.kind] = r.metrics_json()
         if missing:
             out["missing"] = missing
+        if emptied:
+            out["emptied_by_filter"] = emptied
         print_json(out)
     else:
         for r in results:
             _print_result(r)
-    for m in missing:
+    for m in missing + emptied:
         print(f"skipped {m}", file=sys.stderr)
     if args.no_write:
         return 0
     if missing:
         print("not writing the results page: some bundled assets are missing (see above)", file=sys.stderr)
+        return 0
+    if emptied:
+        print("not writing the results page: the filter leaves some datasets empty (see above)", file=sys.stderr)
         return 0
     command = "xrl reproduce" + (f" --q-estimator {args.q_estimator}" if args.q_estimator != "tabular" else "") + "".join(
         f" --q-param {p}" for p in (args.q_param or [])) + (f" --top {args.top}" if args.top != 5 else "") + (

@@ -21,13 +21,21 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
                        help="which bundled dataset to use when --dataset is not given (default: training)")
 
 
-METRIC_HELP = ("radical term: classic, naive, bellman, entropy, v_norm, v_goal, kl; a parameter may follow,"
-               " e.g. kl:gaussian or v_goal:eps=0.01 (default: v_goal)")
+def metric_help() -> str:
+    """The --metric help, read off the radical terms' parameter declarations (no per-metric text)."""
+    from xrl_core.metrics.radical import RADICALS
+
+    parts = []
+    for name, term in RADICALS.items():
+        params = [p.name + ("=" + "|".join(p.choices) if p.choices else "") for p in term.params]
+        parts.append(name + (f" [{', '.join(params)}]" if params else ""))
+    return ("radical term (default: v_goal): " + "; ".join(parts) + ". Parameters follow a colon, e.g. kl:gaussian"
+            " (the primary one), v_goal:eps=0.01 or v_goal:final=median_success")
 
 
 def add_metric_options(p, metric: bool = True) -> None:
     if metric:
-        p.add_argument("--metric", default="v_goal", metavar="M", help=METRIC_HELP)
+        p.add_argument("--metric", default="v_goal", metavar="M", help=metric_help())
         p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
         p.add_argument("--aggregate", choices=["mean", "sum", "max"], default="mean",
                        help="how step importances add up to I_tau (default: mean)")
