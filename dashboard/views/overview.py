@@ -102,7 +102,9 @@ with st.expander("How the scores are made"):
     st.markdown(
         "- **ΔQ(s)** = max over actions of Q(s,a) minus the min: how much the choice at s matters.\n"
         "- **R(s,a)**, the radical term, weighs it; `v_goal` uses |V(s) / V(s_final)|, the agent's own value of "
-        "the state relative to where the episode ended.\n"
+        "the state relative to where the episode ended (by default s_final = o_T; its `final` parameter offers "
+        "o_T-1, the last state the critic learned, or a constant: the dataset's median |V(o_T)| over successes, "
+        "which ranks like mean ΔQ·|V|).\n"
         "- **I_tau** is the mean of ΔQ × R over the trajectory's steps; trajectories are ranked by it.\n"
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
