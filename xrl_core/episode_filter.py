@@ -58,7 +58,8 @@ def filter_dataset(dataset, filters: Mapping):
     """The dataset's episodes that pass every filter, as a dataset (the same object when there are none)."""
     if not filters:
         return dataset
-    from xrl_core.dataset import Dataset
+    import dataclasses
+
     from xrl_core.envs import get_env_spec
 
     spec = get_env_spec(dataset.env_id)
@@ -67,6 +68,6 @@ def filter_dataset(dataset, filters: Mapping):
         policies = sorted({t.policy for t in dataset.trajectories})
         raise DatasetError(f"the filter {describe(filters)} leaves none of the {len(dataset)} episodes"
                            f" (their policy values: {', '.join(policies)}); loosen or drop --filter")
-    extra = {**dataset.extra, "filter": dict(filters)}
-    return Dataset(env_id=dataset.env_id, trajectories=kept, kind=dataset.kind, agent_sha256=dataset.agent_sha256,
-                   extra=extra, metadata=dict(dataset.metadata), path=dataset.path)
+    # Every other field (metadata, the checkpoints file the episodes name) stays, so explain works on the subset.
+    return dataclasses.replace(dataset, trajectories=kept, extra={**dataset.extra, "filter": dict(filters)},
+                               metadata=dict(dataset.metadata))

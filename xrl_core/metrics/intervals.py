@@ -78,12 +78,11 @@ def subset_outputs(outputs: AgentOutputs, indices: Sequence[int]) -> AgentOutput
 
 
 def subset_dataset(dataset, indices: Sequence[int]):
-    """A dataset of the trajectories at ``indices``, same env and metadata."""
-    from xrl_core.dataset import Dataset
+    """A dataset of the trajectories at ``indices``; every other field (env, metadata, checkpoints) kept."""
+    import dataclasses
 
-    return Dataset(env_id=dataset.env_id, trajectories=[dataset.trajectories[int(i)] for i in indices],
-                   kind=dataset.kind, agent_sha256=dataset.agent_sha256, extra=dict(dataset.extra),
-                   metadata=dict(dataset.metadata), path=dataset.path)
+    return dataclasses.replace(dataset, trajectories=[dataset.trajectories[int(i)] for i in indices],
+                               extra=dict(dataset.extra), metadata=dict(dataset.metadata))
 
 
 def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int = 5, draws: int = 20,
