@@ -157,6 +157,23 @@ def test_a_constant_denominator_ranks_exactly_like_mean_dq_times_abs_v_on_a_real
     assert spearman(default.importance, baseline) < 0.999
 
 
+def test_the_same_identity_on_the_bundled_lunarlander_data():
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.errors import AssetNotFoundError
+
+    try:
+        b = bundled("LunarLander-v3")
+        agent, dataset = load_agent(b.agent, "LunarLander-v3"), load_dataset(b.dataset("training"), "LunarLander-v3")
+    except AssetNotFoundError:
+        pytest.skip("the bundled LunarLander-v3 assets are not in this checkout")
+    scorer = Scorer(agent, dataset)
+    scores = scorer.score_dataset("v_goal:final=median_success")
+    ids = scores.episode_ids
+    np.testing.assert_array_equal(rank_order(scores.importance, ids), rank_order(_mean_dq_abs_v(scorer), ids))
+
+
 # -- intervals ------------------------------------------------------------------------------------
 def test_subset_outputs_equal_a_fresh_agent_pass_on_the_subset():
     ds = _lander_dataset()
