@@ -21,13 +21,21 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
                        help="which bundled dataset to use when --dataset is not given (default: training)")
 
 
-METRIC_HELP = ("radical term: classic, naive, bellman, entropy, v_norm, v_goal, kl; a parameter may follow,"
-               " e.g. kl:gaussian or v_goal:eps=0.01 (default: v_goal)")
+def metric_help() -> str:
+    """The --metric help, read off the radical terms' parameter declarations (no per-metric text)."""
+    from xrl_core.metrics.radical import RADICALS
+
+    parts = []
+    for name, term in RADICALS.items():
+        params = [p.name + ("=" + "|".join(p.choices) if p.choices else "") for p in term.params]
+        parts.append(name + (f" [{', '.join(params)}]" if params else ""))
+    return ("radical term (default: v_goal): " + "; ".join(parts) + ". Parameters follow a colon, e.g. kl:gaussian"
+            " (the primary one), v_goal:eps=0.01 or v_goal:final=median_success")
 
 
 def add_metric_options(p, metric: bool = True) -> None:
     if metric:
-        p.add_argument("--metric", default="v_goal", metavar="M", help=METRIC_HELP)
+        p.add_argument("--metric", default="v_goal", metavar="M", help=metric_help())
         p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
         p.add_argument("--aggregate", choices=["mean", "sum", "max"], default="mean",
                        help="how step importances add up to I_tau (default: mean)")
@@ -51,6 +59,30 @@ def policy_source_arg(args, agent, dataset):
 
     return resolve_policy_source(agent, dataset, getattr(args, "policy", None), getattr(args, "checkpoints", None),
                                  trust=bool(getattr(args, "trust_agent", False)))
+
+
+def add_sample_options(p: argparse.ArgumentParser) -> None:
+    """--filter (which episodes) and --draws/--seed (half-sample intervals), shared by rank and reproduce."""
+    from xrl_core.episode_filter import FILTER_HELP
+
+    p.add_argument("--filter", action="append", metavar="NAME=VALUE",
+                   help=f"use only the episodes that match (repeatable, all must hold): {FILTER_HELP}."
+                        " The Q-estimator is fitted on the episodes kept")
+    p.add_argument("--policy-filter", choices=["stochastic", "deterministic"],
+                   help="shorthand for --filter policy=VALUE")
+    p.add_argument("--draws", type=int, default=0, metavar="N",
+                   help="half-sample intervals: N draws of half the episodes, Q-estimator refitted on each;"
+                        " 5-95%% ranges of the top-k figures (default 0: none)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws (default 0)")
+
+
+def sample_filters(args) -> dict:
+    from xrl_core.episode_filter import parse_filters
+
+    items = list(getattr(args, "filter", None) or [])
+    if getattr(args, "policy_filter", None):
+        items.append(f"policy={args.policy_filter}")
+    return parse_filters(items)
 
 
 def add_json_option(p: argparse.ArgumentParser) -> None:
