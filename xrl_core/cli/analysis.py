@@ -45,6 +45,9 @@ def register(sub) -> None:
     p.add_argument("--top", type=int, default=5, metavar="K", help="size of the top group (default 5, as the paper)")
     p.add_argument("--results", metavar="FILE.md", help="where to write the results page (default: docs/RESULTS.md)")
     p.add_argument("--no-write", action="store_true", help="do not write the results page")
+    p.add_argument("--runs", metavar="DIR",
+                   help="also tabulate every training seed found in DIR/<env>/seed<S>/ (mean and range over seeds;"
+                        " `python assets/build.py --seeds 0,1,2` writes them)")
     add_sample_options(p)
     add_json_option(p)
     p.set_defaults(func=cmd_reproduce)
@@ -251,6 +254,7 @@ def cmd_reproduce(args) -> int:
 
     if args.agent or args.dataset:
         raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
+    seed_runs = _seed_runs(args.runs) if args.runs else {}
     from argparse import Namespace
 
     results, missing, emptied = [], [], []
@@ -295,9 +299,66 @@ def cmd_reproduce(args) -> int:
         f" --q-param {p}" for p in (args.q_param or [])) + (f" --top {args.top}" if args.top != 5 else "") + (
         f" --draws {args.draws} --seed {args.seed}" if args.draws else "") + "".join(
         f" --filter {k}={v}" for k, v in filters.items())
-    path = write_results(results, args.results or default_results_path(), command)
+    across = []
+    if seed_runs:
+        from xrl_core.agents import load_agent
+        from xrl_core.dataset import load_dataset
+        from xrl_core.metrics.report import seed_summary, seeds_markdown
+
+        command += f" --runs {args.runs}"
+        todo = [(env, kind, runs) for env, runs in seed_runs.items() for kind in ("training", "frozen")]
+        with progress_bar(sum(len(r) for _, _, r in todo), "training seeds", unit="table") as update:
+            done = 0
+            for env_id, kind, runs in todo:
+                per_seed, evaluations = [], []
+                for seed, folder, manifest in runs:
+                    agent = load_agent(folder / "agent.zip", env_id)
+                    dataset = load_dataset(folder / f"{kind}.parquet", env_id=env_id)
+                    per_seed.append(reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top,
+                                              filters=filters))
+                    evaluations.append((manifest.get("final_evaluation") or {}).get("mean_return"))
+                    done += 1
+                    update(done)
+                across.append(seeds_markdown(env_id, kind, seed_summary(per_seed), [s for s, _, _ in runs],
+                                             evaluations if kind == "training" and None not in evaluations else []))
+    path = write_results(results, args.results or default_results_path(), command, across)
     print(f"wrote {path}", file=sys.stderr)
     return 0
+
+
+def _seed_runs(root: str) -> dict:
+    """env id -> [(seed, folder, manifest)] of the complete training runs under ``root``, checked up front."""
+    import json
+    import re
+    from pathlib import Path
+
+    from xrl_core.envs import ENVS
+    from xrl_core.errors import InvalidParameterError
+
+    base = Path(root)
+    if not base.is_dir():
+        raise InvalidParameterError(f"--runs {root}: not a folder; give the folder `python assets/build.py --seeds`"
+                                    " trains into (runs/)")
+    found = {}
+    for env_id in ENVS.names():
+        runs = []
+        for folder in sorted((base / env_id).glob("seed*")):
+            m = re.fullmatch(r"seed(\d+)", folder.name)
+            files = [folder / n for n in ("manifest.json", "agent.zip", "training.parquet", "frozen.parquet")]
+            if not m or not all(f.is_file() for f in files):
+                continue
+            try:
+                manifest = json.loads((folder / "manifest.json").read_text())
+            except ValueError:
+                raise InvalidParameterError(f"--runs: {folder / 'manifest.json'} is not valid JSON") from None
+            if manifest.get("interrupted") or manifest.get("env_id") != env_id:
+                continue
+            runs.append((int(m.group(1)), folder, manifest))
+        if len(runs) >= 2:
+            found[env_id] = sorted(runs, key=lambda r: r[0])
+    if not found:
+        raise InvalidParameterError(f"--runs {root}: no env has two or more complete training runs in <env>/seed<S>/")
+    return found
 
 
 def _print_result(result) -> None:

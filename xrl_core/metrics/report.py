@@ -389,7 +389,58 @@ def observations(result: ReproduceResult) -> list[str]:
     return out
 
 
-def results_markdown(results: Sequence[ReproduceResult], command: str, reading: str | None = None) -> str:
+SEED_FIGURES = (("mean_length", "top-k mean length", 1), ("mean_return", "top-k mean return", 1),
+                ("success_count", "top-k successes", 1), ("spearman", "Spearman(I_tau, return)", 2))
+
+
+def _row_figures(row: MetricRow) -> dict[str, float | None]:
+    return {"mean_length": row.top5_mean_length, "mean_return": row.top5_mean_return,
+            "success_count": float(row.top_k_success_count), "spearman": row.spearman}
+
+
+def seed_summary(results: Sequence[ReproduceResult]) -> dict:
+    """Mean and range over training seeds of every top-k figure, per metric and for chance and oracle.
+
+    ``results`` hold one table of the same env and dataset kind per seed (each seed its own agent
+    and dataset). Returns ``{"seeds": n, "rows": {name: {figure: (mean, min, max) or None}}}``.
+    """
+    def summarize(values: list) -> tuple[float, float, float] | None:
+        vals = [v for v in values if v is not None]
+        return (float(np.mean(vals)), float(np.min(vals)), float(np.max(vals))) if vals else None
+
+    rows: dict[str, dict] = {}
+    for name in ("chance", "oracle"):
+        per_seed = [r.baselines.get(name) or {} for r in results]
+        rows[name] = {fig: summarize([b.get(fig) for b in per_seed]) for fig, _, _ in SEED_FIGURES[:3]}
+        rows[name]["spearman"] = None
+    labels = [label for label in results[0].rows if all(label in r.rows for r in results)] if results else []
+    for label in labels:
+        figures = [_row_figures(r.rows[label]) for r in results]
+        rows[label] = {fig: summarize([f[fig] for f in figures]) for fig, _, _ in SEED_FIGURES}
+    return {"seeds": len(results), "rows": rows}
+
+
+def seeds_markdown(env_id: str, kind: str, summary: dict, seeds: Sequence[int], evaluations: Sequence) -> list[str]:
+    """One across-seeds table: each figure's mean over seeds and, in brackets, its range."""
+    title = {"training": "trajectories recorded during training", "frozen": "the frozen (final) policy"}.get(kind, kind)
+    lines = [f"### {env_id}: {title}, {summary['seeds']} training seeds ({', '.join(str(s) for s in seeds)})", ""]
+    if evaluations:
+        lines += ["Final agents' mean return over 20 deterministic episodes on unseen seeds: "
+                  + ", ".join(f"seed {s}: {e:.1f}" for s, e in zip(seeds, evaluations)) + ".", ""]
+    lines += ["| metric | " + " | ".join(f"{name} mean [min, max]" for _, name, _ in SEED_FIGURES) + " |",
+              "|---|" + "---:|" * len(SEED_FIGURES)]
+    for name, figures in summary["rows"].items():
+        title = {"chance": "_chance_ (random k)", "oracle": "_oracle_ (best k)"}.get(name, name)
+        cells = []
+        for fig, _, digits in SEED_FIGURES:
+            v = figures.get(fig)
+            cells.append("" if v is None else f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]")
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def results_markdown(results: Sequence[ReproduceResult], command: str, reading: str | None = None,
+                     across_seeds: Sequence[list[str]] = ()) -> str:
     """The whole docs/RESULTS.md text."""
     lines = [
         "# Results: the paper's tables, reproduced",
@@ -431,6 +482,14 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         lines += [f"- {s}" for s in _diagnostics_lines(r)]
         lines += ["", f"Computed in {r.seconds:.1f} s. Agent sha256 `{(r.record.get('agent_sha256') or '')[:12]}`,"
                       f" dataset key `{r.record.get('dataset')}`.", ""]
+    if across_seeds:
+        lines += ["## Across training seeds", "",
+                  "The same tables for every training seed of an env (each seed its own agent and datasets, trained"
+                  " with the bundled recipe; the bundled files are the first seed): each figure's mean over seeds and"
+                  " its range. `xrl reproduce --runs runs/` reads `runs/<env>/seed<S>/` as `python assets/build.py"
+                  " --seeds 0,1,2` writes them; those runs are not bundled.", ""]
+        for block in across_seeds:
+            lines += block
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -452,11 +511,12 @@ def existing_reading(path: Path) -> str | None:
     return m.group(1) if m else None
 
 
-def write_results(results: Sequence[ReproduceResult], path: str | os.PathLike, command: str) -> Path:
+def write_results(results: Sequence[ReproduceResult], path: str | os.PathLike, command: str,
+                  across_seeds: Sequence[list[str]] = ()) -> Path:
     from xrl_core.io import atomic_write_text
 
     path = Path(path)
-    text = results_markdown(results, command, existing_reading(path))
+    text = results_markdown(results, command, existing_reading(path), across_seeds)
     atomic_write_text(path, text)
     return path
 
