@@ -9,7 +9,8 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import charts, state
+from dashboard import state
+from xrl_core import charts
 from xrl_core import explain
 from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, step_statistics
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import baselines_view, charts, state
+from dashboard import baselines_view, state
+from xrl_core import charts
 
 st.title("Metric comparison")
 ctx = state.load_context()

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import charts, state
+from dashboard import state
+from xrl_core import charts
 from xrl_core import explain
 
 st.title("One trajectory")

@@ -1,0 +1,68 @@
+"""``xrl report``: one self-contained HTML file explaining one decision, for people without xrl."""
+
+from __future__ import annotations
+
+import sys
+
+from xrl_core.cli.common import (
+    add_env_options,
+    add_metric_options,
+    add_policy_option,
+    load_agent_arg,
+    load_dataset_arg,
+    policy_source_arg,
+    progress_bar,
+)
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write an offline HTML report: verdict, video, charts, ranking vs chance, reproduce commands",
+        description="Without --trajectory, reports the trajectory the paper's rule picks under --metric; without"
+        " --step, its most critical step. The file embeds its video and charts and opens with no network.",
+    )
+    add_env_options(p)
+    add_metric_options(p)
+    add_policy_option(p)
+    p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to report (default: the paper's pick)")
+    p.add_argument("--step", type=int, metavar="T", help="the branch step (default: the most critical step)")
+    p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
+    p.add_argument("--out", required=True, metavar="FILE.html")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.metrics import MetricSpec, Scorer
+    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.render.video import require_ffmpeg
+    from xrl_core.replay import check_step
+    from xrl_core.report_html import build_report, check_report_path, require_report_support, reproduce_commands, write_report
+
+    # Everything that can be checked is checked before any scoring or branching.
+    check_report_path(args.out)
+    if args.top < 1:
+        raise InvalidParameterError(f"--top must be at least 1, got {args.top}")
+    metric = MetricSpec.parse(args.metric, parse_assignments(args.param, "--param"))
+    require_report_support()
+    require_ffmpeg()
+    agent = load_agent_arg(args)
+    dataset = load_dataset_arg(args)
+    policy = policy_source_arg(args, agent, dataset)
+    if args.trajectory is not None:
+        traj = dataset.by_id(args.trajectory)
+        policy.check(traj)
+        if args.step is not None:
+            check_step(traj, args.step)
+    elif args.step is not None:
+        raise InvalidParameterError("--step needs --trajectory (the pick is only known after scoring)")
+    scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+    with progress_bar(0, "branching", unit="branch") as update:
+        content = build_report(scorer, metric, args.trajectory, args.step, policy=policy, top_k=args.top,
+                               dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", progress=update)
+    content.commands = reproduce_commands(args.env, metric.label, content.episode_id, content.step, args.policy,
+                                          args.agent, args.dataset, args.out)
+    out = write_report(content, args.out)
+    print(f"wrote {out}: episode {content.episode_id}, step {content.step}; {content.result.verdict}", file=sys.stderr)
+    return 0

@@ -1,0 +1,250 @@
+"""An offline report: one self-contained HTML file that explains one decision of an agent.
+
+The file holds everything it shows: the side-by-side video (MP4, base64), the charts (Vega-Lite
+rendered to SVG by vl-convert, in this process, with no network), the verdict, the ranking beside
+chance and oracle, the fidelity of the metric when it is known, and the exact commands that
+reproduce it. It loads nothing from anywhere, so it opens and plays with no network, from a
+mail attachment or a USB stick. Every text taken from data is HTML-escaped.
+
+:func:`build_report` computes what it needs through the same core calls as ``xrl explain`` and
+the dashboard (:func:`xrl_core.pipeline.explain`, :func:`xrl_core.render.compose_grid_video`), so
+the report, the CLI and the dashboard show the same branches; :func:`report_html` renders an
+already computed :class:`ReportContent` (the dashboard's button uses it, without recomputing).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import os
+import shlex
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from xrl_core.errors import MissingDependencyError, UnsupportedFormatError
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass
+class ReportContent:
+    """Everything the report shows, already computed."""
+
+    env_id: str
+    metric: str
+    dataset_label: str
+    n_episodes: int
+    top_k: int
+    ranking: list[dict]  # explain.ranking_records, sorted by importance
+    top_k_table: list[dict]  # explain.top_k_table: the top k's figures beside chance and oracle
+    episode_id: int
+    step: int
+    steps: list[dict]  # explain.step_records of the episode
+    critical: list[int]
+    result: object  # CounterfactualResult
+    video_path: Path | None
+    commands: list[str]
+    fidelity: dict | None = None  # {"verdict": str, "rows": [{...}]} when known
+    agent_sha256: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def _svg(chart) -> str:
+    try:
+        import vl_convert as vlc
+    except ImportError:  # pragma: no cover - a core dependency
+        raise MissingDependencyError("the offline report renders its charts with vl-convert:"
+                                     " pip install vl-convert-python") from None
+    svg = vlc.vegalite_to_svg(chart.to_dict())
+    # The SVG is inlined: drop the XML prolog, which is not allowed inside HTML.
+    return svg[svg.index("<svg"):] if "<svg" in svg else svg
+
+
+def _table(rows: Sequence[dict], columns: Sequence[tuple[str, str]], formats: dict | None = None) -> str:
+    formats = formats or {}
+    head = "".join(f"<th>{html.escape(title)}</th>" for _, title in columns)
+    body = []
+    for r in rows:
+        cells = []
+        for key, _ in columns:
+            v = r.get(key)
+            text = "—" if v is None else (formats[key](v) if key in formats else str(v))
+            cells.append(f"<td>{html.escape(text)}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+STYLE = """
+body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,'DejaVu Sans',sans-serif;max-width:1100px;margin:2em auto;
+padding:0 1.2em;color:#1d1d1d;line-height:1.45}
+h1{font-size:1.7em;margin-bottom:.2em} h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd}
+.sub{color:#666} .headline{font-size:1.15em;padding:.8em 1em;border-radius:6px;background:#eef6ee;border:1px solid #b9dcb9}
+.headline.warn{background:#fff6e5;border-color:#f0cf8a} .who{padding:.5em 1em;background:#eef2f8;border-radius:6px}
+.warning{padding:.5em 1em;background:#fff3cd;border:1px solid #f0cf8a;border-radius:6px}
+table{border-collapse:collapse;margin:.6em 0;font-size:.92em} td,th{border:1px solid #ddd;padding:.25em .6em;text-align:right}
+th{background:#f4f4f4} td:first-child,th:first-child{text-align:left}
+video{max-width:100%;border:1px solid #ccc;border-radius:4px} pre{background:#f6f6f6;padding:.8em;overflow-x:auto}
+.charts svg{max-width:100%;height:auto}
+"""
+
+
+def report_html(c: ReportContent) -> str:
+    """The whole report as one HTML string (no external references)."""
+    from xrl_core import charts, explain
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(c.env_id)
+    r = c.result
+    s = r.summary
+    played = (r.played_by or {}).get("description", "")
+    orig = r.original
+    headline_class = "headline" if s.get("better", 0) == 0 else "headline warn"
+    row = next((x for x in c.steps if x["step"] == c.step), {})
+    esc = html.escape
+    parts = [
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+        f"<title>{esc(f'xrl report: {c.env_id}, episode {c.episode_id}, step {c.step}')}</title>",
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>",
+        f"<style>{STYLE}</style></head><body>",
+        f"<h1>Why this path and not another?</h1><p class='sub'>{esc(c.env_id)} · {esc(c.dataset_label)} ·"
+        f" metric <b>{esc(c.metric)}</b> · episode {c.episode_id}, step {c.step} · generated"
+        f" {esc(_dt.datetime.now().strftime('%Y-%m-%d %H:%M'))} by xrl</p>",
+        f"<p class='{headline_class}'>{esc(r.verdict)}</p>",
+        f"<p class='who'>{esc(played)}</p>" if played and played not in r.verdict else "",
+        *(f"<p class='warning'>{esc(w)}</p>" for w in c.warnings),
+        "<h2>1. The task and the episode</h2>",
+        f"<p>In <i>{esc(c.env_id)}</i>, {esc(explain.env_story(c.env_id))}</p>",
+        f"<p>Of {c.n_episodes} recorded episodes, ranked by their mean importance under <b>{esc(c.metric)}</b>,"
+        f" episode {c.episode_id} is ranked #{next((x['rank'] for x in c.ranking if x['episode_id'] == c.episode_id), '?')}."
+        f" It ended <b>{esc(str(orig['outcome']))}</b> after {orig['length']} steps with a return of"
+        f" {float(orig['return']):.1f}.</p>",
+        "<h2>2. The decisive moment</h2>",
+        f"<p>At step <b>{c.step}</b> the agent chose <b>{esc(str(row.get('action', '?')))}</b>. There the gap"
+        f" between its best and worst option (ΔQ) times the radical term R gave an importance of"
+        f" {float(row.get('importance', float('nan'))):.4g}; critical states (most important steps) are at"
+        f" {esc(', '.join(f'#{i + 1} step {t}' for i, t in enumerate(c.critical)))}.</p>",
+        "<div class='charts'>" + _svg(charts.importance_timeline(c.steps, c.critical, c.step)) + "</div>",
+        "<h2>3. What would have happened otherwise</h2>",
+        f"<p>From the exact state at step {c.step}, each other action was forced once and the policy played on"
+        " to the end of the episode. First panel: the original; then one panel per alternative.</p>",
+    ]
+    if c.video_path is not None:
+        data = base64.b64encode(Path(c.video_path).read_bytes()).decode()
+        parts.append("<video controls autoplay muted loop playsinline preload='auto'"
+                     f" src='data:video/mp4;base64,{data}'></video>")
+    parts.append("<ul>" + "".join(f"<li>{esc(t.replace('**', ''))}</li>"
+                                  for t in explain.what_if_sentences(r, spec, c.step)) + "</ul>")
+    branch_rows = explain.branch_records(r)
+    parts.append(_table(branch_rows, [("step", "branch step"), ("action_name", "forced action"),
+                                      ("return", "return"), ("return_change", "Δ return"), ("length", "length"),
+                                      ("outcome", "outcome"), ("compared", "vs original")],
+                        {"return": lambda v: f"{v:.1f}", "return_change": lambda v: f"{v:+.1f}"}))
+    parts.append("<div class='charts'>" + _svg(charts.branch_distribution(
+        explain.distribution_records(r), "return", "episode return").properties(width=520)) + "</div>")
+    parts += ["<h2>4. Is the ranking better than chance?</h2>",
+              f"<p>The top {c.top_k} episodes under {esc(c.metric)} against {c.top_k} episodes drawn at random"
+              f" (chance) and the {c.top_k} best by outcome (oracle).</p>",
+              _table(c.top_k_table, [("figure", "figure"), ("top_k", f"top {c.top_k}"), ("chance", "chance"),
+                                     ("oracle", "oracle")],
+                     {k: (lambda v: f"{v:.2f}") for k in ("top_k", "chance", "oracle")}),
+              _table(c.ranking[: c.top_k], [("rank", "rank"), ("episode_id", "episode"), ("importance", "I_tau"),
+                                            ("return", "return"), ("length", "length"), ("outcome", "outcome")],
+                     {"importance": lambda v: f"{v:.4g}", "return": lambda v: f"{v:.1f}"})]
+    parts.append("<h2>5. Can this metric be trusted here?</h2>")
+    if c.fidelity:
+        parts.append(f"<p>{esc(c.fidelity.get('verdict', ''))}</p>")
+        if c.fidelity.get("rows"):
+            cols = [(k, k.replace("_", " ")) for k in c.fidelity["rows"][0]]
+            parts.append(_table(c.fidelity["rows"], cols, {k: (lambda v: f"{v:.3g}" if isinstance(v, float) else str(v))
+                                                          for k, _ in cols}))
+    else:
+        parts.append("<p>Not measured for this data: run <code>xrl fidelity</code> to test whether this metric's"
+                     " critical states move the outcome more than random ones.</p>")
+    parts += ["<h2>6. Reproduce it</h2>", "<pre>" + esc("\n".join(c.commands)) + "</pre>",
+              f"<p class='sub'>Agent sha256 {esc((c.agent_sha256 or '')[:16])} · xrl {esc(_version())}</p>",
+              "</body></html>"]
+    return "\n".join(p for p in parts if p)
+
+
+def _version() -> str:
+    from xrl_core import __version__
+
+    return __version__
+
+
+def check_report_path(out: str | os.PathLike) -> Path:
+    from xrl_core.io import check_writable
+
+    path = Path(out)
+    if path.suffix.lower() != ".html" or str(out).endswith(("/", os.sep)):
+        raise UnsupportedFormatError(f"cannot write {out}: the report is one .html file; give a name like report.html")
+    return check_writable(path)
+
+
+def reproduce_commands(env_id: str, metric: str, episode_id: int, step: int, policy: str | None,
+                       agent: str | None = None, dataset: str | None = None, out: str = "report.html") -> list[str]:
+    base = ["--env", env_id] + (["--agent", agent] if agent else []) + (["--dataset", dataset] if dataset else [])
+    pol = ["--policy", policy] if policy else []
+    q = shlex.join
+    return [q(["xrl", "rank", *base, "--metric", metric, "--top", "5"]),
+            q(["xrl", "explain", *base, "--metric", metric, "--trajectory", str(episode_id), "--branch-steps",
+               str(step), *pol, "--json"]),
+            q(["xrl", "render", *base, "--trajectory", str(episode_id), "--step", str(step), *pol, "--out",
+               "branches.mp4"]),
+            q(["xrl", "report", *base, "--metric", metric, "--trajectory", str(episode_id), "--step", str(step), *pol,
+               "--out", out])]
+
+
+def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, step: int | None = None,
+                 policy=None, top_k: int = 5, dataset_label: str = "", commands: Sequence[str] = (),
+                 fidelity: dict | None = None, progress: ProgressFn | None = None) -> ReportContent:
+    """Score, pick (the paper's rule unless ``episode_id``), branch at ``step`` (default: the most
+    critical step) and render the video; ``policy`` is a :class:`xrl_core.policies.PolicySource`."""
+    from xrl_core import explain
+    from xrl_core.counterfactuals import CounterfactualConfig
+    from xrl_core.metrics import MetricSpec
+    from xrl_core.pipeline import explain as explain_pipeline
+    from xrl_core.render import compose_grid_video
+    from xrl_core.render.paths import counterfactual_paths
+    from xrl_core.replay import check_step
+
+    spec_metric = MetricSpec.parse(metric)
+    dataset = scorer.dataset
+    scores = scorer.score_dataset(spec_metric)
+    rows = explain.ranking_records(dataset, scores)
+    eid = int(episode_id) if episode_id is not None else int(explain.pick_record(rows, top_k)["episode_id"])
+    traj = dataset.by_id(eid)
+    own = scores.by_id(eid)
+    critical = explain.critical_steps(own, min(5, traj.length))
+    step = critical[0] if step is None else check_step(traj, int(step))
+    ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
+                          top_k=top_k, scores=scores, policy=policy, progress=progress)
+    video = compose_grid_video(dataset.env_id, counterfactual_paths(ex.result, traj, step), step)
+    report = explain.top_k_report(scorer.agent.spec, rows, top_k)
+    warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
+    return ReportContent(
+        env_id=dataset.env_id, metric=spec_metric.label, dataset_label=dataset_label or dataset.kind,
+        n_episodes=len(dataset), top_k=top_k, ranking=rows, top_k_table=explain.top_k_table(report), episode_id=eid,
+        step=step, steps=explain.step_records(traj, own, scorer.agent.spec, critical), critical=critical,
+        result=ex.result, video_path=Path(video), commands=list(commands), fidelity=fidelity,
+        agent_sha256=scorer.agent.sha256, warnings=warnings)
+
+
+def write_report(content: ReportContent, out: str | os.PathLike) -> Path:
+    from xrl_core.io import atomic_write_text
+
+    path = check_report_path(out)
+    atomic_write_text(path, report_html(content))
+    return path
+
+
+def require_report_support() -> None:
+    """Fail before any work when the chart renderer is missing."""
+    try:
+        import vl_convert  # noqa: F401
+    except ImportError:
+        raise MissingDependencyError("the offline report renders its charts with vl-convert:"
+                                     " pip install vl-convert-python") from None
+
