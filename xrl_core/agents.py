@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from xrl_core.agent_zip import _constant_zero, check_weights, decode_data, is_serialized, read_zip_data
 from xrl_core.envs import EnvSpec, get_env_spec, make_env
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 from xrl_core.io import file_sha256
@@ -32,31 +32,9 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None) -> np.ndarray: ...
 
 
-def _constant_zero(_progress: float) -> float:
-    return 0.0
-
-
 # Schedules are pickled closures; a zip from another Python or SB3 version may not unpickle them.
 # They only matter for further training, so they are replaced by constants.
 CUSTOM_OBJECTS = {"learning_rate": 0.0, "lr_schedule": _constant_zero, "clip_range": _constant_zero, "clip_range_vf": None}
-
-
-def read_zip_data(path: str | os.PathLike) -> dict:
-    """The JSON ``data`` entry of an SB3 zip, refusing anything that is not one."""
-    path = Path(path)
-    if not path.exists():
-        raise AgentLoadError(f"agent file {path} does not exist; check the path")
-    if path.is_dir() or not zipfile.is_zipfile(path):
-        raise AgentLoadError(f"{path} is not a stable-baselines3 agent (not a zip file); save one with model.save()")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            if "data" not in zf.namelist():
-                raise AgentLoadError(f"{path} is a zip but not a stable-baselines3 agent (no 'data' entry)")
-            return json.loads(zf.read("data"))
-    except AgentLoadError:
-        raise
-    except Exception as exc:
-        raise AgentLoadError(f"{path} is not a readable stable-baselines3 agent ({type(exc).__name__})") from None
 
 
 def detect_algorithm(data: dict) -> str:
@@ -128,15 +106,34 @@ class InferenceOnlyOptimizer:
         raise RuntimeError("agents loaded by xrl are for inference only; load with stable_baselines3 to train")
 
 
-def _inference_objects(path: Path) -> dict:
-    """``custom_objects`` for ``load``: constant schedules and the stand-in optimizer."""
+def _inference_kwargs(policy_kwargs) -> dict:
+    policy_kwargs = dict(policy_kwargs or {})
+    policy_kwargs["optimizer_class"] = InferenceOnlyOptimizer
+    policy_kwargs.pop("optimizer_kwargs", None)
+    return policy_kwargs
+
+
+def _trusted_objects(path: Path) -> dict:
+    """``custom_objects`` for a trusted file: SB3 unpickles it; constant schedules, the stand-in optimizer."""
     from stable_baselines3.common.save_util import load_from_zip_file
 
     data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=CUSTOM_OBJECTS, load_data=True)
-    policy_kwargs = dict((data or {}).get("policy_kwargs") or {})
-    policy_kwargs["optimizer_class"] = InferenceOnlyOptimizer
-    policy_kwargs.pop("optimizer_kwargs", None)
-    return {**CUSTOM_OBJECTS, "policy_kwargs": policy_kwargs}
+    return {**CUSTOM_OBJECTS, "policy_kwargs": _inference_kwargs((data or {}).get("policy_kwargs"))}
+
+
+def _restricted_objects(path: Path, data: dict) -> dict:
+    """``custom_objects`` holding every pickled entry, decoded by the allow-list (so SB3 unpickles nothing)."""
+    decoded = decode_data(path, data)
+    kwargs = decoded.get("policy_kwargs", data.get("policy_kwargs"))
+    if kwargs is not None and not isinstance(kwargs, dict):
+        raise AgentLoadError(f"{path}: its policy_kwargs entry is not a dict; this is not a stable-baselines3 agent")
+    missing = [k for k in ("observation_space", "action_space", "policy_class") if k not in data]
+    if missing:
+        raise AgentLoadError(f"{path} lacks {', '.join(missing)}; it is not a stable-baselines3 agent")
+    leftover = [k for k, v in data.items() if is_serialized(v) and k not in decoded]
+    if leftover:  # never reached: decode_data covers every pickled entry; SB3 would unpickle these
+        raise AgentLoadError(f"{path}: entries {leftover} were not decoded")
+    return {**decoded, **CUSTOM_OBJECTS, "policy_kwargs": _inference_kwargs(kwargs)}
 
 
 @dataclass
@@ -274,8 +271,13 @@ class Agent:
             return self.model.q_net(self._obs_tensor(obs)).cpu().numpy().astype(np.float64)
 
 
-def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = None) -> Agent:
-    """Load an SB3 zip for ``env_id``; the algorithm is read from the file unless given."""
+def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = None, trust: bool = False) -> Agent:
+    """Load an SB3 zip for ``env_id``; the algorithm is read from the file unless given.
+
+    By default nothing in the file is executed: pickled entries go through the allow-list of
+    :mod:`xrl_core.agent_zip` and a file that needs more is refused (:class:`UntrustedAgentError`).
+    ``trust=True`` runs SB3's own loader, which unpickles whatever the file holds.
+    """
     import stable_baselines3 as sb3
 
     spec = get_env_spec(env_id)
@@ -283,15 +285,22 @@ def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = Non
     data = read_zip_data(path)
     algo = ALGORITHMS[algorithm.upper()] if algorithm else detect_algorithm(data)
     cls = getattr(sb3, algo)
-    try:
-        model = cls.load(path, device="cpu", custom_objects=_inference_objects(path))
-    except Exception as exc:
-        raise AgentLoadError(
-            f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]});"
-            " if it is another algorithm pass --algo"
-        ) from None
     env = make_env(env_id)
     try:
+        if trust:
+            custom_objects = _trusted_objects(path)
+        else:
+            custom_objects = _restricted_objects(path, data)
+            # Refuse another env's agent before building anything from it.
+            check_spaces(custom_objects["observation_space"], custom_objects["action_space"], env, env_id)
+            check_weights(path)
+        try:
+            model = cls.load(path, device="cpu", custom_objects=custom_objects)
+        except Exception as exc:
+            raise AgentLoadError(
+                f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]});"
+                " if it is another algorithm pass --algo"
+            ) from None
         check_spaces(model.observation_space, model.action_space, env, env_id)
     finally:
         env.close()

@@ -23,6 +23,10 @@ class AgentLoadError(XRLError):
     """A file that is not a loadable stable-baselines3 agent."""
 
 
+class UntrustedAgentError(AgentLoadError):
+    """An agent file that needs more than the allow-list to load, unless the user trusts it."""
+
+
 class SpaceMismatchError(XRLError):
     """An agent whose observation or action space does not fit the environment."""
 

@@ -15,6 +15,7 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
     if agent:
         p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
         p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm of --agent (default: read from the file)")
+        add_trust_option(p)
     if dataset:
         p.add_argument("--dataset", metavar="FILE", help="dataset .parquet (default: the bundled during-training dataset)")
         p.add_argument("--dataset-kind", choices=["training", "frozen"], default="training",
@@ -31,6 +32,12 @@ def metric_help() -> str:
         parts.append(name + (f" [{', '.join(params)}]" if params else ""))
     return ("radical term (default: v_goal): " + "; ".join(parts) + ". Parameters follow a colon, e.g. kl:gaussian"
             " (the primary one), v_goal:eps=0.01 or v_goal:final=median_success")
+
+
+def add_trust_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trust-agent", action="store_true",
+                   help="load --agent with stable-baselines3's own loader, which runs any code pickled in the file;"
+                        " without it xrl reads only spaces, arrays and weights and refuses anything else")
 
 
 def add_metric_options(p, metric: bool = True) -> None:
@@ -92,7 +99,8 @@ def add_json_option(p: argparse.ArgumentParser) -> None:
 def load_agent_arg(args):
     from xrl_core.agents import load_agent
 
-    return load_agent(resolve_agent(args.env, getattr(args, "agent", None)), args.env, getattr(args, "algo", None))
+    return load_agent(resolve_agent(args.env, getattr(args, "agent", None)), args.env, getattr(args, "algo", None),
+                      trust=bool(getattr(args, "trust_agent", False)))
 
 
 def load_dataset_arg(args):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from xrl_core.cli.common import add_json_option, print_json, progress_bar
+from xrl_core.cli.common import add_json_option, add_trust_option, print_json, progress_bar
 
 
 def register(sub) -> None:
@@ -16,6 +16,7 @@ def register(sub) -> None:
     p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
     p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
     p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm (default: read from the file)")
+    add_trust_option(p)
     p.add_argument("--env", required=True, metavar="ID", help="environment id (see `xrl envs`)")
     p.add_argument("--episodes", type=int, default=100, metavar="N", help="how many episodes (default 100)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i (default 0)")
@@ -27,6 +28,7 @@ def register(sub) -> None:
     p = sub.add_parser("info", help="summarize a dataset file, or the bundled assets of an env")
     p.add_argument("file", nargs="?", metavar="FILE", help="a dataset .parquet")
     p.add_argument("--env", metavar="ID", help="summarize the bundled agent and datasets of this env")
+    add_trust_option(p)
     add_json_option(p)
     p.set_defaults(func=cmd_info)
 
@@ -79,7 +81,7 @@ def cmd_collect(args) -> int:
     if not str(args.out).endswith(".parquet"):
         raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
     check_writable(args.out)
-    agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo)
+    agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo, trust=args.trust_agent)
     with progress_bar(args.episodes, "collecting", unit="episode") as update:
         ds = collect(agent, args.episodes, seed=args.seed, stochastic=args.stochastic, progress=update)
     path = save_dataset(ds, args.out)
@@ -108,7 +110,7 @@ def cmd_info(args) -> int:
     from xrl_core.agents import load_agent
 
     b = bundled(args.env)
-    agent = load_agent(b.agent, args.env)
+    agent = load_agent(b.agent, args.env, trust=args.trust_agent)
     datasets = []
     for kind in ("training", "frozen"):
         s = dataset_summary(load_dataset(b.dataset(kind), env_id=args.env))
