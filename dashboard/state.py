@@ -84,9 +84,39 @@ def hint_for(exc: BaseException) -> str:
 
 
 def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
-    """A user-caused error as ``st.error`` with a hint; never a traceback."""
-    where.error(str(exc) or type(exc).__name__, icon=":material/error:")
+    """A user-caused error as ``st.error`` with a hint; never a traceback.
+
+    Server paths of uploaded files are shown as the names they were uploaded under, and the text is
+    escaped, so a file name cannot inject markdown (links, images) into the page.
+    """
+    where.error(explain.safe_markdown(public_message(str(exc) or type(exc).__name__)), icon=":material/error:")
     where.caption(f"Hint: {hint or hint_for(exc)}")
+
+
+def public_message(text: str) -> str:
+    """``text`` with every uploaded file's server path replaced by its uploaded name."""
+    names = st.session_state.get("_upload_names", {})
+    for path in sorted(names, key=len, reverse=True):
+        text = text.replace(path, names[path])
+    d = st.session_state.get("_session_dir")
+    if d:
+        text = text.replace(str(d) + os.sep, "")
+    return text
+
+
+def remember_upload(path: str, name: str) -> None:
+    names = dict(st.session_state.get("_upload_names", {}))
+    names[str(path)] = name
+    st.session_state["_upload_names"] = names
+
+
+def trust_agent(sha256: str) -> None:
+    """The user ticked "I trust this file" for the agent of this content: SB3's own loader may read it."""
+    st.session_state["_trusted_agents"] = set(st.session_state.get("_trusted_agents", set())) | {sha256}
+
+
+def agent_trusted(sha256: str) -> bool:
+    return sha256 in st.session_state.get("_trusted_agents", set())
 
 
 @contextmanager
@@ -102,15 +132,18 @@ def user_errors(hint: str | None = None, stop: bool = True, where=st):
 
 # -- cached loaders ------------------------------------------------------------------------------
 @st.cache_resource(show_spinner="Loading the agent…", max_entries=8)
-def cached_agent(path: str, env_id: str, sha256: str):
-    """``sha256`` keys the cache by file content, so a re-uploaded file with the same name reloads."""
+def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
+    """``sha256`` keys the cache by file content, so a re-uploaded file with the same name reloads.
+
+    Without ``trust`` the restricted loader reads the file (nothing in it runs)."""
     from xrl_core.agents import load_agent
 
-    return load_agent(path, env_id)
+    return load_agent(path, env_id, trust=trust)
 
 
 @st.cache_data(show_spinner="Reading the dataset…", max_entries=8)
-def cached_dataset(path: str, env_id: str, mtime_ns: int, size: int):
+def cached_dataset(path: str, env_id: str, sha256: str):
+    """``sha256`` (of the file's bytes) keys the cache: a file rewritten in place is read again."""
     from xrl_core.dataset import load_dataset
 
     return load_dataset(path, env_id)
@@ -137,7 +170,6 @@ def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: st
     return explain.compare_metrics(_scorer, top_k, aggregate)
 
 
-@st.cache_data(show_spinner=False, max_entries=64)
 @st.cache_resource(show_spinner=False, max_entries=8)
 def cached_policy_source(_agent, _dataset, agent_key: str, dataset_key: str, checkpoints_key: str, choice: str):
     """Who plays the branches (xrl_core.policies), checked against the dataset once per choice."""
@@ -154,12 +186,14 @@ def policy_source(ctx: Context, choice: str | None):
     if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
         path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)
         if path.exists():
-            checkpoints_key = file_sha256(str(path), *_stat(str(path)))
+            checkpoints_key = file_sha256(str(path))
     return cached_policy_source(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key, checkpoints_key,
                                 choice or ("episode" if ctx.dataset.has_checkpoints else "final"))
 
 
-def file_sha256(path: str, mtime_ns: int, size: int) -> str:
+def file_sha256(path: str) -> str:
+    """A file's identity is its content: hashed on every run (milliseconds for the bundled files), never
+    path + mtime + size, which a rewritten file can keep."""
     from xrl_core.io import file_sha256 as sha
 
     return sha(path)
@@ -171,11 +205,6 @@ def choice_to_json(choice: explain.MetricChoice) -> str:
 
 def choice_from_json(text: str) -> explain.MetricChoice:
     return explain.MetricChoice.from_dict(json.loads(text))
-
-
-def _stat(path: str) -> tuple[int, int]:
-    st_ = os.stat(path)
-    return st_.st_mtime_ns, st_.st_size
 
 
 # -- the sidebar ---------------------------------------------------------------------------------
@@ -342,8 +371,11 @@ def _inputs(sel: Selection):
     """The validated choice, the file paths and what keys them (agent file hash, dataset content)."""
     choice = sel.choice()
     agent_path, dataset_path = resolve_paths(sel)
-    agent_sha = file_sha256(agent_path, *_stat(agent_path))
-    dataset = cached_dataset(dataset_path, sel.env_id, *_stat(dataset_path))
+    try:
+        agent_sha, dataset_sha = file_sha256(agent_path), file_sha256(dataset_path)
+    except OSError as exc:  # an upload folder removed under a long-idle session, say
+        raise DatasetError(f"{exc.filename or 'a file'} is gone ({exc.strerror}); upload it again") from None
+    dataset = cached_dataset(dataset_path, sel.env_id, dataset_sha)
     return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{dataset.content_key()}"
 
 
@@ -353,7 +385,7 @@ def load_context() -> Context:
     _require_own_data(sel)
     with user_errors():
         choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
-        agent = cached_agent(agent_path, sel.env_id, agent_sha)
+        agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_trusted(agent_sha))
         scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
                                json.dumps(choice.q_params_dict, sort_keys=True))
         scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
@@ -412,11 +444,12 @@ def warm_up(sel: Selection) -> None:
     if key in _WARMED:
         return
     _WARMED.add(key)
+    trusted = set(st.session_state.get("_trusted_agents", set()))  # the thread has no session state
 
     def work() -> None:
         try:
             choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
-            agent = cached_agent(agent_path, sel.env_id, agent_sha)
+            agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_sha in trusted)
             cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
                           json.dumps(choice.q_params_dict, sort_keys=True))
         except Exception:  # the page that needs it will load it again and show the error there
@@ -470,10 +503,70 @@ def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
     return int(ep)
 
 
+UPLOAD_DIR_PREFIX = "xrl-dashboard-"
+STALE_UPLOAD_DIR_S = 24 * 3600  # without a Streamlit runtime to ask, a folder this old is an orphan
+_OWN_DIRS: list[str] = []
+
+
+def _session_id() -> str | None:
+    from streamlit.runtime.scriptrunner import get_script_run_ctx
+
+    ctx = get_script_run_ctx()
+    return getattr(ctx, "session_id", None)
+
+
+def remove_ended_session_dirs(root: str | None = None) -> list[str]:
+    """Remove the upload folders of browser sessions that have ended (or, failing that, gone stale).
+
+    Streamlit has no hook for the end of a session, so every new session folder sweeps the others:
+    one whose session the runtime no longer knows is removed, and so is one older than a day when
+    no runtime is there to ask. The folders of this process go when it exits.
+    """
+    import shutil
+    import time
+
+    from streamlit import runtime
+
+    root = Path(root or tempfile.gettempdir())
+    active = runtime.get_instance().is_active_session if runtime.exists() else None
+    removed = []
+    for d in root.glob(f"{UPLOAD_DIR_PREFIX}*"):
+        try:
+            if not d.is_dir():
+                continue
+            sid = (d / ".session").read_text().strip() if (d / ".session").exists() else ""
+            if sid and sid == _session_id():
+                continue
+            ended = (active is not None and sid and not active(sid)) or time.time() - d.stat().st_mtime > STALE_UPLOAD_DIR_S
+            if ended:
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(str(d))
+        except OSError:
+            continue
+    return removed
+
+
+def _remove_own_dirs() -> None:
+    import shutil
+
+    for d in _OWN_DIRS:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def session_dir() -> Path:
-    """A private temp folder per browser session for uploads and collected datasets."""
+    """A private temp folder per browser session for uploads and collected datasets.
+
+    Removed by :func:`remove_ended_session_dirs` once the session has ended, and at exit.
+    """
     d = st.session_state.get("_session_dir")
     if d is None or not Path(d).is_dir():
-        d = tempfile.mkdtemp(prefix="xrl-dashboard-")
+        import atexit
+
+        remove_ended_session_dirs()
+        d = tempfile.mkdtemp(prefix=UPLOAD_DIR_PREFIX)
+        (Path(d) / ".session").write_text(_session_id() or "")
+        if not _OWN_DIRS:
+            atexit.register(_remove_own_dirs)
+        _OWN_DIRS.append(d)
         st.session_state["_session_dir"] = d
     return Path(d)

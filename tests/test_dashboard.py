@@ -65,8 +65,11 @@ def ok(at: AppTest) -> AppTest:
 
 
 def errors(at: AppTest) -> list[str]:
+    """The error boxes' text as the user reads it (the markdown escapes removed)."""
+    import re
+
     assert not at.exception, [e.value for e in at.exception]
-    return [e.value for e in at.error]
+    return [re.sub(r"\\(.)", r"\1", e.value) for e in at.error]
 
 
 def text(at: AppTest) -> str:
@@ -374,7 +377,8 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
 # -- bring your own ----------------------------------------------------------------------------------
 def test_bring_your_own_warns_that_an_agent_zip_runs_code(lander_assets):
     at = ok(goto(app().run(), "bring_your_own"))
-    assert "runs code" in at.warning[0].value
+    assert "run any code" in at.warning[0].value and "I trust this file" in at.warning[0].value
+    assert at.checkbox(key="byo_trust").value is False
     assert at.file_uploader(key="byo_agent").allowed_type == [".zip"]
     assert at.file_uploader(key="byo_dataset").allowed_type == [".parquet"]
 

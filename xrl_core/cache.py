@@ -1,8 +1,16 @@
-"""A disk cache keyed by content: the key is a hash of everything the result depends on.
+"""A disk cache keyed by content, whose entries are verified before they are served.
 
 Pass the inputs themselves (file hashes, dataset content keys, parameter dicts) to
 :func:`content_key`; a changed input gives a new key, so a stale result is never served.
 ``XRL_CACHE_DIR`` moves the cache (default ``~/.cache/xrl``); ``XRL_NO_CACHE=1`` turns it off.
+
+Every entry carries a checksum and a schema check, and is recomputed when either fails, so a
+torn, truncated, edited or foreign file is never served:
+
+- JSON entries (:func:`cached_json`) are one header line (format, namespace, key, sha256 and size
+  of the payload) and the payload; the caller may add a ``validate`` of the payload's shape.
+- File entries (:func:`cached_file`) have a sidecar ``<name>.meta.json`` with the same facts; the
+  file is hashed on every hit and must look like its format (PNG, GIF, MP4, NPZ, JSON markers).
 """
 
 from __future__ import annotations
@@ -13,14 +21,21 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from xrl_core.io import atomic_path, atomic_write_text
+from xrl_core.io import atomic_path, atomic_write_text, file_sha256, remove_orphan_temps
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 1  # part of every content key
+ENTRY_FORMAT = 2  # entries carry a checksum; older entries (format 1, none) are simply recomputed
+
+_SWEPT: set[str] = set()
 
 
 def cache_dir() -> Path:
     root = Path(os.environ.get("XRL_CACHE_DIR", Path.home() / ".cache" / "xrl"))
     root.mkdir(parents=True, exist_ok=True)
+    if str(root) not in _SWEPT:  # once per process: temp files of writers that were killed
+        _SWEPT.add(str(root))
+        for folder in [root, *(p for p in root.iterdir() if p.is_dir())]:
+            remove_orphan_temps(folder)
     return root
 
 
@@ -38,6 +53,8 @@ def content_key(*parts) -> str:
             return hashlib.sha256(np.ascontiguousarray(o).tobytes()).hexdigest() + str(o.shape) + str(o.dtype)
         if isinstance(o, (np.integer, np.floating)):
             return o.item()
+        if isinstance(o, (np.bool_,)):
+            return bool(o)
         if isinstance(o, Path):
             return str(o)
         return repr(o)
@@ -46,25 +63,116 @@ def content_key(*parts) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
-def cached_json(namespace: str, key: str, compute: Callable[[], dict]) -> dict:
-    """``compute()`` once per key; the result is stored as JSON under ``namespace/key.json``."""
+def _header(namespace: str, key: str, payload: bytes) -> dict:
+    return {"xrl_cache": ENTRY_FORMAT, "namespace": namespace, "key": key,
+            "sha256": hashlib.sha256(payload).hexdigest(), "size": len(payload)}
+
+
+def read_json_entry(path: Path, namespace: str, key: str, validate: Callable[[object], bool] | None = None):
+    """The payload of a verified JSON entry, or None (and the file removed) if it fails any check."""
+    try:
+        blob = path.read_bytes()
+        head, _, payload = blob.partition(b"\n")
+        if json.loads(head) != _header(namespace, key, payload):
+            raise ValueError("checksum or header mismatch")
+        value = json.loads(payload)
+        if validate is not None and not validate(value):
+            raise ValueError("schema")
+        return value
+    except FileNotFoundError:
+        return None
+    except Exception:  # torn, edited, foreign, or of another shape: recompute
+        path.unlink(missing_ok=True)
+        return None
+
+
+def write_json_entry(path: Path, namespace: str, key: str, value) -> None:
+    payload = json.dumps(value).encode()
+    atomic_write_text(path, json.dumps(_header(namespace, key, payload)) + "\n" + payload.decode())
+
+
+def cached_json(namespace: str, key: str, compute: Callable[[], dict],
+                validate: Callable[[object], bool] | None = None) -> dict:
+    """``compute()`` once per key, stored as a verified JSON entry under ``namespace/key.json``.
+
+    ``validate(payload)`` (optional) checks the stored payload's shape; returning False or raising
+    makes the entry be recomputed, so a file that passes the checksum but not the schema (written by
+    an older xrl, say) never reaches the caller.
+    """
     path = cache_dir() / namespace / f"{key}.json"
-    if cache_enabled() and path.exists():
-        try:
-            return json.loads(path.read_text())
-        except ValueError:
-            path.unlink(missing_ok=True)  # a torn or foreign file: recompute
+    if cache_enabled():
+        value = read_json_entry(path, namespace, key, validate)
+        if value is not None:
+            return value
     result = compute()
     if cache_enabled():
-        atomic_write_text(path, json.dumps(result))
+        write_json_entry(path, namespace, key, result)
     return result
 
 
-def cached_file(namespace: str, key: str, suffix: str, produce: Callable[[Path], None]) -> Path:
-    """A file made once per key: ``produce(tmp_path)`` writes it, then it is renamed into place."""
+# -- file entries ------------------------------------------------------------------------------------
+def _looks_like(path: Path, suffix: str) -> bool:
+    """A cheap schema check of a cached file by its format's markers."""
+    size = path.stat().st_size
+    if size == 0:
+        return False
+    with open(path, "rb") as f:
+        head = f.read(12)
+        f.seek(max(0, size - 12))
+        tail = f.read(12)
+    suffix = suffix.lower()
+    if suffix == ".png":
+        return head.startswith(b"\x89PNG\r\n\x1a\n") and tail.endswith(b"IEND\xaeB`\x82")
+    if suffix == ".gif":
+        return head[:6] in (b"GIF87a", b"GIF89a") and tail.endswith(b";")
+    if suffix == ".mp4":
+        return head[4:8] == b"ftyp"
+    if suffix == ".npz":
+        return head.startswith(b"PK\x03\x04")
+    if suffix == ".json":
+        try:
+            json.loads(path.read_bytes())
+        except ValueError:
+            return False
+    return True
+
+
+def _meta_path(path: Path) -> Path:
+    return path.with_name(path.name + ".meta.json")
+
+
+def verified_file(path: Path, namespace: str, key: str, validate: Callable[[Path], bool] | None = None) -> bool:
+    """Whether the cached ``path`` matches its sidecar (checksum, size), its format and ``validate``."""
+    meta = _meta_path(path)
+    try:
+        facts = json.loads(meta.read_text())
+        ok = (isinstance(facts, dict) and facts.get("xrl_cache") == ENTRY_FORMAT and facts.get("namespace") == namespace
+              and facts.get("key") == key and facts.get("size") == path.stat().st_size
+              and facts.get("sha256") == file_sha256(path) and _looks_like(path, path.suffix)
+              and (validate is None or bool(validate(path))))
+    except Exception:
+        ok = False
+    if not ok:
+        path.unlink(missing_ok=True)
+        meta.unlink(missing_ok=True)
+    return ok
+
+
+def cached_file(namespace: str, key: str, suffix: str, produce: Callable[[Path], None],
+                validate: Callable[[Path], bool] | None = None) -> Path:
+    """A file made once per key: ``produce(tmp_path)`` writes it, then it is renamed into place.
+
+    A hit is served only if the file's checksum equals the one recorded when it was made and the
+    file looks like its format (and passes ``validate``, if given); otherwise it is made again.
+    """
     path = cache_dir() / namespace / f"{key}{suffix}"
-    if cache_enabled() and path.exists() and path.stat().st_size > 0:
+    if cache_enabled() and path.exists() and verified_file(path, namespace, key, validate):
         return path
     with atomic_path(path) as tmp:
         produce(tmp)
+    # The sidecar is written after the file: a writer killed in between leaves a file without one,
+    # which the next run treats as unverified and makes again.
+    facts = {"xrl_cache": ENTRY_FORMAT, "namespace": namespace, "key": key, "size": path.stat().st_size,
+             "sha256": file_sha256(path)}
+    atomic_write_text(_meta_path(path), json.dumps(facts))
     return path

@@ -386,15 +386,38 @@ def step_statistics(result: CounterfactualResult) -> list[dict]:
     return out
 
 
+def trajectory_key(traj: Trajectory) -> dict:
+    """Every recorded column of ``traj`` that a result can depend on, for cache keys."""
+    return {"seed": int(traj.seed), "episode_id": int(traj.episode_id),
+            "actions": np.ascontiguousarray(traj.actions), "observations": np.ascontiguousarray(traj.observations),
+            "rewards": np.ascontiguousarray(traj.rewards, dtype=np.float64),
+            "terminated": bool(traj.terminated), "truncated": bool(traj.truncated),
+            "collected_at_timestep": int(traj.collected_at_timestep), "policy": str(traj.policy),
+            "checkpoint_ids": [int(i) for i in getattr(traj, "checkpoint_ids", ())],
+            "checkpoint_starts": [int(i) for i in getattr(traj, "checkpoint_starts", ())]}
+
+
 def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfig, steps_key, metric_key,
-                     policy_key=None) -> str:
+                     policy_key=None, **extra) -> str:
+    """The disk-cache key of a counterfactual result; ``extra`` parts (keyword, JSON-able) join the key."""
     from xrl_core import __version__
     from xrl_core.cache import content_key
 
-    # "v3": results name who played the branches (played_by).
-    return content_key("counterfactuals-v3", __version__, agent.sha256, agent.env_id, traj.seed, traj.episode_id,
-                       np.ascontiguousarray(traj.actions), np.ascontiguousarray(traj.observations[:1]),
-                       config.to_dict(), steps_key, metric_key, policy_key)
+    # "v4": results name who played the branches (played_by, v3), and the key covers the whole
+    # trajectory (v2 and v3 hashed only its actions and first observation).
+    return content_key("counterfactuals-v4", __version__, agent.sha256, agent.env_id, trajectory_key(traj),
+                       config.to_dict(), steps_key, metric_key, policy_key, {k: extra[k] for k in sorted(extra)})
+
+
+def _valid_result(spec: EnvSpec, traj: Trajectory):
+    """The schema check of a cached result: it parses, and it is about this trajectory."""
+
+    def check(d) -> bool:
+        result = CounterfactualResult.from_dict(d, spec)
+        return (result.env_id == spec.id and result.episode_id == traj.episode_id and isinstance(result.original, dict)
+                and all(b.actions.shape[0] == len(b.rewards) for b in result.branches))
+
+    return check
 
 
 def cached_counterfactuals(agent: Agent, traj: Trajectory, config: CounterfactualConfig = CounterfactualConfig(),
@@ -412,5 +435,6 @@ def cached_counterfactuals(agent: Agent, traj: Trajectory, config: Counterfactua
         policy_key = [policies.source.kind, sorted({policies.key(t) for t in steps})]
     key = result_cache_key(agent, traj, config, steps_key, metric_key, policy_key)
     d = cached_json("counterfactuals", key,
-                    lambda: generate_counterfactuals(agent, traj, config, **kwargs).to_dict(with_actions=True))
+                    lambda: generate_counterfactuals(agent, traj, config, **kwargs).to_dict(with_actions=True),
+                    validate=_valid_result(agent.spec, traj))
     return CounterfactualResult.from_dict(d, agent.spec)

@@ -127,11 +127,17 @@ class Dataset:
         """A hash of the episodes' content, for caches."""
         import hashlib
 
-        h = hashlib.sha256(self.env_id.encode())
+        # Every column that changes a result: a dataset whose rewards or end flags were edited is another one.
+        h = hashlib.sha256(b"dataset-v2:" + self.env_id.encode())
         for t in self.trajectories:
-            h.update(np.int64([t.episode_id, t.seed, t.length]).tobytes())
-            h.update(np.ascontiguousarray(t.actions).tobytes())
-            h.update(np.ascontiguousarray(t.observations).tobytes())
+            h.update(np.int64([t.episode_id, t.seed, t.length, t.collected_at_timestep,
+                               int(t.terminated), int(t.truncated)]).tobytes())
+            h.update(str(t.policy).encode() + b"\0")
+            h.update(np.int64([*t.checkpoint_ids, -1, *t.checkpoint_starts]).tobytes())
+            for column in (t.actions, t.observations, np.asarray(t.rewards, np.float64)):
+                column = np.ascontiguousarray(column)
+                h.update(str((column.dtype.str, column.shape)).encode())
+                h.update(column.tobytes())
         return h.hexdigest()[:16]
 
 

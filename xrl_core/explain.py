@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -212,17 +213,27 @@ def stored_ranking(key: str) -> dict | None:
     changed agent, dataset, metric or xrl version never uses them.
     """
     from xrl_core.assets import assets_root
-    from xrl_core.cache import cache_dir, cache_enabled
+    from xrl_core.cache import cache_dir, cache_enabled, read_json_entry
 
-    places = [cache_dir() / "rankings" / f"{key}.json"] if cache_enabled() else []
-    places.append(assets_root() / "rankings" / f"{key}.json")
-    for path in places:
-        if path.exists():
-            try:
-                return json.loads(path.read_text())
-            except ValueError:
-                continue
-    return None
+    if cache_enabled():
+        value = read_json_entry(cache_dir() / "rankings" / f"{key}.json", "rankings", key, valid_ranking)
+        if value is not None:
+            return value
+    shipped = assets_root() / "rankings" / f"{key}.json"
+    try:  # shipped files are plain JSON, checked by tests/test_assets.py; here only their shape
+        value = json.loads(shipped.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if valid_ranking(value) else None
+
+
+_RANKING_ROW_KEYS = ("episode_id", "rank", "importance", "return", "length", "success", "collected_at_timestep")
+
+
+def valid_ranking(value) -> bool:
+    """The schema of a stored ranking: ``{"rows": [...], "record": {...}}`` with every row's fields."""
+    return (isinstance(value, dict) and isinstance(value.get("rows"), list) and isinstance(value.get("record", {}), dict)
+            and all(isinstance(r, dict) and all(k in r for k in _RANKING_ROW_KEYS) for r in value["rows"]))
 
 
 def ranking_payload(dataset, scores: DatasetScores) -> dict:
@@ -246,7 +257,7 @@ def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
     """
     from xrl_core.cache import cached_json
 
-    return cached_json("rankings", key, lambda: json.loads(to_json_bytes(compute())))
+    return cached_json("rankings", key, lambda: json.loads(to_json_bytes(compute())), validate=valid_ranking)
 
 
 def critical_steps(score: TrajectoryScore, m: int) -> list[int]:
@@ -500,6 +511,33 @@ def check_parquet_bytes(name: str, data: bytes) -> None:
     if len(data) < 12 or data[:4] != PARQUET_MAGIC or data[-4:] != PARQUET_MAGIC:
         raise DatasetError(f"{name!r} does not look like a Parquet file (no PAR1 marker); it may be truncated or"
                            " another format. Write datasets with `xrl collect`")
+
+
+_MD_SPECIAL = re.compile(r"([\\`*_{}\[\]()#+!|<>~$]|:(?=//))")
+_CODE_SPAN = re.compile(r"`[^`\n]*`")
+
+
+def md_escape(text: str) -> str:
+    """``text`` with the markdown-active characters escaped: it renders as itself (no links, images, HTML, math)."""
+    text = str(text).replace("\n", " ").replace("\r", " ")
+    return _MD_SPECIAL.sub(r"\\\1", text).replace("www.", "www\\.")
+
+
+def safe_markdown(message: str) -> str:
+    """A message for a markdown element: `code spans` kept (rendered literally), everything else escaped."""
+    out, last = [], 0
+    for m in _CODE_SPAN.finditer(message):
+        out += [md_escape(message[last:m.start()]), m.group(0)]
+        last = m.end()
+    out.append(md_escape(message[last:]))
+    return "".join(out)
+
+
+def display_name(name: str, limit: int = 80) -> str:
+    """An uploaded file's name as shown to the user: its last path part, printable, at most ``limit`` characters."""
+    base = re.split(r"[\\/]", str(name))[-1]
+    base = "".join(ch if ch.isprintable() else "?" for ch in base).strip() or "upload"
+    return base if len(base) <= limit else base[: limit - 1] + "…"
 
 
 def check_upload_size(name: str, n_bytes: int, limit_mb: float) -> None:

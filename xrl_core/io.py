@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import os
+import re
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,13 +33,61 @@ def check_writable(path: str | os.PathLike) -> Path:
     return path
 
 
+_TEMP_MARK = ".tmp"
+# .<stem>.<pid>.<8 random chars>.tmp<suffix>; without the pid, as written by older versions
+_TEMP_NAME = re.compile(r"^\..*?(?:\.(?P<pid>\d+))?\.[A-Za-z0-9_]{8}\.tmp(\.[^/]*)?$")
+
+
+def _temp_prefix(path: Path) -> str:
+    # The writer's pid is in the name, so a temp file whose writer died (kill -9) can be told from
+    # one that is still being written by another process.
+    return f".{path.stem}.{os.getpid()}."
+
+
+def remove_orphan_temps(folder: str | os.PathLike, stem: str | None = None) -> int:
+    """Remove temp files of :func:`atomic_path` in ``folder`` whose writing process is gone."""
+    folder = Path(folder)
+    pattern = f".{glob.escape(stem)}.*{_TEMP_MARK}*" if stem is not None else f".*{_TEMP_MARK}*"
+    removed = 0
+    try:
+        candidates = list(folder.glob(pattern))
+    except OSError:
+        return 0
+    for tmp in candidates:
+        m = _TEMP_NAME.match(tmp.name)
+        if m is None or not tmp.is_file():
+            continue
+        if m.group("pid") is not None:
+            orphan = not _alive(int(m.group("pid")))
+        else:  # written before temp names carried the pid: an orphan once it is a day old
+            orphan = time.time() - tmp.stat().st_mtime > 86400
+        if orphan:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+                removed += 1
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temp path beside ``path``; on success rename it over ``path``, on failure remove it."""
     path = check_writable(path)
+    remove_orphan_temps(path.parent, path.stem)
     # The temp name keeps the suffix, so writers that infer the format from it still work.
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=f"{_TEMP_MARK}{path.suffix}", dir=path.parent)
     except OSError as exc:
         raise OutputPathError(f"cannot write {path}: {exc.strerror}; choose another path") from exc
     os.close(fd)

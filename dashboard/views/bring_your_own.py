@@ -18,9 +18,11 @@ message = st.session_state.pop("byo_message", None)
 if message:
     st.success(message)
 st.warning(
-    "**Loading an agent runs code from the file.** A stable-baselines3 .zip holds pickled Python objects, and "
-    "unpickling them can execute anything. Upload only agents you made yourself or got from someone you trust. "
-    "Datasets are different: they are accepted as Parquet only and never unpickled.",
+    "**A stable-baselines3 .zip holds pickled Python objects, and unpickling them can run any code.** This page "
+    "reads an agent without running anything from it: only spaces, arrays and weights are read, and a file that "
+    "needs more is refused with the name of what it needs. Tick **I trust this file** only for an agent you made "
+    "yourself or got from someone you trust: stable-baselines3's own loader then reads it, and that runs code from "
+    "the file. Datasets are accepted as Parquet only and never unpickled.",
     icon=":material/warning:",
 )
 st.markdown(f"Everything here is for **{env_id}**; change the environment in the sidebar. Files stay in a "
@@ -28,11 +30,24 @@ st.markdown(f"Everything here is for **{env_id}**; change the environment in the
 
 
 def _save(name: str, data: bytes, suffix: str) -> str:
+    """The upload in this session's folder, named by its content hash; errors name it as uploaded."""
+    from xrl_core.io import atomic_write_bytes
+
     digest = hashlib.sha256(data).hexdigest()[:16]
     path = state.session_dir() / f"{digest}{suffix}"
-    if not path.exists():
-        path.write_bytes(data)
+    if not path.exists() or hashlib.sha256(path.read_bytes()).hexdigest()[:16] != digest:
+        atomic_write_bytes(path, data)
+    state.remember_upload(str(path), name)
     return str(path)
+
+
+def _read(upload, name: str, limit_mb: int) -> bytes:
+    # Streamlit refuses a body over server.maxUploadSize before it reaches the app; this is the tighter
+    # per-kind limit, checked on the size Streamlit reports before the bytes are read.
+    explain.check_upload_size(name, int(getattr(upload, "size", 0) or 0), limit_mb)
+    data = upload.getvalue()
+    explain.check_upload_size(name, len(data), limit_mb)
+    return data
 
 
 tab_agent, tab_dataset = st.tabs(["Upload an agent, collect a dataset", "Upload a dataset"])
@@ -41,15 +56,22 @@ with tab_agent:
     upload = st.file_uploader(f"SB3 agent for {env_id} (.zip, at most {state.AGENT_UPLOAD_LIMIT_MB} MB)", type=["zip"],
                               key="byo_agent", max_upload_size=state.AGENT_UPLOAD_LIMIT_MB,
                               help="The file written by model.save() of PPO, A2C or DQN.")
+    trust = st.checkbox("I trust this file", value=False, key="byo_trust",
+                        help="Off: the agent is read without running anything from it, and a file that needs more is "
+                             "refused. On: stable-baselines3's own loader reads it, which runs any code pickled in it.")
     agent = None
     if upload is not None:
+        name = explain.display_name(upload.name)
         with state.user_errors(stop=False):
-            data = upload.getvalue()
-            explain.check_upload_size(upload.name, len(data), state.AGENT_UPLOAD_LIMIT_MB)
-            path = _save(upload.name, data, ".zip")
-            agent = state.cached_agent(path, env_id, hashlib.sha256(data).hexdigest())
-            st.session_state.setdefault("byo_agents", {})[env_id] = {"path": path, "name": upload.name}
-            st.success(f"Loaded {upload.name}: a {agent.algorithm} agent for {env_id}.")
+            data = _read(upload, name, state.AGENT_UPLOAD_LIMIT_MB)
+            path = _save(name, data, ".zip")
+            sha = hashlib.sha256(data).hexdigest()
+            if trust:
+                state.trust_agent(sha)
+            agent = state.cached_agent(path, env_id, sha, bool(trust))
+            st.session_state.setdefault("byo_agents", {})[env_id] = {"path": path, "name": name}
+            st.success(f"Loaded {explain.md_escape(name)}: a {agent.algorithm} agent for {env_id}"
+                       + (" (trusted: read by stable-baselines3's own loader)." if trust else "."))
     if agent is not None:
         st.markdown("**Collect a dataset with it**")
         c1, c2, c3 = st.columns(3)
@@ -70,9 +92,9 @@ with tab_agent:
                 dataset = collect(agent, episodes, seed=seed, stochastic=stochastic, progress=on_episode)
                 out = state.session_dir() / f"collected-{agent.sha256[:12]}-{episodes}-{seed}-{int(stochastic)}.parquet"
                 save_dataset(dataset, out)
-            state.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {upload.name}")
-            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {upload.name}; the sidebar now "
-                                               "uses your own dataset.")
+            state.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {name}")
+            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {explain.md_escape(name)};"
+                                               " the sidebar now uses your own dataset.")
             st.session_state["switch_to_own"] = True
             st.rerun()
 
@@ -84,40 +106,43 @@ with tab_dataset:
     agent_choices = ["bundled"] + (["uploaded"] if own_agent else [])
     which = st.radio("Explain it with", agent_choices, horizontal=True, key="byo_dataset_agent",
                      format_func={"bundled": f"the bundled {env_id} agent",
-                                  "uploaded": f"your agent ({own_agent['name'] if own_agent else ''})"}.get)
+                                  "uploaded": f"your agent ({explain.md_escape(own_agent['name']) if own_agent else ''})"
+                                  }.get)
     if d_upload is not None:
+        d_name = explain.display_name(d_upload.name)
         with state.user_errors(stop=False):
-            data = d_upload.getvalue()
-            explain.check_upload_size(d_upload.name, len(data), state.DATASET_UPLOAD_LIMIT_MB)
-            explain.check_parquet_bytes(d_upload.name, data)
-            path = _save(d_upload.name, data, ".parquet")
+            data = _read(d_upload, d_name, state.DATASET_UPLOAD_LIMIT_MB)
+            explain.check_parquet_bytes(d_name, data)
+            path = _save(d_name, data, ".parquet")
             from xrl_core.dataset import read_metadata
 
             file_env = read_metadata(path).get("env_id")
             if file_env != env_id:
-                raise DatasetError(f"{d_upload.name} holds episodes of {file_env}, not {env_id};"
+                raise DatasetError(f"{d_name} holds episodes of {file_env}, not {env_id};"
                                    f" choose {file_env} in the sidebar and upload it again")
-            dataset = state.cached_dataset(path, env_id, *state._stat(path))
+            dataset = state.cached_dataset(path, env_id, state.file_sha256(path))
             if which == "uploaded" and own_agent:
                 agent_path = own_agent["path"]
             else:
                 from xrl_core.assets import bundled
 
                 agent_path = str(bundled(env_id).agent)
-            agent_sha = state.file_sha256(agent_path, *state._stat(agent_path))
+            agent_sha = state.file_sha256(agent_path)
             if dataset.agent_sha256 and dataset.agent_sha256 != agent_sha:
                 st.info("This dataset was collected by another agent than the one explaining it; the scores use the "
                         "explaining agent's critic and policy.")
-            if st.button(f"Use {d_upload.name} ({len(dataset)} episodes)", type="primary", key="byo_use_dataset"):
-                state.set_own_data(env_id, agent_path, path, f"{d_upload.name} ({len(dataset)} episodes)")
-                st.session_state["byo_message"] = f"Using {d_upload.name}; the sidebar now uses your own dataset."
+            if st.button(f"Use {explain.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
+                         key="byo_use_dataset"):
+                state.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
+                st.session_state["byo_message"] = (f"Using {explain.md_escape(d_name)}; the sidebar now uses your own"
+                                                   " dataset.")
                 st.session_state["switch_to_own"] = True
                 st.rerun()
 
 own = state.own_data(env_id)
 st.divider()
 if own:
-    st.markdown(f"**Your dataset for {env_id}:** {own['label']}.")
+    st.markdown(f"**Your dataset for {env_id}:** {explain.md_escape(own['label'])}.")
     if sel.source == "own":
         st.page_link(state.PAGES["overview"], label="See its ranking on the Overview", icon=":material/home:")
 else:
