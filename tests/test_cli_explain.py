@@ -116,4 +116,4 @@ def test_equal_tolerance_moves_near_ties_to_equal(lander_files, capsys):
     loose = json.loads(out)["summary"]
     assert loose["equal"] == loose["total"] == strict["total"]
     code, _, err = run(capsys, *base, "--equal-tol", "-1")
-    assert code == 2 and "equal_tol" in err
+    assert code == 2 and "--equal-tol" in err

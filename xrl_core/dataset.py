@@ -257,9 +257,15 @@ def read_metadata(path: str | os.PathLike) -> dict:
         meta = json.loads(raw)
     except ValueError:
         raise DatasetError(f"{path}: the xrl metadata is not valid JSON; the file is corrupt") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: the xrl metadata is a JSON {type(meta).__name__}, not an object; the file is"
+                           " corrupt or was not written by xrl")
     version = meta.get("schema_version")
-    if not isinstance(version, int):
+    if not isinstance(version, int) or isinstance(version, bool):
         raise DatasetError(f"{path}: the xrl metadata has no schema_version; the file is corrupt")
+    for key, kind in (("env_id", str), ("obs_dim", int), ("action_dim", int), ("extra", dict)):
+        if key in meta and meta[key] is not None and not isinstance(meta[key], kind):
+            raise DatasetError(f"{path}: the xrl metadata's {key} is not a {kind.__name__}; the file is corrupt")
     if version > SCHEMA_VERSION:
         raise DatasetError(
             f"{path} uses dataset schema version {version}, newer than this xrl reads ({SCHEMA_VERSION});"
@@ -300,6 +306,8 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         raise DatasetError(f"{path} lacks the columns {missing}; it was not written by xrl schema {SCHEMA_VERSION}")
 
     n = table.num_rows
+    if n == 0:
+        raise DatasetError(f"{path} holds no episodes; collect some with `xrl collect`")
     obs_dim = int(meta.get("obs_dim", 0))
     expected_obs = get_env_obs_dim(file_env)
     if obs_dim != expected_obs:
@@ -314,6 +322,12 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         act_values, act_offsets = _split_lists(table.column("actions"), n)
         if spec.is_continuous:
             action_dim = int(meta.get("action_dim", 0))
+            space = env_space_facts(file_env)
+            if action_dim != space.action_dim:
+                raise DatasetError(f"{path}: actions have {action_dim} values, {file_env} takes {space.action_dim}")
+            if not np.all(np.diff(act_values.offsets.to_numpy()) == action_dim):
+                raise DatasetError(f"{path}: some action rows do not have {action_dim} values (ragged rows);"
+                                   " the file is corrupt")
             act_all = act_values.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, action_dim)
         else:
             act_all = act_values.to_numpy(zero_copy_only=False).astype(np.int64)
@@ -330,6 +344,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         raise
     except Exception as exc:
         raise DatasetError(f"{path}: columns have unexpected types ({exc}); the file is not an xrl dataset") from None
+    check_values(path, file_env, spec, obs_all, ep_offsets, act_all, act_offsets, rew_all, rew_offsets, cols)
 
     trajectories = []
     for i in range(n):
@@ -387,14 +402,97 @@ def _checkpoint_meta(path: Path, value) -> dict | None:
     return {"file": value["file"], "run_id": value["run_id"]}
 
 
-_OBS_DIMS: dict[str, int] = {}
+@dataclass(frozen=True)
+class SpaceFacts:
+    """What a dataset's values are checked against: the env's spaces."""
+
+    obs_dim: int
+    obs_limit: np.ndarray  # per dimension: a recorded |o| beyond this is no observation of the env
+    action_dim: int
+    action_low: np.ndarray | None  # continuous actions only
+    action_high: np.ndarray | None
 
 
-def get_env_obs_dim(env_id: str) -> int:
-    if env_id not in _OBS_DIMS:
+# Observations may leave the declared box a little (LunarLander's x when it flies off), never by
+# orders of magnitude; unbounded dimensions get a fixed ceiling.
+OBS_LIMIT_FACTOR = 100.0
+OBS_LIMIT_UNBOUNDED = 1e6
+
+_SPACES: dict[str, SpaceFacts] = {}
+
+
+def env_space_facts(env_id: str) -> SpaceFacts:
+    if env_id not in _SPACES:
+        import gymnasium as gym
+
         from xrl_core.envs import make_env
 
         env = make_env(env_id)
-        _OBS_DIMS[env_id] = int(np.prod(env.observation_space.shape))
-        env.close()
-    return _OBS_DIMS[env_id]
+        try:
+            obs, act = env.observation_space, env.action_space
+            bound = np.maximum(np.abs(np.asarray(obs.low, np.float64)), np.abs(np.asarray(obs.high, np.float64))).reshape(-1)
+            limit = np.where(np.isfinite(bound), np.maximum(bound, 1.0) * OBS_LIMIT_FACTOR, OBS_LIMIT_UNBOUNDED)
+            if isinstance(act, gym.spaces.Box):
+                facts = SpaceFacts(int(np.prod(obs.shape)), limit, int(np.prod(act.shape)),
+                                   np.asarray(act.low, np.float32).reshape(-1), np.asarray(act.high, np.float32).reshape(-1))
+            else:
+                facts = SpaceFacts(int(np.prod(obs.shape)), limit, 1, None, None)
+        finally:
+            env.close()
+        _SPACES[env_id] = facts
+    return _SPACES[env_id]
+
+
+def get_env_obs_dim(env_id: str) -> int:
+    return env_space_facts(env_id).obs_dim
+
+
+def _first_bad(bad_rows: np.ndarray, offsets: np.ndarray, episode_ids) -> tuple[int, int]:
+    """(episode id, step) of the first True row of ``bad_rows`` (rows of all episodes, concatenated)."""
+    row = int(np.flatnonzero(bad_rows)[0])
+    i = int(np.searchsorted(offsets, row, side="right") - 1)
+    return int(episode_ids[i]), row - int(offsets[i])
+
+
+def check_values(path, env_id, spec, obs, obs_offsets, actions, act_offsets, rewards, rew_offsets, cols) -> None:
+    """Refuse values no episode of ``env_id`` can hold: non-finite numbers, observations far outside
+    the observation space, continuous actions outside the action space, negative seeds, empty episodes."""
+    ids = cols["episode_id"]
+    facts = env_space_facts(env_id)
+    bad = ~np.isfinite(obs).all(axis=1)
+    if bad.any():
+        ep, t = _first_bad(bad, obs_offsets, ids)
+        raise DatasetError(f"{path}: episode {ep} has a non-finite observation (NaN or inf) at step {t};"
+                           " the file is corrupt or was edited")
+    bad = (np.abs(obs) > facts.obs_limit).any(axis=1)
+    if bad.any():
+        ep, t = _first_bad(bad, obs_offsets, ids)
+        raise DatasetError(f"{path}: episode {ep}'s observation at step {t} lies far outside {env_id}'s observation"
+                           f" space (|o| > {OBS_LIMIT_FACTOR:g} x its bounds); the file is corrupt or was edited")
+    bad = ~np.isfinite(rewards)
+    if bad.any():
+        ep, t = _first_bad(bad, rew_offsets, ids)
+        raise DatasetError(f"{path}: episode {ep} has a non-finite reward (NaN or inf) at step {t};"
+                           " the file is corrupt or was edited")
+    if not np.all(np.isfinite(np.asarray(cols["return"], np.float64))):
+        raise DatasetError(f"{path}: some episode's return is not finite; the file is corrupt or was edited")
+    if spec.is_continuous and len(actions):
+        bad = ~np.isfinite(actions).all(axis=1)
+        if bad.any():
+            ep, t = _first_bad(bad, act_offsets, ids)
+            raise DatasetError(f"{path}: episode {ep} has a non-finite action (NaN or inf) at step {t}")
+        tol = 1e-6
+        bad = ((actions < facts.action_low - tol) | (actions > facts.action_high + tol)).any(axis=1)
+        if bad.any():
+            ep, t = _first_bad(bad, act_offsets, ids)
+            raise DatasetError(f"{path}: episode {ep}'s action at step {t} is outside {env_id}'s action space"
+                               f" [{facts.action_low.min():g}, {facts.action_high.max():g}]; the file is corrupt or"
+                               " was edited")
+    seeds = np.asarray(cols["seed"], np.int64)
+    if (seeds < 0).any():
+        raise DatasetError(f"{path}: episode {int(ids[int(np.flatnonzero(seeds < 0)[0])])} has a negative seed;"
+                           " env.reset takes seeds of 0 or more")
+    lengths = np.asarray(cols["length"], np.int64)
+    if (lengths < 1).any():
+        raise DatasetError(f"{path}: episode {int(ids[int(np.flatnonzero(lengths < 1)[0])])} has no steps;"
+                           " every episode takes at least one action")

@@ -17,6 +17,8 @@ from xrl_core.errors import OutputPathError
 
 def check_writable(path: str | os.PathLike) -> Path:
     """Fail early, before any work, if ``path`` cannot be written."""
+    if str(path).endswith(("/", os.sep)):
+        raise OutputPathError(f"cannot write {path}: it names a folder (ends with a slash); give a file name")
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():

@@ -61,10 +61,9 @@ def _scorer(args, agent, dataset):
 
 
 def _metric(args):
-    from xrl_core.metrics import MetricSpec
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.cli.common import parse_metric
 
-    return MetricSpec.parse(args.metric, parse_assignments(args.param, "--param"))
+    return parse_metric(args.metric, args.param)
 
 
 def _check_choices(args) -> None:
@@ -236,6 +235,8 @@ def cmd_reproduce(args) -> int:
     filters = sample_filters(args)
     sample = {"draws": args.draws, "seed": args.seed, "filters": filters}
     q_params = parse_assignments(args.q_param, "--q-param")
+    if args.results:
+        _check_results_path(args.results)
     if args.env is not None:
         if args.results:
             raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
@@ -359,6 +360,21 @@ def _seed_runs(root: str) -> dict:
     if not found:
         raise InvalidParameterError(f"--runs {root}: no env has two or more complete training runs in <env>/seed<S>/")
     return found
+
+
+def _check_results_path(results: str) -> None:
+    """``--results FILE.md``, checked before the run: writable, and if it exists, a text page to update."""
+    from xrl_core.errors import OutputPathError
+    from xrl_core.io import check_writable
+
+    path = check_writable(results)
+    if path.suffix.lower() != ".md":
+        raise OutputPathError(f"--results {results}: the results page is Markdown; give a name ending in .md")
+    if path.exists():
+        try:
+            path.read_text(encoding="utf-8")
+        except (UnicodeDecodeError, OSError):
+            raise OutputPathError(f"--results {results} exists and is not a text file; choose another path") from None
 
 
 def _print_result(result) -> None:

@@ -10,6 +10,24 @@ from contextlib import contextmanager
 from xrl_core.assets import resolve_agent, resolve_dataset
 
 
+# Seeds are stored as int64 in datasets; numpy and gymnasium take any non-negative int.
+SEED_MAX = 2**63 - 1
+
+
+def check_range(flag: str, value, least=None, most=None, why: str = "") -> None:
+    """Refuse ``value`` outside least..most (NaN too) under the option's own name, before any work."""
+    import math
+
+    from xrl_core.errors import InvalidParameterError
+
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InvalidParameterError(f"{flag} must be a finite number, got {value}")
+    if least is not None and not value >= least:
+        raise InvalidParameterError(f"{flag} must be at least {least}, got {value}")
+    if most is not None and not value <= most:
+        raise InvalidParameterError(f"{flag} must be at most {most}, got {value}" + (f" ({why})" if why else ""))
+
+
 def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: bool = True, env_required: bool = True) -> None:
     p.add_argument("--env", required=env_required, metavar="ID", help="environment id (see `xrl envs`)")
     if agent:
@@ -90,6 +108,29 @@ def sample_filters(args) -> dict:
     if getattr(args, "policy_filter", None):
         items.append(f"policy={args.policy_filter}")
     return parse_filters(items)
+
+
+def parse_metric(text: str, param_items=None):
+    """``--metric NAME[:params]`` plus ``--param NAME=VALUE``; a parameter set in both is refused, not overridden."""
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.metrics import RADICALS, MetricSpec
+    from xrl_core.metrics.params import parse_assignments
+
+    params = parse_assignments(param_items, "--param")
+    name, _, rest = str(text).partition(":")
+    term = RADICALS[name.strip()]  # an unknown name: the registry's "did you mean" error
+    in_text: dict[str, str] = {}
+    for part in filter(None, (p.strip() for p in rest.split(","))):
+        key, sep, value = part.partition("=")
+        key = key.strip() if sep else (term.primary or key)
+        if key in in_text:
+            raise InvalidParameterError(f"--metric {text!r} sets {key} twice; set it once")
+        in_text[key] = value.strip() if sep else part
+    both = sorted(set(in_text) & set(params))
+    if both:
+        raise InvalidParameterError(f"--metric {text!r} and --param both set {', '.join(both)}; set each parameter"
+                                    " in one place")
+    return MetricSpec.parse(text, params)
 
 
 def add_json_option(p: argparse.ArgumentParser) -> None:

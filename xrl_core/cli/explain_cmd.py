@@ -5,16 +5,23 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    SEED_MAX,
     add_env_options,
     add_json_option,
     add_metric_options,
     add_policy_option,
+    check_range,
     load_agent_arg,
     load_dataset_arg,
+    parse_metric,
     policy_source_arg,
     print_json,
     progress_bar,
 )
+
+
+MAX_SAMPLES = 1000
+MAX_WORKERS = 64
 
 
 def register(sub) -> None:
@@ -65,13 +72,30 @@ def _config(args):
     for flag, value in (("--hold", args.hold), ("--samples", args.samples), ("--top", args.top)):
         if value < 1:
             raise InvalidParameterError(f"{flag} must be at least 1, got {value}")
+    check_range("--samples", args.samples, 1, MAX_SAMPLES)
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1, got {args.workers}")
+    if args.workers is not None:
+        check_range("--workers", args.workers, 1, MAX_WORKERS)
+    check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
+    check_range("--equal-tol", args.equal_tol, 0.0)
     config = CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
                                   hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed,
                                   equal_tol=args.equal_tol)
     config.validate()
     return config
+
+
+def _compare_names(text: str) -> list[str]:
+    """``--compare M1,M2``: at least one name, none empty, none twice."""
+    from xrl_core.errors import InvalidParameterError
+
+    names = [m.strip() for m in text.split(",")]
+    if not text.strip() or any(not m for m in names):
+        raise InvalidParameterError(f"--compare {text!r}: give metric names separated by commas, e.g. v_goal,classic")
+    if len(set(names)) != len(names):
+        raise InvalidParameterError(f"--compare {text!r} names a metric twice; name each once")
+    return names
 
 
 def _counts(d: dict) -> str:
@@ -91,17 +115,17 @@ def cmd_explain(args) -> int:
     from xrl_core.counterfactuals import alternative_indices, resolve_branch_steps
     from xrl_core.envs import get_env_spec
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import MetricSpec, Scorer
+    from xrl_core.metrics import Scorer
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.pipeline import explain
 
     config = _config(args)
-    metrics = [m.strip() for m in args.compare.split(",")] if args.compare else [args.metric]
+    metrics = _compare_names(args.compare) if args.compare is not None else [args.metric]
     if args.compare and args.param:
         raise InvalidParameterError("--param applies to one --metric; with --compare write each metric's"
                                     " parameters into its name, e.g. --compare v_goal:eps=0.01,classic")
     # A misspelt name or a bad parameter fails now, not after the dataset is scored.
-    specs = [MetricSpec.parse(m, parse_assignments(args.param, "--param")) for m in metrics]
+    specs = [parse_metric(m, args.param) for m in metrics]
     if isinstance(config.alternatives, tuple):
         spec = get_env_spec(args.env)
         alternative_indices(spec, spec.env_action(0), config.alternatives)  # raises on an index out of range

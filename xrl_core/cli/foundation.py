@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from xrl_core.cli.common import add_json_option, add_trust_option, print_json, progress_bar
+from xrl_core.cli.common import SEED_MAX, add_json_option, add_trust_option, check_range, print_json, progress_bar
+
+MAX_EPISODES = 1_000_000
+# SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
+TRAIN_SEED_MAX = 2**32 - 1
+MAX_TIMESTEPS = 10**10
 
 
 def register(sub) -> None:
@@ -52,6 +57,19 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_train)
 
 
+def _check_out_dir(out: str) -> None:
+    """``--out DIR`` of train: a folder (or one that can be made), checked before training starts."""
+    from pathlib import Path
+
+    from xrl_core.errors import OutputPathError
+    from xrl_core.io import check_writable
+
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"--out {out} is a file; train writes a folder (agent.zip, datasets, manifest)")
+    check_writable(path / "manifest.json")
+
+
 def cmd_envs(args) -> int:
     from xrl_core.envs import ENVS
 
@@ -76,8 +94,11 @@ def cmd_collect(args) -> int:
 
     if args.episodes < 1:
         raise InvalidParameterError("--episodes must be at least 1")
+    check_range("--episodes", args.episodes, 1, MAX_EPISODES)
     if args.seed < 0:
         raise InvalidParameterError(f"--seed must be 0 or more (env.reset takes non-negative seeds), got {args.seed}")
+    check_range("--seed", args.seed, 0, SEED_MAX - (args.episodes - 1),
+                why="episode i is reset with seed S+i, and seeds are stored as 64-bit integers")
     if not str(args.out).endswith(".parquet"):
         raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
     check_writable(args.out)
@@ -143,11 +164,16 @@ def cmd_train(args) -> int:
     get_preset(args.preset)
     # Checked before training starts, so a bad value neither wastes a run nor leaves a half-filled --out.
     get_env_spec(args.env_id)
-    for flag, value, least in (("--timesteps", args.timesteps, 1), ("--seed", args.seed, 0),
-                               ("--record-every", args.record_every, 1), ("--frozen-episodes", args.frozen_episodes, 0),
-                               ("--eval-episodes", args.eval_episodes, 1)):
+    for flag, value, least, most in (("--timesteps", args.timesteps, 1, MAX_TIMESTEPS),
+                                     ("--seed", args.seed, 0, TRAIN_SEED_MAX),
+                                     ("--record-every", args.record_every, 1, None),
+                                     ("--frozen-episodes", args.frozen_episodes, 0, MAX_EPISODES),
+                                     ("--eval-episodes", args.eval_episodes, 1, MAX_EPISODES)):
         if value < least:
             raise InvalidParameterError(f"{flag} must be at least {least}, got {value}")
+        check_range(flag, value, least, most,
+                    why="stable-baselines3 seeds numpy's global generator, which takes 32-bit seeds" if flag == "--seed" else "")
+    _check_out_dir(args.out)
     with progress_bar(args.timesteps, f"training PPO on {args.env_id}", unit="step") as update:
         result = train(
             args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,

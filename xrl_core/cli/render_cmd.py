@@ -5,10 +5,20 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from xrl_core.cli.common import add_env_options, add_policy_option, load_agent_arg, load_dataset_arg, policy_source_arg, progress_bar
+from xrl_core.cli.common import (
+    add_env_options,
+    add_policy_option,
+    check_range,
+    load_agent_arg,
+    load_dataset_arg,
+    policy_source_arg,
+    progress_bar,
+)
 from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
 
 OUTPUT_SUFFIXES = (".mp4", ".gif", ".png")
+MIN_FPS, MAX_FPS = 1.0, 60.0
+MAX_LEAD_IN = 10_000
 
 
 def register(sub) -> None:
@@ -25,11 +35,13 @@ def register(sub) -> None:
     p.add_argument("--step", required=True, type=int, metavar="T", help="the branch step (or the frame for .png)")
     p.add_argument("--actions", default="all", metavar="all|A1,A2",
                    help="actions to force at T: all (every action but the one taken) or indices/names, comma-separated")
-    p.add_argument("--fps", type=float, default=30.0, metavar="F", help="video frames per second (default 30; GIF caps at 10)")
+    p.add_argument("--fps", type=float, default=30.0, metavar="F",
+                   help=f"video frames per second, {MIN_FPS:g}..{MAX_FPS:g} (default 30; GIF caps at 10)")
     p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
     p.add_argument("--scale", type=float, default=None, metavar="S",
                    help="panel size relative to the env's frame, 0.05..2 (default 0.5; 1 for .png)")
-    p.add_argument("--lead-in", type=int, default=10, metavar="N", help="start the video N steps before T (default 10)")
+    p.add_argument("--lead-in", type=int, default=10, metavar="N",
+                   help=f"start the video N steps before T, 0..{MAX_LEAD_IN} (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="FILE.mp4|FILE.gif|FILE.png")
     p.set_defaults(func=cmd_render)
@@ -90,10 +102,13 @@ def cmd_render(args) -> int:
         raise InvalidParameterError(f"--scale must lie in 0.05..2, got {args.scale}")
     if args.lead_in < 0:
         raise InvalidParameterError(f"--lead-in must be 0 or more, got {args.lead_in}")
+    check_range("--lead-in", args.lead_in, 0, MAX_LEAD_IN)
     if args.hold < 1:
         raise InvalidParameterError(f"--hold must be at least 1, got {args.hold}")
-    if args.fps <= 0:
+    if not args.fps > 0:
         raise InvalidParameterError(f"--fps must be positive, got {args.fps}")
+    if not MIN_FPS <= args.fps <= MAX_FPS:
+        raise InvalidParameterError(f"--fps must lie in {MIN_FPS:g}..{MAX_FPS:g}, got {args.fps:g}")
     check_writable(args.out)
     spec = get_env_spec(args.env)
     dataset = load_dataset_arg(args)

@@ -108,5 +108,8 @@ def parse_assignments(items: Sequence[str] | None, what: str = "--param") -> dic
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
             raise InvalidParameterError(f"{what} takes NAME=VALUE; got {item!r}")
+        if name.strip() in out and out[name.strip()] != value.strip():
+            raise InvalidParameterError(f"{what} {name.strip()} is given twice ({out[name.strip()]!r} and"
+                                        f" {value.strip()!r}); give it once")
         out[name.strip()] = value.strip()
     return out

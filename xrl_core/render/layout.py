@@ -191,7 +191,7 @@ def counter_strip(w: int, h: int, bg: tuple, fg: tuple, left: str, right: str = 
     def put(text: str, x: int, limit: int) -> None:
         for ch in text:
             g = _glyph(ch, h, bg, fg, size)
-            if x + g.shape[1] > limit:
+            if x < 0 or x + g.shape[1] > limit:  # a panel too narrow for the text (a small --scale) shows less
                 return
             out[:, x:x + g.shape[1]] = g
             x += g.shape[1]
