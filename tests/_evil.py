@@ -57,3 +57,73 @@ def evil_weights_zip(src: Path, dst: Path, marker: Path) -> Path:
     buf = io.BytesIO()
     torch.save({"w": torch.zeros(1), "x": WritesMarker(marker)}, buf)
     return rewrite_zip(src, dst, extra={"policy.pth": buf.getvalue()})
+
+
+# -- hostile datasets ---------------------------------------------------------------------------------
+def edit_dataset(src: Path, dst: Path, edit=None, meta_edit=None, raw_meta: bytes | None = None) -> Path:
+    """A copy of the xrl dataset ``src`` with its rows (a list of dicts) passed through ``edit`` and its
+    metadata through ``meta_edit`` (or replaced by ``raw_meta`` bytes), written as plain Parquet so
+    nothing on the write side checks it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(src)
+    meta = json.loads(table.schema.metadata[b"xrl"])
+    rows = table.to_pylist()
+    if edit is not None:
+        rows = edit(rows)
+    if meta_edit is not None:
+        meta = meta_edit(meta)
+    out = pa.Table.from_pylist(rows, schema=table.schema) if rows else table.schema.empty_table()
+    out = out.replace_schema_metadata({b"xrl": raw_meta if raw_meta is not None else json.dumps(meta).encode()})
+    pq.write_table(out, dst)
+    return dst
+
+
+def at_step(column: str, t: int, value, episode: int = 0):
+    """An ``edit`` that sets ``column[t]`` (a whole row for observations/continuous actions) of one episode."""
+
+    def edit(rows):
+        row = rows[episode][column]
+        row[t] = value if not isinstance(row[t], list) or isinstance(value, list) else [value] * len(row[t])
+        if column == "rewards":
+            rows[episode]["return"] = float(sum(row))
+        return rows
+
+    return edit
+
+
+def bad_datasets(src: Path, folder: Path, continuous: bool) -> dict[str, Path]:
+    """Every kind of dataset the probe found accepted, or crashing a command, each as a file."""
+    nan, inf = float("nan"), float("inf")
+    cases = {
+        "nan_observation": at_step("observations", 1, nan),
+        "inf_observation": at_step("observations", 1, inf),
+        "huge_observation": at_step("observations", 1, 1e30),
+        "nan_reward": at_step("rewards", 0, nan),
+        "inf_reward": at_step("rewards", 0, inf),
+        "no_rows": lambda rows: [],
+        "negative_seed": lambda rows: [{**rows[0], "seed": -5}, *rows[1:]],
+    }
+    if continuous:
+        cases.update({
+            "nan_action": at_step("actions", 0, [nan, 0.0]),
+            "out_of_space_action": at_step("actions", 0, [5.0, 0.0]),
+            "ragged_actions": at_step("actions", 0, [0.5]),
+        })
+    else:
+        cases["out_of_range_action"] = at_step("actions", 0, 7)
+    out = {name: edit_dataset(src, folder / f"{name}.parquet", edit) for name, edit in cases.items()}
+    out["metadata_list"] = edit_dataset(src, folder / "metadata_list.parquet", raw_meta=b"[1, 2]")
+    out["metadata_not_json"] = edit_dataset(src, folder / "metadata_not_json.parquet", raw_meta=b"{nope")
+    out["metadata_future"] = edit_dataset(src, folder / "metadata_future.parquet",
+                                          meta_edit=lambda m: {**m, "schema_version": 99})
+    out["metadata_obs_dim_text"] = edit_dataset(src, folder / "metadata_obs_dim_text.parquet",
+                                                meta_edit=lambda m: {**m, "obs_dim": "eight"})
+    (folder / "garbage.parquet").write_bytes(b"PAR1" + bytes(range(256)) * 4 + b"PAR1")
+    out["garbage"] = folder / "garbage.parquet"
+    (folder / "empty.parquet").write_bytes(b"")
+    out["empty"] = folder / "empty.parquet"
+    (folder / "pickle.parquet").write_bytes(pickle.dumps({"not": "parquet"}))
+    out["pickle"] = folder / "pickle.parquet"
+    return out

@@ -265,7 +265,7 @@ def read_metadata(path: str | os.PathLike) -> dict:
         raise DatasetError(f"{path}: the xrl metadata has no schema_version; the file is corrupt")
     for key, kind in (("env_id", str), ("obs_dim", int), ("action_dim", int), ("extra", dict)):
         if key in meta and meta[key] is not None and not isinstance(meta[key], kind):
-            raise DatasetError(f"{path}: the xrl metadata's {key} is not a {kind.__name__}; the file is corrupt")
+            raise DatasetError(f"{path}: the xrl metadata's {key} is not of type {kind.__name__}; the file is corrupt")
     if version > SCHEMA_VERSION:
         raise DatasetError(
             f"{path} uses dataset schema version {version}, newer than this xrl reads ({SCHEMA_VERSION});"

@@ -69,8 +69,9 @@ def _metric(args):
 def _check_choices(args) -> None:
     """Fail on a bad name before loading anything."""
     from xrl_core.metrics import Q_ESTIMATORS
+    from xrl_core.metrics.params import parse_assignments
 
-    Q_ESTIMATORS[args.q_estimator]
+    Q_ESTIMATORS[args.q_estimator](parse_assignments(args.q_param, "--q-param"))  # validates the parameters
     if getattr(args, "metric", None) is not None:
         _metric(args)
 
