@@ -511,7 +511,7 @@ _OWN_DIRS: list[str] = []
 def _session_id() -> str | None:
     from streamlit.runtime.scriptrunner import get_script_run_ctx
 
-    ctx = get_script_run_ctx()
+    ctx = get_script_run_ctx(suppress_warning=True)
     return getattr(ctx, "session_id", None)
 
 
