@@ -184,3 +184,21 @@ def test_real_pickles_of_forbidden_callables_are_refused(tmp_path, payload, prot
     with pytest.raises(UntrustedAgentError):
         restricted_loads(marker_pickle(marker))
     assert not marker.exists()
+
+
+def test_every_agent_loading_command_takes_trust_agent(acrobot_zip, tmp_path, capsys):
+    """--trust-agent is the CLI's opt-in: with it SB3's own loader runs (the marker appears)."""
+    from xrl_core.cli.main import main
+
+    marker = tmp_path / "pwned"
+    bad = evil_zip(acrobot_zip, tmp_path / "evil.zip", marker, "_last_obs")
+    assert main(["rank", "--env", "Acrobot-v1", "--agent", str(bad), "--dataset-kind", "frozen"]) == 2
+    assert "--trust-agent" in capsys.readouterr().err and not marker.exists()
+    main(["inspect", "--env", "Acrobot-v1", "--agent", str(bad), "--trust-agent", "--trajectory", "987654"])
+    capsys.readouterr()
+    assert marker.exists()
+    from xrl_core.cli.main import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name in ("collect", "info", "rank", "inspect", "reproduce", "explain", "render"):
+        assert "--trust-agent" in sub.choices[name].format_help(), name
