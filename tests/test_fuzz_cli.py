@@ -226,6 +226,21 @@ def cases() -> list[tuple[str, object]]:
                 [*[a.replace("{out}", str(f["root"] / "out")) for a in commands[c]], "--agent",
                  str(f[k] if k in f else f["root"] / "missing.zip")],
                 f["root"] / "out" / target_of[c] if c in target_of else None))
+    # who plays the branches: --policy ZIP goes through the same restricted loader
+    for cmd in ("explain", "render"):
+        base = [a.replace("r.png", "r.gif") for a in commands[cmd]]
+        tgt = "r.gif" if cmd == "render" else None
+        for key in ("evil_zip", "evil_policy_class", "evil_weights", "garbage_zip", "text_zip", "missing"):
+            add(f"{cmd}--policy={key}", lambda f, b=base, k=key, t=tgt: (
+                [*[a.replace("{out}", str(f["root"] / "out")) for a in b], "--policy",
+                 str(f[k] if k in f else f["root"] / "missing.zip")], f["root"] / "out" / t if t else None))
+        for bad in ["nope", "", "episodes", "acrobot.zip"]:
+            add(f"{cmd}--policy={bad!r}", build([*base, "--policy", bad], tgt))
+        add(f"{cmd}--policy-acrobot-agent", build([*base, "--policy", str(bundled(ACRO).agent)], tgt))
+        for key in ("garbage_zip", "text_zip", "folder", "missing"):
+            add(f"{cmd}--checkpoints={key}", lambda f, b=base, k=key, t=tgt: (
+                [*[a.replace("{out}", str(f["root"] / "out")) for a in b], "--policy", "episode", "--checkpoints",
+                 str(f[k] if k in f else f["root"] / "missing.npz")], f["root"] / "out" / t if t else None))
     add("collect-acrobot-agent-for-lunarlander", build([*commands["collect"], "--agent", str(bundled(ACRO).agent)],
                                                         "c.parquet"))
     add("collect-evil-zip-wrong-env", lambda f: (
