@@ -107,7 +107,8 @@ def test_setting_attributes_of_an_allowed_class_is_refused():
                                          ("builtins", "__import__"), ("numpy", "load"), ("torch", "load"),
                                          ("numpy.random._pickle", "os"), ("gymnasium.spaces", "np"),
                                          ("stable_baselines3.common.policies", "th"), ("torch.optim", "os"),
-                                         ("gymnasium.spaces.box", "Box.__reduce__"), ("nt", "system")])
+                                         ("gymnasium.spaces.box", "Box.__reduce__"), ("nt", "system"),
+                                         ("builtins", "bytearray"), ("builtins", "bytes"), ("builtins", "range")])
 def test_globals_outside_the_allow_list_are_refused(module, name):
     with pytest.raises(UntrustedAgentError):
         resolve_global(module, name)

@@ -49,9 +49,10 @@ def _constant_zero(_progress: float) -> float:
 SCHEDULE_CONSTANTS = {"learning_rate": 0.0, "lr_schedule": _constant_zero, "clip_range": _constant_zero,
                       "clip_range_vf": None, "exploration_schedule": _constant_zero}
 
+# No bytes, bytearray or range: called with a huge int they would allocate (or, listed, iterate) without end.
 _PLAIN = {
-    ("builtins", n) for n in ("set", "frozenset", "complex", "bytearray", "slice", "range", "bool", "int", "float",
-                              "str", "bytes", "tuple", "list", "dict", "object")
+    ("builtins", n) for n in ("set", "frozenset", "complex", "slice", "bool", "int", "float", "str", "tuple", "list",
+                              "dict", "object")
 } | {("collections", "deque"), ("collections", "OrderedDict"), ("collections", "defaultdict"),
      ("copyreg", "_reconstructor"),
      # DQN, SAC, TD3: the training frequency, a NamedTuple of an int and an enum
