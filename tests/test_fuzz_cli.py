@@ -179,6 +179,19 @@ def cases() -> list[tuple[str, object]]:
         add(f"reproduce--q={bad!r}", build([*commands["reproduce"], "--q-estimator" if "=" not in bad else "--q-param",
                                             bad]))
 
+    # -- rank and reproduce: episode filters and half-sample intervals --------------------------------------
+    for cmd in ("rank", "reproduce"):
+        for flag, bad in [("--draws", "-1"), ("--draws", "1000000000"), ("--draws", "abc"), ("--seed", "abc"),
+                          ("--filter", "bogus=1"), ("--filter", "policy=xyz"), ("--filter", "="), ("--filter", "policy"),
+                          ("--policy-filter", "xyz")]:
+            add(f"{cmd}{flag}={bad!r}", build([*commands[cmd], flag, bad]))
+        for bad in ("-1", INT64_OVER):
+            add(f"{cmd}--draws-2--seed={bad}", build([*commands[cmd], "--draws", "2", "--seed", bad]))
+    for key in ("missing", "a_file"):
+        add(f"reproduce--runs={key}", lambda f, k=key: (
+            ["reproduce", "--runs", str(f[k] if k in f else f["root"] / "no-such-runs")], None))
+    add("reproduce--runs-empty-folder", lambda f: (["reproduce", "--runs", str(f["folder"])], None))
+
     # -- explain's own syntax ----------------------------------------------------------------------------
     for bad in ["", ",", "v_goal,", ",v_goal", "v_goal,,classic", "v_goal,v_goal", "nope", "v_goal,nope", " "]:
         add(f"explain--compare={bad!r}", build([*commands["explain"], "--compare", bad]))

@@ -82,6 +82,9 @@ def _check_draws(args) -> None:
 
     if not 0 <= args.draws <= MAX_DRAWS:
         raise InvalidParameterError(f"--draws must be between 0 (no intervals) and {MAX_DRAWS}; got {args.draws}")
+    from xrl_core.cli.common import SEED_MAX, check_range
+
+    check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
 
 
 def cmd_rank(args) -> int:
