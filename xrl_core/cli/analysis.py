@@ -61,17 +61,17 @@ def _scorer(args, agent, dataset):
 
 
 def _metric(args):
-    from xrl_core.metrics import MetricSpec
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.cli.common import parse_metric
 
-    return MetricSpec.parse(args.metric, parse_assignments(args.param, "--param"))
+    return parse_metric(args.metric, args.param)
 
 
 def _check_choices(args) -> None:
     """Fail on a bad name before loading anything."""
     from xrl_core.metrics import Q_ESTIMATORS
+    from xrl_core.metrics.params import parse_assignments
 
-    Q_ESTIMATORS[args.q_estimator]
+    Q_ESTIMATORS[args.q_estimator](parse_assignments(args.q_param, "--q-param"))  # validates the parameters
     if getattr(args, "metric", None) is not None:
         _metric(args)
 
@@ -82,6 +82,9 @@ def _check_draws(args) -> None:
 
     if not 0 <= args.draws <= MAX_DRAWS:
         raise InvalidParameterError(f"--draws must be between 0 (no intervals) and {MAX_DRAWS}; got {args.draws}")
+    from xrl_core.cli.common import SEED_MAX, check_range
+
+    check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
 
 
 def cmd_rank(args) -> int:
@@ -236,6 +239,8 @@ def cmd_reproduce(args) -> int:
     filters = sample_filters(args)
     sample = {"draws": args.draws, "seed": args.seed, "filters": filters}
     q_params = parse_assignments(args.q_param, "--q-param")
+    if args.results:
+        _check_results_path(args.results)
     if args.env is not None:
         if args.results:
             raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
@@ -359,6 +364,21 @@ def _seed_runs(root: str) -> dict:
     if not found:
         raise InvalidParameterError(f"--runs {root}: no env has two or more complete training runs in <env>/seed<S>/")
     return found
+
+
+def _check_results_path(results: str) -> None:
+    """``--results FILE.md``, checked before the run: writable, and if it exists, a text page to update."""
+    from xrl_core.errors import OutputPathError
+    from xrl_core.io import check_writable
+
+    path = check_writable(results)
+    if path.suffix.lower() != ".md":
+        raise OutputPathError(f"--results {results}: the results page is Markdown; give a name ending in .md")
+    if path.exists():
+        try:
+            path.read_text(encoding="utf-8")
+        except (UnicodeDecodeError, OSError):
+            raise OutputPathError(f"--results {results} exists and is not a text file; choose another path") from None
 
 
 def _print_result(result) -> None:
