@@ -164,6 +164,8 @@ class Agent:
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim == 1:
             obs = obs[None]
+        if not obs.flags.writeable:  # a read-only view (e.g. of a dataset): torch wants memory it may write
+            obs = obs.copy()
         return torch.as_tensor(obs, device=self.model.policy.device)
 
     def _distribution(self, obs_t):
