@@ -131,10 +131,34 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
     played_by = entry.result.played_by or {}
     if played_by.get("short"):
         st.markdown(f":material/smart_toy: **Branches played by {played_by['short']}**")
-    st.video(path, format="video/mp4", width=VIDEO_WIDTH)
+    st.video(path, format="video/mp4", width=VIDEO_WIDTH, autoplay=True, muted=True, loop=True)
     st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "
                "Each panel shows the step, the return so far and, at the end, how it ended. "
                + played_by.get("description", ""))
+    st.download_button("Download an offline report (HTML)", data=lambda: report_html_for(ctx, traj, entry, step, path),
+                       file_name=f"xrl-report-{ctx.spec.id}-episode{traj.episode_id}-step{step}.html", mime="text/html",
+                       key=f"{key}_report", icon=":material/description:", on_click="ignore",
+                       help="One file with the video, the charts, the verdict and the commands that reproduce it;"
+                            " it opens in any browser with no network.")
+
+
+def report_html_for(ctx: state.Context, traj, entry: CFEntry, step: int, video_path: str) -> str:
+    """The offline report of what this page shows (xrl_core.report_html, the same as `xrl report`)."""
+    from xrl_core.report_html import report_content, report_html, reproduce_commands
+
+    kind = (entry.result.played_by or {}).get("kind")
+    policy = kind if kind in ("episode", "final") else None
+    own = ctx.selection.source == "own"
+    commands = reproduce_commands(ctx.spec.id, ctx.choice.metric.label, traj.episode_id, step, policy)
+    if own:
+        commands = [c.replace(f"--env {ctx.spec.id}", f"--env {ctx.spec.id} --agent AGENT.zip --dataset DATA.parquet")
+                    for c in commands]
+    elif ctx.selection.source == "frozen":
+        commands = [c.replace(f"--env {ctx.spec.id}", f"--env {ctx.spec.id} --dataset-kind frozen") for c in commands]
+    content = report_content(ctx.dataset, ctx.scores, ctx.rows, ctx.selection.top_k, traj.episode_id, step,
+                             entry.result, video_path, ctx.agent_key, state.SOURCE_LABELS.get(ctx.selection.source, ""),
+                             commands)
+    return report_html(content)
 
 
 def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> None:

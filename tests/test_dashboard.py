@@ -313,6 +313,13 @@ def test_counterfactuals_say_which_policy_plays_and_the_toggle_switches_it(lande
     assert "Branches played by the final agent" in text(at)
 
 
+def test_counterfactuals_offer_an_offline_report_of_what_they_show(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    at.button(key="cf_generate").click().run()
+    buttons = [b for b in ok(at).get("download_button") if b.proto.label.startswith("Download an offline report")]
+    assert len(buttons) == 1  # its HTML is made on click by xrl_core.report_html, as `xrl report` makes it
+
+
 def test_counterfactuals_on_data_without_checkpoints_name_the_loaded_agent(lander_assets):
     at = app().run()
     at.radio(key="dataset_source").set_value("frozen").run()

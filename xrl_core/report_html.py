@@ -197,6 +197,28 @@ def reproduce_commands(env_id: str, metric: str, episode_id: int, step: int, pol
                "--out", out])]
 
 
+def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: int, step: int, result, video_path,
+                   agent_sha256: str | None = None, dataset_label: str = "", commands: Sequence[str] = (),
+                   fidelity: dict | None = None) -> ReportContent:
+    """A :class:`ReportContent` from what a front-end already computed (scores, ranking rows, the
+    counterfactual result at ``step`` and its video): shared by ``xrl report`` and the dashboard."""
+    from xrl_core import explain
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(dataset.env_id)
+    traj = dataset.by_id(episode_id)
+    own = scores.by_id(episode_id)
+    critical = explain.critical_steps(own, min(5, traj.length))
+    report = explain.top_k_report(spec, rows, top_k)
+    warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
+    return ReportContent(
+        env_id=dataset.env_id, metric=scores.metric.label, dataset_label=dataset_label or f"{dataset.kind} dataset",
+        n_episodes=len(dataset), top_k=top_k, ranking=list(rows), top_k_table=explain.top_k_table(report),
+        episode_id=int(episode_id), step=int(step), steps=explain.step_records(traj, own, spec, critical),
+        critical=critical, result=result, video_path=None if video_path is None else Path(video_path),
+        commands=list(commands), fidelity=fidelity, agent_sha256=agent_sha256, warnings=warnings)
+
+
 def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, step: int | None = None,
                  policy=None, top_k: int = 5, dataset_label: str = "", commands: Sequence[str] = (),
                  fidelity: dict | None = None, progress: ProgressFn | None = None) -> ReportContent:
@@ -216,20 +238,12 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
     rows = explain.ranking_records(dataset, scores)
     eid = int(episode_id) if episode_id is not None else int(explain.pick_record(rows, top_k)["episode_id"])
     traj = dataset.by_id(eid)
-    own = scores.by_id(eid)
-    critical = explain.critical_steps(own, min(5, traj.length))
-    step = critical[0] if step is None else check_step(traj, int(step))
+    step = explain.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
     ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
                           top_k=top_k, scores=scores, policy=policy, progress=progress)
     video = compose_grid_video(dataset.env_id, counterfactual_paths(ex.result, traj, step), step)
-    report = explain.top_k_report(scorer.agent.spec, rows, top_k)
-    warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
-    return ReportContent(
-        env_id=dataset.env_id, metric=spec_metric.label, dataset_label=dataset_label or dataset.kind,
-        n_episodes=len(dataset), top_k=top_k, ranking=rows, top_k_table=explain.top_k_table(report), episode_id=eid,
-        step=step, steps=explain.step_records(traj, own, scorer.agent.spec, critical), critical=critical,
-        result=ex.result, video_path=Path(video), commands=list(commands), fidelity=fidelity,
-        agent_sha256=scorer.agent.sha256, warnings=warnings)
+    return report_content(dataset, scores, rows, top_k, eid, step, ex.result, video, scorer.agent.sha256,
+                          dataset_label, commands, fidelity)
 
 
 def write_report(content: ReportContent, out: str | os.PathLike) -> Path:
