@@ -131,7 +131,13 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
     played_by = entry.result.played_by or {}
     if played_by.get("short"):
         st.markdown(f":material/smart_toy: **Branches played by {played_by['short']}**")
-    st.video(path, format="video/mp4", width=VIDEO_WIDTH, autoplay=True, muted=True, loop=True)
+    from xrl_core.render import counterfactual_subtitles
+
+    subtitles = counterfactual_subtitles(entry.result, traj, step, ctx.score_of(traj.episode_id).importance)
+    # Nine panels (continuous actions) are too small at the default width: give them the page's.
+    width = VIDEO_WIDTH if len(entry.result.branches_at(step)) <= 3 else "stretch"
+    st.video(path, format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
+             subtitles={"Step, action, importance": subtitles.encode()})
     st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "
                "Each panel shows the step, the return so far and, at the end, how it ended. "
                + played_by.get("description", ""))

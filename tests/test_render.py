@@ -140,6 +140,33 @@ def test_plan_timeline_and_size():
     assert plan.layout.columns == 3 and plan.layout.content_w == 250
 
 
+def test_the_branch_point_holds_long_enough_to_see_and_the_footer_stays_clear():
+    paths = acrobot_paths(split=5, lengths=(20, 30, 14))
+    plan = plan_grid_video(ACRO, paths, 5, fps=10, lead_in=3)  # the default hold
+    assert len(plan.split_frames) >= 1.5 * plan.fps
+    frames = list(iter_grid_frames(plan, workers=1))
+    lay = plan.layout
+    bottom = max(lay.panel(i).y + lay.panel(i).h for i in range(len(paths)))
+    assert plan.frame_size[0] - bottom >= L.FOOTER_H  # room for the player's controls under every counter
+    for frame in (frames[0], frames[min(plan.split_frames)], frames[-1]):
+        assert (frame[bottom + 1:] == np.array(L.BACKGROUND, np.uint8)).all()
+
+
+def test_webvtt_subtitles_follow_the_timeline():
+    from xrl_core.render.video import webvtt
+
+    paths = acrobot_paths(split=5, lengths=(20, 30, 14))
+    plan = plan_grid_video(ACRO, paths, 5, fps=10, lead_in=3)
+    vtt = webvtt(plan, lambda s: f"step {s}")
+    cues = [c.split("\n") for c in vtt.strip().split("\n\n")[1:]]
+    assert vtt.startswith("WEBVTT") and len(cues) == len(set(plan.timeline))  # a held step is one cue
+    assert cues[0] == ["00:00:00.000 --> 00:00:00.100", "step 2"]
+    split_cue = next(c for c in cues if c[1].startswith("branch point"))
+    start, end = split_cue[0].split(" --> ")
+    assert split_cue[1] == "branch point · step 5" and end > start
+    assert cues[-1][0].endswith(" --> 00:00:05.400")  # the end, held: n_frames / fps
+
+
 def test_grid_pixels_labels_borders_badges():
     paths = acrobot_paths(split=5, lengths=(20, 30, 14))
     plan = plan_grid_video(ACRO, paths, 5, fps=10, lead_in=3)

@@ -49,6 +49,7 @@ class ReportContent:
     fidelity: dict | None = None  # {"verdict": str, "rows": [{...}]} when known
     agent_sha256: str | None = None
     warnings: list[str] = field(default_factory=list)
+    subtitles: str | None = None  # WebVTT of the video (render.counterfactual_subtitles)
 
 
 def _svg(chart) -> str:
@@ -132,8 +133,13 @@ def report_html(c: ReportContent) -> str:
     ]
     if c.video_path is not None:
         data = base64.b64encode(Path(c.video_path).read_bytes()).decode()
+        track = ""
+        if c.subtitles:
+            vtt = base64.b64encode(c.subtitles.encode()).decode()
+            track = (f"<track kind='captions' label='step, action, importance' srclang='en' default"
+                     f" src='data:text/vtt;base64,{vtt}'>")
         parts.append("<video controls autoplay muted loop playsinline preload='auto'"
-                     f" src='data:video/mp4;base64,{data}'></video>")
+                     f" src='data:video/mp4;base64,{data}'>{track}</video>")
     parts.append("<ul>" + "".join(f"<li>{esc(t.replace('**', ''))}</li>"
                                   for t in explain.what_if_sentences(r, spec, c.step)) + "</ul>")
     branch_rows = explain.branch_records(r)
@@ -211,12 +217,15 @@ def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: in
     critical = explain.critical_steps(own, min(5, traj.length))
     report = explain.top_k_report(spec, rows, top_k)
     warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
+    from xrl_core.render import counterfactual_subtitles
+
     return ReportContent(
         env_id=dataset.env_id, metric=scores.metric.label, dataset_label=dataset_label or f"{dataset.kind} dataset",
         n_episodes=len(dataset), top_k=top_k, ranking=list(rows), top_k_table=explain.top_k_table(report),
         episode_id=int(episode_id), step=int(step), steps=explain.step_records(traj, own, spec, critical),
         critical=critical, result=result, video_path=None if video_path is None else Path(video_path),
-        commands=list(commands), fidelity=fidelity, agent_sha256=agent_sha256, warnings=warnings)
+        commands=list(commands), fidelity=fidelity, agent_sha256=agent_sha256, warnings=warnings,
+        subtitles=counterfactual_subtitles(result, traj, step, own.importance))
 
 
 def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, step: int | None = None,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from xrl_core.cli.common import SEED_MAX, add_json_option, add_trust_option, check_range, print_json, progress_bar

@@ -124,7 +124,7 @@ def cmd_render(args) -> int:
 
     from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
     from xrl_core.render import compose_grid_video
-    from xrl_core.render.paths import as_render_path, counterfactual_paths
+    from xrl_core.render.paths import counterfactual_paths
     from xrl_core.render.video import require_ffmpeg
 
     step = check_step(traj, args.step)
@@ -138,8 +138,6 @@ def cmd_render(args) -> int:
     with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
         result = cached_counterfactuals(agent, traj, config, progress=update, policies=policies)
     paths = counterfactual_paths(result, traj, step)
-    taken = spec.action_names[spec.grid_index(traj.actions[step])]
-    paths[0] = as_render_path(paths[0], label=f"original (agent: {taken})")
     title = f"{args.env} · episode {traj.episode_id} · forced at step {step}" + (
         f" for {args.hold} steps" if args.hold > 1 else "") + f" · branches: {result.played_by.get('short', 'agent')}"
     # The video's frame count is known once it is planned; the callback sets it.

@@ -16,7 +16,7 @@ import os
 import subprocess
 import sys
 import threading
-from abc import ABC, abstractmethod
+from abc import ABC
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar

@@ -11,6 +11,7 @@ from xrl_core.render.stills import filmstrip, filmstrip_image, frame_png
 from xrl_core.render.video import (
     GridPlan,
     compose_grid_video,
+    counterfactual_subtitles,
     grid_frame,
     iter_grid_frames,
     plan_grid_video,
@@ -20,6 +21,6 @@ from xrl_core.render.video import (
 
 __all__ = [
     "Frame", "GridLayout", "GridPlan", "ORIGINAL_LABEL", "RenderPath", "action_label", "as_render_path",
-    "compose_grid_video", "counterfactual_paths", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
+    "compose_grid_video", "counterfactual_paths", "counterfactual_subtitles", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
     "plan_grid_video", "render_frame", "render_frames", "scale_frame", "video_format", "write_grid_video",
 ]

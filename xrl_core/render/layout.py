@@ -2,7 +2,8 @@
 
 A grid frame is a header bar over ``rows x columns`` panels. Each panel is framed by a border and
 stacks, top to bottom: a label strip in the panel's colour, the env frame (scaled), and a status
-strip with the step counter and the cumulative return. The canvas is padded to multiples of 16,
+strip with the step counter and the cumulative return. A footer strip under the panels stays
+empty, so a video player's controls never cover a counter. The canvas is padded to multiples of 16,
 the macroblock size H.264 needs, so encoders never resize it.
 """
 
@@ -20,6 +21,8 @@ GAP = 4
 HEADER_H = 24
 LABEL_H = 22
 STATUS_H = 20
+# Under the panels: room for a browser's video controls, which would otherwise cover the counters.
+FOOTER_H = 40
 MAX_PANELS = 12
 
 BACKGROUND = (24, 24, 24)
@@ -100,7 +103,7 @@ class GridLayout:
 
     @property
     def used_h(self) -> int:
-        return HEADER_H + GAP + self.rows * (self.panel_h + GAP)
+        return HEADER_H + GAP + self.rows * (self.panel_h + GAP) + FOOTER_H
 
     @property
     def width(self) -> int:

@@ -127,9 +127,11 @@ def counterfactual_paths(result, traj, step: int) -> list[RenderPath]:
     """The original and its branches from ``step`` out of a counterfactual result, ready to render.
 
     ``result`` is a :class:`xrl_core.counterfactuals.CounterfactualResult` (read by its fields only,
-    so this module does not import the agent stack); each branch is labelled with its forced action.
+    so this module does not import the agent stack); each branch is labelled with its forced action
+    and the original with the action the agent took there, so the panels read as the choice they are.
     """
-    original = RenderPath.from_trajectory(traj)
+    original = RenderPath.from_trajectory(
+        traj, label=f"{ORIGINAL_LABEL} (agent: {action_label(result.env_id, traj.actions[int(step)])})")
     branches = [b for b in result.branches if b.step == int(step)]
     several = len({b.sample for b in branches}) > 1
     paths = [original]

@@ -32,6 +32,7 @@ VIDEO_SUFFIXES = (".mp4", ".gif")
 DEFAULT_FPS = 30
 DEFAULT_PANEL_SCALE = 0.5
 DEFAULT_LEAD_IN = 10
+DEFAULT_HOLD_SPLIT_S = 1.5  # seconds the branch point stays on screen: long enough to see it
 GIF_MAX_WIDTH = 640
 # GIF frame delays are whole centiseconds: 10 fps (100 ms) keeps the clip at its real speed.
 GIF_MAX_FPS = 10
@@ -119,7 +120,7 @@ class GridPlan:
         from xrl_core import __version__
 
         return {
-            "what": "grid-video",
+            "what": "grid-video-v2",  # v2: the footer strip under the panels
             "xrl": __version__,
             "gymnasium": gymnasium.__version__,
             "pillow": PIL.__version__,
@@ -190,7 +191,7 @@ def plan_grid_video(
     title: str | None = None,
     lead_in: int = DEFAULT_LEAD_IN,
     every: int = 1,
-    hold_split_s: float = 0.5,
+    hold_split_s: float = DEFAULT_HOLD_SPLIT_S,
     hold_end_s: float = 1.0,
 ) -> GridPlan:
     """Decide the timeline and geometry of a grid video (see the module docstring).
@@ -413,6 +414,50 @@ def iter_grid_frames(plan: GridPlan, workers: int | None = None) -> Iterator[np.
         yield compositor.frame(k, current)
 
 
+def webvtt(plan: GridPlan, text_for_step: Callable[[int], str]) -> str:
+    """WebVTT subtitles for ``plan``'s video: one cue per run of frames that show the same text.
+
+    ``text_for_step(s)`` is the caption of timeline step s (e.g. the step, the agent's action and
+    its importance); the branch point's frames get "branch point" in front.
+    """
+    def stamp(k: int) -> str:
+        ms = int(round(k / plan.fps * 1000))
+        return f"{ms // 3_600_000:02d}:{ms // 60_000 % 60:02d}:{ms // 1000 % 60:02d}.{ms % 1000:03d}"
+
+    texts = [("branch point · " if k in plan.split_frames else "") + text_for_step(s) for k, s in enumerate(plan.timeline)]
+    lines = ["WEBVTT", ""]
+    start = 0
+    for k in range(1, len(texts) + 1):
+        if k == len(texts) or texts[k] != texts[start]:
+            lines += [f"{stamp(start)} --> {stamp(k)}", texts[start].replace("-->", "->"), ""]
+            start = k
+    return "\n".join(lines)
+
+
+def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str]:
+    """``s -> "step s · agent: <action> · I = <importance>"`` for an original episode's subtitles."""
+    from xrl_core.render.paths import action_label
+
+    def caption(s: int) -> str:
+        if s >= traj.length:
+            return f"step {s} · the original has ended"
+        text = f"step {s} · agent: {action_label(env_id, traj.actions[s])}"
+        if step_importance is not None:
+            text += f" · I = {float(step_importance[s]):.3g}"
+        return text
+
+    return caption
+
+
+def counterfactual_subtitles(result, traj, step: int, step_importance=None, **plan_options) -> str:
+    """WebVTT subtitles of the counterfactual video at ``step`` (the same plan as :func:`compose_grid_video`
+    with the same options): the step, the original's action and its importance, frame by frame."""
+    from xrl_core.render.paths import counterfactual_paths
+
+    plan = plan_grid_video(result.env_id, counterfactual_paths(result, traj, step), step, **plan_options)
+    return webvtt(plan, step_caption(result.env_id, traj, step_importance))
+
+
 def grid_frame(plan: GridPlan, k: int) -> np.ndarray:
     """Frame ``k`` of ``plan`` alone (e.g. for a slider), equal to the k-th of :func:`iter_grid_frames`."""
     if not isinstance(k, (int, np.integer)) or not 0 <= k < plan.n_frames:
@@ -470,7 +515,7 @@ def compose_grid_video(
     title: str | None = None,
     lead_in: int = DEFAULT_LEAD_IN,
     every: int = 1,
-    hold_split_s: float = 0.5,
+    hold_split_s: float = DEFAULT_HOLD_SPLIT_S,
     hold_end_s: float = 1.0,
     workers: int | None = None,
     cache: bool = True,
