@@ -13,6 +13,7 @@ from dashboard import state
 from xrl_core import charts
 from xrl_core import explain
 from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, step_statistics
+from xrl_core.report_html import CUE_STYLE  # one caption style for the app and the report
 
 
 VIDEO_WIDTH = 760  # px; the grid video is about 620 px wide, so it is shown near its own size
@@ -136,6 +137,8 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
     subtitles = counterfactual_subtitles(entry.result, traj, step, ctx.score_of(traj.episode_id).importance)
     # Nine panels (continuous actions) are too small at the default width: give them the page's.
     width = VIDEO_WIDTH if len(entry.result.branches_at(step)) <= 3 else "stretch"
+    # Browsers draw captions large enough to hide a row of panels; one small line fits the footer strip.
+    st.markdown(f"<style>{CUE_STYLE}</style>", unsafe_allow_html=True)
     st.video(path, format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
              subtitles={"Step, action, importance": subtitles.encode()})
     st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "

@@ -77,7 +77,9 @@ def _table(rows: Sequence[dict], columns: Sequence[tuple[str, str]], formats: di
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
-STYLE = """
+# Captions of the counterfactual video: one small line, so they sit in the footer strip under the panels.
+CUE_STYLE = "video::cue{font-size:13px;line-height:1.25;background:rgba(0,0,0,0.7);color:#fff}"
+STYLE = CUE_STYLE + """
 body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,'DejaVu Sans',sans-serif;max-width:1100px;margin:2em auto;
 padding:0 1.2em;color:#1d1d1d;line-height:1.45}
 h1{font-size:1.7em;margin-bottom:.2em} h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd}

@@ -131,7 +131,7 @@ def counterfactual_paths(result, traj, step: int) -> list[RenderPath]:
     and the original with the action the agent took there, so the panels read as the choice they are.
     """
     original = RenderPath.from_trajectory(
-        traj, label=f"{ORIGINAL_LABEL} (agent: {action_label(result.env_id, traj.actions[int(step)])})")
+        traj, label=f"{ORIGINAL_LABEL}: {action_label(result.env_id, traj.actions[int(step)])}")
     branches = [b for b in result.branches if b.step == int(step)]
     several = len({b.sample for b in branches}) > 1
     paths = [original]
