@@ -201,3 +201,26 @@ def test_the_fork_server_refuses_an_episode_that_does_not_replay(lander):
     bad = dataclasses.replace(traj, observations=obs)
     with pytest.raises(ReplayMismatchError, match="step 3"):
         run_branches(agent, bad, [BranchSpec.hold(5, 0)], engine="server")
+
+
+def test_near_ties_are_ties_by_a_relative_tolerance():
+    from xrl_core.counterfactuals import CounterfactualConfig, equal_tolerance
+
+    spec = get_env_spec("LunarLander-v3")
+    cfg = CounterfactualConfig().to_dict()
+    assert equal_tolerance(cfg, 295.0) == pytest.approx(2.95)
+    assert equal_tolerance(cfg, 0.0) == 1e-6  # the absolute floor
+    assert equal_tolerance({**cfg, "equal_rtol": 0.0}, 295.0) == 1e-6
+
+    def branch(ret):
+        return Branch(step=0, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(2, int),
+                      rewards=np.array([ret, 0.0]), terminated=True, truncated=False, outcome="landed", success=True)
+
+    original = {"return": 295.0, "length": 2}
+    branches = [branch(296.0), branch(280.0), branch(310.0)]
+    near = contrastive_summary(original, branches, spec, equal_tolerance(cfg, 295.0))
+    assert (near["worse"], near["equal"], near["better"]) == (1, 1, 1)
+    exact = contrastive_summary(original, branches, spec, equal_tolerance({**cfg, "equal_rtol": 0.0}, 295.0))
+    assert (exact["worse"], exact["equal"], exact["better"]) == (1, 0, 2)
+    with pytest.raises(InvalidParameterError):
+        CounterfactualConfig(equal_rtol=1.0).validate()

@@ -134,6 +134,7 @@ def cases() -> list[tuple[str, object]]:
         ("explain", "--seed", ["-1", INT64_OVER, HUGE]),
         ("explain", "--workers", ["0", "-2", "100000"]),
         ("explain", "--equal-tol", ["-1", "-1e-9", "nan", "inf"]),
+        ("explain", "--equal-rtol", ["-0.1", "1", "nan", "inf"]),
         ("render", "--trajectory", ["987654", "-1"]),
         ("render", "--step", ["-1", "999999"]),
         ("render", "--hold", ["0", "-1"]),

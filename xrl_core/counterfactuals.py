@@ -30,6 +30,17 @@ ProgressFn = Callable[[int, int], None]
 ImportanceFn = Callable[[Trajectory], float]
 
 
+# Near-ties are ties: a branch within 1% of the original's return (e.g. 295 vs 296 on LunarLander)
+# did as well, not "better". Set equal_rtol=0 for the exact comparison.
+DEFAULT_EQUAL_RTOL = 0.01
+
+
+def equal_tolerance(config: dict, original_return: float) -> float:
+    """How close a branch's return must be to the original's to count as equal."""
+    return max(float(config.get("equal_tol", 1e-6)),
+               float(config.get("equal_rtol", 0.0)) * abs(float(original_return)))
+
+
 @dataclass(frozen=True)
 class CounterfactualConfig:
     """What to branch and how. ``branch_steps``: "all", "top:M" (needs step importance) or steps."""
@@ -40,7 +51,8 @@ class CounterfactualConfig:
     stochastic: bool = False
     samples: int = 1
     seed: int = 0
-    equal_tol: float = 1e-6  # returns closer than this count as equal
+    equal_tol: float = 1e-6  # returns closer than this count as equal ...
+    equal_rtol: float = DEFAULT_EQUAL_RTOL  # ... or closer than this share of the original's |return|
 
     def validate(self) -> None:
         if self.hold < 1:
@@ -49,6 +61,8 @@ class CounterfactualConfig:
             raise InvalidParameterError(f"samples must be at least 1, got {self.samples}")
         if not self.equal_tol >= 0:
             raise InvalidParameterError(f"equal_tol must be 0 or more, got {self.equal_tol}")
+        if not 0 <= self.equal_rtol < 1:
+            raise InvalidParameterError(f"equal_rtol must lie in [0, 1), got {self.equal_rtol}")
         if not self.stochastic and self.samples != 1:
             raise InvalidParameterError("samples > 1 needs a stochastic policy (--stochastic)")
 
@@ -285,7 +299,7 @@ def generate_counterfactuals(
         "collected_at_timestep": traj.collected_at_timestep,
         "policy": traj.policy,
     }
-    summary = contrastive_summary(original, branches, spec, config.equal_tol)
+    summary = contrastive_summary(original, branches, spec, equal_tolerance(config.to_dict(), original["return"]))
     return CounterfactualResult(
         env_id=spec.id, episode_id=traj.episode_id, seed=traj.seed, original=original, branches=branches,
         summary=summary, verdict=verdict(original, branches, summary, spec, played_by["description"]),
@@ -373,7 +387,7 @@ def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: Env
 def step_statistics(result: CounterfactualResult) -> list[dict]:
     """Per branch step: how many alternatives were worse, equal, better, and the return spread."""
     orig = float(result.original["return"])
-    tol = float(result.config.get("equal_tol", 1e-6))
+    tol = equal_tolerance(result.config, orig)
     out = []
     for t in result.branch_steps:
         bs = result.branches_at(t)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from xrl_core.counterfactuals import equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
 from xrl_core.errors import DatasetError, InvalidParameterError
 from xrl_core.metrics import (
@@ -381,7 +382,7 @@ def branch_records(result) -> list[dict]:
     """One row per branch with its change against the original and worse/equal/better by return."""
     orig_r = float(result.original["return"])
     orig_l = int(result.original["length"])
-    tol = float(result.config.get("equal_tol", 1e-6))
+    tol = equal_tolerance(result.config, float(result.original["return"]))
     rows = []
     for b in result.branches:
         diff = b.episode_return - orig_r
@@ -417,7 +418,7 @@ def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
     out = []
     for b in result.branches_at(step):
         diff = b.episode_return - orig
-        if abs(diff) <= float(result.config.get("equal_tol", 1e-6)):
+        if abs(diff) <= equal_tolerance(result.config, orig):
             change = "exactly the same score"
         else:
             points = f"{abs(diff):.0f}"

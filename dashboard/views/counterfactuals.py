@@ -59,8 +59,12 @@ with right:
         equal_tol = float(st.number_input(
             "Count returns this close to the original's as equal", min_value=0.0, value=1e-6, step=1.0,
             format="%g", key="cf_equal_tol",
-            help="A trained LunarLander agent's alternatives often differ by a point or two; raise this to"
-                 " count such near-ties as equal."))
+            help="Returns within this many points of the original's count as equal."))
+        equal_rtol = float(st.number_input(
+            "… or within this share of the original's return", min_value=0.0, max_value=0.99, value=0.01,
+            step=0.01, format="%g", key="cf_equal_rtol",
+            help="Near-ties are ties: by default a branch within 1% of the original's return (296 against 295)"
+                 " did as well, not better. 0 compares exactly."))
     n_alt = ctx.spec.n_actions - 1
     n_steps = top_m or 1
     st.metric("Branches to play", n_alt * min(n_steps, traj.length) * (samples if stochastic else 1))
@@ -68,6 +72,7 @@ with right:
 config = CounterfactualConfig(
     branch_steps=f"top:{top_m}" if top_m else (int(step),),
     hold=hold, stochastic=stochastic, samples=samples if stochastic else 1, seed=seed, equal_tol=equal_tol,
+    equal_rtol=equal_rtol,
 )
 focus = int(step) if not top_m else int(critical[0])
 policy = cf_view.policy_choice(ctx)

@@ -47,6 +47,9 @@ def register(sub) -> None:
     p.add_argument("--equal-tol", type=float, default=1e-6, metavar="X",
                    help="returns within X of the original's count as equal (default 1e-6; LunarLander returns"
                         " of a trained agent often differ by a point or two)")
+    p.add_argument("--equal-rtol", type=float, default=0.01, metavar="R",
+                   help="also count as equal a return within R x |original return| (default 0.01: near-ties are"
+                        " ties, e.g. 296 against 295; 0 for the exact comparison)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
@@ -79,9 +82,11 @@ def _config(args):
         check_range("--workers", args.workers, 1, MAX_WORKERS)
     check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
     check_range("--equal-tol", args.equal_tol, 0.0)
+    if not 0 <= args.equal_rtol < 1:
+        raise InvalidParameterError(f"--equal-rtol must lie in [0, 1), got {args.equal_rtol}")
     config = CounterfactualConfig(branch_steps=parse_branch_steps(args.branch_steps), alternatives=alternatives,
                                   hold=args.hold, stochastic=args.stochastic, samples=args.samples, seed=args.seed,
-                                  equal_tol=args.equal_tol)
+                                  equal_tol=args.equal_tol, equal_rtol=args.equal_rtol)
     config.validate()
     return config
 
