@@ -63,7 +63,7 @@ def env_section(env_id: str, metrics: list[str], kind: str) -> list[str]:
     choices = ["episode", "final"] if ds.has_checkpoints else ["final"]
     for metric, choice in itertools.product(metrics, choices):
         started = time.perf_counter()
-        ex = explain(scorer, metric, config=CounterfactualConfig(branch_steps="all"), branch_importance=False,
+        ex = explain(scorer, metric, config=CounterfactualConfig(branch_steps="all", equal_rtol=0.0), branch_importance=False,
                      policy=resolve_policy_source(agent, ds, choice))
         r = ex.result
         s = r.summary
