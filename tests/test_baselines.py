@@ -247,3 +247,18 @@ def test_episode_filters():
         parse_filters(["policy=greedy"])
     with pytest.raises(DatasetError, match="leaves none"):
         filter_dataset(ds, parse_filters(["source=frozen"]))
+
+
+def test_the_guided_story_says_first_when_the_pick_failed():
+    from xrl_core.envs import get_env_spec
+    from xrl_core.explain import pick_story
+
+    spec = get_env_spec("LunarLander-v3")
+    report = {"top_k": {"success_count": 0.0}, "baselines": {"chance": {"success_count": 0.6},
+                                                             "oracle": {"success_count": 5.0}}}
+    failed = {"episode_id": 7, "outcome": "crashed", "length": 131, "return": -18.8, "success": False}
+    text = " ".join(pick_story(failed, report, 813, 5, "v_goal", spec))
+    assert text.startswith("**First, what went wrong:**") and "0.6 successes" in text and "best 5 hold 5" in text
+    won = {**failed, "outcome": "landed", "return": 250.0, "success": True}
+    text = " ".join(pick_story(won, {**report, "top_k": {"success_count": 3.0}}, 813, 5, "v_goal", spec))
+    assert "3 of the 5 episodes" in text and "more than 5 random episodes would (0.6" in text

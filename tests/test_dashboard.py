@@ -376,7 +376,8 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     assert at.title[0].value == "Why this path and not another?"
     assert len(at.get("video")) == 1
     words = text(at)
-    assert "The best trajectory" in words and "most critical moment" in words
+    assert "The episode we look at" in words and "the paper's rule picks" in words and "most critical moment" in words
+    assert any(i.value.startswith("**In one line:**") for i in at.info)  # the headline before the details
     assert "Had it chosen" in words
     assert any("alternative path" in m.value for m in (*at.success, *at.warning))
 

@@ -19,10 +19,14 @@ critical_step = explain.critical_steps(steps, 1)[0]
 step_rows = explain.step_records(traj, steps, spec, [critical_step])
 chosen_action = step_rows[critical_step]["action"]
 
+report = explain.top_k_report(spec, ctx.rows, ctx.selection.top_k)
+headline = st.empty()  # filled with the verdict once the alternatives have been played
+
 st.markdown(f"**1. The task.** In *{spec.id}*, {explain.env_story(spec.id)} An AI agent learned this task by "
             "trial and error; we recorded its attempts (episodes).")
 
-st.markdown(f"**2. The best trajectory.** {explain.pick_sentence(pick, len(ctx.dataset), ctx.selection.top_k, spec)}")
+st.markdown("**2. The episode we look at.** " + " ".join(
+    explain.pick_story(pick, report, len(ctx.dataset), ctx.selection.top_k, ctx.choice.label, spec)))
 
 st.markdown(
     f"**3. Its most critical moment** is step **{critical_step}** of {traj.length}. There, the agent's own estimate "
@@ -56,6 +60,10 @@ for sentence in explain.what_if_sentences(result, spec, critical_step):
 st.markdown(f"In reality it ended **{result.original['outcome']}** after {result.original['length']} steps with a "
             f"score of {result.original['return']:.0f}.")
 (st.success if result.summary["better"] == 0 else st.warning)(result.verdict)
+s = result.summary
+headline.info(f"**In one line:** at its most decisive moment (step {critical_step}), {s['worse']} of {s['total']}"
+              f" other choices would have ended worse, {s['equal']} the same and {s['better']} better."
+              f" {result.played_by.get('description', '')}", icon=":material/lightbulb:")
 
 st.divider()
 st.markdown("Go further:")
