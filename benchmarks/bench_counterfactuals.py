@@ -8,7 +8,10 @@ selection under the v_goal metric), every step a branch point, every alternative
   a sample of branch points, its rate is steps per second of branch play);
 - raw: env steps per second with random actions on one core.
 
-Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N]
+Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine inline|server|both]
+
+``--engine both`` times the inline engine (prefix replay per branch) and the fork server (one
+walker replays the episode once and forks a copy of the env per branch) on the same branches.
 """
 
 from __future__ import annotations
@@ -78,6 +81,7 @@ def main() -> int:
     p.add_argument("--metric", default="v_goal")
     p.add_argument("--naive-branches", type=int, default=12, help="branch points sampled for the naive loop")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--engine", default="inline", choices=["inline", "server", "both"])
     args = p.parse_args()
 
     b = bundled(args.env)
@@ -86,9 +90,16 @@ def main() -> int:
     traj = pick_trajectory(agent, ds, args.metric)
 
     raw = raw_env_rate(args.env)
-    started = time.perf_counter()
-    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps="all"))
-    engine_wall = time.perf_counter() - started
+    engines = ["inline", "server"] if args.engine == "both" else [args.engine]
+    timed = {}
+    for name in engines:
+        started = time.perf_counter()
+        res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps="all"), engine=name)
+        timed[name] = (res, time.perf_counter() - started)
+    if len(timed) == 2:
+        a, b = (timed[n][0] for n in engines)
+        assert [x.episode_return for x in a.branches] == [x.episode_return for x in b.branches], "engines disagree"
+    res, engine_wall = timed[engines[-1]]
     engine_rate = res.branch_env_steps / engine_wall
     sample = np.linspace(0, traj.length - 1, args.naive_branches).astype(int)
     naive, naive_steps = naive_rate(agent, traj, sample)
@@ -113,8 +124,13 @@ def main() -> int:
         "workers": workers,
         "speedup": round(engine_rate / naive, 2),
         "fraction_of_raw_times_cores": round(engine_rate / (raw * (os.cpu_count() or 1)), 3),
-        "targets": {"speedup >= 5": engine_rate / naive >= 5,
-                    "engine >= 0.5 * raw * cores": engine_rate >= 0.5 * raw * (os.cpu_count() or 1)},
+        "engine": engines[-1],
+        "by_engine": {n: {"wall_s": round(w, 2), "branch_steps_per_s": round(r.branch_env_steps / w, 1),
+                          "replay_env_steps": r.replay_env_steps,
+                          "fraction_of_raw_times_cores": round(r.branch_env_steps / w / (raw * (os.cpu_count() or 1)), 3),
+                          "speedup": round(r.branch_env_steps / w / naive, 2)} for n, (r, w) in timed.items()},
+        "targets": {"speedup >= 10": engine_rate / naive >= 10,
+                    "engine >= 0.75 * raw * cores": engine_rate >= 0.75 * raw * (os.cpu_count() or 1)},
     }
     if args.json:
         print(json.dumps(out, indent=2))

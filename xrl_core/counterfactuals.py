@@ -23,7 +23,7 @@ from xrl_core.agents import Agent
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
 from xrl_core.replay import check_step
-from xrl_core.rollouts import BranchSpec, default_workers, run_branches  # noqa: F401  (default_workers: re-export)
+from xrl_core.rollouts import BranchSpec, choose_engine, default_workers, run_branches  # noqa: F401  (re-export)
 from xrl_core.trajectory import Trajectory
 
 ProgressFn = Callable[[int, int], None]
@@ -238,6 +238,7 @@ def generate_counterfactuals(
     workers: int | None = None,
     progress: ProgressFn | None = None,
     policies=None,
+    engine: str = "auto",
 ) -> CounterfactualResult:
     """Play every branch of ``traj`` under ``config`` and compare it with the original.
 
@@ -259,8 +260,9 @@ def generate_counterfactuals(
              for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
              for s in range(config.samples)]
     started = time.perf_counter()
+    engine = choose_engine(agent, specs, engine)
     raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
-                       workers=workers, progress=progress)
+                       workers=workers, progress=progress, engine=engine)
 
     branches = []
     for r in raw:
@@ -305,7 +307,9 @@ def generate_counterfactuals(
         summary=summary, verdict=verdict(original, branches, summary, spec, played_by["description"]),
         config=config.to_dict(), branch_steps=steps, elapsed_s=round(elapsed, 3),
         branch_env_steps=int(sum(r.length for r in raw)),
-        replay_env_steps=int(sum(r.spec.step for r in raw)) if spec.state_route == "replay" else 0,
+        # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server.
+        replay_env_steps=(0 if spec.state_route != "replay" else max(steps) if engine == "server"
+                          else int(sum(r.spec.step for r in raw))),
         played_by=played_by,
     )
 
