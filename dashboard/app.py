@@ -20,7 +20,10 @@ def main() -> None:
     import streamlit as st
 
     from dashboard import state
+    from xrl_core.plugins import load_plugins
 
+    with state.user_errors():
+        load_plugins()  # a user's own metrics, estimators and envs (XRL_PLUGINS, entry points)
     st.set_page_config(page_title="xrl · Know your trajectory", page_icon=":material/rocket_launch:", layout="wide")
     P = state.PAGES
     navigation = st.navigation(

@@ -105,7 +105,7 @@ def test_lander_frames_from_a_later_step_keep_particles_right(monkeypatch):
     assert all(np.array_equal(x, y) for x, y in zip(render_frames(LANDER, path, start=25), full[25:]))
     assert all(np.array_equal(x, y) for x, y in zip(render_frames(LANDER, path, start=2, every=9), full[2::9]))
     # Without aging the skipped steps' particles, the frames would differ: the check above bites.
-    monkeypatch.setitem(frames_mod.SKIP_FRAME, LANDER, lambda env: None)
+    monkeypatch.setitem(frames_mod.SKIP_FRAME_HOOKS, "fade_particles", lambda env: None)
     assert not np.array_equal(render_frame(LANDER, path, 30), full[30])
 
 
@@ -300,7 +300,8 @@ def test_lander_crash_badge():
     last = list(iter_grid_frames(plan, workers=1))[-1]
     content = last[plan.layout.content(0).slice()]
     badge_rows = content[: content.shape[0] // 2]
-    assert (badge_rows == np.array(L.BADGE_COLORS["crashed"], np.uint8)).all(axis=2).sum() > 500
+    red = get_env_spec(LANDER).outcome_color("crashed")
+    assert (badge_rows == np.array(red, np.uint8)).all(axis=2).sum() > 500
 
 
 # -- the command line --------------------------------------------------------------------------------

@@ -1,6 +1,9 @@
 """The environment registry: every fact the rest of the project needs about a supported env.
 
-Adding an environment is one :func:`register_env` call with an :class:`EnvSpec`.
+Adding an environment is one :func:`register_env` call with an :class:`EnvSpec`: its actions, time
+limit, success rule, exact-state route, the words the guided demo uses for it, the paper table it
+is read against, its render hooks, the colours of its outcomes and its training presets all live
+there, and every other module reads them from it (docs/EXTENDING.md).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 OutcomeFn = Callable[[bool, bool, float], str]
+SUCCESS_RULES = ("return_at_least", "terminated", "truncated")
+GOOD, BAD, NEUTRAL_COLOR = (0, 158, 115), (213, 94, 0), (110, 110, 110)  # Okabe-Ito green, vermillion; grey
+DEFAULT_OUTCOME_COLORS = {"time limit": NEUTRAL_COLOR, "unfinished": NEUTRAL_COLOR}
 
 
 def default_action_grid(action_dim: int, levels: tuple[float, ...] = (-1.0, 0.0, 1.0)) -> np.ndarray:
@@ -46,6 +52,26 @@ class EnvSpec:
     action_grid: np.ndarray | None = field(default=None, repr=False, compare=False)
     description: str = ""
     make_kwargs: dict = field(default_factory=dict, repr=False, compare=False)
+    # What counts as a success: "return_at_least" (success_threshold), "terminated" (reaching the
+    # goal ends the episode, as in Acrobot) or "truncated" (surviving to the time limit, as in CartPole).
+    success_rule: str = ""
+    story: str = ""  # the task in plain words, for the guided demo and the offline report
+    paper_table: str | None = None  # the env id of the paper's table this env is read against
+    # Rendering (xrl_core.render.frames): how to advance past an unwanted frame (a name in
+    # frames.SKIP_FRAME_HOOKS; None: render it, always correct) and the attribute of the unwrapped
+    # env that render() draws on, which can be grabbed without rgb_array's copy (None: use render()).
+    skip_frame: str | None = None
+    drawn_surface: str | None = None
+    outcome_colors: dict = field(default_factory=dict, repr=False, compare=False)  # outcome -> RGB of its badge
+    train_hyperparams: dict = field(default_factory=dict, repr=False, compare=False)  # preset -> PPO settings
+
+    def __post_init__(self) -> None:
+        rule = self.success_rule or ("return_at_least" if self.success_threshold is not None else "terminated")
+        if rule not in SUCCESS_RULES:
+            raise ValueError(f"env {self.id}: success_rule {rule!r} is not one of {', '.join(SUCCESS_RULES)}")
+        if rule == "return_at_least" and self.success_threshold is None:
+            raise ValueError(f"env {self.id}: success_rule 'return_at_least' needs a success_threshold")
+        object.__setattr__(self, "success_rule", rule)
 
     @property
     def n_actions(self) -> int:
@@ -57,9 +83,14 @@ class EnvSpec:
         return self.action_kind == "continuous"
 
     def is_success(self, episode_return: float, terminated: bool) -> bool:
-        if self.success_threshold is not None:
+        if self.success_rule == "return_at_least":
             return bool(episode_return >= self.success_threshold)
+        if self.success_rule == "truncated":
+            return not bool(terminated)  # survived: the episode ended by the time limit, not by failing
         return bool(terminated)
+
+    def outcome_color(self, outcome: str) -> tuple[int, int, int]:
+        return tuple(self.outcome_colors.get(outcome, DEFAULT_OUTCOME_COLORS.get(outcome, NEUTRAL_COLOR)))
 
     def grid_index(self, action) -> int:
         """Index of the action in the env's action set, or of the grid point nearest it."""
@@ -78,6 +109,7 @@ class EnvSpec:
     def to_dict(self) -> dict:
         d = {
             "id": self.id,
+            "success_rule": self.success_rule,
             "action_kind": self.action_kind,
             "n_actions": self.n_actions,
             "action_names": list(self.action_names),
@@ -147,6 +179,11 @@ def _continuous_lander_names(grid: np.ndarray) -> tuple[str, ...]:
     return tuple(names)
 
 
+_LANDER_COLORS = {"landed": GOOD, "crashed": BAD}
+# The RL Baselines3 Zoo's tuned PPO for the landers (xrl_core.training, preset "zoo").
+_ZOO_LANDER = dict(n_envs=16, n_steps=1024, batch_size=64, gamma=0.999, gae_lambda=0.98, n_epochs=4,
+                   learning_rate=3e-4, ent_coef=0.01)
+
 register_env(
     EnvSpec(
         id="Acrobot-v1",
@@ -158,6 +195,16 @@ register_env(
         state_route="acrobot_state",
         outcome=_acrobot_outcome,
         description="Swing the tip of a two-link pendulum above the bar; -1 per step.",
+        success_rule="terminated",
+        story=("a two-link arm hangs from a bar; by pushing at the elbow the agent must swing the tip above "
+               "the line. Every step costs one point, so a shorter episode is a better one."),
+        paper_table="Acrobot-v1",
+        skip_frame="nothing",  # its frame is a pure function of the state
+        drawn_surface="screen",
+        outcome_colors={"goal reached": GOOD},
+        # Zoo's Acrobot settings without its observation normalization (xrl agents take raw observations).
+        train_hyperparams={"zoo": dict(n_envs=16, n_steps=256, batch_size=64, gamma=0.99, gae_lambda=0.94, n_epochs=4,
+                                       learning_rate=3e-4, ent_coef=0.0)},
     )
 )
 register_env(
@@ -171,6 +218,15 @@ register_env(
         state_route="replay",
         outcome=_lander_outcome,
         description="Land between the flags; solved at a return of 200.",
+        story=("a small spacecraft must land gently on the pad between the two flags. It earns points for "
+               "moving towards the pad and slowing down, +100 for coming to rest and -100 for crashing; "
+               "firing engines costs a little. A score of 200 or more counts as a successful landing."),
+        # The paper names LunarLander-v2 (Gym); v3 is the same task in Gymnasium 1.x.
+        paper_table="LunarLander-v2",
+        skip_frame="fade_particles",
+        drawn_surface="surf",
+        outcome_colors=_LANDER_COLORS,
+        train_hyperparams={"zoo": _ZOO_LANDER},
     )
 )
 _LLC_GRID = default_action_grid(2)
@@ -186,5 +242,13 @@ register_env(
         outcome=_lander_outcome,
         action_grid=_LLC_GRID,
         description="LunarLander with throttles in [-1, 1]; actions read through a 3x3 grid.",
+        story=("a small spacecraft must land gently between the two flags, steering with two throttles. Coming "
+               "to rest earns +100, crashing costs 100; 200 points or more is a successful landing."),
+        # The paper's LunarLander agents used continuous actions (METHOD.md).
+        paper_table="LunarLander-v2",
+        skip_frame="fade_particles",
+        drawn_surface="surf",
+        outcome_colors=_LANDER_COLORS,
+        train_hyperparams={"zoo": _ZOO_LANDER},
     )
 )

@@ -337,10 +337,10 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
                     progress: ProgressFn | None = None) -> Comparison:
     """Every metric (kl once per reference) over the scorer's dataset: the paper's top-k table and more."""
     from xrl_core.metrics.baselines import v_final_abs
-    from xrl_core.metrics.report import PAPER_TABLE_FOR, PAPER_TABLES, dataset_baselines, metric_row, v_diagnostics
+    from xrl_core.metrics.report import PAPER_TABLES, dataset_baselines, metric_row, v_diagnostics
 
     env_id = scorer.dataset.env_id
-    paper_env = PAPER_TABLE_FOR.get(env_id)
+    paper_env = get_env_spec(env_id).paper_table
     paper = PAPER_TABLES.get(paper_env, {})
     all_scores = scorer.score_metrics(aggregate=aggregate, progress=progress)
     rows, importance = [], {}
@@ -429,21 +429,9 @@ def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
     return out
 
 
-ENV_STORIES = {
-    "LunarLander-v3": ("a small spacecraft must land gently on the pad between the two flags. It earns points for "
-                       "moving towards the pad and slowing down, +100 for coming to rest and -100 for crashing; "
-                       "firing engines costs a little. A score of 200 or more counts as a successful landing."),
-    "LunarLanderContinuous-v3": ("a small spacecraft must land gently between the two flags, steering with two "
-                                 "throttles. Coming to rest earns +100, crashing costs 100; 200 points or more is a "
-                                 "successful landing."),
-    "Acrobot-v1": ("a two-link arm hangs from a bar; by pushing at the elbow the agent must swing the tip above "
-                   "the line. Every step costs one point, so a shorter episode is a better one."),
-}
-
-
 def env_story(env_id: str) -> str:
     spec = get_env_spec(env_id)
-    return ENV_STORIES.get(env_id, spec.description)
+    return spec.story or spec.description
 
 
 def pick_sentence(row: dict, n_episodes: int, top_k: int, spec: EnvSpec) -> str:

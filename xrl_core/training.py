@@ -27,8 +27,6 @@ from xrl_core.io import atomic_path, atomic_write_text, check_writable, file_sha
 
 PAPER_DEFAULTS = dict(n_steps=2048, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=10, learning_rate=3e-4,
                       ent_coef=0.0, clip_range=0.2)
-_ZOO_LANDER = dict(n_envs=16, n_steps=1024, batch_size=64, gamma=0.999, gae_lambda=0.98, n_epochs=4, learning_rate=3e-4,
-                   ent_coef=0.01)
 
 
 @dataclass(frozen=True)
@@ -43,13 +41,12 @@ class TrainPreset:
 
     name: str
     description: str
-    hyperparams: dict
-    per_env: dict = field(default_factory=dict)  # env id -> hyperparameters that replace the defaults
+    hyperparams: dict  # the defaults; an env's spec may replace them (EnvSpec.train_hyperparams[name])
     eval_every: int = 0
     eval_episodes: int = 0
 
     def hyperparams_for(self, env_id: str) -> dict:
-        return dict(self.per_env.get(env_id, self.hyperparams))
+        return dict(get_env_spec(env_id).train_hyperparams.get(self.name, self.hyperparams))
 
 
 PRESETS: dict[str, TrainPreset] = {
@@ -58,10 +55,8 @@ PRESETS: dict[str, TrainPreset] = {
         hyperparams=dict(n_envs=1, **PAPER_DEFAULTS)),
     "zoo": TrainPreset(
         "zoo", "RL Zoo tuned PPO, 16 envs, plus 8 deterministic episodes every 50k steps",
-        # Zoo's Acrobot settings without its observation normalization (xrl agents take raw observations).
-        hyperparams=dict(n_envs=16, n_steps=256, batch_size=64, gamma=0.99, gae_lambda=0.94, n_epochs=4,
+        hyperparams=dict(n_envs=16, n_steps=256, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=4,
                          learning_rate=3e-4, ent_coef=0.0),
-        per_env={"LunarLander-v3": _ZOO_LANDER, "LunarLanderContinuous-v3": _ZOO_LANDER},
         eval_every=50_000, eval_episodes=8),
 }
 DEFAULT_PRESET = "paper"

@@ -7,7 +7,7 @@ import json
 import sys
 from contextlib import contextmanager
 
-from xrl_core.assets import resolve_agent, resolve_dataset
+from xrl_core.assets import DATASET_KINDS, resolve_agent, resolve_dataset
 
 
 # Seeds are stored as int64 in datasets; numpy and gymnasium take any non-negative int.
@@ -32,11 +32,11 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
     p.add_argument("--env", required=env_required, metavar="ID", help="environment id (see `xrl envs`)")
     if agent:
         p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
-        p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm of --agent (default: read from the file)")
+        p.add_argument("--algo", choices=algorithm_names(), help="algorithm of --agent (default: read from the file)")
         add_trust_option(p)
     if dataset:
         p.add_argument("--dataset", metavar="FILE", help="dataset .parquet (default: the bundled during-training dataset)")
-        p.add_argument("--dataset-kind", choices=["training", "frozen"], default="training",
+        p.add_argument("--dataset-kind", choices=list(DATASET_KINDS), default="training",
                        help="which bundled dataset to use when --dataset is not given (default: training)")
 
 
@@ -52,6 +52,23 @@ def metric_help() -> str:
             " (the primary one), v_goal:eps=0.01 or v_goal:final=median_success")
 
 
+def algorithm_names() -> list[str]:
+    from xrl_core.agents import ALGORITHMS
+
+    return ALGORITHMS.names()
+
+
+def q_estimator_help() -> str:
+    """``--q-estimator``'s help, from the registry: a plugin's estimator is listed with its summary."""
+    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
+
+    parts = []
+    for name, cls in Q_ESTIMATORS.items():
+        doc = (cls.__doc__ or "").strip().splitlines()
+        parts.append(f"{name}" + (f" ({doc[0].rstrip('.')})" if doc else ""))
+    return "the Q-estimator (default: tabular): " + "; ".join(parts)
+
+
 def add_trust_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-agent", action="store_true",
                    help="load --agent with stable-baselines3's own loader, which runs any code pickled in the file;"
@@ -59,13 +76,14 @@ def add_trust_option(p: argparse.ArgumentParser) -> None:
 
 
 def add_metric_options(p, metric: bool = True) -> None:
+    from xrl_core.metrics.importance import AGGREGATES
+
     if metric:
         p.add_argument("--metric", default="v_goal", metavar="M", help=metric_help())
         p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
-        p.add_argument("--aggregate", choices=["mean", "sum", "max"], default="mean",
+        p.add_argument("--aggregate", choices=list(AGGREGATES), default="mean",
                        help="how step importances add up to I_tau (default: mean)")
-    p.add_argument("--q-estimator", default="tabular", metavar="Q",
-                   help="tabular (default), lookahead (exact one-step branching) or native (DQN only)")
+    p.add_argument("--q-estimator", default="tabular", metavar="Q", help=q_estimator_help())
     p.add_argument("--q-param", action="append", metavar="NAME=VALUE",
                    help="a Q-estimator parameter (repeatable), e.g. bins=8 or gamma=0.99")
 

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import SEED_MAX, add_json_option, add_trust_option, check_range, print_json, progress_bar
+from xrl_core.cli.common import (
+    SEED_MAX,
+    add_json_option,
+    add_trust_option,
+    algorithm_names,
+    check_range,
+    print_json,
+    progress_bar,
+)
 
 MAX_EPISODES = 1_000_000
 # SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
@@ -19,7 +27,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
     p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
-    p.add_argument("--algo", choices=["PPO", "A2C", "DQN"], help="algorithm (default: read from the file)")
+    p.add_argument("--algo", choices=algorithm_names(), help="algorithm (default: read from the file)")
     add_trust_option(p)
     p.add_argument("--env", required=True, metavar="ID", help="environment id (see `xrl envs`)")
     p.add_argument("--episodes", type=int, default=100, metavar="N", help="how many episodes (default 100)")
@@ -43,9 +51,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json")
-    p.add_argument("--preset", default="paper", metavar="NAME",
-                   help="training recipe: paper (SB3 PPO defaults, 1 env, the training rollouts recorded; default)"
-                        " or zoo (RL Zoo's tuned PPO, 16 envs, plus deterministic episodes every 50k steps)")
+    from xrl_core.training import DEFAULT_PRESET, PRESETS
+
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
+                   help="training recipe (default: paper): " + "; ".join(f"{k}: {v.description}" for k, v in PRESETS.items()))
     p.add_argument("--record-every", type=int, default=1, metavar="K",
                    help="record the episodes that begin in every K-th rollout (default 1: all); the weights of"
                         " those rollouts are saved in checkpoints.npz")

@@ -27,6 +27,9 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from xrl_core.plugins import load_plugins
+
+    load_plugins()  # before the options: the choices and help texts come from the registries
     parser = OneLineParser(
         prog="xrl",
         description="Trajectory explanations for RL agents: rank episodes by importance, branch counterfactuals, render them.",
@@ -40,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except XRLError as exc:  # a plugin that cannot be loaded
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error already printed as one line

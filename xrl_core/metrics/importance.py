@@ -211,7 +211,9 @@ def score_inputs(inputs: StepInputs, metric: "MetricSpec | str" = DEFAULT_METRIC
     dq = inputs.delta_q
     radical = np.asarray(spec.term(inputs, spec.params, resolved=True), np.float64)
     if radical.shape != dq.shape:
-        raise RuntimeError(f"metric {spec.name} returned shape {radical.shape}, expected {dq.shape}")
+        # A plugin's term is user code: its mistake is one clear line, not a traceback.
+        raise XRLError(f"metric {spec.name} returned shape {radical.shape}, expected {dq.shape}: a radical term"
+                       " returns one value per step t = 0..T-1 (v_t has T+1 rows, o_0..o_T); fix the term")
     importance = dq * radical
     if not np.all(np.isfinite(importance)):
         raise XRLError(f"metric {spec.label} gave non-finite importance for episode {inputs.episode_id};"

@@ -37,10 +37,14 @@ PAPER_TABLES: dict[str, dict[str, tuple[float, float]]] = {
         "entropy": (871.0, 121.27), "v_norm": (1000.0, 120.59), "v_goal": (319.2, 207.13),
     },
 }
-# Which paper table each of our envs is read against. The paper names LunarLander-v2 (Gym); its
-# agents used continuous actions (METHOD.md), and v3 is the same task in Gymnasium 1.x.
-PAPER_TABLE_FOR = {"Acrobot-v1": "Acrobot-v1", "LunarLander-v3": "LunarLander-v2",
-                   "LunarLanderContinuous-v3": "LunarLander-v2"}
+
+
+def paper_table_for(env_id: str) -> str | None:
+    """The paper table an env is read against (its EnvSpec.paper_table), None for other envs."""
+    from xrl_core.envs import ENVS
+
+    return ENVS[env_id].paper_table if env_id in ENVS else None
+
 PAPER_TABLE_NAME = {"Acrobot-v1": "Table 1", "LunarLander-v2": "Table 2"}
 
 READING_START = "<!-- reading:start -->"
@@ -267,7 +271,7 @@ def _with_range(value: float, iv: Intervals | None, label: str, figure: str, dig
 
 
 def _table(result: ReproduceResult) -> list[str]:
-    paper_env = PAPER_TABLE_FOR.get(result.env_id)
+    paper_env = paper_table_for(result.env_id)
     paper = PAPER_TABLES.get(paper_env, {})
     show_paper = result.kind == "training" and bool(paper)
     k = result.baselines.get("k", DEFAULT_TOP_K)
@@ -472,7 +476,7 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
                   " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
     for r in results:
-        paper_env = PAPER_TABLE_FOR.get(r.env_id)
+        paper_env = paper_table_for(r.env_id)
         title = {"training": "trajectories recorded during training", "frozen": "the frozen (final) policy"}.get(r.kind, r.kind)
         lines += [f"## {r.env_id}: {title}", ""]
         if r.kind == "training" and paper_env in PAPER_TABLES:

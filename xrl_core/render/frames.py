@@ -39,13 +39,16 @@ def _nothing(env) -> None:
     pass
 
 
-# How to advance an env past a step whose frame is not wanted. Unlisted envs pay for a full render,
-# which is always correct.
-SKIP_FRAME: dict[str, Callable] = {
-    "Acrobot-v1": _nothing,  # its frame is a pure function of the state
-    "LunarLander-v3": _fade_particles,
-    "LunarLanderContinuous-v3": _fade_particles,
-}
+# How to advance an env past a step whose frame is not wanted, by the name an EnvSpec gives in
+# ``skip_frame``. Envs without one pay for a full render, which is always correct.
+SKIP_FRAME_HOOKS: dict[str, Callable] = {"nothing": _nothing, "fade_particles": _fade_particles,
+                                         "render": _render_and_drop}
+
+
+def _skip_hook(env_id: str) -> Callable:
+    from xrl_core.envs import get_env_spec
+
+    return SKIP_FRAME_HOOKS.get(get_env_spec(env_id).skip_frame or "render", _render_and_drop)
 
 
 def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
@@ -75,21 +78,18 @@ def scale_frame(frame: Frame, scale: float) -> Frame:
     return _surface_to_array(_scale_surface(surface, scale))
 
 
-# Envs whose render(), in a mode other than "human" and "rgb_array", draws onto this attribute of
-# the unwrapped env and returns nothing. Grabbing (and scaling) that surface directly skips
-# rgb_array's full-size copy, the slowest part of a frame. tests/test_render.py checks that the
-# result equals the public route, scale_frame(env.render(), scale).
-DRAWN_SURFACE = {
-    "Acrobot-v1": "screen",
-    "LunarLander-v3": "surf",
-    "LunarLanderContinuous-v3": "surf",
-}
+# An env whose render(), in a mode other than "human" and "rgb_array", draws onto an attribute of
+# the unwrapped env (EnvSpec.drawn_surface) and returns nothing: grabbing (and scaling) that
+# surface directly skips rgb_array's full-size copy, the slowest part of a frame.
+# tests/test_render.py checks that the result equals the public route, scale_frame(env.render(), scale).
 _DRAW_ONLY_MODE = "xrl_offscreen"
 
 
 def grab_frame(env, env_id: str, scale: float = 1.0) -> Frame:
     """The frame of ``env`` (made with render_mode="rgb_array") in its current state, scaled."""
-    attr = DRAWN_SURFACE.get(env_id)
+    from xrl_core.envs import get_env_spec
+
+    attr = get_env_spec(env_id).drawn_surface
     if attr is None or scale == 1.0:
         return scale_frame(np.asarray(env.render(), dtype=np.uint8), scale)
     inner = env.unwrapped
@@ -121,7 +121,7 @@ def iter_frames_at(env_id: str, path, steps: Iterable[int], scale: float = 1.0) 
     wanted = sorted({path.check_step(int(s)) for s in steps})
     if not wanted:
         return
-    skip = SKIP_FRAME.get(env_id, _render_and_drop)
+    skip = _skip_hook(env_id)
     env = make_env(env_id, render_mode="rgb_array")
     try:
         env.reset(seed=path.seed)

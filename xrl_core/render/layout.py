@@ -38,13 +38,6 @@ BRANCH_COLORS = (
     (86, 180, 233), (230, 159, 0), (0, 158, 115), (204, 121, 167),
     (213, 94, 0), (0, 114, 178), (150, 150, 150), (170, 220, 120),
 )
-BADGE_COLORS = {
-    "landed": (0, 158, 115),
-    "goal reached": (0, 158, 115),
-    "crashed": (213, 94, 0),
-    "time limit": (110, 110, 110),
-}
-BADGE_DEFAULT = (110, 110, 110)
 
 
 def panel_color(index: int) -> tuple[int, int, int]:

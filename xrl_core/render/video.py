@@ -378,7 +378,8 @@ class _Compositor:
         )
         self.cum_returns = [np.concatenate([[0.0], np.cumsum(p.rewards, dtype=np.float64)]) for p in plan.paths]
         spec_outcomes = [p.outcome(plan.env_id) for p in plan.paths]
-        self.badges = [L.badge(o, L.BADGE_COLORS.get(o, L.BADGE_DEFAULT)) for o in spec_outcomes]
+        env_spec = get_env_spec(plan.env_id)
+        self.badges = [L.badge(o, env_spec.outcome_color(o)) for o in spec_outcomes]
 
     def frame(self, k: int, panels: Sequence[np.ndarray]) -> np.ndarray:
         plan, lay = self.plan, self.plan.layout

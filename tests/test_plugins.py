@@ -1,0 +1,101 @@
+"""Plugins: a metric and an env spec from the user's own module show up in the CLI, its help and
+the dashboard with no other change. Run in subprocesses, so the registries of this test session stay
+as they are."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PLUGIN = textwrap.dedent('''
+    """A newcomer's plugin: one radical term and one environment."""
+    import numpy as np
+
+    from xrl_core.envs import EnvSpec, register_env
+    from xrl_core.metrics.params import ParamSpec
+    from xrl_core.metrics.radical import RadicalTerm, register_radical
+
+
+    def value_gap(v_t, scale):
+        """R = scale * |V(s_t) - mean_t V(s_t)| (a toy: how unusual the state's value is); v_t holds o_0..o_T."""
+        v = v_t[:-1]
+        return scale * np.abs(v - np.mean(v))
+
+
+    register_radical(RadicalTerm("value_gap", value_gap, ("v_t",), (ParamSpec("scale", "float", 1.0, min=0.0),),
+                                 title="Value gap", formula="scale * |V(s) - mean V|"))
+
+
+    def _cartpole_outcome(terminated, truncated, last_reward):
+        return "fell" if terminated else ("balanced" if truncated else "running")
+
+
+    register_env(EnvSpec(id="CartPole-v1", action_kind="discrete", action_names=("push left", "push right"),
+                         max_episode_steps=500, success_threshold=None, shorter_is_better=False,
+                         state_route="replay", outcome=_cartpole_outcome, success_rule="truncated",
+                         story="a cart must keep a pole upright by pushing left or right.",
+                         outcome_colors={"balanced": (0, 158, 115), "fell": (213, 94, 0)}))
+''')
+
+
+@pytest.fixture(scope="module")
+def plugin_env(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("plugin")
+    (folder / "my_xrl_plugin.py").write_text(PLUGIN)
+    env = dict(os.environ)
+    env["XRL_PLUGINS"] = "my_xrl_plugin"
+    env["PYTHONPATH"] = os.pathsep.join([str(folder), str(ROOT), env.get("PYTHONPATH", "")])
+    return env
+
+
+def xrl(env, *args):
+    return subprocess.run([sys.executable, "-m", "xrl_core.cli.main", *args], env=env, capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+
+
+def test_a_plugin_metric_is_in_the_help_and_ranks(plugin_env, tiny_run):
+    assert "value_gap" in xrl(plugin_env, "rank", "--help").stdout
+    run = tiny_run("Acrobot-v1")
+    r = xrl(plugin_env, "rank", "--env", "Acrobot-v1", "--agent", str(run.agent_path), "--dataset",
+            str(run.training_dataset), "--metric", "value_gap:scale=2", "--top", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["metric"]["name"] == "value_gap" and out["metric"]["params"]["scale"] == 2.0, out["metric"]
+
+
+def test_a_plugin_env_is_listed_with_its_own_success_rule(plugin_env):
+    r = xrl(plugin_env, "envs", "--json")
+    assert r.returncode == 0, r.stderr
+    envs = {e["id"]: e for e in json.loads(r.stdout)}
+    assert envs["CartPole-v1"]["success_rule"] == "truncated"
+    from xrl_core.envs import EnvSpec
+
+    with pytest.raises(ValueError, match="success_rule"):
+        EnvSpec("X-v0", "discrete", ("a",), 10, None, False, "replay", outcome=lambda *a: "", success_rule="maybe")
+
+
+def test_the_dashboard_offers_a_plugin_metric(plugin_env):
+    script = textwrap.dedent(f'''
+        from streamlit.testing.v1 import AppTest
+        at = AppTest.from_file({str(ROOT / "dashboard" / "app.py")!r}, default_timeout=120).run()
+        assert not at.exception, [e.value for e in at.exception]
+        print(any(o.startswith("value_gap") for o in at.selectbox(key="metric").options))
+    ''')
+    r = subprocess.run([sys.executable, "-c", script], env=plugin_env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "True"
+
+
+def test_a_plugin_that_cannot_be_imported_is_one_line(plugin_env):
+    env = {**plugin_env, "XRL_PLUGINS": "no_such_plugin_module"}
+    r = xrl(env, "envs")
+    assert r.returncode == 2 and "no_such_plugin_module" in r.stderr and "PYTHONPATH" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

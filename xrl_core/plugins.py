@@ -1,0 +1,63 @@
+"""Plugins: a user's own metrics, Q-estimators and env specs, with no change to xrl.
+
+A plugin is a Python module that, when imported, registers what it adds through the public
+registration calls: :func:`xrl_core.envs.register_env`, :func:`xrl_core.metrics.radical.register_radical`
+and :func:`xrl_core.metrics.q_estimators.register_q_estimator`. Every front-end reads the registries
+(the CLI's choices and help, the dashboard's widgets), so what a plugin registers shows up there.
+
+The front-ends load plugins once, before they build their options, from
+
+- ``XRL_PLUGINS``: module names separated by commas (``XRL_PLUGINS=mypkg.xrl_plugin``), and
+- the installed entry points of the group ``xrl.plugins`` (in the plugin package's pyproject:
+  ``[project.entry-points."xrl.plugins"] mine = "mypkg.xrl_plugin"``).
+
+A plugin is code the user chose to run: naming it in ``XRL_PLUGINS`` or installing a package that
+declares the entry point is the opt-in. Library users import their plugin module themselves.
+docs/EXTENDING.md walks through both newcomer tasks (a metric, an env).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+from xrl_core.errors import XRLError
+
+ENV_VAR = "XRL_PLUGINS"
+ENTRY_POINT_GROUP = "xrl.plugins"
+
+_loaded: list[str] = []
+
+
+class PluginError(XRLError):
+    """A plugin module that cannot be imported, or that registers something twice."""
+
+
+def plugin_names() -> list[str]:
+    """The plugin modules to load: ``XRL_PLUGINS`` first, then the entry points, without repeats."""
+    names = [n.strip() for n in os.environ.get(ENV_VAR, "").split(",") if n.strip()]
+    try:
+        from importlib.metadata import entry_points
+
+        names += [ep.value.split(":")[0] for ep in entry_points(group=ENTRY_POINT_GROUP)]
+    except Exception:  # pragma: no cover - a broken distribution's metadata
+        pass
+    return list(dict.fromkeys(names))
+
+
+def load_plugins() -> list[str]:
+    """Import every plugin module once; returns the modules loaded so far. A failure is one clear line."""
+    for name in plugin_names():
+        if name in _loaded:
+            continue
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            raise PluginError(f"plugin {name!r} (from {ENV_VAR} or the {ENTRY_POINT_GROUP!r} entry points) cannot"
+                              f" be imported: {exc}; install it or put its folder on PYTHONPATH") from None
+        except ValueError as exc:  # a registry refusing a second registration of a name
+            raise PluginError(f"plugin {name!r}: {exc}; give what it registers a name of its own") from None
+        except Exception as exc:
+            raise PluginError(f"plugin {name!r} failed while it was imported ({type(exc).__name__}: {exc})") from None
+        _loaded.append(name)
+    return list(_loaded)
