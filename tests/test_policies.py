@@ -214,3 +214,19 @@ def test_the_checkpoint_file_never_unpickles(tmp_path):
     with pytest.raises(CheckpointError):
         open_checkpoints(tmp_path / "checkpoints.npz")
     assert not marker.exists()
+
+
+def test_another_agent_file_can_play_the_branches_and_render_names_who_played(tiny_run, tmp_path, capsys):
+    run_ = tiny_run("Acrobot-v1")
+    ds = load_dataset(run_.training_dataset)
+    traj = ds.trajectories[0]
+    base = ["--env", "Acrobot-v1", "--agent", str(run_.agent_path), "--dataset", str(run_.training_dataset),
+            "--trajectory", str(traj.episode_id)]
+    code, out, err = run(capsys, "explain", *base, "--branch-steps", "0", "--policy", str(run_.agent_path), "--json")
+    assert code == 0, err
+    played = json.loads(out)["played_by"]
+    assert played["kind"] == "file" and "agent.zip" in played["description"]
+    gif = tmp_path / "b.gif"
+    code, _, err = run(capsys, "render", *base, "--step", "1", "--out", str(gif), "--quiet")
+    assert code == 0 and gif.exists(), err
+    assert f"checkpoint {traj.checkpoint_at(1)}" in err  # the CLI says who played the branches it shows
