@@ -106,8 +106,7 @@ def render_video(ctx: state.Context, traj, entry: CFEntry, step: int) -> str:
     """The side-by-side MP4 of the original and its branches from ``step`` (cached on disk by content)."""
     if step in entry.videos and Path(entry.videos[step]).exists():
         return entry.videos[step]
-    from xrl_core.render import compose_grid_video
-    from xrl_core.render.paths import counterfactual_paths
+    from xrl_core.render import counterfactual_video
 
     bar = st.progress(0.0, text="Rendering the side-by-side video…")
 
@@ -116,7 +115,7 @@ def render_video(ctx: state.Context, traj, entry: CFEntry, step: int) -> str:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Rendering the side-by-side video: frame {done} / {total}")
 
     with state.user_errors(where=st):
-        path = compose_grid_video(ctx.spec.id, counterfactual_paths(entry.result, traj, step), step, progress=on_frame)
+        path = counterfactual_video(entry.result, traj, step, progress=on_frame)
     bar.progress(1.0, text="Video ready")
     entry.videos[step] = str(path)
     return str(path)

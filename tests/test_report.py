@@ -107,3 +107,27 @@ def test_report_opens_offline_in_chromium_and_its_video_plays(acrobot_files, tmp
             assert all(u.startswith(("file:", "data:")) for u in requests), requests
         finally:
             browser.close()
+
+
+def test_the_cli_and_the_dashboard_path_make_the_same_video_file(acrobot_files, tmp_path, capsys, tiny_run):
+    """`xrl render` and the dashboard (pipeline.explain, then render.counterfactual_video) give the
+    same bytes for the same selection: one title, one set of labels, one cache key."""
+    from xrl_core.agents import load_agent
+    from xrl_core.counterfactuals import CounterfactualConfig
+    from xrl_core.dataset import load_dataset
+    from xrl_core.metrics import Scorer
+    from xrl_core.pipeline import explain
+    from xrl_core.policies import resolve_policy_source
+    from xrl_core.render import counterfactual_video
+
+    r = tiny_run("Acrobot-v1")
+    ds = load_dataset(r.training_dataset)
+    traj = ds.trajectories[0]
+    out = tmp_path / "cli.mp4"
+    code, _, err = run(capsys, "render", *acrobot_files, "--trajectory", str(traj.episode_id), "--step", "2",
+                       "--out", str(out), "--quiet")
+    assert code == 0, err
+    agent = load_agent(r.agent_path, "Acrobot-v1")
+    ex = explain(Scorer(agent, ds, "tabular"), "v_goal", episode_id=traj.episode_id,
+                 config=CounterfactualConfig(branch_steps=(2,)), policy=resolve_policy_source(agent, ds))
+    assert counterfactual_video(ex.result, traj, 2).read_bytes() == out.read_bytes()

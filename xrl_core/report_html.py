@@ -7,7 +7,7 @@ reproduce it. It loads nothing from anywhere, so it opens and plays with no netw
 mail attachment or a USB stick. Every text taken from data is HTML-escaped.
 
 :func:`build_report` computes what it needs through the same core calls as ``xrl explain`` and
-the dashboard (:func:`xrl_core.pipeline.explain`, :func:`xrl_core.render.compose_grid_video`), so
+the dashboard (:func:`xrl_core.pipeline.explain`, :func:`xrl_core.render.counterfactual_video`), so
 the report, the CLI and the dashboard show the same branches; :func:`report_html` renders an
 already computed :class:`ReportContent` (the dashboard's button uses it, without recomputing).
 """
@@ -239,8 +239,7 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
     from xrl_core.counterfactuals import CounterfactualConfig
     from xrl_core.metrics import MetricSpec
     from xrl_core.pipeline import explain as explain_pipeline
-    from xrl_core.render import compose_grid_video
-    from xrl_core.render.paths import counterfactual_paths
+    from xrl_core.render import counterfactual_video
     from xrl_core.replay import check_step
 
     spec_metric = MetricSpec.parse(metric)
@@ -252,7 +251,7 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
     step = explain.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
     ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
                           top_k=top_k, scores=scores, policy=policy, progress=progress)
-    video = compose_grid_video(dataset.env_id, counterfactual_paths(ex.result, traj, step), step)
+    video = counterfactual_video(ex.result, traj, step)
     return report_content(dataset, scores, rows, top_k, eid, step, ex.result, video, scorer.agent.sha256,
                           dataset_label, commands, fidelity)
 

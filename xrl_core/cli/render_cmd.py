@@ -123,8 +123,7 @@ def cmd_render(args) -> int:
         return 0
 
     from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
-    from xrl_core.render import compose_grid_video
-    from xrl_core.render.paths import counterfactual_paths
+    from xrl_core.render import counterfactual_video
     from xrl_core.render.video import require_ffmpeg
 
     step = check_step(traj, args.step)
@@ -137,13 +136,11 @@ def cmd_render(args) -> int:
     n_alt = spec.n_actions - 1 if alternatives == "all" else len(alternatives)
     with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
         result = cached_counterfactuals(agent, traj, config, progress=update, policies=policies)
-    paths = counterfactual_paths(result, traj, step)
-    title = f"{args.env} · episode {traj.episode_id} · forced at step {step}" + (
-        f" for {args.hold} steps" if args.hold > 1 else "") + f" · branches: {result.played_by.get('short', 'agent')}"
+    n_panels = 1 + len(result.branches_at(step))
     # The video's frame count is known once it is planned; the callback sets it.
     with progress_bar(None, "rendering", unit="frame", quiet=args.quiet) as update:
-        out = compose_grid_video(args.env, paths, step, args.out, fps=args.fps, panel_scale=args.scale,
-                                 title=title, lead_in=args.lead_in, progress=update)
-    print(f"wrote {out}: {len(paths)} panels (original + {len(paths) - 1} branches from step {step}). "
+        out = counterfactual_video(result, traj, step, args.out, fps=args.fps, panel_scale=args.scale,
+                                   lead_in=args.lead_in, progress=update)
+    print(f"wrote {out}: {n_panels} panels (original + {n_panels - 1} branches from step {step}). "
           f"{result.played_by['description']}", file=sys.stderr)
     return 0

@@ -12,6 +12,8 @@ from xrl_core.render.video import (
     GridPlan,
     compose_grid_video,
     counterfactual_subtitles,
+    counterfactual_title,
+    counterfactual_video,
     grid_frame,
     iter_grid_frames,
     plan_grid_video,
@@ -21,6 +23,6 @@ from xrl_core.render.video import (
 
 __all__ = [
     "Frame", "GridLayout", "GridPlan", "ORIGINAL_LABEL", "RenderPath", "action_label", "as_render_path",
-    "compose_grid_video", "counterfactual_paths", "counterfactual_subtitles", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
+    "compose_grid_video", "counterfactual_paths", "counterfactual_subtitles", "counterfactual_title", "counterfactual_video", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
     "plan_grid_video", "render_frame", "render_frames", "scale_frame", "video_format", "write_grid_video",
 ]

@@ -450,6 +450,24 @@ def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str
     return caption
 
 
+def counterfactual_title(result, traj, step: int) -> str:
+    """The header of a counterfactual video, the same wherever it is made (CLI, dashboard, report)."""
+    hold = int((result.config or {}).get("hold", 1))
+    short = (result.played_by or {}).get("short") or "the loaded agent"
+    return (f"{result.env_id} · episode {traj.episode_id} · forced at step {step}"
+            + (f" for {hold} steps" if hold > 1 else "") + f" · branches: {short}")
+
+
+def counterfactual_video(result, traj, step: int, out_path=None, progress: ProgressFn | None = None,
+                         **options) -> Path:
+    """The side-by-side video of ``result``'s branches at ``step``: one call for every front-end, so the
+    same selection gives the same file (title, labels and cache key included)."""
+    from xrl_core.render.paths import counterfactual_paths
+
+    return compose_grid_video(result.env_id, counterfactual_paths(result, traj, step), step, out_path,
+                              title=counterfactual_title(result, traj, step), progress=progress, **options)
+
+
 def counterfactual_subtitles(result, traj, step: int, step_importance=None, **plan_options) -> str:
     """WebVTT subtitles of the counterfactual video at ``step`` (the same plan as :func:`compose_grid_video`
     with the same options): the step, the original's action and its importance, frame by frame."""
