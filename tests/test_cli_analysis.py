@@ -296,3 +296,20 @@ def test_results_page_flags_a_reading_written_for_other_agents(tmp_path):
     old = "Old. <!-- reading:written-for Acrobot-v1=bbbbbbbbbbbb -->"
     assert "Stale reading" not in results_markdown([result], "xrl reproduce", fresh)
     assert "Stale reading:** the bundled agents of Acrobot-v1 changed" in results_markdown([result], "xrl reproduce", old)
+
+
+def test_rank_json_is_byte_for_byte_the_dashboards_ranking_export(tiny_run, capsysbinary):
+    """`xrl rank --top 0 --json` and the dashboard's download call one core function."""
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+    from xrl_core.explain import ranking_export, to_json_bytes
+    from xrl_core.metrics import MetricSpec, Scorer
+
+    r = tiny_run("Acrobot-v1")
+    assert main(["rank", "--env", "Acrobot-v1", "--agent", str(r.agent_path), "--dataset", str(r.training_dataset),
+                 "--top", "0", "--pick-from", "5", "--json"]) == 0
+    cli_bytes = capsysbinary.readouterr().out
+    agent = load_agent(r.agent_path, "Acrobot-v1")
+    scorer = Scorer(agent, load_dataset(r.training_dataset, env_id="Acrobot-v1"), "tabular")
+    scores = scorer.score_dataset(MetricSpec.parse("v_goal"))
+    assert cli_bytes == to_json_bytes(ranking_export(scorer, scores, 5)) + b"\n"

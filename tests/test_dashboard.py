@@ -493,8 +493,9 @@ def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
     rows = explain.ranking_records(dataset, scores)
     table = pd.read_csv(io.BytesIO(explain.records_csv(rows, explain.RANKING_COLUMNS)))
     assert list(table.columns) == list(explain.RANKING_COLUMNS) and len(table) == len(dataset)
-    exported = json.loads(explain.to_json_bytes(explain.ranking_export(dataset, scores, choice, 5)))
-    assert exported["trajectories"][0]["rank"] == 1 and exported["choice"]["metric"] == "v_goal"
+    exported = json.loads(explain.to_json_bytes(explain.ranking_export(explain.make_scorer(agent, dataset, choice),
+                                                                       scores, 5)))
+    assert exported["trajectories"][0]["rank"] == 1 and exported["metric"]["name"] == "v_goal"
     traj = dataset.by_id(rows[0]["episode_id"])
     result = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,)))
     branch_table = pd.read_csv(io.BytesIO(explain.records_csv(explain.branch_records(result), explain.BRANCH_COLUMNS)))

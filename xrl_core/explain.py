@@ -507,12 +507,35 @@ def to_json_bytes(obj) -> bytes:
     return json.dumps(obj, indent=2, default=default).encode()
 
 
-def ranking_export(dataset, scores: DatasetScores, choice: MetricChoice, top_k: int) -> dict:
-    """The ranking as ``xrl rank --json`` writes it, with what it was computed from."""
-    rows = ranking_records(dataset, scores)
-    return {"env_id": dataset.env_id, "dataset": str(dataset.path) if dataset.path else None,
-            "choice": choice.to_dict(), "metric": scores.metric.to_dict(), "scoring": scores.record, "top_k": top_k,
-            "chosen": pick_record(rows, top_k) if rows else None, "trajectories": rows}
+def ranking_export(scorer: Scorer, scores: DatasetScores, pick_from: int = DEFAULT_TOP_K, top: int = 0,
+                   filters: Mapping | None = None, episodes_before_filter: int | None = None,
+                   aggregate: str = "mean", intervals=None) -> dict:
+    """The ranking as ``xrl rank --json`` prints it and the dashboard's download holds it: one
+    function, so the same selection gives the same bytes (:func:`to_json_bytes`) from both."""
+    from xrl_core.metrics.report import ranking_summary, v_final_columns
+
+    dataset = scorer.dataset
+    ranked = scores.ranking()
+    shown = ranked if top == 0 else ranked[:top]
+    pick = scores.select(pick_from)
+    v_final = v_final_columns(scores)
+    return {
+        "env_id": dataset.env_id,
+        "dataset": str(dataset.path) if dataset.path else None,
+        "episodes": len(dataset),
+        "filter": dict(filters) if filters else None,
+        "episodes_before_filter": len(dataset) if episodes_before_filter is None else int(episodes_before_filter),
+        "trajectories": [{"episode_id": r.episode_id, "importance": r.importance, "return": r.episode_return,
+                          "length": r.length, "success": r.success, "rank": r.rank,
+                          "collected_at_timestep": r.collected_at_timestep,
+                          "v_final_abs": v_final[r.episode_id][0],
+                          "v_final_percentile": v_final[r.episode_id][1]} for r in shown],
+        "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {pick_from}"},
+        "metric": scores.metric.to_dict(),
+        "aggregate": aggregate,
+        "q_estimator": scorer.estimator.record(),
+        **ranking_summary(scorer, scores, pick_from, intervals),
+    }
 
 
 # -- uploads -----------------------------------------------------------------------------------

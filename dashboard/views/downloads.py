@@ -21,9 +21,11 @@ cols = st.columns(2)
 cols[0].download_button("Rankings (CSV)", explain.records_csv(ctx.rows, explain.RANKING_COLUMNS),
                         file_name=f"{stem}-ranking.csv", mime="text/csv", key="dl_ranking_csv",
                         icon=":material/table_view:")
-cols[1].download_button("Rankings (JSON)", explain.to_json_bytes(explain.ranking_export(ctx.dataset, ctx.scores, ctx.choice, sel.top_k)),
+# The same bytes as `xrl rank --top 0 --pick-from K --json` for this selection (made on click).
+cols[1].download_button("Rankings (JSON)", lambda: explain.to_json_bytes(explain.ranking_export(
+                            ctx.scorer, ctx.scores, sel.top_k, aggregate=ctx.choice.aggregate)),
                         file_name=f"{stem}-ranking.json", mime="application/json", key="dl_ranking_json",
-                        icon=":material/data_object:")
+                        icon=":material/data_object:", on_click="ignore")
 
 st.subheader("Counterfactuals")
 entry = cf_view.last_entry()

@@ -110,30 +110,17 @@ def cmd_rank(args) -> int:
         with progress_bar(args.draws, "half-sample draws", unit="draw") as update:
             intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
                                               aggregate=args.aggregate, progress=update)
+    if args.json:
+        from xrl_core.explain import ranking_export, to_json_bytes
+
+        export = ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals)
+        sys.stdout.buffer.write(to_json_bytes(export) + b"\n")
+        return 0
     summary = ranking_summary(scorer, scores, args.pick_from, intervals)
     ranked = scores.ranking()
     shown = ranked if args.top == 0 else ranked[: args.top]
     pick = scores.select(args.pick_from)
     v_final = v_final_columns(scores)
-    if args.json:
-        print_json({
-            "env_id": dataset.env_id,
-            "dataset": str(dataset.path) if dataset.path else None,
-            "episodes": len(dataset),
-            "filter": filters or None,
-            "episodes_before_filter": total,
-            "trajectories": [{"episode_id": r.episode_id, "importance": r.importance, "return": r.episode_return,
-                              "length": r.length, "success": r.success, "rank": r.rank,
-                              "collected_at_timestep": r.collected_at_timestep,
-                              "v_final_abs": v_final[r.episode_id][0],
-                              "v_final_percentile": v_final[r.episode_id][1]} for r in shown],
-            "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {args.pick_from}"},
-            "metric": metric.to_dict(),
-            "aggregate": args.aggregate,
-            "q_estimator": scorer.estimator.record(),
-            **summary,
-        })
-        return 0
     subset = f" (filter {describe(filters)}: {len(dataset)} of {total})" if filters else ""
     print(f"{dataset.env_id}: {len(dataset)} episodes{subset} ranked by {metric.label} ({args.aggregate}),"
           f" Q-estimator {scorer.estimator.name}")
