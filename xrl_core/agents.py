@@ -15,7 +15,13 @@ from typing import Protocol
 
 import numpy as np
 
-from xrl_core.agent_zip import _constant_zero, check_weights, decode_data, is_serialized, read_zip_data
+from xrl_core.agent_zip import (
+    _constant_zero,
+    check_weights,
+    decode_data,
+    is_serialized,
+    read_zip_data,
+)
 from xrl_core.envs import EnvSpec, get_env_spec, make_env
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 from xrl_core.io import file_sha256

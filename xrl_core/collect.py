@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,9 +9,8 @@ import numpy as np
 from xrl_core.agents import Agent, Policy
 from xrl_core.dataset import Dataset
 from xrl_core.envs import make_env
+from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
-
-ProgressFn = Callable[[int, int], None]  # (done, total)
 
 # Seeds training draws for its episodes lie below TRAIN_SEED_LIMIT; evaluation and frozen
 # collection use seeds at or above it, so they never repeat a training episode.

@@ -22,11 +22,11 @@ import numpy as np
 from xrl_core.agents import Agent
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
+from xrl_core.progress import ProgressFn
 from xrl_core.replay import check_step
 from xrl_core.rollouts import BranchSpec, choose_engine, default_workers, run_branches  # noqa: F401  (re-export)
 from xrl_core.trajectory import Trajectory
 
-ProgressFn = Callable[[int, int], None]
 ImportanceFn = Callable[[Trajectory], float]
 
 

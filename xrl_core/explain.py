@@ -34,9 +34,8 @@ from xrl_core.metrics import (
     rank_order,
     select_best,
 )
+from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
-
-ProgressFn = Callable[[int, int], None]
 
 DEFAULT_Q_ESTIMATOR = "tabular"
 # Lookahead Q branches every action at every step; above this many steps a whole-dataset ranking
@@ -337,7 +336,12 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
                     progress: ProgressFn | None = None) -> Comparison:
     """Every metric (kl once per reference) over the scorer's dataset: the paper's top-k table and more."""
     from xrl_core.metrics.baselines import v_final_abs
-    from xrl_core.metrics.report import PAPER_TABLES, dataset_baselines, metric_row, v_diagnostics
+    from xrl_core.metrics.report import (
+        PAPER_TABLES,
+        dataset_baselines,
+        metric_row,
+        v_diagnostics,
+    )
 
     env_id = scorer.dataset.env_id
     paper_env = get_env_spec(env_id).paper_table

@@ -5,13 +5,15 @@ Shared by ``xrl explain`` and the dashboard, so both explain exactly the same th
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
-from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, cached_counterfactuals
+from xrl_core.counterfactuals import (
+    CounterfactualConfig,
+    CounterfactualResult,
+    cached_counterfactuals,
+)
 from xrl_core.metrics import DEFAULT_TOP_K, DatasetScores, MetricSpec, Scorer
-
-ProgressFn = Callable[[int, int], None]
+from xrl_core.progress import ProgressFn
 
 
 @dataclass

@@ -19,13 +19,12 @@ import datetime as _dt
 import html
 import os
 import shlex
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from xrl_core.errors import MissingDependencyError, UnsupportedFormatError
-
-ProgressFn = Callable[[int, int], None]
+from xrl_core.progress import ProgressFn
 
 
 @dataclass

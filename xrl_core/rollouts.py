@@ -26,15 +26,15 @@ branches draw their noise from their own generator.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from xrl_core.progress import ProgressFn
 from xrl_core.replay import restore_state
 from xrl_core.trajectory import Trajectory
 
-ProgressFn = Callable[[int, int], None]
 BATCH = 256
 SERVER_SLOTS = 128  # branches live at once in the server engine (one process each)
 # ``auto`` picks the server only when there is at least this much prefix replay to save. Measured on

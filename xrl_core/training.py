@@ -20,7 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.collect import EVAL_SEED_BASE, FROZEN_SEED_BASE, TRAIN_SEED_LIMIT, EpisodeSink, make_recorder, run_episodes
+from xrl_core.collect import (
+    EVAL_SEED_BASE,
+    FROZEN_SEED_BASE,
+    TRAIN_SEED_LIMIT,
+    EpisodeSink,
+    make_recorder,
+    run_episodes,
+)
 from xrl_core.dataset import Dataset, library_versions, save_dataset
 from xrl_core.envs import get_env_spec, make_env
 from xrl_core.io import atomic_path, atomic_write_text, check_writable, file_sha256

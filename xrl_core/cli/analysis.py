@@ -16,6 +16,7 @@ from xrl_core.cli.common import (
     sample_filters,
 )
 
+
 def register(sub) -> None:
     p = sub.add_parser("rank", help="rank a dataset's trajectories by importance",
                        description="Score every trajectory of the dataset under a metric and list them by"

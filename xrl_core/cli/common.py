@@ -9,7 +9,6 @@ from contextlib import contextmanager
 
 from xrl_core.assets import DATASET_KINDS, resolve_agent, resolve_dataset
 
-
 # Seeds are stored as int64 in datasets; numpy and gymnasium take any non-negative int.
 SEED_MAX = 2**63 - 1
 

@@ -19,7 +19,6 @@ from xrl_core.cli.common import (
     progress_bar,
 )
 
-
 MAX_SAMPLES = 1000
 MAX_WORKERS = 64
 

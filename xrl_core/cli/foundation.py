@@ -92,8 +92,8 @@ def cmd_envs(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    from xrl_core.assets import resolve_agent
     from xrl_core.agents import load_agent
+    from xrl_core.assets import resolve_agent
     from xrl_core.collect import collect
     from xrl_core.dataset import save_dataset
     from xrl_core.errors import InvalidParameterError
@@ -135,8 +135,8 @@ def cmd_info(args) -> int:
         s = dataset_summary(load_dataset(args.file, env_id=args.env))  # with --env: refuse another env's file
         print_json(s) if args.json else print(format_summary(s))
         return 0
-    from xrl_core.assets import bundled
     from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
 
     b = bundled(args.env)
     agent = load_agent(b.agent, args.env, trust=args.trust_agent)

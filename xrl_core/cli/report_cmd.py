@@ -38,7 +38,13 @@ def cmd_report(args) -> int:
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.render.video import require_ffmpeg
     from xrl_core.replay import check_step
-    from xrl_core.report_html import build_report, check_report_path, require_report_support, reproduce_commands, write_report
+    from xrl_core.report_html import (
+        build_report,
+        check_report_path,
+        reproduce_commands,
+        require_report_support,
+        write_report,
+    )
 
     # Everything that can be checked is checked before any scoring or branching.
     check_report_path(args.out)

@@ -30,8 +30,21 @@ from xrl_core.metrics.importance import (
     trajectory_importance,
 )
 from xrl_core.metrics.params import ParamSpec
-from xrl_core.metrics.q_estimators import Q_ESTIMATORS, QEstimator, action_indices, agent_gamma, make_q_estimator
-from xrl_core.metrics.radical import KL_REFERENCES, RADICALS, RadicalTerm, delta_q, get_radical, reference_distribution
+from xrl_core.metrics.q_estimators import (
+    Q_ESTIMATORS,
+    QEstimator,
+    action_indices,
+    agent_gamma,
+    make_q_estimator,
+)
+from xrl_core.metrics.radical import (
+    KL_REFERENCES,
+    RADICALS,
+    RadicalTerm,
+    delta_q,
+    get_radical,
+    reference_distribution,
+)
 
 __all__ = [
     "AGGREGATES", "DEFAULT_METRIC", "DEFAULT_TOP_K", "DatasetScores", "KL_REFERENCES", "MetricSpec", "ParamSpec",

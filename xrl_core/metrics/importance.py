@@ -10,13 +10,18 @@ or one trajectory, from the dataset or new, e.g. a counterfactual branch
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.errors import DatasetError, InvalidParameterError, SpaceMismatchError, XRLError
+from xrl_core.errors import (
+    DatasetError,
+    InvalidParameterError,
+    SpaceMismatchError,
+    XRLError,
+)
 from xrl_core.metrics.q_estimators import (
     AgentOutputs,
     QEstimator,
@@ -25,12 +30,12 @@ from xrl_core.metrics.q_estimators import (
     make_q_estimator,
 )
 from xrl_core.metrics.radical import RADICALS, RadicalTerm, delta_q
+from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
 
 AGGREGATES = ("mean", "sum", "max")
 DEFAULT_METRIC = "v_goal"
 DEFAULT_TOP_K = 5
-ProgressFn = Callable[[int, int], None]
 
 
 # -- metric specs -----------------------------------------------------------------------------

@@ -17,7 +17,7 @@ reported (``numpy.percentile``, linear interpolation). Same seed, same numbers.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,8 +26,8 @@ from xrl_core.errors import InvalidParameterError
 from xrl_core.metrics.baselines import FIGURES, baselines, top_k_figures
 from xrl_core.metrics.importance import MetricSpec, Scorer, rank_order, report_metrics
 from xrl_core.metrics.q_estimators import AgentOutputs, make_q_estimator
+from xrl_core.progress import ProgressFn
 
-ProgressFn = Callable[[int, int], None]
 LOW, HIGH = 5.0, 95.0
 MAX_DRAWS = 10_000
 

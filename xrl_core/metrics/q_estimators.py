@@ -24,7 +24,12 @@ from typing import ClassVar
 import numpy as np
 
 from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.errors import InvalidParameterError, ReplayMismatchError, UnsupportedSpaceError, XRLError
+from xrl_core.errors import (
+    InvalidParameterError,
+    ReplayMismatchError,
+    UnsupportedSpaceError,
+    XRLError,
+)
 from xrl_core.metrics.params import ParamSpec, resolve_params
 from xrl_core.registry import Registry
 from xrl_core.trajectory import Trajectory

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import re
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -21,10 +21,15 @@ import numpy as np
 
 from xrl_core.metrics import baselines as B
 from xrl_core.metrics.baselines import spearman  # noqa: F401  (re-exported)
-from xrl_core.metrics.importance import DEFAULT_TOP_K, DatasetScores, MetricSpec, Scorer, report_metrics
+from xrl_core.metrics.importance import (
+    DEFAULT_TOP_K,
+    DatasetScores,
+    MetricSpec,
+    Scorer,
+    report_metrics,
+)
 from xrl_core.metrics.intervals import Intervals, half_sample_intervals
-
-ProgressFn = Callable[[int, int], None]
+from xrl_core.progress import ProgressFn
 
 # Paper Table 1 (Acrobot-v1) and Table 2 (LunarLander-v2): top-5 (mean length, mean return).
 PAPER_TABLES: dict[str, dict[str, tuple[float, float]]] = {

@@ -4,9 +4,21 @@ A path (an original episode or a branch) is its env id, reset seed and full acti
 rendering is replay. See docs/RENDERING.md.
 """
 
-from xrl_core.render.frames import Frame, iter_frames_at, render_frame, render_frames, scale_frame
+from xrl_core.render.frames import (
+    Frame,
+    iter_frames_at,
+    render_frame,
+    render_frames,
+    scale_frame,
+)
 from xrl_core.render.layout import GridLayout
-from xrl_core.render.paths import ORIGINAL_LABEL, RenderPath, action_label, as_render_path, counterfactual_paths
+from xrl_core.render.paths import (
+    ORIGINAL_LABEL,
+    RenderPath,
+    action_label,
+    as_render_path,
+    counterfactual_paths,
+)
 from xrl_core.render.stills import filmstrip, filmstrip_image, frame_png
 from xrl_core.render.video import (
     GridPlan,

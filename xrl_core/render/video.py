@@ -23,7 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from xrl_core.envs import get_env_spec
-from xrl_core.errors import InvalidParameterError, MissingDependencyError, UnsupportedFormatError
+from xrl_core.errors import (
+    InvalidParameterError,
+    MissingDependencyError,
+    UnsupportedFormatError,
+)
+from xrl_core.progress import ProgressFn
 from xrl_core.render import layout as L
 from xrl_core.render.frames import iter_frames_at, scaled_size
 from xrl_core.render.paths import RenderPath, as_render_path
@@ -42,7 +47,6 @@ PARALLEL_MIN_FRAMES = 400
 # renders, and shipping frames between processes costs about as much as drawing them. On the 2-core
 # reference machine one process was faster (docs/RENDERING.md).
 PARALLEL_MIN_CPUS = 4
-ProgressFn = Callable[[int, int], None]
 
 
 def video_format(path: str | os.PathLike | None, fmt: str | None = None) -> str:
