@@ -34,6 +34,7 @@ from xrl_core.metrics import (
     rank_order,
     select_best,
 )
+from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
 
@@ -494,21 +495,6 @@ def _csv_value(v):
     if isinstance(v, (list, tuple, dict)):
         return json.dumps(v)
     return v
-
-
-def to_json_bytes(obj) -> bytes:
-    def default(o):
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, (np.integer,)):
-            return int(o)
-        if isinstance(o, (np.floating,)):
-            return float(o)
-        if isinstance(o, (np.bool_,)):
-            return bool(o)
-        return str(o)
-
-    return json.dumps(obj, indent=2, default=default).encode()
 
 
 def ranking_export(scorer: Scorer, scores: DatasetScores, pick_from: int = DEFAULT_TOP_K, top: int = 0,

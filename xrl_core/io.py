@@ -123,3 +123,25 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def json_default(o):
+    """How xrl writes numpy values (and anything else) into JSON output: as plain numbers and lists."""
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    return str(o)
+
+
+def to_json_bytes(obj) -> bytes:
+    """The JSON every front-end writes (``--json`` on stdout, the dashboard's downloads): one encoder."""
+    import json
+
+    return json.dumps(obj, indent=2, default=json_default).encode()

@@ -112,10 +112,9 @@ def cmd_rank(args) -> int:
             intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
                                               aggregate=args.aggregate, progress=update)
     if args.json:
-        from xrl_core.explain import ranking_export, to_json_bytes
+        from xrl_core.explain import ranking_export
 
-        export = ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals)
-        sys.stdout.buffer.write(to_json_bytes(export) + b"\n")
+        print_json(ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals))
         return 0
     summary = ranking_summary(scorer, scores, args.pick_from, intervals)
     ranked = scores.ranking()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from contextlib import contextmanager
 
@@ -169,20 +168,11 @@ def load_dataset_arg(args):
 
 
 def print_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=2, default=_json_default)
-    sys.stdout.write("\n")
+    from xrl_core.io import to_json_bytes
 
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    sys.stdout.flush()
+    sys.stdout.buffer.write(to_json_bytes(obj) + b"\n")
+    sys.stdout.flush()
 
 
 @contextmanager
