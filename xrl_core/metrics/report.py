@@ -168,21 +168,14 @@ class ReproduceResult:
 
 
 def dataset_facts(dataset) -> dict:
-    from xrl_core.envs import get_env_spec
+    """The few facts a results table states about its dataset, read off :func:`xrl_core.summary.dataset_summary`."""
+    from xrl_core.summary import dataset_summary
 
-    spec = get_env_spec(dataset.env_id)
-    returns, lengths = dataset.returns(), dataset.lengths()
-    success = [spec.is_success(t.episode_return, t.terminated) for t in dataset.trajectories]
-    return {
-        "path": str(dataset.path) if dataset.path else None,
-        "episodes": len(dataset),
-        "steps": dataset.total_steps,
-        "mean_return": float(returns.mean()) if len(returns) else 0.0,
-        "max_return": float(returns.max()) if len(returns) else 0.0,
-        "mean_length": float(lengths.mean()) if len(lengths) else 0.0,
-        "min_length": int(lengths.min()) if len(lengths) else 0,
-        "success_rate": float(np.mean(success)) if success else 0.0,
-    }
+    s = dataset_summary(dataset)
+    r, l = s["return"], s["length"]
+    return {"path": s["path"], "episodes": s["episodes"], "steps": s["steps"], "mean_return": r.get("mean", 0.0),
+            "max_return": r.get("max", 0.0), "mean_length": l.get("mean", 0.0), "min_length": int(l.get("min", 0)),
+            "success_rate": s["success_rate"]}
 
 
 def dataset_arrays(scorer: Scorer) -> dict:
