@@ -19,12 +19,16 @@ if str(ROOT) not in sys.path:  # run as a script: make xrl_core and dashboard im
 def main() -> None:
     import streamlit as st
 
+    # An emoji icon is drawn by the browser; a :material/...: one is fetched from a font CDN (fails offline).
+    st.set_page_config(page_title="xrl · Know your trajectory", page_icon="🚀", layout="wide")
+    loading = st.empty()  # something to read at once on a session's first run: importing the core takes seconds
+    if "_selection" not in st.session_state:
+        loading.markdown("## Know your trajectory\nLoading xrl…")
     from dashboard import state
     from xrl_core.plugins import load_plugins
 
     with state.user_errors():
         load_plugins()  # a user's own metrics, estimators and envs (XRL_PLUGINS, entry points)
-    st.set_page_config(page_title="xrl · Know your trajectory", page_icon=":material/rocket_launch:", layout="wide")
     P = state.PAGES
     navigation = st.navigation(
         {
@@ -43,6 +47,7 @@ def main() -> None:
         }
     )
     st.session_state["_selection"] = state.sidebar()
+    loading.empty()
     navigation.run()
 
 

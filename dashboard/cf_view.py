@@ -9,7 +9,7 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import state
+from dashboard import glossary, state
 from xrl_core import charts
 from xrl_core import explain
 from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, step_statistics
@@ -187,14 +187,18 @@ def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> No
 
     st.markdown("**Outcome of every alternative path**")
     rows = explain.branch_records(result)
-    st.dataframe(rows, hide_index=True, column_config={
+    order = [c for c in explain.BRANCH_COLUMNS if c != "sample" or len({r["sample"] for r in rows}) > 1]
+    st.dataframe(rows, hide_index=True, column_order=order, column_config={
         "step": st.column_config.NumberColumn("branch step"),
         "action_name": st.column_config.TextColumn("forced action"),
+        "sample": st.column_config.NumberColumn("sample", help="which draw of the stochastic policy after the branch"),
         "return": st.column_config.NumberColumn(format="%.1f"),
-        "return_change": st.column_config.NumberColumn("Δ return", format="%+.1f"),
-        "length_change": st.column_config.NumberColumn("Δ length", format="%+d"),
-        "importance": st.column_config.NumberColumn("I_tau", format="%.4g"),
-        "compared": st.column_config.TextColumn("vs original"),
+        "return_change": st.column_config.NumberColumn("Δ return", format="%+.1f",
+                                                       help="the branch's return minus the original's"),
+        "length_change": st.column_config.NumberColumn("Δ length", format="%+d",
+                                                       help="the branch's length minus the original's"),
+        "importance": st.column_config.NumberColumn("I_tau", format="%.4g", help=glossary.I_TAU),
+        "compared": st.column_config.TextColumn("vs original", help="by return, within the tolerance set in Options"),
     })
     st.caption(f"Original: return {result.original['return']:.1f}, {result.original['length']} steps, "
                f"{result.original['outcome']}.")
@@ -208,4 +212,10 @@ def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> No
         st.altair_chart(charts.branch_distribution(dist, "length", "episode length (steps)"), width="stretch")
     if len(result.branch_steps) > 1:
         st.markdown("**Per branch step**")
-        st.dataframe(step_statistics(result), hide_index=True)
+        st.dataframe(step_statistics(result), hide_index=True, column_config={
+            "step": st.column_config.NumberColumn("branch step"),
+            "min_return": st.column_config.NumberColumn("lowest return", format="%.1f"),
+            "max_return": st.column_config.NumberColumn("highest return", format="%.1f"),
+            "mean_return": st.column_config.NumberColumn("mean return", format="%.1f"),
+            "regret": st.column_config.NumberColumn("regret", format="%+.1f", help=glossary.REGRET),
+        })

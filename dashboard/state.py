@@ -17,6 +17,7 @@ from pathlib import Path
 
 import streamlit as st
 
+from dashboard import glossary
 from xrl_core import explain
 from xrl_core.checkpoints import CheckpointError
 from xrl_core.envs import ENVS, get_env_spec
@@ -63,7 +64,7 @@ HINTS: list[tuple[type, str]] = [
     # Before DatasetError, its base class, so the more precise hint wins.
     (CheckpointError, "Choose 'the final agent' to play the branches, or keep the training run's checkpoints.npz"
                       " beside its dataset."),
-    (DatasetError, "Use a Parquet dataset written by `xrl collect` or collected on the Bring your own page."),
+    (DatasetError, "Use a Parquet dataset written by xrl, or collect one on the Bring your own page."),
     (AssetNotFoundError, "Choose another dataset in the sidebar, or rebuild the bundled assets (docs/ASSETS.md)."),
     (StepOutOfRangeError, "Choose a step between 0 and the trajectory's length minus one."),
     (InvalidParameterError, "Change the value in the sidebar or the form above; the limits are in the help text."),
@@ -74,6 +75,31 @@ HINTS: list[tuple[type, str]] = [
     (UnsupportedFormatError, "Use one of the formats listed above."),
 ]
 
+
+
+# The core's messages are written for the command line and may name its flags; the app says where
+# to click instead. Specific wordings first; any flag left is then named without its dashes.
+UI_WORDING: list[tuple[str, str]] = [
+    (r"use --q-estimator (\w+) or (\w+)", r"choose the \1 or \2 Q-estimator in the sidebar"),
+    (r",? ?pass --trust-agent", ", tick 'I trust this file' on the Bring your own page"),
+    (r"(branch with |use )?--policy final", "let the final agent play the branches"),
+    (r"pass --checkpoints FILE|\(--checkpoints FILE\)", "keep the run's checkpoints.npz beside its dataset"),
+    (r" ?\(--agent\)", ""),
+    (r"use --env ([\w.-]+)", r"choose \1 in the sidebar"),
+    (r" ?\(--algo [^)]*\)|;? ?if it is another algorithm pass --algo", ""),
+    (r"loosen or drop --filter", "loosen the filter"),
+    (r"`?xrl collect( --verify)?`?", "the Bring your own page"),
+    (r"--([a-z][a-z-]*)", lambda m: m.group(1).replace("-", " ")),
+]
+
+
+def ui_message(text: str) -> str:
+    """A core error message in the app's words: no command-line flags (the CLI keeps its own)."""
+    import re
+
+    for pattern, repl in UI_WORDING:
+        text = re.sub(pattern, repl, text)
+    return text
 
 
 def hint_for(exc: BaseException) -> str:
@@ -89,7 +115,8 @@ def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
     Server paths of uploaded files are shown as the names they were uploaded under, and the text is
     escaped, so a file name cannot inject markdown (links, images) into the page.
     """
-    where.error(explain.safe_markdown(public_message(str(exc) or type(exc).__name__)), icon=":material/error:")
+    where.error(explain.safe_markdown(ui_message(public_message(str(exc) or type(exc).__name__))),
+                icon=":material/error:")
     where.caption(f"Hint: {hint or hint_for(exc)}")
 
 
@@ -254,23 +281,116 @@ def param_widget(spec: dict, key: str, where) -> object:
     return where.text_input(name, value=shown, placeholder=placeholder, key=key, help=help_)
 
 
+# -- the selection in the URL ----------------------------------------------------------------------
+# Every view is a deep link: ``/<page>?env=..&dataset=..&metric=..&episode=..&step=..``. The session
+# holds the selection; the URL mirrors it. A value in the URL that differs from what this session
+# last wrote there came from outside (an opened link, an edited address) and is applied once.
+URL_WIDGETS = {"env": "env", "dataset": "dataset_source", "metric": "metric"}
+URL_PARAMS = ("env", "dataset", "metric", "episode", "step")
+
+
+def _apply_url(options: dict[str, list[str]]) -> None:
+    written = st.session_state.setdefault("_url_written", {})
+    problems = st.session_state.setdefault("_url_problems", [])
+    for param in URL_PARAMS:
+        value = st.query_params.get(param)
+        if value is None or written.get(param) == value:
+            continue
+        written[param] = value
+        if param in URL_WIDGETS:
+            if value in options[param]:
+                st.session_state[URL_WIDGETS[param]] = value
+            else:
+                problems.append(f"The link's {param} {value!r} is not one of {', '.join(options[param])};"
+                                " the sidebar keeps its choice.")
+        elif param == "episode":
+            st.session_state["_url_episode"] = value
+            st.session_state.pop("chosen_step", None)
+        else:
+            try:
+                st.session_state["chosen_step"] = int(value)
+            except ValueError:
+                problems.append(f"The link's step {value!r} is not a number.")
+
+
+def _write_url(param: str, value) -> None:
+    written = st.session_state.setdefault("_url_written", {})
+    if value is None:
+        if param in st.query_params:
+            del st.query_params[param]
+        written.pop(param, None)
+        return
+    value = str(value)
+    if st.query_params.get(param) != value:
+        st.query_params[param] = value
+    written[param] = value
+
+
+def _write_selection_url() -> None:
+    """The whole selection into the URL (a page switch may have dropped it)."""
+    for param, key in URL_WIDGETS.items():
+        _write_url(param, st.session_state.get(key))
+    pending = st.session_state.get("_url_episode")
+    episode = st.session_state.get("chosen_episode") if pending is None else pending
+    if episode is not None:
+        _write_url("episode", episode)
+    _write_url("step", st.session_state.get("chosen_step"))
+
+
+def link_params(**overrides) -> dict[str, str]:
+    """The selection as query parameters for a link to another page (``st.page_link(query_params=...)``),
+    so the link also works opened in a new tab."""
+    params = {k: v for k, v in st.session_state.get("_url_written", {}).items() if v is not None}
+    params.update({k: str(v) for k, v in overrides.items() if v is not None})
+    return params
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def _agent_algorithm(path: str, sha256: str) -> str:
+    """PPO, A2C or DQN, read from the zip's JSON entry (nothing unpickled, no torch)."""
+    from xrl_core.agent_zip import read_zip_data
+    from xrl_core.agents import detect_algorithm
+
+    return detect_algorithm(read_zip_data(path))
+
+
+def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
+    """Per Q-estimator, why it cannot run on the selection's agent and dataset (None: it can).
+
+    When the files cannot be read, every estimator is offered: the page then shows that error."""
+    names = [d["name"] for d in explain.q_estimator_declarations()]
+    try:
+        sel = Selection(env_id, source, explain.DEFAULT_METRIC, (), explain.DEFAULT_Q_ESTIMATOR, (), 1)
+        agent_path, dataset_path = resolve_paths(sel)
+        algorithm = _agent_algorithm(agent_path, file_sha256(agent_path))
+        dataset = cached_dataset(dataset_path, env_id, file_sha256(dataset_path))
+    except (XRLError, OSError):
+        return {name: None for name in names}
+    return explain.runnable_q_estimators(algorithm, dataset.total_steps)
+
+
 def sidebar() -> Selection:
     """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
     sb = st.sidebar
+    envs = ENVS.names()
+    decls = {d["name"]: d for d in explain.metric_declarations()}
+    names = list(decls)
+    _apply_url({"env": envs, "dataset": list(SOURCES), "metric": names})
     if st.session_state.pop("switch_to_own", False):
         st.session_state["dataset_source"] = "own"
-    envs = ENVS.names()
-    sb.selectbox("Environment", envs, index=envs.index(DEFAULT_ENV), key="env",
+    for key, default in (("env", DEFAULT_ENV), ("dataset_source", SOURCES[0]), ("metric", explain.DEFAULT_METRIC)):
+        st.session_state.setdefault(key, default)
+    for problem in st.session_state.pop("_url_problems", []):
+        sb.warning(problem, icon=":material/link_off:")
+    sb.selectbox("Environment", envs, key="env",
                  help="The Gymnasium environment; each has a bundled agent and datasets.")
     env_id = st.session_state["env"]
     sb.radio("Dataset", SOURCES, format_func=SOURCE_LABELS.get, key="dataset_source",
              help="Episodes recorded while the agent learned (good and bad behaviour), the final agent's episodes,"
                   " or a dataset you collected or uploaded.")
-    decls = {d["name"]: d for d in explain.metric_declarations()}
-    names = list(decls)
-    sb.selectbox("Metric (radical term R)", names, index=names.index(explain.DEFAULT_METRIC), key="metric",
+    sb.selectbox("Metric (radical term R)", names, key="metric",
                  format_func=lambda n: f"{n} · {decls[n]['title']}" if decls[n]["title"] else n,
-                 help="State importance I(s,a) = dQ(s) x R(s,a); the trajectory's importance is its mean.")
+                 help=glossary.METRIC)
     metric = st.session_state["metric"]
     decl = decls[metric]
     sb.caption(f"R(s,a) = {decl['formula']}")
@@ -280,10 +400,15 @@ def sidebar() -> Selection:
             for p in decl["params"]:
                 metric_values.append((p["name"], param_widget(p, f"metric.{metric}.{p['name']}", st)))
     q_decls = {d["name"]: d for d in explain.q_estimator_declarations()}
-    q_names = list(q_decls)
-    sb.selectbox("Q-estimator", q_names, index=q_names.index(explain.DEFAULT_Q_ESTIMATOR), key="q_estimator",
+    why_not = runnable_q_estimators(env_id, st.session_state["dataset_source"])
+    q_names = [n for n in q_decls if why_not.get(n) is None]
+    if st.session_state.get("q_estimator") not in q_names:
+        st.session_state["q_estimator"] = explain.DEFAULT_Q_ESTIMATOR
+    left_out = "; ".join(f"{n} {why}" for n, why in why_not.items() if why)
+    sb.selectbox("Q-estimator", q_names, key="q_estimator",
                  help="tabular: the paper's binned Q-table from the critic; lookahead: exact one-step branching"
-                      " (slow, small datasets only); native: a DQN's own Q-network.")
+                      " (slow, small datasets only); native: a DQN's own Q-network."
+                      + (f" Not offered here: {left_out}." if left_out else ""))
     q_name = st.session_state["q_estimator"]
     q_values = []
     if q_decls[q_name]["params"]:
@@ -296,8 +421,9 @@ def sidebar() -> Selection:
     if spec.is_continuous:
         with sb.expander("Action grid (continuous actions)"):
             st.caption("Max/min over actions, probabilities and counterfactual alternatives use these grid points.")
-            st.dataframe([{"index": i, "action": list(map(float, a)), "name": n}
+            st.dataframe([{"index": i, "action": ", ".join(f"{float(x):+.1f}" for x in a), "name": n}
                           for i, (a, n) in enumerate(zip(spec.action_grid, spec.action_names))], hide_index=True)
+    _write_selection_url()
     return Selection(env_id, st.session_state["dataset_source"], metric, tuple(metric_values), q_name,
                      tuple(q_values), int(st.session_state["top_k"]))
 
@@ -466,8 +592,24 @@ def chosen_episode(ctx: Context) -> int:
     return int(ep) if ep in ids else int(ctx.pick["episode_id"])
 
 
-def set_chosen_episode(episode_id: int) -> None:
+def set_chosen_episode(episode_id: int, keep_step: bool = False) -> None:
+    """The episode every page shows; another episode forgets the chosen step (unless it came with it)."""
+    if st.session_state.get("chosen_episode") != int(episode_id) and not keep_step:
+        st.session_state.pop("chosen_step", None)
     st.session_state["chosen_episode"] = int(episode_id)
+    _write_url("episode", int(episode_id))
+    _write_url("step", st.session_state.get("chosen_step"))
+
+
+def chosen_step(length: int) -> int | None:
+    """The step the user last chose (on One trajectory, Counterfactuals or in a link), if within 0..length."""
+    t = st.session_state.get("chosen_step")
+    return int(t) if t is not None and 0 <= int(t) <= length else None
+
+
+def set_chosen_step(step: int | None) -> None:
+    st.session_state["chosen_step"] = None if step is None else int(step)
+    _write_url("step", st.session_state["chosen_step"])
 
 
 def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
@@ -475,12 +617,11 @@ def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
 
     A deep link ``?episode=ID`` picks an episode too; an id the dataset does not hold is shown as an error.
     """
-    wanted = st.query_params.get("episode")
-    if wanted is not None and st.session_state.get("_applied_episode_param") != wanted:
-        st.session_state["_applied_episode_param"] = wanted
+    wanted = st.session_state.pop("_url_episode", None)
+    if wanted is not None:
         try:
             ctx.trajectory(int(wanted))
-            set_chosen_episode(int(wanted))
+            set_chosen_episode(int(wanted), keep_step=True)
             st.session_state.pop(key, None)
         except ValueError:
             show_error(TrajectoryNotFoundError(f"episode {wanted!r} is not a number"))
@@ -489,7 +630,7 @@ def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
     by_id = {r["episode_id"]: r for r in ctx.rows}
     ids = [r["episode_id"] for r in ctx.rows]
     current = chosen_episode(ctx)
-    if st.session_state.get(key) not in by_id:
+    if st.session_state.get(key) not in by_id or st.session_state.get(key) != current:
         st.session_state.pop(key, None)
 
     def fmt(ep: int) -> str:
@@ -498,6 +639,7 @@ def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
         return f"#{r['rank']}  episode {ep} · return {r['return']:.1f} · {r['length']} steps · {r['outcome']}{star}"
 
     ep = st.selectbox(label, ids, index=ids.index(current), key=key, format_func=fmt,
+                      on_change=lambda: set_chosen_episode(st.session_state[key]),
                       help="Ranked by importance (most important first).")
     set_chosen_episode(ep)
     return int(ep)

@@ -139,11 +139,32 @@ def test_a_bad_parameter_value_is_an_error_not_a_traceback(lander_assets):
     assert any("Hint" in c.value for c in at.caption)
 
 
-def test_native_q_for_a_ppo_agent_is_an_error_with_a_hint(lander_assets):
+def test_only_q_estimators_that_can_run_are_offered(lander_assets, monkeypatch):
     at = ok(app().run())
-    at.selectbox(key="q_estimator").set_value("native").run()
-    found = errors(at)
-    assert found and "DQN" in found[0] and "tabular" in found[0]
+    offered = at.selectbox(key="q_estimator").options
+    assert "native" not in offered  # a PPO agent has no Q-network
+    assert "tabular" in offered and "lookahead" in offered  # the tiny dataset is small enough
+    assert "native needs a DQN" in at.selectbox(key="q_estimator").help
+    monkeypatch.setattr(explain, "LOOKAHEAD_STEP_LIMIT", 10)
+    at = ok(app().run())
+    assert at.selectbox(key="q_estimator").options == ["tabular"]
+
+
+def test_core_messages_name_no_command_line_flags_in_the_app():
+    from dashboard.state import ui_message
+
+    for message in (
+        "the 'native' Q-estimator reads a DQN's Q-network, but this agent is PPO; use --q-estimator tabular or lookahead",
+        "cannot tell the algorithm of this agent; pass it explicitly (--algo PPO|A2C|DQN)",
+        "x.parquet holds episodes of Acrobot-v1, not LunarLander-v3; pass a dataset for LunarLander-v3 or use --env Acrobot-v1",
+        "if you trust this file (you made it, or got it from someone you trust), pass --trust-agent",
+        "the training run's checkpoints.npz is missing; copy it from the training run, pass --checkpoints FILE, or"
+        " branch with --policy final",
+        "--draws must be between 1 and 500; got 0",
+    ):
+        shown = ui_message(message)
+        assert "--" not in shown, shown
+    assert "choose Acrobot-v1 in the sidebar" in ui_message("or use --env Acrobot-v1")
 
 
 def test_q_estimator_parameters_are_widgets(lander_assets):
@@ -292,7 +313,7 @@ def test_counterfactuals_at_a_critical_state(lander_assets):
     branches = at.dataframe[0].value
     assert len(branches) == 3  # every other LunarLander action once
     assert {"return", "return_change", "length", "outcome", "compared"} <= set(branches.columns)
-    assert len(at.get("vega_lite_chart")) == 2  # returns and lengths, original marked
+    assert len(at.get("vega_lite_chart")) == 3  # the clickable timeline; returns and lengths, original marked
     assert any("alternative path" in m.value for m in (*at.success, *at.warning))  # the verdict
     # It stays after a rerun that does not press the button.
     at.run()
@@ -366,6 +387,125 @@ def test_counterfactuals_with_a_stochastic_policy_and_samples(lander_assets):
     assert [m.value for m in ok(at).metric if m.label == "Branches to play"] == ["6"]
     at.button(key="cf_generate").click().run()
     assert len(ok(at).dataframe[0].value) == 6
+
+
+# -- one selection across pages, in the URL ----------------------------------------------------------
+def click_chart(at: AppTest, key_prefix: str, step: int) -> AppTest:
+    """What a click on the timeline sends: the chart's selection state ``step_pick`` with that step."""
+    from streamlit.proto.WidgetStates_pb2 import WidgetStates
+
+    chart = next(c for c in at.get("vega_lite_chart") if (c.key or "").startswith(key_prefix))
+    states = WidgetStates()
+    states.CopyFrom(at._tree.get_widget_states())
+    state = states.widgets.add()
+    state.id = chart.proto.id
+    state.string_value = json.dumps({"selection": {"step_pick": [{"step": step}]}})
+    return at._run(states)
+
+
+def cf_step(at: AppTest) -> int:
+    """The step the Counterfactuals page would branch from."""
+    if at.radio(key="cf_mode").value == "a critical state":
+        return at.selectbox(key="cf_critical").value
+    return at.slider(key="cf_step").value
+
+
+def test_a_deep_link_opens_its_selection_and_the_url_follows_the_widgets(lander_assets):
+    names = list(RADICALS.names())
+    other_metric = next(n for n in names if n != "v_goal")
+    first = ok(app().run())
+    at = app()
+    at.query_params.update({"dataset": "frozen", "metric": other_metric})
+    at.run()
+    import re
+
+    labels = ok(goto(at, "counterfactuals")).selectbox(key="cf_episode").options
+    episode = int(re.search(r"episode (\d+)", labels[-1]).group(1))
+    assert first  # a plain first run works too
+
+    at = app()
+    at.query_params.update({"env": "LunarLander-v3", "dataset": "frozen", "metric": other_metric,
+                            "episode": str(episode), "step": "2"})
+    at.switch_page("views/counterfactuals.py").run()
+    ok(at)
+    assert at.radio(key="dataset_source").value == "frozen"
+    assert at.selectbox(key="metric").value == other_metric
+    assert at.selectbox(key="cf_episode").value == episode
+    assert cf_step(at) == 2
+    assert at.query_params["step"] == "2" and at.query_params["episode"] == str(episode)
+    # Change a widget: the URL follows.
+    at.selectbox(key="metric").set_value("v_goal").run()
+    assert ok(at).query_params["metric"] == "v_goal"
+    at.radio(key="cf_mode").set_value("any step").run()
+    at.slider(key="cf_step").set_value(1).run()
+    assert ok(at).query_params["step"] == "1"
+    # The same selection on another page.
+    goto(at, "trajectory")
+    assert ok(at).selectbox(key="traj_episode").value == episode and at.slider(key="traj_step").value == 1
+    assert at.query_params["dataset"] == "frozen" and at.query_params["episode"] == str(episode)
+
+
+def test_a_link_to_a_name_the_app_does_not_know_is_a_warning_not_a_traceback(lander_assets):
+    at = app()
+    at.query_params.update({"metric": "no_such_metric", "step": "x"})
+    at.run()
+    assert not at.exception and at.selectbox(key="metric").value == "v_goal"
+    assert any("no_such_metric" in w.value for w in at.sidebar.warning)
+
+
+def test_branch_from_here_carries_the_chosen_step(lander_assets):
+    at = ok(goto(app().run(), "trajectory"))
+    episode = at.selectbox(key="traj_episode").value
+    at.slider(key="traj_step").set_value(3).run()
+    link = next(p for p in ok(at).get("page_link") if "Branch from step 3" in p.proto.label)
+    assert "step=3" in link.proto.query_string and f"episode={episode}" in link.proto.query_string
+    goto(at, "counterfactuals")
+    assert ok(at).selectbox(key="cf_episode").value == episode
+    assert cf_step(at) == 3
+    at.button(key="cf_generate").click().run()
+    assert set(ok(at).dataframe[0].value["step"]) == {3}
+
+
+def test_a_click_on_the_timeline_selects_the_step_on_one_trajectory(lander_assets):
+    at = ok(goto(app().run(), "trajectory"))
+    assert "Click the chart" in text(at)
+    click_chart(at, "traj_chart_", 4)
+    assert ok(at).slider(key="traj_step").value == 4
+    assert at.query_params["step"] == "4"
+
+
+def test_a_click_on_the_timeline_selects_the_step_on_counterfactuals(lander_assets):
+    at = ok(goto(app().run(), "counterfactuals"))
+    assert "Click the chart" in text(at)
+    import re
+
+    critical = {int(re.search(r"step (\d+)", o).group(1)) for o in at.selectbox(key="cf_critical").options}
+    plain = next(t for t in range(50) if t not in critical)
+    click_chart(at, "cf_chart_", plain)
+    assert ok(at).radio(key="cf_mode").value == "any step" and at.slider(key="cf_step").value == plain
+    at.button(key="cf_generate").click().run()
+    assert set(ok(at).dataframe[0].value["step"]) == {plain}
+
+
+def test_critical_state_labels_never_overlap():
+    from xrl_core import charts
+
+    critical = [252, 253, 255, 125, 10, 254, 11, 300]
+    rows = charts.critical_label_rows(critical, 320)
+    gap = charts.LABEL_PX * 320 / charts.TIMELINE_WIDTH
+    assert rows[252] == 0 and rows[253] == 1 and rows[255] == 2  # the three closest stack
+    assert 254 not in rows  # no room left: its rule keeps a tooltip
+    for a, ra in rows.items():
+        for b, rb in rows.items():
+            assert a == b or ra != rb or abs(a - b) >= gap
+
+
+def test_no_raw_json_and_no_constant_sample_column(lander_assets):
+    at = ok(app().run())
+    assert not at.get("json")
+    goto(at, "counterfactuals")
+    at.button(key="cf_generate").click().run()
+    assert "sample" not in list(ok(at).dataframe[0].proto.column_order)
 
 
 # -- the guided demo ---------------------------------------------------------------------------------
@@ -514,11 +654,12 @@ def test_upload_checks():
 
 
 def test_lookahead_on_a_dataset_too_large_to_rank_interactively(lander_assets, monkeypatch):
+    """Not offered; a session that had chosen it falls back to tabular."""
     monkeypatch.setattr(explain, "LOOKAHEAD_STEP_LIMIT", 10)
     at = app()
     at.session_state["q_estimator"] = "lookahead"
-    found = errors(at.run())
-    assert found and "lookahead" in found[0] and "tabular" in found[0]
+    ok(at.run())
+    assert at.selectbox(key="q_estimator").value == "tabular"
 
 
 @pytest.fixture(autouse=True)

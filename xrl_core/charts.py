@@ -27,8 +27,9 @@ def metric_picks(picks: list[dict], top_k: int) -> alt.Chart:
                  alt.Tooltip("return:Q", format=".1f"), "length"],
     )
     others = base.transform_filter("datum.picked == 'other'").mark_tick(opacity=0.35, thickness=1).encode(color=color)
-    top = base.transform_filter("datum.picked != 'other'").mark_point(size=90, filled=True).encode(
-        color=color, shape=alt.Shape("picked:N", legend=None))
+    # One legend, from colour only: a second channel on the same field with its own legend settings
+    # makes Vega-Lite warn "Conflicting legend property".
+    top = base.transform_filter("datum.picked != 'other'").mark_point(size=90, filled=True).encode(color=color)
     return (others + top).properties(height=max(160, 28 * len(order)))
 
 
@@ -51,16 +52,46 @@ def importance_vs_return(picks: list[dict], columns: int = 4) -> alt.Chart:
                        columns=columns).resolve_scale(y="independent")
 
 
+LABEL_ROWS = 3  # rows of critical-state labels above the timeline; a label that fits in none is left out
+LABEL_PX = 26  # about the width of "#10" and some air, in pixels
+
+
+def critical_label_rows(critical: list[int], length: int, width: int = TIMELINE_WIDTH,
+                        rows: int = LABEL_ROWS) -> dict[int, int]:
+    """The row (0 = top) of each critical state's "#rank" label, so that no two labels overlap.
+
+    Most important first, each label takes the first row where no placed label is closer than a
+    label's width; one that fits in no row gets none (its rule keeps a tooltip)."""
+    gap = LABEL_PX * max(length, 1) / width
+    placed: dict[int, int] = {}
+    for t in critical:
+        for row in range(rows):
+            if all(r != row or abs(t - s) >= gap for s, r in placed.items()):
+                placed[t] = row
+                break
+    return placed
+
+
 def importance_timeline(steps: list[dict], critical: list[int], selected: int | None) -> alt.VConcatChart:
-    """dQ, R and I per step (one row each, shared x), critical states as orange rules, the chosen step
-    as a dashed black rule. Clicking a point selects its step (selection ``step_pick``)."""
+    """dQ, R and I per step (one row each, shared x), critical states as orange rules labelled #1..#n
+    above the chart (without overlap), the chosen step as a dashed black rule. Clicking a point of the
+    I row selects its step (selection ``step_pick``)."""
     df = pd.DataFrame(steps)
     pick = alt.selection_point(name="step_pick", fields=["step"], on="click", nearest=True, empty=False)
     crit = pd.DataFrame({"step": list(critical), "label": [f"critical #{i + 1}" for i in range(len(critical))]})
+    x_scale = alt.Scale(domain=[0, max(len(df), 1)], nice=False)
     rows = []
+    if len(crit):
+        label_row = critical_label_rows(list(critical), len(df))
+        labels = pd.DataFrame([{"step": t, "row": label_row[t], "text": f"#{i + 1}", "label": f"critical #{i + 1}"}
+                               for i, t in enumerate(critical) if t in label_row])
+        rows.append(alt.Chart(labels).mark_text(color=PICK_COLOR, fontWeight="bold", fontSize=11).encode(
+            x=alt.X("step:Q", scale=x_scale, axis=None),
+            y=alt.Y("row:O", axis=None, scale=alt.Scale(domain=list(range(LABEL_ROWS)))),
+            text="text:N", tooltip=["label", "step"],
+        ).properties(height=14 * LABEL_ROWS, width=TIMELINE_WIDTH))
     for i, (field, title) in enumerate((("delta_q", "ΔQ(s)"), ("radical", "R(s,a)"), ("importance", "I = ΔQ × R"))):
-        base = alt.Chart(df).encode(x=alt.X("step:Q", title="step t" if i == 2 else None,
-                                            scale=alt.Scale(domain=[0, max(len(df), 1)], nice=False)))
+        base = alt.Chart(df).encode(x=alt.X("step:Q", title="step t" if i == 2 else None, scale=x_scale))
         line = base.mark_line(interpolate="step-after", color=TOP_COLOR if field != "importance" else "#2ca02c").encode(
             y=alt.Y(f"{field}:Q", title=title),
             tooltip=["step", "action", alt.Tooltip("reward:Q", format=".2f"), alt.Tooltip(f"{field}:Q", format=".4g")],
@@ -75,7 +106,7 @@ def importance_timeline(steps: list[dict], critical: list[int], selected: int | 
             layers.append(alt.Chart(pd.DataFrame({"step": [selected]})).mark_rule(
                 color="black", strokeDash=[4, 3]).encode(x="step:Q"))
         rows.append(alt.layer(*layers).properties(height=120, width=TIMELINE_WIDTH))
-    return alt.vconcat(*rows).resolve_scale(x="shared")
+    return alt.vconcat(*rows, spacing=4).resolve_scale(x="shared")
 
 
 def branch_distribution(records: list[dict], field: str, title: str) -> alt.Chart:

@@ -106,6 +106,24 @@ def q_estimator_declarations() -> list[dict]:
             for name, cls in Q_ESTIMATORS.items()]
 
 
+def runnable_q_estimators(algorithm: str, total_steps: int) -> dict[str, str | None]:
+    """Per registered Q-estimator, why it cannot run on this agent and dataset (None: it can).
+
+    ``native`` reads a DQN's own Q-network; ``lookahead`` branches every action at every step, so it
+    is refused above :data:`LOOKAHEAD_STEP_LIMIT` steps (as :func:`make_scorer` refuses it)."""
+    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
+
+    why: dict[str, str | None] = {}
+    for name in Q_ESTIMATORS.names():
+        reason = None
+        if name == "native" and algorithm.upper() != "DQN":
+            reason = f"needs a DQN's Q-network; this agent is {algorithm}"
+        elif name == "lookahead" and total_steps > LOOKAHEAD_STEP_LIMIT:
+            reason = f"takes minutes on {total_steps:,} steps (limit {LOOKAHEAD_STEP_LIMIT:,})"
+        why[name] = reason
+    return why
+
+
 def make_scorer(agent, dataset, choice: MetricChoice) -> Scorer:
     """The metrics Scorer for a choice, refusing lookahead on datasets too large to rank interactively."""
     if len(dataset) == 0:
@@ -259,6 +277,44 @@ def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
     from xrl_core.cache import cached_json
 
     return cached_json("rankings", key, lambda: json.loads(to_json_bytes(compute())), validate=valid_ranking)
+
+
+RECORD_LABELS = {
+    "env_id": "environment", "agent_sha256": "agent file (sha256)", "dataset": "dataset content key",
+    "dataset_path": "dataset file", "q_estimator.name": "Q-estimator", "v_range": "range of V over the dataset",
+    "v_final.success_median": "median |V(o_T)| over successes", "v_final.source": "median taken over",
+    "v_final.successes": "successful episodes", "action_grid": "action grid",
+    "q_estimator.fitted_on.transitions": "Q-table fitted on (transitions)",
+    "q_estimator.fitted_on.cells": "Q-table cells visited",
+    "q_estimator.fitted_on.seen_cell_actions": "share of (cell, action) pairs seen",
+}
+
+
+def _plain(value) -> str:
+    if value is None or value == "" or value == [] or value == {}:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(_plain(v) for v in value)
+    return str(value)
+
+
+def record_rows(record: Mapping, prefix: str = "") -> list[dict]:
+    """A scoring record (``DatasetScores.record``) as readable (what, value) rows instead of nested JSON:
+    nested objects flattened, numbers rounded, lists joined, missing values shown as "—"."""
+    rows = []
+    for key, value in record.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            rows.extend(record_rows(value, name + "."))
+            continue
+        label = RECORD_LABELS.get(name) or name.replace("q_estimator.params.", "Q-estimator parameter: ") \
+            .replace("q_estimator.", "Q-estimator ").replace("_", " ").replace(".", " · ")
+        rows.append({"what": label, "value": _plain(value)})
+    return rows
 
 
 def critical_steps(score: TrajectoryScore, m: int) -> list[int]:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import cf_view, state
+from dashboard import cf_view, glossary, state
+from dashboard.timeline import clickable_timeline
 from xrl_core import explain
 from xrl_core.counterfactuals import CounterfactualConfig
 
@@ -21,24 +22,45 @@ steps = ctx.score_of(episode)
 critical = explain.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))
 step_rows = explain.step_records(traj, steps, ctx.spec, critical)
 
+# The shared step (chosen here, on One trajectory, by a chart click or in a link) sets the widgets;
+# "a critical state" when it is one, "any step" otherwise.
+wanted = state.chosen_step(traj.length - 1)
+shown = st.session_state.get("cf_critical") if st.session_state.get("cf_mode", "a critical state") == \
+    "a critical state" else st.session_state.get("cf_step")
+if wanted is not None and wanted != shown:
+    st.session_state["cf_mode"] = "a critical state" if wanted in critical else "any step"
+    st.session_state["cf_critical" if wanted in critical else "cf_step"] = wanted
 # Widget values left over from another episode may not fit this one.
 if st.session_state.get("cf_critical") not in critical:
     st.session_state.pop("cf_critical", None)
 if not 0 <= st.session_state.get("cf_step", 0) < traj.length:
     st.session_state.pop("cf_step", None)
+if "cf_step" not in st.session_state:
+    st.session_state["cf_step"] = critical[0] if critical else 0
+
+clicked = clickable_timeline(step_rows, critical, wanted if wanted is not None else (critical[0] if critical else None),
+                             key=f"cf_chart_{episode}")
+if clicked is not None:
+    state.set_chosen_step(min(clicked, traj.length - 1))
+    st.rerun()  # the widgets below follow the clicked step
 
 left, right = st.columns([3, 2])
 with left:
     mode = st.radio("Branch from", ["a critical state", "any step"], horizontal=True, key="cf_mode",
-                    help="Critical states are the steps with the highest I(s,a) under the chosen metric.")
+                    on_change=lambda: state.set_chosen_step(
+                        st.session_state.get("cf_critical") if st.session_state["cf_mode"] == "a critical state"
+                        else st.session_state.get("cf_step")),
+                    help="Critical states are the steps with the highest I(s,a) under the chosen metric. " + glossary.I)
     if mode == "a critical state":
         step = st.selectbox(
             "Critical state", critical, key="cf_critical",
+            on_change=lambda: state.set_chosen_step(st.session_state["cf_critical"]),
             format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {steps.importance[t]:.4g} · "
                                   f"the agent chose '{step_rows[t]['action']}'",
         )
     else:
-        step = st.slider("Step", 0, traj.length - 1, value=critical[0] if critical else 0, key="cf_step")
+        step = st.slider("Step", 0, traj.length - 1, key="cf_step",
+                         on_change=lambda: state.set_chosen_step(st.session_state["cf_step"]))
     scope = st.radio("Which steps to branch", ["all alternatives at this step", "top-M critical steps"],
                      horizontal=True, key="cf_scope",
                      help="One step gives a handful of branches (fast); top-M branches at each of the M most "

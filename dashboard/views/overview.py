@@ -55,7 +55,7 @@ links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":
 st.markdown(f"**Top {sel.top_k} by importance**")
 top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
-                     "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "",
+                     "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]])
 st.table(top, hide_index=True)
@@ -106,9 +106,12 @@ with st.expander("How the scores are made"):
         "o_T-1, the last state the critic learned, or a constant: the dataset's median |V(o_T)| over successes, "
         "which ranks like mean ΔQ·|V|).\n"
         "- **I_tau** is the mean of ΔQ × R over the trajectory's steps; trajectories are ranked by it.\n"
+        "- **Regret** (on the Counterfactuals page): the original's return minus the mean return of the"
+        " alternatives forced at a step; positive when the agent's own choice did better.\n"
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
-    st.json(ctx.record, expanded=False)
+    st.markdown("**What these scores were computed from**")
+    st.dataframe(explain.record_rows(ctx.record), hide_index=True, width="stretch")
 
 # The ranking may have come from the disk cache without the agent; load it now for the next page.
 state.warm_up(sel)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import state
-from xrl_core import charts
+from dashboard import glossary, state
+from dashboard.timeline import clickable_timeline
 from xrl_core import explain
 
 st.title("One trajectory")
@@ -16,8 +16,8 @@ steps = ctx.score_of(episode)
 row = next(r for r in ctx.rows if r["episode_id"] == episode)
 
 cols = st.columns(6)
-cols[0].metric("Rank", row["rank"])
-cols[1].metric("I_tau", f"{row['importance']:.4g}")
+cols[0].metric("Rank", row["rank"], help="1 = the most important trajectory (highest I_tau)")
+cols[1].metric("I_tau", f"{row['importance']:.4g}", help=glossary.I_TAU)
 cols[2].metric("Return", f"{row['return']:.1f}")
 cols[3].metric("Length", row["length"])
 cols[4].metric("Outcome", row["outcome"])
@@ -25,27 +25,21 @@ cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t
                help="the training timestep at which the episode started")
 
 m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5, traj.length), key="traj_critical_m",
-              help="The steps with the highest I(s,a).")
+              help="The steps with the highest I(s,a). " + glossary.I)
 critical = explain.critical_steps(steps, m)
 records = explain.step_records(traj, steps, ctx.spec, critical)
 
-if st.session_state.get("traj_step", 0) > traj.length:
-    st.session_state.pop("traj_step", None)
-event = st.altair_chart(charts.importance_timeline(records, critical, st.session_state.get("traj_step")),
-                        width="content", on_select="rerun", key=f"traj_chart_{episode}", selection_mode="step_pick")
-picked = (event.selection.get("step_pick") or []) if event is not None else []
-if picked and picked[0].get("step") is not None:
-    clicked = int(picked[0]["step"])
-    # Apply a click once: the chart keeps reporting its selection on every rerun.
-    if st.session_state.get("_traj_clicked") != (episode, clicked):
-        st.session_state["_traj_clicked"] = (episode, clicked)
-        st.session_state["traj_step"] = clicked
-        st.rerun()  # redraw the chart with the new step marked
-st.caption("Orange: critical states (most important first in the list below). Click the I row to jump to a step.")
+step = state.chosen_step(traj.length)
+if step is None:
+    step = critical[0] if critical else 0
+clicked = clickable_timeline(records, critical, step, key=f"traj_chart_{episode}")
+if clicked is not None:
+    state.set_chosen_step(clicked)
+    st.rerun()  # redraw the chart with the new step marked
 
-initial = {} if "traj_step" in st.session_state else {"value": critical[0] if critical else 0}
+st.session_state["traj_step"] = step  # the shared step: set on this page, on Counterfactuals or by a link
 step = st.slider("Step", 0, traj.length, key="traj_step", help=f"0..{traj.length}; step {traj.length} is the final state.",
-                 **initial)
+                 on_change=lambda: state.set_chosen_step(st.session_state["traj_step"]))
 left, right = st.columns([3, 2])
 with left:
     from xrl_core.render import frame_png
@@ -59,21 +53,37 @@ with right:
         st.markdown(f"**Step {step}{tag}**  \nThe agent chose **{r['action']}**; reward {r['reward']:+.2f}, "
                     f"return so far {r['return_so_far']:.1f}.")
         st.markdown(f"V(s) = {r['value']:.3f} · ΔQ = {r['delta_q']:.4g} · R = {r['radical']:.4g} · "
-                    f"**I = {r['importance']:.4g}**")
+                    f"**I = {r['importance']:.4g}**",
+                    help=f"V(s): the agent's value of the state. {glossary.DELTA_Q} {glossary.R} {glossary.I}")
         st.dataframe([{"action": name, "Q(s,a)": float(steps.inputs.q_t[step, k]),
                        "pi(a|s)": float(steps.inputs.probs_t[step, k])}
                       for k, name in enumerate(ctx.spec.action_names)], hide_index=True,
-                     column_config={"Q(s,a)": st.column_config.NumberColumn(format="%.3f"),
-                                    "pi(a|s)": st.column_config.ProgressColumn(min_value=0.0, max_value=1.0,
-                                                                               format="%.2f")})
+                     column_config={"Q(s,a)": st.column_config.NumberColumn(
+                                        format="%.3f", help="the estimated return of taking this action here"),
+                                    "pi(a|s)": st.column_config.ProgressColumn(
+                                        "π(a|s)", min_value=0.0, max_value=1.0, format="%.2f",
+                                        help="the agent's probability of taking this action here")})
     else:
         st.markdown(f"**Final state** · the episode ended **{row['outcome']}** with return {row['return']:.1f}.")
-    st.page_link(state.PAGES["counterfactuals"], label="Branch from here on the Counterfactuals page",
-                 icon=":material/call_split:")
+    branch_step = min(step, traj.length - 1)
+    st.page_link(state.PAGES["counterfactuals"], label=f"Branch from step {branch_step} on the Counterfactuals page",
+                 icon=":material/call_split:", query_params=state.link_params(episode=episode, step=branch_step))
 
+STEP_COLUMNS = {
+    "critical": st.column_config.TextColumn("critical", help="rank among the critical states; — for the others"),
+    "step": st.column_config.NumberColumn("step"),
+    "action": st.column_config.TextColumn("action taken"),
+    "reward": st.column_config.NumberColumn("reward", format="%+.2f"),
+    "return_so_far": st.column_config.NumberColumn("return so far", format="%.1f"),
+    "value": st.column_config.NumberColumn("V(s)", format="%.3f", help="the agent's value of the state"),
+    "delta_q": st.column_config.NumberColumn("ΔQ", format="%.4g", help=glossary.DELTA_Q),
+    "radical": st.column_config.NumberColumn("R", format="%.4g", help=glossary.R),
+    "importance": st.column_config.NumberColumn("I", format="%.4g", help=glossary.I),
+}
+table = [{**r, "critical": f"#{r['critical_rank']}" if r["critical_rank"] else "—"} for r in records]
 st.markdown("**Critical states**")
-st.dataframe([records[t] for t in critical], hide_index=True, column_order=(
-    "critical_rank", "step", "action", "reward", "value", "delta_q", "radical", "importance"))
+st.dataframe([table[t] for t in critical], hide_index=True, column_config=STEP_COLUMNS,
+             column_order=("critical", "step", "action", "reward", "value", "delta_q", "radical", "importance"))
 with st.expander("Filmstrip of the critical states"):
     from xrl_core.render import filmstrip
 
@@ -81,4 +91,4 @@ with st.expander("Filmstrip of the critical states"):
         st.image(str(filmstrip(ctx.spec.id, traj, sorted(critical),
                                importance=[steps.importance[t] for t in sorted(critical)], scale=0.35)))
 with st.expander("Every step"):
-    st.dataframe(records, hide_index=True)
+    st.dataframe(table, hide_index=True, column_config=STEP_COLUMNS, column_order=tuple(STEP_COLUMNS))
