@@ -35,6 +35,9 @@ CHROMIUM_ARGS = [
     "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1, EXCLUDE localhost",
     "--autoplay-policy=no-user-gesture-required",
 ]
+# Opened at /<page>, Streamlit's frontend first asks /<page>/_stcore/health and host-config (404), then
+# finds the server at the root. That probe is Streamlit's, not a missing page of the app.
+STREAMLIT_PROBE = re.compile(r"/[a-z_]+/_stcore/(health|host-config)$")
 TARGETS = {"first_page_interactive_s": 5.0, "counterfactuals_and_video_s": 15.0}
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -73,8 +76,11 @@ def chromium_path() -> Path:
 
 
 @contextlib.contextmanager
-def running_server(log_path: Path, cache_dir: Path):
-    """`streamlit run dashboard/app.py` on a free port, yielding its URL once healthy; stopped by PID."""
+def running_server(log_path: Path, cache_dir: Path, healthy_at: list | None = None):
+    """`streamlit run dashboard/app.py` on a free port, yielding its URL once healthy; stopped by PID.
+
+    ``healthy_at[0]`` receives the ``time.perf_counter()`` at which the health endpoint said ok."""
+    healthy_at = healthy_at if healthy_at is not None else [None]
     port = _free_port()
     env = dict(os.environ)
     env["XRL_CACHE_DIR"] = str(cache_dir)
@@ -89,6 +95,7 @@ def running_server(log_path: Path, cache_dir: Path):
         try:
             url = f"http://127.0.0.1:{port}"
             _wait_healthy(url, proc)
+            healthy_at[0] = time.perf_counter()
             yield url
         finally:
             proc.terminate()
@@ -146,14 +153,30 @@ def _charts_drawn(page, expect) -> None:
         expect(grid.locator("canvas").first).to_be_attached(timeout=30_000)
 
 
-def _click_the_timeline(page, expect) -> None:
-    """Clicking the importance timeline moves the step slider (and so the rendered frame) there."""
-    step_slider = page.get_by_role("slider").nth(1)  # after "Critical states to mark"
-    before = step_slider.input_value()
-    box = page.get_by_test_id("stVegaLiteChart").first.bounding_box()
-    page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.8)  # in the I row
-    expect(step_slider).not_to_have_value(before, timeout=30_000)
+def _click_the_timeline(page, expect, watched, at: float = 0.3) -> None:
+    """Click the I row of the (first) importance timeline at ``at`` of its width and wait until
+    ``watched`` (a locator) changes."""
+    before = watched.input_value()
+    chart = page.get_by_test_id("stVegaLiteChart").first
+    chart.scroll_into_view_if_needed()
+    box = chart.bounding_box()
+    page.mouse.click(box["x"] + box["width"] * at, box["y"] + box["height"] * 0.85)  # in the I row
+    expect(watched).not_to_have_value(before, timeout=30_000)
     _settled(page, expect)
+
+
+def _cf_step(page) -> int:
+    """The step the Counterfactuals page would branch from: the critical state chosen, or the step slider."""
+    combo = page.get_by_role("combobox", name="Critical state")
+    if combo.count():
+        return int(re.search(r"step (\d+)", combo.input_value()).group(1))
+    return int(page.get_by_role("slider", name="Step").first.input_value())
+
+
+def _offsite(url: str) -> bool:
+    from urllib.parse import urlparse
+
+    return urlparse(url).hostname not in ("127.0.0.1", "localhost", None) and not url.startswith(("data:", "blob:"))
 
 
 def _browser(pw, chromium_path: Path, tmp_path: Path):
@@ -165,14 +188,21 @@ def _browser(pw, chromium_path: Path, tmp_path: Path):
     )
 
 
-def _first_page(page, expect, url: str) -> float:
-    """Seconds from navigating to the default page until it has its content and its run has finished."""
+def _first_page(page, expect, url: str, healthy_at: float | None = None) -> dict:
+    """Seconds from navigating to the default page until the first text shows (no blank page), until it
+    has its content and its run has finished, and the same from the moment the server was healthy."""
     started = time.perf_counter()
     page.goto(url)
+    expect(page.get_by_text("Know your trajectory").first).to_be_visible(timeout=120_000)
+    first_text = time.perf_counter()
     expect(page.get_by_text("The paper's pick")).to_be_visible(timeout=120_000)
     expect(page.get_by_text("How the scores are made")).to_be_visible(timeout=120_000)  # the page's last element
     _settled(page, expect)
-    return round(time.perf_counter() - started, 2)
+    done = time.perf_counter()
+    out = {"first_text_s": round(first_text - started, 2), "interactive_s": round(done - started, 2)}
+    if healthy_at is not None:
+        out["after_server_health_s"] = round(done - healthy_at, 2)
+    return out
 
 
 def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
@@ -181,15 +211,31 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
     timings: dict = {"machine": {"cpus": os.cpu_count(), "load_average": list(os.getloadavg()),
                                  "python": platform.python_version()},
                      "targets_s": TARGETS,
-                     "note": "first_page_interactive_s: fresh server and empty XRL_CACHE_DIR (nothing computed yet);"
+                     "note": "first_page_interactive_s: fresh server and empty XRL_CACHE_DIR (nothing computed yet),"
+                             " from navigating; *_after_server_health_s: from the moment /_stcore/health said ok"
+                             " (the browser starts in between); first_page_first_text_s: until the first text shows;"
                              " first_page_relaunch_s: a new server on the same cache dir"}
     cache_dir = tmp_path / "xrl_cache"
-    with sync_playwright() as pw, running_server(tmp_path / "streamlit.log", cache_dir) as server:
-        browser = _browser(pw, chromium_path, tmp_path)
+    healthy_at: list = [None]
+    offsite: list[str] = []  # every request that leaves 127.0.0.1: none, the app works offline
+    console: list[str] = []
+    not_found: list[str] = []
+    with contextlib.ExitStack() as stack:
+        pw = stack.enter_context(sync_playwright())
+        browser = _browser(pw, chromium_path, tmp_path)  # before the server: its start is not in the timings
+        server = stack.enter_context(running_server(tmp_path / "streamlit.log", cache_dir, healthy_at))
         try:
             page = browser.pages[0] if browser.pages else browser.new_page()
+            page.on("request", lambda r: _offsite(r.url) and offsite.append(r.url))
+            page.on("requestfailed", lambda r: _offsite(r.url) and offsite.append(r.url))
+            page.on("console", lambda m: m.type in ("warning", "error") and console.append(f"{m.type}: {m.text}"))
+            page.on("response", lambda r: r.status >= 400 and not STREAMLIT_PROBE.search(r.url)
+                    and not_found.append(f"{r.status} {r.url}"))
             # 1. The default page, with nothing set up: bundled LunarLander-v3, training data, v_goal.
-            timings["first_page_interactive_s"] = _first_page(page, expect, server)
+            first = _first_page(page, expect, server, healthy_at[0])
+            timings["first_page_interactive_s"] = first["interactive_s"]
+            timings["first_page_first_text_s"] = first["first_text_s"]
+            timings["first_page_after_server_health_s"] = first["after_server_health_s"]
             _charts_drawn(page, expect)
             sidebar = page.get_by_test_id("stSidebar")
             expect(sidebar.get_by_role("combobox").first).to_have_value("LunarLander-v3")
@@ -242,18 +288,68 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
                 timings[f"page_{name[3:]}_s"] = round(time.perf_counter() - started, 2)
                 expect(page.get_by_test_id("stException")).to_have_count(0)
                 if title == "One trajectory":
-                    _click_the_timeline(page, expect)
+                    _click_the_timeline(page, expect, page.get_by_role("slider").nth(1))  # the Step slider
                 _shot(page, name)
             expect(page.get_by_role("button", name="Video (MP4)")).to_be_visible()
+
+            # 5. One selection across pages: a step chosen by a click on One trajectory is carried by
+            # "Branch from here"; a click on the Counterfactuals timeline chooses the branch step there.
+            _open_page(page, expect, "One trajectory", "One trajectory", "Filmstrip of the critical states")
+            step_slider = page.get_by_role("slider").nth(1)
+            _click_the_timeline(page, expect, step_slider, at=0.5)
+            chosen = int(step_slider.input_value())
+            assert f"step={chosen}" in page.url, page.url
+            page.get_by_role("link", name=re.compile(r"^Branch from step")).click()
+            expect(page.get_by_role("heading", name="Counterfactuals").first).to_be_visible(timeout=60_000)
+            expect(page.get_by_text("Branches to play")).to_be_visible(timeout=60_000)
+            _settled(page, expect)
+            assert _cf_step(page) == chosen
+            before = _cf_step(page)
+            chart = page.get_by_test_id("stVegaLiteChart").first
+            box = chart.bounding_box()
+            page.mouse.click(box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.85)
+            page.wait_for_function(f"() => !window.location.search.includes('step={before}&') &&"
+                                   f" !window.location.search.endsWith('step={before}')", timeout=30_000)
+            _settled(page, expect)
+            clicked = _cf_step(page)
+            assert clicked != before and f"step={clicked}" in page.url, (before, clicked, page.url)
+            _shot(page, "09_counterfactuals_after_a_chart_click")
+
+            # 6. Deep links open the same selection in a new session, on sub-pages too.
+            episode = re.search(r"episode=(\d+)", page.url).group(1)
+            link = f"{server}/trajectory?env=LunarLander-v3&dataset=training&metric=v_goal&episode={episode}&step=7"
+            page.goto(link)
+            expect(page.get_by_role("heading", name="One trajectory").first).to_be_visible(timeout=60_000)
+            expect(page.get_by_text("Filmstrip of the critical states")).to_be_visible(timeout=60_000)
+            _settled(page, expect)
+            expect(page.get_by_role("combobox", name="Trajectory")).to_have_value(re.compile(f"episode {episode} "))
+            expect(page.get_by_role("slider").nth(1)).to_have_value("7")
+            _shot(page, "10_deep_link_one_trajectory")
+            page.goto(link.replace("/trajectory?", "/counterfactuals?").replace("step=7", f"step={clicked}"))
+            expect(page.get_by_text("Branches to play")).to_be_visible(timeout=60_000)
+            _settled(page, expect)
+            expect(page.get_by_role("combobox", name="Trajectory")).to_have_value(re.compile(f"episode {episode} "))
+            assert _cf_step(page) == clicked
+            expect(page.get_by_test_id("stException")).to_have_count(0)
+            _shot(page, "11_deep_link_counterfactuals")
         finally:
             browser.close()
 
-    # 5. A relaunch: a new server process on the same disk cache.
-    with sync_playwright() as pw, running_server(tmp_path / "streamlit2.log", cache_dir) as server:
-        browser = _browser(pw, chromium_path, tmp_path)
+    timings["offsite_requests"] = offsite
+    timings["console_warnings"] = console[:20]
+    assert not offsite, f"requests left 127.0.0.1 (the app must work offline): {offsite}"
+    assert not not_found, not_found  # deep links to sub-pages load; only Streamlit's own probe is a 404
+    assert not [c for c in console if "Conflicting" in c or "WARN" in c], console
+    # 7. A relaunch: a new server process on the same disk cache.
+    with contextlib.ExitStack() as stack:
+        pw = stack.enter_context(sync_playwright())
+        browser = _browser(pw, chromium_path, tmp_path)  # before the server: its start is not in the timings
+        server = stack.enter_context(running_server(tmp_path / "streamlit2.log", cache_dir, healthy_at))
         try:
             page = browser.pages[0] if browser.pages else browser.new_page()
-            timings["first_page_relaunch_s"] = _first_page(page, expect, server)
+            first = _first_page(page, expect, server, healthy_at[0])
+            timings["first_page_relaunch_s"] = first["interactive_s"]
+            timings["first_page_relaunch_after_server_health_s"] = first["after_server_health_s"]
             started = time.perf_counter()
             page.get_by_role("button", name="Start the guided demo").click()
             _video_ready(page, 120_000)

@@ -87,9 +87,9 @@ def importance_timeline(steps: list[dict], critical: list[int], selected: int | 
                                for i, t in enumerate(critical) if t in label_row])
         rows.append(alt.Chart(labels).mark_text(color=PICK_COLOR, fontWeight="bold", fontSize=11).encode(
             x=alt.X("step:Q", scale=x_scale, axis=None),
-            y=alt.Y("row:O", axis=None, scale=alt.Scale(domain=list(range(LABEL_ROWS)))),
+            y=alt.Y("row:O", axis=None, scale=alt.Scale(domain=list(range(max(label_row.values()) + 1)))),
             text="text:N", tooltip=["label", "step"],
-        ).properties(height=14 * LABEL_ROWS, width=TIMELINE_WIDTH))
+        ).properties(height=14 * (max(label_row.values()) + 1), width=TIMELINE_WIDTH))
     for i, (field, title) in enumerate((("delta_q", "ΔQ(s)"), ("radical", "R(s,a)"), ("importance", "I = ΔQ × R"))):
         base = alt.Chart(df).encode(x=alt.X("step:Q", title="step t" if i == 2 else None, scale=x_scale))
         line = base.mark_line(interpolate="step-after", color=TOP_COLOR if field != "importance" else "#2ca02c").encode(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pandas as pd
 import streamlit as st
 
 from dashboard import baselines_view, glossary, state
@@ -49,37 +48,42 @@ COLUMNS = (
     "top_k_success_count", *(("success_range",) if have_ranges else ()), "top_k_success_rate",
     "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
     "chosen_return")
-FORMATS = {"top_k_mean_return": "{:.1f}", "top_k_mean_length": "{:.1f}", "top_k_success_count": "{:.2f}",
-           "spearman_importance_return": "{:.2f}", "spearman_inverse_v_final": "{:.2f}",
-           "top_k_in_lowest_v_final": "{:.0f}", "chosen_episode": "{:.0f}", "chosen_return": "{:.1f}",
-           "paper_top5_mean_return": "{:.2f}", "paper_top5_mean_length": "{:.1f}"}
-table = pd.DataFrame(rows).reindex(columns=list(COLUMNS))
-# Missing figures (the paper has none for this metric, a baseline picks no episode) read "—", not "None".
-styled = table.style.format({c: f for c, f in FORMATS.items() if c in table}, na_rep="—").format(
-    subset=[c for c in table.columns if c not in FORMATS and c != "top_k_success_rate"], na_rep="—")
-table_slot.dataframe(styled, hide_index=True, height=35 * (len(table) + 1) + 3, column_order=COLUMNS,
+# Figures that can be missing (the paper has none for this metric, a baseline explains no episode) are
+# shown as text, "—" when missing: a number column would read "None".
+MAYBE_MISSING = {"paper_top5_mean_return": "{:.2f}", "paper_top5_mean_length": "{:.1f}",
+                 "spearman_importance_return": "{:.2f}", "spearman_inverse_v_final": "{:.2f}",
+                 "top_k_in_lowest_v_final": "{:.0f}", "chosen_episode": "{:.0f}", "chosen_return": "{:.1f}",
+                 "return_range": "{}", "length_range": "{}", "success_range": "{}"}
+
+
+def _shown(value, fmt: str) -> str:
+    return "—" if value is None or (isinstance(value, float) and value != value) else fmt.format(value)
+
+
+table = [{**r, **{c: _shown(r.get(c), f) for c, f in MAYBE_MISSING.items() if c in COLUMNS}} for r in rows]
+table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, column_order=COLUMNS,
     column_config={
         "metric": st.column_config.TextColumn("metric", width="medium"),
-        "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return"),
-        "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length"),
-        "top_k_success_count": st.column_config.NumberColumn(f"top-{k} successes",
+        "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
+        "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
+        "top_k_success_count": st.column_config.NumberColumn(f"top-{k} successes", format="%.2f",
                                                              help="chance gives an expected count: k x the success rate"),
         "top_k_success_rate": st.column_config.ProgressColumn(f"top-{k} success", min_value=0.0, max_value=1.0,
                                                               format="percent"),
         "return_range": st.column_config.TextColumn("return, 5-95%"),
         "length_range": st.column_config.TextColumn("length, 5-95%"),
         "success_range": st.column_config.TextColumn("successes, 5-95%"),
-        "spearman_importance_return": st.column_config.NumberColumn(
+        "spearman_importance_return": st.column_config.TextColumn(
             "ρ(I_tau, return)", help="Spearman(I_tau, return) over the whole dataset. " + glossary.I_TAU),
-        "spearman_inverse_v_final": st.column_config.NumberColumn(
+        "spearman_inverse_v_final": st.column_config.TextColumn(
             "ρ(I_tau, 1/|V_T|)", help="Spearman(I_tau, 1/|V(s_final)|): how much the ranking follows the"
                                       " inverse of the last observation's value"),
-        "top_k_in_lowest_v_final": st.column_config.NumberColumn(
+        "top_k_in_lowest_v_final": st.column_config.TextColumn(
             f"top-{k} in lowest 5% |V_T|", help="how many of the top k have |V(s_final)| in the dataset's lowest 5%"),
-        "chosen_episode": st.column_config.NumberColumn("explained", help="the episode explained: best outcome among the top-k"),
-        "chosen_return": st.column_config.NumberColumn("its return"),
-        "paper_top5_mean_return": st.column_config.NumberColumn("paper: return", help="the paper's top-5 mean return"),
-        "paper_top5_mean_length": st.column_config.NumberColumn("paper: length", help="the paper's top-5 mean length"),
+        "chosen_episode": st.column_config.TextColumn("explained", help="the episode explained: best outcome among the top-k"),
+        "chosen_return": st.column_config.TextColumn("its return"),
+        "paper_top5_mean_return": st.column_config.TextColumn("paper: return", help="the paper's top-5 mean return"),
+        "paper_top5_mean_length": st.column_config.TextColumn("paper: length", help="the paper's top-5 mean length"),
     })
 st.caption("The first two rows are baselines for every top-k figure: **chance**, k episodes drawn at random"
            " (k x the success rate, the dataset's mean return and length), and the **oracle**, the k best"

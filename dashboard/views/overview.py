@@ -5,7 +5,7 @@ from __future__ import annotations
 import pandas as pd
 import streamlit as st
 
-from dashboard import baselines_view, state
+from dashboard import baselines_view, glossary, state
 from xrl_core import explain
 from xrl_core.summary import dataset_summary
 
@@ -52,7 +52,7 @@ links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline
 links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
 links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
-st.markdown(f"**Top {sel.top_k} by importance**")
+st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
 top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
                      "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
