@@ -506,6 +506,9 @@ def test_no_raw_json_and_no_constant_sample_column(lander_assets):
     goto(at, "counterfactuals")
     at.button(key="cf_generate").click().run()
     assert "sample" not in list(ok(at).dataframe[0].proto.column_order)
+    at.radio(key="dataset_source").set_value("frozen").run()
+    goto(at, "ranking")
+    assert "training timestep" not in list(ok(at).dataframe[0].proto.column_order)  # all "frozen policy"
 
 
 # -- the guided demo ---------------------------------------------------------------------------------

@@ -101,7 +101,7 @@ with tab_agent:
 with tab_dataset:
     d_upload = st.file_uploader(f"Dataset for {env_id} (.parquet, at most {state.DATASET_UPLOAD_LIMIT_MB} MB)",
                                 type=["parquet"], key="byo_dataset", max_upload_size=state.DATASET_UPLOAD_LIMIT_MB,
-                                help="An xrl dataset: one row per episode, written by `xrl collect` or by this page.")
+                                help="An xrl dataset: one row per episode, written by xrl or collected on this page.")
     own_agent = st.session_state.get("byo_agents", {}).get(env_id)
     agent_choices = ["bundled"] + (["uploaded"] if own_agent else [])
     which = st.radio("Explain it with", agent_choices, horizontal=True, key="byo_dataset_agent",

@@ -54,7 +54,7 @@ with left:
     if mode == "a critical state":
         step = st.selectbox(
             "Critical state", critical, key="cf_critical",
-            on_change=lambda: state.set_chosen_step(st.session_state["cf_critical"]),
+            on_change=lambda: state.set_chosen_step(st.session_state["cf_critical"]), help=glossary.I,
             format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {steps.importance[t]:.4g} · "
                                   f"the agent chose '{step_rows[t]['action']}'",
         )

@@ -58,6 +58,9 @@ top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{
                      "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]])
+if top["recorded at"].nunique() == 1:  # one value for every row (the frozen policy, say): said once, not per row
+    st.caption(f"All recorded at: {top['recorded at'].iloc[0]}.")
+    top = top.drop(columns="recorded at")
 st.table(top, hide_index=True)
 
 st.markdown(f"**The top {sel.top_k} against chance and the oracle**")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import state
+from dashboard import glossary, state
 from xrl_core import explain
 
 st.title("Ranked trajectories")
@@ -19,12 +19,14 @@ table = [{**r, "training timestep": explain.frozen_label(r["collected_at_timeste
           "paper's pick": r["episode_id"] == ctx.pick["episode_id"]} for r in rows]
 event = st.dataframe(
     table, hide_index=True, key="ranking_table", on_select="rerun", selection_mode="single-row",
-    column_order=("rank", "episode_id", "importance", "return", "length", "success", "outcome",
-                  "training timestep", "paper's pick"),
+    # A column that holds one value for every row (all from the frozen policy, say) says nothing.
+    column_order=[c for c in ("rank", "episode_id", "importance", "return", "length", "success", "outcome",
+                              "training timestep", "paper's pick")
+                  if c not in ("training timestep", "success") or len({r[c] for r in table}) > 1],
     column_config={
         "rank": st.column_config.NumberColumn("rank", help="1 = most important"),
         "episode_id": st.column_config.NumberColumn("episode"),
-        "importance": st.column_config.NumberColumn("importance I_tau", format="%.4g"),
+        "importance": st.column_config.NumberColumn("importance I_tau", format="%.4g", help=glossary.I_TAU),
         "return": st.column_config.NumberColumn(format="%.1f"),
         "success": st.column_config.CheckboxColumn(),
         "training timestep": st.column_config.TextColumn(help="training timestep at which the episode started"),
