@@ -369,6 +369,14 @@ def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
     return explain.runnable_q_estimators(algorithm, dataset.total_steps)
 
 
+def _forget_episode() -> None:
+    """Another env or dataset: its episode ids are others, so the episode and step chosen go."""
+    for key in ("chosen_episode", "chosen_step", "_url_episode"):
+        st.session_state.pop(key, None)
+    for param in ("episode", "step"):
+        _write_url(param, None)
+
+
 def sidebar() -> Selection:
     """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
     sb = st.sidebar
@@ -382,10 +390,10 @@ def sidebar() -> Selection:
         st.session_state.setdefault(key, default)
     for problem in st.session_state.pop("_url_problems", []):
         sb.warning(problem, icon=":material/link_off:")
-    sb.selectbox("Environment", envs, key="env",
+    sb.selectbox("Environment", envs, key="env", on_change=_forget_episode,
                  help="The Gymnasium environment; each has a bundled agent and datasets.")
     env_id = st.session_state["env"]
-    sb.radio("Dataset", SOURCES, format_func=SOURCE_LABELS.get, key="dataset_source",
+    sb.radio("Dataset", SOURCES, format_func=SOURCE_LABELS.get, key="dataset_source", on_change=_forget_episode,
              help="Episodes recorded while the agent learned (good and bad behaviour), the final agent's episodes,"
                   " or a dataset you collected or uploaded.")
     sb.selectbox("Metric (radical term R)", names, key="metric",

@@ -453,6 +453,22 @@ def test_a_link_to_a_name_the_app_does_not_know_is_a_warning_not_a_traceback(lan
     assert any("no_such_metric" in w.value for w in at.sidebar.warning)
 
 
+def test_the_overview_links_open_the_paper_s_pick_and_another_dataset_forgets_the_episode(lander_assets):
+    at = ok(goto(app().run(), "trajectory"))
+    pick = at.selectbox(key="traj_episode").value
+    import re
+
+    ids = [int(re.search(r"episode (\d+)", o).group(1)) for o in at.selectbox(key="traj_episode").options]
+    other = next(i for i in ids if i != pick)
+    at.selectbox(key="traj_episode").set_value(other).run()
+    assert ok(at).query_params["episode"] == str(other)
+    goto(at, "overview")
+    link = next(p for p in ok(at).get("page_link") if p.proto.label == "See its importance timeline")
+    assert f"episode={pick}" in link.proto.query_string
+    at.radio(key="dataset_source").set_value("frozen").run()
+    assert "episode" not in ok(at).query_params and "step" not in at.query_params
+
+
 def test_branch_from_here_carries_the_chosen_step(lander_assets):
     at = ok(goto(app().run(), "trajectory"))
     episode = at.selectbox(key="traj_episode").value

@@ -48,8 +48,12 @@ st.markdown(
     f"{pick['outcome']}{' (success)' if pick['success'] else ''}, from {pick['source']}."
 )
 links = st.columns(3)
-links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:")
-links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
+to_pick = state.link_params(episode=pick["episode_id"])  # this episode, whichever was chosen before
+to_pick.pop("step", None)
+links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:",
+                   query_params=to_pick)
+links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:",
+                   query_params=to_pick)
 links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
 st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
