@@ -173,6 +173,22 @@ def _cf_step(page) -> int:
     return int(page.get_by_role("slider", name="Step").first.input_value())
 
 
+def _wait_for_cf_step_change(page, expect, before: int, timeout_s: float = 30.0) -> int:
+    """The branch step once it differs from ``before``: the widget shown may switch between the
+    critical-state picker and the step slider, so no single locator can be awaited."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _settled(page, expect)
+        try:
+            step = _cf_step(page)
+        except (AttributeError, ValueError):  # a widget between two renders
+            step = before
+        if step != before:
+            return step
+        page.wait_for_timeout(200)  # polling a condition, not waiting for content to appear
+    raise AssertionError(f"the branch step stayed {before} after a click on the timeline")
+
+
 def _offsite(url: str) -> bool:
     from urllib.parse import urlparse
 
@@ -308,10 +324,7 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
             chart = page.get_by_test_id("stVegaLiteChart").first
             box = chart.bounding_box()
             page.mouse.click(box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.85)
-            page.wait_for_function(f"() => !window.location.search.includes('step={before}&') &&"
-                                   f" !window.location.search.endsWith('step={before}')", timeout=30_000)
-            _settled(page, expect)
-            clicked = _cf_step(page)
+            clicked = _wait_for_cf_step_change(page, expect, before)
             assert clicked != before and f"step={clicked}" in page.url, (before, clicked, page.url)
             _shot(page, "09_counterfactuals_after_a_chart_click")
 
