@@ -13,7 +13,8 @@ st.title("Know your trajectory")
 st.markdown(
     "Which of an agent's episodes best shows what it learned, which moment in it mattered most, and what "
     "would have happened had it acted otherwise? Scores every state by **I(s,a) = ΔQ(s) × R(s,a)**, ranks whole "
-    "trajectories by their mean, and replays the alternatives."
+    "trajectories by their mean, and replays the alternatives.",
+    help=f"{glossary.DELTA_Q}\n\n{glossary.R}\n\n{glossary.I}\n\n{glossary.I_TAU}",
 )
 
 with st.container(border=True):

@@ -11,7 +11,7 @@ st.title("Ranked trajectories")
 ctx = state.load_ranking()
 sel = ctx.selection
 st.caption(f"{len(ctx.rows)} episodes of {ctx.spec.id}, ranked by I_tau under **{ctx.choice.label}** "
-           f"({ctx.choice.q_estimator} Q). Click a column header to sort; select a row to open it.")
+           f"({ctx.choice.q_estimator} Q). Click a column header to sort; select a row to open it.", help=glossary.I_TAU)
 
 show_top = st.toggle(f"Only the top {sel.top_k}", value=False, key="ranking_top_only")
 rows = ctx.rows[: sel.top_k] if show_top else ctx.rows
