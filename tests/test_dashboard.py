@@ -150,6 +150,12 @@ def test_only_q_estimators_that_can_run_are_offered(lander_assets, monkeypatch):
     assert at.selectbox(key="q_estimator").options == ["tabular"]
 
 
+def test_runnable_q_estimators_say_why_the_others_cannot_run():
+    assert explain.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None}
+    why = explain.runnable_q_estimators("PPO", explain.LOOKAHEAD_STEP_LIMIT + 1)
+    assert why["tabular"] is None and "DQN" in why["native"] and "limit" in why["lookahead"]
+
+
 def test_core_messages_name_no_command_line_flags_in_the_app():
     from dashboard.state import ui_message
 
