@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import baselines_view, state
+from dashboard import baselines_view, glossary, state
 from xrl_core import charts
 
 st.title("Metric comparison")
@@ -42,12 +42,26 @@ if have_ranges:
                                ("success_count", "success_range")):
             r = intervals.range_of(label, figure)
             row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
-table_slot.dataframe(rows, hide_index=True, height=36 * (len(rows) + 1) + 4, column_order=(
+COLUMNS = (
     "metric", "top_k_mean_return", *(("return_range",) if have_ranges else ()), "paper_top5_mean_return",
     "top_k_mean_length", *(("length_range",) if have_ranges else ()), "paper_top5_mean_length",
     "top_k_success_count", *(("success_range",) if have_ranges else ()), "top_k_success_rate",
     "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
-    "chosen_return"),
+    "chosen_return")
+# Figures that can be missing (the paper has none for this metric, a baseline explains no episode) are
+# shown as text, "—" when missing: a number column would read "None".
+MAYBE_MISSING = {"paper_top5_mean_return": "{:.2f}", "paper_top5_mean_length": "{:.1f}",
+                 "spearman_importance_return": "{:.2f}", "spearman_inverse_v_final": "{:.2f}",
+                 "top_k_in_lowest_v_final": "{:.0f}", "chosen_episode": "{:.0f}", "chosen_return": "{:.1f}",
+                 "return_range": "{}", "length_range": "{}", "success_range": "{}"}
+
+
+def _shown(value, fmt: str) -> str:
+    return "—" if value is None or (isinstance(value, float) and value != value) else fmt.format(value)
+
+
+table = [{**r, **{c: _shown(r.get(c), f) for c, f in MAYBE_MISSING.items() if c in COLUMNS}} for r in rows]
+table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, column_order=COLUMNS,
     column_config={
         "metric": st.column_config.TextColumn("metric", width="medium"),
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
@@ -59,17 +73,17 @@ table_slot.dataframe(rows, hide_index=True, height=36 * (len(rows) + 1) + 4, col
         "return_range": st.column_config.TextColumn("return, 5-95%"),
         "length_range": st.column_config.TextColumn("length, 5-95%"),
         "success_range": st.column_config.TextColumn("successes, 5-95%"),
-        "spearman_importance_return": st.column_config.NumberColumn("Spearman", format="%.2f",
-                                                                    help="Spearman(I_tau, return) over the whole dataset"),
-        "spearman_inverse_v_final": st.column_config.NumberColumn(
-            "ρ(I, 1/|V_T|)", format="%.2f", help="Spearman(I_tau, 1/|V(s_final)|): how much the ranking follows the"
-                                                 " inverse of the last observation's value"),
-        "top_k_in_lowest_v_final": st.column_config.NumberColumn(
+        "spearman_importance_return": st.column_config.TextColumn(
+            "ρ(I_tau, return)", help="Spearman(I_tau, return) over the whole dataset. " + glossary.I_TAU),
+        "spearman_inverse_v_final": st.column_config.TextColumn(
+            "ρ(I_tau, 1/|V_T|)", help="Spearman(I_tau, 1/|V(s_final)|): how much the ranking follows the"
+                                      " inverse of the last observation's value"),
+        "top_k_in_lowest_v_final": st.column_config.TextColumn(
             f"top-{k} in lowest 5% |V_T|", help="how many of the top k have |V(s_final)| in the dataset's lowest 5%"),
-        "chosen_episode": st.column_config.NumberColumn("explained", help="the episode explained: best outcome among the top-k"),
-        "chosen_return": st.column_config.NumberColumn("its return", format="%.1f"),
-        "paper_top5_mean_return": st.column_config.NumberColumn("paper: return", format="%.2f", help="the paper's top-5 mean return"),
-        "paper_top5_mean_length": st.column_config.NumberColumn("paper: length", format="%.1f", help="the paper's top-5 mean length"),
+        "chosen_episode": st.column_config.TextColumn("explained", help="the episode explained: best outcome among the top-k"),
+        "chosen_return": st.column_config.TextColumn("its return"),
+        "paper_top5_mean_return": st.column_config.TextColumn("paper: return", help="the paper's top-5 mean return"),
+        "paper_top5_mean_length": st.column_config.TextColumn("paper: length", help="the paper's top-5 mean length"),
     })
 st.caption("The first two rows are baselines for every top-k figure: **chance**, k episodes drawn at random"
            " (k x the success rate, the dataset's mean return and length), and the **oracle**, the k best"
@@ -97,6 +111,6 @@ picks = comparison.picks()
 st.subheader("Which trajectories each metric picks")
 st.caption(f"Every episode's return, one row per metric: blue are its top {k}, orange the one it explains.")
 st.altair_chart(charts.metric_picks(picks, k), width="stretch")
-st.subheader("Trajectory importance against return")
+st.subheader("Trajectory importance against return", help=glossary.I_TAU)
 st.caption("One panel per metric (each with its own I_tau scale).")
 st.altair_chart(charts.importance_vs_return(picks), width="content")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pandas as pd
 import streamlit as st
 
-from dashboard import baselines_view, state
+from dashboard import baselines_view, glossary, state
 from xrl_core import explain
 from xrl_core.summary import dataset_summary
 
@@ -13,7 +13,8 @@ st.title("Know your trajectory")
 st.markdown(
     "Which of an agent's episodes best shows what it learned, which moment in it mattered most, and what "
     "would have happened had it acted otherwise? Scores every state by **I(s,a) = ΔQ(s) × R(s,a)**, ranks whole "
-    "trajectories by their mean, and replays the alternatives."
+    "trajectories by their mean, and replays the alternatives.",
+    help=f"{glossary.DELTA_Q}\n\n{glossary.R}\n\n{glossary.I}\n\n{glossary.I_TAU}",
 )
 
 with st.container(border=True):
@@ -48,16 +49,23 @@ st.markdown(
     f"{pick['outcome']}{' (success)' if pick['success'] else ''}, from {pick['source']}."
 )
 links = st.columns(3)
-links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:")
-links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
+to_pick = state.link_params(episode=pick["episode_id"])  # this episode, whichever was chosen before
+to_pick.pop("step", None)
+links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:",
+                   query_params=to_pick)
+links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:",
+                   query_params=to_pick)
 links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
-st.markdown(f"**Top {sel.top_k} by importance**")
+st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
 top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
-                     "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "",
+                     "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]])
+if top["recorded at"].nunique() == 1:  # one value for every row (the frozen policy, say): said once, not per row
+    st.caption(f"All recorded at: {top['recorded at'].iloc[0]}.")
+    top = top.drop(columns="recorded at")
 st.table(top, hide_index=True)
 
 st.markdown(f"**The top {sel.top_k} against chance and the oracle**")
@@ -106,9 +114,12 @@ with st.expander("How the scores are made"):
         "o_T-1, the last state the critic learned, or a constant: the dataset's median |V(o_T)| over successes, "
         "which ranks like mean ΔQ·|V|).\n"
         "- **I_tau** is the mean of ΔQ × R over the trajectory's steps; trajectories are ranked by it.\n"
+        "- **Regret** (on the Counterfactuals page): the original's return minus the mean return of the"
+        " alternatives forced at a step; positive when the agent's own choice did better.\n"
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
-    st.json(ctx.record, expanded=False)
+    st.markdown("**What these scores were computed from**")
+    st.dataframe(explain.record_rows(ctx.record), hide_index=True, width="stretch")
 
 # The ranking may have come from the disk cache without the agent; load it now for the next page.
 state.warm_up(sel)
