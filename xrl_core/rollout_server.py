@@ -200,19 +200,25 @@ class RolloutServer:
             _write_all(self.go[slot], self.codec.pack_action(action))
         out = {}
         size = self.codec.result.size
-        for slot in actions:
-            ready, _, _ = select.select([self.done[slot]], [], [], ANSWER_TIMEOUT_S)
-            data = _read_exact(self.done[slot], size) if ready else None
-            if data is None:
-                self.live.discard(slot)
-                raise RuntimeError(f"rollout slot {slot} stopped answering")
-            reward, terminated, truncated, error, *obs = self.codec.result.unpack(data)
-            if error:
-                self.live.discard(slot)
-                raise RuntimeError(f"the env raised an error while stepping the branch in slot {slot}")
-            out[slot] = (np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated))
-            if terminated or truncated:
-                self.live.discard(slot)
+        waiting = {self.done[slot]: slot for slot in actions}
+        while waiting:  # one select over every slot still stepping: fewer system calls than one per slot
+            ready, _, _ = select.select(list(waiting), [], [], ANSWER_TIMEOUT_S)
+            if not ready:
+                self.live.difference_update(waiting.values())
+                raise RuntimeError(f"rollout slots {sorted(waiting.values())[:5]} stopped answering")
+            for fd in ready:
+                slot = waiting.pop(fd)
+                data = _read_exact(fd, size)
+                if data is None:
+                    self.live.discard(slot)
+                    raise RuntimeError(f"rollout slot {slot} stopped answering")
+                reward, terminated, truncated, error, *obs = self.codec.result.unpack(data)
+                if error:
+                    self.live.discard(slot)
+                    raise RuntimeError(f"the env raised an error while stepping the branch in slot {slot}")
+                out[slot] = (np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated))
+                if terminated or truncated:
+                    self.live.discard(slot)
         return out
 
     def close(self) -> None:
