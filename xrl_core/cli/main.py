@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "xrl_core.cli.explain_cmd",
     "xrl_core.cli.render_cmd",
     "xrl_core.cli.report_cmd",
+    "xrl_core.cli.fidelity_cmd",
 ]
 
 

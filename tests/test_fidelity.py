@@ -1,0 +1,264 @@
+"""Fidelity of importance metrics: the maths on hand-made arrays, then small real runs.
+
+The real runs use the tiny PPO of conftest.tiny_run and a handful of episodes, so the file stays
+well under a minute; timings are never asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from xrl_core import fidelity as fid
+from xrl_core.errors import DatasetError, InvalidParameterError, ReplayMismatchError, UnknownNameError
+
+
+# -- the maths -------------------------------------------------------------------------------------
+def test_window_size_is_the_ceiling_of_the_share_and_at_least_one_step():
+    assert fid.window_size(30, 0.1) == 3  # 0.1 * 30 is 3.0000000000000004 in floating point
+    assert fid.window_size(31, 0.1) == 4
+    assert fid.window_size(5, 0.1) == 1
+    assert fid.window_size(7, 1.0) == 7
+    assert fid.min_episode_length(0.1) == 10
+    assert fid.min_episode_length(1.0) == 2
+    for bad in (0, -0.1, 1.5, float("nan"), "x"):
+        with pytest.raises(InvalidParameterError, match=r"\(0, 1\]"):
+            fid.window_size(10, bad)
+
+
+def test_critical_window_is_the_longest_run_among_the_top_steps():
+    imp = np.array([0, 9, 0, 5, 6, 7, 0, 0, 8, 0], float)
+    # Top 50 %: steps 1, 3, 4, 5, 8; runs [1], [3..5], [8]; the longest is 3..5.
+    assert fid.critical_window(imp, 0.5) == (3, 5)
+    # Top 10 %: step 1 alone.
+    assert fid.critical_window(imp, 0.1) == (1, 1)
+    # Equal lengths: the run of larger total importance wins, then the earlier one.
+    assert fid.longest_run([1, 2, 6, 7], np.array([0, 1, 1, 0, 0, 0, 5, 5])) == (6, 7)
+    assert fid.longest_run([1, 2, 6, 7], np.ones(8)) == (1, 2)
+    # Ties in importance go to the earlier step, as TrajectoryScore.critical_steps orders them.
+    assert list(fid.top_steps(np.array([1, 3, 3, 2]), 3)) == [1, 2, 3]
+
+
+def test_least_important_and_random_windows_have_the_given_length():
+    imp = np.array([5, 4, 0, 1, 0, 3, 9], float)
+    assert fid.least_important_window(imp, 3) == (2, 4)
+    assert fid.least_important_window(np.zeros(5), 2) == (0, 1)  # ties: the earliest
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        t0, t1 = fid.random_window(7, 3, rng)
+        assert 0 <= t0 and t1 == t0 + 2 and t1 <= 6
+    with pytest.raises(InvalidParameterError):
+        fid.least_important_window(imp, 8)
+
+
+def test_fidelity_score_follows_the_formula():
+    # l/L = 10/100, |R' - R| / R_range = 50 / 200
+    s = fid.fidelity_score(10, 100, 100.0, 50.0, 200.0)
+    assert s == pytest.approx(math.log(0.1) - math.log(0.25 + 1e-12))
+    # No change at all: the score is as bad as it gets for that length (log 1e-12).
+    assert fid.fidelity_score(10, 100, 7.0, 7.0, 200.0) == pytest.approx(math.log(0.1) - math.log(1e-12))
+    # Vectorized, and a bigger change scores lower (better).
+    a, b = fid.fidelity_score([5, 5], [50, 50], [0, 0], [10, 100], 100.0)
+    assert b < a
+    assert fid.return_range(np.array([3.0, 3.0])) == 1.0 and fid.return_range(np.array([-2.0, 8.0])) == 10.0
+    with pytest.raises(InvalidParameterError):
+        fid.fidelity_score(0, 10, 0, 1, 1)
+
+
+def test_intervals_bootstrap_and_wilson():
+    iv = fid.bootstrap_mean(np.full(20, 3.0), n_boot=100, seed=1)
+    assert (iv.mean, iv.low, iv.high, iv.n) == (3.0, 3.0, 3.0, 20)
+    x = np.arange(50, dtype=float)
+    a, b = fid.bootstrap_mean(x, n_boot=500, seed=2), fid.bootstrap_mean(x, n_boot=500, seed=2)
+    assert a == b and a.low < a.mean == 24.5 < a.high
+    assert fid.bootstrap_mean([], 10).mean is None
+    w = fid.wilson_interval(5, 10)
+    assert w.mean == 0.5 and w.low == pytest.approx(0.2366, abs=1e-4) and w.high == pytest.approx(0.7634, abs=1e-4)
+    assert fid.wilson_interval(0, 0).n == 0
+
+
+def test_deletion_counts_and_the_area_between_curves():
+    assert [fid.deletion_count(100, f) for f in fid.DELETION_FRACTIONS] == [0, 5, 10, 20, 40]
+    fr = [0.0, 0.1, 0.2]
+    # metric minus random: 0, 0.2, 0.4 -> trapezoids 0.01 + 0.03
+    assert fid.curve_area(fr, [0.0, 0.3, 0.5], [0.0, 0.1, 0.1]) == pytest.approx(0.04)
+    both = fid.curve_area(fr, np.array([[0, 0.3, 0.5], [0, 0, 0]]), np.zeros((2, 3)))
+    assert both.shape == (2,) and both[1] == 0
+
+
+def test_ranking_baselines_against_chance_and_oracle():
+    importance = np.array([5.0, 4.0, 3.0, 2.0, 1.0])
+    returns = np.array([-10.0, 250.0, 220.0, 300.0, 0.0])
+    lengths = np.array([100, 200, 300, 150, 90])
+    success = returns >= 200
+    ids = np.arange(5)
+    b = fid.ranking_baselines(importance, returns, lengths, success, ids, 2, shorter_is_better=False)
+    assert (b["top_k_successes"], b["oracle_successes"]) == (1, 2)
+    assert b["chance_successes"] == pytest.approx(2 * 0.6)
+    # Shorter is better: the oracle takes the two shortest episodes (90 and 100 steps), neither a success here.
+    s = fid.ranking_baselines(importance, returns, lengths, success, ids, 2, shorter_is_better=True)
+    assert s["oracle_successes"] == 0 and s["oracle_by"] == "length"
+
+
+def test_config_and_metric_names_are_checked():
+    with pytest.raises(InvalidParameterError, match="--episodes"):
+        fid.FidelityConfig(episodes=0).validate()
+    with pytest.raises(InvalidParameterError, match="--frac"):
+        fid.FidelityConfig(frac=1.5).validate()
+    with pytest.raises(InvalidParameterError, match="fractions"):
+        fid.FidelityConfig(fractions=(0.1, 0.2)).validate()
+    with pytest.raises(UnknownNameError, match="Valid names"):
+        fid.parse_metrics("v_goal,nope")
+    assert [m.label for m in fid.parse_metrics("v_goal, classic,v_goal")] == ["v_goal", "classic"]
+    assert len(fid.parse_metrics("all")) == 11
+
+
+def test_verdict_sentences_follow_the_intervals():
+    def summary(low, high, least_low):
+        iv = {"mean": 0.0, "low": low, "high": high, "n": 10}
+        return {"window": {"vs_random": {"difference": iv, "beats": 0.7},
+                           "vs_least": {"difference": {**iv, "low": least_low}, "beats": 0.8},
+                           "change": {"metric": {"mean": 0.3}, "random": {"mean": 0.1}}}}
+
+    assert "are ones that matter" in fid.verdict("v_goal", summary(0.1, 0.5, 0.2))
+    assert "not clearly more than its least-important" in fid.verdict("v_goal", summary(0.1, 0.5, -0.2))
+    assert "not the ones that matter" in fid.verdict("v_goal", summary(-0.5, -0.1, -0.2))
+    assert "no evidence" in fid.verdict("v_goal", summary(-0.1, 0.1, 0.0))
+
+
+# -- small real runs -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lander(tiny_run):
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+
+    run = tiny_run("LunarLander-v3")
+    return load_agent(run.agent_path, "LunarLander-v3"), load_dataset(run.training_dataset, env_id="LunarLander-v3")
+
+
+SMALL = fid.FidelityConfig(episodes=3, seed=3, top_k=2, top_m=2, n_boot=200)
+
+
+@pytest.fixture(scope="module")
+def small_run(lander):
+    agent, ds = lander
+    return fid.run_fidelity(agent, ds, "v_goal,classic", SMALL, workers=1)
+
+
+def _comparable(records):
+    return [{k: (np.asarray(v).tolist() if k == "actions" else v) for k, v in r.items()} for r in records]
+
+
+def test_same_seed_same_records_and_any_worker_count(lander, small_run):
+    agent, ds = lander
+    again = fid.run_fidelity(agent, ds, "v_goal,classic", SMALL, workers=2)
+    assert _comparable(small_run.records) == _comparable(again.records)
+    assert json.dumps(small_run.metrics, sort_keys=True) == json.dumps(again.metrics, sort_keys=True)
+    other = fid.run_fidelity(agent, ds, "v_goal", fid.FidelityConfig(**{**SMALL.to_dict(), "seed": 4,
+                                                                          "tests": ("window",)}), workers=1)
+    assert other.episodes != small_run.episodes or _comparable(other.records) != _comparable(
+        [r for r in small_run.records if r["test"] == "window" and r["metric"] == "v_goal"])
+
+
+def test_records_describe_every_perturbation(small_run):
+    res = small_run
+    assert len(res.episodes) == 3 and set(res.metrics) == {"v_goal", "classic"}
+    tests = {r["test"] for r in res.records}
+    assert tests == {"window", "deletion", "worse_rate"}
+    for r in res.records:
+        assert r["forced_steps"] == sorted(r["forced_steps"]) and r["forced_steps"][0] == r["branch_step"]
+        # The perturbed episode starts with the recorded prefix and takes the forced actions where forced.
+        acts = np.asarray(r["actions"])
+        for s, k in zip(r["forced_steps"], r["forced_actions"]):
+            if s < len(acts):
+                assert int(acts[s]) == k
+        if r["test"] == "window":
+            assert r["t1"] - r["t0"] + 1 == r["window_length"] == len(r["forced_steps"])
+    windows = [r for r in res.records if r["test"] == "window" and r["metric"] == "v_goal"]
+    assert {r["condition"] for r in windows} == set(fid.WINDOW_CONDITIONS)
+    by_ep = {}
+    for r in windows:
+        by_ep.setdefault(r["episode_id"], set()).add(r["window_length"])
+    assert all(len(v) == 1 for v in by_ep.values())  # controls have the metric window's length
+    m = res.metrics["v_goal"]
+    assert m["window"]["score"]["metric"]["n"] == 3
+    assert len(m["deletion"]["metric"]) == len(fid.DELETION_FRACTIONS) and m["deletion"]["metric"][0]["mean"] == 0
+    assert set(m["worse_rate"]) == set(fid.WORSE_CONDITIONS)
+    assert m["ranking"]["k"] == 2 and isinstance(m["verdict"], str) and m["verdict"].startswith("On this data")
+
+
+def test_recorded_perturbed_episodes_replay_to_their_return(small_run, tmp_path):
+    path = small_run.write_records(tmp_path / "fidelity.parquet")
+    rows, meta = fid.read_records(path)
+    assert meta["env_id"] == "LunarLander-v3" and len(rows) == len(small_run.records)
+    picks = [r for r in rows if r["test"] == "window"][:2] + [r for r in rows if r["test"] == "deletion"][:1]
+    for r in picks:
+        out = fid.replay_record(r, "LunarLander-v3")
+        assert out["return"] == r["perturbed_return"] and out["length"] == r["perturbed_length"]
+    tampered = {**picks[0], "perturbed_return": picks[0]["perturbed_return"] + 1}
+    with pytest.raises(ReplayMismatchError):
+        fid.replay_record(tampered, "LunarLander-v3")
+    with pytest.raises(DatasetError):
+        fid.read_records(tmp_path / "missing.parquet")
+
+
+def test_too_short_episodes_are_refused_before_any_rollout(lander):
+    agent, ds = lander
+    longest = max(t.length for t in ds.trajectories)
+    cfg = fid.FidelityConfig(frac=1.0 / (longest + 5), episodes=2)
+    with pytest.raises(DatasetError, match="long enough"):
+        fid.run_fidelity(agent, ds, "v_goal", cfg)
+
+
+def test_stored_results_are_verified_by_key(small_run, tmp_path, monkeypatch):
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
+    key = fid.result_key(small_run.agent_sha256, small_run.dataset["content_key"], ["v_goal", "classic"], SMALL, None)
+    assert fid.stored_result(key) is None
+    fid.store_result(small_run, key)
+    d = fid.stored_result(key, small_run.agent_sha256, small_run.dataset["content_key"])
+    assert d["metrics"]["v_goal"]["verdict"] == small_run.metrics["v_goal"]["verdict"] and d["key"] == key
+    assert fid.stored_result(key, "another agent") is None
+    # A file under the key whose content answers another key is not served.
+    other = fid.result_key("x", "y", ["v_goal"], SMALL, None)
+    (tmp_path / "cache" / "fidelity" / f"{other}.json").write_text(json.dumps({**d, "key": key}))
+    assert fid.stored_result(other) is None
+
+
+# -- the command line ------------------------------------------------------------------------------
+def _cli(args, capsys):
+    from xrl_core.cli.main import main
+
+    code = main(args)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--frac", "0"], "(0, 1]"),
+    (["--frac", "1.5"], "(0, 1]"),
+    (["--episodes", "0"], "--episodes"),
+    (["--metrics", "v_goal,nope"], "unknown metric"),
+    (["--frac", "0.0001"], "long enough"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(extra, message, lander, tmp_path, capsys, tiny_run):
+    run = tiny_run("LunarLander-v3")
+    args = ["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
+            str(run.training_dataset), "--metrics", "v_goal"] + extra
+    code, out, err = _cli(args, capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1 and out == ""
+
+
+def test_cli_json_and_records(tiny_run, tmp_path, capsys):
+    run = tiny_run("LunarLander-v3")
+    out_file = tmp_path / "f.parquet"
+    code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
+                           str(run.training_dataset), "--metrics", "v_goal", "--episodes", "2", "--tests", "window",
+                           "--json", "--out", str(out_file), "--workers", "1"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["env_id"] == "LunarLander-v3" and "v_goal" in d["metrics"] and d["records_file"] == str(out_file)
+    rows, _ = fid.read_records(out_file)
+    assert len(rows) == 2 * 3

@@ -1,0 +1,154 @@
+"""``xrl fidelity``: does an importance metric point at the steps that matter? (xrl_core.fidelity)"""
+
+from __future__ import annotations
+
+import sys
+
+from xrl_core.cli.common import (
+    add_env_options,
+    add_json_option,
+    add_metric_options,
+    load_agent_arg,
+    load_dataset_arg,
+    print_json,
+    progress_bar,
+)
+
+
+def register(sub) -> None:
+    from xrl_core.fidelity import DEFAULT_EPISODES, DEFAULT_FRAC, TESTS
+
+    p = sub.add_parser(
+        "fidelity",
+        help="test whether a metric's critical steps matter: randomize them and compare with controls",
+        description="For each metric: randomize the actions of its critical window (the longest run among the"
+        " top --frac of steps by importance) and let the policy play on; compare the change of return with a"
+        " window at a random position and the least-important window of the same length (fidelity score, lower"
+        " is better), the deletion curve, the counterfactual worse-rate and the ranking's top-k against chance"
+        " and oracle. See docs/FIDELITY.md.",
+    )
+    add_env_options(p)
+    p.add_argument("--metrics", required=True, metavar="M1,M2",
+                   help="metrics to test, e.g. v_goal,classic,kl:gaussian, or all (every metric, kl per reference)")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, metavar="N",
+                   help=f"episodes to test, a seeded sample when the dataset has more (default {DEFAULT_EPISODES})")
+    p.add_argument("--frac", type=float, default=DEFAULT_FRAC, metavar="F",
+                   help=f"share of an episode's steps that make its critical window, in (0, 1] (default {DEFAULT_FRAC})")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sample, windows and random actions")
+    _add_policy(p)
+    add_metric_options(p, metric=False)
+    p.add_argument("--tests", default=",".join(TESTS), metavar="T1,T2",
+                   help=f"which tests to run (default all: {','.join(TESTS)})")
+    p.add_argument("--top-k", type=int, default=5, metavar="K", help="top-k trajectories for the worse-rate and ranking")
+    p.add_argument("--top-m", type=int, default=5, metavar="M", help="critical steps per trajectory for the worse-rate")
+    p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
+    p.add_argument("--out", metavar="F.parquet", help="write every perturbed rollout (replayable) to this Parquet file")
+    add_json_option(p)
+    p.set_defaults(func=cmd_fidelity)
+
+
+def _add_policy(p) -> None:
+    try:
+        from xrl_core.cli.common import add_policy_option
+    except ImportError:  # pragma: no cover - before the shared option exists
+        p.add_argument("--policy", metavar="episode|final|ZIP",
+                       help="who plays after a perturbation: the policy that played the episode (episode, the"
+                            " default where the dataset has checkpoints), the final agent (final), or an agent zip")
+        return
+    add_policy_option(p)
+
+
+def _config(args):
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.fidelity import FidelityConfig
+
+    tests = tuple(t.strip() for t in args.tests.split(",") if t.strip())
+    if args.workers is not None and args.workers < 1:
+        raise InvalidParameterError(f"--workers must be at least 1; got {args.workers}")
+    return FidelityConfig(frac=args.frac, episodes=args.episodes, seed=args.seed, top_k=args.top_k,
+                          top_m=args.top_m, tests=tests).validate()
+
+
+def cmd_fidelity(args) -> int:
+    from xrl_core.errors import UnsupportedFormatError
+    from xrl_core.fidelity import check_inputs, run_fidelity
+    from xrl_core.io import check_writable
+    from xrl_core.metrics import Q_ESTIMATORS
+    from xrl_core.metrics.params import parse_assignments
+
+    # Every input a user can get wrong fails here, with one line, before an agent is loaded or a rollout played.
+    config = _config(args)
+    Q_ESTIMATORS[args.q_estimator]
+    q_params = parse_assignments(args.q_param, "--q-param")
+    if args.out:
+        if not args.out.endswith(".parquet"):
+            raise UnsupportedFormatError(f"--out {args.out}: the records are written as Parquet; name it *.parquet")
+        check_writable(args.out)
+    dataset = load_dataset_arg(args)
+    specs, episodes, short = check_inputs(dataset, args.metrics, config)
+    agent = load_agent_arg(args)
+
+    with progress_bar(0, "fidelity: perturbed rollouts", unit="rollout") as update:
+        result = run_fidelity(agent, dataset, specs, config, policy=getattr(args, "policy", None),
+                              workers=args.workers, progress=update, q_estimator=args.q_estimator, q_params=q_params)
+    if args.out:
+        result.write_records(args.out)
+        print(f"wrote {len(result.records)} perturbed rollouts to {args.out}", file=sys.stderr)
+    if args.json:
+        d = result.to_dict()
+        d["records_file"] = args.out
+        print_json(d)
+        return 0
+    _print(result, short)
+    return 0
+
+
+def _iv(d: dict, digits: int = 2) -> str:
+    if d.get("mean") is None:
+        return "n/a"
+    return f"{d['mean']:.{digits}f} [{d['low']:.{digits}f}, {d['high']:.{digits}f}]"
+
+
+def _print(result, short: int) -> None:
+    from xrl_core.fidelity import overall_sentence
+    from xrl_core.summary import format_share
+
+    cfg = result.config
+    print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
+          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} episodes too short skipped);"
+          f" {result.branches} perturbed rollouts in {result.elapsed_s:.1f} s")
+    print(f"after a perturbation: {result.policy['description']}")
+    rows = result.table_rows()
+    if any("score_metric" in r for r in rows):
+        print("\nwindow test: fidelity score, mean [95% interval], lower is better")
+        print(f"{'metric':<16} {'critical window':>22} {'random window':>22} {'least-important':>22}"
+              f" {'beats random':>12} {'beats least':>11}")
+        for r in rows:
+            if "score_metric" in r:
+                print(f"{r['metric']:<16} {_iv(r['score_metric']):>22} {_iv(r['score_random']):>22}"
+                      f" {_iv(r['score_least']):>22} {format_share(r['beats_random']):>12}"
+                      f" {format_share(r['beats_least']):>11}")
+    if any("deletion_area" in r for r in rows):
+        print("\ndeletion curve: area between metric-order and random-order return drops (x return range)")
+        for r in rows:
+            if "deletion_area" in r:
+                print(f"{r['metric']:<16} {_iv(r['deletion_area'], 3)}")
+    if any("worse_top_steps" in r for r in rows):
+        print("\ncounterfactual worse-rate: share of single-step alternatives that end worse")
+        print(f"{'metric':<16} {'top-M of top-k':>22} {'random steps':>22} {'random trajectories':>22}")
+        for r in rows:
+            if "worse_top_steps" in r:
+                print(f"{r['metric']:<16} {_iv(r['worse_top_steps']):>22} {_iv(r['worse_random_steps']):>22}"
+                      f" {_iv(r['worse_random_trajectories']):>22}")
+    print("\nranking: successes among the top-k, chance (k x success rate), oracle")
+    for r in rows:
+        b = r.get("ranking")
+        if b:
+            print(f"{r['metric']:<16} {b['top_k_successes']}/{b['k']}   chance {b['chance_successes']:.2f}"
+                  f"   oracle {b['oracle_successes']}/{b['k']} (top {b['k']} by {b['oracle_by']})")
+    print()
+    for r in rows:
+        print(f"[{r['metric']}] {r['verdict']}")
+    sentence = overall_sentence(result.metrics)
+    if sentence:
+        print(sentence)

@@ -1,0 +1,943 @@
+"""Fidelity of an importance metric: does it point at the steps and trajectories that matter?
+
+Following StateMask (NeurIPS'23) and EDGE (NeurIPS'21), and METHOD.md "Fidelity of an importance
+metric". For each tested episode and each metric:
+
+- **Window test.** The top ``frac`` of the episode's steps by I(s_t, a_t); among them the longest run
+  of consecutive steps is the *critical window* [t0, t1] (length l of L). From the exact state at t0
+  the actions in the window are replaced by random ones (uniform over the action set or grid), then
+  the policy plays on, deterministic, to the end. Two controls of the same length: a window at a
+  random position, and the least-important window. Fidelity score per episode::
+
+      score = log(l / L) - log(|R' - R| / R_range + 1e-12)       (lower is better)
+
+  R the recorded return, R' the perturbed one, R_range the dataset's return range.
+- **Deletion curve.** Randomize the top 0, 5, 10, 20, 40 % of the steps by importance (one branch from
+  the first randomized step, every randomized step forced), against the same share chosen at random;
+  the return drop ``(R - R') / R_range`` per share, and the area between the two curves.
+- **Counterfactual worse-rate.** Every alternative action, once, at the top-M critical steps of the
+  top-k trajectories; the share of branches that end worse than the original, against M random steps
+  of the same trajectories and the top-M critical steps of k random trajectories.
+- **Ranking.** The top-k's success against chance (k x the success rate) and the oracle (the top k
+  by return; by length where shorter is better).
+
+Every perturbed rollout goes through :func:`xrl_core.rollouts.run_branches` (exact state, lockstep
+policy batches, worker processes; identical whatever the worker count) and is recorded with its
+window, forced actions, seeds and outcome (:meth:`FidelityResult.write_records`), so it can be
+replayed (:func:`replay_record`). The maths are pure functions over arrays at the top of this module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xrl_core.envs import EnvSpec, get_env_spec
+from xrl_core.errors import DatasetError, InvalidParameterError, ReplayMismatchError
+from xrl_core.trajectory import Trajectory
+
+ProgressFn = Callable[[int, int], None]
+
+DEFAULT_FRAC = 0.1
+DEFAULT_EPISODES = 200
+DELETION_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.4)
+SCORE_EPS = 1e-12
+TESTS = ("window", "deletion", "worse_rate")
+WINDOW_CONDITIONS = ("metric", "random", "least")
+DELETION_ORDERS = ("metric", "random")
+WORSE_CONDITIONS = ("top_steps", "random_steps", "random_trajectories")
+CONDITION_LABELS = {
+    "metric": "critical window", "random": "random window", "least": "least-important window",
+    "top_steps": "top-M critical steps of the top-k", "random_steps": "random steps of the top-k",
+    "random_trajectories": "top-M critical steps of k random trajectories",
+}
+RECORDS_FORMAT = 1
+
+# Independent random streams per episode, so each draw is the same whatever else is tested.
+_STREAM_WINDOW_ACTIONS = 0
+_STREAM_WINDOW_POSITION = 1
+_STREAM_DELETION_ACTIONS = 2
+_STREAM_DELETION_ORDER = 3
+_STREAM_WORSE_STEPS = 4
+_STREAM_WORSE_TRAJECTORIES = 5
+_STREAM_EPISODES = 6
+_STREAM_BOOTSTRAP = 7
+
+
+# -- the maths: pure functions over arrays ---------------------------------------------------------
+def check_frac(frac: float, what: str = "frac") -> float:
+    try:
+        frac = float(frac)
+    except (TypeError, ValueError):
+        raise InvalidParameterError(f"{what} must be a number in (0, 1]; got {frac!r}") from None
+    if not (0.0 < frac <= 1.0):
+        raise InvalidParameterError(f"{what} must be in (0, 1] (a share of the episode's steps, e.g. 0.1); got {frac:g}")
+    return frac
+
+
+def window_size(length: int, frac: float) -> int:
+    """How many steps the top ``frac`` of an L-step episode holds: ceil(frac * L), between 1 and L."""
+    frac = check_frac(frac)
+    if length < 1:
+        raise InvalidParameterError("an episode without steps has no window")
+    # The tolerance keeps 0.1 * 30 at 3 steps, not 4 (floating point gives 3.0000000000000004).
+    return int(min(length, max(1, math.ceil(frac * length - 1e-9))))
+
+
+def min_episode_length(frac: float) -> int:
+    """The shortest episode the window test accepts: the top ``frac`` must hold a whole step
+    (L >= 1 / frac), and a window must leave room for a control elsewhere (L >= 2)."""
+    return max(2, math.ceil(1.0 / check_frac(frac) - 1e-9))
+
+
+def top_steps(importance_t: np.ndarray, n: int) -> np.ndarray:
+    """The ``n`` steps of highest I(s_t, a_t), most important first (ties: the earlier step)."""
+    imp = np.asarray(importance_t, np.float64)
+    if imp.ndim != 1:
+        raise ValueError(f"importance_t must be 1-D, got shape {imp.shape}")
+    order = np.lexsort((np.arange(len(imp)), -imp))
+    return order[: max(0, int(n))]
+
+
+def longest_run(steps: Sequence[int], importance_t: np.ndarray) -> tuple[int, int]:
+    """The longest run of consecutive steps in ``steps``, as (t0, t1) inclusive.
+
+    Ties: the run with the larger total importance, then the earlier one.
+    """
+    s = np.unique(np.asarray(steps, np.int64))
+    if s.size == 0:
+        raise ValueError("no steps to take a run from")
+    imp = np.asarray(importance_t, np.float64)
+    breaks = np.flatnonzero(np.diff(s) != 1)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(s) - 1]])
+    best = None
+    for a, b in zip(starts, ends):
+        t0, t1 = int(s[a]), int(s[b])
+        key = (t1 - t0 + 1, float(imp[t0:t1 + 1].sum()), -t0)
+        if best is None or key > best[0]:
+            best = (key, (t0, t1))
+    return best[1]
+
+
+def critical_window(importance_t: np.ndarray, frac: float = DEFAULT_FRAC) -> tuple[int, int]:
+    """(t0, t1): the longest run of consecutive steps among the top ``frac`` by importance."""
+    imp = np.asarray(importance_t, np.float64)
+    return longest_run(top_steps(imp, window_size(len(imp), frac)), imp)
+
+
+def least_important_window(importance_t: np.ndarray, length: int) -> tuple[int, int]:
+    """(t0, t1): the ``length``-step window of lowest total importance (ties: the earliest)."""
+    imp = np.asarray(importance_t, np.float64)
+    length = int(length)
+    if not 1 <= length <= len(imp):
+        raise InvalidParameterError(f"a window of {length} steps does not fit an episode of {len(imp)}")
+    sums = np.lib.stride_tricks.sliding_window_view(imp, length).sum(axis=1)
+    t0 = int(np.argmin(sums))
+    return t0, t0 + length - 1
+
+
+def random_window(episode_length: int, length: int, rng: np.random.Generator) -> tuple[int, int]:
+    """(t0, t1): a ``length``-step window at a uniformly random position."""
+    if not 1 <= length <= episode_length:
+        raise InvalidParameterError(f"a window of {length} steps does not fit an episode of {episode_length}")
+    t0 = int(rng.integers(0, episode_length - length + 1))
+    return t0, t0 + length - 1
+
+
+def fidelity_score(window_length, episode_length, original_return, perturbed_return, return_range):
+    """``log(l / L) - log(|R' - R| / R_range + 1e-12)``, elementwise; lower is better.
+
+    A short window whose randomization moves the return a lot scores low.
+    """
+    l = np.asarray(window_length, np.float64)
+    L = np.asarray(episode_length, np.float64)
+    if np.any(l <= 0) or np.any(l > L):
+        raise InvalidParameterError("window lengths must be between 1 and the episode length")
+    if not return_range > 0:
+        raise InvalidParameterError(f"the return range must be positive; got {return_range}")
+    change = np.abs(np.asarray(perturbed_return, np.float64) - np.asarray(original_return, np.float64))
+    return np.log(l / L) - np.log(change / float(return_range) + SCORE_EPS)
+
+
+def return_range(returns: np.ndarray) -> float:
+    """The dataset's return range (max - min); 1 where every return is the same, so scores stay finite."""
+    r = np.asarray(returns, np.float64)
+    span = float(np.ptp(r)) if r.size else 0.0
+    return span if span > 0 else 1.0
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A mean and its 95 % interval over ``n`` values (``None`` when there are none)."""
+
+    mean: float | None
+    low: float | None
+    high: float | None
+    n: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def bootstrap_mean(x: np.ndarray, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> Interval:
+    """The mean of ``x`` and its percentile-bootstrap interval (``n_boot`` resamples, seeded)."""
+    x = np.asarray(x, np.float64).ravel()
+    if x.size == 0:
+        return Interval(None, None, None, 0)
+    mean = float(x.mean())
+    if x.size == 1 or n_boot < 1:
+        return Interval(mean, mean, mean, int(x.size))
+    rng = np.random.default_rng([int(seed), _STREAM_BOOTSTRAP])
+    means = np.empty(int(n_boot))
+    chunk = max(1, 2_000_000 // x.size)  # bounded memory for long inputs
+    for start in range(0, int(n_boot), chunk):
+        stop = min(int(n_boot), start + chunk)
+        means[start:stop] = x[rng.integers(0, x.size, size=(stop - start, x.size))].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    low, high = np.quantile(means, [alpha, 1.0 - alpha])
+    return Interval(mean, float(low), float(high), int(x.size))
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> Interval:
+    """A share and its Wilson score interval (95 % by default)."""
+    if n <= 0:
+        return Interval(None, None, None, 0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return Interval(float(p), float(max(0.0, centre - half)), float(min(1.0, centre + half)), int(n))
+
+
+def deletion_count(episode_length: int, frac: float) -> int:
+    """Steps randomized at share ``frac`` of the deletion curve: 0 at 0, else ceil(frac * L)."""
+    return 0 if frac == 0 else window_size(episode_length, frac)
+
+
+def curve_area(fractions: Sequence[float], metric_drop: np.ndarray, random_drop: np.ndarray) -> np.ndarray:
+    """Area between two deletion curves (metric minus random), trapezoid rule over ``fractions``.
+
+    ``metric_drop`` and ``random_drop`` have the fractions on their last axis; the result drops it.
+    Positive: randomizing the metric's top steps lowers the return more than random steps.
+    """
+    f = np.asarray(fractions, np.float64)
+    d = np.asarray(metric_drop, np.float64) - np.asarray(random_drop, np.float64)
+    if d.shape[-1] != f.size:
+        raise ValueError(f"{f.size} fractions but curves with {d.shape[-1]} points")
+    return ((d[..., 1:] + d[..., :-1]) / 2.0 * np.diff(f)).sum(axis=-1)
+
+
+def ranking_baselines(importance: np.ndarray, returns: np.ndarray, lengths: np.ndarray, success: np.ndarray,
+                      episode_ids: np.ndarray, k: int, shorter_is_better: bool) -> dict:
+    """Successes among the metric's top k, against chance (k x success rate) and the oracle
+    (the top k by return, ties to the shorter; by length where shorter is better, ties to the higher return)."""
+    from xrl_core.metrics import rank_order
+
+    success = np.asarray(success, bool)
+    n = len(success)
+    k = int(min(k, n))
+    ids = np.asarray(episode_ids)
+    top = rank_order(importance, ids)[:k]
+    returns, lengths = np.asarray(returns, np.float64), np.asarray(lengths, np.int64)
+    if shorter_is_better:
+        oracle = np.lexsort((ids, -returns, lengths))[:k]
+    else:
+        oracle = np.lexsort((ids, lengths, -returns))[:k]
+    rate = float(success.mean()) if n else 0.0
+    return {"k": k, "top_k_successes": int(success[top].sum()), "chance_successes": k * rate,
+            "oracle_successes": int(success[oracle].sum()), "success_rate": rate,
+            "top_k_mean_return": float(returns[top].mean()) if k else None,
+            "oracle_mean_return": float(returns[oracle].mean()) if k else None,
+            "oracle_by": "length" if shorter_is_better else "return"}
+
+
+# -- configuration ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FidelityConfig:
+    """What to test and how; see the module docstring. ``episodes=None`` tests every eligible episode."""
+
+    frac: float = DEFAULT_FRAC
+    episodes: int | None = DEFAULT_EPISODES
+    seed: int = 0
+    fractions: tuple[float, ...] = DELETION_FRACTIONS
+    top_k: int = 5
+    top_m: int = 5
+    n_boot: int = 2000
+    equal_tol: float = 1e-6
+    tests: tuple[str, ...] = TESTS
+
+    def validate(self) -> "FidelityConfig":
+        check_frac(self.frac, "--frac")
+        if self.episodes is not None and (not isinstance(self.episodes, (int, np.integer)) or self.episodes < 1):
+            raise InvalidParameterError(f"--episodes must be at least 1; got {self.episodes}")
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise InvalidParameterError(f"--seed must be a whole number >= 0; got {self.seed}")
+        fr = tuple(float(f) for f in self.fractions)
+        if not fr or fr[0] != 0.0 or any(b <= a for a, b in zip(fr, fr[1:])) or fr[-1] > 1.0:
+            raise InvalidParameterError(f"deletion fractions must start at 0 and rise to at most 1; got {list(fr)}")
+        for name in ("top_k", "top_m"):
+            if getattr(self, name) < 1:
+                raise InvalidParameterError(f"{name} must be at least 1; got {getattr(self, name)}")
+        if self.n_boot < 1:
+            raise InvalidParameterError(f"n_boot must be at least 1; got {self.n_boot}")
+        if not self.equal_tol >= 0:
+            raise InvalidParameterError(f"equal_tol must be 0 or more; got {self.equal_tol}")
+        unknown = [t for t in self.tests if t not in TESTS]
+        if unknown or not self.tests:
+            raise InvalidParameterError(f"unknown test {unknown[0] if unknown else '(none)'!r}; tests: {', '.join(TESTS)}")
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["fractions"] = [float(f) for f in self.fractions]
+        d["tests"] = list(self.tests)
+        return d
+
+
+def parse_metrics(text: "str | Sequence") -> list:
+    """``"v_goal,classic"`` or ``"all"`` (every metric, kl once per reference) as MetricSpecs; raises on
+    an unknown name, listing the valid ones."""
+    from xrl_core.metrics import MetricSpec, report_metrics
+
+    items = [m.strip() for m in text.split(",")] if isinstance(text, str) else list(text)
+    items = [m for m in items if not (isinstance(m, str) and not m)]
+    if not items:
+        raise InvalidParameterError("--metrics needs at least one metric, e.g. v_goal,classic (or all)")
+    if items == ["all"]:
+        return report_metrics()
+    specs, seen = [], set()
+    for m in items:
+        spec = MetricSpec.parse(m)
+        if spec.label not in seen:
+            seen.add(spec.label)
+            specs.append(spec)
+    return specs
+
+
+def select_episodes(dataset, config: FidelityConfig) -> tuple[list[Trajectory], int]:
+    """The episodes to test (a seeded sample when the dataset has more than ``config.episodes``) and how
+    many were too short for a window. Raises when none is long enough."""
+    need = min_episode_length(config.frac)
+    eligible = [t for t in dataset.trajectories if t.length >= need]
+    short = len(dataset.trajectories) - len(eligible)
+    if not eligible:
+        longest = max((t.length for t in dataset.trajectories), default=0)
+        raise DatasetError(
+            f"no episode of this dataset is long enough for a window of {config.frac:g} of its steps: that needs"
+            f" at least {need} steps and the longest has {longest}; raise --frac (e.g. --frac {min(1.0, 2 / max(longest, 2)):g})"
+            " or use a dataset of longer episodes"
+        )
+    if config.episodes is not None and config.episodes < len(eligible):
+        rng = np.random.default_rng([int(config.seed), _STREAM_EPISODES])
+        keep = np.sort(rng.choice(len(eligible), size=int(config.episodes), replace=False))
+        eligible = [eligible[i] for i in keep]
+    return eligible, short
+
+
+def check_inputs(dataset, metrics, config: FidelityConfig) -> tuple[list, list[Trajectory], int]:
+    """Everything a user can get wrong, checked before any rollout: (metric specs, episodes, skipped)."""
+    config.validate()
+    specs = parse_metrics(metrics)
+    if len(dataset) == 0:
+        raise DatasetError("the dataset holds no episodes; collect some first")
+    episodes, short = select_episodes(dataset, config)
+    return specs, episodes, short
+
+
+# -- planning: which perturbed rollouts to play ----------------------------------------------------
+@dataclass(frozen=True)
+class Probe:
+    """One perturbed rollout asked for by one test, for one metric and condition."""
+
+    test: str
+    metric: str
+    condition: str
+    episode_id: int
+    spec: object  # xrl_core.rollouts.BranchSpec
+    rng_seed: tuple[int, ...]
+    frac: float | None = None
+    t0: int = 0
+    t1: int = 0
+
+
+def _rng(*parts: int) -> np.random.Generator:
+    return np.random.default_rng([int(p) for p in parts])
+
+
+def _branch(step: int, forced: Sequence[tuple[int, int]]):
+    from xrl_core.rollouts import BranchSpec
+
+    return BranchSpec(step=int(step), forced=tuple((int(s), int(k)) for s, k in sorted(forced)))
+
+
+def _window_probes(label: str, traj: Trajectory, importance_t: np.ndarray, config: FidelityConfig,
+                   n_actions: int) -> list[Probe]:
+    L = traj.length
+    eid = traj.episode_id
+    t0, t1 = critical_window(importance_t, config.frac)
+    l = t1 - t0 + 1
+    act_seed = (config.seed, eid, _STREAM_WINDOW_ACTIONS)
+    # The same random actions fill every window of the episode: the conditions differ by position only.
+    acts = _rng(*act_seed).integers(0, n_actions, size=L)
+    windows = {
+        "metric": (t0, t1),
+        "random": random_window(L, l, _rng(config.seed, eid, _STREAM_WINDOW_POSITION, l)),
+        "least": least_important_window(importance_t, l),
+    }
+    return [Probe("window", label, cond, eid, _branch(a, [(a + i, acts[i]) for i in range(l)]), act_seed, None, a, b)
+            for cond, (a, b) in windows.items()]
+
+
+def _deletion_probes(label: str, traj: Trajectory, importance_t: np.ndarray, config: FidelityConfig,
+                     n_actions: int) -> list[Probe]:
+    L = traj.length
+    eid = traj.episode_id
+    act_seed = (config.seed, eid, _STREAM_DELETION_ACTIONS)
+    acts = _rng(*act_seed).integers(0, n_actions, size=L)  # the random action of each step, shared by both orders
+    orders = {"metric": top_steps(importance_t, L),
+              "random": _rng(config.seed, eid, _STREAM_DELETION_ORDER).permutation(L)}
+    probes = []
+    for frac in config.fractions:
+        n = deletion_count(L, frac)
+        if n == 0:
+            continue  # nothing randomized: the drop is 0 by definition
+        for cond, order in orders.items():
+            steps = np.sort(order[:n])
+            probes.append(Probe("deletion", label, cond, eid, _branch(steps[0], [(s, acts[s]) for s in steps]),
+                                act_seed, float(frac), int(steps[0]), int(steps[-1])))
+    return probes
+
+
+def _worse_probes(label: str, spec: EnvSpec, traj: Trajectory, steps: Sequence[int], condition: str,
+                  rng_seed: tuple) -> list[Probe]:
+    from xrl_core.counterfactuals import alternative_indices
+
+    out = []
+    for t in sorted(int(s) for s in steps):
+        for k in alternative_indices(spec, traj.actions[t]):
+            out.append(Probe("worse_rate", label, condition, traj.episode_id, _branch(t, [(t, k)]), rng_seed, None, t, t))
+    return out
+
+
+# -- running ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Outcome:
+    """A perturbed whole episode: the recorded prefix, then the branch."""
+
+    actions: np.ndarray
+    episode_return: float
+    length: int
+    terminated: bool
+    truncated: bool
+
+
+def _execute(agent, trajs: Mapping[int, Trajectory], probes: Sequence[Probe], policy_source, workers,
+             progress: ProgressFn | None) -> tuple[dict, dict[int, str]]:
+    """Play every distinct branch once, episode by episode; (outcomes by (episode, spec), policy per episode)."""
+    from xrl_core.rollouts import run_branches
+
+    per_episode: dict[int, dict] = {}
+    for p in probes:
+        per_episode.setdefault(p.episode_id, {})[p.spec] = None
+    total = sum(len(v) for v in per_episode.values())
+    done = 0
+    outcomes: dict = {}
+    described: dict[int, str] = {}
+    if progress:
+        progress(0, total)
+    for eid, specs in per_episode.items():
+        traj = trajs[eid]
+        specs = list(specs)
+        policies = policy_source.for_trajectory(traj) if policy_source is not None else None
+        described[eid] = policy_source.describe(traj) if policy_source is not None else "the loaded agent"
+        base = done
+        report = (lambda d, n, base=base: progress(base + d, total)) if progress else None
+        rollouts = run_branches(agent, traj, specs, policies=policies, workers=workers, progress=report)
+        for spec, ro in zip(specs, rollouts):
+            if ro.spec != spec:
+                raise RuntimeError("run_branches returned its rollouts out of order")
+            prefix_actions = np.asarray(traj.actions[: spec.step])
+            acts = np.asarray(ro.actions).reshape((-1,) + prefix_actions.shape[1:])
+            # One sum over the whole episode's rewards, as Trajectory.episode_return and replay_record add them.
+            ret = float(np.sum(np.concatenate([np.asarray(traj.rewards[: spec.step], np.float64),
+                                               np.asarray(ro.rewards, np.float64)])))
+            outcomes[(eid, spec)] = Outcome(np.concatenate([prefix_actions, acts.astype(prefix_actions.dtype)]), ret,
+                                            int(spec.step + len(acts)), bool(ro.terminated), bool(ro.truncated))
+        done = base + len(specs)
+        if progress:
+            progress(done, total)
+    return outcomes, described
+
+
+# -- the result ------------------------------------------------------------------------------------
+@dataclass
+class FidelityResult:
+    """Summaries per metric (``metrics``, keyed by label) and one record per perturbed rollout."""
+
+    env_id: str
+    dataset: dict
+    agent_sha256: str | None
+    policy: dict
+    config: dict
+    metrics: dict
+    episodes: list[int]
+    skipped_short: int
+    elapsed_s: float
+    branches: int
+    env_steps: int
+    records: list[dict] = field(default_factory=list, repr=False)
+
+    def to_dict(self, with_records: bool = False) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k != "records"}
+        if with_records:
+            d["records"] = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
+                            for r in self.records]
+        return d
+
+    def write_records(self, path: str | os.PathLike) -> Path:
+        """Every perturbed rollout as one Parquet row (atomic write); see :func:`replay_record`."""
+        return write_records(self.records, path, self.env_id, {
+            "dataset": self.dataset, "agent_sha256": self.agent_sha256, "policy": self.policy, "config": self.config})
+
+    def table_rows(self) -> list[dict]:
+        """One flat row per metric: the window scores with intervals, beats, deletion area, worse-rates."""
+        return [summary_row(label, m) for label, m in self.metrics.items()]
+
+
+def summary_row(label: str, m: Mapping) -> dict:
+    row: dict = {"metric": label}
+    w = m.get("window")
+    if w:
+        for cond in WINDOW_CONDITIONS:
+            row[f"score_{cond}"] = w["score"][cond]
+        row["beats_random"] = w["vs_random"]["beats"]
+        row["beats_least"] = w["vs_least"]["beats"]
+        row["change_metric"] = w["change"]["metric"]["mean"]
+        row["change_random"] = w["change"]["random"]["mean"]
+        row["window_length"] = w["window_length"]
+    d = m.get("deletion")
+    if d:
+        row["deletion_area"] = d["area"]
+    wr = m.get("worse_rate")
+    if wr:
+        for cond in WORSE_CONDITIONS:
+            row[f"worse_{cond}"] = wr[cond]
+    if m.get("ranking"):
+        row["ranking"] = m["ranking"]
+    row["verdict"] = m.get("verdict")
+    return row
+
+
+def _fmt_share(x: float) -> str:
+    from xrl_core.summary import format_share
+
+    return format_share(x)
+
+
+def verdict(label: str, m: Mapping) -> str:
+    """A plain-language sentence from the window test (and the deletion curve when it ran)."""
+    w = m.get("window")
+    parts = []
+    if w:
+        dr, dl = w["vs_random"]["difference"], w["vs_least"]["difference"]
+        beats = _fmt_share(w["vs_random"]["beats"])
+        cm, cr = w["change"]["metric"]["mean"], w["change"]["random"]["mean"]
+        moved = (f"(by {_fmt_share(cm)} of the return range on average, random windows by {_fmt_share(cr)};"
+                 f" the critical window wins in {beats} of {dr['n']} episodes)")
+        if dr["low"] is not None and dr["low"] > 0:
+            if dl["low"] is not None and dl["low"] > 0:
+                tail = "and than its least-important windows: its critical states are ones that matter."
+            else:
+                tail = ("but not clearly more than its least-important windows: it finds states that matter, yet its"
+                        " low scores are no safer to ignore.")
+            parts.append(f"On this data, {label}'s critical windows move the return more than random windows {moved}, {tail}")
+        elif dr["high"] is not None and dr["high"] < 0:
+            parts.append(f"On this data, {label}'s critical windows move the return less than random windows {moved}:"
+                         " its critical states are not the ones that matter.")
+        else:
+            parts.append(f"On this data, {label}'s critical windows move the return about as much as random windows"
+                         f" {moved}: no evidence that its critical states matter more than others.")
+    d = m.get("deletion")
+    if d and d["area"]["mean"] is not None:
+        a = d["area"]
+        if a["low"] > 0:
+            parts.append("Randomizing its top steps lowers the return more than randomizing as many random steps"
+                         f" (area between the deletion curves {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+        elif a["high"] < 0:
+            parts.append("Randomizing its top steps lowers the return less than randomizing as many random steps"
+                         f" (area {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+        else:
+            parts.append("Randomizing its top steps lowers the return about as much as random steps"
+                         f" (area {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+    return " ".join(parts) if parts else f"No fidelity test was run for {label}."
+
+
+def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
+    """Which metrics beat both controls, in one sentence."""
+    faithful = [label for label, m in metrics.items() if m.get("window")
+                and (m["window"]["vs_random"]["difference"]["low"] or 0) > 0
+                and (m["window"]["vs_least"]["difference"]["low"] or 0) > 0]
+    scored = [(m["window"]["score"]["metric"]["mean"], label) for label, m in metrics.items() if m.get("window")]
+    if not scored:
+        return ""
+    best = min(scored)[1]
+    if faithful:
+        return (f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); "
+                f"the lowest fidelity score is {best}'s.")
+    return (f"None of the {len(scored)} metrics beats both controls here; the lowest fidelity score is {best}'s.")
+
+
+# -- the whole run ---------------------------------------------------------------------------------
+def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfig(), scorer=None,
+                 policy: str | None = None, workers: int | None = None, progress: ProgressFn | None = None,
+                 q_estimator: str = "tabular", q_params: Mapping | None = None) -> FidelityResult:
+    """Every fidelity test of ``config.tests`` for every metric of ``metrics`` on ``dataset``.
+
+    ``metrics``: names (``"v_goal,classic"``, ``"all"``) or MetricSpecs. ``policy``: who plays after a
+    perturbation, as :func:`xrl_core.policies.resolve_policy_source` takes it (None: the policy that
+    played each episode where the dataset has checkpoints, else the loaded agent). ``progress`` gets
+    (branches done, branches in all).
+    """
+    from xrl_core.metrics import Scorer
+    from xrl_core.policies import resolve_policy_source
+
+    started = time.perf_counter()
+    specs, episodes, short = check_inputs(dataset, metrics, config)
+    env = get_env_spec(dataset.env_id)
+    if scorer is None:
+        scorer = Scorer(agent, dataset, q_estimator, q_params)
+    source = resolve_policy_source(agent, dataset, policy)
+    scores = {spec.label: scorer.score_dataset(spec) for spec in specs}
+    by_id = {t.episode_id: t for t in dataset.trajectories}
+    step_imp = {label: {s.episode_id: np.asarray(s.importance, np.float64) for s in ds.scores}
+                for label, ds in scores.items()}
+    r_range = return_range(dataset.returns())
+
+    probes: list[Probe] = []
+    for traj in episodes:
+        for label in scores:
+            imp = step_imp[label][traj.episode_id]
+            if "window" in config.tests:
+                probes += _window_probes(label, traj, imp, config, env.n_actions)
+            if "deletion" in config.tests:
+                probes += _deletion_probes(label, traj, imp, config, env.n_actions)
+    ranking: dict[str, dict] = {}
+    if "worse_rate" in config.tests:
+        ids = np.array([t.episode_id for t in dataset.trajectories])
+        k = min(config.top_k, len(ids))
+        random_trajs = _rng(config.seed, _STREAM_WORSE_TRAJECTORIES).choice(len(ids), size=k, replace=False)
+        for label, ds in scores.items():
+            top = [r.episode_id for r in ds.top(k)]
+            for eid in top:
+                traj = by_id[eid]
+                m = min(config.top_m, traj.length)
+                probes += _worse_probes(label, env, traj, top_steps(step_imp[label][eid], m), "top_steps", ())
+                seed_parts = (config.seed, eid, _STREAM_WORSE_STEPS)
+                steps = _rng(*seed_parts).choice(traj.length, size=m, replace=False)
+                probes += _worse_probes(label, env, traj, steps, "random_steps", seed_parts)
+            for i in random_trajs:
+                traj = dataset.trajectories[int(i)]
+                m = min(config.top_m, traj.length)
+                probes += _worse_probes(label, env, traj, top_steps(step_imp[label][traj.episode_id], m),
+                                        "random_trajectories", (config.seed, _STREAM_WORSE_TRAJECTORIES))
+    for label, ds in scores.items():
+        ranking[label] = ranking_baselines(ds.importance, ds.returns, ds.lengths, ds.success, ds.episode_ids,
+                                           config.top_k, env.shorter_is_better)
+
+    outcomes, described = _execute(agent, by_id, probes, source, workers, progress)
+    records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
+                       config.equal_tol, env) for p in probes]
+    summaries = summarize(records, list(scores), config, [t.episode_id for t in episodes], r_range)
+    for label in summaries:
+        summaries[label]["ranking"] = ranking[label]
+        summaries[label]["verdict"] = verdict(label, summaries[label])
+    first = episodes[0]
+    distinct = {(o_key[0], o_key[1]) for o_key in outcomes}
+    return FidelityResult(
+        env_id=env.id,
+        dataset={"path": str(dataset.path) if getattr(dataset, "path", None) else None, "kind": dataset.kind,
+                 "episodes": len(dataset), "content_key": dataset.content_key(), "return_range": r_range,
+                 "success_rate": float(np.mean([env.is_success(t.episode_return, t.terminated)
+                                                for t in dataset.trajectories]))},
+        agent_sha256=getattr(agent, "sha256", None),
+        policy={"choice": policy, "description": source.describe(first),
+                "descriptions": sorted(set(described.values()))[:20]},
+        config={**config.to_dict(), "q_estimator": scorer.estimator.record()},
+        metrics=summaries,
+        episodes=[t.episode_id for t in episodes],
+        skipped_short=short,
+        elapsed_s=round(time.perf_counter() - started, 3),
+        branches=len(distinct),
+        env_steps=int(sum(o.length - k[1].step for k, o in outcomes.items())),
+        records=records,
+    )
+
+
+def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str, equal_tol: float,
+            env: EnvSpec) -> dict:
+    R, L = traj.episode_return, traj.length
+    forced = p.spec.forced
+    rec = {
+        "test": p.test, "metric": p.metric, "condition": p.condition, "episode_id": int(p.episode_id),
+        "seed": int(traj.seed), "rng_seed": [int(x) for x in p.rng_seed],
+        "frac": p.frac, "t0": int(p.t0), "t1": int(p.t1), "branch_step": int(p.spec.step),
+        "window_length": int(p.t1 - p.t0 + 1) if p.test == "window" else len(forced),
+        "forced_steps": [int(s) for s, _ in forced], "forced_actions": [int(k) for _, k in forced],
+        "original_return": float(R), "original_length": int(L),
+        "perturbed_return": o.episode_return, "perturbed_length": o.length,
+        "terminated": o.terminated, "truncated": o.truncated, "policy": policy, "actions": o.actions,
+    }
+    if p.test == "window":
+        rec["score"] = float(fidelity_score(rec["window_length"], L, R, o.episode_return, r_range))
+    elif p.test == "deletion":
+        rec["score"] = float((R - o.episode_return) / r_range)
+    else:
+        worse = o.episode_return < R - equal_tol
+        if env.shorter_is_better and abs(o.episode_return - R) <= equal_tol:
+            worse = o.length > L
+        rec["score"] = float(worse)
+    return rec
+
+
+def summarize(records: Sequence[Mapping], labels: Sequence[str], config: FidelityConfig,
+              episode_ids: Sequence[int], r_range: float) -> dict[str, dict]:
+    """Per metric: the window test, deletion curve and worse-rates, with intervals, from the records.
+
+    ``r_range`` is the dataset's return range the scores were normalized by.
+    """
+    import pandas as pd
+
+    df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("actions", "forced_steps", "forced_actions", "rng_seed")}
+                       for r in records])
+    out: dict[str, dict] = {}
+    boot = dict(n_boot=config.n_boot, seed=config.seed)
+    for label in labels:
+        m: dict = {}
+        sub = df[df["metric"] == label] if len(df) else df
+        win = sub[sub["test"] == "window"] if len(sub) else sub
+        if len(win):
+            piv = win.pivot(index="episode_id", columns="condition", values="score").reindex(episode_ids)
+            change = {}
+            for cond in WINDOW_CONDITIONS:
+                c = win[win["condition"] == cond].set_index("episode_id").reindex(episode_ids)
+                change[cond] = bootstrap_mean(np.abs(c["perturbed_return"] - c["original_return"]).to_numpy()
+                                              / r_range, **boot).to_dict()
+            lengths = win[win["condition"] == "metric"].set_index("episode_id").reindex(episode_ids)
+            m["window"] = {
+                "score": {cond: bootstrap_mean(piv[cond].to_numpy(), **boot).to_dict() for cond in WINDOW_CONDITIONS},
+                "change": change,
+                "vs_random": _paired(piv["metric"].to_numpy(), piv["random"].to_numpy(), boot),
+                "vs_least": _paired(piv["metric"].to_numpy(), piv["least"].to_numpy(), boot),
+                "window_length": float(lengths["window_length"].mean()),
+                "window_share": float((lengths["window_length"] / lengths["original_length"]).mean()),
+            }
+        dele = sub[sub["test"] == "deletion"] if len(sub) else sub
+        if len(dele):
+            fr = [float(f) for f in config.fractions]
+            curves = {}
+            for order in DELETION_ORDERS:
+                mat = np.zeros((len(episode_ids), len(fr)))
+                o = dele[dele["condition"] == order]
+                for j, f in enumerate(fr):
+                    if f == 0:
+                        continue
+                    col = o[np.isclose(o["frac"].astype(float), f)].set_index("episode_id").reindex(episode_ids)
+                    mat[:, j] = col["score"].to_numpy()
+                curves[order] = mat
+            m["deletion"] = {
+                "fractions": fr,
+                "metric": [bootstrap_mean(curves["metric"][:, j], **boot).to_dict() for j in range(len(fr))],
+                "random": [bootstrap_mean(curves["random"][:, j], **boot).to_dict() for j in range(len(fr))],
+                "area": bootstrap_mean(curve_area(fr, curves["metric"], curves["random"]), **boot).to_dict(),
+            }
+        wr = sub[sub["test"] == "worse_rate"] if len(sub) else sub
+        if len(wr):
+            m["worse_rate"] = {}
+            for cond in WORSE_CONDITIONS:
+                c = wr[wr["condition"] == cond]
+                iv = wilson_interval(int(c["score"].sum()), len(c)).to_dict()
+                iv["trajectories"] = int(c["episode_id"].nunique())
+                m["worse_rate"][cond] = iv
+        out[label] = m
+    return out
+
+
+def _paired(metric: np.ndarray, control: np.ndarray, boot: dict) -> dict:
+    """How often and by how much the metric's window scores lower (better) than the control's."""
+    ok = ~(np.isnan(metric) | np.isnan(control))
+    metric, control = metric[ok], control[ok]
+    n = int(ok.sum())
+    return {"beats": float(np.mean(metric < control)) if n else 0.0,
+            "ties": float(np.mean(metric == control)) if n else 0.0,
+            "difference": bootstrap_mean(control - metric, **boot).to_dict()}
+
+
+# -- records: Parquet out, replay ------------------------------------------------------------------
+RECORD_COLUMNS = ("test", "metric", "condition", "episode_id", "seed", "rng_seed", "frac", "t0", "t1",
+                  "branch_step", "window_length", "forced_steps", "forced_actions", "original_return",
+                  "original_length", "perturbed_return", "perturbed_length", "terminated", "truncated", "score",
+                  "policy", "actions")
+
+
+def _list_array(values: Sequence, dtype):
+    """A list<...> Arrow column from equal-rank arrays without going through Python lists element by element."""
+    import pyarrow as pa
+
+    arrays = [np.asarray(v) for v in values]
+    offsets = np.zeros(len(arrays) + 1, np.int32)
+    offsets[1:] = np.cumsum([len(a) for a in arrays])
+    if arrays and arrays[0].ndim == 2:
+        dim = arrays[0].shape[1]
+        flat = np.concatenate([a.reshape(-1, dim) for a in arrays]).astype(dtype) if arrays else np.zeros((0, dim))
+        inner = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), dim)
+        return pa.ListArray.from_arrays(pa.array(offsets), inner)
+    flat = np.concatenate([a.ravel() for a in arrays]).astype(dtype) if arrays else np.zeros(0, dtype)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat))
+
+
+def write_records(records: Sequence[Mapping], path: str | os.PathLike, env_id: str, meta: Mapping) -> Path:
+    """One row per perturbed rollout (columns :data:`RECORD_COLUMNS`), file metadata under ``xrl_fidelity``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from xrl_core import __version__
+    from xrl_core.io import atomic_path
+
+    spec = get_env_spec(env_id)
+    cols = {}
+    for name in RECORD_COLUMNS:
+        vals = [r[name] for r in records]
+        if name == "actions":
+            cols[name] = _list_array(vals, np.float32 if spec.is_continuous else np.int64)
+        elif name in ("forced_steps", "forced_actions", "rng_seed"):
+            cols[name] = _list_array(vals, np.int64)
+        elif name == "frac":
+            cols[name] = pa.array(vals, pa.float64())
+        else:
+            cols[name] = pa.array(vals)
+    table = pa.table(cols)
+    info = {"format": RECORDS_FORMAT, "env_id": env_id, "xrl_version": __version__, **meta}
+    table = table.replace_schema_metadata({b"xrl_fidelity": json.dumps(info, default=str).encode()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return Path(path)
+
+
+def read_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
+    """(rows, metadata) of a file written by :func:`write_records`."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:
+        raise DatasetError(f"{path} is not a readable fidelity record file ({type(exc).__name__})") from None
+    raw = (table.schema.metadata or {}).get(b"xrl_fidelity")
+    if raw is None:
+        raise DatasetError(f"{path} is not a fidelity record file (written by `xrl fidelity --out`)")
+    return table.to_pylist(), json.loads(raw)
+
+
+def replay_record(record: Mapping, env_id: str, check: bool = True) -> dict:
+    """Play a recorded perturbed episode again from its reset seed and its whole action sequence.
+
+    Needs no agent: the record holds every action the env took. With ``check``, a return, length or
+    ending that differs from the recorded one raises :class:`ReplayMismatchError`.
+    """
+    from xrl_core.envs import make_env
+
+    spec = get_env_spec(env_id)
+    env = make_env(env_id)
+    try:
+        env.reset(seed=int(record["seed"]))
+        rewards, terminated, truncated = [], False, False
+        for a in record["actions"]:
+            action = np.asarray(a, np.float32) if spec.is_continuous else int(a)
+            _, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(float(reward))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    total, n = float(np.sum(np.asarray(rewards, np.float64))), len(rewards)
+    out = {"return": total, "length": n, "terminated": bool(terminated), "truncated": bool(truncated)}
+    if check and (n != int(record["perturbed_length"]) or total != float(record["perturbed_return"])
+                  or (out["terminated"], out["truncated"]) != (bool(record["terminated"]), bool(record["truncated"]))):
+        raise ReplayMismatchError(
+            f"episode {record['episode_id']} ({record['test']}, {record['metric']}, {record['condition']}) replays to"
+            f" return {total} in {n} steps, recorded {record['perturbed_return']} in {record['perturbed_length']};"
+            " the env version differs from the one that recorded it"
+        )
+    return out
+
+
+# -- stored results (the dashboard's precomputed and cached runs) ---------------------------------
+def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequence[str], config: FidelityConfig,
+               policy: str | None, q_estimator: str = "tabular", q_params: Mapping | None = None) -> str:
+    """Everything a fidelity result depends on, hashed; the xrl version included."""
+    from xrl_core import __version__
+    from xrl_core.cache import content_key
+
+    return content_key("fidelity-v1", __version__, agent_sha256, dataset_content_key, list(metrics), config.to_dict(),
+                       policy, q_estimator, dict(q_params or {}))
+
+
+def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key: str | None = None) -> dict | None:
+    """A summary stored under ``key`` (the user's cache first, then ``assets/fidelity/``), or None.
+
+    Verified: the file must name the same key and, when given, the same agent and dataset.
+    """
+    from xrl_core.assets import assets_root
+    from xrl_core.cache import cache_dir, cache_enabled
+
+    places = [cache_dir() / "fidelity" / f"{key}.json"] if cache_enabled() else []
+    places.append(assets_root() / "fidelity" / f"{key}.json")
+    for path in places:
+        if not path.exists():
+            continue
+        try:
+            d = json.loads(path.read_text())
+        except ValueError:
+            continue
+        if d.get("key") != key:
+            continue
+        if agent_sha256 is not None and d.get("agent_sha256") != agent_sha256:
+            continue
+        if dataset_content_key is not None and d.get("dataset", {}).get("content_key") != dataset_content_key:
+            continue
+        return d
+    return None
+
+
+def result_payload(result: FidelityResult, key: str) -> dict:
+    """What is stored: the summaries without the per-rollout records, and the key they answer."""
+    d = result.to_dict()
+    d["key"] = key
+    d["dataset"] = {**d["dataset"], "path": None}  # a path on the machine that made it means nothing elsewhere
+    return json.loads(json.dumps(d, default=_json_default))
+
+
+def store_result(result: FidelityResult, key: str, folder: str | os.PathLike | None = None) -> Path:
+    """Write the summary to the cache (or to ``folder``, e.g. assets/fidelity/)."""
+    from xrl_core.cache import cache_dir
+    from xrl_core.io import atomic_write_text
+
+    target = Path(folder) if folder is not None else cache_dir() / "fidelity"
+    return atomic_write_text(target / f"{key}.json", json.dumps(result_payload(result, key), separators=(",", ":")))
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
