@@ -39,6 +39,7 @@ def main() -> None:
                 st.Page(P["ranking"], title="Ranked trajectories", icon=":material/format_list_numbered:"),
                 st.Page(P["trajectory"], title="One trajectory", icon=":material/timeline:"),
                 st.Page(P["counterfactuals"], title="Counterfactuals", icon=":material/call_split:"),
+                st.Page(P["fidelity"], title="Can I trust this metric?", icon=":material/verified:"),
             ],
             "Your data": [
                 st.Page(P["byo"], title="Bring your own", icon=":material/upload:"),

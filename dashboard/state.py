@@ -53,6 +53,7 @@ PAGES = {
     "ranking": "views/ranking.py",
     "trajectory": "views/trajectory.py",
     "counterfactuals": "views/counterfactuals.py",
+    "fidelity": "views/fidelity.py",
     "byo": "views/bring_your_own.py",
     "downloads": "views/downloads.py",
 }

@@ -536,10 +536,84 @@ def summary_row(label: str, m: Mapping) -> dict:
     return row
 
 
+def _iv_text(d: Mapping | None, digits: int = 2, share: bool = False) -> str:
+    if not d or d.get("mean") is None:
+        return "n/a"
+    if share:
+        return f"{d['mean']:.0%} [{d['low']:.0%}, {d['high']:.0%}]"
+    return f"{d['mean']:.{digits}f} [{d['low']:.{digits}f}, {d['high']:.{digits}f}]"
+
+
+def table_records(metrics: Mapping[str, Mapping]) -> list[dict]:
+    """One row of text per metric, "mean [95% low, high]", for a table a person reads."""
+    rows = []
+    for label, m in metrics.items():
+        row = {"metric": label}
+        w = m.get("window")
+        if w:
+            row.update({
+                "critical window": _iv_text(w["score"]["metric"]), "random window": _iv_text(w["score"]["random"]),
+                "least-important window": _iv_text(w["score"]["least"]),
+                "beats random": w["vs_random"]["beats"], "beats least": w["vs_least"]["beats"],
+                "window length": w["window_length"],
+            })
+        d = m.get("deletion")
+        if d:
+            row["deletion area"] = _iv_text(d["area"], 3)
+        wr = m.get("worse_rate")
+        if wr:
+            row.update({f"worse: {CONDITION_LABELS[c]}": _iv_text(wr[c], share=True) for c in WORSE_CONDITIONS})
+        b = m.get("ranking")
+        if b:
+            row["top-k successes"] = f"{b['top_k_successes']}/{b['k']}"
+            row["chance"] = f"{b['chance_successes']:.2f}"
+            row["oracle"] = f"{b['oracle_successes']}/{b['k']}"
+        rows.append(row)
+    return rows
+
+
+def deletion_records(metrics: Mapping[str, Mapping]) -> list[dict]:
+    """Long-format deletion curves: metric, order, share randomized, mean drop and its interval."""
+    out = []
+    for label, m in metrics.items():
+        d = m.get("deletion")
+        if not d:
+            continue
+        for order in DELETION_ORDERS:
+            for f, iv in zip(d["fractions"], d[order]):
+                out.append({"metric": label, "order": "by importance" if order == "metric" else "random",
+                            "share": f, "drop": iv["mean"], "low": iv["low"], "high": iv["high"]})
+    return out
+
+
+def worse_rate_records(metrics: Mapping[str, Mapping]) -> list[dict]:
+    """Long-format worse-rates: metric, condition, share of branches worse and its interval."""
+    out = []
+    for label, m in metrics.items():
+        for cond, iv in (m.get("worse_rate") or {}).items():
+            out.append({"metric": label, "condition": CONDITION_LABELS[cond], "share": iv["mean"], "low": iv["low"],
+                        "high": iv["high"], "branches": iv["n"]})
+    return out
+
+
 def _fmt_share(x: float) -> str:
     from xrl_core.summary import format_share
 
     return format_share(x)
+
+
+def verdict_kind(m: Mapping) -> str:
+    """``faithful`` (beats both controls), ``partly`` (beats random windows only), ``unfaithful`` (random
+    windows beat it) or ``unclear``, from the intervals of the window test."""
+    w = m.get("window")
+    if not w:
+        return "unclear"
+    dr, dl = w["vs_random"]["difference"], w["vs_least"]["difference"]
+    if dr["low"] is not None and dr["low"] > 0:
+        return "faithful" if dl["low"] is not None and dl["low"] > 0 else "partly"
+    if dr["high"] is not None and dr["high"] < 0:
+        return "unfaithful"
+    return "unclear"
 
 
 def verdict(label: str, m: Mapping) -> str:
@@ -554,11 +628,11 @@ def verdict(label: str, m: Mapping) -> str:
                  f" the critical window wins in {beats} of {dr['n']} episodes)")
         if dr["low"] is not None and dr["low"] > 0:
             if dl["low"] is not None and dl["low"] > 0:
-                tail = "and than its least-important windows: its critical states are ones that matter."
+                tail = "and more than its least-important windows: its critical states are ones that matter."
             else:
                 tail = ("but not clearly more than its least-important windows: it finds states that matter, yet its"
                         " low scores are no safer to ignore.")
-            parts.append(f"On this data, {label}'s critical windows move the return more than random windows {moved}, {tail}")
+            parts.append(f"On this data, {label}'s critical windows move the return more than random windows {moved} {tail}")
         elif dr["high"] is not None and dr["high"] < 0:
             parts.append(f"On this data, {label}'s critical windows move the return less than random windows {moved}:"
                          " its critical states are not the ones that matter.")
@@ -582,9 +656,7 @@ def verdict(label: str, m: Mapping) -> str:
 
 def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
     """Which metrics beat both controls, in one sentence."""
-    faithful = [label for label, m in metrics.items() if m.get("window")
-                and (m["window"]["vs_random"]["difference"]["low"] or 0) > 0
-                and (m["window"]["vs_least"]["difference"]["low"] or 0) > 0]
+    faithful = [label for label, m in metrics.items() if verdict_kind(m) == "faithful"]
     scored = [(m["window"]["score"]["metric"]["mean"], label) for label, m in metrics.items() if m.get("window")]
     if not scored:
         return ""
@@ -884,9 +956,14 @@ def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequ
     """Everything a fidelity result depends on, hashed; the xrl version included."""
     from xrl_core import __version__
     from xrl_core.cache import content_key
+    from xrl_core.metrics.params import resolve_params
+    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
-    return content_key("fidelity-v1", __version__, agent_sha256, dataset_content_key, list(metrics), config.to_dict(),
-                       policy, q_estimator, dict(q_params or {}))
+    # Resolved, so "the defaults" and the defaults written out give the same key.
+    q = resolve_params(Q_ESTIMATORS[q_estimator].PARAMS, q_params, f"Q-estimator {q_estimator!r}")
+    q = {k: list(v) if isinstance(v, tuple) else v for k, v in q.items()}
+    return content_key("fidelity-v1", __version__, agent_sha256, dataset_content_key, [str(m) for m in metrics],
+                       config.to_dict(), policy, q_estimator, q)
 
 
 def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key: str | None = None) -> dict | None:
@@ -914,6 +991,13 @@ def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key
             continue
         return d
     return None
+
+
+def is_shipped(key: str) -> bool:
+    """Whether the result of ``key`` ships with the bundled assets (``assets/fidelity/``)."""
+    from xrl_core.assets import assets_root
+
+    return (assets_root() / "fidelity" / f"{key}.json").exists()
 
 
 def result_payload(result: FidelityResult, key: str) -> dict:

@@ -1,0 +1,152 @@
+"""Can I trust this metric? Randomize a metric's critical steps and see whether the return moves more
+than when the same number of other steps is randomized (xrl_core.fidelity)."""
+
+from __future__ import annotations
+
+import altair as alt
+import pandas as pd
+import streamlit as st
+
+from dashboard import state
+from xrl_core import fidelity
+from xrl_core.explain import to_json_bytes
+from xrl_core.metrics import report_metrics
+
+KIND_BOX = {"faithful": st.success, "partly": st.info, "unclear": st.warning, "unfaithful": st.error}
+
+st.title("Can I trust this metric?")
+st.caption("A metric calls some steps critical. If it is right, replacing the agent's actions there by random ones "
+           "should change the outcome more than doing the same at a random place or at the steps it calls least "
+           "important. This page measures that on the selected data, with 95% intervals (docs/FIDELITY.md).")
+
+ctx = state.load_context()
+sel = ctx.selection
+current = ctx.choice.label
+labels = [m.label for m in report_metrics()]
+if current not in labels:
+    labels.append(current)
+
+with st.expander("Test settings", expanded=False):
+    cols = st.columns(4)
+    episodes = int(cols[0].number_input("Episodes to test", min_value=1, max_value=100_000,
+                                        value=fidelity.DEFAULT_EPISODES, step=10, key="fid_episodes",
+                                        help="A seeded sample when the dataset has more; all of them otherwise."))
+    frac = float(cols[1].number_input("Critical window: share of steps", min_value=0.01, max_value=1.0,
+                                      value=fidelity.DEFAULT_FRAC, step=0.05, format="%g", key="fid_frac",
+                                      help="The top share of an episode's steps by importance; the window is their"
+                                           " longest run of consecutive steps."))
+    seed = int(cols[2].number_input("Seed", min_value=0, value=0, step=1, key="fid_seed",
+                                    help="Seeds the sample of episodes, the random windows and the random actions."))
+    chosen = cols[3].multiselect("Metrics side by side", labels, default=labels, key="fid_metrics")
+if current not in chosen:
+    chosen = [current] + list(chosen)
+chosen = [m for m in labels if m in chosen]
+
+with state.user_errors():
+    config = fidelity.FidelityConfig(frac=frac, episodes=episodes, seed=seed, top_k=sel.top_k).validate()
+    specs, sample, skipped = fidelity.check_inputs(ctx.dataset, chosen, config)
+content_key = ctx.dataset.content_key()
+key = fidelity.result_key(ctx.agent_key, content_key, chosen, config, None, ctx.choice.q_estimator,
+                          ctx.choice.q_params_dict)
+payload = fidelity.stored_result(key, ctx.agent_key, content_key)
+origin = "shipped with the bundled data" if payload is not None and fidelity.is_shipped(key) else "computed before (cached)"
+
+if payload is None:
+    per_episode = len(chosen) * (3 + 2 * (len(config.fractions) - 1))
+    estimate = len(sample) * per_episode + len(chosen) * 3 * config.top_k * config.top_m * (ctx.spec.n_actions - 1)
+    st.info(f"Not computed yet for this selection: about {estimate:,} perturbed rollouts over {len(sample)} episodes"
+            f" and {len(chosen)} metrics (the bundled datasets with the default settings load instantly). The result"
+            " is cached, so this runs once.")
+    if not st.button("Run the fidelity tests", type="primary", key="fid_run", icon=":material/science:"):
+        st.stop()
+    bar = st.progress(0.0, text="Perturbed rollouts…")
+
+    def report(done: int, total: int) -> None:
+        bar.progress(min(1.0, done / total) if total else 0.0, text=f"Perturbed rollouts: {done:,} of {total:,}")
+
+    with state.user_errors():
+        result = fidelity.run_fidelity(ctx.agent, ctx.dataset, specs, config, scorer=ctx.scorer, progress=report,
+                                       q_estimator=ctx.choice.q_estimator, q_params=ctx.choice.q_params_dict)
+    fidelity.store_result(result, key)
+    payload = fidelity.result_payload(result, key)
+    bar.empty()
+    origin = "computed just now (cached)"
+
+metrics = payload["metrics"]
+mine = metrics[current]
+st.subheader(f"{current} on this data")
+KIND_BOX[fidelity.verdict_kind(mine)](mine["verdict"])
+overall = fidelity.overall_sentence(metrics)
+st.caption(f"{overall} {len(payload['episodes'])} episodes of {payload['dataset']['episodes']}"
+           f" ({payload['skipped_short']} too short for a window skipped), {payload['branches']:,} perturbed rollouts,"
+           f" {payload['elapsed_s']:.0f} s; {origin}. After a perturbation: {payload['policy']['description']}")
+
+st.subheader("Fidelity table")
+st.caption("Fidelity score per episode: log(l/L) − log(|R′ − R| / R_range), mean [95% bootstrap interval]; lower "
+           "is better (a short window whose randomization moves the return a lot). The two controls have the "
+           "same length as the metric's critical window. 'Beats': share of episodes where the critical window "
+           "scores lower than the control.")
+rows = fidelity.table_records(metrics)
+rows = sorted(rows, key=lambda r: r["metric"] != current)
+st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", column_config={
+    "beats random": st.column_config.ProgressColumn("beats random", min_value=0.0, max_value=1.0, format="percent"),
+    "beats least": st.column_config.ProgressColumn("beats least", min_value=0.0, max_value=1.0, format="percent"),
+    "window length": st.column_config.NumberColumn("window length", format="%.1f", help="mean steps"),
+    "deletion area": st.column_config.TextColumn(help="area between the deletion curves (metric order minus random"
+                                                      " order); positive: the metric's top steps matter more"),
+    "chance": st.column_config.TextColumn(help="expected successes among k random episodes: k × success rate"),
+    "oracle": st.column_config.TextColumn(help="successes among the k best episodes (by return; by length where"
+                                               " shorter is better)"),
+})
+
+curves = pd.DataFrame(fidelity.deletion_records(metrics))
+if len(curves):
+    st.subheader("Deletion curves")
+    st.caption("Randomize the top 0, 5, 10, 20, 40% of an episode's steps by importance (blue) or the same share "
+               "at random (grey), let the policy play on; the mean return drop as a share of the dataset's return "
+               "range, with its 95% interval. A faithful metric's curve lies above the random one.")
+    color = alt.Color("order:N", title=None, legend=alt.Legend(orient="bottom"),
+                      scale=alt.Scale(domain=["by importance", "random"], range=["#1f77b4", "#7f7f7f"]))
+    x = alt.X("share:Q", title="share of steps randomized", axis=alt.Axis(format="%"))
+    band = alt.Chart().mark_area(opacity=0.2).encode(x=x, y=alt.Y("low:Q", title="return drop / range"),
+                                                     y2="high:Q", color=color)
+    line = alt.Chart().mark_line(point=True).encode(
+        x=x, y="drop:Q", color=color,
+        tooltip=["metric", "order", alt.Tooltip("share:Q", format=".0%"), alt.Tooltip("drop:Q", format=".3f"),
+                 alt.Tooltip("low:Q", format=".3f"), alt.Tooltip("high:Q", format=".3f")])
+    chart = alt.layer(band, line, data=curves).properties(width=170, height=130).facet(
+        facet=alt.Facet("metric:N", title=None, sort=chosen), columns=4)
+    st.altair_chart(chart, width="content")
+
+worse = pd.DataFrame(fidelity.worse_rate_records(metrics))
+if len(worse):
+    st.subheader("Counterfactual worse-rate")
+    st.caption(f"Every other action, once, at the top-{config.top_m} critical steps of the top-{config.top_k} "
+               "trajectories: the share of branches that end worse than the original, against random steps of the "
+               "same trajectories and the critical steps of random trajectories (95% Wilson intervals).")
+    order = list(fidelity.CONDITION_LABELS[c] for c in fidelity.WORSE_CONDITIONS)
+    ccolor = alt.Color("condition:N", title=None, sort=order, legend=alt.Legend(orient="bottom", labelLimit=320),
+                       scale=alt.Scale(domain=order, range=["#1f77b4", "#aec7e8", "#c7c7c7"]))
+    base = alt.Chart(worse).encode(y=alt.Y("metric:N", title=None, sort=chosen),
+                                   yOffset=alt.YOffset("condition:N", sort=order))
+    bars = base.mark_bar().encode(
+        x=alt.X("share:Q", title="share of branches that end worse", axis=alt.Axis(format="%"),
+                scale=alt.Scale(domain=[0, 1])), color=ccolor,
+        tooltip=["metric", "condition", alt.Tooltip("share:Q", format=".0%"), alt.Tooltip("low:Q", format=".0%"),
+                 alt.Tooltip("high:Q", format=".0%"), "branches"])
+    rules = base.mark_rule(color="black").encode(x="low:Q", x2="high:Q")
+    st.altair_chart(alt.layer(bars, rules).properties(height=max(200, 54 * len(chosen))), width="stretch")
+
+st.download_button("Fidelity results (JSON)", to_json_bytes(payload), file_name=f"fidelity-{ctx.spec.id}.json",
+                   mime="application/json", key="fid_download", icon=":material/download:")
+with st.expander("How this is measured"):
+    st.markdown(
+        f"- **Critical window**: the top {config.frac:g} of an episode's steps by I(s,a), and among them the longest "
+        "run of consecutive steps [t0, t1]. From the exact state at t0 its actions are replaced by random ones "
+        "(uniform over the actions, seeded per episode, the same draws for every window of the episode); then the "
+        "policy plays on, deterministic, to the end.\n"
+        "- **Controls**, same length: a window at a random position, and the window of lowest total importance.\n"
+        "- **Deletion curve**: one branch from the first randomized step, every randomized step forced.\n"
+        "- **Ranking**: successes among the metric's top-k against chance (k × the success rate) and the oracle.\n"
+        "- Every perturbed rollout can be replayed: `xrl fidelity ... --out records.parquet` writes each one with "
+        "its window, forced actions, seeds and outcome.")
