@@ -77,7 +77,7 @@ def test_shipped_results_for_the_bundled_data_load_without_computing(assets):
     result = fidelity.run_fidelity(agent, ds, "v_goal", small, workers=1)
     # Stored under the key of the page's default settings, as the docs generator stores them.
     key = fidelity.result_key(agent.sha256, ds.content_key(), [m.label for m in report_metrics()],
-                              fidelity.FidelityConfig(), None)
+                              fidelity.FidelityConfig(), fidelity.default_policy_choice(ds))
     fidelity.store_result(result, key, assets.parent / "fidelity")
     at = _ok(_page())
     assert "shipped with the bundled data" in _text(at) and "On this data, v_goal" in _text(at)

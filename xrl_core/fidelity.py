@@ -674,8 +674,9 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     """Every fidelity test of ``config.tests`` for every metric of ``metrics`` on ``dataset``.
 
     ``metrics``: names (``"v_goal,classic"``, ``"all"``) or MetricSpecs. ``policy``: who plays after a
-    perturbation, as :func:`xrl_core.policies.resolve_policy_source` takes it (None: the policy that
-    played each episode where the dataset has checkpoints, else the loaded agent). ``progress`` gets
+    perturbation, a :class:`xrl_core.policies.PolicySource` or a choice as
+    :func:`xrl_core.policies.resolve_policy_source` takes it (None: the policy that played each
+    episode where the dataset has checkpoints, else the loaded agent). ``progress`` gets
     (branches done, branches in all).
     """
     from xrl_core.metrics import Scorer
@@ -686,7 +687,9 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     env = get_env_spec(dataset.env_id)
     if scorer is None:
         scorer = Scorer(agent, dataset, q_estimator, q_params)
-    source = resolve_policy_source(agent, dataset, policy)
+    source = policy if hasattr(policy, "for_trajectory") else resolve_policy_source(agent, dataset, policy)
+    for traj in episodes:
+        source.check(traj)  # an episode whose acting policy is unknown fails now, not after hours of rollouts
     scores = {spec.label: scorer.score_dataset(spec) for spec in specs}
     by_id = {t.episode_id: t for t in dataset.trajectories}
     step_imp = {label: {s.episode_id: np.asarray(s.importance, np.float64) for s in ds.scores}
@@ -740,7 +743,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                  "success_rate": float(np.mean([env.is_success(t.episode_return, t.terminated)
                                                 for t in dataset.trajectories]))},
         agent_sha256=getattr(agent, "sha256", None),
-        policy={"choice": policy, "description": source.describe(first),
+        policy={"choice": source.kind, "description": source.describe(first),
                 "descriptions": sorted(set(described.values()))[:20]},
         config={**config.to_dict(), "q_estimator": scorer.estimator.record()},
         metrics=summaries,
@@ -991,6 +994,11 @@ def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key
             continue
         return d
     return None
+
+
+def default_policy_choice(dataset) -> str:
+    """The policy choice that ``None`` resolves to: ``episode`` where the dataset has checkpoints, else ``final``."""
+    return "episode" if getattr(dataset, "has_checkpoints", False) else "final"
 
 
 def is_shipped(key: str) -> bool:

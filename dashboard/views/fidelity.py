@@ -7,7 +7,7 @@ import altair as alt
 import pandas as pd
 import streamlit as st
 
-from dashboard import state
+from dashboard import cf_view, state
 from xrl_core import fidelity
 from xrl_core.explain import to_json_bytes
 from xrl_core.metrics import report_metrics
@@ -38,6 +38,7 @@ with st.expander("Test settings", expanded=False):
     seed = int(cols[2].number_input("Seed", min_value=0, value=0, step=1, key="fid_seed",
                                     help="Seeds the sample of episodes, the random windows and the random actions."))
     chosen = cols[3].multiselect("Metrics side by side", labels, default=labels, key="fid_metrics")
+policy = cf_view.policy_choice(ctx)
 if current not in chosen:
     chosen = [current] + list(chosen)
 chosen = [m for m in labels if m in chosen]
@@ -46,7 +47,7 @@ with state.user_errors():
     config = fidelity.FidelityConfig(frac=frac, episodes=episodes, seed=seed, top_k=sel.top_k).validate()
     specs, sample, skipped = fidelity.check_inputs(ctx.dataset, chosen, config)
 content_key = ctx.dataset.content_key()
-key = fidelity.result_key(ctx.agent_key, content_key, chosen, config, None, ctx.choice.q_estimator,
+key = fidelity.result_key(ctx.agent_key, content_key, chosen, config, policy, ctx.choice.q_estimator,
                           ctx.choice.q_params_dict)
 payload = fidelity.stored_result(key, ctx.agent_key, content_key)
 origin = "shipped with the bundled data" if payload is not None and fidelity.is_shipped(key) else "computed before (cached)"
@@ -65,7 +66,9 @@ if payload is None:
         bar.progress(min(1.0, done / total) if total else 0.0, text=f"Perturbed rollouts: {done:,} of {total:,}")
 
     with state.user_errors():
-        result = fidelity.run_fidelity(ctx.agent, ctx.dataset, specs, config, scorer=ctx.scorer, progress=report,
+        source = state.policy_source(ctx, policy)
+        result = fidelity.run_fidelity(ctx.agent, ctx.dataset, specs, config, scorer=ctx.scorer, policy=source,
+                                       progress=report,
                                        q_estimator=ctx.choice.q_estimator, q_params=ctx.choice.q_params_dict)
     fidelity.store_result(result, key)
     payload = fidelity.result_payload(result, key)

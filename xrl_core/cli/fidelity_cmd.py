@@ -8,8 +8,10 @@ from xrl_core.cli.common import (
     add_env_options,
     add_json_option,
     add_metric_options,
+    add_policy_option,
     load_agent_arg,
     load_dataset_arg,
+    policy_source_arg,
     print_json,
     progress_bar,
 )
@@ -35,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--frac", type=float, default=DEFAULT_FRAC, metavar="F",
                    help=f"share of an episode's steps that make its critical window, in (0, 1] (default {DEFAULT_FRAC})")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sample, windows and random actions")
-    _add_policy(p)
+    add_policy_option(p)
     add_metric_options(p, metric=False)
     p.add_argument("--tests", default=",".join(TESTS), metavar="T1,T2",
                    help=f"which tests to run (default all: {','.join(TESTS)})")
@@ -45,17 +47,6 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="F.parquet", help="write every perturbed rollout (replayable) to this Parquet file")
     add_json_option(p)
     p.set_defaults(func=cmd_fidelity)
-
-
-def _add_policy(p) -> None:
-    try:
-        from xrl_core.cli.common import add_policy_option
-    except ImportError:  # pragma: no cover - before the shared option exists
-        p.add_argument("--policy", metavar="episode|final|ZIP",
-                       help="who plays after a perturbation: the policy that played the episode (episode, the"
-                            " default where the dataset has checkpoints), the final agent (final), or an agent zip")
-        return
-    add_policy_option(p)
 
 
 def _config(args):
@@ -87,9 +78,12 @@ def cmd_fidelity(args) -> int:
     dataset = load_dataset_arg(args)
     specs, episodes, short = check_inputs(dataset, args.metrics, config)
     agent = load_agent_arg(args)
+    policy = policy_source_arg(args, agent, dataset)
+    for traj in episodes:
+        policy.check(traj)
 
     with progress_bar(0, "fidelity: perturbed rollouts", unit="rollout") as update:
-        result = run_fidelity(agent, dataset, specs, config, policy=getattr(args, "policy", None),
+        result = run_fidelity(agent, dataset, specs, config, policy=policy,
                               workers=args.workers, progress=update, q_estimator=args.q_estimator, q_params=q_params)
     if args.out:
         result.write_records(args.out)
