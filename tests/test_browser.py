@@ -345,6 +345,18 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
             assert _cf_step(page) == clicked
             expect(page.get_by_test_id("stException")).to_have_count(0)
             _shot(page, "11_deep_link_counterfactuals")
+
+            # 7. Can I trust this metric? The shipped results of the bundled data, or the button that computes them.
+            started = time.perf_counter()
+            _open_page(page, expect, "Can I trust this metric?", "Can I trust this metric?", "Test settings")
+            expect(page.get_by_test_id("stException")).to_have_count(0)
+            if page.get_by_role("button", name="Run the fidelity tests").count():
+                expect(page.get_by_text("Not computed yet").first).to_be_visible()
+            else:
+                expect(page.get_by_role("heading", name="Fidelity table")).to_be_visible()
+                expect(page.get_by_text("On this data,").first).to_be_visible()
+            timings["page_fidelity_s"] = round(time.perf_counter() - started, 2)
+            _shot(page, "12_fidelity")
         finally:
             browser.close()
 
@@ -353,7 +365,7 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
     assert not offsite, f"requests left 127.0.0.1 (the app must work offline): {offsite}"
     assert not not_found, not_found  # deep links to sub-pages load; only Streamlit's own probe is a 404
     assert not [c for c in console if "Conflicting" in c or "WARN" in c], console
-    # 7. A relaunch: a new server process on the same disk cache.
+    # 8. A relaunch: a new server process on the same disk cache.
     with contextlib.ExitStack() as stack:
         pw = stack.enter_context(sync_playwright())
         browser = _browser(pw, chromium_path, tmp_path)  # before the server: its start is not in the timings

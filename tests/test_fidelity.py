@@ -40,6 +40,8 @@ def test_critical_window_is_the_longest_run_among_the_top_steps():
     assert fid.longest_run([1, 2, 6, 7], np.ones(8)) == (1, 2)
     # Ties in importance go to the earlier step, as TrajectoryScore.critical_steps orders them.
     assert list(fid.top_steps(np.array([1, 3, 3, 2]), 3)) == [1, 2, 3]
+    # The deletion order breaks ties by the random order instead.
+    assert list(fid.importance_order(np.array([0, 3, 0, 0, 3]), np.array([3, 4, 0, 2, 1]))) == [4, 1, 3, 0, 2]
 
 
 def test_least_important_and_random_windows_have_the_given_length():

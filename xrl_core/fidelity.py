@@ -106,6 +106,18 @@ def top_steps(importance_t: np.ndarray, n: int) -> np.ndarray:
     return order[: max(0, int(n))]
 
 
+def importance_order(importance_t: np.ndarray, tie_order: np.ndarray) -> np.ndarray:
+    """Every step, most important first; steps of equal importance in the order of ``tie_order``.
+
+    Where a metric has no preference (often many steps with dQ = 0), its deletion order is the
+    random one, so the curve does not favour early steps.
+    """
+    imp = np.asarray(importance_t, np.float64)
+    rank = np.empty(len(imp), np.int64)
+    rank[np.asarray(tie_order)] = np.arange(len(imp))
+    return np.lexsort((rank, -imp))
+
+
 def longest_run(steps: Sequence[int], importance_t: np.ndarray) -> tuple[int, int]:
     """The longest run of consecutive steps in ``steps``, as (t0, t1) inclusive.
 
@@ -402,8 +414,8 @@ def _deletion_probes(label: str, traj: Trajectory, importance_t: np.ndarray, con
     eid = traj.episode_id
     act_seed = (config.seed, eid, _STREAM_DELETION_ACTIONS)
     acts = _rng(*act_seed).integers(0, n_actions, size=L)  # the random action of each step, shared by both orders
-    orders = {"metric": top_steps(importance_t, L),
-              "random": _rng(config.seed, eid, _STREAM_DELETION_ORDER).permutation(L)}
+    random_order = _rng(config.seed, eid, _STREAM_DELETION_ORDER).permutation(L)
+    orders = {"metric": importance_order(importance_t, random_order), "random": random_order}
     probes = []
     for frac in config.fractions:
         n = deletion_count(L, frac)

@@ -1,0 +1,240 @@
+"""Fidelity of every metric on every bundled dataset: writes docs/FIDELITY.md and assets/fidelity/.
+
+    python docs/fidelity.py                       # all envs, training and frozen data, all 11 metrics
+    python docs/fidelity.py --env Acrobot-v1 --kind frozen --episodes 50 --no-assets   # a quick look
+
+For each bundled dataset: ``xrl_core.fidelity.run_fidelity`` with the dashboard's default settings
+(200 episodes where the data has them, frac 0.1, seed 0, top-k 5, top-M 5, the default policy:
+the checkpoint that played each episode where the dataset has checkpoints, else the final agent).
+Each summary is stored content-keyed in ``assets/fidelity/<key>.json``, where the dashboard's
+"Can I trust this metric?" page finds it (``--no-assets`` skips that), and every perturbed
+rollout goes to ``runs/fidelity/<env>-<kind>.parquet`` (gitignored), replayable with
+``xrl_core.fidelity.replay_record``. The section "Reading" of docs/FIDELITY.md is written by hand
+and kept across runs; it is marked stale when a bundled agent changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from xrl_core import fidelity  # noqa: E402
+from xrl_core.agents import load_agent  # noqa: E402
+from xrl_core.assets import bundled  # noqa: E402
+from xrl_core.dataset import load_dataset  # noqa: E402
+from xrl_core.envs import ENVS, get_env_spec  # noqa: E402
+from xrl_core.errors import AssetNotFoundError  # noqa: E402
+from xrl_core.io import atomic_write_text  # noqa: E402
+from xrl_core.metrics import Scorer, report_metrics  # noqa: E402
+from xrl_core.summary import format_share  # noqa: E402
+
+READING_START = "<!-- reading:start -->"
+READING_END = "<!-- reading:end -->"
+READING_FOR = re.compile(r"<!-- reading:written-for (.*?) -->")
+KIND_TITLES = {"training": "episodes recorded during training", "frozen": "episodes of the final (frozen) agent"}
+
+
+def _iv(d, digits: int = 2) -> str:
+    return fidelity._iv_text(d, digits)
+
+
+def _share_iv(d) -> str:
+    return fidelity._iv_text(d, share=True)
+
+
+def run_one(env_id: str, kind: str, episodes: int, seed: int, assets_dir: Path | None, records_dir: Path | None,
+            workers: int | None) -> dict:
+    b = bundled(env_id)
+    agent = load_agent(b.agent, env_id)
+    ds = load_dataset(b.dataset(kind), env_id=env_id)
+    labels = [m.label for m in report_metrics()]
+    config = fidelity.FidelityConfig(episodes=episodes, seed=seed)
+    policy = fidelity.default_policy_choice(ds)
+    started = time.perf_counter()
+    last = [0.0]
+
+    def progress(done: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - last[0] > 30 or done == total:
+            last[0] = now
+            print(f"  {env_id} {kind}: {done}/{total} rollouts, {now - started:.0f} s", file=sys.stderr, flush=True)
+
+    result = fidelity.run_fidelity(agent, ds, labels, config, scorer=Scorer(agent, ds, "tabular"), policy=policy,
+                                   workers=workers, progress=progress)
+    key = fidelity.result_key(agent.sha256, ds.content_key(), labels, config, policy)
+    if assets_dir is not None:
+        fidelity.store_result(result, key, assets_dir)
+    if records_dir is not None:
+        result.write_records(records_dir / f"{env_id}-{kind}.parquet")
+    payload = fidelity.result_payload(result, key)
+    payload["kind"] = kind
+    payload["wall_s"] = time.perf_counter() - started
+    print(f"{env_id} {kind}: {result.branches} rollouts in {payload['wall_s']:.0f} s", file=sys.stderr, flush=True)
+    return payload
+
+
+def section(p: dict) -> list[str]:
+    env = get_env_spec(p["env_id"])
+    metrics = p["metrics"]
+    lines = [f"## {p['env_id']}: {KIND_TITLES.get(p['kind'], p['kind'])}", ""]
+    d = p["dataset"]
+    lines += [f"{len(p['episodes'])} of {d['episodes']} episodes tested ({p['skipped_short']} too short for a window),"
+              f" dataset success rate {format_share(d['success_rate'])}, return range {d['return_range']:.1f};"
+              f" {p['branches']:,} perturbed rollouts, {p['env_steps']:,} env steps after the branch points, in"
+              f" {p['wall_s']:.0f} s. After a perturbation: {p['policy']['description']}", ""]
+    lines += ["| metric | critical window | random window | least-important window | beats random | beats least |"
+              " window length | deletion area |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, m in metrics.items():
+        w, dl = m["window"], m["deletion"]
+        lines.append(f"| {label} | {_iv(w['score']['metric'])} | {_iv(w['score']['random'])} |"
+                     f" {_iv(w['score']['least'])} | {format_share(w['vs_random']['beats'])} |"
+                     f" {format_share(w['vs_least']['beats'])} | {w['window_length']:.1f} | {_iv(dl['area'], 3)} |")
+    lines += ["", "Deletion curves, mean return drop / return range at 0, 5, 10, 20, 40 % randomized"
+              " (metric order; random order):", "",
+              "| metric | by importance | at random |", "|---|---|---|"]
+    for label, m in metrics.items():
+        dl = m["deletion"]
+        curve = {order: " / ".join(f"{x['mean']:.3f}" for x in dl[order]) for order in ("metric", "random")}
+        lines.append(f"| {label} | {curve['metric']} | {curve['random']} |")
+    k = next(iter(metrics.values()))["ranking"]["k"]
+    lines += ["", f"Counterfactual worse-rate (every other action once, at the top-{p['config']['top_m']} critical"
+              f" steps) and the ranking's top-{k} (chance = {k} x success rate; oracle = the top {k} by"
+              f" {'length' if env.shorter_is_better else 'return'}):", "",
+              "| metric | worse: top-M of top-k | worse: random steps of top-k | worse: top-M of random trajectories |"
+              f" top-{k} successes | chance | oracle |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for label, m in metrics.items():
+        wr, b = m["worse_rate"], m["ranking"]
+        lines.append(f"| {label} | {_share_iv(wr['top_steps'])} | {_share_iv(wr['random_steps'])} |"
+                     f" {_share_iv(wr['random_trajectories'])} | {b['top_k_successes']}/{b['k']} |"
+                     f" {b['chance_successes']:.2f} | {b['oracle_successes']}/{b['k']} |")
+    lines += ["", fidelity.overall_sentence(metrics), ""]
+    lines += [f"- **{label}** ({fidelity.verdict_kind(m)}): {m['verdict']}" for label, m in metrics.items()]
+    lines += ["", f"Stored as `assets/fidelity/{p['key']}.json`; agent sha256 `{(p['agent_sha256'] or '')[:12]}`,"
+                  f" dataset key `{d['content_key']}`.", ""]
+    return lines
+
+
+def stale_envs(reading: str | None, payloads: list[dict]) -> list[str]:
+    m = READING_FOR.search(reading or "")
+    if not m:
+        return []
+    written = dict(part.split("=", 1) for part in m.group(1).split() if "=" in part)
+    current = {p["env_id"]: (p["agent_sha256"] or "")[:12] for p in payloads}
+    return sorted(env for env, sha in written.items() if env in current and current[env] != sha)
+
+
+def existing_reading(path: Path) -> str | None:
+    if not path.exists():
+        return None
+    m = re.search(re.escape(READING_START) + r"\n(.*?)\n" + re.escape(READING_END), path.read_text(), re.S)
+    return m.group(1) if m else None
+
+
+def markdown(payloads: list[dict], command: str, total_s: float, reading: str | None) -> str:
+    lines = [
+        "# Fidelity: do a metric's critical steps matter?",
+        "",
+        f"Generated by `{command}` from the bundled agents and datasets (assets/) in {total_s / 60:.1f} min of wall",
+        "time on a 2-core machine that was also training agents in the background. Rerun it to regenerate this",
+        "file and `assets/fidelity/` (what the dashboard page \"Can I trust this metric?\" shows); the section",
+        "\"Reading\" is kept across runs, everything else is rewritten. `xrl fidelity` runs the same tests on any",
+        "agent and dataset.",
+        "",
+        "## What is measured",
+        "",
+        "Following StateMask (NeurIPS'23) and EDGE (NeurIPS'21); the code is `xrl_core/fidelity.py`.",
+        "",
+        "- **Critical window**: the top 10 % of an episode's steps by I(s_t, a_t) (ceil(0.1 L), at least one), and",
+        "  among them the longest run of consecutive steps [t0, t1] (ties: the larger total importance, then the",
+        "  earlier). From the exact state at t0 its actions are replaced by random ones (uniform over the action set,",
+        "  or the action grid; seeded per episode; the same draws fill every window of the episode, so the windows",
+        "  differ by position only), then the policy plays on, deterministic, to the end.",
+        "- **Fidelity score** per episode: `log(l/L) - log(|R' - R| / R_range + 1e-12)`, R the recorded return, R'",
+        "  the perturbed one, R_range the dataset's return range; **lower is better**. Mean with a percentile",
+        "  bootstrap 95 % interval (2000 resamples of the episodes).",
+        "- **Controls**, of the same length l: a window at a uniformly random position, and the least-important",
+        "  window (lowest total importance). *Beats*: the share of episodes where the critical window scores",
+        "  strictly lower than the control (a tie, e.g. neither moves the return, is not a win).",
+        "- **Deletion curve**: randomize the top 0, 5, 10, 20, 40 % of the steps by importance, against the same",
+        "  share at random (one branch from the first randomized step, every randomized step forced; steps of",
+        "  equal importance, often the many with dQ = 0, are taken in the random order). The drop is",
+        "  `(R - R') / R_range` (0 at 0 %, by definition); the *area* between the curves (metric minus random,",
+        "  trapezoids over the share) is positive when the metric's top steps matter more.",
+        "- **Worse-rate**: every other action, once, at the top-5 critical steps of the metric's top-5",
+        "  trajectories; the share of branches ending worse than the original (by return; for Acrobot a tie in",
+        "  return is broken by length), against 5 random steps of the same trajectories and the top-5 critical",
+        "  steps of 5 random trajectories (the same 5 for every metric). Wilson 95 % intervals.",
+        "- **Ranking**: successes among the metric's top 5 trajectories, against chance (5 x the dataset's success",
+        "  rate) and the oracle (the top 5 by return; by length where shorter is better).",
+        "",
+        "**Who plays after a perturbation.** The policy that played the episode where the dataset names training",
+        "checkpoints, else the loaded (final) agent; each section says which. Where the final agent continues an",
+        "episode an earlier policy played (or a deterministic policy continues one played by sampling), the return",
+        "moves even without a perturbation; the controls share that shift, so the comparisons with them stay fair,",
+        "but the scores themselves are lower than for a like-for-like continuation.",
+        "",
+        "## Reading",
+        "",
+        READING_START,
+        (reading or "_No reading written yet._").strip(),
+        READING_END,
+        "",
+    ]
+    stale = stale_envs(reading, payloads)
+    if stale:
+        lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
+                  " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
+    for p in payloads:
+        lines += section(p)
+    lines += ["Every perturbed rollout of this run is in `runs/fidelity/<env>-<kind>.parquet` (not in git), one row",
+              "per rollout with its window, forced actions, seeds and outcome; `xrl_core.fidelity.replay_record(row,",
+              "env_id)` plays it again from its reset seed and checks the recorded return.", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", action="append", choices=ENVS.names(), help="only these envs (repeatable)")
+    p.add_argument("--kind", action="append", choices=["training", "frozen"], help="only these datasets (repeatable)")
+    p.add_argument("--episodes", type=int, default=fidelity.DEFAULT_EPISODES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int)
+    p.add_argument("--out", default=str(ROOT / "docs" / "FIDELITY.md"))
+    p.add_argument("--no-assets", action="store_true", help="do not write assets/fidelity/")
+    p.add_argument("--assets-dir", default=str(ROOT / "assets" / "fidelity"),
+                   help="where the summaries go (default assets/fidelity/, where the dashboard finds them)")
+    p.add_argument("--records-dir", default=str(ROOT / "runs" / "fidelity"),
+                   help="where the per-rollout Parquet files go ('' to skip)")
+    args = p.parse_args()
+    started = time.perf_counter()
+    payloads, missing = [], []
+    for kind in args.kind or ("training", "frozen"):
+        for env_id in args.env or ENVS.names():
+            try:
+                payloads.append(run_one(env_id, kind, args.episodes, args.seed,
+                                        None if args.no_assets else Path(args.assets_dir),
+                                        Path(args.records_dir) if args.records_dir else None, args.workers))
+            except AssetNotFoundError as exc:
+                missing.append(f"{env_id} {kind}: {exc}")
+    for m in missing:
+        print(f"skipped {m}", file=sys.stderr)
+    command = "python docs/fidelity.py" + "".join(f" --env {e}" for e in args.env or ()) + "".join(
+        f" --kind {k}" for k in args.kind or ()) + (f" --episodes {args.episodes}" if args.episodes != 200 else "") + (
+        f" --seed {args.seed}" if args.seed else "")
+    out = Path(args.out)
+    atomic_write_text(out, markdown(payloads, command, time.perf_counter() - started, existing_reading(out)))
+    print(f"wrote {out} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
