@@ -192,7 +192,7 @@ def test_records_describe_every_perturbation(small_run):
     assert m["ranking"]["k"] == 2 and isinstance(m["verdict"], str) and m["verdict"].startswith("On this data")
 
 
-def test_recorded_perturbed_episodes_replay_to_their_return(small_run, tmp_path):
+def test_recorded_perturbed_episodes_replay_to_their_return(small_run, lander, tmp_path):
     path = small_run.write_records(tmp_path / "fidelity.parquet")
     rows, meta = fid.read_records(path)
     assert meta["env_id"] == "LunarLander-v3" and len(rows) == len(small_run.records)
@@ -200,7 +200,14 @@ def test_recorded_perturbed_episodes_replay_to_their_return(small_run, tmp_path)
     for r in picks:
         out = fid.replay_record(r, "LunarLander-v3")
         assert out["return"] == r["perturbed_return"] and out["length"] == r["perturbed_length"]
+    # Through the policy too: the same agent, from the recorded state, takes the recorded actions.
+    agent, ds = lander
+    for r in picks:
+        again = fid.rerun_record(agent, ds.by_id(r["episode_id"]), r, policy="final")
+        assert again["return"] == r["perturbed_return"] and again["length"] == r["perturbed_length"]
     tampered = {**picks[0], "perturbed_return": picks[0]["perturbed_return"] + 1}
+    with pytest.raises(ReplayMismatchError):
+        fid.rerun_record(agent, ds.by_id(picks[0]["episode_id"]), tampered, policy="final")
     with pytest.raises(ReplayMismatchError):
         fid.replay_record(tampered, "LunarLander-v3")
     with pytest.raises(DatasetError):

@@ -965,6 +965,50 @@ def replay_record(record: Mapping, env_id: str, check: bool = True) -> dict:
     return out
 
 
+def rerun_record(agent, traj: Trajectory, record: Mapping, policy=None) -> dict:
+    """Play a recorded perturbation again through the policy: restore ``branch_step`` of ``traj``, force the
+    recorded actions, let the policy (a PolicySource, a choice, or None for the default) play on.
+
+    Checks that the policy takes the recorded actions and reaches the recorded return; a difference
+    raises :class:`ReplayMismatchError` (another agent, checkpoint or library version).
+    """
+    from xrl_core.policies import resolve_policy_source
+    from xrl_core.rollouts import run_branches
+
+    if int(record["episode_id"]) != traj.episode_id or int(record["seed"]) != traj.seed:
+        raise InvalidParameterError(f"the record is of episode {record['episode_id']}, not {traj.episode_id}")
+    source = policy if hasattr(policy, "for_trajectory") else resolve_policy_source(agent, _OneEpisode(traj), policy)
+    spec = _branch(int(record["branch_step"]), list(zip(record["forced_steps"], record["forced_actions"])))
+    (ro,) = run_branches(agent, traj, [spec], policies=source.for_trajectory(traj), workers=1)
+    prefix = np.asarray(traj.actions[: spec.step])
+    actions = np.concatenate([prefix, np.asarray(ro.actions).reshape((-1,) + prefix.shape[1:]).astype(prefix.dtype)])
+    ret = float(np.sum(np.concatenate([np.asarray(traj.rewards[: spec.step], np.float64),
+                                       np.asarray(ro.rewards, np.float64)])))
+    same = (np.array_equal(actions, np.asarray(record["actions"], actions.dtype).reshape(actions.shape))
+            if len(actions) == len(record["actions"]) else False)
+    if not same or ret != float(record["perturbed_return"]):
+        raise ReplayMismatchError(
+            f"episode {traj.episode_id} ({record['test']}, {record['metric']}, {record['condition']}): the policy now"
+            f" reaches return {ret} in {len(actions)} steps, recorded {record['perturbed_return']} in"
+            f" {record['perturbed_length']}; pass the agent (and --policy) that made the records")
+    return {"return": ret, "length": int(len(actions)), "terminated": ro.terminated, "truncated": ro.truncated}
+
+
+@dataclass
+class _OneEpisode:
+    """Just enough of a dataset for :func:`resolve_policy_source` when one trajectory is given."""
+
+    traj: Trajectory
+    has_checkpoints: bool = False
+    agent_sha256: str | None = None
+    path: Path | None = None
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def trajectories(self) -> list[Trajectory]:
+        return [self.traj]
+
+
 # -- stored results (the dashboard's precomputed and cached runs) ---------------------------------
 def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequence[str], config: FidelityConfig,
                policy: str | None, q_estimator: str = "tabular", q_params: Mapping | None = None) -> str:
