@@ -654,29 +654,32 @@ def verdict(label: str, m: Mapping) -> str:
     d = m.get("deletion")
     if d and d["area"]["mean"] is not None:
         a = d["area"]
+        # Worded by the return after the change, not by "drop": when the policy that plays on is better
+        # than the one that played the episode, every randomization can raise the return.
+        where = f"(area between the deletion curves {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f})"
         if a["low"] > 0:
-            parts.append("Randomizing its top steps lowers the return more than randomizing as many random steps"
-                         f" (area between the deletion curves {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+            parts.append(f"After randomizing its top steps the return is lower than after randomizing as many random"
+                         f" steps {where}.")
         elif a["high"] < 0:
-            parts.append("Randomizing its top steps lowers the return less than randomizing as many random steps"
-                         f" (area {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+            parts.append(f"After randomizing its top steps the return is higher than after randomizing as many"
+                         f" random steps {where}.")
         else:
-            parts.append("Randomizing its top steps lowers the return about as much as random steps"
-                         f" (area {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f}).")
+            parts.append(f"After randomizing its top steps the return is about the same as after randomizing as many"
+                         f" random steps {where}.")
     return " ".join(parts) if parts else f"No fidelity test was run for {label}."
 
 
 def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
     """Which metrics beat both controls, in one sentence."""
     faithful = [label for label, m in metrics.items() if verdict_kind(m) == "faithful"]
-    scored = [(m["window"]["score"]["metric"]["mean"], label) for label, m in metrics.items() if m.get("window")]
+    scored = [(m["window"]["vs_random"]["beats"], label) for label, m in metrics.items() if m.get("window")]
     if not scored:
         return ""
-    best = min(scored)[1]
+    share, best = scored[max(range(len(scored)), key=lambda i: (scored[i][0], -i))]  # ties: the first listed
+    most = f"the critical window beats the random one most often for {best} ({_fmt_share(share)} of episodes)."
     if faithful:
-        return (f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); "
-                f"the lowest fidelity score is {best}'s.")
-    return (f"None of the {len(scored)} metrics beats both controls here; the lowest fidelity score is {best}'s.")
+        return f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); {most}"
+    return f"None of the {len(scored)} metrics beats both controls here; {most}"
 
 
 # -- the whole run ---------------------------------------------------------------------------------
