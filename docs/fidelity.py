@@ -88,7 +88,7 @@ def section(p: dict) -> list[str]:
     lines += [f"{len(p['episodes'])} of {d['episodes']} episodes tested ({p['skipped_short']} too short for a window),"
               f" dataset success rate {format_share(d['success_rate'])}, return range {d['return_range']:.1f};"
               f" {p['branches']:,} perturbed rollouts, {p['env_steps']:,} env steps after the branch points, in"
-              f" {p['wall_s']:.0f} s. After a perturbation: {p['policy']['description']}", ""]
+              f" {p['wall_s']:.0f} s. {p['policy']['description']}", ""]
     lines += ["| metric | critical window | random window | least-important window | beats random | beats least |"
               " window length | deletion area |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]

@@ -758,7 +758,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                  "success_rate": float(np.mean([env.is_success(t.episode_return, t.terminated)
                                                 for t in dataset.trajectories]))},
         agent_sha256=getattr(agent, "sha256", None),
-        policy={"choice": source.kind, "description": source.describe(first),
+        policy={"choice": source.kind, "description": policy_sentence(source, episodes),
                 "descriptions": sorted(set(described.values()))[:20]},
         config={**config.to_dict(), "q_estimator": scorer.estimator.record()},
         metrics=summaries,
@@ -769,6 +769,22 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
         env_steps=int(sum(o.length - k[1].step for k, o in outcomes.items())),
         records=records,
     )
+
+
+def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
+    """Who plays on after a perturbation, for the tested episodes as a whole."""
+    from xrl_core.trajectory import FROZEN_POLICY
+
+    in_training = sum(t.collected_at_timestep != FROZEN_POLICY for t in episodes)
+    if source.kind == "episode":
+        return ("After a perturbation the policy that played the episode plays on (its training checkpoint, or the"
+                " final agent for its own episodes).")
+    who = f"another agent, {source.other.path.name}," if source.kind == "file" else "the final agent"
+    if in_training:
+        return (f"After a perturbation {who} plays on, while {in_training} of the {len(episodes)} episodes were played"
+                " during training by earlier policies: the return moves even without a perturbation (the controls"
+                " share that shift, so the comparisons with them stay fair).")
+    return f"After a perturbation {who} plays on; the final agent played every tested episode."
 
 
 def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str, equal_tol: float,

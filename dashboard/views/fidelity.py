@@ -82,7 +82,7 @@ KIND_BOX[fidelity.verdict_kind(mine)](mine["verdict"])
 overall = fidelity.overall_sentence(metrics)
 st.caption(f"{overall} {len(payload['episodes'])} episodes of {payload['dataset']['episodes']}"
            f" ({payload['skipped_short']} too short for a window skipped), {payload['branches']:,} perturbed rollouts,"
-           f" {payload['elapsed_s']:.0f} s; {origin}. After a perturbation: {payload['policy']['description']}")
+           f" {payload['elapsed_s']:.0f} s; {origin}. {payload['policy']['description']}")
 
 st.subheader("Fidelity table")
 st.caption("Fidelity score per episode: log(l/L) − log(|R′ − R| / R_range), mean [95% bootstrap interval]; lower "
@@ -91,7 +91,7 @@ st.caption("Fidelity score per episode: log(l/L) − log(|R′ − R| / R_range)
            "scores lower than the control.")
 rows = fidelity.table_records(metrics)
 rows = sorted(rows, key=lambda r: r["metric"] != current)
-st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", column_config={
+st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", height=36 * (len(rows) + 1) + 4, column_config={
     "beats random": st.column_config.ProgressColumn("beats random", min_value=0.0, max_value=1.0, format="percent"),
     "beats least": st.column_config.ProgressColumn("beats least", min_value=0.0, max_value=1.0, format="percent"),
     "window length": st.column_config.NumberColumn("window length", format="%.1f", help="mean steps"),
@@ -107,7 +107,8 @@ if len(curves):
     st.subheader("Deletion curves")
     st.caption("Randomize the top 0, 5, 10, 20, 40% of an episode's steps by importance (blue) or the same share "
                "at random (grey), let the policy play on; the mean return drop as a share of the dataset's return "
-               "range, with its 95% interval. A faithful metric's curve lies above the random one.")
+               "range, with its 95% interval. A faithful metric's curve lies above the random one. Below zero the "
+               "return rose: the policy that plays on can be better than the one that played the episode.")
     color = alt.Color("order:N", title=None, legend=alt.Legend(orient="bottom"),
                       scale=alt.Scale(domain=["by importance", "random"], range=["#1f77b4", "#7f7f7f"]))
     x = alt.X("share:Q", title="share of steps randomized", axis=alt.Axis(format="%"))
@@ -133,8 +134,7 @@ if len(worse):
     base = alt.Chart(worse).encode(y=alt.Y("metric:N", title=None, sort=chosen),
                                    yOffset=alt.YOffset("condition:N", sort=order))
     bars = base.mark_bar().encode(
-        x=alt.X("share:Q", title="share of branches that end worse", axis=alt.Axis(format="%"),
-                scale=alt.Scale(domain=[0, 1])), color=ccolor,
+        x=alt.X("share:Q", title="share of branches that end worse", axis=alt.Axis(format="%")), color=ccolor,
         tooltip=["metric", "condition", alt.Tooltip("share:Q", format=".0%"), alt.Tooltip("low:Q", format=".0%"),
                  alt.Tooltip("high:Q", format=".0%"), "branches"])
     rules = base.mark_rule(color="black").encode(x="low:Q", x2="high:Q")

@@ -111,7 +111,7 @@ def _print(result, short: int) -> None:
     print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
           f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} episodes too short skipped);"
           f" {result.branches} perturbed rollouts in {result.elapsed_s:.1f} s")
-    print(f"after a perturbation: {result.policy['description']}")
+    print(result.policy["description"])
     rows = result.table_rows()
     if any("score_metric" in r for r in rows):
         print("\nwindow test: fidelity score, mean [95% interval], lower is better")
