@@ -131,14 +131,16 @@ if len(worse):
     order = list(fidelity.CONDITION_LABELS[c] for c in fidelity.WORSE_CONDITIONS)
     ccolor = alt.Color("condition:N", title=None, sort=order, legend=alt.Legend(orient="bottom", labelLimit=320),
                        scale=alt.Scale(domain=order, range=["#1f77b4", "#aec7e8", "#c7c7c7"]))
-    base = alt.Chart(worse).encode(y=alt.Y("metric:N", title=None, sort=chosen),
-                                   yOffset=alt.YOffset("condition:N", sort=order))
-    bars = base.mark_bar().encode(
-        x=alt.X("share:Q", title="share of branches that end worse", axis=alt.Axis(format="%")), color=ccolor,
+    y = alt.Y("condition:N", title=None, sort=order, axis=None)
+    bars = alt.Chart().mark_bar().encode(
+        x=alt.X("share:Q", title="share of branches that end worse", axis=alt.Axis(format="%")), y=y, color=ccolor,
         tooltip=["metric", "condition", alt.Tooltip("share:Q", format=".0%"), alt.Tooltip("low:Q", format=".0%"),
                  alt.Tooltip("high:Q", format=".0%"), "branches"])
-    rules = base.mark_rule(color="black").encode(x="low:Q", x2="high:Q")
-    st.altair_chart(alt.layer(bars, rules).properties(height=max(200, 54 * len(chosen))), width="stretch")
+    rules = alt.Chart().mark_rule(color="black").encode(x="low:Q", x2="high:Q", y=y)
+    chart = alt.layer(bars, rules, data=worse).properties(width=560, height=42).facet(
+        row=alt.Row("metric:N", sort=chosen, title=None,
+                    header=alt.Header(labelAngle=0, labelAlign="left", labelOrient="left")), spacing=6)
+    st.altair_chart(chart, width="content")
 
 st.download_button("Fidelity results (JSON)", to_json_bytes(payload), file_name=f"fidelity-{ctx.spec.id}.json",
                    mime="application/json", key="fid_download", icon=":material/download:")

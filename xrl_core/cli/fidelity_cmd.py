@@ -82,7 +82,7 @@ def cmd_fidelity(args) -> int:
     for traj in episodes:
         policy.check(traj)
 
-    with progress_bar(0, "fidelity: perturbed rollouts", unit="rollout") as update:
+    with progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:
         result = run_fidelity(agent, dataset, specs, config, policy=policy,
                               workers=args.workers, progress=update, q_estimator=args.q_estimator, q_params=q_params)
     if args.out:
