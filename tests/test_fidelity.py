@@ -251,6 +251,9 @@ def _cli(args, capsys):
     (["--episodes", "0"], "--episodes"),
     (["--metrics", "v_goal,nope"], "unknown metric"),
     (["--frac", "0.0001"], "long enough"),
+    (["--out", "records.csv"], "Parquet"),
+    (["--policy", "bogus"], "--policy"),
+    (["--tests", "window,nope"], "unknown test"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(extra, message, lander, tmp_path, capsys, tiny_run):
     run = tiny_run("LunarLander-v3")
@@ -271,3 +274,13 @@ def test_cli_json_and_records(tiny_run, tmp_path, capsys):
     assert d["env_id"] == "LunarLander-v3" and "v_goal" in d["metrics"] and d["records_file"] == str(out_file)
     rows, _ = fid.read_records(out_file)
     assert len(rows) == 2 * 3
+
+
+def test_cli_text_names_the_verdict(tiny_run, capsys):
+    run = tiny_run("LunarLander-v3")
+    code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
+                           str(run.training_dataset), "--metrics", "v_goal,classic", "--episodes", "2", "--tests",
+                           "window,deletion", "--workers", "1"], capsys)
+    assert code == 0, err
+    assert "window test" in out and "deletion curve" in out and "[v_goal] On this data" in out
+    assert "fidelity: perturbed rollouts" in err  # the progress bar, on stderr
