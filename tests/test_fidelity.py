@@ -284,3 +284,17 @@ def test_cli_text_names_the_verdict(tiny_run, capsys):
     assert code == 0, err
     assert "window test" in out and "deletion curve" in out and "[v_goal] On this data" in out
     assert "fidelity: perturbed rollouts" in err  # the progress bar, on stderr
+
+
+def test_records_of_continuous_actions_round_trip(tmp_path):
+    rec = {name: 0 for name in fid.RECORD_COLUMNS}
+    rec.update(test="window", metric="v_goal", condition="metric", policy="final", frac=None, rng_seed=[0, 1, 0],
+               forced_steps=[2, 3], forced_actions=[4, 8], terminated=True, truncated=False, score=0.5,
+               original_return=1.0, perturbed_return=2.0,
+               actions=np.array([[0.5, -1.0], [1.0, 0.0], [-1.0, 1.0]], np.float32))
+    other = {**rec, "actions": np.array([[0.25, 0.75]], np.float32), "frac": 0.05, "test": "deletion"}
+    path = fid.write_records([rec, other], tmp_path / "c.parquet", "LunarLanderContinuous-v3", {"note": "x"})
+    rows, meta = fid.read_records(path)
+    assert meta["env_id"] == "LunarLanderContinuous-v3" and meta["note"] == "x"
+    assert rows[0]["actions"] == [[0.5, -1.0], [1.0, 0.0], [-1.0, 1.0]] and rows[1]["actions"] == [[0.25, 0.75]]
+    assert rows[0]["frac"] is None and rows[1]["frac"] == 0.05 and rows[0]["forced_actions"] == [4, 8]
