@@ -298,3 +298,22 @@ def test_records_of_continuous_actions_round_trip(tmp_path):
     assert meta["env_id"] == "LunarLanderContinuous-v3" and meta["note"] == "x"
     assert rows[0]["actions"] == [[0.5, -1.0], [1.0, 0.0], [-1.0, 1.0]] and rows[1]["actions"] == [[0.25, 0.75]]
     assert rows[0]["frac"] is None and rows[1]["frac"] == 0.05 and rows[0]["forced_actions"] == [4, 8]
+
+
+@pytest.mark.parametrize("env_id", ["Acrobot-v1", "LunarLander-v3", "LunarLanderContinuous-v3"])
+@pytest.mark.parametrize("kind", ["training", "frozen"])
+def test_shipped_fidelity_results_are_current(env_id, kind):
+    """The dashboard's fidelity page reads assets/fidelity/ by content key: each bundled dataset must have
+    its result for the code and assets as they are (else `python docs/fidelity.py`)."""
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.io import file_sha256
+    from xrl_core.metrics import report_metrics
+
+    b = bundled(env_id)
+    ds = load_dataset(b.dataset(kind), env_id=env_id)
+    key = fid.result_key(file_sha256(b.agent), ds.content_key(), [m.label for m in report_metrics()],
+                         fid.FidelityConfig(), fid.default_policy_choice(ds))
+    assert fid.is_shipped(key), "stale shipped fidelity results: run `python docs/fidelity.py`"
+    stored = fid.stored_result(key, file_sha256(b.agent), ds.content_key())
+    assert stored is not None and set(stored["metrics"]) == {m.label for m in report_metrics()}
