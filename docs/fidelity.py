@@ -89,14 +89,15 @@ def section(p: dict) -> list[str]:
               f" dataset success rate {format_share(d['success_rate'])}, return range {d['return_range']:.1f};"
               f" {p['branches']:,} perturbed rollouts, {p['env_steps']:,} env steps after the branch points, in"
               f" {p['wall_s']:.0f} s. {p['policy']['description']}", ""]
-    lines += ["| metric | critical window | random window | least-important window | beats random | beats least |"
-              " window length | deletion area |",
+    lines += ["| metric | critical window | random window | least-important window | beats random (ties) |"
+              " beats least (ties) | window length | deletion area |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for label, m in metrics.items():
         w, dl = m["window"], m["deletion"]
+        beats = {c: f"{format_share(w[c]['beats'])} ({format_share(w[c]['ties'])})" for c in ("vs_random", "vs_least")}
         lines.append(f"| {label} | {_iv(w['score']['metric'])} | {_iv(w['score']['random'])} |"
-                     f" {_iv(w['score']['least'])} | {format_share(w['vs_random']['beats'])} |"
-                     f" {format_share(w['vs_least']['beats'])} | {w['window_length']:.1f} | {_iv(dl['area'], 3)} |")
+                     f" {_iv(w['score']['least'])} | {beats['vs_random']} | {beats['vs_least']} |"
+                     f" {w['window_length']:.1f} | {_iv(dl['area'], 3)} |")
     lines += ["", "Deletion curves, mean return drop / return range at 0, 5, 10, 20, 40 % randomized"
               " (metric order; random order):", "",
               "| metric | by importance | at random |", "|---|---|---|"]
@@ -117,7 +118,7 @@ def section(p: dict) -> list[str]:
                      f" {_share_iv(wr['random_trajectories'])} | {b['top_k_successes']}/{b['k']} |"
                      f" {b['chance_successes']:.2f} | {b['oracle_successes']}/{b['k']} |")
     lines += ["", fidelity.overall_sentence(metrics), ""]
-    lines += [f"- **{label}** ({fidelity.verdict_kind(m)}): {m['verdict']}" for label, m in metrics.items()]
+    lines += [f"- **{label}** ({fidelity.verdict_kind(m)}): {fidelity.verdict(label, m)}" for label, m in metrics.items()]
     lines += ["", f"Stored as `assets/fidelity/{p['key']}.json`; agent sha256 `{(p['agent_sha256'] or '')[:12]}`,"
                   f" dataset key `{d['content_key']}`.", ""]
     return lines
@@ -201,6 +202,23 @@ def markdown(payloads: list[dict], command: str, total_s: float, reading: str | 
     return "\n".join(lines).rstrip() + "\n"
 
 
+def stored_one(env_id: str, kind: str, episodes: int, seed: int) -> dict:
+    """The summary stored in assets/fidelity/ for the bundled data as it is, without running anything."""
+    from xrl_core.io import file_sha256
+
+    b = bundled(env_id)
+    ds = load_dataset(b.dataset(kind), env_id=env_id)
+    sha = file_sha256(b.agent)
+    key = fidelity.result_key(sha, ds.content_key(), [m.label for m in report_metrics()],
+                              fidelity.FidelityConfig(episodes=episodes, seed=seed), fidelity.default_policy_choice(ds))
+    payload = fidelity.stored_result(key, sha, ds.content_key())
+    if payload is None:
+        raise AssetNotFoundError(f"no stored fidelity result for {env_id} {kind} (key {key}); run `python docs/fidelity.py`")
+    payload["kind"] = kind
+    payload["wall_s"] = payload["elapsed_s"]
+    return payload
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", action="append", choices=ENVS.names(), help="only these envs (repeatable)")
@@ -212,6 +230,9 @@ def main() -> int:
     p.add_argument("--no-assets", action="store_true", help="do not write assets/fidelity/")
     p.add_argument("--assets-dir", default=str(ROOT / "assets" / "fidelity"),
                    help="where the summaries go (default assets/fidelity/, where the dashboard finds them)")
+    p.add_argument("--from-stored", action="store_true",
+                   help="rewrite the page from the results already in assets/fidelity/ (no rollouts; after a change of"
+                        " wording)")
     p.add_argument("--records-dir", default=str(ROOT / "runs" / "fidelity"),
                    help="where the per-rollout Parquet files go ('' to skip)")
     args = p.parse_args()
@@ -220,6 +241,9 @@ def main() -> int:
     for kind in args.kind or ("training", "frozen"):
         for env_id in args.env or ENVS.names():
             try:
+                if args.from_stored:
+                    payloads.append(stored_one(env_id, kind, args.episodes, args.seed))
+                    continue
                 payloads.append(run_one(env_id, kind, args.episodes, args.seed,
                                         None if args.no_assets else Path(args.assets_dir),
                                         Path(args.records_dir) if args.records_dir else None, args.workers))
@@ -231,7 +255,8 @@ def main() -> int:
         f" --kind {k}" for k in args.kind or ()) + (f" --episodes {args.episodes}" if args.episodes != 200 else "") + (
         f" --seed {args.seed}" if args.seed else "")
     out = Path(args.out)
-    atomic_write_text(out, markdown(payloads, command, time.perf_counter() - started, existing_reading(out)))
+    total = sum(p["wall_s"] for p in payloads) if args.from_stored else time.perf_counter() - started
+    atomic_write_text(out, markdown(payloads, command, total, existing_reading(out)))
     print(f"wrote {out} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
     return 0
 

@@ -115,7 +115,9 @@ def test_config_and_metric_names_are_checked():
     with pytest.raises(UnknownNameError, match="Valid names"):
         fid.parse_metrics("v_goal,nope")
     assert [m.label for m in fid.parse_metrics("v_goal, classic,v_goal")] == ["v_goal", "classic"]
-    assert len(fid.parse_metrics("all")) == 11
+    from xrl_core.metrics import report_metrics
+
+    assert [m.label for m in fid.parse_metrics("all")] == [m.label for m in report_metrics()]
 
 
 def test_verdict_sentences_follow_the_intervals():

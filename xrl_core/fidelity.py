@@ -635,9 +635,11 @@ def verdict(label: str, m: Mapping) -> str:
     if w:
         dr, dl = w["vs_random"]["difference"], w["vs_least"]["difference"]
         beats = _fmt_share(w["vs_random"]["beats"])
+        ties = w["vs_random"].get("ties", 0.0)
+        tied = f", ties in {_fmt_share(ties)} where neither changed the return" if ties else ""
         cm, cr = w["change"]["metric"]["mean"], w["change"]["random"]["mean"]
         moved = (f"(by {_fmt_share(cm)} of the return range on average, random windows by {_fmt_share(cr)};"
-                 f" the critical window wins in {beats} of {dr['n']} episodes)")
+                 f" the critical window wins in {beats} of {dr['n']} episodes{tied})")
         if dr["low"] is not None and dr["low"] > 0:
             if dl["low"] is not None and dl["low"] > 0:
                 tail = "and more than its least-important windows: its critical states are ones that matter."
@@ -1067,6 +1069,9 @@ def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key
             continue
         if dataset_content_key is not None and d.get("dataset", {}).get("content_key") != dataset_content_key:
             continue
+        # The numbers are stored; the sentences are written by the code as it is now.
+        for label, m in d.get("metrics", {}).items():
+            m["verdict"] = verdict(label, m)
         return d
     return None
 
