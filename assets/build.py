@@ -12,7 +12,7 @@ bundled dataset under the default metric in ``assets/rankings/`` (keyed by conte
 dashboard's first page reads it instead of loading torch and the agent). The other seeds stay in
 ``runs/`` for the tables across seeds (docs/RESULTS.md). Then ``python assets/evaluate.py``
 measures the agents (docs/ASSETS.md), and ``python docs/fidelity.py`` rebuilds the shipped
-fidelity results in ``assets/fidelity/`` with docs/FIDELITY.md (about 25 minutes on 2 cores).
+fidelity results in ``assets/fidelity/`` with docs/FIDELITY.md (about 21 minutes on 2 cores).
 """
 
 from __future__ import annotations
