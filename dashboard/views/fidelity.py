@@ -92,6 +92,7 @@ st.caption("Fidelity score per episode: log(l/L) − log(|R′ − R| / R_range)
 rows = fidelity.table_records(metrics)
 rows = sorted(rows, key=lambda r: r["metric"] != current)
 st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", height=36 * (len(rows) + 1) + 4, column_config={
+    "metric": st.column_config.TextColumn("metric", width="medium", pinned=True),
     "beats random": st.column_config.ProgressColumn("beats random", min_value=0.0, max_value=1.0, format="percent"),
     "beats least": st.column_config.ProgressColumn("beats least", min_value=0.0, max_value=1.0, format="percent"),
     "window length": st.column_config.NumberColumn("window length", format="%.1f", help="mean steps"),
