@@ -163,9 +163,13 @@ def report_html_for(ctx: state.Context, traj, entry: CFEntry, step: int, video_p
                     for c in commands]
     elif ctx.selection.source == "frozen":
         commands = [c.replace(f"--env {ctx.spec.id}", f"--env {ctx.spec.id} --dataset-kind frozen") for c in commands]
+    from xrl_core.fidelity import known_fidelity
+
+    fidelity = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
+                              ctx.choice.q_params_dict, ctx.selection.top_k)
     content = report_content(ctx.dataset, ctx.scores, ctx.rows, ctx.selection.top_k, traj.episode_id, step,
                              entry.result, video_path, ctx.agent_key, state.SOURCE_LABELS.get(ctx.selection.source, ""),
-                             commands)
+                             commands, fidelity)
     return report_html(content)
 
 

@@ -543,6 +543,7 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     words = text(at)
     assert "The episode we look at" in words and "the paper's rule picks" in words and "most critical moment" in words
     assert any(i.value.startswith("**In one line:**") for i in at.info)  # the headline before the details
+    assert "Before we start" in words and "How far to trust" in words  # who plays, and the metric's fidelity
     assert "Had it chosen" in words
     assert any("alternative path" in m.value for m in (*at.success, *at.warning))
 

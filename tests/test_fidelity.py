@@ -319,3 +319,17 @@ def test_shipped_fidelity_results_are_current(env_id, kind):
     assert fid.is_shipped(key), "stale shipped fidelity results: run `python docs/fidelity.py`"
     stored = fid.stored_result(key, file_sha256(b.agent), ds.content_key())
     assert stored is not None and set(stored["metrics"]) == {m.label for m in report_metrics()}
+
+
+def test_the_shipped_fidelity_of_a_bundled_dataset_is_found_for_the_guided_demo_and_the_report():
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.fidelity import known_fidelity
+    from xrl_core.io import file_sha256
+
+    b = bundled("LunarLander-v3")
+    ds = load_dataset(b.dataset("training"), env_id="LunarLander-v3")
+    found = known_fidelity(file_sha256(b.agent), ds, "v_goal")
+    assert found is not None and found["origin"] == "shipped with the bundled data"
+    assert "v_goal" in found["verdict"] and found["rows"][0]["metric"] == "v_goal"
+    assert known_fidelity(file_sha256(b.agent), ds, "v_goal", top_k=7) is None  # other settings: not measured

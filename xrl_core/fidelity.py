@@ -1076,6 +1076,30 @@ def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key
     return None
 
 
+def known_fidelity(agent_sha256: str | None, dataset, metric_label: str, policy: str | None = None,
+                   q_estimator: str = "tabular", q_params: Mapping | None = None, top_k: int | None = None) -> dict | None:
+    """The stored fidelity of one metric on ``dataset`` under the default test settings (the ones the
+    bundled results ship with, or a run of the dashboard's page), or None when it was never measured.
+
+    Returns ``{"verdict": sentence, "rows": table_records, "kind": verdict_kind, "origin": ...}``.
+    """
+    from xrl_core.metrics import report_metrics
+
+    labels = [m.label for m in report_metrics()]
+    if metric_label not in labels:
+        labels.append(metric_label)
+    config = FidelityConfig() if top_k is None else FidelityConfig(top_k=int(top_k))
+    policy = policy or default_policy_choice(dataset)
+    content = dataset.content_key()
+    key = result_key(agent_sha256, content, labels, config.validate(), policy, q_estimator, q_params)
+    payload = stored_result(key, agent_sha256, content)
+    if payload is None or metric_label not in payload.get("metrics", {}):
+        return None
+    m = payload["metrics"][metric_label]
+    return {"verdict": m["verdict"], "rows": table_records({metric_label: m}), "kind": verdict_kind(m),
+            "origin": "shipped with the bundled data" if is_shipped(key) else "computed before"}
+
+
 def default_policy_choice(dataset) -> str:
     """The policy choice that ``None`` resolves to: ``episode`` where the dataset has checkpoints, else ``final``."""
     return "episode" if getattr(dataset, "has_checkpoints", False) else "final"

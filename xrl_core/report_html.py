@@ -163,9 +163,10 @@ def report_html(c: ReportContent) -> str:
     if c.fidelity:
         parts.append(f"<p>{esc(c.fidelity.get('verdict', ''))}</p>")
         if c.fidelity.get("rows"):
-            cols = [(k, k.replace("_", " ")) for k in c.fidelity["rows"][0]]
-            parts.append(_table(c.fidelity["rows"], cols, {k: (lambda v: f"{v:.3g}" if isinstance(v, float) else str(v))
-                                                          for k, _ in cols}))
+            row = c.fidelity["rows"][0]
+            pairs = [{"figure": k, "value": f"{v:.3g}" if isinstance(v, float) else str(v)}
+                     for k, v in row.items() if k != "metric"]
+            parts.append(_table(pairs, [("figure", "figure (mean [95% interval])"), ("value", c.metric)]))
     else:
         parts.append("<p>Not measured for this data: run <code>xrl fidelity</code> to test whether this metric's"
                      " critical states move the outcome more than random ones.</p>")

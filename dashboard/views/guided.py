@@ -8,6 +8,7 @@ import streamlit as st
 from dashboard import cf_view, state
 from xrl_core import explain
 from xrl_core.counterfactuals import CounterfactualConfig
+from xrl_core.fidelity import known_fidelity
 
 st.title("Why this path and not another?")
 ctx = state.load_context()
@@ -21,6 +22,19 @@ chosen_action = step_rows[critical_step]["action"]
 
 report = explain.top_k_report(spec, ctx.rows, ctx.selection.top_k)
 headline = st.empty()  # filled with the verdict once the alternatives have been played
+
+# Up front, before the story: who will play the alternatives, and how far the metric can be trusted here.
+st.markdown("**Before we start.** Below we replay the agent's decisive moment with other choices. Who makes"
+            " the choices after that:")
+policy = cf_view.policy_choice(ctx)
+trust = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
+                       ctx.choice.q_params_dict, ctx.selection.top_k)
+if trust is not None:
+    st.markdown(f"How far to trust **{ctx.choice.label}**, the measure of \"decisive\" used here, on this data"
+                f" (its critical steps randomized, against random ones): {trust['verdict']}")
+else:
+    st.markdown(f"How far to trust **{ctx.choice.label}** on this data has not been measured yet; the *Can I trust"
+                " this metric?* page measures it.")
 
 st.markdown(f"**1. The task.** In *{spec.id}*, {explain.env_story(spec.id)} An AI agent learned this task by "
             "trial and error; we recorded its attempts (episodes).")
@@ -49,7 +63,6 @@ with text:
 
 st.markdown(f"**4. What would have happened otherwise.** We went back to exactly that moment, made the agent take "
             f"each of the other {spec.n_actions - 1} actions once, and let it carry on by itself.")
-policy = cf_view.policy_choice(ctx)
 config = CounterfactualConfig(branch_steps=(critical_step,))
 key = cf_view.run_key(ctx, traj.episode_id, config, policy)
 entry = cf_view.stored(key) or cf_view.generate(ctx, traj, config, critical_step, policy)

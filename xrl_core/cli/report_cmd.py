@@ -64,9 +64,18 @@ def cmd_report(args) -> int:
     elif args.step is not None:
         raise InvalidParameterError("--step needs --trajectory (the pick is only known after scoring)")
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+    from xrl_core.fidelity import known_fidelity
+    from xrl_core.metrics.params import resolve_params
+    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
+
+    q_params = resolve_params(Q_ESTIMATORS[args.q_estimator].PARAMS, parse_assignments(args.q_param, "--q-param"),
+                              f"Q-estimator {args.q_estimator!r}")
+    trust = known_fidelity(agent.sha256, dataset, metric.label, policy.kind if policy.kind != "file" else None,
+                           args.q_estimator, q_params, args.top)
     with progress_bar(0, "branching", unit="branch") as update:
         content = build_report(scorer, metric, args.trajectory, args.step, policy=policy, top_k=args.top,
-                               dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", progress=update)
+                               dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", fidelity=trust,
+                               progress=update)
     content.commands = reproduce_commands(args.env, metric.label, content.episode_id, content.step, args.policy,
                                           args.agent, args.dataset, args.out)
     out = write_report(content, args.out)
