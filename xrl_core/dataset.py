@@ -141,7 +141,7 @@ class Dataset:
         return h.hexdigest()[:16]
 
 
-def _nested_float_lists(arrays: Sequence[np.ndarray], dtype) -> "pa.Array":
+def _nested_float_lists(arrays: Sequence[np.ndarray], dtype):
     import pyarrow as pa
 
     inner_dim = arrays[0].shape[1] if arrays and arrays[0].ndim == 2 else None

@@ -751,7 +751,6 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     for label in summaries:
         summaries[label]["ranking"] = ranking[label]
         summaries[label]["verdict"] = verdict(label, summaries[label])
-    first = episodes[0]
     distinct = {(o_key[0], o_key[1]) for o_key in outcomes}
     return FidelityResult(
         env_id=env.id,
