@@ -30,7 +30,7 @@ policy = cf_view.policy_choice(ctx)
 trust = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
                        ctx.choice.q_params_dict, ctx.selection.top_k)
 if trust is not None:
-    st.markdown(f"How far to trust **{ctx.choice.label}**, the measure of \"decisive\" used here, on this data"
+    st.markdown(f"How far to trust **{ctx.choice.label}**, the measure of \"decisive\" used here"
                 f" (its critical steps randomized, against random ones): {trust['verdict']}")
 else:
     st.markdown(f"How far to trust **{ctx.choice.label}** on this data has not been measured yet; the *Can I trust"
@@ -52,7 +52,7 @@ with img:
 
     with state.user_errors(stop=False):
         st.image(str(frame_png(spec.id, traj, critical_step, scale=0.75)),
-                 caption=f"Step {critical_step}: the agent is about to {chosen_action}.")
+                 caption=f"Step {critical_step}, the moment before the agent chose \"{chosen_action}\".")
 with text:
     st.markdown(
         "How we measure *critical*: at every step we ask the agent how good each possible action would be. "
