@@ -230,3 +230,18 @@ def test_another_agent_file_can_play_the_branches_and_render_names_who_played(ti
     code, _, err = run(capsys, "render", *base, "--step", "1", "--out", str(gif), "--quiet")
     assert code == 0 and gif.exists(), err
     assert f"checkpoint {traj.checkpoint_at(1)}" in err  # the CLI says who played the branches it shows
+
+
+def test_long_episodes_across_many_rollouts_keep_every_checkpoint_they_name(tmp_path):
+    """Episodes of 500 steps over 128-step rollouts, every 3rd rollout recorded: an episode names up
+    to five checkpoints, and the pruning of unneeded weights keeps all of them."""
+    from xrl_core.training import train
+
+    r = train("Acrobot-v1", timesteps=6000, seed=0, out_dir=tmp_path, record_every=3, frozen_episodes=1,
+              eval_episodes=1, hyperparams={"n_steps": 128, "n_epochs": 1}, checkpoint_every=0)
+    ds = load_dataset(r.training_dataset)
+    store = open_checkpoints(r.checkpoints, run_id=ds.checkpoints["run_id"])
+    assert max(len(t.checkpoint_ids) for t in ds.trajectories) >= 3
+    assert {i for t in ds.trajectories for i in t.checkpoint_ids} <= set(store.ids)
+    assert all(t.checkpoint_ids[0] % 3 == 0 for t in ds.trajectories)  # episodes begin in recorded rollouts
+    assert len(store.ids) < r.manifest["rollouts"]  # unneeded rollouts are not written

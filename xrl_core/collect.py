@@ -116,6 +116,11 @@ class EpisodeSink:
     next_index: int = 0
     episodes: list[Trajectory] = field(default_factory=list)
     needed: set[int] = field(default_factory=set)
+    running: dict[int, list[int]] = field(default_factory=dict)  # recorder -> checkpoint ids of its open episode
+
+    def in_use(self) -> set[int]:
+        """Checkpoint ids a recorded episode has named or an open one has played so far."""
+        return self.needed.union(*self.running.values())
 
     def claim(self) -> int:
         index = self.next_index
@@ -166,6 +171,7 @@ def make_recorder(env, sink: EpisodeSink, seed: int):
                 if not buf["ids"] or buf["ids"][-1] != sink.rollout:
                     buf["ids"].append(int(sink.rollout))
                     buf["starts"].append(len(buf["act"]))
+                    sink.running[id(self)] = buf["ids"]
                 buf["obs"].append(obs)
                 buf["act"].append(np.array(action, copy=True))
                 buf["rew"].append(float(reward))
@@ -187,6 +193,7 @@ def make_recorder(env, sink: EpisodeSink, seed: int):
                     )
             if terminated or truncated:
                 self._buf = None
+                sink.running.pop(id(self), None)
             return obs, reward, terminated, truncated, info
 
     return EpisodeRecorder(env)

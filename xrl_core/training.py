@@ -194,8 +194,10 @@ def train(
             # The weights stay fixed while a rollout is collected: they are the policy that acts in it.
             sink.rollout += 1
             weights[sink.rollout] = (int(self.num_timesteps), policy_state(self.model.policy))
-            # Rollouts no recorded episode began in matter only to episodes still running into them.
-            for old in [r for r in weights if r < sink.rollout - 16 and r % sink.record_every and r not in sink.needed]:
+            # Keep only the weights a recorded episode has used or may still use: those of recorded
+            # rollouts (episodes begin there) and those an open recorded episode has played in.
+            in_use = sink.in_use()
+            for old in [r for r in weights if r < sink.rollout - 1 and r % sink.record_every and r not in in_use]:
                 del weights[old]
 
         def _on_step(self) -> bool:
