@@ -71,8 +71,8 @@ def build_rankings(env_id: str) -> None:
     from xrl_core.agents import load_agent
     from xrl_core.assets import bundled
     from xrl_core.dataset import load_dataset
-    from xrl_core.explain import bundled_ranking
     from xrl_core.io import atomic_write_text
+    from xrl_core.ranking_store import bundled_ranking
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)

@@ -28,7 +28,12 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from xrl_core.agents import load_agent  # noqa: E402
 from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.counterfactuals import CounterfactualConfig, alternative_indices, default_workers, generate_counterfactuals  # noqa: E402
+from xrl_core.counterfactuals import (  # noqa: E402
+    CounterfactualConfig,
+    alternative_indices,
+    default_workers,
+    generate_counterfactuals,
+)
 from xrl_core.dataset import load_dataset  # noqa: E402
 from xrl_core.envs import make_env  # noqa: E402
 

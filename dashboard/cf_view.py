@@ -10,11 +10,15 @@ from pathlib import Path
 import streamlit as st
 
 from dashboard import glossary, state
-from xrl_core import charts
-from xrl_core import explain
-from xrl_core.counterfactuals import CounterfactualConfig, CounterfactualResult, step_statistics
-from xrl_core.report_html import CUE_STYLE  # one caption style for the app and the report
-
+from xrl_core import charts, ui_records
+from xrl_core.counterfactuals import (
+    CounterfactualConfig,
+    CounterfactualResult,
+    step_statistics,
+)
+from xrl_core.report_html import (
+    CUE_STYLE,  # one caption style for the app and the report
+)
 
 VIDEO_WIDTH = 760  # px; the grid video is about 620 px wide, so it is shown near its own size
 
@@ -190,8 +194,8 @@ def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> No
     show_video(ctx, traj, entry, f"{key_prefix}_video_step")
 
     st.markdown("**Outcome of every alternative path**")
-    rows = explain.branch_records(result)
-    order = [c for c in explain.BRANCH_COLUMNS if c != "sample" or len({r["sample"] for r in rows}) > 1]
+    rows = ui_records.branch_records(result)
+    order = [c for c in ui_records.BRANCH_COLUMNS if c != "sample" or len({r["sample"] for r in rows}) > 1]
     st.dataframe(rows, hide_index=True, column_order=order, column_config={
         "step": st.column_config.NumberColumn("branch step"),
         "action_name": st.column_config.TextColumn("forced action"),
@@ -206,7 +210,7 @@ def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> No
     })
     st.caption(f"Original: return {result.original['return']:.1f}, {result.original['length']} steps, "
                f"{result.original['outcome']}.")
-    dist = explain.distribution_records(result)
+    dist = ui_records.distribution_records(result)
     left, right = st.columns(2)
     with left:
         st.markdown("**Returns** (red: the original)")

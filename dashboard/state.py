@@ -18,7 +18,14 @@ from pathlib import Path
 import streamlit as st
 
 from dashboard import glossary
-from xrl_core import explain
+from xrl_core import (
+    metric_choice,
+    metric_comparison,
+    metrics,
+    ranking_store,
+    ui_records,
+    uploads,
+)
 from xrl_core.checkpoints import CheckpointError
 from xrl_core.envs import ENVS, get_env_spec
 from xrl_core.errors import (
@@ -116,7 +123,7 @@ def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
     Server paths of uploaded files are shown as the names they were uploaded under, and the text is
     escaped, so a file name cannot inject markdown (links, images) into the page.
     """
-    where.error(explain.safe_markdown(ui_message(public_message(str(exc) or type(exc).__name__))),
+    where.error(uploads.safe_markdown(ui_message(public_message(str(exc) or type(exc).__name__))),
                 icon=":material/error:")
     where.caption(f"Hint: {hint or hint_for(exc)}")
 
@@ -180,8 +187,8 @@ def cached_dataset(path: str, env_id: str, sha256: str):
 @st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)
 def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str):
     """The fitted Q-estimator for the dataset; shared by every metric, so changing the metric does not refit."""
-    choice = explain.MetricChoice.make(q_estimator=q_estimator, q_params=json.loads(q_params_json))
-    scorer = explain.make_scorer(_agent, _dataset, choice)
+    choice = metric_choice.MetricChoice.make(q_estimator=q_estimator, q_params=json.loads(q_params_json))
+    scorer = metric_choice.make_scorer(_agent, _dataset, choice)
     if _dataset.trajectories:
         scorer.inputs(_dataset.trajectories[0])  # fill its per-trajectory arrays now, before sessions share it
     return scorer
@@ -189,13 +196,13 @@ def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, q_estimato
 
 @st.cache_data(show_spinner="Scoring every trajectory…", max_entries=16)
 def cached_scores(_scorer, agent_key: str, dataset_key: str, choice_json: str):
-    return explain.score_choice(_scorer, choice_from_json(choice_json))
+    return metric_choice.score_choice(_scorer, choice_from_json(choice_json))
 
 
 @st.cache_data(show_spinner="Scoring the dataset with every metric…", max_entries=8)
 def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str,
                       top_k: int, aggregate: str):
-    return explain.compare_metrics(_scorer, top_k, aggregate)
+    return metric_comparison.compare_metrics(_scorer, top_k, aggregate)
 
 
 @st.cache_resource(show_spinner=False, max_entries=8)
@@ -227,12 +234,12 @@ def file_sha256(path: str) -> str:
     return sha(path)
 
 
-def choice_to_json(choice: explain.MetricChoice) -> str:
+def choice_to_json(choice: metric_choice.MetricChoice) -> str:
     return json.dumps(choice.to_dict(), sort_keys=True)
 
 
-def choice_from_json(text: str) -> explain.MetricChoice:
-    return explain.MetricChoice.from_dict(json.loads(text))
+def choice_from_json(text: str) -> metric_choice.MetricChoice:
+    return metric_choice.MetricChoice.from_dict(json.loads(text))
 
 
 # -- the sidebar ---------------------------------------------------------------------------------
@@ -246,9 +253,9 @@ class Selection:
     q_values: tuple
     top_k: int
 
-    def choice(self) -> explain.MetricChoice:
+    def choice(self) -> metric_choice.MetricChoice:
         """The validated metric choice; bad parameter values raise InvalidParameterError."""
-        return explain.MetricChoice.make(self.metric, _clean(self.metric_values), self.q_estimator, _clean(self.q_values))
+        return metric_choice.MetricChoice.make(self.metric, _clean(self.metric_values), self.q_estimator, _clean(self.q_values))
 
 
 def _clean(values: tuple) -> dict:
@@ -359,15 +366,15 @@ def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
     """Per Q-estimator, why it cannot run on the selection's agent and dataset (None: it can).
 
     When the files cannot be read, every estimator is offered: the page then shows that error."""
-    names = [d["name"] for d in explain.q_estimator_declarations()]
+    names = [d["name"] for d in metric_choice.q_estimator_declarations()]
     try:
-        sel = Selection(env_id, source, explain.DEFAULT_METRIC, (), explain.DEFAULT_Q_ESTIMATOR, (), 1)
+        sel = Selection(env_id, source, metrics.DEFAULT_METRIC, (), metric_choice.DEFAULT_Q_ESTIMATOR, (), 1)
         agent_path, dataset_path = resolve_paths(sel)
         algorithm = _agent_algorithm(agent_path, file_sha256(agent_path))
         dataset = cached_dataset(dataset_path, env_id, file_sha256(dataset_path))
     except (XRLError, OSError):
         return {name: None for name in names}
-    return explain.runnable_q_estimators(algorithm, dataset.total_steps)
+    return metric_choice.runnable_q_estimators(algorithm, dataset.total_steps)
 
 
 def _forget_episode() -> None:
@@ -382,12 +389,12 @@ def sidebar() -> Selection:
     """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
     sb = st.sidebar
     envs = ENVS.names()
-    decls = {d["name"]: d for d in explain.metric_declarations()}
+    decls = {d["name"]: d for d in metric_choice.metric_declarations()}
     names = list(decls)
     _apply_url({"env": envs, "dataset": list(SOURCES), "metric": names})
     if st.session_state.pop("switch_to_own", False):
         st.session_state["dataset_source"] = "own"
-    for key, default in (("env", DEFAULT_ENV), ("dataset_source", SOURCES[0]), ("metric", explain.DEFAULT_METRIC)):
+    for key, default in (("env", DEFAULT_ENV), ("dataset_source", SOURCES[0]), ("metric", metrics.DEFAULT_METRIC)):
         st.session_state.setdefault(key, default)
     for problem in st.session_state.pop("_url_problems", []):
         sb.warning(problem, icon=":material/link_off:")
@@ -408,11 +415,11 @@ def sidebar() -> Selection:
         with sb.expander(f"{metric} parameters", expanded=bool(decl.get("primary"))):
             for p in decl["params"]:
                 metric_values.append((p["name"], param_widget(p, f"metric.{metric}.{p['name']}", st)))
-    q_decls = {d["name"]: d for d in explain.q_estimator_declarations()}
+    q_decls = {d["name"]: d for d in metric_choice.q_estimator_declarations()}
     why_not = runnable_q_estimators(env_id, st.session_state["dataset_source"])
     q_names = [n for n in q_decls if why_not.get(n) is None]
     if st.session_state.get("q_estimator") not in q_names:
-        st.session_state["q_estimator"] = explain.DEFAULT_Q_ESTIMATOR
+        st.session_state["q_estimator"] = metric_choice.DEFAULT_Q_ESTIMATOR
     left_out = "; ".join(f"{n} {why}" for n, why in why_not.items() if why)
     sb.selectbox("Q-estimator", q_names, key="q_estimator",
                  help="tabular: the paper's binned Q-table from the critic; lookahead: exact one-step branching"
@@ -424,7 +431,7 @@ def sidebar() -> Selection:
         with sb.expander(f"{q_name} parameters"):
             for p in q_decls[q_name]["params"]:
                 q_values.append((p["name"], param_widget(p, f"q.{q_name}.{p['name']}", st)))
-    sb.number_input("Top-k", min_value=1, max_value=100, value=explain.DEFAULT_TOP_K, step=1, key="top_k",
+    sb.number_input("Top-k", min_value=1, max_value=100, value=metrics.DEFAULT_TOP_K, step=1, key="top_k",
                     help="The paper explains the best-outcome trajectory among the k most important ones.")
     spec = get_env_spec(env_id)
     if spec.is_continuous:
@@ -445,7 +452,7 @@ def selection() -> Selection:
 @dataclass
 class Context:
     selection: Selection
-    choice: explain.MetricChoice
+    choice: metric_choice.MetricChoice
     spec: object
     agent: object
     dataset: object
@@ -524,8 +531,8 @@ def load_context() -> Context:
         scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
                                json.dumps(choice.q_params_dict, sort_keys=True))
         scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
-        rows = explain.ranking_records(dataset, scores)
-        pick = explain.pick_record(rows, sel.top_k)
+        rows = ui_records.ranking_records(dataset, scores)
+        pick = ui_records.pick_record(rows, sel.top_k)
     return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)
 
 
@@ -534,7 +541,7 @@ class RankingView:
     """What the Overview and the ranking need: no agent, when the ranking was computed before."""
 
     selection: Selection
-    choice: explain.MetricChoice
+    choice: metric_choice.MetricChoice
     spec: object
     dataset: object
     rows: list[dict]
@@ -544,7 +551,7 @@ class RankingView:
 
 @st.cache_data(show_spinner=False, max_entries=16)
 def _stored_ranking(key: str) -> dict | None:
-    return explain.stored_ranking(key)
+    return ranking_store.stored_ranking(key)
 
 
 def load_ranking() -> RankingView:
@@ -557,14 +564,14 @@ def load_ranking() -> RankingView:
     _require_own_data(sel)
     with user_errors():
         choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
-        key = explain.ranking_cache_key(agent_sha, dataset.content_key(), choice)
+        key = ranking_store.ranking_cache_key(agent_sha, dataset.content_key(), choice)
         stored = _stored_ranking(key)
         if stored is None or not stored.get("rows"):
             ctx = load_context()
-            stored = explain.cached_ranking(key, lambda: {"rows": ctx.rows, "record": ctx.scores.record})
+            stored = ranking_store.cached_ranking(key, lambda: {"rows": ctx.rows, "record": ctx.scores.record})
             _stored_ranking.clear()
         rows = stored["rows"]
-        pick = explain.pick_record(rows, sel.top_k)
+        pick = ui_records.pick_record(rows, sel.top_k)
     return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}))
 
 

@@ -16,7 +16,6 @@ and kept across runs; it is marked stale when a bundled agent changes.
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
 import time

@@ -7,10 +7,10 @@ import pickle
 
 import numpy as np
 import pytest
+from _evil import evil_weights_zip, evil_zip, marker_pickle, rewrite_zip
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from _evil import evil_weights_zip, evil_zip, marker_pickle, rewrite_zip
 from xrl_core.agent_zip import resolve_global, restricted_loads
 from xrl_core.agents import load_agent
 from xrl_core.assets import bundled

@@ -96,7 +96,7 @@ def test_shipped_rankings_are_current(env_id, kind):
     (else `python assets/build.py --rankings`) and equal a fresh computation."""
     import json
 
-    from xrl_core.explain import bundled_ranking
+    from xrl_core.ranking_store import bundled_ranking
 
     b = bundled(env_id)
     key, fresh = bundled_ranking(load_agent(b.agent, env_id), load_dataset(b.dataset(kind), env_id=env_id))

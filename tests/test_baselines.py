@@ -9,8 +9,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from _metrics_fakes import FakeAgent, make_traj
+
 from xrl_core.dataset import Dataset
 from xrl_core.envs import get_env_spec
 from xrl_core.errors import DatasetError, InvalidParameterError
@@ -251,7 +251,7 @@ def test_episode_filters():
 
 def test_the_guided_story_says_first_when_the_pick_failed():
     from xrl_core.envs import get_env_spec
-    from xrl_core.explain import pick_story
+    from xrl_core.sentences import pick_story
 
     spec = get_env_spec("LunarLander-v3")
     report = {"top_k": {"success_count": 0.0}, "baselines": {"chance": {"success_count": 0.6},

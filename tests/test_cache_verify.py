@@ -190,7 +190,7 @@ def test_dataset_content_key_covers_rewards_flags_and_all_observations(lander):
 
 @pytest.mark.parametrize("corrupt", JSON_CORRUPTIONS.values(), ids=JSON_CORRUPTIONS.keys())
 def test_ranking_cache(isolated_cache, corrupt):
-    from xrl_core import explain
+    from xrl_core import ranking_store
 
     payload = {"rows": [{"episode_id": 1, "rank": 1, "importance": 0.5, "return": 10.0, "length": 3, "success": True,
                          "collected_at_timestep": -1}], "record": {}}
@@ -201,11 +201,11 @@ def test_ranking_cache(isolated_cache, corrupt):
         calls.append(1)
         return payload
 
-    explain.cached_ranking(key, compute)
+    ranking_store.cached_ranking(key, compute)
     corrupt(isolated_cache / "rankings" / f"{key}.json")
-    assert explain.stored_ranking(key) is None  # a corrupt entry is not a ranking
-    assert explain.cached_ranking(key, compute) == payload and len(calls) == 2
-    assert explain.stored_ranking(key) == payload
+    assert ranking_store.stored_ranking(key) is None  # a corrupt entry is not a ranking
+    assert ranking_store.cached_ranking(key, compute) == payload and len(calls) == 2
+    assert ranking_store.stored_ranking(key) == payload
 
 
 @pytest.mark.parametrize("fmt", ["png", "gif", "mp4"])

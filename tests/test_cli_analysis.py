@@ -235,7 +235,12 @@ def test_reproduce_agent_without_env_is_an_error(xrl):
 def test_results_page_from_small_data_keeps_the_reading(tmp_path):
     from _metrics_fakes import FakeAgent, tiny_dataset
 
-    from xrl_core.metrics.report import READING_END, READING_START, reproduce, write_results
+    from xrl_core.metrics.report import (
+        READING_END,
+        READING_START,
+        reproduce,
+        write_results,
+    )
 
     ds = tiny_dataset()
     result = reproduce(FakeAgent(gamma=0.5), ds, "training")
@@ -302,7 +307,8 @@ def test_rank_json_is_byte_for_byte_the_dashboards_ranking_export(tiny_run, caps
     """`xrl rank --top 0 --json` and the dashboard's download call one core function."""
     from xrl_core.agents import load_agent
     from xrl_core.dataset import load_dataset
-    from xrl_core.explain import ranking_export, to_json_bytes
+    from xrl_core.exports import ranking_export
+    from xrl_core.io import to_json_bytes
     from xrl_core.metrics import MetricSpec, Scorer
 
     r = tiny_run("Acrobot-v1")

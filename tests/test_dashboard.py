@@ -19,7 +19,8 @@ import pytest
 pytest.importorskip("streamlit")
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from xrl_core import explain  # noqa: E402
+from xrl_core import exports, metric_choice, ui_records, uploads  # noqa: E402
+from xrl_core import io as xrl_io  # noqa: E402
 from xrl_core.metrics import RADICALS, report_metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -145,14 +146,14 @@ def test_only_q_estimators_that_can_run_are_offered(lander_assets, monkeypatch):
     assert "native" not in offered  # a PPO agent has no Q-network
     assert "tabular" in offered and "lookahead" in offered  # the tiny dataset is small enough
     assert "native needs a DQN" in at.selectbox(key="q_estimator").help
-    monkeypatch.setattr(explain, "LOOKAHEAD_STEP_LIMIT", 10)
+    monkeypatch.setattr(metric_choice, "LOOKAHEAD_STEP_LIMIT", 10)
     at = ok(app().run())
     assert at.selectbox(key="q_estimator").options == ["tabular"]
 
 
 def test_runnable_q_estimators_say_why_the_others_cannot_run():
-    assert explain.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None}
-    why = explain.runnable_q_estimators("PPO", explain.LOOKAHEAD_STEP_LIMIT + 1)
+    assert metric_choice.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None}
+    why = metric_choice.runnable_q_estimators("PPO", metric_choice.LOOKAHEAD_STEP_LIMIT + 1)
     assert why["tabular"] is None and "DQN" in why["native"] and "limit" in why["lookahead"]
 
 
@@ -654,34 +655,34 @@ def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
 
     agent = load_agent(lander_assets / "agent.zip", "LunarLander-v3")
     dataset = load_dataset(lander_assets / "training.parquet", "LunarLander-v3")
-    choice = explain.MetricChoice.make()
-    scores = explain.score_choice(explain.make_scorer(agent, dataset, choice), choice)
-    rows = explain.ranking_records(dataset, scores)
-    table = pd.read_csv(io.BytesIO(explain.records_csv(rows, explain.RANKING_COLUMNS)))
-    assert list(table.columns) == list(explain.RANKING_COLUMNS) and len(table) == len(dataset)
-    exported = json.loads(explain.to_json_bytes(explain.ranking_export(explain.make_scorer(agent, dataset, choice),
+    choice = metric_choice.MetricChoice.make()
+    scores = metric_choice.score_choice(metric_choice.make_scorer(agent, dataset, choice), choice)
+    rows = ui_records.ranking_records(dataset, scores)
+    table = pd.read_csv(io.BytesIO(exports.records_csv(rows, ui_records.RANKING_COLUMNS)))
+    assert list(table.columns) == list(ui_records.RANKING_COLUMNS) and len(table) == len(dataset)
+    exported = json.loads(xrl_io.to_json_bytes(exports.ranking_export(metric_choice.make_scorer(agent, dataset, choice),
                                                                        scores, 5)))
     assert exported["trajectories"][0]["rank"] == 1 and exported["metric"]["name"] == "v_goal"
     traj = dataset.by_id(rows[0]["episode_id"])
     result = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,)))
-    branch_table = pd.read_csv(io.BytesIO(explain.records_csv(explain.branch_records(result), explain.BRANCH_COLUMNS)))
-    assert list(branch_table.columns) == list(explain.BRANCH_COLUMNS)
+    branch_table = pd.read_csv(io.BytesIO(exports.records_csv(ui_records.branch_records(result), ui_records.BRANCH_COLUMNS)))
+    assert list(branch_table.columns) == list(ui_records.BRANCH_COLUMNS)
     assert len(branch_table) == 3 and set(branch_table["compared"]) <= {"worse", "equal", "better"}
 
 
 def test_upload_checks():
     from xrl_core.errors import DatasetError, InvalidParameterError
 
-    explain.check_parquet_bytes("a.parquet", b"PAR1" + b"x" * 16 + b"PAR1")
+    uploads.check_parquet_bytes("a.parquet", b"PAR1" + b"x" * 16 + b"PAR1")
     with pytest.raises(DatasetError, match="Parquet only"):
-        explain.check_parquet_bytes("a.pkl", b"PAR1" + b"x" * 16 + b"PAR1")
+        uploads.check_parquet_bytes("a.pkl", b"PAR1" + b"x" * 16 + b"PAR1")
     with pytest.raises(InvalidParameterError, match="limit"):
-        explain.check_upload_size("big.zip", 3 * 1024 * 1024, 2)
+        uploads.check_upload_size("big.zip", 3 * 1024 * 1024, 2)
 
 
 def test_lookahead_on_a_dataset_too_large_to_rank_interactively(lander_assets, monkeypatch):
     """Not offered; a session that had chosen it falls back to tabular."""
-    monkeypatch.setattr(explain, "LOOKAHEAD_STEP_LIMIT", 10)
+    monkeypatch.setattr(metric_choice, "LOOKAHEAD_STEP_LIMIT", 10)
     at = app()
     at.session_state["q_estimator"] = "lookahead"
     ok(at.run())

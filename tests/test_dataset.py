@@ -7,7 +7,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from xrl_core.dataset import COLUMNS, METADATA_KEY, SCHEMA_VERSION, Dataset, load_dataset, save_dataset
+from xrl_core.dataset import (
+    COLUMNS,
+    METADATA_KEY,
+    SCHEMA_VERSION,
+    Dataset,
+    load_dataset,
+    save_dataset,
+)
 from xrl_core.errors import DatasetError, OutputPathError, TrajectoryNotFoundError
 from xrl_core.trajectory import Trajectory
 

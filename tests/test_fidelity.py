@@ -13,7 +13,12 @@ import numpy as np
 import pytest
 
 from xrl_core import fidelity as fid
-from xrl_core.errors import DatasetError, InvalidParameterError, ReplayMismatchError, UnknownNameError
+from xrl_core.errors import (
+    DatasetError,
+    InvalidParameterError,
+    ReplayMismatchError,
+    UnknownNameError,
+)
 
 
 # -- the maths -------------------------------------------------------------------------------------

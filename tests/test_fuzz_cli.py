@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from _evil import bad_datasets, evil_weights_zip, evil_zip, rewrite_zip
+
 from xrl_core.assets import bundled
 from xrl_core.cli.main import main
 

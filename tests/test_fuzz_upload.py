@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("streamlit")
+from _evil import bad_datasets, evil_weights_zip, evil_zip, rewrite_zip  # noqa: E402
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from _evil import bad_datasets, evil_weights_zip, evil_zip, rewrite_zip  # noqa: E402
 from xrl_core.assets import bundled  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

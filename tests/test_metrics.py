@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from xrl_core.errors import InvalidParameterError, UnknownNameError
-from xrl_core.metrics import RADICALS, MetricSpec, reference_distribution, report_metrics
+from xrl_core.metrics import (
+    RADICALS,
+    MetricSpec,
+    reference_distribution,
+    report_metrics,
+)
 from xrl_core.metrics import radical as R
 
 # Three steps, three actions; every number below is worked out by hand in the comments.

@@ -7,8 +7,8 @@ execution in test_agent_zip.py; the broader generated inputs in test_fuzz_cli.py
 from __future__ import annotations
 
 import pytest
-
 from _evil import bad_datasets, evil_zip
+
 from xrl_core.assets import bundled
 from xrl_core.cli.main import main
 

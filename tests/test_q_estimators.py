@@ -5,10 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _metrics_fakes import FakeAgent, make_traj, one_step_q, real_prefix, tiny_dataset
+
 from xrl_core.envs import get_env_spec
-from xrl_core.errors import InvalidParameterError, ReplayMismatchError, UnknownNameError, UnsupportedSpaceError
+from xrl_core.errors import (
+    InvalidParameterError,
+    ReplayMismatchError,
+    UnknownNameError,
+    UnsupportedSpaceError,
+)
 from xrl_core.metrics import Q_ESTIMATORS, action_indices, agent_gamma, make_q_estimator
 from xrl_core.metrics import q_estimators as qe
 from xrl_core.trajectory import Trajectory

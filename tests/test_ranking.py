@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _metrics_fakes import FakeAgent, make_traj, real_prefix, tiny_dataset
+
 from xrl_core.dataset import Dataset
 from xrl_core.errors import (
     DatasetError,

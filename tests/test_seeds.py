@@ -7,7 +7,12 @@ import shutil
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.metrics.report import MetricRow, ReproduceResult, seed_summary, seeds_markdown
+from xrl_core.metrics.report import (
+    MetricRow,
+    ReproduceResult,
+    seed_summary,
+    seeds_markdown,
+)
 
 
 def _result(length, ret, successes, rho, chance_success):

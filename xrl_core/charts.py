@@ -1,4 +1,4 @@
-"""Altair charts of the dashboard and the offline report. Pure presentation: each takes records from xrl_core.explain."""
+"""Altair charts of the dashboard and the offline report. Pure presentation: each takes records from xrl_core.ui_records and friends."""
 
 from __future__ import annotations
 

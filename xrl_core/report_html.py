@@ -36,11 +36,11 @@ class ReportContent:
     dataset_label: str
     n_episodes: int
     top_k: int
-    ranking: list[dict]  # explain.ranking_records, sorted by importance
-    top_k_table: list[dict]  # explain.top_k_table: the top k's figures beside chance and oracle
+    ranking: list[dict]  # ui_records.ranking_records, sorted by importance
+    top_k_table: list[dict]  # ui_records.top_k_table: the top k's figures beside chance and oracle
     episode_id: int
     step: int
-    steps: list[dict]  # explain.step_records of the episode
+    steps: list[dict]  # ui_records.step_records of the episode
     critical: list[int]
     result: object  # CounterfactualResult
     video_path: Path | None
@@ -94,7 +94,7 @@ video{max-width:100%;border:1px solid #ccc;border-radius:4px} pre{background:#f6
 
 def report_html(c: ReportContent) -> str:
     """The whole report as one HTML string (no external references)."""
-    from xrl_core import charts, explain
+    from xrl_core import charts, sentences, ui_records
     from xrl_core.envs import get_env_spec
 
     spec = get_env_spec(c.env_id)
@@ -117,7 +117,7 @@ def report_html(c: ReportContent) -> str:
         f"<p class='who'>{esc(played)}</p>" if played and played not in r.verdict else "",
         *(f"<p class='warning'>{esc(w)}</p>" for w in c.warnings),
         "<h2>1. The task and the episode</h2>",
-        f"<p>In <i>{esc(c.env_id)}</i>, {esc(explain.env_story(c.env_id))}</p>",
+        f"<p>In <i>{esc(c.env_id)}</i>, {esc(sentences.env_story(c.env_id))}</p>",
         f"<p>Of {c.n_episodes} recorded episodes, ranked by their mean importance under <b>{esc(c.metric)}</b>,"
         f" episode {c.episode_id} is ranked #{next((x['rank'] for x in c.ranking if x['episode_id'] == c.episode_id), '?')}."
         f" It ended <b>{esc(str(orig['outcome']))}</b> after {orig['length']} steps with a return of"
@@ -142,14 +142,14 @@ def report_html(c: ReportContent) -> str:
         parts.append("<video controls autoplay muted loop playsinline preload='auto'"
                      f" src='data:video/mp4;base64,{data}'>{track}</video>")
     parts.append("<ul>" + "".join(f"<li>{esc(t.replace('**', ''))}</li>"
-                                  for t in explain.what_if_sentences(r, spec, c.step)) + "</ul>")
-    branch_rows = explain.branch_records(r)
+                                  for t in sentences.what_if_sentences(r, spec, c.step)) + "</ul>")
+    branch_rows = ui_records.branch_records(r)
     parts.append(_table(branch_rows, [("step", "branch step"), ("action_name", "forced action"),
                                       ("return", "return"), ("return_change", "Δ return"), ("length", "length"),
                                       ("outcome", "outcome"), ("compared", "vs original")],
                         {"return": lambda v: f"{v:.1f}", "return_change": lambda v: f"{v:+.1f}"}))
     parts.append("<div class='charts'>" + _svg(charts.branch_distribution(
-        explain.distribution_records(r), "return", "episode return").properties(width=520)) + "</div>")
+        ui_records.distribution_records(r), "return", "episode return").properties(width=520)) + "</div>")
     parts += ["<h2>4. Is the ranking better than chance?</h2>",
               f"<p>The top {c.top_k} episodes under {esc(c.metric)} against {c.top_k} episodes drawn at random"
               f" (chance) and the {c.top_k} best by outcome (oracle).</p>",
@@ -210,21 +210,21 @@ def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: in
                    fidelity: dict | None = None) -> ReportContent:
     """A :class:`ReportContent` from what a front-end already computed (scores, ranking rows, the
     counterfactual result at ``step`` and its video): shared by ``xrl report`` and the dashboard."""
-    from xrl_core import explain
+    from xrl_core import ui_records
     from xrl_core.envs import get_env_spec
 
     spec = get_env_spec(dataset.env_id)
     traj = dataset.by_id(episode_id)
     own = scores.by_id(episode_id)
-    critical = explain.critical_steps(own, min(5, traj.length))
-    report = explain.top_k_report(spec, rows, top_k)
+    critical = ui_records.critical_steps(own, min(5, traj.length))
+    report = ui_records.top_k_report(spec, rows, top_k)
     warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
     from xrl_core.render import counterfactual_subtitles
 
     return ReportContent(
         env_id=dataset.env_id, metric=scores.metric.label, dataset_label=dataset_label or f"{dataset.kind} dataset",
-        n_episodes=len(dataset), top_k=top_k, ranking=list(rows), top_k_table=explain.top_k_table(report),
-        episode_id=int(episode_id), step=int(step), steps=explain.step_records(traj, own, spec, critical),
+        n_episodes=len(dataset), top_k=top_k, ranking=list(rows), top_k_table=ui_records.top_k_table(report),
+        episode_id=int(episode_id), step=int(step), steps=ui_records.step_records(traj, own, spec, critical),
         critical=critical, result=result, video_path=None if video_path is None else Path(video_path),
         commands=list(commands), fidelity=fidelity, agent_sha256=agent_sha256, warnings=warnings,
         subtitles=counterfactual_subtitles(result, traj, step, own.importance))
@@ -235,7 +235,7 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
                  fidelity: dict | None = None, progress: ProgressFn | None = None) -> ReportContent:
     """Score, pick (the paper's rule unless ``episode_id``), branch at ``step`` (default: the most
     critical step) and render the video; ``policy`` is a :class:`xrl_core.policies.PolicySource`."""
-    from xrl_core import explain
+    from xrl_core import ui_records
     from xrl_core.counterfactuals import CounterfactualConfig
     from xrl_core.metrics import MetricSpec
     from xrl_core.pipeline import explain as explain_pipeline
@@ -245,10 +245,10 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
     spec_metric = MetricSpec.parse(metric)
     dataset = scorer.dataset
     scores = scorer.score_dataset(spec_metric)
-    rows = explain.ranking_records(dataset, scores)
-    eid = int(episode_id) if episode_id is not None else int(explain.pick_record(rows, top_k)["episode_id"])
+    rows = ui_records.ranking_records(dataset, scores)
+    eid = int(episode_id) if episode_id is not None else int(ui_records.pick_record(rows, top_k)["episode_id"])
     traj = dataset.by_id(eid)
-    step = explain.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
+    step = ui_records.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
     ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
                           top_k=top_k, scores=scores, policy=policy, progress=progress)
     video = counterfactual_video(ex.result, traj, step)

@@ -7,7 +7,7 @@ import hashlib
 import streamlit as st
 
 from dashboard import state
-from xrl_core import explain
+from xrl_core import uploads
 from xrl_core.errors import DatasetError
 
 sel = state.selection()
@@ -44,9 +44,9 @@ def _save(name: str, data: bytes, suffix: str) -> str:
 def _read(upload, name: str, limit_mb: int) -> bytes:
     # Streamlit refuses a body over server.maxUploadSize before it reaches the app; this is the tighter
     # per-kind limit, checked on the size Streamlit reports before the bytes are read.
-    explain.check_upload_size(name, int(getattr(upload, "size", 0) or 0), limit_mb)
+    uploads.check_upload_size(name, int(getattr(upload, "size", 0) or 0), limit_mb)
     data = upload.getvalue()
-    explain.check_upload_size(name, len(data), limit_mb)
+    uploads.check_upload_size(name, len(data), limit_mb)
     return data
 
 
@@ -61,7 +61,7 @@ with tab_agent:
                              "refused. On: stable-baselines3's own loader reads it, which runs any code pickled in it.")
     agent = None
     if upload is not None:
-        name = explain.display_name(upload.name)
+        name = uploads.display_name(upload.name)
         with state.user_errors(stop=False):
             data = _read(upload, name, state.AGENT_UPLOAD_LIMIT_MB)
             path = _save(name, data, ".zip")
@@ -70,7 +70,7 @@ with tab_agent:
                 state.trust_agent(sha)
             agent = state.cached_agent(path, env_id, sha, bool(trust))
             st.session_state.setdefault("byo_agents", {})[env_id] = {"path": path, "name": name}
-            st.success(f"Loaded {explain.md_escape(name)}: a {agent.algorithm} agent for {env_id}"
+            st.success(f"Loaded {uploads.md_escape(name)}: a {agent.algorithm} agent for {env_id}"
                        + (" (trusted: read by stable-baselines3's own loader)." if trust else "."))
     if agent is not None:
         st.markdown("**Collect a dataset with it**")
@@ -93,7 +93,7 @@ with tab_agent:
                 out = state.session_dir() / f"collected-{agent.sha256[:12]}-{episodes}-{seed}-{int(stochastic)}.parquet"
                 save_dataset(dataset, out)
             state.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {name}")
-            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {explain.md_escape(name)};"
+            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {uploads.md_escape(name)};"
                                                " the sidebar now uses your own dataset.")
             st.session_state["switch_to_own"] = True
             st.rerun()
@@ -106,13 +106,13 @@ with tab_dataset:
     agent_choices = ["bundled"] + (["uploaded"] if own_agent else [])
     which = st.radio("Explain it with", agent_choices, horizontal=True, key="byo_dataset_agent",
                      format_func={"bundled": f"the bundled {env_id} agent",
-                                  "uploaded": f"your agent ({explain.md_escape(own_agent['name']) if own_agent else ''})"
+                                  "uploaded": f"your agent ({uploads.md_escape(own_agent['name']) if own_agent else ''})"
                                   }.get)
     if d_upload is not None:
-        d_name = explain.display_name(d_upload.name)
+        d_name = uploads.display_name(d_upload.name)
         with state.user_errors(stop=False):
             data = _read(d_upload, d_name, state.DATASET_UPLOAD_LIMIT_MB)
-            explain.check_parquet_bytes(d_name, data)
+            uploads.check_parquet_bytes(d_name, data)
             path = _save(d_name, data, ".parquet")
             from xrl_core.dataset import read_metadata
 
@@ -131,10 +131,10 @@ with tab_dataset:
             if dataset.agent_sha256 and dataset.agent_sha256 != agent_sha:
                 st.info("This dataset was collected by another agent than the one explaining it; the scores use the "
                         "explaining agent's critic and policy.")
-            if st.button(f"Use {explain.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
+            if st.button(f"Use {uploads.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
                          key="byo_use_dataset"):
                 state.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
-                st.session_state["byo_message"] = (f"Using {explain.md_escape(d_name)}; the sidebar now uses your own"
+                st.session_state["byo_message"] = (f"Using {uploads.md_escape(d_name)}; the sidebar now uses your own"
                                                    " dataset.")
                 st.session_state["switch_to_own"] = True
                 st.rerun()
@@ -142,7 +142,7 @@ with tab_dataset:
 own = state.own_data(env_id)
 st.divider()
 if own:
-    st.markdown(f"**Your dataset for {env_id}:** {explain.md_escape(own['label'])}.")
+    st.markdown(f"**Your dataset for {env_id}:** {uploads.md_escape(own['label'])}.")
     if sel.source == "own":
         st.page_link(state.PAGES["overview"], label="See its ranking on the Overview", icon=":material/home:")
 else:

@@ -6,7 +6,7 @@ import streamlit as st
 
 from dashboard import cf_view, glossary, state
 from dashboard.timeline import clickable_timeline
-from xrl_core import explain
+from xrl_core import ui_records
 from xrl_core.counterfactuals import CounterfactualConfig
 
 CRITICAL_SHOWN = 10
@@ -19,8 +19,8 @@ ctx = state.load_context()
 episode = state.episode_picker(ctx, key="cf_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
-critical = explain.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))
-step_rows = explain.step_records(traj, steps, ctx.spec, critical)
+critical = ui_records.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))
+step_rows = ui_records.step_records(traj, steps, ctx.spec, critical)
 
 # The shared step (chosen here, on One trajectory, by a chart click or in a link) sets the widgets;
 # "a critical state" when it is one, "any step" otherwise.

@@ -7,7 +7,8 @@ from pathlib import Path
 import streamlit as st
 
 from dashboard import cf_view, state
-from xrl_core import explain
+from xrl_core import exports, ui_records
+from xrl_core import io as xrl_io
 
 st.title("Downloads")
 ctx = state.load_context()
@@ -18,11 +19,11 @@ st.subheader("Ranking")
 st.caption(f"{len(ctx.rows)} trajectories ranked by {ctx.choice.label} ({ctx.choice.q_estimator} Q), "
            f"with the paper's pick among the top {sel.top_k}.")
 cols = st.columns(2)
-cols[0].download_button("Rankings (CSV)", explain.records_csv(ctx.rows, explain.RANKING_COLUMNS),
+cols[0].download_button("Rankings (CSV)", exports.records_csv(ctx.rows, ui_records.RANKING_COLUMNS),
                         file_name=f"{stem}-ranking.csv", mime="text/csv", key="dl_ranking_csv",
                         icon=":material/table_view:")
 # The same bytes as `xrl rank --top 0 --pick-from K --json` for this selection (made on click).
-cols[1].download_button("Rankings (JSON)", lambda: explain.to_json_bytes(explain.ranking_export(
+cols[1].download_button("Rankings (JSON)", lambda: xrl_io.to_json_bytes(exports.ranking_export(
                             ctx.scorer, ctx.scores, sel.top_k, aggregate=ctx.choice.aggregate)),
                         file_name=f"{stem}-ranking.json", mime="application/json", key="dl_ranking_json",
                         icon=":material/data_object:", on_click="ignore")
@@ -39,10 +40,10 @@ else:
                f"{result.verdict}")
     cf_stem = f"{result.env_id}-episode{result.episode_id}-counterfactuals"
     cols = st.columns(3)
-    branches_csv = explain.records_csv(explain.branch_records(result), explain.BRANCH_COLUMNS)
+    branches_csv = exports.records_csv(ui_records.branch_records(result), ui_records.BRANCH_COLUMNS)
     cols[0].download_button("Counterfactual results (CSV)", branches_csv, file_name=f"{cf_stem}.csv", mime="text/csv",
                             key="dl_cf_csv", icon=":material/table_view:")
-    cols[1].download_button("Counterfactual results (JSON)", explain.to_json_bytes(result.to_dict(with_actions=True)),
+    cols[1].download_button("Counterfactual results (JSON)", xrl_io.to_json_bytes(result.to_dict(with_actions=True)),
                             file_name=f"{cf_stem}.json", mime="application/json", key="dl_cf_json",
                             icon=":material/data_object:")
     videos = {step: path for step, path in entry.videos.items() if Path(path).exists()}

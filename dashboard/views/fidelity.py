@@ -9,7 +9,7 @@ import streamlit as st
 
 from dashboard import cf_view, state
 from xrl_core import fidelity
-from xrl_core.explain import to_json_bytes
+from xrl_core.io import to_json_bytes
 from xrl_core.metrics import report_metrics
 
 KIND_BOX = {"faithful": st.success, "partly": st.info, "unclear": st.warning, "unfaithful": st.error}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import cf_view, state
-from xrl_core import explain
+from xrl_core import sentences, ui_records
 from xrl_core.counterfactuals import CounterfactualConfig
 from xrl_core.fidelity import known_fidelity
 
@@ -16,11 +16,11 @@ spec = ctx.spec
 pick = ctx.pick
 traj = ctx.trajectory(pick["episode_id"])
 steps = ctx.score_of(traj.episode_id)
-critical_step = explain.critical_steps(steps, 1)[0]
-step_rows = explain.step_records(traj, steps, spec, [critical_step])
+critical_step = ui_records.critical_steps(steps, 1)[0]
+step_rows = ui_records.step_records(traj, steps, spec, [critical_step])
 chosen_action = step_rows[critical_step]["action"]
 
-report = explain.top_k_report(spec, ctx.rows, ctx.selection.top_k)
+report = ui_records.top_k_report(spec, ctx.rows, ctx.selection.top_k)
 headline = st.empty()  # filled with the verdict once the alternatives have been played
 
 # Up front, before the story: who will play the alternatives, and how far the metric can be trusted here.
@@ -36,11 +36,11 @@ else:
     st.markdown(f"How far to trust **{ctx.choice.label}** on this data has not been measured yet; the *Can I trust"
                 " this metric?* page measures it.")
 
-st.markdown(f"**1. The task.** In *{spec.id}*, {explain.env_story(spec.id)} An AI agent learned this task by "
+st.markdown(f"**1. The task.** In *{spec.id}*, {sentences.env_story(spec.id)} An AI agent learned this task by "
             "trial and error; we recorded its attempts (episodes).")
 
 st.markdown("**2. The episode we look at.** " + " ".join(
-    explain.pick_story(pick, report, len(ctx.dataset), ctx.selection.top_k, ctx.choice.label, spec)))
+    sentences.pick_story(pick, report, len(ctx.dataset), ctx.selection.top_k, ctx.choice.label, spec)))
 
 st.markdown(
     f"**3. Its most critical moment** is step **{critical_step}** of {traj.length}. There, the agent's own estimate "
@@ -68,7 +68,7 @@ key = cf_view.run_key(ctx, traj.episode_id, config, policy)
 entry = cf_view.stored(key) or cf_view.generate(ctx, traj, config, critical_step, policy)
 result = entry.result
 cf_view.show_video(ctx, traj, entry, "guided_video_step")
-for sentence in explain.what_if_sentences(result, spec, critical_step):
+for sentence in sentences.what_if_sentences(result, spec, critical_step):
     st.markdown(f"- {sentence}")
 st.markdown(f"In reality it ended **{result.original['outcome']}** after {result.original['length']} steps with a "
             f"score of {result.original['return']:.0f}.")

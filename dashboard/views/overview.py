@@ -6,7 +6,7 @@ import pandas as pd
 import streamlit as st
 
 from dashboard import baselines_view, glossary, state
-from xrl_core import explain
+from xrl_core import ui_records
 from xrl_core.summary import dataset_summary
 
 st.title("Know your trajectory")
@@ -69,7 +69,7 @@ if top["recorded at"].nunique() == 1:  # one value for every row (the frozen pol
 st.table(top, hide_index=True)
 
 st.markdown(f"**The top {sel.top_k} against chance and the oracle**")
-report = explain.top_k_report(ctx.spec, ctx.rows, sel.top_k)
+report = ui_records.top_k_report(ctx.spec, ctx.rows, sel.top_k)
 base = report["baselines"]
 baselines_view.v_final_warning(ctx.choice.label, report["v_final"])
 
@@ -86,7 +86,7 @@ def _intervals(draws: int, seed: int, progress):
 iv_key = f"{ctx.dataset.content_key()}:{state.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
 table_slot = st.empty()
 intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
-figures = explain.top_k_table(report, intervals, ctx.choice.label)
+figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
 table_slot.dataframe(figures, hide_index=True, column_config={
     "figure": st.column_config.TextColumn("figure"),
     "top_k": st.column_config.NumberColumn(f"top {base['k']} by importance", format="%.1f"),
@@ -119,7 +119,7 @@ with st.expander("How the scores are made"):
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
     st.markdown("**What these scores were computed from**")
-    st.dataframe(explain.record_rows(ctx.record), hide_index=True, width="stretch")
+    st.dataframe(ui_records.record_rows(ctx.record), hide_index=True, width="stretch")
 
 # The ranking may have come from the disk cache without the agent; load it now for the next page.
 state.warm_up(sel)

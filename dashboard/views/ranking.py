@@ -5,7 +5,7 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import glossary, state
-from xrl_core import explain
+from xrl_core import ui_records
 
 st.title("Ranked trajectories")
 ctx = state.load_ranking()
@@ -15,7 +15,7 @@ st.caption(f"{len(ctx.rows)} episodes of {ctx.spec.id}, ranked by I_tau under **
 
 show_top = st.toggle(f"Only the top {sel.top_k}", value=False, key="ranking_top_only")
 rows = ctx.rows[: sel.top_k] if show_top else ctx.rows
-table = [{**r, "training timestep": explain.frozen_label(r["collected_at_timestep"]),
+table = [{**r, "training timestep": ui_records.frozen_label(r["collected_at_timestep"]),
           "paper's pick": r["episode_id"] == ctx.pick["episode_id"]} for r in rows]
 event = st.dataframe(
     table, hide_index=True, key="ranking_table", on_select="rerun", selection_mode="single-row",

@@ -6,7 +6,7 @@ import streamlit as st
 
 from dashboard import glossary, state
 from dashboard.timeline import clickable_timeline
-from xrl_core import explain
+from xrl_core import ui_records
 
 st.title("One trajectory")
 ctx = state.load_context()
@@ -26,8 +26,8 @@ cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t
 
 m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5, traj.length), key="traj_critical_m",
               help="The steps with the highest I(s,a). " + glossary.I)
-critical = explain.critical_steps(steps, m)
-records = explain.step_records(traj, steps, ctx.spec, critical)
+critical = ui_records.critical_steps(steps, m)
+records = ui_records.step_records(traj, steps, ctx.spec, critical)
 
 step = state.chosen_step(traj.length)
 if step is None:

@@ -112,7 +112,7 @@ def cmd_rank(args) -> int:
             intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
                                               aggregate=args.aggregate, progress=update)
     if args.json:
-        from xrl_core.explain import ranking_export
+        from xrl_core.exports import ranking_export
 
         print_json(ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals))
         return 0

@@ -1,0 +1,79 @@
+"""Stored rankings, keyed by content: the dashboard's first page reads them instead of scoring."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+
+from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
+from xrl_core.metric_choice import MetricChoice, make_scorer, score_choice
+from xrl_core.metrics import (
+    DatasetScores,
+)
+from xrl_core.ui_records import ranking_records
+
+# Bumped when the rows of a stored ranking change shape, so rankings stored before are not used.
+RANKING_FORMAT = 2
+
+
+def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: MetricChoice) -> str:
+    """Everything a ranking depends on: the agent file, the episodes, the metric choice, the xrl version."""
+    from xrl_core import __version__
+    from xrl_core.cache import content_key
+
+    return content_key("ranking", RANKING_FORMAT, __version__, agent_sha256, dataset_content_key, choice.to_dict())
+
+
+def stored_ranking(key: str) -> dict | None:
+    """A ranking stored by :func:`cached_ranking`, or shipped with the bundled assets, or None.
+
+    ``assets/rankings/`` holds the rankings of the bundled datasets under the default metric,
+    made by ``python assets/build.py --rankings``; they are found by the same content key, so a
+    changed agent, dataset, metric or xrl version never uses them.
+    """
+    from xrl_core.assets import assets_root
+    from xrl_core.cache import cache_dir, cache_enabled, read_json_entry
+
+    if cache_enabled():
+        value = read_json_entry(cache_dir() / "rankings" / f"{key}.json", "rankings", key, valid_ranking)
+        if value is not None:
+            return value
+    shipped = assets_root() / "rankings" / f"{key}.json"
+    try:  # shipped files are plain JSON, checked by tests/test_assets.py; here only their shape
+        value = json.loads(shipped.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if valid_ranking(value) else None
+
+
+_RANKING_ROW_KEYS = ("episode_id", "rank", "importance", "return", "length", "success", "collected_at_timestep")
+
+
+def valid_ranking(value) -> bool:
+    """The schema of a stored ranking: ``{"rows": [...], "record": {...}}`` with every row's fields."""
+    return (isinstance(value, dict) and isinstance(value.get("rows"), list) and isinstance(value.get("record", {}), dict)
+            and all(isinstance(r, dict) and all(k in r for k in _RANKING_ROW_KEYS) for r in value["rows"]))
+
+
+def ranking_payload(dataset, scores: DatasetScores) -> dict:
+    """What :func:`cached_ranking` stores: the ranking rows and how the scores were made."""
+    return json.loads(to_json_bytes({"rows": ranking_records(dataset, scores), "record": scores.record}))
+
+
+def bundled_ranking(agent, dataset, choice: "MetricChoice | None" = None) -> tuple[str, dict]:
+    """(key, payload) of a dataset's ranking under ``choice`` (default metric), to ship with the assets."""
+    choice = choice or MetricChoice.make()
+    scores = score_choice(make_scorer(agent, dataset, choice), choice)
+    payload = ranking_payload(dataset, scores)
+    payload["record"]["dataset_path"] = None  # a path on the machine that built it means nothing elsewhere
+    return ranking_cache_key(agent.sha256, dataset.content_key(), choice), payload
+
+
+def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
+    """``compute()`` (``{"rows": ranking_records(...), "record": scores.record}``) once per key, on disk.
+
+    Lets a UI show a ranking it computed before without loading the agent again.
+    """
+    from xrl_core.cache import cached_json
+
+    return cached_json("rankings", key, lambda: json.loads(to_json_bytes(compute())), validate=valid_ranking)

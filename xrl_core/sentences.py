@@ -1,0 +1,63 @@
+"""Plain-language sentences for people who do not work on reinforcement learning (guided demo, report)."""
+
+from __future__ import annotations
+
+from xrl_core.counterfactuals import equal_tolerance
+from xrl_core.envs import EnvSpec, get_env_spec
+from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
+
+
+def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
+    """One plain sentence per branch from ``step``, for readers who do not know RL."""
+    orig = float(result.original["return"])
+    out = []
+    for b in result.branches_at(step):
+        diff = b.episode_return - orig
+        if abs(diff) <= equal_tolerance(result.config, orig):
+            change = "exactly the same score"
+        else:
+            points = f"{abs(diff):.0f}"
+            change = (f"{points} point{'' if points == '1' else 's'} {'more' if diff > 0 else 'fewer'}"
+                      " than what really happened")
+        out.append(f"Had it chosen **{b.action_name}** instead, the episode would have ended "
+                   f"**{b.outcome}** after {b.length} steps with a score of {b.episode_return:.0f}: {change}.")
+    return out
+
+
+def env_story(env_id: str) -> str:
+    spec = get_env_spec(env_id)
+    return spec.story or spec.description
+
+
+def pick_sentence(row: dict, n_episodes: int, top_k: int, spec: EnvSpec) -> str:
+    return (f"The agent's {n_episodes} recorded episodes were each scored by how decisive their moments were. "
+            f"Of the {min(top_k, n_episodes)} most decisive ones, episode {row['episode_id']} went best: it ended "
+            f"**{row['outcome']}** after {row['length']} steps with a score of {row['return']:.0f}"
+            + (" (a success)." if row["success"] else " (not a success)."))
+
+
+PICK_RULE = ("We show the episode the paper's rule picks: among the {k} episodes whose moments mattered most"
+             " under {metric} (highest mean importance), the one with the best outcome.")
+
+
+def pick_story(row: dict, report: dict, n_episodes: int, top_k: int, metric: str, spec: EnvSpec) -> list[str]:
+    """The guided demo's account of the pick, failure first: the rule, what the pick did, and how
+    the top k compare with chance and with the best possible (``report``: :func:`top_k_report`)."""
+    k = min(int(top_k), n_episodes)
+    top = report["top_k"]
+    base = report["baselines"]
+    chance, oracle = base["chance"]["success_count"], base["oracle"]["success_count"]
+    got = int(round(top["success_count"]))
+    ended = (f"episode {row['episode_id']} ended **{row['outcome']}** after {row['length']} steps with a score of"
+             f" {row['return']:.0f}")
+    rule = PICK_RULE.format(k=k, metric=metric)
+    if not row["success"]:
+        return [f"**First, what went wrong:** even the best of the {k} episodes {metric} rates most decisive did not"
+                f" succeed: {ended}. None of those {k} succeeded, where {k} episodes drawn at random would hold"
+                f" {chance:.1f} successes on average and the best {k} hold {oracle:.0f}. On this data {metric} points"
+                " at decisive *failures*, not at good behaviour; below we look at what the agent could have done"
+                " instead at its most decisive moment. " + rule]
+    compare = ("more than" if got > chance + 0.5 else "about as many as" if abs(got - chance) <= 0.5 else "fewer than")
+    return [f"Of the agent's {n_episodes} recorded episodes, {ended} (a success). {got} of the {k} episodes {metric}"
+            f" rates most decisive succeeded: {compare} {k} random episodes would ({chance:.1f} on average; the best"
+            f" {k} hold {oracle:.0f}). " + rule]
