@@ -16,7 +16,6 @@ and kept across runs; it is marked stale when a bundled agent changes.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
@@ -32,11 +31,9 @@ from xrl_core.envs import ENVS, get_env_spec  # noqa: E402
 from xrl_core.errors import AssetNotFoundError  # noqa: E402
 from xrl_core.io import atomic_write_text  # noqa: E402
 from xrl_core.metrics import Scorer, report_metrics  # noqa: E402
+from xrl_core.metrics.report import existing_reading, reading_block, stale_envs  # noqa: E402
 from xrl_core.summary import format_share  # noqa: E402
 
-READING_START = "<!-- reading:start -->"
-READING_END = "<!-- reading:end -->"
-READING_FOR = re.compile(r"<!-- reading:written-for (.*?) -->")
 KIND_TITLES = {"training": "episodes recorded during training", "frozen": "episodes of the final (frozen) agent"}
 
 
@@ -123,22 +120,6 @@ def section(p: dict) -> list[str]:
     return lines
 
 
-def stale_envs(reading: str | None, payloads: list[dict]) -> list[str]:
-    m = READING_FOR.search(reading or "")
-    if not m:
-        return []
-    written = dict(part.split("=", 1) for part in m.group(1).split() if "=" in part)
-    current = {p["env_id"]: (p["agent_sha256"] or "")[:12] for p in payloads}
-    return sorted(env for env, sha in written.items() if env in current and current[env] != sha)
-
-
-def existing_reading(path: Path) -> str | None:
-    if not path.exists():
-        return None
-    m = re.search(re.escape(READING_START) + r"\n(.*?)\n" + re.escape(READING_END), path.read_text(), re.S)
-    return m.group(1) if m else None
-
-
 def markdown(payloads: list[dict], command: str, total_s: float, reading: str | None) -> str:
     lines = [
         "# Fidelity: do a metric's critical steps matter?",
@@ -182,17 +163,8 @@ def markdown(payloads: list[dict], command: str, total_s: float, reading: str | 
         "moves even without a perturbation; the controls share that shift, so the comparisons with them stay fair,",
         "but the scores themselves are lower than for a like-for-like continuation.",
         "",
-        "## Reading",
-        "",
-        READING_START,
-        (reading or "_No reading written yet._").strip(),
-        READING_END,
-        "",
     ]
-    stale = stale_envs(reading, payloads)
-    if stale:
-        lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
-                  " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
+    lines += reading_block(reading, stale_envs(reading, {p["env_id"]: p["agent_sha256"] for p in payloads}))
     for p in payloads:
         lines += section(p)
     lines += ["Every perturbed rollout of this run is in `runs/fidelity/<env>-<kind>.parquet` (not in git), one row",

@@ -462,17 +462,8 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         "LunarLander-v2, continuous actions) stand beside the during-training tables; the paper reports no",
         "frozen-policy tables and no KL rows. Definitions: docs/METRICS.md.",
         "",
-        "## Reading",
-        "",
-        READING_START,
-        (reading or "_No reading written yet._").strip(),
-        READING_END,
-        "",
     ]
-    stale = stale_reading_envs(reading, results)
-    if stale:
-        lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
-                  " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
+    lines += reading_block(reading, stale_reading_envs(reading, results))
     for r in results:
         paper_env = paper_table_for(r.env_id)
         title = {"training": "trajectories recorded during training", "frozen": "the frozen (final) policy"}.get(r.kind, r.kind)
@@ -495,14 +486,28 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
     return "\n".join(lines).rstrip() + "\n"
 
 
-def stale_reading_envs(reading: str | None, results: Sequence[ReproduceResult]) -> list[str]:
-    """Envs whose agent differs from the one the reading says it was written about."""
+def reading_block(reading: str | None, stale: Sequence[str]) -> list[str]:
+    """The hand-written "Reading" section of a generated page (kept across runs between its markers),
+    with a warning when the agents it was written about have changed since."""
+    lines = ["## Reading", "", READING_START, (reading or "_No reading written yet._").strip(), READING_END, ""]
+    if stale:
+        lines += [f"> **Stale reading:** the bundled agents of {', '.join(stale)} changed since the reading above was"
+                  " written; its numbers refer to the earlier agents and may not match the tables below.", ""]
+    return lines
+
+
+def stale_envs(reading: str | None, agent_sha256: Mapping[str, str]) -> list[str]:
+    """Envs whose agent (``{env id: sha256}``) differs from the one the reading says it was written about."""
     m = READING_FOR.search(reading or "")
     if not m:
         return []
     written = dict(part.split("=", 1) for part in m.group(1).split() if "=" in part)
-    current = {r.env_id: (r.record.get("agent_sha256") or "")[:12] for r in results}
+    current = {env: (sha or "")[:12] for env, sha in agent_sha256.items()}
     return sorted(env for env, sha in written.items() if env in current and current[env] != sha)
+
+
+def stale_reading_envs(reading: str | None, results: Sequence[ReproduceResult]) -> list[str]:
+    return stale_envs(reading, {r.env_id: r.record.get("agent_sha256") for r in results})
 
 
 def existing_reading(path: Path) -> str | None:
