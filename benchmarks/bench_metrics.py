@@ -77,7 +77,7 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     from xrl_core.assets import resolve_agent, resolve_dataset
     from xrl_core.dataset import load_dataset
     from xrl_core.metrics import make_q_estimator
-    from xrl_core.metrics.q_estimators import close_workers
+    from xrl_core.metrics.lookahead_pool import close_workers
 
     dataset = load_dataset(resolve_dataset(env_id, dataset_path), env_id=env_id)
     agent = load_agent(resolve_agent(env_id, agent_path), env_id)
@@ -88,9 +88,7 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     # The first call also starts the branching processes; both figures are reported.
     _, t_first = _timed(lambda: est.q_trajectory(traj, v_t))
     _, t_second = _timed(lambda: est.q_trajectory(traj, v_t))
-    from xrl_core.metrics import q_estimators
-
-    cpu = q_estimators.LAST_BRANCH_CPU_S
+    cpu = est.last_branch_cpu_s
     K = agent.spec.n_actions
     forks = traj.length * (K if agent.spec.is_continuous else K - 1)
     return {

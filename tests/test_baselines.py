@@ -16,8 +16,8 @@ from xrl_core.envs import get_env_spec
 from xrl_core.errors import DatasetError, InvalidParameterError
 from xrl_core.metrics import Scorer, rank_order
 from xrl_core.metrics import baselines as B
+from xrl_core.metrics.agent_outputs import AgentOutputs, compute_agent_outputs
 from xrl_core.metrics.intervals import half_sample_intervals, subset_outputs
-from xrl_core.metrics.q_estimators import AgentOutputs, compute_agent_outputs
 
 RETURNS = np.array([10.0, 250.0, -50.0, 250.0, 210.0])
 LENGTHS = np.array([100, 300, 80, 200, 400])

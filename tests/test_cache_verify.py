@@ -234,7 +234,7 @@ def test_render_cache(isolated_cache, lander, tmp_path, fmt, corruption):
 
 @pytest.mark.parametrize("corruption", ["truncated", "flipped_byte", "empty", "no_sidecar"])
 def test_agent_outputs_cache(isolated_cache, lander, corruption):
-    from xrl_core.metrics.q_estimators import compute_agent_outputs
+    from xrl_core.metrics.agent_outputs import compute_agent_outputs
 
     agent, ds = lander
     trajs = ds.trajectories[:3]

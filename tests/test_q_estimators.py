@@ -172,7 +172,7 @@ def test_lookahead_branches_are_cached(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("branched again instead of reading the cache")
 
-    monkeypatch.setattr(qe, "_fork_branches", boom)
+    monkeypatch.setattr(qe, "fork_branches", boom)
     np.testing.assert_array_equal(est.q_trajectory(traj, agent.values(traj.observations)), first)
 
 

@@ -23,9 +23,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xrl_core.errors import InvalidParameterError
+from xrl_core.metrics.agent_outputs import AgentOutputs
 from xrl_core.metrics.baselines import FIGURES, baselines, top_k_figures
 from xrl_core.metrics.importance import MetricSpec, Scorer, rank_order, report_metrics
-from xrl_core.metrics.q_estimators import AgentOutputs, make_q_estimator
+from xrl_core.metrics.q_estimators import make_q_estimator
 from xrl_core.progress import ProgressFn
 
 LOW, HIGH = 5.0, 95.0

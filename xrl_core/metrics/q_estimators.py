@@ -11,13 +11,8 @@ it was fitted on are in :meth:`QEstimator.record`, which every result carries.
 
 from __future__ import annotations
 
-import atexit
 import os
-import subprocess
-import sys
-import threading
 from abc import ABC
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
@@ -26,125 +21,26 @@ import numpy as np
 from xrl_core.envs import EnvSpec, get_env_spec
 from xrl_core.errors import (
     InvalidParameterError,
-    ReplayMismatchError,
     UnsupportedSpaceError,
-    XRLError,
 )
+from xrl_core.metrics.agent_outputs import (  # noqa: F401  (AgentOutputs and the rest: part of this module's API)
+    DEFAULT_GAMMA,
+    AgentOutputs,
+    action_indices,
+    agent_gamma,
+    check_finite,
+    compute_agent_outputs,
+    load_npz,
+)
+from xrl_core.metrics.lookahead_pool import fork_branches, restore_branches
 from xrl_core.metrics.params import ParamSpec, resolve_params
 from xrl_core.registry import Registry
 from xrl_core.trajectory import Trajectory
 
-DEFAULT_GAMMA = 0.99
 GAMMA_PARAM = ParamSpec("gamma", "optional_float", None, min=0.0, max=1.0,
                         help="discount for r + gamma V(o') and the Bellman term (default: the agent's own gamma, else 0.99)")
 
 
-def agent_gamma(agent) -> float:
-    """The discount the agent's critic was trained with, else :data:`DEFAULT_GAMMA`."""
-    gamma = getattr(getattr(agent, "model", None), "gamma", None)
-    return float(gamma) if isinstance(gamma, (int, float)) and 0.0 <= gamma <= 1.0 else DEFAULT_GAMMA
-
-
-def action_indices(spec: EnvSpec, actions) -> np.ndarray:
-    """Index of each taken action in the action set, or of the nearest grid point, shape (T,).
-
-    Vectorized :meth:`EnvSpec.grid_index` (Euclidean distance, first index on a tie).
-    """
-    if not spec.is_continuous:
-        return np.asarray(actions, dtype=np.int64).reshape(-1)
-    a = np.asarray(actions, dtype=np.float64)
-    grid = spec.action_grid.astype(np.float64)
-    a = a.reshape(len(a), grid.shape[1]) if a.size else np.zeros((0, grid.shape[1]))
-    dist = ((a[:, None, :] - grid[None, :, :]) ** 2).sum(axis=2)
-    return dist.argmin(axis=1).astype(np.int64) if len(a) else np.zeros(0, np.int64)
-
-
-# -- what the agent says about every observation of a dataset ---------------------------------
-@dataclass(frozen=True, eq=False)
-class AgentOutputs:
-    """V and pi for all observations of a dataset, concatenated trajectory after trajectory.
-
-    Rows ``offsets[i]..offsets[i+1]-1`` are o_0..o_T of trajectory i.
-    """
-
-    observations: np.ndarray = field(repr=False)  # (N_obs, d)
-    values: np.ndarray = field(repr=False)  # (N_obs,)
-    probs: np.ndarray = field(repr=False)  # (N_obs, K)
-    offsets: np.ndarray = field(repr=False)  # (n_trajectories + 1,)
-
-    def rows(self, i: int) -> slice:
-        return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
-
-    @property
-    def transition_rows(self) -> np.ndarray:
-        """Row of o_t for every transition (o_t, a_t, r_t, o_{t+1}) of the dataset."""
-        mask = np.ones(len(self.values), bool)
-        mask[self.offsets[1:] - 1] = False
-        return np.flatnonzero(mask)
-
-    @property
-    def v_range(self) -> tuple[float, float]:
-        if len(self.values) == 0:
-            return (0.0, 0.0)
-        return (float(self.values.min()), float(self.values.max()))
-
-
-def compute_agent_outputs(agent, trajectories, cache_key: str | None = None, batch: int = 65536) -> AgentOutputs:
-    """One batched pass of the agent over every observation; cached on disk when ``cache_key`` is given."""
-    trajectories = list(trajectories)
-    offsets = np.zeros(len(trajectories) + 1, np.int64)
-    offsets[1:] = np.cumsum([len(t.observations) for t in trajectories])
-    if trajectories:
-        obs = np.concatenate([t.observations for t in trajectories]).astype(np.float32, copy=False)
-    else:
-        obs = np.zeros((0, 1), np.float32)
-
-    def compute() -> tuple[np.ndarray, np.ndarray]:
-        vs, ps = [], []
-        for i in range(0, len(obs), batch):
-            vs.append(np.asarray(agent.values(obs[i:i + batch]), np.float64).reshape(-1))
-            ps.append(np.asarray(agent.action_probs(obs[i:i + batch]), np.float64))
-        if not vs:
-            return np.zeros(0), np.zeros((0, agent.spec.n_actions))
-        return np.concatenate(vs), np.concatenate(ps)
-
-    if cache_key is None:
-        values, probs = compute()
-    else:
-        from xrl_core.cache import cached_file
-
-        def produce(tmp: Path) -> None:
-            v, p = compute()
-            np.savez(tmp, values=v, probs=p)
-
-        path = cached_file("agent_outputs", cache_key, ".npz", produce)
-        loaded = _load_npz(path, ("values", "probs"))
-        if loaded is None or len(loaded[0]) != len(obs):  # torn or foreign: recompute, never trust it
-            values, probs = compute()
-        else:
-            values, probs = loaded
-    _check_finite(values, "V(o)")
-    _check_finite(probs, "pi(.|o)")
-    return AgentOutputs(observations=obs, values=values, probs=probs, offsets=offsets)
-
-
-def _load_npz(path: Path, names: tuple[str, ...]) -> tuple | None:
-    """The named arrays of a cached .npz, or None (and the file removed) if it cannot be read."""
-    try:
-        with np.load(path) as z:
-            return tuple(z[n] for n in names)
-    except Exception:
-        path.unlink(missing_ok=True)
-        return None
-
-
-def _check_finite(x: np.ndarray, what: str) -> None:
-    if x.size and not np.all(np.isfinite(x)):
-        raise XRLError(f"the agent returned non-finite {what} for some observations; the agent file is broken"
-                       " (retrain it or check its weights)")
-
-
-# -- the interface ----------------------------------------------------------------------------
 class QEstimator(ABC):
     """Q(o_t, k) for every step of a trajectory, over the env's K actions or grid points."""
 
@@ -363,7 +259,7 @@ class NativeQ(QEstimator):
         if len(obs) == 0:
             return np.zeros((0, self.spec.n_actions))
         q = np.asarray(self.agent.q_values(np.asarray(obs, np.float32)), np.float64)
-        _check_finite(q, "Q(o, .)")
+        check_finite(q, "Q(o, .)")
         return q
 
 
@@ -389,6 +285,8 @@ class LookaheadQ(QEstimator):
     against the recorded observation. The branch steps (r, o', terminated) depend on the env only,
     so they are cached on disk per trajectory.
     """
+
+    last_branch_cpu_s = 0.0  # CPU seconds the fork route's walkers spent on the last trajectory (benchmarks)
 
     name = "lookahead"
     obs_only = False
@@ -416,7 +314,7 @@ class LookaheadQ(QEstimator):
             last_terminal = np.zeros(T, bool)
             last_terminal[-1] = bool(traj.terminated)
             q[np.arange(T), a] = np.asarray(traj.rewards, np.float64) + self.gamma * (~last_terminal) * v_t[1:]
-        _check_finite(q, "lookahead Q")
+        check_finite(q, "lookahead Q")
         return q
 
     def branches(self, traj: Trajectory, progress=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -434,7 +332,7 @@ class LookaheadQ(QEstimator):
             r, o, term = self._branch_all(traj, progress)
             np.savez(tmp, rewards=r, next_obs=o, terminated=term)
 
-        loaded = _load_npz(cached_file("lookahead", key, ".npz", produce), ("rewards", "next_obs", "terminated"))
+        loaded = load_npz(cached_file("lookahead", key, ".npz", produce), ("rewards", "next_obs", "terminated"))
         if loaded is None or loaded[0].shape != (traj.length, spec.n_actions):
             return self._branch_all(traj, progress)
         return loaded
@@ -457,131 +355,8 @@ class LookaheadQ(QEstimator):
 
     def _branch_all(self, traj: Trajectory, progress=None):
         if self._route() == "fork":
-            out = _fork_branches(self.spec, traj, self._skip(traj), self.params["workers"])
+            *out, self.last_branch_cpu_s = fork_branches(self.spec, traj, self._skip(traj), self.params["workers"])
             if progress is not None:
                 progress(traj.length, traj.length)
-            return out
-        return _restore_branches(self.spec, traj, self._skip(traj), progress)
-
-
-def _branch_env_actions(spec: EnvSpec) -> list:
-    return [spec.env_action(k) for k in range(spec.n_actions)]
-
-
-def _restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None):
-    from xrl_core.replay import restore_state
-
-    T, K, d = traj.length, spec.n_actions, traj.observations.shape[1]
-    rewards = np.zeros((T, K))
-    next_obs = np.zeros((T, K, d), np.float32)
-    terminated = np.zeros((T, K), bool)
-    actions = _branch_env_actions(spec)
-    for t in range(T):
-        for k in range(K):
-            if k == skip[t]:
-                continue
-            env, _ = restore_state(traj, t, spec.id)
-            try:
-                o2, r, term, _trunc, _ = env.step(actions[k])
-            finally:
-                env.close()
-            rewards[t, k], next_obs[t, k], terminated[t, k] = r, o2, term
-        if progress is not None:
-            progress(t + 1, T)
-    return rewards, next_obs, terminated
-
-
-# -- the pool of lean branching processes -------------------------------------------------------
-class _Worker:
-    def __init__(self) -> None:
-        root = str(Path(__file__).resolve().parents[2])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        # The walker does no linear algebra; BLAS threads would only make each fork heavier.
-        env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name("lookahead_worker.py"))],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
-        )
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def close(self) -> None:
-        try:
-            self.proc.stdin.close()
-            self.proc.wait(timeout=5)
-        except Exception:
-            self.proc.kill()
-
-
-_POOL: list[_Worker] = []
-LAST_BRANCH_CPU_S = 0.0  # CPU seconds the branching processes spent on the last fork request (benchmarks)
-_POOL_LOCK = threading.Lock()
-_REQUEST_LOCK = threading.Lock()
-
-
-def _workers(n: int) -> list[_Worker]:
-    with _POOL_LOCK:
-        _POOL[:] = [w for w in _POOL if w.alive()]
-        while len(_POOL) < n:
-            _POOL.append(_Worker())
-        return _POOL[:n]
-
-
-@atexit.register
-def close_workers() -> None:
-    """Stop the branching processes (they also stop by themselves when this process exits)."""
-    with _POOL_LOCK:
-        for w in _POOL:
-            w.close()
-        _POOL.clear()
-
-
-def _fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: int = 0):
-    from xrl_core.metrics.lookahead_worker import read_message, write_message
-
-    T = traj.length
-    n = workers or min(2, os.cpu_count() or 1)
-    n = max(1, min(n, T))
-    bounds = np.linspace(0, T, n + 1).astype(int)
-    base = {
-        "env_id": spec.id,
-        "seed": int(traj.seed),
-        "observations": np.asarray(traj.observations, np.float32),
-        "actions": [spec.env_action(a) if not spec.is_continuous else np.asarray(a, np.float32) for a in traj.actions],
-        "branch_actions": _branch_env_actions(spec),
-        "skip": skip,
-    }
-    # One request at a time: two callers sharing the workers' pipes would mix their replies.
-    with _REQUEST_LOCK:
-        pool = _workers(n)
-        try:
-            for w, start, stop in zip(pool, bounds[:-1], bounds[1:]):
-                write_message(w.proc.stdin, {**base, "start": int(start), "stop": int(stop)})
-            replies = [read_message(w.proc.stdout) for w in pool]
-        except (BrokenPipeError, EOFError, OSError) as exc:
-            replies = None
-            failure = exc
-    if replies is None:
-        close_workers()
-        raise XRLError(f"the lookahead branching process stopped unexpectedly ({failure}); retry, or use route=restore") from None
-    parts = []
-    for reply in replies:
-        if reply is None:
-            close_workers()
-            raise XRLError("the lookahead branching process exited; retry, or use route=restore")
-        if "error" in reply:
-            raise XRLError(f"lookahead branching failed: {reply['error']}")
-        if "mismatch" in reply:
-            raise ReplayMismatchError(
-                f"fork route: replaying episode {traj.episode_id} of {spec.id} reached a different observation"
-                f" than recorded at step {reply['mismatch']}; the dataset was recorded with another env version"
-            )
-        parts.append(reply)
-    global LAST_BRANCH_CPU_S
-    LAST_BRANCH_CPU_S = float(sum(p.get("cpu_s", 0.0) for p in parts))
-    rewards = np.concatenate([p["rewards"] for p in parts])
-    next_obs = np.concatenate([p["next_obs"] for p in parts])
-    terminated = np.concatenate([p["terminated"] for p in parts])
-    return rewards, next_obs, terminated
+            return tuple(out)
+        return restore_branches(self.spec, traj, self._skip(traj), progress)

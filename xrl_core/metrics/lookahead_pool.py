@@ -1,0 +1,145 @@
+"""Branching for the ``lookahead`` Q-estimator: every action from the exact state of every step.
+
+Two routes: ``restore`` (each branch restored through :mod:`xrl_core.replay`, in this process) and
+``fork`` (a pool of lean walker processes, :mod:`xrl_core.metrics.lookahead_worker`, that replay the
+episode once and fork one child per action). The pool is started on first use and stopped at exit.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from xrl_core.envs import EnvSpec
+from xrl_core.errors import (
+    ReplayMismatchError,
+    XRLError,
+)
+from xrl_core.trajectory import Trajectory
+
+
+def branch_env_actions(spec: EnvSpec) -> list:
+    return [spec.env_action(k) for k in range(spec.n_actions)]
+
+
+def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None):
+    from xrl_core.replay import restore_state
+
+    T, K, d = traj.length, spec.n_actions, traj.observations.shape[1]
+    rewards = np.zeros((T, K))
+    next_obs = np.zeros((T, K, d), np.float32)
+    terminated = np.zeros((T, K), bool)
+    actions = branch_env_actions(spec)
+    for t in range(T):
+        for k in range(K):
+            if k == skip[t]:
+                continue
+            env, _ = restore_state(traj, t, spec.id)
+            try:
+                o2, r, term, _trunc, _ = env.step(actions[k])
+            finally:
+                env.close()
+            rewards[t, k], next_obs[t, k], terminated[t, k] = r, o2, term
+        if progress is not None:
+            progress(t + 1, T)
+    return rewards, next_obs, terminated
+
+
+# -- the pool of lean branching processes -------------------------------------------------------
+class _Worker:
+    def __init__(self) -> None:
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        # The walker does no linear algebra; BLAS threads would only make each fork heavier.
+        env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("lookahead_worker.py"))],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.close()
+            self.proc.wait(timeout=5)
+        except Exception:
+            self.proc.kill()
+
+
+_POOL: list[_Worker] = []
+_POOL_LOCK = threading.Lock()
+_REQUEST_LOCK = threading.Lock()
+
+
+def _workers(n: int) -> list[_Worker]:
+    with _POOL_LOCK:
+        _POOL[:] = [w for w in _POOL if w.alive()]
+        while len(_POOL) < n:
+            _POOL.append(_Worker())
+        return _POOL[:n]
+
+
+@atexit.register
+def close_workers() -> None:
+    """Stop the branching processes (they also stop by themselves when this process exits)."""
+    with _POOL_LOCK:
+        for w in _POOL:
+            w.close()
+        _POOL.clear()
+
+
+def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: int = 0):
+    from xrl_core.metrics.lookahead_worker import read_message, write_message
+
+    T = traj.length
+    n = workers or min(2, os.cpu_count() or 1)
+    n = max(1, min(n, T))
+    bounds = np.linspace(0, T, n + 1).astype(int)
+    base = {
+        "env_id": spec.id,
+        "seed": int(traj.seed),
+        "observations": np.asarray(traj.observations, np.float32),
+        "actions": [spec.env_action(a) if not spec.is_continuous else np.asarray(a, np.float32) for a in traj.actions],
+        "branch_actions": branch_env_actions(spec),
+        "skip": skip,
+    }
+    # One request at a time: two callers sharing the workers' pipes would mix their replies.
+    with _REQUEST_LOCK:
+        pool = _workers(n)
+        try:
+            for w, start, stop in zip(pool, bounds[:-1], bounds[1:]):
+                write_message(w.proc.stdin, {**base, "start": int(start), "stop": int(stop)})
+            replies = [read_message(w.proc.stdout) for w in pool]
+        except (BrokenPipeError, EOFError, OSError) as exc:
+            replies = None
+            failure = exc
+    if replies is None:
+        close_workers()
+        raise XRLError(f"the lookahead branching process stopped unexpectedly ({failure}); retry, or use route=restore") from None
+    parts = []
+    for reply in replies:
+        if reply is None:
+            close_workers()
+            raise XRLError("the lookahead branching process exited; retry, or use route=restore")
+        if "error" in reply:
+            raise XRLError(f"lookahead branching failed: {reply['error']}")
+        if "mismatch" in reply:
+            raise ReplayMismatchError(
+                f"fork route: replaying episode {traj.episode_id} of {spec.id} reached a different observation"
+                f" than recorded at step {reply['mismatch']}; the dataset was recorded with another env version"
+            )
+        parts.append(reply)
+    rewards = np.concatenate([p["rewards"] for p in parts])
+    next_obs = np.concatenate([p["next_obs"] for p in parts])
+    terminated = np.concatenate([p["terminated"] for p in parts])
+    # CPU seconds the branching processes spent: a figure other load on the machine does not change.
+    return rewards, next_obs, terminated, float(sum(p.get("cpu_s", 0.0) for p in parts))
