@@ -1,54 +1,26 @@
-"""Trajectory datasets: one Parquet file per dataset, one row per episode.
-
-Schema (version 2), one row per episode:
-
-=========================  ==========================  ===========================================
-column                     Arrow type                  meaning
-=========================  ==========================  ===========================================
-episode_id                 int64                       unique within the file
-seed                       int64                       the seed ``env.reset(seed=...)`` was given
-observations               list<list<float32>>         o_0..o_T, T+1 rows of obs_dim
-actions                    list<int64> or              a_0..a_{T-1} as the env took them
-                           list<list<float32>>         (continuous: the clipped action vector)
-rewards                    list<float64>               r_0..r_{T-1}
-terminated, truncated      bool                        how the episode ended
-return                     float64                     sum of rewards
-length                     int64                       T
-collected_at_timestep      int64                       training timestep at the episode's start,
-                                                       -1 for the frozen (final) policy
-policy                     string                      "stochastic" (sampled, e.g. training
-                                                       rollouts) or "deterministic"; optional
-                                                       on read ("unknown" when absent)
-checkpoint_ids             list<int64>                 (v2) the training checkpoints that played
-                                                       the episode; empty when none is known
-checkpoint_starts          list<int64>                 (v2) the step from which each of them acted
-=========================  ==========================  ===========================================
-
-Version 2 added the checkpoint columns and the ``checkpoints`` metadata entry
-(``{"file": "checkpoints.npz", "run_id": ...}``, see :mod:`xrl_core.checkpoints`); version 1
-files still load, with no checkpoints.
-
-File metadata under the key ``xrl`` (JSON): ``schema_version``, ``env_id``, ``kind``
-("training", "frozen" or "collected"), ``obs_dim``, ``action_kind``, ``action_dim``,
-``gymnasium_version``, ``sb3_version``, ``xrl_version``, ``agent_sha256``, ``checkpoints`` and free ``extra``.
-"""
+"""The Parquet codec of datasets (schema in :mod:`xrl_core.dataset`): atomic writes with page checksums, reads that refuse a foreign, corrupt or future file whole."""
 
 from __future__ import annotations
 
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from xrl_core.errors import DatasetError, TrajectoryNotFoundError
+from xrl_core.dataset.checks import check_values, env_space_facts, get_env_obs_dim
+from xrl_core.dataset.container import Dataset, library_versions
+from xrl_core.errors import DatasetError
 from xrl_core.io import atomic_path, check_writable
 from xrl_core.trajectory import Trajectory
 
 SCHEMA_VERSION = 2
+
+
 METADATA_KEY = b"xrl"
+
+
 COLUMNS = (
     "episode_id",
     "seed",
@@ -61,84 +33,6 @@ COLUMNS = (
     "length",
     "collected_at_timestep",
 )
-
-
-def library_versions() -> dict[str, str]:
-    import gymnasium
-    import stable_baselines3
-
-    from xrl_core import __version__
-
-    return {
-        "gymnasium_version": gymnasium.__version__,
-        "sb3_version": stable_baselines3.__version__,
-        "xrl_version": __version__,
-    }
-
-
-@dataclass
-class Dataset:
-    """Many trajectories of one env, with file-level metadata."""
-
-    env_id: str
-    trajectories: list[Trajectory]
-    kind: str = "collected"
-    agent_sha256: str | None = None
-    extra: dict = field(default_factory=dict)
-    metadata: dict = field(default_factory=dict)  # as read from a file; rebuilt on save
-    path: Path | None = None
-    checkpoints: dict | None = None  # {"file": name beside the dataset, "run_id": ...} of a training run
-
-    @property
-    def has_checkpoints(self) -> bool:
-        return bool(self.checkpoints) and any(t.checkpoint_ids for t in self.trajectories)
-
-    def __len__(self) -> int:
-        return len(self.trajectories)
-
-    def __iter__(self):
-        return iter(self.trajectories)
-
-    def __repr__(self) -> str:
-        return f"Dataset(env_id={self.env_id!r}, kind={self.kind!r}, episodes={len(self)}, steps={self.total_steps})"
-
-    @property
-    def total_steps(self) -> int:
-        return int(sum(t.length for t in self.trajectories))
-
-    def by_id(self, episode_id: int) -> Trajectory:
-        for traj in self.trajectories:
-            if traj.episode_id == int(episode_id):
-                return traj
-        ids = [t.episode_id for t in self.trajectories]
-        span = f"{min(ids)}..{max(ids)}" if ids else "none"
-        raise TrajectoryNotFoundError(
-            f"episode {episode_id} is not in this dataset ({len(ids)} episodes, ids {span});"
-            " list them with `xrl rank` or `xrl info`"
-        )
-
-    def returns(self) -> np.ndarray:
-        return np.array([t.episode_return for t in self.trajectories], dtype=np.float64)
-
-    def lengths(self) -> np.ndarray:
-        return np.array([t.length for t in self.trajectories], dtype=np.int64)
-
-    def content_key(self) -> str:
-        """A hash of the episodes' content, for caches."""
-        import hashlib
-
-        # Every column that changes a result: a dataset whose rewards or end flags were edited is another one.
-        h = hashlib.sha256(b"dataset-v2:" + self.env_id.encode())
-        for t in self.trajectories:
-            h.update(np.int64([t.episode_id, t.seed, t.length, t.collected_at_timestep,
-                               int(t.terminated), int(t.truncated)]).tobytes())
-            h.update(str(t.policy).encode() + b"\0")
-            h.update(np.int64([*t.checkpoint_ids, -1, *t.checkpoint_starts]).tobytes())
-            for column in (t.actions, t.observations, np.asarray(t.rewards, np.float64)):
-                column = np.ascontiguousarray(column)
-                h.update(str((column.dtype.str, column.shape)).encode())
-                h.update(column.tobytes())
-        return h.hexdigest()[:16]
 
 
 def _nested_float_lists(arrays: Sequence[np.ndarray], dtype):
@@ -400,99 +294,3 @@ def _checkpoint_meta(path: Path, value) -> dict | None:
             and Path(value["file"]).name == value["file"]):
         raise DatasetError(f"{path}: the checkpoints entry of its metadata is malformed; the file is corrupt")
     return {"file": value["file"], "run_id": value["run_id"]}
-
-
-@dataclass(frozen=True)
-class SpaceFacts:
-    """What a dataset's values are checked against: the env's spaces."""
-
-    obs_dim: int
-    obs_limit: np.ndarray  # per dimension: a recorded |o| beyond this is no observation of the env
-    action_dim: int
-    action_low: np.ndarray | None  # continuous actions only
-    action_high: np.ndarray | None
-
-
-# Observations may leave the declared box a little (LunarLander's x when it flies off), never by
-# orders of magnitude; unbounded dimensions get a fixed ceiling.
-OBS_LIMIT_FACTOR = 100.0
-OBS_LIMIT_UNBOUNDED = 1e6
-
-_SPACES: dict[str, SpaceFacts] = {}
-
-
-def env_space_facts(env_id: str) -> SpaceFacts:
-    if env_id not in _SPACES:
-        import gymnasium as gym
-
-        from xrl_core.envs import make_env
-
-        env = make_env(env_id)
-        try:
-            obs, act = env.observation_space, env.action_space
-            bound = np.maximum(np.abs(np.asarray(obs.low, np.float64)), np.abs(np.asarray(obs.high, np.float64))).reshape(-1)
-            limit = np.where(np.isfinite(bound), np.maximum(bound, 1.0) * OBS_LIMIT_FACTOR, OBS_LIMIT_UNBOUNDED)
-            if isinstance(act, gym.spaces.Box):
-                facts = SpaceFacts(int(np.prod(obs.shape)), limit, int(np.prod(act.shape)),
-                                   np.asarray(act.low, np.float32).reshape(-1), np.asarray(act.high, np.float32).reshape(-1))
-            else:
-                facts = SpaceFacts(int(np.prod(obs.shape)), limit, 1, None, None)
-        finally:
-            env.close()
-        _SPACES[env_id] = facts
-    return _SPACES[env_id]
-
-
-def get_env_obs_dim(env_id: str) -> int:
-    return env_space_facts(env_id).obs_dim
-
-
-def _first_bad(bad_rows: np.ndarray, offsets: np.ndarray, episode_ids) -> tuple[int, int]:
-    """(episode id, step) of the first True row of ``bad_rows`` (rows of all episodes, concatenated)."""
-    row = int(np.flatnonzero(bad_rows)[0])
-    i = int(np.searchsorted(offsets, row, side="right") - 1)
-    return int(episode_ids[i]), row - int(offsets[i])
-
-
-def check_values(path, env_id, spec, obs, obs_offsets, actions, act_offsets, rewards, rew_offsets, cols) -> None:
-    """Refuse values no episode of ``env_id`` can hold: non-finite numbers, observations far outside
-    the observation space, continuous actions outside the action space, negative seeds, empty episodes."""
-    ids = cols["episode_id"]
-    facts = env_space_facts(env_id)
-    bad = ~np.isfinite(obs).all(axis=1)
-    if bad.any():
-        ep, t = _first_bad(bad, obs_offsets, ids)
-        raise DatasetError(f"{path}: episode {ep} has a non-finite observation (NaN or inf) at step {t};"
-                           " the file is corrupt or was edited")
-    bad = (np.abs(obs) > facts.obs_limit).any(axis=1)
-    if bad.any():
-        ep, t = _first_bad(bad, obs_offsets, ids)
-        raise DatasetError(f"{path}: episode {ep}'s observation at step {t} lies far outside {env_id}'s observation"
-                           f" space (|o| > {OBS_LIMIT_FACTOR:g} x its bounds); the file is corrupt or was edited")
-    bad = ~np.isfinite(rewards)
-    if bad.any():
-        ep, t = _first_bad(bad, rew_offsets, ids)
-        raise DatasetError(f"{path}: episode {ep} has a non-finite reward (NaN or inf) at step {t};"
-                           " the file is corrupt or was edited")
-    if not np.all(np.isfinite(np.asarray(cols["return"], np.float64))):
-        raise DatasetError(f"{path}: some episode's return is not finite; the file is corrupt or was edited")
-    if spec.is_continuous and len(actions):
-        bad = ~np.isfinite(actions).all(axis=1)
-        if bad.any():
-            ep, t = _first_bad(bad, act_offsets, ids)
-            raise DatasetError(f"{path}: episode {ep} has a non-finite action (NaN or inf) at step {t}")
-        tol = 1e-6
-        bad = ((actions < facts.action_low - tol) | (actions > facts.action_high + tol)).any(axis=1)
-        if bad.any():
-            ep, t = _first_bad(bad, act_offsets, ids)
-            raise DatasetError(f"{path}: episode {ep}'s action at step {t} is outside {env_id}'s action space"
-                               f" [{facts.action_low.min():g}, {facts.action_high.max():g}]; the file is corrupt or"
-                               " was edited")
-    seeds = np.asarray(cols["seed"], np.int64)
-    if (seeds < 0).any():
-        raise DatasetError(f"{path}: episode {int(ids[int(np.flatnonzero(seeds < 0)[0])])} has a negative seed;"
-                           " env.reset takes seeds of 0 or more")
-    lengths = np.asarray(cols["length"], np.int64)
-    if (lengths < 1).any():
-        raise DatasetError(f"{path}: episode {int(ids[int(np.flatnonzero(lengths < 1)[0])])} has no steps;"
-                           " every episode takes at least one action")
