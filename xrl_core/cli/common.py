@@ -170,8 +170,13 @@ def load_dataset_arg(args):
 def print_json(obj) -> None:
     from xrl_core.io import to_json_bytes
 
+    data = to_json_bytes(obj) + b"\n"
+    out = getattr(sys.stdout, "buffer", None)
+    if out is None:  # a text-only stream (a caller's StringIO): the same characters
+        sys.stdout.write(data.decode())
+        return
     sys.stdout.flush()
-    sys.stdout.buffer.write(to_json_bytes(obj) + b"\n")
+    out.write(data)
     sys.stdout.flush()
 
 
