@@ -224,3 +224,30 @@ def test_near_ties_are_ties_by_a_relative_tolerance():
     assert (exact["worse"], exact["equal"], exact["better"]) == (1, 0, 2)
     with pytest.raises(InvalidParameterError):
         CounterfactualConfig(equal_rtol=1.0).validate()
+
+
+def test_grid_points_that_fire_the_same_engines_are_flagged():
+    """On the continuous lander a main throttle of -1 or 0 both leave the engine off: such alternatives
+    are named as acting alike, and one that does what the agent did is said to."""
+    from xrl_core.counterfactuals import CounterfactualResult
+    from xrl_core.sentences import what_if_sentences
+    from xrl_core.ui_records import branch_notes
+
+    spec = get_env_spec("LunarLanderContinuous-v3")
+    assert spec.same_effect([-1.0, -1.0], [0.0, -1.0]) and spec.same_effect([-0.3, 0.2], [0.0, 0.0])
+    assert not spec.same_effect([1.0, -1.0], [0.0, -1.0]) and not spec.same_effect([0.0, -1.0], [0.0, -0.7])
+    assert not get_env_spec("LunarLander-v3").same_effect(1, 2)
+
+    def branch(k, same=False):
+        return Branch(step=3, action_index=k, action_name=spec.action_names[k], action=spec.env_action(k).tolist(),
+                      sample=0, actions=np.zeros((4, 2)), rewards=np.zeros(4), terminated=True, truncated=False,
+                      outcome="landed", success=False, same_as_taken=same)
+
+    left_off, left_zero, main_left = (spec.grid_index(a) for a in ([-1, -1], [0, -1], [1, -1]))
+    result = CounterfactualResult("LunarLanderContinuous-v3", 0, 0, {"return": 0.0, "length": 4}, [
+        branch(left_off, same=True), branch(left_zero), branch(main_left)], {}, "", {}, [3])
+    notes = branch_notes(result)
+    b0, b1, b2 = result.branches
+    assert notes[id(b0)].startswith("does what the agent's own action did; acts like")
+    assert spec.action_names[left_off] in notes[id(b1)] and id(b2) not in notes
+    assert "fires the same engines as its own choice" in what_if_sentences(result, spec, 3)[0]

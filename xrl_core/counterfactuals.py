@@ -143,6 +143,7 @@ class Branch:
     outcome: str
     success: bool
     importance: float | None = None
+    same_as_taken: bool = False  # the forced action does what the agent's own action did (continuous grids)
 
     @property
     def episode_return(self) -> float:
@@ -166,6 +167,7 @@ class Branch:
             "outcome": self.outcome,
             "success": self.success,
             "importance": self.importance,
+            "same_as_taken": self.same_as_taken,
         }
         if with_actions:
             d["actions"] = np.asarray(self.actions).tolist()
@@ -217,6 +219,7 @@ class CounterfactualResult:
                     sample=b["sample"], actions=np.asarray(b["actions"], dtype=act_dtype),
                     rewards=np.asarray(b["rewards"], dtype=np.float64), terminated=b["terminated"],
                     truncated=b["truncated"], outcome=b["outcome"], success=b["success"], importance=b["importance"],
+                    same_as_taken=bool(b.get("same_as_taken", False)),
                 )
             )
         fields = {k: d[k] for k in ("env_id", "episode_id", "seed", "original", "summary", "verdict", "config",
@@ -276,6 +279,7 @@ def generate_counterfactuals(
             actions=actions, rewards=rewards, terminated=r.terminated, truncated=r.truncated,
             outcome=spec.outcome(r.terminated, r.truncated, float(rewards[-1])),
             success=spec.is_success(ret, r.terminated),
+            same_as_taken=spec.same_effect(spec.env_action(k), traj.actions[t]),
         )
         if importance_fn is not None:
             branch_traj = Trajectory(
@@ -423,7 +427,8 @@ def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfi
 
     # "v4": results name who played the branches (played_by, v3), and the key covers the whole
     # trajectory (v2 and v3 hashed only its actions and first observation).
-    return content_key("counterfactuals-v4", __version__, agent.sha256, agent.env_id, trajectory_key(traj),
+    return content_key("counterfactuals-v5",  # v5: branches say same_as_taken
+                        __version__, agent.sha256, agent.env_id, trajectory_key(traj),
                        config.to_dict(), steps_key, metric_key, policy_key, {k: extra[k] for k in sorted(extra)})
 
 

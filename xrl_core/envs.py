@@ -64,6 +64,9 @@ class EnvSpec:
     drawn_surface: str | None = None
     outcome_colors: dict = field(default_factory=dict, repr=False, compare=False)  # outcome -> RGB of its badge
     train_hyperparams: dict = field(default_factory=dict, repr=False, compare=False)  # preset -> PPO settings
+    # What an env action does, as a comparable value, where distinct actions can act the same (the
+    # continuous lander: a main throttle of -1 or 0 both leave the engine off). None: an action is its index.
+    action_effect: Callable | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         rule = self.success_rule or ("return_at_least" if self.success_threshold is not None else "terminated")
@@ -91,6 +94,12 @@ class EnvSpec:
 
     def outcome_color(self, outcome: str) -> tuple[int, int, int]:
         return tuple(self.outcome_colors.get(outcome, DEFAULT_OUTCOME_COLORS.get(outcome, NEUTRAL_COLOR)))
+
+    def same_effect(self, a, b) -> bool:
+        """Whether two env actions make the env do the same thing (see ``action_effect``)."""
+        if self.action_effect is None:
+            return self.grid_index(a) == self.grid_index(b)
+        return self.action_effect(np.asarray(a, np.float64)) == self.action_effect(np.asarray(b, np.float64))
 
     def grid_index(self, action) -> int:
         """Index of the action in the env's action set, or of the grid point nearest it."""
@@ -162,6 +171,16 @@ def _lander_outcome(terminated: bool, truncated: bool, last_reward: float) -> st
         # LunarLander gives +100 on coming to rest and -100 on a crash or leaving the screen.
         return "landed" if last_reward > 0 else "crashed"
     return "time limit" if truncated else "running"
+
+
+def _continuous_lander_effect(action: np.ndarray) -> tuple:
+    """What LunarLanderContinuous does with an action (gymnasium 1.x): the main engine fires only for
+    main > 0, at throttle (clip(main, 0, 1) + 1) / 2; a side booster only for |lateral| > 0.5, at
+    clip(|lateral|, 0.5, 1), on the side of its sign."""
+    main, lateral = float(np.clip(action[0], -1, 1)), float(np.clip(action[1], -1, 1))
+    main_throttle = round((min(main, 1.0) + 1) / 2, 6) if main > 0 else 0.0
+    side = 0 if abs(lateral) <= 0.5 else (1 if lateral > 0 else -1)
+    return main_throttle, side, round(abs(lateral), 6) if side else 0.0
 
 
 def _continuous_lander_names(grid: np.ndarray) -> tuple[str, ...]:
@@ -241,6 +260,7 @@ register_env(
         state_route="replay",
         outcome=_lander_outcome,
         action_grid=_LLC_GRID,
+        action_effect=_continuous_lander_effect,
         description="LunarLander with throttles in [-1, 1]; actions read through a 3x3 grid.",
         story=("a small spacecraft must land gently between the two flags, steering with two throttles. Coming "
                "to rest earns +100, crashing costs 100; 200 points or more is a successful landing."),

@@ -7,7 +7,6 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 from xrl_core.metrics import (
     DEFAULT_TOP_K,
     DatasetScores,

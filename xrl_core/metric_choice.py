@@ -6,7 +6,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from xrl_core.errors import DatasetError, InvalidParameterError
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 from xrl_core.metrics import (
     AGGREGATES,
     DEFAULT_METRIC,

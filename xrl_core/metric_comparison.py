@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xrl_core.envs import get_env_spec
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 from xrl_core.metrics import (
     DEFAULT_TOP_K,
     Scorer,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
+from xrl_core.io import to_json_bytes
 from xrl_core.metric_choice import MetricChoice, make_scorer, score_choice
 from xrl_core.metrics import (
     DatasetScores,

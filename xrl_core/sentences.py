@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from xrl_core.counterfactuals import equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 
 
 def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
@@ -19,7 +18,8 @@ def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
             points = f"{abs(diff):.0f}"
             change = (f"{points} point{'' if points == '1' else 's'} {'more' if diff > 0 else 'fewer'}"
                       " than what really happened")
-        out.append(f"Had it chosen **{b.action_name}** instead, the episode would have ended "
+        same = " (which fires the same engines as its own choice)" if getattr(b, "same_as_taken", False) else ""
+        out.append(f"Had it chosen **{b.action_name}**{same} instead, the episode would have ended "
                    f"**{b.outcome}** after {b.length} steps with a score of {b.episode_return:.0f}: {change}.")
     return out
 

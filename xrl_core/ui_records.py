@@ -8,7 +8,6 @@ import numpy as np
 
 from xrl_core.counterfactuals import equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 from xrl_core.metrics import (
     DatasetScores,
     RankedTrajectory,
@@ -151,7 +150,7 @@ def step_records(traj: Trajectory, score: TrajectoryScore, spec: EnvSpec, critic
 
 
 # -- counterfactuals ---------------------------------------------------------------------------
-BRANCH_COLUMNS = ("step", "action_name", "sample", "return", "return_change", "length", "length_change", "outcome",
+BRANCH_COLUMNS = ("step", "action_name", "note", "sample", "return", "return_change", "length", "length_change", "outcome",
                   "success", "importance", "compared")
 
 
@@ -160,12 +159,14 @@ def branch_records(result) -> list[dict]:
     orig_r = float(result.original["return"])
     orig_l = int(result.original["length"])
     tol = equal_tolerance(result.config, float(result.original["return"]))
+    notes = branch_notes(result)
     rows = []
     for b in result.branches:
         diff = b.episode_return - orig_r
         rows.append({
             "step": b.step,
             "action_name": b.action_name,
+            "note": notes.get(id(b)),
             "sample": b.sample,
             "return": b.episode_return,
             "return_change": diff,
@@ -177,6 +178,24 @@ def branch_records(result) -> list[dict]:
             "compared": "equal" if abs(diff) <= tol else ("better" if diff > 0 else "worse"),
         })
     return rows
+
+
+def branch_notes(result) -> dict[int, str]:
+    """``id(branch) -> note`` for branches whose forced action acts like the agent's own or like another
+    alternative's (on a continuous grid distinct points can fire the same engines)."""
+    spec = get_env_spec(result.env_id)
+    notes: dict[int, str] = {}
+    for step in result.branch_steps:
+        here = result.branches_at(step)
+        for b in here:
+            parts = ["does what the agent's own action did"] if getattr(b, "same_as_taken", False) else []
+            twins = [o.action_name for o in here
+                     if o is not b and o.action_index != b.action_index and spec.same_effect(o.action, b.action)]
+            if twins:
+                parts.append("acts like " + ", ".join(dict.fromkeys(twins)))
+            if parts:
+                notes[id(b)] = "; ".join(parts)
+    return notes
 
 
 def distribution_records(result) -> list[dict]:

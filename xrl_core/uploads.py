@@ -5,7 +5,6 @@ from __future__ import annotations
 import re
 
 from xrl_core.errors import DatasetError, InvalidParameterError
-from xrl_core.io import to_json_bytes  # noqa: F401  (the one JSON encoder; re-exported for the dashboard)
 
 # -- uploads -----------------------------------------------------------------------------------
 PARQUET_MAGIC = b"PAR1"
