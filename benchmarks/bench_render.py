@@ -61,7 +61,7 @@ def scripted_paths():
 
 def measure(paths, fmt: str, workers: int | None) -> dict:
     from xrl_core.render import compose_grid_video, plan_grid_video
-    from xrl_core.render.video import default_workers
+    from xrl_core.render.panels import default_workers
 
     plan = plan_grid_video(ENV_ID, paths, SPLIT, fmt=fmt)
     with tempfile.TemporaryDirectory() as tmp:

@@ -710,9 +710,9 @@ def test_spawned_workers_importing_the_app_do_not_build_it():
 @pytest.mark.slow
 def test_counterfactual_video_with_spawned_render_workers(lander_assets, monkeypatch):
     """Bigger machines render panels in spawned processes, which re-import the app as __mp_main__."""
-    from xrl_core.render import video
+    from xrl_core.render import panels
 
-    monkeypatch.setattr(video, "default_workers", lambda plan: 2)
+    monkeypatch.setattr(panels, "default_workers", lambda plan: 2)
     monkeypatch.setenv("XRL_NO_CACHE", "1")
     at = ok(goto(app().run(), "counterfactuals"))
     at.radio(key="cf_mode").set_value("any step").run()

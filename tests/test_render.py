@@ -153,7 +153,7 @@ def test_the_branch_point_holds_long_enough_to_see_and_the_footer_stays_clear():
 
 
 def test_webvtt_subtitles_follow_the_timeline():
-    from xrl_core.render.video import webvtt
+    from xrl_core.render.captions import webvtt
 
     paths = acrobot_paths(split=5, lengths=(20, 30, 14))
     plan = plan_grid_video(ACRO, paths, 5, fps=10, lead_in=3)

@@ -4,6 +4,8 @@ A path (an original episode or a branch) is its env id, reset seed and full acti
 rendering is replay. See docs/RENDERING.md.
 """
 
+from xrl_core.render.captions import counterfactual_subtitles
+from xrl_core.render.compose import grid_frame, iter_grid_frames
 from xrl_core.render.frames import (
     Frame,
     iter_frames_at,
@@ -19,17 +21,12 @@ from xrl_core.render.paths import (
     as_render_path,
     counterfactual_paths,
 )
+from xrl_core.render.plan import GridPlan, plan_grid_video, video_format
 from xrl_core.render.stills import filmstrip, filmstrip_image, frame_png
 from xrl_core.render.video import (
-    GridPlan,
     compose_grid_video,
-    counterfactual_subtitles,
     counterfactual_title,
     counterfactual_video,
-    grid_frame,
-    iter_grid_frames,
-    plan_grid_video,
-    video_format,
     write_grid_video,
 )
 
