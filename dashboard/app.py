@@ -24,12 +24,12 @@ def main() -> None:
     loading = st.empty()  # something to read at once on a session's first run: importing the core takes seconds
     if "_selection" not in st.session_state:
         loading.markdown("## Know your trajectory\nLoading xrl…")
-    from dashboard import state
+    from dashboard import messages, pages, selection
     from xrl_core.plugins import load_plugins
 
-    with state.user_errors():
+    with messages.user_errors():
         load_plugins()  # a user's own metrics, estimators and envs (XRL_PLUGINS, entry points)
-    P = state.PAGES
+    P = pages.PAGES
     navigation = st.navigation(
         {
             "Explain": [
@@ -47,7 +47,7 @@ def main() -> None:
             ],
         }
     )
-    st.session_state["_selection"] = state.sidebar()
+    st.session_state["_selection"] = selection.sidebar()
     loading.empty()
     navigation.run()
 

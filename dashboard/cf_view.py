@@ -9,7 +9,7 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import glossary, state
+from dashboard import context, glossary, loaders, messages, selection
 from xrl_core import charts, ui_records
 from xrl_core.counterfactuals import (
     CounterfactualConfig,
@@ -41,7 +41,7 @@ POLICY_HELP = ("A counterfactual asks: had this agent acted otherwise here, woul
                " answers another question: how much better the agent has become since.")
 
 
-def policy_choice(ctx: state.Context) -> str:
+def policy_choice(ctx: context.Context) -> str:
     """The toggle of who plays the branches (shared by every page that branches, through its key)."""
     if not ctx.dataset.has_checkpoints:
         st.caption(":material/smart_toy: Branches are played by the loaded agent: this dataset names no training"
@@ -51,7 +51,7 @@ def policy_choice(ctx: state.Context) -> str:
                     key="branch_policy", help=POLICY_HELP)
 
 
-def run_key(ctx: state.Context, episode_id: int, config: CounterfactualConfig, policy: str = "final") -> str:
+def run_key(ctx: context.Context, episode_id: int, config: CounterfactualConfig, policy: str = "final") -> str:
     return json.dumps([ctx.agent_key, ctx.dataset_key, int(episode_id), config.to_dict(), ctx.choice_json, policy],
                       sort_keys=True)
 
@@ -75,7 +75,7 @@ def last_entry() -> CFEntry | None:
     return stored(key) if key else None
 
 
-def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step: int, policy: str = "final") -> CFEntry:
+def generate(ctx: context.Context, traj, config: CounterfactualConfig, focus_step: int, policy: str = "final") -> CFEntry:
     """Play the branches (with a progress bar), then render the video at ``focus_step``.
 
     Goes through :func:`xrl_core.pipeline.explain`, as ``xrl explain`` does, so both share one disk cache.
@@ -89,8 +89,8 @@ def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step:
         def on_branch(done: int, total: int) -> None:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
 
-        with state.user_errors(where=st):
-            source = state.policy_source(ctx, policy)
+        with messages.user_errors(where=st):
+            source = loaders.policy_source(ctx, policy)
             result = explain_pipeline(ctx.scorer, ctx.choice.metric, episode_id=traj.episode_id, config=config,
                                       top_k=ctx.selection.top_k, scores=ctx.scores, progress=on_branch,
                                       policy=source).result
@@ -106,7 +106,7 @@ def generate(ctx: state.Context, traj, config: CounterfactualConfig, focus_step:
     return entry
 
 
-def render_video(ctx: state.Context, traj, entry: CFEntry, step: int) -> str:
+def render_video(ctx: context.Context, traj, entry: CFEntry, step: int) -> str:
     """The side-by-side MP4 of the original and its branches from ``step`` (cached on disk by content)."""
     if step in entry.videos and Path(entry.videos[step]).exists():
         return entry.videos[step]
@@ -118,14 +118,14 @@ def render_video(ctx: state.Context, traj, entry: CFEntry, step: int) -> str:
         if done == total or done % 20 == 0:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Rendering the side-by-side video: frame {done} / {total}")
 
-    with state.user_errors(where=st):
+    with messages.user_errors(where=st):
         path = counterfactual_video(entry.result, traj, step, progress=on_frame)
     bar.progress(1.0, text="Video ready")
     entry.videos[step] = str(path)
     return str(path)
 
 
-def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
+def show_video(ctx: context.Context, traj, entry: CFEntry, key: str) -> None:
     steps = entry.result.branch_steps
     step = entry.focus_step
     if len(steps) > 1:
@@ -154,7 +154,7 @@ def show_video(ctx: state.Context, traj, entry: CFEntry, key: str) -> None:
                             " it opens in any browser with no network.")
 
 
-def report_html_for(ctx: state.Context, traj, entry: CFEntry, step: int, video_path: str) -> str:
+def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video_path: str) -> str:
     """The offline report of what this page shows (xrl_core.report_html, the same as `xrl report`)."""
     from xrl_core.report_html import report_content, report_html, reproduce_commands
 
@@ -172,12 +172,12 @@ def report_html_for(ctx: state.Context, traj, entry: CFEntry, step: int, video_p
     fidelity = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
                               ctx.choice.q_params_dict, ctx.selection.top_k)
     content = report_content(ctx.dataset, ctx.scores, ctx.rows, ctx.selection.top_k, traj.episode_id, step,
-                             entry.result, video_path, ctx.agent_key, state.SOURCE_LABELS.get(ctx.selection.source, ""),
+                             entry.result, video_path, ctx.agent_key, selection.SOURCE_LABELS.get(ctx.selection.source, ""),
                              commands, fidelity)
     return report_html(content)
 
 
-def show_result(ctx: state.Context, traj, entry: CFEntry, key_prefix: str) -> None:
+def show_result(ctx: context.Context, traj, entry: CFEntry, key_prefix: str) -> None:
     """Verdict, video, outcome table and the distributions of branch returns and lengths."""
     result = entry.result
     s = result.summary

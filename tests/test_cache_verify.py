@@ -301,7 +301,7 @@ def test_the_cache_sweeps_orphans_once_per_process(tmp_path, monkeypatch):
 # -- the dashboard's upload folders ---------------------------------------------------------------------------
 def test_upload_folders_of_ended_sessions_are_removed(tmp_path):
     pytest.importorskip("streamlit")
-    from dashboard.state import UPLOAD_DIR_PREFIX, remove_ended_session_dirs
+    from dashboard.session import UPLOAD_DIR_PREFIX, remove_ended_session_dirs
 
     old = tmp_path / f"{UPLOAD_DIR_PREFIX}old"
     new = tmp_path / f"{UPLOAD_DIR_PREFIX}new"

@@ -158,7 +158,7 @@ def test_runnable_q_estimators_say_why_the_others_cannot_run():
 
 
 def test_core_messages_name_no_command_line_flags_in_the_app():
-    from dashboard.state import ui_message
+    from dashboard.messages import ui_message
 
     for message in (
         "the 'native' Q-estimator reads a DQN's Q-network, but this agent is PPO; use --q-estimator tabular or lookahead",

@@ -144,7 +144,7 @@ def test_a_good_agent_loads_restricted(hostile):
 
 
 def test_an_agent_over_the_limit_is_refused_before_reading():
-    from dashboard.state import AGENT_UPLOAD_LIMIT_MB
+    from dashboard.session import AGENT_UPLOAD_LIMIT_MB
 
     at = _byo()
     at.file_uploader(key="byo_agent").upload("big.zip", b"\0" * (AGENT_UPLOAD_LIMIT_MB * 1024 * 1024 + 1),
@@ -157,7 +157,7 @@ def test_streamlit_enforces_the_upload_limit_itself():
     """server.maxUploadSize bounds every request body before the app reads it: it is the largest kind's limit."""
     import tomllib
 
-    from dashboard.state import AGENT_UPLOAD_LIMIT_MB, DATASET_UPLOAD_LIMIT_MB
+    from dashboard.session import AGENT_UPLOAD_LIMIT_MB, DATASET_UPLOAD_LIMIT_MB
 
     config = tomllib.loads((ROOT / ".streamlit" / "config.toml").read_text())
     assert config["server"]["maxUploadSize"] == max(AGENT_UPLOAD_LIMIT_MB, DATASET_UPLOAD_LIMIT_MB)

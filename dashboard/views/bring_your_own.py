@@ -6,11 +6,11 @@ import hashlib
 
 import streamlit as st
 
-from dashboard import state
+from dashboard import loaders, messages, pages, selection, session
 from xrl_core import uploads
 from xrl_core.errors import DatasetError
 
-sel = state.selection()
+sel = selection.selection()
 env_id = sel.env_id
 
 st.title("Bring your own")
@@ -34,10 +34,10 @@ def _save(name: str, data: bytes, suffix: str) -> str:
     from xrl_core.io import atomic_write_bytes
 
     digest = hashlib.sha256(data).hexdigest()[:16]
-    path = state.session_dir() / f"{digest}{suffix}"
+    path = session.session_dir() / f"{digest}{suffix}"
     if not path.exists() or hashlib.sha256(path.read_bytes()).hexdigest()[:16] != digest:
         atomic_write_bytes(path, data)
-    state.remember_upload(str(path), name)
+    session.remember_upload(str(path), name)
     return str(path)
 
 
@@ -53,8 +53,8 @@ def _read(upload, name: str, limit_mb: int) -> bytes:
 tab_agent, tab_dataset = st.tabs(["Upload an agent, collect a dataset", "Upload a dataset"])
 
 with tab_agent:
-    upload = st.file_uploader(f"SB3 agent for {env_id} (.zip, at most {state.AGENT_UPLOAD_LIMIT_MB} MB)", type=["zip"],
-                              key="byo_agent", max_upload_size=state.AGENT_UPLOAD_LIMIT_MB,
+    upload = st.file_uploader(f"SB3 agent for {env_id} (.zip, at most {session.AGENT_UPLOAD_LIMIT_MB} MB)", type=["zip"],
+                              key="byo_agent", max_upload_size=session.AGENT_UPLOAD_LIMIT_MB,
                               help="The file written by model.save() of PPO, A2C or DQN.")
     trust = st.checkbox("I trust this file", value=False, key="byo_trust",
                         help="Off: the agent is read without running anything from it, and a file that needs more is "
@@ -62,13 +62,13 @@ with tab_agent:
     agent = None
     if upload is not None:
         name = uploads.display_name(upload.name)
-        with state.user_errors(stop=False):
-            data = _read(upload, name, state.AGENT_UPLOAD_LIMIT_MB)
+        with messages.user_errors(stop=False):
+            data = _read(upload, name, session.AGENT_UPLOAD_LIMIT_MB)
             path = _save(name, data, ".zip")
             sha = hashlib.sha256(data).hexdigest()
             if trust:
-                state.trust_agent(sha)
-            agent = state.cached_agent(path, env_id, sha, bool(trust))
+                session.trust_agent(sha)
+            agent = loaders.cached_agent(path, env_id, sha, bool(trust))
             st.session_state.setdefault("byo_agents", {})[env_id] = {"path": path, "name": name}
             st.success(f"Loaded {uploads.md_escape(name)}: a {agent.algorithm} agent for {env_id}"
                        + (" (trusted: read by stable-baselines3's own loader)." if trust else "."))
@@ -88,19 +88,19 @@ with tab_agent:
             def on_episode(done: int, total: int) -> None:
                 bar.progress(done / total, text=f"Episodes played: {done} / {total}")
 
-            with state.user_errors():
+            with messages.user_errors():
                 dataset = collect(agent, episodes, seed=seed, stochastic=stochastic, progress=on_episode)
-                out = state.session_dir() / f"collected-{agent.sha256[:12]}-{episodes}-{seed}-{int(stochastic)}.parquet"
+                out = session.session_dir() / f"collected-{agent.sha256[:12]}-{episodes}-{seed}-{int(stochastic)}.parquet"
                 save_dataset(dataset, out)
-            state.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {name}")
+            session.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {name}")
             st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {uploads.md_escape(name)};"
                                                " the sidebar now uses your own dataset.")
             st.session_state["switch_to_own"] = True
             st.rerun()
 
 with tab_dataset:
-    d_upload = st.file_uploader(f"Dataset for {env_id} (.parquet, at most {state.DATASET_UPLOAD_LIMIT_MB} MB)",
-                                type=["parquet"], key="byo_dataset", max_upload_size=state.DATASET_UPLOAD_LIMIT_MB,
+    d_upload = st.file_uploader(f"Dataset for {env_id} (.parquet, at most {session.DATASET_UPLOAD_LIMIT_MB} MB)",
+                                type=["parquet"], key="byo_dataset", max_upload_size=session.DATASET_UPLOAD_LIMIT_MB,
                                 help="An xrl dataset: one row per episode, written by xrl or collected on this page.")
     own_agent = st.session_state.get("byo_agents", {}).get(env_id)
     agent_choices = ["bundled"] + (["uploaded"] if own_agent else [])
@@ -110,8 +110,8 @@ with tab_dataset:
                                   }.get)
     if d_upload is not None:
         d_name = uploads.display_name(d_upload.name)
-        with state.user_errors(stop=False):
-            data = _read(d_upload, d_name, state.DATASET_UPLOAD_LIMIT_MB)
+        with messages.user_errors(stop=False):
+            data = _read(d_upload, d_name, session.DATASET_UPLOAD_LIMIT_MB)
             uploads.check_parquet_bytes(d_name, data)
             path = _save(d_name, data, ".parquet")
             from xrl_core.dataset import read_metadata
@@ -120,30 +120,30 @@ with tab_dataset:
             if file_env != env_id:
                 raise DatasetError(f"{d_name} holds episodes of {file_env}, not {env_id};"
                                    f" choose {file_env} in the sidebar and upload it again")
-            dataset = state.cached_dataset(path, env_id, state.file_sha256(path))
+            dataset = loaders.cached_dataset(path, env_id, loaders.file_sha256(path))
             if which == "uploaded" and own_agent:
                 agent_path = own_agent["path"]
             else:
                 from xrl_core.assets import bundled
 
                 agent_path = str(bundled(env_id).agent)
-            agent_sha = state.file_sha256(agent_path)
+            agent_sha = loaders.file_sha256(agent_path)
             if dataset.agent_sha256 and dataset.agent_sha256 != agent_sha:
                 st.info("This dataset was collected by another agent than the one explaining it; the scores use the "
                         "explaining agent's critic and policy.")
             if st.button(f"Use {uploads.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
                          key="byo_use_dataset"):
-                state.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
+                session.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
                 st.session_state["byo_message"] = (f"Using {uploads.md_escape(d_name)}; the sidebar now uses your own"
                                                    " dataset.")
                 st.session_state["switch_to_own"] = True
                 st.rerun()
 
-own = state.own_data(env_id)
+own = session.own_data(env_id)
 st.divider()
 if own:
     st.markdown(f"**Your dataset for {env_id}:** {uploads.md_escape(own['label'])}.")
     if sel.source == "own":
-        st.page_link(state.PAGES["overview"], label="See its ranking on the Overview", icon=":material/home:")
+        st.page_link(pages.PAGES["overview"], label="See its ranking on the Overview", icon=":material/home:")
 else:
     st.caption(f"No dataset of your own for {env_id} yet.")

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import baselines_view, glossary, state
+from dashboard import baselines_view, context, glossary, loaders, messages
 from xrl_core import charts
 
 st.title("Metric comparison")
-ctx = state.load_context()
+ctx = context.load_context()
 sel = ctx.selection
 st.caption(f"Every radical term over the {len(ctx.dataset)} episodes of this dataset, with the "
            f"**{ctx.choice.q_estimator}** Q-estimator and top-k = {sel.top_k}. The paper's Tables 1 and 2 report "
            "the top-5 mean length and return; the paper's own figures are shown beside ours where it has them.")
-with state.user_errors():
-    comparison = state.cached_comparison(ctx.scorer, ctx.agent_key, ctx.dataset_key, ctx.choice.q_estimator,
+with messages.user_errors():
+    comparison = loaders.cached_comparison(ctx.scorer, ctx.agent_key, ctx.dataset_key, ctx.choice.q_estimator,
                                          ctx.q_params_json, sel.top_k, ctx.choice.aggregate)
 k = sel.top_k
 for label, warning in comparison.warnings.items():
@@ -24,7 +24,7 @@ for label, warning in comparison.warnings.items():
 def _intervals(draws: int, seed: int, progress):
     from xrl_core.metrics.intervals import half_sample_intervals
 
-    with state.user_errors():
+    with messages.user_errors():
         return half_sample_intervals(ctx.scorer, [r["metric"] for r in comparison.rows], k, draws, seed,
                                      aggregate=ctx.choice.aggregate, progress=progress)
 

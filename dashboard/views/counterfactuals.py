@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import cf_view, glossary, state
+from dashboard import cf_view, context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
 from xrl_core import ui_records
 from xrl_core.counterfactuals import CounterfactualConfig
@@ -15,8 +15,8 @@ st.title("Counterfactuals")
 st.caption("From a state of the trajectory, every other action is forced once; then the agent plays on to the end "
            "of the episode. Each branch starts from the exact recorded state (replayed from the episode's seed).")
 
-ctx = state.load_context()
-episode = state.episode_picker(ctx, key="cf_episode")
+ctx = context.load_context()
+episode = selection.episode_picker(ctx, key="cf_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
 critical = ui_records.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))
@@ -24,7 +24,7 @@ step_rows = ui_records.step_records(traj, steps, ctx.spec, critical)
 
 # The shared step (chosen here, on One trajectory, by a chart click or in a link) sets the widgets;
 # "a critical state" when it is one, "any step" otherwise.
-wanted = state.chosen_step(traj.length - 1)
+wanted = selection.chosen_step(traj.length - 1)
 shown = st.session_state.get("cf_critical") if st.session_state.get("cf_mode", "a critical state") == \
     "a critical state" else st.session_state.get("cf_step")
 if wanted is not None and wanted != shown:
@@ -41,26 +41,26 @@ if "cf_step" not in st.session_state:
 clicked = clickable_timeline(step_rows, critical, wanted if wanted is not None else (critical[0] if critical else None),
                              key=f"cf_chart_{episode}")
 if clicked is not None:
-    state.set_chosen_step(min(clicked, traj.length - 1))
+    selection.set_chosen_step(min(clicked, traj.length - 1))
     st.rerun()  # the widgets below follow the clicked step
 
 left, right = st.columns([3, 2])
 with left:
     mode = st.radio("Branch from", ["a critical state", "any step"], horizontal=True, key="cf_mode",
-                    on_change=lambda: state.set_chosen_step(
+                    on_change=lambda: selection.set_chosen_step(
                         st.session_state.get("cf_critical") if st.session_state["cf_mode"] == "a critical state"
                         else st.session_state.get("cf_step")),
                     help="Critical states are the steps with the highest I(s,a) under the chosen metric. " + glossary.I)
     if mode == "a critical state":
         step = st.selectbox(
             "Critical state", critical, key="cf_critical",
-            on_change=lambda: state.set_chosen_step(st.session_state["cf_critical"]), help=glossary.I,
+            on_change=lambda: selection.set_chosen_step(st.session_state["cf_critical"]), help=glossary.I,
             format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {steps.importance[t]:.4g} · "
                                   f"the agent chose '{step_rows[t]['action']}'",
         )
     else:
         step = st.slider("Step", 0, traj.length - 1, key="cf_step",
-                         on_change=lambda: state.set_chosen_step(st.session_state["cf_step"]))
+                         on_change=lambda: selection.set_chosen_step(st.session_state["cf_step"]))
     scope = st.radio("Which steps to branch", ["all alternatives at this step", "top-M critical steps"],
                      horizontal=True, key="cf_scope",
                      help="One step gives a handful of branches (fast); top-M branches at each of the M most "
@@ -102,7 +102,7 @@ key = cf_view.run_key(ctx, episode, config, policy)
 clicked = st.button("Generate counterfactuals", type="primary", key="cf_generate", icon=":material/call_split:")
 entry = cf_view.stored(key)
 if clicked:
-    with state.user_errors():
+    with messages.user_errors():
         config.validate()
     entry = cf_view.generate(ctx, traj, config, focus, policy)
 if entry is None:
@@ -110,5 +110,5 @@ if entry is None:
             f"plays {n_alt} alternative paths and renders them side by side.")
 else:
     cf_view.show_result(ctx, traj, entry, "cf")
-    st.page_link(state.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",
+    st.page_link(pages.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",
                  icon=":material/download:")

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import cf_view, state
+from dashboard import cf_view, context, pages
 from xrl_core import exports, ui_records
 from xrl_core import io as xrl_io
 
 st.title("Downloads")
-ctx = state.load_context()
+ctx = context.load_context()
 sel = ctx.selection
 stem = f"{ctx.spec.id}-{sel.source}-{ctx.choice.label.replace(':', '-')}"
 
@@ -32,7 +32,7 @@ st.subheader("Counterfactuals")
 entry = cf_view.last_entry()
 if entry is None:
     st.info("No counterfactuals yet in this session. Generate some first.")
-    st.page_link(state.PAGES["counterfactuals"], label="Go to Counterfactuals", icon=":material/call_split:")
+    st.page_link(pages.PAGES["counterfactuals"], label="Go to Counterfactuals", icon=":material/call_split:")
 else:
     result = entry.result
     st.caption(f"Episode {result.episode_id} of {result.env_id}: {result.summary['total']} branches from "

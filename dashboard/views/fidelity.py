@@ -7,7 +7,7 @@ import altair as alt
 import pandas as pd
 import streamlit as st
 
-from dashboard import cf_view, state
+from dashboard import cf_view, context, loaders, messages
 from xrl_core import fidelity
 from xrl_core.io import to_json_bytes
 from xrl_core.metrics import report_metrics
@@ -19,7 +19,7 @@ st.caption("A metric calls some steps critical. If it is right, replacing the ag
            "should change the outcome more than doing the same at a random place or at the steps it calls least "
            "important. This page measures that on the selected data, with 95% intervals (docs/FIDELITY.md).")
 
-ctx = state.load_context()
+ctx = context.load_context()
 sel = ctx.selection
 current = ctx.choice.label
 labels = [m.label for m in report_metrics()]
@@ -43,7 +43,7 @@ if current not in chosen:
     chosen = [current] + list(chosen)
 chosen = [m for m in labels if m in chosen]
 
-with state.user_errors():
+with messages.user_errors():
     config = fidelity.FidelityConfig(frac=frac, episodes=episodes, seed=seed, top_k=sel.top_k).validate()
     specs, sample, skipped = fidelity.check_inputs(ctx.dataset, chosen, config)
 content_key = ctx.dataset.content_key()
@@ -65,8 +65,8 @@ if payload is None:
     def report(done: int, total: int) -> None:
         bar.progress(min(1.0, done / total) if total else 0.0, text=f"Perturbed rollouts: {done:,} of {total:,}")
 
-    with state.user_errors():
-        source = state.policy_source(ctx, policy)
+    with messages.user_errors():
+        source = loaders.policy_source(ctx, policy)
         result = fidelity.run_fidelity(ctx.agent, ctx.dataset, specs, config, scorer=ctx.scorer, policy=source,
                                        progress=report,
                                        q_estimator=ctx.choice.q_estimator, q_params=ctx.choice.q_params_dict)

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import cf_view, state
+from dashboard import cf_view, context, messages, pages, selection
 from xrl_core import sentences, ui_records
 from xrl_core.counterfactuals import CounterfactualConfig
 from xrl_core.fidelity import known_fidelity
 
 st.title("Why this path and not another?")
-ctx = state.load_context()
+ctx = context.load_context()
 spec = ctx.spec
 pick = ctx.pick
 traj = ctx.trajectory(pick["episode_id"])
@@ -50,7 +50,7 @@ img, text = st.columns([2, 3])
 with img:
     from xrl_core.render import frame_png
 
-    with state.user_errors(stop=False):
+    with messages.user_errors(stop=False):
         st.image(str(frame_png(spec.id, traj, critical_step, scale=0.75)),
                  caption=f"Step {critical_step}, the moment before the agent chose \"{chosen_action}\".")
 with text:
@@ -81,7 +81,7 @@ headline.info(f"**In one line:** at its most decisive moment (step {critical_ste
 st.divider()
 st.markdown("Go further:")
 links = st.columns(3)
-links[0].page_link(state.PAGES["counterfactuals"], label="Try other moments", icon=":material/call_split:")
-links[1].page_link(state.PAGES["trajectory"], label="See every step's importance", icon=":material/timeline:")
-links[2].page_link(state.PAGES["compare"], label="Why this metric?", icon=":material/table_chart:")
-state.set_chosen_episode(traj.episode_id)
+links[0].page_link(pages.PAGES["counterfactuals"], label="Try other moments", icon=":material/call_split:")
+links[1].page_link(pages.PAGES["trajectory"], label="See every step's importance", icon=":material/timeline:")
+links[2].page_link(pages.PAGES["compare"], label="Why this metric?", icon=":material/table_chart:")
+selection.set_chosen_episode(traj.episode_id)

@@ -5,7 +5,15 @@ from __future__ import annotations
 import pandas as pd
 import streamlit as st
 
-from dashboard import baselines_view, glossary, state
+from dashboard import (
+    baselines_view,
+    context,
+    glossary,
+    loaders,
+    messages,
+    pages,
+    selection,
+)
 from xrl_core import ui_records
 from xrl_core.summary import dataset_summary
 
@@ -23,13 +31,13 @@ with st.container(border=True):
                   "would have happened otherwise, in plain words and on video.")
     if right.button("Start the guided demo", type="primary", icon=":material/play_circle:", key="start_guided",
                     width="stretch"):
-        st.switch_page(state.PAGES["guided"])
+        st.switch_page(pages.PAGES["guided"])
 
-ctx = state.load_ranking()
+ctx = context.load_ranking()
 summary = dataset_summary(ctx.dataset)
 sel = ctx.selection
 
-st.subheader(f"{ctx.spec.id} · {state.SOURCE_LABELS[sel.source].lower()}")
+st.subheader(f"{ctx.spec.id} · {selection.SOURCE_LABELS[sel.source].lower()}")
 cols = st.columns(5)
 cols[0].metric("Episodes", summary["episodes"])
 cols[1].metric("Steps", f"{summary['steps']:,}")
@@ -49,13 +57,13 @@ st.markdown(
     f"{pick['outcome']}{' (success)' if pick['success'] else ''}, from {pick['source']}."
 )
 links = st.columns(3)
-to_pick = state.link_params(episode=pick["episode_id"])  # this episode, whichever was chosen before
+to_pick = selection.link_params(episode=pick["episode_id"])  # this episode, whichever was chosen before
 to_pick.pop("step", None)
-links[0].page_link(state.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:",
+links[0].page_link(pages.PAGES["trajectory"], label="See its importance timeline", icon=":material/timeline:",
                    query_params=to_pick)
-links[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:",
+links[1].page_link(pages.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:",
                    query_params=to_pick)
-links[2].page_link(state.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
+links[2].page_link(pages.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
 st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
 top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
@@ -77,13 +85,13 @@ baselines_view.v_final_warning(ctx.choice.label, report["v_final"])
 def _intervals(draws: int, seed: int, progress):
     from xrl_core.metrics.intervals import half_sample_intervals
 
-    full = state.load_context()
-    with state.user_errors():
+    full = context.load_context()
+    with messages.user_errors():
         return half_sample_intervals(full.scorer, [full.choice.metric], sel.top_k, draws, seed,
                                      aggregate=full.choice.aggregate, progress=progress)
 
 
-iv_key = f"{ctx.dataset.content_key()}:{state.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
+iv_key = f"{ctx.dataset.content_key()}:{loaders.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
 table_slot = st.empty()
 intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
 figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
@@ -122,4 +130,4 @@ with st.expander("How the scores are made"):
     st.dataframe(ui_records.record_rows(ctx.record), hide_index=True, width="stretch")
 
 # The ranking may have come from the disk cache without the agent; load it now for the next page.
-state.warm_up(sel)
+context.warm_up(sel)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import glossary, state
+from dashboard import context, glossary, pages, selection
 from xrl_core import ui_records
 
 st.title("Ranked trajectories")
-ctx = state.load_ranking()
+ctx = context.load_ranking()
 sel = ctx.selection
 st.caption(f"{len(ctx.rows)} episodes of {ctx.spec.id}, ranked by I_tau under **{ctx.choice.label}** "
            f"({ctx.choice.q_estimator} Q). Click a column header to sort; select a row to open it.", help=glossary.I_TAU)
@@ -35,10 +35,10 @@ event = st.dataframe(
 selected = event.selection.rows if event is not None else []
 if selected:
     row = rows[selected[0]]
-    state.set_chosen_episode(row["episode_id"])
+    selection.set_chosen_episode(row["episode_id"])
     st.success(f"Episode {row['episode_id']} selected (rank {row['rank']}, return {row['return']:.1f}).")
     cols = st.columns(2)
-    cols[0].page_link(state.PAGES["trajectory"], label="Open it in One trajectory", icon=":material/timeline:")
-    cols[1].page_link(state.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
+    cols[0].page_link(pages.PAGES["trajectory"], label="Open it in One trajectory", icon=":material/timeline:")
+    cols[1].page_link(pages.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
 else:
     st.caption(f"The paper's pick is episode {ctx.pick['episode_id']} (rank {ctx.pick['rank']}).")

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import glossary, state
+from dashboard import context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
 from xrl_core import ui_records
 
 st.title("One trajectory")
-ctx = state.load_context()
-episode = state.episode_picker(ctx, key="traj_episode")
+ctx = context.load_context()
+episode = selection.episode_picker(ctx, key="traj_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
 row = next(r for r in ctx.rows if r["episode_id"] == episode)
@@ -29,22 +29,22 @@ m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5,
 critical = ui_records.critical_steps(steps, m)
 records = ui_records.step_records(traj, steps, ctx.spec, critical)
 
-step = state.chosen_step(traj.length)
+step = selection.chosen_step(traj.length)
 if step is None:
     step = critical[0] if critical else 0
 clicked = clickable_timeline(records, critical, step, key=f"traj_chart_{episode}")
 if clicked is not None:
-    state.set_chosen_step(clicked)
+    selection.set_chosen_step(clicked)
     st.rerun()  # redraw the chart with the new step marked
 
 st.session_state["traj_step"] = step  # the shared step: set on this page, on Counterfactuals or by a link
 step = st.slider("Step", 0, traj.length, key="traj_step", help=f"0..{traj.length}; step {traj.length} is the final state.",
-                 on_change=lambda: state.set_chosen_step(st.session_state["traj_step"]))
+                 on_change=lambda: selection.set_chosen_step(st.session_state["traj_step"]))
 left, right = st.columns([3, 2])
 with left:
     from xrl_core.render import frame_png
 
-    with state.user_errors(stop=False):
+    with messages.user_errors(stop=False):
         st.image(str(frame_png(ctx.spec.id, traj, step, scale=0.8)), caption=f"Episode {episode}, step {step}")
 with right:
     if step < traj.length:
@@ -66,8 +66,8 @@ with right:
     else:
         st.markdown(f"**Final state** · the episode ended **{row['outcome']}** with return {row['return']:.1f}.")
     branch_step = min(step, traj.length - 1)
-    st.page_link(state.PAGES["counterfactuals"], label=f"Branch from step {branch_step} on the Counterfactuals page",
-                 icon=":material/call_split:", query_params=state.link_params(episode=episode, step=branch_step))
+    st.page_link(pages.PAGES["counterfactuals"], label=f"Branch from step {branch_step} on the Counterfactuals page",
+                 icon=":material/call_split:", query_params=selection.link_params(episode=episode, step=branch_step))
 
 STEP_COLUMNS = {
     "critical": st.column_config.TextColumn("critical", help="rank among the critical states; — for the others"),
@@ -87,7 +87,7 @@ st.dataframe([table[t] for t in critical], hide_index=True, column_config=STEP_C
 with st.expander("Filmstrip of the critical states"):
     from xrl_core.render import filmstrip
 
-    with state.user_errors(stop=False):
+    with messages.user_errors(stop=False):
         st.image(str(filmstrip(ctx.spec.id, traj, sorted(critical),
                                importance=[steps.importance[t] for t in sorted(critical)], scale=0.35)))
 with st.expander("Every step"):

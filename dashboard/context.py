@@ -1,0 +1,161 @@
+"""The loaded context an analysis page needs: agent, dataset and scores for the selection, or a stored ranking."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import streamlit as st
+
+from dashboard.loaders import (
+    _stored_ranking,
+    cached_agent,
+    cached_dataset,
+    cached_scorer,
+    cached_scores,
+    choice_to_json,
+    file_sha256,
+)
+from dashboard.messages import show_error, user_errors
+from dashboard.pages import PAGES
+from dashboard.selection import Selection, selection
+from dashboard.session import agent_trusted, own_data, resolve_paths
+from xrl_core import (
+    metric_choice,
+    ranking_store,
+    ui_records,
+)
+from xrl_core.envs import EnvSpec, get_env_spec
+from xrl_core.errors import (
+    DatasetError,
+)
+
+if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
+    from xrl_core.agents import Agent
+    from xrl_core.dataset import Dataset
+    from xrl_core.metrics import DatasetScores, Scorer
+
+
+@dataclass
+class Context:
+    selection: Selection
+    choice: metric_choice.MetricChoice
+    spec: EnvSpec
+    agent: Agent
+    dataset: Dataset
+    agent_key: str  # the agent file's sha256
+    dataset_key: str  # the dataset's path and content key
+    scorer: Scorer  # shared by every session with this agent, dataset and Q-estimator (cached_scorer)
+    scores: DatasetScores
+    rows: list[dict]
+    pick: dict
+
+    @property
+    def choice_json(self) -> str:
+        return choice_to_json(self.choice)
+
+    @property
+    def q_params_json(self) -> str:
+        return json.dumps(self.choice.q_params_dict, sort_keys=True)
+
+    def score_of(self, episode_id: int):
+        """The per-step scores (xrl_core.metrics.TrajectoryScore) of one episode."""
+        return self.scores.by_id(int(episode_id))
+
+    def trajectory(self, episode_id: int):
+        return self.dataset.by_id(int(episode_id))
+
+
+def _require_own_data(sel: Selection) -> None:
+    if sel.source == "own" and own_data(sel.env_id) is None:
+        show_error(DatasetError(f"you have no dataset of your own for {sel.env_id} yet"),
+                   "Upload an agent and collect a dataset (or upload one) on the Bring your own page.")
+        st.page_link(PAGES["byo"], label="Go to Bring your own", icon=":material/upload:")
+        st.stop()
+
+
+def _inputs(sel: Selection):
+    """The validated choice, the file paths and what keys them (agent file hash, dataset content)."""
+    choice = sel.choice()
+    agent_path, dataset_path = resolve_paths(sel)
+    try:
+        agent_sha, dataset_sha = file_sha256(agent_path), file_sha256(dataset_path)
+    except OSError as exc:  # an upload folder removed under a long-idle session, say
+        raise DatasetError(f"{exc.filename or 'a file'} is gone ({exc.strerror}); upload it again") from None
+    dataset = cached_dataset(dataset_path, sel.env_id, dataset_sha)
+    return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{dataset.content_key()}"
+
+
+def load_context() -> Context:
+    """Agent, dataset and scores for the sidebar selection; a user error is shown and stops the page."""
+    sel = selection()
+    _require_own_data(sel)
+    with user_errors():
+        choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+        agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_trusted(agent_sha))
+        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
+                               json.dumps(choice.q_params_dict, sort_keys=True))
+        scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
+        rows = ui_records.ranking_records(dataset, scores)
+        pick = ui_records.pick_record(rows, sel.top_k)
+    return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)
+
+
+@dataclass
+class RankingView:
+    """What the Overview and the ranking need: no agent, when the ranking was computed before."""
+
+    selection: Selection
+    choice: metric_choice.MetricChoice
+    spec: EnvSpec
+    dataset: Dataset
+    rows: list[dict]
+    pick: dict
+    record: dict
+
+
+def load_ranking() -> RankingView:
+    """The ranking of the sidebar selection, from the disk cache when it was computed before.
+
+    A stored ranking needs neither torch nor the agent, so the first page is quick on a relaunch; a
+    page then calls :func:`warm_up` at its end to load the agent in the background for the next page.
+    """
+    sel = selection()
+    _require_own_data(sel)
+    with user_errors():
+        choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+        key = ranking_store.ranking_cache_key(agent_sha, dataset.content_key(), choice)
+        stored = _stored_ranking(key)
+        if stored is None or not stored.get("rows"):
+            ctx = load_context()
+            stored = ranking_store.cached_ranking(key, lambda: {"rows": ctx.rows, "record": ctx.scores.record})
+            _stored_ranking.clear()
+        rows = stored["rows"]
+        pick = ui_records.pick_record(rows, sel.top_k)
+    return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}))
+
+
+_WARMED: set = set()
+
+
+def warm_up(sel: Selection) -> None:
+    """Load the agent and fit the scorer in a background thread (once per selection and process)."""
+    import threading
+
+    key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
+    if key in _WARMED:
+        return
+    _WARMED.add(key)
+    trusted = set(st.session_state.get("_trusted_agents", set()))  # the thread has no session state
+
+    def work() -> None:
+        try:
+            choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+            agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_sha in trusted)
+            cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
+                          json.dumps(choice.q_params_dict, sort_keys=True))
+        except Exception:  # the page that needs it will load it again and show the error there
+            _WARMED.discard(key)
+
+    threading.Thread(target=work, name="xrl-warm-up", daemon=True).start()

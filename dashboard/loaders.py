@@ -1,0 +1,112 @@
+"""Cached loaders shared by every page.
+
+Agents and fitted scorers are cached with ``st.cache_resource`` (loaded once, never mutated); datasets,
+scores and comparisons with ``st.cache_data``, keyed by the widget values passed in as arguments.
+Objects that cannot be hashed (the agent, the dataset) go in as ``_``-prefixed arguments next to a
+content key that stands for them.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import TYPE_CHECKING
+
+import streamlit as st
+
+from xrl_core import (
+    metric_choice,
+    metric_comparison,
+    ranking_store,
+)
+
+if TYPE_CHECKING:
+    from dashboard.context import Context
+
+@st.cache_resource(show_spinner="Loading the agent…", max_entries=8)
+def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
+    """``sha256`` keys the cache by file content, so a re-uploaded file with the same name reloads.
+
+    Without ``trust`` the restricted loader reads the file (nothing in it runs)."""
+    from xrl_core.agents import load_agent
+
+    return load_agent(path, env_id, trust=trust)
+
+
+@st.cache_data(show_spinner="Reading the dataset…", max_entries=8)
+def cached_dataset(path: str, env_id: str, sha256: str):
+    """``sha256`` (of the file's bytes) keys the cache: a file rewritten in place is read again."""
+    from xrl_core.dataset import load_dataset
+
+    return load_dataset(path, env_id)
+
+
+@st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)
+def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str):
+    """The fitted Q-estimator for the dataset; shared by every metric, so changing the metric does not refit."""
+    choice = metric_choice.MetricChoice.make(q_estimator=q_estimator, q_params=json.loads(q_params_json))
+    scorer = metric_choice.make_scorer(_agent, _dataset, choice)
+    if _dataset.trajectories:
+        scorer.inputs(_dataset.trajectories[0])  # fill its per-trajectory arrays now, before sessions share it
+    return scorer
+
+
+@st.cache_data(show_spinner="Scoring every trajectory…", max_entries=16)
+def cached_scores(_scorer, agent_key: str, dataset_key: str, choice_json: str):
+    return metric_choice.score_choice(_scorer, choice_from_json(choice_json))
+
+
+@st.cache_data(show_spinner="Scoring the dataset with every metric…", max_entries=8)
+def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: str, q_params_json: str,
+                      top_k: int, aggregate: str):
+    return metric_comparison.compare_metrics(_scorer, top_k, aggregate)
+
+
+@st.cache_resource(show_spinner=False, max_entries=8)
+def cached_policy_source(_agent, _dataset, agent_key: str, dataset_key: str, checkpoints_key: str, choice: str):
+    """Who plays the branches (xrl_core.policies), checked against the dataset once per choice."""
+    from xrl_core.policies import resolve_policy_source
+
+    return resolve_policy_source(_agent, _dataset, choice)
+
+
+def policy_source(ctx: Context, choice: str | None):
+    """The checked policy choice for the context's dataset; None: the default (episode where it can)."""
+    from xrl_core.checkpoints import FILE_NAME
+
+    checkpoints_key = "none"
+    if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
+        path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)
+        if path.exists():
+            checkpoints_key = file_sha256(str(path))
+    return cached_policy_source(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key, checkpoints_key,
+                                choice or ("episode" if ctx.dataset.has_checkpoints else "final"))
+
+
+def file_sha256(path: str) -> str:
+    """A file's identity is its content: hashed on every run (milliseconds for the bundled files), never
+    path + mtime + size, which a rewritten file can keep."""
+    from xrl_core.io import file_sha256 as sha
+
+    return sha(path)
+
+
+def choice_to_json(choice: metric_choice.MetricChoice) -> str:
+    return json.dumps(choice.to_dict(), sort_keys=True)
+
+
+def choice_from_json(text: str) -> metric_choice.MetricChoice:
+    return metric_choice.MetricChoice.from_dict(json.loads(text))
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def _agent_algorithm(path: str, sha256: str) -> str:
+    """PPO, A2C or DQN, read from the zip's JSON entry (nothing unpickled, no torch)."""
+    from xrl_core.agent_zip import read_zip_data
+    from xrl_core.agents import detect_algorithm
+
+    return detect_algorithm(read_zip_data(path))
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def _stored_ranking(key: str) -> dict | None:
+    return ranking_store.stored_ranking(key)

@@ -1,0 +1,131 @@
+"""What one browser session owns: its uploaded and collected files, the agents it trusts, its own data."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import streamlit as st
+
+from xrl_core.errors import (
+    DatasetError,
+)
+
+if TYPE_CHECKING:
+    from dashboard.selection import Selection
+
+AGENT_UPLOAD_LIMIT_MB = 50
+
+
+DATASET_UPLOAD_LIMIT_MB = 150
+
+
+def remember_upload(path: str, name: str) -> None:
+    names = dict(st.session_state.get("_upload_names", {}))
+    names[str(path)] = name
+    st.session_state["_upload_names"] = names
+
+
+def trust_agent(sha256: str) -> None:
+    """The user ticked "I trust this file" for the agent of this content: SB3's own loader may read it."""
+    st.session_state["_trusted_agents"] = set(st.session_state.get("_trusted_agents", set())) | {sha256}
+
+
+def agent_trusted(sha256: str) -> bool:
+    return sha256 in st.session_state.get("_trusted_agents", set())
+
+
+def own_data(env_id: str) -> dict | None:
+    return st.session_state.get("own_data", {}).get(env_id)
+
+
+def set_own_data(env_id: str, agent_path: str, dataset_path: str, label: str) -> None:
+    own = dict(st.session_state.get("own_data", {}))
+    own[env_id] = {"agent_path": agent_path, "dataset_path": dataset_path, "label": label}
+    st.session_state["own_data"] = own
+
+
+def resolve_paths(sel: Selection) -> tuple[str, str]:
+    from xrl_core.assets import bundled
+
+    if sel.source == "own":
+        own = own_data(sel.env_id)
+        if own is None:
+            raise DatasetError(f"you have no dataset of your own for {sel.env_id} yet")
+        return own["agent_path"], own["dataset_path"]
+    assets = bundled(sel.env_id)
+    return str(assets.agent), str(assets.dataset(sel.source))
+
+
+UPLOAD_DIR_PREFIX = "xrl-dashboard-"
+
+
+STALE_UPLOAD_DIR_S = 24 * 3600  # without a Streamlit runtime to ask, a folder this old is an orphan
+
+
+_OWN_DIRS: list[str] = []
+
+
+def _session_id() -> str | None:
+    from streamlit.runtime.scriptrunner import get_script_run_ctx
+
+    ctx = get_script_run_ctx(suppress_warning=True)
+    return getattr(ctx, "session_id", None)
+
+
+def remove_ended_session_dirs(root: str | None = None) -> list[str]:
+    """Remove the upload folders of browser sessions that have ended (or, failing that, gone stale).
+
+    Streamlit has no hook for the end of a session, so every new session folder sweeps the others:
+    one whose session the runtime no longer knows is removed, and so is one older than a day when
+    no runtime is there to ask. The folders of this process go when it exits.
+    """
+    import shutil
+    import time
+
+    from streamlit import runtime
+
+    root = Path(root or tempfile.gettempdir())
+    active = runtime.get_instance().is_active_session if runtime.exists() else None
+    removed = []
+    for d in root.glob(f"{UPLOAD_DIR_PREFIX}*"):
+        try:
+            if not d.is_dir():
+                continue
+            sid = (d / ".session").read_text().strip() if (d / ".session").exists() else ""
+            if sid and sid == _session_id():
+                continue
+            ended = (active is not None and sid and not active(sid)) or time.time() - d.stat().st_mtime > STALE_UPLOAD_DIR_S
+            if ended:
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(str(d))
+        except OSError:
+            continue
+    return removed
+
+
+def _remove_own_dirs() -> None:
+    import shutil
+
+    for d in _OWN_DIRS:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def session_dir() -> Path:
+    """A private temp folder per browser session for uploads and collected datasets.
+
+    Removed by :func:`remove_ended_session_dirs` once the session has ended, and at exit.
+    """
+    d = st.session_state.get("_session_dir")
+    if d is None or not Path(d).is_dir():
+        import atexit
+
+        remove_ended_session_dirs()
+        d = tempfile.mkdtemp(prefix=UPLOAD_DIR_PREFIX)
+        (Path(d) / ".session").write_text(_session_id() or "")
+        if not _OWN_DIRS:
+            atexit.register(_remove_own_dirs)
+        _OWN_DIRS.append(d)
+        st.session_state["_session_dir"] = d
+    return Path(d)
