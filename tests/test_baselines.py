@@ -262,3 +262,16 @@ def test_the_guided_story_says_first_when_the_pick_failed():
     won = {**failed, "outcome": "landed", "return": 250.0, "success": True}
     text = " ".join(pick_story(won, {**report, "top_k": {"success_count": 3.0}}, 813, 5, "v_goal", spec))
     assert "3 of the 5 episodes" in text and "more than 5 random episodes would (0.6" in text
+
+
+def test_average_ranks_match_scipys_rankdata_on_ties_and_random_values():
+    from scipy.stats import rankdata
+
+    from xrl_core.metrics.baselines import average_ranks
+
+    rng = np.random.default_rng(3)
+    cases = [[3.0, 1.0, 2.0], [1.0, 1.0, 1.0], [2.0, 1.0, 2.0, 5.0, 1.0], [7.0]]
+    cases += [rng.integers(0, 5, size=n).astype(float) for n in (2, 10, 57)] + [rng.normal(size=40)]
+    for x in cases:
+        np.testing.assert_array_equal(average_ranks(x), rankdata(x))
+    assert average_ranks([10.0, 20.0, 20.0, 30.0]).tolist() == [1.0, 2.5, 2.5, 4.0]

@@ -40,15 +40,27 @@ class TopKFigures:
 FIGURES = ("success_count", "mean_return", "mean_length")
 
 
+def average_ranks(x) -> np.ndarray:
+    """Ranks 1..n of ``x``, ties given the mean of the ranks they span (scipy's ``rankdata``
+    'average', without importing scipy.stats, which costs the dashboard's first page most of a second)."""
+    x = np.asarray(x, np.float64)
+    order = np.argsort(x, kind="mergesort")
+    sorted_x = x[order]
+    starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
+    ends = np.r_[starts[1:], len(x)]  # one past the last index of each run of equal values
+    mean_rank = (starts + 1 + ends) / 2.0  # the mean of ranks starts+1 .. ends
+    ranks = np.empty(len(x), np.float64)
+    ranks[order] = np.repeat(mean_rank, ends - starts)
+    return ranks
+
+
 def spearman(x, y) -> float | None:
     """Spearman's rank correlation (average ranks for ties); ``None`` where it is undefined
     (fewer than two values, or either side constant), never NaN."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return None
-    from scipy.stats import rankdata
-
-    rx, ry = rankdata(x), rankdata(y)
+    rx, ry = average_ranks(x), average_ranks(y)
     rho = float(np.corrcoef(rx, ry)[0, 1])
     return rho if np.isfinite(rho) else None
 
