@@ -8,7 +8,6 @@ episodes recorded so far, atomically.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shlex
@@ -23,14 +22,13 @@ import numpy as np
 from xrl_core.collect import (
     EVAL_SEED_BASE,
     FROZEN_SEED_BASE,
-    TRAIN_SEED_LIMIT,
     EpisodeSink,
     make_recorder,
     run_episodes,
 )
 from xrl_core.dataset import Dataset, library_versions, save_dataset
 from xrl_core.envs import get_env_spec, make_env
-from xrl_core.io import atomic_path, atomic_write_text, check_writable, file_sha256
+from xrl_core.io import atomic_write_text, check_writable, file_sha256
 
 PAPER_DEFAULTS = dict(n_steps=2048, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=10, learning_rate=3e-4,
                       ent_coef=0.0, clip_range=0.2)
@@ -106,13 +104,6 @@ def evaluate(agent, episodes: int = 20, seed_base: int = EVAL_SEED_BASE) -> dict
     }
 
 
-def _save_model_atomic(model, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        zipped = tmp.with_suffix(".zip")
-        model.save(zipped)
-        os.replace(zipped, tmp)
-
-
 def train(
     env_id: str,
     timesteps: int,
@@ -139,17 +130,12 @@ def train(
 
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from xrl_core.agents import Agent, load_agent
-    from xrl_core.checkpoints import FILE_NAME, policy_state, save_checkpoints
+    from xrl_core.agents import load_agent
+    from xrl_core.training_run import RecordingCallback, TrainingRun
 
-    spec = get_env_spec(env_id)
     recipe = get_preset(preset)
-    eval_every = recipe.eval_every if eval_every is None else int(eval_every)
-    eval_checkpoint_episodes = recipe.eval_episodes if eval_checkpoint_episodes is None else int(eval_checkpoint_episodes)
     out = Path(out_dir)
     check_writable(out / "manifest.json")
     torch.set_num_threads(torch_threads)
@@ -157,106 +143,80 @@ def train(
     hp.update(hyperparams or {})
     n_envs = int(hp.pop("n_envs"))
     sink = EpisodeSink(record_every=max(1, int(record_every)))
-    run_id = uuid.uuid4().hex
-
-    def factory(i: int):
-        return lambda: Monitor(make_recorder(make_env(env_id), sink, seed=seed * 1000 + i))
-
-    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    venv = DummyVecEnv([_recorded_env(env_id, sink, seed * 1000 + i) for i in range(n_envs)])
     venv.seed(seed)
-    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
-    agent_path = out / "agent.zip"
-    training_path = out / "training.parquet"
-    checkpoints_path = out / FILE_NAME
-    weights: dict[int, tuple[int, dict]] = {}  # every rollout's weights; only the needed ones are written
-
-    def write_files(complete: bool) -> None:
-        _save_model_atomic(model, agent_path)
-        if sink.episodes:
-            needed = {i: weights[i] for i in sorted(sink.needed) if i in weights}
-            save_checkpoints(checkpoints_path, env_id, "PPO", run_id, needed)
-            save_dataset(_training_dataset(env_id, sink, agent_path, complete, run_id, recipe.name), training_path)
-
-    seed_rng = np.random.default_rng([seed, 7])
-
-    def record_checkpoint_episodes() -> None:
-        # The deterministic policy of this checkpoint, on fresh training-range seeds: the sampled
-        # rollouts alone rarely show how well the agent can already do (LunarLander's stochastic
-        # policy hovers long after its mode lands).
-        seeds = [int(s) for s in seed_rng.integers(0, TRAIN_SEED_LIMIT, eval_checkpoint_episodes)]
-        agent = Agent(model=model, spec=spec, algorithm="PPO")
-        for traj in run_episodes(agent, env_id, seeds, deterministic=True, collected_at_timestep=sink.timestep,
-                                 checkpoint_id=sink.rollout):
-            sink.add(dataclasses.replace(traj, episode_id=sink.claim()))
-
-    class Clock(BaseCallback):
-        def _on_rollout_start(self) -> None:
-            # The weights stay fixed while a rollout is collected: they are the policy that acts in it.
-            sink.rollout += 1
-            weights[sink.rollout] = (int(self.num_timesteps), policy_state(self.model.policy))
-            # Keep only the weights a recorded episode has used or may still use: those of recorded
-            # rollouts (episodes begin there) and those an open recorded episode has played in.
-            in_use = sink.in_use()
-            for old in [r for r in weights if r < sink.rollout - 1 and r % sink.record_every and r not in in_use]:
-                del weights[old]
-
-        def _on_step(self) -> bool:
-            sink.timestep = self.num_timesteps
-            if progress:
-                progress(self.num_timesteps, timesteps)
-            if eval_every and eval_checkpoint_episodes and self.num_timesteps % eval_every < n_envs:
-                record_checkpoint_episodes()
-            if checkpoint_every and self.num_timesteps % checkpoint_every < n_envs:
-                write_files(complete=False)
-            return True
-
+    run = TrainingRun(env_id, recipe.name, PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp), sink,
+                      out, uuid.uuid4().hex, seed,
+                      eval_every=recipe.eval_every if eval_every is None else int(eval_every),
+                      eval_episodes=recipe.eval_episodes if eval_checkpoint_episodes is None else int(eval_checkpoint_episodes))
     started = time.time()
     interrupted = False
     try:
-        model.learn(total_timesteps=timesteps, callback=Clock())
+        run.model.learn(total_timesteps=timesteps, callback=RecordingCallback(run, timesteps, n_envs, checkpoint_every, progress))
     except KeyboardInterrupt:
         interrupted = True
     wall = time.time() - started
-    write_files(complete=not interrupted)
+    run.write_files(complete=not interrupted)
 
-    agent = load_agent(agent_path, env_id)
+    agent = load_agent(run.agent_path, env_id)
     evaluation = evaluate(agent, eval_episodes) if not interrupted else None
     frozen_path = None
     if frozen_episodes and not interrupted:
-        seeds = [FROZEN_SEED_BASE + i for i in range(frozen_episodes)]
-        trajs = run_episodes(agent, env_id, seeds, deterministic=True)
-        frozen = Dataset(env_id=env_id, trajectories=trajs, kind="frozen", agent_sha256=agent.sha256,
-                         extra={"policy": "deterministic", "first_seed": seeds[0]})
-        frozen_path = save_dataset(frozen, out / "frozen.parquet")
-    manifest = {
+        frozen_path = save_dataset(frozen_dataset(agent, frozen_episodes), out / "frozen.parquet")
+    manifest = _manifest(run, recipe, timesteps, interrupted, n_envs, hp, wall, evaluation, frozen_path)
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return TrainResult(out, run.agent_path, run.training_path, frozen_path, manifest,
+                       run.checkpoints_path if sink.episodes else None)
+
+
+def _recorded_env(env_id: str, sink: EpisodeSink, seed: int):
+    from stable_baselines3.common.monitor import Monitor
+
+    return lambda: Monitor(make_recorder(make_env(env_id), sink, seed=seed))
+
+
+def frozen_dataset(agent, episodes: int) -> Dataset:
+    """The final agent, deterministic, on fresh seeds (FROZEN_SEED_BASE onwards)."""
+    seeds = [FROZEN_SEED_BASE + i for i in range(episodes)]
+    trajs = run_episodes(agent, agent.env_id, seeds, deterministic=True)
+    return Dataset(env_id=agent.env_id, trajectories=trajs, kind="frozen", agent_sha256=agent.sha256,
+                   extra={"policy": "deterministic", "first_seed": seeds[0]})
+
+
+def _manifest(run, recipe: TrainPreset, timesteps: int, interrupted: bool, n_envs: int, hp: dict, wall: float,
+              evaluation: dict | None, frozen_path: Path | None) -> dict:
+    import torch
+
+    from xrl_core.checkpoints import FILE_NAME
+
+    sink = run.sink
+    return {
         "command": _command_line(),
-        "env_id": env_id,
+        "env_id": run.env_id,
         "algorithm": "PPO",
         "preset": recipe.name,
         "preset_description": recipe.description,
         "timesteps_requested": timesteps,
-        "timesteps_done": int(model.num_timesteps),
+        "timesteps_done": int(run.model.num_timesteps),
         "interrupted": interrupted,
-        "seed": seed,
-        "run_id": run_id,
+        "seed": run.seed,
+        "run_id": run.run_id,
         "n_envs": n_envs,
         "hyperparameters": hp,
         "record_every_rollouts": sink.record_every,
         "rollouts": sink.rollout + 1,
-        "checkpoint_evaluation": {"every": eval_every, "episodes": eval_checkpoint_episodes, "deterministic": True},
+        "checkpoint_evaluation": {"every": run.eval_every, "episodes": run.eval_episodes, "deterministic": True},
         "episodes_played": sink.next_index,
         "episodes_recorded": len(sink.episodes),
         "checkpoints_saved": len(sink.needed),
         "wall_time_s": round(wall, 1),
         "final_evaluation": evaluation,
-        "agent_sha256": file_sha256(agent_path),
+        "agent_sha256": file_sha256(run.agent_path),
         "versions": {**library_versions(), "torch": torch.__version__, "python": sys.version.split()[0]},
         "files": {"agent": "agent.zip", "training": "training.parquet",
                   "checkpoints": FILE_NAME if sink.episodes else None,
                   "frozen": frozen_path.name if frozen_path else None},
     }
-    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
-    return TrainResult(out, agent_path, training_path, frozen_path, manifest, checkpoints_path if sink.episodes else None)
 
 
 def _command_line() -> str:
@@ -264,19 +224,3 @@ def _command_line() -> str:
     if argv and (argv[0].endswith(("xrl", os.path.join("cli", "main.py")))):
         argv[0] = "xrl"  # the console script, however it was launched
     return " ".join(shlex.quote(a) for a in argv)
-
-
-def _training_dataset(env_id: str, sink: EpisodeSink, agent_path: Path, complete: bool, run_id: str,
-                      preset: str) -> Dataset:
-    from xrl_core.checkpoints import FILE_NAME
-
-    episodes = sorted(sink.episodes, key=lambda t: t.episode_id)
-    return Dataset(
-        env_id=env_id,
-        trajectories=episodes,
-        kind="training",
-        agent_sha256=file_sha256(agent_path) if agent_path.exists() else None,
-        extra={"record_every_rollouts": sink.record_every, "complete": complete, "timesteps": sink.timestep,
-               "preset": preset},
-        checkpoints={"file": FILE_NAME, "run_id": run_id},
-    )
