@@ -94,6 +94,12 @@ def add_policy_option(p: argparse.ArgumentParser) -> None:
                    help="the training run's checkpoints.npz (default: the one the dataset names, beside it)")
 
 
+def add_pick_options(p: argparse.ArgumentParser, verb: str) -> None:
+    """``--trajectory`` (default: the paper's pick) and ``--top`` (its top-k), for commands that pick an episode."""
+    p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help=f"episode to {verb} (default: the paper's pick)")
+    p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
+
+
 def policy_source_arg(args, agent, dataset):
     """The checked ``--policy`` choice for ``dataset`` (fails before any work)."""
     from xrl_core.policies import resolve_policy_source

@@ -9,6 +9,7 @@ from xrl_core.cli.common import (
     add_env_options,
     add_json_option,
     add_metric_options,
+    add_pick_options,
     add_policy_option,
     check_range,
     load_agent_arg,
@@ -33,8 +34,7 @@ def register(sub) -> None:
     add_env_options(p)
     add_metric_options(p)
     add_policy_option(p)
-    p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to explain (default: the paper's pick)")
-    p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
+    add_pick_options(p, "explain")
     p.add_argument("--branch-steps", default="all", metavar="all|top:M|t1,t2,...", help="branch points (default all)")
     p.add_argument("--actions", default="all", metavar="all|a1,a2",
                    help="action (or grid) indices to force (default all: every action but the one taken; an explicit"

@@ -7,6 +7,7 @@ import sys
 from xrl_core.cli.common import (
     add_env_options,
     add_metric_options,
+    add_pick_options,
     add_policy_option,
     load_agent_arg,
     load_dataset_arg,
@@ -25,9 +26,8 @@ def register(sub) -> None:
     add_env_options(p)
     add_metric_options(p)
     add_policy_option(p)
-    p.add_argument("--trajectory", type=int, metavar="EPISODE_ID", help="episode to report (default: the paper's pick)")
+    add_pick_options(p, "report")
     p.add_argument("--step", type=int, metavar="T", help="the branch step (default: the most critical step)")
-    p.add_argument("--top", type=int, default=5, metavar="K", help="top-k for the paper's selection rule (default 5)")
     p.add_argument("--out", required=True, metavar="FILE.html")
     p.set_defaults(func=cmd_report)
 
