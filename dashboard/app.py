@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+ICON = Path(__file__).resolve().parent / "static" / "icon.svg"
 if str(ROOT) not in sys.path:  # run as a script: make xrl_core and dashboard importable
     sys.path.insert(0, str(ROOT))
 
@@ -19,8 +20,10 @@ if str(ROOT) not in sys.path:  # run as a script: make xrl_core and dashboard im
 def main() -> None:
     import streamlit as st
 
-    # An emoji icon is drawn by the browser; a :material/...: one is fetched from a font CDN (fails offline).
-    st.set_page_config(page_title="xrl · Know your trajectory", page_icon="🚀", layout="wide")
+    # The icon is a local SVG, sent inline: a :material/...: icon is fetched from a font CDN (fails offline),
+    # and an emoji costs the first page 0.3 s (Streamlit loads its whole emoji table to recognise one).
+    # A Path, not a str: Streamlit tests every string for being an emoji first.
+    st.set_page_config(page_title="xrl · Know your trajectory", page_icon=ICON, layout="wide")
     loading = st.empty()  # something to read at once on a session's first run: importing the core takes seconds
     if "_selection" not in st.session_state:
         loading.markdown("## Know your trajectory\nLoading xrl…")
