@@ -8,10 +8,12 @@ there, and every other module reads them from it (docs/EXTENDING.md).
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import os
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -21,6 +23,10 @@ from xrl_core.registry import Registry
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# MuJoCo's default backend (glfw) needs a display; EGL (Mesa's, or a GPU's) renders rgb_array offscreen.
+# It must be chosen before mujoco is first imported. On macOS and Windows MuJoCo picks its own.
+if sys.platform.startswith("linux"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 OutcomeFn = Callable[[bool, bool, float], str]
 SUCCESS_RULES = ("return_at_least", "terminated", "truncated")
@@ -67,6 +73,11 @@ class EnvSpec:
     # What an env action does, as a comparable value, where distinct actions can act the same (the
     # continuous lander: a main throttle of -1 or 0 both leave the engine off). None: an action is its index.
     action_effect: Callable | None = field(default=None, repr=False, compare=False)
+    # True for a spec derived from Gymnasium's registry by get_env_spec (no register_env call).
+    derived: bool = False
+    # False when two replays of one seed and one action sequence gave different observations
+    # (found by the derivation's probe): branches and rendering cannot restore its states.
+    replay_exact: bool = True
 
     def __post_init__(self) -> None:
         rule = self.success_rule or ("return_at_least" if self.success_threshold is not None else "terminated")
@@ -127,6 +138,8 @@ class EnvSpec:
             "shorter_is_better": self.shorter_is_better,
             "state_route": self.state_route,
             "description": self.description,
+            "derived": self.derived,
+            "replay_exact": self.replay_exact,
         }
         if self.action_grid is not None:
             d["action_grid"] = self.action_grid.tolist()
@@ -134,15 +147,26 @@ class EnvSpec:
 
 
 ENVS: Registry[EnvSpec] = Registry("environment id")
+_DERIVED: dict[str, EnvSpec] = {}  # specs derived in this process, by id
 
 
 def register_env(spec: EnvSpec) -> EnvSpec:
+    _DERIVED.pop(spec.id, None)  # a registered spec replaces one derived earlier in this process
     return ENVS.register(spec.id, spec)
 
 
 def get_env_spec(env_id: str) -> EnvSpec:
-    """The spec of a supported env; an unknown id raises with the supported ones listed."""
-    return ENVS[env_id]
+    """The spec of an env: the registered one, else one derived from Gymnasium's registry (cached).
+
+    An id neither holds raises with the registered ids listed; an id whose spaces xrl cannot
+    handle raises :class:`UnsupportedSpaceError` naming the space (see :func:`derive_env_spec`).
+    """
+    if env_id in ENVS:
+        return ENVS[env_id]
+    spec = _DERIVED.get(env_id)
+    if spec is None:
+        spec = derive_env_spec(env_id)
+    return spec
 
 
 def make_env(env_id: str, render_mode: str | None = None):
@@ -152,12 +176,19 @@ def make_env(env_id: str, render_mode: str | None = None):
     spec = get_env_spec(env_id)
     try:
         return gym.make(spec.id, render_mode=render_mode, **spec.make_kwargs)
-    except gym.error.DependencyNotInstalled as exc:  # pragma: no cover - depends on the install
-        from xrl_core.errors import MissingDependencyError
+    except gym.error.DependencyNotInstalled as exc:
+        raise _missing_dependency(env_id, exc) from None
 
-        raise MissingDependencyError(
-            f"{env_id} needs Box2D: pip install 'gymnasium[box2d]' ({exc})"
-        ) from exc
+
+def _missing_dependency(env_id: str, exc: Exception):
+    from xrl_core.errors import MissingDependencyError
+
+    text = str(exc).lower()
+    if "mujoco" in text:
+        return MissingDependencyError(f"{env_id} needs MuJoCo: pip install 'xrl[mujoco]' ({exc})")
+    if "box2d" in text:
+        return MissingDependencyError(f"{env_id} needs Box2D: pip install 'gymnasium[box2d]' ({exc})")
+    return MissingDependencyError(f"{env_id} needs a package that is not installed: {exc}")
 
 
 def _acrobot_outcome(terminated: bool, truncated: bool, last_reward: float) -> str:
@@ -272,3 +303,269 @@ register_env(
         train_hyperparams={"zoo": _ZOO_LANDER},
     )
 )
+
+
+# -- Derived specs: any env Gymnasium knows, with no code --------------------------------------
+#
+# get_env_spec derives a spec for an id Gymnasium registers and register_env does not: actions and
+# observation size from its spaces, the time limit and success threshold from gym.spec(id), and
+# the outcome words from OUTCOMES below where xrl knows the env family (else "terminated" /
+# "time limit"). The exact-state route and whether seed + action replay is exact at all are found
+# by a short probe (xrl_core.replay.probe_routes). docs/ENVS.md lists what works where.
+
+ENV_MODULES_VAR = "XRL_ENV_MODULES"
+# Continuous actions are read through a grid of low / middle / high per dimension: the full product
+# up to this many dimensions (3**4 = 81 points, BipedalWalker); above it, the centre plus each
+# dimension alone at its low and its high (2 * dims + 1 points: 35 for Humanoid's 17), since every
+# metric and counterfactual costs one evaluation per grid point.
+MAX_FULL_GRID_DIMS = 4
+# The ids `xrl envs` derives when none are named: the ones docs/ENVS.md reports as tested.
+DOCUMENTED_IDS = ("CartPole-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1", "BipedalWalker-v3",
+                  "InvertedPendulum-v5")
+
+
+@dataclass(frozen=True)
+class OutcomeDeclaration:
+    """What xrl knows about an env family that Gymnasium's registry does not say.
+
+    ``terminated`` is the outcome of an episode the env ended itself: a word, or a function of the
+    last reward (BipedalWalker's -100 marks a fall). ``success_rule`` None means: ``return_at_least``
+    where a threshold exists (``success_threshold`` here, else Gymnasium's ``reward_threshold``),
+    else ``terminated``.
+    """
+
+    terminated: str | Callable[[float], str] = "terminated"
+    truncated: str = "time limit"
+    success_rule: str | None = None
+    success_threshold: float | None = None  # xrl's own, where Gymnasium declares none
+    shorter_is_better: bool = False
+    good: tuple[str, ...] = ()
+    bad: tuple[str, ...] = ()
+    story: str = ""
+
+
+def _walker_ending(last_reward: float) -> str:
+    # BipedalWalker sets the reward to exactly -100 when the hull touches the ground or it walks off the
+    # left edge; otherwise a terminated episode reached the far end of the terrain.
+    return "fell" if last_reward == -100 else "reached the end"
+
+
+_BALANCE = dict(terminated="fell", truncated="balanced", success_rule="truncated", good=("balanced",), bad=("fell",))
+_WALKER = dict(terminated=_walker_ending, good=("reached the end",), bad=("fell",),
+               story=("a two-legged robot must walk to the end of a rough terrain. It earns points for moving forward,"
+                      " pays a little for motor torque and loses 100 if it falls; 300 points is a successful walk."))
+_UPRIGHT = dict(terminated="fell", bad=("fell",))
+# By Gymnasium's env name (the id without version). A few lines each; anything else gets the defaults.
+OUTCOMES: dict[str, OutcomeDeclaration] = {
+    "CartPole": OutcomeDeclaration(**_BALANCE, story=(
+        "a cart must keep a pole upright by pushing left or right. The episode ends when the pole falls past"
+        " 12 degrees or the cart leaves the track; surviving to the time limit is a success.")),
+    "MountainCar": OutcomeDeclaration(
+        "goal reached", success_rule="terminated", shorter_is_better=True, good=("goal reached",), story=(
+            "an underpowered car in a valley must rock back and forth to reach the flag on the right hill."
+            " Every step costs one point, so reaching the flag sooner is better.")),
+    "MountainCarContinuous": OutcomeDeclaration("goal reached", success_rule="terminated", good=("goal reached",), story=(
+        "an underpowered car in a valley must rock back and forth to reach the flag on the right hill, with a"
+        " throttle in [-1, 1]. Reaching the flag earns 100 points; every push costs a little fuel.")),
+    # Pendulum never terminates and Gymnasium declares no threshold: -200 over its 200 steps is xrl's own
+    # line, an average cost under 1 per step, which only a pendulum kept mostly upright achieves.
+    "Pendulum": OutcomeDeclaration(success_rule="return_at_least", success_threshold=-200.0, good=(), story=(
+        "a pendulum hangs from a pivot; by applying torque the agent must swing it up and keep it upright."
+        " Every step costs by how far it is from upright, how fast it spins and how hard it pushes.")),
+    "BipedalWalker": OutcomeDeclaration(**_WALKER),
+    "BipedalWalkerHardcore": OutcomeDeclaration(**_WALKER),
+    "InvertedPendulum": OutcomeDeclaration(**_BALANCE, story=(
+        "a cart on a rail must keep a pole upright by pushing it; the episode ends when the pole tilts too far,"
+        " and surviving to the time limit is a success.")),
+    "InvertedDoublePendulum": OutcomeDeclaration(**_BALANCE, story=(
+        "a cart must keep a two-link pole upright; the episode ends when the tip drops too low.")),
+    "Hopper": OutcomeDeclaration(**_UPRIGHT),
+    "Ant": OutcomeDeclaration(**_UPRIGHT),
+    "Walker2d": OutcomeDeclaration(**_UPRIGHT, success_rule="truncated"),
+    "Humanoid": OutcomeDeclaration(**_UPRIGHT, success_rule="truncated"),
+}
+
+
+@dataclass(frozen=True)
+class _DeclaredOutcome:
+    """A spec's outcome function read off its declaration (an object, so a spec stays picklable)."""
+
+    declaration: OutcomeDeclaration
+
+    def __call__(self, terminated: bool, truncated: bool, last_reward: float) -> str:
+        if terminated:
+            word = self.declaration.terminated
+            return word(last_reward) if callable(word) else word
+        return self.declaration.truncated if truncated else "running"
+
+
+def _format_number(value: float) -> str:
+    text = f"{float(value):.4g}"
+    return text if any(c in text for c in ".eni") else text + ".0"
+
+
+def box_action_grid(low, high) -> np.ndarray:
+    """The grid a Box action space is read through: low, middle and high of every dimension.
+
+    Unbounded dimensions use -1 / 0 / 1. Up to ``MAX_FULL_GRID_DIMS`` dimensions every combination
+    (3 ** dims points); beyond, the centre and each dimension alone at its low and its high.
+    """
+    low = np.asarray(low, np.float64).reshape(-1)
+    high = np.asarray(high, np.float64).reshape(-1)
+    low = np.where(np.isfinite(low), low, -1.0)
+    high = np.where(np.isfinite(high), high, 1.0)
+    mid = (low + high) / 2
+    dims = len(low)
+    if dims <= MAX_FULL_GRID_DIMS:
+        rows = list(itertools.product(*[(lo, mi, hi) for lo, mi, hi in zip(low, mid, high)]))
+    else:
+        rows = [tuple(mid)]
+        for i in range(dims):
+            for end in (low, high):
+                row = mid.copy()
+                row[i] = end[i]
+                rows.append(tuple(row))
+    return np.array(rows, dtype=np.float32)
+
+
+def grid_point_names(grid: np.ndarray) -> tuple[str, ...]:
+    return tuple("[" + ", ".join(_format_number(v) for v in row) + "]" for row in grid)
+
+
+def _space_text(space) -> str:
+    text = str(space)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def _check_spaces(env_id: str, obs_space, act_space) -> None:
+    import gymnasium as gym
+
+    from xrl_core.errors import UnsupportedSpaceError
+
+    supported = "xrl handles flat Box observations (one dimension) with Discrete or one-dimensional Box actions"
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise UnsupportedSpaceError(f"{env_id} observes {_space_text(obs_space)}; {supported}"
+                                    " (wrap it, e.g. with gymnasium.wrappers.FlattenObservation, and register that)")
+    if isinstance(act_space, gym.spaces.Discrete):
+        if int(act_space.start) != 0:
+            raise UnsupportedSpaceError(f"{env_id} acts in {_space_text(act_space)}, whose actions start at"
+                                        f" {int(act_space.start)}; {supported}, numbered from 0")
+        return
+    if not (isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1):
+        raise UnsupportedSpaceError(f"{env_id} acts in {_space_text(act_space)}; {supported}")
+
+
+def _unknown_message(env_id: str) -> str:
+    import difflib
+
+    import gymnasium as gym
+
+    known = list(ENVS.names()) + [i for i in gym.registry if i not in ENVS]
+    close = difflib.get_close_matches(str(env_id), known, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    return (f"unknown environment id {env_id!r}.{hint} Registered: {', '.join(ENVS.names())}; derived: any of the"
+            f" {len(gym.registry)} ids the installed Gymnasium knows (`xrl envs --all`), e.g."
+            f" {', '.join(DOCUMENTED_IDS)}. A custom env: --env-module MODULE (the module that registers it)")
+
+
+def derive_env_spec(env_id: str) -> EnvSpec:
+    """A spec for an id Gymnasium registers, read off its spaces and ``gym.spec(id)`` (cached).
+
+    Refused with one line: an id Gymnasium does not know, an id that names a module (``mod:Env-v0``:
+    importing is an opt-in, ``--env-module``), an env without a time limit, unsupported spaces.
+    """
+    import gymnasium as gym
+
+    from xrl_core.errors import UnknownNameError, UnsupportedEnvError
+
+    if not isinstance(env_id, str) or not env_id:
+        raise UnknownNameError(f"environment id {env_id!r} is not a name; see `xrl envs`")
+    if ":" in env_id:
+        raise UnknownNameError(f"environment id {env_id!r} names a module to import; xrl imports env modules only"
+                               " when asked: pass --env-module MODULE and the id without the module part")
+    load_env_modules()
+    try:
+        gspec = gym.spec(env_id)
+    except gym.error.Error:
+        raise UnknownNameError(_unknown_message(env_id)) from None
+    if not gspec.max_episode_steps:
+        raise UnsupportedEnvError(f"{env_id} has no time limit (max_episode_steps); xrl runs branches to the env's own"
+                                  " limit: register it with gymnasium.register(..., max_episode_steps=N)")
+    try:
+        env = gym.make(env_id)
+    except gym.error.DependencyNotInstalled as exc:
+        raise _missing_dependency(env_id, exc) from None
+    except Exception as exc:
+        raise UnsupportedEnvError(f"gym.make({env_id!r}) failed ({type(exc).__name__}: {str(exc)[:200]})") from None
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+    finally:
+        env.close()
+    _check_spaces(env_id, obs_space, act_space)
+    decl = OUTCOMES.get(gspec.name if gspec.namespace is None else "", OutcomeDeclaration())
+    threshold = decl.success_threshold if decl.success_threshold is not None else gspec.reward_threshold
+    rule = decl.success_rule or ("return_at_least" if threshold is not None else "terminated")
+    continuous = isinstance(act_space, gym.spaces.Box)
+    grid = box_action_grid(act_space.low, act_space.high) if continuous else None
+    names = grid_point_names(grid) if continuous else tuple(f"action {i}" for i in range(int(act_space.n)))
+    limit = int(gspec.max_episode_steps)
+    kind = (f"{len(names)} grid points over {act_space.shape[0]} continuous dimension(s)" if continuous
+            else f"{len(names)} discrete actions")
+    success = {"return_at_least": f"success at a return of {_format_number(threshold) if threshold is not None else ''}",
+               "terminated": "success: the env ends the episode", "truncated": "success: surviving to the limit"}[rule]
+    spec = EnvSpec(
+        id=env_id, action_kind="continuous" if continuous else "discrete", action_names=names,
+        max_episode_steps=limit, success_threshold=float(threshold) if rule == "return_at_least" else None,
+        shorter_is_better=decl.shorter_is_better, state_route="replay", outcome=_DeclaredOutcome(decl),
+        action_grid=grid, success_rule=rule,
+        description=f"Derived from Gymnasium: {obs_space.shape[0]} observations, {kind}, {success}.",
+        story=decl.story or (f"an agent acts in the {gspec.name} environment; an episode ends when the env ends it or"
+                             f" after {limit} steps."),
+        outcome_colors={**{o: GOOD for o in decl.good}, **{o: BAD for o in decl.bad}}, derived=True,
+        replay_exact=not gspec.nondeterministic,
+    )
+    _DERIVED[env_id] = spec  # provisional: the probe below makes its envs through get_env_spec
+    if spec.replay_exact:
+        from xrl_core.replay import probe_routes
+
+        try:
+            route, exact = probe_routes(env_id)
+        except BaseException:
+            _DERIVED.pop(env_id, None)
+            raise
+        spec = replace(spec, state_route=route, replay_exact=exact)
+        _DERIVED[env_id] = spec
+    return spec
+
+
+def load_env_modules(names=()) -> list[str]:
+    """Import the user's env modules, each of which registers its envs with Gymnasium when imported.
+
+    ``names`` (from ``--env-module``) are added to ``XRL_ENV_MODULES``, so the worker processes
+    xrl starts import them too. Importing a module runs its code: naming it is the opt-in.
+    """
+    from xrl_core.plugins import PluginError
+
+    listed = [n.strip() for n in os.environ.get(ENV_MODULES_VAR, "").split(",") if n.strip()]
+    wanted = list(dict.fromkeys(listed + [n.strip() for n in names if n and n.strip()]))
+    if wanted != listed:
+        os.environ[ENV_MODULES_VAR] = ",".join(wanted)
+    for name in wanted:
+        if name in sys.modules:
+            continue
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            raise PluginError(f"env module {name!r} (--env-module or {ENV_MODULES_VAR}) cannot be imported: {exc};"
+                              " install it or put its folder on PYTHONPATH") from None
+        except Exception as exc:
+            raise PluginError(f"env module {name!r} failed while it was imported ({type(exc).__name__}: {exc})") from None
+    return wanted
+
+
+def known_env_ids() -> list[str]:
+    """Every id xrl can be given: the registered ones, then every id in Gymnasium's registry."""
+    import gymnasium as gym
+
+    load_env_modules()
+    return list(ENVS.names()) + sorted(i for i in gym.registry if i not in ENVS)

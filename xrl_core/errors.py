@@ -72,3 +72,11 @@ class AssetNotFoundError(XRLError):
 
 class UnsupportedFormatError(XRLError, ValueError):
     """An output file format that xrl cannot write; the message lists the ones it can."""
+
+
+class UnsupportedEnvError(XRLError):
+    """A Gymnasium env xrl cannot derive a spec for (no time limit, cannot be made)."""
+
+
+class NondeterministicEnvError(ReplayMismatchError):
+    """An env whose seed + action replay does not reproduce its own observations."""
