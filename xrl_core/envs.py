@@ -488,9 +488,6 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         gspec = gym.spec(env_id)
     except gym.error.Error:
         raise UnknownNameError(_unknown_message(env_id)) from None
-    if not gspec.max_episode_steps:
-        raise UnsupportedEnvError(f"{env_id} has no time limit (max_episode_steps); xrl runs branches to the env's own"
-                                  " limit: register it with gymnasium.register(..., max_episode_steps=N)")
     try:
         env = gym.make(env_id)
     except gym.error.DependencyNotInstalled as exc:
@@ -501,6 +498,9 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         obs_space, act_space = env.observation_space, env.action_space
     finally:
         env.close()
+    if not gspec.max_episode_steps:
+        raise UnsupportedEnvError(f"{env_id} has no time limit (max_episode_steps); xrl runs branches to the env's own"
+                                  " limit: register it with gymnasium.register(..., max_episode_steps=N)")
     _check_spaces(env_id, obs_space, act_space)
     decl = OUTCOMES.get(gspec.name if gspec.namespace is None else "", OutcomeDeclaration())
     threshold = decl.success_threshold if decl.success_threshold is not None else gspec.reward_threshold

@@ -26,8 +26,19 @@ def check_range(flag: str, value, least=None, most=None, why: str = "") -> None:
         raise InvalidParameterError(f"{flag} must be at most {most}, got {value}" + (f" ({why})" if why else ""))
 
 
+ENV_HELP = ("environment id: a registered one or any id the installed Gymnasium knows (see `xrl envs`, "
+            "`xrl envs --all`)")
+
+
+def add_env_module_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env-module", action="append", metavar="MODULE",
+                   help="import MODULE first (repeatable): your module that registers its env with gymnasium.register"
+                        " (or xrl's register_env). Importing runs the module's code: naming it is the opt-in")
+
+
 def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: bool = True, env_required: bool = True) -> None:
-    p.add_argument("--env", required=env_required, metavar="ID", help="environment id (see `xrl envs`)")
+    p.add_argument("--env", required=env_required, metavar="ID", help=ENV_HELP)
+    add_env_module_option(p)
     if agent:
         p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
         p.add_argument("--algo", choices=algorithm_names(), help="algorithm of --agent (default: read from the file)")

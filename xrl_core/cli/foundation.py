@@ -5,7 +5,9 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    ENV_HELP,
     SEED_MAX,
+    add_env_module_option,
     add_json_option,
     add_trust_option,
     algorithm_names,
@@ -21,7 +23,13 @@ MAX_TIMESTEPS = 10**10
 
 
 def register(sub) -> None:
-    p = sub.add_parser("envs", help="list the supported environments")
+    p = sub.add_parser("envs", help="list the supported environments",
+                       description="The registered envs and the specs xrl derives from Gymnasium's registry (marked"
+                                   " derived): for the ids given, else for the tested ones (docs/ENVS.md), or with"
+                                   " --all for every id the installed Gymnasium knows (unsupported ones with the reason).")
+    p.add_argument("ids", nargs="*", metavar="ID", help="envs to derive and show (default: the documented ones)")
+    p.add_argument("--all", action="store_true", help="every id the installed Gymnasium knows")
+    add_env_module_option(p)
     add_json_option(p)
     p.set_defaults(func=cmd_envs)
 
@@ -29,7 +37,8 @@ def register(sub) -> None:
     p.add_argument("--agent", metavar="ZIP", help="SB3 agent zip (default: the bundled agent for --env)")
     p.add_argument("--algo", choices=algorithm_names(), help="algorithm (default: read from the file)")
     add_trust_option(p)
-    p.add_argument("--env", required=True, metavar="ID", help="environment id (see `xrl envs`)")
+    p.add_argument("--env", required=True, metavar="ID", help=ENV_HELP)
+    add_env_module_option(p)
     p.add_argument("--episodes", type=int, default=100, metavar="N", help="how many episodes (default 100)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i (default 0)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mode")
@@ -40,12 +49,14 @@ def register(sub) -> None:
     p = sub.add_parser("info", help="summarize a dataset file, or the bundled assets of an env")
     p.add_argument("file", nargs="?", metavar="FILE", help="a dataset .parquet")
     p.add_argument("--env", metavar="ID", help="summarize the bundled agent and datasets of this env")
+    add_env_module_option(p)
     add_trust_option(p)
     add_json_option(p)
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("train", help="train PPO and record its episodes throughout training")
-    p.add_argument("env_id", metavar="ENV_ID")
+    p.add_argument("env_id", metavar="ENV_ID", help=ENV_HELP)
+    add_env_module_option(p)
     p.add_argument("--timesteps", type=int, required=True, metavar="N",
                    help="environment steps to train for (PPO rounds up to whole rollouts)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
@@ -79,15 +90,32 @@ def _check_out_dir(out: str) -> None:
 
 
 def cmd_envs(args) -> int:
-    from xrl_core.envs import ENVS
+    from xrl_core.envs import DOCUMENTED_IDS, ENVS, get_env_spec, known_env_ids
+    from xrl_core.errors import MissingDependencyError, UnsupportedEnvError, UnsupportedSpaceError
 
-    specs = [spec.to_dict() for _, spec in ENVS.items()]
+    if args.all:
+        ids = known_env_ids()
+    else:
+        ids = list(args.ids) or list(ENVS.names()) + [i for i in DOCUMENTED_IDS if i not in ENVS]
+    specs = []
+    for env_id in dict.fromkeys(ids):
+        try:
+            specs.append(get_env_spec(env_id).to_dict())
+        except (UnsupportedSpaceError, UnsupportedEnvError, MissingDependencyError) as exc:
+            if args.ids and not args.all:
+                raise  # an id the user named: its reason is the error
+            specs.append({"id": env_id, "unsupported": str(exc)})
     if args.json:
         print_json(specs)
         return 0
     for s in specs:
+        if "unsupported" in s:
+            print(f"{s['id']:<26} unsupported: {s['unsupported']}")
+            continue
         kind = f"{s['action_kind']}, {s['n_actions']} actions" + (" (grid)" if s["action_kind"] == "continuous" else "")
-        print(f"{s['id']:<26} {kind:<28} limit {s['max_episode_steps']:<5} {s['description']}")
+        origin = "derived" if s["derived"] else "registered"
+        print(f"{s['id']:<26} {origin:<10} {kind:<28} limit {s['max_episode_steps']:<5} route {s['state_route']:<13}"
+              f" {s['description']}")
     return 0
 
 

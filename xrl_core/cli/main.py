@@ -54,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version, or a usage error already printed as one line
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
+        if getattr(args, "env_module", None):
+            from xrl_core.envs import load_env_modules
+
+            load_env_modules(args.env_module)
         return int(args.func(args) or 0)
     except XRLError as exc:
         print(f"error: {_one_line(str(exc))}", file=sys.stderr)
