@@ -20,9 +20,13 @@ def run(capsys, *argv):
 def test_envs_json(capsys):
     code, out, _ = run(capsys, "envs", "--json")
     envs = json.loads(out)
-    assert code == 0 and {e["id"] for e in envs} == {"Acrobot-v1", "LunarLander-v3", "LunarLanderContinuous-v3"}
+    registered = {e["id"] for e in envs if not e["derived"]}
+    assert code == 0 and registered == {"Acrobot-v1", "LunarLander-v3", "LunarLanderContinuous-v3"}
     llc = next(e for e in envs if e["id"] == "LunarLanderContinuous-v3")
     assert len(llc["action_grid"]) == 9
+    # Without ids: the registered envs and the documented derived ones (docs/ENVS.md).
+    derived = {e["id"] for e in envs if e.get("derived")}
+    assert {"CartPole-v1", "MountainCar-v0", "Pendulum-v1", "BipedalWalker-v3"} <= derived
 
 
 def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
@@ -49,7 +53,7 @@ def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
         (lambda r, t: ["collect", "--agent", str(t / "nope.zip"), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "does not exist"),
         (lambda r, t: ["collect", "--agent", str(r.training_dataset), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "not a stable-baselines3 agent"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLanderContinuous-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "trained for another env"),
-        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "CartPole-v1", "--episodes", "1", "--out", str(t / "o.parquet")], "unknown environment id"),
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "NoSuchEnv-v0", "--episodes", "1", "--out", str(t / "o.parquet")], "unknown environment id"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(r.agent_path / "o.parquet")], "cannot write"),
         (lambda r, t: ["info", str(r.agent_path)], "not a readable Parquet file"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.csv")], "ending in .parquet"),

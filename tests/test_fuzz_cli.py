@@ -156,11 +156,13 @@ def cases() -> list[tuple[str, object]]:
 
     # -- names: envs, metrics, estimators, parameters ----------------------------------------------------
     for cmd in ("collect", "rank", "inspect", "explain", "render"):
-        for bad in ["Foo-v0", "", "lunarlander-v3", "LunarLander-v2", "../../etc/passwd"]:
+        for bad in ["Foo-v0", "", "lunarlander-v3", "LunarLander-v2", "../../etc/passwd", "os:CartPole-v1",
+                    "FrozenLake-v1"]:
             argv = list(commands[cmd])
             argv[argv.index("--env") + 1] = bad
             add(f"{cmd}--env={bad!r}", build(argv, target_of.get(cmd)))
-    for bad in ["Foo-v0", "", "CartPole-v1"]:
+    # CartPole-v1 is derived now; an id naming a module, or an env of unsupported spaces, is still refused.
+    for bad in ["Foo-v0", "", "os:CartPole-v1", "CarRacing-v3", "Blackjack-v1"]:
         add(f"train-env={bad!r}", build(["train", bad, "--timesteps", "64", "--out", "{out}/run"], "run"))
         add(f"info--env={bad!r}", build(["info", "--env", bad]))
     bad_metrics = ["vgoal", "", ":", "v_goal:eps=abc", "v_goal:eps=-1", "v_goal:eps=0.1,eps=0.2",

@@ -60,7 +60,11 @@ def test_time_limit_counts_from_episode_start():
     env_id = "Acrobot-v1"
     traj = run_episodes(RandomPolicy(env_id, 2), env_id, seeds=[12])[0]
     assert traj.truncated and traj.length == 500  # a random Acrobot policy does not reach the goal
-    for route in ROUTES.names():
+    probe = make_env(env_id)
+    routes = [name for name, route in ROUTES.items() if route.supports(probe)]
+    probe.close()
+    assert "classic_state" in routes and "acrobot_state" in routes and "mujoco_state" not in routes
+    for route in routes:
         env, _ = restore_state(traj, 490, env_id, route=route)
         for steps in range(1, 11):
             _, _, terminated, truncated, _ = env.step(traj.actions[489 + steps])

@@ -350,11 +350,12 @@ def _walker_ending(last_reward: float) -> str:
     return "fell" if last_reward == -100 else "reached the end"
 
 
-_BALANCE = dict(terminated="fell", truncated="balanced", success_rule="truncated", good=("balanced",), bad=("fell",))
-_WALKER = dict(terminated=_walker_ending, good=("reached the end",), bad=("fell",),
-               story=("a two-legged robot must walk to the end of a rough terrain. It earns points for moving forward,"
-                      " pays a little for motor torque and loses 100 if it falls; 300 points is a successful walk."))
-_UPRIGHT = dict(terminated="fell", bad=("fell",))
+_BALANCE = {"terminated": "fell", "truncated": "balanced", "success_rule": "truncated", "good": ("balanced",),
+            "bad": ("fell",)}
+_WALKER = {"terminated": _walker_ending, "good": ("reached the end",), "bad": ("fell",),
+           "story": ("a two-legged robot must walk to the end of a rough terrain. It earns points for moving forward,"
+                     " pays a little for motor torque and loses 100 if it falls; 300 points is a successful walk.")}
+_UPRIGHT = {"terminated": "fell", "bad": ("fell",)}
 # By Gymnasium's env name (the id without version). A few lines each; anything else gets the defaults.
 OUTCOMES: dict[str, OutcomeDeclaration] = {
     "CartPole": OutcomeDeclaration(**_BALANCE, story=(

@@ -28,7 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from xrl_core.envs import get_env_spec, make_env
-from xrl_core.errors import NondeterministicEnvError, ReplayMismatchError, StepOutOfRangeError
+from xrl_core.errors import (
+    NondeterministicEnvError,
+    ReplayMismatchError,
+    StepOutOfRangeError,
+)
 from xrl_core.registry import Registry
 from xrl_core.trajectory import Trajectory
 

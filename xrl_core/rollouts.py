@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xrl_core.progress import ProgressFn
-from xrl_core.replay import restore_state
+from xrl_core.replay import check_replayable, restore_state
 from xrl_core.trajectory import Trajectory
 
 BATCH = 256
@@ -340,6 +340,7 @@ def run_branches(agent, traj: Trajectory, specs: Sequence[BranchSpec], policies=
     items = list(enumerate(specs))
     if not items:
         return []
+    check_replayable(agent.spec.id)  # before any engine starts: a nondeterministic env is refused by name
     workers = default_workers() if workers is None else max(1, int(workers))
     if choose_engine(agent, specs, engine) == "server":
         raw = _run_server(agent, traj, items, policies, stochastic, seed, progress)

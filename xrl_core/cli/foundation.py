@@ -91,7 +91,11 @@ def _check_out_dir(out: str) -> None:
 
 def cmd_envs(args) -> int:
     from xrl_core.envs import DOCUMENTED_IDS, ENVS, get_env_spec, known_env_ids
-    from xrl_core.errors import MissingDependencyError, UnsupportedEnvError, UnsupportedSpaceError
+    from xrl_core.errors import (
+        MissingDependencyError,
+        UnsupportedEnvError,
+        UnsupportedSpaceError,
+    )
 
     if args.all:
         ids = known_env_ids()
@@ -126,7 +130,7 @@ def cmd_collect(args) -> int:
     from xrl_core.dataset import save_dataset
     from xrl_core.errors import InvalidParameterError
     from xrl_core.io import check_writable
-    from xrl_core.replay import verify_replay
+    from xrl_core.replay import check_replayable, verify_replay
 
     if args.episodes < 1:
         raise InvalidParameterError("--episodes must be at least 1")
@@ -138,6 +142,7 @@ def cmd_collect(args) -> int:
     if not str(args.out).endswith(".parquet"):
         raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
     check_writable(args.out)
+    check_replayable(args.env)  # a dataset xrl could not replay is refused before it is recorded
     agent = load_agent(resolve_agent(args.env, args.agent), args.env, args.algo, trust=args.trust_agent)
     with progress_bar(args.episodes, "collecting", unit="episode") as update:
         ds = collect(agent, args.episodes, seed=args.seed, stochastic=args.stochastic, progress=update)
@@ -193,13 +198,14 @@ def cmd_info(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from xrl_core.envs import get_env_spec
     from xrl_core.errors import InvalidParameterError
+    from xrl_core.replay import check_replayable
     from xrl_core.training import get_preset, train
 
     get_preset(args.preset)
     # Checked before training starts, so a bad value neither wastes a run nor leaves a half-filled --out.
-    get_env_spec(args.env_id)
+    # The env too: train records datasets, which xrl explains by replaying them.
+    check_replayable(args.env_id)
     for flag, value, least, most in (("--timesteps", args.timesteps, 1, MAX_TIMESTEPS),
                                      ("--seed", args.seed, 0, TRAIN_SEED_MAX),
                                      ("--record-every", args.record_every, 1, None),

@@ -117,6 +117,9 @@ def iter_frames_at(env_id: str, path, steps: Iterable[int], scale: float = 1.0) 
     The replay is checked against the path's rewards and ending; a difference raises
     :class:`ReplayMismatchError`.
     """
+    from xrl_core.replay import check_replayable
+
+    check_replayable(env_id)  # an env that does not replay exactly is refused by name, not drawn wrong
     path = as_render_path(path)
     wanted = sorted({path.check_step(int(s)) for s in steps})
     if not wanted:
