@@ -200,7 +200,9 @@ class TabularQ(QEstimator):
         self.low, self.high = low, high
         bins, d = self.params["bins"], obs.shape[1]
         if d * np.log2(max(bins, 2)) >= 62:
-            raise InvalidParameterError(f"{bins} bins over {d} dimensions is too many cells; use fewer bins")
+            most = max(b for b in range(2, max(bins, 2) + 1) if d * np.log2(b) < 62) if d < 62 else 1
+            raise InvalidParameterError(f"{bins} bins over {d} dimensions is too many cells; use fewer bins"
+                                        + (f" (at most {most}: --q-param bins={most})" if most >= 2 else ""))
 
     def cell_ids(self, obs: np.ndarray) -> np.ndarray:
         """The Q-table cell of each observation, shape (N,)."""
