@@ -169,11 +169,33 @@ def get_env_spec(env_id: str) -> EnvSpec:
     return spec
 
 
+def _route_mujoco_warnings(entry_point) -> None:
+    """MuJoCo writes its warnings (a deprecated attribute in Gymnasium's own models) to MUJOCO_LOG.TXT
+    in the working directory; send them to Python's logging instead, once."""
+    global _MUJOCO_WARNINGS_ROUTED
+    if _MUJOCO_WARNINGS_ROUTED or "mujoco" not in str(entry_point):
+        return
+    try:
+        import logging
+
+        import mujoco
+
+        mujoco.set_mju_user_warning(logging.getLogger("xrl.mujoco").info)
+    except Exception:  # noqa: BLE001 - MuJoCo missing or without the hook: its default handler stays
+        pass
+    _MUJOCO_WARNINGS_ROUTED = True
+
+
+_MUJOCO_WARNINGS_ROUTED = False
+
+
 def make_env(env_id: str, render_mode: str | None = None):
     """A fresh Gymnasium env for a supported id (with its standard time limit)."""
     import gymnasium as gym
 
     spec = get_env_spec(env_id)
+    if env_id in gym.registry:
+        _route_mujoco_warnings(gym.registry[env_id].entry_point)
     try:
         return gym.make(spec.id, render_mode=render_mode, **spec.make_kwargs)
     except gym.error.DependencyNotInstalled as exc:
@@ -489,6 +511,7 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         gspec = gym.spec(env_id)
     except gym.error.Error:
         raise UnknownNameError(_unknown_message(env_id)) from None
+    _route_mujoco_warnings(gspec.entry_point)
     try:
         env = gym.make(env_id)
     except gym.error.DependencyNotInstalled as exc:
