@@ -26,7 +26,12 @@ from xrl_core.envs import (
     grid_point_names,
     make_env,
 )
-from xrl_core.errors import NondeterministicEnvError, UnknownNameError, UnsupportedEnvError, UnsupportedSpaceError
+from xrl_core.errors import (
+    NondeterministicEnvError,
+    UnknownNameError,
+    UnsupportedEnvError,
+    UnsupportedSpaceError,
+)
 from xrl_core.replay import ROUTES, probe_routes, restore_state, verify_replay
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -227,7 +232,7 @@ def test_env_module_makes_a_custom_env_work(env_module, capsys):
     assert env_module in os.environ[ENV_MODULES_VAR].split(",")
     # Worker processes see the module through the environment and derive the same spec.
     script = f"from xrl_core.envs import get_env_spec; print(get_env_spec({env_id!r}).state_route)"
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "classic_state", r.stderr[-500:]
     code, _, err = run(capsys, "envs", env_id, "--env-module", "no_such_env_module_here")
     one_line_error(code, err, "no_such_env_module_here", "PYTHONPATH")
@@ -236,7 +241,7 @@ def test_env_module_makes_a_custom_env_work(env_module, capsys):
 def test_a_plugin_that_registers_with_gymnasium_works_the_same(env_module):
     env = {**os.environ, "XRL_PLUGINS": env_module}
     r = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "envs", f"{env_module}/MyCartPole-v0", "--json"],
-                       env=env, capture_output=True, text=True, timeout=120, cwd=ROOT)
+                       env=env, capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
     assert r.returncode == 0, r.stderr[-500:]
     row = json.loads(r.stdout)[0]
     assert row["derived"] and row["state_route"] == "classic_state" and row["max_episode_steps"] == 100

@@ -181,7 +181,7 @@ def _route_mujoco_warnings(entry_point) -> None:
         import mujoco
 
         mujoco.set_mju_user_warning(logging.getLogger("xrl.mujoco").info)
-    except Exception:  # noqa: BLE001 - MuJoCo missing or without the hook: its default handler stays
+    except Exception:  # noqa: BLE001, S110 - MuJoCo missing or without the hook: its default handler stays
         pass
     _MUJOCO_WARNINGS_ROUTED = True
 
@@ -387,7 +387,8 @@ OUTCOMES: dict[str, OutcomeDeclaration] = {
         "goal reached", success_rule="terminated", shorter_is_better=True, good=("goal reached",), story=(
             "an underpowered car in a valley must rock back and forth to reach the flag on the right hill."
             " Every step costs one point, so reaching the flag sooner is better.")),
-    "MountainCarContinuous": OutcomeDeclaration("goal reached", success_rule="terminated", good=("goal reached",), story=(
+    "MountainCarContinuous": OutcomeDeclaration(
+        "goal reached", success_rule="terminated", good=("goal reached",), story=(
         "an underpowered car in a valley must rock back and forth to reach the flag on the right hill, with a"
         " throttle in [-1, 1]. Reaching the flag earns 100 points; every push costs a little fuel.")),
     # Pendulum never terminates and Gymnasium declares no threshold: -200 over its 200 steps is xrl's own
@@ -516,7 +517,7 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         env = gym.make(env_id)
     except gym.error.DependencyNotInstalled as exc:
         raise _missing_dependency(env_id, exc) from None
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any failure of the env's own constructor is one line
         raise UnsupportedEnvError(f"gym.make({env_id!r}) failed ({type(exc).__name__}: {str(exc)[:200]})") from None
     try:
         obs_space, act_space = env.observation_space, env.action_space
@@ -535,7 +536,7 @@ def derive_env_spec(env_id: str) -> EnvSpec:
     limit = int(gspec.max_episode_steps)
     kind = (f"{len(names)} grid points over {act_space.shape[0]} continuous dimension(s)" if continuous
             else f"{len(names)} discrete actions")
-    success = {"return_at_least": f"success at a return of {_format_number(threshold) if threshold is not None else ''}",
+    success = {"return_at_least": f"success at a return of {_format_number(threshold or 0.0)}",
                "terminated": "success: the env ends the episode", "truncated": "success: surviving to the limit"}[rule]
     spec = EnvSpec(
         id=env_id, action_kind="continuous" if continuous else "discrete", action_names=names,
@@ -550,10 +551,18 @@ def derive_env_spec(env_id: str) -> EnvSpec:
     )
     _DERIVED[env_id] = spec  # provisional: the probe below makes its envs through get_env_spec
     if spec.replay_exact:
+        from xrl_core.errors import XRLError
         from xrl_core.replay import probe_routes
 
         try:
             route, exact = probe_routes(env_id)
+        except XRLError:
+            _DERIVED.pop(env_id, None)
+            raise
+        except Exception as exc:  # noqa: BLE001 - the env's own code failed while it was stepped with random actions
+            _DERIVED.pop(env_id, None)
+            raise UnsupportedEnvError(f"{env_id} failed while xrl probed it with seeded random actions"
+                                      f" ({type(exc).__name__}: {str(exc)[:200]})") from None
         except BaseException:
             _DERIVED.pop(env_id, None)
             raise
@@ -582,8 +591,9 @@ def load_env_modules(names=()) -> list[str]:
         except ModuleNotFoundError as exc:
             raise PluginError(f"env module {name!r} (--env-module or {ENV_MODULES_VAR}) cannot be imported: {exc};"
                               " install it or put its folder on PYTHONPATH") from None
-        except Exception as exc:
-            raise PluginError(f"env module {name!r} failed while it was imported ({type(exc).__name__}: {exc})") from None
+        except Exception as exc:  # noqa: BLE001 - whatever the user's module raises is one line
+            raise PluginError(f"env module {name!r} failed while it was imported"
+                              f" ({type(exc).__name__}: {exc})") from None
     return wanted
 
 

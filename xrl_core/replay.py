@@ -245,7 +245,7 @@ class ClassicStateRoute(_RecordedStateRoute):
 def _mujoco_env_class():
     try:
         from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
-    except Exception:  # MuJoCo not installed: no env is a MuJoCo env
+    except Exception:  # noqa: BLE001 - MuJoCo not installed: no env is a MuJoCo env
         return None
     return MujocoEnv
 
@@ -355,7 +355,7 @@ def _continues_exactly(route, env_id: str, traj: Trajectory, t: int) -> bool:
     """Restore step ``t`` by ``route`` and step on: the same observations and rewards as recorded, bit for bit."""
     try:
         env, obs = route.restore(env_id, traj, t)
-    except Exception:
+    except Exception:  # noqa: BLE001 - a route that cannot restore this env is not exact for it
         return False
     try:
         if not np.array_equal(np.asarray(obs, np.float32), traj.observations[t]):
@@ -365,7 +365,7 @@ def _continues_exactly(route, env_id: str, traj: Trajectory, t: int) -> bool:
             if not np.array_equal(np.asarray(obs, np.float32), traj.observations[i + 1]) or reward != traj.rewards[i]:
                 return False
         return True
-    except Exception:
+    except Exception:  # noqa: BLE001 - nor one whose restored env fails to step on
         return False
     finally:
         env.close()
