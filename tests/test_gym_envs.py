@@ -150,6 +150,11 @@ def test_unknown_ids_stay_one_line(capsys):
         get_env_spec("json:CartPole-v1")
 
 
+def test_a_derived_env_names_what_to_pass_instead_of_bundled_assets(capsys):
+    code, _, err = run(capsys, "rank", "--env", "CartPole-v1")
+    one_line_error(code, err, "CartPole-v1 has no bundled agent", "--agent ZIP", "xrl train CartPole-v1")
+
+
 def test_xrl_envs_all_lists_every_gymnasium_id(capsys):
     code, out, _ = run(capsys, "envs", "--all", "--json")
     rows = {r["id"]: r for r in json.loads(out)}

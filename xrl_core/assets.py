@@ -50,7 +50,12 @@ class BundledAssets:
 
 
 def bundled(env_id: str) -> BundledAssets:
-    get_env_spec(env_id)
+    if get_env_spec(env_id).derived:
+        from xrl_core.envs import ENVS
+
+        raise AssetNotFoundError(
+            f"{env_id} has no bundled agent or datasets (only {', '.join(ENVS.names())} do); pass --agent ZIP and"
+            f" --dataset FILE, e.g. from `xrl train {env_id} --timesteps 50000 --out runs/mine`")
     return BundledAssets(env_id, assets_root() / env_id)
 
 
