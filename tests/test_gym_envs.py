@@ -100,6 +100,7 @@ def test_a_derived_spec_reads_the_env(env_id):
         assert spec.success_threshold == expected
     assert get_env_spec(env_id) is spec  # cached
     assert spec.to_dict()["derived"] is True
+    assert spec.observation_dim == env.observation_space.shape[0]
 
 
 def test_declared_outcomes():
@@ -213,6 +214,8 @@ ENV_MODULE = textwrap.dedent('''
 
     gym.register("{name}/MyCartPole-v0", entry_point=CartPoleEnv, max_episode_steps=100)
     gym.register("{name}/NoisyCartPole-v0", entry_point=NoisyCartPole, max_episode_steps=100)
+    gym.register("{name}/ShortWalker-v0", entry_point="gymnasium.envs.box2d.bipedal_walker:BipedalWalker",
+                 max_episode_steps=40)
 ''')
 
 
@@ -241,6 +244,36 @@ def test_env_module_makes_a_custom_env_work(env_module, capsys):
     assert r.returncode == 0 and r.stdout.strip() == "classic_state", r.stderr[-500:]
     code, _, err = run(capsys, "envs", env_id, "--env-module", "no_such_env_module_here")
     one_line_error(code, err, "no_such_env_module_here", "PYTHONPATH")
+
+
+class StandStill:
+    """A policy that never moves: enough to branch a custom env without training an agent."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+    def act(self, obs, deterministic=True, rng=None, noise=None):
+        return np.zeros((len(obs), self.spec.action_grid.shape[1]), np.float32)
+
+
+def test_worker_processes_import_the_env_module(env_module):
+    """The fork server's walker is a separate process: it must import the user's module too."""
+    from xrl_core.envs import load_env_modules
+    from xrl_core.rollouts import BranchSpec, choose_engine, run_branches
+
+    load_env_modules([env_module])
+    env_id = f"{env_module}/ShortWalker-v0"
+    spec = get_env_spec(env_id)
+    assert spec.state_route == "replay" and spec.max_episode_steps == 40
+    traj = run_episodes(StandStill(spec), env_id, seeds=[3])[0]
+    agent = StandStill(spec)
+    specs = [BranchSpec(step=s, forced=((s, k),)) for s in (5, 20) for k in (0, 80)]
+    assert choose_engine(agent, specs, "server") == "server"
+    served = run_branches(agent, traj, specs, engine="server")
+    inline = run_branches(agent, traj, specs, engine="inline")
+    for a, b in zip(served, inline):
+        assert np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
+        assert a.truncated and len(a.rewards) == 40 - a.spec.step
 
 
 def test_a_plugin_that_registers_with_gymnasium_works_the_same(env_module):

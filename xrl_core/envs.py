@@ -75,6 +75,7 @@ class EnvSpec:
     action_effect: Callable | None = field(default=None, repr=False, compare=False)
     # True for a spec derived from Gymnasium's registry by get_env_spec (no register_env call).
     derived: bool = False
+    observation_dim: int | None = None  # the length of the flat Box observation (derived specs; None: not declared)
     # False when two replays of one seed and one action sequence gave different observations
     # (found by the derivation's probe): branches and rendering cannot restore its states.
     replay_exact: bool = True
@@ -139,6 +140,7 @@ class EnvSpec:
             "state_route": self.state_route,
             "description": self.description,
             "derived": self.derived,
+            "observation_dim": self.observation_dim,
             "replay_exact": self.replay_exact,
         }
         if self.action_grid is not None:
@@ -547,7 +549,7 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         story=decl.story or (f"an agent acts in the {gspec.name} environment; an episode ends when the env ends it or"
                              f" after {limit} steps."),
         outcome_colors={**{o: GOOD for o in decl.good}, **{o: BAD for o in decl.bad}}, derived=True,
-        replay_exact=not gspec.nondeterministic,
+        observation_dim=int(obs_space.shape[0]), replay_exact=not gspec.nondeterministic,
     )
     _DERIVED[env_id] = spec  # provisional: the probe below makes its envs through get_env_spec
     if spec.replay_exact:

@@ -23,8 +23,9 @@ def make_branch_env(env_id: str):
     import gymnasium as gym
     from gymnasium.wrappers import TimeLimit
 
-    from xrl_core.envs import get_env_spec, make_env
+    from xrl_core.envs import ENVS, load_env_modules, make_env
 
+    load_env_modules()  # the user's env modules (--env-module), passed down through XRL_ENV_MODULES
     try:
         spec = gym.spec(env_id)
         module_name, _, attr = str(spec.entry_point).partition(":")
@@ -36,7 +37,9 @@ def make_branch_env(env_id: str):
         loader_spec = importlib.util.spec_from_file_location(f"_xrl_branch_{rest[-1]}", path)
         module = importlib.util.module_from_spec(loader_spec)
         loader_spec.loader.exec_module(module)
-        env = getattr(module, attr)(**{**spec.kwargs, **get_env_spec(env_id).make_kwargs})
+        # A derived spec adds no kwargs; deriving it here would only cost the walker a probe.
+        extra = ENVS[env_id].make_kwargs if env_id in ENVS else {}
+        env = getattr(module, attr)(**{**spec.kwargs, **extra})
         return TimeLimit(env, spec.max_episode_steps) if spec.max_episode_steps else env
     except Exception:
         return make_env(env_id)
