@@ -214,6 +214,27 @@ ENV_MODULE = textwrap.dedent('''
 
     gym.register("{name}/MyCartPole-v0", entry_point=CartPoleEnv, max_episode_steps=100)
     gym.register("{name}/NoisyCartPole-v0", entry_point=NoisyCartPole, max_episode_steps=100)
+    class _Idle(gym.Env):
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return self.observation_space.sample(), {}
+
+        def step(self, action):
+            return self.observation_space.sample(), 0.0, False, False, {}
+
+
+    class DictObservations(_Idle):
+        observation_space = gym.spaces.Dict({"pos": gym.spaces.Box(-1, 1, (2,))})
+        action_space = gym.spaces.Discrete(2)
+
+
+    class MultiDiscreteActions(_Idle):
+        observation_space = gym.spaces.Box(-1, 1, (3,))
+        action_space = gym.spaces.MultiDiscrete([2, 3])
+
+
+    gym.register("{name}/DictObs-v0", entry_point=DictObservations, max_episode_steps=10)
+    gym.register("{name}/MultiDiscrete-v0", entry_point=MultiDiscreteActions, max_episode_steps=10)
     gym.register("{name}/ShortWalker-v0", entry_point="gymnasium.envs.box2d.bipedal_walker:BipedalWalker",
                  max_episode_steps=40)
 ''')
@@ -244,6 +265,12 @@ def test_env_module_makes_a_custom_env_work(env_module, capsys):
     assert r.returncode == 0 and r.stdout.strip() == "classic_state", r.stderr[-500:]
     code, _, err = run(capsys, "envs", env_id, "--env-module", "no_such_env_module_here")
     one_line_error(code, err, "no_such_env_module_here", "PYTHONPATH")
+
+
+@pytest.mark.parametrize("which, space", [("DictObs-v0", "observes Dict("), ("MultiDiscrete-v0", "acts in MultiDiscrete(")])
+def test_a_custom_env_of_unsupported_spaces_is_one_line(env_module, which, space, capsys):
+    code, _, err = run(capsys, "envs", f"{env_module}/{which}", "--env-module", env_module)
+    one_line_error(code, err, f"{env_module}/{which}", space, "flat Box observations", "Discrete or one-dimensional Box")
 
 
 class StandStill:
