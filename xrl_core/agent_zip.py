@@ -8,8 +8,8 @@ can call any importable function, so a hostile file runs code the moment it is r
   globals: gymnasium spaces, numpy arrays, dtypes, scalars and random generators, torch activation
   and optimizer classes, SB3 policy and buffer classes and plain containers; anything else is
   refused with :class:`UntrustedAgentError` naming the class;
-- schedules (``lr_schedule``, ``clip_range``, ...) are never unpickled: they only matter for
-  further training and are replaced by constants;
+- schedules (``lr_schedule``, ``clip_range``, ...) and SAC/TD3's ``action_noise`` are never
+  unpickled: they only matter for further training and are replaced by constants;
 - weights are read with ``torch.load(weights_only=True)``, which itself refuses arbitrary objects.
 
 :func:`decode_data` gives every pickled entry, decoded; ``load_agent`` passes them to SB3's
@@ -38,8 +38,10 @@ TRUST_HINT = ("if you trust this file (you made it, or got it from someone you t
 # A zip entry that inflates beyond this is refused before it is read (a zip bomb, not an agent).
 MAX_ENTRY_BYTES = 256 * 1024 * 1024
 
-# Entries that SB3 pickles as functions or schedule objects; xrl never trains, so constants do.
-SCHEDULE_KEYS = ("learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule")
+# Entries that SB3 pickles as functions, schedule objects or (TD3, SAC) an exploration noise object;
+# they only matter for training, which xrl never does, so constants stand in and they are never unpickled.
+SCHEDULE_KEYS = ("learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule",
+                 "action_noise")
 
 
 def _constant_zero(_progress: float) -> float:
@@ -47,7 +49,7 @@ def _constant_zero(_progress: float) -> float:
 
 
 SCHEDULE_CONSTANTS = {"learning_rate": 0.0, "lr_schedule": _constant_zero, "clip_range": _constant_zero,
-                      "clip_range_vf": None, "exploration_schedule": _constant_zero}
+                      "clip_range_vf": None, "exploration_schedule": _constant_zero, "action_noise": None}
 
 # No bytes, bytearray or range: called with a huge int they would allocate (or, listed, iterate) without end.
 _PLAIN = {

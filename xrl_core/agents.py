@@ -1,12 +1,17 @@
 """Loading stable-baselines3 agents and batched access to what the metrics need.
 
-An :class:`Agent` wraps an SB3 model for one env and answers, for a batch of observations:
-actions (deterministic or sampled with a numpy ``Generator``), ``V(o)``, ``pi(.|o)`` over the env's
-action set or action grid, and, for DQN, its Q-values.
+An :class:`Agent` wraps an SB3 model (PPO, A2C, DQN, SAC or TD3) for one env and answers, for a
+batch of observations: actions (deterministic or sampled with given noise), ``V(o)``, ``pi(.|o)``
+over the env's action set or action grid, and, for DQN, SAC and TD3, their own Q-values. What each
+of these is for each kind of agent is in :mod:`xrl_core.agent_kinds`.
+
+:func:`load_agent` takes a model zip or an RL Zoo run folder (:mod:`xrl_core.zoo`), whose
+``vecnormalize.pkl`` then normalizes the observations inside the Agent.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -15,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from xrl_core.agent_kinds import AgentKind, make_kind
 from xrl_core.agent_zip import (
     _constant_zero,
     check_weights,
@@ -26,9 +32,10 @@ from xrl_core.envs import EnvSpec, get_env_spec, make_env
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 from xrl_core.io import file_sha256
 from xrl_core.registry import Registry
+from xrl_core.vecnormalize import ObsNormalizer
 
 ALGORITHMS: Registry[str] = Registry("algorithm")
-for _name in ("PPO", "A2C", "DQN"):
+for _name in ("PPO", "A2C", "DQN", "SAC", "TD3"):
     ALGORITHMS.register(_name, _name)
 
 
@@ -43,16 +50,29 @@ class Policy(Protocol):
 CUSTOM_OBJECTS = {"learning_rate": 0.0, "lr_schedule": _constant_zero, "clip_range": _constant_zero, "clip_range_vf": None}
 
 
+# The policy class's module names the algorithm; the hyperparameters only one algorithm stores
+# tell it when the module is not readable (a hand-edited or foreign zip).
+POLICY_MODULES = {"stable_baselines3.dqn.policies": "DQN", "stable_baselines3.sac.policies": "SAC",
+                  "stable_baselines3.td3.policies": "TD3"}
+
+
 def detect_algorithm(data: dict) -> str:
-    """PPO, A2C or DQN, from the hyperparameters a zip stores."""
-    policy = json.dumps(data.get("policy_class", ""))
-    if "dqn" in policy.lower() or "exploration_final_eps" in data:
+    """PPO, A2C, DQN, SAC or TD3, from the hyperparameters a zip stores."""
+    policy = data.get("policy_class")
+    module = policy.get("__module__") if isinstance(policy, dict) else None
+    if module in POLICY_MODULES:
+        return POLICY_MODULES[module]
+    if "dqn" in json.dumps(policy or "").lower() or "exploration_final_eps" in data:
         return "DQN"
+    if "target_entropy" in data or "ent_coef_optimizer" in data:
+        return "SAC"
+    if "policy_delay" in data or "target_policy_noise" in data:
+        return "TD3"
     if "clip_range" in data or "n_epochs" in data:
         return "PPO"
     if "gae_lambda" in data:
         return "A2C"
-    raise AgentLoadError("cannot tell the algorithm of this agent; pass it explicitly (--algo PPO|A2C|DQN)")
+    raise AgentLoadError("cannot tell the algorithm of this agent; pass it explicitly (--algo PPO|A2C|DQN|SAC|TD3)")
 
 
 def _space_summary(space) -> str:
@@ -144,13 +164,23 @@ def _restricted_objects(path: Path, data: dict) -> dict:
 
 @dataclass
 class Agent:
-    """An SB3 model bound to one supported env."""
+    """An SB3 model bound to one supported env, with its observation normalization if it has one.
+
+    How it acts and what V, pi and Q are is one :class:`~xrl_core.agent_kinds.AgentKind`, picked at
+    construction from the algorithm and the action space. ``normalizer`` (an RL Zoo folder's
+    ``vecnormalize.pkl``) is applied to every observation before the policy and the critic see it;
+    callers always pass raw observations.
+    """
 
     model: object
     spec: EnvSpec
     algorithm: str
     path: Path | None = None
     sha256: str | None = None
+    normalizer: ObsNormalizer | None = None
+
+    def __post_init__(self) -> None:
+        self.kind: AgentKind = make_kind(self.model, self.spec, self.algorithm)
 
     @property
     def env_id(self) -> str:
@@ -158,24 +188,29 @@ class Agent:
 
     @property
     def has_critic(self) -> bool:
-        return self.algorithm in ("PPO", "A2C")
+        """A state-value critic of its own (PPO, A2C); the others' V is read off their Q."""
+        return not self.kind.has_q
+
+    @property
+    def has_q(self) -> bool:
+        """Its own Q(o, a) (DQN, SAC, TD3), which the ``native`` Q-estimator reads."""
+        return self.kind.has_q
 
     def __repr__(self) -> str:
-        return f"Agent({self.algorithm}, env={self.env_id!r}, path={str(self.path)!r})"
+        norm = ", normalized observations" if self.normalizer is not None else ""
+        return f"Agent({self.algorithm}, env={self.env_id!r}, path={str(self.path)!r}{norm})"
 
-    # -- torch helpers -------------------------------------------------------------------------
     def _obs_tensor(self, obs: np.ndarray):
         import torch
 
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim == 1:
             obs = obs[None]
-        if not obs.flags.writeable:  # a read-only view (e.g. of a dataset): torch wants memory it may write
+        if self.normalizer is not None:
+            obs = self.normalizer(obs)
+        elif not obs.flags.writeable:  # a read-only view (e.g. of a dataset): torch wants memory it may write
             obs = obs.copy()
         return torch.as_tensor(obs, device=self.model.policy.device)
-
-    def _distribution(self, obs_t):
-        return self.model.policy.get_distribution(obs_t)
 
     # -- public batched API --------------------------------------------------------------------
     def act(
@@ -185,111 +220,73 @@ class Agent:
         rng: np.random.Generator | None = None,
         noise: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Env actions for a batch: (N,) ints for discrete envs, (N, dim) float32 (clipped) for continuous.
+        """Env actions for a batch: (N,) ints for discrete envs, (N, dim) float32 (in bounds) for continuous.
 
         Sampling uses ``noise`` if given (uniforms of shape (N,) for discrete actions, standard
         normals of shape (N, dim) for continuous ones), else draws it from ``rng``. Passing noise
-        drawn per episode makes a sampled episode independent of what else is in the batch.
+        drawn per episode makes a sampled episode independent of what else is in the batch. A TD3
+        agent's policy is deterministic: it ignores ``deterministic=False`` as SB3 does.
         """
         import torch
 
         with torch.no_grad():
-            obs_t = self._obs_tensor(obs)
-            if self.algorithm == "DQN":
-                q = self.model.q_net(obs_t).cpu().numpy()
-                actions = q.argmax(axis=1)
-                if not deterministic:
-                    # epsilon-greedy with the agent's final exploration rate; one uniform per row
-                    # decides both whether to explore and which action to take.
-                    if noise is None:
-                        noise = (rng or np.random.default_rng()).random(len(actions))
-                    u = np.asarray(noise, dtype=np.float64)
-                    eps = float(getattr(self.model, "exploration_final_eps", 0.05))
-                    random_action = np.minimum((u / max(eps, 1e-12) * q.shape[1]).astype(np.int64), q.shape[1] - 1)
-                    actions = np.where(u < eps, random_action, actions)
-                return actions.astype(np.int64)
-            dist = self._distribution(obs_t)
-            if self.spec.is_continuous:
-                mean = dist.distribution.mean.cpu().numpy()
-                if deterministic:
-                    actions = mean
-                else:
-                    std = dist.distribution.stddev.cpu().numpy()
-                    if noise is None:
-                        noise = (rng or np.random.default_rng()).standard_normal(mean.shape)
-                    actions = mean + std * np.asarray(noise).reshape(mean.shape)
-                low, high = self.model.action_space.low, self.model.action_space.high
-                return np.clip(actions, low, high).astype(np.float32)
-            probs = dist.distribution.probs.cpu().numpy().astype(np.float64)
-            if deterministic:
-                return probs.argmax(axis=1).astype(np.int64)
-            if noise is None:
-                noise = (rng or np.random.default_rng()).random(len(probs))
-            u = np.asarray(noise, dtype=np.float64).reshape(-1, 1)
-            cum = np.cumsum(probs / probs.sum(axis=1, keepdims=True), axis=1)
-            return np.minimum((u > cum).sum(axis=1), probs.shape[1] - 1).astype(np.int64)
+            return self.kind.act(self._obs_tensor(obs), deterministic, rng, noise)
 
     def values(self, obs: np.ndarray) -> np.ndarray:
-        """V(o) for a batch, shape (N,). For DQN, V(o) = max_a Q(o, a)."""
+        """V(o) for a batch, shape (N,): the critic; max_a Q for a DQN; max over the grid of Q for SAC, TD3."""
         import torch
 
         with torch.no_grad():
-            obs_t = self._obs_tensor(obs)
-            if self.algorithm == "DQN":
-                return self.model.q_net(obs_t).max(dim=1).values.cpu().numpy().astype(np.float64)
-            return self.model.policy.predict_values(obs_t).flatten().cpu().numpy().astype(np.float64)
+            return self.kind.values(self._obs_tensor(obs))
 
     def action_probs(self, obs: np.ndarray) -> np.ndarray:
         """pi(.|o) over the env's actions, or over the action grid (density at grid points, normalized).
 
-        Shape (N, K). A DQN's greedy policy gives one-hot rows.
+        Shape (N, K). A DQN's greedy policy and TD3's deterministic one give one-hot rows.
         """
         import torch
 
         with torch.no_grad():
-            obs_t = self._obs_tensor(obs)
-            n = obs_t.shape[0]
-            if self.algorithm == "DQN":
-                q = self.model.q_net(obs_t).cpu().numpy()
-                out = np.zeros_like(q, dtype=np.float64)
-                out[np.arange(n), q.argmax(axis=1)] = 1.0
-                return out
-            dist = self._distribution(obs_t)
-            if not self.spec.is_continuous:
-                return dist.distribution.probs.cpu().numpy().astype(np.float64)
-            grid = torch.as_tensor(self.spec.action_grid, device=obs_t.device)
-            logps = []
-            for k in range(grid.shape[0]):
-                a = grid[k].expand(n, -1)
-                logps.append(dist.log_prob(a).cpu().numpy().astype(np.float64))
-            logp = np.stack(logps, axis=1)
-            logp -= logp.max(axis=1, keepdims=True)
-            p = np.exp(logp)
-            return p / p.sum(axis=1, keepdims=True)
+            return self.kind.action_probs(self._obs_tensor(obs))
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """A DQN's own Q(o, .), shape (N, K)."""
+        """The agent's own Q(o, .) over the actions or grid points, shape (N, K) (DQN, SAC, TD3)."""
         import torch
 
-        if self.algorithm != "DQN":
-            raise UnsupportedSpaceError(
-                f"the {self.algorithm} agent has no Q-network; use the 'tabular' or 'lookahead' Q-estimator"
-            )
         with torch.no_grad():
-            return self.model.q_net(self._obs_tensor(obs)).cpu().numpy().astype(np.float64)
+            return self.kind.q_values(self._obs_tensor(obs))
 
 
 def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = None, trust: bool = False) -> Agent:
-    """Load an SB3 zip for ``env_id``; the algorithm is read from the file unless given.
+    """Load an SB3 zip, or an RL Zoo run folder, for ``env_id``; the algorithm is read from the file unless given.
 
     By default nothing in the file is executed: pickled entries go through the allow-list of
     :mod:`xrl_core.agent_zip` and a file that needs more is refused (:class:`UntrustedAgentError`).
-    ``trust=True`` runs SB3's own loader, which unpickles whatever the file holds.
+    ``trust=True`` runs SB3's own loader, which unpickles whatever the file holds. A folder (or a
+    zip inside an RL Zoo run folder) is read by :func:`xrl_core.zoo.read_zoo_folder`: its model,
+    its ``config.yml`` and its ``vecnormalize.pkl`` (read by the same rules).
     """
-    import stable_baselines3 as sb3
+    from xrl_core import zoo
 
     spec = get_env_spec(env_id)
     path = Path(path)
+    run = zoo.read_zoo_folder(path, env_id) if path.is_dir() or zoo.is_zoo_model(path, env_id) else None
+    if run is not None:
+        path = run.model
+        algorithm = algorithm or run.algorithm
+    model, algo = _load_model(path, spec, algorithm, trust)
+    normalizer = zoo.load_normalizer(run, model.observation_space.shape, trust=trust) if run else None
+    sha256 = file_sha256(path)
+    if normalizer is not None:  # the outputs depend on both files: caches keyed by the agent see both
+        sha256 = hashlib.sha256(f"{sha256}+vecnormalize:{normalizer.sha256}".encode()).hexdigest()
+    return Agent(model=model, spec=spec, algorithm=algo, path=path, sha256=sha256,
+                 normalizer=normalizer)
+
+
+def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
+    import stable_baselines3 as sb3
+
+    env_id = spec.id
     data = read_zip_data(path)
     algo = ALGORITHMS[algorithm.upper()] if algorithm else detect_algorithm(data)
     cls = getattr(sb3, algo)
@@ -312,4 +309,4 @@ def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = Non
         check_spaces(model.observation_space, model.action_space, env, env_id)
     finally:
         env.close()
-    return Agent(model=model, spec=spec, algorithm=algo, path=path, sha256=file_sha256(path))
+    return model, algo

@@ -87,15 +87,16 @@ def q_estimator_declarations() -> list[dict]:
 def runnable_q_estimators(algorithm: str, total_steps: int) -> dict[str, str | None]:
     """Per registered Q-estimator, why it cannot run on this agent and dataset (None: it can).
 
-    ``native`` reads a DQN's own Q-network; ``lookahead`` branches every action at every step, so it
+    ``native`` reads the agent's own Q (DQN, SAC, TD3); ``lookahead`` branches every action at every step, so it
     is refused above :data:`LOOKAHEAD_STEP_LIMIT` steps (as :func:`make_scorer` refuses it)."""
+    from xrl_core.agent_kinds import q_network_algorithms
     from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
     why: dict[str, str | None] = {}
     for name in Q_ESTIMATORS.names():
         reason = None
-        if name == "native" and algorithm.upper() != "DQN":
-            reason = f"needs a DQN's Q-network; this agent is {algorithm}"
+        if name == "native" and algorithm.upper() not in q_network_algorithms():
+            reason = f"needs a {', '.join(q_network_algorithms())} agent's own Q-network; this agent is {algorithm}"
         elif name == "lookahead" and total_steps > LOOKAHEAD_STEP_LIMIT:
             reason = f"takes minutes on {total_steps:,} steps (limit {LOOKAHEAD_STEP_LIMIT:,})"
         why[name] = reason

@@ -47,7 +47,7 @@ def checkpoint_agent(agent: Agent, store: CheckpointStore, ckpt_id: int) -> Agen
     model = copy.copy(agent.model)  # shares the spaces; only the acting weights differ
     model.policy = policy
     return Agent(model=model, spec=agent.spec, algorithm=agent.algorithm, path=store.path,
-                 sha256=store.sha256(ckpt_id))
+                 sha256=store.sha256(ckpt_id), normalizer=agent.normalizer)
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 - ``tabular`` (the paper's): a Q-table over binned observations filled from the critic;
 - ``lookahead``: exact one-step branching from the real state of every step;
-- ``native``: a DQN's own Q-network.
+- ``native``: the agent's own Q (DQN's Q-network, SAC's and TD3's critics at the grid points).
 
 An estimator is made with :func:`make_q_estimator`, fitted once with the agent and the dataset's
 agent outputs, then asked for ``q_trajectory(traj, v_t)``. Its resolved parameters, gamma and what
@@ -242,17 +242,24 @@ class TabularQ(QEstimator):
 # -- native -----------------------------------------------------------------------------------
 @register_q_estimator
 class NativeQ(QEstimator):
-    """The agent's own Q-network (DQN). gamma is used only by the ``bellman`` term."""
+    """The agent's own Q: a DQN's Q-network, SAC's or TD3's critics at the grid points.
+
+    gamma is used only by the ``bellman`` term. SAC's Q is the minimum over its twin critics, TD3's its first critic: the Q each actor is
+    trained to maximize (see :mod:`xrl_core.agent_kinds`).
+    """
 
     name = "native"
     PARAMS = (GAMMA_PARAM,)
 
     def fit(self, agent, dataset=None, outputs: AgentOutputs | None = None) -> "NativeQ":
+        from xrl_core.agent_kinds import q_network_algorithms
+
         algo = getattr(agent, "algorithm", None)
-        if algo != "DQN":
+        has_q = getattr(agent, "has_q", None)
+        if not (has_q if isinstance(has_q, bool) else algo in q_network_algorithms()):
             raise UnsupportedSpaceError(
-                f"the 'native' Q-estimator reads a DQN's Q-network, but this agent is {algo or 'not a DQN'};"
-                " use --q-estimator tabular or lookahead"
+                f"the 'native' Q-estimator reads the agent's own Q-network ({', '.join(q_network_algorithms())}),"
+                f" but this agent is {algo or 'none of these'}; use --q-estimator tabular or lookahead"
             )
         return super().fit(agent)
 

@@ -1,0 +1,197 @@
+"""RL Zoo run folders: which model zip, which ``vecnormalize.pkl`` and what ``config.yml`` says.
+
+rl_zoo3's ``train.py`` writes one folder per run, ``logs/<algo>/<env>_<n>/``::
+
+    <env>.zip                  the final model (what rl_zoo3's enjoy loads by default)
+    best_model.zip             the best by evaluation (enjoy --load-best), if evaluation ran
+    rl_model_<steps>_steps.zip checkpoints (enjoy --load-checkpoint), if saved
+    <env>/config.yml           the hyperparameters (normalize, env_wrapper, frame_stack, ...)
+    <env>/vecnormalize.pkl     the observation statistics, when normalize is set
+
+:func:`read_zoo_folder` picks the model the same way (the final model, else the best, else the
+newest checkpoint), reads ``config.yml`` with ``yaml.safe_load`` rules (plus RL Zoo's one
+non-safe tag, an ``OrderedDict`` of pairs, built as a plain dict; nothing is imported and no
+string is evaluated), and reads ``vecnormalize.pkl`` through :mod:`xrl_core.vecnormalize` when the
+config normalizes (or, without a config, when the file is there). A zip given directly that sits
+in such a folder gets the folder's normalization too, so it is never silently fed raw observations.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
+from xrl_core.vecnormalize import ObsNormalizer, read_vecnormalize
+
+MAX_CONFIG_BYTES = 1024 * 1024
+ORDERED_DICT_TAG = "tag:yaml.org,2002:python/object/apply:collections.OrderedDict"
+
+
+@dataclass(frozen=True)
+class ZooRun:
+    """What one RL Zoo run folder holds, as xrl uses it."""
+
+    folder: Path
+    model: Path
+    env_id: str | None  # the env the run was trained on, from its layout
+    algorithm: str | None  # from the folder above the run (logs/<algo>/), upper-case, if it is one
+    config: dict = field(default_factory=dict, repr=False)
+    vecnormalize: Path | None = None
+    normalize: bool = False
+
+
+def _safe_loader():
+    import yaml
+
+    class ZooConfigLoader(yaml.SafeLoader):
+        """SafeLoader that also reads RL Zoo's ``!!python/object/apply:collections.OrderedDict``."""
+
+    def ordered_dict(loader, node):
+        pairs = loader.construct_sequence(node.value[0], deep=True) if isinstance(node, yaml.SequenceNode) \
+            and node.value else []
+        out = {}
+        for pair in pairs:
+            if not (isinstance(pair, list) and len(pair) == 2):
+                raise yaml.constructor.ConstructorError(None, None, "an OrderedDict entry is not a [key, value] pair",
+                                                        node.start_mark)
+            out[pair[0]] = pair[1]
+        return out
+
+    ZooConfigLoader.add_constructor(ORDERED_DICT_TAG, ordered_dict)
+    return ZooConfigLoader
+
+
+def read_config(path: str | os.PathLike) -> dict:
+    """An RL Zoo ``config.yml`` (or ``args.yml``) as a dict, safely; one clear error if it is not one."""
+    import yaml
+
+    path = Path(path)
+    if path.stat().st_size > MAX_CONFIG_BYTES:
+        raise AgentLoadError(f"{path} is larger than an RL Zoo config; pass the model .zip itself")
+    try:
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_safe_loader())  # noqa: S506 (a SafeLoader)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise AgentLoadError(f"{path} is not a readable RL Zoo config ({first}); pass the model .zip itself") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise AgentLoadError(f"{path} is not a mapping of hyperparameters; pass the model .zip itself")
+    return data
+
+
+def _literal_kwargs(text: str) -> dict | None:
+    """``"dict(norm_obs=True, ...)"`` or ``"{'norm_obs': True}"`` (RL Zoo evaluates these) read as literals only."""
+    try:
+        node = ast.parse(text.strip(), mode="eval").body
+    except SyntaxError:
+        return None
+    try:
+        if isinstance(node, ast.Dict):
+            return ast.literal_eval(node)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+            return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords if kw.arg}
+    except ValueError:
+        return None
+    return None
+
+
+def config_normalizes(config: dict, path: Path) -> bool:
+    """Whether the run normalized observations, from ``normalize`` as RL Zoo reads it (bool, dict or its text)."""
+    value = config.get("normalize", False)
+    if isinstance(value, str):
+        kwargs = _literal_kwargs(value)
+        if kwargs is None:
+            if value.strip() in ("True", "False"):
+                return value.strip() == "True"
+            raise AgentLoadError(f"{path}: its normalize setting {value!r} is not a literal dict; pass the model"
+                                 " .zip itself")
+        value = kwargs
+    if isinstance(value, dict):
+        return bool(value.get("norm_obs", True))
+    return bool(value)
+
+
+def check_config_applies(config: dict, path: Path) -> None:
+    """Refuse settings that change the observations in ways xrl does not reproduce."""
+    wrapper = config.get("env_wrapper")
+    if wrapper:
+        raise UnsupportedSpaceError(
+            f"{path}: the run wraps its env in {wrapper}, which xrl does not apply (it would run code named by the"
+            " file and change the observations); use an agent trained on the plain env"
+        )
+    stack = config.get("frame_stack")
+    if isinstance(stack, int) and not isinstance(stack, bool) and stack > 0:
+        raise UnsupportedSpaceError(f"{path}: the run stacks {stack} frames, which xrl does not apply; use an agent"
+                                    " trained without frame_stack")
+
+
+def _steps(p: Path) -> int:
+    m = re.search(r"_(\d+)_steps\.zip$", p.name)
+    return int(m.group(1)) if m else -1
+
+
+def pick_model(folder: Path, env_id: str | None) -> Path:
+    """RL Zoo's order: the final model ``<env>.zip``, else ``best_model.zip``, else the newest checkpoint."""
+    candidates = ([folder / f"{env_id}.zip"] if env_id else []) + [folder / "best_model.zip"]
+    for c in candidates:
+        if c.is_file():
+            return c
+    checkpoints = sorted(folder.glob("rl_model_*_steps.zip"), key=_steps)
+    if checkpoints:
+        return checkpoints[-1]
+    others = sorted(p for p in folder.glob("*.zip") if p.is_file())
+    if len(others) == 1:
+        return others[0]
+    listed = ", ".join(p.name for p in others) or "none"
+    raise AgentLoadError(f"the folder {folder} holds no RL Zoo model (<env>.zip, best_model.zip or rl_model_*_steps.zip;"
+                         f" zips found: {listed}); pass the model .zip itself")
+
+
+def _run_env_id(folder: Path) -> str | None:
+    """The env of a run folder: the sub-folder holding config.yml (RL Zoo names it after the env)."""
+    subs = [d.name for d in sorted(folder.iterdir()) if d.is_dir() and
+            ((d / "config.yml").is_file() or (d / "vecnormalize.pkl").is_file())]
+    if len(subs) == 1:
+        return subs[0]
+    m = re.fullmatch(r"(.+)_\d+", folder.name)
+    return m.group(1) if m else None
+
+
+def is_zoo_model(path: Path, env_id: str) -> bool:
+    """A zip inside an RL Zoo run folder (its ``<env>/`` sub-folder has config.yml or vecnormalize.pkl)."""
+    params = path.parent / env_id
+    return path.is_file() and ((params / "config.yml").is_file() or (params / "vecnormalize.pkl").is_file())
+
+
+def read_zoo_folder(path: str | os.PathLike, env_id: str) -> ZooRun:
+    """The run in ``path`` (an RL Zoo run folder, or a model zip inside one) for ``env_id``."""
+    from xrl_core.agents import ALGORITHMS
+
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    run_env = _run_env_id(folder)
+    if run_env is not None and run_env != env_id:
+        raise SpaceMismatchError(f"the RL Zoo run {folder} was trained on {run_env}, not {env_id}; pass --env {run_env}")
+    params = folder / env_id
+    model = path if path.is_file() else pick_model(folder, env_id)
+    config_path = params / "config.yml"
+    config = read_config(config_path) if config_path.is_file() else {}
+    if config:
+        check_config_applies(config, config_path)
+    pkl = params / "vecnormalize.pkl"
+    normalize = config_normalizes(config, config_path) if config else pkl.is_file()
+    if normalize and not pkl.is_file():
+        raise AgentLoadError(f"{config_path} says the run normalized observations but {pkl} is missing; copy it from"
+                             " the run")
+    algo = folder.parent.name.upper()
+    return ZooRun(folder=folder, model=model, env_id=run_env, algorithm=algo if algo in ALGORITHMS else None,
+                  config=config, vecnormalize=pkl if normalize else None, normalize=normalize)
+
+
+def load_normalizer(run: ZooRun, obs_shape: tuple, trust: bool = False) -> ObsNormalizer | None:
+    return read_vecnormalize(run.vecnormalize, obs_shape, trust=trust) if run.vecnormalize else None
