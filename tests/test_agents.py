@@ -112,3 +112,95 @@ def test_other_algorithms_load(tmp_path, algo):
             agent.q_values(obs)
     # Given explicitly, the algorithm is taken as is.
     assert load_agent(tmp_path / "a.zip", "Acrobot-v1", algorithm=algo.lower()).algorithm == algo
+
+
+@pytest.fixture(scope="module")
+def continuous_agents(tmp_path_factory):
+    """SAC and TD3 on the continuous lander, a few updates each (their zips, as SB3 saves them)."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    out = tmp_path_factory.mktemp("continuous")
+    models = {}
+    for algo in ("SAC", "TD3"):
+        extra = {"action_noise": NormalActionNoise(np.zeros(2), 0.1 * np.ones(2))} if algo == "TD3" else {}
+        model = getattr(sb3, algo)("MlpPolicy", "LunarLanderContinuous-v3", device="cpu", seed=0, learning_starts=20,
+                                   batch_size=16, buffer_size=200, policy_kwargs={"net_arch": [16, 16]}, **extra)
+        model.learn(40)
+        model.save(out / f"{algo}.zip")
+        models[algo] = (out / f"{algo}.zip", model)
+    return models
+
+
+@pytest.mark.parametrize("algo", ["SAC", "TD3"])
+def test_sac_and_td3_load_restricted_and_act_as_sb3(continuous_agents, algo):
+    import torch
+
+    path, model = continuous_agents[algo]
+    agent = load_agent(path, "LunarLanderContinuous-v3")  # TD3's pickled action_noise is never unpickled
+    trusted = load_agent(path, "LunarLanderContinuous-v3", trust=True)
+    assert agent.algorithm == algo and agent.has_q and not agent.has_critic
+    obs = np.random.default_rng(0).normal(size=(5, 8)).astype(np.float32)
+    expected, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(agent.act(obs), expected)
+    for f in ("values", "action_probs", "q_values"):
+        assert np.array_equal(getattr(agent, f)(obs), getattr(trusted, f)(obs))
+    q = agent.q_values(obs)
+    assert q.shape == (5, 9) and np.array_equal(agent.values(obs), q.max(axis=1))
+    # The grid point (+1, -1) in the critics' own terms: actions scaled to [-1, 1] (here the same).
+    with torch.no_grad():
+        o, a = torch.as_tensor(obs), torch.tensor([[1.0, -1.0]]).repeat(5, 1)
+        q1, q2 = (x.numpy().ravel() for x in model.policy.critic(o, a))
+    k = [tuple(g) for g in agent.spec.action_grid].index((1.0, -1.0))
+    np.testing.assert_allclose(q[:, k], np.minimum(q1, q2) if algo == "SAC" else q1, rtol=1e-6)
+    p = agent.action_probs(obs)
+    assert p.shape == (5, 9) and np.allclose(p.sum(axis=1), 1)
+
+
+def test_sac_samples_its_squashed_gaussian_with_the_given_noise(continuous_agents):
+    import torch
+
+    path, model = continuous_agents["SAC"]
+    agent = load_agent(path, "LunarLanderContinuous-v3")
+    rng = np.random.default_rng(3)
+    obs, noise = rng.normal(size=(4, 8)).astype(np.float32), rng.standard_normal((4, 2))
+    with torch.no_grad():
+        mean, log_std, _ = model.policy.actor.get_action_dist_params(torch.as_tensor(obs))
+        expected = np.tanh(mean.numpy() + np.exp(log_std.numpy()) * noise.astype(np.float32))
+    sampled = agent.act(obs, deterministic=False, noise=noise)
+    np.testing.assert_allclose(sampled, expected, rtol=1e-5, atol=1e-6)
+    assert not np.array_equal(sampled, agent.act(obs))
+    # A row depends on its own observation and noise only: padding the batch with anything else keeps it.
+    pad_a = agent.act(np.concatenate([obs, np.zeros((4, 8), np.float32)]), deterministic=False,
+                      noise=np.concatenate([noise, np.zeros((4, 2))]))[:4]
+    pad_b = agent.act(np.concatenate([obs, rng.normal(size=(4, 8)).astype(np.float32)]), deterministic=False,
+                      noise=np.concatenate([noise, rng.standard_normal((4, 2))]))[:4]
+    assert np.array_equal(pad_a, pad_b)
+
+
+def test_one_implementation_per_kind_chosen_at_construction(continuous_agents, tiny_run):
+    from xrl_core.agent_kinds import (
+        KINDS,
+        DeterministicActorQ,
+        GaussianActorCritic,
+        SquashedGaussianActorQ,
+        make_kind,
+    )
+    from xrl_core.envs import get_env_spec
+
+    assert type(load_agent(continuous_agents["SAC"][0], "LunarLanderContinuous-v3").kind) is SquashedGaussianActorQ
+    assert type(load_agent(continuous_agents["TD3"][0], "LunarLanderContinuous-v3").kind) is DeterministicActorQ
+    ppo = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
+    assert type(ppo.kind) is GaussianActorCritic
+    assert {a for a, _ in KINDS} == {"PPO", "A2C", "DQN", "SAC", "TD3"}
+    with pytest.raises(UnsupportedSpaceError, match="does not support DQN agents with continuous actions.*SAC"):
+        make_kind(ppo.model, get_env_spec("LunarLanderContinuous-v3"), "DQN")
+
+
+def test_native_q_is_offered_for_agents_with_their_own_q():
+    from xrl_core.metric_choice import runnable_q_estimators
+
+    for algo in ("DQN", "SAC", "TD3"):
+        assert runnable_q_estimators(algo, 10)["native"] is None
+    for algo in ("PPO", "A2C"):
+        assert "DQN, SAC, TD3" in runnable_q_estimators(algo, 10)["native"]

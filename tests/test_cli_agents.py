@@ -25,11 +25,11 @@ def _time_limit_outcome(terminated: bool, truncated: bool, last_reward: float) -
 
 
 _LOCAL_SPECS = {
-    "Pendulum-v1": dict(action_kind="continuous", action_names=("torque -2", "no torque", "torque +2"),
-                        action_grid=default_action_grid(1, (-2.0, 0.0, 2.0)), max_episode_steps=200,
-                        success_threshold=None, success_rule="truncated"),
-    "CartPole-v1": dict(action_kind="discrete", action_names=("push left", "push right"), max_episode_steps=500,
-                        success_threshold=None, success_rule="truncated"),
+    "Pendulum-v1": {"action_kind": "continuous", "action_names": ("torque -2", "no torque", "torque +2"),
+                    "action_grid": default_action_grid(1, (-2.0, 0.0, 2.0)), "max_episode_steps": 200,
+                    "success_threshold": None, "success_rule": "truncated"},
+    "CartPole-v1": {"action_kind": "discrete", "action_names": ("push left", "push right"), "max_episode_steps": 500,
+                    "success_threshold": None, "success_rule": "truncated"},
 }
 
 
@@ -67,12 +67,12 @@ def _train(algo: str, env_id: str, steps: int, out, **kwargs):
     return path, model
 
 
-OFF_POLICY = dict(learning_starts=200, batch_size=64, policy_kwargs={"net_arch": [64, 64]})
+OFF_POLICY = {"learning_starts": 200, "batch_size": 64, "policy_kwargs": {"net_arch": [64, 64]}}
 RUNS = {
     "SAC": ("Pendulum-v1", 1000, OFF_POLICY),
     "TD3": ("LunarLanderContinuous-v3", 1000, OFF_POLICY),
-    "DQN": ("CartPole-v1", 1000, dict(learning_starts=200, batch_size=64, policy_kwargs={"net_arch": [64, 64]})),
-    "A2C": ("CartPole-v1", 1000, dict(n_steps=16, policy_kwargs={"net_arch": [64, 64]})),
+    "DQN": ("CartPole-v1", 1000, OFF_POLICY),
+    "A2C": ("CartPole-v1", 1000, {"n_steps": 16, "policy_kwargs": {"net_arch": [64, 64]}}),
 }
 
 

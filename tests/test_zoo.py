@@ -11,9 +11,17 @@ import numpy as np
 import pytest
 import yaml
 from _evil import WritesMarker, marker_pickle
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_agent_zip import hostile_pickles
 
 from xrl_core.agents import load_agent
-from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError, UntrustedAgentError
+from xrl_core.errors import (
+    AgentLoadError,
+    SpaceMismatchError,
+    UnsupportedSpaceError,
+    UntrustedAgentError,
+)
 from xrl_core.vecnormalize import ObsNormalizer, read_vecnormalize
 from xrl_core.zoo import config_normalizes, pick_model, read_config
 
@@ -150,8 +158,8 @@ def _copy_run(zoo_run, tmp_path) -> Path:
     (lambda p: (p / ENV / "config.yml").write_text("!!python/object/apply:os.system ['true']\n"), AgentLoadError,
      "not a readable RL Zoo config"),
     (lambda p: (p / ENV / "config.yml").write_text("- a list\n"), AgentLoadError, "not a mapping"),
-    (lambda p: (p / ENV).rename(p / "CartPole-v1"), SpaceMismatchError, "trained on CartPole-v1, not Acrobot-v1;"
-     " pass --env CartPole-v1"),
+    (lambda p: (p / ENV).rename(p / "CartPole-v1"), SpaceMismatchError,
+     "trained on CartPole-v1, not Acrobot-v1; pass --env CartPole-v1"),
     (lambda p: (p / ENV / "vecnormalize.pkl").write_bytes(pickle.dumps({"obs_rms": 1})), AgentLoadError,
      "holds a dict, not a VecNormalize"),
     (lambda p: (p / ENV / "vecnormalize.pkl").write_bytes(b"garbage"), AgentLoadError, "not a readable VecNormalize"),
@@ -201,7 +209,6 @@ def test_a_real_vecnormalize_with_a_hostile_attribute_is_refused(zoo_run, tmp_pa
 
 
 def test_stand_ins_never_run_sb3_code_and_class_attributes_cannot_be_set(tmp_path):
-    import pickletools  # noqa: F401  (the opcodes below are written by hand)
 
     # BUILD applied to the stand-in class itself would set attributes on it for the whole process.
     raw = (b"\x80\x04\x8c.stable_baselines3.common.vec_env.vec_normalize\x8c\x0cVecNormalize\x93"
@@ -210,3 +217,29 @@ def test_stand_ins_never_run_sb3_code_and_class_attributes_cannot_be_set(tmp_pat
     path.write_bytes(raw)
     with pytest.raises(UntrustedAgentError, match="setting attributes of the class"):
         read_vecnormalize(path)
+
+
+@pytest.mark.parametrize("module,name", [("builtins", "open"), ("os", "system"), ("builtins", "getattr"),
+                                         ("stable_baselines3.common.policies", "ActorCriticPolicy"),
+                                         ("stable_baselines3.common.vec_env.vec_normalize", "VecEnvWrapper"),
+                                         ("stable_baselines3.common.running_mean_std", "np"),
+                                         ("torch.nn.modules.activation", "Tanh"), ("numpy", "load"),
+                                         ("gymnasium.spaces", "np"), ("builtins", "bytes")])
+def test_the_vecnormalize_allow_list_is_narrower_than_the_agents(module, name):
+    from xrl_core.vecnormalize import _resolve
+
+    with pytest.raises(UntrustedAgentError):
+        _resolve(module, name)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_random_vecnormalize_pickles_never_execute(tmp_path, data):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "vecnormalize.pkl"
+    path.write_bytes(data.draw(st.one_of(hostile_pickles(str(marker)), st.binary(max_size=200))))
+    try:
+        read_vecnormalize(path)
+    except (AgentLoadError, UnsupportedSpaceError, SpaceMismatchError):
+        pass
+    assert not marker.exists()

@@ -33,7 +33,12 @@ from xrl_core.agent_zip import (
     RestrictedUnpickler,
     _import,
 )
-from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError, UntrustedAgentError
+from xrl_core.errors import (
+    AgentLoadError,
+    SpaceMismatchError,
+    UnsupportedSpaceError,
+    UntrustedAgentError,
+)
 
 # A VecNormalize pickle is a few kilobytes (two running statistics and the last observations).
 MAX_PICKLE_BYTES = 64 * 1024 * 1024

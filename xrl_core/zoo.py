@@ -73,7 +73,7 @@ def read_config(path: str | os.PathLike) -> dict:
     if path.stat().st_size > MAX_CONFIG_BYTES:
         raise AgentLoadError(f"{path} is larger than an RL Zoo config; pass the model .zip itself")
     try:
-        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_safe_loader())  # noqa: S506 (a SafeLoader)
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_safe_loader())
     except Exception as exc:
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise AgentLoadError(f"{path} is not a readable RL Zoo config ({first}); pass the model .zip itself") from None
