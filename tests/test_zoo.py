@@ -208,8 +208,18 @@ def test_a_real_vecnormalize_with_a_hostile_attribute_is_refused(zoo_run, tmp_pa
     assert not marker.exists()
 
 
-def test_stand_ins_never_run_sb3_code_and_class_attributes_cannot_be_set(tmp_path):
+def test_stand_ins_never_run_sb3_code_and_class_attributes_cannot_be_set(zoo_run, tmp_path, monkeypatch):
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
 
+    def ran(*_):
+        raise AssertionError("SB3 code ran while reading an untrusted file")
+
+    monkeypatch.setattr(VecNormalize, "__setstate__", ran)
+    monkeypatch.setattr(VecNormalize, "__new__", ran)
+    monkeypatch.setattr(RunningMeanStd, "__new__", ran)
+    assert read_vecnormalize(zoo_run[0] / ENV / "vecnormalize.pkl").clip_obs == 5.0
+    monkeypatch.undo()
     # BUILD applied to the stand-in class itself would set attributes on it for the whole process.
     raw = (b"\x80\x04\x8c.stable_baselines3.common.vec_env.vec_normalize\x8c\x0cVecNormalize\x93"
            b"}\x8c\x01x\x8c\x01y\x73b.")
