@@ -253,3 +253,23 @@ def test_random_vecnormalize_pickles_never_execute(tmp_path, data):
     except (AgentLoadError, UnsupportedSpaceError, SpaceMismatchError):
         pass
     assert not marker.exists()
+
+
+def test_a_zoo_folder_through_the_cli(zoo_run, tmp_path, capsys):
+    import json
+
+    from xrl_core.cli.main import main
+    from xrl_core.dataset import load_dataset
+
+    folder, model, venv = zoo_run
+    out = tmp_path / "d.parquet"
+    assert main(["collect", "--env", ENV, "--agent", str(folder), "--episodes", "2", "--out", str(out), "--verify"]) == 0
+    traj = load_dataset(out, env_id=ENV).trajectories[0]
+    expected, _ = model.predict(venv.normalize_obs(traj.observations[:-1]), deterministic=True)
+    assert np.array_equal(traj.actions, expected)  # the recorded actions are the normalized policy's
+    capsys.readouterr()
+    assert main(["rank", "--env", ENV, "--agent", str(folder), "--dataset", str(out), "--json"]) == 0
+    ranked = json.loads(capsys.readouterr().out)
+    assert len(ranked["trajectories"]) == 2
+    assert main(["rank", "--env", "LunarLander-v3", "--agent", str(folder), "--dataset", str(out)]) == 2
+    assert "pass --env Acrobot-v1" in capsys.readouterr().err
