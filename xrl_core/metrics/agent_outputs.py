@@ -1,4 +1,4 @@
-"""What the metrics need from the agent, computed once per dataset: V(o_t), pi(.|o_t), Q for a DQN.
+"""What the metrics need from the agent, computed once per dataset: V(o_t) and pi(.|o_t).
 
 :class:`AgentOutputs` holds them for every step of every trajectory (cached on disk by content),
 with the taken actions as indices into the env's action set or grid (:func:`action_indices`) and
