@@ -158,8 +158,10 @@ def _copy_run(zoo_run, tmp_path) -> Path:
     (lambda p: (p / ENV / "config.yml").write_text("!!python/object/apply:os.system ['true']\n"), AgentLoadError,
      "not a readable RL Zoo config"),
     (lambda p: (p / ENV / "config.yml").write_text("- a list\n"), AgentLoadError, "not a mapping"),
-    (lambda p: (p / ENV).rename(p / "CartPole-v1"), SpaceMismatchError,
+    (lambda p: ((p / ENV / "args.yml").unlink(), (p / ENV).rename(p / "CartPole-v1")), SpaceMismatchError,
      "trained on CartPole-v1, not Acrobot-v1; pass --env CartPole-v1"),
+    (lambda p: (p / ENV / "args.yml").write_text("env: MountainCar-v0\n"), SpaceMismatchError,
+     "trained on MountainCar-v0, not Acrobot-v1; pass --env MountainCar-v0"),
     (lambda p: (p / ENV / "vecnormalize.pkl").write_bytes(pickle.dumps({"obs_rms": 1})), AgentLoadError,
      "holds a dict, not a VecNormalize"),
     (lambda p: (p / ENV / "vecnormalize.pkl").write_bytes(b"garbage"), AgentLoadError, "not a readable VecNormalize"),
@@ -169,6 +171,13 @@ def test_bad_folders_get_one_clear_line(zoo_run, tmp_path, edit, error, message)
     edit(folder)
     with pytest.raises(error, match=message):
         load_agent(folder, ENV)
+
+
+def test_the_parameter_folder_is_found_by_its_files(zoo_run, tmp_path):
+    """args.yml names the env; the sub-folder holding config.yml and vecnormalize.pkl is used whatever its name."""
+    folder = _copy_run(zoo_run, tmp_path)
+    (folder / ENV).rename(folder / "params")
+    assert load_agent(folder, ENV).normalizer is not None
 
 
 def test_normalize_settings_are_read_as_literals_only(tmp_path):

@@ -152,14 +152,20 @@ def pick_model(folder: Path, env_id: str | None) -> Path:
                          f" zips found: {listed}); pass the model .zip itself")
 
 
-def _run_env_id(folder: Path) -> str | None:
-    """The env of a run folder: the sub-folder holding config.yml (RL Zoo names it after the env)."""
-    subs = [d.name for d in sorted(folder.iterdir()) if d.is_dir() and
+def _run_params(folder: Path) -> tuple[str | None, Path | None]:
+    """The env of a run folder and its parameter sub-folder (the one holding config.yml or vecnormalize.pkl).
+
+    The env is ``env`` in that sub-folder's args.yml, else the sub-folder's name (RL Zoo names it after the
+    env), else the run folder's name before ``_N``.
+    """
+    subs = [d for d in sorted(folder.iterdir()) if d.is_dir() and
             ((d / "config.yml").is_file() or (d / "vecnormalize.pkl").is_file())]
     if len(subs) == 1:
-        return subs[0]
+        args = subs[0] / "args.yml"
+        env = read_config(args).get("env") if args.is_file() else None
+        return (env if isinstance(env, str) and env else subs[0].name), subs[0]
     m = re.fullmatch(r"(.+)_\d+", folder.name)
-    return m.group(1) if m else None
+    return (m.group(1) if m else None), None
 
 
 def is_zoo_model(path: Path, env_id: str) -> bool:
@@ -170,14 +176,22 @@ def is_zoo_model(path: Path, env_id: str) -> bool:
 
 def read_zoo_folder(path: str | os.PathLike, env_id: str) -> ZooRun:
     """The run in ``path`` (an RL Zoo run folder, or a model zip inside one) for ``env_id``."""
-    from xrl_core.agents import ALGORITHMS
-
     path = Path(path)
     folder = path if path.is_dir() else path.parent
-    run_env = _run_env_id(folder)
+    try:
+        return _read_run(path, folder, env_id)
+    except OSError as exc:
+        raise AgentLoadError(f"the RL Zoo folder {folder} cannot be read ({type(exc).__name__}: {exc.strerror or exc});"
+                             " check its permissions") from None
+
+
+def _read_run(path: Path, folder: Path, env_id: str) -> ZooRun:
+    from xrl_core.agents import ALGORITHMS
+
+    run_env, params = _run_params(folder)
     if run_env is not None and run_env != env_id:
         raise SpaceMismatchError(f"the RL Zoo run {folder} was trained on {run_env}, not {env_id}; pass --env {run_env}")
-    params = folder / env_id
+    params = params or folder / env_id
     model = path if path.is_file() else pick_model(folder, env_id)
     config_path = params / "config.yml"
     config = read_config(config_path) if config_path.is_file() else {}
