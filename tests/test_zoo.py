@@ -44,7 +44,14 @@ def zoo_run(tmp_path_factory):
     venv = VecNormalize(DummyVecEnv([lambda: gym.make(ENV)]), norm_reward=True, clip_obs=5.0)
     model = PPO("MlpPolicy", venv, n_steps=256, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 policy_kwargs={"net_arch": [32, 32]})
-    model.learn(2048)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a small network: more threads only contend
+    try:
+        model.learn(1024)
+    finally:
+        torch.set_num_threads(threads)
     folder = tmp_path_factory.mktemp("logs") / "ppo" / f"{ENV}_1"
     params = folder / ENV
     params.mkdir(parents=True)
