@@ -44,7 +44,7 @@ def env_specs():
             register_env(EnvSpec(id=env_id, shorter_is_better=False, state_route="replay",
                                  outcome=_time_limit_outcome, **facts))
             added.append(env_id)
-    yield
+    yield set(added)
     for env_id in added:
         ENVS._entries.pop(env_id, None)
 
@@ -91,6 +91,7 @@ def trained(env_specs, tmp_path_factory):
             cache[algo] = (env_id, path, model, out, base + ["--dataset", str(out / "d.parquet")])
         return cache[algo]
 
+    get.local_specs = env_specs
     return get
 
 
@@ -141,7 +142,7 @@ def test_rank_inspect_with_the_agents_own_q_where_it_has_one(trained, capsys, al
 
 
 @pytest.mark.parametrize("algo", list(RUNS))
-def test_explain_and_render(trained, capsys, tmp_path, algo):
+def test_explain_and_render(trained, capsys, tmp_path, monkeypatch, algo):
     env_id, _, _, _, files = trained(algo)
     spec = get_env_spec(env_id)
     d = _json(capsys, "explain", *files, "--branch-steps", "0", "--json")
@@ -153,6 +154,10 @@ def test_explain_and_render(trained, capsys, tmp_path, algo):
                  str(tmp_path / "f.png")]) == 0
     assert (tmp_path / "f.png").stat().st_size > 0
     if algo == "SAC":
+        if env_id in trained.local_specs:  # spawned render workers would not know a test-local spec
+            from xrl_core.render import panels
+
+            monkeypatch.setattr(panels, "PARALLEL_MIN_CPUS", 10**6)
         assert main(["render", *files, "--trajectory", str(ep), "--step", "2", "--lead-in", "1", "--scale", "0.2",
                      "--quiet", "--out", str(tmp_path / "v.gif")]) == 0
         assert (tmp_path / "v.gif").read_bytes()[:3] == b"GIF"
