@@ -29,7 +29,7 @@ from xrl_core.errors import (
 
 HINTS: list[tuple[type, str]] = [
     (SpaceMismatchError, "Pick the environment the agent was trained on in the sidebar, or upload an agent for this one."),
-    (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save() (PPO, A2C, DQN, SAC or TD3)."),
+    (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save() (PPO, A2C or DQN)."),
     (TrajectoryNotFoundError, "Pick an episode from the Ranked trajectories page; ids are listed there."),
     # Before DatasetError, its base class, so the more precise hint wins.
     (CheckpointError, "Choose 'the final agent' to play the branches, or keep the training run's checkpoints.npz"
