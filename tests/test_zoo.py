@@ -289,3 +289,16 @@ def test_a_zoo_folder_through_the_cli(zoo_run, tmp_path, capsys):
     assert len(ranked["trajectories"]) == 2
     assert main(["rank", "--env", "LunarLander-v3", "--agent", str(folder), "--dataset", str(out)]) == 2
     assert "pass --env Acrobot-v1" in capsys.readouterr().err
+
+
+def test_the_env_from_the_folder_name_only_when_gymnasium_knows_it(zoo_run, tmp_path):
+    src = zoo_run[0] / f"{ENV}.zip"
+    for name, ok in (("upload_3", True), ("CartPole-v1_2", False)):
+        folder = tmp_path / name
+        folder.mkdir()
+        shutil.copy(src, folder / "best_model.zip")
+        if ok:
+            assert load_agent(folder, ENV).path == folder / "best_model.zip"
+        else:
+            with pytest.raises(SpaceMismatchError, match="trained on CartPole-v1"):
+                load_agent(folder, ENV)

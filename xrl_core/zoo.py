@@ -156,7 +156,7 @@ def _run_params(folder: Path) -> tuple[str | None, Path | None]:
     """The env of a run folder and its parameter sub-folder (the one holding config.yml or vecnormalize.pkl).
 
     The env is ``env`` in that sub-folder's args.yml, else the sub-folder's name (RL Zoo names it after the
-    env), else the run folder's name before ``_N``.
+    env), else the run folder's name before ``_N`` if Gymnasium knows that id.
     """
     subs = [d for d in sorted(folder.iterdir()) if d.is_dir() and
             ((d / "config.yml").is_file() or (d / "vecnormalize.pkl").is_file())]
@@ -165,7 +165,12 @@ def _run_params(folder: Path) -> tuple[str | None, Path | None]:
         env = read_config(args).get("env") if args.is_file() else None
         return (env if isinstance(env, str) and env else subs[0].name), subs[0]
     m = re.fullmatch(r"(.+)_\d+", folder.name)
-    return (m.group(1) if m else None), None
+    if m is None:
+        return None, None
+    import gymnasium as gym
+
+    # Only a name Gymnasium knows: an unpacked upload's folder may be called anything.
+    return (m.group(1) if m.group(1) in gym.registry else None), None
 
 
 def is_zoo_model(path: Path, env_id: str) -> bool:
