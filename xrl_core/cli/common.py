@@ -36,15 +36,11 @@ def add_env_module_option(p: argparse.ArgumentParser) -> None:
                         " (or xrl's register_env). Importing runs the module's code: naming it is the opt-in")
 
 
-AGENT_HELP = ("SB3 agent zip (PPO, A2C, DQN, SAC, TD3) or RL Zoo run folder (logs/ALGO/ENV_N/; its vecnormalize.pkl"
-              " and config.yml are applied); default: the bundled agent for --env")
-
-
 def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: bool = True, env_required: bool = True) -> None:
     p.add_argument("--env", required=env_required, metavar="ID", help=ENV_HELP)
     add_env_module_option(p)
     if agent:
-        p.add_argument("--agent", metavar="ZIP|DIR", help=AGENT_HELP)
+        p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help())
         p.add_argument("--algo", choices=algorithm_names(), help="algorithm of --agent (default: read from the file)")
         add_trust_option(p)
     if dataset:
@@ -63,6 +59,11 @@ def metric_help() -> str:
         parts.append(name + (f" [{', '.join(params)}]" if params else ""))
     return ("radical term (default: v_goal): " + "; ".join(parts) + ". Parameters follow a colon, e.g. kl:gaussian"
             " (the primary one), v_goal:eps=0.01 or v_goal:final=median_success")
+
+
+def agent_help() -> str:
+    return ("SB3 agent zip (" + ", ".join(algorithm_names()) + ") or RL Zoo run folder (logs/ALGO/ENV_N/; its"
+            " vecnormalize.pkl and config.yml are applied); default: the bundled agent for --env")
 
 
 def algorithm_names() -> list[str]:

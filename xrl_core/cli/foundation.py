@@ -6,11 +6,11 @@ import sys
 
 from xrl_core.cli.common import (
     ENV_HELP,
-    AGENT_HELP,
     SEED_MAX,
     add_env_module_option,
     add_json_option,
     add_trust_option,
+    agent_help,
     algorithm_names,
     check_range,
     print_json,
@@ -35,7 +35,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_envs)
 
     p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
-    p.add_argument("--agent", metavar="ZIP|DIR", help=AGENT_HELP)
+    p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help())
     p.add_argument("--algo", choices=algorithm_names(), help="algorithm (default: read from the file)")
     add_trust_option(p)
     p.add_argument("--env", required=True, metavar="ID", help=ENV_HELP)
