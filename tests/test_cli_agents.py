@@ -1,8 +1,7 @@
 """End to end through the CLI with every supported algorithm: SAC on Pendulum-v1, TD3 on the continuous
 lander, DQN and A2C on CartPole-v1 (collect, rank, inspect, explain, render), agents trained here.
 
-Pendulum-v1 and CartPole-v1 are not registered by xrl itself yet; where no spec is known for them,
-this module registers one for its own tests (and removes it afterwards)."""
+Pendulum-v1 and CartPole-v1 are not registered by xrl: their specs are derived from Gymnasium's."""
 
 from __future__ import annotations
 
@@ -12,41 +11,9 @@ import numpy as np
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.envs import ENVS, EnvSpec, default_action_grid, get_env_spec, register_env
-from xrl_core.errors import UnknownNameError
+from xrl_core.envs import get_env_spec
 
 pytestmark = pytest.mark.slow
-
-
-def _time_limit_outcome(terminated: bool, truncated: bool, last_reward: float) -> str:
-    if terminated:
-        return "failed"
-    return "time limit" if truncated else "running"
-
-
-_LOCAL_SPECS = {
-    "Pendulum-v1": {"action_kind": "continuous", "action_names": ("torque -2", "no torque", "torque +2"),
-                    "action_grid": default_action_grid(1, (-2.0, 0.0, 2.0)), "max_episode_steps": 200,
-                    "success_threshold": None, "success_rule": "truncated"},
-    "CartPole-v1": {"action_kind": "discrete", "action_names": ("push left", "push right"), "max_episode_steps": 500,
-                    "success_threshold": None, "success_rule": "truncated"},
-}
-
-
-@pytest.fixture(scope="module")
-def env_specs():
-    """Specs for the envs xrl does not register itself (yet): a test-local one where none is known."""
-    added = []
-    for env_id, facts in _LOCAL_SPECS.items():
-        try:
-            get_env_spec(env_id)
-        except UnknownNameError:
-            register_env(EnvSpec(id=env_id, shorter_is_better=False, state_route="replay",
-                                 outcome=_time_limit_outcome, **facts))
-            added.append(env_id)
-    yield set(added)
-    for env_id in added:
-        ENVS._entries.pop(env_id, None)
 
 
 def _train(algo: str, env_id: str, steps: int, out, **kwargs):
@@ -77,7 +44,7 @@ RUNS = {
 
 
 @pytest.fixture(scope="module")
-def trained(env_specs, tmp_path_factory):
+def trained(tmp_path_factory):
     cache = {}
 
     def get(algo: str):
@@ -91,7 +58,6 @@ def trained(env_specs, tmp_path_factory):
             cache[algo] = (env_id, path, model, out, base + ["--dataset", str(out / "d.parquet")])
         return cache[algo]
 
-    get.local_specs = env_specs
     return get
 
 
@@ -142,7 +108,7 @@ def test_rank_inspect_with_the_agents_own_q_where_it_has_one(trained, capsys, al
 
 
 @pytest.mark.parametrize("algo", list(RUNS))
-def test_explain_and_render(trained, capsys, tmp_path, monkeypatch, algo):
+def test_explain_and_render(trained, capsys, tmp_path, algo):
     env_id, _, _, _, files = trained(algo)
     spec = get_env_spec(env_id)
     d = _json(capsys, "explain", *files, "--branch-steps", "0", "--json")
@@ -154,10 +120,6 @@ def test_explain_and_render(trained, capsys, tmp_path, monkeypatch, algo):
                  str(tmp_path / "f.png")]) == 0
     assert (tmp_path / "f.png").stat().st_size > 0
     if algo == "SAC":
-        if env_id in trained.local_specs:  # spawned render workers would not know a test-local spec
-            from xrl_core.render import panels
-
-            monkeypatch.setattr(panels, "PARALLEL_MIN_CPUS", 10**6)
         assert main(["render", *files, "--trajectory", str(ep), "--step", "2", "--lead-in", "1", "--scale", "0.2",
                      "--quiet", "--out", str(tmp_path / "v.gif")]) == 0
         assert (tmp_path / "v.gif").read_bytes()[:3] == b"GIF"
