@@ -22,6 +22,7 @@ import os
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -82,7 +83,7 @@ def _resolve(module: str, name: str):
 class VecNormalizeUnpickler(RestrictedUnpickler):
     """The agent zip's restricted unpickler (no persistent ids, no BUILD on a class), narrowed further."""
 
-    dispatch = dict(RestrictedUnpickler.dispatch)
+    dispatch: ClassVar[dict] = dict(RestrictedUnpickler.dispatch)
 
     def find_class(self, module: str, name: str):
         return _resolve(module, name)
@@ -166,7 +167,7 @@ def read_vecnormalize(path: str | os.PathLike, obs_shape: tuple | None = None,
     if trust:
         try:
             obj = pickle.loads(raw)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever a trusted file raises is one line
             raise AgentLoadError(f"{path} cannot be unpickled ({type(exc).__name__}: {str(exc)[:120]})") from None
         return normalizer_from_state(obj, path, obs_shape, sha)
     try:
@@ -178,7 +179,7 @@ def read_vecnormalize(path: str | os.PathLike, obs_shape: tuple | None = None,
         ) from None
     except RecursionError:
         raise AgentLoadError(f"{path} is nested too deeply to be a VecNormalize file") from None
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - a torn or hand-made pickle is one line
         raise AgentLoadError(f"{path} is not a readable VecNormalize file ({type(exc).__name__}: {str(exc)[:120]});"
                              " save it with VecNormalize.save()") from None
     return normalizer_from_state(obj, path, obs_shape, sha)

@@ -74,7 +74,7 @@ def read_config(path: str | os.PathLike) -> dict:
         raise AgentLoadError(f"{path} is larger than an RL Zoo config; pass the model .zip itself")
     try:
         data = yaml.load(path.read_text(encoding="utf-8"), Loader=_safe_loader())
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any YAML error (or a refused tag) is one line
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise AgentLoadError(f"{path} is not a readable RL Zoo config ({first}); pass the model .zip itself") from None
     if data is None:
