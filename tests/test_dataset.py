@@ -35,7 +35,7 @@ def test_round_trip_keeps_every_bit(tmp_path):
     path = save_dataset(ds, tmp_path / "d.parquet")
     back = load_dataset(path, env_id="Acrobot-v1")
     assert back.kind == "training" and back.agent_sha256 == "abc"
-    assert back.metadata["schema_version"] == SCHEMA_VERSION
+    assert back.metadata["schema_version"] == 2  # every seed known: version 2, which older readers take
     assert {"gymnasium_version", "sb3_version"} <= set(back.metadata)
     for a, b in zip(ds.trajectories, back.trajectories):
         assert np.array_equal(a.observations, b.observations) and a.observations.dtype == b.observations.dtype
@@ -154,3 +154,34 @@ def test_flipped_bytes_in_a_data_page_are_refused(tmp_path):
         silent += not all(np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
                           for a, b in zip(ds.trajectories, back.trajectories))
     assert silent == 0
+
+
+def _seedless(traj):
+    from dataclasses import replace
+
+    return replace(traj, seed=None)
+
+
+def test_unknown_seeds_round_trip_as_version_3_and_are_not_replayable(tmp_path):
+    from xrl_core.errors import NotReplayableError
+    from xrl_core.replay import restore_state, verify_replay
+
+    trajs = [make_traj(0, 4), _seedless(make_traj(1, 3))]
+    ds = Dataset("Acrobot-v1", trajs)
+    back = load_dataset(save_dataset(ds, tmp_path / "d.parquet"))
+    assert back.metadata["schema_version"] == 3 and SCHEMA_VERSION >= 3
+    assert [t.seed for t in back] == [0, None] and back.unreplayable_ids == [1]
+    assert back.content_key() == ds.content_key() != Dataset("Acrobot-v1", [trajs[0], make_traj(1, 3)]).content_key()
+    for call in (lambda: restore_state(back.by_id(1), 1, "Acrobot-v1"), lambda: verify_replay(back.by_id(1), "Acrobot-v1")):
+        with pytest.raises(NotReplayableError, match="episode 1 has no recorded reset seed"):
+            call()
+
+
+def test_a_null_seed_in_a_version_2_file_is_refused(tmp_path):
+    path = save_dataset(Dataset("Acrobot-v1", [_seedless(make_traj(0, 4))]), tmp_path / "d.parquet")
+    table = pq.read_table(path)
+    meta = json.loads(table.schema.metadata[METADATA_KEY])
+    meta["schema_version"] = 2
+    pq.write_table(table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()}), path)
+    with pytest.raises(DatasetError, match="no seed, which schema version 2 does not allow"):
+        load_dataset(path)

@@ -251,6 +251,7 @@ def generate_counterfactuals(
     """
     config.validate()
     spec = agent.spec
+    traj.require_seed("counterfactual branching")
     if traj.length == 0:
         raise InvalidParameterError(f"episode {traj.episode_id} has no steps to branch from")
     if traj.observations.shape[1:] != agent.model.observation_space.shape:
@@ -410,7 +411,7 @@ def step_statistics(result: CounterfactualResult) -> list[dict]:
 
 def trajectory_key(traj: Trajectory) -> dict:
     """Every recorded column of ``traj`` that a result can depend on, for cache keys."""
-    return {"seed": int(traj.seed), "episode_id": int(traj.episode_id),
+    return {"seed": None if traj.seed is None else int(traj.seed), "episode_id": int(traj.episode_id),
             "actions": np.ascontiguousarray(traj.actions), "observations": np.ascontiguousarray(traj.observations),
             "rewards": np.ascontiguousarray(traj.rewards, dtype=np.float64),
             "terminated": bool(traj.terminated), "truncated": bool(traj.truncated),

@@ -47,6 +47,10 @@ class ReplayMismatchError(XRLError):
     """Restoring a recorded state did not reproduce the recorded observation."""
 
 
+class NotReplayableError(XRLError):
+    """An episode without a recorded reset seed, asked for something that replays it."""
+
+
 class TrajectoryNotFoundError(XRLError, KeyError):
     """An episode id that the dataset does not hold."""
 

@@ -302,6 +302,7 @@ def restore_state(traj: Trajectory, t: int, env_id: str, route: str | None = Non
     """
     t = check_step(traj, t, allow_final=True)
     check_replayable(env_id)
+    traj.require_seed("restoring its exact state")
     name = route or get_env_spec(env_id).state_route
     router = ROUTES[name]
     env, obs = router.restore(env_id, traj, t, render_mode=render_mode)
@@ -312,6 +313,7 @@ def restore_state(traj: Trajectory, t: int, env_id: str, route: str | None = Non
 def verify_replay(traj: Trajectory, env_id: str) -> None:
     """Replay a whole episode and raise :class:`ReplayMismatchError` at the first divergence."""
     check_replayable(env_id)
+    traj.require_seed("replay")
     env = make_env(env_id)
     try:
         obs, _ = env.reset(seed=traj.seed)

@@ -341,6 +341,7 @@ def run_branches(agent, traj: Trajectory, specs: Sequence[BranchSpec], policies=
     if not items:
         return []
     check_replayable(agent.spec.id)  # before any engine starts: a nondeterministic env is refused by name
+    traj.require_seed("branching (counterfactuals, perturbations)")
     workers = default_workers() if workers is None else max(1, int(workers))
     if choose_engine(agent, specs, engine) == "server":
         raw = _run_server(agent, traj, items, policies, stochastic, seed, progress)

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from xrl_core.errors import NotReplayableError
+
 FROZEN_POLICY = -1  # collected_at_timestep of an episode played by the final, frozen agent
 
 
@@ -18,7 +20,7 @@ class Trajectory:
     """
 
     episode_id: int
-    seed: int
+    seed: int | None  # None: not recorded (an imported episode); it can be ranked but not replayed
     observations: np.ndarray = field(repr=False)
     actions: np.ndarray = field(repr=False)
     rewards: np.ndarray = field(repr=False)
@@ -46,6 +48,20 @@ class Trajectory:
             raise ValueError(f"episode {self.episode_id}: checkpoint starts {starts} do not fit {len(ids)} checkpoints"
                              f" over {T} steps")
 
+    @property
+    def replayable(self) -> bool:
+        """Whether the episode's reset seed is known, so that replay can rebuild its exact states."""
+        return self.seed is not None
+
+    def require_seed(self, purpose: str) -> int:
+        """The reset seed, or :class:`NotReplayableError` naming what needed it."""
+        if self.seed is None:
+            raise NotReplayableError(
+                f"episode {self.episode_id} has no recorded reset seed (it was imported without one), so {purpose}"
+                " cannot rebuild its states; rank it with the agent's own values (native estimators), or record"
+                " episodes with seeds (`xrl collect`, or a Minari dataset whose episodes carry their seed)")
+        return int(self.seed)
+
     def checkpoint_at(self, t: int) -> int | None:
         """The checkpoint that chose action a_t, or None when the episode names none."""
         if not self.checkpoint_ids:
@@ -69,7 +85,7 @@ class Trajectory:
 
     def __repr__(self) -> str:
         return (
-            f"Trajectory(episode_id={self.episode_id}, seed={self.seed}, length={self.length}, "
+            f"Trajectory(episode_id={self.episode_id}, seed={self.seed if self.replayable else 'unknown'}, length={self.length}, "
             f"return={self.episode_return:.2f}, terminated={self.terminated}, truncated={self.truncated}, "
             f"observations={self.observations.shape}, actions={self.actions.shape}, source={self.source!r},"
             f" policy={self.policy!r})"

@@ -4,13 +4,15 @@ Split by concern, as Minari splits its dataset code: :mod:`.container` (the :cla
 object), :mod:`.parquet` (the file codec: :func:`save_dataset`, :func:`load_dataset`) and
 :mod:`.checks` (what values an env allows). The names below are the package's API.
 
-Schema (version 2), one row per episode:
+Schema (version 2; version 3 when some seed is unknown), one row per episode:
 
 =========================  ==========================  ===========================================
 column                     Arrow type                  meaning
 =========================  ==========================  ===========================================
 episode_id                 int64                       unique within the file
-seed                       int64                       the seed ``env.reset(seed=...)`` was given
+seed                       int64                       the seed ``env.reset(seed=...)`` was given;
+                                                       (v3) null when not recorded (an imported episode:
+                                                       it ranks, but cannot be replayed)
 observations               list<list<float32>>         o_0..o_T, T+1 rows of obs_dim
 actions                    list<int64> or              a_0..a_{T-1} as the env took them
                            list<list<float32>>         (continuous: the clipped action vector)
@@ -30,7 +32,8 @@ checkpoint_starts          list<int64>                 (v2) the step from which 
 
 Version 2 added the checkpoint columns and the ``checkpoints`` metadata entry
 (``{"file": "checkpoints.npz", "run_id": ...}``, see :mod:`xrl_core.checkpoints`); version 1
-files still load, with no checkpoints.
+files still load, with no checkpoints. Version 3 lets the seed be null; a file is written as version 3
+only when some episode has no seed, so every file with all its seeds stays readable by version-2 readers.
 
 File metadata under the key ``xrl`` (JSON): ``schema_version``, ``env_id``, ``kind``
 ("training", "frozen" or "collected"), ``obs_dim``, ``action_kind``, ``action_dim``,

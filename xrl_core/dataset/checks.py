@@ -98,9 +98,10 @@ def check_values(path, env_id, spec, obs, obs_offsets, actions, act_offsets, rew
             raise DatasetError(f"{path}: episode {ep}'s action at step {t} is outside {env_id}'s action space"
                                f" [{facts.action_low.min():g}, {facts.action_high.max():g}]; the file is corrupt or"
                                " was edited")
-    seeds = np.asarray(cols["seed"], np.int64)
-    if (seeds < 0).any():
-        raise DatasetError(f"{path}: episode {int(ids[int(np.flatnonzero(seeds < 0)[0])])} has a negative seed;"
+    # An unknown seed (None) is allowed: the episode ranks but is not replayable.
+    negative = [i for i, seed in enumerate(cols["seed"]) if seed is not None and int(seed) < 0]
+    if negative:
+        raise DatasetError(f"{path}: episode {int(ids[negative[0]])} has a negative seed;"
                            " env.reset takes seeds of 0 or more")
     lengths = np.asarray(cols["length"], np.int64)
     if (lengths < 1).any():

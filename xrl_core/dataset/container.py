@@ -51,6 +51,11 @@ class Dataset:
         return f"Dataset(env_id={self.env_id!r}, kind={self.kind!r}, episodes={len(self)}, steps={self.total_steps})"
 
     @property
+    def unreplayable_ids(self) -> list[int]:
+        """Episodes without a recorded reset seed: they rank, but cannot be replayed, branched or rendered."""
+        return [t.episode_id for t in self.trajectories if not t.replayable]
+
+    @property
     def total_steps(self) -> int:
         return int(sum(t.length for t in self.trajectories))
 
@@ -78,7 +83,8 @@ class Dataset:
         # Every column that changes a result: a dataset whose rewards or end flags were edited is another one.
         h = hashlib.sha256(b"dataset-v2:" + self.env_id.encode())
         for t in self.trajectories:
-            h.update(np.int64([t.episode_id, t.seed, t.length, t.collected_at_timestep,
+            # An unknown seed hashes as -1, which no recorded seed is (seeds are >= 0).
+            h.update(np.int64([t.episode_id, -1 if t.seed is None else t.seed, t.length, t.collected_at_timestep,
                                int(t.terminated), int(t.truncated)]).tobytes())
             h.update(str(t.policy).encode() + b"\0")
             h.update(np.int64([*t.checkpoint_ids, -1, *t.checkpoint_starts]).tobytes())

@@ -15,7 +15,10 @@ from xrl_core.errors import DatasetError
 from xrl_core.io import atomic_path, check_writable
 from xrl_core.trajectory import Trajectory
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # the newest this reads; a file is written as version 2 when it can be (every seed known)
+
+
+SEEDLESS_VERSION = 3  # the first version whose seed column may be null (an episode imported without its seed)
 
 
 METADATA_KEY = b"xrl"
@@ -91,7 +94,7 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
         }
     )
     meta = {
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": SEEDLESS_VERSION if any(t.seed is None for t in trajs) else 2,
         "env_id": dataset.env_id,
         "kind": dataset.kind,
         "obs_dim": obs_dim,
@@ -227,7 +230,13 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
             act_all = act_values.to_numpy(zero_copy_only=False).astype(np.int64)
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
         rew_all = rew_values.to_numpy(zero_copy_only=False).astype(np.float64)
-        cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS if c not in ("observations", "actions", "rewards")}
+        cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS
+                if c not in ("observations", "actions", "rewards", "seed")}
+        seeds = table.column("seed").to_pylist()
+        if version < SEEDLESS_VERSION and None in seeds:
+            raise DatasetError(f"{path}: some episode has no seed, which schema version {version} does not allow;"
+                               " the file is corrupt")
+        cols["seed"] = seeds
         policies = table.column("policy").to_pylist() if "policy" in table.column_names else ["unknown"] * n
         if version >= 2:
             ckpt_ids = table.column("checkpoint_ids").to_pylist()
@@ -259,7 +268,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         try:
             traj = Trajectory(
                 episode_id=ep,
-                seed=int(cols["seed"][i]),
+                seed=None if cols["seed"][i] is None else int(cols["seed"][i]),
                 observations=obs,
                 actions=acts,
                 rewards=rews,

@@ -106,7 +106,7 @@ def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: in
     bounds = np.linspace(0, T, n + 1).astype(int)
     base = {
         "env_id": spec.id,
-        "seed": int(traj.seed),
+        "seed": traj.require_seed("a lookahead Q-estimator"),
         "observations": np.asarray(traj.observations, np.float32),
         "actions": [spec.env_action(a) if not spec.is_continuous else np.asarray(a, np.float32) for a in traj.actions],
         "branch_actions": branch_env_actions(spec),

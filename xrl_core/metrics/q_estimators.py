@@ -325,7 +325,7 @@ class LookaheadQ(QEstimator):
 
         spec = self.spec
         grid = spec.action_grid if spec.is_continuous else None
-        key = content_key("lookahead-branches", spec.id, int(traj.seed), np.asarray(traj.actions),
+        key = content_key("lookahead-branches", spec.id, traj.require_seed("a lookahead Q-estimator"), np.asarray(traj.actions),
                           np.asarray(traj.observations), grid)
         if not cache_enabled():
             return self._branch_all(traj, progress)

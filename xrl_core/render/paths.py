@@ -50,7 +50,7 @@ class RenderPath:
 
     @classmethod
     def from_trajectory(cls, traj, label: str = ORIGINAL_LABEL) -> "RenderPath":
-        return cls(label, traj.seed, traj.actions, traj.rewards, traj.terminated, traj.truncated)
+        return cls(label, traj.require_seed("rendering"), traj.actions, traj.rewards, traj.terminated, traj.truncated)
 
     @property
     def length(self) -> int:
@@ -111,6 +111,8 @@ def as_render_path(obj, label: str | None = None) -> RenderPath:
     missing = [name for name in ("seed", "actions", "rewards", "terminated", "truncated") if not hasattr(obj, name)]
     if missing:
         raise TypeError(f"cannot render a {type(obj).__name__}: it has no {', '.join(missing)}")
+    if hasattr(obj, "require_seed"):  # a Trajectory: an imported one may have no seed to replay from
+        obj.require_seed("rendering")
     name = label if label is not None else getattr(obj, "label", None) or ORIGINAL_LABEL
     branch_step = getattr(obj, "branch_step", None)
     return RenderPath(name, obj.seed, obj.actions, obj.rewards, obj.terminated, obj.truncated,
