@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "xrl_core.cli.render_cmd",
     "xrl_core.cli.report_cmd",
     "xrl_core.cli.fidelity_cmd",
+    "xrl_core.cli.minari_cmd",
 ]
 
 

@@ -1,0 +1,85 @@
+"""``xrl export-minari`` and ``xrl import-minari``: datasets to and from Minari (xrl_core.minari_io)."""
+
+from __future__ import annotations
+
+import sys
+
+from xrl_core.cli.common import add_json_option, print_json, progress_bar
+
+
+def register(sub) -> None:
+    from xrl_core.minari_io import EXPORT_FORMATS
+
+    p = sub.add_parser("export-minari", help="write a dataset as a Minari dataset folder (seeds kept per episode)")
+    p.add_argument("dataset", metavar="DATASET", help="an xrl dataset .parquet")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="the Minari dataset folder to create (put it under $MINARI_DATASETS_PATH/<id> for"
+                        " minari.load_dataset)")
+    p.add_argument("--dataset-id", metavar="ID", help="Minari dataset id (default: xrl/<env id>/<file stem>-v0)")
+    p.add_argument("--format", choices=list(EXPORT_FORMATS), default=EXPORT_FORMATS[0],
+                   help=f"Minari storage (default: {EXPORT_FORMATS[0]})")
+    add_json_option(p)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("import-minari", help="read a Minari dataset (a folder, or an id in the local Minari store)"
+                                             " into an xrl dataset")
+    p.add_argument("source", metavar="PATH_OR_ID",
+                   help="a Minari dataset folder, or a dataset id found in the local store (never downloaded)")
+    p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write")
+    p.add_argument("--env", metavar="ID", help="the env the episodes are of (default: read from the dataset)")
+    p.add_argument("--verify", action="store_true",
+                   help="replay every episode that has a seed and check it reproduces the recorded one")
+    add_json_option(p)
+    p.set_defaults(func=cmd_import)
+
+
+def cmd_export(args) -> int:
+    from xrl_core.dataset import load_dataset
+    from xrl_core.minari_io import check_dataset_id, check_export_dir, default_dataset_id, export_minari
+
+    if args.dataset_id is not None:
+        check_dataset_id(args.dataset_id)
+    check_export_dir(args.out)
+    ds = load_dataset(args.dataset)
+    with progress_bar(len(ds), "exporting to Minari", unit="episode") as update:
+        out = export_minari(ds, args.out, dataset_id=args.dataset_id, data_format=args.format, progress=update)
+    seeded = sum(t.replayable for t in ds)
+    summary = {"out": str(out), "dataset_id": args.dataset_id or default_dataset_id(ds), "format": args.format,
+               "episodes": len(ds), "steps": ds.total_steps, "episodes_with_seed": seeded}
+    if args.json:
+        print_json(summary)
+    print(f"wrote {out}: {len(ds)} episodes, {ds.total_steps} steps as Minari dataset {summary['dataset_id']}"
+          f" ({args.format}); {seeded} carry their reset seed", file=sys.stderr)
+    return 0
+
+
+def cmd_import(args) -> int:
+    from xrl_core.dataset import save_dataset
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.io import check_writable
+    from xrl_core.minari_io import import_minari, read_minari_facts
+    from xrl_core.replay import verify_replay
+
+    if not str(args.out).endswith(".parquet"):
+        raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
+    check_writable(args.out)
+    facts = read_minari_facts(args.source, env_id=args.env)  # refused here, before any episode is read
+    with progress_bar(facts.total_episodes, f"reading {facts.dataset_id}", unit="episode") as update:
+        ds = import_minari(args.source, env_id=args.env, progress=update)
+    seeded = [t for t in ds if t.replayable]
+    if args.verify:
+        with progress_bar(len(seeded), "verifying replay", unit="episode") as update:
+            for i, traj in enumerate(seeded):
+                verify_replay(traj, ds.env_id)
+                update(i + 1)
+    path = save_dataset(ds, args.out)
+    missing = len(ds) - len(seeded)
+    summary = {"out": str(path), "env_id": ds.env_id, "episodes": len(ds), "steps": ds.total_steps,
+               "episodes_with_seed": len(seeded), "episodes_without_seed": missing, "verified": bool(args.verify)}
+    if args.json:
+        print_json(summary)
+    replay = ("every episode replays exactly from its seed" if not missing else
+              f"{missing} episodes have no seed: they rank, but cannot be replayed, branched or rendered")
+    print(f"wrote {path}: {len(ds)} episodes of {ds.env_id}, {ds.total_steps} steps; {replay}"
+          + ("; replay verified" if args.verify and seeded else ""), file=sys.stderr)
+    return 0

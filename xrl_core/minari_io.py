@@ -1,0 +1,495 @@
+"""Minari datasets in and out, without JAX: episodes become Minari ``EpisodeBuffer``s and back.
+
+Export (:func:`export_minari`) writes a Minari dataset folder (``DIR/data/metadata.json`` plus the
+storage: ``hdf5``, Minari's default, or ``arrow``) through Minari's own storage classes, so any
+Minari reader opens it. Each episode keeps its reset seed where Minari keeps it (the episode
+metadata's ``seed``), and xrl's facts ride along: the dataset metadata's ``xrl`` entry holds the env
+id, the dataset kind, the agent's sha256, the checkpoints entry and ``extra``; each episode's
+metadata ``xrl`` entry (a JSON string, which both storages hold) its xrl episode id, training
+timestep, policy and checkpoints.
+
+Import (:func:`import_minari`) takes a Minari dataset folder, or a dataset id looked up in the local
+Minari store only (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``; nothing is downloaded).
+Everything is read as untrusted: the metadata is parsed here as JSON, never through Minari's
+fallback that builds the recorded env (its ``entry_point`` would import code from the file); the
+spaces must be a flat ``Box`` of observations and ``Discrete`` or ``Box`` actions that fit an env
+xrl supports; the episodes must have the shapes and values xrl's own loader demands. An episode
+whose metadata has no seed is imported with an unknown seed: it ranks, but replay, branching and
+rendering refuse it (:class:`~xrl_core.errors.NotReplayableError`).
+
+A round trip xrl -> Minari -> xrl returns the same episodes bit for bit (``Dataset.content_key``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xrl_core.dataset import Dataset, check_values
+from xrl_core.errors import DatasetError, InvalidParameterError, MissingDependencyError, OutputPathError
+from xrl_core.progress import ProgressFn
+from xrl_core.trajectory import FROZEN_POLICY, Trajectory
+
+EXPORT_FORMATS = ("hdf5", "arrow")  # Minari's storages that xrl writes (hdf5, its default, first); import also reads "parquet"
+READ_FORMATS = ("arrow", "hdf5", "parquet")
+XRL_KEY = "xrl"  # in Minari's dataset metadata and in each episode's metadata
+MAPPING_VERSION = 1  # of what xrl writes under XRL_KEY
+METADATA_LIMIT = 64 * 1024 * 1024  # a metadata.json larger than this is no dataset's
+MAX_EPISODES = 1_000_000
+SEED_MAX = 2**63 - 1
+# Minari's dataset ids: (namespace/)name-vN, with word characters, dashes and slashes only.
+_ID_PART = re.compile(r"[^-_\w]+")
+
+
+def _minari():
+    try:
+        import minari
+    except ImportError:
+        raise MissingDependencyError("Minari datasets need the minari package: pip install 'xrl[minari]'") from None
+    return minari
+
+
+def minari_root() -> Path:
+    """The local Minari store, where dataset ids are looked up (Minari's own rule, without creating it)."""
+    root = os.environ.get("MINARI_DATASETS_PATH")
+    return Path(root) if root else Path.home() / ".minari" / "datasets"
+
+
+def default_dataset_id(dataset: Dataset) -> str:
+    """``xrl/<env id>/<file stem>-v0``: a valid Minari id naming where the episodes came from."""
+    stem = Path(dataset.path).stem if dataset.path is not None else dataset.kind
+    name = _ID_PART.sub("_", stem).strip("_-") or "dataset"
+    return f"xrl/{_ID_PART.sub('_', dataset.env_id)}/{name}-v0"
+
+
+def check_dataset_id(dataset_id: str) -> str:
+    _minari()
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    try:
+        parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):
+        raise InvalidParameterError(f"--dataset-id {dataset_id!r} is not a Minari dataset id; use the form"
+                                    " (namespace/)name-vN, e.g. xrl/CartPole-v1/frozen-v0") from None
+    return dataset_id
+
+
+# -- export ------------------------------------------------------------------------------------
+def check_export_dir(out: str | os.PathLike) -> Path:
+    """``--out DIR`` of the export: a folder that does not exist yet (or is empty), in a writable parent."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise OutputPathError(f"--out {out} already exists and is not an empty folder; Minari datasets are"
+                              " folders written whole: choose a new path")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"cannot create folder {parent} for {out}: {exc.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise OutputPathError(f"cannot write {out}: folder {parent} is not writable; choose another --out")
+    return out
+
+
+def _spaces(env_id: str):
+    from xrl_core.envs import make_env
+
+    env = make_env(env_id)
+    try:
+        return env.observation_space, env.action_space, env.spec
+    finally:
+        env.close()
+
+
+def _episode_buffer(index: int, traj: Trajectory, continuous: bool):
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    T = traj.length
+    ends = [False] * T
+    terminations, truncations = list(ends), list(ends)
+    terminations[-1], truncations[-1] = bool(traj.terminated), bool(traj.truncated)
+    actions = np.asarray(traj.actions, np.float32).reshape(T, -1) if continuous else np.asarray(traj.actions, np.int64)
+    return EpisodeBuffer(id=index, seed=None if traj.seed is None else int(traj.seed),
+                         observations=np.asarray(traj.observations, np.float32), actions=actions,
+                         rewards=[float(r) for r in np.asarray(traj.rewards, np.float64)],
+                         terminations=terminations, truncations=truncations, infos={})
+
+
+def _episode_facts(traj: Trajectory) -> str:
+    return json.dumps({"episode_id": int(traj.episode_id), "collected_at_timestep": int(traj.collected_at_timestep),
+                       "policy": str(traj.policy), "checkpoint_ids": [int(i) for i in traj.checkpoint_ids],
+                       "checkpoint_starts": [int(i) for i in traj.checkpoint_starts]})
+
+
+def export_minari(dataset: Dataset, out: str | os.PathLike, dataset_id: str | None = None,
+                  data_format: str = "hdf5", progress: ProgressFn | None = None) -> Path:
+    """Write ``dataset`` as a Minari dataset folder ``out`` (atomically: a temp folder renamed into place)."""
+    from xrl_core import __version__
+    from xrl_core.envs import get_env_spec
+
+    if data_format not in EXPORT_FORMATS:
+        raise InvalidParameterError(f"--format {data_format!r}: xrl writes Minari's {' or '.join(EXPORT_FORMATS)} storage")
+    minari = _minari()
+    if data_format == "hdf5":
+        try:
+            import h5py  # noqa: F401
+        except ImportError:
+            raise MissingDependencyError("Minari's hdf5 storage needs h5py: pip install 'xrl[minari]', or use"
+                                         " --format arrow") from None
+    from minari.dataset.minari_storage import MinariStorage
+
+    dataset_id = check_dataset_id(dataset_id or default_dataset_id(dataset))
+    out = check_export_dir(out)
+    if not dataset.trajectories:
+        raise DatasetError("refusing to export an empty dataset: collect at least one episode")
+    spec = get_env_spec(dataset.env_id)
+    obs_space, act_space, env_spec = _spaces(dataset.env_id)
+    # Absolute: Minari joins the storage's own path to paths it globbed under it.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".tmp", dir=out.resolve().parent))
+    try:
+        storage = MinariStorage.new(tmp / "data", observation_space=obs_space, action_space=act_space,
+                                    env_spec=env_spec, data_format=data_format)
+        storage.update_metadata({
+            "dataset_id": dataset_id,
+            "minari_version": minari.__version__,
+            "algorithm_name": str(dataset.extra.get("algorithm", "unknown")) if isinstance(dataset.extra, dict) else "unknown",
+            "description": f"{len(dataset)} episodes of {dataset.env_id} exported by xrl {__version__} from a"
+                           f" {dataset.kind} dataset; reset seeds in each episode's metadata",
+            XRL_KEY: {"mapping_version": MAPPING_VERSION, "env_id": dataset.env_id, "kind": dataset.kind,
+                      "agent_sha256": dataset.agent_sha256, "checkpoints": dataset.checkpoints,
+                      "extra": dataset.extra, "xrl_version": __version__,
+                      "source_schema_version": dataset.metadata.get("schema_version"),
+                      "content_key": dataset.content_key()},
+        })
+        n = len(dataset)
+
+        def buffers():
+            for i, traj in enumerate(dataset.trajectories):
+                yield _episode_buffer(i, traj, spec.is_continuous)
+                if progress is not None:
+                    progress(i + 1, n)
+
+        storage.update_episodes(buffers())
+        storage.update_episode_metadata([{XRL_KEY: _episode_facts(t)} for t in dataset.trajectories], range(n))
+        if out.exists():
+            out.rmdir()  # empty (checked above): the rename needs the name free
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+# -- import ------------------------------------------------------------------------------------
+def resolve_minari_source(source: str | os.PathLike) -> Path:
+    """The ``data`` folder of a Minari dataset given as its folder (or its ``data`` folder) or as a local id."""
+    path = Path(source)
+    if path.exists():
+        if not path.is_dir():
+            raise DatasetError(f"{path} is a file; a Minari dataset is a folder (the one holding data/metadata.json)"
+                               " or a dataset id")
+        for data in (path / "data", path):
+            if (data / "metadata.json").is_file():
+                return data
+        raise DatasetError(f"{path} holds no Minari dataset (no data/metadata.json); give the dataset's folder")
+    text = str(source)
+    _minari()
+    from minari.dataset.minari_dataset import DATASET_ID_RE
+
+    if not DATASET_ID_RE.fullmatch(text) or text.startswith(("/", ".")):
+        raise DatasetError(f"{text}: no such folder, and not a Minari dataset id ((namespace/)name-vN); give the"
+                           " dataset's folder or the id of a dataset in the local Minari store")
+    data = minari_root() / text / "data"
+    if not (data / "metadata.json").is_file():
+        raise DatasetError(f"Minari dataset {text!r} is not in the local Minari store ({minari_root()}) and xrl never"
+                           " downloads: pass the dataset's folder instead, or set MINARI_DATASETS_PATH to the store"
+                           " that holds it")
+    return data
+
+
+@dataclass(frozen=True)
+class MinariFacts:
+    """What the metadata of a Minari dataset says, checked before any episode is read."""
+
+    data_path: Path
+    dataset_id: str
+    data_format: str
+    total_episodes: int
+    env_id: str
+    observation_space: object
+    action_space: object
+    jpeg_encoding: bool
+    xrl: dict  # xrl's own entry; {} for a dataset xrl did not write
+
+
+def _read_json(path: Path, what: str) -> object:
+    try:
+        size = path.stat().st_size
+    except OSError:
+        raise DatasetError(f"{path}: the {what} is missing; the Minari dataset is incomplete") from None
+    if size > METADATA_LIMIT:
+        raise DatasetError(f"{path}: the {what} is {size / 2**20:.0f} MB, more than any dataset's; the file is corrupt")
+    try:
+        return json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError):
+        raise DatasetError(f"{path}: the {what} is not valid JSON; the Minari dataset is corrupt or truncated") from None
+
+
+def _space(meta: dict, key: str, where: Path):
+    from minari.serialization import deserialize_space
+
+    raw = meta.get(key)
+    if not isinstance(raw, str):
+        raise DatasetError(f"{where}: the metadata has no {key}; xrl reads datasets whose metadata names their spaces"
+                           " (Minari 0.4 or later)")
+    try:
+        return deserialize_space(raw)
+    except Exception:
+        raise DatasetError(f"{where}: the metadata's {key} is not a space Minari knows; the dataset is corrupt") from None
+
+
+def _recorded_env(meta: dict, where: Path) -> tuple[str | None, dict]:
+    """The env id and make kwargs the dataset was recorded on, read as plain JSON (no env is built)."""
+    raw = meta.get("env_spec")
+    if raw is None:
+        return None, {}
+    try:
+        spec = json.loads(raw) if isinstance(raw, str) else None
+    except ValueError:
+        spec = None
+    if not isinstance(spec, dict) or not isinstance(spec.get("id"), str):
+        raise DatasetError(f"{where}: the metadata's env_spec is malformed; the dataset is corrupt")
+    kwargs = spec.get("kwargs") or {}
+    return spec["id"], kwargs if isinstance(kwargs, dict) else {}
+
+
+def read_minari_facts(source: str | os.PathLike, env_id: str | None = None) -> MinariFacts:
+    """Read and check a Minari dataset's metadata: format, version, env, spaces; nothing of its episodes yet."""
+    minari = _minari()
+    data = resolve_minari_source(source)
+    meta = _read_json(data / "metadata.json", "metadata")
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{data}: metadata.json is not a JSON object; this is not a Minari dataset")
+    version = meta.get("minari_version")
+    if not isinstance(version, str):
+        raise DatasetError(f"{data}: the metadata has no minari_version; this is not a Minari dataset")
+    if version not in minari.supported_dataset_versions:
+        raise DatasetError(f"{data} was written by Minari {version}, which the installed minari {minari.__version__}"
+                           " does not read; install a minari that does (pip install -U minari)")
+    data_format = meta.get("data_format")
+    if data_format not in READ_FORMATS:
+        raise DatasetError(f"{data}: unknown Minari data_format {data_format!r}; xrl reads {', '.join(READ_FORMATS)}")
+    if data_format == "hdf5":
+        try:
+            import h5py  # noqa: F401
+        except ImportError:
+            raise MissingDependencyError("this Minari dataset is stored as hdf5, which needs h5py: pip install"
+                                         " 'xrl[minari]'") from None
+    total = meta.get("total_episodes")
+    if not isinstance(total, int) or isinstance(total, bool) or total < 0 or total > MAX_EPISODES:
+        raise DatasetError(f"{data}: the metadata's total_episodes is {total!r}; the dataset is corrupt")
+    if total == 0:
+        raise DatasetError(f"{data} holds no episodes")
+    obs_space, act_space = _space(meta, "observation_space", data), _space(meta, "action_space", data)
+    xrl = meta.get(XRL_KEY) or {}
+    if not isinstance(xrl, dict):
+        raise DatasetError(f"{data}: the metadata's {XRL_KEY} entry is not an object; the dataset is corrupt")
+    recorded, kwargs = _recorded_env(meta, data)
+    file_env = xrl.get("env_id") if isinstance(xrl.get("env_id"), str) else recorded
+    if env_id is None and file_env is None:
+        raise DatasetError(f"{data}: the dataset does not say which env it was recorded on (no env_spec); pass --env ID")
+    if env_id is not None and file_env is not None and env_id != file_env:
+        raise DatasetError(f"{data} holds episodes of {file_env}, not {env_id}; drop --env or pass --env {file_env}")
+    env_id = env_id or file_env
+    _check_env(data, env_id, kwargs, obs_space, act_space)
+    dataset_id = meta.get("dataset_id") if isinstance(meta.get("dataset_id"), str) else data.parent.name
+    return MinariFacts(data, dataset_id, data_format, total, env_id, obs_space, act_space,
+                       bool(meta.get("jpeg_encoding", True)), xrl)
+
+
+def _check_env(data: Path, env_id: str, kwargs: dict, obs_space, act_space) -> None:
+    """The env must be one xrl supports, made the same way, and the dataset's spaces must be its spaces."""
+    import gymnasium as gym
+
+    from xrl_core.envs import get_env_spec
+    from xrl_core.errors import XRLError
+
+    try:
+        spec = get_env_spec(env_id)
+    except XRLError as exc:
+        raise DatasetError(f"{data} holds episodes of {env_id}, which xrl does not support here ({exc})") from None
+    made_with = {k: v for k, v in kwargs.items() if k != "render_mode"}
+    if any(spec.make_kwargs.get(k, v) != v for k, v in made_with.items()) or any(
+            k not in made_with for k in spec.make_kwargs):
+        raise DatasetError(f"{data}: {env_id} was made with {made_with} for this dataset, xrl makes it with"
+                           f" {spec.make_kwargs}; the episodes are not of the env xrl replays")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise DatasetError(f"{data}: its observations are {obs_space}; xrl reads flat Box observations (a vector per"
+                           " step), not Dict, Tuple, image or discrete ones")
+    from xrl_core.dataset import env_space_facts
+
+    facts = env_space_facts(env_id)
+    if obs_space.shape[0] != facts.obs_dim:
+        raise DatasetError(f"{data}: observations have {obs_space.shape[0]} values, {env_id} has {facts.obs_dim}")
+    if spec.is_continuous:
+        if not isinstance(act_space, gym.spaces.Box) or act_space.shape != (facts.action_dim,):
+            raise DatasetError(f"{data}: its actions are {act_space}; {env_id} takes Box actions of shape"
+                               f" ({facts.action_dim},)")
+    elif not isinstance(act_space, gym.spaces.Discrete) or int(act_space.n) != spec.n_actions or int(act_space.start) != 0:
+        raise DatasetError(f"{data}: its actions are {act_space}; {env_id} takes Discrete({spec.n_actions}) actions")
+
+
+def _storage(facts: MinariFacts):
+    from minari.dataset._storages import get_minari_storage
+
+    try:
+        return get_minari_storage(facts.data_format)(facts.data_path, facts.observation_space, facts.action_space,
+                                                      jpeg_encoding=facts.jpeg_encoding)
+    except Exception as exc:
+        raise DatasetError(f"{facts.data_path}: its {facts.data_format} data cannot be opened ({type(exc).__name__});"
+                           " the Minari dataset is incomplete or corrupt") from None
+
+
+def _seed(meta: dict, where: str):
+    seed = meta.get("seed")
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) <= SEED_MAX:
+        raise DatasetError(f"{where}: its seed {seed!r} is not a reset seed (a whole number from 0 to 2**63-1);"
+                           " the dataset is corrupt")
+    return int(seed)
+
+
+def _xrl_episode(meta: dict, where: str) -> dict:
+    raw = meta.get(XRL_KEY)
+    if raw is None:
+        return {}
+    try:
+        facts = json.loads(raw) if isinstance(raw, (str, bytes)) else None
+    except ValueError:
+        facts = None
+    ints = ("episode_id", "collected_at_timestep")
+    if not (isinstance(facts, dict)
+            and all(isinstance(facts.get(k), int) and not isinstance(facts.get(k), bool) for k in ints)
+            and isinstance(facts.get("policy"), str)
+            and all(isinstance(facts.get(k), list) and all(isinstance(x, int) and not isinstance(x, bool)
+                                                          for x in facts[k])
+                    for k in ("checkpoint_ids", "checkpoint_starts"))):
+        raise DatasetError(f"{where}: its {XRL_KEY} metadata is malformed; the dataset is corrupt")
+    return facts
+
+
+def _array(value, dtype, shape_tail: tuple, what: str, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value)
+    except Exception:
+        arr = None
+    if arr is None or arr.dtype == object or arr.dtype.kind not in "biuf" or arr.ndim != 1 + len(shape_tail) or \
+            tuple(arr.shape[1:]) != shape_tail:
+        got = "nothing" if arr is None else f"shape {arr.shape} of {arr.dtype}"
+        raise DatasetError(f"{where}: its {what} have {got}, expected (steps{''.join(f', {d}' for d in shape_tail)});"
+                           " the dataset is corrupt")
+    return arr.astype(dtype, copy=False)
+
+
+def _trajectory(ep: dict, meta: dict, index: int, spec, obs_dim: int, action_dim: int, source: str) -> Trajectory:
+    where = f"{source}: episode {index}"
+    obs = _array(ep.get("observations"), np.float32, (obs_dim,), "observations", where)
+    if spec.is_continuous:
+        acts = _array(ep.get("actions"), np.float32, (action_dim,), "actions", where)
+    else:
+        raw = _array(ep.get("actions"), np.float64, (), "actions", where)
+        if not np.all(np.isfinite(raw)) or not np.all(raw == np.round(raw)):
+            raise DatasetError(f"{where}: its actions are not whole numbers; {spec.id} takes discrete actions")
+        acts = raw.astype(np.int64)
+        if len(acts) and (acts.min() < 0 or acts.max() >= spec.n_actions):
+            raise DatasetError(f"{where}: it has actions outside 0..{spec.n_actions - 1}")
+    rewards = _array(ep.get("rewards"), np.float64, (), "rewards", where)
+    term = _array(ep.get("terminations"), np.bool_, (), "terminations", where)
+    trunc = _array(ep.get("truncations"), np.bool_, (), "truncations", where)
+    T = len(acts)
+    if T < 1:
+        raise DatasetError(f"{where}: it has no steps; every episode takes at least one action")
+    if len(obs) != T + 1 or len(rewards) != T or len(term) != T or len(trunc) != T:
+        raise DatasetError(f"{where}: it has {len(obs)} observations, {T} actions, {len(rewards)} rewards and"
+                           f" {len(term)}/{len(trunc)} end flags (expected T+1, T, T, T); the dataset is corrupt")
+    if term[:-1].any() or trunc[:-1].any():
+        raise DatasetError(f"{where}: it goes on after it ended (a termination or truncation before its last step);"
+                           " xrl takes one episode per Minari episode")
+    own = _xrl_episode(meta, where)
+    try:
+        return Trajectory(episode_id=int(own.get("episode_id", index)), seed=_seed(meta, where), observations=obs,
+                          actions=acts, rewards=rewards, terminated=bool(term[-1]), truncated=bool(trunc[-1]),
+                          collected_at_timestep=int(own.get("collected_at_timestep", FROZEN_POLICY)),
+                          policy=str(own.get("policy", "unknown")),
+                          checkpoint_ids=tuple(own.get("checkpoint_ids", ())),
+                          checkpoint_starts=tuple(own.get("checkpoint_starts", ())))
+    except ValueError as exc:
+        raise DatasetError(f"{where}: {exc}; the dataset is corrupt") from None
+
+
+def import_minari(source: str | os.PathLike, env_id: str | None = None, progress: ProgressFn | None = None) -> Dataset:
+    """Read a Minari dataset (folder or local id) into an xrl :class:`Dataset`, refusing it whole if anything does not fit."""
+    from xrl_core.dataset import env_space_facts
+    from xrl_core.envs import get_env_spec
+
+    facts = read_minari_facts(source, env_id)
+    spec = get_env_spec(facts.env_id)
+    space = env_space_facts(facts.env_id)
+    storage = _storage(facts)
+    source_name = str(facts.data_path.parent)
+    indices = range(facts.total_episodes)
+    trajs = []
+    try:
+        metas = list(storage.get_episode_metadata(indices))
+        for i, (ep, meta) in enumerate(zip(storage.get_episodes(indices), metas, strict=True)):
+            if not isinstance(meta, dict) or not isinstance(ep, dict):
+                raise DatasetError(f"{source_name}: episode {i} is malformed; the dataset is corrupt")
+            trajs.append(_trajectory(ep, meta, i, spec, space.obs_dim, space.action_dim, source_name))
+            if progress is not None:
+                progress(i + 1, facts.total_episodes)
+    except DatasetError:
+        raise
+    except Exception as exc:
+        raise DatasetError(f"{source_name}: its {facts.data_format} data could not be read whole ({type(exc).__name__});"
+                           " the Minari dataset is corrupt or truncated") from None
+    if len({t.episode_id for t in trajs}) != len(trajs):
+        raise DatasetError(f"{source_name}: episode ids repeat in its xrl metadata; the dataset is corrupt")
+    _check_values(source_name, facts.env_id, spec, trajs)
+    xrl = facts.xrl
+    checkpoints = xrl.get("checkpoints")
+    if not (checkpoints is None or (isinstance(checkpoints, dict) and isinstance(checkpoints.get("file"), str)
+                                    and isinstance(checkpoints.get("run_id"), str)
+                                    and Path(checkpoints["file"]).name == checkpoints["file"])):
+        raise DatasetError(f"{source_name}: the checkpoints entry of its xrl metadata is malformed; the dataset is corrupt")
+    extra = xrl.get("extra") if isinstance(xrl.get("extra"), dict) else {}
+    kind = xrl.get("kind") if xrl.get("kind") in ("training", "frozen", "collected") else "collected"
+    sha = xrl.get("agent_sha256") if isinstance(xrl.get("agent_sha256"), str) else None
+    extra = {**extra, "minari": {"dataset_id": facts.dataset_id, "data_format": facts.data_format,
+                                 "episodes_without_seed": sum(not t.replayable for t in trajs)}}
+    return Dataset(env_id=facts.env_id, trajectories=trajs, kind=kind, agent_sha256=sha, extra=extra,
+                   checkpoints=checkpoints)
+
+
+def _check_values(source: str, env_id: str, spec, trajs: list[Trajectory]) -> None:
+    """The checks xrl's Parquet loader makes (finite, inside the spaces), on the imported episodes."""
+    def offsets(arrays):
+        out = np.zeros(len(arrays) + 1, np.int64)
+        out[1:] = np.cumsum([len(a) for a in arrays])
+        return out
+
+    obs = [t.observations for t in trajs]
+    acts = [np.asarray(t.actions, np.float32).reshape(t.length, -1) if spec.is_continuous else t.actions for t in trajs]
+    rews = [t.rewards for t in trajs]
+    cols = {"episode_id": np.array([t.episode_id for t in trajs], np.int64), "seed": [t.seed for t in trajs],
+            "return": np.array([t.episode_return for t in trajs]), "length": np.array([t.length for t in trajs])}
+    with np.errstate(all="ignore"):
+        check_values(source, env_id, spec, np.concatenate(obs), offsets(obs), np.concatenate(acts), offsets(acts),
+                     np.concatenate(rews), offsets(rews), cols)
