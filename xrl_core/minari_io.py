@@ -33,7 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from xrl_core.dataset import Dataset, check_values
-from xrl_core.errors import DatasetError, InvalidParameterError, MissingDependencyError, OutputPathError
+from xrl_core.errors import (
+    DatasetError,
+    InvalidParameterError,
+    MissingDependencyError,
+    OutputPathError,
+)
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
 
@@ -251,7 +256,7 @@ def _space(meta: dict, key: str, where: Path):
                            " (Minari 0.4 or later)")
     try:
         return deserialize_space(raw)
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure of a reader of untrusted bytes is one refusal
         raise DatasetError(f"{where}: the metadata's {key} is not a space Minari knows; the dataset is corrupt") from None
 
 
@@ -352,7 +357,7 @@ def _storage(facts: MinariFacts):
     try:
         return get_minari_storage(facts.data_format)(facts.data_path, facts.observation_space, facts.action_space,
                                                       jpeg_encoding=facts.jpeg_encoding)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any failure of a reader of untrusted bytes is one refusal
         raise DatasetError(f"{facts.data_path}: its {facts.data_format} data cannot be opened ({type(exc).__name__});"
                            " the Minari dataset is incomplete or corrupt") from None
 
@@ -389,7 +394,7 @@ def _xrl_episode(meta: dict, where: str) -> dict:
 def _array(value, dtype, shape_tail: tuple, what: str, where: str) -> np.ndarray:
     try:
         arr = np.asarray(value)
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure of a reader of untrusted bytes is one refusal
         arr = None
     if arr is None or arr.dtype == object or arr.dtype.kind not in "biuf" or arr.ndim != 1 + len(shape_tail) or \
             tuple(arr.shape[1:]) != shape_tail:
@@ -457,7 +462,7 @@ def import_minari(source: str | os.PathLike, env_id: str | None = None, progress
                 progress(i + 1, facts.total_episodes)
     except DatasetError:
         raise
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any failure of a reader of untrusted bytes is one refusal
         raise DatasetError(f"{source_name}: its {facts.data_format} data could not be read whole ({type(exc).__name__});"
                            " the Minari dataset is corrupt or truncated") from None
     if len({t.episode_id for t in trajs}) != len(trajs):

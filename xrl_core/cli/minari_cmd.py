@@ -35,7 +35,12 @@ def register(sub) -> None:
 
 def cmd_export(args) -> int:
     from xrl_core.dataset import load_dataset
-    from xrl_core.minari_io import check_dataset_id, check_export_dir, default_dataset_id, export_minari
+    from xrl_core.minari_io import (
+        check_dataset_id,
+        check_export_dir,
+        default_dataset_id,
+        export_minari,
+    )
 
     if args.dataset_id is not None:
         check_dataset_id(args.dataset_id)
