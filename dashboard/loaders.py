@@ -84,10 +84,10 @@ def policy_source(ctx: Context, choice: str | None):
 
 def file_sha256(path: str) -> str:
     """A file's identity is its content: hashed on every run (milliseconds for the bundled files), never
-    path + mtime + size, which a rewritten file can keep."""
-    from xrl_core.io import file_sha256 as sha
+    path + mtime + size, which a rewritten file can keep. A folder (an RL Zoo run) is hashed file by file."""
+    from xrl_core.io import content_sha256
 
-    return sha(path)
+    return content_sha256(path)
 
 
 def choice_to_json(choice: metric_choice.MetricChoice) -> str:

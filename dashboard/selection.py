@@ -171,13 +171,23 @@ def _forget_episode() -> None:
         _write_url(param, None)
 
 
+def has_bundled(env_id: str) -> bool:
+    """The registered envs come with a bundled agent and datasets; an env chosen on Bring your own does not."""
+    return env_id in ENVS.names()
+
+
 def sidebar() -> Selection:
     """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
     sb = st.sidebar
-    envs = ENVS.names()
+    # The bundled envs, then any env this session brought its own data for (Bring your own).
+    envs = list(ENVS.names()) + [e for e in st.session_state.get("own_data", {}) if e not in ENVS.names()]
     decls = {d["name"]: d for d in metric_choice.metric_declarations()}
     names = list(decls)
     _apply_url({"env": envs, "dataset": list(SOURCES), "metric": names})
+    switch_env = st.session_state.pop("switch_to_env", None)
+    if switch_env in envs and switch_env != st.session_state.get("env"):
+        st.session_state["env"] = switch_env
+        _forget_episode()
     if st.session_state.pop("switch_to_own", False):
         st.session_state["dataset_source"] = "own"
     for key, default in (("env", DEFAULT_ENV), ("dataset_source", SOURCES[0]), ("metric", metrics.DEFAULT_METRIC)):
@@ -185,9 +195,13 @@ def sidebar() -> Selection:
     for problem in st.session_state.pop("_url_problems", []):
         sb.warning(problem, icon=":material/link_off:")
     sb.selectbox("Environment", envs, key="env", on_change=_forget_episode,
-                 help="The Gymnasium environment; each has a bundled agent and datasets.")
+                 help="The Gymnasium environment: the bundled ones (each with an agent and datasets), and any you"
+                      " brought your own data for on the Bring your own page.")
     env_id = st.session_state["env"]
-    sb.radio("Dataset", SOURCES, format_func=SOURCE_LABELS.get, key="dataset_source", on_change=_forget_episode,
+    sources = SOURCES if has_bundled(env_id) else ("own",)
+    if st.session_state.get("dataset_source") not in sources:
+        st.session_state["dataset_source"] = sources[0]
+    sb.radio("Dataset", sources, format_func=SOURCE_LABELS.get, key="dataset_source", on_change=_forget_episode,
              help="Episodes recorded while the agent learned (good and bad behaviour), the final agent's episodes,"
                   " or a dataset you collected or uploaded.")
     sb.selectbox("Metric (radical term R)", names, key="metric",

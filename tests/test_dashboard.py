@@ -555,7 +555,7 @@ def test_bring_your_own_warns_that_an_agent_zip_runs_code(lander_assets):
     assert "run any code" in at.warning[0].value and "I trust this file" in at.warning[0].value
     assert at.checkbox(key="byo_trust").value is False
     assert at.file_uploader(key="byo_agent").allowed_type == [".zip"]
-    assert at.file_uploader(key="byo_dataset").allowed_type == [".parquet"]
+    assert at.file_uploader(key="byo_dataset").allowed_type == [".parquet", ".zip"]
 
 
 def test_upload_an_agent_and_collect_a_dataset(lander_assets):

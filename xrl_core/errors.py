@@ -51,6 +51,10 @@ class NotReplayableError(XRLError):
     """An episode without a recorded reset seed, asked for something that replays it."""
 
 
+class NotRenderableError(XRLError):
+    """An env that gives no rgb_array frames, asked for a frame or a video."""
+
+
 class TrajectoryNotFoundError(XRLError, KeyError):
     """An episode id that the dataset does not hold."""
 

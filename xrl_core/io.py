@@ -125,6 +125,18 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def content_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes, or of a folder's files (each one's relative name and sha256, sorted):
+    the identity of an agent given as a file or as an RL Zoo run folder."""
+    path = Path(path)
+    if not path.is_dir():
+        return file_sha256(path)
+    h = hashlib.sha256(b"folder-v1\0")
+    for f in sorted(p for p in path.rglob("*") if p.is_file() and not p.is_symlink()):
+        h.update(f.relative_to(path).as_posix().encode() + b"\0" + file_sha256(f).encode() + b"\0")
+    return h.hexdigest()
+
+
 def json_default(o):
     """How xrl writes numpy values (and anything else) into JSON output: as plain numbers and lists."""
     import numpy as np

@@ -219,6 +219,28 @@ def resolve_minari_source(source: str | os.PathLike) -> Path:
     return data
 
 
+def find_minari_dataset(root: str | os.PathLike, max_depth: int = 6) -> Path:
+    """The one Minari dataset inside an unpacked folder (e.g. an uploaded zip): the folder holding
+    ``data/metadata.json`` (or ``root`` itself when it is a ``data`` folder)."""
+    root = Path(root)
+    if (root / "metadata.json").is_file() or (root / "data" / "metadata.json").is_file():
+        return root
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        depth = len(Path(dirpath).relative_to(root).parts)
+        if depth >= max_depth:
+            dirnames[:] = []
+        if Path(dirpath).name == "data" and "metadata.json" in filenames:
+            found.append(Path(dirpath).parent)
+            dirnames[:] = []
+    if not found:
+        raise DatasetError("the zip holds no Minari dataset (no data/metadata.json); zip the dataset's folder, the one"
+                           " that holds data/")
+    if len(found) > 1:
+        raise DatasetError(f"the zip holds {len(found)} Minari datasets; zip one dataset's folder")
+    return found[0]
+
+
 @dataclass(frozen=True)
 class MinariFacts:
     """What the metadata of a Minari dataset says, checked before any episode is read."""

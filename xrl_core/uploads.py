@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 
 from xrl_core.errors import DatasetError, InvalidParameterError
@@ -52,3 +53,107 @@ def display_name(name: str, limit: int = 80) -> str:
 def check_upload_size(name: str, n_bytes: int, limit_mb: float) -> None:
     if n_bytes > limit_mb * 1024 * 1024:
         raise InvalidParameterError(f"{name!r} is {n_bytes / 1024 / 1024:.1f} MB; the limit here is {limit_mb:g} MB")
+
+
+# -- zip archives: an RL Zoo folder or a Minari dataset, uploaded zipped -------------------------
+ZIP_MAX_FILES = 2000
+ZIP_MAX_BYTES = 512 * 1024 * 1024  # uncompressed, counted on the bytes actually inflated
+ZIP_MAX_DEPTH = 12
+_SB3_MEMBERS = {"data", "policy.pth"}  # what model.save() writes at the top of its zip
+_S_IFMT, _S_IFREG, _S_IFDIR = 0o170000, 0o100000, 0o040000
+
+
+def is_sb3_model_zip(path) -> bool:
+    """Whether the zip at ``path`` is one SB3 model file (``data`` and ``policy.pth`` at its top)
+    rather than an archive of folders (an RL Zoo run, a Minari dataset)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return _SB3_MEMBERS <= set(zf.namelist())
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return False
+
+
+def _safe_member_path(name: str, what: str) -> tuple[str, ...]:
+    """The parts of a member's name, refusing names that would land outside the folder (zip slip)."""
+    if "\\" in name or "\0" in name or name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        raise InvalidParameterError(f"{what} holds a file named {display_name(name)!r} with an absolute or Windows"
+                                    " path; zip the folder itself (files with relative names only)")
+    parts = tuple(p for p in name.split("/") if p not in ("", "."))
+    if any(p == ".." for p in parts):
+        raise InvalidParameterError(f"{what} holds a file named {display_name(name)!r} that climbs out of the folder"
+                                    " (..); refused")
+    if len(parts) > ZIP_MAX_DEPTH:
+        raise InvalidParameterError(f"{what} nests folders more than {ZIP_MAX_DEPTH} deep; zip the folder itself")
+    return parts
+
+
+def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILES,
+                max_bytes: int = ZIP_MAX_BYTES):
+    """Unpack the zip at ``path`` into the new folder ``dest``, as untrusted input, and return the folder
+    the archive is of (its single top folder, if it has one).
+
+    Refused, with one line and nothing left behind: a file that is not a zip, encrypted members,
+    symlinks and other special files, names that would escape ``dest`` (absolute, ``..``, drive
+    letters) or repeat, more than ``max_files`` entries, more than ``max_bytes`` once inflated
+    (counted on the bytes inflated, not on the sizes the archive claims).
+    """
+    import shutil
+    import zipfile
+    from pathlib import Path
+
+    dest = Path(dest)
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError):
+        raise InvalidParameterError(f"{what} is not a readable zip file; it may be truncated or another format") from None
+    with zf:
+        members = zf.infolist()
+        if len(members) > max_files:
+            raise InvalidParameterError(f"{what} holds {len(members)} entries, more than the {max_files} accepted")
+        plan, seen = [], set()
+        for m in members:
+            parts = _safe_member_path(m.filename, what)
+            kind = (m.external_attr >> 16) & _S_IFMT
+            if m.flag_bits & 0x1:
+                raise InvalidParameterError(f"{what} is encrypted ({display_name(m.filename)!r}); upload it unencrypted")
+            if kind not in (0, _S_IFREG, _S_IFDIR):
+                raise InvalidParameterError(f"{what} holds {display_name(m.filename)!r}, a symlink or special file;"
+                                            " only plain files and folders are accepted")
+            if not parts:
+                continue
+            key = "/".join(parts).lower()
+            if key in seen:
+                raise InvalidParameterError(f"{what} holds {display_name(m.filename)!r} twice; the archive is corrupt")
+            seen.add(key)
+            plan.append((parts, m.is_dir() or kind == _S_IFDIR, m))
+        if not any(not is_dir for _, is_dir, _ in plan):
+            raise InvalidParameterError(f"{what} holds no files")
+        dest.mkdir(parents=True, exist_ok=False)
+        total = 0
+        try:
+            for parts, is_dir, m in plan:
+                target = dest.joinpath(*parts)
+                if is_dir:
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+                with zf.open(m) as src, os.fdopen(fd, "wb") as out:
+                    while block := src.read(1 << 20):
+                        total += len(block)
+                        if total > max_bytes:
+                            raise InvalidParameterError(f"{what} inflates to more than {max_bytes / 2**20:.0f} MB;"
+                                                        " refused")
+                        out.write(block)
+        except InvalidParameterError:
+            shutil.rmtree(dest, ignore_errors=True)
+            raise
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+            shutil.rmtree(dest, ignore_errors=True)
+            raise InvalidParameterError(f"{what} could not be unpacked ({type(exc).__name__}); it is corrupt or"
+                                        " truncated") from None
+    tops = {parts[0] for parts, _, _ in plan}
+    only = dest / next(iter(tops)) if len(tops) == 1 else None
+    return only if only is not None and only.is_dir() else dest

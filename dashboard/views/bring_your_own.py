@@ -1,4 +1,5 @@
-"""Bring your own: upload an SB3 agent and collect a dataset with it, or upload a Parquet dataset."""
+"""Bring your own: any env the installed Gymnasium knows, an SB3 agent (a file or a zipped RL Zoo folder) to
+collect a dataset with, or a dataset (Parquet, or a zipped Minari dataset) to explain."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from xrl_core import uploads
 from xrl_core.errors import DatasetError
 
 sel = selection.selection()
-env_id = sel.env_id
 
 st.title("Bring your own")
 message = st.session_state.pop("byo_message", None)
@@ -22,11 +22,33 @@ st.warning(
     "reads an agent without running anything from it: only spaces, arrays and weights are read, and a file that "
     "needs more is refused with the name of what it needs. Tick **I trust this file** only for an agent you made "
     "yourself or got from someone you trust: stable-baselines3's own loader then reads it, and that runs code from "
-    "the file. Datasets are accepted as Parquet only and never unpickled.",
+    "the file. Datasets are accepted as Parquet or as a zipped Minari dataset, and never unpickled.",
     icon=":material/warning:",
 )
-st.markdown(f"Everything here is for **{env_id}**; change the environment in the sidebar. Files stay in a "
-            "temporary folder of this browser session.")
+
+
+@st.cache_data(show_spinner="Listing the installed environments…")
+def _env_ids() -> list[str]:
+    from xrl_core.env_catalog import pickable_env_ids
+
+    return pickable_env_ids()
+
+
+env_ids = _env_ids()
+if st.session_state.get("byo_env") not in env_ids:
+    st.session_state["byo_env"] = sel.env_id if sel.env_id in env_ids else env_ids[0]
+env_id = st.selectbox(
+    "Environment", env_ids, key="byo_env",
+    help="Every environment the installed Gymnasium knows whose observations are a flat Box and whose actions are"
+         " Discrete or Box; type to search. The bundled ones come first.")
+bundled_env = selection.has_bundled(env_id)
+with messages.user_errors():
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(env_id)
+st.caption(f"{env_id}: {spec.description or spec.action_kind + ' actions'}"
+           + ("" if bundled_env else " No bundled agent: upload yours below.")
+           + " Files stay in a temporary folder of this browser session.")
 
 
 def _save(name: str, data: bytes, suffix: str) -> str:
@@ -41,6 +63,19 @@ def _save(name: str, data: bytes, suffix: str) -> str:
     return str(path)
 
 
+def _unpacked(name: str, zip_path: str, what: str) -> str:
+    """The zip's folder, unpacked once per content into this session's folder (untrusted: see uploads.extract_zip)."""
+    from pathlib import Path
+
+    folder = Path(zip_path).with_suffix(".d")
+    root = uploads.extract_zip(zip_path, folder, what=f"{name!r} ({what})") if not folder.exists() else None
+    if root is None:  # unpacked on an earlier run: the same content, the same folder
+        inside = [p for p in folder.iterdir()]
+        root = inside[0] if len(inside) == 1 and inside[0].is_dir() else folder
+    session.remember_upload(str(root), name)
+    return str(root)
+
+
 def _read(upload, name: str, limit_mb: int) -> bytes:
     # Streamlit refuses a body over server.maxUploadSize before it reaches the app; this is the tighter
     # per-kind limit, checked on the size Streamlit reports before the bytes are read.
@@ -50,12 +85,47 @@ def _read(upload, name: str, limit_mb: int) -> bytes:
     return data
 
 
+def _agent_path(name: str, data: bytes) -> str:
+    """An SB3 model zip as it is; any other zip is an RL Zoo run folder, unpacked for the core's loader."""
+    path = _save(name, data, ".zip")
+    return path if uploads.is_sb3_model_zip(path) else _unpacked(name, path, "an RL Zoo folder")
+
+
+def _dataset_path(name: str, data: bytes) -> str:
+    """A Parquet dataset as it is; a zipped Minari dataset imported (and checked) into a Parquet beside it."""
+    if not name.lower().endswith(".zip"):
+        uploads.check_parquet_bytes(name, data)
+        return _save(name, data, ".parquet")
+    from pathlib import Path
+
+    from xrl_core.dataset import save_dataset
+    from xrl_core.minari_io import find_minari_dataset, import_minari, read_minari_facts
+
+    zip_path = _save(name, data, ".zip")
+    out = Path(zip_path).with_suffix(".parquet")
+    if not out.exists():
+        source = find_minari_dataset(_unpacked(name, zip_path, "a Minari dataset"))
+        facts = read_minari_facts(source)
+        if facts.env_id != env_id:
+            raise DatasetError(f"{name} holds episodes of {facts.env_id}, not {env_id}; choose {facts.env_id} above"
+                               " and upload it again")
+        bar = st.progress(0.0, text="Reading the Minari dataset…")
+        dataset = import_minari(source, progress=lambda done, total: bar.progress(done / max(total, 1),
+                                                                                 text=f"Episodes read: {done} / {total}"))
+        save_dataset(dataset, out)
+        bar.empty()
+    session.remember_upload(str(out), name)
+    return str(out)
+
+
 tab_agent, tab_dataset = st.tabs(["Upload an agent, collect a dataset", "Upload a dataset"])
 
 with tab_agent:
-    upload = st.file_uploader(f"SB3 agent for {env_id} (.zip, at most {session.AGENT_UPLOAD_LIMIT_MB} MB)", type=["zip"],
+    upload = st.file_uploader(f"SB3 agent for {env_id}, or a zipped RL Zoo folder (.zip, at most"
+                              f" {session.AGENT_UPLOAD_LIMIT_MB} MB)", type=["zip"],
                               key="byo_agent", max_upload_size=session.AGENT_UPLOAD_LIMIT_MB,
-                              help="The file written by model.save() of PPO, A2C or DQN.")
+                              help="The file written by model.save() (PPO, A2C, DQN, SAC or TD3), or an RL Baselines3 Zoo"
+                                   " run folder (its model, vecnormalize.pkl and config.yml) zipped whole.")
     trust = st.checkbox("I trust this file", value=False, key="byo_trust",
                         help="Off: the agent is read without running anything from it, and a file that needs more is "
                              "refused. On: stable-baselines3's own loader reads it, which runs any code pickled in it.")
@@ -64,8 +134,8 @@ with tab_agent:
         name = uploads.display_name(upload.name)
         with messages.user_errors(stop=False):
             data = _read(upload, name, session.AGENT_UPLOAD_LIMIT_MB)
-            path = _save(name, data, ".zip")
-            sha = hashlib.sha256(data).hexdigest()
+            path = _agent_path(name, data)
+            sha = loaders.file_sha256(path)  # what every page keys this agent (and its trust) by
             if trust:
                 session.trust_agent(sha)
             agent = loaders.cached_agent(path, env_id, sha, bool(trust))
@@ -92,58 +162,71 @@ with tab_agent:
                 dataset = collect(agent, episodes, seed=seed, stochastic=stochastic, progress=on_episode)
                 out = session.session_dir() / f"collected-{agent.sha256[:12]}-{episodes}-{seed}-{int(stochastic)}.parquet"
                 save_dataset(dataset, out)
-            session.set_own_data(env_id, str(agent.path), str(out), f"{episodes} episodes collected with {name}")
-            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes with {uploads.md_escape(name)};"
-                                               " the sidebar now uses your own dataset.")
+            session.set_own_data(env_id, str(path), str(out), f"{episodes} episodes collected with {name}")
+            st.session_state["byo_message"] = (f"Collected {len(dataset)} episodes of {env_id} with"
+                                               f" {uploads.md_escape(name)}; the sidebar now uses your own dataset.")
             st.session_state["switch_to_own"] = True
+            st.session_state["switch_to_env"] = env_id
             st.rerun()
 
 with tab_dataset:
-    d_upload = st.file_uploader(f"Dataset for {env_id} (.parquet, at most {session.DATASET_UPLOAD_LIMIT_MB} MB)",
-                                type=["parquet"], key="byo_dataset", max_upload_size=session.DATASET_UPLOAD_LIMIT_MB,
-                                help="An xrl dataset: one row per episode, written by xrl or collected on this page.")
+    d_upload = st.file_uploader(f"Dataset for {env_id}: an xrl .parquet, or a Minari dataset folder zipped (.zip), at most"
+                                f" {session.DATASET_UPLOAD_LIMIT_MB} MB", type=["parquet", "zip"], key="byo_dataset",
+                                max_upload_size=session.DATASET_UPLOAD_LIMIT_MB,
+                                help="An xrl dataset (one row per episode, written by xrl or collected on this page), or"
+                                     " a Minari dataset's folder (the one holding data/) zipped whole. Minari episodes"
+                                     " replay exactly where they carry their reset seed.")
     own_agent = st.session_state.get("byo_agents", {}).get(env_id)
-    agent_choices = ["bundled"] + (["uploaded"] if own_agent else [])
-    which = st.radio("Explain it with", agent_choices, horizontal=True, key="byo_dataset_agent",
-                     format_func={"bundled": f"the bundled {env_id} agent",
-                                  "uploaded": f"your agent ({uploads.md_escape(own_agent['name']) if own_agent else ''})"
-                                  }.get)
+    agent_choices = (["bundled"] if bundled_env else []) + (["uploaded"] if own_agent else [])
+    which = None
+    if agent_choices:
+        which = st.radio("Explain it with", agent_choices, horizontal=True, key="byo_dataset_agent",
+                         format_func={"bundled": f"the bundled {env_id} agent",
+                                      "uploaded": f"your agent ({uploads.md_escape(own_agent['name']) if own_agent else ''})"
+                                      }.get)
+    else:
+        st.info(f"There is no bundled agent for {env_id}: upload yours on the first tab, then the dataset here.")
     if d_upload is not None:
         d_name = uploads.display_name(d_upload.name)
         with messages.user_errors(stop=False):
             data = _read(d_upload, d_name, session.DATASET_UPLOAD_LIMIT_MB)
-            uploads.check_parquet_bytes(d_name, data)
-            path = _save(d_name, data, ".parquet")
+            path = _dataset_path(d_name, data)
             from xrl_core.dataset import read_metadata
 
             file_env = read_metadata(path).get("env_id")
             if file_env != env_id:
                 raise DatasetError(f"{d_name} holds episodes of {file_env}, not {env_id};"
-                                   f" choose {file_env} in the sidebar and upload it again")
+                                   f" choose {file_env} above and upload it again")
             dataset = loaders.cached_dataset(path, env_id, loaders.file_sha256(path))
-            if which == "uploaded" and own_agent:
-                agent_path = own_agent["path"]
-            else:
-                from xrl_core.assets import bundled
+            unreplayable = dataset.unreplayable_ids
+            if unreplayable:
+                st.info(f"{len(unreplayable)} of its {len(dataset)} episodes carry no reset seed: they are ranked, but"
+                        " cannot be replayed, so counterfactuals and videos are refused for them.")
+            if which is not None:
+                if which == "uploaded" and own_agent:
+                    agent_path = own_agent["path"]
+                else:
+                    from xrl_core.assets import bundled
 
-                agent_path = str(bundled(env_id).agent)
-            agent_sha = loaders.file_sha256(agent_path)
-            if dataset.agent_sha256 and dataset.agent_sha256 != agent_sha:
-                st.info("This dataset was collected by another agent than the one explaining it; the scores use the "
-                        "explaining agent's critic and policy.")
-            if st.button(f"Use {uploads.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
-                         key="byo_use_dataset"):
-                session.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
-                st.session_state["byo_message"] = (f"Using {uploads.md_escape(d_name)}; the sidebar now uses your own"
-                                                   " dataset.")
-                st.session_state["switch_to_own"] = True
-                st.rerun()
+                    agent_path = str(bundled(env_id).agent)
+                agent_sha = loaders.file_sha256(agent_path)
+                if dataset.agent_sha256 and dataset.agent_sha256 != agent_sha:
+                    st.info("This dataset was collected by another agent than the one explaining it; the scores use"
+                            " the explaining agent's critic and policy.")
+                if st.button(f"Use {uploads.md_escape(d_name)} ({len(dataset)} episodes)", type="primary",
+                             key="byo_use_dataset"):
+                    session.set_own_data(env_id, agent_path, path, f"{d_name} ({len(dataset)} episodes)")
+                    st.session_state["byo_message"] = (f"Using {uploads.md_escape(d_name)} for {env_id}; the sidebar"
+                                                       " now uses your own dataset.")
+                    st.session_state["switch_to_own"] = True
+                    st.session_state["switch_to_env"] = env_id
+                    st.rerun()
 
 own = session.own_data(env_id)
 st.divider()
 if own:
     st.markdown(f"**Your dataset for {env_id}:** {uploads.md_escape(own['label'])}.")
-    if sel.source == "own":
+    if sel.source == "own" and sel.env_id == env_id:
         st.page_link(pages.PAGES["overview"], label="See its ranking on the Overview", icon=":material/home:")
 else:
     st.caption(f"No dataset of your own for {env_id} yet.")

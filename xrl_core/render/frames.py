@@ -85,13 +85,40 @@ def scale_frame(frame: Frame, scale: float) -> Frame:
 _DRAW_ONLY_MODE = "xrl_offscreen"
 
 
+def as_rgb_frame(image, env_id: str) -> Frame:
+    """What an env's ``render()`` returned in rgb_array mode, as H x W x 3 uint8.
+
+    The bundled envs give that already (and pass through unchanged, so their videos keep their
+    bytes); other envs may give RGBA (the alpha dropped), a grey H x W image (repeated to three
+    channels) or nothing at all, which no video can be made of."""
+    if image is None:
+        from xrl_core.errors import NotRenderableError
+
+        raise NotRenderableError(f"{env_id} returned no frame from render() in rgb_array mode; videos and frames need"
+                                 " an env that renders rgb_array (see its metadata['render_modes'])")
+    frame = np.asarray(image)
+    if frame.ndim == 2:
+        frame = np.repeat(frame[:, :, None], 3, axis=2)
+    elif frame.ndim == 3 and frame.shape[2] == 4:
+        frame = frame[:, :, :3]
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] < 1 or frame.shape[1] < 1:
+        from xrl_core.errors import NotRenderableError
+
+        raise NotRenderableError(f"{env_id}'s rgb_array frame has shape {frame.shape}; a frame is height x width x 3")
+    if frame.dtype != np.uint8:
+        if frame.dtype.kind == "f" and float(np.nanmax(frame, initial=0.0)) <= 1.0:
+            frame = frame * 255.0  # float images in [0, 1]
+        frame = np.clip(np.nan_to_num(frame), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(frame)
+
+
 def grab_frame(env, env_id: str, scale: float = 1.0) -> Frame:
     """The frame of ``env`` (made with render_mode="rgb_array") in its current state, scaled."""
     from xrl_core.envs import get_env_spec
 
     attr = get_env_spec(env_id).drawn_surface
     if attr is None or scale == 1.0:
-        return scale_frame(np.asarray(env.render(), dtype=np.uint8), scale)
+        return scale_frame(as_rgb_frame(env.render(), env_id), scale)
     inner = env.unwrapped
     mode = inner.render_mode
     inner.render_mode = _DRAW_ONLY_MODE

@@ -144,7 +144,9 @@ def _probe_frame_size(env_id: str) -> tuple[int, int]:
     env = make_env(env_id, render_mode="rgb_array")
     try:
         env.reset(seed=0)
-        h, w = np.asarray(env.render()).shape[:2]
+        from xrl_core.render.frames import as_rgb_frame
+
+        h, w = as_rgb_frame(env.render(), env_id).shape[:2]
     finally:
         env.close()
     _FRAME_SIZES[env_id] = (w, h)

@@ -1,0 +1,65 @@
+"""The env ids a picker offers: every env xrl registers, then each id of the installed Gymnasium
+whose env xrl can handle (flat Box observations, Discrete actions numbered from 0 or
+one-dimensional Box actions, a time limit).
+
+Gymnasium's registry does not say an env's spaces, so each candidate is made once per process
+(about 0.3 s for the 60-odd ids of Gymnasium 1.x); an id whose env cannot be made here (a missing
+optional dependency such as MuJoCo or JAX) is left out.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+
+def _candidates() -> list[str]:
+    import gymnasium as gym
+
+    from xrl_core import envs
+
+    known = getattr(envs, "known_env_ids", None)  # the derived-spec registry, where this xrl has it
+    if known is not None:
+        return list(known())
+    return list(envs.ENVS.names()) + sorted(i for i in gym.registry if i not in envs.ENVS)
+
+
+def handles_spaces(obs_space, act_space) -> bool:
+    """Whether xrl reads these spaces: a flat Box of observations; Discrete (from 0) or flat Box actions."""
+    import gymnasium as gym
+
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        return False
+    if isinstance(act_space, gym.spaces.Discrete):
+        return int(act_space.start) == 0
+    return isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1
+
+
+_CHECKED: dict[str, bool] = {}
+
+
+def _usable(env_id: str) -> bool:
+    if env_id not in _CHECKED:
+        import gymnasium as gym
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # deprecation notices of old versions, not ours to show
+                if not gym.spec(env_id).max_episode_steps:
+                    _CHECKED[env_id] = False
+                    return False
+                env = gym.make(env_id)
+                try:
+                    _CHECKED[env_id] = handles_spaces(env.observation_space, env.action_space)
+                finally:
+                    env.close()
+        except Exception:  # noqa: BLE001 - an env that cannot be made here is simply not offered
+            _CHECKED[env_id] = False
+    return _CHECKED[env_id]
+
+
+def pickable_env_ids() -> list[str]:
+    """Registered envs first (as registered), then every usable Gymnasium id, sorted."""
+    from xrl_core.envs import ENVS
+
+    registered = list(ENVS.names())
+    return registered + [i for i in _candidates() if i not in registered and _usable(i)]
