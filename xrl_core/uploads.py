@@ -59,20 +59,25 @@ def check_upload_size(name: str, n_bytes: int, limit_mb: float) -> None:
 ZIP_MAX_FILES = 2000
 ZIP_MAX_BYTES = 512 * 1024 * 1024  # uncompressed, counted on the bytes actually inflated
 ZIP_MAX_DEPTH = 12
-_SB3_MEMBERS = {"data", "policy.pth"}  # what model.save() writes at the top of its zip
+# What model.save() writes at the top of its zip.
+_SB3_MEMBERS = {"data", "policy.pth", "pytorch_variables.pth", "_stable_baselines3_version"}
 _S_IFMT, _S_IFREG, _S_IFDIR = 0o170000, 0o100000, 0o040000
 
 
 def is_sb3_model_zip(path) -> bool:
-    """Whether the zip at ``path`` is one SB3 model file (``data`` and ``policy.pth`` at its top)
-    rather than an archive of folders (an RL Zoo run, a Minari dataset)."""
+    """Whether the zip at ``path`` is to be read as one SB3 model file rather than as an archive of a
+    folder (an RL Zoo run: a model .zip beside folders). A zip with any of model.save()'s entries at
+    its top, or with neither folders nor zips in it, is a model file (and is refused as one if broken)."""
     import zipfile
 
     try:
         with zipfile.ZipFile(path) as zf:
-            return _SB3_MEMBERS <= set(zf.namelist())
+            names = zf.namelist()
     except (zipfile.BadZipFile, OSError, ValueError):
-        return False
+        return True  # the agent loader names what is wrong with it
+    if _SB3_MEMBERS & set(names):
+        return True
+    return not any("/" in n.strip("/") or n.endswith("/") or n.lower().endswith(".zip") for n in names)
 
 
 def _safe_member_path(name: str, what: str) -> tuple[str, ...]:
