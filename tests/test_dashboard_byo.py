@@ -68,7 +68,7 @@ def test_a_minari_episode_without_a_seed_is_ranked_and_said_not_to_replay(lander
     data = _minari_zip(tmp_path, lander_assets / "frozen.parquet", seedless=1, data_format="arrow")
     at.file_uploader(key="byo_dataset").upload("seedless.zip", data, "application/zip")
     at.run()
-    assert "1 of its 4 episodes carry no reset seed" in text(ok(at))
+    assert "1 of its 4 episodes carries no reset seed" in text(ok(at))
 
 
 def _hostile_zip(entries) -> bytes:
@@ -147,3 +147,32 @@ def test_an_env_without_a_bundled_agent_asks_for_one(lander_assets):
     ok(at)
     assert "There is no bundled agent for CartPole-v1" in text(at)
     assert "CartPole-v1" in at.file_uploader(key="byo_agent").label
+
+
+def test_counterfactuals_on_an_episode_without_a_seed_are_one_clear_error(lander_assets, tmp_path):
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_dataset").upload("seedless.zip", _minari_zip(tmp_path, lander_assets / "frozen.parquet",
+                                                                           seedless=1), "application/zip")
+    at.run()
+    ok(at).button(key="byo_use_dataset").click().run()
+    seedless = load_dataset(lander_assets / "frozen.parquet").trajectories[1].episode_id
+    at.session_state["chosen_episode"] = seedless
+    at = ok(goto(ok(at), "counterfactuals"))
+    at.button(key="cf_generate").click().run()
+    found = errors(at)
+    assert len(found) == 1 and f"episode {seedless} has no recorded reset seed" in found[0], found
+    assert not at.get("video")
+
+
+def test_the_pages_of_an_episode_without_a_seed_show_its_numbers_and_say_why_there_is_no_frame(lander_assets, tmp_path):
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.file_uploader(key="byo_dataset").upload("seedless.zip", _minari_zip(tmp_path, lander_assets / "frozen.parquet",
+                                                                           seedless=1), "application/zip")
+    at.run()
+    ok(at).button(key="byo_use_dataset").click().run()
+    at.session_state["chosen_episode"] = load_dataset(lander_assets / "frozen.parquet").trajectories[1].episode_id
+    for page in ("trajectory", "overview", "ranking", "guided"):
+        goto(at, page)
+        assert not at.exception, (page, [e.value for e in at.exception])
+        for message in errors(at):
+            assert "no recorded reset seed" in message, (page, message)

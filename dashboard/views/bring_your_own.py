@@ -38,7 +38,7 @@ env_ids = _env_ids()
 if st.session_state.get("byo_env") not in env_ids:
     st.session_state["byo_env"] = sel.env_id if sel.env_id in env_ids else env_ids[0]
 env_id = st.selectbox(
-    "Environment", env_ids, key="byo_env",
+    "Environment of your agent and data", env_ids, key="byo_env",
     help="Every environment the installed Gymnasium knows whose observations are a flat Box and whose actions are"
          " Discrete or Box; type to search. The bundled ones come first.")
 bundled_env = selection.has_bundled(env_id)
@@ -200,8 +200,10 @@ with tab_dataset:
             dataset = loaders.cached_dataset(path, env_id, loaders.file_sha256(path))
             unreplayable = dataset.unreplayable_ids
             if unreplayable:
-                st.info(f"{len(unreplayable)} of its {len(dataset)} episodes carry no reset seed: they are ranked, but"
-                        " cannot be replayed, so counterfactuals and videos are refused for them.")
+                one = len(unreplayable) == 1
+                st.info(f"{len(unreplayable)} of its {len(dataset)} episodes {'carries' if one else 'carry'} no reset"
+                        f" seed: {'it is' if one else 'they are'} ranked, but cannot be replayed, so counterfactuals and"
+                        f" videos are refused for {'it' if one else 'them'}.")
             if which is not None:
                 if which == "uploaded" and own_agent:
                     agent_path = own_agent["path"]
