@@ -112,7 +112,7 @@ def test_a_foreign_dataset_by_id_replays_where_it_has_seeds_and_says_where_it_do
     _foreign_dataset("test/acrobot/random-v0", seeds=[True, None, True])
     out = tmp_path / "imported.parquet"
     assert xrl(["import-minari", "test/acrobot/random-v0", "--out", str(out), "--verify"]) == 0
-    assert "1 episodes have no seed: they rank, but cannot be replayed" in capsys.readouterr().err
+    assert "1 episode has no seed: it ranks, but cannot be replayed" in capsys.readouterr().err
     ds = load_dataset(out)
     assert [t.seed for t in ds] == [1000, None, 1002] and ds.unreplayable_ids == [1]
     verify_replay(ds.by_id(0), ds.env_id)  # exact: seed + actions reproduce every observation

@@ -58,8 +58,9 @@ class Trajectory:
         if self.seed is None:
             raise NotReplayableError(
                 f"episode {self.episode_id} has no recorded reset seed (it was imported without one), so {purpose}"
-                " cannot rebuild its states; rank it with the agent's own values (native estimators), or record"
-                " episodes with seeds (`xrl collect`, or a Minari dataset whose episodes carry their seed)")
+                " cannot rebuild its states; it still ranks (the tabular and native Q-estimators replay nothing): pick an"
+                " episode that has its seed, or record episodes with seeds (`xrl collect`, or a Minari dataset whose"
+                " episodes carry theirs)")
         return int(self.seed)
 
     def checkpoint_at(self, t: int) -> int | None:

@@ -84,7 +84,8 @@ def cmd_import(args) -> int:
     if args.json:
         print_json(summary)
     replay = ("every episode replays exactly from its seed" if not missing else
-              f"{missing} episodes have no seed: they rank, but cannot be replayed, branched or rendered")
+              f"{missing} episode{' has' if missing == 1 else 's have'} no seed: {'it ranks' if missing == 1 else 'they rank'},"
+              " but cannot be replayed, branched or rendered")
     print(f"wrote {path}: {len(ds)} episodes of {ds.env_id}, {ds.total_steps} steps; {replay}"
           + ("; replay verified" if args.verify and seeded else ""), file=sys.stderr)
     return 0
