@@ -176,3 +176,29 @@ def test_the_pages_of_an_episode_without_a_seed_show_its_numbers_and_say_why_the
         assert not at.exception, (page, [e.value for e in at.exception])
         for message in errors(at):
             assert "no recorded reset seed" in message, (page, message)
+
+
+def test_an_env_xrl_derives_from_upload_to_counterfactual_video(lander_assets, tmp_path):
+    """CartPole (no bundled assets): pick it, upload a tiny PPO made here, collect, branch; the video renders."""
+    from xrl_core.envs import get_env_spec
+    from xrl_core.errors import XRLError
+
+    try:
+        get_env_spec("CartPole-v1")
+    except XRLError:
+        pytest.skip("this xrl derives no spec for CartPole-v1 (the derived-env registry)")
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", "CartPole-v1", n_steps=256, n_epochs=1, seed=0).learn(256).save(tmp_path / "cartpole.zip")
+    at = ok(goto(app().run(), "bring_your_own"))
+    at.selectbox(key="byo_env").set_value("CartPole-v1").run()
+    at.file_uploader(key="byo_agent").upload("cartpole.zip", (tmp_path / "cartpole.zip").read_bytes(), "application/zip")
+    at.run()
+    assert any("PPO agent for CartPole-v1" in s.value for s in ok(at).success)
+    at.number_input(key="byo_episodes").set_value(3).run()
+    at.button(key="byo_collect").click().run()
+    assert ok(at).selectbox(key="env").value == "CartPole-v1"
+    assert at.radio(key="dataset_source").options == ["Your own (from Bring your own)"]
+    at = ok(goto(at, "counterfactuals"))
+    at.button(key="cf_generate").click().run()
+    assert len(ok(at).get("video")) == 1

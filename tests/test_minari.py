@@ -220,3 +220,42 @@ def test_import_writes_atomically_and_refuses_before_writing(tmp_path):
     out = tmp_path / "a.parquet"
     assert xrl(["import-minari", str(src), "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def _random_play(env_id: str, episodes: int, steps: int) -> Dataset:
+    """Episodes of random play, recorded the way xrl records (seed, o_0..o_T, a_0..a_{T-1}, r_0..r_{T-1})."""
+    import gymnasium as gym
+
+    from xrl_core.trajectory import Trajectory
+
+    env = gym.make(env_id)
+    env.action_space.seed(0)
+    trajs = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=100 + i)
+        observations, actions, rewards, term, trunc = [obs], [], [], False, False
+        while len(actions) < steps and not (term or trunc):
+            a = env.action_space.sample()
+            obs, r, term, trunc, _ = env.step(a)
+            observations.append(obs), actions.append(a), rewards.append(r)
+        trajs.append(Trajectory(episode_id=i, seed=100 + i, observations=np.asarray(observations, np.float32),
+                                actions=np.asarray(actions), rewards=np.asarray(rewards, np.float64),
+                                terminated=bool(term), truncated=bool(trunc)))
+    env.close()
+    return Dataset(env_id, trajs)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_round_trip_on_an_env_xrl_derives(tmp_path, env_id):
+    from xrl_core.envs import get_env_spec
+    from xrl_core.errors import XRLError
+
+    try:
+        get_env_spec(env_id)
+    except XRLError:
+        pytest.skip(f"this xrl derives no spec for {env_id} (the derived-env registry)")
+    ds = _random_play(env_id, 3, 40)
+    back = import_minari(export_minari(ds, tmp_path / "m"))
+    _same_episodes(ds, back)
+    for traj in back:
+        verify_replay(traj, env_id)  # the seeds came back: the episodes replay exactly

@@ -134,11 +134,15 @@ def test_content_sha256_of_a_folder_follows_its_files(tmp_path):
     assert content_sha256(tmp_path / "f") == hashlib.sha256(b"x").hexdigest()
 
 
-def test_the_env_list_offers_what_xrl_handles_and_nothing_else():
+def test_the_env_list_offers_what_xrl_handles_and_nothing_else(tmp_path, monkeypatch):
+    from xrl_core import env_catalog
     from xrl_core.env_catalog import pickable_env_ids
     from xrl_core.envs import ENVS
 
+    monkeypatch.setattr(env_catalog, "_CHECKED", {})  # look at every env again, here
+    monkeypatch.chdir(tmp_path)
     ids = pickable_env_ids()
+    assert list(tmp_path.iterdir()) == []  # making the envs left no file (MuJoCo's MUJOCO_LOG.TXT) behind
     assert ids[: len(ENVS.names())] == list(ENVS.names())
     for wanted in ("CartPole-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1", "BipedalWalker-v3"):
         assert wanted in ids

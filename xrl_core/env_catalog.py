@@ -9,6 +9,7 @@ optional dependency such as MuJoCo or JAX) is left out.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 
 
@@ -37,6 +38,28 @@ def handles_spaces(obs_space, act_space) -> bool:
 _CHECKED: dict[str, bool] = {}
 
 
+@contextlib.contextmanager
+def _quiet_mujoco(env_id: str):
+    """MuJoCo's default warning handler prints, and writes MUJOCO_LOG.TXT into the working folder (the
+    Humanoid models' deprecated attributes): while an env is only being looked at, its warnings go nowhere."""
+    import gymnasium as gym
+
+    if "mujoco" not in str(gym.spec(env_id).entry_point):
+        yield
+        return
+    try:
+        import mujoco
+    except ImportError:
+        yield
+        return
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def _usable(env_id: str) -> bool:
     if env_id not in _CHECKED:
         import gymnasium as gym
@@ -47,7 +70,8 @@ def _usable(env_id: str) -> bool:
                 if not gym.spec(env_id).max_episode_steps:
                     _CHECKED[env_id] = False
                     return False
-                env = gym.make(env_id)
+                with _quiet_mujoco(env_id):
+                    env = gym.make(env_id)
                 try:
                     _CHECKED[env_id] = handles_spaces(env.observation_space, env.action_space)
                 finally:
