@@ -32,15 +32,15 @@ from xrl_core.errors import (
 HINTS: list[tuple[type, str]] = [
     (SpaceMismatchError, "Pick the environment the agent was trained on in the sidebar, or upload an agent for this one."),
     (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save(), or an RL Zoo run folder zipped whole."),
-    (NotReplayableError, "Pick an episode that carries its reset seed (the dataset's others), or re-collect the"
-                         " episodes on Bring your own."),
+    (NotReplayableError, ("Pick an episode that carries its reset seed (the dataset's others), or re-collect the"
+                          " episodes on Bring your own.")),
     (NotRenderableError, "This environment draws no rgb_array frames, so there is no video; the tables still work."),
     (TrajectoryNotFoundError, "Pick an episode from the Ranked trajectories page; ids are listed there."),
     # Before DatasetError, its base class, so the more precise hint wins.
     (CheckpointError, "Choose 'the final agent' to play the branches, or keep the training run's checkpoints.npz"
                       " beside its dataset."),
-    (DatasetError, "Use a Parquet dataset written by xrl or a zipped Minari dataset, or collect one on the Bring your"
-                   " own page."),
+    (DatasetError, ("Use a Parquet dataset written by xrl or a zipped Minari dataset, or collect one on the Bring"
+                    " your own page.")),
     (AssetNotFoundError, "Choose another dataset in the sidebar, or rebuild the bundled assets (docs/ASSETS.md)."),
     (StepOutOfRangeError, "Choose a step between 0 and the trajectory's length minus one."),
     (InvalidParameterError, "Change the value in the sidebar or the form above; the limits are in the help text."),

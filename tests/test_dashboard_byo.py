@@ -14,11 +14,48 @@ import pytest
 
 pytest.importorskip("streamlit")
 pytest.importorskip("minari")
-from test_dashboard import _restore_main_module, app, errors, goto, lander_assets, ok, text, tiny_assets  # noqa: F401
+from test_dashboard import app, errors, goto, ok, text
 
 from xrl_core.dataset import Dataset, load_dataset
 
 HAS_ZOO = importlib.util.find_spec("xrl_core.zoo") is not None  # RL Zoo folders (the agents' branch)
+
+
+@pytest.fixture(scope="session")
+def tiny_assets(tiny_run, tmp_path_factory):
+    """An assets root laid out like ``assets/``, from tiny real runs (as in test_dashboard.py)."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("byo_assets")
+
+    def make(env_id: str) -> Path:
+        folder = root / env_id
+        if not folder.exists():
+            run = tiny_run(env_id)
+            folder.mkdir()
+            for name in ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json"):
+                if (run.out_dir / name).exists():
+                    shutil.copy(run.out_dir / name, folder / name)
+        return root
+
+    return make
+
+
+@pytest.fixture
+def lander_assets(tiny_assets, monkeypatch):
+    root = tiny_assets("LunarLander-v3")
+    monkeypatch.setenv("XRL_ASSETS", str(root))
+    return root / "LunarLander-v3"
+
+
+@pytest.fixture(autouse=True)
+def _restore_main_module():
+    """AppTest installs the app as ``__main__``; put the real one back for later tests' worker processes."""
+    import sys
+
+    main = sys.modules.get("__main__")
+    yield
+    sys.modules["__main__"] = main
 
 
 def _zip_folder(folder: Path, top: str) -> bytes:
