@@ -115,6 +115,8 @@ def test_a_foreign_dataset_by_id_replays_where_it_has_seeds_and_says_where_it_do
     assert "1 episode has no seed: it ranks, but cannot be replayed" in capsys.readouterr().err
     ds = load_dataset(out)
     assert [t.seed for t in ds] == [1000, None, 1002] and ds.unreplayable_ids == [1]
+    assert xrl(["info", str(out)]) == 0
+    assert "without a reset seed: 1 episodes" in capsys.readouterr().out
     verify_replay(ds.by_id(0), ds.env_id)  # exact: seed + actions reproduce every observation
     agent = load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1")
     with pytest.raises(NotReplayableError, match="episode 1 has no recorded reset seed") as err:

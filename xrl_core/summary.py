@@ -39,6 +39,7 @@ def dataset_summary(ds: Dataset) -> dict:
             "during_training": int(len(training)),
             "training_timesteps": [int(training.min()), int(training.max())] if len(training) else None,
         },
+        "episodes_without_seed": len(ds.unreplayable_ids),  # imported without one: they rank, but do not replay
         "schema_version": ds.metadata.get("schema_version"),
         "agent_sha256": ds.agent_sha256,
         "versions": {k: ds.metadata.get(k) for k in ("gymnasium_version", "sb3_version", "xrl_version")},
@@ -70,4 +71,7 @@ def format_summary(s: dict) -> str:
         lines.append(f"  from training: {src['during_training']} episodes, started at timesteps {lo}..{hi}")
     if src["frozen_policy"]:
         lines.append(f"  from the frozen policy: {src['frozen_policy']} episodes")
+    if s.get("episodes_without_seed"):
+        lines.append(f"  without a reset seed: {s['episodes_without_seed']} episodes (imported; they rank, but cannot be"
+                     " replayed, branched or rendered)")
     return "\n".join(lines)
