@@ -165,6 +165,8 @@ def _edit_metadata(data_dir, edit):
     (lambda m: (m.pop("env_spec"), m.pop("xrl")), "pass --env ID"),
     (lambda m: m.update(env_spec=json.dumps({"id": "Pong-v5", "kwargs": {}})) or m.pop("xrl"),
      "which xrl does not support"),
+    (lambda m: m.update(env_spec=json.dumps({**json.loads(m["env_spec"]), "kwargs": {"continuous": True}})),
+     "was made with"),
     (lambda m: m.update(total_episodes=-3), "total_episodes"),
     (lambda m: m.update(total_episodes=0), "holds no episodes"),
     (lambda m: m["xrl"].update(env_id=7) or m.update(env_spec="{"), "env_spec is malformed"),

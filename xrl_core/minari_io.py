@@ -352,11 +352,14 @@ def _check_env(data: Path, env_id: str, kwargs: dict, obs_space, act_space) -> N
         spec = get_env_spec(env_id)
     except XRLError as exc:
         raise DatasetError(f"{data} holds episodes of {env_id}, which xrl does not support here ({exc})") from None
-    made_with = {k: v for k, v in kwargs.items() if k != "render_mode"}
-    if any(spec.make_kwargs.get(k, v) != v for k, v in made_with.items()) or any(
-            k not in made_with for k in spec.make_kwargs):
+    # The recorded spec's kwargs are the registry's plus the ones make() was given; xrl's the same way.
+    def plain(d: dict) -> dict:
+        return json.loads(json.dumps({k: v for k, v in d.items() if k != "render_mode"}, default=str))
+
+    made_with, xrl_makes = plain(kwargs), plain({**(gym.spec(env_id).kwargs or {}), **spec.make_kwargs})
+    if made_with != xrl_makes:
         raise DatasetError(f"{data}: {env_id} was made with {made_with} for this dataset, xrl makes it with"
-                           f" {spec.make_kwargs}; the episodes are not of the env xrl replays")
+                           f" {xrl_makes}; the episodes are not of the env xrl replays")
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise DatasetError(f"{data}: its observations are {obs_space}; xrl reads flat Box observations (a vector per"
                            " step), not Dict, Tuple, image or discrete ones")
