@@ -1,11 +1,14 @@
 """Screenshots of the guided demo for docs/DASHBOARD.md, in Debian's Chromium (headless, no network).
 
     python docs/screenshots.py [ENV_ID ...]      # default: the three bundled envs
+    python docs/screenshots.py --bring-your-own  # Bring your own, a zipped Minari dataset uploaded
 
 Starts `streamlit run dashboard/app.py` on a free local port, opens the guided demo by deep link
 (`/guided?env=...&dataset=training&metric=v_goal`), waits for the headline and the video, and
 writes docs/screenshots/guided_<env>.png (1400 px wide, scaled to 3/4 and reduced to 128 colours
-to stay small in git).
+to stay small in git). ``--bring-your-own`` exports the bundled LunarLander-v3 frozen dataset as a
+Minari dataset (one episode's seed left out), uploads it zipped on Bring your own and writes
+docs/screenshots/bring_your_own.png (needs `pip install 'xrl[minari]'`).
 """
 
 from __future__ import annotations
@@ -42,10 +45,51 @@ def shrink(path: Path) -> None:
     im.quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
+def minari_zip(folder: Path) -> Path:
+    """The bundled LunarLander-v3 frozen dataset as a zipped Minari dataset, episode 3 without its seed."""
+    import zipfile
+    from dataclasses import replace
+
+    sys.path.insert(0, str(ROOT))
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import Dataset, load_dataset
+    from xrl_core.minari_io import export_minari
+
+    ds = load_dataset(bundled("LunarLander-v3").dataset("frozen"))
+    trajs = list(ds.trajectories)
+    trajs[3] = replace(trajs[3], seed=None)
+    out = export_minari(Dataset(ds.env_id, trajs, kind=ds.kind, agent_sha256=ds.agent_sha256), folder / "frozen-v0",
+                        dataset_id="xrl/LunarLander-v3/frozen-v0")
+    path = folder / "lander-frozen-minari.zip"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(out.rglob("*")):
+            if f.is_file():
+                zf.write(f, f"frozen-v0/{f.relative_to(out).as_posix()}")
+    return path
+
+
+def shoot_bring_your_own(browser, port: int, expect) -> None:
+    page = browser.new_page()
+    page.set_viewport_size({"width": 1400, "height": 1000})
+    page.goto(f"http://127.0.0.1:{port}/bring_your_own?env=LunarLander-v3")
+    expect(page.get_by_text("Environment of your agent and data").first).to_be_visible(timeout=300_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    page.get_by_role("tab", name="Upload a dataset").click()
+    page.locator("input[type=file]").last.set_input_files(str(minari_zip(Path(tempfile.mkdtemp()))))
+    expect(page.get_by_text("no reset seed")).to_be_visible(timeout=300_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    path = OUT / "bring_your_own.png"
+    page.screenshot(path=str(path))
+    page.close()
+    shrink(path)
+    print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
+
+
 def main() -> int:
     from playwright.sync_api import expect, sync_playwright
 
-    envs = sys.argv[1:] or ENVS
+    byo = "--bring-your-own" in sys.argv[1:]
+    envs = [a for a in sys.argv[1:] if a != "--bring-your-own"] or ([] if byo else ENVS)
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(ROOT / "dashboard" / "app.py"),
                              "--server.headless", "true", "--server.address", "127.0.0.1", "--server.port", str(port),
@@ -75,6 +119,8 @@ def main() -> int:
                 page.close()
                 shrink(path)
                 print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
+            if byo:
+                shoot_bring_your_own(browser, port, expect)
             browser.close()
     finally:
         proc.kill()
