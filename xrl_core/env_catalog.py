@@ -9,19 +9,13 @@ optional dependency such as MuJoCo or JAX) is left out.
 
 from __future__ import annotations
 
-import contextlib
 import warnings
 
 
 def _candidates() -> list[str]:
-    import gymnasium as gym
+    from xrl_core.envs import known_env_ids
 
-    from xrl_core import envs
-
-    known = getattr(envs, "known_env_ids", None)  # the derived-spec registry, where this xrl has it
-    if known is not None:
-        return list(known())
-    return list(envs.ENVS.names()) + sorted(i for i in gym.registry if i not in envs.ENVS)
+    return list(known_env_ids())  # the registered ids, then every id in Gymnasium's registry (env modules loaded)
 
 
 def handles_spaces(obs_space, act_space) -> bool:
@@ -38,28 +32,6 @@ def handles_spaces(obs_space, act_space) -> bool:
 _CHECKED: dict[str, bool] = {}
 
 
-@contextlib.contextmanager
-def _quiet_mujoco(env_id: str):
-    """MuJoCo's default warning handler prints, and writes MUJOCO_LOG.TXT into the working folder (the
-    Humanoid models' deprecated attributes): while an env is only being looked at, its warnings go nowhere."""
-    import gymnasium as gym
-
-    if "mujoco" not in str(gym.spec(env_id).entry_point):
-        yield
-        return
-    try:
-        import mujoco
-    except ImportError:
-        yield
-        return
-    previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda message: None)
-    try:
-        yield
-    finally:
-        mujoco.set_mju_user_warning(previous)
-
-
 def _usable(env_id: str) -> bool:
     if env_id not in _CHECKED:
         import gymnasium as gym
@@ -70,8 +42,10 @@ def _usable(env_id: str) -> bool:
                 if not gym.spec(env_id).max_episode_steps:
                     _CHECKED[env_id] = False
                     return False
-                with _quiet_mujoco(env_id):
-                    env = gym.make(env_id)
+                from xrl_core.envs import _route_mujoco_warnings
+
+                _route_mujoco_warnings(gym.spec(env_id).entry_point)  # not into a MUJOCO_LOG.TXT here
+                env = gym.make(env_id)
                 try:
                     _CHECKED[env_id] = handles_spaces(env.observation_space, env.action_space)
                 finally:
