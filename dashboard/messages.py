@@ -31,7 +31,8 @@ from xrl_core.errors import (
 
 HINTS: list[tuple[type, str]] = [
     (SpaceMismatchError, "Pick the environment the agent was trained on in the sidebar, or upload an agent for this one."),
-    (AgentLoadError, "Upload the .zip written by stable-baselines3's model.save(), or an RL Zoo run folder zipped whole."),
+    (AgentLoadError, ("Upload the .zip written by stable-baselines3's model.save() (PPO, A2C, DQN, SAC or TD3), or an"
+                      " RL Zoo run folder zipped whole.")),
     (NotReplayableError, ("Pick an episode that carries its reset seed (the dataset's others), or re-collect the"
                           " episodes on Bring your own.")),
     (NotRenderableError, "This environment draws no rgb_array frames, so there is no video; the tables still work."),
