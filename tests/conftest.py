@@ -17,6 +17,12 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "xrl_cache"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _sb3_logs_in_tmp(tmp_path_factory):
+    """Agents trained by the tests with SB3 directly log into the session's temp dir, not /tmp/SB3-<time>."""
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.getbasetemp() / "sb3_logs")
+
+
 _TINY = {}
 
 

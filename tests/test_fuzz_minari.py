@@ -139,3 +139,27 @@ def test_wrong_episode_arrays_are_refused(exported, tmp_path, what, shape):
             group[what] = np.array([b"x"] * len(old))
     with pytest.raises(DatasetError):
         import_minari(root)
+
+
+@pytest.mark.parametrize("kind", ["external_link", "external_storage", "virtual_dataset"])
+def test_hdf5_that_reaches_into_other_files_is_refused(exported, tmp_path, kind):
+    """An uploaded HDF5 file must not make the server read another file (a secret here) by path."""
+    import h5py
+
+    secret = tmp_path / "secret.hdf5"
+    with h5py.File(secret, "w") as f:
+        f["x"] = np.arange(3)
+    root = _copy(exported, "hdf5", tmp_path)
+    with h5py.File(root / "data" / "main_data.hdf5", "a") as f:
+        if kind == "external_link":
+            f["episode_0/leak"] = h5py.ExternalLink(str(secret), "/x")
+        elif kind == "external_storage":
+            raw = tmp_path / "raw.bin"
+            raw.write_bytes(np.arange(3, dtype="<i8").tobytes())
+            f.create_dataset("episode_0/leak", shape=(3,), dtype="<i8", external=[(str(raw), 0, 24)])
+        else:
+            layout = h5py.VirtualLayout(shape=(3,), dtype="i8")
+            layout[:] = h5py.VirtualSource(str(secret), "x", shape=(3,))
+            f["episode_0"].create_virtual_dataset("leak", layout)
+    with pytest.raises(DatasetError, match="other files"):
+        import_minari(root)

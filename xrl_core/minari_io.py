@@ -297,6 +297,48 @@ def _recorded_env(meta: dict, where: Path) -> tuple[str | None, dict]:
     return spec["id"], kwargs if isinstance(kwargs, dict) else {}
 
 
+MAX_HDF5_FILES = 64
+
+
+def check_hdf5_self_contained(data: Path) -> None:
+    """Refuse an HDF5 file that reaches outside itself before anything reads its arrays.
+
+    HDF5 follows external links, external raw storage and virtual datasets into other files by
+    path, so an uploaded dataset could make the server read any file it can open. Minari writes none
+    of them; a file holding one is refused with its name and the object that holds it.
+    """
+    import h5py
+
+    files = sorted(p for p in data.rglob("*") if p.suffix.lower() in (".hdf5", ".h5") and p.is_file())
+    if len(files) > MAX_HDF5_FILES:
+        raise DatasetError(f"{data} holds {len(files)} HDF5 files; a Minari dataset holds one")
+    for path in files:
+        problem: list[str] = []
+
+        def link(name: str, info, problem=problem) -> bool | None:
+            if info.type not in (h5py.h5l.TYPE_HARD, h5py.h5l.TYPE_SOFT):
+                problem.append(f"an external or user-defined link at {name!r}")
+                return True  # stop visiting
+            return None
+
+        def item(name: str, obj, problem=problem) -> bool | None:
+            if isinstance(obj, h5py.Dataset) and (obj.external or obj.is_virtual):
+                problem.append(f"a dataset stored in other files at {name!r}")
+                return True
+            return None
+
+        try:
+            with h5py.File(path, "r") as f:
+                f.id.links.visit(lambda name: link(name.decode(errors="replace"), f.id.links.get_info(name)))
+                if not problem:
+                    f.visititems(item)
+        except OSError:
+            raise DatasetError(f"{path.name} is not a readable HDF5 file; the dataset is corrupt") from None
+        if problem:
+            raise DatasetError(f"{path.name} holds {problem[0]}, which points into other files; xrl reads only"
+                               " self-contained Minari datasets (re-export it with Minari)")
+
+
 def read_minari_facts(source: str | os.PathLike, env_id: str | None = None) -> MinariFacts:
     """Read and check a Minari dataset's metadata: format, version, env, spaces; nothing of its episodes yet."""
     minari = _minari()
@@ -319,6 +361,7 @@ def read_minari_facts(source: str | os.PathLike, env_id: str | None = None) -> M
         except ImportError:
             raise MissingDependencyError("this Minari dataset is stored as hdf5, which needs h5py: pip install"
                                          " 'xrl[minari]'") from None
+        check_hdf5_self_contained(data)
     total = meta.get("total_episodes")
     if not isinstance(total, int) or isinstance(total, bool) or total < 0 or total > MAX_EPISODES:
         raise DatasetError(f"{data}: the metadata's total_episodes is {total!r}; the dataset is corrupt")

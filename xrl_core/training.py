@@ -130,6 +130,7 @@ def train(
 
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from xrl_core.agents import load_agent
@@ -145,7 +146,10 @@ def train(
     sink = EpisodeSink(record_every=max(1, int(record_every)))
     venv = DummyVecEnv([_recorded_env(env_id, sink, seed * 1000 + i) for i in range(n_envs)])
     venv.seed(seed)
-    run = TrainingRun(env_id, recipe.name, PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp), sink,
+    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
+    # A logger with no outputs: SB3's default makes a /tmp/SB3-<time> folder on every learn() and leaves it.
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    run = TrainingRun(env_id, recipe.name, model, sink,
                       out, uuid.uuid4().hex, seed,
                       eval_every=recipe.eval_every if eval_every is None else int(eval_every),
                       eval_episodes=recipe.eval_episodes if eval_checkpoint_episodes is None else int(eval_checkpoint_episodes))
