@@ -99,12 +99,11 @@ def choice_from_json(text: str) -> metric_choice.MetricChoice:
 
 
 @st.cache_data(show_spinner=False, max_entries=16)
-def _agent_algorithm(path: str, sha256: str) -> str:
-    """PPO, A2C, DQN, SAC or TD3, read from the zip's JSON entry (nothing unpickled, no torch)."""
-    from xrl_core.agent_zip import read_zip_data
-    from xrl_core.agents import detect_algorithm
+def _agent_algorithm(path: str, sha256: str, env_id: str) -> str:
+    """PPO, A2C, DQN, SAC or TD3, of a model zip or an RL Zoo run folder (nothing unpickled, no torch)."""
+    from xrl_core.agents import algorithm_of
 
-    return detect_algorithm(read_zip_data(path))
+    return algorithm_of(path, env_id)
 
 
 @st.cache_data(show_spinner=False, max_entries=16)

@@ -156,7 +156,7 @@ def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
     try:
         sel = Selection(env_id, source, metrics.DEFAULT_METRIC, (), metric_choice.DEFAULT_Q_ESTIMATOR, (), 1)
         agent_path, dataset_path = resolve_paths(sel)
-        algorithm = _agent_algorithm(agent_path, file_sha256(agent_path))
+        algorithm = _agent_algorithm(agent_path, file_sha256(agent_path), env_id)
         dataset = cached_dataset(dataset_path, env_id, file_sha256(dataset_path))
     except (XRLError, OSError):
         return {name: None for name in names}

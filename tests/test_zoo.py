@@ -302,3 +302,17 @@ def test_the_env_from_the_folder_name_only_when_gymnasium_knows_it(zoo_run, tmp_
         else:
             with pytest.raises(SpaceMismatchError, match="trained on CartPole-v1"):
                 load_agent(folder, ENV)
+
+
+def test_the_algorithm_of_a_zoo_folder_is_read_without_loading_it(zoo_run, tmp_path):
+    """What the dashboard's sidebar asks to offer the Q-estimators: from the layout, else the model's JSON."""
+    import shutil
+
+    from xrl_core.agents import algorithm_of
+
+    folder, _, _ = zoo_run
+    assert algorithm_of(folder, ENV) == "PPO"
+    assert algorithm_of(folder / f"{ENV}.zip", ENV) == "PPO"
+    elsewhere = tmp_path / "runs" / f"{ENV}_1"  # not under logs/<algo>/: the model's own data says PPO
+    shutil.copytree(folder, elsewhere)
+    assert algorithm_of(elsewhere, ENV) == "PPO"

@@ -75,6 +75,22 @@ def detect_algorithm(data: dict) -> str:
     raise AgentLoadError("cannot tell the algorithm of this agent; pass it explicitly (--algo PPO|A2C|DQN|SAC|TD3)")
 
 
+def algorithm_of(path: str | os.PathLike, env_id: str) -> str:
+    """The algorithm of an agent file or RL Zoo run folder, read from the zip's JSON entry and the
+    folder's layout: nothing unpickled, no torch (what the dashboard's sidebar offers depends on it)."""
+    from xrl_core.agent_zip import read_zip_data
+
+    model = Path(path)
+    if model.is_dir():
+        from xrl_core.zoo import read_zoo_folder
+
+        run = read_zoo_folder(model, env_id)
+        if run.algorithm:
+            return run.algorithm
+        model = run.model
+    return detect_algorithm(read_zip_data(model))
+
+
 def _space_summary(space) -> str:
     import gymnasium as gym
 
