@@ -153,6 +153,7 @@ def test_only_q_estimators_that_can_run_are_offered(lander_assets, monkeypatch):
 
 def test_runnable_q_estimators_say_why_the_others_cannot_run():
     assert metric_choice.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None}
+    assert "no seed" in metric_choice.runnable_q_estimators("PPO", 100, unreplayable=3)["lookahead"]
     why = metric_choice.runnable_q_estimators("PPO", metric_choice.LOOKAHEAD_STEP_LIMIT + 1)
     assert why["tabular"] is None and "DQN" in why["native"] and "limit" in why["lookahead"]
 

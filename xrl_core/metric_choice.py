@@ -84,11 +84,12 @@ def q_estimator_declarations() -> list[dict]:
             for name, cls in Q_ESTIMATORS.items()]
 
 
-def runnable_q_estimators(algorithm: str, total_steps: int) -> dict[str, str | None]:
+def runnable_q_estimators(algorithm: str, total_steps: int, unreplayable: int = 0) -> dict[str, str | None]:
     """Per registered Q-estimator, why it cannot run on this agent and dataset (None: it can).
 
     ``native`` reads the agent's own Q (DQN, SAC, TD3); ``lookahead`` branches every action at every step, so it
-    is refused above :data:`LOOKAHEAD_STEP_LIMIT` steps (as :func:`make_scorer` refuses it)."""
+    is refused above :data:`LOOKAHEAD_STEP_LIMIT` steps (as :func:`make_scorer` refuses it) and where
+    ``unreplayable`` episodes have no seed to restore their states from."""
     from xrl_core.agent_kinds import q_network_algorithms
     from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
@@ -99,6 +100,8 @@ def runnable_q_estimators(algorithm: str, total_steps: int) -> dict[str, str | N
             reason = f"needs a {', '.join(q_network_algorithms())} agent's own Q-network; this agent is {algorithm}"
         elif name == "lookahead" and total_steps > LOOKAHEAD_STEP_LIMIT:
             reason = f"takes minutes on {total_steps:,} steps (limit {LOOKAHEAD_STEP_LIMIT:,})"
+        elif name == "lookahead" and unreplayable:
+            reason = f"branches from recorded states, and {unreplayable:,} episodes have no seed to restore them from"
         why[name] = reason
     return why
 
