@@ -160,7 +160,7 @@ def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
         dataset = cached_dataset(dataset_path, env_id, file_sha256(dataset_path))
     except (XRLError, OSError):
         return {name: None for name in names}
-    return metric_choice.runnable_q_estimators(algorithm, dataset.total_steps, len(dataset.unreplayable_ids()))
+    return metric_choice.runnable_q_estimators(algorithm, dataset.total_steps, len(dataset.unreplayable_ids))
 
 
 def _forget_episode() -> None:
