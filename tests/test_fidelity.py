@@ -338,3 +338,21 @@ def test_the_shipped_fidelity_of_a_bundled_dataset_is_found_for_the_guided_demo_
     assert found is not None and found["origin"] == "shipped with the bundled data"
     assert "v_goal" in found["verdict"] and found["rows"][0]["metric"] == "v_goal"
     assert known_fidelity(file_sha256(b.agent), ds, "v_goal", top_k=7) is None  # other settings: not measured
+
+
+def test_episodes_without_a_seed_are_skipped_and_a_dataset_of_only_those_is_refused():
+    from dataclasses import replace
+
+    from _metrics_fakes import make_traj
+
+    from xrl_core.dataset import Dataset
+    from xrl_core.errors import DatasetError
+
+    trajs = [make_traj(i, [0.5] * 41, [0] * 40, [1.0] * 40, truncated=True, seed=i) for i in range(3)]
+    trajs[1] = replace(trajs[1], seed=None)
+    config = fid.FidelityConfig(frac=0.1, episodes=None, seed=0)
+    chosen, skipped = fid.select_episodes(Dataset("Acrobot-v1", trajs, kind="collected"), config)
+    assert [t.episode_id for t in chosen] == [0, 2] and skipped == 1
+    seedless = [replace(t, seed=None) for t in trajs]
+    with pytest.raises(DatasetError, match="no episode of this dataset has a recorded seed"):
+        fid.select_episodes(Dataset("Acrobot-v1", seedless, kind="collected"), config)

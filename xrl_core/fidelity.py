@@ -336,9 +336,14 @@ def parse_metrics(text: "str | Sequence") -> list:
 
 def select_episodes(dataset, config: FidelityConfig) -> tuple[list[Trajectory], int]:
     """The episodes to test (a seeded sample when the dataset has more than ``config.episodes``) and how
-    many were too short for a window. Raises when none is long enough."""
+    many were skipped: too short for a window, or without a seed (a perturbed rollout restores the
+    episode's states by replay). Raises when none is left."""
     need = min_episode_length(config.frac)
-    eligible = [t for t in dataset.trajectories if t.length >= need]
+    replayable = [t for t in dataset.trajectories if t.replayable]
+    if not replayable:
+        raise DatasetError("no episode of this dataset has a recorded seed, and the fidelity tests replay episodes to"
+                           " perturb them; use a dataset collected with seeds (xrl collect)")
+    eligible = [t for t in replayable if t.length >= need]
     short = len(dataset.trajectories) - len(eligible)
     if not eligible:
         longest = max((t.length for t in dataset.trajectories), default=0)

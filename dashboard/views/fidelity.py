@@ -81,7 +81,7 @@ st.subheader(f"{current} on this data")
 KIND_BOX[fidelity.verdict_kind(mine)](mine["verdict"])
 overall = fidelity.overall_sentence(metrics)
 st.caption(f"{overall} {len(payload['episodes'])} episodes of {payload['dataset']['episodes']}"
-           f" ({payload['skipped_short']} too short for a window skipped), {payload['branches']:,} perturbed rollouts,"
+           f" ({payload['skipped_short']} too short for a window or without a seed skipped), {payload['branches']:,} perturbed rollouts,"
            f" {payload['elapsed_s']:.0f} s; {origin}. {payload['policy']['description']}")
 
 st.subheader("Fidelity table")

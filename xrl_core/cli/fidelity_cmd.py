@@ -109,7 +109,7 @@ def _print(result, short: int) -> None:
 
     cfg = result.config
     print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
-          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} episodes too short skipped);"
+          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} episodes too short or without a seed skipped);"
           f" {result.branches} perturbed rollouts in {result.elapsed_s:.1f} s")
     print(result.policy["description"])
     rows = result.table_rows()
