@@ -78,18 +78,28 @@ class Dataset:
 
     def content_key(self) -> str:
         """A hash of the episodes' content, for caches."""
-        import hashlib
-
-        # Every column that changes a result: a dataset whose rewards or end flags were edited is another one.
-        h = hashlib.sha256(b"dataset-v2:" + self.env_id.encode())
+        h = content_hasher(self.env_id)
         for t in self.trajectories:
-            # An unknown seed hashes as -1, which no recorded seed is (seeds are >= 0).
-            h.update(np.int64([t.episode_id, -1 if t.seed is None else t.seed, t.length, t.collected_at_timestep,
-                               int(t.terminated), int(t.truncated)]).tobytes())
-            h.update(str(t.policy).encode() + b"\0")
-            h.update(np.int64([*t.checkpoint_ids, -1, *t.checkpoint_starts]).tobytes())
-            for column in (t.actions, t.observations, np.asarray(t.rewards, np.float64)):
-                column = np.ascontiguousarray(column)
-                h.update(str((column.dtype.str, column.shape)).encode())
-                h.update(column.tobytes())
+            hash_trajectory(h, t)
         return h.hexdigest()[:16]
+
+
+def content_hasher(env_id: str):
+    """The running hash of :meth:`Dataset.content_key`; feed it every episode with :func:`hash_trajectory`
+    (a streamed read hashes episode after episode and ends with the same key)."""
+    import hashlib
+
+    return hashlib.sha256(b"dataset-v2:" + env_id.encode())
+
+
+def hash_trajectory(h, t: Trajectory) -> None:
+    # Every column that changes a result: a dataset whose rewards or end flags were edited is another one.
+    # An unknown seed hashes as -1, which no recorded seed is (seeds are >= 0).
+    h.update(np.int64([t.episode_id, -1 if t.seed is None else t.seed, t.length, t.collected_at_timestep,
+                       int(t.terminated), int(t.truncated)]).tobytes())
+    h.update(str(t.policy).encode() + b"\0")
+    h.update(np.int64([*t.checkpoint_ids, -1, *t.checkpoint_starts]).tobytes())
+    for column in (t.actions, t.observations, np.asarray(t.rewards, np.float64)):
+        column = np.ascontiguousarray(column)
+        h.update(str((column.dtype.str, column.shape)).encode())
+        h.update(column.tobytes())

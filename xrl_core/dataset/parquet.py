@@ -54,6 +54,24 @@ def _nested_float_lists(arrays: Sequence[np.ndarray], dtype):
     return pa.ListArray.from_arrays(pa.array(offsets), rows)
 
 
+# Steps per row group: a few MB of observations per group, so streaming holds little, while the
+# bundled datasets (~100k-500k steps) keep only a handful of groups.
+ROW_GROUP_STEPS = 65536
+
+
+def row_group_bounds(lengths: Sequence[int], steps: int = ROW_GROUP_STEPS) -> list[tuple[int, int]]:
+    """Episode ranges [start, stop) of the row groups: each closes once it holds ``steps`` steps."""
+    bounds, start, held = [], 0, 0
+    for i, length in enumerate(lengths):
+        held += int(length) + 1
+        if held >= steps:
+            bounds.append((start, i + 1))
+            start, held = i + 1, 0
+    if start < len(lengths):
+        bounds.append((start, len(lengths)))
+    return bounds
+
+
 def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
     """Write ``dataset`` to ``path`` atomically (temp file, then rename)."""
     import pyarrow as pa
@@ -113,8 +131,13 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
             floats.append("actions.list.element.list.element")
         # Page checksums (CRC32) let load_dataset refuse a file whose bytes changed on disk or in transit;
         # without them most flipped bytes in a data page decode to silently different observations.
-        pq.write_table(table, tmp, compression="zstd", compression_level=9, use_compliant_nested_type=True,
-                       use_byte_stream_split=floats, use_dictionary=["policy"], write_page_checksum=True)
+        # Row groups of about ROW_GROUP_STEPS steps let a streamed read (xrl_core.dataset.stream) hold one
+        # group at a time; any Parquet reader reads a file of several groups as one table.
+        with pq.ParquetWriter(tmp, table.schema, compression="zstd", compression_level=9,
+                              use_compliant_nested_type=True, use_byte_stream_split=floats,
+                              use_dictionary=["policy"], write_page_checksum=True) as writer:
+            for start, stop in row_group_bounds([t.length for t in trajs]):
+                writer.write_table(table.slice(start, stop - start), row_group_size=stop - start)
     dataset.metadata = meta
     dataset.path = path
     return path
@@ -126,7 +149,8 @@ def _split_lists(col, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
 
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     offsets = arr.offsets.to_numpy()
-    return arr.values, offsets
+    # flatten() honours a slice (a batch of a streamed read); offsets then count from the batch's first value.
+    return arr.flatten(), offsets - offsets[0]
 
 
 def read_metadata(path: str | os.PathLike) -> dict:
@@ -205,13 +229,39 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
     n = table.num_rows
     if n == 0:
         raise DatasetError(f"{path} holds no episodes; collect some with `xrl collect`")
+    trajectories = decode_episodes(path, table, meta, file_env)
+    if len({t.episode_id for t in trajectories}) != n:
+        raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
+    return Dataset(
+        env_id=file_env,
+        trajectories=trajectories,
+        kind=meta.get("kind", "collected"),
+        agent_sha256=meta.get("agent_sha256"),
+        extra=meta.get("extra", {}),
+        metadata=meta,
+        path=path,
+        checkpoints=_checkpoint_meta(path, meta.get("checkpoints")),
+    )
+
+
+def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajectory]:
+    """The episodes of ``table`` (all rows of a file, or one batch of rows), every value checked.
+
+    Shared by :func:`load_dataset` and the streaming reader (:mod:`xrl_core.dataset.stream`), so a
+    streamed episode is the very object a whole-file read makes. Ids are checked unique by the caller.
+    """
+    from xrl_core.envs import get_env_spec
+
+    spec = get_env_spec(file_env)
+    version = int(meta["schema_version"])
+    n = table.num_rows
     obs_dim = int(meta.get("obs_dim", 0))
     expected_obs = get_env_obs_dim(file_env)
     if obs_dim != expected_obs:
         raise DatasetError(f"{path}: observations have {obs_dim} values, {file_env} has {expected_obs}")
     try:
         rows_values, ep_offsets = _split_lists(table.column("observations"), n)
-        obs_flat = rows_values.values.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+        obs_flat = rows_values.flatten().to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
         row_offsets = rows_values.offsets.to_numpy()
         if not np.all(np.diff(row_offsets) == obs_dim):
             raise DatasetError(f"{path}: some observation rows do not have {obs_dim} values")
@@ -225,7 +275,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
             if not np.all(np.diff(act_values.offsets.to_numpy()) == action_dim):
                 raise DatasetError(f"{path}: some action rows do not have {action_dim} values (ragged rows);"
                                    " the file is corrupt")
-            act_all = act_values.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, action_dim)
+            act_all = act_values.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, action_dim)
         else:
             act_all = act_values.to_numpy(zero_copy_only=False).astype(np.int64)
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
@@ -282,18 +332,7 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         except (ValueError, TypeError) as exc:
             raise DatasetError(f"{path}: {exc}; the file is corrupt") from None
         trajectories.append(traj)
-    if len({t.episode_id for t in trajectories}) != n:
-        raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
-    return Dataset(
-        env_id=file_env,
-        trajectories=trajectories,
-        kind=meta.get("kind", "collected"),
-        agent_sha256=meta.get("agent_sha256"),
-        extra=meta.get("extra", {}),
-        metadata=meta,
-        path=path,
-        checkpoints=_checkpoint_meta(path, meta.get("checkpoints")),
-    )
+    return trajectories
 
 
 def _checkpoint_meta(path: Path, value) -> dict | None:
