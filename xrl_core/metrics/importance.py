@@ -333,10 +333,35 @@ def v_final_reference(spec: EnvSpec, trajectories, outputs: AgentOutputs) -> dic
         return {"success_median": 1.0, "source": "empty dataset", "successes": 0}
     v_final = np.abs(outputs.values[np.asarray(outputs.offsets[1:]) - 1])
     success = np.array([spec.is_success(t.episode_return, t.terminated) for t in trajectories], bool)
+    return v_final_summary(v_final, success)
+
+
+def v_final_summary(v_final: np.ndarray, success: np.ndarray) -> dict:
+    """:func:`v_final_reference` from each episode's |V(o_T)| and success flag (dataset order)."""
+    if len(v_final) == 0:
+        return {"success_median": 1.0, "source": "empty dataset", "successes": 0}
     if success.any():
         return {"success_median": float(np.median(v_final[success])), "source": "successful episodes",
                 "successes": int(success.sum())}
     return {"success_median": float(np.median(v_final)), "source": "all episodes (no successful one)", "successes": 0}
+
+
+def assemble_inputs(spec: EnvSpec, traj: Trajectory, q_t, v_t, probs_t, gamma: float, v_range: tuple[float, float],
+                    v_final_success_median: float) -> StepInputs:
+    """One trajectory's :class:`StepInputs` from its Q, V and pi rows and the dataset-level constants."""
+    return StepInputs(
+        episode_id=traj.episode_id,
+        q_t=np.asarray(q_t, np.float64),
+        a_t=action_indices(spec, traj.actions),
+        r_t=np.asarray(traj.rewards, np.float64),
+        v_t=np.asarray(v_t, np.float64),
+        probs_t=np.asarray(probs_t, np.float64),
+        terminated=bool(traj.terminated),
+        truncated=bool(traj.truncated),
+        gamma=gamma,
+        v_range=v_range,
+        v_final_success_median=v_final_success_median,
+    )
 
 
 # -- the scorer -------------------------------------------------------------------------------
@@ -460,19 +485,8 @@ class Scorer:
         return self._assemble(traj, q, v_t, probs_all[:-1])
 
     def _assemble(self, traj: Trajectory, q_t, v_t, probs_t) -> StepInputs:
-        return StepInputs(
-            episode_id=traj.episode_id,
-            q_t=np.asarray(q_t, np.float64),
-            a_t=action_indices(self.spec, traj.actions),
-            r_t=np.asarray(traj.rewards, np.float64),
-            v_t=np.asarray(v_t, np.float64),
-            probs_t=np.asarray(probs_t, np.float64),
-            terminated=bool(traj.terminated),
-            truncated=bool(traj.truncated),
-            gamma=self.gamma,
-            v_range=self.v_range,
-            v_final_success_median=self.v_final["success_median"],
-        )
+        return assemble_inputs(self.spec, traj, q_t, v_t, probs_t, self.gamma, self.v_range,
+                               self.v_final["success_median"])
 
     # -- scoring -----------------------------------------------------------------------------
     def score_trajectory(self, traj: "Trajectory | int", metric: "MetricSpec | str" = DEFAULT_METRIC,

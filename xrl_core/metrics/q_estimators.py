@@ -163,6 +163,17 @@ class TabularQ(QEstimator):
         n = len(self.cells) * K
         sums = np.bincount(flat, weights=target, minlength=n).reshape(-1, K)
         counts = np.bincount(flat, minlength=n).reshape(-1, K)
+        fitted_on = {
+            "dataset": dataset.content_key() if hasattr(dataset, "content_key") else None,
+            "dataset_path": str(getattr(dataset, "path", None)) if getattr(dataset, "path", None) else None,
+            "transitions": int(len(rows)),
+        }
+        return self.fit_table(self.cells, sums, counts, fitted_on)
+
+    def fit_table(self, cells: np.ndarray, sums: np.ndarray, counts: np.ndarray, fitted_on: dict) -> "TabularQ":
+        """Finish a fit from the per-(cell, action) target sums and counts (``cells`` sorted, rows of
+        ``sums``); :meth:`fit` and the streamed fit (:mod:`xrl_core.metrics.streaming`) end here."""
+        self.cells = cells
         self.counts = counts
         seen = counts > 0
         q = np.divide(sums, counts, out=np.zeros_like(sums), where=seen)
@@ -176,9 +187,7 @@ class TabularQ(QEstimator):
         self._seen = seen
         self._fitted_on = {
             "fitted_on": {
-                "dataset": dataset.content_key() if hasattr(dataset, "content_key") else None,
-                "dataset_path": str(getattr(dataset, "path", None)) if getattr(dataset, "path", None) else None,
-                "transitions": int(len(rows)),
+                **fitted_on,
                 "cells": int(len(self.cells)),
                 "seen_cell_actions": float(seen.mean()),
             },
@@ -188,17 +197,25 @@ class TabularQ(QEstimator):
 
     def _set_range(self, obs: np.ndarray) -> None:
         if self.obs_range is not None:
-            low, high = (np.asarray(x, np.float64).reshape(-1) for x in self.obs_range)
-            if low.shape != (obs.shape[1],) or high.shape != (obs.shape[1],) or np.any(~(low < high)):
-                raise InvalidParameterError(f"obs_range needs low < high for each of the {obs.shape[1]} observation dimensions")
+            self.set_range(None, None, obs.shape[1])
         else:
-            low = np.percentile(obs, self.params["percentile_low"], axis=0).astype(np.float64)
-            high = np.percentile(obs, self.params["percentile_high"], axis=0).astype(np.float64)
+            self.set_range(np.percentile(obs, self.params["percentile_low"], axis=0),
+                           np.percentile(obs, self.params["percentile_high"], axis=0), obs.shape[1])
+
+    def set_range(self, p_low, p_high, d: int) -> None:
+        """The bins' range from the dataset's percentiles ``p_low``, ``p_high`` (unused with ``obs_range``)."""
+        if self.obs_range is not None:
+            low, high = (np.asarray(x, np.float64).reshape(-1) for x in self.obs_range)
+            if low.shape != (d,) or high.shape != (d,) or np.any(~(low < high)):
+                raise InvalidParameterError(f"obs_range needs low < high for each of the {d} observation dimensions")
+        else:
+            low = np.asarray(p_low).astype(np.float64)
+            high = np.asarray(p_high).astype(np.float64)
             flat = ~(high - low > 1e-9)
             low[flat] -= 0.5
             high[flat] += 0.5
         self.low, self.high = low, high
-        bins, d = self.params["bins"], obs.shape[1]
+        bins = self.params["bins"]
         if d * np.log2(max(bins, 2)) >= 62:
             most = max(b for b in range(2, max(bins, 2) + 1) if d * np.log2(b) < 62) if d < 62 else 1
             raise InvalidParameterError(f"{bins} bins over {d} dimensions is too many cells; use fewer bins"
