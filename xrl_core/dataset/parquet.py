@@ -59,8 +59,10 @@ def _nested_float_lists(arrays: Sequence[np.ndarray], dtype):
 ROW_GROUP_STEPS = 65536
 
 
-def row_group_bounds(lengths: Sequence[int], steps: int = ROW_GROUP_STEPS) -> list[tuple[int, int]]:
-    """Episode ranges [start, stop) of the row groups: each closes once it holds ``steps`` steps."""
+def row_group_bounds(lengths: Sequence[int], steps: int | None = None) -> list[tuple[int, int]]:
+    """Episode ranges [start, stop) of the row groups: each closes once it holds ``steps`` observation
+    rows (default :data:`ROW_GROUP_STEPS`)."""
+    steps = ROW_GROUP_STEPS if steps is None else steps
     bounds, start, held = [], 0, 0
     for i, length in enumerate(lengths):
         held += int(length) + 1
