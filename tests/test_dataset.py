@@ -122,7 +122,7 @@ def test_failed_write_leaves_the_old_file(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(pq, "write_table", boom)
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", boom)  # save_dataset writes row group by row group
     with pytest.raises(OSError):
         save_dataset(Dataset("Acrobot-v1", [make_traj(1, 9)]), target)
     assert target.read_bytes() == before

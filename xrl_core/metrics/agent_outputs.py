@@ -7,6 +7,7 @@ the agent's discount (:func:`agent_gamma`).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,8 +64,10 @@ class AgentOutputs:
         mask[self.offsets[1:] - 1] = False
         return np.flatnonzero(mask)
 
-    @property
+    @functools.cached_property
     def v_range(self) -> tuple[float, float]:
+        # Cached: every trajectory's inputs read it, and a pass over all V per trajectory made scoring
+        # O(steps x episodes) (11 of 18 s on a 1M-step dataset).
         if len(self.values) == 0:
             return (0.0, 0.0)
         return (float(self.values.min()), float(self.values.max()))
