@@ -11,6 +11,7 @@ import streamlit as st
 from dashboard.loaders import (
     _stored_ranking,
     cached_agent,
+    cached_content_key,
     cached_dataset,
     cached_scorer,
     cached_scores,
@@ -84,7 +85,7 @@ def _inputs(sel: Selection):
     except OSError as exc:  # an upload folder removed under a long-idle session, say
         raise DatasetError(f"{exc.filename or 'a file'} is gone ({exc.strerror}); upload it again") from None
     dataset = cached_dataset(dataset_path, sel.env_id, dataset_sha)
-    return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{dataset.content_key()}"
+    return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{cached_content_key(dataset_path, sel.env_id, dataset_sha)}"
 
 
 def load_context() -> Context:
@@ -113,6 +114,7 @@ class RankingView:
     rows: list[dict]
     pick: dict
     record: dict
+    content_key: str = ""  # the dataset's content key
 
 
 def load_ranking() -> RankingView:
@@ -125,7 +127,8 @@ def load_ranking() -> RankingView:
     _require_own_data(sel)
     with user_errors():
         choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
-        key = ranking_store.ranking_cache_key(agent_sha, dataset.content_key(), choice)
+        content = dataset_key.rsplit(":", 1)[1]
+        key = ranking_store.ranking_cache_key(agent_sha, content, choice)
         stored = _stored_ranking(key)
         if stored is None or not stored.get("rows"):
             ctx = load_context()
@@ -133,7 +136,7 @@ def load_ranking() -> RankingView:
             _stored_ranking.clear()
         rows = stored["rows"]
         pick = ui_records.pick_record(rows, sel.top_k)
-    return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}))
+    return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}), content)
 
 
 _WARMED: set = set()

@@ -1,7 +1,8 @@
 """Cached loaders shared by every page.
 
-Agents and fitted scorers are cached with ``st.cache_resource`` (loaded once, never mutated); datasets,
-scores and comparisons with ``st.cache_data``, keyed by the widget values passed in as arguments.
+Agents, fitted scorers, datasets and scores are cached with ``st.cache_resource`` (loaded once, never
+mutated: ``st.cache_data`` would unpickle a copy of a large dataset on every call); comparisons and
+small values with ``st.cache_data``, keyed by the widget values passed in as arguments.
 Objects that cannot be hashed (the agent, the dataset) go in as ``_``-prefixed arguments next to a
 content key that stands for them.
 """
@@ -32,12 +33,20 @@ def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
     return load_agent(path, env_id, trust=trust)
 
 
-@st.cache_data(show_spinner="Reading the dataset…", max_entries=8)
+# Datasets and scores are resources, not data: st.cache_data unpickles a fresh copy on every call,
+# which for a 1M-step dataset cost most of each rerun (docs/SCALING.md). No page mutates them.
+@st.cache_resource(show_spinner="Reading the dataset…", max_entries=8)
 def cached_dataset(path: str, env_id: str, sha256: str):
     """``sha256`` (of the file's bytes) keys the cache: a file rewritten in place is read again."""
     from xrl_core.dataset import load_dataset
 
     return load_dataset(path, env_id)
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def cached_content_key(path: str, env_id: str, sha256: str) -> str:
+    """The dataset's content key, hashed once per file content instead of on every run."""
+    return cached_dataset(path, env_id, sha256).content_key()
 
 
 @st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)
@@ -50,7 +59,7 @@ def cached_scorer(_agent, _dataset, agent_key: str, dataset_key: str, q_estimato
     return scorer
 
 
-@st.cache_data(show_spinner="Scoring every trajectory…", max_entries=16)
+@st.cache_resource(show_spinner="Scoring every trajectory…", max_entries=16)
 def cached_scores(_scorer, agent_key: str, dataset_key: str, choice_json: str):
     return metric_choice.score_choice(_scorer, choice_from_json(choice_json))
 

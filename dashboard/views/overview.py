@@ -91,7 +91,7 @@ def _intervals(draws: int, seed: int, progress):
                                      aggregate=full.choice.aggregate, progress=progress)
 
 
-iv_key = f"{ctx.dataset.content_key()}:{loaders.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
+iv_key = f"{ctx.content_key}:{loaders.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
 table_slot = st.empty()
 intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
 figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
