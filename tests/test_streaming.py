@@ -198,3 +198,31 @@ def test_native_and_a_foreign_agent_are_refused():
     agent = load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1")
     with pytest.raises(InvalidParameterError, match="native"):
         stream_scores(agent, path, q_estimator="native")
+
+
+# -- the command line ------------------------------------------------------------------------------
+def _cli_json(capsys, *argv):
+    import json
+
+    from xrl_core.cli.main import main
+
+    assert main(list(argv)) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_rank_stream_prints_the_in_memory_ranking(capsys):
+    args = ["rank", "--env", "Acrobot-v1", "--dataset-kind", "frozen", "--top", "0", "--json"]
+    whole = _cli_json(capsys, *args)
+    streamed = _cli_json(capsys, *args, "--stream", "--chunk-episodes", "3")
+    for key in ("env_id", "episodes", "trajectories", "selected", "metric", "q_estimator", "top_k", "baselines",
+                "v_final", "warning"):
+        assert streamed[key] == whole[key], key
+    assert streamed["streamed"] == {"chunk_episodes": 3}
+
+
+def test_rank_stream_refuses_filters_and_draws_in_one_line(capsys):
+    from xrl_core.cli.main import main
+
+    assert main(["rank", "--env", "Acrobot-v1", "--stream", "--draws", "2"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--stream" in err[0]

@@ -29,6 +29,9 @@ def register(sub) -> None:
                         " chance and oracle are for this K")
     add_sample_options(p)
     add_json_option(p)
+    p.add_argument("--stream", action="store_true",
+                   help="score the file a chunk of episodes at a time (for datasets too large to hold; same scores)")
+    p.add_argument("--chunk-episodes", type=int, default=256, metavar="N", help="episodes per chunk with --stream")
     p.set_defaults(func=cmd_rank)
 
     p = sub.add_parser("inspect", help="per-step Q, dQ, radical term and importance of one trajectory")
@@ -100,6 +103,8 @@ def cmd_rank(args) -> int:
     _check_draws(args)
     filters = sample_filters(args)
     metric = _metric(args)
+    if getattr(args, "stream", False):
+        return _rank_streamed(args, metric, filters)
     agent, dataset = load_agent_arg(args), load_dataset_arg(args)
     total = len(dataset)
     dataset = filter_dataset(dataset, filters)
@@ -136,6 +141,42 @@ def cmd_rank(args) -> int:
     return 0
 
 
+def _rank_streamed(args, metric, filters) -> int:
+    """``xrl rank --stream``: the ranking of a file read a chunk of episodes at a time."""
+    from xrl_core.assets import resolve_dataset
+    from xrl_core.dataset.stream import DatasetStream
+    from xrl_core.errors import InvalidParameterError
+    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.metrics.streaming import stream_scores
+
+    if filters or args.draws:
+        raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
+    if args.chunk_episodes < 1:
+        raise InvalidParameterError(f"--chunk-episodes must be at least 1; got {args.chunk_episodes}")
+    path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
+    stream = DatasetStream(path, args.env, args.chunk_episodes)  # refuses a foreign or broken file before the agent loads
+    agent = load_agent_arg(args)
+    with progress_bar(None, f"scoring {metric.label} (streamed)", unit="episode") as update:
+        scores = stream_scores(agent, stream.path, [metric], args.q_estimator, parse_assignments(args.q_param, "--q-param"),
+                               args.aggregate, args.chunk_episodes, progress=update)[metric.label]
+    out = scores.export(args.pick_from, args.top, args.chunk_episodes)
+    if args.json:
+        print_json(out)
+        return 0
+    print(f"{args.env}: {len(scores)} episodes ranked by {metric.label} ({args.aggregate}), Q-estimator"
+          f" {out['q_estimator']['name']}, streamed in chunks of {args.chunk_episodes} episodes")
+    print(f"{'rank':>4} {'episode':>8} {'importance':>12} {'return':>9} {'length':>6} {'|V(o_T)|':>9} {'pct':>6}  success")
+    for r in out["trajectories"]:
+        print(f"{r['rank']:>4} {r['episode_id']:>8} {r['importance']:>12.5g} {r['return']:>9.1f} {r['length']:>6}"
+              f" {r['v_final_abs']:>9.3g} {r['v_final_percentile']:>5.1f}%  {'yes' if r['success'] else 'no'}")
+    pick = out["selected"]
+    print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick['episode_id']}"
+          f" (rank {pick['rank']}, return {pick['return']:.1f}, length {pick['length']})")
+    for line in summary_lines(out):
+        print(line)
+    return 0
+
+
 def _interval(ranges: dict | None, figure: str, digits: int = 1) -> str:
     r = (ranges or {}).get(figure)
     return "" if not r else f" [5-95%: {r[0]:.{digits}f} to {r[1]:.{digits}f}]"
@@ -162,8 +203,10 @@ def summary_lines(summary: dict) -> list[str]:
     rho = vf["spearman_inverse"]
     lines.append(f"Spearman(I_tau, 1/|V(s_final)|) = {'n/a' if rho is None else f'{rho:.2f}'};"
                  f" {vf['top_k_in_lowest']} of the top {k} lie in the lowest {vf['low_percent']:g}% of |V(s_final)|")
-    trend = summary["diagnostics"]["value_along_successes"]
-    if trend["episodes"]:
+    trend = (summary.get("diagnostics") or {}).get("value_along_successes")
+    if trend is None:
+        lines.append("V along successful episodes: not measured by a streamed ranking")
+    elif trend["episodes"]:
         rho_t = trend["mean_spearman_v_t"]
         lines.append(f"V along the {trend['episodes']} successful episodes: {trend['direction'] or 'n/a'}"
                      f" (mean V at start {trend['mean_v_start']:.1f}, at the last non-terminal step"

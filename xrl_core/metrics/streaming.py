@@ -98,6 +98,34 @@ class StreamedScores:
     def select(self, k: int = DEFAULT_TOP_K) -> RankedTrajectory:
         return select_best(self.ranking(), k)
 
+    def export(self, pick_from: int = DEFAULT_TOP_K, top: int = 0, chunk_episodes: int | None = None) -> dict:
+        """``xrl rank --stream --json``: the keys of :func:`xrl_core.exports.ranking_export` that a
+        streamed ranking has (no filter, no intervals; the V diagnostics along episodes need every
+        step's V and are ``None``)."""
+        from xrl_core.metrics import baselines as B
+
+        ranked = self.ranking()
+        shown = ranked if top == 0 else ranked[:top]
+        pick = self.select(pick_from)
+        index = {int(e): i for i, e in enumerate(self.episode_ids)}
+        pct = B.percentile_in(self.v_final)
+        top_idx = [index[r.episode_id] for r in ranked[:pick_from]]
+        spec = get_env_spec(self.env_id)
+        v_diag = B.v_final_diagnostics(self.v_final, self.importance, top_idx)
+        return {
+            "env_id": self.env_id, "dataset": self.record.get("dataset_path"), "episodes": len(self), "filter": None,
+            "episodes_before_filter": len(self),
+            "trajectories": [{**{k: v for k, v in r.to_dict().items()}, "v_final_abs": float(self.v_final[index[r.episode_id]]),
+                              "v_final_percentile": float(pct[index[r.episode_id]])} for r in shown],
+            "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {pick_from}"},
+            "metric": self.metric.to_dict(), "aggregate": self.aggregate,
+            "q_estimator": self.record.get("q_estimator"),
+            "top_k": B.top_k_figures(self.returns, self.lengths, self.success, top_idx).to_dict(),
+            "baselines": B.baselines(spec, self.returns, self.lengths, self.success, self.episode_ids, pick_from),
+            "v_final": v_diag, "diagnostics": None, "intervals": None, "warning": v_diag["warning"],
+            "streamed": {"chunk_episodes": chunk_episodes},
+        }
+
 
 # -- agent calls on the in-memory batch boundaries ----------------------------------------------
 class _GridCalls:
