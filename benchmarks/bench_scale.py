@@ -101,16 +101,36 @@ def child(mode: str, env_id: str, path: str, chunk: int) -> dict:
             "episodes": len(ranked), "top_episode": ranked[0].episode_id}
 
 
+def _overview_visit(visit, timed, agent, env_id, path, choice) -> list:
+    """One visit of the Overview page's core calls; returns the ranking rows."""
+    from xrl_core import ranking_store, ui_records
+    from xrl_core.dataset import load_dataset
+    from xrl_core.metric_choice import make_scorer, score_choice
+    from xrl_core.summary import dataset_summary
+
+    ds = timed(f"{visit}_read_dataset_s", lambda: load_dataset(path, env_id))
+    key = timed(f"{visit}_content_key_s", lambda: ranking_store.ranking_cache_key(agent.sha256, ds.content_key(), choice))
+    stored = ranking_store.stored_ranking(key)
+    if stored is None:
+        scorer = timed(f"{visit}_fit_s", lambda: make_scorer(agent, ds, choice))
+        scores = timed(f"{visit}_score_s", lambda: score_choice(scorer, choice))
+        stored = timed(f"{visit}_rows_and_store_s", lambda: ranking_store.cached_ranking(
+            key, lambda: {"rows": ui_records.ranking_records(ds, scores), "record": scores.record}))
+    else:
+        stored = timed(f"{visit}_stored_ranking_s", lambda: ranking_store.stored_ranking(key))
+    rows = stored["rows"]
+    timed(f"{visit}_page_s", lambda: (dataset_summary(ds), ui_records.pick_record(rows, 5),
+                                      ui_records.top_k_report(agent.spec, rows, 5)))
+    return rows
+
+
 def dashboard_child(env_id: str, path: str, cache: str) -> dict:
     """The Overview page's core calls (dashboard/state.py: load_ranking, then the page itself), timed."""
     os.environ["XRL_CACHE_DIR"] = cache
     os.environ.pop("XRL_NO_CACHE", None)
-    from xrl_core import ranking_store, ui_records
     from xrl_core.agents import load_agent
     from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.metric_choice import MetricChoice, make_scorer, score_choice
-    from xrl_core.summary import dataset_summary
+    from xrl_core.metric_choice import MetricChoice
 
     t = {}
     choice = MetricChoice.make()
@@ -122,22 +142,9 @@ def dashboard_child(env_id: str, path: str, cache: str) -> dict:
         return out
 
     agent = load_agent(bundled(env_id).agent, env_id)
+    rows = []
     for visit in ("cold", "warm"):
-        ds = timed(f"{visit}_read_dataset_s", lambda: load_dataset(path, env_id))
-        key = timed(f"{visit}_content_key_s",
-                    lambda: ranking_store.ranking_cache_key(agent.sha256, ds.content_key(), choice))
-        stored = ranking_store.stored_ranking(key)
-        if stored is None:
-            scorer = timed(f"{visit}_fit_s", lambda: make_scorer(agent, ds, choice))
-            scores = timed(f"{visit}_score_s", lambda: score_choice(scorer, choice))
-            stored = timed(f"{visit}_rows_and_store_s", lambda: ranking_store.cached_ranking(
-                key, lambda: {"rows": ui_records.ranking_records(ds, scores), "record": scores.record}))
-        else:
-            stored = timed(f"{visit}_stored_ranking_s", lambda: ranking_store.stored_ranking(key))
-        rows = stored["rows"]
-        timed(f"{visit}_page_s", lambda: (dataset_summary(ds), ui_records.pick_record(rows, 5),
-                                          ui_records.top_k_report(agent.spec, rows, 5)))
-        t[f"{visit}_total_s"] = round(sum(v for k, v in t.items() if k.startswith(visit)), 3)
+        rows = _overview_visit(visit, timed, agent, env_id, path, choice)
     t["episodes"] = len(rows)
     t["peak_rss_mb"] = round(_rss_mb(), 1)
     return t

@@ -210,14 +210,13 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
 
     path = Path(path)
     meta = read_metadata(path)
-    version = int(meta["schema_version"])
     file_env = meta.get("env_id")
     if env_id is not None and file_env != env_id:
         raise DatasetError(
             f"{path} holds episodes of {file_env}, not {env_id}; pass a dataset for {env_id} or use --env {file_env}"
         )
     try:
-        spec = get_env_spec(file_env)
+        get_env_spec(file_env)
     except Exception:
         raise DatasetError(f"{path} is for env {file_env!r}, which this xrl does not support") from None
     try:

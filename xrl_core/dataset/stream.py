@@ -19,8 +19,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from xrl_core.dataset.container import content_hasher, hash_trajectory
-from xrl_core.dataset.parquet import COLUMNS, SCHEMA_VERSION, decode_episodes, read_metadata
-from xrl_core.errors import DatasetError, InvalidParameterError
+from xrl_core.dataset.parquet import (
+    COLUMNS,
+    SCHEMA_VERSION,
+    decode_episodes,
+    read_metadata,
+)
+from xrl_core.errors import DatasetError, InvalidParameterError, XRLError
 from xrl_core.trajectory import Trajectory
 
 DEFAULT_CHUNK_EPISODES = 256
@@ -32,6 +37,7 @@ class DatasetStream:
     def __init__(self, path: str | os.PathLike, env_id: str | None = None,
                  chunk_episodes: int = DEFAULT_CHUNK_EPISODES) -> None:
         import pyarrow.parquet as pq
+        from pyarrow import ArrowException
 
         from xrl_core.envs import get_env_spec
 
@@ -45,12 +51,12 @@ class DatasetStream:
                                f" {env_id} or use --env {self.env_id}")
         try:
             get_env_spec(self.env_id)
-        except Exception:
+        except XRLError:
             raise DatasetError(f"{self.path} is for env {self.env_id!r}, which this xrl does not support") from None
         self.chunk_episodes = chunk_episodes
         try:
             meta = pq.ParquetFile(self.path).metadata
-        except Exception as exc:
+        except (OSError, ValueError, ArrowException) as exc:
             raise DatasetError(f"{self.path} could not be read ({type(exc).__name__}); it is corrupt or truncated") from None
         names = set(meta.schema.to_arrow_schema().names)
         missing = [c for c in COLUMNS if c not in names]
@@ -65,6 +71,7 @@ class DatasetStream:
         """The file's episodes in file order, ``chunk_episodes`` at a time (the last chunk may be shorter)."""
         import pyarrow as pa
         import pyarrow.parquet as pq
+        from pyarrow import ArrowException
 
         seen: set[int] = set()
         try:
@@ -72,14 +79,14 @@ class DatasetStream:
             # then grows with the file (measured: ~360 MB more at 10M steps), not with the chunk.
             pf = pq.ParquetFile(self.path, page_checksum_verification=True, pre_buffer=False)
             batches = pf.iter_batches(batch_size=self.chunk_episodes)
-        except Exception as exc:
+        except (OSError, ValueError, ArrowException) as exc:
             raise DatasetError(f"{self.path} could not be read ({type(exc).__name__}); it is corrupt or truncated") from None
         while True:
             try:
                 batch = next(batches)
             except StopIteration:
                 return
-            except Exception as exc:
+            except (OSError, ValueError, ArrowException) as exc:
                 raise DatasetError(f"{self.path} could not be read whole ({type(exc).__name__}); it is corrupt or"
                                    " truncated") from None
             if batch.num_rows == 0:

@@ -53,7 +53,12 @@ from xrl_core.metrics.importance import (
     select_best,
     v_final_summary,
 )
-from xrl_core.metrics.q_estimators import QEstimator, TabularQ, action_indices, make_q_estimator
+from xrl_core.metrics.q_estimators import (
+    QEstimator,
+    TabularQ,
+    action_indices,
+    make_q_estimator,
+)
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
 
@@ -197,7 +202,7 @@ class _ValueFile:
     """V of every observation in file order, on disk (8 bytes a row), read back chunk by chunk."""
 
     def __init__(self) -> None:
-        self._file = tempfile.TemporaryFile()
+        self._file = tempfile.TemporaryFile()  # noqa: SIM115  (closed by close(), after the last pass)
 
     def append(self, v: np.ndarray) -> None:
         self._file.write(np.ascontiguousarray(v, np.float64).tobytes())
@@ -301,8 +306,8 @@ class _ExactPercentiles:
 
 
 # -- the passes ----------------------------------------------------------------------------------
-def stream_scores(agent, path: "str | os.PathLike", metrics: Sequence = ("v_goal",),
-                  q_estimator: "str | QEstimator" = "tabular", q_params: Mapping | None = None,
+def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",),
+                  q_estimator: str | QEstimator = "tabular", q_params: Mapping | None = None,
                   aggregate: str = "mean", chunk_episodes: int = DEFAULT_CHUNK_EPISODES,
                   progress: ProgressFn | None = None,
                   on_score: Callable[[TrajectoryScore], None] | None = None) -> dict[str, StreamedScores]:
@@ -378,7 +383,7 @@ def stream_scores(agent, path: "str | os.PathLike", metrics: Sequence = ("v_goal
         # 4. scoring
         found = {s.label: [] for s in specs}
         read_v = values.rows()
-        probs_fn = lambda o: np.asarray(agent.action_probs(o), np.float64)  # noqa: E731
+        probs_fn = lambda o: np.asarray(agent.action_probs(o), np.float64)
         for chunk, probs in _with_agent_rows(stream.chunks(), probs_fn):
             check_finite(probs, "pi(.|o)")
             v = read_v(len(probs))
