@@ -237,3 +237,21 @@ def test_every_estimator_declares_parameters():
     for name, cls in Q_ESTIMATORS.items():
         assert cls.name == name and cls.__doc__
         assert any(p.name == "gamma" for p in cls.PARAMS)
+
+
+@pytest.mark.parametrize("route", ["fork", "restore"])
+def test_lookahead_steps_grid_actions_of_one_effect_once_with_the_same_bits(route, monkeypatch):
+    """LunarLanderContinuous's grid holds 3 pairs of actions the env treats alike (main -1 or 0: engine
+    off); each pair is stepped once and copied, and the branches equal stepping all 9, bit for bit."""
+    from xrl_core.metrics import lookahead_pool
+
+    env_id = "LunarLanderContinuous-v3"
+    assert (lookahead_pool.same_as_earlier(get_env_spec(env_id)) >= 0).sum() == 3
+    traj = real_prefix(env_id, 30 if route == "fork" else 8, seed=4)
+    agent = _linear_agent(env_id)
+    est = make_q_estimator("lookahead", {"route": route}).fit(agent)
+    fewer = est._branch_all(traj)
+    monkeypatch.setattr(lookahead_pool, "same_as_earlier", lambda spec: np.full(spec.n_actions, -1, np.int64))
+    every = est._branch_all(traj)
+    for a, b in zip(fewer, every):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()

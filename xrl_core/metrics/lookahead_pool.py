@@ -28,6 +28,31 @@ def branch_env_actions(spec: EnvSpec) -> list:
     return [spec.env_action(k) for k in range(spec.n_actions)]
 
 
+def same_as_earlier(spec: EnvSpec) -> np.ndarray:
+    """For each branch action k, the first earlier action j with the same effect on the env
+    (``EnvSpec.same_effect``; the continuous lander's grid: a main throttle of -1 or 0 both leave the
+    engine off), else -1. Such a branch is the same step as j's, so it is stepped once and copied:
+    6 forks a step instead of 9 on LunarLanderContinuous, with the same results bit for bit."""
+    actions = branch_env_actions(spec)
+    out = np.full(len(actions), -1, np.int64)
+    if spec.action_effect is None:  # distinct actions act differently
+        return out
+    for k in range(len(actions)):
+        for j in range(k):
+            if out[j] < 0 and spec.same_effect(actions[j], actions[k]):
+                out[k] = j
+                break
+    return out
+
+
+def copy_same_branches(same_as: np.ndarray, *arrays: np.ndarray) -> None:
+    """Fill the branches :func:`same_as_earlier` left out from the ones they equal (axis 1)."""
+    for k, j in enumerate(same_as):
+        if j >= 0:
+            for a in arrays:
+                a[:, k] = a[:, j]
+
+
 def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None):
     from xrl_core.replay import restore_state
 
@@ -36,9 +61,10 @@ def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress
     next_obs = np.zeros((T, K, d), np.float32)
     terminated = np.zeros((T, K), bool)
     actions = branch_env_actions(spec)
+    same_as = same_as_earlier(spec)
     for t in range(T):
         for k in range(K):
-            if k == skip[t]:
+            if k == skip[t] or same_as[k] >= 0:
                 continue
             env, _ = restore_state(traj, t, spec.id)
             try:
@@ -48,6 +74,7 @@ def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress
             rewards[t, k], next_obs[t, k], terminated[t, k] = r, o2, term
         if progress is not None:
             progress(t + 1, T)
+    copy_same_branches(same_as, rewards, next_obs, terminated)
     return rewards, next_obs, terminated
 
 
@@ -111,6 +138,7 @@ def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: in
         "actions": [spec.env_action(a) if not spec.is_continuous else np.asarray(a, np.float32) for a in traj.actions],
         "branch_actions": branch_env_actions(spec),
         "skip": skip,
+        "same_as": same_as_earlier(spec),
     }
     # One request at a time: two callers sharing the workers' pipes would mix their replies.
     with _REQUEST_LOCK:

@@ -124,6 +124,9 @@ def run_request(req: dict) -> dict:
     actions = req["actions"]
     branch_actions = req["branch_actions"]
     skip = req["skip"]
+    same_as = req.get("same_as")  # branch k equals branch same_as[k] (>= 0): stepped once, copied
+    if same_as is None:
+        same_as = np.full(len(branch_actions), -1, np.int64)
     start, stop = req["start"], req["stop"]
     K, d = len(branch_actions), observations.shape[1]
     n = stop - start
@@ -142,12 +145,16 @@ def run_request(req: dict) -> dict:
                 return {"mismatch": t}
             if t >= start:
                 for k in range(K):
-                    if k != skip[t]:
+                    if k != skip[t] and same_as[k] < 0:
                         brancher.branch(env, branch_actions[k], (t - start, k))
             if t + 1 < stop:
                 obs, *_ = env.step(actions[t])
         for (i, k), r, term, trunc, o2 in brancher.collect_all():
             rewards[i, k], terminated[i, k], truncated[i, k], next_obs[i, k] = r, term, trunc, o2
+        for k, j in enumerate(same_as):
+            if j >= 0:
+                for a in (rewards, terminated, truncated, next_obs):
+                    a[:, k] = a[:, j]
     finally:
         brancher.collect_all()
         env.close()
