@@ -145,6 +145,7 @@ def dashboard_child(env_id: str, path: str, cache: str) -> dict:
     rows = []
     for visit in ("cold", "warm"):
         rows = _overview_visit(visit, timed, agent, env_id, path, choice)
+        t[f"{visit}_total_s"] = round(sum(v for k, v in t.items() if k.startswith(visit)), 3)
     t["episodes"] = len(rows)
     t["peak_rss_mb"] = round(_rss_mb(), 1)
     return t
