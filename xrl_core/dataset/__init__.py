@@ -30,6 +30,9 @@ checkpoint_ids             list<int64>                 (v2) the training checkpo
 checkpoint_starts          list<int64>                 (v2) the step from which each of them acted
 =========================  ==========================  ===========================================
 
+Files are written in row groups of about 65,536 observation rows (``parquet.ROW_GROUP_STEPS``), so
+:mod:`.stream` can read a file a chunk of episodes at a time; the groups change nothing for a reader.
+
 Version 2 added the checkpoint columns and the ``checkpoints`` metadata entry
 (``{"file": "checkpoints.npz", "run_id": ...}``, see :mod:`xrl_core.checkpoints`); version 1
 files still load, with no checkpoints. Version 3 lets the seed be null; a file is written as version 3
