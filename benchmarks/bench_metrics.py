@@ -77,7 +77,7 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     from xrl_core.assets import resolve_agent, resolve_dataset
     from xrl_core.dataset import load_dataset
     from xrl_core.metrics import make_q_estimator
-    from xrl_core.metrics.lookahead_pool import close_workers
+    from xrl_core.metrics.lookahead_pool import close_workers, same_as_earlier
 
     dataset = load_dataset(resolve_dataset(env_id, dataset_path), env_id=env_id)
     agent = load_agent(resolve_agent(env_id, agent_path), env_id)
@@ -90,7 +90,8 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     _, t_second = _timed(lambda: est.q_trajectory(traj, v_t))
     cpu = est.last_branch_cpu_s
     K = agent.spec.n_actions
-    forks = traj.length * (K if agent.spec.is_continuous else K - 1)
+    distinct = int((same_as_earlier(agent.spec) < 0).sum())  # grid actions of one effect are stepped once
+    forks = traj.length * (distinct if agent.spec.is_continuous else K - 1)
     return {
         "env_id": env_id,
         "episode_id": traj.episode_id,
