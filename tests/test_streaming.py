@@ -122,7 +122,10 @@ def _in_memory(env_id, path, q_estimator="tabular"):
 
 
 def _check_equal(scorer, streamed, metrics):
+    from xrl_core.metrics.report import v_diagnostics
+
     record = scorer.record()
+    assert next(iter(streamed.values())).diagnostics == v_diagnostics(scorer)
     for spec in metrics:
         want = scorer.score_dataset(spec)
         got = streamed[want.metric.label]
@@ -215,7 +218,7 @@ def test_rank_stream_prints_the_in_memory_ranking(capsys):
     whole = _cli_json(capsys, *args)
     streamed = _cli_json(capsys, *args, "--stream", "--chunk-episodes", "3")
     for key in ("env_id", "episodes", "trajectories", "selected", "metric", "q_estimator", "top_k", "baselines",
-                "v_final", "warning"):
+                "v_final", "diagnostics", "warning"):
         assert streamed[key] == whole[key], key
     assert streamed["streamed"] == {"chunk_episodes": 3}
 

@@ -184,18 +184,32 @@ def value_trend(outputs, success, terminated: Sequence[bool]) -> dict:
     """
     values = np.asarray(outputs.values, np.float64)
     offsets = np.asarray(outputs.offsets)
+    per_episode = [episode_value_trend(values[offsets[i]:offsets[i + 1]], terminated[i])
+                   for i in np.flatnonzero(np.asarray(success, bool))]
+    return summarize_value_trend(per_episode)
+
+
+def episode_value_trend(v: np.ndarray, terminated: bool) -> tuple | None:
+    """One successful episode's part of :func:`value_trend`: (Spearman(V(o_t), t) or None, V(o_0),
+    V of the last non-terminal observation, V(o_T)), or None with fewer than 3 non-terminal steps."""
+    nonterminal = v[:-1] if terminated else v
+    if len(nonterminal) < 3:
+        return None
+    return (spearman(np.arange(len(nonterminal), dtype=np.float64), nonterminal), nonterminal[0], nonterminal[-1], v[-1])
+
+
+def summarize_value_trend(per_episode: Sequence) -> dict:
+    """:func:`value_trend` from the episodes' :func:`episode_value_trend` parts, in dataset order."""
     rhos, start, end, last = [], [], [], []
-    for i in np.flatnonzero(np.asarray(success, bool)):
-        v = values[offsets[i]:offsets[i + 1]]
-        nonterminal = v[:-1] if terminated[i] else v
-        if len(nonterminal) < 3:
+    for part in per_episode:
+        if part is None:
             continue
-        rho = spearman(np.arange(len(nonterminal), dtype=np.float64), nonterminal)
+        rho, first, final_nonterminal, final = part
         if rho is not None:
             rhos.append(rho)
-        start.append(nonterminal[0])
-        end.append(nonterminal[-1])
-        last.append(v[-1])
+        start.append(first)
+        end.append(final_nonterminal)
+        last.append(final)
     if not start:
         return {"episodes": 0, "mean_spearman_v_t": None, "mean_v_start": None, "mean_v_last_nonterminal": None,
                 "mean_v_final": None, "direction": None}

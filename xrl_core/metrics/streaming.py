@@ -13,7 +13,8 @@ file is read more than once:
    boundaries of the in-memory pass (so every V is the same float), written to a temporary file
    (8 bytes a row); from it ``v_range`` (min and max V, for ``v_norm``), each episode's |V(o_T)|
    and success (for ``v_goal:final=median_success``, whose median needs the whole column of
-   per-episode values: O(episodes), not O(steps)), the content key, and, for the ``tabular``
+   per-episode values: O(episodes), not O(steps)), each successful episode's part of the V-trend
+   diagnostic (:func:`xrl_core.metrics.baselines.episode_value_trend`), the content key, and, for the ``tabular``
    estimator, a histogram of the high 16 bits of each observation dimension.
 2. **Percentile pass** (``tabular`` without ``obs_range``): the low 16 bits inside the bins that hold
    the ranks the 1st and 99th percentiles interpolate between, so each order statistic is exact
@@ -41,6 +42,7 @@ from xrl_core.dataset.container import content_hasher, hash_trajectory
 from xrl_core.dataset.stream import DEFAULT_CHUNK_EPISODES, DatasetStream
 from xrl_core.envs import get_env_spec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
+from xrl_core.metrics import baselines as B
 from xrl_core.metrics.agent_outputs import check_finite
 from xrl_core.metrics.importance import (
     DEFAULT_TOP_K,
@@ -86,6 +88,7 @@ class StreamedScores:
     collected_at_timestep: np.ndarray = field(repr=False)
     v_final: np.ndarray = field(repr=False)  # |V(o_T)| per trajectory
     record: dict = field(default_factory=dict, repr=False)
+    diagnostics: dict = field(default_factory=dict, repr=False)  # xrl_core.metrics.report.v_diagnostics
 
     def __len__(self) -> int:
         return len(self.episode_ids)
@@ -105,10 +108,7 @@ class StreamedScores:
 
     def export(self, pick_from: int = DEFAULT_TOP_K, top: int = 0, chunk_episodes: int | None = None) -> dict:
         """``xrl rank --stream --json``: the keys of :func:`xrl_core.exports.ranking_export` that a
-        streamed ranking has (no filter, no intervals; the V diagnostics along episodes need every
-        step's V and are ``None``)."""
-        from xrl_core.metrics import baselines as B
-
+        streamed ranking has (no filter, no intervals)."""
         ranked = self.ranking()
         shown = ranked if top == 0 else ranked[:top]
         pick = self.select(pick_from)
@@ -127,7 +127,8 @@ class StreamedScores:
             "q_estimator": self.record.get("q_estimator"),
             "top_k": B.top_k_figures(self.returns, self.lengths, self.success, top_idx).to_dict(),
             "baselines": B.baselines(spec, self.returns, self.lengths, self.success, self.episode_ids, pick_from),
-            "v_final": v_diag, "diagnostics": None, "intervals": None, "warning": v_diag["warning"],
+            "v_final": v_diag, "diagnostics": self.diagnostics or None, "intervals": None,
+            "warning": v_diag["warning"],
             "streamed": {"chunk_episodes": chunk_episodes},
         }
 
@@ -343,7 +344,7 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
     try:
         # 1. summary
         hasher = content_hasher(stream.env_id)
-        facts = {k: [] for k in ("episode_id", "return", "length", "success", "collected", "v_final")}
+        facts = {k: [] for k in ("episode_id", "return", "length", "success", "collected", "v_final", "trend")}
         v_min, v_max = np.inf, -np.inf
         pct = None
         n_obs = 0
@@ -362,6 +363,8 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
                 facts["success"].append(spec.is_success(t.episode_return, t.terminated))
                 facts["collected"].append(t.collected_at_timestep)
                 facts["v_final"].append(abs(v[start - 1]))
+                if facts["success"][-1]:
+                    facts["trend"].append(B.episode_value_trend(v[start - len(t.observations):start], t.terminated))
                 tick()
             n_obs += len(v)
             if need_percentiles:
@@ -427,11 +430,14 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
         "v_final": v_final,
         "action_grid": spec.action_grid.tolist() if spec.action_grid is not None else None,
     }
+    diagnostics = {"v_final": B.v_final_summary(v_final_abs, success), "v_final_reference": v_final,
+                   "value_along_successes": B.summarize_value_trend(facts["trend"])}
     arrays = {"episode_ids": np.array(facts["episode_id"], np.int64), "returns": np.array(facts["return"], np.float64),
               "lengths": np.array(facts["length"], np.int64), "success": success,
               "collected_at_timestep": np.array(facts["collected"], np.int64), "v_final": v_final_abs}
     return {s.label: StreamedScores(env_id=spec.id, metric=s, aggregate=aggregate,
-                                    importance=np.array(found[s.label], np.float64), record=record, **arrays)
+                                    importance=np.array(found[s.label], np.float64), record=record,
+                                    diagnostics=diagnostics, **arrays)
             for s in specs}
 
 
