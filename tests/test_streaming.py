@@ -229,3 +229,26 @@ def test_rank_stream_refuses_filters_and_draws_in_one_line(capsys):
     assert main(["rank", "--env", "Acrobot-v1", "--stream", "--draws", "2"]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--stream" in err[0]
+
+
+def test_flipped_bytes_are_refused_by_a_streamed_read_too(tmp_path):
+    rng = np.random.default_rng(3)
+    ds = Dataset("Acrobot-v1", [_traj(i, 60, rng) for i in range(4)])
+    path = save_dataset(ds, tmp_path / "d.parquet")
+    good = path.read_bytes()
+    footer = int.from_bytes(good[-8:-4], "little") + 8
+    refused = silent = 0
+    for start in range(4, len(good) - footer - 16, 97):
+        bad = bytearray(good)
+        for i in range(start, start + 16):
+            bad[i] ^= 0x5A
+        path.write_bytes(bytes(bad))
+        try:
+            back = [t for c in DatasetStream(path, chunk_episodes=2).chunks() for t in c]
+        except DatasetError as exc:
+            assert "\n" not in str(exc)
+            refused += 1
+            continue
+        silent += not all(np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
+                          for a, b in zip(ds.trajectories, back))
+    assert silent == 0 and refused > 0
