@@ -242,6 +242,7 @@ def generate_counterfactuals(
     progress: ProgressFn | None = None,
     policies=None,
     engine: str = "auto",
+    executor=None,
 ) -> CounterfactualResult:
     """Play every branch of ``traj`` under ``config`` and compare it with the original.
 
@@ -266,7 +267,7 @@ def generate_counterfactuals(
     started = time.perf_counter()
     engine = choose_engine(agent, specs, engine)
     raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
-                       workers=workers, progress=progress, engine=engine)
+                       workers=workers, progress=progress, engine=engine, executor=executor)
 
     branches = []
     for r in raw:

@@ -74,6 +74,10 @@ class MissingDependencyError(XRLError, ImportError):
     """An optional dependency is not installed; the message names the package."""
 
 
+class ClusterError(XRLError):
+    """A compute cluster (Ray) that cannot be reached or used; the message says what to check."""
+
+
 class AssetNotFoundError(XRLError):
     """A bundled agent or dataset is missing; the message names the command that rebuilds it."""
 

@@ -457,28 +457,29 @@ class Outcome:
 
 
 def _execute(agent, trajs: Mapping[int, Trajectory], probes: Sequence[Probe], policy_source, workers,
-             progress: ProgressFn | None) -> tuple[dict, dict[int, str]]:
-    """Play every distinct branch once, episode by episode; (outcomes by (episode, spec), policy per episode)."""
-    from xrl_core.rollouts import run_branches
+             progress: ProgressFn | None, executor=None) -> tuple[dict, dict[int, str]]:
+    """Play every distinct branch once, all episodes over one executor; (outcomes by (episode, spec), policy per episode)."""
+    from xrl_core.rollouts import BranchJob, run_branch_jobs
 
     per_episode: dict[int, dict] = {}
     for p in probes:
         per_episode.setdefault(p.episode_id, {})[p.spec] = None
     total = sum(len(v) for v in per_episode.values())
-    done = 0
     outcomes: dict = {}
     described: dict[int, str] = {}
     if progress:
         progress(0, total)
+    jobs, eids = [], []
     for eid, specs in per_episode.items():
         traj = trajs[eid]
-        specs = list(specs)
         policies = policy_source.for_trajectory(traj) if policy_source is not None else None
         described[eid] = policy_source.describe(traj) if policy_source is not None else "the loaded agent"
-        base = done
-        report = (lambda d, n, base=base: progress(base + d, total)) if progress else None
-        rollouts = run_branches(agent, traj, specs, policies=policies, workers=workers, progress=report)
-        for spec, ro in zip(specs, rollouts):
+        jobs.append(BranchJob(traj, list(specs), policies))
+        eids.append(eid)
+    results = run_branch_jobs(agent, jobs, workers=workers, progress=progress, executor=executor)
+    for eid, job, rollouts in zip(eids, jobs, results):
+        traj = job.traj
+        for spec, ro in zip(job.specs, rollouts):
             if ro.spec != spec:
                 raise RuntimeError("run_branches returned its rollouts out of order")
             prefix_actions = np.asarray(traj.actions[: spec.step])
@@ -488,9 +489,8 @@ def _execute(agent, trajs: Mapping[int, Trajectory], probes: Sequence[Probe], po
                                                np.asarray(ro.rewards, np.float64)])))
             outcomes[(eid, spec)] = Outcome(np.concatenate([prefix_actions, acts.astype(prefix_actions.dtype)]), ret,
                                             int(spec.step + len(acts)), bool(ro.terminated), bool(ro.truncated))
-        done = base + len(specs)
-        if progress:
-            progress(done, total)
+    if progress:
+        progress(total, total)
     return outcomes, described
 
 
@@ -692,14 +692,15 @@ def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
 # -- the whole run ---------------------------------------------------------------------------------
 def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfig(), scorer=None,
                  policy: str | None = None, workers: int | None = None, progress: ProgressFn | None = None,
-                 q_estimator: str = "tabular", q_params: Mapping | None = None) -> FidelityResult:
+                 q_estimator: str = "tabular", q_params: Mapping | None = None, executor=None) -> FidelityResult:
     """Every fidelity test of ``config.tests`` for every metric of ``metrics`` on ``dataset``.
 
     ``metrics``: names (``"v_goal,classic"``, ``"all"``) or MetricSpecs. ``policy``: who plays after a
     perturbation, a :class:`xrl_core.policies.PolicySource` or a choice as
     :func:`xrl_core.policies.resolve_policy_source` takes it (None: the policy that played each
     episode where the dataset has checkpoints, else the loaded agent). ``progress`` gets
-    (branches done, branches in all).
+    (branches done, branches in all). ``executor`` (:mod:`xrl_core.executors`; default: local with
+    ``workers`` processes) runs the rollouts and the lookahead estimator's branches: same results.
     """
     from xrl_core.metrics import Scorer
     from xrl_core.policies import resolve_policy_source
@@ -708,7 +709,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     specs, episodes, short = check_inputs(dataset, metrics, config)
     env = get_env_spec(dataset.env_id)
     if scorer is None:
-        scorer = Scorer(agent, dataset, q_estimator, q_params)
+        scorer = Scorer(agent, dataset, q_estimator, q_params, executor=executor)
     source = policy if hasattr(policy, "for_trajectory") else resolve_policy_source(agent, dataset, policy)
     for traj in episodes:
         source.check(traj)  # an episode whose acting policy is unknown fails now, not after hours of rollouts
@@ -749,7 +750,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
         ranking[label] = ranking_baselines(ds.importance, ds.returns, ds.lengths, ds.success, ds.episode_ids,
                                            config.top_k, env.shorter_is_better)
 
-    outcomes, described = _execute(agent, by_id, probes, source, workers, progress)
+    outcomes, described = _execute(agent, by_id, probes, source, workers, progress, executor)
     records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
                        config.equal_tol, env) for p in probes]
     summaries = summarize(records, list(scores), config, [t.episode_id for t in episodes], r_range)

@@ -249,67 +249,11 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
     return out
 
 
-def _worker(agent, traj, items, policies, stochastic, seed, conn) -> None:  # pragma: no cover - child process
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        out = _run(agent, traj, items, policies, stochastic, seed, progress=lambda d, n: conn.send(("progress", d)))
-        conn.send(("done", out))
-    except BaseException as exc:  # the parent re-raises it
-        conn.send(("error", exc))
-    finally:
-        conn.close()
-        os._exit(0)
-
-
-def _run_parallel(agent, traj, items, policies, stochastic, seed, workers: int, progress) -> list:
-    import multiprocessing as mp
-    from multiprocessing.connection import wait
-
-    # Interleave by position so each worker gets short and long prefixes alike.
-    shards = [items[i::workers] for i in range(workers)]
-    ctx = mp.get_context("fork")
-    procs, conns = [], []
-    for shard in shards:
-        parent, child = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_worker, args=(agent, traj, shard, policies, stochastic, seed, child), daemon=True)
-        p.start()
-        child.close()
-        procs.append(p)
-        conns.append(parent)
-    done_per = [0] * workers
-    results: list = []
-    open_conns = dict(enumerate(conns))
-    error = None
-    while open_conns:
-        for conn in wait(list(open_conns.values())):
-            i = next(k for k, c in open_conns.items() if c is conn)
-            try:
-                kind, payload = conn.recv()
-            except EOFError:
-                error = error or RuntimeError("a rollout worker died; rerun with workers=1 to see why")
-                del open_conns[i]
-                continue
-            if kind == "progress":
-                done_per[i] = payload
-                if progress:
-                    progress(sum(done_per), len(items))
-            elif kind == "done":
-                results.extend(payload)
-                del open_conns[i]
-            else:
-                error = payload
-                del open_conns[i]
-    for p in procs:
-        p.join(timeout=5)
-    if error is not None:
-        raise error
-    return results
-
-
 def default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
+    """The one worker-count default (:func:`xrl_core.executors.default_workers`)."""
+    from xrl_core.executors import default_workers as workers
+
+    return workers()
 
 
 def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto") -> str:
@@ -328,34 +272,75 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto") -> s
     return "server" if sum(s.step for s in specs) >= SERVER_MIN_REPLAY_STEPS else "inline"
 
 
+@dataclass
+class BranchJob:
+    """The branches of one trajectory, and who plays them (``policies``; None: the agent)."""
+
+    traj: Trajectory
+    specs: Sequence[BranchSpec]
+    policies: object = None
+    engine: str = "auto"
+
+
+def _branch_task(shared, task, report) -> list[tuple[int, BranchRollout]]:
+    """One chunk of one job (an executor task): ``task`` is (job index, engine, items)."""
+    agent, jobs, stochastic, seed = shared
+    j, engine, items = task
+    job = jobs[j]
+    progress = lambda d, _n: report(d)  # noqa: E731
+    if engine == "server":
+        return _run_server(agent, job.traj, items, job.policies, stochastic, seed, progress)
+    return _run(agent, job.traj, items, job.policies, stochastic, seed, progress)
+
+
+def _chunks(executor, engine: str, items: list) -> list[list]:
+    """Interleaved shards (each gets short and long prefixes alike); the server engine takes one."""
+    if engine == "server":
+        return [items]
+    if executor.remote:
+        from xrl_core.executors import chunk_count
+
+        n = chunk_count(executor, len(items))
+    else:
+        # Below four branches per worker a process costs more than it saves.
+        n = executor.slots if executor.slots > 1 and len(items) >= 4 * executor.slots else 1
+    return [items[i::n] for i in range(n)]
+
+
+def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, seed: int = 0,
+                    workers: int | None = None, progress: ProgressFn | None = None,
+                    executor=None) -> list[list[BranchRollout]]:
+    """Every job's branches, over one executor (default: local, ``workers`` processes); per job in spec order."""
+    from xrl_core.executors import LocalExecutor
+
+    executor = executor if executor is not None else LocalExecutor(workers)
+    tasks = []
+    for j, job in enumerate(jobs):
+        items = list(enumerate(job.specs))
+        if items:
+            engine = choose_engine(agent, job.specs, job.engine)
+            tasks += [(j, engine, chunk) for chunk in _chunks(executor, engine, items)]
+    parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed),
+                         sizes=[len(t[2]) for t in tasks], progress=progress)
+    raw: list[list] = [[] for _ in jobs]
+    for (j, _, _), part in zip(tasks, parts):
+        raw[j].extend(part)
+    return [[r for _, r in sorted(rs, key=lambda r: r[0])] for rs in raw]
+
+
 def run_branches(agent, traj: Trajectory, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False,
                  seed: int = 0, workers: int | None = None, progress: ProgressFn | None = None,
-                 engine: str = "auto") -> list[BranchRollout]:
+                 engine: str = "auto", executor=None) -> list[BranchRollout]:
     """Play every branch of ``specs`` from ``traj``; results in the order of ``specs``.
 
     ``policies.for_step(t)`` is the policy that plays a branch starting at step t (default:
     ``agent`` for all). ``stochastic`` samples the policy with each branch's own seeded noise.
     ``engine``: ``auto``, ``inline`` or ``server`` (same results; see the module's docstring).
+    ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers`` processes) runs the
+    chunks: same results on every backend.
     """
-    items = list(enumerate(specs))
-    if not items:
+    if not specs:
         return []
-    check_replayable(agent.spec.id)  # before any engine starts: a nondeterministic env is refused by name
-    traj.require_seed("branching (counterfactuals, perturbations)")
-    workers = default_workers() if workers is None else max(1, int(workers))
-    if choose_engine(agent, specs, engine) == "server":
-        raw = _run_server(agent, traj, items, policies, stochastic, seed, progress)
-    elif workers > 1 and len(items) >= 4 * workers and hasattr(os, "fork"):
-        raw = _run_parallel(agent, traj, items, policies, stochastic, seed, min(workers, len(items)), progress)
-    else:
-        import torch
-
-        # Small batches run faster on one thread than spread over busy cores.
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            raw = _run(agent, traj, items, policies, stochastic, seed, progress)
-        finally:
-            torch.set_num_threads(threads)
-    raw.sort(key=lambda r: r[0])
-    return [r for _, r in raw]
+    (out,) = run_branch_jobs(agent, [BranchJob(traj, specs, policies, engine)], stochastic, seed, workers,
+                             progress, executor)
+    return out

@@ -5,10 +5,12 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    add_backend_options,
     add_env_options,
     add_json_option,
     add_metric_options,
     add_sample_options,
+    executor_arg,
     load_agent_arg,
     load_dataset_arg,
     print_json,
@@ -28,6 +30,7 @@ def register(sub) -> None:
                    help="the paper's rule picks the best outcome among the top K (default 5); the top-k figures,"
                         " chance and oracle are for this K")
     add_sample_options(p)
+    add_backend_options(p)
     add_json_option(p)
     p.add_argument("--stream", action="store_true",
                    help="score the file a chunk of episodes at a time (for datasets too large to hold; same scores)")
@@ -53,15 +56,16 @@ def register(sub) -> None:
                    help="also tabulate every training seed found in DIR/<env>/seed<S>/ (mean and range over seeds;"
                         " `python assets/build.py --seeds 0,1,2` writes them)")
     add_sample_options(p)
+    add_backend_options(p)
     add_json_option(p)
     p.set_defaults(func=cmd_reproduce)
 
 
-def _scorer(args, agent, dataset):
+def _scorer(args, agent, dataset, executor=None):
     from xrl_core.metrics import Scorer
     from xrl_core.metrics.params import parse_assignments
 
-    return Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+    return Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
 
 
 def _metric(args):
@@ -105,17 +109,19 @@ def cmd_rank(args) -> int:
     metric = _metric(args)
     if getattr(args, "stream", False):
         return _rank_streamed(args, metric, filters)
-    agent, dataset = load_agent_arg(args), load_dataset_arg(args)
-    total = len(dataset)
-    dataset = filter_dataset(dataset, filters)
-    scorer = _scorer(args, agent, dataset)
-    with progress_bar(len(dataset), f"scoring {metric.label}", unit="episode", quiet=scorer.estimator.obs_only) as update:
-        scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
-    intervals = None
-    if args.draws:
-        with progress_bar(args.draws, "half-sample draws", unit="draw") as update:
-            intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
-                                              aggregate=args.aggregate, progress=update)
+    with executor_arg(args) as executor:
+        agent, dataset = load_agent_arg(args), load_dataset_arg(args)
+        total = len(dataset)
+        dataset = filter_dataset(dataset, filters)
+        scorer = _scorer(args, agent, dataset, executor)
+        with progress_bar(len(dataset), f"scoring {metric.label}", unit="episode",
+                          quiet=scorer.estimator.obs_only) as update:
+            scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
+        intervals = None
+        if args.draws:
+            with progress_bar(args.draws, "half-sample draws", unit="draw") as update:
+                intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
+                                                  aggregate=args.aggregate, progress=update, executor=executor)
     if args.json:
         from xrl_core.exports import ranking_export
 
@@ -257,10 +263,8 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from xrl_core.envs import ENVS
-    from xrl_core.errors import AssetNotFoundError, DatasetError, InvalidParameterError
+    from xrl_core.errors import InvalidParameterError
     from xrl_core.metrics.params import parse_assignments
-    from xrl_core.metrics.report import default_results_path, reproduce, write_results
 
     if args.top < 1:
         raise InvalidParameterError("--top must be at least 1")
@@ -271,10 +275,21 @@ def cmd_reproduce(args) -> int:
     q_params = parse_assignments(args.q_param, "--q-param")
     if args.results:
         _check_results_path(args.results)
+    if args.env is not None and args.results:
+        raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
+                                    " (or drop --results to print this env's table)")
+    if args.env is None and (args.agent or args.dataset):
+        raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
+    with executor_arg(args) as executor:
+        return _reproduce(args, filters, {**sample, "executor": executor}, q_params)
+
+
+def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
+    from xrl_core.envs import ENVS
+    from xrl_core.errors import AssetNotFoundError, DatasetError
+    from xrl_core.metrics.report import default_results_path, reproduce, write_results
+
     if args.env is not None:
-        if args.results:
-            raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
-                                        " (or drop --results to print this env's table)")
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         kind = "custom" if args.dataset else args.dataset_kind
         with progress_bar(0, f"metrics on {args.env} ({kind})", unit="metric") as update:
@@ -287,8 +302,6 @@ def cmd_reproduce(args) -> int:
             print("docs/RESULTS.md is written by `xrl reproduce` without --env (all envs, both datasets)", file=sys.stderr)
         return 0
 
-    if args.agent or args.dataset:
-        raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
     seed_runs = _seed_runs(args.runs) if args.runs else {}
     from argparse import Namespace
 

@@ -207,6 +207,8 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = F
     """A tqdm bar on stderr; yields a ``(done, total)`` callback."""
     from tqdm import tqdm
 
+    # No monitor thread: the CLI stays single-threaded, so its worker processes may fork (xrl_core.executors).
+    tqdm.monitor_interval = 0
     bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True)
     last = [0]
 
@@ -220,3 +222,26 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = F
         yield update
     finally:
         bar.close()
+
+
+def add_backend_options(p: argparse.ArgumentParser) -> None:
+    from xrl_core.executors import BACKENDS
+
+    p.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="where the parallel work runs: local (this machine's cores, default) or ray (a Ray cluster;"
+                        " pip install 'xrl[ray]'); the results are the same")
+    p.add_argument("--ray-address", metavar="HOST:PORT",
+                   help="with --backend ray: join the cluster whose head listens there (`ray start --head` prints it);"
+                        " default: start a local cluster")
+
+
+@contextmanager
+def executor_arg(args):
+    """The executor of ``--backend``/``--ray-address`` (and ``--workers``), closed when the command ends."""
+    from xrl_core.executors import make_executor
+
+    executor = make_executor(args.backend, getattr(args, "workers", None), args.ray_address)
+    try:
+        yield executor
+    finally:
+        executor.close()

@@ -6,12 +6,14 @@ import sys
 
 from xrl_core.cli.common import (
     SEED_MAX,
+    add_backend_options,
     add_env_options,
     add_json_option,
     add_metric_options,
     add_pick_options,
     add_policy_option,
     check_range,
+    executor_arg,
     load_agent_arg,
     load_dataset_arg,
     parse_metric,
@@ -51,6 +53,7 @@ def register(sub) -> None:
                         " ties, e.g. 296 against 295; 0 for the exact comparison)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
+    add_backend_options(p)
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
     p.add_argument("--with-actions", action="store_true", help="include every branch's full action sequence in --json")
     add_json_option(p)
@@ -116,12 +119,9 @@ def _public(d: dict, with_actions: bool) -> dict:
 
 
 def cmd_explain(args) -> int:
-    from xrl_core.counterfactuals import alternative_indices, resolve_branch_steps
+    from xrl_core.counterfactuals import alternative_indices
     from xrl_core.envs import get_env_spec
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import Scorer
-    from xrl_core.metrics.params import parse_assignments
-    from xrl_core.pipeline import explain
 
     config = _config(args)
     metrics = _compare_names(args.compare) if args.compare is not None else [args.metric]
@@ -133,10 +133,20 @@ def cmd_explain(args) -> int:
     if isinstance(config.alternatives, tuple):
         spec = get_env_spec(args.env)
         alternative_indices(spec, spec.env_action(0), config.alternatives)  # raises on an index out of range
+    with executor_arg(args) as executor:
+        return _explain(args, config, specs, executor)
+
+
+def _explain(args, config, specs, executor) -> int:
+    from xrl_core.counterfactuals import resolve_branch_steps
+    from xrl_core.metrics import Scorer
+    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.pipeline import explain
+
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
     policy = policy_source_arg(args, agent, dataset)
-    scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+    scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
         policy.check(traj)
@@ -149,7 +159,7 @@ def cmd_explain(args) -> int:
         with progress_bar(0, f"branching ({metric.label})", unit="branch") as update:
             ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
                          branch_importance=False if args.no_branch_importance else None, workers=args.workers,
-                         aggregate=args.aggregate, progress=update, policy=policy)
+                         aggregate=args.aggregate, progress=update, policy=policy, executor=executor)
         explanations[ex.metric.label] = ex
     if args.json:
         payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}

@@ -5,10 +5,12 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    add_backend_options,
     add_env_options,
     add_json_option,
     add_metric_options,
     add_policy_option,
+    executor_arg,
     load_agent_arg,
     load_dataset_arg,
     policy_source_arg,
@@ -44,6 +46,7 @@ def register(sub) -> None:
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="top-k trajectories for the worse-rate and ranking")
     p.add_argument("--top-m", type=int, default=5, metavar="M", help="critical steps per trajectory for the worse-rate")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
+    add_backend_options(p)
     p.add_argument("--out", metavar="F.parquet", help="write every perturbed rollout (replayable) to this Parquet file")
     add_json_option(p)
     p.set_defaults(func=cmd_fidelity)
@@ -82,9 +85,9 @@ def cmd_fidelity(args) -> int:
     for traj in episodes:
         policy.check(traj)
 
-    with progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:
-        result = run_fidelity(agent, dataset, specs, config, policy=policy,
-                              workers=args.workers, progress=update, q_estimator=args.q_estimator, q_params=q_params)
+    with executor_arg(args) as executor, progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:
+        result = run_fidelity(agent, dataset, specs, config, policy=policy, workers=args.workers, progress=update,
+                              q_estimator=args.q_estimator, q_params=q_params, executor=executor)
     if args.out:
         result.write_records(args.out)
         print(f"wrote {len(result.records)} perturbed rollouts to {args.out}", file=sys.stderr)

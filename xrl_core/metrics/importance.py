@@ -372,10 +372,11 @@ class Scorer:
     instance (fitted here). V and pi of every dataset observation come from one batched agent pass,
     cached on disk per (agent file hash, dataset content key) when the agent has a file hash, or
     are given as ``outputs`` (rows in the dataset's order; the half-sample intervals reuse one pass).
+    ``executor`` (:mod:`xrl_core.executors`) is where a branching estimator runs its branches.
     """
 
     def __init__(self, agent, dataset, q_estimator: "str | QEstimator" = "tabular", q_params: Mapping | None = None,
-                 progress: ProgressFn | None = None, outputs: AgentOutputs | None = None) -> None:
+                 progress: ProgressFn | None = None, outputs: AgentOutputs | None = None, executor=None) -> None:
         agent_env = getattr(getattr(agent, "spec", None), "id", None)
         if agent_env != dataset.env_id:
             raise SpaceMismatchError(
@@ -405,6 +406,8 @@ class Scorer:
             self.estimator = q_estimator
         else:
             self.estimator = make_q_estimator(q_estimator, q_params)
+        if executor is not None:  # where a branching estimator (lookahead) runs its branches
+            self.estimator.executor = executor
         self.estimator.fit(agent, dataset, self.outputs)
         self._index = {t.episode_id: i for i, t in enumerate(dataset.trajectories)}
         self._inputs: dict[int, StepInputs] = {}

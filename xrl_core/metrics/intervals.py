@@ -86,9 +86,48 @@ def subset_dataset(dataset, indices: Sequence[int]):
                                extra=dict(dataset.extra), metadata=dict(dataset.metadata))
 
 
+def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
+    """An executor task: the figures of each draw of ``task`` ((draw, episode indices), ...)."""
+    from xrl_core.envs import get_env_spec
+
+    agent, dataset, outputs, est_name, est_params, obs_range, specs, k, aggregate = shared
+    env = get_env_spec(dataset.env_id)
+    out = []
+    for j, (_d, idx) in enumerate(task):
+        figures: dict[str, dict[str, float]] = {}
+
+        def add(label: str, values) -> None:
+            figures[label] = {f: float(values[f] if isinstance(values, dict) else getattr(values, f)) for f in FIGURES}
+
+        sub = subset_dataset(dataset, idx)
+        est = make_q_estimator(est_name, est_params)
+        if obs_range is not None:
+            est.obs_range = obs_range
+        sub_scorer = Scorer(agent, sub, est, outputs=subset_outputs(outputs, idx))
+        returns, lengths, ids = sub.returns(), sub.lengths(), np.array([t.episode_id for t in sub.trajectories])
+        success = np.array([env.is_success(t.episode_return, t.terminated) for t in sub.trajectories], bool)
+        base = baselines(env, returns, lengths, success, ids, k)
+        add("chance", base["chance"])
+        add("oracle", base["oracle"])
+        for spec in specs:
+            imp = sub_scorer.score_dataset(spec, aggregate=aggregate).importance
+            order = rank_order(imp, ids)
+            add(spec.label, top_k_figures(returns, lengths, success, order[:k]))
+        out.append(figures)
+        report(j + 1)
+    return out
+
+
 def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int = 5, draws: int = 20,
-                          seed: int = 0, aggregate: str = "mean", progress: ProgressFn | None = None) -> Intervals:
-    """The top-k figures of every metric over ``draws`` half-samples of the scorer's dataset (module doc)."""
+                          seed: int = 0, aggregate: str = "mean", progress: ProgressFn | None = None,
+                          executor=None) -> Intervals:
+    """The top-k figures of every metric over ``draws`` half-samples of the scorer's dataset (module doc).
+
+    The draws run as chunks on ``executor`` (:mod:`xrl_core.executors`; default: local): every
+    draw's episodes are drawn here first, in order, so the figures do not depend on the backend.
+    """
+    from xrl_core.executors import LocalExecutor, chunk_count
+
     draws, seed, k = int(draws), int(seed), int(k)
     if not 1 <= draws <= MAX_DRAWS:
         raise InvalidParameterError(f"--draws must be between 1 and {MAX_DRAWS}; got {draws}")
@@ -101,31 +140,26 @@ def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: in
         raise InvalidParameterError(f"half-sample intervals need at least 2 episodes; the dataset has {n}")
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     estimator = scorer.estimator
-    obs_range = getattr(estimator, "obs_range", None)
     rng = np.random.default_rng(seed)
+    samples = [(d, np.sort(rng.choice(n, size=half, replace=False))) for d in range(draws)]
+    executor = executor if executor is not None else LocalExecutor()
+    if executor.remote:
+        chunks = chunk_count(executor, draws)
+    else:  # a process pays off from a few draws per worker
+        chunks = executor.slots if draws >= 2 * executor.slots else 1
+    tasks = [samples[i::chunks] for i in range(chunks)]
+    shared = (scorer.agent, dataset, scorer.outputs, estimator.name, estimator.params,
+              getattr(estimator, "obs_range", None), specs, k, aggregate)
+    report = None if progress is None else (lambda done, _total: progress(done, draws))
+    parts = executor.map(_draw_task, tasks, shared=shared, sizes=[len(t) for t in tasks], progress=report)
+    per_draw: list = [None] * draws
+    for task, figures in zip(tasks, parts):
+        for (d, _), f in zip(task, figures):
+            per_draw[d] = f
     values: dict[str, dict[str, list[float]]] = {}
-
-    def add(label: str, figures) -> None:
-        slot = values.setdefault(label, {f: [] for f in FIGURES})
-        for f in FIGURES:
-            slot[f].append(float(figures[f] if isinstance(figures, dict) else getattr(figures, f)))
-
-    for d in range(draws):
-        idx = np.sort(rng.choice(n, size=half, replace=False))
-        sub = subset_dataset(dataset, idx)
-        est = make_q_estimator(estimator.name, estimator.params)
-        if obs_range is not None:
-            est.obs_range = obs_range
-        sub_scorer = Scorer(scorer.agent, sub, est, outputs=subset_outputs(scorer.outputs, idx))
-        returns, lengths, ids = sub.returns(), sub.lengths(), np.array([t.episode_id for t in sub.trajectories])
-        success = np.array([scorer.spec.is_success(t.episode_return, t.terminated) for t in sub.trajectories], bool)
-        base = baselines(scorer.spec, returns, lengths, success, ids, k)
-        add("chance", base["chance"])
-        add("oracle", base["oracle"])
-        for spec in specs:
-            imp = sub_scorer.score_dataset(spec, aggregate=aggregate).importance
-            order = rank_order(imp, ids)
-            add(spec.label, top_k_figures(returns, lengths, success, order[:k]))
-        if progress is not None:
-            progress(d + 1, draws)
+    for figures in per_draw:
+        for label, fs in figures.items():
+            slot = values.setdefault(label, {f: [] for f in FIGURES})
+            for f in FIGURES:
+                slot[f].append(fs[f])
     return Intervals(draws=draws, seed=seed, half=half, k=min(k, half), values=values)

@@ -53,16 +53,19 @@ def copy_same_branches(same_as: np.ndarray, *arrays: np.ndarray) -> None:
                 a[:, k] = a[:, j]
 
 
-def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None):
+def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None, start: int = 0,
+                     stop: int | None = None):
+    """The branches of steps ``start`` .. ``stop`` - 1 (default: all), each state restored by :mod:`xrl_core.replay`."""
     from xrl_core.replay import restore_state
 
-    T, K, d = traj.length, spec.n_actions, traj.observations.shape[1]
+    stop = traj.length if stop is None else stop
+    T, K, d = stop - start, spec.n_actions, traj.observations.shape[1]
     rewards = np.zeros((T, K))
     next_obs = np.zeros((T, K, d), np.float32)
     terminated = np.zeros((T, K), bool)
     actions = branch_env_actions(spec)
     same_as = same_as_earlier(spec)
-    for t in range(T):
+    for i, t in enumerate(range(start, stop)):
         for k in range(K):
             if k == skip[t] or same_as[k] >= 0:
                 continue
@@ -71,9 +74,9 @@ def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress
                 o2, r, term, _trunc, _ = env.step(actions[k])
             finally:
                 env.close()
-            rewards[t, k], next_obs[t, k], terminated[t, k] = r, o2, term
+            rewards[i, k], next_obs[i, k], terminated[i, k] = r, o2, term
         if progress is not None:
-            progress(t + 1, T)
+            progress(i + 1, T)
     copy_same_branches(same_as, rewards, next_obs, terminated)
     return rewards, next_obs, terminated
 
@@ -124,13 +127,17 @@ def close_workers() -> None:
         _POOL.clear()
 
 
-def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: int = 0):
+def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: int = 0, start: int = 0,
+                  stop: int | None = None):
+    """Steps ``start`` .. ``stop`` - 1 (default: all) split over ``workers`` walkers (0: the default count);
+    (rewards, next observations, terminated, CPU seconds of the walkers)."""
+    from xrl_core.executors import default_workers
     from xrl_core.metrics.lookahead_worker import read_message, write_message
 
-    T = traj.length
-    n = workers or min(2, os.cpu_count() or 1)
-    n = max(1, min(n, T))
-    bounds = np.linspace(0, T, n + 1).astype(int)
+    stop = traj.length if stop is None else stop
+    n = workers or default_workers()
+    n = max(1, min(n, stop - start))
+    bounds = np.linspace(start, stop, n + 1).astype(int)
     base = {
         "env_id": spec.id,
         "seed": traj.require_seed("a lookahead Q-estimator"),
@@ -144,8 +151,8 @@ def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: in
     with _REQUEST_LOCK:
         pool = _workers(n)
         try:
-            for w, start, stop in zip(pool, bounds[:-1], bounds[1:]):
-                write_message(w.proc.stdin, {**base, "start": int(start), "stop": int(stop)})
+            for w, a, b in zip(pool, bounds[:-1], bounds[1:]):
+                write_message(w.proc.stdin, {**base, "start": int(a), "stop": int(b)})
             replies = [read_message(w.proc.stdout) for w in pool]
         except (BrokenPipeError, EOFError, OSError) as exc:
             replies = None
@@ -171,3 +178,12 @@ def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: in
     terminated = np.concatenate([p["terminated"] for p in parts])
     # CPU seconds the branching processes spent: a figure other load on the machine does not change.
     return rewards, next_obs, terminated, float(sum(p.get("cpu_s", 0.0) for p in parts))
+
+
+def branch_range_task(shared, task, report):
+    """An executor task: the branches of one step range, by ``route`` (``fork``: this process's own walker)."""
+    spec, traj, skip, route = shared
+    start, stop = task
+    if route == "fork":
+        return fork_branches(spec, traj, skip, 1, start, stop)[:3]
+    return restore_branches(spec, traj, skip, lambda d, _n: report(d), start, stop)

@@ -48,6 +48,8 @@ class QEstimator(ABC):
     PARAMS: ClassVar[tuple[ParamSpec, ...]]
     #: Q depends on the observation alone, so a whole dataset is estimated in one batched call.
     obs_only: ClassVar[bool] = True
+    #: Where an estimator that branches runs its branches (:mod:`xrl_core.executors`); None: locally.
+    executor = None
 
     def __init__(self, params: dict | None = None) -> None:
         self.params = resolve_params(self.PARAMS, params, f"Q-estimator {self.name!r}")
@@ -380,9 +382,24 @@ class LookaheadQ(QEstimator):
         return action_indices(self.spec, traj.actions)
 
     def _branch_all(self, traj: Trajectory, progress=None):
-        if self._route() == "fork":
+        route = self._route()
+        if self.executor is not None and self.executor.remote:
+            return self._branch_remote(traj, route, progress)
+        if route == "fork":
             *out, self.last_branch_cpu_s = fork_branches(self.spec, traj, self._skip(traj), self.params["workers"])
             if progress is not None:
                 progress(traj.length, traj.length)
             return tuple(out)
         return restore_branches(self.spec, traj, self._skip(traj), progress)
+
+    def _branch_remote(self, traj: Trajectory, route: str, progress=None):
+        """Step ranges of the trajectory as executor tasks (each worker runs its own walker): same arrays."""
+        from xrl_core.executors import chunk_count
+        from xrl_core.metrics.lookahead_pool import branch_range_task
+
+        T = traj.length
+        bounds = np.linspace(0, T, chunk_count(self.executor, T) + 1).astype(int)
+        tasks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        parts = self.executor.map(branch_range_task, tasks, shared=(self.spec, traj, self._skip(traj), route),
+                                  sizes=[b - a for a, b in tasks], progress=progress)
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))

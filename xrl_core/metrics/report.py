@@ -235,21 +235,22 @@ def v_final_columns(scores: DatasetScores) -> dict[int, tuple[float, float]]:
 
 def reproduce(agent, dataset, kind: str = "training", q_estimator: str = "tabular", q_params: Mapping | None = None,
               metrics: Sequence | None = None, k: int = DEFAULT_TOP_K, progress: ProgressFn | None = None,
-              draws: int = 0, seed: int = 0, filters: Mapping | None = None) -> ReproduceResult:
-    """The table for one agent and dataset; ``draws`` > 0 adds half-sample intervals (``seed``);
-    ``filters`` (xrl_core.episode_filter) restrict the dataset first."""
+              draws: int = 0, seed: int = 0, filters: Mapping | None = None, executor=None) -> ReproduceResult:
+    """The table for one agent and dataset; ``draws`` > 0 adds half-sample intervals (``seed``), run on
+    ``executor`` (:mod:`xrl_core.executors`; default: local); ``filters`` (xrl_core.episode_filter)
+    restrict the dataset first."""
     from xrl_core.episode_filter import filter_dataset
 
     start = time.perf_counter()
     dataset = filter_dataset(dataset, filters or {})
-    scorer = Scorer(agent, dataset, q_estimator, q_params)
+    scorer = Scorer(agent, dataset, q_estimator, q_params, executor=executor)
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     total = len(specs) + max(int(draws), 0)
     rows = metric_rows(scorer, specs, k, progress=None if progress is None else (lambda j, _n: progress(j, total)))
     intervals = None
     if draws:
         intervals = half_sample_intervals(
-            scorer, specs, k, draws, seed,
+            scorer, specs, k, draws, seed, executor=executor,
             progress=None if progress is None else (lambda j, _n: progress(len(specs) + j, total)))
     return ReproduceResult(env_id=dataset.env_id, kind=kind, rows=rows, dataset=dataset_facts(dataset),
                            record=scorer.record(), seconds=time.perf_counter() - start,

@@ -1,0 +1,365 @@
+"""Parallel execution: one interface, a local backend and a Ray backend.
+
+An :class:`Executor` maps a task function over task chunks::
+
+    results = executor.map(fn, tasks, shared=shared, sizes=sizes, progress=progress)
+
+``fn(shared, task, report)`` runs one chunk and returns its result; ``report(done)`` says how
+many of the chunk's ``sizes[i]`` units it has finished (the executor adds them up across chunks
+and calls ``progress(done, total)``). Results come back in the order of ``tasks``. An exception
+in a task is raised again in the caller as itself (an :class:`~xrl_core.errors.XRLError` keeps
+its one-line message). ``fn`` must be a module-level function (it is pickled by name).
+
+Backends (``--backend local|ray`` on the CLI, :func:`make_executor` in the core):
+
+- :class:`LocalExecutor`: in this process when there is one worker or one task, else one child
+  process per task, at most ``workers`` at once. **The one start-method policy**
+  (:func:`start_method`): ``fork`` only from a single-threaded main thread (the CLI), where a
+  child shares the loaded agent and data for free; ``forkserver`` otherwise (the dashboard's
+  threaded server: forking a process that has other threads can copy a lock some thread holds,
+  and the child deadlocks), with this package preloaded in the server so a child starts in
+  milliseconds; ``spawn`` where neither exists. :func:`default_workers` is the one worker-count
+  default.
+- :class:`RayExecutor`: one Ray task per chunk; ``shared`` (the agent, the trajectory, ...) is
+  shipped once with ``ray.put``; progress is reported as chunks complete. Ray is the optional
+  extra ``xrl[ray]``; a cluster address is probed with a socket first so an unreachable one fails
+  in seconds.
+
+Either backend gives the same results: the work is split into chunks whose results do not depend
+on the chunking (the rollout engine's batches are padded to a fixed size, sampled branches draw
+from their own generator).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+from xrl_core.errors import ClusterError, InvalidParameterError, MissingDependencyError
+from xrl_core.progress import ProgressFn
+
+BACKENDS = ("local", "ray")
+MAX_LOCAL_WORKERS = 2  # the default; on a shared machine more processes than cores only add switching
+RAY_CONNECT_TIMEOUT_S = 3.0
+# Modules a forkserver loads once, so its children start without importing them again.
+FORKSERVER_PRELOAD = ("numpy", "gymnasium", "torch", "xrl_core.rollouts", "xrl_core.metrics.intervals")
+# Ray's environment: no usage-stats upload, nothing that reaches the network.
+RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_DISABLE_DOCKER_CPU_WARNING": "1"}
+
+TaskFn = Callable[[Any, Any, Callable[[int], None]], Any]
+
+
+def default_workers() -> int:
+    """Worker processes when the user names none: one per core, at most two."""
+    return max(1, min(MAX_LOCAL_WORKERS, os.cpu_count() or 1))
+
+
+def start_method() -> str:
+    """``fork`` from a single-threaded main thread, else ``forkserver`` (or ``spawn``): see the module doc."""
+    import multiprocessing as mp
+
+    methods = mp.get_all_start_methods()
+    single = threading.current_thread() is threading.main_thread() and threading.active_count() == 1
+    if single and "fork" in methods:
+        return "fork"
+    return "forkserver" if "forkserver" in methods else "spawn"
+
+
+def process_context(method: str | None = None):
+    """The multiprocessing context of :func:`start_method` (a forkserver preloads this package)."""
+    import multiprocessing as mp
+
+    method = method or start_method()
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return ctx
+
+
+class Executor(Protocol):
+    """Maps a task function over chunks (module doc)."""
+
+    name: str
+    remote: bool  # tasks run in other processes that share nothing with this one (ship what they need)
+
+    @property
+    def slots(self) -> int:
+        """How many tasks run at once (to size chunks)."""
+
+    def map(self, fn: TaskFn, tasks: Sequence, shared: Any = None, sizes: Sequence[int] | None = None,
+            progress: ProgressFn | None = None) -> list: ...
+
+    def close(self) -> None: ...
+
+
+class _Progress:
+    """Adds up each task's own count into one ``(done, total)``."""
+
+    def __init__(self, sizes: Sequence[int], progress: ProgressFn | None) -> None:
+        self.per = [0] * len(sizes)
+        self.total = int(sum(sizes))
+        self.progress = progress
+
+    def set(self, i: int, done: int) -> None:
+        self.per[i] = int(done)
+        if self.progress is not None:
+            self.progress(sum(self.per), self.total)
+
+
+def _sizes(tasks: Sequence, sizes: Sequence[int] | None) -> list[int]:
+    return [1] * len(tasks) if sizes is None else [int(s) for s in sizes]
+
+
+def _one_thread() -> int:
+    """Small batches run faster on one torch thread than spread over busy cores; returns the old count."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    return threads
+
+
+# -- local ------------------------------------------------------------------------------------
+def _child(fn, shared, task, conn, forked: bool) -> None:  # pragma: no cover - runs in the child process
+    try:
+        _one_thread()
+        conn.send(("done", fn(shared, task, lambda d: conn.send(("progress", d)))))
+    except BaseException as exc:  # the parent raises it again
+        try:
+            conn.send(("error", exc))
+        except Exception:  # an exception that cannot be pickled: its text is enough
+            conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
+        if forked:  # leave at once: the parent's atexit handlers and buffers are not the child's to run
+            os._exit(0)
+
+
+class LocalExecutor:
+    """This machine: inline, or one child process per task (module doc for the start method)."""
+
+    name = "local"
+    remote = False
+
+    def __init__(self, workers: int | None = None, method: str | None = None) -> None:
+        self.workers = default_workers() if workers is None else max(1, int(workers))
+        self.method = method
+
+    @property
+    def slots(self) -> int:
+        return self.workers
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        pass
+
+    def describe(self) -> dict:
+        return {"backend": "local", "workers": self.workers, "start_method": self.method or start_method()}
+
+    def map(self, fn: TaskFn, tasks: Sequence, shared: Any = None, sizes: Sequence[int] | None = None,
+            progress: ProgressFn | None = None) -> list:
+        tasks = list(tasks)
+        agg = _Progress(_sizes(tasks, sizes), progress)
+        if self.workers == 1 or len(tasks) <= 1:
+            threads = _one_thread()
+            try:
+                out = []
+                for i, task in enumerate(tasks):
+                    out.append(fn(shared, task, lambda d, i=i: agg.set(i, d)))
+                return out
+            finally:
+                import torch
+
+                torch.set_num_threads(threads)
+        return self._map_processes(fn, tasks, shared, agg)
+
+    def _map_processes(self, fn, tasks, shared, agg: _Progress) -> list:
+        from multiprocessing.connection import wait
+
+        method = self.method or start_method()
+        ctx = process_context(method)
+        results: list = [None] * len(tasks)
+        todo = list(range(len(tasks)))[::-1]
+        running: dict = {}  # connection -> (task index, process)
+        error = None
+        try:
+            while todo or running:
+                while todo and len(running) < self.workers and error is None:
+                    i = todo.pop()
+                    parent, child = ctx.Pipe(duplex=False)
+                    p = ctx.Process(target=_child, args=(fn, shared, tasks[i], child, method == "fork"), daemon=True)
+                    p.start()
+                    child.close()
+                    running[parent] = (i, p)
+                if not running:
+                    break
+                for conn in wait(list(running)):
+                    i, p = running[conn]
+                    try:
+                        kind, payload = conn.recv()
+                    except EOFError:
+                        kind, payload = "error", RuntimeError("a worker process died; rerun with --workers 1 to see why")
+                    if kind == "progress":
+                        agg.set(i, payload)
+                        continue
+                    del running[conn]
+                    conn.close()
+                    p.join(timeout=5)
+                    if kind == "done":
+                        results[i] = payload
+                    else:
+                        error = error or payload
+        finally:
+            for conn, (_, p) in running.items():
+                if p.is_alive():
+                    p.terminate()
+                p.join(timeout=5)
+                conn.close()
+        if error is not None:
+            raise error
+        return results
+
+
+# -- Ray --------------------------------------------------------------------------------------
+def import_ray():
+    """The ``ray`` module, or one line naming the extra to install."""
+    for k, v in RAY_ENV.items():
+        os.environ.setdefault(k, v)
+    try:
+        import ray
+    except ImportError:
+        raise MissingDependencyError(
+            "--backend ray needs Ray, which is not installed; install the extra: pip install 'xrl[ray]'") from None
+    return ray
+
+
+def parse_address(address: str) -> tuple[str, int]:
+    """``HOST:PORT`` of a Ray cluster's head (its GCS port, 6379 by default)."""
+    text = address.strip()
+    if text.startswith("ray://"):
+        raise InvalidParameterError(f"--ray-address {address}: give the head's HOST:PORT (the GCS port, e.g."
+                                    " 10.0.0.5:6379), not a ray:// client address")
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InvalidParameterError(f"--ray-address {address!r}: use HOST:PORT of the Ray head, e.g. 127.0.0.1:6379")
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """Fail in seconds, with one line, when nothing listens at ``address`` (ray.init would wait far longer)."""
+    import socket
+
+    host, port = parse_address(address)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({exc.strerror or exc});"
+                           " start one with `ray start --head` or check the address") from None
+
+
+def _ray_task(fn, shared, task):  # pragma: no cover - runs in a Ray worker
+    _one_thread()
+    return fn(shared, task, lambda d: None)
+
+
+class RayExecutor:
+    """One Ray task per chunk, ``shared`` shipped once with ``ray.put`` (module doc).
+
+    Without ``address`` a local cluster is started (and stopped by :meth:`close`); with one, the
+    running cluster at that address is joined (after a socket probe). The workers import
+    ``xrl_core``: on a real cluster install xrl on every node.
+    """
+
+    name = "ray"
+    remote = True
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        ray = import_ray()
+        if address:
+            check_reachable(address)
+        self.address = address
+        self._started = False
+        if not ray.is_initialized():
+            import logging
+
+            kwargs = dict(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+            if address:
+                ray.init(address=address, **kwargs)
+            else:
+                ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kwargs)
+            self._started = True
+        self._ray = ray
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+
+    @property
+    def slots(self) -> int:
+        return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._started and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._started = False
+
+    def describe(self) -> dict:
+        return {"backend": "ray", "address": self.address or "local cluster", "cpus": self.slots}
+
+    def map(self, fn: TaskFn, tasks: Sequence, shared: Any = None, sizes: Sequence[int] | None = None,
+            progress: ProgressFn | None = None) -> list:
+        ray = self._ray
+        tasks = list(tasks)
+        sizes = _sizes(tasks, sizes)
+        agg = _Progress(sizes, progress)
+        if not tasks:
+            return []
+        shared_ref = ray.put(shared)
+        refs = [self._remote.remote(fn, shared_ref, task) for task in tasks]
+        index = {ref: i for i, ref in enumerate(refs)}
+        results: list = [None] * len(tasks)
+        pending = list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    i = index[ref]
+                    try:
+                        results[i] = ray.get(ref)
+                    except ray.exceptions.RayTaskError as exc:
+                        cause = getattr(exc, "cause", None)
+                        raise (cause if isinstance(cause, BaseException) else RuntimeError(str(exc).splitlines()[0])) from None
+                    agg.set(i, sizes[i])
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+        return results
+
+
+def make_executor(backend: str = "local", workers: int | None = None, ray_address: str | None = None) -> Executor:
+    """The executor of ``--backend``; a Ray one joins ``ray_address`` (or starts a local cluster)."""
+    if backend not in BACKENDS:
+        raise InvalidParameterError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "local":
+        if ray_address:
+            raise InvalidParameterError("--ray-address needs --backend ray")
+        return LocalExecutor(workers)
+    return RayExecutor(ray_address)
+
+
+def chunk_count(executor: Executor, n_items: int, per_slot: int = 2) -> int:
+    """How many chunks to cut ``n_items`` into for ``executor`` (a few per slot, to balance load)."""
+    if n_items <= 0:
+        return 0
+    return max(1, min(n_items, executor.slots * (per_slot if executor.remote else 1)))
