@@ -35,6 +35,7 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from xrl_core.errors import ClusterError, InvalidParameterError, MissingDependencyError
@@ -265,6 +266,23 @@ def check_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> Non
                            " start one with `ray start --head` or check the address") from None
 
 
+@contextmanager
+def _stderr_silenced():
+    """Ray's C++ core writes its retries to file descriptor 2; hide them while connecting."""
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def _ray_task(fn, shared, task):  # pragma: no cover - runs in a Ray worker
     _one_thread()
     return fn(shared, task, lambda d: None)
@@ -282,17 +300,25 @@ class RayExecutor:
     remote = True
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
-        ray = import_ray()
         if address:
             check_reachable(address)
+        ray = import_ray()
         self.address = address
         self._started = False
         if not ray.is_initialized():
             import logging
 
-            kwargs = dict(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+            kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
             if address:
-                ray.init(address=address, **kwargs)
+                # Something that accepts connections but is no Ray head (a proxy) would make ray.init retry
+                # for 20 s, printing a warning per try: a few tries, quietly, then one line.
+                os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(int(RAY_CONNECT_TIMEOUT_S)))
+                try:
+                    with _stderr_silenced():
+                        ray.init(address=address, **kwargs)
+                except (ConnectionError, RuntimeError) as exc:
+                    raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({exc});"
+                                       " check the address `ray start --head` printed") from None
             else:
                 ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kwargs)
             self._started = True

@@ -123,8 +123,8 @@ def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: in
                           executor=None) -> Intervals:
     """The top-k figures of every metric over ``draws`` half-samples of the scorer's dataset (module doc).
 
-    The draws run as chunks on ``executor`` (:mod:`xrl_core.executors`; default: local): every
-    draw's episodes are drawn here first, in order, so the figures do not depend on the backend.
+    The draws run as chunks on ``executor`` (:mod:`xrl_core.executors`; default: in this process):
+    every draw's episodes are drawn here first, in order, so the figures do not depend on the backend.
     """
     from xrl_core.executors import LocalExecutor, chunk_count
 
@@ -142,7 +142,7 @@ def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: in
     estimator = scorer.estimator
     rng = np.random.default_rng(seed)
     samples = [(d, np.sort(rng.choice(n, size=half, replace=False))) for d in range(draws)]
-    executor = executor if executor is not None else LocalExecutor()
+    executor = executor if executor is not None else LocalExecutor(workers=1)
     if executor.remote:
         chunks = chunk_count(executor, draws)
     else:  # a process pays off from a few draws per worker

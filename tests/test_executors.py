@@ -1,0 +1,210 @@
+"""The executors: the local one (order, progress, errors, the start-method policy), bad backend input,
+and the Ray backend on a real local cluster giving the local backend's results bit for bit."""
+
+from __future__ import annotations
+
+import importlib.util
+import socket
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xrl_core import executors as ex
+from xrl_core.errors import ClusterError, InvalidParameterError, MissingDependencyError, ReplayMismatchError
+
+ROOT = Path(__file__).resolve().parents[1]
+HAS_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install 'xrl[ray]'); CI installs it")
+
+
+def _square_task(shared, task, report):
+    """A task: ``shared`` plus each number squared, reporting after each."""
+    out = []
+    for j, x in enumerate(task):
+        if x < 0:
+            raise InvalidParameterError(f"negative input {x}; give numbers >= 0")
+        out.append(shared + x * x)
+        report(j + 1)
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- local ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("workers,method", [(1, None), (2, "fork"), (2, "forkserver")])
+def test_local_map_keeps_order_adds_up_progress_and_reraises(workers, method):
+    tasks = [[1, 2], [3], [4, 5, 6], [7]]
+    seen = []
+    out = ex.LocalExecutor(workers, method).map(_square_task, tasks, shared=10, sizes=[len(t) for t in tasks],
+                                                progress=lambda d, n: seen.append((d, n)))
+    assert out == [[11, 14], [19], [26, 35, 46], [59]]
+    assert seen[-1] == (7, 7) and all(n == 7 for _, n in seen) and len(seen) == 7
+    with pytest.raises(InvalidParameterError, match="negative input -3; give numbers >= 0"):
+        ex.LocalExecutor(workers, method).map(_square_task, [[1], [-3], [2]], shared=0)
+
+
+def test_the_start_method_forks_only_from_a_single_threaded_main_thread():
+    assert threading.active_count() == 1  # pytest itself: the CLI's situation
+    assert ex.start_method() == "fork"
+    seen = []
+    t = threading.Thread(target=lambda: seen.append(ex.start_method()))  # the dashboard: a script thread
+    t.start()
+    t.join()
+    assert seen == ["forkserver"]
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)  # any second thread, even an idle one
+    other.start()
+    try:
+        assert ex.start_method() == "forkserver"
+    finally:
+        stop.set()
+        other.join()
+
+
+def test_the_cli_progress_bar_leaves_the_process_single_threaded():
+    from xrl_core.cli.common import progress_bar
+
+    with progress_bar(3, "x", quiet=False) as update:
+        update(1)
+        assert threading.active_count() == 1 and ex.start_method() == "fork"
+
+
+def test_one_worker_default_everywhere():
+    from xrl_core.metrics import lookahead_pool
+    from xrl_core.rollouts import default_workers
+
+    assert default_workers() == ex.default_workers() == max(1, min(2, __import__("os").cpu_count() or 1))
+    assert ex.LocalExecutor().workers == ex.default_workers()
+    assert "default_workers" in lookahead_pool.fork_branches.__code__.co_names
+
+
+# -- bad backend input ----------------------------------------------------------------------------
+def test_backend_ray_without_ray_names_the_extra(monkeypatch, capsys):
+    from xrl_core.cli.main import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(MissingDependencyError, match=r"pip install 'xrl\[ray\]'"):
+        ex.make_executor("ray")
+    code = main(["explain", "--env", "LunarLander-v3", "--trajectory", "3", "--branch-steps", "0", "--backend", "ray"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.count("\n") == 0 and "pip install 'xrl[ray]'" in err
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("address,error", [("127.0.0.1:{free}", ClusterError), ("nohost", InvalidParameterError),
+                                           ("ray://10.0.0.1:10001", InvalidParameterError)])
+def test_an_unreachable_or_malformed_ray_address_fails_at_once_in_one_line(address, error, capsys):
+    from xrl_core.cli.main import main
+
+    address = address.format(free=_free_port())
+    with pytest.raises(error, match="--ray-address"):
+        ex.make_executor("ray", ray_address=address)
+    code = main(["rank", "--env", "LunarLander-v3", "--backend", "ray", "--ray-address", address])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: --ray-address") and "\n" not in err
+
+
+def test_ray_address_without_the_ray_backend_is_refused():
+    with pytest.raises(InvalidParameterError, match="--ray-address needs --backend ray"):
+        ex.make_executor("local", ray_address="127.0.0.1:6379")
+    with pytest.raises(InvalidParameterError, match="local, ray"):
+        ex.make_executor("spark")
+
+
+# -- Ray: the same results as local ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ray_executor():
+    if not HAS_RAY:
+        pytest.skip("Ray is not installed (pip install 'xrl[ray]'); CI installs it")
+    ray = ex.import_ray()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        yield ex.RayExecutor()  # joins the cluster above
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def lander():
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+
+    agent = load_agent(ROOT / "assets/LunarLander-v3/agent.zip", "LunarLander-v3")
+    dataset = load_dataset(ROOT / "assets/LunarLander-v3/frozen.parquet", env_id="LunarLander-v3")
+    return agent, dataset
+
+
+def _same_rollouts(a, b) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x.spec == y.spec and (x.terminated, x.truncated) == (y.terminated, y.truncated)
+        for f in ("actions", "rewards", "observations"):
+            np.testing.assert_array_equal(getattr(x, f), getattr(y, f))
+
+
+@needs_ray
+@pytest.mark.slow
+def test_ray_map_keeps_order_and_reraises_the_tasks_error(ray_executor):
+    seen = []
+    tasks = [[1, 2], [3], [4, 5, 6]]
+    assert ray_executor.map(_square_task, tasks, shared=1, sizes=[2, 1, 3], progress=lambda d, n: seen.append((d, n))) \
+        == [[2, 5], [10], [17, 26, 37]]
+    assert seen[-1] == (6, 6) and len(seen) == 3
+    with pytest.raises(InvalidParameterError, match="negative input -1; give numbers >= 0"):
+        ray_executor.map(_square_task, [[1], [-1]], shared=0)
+
+
+@needs_ray
+@pytest.mark.slow
+def test_ray_branches_and_fidelity_equal_the_local_ones_bit_for_bit(ray_executor, lander):
+    from xrl_core.fidelity import FidelityConfig, run_fidelity
+    from xrl_core.rollouts import BranchSpec, run_branches
+
+    agent, dataset = lander
+    traj = min(dataset.trajectories, key=lambda t: t.length)
+    specs = [BranchSpec.hold(t, k, 2, s) for t in range(0, traj.length, max(1, traj.length // 6)) for k in (0, 2)
+             for s in range(2)]
+    local = run_branches(agent, traj, specs, stochastic=True, seed=3, workers=2)
+    _same_rollouts(run_branches(agent, traj, specs, stochastic=True, seed=3, executor=ray_executor), local)
+
+    config = FidelityConfig(frac=0.1, episodes=2, seed=1, top_k=2, top_m=2, tests=("window", "worse_rate"))
+    a = run_fidelity(agent, dataset, "v_goal", config, workers=2).to_dict()
+    b = run_fidelity(agent, dataset, "v_goal", config, executor=ray_executor).to_dict()
+    for d in (a, b):
+        d.pop("elapsed_s", None)
+    assert a == b
+
+
+@needs_ray
+@pytest.mark.slow
+def test_ray_draws_and_lookahead_equal_the_local_ones(ray_executor, lander):
+    from _metrics_fakes import real_prefix
+
+    from xrl_core.metrics import Scorer, make_q_estimator
+    from xrl_core.metrics.intervals import half_sample_intervals
+
+    agent, dataset = lander
+    scorer = Scorer(agent, dataset)
+    a = half_sample_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2)
+    b = half_sample_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2, executor=ray_executor)
+    assert a.values == b.values and len(a.values["v_goal"]["success_count"]) == 5
+
+    traj = real_prefix("LunarLander-v3", 10)
+    est = make_q_estimator("lookahead", {"route": "fork"}).fit(agent)
+    local = est._branch_all(traj)
+    est.executor = ray_executor
+    remote = est._branch_all(traj)
+    for x, y in zip(local, remote):
+        np.testing.assert_array_equal(x, y)
+
+    bad = real_prefix("LunarLander-v3", 10)
+    bad.observations[6] += 1.0  # the recorded observation no longer matches the replay
+    with pytest.raises(ReplayMismatchError, match="different observation"):
+        est._branch_all(bad)
