@@ -124,6 +124,7 @@ def ray_executor():
     if not HAS_RAY:
         pytest.skip("Ray is not installed (pip install 'xrl[ray]'); CI installs it")
     ray = ex.import_ray()
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         yield ex.RayExecutor()  # joins the cluster above

@@ -363,9 +363,14 @@ class RayExecutor:
                     i = index[ref]
                     try:
                         results[i] = ray.get(ref)
-                    except ray.exceptions.RayTaskError as exc:
+                    except ray.exceptions.RayError as exc:
                         cause = getattr(exc, "cause", None)
-                        raise (cause if isinstance(cause, BaseException) else RuntimeError(str(exc).splitlines()[0])) from None
+                        if isinstance(cause, BaseException) and not isinstance(cause, ray.exceptions.RayError):
+                            raise cause from None  # the task's own error, e.g. an XRLError with its one line
+                        # The worker could not run the task at all (e.g. xrl is missing on that node).
+                        lines = [x.strip() for x in str(cause or exc).splitlines() if x.strip()]
+                        raise ClusterError(f"a Ray worker could not run an xrl task ({lines[-1] if lines else exc!r});"
+                                           " install the same xrl on every node of the cluster") from None
                     agg.set(i, sizes[i])
         finally:
             for ref in pending:
