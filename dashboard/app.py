@@ -55,7 +55,8 @@ def main() -> None:
     navigation.run()
 
 
-# Streamlit runs this file as __main__. Worker processes started with "spawn" (the video renderer
-# uses them) re-import the parent's __main__ as "__mp_main__"; they must not build the app.
+# Streamlit runs this file as __main__. Worker processes started with "spawn" (xrl_core.executors picks it
+# where neither fork nor a forkserver exists) re-import the parent's __main__ as "__mp_main__"; they must
+# not build the app.
 if __name__ != "__mp_main__":
     main()

@@ -85,6 +85,21 @@ def test_one_worker_default_everywhere():
     assert "default_workers" in lookahead_pool.fork_branches.__code__.co_names
 
 
+def test_branches_run_from_a_server_thread_equal_the_inline_ones(lander):
+    """The dashboard's case: worker processes from a forkserver (the agent is pickled to them), same branches."""
+    from xrl_core.rollouts import BranchSpec, run_branches
+
+    agent, dataset = lander
+    traj = min(dataset.trajectories, key=lambda t: t.length)
+    specs = [BranchSpec.hold(t, k) for t in range(0, traj.length, max(1, traj.length // 5)) for k in (1, 3)]
+    inline = run_branches(agent, traj, specs, workers=1)
+    got = {}
+    t = threading.Thread(target=lambda: got.update(out=run_branches(agent, traj, specs, workers=2)))
+    t.start()
+    t.join(timeout=120)
+    _same_rollouts(got["out"], inline)
+
+
 # -- bad backend input ----------------------------------------------------------------------------
 def test_backend_ray_without_ray_names_the_extra(monkeypatch, capsys):
     from xrl_core.cli.main import main

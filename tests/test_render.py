@@ -201,6 +201,20 @@ def test_grid_pixels_labels_borders_badges():
     assert not np.array_equal(frames[k_end - 1][content], frames[k_end][content])
 
 
+def test_parallel_workers_started_from_a_server_thread_give_the_same_frames():
+    """The dashboard renders from a script thread: its workers come from a forkserver (xrl_core.executors)."""
+    import threading
+
+    paths = acrobot_paths(split=2, lengths=(12, 9))
+    plan = plan_grid_video(ACRO, paths, 2, fps=10, lead_in=1, hold_end_s=0.2)
+    serial = list(iter_grid_frames(plan, workers=1))
+    got = {}
+    t = threading.Thread(target=lambda: got.update(frames=list(iter_grid_frames(plan, workers=2))))
+    t.start()
+    t.join(timeout=120)
+    assert len(got["frames"]) == len(serial) and all(np.array_equal(a, b) for a, b in zip(serial, got["frames"]))
+
+
 def test_parallel_workers_give_the_same_frames():
     paths = acrobot_paths(split=2, lengths=(12, 9, 15))
     plan = plan_grid_video(ACRO, paths, 2, fps=10, lead_in=1, hold_end_s=0.2)

@@ -93,10 +93,10 @@ def _panel_frames(plan: GridPlan, workers: int | None) -> Iterator[list]:
     if workers == 1:
         yield from _panel_stream(plan.env_id, plan.paths, plan.timeline, plan.panel_scale)
         return
-    import multiprocessing as mp
+    from xrl_core.executors import process_context
 
-    # spawn, not fork: the caller may be a threaded server (the dashboard) or hold torch's threads.
-    ctx = mp.get_context("spawn")
+    # The one start-method policy: fork from the single-threaded CLI, a forkserver in the threaded dashboard.
+    ctx = process_context()
     groups = _assign(plan.paths, workers)
     procs, streams = [], []
     try:
