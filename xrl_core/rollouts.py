@@ -282,29 +282,49 @@ class BranchJob:
     engine: str = "auto"
 
 
-def _branch_task(shared, task, report) -> list[tuple[int, BranchRollout]]:
-    """One chunk of one job (an executor task): ``task`` is (job index, engine, items)."""
+def _branch_task(shared, task, report) -> list[tuple[int, list[tuple[int, BranchRollout]]]]:
+    """An executor task: segments ``(job index, engine, items)``, each played in lockstep; per segment its job and results."""
     agent, jobs, stochastic, seed = shared
-    j, engine, items = task
-    job = jobs[j]
-    progress = lambda d, _n: report(d)  # noqa: E731
-    if engine == "server":
-        return _run_server(agent, job.traj, items, job.policies, stochastic, seed, progress)
-    return _run(agent, job.traj, items, job.policies, stochastic, seed, progress)
+    out, before = [], 0
+    for j, engine, items in task:
+        job = jobs[j]
+        progress = lambda d, _n, before=before: report(before + d)  # noqa: E731
+        run = _run_server if engine == "server" else _run
+        out.append((j, run(agent, job.traj, items, job.policies, stochastic, seed, progress)))
+        before += len(items)
+    return out
 
 
-def _chunks(executor, engine: str, items: list) -> list[list]:
-    """Interleaved shards (each gets short and long prefixes alike); the server engine takes one."""
-    if engine == "server":
-        return [items]
-    if executor.remote:
-        from xrl_core.executors import chunk_count
+def _tasks(executor, agent, jobs: Sequence[BranchJob]) -> list[list[tuple[int, str, list]]]:
+    """Executor tasks: lists of segments ``(job, engine, items)``; results do not depend on the cut.
 
-        n = chunk_count(executor, len(items))
-    else:
-        # Below four branches per worker a process costs more than it saves.
-        n = executor.slots if executor.slots > 1 and len(items) >= 4 * executor.slots else 1
-    return [items[i::n] for i in range(n)]
+    Local: one task per segment, a job cut into one interleaved shard per worker (each gets short
+    and long prefixes alike) from four branches per worker on, as before the executors. Remote:
+    about two tasks per cluster CPU; big jobs are cut, small ones packed together so that a task
+    is worth shipping. The server engine takes a whole job.
+    """
+    import math
+
+    jobs_items = [(j, choose_engine(agent, job.specs, job.engine), list(enumerate(job.specs)))
+                  for j, job in enumerate(jobs) if len(job.specs)]
+    if not executor.remote:
+        n = executor.slots
+        return [[(j, engine, items[i::k])] for j, engine, items in jobs_items
+                for k in [1 if engine == "server" or n == 1 or len(items) < 4 * n else n] for i in range(k)]
+    from xrl_core.executors import chunk_count
+
+    total = sum(len(items) for _, _, items in jobs_items)
+    bins = chunk_count(executor, total)
+    size = math.ceil(total / max(bins, 1)) if total else 1
+    segments = [(j, engine, items[i::k]) for j, engine, items in jobs_items
+                for k in [1 if engine == "server" else math.ceil(len(items) / size)] for i in range(k)]
+    tasks: list[list] = [[] for _ in range(min(bins, len(segments)))]
+    load = [0] * len(tasks)
+    for seg in sorted(segments, key=lambda seg: -len(seg[2])):
+        w = load.index(min(load))
+        tasks[w].append(seg)
+        load[w] += len(seg[2])
+    return [t for t in tasks if t]
 
 
 def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, seed: int = 0,
@@ -314,17 +334,13 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
     from xrl_core.executors import LocalExecutor
 
     executor = executor if executor is not None else LocalExecutor(workers)
-    tasks = []
-    for j, job in enumerate(jobs):
-        items = list(enumerate(job.specs))
-        if items:
-            engine = choose_engine(agent, job.specs, job.engine)
-            tasks += [(j, engine, chunk) for chunk in _chunks(executor, engine, items)]
+    tasks = _tasks(executor, agent, jobs)
     parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed),
-                         sizes=[len(t[2]) for t in tasks], progress=progress)
+                         sizes=[sum(len(seg[2]) for seg in t) for t in tasks], progress=progress)
     raw: list[list] = [[] for _ in jobs]
-    for (j, _, _), part in zip(tasks, parts):
-        raw[j].extend(part)
+    for part in parts:
+        for j, rollouts in part:
+            raw[j].extend(rollouts)
     return [[r for _, r in sorted(rs, key=lambda r: r[0])] for rs in raw]
 
 

@@ -1,0 +1,133 @@
+"""The local backend against Ray (a local cluster on this machine): the same explain and fidelity work.
+
+Workloads, on the bundled LunarLander-v3 agent and frozen dataset (no caches):
+
+- explain: the counterfactual branches of one episode (every ``--stride``-th step, every other
+  action, played to the end), as ``xrl explain --branch-steps`` runs them;
+- fidelity: the window test of ``v_goal`` over ``--episodes`` episodes (critical, random and
+  least-important windows, each randomized and played on).
+
+Each workload runs on the local executor (``--workers`` processes, default: one per core, at
+most two) and on a Ray cluster started here with ``ray.init(num_cpus=cores)`` (its start-up is
+timed apart; each Ray workload runs twice, cold and warm: a cold run also starts the Ray worker
+processes, which import torch). The results of both backends are compared field by field (they
+must be identical). Wall time and branch env steps per second are reported with the machine's
+load (``uptime``). Needs ``pip install 'xrl[ray]'``.
+
+Usage: python benchmarks/bench_backends.py [--stride N] [--episodes N] [--workers N] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+os.environ["XRL_NO_CACHE"] = "1"  # every run computes
+
+from xrl_core.agents import load_agent  # noqa: E402
+from xrl_core.assets import bundled  # noqa: E402
+from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals  # noqa: E402
+from xrl_core.dataset import load_dataset  # noqa: E402
+from xrl_core.executors import LocalExecutor, RayExecutor, import_ray  # noqa: E402
+from xrl_core.fidelity import FidelityConfig, run_fidelity  # noqa: E402
+from xrl_core.metrics import Scorer  # noqa: E402
+
+ENV_ID = "LunarLander-v3"
+
+
+def _uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except OSError:
+        return ""
+
+
+def _explain(agent, traj, stride: int, executor) -> tuple[dict, float, int]:
+    steps = tuple(range(0, traj.length, stride))
+    t0 = time.perf_counter()
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=steps), executor=executor)
+    wall = time.perf_counter() - t0
+    d = res.to_dict(with_actions=True)
+    d.pop("elapsed_s", None)
+    return d, wall, sum(len(b.actions) - b.step for b in res.branches)
+
+
+def _fidelity(agent, ds, scorer, episodes: int, executor) -> tuple[dict, float, int]:
+    t0 = time.perf_counter()
+    res = run_fidelity(agent, ds, "v_goal", FidelityConfig(episodes=episodes, tests=("window",)), scorer=scorer,
+                       executor=executor)
+    wall = time.perf_counter() - t0
+    d = res.to_dict()
+    d.pop("elapsed_s", None)
+    return d, wall, res.env_steps
+
+
+def _row(label: str, wall: float, steps: int) -> dict:
+    return {"backend": label, "wall_s": round(wall, 2), "branch_env_steps": steps,
+            "branch_steps_per_s": round(steps / wall, 1) if wall > 0 else None}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--stride", type=int, default=4, help="explain: branch every N-th step (default 4)")
+    p.add_argument("--episodes", type=int, default=20, help="fidelity: episodes (default 20)")
+    p.add_argument("--workers", type=int, default=None, help="local processes (default: one per core, at most 2)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+
+    import_ray()  # names the extra to install when Ray is missing
+    b = bundled(ENV_ID)
+    agent = load_agent(b.agent, ENV_ID)
+    ds = load_dataset(b.dataset("frozen"), env_id=ENV_ID)
+    scorer = Scorer(agent, ds, "tabular")
+    lengths = sorted(t.length for t in ds.trajectories)
+    traj = next(t for t in ds.trajectories if t.length == lengths[len(lengths) // 2])  # a median-length episode
+
+    out: dict = {"env_id": ENV_ID, "cores": os.cpu_count(), "uptime_before": _uptime(),
+                 "explain": {"episode": traj.episode_id, "length": traj.length, "stride": args.stride, "runs": []},
+                 "fidelity": {"episodes": args.episodes, "runs": []}}
+    local = LocalExecutor(args.workers)
+    out["local_workers"] = local.workers
+    ex_local, wall, steps = _explain(agent, traj, args.stride, local)
+    out["explain"]["runs"].append(_row(f"local ({local.workers} processes)", wall, steps))
+    fid_local, wall, steps = _fidelity(agent, ds, scorer, args.episodes, local)
+    out["fidelity"]["runs"].append(_row(f"local ({local.workers} processes)", wall, steps))
+
+    t0 = time.perf_counter()
+    ray_ex = RayExecutor(num_cpus=os.cpu_count())
+    out["ray_start_s"] = round(time.perf_counter() - t0, 2)
+    out["ray_cpus"] = ray_ex.slots
+    identical = True
+    try:
+        for run in ("cold", "warm"):
+            d, wall, steps = _explain(agent, traj, args.stride, ray_ex)
+            identical &= d == ex_local
+            out["explain"]["runs"].append(_row(f"ray local cluster ({run})", wall, steps))
+            d, wall, steps = _fidelity(agent, ds, scorer, args.episodes, ray_ex)
+            identical &= d == fid_local
+            out["fidelity"]["runs"].append(_row(f"ray local cluster ({run})", wall, steps))
+    finally:
+        ray_ex.close()
+    out["identical_results"] = bool(identical)
+    out["uptime_after"] = _uptime()
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{ENV_ID}, {out['cores']} cores; before: {out['uptime_before']}")
+        print(f"Ray local cluster started in {out['ray_start_s']} s ({out['ray_cpus']} CPUs)")
+        for name in ("explain", "fidelity"):
+            print(name)
+            for r in out[name]["runs"]:
+                print(f"  {r['backend']:<28} {r['wall_s']:>8.2f} s  {r['branch_env_steps']:>9} steps"
+                      f"  {r['branch_steps_per_s']:>10.1f} steps/s")
+        print(f"identical results: {out['identical_results']}; after: {out['uptime_after']}")
+    return 0 if identical else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
