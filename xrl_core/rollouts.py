@@ -11,8 +11,8 @@ Speed: all live branches advance in lockstep with one batched policy call per ti
 policy. Two engines, with bit-identical results:
 
 - ``inline``: each branch restores its state through the env's exact-state route (replay, or a
-  direct state route such as Acrobot's), in this process; the branches are split over forked
-  worker processes (which share the loaded agent without reloading it).
+  direct state route such as Acrobot's); the branches are cut into chunks run by an executor
+  (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
 - ``server``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker replays
   the episode once and forks a copy of the env at each branch step (:mod:`xrl_core.rollout_server`),
   so the O(T^2) prefix replay of branching every step becomes O(T); the slot processes step on all
