@@ -42,7 +42,7 @@ ENV_ID = "LunarLander-v3"
 
 def _uptime() -> str:
     try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5, check=False).stdout.strip()
     except OSError:
         return ""
 

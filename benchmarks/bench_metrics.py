@@ -77,6 +77,7 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     from xrl_core.assets import resolve_agent, resolve_dataset
     from xrl_core.dataset import load_dataset
     from xrl_core.metrics import make_q_estimator
+    from xrl_core.executors import default_workers
     from xrl_core.metrics.lookahead_pool import close_workers, same_as_earlier
 
     dataset = load_dataset(resolve_dataset(env_id, dataset_path), env_id=env_id)
@@ -97,7 +98,7 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
         "episode_id": traj.episode_id,
         "trajectory_steps": traj.length,
         "forks": forks,
-        "workers": est.params["workers"] or min(2, os.cpu_count() or 1),
+        "workers": est.params["workers"] or default_workers(),
         "lookahead_trajectory_s": round(t_second, 3),
         "lookahead_first_call_s": round(t_first, 3),
         "forks_per_s": round(forks / t_second, 1),

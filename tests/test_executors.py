@@ -4,6 +4,7 @@ and the Ray backend on a real local cluster giving the local backend's results b
 from __future__ import annotations
 
 import importlib.util
+import json
 import socket
 import sys
 import threading
@@ -13,7 +14,12 @@ import numpy as np
 import pytest
 
 from xrl_core import executors as ex
-from xrl_core.errors import ClusterError, InvalidParameterError, MissingDependencyError, ReplayMismatchError
+from xrl_core.errors import (
+    ClusterError,
+    InvalidParameterError,
+    MissingDependencyError,
+    ReplayMismatchError,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -224,3 +230,31 @@ def test_ray_draws_and_lookahead_equal_the_local_ones(ray_executor, lander):
     bad.observations[6] += 1.0  # the recorded observation no longer matches the replay
     with pytest.raises(ReplayMismatchError, match="different observation"):
         est._branch_all(bad)
+
+
+@needs_ray
+@pytest.mark.slow
+def test_rank_with_lookahead_and_reproduce_draws_on_ray_print_the_local_json(ray_executor, tmp_path, monkeypatch,
+                                                                             capsys):
+    from xrl_core.cli.main import main
+    from xrl_core.dataset import load_dataset, save_dataset
+    from xrl_core.metrics.intervals import subset_dataset
+
+    monkeypatch.setenv("XRL_NO_CACHE", "1")  # the second backend computes too
+    ds = load_dataset(ROOT / "assets/Acrobot-v1/frozen.parquet", env_id="Acrobot-v1")
+    shortest = sorted(range(len(ds)), key=lambda i: ds.trajectories[i].length)[:6]
+    small = save_dataset(subset_dataset(ds, shortest), tmp_path / "small.parquet")
+    commands = [
+        ["rank", "--env", "Acrobot-v1", "--dataset", str(small), "--q-estimator", "lookahead", "--draws", "4",
+         "--pick-from", "2", "--json"],
+        ["reproduce", "--env", "Acrobot-v1", "--dataset", str(small), "--draws", "4", "--top", "2", "--json",
+         "--no-write"],
+    ]
+    for argv in commands:
+        outs = []
+        for backend in ("local", "ray"):
+            assert main([*argv, "--backend", backend]) == 0
+            outs.append(json.loads(capsys.readouterr().out))
+        for out in outs:
+            out.pop("seconds", None)
+        assert outs[0] == outs[1], argv[0]

@@ -42,12 +42,12 @@ def ray_head():
     started = subprocess.run(
         [_ray_cli(), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
          "--include-dashboard=false", "--disable-usage-stats"],
-        env=_env(), capture_output=True, text=True, timeout=120)
+        env=_env(), capture_output=True, text=True, timeout=120, check=False)
     try:
         assert started.returncode == 0, started.stderr[-2000:]
         yield f"127.0.0.1:{port}"
     finally:
-        subprocess.run([_ray_cli(), "stop", "--force"], env=_env(), capture_output=True, timeout=120)
+        subprocess.run([_ray_cli(), "stop", "--force"], env=_env(), capture_output=True, timeout=120, check=False)
 
 
 def _explain(*extra: str) -> dict:
@@ -58,7 +58,7 @@ def _explain(*extra: str) -> dict:
     proc = subprocess.run(
         [sys.executable, "-m", "xrl_core.cli.main", "explain", "--env", "LunarLander-v3", "--dataset-kind", "frozen",
          "--trajectory", str(shortest.episode_id), "--branch-steps", f"0,{shortest.length // 2}", "--json", *extra],
-        env=_env(), capture_output=True, text=True, timeout=300, cwd=ROOT)
+        env=_env(), capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout)
     assert out.pop("elapsed_s") >= 0
@@ -75,5 +75,5 @@ def test_explain_on_a_ray_start_cluster_equals_the_local_backend(ray_head):
 def test_ray_stop_left_no_ray_processes():
     """Runs after the test above (same module, in order): `ray stop` ended the head's processes."""
     left = subprocess.run(["pgrep", "-f", "ray/core/src/ray/(gcs/gcs_server|raylet/raylet)"], capture_output=True,
-                          text=True)
+                          text=True, check=False)
     assert left.stdout.strip() == "", f"ray processes left behind: {left.stdout}"

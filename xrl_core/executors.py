@@ -128,10 +128,10 @@ def _child(fn, shared, task, conn, forked: bool) -> None:  # pragma: no cover - 
     try:
         _one_thread()
         conn.send(("done", fn(shared, task, lambda d: conn.send(("progress", d)))))
-    except BaseException as exc:  # the parent raises it again
+    except BaseException as exc:  # noqa: BLE001  (the parent raises it again)
         try:
             conn.send(("error", exc))
-        except Exception:  # an exception that cannot be pickled: its text is enough
+        except Exception:  # noqa: BLE001  (an exception that cannot be pickled: its text is enough)
             conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
     finally:
         conn.close()

@@ -288,7 +288,7 @@ def _branch_task(shared, task, report) -> list[tuple[int, list[tuple[int, Branch
     out, before = [], 0
     for j, engine, items in task:
         job = jobs[j]
-        progress = lambda d, _n, before=before: report(before + d)  # noqa: E731
+        progress = lambda d, _n, before=before: report(before + d)
         run = _run_server if engine == "server" else _run
         out.append((j, run(agent, job.traj, items, job.policies, stochastic, seed, progress)))
         before += len(items)

@@ -96,7 +96,7 @@ def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
     for j, (_d, idx) in enumerate(task):
         figures: dict[str, dict[str, float]] = {}
 
-        def add(label: str, values) -> None:
+        def add(label: str, values, figures=figures) -> None:
             figures[label] = {f: float(values[f] if isinstance(values, dict) else getattr(values, f)) for f in FIGURES}
 
         sub = subset_dataset(dataset, idx)
