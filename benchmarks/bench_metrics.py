@@ -76,8 +76,8 @@ def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: in
     from xrl_core.agents import load_agent
     from xrl_core.assets import resolve_agent, resolve_dataset
     from xrl_core.dataset import load_dataset
-    from xrl_core.metrics import make_q_estimator
     from xrl_core.executors import default_workers
+    from xrl_core.metrics import make_q_estimator
     from xrl_core.metrics.lookahead_pool import close_workers, same_as_earlier
 
     dataset = load_dataset(resolve_dataset(env_id, dataset_path), env_id=env_id)

@@ -137,6 +137,8 @@ def test_ray_address_without_the_ray_backend_is_refused():
         ex.make_executor("local", ray_address="127.0.0.1:6379")
     with pytest.raises(InvalidParameterError, match="local, ray"):
         ex.make_executor("spark")
+    with pytest.raises(InvalidParameterError, match="drop --workers"):
+        ex.make_executor("ray", workers=2)
 
 
 # -- Ray: the same results as local ---------------------------------------------------------------

@@ -387,6 +387,9 @@ def make_executor(backend: str = "local", workers: int | None = None, ray_addres
         if ray_address:
             raise InvalidParameterError("--ray-address needs --backend ray")
         return LocalExecutor(workers)
+    if workers is not None:
+        raise InvalidParameterError("--workers sets this machine's processes; with --backend ray the cluster's CPUs"
+                                    " run the work, so drop --workers")
     return RayExecutor(ray_address)
 
 
