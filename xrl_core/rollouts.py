@@ -298,23 +298,22 @@ def _branch_task(shared, task, report) -> list[tuple[int, list[tuple[int, Branch
 def _tasks(executor, agent, jobs: Sequence[BranchJob]) -> list[list[tuple[int, str, list]]]:
     """Executor tasks: lists of segments ``(job, engine, items)``; results do not depend on the cut.
 
-    Local: one task per segment, a job cut into one interleaved shard per worker (each gets short
-    and long prefixes alike) from four branches per worker on, as before the executors. Remote:
-    about two tasks per cluster CPU; big jobs are cut, small ones packed together so that a task
-    is worth shipping. The server engine takes a whole job.
+    One task per local worker (in this process below four branches per worker, where a process
+    costs more than it saves), about two per CPU on a cluster. A big job is cut into interleaved
+    shards (each gets short and long prefixes alike), small ones are packed together, so that a
+    task is worth starting. The server engine takes a whole job.
     """
     import math
 
-    jobs_items = [(j, choose_engine(agent, job.specs, job.engine), list(enumerate(job.specs)))
-                  for j, job in enumerate(jobs) if len(job.specs)]
-    if not executor.remote:
-        n = executor.slots
-        return [[(j, engine, items[i::k])] for j, engine, items in jobs_items
-                for k in [1 if engine == "server" or n == 1 or len(items) < 4 * n else n] for i in range(k)]
     from xrl_core.executors import chunk_count
 
+    jobs_items = [(j, choose_engine(agent, job.specs, job.engine), list(enumerate(job.specs)))
+                  for j, job in enumerate(jobs) if len(job.specs)]
     total = sum(len(items) for _, _, items in jobs_items)
-    bins = chunk_count(executor, total)
+    if executor.remote:
+        bins = chunk_count(executor, total)
+    else:
+        bins = executor.slots if executor.slots > 1 and total >= 4 * executor.slots else 1
     size = math.ceil(total / max(bins, 1)) if total else 1
     segments = [(j, engine, items[i::k]) for j, engine, items in jobs_items
                 for k in [1 if engine == "server" else math.ceil(len(items) / size)] for i in range(k)]
