@@ -9,8 +9,8 @@ Workloads, on the bundled LunarLander-v3 agent and frozen dataset (no caches):
 
 Each workload runs on the local executor (``--workers`` processes, default: one per core, at
 most two) and on a Ray cluster started here with ``ray.init(num_cpus=cores)`` (its start-up is
-timed apart; each Ray workload runs twice, cold and warm: a cold run also starts the Ray worker
-processes, which import torch). The results of both backends are compared field by field (they
+timed apart), twice on each, cold and warm: a cold run also loads the env code and, on Ray, starts
+the worker processes, which import torch. The results of both backends are compared field by field (they
 must be identical). Wall time and branch env steps per second are reported with the machine's
 load (``uptime``). Needs ``pip install 'xrl[ray]'``.
 
@@ -93,10 +93,11 @@ def main() -> int:
                  "fidelity": {"episodes": args.episodes, "runs": []}}
     local = LocalExecutor(args.workers)
     out["local_workers"] = local.workers
-    ex_local, wall, steps = _explain(agent, traj, args.stride, local)
-    out["explain"]["runs"].append(_row(f"local ({local.workers} processes)", wall, steps))
-    fid_local, wall, steps = _fidelity(agent, ds, scorer, args.episodes, local)
-    out["fidelity"]["runs"].append(_row(f"local ({local.workers} processes)", wall, steps))
+    for run in ("cold", "warm"):  # the first run also loads the env code and warms the policy
+        ex_local, wall, steps = _explain(agent, traj, args.stride, local)
+        out["explain"]["runs"].append(_row(f"local, {local.workers} processes ({run})", wall, steps))
+        fid_local, wall, steps = _fidelity(agent, ds, scorer, args.episodes, local)
+        out["fidelity"]["runs"].append(_row(f"local, {local.workers} processes ({run})", wall, steps))
 
     t0 = time.perf_counter()
     ray_ex = RayExecutor(num_cpus=os.cpu_count())
@@ -123,7 +124,7 @@ def main() -> int:
         for name in ("explain", "fidelity"):
             print(name)
             for r in out[name]["runs"]:
-                print(f"  {r['backend']:<28} {r['wall_s']:>8.2f} s  {r['branch_env_steps']:>9} steps"
+                print(f"  {r['backend']:<30} {r['wall_s']:>8.2f} s  {r['branch_env_steps']:>9} steps"
                       f"  {r['branch_steps_per_s']:>10.1f} steps/s")
         print(f"identical results: {out['identical_results']}; after: {out['uptime_after']}")
     return 0 if identical else 1
