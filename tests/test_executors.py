@@ -132,6 +132,37 @@ def test_an_unreachable_or_malformed_ray_address_fails_at_once_in_one_line(addre
     assert code == 2 and err.startswith("error: --ray-address") and "\n" not in err
 
 
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("reply", [None, b"HTTP/1.1 400 Bad Request\r\n\r\n"])
+def test_a_port_that_is_no_ray_head_fails_in_seconds(reply):
+    """A port that accepts and stays silent (ray.init would wait two minutes), or answers in another protocol."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    held = []
+
+    def serve():
+        try:
+            conn, _ = srv.accept()
+        except OSError:
+            return
+        held.append(conn)
+        if reply is not None:
+            conn.recv(64)
+            conn.sendall(reply)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(ClusterError, match="--ray-address 127.0.0.1"):
+            ex.check_reachable(f"127.0.0.1:{srv.getsockname()[1]}", timeout=2.0)
+    finally:
+        srv.close()
+        t.join(timeout=5)
+        for c in held:
+            c.close()
+
+
 def test_ray_address_without_the_ray_backend_is_refused():
     with pytest.raises(InvalidParameterError, match="--ray-address needs --backend ray"):
         ex.make_executor("local", ray_address="127.0.0.1:6379")

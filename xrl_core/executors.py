@@ -254,17 +254,31 @@ def parse_address(address: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + empty SETTINGS
+
+
 def check_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
-    """Fail in seconds, with one line, when nothing listens at ``address`` (ray.init would wait far longer)."""
+    """Fail in seconds, with one line, unless a gRPC server (a Ray head's GCS) answers at ``address``.
+
+    ray.init waits far longer: about 2 minutes for a port that accepts and stays silent, 20 s for
+    one that answers but is no Ray head. So: a TCP connect, then the HTTP/2 preface gRPC speaks (a
+    server answers it with its SETTINGS frame); with ``RAY_USE_TLS`` only the connect.
+    """
     import socket
 
     host, port = parse_address(address)
     try:
-        with socket.create_connection((host, port), timeout=timeout):
-            pass
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true"):
+                return
+            sock.sendall(_HTTP2_PREFACE)
+            reply = sock.recv(9)
     except OSError as exc:
         raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({exc.strerror or exc});"
                            " start one with `ray start --head` or check the address") from None
+    if len(reply) < 4 or reply[3] != 4:  # not an HTTP/2 SETTINGS frame: no gRPC server, so no Ray head
+        raise ClusterError(f"--ray-address {address}: something listens there but it is not a Ray head (its GCS"
+                           " port speaks gRPC); check the address `ray start --head` printed")
 
 
 @contextmanager
