@@ -67,6 +67,18 @@ def _fidelity(agent, ds, scorer, episodes: int, executor) -> tuple[dict, float, 
     return d, wall, res.env_steps
 
 
+def _noop_task(shared, task, report):
+    return task
+
+
+def _task_overhead(executor, shared, n: int = 200) -> dict:
+    """Wall time per task of ``n`` tasks that do nothing, with ``shared`` (the agent) shipped once."""
+    executor.map(_noop_task, list(range(8)), shared=shared)  # workers started
+    t0 = time.perf_counter()
+    executor.map(_noop_task, list(range(n)), shared=shared)
+    return {"tasks": n, "ms_per_task": round(1000 * (time.perf_counter() - t0) / n, 2)}
+
+
 def _row(label: str, wall: float, steps: int) -> dict:
     return {"backend": label, "wall_s": round(wall, 2), "branch_env_steps": steps,
             "branch_steps_per_s": round(steps / wall, 1) if wall > 0 else None}
@@ -105,6 +117,7 @@ def main() -> int:
     out["ray_cpus"] = ray_ex.slots
     identical = True
     try:
+        out["ray_task_overhead"] = _task_overhead(ray_ex, agent)
         for run in ("cold", "warm"):
             d, wall, steps = _explain(agent, traj, args.stride, ray_ex)
             identical &= d == ex_local
@@ -120,7 +133,8 @@ def main() -> int:
         print(json.dumps(out, indent=2))
     else:
         print(f"{ENV_ID}, {out['cores']} cores; before: {out['uptime_before']}")
-        print(f"Ray local cluster started in {out['ray_start_s']} s ({out['ray_cpus']} CPUs)")
+        print(f"Ray local cluster started in {out['ray_start_s']} s ({out['ray_cpus']} CPUs);"
+              f" {out['ray_task_overhead']['ms_per_task']} ms per empty task (the agent shipped once)")
         for name in ("explain", "fidelity"):
             print(name)
             for r in out[name]["runs"]:

@@ -249,6 +249,7 @@ def generate_counterfactuals(
     ``step_importance`` (T,) is needed for ``branch_steps="top:M"``; ``importance_fn`` scores a
     branch as a whole trajectory under the chosen metric. ``policies`` (from
     :func:`xrl_core.policies.resolve_policy_source`) says who plays the branches; None: ``agent``.
+    ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers`` processes) runs them.
     """
     config.validate()
     spec = agent.spec
