@@ -303,6 +303,35 @@ def test_worker_processes_import_the_env_module(env_module):
         assert a.truncated and len(a.rewards) == 40 - a.spec.step
 
 
+def test_workers_started_from_a_thread_import_the_env_module(env_module):
+    """From a thread (the dashboard) workers come from a forkserver, which does not share this process's
+    imports: xrl_core.executors passes the env modules down."""
+    import threading
+
+    from multiprocessing import forkserver
+
+    from xrl_core.envs import load_env_modules
+    from xrl_core.executors import process_context
+    from xrl_core.rollouts import BranchSpec, run_branches
+
+    process_context("forkserver")
+    forkserver.ensure_running()  # started before the module is named: it does not have it in its environment
+    load_env_modules([env_module])
+    env_id = f"{env_module}/ShortWalker-v0"
+    spec = get_env_spec(env_id)
+    agent = StandStill(spec)
+    traj = run_episodes(agent, env_id, seeds=[3])[0]
+    specs = [BranchSpec(step=s, forced=((s, k),)) for s in (5, 10, 20, 30) for k in (0, 80)]
+    inline = run_branches(agent, traj, specs, engine="inline", workers=1)
+    got = {}
+    t = threading.Thread(target=lambda: got.update(out=run_branches(agent, traj, specs, engine="inline", workers=2)))
+    t.start()
+    t.join(timeout=120)
+    assert len(got["out"]) == len(inline)
+    for a, b in zip(got["out"], inline):
+        assert np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
+
+
 def test_a_plugin_that_registers_with_gymnasium_works_the_same(env_module):
     env = {**os.environ, "XRL_PLUGINS": env_module}
     r = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "envs", f"{env_module}/MyCartPole-v0", "--json"],

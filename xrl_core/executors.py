@@ -114,6 +114,26 @@ def _sizes(tasks: Sequence, sizes: Sequence[int] | None) -> list[int]:
     return [1] * len(tasks) if sizes is None else [int(s) for s in sizes]
 
 
+USER_CODE_VARS = ("XRL_PLUGINS", "XRL_ENV_MODULES")  # modules the user named; a worker imports them too
+
+
+def _user_code() -> dict:
+    return {k: os.environ[k] for k in USER_CODE_VARS if os.environ.get(k)}
+
+
+def _load_user_code(names: dict) -> None:
+    """In a worker: the user's plugins and env modules, as the caller had them (a spawned or remote
+    worker does not inherit them; a derived env's id resolves only once its module is imported)."""
+    if not names:
+        return
+    os.environ.update(names)
+    from xrl_core.envs import load_env_modules
+    from xrl_core.plugins import load_plugins
+
+    load_plugins()
+    load_env_modules()
+
+
 def _one_thread() -> int:
     """Small batches run faster on one torch thread than spread over busy cores; returns the old count."""
     import torch
@@ -124,8 +144,10 @@ def _one_thread() -> int:
 
 
 # -- local ------------------------------------------------------------------------------------
-def _child(fn, shared, task, conn, forked: bool) -> None:  # pragma: no cover - runs in the child process
+def _child(fn, shared, task, conn, forked: bool, user: dict) -> None:  # pragma: no cover - runs in the child process
     try:
+        if not forked:
+            _load_user_code(user)
         _one_thread()
         conn.send(("done", fn(shared, task, lambda d: conn.send(("progress", d)))))
     except BaseException as exc:  # noqa: BLE001  (the parent raises it again)
@@ -188,6 +210,7 @@ class LocalExecutor:
         method = self.method or start_method()
         ctx = process_context(method)
         results: list = [None] * len(tasks)
+        user = _user_code()
         todo = list(range(len(tasks)))[::-1]
         running: dict = {}  # connection -> (task index, process)
         error = None
@@ -196,7 +219,8 @@ class LocalExecutor:
                 while todo and len(running) < self.workers and error is None:
                     i = todo.pop()
                     parent, child = ctx.Pipe(duplex=False)
-                    p = ctx.Process(target=_child, args=(fn, shared, tasks[i], child, method == "fork"), daemon=True)
+                    p = ctx.Process(target=_child, args=(fn, shared, tasks[i], child, method == "fork", user),
+                                    daemon=True)
                     p.start()
                     child.close()
                     running[parent] = (i, p)
@@ -298,7 +322,8 @@ def _stderr_silenced():
         os.close(devnull)
 
 
-def _ray_task(fn, shared, task):  # pragma: no cover - runs in a Ray worker
+def _ray_task(fn, shared, task, user):  # pragma: no cover - runs in a Ray worker
+    _load_user_code(user)
     _one_thread()
     return fn(shared, task, lambda d: None)
 
@@ -367,7 +392,8 @@ class RayExecutor:
         if not tasks:
             return []
         shared_ref = ray.put(shared)
-        refs = [self._remote.remote(fn, shared_ref, task) for task in tasks]
+        user = _user_code()
+        refs = [self._remote.remote(fn, shared_ref, task, user) for task in tasks]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list = [None] * len(tasks)
         pending = list(refs)

@@ -332,6 +332,8 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
     """Every job's branches, over one executor (default: local, ``workers`` processes); per job in spec order."""
     from xrl_core.executors import LocalExecutor
 
+    if any(len(job.specs) for job in jobs):
+        check_replayable(agent.spec.id)  # before any engine starts: a nondeterministic env is refused by name
     executor = executor if executor is not None else LocalExecutor(workers)
     tasks = _tasks(executor, agent, jobs)
     parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed),
