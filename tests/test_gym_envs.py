@@ -307,7 +307,6 @@ def test_workers_started_from_a_thread_import_the_env_module(env_module):
     """From a thread (the dashboard) workers come from a forkserver, which does not share this process's
     imports: xrl_core.executors passes the env modules down."""
     import threading
-
     from multiprocessing import forkserver
 
     from xrl_core.envs import load_env_modules

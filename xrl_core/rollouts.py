@@ -334,6 +334,9 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
 
     if any(len(job.specs) for job in jobs):
         check_replayable(agent.spec.id)  # before any engine starts: a nondeterministic env is refused by name
+    for job in jobs:
+        if len(job.specs):
+            job.traj.require_seed("branching (counterfactuals, perturbations)")
     executor = executor if executor is not None else LocalExecutor(workers)
     tasks = _tasks(executor, agent, jobs)
     parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed),
