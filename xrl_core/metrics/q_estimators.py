@@ -11,6 +11,7 @@ it was fitted on are in :meth:`QEstimator.record`, which every result carries.
 
 from __future__ import annotations
 
+import itertools
 import os
 from abc import ABC
 from pathlib import Path
@@ -399,7 +400,7 @@ class LookaheadQ(QEstimator):
 
         T = traj.length
         bounds = np.linspace(0, T, chunk_count(self.executor, T) + 1).astype(int)
-        tasks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        tasks = [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
         parts = self.executor.map(branch_range_task, tasks, shared=(self.spec, traj, self._skip(traj), route),
                                   sizes=[b - a for a, b in tasks], progress=progress)
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
