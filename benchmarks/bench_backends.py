@@ -5,7 +5,9 @@ Workloads, on the bundled LunarLander-v3 agent and frozen dataset (no caches):
 - explain: the counterfactual branches of one episode (every ``--stride``-th step, every other
   action, played to the end), as ``xrl explain --branch-steps`` runs them;
 - fidelity: the window test of ``v_goal`` over ``--episodes`` episodes (critical, random and
-  least-important windows, each randomized and played on).
+  least-important windows, each randomized and played on);
+- lookahead: the lookahead Q-estimator's one-step branches (every action from every step, by the
+  fork route) of the same episode as explain.
 
 Each workload runs on the local executor (``--workers`` processes, default: one per core, at
 most two) and on a Ray cluster started here with ``ray.init(num_cpus=cores)`` (its start-up is
@@ -67,6 +69,20 @@ def _fidelity(agent, ds, scorer, episodes: int, executor) -> tuple[dict, float, 
     return d, wall, res.env_steps
 
 
+def _lookahead(agent, traj, executor) -> tuple[list, float, int]:
+    import numpy as np
+
+    from xrl_core.metrics import make_q_estimator
+
+    est = make_q_estimator("lookahead", {"route": "fork"}).fit(agent)
+    est.executor = executor
+    v_t = agent.values(np.array(traj.observations))
+    t0 = time.perf_counter()
+    q = est.q_trajectory(traj, v_t)
+    wall = time.perf_counter() - t0
+    return q.tolist(), wall, traj.length * (agent.spec.n_actions - 1)
+
+
 def _noop_task(shared, task, report):
     return task
 
@@ -102,7 +118,9 @@ def main() -> int:
 
     out: dict = {"env_id": ENV_ID, "cores": os.cpu_count(), "uptime_before": _uptime(),
                  "explain": {"episode": traj.episode_id, "length": traj.length, "stride": args.stride, "runs": []},
-                 "fidelity": {"episodes": args.episodes, "runs": []}}
+                 "fidelity": {"episodes": args.episodes, "runs": []},
+                 "lookahead": {"episode": traj.episode_id, "length": traj.length, "runs": [],
+                               "note": "branch_env_steps here: one-step branches (forks)"}}
     local = LocalExecutor(args.workers)
     out["local_workers"] = local.workers
     for run in ("cold", "warm"):  # the first run also loads the env code and warms the policy
@@ -110,6 +128,8 @@ def main() -> int:
         out["explain"]["runs"].append(_row(f"local, {local.workers} processes ({run})", wall, steps))
         fid_local, wall, steps = _fidelity(agent, ds, scorer, args.episodes, local)
         out["fidelity"]["runs"].append(_row(f"local, {local.workers} processes ({run})", wall, steps))
+        la_local, wall, steps = _lookahead(agent, traj, None)
+        out["lookahead"]["runs"].append(_row(f"local, {local.workers} walkers ({run})", wall, steps))
 
     t0 = time.perf_counter()
     ray_ex = RayExecutor(num_cpus=os.cpu_count())
@@ -125,6 +145,9 @@ def main() -> int:
             d, wall, steps = _fidelity(agent, ds, scorer, args.episodes, ray_ex)
             identical &= d == fid_local
             out["fidelity"]["runs"].append(_row(f"ray local cluster ({run})", wall, steps))
+            q, wall, steps = _lookahead(agent, traj, ray_ex)
+            identical &= q == la_local
+            out["lookahead"]["runs"].append(_row(f"ray local cluster ({run})", wall, steps))
     finally:
         ray_ex.close()
     out["identical_results"] = bool(identical)
@@ -135,7 +158,7 @@ def main() -> int:
         print(f"{ENV_ID}, {out['cores']} cores; before: {out['uptime_before']}")
         print(f"Ray local cluster started in {out['ray_start_s']} s ({out['ray_cpus']} CPUs);"
               f" {out['ray_task_overhead']['ms_per_task']} ms per empty task (the agent shipped once)")
-        for name in ("explain", "fidelity"):
+        for name in ("explain", "fidelity", "lookahead"):
             print(name)
             for r in out[name]["runs"]:
                 print(f"  {r['backend']:<30} {r['wall_s']:>8.2f} s  {r['branch_env_steps']:>9} steps"
