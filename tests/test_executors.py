@@ -291,3 +291,11 @@ def test_rank_with_lookahead_and_reproduce_draws_on_ray_print_the_local_json(ray
         for out in outs:
             out.pop("seconds", None)
         assert outs[0] == outs[1], argv[0]
+
+
+def test_streamed_ranking_refuses_the_ray_backend_in_one_line(capsys):
+    from xrl_core.cli.main import main
+
+    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--backend", "ray"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "drop --backend ray" in err and "\n" not in err

@@ -159,6 +159,8 @@ def _rank_streamed(args, metric, filters) -> int:
         raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
     if args.chunk_episodes < 1:
         raise InvalidParameterError(f"--chunk-episodes must be at least 1; got {args.chunk_episodes}")
+    if args.backend != "local" or args.ray_address:
+        raise InvalidParameterError("--stream scores on this machine, a chunk at a time: drop --backend ray, or drop --stream")
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
     stream = DatasetStream(path, args.env, args.chunk_episodes)  # refuses a foreign or broken file before the agent loads
     agent = load_agent_arg(args)
