@@ -145,12 +145,37 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
     return path
 
 
+def _np(arr) -> np.ndarray:
+    """An Arrow array (or chunked array) as numpy, as ``to_numpy(zero_copy_only=False)`` gives it, but
+    without calling it: pyarrow's ``to_numpy`` imports pandas, 0.35 s of the dashboard's first page.
+    Numeric arrays without nulls are viewed in place; booleans and strings go through Python lists."""
+    import pyarrow as pa
+
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.chunk(0) if arr.num_chunks == 1 else arr.combine_chunks()
+    dtype = _NUMERIC.get(str(arr.type))
+    if dtype is not None and arr.null_count == 0:
+        dtype = np.dtype(dtype)
+        return np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr), offset=arr.offset * dtype.itemsize)
+    if pa.types.is_boolean(arr.type) and arr.null_count == 0:
+        return np.array(arr.to_pylist(), dtype=bool)
+    if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):
+        out = np.empty(len(arr), dtype=object)
+        out[:] = arr.to_pylist()
+        return out
+    return arr.to_numpy(zero_copy_only=False)
+
+
+_NUMERIC = {"int8": "i1", "int16": "i2", "int32": "i4", "int64": "i8", "uint8": "u1", "uint16": "u2",  # native order, as Arrow
+            "uint32": "u4", "uint64": "u8", "float": "f4", "double": "f8", "halffloat": "f2"}
+
+
 def _split_lists(col, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
     """Values and row offsets of a list<...> column (chunks combined)."""
     import pyarrow as pa
 
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    offsets = arr.offsets.to_numpy()
+    offsets = _np(arr.offsets)
     # flatten() honours a slice (a batch of a streamed read); offsets then count from the batch's first value.
     return arr.flatten(), offsets - offsets[0]
 
@@ -220,7 +245,10 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
     except Exception:
         raise DatasetError(f"{path} is for env {file_env!r}, which this xrl does not support") from None
     try:
-        table = pq.read_table(path, page_checksum_verification=True)  # a no-op for files written without them
+        # ParquetFile, not read_table: read_table goes through pyarrow.dataset, whose import (with pandas)
+        # costs the dashboard's first page 0.6 s. Checksums are a no-op for files written without them.
+        with pq.ParquetFile(path, page_checksum_verification=True) as pf:
+            table = pf.read()
     except Exception as exc:
         raise DatasetError(f"{path} could not be read whole ({type(exc).__name__}); it is corrupt or truncated") from None
     missing = [c for c in COLUMNS if c not in table.column_names]
@@ -262,8 +290,8 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
         raise DatasetError(f"{path}: observations have {obs_dim} values, {file_env} has {expected_obs}")
     try:
         rows_values, ep_offsets = _split_lists(table.column("observations"), n)
-        obs_flat = rows_values.flatten().to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
-        row_offsets = rows_values.offsets.to_numpy()
+        obs_flat = _np(rows_values.flatten()).astype(np.float32, copy=False)
+        row_offsets = _np(rows_values.offsets)
         if not np.all(np.diff(row_offsets) == obs_dim):
             raise DatasetError(f"{path}: some observation rows do not have {obs_dim} values")
         obs_all = obs_flat.reshape(-1, obs_dim)
@@ -273,15 +301,15 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
             space = env_space_facts(file_env)
             if action_dim != space.action_dim:
                 raise DatasetError(f"{path}: actions have {action_dim} values, {file_env} takes {space.action_dim}")
-            if not np.all(np.diff(act_values.offsets.to_numpy()) == action_dim):
+            if not np.all(np.diff(_np(act_values.offsets)) == action_dim):
                 raise DatasetError(f"{path}: some action rows do not have {action_dim} values (ragged rows);"
                                    " the file is corrupt")
-            act_all = act_values.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, action_dim)
+            act_all = _np(act_values.flatten()).astype(np.float32).reshape(-1, action_dim)
         else:
-            act_all = act_values.to_numpy(zero_copy_only=False).astype(np.int64)
+            act_all = _np(act_values).astype(np.int64)
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
-        rew_all = rew_values.to_numpy(zero_copy_only=False).astype(np.float64)
-        cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS
+        rew_all = _np(rew_values).astype(np.float64)
+        cols = {c: _np(table.column(c)) for c in COLUMNS
                 if c not in ("observations", "actions", "rewards", "seed")}
         seeds = table.column("seed").to_pylist()
         if version < SEEDLESS_VERSION and None in seeds:
