@@ -40,9 +40,11 @@ for _name in ("PPO", "A2C", "DQN", "SAC", "TD3"):
 
 
 class Policy(Protocol):
-    """Anything that maps a batch of observations to env actions."""
+    """Anything that maps a batch of observations to env actions; sampled (``deterministic=False``)
+    with the given per-row ``noise`` (uniforms for discrete actions, standard normals for continuous)."""
 
-    def act(self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None) -> np.ndarray: ...
+    def act(self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None,
+            noise: np.ndarray | None = None) -> np.ndarray: ...
 
 
 # Schedules are pickled closures; a zip from another Python or SB3 version may not unpickle them.

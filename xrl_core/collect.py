@@ -33,51 +33,43 @@ def run_episodes(
 ) -> list[Trajectory]:
     """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick.
 
-    ``checkpoint_id`` names the training checkpoint ``policy`` is, if it is one.
+    The stepping loop is the counterfactual engine's (:func:`xrl_core.rollouts.lockstep`). A sampled
+    episode draws its noise from its own generator (seeded by ``rng_seed``, its seed and its index),
+    so it does not depend on the batch or on the other episodes. ``checkpoint_id`` names the training
+    checkpoint ``policy`` is, if it is one.
     """
-    rng = np.random.default_rng(rng_seed)
+    from xrl_core.envs import get_env_spec
+    from xrl_core.rollouts import BranchSpec, LiveRollout, lockstep
+
+    first_obs: dict[int, np.ndarray] = {}
+
+    def start(item) -> LiveRollout:
+        i, seed = item
+        env = make_env(env_id)
+        obs, _ = env.reset(seed=int(seed))
+        first_obs[i] = obs
+        rng = None if deterministic else np.random.default_rng([int(rng_seed), int(seed), i])
+        return LiveRollout(i, BranchSpec(0), policy, env, obs, {}, rng)
+
+    items = [(i, int(s)) for i, s in enumerate(seeds)]
+    ended = lockstep(items, start, get_env_spec(env_id), stochastic=not deterministic,
+                     batch=max(1, min(batch, len(items))), progress=progress, pad=False)
     out: list[Trajectory | None] = [None] * len(seeds)
-    pending = list(range(len(seeds)))[::-1]
-    live: dict[int, tuple] = {}  # slot -> (episode index, env, obs list, act list, rew list)
-    envs = [make_env(env_id) for _ in range(min(batch, len(seeds)))]
-    done_count = 0
-    try:
-        while pending or live:
-            for slot, env in enumerate(envs):
-                if slot not in live and pending:
-                    i = pending.pop()
-                    obs, _ = env.reset(seed=int(seeds[i]))
-                    live[slot] = (i, env, [obs], [], [])
-            slots = sorted(live)
-            obs_batch = np.stack([live[s][2][-1] for s in slots])
-            actions = policy.act(obs_batch, deterministic=deterministic, rng=rng)
-            for s, action in zip(slots, actions):
-                i, env, obs_l, act_l, rew_l = live[s]
-                obs, reward, terminated, truncated, _ = env.step(action)
-                obs_l.append(obs)
-                act_l.append(action)
-                rew_l.append(float(reward))
-                if terminated or truncated:
-                    out[i] = Trajectory(
-                        episode_id=first_episode_id + i,
-                        seed=int(seeds[i]),
-                        observations=np.asarray(obs_l, dtype=np.float32),
-                        actions=np.asarray(act_l),
-                        rewards=np.asarray(rew_l, dtype=np.float64),
-                        terminated=bool(terminated),
-                        truncated=bool(truncated),
-                        collected_at_timestep=collected_at_timestep,
-                        policy="deterministic" if deterministic else "stochastic",
-                        checkpoint_ids=() if checkpoint_id is None else (int(checkpoint_id),),
-                        checkpoint_starts=() if checkpoint_id is None else (0,),
-                    )
-                    del live[s]
-                    done_count += 1
-                    if progress:
-                        progress(done_count, len(seeds))
-    finally:
-        for env in envs:
-            env.close()
+    for b, terminated, truncated in ended:
+        i = b.index
+        out[i] = Trajectory(
+            episode_id=first_episode_id + i,
+            seed=int(seeds[i]),
+            observations=np.asarray([first_obs.pop(i), *b.obs_l], dtype=np.float32),
+            actions=np.asarray(b.acts),
+            rewards=np.asarray(b.rews, dtype=np.float64),
+            terminated=terminated,
+            truncated=truncated,
+            collected_at_timestep=collected_at_timestep,
+            policy="deterministic" if deterministic else "stochastic",
+            checkpoint_ids=() if checkpoint_id is None else (int(checkpoint_id),),
+            checkpoint_starts=() if checkpoint_id is None else (0,),
+        )
     return [t for t in out if t is not None]
 
 

@@ -99,7 +99,9 @@ def _noise_seed(seed: int, spec: BranchSpec) -> list[int]:
 
 
 @dataclass
-class _Live:
+class LiveRollout:
+    """One rollout while it plays: its env, the policy that acts in it, what it has done so far."""
+
     index: int
     spec: BranchSpec
     policy: object
@@ -129,15 +131,17 @@ def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
     return np.concatenate([x, pad])
 
 
-def _choose_actions(rows: list[_Live], spec_env, stochastic: bool, batch: int) -> None:
-    """One batched call per acting policy for the rows that the policy plays this tick."""
-    groups: dict[int, list[_Live]] = {}
+def _choose_actions(rows: list[LiveRollout], spec_env, stochastic: bool, batch: int, pad: bool = True) -> None:
+    """One batched call per acting policy for the rows that the policy plays this tick (padded to
+    ``batch`` rows unless ``pad`` is False)."""
+    groups: dict[int, list[LiveRollout]] = {}
     for b in rows:
         groups.setdefault(id(b.policy), []).append(b)
     for group in groups.values():
         for start in range(0, len(group), batch):
             chunk = group[start:start + batch]
-            obs_batch = _pad_rows(np.stack([b.obs for b in chunk]), batch)
+            rows_to = batch if pad else len(chunk)
+            obs_batch = _pad_rows(np.stack([b.obs for b in chunk]), rows_to)
             noise = None
             if stochastic:
                 if spec_env.is_continuous:
@@ -145,7 +149,7 @@ def _choose_actions(rows: list[_Live], spec_env, stochastic: bool, batch: int) -
                     noise = np.stack([b.rng.standard_normal(dim) for b in chunk])
                 else:
                     noise = np.array([b.rng.random() for b in chunk])
-                noise = _pad_rows(noise, batch)
+                noise = _pad_rows(noise, rows_to)
             chosen = chunk[0].policy.act(obs_batch, deterministic=not stochastic, noise=noise)[: len(chunk)]
             if not spec_env.is_continuous:
                 chosen = chosen.tolist()  # plain ints: the env's action check is cheaper for them
@@ -153,45 +157,68 @@ def _choose_actions(rows: list[_Live], spec_env, stochastic: bool, batch: int) -
                 b.next_action = a
 
 
+def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, progress: ProgressFn | None = None,
+             pad: bool = True) -> list[tuple[LiveRollout, bool, bool]]:
+    """The one stepping loop of xrl: play every item to its end, at most ``batch`` live at once.
+
+    ``start(item)`` gives the item's :class:`LiveRollout` row (an env in its first state, the policy that
+    plays it, its forced actions and noise generator). Each tick, the rows the policy plays get one
+    batched call per acting policy (:func:`_choose_actions`), then every row steps its env. Returns
+    ``(row, terminated, truncated)`` per item, in the order they ended. Used by the counterfactual and
+    fidelity branches (:func:`run_branches`, padded batches: a branch does not depend on the others
+    live) and by collection (``xrl_core.collect.run_episodes``, ``pad=False``: the recorded datasets,
+    the bundled ones among them, were played with unpadded batches, and stay reproducible).
+    """
+    out: list[tuple[LiveRollout, bool, bool]] = []
+    pending = list(items)[::-1]
+    live: list[LiveRollout] = []
+    done = 0
+    try:
+        while pending or live:
+            while pending and len(live) < batch:
+                live.append(start(pending.pop()))
+            policy_rows = [b for b in live if b.t not in b.forced]
+            if policy_rows:
+                _choose_actions(policy_rows, spec_env, stochastic, batch, pad)
+            still = []
+            for b in live:
+                k = b.forced.get(b.t)
+                action = spec_env.env_action(k) if k is not None else b.next_action
+                obs, reward, terminated, truncated, _ = b.env.step(action)
+                b.acts.append(action)
+                b.rews.append(float(reward))
+                b.obs_l.append(obs)
+                b.obs = obs
+                if terminated or truncated:
+                    b.env.close()
+                    out.append((b, bool(terminated), bool(truncated)))
+                    done += 1
+                    if progress:
+                        progress(done, len(items))
+                else:
+                    still.append(b)
+            live = still
+    finally:
+        for b in live:  # an error mid-run: close what is still open
+            b.env.close()
+    return out
+
+
 def _run(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool, seed: int,
          progress: ProgressFn | None = None, batch: int = BATCH) -> list[tuple[int, BranchRollout]]:
-    """Run ``(index, spec)`` items in lockstep, at most ``batch`` live at once."""
+    """Run ``(index, spec)`` branch items of ``traj`` in lockstep, at most ``batch`` live at once."""
     spec_env = agent.spec
     policies = policies or _StepPolicies(agent)
-    out: list[tuple[int, BranchRollout]] = []
-    pending = list(items)[::-1]
-    live: list[_Live] = []
-    done = 0
-    while pending or live:
-        while pending and len(live) < batch:
-            index, spec = pending.pop()
-            env, obs = restore_state(traj, spec.step, spec_env.id)
-            live.append(_Live(index, spec, policies.for_step(spec.step), env, obs, dict(spec.forced),
-                              np.random.default_rng(_noise_seed(seed, spec)) if stochastic else None))
-        policy_rows = [b for b in live if b.t not in b.forced]
-        if policy_rows:
-            _choose_actions(policy_rows, spec_env, stochastic, batch)
-        still = []
-        for b in live:
-            k = b.forced.get(b.t)
-            action = spec_env.env_action(k) if k is not None else b.next_action
-            obs, reward, terminated, truncated, _ = b.env.step(action)
-            b.acts.append(action)
-            b.rews.append(float(reward))
-            b.obs_l.append(obs)
-            b.obs = obs
-            if terminated or truncated:
-                b.env.close()
-                out.append((b.index, BranchRollout(b.spec, np.asarray(b.acts), np.asarray(b.rews, dtype=np.float64),
-                                                   np.asarray(b.obs_l, dtype=np.float32), bool(terminated),
-                                                   bool(truncated))))
-                done += 1
-                if progress:
-                    progress(done, len(items))
-            else:
-                still.append(b)
-        live = still
-    return out
+
+    def start(item) -> LiveRollout:
+        index, spec = item
+        env, obs = restore_state(traj, spec.step, spec_env.id)
+        return LiveRollout(index, spec, policies.for_step(spec.step), env, obs, dict(spec.forced),
+                     np.random.default_rng(_noise_seed(seed, spec)) if stochastic else None)
+
+    return [(b.index, BranchRollout(b.spec, np.asarray(b.acts), np.asarray(b.rews, dtype=np.float64),
+                                    np.asarray(b.obs_l, dtype=np.float32), terminated, truncated))
+            for b, terminated, truncated in lockstep(items, start, spec_env, stochastic, batch, progress)]
 
 
 def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool,
@@ -206,7 +233,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
     pending = sorted(items, key=lambda it: (it[1].step, it[0]))[::-1]  # the walker only moves forward
     capacity = min(SERVER_SLOTS, len(items))
     free = list(range(capacity))[::-1]
-    live: dict[int, _Live] = {}
+    live: dict[int, LiveRollout] = {}
     out: list[tuple[int, BranchRollout]] = []
     server = RolloutServer(spec_env.id, traj, capacity, not spec_env.is_continuous, act_dim)
     try:
@@ -215,7 +242,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
             while pending and free:
                 index, spec = pending.pop()
                 slot = free.pop()
-                live[slot] = _Live(index, spec, policies.for_step(spec.step), None, traj.observations[spec.step],
+                live[slot] = LiveRollout(index, spec, policies.for_step(spec.step), None, traj.observations[spec.step],
                                    dict(spec.forced),
                                    np.random.default_rng(_noise_seed(seed, spec)) if stochastic else None)
                 requests.append((slot, spec.step))
