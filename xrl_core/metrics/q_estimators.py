@@ -102,6 +102,20 @@ def make_q_estimator(name: str, params: dict | None = None) -> QEstimator:
 UNSEEN_RULES = ("mean_seen", "v", "zero")
 
 
+def td_targets(spec, trajs, values: np.ndarray, rows: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The taken action (or grid) index and the target r + gamma * V(s') of every transition of ``trajs``,
+    in order: ``values`` holds V of every state of ``trajs`` stacked, ``rows`` the row of each transition's
+    s (so s' is the next row); after a terminal step the target is r alone. Shared by the in-memory fit
+    and the streamed one (xrl_core.metrics.streaming), which must add the same numbers."""
+    actions = np.concatenate([action_indices(spec, t.actions) for t in trajs])
+    rewards = np.concatenate([np.asarray(t.rewards, np.float64) for t in trajs])
+    terminal = np.zeros(len(rows), bool)
+    ends = np.cumsum([t.length for t in trajs]) - 1
+    done = np.array([t.terminated and t.length > 0 for t in trajs])
+    terminal[ends[done]] = True
+    return actions, rewards + gamma * (~terminal) * values[rows + 1]
+
+
 @register_q_estimator
 class TabularQ(QEstimator):
     """The paper's Q-table over binned observations, filled from the critic.
@@ -152,13 +166,7 @@ class TabularQ(QEstimator):
         self._set_range(obs)
         K = self.spec.n_actions
         rows = outputs.transition_rows
-        actions = np.concatenate([action_indices(self.spec, t.actions) for t in trajs])
-        rewards = np.concatenate([np.asarray(t.rewards, np.float64) for t in trajs])
-        terminal = np.zeros(len(rows), bool)
-        ends = np.cumsum([t.length for t in trajs]) - 1
-        done = np.array([t.terminated and t.length > 0 for t in trajs])
-        terminal[ends[done]] = True
-        target = rewards + self.gamma * (~terminal) * outputs.values[rows + 1]
+        actions, target = td_targets(self.spec, trajs, outputs.values, rows, self.gamma)
 
         ids = self.cell_ids(obs[rows])
         self.cells, inverse = np.unique(ids, return_inverse=True)

@@ -58,8 +58,8 @@ from xrl_core.metrics.importance import (
 from xrl_core.metrics.q_estimators import (
     QEstimator,
     TabularQ,
-    action_indices,
     make_q_estimator,
+    td_targets,
 )
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
@@ -471,13 +471,7 @@ def _fit_tabular(estimator: TabularQ, stream: DatasetStream, values: _ValueFile,
         mask = np.ones(n_rows, bool)
         mask[ends] = False
         rows = np.flatnonzero(mask)
-        actions = np.concatenate([action_indices(estimator.spec, t.actions) for t in chunk])
-        rewards = np.concatenate([np.asarray(t.rewards, np.float64) for t in chunk])
-        terminal = np.zeros(len(rows), bool)
-        last = np.cumsum([t.length for t in chunk]) - 1
-        ended = np.array([t.terminated and t.length > 0 for t in chunk])
-        terminal[last[ended]] = True
-        target = rewards + estimator.gamma * (~terminal) * v[rows + 1]
+        actions, target = td_targets(estimator.spec, chunk, v, rows, estimator.gamma)
         ids = estimator.cell_ids(obs[rows])
         new = np.setdiff1d(ids, cells)
         if len(new):
