@@ -13,6 +13,7 @@ from dashboard.loaders import (
     cached_agent,
     cached_content_key,
     cached_dataset,
+    cached_facts,
     cached_scorer,
     cached_scores,
     choice_to_json,
@@ -34,7 +35,7 @@ from xrl_core.errors import (
 
 if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
     from xrl_core.agents import Agent
-    from xrl_core.dataset import Dataset
+    from xrl_core.dataset import Dataset, EpisodeFacts
     from xrl_core.metrics import DatasetScores, Scorer
 
 
@@ -76,14 +77,20 @@ def _require_own_data(sel: Selection) -> None:
         st.stop()
 
 
-def _inputs(sel: Selection):
-    """The validated choice, the file paths and what keys them (agent file hash, dataset content)."""
+def _files(sel: Selection):
+    """The validated choice, the file paths and their sha256s."""
     choice = sel.choice()
     agent_path, dataset_path = resolve_paths(sel)
     try:
         agent_sha, dataset_sha = file_sha256(agent_path), file_sha256(dataset_path)
     except OSError as exc:  # an upload folder removed under a long-idle session, say
         raise DatasetError(f"{exc.filename or 'a file'} is gone ({exc.strerror}); upload it again") from None
+    return choice, agent_path, agent_sha, dataset_path, dataset_sha
+
+
+def _inputs(sel: Selection):
+    """The validated choice, the agent's path, what keys it, the dataset (read whole) and what keys it."""
+    choice, agent_path, agent_sha, dataset_path, dataset_sha = _files(sel)
     dataset = cached_dataset(dataset_path, sel.env_id, dataset_sha)
     return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{cached_content_key(dataset_path, sel.env_id, dataset_sha)}"
 
@@ -110,7 +117,7 @@ class RankingView:
     selection: Selection
     choice: metric_choice.MetricChoice
     spec: EnvSpec
-    dataset: Dataset
+    dataset: EpisodeFacts  # the per-episode scalars (what the Overview summarises), no steps
     rows: list[dict]
     pick: dict
     record: dict
@@ -126,8 +133,10 @@ def load_ranking() -> RankingView:
     sel = selection()
     _require_own_data(sel)
     with user_errors():
-        choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
-        content = dataset_key.rsplit(":", 1)[1]
+        # The episode scalars and the content key only: a stored ranking needs no step decoded.
+        choice, _agent_path, agent_sha, dataset_path, dataset_sha = _files(sel)
+        facts = cached_facts(dataset_path, sel.env_id, dataset_sha)
+        content = cached_content_key(dataset_path, sel.env_id, dataset_sha)
         key = ranking_store.ranking_cache_key(agent_sha, content, choice)
         stored = _stored_ranking(key)
         if stored is None or not stored.get("rows"):
@@ -136,7 +145,7 @@ def load_ranking() -> RankingView:
             _stored_ranking.clear()
         rows = stored["rows"]
         pick = ui_records.pick_record(rows, sel.top_k)
-    return RankingView(sel, choice, get_env_spec(sel.env_id), dataset, rows, pick, stored.get("record", {}), content)
+    return RankingView(sel, choice, get_env_spec(sel.env_id), facts, rows, pick, stored.get("record", {}), content)
 
 
 _WARMED: set = set()

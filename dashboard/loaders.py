@@ -43,10 +43,21 @@ def cached_dataset(path: str, env_id: str, sha256: str):
     return load_dataset(path, env_id)
 
 
+@st.cache_resource(show_spinner=False, max_entries=16)
+def cached_facts(path: str, env_id: str, sha256: str):
+    """The per-episode scalars of a dataset file (xrl_core.dataset.EpisodeFacts): milliseconds, no steps decoded."""
+    from xrl_core.dataset import read_episode_facts
+
+    return read_episode_facts(path, env_id)
+
+
 @st.cache_data(show_spinner=False, max_entries=16)
 def cached_content_key(path: str, env_id: str, sha256: str) -> str:
-    """The dataset's content key, hashed once per file content instead of on every run."""
-    return cached_dataset(path, env_id, sha256).content_key()
+    """The dataset's content key; remembered on disk by the file's sha256 (ranking_store.dataset_content_key),
+    so the first page of a relaunched app does not decode the dataset to find its stored ranking."""
+    from xrl_core.ranking_store import dataset_content_key
+
+    return dataset_content_key(path, env_id, sha256, lambda: cached_dataset(path, env_id, sha256))
 
 
 @st.cache_resource(show_spinner="Fitting the Q-estimator…", max_entries=8)

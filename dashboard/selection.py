@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import streamlit as st
 
 from dashboard import glossary
-from dashboard.loaders import _agent_algorithm, cached_dataset, file_sha256
+from dashboard.loaders import _agent_algorithm, cached_facts, file_sha256
 from dashboard.messages import show_error
 from dashboard.session import resolve_paths
 from xrl_core import (
@@ -157,10 +157,10 @@ def runnable_q_estimators(env_id: str, source: str) -> dict[str, str | None]:
         sel = Selection(env_id, source, metrics.DEFAULT_METRIC, (), metric_choice.DEFAULT_Q_ESTIMATOR, (), 1)
         agent_path, dataset_path = resolve_paths(sel)
         algorithm = _agent_algorithm(agent_path, file_sha256(agent_path), env_id)
-        dataset = cached_dataset(dataset_path, env_id, file_sha256(dataset_path))
+        facts = cached_facts(dataset_path, env_id, file_sha256(dataset_path))
     except (XRLError, OSError):
         return {name: None for name in names}
-    return metric_choice.runnable_q_estimators(algorithm, dataset.total_steps, len(dataset.unreplayable_ids))
+    return metric_choice.runnable_q_estimators(algorithm, facts.total_steps, len(facts.unreplayable_ids))
 
 
 def _forget_episode() -> None:

@@ -94,7 +94,7 @@ def test_default_page_opens_on_lunarlander_training_data_with_v_goal(lander_asse
     assert at.number_input(key="top_k").value == 5
     assert "The paper's pick" in text(at)
     assert at.button(key="start_guided").label == "Start the guided demo"
-    assert len(at.table) == 1  # the top-k
+    assert any(m.value.startswith("| rank | episode | I_tau |") for m in at.markdown)  # the top-k table
 
 
 def test_default_page_on_the_real_bundled_assets(monkeypatch):
@@ -238,15 +238,24 @@ def test_metric_comparison_chance_and_oracle_and_intervals(lander_assets):
     assert any("Computed: 3 draws" in c.value for c in at.caption)
 
 
+def _markdown_table(at, first_header: str) -> list[dict]:
+    """The rows of the Markdown table whose first column is ``first_header``."""
+    table = next(m.value for m in at.markdown if m.value.startswith(f"| {first_header} |"))
+    header, _, *rows = table.splitlines()
+    names = [c.strip() for c in header.strip("|").split(" | ")]
+    return [dict(zip(names, (c.strip() for c in row.strip("|").split(" | ")))) for row in rows]
+
+
 def test_overview_shows_chance_oracle_and_intervals_on_request(lander_assets):
     at = ok(app().run())
-    figures = at.dataframe[0].value
-    assert list(figures["figure"]) == ["successes", "mean return", "mean length"]
-    assert {"top_k", "chance", "oracle"} <= set(figures.columns) and "top_k_range" not in figures.columns
+    figures = _markdown_table(at, "figure")
+    assert [r["figure"] for r in figures] == ["successes", "mean return", "mean length"]
+    assert {"top 5 by importance", "chance", "oracle"} <= set(figures[0]) and "top 5, 5-95%" not in figures[0]
+    assert isinstance(float(figures[1]["chance"]), float) and isinstance(float(figures[1]["oracle"]), float)
     at.number_input(key="overview_draws").set_value(2).run()
     at.button(key="overview_intervals").click().run()
-    figures = ok(at).dataframe[0].value
-    assert figures["top_k_range"].notna().all() and figures["oracle_range"].notna().all()
+    figures = _markdown_table(ok(at), "figure")
+    assert all(r["top 5, 5-95%"] not in ("", "—") and r["oracle, 5-95%"] not in ("", "—") for r in figures)
     assert "Spearman(I_tau, 1/|V(s_final)|)" in text(at)
 
 

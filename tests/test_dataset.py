@@ -1,6 +1,7 @@
 """Dataset round trip and refusal of corrupt, foreign, future or mismatched files."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -185,3 +186,63 @@ def test_a_null_seed_in_a_version_2_file_is_refused(tmp_path):
     pq.write_table(table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()}), path)
     with pytest.raises(DatasetError, match="no seed, which schema version 2 does not allow"):
         load_dataset(path)
+
+
+# -- the episode scalars alone, and the content key remembered by file --------------------------------
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+
+def test_episode_facts_summarise_like_the_whole_file_on_every_bundled_dataset():
+    import glob
+
+    from xrl_core.dataset import load_dataset as load
+    from xrl_core.dataset import read_episode_facts
+    from xrl_core.summary import dataset_summary
+
+    files = sorted(glob.glob(str(ASSETS / "*" / "*.parquet")))
+    assert files
+    for f in files:
+        whole, facts = load(f), read_episode_facts(f)
+        assert len(facts) == len(whole) and facts.total_steps == whole.total_steps
+        assert facts.unreplayable_ids == whole.unreplayable_ids
+        np.testing.assert_array_equal(facts.returns(), whole.returns())
+        a, b = dataset_summary(whole), dataset_summary(facts)
+        assert a == b, f
+
+
+def test_episode_facts_refuse_what_load_dataset_refuses(tmp_path):
+    from xrl_core.dataset import read_episode_facts
+
+    (tmp_path / "junk.parquet").write_bytes(b"PAR1 not really")
+    with pytest.raises(DatasetError):
+        read_episode_facts(tmp_path / "junk.parquet")
+    foreign = tmp_path / "foreign.parquet"
+    pq.write_table(pa.table({"episode_id": [1], "return": [1.0]}), foreign)
+    with pytest.raises(DatasetError):
+        read_episode_facts(foreign)
+    with pytest.raises(DatasetError, match="not Acrobot-v1"):
+        read_episode_facts(ASSETS / "LunarLander-v3" / "frozen.parquet", "Acrobot-v1")
+
+
+def test_the_content_key_is_remembered_by_the_files_sha256_and_recomputed_when_the_entry_is_tampered(tmp_path,
+                                                                                                     monkeypatch):
+    from xrl_core.cache import cache_dir
+    from xrl_core.dataset import load_dataset as load
+    from xrl_core.io import file_sha256
+    from xrl_core.ranking_store import dataset_content_key
+
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
+    path = ASSETS / "Acrobot-v1" / "frozen.parquet"
+    loads = []
+
+    def loader():
+        loads.append(1)
+        return load(path)
+
+    sha = file_sha256(path)
+    key = dataset_content_key(path, "Acrobot-v1", sha, loader)
+    assert key == load(path).content_key() and len(loads) == 1
+    assert dataset_content_key(path, "Acrobot-v1", sha, loader) == key and len(loads) == 1  # from disk
+    for entry in (cache_dir() / "dataset_content_keys").glob("*.json"):
+        entry.write_text(entry.read_text().replace(key, "0" * 16))  # the checksum no longer matches
+    assert dataset_content_key(path, "Acrobot-v1", sha, loader) == key and len(loads) == 2
+    assert dataset_content_key(path, "Acrobot-v1", "another-sha", loader) == key and len(loads) == 3

@@ -24,6 +24,22 @@ def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: Metri
     return content_key("ranking", RANKING_FORMAT, __version__, agent_sha256, dataset_content_key, choice.to_dict())
 
 
+def dataset_content_key(path, env_id: str, file_sha256: str, load: Callable) -> str:
+    """The content key of a dataset file (:meth:`Dataset.content_key`), remembered by the file's sha256.
+
+    ``load()`` reads and checks the file whole; its key is stored in the verified disk cache under the
+    file's sha256, so a relaunched app finds the stored ranking of a file without decoding its steps
+    again. A file whose bytes changed has another sha256; one that fails its checks stores nothing.
+    """
+    from xrl_core import __version__
+    from xrl_core.cache import cached_json, content_key
+
+    key = content_key("dataset-content-key", __version__, env_id, file_sha256)
+    return cached_json("dataset_content_keys", key, lambda: {"content_key": load().content_key()},
+                       validate=lambda v: isinstance(v, dict) and isinstance(v.get("content_key"), str)
+                       and len(v["content_key"]) == 16)["content_key"]
+
+
 def stored_ranking(key: str) -> dict | None:
     """A ranking stored by :func:`cached_ranking`, or shipped with the bundled assets, or None.
 

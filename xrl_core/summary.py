@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from xrl_core.dataset import Dataset
+from xrl_core.dataset import Dataset, EpisodeFacts
 from xrl_core.envs import get_env_spec
 from xrl_core.trajectory import FROZEN_POLICY
 
@@ -17,12 +17,15 @@ def _distribution(x: np.ndarray) -> dict:
             "median": float(q[2]), "p75": float(q[3]), "max": float(q[4])}
 
 
-def dataset_summary(ds: Dataset) -> dict:
+def dataset_summary(ds: Dataset | EpisodeFacts) -> dict:
+    """Size, return/length distribution, outcomes and origin, from the per-episode scalars alone (so a
+    :class:`~xrl_core.dataset.EpisodeFacts` read without the steps gives the same summary)."""
     spec = get_env_spec(ds.env_id)
-    returns, lengths = ds.returns(), ds.lengths()
-    ts = np.array([t.collected_at_timestep for t in ds.trajectories])
+    cols = ds.episode_columns()
+    returns, lengths, terminated = cols["return"], cols["length"], cols["terminated"]
+    ts = cols["collected_at_timestep"]
     training = ts[ts != FROZEN_POLICY]
-    success = [spec.is_success(t.episode_return, t.terminated) for t in ds.trajectories]
+    success = [spec.is_success(float(r), bool(term)) for r, term in zip(returns, terminated)]
     return {
         "path": str(ds.path) if ds.path else None,
         "env_id": ds.env_id,
@@ -32,8 +35,8 @@ def dataset_summary(ds: Dataset) -> dict:
         "return": _distribution(returns),
         "length": _distribution(lengths.astype(float)),
         "success_rate": float(np.mean(success)) if success else 0.0,
-        "terminated": int(sum(t.terminated for t in ds.trajectories)),
-        "truncated": int(sum(t.truncated for t in ds.trajectories)),
+        "terminated": int(terminated.sum()),
+        "truncated": int(cols["truncated"].sum()),
         "sources": {
             "frozen_policy": int(np.sum(ts == FROZEN_POLICY)),
             "during_training": int(len(training)),

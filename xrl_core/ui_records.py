@@ -210,3 +210,16 @@ def distribution_records(result) -> list[dict]:
 
 def frozen_label(collected_at_timestep: int) -> str:
     return "frozen policy" if collected_at_timestep == FROZEN_POLICY else str(collected_at_timestep)
+
+
+def markdown_table(rows: Sequence[Mapping]) -> str:
+    """Rows as a Markdown table (escaped), for small tables a page shows without a data grid."""
+    if not rows:
+        return ""
+    cols = list(rows[0])
+    def cell(v) -> str:
+        text = "—" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        return text.replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+    lines = ["| " + " | ".join(cell(c) for c in cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)

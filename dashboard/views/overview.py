@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pandas as pd
 import streamlit as st
 
 from dashboard import (
@@ -66,15 +65,15 @@ links[1].page_link(pages.PAGES["counterfactuals"], label="Generate its counterfa
 links[2].page_link(pages.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
 st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
-top = pd.DataFrame([{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
+top = [{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
                      "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
-                    for r in ctx.rows[: sel.top_k]])
-if top["recorded at"].nunique() == 1:  # one value for every row (the frozen policy, say): said once, not per row
-    st.caption(f"All recorded at: {top['recorded at'].iloc[0]}.")
-    top = top.drop(columns="recorded at")
-st.table(top, hide_index=True)
+                    for r in ctx.rows[: sel.top_k]]
+if len({row["recorded at"] for row in top}) == 1:  # one value for every row (the frozen policy, say): said once
+    st.caption(f"All recorded at: {top[0]['recorded at']}.")
+    top = [{k: v for k, v in row.items() if k != "recorded at"} for row in top]
+st.markdown(ui_records.markdown_table(top))
 
 st.markdown(f"**The top {sel.top_k} against chance and the oracle**")
 report = ui_records.top_k_report(ctx.spec, ctx.rows, sel.top_k)
@@ -95,18 +94,16 @@ iv_key = f"{ctx.content_key}:{loaders.choice_to_json(ctx.choice)}:{sel.top_k}:{s
 table_slot = st.empty()
 intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
 figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
-table_slot.dataframe(figures, hide_index=True, column_config={
-    "figure": st.column_config.TextColumn("figure"),
-    "top_k": st.column_config.NumberColumn(f"top {base['k']} by importance", format="%.1f"),
-    "chance": st.column_config.NumberColumn("chance", format="%.2f",
-                                            help=f"{base['k']} episodes drawn at random: {base['k']} x the success rate,"
-                                                 " the dataset's mean return and length"),
-    "oracle": st.column_config.NumberColumn("oracle", format="%.1f",
-                                            help=f"the {base['k']} best episodes by {base['oracle_by']}"),
-    "top_k_range": st.column_config.TextColumn(f"top {base['k']}, 5-95%"),
-    "chance_range": st.column_config.TextColumn("chance, 5-95%"),
-    "oracle_range": st.column_config.TextColumn("oracle, 5-95%"),
-})
+# Markdown tables, not data grids: this page is the first a relaunched app shows, and a grid costs it
+# pandas (0.35 s) and the grid's element code (0.3 s) for three rows (docs/DASHBOARD.md, measured speed).
+headers = {"figure": "figure", "top_k": f"top {base['k']} by importance", "chance": "chance", "oracle": "oracle",
+           "top_k_range": f"top {base['k']}, 5-95%", "chance_range": "chance, 5-95%", "oracle_range": "oracle, 5-95%"}
+formats = {"top_k": "{:.1f}", "chance": "{:.2f}", "oracle": "{:.1f}"}
+with table_slot.container():
+    st.markdown(ui_records.markdown_table([{headers[k]: formats[k].format(v) if k in formats else v
+                                            for k, v in row.items()} for row in figures]))
+    st.caption(f"Chance: {base['k']} episodes drawn at random ({base['k']} x the success rate, the dataset's mean"
+               f" return and length). Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
 vf = report["v_final"]
 if vf is not None:
     rho = vf["spearman_inverse"]
@@ -127,7 +124,7 @@ with st.expander("How the scores are made"):
         "- The paper explains the best-outcome trajectory among the top-k (highest return, then shortest)."
     )
     st.markdown("**What these scores were computed from**")
-    st.dataframe(ui_records.record_rows(ctx.record), hide_index=True, width="stretch")
+    st.markdown(ui_records.markdown_table(ui_records.record_rows(ctx.record)))
 
 # The ranking may have come from the disk cache without the agent; load it now for the next page.
 context.warm_up(sel)

@@ -54,10 +54,13 @@ from xrl_core.dataset.parquet import (
     COLUMNS,
     METADATA_KEY,
     SCHEMA_VERSION,
+    EpisodeFacts,
     load_dataset,
+    read_episode_facts,
     read_metadata,
     save_dataset,
 )
 
-__all__ = ["COLUMNS", "METADATA_KEY", "SCHEMA_VERSION", "Dataset", "SpaceFacts", "check_values", "env_space_facts",
-           "get_env_obs_dim", "library_versions", "load_dataset", "read_metadata", "save_dataset"]
+__all__ = ["COLUMNS", "METADATA_KEY", "SCHEMA_VERSION", "Dataset", "EpisodeFacts", "SpaceFacts", "check_values",
+           "env_space_facts", "get_env_obs_dim", "library_versions", "load_dataset", "read_episode_facts",
+           "read_metadata", "save_dataset"]

@@ -76,6 +76,19 @@ class Dataset:
     def lengths(self) -> np.ndarray:
         return np.array([t.length for t in self.trajectories], dtype=np.int64)
 
+    def episode_columns(self) -> dict:
+        """The per-episode scalars as columns (what :class:`~xrl_core.dataset.parquet.EpisodeFacts` holds)."""
+        ts = self.trajectories
+        return {
+            "episode_id": np.array([t.episode_id for t in ts], dtype=np.int64),
+            "seed": [t.seed for t in ts],
+            "return": self.returns(),
+            "length": self.lengths(),
+            "terminated": np.array([t.terminated for t in ts], dtype=bool),
+            "truncated": np.array([t.truncated for t in ts], dtype=bool),
+            "collected_at_timestep": np.array([t.collected_at_timestep for t in ts], dtype=np.int64),
+        }
+
     def content_key(self) -> str:
         """A hash of the episodes' content, for caches."""
         h = content_hasher(self.env_id)

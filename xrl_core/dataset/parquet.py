@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -176,8 +177,18 @@ def _split_lists(col, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
 
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     offsets = _np(arr.offsets)
-    # flatten() honours a slice (a batch of a streamed read); offsets then count from the batch's first value.
-    return arr.flatten(), offsets - offsets[0]
+    # The values the offsets cover (a slice, for a batch of a streamed read); offsets then count from its start.
+    return _flat(arr, offsets), offsets - offsets[0]
+
+
+def _flat(arr, offsets: np.ndarray | None = None):
+    """``arr.flatten()`` of a list array without nulls, without pyarrow.compute (whose import flatten()
+    costs 0.12 s): the child values its offsets cover."""
+    if arr.null_count:  # a corrupt file: the checks that follow refuse it, as they did after flatten()
+        return arr.flatten()
+    if offsets is None:
+        offsets = _np(arr.offsets)
+    return arr.values.slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
 
 
 def read_metadata(path: str | os.PathLike) -> dict:
@@ -224,16 +235,10 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return meta
 
 
-def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
-    """Read and validate a dataset; refuse it whole if anything does not fit.
-
-    ``env_id``, if given, must match the env the dataset was collected on.
-    """
-    import pyarrow.parquet as pq
-
+def _checked_header(path: Path, env_id: str | None) -> tuple[dict, str]:
+    """The file's xrl metadata and env, refused unless it is an xrl dataset of a supported env (``env_id`` if given)."""
     from xrl_core.envs import get_env_spec
 
-    path = Path(path)
     meta = read_metadata(path)
     file_env = meta.get("env_id")
     if env_id is not None and file_env != env_id:
@@ -244,6 +249,91 @@ def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
         get_env_spec(file_env)
     except Exception:
         raise DatasetError(f"{path} is for env {file_env!r}, which this xrl does not support") from None
+    return meta, file_env
+
+
+EPISODE_FACT_COLUMNS = ("episode_id", "seed", "return", "length", "terminated", "truncated", "collected_at_timestep")
+
+
+@dataclass
+class EpisodeFacts:
+    """The per-episode scalars of a dataset file, read without its observations, actions or rewards.
+
+    What a page needs to describe a dataset (its size, returns, outcomes, origin) in milliseconds;
+    everything that uses the steps reads the file whole with :func:`load_dataset`, which checks them.
+    """
+
+    env_id: str
+    kind: str
+    metadata: dict
+    path: Path
+    columns: dict  # name -> numpy array, one value per episode (seed: a list, None where unknown)
+
+    def __len__(self) -> int:
+        return len(self.columns["episode_id"])
+
+    @property
+    def agent_sha256(self) -> str | None:
+        return self.metadata.get("agent_sha256")
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.columns["length"].sum())
+
+    @property
+    def unreplayable_ids(self) -> list[int]:
+        return [int(i) for i, seed in zip(self.columns["episode_id"], self.columns["seed"]) if seed is None]
+
+    def returns(self) -> np.ndarray:
+        return self.columns["return"]
+
+    def lengths(self) -> np.ndarray:
+        return self.columns["length"]
+
+    def episode_columns(self) -> dict:
+        return self.columns
+
+
+def read_episode_facts(path: str | os.PathLike, env_id: str | None = None) -> EpisodeFacts:
+    """:class:`EpisodeFacts` of a dataset file: its header checked as :func:`load_dataset` checks it, and
+    the scalar columns (ids unique, lengths non-negative, returns finite)."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    meta, file_env = _checked_header(path, env_id)
+    try:
+        with pq.ParquetFile(path, page_checksum_verification=True) as pf:
+            names = set(pf.schema_arrow.names)
+            missing = [c for c in EPISODE_FACT_COLUMNS if c not in names]
+            if missing:
+                raise DatasetError(f"{path} lacks the columns {missing}; it was not written by xrl schema {SCHEMA_VERSION}")
+            table = pf.read(columns=list(EPISODE_FACT_COLUMNS))
+    except DatasetError:
+        raise
+    except Exception as exc:
+        raise DatasetError(f"{path} could not be read whole ({type(exc).__name__}); it is corrupt or truncated") from None
+    if table.num_rows == 0:
+        raise DatasetError(f"{path} holds no episodes; collect some with `xrl collect`")
+    cols = {c: _np(table.column(c)) for c in EPISODE_FACT_COLUMNS if c != "seed"}
+    cols["seed"] = table.column("seed").to_pylist()
+    cols["terminated"], cols["truncated"] = cols["terminated"].astype(bool), cols["truncated"].astype(bool)
+    if len(np.unique(cols["episode_id"])) != len(cols["episode_id"]):
+        raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
+    if (cols["length"] < 0).any() or not np.isfinite(cols["return"]).all():
+        raise DatasetError(f"{path}: an episode has a negative length or a non-finite return; the file is corrupt")
+    return EpisodeFacts(file_env, meta.get("kind", "collected"), meta, path, cols)
+
+
+def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
+    """Read and validate a dataset; refuse it whole if anything does not fit.
+
+    ``env_id``, if given, must match the env the dataset was collected on.
+    """
+    import pyarrow.parquet as pq
+
+
+    path = Path(path)
+    meta, file_env = _checked_header(path, env_id)
     try:
         # ParquetFile, not read_table: read_table goes through pyarrow.dataset, whose import (with pandas)
         # costs the dashboard's first page 0.6 s. Checksums are a no-op for files written without them.
@@ -290,7 +380,7 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
         raise DatasetError(f"{path}: observations have {obs_dim} values, {file_env} has {expected_obs}")
     try:
         rows_values, ep_offsets = _split_lists(table.column("observations"), n)
-        obs_flat = _np(rows_values.flatten()).astype(np.float32, copy=False)
+        obs_flat = _np(_flat(rows_values)).astype(np.float32, copy=False)
         row_offsets = _np(rows_values.offsets)
         if not np.all(np.diff(row_offsets) == obs_dim):
             raise DatasetError(f"{path}: some observation rows do not have {obs_dim} values")
@@ -304,7 +394,7 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
             if not np.all(np.diff(_np(act_values.offsets)) == action_dim):
                 raise DatasetError(f"{path}: some action rows do not have {action_dim} values (ragged rows);"
                                    " the file is corrupt")
-            act_all = _np(act_values.flatten()).astype(np.float32).reshape(-1, action_dim)
+            act_all = _np(_flat(act_values)).astype(np.float32).reshape(-1, action_dim)
         else:
             act_all = _np(act_values).astype(np.int64)
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
