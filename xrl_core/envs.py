@@ -582,20 +582,30 @@ def load_env_modules(names=()) -> list[str]:
     from xrl_core.plugins import PluginError
 
     listed = [n.strip() for n in os.environ.get(ENV_MODULES_VAR, "").split(",") if n.strip()]
-    wanted = list(dict.fromkeys(listed + [n.strip() for n in names if n and n.strip()]))
-    if wanted != listed:
-        os.environ[ENV_MODULES_VAR] = ",".join(wanted)
+    given = [str(n).strip() for n in names]
+    if any(not n for n in given):
+        raise PluginError("--env-module needs a module name, got an empty one; give the importable name of your"
+                          " module, e.g. --env-module my_envs")
+    wanted = list(dict.fromkeys(listed + given))
     for name in wanted:
         if name in sys.modules:
             continue
+        if not all(part.isidentifier() for part in name.split(".")):
+            hint = (f"for the file {name}, put its folder on PYTHONPATH and give --env-module {os.path.splitext(os.path.basename(name))[0]}"
+                    if name.endswith(".py") or "/" in name or os.sep in name else "give a dotted module name, e.g. my_envs")
+            raise PluginError(f"env module {name!r} (--env-module or {ENV_MODULES_VAR}) is not a module name; {hint}")
         try:
             importlib.import_module(name)
         except ModuleNotFoundError as exc:
             raise PluginError(f"env module {name!r} (--env-module or {ENV_MODULES_VAR}) cannot be imported: {exc};"
                               " install it or put its folder on PYTHONPATH") from None
-        except Exception as exc:  # noqa: BLE001 - whatever the user's module raises is one line
-            raise PluginError(f"env module {name!r} failed while it was imported"
-                              f" ({type(exc).__name__}: {exc})") from None
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - whatever the user's module raises is one line
+            what = " ".join(str(exc).split())
+            raise PluginError(f"env module {name!r} failed while it was imported ({type(exc).__name__}: {what});"
+                              " fix the module, or drop it from --env-module / " + ENV_MODULES_VAR) from None
+    # Only once every module imported: a name that failed must not stay behind for the next call (or worker).
+    if wanted != listed:
+        os.environ[ENV_MODULES_VAR] = ",".join(wanted)
     return wanted
 
 

@@ -273,9 +273,14 @@ def parse_address(address: str) -> tuple[str, int]:
         raise InvalidParameterError(f"--ray-address {address}: give the head's HOST:PORT (the GCS port, e.g."
                                     " 10.0.0.5:6379), not a ray:// client address")
     host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise InvalidParameterError(f"--ray-address {address!r}: use HOST:PORT of the Ray head, e.g. 127.0.0.1:6379")
-    return host.strip("[]"), int(port)
+    if not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536 or any(c.isspace() for c in host):
+        raise InvalidParameterError(f"--ray-address {address!r}: use HOST:PORT of the Ray head, e.g. 127.0.0.1:6379"
+                                    " (an IPv6 host in brackets: [::1]:6379)")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if "/" in host or (":" in host and not text.startswith("[")):
+        raise InvalidParameterError(f"--ray-address {address!r}: use HOST:PORT of the Ray head, e.g. 127.0.0.1:6379"
+                                    " (no scheme; an IPv6 host in brackets: [::1]:6379)")
+    return host, int(port)
 
 
 _HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + empty SETTINGS
@@ -297,6 +302,9 @@ def check_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> Non
                 return
             sock.sendall(_HTTP2_PREFACE)
             reply = sock.recv(9)
+    except UnicodeError:  # the host name cannot be a DNS name (a label over 63 characters, ...)
+        raise InvalidParameterError(f"--ray-address {address!r}: {host!r} is not a host name; use HOST:PORT of the Ray"
+                                    " head, e.g. 127.0.0.1:6379") from None
     except OSError as exc:
         raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({exc.strerror or exc});"
                            " start one with `ray start --head` or check the address") from None
@@ -423,6 +431,9 @@ def make_executor(backend: str = "local", workers: int | None = None, ray_addres
     """The executor of ``--backend``; a Ray one joins ``ray_address`` (or starts a local cluster)."""
     if backend not in BACKENDS:
         raise InvalidParameterError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if ray_address is not None and not ray_address.strip():
+        raise InvalidParameterError("--ray-address is empty; give HOST:PORT of the Ray head, e.g. 127.0.0.1:6379, or drop"
+                                    " it to start a local cluster")
     if backend == "local":
         if ray_address:
             raise InvalidParameterError("--ray-address needs --backend ray")

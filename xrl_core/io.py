@@ -30,9 +30,23 @@ def check_writable(path: str | os.PathLike) -> Path:
             parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputPathError(f"cannot create folder {parent} for {path}: {exc.strerror}") from exc
+    probe_writable(parent, path)
+    return path
+
+
+def probe_writable(parent: Path, path) -> None:
+    """Refuse, before any work, a folder that cannot take a new file (os.access says yes to root even on /proc)."""
+    import tempfile
+
     if not os.access(parent, os.W_OK):
         raise OutputPathError(f"cannot write {path}: folder {parent} is not writable; choose another --out")
-    return path
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".xrl-probe.", dir=parent)
+    except OSError as exc:
+        raise OutputPathError(f"cannot write {path}: folder {parent} does not take new files"
+                              f" ({exc.strerror or type(exc).__name__}); choose another --out") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 _TEMP_MARK = ".tmp"

@@ -98,8 +98,9 @@ def check_export_dir(out: str | os.PathLike) -> Path:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputPathError(f"cannot create folder {parent} for {out}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise OutputPathError(f"cannot write {out}: folder {parent} is not writable; choose another --out")
+    from xrl_core.io import probe_writable
+
+    probe_writable(parent, out)
     return out
 
 

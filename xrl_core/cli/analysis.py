@@ -10,6 +10,7 @@ from xrl_core.cli.common import (
     add_json_option,
     add_metric_options,
     add_sample_options,
+    check_range,
     executor_arg,
     load_agent_arg,
     load_dataset_arg,
@@ -34,7 +35,8 @@ def register(sub) -> None:
     add_json_option(p)
     p.add_argument("--stream", action="store_true",
                    help="score the file a chunk of episodes at a time (for datasets too large to hold; same scores)")
-    p.add_argument("--chunk-episodes", type=int, default=256, metavar="N", help="episodes per chunk with --stream")
+    p.add_argument("--chunk-episodes", type=int, metavar="N",
+                   help=f"episodes per chunk with --stream (default {DEFAULT_CHUNK_EPISODES})")
     p.set_defaults(func=cmd_rank)
 
     p = sub.add_parser("inspect", help="per-step Q, dQ, radical term and importance of one trajectory")
@@ -95,6 +97,10 @@ def _check_draws(args) -> None:
     check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
 
 
+DEFAULT_CHUNK_EPISODES = 256
+MAX_CHUNK_EPISODES = 10_000_000  # as --episodes of collect: past that a chunk no longer fits in memory anyway
+
+
 def cmd_rank(args) -> int:
     from xrl_core.episode_filter import describe, filter_dataset
     from xrl_core.errors import InvalidParameterError
@@ -107,6 +113,13 @@ def cmd_rank(args) -> int:
     _check_draws(args)
     filters = sample_filters(args)
     metric = _metric(args)
+    if args.chunk_episodes is not None:
+        check_range("--chunk-episodes", args.chunk_episodes, 1, MAX_CHUNK_EPISODES)
+        if not args.stream:
+            raise InvalidParameterError("--chunk-episodes sets the chunk size of --stream: add --stream, or drop"
+                                        " --chunk-episodes")
+    else:
+        args.chunk_episodes = DEFAULT_CHUNK_EPISODES
     if getattr(args, "stream", False):
         return _rank_streamed(args, metric, filters)
     with executor_arg(args) as executor:
@@ -157,8 +170,6 @@ def _rank_streamed(args, metric, filters) -> int:
 
     if filters or args.draws:
         raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
-    if args.chunk_episodes < 1:
-        raise InvalidParameterError(f"--chunk-episodes must be at least 1; got {args.chunk_episodes}")
     if args.backend != "local" or args.ray_address:
         raise InvalidParameterError("--stream scores on this machine, a chunk at a time: drop --backend ray, or drop --stream")
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
