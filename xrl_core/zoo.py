@@ -163,7 +163,10 @@ def _run_params(folder: Path) -> tuple[str | None, Path | None]:
     if len(subs) == 1:
         args = subs[0] / "args.yml"
         env = read_config(args).get("env") if args.is_file() else None
-        return (env if isinstance(env, str) and env else subs[0].name), subs[0]
+        if env is not None and not (isinstance(env, str) and env.strip()):
+            raise AgentLoadError(f"{args}: its env {env!r} is not an environment id; fix args.yml or pass the model"
+                                 " .zip itself")
+        return (env or subs[0].name), subs[0]
     m = re.fullmatch(r"(.+)_\d+", folder.name)
     if m is None:
         return None, None

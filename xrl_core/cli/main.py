@@ -25,7 +25,7 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse, with its errors as one ``error: ...`` line (not the usage block) and exit code 2."""
 
     def error(self, message: str):
-        self.exit(2, f"error: {self.prog}: {message}; see {self.prog} --help\n")
+        self.exit(2, f"error: {_one_line(f'{self.prog}: {message}')}; see {self.prog} --help\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
     except XRLError as exc:  # a plugin that cannot be loaded
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     try:
         args = parser.parse_args(argv)
@@ -76,12 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         # The machine, not xrl: a full disk, a file removed mid-run, no permission.
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-        print(f"error: {exc.strerror or type(exc).__name__}{where}", file=sys.stderr)
+        print(f"error: {_one_line(f'{exc.strerror or type(exc).__name__}{where}')}", file=sys.stderr)
         return 2
 
 
 def _one_line(text: str) -> str:
-    return " ".join(text.split("\n")).strip()
+    # Every line break str.splitlines knows (\r, \x1c-\x1e, \x85, \u2028, ...): a name echoed from the
+    # command line or a file may hold any of them, and the error must stay one line.
+    return " ".join(text.splitlines()).strip()
 
 
 if __name__ == "__main__":  # pragma: no cover

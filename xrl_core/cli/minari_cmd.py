@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import add_json_option, print_json, progress_bar
+from xrl_core.cli.common import (
+    add_env_module_option,
+    add_json_option,
+    print_json,
+    progress_bar,
+)
 
 
 def register(sub) -> None:
@@ -18,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--dataset-id", metavar="ID", help="Minari dataset id (default: xrl/<env id>/<file stem>-v0)")
     p.add_argument("--format", choices=list(EXPORT_FORMATS), default=EXPORT_FORMATS[0],
                    help=f"Minari storage (default: {EXPORT_FORMATS[0]})")
+    add_env_module_option(p)  # the dataset's env may be the user's own
     add_json_option(p)
     p.set_defaults(func=cmd_export)
 
@@ -27,6 +33,7 @@ def register(sub) -> None:
                    help="a Minari dataset folder, or a dataset id found in the local store (never downloaded)")
     p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write")
     p.add_argument("--env", metavar="ID", help="the env the episodes are of (default: read from the dataset)")
+    add_env_module_option(p)
     p.add_argument("--verify", action="store_true",
                    help="replay every episode that has a seed and check it reproduces the recorded one")
     add_json_option(p)
