@@ -495,3 +495,34 @@ def test_regression_an_echoed_name_with_any_line_break_stays_one_line(files, sep
     """``--env-module '/\\x1e0'`` printed three lines: the CLI joined only on \\n, not every break splitlines sees."""
     refused(["envs", "--env-module", f"/a{sep}b.py"])
     refused(["envs", "--bogus", f"x{sep}y"])
+
+
+def test_regression_envs_all_with_ids_is_refused(files):
+    """``xrl envs --all Nope-v0`` ignored the id and listed everything (exit 0)."""
+    assert "--all" in refused(["envs", "--all", "Nope-v0"])
+    assert "--all" in refused(["envs", "--all", "--json", LL])
+
+
+def test_regression_envs_all_prints_no_gymnasium_warnings():
+    """``xrl envs --all`` printed two lines of DeprecationWarning per outdated Gymnasium id (Ant-v2, ...)."""
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "envs", "--all", "--json"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0 and "Warning" not in proc.stderr, proc.stderr[:500]
+
+
+def test_regression_a_corrupt_deflate_stream_in_an_upload_is_one_line(tmp_path):
+    """A zip whose deflated data had one byte set to 0 (offset 52) raised zlib.error and left a half-unpacked folder."""
+    from xrl_core.uploads import extract_zip
+
+    good = tmp_path / "good.zip"
+    with zipfile.ZipFile(good, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr(f"run/{LL}.zip", bytes(range(256)) * 8)
+        z.writestr(f"run/{LL}/config.yml", "normalize: false\n" * 20)
+    data = bytearray(good.read_bytes())
+    data[52] = 0
+    (tmp_path / "bad.zip").write_bytes(bytes(data))
+    with pytest.raises(InvalidParameterError, match="corrupt"):
+        extract_zip(tmp_path / "bad.zip", tmp_path / "dest")
+    assert not (tmp_path / "dest").exists()

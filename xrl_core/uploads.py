@@ -104,8 +104,10 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
     letters) or repeat, more than ``max_files`` entries, more than ``max_bytes`` once inflated
     (counted on the bytes inflated, not on the sizes the archive claims).
     """
+    import lzma
     import shutil
     import zipfile
+    import zlib
     from pathlib import Path
 
     dest = Path(dest)
@@ -155,7 +157,8 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
         except InvalidParameterError:
             shutil.rmtree(dest, ignore_errors=True)
             raise
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, zlib.error,
+                lzma.LZMAError) as exc:  # a corrupt deflate/LZMA stream raises its codec's own error
             shutil.rmtree(dest, ignore_errors=True)
             raise InvalidParameterError(f"{what} could not be unpacked ({type(exc).__name__}); it is corrupt or"
                                         " truncated") from None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 from xrl_core.cli.common import (
     ENV_HELP,
@@ -98,18 +99,25 @@ def cmd_envs(args) -> int:
         UnsupportedSpaceError,
     )
 
+    if args.all and args.ids:
+        from xrl_core.errors import InvalidParameterError
+
+        raise InvalidParameterError("--all lists every id, so it takes no IDs: drop --all, or drop the IDs")
     if args.all:
         ids = known_env_ids()
     else:
         ids = list(args.ids) or list(ENVS.names()) + [i for i in DOCUMENTED_IDS if i not in ENVS]
     specs = []
-    for env_id in dict.fromkeys(ids):
-        try:
-            specs.append(get_env_spec(env_id).to_dict())
-        except (UnsupportedSpaceError, UnsupportedEnvError, MissingDependencyError) as exc:
-            if args.ids and not args.all:
-                raise  # an id the user named: its reason is the error
-            specs.append({"id": env_id, "unsupported": str(exc)})
+    with warnings.catch_warnings():
+        # Gymnasium warns once per outdated id it is asked about (Ant-v2, ...): with --all, dozens of lines.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        for env_id in dict.fromkeys(ids):
+            try:
+                specs.append(get_env_spec(env_id).to_dict())
+            except (UnsupportedSpaceError, UnsupportedEnvError, MissingDependencyError) as exc:
+                if args.ids:
+                    raise  # an id the user named: its reason is the error
+                specs.append({"id": env_id, "unsupported": str(exc)})
     if args.json:
         print_json(specs)
         return 0
