@@ -508,7 +508,7 @@ def test_regression_envs_all_prints_no_gymnasium_warnings():
     import subprocess
 
     proc = subprocess.run([sys.executable, "-m", "xrl_core.cli.main", "envs", "--all", "--json"], capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=120, check=False)
     assert proc.returncode == 0 and "Warning" not in proc.stderr, proc.stderr[:500]
 
 
