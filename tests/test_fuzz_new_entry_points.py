@@ -526,3 +526,62 @@ def test_regression_a_corrupt_deflate_stream_in_an_upload_is_one_line(tmp_path):
     with pytest.raises(InvalidParameterError, match="corrupt"):
         extract_zip(tmp_path / "bad.zip", tmp_path / "dest")
     assert not (tmp_path / "dest").exists()
+
+
+@pytest.fixture(scope="module")
+def minari_export(files):
+    pytest.importorskip("h5py")
+    pytest.importorskip("minari")
+    out = files["root"] / "minari_good"
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert main(["export-minari", str(files["dataset"]), "--out", str(out)]) == 0
+    return out
+
+
+def test_regression_a_torn_hdf5_header_is_one_line(minari_export, tmp_path):
+    """A Minari export with one byte of main_data.hdf5 flipped (offset 2484 here) raised h5py's
+    RuntimeError 'Link visitation failed' out of import-minari; every flip in the header is now refused or read."""
+    from xrl_core.errors import DatasetError
+    from xrl_core.minari_io import check_hdf5_self_contained
+
+    raw = (minari_export / "data" / "main_data.hdf5").read_bytes()
+    data = tmp_path / "data"
+    data.mkdir()
+    for off in range(2300, 2700, 4):
+        torn = bytearray(raw)
+        torn[off] ^= 0xFF
+        (data / "main_data.hdf5").write_bytes(bytes(torn))
+        with contextlib.suppress(DatasetError):
+            check_hdf5_self_contained(data)
+
+
+@FUZZ
+@given(off=st.integers(0, 8191), byte=st.integers(0, 255), cut=st.booleans())
+def test_import_minari_of_a_torn_hdf5_is_refused_or_read_whole(files, minari_export, off, byte, cut, tmp_path_factory):
+    d = tmp_path_factory.mktemp("torn_minari")
+    shutil.copytree(minari_export, d, dirs_exist_ok=True)
+    h5 = d / "data" / "main_data.hdf5"
+    raw = bytearray(h5.read_bytes())
+    raw[off] = byte
+    h5.write_bytes(bytes(raw[: len(raw) // 2]) if cut else bytes(raw))
+    out = files["out"] / "torn.parquet"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["import-minari", str(d), "--out", str(out)])
+    text = err.getvalue()
+    assert "Traceback" not in text
+    if code == 0:  # HDF5 keeps no checksums: a flipped byte in the arrays may go unseen, and is then checked
+        out.unlink()  # value by value (finite, inside the spaces) like any dataset
+        return
+    assert text.strip().splitlines()[-1].startswith("error: ") and not out.exists()
+    assert not list(out.parent.glob(".torn*.tmp*"))
+
+
+def test_regression_a_streamed_ranking_refuses_a_corrupt_value_before_scoring(files, tmp_path):
+    """``rank --stream`` on a file with a NaN observation failed only after the scoring pass had started (its
+    progress bar on stderr before the error); the file is now read through once first."""
+    from _evil import bad_datasets
+
+    bad = bad_datasets(files["dataset"], tmp_path, continuous=False)
+    for key in ("nan_observation", "inf_reward", "out_of_range_action", "negative_seed"):
+        refused(["rank", "--env", LL, "--dataset", bad[key], "--stream", "--chunk-episodes", "7"])

@@ -333,8 +333,9 @@ def check_hdf5_self_contained(data: Path) -> None:
                 f.id.links.visit(lambda name: link(name.decode(errors="replace"), f.id.links.get_info(name)))
                 if not problem:
                     f.visititems(item)
-        except OSError:
-            raise DatasetError(f"{path.name} is not a readable HDF5 file; the dataset is corrupt") from None
+        except Exception as exc:  # noqa: BLE001 - h5py raises OSError, RuntimeError, KeyError, ... on torn bytes
+            raise DatasetError(f"{path.name} is not a readable HDF5 file ({type(exc).__name__}); the dataset is"
+                               " corrupt") from None
         if problem:
             raise DatasetError(f"{path.name} holds {problem[0]}, which points into other files; xrl reads only"
                                " self-contained Minari datasets (re-export it with Minari)")

@@ -174,6 +174,7 @@ def _rank_streamed(args, metric, filters) -> int:
         raise InvalidParameterError("--stream scores on this machine, a chunk at a time: drop --backend ray, or drop --stream")
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
     stream = DatasetStream(path, args.env, args.chunk_episodes)  # refuses a foreign or broken file before the agent loads
+    stream.validate()  # and a corrupt value anywhere in it, before the scoring passes start
     agent = load_agent_arg(args)
     with progress_bar(None, f"scoring {metric.label} (streamed)", unit="episode") as update:
         scores = stream_scores(agent, stream.path, [metric], args.q_estimator, parse_assignments(args.q_param, "--q-param"),

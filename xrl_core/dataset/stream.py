@@ -98,6 +98,15 @@ class DatasetStream:
                 seen.add(t.episode_id)
             yield trajs
 
+    def validate(self) -> None:
+        """Read the whole file once, a chunk at a time, so a corrupt value is refused before any scoring starts.
+
+        :meth:`chunks` checks each chunk's values as it decodes it; without this pass a NaN in the last
+        chunk would stop a streamed ranking after the work on every chunk before it.
+        """
+        for _ in self.chunks():
+            pass
+
     def content_key(self) -> str:
         """:meth:`Dataset.content_key` of the whole file, computed chunk by chunk."""
         h = content_hasher(self.env_id)
