@@ -14,10 +14,12 @@ from xrl_core.render.plan import GridPlan
 PARALLEL_MIN_FRAMES = 400
 
 
-# Render workers pay off only with cores to spare: ffmpeg already takes one while the main process
-# renders, and shipping frames between processes costs about as much as drawing them. On the 2-core
-# reference machine one process was faster (docs/RENDERING.md).
-PARALLEL_MIN_CPUS = 4
+# Render workers need a second core. Measured on the 2-core reference machine (quiet, 2026-12-13, with
+# the preloaded forkserver of xrl_core.executors): two workers beat one process on every bundled env,
+# 4.3 s against 5.2-5.5 s for the continuous lander's 9 panels, 2.4-2.5 s against 2.7-2.9 s for 4
+# panels (benchmarks/bench_one_step.py; docs/RENDERING.md). Above that, ffmpeg and the main process
+# keep two cores busy, so the workers get the rest.
+PARALLEL_MIN_CPUS = 2
 
 
 def _panel_stream(env_id: str, paths: Sequence[RenderPath], timeline: Sequence[int], scale: float):
@@ -83,7 +85,7 @@ def default_workers(plan: GridPlan) -> int:
     cpus = os.cpu_count() or 1
     if len(plan.paths) < 2 or total < PARALLEL_MIN_FRAMES or cpus < PARALLEL_MIN_CPUS:
         return 1
-    return max(1, min(cpus - 2, len(plan.paths)))
+    return max(1, min(max(2, cpus - 2), len(plan.paths)))
 
 
 def _panel_frames(plan: GridPlan, workers: int | None) -> Iterator[list]:
