@@ -31,7 +31,9 @@ def _ray_cli() -> str:
 
 
 def _env() -> dict:
-    env = {**os.environ, **RAY_ENV}
+    # XRL_NO_CACHE: both backends compute their branches, so the comparison is of the two backends and not of
+    # whatever the session's shared disk cache already holds for this trajectory.
+    env = {**os.environ, **RAY_ENV, "XRL_NO_CACHE": "1"}
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from xrl_core import __version__
@@ -55,10 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version, or a usage error already printed as one line
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
-        if getattr(args, "env_module", None):
-            from xrl_core.envs import load_env_modules
+        from xrl_core.envs import ENV_MODULES_VAR, load_env_modules
 
-            load_env_modules(args.env_module)
+        if getattr(args, "env_module", None) or os.environ.get(ENV_MODULES_VAR, "").strip():
+            # Every command, before any work: a bad module in the variable is one line whatever the command
+            # (and whether or not an env spec it would register was derived earlier in this process).
+            load_env_modules(getattr(args, "env_module", None) or ())
         return int(args.func(args) or 0)
     except XRLError as exc:
         print(f"error: {_one_line(str(exc))}", file=sys.stderr)
@@ -68,7 +71,6 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         # The reader went away (`xrl rank ... | head`): not an error of ours, and nothing to say.
-        import os
 
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
