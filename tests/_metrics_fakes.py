@@ -110,3 +110,16 @@ def one_step_q(env_id: str, traj: Trajectory, agent, gamma: float) -> np.ndarray
             v = float(agent.values(np.asarray(o2, np.float32)[None])[0])
             q[t, k] = r + gamma * (0.0 if term else v)
     return q
+
+
+class RandomPolicy:
+    """A seeded random policy over an env's action space: real short episodes without training."""
+
+    def __init__(self, env_id, seed=0):
+        from xrl_core.envs import make_env
+
+        self.space = make_env(env_id).action_space
+        self.space.seed(seed)
+
+    def act(self, obs, deterministic=True, rng=None, noise=None):
+        return np.array([self.space.sample() for _ in range(len(obs))])

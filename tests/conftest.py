@@ -46,4 +46,25 @@ def tiny_run(tmp_path_factory):
     return make
 
 
+@pytest.fixture(scope="session")
+def tiny_assets(tiny_run, tmp_path_factory):
+    """``tiny_assets(env_id)``: an assets root laid out like ``assets/`` (``<env id>/agent.zip,
+    training.parquet, checkpoints.npz, frozen.parquet, manifest.json``) from :func:`tiny_run`."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("tiny_assets")
+
+    def make(env_id: str):
+        folder = root / env_id
+        if not folder.exists():
+            run = tiny_run(env_id)
+            folder.mkdir()
+            for name in ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json"):
+                if (run.out_dir / name).exists():
+                    shutil.copy(run.out_dir / name, folder / name)
+        return root
+
+    return make
+
+
 ENV_IDS = ENVS.names()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import io
 import json
-import shutil
 import zipfile
 from pathlib import Path
 
@@ -26,25 +25,6 @@ from xrl_core.metrics import RADICALS, report_metrics  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 APP = str(ROOT / "dashboard" / "app.py")
 TIMEOUT = 120
-
-
-@pytest.fixture(scope="session")
-def tiny_assets(tiny_run, tmp_path_factory):
-    """An assets root laid out like ``assets/``: ``<env id>/agent.zip, training.parquet, frozen.parquet``."""
-    root = tmp_path_factory.mktemp("dashboard_assets")
-
-    def make(env_id: str) -> Path:
-        folder = root / env_id
-        if not folder.exists():
-            run = tiny_run(env_id)
-            folder.mkdir()
-            for name in ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json"):
-                src = run.out_dir / name
-                if src.exists():
-                    shutil.copy(src, folder / name)
-        return root
-
-    return make
 
 
 @pytest.fixture

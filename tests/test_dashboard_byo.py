@@ -21,26 +21,6 @@ from xrl_core.dataset import Dataset, load_dataset
 HAS_ZOO = importlib.util.find_spec("xrl_core.zoo") is not None  # RL Zoo folders (the agents' branch)
 
 
-@pytest.fixture(scope="session")
-def tiny_assets(tiny_run, tmp_path_factory):
-    """An assets root laid out like ``assets/``, from tiny real runs (as in test_dashboard.py)."""
-    import shutil
-
-    root = tmp_path_factory.mktemp("byo_assets")
-
-    def make(env_id: str) -> Path:
-        folder = root / env_id
-        if not folder.exists():
-            run = tiny_run(env_id)
-            folder.mkdir()
-            for name in ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json"):
-                if (run.out_dir / name).exists():
-                    shutil.copy(run.out_dir / name, folder / name)
-        return root
-
-    return make
-
-
 @pytest.fixture
 def lander_assets(tiny_assets, monkeypatch):
     root = tiny_assets("LunarLander-v3")

@@ -14,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from _metrics_fakes import RandomPolicy
 
 from xrl_core.cli.main import main
 from xrl_core.collect import run_episodes
@@ -52,15 +53,6 @@ EXPECTED = {
     "InvertedPendulum-v5": ("continuous", 3, "truncated", "mujoco_state"),
 }
 DERIVED_IDS = [pytest.param(i, marks=needs_mujoco) if i == "InvertedPendulum-v5" else i for i in EXPECTED]
-
-
-class RandomPolicy:
-    def __init__(self, env_id, seed=0):
-        self.space = make_env(env_id).action_space
-        self.space.seed(seed)
-
-    def act(self, obs, deterministic=True, rng=None, noise=None):
-        return np.array([self.space.sample() for _ in range(len(obs))])
 
 
 def run(capsys, *argv):

@@ -2,23 +2,13 @@
 
 import numpy as np
 import pytest
+from _metrics_fakes import RandomPolicy
 
 from xrl_core.collect import run_episodes
 from xrl_core.envs import ENVS, get_env_spec, make_env
 from xrl_core.errors import ReplayMismatchError, StepOutOfRangeError
 from xrl_core.replay import ROUTES, restore_state, verify_replay
 from xrl_core.trajectory import Trajectory
-
-
-class RandomPolicy:
-    """A seeded random policy: real short episodes without training."""
-
-    def __init__(self, env_id, seed=0):
-        self.space = make_env(env_id).action_space
-        self.space.seed(seed)
-
-    def act(self, obs, deterministic=True, rng=None, noise=None):
-        return np.array([self.space.sample() for _ in range(len(obs))])
 
 
 @pytest.fixture(scope="module", params=ENVS.names())
