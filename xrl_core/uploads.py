@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+from pathlib import Path
 
 from xrl_core.errors import DatasetError, InvalidParameterError
 
@@ -162,6 +163,12 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
             shutil.rmtree(dest, ignore_errors=True)
             raise InvalidParameterError(f"{what} could not be unpacked ({type(exc).__name__}); it is corrupt or"
                                         " truncated") from None
-    tops = {parts[0] for parts, _, _ in plan}
-    only = dest / next(iter(tops)) if len(tops) == 1 else None
-    return only if only is not None and only.is_dir() else dest
+    return archive_root(dest)
+
+
+def archive_root(folder) -> Path:
+    """The folder a zip unpacked into ``folder`` (by :func:`extract_zip`) is of: its single top folder, if
+    it has one, else ``folder`` itself."""
+    folder = Path(folder)
+    inside = list(folder.iterdir())
+    return inside[0] if len(inside) == 1 and inside[0].is_dir() else folder

@@ -68,10 +68,9 @@ def _unpacked(name: str, zip_path: str, what: str) -> str:
     from pathlib import Path
 
     folder = Path(zip_path).with_suffix(".d")
-    root = uploads.extract_zip(zip_path, folder, what=f"{name!r} ({what})") if not folder.exists() else None
-    if root is None:  # unpacked on an earlier run: the same content, the same folder
-        inside = [p for p in folder.iterdir()]
-        root = inside[0] if len(inside) == 1 and inside[0].is_dir() else folder
+    # Unpacked on an earlier run when the folder exists: the same content, the same folder.
+    root = uploads.archive_root(folder) if folder.exists() else uploads.extract_zip(zip_path, folder,
+                                                                                    what=f"{name!r} ({what})")
     session.remember_upload(str(root), name)
     return str(root)
 
