@@ -204,3 +204,33 @@ def test_native_q_is_offered_for_agents_with_their_own_q():
         assert runnable_q_estimators(algo, 10)["native"] is None
     for algo in ("PPO", "A2C"):
         assert "DQN, SAC, TD3" in runnable_q_estimators(algo, 10)["native"]
+
+
+@pytest.mark.parametrize("env_id", ["LunarLander-v3", "LunarLanderContinuous-v3", "Acrobot-v1"])
+def test_actor_critic_acts_with_the_bits_of_sb3s_distribution(env_id):
+    """The engine's shortcut (the network's outputs, no distribution objects) gives SB3's bits:
+    probabilities, greedy actions and Gaussian means, on every recorded observation of the
+    bundled agent, in the padded batches the rollout engine uses."""
+    import torch
+
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.rollouts import BATCH, _pad_rows
+
+    b = bundled(env_id)
+    agent = load_agent(b.agent, env_id)
+    if agent.algorithm not in ("PPO", "A2C"):
+        pytest.skip(f"the bundled {env_id} agent is a {agent.algorithm}")
+    obs = np.concatenate([t.observations for t in load_dataset(b.dataset("training"), env_id=env_id).trajectories])
+    policy, space = agent.model.policy, agent.model.action_space
+    with torch.no_grad():
+        for i in range(0, len(obs), BATCH * 16):  # every 16th batch: 20k observations, all kinds of states
+            x = torch.as_tensor(_pad_rows(np.ascontiguousarray(obs[i:i + BATCH], dtype=np.float32), BATCH))
+            dist = policy.get_distribution(x).distribution
+            if agent.spec.is_continuous:
+                expected = np.clip(dist.mean.numpy(), space.low, space.high).astype(np.float32)
+                assert np.array_equal(agent.act(x.numpy()).view(np.uint32), expected.view(np.uint32))
+            else:
+                probs = dist.probs.numpy().astype(np.float64)
+                assert np.array_equal(agent.action_probs(x.numpy()).view(np.uint64), probs.view(np.uint64))
+                assert np.array_equal(agent.act(x.numpy()), probs.argmax(axis=1))

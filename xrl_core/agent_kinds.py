@@ -102,9 +102,9 @@ class DiscreteActorCritic(AgentKind):
     name = "discrete actor-critic"
 
     def act(self, obs_t, deterministic, rng, noise):
+        if deterministic:  # argmax of the float32 probabilities: the float64 copy would not change it
+            return self._probs(obs_t).cpu().numpy().argmax(axis=1).astype(np.int64)
         probs = self.action_probs(obs_t)
-        if deterministic:
-            return probs.argmax(axis=1).astype(np.int64)
         u = _uniforms(noise, rng, len(probs)).reshape(-1, 1)
         cum = np.cumsum(probs / probs.sum(axis=1, keepdims=True), axis=1)
         return np.minimum((u > cum).sum(axis=1), probs.shape[1] - 1).astype(np.int64)
@@ -113,7 +113,24 @@ class DiscreteActorCritic(AgentKind):
         return self.policy.predict_values(obs_t).flatten().cpu().numpy().astype(np.float64)
 
     def action_probs(self, obs_t):
-        return self.policy.get_distribution(obs_t).distribution.probs.cpu().numpy().astype(np.float64)
+        return self._probs(obs_t).cpu().numpy().astype(np.float64)
+
+    def _latent_pi(self, obs_t):
+        """The actor's latent, as SB3's ``get_distribution`` computes it."""
+        from stable_baselines3.common.policies import BaseModel
+
+        p = self.policy  # SB3 calls BaseModel's extract_features (``super()``), not the policy's override
+        return p.mlp_extractor.forward_actor(BaseModel.extract_features(p, obs_t, p.pi_features_extractor))
+
+    def _probs(self, obs_t):
+        """pi(.|o) as float32, the very operations of SB3's ``get_distribution(obs).distribution.probs``
+        (``Categorical(logits=...)`` normalizes the logits by their logsumexp, then takes the softmax),
+        without building the distribution objects: the rollout engine asks once a tick, and those
+        objects cost more than the network. ``tests/test_agent_kinds.py`` checks the bits against SB3's."""
+        import torch
+
+        logits = self.policy.action_net(self._latent_pi(obs_t))
+        return torch.softmax(logits - logits.logsumexp(dim=-1, keepdim=True), dim=-1)
 
 
 class GaussianActorCritic(DiscreteActorCritic):
@@ -126,11 +143,11 @@ class GaussianActorCritic(DiscreteActorCritic):
     name = "continuous actor-critic"
 
     def act(self, obs_t, deterministic, rng, noise):
-        dist = self.policy.get_distribution(obs_t).distribution
-        mean = dist.mean.cpu().numpy()
-        if deterministic:
-            actions = mean
+        if deterministic:  # the Gaussian's mean is the action net's output (SB3's ``proba_distribution``)
+            actions = self.policy.action_net(self._latent_pi(obs_t)).cpu().numpy()
         else:
+            dist = self.policy.get_distribution(obs_t).distribution
+            mean = dist.mean.cpu().numpy()
             actions = mean + dist.stddev.cpu().numpy() * _normals(noise, rng, mean.shape)
         space = self.model.action_space
         return np.clip(actions, space.low, space.high).astype(np.float32)
