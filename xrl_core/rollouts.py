@@ -98,9 +98,12 @@ def _noise_seed(seed: int, spec: BranchSpec) -> list[int]:
     return [int(seed), spec.step, spec.first_forced, spec.sample]
 
 
-@dataclass
+@dataclass(eq=False)
 class LiveRollout:
-    """One rollout while it plays: its env, the policy that acts in it, what it has done so far."""
+    """One rollout while it plays: its env, the policy that acts in it, what it has done so far.
+
+    ``forced`` maps the absolute steps still to come where an action index is forced; ``t`` is the
+    absolute step the rollout is at (``spec.step`` plus the steps it took)."""
 
     index: int
     spec: BranchSpec
@@ -113,10 +116,18 @@ class LiveRollout:
     rews: list = field(default_factory=list)
     obs_l: list = field(default_factory=list)
     next_action: object = None
+    t: int = field(init=False)
 
-    @property
-    def t(self) -> int:
-        return self.spec.step + len(self.acts)
+    def __post_init__(self) -> None:
+        self.t = self.spec.step + len(self.acts)
+
+    def record(self, action, reward: float, obs) -> None:
+        """One step taken: what it did, and the step it is at now."""
+        self.acts.append(action)
+        self.rews.append(reward)
+        self.obs_l.append(obs)
+        self.obs = obs
+        self.t += 1
 
 
 def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
@@ -134,10 +145,15 @@ def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
 def _choose_actions(rows: list[LiveRollout], spec_env, stochastic: bool, batch: int, pad: bool = True) -> None:
     """One batched call per acting policy for the rows that the policy plays this tick (padded to
     ``batch`` rows unless ``pad`` is False)."""
-    groups: dict[int, list[LiveRollout]] = {}
-    for b in rows:
-        groups.setdefault(id(b.policy), []).append(b)
-    for group in groups.values():
+    first = rows[0].policy
+    if all(b.policy is first for b in rows):
+        groups = [rows]
+    else:
+        by_policy: dict[int, list[LiveRollout]] = {}
+        for b in rows:
+            by_policy.setdefault(id(b.policy), []).append(b)
+        groups = list(by_policy.values())
+    for group in groups:
         for start in range(0, len(group), batch):
             chunk = group[start:start + batch]
             rows_to = batch if pad else len(chunk)
@@ -173,22 +189,20 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
     pending = list(items)[::-1]
     live: list[LiveRollout] = []
     done = 0
+    env_action = spec_env.env_action
     try:
         while pending or live:
             while pending and len(live) < batch:
                 live.append(start(pending.pop()))
-            policy_rows = [b for b in live if b.t not in b.forced]
+            policy_rows = [b for b in live if not b.forced or b.t not in b.forced]
             if policy_rows:
                 _choose_actions(policy_rows, spec_env, stochastic, batch, pad)
             still = []
             for b in live:
-                k = b.forced.get(b.t)
-                action = spec_env.env_action(k) if k is not None else b.next_action
+                k = b.forced.pop(b.t, None) if b.forced else None
+                action = b.next_action if k is None else env_action(k)
                 obs, reward, terminated, truncated, _ = b.env.step(action)
-                b.acts.append(action)
-                b.rews.append(float(reward))
-                b.obs_l.append(obs)
-                b.obs = obs
+                b.record(action, float(reward), obs)
                 if terminated or truncated:
                     b.env.close()
                     out.append((b, bool(terminated), bool(truncated)))
@@ -251,19 +265,16 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
                     f"replay of episode {traj.episode_id} of {spec_env.id} gave a different observation than recorded"
                     f" at step {bad}; the dataset was recorded with another env version or its actions were not the"
                     " ones the env took (see docs: exact replay)")
-            policy_rows = [b for b in live.values() if b.t not in b.forced]
+            policy_rows = [b for b in live.values() if not b.forced or b.t not in b.forced]
             if policy_rows:
                 _choose_actions(policy_rows, spec_env, stochastic, BATCH)
             actions = {}
             for slot, b in live.items():
-                k = b.forced.get(b.t)
-                actions[slot] = spec_env.env_action(k) if k is not None else b.next_action
+                k = b.forced.pop(b.t, None) if b.forced else None
+                actions[slot] = b.next_action if k is None else spec_env.env_action(k)
             for slot, (obs, reward, terminated, truncated) in server.step(actions).items():
                 b = live[slot]
-                b.acts.append(actions[slot])
-                b.rews.append(reward)
-                b.obs_l.append(obs)
-                b.obs = obs
+                b.record(actions[slot], reward, obs)
                 if terminated or truncated:
                     out.append((b.index, BranchRollout(b.spec, np.asarray(b.acts), np.asarray(b.rews, dtype=np.float64),
                                                        np.asarray(b.obs_l, dtype=np.float32), terminated, truncated)))
