@@ -191,15 +191,20 @@ def _route_mujoco_warnings(entry_point) -> None:
 _MUJOCO_WARNINGS_ROUTED = False
 
 
-def make_env(env_id: str, render_mode: str | None = None):
-    """A fresh Gymnasium env for a supported id (with its standard time limit)."""
+def make_env(env_id: str, render_mode: str | None = None, checked: bool = True):
+    """A fresh Gymnasium env for a supported id (with its standard time limit).
+
+    ``checked=False`` leaves out Gymnasium's passive env checker (it only warns, on the first reset
+    and step, about spaces and return types): the rollout engine restores an env per branch, from
+    an env that was checked when its episode was recorded, and the check cost 0.2 ms a branch.
+    """
     import gymnasium as gym
 
     spec = get_env_spec(env_id)
     if env_id in gym.registry:
         _route_mujoco_warnings(gym.registry[env_id].entry_point)
     try:
-        return gym.make(spec.id, render_mode=render_mode, **spec.make_kwargs)
+        return gym.make(spec.id, render_mode=render_mode, disable_env_checker=not checked, **spec.make_kwargs)
     except gym.error.DependencyNotInstalled as exc:
         raise _missing_dependency(env_id, exc) from None
 

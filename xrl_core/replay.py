@@ -116,7 +116,7 @@ class ReplayRoute:
     name: str = "replay"
 
     def restore(self, env_id: str, traj: Trajectory, t: int, render_mode: str | None = None):
-        env = make_env(env_id, render_mode=render_mode)
+        env = make_env(env_id, render_mode=render_mode, checked=False)
         obs, _ = env.reset(seed=traj.seed)
         # Discrete actions as plain ints: the env's action check is cheaper for them.
         prefix = traj.actions[:t].tolist() if traj.actions.ndim == 1 else traj.actions[:t]
@@ -203,7 +203,7 @@ class _RecordedStateRoute:
 
     def restore(self, env_id: str, traj: Trajectory, t: int, render_mode: str | None = None):
         snap = self.states(env_id, traj)[t]
-        env = make_env(env_id, render_mode=render_mode)
+        env = make_env(env_id, render_mode=render_mode, checked=False)
         env.reset(seed=traj.seed)
         obs = self.apply(env, snap)
         tl = _time_limit(env)
