@@ -8,10 +8,16 @@ selection under the v_goal metric), every step a branch point, every alternative
   a sample of branch points, its rate is steps per second of branch play);
 - raw: env steps per second with random actions on one core.
 
-Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine inline|server|both]
+Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine inline|server|both] [--floor]
 
 ``--engine both`` times the inline engine (prefix replay per branch) and the fork server (one
 walker replays the episode once and forks a copy of the env per branch) on the same branches.
+
+``--floor`` measures the env work alone of the engine's own branches: on one core, each worker's
+share of them restored (reset + prefix replay) and stepped with the actions they took, in
+lockstep order with as many live at once as the engine has, no policy and no bookkeeping. Its
+time over the workers is the least wall time any engine that restores states by replay could
+take here; without the replay, what a free exact copy of a state would allow.
 """
 
 from __future__ import annotations
@@ -80,6 +86,35 @@ def naive_rate(agent, traj, branch_steps) -> tuple[float, int]:
     return steps / (time.perf_counter() - started), steps
 
 
+def env_floor(spec, traj, res, workers: int, batch: int) -> dict:
+    """The env work alone of ``res``'s branches (module doc, ``--floor``), per worker, one core."""
+    from xrl_core.replay import restore_state
+
+    branches = sorted(res.branches, key=lambda b: (b.step, b.action_index, b.sample))
+    restore_s = step_s = 0.0
+    for w in range(workers):
+        share = branches[w::workers]  # the engine's cut: interleaved shards
+        for start in range(0, len(share), batch):
+            started = time.perf_counter()
+            live = [(restore_state(traj, b.step, spec.id)[0], b.actions[b.step:].tolist() if not spec.is_continuous
+                     else list(b.actions[b.step:])) for b in share[start:start + batch]]
+            restore_s += time.perf_counter() - started
+            started = time.perf_counter()
+            for i in range(max(len(acts) for _, acts in live)):
+                for env, acts in live:
+                    if i < len(acts):
+                        env.step(acts[i])
+            step_s += time.perf_counter() - started
+            for env, _ in live:
+                env.close()
+    steps = res.branch_env_steps
+    return {"restore_s": round(restore_s, 2), "branch_step_s": round(step_s, 2),
+            "best_wall_s": round((restore_s + step_s) / workers, 2),
+            "best_steps_per_s": round(steps / ((restore_s + step_s) / workers), 1),
+            "best_wall_without_replay_s": round(step_s / workers, 2),
+            "best_steps_per_s_without_replay": round(steps / (step_s / workers), 1)}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="LunarLander-v3")
@@ -87,6 +122,7 @@ def main() -> int:
     p.add_argument("--naive-branches", type=int, default=12, help="branch points sampled for the naive loop")
     p.add_argument("--json", action="store_true")
     p.add_argument("--engine", default="inline", choices=["inline", "server", "both"])
+    p.add_argument("--floor", action="store_true", help="also time the env work alone (module doc)")
     args = p.parse_args()
 
     b = bundled(args.env)
@@ -137,6 +173,15 @@ def main() -> int:
         "targets": {"speedup >= 10": engine_rate / naive >= 10,
                     "engine >= 0.75 * raw * cores": engine_rate >= 0.75 * raw * (os.cpu_count() or 1)},
     }
+    if args.floor:
+        from xrl_core.rollouts import BATCH
+
+        floor = env_floor(agent.spec, traj, res, workers, BATCH)
+        cap = raw * (os.cpu_count() or 1)
+        floor["best_fraction_of_raw_times_cores"] = round(floor["best_steps_per_s"] / cap, 3)
+        floor["best_fraction_without_replay"] = round(floor["best_steps_per_s_without_replay"] / cap, 3)
+        floor["engine_over_best"] = round(engine_rate / floor["best_steps_per_s"], 3)
+        out["floor"] = floor
     if args.json:
         print(json.dumps(out, indent=2))
     else:
