@@ -282,6 +282,8 @@ def test_rank_with_lookahead_and_reproduce_draws_on_ray_print_the_local_json(ray
          "--pick-from", "2", "--json"],
         ["reproduce", "--env", "Acrobot-v1", "--dataset", str(small), "--draws", "4", "--top", "2", "--json",
          "--no-write"],
+        ["rank", "--env", "Acrobot-v1", "--dataset", str(small), "--q-estimator", "lookahead", "--stream",
+         "--chunk-episodes", "4", "--pick-from", "2", "--json"],
     ]
     for argv in commands:
         outs = []
@@ -293,9 +295,15 @@ def test_rank_with_lookahead_and_reproduce_draws_on_ray_print_the_local_json(ray
         assert outs[0] == outs[1], argv[0]
 
 
-def test_streamed_ranking_refuses_the_ray_backend_in_one_line(capsys):
+def test_streamed_ranking_on_ray_checks_the_file_and_the_address_before_any_work(tmp_path, capsys):
     from xrl_core.cli.main import main
 
-    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--backend", "ray"])
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(b"PAR1 not really")
+    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--backend", "ray", "--dataset", str(bad)])
     err = capsys.readouterr().err.strip()
-    assert code == 2 and "drop --backend ray" in err and "\n" not in err
+    assert code == 2 and "\n" not in err and "bad.parquet" in err
+    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--q-estimator", "lookahead", "--backend", "ray",
+                 "--ray-address", "127.0.0.1:1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: --ray-address") and "\n" not in err

@@ -168,17 +168,20 @@ def _rank_streamed(args, metric, filters) -> int:
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.metrics.streaming import stream_scores
 
+    from xrl_core.metrics import make_q_estimator
+
     if filters or args.draws:
         raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
-    if args.backend != "local" or args.ray_address:
-        raise InvalidParameterError("--stream scores on this machine, a chunk at a time: drop --backend ray, or drop --stream")
+    estimator = make_q_estimator(args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
     stream = DatasetStream(path, args.env, args.chunk_episodes)  # refuses a foreign or broken file before the agent loads
     stream.validate()  # and a corrupt value anywhere in it, before the scoring passes start
-    agent = load_agent_arg(args)
-    with progress_bar(None, f"scoring {metric.label} (streamed)", unit="episode") as update:
-        scores = stream_scores(agent, stream.path, [metric], args.q_estimator, parse_assignments(args.q_param, "--q-param"),
-                               args.aggregate, args.chunk_episodes, progress=update)[metric.label]
+    with executor_arg(args) as executor:  # lookahead's branches run there, a chunk of episodes at a time
+        estimator.executor = executor
+        agent = load_agent_arg(args)
+        with progress_bar(None, f"scoring {metric.label} (streamed)", unit="episode") as update:
+            scores = stream_scores(agent, stream.path, [metric], estimator, aggregate=args.aggregate,
+                                   chunk_episodes=args.chunk_episodes, progress=update)[metric.label]
     out = scores.export(args.pick_from, args.top, args.chunk_episodes)
     if args.json:
         print_json(out)
