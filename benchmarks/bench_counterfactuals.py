@@ -9,9 +9,13 @@ selection under the v_goal metric), every step a branch point, every alternative
 - raw: env steps per second with random actions on one core.
 
 Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine inline|server|both] [--floor]
+       [--episode ID|longest] [--every N]
 
 ``--engine both`` times the inline engine (prefix replay per branch) and the fork server (one
 walker replays the episode once and forks a copy of the env per branch) on the same branches.
+
+``--episode`` branches another episode of the dataset (``longest``: the longest), ``--every N`` every
+N-th step instead of every step.
 
 ``--floor`` measures the env work alone of the engine's own branches: on one core, each worker's
 share of them restored (reset + prefix replay) and stepped with the actions they took, in
@@ -123,19 +127,27 @@ def main() -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--engine", default="inline", choices=["inline", "server", "both"])
     p.add_argument("--floor", action="store_true", help="also time the env work alone (module doc)")
+    p.add_argument("--episode", default=None, help="an episode id of the dataset, or 'longest' (default: the v_goal pick)")
+    p.add_argument("--every", type=int, default=1, help="branch every N-th step (default: every step)")
     args = p.parse_args()
 
     b = bundled(args.env)
     agent = load_agent(b.agent, args.env)
     ds = load_dataset(b.dataset("training"), env_id=args.env)
-    traj = pick_trajectory(agent, ds, args.metric)
+    if args.episode == "longest":
+        traj = max(ds.trajectories, key=lambda t: t.length)
+    elif args.episode is not None:
+        traj = ds.by_id(int(args.episode))
+    else:
+        traj = pick_trajectory(agent, ds, args.metric)
+    branch_steps = "all" if args.every == 1 else tuple(range(0, traj.length, args.every))
 
     raw = raw_env_rate(args.env)
     engines = ["inline", "server"] if args.engine == "both" else [args.engine]
     timed = {}
     for name in engines:
         started = time.perf_counter()
-        res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps="all"), engine=name)
+        res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps), engine=name)
         timed[name] = (res, time.perf_counter() - started)
     if len(timed) == 2:
         a, b = (timed[n][0] for n in engines)
@@ -150,6 +162,7 @@ def main() -> int:
         "episode_id": traj.episode_id,
         "trajectory_length": traj.length,
         "trajectory_return": traj.episode_return,
+        "every": args.every,
         "branches": len(res.branches),
         "branch_env_steps": res.branch_env_steps,
         "replay_env_steps": res.replay_env_steps,
