@@ -300,7 +300,8 @@ def test_streamed_ranking_on_ray_checks_the_file_and_the_address_before_any_work
 
     bad = tmp_path / "bad.parquet"
     bad.write_bytes(b"PAR1 not really")
-    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--backend", "ray", "--dataset", str(bad)])
+    code = main(["rank", "--env", "LunarLander-v3", "--stream", "--q-estimator", "lookahead", "--backend", "ray",
+                 "--dataset", str(bad)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "\n" not in err and "bad.parquet" in err
     code = main(["rank", "--env", "LunarLander-v3", "--stream", "--q-estimator", "lookahead", "--backend", "ray",

@@ -294,7 +294,8 @@ def test_an_unknown_backend_is_refused(files, backend):
 def test_ray_options_that_do_not_fit_together_are_refused(files):
     base = ["rank", "--env", LL, "--dataset-kind", "frozen"]
     assert "needs --backend ray" in refused([*base, "--ray-address", "127.0.0.1:6379"])
-    assert "--stream" in refused([*base, "--stream", "--backend", "ray"])
+    # streamed, the tabular estimator has nothing to run on a cluster (lookahead's branches do run there)
+    assert "does not branch" in refused([*base, "--stream", "--backend", "ray"])
 
 
 # -- rank --stream --chunk-episodes ------------------------------------------------------------------------

@@ -173,6 +173,10 @@ def _rank_streamed(args, metric, filters) -> int:
     if filters or args.draws:
         raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
     estimator = make_q_estimator(args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+    if args.backend != "local" and not estimator.branches:
+        raise InvalidParameterError(f"--stream --backend ray runs lookahead's branches on the cluster; the"
+                                    f" {estimator.name} estimator does not branch, so there is nothing to run there:"
+                                    " drop --backend ray, or use --q-estimator lookahead")
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
     stream = DatasetStream(path, args.env, args.chunk_episodes)  # refuses a foreign or broken file before the agent loads
     stream.validate()  # and a corrupt value anywhere in it, before the scoring passes start

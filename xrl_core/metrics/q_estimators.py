@@ -49,6 +49,8 @@ class QEstimator(ABC):
     PARAMS: ClassVar[tuple[ParamSpec, ...]]
     #: Q depends on the observation alone, so a whole dataset is estimated in one batched call.
     obs_only: ClassVar[bool] = True
+    #: The estimator plays env branches (work a backend can spread), not only the agent's networks.
+    branches: ClassVar[bool] = False
     #: Where an estimator that branches runs its branches (:mod:`xrl_core.executors`); None: locally.
     executor = None
 
@@ -327,6 +329,7 @@ class LookaheadQ(QEstimator):
 
     name = "lookahead"
     obs_only = False
+    branches = True
     PARAMS = (
         GAMMA_PARAM,
         ParamSpec("route", "choice", "auto", choices=ROUTE_CHOICES, help="how the exact state of each step is reached"),
