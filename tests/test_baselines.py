@@ -275,3 +275,98 @@ def test_average_ranks_match_scipys_rankdata_on_ties_and_random_values():
     for x in cases:
         np.testing.assert_array_equal(average_ranks(x), rankdata(x))
     assert average_ranks([10.0, 20.0, 20.0, 30.0]).tolist() == [1.0, 2.5, 2.5, 4.0]
+
+
+def test_each_draw_is_its_half_ranked_from_scratch():
+    """Known answer for the intervals: draw d holds the figures of a Scorer built afresh on exactly the
+    episodes ``default_rng(seed).choice`` drew for it (its own agent pass, Q-table, V range and median
+    |V(o_T)|), ranked by hand; chance and oracle are the half's. A draw that kept anything of the full
+    dataset (its V range for v_norm, its Q-table) ranks some half differently."""
+    ds = _lander_dataset(16)
+    # One far-off final observation (V = -2000) sets the full dataset's V range; halves without it have
+    # their own, so v_norm ranks them otherwise than the full range would.
+    obs = ds.trajectories[5].observations.copy()
+    obs[-1, 0] = -200.0
+    ds.trajectories[5] = replace(ds.trajectories[5], observations=obs)
+    agent = FakeAgent("LunarLander-v3")
+    metrics = ["classic", "v_norm", "bellman"]
+    iv = half_sample_intervals(Scorer(agent, ds), metrics, k=3, draws=5, seed=11)
+    assert iv.half == 8
+    rng = np.random.default_rng(11)
+    for d in range(5):
+        idx = np.sort(rng.choice(16, size=8, replace=False))
+        half = Dataset("LunarLander-v3", [ds.trajectories[i] for i in idx])
+        fresh = Scorer(agent, half)
+        R, L = half.returns(), half.lengths()
+        S = R >= 200
+        ids = [t.episode_id for t in half.trajectories]
+        for m in metrics:
+            imp = fresh.score_dataset(m).importance
+            top = sorted(range(8), key=lambda i: (-imp[i], ids[i]))[:3]
+            got = {f: iv.values[m][f][d] for f in B.FIGURES}
+            assert got == pytest.approx({"success_count": S[top].sum(), "mean_return": R[top].mean(),
+                                         "mean_length": L[top].mean()}), (d, m)
+        assert iv.values["chance"]["success_count"][d] == pytest.approx(3 * S.mean())
+        assert iv.values["chance"]["mean_return"][d] == pytest.approx(R.mean())
+        best = sorted(range(8), key=lambda i: (-R[i], L[i], ids[i]))[:3]
+        assert iv.values["oracle"]["mean_return"][d] == pytest.approx(R[best].mean())
+        assert iv.values["oracle"]["mean_length"][d] == pytest.approx(L[best].mean())
+
+
+# -- the paper's table on a hand-made dataset ----------------------------------------------------
+class _FirstDimQ:
+    """Q(o, k) = k * o[0] over Acrobot's 3 actions, so dQ(o) = 2 o[0] and classic's I_tau = mean_t 2 o_t[0]."""
+
+    @staticmethod
+    def make():
+        from xrl_core.metrics.q_estimators import GAMMA_PARAM, QEstimator
+
+        class FirstDimQ(QEstimator):
+            name = "first_dim_test"
+            PARAMS = (GAMMA_PARAM,)
+
+            def q_observations(self, obs, v_obs):
+                return np.asarray(obs, np.float64)[:, :1] * np.arange(3.0)[None, :]
+
+        return FirstDimQ()
+
+
+def _table_dataset() -> Dataset:
+    # o_t[0] of the steps, then o_T[0]; V = 10 o[0], so |V(o_T)| = 1, 4, 2, 3
+    # I_tau (classic) = 2 mean_t o_t[0] = 2, 6, 4, 0.5; returns -2, -3, -1, -4; lengths 2, 3, 1, 4
+    # Acrobot: success = terminated, and episode 1 was truncated
+    return Dataset("Acrobot-v1", [
+        make_traj(0, [1.0, 1.0, 0.1], [0, 1], [-1.0, -1.0], terminated=True),
+        make_traj(1, [3.0, 3.0, 3.0, 0.4], [0, 1, 2], [-1.0, -1.0, -1.0], truncated=True),
+        make_traj(2, [2.0, 0.2], [2], [-1.0], terminated=True),
+        make_traj(3, [0.25, 0.25, 0.25, 0.25, 0.3], [0, 0, 1, 2], [-1.0] * 4, terminated=True),
+    ], kind="training")
+
+
+def test_the_papers_table_row_and_its_baselines_by_hand():
+    from xrl_core.metrics.report import reproduce
+
+    result = reproduce(FakeAgent(gamma=0.5), _table_dataset(), "training", q_estimator=_FirstDimQ.make(),
+                       metrics=["classic"], k=2)
+    row = result.rows["classic"]
+    # ranking 1 (I 6), 2 (4), 0 (2), 3 (0.5); the top 2 are episodes 1 and 2
+    assert row.top_episode_ids == (1, 2)
+    assert (row.top5_mean_length, row.top5_mean_return) == (2.0, -2.0)
+    assert (row.top_k_success_count, row.top5_success_rate) == (1, 0.5)
+    # the paper's pick among the top 2: the higher return, episode 2
+    assert (row.selected_episode_id, row.selected_return, row.selected_length) == (2, -1.0, 1)
+    # Spearman: ranks of I (2, 4, 3, 1) against ranks of the return (3, 2, 4, 1): sum d^2 = 6, rho = 1 - 36/60
+    assert row.spearman == pytest.approx(0.4)
+    # against 1/|V(o_T)| = (1, 1/4, 1/2, 1/3), ranks (4, 1, 3, 2): sum d^2 = 14, rho = 1 - 84/60
+    assert row.v_final["spearman_inverse"] == pytest.approx(-0.4)
+    assert row.v_final["top_k_percentiles"] == [100.0, 50.0] and row.v_final["top_k_in_lowest"] == 0
+    assert row.warning is None
+    # chance: 2 x the success rate 3/4, the mean return and length; oracle: the 2 shortest (episodes 2 and 0)
+    base = result.baselines
+    assert base["k"] == 2 and base["oracle_by"] == "length"
+    assert base["chance"] == pytest.approx({"k": 2, "success_count": 1.5, "mean_return": -2.5, "mean_length": 2.5})
+    assert base["oracle"] == pytest.approx({"k": 2, "success_count": 2.0, "mean_return": -1.5, "mean_length": 1.5})
+    # |V(o_T)| over all episodes (1, 4, 2, 3) and over the three successes (1, 2, 3)
+    vf = result.diagnostics["v_final"]
+    assert vf["all"]["median"] == pytest.approx(2.5) and vf["successful"]["median"] == pytest.approx(2.0)
+    assert result.diagnostics["v_final_reference"]["success_median"] == pytest.approx(2.0)
