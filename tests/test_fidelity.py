@@ -138,6 +138,130 @@ def test_verdict_sentences_follow_the_intervals():
     assert "no evidence" in fid.verdict("v_goal", summary(-0.1, 0.1, 0.0))
 
 
+# -- from probes to records to summaries, on hand-made outcomes --------------------------------------
+def _episode(eid: int, length: int, ret: float, seed: int = 0):
+    from xrl_core.trajectory import Trajectory
+
+    return Trajectory(episode_id=eid, seed=seed, observations=np.zeros((length + 1, 6), np.float32),
+                      actions=np.zeros(length, np.int64), rewards=np.full(length, ret / length),
+                      terminated=True, truncated=False)
+
+
+def _probe(test, condition, traj, steps, frac=None, metric="m"):
+    forced = [(int(s), 1) for s in steps]
+    return fid.Probe(test, metric, condition, traj.episode_id, fid._branch(steps[0], forced), (0,), frac,
+                     int(steps[0]), int(steps[-1]))
+
+
+def _outcome(ret: float, length: int):
+    return fid.Outcome(np.zeros(length, np.int64), float(ret), int(length), True, False)
+
+
+def test_records_and_summaries_by_hand():
+    """Two episodes with made-up perturbed returns; every figure below is worked out by hand.
+    R_range = 100. Episode 10: L = 20, R = 50; episode 11: L = 10, R = 0."""
+    from xrl_core.envs import get_env_spec
+
+    env = get_env_spec("LunarLander-v3")
+    e10, e11 = _episode(10, 20, 50.0), _episode(11, 10, 0.0)
+    plan = [  # (probe, perturbed return)
+        (_probe("window", "metric", e10, [7, 8]), 30.0),   # |dR| / range = 0.2
+        (_probe("window", "random", e10, [2, 3]), 50.0),   # 0
+        (_probe("window", "least", e10, [0, 1]), 40.0),    # 0.1
+        (_probe("window", "metric", e11, [4]), 0.0),       # 0
+        (_probe("window", "random", e11, [6]), -50.0),     # 0.5
+        (_probe("window", "least", e11, [0]), 0.0),        # 0
+        (_probe("deletion", "metric", e10, list(range(10)), 0.5), 20.0),  # drop (R - R') / range = 0.3
+        (_probe("deletion", "random", e10, list(range(10)), 0.5), 45.0),  # 0.05
+        (_probe("deletion", "metric", e11, list(range(5)), 0.5), -10.0),  # 0.1
+        (_probe("deletion", "random", e11, list(range(5)), 0.5), 10.0),   # -0.1
+        (_probe("worse_rate", "top_steps", e10, [3]), 50.0 - 1e-7),   # within equal_tol: not worse
+        (_probe("worse_rate", "top_steps", e10, [4]), 40.0),          # worse
+        (_probe("worse_rate", "top_steps", e10, [5]), 60.0),          # better
+        (_probe("worse_rate", "random_steps", e11, [2]), -1.0),       # worse
+    ]
+    trajs = {10: e10, 11: e11}
+    records = [fid._record(p, trajs[p.episode_id], _outcome(r, 15), 100.0, "final", 1e-6, env) for p, r in plan]
+    score = lambda l, L, change: math.log(l / L) - math.log(change + fid.SCORE_EPS)  # noqa: E731
+    assert records[0]["score"] == pytest.approx(score(2, 20, 0.2)) and records[0]["window_length"] == 2
+    assert records[1]["score"] == pytest.approx(score(2, 20, 0.0))
+    assert [r["score"] for r in records[6:10]] == pytest.approx([0.3, 0.05, 0.1, -0.1])
+    assert [r["score"] for r in records[10:]] == [0.0, 1.0, 0.0, 1.0]
+    assert records[6]["forced_steps"] == list(range(10)) and records[6]["branch_step"] == 0
+
+    config = fid.FidelityConfig(fractions=(0.0, 0.5), n_boot=50)
+    m = fid.summarize(records, ["m"], config, [10, 11], 100.0)["m"]
+    w = m["window"]
+    metric = [score(2, 20, 0.2), score(1, 10, 0.0)]
+    random = [score(2, 20, 0.0), score(1, 10, 0.5)]
+    least = [score(2, 20, 0.1), score(1, 10, 0.0)]
+    assert w["score"]["metric"]["mean"] == pytest.approx(np.mean(metric))
+    assert w["score"]["random"]["mean"] == pytest.approx(np.mean(random))
+    # episode 10's critical window beats the random one, episode 11's does not; against the least-important
+    # window episode 10 wins and episode 11 ties (neither moved the return)
+    assert (w["vs_random"]["beats"], w["vs_random"]["ties"]) == (0.5, 0.0)
+    assert (w["vs_least"]["beats"], w["vs_least"]["ties"]) == (0.5, 0.5)
+    assert w["vs_random"]["difference"]["mean"] == pytest.approx(np.mean(np.subtract(random, metric)))
+    assert w["vs_least"]["difference"]["mean"] == pytest.approx(np.mean(np.subtract(least, metric)))
+    assert w["change"]["metric"]["mean"] == pytest.approx(0.1) and w["change"]["random"]["mean"] == pytest.approx(0.25)
+    assert w["change"]["least"]["mean"] == pytest.approx(0.05)
+    assert w["window_length"] == 1.5 and w["window_share"] == pytest.approx(0.1)
+    d = m["deletion"]
+    assert [iv["mean"] for iv in d["metric"]] == pytest.approx([0.0, 0.2])
+    assert [iv["mean"] for iv in d["random"]] == pytest.approx([0.0, -0.025])
+    # per episode: trapezoid of (metric - random) over [0, 0.5]: 0.25 * 0.5 / 2 and 0.2 * 0.5 / 2
+    assert d["area"]["mean"] == pytest.approx((0.0625 + 0.05) / 2)
+    wr = m["worse_rate"]
+    assert (wr["top_steps"]["mean"], wr["top_steps"]["n"], wr["top_steps"]["trajectories"]) == (pytest.approx(1 / 3), 3, 1)
+    assert wr["random_steps"]["mean"] == 1.0 and wr["random_trajectories"]["n"] == 0
+
+
+def test_worse_breaks_a_tie_in_return_by_length_where_shorter_is_better():
+    from xrl_core.envs import get_env_spec
+
+    acrobot, lander = get_env_spec("Acrobot-v1"), get_env_spec("LunarLander-v3")
+    e = _episode(3, 80, -79.0)
+    p = _probe("worse_rate", "top_steps", e, [5])
+    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", 1e-6, acrobot)["score"] == 1.0  # longer: worse
+    assert fid._record(p, e, _outcome(-79.0, 70), 100.0, "final", 1e-6, acrobot)["score"] == 0.0  # sooner: not worse
+    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", 1e-6, lander)["score"] == 0.0  # length ignored
+    assert fid._record(p, e, _outcome(-85.0, 70), 100.0, "final", 1e-6, acrobot)["score"] == 1.0  # by return first
+
+
+def test_probes_pick_the_windows_and_steps_of_the_definitions():
+    """The window test's three windows, the deletion curve's randomized steps and the worse-rate's branches,
+    on a hand-made importance (L = 20, frac 0.1: windows of ceil(2) = 2 steps)."""
+    from xrl_core.envs import get_env_spec
+
+    traj = _episode(4, 20, 10.0, seed=9)
+    imp = np.array([5, 1, 1, 1, 0, 0, 0, 9, 8, 1, 1, 0.5, 1, 1, 1, 1, 2, 3, 4, 6], float)
+    config = fid.FidelityConfig(seed=2)
+    probes = {p.condition: p for p in fid._window_probes("m", traj, imp, config, 3)}
+    acts = np.random.default_rng([2, 4, 0]).integers(0, 3, size=20)
+    # the top 2 steps (7 and 8) are one run; the least-important 2 steps are 4..5 (sum 0, the earliest)
+    assert (probes["metric"].t0, probes["metric"].t1) == (7, 8)
+    assert (probes["least"].t0, probes["least"].t1) == (4, 5)
+    for cond, p in probes.items():
+        assert p.spec.step == p.t0 and p.t1 - p.t0 == 1
+        # the same random actions fill every window: the windows differ by position only
+        assert p.spec.forced == ((p.t0, int(acts[0])), (p.t0 + 1, int(acts[1]))), cond
+    dele = fid._deletion_probes("m", traj, imp, config, 3)
+    acts = np.random.default_rng([2, 4, 2]).integers(0, 3, size=20)
+    by = {(p.condition, p.frac): p for p in dele}
+    assert sorted(by) == [(c, f) for c in ("metric", "random") for f in (0.05, 0.1, 0.2, 0.4)]
+    # 20% of 20 steps: the 4 most important, 7, 8, 19, 0
+    top4 = by[("metric", 0.2)]
+    assert [s for s, _ in top4.spec.forced] == [0, 7, 8, 19] and top4.spec.step == 0
+    assert all(k == acts[s] for p in dele for s, k in p.spec.forced)  # one random action per step, both orders
+    random4 = np.sort(np.random.default_rng([2, 4, 3]).permutation(20)[:4])
+    assert [s for s, _ in by[("random", 0.2)].spec.forced] == random4.tolist()
+    # the worse-rate: every action but the one taken (0 here), once, at each given step
+    spec = get_env_spec("LunarLander-v3")
+    worse = fid._worse_probes("m", spec, traj, [8, 7], "top_steps", ())
+    assert [(p.spec.step, p.spec.forced) for p in worse] == [
+        (7, ((7, k),)) for k in (1, 2, 3)] + [(8, ((8, k),)) for k in (1, 2, 3)]
+
+
 # -- small real runs -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lander(tiny_run):
