@@ -35,6 +35,23 @@ def test_continuous_probs_over_the_grid(tiny_run):
     assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
 
 
+def test_continuous_probs_are_the_gaussians_density_at_the_grid_points_normalized(tiny_run):
+    """Known answer (METHOD.md, continuous actions): pi(k | o) = N(g_k; mu(o), diag sigma^2) / sum_j N(g_j; ...),
+    worked out here from the policy's own mean and standard deviation with the normal density formula."""
+    import torch
+
+    run = tiny_run("LunarLanderContinuous-v3")
+    agent = load_agent(run.agent_path, "LunarLanderContinuous-v3")
+    obs = np.random.default_rng(1).normal(size=(4, 8)).astype(np.float32)
+    with torch.no_grad():
+        dist = agent.model.policy.get_distribution(torch.as_tensor(obs)).distribution
+        mu, sigma = dist.mean.numpy().astype(np.float64), dist.stddev.numpy().astype(np.float64)
+    grid = agent.spec.action_grid.astype(np.float64)  # (9, 2)
+    z = (grid[None, :, :] - mu[:, None, :]) / sigma[:, None, :]
+    density = np.prod(np.exp(-0.5 * z ** 2) / (np.sqrt(2 * np.pi) * sigma[:, None, :]), axis=2)
+    np.testing.assert_allclose(agent.action_probs(obs), density / density.sum(axis=1, keepdims=True), rtol=1e-5)
+
+
 def test_not_a_zip(tmp_path):
     f = tmp_path / "agent.zip"
     f.write_text("not a zip")
