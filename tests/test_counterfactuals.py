@@ -251,3 +251,26 @@ def test_grid_points_that_fire_the_same_engines_are_flagged():
     assert notes[id(b0)].startswith("does what the agent's own action did; acts like")
     assert spec.action_names[left_off] in notes[id(b1)] and id(b2) not in notes
     assert "fires the same engines as its own choice" in what_if_sentences(result, spec, 3)[0]
+
+
+def test_step_statistics_by_hand():
+    """Per branch step: worse/equal/better by return (with the near-tie tolerance of the result's config),
+    the spread, and regret = the original's return minus the alternatives' mean."""
+    from xrl_core.counterfactuals import CounterfactualResult, step_statistics
+
+    def branch(step, ret):
+        return Branch(step=step, action_index=1, action_name="x", action=1, sample=0, actions=np.zeros(4, int),
+                      rewards=np.array([ret, 0.0, 0.0, 0.0]), terminated=True, truncated=False, outcome="landed",
+                      success=ret >= 200)
+
+    branches = [branch(2, 150.0), branch(2, 201.0), branch(2, 250.0), branch(5, 100.0)]
+    result = CounterfactualResult(env_id="LunarLander-v3", episode_id=0, seed=0, original={"return": 200.0},
+                                  branches=branches, summary={}, verdict="", config=CounterfactualConfig().to_dict(),
+                                  branch_steps=[2, 5, 7])
+    rows = step_statistics(result)
+    assert [r["step"] for r in rows] == [2, 5]  # step 7 has no branch
+    # tolerance max(1e-6, 1% of 200) = 2: 201 is equal
+    assert {k: rows[0][k] for k in ("worse", "equal", "better")} == {"worse": 1, "equal": 1, "better": 1}
+    assert (rows[0]["min_return"], rows[0]["max_return"]) == (150.0, 250.0)
+    assert rows[0]["mean_return"] == pytest.approx(601 / 3) and rows[0]["regret"] == pytest.approx(200 - 601 / 3)
+    assert (rows[1]["worse"], rows[1]["regret"]) == (1, 100.0)
