@@ -182,7 +182,7 @@ def test_records_and_summaries_by_hand():
     ]
     trajs = {10: e10, 11: e11}
     records = [fid._record(p, trajs[p.episode_id], _outcome(r, 15), 100.0, "final", 1e-6, env) for p, r in plan]
-    score = lambda l, L, change: math.log(l / L) - math.log(change + fid.SCORE_EPS)  # noqa: E731
+    score = lambda l, L, change: math.log(l / L) - math.log(change + fid.SCORE_EPS)
     assert records[0]["score"] == pytest.approx(score(2, 20, 0.2)) and records[0]["window_length"] == 2
     assert records[1]["score"] == pytest.approx(score(2, 20, 0.0))
     assert [r["score"] for r in records[6:10]] == pytest.approx([0.3, 0.05, 0.1, -0.1])

@@ -68,7 +68,7 @@ def test_tabular_cell_never_seen(unseen, expected):
 
 def test_tabular_bins_are_equal_width_and_values_outside_the_range_fall_into_the_edge_bins():
     est = _tabular()  # bins of 1/2 over [0, 1] on every dimension
-    cell = lambda x: int(est.cell_ids(_obs(x))[0])  # noqa: E731
+    cell = lambda x: int(est.cell_ids(_obs(x))[0])
     assert cell(0.0) == cell(0.49) == cell(-7.0) == cell(0.25)
     assert cell(0.5) == cell(1.0) == cell(3.0) == cell(0.75) != cell(0.25)
     # the taken actions' Q far outside the range are the edge cells' means
