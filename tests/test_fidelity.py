@@ -480,3 +480,21 @@ def test_episodes_without_a_seed_are_skipped_and_a_dataset_of_only_those_is_refu
     seedless = [replace(t, seed=None) for t in trajs]
     with pytest.raises(DatasetError, match="no episode of this dataset has a recorded seed"):
         fid.select_episodes(Dataset("Acrobot-v1", seedless, kind="collected"), config)
+
+
+def test_a_worse_rate_trajectory_without_a_seed_is_refused_before_any_rollout_with_the_fix():
+    """The window and deletion tests skip seedless episodes; the worse-rate branches the ranking's own top k,
+    so a seedless one among them is refused up front, saying which tests still run."""
+    from dataclasses import replace
+
+    from _metrics_fakes import FakeAgent, make_traj
+
+    from xrl_core.dataset import Dataset
+    from xrl_core.errors import NotReplayableError
+
+    trajs = [make_traj(i, [0.5] * 41, [0] * 40, [1.0] * 40, truncated=True, seed=i) for i in range(4)]
+    trajs[0] = replace(trajs[0], seed=None)  # all tie in importance: episode 0 ranks first
+    ds = Dataset("Acrobot-v1", trajs, kind="collected")
+    config = fid.FidelityConfig(episodes=None, top_k=2, top_m=1, n_boot=10)
+    with pytest.raises(NotReplayableError, match=r"episode 0 is one of the trajectories the worse-rate.*--tests window,deletion"):
+        fid.run_fidelity(FakeAgent(), ds, "classic", config, workers=1)

@@ -746,6 +746,17 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                 m = min(config.top_m, traj.length)
                 probes += _worse_probes(label, env, traj, top_steps(step_imp[label][traj.episode_id], m),
                                         "random_trajectories", (config.seed, _STREAM_WORSE_TRAJECTORIES))
+        # The window and deletion tests skip episodes without a seed; the worse-rate's trajectories are the
+        # ranking's, so one of them without a seed is refused here, before any rollout, with what to do instead.
+        unseeded = sorted({p.episode_id for p in probes if p.test == "worse_rate" and not by_id[p.episode_id].replayable})
+        if unseeded:
+            from xrl_core.errors import NotReplayableError
+
+            raise NotReplayableError(
+                f"episode {unseeded[0]}{f' (and {len(unseeded) - 1} more)' if len(unseeded) > 1 else ''} is one of the"
+                f" trajectories the worse-rate branches (a metric's top {k}, or the {k} random ones) but has no recorded"
+                " reset seed, so it cannot be branched; run the other tests (--tests window,deletion skip such"
+                " episodes) or use a dataset whose episodes carry their seeds")
     for label, ds in scores.items():
         ranking[label] = ranking_baselines(ds.importance, ds.returns, ds.lengths, ds.success, ds.episode_ids,
                                            config.top_k, env.shorter_is_better)
