@@ -83,6 +83,17 @@ def test_per_step_values_by_hand(scorer):
     np.testing.assert_allclose(s1.importance, [1.75 / 3, 1.75 / 3])
 
 
+def test_bellman_through_the_scorer_uses_the_estimators_gamma_and_the_episode_end(scorer):
+    # gamma 0.5 (the agent's). Episode 0 (terminated): t0 |4.5 - (1 + 0.5 * Q(s1, a1) = 2)| = 2.5;
+    # t1 |2 - (2 + 0)| = 0 (nothing after termination). Episode 1 (truncated): t0 |4.5 - (3 + 0.5 * 2.75)| = 0.125;
+    # t1 |2.75 - (-1 + 0.5 * V(o_T) = 3.75)| = 0 (V(o_T) bootstraps the cut).
+    s0, s1 = scorer.score_trajectory(0, "bellman"), scorer.score_trajectory(1, "bellman")
+    np.testing.assert_allclose(s0.radical, [2.5, 0.0])
+    np.testing.assert_allclose(s1.radical, [0.125, 0.0], atol=1e-12)
+    assert s0.trajectory_importance == pytest.approx(1.75 * 2.5 / 2)
+    assert s1.trajectory_importance == pytest.approx(1.75 * 0.125 / 2)
+
+
 def test_ranking_by_hand(scorer):
     vg = scorer.score_dataset("v_goal")
     assert [r.episode_id for r in vg.ranking()] == [0, 1]
