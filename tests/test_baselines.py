@@ -370,3 +370,31 @@ def test_the_papers_table_row_and_its_baselines_by_hand():
     vf = result.diagnostics["v_final"]
     assert vf["all"]["median"] == pytest.approx(2.5) and vf["successful"]["median"] == pytest.approx(2.0)
     assert result.diagnostics["v_final_reference"]["success_median"] == pytest.approx(2.0)
+
+
+def test_dq_coverage_counts_the_steps_where_every_action_has_the_same_q():
+    cov = B.dq_coverage(3, 4)
+    assert cov == {"steps": 4, "dq_zero_steps": 3, "dq_zero_share": 0.75, "warning": cov["warning"]}
+    assert "75% of the 4 steps" in cov["warning"] and "other 25%" in cov["warning"]
+    assert B.dq_coverage(2, 4)["warning"] is None  # one half is not above one half
+    assert B.dq_coverage(0, 0) == {"steps": 0, "dq_zero_steps": 0, "dq_zero_share": None, "warning": None}
+
+
+def test_ranking_summary_counts_dq_zero_steps_by_hand(tmp_path):
+    """tiny_dataset's Q-table by hand (tests/test_q_estimators.py): the cell of o[0] = 0.25 saw
+    actions 0 and 2 (Q 4.5 and 2.75: dQ = 1.75), the cell of 0.75 only action 1 (dQ = 0). Its
+    four steps sit in cells L, H, L, L: one step of four has dQ = 0, in memory and streamed."""
+    from _metrics_fakes import tiny_dataset
+
+    from xrl_core.dataset import save_dataset
+    from xrl_core.metrics.report import ranking_summary
+    from xrl_core.metrics.streaming import stream_scores
+
+    ds, agent = tiny_dataset(), FakeAgent("Acrobot-v1")
+    scorer = Scorer(agent, ds)
+    scores = scorer.score_dataset("classic")
+    np.testing.assert_allclose(np.concatenate([s.delta_q for s in scores.scores]), [1.75, 0.0, 1.75, 1.75])
+    cov = ranking_summary(scorer, scores)["q_coverage"]
+    assert cov == {"steps": 4, "dq_zero_steps": 1, "dq_zero_share": 0.25, "warning": None}
+    path = save_dataset(ds, tmp_path / "d.parquet")
+    assert stream_scores(agent, path, ["classic"], chunk_episodes=1)["classic"].export()["q_coverage"] == cov

@@ -241,8 +241,13 @@ def summary_lines(summary: dict) -> list[str]:
                      f" mean Spearman(V(o_t), t) {'n/a' if rho_t is None else f'{rho_t:.2f}'})")
     else:
         lines.append("V along successful episodes: no successful episode to measure")
+    cov = summary.get("q_coverage")
+    if cov and cov["steps"]:
+        lines.append(f"dQ = 0 at {cov['dq_zero_steps']:,} of the {cov['steps']:,} steps ({cov['dq_zero_share']:.0%})")
     if summary.get("warning"):
         lines.append(f"WARNING: {summary['warning']}")
+    if cov and cov.get("warning"):
+        lines.append(f"WARNING: {cov['warning']}")
     return lines
 
 

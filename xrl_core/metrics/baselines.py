@@ -159,6 +159,27 @@ def v_final_diagnostics(v_final, importance, top_indices, low_percent: float | N
     }
 
 
+# Above this share of steps with dQ = 0, a ranking says that it rests on the other steps.
+DQ_ZERO_WARN_SHARE = 0.5
+
+
+def dq_coverage(dq_zero_steps: int, steps: int) -> dict:
+    """How many steps of the dataset the Q-estimator leaves without a gap between actions.
+
+    dQ = 0 at a step makes I(s, a) = 0 whatever the radical term, so a ranking over data where
+    most steps have it rests on the few others: with tabular Q, a cell where the data holds one
+    action (``mean_seen``), as in the data of a deterministic policy. ``warning``: a sentence when
+    the share is above one half (else ``None``)."""
+    share = dq_zero_steps / steps if steps else None
+    warning = None
+    if share is not None and share > DQ_ZERO_WARN_SHARE:
+        warning = (f"dQ is 0 at {share:.0%} of the {steps:,} steps (the Q-estimator gives every action the same"
+                   f" value there; with tabular Q, a cell where the data holds one action), so every score rests"
+                   f" on the other {1 - share:.0%}: prefer the lookahead Q-estimator, or data with exploration"
+                   " (a during-training dataset)")
+    return {"steps": int(steps), "dq_zero_steps": int(dq_zero_steps), "dq_zero_share": share, "warning": warning}
+
+
 def v_final_summary(v_final, success) -> dict:
     """The distribution of |V(o_T)| over the dataset and over its successful episodes."""
     v = np.abs(np.asarray(v_final, np.float64))

@@ -294,6 +294,11 @@ class DatasetScores:
     def success(self) -> np.ndarray:
         return np.array([s.success for s in self.scores], bool)
 
+    def dq_zero_counts(self) -> tuple[int, int]:
+        """(steps with dQ = 0, steps) over every trajectory (:func:`baselines.dq_coverage`)."""
+        return (sum(int(np.count_nonzero(s.delta_q == 0)) for s in self.scores),
+                sum(len(s.delta_q) for s in self.scores))
+
     def by_id(self, episode_id: int) -> TrajectoryScore:
         for s in self.scores:
             if s.episode_id == int(episode_id):

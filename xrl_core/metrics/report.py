@@ -215,6 +215,7 @@ def ranking_summary(scorer: Scorer, scores: DatasetScores, k: int = DEFAULT_TOP_
         "baselines": B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k),
         "v_final": B.v_final_diagnostics(v_final, scores.importance, top_idx),
         "diagnostics": v_diagnostics(scorer),
+        "q_coverage": B.dq_coverage(*scores.dq_zero_counts()),
         "intervals": None,
     }
     if intervals is not None:

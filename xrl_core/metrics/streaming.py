@@ -89,6 +89,11 @@ class StreamedScores:
     v_final: np.ndarray = field(repr=False)  # |V(o_T)| per trajectory
     record: dict = field(default_factory=dict, repr=False)
     diagnostics: dict = field(default_factory=dict, repr=False)  # xrl_core.metrics.report.v_diagnostics
+    dq_zero_steps: int = 0  # steps with dQ = 0, and all steps (baselines.dq_coverage)
+    steps: int = 0
+
+    def dq_zero_counts(self) -> tuple[int, int]:
+        return self.dq_zero_steps, self.steps
 
     def __len__(self) -> int:
         return len(self.episode_ids)
@@ -127,7 +132,8 @@ class StreamedScores:
             "q_estimator": self.record.get("q_estimator"),
             "top_k": B.top_k_figures(self.returns, self.lengths, self.success, top_idx).to_dict(),
             "baselines": B.baselines(spec, self.returns, self.lengths, self.success, self.episode_ids, pick_from),
-            "v_final": v_diag, "diagnostics": self.diagnostics or None, "intervals": None,
+            "v_final": v_diag, "diagnostics": self.diagnostics or None,
+            "q_coverage": B.dq_coverage(self.dq_zero_steps, self.steps), "intervals": None,
             "warning": v_diag["warning"],
             "streamed": {"chunk_episodes": chunk_episodes},
         }
@@ -385,6 +391,7 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
             estimator.fit(agent)
         # 4. scoring
         found = {s.label: [] for s in specs}
+        dq_zero = {s.label: [0, 0] for s in specs}  # steps with dQ = 0, steps
         read_v = values.rows()
         probs_fn = lambda o: np.asarray(agent.action_probs(o), np.float64)
         for chunk, probs in _with_agent_rows(stream.chunks(), probs_fn):
@@ -410,6 +417,8 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
                 for s in specs:
                     m, dq, radical, importance, i_tau = score_inputs(inputs, s, None, aggregate)
                     found[s.label].append(i_tau)
+                    dq_zero[s.label][0] += int(np.count_nonzero(dq == 0))
+                    dq_zero[s.label][1] += len(dq)
                     if on_score is not None:
                         on_score(TrajectoryScore(
                             episode_id=t.episode_id, metric=m, aggregate=aggregate, inputs=inputs, delta_q=dq,
@@ -437,7 +446,8 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
               "collected_at_timestep": np.array(facts["collected"], np.int64), "v_final": v_final_abs}
     return {s.label: StreamedScores(env_id=spec.id, metric=s, aggregate=aggregate,
                                     importance=np.array(found[s.label], np.float64), record=record,
-                                    diagnostics=diagnostics, **arrays)
+                                    diagnostics=diagnostics, dq_zero_steps=dq_zero[s.label][0],
+                                    steps=dq_zero[s.label][1], **arrays)
             for s in specs}
 
 
