@@ -131,3 +131,15 @@ def test_the_cli_and_the_dashboard_path_make_the_same_video_file(acrobot_files, 
     ex = explain(Scorer(agent, ds, "tabular"), "v_goal", episode_id=traj.episode_id,
                  config=CounterfactualConfig(branch_steps=(2,)), policy=resolve_policy_source(agent, ds))
     assert counterfactual_video(ex.result, traj, 2).read_bytes() == out.read_bytes()
+
+
+def test_report_warns_when_the_q_estimator_sees_one_action_at_most_steps(tmp_path, capsys):
+    """The bundled frozen Acrobot data under tabular Q: dQ = 0 at 88% of its steps; the report says
+    so beside its ranking, as `xrl rank` does."""
+    from xrl_core.assets import bundled
+
+    out = tmp_path / "r.html"
+    code, _, err = run(capsys, "report", "--env", "Acrobot-v1", "--dataset", str(bundled("Acrobot-v1").dataset("frozen")),
+                       "--out", str(out))
+    assert code == 0, err
+    assert "dQ is 0 at 88% of the 7,833 steps" in out.read_text()

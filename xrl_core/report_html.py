@@ -219,6 +219,10 @@ def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: in
     critical = ui_records.critical_steps(own, min(5, traj.length))
     report = ui_records.top_k_report(spec, rows, top_k)
     warnings = [report["v_final"]["warning"]] if (report.get("v_final") or {}).get("warning") else []
+    from xrl_core.metrics.baselines import dq_coverage
+
+    if (coverage := dq_coverage(*scores.dq_zero_counts()))["warning"]:
+        warnings.append(coverage["warning"])
     from xrl_core.render import counterfactual_subtitles
 
     return ReportContent(
