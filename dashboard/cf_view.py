@@ -195,7 +195,12 @@ def show_result(ctx: context.Context, traj, entry: CFEntry, key_prefix: str) -> 
 
     st.markdown("**Outcome of every alternative path**")
     rows = ui_records.branch_records(result)
-    order = [c for c in ui_records.BRANCH_COLUMNS if c != "sample" or len({r["sample"] for r in rows}) > 1]
+    # No constant column: the sample only with several samples, the note only where a branch has one
+    # (a grid point that acts like the agent's own action or like another's); a missing note is blank, not "None".
+    order = [c for c in ui_records.BRANCH_COLUMNS
+             if (c != "sample" or len({r["sample"] for r in rows}) > 1)
+             and (c != "note" or any(r["note"] for r in rows))]
+    rows = [{**r, "note": r["note"] or ""} for r in rows]
     st.dataframe(rows, hide_index=True, column_order=order, column_config={
         "step": st.column_config.NumberColumn("branch step"),
         "action_name": st.column_config.TextColumn("forced action"),

@@ -519,6 +519,9 @@ def test_no_raw_json_and_no_constant_sample_column(lander_assets):
     goto(at, "counterfactuals")
     at.button(key="cf_generate").click().run()
     assert "sample" not in list(ok(at).dataframe[0].proto.column_order)
+    # No branch of a discrete env acts like another: no "note" column of empty ("None") cells.
+    assert "note" not in list(at.dataframe[0].proto.column_order)
+    assert not any(v is None for v in at.dataframe[0].value.get("note", []))
     at.radio(key="dataset_source").set_value("frozen").run()
     goto(at, "ranking")
     assert "training timestep" not in list(ok(at).dataframe[0].proto.column_order)  # all "frozen policy"
