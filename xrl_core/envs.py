@@ -73,6 +73,9 @@ class EnvSpec:
     # What an env action does, as a comparable value, where distinct actions can act the same (the
     # continuous lander: a main throttle of -1 or 0 both leave the engine off). None: an action is its index.
     action_effect: Callable | None = field(default=None, repr=False, compare=False)
+    # A continuous action in words (the continuous lander: "main engine 67%, no booster"), for a recorded
+    # action that acts unlike its nearest grid point. None: its values.
+    describe_action: Callable | None = field(default=None, repr=False, compare=False)
     # True for a spec derived from Gymnasium's registry by get_env_spec (no register_env call).
     derived: bool = False
     observation_dim: int | None = None  # the length of the flat Box observation (derived specs; None: not declared)
@@ -112,6 +115,19 @@ class EnvSpec:
         if self.action_effect is None:
             return self.grid_index(a) == self.grid_index(b)
         return self.action_effect(np.asarray(a, np.float64)) == self.action_effect(np.asarray(b, np.float64))
+
+    def taken_action_name(self, action) -> str:
+        """The name of an action as it was taken. Discrete: its name. Continuous: its nearest grid point's
+        name where that point acts the same; otherwise what it did and its values (a main throttle of 0.34
+        fires the lander's engine at 67%, though the nearest grid point [+0,+0] leaves it off)."""
+        index = self.grid_index(action)
+        if not self.is_continuous or self.same_effect(action, self.env_action(index)):
+            return self.action_names[index]
+        a = np.asarray(action, np.float64).ravel()
+        values = "[" + ",".join(f"{v:+.2f}" for v in a) + "]"
+        if self.describe_action is None:
+            return f"{values} (nearest grid point {self.action_names[index]})"
+        return f"{self.describe_action(a)} {values}"
 
     def grid_index(self, action) -> int:
         """Index of the action in the env's action set, or of the grid point nearest it."""
@@ -243,6 +259,14 @@ def _continuous_lander_effect(action: np.ndarray) -> tuple:
     return main_throttle, side, round(abs(lateral), 6) if side else 0.0
 
 
+def _continuous_lander_describe(action: np.ndarray) -> str:
+    """What a continuous lander action does, in words: "main engine 67%, left booster 80%"."""
+    main_throttle, side, side_throttle = _continuous_lander_effect(action)
+    main_txt = f"main engine {main_throttle:.0%}" if main_throttle else "main engine off"
+    side_txt = "no booster" if not side else f"{'right' if side > 0 else 'left'} booster {side_throttle:.0%}"
+    return f"{main_txt}, {side_txt}"
+
+
 def _continuous_lander_names(grid: np.ndarray) -> tuple[str, ...]:
     names = []
     for main, lateral in grid:
@@ -321,6 +345,7 @@ register_env(
         outcome=_lander_outcome,
         action_grid=_LLC_GRID,
         action_effect=_continuous_lander_effect,
+        describe_action=_continuous_lander_describe,
         description="LunarLander with throttles in [-1, 1]; actions read through a 3x3 grid.",
         story=("a small spacecraft must land gently between the two flags, steering with two throttles. Coming "
                "to rest earns +100, crashing costs 100; 200 points or more is a successful landing."),

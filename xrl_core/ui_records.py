@@ -138,7 +138,7 @@ def step_records(traj: Trajectory, score: TrajectoryScore, spec: EnvSpec, critic
     cum = np.cumsum(traj.rewards)
     return [{
         "step": t,
-        "action": spec.action_names[int(inp.a_t[t])],
+        "action": spec.taken_action_name(traj.actions[t]),  # as taken: a grid point can act otherwise
         "reward": float(traj.rewards[t]),
         "return_so_far": float(cum[t]),
         "value": float(inp.v_t[t]),
@@ -210,6 +210,13 @@ def distribution_records(result) -> list[dict]:
 
 def frozen_label(collected_at_timestep: int) -> str:
     return "frozen policy" if collected_at_timestep == FROZEN_POLICY else str(collected_at_timestep)
+
+
+def fmt_score(value: float) -> str:
+    """A score (I, I_tau, R, ΔQ) for people: four significant digits, but thousands written out with
+    separators ("39,170", not "3.917e+04"), as the data grids show them."""
+    v = float(value)
+    return f"{v:,.0f}" if 1e3 <= abs(v) < 1e15 else f"{v:.4g}"
 
 
 def markdown_table(rows: Sequence[Mapping]) -> str:

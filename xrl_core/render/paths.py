@@ -120,9 +120,8 @@ def as_render_path(obj, label: str | None = None) -> RenderPath:
 
 
 def action_label(env_id: str, action) -> str:
-    """The name of an action (continuous: of the grid point nearest it), e.g. "fire left engine"."""
-    spec = get_env_spec(env_id)
-    return spec.action_names[spec.grid_index(action)]
+    """The name of a recorded action, e.g. "fire left engine" (continuous: see ``EnvSpec.taken_action_name``)."""
+    return get_env_spec(env_id).taken_action_name(action)
 
 
 def counterfactual_paths(result, traj, step: int) -> list[RenderPath]:
