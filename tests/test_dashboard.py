@@ -83,6 +83,13 @@ def test_default_page_on_the_real_bundled_assets(monkeypatch):
     monkeypatch.delenv("XRL_ASSETS", raising=False)
     at = ok(app().run())
     assert "LunarLander-v3" in text(at) and "v_goal" in text(at)
+    # Scores for people: I_tau 39170 reads "39,170" (as on Ranked trajectories), not "3.917e+04"; whole
+    # success counts for the top k and the oracle.
+    top = next(m.value for m in at.markdown if m.value.startswith("| rank | episode | I_tau |"))
+    assert "e+0" not in top and "39,170" in top, top
+    figures = next(m.value for m in at.markdown if m.value.startswith("| figure |"))
+    successes = next(line for line in figures.splitlines() if line.startswith("| successes |"))
+    assert successes.split("|")[2].strip() == "0" and successes.split("|")[4].strip() == "5", successes
 
 
 def test_missing_bundled_assets_are_an_error_with_a_hint(tmp_path, monkeypatch):
@@ -712,3 +719,31 @@ def test_counterfactual_video_with_spawned_render_workers(lander_assets, monkeyp
     at.slider(key="cf_step").set_value(2).run()
     at.button(key="cf_generate").click().run()
     assert len(ok(at).get("video")) == 1
+
+
+# -- continuous actions ------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_a_continuous_action_is_named_as_taken_not_as_its_grid_point(tiny_assets, monkeypatch):
+    """A recorded main throttle of 0.3 fires the lander's engine at 65%, though its nearest grid point
+    [+0,+0] ("main engine off") does not: the pages name what the agent did."""
+    from xrl_core.dataset import load_dataset
+    from xrl_core.envs import get_env_spec
+
+    env_id = "LunarLanderContinuous-v3"
+    root = tiny_assets(env_id)
+    monkeypatch.setenv("XRL_ASSETS", str(root))
+    spec = get_env_spec(env_id)
+    at = app().run()
+    at.selectbox(key="env").set_value(env_id).run()
+    ok(goto(at, "trajectory"))
+    traj = load_dataset(root / env_id / "training.parquet").by_id(int(at.selectbox(key="traj_episode").value))
+    unlike = [t for t in range(traj.length)
+              if not spec.same_effect(traj.actions[t], spec.env_action(spec.grid_index(traj.actions[t])))]
+    assert unlike, "a sampling policy's actions should not all act like their grid points"
+    t = unlike[0]
+    at.slider(key="traj_step").set_value(t).run()
+    shown = [m.value for m in ok(at).markdown if "The agent chose" in m.value]
+    grid_name = spec.action_names[spec.grid_index(traj.actions[t])]
+    assert shown and f"**{grid_name}**" not in shown[0], shown
+    assert f"**{spec.taken_action_name(traj.actions[t])}**" in shown[0]
+    assert "[" + ",".join(f"{v:+.2f}" for v in traj.actions[t]) + "]" in shown[0]  # the values it took

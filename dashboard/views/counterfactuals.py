@@ -55,7 +55,7 @@ with left:
         step = st.selectbox(
             "Critical state", critical, key="cf_critical",
             on_change=lambda: selection.set_chosen_step(st.session_state["cf_critical"]), help=glossary.I,
-            format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {steps.importance[t]:.4g} · "
+            format_func=lambda t: f"#{critical.index(t) + 1} · step {t} · I = {ui_records.fmt_score(steps.importance[t])} · "
                                   f"the agent chose '{step_rows[t]['action']}'",
         )
     else:

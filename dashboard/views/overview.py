@@ -65,7 +65,7 @@ links[1].page_link(pages.PAGES["counterfactuals"], label="Generate its counterfa
 links[2].page_link(pages.PAGES["compare"], label="Compare every metric", icon=":material/table_chart:")
 
 st.markdown(f"**Top {sel.top_k} by importance**", help=glossary.I_TAU)
-top = [{"rank": r["rank"], "episode": r["episode_id"], "I_tau": f"{r['importance']:.4g}",
+top = [{"rank": r["rank"], "episode": r["episode_id"], "I_tau": ui_records.fmt_score(r["importance"]),
                      "return": f"{r['return']:.1f}", "length": r["length"], "outcome": r["outcome"],
                      "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
@@ -98,10 +98,14 @@ figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
 # pandas (0.35 s) and the grid's element code (0.3 s) for three rows (docs/DASHBOARD.md, measured speed).
 headers = {"figure": "figure", "top_k": f"top {base['k']} by importance", "chance": "chance", "oracle": "oracle",
            "top_k_range": f"top {base['k']}, 5-95%", "chance_range": "chance, 5-95%", "oracle_range": "oracle, 5-95%"}
-formats = {"top_k": "{:.1f}", "chance": "{:.2f}", "oracle": "{:.1f}"}
+# Counts of successes are whole for the top k and the oracle; chance's expected count has two decimals.
+# Returns and lengths: one decimal in every column.
+formats = {"successes": {"top_k": "{:.0f}", "chance": "{:.2f}", "oracle": "{:.0f}"}}
+plain = {"top_k": "{:.1f}", "chance": "{:.1f}", "oracle": "{:.1f}"}
 with table_slot.container():
-    st.markdown(ui_records.markdown_table([{headers[k]: formats[k].format(v) if k in formats else v
-                                            for k, v in row.items()} for row in figures]))
+    st.markdown(ui_records.markdown_table([
+        {headers[k]: formats.get(row["figure"], plain)[k].format(v) if k in plain else v for k, v in row.items()}
+        for row in figures]))
     st.caption(f"Chance: {base['k']} episodes drawn at random ({base['k']} x the success rate, the dataset's mean"
                f" return and length). Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
 vf = report["v_final"]

@@ -17,7 +17,7 @@ row = next(r for r in ctx.rows if r["episode_id"] == episode)
 
 cols = st.columns(6)
 cols[0].metric("Rank", row["rank"], help="1 = the most important trajectory (highest I_tau)")
-cols[1].metric("I_tau", f"{row['importance']:.4g}", help=glossary.I_TAU)
+cols[1].metric("I_tau", ui_records.fmt_score(row["importance"]), help=glossary.I_TAU)
 cols[2].metric("Return", f"{row['return']:.1f}")
 cols[3].metric("Length", row["length"])
 cols[4].metric("Outcome", row["outcome"])
@@ -52,8 +52,8 @@ with right:
         tag = f" · critical #{r['critical_rank']}" if r["critical_rank"] else ""
         st.markdown(f"**Step {step}{tag}**  \nThe agent chose **{r['action']}**; reward {r['reward']:+.2f}, "
                     f"return so far {r['return_so_far']:.1f}.")
-        st.markdown(f"V(s) = {r['value']:.3f} · ΔQ = {r['delta_q']:.4g} · R = {r['radical']:.4g} · "
-                    f"**I = {r['importance']:.4g}**",
+        st.markdown(f"V(s) = {r['value']:.3f} · ΔQ = {ui_records.fmt_score(r['delta_q'])} · R = {ui_records.fmt_score(r['radical'])} · "
+                    f"**I = {ui_records.fmt_score(r['importance'])}**",
                     help=f"V(s): the agent's value of the state. {glossary.DELTA_Q} {glossary.R} {glossary.I}")
         st.dataframe([{"action": name, "Q(s,a)": float(steps.inputs.q_t[step, k]),
                        "pi(a|s)": float(steps.inputs.probs_t[step, k])}
