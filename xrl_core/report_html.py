@@ -125,7 +125,7 @@ def report_html(c: ReportContent) -> str:
         "<h2>2. The decisive moment</h2>",
         f"<p>At step <b>{c.step}</b> the agent chose <b>{esc(str(row.get('action', '?')))}</b>. There the gap"
         f" between its best and worst option (ΔQ) times the radical term R gave an importance of"
-        f" {float(row.get('importance', float('nan'))):.4g}; critical states (most important steps) are at"
+        f" {ui_records.fmt_score(float(row.get('importance', float('nan'))))}; critical states (most important steps) are at"
         f" {esc(', '.join(f'#{i + 1} step {t}' for i, t in enumerate(c.critical)))}.</p>",
         "<div class='charts'>" + _svg(charts.importance_timeline(c.steps, c.critical, c.step)) + "</div>",
         "<h2>3. What would have happened otherwise</h2>",
@@ -158,7 +158,7 @@ def report_html(c: ReportContent) -> str:
                      {k: (lambda v: f"{v:.2f}") for k in ("top_k", "chance", "oracle")}),
               _table(c.ranking[: c.top_k], [("rank", "rank"), ("episode_id", "episode"), ("importance", "I_tau"),
                                             ("return", "return"), ("length", "length"), ("outcome", "outcome")],
-                     {"importance": lambda v: f"{v:.4g}", "return": lambda v: f"{v:.1f}"})]
+                     {"importance": ui_records.fmt_score, "return": lambda v: f"{v:.1f}"})]
     parts.append("<h2>5. Can this metric be trusted here?</h2>")
     if c.fidelity:
         parts.append(f"<p>{esc(c.fidelity.get('verdict', ''))}</p>")
