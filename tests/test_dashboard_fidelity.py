@@ -54,10 +54,18 @@ def test_computes_on_demand_with_progress_then_serves_the_cache(assets):
     assert "Not computed yet" in _text(at) and at.button(key="fid_run")
     at.number_input(key="fid_episodes").set_value(2).run()
     at.multiselect(key="fid_metrics").set_value(["v_goal", "classic"]).run()
+    import re
+
+    # The figure before the run is a bound the run keeps (shared perturbations are played once), not an
+    # "about" the progress bar's total then contradicts.
+    planned = re.search(r"at most ([\d,]+) perturbed rollouts", _text(at))
+    assert planned, _text(at)
     at.button(key="fid_run").click().run()
     _ok(at)
     words = _text(at)
     assert "On this data, v_goal's critical windows" in words and "computed just now" in words
+    played = re.search(r"([\d,]+) perturbed rollouts", words.split("computed just now")[0].split("episodes")[-1])
+    assert played and int(played.group(1).replace(",", "")) <= int(planned.group(1).replace(",", "")), words
     table = at.dataframe[0].value
     assert list(table["metric"]) == ["v_goal", "classic"]  # the sidebar's metric first
     assert {"critical window", "random window", "least-important window", "beats random", "deletion area",

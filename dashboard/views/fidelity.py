@@ -55,9 +55,12 @@ origin = "shipped with the bundled data" if payload is not None and fidelity.is_
 if payload is None:
     per_episode = len(chosen) * (3 + 2 * (len(config.fractions) - 1))
     estimate = len(sample) * per_episode + len(chosen) * 3 * config.top_k * config.top_m * (ctx.spec.n_actions - 1)
-    st.info(f"Not computed yet for this selection: about {estimate:,} perturbed rollouts over {len(sample)} episodes"
-            f" and {len(chosen)} metrics (the bundled datasets with the default settings load instantly). The result"
-            " is cached, so this runs once.")
+    # An upper bound: metrics that pick the same windows share their rollouts, which run once (20 Acrobot
+    # episodes, 13 metrics: 4,810 planned, 1,017 distinct), so the progress bar's total is often far lower.
+    st.info(f"Not computed yet for this selection: at most {estimate:,} perturbed rollouts over {len(sample)} episodes"
+            f" and {len(chosen)} metrics; perturbations that several metrics share are played once, so usually"
+            " far fewer (the bundled datasets with the default settings load instantly). The result is cached, so"
+            " this runs once.")
     if not st.button("Run the fidelity tests", type="primary", key="fid_run", icon=":material/science:"):
         st.stop()
     bar = st.progress(0.0, text="Perturbed rollouts…")
