@@ -51,6 +51,7 @@ def main() -> None:
         }
     )
     st.session_state["_selection"] = selection.sidebar()
+    selection.keep_page_widgets()
     loading.empty()
     navigation.run()
 

@@ -140,6 +140,27 @@ def _write_selection_url() -> None:
     _write_url("step", st.session_state.get("chosen_step"))
 
 
+# Page widgets whose value the user sets and expects to find again after visiting another page. Streamlit
+# drops the state of every widget a run does not draw, so the next visit showed the defaults again (One
+# trajectory's 8 marked states back to 5, the Counterfactuals options, the branch policy, the test settings).
+# Not kept: uploads and buttons (their state cannot be written), "I trust this file" (an opt-in for one
+# upload), widgets whose options change with the data (the metrics multiselect, episode and step pickers,
+# which the shared selection keeps).
+KEPT_WIDGETS = (
+    "traj_critical_m", "ranking_top_only", "branch_policy",
+    "cf_scope", "cf_top_m", "cf_hold", "cf_stochastic", "cf_samples", "cf_seed", "cf_equal_tol", "cf_equal_rtol",
+    "fid_episodes", "fid_frac", "fid_seed", "overview_draws", "overview_seed", "compare_draws", "compare_seed",
+    "byo_episodes", "byo_seed", "byo_stochastic",
+)
+
+
+def keep_page_widgets() -> None:
+    """Write each kept widget's value back, so it outlives runs of pages that do not draw it."""
+    for key in KEPT_WIDGETS:
+        if key in st.session_state:
+            st.session_state[key] = st.session_state[key]
+
+
 def link_params(**overrides) -> dict[str, str]:
     """The selection as query parameters for a link to another page (``st.page_link(query_params=...)``),
     so the link also works opened in a new tab."""

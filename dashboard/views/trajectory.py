@@ -24,7 +24,10 @@ cols[4].metric("Outcome", row["outcome"])
 cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t={row['collected_at_timestep'] / 1000:.0f}k",
                help="the training timestep at which the episode started")
 
-m = st.slider("Critical states to mark", 1, min(20, max(1, traj.length)), min(5, traj.length), key="traj_critical_m",
+most = min(20, max(1, traj.length))
+if st.session_state.get("traj_critical_m", 1) > most:  # kept from a longer episode
+    st.session_state["traj_critical_m"] = most
+m = st.slider("Critical states to mark", 1, most, min(5, traj.length), key="traj_critical_m",
               help="The steps with the highest I(s,a). " + glossary.I)
 critical = ui_records.critical_steps(steps, m)
 records = ui_records.step_records(traj, steps, ctx.spec, critical)
