@@ -62,6 +62,7 @@ UI_WORDING: list[tuple[str, str]] = [
     (r"pass --checkpoints FILE|\(--checkpoints FILE\)", "keep the run's checkpoints.npz beside its dataset"),
     (r" ?\(--agent\)", ""),
     (r"use --env ([\w.-]+)", r"choose \1 in the sidebar"),
+    (r"pass the env it was trained on", "choose the env it was trained on"),
     (r" ?\(--algo [^)]*\)|;? ?if it is another algorithm pass --algo", ""),
     (r"loosen or drop --filter", "loosen the filter"),
     (r"`?xrl collect( --verify)?`?", "the Bring your own page"),
@@ -78,14 +79,21 @@ def ui_message(text: str) -> str:
     return text
 
 
-def hint_for(exc: BaseException) -> str:
-    for cls, hint in HINTS:
+# On Bring your own the env is chosen on the page, not in the sidebar.
+BYO_HINTS: list[tuple[type, str]] = [
+    (SpaceMismatchError, "Choose the environment the agent was trained on under 'Environment of your agent and data'"
+                         " above, then upload it again."),
+]
+
+
+def hint_for(exc: BaseException, hints: list[tuple[type, str]] = ()) -> str:
+    for cls, hint in [*hints, *HINTS]:
         if isinstance(exc, cls):
             return hint
     return "Check the selection in the sidebar and try again."
 
 
-def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
+def show_error(exc: BaseException, hint: str | None = None, where=st, hints: list[tuple[type, str]] = ()) -> None:
     """A user-caused error as ``st.error`` with a hint; never a traceback.
 
     Server paths of uploaded files are shown as the names they were uploaded under, and the text is
@@ -93,7 +101,7 @@ def show_error(exc: BaseException, hint: str | None = None, where=st) -> None:
     """
     where.error(uploads.safe_markdown(ui_message(public_message(str(exc) or type(exc).__name__))),
                 icon=":material/error:")
-    where.caption(f"Hint: {hint or hint_for(exc)}")
+    where.caption(f"Hint: {hint or hint_for(exc, hints)}")
 
 
 def public_message(text: str) -> str:
@@ -108,11 +116,12 @@ def public_message(text: str) -> str:
 
 
 @contextmanager
-def user_errors(hint: str | None = None, stop: bool = True, where=st):
-    """Show an :class:`XRLError` raised inside the block with a hint, then stop the page (or carry on)."""
+def user_errors(hint: str | None = None, stop: bool = True, where=st, hints: list[tuple[type, str]] = ()):
+    """Show an :class:`XRLError` raised inside the block with a hint (``hints`` before the app's own, by
+    error class), then stop the page (or carry on)."""
     try:
         yield
     except XRLError as exc:
-        show_error(exc, hint, where)
+        show_error(exc, hint, where, hints)
         if stop:
             st.stop()

@@ -590,6 +590,10 @@ def test_upload_an_agent_for_another_env(lander_assets, tiny_assets):
     found = errors(at.run())
     assert found and "another env" in found[0]
     assert any("Hint" in c.value for c in at.caption)
+    # The app's words: no command-line "pass ..."; the env is chosen on this page, not in the sidebar.
+    assert "pass " not in found[0] and "choose the env it was trained on" in found[0]
+    hint = next(c.value for c in at.caption if c.value.startswith("Hint"))
+    assert "Environment of your agent and data" in hint and "sidebar" not in hint
 
 
 def test_upload_a_dataset(lander_assets):
@@ -747,3 +751,27 @@ def test_a_continuous_action_is_named_as_taken_not_as_its_grid_point(tiny_assets
     assert shown and f"**{grid_name}**" not in shown[0], shown
     assert f"**{spec.taken_action_name(traj.actions[t])}**" in shown[0]
     assert "[" + ",".join(f"{v:+.2f}" for v in traj.actions[t]) + "]" in shown[0]  # the values it took
+
+
+# -- widgets keep their values across pages ------------------------------------------------------------
+def test_page_widgets_keep_their_values_after_a_visit_to_another_page(lander_assets):
+    """Streamlit forgets a widget a run does not draw; the user's settings must survive visiting the Overview."""
+    at = ok(goto(app().run(), "trajectory"))
+    at.slider(key="traj_critical_m").set_value(8).run()
+    goto(at, "ranking").toggle(key="ranking_top_only").set_value(True).run()
+    goto(at, "counterfactuals")
+    at.radio(key="cf_scope").set_value("top-M critical steps").run()
+    at.number_input(key="cf_top_m").set_value(4).run()
+    at.number_input(key="cf_hold").set_value(3).run()
+    at.checkbox(key="cf_stochastic").set_value(True).run()
+    at.radio(key="branch_policy").set_value("final").run()
+    goto(at, "fidelity").number_input(key="fid_episodes").set_value(30).run()
+    ok(goto(at, "overview"))
+    assert ok(goto(at, "trajectory")).slider(key="traj_critical_m").value == 8
+    assert ok(goto(at, "ranking")).toggle(key="ranking_top_only").value is True
+    ok(goto(at, "counterfactuals"))
+    assert at.radio(key="cf_scope").value == "top-M critical steps"
+    assert at.number_input(key="cf_top_m").value == 4
+    assert at.number_input(key="cf_hold").value == 3 and at.checkbox(key="cf_stochastic").value is True
+    assert at.radio(key="branch_policy").value == "final"
+    assert ok(goto(at, "fidelity")).number_input(key="fid_episodes").value == 30

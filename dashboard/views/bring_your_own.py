@@ -131,7 +131,7 @@ with tab_agent:
     agent = None
     if upload is not None:
         name = uploads.display_name(upload.name)
-        with messages.user_errors(stop=False):
+        with messages.user_errors(stop=False, hints=messages.BYO_HINTS):
             data = _read(upload, name, session.AGENT_UPLOAD_LIMIT_MB)
             path = _agent_path(name, data)
             sha = loaders.file_sha256(path)  # what every page keys this agent (and its trust) by
