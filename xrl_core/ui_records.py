@@ -213,10 +213,10 @@ def frozen_label(collected_at_timestep: int) -> str:
 
 
 def fmt_score(value: float) -> str:
-    """A score (I, I_tau, R, ΔQ) for people: four significant digits, but thousands written out with
-    separators ("39,170", not "3.917e+04"), as the data grids show them."""
+    """A score (I, I_tau, R, ΔQ) for people: four significant digits, as the data grids show them, with
+    thousands written out ("39,170" and "13,110", not "3.917e+04" and "1.311e+04")."""
     v = float(value)
-    return f"{v:,.0f}" if 1e3 <= abs(v) < 1e15 else f"{v:.4g}"
+    return f"{float(f'{v:.4g}'):,.0f}" if 1e3 <= abs(v) < 1e15 else f"{v:.4g}"
 
 
 def markdown_table(rows: Sequence[Mapping]) -> str:

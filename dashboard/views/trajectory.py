@@ -43,7 +43,9 @@ if clicked is not None:
 st.session_state["traj_step"] = step  # the shared step: set on this page, on Counterfactuals or by a link
 step = st.slider("Step", 0, traj.length, key="traj_step", help=f"0..{traj.length}; step {traj.length} is the final state.",
                  on_change=lambda: selection.set_chosen_step(st.session_state["traj_step"]))
-left, right = st.columns([3, 2])
+# A continuous env's grid points have long names ("main engine off, left booster [+0,-1]"): at 2/5 of the
+# page the Q and π table cut its π column off, so the frame gets half.
+left, right = st.columns([1, 1] if ctx.spec.is_continuous else [3, 2])
 with left:
     from xrl_core.render import frame_png
 
