@@ -273,6 +273,18 @@ def test_ranked_trajectories_table_is_sorted_and_filters_to_top_k(lander_assets)
     assert len(ok(at).dataframe[0].value) == 5
 
 
+def test_ranked_trajectories_say_which_episode_was_chosen_elsewhere(lander_assets):
+    """The grid cannot tick a row chosen on another page; its caption names the episode the pages show."""
+    at = ok(goto(app().run(), "trajectory"))
+    picker = at.selectbox(key="traj_episode")
+    other = next(o for o in picker.options if "paper's pick" not in o)
+    picker.select(other).run()
+    chosen = int(ok(at).selectbox(key="traj_episode").value)
+    goto(at, "ranking")
+    assert any(f"The other pages show episode {chosen} " in c.value for c in ok(at).caption), \
+        [c.value for c in at.caption]
+
+
 def test_one_trajectory_timeline_frame_and_step_slider(lander_assets):
     at = ok(goto(app().run(), "trajectory"))
     assert len(at.get("vega_lite_chart")) == 1

@@ -41,4 +41,13 @@ if selected:
     cols[0].page_link(pages.PAGES["trajectory"], label="Open it in One trajectory", icon=":material/timeline:")
     cols[1].page_link(pages.PAGES["counterfactuals"], label="Generate its counterfactuals", icon=":material/call_split:")
 else:
-    st.caption(f"The paper's pick is episode {ctx.pick['episode_id']} (rank {ctx.pick['rank']}).")
+    # A grid's row selection cannot be set from the session, so the episode chosen earlier (here, on another
+    # page or by a link) is not ticked on a return: say which one the other pages show.
+    chosen = st.session_state.get("chosen_episode")
+    row = next((r for r in ctx.rows if r["episode_id"] == chosen), None)
+    if row is not None and chosen != ctx.pick["episode_id"]:
+        st.caption(f"The other pages show episode {chosen} (rank {row['rank']}, return {row['return']:.1f}), chosen"
+                   f" earlier; select a row to change it. The paper's pick is episode {ctx.pick['episode_id']}"
+                   f" (rank {ctx.pick['rank']}).")
+    else:
+        st.caption(f"The paper's pick is episode {ctx.pick['episode_id']} (rank {ctx.pick['rank']}).")
