@@ -559,6 +559,19 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     assert "Before we start" in words and "How far to trust" in words  # who plays, and the metric's fidelity
     assert "Had it chosen" in words
     assert any("alternative path" in m.value for m in (*at.success, *at.warning))
+    assert "how close the agent felt to its final outcome (the **v_goal** metric)" in words
+
+
+def test_guided_demo_explains_the_chosen_metric_not_always_v_goal(lander_assets):
+    """"How we measure critical" described v_goal's weighting for every metric; classic weighs nothing (R = 1)."""
+    from xrl_core import sentences
+
+    assert set(RADICALS) <= set(sentences.RADICAL_STORIES)  # every built-in term has its plain words
+    at = ok(app().run())
+    at.selectbox(key="metric").set_value("classic").run()
+    words = text(ok(goto(at, "guided")))
+    assert "How we measure" in words and "how close the agent felt" not in words
+    assert "no other weighting (the **classic** metric)" in words
 
 
 # -- bring your own ----------------------------------------------------------------------------------

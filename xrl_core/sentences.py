@@ -24,6 +24,37 @@ def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
     return out
 
 
+# What each built-in radical term R(s,a) weighs the decision gap by, in plain words: the guided demo's
+# "how we measure critical" must describe the chosen metric, not always v_goal's.
+RADICAL_STORIES = {
+    "classic": "We take the step where that gap is largest, with no other weighting (the {label} metric).",
+    "naive": ("We weigh that by how far the chosen action stood out from the average of its options (the {label}"
+              " metric) and take the step where the product is largest."),
+    "bellman": ("We weigh that by how much the agent's estimate was off, by how much the next step surprised it"
+                " (the {label} metric), and take the step where the product is largest."),
+    "entropy": ("We weigh that by how sure the agent was of its choice (the {label} metric) and take the step"
+                " where the product is largest."),
+    "v_norm": ("We weigh that by how well things looked at that moment compared with the rest of the data (the"
+               " {label} metric) and take the step where the product is largest."),
+    "v_goal": ("We weigh that by how close the agent felt to its final outcome (the {label} metric) and take the"
+               " step where the product is largest."),
+    "kl": ("We weigh that by how far the agent's choices there differed from a reference spread (the {label}"
+           " metric) and take the step where the product is largest."),
+}
+
+
+def radical_story(name: str, label: str) -> str:
+    """How the metric ``name`` (shown as ``label``) weighs a step's decision gap, in plain words."""
+    from xrl_core.metrics import RADICALS
+
+    story = RADICAL_STORIES.get(name)
+    if story is not None:
+        return story.format(label=label)
+    term = RADICALS.get(name)
+    formula = f" R(s,a) = {term.formula}" if term is not None and term.formula else ""
+    return f"We weigh that by the {label} metric's term{formula} and take the step where the product is largest."
+
+
 def env_story(env_id: str) -> str:
     spec = get_env_spec(env_id)
     return spec.story or spec.description

@@ -56,9 +56,8 @@ with img:
 with text:
     st.markdown(
         "How we measure *critical*: at every step we ask the agent how good each possible action would be. "
-        "Where the best and the worst choice differ a lot, the decision matters. We weigh that by how close "
-        f"the agent felt to its final outcome (the **{ctx.choice.label}** metric) and take the step where the "
-        "product is largest."
+        "Where the best and the worst choice differ a lot, the decision matters. "
+        + sentences.radical_story(ctx.choice.metric.name, f"**{ctx.choice.label}**")
     )
 
 st.markdown(f"**4. What would have happened otherwise.** We went back to exactly that moment, made the agent take "
