@@ -81,8 +81,8 @@ def ui_message(text: str) -> str:
 
 # On Bring your own the env is chosen on the page, not in the sidebar.
 BYO_HINTS: list[tuple[type, str]] = [
-    (SpaceMismatchError, "Choose the environment the agent was trained on under 'Environment of your agent and data'"
-                         " above, then upload it again."),
+    (SpaceMismatchError, ("Choose the environment the agent was trained on under 'Environment of your agent and"
+                          " data' above, then upload it again.")),
 ]
 
 
