@@ -219,3 +219,7 @@ def test_an_env_xrl_derives_from_upload_to_counterfactual_video(lander_assets, t
     at = ok(goto(at, "counterfactuals"))
     at.button(key="cf_generate").click().run()
     assert len(ok(at).get("video")) == 1
+    # The guided demo's one line reads right with a single alternative (two actions), not "1 of 1 other choices".
+    at = ok(goto(at, "guided"))
+    line = next(i.value for i in at.info if i.value.startswith("**In one line:**"))
+    assert "the one other choice would have ended" in line and "of 1 other" not in line, line

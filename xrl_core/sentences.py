@@ -55,6 +55,17 @@ def radical_story(name: str, label: str) -> str:
     return f"We weigh that by the {label} metric's term{formula} and take the step where the product is largest."
 
 
+def headline_counts(summary: dict) -> str:
+    """``"2 of 3 other choices would have ended worse, 0 the same and 1 better"``; with one alternative
+    (CartPole's two actions), ``"the one other choice would have ended worse"``."""
+    total = int(summary["total"])
+    if total == 1:
+        verdict = next(k for k in ("worse", "equal", "better") if summary[k])
+        return "the one other choice would have ended " + {"equal": "the same"}.get(verdict, verdict)
+    return (f"{summary['worse']} of {total} other choices would have ended worse, {summary['equal']} the same"
+            f" and {summary['better']} better")
+
+
 def env_story(env_id: str) -> str:
     spec = get_env_spec(env_id)
     return spec.story or spec.description

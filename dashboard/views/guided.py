@@ -73,8 +73,7 @@ st.markdown(f"In reality it ended **{result.original['outcome']}** after {result
             f"score of {result.original['return']:.0f}.")
 (st.success if result.summary["better"] == 0 else st.warning)(result.verdict)
 s = result.summary
-headline.info(f"**In one line:** at its most decisive moment (step {critical_step}), {s['worse']} of {s['total']}"
-              f" other choices would have ended worse, {s['equal']} the same and {s['better']} better."
+headline.info(f"**In one line:** at its most decisive moment (step {critical_step}), {sentences.headline_counts(s)}."
               f" {result.played_by.get('description', '')}", icon=":material/lightbulb:")
 
 st.divider()
