@@ -298,6 +298,15 @@ def test_one_trajectory_timeline_frame_and_step_slider(lander_assets):
     assert episodes
 
 
+def test_one_trajectory_gives_the_outcome_room_to_be_read(lander_assets):
+    """Six equal columns cut Acrobot's "goal reached" to "goal re…": the outcome's column is wider."""
+    at = ok(goto(app().run(), "trajectory"))
+    cols = at.columns[:6]  # the first row: rank, I_tau, return, length, outcome, recorded
+    labels = [c.metric[0].label for c in cols]
+    weights = [c.weight for c in cols]
+    assert labels[4] == "Outcome" and weights[4] == max(weights) > min(weights), (labels, weights)
+
+
 def test_one_trajectory_unknown_episode_is_an_error(lander_assets):
     at = app()
     at.query_params["episode"] = "987654"

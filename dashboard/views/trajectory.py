@@ -15,7 +15,8 @@ traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
 row = next(r for r in ctx.rows if r["episode_id"] == episode)
 
-cols = st.columns(6)
+# The outcome gets two shares: in a sixth of the page a metric cuts "goal reached" (Acrobot) to "goal re…".
+cols = st.columns([1, 1, 1, 1, 2, 1])
 cols[0].metric("Rank", row["rank"], help="1 = the most important trajectory (highest I_tau)")
 cols[1].metric("I_tau", ui_records.fmt_score(row["importance"]), help=glossary.I_TAU)
 cols[2].metric("Return", f"{row['return']:.1f}")
