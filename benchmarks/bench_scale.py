@@ -115,7 +115,7 @@ def _overview_visit(visit, timed, agent, env_id, path, choice) -> list:
         scorer = timed(f"{visit}_fit_s", lambda: make_scorer(agent, ds, choice))
         scores = timed(f"{visit}_score_s", lambda: score_choice(scorer, choice))
         stored = timed(f"{visit}_rows_and_store_s", lambda: ranking_store.cached_ranking(
-            key, lambda: {"rows": ui_records.ranking_records(ds, scores), "record": scores.record}))
+            key, lambda: ranking_store.ranking_payload(ds, scores)))
     else:
         stored = timed(f"{visit}_stored_ranking_s", lambda: ranking_store.stored_ranking(key))
     rows = stored["rows"]

@@ -50,3 +50,9 @@ def v_final_warning(label: str, v_final: dict | None) -> None:
     """``st.warning`` when the top k all lie in the lowest 5% of |V(s_final)|."""
     if v_final and v_final.get("warning"):
         st.warning(f"**{label}**: {v_final['warning']}.", icon=":material/warning:")
+
+
+def coverage_warning(label: str, q_coverage: dict | None) -> None:
+    """``st.warning`` when dQ = 0 at more than half the steps (the ranking rests on the others)."""
+    if q_coverage and q_coverage.get("warning"):
+        st.warning(f"**{label}**: {q_coverage['warning']}.", icon=":material/warning:")

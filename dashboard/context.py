@@ -122,6 +122,7 @@ class RankingView:
     pick: dict
     record: dict
     content_key: str = ""  # the dataset's content key
+    q_coverage: dict | None = None  # baselines.dq_coverage (None in a ranking stored before it was recorded)
 
 
 def load_ranking() -> RankingView:
@@ -141,11 +142,13 @@ def load_ranking() -> RankingView:
         stored = _stored_ranking(key)
         if stored is None or not stored.get("rows"):
             ctx = load_context()
-            stored = ranking_store.cached_ranking(key, lambda: {"rows": ctx.rows, "record": ctx.scores.record})
+            stored = ranking_store.cached_ranking(key, lambda: ranking_store.ranking_payload(ctx.dataset, ctx.scores,
+                                                                                            ctx.rows))
             _stored_ranking.clear()
         rows = stored["rows"]
         pick = ui_records.pick_record(rows, sel.top_k)
-    return RankingView(sel, choice, get_env_spec(sel.env_id), facts, rows, pick, stored.get("record", {}), content)
+    return RankingView(sel, choice, get_env_spec(sel.env_id), facts, rows, pick, stored.get("record", {}), content,
+                       stored.get("q_coverage"))
 
 
 _WARMED: set = set()

@@ -809,3 +809,16 @@ def test_page_widgets_keep_their_values_after_a_visit_to_another_page(lander_ass
     assert at.number_input(key="cf_hold").value == 3 and at.checkbox(key="cf_stochastic").value is True
     assert at.radio(key="branch_policy").value == "final"
     assert ok(goto(at, "fidelity")).number_input(key="fid_episodes").value == 30
+
+
+def test_overview_warns_when_dq_is_zero_at_most_steps(monkeypatch):
+    """The bundled frozen Acrobot data under tabular Q: dQ = 0 at 88% of the steps; the Overview says
+    so, as `xrl rank` and the offline report do (read from the stored ranking, no agent loaded)."""
+    monkeypatch.delenv("XRL_ASSETS", raising=False)
+    at = app()
+    at.query_params.update({"env": "Acrobot-v1", "dataset": "frozen"})
+    warnings = [w.value for w in ok(at.run()).warning]
+    assert any("dQ is 0 at 88% of the 7,833 steps" in w for w in warnings), warnings
+    at = app()
+    at.query_params.update({"env": "Acrobot-v1", "dataset": "training"})  # 30%: no warning
+    assert not any("dQ is 0" in w.value for w in ok(at.run()).warning)

@@ -71,9 +71,13 @@ def valid_ranking(value) -> bool:
             and all(isinstance(r, dict) and all(k in r for k in _RANKING_ROW_KEYS) for r in value["rows"]))
 
 
-def ranking_payload(dataset, scores: DatasetScores) -> dict:
-    """What :func:`cached_ranking` stores: the ranking rows and how the scores were made."""
-    return json.loads(to_json_bytes({"rows": ranking_records(dataset, scores), "record": scores.record}))
+def ranking_payload(dataset, scores: DatasetScores, rows: list[dict] | None = None) -> dict:
+    """What :func:`cached_ranking` stores: the ranking rows (``rows`` if already made), how the
+    scores were made, and how much of the data the Q-estimator sees (``baselines.dq_coverage``)."""
+    from xrl_core.metrics.baselines import dq_coverage
+
+    return json.loads(to_json_bytes({"rows": ranking_records(dataset, scores) if rows is None else rows,
+                                     "record": scores.record, "q_coverage": dq_coverage(*scores.dq_zero_counts())}))
 
 
 def bundled_ranking(agent, dataset, choice: "MetricChoice | None" = None) -> tuple[str, dict]:
@@ -86,7 +90,7 @@ def bundled_ranking(agent, dataset, choice: "MetricChoice | None" = None) -> tup
 
 
 def cached_ranking(key: str, compute: Callable[[], dict]) -> dict:
-    """``compute()`` (``{"rows": ranking_records(...), "record": scores.record}``) once per key, on disk.
+    """``compute()`` (:func:`ranking_payload`) once per key, on disk.
 
     Lets a UI show a ranking it computed before without loading the agent again.
     """

@@ -79,6 +79,7 @@ st.markdown(f"**The top {sel.top_k} against chance and the oracle**")
 report = ui_records.top_k_report(ctx.spec, ctx.rows, sel.top_k)
 base = report["baselines"]
 baselines_view.v_final_warning(ctx.choice.label, report["v_final"])
+baselines_view.coverage_warning(ctx.choice.label, ctx.q_coverage)
 
 
 def _intervals(draws: int, seed: int, progress):
