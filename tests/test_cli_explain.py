@@ -53,6 +53,13 @@ def test_continuous_actions_are_lists(tiny_run, capsys):
     d = json.loads(out)
     assert code == 0 and len(d["branches"]) == 8
     assert all(isinstance(b["action"], list) and len(b["action"]) == 2 for b in d["branches"])
+    # Each branch says whether its grid action does what the agent's own action did (same engines, throttles).
+    from xrl_core.dataset import load_dataset
+    from xrl_core.envs import get_env_spec
+
+    taken = load_dataset(r.frozen_dataset).by_id(d["episode_id"]).actions[0]
+    spec = get_env_spec("LunarLanderContinuous-v3")
+    assert [b["same_as_taken"] for b in d["branches"]] == [spec.same_effect(b["action"], taken) for b in d["branches"]]
 
 
 @pytest.mark.parametrize("extra, message", [

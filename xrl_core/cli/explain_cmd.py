@@ -111,7 +111,7 @@ def _counts(d: dict) -> str:
 
 def _public(d: dict, with_actions: bool) -> dict:
     keep = ("step", "action", "action_name", "return", "length", "terminated", "truncated", "outcome", "success",
-            "importance", "sample")
+            "importance", "sample", "same_as_taken")
     out = dict(d)
     out["branches"] = [{k: b[k] for k in keep + (("actions", "rewards") if with_actions else ()) if k in b}
                        for b in d["branches"]]
