@@ -49,7 +49,7 @@ def train_run(env_id: str, seed: int) -> Path:
     out = run_dir(env_id, seed)
     cmd = [sys.executable, "-m", "xrl_core.cli.main", "train", env_id, "--preset", plan["preset"],
            "--timesteps", str(plan["timesteps"]), "--seed", str(seed), "--record-every", str(plan["record_every"]),
-           "--out", str(out)]
+           "--out", str(out), "--overwrite"]
     print("$", " ".join(cmd), flush=True)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "train.log", "w") as log:

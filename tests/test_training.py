@@ -61,3 +61,30 @@ def test_interrupted_training_keeps_what_it_had(tmp_path, monkeypatch):
     assert ds.extra["complete"] is False and len(ds) >= 1
     for traj in ds.trajectories:
         verify_replay(traj, "Acrobot-v1")
+
+
+def test_train_refuses_a_folder_that_holds_a_run_before_any_work(tmp_path, capsys):
+    # `xrl train ... --out runs/cp` twice replaced the first run's agent and datasets without a word.
+    from xrl_core.cli.main import main
+
+    (tmp_path / "agent.zip").write_bytes(b"the first run's agent")
+    (tmp_path / "manifest.json").write_text("{}")
+    code = main(["train", "CartPole-v1", "--timesteps", "64", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "already holds a training run (agent.zip, manifest.json)" in err and "--overwrite" in err
+    assert (tmp_path / "agent.zip").read_bytes() == b"the first run's agent"
+
+
+def test_overwrite_replaces_the_whole_run_and_progress_counts_whole_rollouts(tmp_path):
+    from xrl_core import training
+
+    (tmp_path / "frozen.parquet").write_bytes(b"the first run's frozen episodes")
+    seen = []
+    result = training.train("CartPole-v1", 100, 0, tmp_path, frozen_episodes=0, eval_episodes=1,
+                            hyperparams={"n_steps": 64, "n_epochs": 1}, checkpoint_every=0, overwrite=True,
+                            progress=lambda done, total: seen.append((done, total)))
+    # No frozen episodes asked for: the old run's frozen.parquet must not sit beside the new agent.
+    assert not (tmp_path / "frozen.parquet").exists() and result.frozen_dataset is None
+    # PPO ran two whole 64-step rollouts; the bar's total says so instead of the 100 asked for.
+    assert result.manifest["timesteps_done"] == 128 and seen[-1] == (128, 128)

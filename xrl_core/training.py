@@ -28,6 +28,7 @@ from xrl_core.collect import (
 )
 from xrl_core.dataset import Dataset, library_versions, save_dataset
 from xrl_core.envs import get_env_spec, make_env
+from xrl_core.errors import OutputPathError
 from xrl_core.io import atomic_write_text, check_writable, file_sha256
 
 PAPER_DEFAULTS = dict(n_steps=2048, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=10, learning_rate=3e-4,
@@ -104,6 +105,22 @@ def evaluate(agent, episodes: int = 20, seed_base: int = EVAL_SEED_BASE) -> dict
     }
 
 
+RUN_FILES = ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json")
+
+
+def check_run_dir(out: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Refuse a ``--out`` folder that already holds a training run, before any training: replacing one
+    silently would lose it (and mix its files with the new run's)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputPathError(f"--out {out} is a file; train writes a folder (agent.zip, datasets, manifest)")
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if found and not overwrite:
+        raise OutputPathError(f"--out {out} already holds a training run ({', '.join(found)}); choose a new folder,"
+                              " or pass --overwrite to replace that run")
+    return out
+
+
 def train(
     env_id: str,
     timesteps: int,
@@ -119,12 +136,15 @@ def train(
     preset: str = DEFAULT_PRESET,
     eval_every: int | None = None,
     eval_checkpoint_episodes: int | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train PPO under ``preset`` and record the episodes that begin in every ``record_every``-th rollout.
 
     Writes ``agent.zip``, ``training.parquet``, ``checkpoints.npz`` (the weights of every rollout
     a recorded episode was played in), ``frozen.parquet`` and ``manifest.json`` into ``out_dir``.
-    ``checkpoint_every`` steps the files written so far are saved (0: only at the end).
+    ``checkpoint_every`` steps the files written so far are saved (0: only at the end). A folder
+    that already holds a run is refused unless ``overwrite``, which first removes that run's files
+    (so none of them, e.g. an old ``frozen.parquet``, is left beside the new run's).
     """
     import uuid
 
@@ -138,7 +158,11 @@ def train(
 
     recipe = get_preset(preset)
     out = Path(out_dir)
+    check_run_dir(out, overwrite)
     check_writable(out / "manifest.json")
+    if overwrite:
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
     torch.set_num_threads(torch_threads)
     hp = recipe.hyperparams_for(env_id)
     hp.update(hyperparams or {})

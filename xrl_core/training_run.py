@@ -110,6 +110,12 @@ class RecordingCallback(BaseCallback):
         super().__init__()
         self.run, self.timesteps, self.n_envs = run, timesteps, n_envs
         self.checkpoint_every, self.progress = checkpoint_every, progress
+        self.total = timesteps
+
+    def _on_training_start(self) -> None:
+        # PPO runs whole rollouts, so it steps up to the next multiple of one rollout: the bar's true total.
+        rollout = int(getattr(self.model, "n_steps", 1)) * self.n_envs
+        self.total = -(-self.timesteps // rollout) * rollout
 
     def _on_rollout_start(self) -> None:
         self.run.rollout_started(self.num_timesteps)
@@ -118,7 +124,7 @@ class RecordingCallback(BaseCallback):
         run, now = self.run, self.num_timesteps
         run.sink.timestep = now
         if self.progress:
-            self.progress(now, self.timesteps)
+            self.progress(now, self.total)
         if run.eval_every and run.eval_episodes and now % run.eval_every < self.n_envs:
             run.record_checkpoint_episodes()
         if self.checkpoint_every and now % self.checkpoint_every < self.n_envs:

@@ -75,20 +75,17 @@ def register(sub) -> None:
                    help="episodes of the final agent for frozen.parquet (0: none)")
     p.add_argument("--eval-episodes", type=int, default=20, metavar="N",
                    help="deterministic episodes on unseen seeds for the final evaluation (default 20)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the training run already in --out (by default such a folder is refused)")
     p.set_defaults(func=cmd_train)
 
 
-def _check_out_dir(out: str) -> None:
-    """``--out DIR`` of train: a folder (or one that can be made), checked before training starts."""
-    from pathlib import Path
-
-    from xrl_core.errors import OutputPathError
+def _check_out_dir(out: str, overwrite: bool = False) -> None:
+    """``--out DIR`` of train: a new folder (or one that can be made), checked before training starts."""
     from xrl_core.io import check_writable
+    from xrl_core.training import check_run_dir
 
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise OutputPathError(f"--out {out} is a file; train writes a folder (agent.zip, datasets, manifest)")
-    check_writable(path / "manifest.json")
+    check_writable(check_run_dir(out, overwrite) / "manifest.json")
 
 
 def cmd_envs(args) -> int:
@@ -224,12 +221,12 @@ def cmd_train(args) -> int:
             raise InvalidParameterError(f"{flag} must be at least {least}, got {value}")
         check_range(flag, value, least, most,
                     why="stable-baselines3 seeds numpy's global generator, which takes 32-bit seeds" if flag == "--seed" else "")
-    _check_out_dir(args.out)
+    _check_out_dir(args.out, args.overwrite)
     with progress_bar(args.timesteps, f"training PPO on {args.env_id}", unit="step") as update:
         result = train(
             args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,
             frozen_episodes=args.frozen_episodes, eval_episodes=args.eval_episodes, progress=update,
-            preset=args.preset,
+            preset=args.preset, overwrite=args.overwrite,
         )
     m = result.manifest
     ev = m.get("final_evaluation") or {}
