@@ -143,3 +143,37 @@ def test_report_warns_when_the_q_estimator_sees_one_action_at_most_steps(tmp_pat
                        "--out", str(out))
     assert code == 0, err
     assert "dQ is 0 at 88% of the 7,833 steps" in out.read_text()
+
+
+def test_report_ranks_with_the_options_given_and_its_commands_carry_them(acrobot_files, tmp_path, capsys):
+    # `--aggregate` was accepted and ignored (the report ranked by the mean), and the "Reproduce it" commands
+    # dropped --q-estimator/--q-param/--aggregate/--top, so they printed another ranking than the report's.
+    import html
+    import shlex
+
+    options = ["--aggregate", "max", "--q-param", "bins=4"]
+    out = tmp_path / "r.html"
+    code, _, err = run(capsys, "report", *acrobot_files, *options, "--top", "3", "--out", str(out))
+    assert code == 0, err
+    text = html.unescape(out.read_text())
+    episode = int(re.search(r"episode (\d+), step (\d+)", text).group(1))
+    code, js, _ = run(capsys, "rank", *acrobot_files, *options, "--pick-from", "3", "--json")
+    assert json.loads(js)["selected"]["episode_id"] == episode
+    assert "ranked by their max importance" in text
+    # The report's own rank command gives that pick again.
+    line = re.findall(r"xrl rank [^<\n]*", text)[0]
+    argv = shlex.split(line)[1:]
+    assert "--aggregate" in argv and "bins=4" in argv and argv[argv.index("--pick-from") + 1] == "3"
+    code, js, err = run(capsys, *argv, "--json")
+    assert code == 0 and json.loads(js)["selected"]["episode_id"] == episode, err
+
+
+def test_reproduce_commands_keep_where_the_agent_and_data_came_from():
+    from xrl_core.report_html import reproduce_commands
+
+    cmds = reproduce_commands("my/Env-v0", "v_goal", 3, 7, "episode", "a.zip", None, "r.html",
+                              source_options=["--env-module", "my_pkg", "--dataset-kind", "frozen"],
+                              checkpoints="ck.npz")
+    assert all("--env-module my_pkg --dataset-kind frozen" in c for c in cmds)
+    assert all("--policy episode --checkpoints ck.npz" in c for c in cmds[1:])
+    assert "--top 5" in cmds[0] and "--pick-from" not in cmds[0]

@@ -49,6 +49,7 @@ class ReportContent:
     agent_sha256: str | None = None
     warnings: list[str] = field(default_factory=list)
     subtitles: str | None = None  # WebVTT of the video (render.counterfactual_subtitles)
+    aggregate: str = "mean"  # how the step importances add up to I_tau (the ranking's order)
 
 
 def _svg(chart) -> str:
@@ -118,7 +119,7 @@ def report_html(c: ReportContent) -> str:
         *(f"<p class='warning'>{esc(w)}</p>" for w in c.warnings),
         "<h2>1. The task and the episode</h2>",
         f"<p>In <i>{esc(c.env_id)}</i>, {esc(sentences.env_story(c.env_id))}</p>",
-        f"<p>Of {c.n_episodes} recorded episodes, ranked by their mean importance under <b>{esc(c.metric)}</b>,"
+        f"<p>Of {c.n_episodes} recorded episodes, ranked by their {esc(c.aggregate)} importance under <b>{esc(c.metric)}</b>,"
         f" episode {c.episode_id} is ranked #{next((x['rank'] for x in c.ranking if x['episode_id'] == c.episode_id), '?')}."
         f" It ended <b>{esc(str(orig['outcome']))}</b> after {orig['length']} steps with a return of"
         f" {float(orig['return']):.1f}.</p>",
@@ -192,16 +193,25 @@ def check_report_path(out: str | os.PathLike) -> Path:
 
 
 def reproduce_commands(env_id: str, metric: str, episode_id: int, step: int, policy: str | None,
-                       agent: str | None = None, dataset: str | None = None, out: str = "report.html") -> list[str]:
-    base = ["--env", env_id] + (["--agent", agent] if agent else []) + (["--dataset", dataset] if dataset else [])
-    pol = ["--policy", policy] if policy else []
+                       agent: str | None = None, dataset: str | None = None, out: str = "report.html",
+                       source_options: Sequence[str] = (), scoring_options: Sequence[str] = (),
+                       checkpoints: str | None = None, top_k: int = 5) -> list[str]:
+    """The commands that give the report's numbers again. ``source_options`` (e.g. ``--env-module M``,
+    ``--algo DQN``, ``--trust-agent``, ``--dataset-kind frozen``) go to every command, ``scoring_options``
+    (``--q-estimator``, ``--q-param``, ``--aggregate``) to those that score: without them the commands
+    would rank with the defaults and give other numbers than the report's."""
+    base = (["--env", env_id] + (["--agent", agent] if agent else []) + (["--dataset", dataset] if dataset else [])
+            + list(source_options))
+    pol = (["--policy", policy] if policy else []) + (["--checkpoints", checkpoints] if checkpoints else [])
+    scoring = ["--metric", metric, *scoring_options]
+    pick = ["--top", str(top_k)] if top_k != 5 else []
     q = shlex.join
-    return [q(["xrl", "rank", *base, "--metric", metric, "--top", "5"]),
-            q(["xrl", "explain", *base, "--metric", metric, "--trajectory", str(episode_id), "--branch-steps",
-               str(step), *pol, "--json"]),
+    return [q(["xrl", "rank", *base, *scoring, "--top", str(max(5, top_k)), *(["--pick-from", str(top_k)] if pick else [])]),
+            q(["xrl", "explain", *base, *scoring, "--trajectory", str(episode_id), "--branch-steps", str(step), *pick,
+               *pol, "--json"]),
             q(["xrl", "render", *base, "--trajectory", str(episode_id), "--step", str(step), *pol, "--out",
                "branches.mp4"]),
-            q(["xrl", "report", *base, "--metric", metric, "--trajectory", str(episode_id), "--step", str(step), *pol,
+            q(["xrl", "report", *base, *scoring, *pick, "--trajectory", str(episode_id), "--step", str(step), *pol,
                "--out", out])]
 
 
@@ -231,14 +241,16 @@ def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: in
         episode_id=int(episode_id), step=int(step), steps=ui_records.step_records(traj, own, spec, critical),
         critical=critical, result=result, video_path=None if video_path is None else Path(video_path),
         commands=list(commands), fidelity=fidelity, agent_sha256=agent_sha256, warnings=warnings,
-        subtitles=counterfactual_subtitles(result, traj, step, own.importance))
+        subtitles=counterfactual_subtitles(result, traj, step, own.importance), aggregate=scores.aggregate)
 
 
 def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, step: int | None = None,
                  policy=None, top_k: int = 5, dataset_label: str = "", commands: Sequence[str] = (),
-                 fidelity: dict | None = None, progress: ProgressFn | None = None) -> ReportContent:
-    """Score, pick (the paper's rule unless ``episode_id``), branch at ``step`` (default: the most
-    critical step) and render the video; ``policy`` is a :class:`xrl_core.policies.PolicySource`."""
+                 fidelity: dict | None = None, progress: ProgressFn | None = None,
+                 aggregate: str = "mean") -> ReportContent:
+    """Score (trajectory importance by ``aggregate``), pick (the paper's rule unless ``episode_id``),
+    branch at ``step`` (default: the most critical step) and render the video; ``policy`` is a
+    :class:`xrl_core.policies.PolicySource`."""
     from xrl_core import ui_records
     from xrl_core.counterfactuals import CounterfactualConfig
     from xrl_core.metrics import MetricSpec
@@ -248,13 +260,13 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
 
     spec_metric = MetricSpec.parse(metric)
     dataset = scorer.dataset
-    scores = scorer.score_dataset(spec_metric)
+    scores = scorer.score_dataset(spec_metric, aggregate=aggregate)
     rows = ui_records.ranking_records(dataset, scores)
     eid = int(episode_id) if episode_id is not None else int(ui_records.pick_record(rows, top_k)["episode_id"])
     traj = dataset.by_id(eid)
     step = ui_records.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
     ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
-                          top_k=top_k, scores=scores, policy=policy, progress=progress)
+                          top_k=top_k, scores=scores, policy=policy, progress=progress, aggregate=aggregate)
     video = counterfactual_video(ex.result, traj, step)
     return report_content(dataset, scores, rows, top_k, eid, step, ex.result, video, scorer.agent.sha256,
                           dataset_label, commands, fidelity)

@@ -75,9 +75,16 @@ def cmd_report(args) -> int:
     with progress_bar(0, "branching", unit="branch") as update:
         content = build_report(scorer, metric, args.trajectory, args.step, policy=policy, top_k=args.top,
                                dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", fidelity=trust,
-                               progress=update)
+                               progress=update, aggregate=args.aggregate)
+    source = [*(a for m in args.env_module or () for a in ("--env-module", m)),
+              *(["--algo", args.algo] if args.algo else []), *(["--trust-agent"] if args.trust_agent else []),
+              *(["--dataset-kind", args.dataset_kind] if args.dataset is None and args.dataset_kind != "training" else [])]
+    scoring = [*(["--q-estimator", args.q_estimator] if args.q_estimator != "tabular" else []),
+               *(a for item in args.q_param or () for a in ("--q-param", item)),
+               *(["--aggregate", args.aggregate] if args.aggregate != "mean" else [])]
     content.commands = reproduce_commands(args.env, metric.label, content.episode_id, content.step, args.policy,
-                                          args.agent, args.dataset, args.out)
+                                          args.agent, args.dataset, args.out, source_options=source,
+                                          scoring_options=scoring, checkpoints=args.checkpoints, top_k=args.top)
     out = write_report(content, args.out)
     print(f"wrote {out}: episode {content.episode_id}, step {content.step}; {content.result.verdict}", file=sys.stderr)
     return 0
