@@ -245,3 +245,22 @@ def test_long_episodes_across_many_rollouts_keep_every_checkpoint_they_name(tmp_
     assert {i for t in ds.trajectories for i in t.checkpoint_ids} <= set(store.ids)
     assert all(t.checkpoint_ids[0] % 3 == 0 for t in ds.trajectories)  # episodes begin in recorded rollouts
     assert len(store.ids) < r.manifest["rollouts"]  # unneeded rollouts are not written
+
+
+def test_data_recorded_by_another_agent_is_not_said_to_be_played_by_the_loaded_one(tiny_run, zoo_run):
+    # A dataset collected by agent B, explained with --agent A: the verdict said "played by the final agent,
+    # which also played this episode", and --policy episode blamed missing training checkpoints.
+    from xrl_core.collect import collect
+
+    loaded = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")
+    recorder = load_agent(zoo_run.agent_path, "Acrobot-v1")
+    ds = collect(recorder, 1, seed=0)
+    traj = ds.trajectories[0]
+    sentence = resolve_policy_source(loaded, ds).describe(traj)
+    assert "which also played this episode" not in sentence
+    assert "recorded by another agent" in sentence and recorder.sha256[:12] in sentence
+    with pytest.raises(CheckpointError, match="recorded by another agent .*pass the agent that recorded it"):
+        resolve_policy_source(loaded, ds, "episode")
+    # Its own recorder plays it: as before.
+    assert resolve_policy_source(recorder, ds, "episode").describe(traj) == (
+        "Branches are played by the final agent, which also played this episode.")

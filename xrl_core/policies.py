@@ -100,7 +100,11 @@ class PolicySource:
                 " with `xrl train`, which saves checkpoints")
 
     def _played_by_loaded_agent(self, traj: Trajectory) -> bool:
-        return traj.collected_at_timestep == FROZEN_POLICY and self.dataset_agent_sha256 in (None, self.agent.sha256)
+        return traj.collected_at_timestep == FROZEN_POLICY and not self._recorded_by_another_agent()
+
+    def _recorded_by_another_agent(self) -> bool:
+        """The dataset names the agent that recorded it, and that is not the loaded one."""
+        return self.dataset_agent_sha256 not in (None, self.agent.sha256)
 
     def agent_for(self, traj: Trajectory, t: int) -> Agent:
         if self.kind == "final":
@@ -124,6 +128,10 @@ class PolicySource:
             if played_in_training:
                 return (f"Branches are played by the final agent, while this episode was played at training step"
                         f" {traj.collected_at_timestep:,}: 'better' also measures how much the agent improved since.")
+            if self._recorded_by_another_agent():
+                return (f"Branches are played by the loaded agent, {_agent_name(self.agent)}, while this episode was"
+                        f" recorded by another agent (sha256 {str(self.dataset_agent_sha256)[:12]}): 'better' also"
+                        " measures how the two agents differ.")
             return "Branches are played by the final agent, which also played this episode."
         steps = range(traj.length) if steps is None else steps
         ckpts = sorted({c for t in steps if (c := traj.checkpoint_at(t)) is not None})
@@ -163,6 +171,11 @@ def resolve_policy_source(agent: Agent, dataset: Dataset, choice: str | None = N
         if dataset.has_checkpoints or checkpoints:
             store = _open_store(dataset, checkpoints)
         source = PolicySource("episode", agent, dataset.agent_sha256, store=store)
+        if store is None and source._recorded_by_another_agent():
+            raise CheckpointError(
+                f"{_name(dataset)} was recorded by another agent (sha256 {str(dataset.agent_sha256)[:12]}) than the"
+                f" loaded one ({_agent_name(agent)}, sha256 {str(agent.sha256)[:12]}), so --policy episode cannot play"
+                " its episodes' policy; pass the agent that recorded it with --agent, or branch with --policy final")
         if store is None and not all(source._played_by_loaded_agent(t) for t in dataset.trajectories):
             raise CheckpointError(
                 f"{_name(dataset)} has no checkpoints (schema {dataset.metadata.get('schema_version', '?')}), so the"
@@ -177,6 +190,10 @@ def resolve_policy_source(agent: Agent, dataset: Dataset, choice: str | None = N
 
     other = load_agent(path, agent.env_id, **({"trust": True} if trust else {}))
     return PolicySource("file", agent, dataset.agent_sha256, other=other)
+
+
+def _agent_name(agent: Agent) -> str:
+    return agent.path.name if agent.path is not None else "an agent made in memory"
 
 
 def _name(dataset: Dataset) -> str:
