@@ -263,3 +263,28 @@ def test_round_trip_on_an_env_xrl_derives(tmp_path, env_id):
     _same_episodes(ds, back)
     for traj in back:
         verify_replay(traj, env_id)  # the seeds came back: the episodes replay exactly
+
+
+def test_an_export_into_the_local_store_takes_the_id_minari_finds_it_by(tmp_path, capsys):
+    # `xrl export-minari training.parquet --out <store>/xrl/acro/train-v0` wrote the id xrl/Acrobot-v1/training-v0
+    # (from the file's name) into a folder Minari reads as xrl/acro/train-v0: minari.list_local_datasets()
+    # skipped it as "misconfigured".
+    import minari
+
+    ds = _assets("Acrobot-v1", "frozen", 2)
+    src = save_dataset(ds, tmp_path / "training.parquet")
+    store = tmp_path / "minari_store"
+    code = xrl(["export-minari", str(src), "--out", str(store / "xrl" / "acro" / "train-v0")])
+    assert code == 0 and "as Minari dataset xrl/acro/train-v0" in capsys.readouterr().err
+    assert list(minari.list_local_datasets()) == ["xrl/acro/train-v0"]
+    # An id that contradicts the folder, or a folder of the store that is not an id: one line, nothing written.
+    for argv, message in ((["--out", str(store / "xrl" / "acro" / "b-v0"), "--dataset-id", "xrl/other-v0"],
+                           "drop --dataset-id"),
+                          (["--out", str(store / "mydata")], "'mydata' is not an id")):
+        code = xrl(["export-minari", str(src), *argv])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (store / "xrl" / "acro" / "b-v0").exists() and not (store / "mydata").exists()
+    # Outside the store the default is unchanged.
+    assert xrl(["export-minari", str(src), "--out", str(tmp_path / "elsewhere")]) == 0
+    assert "as Minari dataset xrl/Acrobot-v1/training-v0" in capsys.readouterr().err

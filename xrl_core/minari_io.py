@@ -74,6 +74,31 @@ def default_dataset_id(dataset: Dataset) -> str:
     return f"xrl/{_ID_PART.sub('_', dataset.env_id)}/{name}-v0"
 
 
+def export_dataset_id(dataset: Dataset, out: str | os.PathLike, dataset_id: str | None = None) -> str:
+    """The id the export writes into the dataset's metadata. A folder inside the local Minari store is
+    found by Minari under its path there (``<root>/xrl/Acrobot-v1/frozen-v0`` is ``xrl/Acrobot-v1/frozen-v0``)
+    and listed as misconfigured when the metadata says otherwise, so there the id is the folder's path:
+    an ``--dataset-id`` that differs is refused. Elsewhere: ``dataset_id``, else :func:`default_dataset_id`."""
+    try:
+        in_store = Path(os.path.abspath(out)).relative_to(Path(os.path.abspath(minari_root()))).as_posix()
+    except ValueError:
+        in_store = None
+    if in_store in (None, "."):
+        return check_dataset_id(dataset_id or default_dataset_id(dataset))
+    if dataset_id is not None and dataset_id != in_store:
+        raise InvalidParameterError(
+            f"--out {out} lies in the local Minari store ({minari_root()}), where Minari finds a dataset by its folder"
+            f" ({in_store!r}), but --dataset-id is {dataset_id!r}; drop --dataset-id, or write to"
+            f" {minari_root() / dataset_id}")
+    try:
+        return check_dataset_id(in_store)
+    except InvalidParameterError:
+        raise InvalidParameterError(
+            f"--out {out} lies in the local Minari store ({minari_root()}), where a folder's path is its dataset id,"
+            f" but {in_store!r} is not an id; name the folder (namespace/)name-vN, e.g."
+            f" {minari_root() / default_dataset_id(dataset)}") from None
+
+
 def check_dataset_id(dataset_id: str) -> str:
     _minari()
     from minari.dataset.minari_dataset import parse_dataset_id
@@ -151,7 +176,7 @@ def export_minari(dataset: Dataset, out: str | os.PathLike, dataset_id: str | No
                                          " --format arrow") from None
     from minari.dataset.minari_storage import MinariStorage
 
-    dataset_id = check_dataset_id(dataset_id or default_dataset_id(dataset))
+    dataset_id = export_dataset_id(dataset, out, dataset_id)
     out = check_export_dir(out)
     if not dataset.trajectories:
         raise DatasetError("refusing to export an empty dataset: collect at least one episode")

@@ -20,7 +20,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="the Minari dataset folder to create (put it under $MINARI_DATASETS_PATH/<id> for"
                         " minari.load_dataset)")
-    p.add_argument("--dataset-id", metavar="ID", help="Minari dataset id (default: xrl/<env id>/<file stem>-v0)")
+    p.add_argument("--dataset-id", metavar="ID", help="Minari dataset id (default: the folder's path below the local"
+                   " Minari store when --out lies there, as Minari reads it; else xrl/<env id>/<file stem>-v0)")
     p.add_argument("--format", choices=list(EXPORT_FORMATS), default=EXPORT_FORMATS[0],
                    help=f"Minari storage (default: {EXPORT_FORMATS[0]})")
     add_env_module_option(p)  # the dataset's env may be the user's own
@@ -45,7 +46,7 @@ def cmd_export(args) -> int:
     from xrl_core.minari_io import (
         check_dataset_id,
         check_export_dir,
-        default_dataset_id,
+        export_dataset_id,
         export_minari,
     )
 
@@ -53,10 +54,11 @@ def cmd_export(args) -> int:
         check_dataset_id(args.dataset_id)
     check_export_dir(args.out)
     ds = load_dataset(args.dataset)
+    dataset_id = export_dataset_id(ds, args.out, args.dataset_id)
     with progress_bar(len(ds), "exporting to Minari", unit="episode") as update:
-        out = export_minari(ds, args.out, dataset_id=args.dataset_id, data_format=args.format, progress=update)
+        out = export_minari(ds, args.out, dataset_id=dataset_id, data_format=args.format, progress=update)
     seeded = sum(t.replayable for t in ds)
-    summary = {"out": str(out), "dataset_id": args.dataset_id or default_dataset_id(ds), "format": args.format,
+    summary = {"out": str(out), "dataset_id": dataset_id, "format": args.format,
                "episodes": len(ds), "steps": ds.total_steps, "episodes_with_seed": seeded}
     if args.json:
         print_json(summary)
