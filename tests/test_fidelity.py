@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -385,6 +386,7 @@ def _cli(args, capsys):
     (["--out", "records.csv"], "Parquet"),
     (["--policy", "bogus"], "--policy"),
     (["--tests", "window,nope"], "unknown test"),
+    (["--top-k", "0"], "--top-k must be at least 1"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(extra, message, lander, tmp_path, capsys, tiny_run):
     run = tiny_run("LunarLander-v3")
@@ -415,6 +417,24 @@ def test_cli_text_names_the_verdict(tiny_run, capsys):
     assert code == 0, err
     assert "window test" in out and "deletion curve" in out and "[v_goal] On this data" in out
     assert "fidelity: perturbed rollouts" in err  # the progress bar, on stderr
+
+
+def test_cli_counts_records_and_rollouts_apart(tiny_run, tmp_path, capsys):
+    # "wrote 590 perturbed rollouts" beside "413 perturbed rollouts": two metrics share the rollouts that
+    # perturb the same steps, and the file holds one record per test, metric and condition.
+    run = tiny_run("LunarLander-v3")
+    out_file = tmp_path / "f.parquet"
+    code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
+                           str(run.training_dataset), "--metrics", "v_goal,v_goal:final=last_nonterminal",
+                           "--episodes", "2", "--tests", "window", "--workers", "1", "--out", str(out_file)], capsys)
+    assert code == 0, err
+    rows, _ = fid.read_records(out_file)
+    distinct = int(re.search(r"(\d+) distinct perturbed rollouts in", out).group(1))
+    assert distinct < len(rows) == 2 * 2 * 3  # both readings pick the same windows
+    assert f"wrote {len(rows)} records to {out_file} (one per test, metric and condition; they share {distinct}" in err
+    # The table's metric column fits the longest label: header and rows line up.
+    lines = out.split("window test")[1].strip().splitlines()[1:4]
+    assert lines[2].startswith("v_goal:final=last_nonterminal ") and len({len(x) for x in lines}) == 1, lines
 
 
 def test_records_of_continuous_actions_round_trip(tmp_path):

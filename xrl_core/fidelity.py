@@ -297,7 +297,7 @@ class FidelityConfig:
             raise InvalidParameterError(f"deletion fractions must start at 0 and rise to at most 1; got {list(fr)}")
         for name in ("top_k", "top_m"):
             if getattr(self, name) < 1:
-                raise InvalidParameterError(f"{name} must be at least 1; got {getattr(self, name)}")
+                raise InvalidParameterError(f"--{name.replace('_', '-')} must be at least 1; got {getattr(self, name)}")
         if self.n_boot < 1:
             raise InvalidParameterError(f"n_boot must be at least 1; got {self.n_boot}")
         if not self.equal_tol >= 0:

@@ -90,7 +90,9 @@ def cmd_fidelity(args) -> int:
                               q_estimator=args.q_estimator, q_params=q_params, executor=executor)
     if args.out:
         result.write_records(args.out)
-        print(f"wrote {len(result.records)} perturbed rollouts to {args.out}", file=sys.stderr)
+        # A record per test, metric and condition; metrics that perturb the same steps share one rollout.
+        print(f"wrote {len(result.records)} records to {args.out} (one per test, metric and condition; they share"
+              f" {result.branches} distinct perturbed rollouts)", file=sys.stderr)
     if args.json:
         d = result.to_dict()
         d["records_file"] = args.out
@@ -112,36 +114,38 @@ def _print(result, short: int) -> None:
 
     cfg = result.config
     print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
-          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} episodes too short or without a seed skipped);"
-          f" {result.branches} perturbed rollouts in {result.elapsed_s:.1f} s")
+          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} {'episode' if short == 1 else 'episodes'} of the"
+          f" dataset too short or without a seed, left out); {result.branches} distinct perturbed rollouts in"
+          f" {result.elapsed_s:.1f} s")
     print(result.policy["description"])
     rows = result.table_rows()
+    w = max([16, *(len(r["metric"]) for r in rows)])  # v_goal:final=last_nonterminal is 29 characters
     if any("score_metric" in r for r in rows):
         print("\nwindow test: fidelity score, mean [95% interval], lower is better")
-        print(f"{'metric':<16} {'critical window':>22} {'random window':>22} {'least-important':>22}"
+        print(f"{'metric':<{w}} {'critical window':>22} {'random window':>22} {'least-important':>22}"
               f" {'beats random':>12} {'beats least':>11}")
         for r in rows:
             if "score_metric" in r:
-                print(f"{r['metric']:<16} {_iv(r['score_metric']):>22} {_iv(r['score_random']):>22}"
+                print(f"{r['metric']:<{w}} {_iv(r['score_metric']):>22} {_iv(r['score_random']):>22}"
                       f" {_iv(r['score_least']):>22} {format_share(r['beats_random']):>12}"
                       f" {format_share(r['beats_least']):>11}")
     if any("deletion_area" in r for r in rows):
         print("\ndeletion curve: area between metric-order and random-order return drops (x return range)")
         for r in rows:
             if "deletion_area" in r:
-                print(f"{r['metric']:<16} {_iv(r['deletion_area'], 3)}")
+                print(f"{r['metric']:<{w}} {_iv(r['deletion_area'], 3)}")
     if any("worse_top_steps" in r for r in rows):
         print("\ncounterfactual worse-rate: share of single-step alternatives that end worse")
-        print(f"{'metric':<16} {'top-M of top-k':>22} {'random steps':>22} {'random trajectories':>22}")
+        print(f"{'metric':<{w}} {'top-M of top-k':>22} {'random steps':>22} {'random trajectories':>22}")
         for r in rows:
             if "worse_top_steps" in r:
-                print(f"{r['metric']:<16} {_iv(r['worse_top_steps']):>22} {_iv(r['worse_random_steps']):>22}"
+                print(f"{r['metric']:<{w}} {_iv(r['worse_top_steps']):>22} {_iv(r['worse_random_steps']):>22}"
                       f" {_iv(r['worse_random_trajectories']):>22}")
     print("\nranking: successes among the top-k, chance (k x success rate), oracle")
     for r in rows:
         b = r.get("ranking")
         if b:
-            print(f"{r['metric']:<16} {b['top_k_successes']}/{b['k']}   chance {b['chance_successes']:.2f}"
+            print(f"{r['metric']:<{w}} {b['top_k_successes']}/{b['k']}   chance {b['chance_successes']:.2f}"
                   f"   oracle {b['oracle_successes']}/{b['k']} (top {b['k']} by {b['oracle_by']})")
     print()
     for r in rows:
