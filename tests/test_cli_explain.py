@@ -117,3 +117,15 @@ def test_equal_tolerance_moves_near_ties_to_equal(lander_files, capsys):
     assert loose["equal"] == loose["total"] == strict["total"]
     code, _, err = run(capsys, *base, "--equal-tol", "-1")
     assert code == 2 and "--equal-tol" in err
+
+
+def test_a_wrong_or_cut_off_policy_file_is_named_with_the_fix(lander_files, tiny_run, tmp_path, capsys):
+    # --policy with another env's agent said "the agent observes ... pass the env it was trained on", as if
+    # --agent were wrong; a cut-off agent file said only "not a stable-baselines3 agent".
+    acrobot = tiny_run("Acrobot-v1").agent_path
+    code, _, err = run(capsys, "explain", *lander_files, "--branch-steps", "0", "--policy", str(acrobot))
+    assert code == 2 and f"the agent {acrobot} observes Box(shape=(6,))" in err, err
+    cut = tmp_path / "cut.zip"
+    cut.write_bytes(acrobot.read_bytes()[:60_000])
+    code, _, err = run(capsys, "explain", *lander_files, "--branch-steps", "0", "--policy", str(cut))
+    assert code == 2 and "truncated or damaged" in err and len(err.strip().splitlines()) == 1, err

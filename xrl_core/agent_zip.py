@@ -177,7 +177,9 @@ def read_zip_data(path: str | os.PathLike) -> dict:
     path = Path(path)
     with _open(path) as zf:
         if "data" not in zf.namelist():
-            raise AgentLoadError(f"{path} is a zip but not a stable-baselines3 agent (no 'data' entry)")
+            # A cut-off agent still opens as a zip: the weights' own archive inside it has a directory.
+            raise AgentLoadError(f"{path} is a zip but not a stable-baselines3 agent (no 'data' entry); if it was one,"
+                                 " the file is truncated or damaged: copy or save it again (model.save())")
         raw = _read_entry(zf, "data", path)
     try:
         data = json.loads(raw)

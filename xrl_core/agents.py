@@ -103,7 +103,8 @@ def _space_summary(space) -> str:
     return type(space).__name__
 
 
-def check_spaces(model_obs, model_act, env, env_id: str) -> None:
+def check_spaces(model_obs, model_act, env, env_id: str, name: str = "the agent") -> None:
+    """Refuse an agent (``name``: how the message calls it, e.g. its file) whose spaces are not ``env_id``'s."""
     import gymnasium as gym
 
     env_obs, env_act = env.observation_space, env.action_space
@@ -113,7 +114,7 @@ def check_spaces(model_obs, model_act, env, env_id: str) -> None:
         )
     if getattr(model_obs, "shape", None) != env_obs.shape:
         raise SpaceMismatchError(
-            f"the agent observes {_space_summary(model_obs)} but {env_id} gives {_space_summary(env_obs)};"
+            f"{name} observes {_space_summary(model_obs)} but {env_id} gives {_space_summary(env_obs)};"
             f" this agent was trained for another env; pass the env it was trained on"
         )
     same_act = type(model_act) is type(env_act) and (
@@ -122,8 +123,9 @@ def check_spaces(model_obs, model_act, env, env_id: str) -> None:
     )
     if not same_act:
         raise SpaceMismatchError(
-            f"the agent acts in {_space_summary(model_act)} but {env_id} takes {_space_summary(env_act)};"
-            " this agent was trained for another env (LunarLander-v3 is discrete, LunarLanderContinuous-v3 continuous)"
+            f"{name} acts in {_space_summary(model_act)} but {env_id} takes {_space_summary(env_act)};"
+            " this agent was trained for another env; pass the env it was trained on"
+            + (" (LunarLander-v3 is discrete, LunarLanderContinuous-v3 continuous)" if "LunarLander" in env_id else "")
         )
 
 
@@ -315,7 +317,8 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
         else:
             custom_objects = _restricted_objects(path, data)
             # Refuse another env's agent before building anything from it.
-            check_spaces(custom_objects["observation_space"], custom_objects["action_space"], env, env_id)
+            check_spaces(custom_objects["observation_space"], custom_objects["action_space"], env, env_id,
+                         f"the agent {path}")
             check_weights(path)
         try:
             model = cls.load(path, device="cpu", custom_objects=custom_objects)
@@ -324,7 +327,7 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
                 f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]});"
                 " if it is another algorithm pass --algo"
             ) from None
-        check_spaces(model.observation_space, model.action_space, env, env_id)
+        check_spaces(model.observation_space, model.action_space, env, env_id, f"the agent {path}")
     finally:
         env.close()
     return model, algo
