@@ -114,6 +114,10 @@ def test_summary_counts_on_a_hand_built_case():
     assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text and "better" in text
     all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
     assert "best available" in verdict(original, branches[:1], all_worse, spec)
+    # Every alternative tied (MountainCar's time limit from every branch): "the best available" claimed too much.
+    ties = [branches[1], branches[4]]
+    text_ties = verdict(original, ties, contrastive_summary(original, ties, spec), spec)
+    assert "best available" not in text_ties and "no deviation we tried changed the outcome" in text_ties
     assert "played by" not in text  # nobody named: nothing said
     assert verdict(original, branches, s, spec, "Branches are played by X.").endswith(" Branches are played by X.")
 

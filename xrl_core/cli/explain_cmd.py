@@ -93,6 +93,10 @@ def _config(args):
     return config
 
 
+def _n(count: int, word: str, plural: str | None = None) -> str:
+    return f"{count} {word if count == 1 else plural or word + 's'}"
+
+
 def _compare_names(text: str) -> list[str]:
     """``--compare M1,M2``: at least one name, none empty, none twice."""
     from xrl_core.errors import InvalidParameterError
@@ -171,7 +175,7 @@ def _explain(args, config, specs, executor) -> int:
         print(f"[{label}] episode {ex.episode_id} (rank {ex.rank}, {ex.to_dict()['selected_by']}): "
               f"return {o['return']:.1f}, length {o['length']}, {o['outcome']}")
         s = r.summary
-        print(f"  {s['total']} branches from {len(r.branch_steps)} steps: {_counts(s)}"
+        print(f"  {_n(s['total'], 'branch', 'branches')} from {_n(len(r.branch_steps), 'step')}: {_counts(s)}"
               + (f"; by length {_counts(s['by_length'])}" if "by_length" in s else ""))
         if r.branches:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")

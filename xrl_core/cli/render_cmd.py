@@ -141,6 +141,6 @@ def cmd_render(args) -> int:
     with progress_bar(None, "rendering", unit="frame", quiet=args.quiet) as update:
         out = counterfactual_video(result, traj, step, args.out, fps=args.fps, panel_scale=args.scale,
                                    lead_in=args.lead_in, progress=update)
-    print(f"wrote {out}: {n_panels} panels (original + {n_panels - 1} branches from step {step}). "
+    print(f"wrote {out}: {n_panels} panels (original + {n_panels - 1} branch{'' if n_panels == 2 else 'es'} from step {step}). "
           f"{result.played_by['description']}", file=sys.stderr)
     return 0
