@@ -202,7 +202,11 @@ def test_rank_filter_ranks_a_subset(xrl, bundled):
     (["--filter", "colour=red"], "its parameters: policy"),
     (["--filter", "policy"], "NAME=VALUE"),
     (["--filter", "source=frozen"], "leaves none"),
+    # What the dataset holds for the filter that emptied it (it listed the policy values whatever was filtered).
+    (["--filter", "source=frozen"], "0 by the frozen policy"),
+    (["--filter", "min_timestep=100000000"], "the training episodes began at timesteps 0.."),
     (["--draws", "-1"], "--draws"),
+    (["--stream", "--policy-filter", "stochastic"], "drop --filter/--policy-filter and --draws"),  # no --sample option
 ])
 def test_rank_bad_filter_or_draws_is_one_line_exit_2(xrl, argv, needle):
     code, out, err = xrl("rank", "--env", ENV, *argv)

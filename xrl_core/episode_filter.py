@@ -54,6 +54,21 @@ def describe(filters: Mapping) -> str:
     return ", ".join(f"{k}={v}" for k, v in filters.items())
 
 
+def _what_there_is(dataset, spec, filters: Mapping) -> str:
+    """What the dataset holds for each filter given, so an empty selection says which value would keep some."""
+    trajs = dataset.trajectories
+    timesteps = [t.collected_at_timestep for t in trajs if t.collected_at_timestep != FROZEN_POLICY]
+    facts = {
+        "policy": f"their policy values: {', '.join(sorted({t.policy for t in trajs}))}",
+        "source": f"{len(timesteps)} recorded during training, {len(trajs) - len(timesteps)} by the frozen policy",
+        "success": f"{sum(spec.is_success(t.episode_return, t.terminated) for t in trajs)} succeeded",
+        "timestep": (f"the training episodes began at timesteps {min(timesteps)}..{max(timesteps)}" if timesteps
+                     else "none was recorded during training"),
+    }
+    names = dict.fromkeys("timestep" if name.endswith("_timestep") else name for name in filters)
+    return "; ".join(facts[name] for name in names)
+
+
 def filter_dataset(dataset, filters: Mapping):
     """The dataset's episodes that pass every filter, as a dataset (the same object when there are none)."""
     if not filters:
@@ -65,9 +80,8 @@ def filter_dataset(dataset, filters: Mapping):
     spec = get_env_spec(dataset.env_id)
     kept = [t for t in dataset.trajectories if _keeps(t, spec, filters)]
     if not kept:
-        policies = sorted({t.policy for t in dataset.trajectories})
         raise DatasetError(f"the filter {describe(filters)} leaves none of the {len(dataset)} episodes"
-                           f" (their policy values: {', '.join(policies)}); loosen or drop --filter")
+                           f" ({_what_there_is(dataset, spec, filters)}); loosen or drop --filter")
     # Every other field (metadata, the checkpoints file the episodes name) stays, so explain works on the subset.
     return dataclasses.replace(dataset, trajectories=kept, extra={**dataset.extra, "filter": dict(filters)},
                                metadata=dict(dataset.metadata))

@@ -171,7 +171,7 @@ def _rank_streamed(args, metric, filters) -> int:
     from xrl_core.metrics import make_q_estimator
 
     if filters or args.draws:
-        raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
+        raise InvalidParameterError("--stream ranks the whole file: drop --filter/--policy-filter and --draws, or drop --stream")
     estimator = make_q_estimator(args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     if args.backend != "local" and not estimator.branches:
         raise InvalidParameterError(f"--stream --backend ray runs lookahead's branches on the cluster; the"
