@@ -137,6 +137,11 @@ def test_verdict_sentences_follow_the_intervals():
     assert "not clearly more than its least-important" in fid.verdict("v_goal", summary(0.1, 0.5, -0.2))
     assert "not the ones that matter" in fid.verdict("v_goal", summary(-0.5, -0.1, -0.2))
     assert "no evidence" in fid.verdict("v_goal", summary(-0.1, 0.1, 0.0))
+    # One metric is not compared with others: it said "None of the 1 metrics ... most often for v_goal".
+    one = fid.overall_sentence({"v_goal": summary(-0.1, 0.1, 0.0)})
+    assert one == "v_goal does not beat both controls here; its critical window beats the random one in 70% of episodes."
+    two = fid.overall_sentence({"v_goal": summary(-0.1, 0.1, 0.0), "classic": summary(-0.1, 0.1, 0.0)})
+    assert two.startswith("None of the 2 metrics beats both controls here; ") and "most often for v_goal" in two
 
 
 # -- from probes to records to summaries, on hand-made outcomes --------------------------------------

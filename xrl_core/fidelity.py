@@ -683,6 +683,9 @@ def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
     if not scored:
         return ""
     share, best = scored[max(range(len(scored)), key=lambda i: (scored[i][0], -i))]  # ties: the first listed
+    if len(scored) == 1:  # "None of the 1 metrics ... most often for v_goal" compared it with nothing
+        return (f"{best} {'beats' if faithful else 'does not beat'} both controls here; its critical window beats"
+                f" the random one in {_fmt_share(share)} of episodes.")
     most = f"the critical window beats the random one most often for {best} ({_fmt_share(share)} of episodes)."
     if faithful:
         return f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); {most}"
