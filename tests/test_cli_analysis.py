@@ -323,3 +323,11 @@ def test_rank_json_is_byte_for_byte_the_dashboards_ranking_export(tiny_run, caps
     scorer = Scorer(agent, load_dataset(r.training_dataset, env_id="Acrobot-v1"), "tabular")
     scores = scorer.score_dataset(MetricSpec.parse("v_goal"))
     assert cli_bytes == to_json_bytes(ranking_export(scorer, scores, 5)) + b"\n"
+
+
+@pytest.mark.parametrize("stream", [[], ["--stream"]])
+def test_a_pick_from_larger_than_the_dataset_is_said_as_the_dataset(xrl, stream):
+    # "best outcome among the top 500" beside "top 93: ..." for a 93-episode dataset.
+    code, out, _ = xrl("rank", "--env", ENV, "--pick-from", "100000", "--top", "1", *stream)
+    n = int(out.split(": ", 1)[1].split(" episodes")[0])
+    assert code == 0 and f"best outcome among the top {n})" in out and f"top {n}: " in out

@@ -153,7 +153,7 @@ def cmd_rank(args) -> int:
         vf, pct = v_final[r.episode_id]
         print(f"{r.rank:>4} {r.episode_id:>8} {r.importance:>12.5g} {r.episode_return:>9.1f} {r.length:>6}"
               f" {vf:>9.3g} {pct:>5.1f}%  {'yes' if r.success else 'no'}")
-    print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick.episode_id}"
+    print(f"paper's pick (best outcome among the top {min(args.pick_from, len(scores))}): episode {pick.episode_id}"
           f" (rank {pick.rank}, return {pick.episode_return:.1f}, length {pick.length})")
     for line in summary_lines(summary):
         print(line)
@@ -197,7 +197,7 @@ def _rank_streamed(args, metric, filters) -> int:
         print(f"{r['rank']:>4} {r['episode_id']:>8} {r['importance']:>12.5g} {r['return']:>9.1f} {r['length']:>6}"
               f" {r['v_final_abs']:>9.3g} {r['v_final_percentile']:>5.1f}%  {'yes' if r['success'] else 'no'}")
     pick = out["selected"]
-    print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick['episode_id']}"
+    print(f"paper's pick (best outcome among the top {min(args.pick_from, len(scores))}): episode {pick['episode_id']}"
           f" (rank {pick['rank']}, return {pick['return']:.1f}, length {pick['length']})")
     for line in summary_lines(out):
         print(line)
