@@ -117,7 +117,7 @@ def test_summary_counts_on_a_hand_built_case():
     # Every alternative tied (MountainCar's time limit from every branch): "the best available" claimed too much.
     ties = [branches[1], branches[4]]
     text_ties = verdict(original, ties, contrastive_summary(original, ties, spec), spec)
-    assert "best available" not in text_ties and "no deviation we tried changed the outcome" in text_ties
+    assert "best available" not in text_ties and "every deviation we tried ended about the same" in text_ties
     assert "played by" not in text  # nobody named: nothing said
     assert verdict(original, branches, s, spec, "Branches are played by X.").endswith(" Branches are played by X.")
 

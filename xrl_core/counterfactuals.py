@@ -386,7 +386,7 @@ def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: Env
     note = f" {played_by}" if played_by else ""
     if better == 0 and worse == 0:
         # Nothing any alternative did changed the total: no evidence the agent chose well, only that it did not matter.
-        return head + ": no deviation we tried changed the outcome, so these choices did not matter here." + note
+        return head + ": every deviation we tried ended about the same (within the tie tolerance), so these choices did not matter here." + note
     if better == 0:
         return head + ": every deviation we tried would not have helped, so the agent's path was the best available here." + note
     best = max(branches, key=lambda b: b.episode_return)
