@@ -57,6 +57,8 @@ def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(r.agent_path / "o.parquet")], "cannot write"),
         (lambda r, t: ["info", str(r.agent_path)], "not a readable Parquet file"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.csv")], "ending in .parquet"),
+        # A wrong --algo said "if it is another algorithm pass --algo", to a user who just had.
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--algo", "DQN", "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "the file looks like PPO: pass --algo PPO, or drop --algo"),
     ],
 )
 def test_bad_input_is_one_clear_line(tiny_run, tmp_path, capsys, argv_fn, message):

@@ -323,9 +323,14 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
         try:
             model = cls.load(path, device="cpu", custom_objects=custom_objects)
         except Exception as exc:
+            try:
+                said = detect_algorithm(data)
+            except AgentLoadError:
+                said = None
+            fix = (f"the file looks like {said}: pass --algo {said}, or drop --algo" if said and said != algo
+                   else "if it is another algorithm pass --algo")
             raise AgentLoadError(
-                f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]});"
-                " if it is another algorithm pass --algo"
+                f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]}); {fix}"
             ) from None
         check_spaces(model.observation_space, model.action_space, env, env_id, f"the agent {path}")
     finally:
