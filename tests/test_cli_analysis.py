@@ -230,6 +230,12 @@ def test_reproduce_results_with_env_is_an_error_not_ignored(xrl, tmp_path):
     assert not target.exists()
 
 
+def test_reproduce_runs_with_env_is_an_error_not_ignored(xrl, tmp_path):
+    # `xrl reproduce --env ID --runs DIR` printed the env's table and never looked at DIR, even a missing one.
+    code, out, err = xrl("reproduce", "--env", ENV, "--runs", str(tmp_path / "nope"))
+    assert code == 2 and "--runs" in err and "drop --env" in err and out == ""
+
+
 def test_reproduce_agent_without_env_is_an_error(xrl):
     code, _, err = xrl("reproduce", "--agent", "x.zip")
     assert code == 2 and "--env" in err

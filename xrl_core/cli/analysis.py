@@ -304,6 +304,9 @@ def cmd_reproduce(args) -> int:
     if args.env is not None and args.results:
         raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
                                     " (or drop --results to print this env's table)")
+    if args.env is not None and args.runs:  # it was ignored: the seed tables are part of the full run only
+        raise InvalidParameterError("--runs tabulates the training seeds of every env in the full run, so drop --env"
+                                    " (or drop --runs to print this env's table)")
     if args.env is None and (args.agent or args.dataset):
         raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
     with executor_arg(args) as executor:
