@@ -64,6 +64,10 @@ def test_report_escapes_what_comes_from_data():
     (["--out", "r.html", "--trajectory", "123456"], "not in this dataset"),
     (["--out", "r.html", "--metric", "vgoal"], "Did you mean"),
     (["--out", "r.html", "--top", "0"], "--top must be at least 1"),
+    # As rank and explain refuse it (report applied --param over the text silently).
+    (["--out", "r.html", "--metric", "v_goal:eps=0.1", "--param", "eps=0.2"], "set each parameter in one place"),
+    (["--out", "r.html", "--q-estimator", "native"], "'native' Q-estimator"),
+    (["--out", "r.html", "--q-param", "bin=3"], "has no parameter 'bin'"),
 ])
 def test_report_bad_input_fails_in_one_line_before_any_work(acrobot_files, tmp_path, capsys, monkeypatch, extra,
                                                             message):

@@ -11,6 +11,7 @@ from xrl_core.cli.common import (
     add_policy_option,
     load_agent_arg,
     load_dataset_arg,
+    parse_metric,
     policy_source_arg,
     progress_bar,
 )
@@ -34,7 +35,7 @@ def register(sub) -> None:
 
 def cmd_report(args) -> int:
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import MetricSpec, Scorer
+    from xrl_core.metrics import Scorer
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.render.video import require_ffmpeg
     from xrl_core.replay import check_step
@@ -50,7 +51,7 @@ def cmd_report(args) -> int:
     check_report_path(args.out)
     if args.top < 1:
         raise InvalidParameterError(f"--top must be at least 1, got {args.top}")
-    metric = MetricSpec.parse(args.metric, parse_assignments(args.param, "--param"))
+    metric = parse_metric(args.metric, args.param)  # as rank and explain: a parameter set twice is refused
     require_report_support()
     require_ffmpeg()
     agent = load_agent_arg(args)
