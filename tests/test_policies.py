@@ -261,6 +261,11 @@ def test_data_recorded_by_another_agent_is_not_said_to_be_played_by_the_loaded_o
     assert "recorded by another agent" in sentence and recorder.sha256[:12] in sentence
     with pytest.raises(CheckpointError, match="recorded by another agent .*pass the agent that recorded it"):
         resolve_policy_source(loaded, ds, "episode")
+    # The fidelity tests say so too (they said "the final agent played every tested episode").
+    from xrl_core.fidelity import policy_sentence
+
+    said = policy_sentence(resolve_policy_source(loaded, ds), ds.trajectories)
+    assert "played every tested episode" not in said and f"another agent (sha256 {recorder.sha256[:12]})" in said
     # Its own recorder plays it: as before.
     assert resolve_policy_source(recorder, ds, "episode").describe(traj) == (
         "Branches are played by the final agent, which also played this episode.")

@@ -805,6 +805,11 @@ def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
         return (f"After a perturbation {who} plays on, while {in_training} of the {len(episodes)} episodes were played"
                 " during training by earlier policies: the return moves even without a perturbation (the controls"
                 " share that shift, so the comparisons with them stay fair).")
+    if source.recorded_by_another_agent():
+        who = who if source.kind == "file" else f"the loaded agent, {getattr(source.agent.path, 'name', 'made in memory')},"
+        return (f"After a perturbation {who} plays on, while another agent (sha256 {str(source.dataset_agent_sha256)[:12]})"
+                " recorded the episodes: the return moves even without a perturbation (the controls share that"
+                " shift, so the comparisons with them stay fair).")
     return f"After a perturbation {who} plays on; the final agent played every tested episode."
 
 

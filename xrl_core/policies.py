@@ -100,9 +100,9 @@ class PolicySource:
                 " with `xrl train`, which saves checkpoints")
 
     def _played_by_loaded_agent(self, traj: Trajectory) -> bool:
-        return traj.collected_at_timestep == FROZEN_POLICY and not self._recorded_by_another_agent()
+        return traj.collected_at_timestep == FROZEN_POLICY and not self.recorded_by_another_agent()
 
-    def _recorded_by_another_agent(self) -> bool:
+    def recorded_by_another_agent(self) -> bool:
         """The dataset names the agent that recorded it, and that is not the loaded one."""
         return self.dataset_agent_sha256 not in (None, self.agent.sha256)
 
@@ -128,7 +128,7 @@ class PolicySource:
             if played_in_training:
                 return (f"Branches are played by the final agent, while this episode was played at training step"
                         f" {traj.collected_at_timestep:,}: 'better' also measures how much the agent improved since.")
-            if self._recorded_by_another_agent():
+            if self.recorded_by_another_agent():
                 return (f"Branches are played by the loaded agent, {_agent_name(self.agent)}, while this episode was"
                         f" recorded by another agent (sha256 {str(self.dataset_agent_sha256)[:12]}): 'better' also"
                         " measures how the two agents differ.")
@@ -171,7 +171,7 @@ def resolve_policy_source(agent: Agent, dataset: Dataset, choice: str | None = N
         if dataset.has_checkpoints or checkpoints:
             store = _open_store(dataset, checkpoints)
         source = PolicySource("episode", agent, dataset.agent_sha256, store=store)
-        if store is None and source._recorded_by_another_agent():
+        if store is None and source.recorded_by_another_agent():
             raise CheckpointError(
                 f"{_name(dataset)} was recorded by another agent (sha256 {str(dataset.agent_sha256)[:12]}) than the"
                 f" loaded one ({_agent_name(agent)}, sha256 {str(agent.sha256)[:12]}), so --policy episode cannot play"
