@@ -125,3 +125,10 @@ def test_info_file_with_env_checks_the_env(tiny_run, capsys):
     assert code == 0 and json.loads(out)["env_id"] == "Acrobot-v1"
     code, _, err = run(capsys, "info", str(acro.training_dataset), "--env", "LunarLander-v3")
     assert code == 2 and "not LunarLander-v3" in err
+
+
+@pytest.mark.parametrize("argv, suggestion", [(["rnak"], "Did you mean 'rank'? See xrl --help"),
+                                              (["rank", "--aggregate", "maxx"], "Did you mean 'max'? See xrl rank --help")])
+def test_a_mistyped_command_or_choice_is_answered_with_did_you_mean(capsys, argv, suggestion):
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and suggestion in err and len(err.strip().splitlines()) == 1

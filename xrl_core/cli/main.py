@@ -26,7 +26,9 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse, with its errors as one ``error: ...`` line (not the usage block) and exit code 2."""
 
     def error(self, message: str):
-        self.exit(2, f"error: {_one_line(f'{self.prog}: {message}')}; see {self.prog} --help\n")
+        hint = _did_you_mean(message)
+        tail = f". Did you mean {hint!r}? See {self.prog} --help" if hint else f"; see {self.prog} --help"
+        self.exit(2, f"error: {_one_line(f'{self.prog}: {message}')}{tail}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,6 +82,16 @@ def main(argv: list[str] | None = None) -> int:
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         print(f"error: {_one_line(f'{exc.strerror or type(exc).__name__}{where}')}", file=sys.stderr)
         return 2
+
+
+def _did_you_mean(message: str) -> str:
+    """The choice closest to argparse's "invalid choice: 'rnak' (choose from ...)" ('rank'), as xrl's registries offer."""
+    import difflib
+    import re
+
+    m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    close = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), 1) if m else []
+    return close[0] if close else ""
 
 
 def _one_line(text: str) -> str:
