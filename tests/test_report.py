@@ -181,3 +181,11 @@ def test_reproduce_commands_keep_where_the_agent_and_data_came_from():
     assert all("--env-module my_pkg --dataset-kind frozen" in c for c in cmds)
     assert all("--policy episode --checkpoints ck.npz" in c for c in cmds[1:])
     assert "--top 5" in cmds[0] and "--pick-from" not in cmds[0]
+
+
+def test_the_commands_of_a_report_on_the_bundled_frozen_data_name_that_data(tmp_path, capsys):
+    # They named no dataset, so `xrl rank` ran on the bundled training data instead.
+    out = tmp_path / "r.html"
+    code, _, err = run(capsys, "report", "--env", "Acrobot-v1", "--dataset-kind", "frozen", "--out", str(out))
+    assert code == 0, err
+    assert "xrl rank --env Acrobot-v1 --dataset-kind frozen --metric v_goal --top 5" in out.read_text()
