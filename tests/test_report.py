@@ -189,3 +189,4 @@ def test_the_commands_of_a_report_on_the_bundled_frozen_data_name_that_data(tmp_
     code, _, err = run(capsys, "report", "--env", "Acrobot-v1", "--dataset-kind", "frozen", "--out", str(out))
     assert code == 0, err
     assert "xrl rank --env Acrobot-v1 --dataset-kind frozen --metric v_goal --top 5" in out.read_text()
+    assert "rendering" in err and "frame" in err  # the video's progress, after the branches' (it showed none)

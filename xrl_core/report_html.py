@@ -247,10 +247,10 @@ def report_content(dataset, scores, rows: list[dict], top_k: int, episode_id: in
 def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, step: int | None = None,
                  policy=None, top_k: int = 5, dataset_label: str = "", commands: Sequence[str] = (),
                  fidelity: dict | None = None, progress: ProgressFn | None = None,
-                 aggregate: str = "mean") -> ReportContent:
+                 aggregate: str = "mean", render_progress: ProgressFn | None = None) -> ReportContent:
     """Score (trajectory importance by ``aggregate``), pick (the paper's rule unless ``episode_id``),
-    branch at ``step`` (default: the most critical step) and render the video; ``policy`` is a
-    :class:`xrl_core.policies.PolicySource`."""
+    branch at ``step`` (default: the most critical step) and render the video (``render_progress``: its
+    frames); ``policy`` is a :class:`xrl_core.policies.PolicySource`."""
     from xrl_core import ui_records
     from xrl_core.counterfactuals import CounterfactualConfig
     from xrl_core.metrics import MetricSpec
@@ -267,7 +267,7 @@ def build_report(scorer, metric: str = "v_goal", episode_id: int | None = None, 
     step = ui_records.critical_steps(scores.by_id(eid), 1)[0] if step is None else check_step(traj, int(step))
     ex = explain_pipeline(scorer, spec_metric, episode_id=eid, config=CounterfactualConfig(branch_steps=(step,)),
                           top_k=top_k, scores=scores, policy=policy, progress=progress, aggregate=aggregate)
-    video = counterfactual_video(ex.result, traj, step)
+    video = counterfactual_video(ex.result, traj, step, progress=render_progress)
     return report_content(dataset, scores, rows, top_k, eid, step, ex.result, video, scorer.agent.sha256,
                           dataset_label, commands, fidelity)
 

@@ -73,10 +73,12 @@ def cmd_report(args) -> int:
                               f"Q-estimator {args.q_estimator!r}")
     trust = known_fidelity(agent.sha256, dataset, metric.label, policy.kind if policy.kind != "file" else None,
                            args.q_estimator, q_params, args.top)
-    with progress_bar(0, "branching", unit="branch") as update:
+    # Two bars: the branches, then the video's frames (seconds for a long episode; it showed nothing).
+    with progress_bar(0, "branching", unit="branch") as update, \
+            progress_bar(None, "rendering", unit="frame") as render_update:
         content = build_report(scorer, metric, args.trajectory, args.step, policy=policy, top_k=args.top,
                                dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", fidelity=trust,
-                               progress=update, aggregate=args.aggregate)
+                               progress=update, aggregate=args.aggregate, render_progress=render_update)
     source = [*(a for m in args.env_module or () for a in ("--env-module", m)),
               *(["--algo", args.algo] if args.algo else []), *(["--trust-agent"] if args.trust_agent else []),
               *(["--dataset-kind", args.dataset_kind] if args.dataset is None and args.dataset_kind != "training" else [])]
