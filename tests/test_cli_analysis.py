@@ -202,7 +202,11 @@ def test_rank_filter_ranks_a_subset(xrl, bundled):
     (["--filter", "colour=red"], "its parameters: policy"),
     (["--filter", "policy"], "NAME=VALUE"),
     (["--filter", "source=frozen"], "leaves none"),
+    # What the dataset holds for the filter that emptied it (it listed the policy values whatever was filtered).
+    (["--filter", "source=frozen"], "0 by the frozen policy"),
+    (["--filter", "min_timestep=100000000"], "the training episodes began at timesteps 0.."),
     (["--draws", "-1"], "--draws"),
+    (["--stream", "--policy-filter", "stochastic"], "drop --filter/--policy-filter and --draws"),  # no --sample option
 ])
 def test_rank_bad_filter_or_draws_is_one_line_exit_2(xrl, argv, needle):
     code, out, err = xrl("rank", "--env", ENV, *argv)
@@ -224,6 +228,12 @@ def test_reproduce_results_with_env_is_an_error_not_ignored(xrl, tmp_path):
     code, out, err = xrl("reproduce", "--env", ENV, "--results", str(target))
     assert code == 2 and "--results" in err and "drop --env" in err and out == ""
     assert not target.exists()
+
+
+def test_reproduce_runs_with_env_is_an_error_not_ignored(xrl, tmp_path):
+    # `xrl reproduce --env ID --runs DIR` printed the env's table and never looked at DIR, even a missing one.
+    code, out, err = xrl("reproduce", "--env", ENV, "--runs", str(tmp_path / "nope"))
+    assert code == 2 and "--runs" in err and "drop --env" in err and out == ""
 
 
 def test_reproduce_agent_without_env_is_an_error(xrl):
@@ -319,3 +329,11 @@ def test_rank_json_is_byte_for_byte_the_dashboards_ranking_export(tiny_run, caps
     scorer = Scorer(agent, load_dataset(r.training_dataset, env_id="Acrobot-v1"), "tabular")
     scores = scorer.score_dataset(MetricSpec.parse("v_goal"))
     assert cli_bytes == to_json_bytes(ranking_export(scorer, scores, 5)) + b"\n"
+
+
+@pytest.mark.parametrize("stream", [[], ["--stream"]])
+def test_a_pick_from_larger_than_the_dataset_is_said_as_the_dataset(xrl, stream):
+    # "best outcome among the top 500" beside "top 93: ..." for a 93-episode dataset.
+    code, out, _ = xrl("rank", "--env", ENV, "--pick-from", "100000", "--top", "1", *stream)
+    n = int(out.split(": ", 1)[1].split(" episodes")[0])
+    assert code == 0 and f"best outcome among the top {n})" in out and f"top {n}: " in out

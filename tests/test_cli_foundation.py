@@ -57,6 +57,8 @@ def test_collect_info_and_replay(tiny_run, tmp_path, capsys):
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(r.agent_path / "o.parquet")], "cannot write"),
         (lambda r, t: ["info", str(r.agent_path)], "not a readable Parquet file"),
         (lambda r, t: ["collect", "--agent", str(r.agent_path), "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.csv")], "ending in .parquet"),
+        # A wrong --algo said "if it is another algorithm pass --algo", to a user who just had.
+        (lambda r, t: ["collect", "--agent", str(r.agent_path), "--algo", "DQN", "--env", "LunarLander-v3", "--episodes", "1", "--out", str(t / "o.parquet")], "the file looks like PPO: pass --algo PPO, or drop --algo"),
     ],
 )
 def test_bad_input_is_one_clear_line(tiny_run, tmp_path, capsys, argv_fn, message):
@@ -123,3 +125,10 @@ def test_info_file_with_env_checks_the_env(tiny_run, capsys):
     assert code == 0 and json.loads(out)["env_id"] == "Acrobot-v1"
     code, _, err = run(capsys, "info", str(acro.training_dataset), "--env", "LunarLander-v3")
     assert code == 2 and "not LunarLander-v3" in err
+
+
+@pytest.mark.parametrize("argv, suggestion", [(["rnak"], "Did you mean 'rank'? See xrl --help"),
+                                              (["rank", "--aggregate", "maxx"], "Did you mean 'max'? See xrl rank --help")])
+def test_a_mistyped_command_or_choice_is_answered_with_did_you_mean(capsys, argv, suggestion):
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and suggestion in err and len(err.strip().splitlines()) == 1

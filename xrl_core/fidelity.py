@@ -297,7 +297,7 @@ class FidelityConfig:
             raise InvalidParameterError(f"deletion fractions must start at 0 and rise to at most 1; got {list(fr)}")
         for name in ("top_k", "top_m"):
             if getattr(self, name) < 1:
-                raise InvalidParameterError(f"{name} must be at least 1; got {getattr(self, name)}")
+                raise InvalidParameterError(f"--{name.replace('_', '-')} must be at least 1; got {getattr(self, name)}")
         if self.n_boot < 1:
             raise InvalidParameterError(f"n_boot must be at least 1; got {self.n_boot}")
         if not self.equal_tol >= 0:
@@ -683,6 +683,9 @@ def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
     if not scored:
         return ""
     share, best = scored[max(range(len(scored)), key=lambda i: (scored[i][0], -i))]  # ties: the first listed
+    if len(scored) == 1:  # "None of the 1 metrics ... most often for v_goal" compared it with nothing
+        return (f"{best} {'beats' if faithful else 'does not beat'} both controls here; its critical window beats"
+                f" the random one in {_fmt_share(share)} of episodes.")
     most = f"the critical window beats the random one most often for {best} ({_fmt_share(share)} of episodes)."
     if faithful:
         return f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); {most}"
@@ -802,6 +805,11 @@ def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
         return (f"After a perturbation {who} plays on, while {in_training} of the {len(episodes)} episodes were played"
                 " during training by earlier policies: the return moves even without a perturbation (the controls"
                 " share that shift, so the comparisons with them stay fair).")
+    if source.recorded_by_another_agent():
+        who = who if source.kind == "file" else f"the loaded agent, {getattr(source.agent.path, 'name', 'made in memory')},"
+        return (f"After a perturbation {who} plays on, while another agent (sha256 {str(source.dataset_agent_sha256)[:12]})"
+                " recorded the episodes: the return moves even without a perturbation (the controls share that"
+                " shift, so the comparisons with them stay fair).")
     return f"After a perturbation {who} plays on; the final agent played every tested episode."
 
 

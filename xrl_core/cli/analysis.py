@@ -153,7 +153,7 @@ def cmd_rank(args) -> int:
         vf, pct = v_final[r.episode_id]
         print(f"{r.rank:>4} {r.episode_id:>8} {r.importance:>12.5g} {r.episode_return:>9.1f} {r.length:>6}"
               f" {vf:>9.3g} {pct:>5.1f}%  {'yes' if r.success else 'no'}")
-    print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick.episode_id}"
+    print(f"paper's pick (best outcome among the top {min(args.pick_from, len(scores))}): episode {pick.episode_id}"
           f" (rank {pick.rank}, return {pick.episode_return:.1f}, length {pick.length})")
     for line in summary_lines(summary):
         print(line)
@@ -171,7 +171,7 @@ def _rank_streamed(args, metric, filters) -> int:
     from xrl_core.metrics import make_q_estimator
 
     if filters or args.draws:
-        raise InvalidParameterError("--stream ranks the whole file: drop --filter/--sample and --draws, or drop --stream")
+        raise InvalidParameterError("--stream ranks the whole file: drop --filter/--policy-filter and --draws, or drop --stream")
     estimator = make_q_estimator(args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     if args.backend != "local" and not estimator.branches:
         raise InvalidParameterError(f"--stream --backend ray runs lookahead's branches on the cluster; the"
@@ -197,7 +197,7 @@ def _rank_streamed(args, metric, filters) -> int:
         print(f"{r['rank']:>4} {r['episode_id']:>8} {r['importance']:>12.5g} {r['return']:>9.1f} {r['length']:>6}"
               f" {r['v_final_abs']:>9.3g} {r['v_final_percentile']:>5.1f}%  {'yes' if r['success'] else 'no'}")
     pick = out["selected"]
-    print(f"paper's pick (best outcome among the top {args.pick_from}): episode {pick['episode_id']}"
+    print(f"paper's pick (best outcome among the top {min(args.pick_from, len(scores))}): episode {pick['episode_id']}"
           f" (rank {pick['rank']}, return {pick['return']:.1f}, length {pick['length']})")
     for line in summary_lines(out):
         print(line)
@@ -304,6 +304,9 @@ def cmd_reproduce(args) -> int:
     if args.env is not None and args.results:
         raise InvalidParameterError("--results needs the full run: the results page covers every env, so drop --env"
                                     " (or drop --results to print this env's table)")
+    if args.env is not None and args.runs:  # it was ignored: the seed tables are part of the full run only
+        raise InvalidParameterError("--runs tabulates the training seeds of every env in the full run, so drop --env"
+                                    " (or drop --runs to print this env's table)")
     if args.env is None and (args.agent or args.dataset):
         raise InvalidParameterError("--agent and --dataset need --env; without --env the bundled assets of every env are used")
     with executor_arg(args) as executor:

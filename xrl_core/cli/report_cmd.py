@@ -11,6 +11,7 @@ from xrl_core.cli.common import (
     add_policy_option,
     load_agent_arg,
     load_dataset_arg,
+    parse_metric,
     policy_source_arg,
     progress_bar,
 )
@@ -34,7 +35,7 @@ def register(sub) -> None:
 
 def cmd_report(args) -> int:
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import MetricSpec, Scorer
+    from xrl_core.metrics import Scorer
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.render.video import require_ffmpeg
     from xrl_core.replay import check_step
@@ -50,7 +51,7 @@ def cmd_report(args) -> int:
     check_report_path(args.out)
     if args.top < 1:
         raise InvalidParameterError(f"--top must be at least 1, got {args.top}")
-    metric = MetricSpec.parse(args.metric, parse_assignments(args.param, "--param"))
+    metric = parse_metric(args.metric, args.param)  # as rank and explain: a parameter set twice is refused
     require_report_support()
     require_ffmpeg()
     agent = load_agent_arg(args)
@@ -72,12 +73,21 @@ def cmd_report(args) -> int:
                               f"Q-estimator {args.q_estimator!r}")
     trust = known_fidelity(agent.sha256, dataset, metric.label, policy.kind if policy.kind != "file" else None,
                            args.q_estimator, q_params, args.top)
-    with progress_bar(0, "branching", unit="branch") as update:
+    # Two bars: the branches, then the video's frames (seconds for a long episode; it showed nothing).
+    with progress_bar(0, "branching", unit="branch") as update, \
+            progress_bar(None, "rendering", unit="frame") as render_update:
         content = build_report(scorer, metric, args.trajectory, args.step, policy=policy, top_k=args.top,
                                dataset_label=f"{dataset.kind} dataset, {len(dataset)} episodes", fidelity=trust,
-                               progress=update)
+                               progress=update, aggregate=args.aggregate, render_progress=render_update)
+    source = [*(a for m in args.env_module or () for a in ("--env-module", m)),
+              *(["--algo", args.algo] if args.algo else []), *(["--trust-agent"] if args.trust_agent else []),
+              *(["--dataset-kind", args.dataset_kind] if args.dataset is None and args.dataset_kind != "training" else [])]
+    scoring = [*(["--q-estimator", args.q_estimator] if args.q_estimator != "tabular" else []),
+               *(a for item in args.q_param or () for a in ("--q-param", item)),
+               *(["--aggregate", args.aggregate] if args.aggregate != "mean" else [])]
     content.commands = reproduce_commands(args.env, metric.label, content.episode_id, content.step, args.policy,
-                                          args.agent, args.dataset, args.out)
+                                          args.agent, args.dataset, args.out, source_options=source,
+                                          scoring_options=scoring, checkpoints=args.checkpoints, top_k=args.top)
     out = write_report(content, args.out)
     print(f"wrote {out}: episode {content.episode_id}, step {content.step}; {content.result.verdict}", file=sys.stderr)
     return 0
