@@ -111,14 +111,21 @@ def test_summary_counts_on_a_hand_built_case():
     assert (s["worse"], s["equal"], s["better"], s["total"]) == (2, 2, 1, 5)
     assert s["by_length"] == {"worse": 2, "equal": 2, "better": 1}
     text = verdict(original, branches, s, spec)
-    assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text and "better" in text
+    assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text
+    # 2 of 5 worse, 1 better: not "better than most alternatives" (only 40% ended worse).
+    assert "better than most" not in text and "not clearly better here" in text
+    mostly_worse = [branches[0], branches[3], branches[2], branches[0], branches[3]]  # 4 worse, 1 better
+    text = verdict(original, mostly_worse, contrastive_summary(original, mostly_worse, spec), spec)
+    assert "better than most alternatives" in text
     all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
-    assert "best available" in verdict(original, branches[:1], all_worse, spec)
-    # Every alternative tied (MountainCar's time limit from every branch): "the best available" claimed too much.
+    text_worse = verdict(original, branches[:1], all_worse, spec)
+    # Only what was tried: "the best available" claimed more than the tests showed.
+    assert "held up against every alternative tested" in text_worse and "best available" not in text_worse
+    # Every alternative tied (MountainCar's time limit from every branch): no claim that the agent chose well.
     ties = [branches[1], branches[4]]
     text_ties = verdict(original, ties, contrastive_summary(original, ties, spec), spec)
-    assert "best available" not in text_ties and "every deviation we tried ended about the same" in text_ties
-    assert "played by" not in text  # nobody named: nothing said
+    assert "held up" not in text_ties and "every deviation we tried ended about the same" in text_ties
+    assert "played by" not in verdict(original, branches, s, spec)  # nobody named: nothing said
     assert verdict(original, branches, s, spec, "Branches are played by X.").endswith(" Branches are played by X.")
 
 
@@ -278,3 +285,26 @@ def test_step_statistics_by_hand():
     assert (rows[0]["min_return"], rows[0]["max_return"]) == (150.0, 250.0)
     assert rows[0]["mean_return"] == pytest.approx(601 / 3) and rows[0]["regret"] == pytest.approx(200 - 601 / 3)
     assert (rows[1]["worse"], rows[1]["regret"]) == (1, 100.0)
+
+
+def test_a_cached_result_speaks_with_this_versions_words(lander, monkeypatch):
+    """The cache vouches for the branches; the verdict is made again from them, so a sentence stored
+    by an earlier wording (here a doctored one) is not served."""
+    import xrl_core.counterfactuals as cf
+    from xrl_core import cache
+
+    agent, traj = lander
+    cfg = CounterfactualConfig(branch_steps=(1,))
+    fresh = cached_counterfactuals(agent, traj, cfg, workers=1)
+    real = cache.cached_json
+
+    served = []
+
+    def doctored(*args, **kwargs):
+        served.append(1)
+        d = real(*args, **kwargs)
+        return {**d, "verdict": "the agent's path was the best available here.", "summary": {"total": 0}}
+
+    monkeypatch.setattr(cache, "cached_json", doctored)
+    again = cf.cached_counterfactuals(agent, traj, cfg, workers=1)
+    assert served and again.verdict == fresh.verdict and again.summary == fresh.summary

@@ -388,14 +388,19 @@ def verdict(original: dict, branches: Sequence[Branch], summary: dict, spec: Env
         # Nothing any alternative did changed the total: no evidence the agent chose well, only that it did not matter.
         return head + ": every deviation we tried ended about the same (within the tie tolerance), so these choices did not matter here." + note
     if better == 0:
-        return head + ": every deviation we tried would not have helped, so the agent's path was the best available here." + note
+        # Only the deviations tried were tried: "the best available" would claim more than was tested.
+        return head + (": none of the deviations we tried would have done better, so the agent's path held up against"
+                       " every alternative tested here.") + note
     best = max(branches, key=lambda b: b.episode_return)
     gain = best.episode_return - float(original["return"])
     tail = (f"; the best alternative, '{best.action_name}' at step {best.step}, would have scored"
             f" {best.episode_return:.1f} instead of {float(original['return']):.1f} ({gain:+.1f})")
     if better / n > 0.25:
         return head + tail + ", so this path is not the agent's best and deserves a closer look." + note
-    return head + tail + "; the agent's path was better than most alternatives." + note
+    if worse > n / 2:
+        return head + tail + "; the agent's path was better than most alternatives." + note
+    # Few did better, but no more than half did worse: most tied, or the field is mixed.
+    return head + tail + "; no more than half of the alternatives ended worse, so the agent's path was not clearly better here." + note
 
 
 def step_statistics(result: CounterfactualResult) -> list[dict]:
@@ -466,4 +471,14 @@ def cached_counterfactuals(agent: Agent, traj: Trajectory, config: Counterfactua
     d = cached_json("counterfactuals", key,
                     lambda: generate_counterfactuals(agent, traj, config, **kwargs).to_dict(with_actions=True),
                     validate=_valid_result(agent.spec, traj))
-    return CounterfactualResult.from_dict(d, agent.spec)
+    return _current_words(CounterfactualResult.from_dict(d, agent.spec), agent.spec)
+
+
+def _current_words(result: CounterfactualResult, spec: EnvSpec) -> CounterfactualResult:
+    """A cached result's summary and verdict made again from its branches, by this version's rules:
+    the branches are what the cache vouches for; a sentence stored by an earlier wording is not."""
+    result.summary = contrastive_summary(result.original, result.branches, spec,
+                                         equal_tolerance(result.config, result.original["return"]))
+    result.verdict = verdict(result.original, result.branches, result.summary, spec,
+                             (result.played_by or {}).get("description", ""))
+    return result
