@@ -822,3 +822,21 @@ def test_overview_warns_when_dq_is_zero_at_most_steps(monkeypatch):
     at = app()
     at.query_params.update({"env": "Acrobot-v1", "dataset": "training"})  # 30%: no warning
     assert not any("dQ is 0" in w.value for w in ok(at.run()).warning)
+
+
+def test_every_outcome_word_reads_as_what_the_episode_did():
+    """'it crashed', 'it would have fallen': every outcome an env of xrl can report (the bundled envs'
+    and every OUTCOMES declaration's, both end flags) has its phrase, none falls back to quoting."""
+    from xrl_core import sentences
+    from xrl_core.envs import ENVS, OUTCOMES, _DeclaredOutcome
+
+    words = set()
+    outcome_fns = [ENVS[name].outcome for name in ENVS.names()] + [_DeclaredOutcome(d) for d in OUTCOMES.values()]
+    for fn in outcome_fns:
+        for terminated, truncated in ((True, False), (False, True), (False, False)):
+            for last_reward in (-100.0, 0.0, 100.0):
+                words.add(fn(terminated, truncated, last_reward))
+    assert {"crashed", "landed", "goal reached", "fell", "time limit", "running"} <= words
+    for word in words:
+        assert "outcome '" not in sentences.ended(word) and "outcome '" not in sentences.ended(word, would=True), word
+    assert sentences.ended("fell", would=True) == "fallen" and sentences.ended("crashed") == "crashed"

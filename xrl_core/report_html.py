@@ -121,8 +121,8 @@ def report_html(c: ReportContent) -> str:
         f"<p>In <i>{esc(c.env_id)}</i>, {esc(sentences.env_story(c.env_id))}</p>",
         f"<p>Of {c.n_episodes} recorded episodes, ranked by their {esc(c.aggregate)} importance under <b>{esc(c.metric)}</b>,"
         f" episode {c.episode_id} is ranked #{next((x['rank'] for x in c.ranking if x['episode_id'] == c.episode_id), '?')}."
-        f" It ended <b>{esc(str(orig['outcome']))}</b> after {orig['length']} steps with a return of"
-        f" {float(orig['return']):.1f}.</p>",
+        f" It <b>{esc(sentences.ended(orig['outcome']))}</b> ({orig['length']} steps, a return of"
+        f" {float(orig['return']):.1f}).</p>",
         "<h2>2. The decisive moment</h2>",
         f"<p>At step <b>{c.step}</b> the agent chose <b>{esc(str(row.get('action', '?')))}</b>. There the gap"
         f" between its best and worst option (ΔQ) times the radical term R gave an importance of"

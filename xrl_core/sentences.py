@@ -19,8 +19,8 @@ def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
             change = (f"{points} point{'' if points == '1' else 's'} {'more' if diff > 0 else 'fewer'}"
                       " than what really happened")
         same = " (which fires the same engines as its own choice)" if getattr(b, "same_as_taken", False) else ""
-        out.append(f"Had it chosen **{b.action_name}**{same} instead, the episode would have ended "
-                   f"**{b.outcome}** after {b.length} steps with a score of {b.episode_return:.0f}: {change}.")
+        out.append(f"Had it chosen **{b.action_name}**{same} instead, the episode would have "
+                   f"**{ended(b.outcome, would=True)}** ({b.length} steps, a score of {b.episode_return:.0f}): {change}.")
     return out
 
 
@@ -71,11 +71,30 @@ def env_story(env_id: str) -> str:
     return spec.story or spec.description
 
 
+# How an episode ended, as what "it" did (and what it "would have" done): the outcome words of
+# xrl_core.envs (OUTCOMES and the bundled envs' own) as verb phrases, so "it crashed", not "it ended crashed".
+_ENDED = {"landed": ("landed", "landed"), "crashed": ("crashed", "crashed"), "fell": ("fell", "fallen"),
+          "goal reached": ("reached the goal", "reached the goal"),
+          "reached the end": ("reached the end", "reached the end"),
+          "time limit": ("ran into the time limit", "run into the time limit"),
+          "balanced": ("stayed balanced until the time limit", "stayed balanced until the time limit"),
+          "terminated": ("was ended by the env", "been ended by the env"),
+          "running": ("was cut off before its end", "been cut off before its end")}
+
+
+def ended(outcome: str, would: bool = False) -> str:
+    """``it {ended(outcome)}``, or ``it would have {ended(outcome, would=True)}``, for any outcome word
+    (an unknown one is quoted)."""
+    past, participle = _ENDED.get(str(outcome), (f"ended with the outcome '{outcome}'",
+                                                 f"ended with the outcome '{outcome}'"))
+    return participle if would else past
+
+
 def pick_sentence(row: dict, n_episodes: int, top_k: int, spec: EnvSpec) -> str:
     return (f"The agent's {n_episodes} recorded episodes were each scored by how decisive their moments were. "
-            f"Of the {min(top_k, n_episodes)} most decisive ones, episode {row['episode_id']} went best: it ended "
-            f"**{row['outcome']}** after {row['length']} steps with a score of {row['return']:.0f}"
-            + (" (a success)." if row["success"] else " (not a success)."))
+            f"Of the {min(top_k, n_episodes)} most decisive ones, episode {row['episode_id']} went best: it "
+            f"**{ended(row['outcome'])}** ({row['length']} steps, a score of {row['return']:.0f}, "
+            + ("a success)." if row["success"] else "not a success)."))
 
 
 PICK_RULE = ("We show the episode the paper's rule picks: among the {k} episodes whose moments mattered most"
@@ -90,16 +109,16 @@ def pick_story(row: dict, report: dict, n_episodes: int, top_k: int, metric: str
     base = report["baselines"]
     chance, oracle = base["chance"]["success_count"], base["oracle"]["success_count"]
     got = int(round(top["success_count"]))
-    ended = (f"episode {row['episode_id']} ended **{row['outcome']}** after {row['length']} steps with a score of"
-             f" {row['return']:.0f}")
+    how = (f"episode {row['episode_id']} **{ended(row['outcome'])}** ({row['length']} steps, a score of"
+           f" {row['return']:.0f})")
     rule = PICK_RULE.format(k=k, metric=metric)
     if not row["success"]:
         return [f"**First, what went wrong:** even the best of the {k} episodes {metric} rates most decisive did not"
-                f" succeed: {ended}. None of those {k} succeeded, where {k} episodes drawn at random would hold"
+                f" succeed: {how}. None of those {k} succeeded, where {k} episodes drawn at random would hold"
                 f" {chance:.1f} successes on average and the best {k} hold {oracle:.0f}. On this data {metric} points"
                 " at decisive *failures*, not at good behaviour; below we look at what the agent could have done"
                 " instead at its most decisive moment. " + rule]
     compare = ("more than" if got > chance + 0.5 else "about as many as" if abs(got - chance) <= 0.5 else "fewer than")
-    return [f"Of the agent's {n_episodes} recorded episodes, {ended} (a success). {got} of the {k} episodes {metric}"
+    return [f"Of the agent's {n_episodes} recorded episodes, {how} (a success). {got} of the {k} episodes {metric}"
             f" rates most decisive succeeded: {compare} {k} random episodes would ({chance:.1f} on average; the best"
             f" {k} hold {oracle:.0f}). " + rule]

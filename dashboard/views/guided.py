@@ -69,8 +69,8 @@ result = entry.result
 cf_view.show_video(ctx, traj, entry, "guided_video_step")
 for sentence in sentences.what_if_sentences(result, spec, critical_step):
     st.markdown(f"- {sentence}")
-st.markdown(f"In reality it ended **{result.original['outcome']}** after {result.original['length']} steps with a "
-            f"score of {result.original['return']:.0f}.")
+st.markdown(f"In reality it **{sentences.ended(result.original['outcome'])}** ({result.original['length']} steps, a"
+            f" score of {result.original['return']:.0f}).")
 (st.success if result.summary["better"] == 0 else st.warning)(result.verdict)
 s = result.summary
 headline.info(f"**In one line:** at its most decisive moment (step {critical_step}), {sentences.headline_counts(s)}."
