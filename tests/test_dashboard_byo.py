@@ -107,6 +107,7 @@ def _hostile_zip(entries) -> bytes:
     ("byo_dataset", "broken.zip", lambda _: b"PK\x03\x04 truncated", "not a readable zip"),
     ("byo_dataset", "acrobot.zip", "acrobot", "choose Acrobot-v1 above"),
     ("byo_dataset", "corrupt.zip", "corrupt", "corrupt"),
+    ("byo_agent", "acrobot-agent.zip", "acrobot_agent", "acrobot-agent.zip"),  # named as uploaded, not its server path
     ("byo_agent", "zoo-slip.zip", lambda _: _hostile_zip([("run/LunarLander-v3.zip", b"m"), ("run/../../x", b"x")]),
      "climbs out of the folder"),
     ("byo_agent", "zoo-link.zip", lambda _: _hostile_zip([("run/LunarLander-v3.zip", b"m"),
@@ -116,6 +117,8 @@ def _hostile_zip(entries) -> bytes:
 def test_bad_uploads_are_one_error_each(lander_assets, tiny_assets, tmp_path, key, name, make, message):
     if make == "acrobot":
         data = _minari_zip(tmp_path, tiny_assets("Acrobot-v1") / "Acrobot-v1" / "frozen.parquet")
+    elif make == "acrobot_agent":
+        data = (tiny_assets("Acrobot-v1") / "Acrobot-v1" / "agent.zip").read_bytes()
     elif make == "corrupt":
         import h5py
 
