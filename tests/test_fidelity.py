@@ -137,6 +137,17 @@ def test_verdict_sentences_follow_the_intervals():
     assert "not clearly more than its least-important" in fid.verdict("v_goal", summary(0.1, 0.5, -0.2))
     assert "not the ones that matter" in fid.verdict("v_goal", summary(-0.5, -0.1, -0.2))
     assert "no evidence" in fid.verdict("v_goal", summary(-0.1, 0.1, 0.0))
+    # The deletion sentence is read against the window test's, and never prints "-0.000".
+    def with_deletion(window, mean, low, high):
+        return {**window, "deletion": {"area": {"mean": mean, "low": low, "high": high}}}
+
+    text = fid.verdict("v_goal", with_deletion(summary(-0.1, 0.1, 0.0), -0.0001, 0.002, 0.01))
+    assert "no evidence" in text and "The deletion test does find an effect" in text and "-0.000" not in text
+    assert "0.000, 95% interval +0.002 to +0.010" in text
+    text = fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), 0.001, -0.01, 0.01))
+    assert "are ones that matter" in text and "The deletion test does not back this" in text
+    assert "agrees" in fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), 0.05, 0.01, 0.09))
+    assert "points the other way" in fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), -0.05, -0.09, -0.01))
     # One metric is not compared with others: it said "None of the 1 metrics ... most often for v_goal".
     one = fid.overall_sentence({"v_goal": summary(-0.1, 0.1, 0.0)})
     assert one == "v_goal does not beat both controls here; its critical window beats the random one in 70% of episodes."

@@ -633,6 +633,12 @@ def verdict_kind(m: Mapping) -> str:
     return "unclear"
 
 
+def _signed(x: float, digits: int = 3) -> str:
+    """``x`` with its sign, and no "-0.000" for a value that rounds to zero."""
+    text = f"{x:+.{digits}f}"
+    return text[1:] if float(text) == 0 else text
+
+
 def verdict(label: str, m: Mapping) -> str:
     """A plain-language sentence from the window test (and the deletion curve when it ran)."""
     w = m.get("window")
@@ -663,16 +669,22 @@ def verdict(label: str, m: Mapping) -> str:
         a = d["area"]
         # Worded by the return after the change, not by "drop": when the policy that plays on is better
         # than the one that played the episode, every randomization can raise the return.
-        where = f"(area between the deletion curves {a['mean']:+.3f}, 95% {a['low']:+.3f}..{a['high']:+.3f})"
+        where = (f"(the gap between the two curves of return against share randomized, as a share of the return"
+                 f" range: {_signed(a['mean'])}, 95% interval {_signed(a['low'])} to {_signed(a['high'])})")
+        # The second test is read against the first: it may agree, or find what the window test did not.
+        window_found = verdict_kind(m) in ("faithful", "partly")
         if a["low"] > 0:
-            parts.append(f"After randomizing its top steps the return is lower than after randomizing as many random"
-                         f" steps {where}.")
+            lead = "The deletion test agrees" if window_found else ("The deletion test does find an effect" if w else
+                                                                   "The deletion test finds an effect")
+            parts.append(f"{lead}: randomizing its top-ranked steps lowers the return more than randomizing as many"
+                         f" random steps {where}.")
         elif a["high"] < 0:
-            parts.append(f"After randomizing its top steps the return is higher than after randomizing as many"
-                         f" random steps {where}.")
+            parts.append(f"The deletion test points the other way: randomizing its top-ranked steps leaves a higher"
+                         f" return than randomizing as many random steps {where}.")
         else:
-            parts.append(f"After randomizing its top steps the return is about the same as after randomizing as many"
-                         f" random steps {where}.")
+            lead = "The deletion test does not back this" if window_found else "The deletion test finds no effect either"
+            parts.append(f"{lead}: randomizing its top-ranked steps changes the return about as much as randomizing as"
+                         f" many random steps {where}.")
     return " ".join(parts) if parts else f"No fidelity test was run for {label}."
 
 
