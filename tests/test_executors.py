@@ -308,3 +308,11 @@ def test_streamed_ranking_on_ray_checks_the_file_and_the_address_before_any_work
                  "--ray-address", "127.0.0.1:1"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: --ray-address") and "\n" not in err
+
+def test_the_cli_progress_bar_puts_a_space_between_count_and_unit(capsys):
+    from xrl_core.cli.common import progress_bar
+
+    with progress_bar(None, "branching", unit="branch") as update:  # tqdm wrote "0branch" here
+        update(3)
+    err = capsys.readouterr().err
+    assert "3 branch [" in err and "0branch" not in err and "3branch" not in err

@@ -209,6 +209,8 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = F
 
     # No monitor thread: the CLI stays single-threaded, so its worker processes may fork (xrl_core.executors).
     tqdm.monitor_interval = 0
+    # tqdm writes the count and the unit together ("0branch" before the total is known): a space between.
+    unit = unit if unit == "it" or unit.startswith(" ") else f" {unit}"
     bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True)
     last = [0]
 
