@@ -85,7 +85,11 @@ def test_a_derived_spec_reads_the_env(env_id):
         low, high = env.action_space.low, env.action_space.high
         assert np.array_equal(spec.action_grid.min(axis=0), low) and np.array_equal(spec.action_grid.max(axis=0), high)
     else:
-        assert env.action_space.n == k and spec.action_names[0] == "action 0"
+        # Named where xrl knows the family (CartPole, MountainCar: Gymnasium's documentation), else numbered.
+        known = {"CartPole-v1": ("push left", "push right"),
+                 "MountainCar-v0": ("accelerate left", "no acceleration", "accelerate right")}
+        assert env.action_space.n == k
+        assert spec.action_names == known.get(env_id, tuple(f"action {i}" for i in range(k)))
     env.close()
     if rule == "return_at_least":
         expected = gspec.reward_threshold if gspec.reward_threshold is not None else -200.0  # Pendulum: xrl's own

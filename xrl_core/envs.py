@@ -396,6 +396,7 @@ class OutcomeDeclaration:
     good: tuple[str, ...] = ()
     bad: tuple[str, ...] = ()
     story: str = ""
+    action_names: tuple[str, ...] = ()  # what each discrete action does, from the env's documentation
 
 
 def _walker_ending(last_reward: float) -> str:
@@ -414,11 +415,13 @@ _UPRIGHT = {"terminated": "fell", "bad": ("fell",)}
 OUTCOMES: dict[str, OutcomeDeclaration] = {
     "CartPole": OutcomeDeclaration(**_BALANCE, story=(
         "a cart must keep a pole upright by pushing left or right. The episode ends when the pole falls past"
-        " 12 degrees or the cart leaves the track; surviving to the time limit is a success.")),
+        " 12 degrees or the cart leaves the track; surviving to the time limit is a success."),
+        action_names=("push left", "push right")),
     "MountainCar": OutcomeDeclaration(
         "goal reached", success_rule="terminated", shorter_is_better=True, good=("goal reached",), story=(
             "an underpowered car in a valley must rock back and forth to reach the flag on the right hill."
-            " Every step costs one point, so reaching the flag sooner is better.")),
+            " Every step costs one point, so reaching the flag sooner is better."),
+        action_names=("accelerate left", "no acceleration", "accelerate right")),
     "MountainCarContinuous": OutcomeDeclaration(
         "goal reached", success_rule="terminated", good=("goal reached",), story=(
         "an underpowered car in a valley must rock back and forth to reach the flag on the right hill, with a"
@@ -564,7 +567,12 @@ def derive_env_spec(env_id: str) -> EnvSpec:
     rule = decl.success_rule or ("return_at_least" if threshold is not None else "terminated")
     continuous = isinstance(act_space, gym.spaces.Box)
     grid = box_action_grid(act_space.low, act_space.high) if continuous else None
-    names = grid_point_names(grid) if continuous else tuple(f"action {i}" for i in range(int(act_space.n)))
+    if continuous:
+        names = grid_point_names(grid)
+    elif len(decl.action_names) == int(act_space.n):
+        names = tuple(decl.action_names)
+    else:
+        names = tuple(f"action {i}" for i in range(int(act_space.n)))
     limit = int(gspec.max_episode_steps)
     kind = (f"{len(names)} grid points over {act_space.shape[0]} continuous dimension(s)" if continuous
             else f"{len(names)} discrete actions")
