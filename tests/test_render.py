@@ -370,3 +370,17 @@ def test_cli_render_png_video_and_errors(tiny_run, tmp_path, capsys):
         assert err.startswith("error:") and message in err and "Traceback" not in err
         assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s.png").exists()
+
+
+def test_subtitles_write_importance_as_the_pages_do():
+    """'I = 13,800' as the grids and sentences write it, not '1.38e+04'."""
+    import numpy as np
+
+    from xrl_core.render.captions import step_caption
+    from xrl_core.trajectory import Trajectory
+
+    traj = Trajectory(episode_id=0, seed=0, observations=np.zeros((3, 8), np.float32), actions=np.array([2, 0]),
+                      rewards=np.zeros(2), terminated=True, truncated=False)
+    caption = step_caption("LunarLander-v3", traj, np.array([13801.2, 0.5]))
+    assert caption(0).endswith("I = 13,800") and caption(1).endswith("I = 0.5")
+    assert caption(2) == "step 2 · the original has ended"

@@ -30,13 +30,14 @@ def webvtt(plan: GridPlan, text_for_step: Callable[[int], str]) -> str:
 def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str]:
     """``s -> "step s · agent: <action> · I = <importance>"`` for an original episode's subtitles."""
     from xrl_core.render.paths import action_label
+    from xrl_core.ui_records import fmt_score
 
     def caption(s: int) -> str:
         if s >= traj.length:
             return f"step {s} · the original has ended"
         text = f"step {s} · agent: {action_label(env_id, traj.actions[s])}"
         if step_importance is not None:
-            text += f" · I = {float(step_importance[s]):.3g}"
+            text += f" · I = {fmt_score(step_importance[s])}"  # as the pages write it (13,800, not 1.38e+04)
         return text
 
     return caption

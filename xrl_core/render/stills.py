@@ -89,9 +89,11 @@ def filmstrip_image(env_id: str, traj, steps: Sequence[int], importance: Sequenc
         raise InvalidParameterError(f"{len(steps)} steps for one filmstrip; pass at most {FILMSTRIP_MAX_FRAMES}")
     if importance is not None and len(importance) != len(steps):
         raise InvalidParameterError(f"{len(importance)} importance values for {len(steps)} steps; give one per step")
+    from xrl_core.ui_records import fmt_score
+
     captions = {}
     for j, s in enumerate(steps):
-        imp = "" if importance is None else f"I = {float(importance[j]):.3g}"
+        imp = "" if importance is None else f"I = {fmt_score(importance[j])}"
         captions.setdefault(s, imp)
     order = sorted(captions)
     frames = dict(iter_frames_at(env_id, path, order, scale))
