@@ -198,7 +198,7 @@ def test_records_and_summaries_by_hand():
         (_probe("worse_rate", "random_steps", e11, [2]), -1.0),       # worse
     ]
     trajs = {10: e10, 11: e11}
-    records = [fid._record(p, trajs[p.episode_id], _outcome(r, 15), 100.0, "final", 1e-6, env) for p, r in plan]
+    records = [fid._record(p, trajs[p.episode_id], _outcome(r, 15), 100.0, "final", fid.FidelityConfig(), env) for p, r in plan]
     score = lambda l, L, change: math.log(l / L) - math.log(change + fid.SCORE_EPS)
     assert records[0]["score"] == pytest.approx(score(2, 20, 0.2)) and records[0]["window_length"] == 2
     assert records[1]["score"] == pytest.approx(score(2, 20, 0.0))
@@ -239,10 +239,36 @@ def test_worse_breaks_a_tie_in_return_by_length_where_shorter_is_better():
     acrobot, lander = get_env_spec("Acrobot-v1"), get_env_spec("LunarLander-v3")
     e = _episode(3, 80, -79.0)
     p = _probe("worse_rate", "top_steps", e, [5])
-    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", 1e-6, acrobot)["score"] == 1.0  # longer: worse
-    assert fid._record(p, e, _outcome(-79.0, 70), 100.0, "final", 1e-6, acrobot)["score"] == 0.0  # sooner: not worse
-    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", 1e-6, lander)["score"] == 0.0  # length ignored
-    assert fid._record(p, e, _outcome(-85.0, 70), 100.0, "final", 1e-6, acrobot)["score"] == 1.0  # by return first
+    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", fid.FidelityConfig(), acrobot)["score"] == 1.0  # longer: worse
+    assert fid._record(p, e, _outcome(-79.0, 70), 100.0, "final", fid.FidelityConfig(), acrobot)["score"] == 0.0  # sooner: not worse
+    assert fid._record(p, e, _outcome(-79.0, 90), 100.0, "final", fid.FidelityConfig(), lander)["score"] == 0.0  # length ignored
+    assert fid._record(p, e, _outcome(-85.0, 70), 100.0, "final", fid.FidelityConfig(), acrobot)["score"] == 1.0  # by return first
+
+
+def test_worse_means_what_explain_counts_as_worse():
+    """One rule for "worse": lower than the original's return by more than max(equal_tol, equal_rtol x |R|),
+    as xrl explain's worse/equal/better counts (1% by default); equal_rtol=0 is the exact comparison."""
+    from xrl_core.counterfactuals import contrastive_summary
+    from xrl_core.envs import get_env_spec
+
+    lander = get_env_spec("LunarLander-v3")
+    e = _episode(4, 50, 200.0)  # the 1% rule: within 2 points is a tie
+    p = _probe("worse_rate", "top_steps", e, [5])
+    near, far = _outcome(198.5, 50), _outcome(197.5, 50)
+    assert fid._record(p, e, near, 100.0, "final", fid.FidelityConfig(), lander)["score"] == 0.0
+    assert fid._record(p, e, far, 100.0, "final", fid.FidelityConfig(), lander)["score"] == 1.0
+    assert fid._record(p, e, near, 100.0, "final", fid.FidelityConfig(equal_rtol=0.0), lander)["score"] == 1.0
+    # and xrl explain's summary puts the same two branches the same way
+    from xrl_core.counterfactuals import Branch
+
+    def branch(ret):
+        return Branch(step=5, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(50, int),
+                      rewards=np.full(50, ret / 50), terminated=True, truncated=False, outcome="landed", success=True)
+
+    s = contrastive_summary({"return": 200.0, "length": 50}, [branch(198.5), branch(197.5)], lander, 2.0)
+    assert (s["worse"], s["equal"]) == (1, 1)
+    with pytest.raises(InvalidParameterError, match="equal_rtol"):
+        fid.FidelityConfig(equal_rtol=1.0).validate()
 
 
 def test_probes_pick_the_windows_and_steps_of_the_definitions():

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xrl_core.counterfactuals import DEFAULT_EQUAL_RTOL, equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
 from xrl_core.errors import DatasetError, InvalidParameterError, ReplayMismatchError
 from xrl_core.trajectory import Trajectory
@@ -283,7 +284,8 @@ class FidelityConfig:
     top_k: int = 5
     top_m: int = 5
     n_boot: int = 2000
-    equal_tol: float = 1e-6
+    equal_tol: float = 1e-6  # a branch ends worse when its return is lower by more than
+    equal_rtol: float = DEFAULT_EQUAL_RTOL  # max(equal_tol, equal_rtol x |original return|): xrl explain's rule
     tests: tuple[str, ...] = TESTS
 
     def validate(self) -> "FidelityConfig":
@@ -302,6 +304,8 @@ class FidelityConfig:
             raise InvalidParameterError(f"n_boot must be at least 1; got {self.n_boot}")
         if not self.equal_tol >= 0:
             raise InvalidParameterError(f"equal_tol must be 0 or more; got {self.equal_tol}")
+        if not 0 <= self.equal_rtol < 1:
+            raise InvalidParameterError(f"equal_rtol must lie in [0, 1); got {self.equal_rtol}")
         unknown = [t for t in self.tests if t not in TESTS]
         if unknown or not self.tests:
             raise InvalidParameterError(f"unknown test {unknown[0] if unknown else '(none)'!r}; tests: {', '.join(TESTS)}")
@@ -778,7 +782,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
 
     outcomes, described = _execute(agent, by_id, probes, source, workers, progress, executor)
     records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
-                       config.equal_tol, env) for p in probes]
+                       config, env) for p in probes]
     summaries = summarize(records, list(scores), config, [t.episode_id for t in episodes], r_range)
     for label in summaries:
         summaries[label]["ranking"] = ranking[label]
@@ -825,7 +829,7 @@ def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
     return f"After a perturbation {who} plays on; the final agent played every tested episode."
 
 
-def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str, equal_tol: float,
+def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str, config: FidelityConfig,
             env: EnvSpec) -> dict:
     R, L = traj.episode_return, traj.length
     forced = p.spec.forced
@@ -844,8 +848,10 @@ def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str,
     elif p.test == "deletion":
         rec["score"] = float((R - o.episode_return) / r_range)
     else:
-        worse = o.episode_return < R - equal_tol
-        if env.shorter_is_better and abs(o.episode_return - R) <= equal_tol:
+        # "Worse" as xrl explain counts it (one rule): lower by more than the near-tie tolerance.
+        tol = equal_tolerance({"equal_tol": config.equal_tol, "equal_rtol": config.equal_rtol}, R)
+        worse = o.episode_return < R - tol
+        if env.shorter_is_better and abs(o.episode_return - R) <= tol:
             worse = o.length > L
         rec["score"] = float(worse)
     return rec
