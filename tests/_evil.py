@@ -127,3 +127,19 @@ def bad_datasets(src: Path, folder: Path, continuous: bool) -> dict[str, Path]:
     (folder / "pickle.parquet").write_bytes(pickle.dumps({"not": "parquet"}))
     out["pickle"] = folder / "pickle.parquet"
     return out
+
+
+def flipped_pages(path: Path, width: int = 16, stride: int = 97):
+    """Write ``path`` again with ``width`` bytes XOR-flipped, at every ``stride``-th offset of its data
+    pages (before the Parquet footer), yielding after each write; the good bytes are back at the end."""
+    good = path.read_bytes()
+    footer = int.from_bytes(good[-8:-4], "little") + 8
+    try:
+        for start in range(4, len(good) - footer - width, stride):
+            bad = bytearray(good)
+            for i in range(start, start + width):
+                bad[i] ^= 0x5A
+            path.write_bytes(bytes(bad))
+            yield start
+    finally:
+        path.write_bytes(good)

@@ -140,14 +140,10 @@ def test_flipped_bytes_in_a_data_page_are_refused(tmp_path):
     # Before page checksums, most corruptions inside a data page still decoded, to other numbers.
     ds = Dataset("Acrobot-v1", [make_traj(i, 60) for i in range(4)])
     path = save_dataset(ds, tmp_path / "d.parquet")
-    good = path.read_bytes()
-    footer = int.from_bytes(good[-8:-4], "little") + 8
+    from _evil import flipped_pages
+
     silent = 0
-    for start in range(4, len(good) - footer - 16, 97):
-        bad = bytearray(good)
-        for i in range(start, start + 16):
-            bad[i] ^= 0x5A
-        path.write_bytes(bytes(bad))
+    for _ in flipped_pages(path):
         try:
             back = load_dataset(path)
         except DatasetError:

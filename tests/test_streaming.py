@@ -235,14 +235,10 @@ def test_flipped_bytes_are_refused_by_a_streamed_read_too(tmp_path):
     rng = np.random.default_rng(3)
     ds = Dataset("Acrobot-v1", [_traj(i, 60, rng) for i in range(4)])
     path = save_dataset(ds, tmp_path / "d.parquet")
-    good = path.read_bytes()
-    footer = int.from_bytes(good[-8:-4], "little") + 8
+    from _evil import flipped_pages
+
     refused = silent = 0
-    for start in range(4, len(good) - footer - 16, 97):
-        bad = bytearray(good)
-        for i in range(start, start + 16):
-            bad[i] ^= 0x5A
-        path.write_bytes(bytes(bad))
+    for _ in flipped_pages(path):
         try:
             back = [t for c in DatasetStream(path, chunk_episodes=2).chunks() for t in c]
         except DatasetError as exc:

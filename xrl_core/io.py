@@ -25,13 +25,17 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise OutputPathError(f"cannot write {path}: it is a directory; give a file name")
     if parent.exists() and not parent.is_dir():
         raise OutputPathError(f"cannot write {path}: {parent} is a file, not a folder; choose another path")
-    if not parent.exists():
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputPathError(f"cannot create folder {parent} for {path}: {exc.strerror}") from exc
+    make_parent(parent, path)
     probe_writable(parent, path)
     return path
+
+
+def make_parent(parent: Path, target) -> None:
+    """Create the folder ``parent`` that will hold ``target``, or one line naming why it cannot be."""
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"cannot create folder {parent} for {target}: {exc.strerror}") from None
 
 
 def probe_writable(parent: Path, path) -> None:

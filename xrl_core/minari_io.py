@@ -119,12 +119,9 @@ def check_export_dir(out: str | os.PathLike) -> Path:
         raise OutputPathError(f"--out {out} already exists and is not an empty folder; Minari datasets are"
                               " folders written whole: choose a new path")
     parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputPathError(f"cannot create folder {parent} for {out}: {exc.strerror}") from None
-    from xrl_core.io import probe_writable
+    from xrl_core.io import make_parent, probe_writable
 
+    make_parent(parent, out)
     probe_writable(parent, out)
     return out
 
