@@ -1,0 +1,127 @@
+"""The numpy copy of a greedy policy: known answers, its error bound against torch, what it supports.
+
+Why ``SOFTMAX_ULPS`` suffices (the module's claim). torch's actor-critic action is the first argmax
+of ``softmax(l - logsumexp(l))`` in float32. Let ``g = l_top - l_j > 0`` be torch's float32 logit
+lead and ``S = max|l| + log K + 1`` (at least ``|logsumexp|``). Subtracting the logsumexp moves a
+difference by at most ``4 u S``; subtracting the max then gives ``d_j <= -(g - 4uS)(1 - u)`` and
+``d_top = 0``, ``exp(0) = 1``. A float32 exp within 2 ulps and one division (or a multiply by the
+reciprocal) keep ``p_j < p_top`` once ``exp(d_j) <= 1 - 12u``, that is once ``g >= 4uS + 14u``.
+The engine asks for ``128 u S``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xrl_core.greedy_net import GreedyNet, _layers, greedy_net
+
+
+def _net(*layers, softmax=True, **kw) -> GreedyNet:
+    return GreedyNet(tuple((np.asarray(W, np.float32), np.asarray(b, np.float32), a) for W, b, a in layers), softmax, **kw)
+
+
+def test_known_answers_a_tie_is_never_certain_and_a_clear_lead_is():
+    # One linear layer: logits = obs @ W. Row 0: [1, 1, 0] (a tie); row 1: [1, 0.5, 0]; row 2: [0, 0, 3].
+    net = _net((np.eye(3), np.zeros(3), ""), softmax=False)
+    actions, certain = net.act(np.array([[1, 1, 0], [1, 0.5, 0], [0, 0, 3]], np.float32))
+    assert actions.tolist()[1:] == [0, 2]
+    assert certain.tolist() == [False, True, True]
+
+
+def test_a_lead_of_a_few_ulps_is_certain_for_a_q_network_but_not_under_softmax():
+    lead = np.float32(1.0) + np.float32(2e-6)  # 16 float32 ulps above 1
+    obs = np.array([[lead, 1.0]], np.float32)
+    q = _net((np.eye(2), np.zeros(2), ""), softmax=False)
+    pi = _net((np.eye(2), np.zeros(2), ""), softmax=True)
+    assert q.act(obs)[1].tolist() == [True]  # argmax of the outputs: any exact lead is a lead
+    assert pi.act(obs)[1].tolist() == [False]  # float32 softmax may round the two probabilities alike
+
+
+def test_the_extra_margin_turns_every_row_to_doubt():
+    net = _net((np.eye(2), np.zeros(2), ""), softmax=False, margin=1e9)
+    assert not net.act(np.array([[5, 0], [0, 5]], np.float32))[1].any()
+
+
+def test_nan_observations_are_never_certain():
+    net = _net((np.eye(2), np.zeros(2), "tanh"), (np.eye(2), np.zeros(2), ""))
+    assert net.act(np.array([[np.nan, 0.0]], np.float32))[1].tolist() == [False]
+
+
+def _torch_logits(net: GreedyNet, obs: np.ndarray) -> np.ndarray:
+    mods = []
+    for W, b, a in net.layers:
+        lin = torch.nn.Linear(W.shape[0], W.shape[1])
+        with torch.no_grad():
+            lin.weight.copy_(torch.from_numpy(W.T.copy()))
+            lin.bias.copy_(torch.from_numpy(b))
+        mods += [lin] + ([torch.nn.Tanh()] if a == "tanh" else [torch.nn.ReLU()] if a == "relu" else [])
+    with torch.no_grad():
+        return torch.nn.Sequential(*mods)(torch.from_numpy(obs)).numpy()
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("seed", range(4))
+def test_torch_stays_within_the_bound_and_certain_rows_pick_torchs_action(activation, seed):
+    rng = np.random.default_rng(seed)
+    sizes = [8, 64, 64, 4]
+    layers = [(rng.normal(0, 3 / np.sqrt(i), (i, o)), rng.normal(0, 1, o), activation if k < 2 else "")
+              for k, (i, o) in enumerate(zip(sizes, sizes[1:]))]
+    for softmax in (False, True):
+        net = _net(*layers, softmax=softmax)
+        obs = (rng.normal(0, 4, (512, 8))).astype(np.float32)
+        for rows in (obs, obs[:256], obs[:7]):  # torch's kernels differ with the batch size
+            got = _torch_logits(net, rows)
+            h = rows.astype(np.float64)
+            inputs = [h]
+            for W, b, a in net.layers:
+                z = h @ W.astype(np.float64) + b.astype(np.float64)
+                h = np.tanh(z) if a == "tanh" else np.maximum(z, 0) if a == "relu" else z
+                inputs.append(h)
+            logits = inputs.pop()
+            assert np.all(np.abs(got - logits) <= net.torch_error(inputs, logits))
+            actions, certain = net.act(rows)
+            torch_actions = (torch.softmax(torch.from_numpy(got), dim=-1).numpy() if softmax else got).argmax(axis=1)
+            assert np.array_equal(actions[certain], torch_actions[certain])
+            assert certain.mean() > 0.9
+
+
+def test_greedy_net_copies_the_bundled_discrete_agents_and_agrees_with_them():
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.rollouts import BATCH, _pad_rows
+
+    for env_id in ("LunarLander-v3", "Acrobot-v1"):
+        b = bundled(env_id)
+        agent = load_agent(b.agent, env_id)
+        net = greedy_net(agent)
+        assert net is not None and net.softmax and net.n_actions == agent.spec.n_actions
+        obs = np.concatenate([t.observations for t in load_dataset(b.dataset("frozen"), env_id=env_id).trajectories])
+        obs = obs[:: max(1, len(obs) // 4096)].astype(np.float32)
+        for start in range(0, len(obs), BATCH):
+            rows = obs[start:start + BATCH]
+            actions, certain = net.act(rows)
+            want = agent.act(_pad_rows(rows, BATCH))[: len(rows)]
+            assert np.array_equal(actions[certain], want[certain])
+        assert net.act(obs)[1].mean() > 0.99
+
+
+def test_greedy_net_refuses_what_it_cannot_copy(tmp_path):
+    import stable_baselines3 as sb3
+
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    assert greedy_net(load_agent(bundled("LunarLanderContinuous-v3").agent, "LunarLanderContinuous-v3")) is None
+    assert _layers([torch.nn.Linear(2, 2), torch.nn.LayerNorm(2)]) is None  # a module it does not know
+    assert _layers([torch.nn.Linear(2, 2), torch.nn.Tanh(), torch.nn.Tanh()]) is None
+    model = sb3.DQN("MlpPolicy", "Acrobot-v1", device="cpu", learning_starts=0, buffer_size=100)
+    model.save(tmp_path / "dqn.zip")
+    agent = load_agent(tmp_path / "dqn.zip", "Acrobot-v1")
+    net = greedy_net(agent)
+    assert net is not None and not net.softmax
+    obs = np.random.default_rng(0).normal(size=(64, 6)).astype(np.float32)
+    actions, certain = net.act(obs)
+    assert np.array_equal(actions[certain], agent.act(obs)[certain]) and certain.mean() > 0.9

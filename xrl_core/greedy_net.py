@@ -1,0 +1,176 @@
+"""An agent's greedy action computed in numpy, certified equal to the one torch computes.
+
+The tree engine (:mod:`xrl_core.rollout_server`) plays branches in processes forked from a lean
+walker that has no torch: there a tick's action comes from this copy of the acting network. Its
+outputs need not round exactly as torch's do (another BLAS, another tanh), so each row carries a
+bound on how far torch's float32 evaluation of the network can be from the exact one
+(:meth:`GreedyNet.act`). Where the best action leads the others by more than that, torch picks it
+too, so the row is *certain*; the other rows are answered by the agent itself, in torch, exactly
+as the inline engine would. Actions therefore never differ from the inline engine's: the bound
+makes it so by construction, and the tests check it on the bundled agents.
+
+Supported: PPO and A2C with a categorical policy, and DQN; a flattened 1-D observation (with an
+RL Zoo VecNormalize normalizer, applied by the same numpy code as the agent's); a network of
+``Linear`` layers with ``Tanh`` or ``ReLU`` between them. :func:`greedy_net` gives None for
+anything else, and the engine falls back to the inline route.
+
+The copy runs in float64, exact to far below float32's rounding; what is bounded is torch's
+float32 error. Per layer ``z = h W + b`` with ``n`` inputs, where torch's input is within ``e`` of
+the exact ``h`` (``e = 0`` for the observation): ``|z_torch - z| <= gamma(n + 1) ((|h| + e) |W| +
+|b|) + e |W|``, with ``gamma(k) = k u / (1 - k u)`` and ``u = 2**-24``: the float32 rounding of any
+order of summation, with or without fused multiply-add. ``tanh`` adds ``ACT_ULPS`` float32 ulps
+of its output (Sleef's, which torch uses, stays within 1), ``ReLU`` nothing. The best action is
+certain where it leads every other by more than both their bounds. For an actor-critic the action
+is the argmax of float32 softmax probabilities, which can tie where logits differ by a few ulps,
+so its lead must also exceed ``SOFTMAX_ULPS`` ulps of the logits' scale (4 ulps plus a few suffice:
+``tests/test_greedy_net.py`` has the derivation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+U = 2.0 ** -24  # float32 unit roundoff
+ACT_ULPS = 4.0  # ulps of error allowed to torch's float32 tanh (Sleef's, which it uses, is within 1)
+SOFTMAX_ULPS = 64.0  # logit margin, in ulps of the logits' scale, below which float32 softmax may tie
+
+
+def _gamma(n: int) -> float:
+    return n * U / (1.0 - n * U)
+
+
+@dataclass(frozen=True)
+class GreedyNet:
+    """``layers``: ``(W (in, out) float32, b (out,) float32, activation)`` with activation ``tanh``,
+    ``relu`` or ``""``; ``softmax``: the action is the argmax of softmax probabilities (an
+    actor-critic) rather than of the outputs (a Q-network)."""
+
+    layers: tuple
+    softmax: bool
+    normalizer: object = None  # xrl_core.vecnormalize.ObsNormalizer, applied first
+    margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
+    _f64: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # Per layer, in float64: W, b, |W|, gamma(n + 1) |b|, gamma(n + 1), the largest column sum of |W|
+        # and the largest |b| (module doc).
+        object.__setattr__(self, "_f64", tuple(
+            (W.astype(np.float64), b.astype(np.float64), np.abs(W).astype(np.float64),
+             _gamma(W.shape[0] + 1) * np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
+             float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
+            for W, b, _ in self.layers))
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.layers[-1][0].shape[1])
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions, certain)`` for a batch: the argmax per row (int64), and whether it is certain
+        to be the action torch computes (module doc).
+
+        The network runs in float64, which is exact to far below float32's rounding. A first bound
+        on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
+        rows it leaves in doubt get the bound element by element (:meth:`_bound`)."""
+        x = np.asarray(obs, dtype=np.float32)
+        if self.normalizer is not None:
+            x = self.normalizer(x)
+        h = x.astype(np.float64)
+        inputs = [h]
+        for (_, _, activation), (W, b, *_) in zip(self.layers, self._f64):
+            z = h @ W
+            z += b
+            h = np.tanh(z, out=z) if activation == "tanh" else np.maximum(z, 0.0, out=z) if activation == "relu" else z
+            inputs.append(h)
+        logits = inputs.pop()
+        actions = np.argmax(logits, axis=1)
+        if logits.shape[1] == 1:
+            return actions.astype(np.int64), np.ones(len(logits), dtype=bool)
+        two = np.sort(logits, axis=1)
+        err, before = 0.0, ""  # the observation is exact
+        for (_, _, activation), (*_, gamma, colsum, bmax), v in zip(self.layers, self._f64, inputs):
+            mag = 1.0 if before == "tanh" else float(np.abs(v).max(initial=0.0))  # the largest |input|; |tanh| <= 1
+            # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
+            err = gamma * ((mag + err) * colsum + bmax) + err * colsum
+            if activation == "tanh":
+                err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
+            before = activation
+        scale = max(float(two[:, -1].max()), -float(two[:, 0].min())) + 1.0  # the largest |logit|, and 1
+        soft = SOFTMAX_ULPS * 2.0 * U * (scale + float(np.log(logits.shape[1]))) if self.softmax else 0.0
+        slack = 1e-12 * scale  # the float64 evaluation's own rounding, many times over
+        slack += self.margin
+        certain = (two[:, -1] - two[:, -2]) > 2.0 * err + soft + slack
+        if not certain.all():
+            doubt = np.flatnonzero(~certain)
+            certain[doubt] = self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], soft + slack)
+        return actions.astype(np.int64), certain
+
+    def torch_error(self, inputs: list, logits: np.ndarray) -> np.ndarray:
+        """A bound on ``|torch's logits - logits|``, element by element, from the float64 inputs of
+        every layer and the float64 logits (module doc)."""
+        err = np.zeros_like(inputs[0])  # the observation is exact
+        for (_, _, activation), (_, _, absW, gamma_b, gamma, _, _), h, out in zip(
+                self.layers, self._f64, inputs, inputs[1:] + [logits]):
+            # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
+            err = (gamma * (np.abs(h) + err) + err) @ absW + gamma_b
+            if activation == "tanh":
+                err += ACT_ULPS * 2.0 * U * (np.abs(out) + err) + 1e-37
+        return err
+
+    def _bound(self, inputs: list, logits: np.ndarray, actions: np.ndarray, margin: float) -> np.ndarray:
+        """Whether torch's argmax is ``actions``, bounding its error element by element."""
+        err = self.torch_error(inputs, logits)
+        rows = np.arange(len(logits))
+        need = err[rows, actions][:, None] + err + margin
+        clear = (logits[rows, actions][:, None] - logits) > need
+        clear[rows, actions] = True
+        return clear.all(axis=1)
+
+
+def _layers(modules) -> tuple | None:
+    """``Linear`` layers, each followed by at most one ``Tanh`` or ``ReLU``; None for anything else."""
+    import torch.nn as nn
+
+    out: list = []
+    for m in modules:
+        if isinstance(m, nn.Linear):
+            W = m.weight.detach().cpu().numpy().astype(np.float32).T.copy()
+            b = (m.bias.detach().cpu().numpy().astype(np.float32).copy() if m.bias is not None
+                 else np.zeros(W.shape[1], np.float32))
+            out.append([W, b, ""])
+        elif isinstance(m, (nn.Tanh, nn.ReLU)) and out and not out[-1][2]:
+            out[-1][2] = "tanh" if isinstance(m, nn.Tanh) else "relu"
+        else:
+            return None
+    if not out or any(W.dtype != np.float32 for W, _, _ in out):
+        return None
+    return tuple(tuple(layer) for layer in out)
+
+
+def greedy_net(agent) -> GreedyNet | None:
+    """The numpy copy of ``agent``'s greedy policy, or None where it is not supported (module doc)."""
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from xrl_core.agent_kinds import DiscreteActorCritic, QNetwork
+
+    shape = getattr(agent.model.observation_space, "shape", None)
+    if shape is None or len(shape) != 1 or agent.spec.is_continuous:
+        return None
+    kind = agent.kind
+    if type(kind) is DiscreteActorCritic:
+        policy = agent.model.policy
+        extractor = policy.pi_features_extractor
+        modules = list(policy.mlp_extractor.policy_net) + [policy.action_net]
+        softmax = True
+    elif type(kind) is QNetwork:
+        q = agent.model.q_net
+        extractor, modules, softmax = q.features_extractor, list(q.q_net), False
+    else:
+        return None
+    if type(extractor) is not FlattenExtractor:
+        return None
+    layers = _layers(modules)
+    if layers is None or layers[0][0].shape[0] != shape[0] or layers[-1][0].shape[1] != agent.spec.n_actions:
+        return None
+    return GreedyNet(layers, softmax, agent.normalizer)
