@@ -24,7 +24,13 @@ from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
 from xrl_core.progress import ProgressFn
 from xrl_core.replay import check_step
-from xrl_core.rollouts import BranchSpec, choose_engine, default_workers, run_branches  # noqa: F401  (re-export)
+from xrl_core.rollouts import (  # noqa: F401  (re-export)
+    BranchSpec,
+    choose_engine,
+    default_workers,
+    run_branches,
+    tree_replay_steps,
+)
 from xrl_core.trajectory import Trajectory
 
 ImportanceFn = Callable[[Trajectory], float]
@@ -266,7 +272,7 @@ def generate_counterfactuals(
              for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
              for s in range(config.samples)]
     started = time.perf_counter()
-    engine = choose_engine(agent, specs, engine)
+    engine = choose_engine(agent, specs, engine, policies, config.stochastic)
     raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
                        workers=workers, progress=progress, engine=engine, executor=executor)
 
@@ -314,8 +320,10 @@ def generate_counterfactuals(
         summary=summary, verdict=verdict(original, branches, summary, spec, played_by["description"]),
         config=config.to_dict(), branch_steps=steps, elapsed_s=round(elapsed, 3),
         branch_env_steps=int(sum(r.length for r in raw)),
-        # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server.
+        # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server,
+        # the walker's envs and each copy's on to its branches' steps on the tree engine.
         replay_env_steps=(0 if spec.state_route != "replay" else max(steps) if engine == "server"
+                          else tree_replay_steps(list(enumerate(r.spec for r in raw))) if engine == "tree"
                           else int(sum(r.spec.step for r in raw))),
         played_by=played_by,
     )

@@ -3,18 +3,28 @@
 Restoring step t of an episode by replay costs t env steps, so branching every step of a
 T-step episode replays O(T^2) steps. Instead a lean *walker* process (numpy and gymnasium, no
 torch; started as ``python -m xrl_core.rollout_server``) replays the episode once, checking every
-observation against the recorded one, and at each branch step forks one *slot process* per
-branch: a byte-for-byte copy of the env at that step. The engine (:mod:`xrl_core.rollouts`) keeps
-choosing every live branch's action in one batched policy call per tick and writes each action
-into its slot's pipe; the slot process steps its env and writes back the reward, the end flags
-and the observation. The slot processes run on all cores at once, so this route needs no worker
-shards.
+observation against the recorded one, and forks byte-for-byte copies of itself, envs and all.
+Two modes:
+
+- **tree** (:class:`TreeServer`): the walker holds one env per branch of the largest *group*
+  (branches from nearby steps, :func:`xrl_core.rollouts.tree_groups`) and forks one copy per
+  group at the group's first step, at most one copy per slot (core) at a time. The copy steps the
+  envs of the group's later branches on to their steps (checked too), then plays all of them to
+  their ends in lockstep with a numpy copy of each acting policy
+  (:class:`xrl_core.greedy_net.GreedyNet`); for a row that copy cannot certify it writes
+  ``("ask", net, obs)`` to its slot's pipe and the engine answers with torch's actions. At the end
+  it writes ``("done", branches)`` and exits, which frees its slot.
+- **server** (:class:`RolloutServer`): one *slot process* per branch. The engine keeps choosing
+  every live branch's action in one batched policy call per tick and writes each action into its
+  slot's pipe; the slot process steps its env and writes back the reward, the end flags and the
+  observation.
 
 Each slot has a pair of pipes created by the engine for the server's life (``go``: engine to
-slot, ``done``: slot to engine); a slot whose branch ended is reused by the next fork. Commands
-and replies between engine and walker are length-prefixed pickles on the walker's stdin/stdout
-(trusted: both ends are this package). A slot process whose engine is gone reads end-of-file and
-exits, and so does the walker, so nothing outlives the engine.
+slot, ``done``: slot to engine); a free slot is reused by the next fork. Commands and replies
+between engine and walker are length-prefixed pickles on the walker's stdin/stdout (trusted: both
+ends are this package, and nothing from a user's file is unpickled here). A process whose engine
+is gone reads end-of-file (or fails to write) and exits, and so does the walker, which kills its
+copies on the way out, so nothing outlives the engine.
 """
 
 from __future__ import annotations
@@ -126,6 +136,9 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
     setup = read_message(cmd_in)
     if setup is None:
         return
+    if setup.get("mode") == "tree":
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # the walker waits for its copies to free their slots
+        return serve_tree(setup, cmd_in, cmd_out)
     codec = Codec(setup["obs_dim"], setup["act_dim"], setup["discrete"])
     go, done = setup["go"], setup["done"]
     observations = setup["observations"]
@@ -149,6 +162,230 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
             if os.fork() == 0:
                 _slot_loop(env, go[slot], done[slot], codec)
         write_message(cmd_out, ("ok", None) if ok else ("mismatch", t))
+
+
+# -- the tree engine: forked copies that play their branches themselves ------------------------------
+def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - runs in a forked copy
+    """Play one group's branches to their ends in lockstep; the envs are all at the group's first step.
+
+    The branches of the group's first step start at once; the envs of later ones step on along the
+    recorded episode (checked against it) until their own step. ``ask(net, obs)`` gives torch's
+    actions for the rows the numpy copy of a policy is not certain about."""
+    observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
+    rows, pos = [], group[0][1]
+    for i, (index, step, forced, net) in enumerate(group):
+        while pos < step:
+            for env in envs[i:len(group)]:
+                obs, *_ = env.step(prefix[pos])
+                if not np.array_equal(np.asarray(obs, np.float32), observations[pos + 1]):
+                    raise _Mismatch(pos + 1)
+            pos += 1
+        rows.append([index, envs[i], observations[step], step, dict(forced), net, [], [], [], None, False, False])
+    live = rows
+    while live:
+        by_net: dict = {}
+        for r in live:
+            if r[3] not in r[4]:
+                by_net.setdefault(r[5], []).append(r)
+        for net, group_rows in by_net.items():
+            obs = np.stack([r[2] for r in group_rows])
+            actions, certain = nets[net].act(obs)
+            actions = actions.tolist()
+            if not certain.all():
+                unsure = np.flatnonzero(~certain)
+                for j, a in zip(unsure.tolist(), ask(net, obs[unsure])):
+                    actions[j] = a
+            for r, a in zip(group_rows, actions):
+                r[9] = a
+        still = []
+        for r in live:
+            k = r[4].pop(r[3], None) if r[4] else None
+            action = r[9] if k is None else env_actions[k]
+            obs, reward, terminated, truncated, _ = r[1].step(action)
+            r[6].append(action)
+            r[7].append(float(reward))
+            r[8].append(obs)
+            r[2] = obs
+            r[3] += 1
+            if terminated or truncated:
+                r[10], r[11] = bool(terminated), bool(truncated)
+            else:
+                still.append(r)
+        live = still
+    dim = observations.shape[1]
+    return [(r[0], np.asarray(r[6]), np.asarray(r[7], dtype=np.float64),
+             np.asarray(r[8], dtype=np.float32).reshape(-1, dim), r[10], r[11]) for r in rows]
+
+
+def mismatch_message(what: str, step: int) -> str:
+    return (f"replay of {what} gave a different observation than recorded at step {step}; the dataset was"
+            " recorded with another env version or its actions were not the ones the env took (see docs: exact"
+            " replay)")
+
+
+class _Mismatch(Exception):
+    """The replay left the recorded episode at this step."""
+
+
+def _tree_child(envs, group, setup, nets, go_fd: int, done_fd: int) -> None:  # pragma: no cover - forked copy
+    code = 0
+
+    def ask(net, obs):
+        write_message(done_fd, ("ask", net, obs))
+        answer = read_message(go_fd)
+        if answer is None:
+            raise EOFError("the engine is gone")
+        return answer
+
+    try:
+        write_message(done_fd, ("done", _play_group(envs, group, setup, nets, ask)))
+    except _Mismatch as exc:
+        code = 1
+        _try_write(done_fd, ("mismatch", exc.args[0]))
+    except BaseException as exc:  # noqa: BLE001  (reported to the engine, which raises)
+        code = 1
+        _try_write(done_fd, ("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        os._exit(code)
+
+
+def _try_write(fd: int, obj) -> None:  # pragma: no cover - forked copy
+    try:
+        write_message(fd, obj)
+    except OSError:
+        pass
+
+
+def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker process
+    """Walk the episode with one env per branch of the largest group; fork a copy at each group's step.
+
+    At most ``len(go)`` copies run at once (one per slot); a slot is free again when its copy has
+    exited. Stops early on a replay mismatch (reported) or when the engine says stop or is gone."""
+    from xrl_core.lean_env import make_branch_env
+
+    groups, observations, prefix = setup["groups"], setup["observations"], setup["prefix"]
+    go, done, nets = setup["go"], setup["done"], setup["nets"]
+    envs = [make_branch_env(setup["env_id"]) for _ in range(max(len(g) for g in groups))]
+    ok = True
+    for env in envs:
+        obs, _ = env.reset(seed=int(setup["seed"]))
+        ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[0])
+    free, running, t = list(range(len(go)))[::-1], {}, 0
+    try:
+        for group in groups:
+            while ok and t < group[0][1]:
+                for env in envs:
+                    obs, *_ = env.step(prefix[t])
+                    ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[t + 1])
+                t += 1
+            if not ok:
+                write_message(cmd_out, ("mismatch", t))
+                return
+            if select.select([cmd_in], [], [], 0)[0]:  # "stop", or end of file: the engine is done with us
+                return
+            while not free:
+                pid, _ = os.wait()
+                if pid in running:
+                    free.append(running.pop(pid))
+            slot = free.pop()
+            pid = os.fork()
+            if pid == 0:
+                _tree_child(envs, group, setup, nets, go[slot], done[slot])
+            running[pid] = slot
+        while running:
+            pid, _ = os.wait()
+            running.pop(pid, None)
+        write_message(cmd_out, ("finished", None))
+    finally:
+        for pid in running:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+class TreeServer:
+    """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
+
+    ``groups``: lists of ``(index, step, forced, net)``, each sorted by step, in order of their
+    first step; ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting policy;
+    ``answer(net, obs)``: torch's actions for rows a copy is not certain about."""
+
+    def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int) -> None:
+        self.groups = groups
+        self.what = f"episode {traj.episode_id} of {env_id}"
+        pipes = [(os.pipe(), os.pipe()) for _ in range(max(1, slots))]
+        self.go = [g[1] for g, _ in pipes]
+        self.done = [d[0] for _, d in pipes]
+        theirs = [g[0] for g, _ in pipes] + [d[1] for _, d in pipes]
+        cmd_r, self.cmd_w = os.pipe()
+        self.reply_r, reply_w = os.pipe()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
+            pass_fds=[cmd_r, reply_w, *theirs], env={**os.environ, "PYTHONUNBUFFERED": "1"}, close_fds=True)
+        for fd in [cmd_r, reply_w, *theirs]:
+            os.close(fd)
+        actions = np.asarray(traj.actions)
+        write_message(self.cmd_w, {"mode": "tree", "env_id": env_id, "seed": int(traj.seed),
+                                   "prefix": actions.tolist(), "observations": traj.observations,
+                                   "env_actions": env_actions, "groups": groups, "nets": nets,
+                                   "go": [g[0] for g, _ in pipes], "done": [d[1] for _, d in pipes]})
+
+    def run(self, answer, progress=None) -> list[tuple]:
+        """Every branch's ``(index, actions, rewards, observations, terminated, truncated)``."""
+        from xrl_core.errors import ReplayMismatchError
+
+        total = sum(len(g) for g in self.groups)
+        out: list[tuple] = []
+        finished = False
+        watch = {fd: slot for slot, fd in enumerate(self.done)}
+        while not (finished and len(out) == total):
+            fds = list(watch) + ([] if finished else [self.reply_r])
+            ready, _, _ = select.select(fds, [], [], ANSWER_TIMEOUT_S)
+            if not ready:
+                raise RuntimeError("the tree engine's walker stopped answering; rerun with engine='inline' to see why")
+            for fd in ready:
+                msg = read_message(fd)
+                if fd == self.reply_r:
+                    if msg is None:
+                        raise RuntimeError("the tree engine's walker died; rerun with engine='inline' to see why")
+                    if msg[0] == "mismatch":
+                        raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
+                    finished = True
+                    continue
+                if msg is None:
+                    del watch[fd]  # the walker and every copy have exited
+                    continue
+                kind = msg[0]
+                if kind == "ask":
+                    write_message(self.go[watch[fd]], answer(msg[1], msg[2]))
+                elif kind == "done":
+                    out.extend(msg[1])
+                    if progress:
+                        progress(len(out), total)
+                elif kind == "mismatch":
+                    raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
+                else:
+                    raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
+            if finished and len(out) < total and not watch:
+                raise RuntimeError(f"the tree engine lost {total - len(out)} branches; rerun with engine='inline'")
+        return out
+
+    def close(self) -> None:
+        try:
+            write_message(self.cmd_w, ("stop", None))
+        except OSError:
+            pass
+        for fd in [*self.go, *self.done, self.cmd_w, self.reply_r]:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
 
 
 class RolloutServer:

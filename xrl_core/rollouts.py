@@ -8,19 +8,26 @@ action. Counterfactuals force one action (held for some steps); fidelity tests f
 random actions or scattered steps.
 
 Speed: all live branches advance in lockstep with one batched policy call per tick and per acting
-policy. Two engines, with bit-identical results:
+policy. Three engines, with bit-identical results:
 
 - ``inline``: each branch restores its state through the env's exact-state route (replay, or a
   direct state route such as Acrobot's); the branches are cut into chunks run by an executor
   (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
-- ``server``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker replays
-  the episode once and forks a copy of the env at each branch step (:mod:`xrl_core.rollout_server`),
-  so the O(T^2) prefix replay of branching every step becomes O(T); the slot processes step on all
-  cores while this process chooses the actions.
+- ``tree``: for envs restored by replay (Box2D worlds cannot be copied) and a greedy discrete
+  policy, a lean walker follows the episode with one env per branch of a group and forks a copy of
+  itself at each group's first step (:mod:`xrl_core.rollout_server`); the copy plays its group's
+  branches in lockstep with a numpy copy of the policy whose actions are certified equal to
+  torch's (:mod:`xrl_core.greedy_net`), and asks this process for the rows it cannot certify. The
+  O(T^2) prefix replay of branching every step becomes O(T), and no process waits on another per
+  tick.
+- ``server``: the same walker forks a copy per branch, and this process chooses every action in
+  one batched call per tick, writing it to the copy's pipe (any policy, sampled or continuous; it
+  lost to the inline engine wherever it was measured, so it is opt-in).
 
-``auto`` takes the server where replay would cost more than starting it. Results do not depend on
-the engine, the batch or the worker count: batches are padded to a fixed size and sampled
-branches draw their noise from their own generator.
+``auto`` takes the tree engine where it applies and saves enough replay to pay for its walker,
+else the inline one. Results do not depend on the engine, the batch or the worker count: batches
+are padded to a fixed size, sampled branches draw their noise from their own generator, and a row
+the tree engine's copy cannot certify is answered by the padded batch the inline engine computes.
 """
 
 from __future__ import annotations
@@ -37,11 +44,7 @@ from xrl_core.trajectory import Trajectory
 
 BATCH = 256
 SERVER_SLOTS = 128  # branches live at once in the server engine (one process each)
-# ``auto`` picks the server only when there is at least this much prefix replay to save. Measured on
-# a busy machine (load 6 on 2 cores) the server was 3-6x slower than the inline engine: a tick waits
-# for every slot process to be scheduled. Until it is measured on a quiet one it is opt-in.
-SERVER_MIN_REPLAY_STEPS: int | None = None
-ENGINES = ("auto", "inline", "server")
+ENGINES = ("auto", "inline", "server", "tree")
 
 
 @dataclass(frozen=True)
@@ -287,6 +290,94 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
     return out
 
 
+# The tree engine's groups: about this many branches per forked copy, from steps at most this far
+# apart (the copy steps the later ones' envs on to their steps). Measured with
+# ``benchmarks/bench_counterfactuals.py --engine tree`` (docs/COUNTERFACTUALS.md).
+TREE_GROUP = 12
+TREE_SPAN = 8
+# ``auto`` takes the tree engine where it saves at least this many prefix-replay steps (starting its
+# walker costs about 0.2 s, some 6,000 LunarLander steps).
+TREE_MIN_REPLAY_STEPS = 6000
+
+
+def tree_groups(items: Sequence[tuple[int, BranchSpec]], group: int = TREE_GROUP,
+                span: int = TREE_SPAN) -> list[list[tuple[int, BranchSpec]]]:
+    """Cut ``(index, spec)`` items, by step, into the tree engine's groups (each played by one forked copy)."""
+    groups: list[list] = []
+    for item in sorted(items, key=lambda it: (it[1].step, it[0])):
+        g = groups[-1] if groups else None
+        if g is None or len(g) >= group or item[1].step - g[0][1].step > span:
+            groups.append([item])
+        else:
+            g.append(item)
+    return groups
+
+
+def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]]) -> int:
+    """The env steps the tree engine spends following the episode: the walker's (one env per branch of
+    the largest group, up to the last group's step) and each copy's (from its group's step to a branch's)."""
+    groups = tree_groups(items)
+    if not groups:
+        return 0
+    walker = max(len(g) for g in groups) * groups[-1][0][1].step
+    return walker + sum(spec.step - g[0][1].step for g in groups for _, spec in g)
+
+
+def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False):
+    """The numpy copies (:mod:`xrl_core.greedy_net`) of the policies that would play ``specs``, by
+    policy, or None where the tree engine cannot play them (sampled actions, an unsupported network)."""
+    from xrl_core.greedy_net import greedy_net
+
+    if stochastic:
+        return None
+    policies = policies or _StepPolicies(agent)
+    nets: dict[int, tuple] = {}
+    for spec in specs:
+        p = policies.for_step(spec.step)
+        if id(p) not in nets:
+            net = greedy_net(p)
+            if net is None:
+                return None
+            nets[id(p)] = (p, net)
+    return nets
+
+
+def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool,
+              seed: int, progress: ProgressFn | None = None, slots: int = 1) -> list[tuple[int, BranchRollout]]:
+    """The ``tree`` engine: forked copies of a walker play their groups with the numpy policy (module doc)."""
+    from xrl_core.rollout_server import TreeServer
+
+    spec_env = agent.spec
+    policies = policies or _StepPolicies(agent)
+    nets = tree_nets(agent, [spec for _, spec in items], policies)
+    if nets is None:  # choose_engine checked; a caller that forced the engine gets the inline route
+        return _run(agent, traj, items, policies, stochastic, seed, progress)
+    order = list(nets)
+    acting = [nets[k][0] for k in order]
+    net_index = {k: i for i, k in enumerate(order)}
+    specs = dict(items)
+    groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))]) for index, spec in g]
+              for g in tree_groups(items)]
+
+    def answer(net: int, obs: np.ndarray) -> list:
+        # As the inline engine computes them: padded batches of BATCH rows (a row's actions do not
+        # depend on the other rows of a padded batch).
+        out: list = []
+        for start in range(0, len(obs), BATCH):
+            chunk = obs[start:start + BATCH]
+            out.extend(acting[net].act(_pad_rows(chunk, BATCH), deterministic=True)[: len(chunk)].tolist())
+        return out
+
+    env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
+    server = TreeServer(spec_env.id, traj, groups, [nets[k][1] for k in order], env_actions, slots)
+    try:
+        played = server.run(answer, progress)
+    finally:
+        server.close()
+    return [(index, BranchRollout(specs[index], actions, rewards, observations, terminated, truncated))
+            for index, actions, rewards, observations, terminated, truncated in played]
+
+
 def default_workers() -> int:
     """The one worker-count default (:func:`xrl_core.executors.default_workers`)."""
     from xrl_core.executors import default_workers as workers
@@ -294,20 +385,25 @@ def default_workers() -> int:
     return workers()
 
 
-def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto") -> str:
-    """``inline`` or ``server`` for these branches (see the module's docstring)."""
+def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", policies=None,
+                  stochastic: bool = False) -> str:
+    """``inline``, ``server`` or ``tree`` for these branches (see the module's docstring).
+
+    A requested engine that cannot play them gives ``inline``: the server needs a replayed env and
+    fork, the tree engine also a greedy policy it can copy (:func:`tree_nets`)."""
     from xrl_core.errors import InvalidParameterError
 
     if engine not in ENGINES:
         raise InvalidParameterError(f"unknown rollout engine {engine!r}; choose one of {', '.join(ENGINES)}")
     forkable = agent.spec.state_route == "replay" and hasattr(os, "fork")
+    if engine == "inline" or not forkable or not specs:
+        return "inline"
     if engine == "server":
-        return "server" if forkable else "inline"
-    if engine == "inline" or not forkable:
-        return "inline"
-    if SERVER_MIN_REPLAY_STEPS is None:
-        return "inline"
-    return "server" if sum(s.step for s in specs) >= SERVER_MIN_REPLAY_STEPS else "inline"
+        return "server"
+    treeable = tree_nets(agent, specs, policies, stochastic) is not None
+    if engine == "tree":
+        return "tree" if treeable else "inline"
+    return "tree" if treeable and sum(s.step for s in specs) >= TREE_MIN_REPLAY_STEPS else "inline"
 
 
 @dataclass
@@ -322,31 +418,37 @@ class BranchJob:
 
 def _branch_task(shared, task, report) -> list[tuple[int, list[tuple[int, BranchRollout]]]]:
     """An executor task: segments ``(job index, engine, items)``, each played in lockstep; per segment its job and results."""
-    agent, jobs, stochastic, seed = shared
+    agent, jobs, stochastic, seed, tree_slots = shared
     out, before = [], 0
     for j, engine, items in task:
         job = jobs[j]
         progress = lambda d, _n, before=before: report(before + d)
-        run = _run_server if engine == "server" else _run
-        out.append((j, run(agent, job.traj, items, job.policies, stochastic, seed, progress)))
+        if engine == "tree":
+            played = _run_tree(agent, job.traj, items, job.policies, stochastic, seed, progress, tree_slots)
+        else:
+            run = _run_server if engine == "server" else _run
+            played = run(agent, job.traj, items, job.policies, stochastic, seed, progress)
+        out.append((j, played))
         before += len(items)
     return out
 
 
-def _tasks(executor, agent, jobs: Sequence[BranchJob]) -> list[list[tuple[int, str, list]]]:
+def _tasks(executor, agent, jobs: Sequence[BranchJob], stochastic: bool = False) -> list[list[tuple[int, str, list]]]:
     """Executor tasks: lists of segments ``(job, engine, items)``; results do not depend on the cut.
 
     One task per local worker (in this process below four branches per worker, where a process
     costs more than it saves), about two per CPU on a cluster. A big job is cut into interleaved
     shards (each gets short and long prefixes alike), small ones are packed together, so that a
-    task is worth starting. The server engine takes a whole job.
+    task is worth starting. The server and tree engines take a whole job (on a cluster the tree
+    engine, which forks on the machine it runs on, gives way to the inline one).
     """
     import math
 
     from xrl_core.executors import chunk_count
 
-    jobs_items = [(j, choose_engine(agent, job.specs, job.engine), list(enumerate(job.specs)))
-                  for j, job in enumerate(jobs) if len(job.specs)]
+    jobs_items = [(j, engine if not (executor.remote and engine == "tree") else "inline", list(enumerate(job.specs)))
+                  for j, job in enumerate(jobs) if len(job.specs)
+                  for engine in [choose_engine(agent, job.specs, job.engine, job.policies, stochastic)]]
     total = sum(len(items) for _, _, items in jobs_items)
     if executor.remote:
         bins = chunk_count(executor, total)
@@ -354,7 +456,7 @@ def _tasks(executor, agent, jobs: Sequence[BranchJob]) -> list[list[tuple[int, s
         bins = executor.slots if executor.slots > 1 and total >= 4 * executor.slots else 1
     size = math.ceil(total / max(bins, 1)) if total else 1
     segments = [(j, engine, items[i::k]) for j, engine, items in jobs_items
-                for k in [1 if engine == "server" else math.ceil(len(items) / size)] for i in range(k)]
+                for k in [1 if engine in ("server", "tree") else math.ceil(len(items) / size)] for i in range(k)]
     tasks: list[list] = [[] for _ in range(min(bins, len(segments)))]
     load = [0] * len(tasks)
     for seg in sorted(segments, key=lambda seg: -len(seg[2])):
@@ -376,8 +478,9 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
         if len(job.specs):
             job.traj.require_seed("branching (counterfactuals, perturbations)")
     executor = executor if executor is not None else LocalExecutor(workers)
-    tasks = _tasks(executor, agent, jobs)
-    parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed),
+    tasks = _tasks(executor, agent, jobs, stochastic)
+    tree_slots = executor.slots if len(tasks) == 1 else 1  # alone, a tree job's copies use every worker slot
+    parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed, tree_slots),
                          sizes=[sum(len(seg[2]) for seg in t) for t in tasks], progress=progress)
     raw: list[list] = [[] for _ in jobs]
     for part in parts:

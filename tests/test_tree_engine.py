@@ -1,0 +1,148 @@
+"""The tree engine: forked copies of a walker play their branches with the numpy policy.
+
+Its branches must be the inline engine's bit for bit (actions, rewards, observations, end flags),
+whoever plays them and however actions are forced; it refuses an episode that does not replay,
+reports a failing env, leaves no process behind, and ``auto`` takes it only where it applies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+import pytest
+
+from xrl_core.agents import load_agent
+from xrl_core.collect import run_episodes
+from xrl_core.counterfactuals import alternative_indices
+from xrl_core.rollouts import BranchSpec, choose_engine, run_branches, tree_groups, tree_replay_steps
+
+
+@pytest.fixture(scope="module")
+def lander(tiny_run):
+    run = tiny_run("LunarLander-v3")
+    agent = load_agent(run.agent_path, "LunarLander-v3")
+    return agent, run_episodes(agent, "LunarLander-v3", seeds=[321])[0]
+
+
+def _same(a, b) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x.spec == y.spec and (x.terminated, x.truncated) == (y.terminated, y.truncated)
+        assert x.actions.dtype == y.actions.dtype and np.array_equal(x.actions, y.actions)
+        assert np.array_equal(x.rewards, y.rewards) and x.rewards.dtype == y.rewards.dtype
+        assert np.array_equal(x.observations, y.observations) and x.observations.shape == y.observations.shape
+
+
+def _specs(agent, traj, every: int = 3, hold: int = 1):
+    return [BranchSpec.hold(t, k, hold) for t in range(0, traj.length, every)
+            for k in alternative_indices(agent.spec, traj.actions[t])]
+
+
+@pytest.mark.parametrize("hold", [1, 3])
+def test_the_tree_engine_plays_the_inline_engines_branches_bit_for_bit(lander, hold):
+    agent, traj = lander
+    specs = _specs(agent, traj, hold=hold)
+    assert choose_engine(agent, specs, "tree") == "tree"
+    _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
+
+
+def test_forced_windows_and_scattered_steps_as_fidelity_forces_them(lander):
+    agent, traj = lander
+    t = traj.length // 3
+    specs = [BranchSpec(t, ((t, 0), (t + 1, 3), (t + 2, 0))), BranchSpec(2, ((2, 1), (9, 2), (30, 1))),
+             BranchSpec(t, ()), BranchSpec(traj.length - 1, ((traj.length - 1, 2),))]
+    _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
+
+
+def test_rows_the_copy_is_unsure_of_are_answered_by_torch(lander, monkeypatch):
+    """With an impossible margin every action comes from the parent's torch policy: still the same."""
+    import xrl_core.greedy_net as gn
+
+    agent, traj = lander
+    real = gn.greedy_net
+    monkeypatch.setattr(gn, "greedy_net", lambda a: dataclasses.replace(real(a), margin=1e9))
+    specs = _specs(agent, traj, every=7)
+    _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
+
+
+def test_the_policy_that_acted_plays_its_branches_on_the_tree_engine_too():
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.policies import resolve_policy_source
+
+    b = bundled("LunarLander-v3")
+    agent = load_agent(b.agent, "LunarLander-v3")
+    ds = load_dataset(b.dataset("training"), env_id="LunarLander-v3")
+    traj = next(t for t in ds.trajectories if len(set(t.checkpoint_ids)) > 1 and t.length < 400)
+    policies = resolve_policy_source(agent, ds, "episode").for_trajectory(traj)
+    specs = _specs(agent, traj, every=max(1, traj.length // 12))
+    assert len({id(policies.for_step(s.step)) for s in specs}) > 1  # more than one checkpoint acts
+    _same(run_branches(agent, traj, specs, policies=policies, engine="inline", workers=1),
+          run_branches(agent, traj, specs, policies=policies, engine="tree"))
+
+
+def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
+    from xrl_core.errors import ReplayMismatchError
+
+    agent, traj = lander
+    obs = traj.observations.copy()
+    obs[4, 1] += 1e-3
+    bad = dataclasses.replace(traj, observations=obs)
+    with pytest.raises(ReplayMismatchError, match="at step 4"):
+        run_branches(agent, bad, [BranchSpec.hold(8, 0)], engine="tree")
+    # A branch step inside a group, past the mismatch: found by the copy that steps on to it.
+    with pytest.raises(ReplayMismatchError, match="at step 4"):
+        run_branches(agent, bad, [BranchSpec.hold(2, 0), BranchSpec.hold(6, 0)], engine="tree")
+
+
+def _walkers() -> list[int]:
+    out = []
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    if b"xrl_core.rollout_server" in f.read():
+                        out.append(int(pid))
+            except OSError:
+                pass
+    return out
+
+
+def test_an_error_in_the_engine_leaves_no_process_behind(lander):
+    agent, traj = lander
+
+    def progress(done, total):
+        raise KeyboardInterrupt  # the user stops the run at the first finished branch
+
+    before = set(_walkers())
+    with pytest.raises(KeyboardInterrupt):
+        run_branches(agent, traj, _specs(agent, traj, every=2), engine="tree", progress=progress)
+    deadline = time.time() + 10
+    while set(_walkers()) - before and time.time() < deadline:
+        time.sleep(0.1)
+    assert not set(_walkers()) - before
+
+
+def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_run):
+    agent, traj = lander
+    big = [BranchSpec.hold(t, k) for t in range(traj.length) for k in range(4)] * 20
+    assert sum(s.step for s in big) >= 6000
+    assert choose_engine(agent, big) == "tree"
+    assert choose_engine(agent, big, stochastic=True) == "inline"  # sampled actions: the copy cannot draw them
+    assert choose_engine(agent, big[:4]) == "inline"  # too little replay to pay for the walker
+    cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
+    assert choose_engine(cont, big, "tree") == "inline"  # continuous actions: no certified copy
+    acro = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")
+    assert choose_engine(acro, big, "tree") == "inline"  # restored directly, nothing to save
+
+
+def test_groups_cover_every_branch_once_in_step_order():
+    items = list(enumerate([BranchSpec.hold(t, k) for t in (0, 0, 1, 5, 9, 30, 31) for k in range(3)]))
+    groups = tree_groups(items, group=4, span=8)
+    assert sorted(i for g in groups for i, _ in g) == list(range(len(items)))
+    assert all(len(g) <= 4 and g[-1][1].step - g[0][1].step <= 8 for g in groups)
+    assert [g[0][1].step for g in groups] == sorted(g[0][1].step for g in groups)
+    assert tree_replay_steps([]) == 0
