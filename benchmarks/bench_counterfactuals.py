@@ -3,16 +3,19 @@
 On the top LunarLander-v3 trajectory of the bundled during-training dataset (the paper's
 selection under the v_goal metric), every step a branch point, every alternative action:
 
-- engine: ``generate_counterfactuals`` (lockstep batches, forked workers);
+- engine: ``generate_counterfactuals`` (``auto``: the tree engine here; ``--engine`` picks others);
 - naive: one branch at a time, prefix replay, one ``model.predict`` call per step (measured on
   a sample of branch points, its rate is steps per second of branch play);
 - raw: env steps per second with random actions on one core.
 
-Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine inline|server|both] [--floor]
+Usage: python benchmarks/bench_counterfactuals.py [--env ID] [--json] [--naive-branches N] [--engine E[,E...]] [--floor]
        [--episode ID|longest] [--every N]
 
-``--engine both`` times the inline engine (prefix replay per branch) and the fork server (one
-walker replays the episode once and forks a copy of the env per branch) on the same branches.
+``--engine`` times one or more of ``auto``, ``inline`` (prefix replay per branch, worker shards),
+``tree`` (a walker follows the episode once and forks a copy per group of branches, which plays
+them with a certified numpy copy of the policy) and ``server`` (a forked copy per branch, actions
+sent each tick) on the same branches, and checks they agree bit for bit; ``both`` is
+``inline,server``. The summary figures are the last engine's.
 
 ``--episode`` branches another episode of the dataset (``longest``: the longest), ``--every N`` every
 N-th step instead of every step.
@@ -125,7 +128,8 @@ def main() -> int:
     p.add_argument("--metric", default="v_goal")
     p.add_argument("--naive-branches", type=int, default=12, help="branch points sampled for the naive loop")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--engine", default="inline", choices=["inline", "server", "both"])
+    p.add_argument("--engine", default="auto",
+                   help="auto, inline, server, tree, or several joined by commas (both: inline,server); default auto")
     p.add_argument("--floor", action="store_true", help="also time the env work alone (module doc)")
     p.add_argument("--episode", default=None, help="an episode id of the dataset, or 'longest' (default: the v_goal pick)")
     p.add_argument("--every", type=int, default=1, help="branch every N-th step (default: every step)")
@@ -143,15 +147,17 @@ def main() -> int:
     branch_steps = "all" if args.every == 1 else tuple(range(0, traj.length, args.every))
 
     raw = raw_env_rate(args.env)
-    engines = ["inline", "server"] if args.engine == "both" else [args.engine]
+    engines = ["inline", "server"] if args.engine == "both" else args.engine.split(",")
     timed = {}
     for name in engines:
         started = time.perf_counter()
         res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps), engine=name)
         timed[name] = (res, time.perf_counter() - started)
-    if len(timed) == 2:
-        a, b = (timed[n][0] for n in engines)
-        assert [x.episode_return for x in a.branches] == [x.episode_return for x in b.branches], "engines disagree"
+    first = timed[engines[0]][0]
+    for name in engines[1:]:
+        other = timed[name][0]
+        assert all(np.array_equal(x.actions, y.actions) and np.array_equal(x.rewards, y.rewards)
+                   for x, y in zip(first.branches, other.branches, strict=True)), f"{name} disagrees with {engines[0]}"
     res, engine_wall = timed[engines[-1]]
     engine_rate = res.branch_env_steps / engine_wall
     sample = np.linspace(0, traj.length - 1, args.naive_branches).astype(int)
