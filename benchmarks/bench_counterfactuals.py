@@ -20,6 +20,9 @@ sent each tick) on the same branches, and checks they agree bit for bit; ``both`
 ``--episode`` branches another episode of the dataset (``longest``: the longest), ``--every N`` every
 N-th step instead of every step.
 
+``--repeat N`` times the raw rate, every engine and the naive loop N times, interleaved, and keeps
+the best of each (the least disturbed run; every engine's walls are listed too).
+
 ``--floor`` measures the env work alone of the engine's own branches: on one core, each worker's
 share of them restored (reset + prefix replay) and stepped with the actions they took, in
 lockstep order with as many live at once as the engine has, no policy and no bookkeeping. Its
@@ -133,6 +136,8 @@ def main() -> int:
     p.add_argument("--floor", action="store_true", help="also time the env work alone (module doc)")
     p.add_argument("--episode", default=None, help="an episode id of the dataset, or 'longest' (default: the v_goal pick)")
     p.add_argument("--every", type=int, default=1, help="branch every N-th step (default: every step)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="time everything N times, interleaved, and keep the best of each (default 1)")
     args = p.parse_args()
 
     b = bundled(args.env)
@@ -146,13 +151,16 @@ def main() -> int:
         traj = pick_trajectory(agent, ds, args.metric)
     branch_steps = "all" if args.every == 1 else tuple(range(0, traj.length, args.every))
 
-    raw = raw_env_rate(args.env)
     engines = ["inline", "server"] if args.engine == "both" else args.engine.split(",")
-    timed = {}
-    for name in engines:
-        started = time.perf_counter()
-        res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps), engine=name)
-        timed[name] = (res, time.perf_counter() - started)
+    timed, walls, raws = {}, {name: [] for name in engines}, []
+    for _ in range(args.repeat):  # interleaved, so that a noisy spell hits every engine alike
+        raws.append(raw_env_rate(args.env))
+        for name in engines:
+            started = time.perf_counter()
+            res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps), engine=name)
+            walls[name].append(time.perf_counter() - started)
+            timed[name] = (res, min(walls[name]))
+    raw = max(raws)
     first = timed[engines[0]][0]
     for name in engines[1:]:
         other = timed[name][0]
@@ -161,7 +169,7 @@ def main() -> int:
     res, engine_wall = timed[engines[-1]]
     engine_rate = res.branch_env_steps / engine_wall
     sample = np.linspace(0, traj.length - 1, args.naive_branches).astype(int)
-    naive, naive_steps = naive_rate(agent, traj, sample)
+    naive, naive_steps = max(naive_rate(agent, traj, sample) for _ in range(args.repeat))
     workers = default_workers()
     out = {
         "env_id": args.env,
@@ -185,7 +193,8 @@ def main() -> int:
         "speedup": round(engine_rate / naive, 2),
         "fraction_of_raw_times_cores": round(engine_rate / (raw * (os.cpu_count() or 1)), 3),
         "engine": engines[-1],
-        "by_engine": {n: {"wall_s": round(w, 2), "branch_steps_per_s": round(r.branch_env_steps / w, 1),
+        "repeat": args.repeat,
+        "by_engine": {n: {"wall_s": round(w, 2), "wall_s_each": [round(x, 2) for x in walls[n]], "branch_steps_per_s": round(r.branch_env_steps / w, 1),
                           "replay_env_steps": r.replay_env_steps,
                           "fraction_of_raw_times_cores": round(r.branch_env_steps / w / (raw * (os.cpu_count() or 1)), 3),
                           "speedup": round(r.branch_env_steps / w / naive, 2)} for n, (r, w) in timed.items()},

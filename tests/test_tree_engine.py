@@ -128,9 +128,12 @@ def test_an_error_in_the_engine_leaves_no_process_behind(lander):
 
 def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_run):
     agent, traj = lander
-    big = [BranchSpec.hold(t, k) for t in range(traj.length) for k in range(4)] * 20
+    big = [BranchSpec.hold(t, k) for t in range(100, 400) for k in range(4)]  # a long episode's late steps
     assert sum(s.step for s in big) >= 6000
     assert choose_engine(agent, big) == "tree"
+    early = [BranchSpec.hold(t, k) for t in range(60) for k in range(4)] * 5
+    assert sum(s.step for s in early) >= 6000
+    assert choose_engine(agent, early) == "inline"  # mostly early branch steps: little replay to save each
     assert choose_engine(agent, big, stochastic=True) == "inline"  # sampled actions: the copy cannot draw them
     assert choose_engine(agent, big[:4]) == "inline"  # too little replay to pay for the walker
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")

@@ -52,6 +52,7 @@ class GreedyNet:
     normalizer: object = None  # xrl_core.vecnormalize.ObsNormalizer, applied first
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
     _f64: tuple = field(init=False, repr=False, compare=False)
+    _affine: tuple | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # Per layer, in float64: W, b, |W|, gamma(n + 1) |b|, gamma(n + 1), the largest column sum of |W|
@@ -61,10 +62,48 @@ class GreedyNet:
              _gamma(W.shape[0] + 1) * np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
              float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
             for W, b, _ in self.layers))
+        # With tanh between every pair of layers, the batch bound below is affine in the largest
+        # |observation| (every later input is at most 1), and so is the largest |logit|: both are
+        # precomputed, which spares a tick most of the bound's work.
+        affine = None
+        if all(a == "tanh" for _, _, a in self.layers[:-1]) and not self.layers[-1][2]:
+            at0, at1 = self._batch_error([0.0]), self._batch_error([1.0])
+            *_, _, colsum, bmax = self._f64[-1]
+            affine = (at0, at1 - at0, colsum + bmax if len(self.layers) > 1 else None)
+        object.__setattr__(self, "_affine", affine)
 
     @property
     def n_actions(self) -> int:
         return int(self.layers[-1][0].shape[1])
+
+    def _batch_error(self, mags: list) -> float:
+        """One bound on torch's error for every logit of a batch, from the largest |input| of each
+        layer (``mags``; after a tanh layer it is 1, the bound needs no look at the data)."""
+        err, before = 0.0, ""  # the observation is exact
+        for k, ((_, _, activation), (*_, gamma, colsum, bmax)) in enumerate(zip(self.layers, self._f64)):
+            mag = 1.0 if before == "tanh" else mags[k]
+            # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
+            err = gamma * ((mag + err) * colsum + bmax) + err * colsum
+            if activation == "tanh":
+                err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
+            before = activation
+        return err
+
+    def _forward(self, x: np.ndarray, keep: bool = False):
+        """The float64 logits of ``x`` (and, with ``keep``, every layer's input)."""
+        h = x.astype(np.float64)
+        inputs = [h]
+        for (_, _, activation), (W, b, *_) in zip(self.layers, self._f64):
+            z = h @ W
+            z += b
+            if activation == "tanh":
+                np.tanh(z, out=z)
+            elif activation == "relu":
+                np.maximum(z, 0.0, out=z)
+            h = z
+            if keep:
+                inputs.append(h)
+        return (inputs.pop(), inputs) if keep else h
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(actions, certain)`` for a batch: the argmax per row (int64), and whether it is certain
@@ -72,39 +111,36 @@ class GreedyNet:
 
         The network runs in float64, which is exact to far below float32's rounding. A first bound
         on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
-        rows it leaves in doubt get the bound element by element (:meth:`_bound`)."""
-        x = np.asarray(obs, dtype=np.float32)
+        rows it leaves in doubt get the bound element by element (:meth:`torch_error`)."""
+        x = obs if isinstance(obs, np.ndarray) and obs.dtype == np.float32 else np.asarray(obs, dtype=np.float32)
         if self.normalizer is not None:
             x = self.normalizer(x)
-        h = x.astype(np.float64)
-        inputs = [h]
-        for (_, _, activation), (W, b, *_) in zip(self.layers, self._f64):
-            z = h @ W
-            z += b
-            h = np.tanh(z, out=z) if activation == "tanh" else np.maximum(z, 0.0, out=z) if activation == "relu" else z
-            inputs.append(h)
-        logits = inputs.pop()
-        actions = np.argmax(logits, axis=1)
+        if self._affine is None:
+            logits, inputs = self._forward(x, keep=True)
+            mags = [float(np.abs(v).max(initial=0.0)) for v in inputs]
+            err = self._batch_error(mags)
+            scale = float(np.abs(logits).max(initial=0.0)) + 1.0
+        else:
+            logits, inputs = self._forward(x), None
+            at0, slope, top = self._affine
+            mag0 = float(np.abs(x).max(initial=0.0))
+            err = at0 + slope * mag0
+            scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
+        actions = logits.argmax(axis=1).astype(np.int64, copy=False)
         if logits.shape[1] == 1:
-            return actions.astype(np.int64), np.ones(len(logits), dtype=bool)
+            return actions, np.ones(len(logits), dtype=bool)
         two = np.sort(logits, axis=1)
-        err, before = 0.0, ""  # the observation is exact
-        for (_, _, activation), (*_, gamma, colsum, bmax), v in zip(self.layers, self._f64, inputs):
-            mag = 1.0 if before == "tanh" else float(np.abs(v).max(initial=0.0))  # the largest |input|; |tanh| <= 1
-            # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            err = gamma * ((mag + err) * colsum + bmax) + err * colsum
-            if activation == "tanh":
-                err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
-            before = activation
-        scale = max(float(two[:, -1].max()), -float(two[:, 0].min())) + 1.0  # the largest |logit|, and 1
         soft = SOFTMAX_ULPS * 2.0 * U * (scale + float(np.log(logits.shape[1]))) if self.softmax else 0.0
-        slack = 1e-12 * scale  # the float64 evaluation's own rounding, many times over
-        slack += self.margin
-        certain = (two[:, -1] - two[:, -2]) > 2.0 * err + soft + slack
+        margin = soft + 1e-12 * scale + self.margin  # 1e-12: the float64 evaluation's own rounding, many times over
+        certain = (two[:, -1] - two[:, -2]) > 2.0 * err + margin
         if not certain.all():
             doubt = np.flatnonzero(~certain)
-            certain[doubt] = self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], soft + slack)
-        return actions.astype(np.int64), certain
+            if inputs is None:
+                logits_d, inputs_d = self._forward(x[doubt], keep=True)
+            else:
+                logits_d, inputs_d = logits[doubt], [v[doubt] for v in inputs]
+            certain[doubt] = self._bound(inputs_d, logits_d, actions[doubt], margin)
+        return actions, certain
 
     def torch_error(self, inputs: list, logits: np.ndarray) -> np.ndarray:
         """A bound on ``|torch's logits - logits|``, element by element, from the float64 inputs of

@@ -296,8 +296,12 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 TREE_GROUP = 12
 TREE_SPAN = 8
 # ``auto`` takes the tree engine where it saves at least this many prefix-replay steps (starting its
-# walker costs about 0.2 s, some 6,000 LunarLander steps).
+# walker costs about 0.2 s, some 6,000 LunarLander steps) and the branches start this many steps
+# into the episode on average: a forked copy steps a little slower than a worker, so the replay it
+# saves must be a fair share of the work. Measured on LunarLander-v3 (docs/COUNTERFACTUALS.md): a
+# mean branch step of 65 ties, 125 gains 10%, 200 gains 25%, 500 gains 40%.
 TREE_MIN_REPLAY_STEPS = 6000
+TREE_MIN_MEAN_STEP = 100
 
 
 def tree_groups(items: Sequence[tuple[int, BranchSpec]], group: int = TREE_GROUP,
@@ -403,7 +407,9 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
     treeable = tree_nets(agent, specs, policies, stochastic) is not None
     if engine == "tree":
         return "tree" if treeable else "inline"
-    return "tree" if treeable and sum(s.step for s in specs) >= TREE_MIN_REPLAY_STEPS else "inline"
+    replay = sum(s.step for s in specs)
+    pays = replay >= TREE_MIN_REPLAY_STEPS and replay >= TREE_MIN_MEAN_STEP * len(specs)
+    return "tree" if treeable and pays else "inline"
 
 
 @dataclass
