@@ -291,15 +291,15 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 
 
 # The tree engine's groups: about this many branches per forked copy, from steps at most this far
-# apart (the copy steps the later ones' envs on to their steps). Measured with
-# ``benchmarks/bench_counterfactuals.py --engine tree`` (docs/COUNTERFACTUALS.md).
+# apart (the copy steps the later ones' envs on to their steps). On the benchmark pick and a
+# 1000-step episode, groups of 24-48 and spans of 32-64 timed within the machine's noise of these.
 TREE_GROUP = 12
 TREE_SPAN = 8
 # ``auto`` takes the tree engine where it saves at least this many prefix-replay steps (starting its
 # walker costs about 0.2 s, some 6,000 LunarLander steps) and the branches start this many steps
 # into the episode on average: a forked copy steps a little slower than a worker, so the replay it
 # saves must be a fair share of the work. Measured on LunarLander-v3 (docs/COUNTERFACTUALS.md): a
-# mean branch step of 65 ties, 125 gains 10%, 200 gains 25%, 500 gains 40%.
+# mean branch step of 65 ties, 125 gains 17%, 200 gains 22%, 500 gains 39%.
 TREE_MIN_REPLAY_STEPS = 6000
 TREE_MIN_MEAN_STEP = 100
 
