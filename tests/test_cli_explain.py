@@ -141,3 +141,17 @@ def test_a_wrong_or_cut_off_policy_file_is_named_with_the_fix(lander_files, tiny
 def test_one_branch_reads_as_one(lander_files, capsys):
     code, out, _ = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0", "--actions", "1")
     assert code == 0 and "  1 branch from 1 step: " in out  # was "1 branches from 1 steps"
+
+
+def test_every_engine_gives_the_same_branches_and_a_bad_one_is_refused_first(lander_files, capsys, monkeypatch):
+    monkeypatch.setenv("XRL_NO_CACHE", "1")  # the cache key leaves the engine out (same branches): play each
+    outs = {}
+    for engine in ("inline", "tree", "auto"):
+        code, out, _ = run(capsys, "explain", *lander_files, "--trajectory", "1", "--engine", engine,
+                           "--no-branch-importance", "--with-actions", "--json")
+        assert code == 0
+        outs[engine] = [(b["step"], b["action"], b["return"], b["actions"], b["rewards"])
+                        for b in json.loads(out)["branches"]]
+    assert outs["inline"] == outs["tree"] == outs["auto"] and outs["inline"]
+    code, _, err = run(capsys, "explain", *lander_files, "--engine", "fast")
+    assert code != 0 and "--engine 'fast': choose one of auto, inline, server, tree" in err

@@ -56,12 +56,14 @@ def explain(
     progress: ProgressFn | None = None,
     policy=None,
     executor=None,
+    engine: str = "auto",
 ) -> Explanation:
     """Explain ``episode_id`` (default: the paper's pick among the top-k under ``metric``).
 
     ``policy`` (a :class:`xrl_core.policies.PolicySource`) says who plays the branches; None: the
     scorer's agent. ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers``
-    processes) runs the branches.
+    processes) runs the branches, on the rollout ``engine`` (:mod:`xrl_core.rollouts`; the same
+    branches on every engine).
     """
     spec = MetricSpec.parse(metric)
     scores = scores if scores is not None else scorer.score_dataset(spec, aggregate=aggregate)
@@ -80,7 +82,7 @@ def explain(
     result = cached_counterfactuals(
         scorer.agent, traj, config, metric_key=metric_key, step_importance=own.importance,
         importance_fn=importance_fn, original_importance=own.trajectory_importance, workers=workers, executor=executor,
-        progress=progress, policies=policy.for_trajectory(traj) if policy is not None else None,
+        progress=progress, policies=policy.for_trajectory(traj) if policy is not None else None, engine=engine,
     )
     return Explanation(metric=spec, scores=scores, episode_id=eid, selected_by_rule=chosen is not None, rank=rank,
                        result=result)

@@ -343,12 +343,12 @@ class TreeServer:
             fds = list(watch) + ([] if finished else [self.reply_r])
             ready, _, _ = select.select(fds, [], [], ANSWER_TIMEOUT_S)
             if not ready:
-                raise RuntimeError("the tree engine's walker stopped answering; rerun with engine='inline' to see why")
+                raise RuntimeError("the tree engine's walker stopped answering; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
             for fd in ready:
                 msg = read_message(fd)
                 if fd == self.reply_r:
                     if msg is None:
-                        raise RuntimeError("the tree engine's walker died; rerun with engine='inline' to see why")
+                        raise RuntimeError("the tree engine's walker died; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
                     if msg[0] == "mismatch":
                         raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
                     finished = True
@@ -368,7 +368,7 @@ class TreeServer:
                 else:
                     raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
             if finished and len(out) < total and not watch:
-                raise RuntimeError(f"the tree engine lost {total - len(out)} branches; rerun with engine='inline'")
+                raise RuntimeError(f"the tree engine lost {total - len(out)} branches; rerun with the inline engine (xrl explain --engine inline; engine='inline' in Python)")
         return out
 
     def close(self) -> None:
@@ -417,7 +417,7 @@ class RolloutServer:
         ready, _, _ = select.select([self.reply_r], [], [], ANSWER_TIMEOUT_S)
         msg = read_message(self.reply_r) if ready else None
         if msg is None:
-            raise RuntimeError("the rollout walker stopped answering; rerun with engine='inline' to see why")
+            raise RuntimeError("the rollout walker stopped answering; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
         if msg[0] not in (kind, "mismatch"):
             raise RuntimeError(f"the rollout walker answered {msg[0]!r}")
         return msg

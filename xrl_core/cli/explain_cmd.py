@@ -53,6 +53,10 @@ def register(sub) -> None:
                         " ties, e.g. 296 against 295; 0 for the exact comparison)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
+    p.add_argument("--engine", default="auto", metavar="auto|inline|tree|server",
+                   help="how the branches are played, the same branches every way: auto (the default: the tree engine"
+                        " where it saves enough prefix replay, else inline), inline, tree or server"
+                        " (docs/COUNTERFACTUALS.md)")
     add_backend_options(p)
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
     p.add_argument("--with-actions", action="store_true", help="include every branch's full action sequence in --json")
@@ -128,6 +132,10 @@ def cmd_explain(args) -> int:
     from xrl_core.errors import InvalidParameterError
 
     config = _config(args)
+    from xrl_core.rollouts import ENGINES
+
+    if args.engine not in ENGINES:
+        raise InvalidParameterError(f"--engine {args.engine!r}: choose one of {', '.join(ENGINES)}")
     metrics = _compare_names(args.compare) if args.compare is not None else [args.metric]
     if args.compare and args.param:
         raise InvalidParameterError("--param applies to one --metric; with --compare write each metric's"
@@ -163,7 +171,8 @@ def _explain(args, config, specs, executor) -> int:
         with progress_bar(0, f"branching ({metric.label})", unit="branch") as update:
             ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
                          branch_importance=False if args.no_branch_importance else None, workers=args.workers,
-                         aggregate=args.aggregate, progress=update, policy=policy, executor=executor)
+                         aggregate=args.aggregate, progress=update, policy=policy, executor=executor,
+                         engine=args.engine)
         explanations[ex.metric.label] = ex
     if args.json:
         payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}
