@@ -82,7 +82,7 @@ def test_torch_stays_within_the_bound_and_certain_rows_pick_torchs_action(activa
             logits = inputs.pop()
             assert np.all(np.abs(got - logits) <= net.torch_error(inputs, logits))
             actions, certain = net.act(rows)
-            torch_actions = (torch.softmax(torch.from_numpy(got), dim=-1).numpy() if softmax else got).argmax(axis=1)
+            torch_actions = (_agent_softmax(got) if softmax else got).argmax(axis=1)
             assert np.array_equal(actions[certain], torch_actions[certain])
             assert certain.mean() > 0.9
 
@@ -125,3 +125,86 @@ def test_greedy_net_refuses_what_it_cannot_copy(tmp_path):
     obs = np.random.default_rng(0).normal(size=(64, 6)).astype(np.float32)
     actions, certain = net.act(obs)
     assert np.array_equal(actions[certain], agent.act(obs)[certain]) and certain.mean() > 0.9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_batch_bound_covers_the_element_wise_one_and_its_shortcut_is_exact(seed):
+    """The batch bound certifies nearly every row: it must never be below the element-wise bound, and
+    the precomputed tanh shortcut must be the batch bound itself."""
+    rng = np.random.default_rng(seed)
+    sizes = [8, 64, 64, 4]
+    layers = [(rng.normal(0, 3 / np.sqrt(i), (i, o)), rng.normal(0, 1, o), "tanh" if k < 2 else "")
+              for k, (i, o) in enumerate(zip(sizes, sizes[1:]))]
+    net = _net(*layers)
+    obs = rng.normal(0, 4, (300, 8)).astype(np.float32)
+    logits, inputs = net._forward(obs, keep=True)
+    mag0 = float(np.abs(obs).max())
+    batch = net._batch_error([mag0, 1.0, 1.0])
+    assert batch >= net.torch_error(inputs, logits).max()
+    at0, slope, *_ = net._affine
+    assert at0 + slope * mag0 == pytest.approx(batch, rel=1e-12)
+
+
+def test_sums_that_could_overflow_float32_are_never_certain():
+    # torch's logits are -inf and +inf (its probabilities NaN); the float64 copy's are finite.
+    for softmax in (True, False):
+        net = _net((np.array([[-2.0, 2.0]]), np.zeros(2), ""), softmax=softmax)
+        assert net.act(np.array([[3e38], [1.0]], np.float32))[1].tolist() == [False, False]  # one batch bound
+        assert net.act(np.array([[1.0]], np.float32))[1].tolist() == [True]
+
+
+def test_a_normalized_agent_is_copied_with_its_normalizer():
+    from xrl_core.vecnormalize import ObsNormalizer
+
+    rng = np.random.default_rng(7)
+    norm = ObsNormalizer(mean=rng.normal(size=3), var=rng.uniform(0.5, 4, 3), clip_obs=5.0, epsilon=1e-8)
+    net = _net((rng.normal(size=(3, 16)), rng.normal(size=16), "tanh"), (rng.normal(size=(16, 3)), np.zeros(3), ""),
+               normalizer=norm)
+    obs = rng.normal(0, 3, (400, 3)).astype(np.float32)
+    got = _torch_logits(net, norm(obs))
+    actions, certain = net.act(obs)
+    assert np.array_equal(actions[certain], _agent_softmax(got).argmax(axis=1)[certain]) and certain.mean() > 0.9
+
+
+def _agent_softmax(logits: np.ndarray) -> np.ndarray:
+    """The actor-critic's probabilities as xrl_core.agent_kinds computes them."""
+    t = torch.from_numpy(logits)
+    return torch.softmax(t - t.logsumexp(dim=-1, keepdim=True), dim=-1).numpy()
+
+
+def test_reduced_precision_matmuls_turn_the_copy_off():
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    agent = load_agent(bundled("LunarLander-v3").agent, "LunarLander-v3")
+    assert greedy_net(agent) is not None
+    old = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("medium")  # bf16 on CPUs that have it: beyond the bound
+        assert greedy_net(agent) is None
+    finally:
+        torch.set_float32_matmul_precision(old)
+    assert greedy_net(agent) is not None
+
+
+def test_subclasses_that_may_compute_otherwise_are_not_copied():
+    import copy
+
+    from stable_baselines3.common.torch_layers import MlpExtractor
+
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    class Shifted(MlpExtractor):
+        def forward_actor(self, features):
+            return super().forward_actor(features) + 1.0
+
+    agent = copy.deepcopy(load_agent(bundled("LunarLander-v3").agent, "LunarLander-v3"))
+    agent.model.policy.mlp_extractor.__class__ = Shifted
+    assert greedy_net(agent) is None
+    agent.model.policy.mlp_extractor.__class__ = MlpExtractor
+    assert greedy_net(agent) is not None
+    del agent.model.policy.mlp_extractor.policy_net  # an extractor of another shape: refused, not raised
+    assert greedy_net(agent) is None
+    assert _layers([torch.nn.Linear(2, 2), type("MyTanh", (torch.nn.Tanh,), {})()]) is None
+    assert _layers([torch.nn.Linear(2, 2).double()]) is None  # float64 weights: another arithmetic

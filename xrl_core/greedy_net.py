@@ -35,6 +35,7 @@ import numpy as np
 U = 2.0 ** -24  # float32 unit roundoff
 ACT_ULPS = 4.0  # ulps of error allowed to torch's float32 tanh (Sleef's, which it uses, is within 1)
 SOFTMAX_ULPS = 64.0  # logit margin, in ulps of the logits' scale, below which float32 softmax may tie
+FLOAT32_SAFE = 1e37  # a layer whose sums could come nearer float32's largest value (3.4e38) is never certain
 
 
 def _gamma(n: int) -> float:
@@ -69,7 +70,9 @@ class GreedyNet:
         if all(a == "tanh" for _, _, a in self.layers[:-1]) and not self.layers[-1][2]:
             at0, at1 = self._batch_error([0.0]), self._batch_error([1.0])
             *_, _, colsum, bmax = self._f64[-1]
-            affine = (at0, at1 - at0, colsum + bmax if len(self.layers) > 1 else None)
+            first_colsum, first_bmax = self._f64[0][5], self._f64[0][6]
+            if np.isfinite(at1):
+                affine = (at0, at1 - at0, colsum + bmax if len(self.layers) > 1 else None, first_colsum, first_bmax)
         object.__setattr__(self, "_affine", affine)
 
     @property
@@ -78,16 +81,20 @@ class GreedyNet:
 
     def _batch_error(self, mags: list) -> float:
         """One bound on torch's error for every logit of a batch, from the largest |input| of each
-        layer (``mags``; after a tanh layer it is 1, the bound needs no look at the data)."""
+        layer (``mags``; after a tanh layer it is 1, the bound needs no look at the data). Infinite
+        where a layer's sum could leave float32's range: torch's would overflow where this does not."""
         err, before = 0.0, ""  # the observation is exact
         for k, ((_, _, activation), (*_, gamma, colsum, bmax)) in enumerate(zip(self.layers, self._f64)):
             mag = 1.0 if before == "tanh" else mags[k]
+            peak = (mag + err) * colsum + bmax  # the largest |sum| torch can form in this layer
+            if not peak < FLOAT32_SAFE:
+                return np.inf
             # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            err = gamma * ((mag + err) * colsum + bmax) + err * colsum
+            err = gamma * peak + err * colsum
             if activation == "tanh":
                 err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
             before = activation
-        return err
+        return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
 
     def _forward(self, x: np.ndarray, keep: bool = False):
         """The float64 logits of ``x`` (and, with ``keep``, every layer's input)."""
@@ -122,9 +129,10 @@ class GreedyNet:
             scale = float(np.abs(logits).max(initial=0.0)) + 1.0
         else:
             logits, inputs = self._forward(x), None
-            at0, slope, top = self._affine
+            at0, slope, top, first_colsum, first_bmax = self._affine
             mag0 = float(np.abs(x).max(initial=0.0))
-            err = at0 + slope * mag0
+            # Later layers take tanh outputs, at most 1: only the first layer's sums grow with the data.
+            err = at0 + slope * mag0 if mag0 * first_colsum + first_bmax < FLOAT32_SAFE else np.inf
             scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
         actions = logits.argmax(axis=1).astype(np.int64, copy=False)
         if logits.shape[1] == 1:
@@ -149,10 +157,12 @@ class GreedyNet:
         for (_, _, activation), (_, _, absW, gamma_b, gamma, _, _), h, out in zip(
                 self.layers, self._f64, inputs, inputs[1:] + [logits]):
             # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            err = (gamma * (np.abs(h) + err) + err) @ absW + gamma_b
+            peak = (np.abs(h) + err) @ absW + gamma_b / gamma  # the largest |sum| torch can form
+            err = gamma * peak + err @ absW
+            err[~(peak < FLOAT32_SAFE)] = np.inf  # torch's would overflow where this does not
             if activation == "tanh":
                 err += ACT_ULPS * 2.0 * U * (np.abs(out) + err) + 1e-37
-        return err
+        return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
 
     def _bound(self, inputs: list, logits: np.ndarray, actions: np.ndarray, margin: float) -> np.ndarray:
         """Whether torch's argmax is ``actions``, bounding its error element by element."""
@@ -165,48 +175,84 @@ class GreedyNet:
 
 
 def _layers(modules) -> tuple | None:
-    """``Linear`` layers, each followed by at most one ``Tanh`` or ``ReLU``; None for anything else."""
+    """``Linear`` layers, each followed by at most one ``Tanh`` or ``ReLU`` (those very classes, not
+    subclasses that may compute otherwise), in float32; None for anything else."""
+    import torch
     import torch.nn as nn
 
     out: list = []
     for m in modules:
-        if isinstance(m, nn.Linear):
-            W = m.weight.detach().cpu().numpy().astype(np.float32).T.copy()
-            b = (m.bias.detach().cpu().numpy().astype(np.float32).copy() if m.bias is not None
-                 else np.zeros(W.shape[1], np.float32))
+        if type(m) is nn.Linear:
+            if m.weight.dtype != torch.float32 or (m.bias is not None and m.bias.dtype != torch.float32):
+                return None
+            W = m.weight.detach().cpu().numpy().T.copy()
+            b = m.bias.detach().cpu().numpy().copy() if m.bias is not None else np.zeros(W.shape[1], np.float32)
             out.append([W, b, ""])
-        elif isinstance(m, (nn.Tanh, nn.ReLU)) and out and not out[-1][2]:
-            out[-1][2] = "tanh" if isinstance(m, nn.Tanh) else "relu"
+        elif type(m) in (nn.Tanh, nn.ReLU) and out and not out[-1][2]:
+            out[-1][2] = "tanh" if type(m) is nn.Tanh else "relu"
         else:
             return None
-    if not out or any(W.dtype != np.float32 for W, _, _ in out):
-        return None
-    return tuple(tuple(layer) for layer in out)
+    return tuple(tuple(layer) for layer in out) if out else None
+
+
+def torch_is_ieee() -> bool:
+    """Whether torch's float32 matrix products on the CPU are plain IEEE float32, as the bound assumes.
+
+    ``torch.set_float32_matmul_precision("medium")`` (or oneDNN's fp32 precision set to bf16 or tf32)
+    lets a CPU with bf16 units compute Linear layers in bfloat16, whose error is far beyond the
+    bound; then the tree engine is not used. Checked when the engine is chosen and again when it runs."""
+    import torch
+
+    if torch.get_float32_matmul_precision() != "highest":
+        return False
+    for backend in (getattr(torch.backends, "mkldnn", None), torch.backends):
+        precision = getattr(getattr(backend, "matmul", None), "fp32_precision", None) if backend is not None else None
+        if precision not in (None, "none", "ieee"):
+            return False
+    return True
 
 
 def greedy_net(agent) -> GreedyNet | None:
-    """The numpy copy of ``agent``'s greedy policy, or None where it is not supported (module doc)."""
-    from stable_baselines3.common.torch_layers import FlattenExtractor
+    """The numpy copy of ``agent``'s greedy policy, or None where it is not supported (module doc):
+    exactly SB3's own classes (a subclass may compute otherwise), on the CPU, with torch in IEEE
+    float32; anything unexpected gives None, so the caller takes the inline route."""
+    try:
+        return _greedy_net(agent)
+    except Exception:  # noqa: BLE001  (an agent of an unexpected shape: not copyable, not an error)
+        return None
+
+
+def _greedy_net(agent) -> GreedyNet | None:
+    import gymnasium as gym
+    from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+    from stable_baselines3.dqn.policies import QNetwork as SB3QNetwork
 
     from xrl_core.agent_kinds import DiscreteActorCritic, QNetwork
 
-    shape = getattr(agent.model.observation_space, "shape", None)
-    if shape is None or len(shape) != 1 or agent.spec.is_continuous:
+    space, actions = agent.model.observation_space, agent.model.action_space
+    if (type(space) is not gym.spaces.Box or len(space.shape) != 1 or type(actions) is not gym.spaces.Discrete
+            or agent.spec.is_continuous or not torch_is_ieee()):
+        return None
+    policy = agent.model.policy
+    if str(policy.device) != "cpu":
         return None
     kind = agent.kind
     if type(kind) is DiscreteActorCritic:
-        policy = agent.model.policy
+        if type(policy.mlp_extractor) is not MlpExtractor:  # forward_actor is what the agent calls
+            return None
         extractor = policy.pi_features_extractor
         modules = list(policy.mlp_extractor.policy_net) + [policy.action_net]
         softmax = True
     elif type(kind) is QNetwork:
         q = agent.model.q_net
+        if type(q) is not SB3QNetwork:
+            return None
         extractor, modules, softmax = q.features_extractor, list(q.q_net), False
     else:
         return None
     if type(extractor) is not FlattenExtractor:
         return None
     layers = _layers(modules)
-    if layers is None or layers[0][0].shape[0] != shape[0] or layers[-1][0].shape[1] != agent.spec.n_actions:
+    if layers is None or layers[0][0].shape[0] != space.shape[0] or layers[-1][0].shape[1] != agent.spec.n_actions:
         return None
     return GreedyNet(layers, softmax, agent.normalizer)
