@@ -149,3 +149,78 @@ def test_groups_cover_every_branch_once_in_step_order():
     assert all(len(g) <= 4 and g[-1][1].step - g[0][1].step <= 8 for g in groups)
     assert [g[0][1].step for g in groups] == sorted(g[0][1].step for g in groups)
     assert tree_replay_steps([]) == 0
+
+
+@pytest.mark.parametrize("engine", ["inline", "tree", "server"])
+def test_every_engine_refuses_a_step_outside_the_episode_before_any_work(lander, engine):
+    from xrl_core.errors import StepOutOfRangeError
+
+    agent, traj = lander
+    for step in (-1, traj.length + 1):
+        with pytest.raises(StepOutOfRangeError, match=f"step {step} is outside episode"):
+            run_branches(agent, traj, [BranchSpec.hold(5, 0), BranchSpec(step, ())], engine=engine)
+
+
+def test_a_q_network_with_relu_layers_plays_the_same_on_the_tree_engine(tmp_path):
+    import stable_baselines3 as sb3
+
+    sb3.DQN("MlpPolicy", "LunarLander-v3", device="cpu", learning_starts=0, buffer_size=100, seed=3).save(tmp_path / "q.zip")
+    agent = load_agent(tmp_path / "q.zip", "LunarLander-v3")
+    traj = run_episodes(agent, "LunarLander-v3", seeds=[11])[0]
+    specs = _specs(agent, traj, every=max(1, traj.length // 10))
+    assert choose_engine(agent, specs, "tree") == "tree"
+    _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
+
+
+FAILING_ENV = '''
+import gymnasium as gym
+from gymnasium.envs.box2d.lunar_lander import LunarLander
+
+
+class FailingLander(LunarLander):
+    """Raises when its side engine (action 1) fires at step 12 after twelve steps of action 0: what
+    the forced branch below does, and xrl's probe with random actions never does."""
+
+    def reset(self, *, seed=None, options=None):
+        self._taken = []
+        out = super().reset(seed=seed, options=options)  # LunarLander's reset takes a step of its own
+        self._taken = []
+        return out
+
+    def step(self, action):
+        if int(action) == 1 and self._taken == [0] * 12:
+            raise RuntimeError("the lander's side engine exploded")
+        self._taken.append(int(action))
+        return super().step(action)
+
+
+gym.register("{name}/FailingLander-v0", entry_point=FailingLander, max_episode_steps=200)
+'''
+
+
+class _MainEngineOnly:
+    def __init__(self, spec):
+        self.spec = spec
+
+    def act(self, obs, deterministic=True, rng=None, noise=None):
+        return np.zeros(len(obs), np.int64)
+
+
+def test_an_env_that_raises_in_a_forked_copy_is_reported(lander, tmp_path, monkeypatch):
+    from xrl_core.envs import ENV_MODULES_VAR, get_env_spec, load_env_modules
+
+    name = f"failing_envs_{os.getpid()}"
+    (tmp_path / f"{name}.py").write_text(FAILING_ENV.replace("{name}", name))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), root, os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv(ENV_MODULES_VAR, "")
+    load_env_modules([name])
+    env_id = f"{name}/FailingLander-v0"
+    assert get_env_spec(env_id).state_route == "replay"
+    traj = run_episodes(_MainEngineOnly(get_env_spec(env_id)), env_id, seeds=[4])[0]
+    agent = load_agent(lander[0].path, env_id)
+    specs = [BranchSpec.hold(12, 1), BranchSpec.hold(13, 2)]
+    assert choose_engine(agent, specs, "tree") == "tree"
+    with pytest.raises(RuntimeError, match="side engine exploded"):
+        run_branches(agent, traj, specs, engine="tree")

@@ -272,7 +272,7 @@ def generate_counterfactuals(
              for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
              for s in range(config.samples)]
     started = time.perf_counter()
-    engine = choose_engine(agent, specs, engine, policies, config.stochastic)
+    engine = choose_engine(agent, specs, engine, policies, config.stochastic, bool(getattr(executor, "remote", False)))
     raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
                        workers=workers, progress=progress, engine=engine, executor=executor)
 

@@ -217,6 +217,9 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
              np.asarray(r[8], dtype=np.float32).reshape(-1, dim), r[10], r[11]) for r in rows]
 
 
+RERUN = "rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)"
+
+
 def mismatch_message(what: str, step: int) -> str:
     return (f"replay of {what} gave a different observation than recorded at step {step}; the dataset was"
             " recorded with another env version or its actions were not the ones the env took (see docs: exact"
@@ -265,12 +268,33 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
 
     groups, observations, prefix = setup["groups"], setup["observations"], setup["prefix"]
     go, done, nets = setup["go"], setup["done"], setup["nets"]
-    envs = [make_branch_env(setup["env_id"]) for _ in range(max(len(g) for g in groups))]
     ok = True
-    for env in envs:
-        obs, _ = env.reset(seed=int(setup["seed"]))
-        ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[0])
+    try:
+        envs = [make_branch_env(setup["env_id"]) for _ in range(max(len(g) for g in groups))]
+        for env in envs:
+            obs, _ = env.reset(seed=int(setup["seed"]))
+            ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[0])
+    except Exception as exc:  # noqa: BLE001  (reported: the engine raises)
+        _try_write(cmd_out, ("error", f"{type(exc).__name__}: {exc}"))
+        return
     free, running, t = list(range(len(go)))[::-1], {}, 0
+
+    def reap() -> bool:
+        """Wait for one copy to exit and free its slot; False (reported) if a signal killed it, so
+        that its slot, whose pipes may hold half a message, is never used again."""
+        pid, status = os.wait()
+        if pid not in running:
+            return True
+        slot = running.pop(pid)
+        if os.WIFSIGNALED(status):
+            write_message(cmd_out, ("died", f"a forked copy was killed by signal {os.WTERMSIG(status)}"))
+            return False
+        free.append(slot)
+        return True
+
+    def stopped() -> bool:  # "stop", or end of file: the engine is done with us
+        return bool(select.select([cmd_in], [], [], 0)[0])
+
     try:
         for group in groups:
             while ok and t < group[0][1]:
@@ -281,21 +305,24 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
             if not ok:
                 write_message(cmd_out, ("mismatch", t))
                 return
-            if select.select([cmd_in], [], [], 0)[0]:  # "stop", or end of file: the engine is done with us
-                return
             while not free:
-                pid, _ = os.wait()
-                if pid in running:
-                    free.append(running.pop(pid))
+                if not reap():
+                    return
+            if stopped():
+                return
             slot = free.pop()
             pid = os.fork()
             if pid == 0:
                 _tree_child(envs, group, setup, nets, go[slot], done[slot])
             running[pid] = slot
         while running:
-            pid, _ = os.wait()
-            running.pop(pid, None)
+            if not reap():
+                return
         write_message(cmd_out, ("finished", None))
+    except (KeyboardInterrupt, BrokenPipeError):  # Ctrl-C reaches the whole process group; the engine reports it
+        return
+    except Exception as exc:  # noqa: BLE001  (the env failed in the walker: reported, the engine raises)
+        _try_write(cmd_out, ("error", f"{type(exc).__name__}: {exc}"))
     finally:
         for pid in running:
             try:
@@ -320,11 +347,21 @@ class TreeServer:
         theirs = [g[0] for g, _ in pipes] + [d[1] for _, d in pipes]
         cmd_r, self.cmd_w = os.pipe()
         self.reply_r, reply_w = os.pipe()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
-            pass_fds=[cmd_r, reply_w, *theirs], env={**os.environ, "PYTHONUNBUFFERED": "1"}, close_fds=True)
-        for fd in [cmd_r, reply_w, *theirs]:
-            os.close(fd)
+        self.proc = None
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
+                pass_fds=[cmd_r, reply_w, *theirs], env={**os.environ, "PYTHONUNBUFFERED": "1"}, close_fds=True)
+        finally:
+            for fd in [cmd_r, reply_w, *theirs]:
+                os.close(fd)
+        try:
+            self._setup(env_id, traj, groups, nets, env_actions, pipes)
+        except BaseException:
+            self.close()
+            raise
+
+    def _setup(self, env_id: str, traj, groups: list, nets: list, env_actions: list, pipes: list) -> None:
         actions = np.asarray(traj.actions)
         write_message(self.cmd_w, {"mode": "tree", "env_id": env_id, "seed": int(traj.seed),
                                    "prefix": actions.tolist(), "observations": traj.observations,
@@ -333,43 +370,60 @@ class TreeServer:
 
     def run(self, answer, progress=None) -> list[tuple]:
         """Every branch's ``(index, actions, rewards, observations, terminated, truncated)``."""
-        from xrl_core.errors import ReplayMismatchError
+        import selectors
 
         total = sum(len(g) for g in self.groups)
         out: list[tuple] = []
         finished = False
         watch = {fd: slot for slot, fd in enumerate(self.done)}
-        while not (finished and len(out) == total):
-            fds = list(watch) + ([] if finished else [self.reply_r])
-            ready, _, _ = select.select(fds, [], [], ANSWER_TIMEOUT_S)
-            if not ready:
-                raise RuntimeError("the tree engine's walker stopped answering; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
-            for fd in ready:
-                msg = read_message(fd)
-                if fd == self.reply_r:
-                    if msg is None:
-                        raise RuntimeError("the tree engine's walker died; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
-                    if msg[0] == "mismatch":
-                        raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
-                    finished = True
-                    continue
-                if msg is None:
-                    del watch[fd]  # the walker and every copy have exited
-                    continue
-                kind = msg[0]
-                if kind == "ask":
-                    write_message(self.go[watch[fd]], answer(msg[1], msg[2]))
-                elif kind == "done":
-                    out.extend(msg[1])
-                    if progress:
-                        progress(len(out), total)
-                elif kind == "mismatch":
-                    raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
-                else:
-                    raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
-            if finished and len(out) < total and not watch:
-                raise RuntimeError(f"the tree engine lost {total - len(out)} branches; rerun with the inline engine (xrl explain --engine inline; engine='inline' in Python)")
+        sel = selectors.DefaultSelector()  # not select(): a long-lived process may hold fds above 1024
+        for fd in [*watch, self.reply_r]:
+            sel.register(fd, selectors.EVENT_READ)
+        try:
+            while not (finished and len(out) == total):
+                ready = [key.fd for key, _ in sel.select(ANSWER_TIMEOUT_S)]
+                if not ready:
+                    raise RuntimeError(f"the tree engine's walker stopped answering; {RERUN}")
+                before = len(out)
+                for fd in ready:
+                    finished = self._handle(fd, read_message(fd), watch, sel, out, answer, finished)
+                if progress and len(out) > before:
+                    progress(len(out), total)
+                if finished and len(out) < total and not watch:
+                    raise RuntimeError(f"the tree engine lost {total - len(out)} branches; {RERUN}")
+        finally:
+            sel.close()
         return out
+
+    def _handle(self, fd: int, msg, watch: dict, sel, out: list, answer, finished: bool) -> bool:
+        """One message from the walker or a copy; returns whether the walker has finished."""
+        from xrl_core.errors import ReplayMismatchError
+
+        if fd == self.reply_r:
+            if msg is None:
+                raise RuntimeError(f"the tree engine's walker died; {RERUN}")
+            if msg[0] == "mismatch":
+                raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
+            if msg[0] == "died":
+                raise RuntimeError(f"{msg[1]} while it played branches; {RERUN}")
+            if msg[0] == "error":
+                raise RuntimeError(f"the env raised an error while the tree engine's walker followed the episode: {msg[1]}")
+            sel.unregister(fd)
+            return True
+        if msg is None:
+            del watch[fd]  # the walker and every copy have exited
+            sel.unregister(fd)
+            return finished
+        kind = msg[0]
+        if kind == "ask":
+            write_message(self.go[watch[fd]], answer(msg[1], msg[2]))
+        elif kind == "done":
+            out.extend(msg[1])
+        elif kind == "mismatch":
+            raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
+        else:
+            raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
+        return finished
 
     def close(self) -> None:
         try:
@@ -381,6 +435,8 @@ class TreeServer:
                 os.close(fd)
             except OSError:
                 pass
+        if self.proc is None:
+            return
         try:
             self.proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
@@ -417,7 +473,7 @@ class RolloutServer:
         ready, _, _ = select.select([self.reply_r], [], [], ANSWER_TIMEOUT_S)
         msg = read_message(self.reply_r) if ready else None
         if msg is None:
-            raise RuntimeError("the rollout walker stopped answering; rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)")
+            raise RuntimeError(f"the rollout walker stopped answering; {RERUN}")
         if msg[0] not in (kind, "mismatch"):
             raise RuntimeError(f"the rollout walker answered {msg[0]!r}")
         return msg
@@ -482,4 +538,7 @@ class RolloutServer:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    serve(int(sys.argv[1]), int(sys.argv[2]))
+    try:
+        serve(int(sys.argv[1]), int(sys.argv[2]))
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the engine's process reports it
+        pass

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xrl_core.progress import ProgressFn
-from xrl_core.replay import check_replayable, restore_state
+from xrl_core.replay import check_replayable, check_step, restore_state
 from xrl_core.trajectory import Trajectory
 
 BATCH = 256
@@ -353,8 +353,8 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
 
     spec_env = agent.spec
     policies = policies or _StepPolicies(agent)
-    nets = tree_nets(agent, [spec for _, spec in items], policies)
-    if nets is None:  # choose_engine checked; a caller that forced the engine gets the inline route
+    nets = tree_nets(agent, [spec for _, spec in items], policies, stochastic)
+    if nets is None:  # choose_engine checked (torch's precision is checked again here): else the inline route
         return _run(agent, traj, items, policies, stochastic, seed, progress)
     order = list(nets)
     acting = [nets[k][0] for k in order]
@@ -390,11 +390,12 @@ def default_workers() -> int:
 
 
 def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", policies=None,
-                  stochastic: bool = False) -> str:
+                  stochastic: bool = False, remote: bool = False) -> str:
     """``inline``, ``server`` or ``tree`` for these branches (see the module's docstring).
 
     A requested engine that cannot play them gives ``inline``: the server needs a replayed env and
-    fork, the tree engine also a greedy policy it can copy (:func:`tree_nets`)."""
+    fork, the tree engine also a greedy policy it can copy (:func:`tree_nets`) and this machine
+    (``remote``: a cluster's tasks take the inline engine)."""
     from xrl_core.errors import InvalidParameterError
 
     if engine not in ENGINES:
@@ -404,12 +405,13 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
         return "inline"
     if engine == "server":
         return "server"
-    treeable = tree_nets(agent, specs, policies, stochastic) is not None
-    if engine == "tree":
-        return "tree" if treeable else "inline"
-    replay = sum(s.step for s in specs)
-    pays = replay >= TREE_MIN_REPLAY_STEPS and replay >= TREE_MIN_MEAN_STEP * len(specs)
-    return "tree" if treeable and pays else "inline"
+    if remote:
+        return "inline"
+    if engine == "auto":
+        replay = sum(s.step for s in specs)
+        if replay < TREE_MIN_REPLAY_STEPS or replay < TREE_MIN_MEAN_STEP * len(specs):
+            return "inline"
+    return "tree" if tree_nets(agent, specs, policies, stochastic) is not None else "inline"
 
 
 @dataclass
@@ -452,9 +454,8 @@ def _tasks(executor, agent, jobs: Sequence[BranchJob], stochastic: bool = False)
 
     from xrl_core.executors import chunk_count
 
-    jobs_items = [(j, engine if not (executor.remote and engine == "tree") else "inline", list(enumerate(job.specs)))
-                  for j, job in enumerate(jobs) if len(job.specs)
-                  for engine in [choose_engine(agent, job.specs, job.engine, job.policies, stochastic)]]
+    jobs_items = [(j, choose_engine(agent, job.specs, job.engine, job.policies, stochastic, executor.remote),
+                   list(enumerate(job.specs))) for j, job in enumerate(jobs) if len(job.specs)]
     total = sum(len(items) for _, _, items in jobs_items)
     if executor.remote:
         bins = chunk_count(executor, total)
@@ -483,6 +484,8 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
     for job in jobs:
         if len(job.specs):
             job.traj.require_seed("branching (counterfactuals, perturbations)")
+        for spec in job.specs:  # every engine refuses a step outside the episode, before any work
+            check_step(job.traj, spec.step, allow_final=True)
     executor = executor if executor is not None else LocalExecutor(workers)
     tasks = _tasks(executor, agent, jobs, stochastic)
     tree_slots = executor.slots if len(tasks) == 1 else 1  # alone, a tree job's copies use every worker slot
@@ -502,7 +505,7 @@ def run_branches(agent, traj: Trajectory, specs: Sequence[BranchSpec], policies=
 
     ``policies.for_step(t)`` is the policy that plays a branch starting at step t (default:
     ``agent`` for all). ``stochastic`` samples the policy with each branch's own seeded noise.
-    ``engine``: ``auto``, ``inline`` or ``server`` (same results; see the module's docstring).
+    ``engine``: ``auto``, ``inline``, ``tree`` or ``server`` (same results; see the module's docstring).
     ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers`` processes) runs the
     chunks: same results on every backend.
     """
