@@ -208,3 +208,36 @@ def test_subclasses_that_may_compute_otherwise_are_not_copied():
     assert greedy_net(agent) is None
     assert _layers([torch.nn.Linear(2, 2), type("MyTanh", (torch.nn.Tanh,), {})()]) is None
     assert _layers([torch.nn.Linear(2, 2).double()]) is None  # float64 weights: another arithmetic
+
+
+def test_sampled_actions_match_the_agents_own_draws_where_certain(tmp_path):
+    import stable_baselines3 as sb3
+
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.rollouts import BATCH, _pad_rows
+
+    sb3.DQN("MlpPolicy", "LunarLander-v3", device="cpu", learning_starts=0, buffer_size=100,
+            exploration_final_eps=0.3).save(tmp_path / "q.zip")
+    b = bundled("LunarLander-v3")
+    obs = np.concatenate([t.observations for t in load_dataset(b.dataset("frozen"), env_id="LunarLander-v3").trajectories])
+    obs = obs[:: max(1, len(obs) // 3000)].astype(np.float32)
+    rng = np.random.default_rng(0)
+    for agent in (load_agent(b.agent, "LunarLander-v3"), load_agent(tmp_path / "q.zip", "LunarLander-v3")):
+        net = greedy_net(agent)
+        assert net.epsilon == (0.0 if net.softmax else pytest.approx(0.3))
+        for start in range(0, len(obs), BATCH):
+            rows = obs[start:start + BATCH]
+            u = rng.random(len(rows))
+            actions, certain = net.sample(rows, u)
+            want = agent.act(_pad_rows(rows, BATCH), deterministic=False, noise=_pad_rows(u, BATCH))[: len(rows)]
+            assert np.array_equal(actions[certain], want[certain])
+            assert certain.mean() > 0.95
+
+
+def test_a_draw_on_a_boundary_is_never_certain():
+    net = _net((np.eye(2), np.zeros(2), ""), softmax=True)  # equal logits: probabilities 1/2, 1/2
+    obs = np.zeros((3, 2), np.float32)
+    actions, certain = net.sample(obs, np.array([0.5, 0.1, 0.9]))
+    assert certain.tolist() == [False, True, True] and actions.tolist()[1:] == [0, 1]

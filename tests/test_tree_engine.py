@@ -49,6 +49,22 @@ def test_the_tree_engine_plays_the_inline_engines_branches_bit_for_bit(lander, h
     _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
 
 
+def test_sampled_branches_draw_the_inline_engines_noise_on_the_tree_engine(lander, tmp_path):
+    import stable_baselines3 as sb3
+
+    agent, traj = lander
+    specs = [BranchSpec.hold(t, k, 1, sample) for t in range(0, traj.length, 9) for k in (0, 2) for sample in range(3)]
+    _same(run_branches(agent, traj, specs, stochastic=True, seed=7, engine="inline", workers=1),
+          run_branches(agent, traj, specs, stochastic=True, seed=7, engine="tree"))
+    sb3.DQN("MlpPolicy", "LunarLander-v3", device="cpu", learning_starts=0, buffer_size=100, seed=1,
+            exploration_final_eps=0.25).save(tmp_path / "q.zip")
+    q = load_agent(tmp_path / "q.zip", "LunarLander-v3")
+    q_traj = run_episodes(q, "LunarLander-v3", seeds=[12])[0]
+    q_specs = [BranchSpec.hold(t, 1, 1, sample) for t in range(0, q_traj.length, 7) for sample in range(2)]
+    _same(run_branches(q, q_traj, q_specs, stochastic=True, seed=3, engine="inline", workers=1),
+          run_branches(q, q_traj, q_specs, stochastic=True, seed=3, engine="tree"))
+
+
 def test_forced_windows_and_scattered_steps_as_fidelity_forces_them(lander):
     agent, traj = lander
     t = traj.length // 3
@@ -66,6 +82,8 @@ def test_rows_the_copy_is_unsure_of_are_answered_by_torch(lander, monkeypatch):
     monkeypatch.setattr(gn, "greedy_net", lambda a: dataclasses.replace(real(a), margin=1e9))
     specs = _specs(agent, traj, every=7)
     _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
+    _same(run_branches(agent, traj, specs, stochastic=True, seed=2, engine="inline", workers=1),
+          run_branches(agent, traj, specs, stochastic=True, seed=2, engine="tree"))
 
 
 def test_the_policy_that_acted_plays_its_branches_on_the_tree_engine_too():
@@ -134,7 +152,7 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     early = [BranchSpec.hold(t, k) for t in range(60) for k in range(4)] * 5
     assert sum(s.step for s in early) >= 6000
     assert choose_engine(agent, early) == "inline"  # mostly early branch steps: little replay to save each
-    assert choose_engine(agent, big, stochastic=True) == "inline"  # sampled actions: the copy cannot draw them
+    assert choose_engine(agent, big, stochastic=True) == "tree"  # the copy draws as the agent does
     assert choose_engine(agent, big[:4]) == "inline"  # too little replay to pay for the walker
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
     assert choose_engine(cont, big, "tree") == "inline"  # continuous actions: no certified copy

@@ -52,6 +52,7 @@ class GreedyNet:
     softmax: bool
     normalizer: object = None  # xrl_core.vecnormalize.ObsNormalizer, applied first
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
+    epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agent_kinds.QNetwork``)
     _f64: tuple = field(init=False, repr=False, compare=False)
     _affine: tuple | None = field(init=False, repr=False, compare=False)
 
@@ -119,6 +120,14 @@ class GreedyNet:
         The network runs in float64, which is exact to far below float32's rounding. A first bound
         on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
         rows it leaves in doubt get the bound element by element (:meth:`torch_error`)."""
+        x, logits, inputs, err, scale = self._logits_and_error(obs)
+        actions = logits.argmax(axis=1).astype(np.int64, copy=False)
+        if logits.shape[1] == 1:
+            return actions, np.ones(len(logits), dtype=bool)
+        return actions, self._greedy_certain(x, logits, inputs, err, scale, actions)
+
+    def _logits_and_error(self, obs):
+        """The batch's float64 logits, one bound on torch's error for all of them, and the logits' scale."""
         x = obs if isinstance(obs, np.ndarray) and obs.dtype == np.float32 else np.asarray(obs, dtype=np.float32)
         if self.normalizer is not None:
             x = self.normalizer(x)
@@ -134,9 +143,9 @@ class GreedyNet:
             # Later layers take tanh outputs, at most 1: only the first layer's sums grow with the data.
             err = at0 + slope * mag0 if mag0 * first_colsum + first_bmax < FLOAT32_SAFE else np.inf
             scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
-        actions = logits.argmax(axis=1).astype(np.int64, copy=False)
-        if logits.shape[1] == 1:
-            return actions, np.ones(len(logits), dtype=bool)
+        return x, logits, inputs, err, scale
+
+    def _greedy_certain(self, x, logits, inputs, err, scale, actions) -> np.ndarray:
         two = np.sort(logits, axis=1)
         soft = SOFTMAX_ULPS * 2.0 * U * (scale + float(np.log(logits.shape[1]))) if self.softmax else 0.0
         margin = soft + 1e-12 * scale + self.margin  # 1e-12: the float64 evaluation's own rounding, many times over
@@ -148,7 +157,50 @@ class GreedyNet:
             else:
                 logits_d, inputs_d = logits[doubt], [v[doubt] for v in inputs]
             certain[doubt] = self._bound(inputs_d, logits_d, actions[doubt], margin)
+        return certain
+
+    def sample(self, obs: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions, certain)`` sampled with one uniform ``u`` per row, as the agent samples
+        (:mod:`xrl_core.agent_kinds`): an actor-critic by inverting the CDF of its float32
+        probabilities, a Q-network epsilon-greedy. Certain where the agent's own draw cannot differ.
+
+        A probability torch computes is within a relative ``rho`` of the exact one, ``rho = exp(2 e)
+        - 1`` from the logits' error ``e`` plus ``12 u S + (K + 5) u`` from float32's softmax (``S``
+        the logits' scale, ``K`` the actions); its normalized cumulative sums are then within
+        ``2 rho / (1 - rho)`` of theirs, relatively, so a draw farther than that from every boundary
+        falls in the same action."""
+        u = np.asarray(u, dtype=np.float64).reshape(-1)
+        x, logits, inputs, err, scale = self._logits_and_error(obs)
+        k = logits.shape[1]
+        if not self.softmax:
+            greedy = logits.argmax(axis=1).astype(np.int64, copy=False)
+            explore = u < self.epsilon
+            random_action = np.minimum((u / max(self.epsilon, 1e-12) * k).astype(np.int64), k - 1)
+            certain = explore.copy()
+            if not explore.all():
+                rest = np.flatnonzero(~explore)
+                sub = [v[rest] for v in inputs] if inputs is not None else None
+                certain[rest] = self._greedy_certain(x[rest], logits[rest], sub, err, scale, greedy[rest])
+            return np.where(explore, random_action, greedy), certain
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        cum = np.cumsum(p / p.sum(axis=1, keepdims=True), axis=1)
+        actions = np.minimum((u[:, None] > cum).sum(axis=1), k - 1).astype(np.int64)
+        softmax_rounding = (12.0 * U * (scale + np.log(k)) + (k + 5) * U)
+        rho = np.expm1(2.0 * err) + softmax_rounding
+        certain = self._draw_clear(u, cum, rho) if np.isfinite(rho) else np.zeros(len(u), dtype=bool)
+        if not certain.all():
+            doubt = np.flatnonzero(~certain)
+            logits_d, inputs_d = self._forward(x[doubt], keep=True)
+            row_err = self.torch_error(inputs_d, logits_d).max(axis=1)
+            certain[doubt] = self._draw_clear(u[doubt], cum[doubt], np.expm1(2.0 * row_err) + softmax_rounding)
         return actions, certain
+
+    def _draw_clear(self, u: np.ndarray, cum: np.ndarray, rho) -> np.ndarray:
+        """Whether each draw is farther from every boundary but the last than its cumulative sums can move."""
+        rho = np.broadcast_to(np.asarray(rho, dtype=np.float64), (len(u),)).reshape(-1, 1)
+        inner = cum[:, :-1]  # the last boundary (1) only ever gives the last action
+        need = inner * (2.0 * rho / np.maximum(1.0 - rho, 1e-300)) * 1.01 + 1e-12 + self.margin
+        return (np.abs(u[:, None] - inner) > need).all(axis=1) & (rho[:, 0] < 0.5)
 
     def torch_error(self, inputs: list, logits: np.ndarray) -> np.ndarray:
         """A bound on ``|torch's logits - logits|``, element by element, from the float64 inputs of
@@ -242,12 +294,13 @@ def _greedy_net(agent) -> GreedyNet | None:
             return None
         extractor = policy.pi_features_extractor
         modules = list(policy.mlp_extractor.policy_net) + [policy.action_net]
-        softmax = True
+        softmax, epsilon = True, 0.0
     elif type(kind) is QNetwork:
         q = agent.model.q_net
         if type(q) is not SB3QNetwork:
             return None
         extractor, modules, softmax = q.features_extractor, list(q.q_net), False
+        epsilon = float(getattr(agent.model, "exploration_final_eps", 0.05))
     else:
         return None
     if type(extractor) is not FlattenExtractor:
@@ -255,4 +308,4 @@ def _greedy_net(agent) -> GreedyNet | None:
     layers = _layers(modules)
     if layers is None or layers[0][0].shape[0] != space.shape[0] or layers[-1][0].shape[1] != agent.spec.n_actions:
         return None
-    return GreedyNet(layers, softmax, agent.normalizer)
+    return GreedyNet(layers, softmax, agent.normalizer, epsilon=epsilon)

@@ -173,14 +173,15 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     actions for the rows the numpy copy of a policy is not certain about."""
     observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
     rows, pos = [], group[0][1]
-    for i, (index, step, forced, net) in enumerate(group):
+    for i, (index, step, forced, net, noise_seed) in enumerate(group):
         while pos < step:
             for env in envs[i:len(group)]:
                 obs, *_ = env.step(prefix[pos])
                 if not np.array_equal(np.asarray(obs, np.float32), observations[pos + 1]):
                     raise _Mismatch(pos + 1)
             pos += 1
-        rows.append([index, envs[i], observations[step], step, dict(forced), net, [], [], [], None, False, False])
+        rng = np.random.default_rng(noise_seed) if noise_seed is not None else None  # the inline engine's draws
+        rows.append([index, envs[i], observations[step], step, dict(forced), net, [], [], [], None, False, False, rng])
     live = rows
     while live:
         by_net: dict = {}
@@ -189,11 +190,16 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 by_net.setdefault(r[5], []).append(r)
         for net, group_rows in by_net.items():
             obs = np.stack([r[2] for r in group_rows])
-            actions, certain = nets[net].act(obs)
+            if group_rows[0][12] is None:
+                u = None
+                actions, certain = nets[net].act(obs)
+            else:  # one uniform a row a tick, drawn as the inline engine draws it
+                u = np.array([r[12].random() for r in group_rows])
+                actions, certain = nets[net].sample(obs, u)
             actions = actions.tolist()
             if not certain.all():
                 unsure = np.flatnonzero(~certain)
-                for j, a in zip(unsure.tolist(), ask(net, obs[unsure])):
+                for j, a in zip(unsure.tolist(), ask(net, obs[unsure], None if u is None else u[unsure])):
                     actions[j] = a
             for r, a in zip(group_rows, actions):
                 r[9] = a
@@ -233,8 +239,8 @@ class _Mismatch(Exception):
 def _tree_child(envs, group, setup, nets, go_fd: int, done_fd: int) -> None:  # pragma: no cover - forked copy
     code = 0
 
-    def ask(net, obs):
-        write_message(done_fd, ("ask", net, obs))
+    def ask(net, obs, u):
+        write_message(done_fd, ("ask", net, obs, u))
         answer = read_message(go_fd)
         if answer is None:
             raise EOFError("the engine is gone")
@@ -334,9 +340,10 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
 class TreeServer:
     """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
 
-    ``groups``: lists of ``(index, step, forced, net)``, each sorted by step, in order of their
-    first step; ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting policy;
-    ``answer(net, obs)``: torch's actions for rows a copy is not certain about."""
+    ``groups``: lists of ``(index, step, forced, net, noise seed or None)``, each sorted by step, in
+    order of their first step; ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting
+    policy; ``answer(net, obs, u)``: torch's actions for rows a copy is not certain about (``u``: their
+    uniforms when sampled, else None)."""
 
     def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int) -> None:
         self.groups = groups
@@ -416,7 +423,7 @@ class TreeServer:
             return finished
         kind = msg[0]
         if kind == "ask":
-            write_message(self.go[watch[fd]], answer(msg[1], msg[2]))
+            write_message(self.go[watch[fd]], answer(msg[1], msg[2], msg[3]))
         elif kind == "done":
             out.extend(msg[1])
         elif kind == "mismatch":

@@ -329,11 +329,10 @@ def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]]) -> int:
 
 def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False):
     """The numpy copies (:mod:`xrl_core.greedy_net`) of the policies that would play ``specs``, by
-    policy, or None where the tree engine cannot play them (sampled actions, an unsupported network)."""
+    policy, or None where the tree engine cannot play them (an unsupported network). Greedy or
+    sampled alike: a copy samples as the agent does (``GreedyNet.sample``)."""
     from xrl_core.greedy_net import greedy_net
 
-    if stochastic:
-        return None
     policies = policies or _StepPolicies(agent)
     nets: dict[int, tuple] = {}
     for spec in specs:
@@ -360,16 +359,19 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
     acting = [nets[k][0] for k in order]
     net_index = {k: i for i, k in enumerate(order)}
     specs = dict(items)
-    groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))]) for index, spec in g]
+    groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))],
+                _noise_seed(seed, spec) if stochastic else None) for index, spec in g]
               for g in tree_groups(items)]
 
-    def answer(net: int, obs: np.ndarray) -> list:
+    def answer(net: int, obs: np.ndarray, u: np.ndarray | None) -> list:
         # As the inline engine computes them: padded batches of BATCH rows (a row's actions do not
-        # depend on the other rows of a padded batch).
+        # depend on the other rows of a padded batch), with the rows' own uniforms when sampled.
         out: list = []
         for start in range(0, len(obs), BATCH):
             chunk = obs[start:start + BATCH]
-            out.extend(acting[net].act(_pad_rows(chunk, BATCH), deterministic=True)[: len(chunk)].tolist())
+            noise = None if u is None else _pad_rows(np.asarray(u[start:start + BATCH]), BATCH)
+            acts = acting[net].act(_pad_rows(chunk, BATCH), deterministic=u is None, noise=noise)
+            out.extend(acts[: len(chunk)].tolist())
         return out
 
     env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
