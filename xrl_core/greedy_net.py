@@ -9,6 +9,9 @@ too, so the row is *certain*; the other rows are answered by the agent itself, i
 as the inline engine would. Actions therefore never differ from the inline engine's: the bound
 makes it so by construction, and the tests check it on the bundled agents.
 
+Sampling (:meth:`GreedyNet.sample`) is certified the same way: a uniform draw far enough from every
+boundary of the cumulative probabilities falls in the action torch's probabilities give.
+
 Supported: PPO and A2C with a categorical policy, and DQN; a flattened 1-D observation (with an
 RL Zoo VecNormalize normalizer, applied by the same numpy code as the agent's); a network of
 ``Linear`` layers with ``Tanh`` or ``ReLU`` between them. :func:`greedy_net` gives None for

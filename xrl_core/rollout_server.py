@@ -12,7 +12,7 @@ Two modes:
   envs of the group's later branches on to their steps (checked too), then plays all of them to
   their ends in lockstep with a numpy copy of each acting policy
   (:class:`xrl_core.greedy_net.GreedyNet`); for a row that copy cannot certify it writes
-  ``("ask", net, obs)`` to its slot's pipe and the engine answers with torch's actions. At the end
+  ``("ask", net, obs, uniforms)`` to its slot's pipe and the engine answers with torch's actions. At the end
   it writes ``("done", branches)`` and exits, which frees its slot.
 - **server** (:class:`RolloutServer`): one *slot process* per branch. The engine keeps choosing
   every live branch's action in one batched policy call per tick and writes each action into its

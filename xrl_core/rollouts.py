@@ -13,11 +13,12 @@ policy. Three engines, with bit-identical results:
 - ``inline``: each branch restores its state through the env's exact-state route (replay, or a
   direct state route such as Acrobot's); the branches are cut into chunks run by an executor
   (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
-- ``tree``: for envs restored by replay (Box2D worlds cannot be copied) and a greedy discrete
-  policy, a lean walker follows the episode with one env per branch of a group and forks a copy of
+- ``tree``: for envs restored by replay (Box2D worlds cannot be copied) and a discrete policy
+  (greedy or sampled), a lean walker follows the episode with one env per branch of a group and forks a copy of
   itself at each group's first step (:mod:`xrl_core.rollout_server`); the copy plays its group's
-  branches in lockstep with a numpy copy of the policy whose actions are certified equal to
-  torch's (:mod:`xrl_core.greedy_net`), and asks this process for the rows it cannot certify. The
+  branches in lockstep with a numpy copy of the policy whose actions (and sampled draws, from each
+  branch's own generator) are certified equal to torch's (:mod:`xrl_core.greedy_net`), and asks
+  this process for the rows it cannot certify. The
   O(T^2) prefix replay of branching every step becomes O(T), and no process waits on another per
   tick.
 - ``server``: the same walker forks a copy per branch, and this process chooses every action in
