@@ -223,6 +223,17 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
              np.asarray(r[8], dtype=np.float32).reshape(-1, dim), r[10], r[11]) for r in rows]
 
 
+def _readable(fds: list[int], timeout: float) -> list[int]:
+    """The fds of ``fds`` ready to read within ``timeout`` s (poll, not select: an engine in a
+    long-lived process may hold fds above 1024, which select cannot watch)."""
+    import selectors
+
+    with selectors.DefaultSelector() as sel:
+        for fd in fds:
+            sel.register(fd, selectors.EVENT_READ)
+        return [key.fd for key, _ in sel.select(timeout)]
+
+
 RERUN = "rerun with the inline engine to see why (xrl explain --engine inline; engine='inline' in Python)"
 
 
@@ -477,8 +488,7 @@ class RolloutServer:
         self._expect("ready")
 
     def _expect(self, kind: str):
-        ready, _, _ = select.select([self.reply_r], [], [], ANSWER_TIMEOUT_S)
-        msg = read_message(self.reply_r) if ready else None
+        msg = read_message(self.reply_r) if _readable([self.reply_r], ANSWER_TIMEOUT_S) else None
         if msg is None:
             raise RuntimeError(f"the rollout walker stopped answering; {RERUN}")
         if msg[0] not in (kind, "mismatch"):
@@ -502,7 +512,7 @@ class RolloutServer:
         size = self.codec.result.size
         waiting = {self.done[slot]: slot for slot in actions}
         while waiting:  # one select over every slot still stepping: fewer system calls than one per slot
-            ready, _, _ = select.select(list(waiting), [], [], ANSWER_TIMEOUT_S)
+            ready = _readable(list(waiting), ANSWER_TIMEOUT_S)
             if not ready:
                 self.live.difference_update(waiting.values())
                 raise RuntimeError(f"rollout slots {sorted(waiting.values())[:5]} stopped answering")
