@@ -203,7 +203,7 @@ def test_rank_filter_ranks_a_subset(xrl, bundled):
     (["--filter", "policy"], "NAME=VALUE"),
     (["--filter", "source=frozen"], "leaves none"),
     # What the dataset holds for the filter that emptied it (it listed the policy values whatever was filtered).
-    (["--filter", "source=frozen"], "0 by the frozen policy"),
+    (["--filter", "source=frozen"], "0 by the final agent"),
     (["--filter", "min_timestep=100000000"], "the training episodes began at timesteps 0.."),
     (["--draws", "-1"], "--draws"),
     (["--stream", "--policy-filter", "stochastic"], "drop --filter/--policy-filter and --draws"),  # no --sample option

@@ -552,7 +552,7 @@ def test_no_raw_json_and_no_constant_sample_column(lander_assets):
     assert not any(v is None for v in at.dataframe[0].value.get("note", []))
     at.radio(key="dataset_source").set_value("frozen").run()
     goto(at, "ranking")
-    assert "training timestep" not in list(ok(at).dataframe[0].proto.column_order)  # all "frozen policy"
+    assert "training timestep" not in list(ok(at).dataframe[0].proto.column_order)  # all "final agent"
 
 
 # -- the guided demo ---------------------------------------------------------------------------------

@@ -60,7 +60,7 @@ def _what_there_is(dataset, spec, filters: Mapping) -> str:
     timesteps = [t.collected_at_timestep for t in trajs if t.collected_at_timestep != FROZEN_POLICY]
     facts = {
         "policy": f"their policy values: {', '.join(sorted({t.policy for t in trajs}))}",
-        "source": f"{len(timesteps)} recorded during training, {len(trajs) - len(timesteps)} by the frozen policy",
+        "source": f"{len(timesteps)} recorded during training, {len(trajs) - len(timesteps)} by the final agent",
         "success": f"{sum(spec.is_success(t.episode_return, t.terminated) for t in trajs)} succeeded",
         "timestep": (f"the training episodes began at timesteps {min(timesteps)}..{max(timesteps)}" if timesteps
                      else "none was recorded during training"),

@@ -73,7 +73,7 @@ def format_summary(s: dict) -> str:
         lo, hi = src["training_timesteps"]
         lines.append(f"  from training: {src['during_training']} episodes, started at timesteps {lo}..{hi}")
     if src["frozen_policy"]:
-        lines.append(f"  from the frozen policy: {src['frozen_policy']} episodes")
+        lines.append(f"  from the final agent: {src['frozen_policy']} episodes")
     if s.get("episodes_without_seed"):
         lines.append(f"  without a reset seed: {s['episodes_without_seed']} episodes (imported; they rank, but cannot be"
                      " replayed, branched or rendered)")

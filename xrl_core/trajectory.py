@@ -81,7 +81,7 @@ class Trajectory:
     @property
     def source(self) -> str:
         if self.collected_at_timestep == FROZEN_POLICY:
-            return "frozen policy"
+            return "the final agent"
         return f"training step {self.collected_at_timestep}"
 
     def __repr__(self) -> str:

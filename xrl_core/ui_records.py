@@ -209,7 +209,7 @@ def distribution_records(result) -> list[dict]:
 
 
 def frozen_label(collected_at_timestep: int) -> str:
-    return "frozen policy" if collected_at_timestep == FROZEN_POLICY else str(collected_at_timestep)
+    return "final agent" if collected_at_timestep == FROZEN_POLICY else str(collected_at_timestep)
 
 
 def fmt_score(value: float) -> str:

@@ -45,7 +45,7 @@ cols[3].metric("Success rate", f"{summary['success_rate']:.0%}")
 src = summary["sources"]
 cols[4].metric("Recorded", "training" if src["during_training"] else "final agent",
                help=(f"training timesteps {src['training_timesteps'][0]:,}..{src['training_timesteps'][1]:,}"
-                     if src["training_timesteps"] else "all episodes from the frozen, final policy"))
+                     if src["training_timesteps"] else "all episodes from the final agent, its weights frozen after training"))
 
 pick = ctx.pick
 st.subheader("The paper's pick")
@@ -70,8 +70,8 @@ top = [{"rank": r["rank"], "episode": r["episode_id"], "I_tau": ui_records.fmt_s
                      "|V(s_final)|": f"{r['v_final']:.3g} ({r['v_final_percentile']:.1f}%)" if "v_final" in r else "—",
                      "recorded at": r["source"], "paper's pick": "✔" if r["episode_id"] == pick["episode_id"] else ""}
                     for r in ctx.rows[: sel.top_k]]
-if len({row["recorded at"] for row in top}) == 1:  # one value for every row (the frozen policy, say): said once
-    st.caption(f"All recorded at: {top[0]['recorded at']}.")
+if len({row["recorded at"] for row in top}) == 1:  # one value for every row (the final agent, say): said once
+    st.caption(f"All from {top[0]['recorded at']}.")
     top = [{k: v for k, v in row.items() if k != "recorded at"} for row in top]
 st.markdown(ui_records.markdown_table(top))
 

@@ -19,7 +19,7 @@ table = [{**r, "training timestep": ui_records.frozen_label(r["collected_at_time
           "paper's pick": r["episode_id"] == ctx.pick["episode_id"]} for r in rows]
 event = st.dataframe(
     table, hide_index=True, key="ranking_table", on_select="rerun", selection_mode="single-row",
-    # A column that holds one value for every row (all from the frozen policy, say) says nothing.
+    # A column that holds one value for every row (all from the final agent, say) says nothing.
     column_order=[c for c in ("rank", "episode_id", "importance", "return", "length", "success", "outcome",
                               "training timestep", "paper's pick")
                   if c not in ("training timestep", "success") or len({r[c] for r in table}) > 1],

@@ -22,8 +22,8 @@ cols[1].metric("I_tau", ui_records.fmt_score(row["importance"]), help=glossary.I
 cols[2].metric("Return", f"{row['return']:.1f}")
 cols[3].metric("Length", row["length"])
 cols[4].metric("Outcome", row["outcome"])
-cols[5].metric("Recorded", "frozen" if row["collected_at_timestep"] < 0 else f"t={row['collected_at_timestep'] / 1000:.0f}k",
-               help="the training timestep at which the episode started")
+cols[5].metric("Recorded", "final" if row["collected_at_timestep"] < 0 else f"t={row['collected_at_timestep'] / 1000:.0f}k",
+               help="the training timestep at which the episode started, or the final agent for an episode played after training")
 
 most = min(20, max(1, traj.length))
 if st.session_state.get("traj_critical_m", 1) > most:  # kept from a longer episode
