@@ -348,7 +348,55 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
                 pass
 
 
-class TreeServer:
+class _WalkerClient:
+    """This process's side of a walker subprocess: ``slots`` pairs of slot pipes (``go``: engine to
+    copy, ``done``: copy to engine), a command pipe and a reply pipe; started by :meth:`_start`,
+    stopped by :meth:`close` (also when the start itself fails)."""
+
+    def _start(self, slots: int, setup) -> None:
+        """Start the walker and send it ``setup(go_ends, done_ends)``, the fds as the walker sees them."""
+        pipes = [(os.pipe(), os.pipe()) for _ in range(max(1, slots))]
+        self.go = [g[1] for g, _ in pipes]  # engine writes
+        self.done = [d[0] for _, d in pipes]  # engine reads
+        theirs_go, theirs_done = [g[0] for g, _ in pipes], [d[1] for _, d in pipes]
+        cmd_r, self.cmd_w = os.pipe()
+        self.reply_r, reply_w = os.pipe()
+        self.proc = None
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
+                pass_fds=[cmd_r, reply_w, *theirs_go, *theirs_done], env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                close_fds=True)
+        finally:
+            for fd in [cmd_r, reply_w, *theirs_go, *theirs_done]:
+                os.close(fd)
+        try:
+            write_message(self.cmd_w, setup(theirs_go, theirs_done))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Tell the walker to stop, close every pipe (its copies read end-of-file and exit), wait for it."""
+        try:
+            write_message(self.cmd_w, ("stop", None))
+        except OSError:
+            pass
+        for fd in [*self.go, *self.done, self.cmd_w, self.reply_r]:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if self.proc is None:
+            return
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+class TreeServer(_WalkerClient):
     """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
 
     ``groups``: lists of ``(index, step, forced, net, noise seed or None)``, each sorted by step, in
@@ -359,32 +407,10 @@ class TreeServer:
     def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int) -> None:
         self.groups = groups
         self.what = f"episode {traj.episode_id} of {env_id}"
-        pipes = [(os.pipe(), os.pipe()) for _ in range(max(1, slots))]
-        self.go = [g[1] for g, _ in pipes]
-        self.done = [d[0] for _, d in pipes]
-        theirs = [g[0] for g, _ in pipes] + [d[1] for _, d in pipes]
-        cmd_r, self.cmd_w = os.pipe()
-        self.reply_r, reply_w = os.pipe()
-        self.proc = None
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
-                pass_fds=[cmd_r, reply_w, *theirs], env={**os.environ, "PYTHONUNBUFFERED": "1"}, close_fds=True)
-        finally:
-            for fd in [cmd_r, reply_w, *theirs]:
-                os.close(fd)
-        try:
-            self._setup(env_id, traj, groups, nets, env_actions, pipes)
-        except BaseException:
-            self.close()
-            raise
-
-    def _setup(self, env_id: str, traj, groups: list, nets: list, env_actions: list, pipes: list) -> None:
-        actions = np.asarray(traj.actions)
-        write_message(self.cmd_w, {"mode": "tree", "env_id": env_id, "seed": int(traj.seed),
-                                   "prefix": actions.tolist(), "observations": traj.observations,
-                                   "env_actions": env_actions, "groups": groups, "nets": nets,
-                                   "go": [g[0] for g, _ in pipes], "done": [d[1] for _, d in pipes]})
+        self._start(slots, lambda go, done: {
+            "mode": "tree", "env_id": env_id, "seed": int(traj.seed), "prefix": np.asarray(traj.actions).tolist(),
+            "observations": traj.observations, "env_actions": env_actions, "groups": groups, "nets": nets,
+            "go": go, "done": done})
 
     def run(self, answer, progress=None) -> list[tuple]:
         """Every branch's ``(index, actions, rewards, observations, terminated, truncated)``."""
@@ -443,49 +469,24 @@ class TreeServer:
             raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
         return finished
 
-    def close(self) -> None:
-        try:
-            write_message(self.cmd_w, ("stop", None))
-        except OSError:
-            pass
-        for fd in [*self.go, *self.done, self.cmd_w, self.reply_r]:
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        if self.proc is None:
-            return
-        try:
-            self.proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
 
-
-class RolloutServer:
+class RolloutServer(_WalkerClient):
     """The engine's side of one walker: fork slots at steps, step them, read what they wrote."""
 
     def __init__(self, env_id: str, traj, capacity: int, discrete: bool, act_dim: int) -> None:
         obs_dim = int(traj.observations.shape[1])
         self.codec = Codec(obs_dim, act_dim, discrete)
         self.capacity = capacity
-        pipes = [(os.pipe(), os.pipe()) for _ in range(capacity)]
-        self.go = [g[1] for g, _ in pipes]  # engine writes
-        self.done = [d[0] for _, d in pipes]  # engine reads
-        theirs = [g[0] for g, _ in pipes] + [d[1] for _, d in pipes]
-        cmd_r, self.cmd_w = os.pipe()
-        self.reply_r, reply_w = os.pipe()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
-            pass_fds=[cmd_r, reply_w, *theirs], env=env, close_fds=True)
-        for fd in [cmd_r, reply_w, *theirs]:
-            os.close(fd)
         self.live: set[int] = set()
-        write_message(self.cmd_w, {"env_id": env_id, "seed": int(traj.seed), "actions": np.asarray(traj.actions),
-                                   "observations": traj.observations, "discrete": discrete, "obs_dim": obs_dim,
-                                   "act_dim": act_dim, "go": [g[0] for g, _ in pipes], "done": [d[1] for _, d in pipes]})
-        self._expect("ready")
+        self._start(capacity, lambda go, done: {
+            "env_id": env_id, "seed": int(traj.seed), "actions": np.asarray(traj.actions),
+            "observations": traj.observations, "discrete": discrete, "obs_dim": obs_dim, "act_dim": act_dim,
+            "go": go, "done": done})
+        try:
+            self._expect("ready")
+        except BaseException:
+            self.close()
+            raise
 
     def _expect(self, kind: str):
         msg = read_message(self.reply_r) if _readable([self.reply_r], ANSWER_TIMEOUT_S) else None
@@ -538,20 +539,7 @@ class RolloutServer:
             except OSError:
                 pass
         self.live.clear()
-        try:
-            write_message(self.cmd_w, ("stop", None))
-        except OSError:
-            pass
-        try:
-            self.proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        for fd in [*self.go, *self.done, self.cmd_w, self.reply_r]:
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        super().close()
 
 
 if __name__ == "__main__":  # pragma: no cover
