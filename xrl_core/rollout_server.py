@@ -169,58 +169,77 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     """Play one group's branches to their ends in lockstep; the envs are all at the group's first step.
 
     The branches of the group's first step start at once; the envs of later ones step on along the
-    recorded episode (checked against it) until their own step. ``ask(net, obs)`` gives torch's
-    actions for the rows the numpy copy of a policy is not certain about."""
+    recorded episode (checked against it) until their own step. ``ask(net, obs, u)`` gives torch's
+    actions for the rows the numpy copy of a policy is not certain about.
+
+    Each tick every row the policy plays gets one batched call per acting policy, then every row
+    steps its env, as :func:`xrl_core.rollouts.lockstep` does; the rows are kept in parallel lists
+    (this loop is the tree engine's per-step cost)."""
     observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
-    rows, pos = [], group[0][1]
-    for i, (index, step, forced, net, noise_seed) in enumerate(group):
+    n, pos = len(group), group[0][1]
+    for i, (_, step, *_) in enumerate(group):
         while pos < step:
-            for env in envs[i:len(group)]:
+            for env in envs[i:n]:
                 obs, *_ = env.step(prefix[pos])
                 if not np.array_equal(np.asarray(obs, np.float32), observations[pos + 1]):
                     raise _Mismatch(pos + 1)
             pos += 1
-        rng = np.random.default_rng(noise_seed) if noise_seed is not None else None  # the inline engine's draws
-        rows.append([index, envs[i], observations[step], step, dict(forced), net, [], [], [], None, False, False, rng])
-    live = rows
+    t = [g[1] for g in group]
+    forced = [dict(g[2]) for g in group]
+    net_of = [g[3] for g in group]
+    rngs = [np.random.default_rng(g[4]) if g[4] is not None else None for g in group]  # the inline engine's draws
+    step_of = [env.step for env in envs[:n]]
+    cur = [observations[s] for s in t]
+    acts: list[list] = [[] for _ in range(n)]
+    rews: list[list] = [[] for _ in range(n)]
+    obs_l: list[list] = [[] for _ in range(n)]
+    ends = [(False, False)] * n
+    chosen = [0] * n
+    pending = sum(map(len, forced))  # forced steps still to come, over every row
+    one_net = len(set(net_of)) == 1
+    live = list(range(n))
     while live:
-        by_net: dict = {}
-        for r in live:
-            if r[3] not in r[4]:
-                by_net.setdefault(r[5], []).append(r)
-        for net, group_rows in by_net.items():
-            obs = np.stack([r[2] for r in group_rows])
-            if group_rows[0][12] is None:
+        need = live if not pending else [i for i in live if t[i] not in forced[i]]
+        by_net = {net_of[need[0]]: need} if one_net and need else {}
+        if not one_net:
+            for i in need:
+                by_net.setdefault(net_of[i], []).append(i)
+        for net, rows in by_net.items():
+            obs = np.array([cur[i] for i in rows])
+            if rngs[rows[0]] is None:
                 u = None
                 actions, certain = nets[net].act(obs)
             else:  # one uniform a row a tick, drawn as the inline engine draws it
-                u = np.array([r[12].random() for r in group_rows])
+                u = np.array([rngs[i].random() for i in rows])
                 actions, certain = nets[net].sample(obs, u)
             actions = actions.tolist()
             if not certain.all():
                 unsure = np.flatnonzero(~certain)
                 for j, a in zip(unsure.tolist(), ask(net, obs[unsure], None if u is None else u[unsure])):
                     actions[j] = a
-            for r, a in zip(group_rows, actions):
-                r[9] = a
+            for i, a in zip(rows, actions):
+                chosen[i] = a
         still = []
-        for r in live:
-            k = r[4].pop(r[3], None) if r[4] else None
-            action = r[9] if k is None else env_actions[k]
-            obs, reward, terminated, truncated, _ = r[1].step(action)
-            r[6].append(action)
-            r[7].append(float(reward))
-            r[8].append(obs)
-            r[2] = obs
-            r[3] += 1
-            if terminated or truncated:
-                r[10], r[11] = bool(terminated), bool(truncated)
+        for i in live:
+            if pending and t[i] in forced[i]:
+                action = env_actions[forced[i].pop(t[i])]
+                pending -= 1
             else:
-                still.append(r)
+                action = chosen[i]
+            obs, reward, terminated, truncated, _ = step_of[i](action)
+            acts[i].append(action)
+            rews[i].append(float(reward))
+            obs_l[i].append(obs)
+            cur[i] = obs
+            t[i] += 1
+            if terminated or truncated:
+                ends[i] = (bool(terminated), bool(truncated))
+            else:
+                still.append(i)
         live = still
     dim = observations.shape[1]
-    return [(r[0], np.asarray(r[6]), np.asarray(r[7], dtype=np.float64),
-             np.asarray(r[8], dtype=np.float32).reshape(-1, dim), r[10], r[11]) for r in rows]
+    return [(g[0], np.asarray(acts[i]), np.asarray(rews[i], dtype=np.float64),
+             np.asarray(obs_l[i], dtype=np.float32).reshape(-1, dim), *ends[i]) for i, g in enumerate(group)]
 
 
 def _readable(fds: list[int], timeout: float) -> list[int]:
