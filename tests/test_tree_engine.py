@@ -242,3 +242,60 @@ def test_an_env_that_raises_in_a_forked_copy_is_reported(lander, tmp_path, monke
     assert choose_engine(agent, specs, "tree") == "tree"
     with pytest.raises(RuntimeError, match="side engine exploded"):
         run_branches(agent, traj, specs, engine="tree")
+
+
+def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_branches(lander, monkeypatch):
+    from xrl_core import rollout_server as rs
+
+    agent, traj = lander
+    specs = _specs(agent, traj, every=6)
+    taken: list = []
+    take = rs._take_standby
+
+    def spy(slots):
+        taken.append(take(slots))
+        return taken[-1]
+
+    monkeypatch.setattr(rs, "_take_standby", spy)
+    rs.drop_standby()
+    first = run_branches(agent, traj, specs, engine="tree")
+    assert taken == [None]  # nothing was waiting
+    waiting = rs._standby[2].proc
+    assert waiting.poll() is None and rs._standby[0] == os.getpid()
+    _same(first, run_branches(agent, traj, specs, engine="tree"))
+    assert taken[-1] is not None and taken[-1].proc is waiting  # the second run took it
+    assert waiting.wait(timeout=10) == 0  # and it exited with that run
+    # Killed while it waited: the next run starts a walker, without an error.
+    rs._standby[2].proc.kill()
+    rs._standby[2].proc.wait()
+    _same(first, run_branches(agent, traj, specs, engine="tree"))
+    # Started in another environment (a new variable: the walker would see another one): not taken.
+    monkeypatch.setenv("XRL_TEST_OTHER", "1")
+    stale = rs._standby[2].proc
+    _same(first, run_branches(agent, traj, specs, engine="tree"))
+    assert taken[-1] is None and stale.wait(timeout=10) == 0
+    # Dropped: it exits; and none is left waiting when the user says so.
+    last = rs._standby[2].proc
+    rs.drop_standby()
+    assert rs._standby is None and last.wait(timeout=10) == 0
+    monkeypatch.setenv(rs.STANDBY_ENV, "0")
+    _same(first, run_branches(agent, traj, specs, engine="tree"))
+    assert rs._standby is None
+
+
+def test_a_forked_child_forgets_its_parents_waiting_walker(lander):
+    from xrl_core import rollout_server as rs
+
+    agent, traj = lander
+    run_branches(agent, traj, _specs(agent, traj, every=12), engine="tree")
+    assert rs._standby is not None
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os.write(write, b"1" if rs._standby is None and rs._take_standby(2) is None else b"0")
+        os._exit(0)
+    os.waitpid(pid, 0)
+    assert os.read(read, 1) == b"1"
+    os.close(read)
+    os.close(write)
+    assert rs._standby is not None and rs._standby[2].proc.poll() is None  # still the parent's

@@ -35,11 +35,13 @@ import sys
 if __name__ == "__main__" and sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
     del sys.path[0]  # run as a script, this folder would head sys.path and shadow modules
 
+import atexit
 import pickle
 import select
 import signal
 import struct
 import subprocess
+import threading
 
 import numpy as np
 
@@ -130,6 +132,9 @@ def _slot_loop(env, go_fd: int, done_fd: int, codec: Codec) -> None:  # pragma: 
 
 def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker process
     """Replay one episode; on ``("fork", [(slot, step), ...])`` fork a slot process per item."""
+    import gymnasium  # noqa: F401  (before the setup: a waiting walker has its imports done)
+
+    import xrl_core.envs  # noqa: F401
     from xrl_core.lean_env import make_branch_env
 
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # slot processes are reaped by the kernel
@@ -367,30 +372,139 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
                 pass
 
 
+class _Walker:
+    """A started walker subprocess and this process's ends of its pipes: ``slots`` pairs of slot pipes
+    (``go``: engine to copy, ``done``: copy to engine; ``theirs_*``: the fd numbers the walker sees),
+    a command pipe and a reply pipe."""
+
+    def __init__(self, proc, go, done, theirs_go, theirs_done, cmd_w, reply_r, standby=False) -> None:
+        self.proc, self.go, self.done, self.theirs_go, self.theirs_done = proc, go, done, theirs_go, theirs_done
+        self.cmd_w, self.reply_r, self.standby = cmd_w, reply_r, standby
+
+    @classmethod
+    def spawn(cls, slots: int, standby: bool = False) -> "_Walker":
+        pipes = [(os.pipe(), os.pipe()) for _ in range(slots)]
+        go = [g[1] for g, _ in pipes]  # engine writes
+        done = [d[0] for _, d in pipes]  # engine reads
+        theirs_go, theirs_done = [g[0] for g, _ in pipes], [d[1] for _, d in pipes]
+        cmd_r, cmd_w = os.pipe()
+        reply_r, reply_w = os.pipe()
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
+                pass_fds=[cmd_r, reply_w, *theirs_go, *theirs_done], env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                close_fds=True)
+        except BaseException:
+            _close_fds([*go, *done, cmd_w, reply_r])
+            raise
+        finally:
+            _close_fds([cmd_r, reply_w, *theirs_go, *theirs_done])
+        return cls(proc, go, done, theirs_go, theirs_done, cmd_w, reply_r, standby)
+
+    def close_unused(self, slots: int) -> None:
+        _close_fds(self.go[slots:] + self.done[slots:])
+
+    def discard(self) -> None:
+        """Close every pipe (the walker reads end-of-file and exits) and reap it."""
+        _close_fds([*self.go, *self.done, self.cmd_w, self.reply_r])
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _close_fds(fds) -> None:
+    for fd in fds:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+
+# A started walker waiting for its setup, so that the next run skips the interpreter's start and
+# the imports (about 0.12 s of a 3 s run). One per process, for the environment it was started in
+# (the executable, the working folder, every environment variable: what a new walker would see);
+# it exits when this process closes its pipes, at exit or when this process dies.
+_standby: tuple | None = None  # (owner pid, key, _Walker)
+_standby_lock = threading.Lock()
+STANDBY_ENV = "XRL_WALKER_STANDBY"  # "0": never keep a walker waiting
+
+
+def _walker_key() -> tuple:
+    return (sys.executable, os.getcwd(), tuple(sorted(os.environ.items())))
+
+
+def prepare_standby(slots: int) -> None:
+    """Start a walker that waits for the next run's setup (one at most; see ``_standby``)."""
+    global _standby
+    if os.environ.get(STANDBY_ENV, "1") == "0":
+        return
+    with _standby_lock:
+        if _standby is not None and _standby[0] == os.getpid():
+            return
+        _standby = (os.getpid(), _walker_key(), _Walker.spawn(max(1, slots), standby=True))
+
+
+def _take_standby(slots: int) -> "_Walker | None":
+    """The waiting walker, if it was started by this process, in this environment, with enough slots."""
+    global _standby
+    with _standby_lock:
+        held, _standby = _standby, None
+    if held is None or held[0] != os.getpid():
+        return None  # none, or a forked child's copy of its parent's (forgotten at fork, see below)
+    _, key, walker = held
+    if key != _walker_key() or len(walker.go) < slots or walker.proc.poll() is not None:
+        walker.discard()
+        return None
+    return walker
+
+
+def drop_standby() -> None:
+    """Stop the waiting walker, if any (at exit; tests that count walkers)."""
+    global _standby
+    with _standby_lock:
+        held, _standby = _standby, None
+    if held is not None and held[0] == os.getpid():
+        held[2].discard()
+
+
+def _forget_standby_in_child() -> None:
+    global _standby
+    if _standby is not None:  # the parent's: close this child's copies of its pipes, leave it to the parent
+        _close_fds([*_standby[2].go, *_standby[2].done, _standby[2].cmd_w, _standby[2].reply_r])
+        _standby = None
+
+
+atexit.register(drop_standby)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_standby_in_child)
+
+
 class _WalkerClient:
     """This process's side of a walker subprocess: ``slots`` pairs of slot pipes (``go``: engine to
     copy, ``done``: copy to engine), a command pipe and a reply pipe; started by :meth:`_start`,
     stopped by :meth:`close` (also when the start itself fails)."""
 
     def _start(self, slots: int, setup) -> None:
-        """Start the walker and send it ``setup(go_ends, done_ends)``, the fds as the walker sees them."""
-        pipes = [(os.pipe(), os.pipe()) for _ in range(max(1, slots))]
-        self.go = [g[1] for g, _ in pipes]  # engine writes
-        self.done = [d[0] for _, d in pipes]  # engine reads
-        theirs_go, theirs_done = [g[0] for g, _ in pipes], [d[1] for _, d in pipes]
-        cmd_r, self.cmd_w = os.pipe()
-        self.reply_r, reply_w = os.pipe()
-        self.proc = None
+        """Take the waiting walker (:func:`prepare_standby`) or start one, and send it ``setup(go_ends,
+        done_ends)``, the fds as the walker sees them."""
+        slots = max(1, slots)
+        walker = _take_standby(slots)
+        if walker is not None:
+            try:
+                self._adopt(walker, slots, setup)
+                return
+            except OSError:  # it is gone (killed while it waited): start one
+                self.close()
+        self._adopt(_Walker.spawn(slots), slots, setup)
+
+    def _adopt(self, walker: "_Walker", slots: int, setup) -> None:
+        self.proc, self.cmd_w, self.reply_r = walker.proc, walker.cmd_w, walker.reply_r
+        self.go, self.done = walker.go[:slots], walker.done[:slots]
+        walker.close_unused(slots)
         try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "xrl_core.rollout_server", str(cmd_r), str(reply_w)],
-                pass_fds=[cmd_r, reply_w, *theirs_go, *theirs_done], env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                close_fds=True)
-        finally:
-            for fd in [cmd_r, reply_w, *theirs_go, *theirs_done]:
-                os.close(fd)
-        try:
-            write_message(self.cmd_w, setup(theirs_go, theirs_done))
+            write_message(self.cmd_w, setup(walker.theirs_go[:slots], walker.theirs_done[:slots]))
         except BaseException:
             self.close()
             raise

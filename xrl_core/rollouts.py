@@ -349,7 +349,7 @@ def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: boo
 def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool,
               seed: int, progress: ProgressFn | None = None, slots: int = 1) -> list[tuple[int, BranchRollout]]:
     """The ``tree`` engine: forked copies of a walker play their groups with the numpy policy (module doc)."""
-    from xrl_core.rollout_server import TreeServer
+    from xrl_core.rollout_server import TreeServer, prepare_standby
 
     spec_env = agent.spec
     policies = policies or _StepPolicies(agent)
@@ -381,6 +381,7 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
         played = server.run(answer, progress)
     finally:
         server.close()
+    prepare_standby(slots)  # the next run here takes a walker that has started already
     return [(index, BranchRollout(specs[index], actions, rewards, observations, terminated, truncated))
             for index, actions, rewards, observations, terminated, truncated in played]
 
