@@ -676,7 +676,17 @@ class RolloutServer(_WalkerClient):
 
 
 if __name__ == "__main__":  # pragma: no cover
+    code = 0
     try:
         serve(int(sys.argv[1]), int(sys.argv[2]))
     except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the engine's process reports it
         pass
+    except BaseException:
+        code = 1
+        raise
+    finally:
+        # At once: the engine waits for this exit, and tearing down the interpreter (every env, every
+        # module) took 30-60 ms of a 2.5 s run. Nothing is left to flush: replies are written whole.
+        sys.stderr.flush()
+        if not code:
+            os._exit(0)
