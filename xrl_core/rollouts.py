@@ -292,10 +292,13 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 
 
 # The tree engine's groups: about this many branches per forked copy, from steps at most this far
-# apart (the copy steps the later ones' envs on to their steps). On the benchmark pick and a
-# 1000-step episode, groups of 24-48 and spans of 32-64 timed within the machine's noise of these.
-TREE_GROUP = 12
-TREE_SPAN = 8
+# apart (the copy steps the later ones' envs on to their steps). A copy's policy call costs about
+# the same for 10 rows as for 20, so larger groups spread it thinner. Interleaved runs on the
+# benchmark pick (best of 4): 12/8 took 2.64 s, 24/8 2.49 s, 24/12 2.38 s, 32/16 2.32 s, 18/6 2.57 s;
+# on a 400-step episode 24/12 and 12/8 took 6.1 s against 6.1 s; on a 1000-step one every 5th step,
+# 1.73 s against 1.78 s.
+TREE_GROUP = 24
+TREE_SPAN = 12
 # ``auto`` takes the tree engine where it saves at least this many prefix-replay steps (starting its
 # walker costs about 0.2 s, some 6,000 LunarLander steps) and the branches start this many steps
 # into the episode on average: a forked copy steps a little slower than a worker, so the replay it
