@@ -71,7 +71,16 @@ def _explain(*extra: str) -> dict:
 def test_explain_on_a_ray_start_cluster_equals_the_local_backend(ray_head):
     ray_out = _explain("--backend", "ray", "--ray-address", ray_head, "--with-actions")
     local = _explain("--backend", "local", "--with-actions")
-    assert ray_out["branches"] and ray_out == local
+    assert ray_out["branches"] and ray_out == local, f"differs at {_differences(ray_out, local)[:8]}"
+
+
+def _differences(a, b, path: str = "") -> list[str]:
+    """Where two JSON values differ, as paths with both values (the assertion's message)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str) for d in _differences(a.get(k), b.get(k), f"{path}.{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {str(a)[:80]} != {str(b)[:80]}"]
 
 
 def test_ray_stop_left_no_ray_processes():
