@@ -144,16 +144,30 @@ def test_an_error_in_the_engine_leaves_no_process_behind(lander):
     assert not set(_walkers()) - before
 
 
-def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_run):
+def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_run, monkeypatch):
+    from xrl_core import rollout_server as rs
+
     agent, traj = lander
+    rs.drop_standby()
     big = [BranchSpec.hold(t, k) for t in range(100, 400) for k in range(4)]  # a long episode's late steps
     assert sum(s.step for s in big) >= 6000
     assert choose_engine(agent, big) == "tree"
+    assert choose_engine(agent, big, alone=False) == "tree"
     early = [BranchSpec.hold(t, k) for t in range(60) for k in range(4)] * 5
     assert sum(s.step for s in early) >= 6000
-    assert choose_engine(agent, early) == "inline"  # mostly early branch steps: little replay to save each
+    assert choose_engine(agent, early) == "tree"  # alone: the numpy copy pays even where the replay is short
+    assert choose_engine(agent, early, alone=False) == "inline"  # one of many jobs: little replay to save each
     assert choose_engine(agent, big, stochastic=True) == "tree"  # the copy draws as the agent does
-    assert choose_engine(agent, big[:4]) == "inline"  # too little replay to pay for the walker
+    small = [BranchSpec.hold(t, 1) for t in range(10, 30, 4)]
+    assert sum(s.step for s in small) < 4000
+    assert choose_engine(agent, small) == "inline"  # too little replay to pay for starting a walker
+    assert choose_engine(agent, big[:4], alone=False) == "inline"
+    rs.prepare_standby(1)  # with a walker waiting, the tree engine pays from the smallest job
+    assert rs.standby_waiting() and choose_engine(agent, small) == "tree"
+    assert choose_engine(agent, small, alone=False) == "inline"  # several jobs run in workers, without it
+    monkeypatch.setenv("XRL_TEST_OTHER", "1")  # a walker started in another environment is not waiting for us
+    assert not rs.standby_waiting() and choose_engine(agent, small) == "inline"
+    rs.drop_standby()
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
     assert choose_engine(cont, big, "tree") == "inline"  # continuous actions: no certified copy
     acro = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")

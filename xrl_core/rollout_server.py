@@ -460,6 +460,12 @@ def _take_standby(slots: int) -> "_Walker | None":
     return walker
 
 
+def standby_waiting() -> bool:
+    """Whether a walker started by this process, in this environment, waits for a run."""
+    held = _standby
+    return held is not None and held[0] == os.getpid() and held[1] == _walker_key() and held[2].proc.poll() is None
+
+
 def drop_standby() -> None:
     """Stop the waiting walker, if any (at exit; tests that count walkers)."""
     global _standby

@@ -299,11 +299,15 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 # 1.73 s against 1.78 s.
 TREE_GROUP = 24
 TREE_SPAN = 12
-# ``auto`` takes the tree engine where it saves at least this many prefix-replay steps (starting its
-# walker costs about 0.2 s, some 6,000 LunarLander steps) and the branches start this many steps
-# into the episode on average: a forked copy steps a little slower than a worker, so the replay it
-# saves must be a fair share of the work. Measured on LunarLander-v3 (docs/COUNTERFACTUALS.md): a
-# mean branch step of 65 ties, 125 gains 17%, 200 gains 22%, 500 gains 39%.
+# ``auto`` and the tree engine, measured on LunarLander-v3 (docs/COUNTERFACTUALS.md, *Measured*).
+# A job alone (``xrl explain``, the dashboard) takes it wherever a walker is waiting: then it was
+# faster on every size timed, from 2 branches (0.06 s against 0.12 s inline) to 1,200 (6.8 s
+# against 8.0 s). Without one, starting the walker costs about 0.12 s, which at least this many
+# prefix-replay steps pay for (4,158 tied: 0.65 s against 0.68 s). Several jobs at once
+# (fidelity: one walker a job, in the workers) also need a mean branch step of at least
+# TREE_MIN_MEAN_STEP: on 60 fidelity episodes, taking the tree engine for every job above 2,000
+# replay steps took 16 s against 14 s inline.
+TREE_MIN_REPLAY_COLD = 4000
 TREE_MIN_REPLAY_STEPS = 6000
 TREE_MIN_MEAN_STEP = 100
 
@@ -397,12 +401,13 @@ def default_workers() -> int:
 
 
 def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", policies=None,
-                  stochastic: bool = False, remote: bool = False) -> str:
+                  stochastic: bool = False, remote: bool = False, alone: bool = True) -> str:
     """``inline``, ``server`` or ``tree`` for these branches (see the module's docstring).
 
     A requested engine that cannot play them gives ``inline``: the server needs a replayed env and
     fork, the tree engine also a greedy policy it can copy (:func:`tree_nets`) and this machine
-    (``remote``: a cluster's tasks take the inline engine)."""
+    (``remote``: a cluster's tasks take the inline engine). ``auto`` takes the tree engine where it
+    pays (``TREE_MIN_*`` above); ``alone``: these are the only branches of the run."""
     from xrl_core.errors import InvalidParameterError
 
     if engine not in ENGINES:
@@ -415,8 +420,13 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
     if remote:
         return "inline"
     if engine == "auto":
+        from xrl_core.rollout_server import standby_waiting
+
         replay = sum(s.step for s in specs)
-        if replay < TREE_MIN_REPLAY_STEPS or replay < TREE_MIN_MEAN_STEP * len(specs):
+        if alone:
+            if replay < TREE_MIN_REPLAY_COLD and not standby_waiting():
+                return "inline"
+        elif replay < TREE_MIN_REPLAY_STEPS or replay < TREE_MIN_MEAN_STEP * len(specs):
             return "inline"
     return "tree" if tree_nets(agent, specs, policies, stochastic) is not None else "inline"
 
@@ -461,7 +471,8 @@ def _tasks(executor, agent, jobs: Sequence[BranchJob], stochastic: bool = False)
 
     from xrl_core.executors import chunk_count
 
-    jobs_items = [(j, choose_engine(agent, job.specs, job.engine, job.policies, stochastic, executor.remote),
+    alone = sum(1 for job in jobs if len(job.specs)) == 1
+    jobs_items = [(j, choose_engine(agent, job.specs, job.engine, job.policies, stochastic, executor.remote, alone),
                    list(enumerate(job.specs))) for j, job in enumerate(jobs) if len(job.specs)]
     total = sum(len(items) for _, _, items in jobs_items)
     if executor.remote:
