@@ -288,6 +288,13 @@ def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_
     stale = rs._standby[2].proc
     _same(first, run_branches(agent, traj, specs, engine="tree"))
     assert taken[-1] is None and stale.wait(timeout=10) == 0
+    # Asked again, it keeps the one waiting; in another environment, it replaces it.
+    last = rs._standby[2].proc
+    rs.prepare_standby(1)
+    assert rs._standby[2].proc is last
+    monkeypatch.setenv("XRL_TEST_OTHER", "2")
+    rs.prepare_standby(1)
+    assert rs._standby[2].proc is not last and last.wait(timeout=10) == 0
     # Dropped: it exits; and none is left waiting when the user says so.
     last = rs._standby[2].proc
     rs.drop_standby()

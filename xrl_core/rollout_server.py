@@ -19,6 +19,10 @@ Two modes:
   slot's pipe; the slot process steps its env and writes back the reward, the end flags and the
   observation.
 
+After a tree run the engine starts a walker that waits for the next run's setup with its imports
+done (:func:`prepare_standby`; one per process, for the environment it was started in), so that
+later runs skip the interpreter's start; it exits when this process closes its pipes.
+
 Each slot has a pair of pipes created by the engine for the server's life (``go``: engine to
 slot, ``done``: slot to engine); a free slot is reused by the next fork. Commands and replies
 between engine and walker are length-prefixed pickles on the walker's stdin/stdout (trusted: both
@@ -377,12 +381,12 @@ class _Walker:
     (``go``: engine to copy, ``done``: copy to engine; ``theirs_*``: the fd numbers the walker sees),
     a command pipe and a reply pipe."""
 
-    def __init__(self, proc, go, done, theirs_go, theirs_done, cmd_w, reply_r, standby=False) -> None:
+    def __init__(self, proc, go, done, theirs_go, theirs_done, cmd_w, reply_r) -> None:
         self.proc, self.go, self.done, self.theirs_go, self.theirs_done = proc, go, done, theirs_go, theirs_done
-        self.cmd_w, self.reply_r, self.standby = cmd_w, reply_r, standby
+        self.cmd_w, self.reply_r = cmd_w, reply_r
 
     @classmethod
-    def spawn(cls, slots: int, standby: bool = False) -> "_Walker":
+    def spawn(cls, slots: int) -> "_Walker":
         pipes = [(os.pipe(), os.pipe()) for _ in range(slots)]
         go = [g[1] for g, _ in pipes]  # engine writes
         done = [d[0] for _, d in pipes]  # engine reads
@@ -399,7 +403,7 @@ class _Walker:
             raise
         finally:
             _close_fds([cmd_r, reply_w, *theirs_go, *theirs_done])
-        return cls(proc, go, done, theirs_go, theirs_done, cmd_w, reply_r, standby)
+        return cls(proc, go, done, theirs_go, theirs_done, cmd_w, reply_r)
 
     def close_unused(self, slots: int) -> None:
         _close_fds(self.go[slots:] + self.done[slots:])
@@ -441,9 +445,12 @@ def prepare_standby(slots: int) -> None:
     if os.environ.get(STANDBY_ENV, "1") == "0":
         return
     with _standby_lock:
-        if _standby is not None and _standby[0] == os.getpid():
-            return
-        _standby = (os.getpid(), _walker_key(), _Walker.spawn(max(1, slots), standby=True))
+        held = _standby
+        if held is not None and held[0] == os.getpid():
+            if held[1] == _walker_key() and len(held[2].go) >= slots and held[2].proc.poll() is None:
+                return
+            held[2].discard()  # started in another environment, with fewer slots, or gone
+        _standby = (os.getpid(), _walker_key(), _Walker.spawn(max(1, slots)))
 
 
 def _take_standby(slots: int) -> "_Walker | None":
