@@ -25,7 +25,8 @@ policy. Three engines, with bit-identical results:
   one batched call per tick, writing it to the copy's pipe (any policy, sampled or continuous; it
   lost to the inline engine wherever it was measured, so it is opt-in).
 
-``auto`` takes the tree engine where it applies and saves enough replay to pay for its walker,
+``auto`` takes the tree engine where it applies and pays for its walker (``TREE_MIN_*`` below:
+any size once a walker waits in this process, :func:`xrl_core.rollout_server.prepare_standby`),
 else the inline one. Results do not depend on the engine, the batch or the worker count: batches
 are padded to a fixed size, sampled branches draw their noise from their own generator, and a row
 the tree engine's copy cannot certify is answered by the padded batch the inline engine computes.

@@ -55,7 +55,7 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     p.add_argument("--engine", default="auto", metavar="auto|inline|tree|server",
                    help="how the branches are played, the same branches every way: auto (the default: the tree engine"
-                        " where it saves enough prefix replay, else inline), inline, tree or server"
+                        " where it applies and pays, else inline), inline, tree or server"
                         " (docs/COUNTERFACTUALS.md)")
     add_backend_options(p)
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
