@@ -169,7 +169,10 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     assert not rs.standby_waiting() and choose_engine(agent, small) == "inline"
     rs.drop_standby()
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
-    assert choose_engine(cont, big, "tree") == "inline"  # continuous actions: no certified copy
+    assert choose_engine(cont, big, "tree") == "tree"  # continuous actions: every action asked of torch
+    assert choose_engine(cont, big) == "inline"  # which pays only where the replay is long (mean step 250)
+    late = [BranchSpec.hold(t, k) for t in range(400, 900, 5) for k in range(2)]
+    assert choose_engine(cont, late) == "tree" and choose_engine(cont, late, stochastic=True) == "tree"
     acro = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")
     assert choose_engine(acro, big, "tree") == "inline"  # restored directly, nothing to save
 
@@ -320,3 +323,26 @@ def test_a_forked_child_forgets_its_parents_waiting_walker(lander):
     os.close(read)
     os.close(write)
     assert rs._standby is not None and rs._standby[2].proc.poll() is None  # still the parent's
+
+
+@pytest.fixture(scope="module")
+def cont_lander(tiny_run):
+    run = tiny_run("LunarLanderContinuous-v3")
+    agent = load_agent(run.agent_path, "LunarLanderContinuous-v3")
+    return agent, run_episodes(agent, "LunarLanderContinuous-v3", seeds=[77])[0]
+
+
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_continuous_branches_asked_of_torch_every_tick_are_the_inline_engines(cont_lander, stochastic):
+    """No float action can be certified: the copies ask for every row's action, with the rows' own
+    normals when sampled, and the branches are the inline engine's bit for bit (float32 actions too)."""
+    agent, traj = cont_lander
+    assert agent.spec.is_continuous
+    specs = [BranchSpec.hold(t, k, hold) for t in range(0, traj.length, 4) for k in (0, 4, 8) for hold in (1, 3)
+             if t + hold <= traj.length]
+    specs.append(BranchSpec(2, ((2, 1), (4, 7), (5, 7))))  # a fidelity-style window with a gap
+    assert choose_engine(agent, specs, "tree") == "tree"
+    inline = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="inline", workers=1)
+    tree = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="tree")
+    assert inline[0].actions.dtype == np.float32
+    _same(inline, tree)

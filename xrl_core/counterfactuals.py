@@ -30,6 +30,7 @@ from xrl_core.rollouts import (  # noqa: F401  (re-export)
     default_workers,
     run_branches,
     tree_replay_steps,
+    tree_shape,
 )
 from xrl_core.trajectory import Trajectory
 
@@ -323,7 +324,7 @@ def generate_counterfactuals(
         # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server,
         # the walker's envs and each copy's on to its branches' steps on the tree engine.
         replay_env_steps=(0 if spec.state_route != "replay" else max(steps) if engine == "server"
-                          else tree_replay_steps(list(enumerate(r.spec for r in raw))) if engine == "tree"
+                          else tree_replay_steps(list(enumerate(r.spec for r in raw)), tree_shape(spec)) if engine == "tree"
                           else int(sum(r.spec.step for r in raw))),
         played_by=played_by,
     )

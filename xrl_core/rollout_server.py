@@ -11,7 +11,8 @@ Two modes:
   group at the group's first step, at most one copy per slot (core) at a time. The copy steps the
   envs of the group's later branches on to their steps (checked too), then plays all of them to
   their ends in lockstep with a numpy copy of each acting policy
-  (:class:`xrl_core.greedy_net.GreedyNet`); for a row that copy cannot certify it writes
+  (:class:`xrl_core.greedy_net.GreedyNet`; none for continuous actions, whose rows are all
+  asked); for a row that copy cannot certify it writes
   ``("ask", net, obs, uniforms)`` to its slot's pipe and the engine answers with torch's actions. At the end
   it writes ``("done", branches)`` and exits, which frees its slot.
 - **server** (:class:`RolloutServer`): one *slot process* per branch. The engine keeps choosing
@@ -185,6 +186,7 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     steps its env, as :func:`xrl_core.rollouts.lockstep` does; the rows are kept in parallel lists
     (this loop is the tree engine's per-step cost)."""
     observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
+    noise_dim = setup.get("noise_dim")
     n, pos = len(group), group[0][1]
     for i, (_, step, *_) in enumerate(group):
         while pos < step:
@@ -215,7 +217,10 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 by_net.setdefault(net_of[i], []).append(i)
         for net, rows in by_net.items():
             obs = np.array([cur[i] for i in rows])
-            if rngs[rows[0]] is None:
+            if nets[net] is None:  # continuous actions: torch's for every row, with the rows' normals when sampled
+                u = None if rngs[rows[0]] is None else np.stack([rngs[i].standard_normal(noise_dim) for i in rows])
+                actions, certain = np.zeros(len(rows)), np.zeros(len(rows), dtype=bool)
+            elif rngs[rows[0]] is None:
                 u = None
                 actions, certain = nets[net].act(obs)
             else:  # one uniform a row a tick, drawn as the inline engine draws it
@@ -550,13 +555,15 @@ class TreeServer(_WalkerClient):
     policy; ``answer(net, obs, u)``: torch's actions for rows a copy is not certain about (``u``: their
     uniforms when sampled, else None)."""
 
-    def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int) -> None:
+    def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int,
+                 noise_dim: int | None = None) -> None:
         self.groups = groups
         self.what = f"episode {traj.episode_id} of {env_id}"
+        prefix = np.asarray(traj.actions)
         self._start(slots, lambda go, done: {
-            "mode": "tree", "env_id": env_id, "seed": int(traj.seed), "prefix": np.asarray(traj.actions).tolist(),
-            "observations": traj.observations, "env_actions": env_actions, "groups": groups, "nets": nets,
-            "go": go, "done": done})
+            "mode": "tree", "env_id": env_id, "seed": int(traj.seed),
+            "prefix": list(prefix) if prefix.ndim > 1 else prefix.tolist(), "observations": traj.observations,
+            "env_actions": env_actions, "groups": groups, "nets": nets, "noise_dim": noise_dim, "go": go, "done": done})
 
     def run(self, answer, progress=None) -> list[tuple]:
         """Every branch's ``(index, actions, rewards, observations, terminated, truncated)``."""

@@ -13,12 +13,11 @@ policy. Three engines, with bit-identical results:
 - ``inline``: each branch restores its state through the env's exact-state route (replay, or a
   direct state route such as Acrobot's); the branches are cut into chunks run by an executor
   (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
-- ``tree``: for envs restored by replay (Box2D worlds cannot be copied) and a discrete policy
-  (greedy or sampled), a lean walker follows the episode with one env per branch of a group and forks a copy of
+- ``tree``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker follows the episode with one env per branch of a group and forks a copy of
   itself at each group's first step (:mod:`xrl_core.rollout_server`); the copy plays its group's
   branches in lockstep with a numpy copy of the policy whose actions (and sampled draws, from each
   branch's own generator) are certified equal to torch's (:mod:`xrl_core.greedy_net`), and asks
-  this process for the rows it cannot certify. The
+  this process for the rows it cannot certify: for continuous actions, every row, every tick. The
   O(T^2) prefix replay of branching every step becomes O(T), and no process waits on another per
   tick.
 - ``server``: the same walker forks a copy per branch, and this process chooses every action in
@@ -300,6 +299,11 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 # 1.73 s against 1.78 s.
 TREE_GROUP = 24
 TREE_SPAN = 12
+# For continuous actions every row of a tick is a question to this process (one padded torch batch a
+# group a tick), so groups are larger: on the continuous lander's pick, every step branched (2,192
+# branches), groups of 24/12 took 15.5 s, 96/12 10.5 s and 192/24 10.0 s (inline: 12.9 s).
+TREE_ASK_GROUP = 192
+TREE_ASK_SPAN = 24
 # ``auto`` and the tree engine, measured on LunarLander-v3 (docs/COUNTERFACTUALS.md, *Measured*).
 # A job alone (``xrl explain``, the dashboard) takes it wherever a walker is waiting: then it was
 # faster on every size timed, from 2 branches (0.06 s against 0.12 s inline) to 1,200 (6.8 s
@@ -308,6 +312,10 @@ TREE_SPAN = 12
 # (fidelity: one walker a job, in the workers) also need a mean branch step of at least
 # TREE_MIN_MEAN_STEP: on 60 fidelity episodes, taking the tree engine for every job above 2,000
 # replay steps took 16 s against 14 s inline.
+# Continuous actions (every action asked, above) need a mean branch step of TREE_ASK_MIN_MEAN_STEP:
+# every 25th step of a 1000-step episode (mean 490) took 2.2 s against 3.7 s inline, every 4th of
+# the 274-step pick (mean 137) 3.4 s against 3.2 s.
+TREE_ASK_MIN_MEAN_STEP = 300
 TREE_MIN_REPLAY_COLD = 4000
 TREE_MIN_REPLAY_STEPS = 6000
 TREE_MIN_MEAN_STEP = 100
@@ -326,10 +334,15 @@ def tree_groups(items: Sequence[tuple[int, BranchSpec]], group: int = TREE_GROUP
     return groups
 
 
-def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]]) -> int:
+def tree_shape(spec_env) -> tuple[int, int]:
+    """The tree engine's ``(group, span)`` for an env: larger groups where every action is asked."""
+    return (TREE_ASK_GROUP, TREE_ASK_SPAN) if spec_env.is_continuous else (TREE_GROUP, TREE_SPAN)
+
+
+def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]], shape: tuple[int, int] = (TREE_GROUP, TREE_SPAN)) -> int:
     """The env steps the tree engine spends following the episode: the walker's (one env per branch of
     the largest group, up to the last group's step) and each copy's (from its group's step to a branch's)."""
-    groups = tree_groups(items)
+    groups = tree_groups(items, *shape)
     if not groups:
         return 0
     walker = max(len(g) for g in groups) * groups[-1][0][1].step
@@ -339,7 +352,9 @@ def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]]) -> int:
 def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False):
     """The numpy copies (:mod:`xrl_core.greedy_net`) of the policies that would play ``specs``, by
     policy, or None where the tree engine cannot play them (an unsupported network). Greedy or
-    sampled alike: a copy samples as the agent does (``GreedyNet.sample``)."""
+    sampled alike: a copy samples as the agent does (``GreedyNet.sample``). For continuous actions
+    every copy is None: no float action can be certified, so the forked copies ask this process for
+    every row's action each tick (one question a tick for all of a group's rows)."""
     from xrl_core.greedy_net import greedy_net
 
     policies = policies or _StepPolicies(agent)
@@ -347,8 +362,8 @@ def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: boo
     for spec in specs:
         p = policies.for_step(spec.step)
         if id(p) not in nets:
-            net = greedy_net(p)
-            if net is None:
+            net = None if agent.spec.is_continuous else greedy_net(p)
+            if net is None and not agent.spec.is_continuous:
                 return None
             nets[id(p)] = (p, net)
     return nets
@@ -370,21 +385,23 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
     specs = dict(items)
     groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))],
                 _noise_seed(seed, spec) if stochastic else None) for index, spec in g]
-              for g in tree_groups(items)]
+              for g in tree_groups(items, *tree_shape(spec_env))]
 
     def answer(net: int, obs: np.ndarray, u: np.ndarray | None) -> list:
         # As the inline engine computes them: padded batches of BATCH rows (a row's actions do not
-        # depend on the other rows of a padded batch), with the rows' own uniforms when sampled.
+        # depend on the other rows of a padded batch), with the rows' own noise when sampled; plain
+        # ints for discrete actions, float rows for continuous ones, as the inline engine passes them.
         out: list = []
         for start in range(0, len(obs), BATCH):
             chunk = obs[start:start + BATCH]
             noise = None if u is None else _pad_rows(np.asarray(u[start:start + BATCH]), BATCH)
-            acts = acting[net].act(_pad_rows(chunk, BATCH), deterministic=u is None, noise=noise)
-            out.extend(acts[: len(chunk)].tolist())
+            acts = acting[net].act(_pad_rows(chunk, BATCH), deterministic=u is None, noise=noise)[: len(chunk)]
+            out.extend(list(acts) if spec_env.is_continuous else acts.tolist())
         return out
 
     env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
-    server = TreeServer(spec_env.id, traj, groups, [nets[k][1] for k in order], env_actions, slots)
+    noise_dim = int(spec_env.action_grid.shape[1]) if stochastic and spec_env.is_continuous else None
+    server = TreeServer(spec_env.id, traj, groups, [nets[k][1] for k in order], env_actions, slots, noise_dim)
     try:
         played = server.run(answer, progress)
     finally:
@@ -424,7 +441,10 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
         from xrl_core.rollout_server import standby_waiting
 
         replay = sum(s.step for s in specs)
-        if alone:
+        if agent.spec.is_continuous:  # every action asked: it pays only where the replay is long
+            if replay < TREE_MIN_REPLAY_STEPS or replay < TREE_ASK_MIN_MEAN_STEP * len(specs):
+                return "inline"
+        elif alone:
             if replay < TREE_MIN_REPLAY_COLD and not standby_waiting():
                 return "inline"
         elif replay < TREE_MIN_REPLAY_STEPS or replay < TREE_MIN_MEAN_STEP * len(specs):
