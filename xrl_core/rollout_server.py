@@ -582,8 +582,11 @@ class TreeServer(_WalkerClient):
                 if not ready:
                     raise RuntimeError(f"the tree engine's walker stopped answering; {RERUN}")
                 before = len(out)
+                asks: list = []
                 for fd in ready:
-                    finished = self._handle(fd, read_message(fd), watch, sel, out, answer, finished)
+                    finished = self._handle(fd, read_message(fd), watch, sel, out, asks, finished)
+                if asks:
+                    self._answer(asks, answer)
                 if progress and len(out) > before:
                     progress(len(out), total)
                 if finished and len(out) < total and not watch:
@@ -592,8 +595,23 @@ class TreeServer(_WalkerClient):
             sel.close()
         return out
 
-    def _handle(self, fd: int, msg, watch: dict, sel, out: list, answer, finished: bool) -> bool:
-        """One message from the walker or a copy; returns whether the walker has finished."""
+    def _answer(self, asks: list, answer) -> None:
+        """Answer the questions ``(slot, net, obs, u)`` that arrived together: one call per policy for
+        all their rows (a row's actions do not depend on the other rows of a padded batch)."""
+        by_net: dict = {}
+        for ask in asks:
+            by_net.setdefault(ask[1], []).append(ask)
+        for net, group in by_net.items():
+            obs = np.concatenate([a[2] for a in group])
+            u = None if group[0][3] is None else np.concatenate([a[3] for a in group])
+            actions, start = answer(net, obs, u), 0
+            for slot, _, rows, _ in group:
+                write_message(self.go[slot], actions[start:start + len(rows)])
+                start += len(rows)
+
+    def _handle(self, fd: int, msg, watch: dict, sel, out: list, asks: list, finished: bool) -> bool:
+        """One message from the walker or a copy (a question is kept in ``asks``); returns whether the
+        walker has finished."""
         from xrl_core.errors import ReplayMismatchError
 
         if fd == self.reply_r:
@@ -613,7 +631,7 @@ class TreeServer(_WalkerClient):
             return finished
         kind = msg[0]
         if kind == "ask":
-            write_message(self.go[watch[fd]], answer(msg[1], msg[2], msg[3]))
+            asks.append((watch[fd], msg[1], msg[2], msg[3]))
         elif kind == "done":
             out.extend(msg[1])
         elif kind == "mismatch":
