@@ -281,7 +281,7 @@ def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_
     assert waiting.poll() is None and rs._standby[0] == os.getpid()
     _same(first, run_branches(agent, traj, specs, engine="tree"))
     assert taken[-1] is not None and taken[-1].proc is waiting  # the second run took it
-    assert waiting.wait(timeout=10) == 0  # and it exited with that run
+    assert waiting.wait(timeout=10) == 0  # and it exited with that run, as a walker does
     # Killed while it waited: the next run starts a walker, without an error.
     rs._standby[2].proc.kill()
     rs._standby[2].proc.wait()
@@ -290,21 +290,29 @@ def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_
     monkeypatch.setenv("XRL_TEST_OTHER", "1")
     stale = rs._standby[2].proc
     _same(first, run_branches(agent, traj, specs, engine="tree"))
-    assert taken[-1] is None and stale.wait(timeout=10) == 0
+    assert taken[-1] is None and _stopped(stale)
     # Asked again, it keeps the one waiting; in another environment, it replaces it.
     last = rs._standby[2].proc
     rs.prepare_standby(1)
     assert rs._standby[2].proc is last
     monkeypatch.setenv("XRL_TEST_OTHER", "2")
     rs.prepare_standby(1)
-    assert rs._standby[2].proc is not last and last.wait(timeout=10) == 0
+    assert rs._standby[2].proc is not last and _stopped(last)
     # Dropped: it exits; and none is left waiting when the user says so.
     last = rs._standby[2].proc
     rs.drop_standby()
-    assert rs._standby is None and last.wait(timeout=10) == 0
+    assert rs._standby is None and _stopped(last)
     monkeypatch.setenv(rs.STANDBY_ENV, "0")
     _same(first, run_branches(agent, traj, specs, engine="tree"))
     assert rs._standby is None
+
+
+def _stopped(proc) -> bool:
+    try:
+        proc.wait(timeout=10)
+    except Exception:  # noqa: BLE001
+        return False
+    return proc.poll() is not None
 
 
 def test_a_forked_child_forgets_its_parents_waiting_walker(lander):
@@ -346,3 +354,37 @@ def test_continuous_branches_asked_of_torch_every_tick_are_the_inline_engines(co
     tree = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="tree")
     assert inline[0].actions.dtype == np.float32
     _same(inline, tree)
+
+
+def test_tree_jobs_in_worker_processes_leave_no_walker_behind(lander):
+    """A worker leaves with os._exit: a walker left waiting there would outlive it (orphaned)."""
+    from xrl_core.rollouts import BranchJob, run_branch_jobs
+
+    agent, traj = lander
+    specs = _specs(agent, traj, every=6)
+    before = set(_walkers())
+    jobs = [BranchJob(traj, specs, engine="tree"), BranchJob(traj, specs[::-1], engine="tree")]
+    first, second = run_branch_jobs(agent, jobs, workers=2)
+    assert not set(_walkers()) - before  # at once: nothing is still starting up either
+    _same(first, run_branches(agent, traj, specs, engine="inline", workers=1))
+    assert len(second) == len(specs)
+
+
+def test_a_walker_that_cannot_be_left_waiting_does_not_fail_the_run(lander, monkeypatch):
+    from xrl_core import rollout_server as rs
+
+    agent, traj = lander
+    specs = _specs(agent, traj, every=12)
+    rs.drop_standby()
+    spawn, calls = rs._Walker.spawn, []
+
+    def flaky(slots):
+        calls.append(slots)
+        if len(calls) > 1:  # the run's own walker starts; the one to leave waiting cannot
+            raise OSError(24, "Too many open files")
+        return spawn(slots)
+
+    monkeypatch.setattr(rs._Walker, "spawn", staticmethod(flaky))
+    played = run_branches(agent, traj, specs, engine="tree")
+    assert len(calls) == 2 and rs._standby is None
+    _same(played, run_branches(agent, traj, specs, engine="inline", workers=1))

@@ -414,13 +414,12 @@ class _Walker:
         _close_fds(self.go[slots:] + self.done[slots:])
 
     def discard(self) -> None:
-        """Close every pipe (the walker reads end-of-file and exits) and reap it."""
+        """Stop a walker that waits for its setup: close every pipe and kill it (it holds nothing yet,
+        and may still be importing: waiting for that kept a one-run command 0.2-0.5 s from exiting)."""
         _close_fds([*self.go, *self.done, self.cmd_w, self.reply_r])
-        try:
-            self.proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
+        if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.wait()
+        self.proc.wait()
 
 
 def _close_fds(fds) -> None:
@@ -445,7 +444,8 @@ def _walker_key() -> tuple:
 
 
 def prepare_standby(slots: int) -> None:
-    """Start a walker that waits for the next run's setup (one at most; see ``_standby``)."""
+    """Start a walker that waits for the next run's setup (one at most; see ``_standby``). Only an
+    optimisation: a walker that cannot be started is no error."""
     global _standby
     if os.environ.get(STANDBY_ENV, "1") == "0":
         return
@@ -454,8 +454,18 @@ def prepare_standby(slots: int) -> None:
         if held is not None and held[0] == os.getpid():
             if held[1] == _walker_key() and len(held[2].go) >= slots and held[2].proc.poll() is None:
                 return
-            held[2].discard()  # started in another environment, with fewer slots, or gone
-        _standby = (os.getpid(), _walker_key(), _Walker.spawn(max(1, slots)))
+        _standby = None
+    if held is not None and held[0] == os.getpid():
+        held[2].discard()  # started in another environment, with fewer slots, or gone
+    try:  # outside the lock: a thread that forks meanwhile must not leave its child a lock held
+        walker = _Walker.spawn(max(1, slots))
+    except Exception:  # noqa: BLE001  (no pipes or processes to spare: the next run starts its own)
+        return
+    with _standby_lock:
+        if _standby is None:
+            _standby = (os.getpid(), _walker_key(), walker)
+            return
+    walker.discard()  # another thread left one meanwhile
 
 
 def _take_standby(slots: int) -> "_Walker | None":
@@ -488,7 +498,8 @@ def drop_standby() -> None:
 
 
 def _forget_standby_in_child() -> None:
-    global _standby
+    global _standby, _standby_lock
+    _standby_lock = threading.Lock()  # another thread of the parent may have held it at the fork
     if _standby is not None:  # the parent's: close this child's copies of its pipes, leave it to the parent
         _close_fds([*_standby[2].go, *_standby[2].done, _standby[2].cmd_w, _standby[2].reply_r])
         _standby = None
@@ -513,8 +524,8 @@ class _WalkerClient:
             try:
                 self._adopt(walker, slots, setup)
                 return
-            except OSError:  # it is gone (killed while it waited): start one
-                self.close()
+            except OSError:  # it is gone (killed while it waited; _adopt has closed it): start one
+                pass
         self._adopt(_Walker.spawn(slots), slots, setup)
 
     def _adopt(self, walker: "_Walker", slots: int, setup) -> None:
@@ -528,16 +539,16 @@ class _WalkerClient:
             raise
 
     def close(self) -> None:
-        """Tell the walker to stop, close every pipe (its copies read end-of-file and exit), wait for it."""
+        """Tell the walker to stop, close every pipe (its copies read end-of-file and exit), wait for it.
+        Once only: a second call must not write to or close fd numbers another file may hold by then."""
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
         try:
             write_message(self.cmd_w, ("stop", None))
         except OSError:
             pass
-        for fd in [*self.go, *self.done, self.cmd_w, self.reply_r]:
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        _close_fds([*self.go, *self.done, self.cmd_w, self.reply_r])
         if self.proc is None:
             return
         try:

@@ -370,7 +370,8 @@ def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: boo
 
 
 def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], policies, stochastic: bool,
-              seed: int, progress: ProgressFn | None = None, slots: int = 1) -> list[tuple[int, BranchRollout]]:
+              seed: int, progress: ProgressFn | None = None, slots: int = 1,
+              standby: bool = True) -> list[tuple[int, BranchRollout]]:
     """The ``tree`` engine: forked copies of a walker play their groups with the numpy policy (module doc)."""
     from xrl_core.rollout_server import TreeServer, prepare_standby
 
@@ -406,7 +407,8 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
         played = server.run(answer, progress)
     finally:
         server.close()
-    prepare_standby(slots)  # the next run here takes a walker that has started already
+    if standby:  # the next run here takes a walker that has started already
+        prepare_standby(slots)
     return [(index, BranchRollout(specs[index], actions, rewards, observations, terminated, truncated))
             for index, actions, rewards, observations, terminated, truncated in played]
 
@@ -464,13 +466,16 @@ class BranchJob:
 
 def _branch_task(shared, task, report) -> list[tuple[int, list[tuple[int, BranchRollout]]]]:
     """An executor task: segments ``(job index, engine, items)``, each played in lockstep; per segment its job and results."""
-    agent, jobs, stochastic, seed, tree_slots = shared
+    agent, jobs, stochastic, seed, tree_slots, caller = shared
     out, before = [], 0
     for j, engine, items in task:
         job = jobs[j]
         progress = lambda d, _n, before=before: report(before + d)
         if engine == "tree":
-            played = _run_tree(agent, job.traj, items, job.policies, stochastic, seed, progress, tree_slots)
+            # A waiting walker only where the caller runs (a worker process leaves with os._exit, and
+            # its walker would outlive it).
+            played = _run_tree(agent, job.traj, items, job.policies, stochastic, seed, progress, tree_slots,
+                               standby=os.getpid() == caller)
         else:
             run = _run_server if engine == "server" else _run
             played = run(agent, job.traj, items, job.policies, stochastic, seed, progress)
@@ -528,7 +533,7 @@ def run_branch_jobs(agent, jobs: Sequence[BranchJob], stochastic: bool = False, 
     executor = executor if executor is not None else LocalExecutor(workers)
     tasks = _tasks(executor, agent, jobs, stochastic)
     tree_slots = executor.slots if len(tasks) == 1 else 1  # alone, a tree job's copies use every worker slot
-    parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed, tree_slots),
+    parts = executor.map(_branch_task, tasks, shared=(agent, list(jobs), stochastic, seed, tree_slots, os.getpid()),
                          sizes=[sum(len(seg[2]) for seg in t) for t in tasks], progress=progress)
     raw: list[list] = [[] for _ in jobs]
     for part in parts:
