@@ -388,3 +388,20 @@ def test_a_walker_that_cannot_be_left_waiting_does_not_fail_the_run(lander, monk
     played = run_branches(agent, traj, specs, engine="tree")
     assert len(calls) == 2 and rs._standby is None
     _same(played, run_branches(agent, traj, specs, engine="inline", workers=1))
+
+
+def test_a_command_line_run_leaves_no_walker_waiting(lander, tmp_path, monkeypatch):
+    """One command, one run: a walker left waiting would only cost its start (XRL_WALKER_STANDBY=1 keeps one)."""
+    from xrl_core import rollout_server as rs
+    from xrl_core.cli.main import main
+
+    rs.drop_standby()
+    monkeypatch.setenv("XRL_NO_CACHE", "1")
+    assert main(["explain", "--env", "LunarLander-v3", "--trajectory", "1610", "--branch-steps", ",".join(map(str, range(0, 131, 2))),
+                 "--engine", "tree", "--no-branch-importance", "--json"]) == 0
+    assert rs._standby is None and rs._leave_waiting  # and the setting is back for the next caller
+    monkeypatch.setenv(rs.STANDBY_ENV, "1")
+    assert main(["explain", "--env", "LunarLander-v3", "--trajectory", "1610", "--branch-steps", ",".join(map(str, range(0, 131, 2))),
+                 "--engine", "tree", "--no-branch-importance", "--json"]) == 0
+    assert rs._standby is not None
+    rs.drop_standby()

@@ -436,7 +436,18 @@ def _close_fds(fds) -> None:
 # it exits when this process closes its pipes, at exit or when this process dies.
 _standby: tuple | None = None  # (owner pid, key, _Walker)
 _standby_lock = threading.Lock()
-STANDBY_ENV = "XRL_WALKER_STANDBY"  # "0": never keep a walker waiting
+STANDBY_ENV = "XRL_WALKER_STANDBY"  # "0": never keep a walker waiting; "1": keep one in the CLI too
+_leave_waiting = True
+
+
+def leave_walkers_waiting(on: bool) -> bool:
+    """Whether runs in this process leave a walker waiting (default yes); returns the old setting.
+
+    The command line turns it off for its command: a one-run command would only pay for starting a
+    walker no run takes (0.1-0.3 s, measured on ``xrl explain``)."""
+    global _leave_waiting
+    old, _leave_waiting = _leave_waiting, bool(on)
+    return old
 
 
 def _walker_key() -> tuple:
@@ -447,7 +458,8 @@ def prepare_standby(slots: int) -> None:
     """Start a walker that waits for the next run's setup (one at most; see ``_standby``). Only an
     optimisation: a walker that cannot be started is no error."""
     global _standby
-    if os.environ.get(STANDBY_ENV, "1") == "0":
+    setting = os.environ.get(STANDBY_ENV, "")
+    if setting == "0" or (not _leave_waiting and setting != "1"):
         return
     with _standby_lock:
         held = _standby
