@@ -1,4 +1,5 @@
-"""Hostile files for the hardening tests: SB3 zips whose pickles would write a marker file."""
+"""Hostile inputs for the hardening tests: SB3 zips whose pickles would write a marker file, broken
+datasets, corrupted pages, recorded episodes that no longer replay."""
 
 from __future__ import annotations
 
@@ -143,3 +144,12 @@ def flipped_pages(path: Path, width: int = 16, stride: int = 97):
             yield start
     finally:
         path.write_bytes(good)
+
+
+def nudged(traj, step: int, column: int = 0, by: float = 1e-3):
+    """``traj`` with one recorded observation moved a little: an episode that no longer replays there."""
+    import dataclasses
+
+    obs = traj.observations.copy()
+    obs[step, column] += by
+    return dataclasses.replace(traj, observations=obs)

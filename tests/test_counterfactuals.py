@@ -201,15 +201,12 @@ def test_the_fork_server_engine_gives_the_inline_engines_branches_bit_for_bit(ti
 
 
 def test_the_fork_server_refuses_an_episode_that_does_not_replay(lander):
-    import dataclasses
-
+    from _evil import nudged
     from xrl_core.errors import ReplayMismatchError
     from xrl_core.rollouts import BranchSpec, run_branches
 
     agent, traj = lander
-    obs = traj.observations.copy()
-    obs[3, 0] += 1e-3
-    bad = dataclasses.replace(traj, observations=obs)
+    bad = nudged(traj, 3)
     with pytest.raises(ReplayMismatchError, match="step 3"):
         run_branches(agent, bad, [BranchSpec.hold(5, 0)], engine="server")
 

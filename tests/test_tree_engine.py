@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from _evil import nudged
 from xrl_core.agents import load_agent
 from xrl_core.collect import run_episodes
 from xrl_core.counterfactuals import alternative_indices
@@ -106,9 +107,7 @@ def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     from xrl_core.errors import ReplayMismatchError
 
     agent, traj = lander
-    obs = traj.observations.copy()
-    obs[4, 1] += 1e-3
-    bad = dataclasses.replace(traj, observations=obs)
+    bad = nudged(traj, 4, column=1)
     with pytest.raises(ReplayMismatchError, match="at step 4"):
         run_branches(agent, bad, [BranchSpec.hold(8, 0)], engine="tree")
     # A branch step inside a group, past the mismatch: found by the copy that steps on to it.

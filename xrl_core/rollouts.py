@@ -160,8 +160,6 @@ def _choose_actions(rows: list[LiveRollout], spec_env, stochastic: bool, batch: 
     for group in groups:
         for start in range(0, len(group), batch):
             chunk = group[start:start + batch]
-            rows_to = batch if pad else len(chunk)
-            obs_batch = _pad_rows(np.stack([b.obs for b in chunk]), rows_to)
             noise = None
             if stochastic:
                 if spec_env.is_continuous:
@@ -169,12 +167,20 @@ def _choose_actions(rows: list[LiveRollout], spec_env, stochastic: bool, batch: 
                     noise = np.stack([b.rng.standard_normal(dim) for b in chunk])
                 else:
                     noise = np.array([b.rng.random() for b in chunk])
-                noise = _pad_rows(noise, rows_to)
-            chosen = chunk[0].policy.act(obs_batch, deterministic=not stochastic, noise=noise)[: len(chunk)]
-            if not spec_env.is_continuous:
-                chosen = chosen.tolist()  # plain ints: the env's action check is cheaper for them
+            chosen = act_rows(chunk[0].policy, np.stack([b.obs for b in chunk]), noise,
+                              batch if pad else len(chunk), spec_env.is_continuous)
             for b, a in zip(chunk, chosen):
                 b.next_action = a
+
+
+def act_rows(policy, obs: np.ndarray, noise: np.ndarray | None, rows: int, continuous: bool) -> list:
+    """``policy``'s env action for each row of ``obs`` (at most ``rows``), computed in a batch padded
+    to ``rows`` rows, greedy or with the rows' own ``noise``: plain ints for discrete actions (the
+    env's action check is cheaper for them), float rows for continuous ones. The one way the
+    engines compute actions: the tree engine answers its copies' questions with it too."""
+    padded = None if noise is None else _pad_rows(np.asarray(noise), rows)
+    acts = policy.act(_pad_rows(obs, rows), deterministic=noise is None, noise=padded)[: len(obs)]
+    return list(acts) if continuous else acts.tolist()
 
 
 def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, progress: ProgressFn | None = None,
@@ -364,7 +370,7 @@ def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: boo
         if id(p) not in nets:
             net = None if agent.spec.is_continuous else greedy_net(p)
             if net is None and not agent.spec.is_continuous:
-                return None
+                return None  # a discrete network the copy cannot vouch for
             nets[id(p)] = (p, net)
     return nets
 
@@ -389,16 +395,11 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
               for g in tree_groups(items, *tree_shape(spec_env))]
 
     def answer(net: int, obs: np.ndarray, u: np.ndarray | None) -> list:
-        # As the inline engine computes them: padded batches of BATCH rows (a row's actions do not
-        # depend on the other rows of a padded batch), with the rows' own noise when sampled; plain
-        # ints for discrete actions, float rows for continuous ones, as the inline engine passes them.
-        out: list = []
-        for start in range(0, len(obs), BATCH):
-            chunk = obs[start:start + BATCH]
-            noise = None if u is None else _pad_rows(np.asarray(u[start:start + BATCH]), BATCH)
-            acts = acting[net].act(_pad_rows(chunk, BATCH), deterministic=u is None, noise=noise)[: len(chunk)]
-            out.extend(list(acts) if spec_env.is_continuous else acts.tolist())
-        return out
+        # As the inline engine computes them, in padded batches of BATCH rows (a row's actions do not
+        # depend on the other rows of a padded batch), with the rows' own noise when sampled.
+        return [a for start in range(0, len(obs), BATCH)
+                for a in act_rows(acting[net], obs[start:start + BATCH], None if u is None else u[start:start + BATCH],
+                                  BATCH, spec_env.is_continuous)]
 
     env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
     noise_dim = int(spec_env.action_grid.shape[1]) if stochastic and spec_env.is_continuous else None
