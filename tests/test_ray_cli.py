@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'xrl[ray]'); CI installs it")
 
 ROOT = Path(__file__).resolve().parents[1]
-RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "XRL_NO_CACHE": "1"}  # no stats upload; every run computes
+RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0"}  # no stats upload
 
 
 def _free_port() -> int:
@@ -30,10 +30,11 @@ def _ray_cli() -> str:
     return str(path) if path.exists() else (shutil.which("ray") or "ray")
 
 
-def _env() -> dict:
-    # XRL_NO_CACHE: both backends compute their branches, so the comparison is of the two backends and not of
-    # whatever the session's shared disk cache already holds for this trajectory.
-    env = {**os.environ, **RAY_ENV, "XRL_NO_CACHE": "1"}
+def _env(cache: Path | None = None) -> dict:
+    env = {**os.environ, **RAY_ENV}
+    if cache is not None:
+        env["XRL_CACHE_DIR"] = str(cache)
+        env.pop("XRL_NO_CACHE", None)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 
@@ -52,7 +53,7 @@ def ray_head():
         subprocess.run([_ray_cli(), "stop", "--force"], env=_env(), capture_output=True, timeout=120, check=False)
 
 
-def _explain(*extra: str) -> dict:
+def _explain(cache: Path, *extra: str) -> dict:
     from xrl_core.dataset import load_dataset
 
     ds = load_dataset(ROOT / "assets/LunarLander-v3/frozen.parquet", env_id="LunarLander-v3")
@@ -60,7 +61,7 @@ def _explain(*extra: str) -> dict:
     proc = subprocess.run(
         [sys.executable, "-m", "xrl_core.cli.main", "explain", "--env", "LunarLander-v3", "--dataset-kind", "frozen",
          "--trajectory", str(shortest.episode_id), "--branch-steps", f"0,{shortest.length // 2}", "--json", *extra],
-        env=_env(), capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
+        env=_env(cache), capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout)
     assert out.pop("elapsed_s") >= 0
@@ -68,9 +69,19 @@ def _explain(*extra: str) -> dict:
 
 
 @pytest.mark.slow
-def test_explain_on_a_ray_start_cluster_equals_the_local_backend(ray_head):
-    ray_out = _explain("--backend", "ray", "--ray-address", ray_head, "--with-actions")
-    local = _explain("--backend", "local", "--with-actions")
+def test_explain_on_a_ray_start_cluster_equals_the_local_backend(ray_head, tmp_path):
+    # One private cache: the local run reads the agent's V and pi over the dataset that the Ray run
+    # computed (the driver computes them in both, not the backend, and MKL's float32 sums can round
+    # differently in another process), but plays every branch again: the branch results are removed
+    # between the runs, and their file written anew is the proof that the local backend played them.
+    cache = tmp_path / "cache"
+    ray_out = _explain(cache, "--backend", "ray", "--ray-address", ray_head, "--with-actions")
+    assert list((cache / "agent_outputs").glob("*.npz"))
+    played = sorted((cache / "counterfactuals").iterdir())
+    assert played
+    shutil.rmtree(cache / "counterfactuals")
+    local = _explain(cache, "--backend", "local", "--with-actions")
+    assert [p.name for p in sorted((cache / "counterfactuals").iterdir())] == [p.name for p in played]
     assert ray_out["branches"] and ray_out == local, f"differs at {_differences(ray_out, local)[:8]}"
 
 
