@@ -179,12 +179,14 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     """Play one group's branches to their ends in lockstep; the envs are all at the group's first step.
 
     The branches of the group's first step start at once; the envs of later ones step on along the
-    recorded episode (checked against it) until their own step. ``ask(net, obs, u)`` gives torch's
-    actions for the rows the numpy copy of a policy is not certain about.
+    recorded episode (checked against it) until their own step. ``ask(net, obs, u)`` sends torch the
+    rows the numpy copy of a policy is not certain about and returns a function that waits for their
+    actions.
 
     Each tick every row the policy plays gets one batched call per acting policy, then every row
     steps its env, as :func:`xrl_core.rollouts.lockstep` does; the rows are kept in parallel lists
-    (this loop is the tree engine's per-step cost)."""
+    (this loop is the tree engine's per-step cost). Rows waiting for torch step last in their tick:
+    the others' env steps hide the question's round trip (about 0.8 ms, five times torch's answer)."""
     observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
     noise_dim = setup.get("noise_dim")
     n, pos = len(group), group[0][1]
@@ -215,6 +217,7 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
         if not one_net:
             for i in need:
                 by_net.setdefault(net_of[i], []).append(i)
+        waiting = []  # (rows, function that waits for torch's actions for them)
         for net, rows in by_net.items():
             obs = np.array([cur[i] for i in rows])
             if nets[net] is None:  # continuous actions: torch's for every row, with the rows' normals when sampled
@@ -229,12 +232,15 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             actions = actions.tolist()
             if not certain.all():
                 unsure = np.flatnonzero(~certain)
-                for j, a in zip(unsure.tolist(), ask(net, obs[unsure], None if u is None else u[unsure])):
-                    actions[j] = a
+                waiting.append(([rows[j] for j in unsure.tolist()],
+                                ask(net, obs[unsure], None if u is None else u[unsure])))
             for i, a in zip(rows, actions):
                 chosen[i] = a
+        later = {i for rows, _ in waiting for i in rows} if waiting else ()
         still = []
         for i in live:
+            if later and i in later:
+                continue
             if pending and t[i] in forced[i]:
                 action = env_actions[forced[i].pop(t[i])]
                 pending -= 1
@@ -250,6 +256,18 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 ends[i] = (bool(terminated), bool(truncated))
             else:
                 still.append(i)
+        for rows, answers in waiting:  # never forced rows: the policy plays them this tick
+            for i, action in zip(rows, answers()):
+                obs, reward, terminated, truncated, _ = step_of[i](action)
+                acts[i].append(action)
+                rews[i].append(float(reward))
+                obs_l[i].append(obs)
+                cur[i] = obs
+                t[i] += 1
+                if terminated or truncated:
+                    ends[i] = (bool(terminated), bool(truncated))
+                else:
+                    still.append(i)
         live = still
     dim = observations.shape[1]
     return [(g[0], np.asarray(acts[i]), np.asarray(rews[i], dtype=np.float64),
@@ -285,10 +303,14 @@ def _tree_child(envs, group, setup, nets, go_fd: int, done_fd: int) -> None:  # 
 
     def ask(net, obs, u):
         write_message(done_fd, ("ask", net, obs, u))
-        answer = read_message(go_fd)
-        if answer is None:
-            raise EOFError("the engine is gone")
-        return answer
+
+        def answers():  # the engine answers a copy's questions in the order they were asked
+            answer = read_message(go_fd)
+            if answer is None:
+                raise EOFError("the engine is gone")
+            return answer
+
+        return answers
 
     try:
         write_message(done_fd, ("done", _play_group(envs, group, setup, nets, ask)))
