@@ -50,6 +50,22 @@ def test_the_tree_engine_plays_the_inline_engines_branches_bit_for_bit(lander, h
     _same(run_branches(agent, traj, specs, engine="inline", workers=1), run_branches(agent, traj, specs, engine="tree"))
 
 
+def test_branches_cut_by_the_time_limit_end_as_the_inline_engines_do():
+    """The copies play gymnasium's TimeLimit themselves (the env inside it, truncated at its step
+    count): the bundled agent hovers for the rest of the 1000 steps in some of these branches."""
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+
+    assets = bundled("LunarLander-v3")
+    agent = load_agent(assets.agent, "LunarLander-v3")
+    traj = load_dataset(assets.folder / "training.parquet", env_id="LunarLander-v3").by_id(1610)
+    specs = [BranchSpec.hold(t, k, 1) for t in range(72, 100, 6) for k in alternative_indices(agent.spec, traj.actions[t])]
+    tree = run_branches(agent, traj, specs, engine="tree")
+    assert sum(b.truncated for b in tree) >= 2
+    assert all(b.spec.step + b.length == 1000 for b in tree if b.truncated)
+    _same(run_branches(agent, traj, specs, engine="inline", workers=1), tree)
+
+
 def test_sampled_branches_draw_the_inline_engines_noise_on_the_tree_engine(lander, tmp_path):
     import stable_baselines3 as sb3
 

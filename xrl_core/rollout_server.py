@@ -187,6 +187,8 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     steps its env, as :func:`xrl_core.rollouts.lockstep` does; the rows are kept in parallel lists
     (this loop is the tree engine's per-step cost). Rows waiting for torch step last in their tick:
     the others' env steps hide the question's round trip (about 0.8 ms, five times torch's answer)."""
+    from gymnasium.wrappers import TimeLimit
+
     observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
     noise_dim = setup.get("noise_dim")
     n, pos = len(group), group[0][1]
@@ -201,7 +203,16 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     forced = [dict(g[2]) for g in group]
     net_of = [g[3] for g in group]
     rngs = [np.random.default_rng(g[4]) if g[4] is not None else None for g in group]  # the inline engine's draws
-    step_of = [env.step for env in envs[:n]]
+    # gymnasium's TimeLimit is played here: each row steps the env inside it and ends where the wrapper
+    # would truncate it (its step count is at most ``deadline``), one Python call fewer a step.
+    step_of, deadline = [], []
+    for i, env in enumerate(envs[:n]):
+        if type(env) is TimeLimit:
+            step_of.append(env.env.step)
+            deadline.append(t[i] + env._max_episode_steps - env._elapsed_steps)
+        else:
+            step_of.append(env.step)
+            deadline.append(float("inf"))
     cur = [observations[s] for s in t]
     acts: list[list] = [[] for _ in range(n)]
     rews: list[list] = [[] for _ in range(n)]
@@ -251,9 +262,9 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             rews[i].append(float(reward))
             obs_l[i].append(obs)
             cur[i] = obs
-            t[i] += 1
-            if terminated or truncated:
-                ends[i] = (bool(terminated), bool(truncated))
+            t[i] = ti = t[i] + 1
+            if terminated or truncated or ti >= deadline[i]:
+                ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
             else:
                 still.append(i)
         for rows, answers in waiting:  # never forced rows: the policy plays them this tick
@@ -263,9 +274,9 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 rews[i].append(float(reward))
                 obs_l[i].append(obs)
                 cur[i] = obs
-                t[i] += 1
-                if terminated or truncated:
-                    ends[i] = (bool(terminated), bool(truncated))
+                t[i] = ti = t[i] + 1
+                if terminated or truncated or ti >= deadline[i]:
+                    ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
                 else:
                     still.append(i)
         live = still
