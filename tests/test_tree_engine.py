@@ -322,6 +322,27 @@ def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_
     assert rs._standby is None
 
 
+@pytest.mark.parametrize("warm", [("LunarLander-v3", 2), ("LunarLander-v3", 500), ("Acrobot-v1", 3),
+                                  ("NoSuchEnv-v0", 3), ("LunarLander-v3", -1)])
+def test_envs_a_waiting_walker_made_in_advance_play_as_new_ones(lander, warm):
+    """A waiting walker makes the last run's envs while it waits: fewer or more than the run needs,
+    of another env or of none that exists, the run plays the same branches."""
+    from xrl_core import rollout_server as rs
+
+    agent, traj = lander
+    specs = _specs(agent, traj, every=6)
+    rs.drop_standby()
+    first = run_branches(agent, traj, specs, engine="tree")
+    rs.drop_standby()
+    from xrl_core.rollouts import default_workers
+
+    rs.prepare_standby(default_workers(), warm=warm)  # as many slots as the run takes
+    waiting = rs._standby[2].proc
+    _same(first, run_branches(agent, traj, specs, engine="tree"))
+    assert waiting.wait(timeout=10) == 0  # it was the one that played them
+    rs.drop_standby()
+
+
 def _stopped(proc) -> bool:
     try:
         proc.wait(timeout=10)

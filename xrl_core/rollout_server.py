@@ -135,15 +135,43 @@ def _slot_loop(env, go_fd: int, done_fd: int, codec: Codec) -> None:  # pragma: 
         os._exit(code)
 
 
+_warm: dict = {}  # env id -> envs a waiting walker built (made, never reset) before its setup came
+
+
+def _build_warm(env_id: str, n: int) -> None:  # pragma: no cover - the walker process
+    """Make ``n`` envs of ``env_id`` ahead of the setup (the entry point's module loads once, about
+    17 ms for LunarLander, then 0.4 ms an env). Only an optimisation: an env that fails is made
+    again, and fails where it would have, once the setup asks for it."""
+    from xrl_core.lean_env import make_branch_env
+
+    try:
+        _warm[env_id] = [make_branch_env(env_id) for _ in range(max(0, min(int(n), 1024)))]
+    except Exception:  # noqa: BLE001
+        _warm.clear()
+
+
+def _branch_envs(env_id: str, n: int) -> list:  # pragma: no cover - the walker process
+    """``n`` envs of ``env_id`` as :func:`xrl_core.lean_env.make_branch_env` makes them: those built
+    while the walker waited first (made the same way and never reset, so each is a new env)."""
+    from xrl_core.lean_env import make_branch_env
+
+    ready = _warm.pop(env_id, [])
+    _warm.clear()
+    return ready[:n] + [make_branch_env(env_id) for _ in range(n - len(ready[:n]))]
+
+
 def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker process
     """Replay one episode; on ``("fork", [(slot, step), ...])`` fork a slot process per item."""
     import gymnasium  # noqa: F401  (before the setup: a waiting walker has its imports done)
 
     import xrl_core.envs  # noqa: F401
-    from xrl_core.lean_env import make_branch_env
+    import xrl_core.lean_env  # noqa: F401
 
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # slot processes are reaped by the kernel
     setup = read_message(cmd_in)
+    if isinstance(setup, tuple) and setup[0] == "warm":  # a waiting walker: build the last run's envs meanwhile
+        _build_warm(setup[1], setup[2])
+        setup = read_message(cmd_in)
     if setup is None:
         return
     if setup.get("mode") == "tree":
@@ -153,7 +181,7 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
     go, done = setup["go"], setup["done"]
     observations = setup["observations"]
     prefix = setup["actions"].tolist() if setup["discrete"] else setup["actions"]
-    env = make_branch_env(setup["env_id"])
+    env = _branch_envs(setup["env_id"], 1)[0]
     obs, _ = env.reset(seed=int(setup["seed"]))
     t = 0
     ok = np.array_equal(np.asarray(obs, np.float32), observations[0])
@@ -347,13 +375,11 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
 
     At most ``len(go)`` copies run at once (one per slot); a slot is free again when its copy has
     exited. Stops early on a replay mismatch (reported) or when the engine says stop or is gone."""
-    from xrl_core.lean_env import make_branch_env
-
     groups, observations, prefix = setup["groups"], setup["observations"], setup["prefix"]
     go, done, nets = setup["go"], setup["done"], setup["nets"]
     ok = True
     try:
-        envs = [make_branch_env(setup["env_id"]) for _ in range(max(len(g) for g in groups))]
+        envs = _branch_envs(setup["env_id"], max(len(g) for g in groups))
         for env in envs:
             obs, _ = env.reset(seed=int(setup["seed"]))
             ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[0])
@@ -487,9 +513,10 @@ def _walker_key() -> tuple:
     return (sys.executable, os.getcwd(), tuple(sorted(os.environ.items())))
 
 
-def prepare_standby(slots: int) -> None:
-    """Start a walker that waits for the next run's setup (one at most; see ``_standby``). Only an
-    optimisation: a walker that cannot be started is no error."""
+def prepare_standby(slots: int, warm: tuple[str, int] | None = None) -> None:
+    """Start a walker that waits for the next run's setup (one at most; see ``_standby``). ``warm``:
+    ``(env id, count)``, envs it makes while it waits (the next run's, if it is like the last). Only
+    an optimisation: a walker that cannot be started is no error."""
     global _standby
     setting = os.environ.get(STANDBY_ENV, "")
     if setting == "0" or (not _leave_waiting and setting != "1"):
@@ -506,6 +533,11 @@ def prepare_standby(slots: int) -> None:
         walker = _Walker.spawn(max(1, slots))
     except Exception:  # noqa: BLE001  (no pipes or processes to spare: the next run starts its own)
         return
+    if warm is not None:
+        try:
+            write_message(walker.cmd_w, ("warm", str(warm[0]), int(warm[1])))
+        except OSError:  # gone already: the next run replaces it
+            pass
     with _standby_lock:
         if _standby is None:
             _standby = (os.getpid(), _walker_key(), walker)

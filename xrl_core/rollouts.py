@@ -409,7 +409,7 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
     finally:
         server.close()
     if standby:  # the next run here takes a walker that has started already
-        prepare_standby(slots)
+        prepare_standby(slots, warm=(spec_env.id, max(len(g) for g in groups)))
     return [(index, BranchRollout(specs[index], actions, rewards, observations, terminated, truncated))
             for index, actions, rewards, observations, terminated, truncated in played]
 
