@@ -128,21 +128,27 @@ def test_greedy_net_refuses_what_it_cannot_copy(tmp_path):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_the_batch_bound_covers_the_element_wise_one_and_its_shortcut_is_exact(seed):
-    """The batch bound certifies nearly every row: it must never be below the element-wise bound, and
-    the precomputed tanh shortcut must be the batch bound itself."""
+def test_the_batch_bounds_cover_the_element_wise_one(seed):
+    """The batch bounds certify nearly every row: the one number over every unit (``_batch_error``)
+    and the tanh shortcut's per-logit ones (largest logit error, largest sum of two) must never be
+    below the element-wise bound of any row, and the shortcut is the tighter (it is what ticks use)."""
     rng = np.random.default_rng(seed)
     sizes = [8, 64, 64, 4]
     layers = [(rng.normal(0, 3 / np.sqrt(i), (i, o)), rng.normal(0, 1, o), "tanh" if k < 2 else "")
               for k, (i, o) in enumerate(zip(sizes, sizes[1:]))]
     net = _net(*layers)
     obs = rng.normal(0, 4, (300, 8)).astype(np.float32)
+    obs[0] = 4 * np.sign(obs[0]) * np.abs(obs).max()  # one row at the batch's largest |observation| everywhere
     logits, inputs = net._forward(obs, keep=True)
     mag0 = float(np.abs(obs).max())
+    element = net.torch_error(inputs, logits)
     batch = net._batch_error([mag0, 1.0, 1.0])
-    assert batch >= net.torch_error(inputs, logits).max()
-    at0, slope, *_ = net._affine
-    assert at0 + slope * mag0 == pytest.approx(batch, rel=1e-12)
+    assert batch >= element.max()
+    _, _, _, err, pair, _ = net._logits_and_error(obs)
+    two = np.sort(element, axis=1)[:, -2:].sum(axis=1)
+    assert element.max() <= err <= batch and two.max() <= pair <= 2 * batch
+    assert np.all(net._worst_case_error(mag0) >= element)  # logit by logit, for every row
+    assert pair < 2 * batch  # strictly tighter than the one number
 
 
 def test_sums_that_could_overflow_float32_are_never_certain():

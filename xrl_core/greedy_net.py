@@ -67,16 +67,24 @@ class GreedyNet:
              _gamma(W.shape[0] + 1) * np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
              float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
             for W, b, _ in self.layers))
-        # With tanh between every pair of layers, the batch bound below is affine in the largest
-        # |observation| (every later input is at most 1), and so is the largest |logit|: both are
-        # precomputed, which spares a tick most of the bound's work.
+        # With tanh between every pair of layers, the element-wise bound (torch_error) taken at the
+        # largest inputs every row can have (the batch's largest |observation|, then 1 after each
+        # tanh) is affine in that |observation|, logit by logit, and the largest |logit| is bounded
+        # by a constant: both are precomputed, which spares a tick most of the bound's work. Kept
+        # per logit, not as one number over every unit of every layer (``_batch_error``), it is about
+        # 1.7 times tighter on the bundled agents, and a tick's rows are rarely left in doubt.
         affine = None
         if all(a == "tanh" for _, _, a in self.layers[:-1]) and not self.layers[-1][2]:
-            at0, at1 = self._batch_error([0.0]), self._batch_error([1.0])
+            v0, v1 = self._worst_case_error(0.0), self._worst_case_error(1.0)
             *_, _, colsum, bmax = self._f64[-1]
             first_colsum, first_bmax = self._f64[0][5], self._f64[0][6]
-            if np.isfinite(at1):
-                affine = (at0, at1 - at0, colsum + bmax if len(self.layers) > 1 else None, first_colsum, first_bmax)
+            if np.all(np.isfinite(v1)):
+                slope = np.maximum(v1 - v0, 0.0)
+                top2 = (lambda v: float(np.sort(v)[-2:].sum())) if len(v0) > 1 else (lambda v: 2.0 * float(v.max()))
+                # Per batch: the largest logit error (max0 + max_slope * mag), and the largest sum of
+                # two logits' errors (pair0 + pair_slope * mag), each at least its every-logit value.
+                affine = (float(v0.max()), float(slope.max()), top2(v0), top2(slope),
+                          colsum + bmax if len(self.layers) > 1 else None, first_colsum, first_bmax)
         object.__setattr__(self, "_affine", affine)
 
     @property
@@ -99,6 +107,23 @@ class GreedyNet:
                 err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
             before = activation
         return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
+
+    def _worst_case_error(self, mag0: float) -> np.ndarray:
+        """:meth:`torch_error` of any row whose |observation| is at most ``mag0`` (every later input
+        at most 1, after a tanh), per logit: the element-wise bound at the largest inputs, which it
+        grows with. Infinite where a layer's sum could leave float32's range."""
+        err, before = None, ""
+        for (_, _, activation), (_, b, absW, _, gamma, _, _) in zip(self.layers, self._f64):
+            h = np.full(absW.shape[0], 1.0 if before == "tanh" else float(mag0))
+            e = np.zeros(absW.shape[0]) if err is None else err
+            peak = (h + e) @ absW + np.abs(b)
+            if not np.all(peak < FLOAT32_SAFE):
+                return np.full(absW.shape[1], np.inf)
+            err = gamma * peak + e @ absW
+            if activation == "tanh":
+                err = err + ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
+            before = activation
+        return err * (1.0 + 1e-6)
 
     def _forward(self, x: np.ndarray, keep: bool = False):
         """The float64 logits of ``x`` (and, with ``keep``, every layer's input)."""
@@ -123,14 +148,15 @@ class GreedyNet:
         The network runs in float64, which is exact to far below float32's rounding. A first bound
         on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
         rows it leaves in doubt get the bound element by element (:meth:`torch_error`)."""
-        x, logits, inputs, err, scale = self._logits_and_error(obs)
+        x, logits, inputs, err, pair, scale = self._logits_and_error(obs)
         actions = logits.argmax(axis=1).astype(np.int64, copy=False)
         if logits.shape[1] == 1:
             return actions, np.ones(len(logits), dtype=bool)
-        return actions, self._greedy_certain(x, logits, inputs, err, scale, actions)
+        return actions, self._greedy_certain(x, logits, inputs, pair, scale, actions)
 
     def _logits_and_error(self, obs):
-        """The batch's float64 logits, one bound on torch's error for all of them, and the logits' scale."""
+        """The batch's float64 logits, bounds on torch's error for all of them (on any one logit, and
+        on the sum of any two logits' errors), and the logits' scale."""
         x = obs if isinstance(obs, np.ndarray) and obs.dtype == np.float32 else np.asarray(obs, dtype=np.float32)
         if self.normalizer is not None:
             x = self.normalizer(x)
@@ -138,21 +164,27 @@ class GreedyNet:
             logits, inputs = self._forward(x, keep=True)
             mags = [float(np.abs(v).max(initial=0.0)) for v in inputs]
             err = self._batch_error(mags)
+            pair = 2.0 * err
             scale = float(np.abs(logits).max(initial=0.0)) + 1.0
         else:
             logits, inputs = self._forward(x), None
-            at0, slope, top, first_colsum, first_bmax = self._affine
+            max0, max_slope, pair0, pair_slope, top, first_colsum, first_bmax = self._affine
             mag0 = float(np.abs(x).max(initial=0.0))
             # Later layers take tanh outputs, at most 1: only the first layer's sums grow with the data.
-            err = at0 + slope * mag0 if mag0 * first_colsum + first_bmax < FLOAT32_SAFE else np.inf
+            if mag0 * first_colsum + first_bmax < FLOAT32_SAFE:
+                err, pair = max0 + max_slope * mag0, pair0 + pair_slope * mag0
+            else:
+                err = pair = np.inf
             scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
-        return x, logits, inputs, err, scale
+        return x, logits, inputs, err, pair, scale
 
-    def _greedy_certain(self, x, logits, inputs, err, scale, actions) -> np.ndarray:
+    def _greedy_certain(self, x, logits, inputs, pair, scale, actions) -> np.ndarray:
+        """Whether torch's argmax is ``actions``: the best logit leads the next by more than ``pair``
+        (a bound on two logits' errors together), else by the element-wise bound (:meth:`_bound`)."""
         two = np.sort(logits, axis=1)
         soft = SOFTMAX_ULPS * 2.0 * U * (scale + float(np.log(logits.shape[1]))) if self.softmax else 0.0
         margin = soft + 1e-12 * scale + self.margin  # 1e-12: the float64 evaluation's own rounding, many times over
-        certain = (two[:, -1] - two[:, -2]) > 2.0 * err + margin
+        certain = (two[:, -1] - two[:, -2]) > pair + margin
         if not certain.all():
             doubt = np.flatnonzero(~certain)
             if inputs is None:
@@ -173,7 +205,7 @@ class GreedyNet:
         ``2 rho / (1 - rho)`` of theirs, relatively, so a draw farther than that from every boundary
         falls in the same action."""
         u = np.asarray(u, dtype=np.float64).reshape(-1)
-        x, logits, inputs, err, scale = self._logits_and_error(obs)
+        x, logits, inputs, err, pair, scale = self._logits_and_error(obs)
         k = logits.shape[1]
         if not self.softmax:
             greedy = logits.argmax(axis=1).astype(np.int64, copy=False)
@@ -183,7 +215,7 @@ class GreedyNet:
             if not explore.all():
                 rest = np.flatnonzero(~explore)
                 sub = [v[rest] for v in inputs] if inputs is not None else None
-                certain[rest] = self._greedy_certain(x[rest], logits[rest], sub, err, scale, greedy[rest])
+                certain[rest] = self._greedy_certain(x[rest], logits[rest], sub, pair, scale, greedy[rest])
             return np.where(explore, random_action, greedy), certain
         p = np.exp(logits - logits.max(axis=1, keepdims=True))
         cum = np.cumsum(p / p.sum(axis=1, keepdims=True), axis=1)
