@@ -57,6 +57,7 @@ class GreedyNet:
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
     epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agent_kinds.QNetwork``)
     _f64: tuple = field(init=False, repr=False, compare=False)
+    _absb: tuple = field(init=False, repr=False, compare=False)
     _affine: tuple | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -67,6 +68,7 @@ class GreedyNet:
              _gamma(W.shape[0] + 1) * np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
              float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
             for W, b, _ in self.layers))
+        object.__setattr__(self, "_absb", tuple(np.abs(b).astype(np.float64) for _, b, _ in self.layers))
         # With tanh between every pair of layers, the element-wise bound (torch_error) taken at the
         # largest inputs every row can have (the batch's largest |observation|, then 1 after each
         # tanh) is affine in that |observation|, logit by logit, and the largest |logit| is bounded
@@ -152,7 +154,7 @@ class GreedyNet:
         actions = logits.argmax(axis=1).astype(np.int64, copy=False)
         if logits.shape[1] == 1:
             return actions, np.ones(len(logits), dtype=bool)
-        return actions, self._greedy_certain(x, logits, inputs, pair, scale, actions)
+        return actions, self._greedy_certain(logits, inputs, pair, scale, actions)
 
     def _logits_and_error(self, obs):
         """The batch's float64 logits, bounds on torch's error for all of them (on any one logit, and
@@ -167,7 +169,7 @@ class GreedyNet:
             pair = 2.0 * err
             scale = float(np.abs(logits).max(initial=0.0)) + 1.0
         else:
-            logits, inputs = self._forward(x), None
+            logits, inputs = self._forward(x, keep=True)  # kept for rows in doubt: no second forward
             max0, max_slope, pair0, pair_slope, top, first_colsum, first_bmax = self._affine
             mag0 = float(np.abs(x).max(initial=0.0))
             # Later layers take tanh outputs, at most 1: only the first layer's sums grow with the data.
@@ -178,7 +180,7 @@ class GreedyNet:
             scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
         return x, logits, inputs, err, pair, scale
 
-    def _greedy_certain(self, x, logits, inputs, pair, scale, actions) -> np.ndarray:
+    def _greedy_certain(self, logits, inputs, pair, scale, actions) -> np.ndarray:
         """Whether torch's argmax is ``actions``: the best logit leads the next by more than ``pair``
         (a bound on two logits' errors together), else by the element-wise bound (:meth:`_bound`)."""
         two = np.sort(logits, axis=1)
@@ -187,11 +189,7 @@ class GreedyNet:
         certain = (two[:, -1] - two[:, -2]) > pair + margin
         if not certain.all():
             doubt = np.flatnonzero(~certain)
-            if inputs is None:
-                logits_d, inputs_d = self._forward(x[doubt], keep=True)
-            else:
-                logits_d, inputs_d = logits[doubt], [v[doubt] for v in inputs]
-            certain[doubt] = self._bound(inputs_d, logits_d, actions[doubt], margin)
+            certain[doubt] = self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], margin)
         return certain
 
     def sample(self, obs: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,8 +212,8 @@ class GreedyNet:
             certain = explore.copy()
             if not explore.all():
                 rest = np.flatnonzero(~explore)
-                sub = [v[rest] for v in inputs] if inputs is not None else None
-                certain[rest] = self._greedy_certain(x[rest], logits[rest], sub, pair, scale, greedy[rest])
+                certain[rest] = self._greedy_certain(logits[rest], [v[rest] for v in inputs], pair, scale,
+                                                     greedy[rest])
             return np.where(explore, random_action, greedy), certain
         p = np.exp(logits - logits.max(axis=1, keepdims=True))
         cum = np.cumsum(p / p.sum(axis=1, keepdims=True), axis=1)
@@ -225,8 +223,7 @@ class GreedyNet:
         certain = self._draw_clear(u, cum, rho) if np.isfinite(rho) else np.zeros(len(u), dtype=bool)
         if not certain.all():
             doubt = np.flatnonzero(~certain)
-            logits_d, inputs_d = self._forward(x[doubt], keep=True)
-            row_err = self.torch_error(inputs_d, logits_d).max(axis=1)
+            row_err = self.torch_error([v[doubt] for v in inputs], logits[doubt]).max(axis=1)
             certain[doubt] = self._draw_clear(u[doubt], cum[doubt], np.expm1(2.0 * row_err) + softmax_rounding)
         return actions, certain
 
@@ -239,17 +236,33 @@ class GreedyNet:
 
     def torch_error(self, inputs: list, logits: np.ndarray) -> np.ndarray:
         """A bound on ``|torch's logits - logits|``, element by element, from the float64 inputs of
-        every layer and the float64 logits (module doc)."""
-        err = np.zeros_like(inputs[0])  # the observation is exact
-        for (_, _, activation), (_, _, absW, gamma_b, gamma, _, _), h, out in zip(
-                self.layers, self._f64, inputs, inputs[1:] + [logits]):
+        every layer and the float64 logits (module doc).
+
+        Written for a tick's few rows in doubt, where each numpy call costs more than its arithmetic:
+        in place, about 30 calls for three layers."""
+        err = None  # the observation is exact
+        for (_, _, activation), (_, _, absW, _, gamma, _, _), b_abs, h, out in zip(
+                self.layers, self._f64, self._absb, inputs, inputs[1:] + [logits]):
             # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            peak = (np.abs(h) + err) @ absW + gamma_b / gamma  # the largest |sum| torch can form
-            err = gamma * peak + err @ absW
-            err[~(peak < FLOAT32_SAFE)] = np.inf  # torch's would overflow where this does not
-            if activation == "tanh":
-                err += ACT_ULPS * 2.0 * U * (np.abs(out) + err) + 1e-37
-        return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
+            peak = np.abs(h)
+            if err is not None:
+                peak += err
+            peak = peak @ absW
+            peak += b_abs  # the largest |sum| torch can form
+            new = peak * gamma
+            if err is not None:
+                new += err @ absW
+            if not peak.max(initial=0.0) < FLOAT32_SAFE:  # torch's would overflow where this does not
+                new[~(peak < FLOAT32_SAFE)] = np.inf
+            if activation == "tanh":  # ACT_ULPS ulps of its output, |out| + new at most
+                t = np.abs(out)
+                t += new
+                t *= ACT_ULPS * 2.0 * U
+                t += 1e-37
+                new += t
+            err = new
+        err *= 1.0 + 1e-6  # and the float64 evaluation's own rounding, many times over
+        return err
 
     def _bound(self, inputs: list, logits: np.ndarray, actions: np.ndarray, margin: float) -> np.ndarray:
         """Whether torch's argmax is ``actions``, bounding its error element by element."""
