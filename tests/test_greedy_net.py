@@ -11,6 +11,8 @@ The engine asks for ``128 u S``.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -149,6 +151,26 @@ def test_the_batch_bounds_cover_the_element_wise_one(seed):
     assert element.max() <= err <= batch and two.max() <= pair <= 2 * batch
     assert np.all(net._worst_case_error(mag0) >= element)  # logit by logit, for every row
     assert pair < 2 * batch  # strictly tighter than the one number
+
+
+@pytest.mark.parametrize("margin", [0.0, 1e-3, 1e9])
+def test_a_copys_tick_gives_acts_actions_and_rows_in_doubt(margin):
+    """``tick`` (the tree engine's per-tick call) is ``act`` in another form: ints, and the rows that
+    are not certain, or None where every row is."""
+    rng = np.random.default_rng(3)
+    sizes = [8, 64, 64, 4]
+    layers = [(rng.normal(0, 3 / np.sqrt(i), (i, o)), rng.normal(0, 1, o), "tanh" if k < 2 else "")
+              for k, (i, o) in enumerate(zip(sizes, sizes[1:]))]
+    net = dataclasses.replace(_net(*layers), margin=margin)
+    obs = rng.normal(0, 2, (40, 8)).astype(np.float32)
+    obs[5] = np.nan  # never certain
+    actions, certain = net.act(obs)
+    ints, unsure = net.tick(obs)
+    assert ints == actions.tolist() and all(type(a) is int for a in ints)
+    assert unsure is not None and unsure.tolist() == np.flatnonzero(~certain).tolist()
+    if margin == 0.0:
+        assert 5 in unsure.tolist() and len(unsure) < 5
+    assert net.tick(obs[6:8])[1] is None or margin > 0
 
 
 def test_sums_that_could_overflow_float32_are_never_certain():

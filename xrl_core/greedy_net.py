@@ -31,6 +31,7 @@ so its lead must also exceed ``SOFTMAX_ULPS`` ulps of the logits' scale (4 ulps 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -150,11 +151,26 @@ class GreedyNet:
         The network runs in float64, which is exact to far below float32's rounding. A first bound
         on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
         rows it leaves in doubt get the bound element by element (:meth:`torch_error`)."""
+        actions, unsure = self._greedy(obs)
+        certain = np.ones(len(actions), dtype=bool)
+        if unsure is not None:
+            certain[unsure] = False
+        return actions, certain
+
+    def tick(self, obs: np.ndarray) -> tuple[list, np.ndarray | None]:
+        """:meth:`act` for a tick of the tree engine's copies: the actions as ints, and the rows that
+        are not certain (None where every row is: the common case, in the fewest numpy calls)."""
+        actions, unsure = self._greedy(obs)
+        return actions.tolist(), unsure
+
+    def _greedy(self, obs):
         x, logits, inputs, err, pair, scale = self._logits_and_error(obs)
-        actions = logits.argmax(axis=1).astype(np.int64, copy=False)
+        actions = logits.argmax(axis=1)
+        if actions.dtype != np.int64:
+            actions = actions.astype(np.int64)
         if logits.shape[1] == 1:
-            return actions, np.ones(len(logits), dtype=bool)
-        return actions, self._greedy_certain(logits, inputs, pair, scale, actions)
+            return actions, None
+        return actions, self._greedy_unsure(logits, inputs, pair, scale, actions)
 
     def _logits_and_error(self, obs):
         """The batch's float64 logits, bounds on torch's error for all of them (on any one logit, and
@@ -180,16 +196,26 @@ class GreedyNet:
             scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
         return x, logits, inputs, err, pair, scale
 
-    def _greedy_certain(self, logits, inputs, pair, scale, actions) -> np.ndarray:
-        """Whether torch's argmax is ``actions``: the best logit leads the next by more than ``pair``
-        (a bound on two logits' errors together), else by the element-wise bound (:meth:`_bound`)."""
+    def _greedy_unsure(self, logits, inputs, pair, scale, actions) -> np.ndarray | None:
+        """The rows where torch's argmax may not be ``actions`` (None: none), certain where the best
+        logit leads the next by more than ``pair`` (a bound on two logits' errors together), or else
+        by the element-wise bound (:meth:`_bound`)."""
         two = np.sort(logits, axis=1)
-        soft = SOFTMAX_ULPS * 2.0 * U * (scale + float(np.log(logits.shape[1]))) if self.softmax else 0.0
+        soft = SOFTMAX_ULPS * 2.0 * U * (scale + math.log(logits.shape[1])) if self.softmax else 0.0
         margin = soft + 1e-12 * scale + self.margin  # 1e-12: the float64 evaluation's own rounding, many times over
-        certain = (two[:, -1] - two[:, -2]) > pair + margin
-        if not certain.all():
-            doubt = np.flatnonzero(~certain)
-            certain[doubt] = self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], margin)
+        gap = two[:, -1] - two[:, -2]
+        need = pair + margin
+        if gap.min(initial=np.inf) > need:  # NaN fails this test, and every one below
+            return None
+        doubt = np.flatnonzero(~(gap > need))
+        unsure = doubt[~self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], margin)]
+        return unsure if len(unsure) else None
+
+    def _greedy_certain(self, logits, inputs, pair, scale, actions) -> np.ndarray:
+        certain = np.ones(len(logits), dtype=bool)
+        unsure = self._greedy_unsure(logits, inputs, pair, scale, actions)
+        if unsure is not None:
+            certain[unsure] = False
         return certain
 
     def sample(self, obs: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

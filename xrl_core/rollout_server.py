@@ -261,16 +261,15 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             obs = np.array([cur[i] for i in rows])
             if nets[net] is None:  # continuous actions: torch's for every row, with the rows' normals when sampled
                 u = None if rngs[rows[0]] is None else np.stack([rngs[i].standard_normal(noise_dim) for i in rows])
-                actions, certain = np.zeros(len(rows)), np.zeros(len(rows), dtype=bool)
+                actions, unsure = [0] * len(rows), np.arange(len(rows))
             elif rngs[rows[0]] is None:
                 u = None
-                actions, certain = nets[net].act(obs)
+                actions, unsure = nets[net].tick(obs)
             else:  # one uniform a row a tick, drawn as the inline engine draws it
                 u = np.array([rngs[i].random() for i in rows])
                 actions, certain = nets[net].sample(obs, u)
-            actions = actions.tolist()
-            if not certain.all():
-                unsure = np.flatnonzero(~certain)
+                actions, unsure = actions.tolist(), None if certain.all() else np.flatnonzero(~certain)
+            if unsure is not None:
                 waiting.append(([rows[j] for j in unsure.tolist()],
                                 ask(net, obs[unsure], None if u is None else u[unsure])))
             for i, a in zip(rows, actions):
