@@ -258,7 +258,8 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 by_net.setdefault(net_of[i], []).append(i)
         waiting = []  # (rows, function that waits for torch's actions for them)
         for net, rows in by_net.items():
-            obs = np.array([cur[i] for i in rows])
+            whole = rows is live and len(live) == n  # every row, in order (live stays sorted)
+            obs = np.array(cur if whole else [cur[i] for i in rows])
             if nets[net] is None:  # continuous actions: torch's for every row, with the rows' normals when sampled
                 u = None if rngs[rows[0]] is None else np.stack([rngs[i].standard_normal(noise_dim) for i in rows])
                 actions, unsure = [0] * len(rows), np.arange(len(rows))
@@ -272,8 +273,11 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             if unsure is not None:
                 waiting.append(([rows[j] for j in unsure.tolist()],
                                 ask(net, obs[unsure], None if u is None else u[unsure])))
-            for i, a in zip(rows, actions):
-                chosen[i] = a
+            if whole:
+                chosen = actions
+            else:
+                for i, a in zip(rows, actions):
+                    chosen[i] = a
         later = {i for rows, _ in waiting for i in rows} if waiting else ()
         still = []
         for i in live:
@@ -306,6 +310,8 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                     ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
                 else:
                     still.append(i)
+        if waiting:
+            still.sort()  # the rows that waited stepped last: live keeps the group's order
         live = still
     dim = observations.shape[1]
     return [(g[0], np.asarray(acts[i]), np.asarray(rews[i], dtype=np.float64),
