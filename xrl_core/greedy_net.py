@@ -149,8 +149,9 @@ class GreedyNet:
         to be the action torch computes (module doc).
 
         The network runs in float64, which is exact to far below float32's rounding. A first bound
-        on torch's error is one number for the whole batch (from its largest input; ``|tanh| <= 1``);
-        rows it leaves in doubt get the bound element by element (:meth:`torch_error`)."""
+        on torch's error holds for the whole batch (from its largest input; ``|tanh| <= 1``; per
+        logit where every hidden layer is a tanh, else one number); rows it leaves in doubt get the
+        bound element by element (:meth:`torch_error`)."""
         actions, unsure = self._greedy(obs)
         certain = np.ones(len(actions), dtype=bool)
         if unsure is not None:
