@@ -230,7 +230,16 @@ class Agent:
             obs = self.normalizer(obs)
         elif not obs.flags.writeable:  # a read-only view (e.g. of a dataset): torch wants memory it may write
             obs = obs.copy()
-        return torch.as_tensor(obs, device=self.model.policy.device)
+        return torch.as_tensor(obs, device=self._policy_device())
+
+    def _policy_device(self):
+        """The policy's device, looked up once per policy object: SB3's ``policy.device`` walks every
+        parameter, and the rollout engines ask a tick at a time (xrl keeps its models on the CPU)."""
+        policy = self.model.policy
+        held = self.__dict__.get("_device_for")
+        if held is None or held[0] is not policy:
+            held = self.__dict__["_device_for"] = (policy, policy.device)
+        return held[1]
 
     # -- public batched API --------------------------------------------------------------------
     def act(
