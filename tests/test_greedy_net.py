@@ -149,8 +149,39 @@ def test_the_batch_bounds_cover_the_element_wise_one(seed):
     _, _, _, err, pair, _ = net._logits_and_error(obs)
     two = np.sort(element, axis=1)[:, -2:].sum(axis=1)
     assert element.max() <= err <= batch and two.max() <= pair <= 2 * batch
-    assert np.all(net._worst_case_error(mag0) >= element)  # logit by logit, for every row
+    # Logit by logit, for every row (to float64's rounding: the bounds carry a 1e-6 slack for it).
+    assert np.all(net._worst_case_error(mag0) * (1 + 1e-12) >= element)
     assert pair < 2 * batch  # strictly tighter than the one number
+
+
+def test_the_per_logit_shortcut_holds_at_huge_observations():
+    """Its part that grows with |observation| is carried through the layers on its own: taken as the
+    difference of two evaluations (at 0 and 1), float64 lost it where it is tiny against the rest,
+    and at |obs| = 1e20 the bound fell up to 9% below the element-wise one (found by a review).
+    Random tanh networks, weights from 1e-6 to 100, |obs| from 0 to 1e20."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(120):
+        depth = int(rng.integers(1, 5))
+        sizes = [int(rng.integers(1, 40))] + [int(rng.integers(1, 80)) for _ in range(depth - 1)] + [int(rng.integers(2, 9))]
+        layers = [(rng.standard_normal((sizes[k], sizes[k + 1])) * 10 ** rng.uniform(-6, 2),
+                   rng.standard_normal(sizes[k + 1]) * 10 ** rng.uniform(-8, 2), "tanh" if k < depth - 1 else "")
+                  for k in range(depth)]
+        net = _net(*layers, softmax=bool(rng.integers(2)))
+        for mag in (0.0, 1e-3, 1.0, 1e2, 1e5, 1e10, 1e20):
+            if mag * net._f64[0][5] + net._f64[0][6] >= 1e37:
+                continue
+            obs = np.clip(rng.uniform(-1, 1, (20, sizes[0])) * mag, -mag, mag).astype(np.float32)
+            obs[0] = np.float32(mag) * np.sign(rng.standard_normal(sizes[0]))
+            logits, inputs = net._forward(obs, keep=True)
+            element = net.torch_error(inputs, logits)
+            _, _, _, err, pair, _ = net._logits_and_error(obs)
+            worst = net._worst_case_error(float(np.abs(obs).max(initial=0.0)))
+            two = np.sort(worst)[-2:].sum() if len(worst) > 1 else 2 * worst.max()
+            assert err >= worst.max() * (1 - 1e-12) and err >= element.max() * (1 - 1e-12)
+            assert pair >= two * (1 - 1e-12)
+            checked += 1
+    assert checked > 500
 
 
 @pytest.mark.parametrize("margin", [0.0, 1e-3, 1e9])

@@ -78,11 +78,10 @@ class GreedyNet:
         # 1.7 times tighter on the bundled agents, and a tick's rows are rarely left in doubt.
         affine = None
         if all(a == "tanh" for _, _, a in self.layers[:-1]) and not self.layers[-1][2]:
-            v0, v1 = self._worst_case_error(0.0), self._worst_case_error(1.0)
+            v0, slope = self._worst_case_affine()
             *_, _, colsum, bmax = self._f64[-1]
             first_colsum, first_bmax = self._f64[0][5], self._f64[0][6]
-            if np.all(np.isfinite(v1)):
-                slope = np.maximum(v1 - v0, 0.0)
+            if np.all(np.isfinite(v0)) and np.all(np.isfinite(slope)):
                 top2 = (lambda v: float(np.sort(v)[-2:].sum())) if len(v0) > 1 else (lambda v: 2.0 * float(v.max()))
                 # Per batch: the largest logit error (max0 + max_slope * mag), and the largest sum of
                 # two logits' errors (pair0 + pair_slope * mag), each at least its every-logit value.
@@ -110,6 +109,23 @@ class GreedyNet:
                 err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
             before = activation
         return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
+
+    def _worst_case_affine(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(c, s)``: :meth:`_worst_case_error` is ``c + s * mag0``, per logit. Each is carried
+        through the layers on its own (not taken as a difference of two evaluations, whose rounding a
+        huge |observation| would magnify past the bound's slack)."""
+        c = s = None
+        for k, ((_, _, activation), (_, b, absW, _, gamma, _, _)) in enumerate(zip(self.layers, self._f64)):
+            ec = np.zeros(absW.shape[0]) if c is None else c
+            es = np.zeros(absW.shape[0]) if s is None else s
+            if k == 0:  # the observation, at most mag0 (and exact)
+                peak_c, peak_s = np.abs(b), np.ones(absW.shape[0]) @ absW
+            else:  # a tanh's output, at most 1, with its error
+                peak_c, peak_s = (1.0 + ec) @ absW + np.abs(b), es @ absW
+            c, s = gamma * peak_c + ec @ absW, gamma * peak_s + es @ absW
+            if activation == "tanh":
+                c, s = c + ACT_ULPS * 2.0 * U * (1.0 + c) + 1e-37, s + ACT_ULPS * 2.0 * U * s
+        return c * (1.0 + 1e-6), s * (1.0 + 1e-6)
 
     def _worst_case_error(self, mag0: float) -> np.ndarray:
         """:meth:`torch_error` of any row whose |observation| is at most ``mag0`` (every later input
