@@ -119,6 +119,62 @@ def test_the_policy_that_acted_plays_its_branches_on_the_tree_engine_too():
           run_branches(agent, traj, specs, policies=policies, engine="tree"))
 
 
+def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkeypatch):
+    """Rows of one group on both sides of a checkpoint switch, every row asking torch (an impossible
+    margin): a tick asks for each policy's rows, the second question only once the first is answered."""
+    import xrl_core.greedy_net as gn
+    from xrl_core import rollout_server as rs
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+    from xrl_core.policies import resolve_policy_source
+
+    b = bundled("LunarLander-v3")
+    agent = load_agent(b.agent, "LunarLander-v3")
+    ds = load_dataset(b.dataset("training"), env_id="LunarLander-v3")
+    traj = next(t for t in ds.trajectories if len(set(t.checkpoint_ids)) > 1 and t.length < 400)
+    switch = int(traj.checkpoint_starts[1])
+    policies = resolve_policy_source(agent, ds, "episode").for_trajectory(traj)
+    specs = [BranchSpec.hold(t, k, 1) for t in range(max(0, switch - 2), min(traj.length, switch + 2))
+             for k in alternative_indices(agent.spec, traj.actions[t])]
+    assert len({id(policies.for_step(s.step)) for s in specs}) == 2 and len(tree_groups(list(enumerate(specs)))) == 1
+    real = gn.greedy_net
+    monkeypatch.setattr(gn, "greedy_net", lambda a: dataclasses.replace(real(a), margin=1e9))
+    _same(run_branches(agent, traj, specs, policies=policies, engine="inline", workers=1),
+          run_branches(agent, traj, specs, policies=policies, engine="tree"))
+
+    # The copy's loop itself, in this process: a question is never asked while another waits.
+    from xrl_core.lean_env import make_branch_env
+    from xrl_core.rollouts import BATCH, act_rows
+
+    acting = [policies.for_step(specs[0].step), policies.for_step(specs[-1].step)]
+    group = [(i, sp.step, sp.forced, acting.index(policies.for_step(sp.step)), None) for i, sp in enumerate(specs)]
+    envs = []
+    for _ in group:
+        env = make_branch_env("LunarLander-v3")
+        env.reset(seed=int(traj.seed))
+        for a in traj.actions[:group[0][1]]:
+            env.step(int(a))
+        envs.append(env)
+    waiting, asked = [False], [0]
+
+    def ask(net, obs, u):
+        assert not waiting[0], "a second question while one waits"
+        waiting[0], asked[0] = True, asked[0] + 1
+        answer = act_rows(acting[net], obs, None, BATCH, False)
+
+        def answers():
+            waiting[0] = False
+            return answer
+        return answers
+
+    setup = {"observations": traj.observations, "prefix": traj.actions.tolist(),
+             "env_actions": [agent.spec.env_action(k) for k in range(agent.spec.n_actions)]}
+    played = rs._play_group(envs, group, setup, [gn.greedy_net(p) for p in acting], ask)
+    inline = run_branches(agent, traj, specs, policies=policies, engine="inline", workers=1)
+    assert asked[0] > 100 and [len(p[1]) for p in played] == [b.length for b in inline]
+    assert all(np.array_equal(p[1], b.actions) for p, b in zip(played, inline))
+
+
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     from xrl_core.errors import ReplayMismatchError
 

@@ -271,6 +271,9 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 actions, certain = nets[net].sample(obs, u)
                 actions, unsure = actions.tolist(), None if certain.all() else np.flatnonzero(~certain)
             if unsure is not None:
+                if waiting:  # one question in flight: two could fill both pipes and wait on each other
+                    asked, answers = waiting[-1]
+                    waiting[-1] = (asked, (lambda got=answers(): got))
                 waiting.append(([rows[j] for j in unsure.tolist()],
                                 ask(net, obs[unsure], None if u is None else u[unsure])))
             if whole:
