@@ -281,11 +281,8 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             else:
                 for i, a in zip(rows, actions):
                     chosen[i] = a
-        later = {i for rows, _ in waiting for i in rows} if waiting else ()
         still = []
-        for i in live:
-            if later and i in later:
-                continue
+        for i in live if not waiting else _late_last(live, waiting, chosen):
             if pending and t[i] in forced[i]:
                 action = env_actions[forced[i].pop(t[i])]
                 pending -= 1
@@ -301,24 +298,24 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
                 ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
             else:
                 still.append(i)
-        for rows, answers in waiting:  # never forced rows: the policy plays them this tick
-            for i, action in zip(rows, answers()):
-                obs, reward, terminated, truncated, _ = step_of[i](action)
-                acts[i].append(action)
-                rews[i].append(float(reward))
-                obs_l[i].append(obs)
-                cur[i] = obs
-                t[i] = ti = t[i] + 1
-                if terminated or truncated or ti >= deadline[i]:
-                    ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
-                else:
-                    still.append(i)
         if waiting:
             still.sort()  # the rows that waited stepped last: live keeps the group's order
         live = still
     dim = observations.shape[1]
     return [(g[0], np.asarray(acts[i]), np.asarray(rews[i], dtype=np.float64),
              np.asarray(obs_l[i], dtype=np.float32).reshape(-1, dim), *ends[i]) for i, g in enumerate(group)]
+
+
+def _late_last(live: list, waiting: list, chosen: list):  # pragma: no cover - runs in a forked copy
+    """The order a tick steps its rows in when some wait for torch: the others first (their env steps
+    hide the round trip), then those, each once its answer has come (they are never forced rows:
+    the policy plays them this tick)."""
+    later = {i for rows, _ in waiting for i in rows}
+    yield from (i for i in live if i not in later)
+    for rows, answers in waiting:
+        for i, action in zip(rows, answers()):
+            chosen[i] = action
+            yield i
 
 
 def _readable(fds: list[int], timeout: float) -> list[int]:
