@@ -12,9 +12,11 @@ Two modes:
   envs of the group's later branches on to their steps (checked too), then plays all of them to
   their ends in lockstep with a numpy copy of each acting policy
   (:class:`xrl_core.greedy_net.GreedyNet`; none for continuous actions, whose rows are all
-  asked); for a row that copy cannot certify it writes
-  ``("ask", net, obs, uniforms)`` to its slot's pipe and the engine answers with torch's actions. At the end
-  it writes ``("done", branches)`` and exits, which frees its slot.
+  asked); for the rows that copy cannot certify it writes
+  ``("ask", net, obs, uniforms)`` to its slot's pipe and the engine answers with torch's actions,
+  while the copy steps the tick's other rows (one question in flight at a time). It plays
+  Gymnasium's ``TimeLimit`` itself (the env inside it, truncated at the wrapper's step count). At
+  the end it writes ``("done", branches)`` and exits, which frees its slot.
 - **server** (:class:`RolloutServer`): one *slot process* per branch. The engine keeps choosing
   every live branch's action in one batched policy call per tick and writes each action into its
   slot's pipe; the slot process steps its env and writes back the reward, the end flags and the
@@ -22,7 +24,8 @@ Two modes:
 
 After a tree run the engine starts a walker that waits for the next run's setup with its imports
 done (:func:`prepare_standby`; one per process, for the environment it was started in), so that
-later runs skip the interpreter's start; it exits when this process closes its pipes.
+later runs skip the interpreter's start; it makes the last run's envs while it waits (taken first
+by the next setup of that env), and exits when this process closes its pipes.
 
 Each slot has a pair of pipes created by the engine for the server's life (``go``: engine to
 slot, ``done``: slot to engine); a free slot is reused by the next fork. Commands and replies
