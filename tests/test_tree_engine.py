@@ -235,6 +235,10 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     assert choose_engine(agent, big[:4], alone=False) == "inline"
     rs.prepare_standby(1)  # with a walker waiting, the tree engine pays from the smallest job
     assert rs.standby_waiting() and choose_engine(agent, small) == "tree"
+    # ... if it has the slots the run takes: one with fewer would be replaced, started anew.
+    assert not rs.standby_waiting(2) and choose_engine(agent, small, slots=2) == "inline"
+    rs.prepare_standby(2)
+    assert rs.standby_waiting(2) and choose_engine(agent, small, slots=2) == "tree"
     assert choose_engine(agent, small, alone=False) == "inline"  # several jobs run in workers, without it
     monkeypatch.setenv("XRL_TEST_OTHER", "1")  # a walker started in another environment is not waiting for us
     assert not rs.standby_waiting() and choose_engine(agent, small) == "inline"

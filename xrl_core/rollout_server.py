@@ -567,10 +567,12 @@ def _take_standby(slots: int) -> "_Walker | None":
     return walker
 
 
-def standby_waiting() -> bool:
-    """Whether a walker started by this process, in this environment, waits for a run."""
+def standby_waiting(slots: int = 1) -> bool:
+    """Whether a walker started by this process, in this environment, with at least ``slots`` slots,
+    waits for a run (one with fewer would be replaced, not taken)."""
     held = _standby
-    return held is not None and held[0] == os.getpid() and held[1] == _walker_key() and held[2].proc.poll() is None
+    return (held is not None and held[0] == os.getpid() and held[1] == _walker_key() and len(held[2].go) >= slots
+            and held[2].proc.poll() is None)
 
 
 def drop_standby() -> None:

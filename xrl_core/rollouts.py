@@ -422,13 +422,14 @@ def default_workers() -> int:
 
 
 def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", policies=None,
-                  stochastic: bool = False, remote: bool = False, alone: bool = True) -> str:
+                  stochastic: bool = False, remote: bool = False, alone: bool = True, slots: int = 1) -> str:
     """``inline``, ``server`` or ``tree`` for these branches (see the module's docstring).
 
     A requested engine that cannot play them gives ``inline``: the server needs a replayed env and
     fork, the tree engine also a greedy policy it can copy (:func:`tree_nets`) and this machine
     (``remote``: a cluster's tasks take the inline engine). ``auto`` takes the tree engine where it
-    pays (``TREE_MIN_*`` above); ``alone``: these are the only branches of the run."""
+    pays (``TREE_MIN_*`` above); ``alone``: these are the only branches of the run, played with
+    ``slots`` copies at a time."""
     from xrl_core.errors import InvalidParameterError
 
     if engine not in ENGINES:
@@ -448,7 +449,7 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
             if replay < TREE_MIN_REPLAY_STEPS or replay < TREE_ASK_MIN_MEAN_STEP * len(specs):
                 return "inline"
         elif alone:
-            if replay < TREE_MIN_REPLAY_COLD and not standby_waiting():
+            if replay < TREE_MIN_REPLAY_COLD and not standby_waiting(slots):
                 return "inline"
         elif replay < TREE_MIN_REPLAY_STEPS or replay < TREE_MIN_MEAN_STEP * len(specs):
             return "inline"
@@ -499,7 +500,8 @@ def _tasks(executor, agent, jobs: Sequence[BranchJob], stochastic: bool = False)
     from xrl_core.executors import chunk_count
 
     alone = sum(1 for job in jobs if len(job.specs)) == 1
-    jobs_items = [(j, choose_engine(agent, job.specs, job.engine, job.policies, stochastic, executor.remote, alone),
+    jobs_items = [(j, choose_engine(agent, job.specs, job.engine, job.policies, stochastic, executor.remote, alone,
+                                    executor.slots),
                    list(enumerate(job.specs))) for j, job in enumerate(jobs) if len(job.specs)]
     total = sum(len(items) for _, _, items in jobs_items)
     if executor.remote:
