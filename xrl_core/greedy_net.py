@@ -58,18 +58,16 @@ class GreedyNet:
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
     epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agent_kinds.QNetwork``)
     _f64: tuple = field(init=False, repr=False, compare=False)
-    _absb: tuple = field(init=False, repr=False, compare=False)
     _affine: tuple | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        # Per layer, in float64: W, b, |W|, gamma(n + 1) |b|, gamma(n + 1), the largest column sum of |W|
-        # and the largest |b| (module doc).
+        # Per layer, in float64: W, b, |W|, |b|, gamma(n + 1), the largest column sum of |W| and the
+        # largest |b| (module doc).
         object.__setattr__(self, "_f64", tuple(
             (W.astype(np.float64), b.astype(np.float64), np.abs(W).astype(np.float64),
-             _gamma(W.shape[0] + 1) * np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
+             np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
              float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
             for W, b, _ in self.layers))
-        object.__setattr__(self, "_absb", tuple(np.abs(b).astype(np.float64) for _, b, _ in self.layers))
         # With tanh between every pair of layers, the element-wise bound (torch_error) taken at the
         # largest inputs every row can have (the batch's largest |observation|, then 1 after each
         # tanh) is affine in that |observation|, logit by logit, and the largest |logit| is bounded
@@ -115,13 +113,13 @@ class GreedyNet:
         through the layers on its own (not taken as a difference of two evaluations, whose rounding a
         huge |observation| would magnify past the bound's slack)."""
         c = s = None
-        for k, ((_, _, activation), (_, b, absW, _, gamma, _, _)) in enumerate(zip(self.layers, self._f64)):
+        for k, ((_, _, activation), (_, _, absW, absb, gamma, _, _)) in enumerate(zip(self.layers, self._f64)):
             ec = np.zeros(absW.shape[0]) if c is None else c
             es = np.zeros(absW.shape[0]) if s is None else s
             if k == 0:  # the observation, at most mag0 (and exact)
-                peak_c, peak_s = np.abs(b), np.ones(absW.shape[0]) @ absW
+                peak_c, peak_s = absb, np.ones(absW.shape[0]) @ absW
             else:  # a tanh's output, at most 1, with its error
-                peak_c, peak_s = (1.0 + ec) @ absW + np.abs(b), es @ absW
+                peak_c, peak_s = (1.0 + ec) @ absW + absb, es @ absW
             c, s = gamma * peak_c + ec @ absW, gamma * peak_s + es @ absW
             if activation == "tanh":
                 c, s = c + ACT_ULPS * 2.0 * U * (1.0 + c) + 1e-37, s + ACT_ULPS * 2.0 * U * s
@@ -132,10 +130,10 @@ class GreedyNet:
         at most 1, after a tanh), per logit: the element-wise bound at the largest inputs, which it
         grows with. Infinite where a layer's sum could leave float32's range."""
         err, before = None, ""
-        for (_, _, activation), (_, b, absW, _, gamma, _, _) in zip(self.layers, self._f64):
+        for (_, _, activation), (_, _, absW, absb, gamma, _, _) in zip(self.layers, self._f64):
             h = np.full(absW.shape[0], 1.0 if before == "tanh" else float(mag0))
             e = np.zeros(absW.shape[0]) if err is None else err
-            peak = (h + e) @ absW + np.abs(b)
+            peak = (h + e) @ absW + absb
             if not np.all(peak < FLOAT32_SAFE):
                 return np.full(absW.shape[1], np.inf)
             err = gamma * peak + e @ absW
@@ -284,8 +282,8 @@ class GreedyNet:
         Written for a tick's few rows in doubt, where each numpy call costs more than its arithmetic:
         in place, about 30 calls for three layers."""
         err = None  # the observation is exact
-        for (_, _, activation), (_, _, absW, _, gamma, _, _), b_abs, h, out in zip(
-                self.layers, self._f64, self._absb, inputs, inputs[1:] + [logits]):
+        for (_, _, activation), (_, _, absW, b_abs, gamma, _, _), h, out in zip(
+                self.layers, self._f64, inputs, inputs[1:] + [logits]):
             # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
             peak = np.abs(h)
             if err is not None:
