@@ -273,9 +273,11 @@ def generate_counterfactuals(
              for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
              for s in range(config.samples)]
     started = time.perf_counter()
-    slots = executor.slots if executor is not None else (workers if workers else default_workers())
-    engine = choose_engine(agent, specs, engine, policies, config.stochastic, bool(getattr(executor, "remote", False)),
-                           slots=slots)
+    if executor is None:  # made here, as run_branches would, so that the engine is chosen for its slots
+        from xrl_core.executors import LocalExecutor
+
+        executor = LocalExecutor(workers)
+    engine = choose_engine(agent, specs, engine, policies, config.stochastic, executor.remote, slots=executor.slots)
     raw = run_branches(agent, traj, specs, policies=policies, stochastic=config.stochastic, seed=config.seed,
                        workers=workers, progress=progress, engine=engine, executor=executor)
 

@@ -521,6 +521,13 @@ def _walker_key() -> tuple:
     return (sys.executable, os.getcwd(), tuple(sorted(os.environ.items())))
 
 
+def _fits(held: tuple, slots: int) -> bool:
+    """Whether the waiting walker ``held`` (one of this process's) can take a run here: started in
+    this environment, with at least ``slots`` slots, and still alive."""
+    _, key, walker = held
+    return key == _walker_key() and len(walker.go) >= slots and walker.proc.poll() is None
+
+
 def prepare_standby(slots: int, warm: tuple[str, int] | None = None) -> None:
     """Start a walker that waits for the next run's setup (one at most; see ``_standby``). ``warm``:
     ``(env id, count)``, envs it makes while it waits (the next run's, if it is like the last). Only
@@ -531,9 +538,8 @@ def prepare_standby(slots: int, warm: tuple[str, int] | None = None) -> None:
         return
     with _standby_lock:
         held = _standby
-        if held is not None and held[0] == os.getpid():
-            if held[1] == _walker_key() and len(held[2].go) >= slots and held[2].proc.poll() is None:
-                return
+        if held is not None and held[0] == os.getpid() and _fits(held, slots):
+            return
         _standby = None
     if held is not None and held[0] == os.getpid():
         held[2].discard()  # started in another environment, with fewer slots, or gone
@@ -560,19 +566,17 @@ def _take_standby(slots: int) -> "_Walker | None":
         held, _standby = _standby, None
     if held is None or held[0] != os.getpid():
         return None  # none, or a forked child's copy of its parent's (forgotten at fork, see below)
-    _, key, walker = held
-    if key != _walker_key() or len(walker.go) < slots or walker.proc.poll() is not None:
-        walker.discard()
+    if not _fits(held, slots):
+        held[2].discard()
         return None
-    return walker
+    return held[2]
 
 
 def standby_waiting(slots: int = 1) -> bool:
     """Whether a walker started by this process, in this environment, with at least ``slots`` slots,
     waits for a run (one with fewer would be replaced, not taken)."""
     held = _standby
-    return (held is not None and held[0] == os.getpid() and held[1] == _walker_key() and len(held[2].go) >= slots
-            and held[2].proc.poll() is None)
+    return held is not None and held[0] == os.getpid() and _fits(held, slots)
 
 
 def drop_standby() -> None:
