@@ -149,10 +149,10 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
     acting = [policies.for_step(specs[0].step), policies.for_step(specs[-1].step)]
     group = [(i, sp.step, sp.forced, acting.index(policies.for_step(sp.step)), None) for i, sp in enumerate(specs)]
     envs = []
-    for _ in group:
+    for _, step, *_ in group:  # env i at row i's step, where the walker takes it
         env = make_branch_env("LunarLander-v3")
         env.reset(seed=int(traj.seed))
-        for a in traj.actions[:group[0][1]]:
+        for a in traj.actions[:step]:
             env.step(int(a))
         envs.append(env)
     waiting, asked = [False], [0]
@@ -182,7 +182,7 @@ def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     bad = nudged(traj, 4, column=1)
     with pytest.raises(ReplayMismatchError, match="at step 4"):
         run_branches(agent, bad, [BranchSpec.hold(8, 0)], engine="tree")
-    # A branch step inside a group, past the mismatch: found by the copy that steps on to it.
+    # A branch step inside a group, past the mismatch: found as the walker takes that branch's env on.
     with pytest.raises(ReplayMismatchError, match="at step 4"):
         run_branches(agent, bad, [BranchSpec.hold(2, 0), BranchSpec.hold(6, 0)], engine="tree")
 
@@ -259,6 +259,11 @@ def test_groups_cover_every_branch_once_in_step_order():
     assert all(len(g) <= 4 and g[-1][1].step - g[0][1].step <= 8 for g in groups)
     assert [g[0][1].step for g in groups] == sorted(g[0][1].step for g in groups)
     assert tree_replay_steps([]) == 0
+    # Known answer: groups of 2 are (2, 2), (3, 10), (11); the walker's env 0 goes to 2, 3 then 11, env 1
+    # to 2 then 10: 21 steps in all.
+    few = list(enumerate([BranchSpec.hold(t, 0) for t in (2, 2, 3, 10, 11)]))
+    assert [[sp.step for _, sp in g] for g in tree_groups(few, group=2, span=100)] == [[2, 2], [3, 10], [11]]
+    assert tree_replay_steps(few, (2, 100)) == 21
 
 
 @pytest.mark.parametrize("engine", ["inline", "tree", "server"])

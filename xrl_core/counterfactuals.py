@@ -326,7 +326,7 @@ def generate_counterfactuals(
         config=config.to_dict(), branch_steps=steps, elapsed_s=round(elapsed, 3),
         branch_env_steps=int(sum(r.length for r in raw)),
         # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server,
-        # the walker's envs and each copy's on to its branches' steps on the tree engine.
+        # the walker's envs, each to its branches' steps, on the tree engine.
         replay_env_steps=(0 if spec.state_route != "replay" else max(steps) if engine == "server"
                           else tree_replay_steps(list(enumerate(r.spec for r in raw)), tree_shape(spec)) if engine == "tree"
                           else int(sum(r.spec.step for r in raw))),

@@ -7,10 +7,9 @@ observation against the recorded one, and forks byte-for-byte copies of itself, 
 Two modes:
 
 - **tree** (:class:`TreeServer`): the walker holds one env per branch of the largest *group*
-  (branches from nearby steps, :func:`xrl_core.rollouts.tree_groups`) and forks one copy per
-  group at the group's first step, at most one copy per slot (core) at a time. The copy steps the
-  envs of the group's later branches on to their steps (checked too), then plays all of them to
-  their ends in lockstep with a numpy copy of each acting policy
+  (branches from nearby steps, :func:`xrl_core.rollouts.tree_groups`), takes each to its branch's
+  step and forks one copy per group, at most one copy per slot (core) at a time. The copy plays
+  the group's branches to their ends in lockstep with a numpy copy of each acting policy
   (:class:`xrl_core.greedy_net.GreedyNet`; none for continuous actions, whose rows are all
   asked); for the rows that copy cannot certify it writes
   ``("ask", net, obs, uniforms)`` to its slot's pipe and the engine answers with torch's actions,
@@ -207,10 +206,8 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
 
 # -- the tree engine: forked copies that play their branches themselves ------------------------------
 def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - runs in a forked copy
-    """Play one group's branches to their ends in lockstep; the envs are all at the group's first step.
-
-    The branches of the group's first step start at once; the envs of later ones step on along the
-    recorded episode (checked against it) until their own step. ``ask(net, obs, u)`` sends torch the
+    """Play one group's branches to their ends in lockstep; env ``i`` is at row ``i``'s step (the walker
+    took it there along the recorded episode). ``ask(net, obs, u)`` sends torch the
     rows the numpy copy of a policy is not certain about and returns a function that waits for their
     actions.
 
@@ -220,16 +217,9 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     the others' env steps hide the question's round trip (about 0.8 ms, five times torch's answer)."""
     from gymnasium.wrappers import TimeLimit
 
-    observations, prefix, env_actions = setup["observations"], setup["prefix"], setup["env_actions"]
+    observations, env_actions = setup["observations"], setup["env_actions"]
     noise_dim = setup.get("noise_dim")
-    n, pos = len(group), group[0][1]
-    for i, (_, step, *_) in enumerate(group):
-        while pos < step:
-            for env in envs[i:n]:
-                obs, *_ = env.step(prefix[pos])
-                if not np.array_equal(np.asarray(obs, np.float32), observations[pos + 1]):
-                    raise _Mismatch(pos + 1)
-            pos += 1
+    n = len(group)
     t = [g[1] for g in group]
     forced = [dict(g[2]) for g in group]
     net_of = [g[3] for g in group]
@@ -341,10 +331,6 @@ def mismatch_message(what: str, step: int) -> str:
             " replay)")
 
 
-class _Mismatch(Exception):
-    """The replay left the recorded episode at this step."""
-
-
 def _tree_child(envs, group, setup, nets, go_fd: int, done_fd: int) -> None:  # pragma: no cover - forked copy
     code = 0
 
@@ -361,9 +347,6 @@ def _tree_child(envs, group, setup, nets, go_fd: int, done_fd: int) -> None:  # 
 
     try:
         write_message(done_fd, ("done", _play_group(envs, group, setup, nets, ask)))
-    except _Mismatch as exc:
-        code = 1
-        _try_write(done_fd, ("mismatch", exc.args[0]))
     except BaseException as exc:  # noqa: BLE001  (reported to the engine, which raises)
         code = 1
         _try_write(done_fd, ("error", f"{type(exc).__name__}: {exc}"))
@@ -379,7 +362,8 @@ def _try_write(fd: int, obj) -> None:  # pragma: no cover - forked copy
 
 
 def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker process
-    """Walk the episode with one env per branch of the largest group; fork a copy at each group's step.
+    """Walk the episode with one env per branch of the largest group, each to its branch's step; fork a
+    copy once a group's envs are there.
 
     At most ``len(go)`` copies run at once (one per slot); a slot is free again when its copy has
     exited. Stops early on a replay mismatch (reported) or when the engine says stop or is gone."""
@@ -394,7 +378,7 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
     except Exception as exc:  # noqa: BLE001  (reported: the engine raises)
         _try_write(cmd_out, ("error", f"{type(exc).__name__}: {exc}"))
         return
-    free, running, t = list(range(len(go)))[::-1], {}, 0
+    free, running, at = list(range(len(go)))[::-1], {}, [0] * len(envs)
 
     def reap() -> bool:
         """Wait for one copy to exit and free its slot; False (reported) if a signal killed it, so
@@ -414,14 +398,18 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
 
     try:
         for group in groups:
-            while ok and t < group[0][1]:
-                for env in envs:
+            # Env i follows the episode to row i's step. Rows keep their places from group to group
+            # (groups are cut from the branches sorted by step), so each env steps forward only.
+            for i, (_, step, *_) in enumerate(group):
+                env, t = envs[i], at[i]
+                while ok and t < step:
                     obs, *_ = env.step(prefix[t])
-                    ok = ok and np.array_equal(np.asarray(obs, np.float32), observations[t + 1])
-                t += 1
-            if not ok:
-                write_message(cmd_out, ("mismatch", t))
-                return
+                    t += 1
+                    ok = np.array_equal(np.asarray(obs, np.float32), observations[t])
+                at[i] = t
+                if not ok:
+                    write_message(cmd_out, ("mismatch", t))
+                    return
             while not free:
                 if not reap():
                     return
@@ -736,8 +724,6 @@ class TreeServer(_WalkerClient):
             asks.append((watch[fd], msg[1], msg[2], msg[3]))
         elif kind == "done":
             out.extend(msg[1])
-        elif kind == "mismatch":
-            raise ReplayMismatchError(mismatch_message(self.what, int(msg[1])))
         else:
             raise RuntimeError(f"the env raised an error while a branch was played: {msg[1]}")
         return finished

@@ -298,7 +298,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
 
 
 # The tree engine's groups: about this many branches per forked copy, from steps at most this far
-# apart (the copy steps the later ones' envs on to their steps). A copy's policy call costs about
+# apart (the walker takes each env to its branch's step). A copy's policy call costs about
 # the same for 10 rows as for 20, so larger groups spread it thinner. Interleaved runs on the
 # benchmark pick (best of 4): 12/8 took 2.64 s, 24/8 2.49 s, 24/12 2.38 s, 32/16 2.32 s, 18/6 2.57 s;
 # on a 400-step episode 24/12 and 12/8 took 6.1 s against 6.1 s; on a 1000-step one every 5th step,
@@ -346,13 +346,13 @@ def tree_shape(spec_env) -> tuple[int, int]:
 
 
 def tree_replay_steps(items: Sequence[tuple[int, BranchSpec]], shape: tuple[int, int] = (TREE_GROUP, TREE_SPAN)) -> int:
-    """The env steps the tree engine spends following the episode: the walker's (one env per branch of
-    the largest group, up to the last group's step) and each copy's (from its group's step to a branch's)."""
-    groups = tree_groups(items, *shape)
-    if not groups:
-        return 0
-    walker = max(len(g) for g in groups) * groups[-1][0][1].step
-    return walker + sum(spec.step - g[0][1].step for g in groups for _, spec in g)
+    """The env steps the tree engine spends following the episode: the walker's, whose env ``i`` goes to
+    the step of row ``i`` of each group in turn (rows keep their places: each env steps forward only)."""
+    reach: dict[int, int] = {}
+    for g in tree_groups(items, *shape):
+        for i, (_, spec) in enumerate(g):
+            reach[i] = spec.step
+    return sum(reach.values())
 
 
 def tree_nets(agent, specs: Sequence[BranchSpec], policies=None, stochastic: bool = False):
