@@ -167,6 +167,7 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
     import gymnasium  # noqa: F401  (before the setup: a waiting walker has its imports done)
 
     import xrl_core.envs  # noqa: F401
+    import xrl_core.greedy_net  # noqa: F401  (the setup's policies unpickle into it: 3.5 ms at each run's start, else)
     import xrl_core.lean_env  # noqa: F401
 
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # slot processes are reaped by the kernel
