@@ -175,6 +175,19 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
     assert all(np.array_equal(p[1], b.actions) for p, b in zip(played, inline))
 
 
+def test_the_walker_refuses_groups_that_would_take_an_env_back(lander, monkeypatch):
+    # tree_groups cuts consecutive runs by step; groups in another order would leave an env past its
+    # branch's step, and the walker says so instead of playing a branch from the wrong state.
+    import xrl_core.rollouts as ro
+
+    agent, traj = lander
+    real = ro.tree_groups
+    monkeypatch.setattr(ro, "tree_groups", lambda items, *shape: real(items, *shape)[::-1])
+    specs = [BranchSpec.hold(t, 0) for t in range(0, 60, 2)]  # two groups of up to 24 within 12 steps
+    with pytest.raises(RuntimeError, match="past its next branch's step"):
+        run_branches(agent, traj, specs, engine="tree")
+
+
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     from xrl_core.errors import ReplayMismatchError
 
@@ -258,6 +271,13 @@ def test_groups_cover_every_branch_once_in_step_order():
     assert sorted(i for g in groups for i, _ in g) == list(range(len(items)))
     assert all(len(g) <= 4 and g[-1][1].step - g[0][1].step <= 8 for g in groups)
     assert [g[0][1].step for g in groups] == sorted(g[0][1].step for g in groups)
+    # Consecutive runs by step, so the walker's env i only steps forward (row i of a group is never
+    # before row i of the group before), whatever the steps and the shape.
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        many = list(enumerate([BranchSpec.hold(int(t), 0) for t in rng.integers(0, 60, rng.integers(1, 80))]))
+        cut = tree_groups(many, group=int(rng.integers(1, 30)), span=int(rng.integers(0, 20)))
+        assert all(a[-1][1].step <= b[0][1].step for a, b in zip(cut, cut[1:]))
     assert tree_replay_steps([]) == 0
     # Known answer: groups of 2 are (2, 2), (3, 10), (11); the walker's env 0 goes to 2, 3 then 11, env 1
     # to 2 then 10: 21 steps in all.

@@ -403,6 +403,8 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
             # (groups are cut from the branches sorted by step), so each env steps forward only.
             for i, (_, step, *_) in enumerate(group):
                 env, t = envs[i], at[i]
+                if t > step:  # an env cannot step back: groups out of order would play from the wrong state
+                    raise RuntimeError(f"the walker's env {i} is at step {t}, past its next branch's step {step}")
                 while ok and t < step:
                     obs, *_ = env.step(prefix[t])
                     t += 1

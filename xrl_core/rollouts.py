@@ -329,7 +329,10 @@ TREE_MIN_MEAN_STEP = 100
 
 def tree_groups(items: Sequence[tuple[int, BranchSpec]], group: int = TREE_GROUP,
                 span: int = TREE_SPAN) -> list[list[tuple[int, BranchSpec]]]:
-    """Cut ``(index, spec)`` items, by step, into the tree engine's groups (each played by one forked copy)."""
+    """Cut ``(index, spec)`` items, by step, into the tree engine's groups (each played by one forked copy).
+
+    Consecutive runs of the items sorted by step: row ``i`` of a group is never at an earlier step than
+    row ``i`` of the group before, which lets the walker's env ``i`` only step forward."""
     groups: list[list] = []
     for item in sorted(items, key=lambda it: (it[1].step, it[0])):
         g = groups[-1] if groups else None
