@@ -258,7 +258,13 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     rs.drop_standby()
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
     assert choose_engine(cont, big, "tree") == "tree"  # continuous actions: every action asked of torch
-    assert choose_engine(cont, big) == "inline"  # which pays only where the replay is long (mean step 250)
+    # which pays where the replay is long, or, for a job alone, where the groups are wide: here a mean
+    # step of 250 and 100 rows a group (25 steps x 4)
+    assert choose_engine(cont, big) == "tree" and choose_engine(cont, big, alone=False) == "inline"
+    sparse = [BranchSpec.hold(t, k) for t in range(100, 400, 16) for k in range(4)]  # 8 rows a group
+    assert sum(s.step for s in sparse) >= 6000 and choose_engine(cont, sparse) == "inline"
+    shallow = [BranchSpec.hold(t, k) for t in range(0, 180) for k in range(4)]  # mean step 89.5
+    assert sum(s.step for s in shallow) >= 6000 and choose_engine(cont, shallow) == "inline"
     late = [BranchSpec.hold(t, k) for t in range(400, 900, 5) for k in range(2)]
     assert choose_engine(cont, late) == "tree" and choose_engine(cont, late, stochastic=True) == "tree"
     acro = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")

@@ -318,10 +318,17 @@ TREE_ASK_SPAN = 24
 # (fidelity: one walker a job, in the workers) also need a mean branch step of at least
 # TREE_MIN_MEAN_STEP: on 60 fidelity episodes, taking the tree engine for every job above 2,000
 # replay steps took 16 s against 14 s inline.
-# Continuous actions (every action asked, above) need a mean branch step of TREE_ASK_MIN_MEAN_STEP:
-# every 25th step of a 1000-step episode (mean 490) took 2.2 s against 3.7 s inline, every 4th of
-# the 274-step pick (mean 137) 3.4 s against 3.2 s.
+# Continuous actions (every action asked, above) need a mean branch step of TREE_ASK_MIN_MEAN_STEP
+# (every 25th step of a 1000-step episode, mean 488: 2.00 s against 3.60 s inline), or, for a job
+# alone, TREE_ASK_WIDE_MEAN_STEP with groups of TREE_ASK_WIDE_ROWS rows on average: a question a
+# group a tick costs the same for 8 rows as for 100, so sparse branch points lose (every 16th step
+# of a 601-step episode, mean 296 and 16 rows a group: 3.51 s against 2.93 s) and dense ones win
+# from a mean step of about 100 (every 2nd, 4th and 8th step of a 291-step episode, mean 144 and
+# 32-104 rows: 0.71-0.80 of the inline time; a 149-step episode, mean 74: 1.13-1.31). Best of two
+# interleaved runs each, with a walker waiting, 2026-12-14 10:20 UTC (docs/COUNTERFACTUALS.md).
 TREE_ASK_MIN_MEAN_STEP = 300
+TREE_ASK_WIDE_MEAN_STEP = 100
+TREE_ASK_WIDE_ROWS = 32
 TREE_MIN_REPLAY_COLD = 4000
 TREE_MIN_REPLAY_STEPS = 6000
 TREE_MIN_MEAN_STEP = 100
@@ -448,9 +455,14 @@ def choose_engine(agent, specs: Sequence[BranchSpec], engine: str = "auto", poli
         from xrl_core.rollout_server import standby_waiting
 
         replay = sum(s.step for s in specs)
-        if agent.spec.is_continuous:  # every action asked: it pays only where the replay is long
-            if replay < TREE_MIN_REPLAY_STEPS or replay < TREE_ASK_MIN_MEAN_STEP * len(specs):
+        if agent.spec.is_continuous:  # every action asked: it pays where the replay is long, or groups wide
+            if replay < TREE_MIN_REPLAY_STEPS:
                 return "inline"
+            if replay < TREE_ASK_MIN_MEAN_STEP * len(specs):
+                groups = len(tree_groups(list(enumerate(specs)), TREE_ASK_GROUP, TREE_ASK_SPAN))
+                if not (alone and replay >= TREE_ASK_WIDE_MEAN_STEP * len(specs)
+                        and len(specs) >= TREE_ASK_WIDE_ROWS * groups):
+                    return "inline"
         elif alone:
             if replay < TREE_MIN_REPLAY_COLD and not standby_waiting(slots):
                 return "inline"
