@@ -13,8 +13,9 @@ policy. Three engines, with bit-identical results:
 - ``inline``: each branch restores its state through the env's exact-state route (replay, or a
   direct state route such as Acrobot's); the branches are cut into chunks run by an executor
   (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
-- ``tree``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker follows the episode with one env per branch of a group and forks a copy of
-  itself at each group's first step (:mod:`xrl_core.rollout_server`); the copy plays its group's
+- ``tree``: for envs restored by replay (Box2D worlds cannot be copied), a lean walker follows the
+  episode with one env per branch of a group, takes each to its branch's step and forks a copy of
+  itself (:mod:`xrl_core.rollout_server`); the copy plays its group's
   branches in lockstep with a numpy copy of the policy whose actions (and sampled draws, from each
   branch's own generator) are certified equal to torch's (:mod:`xrl_core.greedy_net`), and asks
   this process for the rows it cannot certify: for continuous actions, every row, every tick. The
@@ -25,8 +26,8 @@ policy. Three engines, with bit-identical results:
   lost to the inline engine wherever it was measured, so it is opt-in).
 
 ``auto`` takes the tree engine where it applies and pays for its walker (``TREE_MIN_*`` below:
-any size once a walker waits in this process, :func:`xrl_core.rollout_server.prepare_standby`),
-else the inline one. Results do not depend on the engine, the batch or the worker count: batches
+any size once a walker waits in this process, :func:`xrl_core.rollout_server.prepare_standby`;
+for continuous actions, ``TREE_ASK_*``: long replays, or dense branch points), else the inline one. Results do not depend on the engine, the batch or the worker count: batches
 are padded to a fixed size, sampled branches draw their noise from their own generator, and a row
 the tree engine's copy cannot certify is answered by the padded batch the inline engine computes.
 """
