@@ -175,17 +175,32 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
     assert all(np.array_equal(p[1], b.actions) for p, b in zip(played, inline))
 
 
-def test_the_walker_refuses_groups_that_would_take_an_env_back(lander, monkeypatch):
-    # tree_groups cuts consecutive runs by step; groups in another order would leave an env past its
-    # branch's step, and the walker says so instead of playing a branch from the wrong state.
+def test_groups_that_would_take_an_env_back_are_refused(lander, monkeypatch):
+    # tree_groups cuts consecutive runs by step; groups in another order would leave a walker's env past
+    # its branch's step: the engine refuses them before it starts, and the walker itself would too,
+    # instead of playing a branch from the wrong state.
     import xrl_core.rollouts as ro
+    from xrl_core import rollout_server as rs
 
     agent, traj = lander
     real = ro.tree_groups
     monkeypatch.setattr(ro, "tree_groups", lambda items, *shape: real(items, *shape)[::-1])
-    specs = [BranchSpec.hold(t, 0) for t in range(0, 60, 2)]  # two groups of up to 24 within 12 steps
+    specs = [BranchSpec.hold(t, 0) for t in range(0, 60, 2)]  # five groups (within 12 steps each)
+    with pytest.raises(RuntimeError, match="out of step order .*rerun with the inline engine"):
+        run_branches(agent, traj, specs, engine="tree")
+    # The walker's own check, with the engine's turned off.
+    monkeypatch.setattr(rs.TreeServer, "__init__", _unchecked_tree_server_init)
     with pytest.raises(RuntimeError, match="past its next branch's step"):
         run_branches(agent, traj, specs, engine="tree")
+
+
+def _unchecked_tree_server_init(self, env_id, traj, groups, nets, env_actions, slots, noise_dim=None):
+    self.groups, self.what = groups, f"episode {traj.episode_id} of {env_id}"
+    prefix = np.asarray(traj.actions)
+    self._start(slots, lambda go, done: {
+        "mode": "tree", "env_id": env_id, "seed": int(traj.seed), "prefix": prefix.tolist(),
+        "observations": traj.observations, "env_actions": env_actions, "groups": groups, "nets": nets,
+        "noise_dim": noise_dim, "go": go, "done": done})
 
 
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):

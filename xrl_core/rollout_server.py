@@ -403,7 +403,7 @@ def serve_tree(setup: dict, cmd_in: int, cmd_out: int) -> None:  # pragma: no co
             # (groups are cut from the branches sorted by step), so each env steps forward only.
             for i, (_, step, *_) in enumerate(group):
                 env, t = envs[i], at[i]
-                if t > step:  # an env cannot step back: groups out of order would play from the wrong state
+                if t > step:  # an env cannot step back (TreeServer checks the order first; a backstop)
                     raise RuntimeError(f"the walker's env {i} is at step {t}, past its next branch's step {step}")
                 while ok and t < step:
                     obs, *_ = env.step(prefix[t])
@@ -643,13 +643,17 @@ class _WalkerClient:
 class TreeServer(_WalkerClient):
     """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
 
-    ``groups``: lists of ``(index, step, forced, net, noise seed or None)``, each sorted by step, in
-    order of their first step; ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting
+    ``groups``: lists of ``(index, step, forced, net, noise seed or None)``, consecutive runs of the
+    branches sorted by step (each group's last step at most the next group's first: the walker's
+    envs only step forward); ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting
     policy; ``answer(net, obs, u)``: torch's actions for rows a copy is not certain about (``u``: their
     uniforms when sampled, else None)."""
 
     def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int,
                  noise_dim: int | None = None) -> None:
+        steps = [[g[1] for g in group] for group in groups]
+        if any(s != sorted(s) for s in steps) or any(a[-1] > b[0] for a, b in zip(steps, steps[1:]) if a and b):
+            raise RuntimeError(f"the tree engine's groups are out of step order (an internal error); {RERUN}")
         self.groups = groups
         self.what = f"episode {traj.episode_id} of {env_id}"
         prefix = np.asarray(traj.actions)
