@@ -189,18 +189,10 @@ def test_groups_that_would_take_an_env_back_are_refused(lander, monkeypatch):
     with pytest.raises(RuntimeError, match="out of step order .*rerun with the inline engine"):
         run_branches(agent, traj, specs, engine="tree")
     # The walker's own check, with the engine's turned off.
-    monkeypatch.setattr(rs.TreeServer, "__init__", _unchecked_tree_server_init)
+    monkeypatch.setattr(rs, "_check_step_order", lambda groups: None)
     with pytest.raises(RuntimeError, match="past its next branch's step"):
         run_branches(agent, traj, specs, engine="tree")
 
-
-def _unchecked_tree_server_init(self, env_id, traj, groups, nets, env_actions, slots, noise_dim=None):
-    self.groups, self.what = groups, f"episode {traj.episode_id} of {env_id}"
-    prefix = np.asarray(traj.actions)
-    self._start(slots, lambda go, done: {
-        "mode": "tree", "env_id": env_id, "seed": int(traj.seed), "prefix": prefix.tolist(),
-        "observations": traj.observations, "env_actions": env_actions, "groups": groups, "nets": nets,
-        "noise_dim": noise_dim, "go": go, "done": done})
 
 
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):

@@ -640,6 +640,14 @@ class _WalkerClient:
             self.proc.wait()
 
 
+def _check_step_order(groups: list) -> None:
+    """Refuse groups that are not consecutive runs of the branches sorted by step: the walker's envs
+    only step forward, so such groups would play branches from the wrong state."""
+    steps = [g[1] for group in groups for g in group]
+    if steps != sorted(steps):
+        raise RuntimeError(f"the tree engine's groups are out of step order (an internal error); {RERUN}")
+
+
 class TreeServer(_WalkerClient):
     """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
 
@@ -651,9 +659,7 @@ class TreeServer(_WalkerClient):
 
     def __init__(self, env_id: str, traj, groups: list, nets: list, env_actions: list, slots: int,
                  noise_dim: int | None = None) -> None:
-        steps = [[g[1] for g in group] for group in groups]
-        if any(s != sorted(s) for s in steps) or any(a[-1] > b[0] for a, b in zip(steps, steps[1:]) if a and b):
-            raise RuntimeError(f"the tree engine's groups are out of step order (an internal error); {RERUN}")
+        _check_step_order(groups)
         self.groups = groups
         self.what = f"episode {traj.episode_id} of {env_id}"
         prefix = np.asarray(traj.actions)
