@@ -126,33 +126,100 @@ def test_config_and_metric_names_are_checked():
     assert [m.label for m in fid.parse_metrics("all")] == [m.label for m in report_metrics()]
 
 
-def test_verdict_sentences_follow_the_intervals():
-    def summary(low, high, least_low):
-        iv = {"mean": 0.0, "low": low, "high": high, "n": 10}
-        return {"window": {"vs_random": {"difference": iv, "beats": 0.7},
-                           "vs_least": {"difference": {**iv, "low": least_low}, "beats": 0.8},
-                           "change": {"metric": {"mean": 0.3}, "random": {"mean": 0.1}}}}
+def test_other_actions_differ_from_the_agents_own_at_every_step():
+    own = np.array([0, 1, 2, 3, 3, 0])
+    off = np.array([1, 1, 3, 2, 1, 3])
+    acts = fid.other_actions(own, off, 4)
+    assert acts.tolist() == [1, 2, 1, 1, 0, 3] and np.all(acts != own)
+    # every other action is reachable, each from one offset: uniform over the K - 1 others
+    assert sorted(fid.other_actions(np.full(3, 2), np.array([1, 2, 3]), 4).tolist()) == [0, 1, 3]
+    with pytest.raises(ValueError):
+        fid.other_actions(own, np.zeros(6, int), 4)  # offset 0 would be the agent's own action
+    with pytest.raises(InvalidParameterError, match="two actions"):
+        fid.other_actions(own[:1], off[:1], 1)
 
-    assert "are ones that matter" in fid.verdict("v_goal", summary(0.1, 0.5, 0.2))
-    assert "not clearly more than its least-important" in fid.verdict("v_goal", summary(0.1, 0.5, -0.2))
-    assert "not the ones that matter" in fid.verdict("v_goal", summary(-0.5, -0.1, -0.2))
-    assert "no evidence" in fid.verdict("v_goal", summary(-0.1, 0.1, 0.0))
-    # The deletion sentence is read against the window test's, and never prints "-0.000".
+
+def test_exceed_share_counts_ties_half_and_skips_missing_controls():
+    crit = np.array([0.5, 0.0, 1.0, 0.3])
+    controls = np.array([[0.1, 0.5, 0.9, np.nan],   # beats 1, ties 1, loses 1 -> 1.5 / 3
+                         [0.0, 0.0, 0.0, 0.0],      # nothing changed anywhere: all ties -> 0.5
+                         [2.0, 2.0, 2.0, 2.0],      # loses to all -> 0
+                         [np.nan] * 4])             # no control: no share
+    out = fid.exceed_share(crit, controls)
+    assert out[:3].tolist() == [0.5, 0.5, 0.0] and np.isnan(out[3])
+
+
+def test_position_matched_steps_keep_the_metrics_deciles():
+    rng = np.random.default_rng(0)
+    steps = np.array([0, 3, 9, 55, 99])  # deciles 0, 0, 0, 5, 9 of a 100-step episode
+    for _ in range(20):
+        drawn = fid.position_matched_steps(steps, 100, rng)
+        assert len(drawn) == 5 and len(set(drawn.tolist())) == 5
+        assert sorted((drawn * 10 // 100).tolist()) == [0, 0, 0, 5, 9]
+    # an episode shorter than ten steps: bins of one step or none, still the same positions' bins
+    assert fid.position_matched_steps([0, 4], 5, rng).tolist() == [0, 4]
+
+
+def test_bootstrap_interval_on_known_answers():
+    iv = fid.bootstrap_mean(np.array([1.0, 1.0, 1.0]), n_boot=100)
+    assert (iv.mean, iv.low, iv.high) == (1.0, 1.0, 1.0)
+    x = np.r_[np.zeros(50), np.ones(50)]
+    iv = fid.bootstrap_mean(x, n_boot=4000, seed=1)
+    # the mean of 100 fair coins: standard error 0.05, so the 95% interval is about 0.40..0.60
+    assert iv.mean == 0.5 and 0.38 < iv.low < 0.42 and 0.58 < iv.high < 0.62
+    assert fid.bootstrap_mean(x, n_boot=500, seed=1) == fid.bootstrap_mean(x, n_boot=500, seed=1)
+
+
+def _window(mean, low, high, least=(0.7, 0.6, 0.8), zero=0.1, n=30):
+    return {"window": {"controls": 10, "vs_random": {"share": {"mean": mean, "low": low, "high": high, "n": n}},
+                       "vs_least": {"share": {"mean": least[0], "low": least[1], "high": least[2], "n": n}},
+                       "statemask": {"median": {"metric": 3.0}, "zero_change": {"metric": zero}}}}
+
+
+def test_verdict_sentences_follow_the_intervals_and_name_their_numbers():
+    assert fid.verdict_kind(_window(0.7, 0.6, 0.8)) == "faithful"
+    assert fid.verdict_kind(_window(0.7, 0.6, 0.8, least=(0.5, 0.4, 0.6))) == "partly"
+    assert fid.verdict_kind(_window(0.3, 0.2, 0.4)) == "unfaithful"
+    assert fid.verdict_kind(_window(0.52, 0.45, 0.6)) == "unclear"
+    text = fid.verdict("v_goal", _window(0.7, 0.6, 0.8))
+    assert "are ones that matter" in text and "70% (95% 60%-80%)" in text and "50% is chance" in text
+    assert "not clearly more than its least-important" in fid.verdict("v_goal", _window(0.7, 0.6, 0.8, least=(0.5, 0.4, 0.6)))
+    assert "not the ones that matter" in fid.verdict("v_goal", _window(0.3, 0.2, 0.4))
+    assert "no evidence" in fid.verdict("v_goal", _window(0.52, 0.45, 0.6))
+    # a run without power gives no verdict, whatever the metric's numbers say
+    no_power = {"power": False, "line": "No power on this data: ..."}
+    assert fid.verdict_kind(_window(0.9, 0.85, 0.95), no_power) == "no_power"
+    assert "no verdict on v_goal" in fid.verdict("v_goal", _window(0.9, 0.85, 0.95), no_power)
+    # The deletion sentence reads the position-matched area, and never prints "-0.000".
     def with_deletion(window, mean, low, high):
-        return {**window, "deletion": {"area": {"mean": mean, "low": low, "high": high}}}
+        return {**window, "deletion": {"area_position": {"mean": mean, "low": low, "high": high},
+                                       "area": {"mean": 0.2, "low": 0.1, "high": 0.3}}}
 
-    text = fid.verdict("v_goal", with_deletion(summary(-0.1, 0.1, 0.0), -0.0001, 0.002, 0.01))
+    text = fid.verdict("v_goal", with_deletion(_window(0.52, 0.45, 0.6), -0.0001, 0.002, 0.01))
     assert "no evidence" in text and "The deletion test does find an effect" in text and "-0.000" not in text
-    assert "0.000, 95% interval +0.002 to +0.010" in text
-    text = fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), 0.001, -0.01, 0.01))
+    assert "0.000, 95% interval +0.002 to +0.010; against steps drawn anywhere +0.200" in text
+    text = fid.verdict("v_goal", with_deletion(_window(0.7, 0.6, 0.8), 0.001, -0.01, 0.01))
     assert "are ones that matter" in text and "The deletion test does not back this" in text
-    assert "agrees" in fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), 0.05, 0.01, 0.09))
-    assert "points the other way" in fid.verdict("v_goal", with_deletion(summary(0.1, 0.5, 0.2), -0.05, -0.09, -0.01))
-    # One metric is not compared with others: it said "None of the 1 metrics ... most often for v_goal".
-    one = fid.overall_sentence({"v_goal": summary(-0.1, 0.1, 0.0)})
-    assert one == "v_goal does not beat both controls here; its critical window beats the random one in 70% of episodes."
-    two = fid.overall_sentence({"v_goal": summary(-0.1, 0.1, 0.0), "classic": summary(-0.1, 0.1, 0.0)})
-    assert two.startswith("None of the 2 metrics beats both controls here; ") and "most often for v_goal" in two
+    assert "agrees" in fid.verdict("v_goal", with_deletion(_window(0.7, 0.6, 0.8), 0.05, 0.01, 0.09))
+    assert "points the other way" in fid.verdict("v_goal", with_deletion(_window(0.7, 0.6, 0.8), -0.05, -0.09, -0.01))
+    one = fid.overall_sentence({"v_goal": _window(0.52, 0.45, 0.6)})
+    assert one == ("v_goal does not pass the window test against both controls here; its critical window beats random"
+                   " windows in 52% of comparisons.")
+    two = fid.overall_sentence({"v_goal": _window(0.52, 0.45, 0.6), "classic": _window(0.5, 0.4, 0.6)})
+    assert two.startswith("None of the 2 metrics passes against both controls here; ") and "most often for v_goal" in two
+    power = {"power": True, "line": "The test has the power."}
+    assert fid.overall_sentence({"v_goal": _window(0.7, 0.6, 0.8)}, power).startswith("The test has the power. v_goal passes")
+
+
+def test_power_line_needs_the_reference_clear_of_chance_and_random_not():
+    ref, rnd = {"mean": 0.8, "low": 0.7, "high": 0.9}, {"mean": 0.5, "low": 0.44, "high": 0.57}
+    assert fid.power_check(ref, rnd)["power"] is True
+    assert fid.power_check({**ref, "low": 0.49}, rnd)["power"] is False  # reference not clear of 0.5
+    biased = fid.power_check(ref, {"mean": 0.6, "low": 0.52, "high": 0.68})  # random clear of 0.5: biased test
+    assert biased["power"] is False and "biased" in biased["line"]
+    assert fid.power_check(None, rnd)["power"] is None and "--reference none" in fid.power_check(None, rnd)["line"]
+    # the line quotes the intervals it rests on
+    assert "80% (95% 70%-90%)" in fid.power_check(ref, rnd)["line"]
 
 
 # -- from probes to records to summaries, on hand-made outcomes --------------------------------------
@@ -164,10 +231,10 @@ def _episode(eid: int, length: int, ret: float, seed: int = 0):
                       terminated=True, truncated=False)
 
 
-def _probe(test, condition, traj, steps, frac=None, metric="m"):
+def _probe(test, condition, traj, steps, frac=None, metric="m", control=-1):
     forced = [(int(s), 1) for s in steps]
     return fid.Probe(test, metric, condition, traj.episode_id, fid._branch(steps[0], forced), (0,), frac,
-                     int(steps[0]), int(steps[-1]))
+                     int(steps[0]), int(steps[-1]), control)
 
 
 def _outcome(ret: float, length: int):
@@ -176,22 +243,26 @@ def _outcome(ret: float, length: int):
 
 def test_records_and_summaries_by_hand():
     """Two episodes with made-up perturbed returns; every figure below is worked out by hand.
-    R_range = 100. Episode 10: L = 20, R = 50; episode 11: L = 10, R = 0."""
+    R_range = 100. Episode 10: L = 20, R = 50; episode 11: L = 10, R = 0. Two random controls each."""
     from xrl_core.envs import get_env_spec
 
     env = get_env_spec("LunarLander-v3")
     e10, e11 = _episode(10, 20, 50.0), _episode(11, 10, 0.0)
     plan = [  # (probe, perturbed return)
-        (_probe("window", "metric", e10, [7, 8]), 30.0),   # |dR| / range = 0.2
-        (_probe("window", "random", e10, [2, 3]), 50.0),   # 0
-        (_probe("window", "least", e10, [0, 1]), 40.0),    # 0.1
-        (_probe("window", "metric", e11, [4]), 0.0),       # 0
-        (_probe("window", "random", e11, [6]), -50.0),     # 0.5
-        (_probe("window", "least", e11, [0]), 0.0),        # 0
+        (_probe("window", "metric", e10, [7, 8]), 30.0),              # |dR| / range = 0.2
+        (_probe("window", "random", e10, [2, 3], control=0), 50.0),   # 0: the critical window exceeds it
+        (_probe("window", "random", e10, [12, 13], control=1), 70.0), # 0.2: a tie, one half -> s = 0.75
+        (_probe("window", "least", e10, [0, 1]), 40.0),               # 0.1: exceeded -> 1
+        (_probe("window", "metric", e11, [4]), 0.0),                  # 0
+        (_probe("window", "random", e11, [6], control=0), -50.0),     # 0.5
+        (_probe("window", "random", e11, [7], control=1), 0.0),       # 0: a tie -> s = 0.25
+        (_probe("window", "least", e11, [0]), 0.0),                   # 0: a tie -> 0.5
         (_probe("deletion", "metric", e10, list(range(10)), 0.5), 20.0),  # drop (R - R') / range = 0.3
         (_probe("deletion", "random", e10, list(range(10)), 0.5), 45.0),  # 0.05
+        (_probe("deletion", "position", e10, list(range(10)), 0.5), 40.0),  # 0.1
         (_probe("deletion", "metric", e11, list(range(5)), 0.5), -10.0),  # 0.1
         (_probe("deletion", "random", e11, list(range(5)), 0.5), 10.0),   # -0.1
+        (_probe("deletion", "position", e11, list(range(5)), 0.5), 0.0),  # 0
         (_probe("worse_rate", "top_steps", e10, [3]), 50.0 - 1e-7),   # within equal_tol: not worse
         (_probe("worse_rate", "top_steps", e10, [4]), 40.0),          # worse
         (_probe("worse_rate", "top_steps", e10, [5]), 60.0),          # better
@@ -201,33 +272,32 @@ def test_records_and_summaries_by_hand():
     records = [fid._record(p, trajs[p.episode_id], _outcome(r, 15), 100.0, "final", fid.FidelityConfig(), env) for p, r in plan]
     score = lambda l, L, change: math.log(l / L) - math.log(change + fid.SCORE_EPS)
     assert records[0]["score"] == pytest.approx(score(2, 20, 0.2)) and records[0]["window_length"] == 2
-    assert records[1]["score"] == pytest.approx(score(2, 20, 0.0))
-    assert [r["score"] for r in records[6:10]] == pytest.approx([0.3, 0.05, 0.1, -0.1])
-    assert [r["score"] for r in records[10:]] == [0.0, 1.0, 0.0, 1.0]
-    assert records[6]["forced_steps"] == list(range(10)) and records[6]["branch_step"] == 0
+    assert records[1]["score"] == pytest.approx(score(2, 20, 0.0)) and records[2]["control"] == 1
+    assert [r["score"] for r in records[8:14]] == pytest.approx([0.3, 0.05, 0.1, 0.1, -0.1, 0.0])
+    assert [r["score"] for r in records[14:]] == [0.0, 1.0, 0.0, 1.0]
+    assert records[8]["forced_steps"] == list(range(10)) and records[8]["branch_step"] == 0
 
     config = fid.FidelityConfig(fractions=(0.0, 0.5), n_boot=50)
     m = fid.summarize(records, ["m"], config, [10, 11], 100.0)["m"]
     w = m["window"]
-    metric = [score(2, 20, 0.2), score(1, 10, 0.0)]
-    random = [score(2, 20, 0.0), score(1, 10, 0.5)]
-    least = [score(2, 20, 0.1), score(1, 10, 0.0)]
-    assert w["score"]["metric"]["mean"] == pytest.approx(np.mean(metric))
-    assert w["score"]["random"]["mean"] == pytest.approx(np.mean(random))
-    # episode 10's critical window beats the random one, episode 11's does not; against the least-important
-    # window episode 10 wins and episode 11 ties (neither moved the return)
-    assert (w["vs_random"]["beats"], w["vs_random"]["ties"]) == (0.5, 0.0)
-    assert (w["vs_least"]["beats"], w["vs_least"]["ties"]) == (0.5, 0.5)
-    assert w["vs_random"]["difference"]["mean"] == pytest.approx(np.mean(np.subtract(random, metric)))
-    assert w["vs_least"]["difference"]["mean"] == pytest.approx(np.mean(np.subtract(least, metric)))
-    assert w["change"]["metric"]["mean"] == pytest.approx(0.1) and w["change"]["random"]["mean"] == pytest.approx(0.25)
-    assert w["change"]["least"]["mean"] == pytest.approx(0.05)
+    assert w["controls"] == 2
+    assert w["vs_random"]["share"]["mean"] == pytest.approx((0.75 + 0.25) / 2) and w["vs_random"]["share"]["n"] == 2
+    assert w["vs_least"]["share"]["mean"] == pytest.approx((1.0 + 0.5) / 2)
+    assert w["vs_random"]["ties"] == pytest.approx((0.5 + 0.5) / 2) and w["vs_least"]["ties"] == 0.5
+    # StateMask's score by its median, and the share of windows that changed nothing beside it
+    assert w["statemask"]["median"]["metric"] == pytest.approx(np.median([score(2, 20, 0.2), score(1, 10, 0.0)]))
+    assert w["statemask"]["zero_change"]["metric"] == 0.5 and w["statemask"]["zero_change"]["random"] == 0.5
+    assert w["statemask"]["zero_change"]["least"] == 0.5
+    # mean change per episode first (over its controls), then over episodes
+    assert w["change"]["metric"]["mean"] == pytest.approx(0.1) and w["change"]["random"]["mean"] == pytest.approx((0.1 + 0.25) / 2)
     assert w["window_length"] == 1.5 and w["window_share"] == pytest.approx(0.1)
     d = m["deletion"]
     assert [iv["mean"] for iv in d["metric"]] == pytest.approx([0.0, 0.2])
     assert [iv["mean"] for iv in d["random"]] == pytest.approx([0.0, -0.025])
-    # per episode: trapezoid of (metric - random) over [0, 0.5]: 0.25 * 0.5 / 2 and 0.2 * 0.5 / 2
-    assert d["area"]["mean"] == pytest.approx((0.0625 + 0.05) / 2)
+    assert [iv["mean"] for iv in d["position"]] == pytest.approx([0.0, 0.05])
+    # per episode: trapezoid of (metric - control) over [0, 0.5]
+    assert d["area"]["mean"] == pytest.approx((0.25 * 0.25 + 0.2 * 0.25) / 2)
+    assert d["area_position"]["mean"] == pytest.approx((0.2 * 0.25 + 0.1 * 0.25) / 2)
     wr = m["worse_rate"]
     assert (wr["top_steps"]["mean"], wr["top_steps"]["n"], wr["top_steps"]["trajectories"]) == (pytest.approx(1 / 3), 3, 1)
     assert wr["random_steps"]["mean"] == 1.0 and wr["random_trajectories"]["n"] == 0
@@ -272,32 +342,43 @@ def test_worse_means_what_explain_counts_as_worse():
 
 
 def test_probes_pick_the_windows_and_steps_of_the_definitions():
-    """The window test's three windows, the deletion curve's randomized steps and the worse-rate's branches,
+    """The window test's windows, the deletion curve's randomized steps and the worse-rate's branches,
     on a hand-made importance (L = 20, frac 0.1: windows of ceil(2) = 2 steps)."""
     from xrl_core.envs import get_env_spec
 
     traj = _episode(4, 20, 10.0, seed=9)
     imp = np.array([5, 1, 1, 1, 0, 0, 0, 9, 8, 1, 1, 0.5, 1, 1, 1, 1, 2, 3, 4, 6], float)
-    config = fid.FidelityConfig(seed=2)
-    probes = {p.condition: p for p in fid._window_probes("m", traj, imp, config, 3)}
-    acts = np.random.default_rng([2, 4, 0]).integers(0, 3, size=20)
+    own = np.array([0, 1, 2] * 6 + [0, 1])
+    config = fid.FidelityConfig(seed=2, controls=4)
+    probes = fid._window_probes("m", traj, imp, config, 3, own)
+    by = {(p.condition, p.control): p for p in probes}
+    assert sorted(by) == [("least", -1), ("metric", -1)] + [("random", j) for j in range(4)]
+    offsets = np.random.default_rng([2, 4, 0]).integers(1, 3, size=20)
     # the top 2 steps (7 and 8) are one run; the least-important 2 steps are 4..5 (sum 0, the earliest)
-    assert (probes["metric"].t0, probes["metric"].t1) == (7, 8)
-    assert (probes["least"].t0, probes["least"].t1) == (4, 5)
-    for cond, p in probes.items():
+    assert (by["metric", -1].t0, by["metric", -1].t1) == (7, 8)
+    assert (by["least", -1].t0, by["least", -1].t1) == (4, 5)
+    for key, p in by.items():
         assert p.spec.step == p.t0 and p.t1 - p.t0 == 1
-        # the same random actions fill every window: the windows differ by position only
-        assert p.spec.forced == ((p.t0, int(acts[0])), (p.t0 + 1, int(acts[1]))), cond
-    dele = fid._deletion_probes("m", traj, imp, config, 3)
-    acts = np.random.default_rng([2, 4, 2]).integers(0, 3, size=20)
+        # the same draws fill every window (the windows differ by position only), and never the agent's own action
+        want = tuple((p.t0 + i, int((own[p.t0 + i] + offsets[i]) % 3)) for i in range(2))
+        assert p.spec.forced == want, key
+        assert all(k != own[s] for s, k in p.spec.forced)
+    for j in range(4):
+        t0 = by["random", j].t0
+        assert t0 == fid.random_window(20, 2, np.random.default_rng([2, 4, 1, 2, j]))[0]
+    dele = fid._deletion_probes("m", traj, imp, config, 3, own)
+    offsets = np.random.default_rng([2, 4, 2]).integers(1, 3, size=20)
     by = {(p.condition, p.frac): p for p in dele}
-    assert sorted(by) == [(c, f) for c in ("metric", "random") for f in (0.05, 0.1, 0.2, 0.4)]
+    assert sorted(by) == [(c, f) for c in ("metric", "position", "random") for f in (0.05, 0.1, 0.2, 0.4)]
     # 20% of 20 steps: the 4 most important, 7, 8, 19, 0
     top4 = by[("metric", 0.2)]
     assert [s for s, _ in top4.spec.forced] == [0, 7, 8, 19] and top4.spec.step == 0
-    assert all(k == acts[s] for p in dele for s, k in p.spec.forced)  # one random action per step, both orders
+    assert all(k == (own[s] + offsets[s]) % 3 and k != own[s] for p in dele for s, k in p.spec.forced)
     random4 = np.sort(np.random.default_rng([2, 4, 3]).permutation(20)[:4])
     assert [s for s, _ in by[("random", 0.2)].spec.forced] == random4.tolist()
+    # the position-matched control draws in the metric's deciles: 0 (steps 0-1), 3 (6-7), 4 (8-9), 9 (18-19)
+    pos = [s for s, _ in by[("position", 0.2)].spec.forced]
+    assert sorted(s * 10 // 20 for s in pos) == [0, 3, 4, 9]
     # the worse-rate: every action but the one taken (0 here), once, at each given step
     spec = get_env_spec("LunarLander-v3")
     worse = fid._worse_probes("m", spec, traj, [8, 7], "top_steps", ())
@@ -315,7 +396,7 @@ def lander(tiny_run):
     return load_agent(run.agent_path, "LunarLander-v3"), load_dataset(run.training_dataset, env_id="LunarLander-v3")
 
 
-SMALL = fid.FidelityConfig(episodes=3, seed=3, top_k=2, top_m=2, n_boot=200)
+SMALL = fid.FidelityConfig(episodes=3, seed=3, top_k=2, top_m=2, n_boot=200, controls=3, reference="none")
 
 
 @pytest.fixture(scope="module")
@@ -359,8 +440,12 @@ def test_records_describe_every_perturbation(small_run):
     for r in windows:
         by_ep.setdefault(r["episode_id"], set()).add(r["window_length"])
     assert all(len(v) == 1 for v in by_ep.values())  # controls have the metric window's length
+    assert {r["control"] for r in windows if r["condition"] == "random"} == {0, 1, 2}
+    # the calibration's random importance went through the same window test; no reference was asked for
+    assert {r["metric"] for r in res.records} == {"v_goal", "classic", fid.RANDOM_LABEL}
+    assert res.calibration["power"] is None and "random" in res.calibration and "reference" not in res.calibration
     m = res.metrics["v_goal"]
-    assert m["window"]["score"]["metric"]["n"] == 3
+    assert m["window"]["vs_random"]["share"]["n"] == 3 and m["window"]["controls"] == 3
     assert len(m["deletion"]["metric"]) == len(fid.DELETION_FRACTIONS) and m["deletion"]["metric"][0]["mean"] == 0
     assert set(m["worse_rate"]) == set(fid.WORSE_CONDITIONS)
     assert m["ranking"]["k"] == 2 and isinstance(m["verdict"], str) and m["verdict"].startswith("On this data")
@@ -429,6 +514,9 @@ def _cli(args, capsys):
     (["--policy", "bogus"], "--policy"),
     (["--tests", "window,nope"], "unknown test"),
     (["--top-k", "0"], "--top-k must be at least 1"),
+    (["--controls", "0"], "--controls"),
+    (["--reference-horizon", "-1"], "--reference-horizon"),
+    (["--seed", str(2**63)], "--seed"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(extra, message, lander, tmp_path, capsys, tiny_run):
     run = tiny_run("LunarLander-v3")
@@ -443,19 +531,21 @@ def test_cli_json_and_records(tiny_run, tmp_path, capsys):
     out_file = tmp_path / "f.parquet"
     code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
                            str(run.training_dataset), "--metrics", "v_goal", "--episodes", "2", "--tests", "window",
-                           "--json", "--out", str(out_file), "--workers", "1"], capsys)
+                           "--json", "--out", str(out_file), "--workers", "1", "--reference", "none"], capsys)
     assert code == 0, err
     d = json.loads(out)
     assert d["env_id"] == "LunarLander-v3" and "v_goal" in d["metrics"] and d["records_file"] == str(out_file)
     rows, _ = fid.read_records(out_file)
-    assert len(rows) == 2 * 3
+    # per episode: the critical window, 10 random controls and the least-important one, for v_goal and the
+    # calibration's random importance
+    assert len(rows) == 2 * 2 * 12 and d["calibration"]["power"] is None
 
 
 def test_cli_text_names_the_verdict(tiny_run, capsys):
     run = tiny_run("LunarLander-v3")
     code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
                            str(run.training_dataset), "--metrics", "v_goal,classic", "--episodes", "2", "--tests",
-                           "window,deletion", "--workers", "1"], capsys)
+                           "window,deletion", "--workers", "1", "--reference", "none"], capsys)
     assert code == 0, err
     assert "window test" in out and "deletion curve" in out and "[v_goal] On this data" in out
     assert "fidelity: perturbed rollouts" in err  # the progress bar, on stderr
@@ -468,11 +558,12 @@ def test_cli_counts_records_and_rollouts_apart(tiny_run, tmp_path, capsys):
     out_file = tmp_path / "f.parquet"
     code, out, err = _cli(["fidelity", "--env", "LunarLander-v3", "--agent", str(run.agent_path), "--dataset",
                            str(run.training_dataset), "--metrics", "v_goal,v_goal:final=last_nonterminal",
-                           "--episodes", "2", "--tests", "window", "--workers", "1", "--out", str(out_file)], capsys)
+                           "--episodes", "2", "--tests", "window", "--workers", "1", "--out", str(out_file),
+                           "--reference", "none"], capsys)
     assert code == 0, err
     rows, _ = fid.read_records(out_file)
     distinct = int(re.search(r"(\d+) distinct perturbed rollouts in", out).group(1))
-    assert distinct < len(rows) == 2 * 2 * 3  # both readings pick the same windows
+    assert distinct < len(rows) == 2 * 3 * 12  # both readings pick the same windows
     assert f"wrote {len(rows)} records to {out_file} (one per test, metric and condition; they share {distinct}" in err
     # The table's metric column fits the longest label: header and rows line up.
     lines = out.split("window test")[1].strip().splitlines()[1:4]

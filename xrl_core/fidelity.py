@@ -5,16 +5,22 @@ metric". For each tested episode and each metric:
 
 - **Window test.** The top ``frac`` of the episode's steps by I(s_t, a_t); among them the longest run
   of consecutive steps is the *critical window* [t0, t1] (length l of L). From the exact state at t0
-  the actions in the window are replaced by random ones (uniform over the action set or grid), then
-  the policy plays on, deterministic, to the end. Two controls of the same length: a window at a
-  random position, and the least-important window. Fidelity score per episode::
-
-      score = log(l / L) - log(|R' - R| / R_range + 1e-12)       (lower is better)
-
-  R the recorded return, R' the perturbed one, R_range the dataset's return range.
+  the actions in the window are replaced by others (at each step one of the K - 1 actions the agent did
+  not take, seeded per episode), then the policy plays on, deterministic, to the end. Controls of the
+  same length, with the same draws: ``controls`` (K, default 10) windows at random positions, and the
+  least-important window. Per episode ``s_e`` = the share of the K controls whose |R' - R| the critical
+  window exceeds (a tie counts one half); the metric's window fidelity is the mean of ``s_e`` with a
+  bootstrap 95 % interval, 0.5 being chance. StateMask's score
+  ``log(l / L) - log(|R' - R| / R_range + 1e-12)`` stays a column, aggregated by its median beside the
+  share of windows that changed nothing (its log(1e-12) makes their mean meaningless).
+- **Calibration.** Every run scores two more importances through the same window test: a faithful
+  reference (ΔQ of the counterfactual Q, estimator ``rollout``) and a random one. Unless the reference
+  clears 0.5 and random does not, the run reports "no power on this data" instead of verdicts.
 - **Deletion curve.** Randomize the top 0, 5, 10, 20, 40 % of the steps by importance (one branch from
-  the first randomized step, every randomized step forced), against the same share chosen at random;
-  the return drop ``(R - R') / R_range`` per share, and the area between the two curves.
+  the first randomized step, every randomized step forced), against the same share chosen at random and
+  against as many random steps within the same position deciles (the area against this one is the one
+  to read: a branch from an earlier step moves the return more whatever the metric); the return drop
+  ``(R - R') / R_range`` per share, and the areas between the curves.
 - **Counterfactual worse-rate.** Every alternative action, once, at the top-M critical steps of the
   top-k trajectories; the share of branches that end worse than the original, against M random steps
   of the same trajectories and the top-M critical steps of k random trajectories.
@@ -48,18 +54,27 @@ ProgressFn = Callable[[int, int], None]
 
 DEFAULT_FRAC = 0.1
 DEFAULT_EPISODES = 200
+DEFAULT_CONTROLS = 10
+DEFAULT_REFERENCE_HORIZON = 50
 DELETION_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.4)
+POSITION_BINS = 10  # the position-matched deletion control draws within deciles of the episode
 SCORE_EPS = 1e-12
+CHANCE = 0.5  # the window share of an importance that knows nothing
 TESTS = ("window", "deletion", "worse_rate")
+REFERENCES = ("rollout", "none")
 WINDOW_CONDITIONS = ("metric", "random", "least")
-DELETION_ORDERS = ("metric", "random")
+DELETION_ORDERS = ("metric", "random", "position")
+#: The calibration importances every run scores beside the metrics (xrl_core.fidelity.calibration).
+REFERENCE_LABEL = "reference: counterfactual ΔQ"
+RANDOM_LABEL = "random importance"
 WORSE_CONDITIONS = ("top_steps", "random_steps", "random_trajectories")
 CONDITION_LABELS = {
-    "metric": "critical window", "random": "random window", "least": "least-important window",
+    "metric": "critical window", "random": "random windows", "least": "least-important window",
+    "position": "position-matched random steps",
     "top_steps": "top-M critical steps of the top-k", "random_steps": "random steps of the top-k",
     "random_trajectories": "top-M critical steps of k random trajectories",
 }
-RECORDS_FORMAT = 1
+RECORDS_FORMAT = 2  # 2: K random control windows (``control``), actions other than the agent's own
 
 # Independent random streams per episode, so each draw is the same whatever else is tested.
 _STREAM_WINDOW_ACTIONS = 0
@@ -70,6 +85,8 @@ _STREAM_WORSE_STEPS = 4
 _STREAM_WORSE_TRAJECTORIES = 5
 _STREAM_EPISODES = 6
 _STREAM_BOOTSTRAP = 7
+_STREAM_DELETION_POSITION = 8
+_STREAM_RANDOM_IMPORTANCE = 9
 
 
 # -- the maths: pure functions over arrays ---------------------------------------------------------
@@ -163,6 +180,88 @@ def random_window(episode_length: int, length: int, rng: np.random.Generator) ->
         raise InvalidParameterError(f"a window of {length} steps does not fit an episode of {episode_length}")
     t0 = int(rng.integers(0, episode_length - length + 1))
     return t0, t0 + length - 1
+
+
+def other_actions(own_t: np.ndarray, offsets: np.ndarray, n_actions: int) -> np.ndarray:
+    """Actions that differ from the agent's own at every step: ``(own_t + offset) mod K``, offsets in 1..K-1.
+
+    The same offsets fill every window of an episode, so windows differ by position only, and each
+    replacement is uniform over the K - 1 actions the agent did not take (METHOD.md: random means different).
+    """
+    own = np.asarray(own_t, np.int64)
+    off = np.asarray(offsets, np.int64)
+    if n_actions < 2:
+        raise InvalidParameterError("randomizing a window needs at least two actions to choose from")
+    if own.shape != off.shape or np.any((off < 1) | (off >= n_actions)):
+        raise ValueError(f"offsets must match the steps and lie in 1..{n_actions - 1}")
+    return (own + off) % int(n_actions)
+
+
+def exceed_share(critical_change: np.ndarray, control_change: np.ndarray) -> np.ndarray:
+    """Per episode, the share of its controls whose |dR| the critical window exceeds; a tie counts one half.
+
+    ``critical_change`` (E,), ``control_change`` (E, K) (NaN where a control is missing) -> (E,) in [0, 1].
+    """
+    c = np.asarray(critical_change, np.float64).reshape(-1, 1)
+    k = np.asarray(control_change, np.float64)
+    if k.ndim != 2 or k.shape[0] != c.shape[0]:
+        raise ValueError(f"controls of shape {k.shape} for {c.shape[0]} episodes")
+    ok = ~np.isnan(k)
+    wins = np.where(ok, (c > k) + 0.5 * (c == k), 0.0).sum(axis=1)
+    n = ok.sum(axis=1)
+    return np.divide(wins, n, out=np.full(len(n), np.nan), where=n > 0)
+
+
+def position_matched_steps(steps: Sequence[int], length: int, rng: np.random.Generator,
+                           bins: int = POSITION_BINS) -> np.ndarray:
+    """As many random steps as ``steps`` holds in each position bin (decile) of an ``length``-step episode,
+    drawn without replacement within that bin: a control that shares the metric's positions but not its choice."""
+    s = np.asarray(steps, np.int64)
+    if s.size and (s.min() < 0 or s.max() >= length or len(np.unique(s)) != s.size):
+        raise ValueError("steps must be distinct and inside the episode")
+    which = (np.arange(length) * bins) // max(length, 1)
+    out = []
+    for b in range(bins):
+        need = int(np.sum(which[s] == b)) if s.size else 0
+        if need:
+            out.append(rng.choice(np.flatnonzero(which == b), size=need, replace=False))
+    return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+
+def random_importance(length: int, rng: np.random.Generator) -> np.ndarray:
+    """An importance that knows nothing: i.i.d. uniform per step (the calibration's negative control)."""
+    return rng.random(int(length))
+
+
+def power_check(reference: Mapping | None, random: Mapping | None) -> dict:
+    """Whether a run could tell a faithful importance from a random one: the reference's window share
+    clears chance (its 95 % interval above 0.5) and random's does not. Returns ``{"power": True/False/None,
+    "line": sentence}``; None when the reference was not scored."""
+    def text(iv):
+        return f"{_fmt_share(iv['mean'])} (95% {_fmt_share(iv['low'])}-{_fmt_share(iv['high'])})"
+
+    if not random or random.get("mean") is None:
+        return {"power": None, "line": "The test's power was not measured on this run (no calibration)."}
+    if not reference or reference.get("mean") is None:
+        return {"power": None, "line": (
+            "The test's power was not measured on this run: no faithful reference was scored (--reference none);"
+            f" a random importance scored {text(random)} against the random windows (50% is chance).")}
+    ref_ok = reference["low"] > CHANCE
+    random_ok = not (random["low"] > CHANCE or random["high"] < CHANCE)
+    if ref_ok and random_ok:
+        return {"power": True, "line": (
+            f"The test has the power to tell on this data: the faithful reference (counterfactual ΔQ) beats random"
+            f" windows in {text(reference)} of comparisons, clear of 50%, and a random importance in {text(random)},"
+            " not.")}
+    why = []
+    if not ref_ok:
+        why.append(f"the faithful reference (counterfactual ΔQ) beats random windows in only {text(reference)},"
+                   " not clear of 50%")
+    if not random_ok:
+        why.append(f"a random importance scores {text(random)}, away from 50%, so the test itself is biased here")
+    return {"power": False, "line": (
+        "No power on this data: " + " and ".join(why) + "; so this run gives no verdict on the metrics"
+        " (test more episodes, or longer ones).")}
 
 
 def fidelity_score(window_length, episode_length, original_return, perturbed_return, return_range):
@@ -287,13 +386,24 @@ class FidelityConfig:
     equal_tol: float = 1e-6  # a branch ends worse when its return is lower by more than
     equal_rtol: float = DEFAULT_EQUAL_RTOL  # max(equal_tol, equal_rtol x |original return|): xrl explain's rule
     tests: tuple[str, ...] = TESTS
+    controls: int = DEFAULT_CONTROLS  # random control windows per episode
+    reference: str = "rollout"  # the faithful reference scored beside the metrics: rollout ΔQ, or none
+    reference_horizon: int = DEFAULT_REFERENCE_HORIZON  # its Q-estimator's horizon H (0: to the episode's end)
 
     def validate(self) -> "FidelityConfig":
         check_frac(self.frac, "--frac")
+        if not isinstance(self.controls, (int, np.integer)) or not 1 <= self.controls <= 1000:
+            raise InvalidParameterError(f"--controls must be a whole number in 1..1000 (default {DEFAULT_CONTROLS});"
+                                        f" got {self.controls}")
+        if self.reference not in REFERENCES:
+            raise InvalidParameterError(f"--reference must be one of {', '.join(REFERENCES)}; got {self.reference!r}")
+        if not isinstance(self.reference_horizon, (int, np.integer)) or not 0 <= self.reference_horizon <= 100_000:
+            raise InvalidParameterError(f"--reference-horizon must be a whole number >= 0 (0: to the end); got"
+                                        f" {self.reference_horizon}")
         if self.episodes is not None and (not isinstance(self.episodes, (int, np.integer)) or self.episodes < 1):
             raise InvalidParameterError(f"--episodes must be at least 1; got {self.episodes}")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise InvalidParameterError(f"--seed must be a whole number >= 0; got {self.seed}")
+        if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
+            raise InvalidParameterError(f"--seed must be a whole number in 0..2^63-1; got {self.seed}")
         fr = tuple(float(f) for f in self.fractions)
         if not fr or fr[0] != 0.0 or any(b <= a for a, b in zip(fr, fr[1:])) or fr[-1] > 1.0:
             raise InvalidParameterError(f"deletion fractions must start at 0 and rise to at most 1; got {list(fr)}")
@@ -387,6 +497,7 @@ class Probe:
     frac: float | None = None
     t0: int = 0
     t1: int = 0
+    control: int = -1  # which random control window (0..K-1); -1 for the other conditions
 
 
 def _rng(*parts: int) -> np.random.Generator:
@@ -399,39 +510,55 @@ def _branch(step: int, forced: Sequence[tuple[int, int]]):
     return BranchSpec(step=int(step), forced=tuple((int(s), int(k)) for s, k in sorted(forced)))
 
 
+def _offsets(config: FidelityConfig, eid: int, stream: int, length: int, n_actions: int) -> tuple[tuple, np.ndarray]:
+    seed = (config.seed, eid, stream)
+    return seed, _rng(*seed).integers(1, n_actions, size=length)
+
+
 def _window_probes(label: str, traj: Trajectory, importance_t: np.ndarray, config: FidelityConfig,
-                   n_actions: int) -> list[Probe]:
+                   n_actions: int, own_t: np.ndarray) -> list[Probe]:
+    """The critical window, ``config.controls`` random windows of its length and the least-important one,
+    each filled with the same draws of actions other than the agent's own (``own_t``: its action indices)."""
     L = traj.length
     eid = traj.episode_id
     t0, t1 = critical_window(importance_t, config.frac)
     l = t1 - t0 + 1
-    act_seed = (config.seed, eid, _STREAM_WINDOW_ACTIONS)
-    # The same random actions fill every window of the episode: the conditions differ by position only.
-    acts = _rng(*act_seed).integers(0, n_actions, size=L)
-    windows = {
-        "metric": (t0, t1),
-        "random": random_window(L, l, _rng(config.seed, eid, _STREAM_WINDOW_POSITION, l)),
-        "least": least_important_window(importance_t, l),
-    }
-    return [Probe("window", label, cond, eid, _branch(a, [(a + i, acts[i]) for i in range(l)]), act_seed, None, a, b)
-            for cond, (a, b) in windows.items()]
+    act_seed, offsets = _offsets(config, eid, _STREAM_WINDOW_ACTIONS, L, n_actions)
+    windows = [("metric", -1, (t0, t1))]
+    # Seeded by the length and the control's index only: metrics whose windows have the same length share
+    # their controls, which then run once.
+    windows += [("random", j, random_window(L, l, _rng(config.seed, eid, _STREAM_WINDOW_POSITION, l, j)))
+                for j in range(int(config.controls))]
+    windows.append(("least", -1, least_important_window(importance_t, l)))
+    probes = []
+    for cond, j, (a, b) in windows:
+        acts = other_actions(own_t[a:b + 1], offsets[:l], n_actions)
+        probes.append(Probe("window", label, cond, eid, _branch(a, [(a + i, acts[i]) for i in range(l)]), act_seed,
+                            None, a, b, j))
+    return probes
 
 
 def _deletion_probes(label: str, traj: Trajectory, importance_t: np.ndarray, config: FidelityConfig,
-                     n_actions: int) -> list[Probe]:
+                     n_actions: int, own_t: np.ndarray) -> list[Probe]:
+    """The deletion curve's branches: the metric's top share, the same share at random, and as many random
+    steps within the same position deciles as the metric's (the control that removes the bias toward early
+    steps: a branch from an earlier step moves the return more whatever the metric)."""
     L = traj.length
     eid = traj.episode_id
-    act_seed = (config.seed, eid, _STREAM_DELETION_ACTIONS)
-    acts = _rng(*act_seed).integers(0, n_actions, size=L)  # the random action of each step, shared by both orders
+    act_seed, offsets = _offsets(config, eid, _STREAM_DELETION_ACTIONS, L, n_actions)
+    acts = other_actions(own_t, offsets, n_actions)  # the replacement of each step, shared by every order
     random_order = _rng(config.seed, eid, _STREAM_DELETION_ORDER).permutation(L)
-    orders = {"metric": importance_order(importance_t, random_order), "random": random_order}
+    metric_order = importance_order(importance_t, random_order)
     probes = []
-    for frac in config.fractions:
+    for j, frac in enumerate(config.fractions):
         n = deletion_count(L, frac)
         if n == 0:
             continue  # nothing randomized: the drop is 0 by definition
-        for cond, order in orders.items():
-            steps = np.sort(order[:n])
+        chosen = {"metric": np.sort(metric_order[:n]), "random": np.sort(random_order[:n])}
+        chosen["position"] = position_matched_steps(chosen["metric"], L,
+                                                    _rng(config.seed, eid, _STREAM_DELETION_POSITION, j,
+                                                         *chosen["metric"][:64].tolist()))
+        for cond, steps in chosen.items():
             probes.append(Probe("deletion", label, cond, eid, _branch(steps[0], [(s, acts[s]) for s in steps]),
                                 act_seed, float(frac), int(steps[0]), int(steps[-1])))
     return probes
@@ -515,6 +642,9 @@ class FidelityResult:
     branches: int
     env_steps: int
     records: list[dict] = field(default_factory=list, repr=False)
+    #: The same window test of a faithful reference and of a random importance, and whether this run could
+    #: tell them apart (:func:`power_check`): ``{"reference": summary, "random": summary, "power", "line", ...}``.
+    calibration: dict = field(default_factory=dict)
 
     def to_dict(self, with_records: bool = False) -> dict:
         d = {k: v for k, v in asdict(self).items() if k != "records"}
@@ -529,24 +659,38 @@ class FidelityResult:
             "dataset": self.dataset, "agent_sha256": self.agent_sha256, "policy": self.policy, "config": self.config})
 
     def table_rows(self) -> list[dict]:
-        """One flat row per metric: the window scores with intervals, beats, deletion area, worse-rates."""
-        return [summary_row(label, m) for label, m in self.metrics.items()]
+        """One flat row per metric (then the calibration's two): window shares with intervals, the StateMask
+        score's median, deletion areas, worse-rates."""
+        return [summary_row(label, m) for label, m in all_summaries(self.metrics, self.calibration).items()]
+
+
+def all_summaries(metrics: Mapping[str, Mapping], calibration: Mapping | None) -> dict[str, Mapping]:
+    """The metrics' summaries, then the calibration's reference and random importance where they were scored."""
+    out = dict(metrics)
+    for which, label in (("reference", REFERENCE_LABEL), ("random", RANDOM_LABEL)):
+        m = (calibration or {}).get(which)
+        if m:
+            out[label] = m
+    return out
 
 
 def summary_row(label: str, m: Mapping) -> dict:
     row: dict = {"metric": label}
     w = m.get("window")
     if w:
+        row["share_random"] = w["vs_random"]["share"]
+        row["share_least"] = w["vs_least"]["share"]
+        row["controls"] = w["controls"]
         for cond in WINDOW_CONDITIONS:
-            row[f"score_{cond}"] = w["score"][cond]
-        row["beats_random"] = w["vs_random"]["beats"]
-        row["beats_least"] = w["vs_least"]["beats"]
+            row[f"statemask_median_{cond}"] = w["statemask"]["median"][cond]
+            row[f"zero_change_{cond}"] = w["statemask"]["zero_change"][cond]
         row["change_metric"] = w["change"]["metric"]["mean"]
         row["change_random"] = w["change"]["random"]["mean"]
         row["window_length"] = w["window_length"]
     d = m.get("deletion")
     if d:
         row["deletion_area"] = d["area"]
+        row["deletion_area_position"] = d["area_position"]
     wr = m.get("worse_rate")
     if wr:
         for cond in WORSE_CONDITIONS:
@@ -565,22 +709,29 @@ def _iv_text(d: Mapping | None, digits: int = 2, share: bool = False) -> str:
     return f"{d['mean']:.{digits}f} [{d['low']:.{digits}f}, {d['high']:.{digits}f}]"
 
 
-def table_records(metrics: Mapping[str, Mapping]) -> list[dict]:
-    """One row of text per metric, "mean [95% low, high]", for a table a person reads."""
+def _num(x, digits: int = 2) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def table_records(metrics: Mapping[str, Mapping], calibration: Mapping | None = None) -> list[dict]:
+    """One row of text per metric, "mean [95% low, high]", for a table a person reads; the calibration's
+    reference and random importance last, where they were scored."""
     rows = []
-    for label, m in metrics.items():
+    for label, m in all_summaries(metrics, calibration).items():
         row = {"metric": label}
         w = m.get("window")
         if w:
             row.update({
-                "critical window": _iv_text(w["score"]["metric"]), "random window": _iv_text(w["score"]["random"]),
-                "least-important window": _iv_text(w["score"]["least"]),
-                "beats random": w["vs_random"]["beats"], "beats least": w["vs_least"]["beats"],
+                "beats random windows": _iv_text(w["vs_random"]["share"], share=True),
+                "beats least-important": _iv_text(w["vs_least"]["share"], share=True),
+                "StateMask score (median)": _num(w["statemask"]["median"]["metric"]),
+                "windows that changed nothing": _fmt_share(w["statemask"]["zero_change"]["metric"]),
                 "window length": w["window_length"],
             })
         d = m.get("deletion")
         if d:
-            row["deletion area"] = _iv_text(d["area"], 3)
+            row["deletion area vs position-matched"] = _iv_text(d["area_position"], 3)
+            row["deletion area vs random"] = _iv_text(d["area"], 3)
         wr = m.get("worse_rate")
         if wr:
             row.update({f"worse: {CONDITION_LABELS[c]}": _iv_text(wr[c], share=True) for c in WORSE_CONDITIONS})
@@ -595,14 +746,15 @@ def table_records(metrics: Mapping[str, Mapping]) -> list[dict]:
 
 def deletion_records(metrics: Mapping[str, Mapping]) -> list[dict]:
     """Long-format deletion curves: metric, order, share randomized, mean drop and its interval."""
+    names = {"metric": "by importance", "random": "random", "position": "position-matched"}
     out = []
     for label, m in metrics.items():
         d = m.get("deletion")
         if not d:
             continue
         for order in DELETION_ORDERS:
-            for f, iv in zip(d["fractions"], d[order]):
-                out.append({"metric": label, "order": "by importance" if order == "metric" else "random",
+            for f, iv in zip(d["fractions"], d.get(order) or []):
+                out.append({"metric": label, "order": names[order],
                             "share": f, "drop": iv["mean"], "low": iv["low"], "high": iv["high"]})
     return out
 
@@ -623,16 +775,22 @@ def _fmt_share(x: float) -> str:
     return format_share(x)
 
 
-def verdict_kind(m: Mapping) -> str:
-    """``faithful`` (beats both controls), ``partly`` (beats random windows only), ``unfaithful`` (random
-    windows beat it) or ``unclear``, from the intervals of the window test."""
+def verdict_kind(m: Mapping, calibration: Mapping | None = None) -> str:
+    """From the window test's share against random windows (0.5 is chance) and its 95 % interval:
+    ``faithful`` (clear of chance against the random windows and the least-important one), ``partly``
+    (against the random windows only), ``unfaithful`` (clearly below chance), ``unclear``; ``no_power``
+    when this run's calibration could not tell a faithful importance from a random one."""
+    if calibration and calibration.get("power") is False:
+        return "no_power"
     w = m.get("window")
     if not w:
         return "unclear"
-    dr, dl = w["vs_random"]["difference"], w["vs_least"]["difference"]
-    if dr["low"] is not None and dr["low"] > 0:
-        return "faithful" if dl["low"] is not None and dl["low"] > 0 else "partly"
-    if dr["high"] is not None and dr["high"] < 0:
+    sr, sl = w["vs_random"]["share"], w["vs_least"]["share"]
+    if sr["low"] is None:
+        return "unclear"
+    if sr["low"] > CHANCE:
+        return "faithful" if sl["low"] is not None and sl["low"] > CHANCE else "partly"
+    if sr["high"] < CHANCE:
         return "unfaithful"
     return "unclear"
 
@@ -643,69 +801,79 @@ def _signed(x: float, digits: int = 3) -> str:
     return text[1:] if float(text) == 0 else text
 
 
-def verdict(label: str, m: Mapping) -> str:
-    """A plain-language sentence from the window test (and the deletion curve when it ran)."""
+def _share_text(iv: Mapping) -> str:
+    return f"{_fmt_share(iv['mean'])} (95% {_fmt_share(iv['low'])}-{_fmt_share(iv['high'])})"
+
+
+def verdict(label: str, m: Mapping, calibration: Mapping | None = None) -> str:
+    """A plain-language sentence from the window test (and the deletion curve when it ran); every number
+    it names is the one its verdict rests on."""
     w = m.get("window")
+    kind = verdict_kind(m, calibration)
     parts = []
     if w:
-        dr, dl = w["vs_random"]["difference"], w["vs_least"]["difference"]
-        beats = _fmt_share(w["vs_random"]["beats"])
-        ties = w["vs_random"].get("ties", 0.0)
-        tied = f", ties in {_fmt_share(ties)} where neither changed the return" if ties else ""
-        cm, cr = w["change"]["metric"]["mean"], w["change"]["random"]["mean"]
-        moved = (f"(by {_fmt_share(cm)} of the return range on average, random windows by {_fmt_share(cr)};"
-                 f" the critical window wins in {beats} of {dr['n']} episodes{tied})")
-        if dr["low"] is not None and dr["low"] > 0:
-            if dl["low"] is not None and dl["low"] > 0:
-                tail = "and more than its least-important windows: its critical states are ones that matter."
-            else:
-                tail = ("but not clearly more than its least-important windows: it finds states that matter, yet its"
-                        " low scores are no safer to ignore.")
-            parts.append(f"On this data, {label}'s critical windows move the return more than random windows {moved} {tail}")
-        elif dr["high"] is not None and dr["high"] < 0:
-            parts.append(f"On this data, {label}'s critical windows move the return less than random windows {moved}:"
-                         " its critical states are not the ones that matter.")
+        sr, sl = w["vs_random"]["share"], w["vs_least"]["share"]
+        k = w["controls"]
+        zero = w["statemask"]["zero_change"]["metric"]
+        moved = (f"its critical window changes the return more than a random window of the same length in"
+                 f" {_share_text(sr)} of comparisons ({k} random windows in each of {sr['n']} episodes; 50% is"
+                 f" chance; {_fmt_share(zero)} of its windows changed nothing)")
+        if kind == "no_power":
+            parts.append(f"On this data, {moved}. This run cannot tell a faithful importance from a random one"
+                         f" (see the calibration), so this is no verdict on {label}.")
+        elif kind in ("faithful", "partly"):
+            least = (f"and more than its least-important window in {_share_text(sl)}: its critical states are ones"
+                     " that matter." if kind == "faithful" else
+                     f"but not clearly more than its least-important window ({_share_text(sl)}): it finds states"
+                     " that matter, yet its low scores are no safer to ignore.")
+            parts.append(f"On this data, {moved}, clear of chance, {least}")
+        elif kind == "unfaithful":
+            parts.append(f"On this data, {moved}, below chance: its critical states are not the ones that matter.")
         else:
-            parts.append(f"On this data, {label}'s critical windows move the return about as much as random windows"
-                         f" {moved}: no evidence that its critical states matter more than others.")
+            parts.append(f"On this data, {moved}, not clear of chance: no evidence that its critical states matter"
+                         " more than others.")
     d = m.get("deletion")
-    if d and d["area"]["mean"] is not None:
-        a = d["area"]
+    if d and d.get("area_position", {}).get("mean") is not None and kind != "no_power":
+        a, ar = d["area_position"], d["area"]
         # Worded by the return after the change, not by "drop": when the policy that plays on is better
         # than the one that played the episode, every randomization can raise the return.
-        where = (f"(the gap between the two curves of return against share randomized, as a share of the return"
-                 f" range: {_signed(a['mean'])}, 95% interval {_signed(a['low'])} to {_signed(a['high'])})")
-        # The second test is read against the first: it may agree, or find what the window test did not.
-        window_found = verdict_kind(m) in ("faithful", "partly")
+        where = (f"(the gap between the curves of return drop against share randomized, as a share of the return"
+                 f" range: {_signed(a['mean'])}, 95% interval {_signed(a['low'])} to {_signed(a['high'])}; against"
+                 f" steps drawn anywhere {_signed(ar['mean'])})")
+        window_found = kind in ("faithful", "partly")
         if a["low"] > 0:
             lead = "The deletion test agrees" if window_found else ("The deletion test does find an effect" if w else
                                                                    "The deletion test finds an effect")
             parts.append(f"{lead}: randomizing its top-ranked steps lowers the return more than randomizing as many"
-                         f" random steps {where}.")
+                         f" random steps at the same positions in the episode {where}.")
         elif a["high"] < 0:
             parts.append(f"The deletion test points the other way: randomizing its top-ranked steps leaves a higher"
-                         f" return than randomizing as many random steps {where}.")
+                         f" return than randomizing as many random steps at the same positions {where}.")
         else:
             lead = "The deletion test does not back this" if window_found else "The deletion test finds no effect either"
             parts.append(f"{lead}: randomizing its top-ranked steps changes the return about as much as randomizing as"
-                         f" many random steps {where}.")
+                         f" many random steps at the same positions {where}.")
     return " ".join(parts) if parts else f"No fidelity test was run for {label}."
 
 
-def overall_sentence(metrics: Mapping[str, Mapping]) -> str:
-    """Which metrics beat both controls, in one sentence."""
-    faithful = [label for label, m in metrics.items() if verdict_kind(m) == "faithful"]
-    scored = [(m["window"]["vs_random"]["beats"], label) for label, m in metrics.items() if m.get("window")]
+def overall_sentence(metrics: Mapping[str, Mapping], calibration: Mapping | None = None) -> str:
+    """Which metrics pass the window test, in one sentence (after the run's power line, where measured)."""
+    power = (calibration or {}).get("line", "")
+    scored = [(m["window"]["vs_random"]["share"]["mean"], label) for label, m in metrics.items() if m.get("window")]
     if not scored:
-        return ""
+        return power
+    if calibration and calibration.get("power") is False:
+        return power
+    faithful = [label for label, m in metrics.items() if verdict_kind(m, calibration) == "faithful"]
     share, best = scored[max(range(len(scored)), key=lambda i: (scored[i][0], -i))]  # ties: the first listed
+    lead = f"{power} " if power else ""
     if len(scored) == 1:  # "None of the 1 metrics ... most often for v_goal" compared it with nothing
-        return (f"{best} {'beats' if faithful else 'does not beat'} both controls here; its critical window beats"
-                f" the random one in {_fmt_share(share)} of episodes.")
-    most = f"the critical window beats the random one most often for {best} ({_fmt_share(share)} of episodes)."
+        return (f"{lead}{best} {'passes' if faithful else 'does not pass'} the window test against both controls"
+                f" here; its critical window beats random windows in {_fmt_share(share)} of comparisons.")
+    most = f"the critical window beats random windows most often for {best} ({_fmt_share(share)} of comparisons)."
     if faithful:
-        return f"{len(faithful)} of {len(scored)} metrics beat both controls here ({', '.join(faithful)}); {most}"
-    return f"None of the {len(scored)} metrics beats both controls here; {most}"
+        return f"{lead}{len(faithful)} of {len(scored)} metrics pass against both controls here ({', '.join(faithful)}); {most}"
+    return f"{lead}None of the {len(scored)} metrics passes against both controls here; {most}"
 
 
 # -- the whole run ---------------------------------------------------------------------------------
@@ -738,14 +906,18 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                 for label, ds in scores.items()}
     r_range = return_range(dataset.returns())
 
+    from xrl_core.metrics.agent_outputs import action_indices
+
+    own = {t.episode_id: action_indices(env, t.actions) for t in episodes}
     probes: list[Probe] = []
     for traj in episodes:
+        eid = traj.episode_id
         for label in scores:
-            imp = step_imp[label][traj.episode_id]
+            imp = step_imp[label][eid]
             if "window" in config.tests:
-                probes += _window_probes(label, traj, imp, config, env.n_actions)
+                probes += _window_probes(label, traj, imp, config, env.n_actions, own[eid])
             if "deletion" in config.tests:
-                probes += _deletion_probes(label, traj, imp, config, env.n_actions)
+                probes += _deletion_probes(label, traj, imp, config, env.n_actions, own[eid])
     ranking: dict[str, dict] = {}
     if "worse_rate" in config.tests:
         ids = np.array([t.episode_id for t in dataset.trajectories])
@@ -776,6 +948,19 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                 f" trajectories the worse-rate branches (a metric's top {k}, or the {k} random ones) but has no recorded"
                 " reset seed, so it cannot be branched; run the other tests (--tests window,deletion skip such"
                 " episodes) or use a dataset whose episodes carry their seeds")
+    # The calibration: a faithful reference (counterfactual ΔQ) and a random importance go through the same
+    # window test, so the run can say whether it could tell a faithful importance from a random one.
+    calibration_imp: dict[str, dict[int, np.ndarray]] = {}
+    if "window" in config.tests:
+        calibration_imp[RANDOM_LABEL] = {t.episode_id: random_importance(t.length, _rng(config.seed, t.episode_id,
+                                                                                     _STREAM_RANDOM_IMPORTANCE))
+                                         for t in episodes}
+        if config.reference == "rollout":
+            calibration_imp[REFERENCE_LABEL] = reference_importance(agent, dataset, episodes, config, source,
+                                                                    executor=executor)
+    for traj in episodes:
+        for label, imps in calibration_imp.items():
+            probes += _window_probes(label, traj, imps[traj.episode_id], config, env.n_actions, own[traj.episode_id])
     for label, ds in scores.items():
         ranking[label] = ranking_baselines(ds.importance, ds.returns, ds.lengths, ds.success, ds.episode_ids,
                                            config.top_k, env.shorter_is_better)
@@ -783,10 +968,12 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     outcomes, described = _execute(agent, by_id, probes, source, workers, progress, executor)
     records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
                        config, env) for p in probes]
-    summaries = summarize(records, list(scores), config, [t.episode_id for t in episodes], r_range)
+    tested = [t.episode_id for t in episodes]
+    summaries = summarize(records, list(scores), config, tested, r_range)
+    calibration = calibration_summary(summarize(records, list(calibration_imp), config, tested, r_range), config)
     for label in summaries:
         summaries[label]["ranking"] = ranking[label]
-        summaries[label]["verdict"] = verdict(label, summaries[label])
+        summaries[label]["verdict"] = verdict(label, summaries[label], calibration)
     distinct = {(o_key[0], o_key[1]) for o_key in outcomes}
     return FidelityResult(
         env_id=env.id,
@@ -805,7 +992,42 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
         branches=len(distinct),
         env_steps=int(sum(o.length - k[1].step for k, o in outcomes.items())),
         records=records,
+        calibration=calibration,
     )
+
+
+def calibration_summary(summaries: Mapping[str, Mapping], config: FidelityConfig) -> dict:
+    """The calibration's window summaries and the run's power line (:func:`power_check`)."""
+    ref = (summaries.get(REFERENCE_LABEL) or {}).get("window")
+    rnd = (summaries.get(RANDOM_LABEL) or {}).get("window")
+    out = power_check(ref["vs_random"]["share"] if ref else None, rnd["vs_random"]["share"] if rnd else None)
+    out["reference_q"] = ({"estimator": "rollout", "horizon": int(config.reference_horizon), "metric": "classic"}
+                          if config.reference == "rollout" else None)
+    if REFERENCE_LABEL in summaries:
+        out["reference"] = dict(summaries[REFERENCE_LABEL])
+    if RANDOM_LABEL in summaries:
+        out["random"] = dict(summaries[RANDOM_LABEL])
+    return out
+
+
+def reference_importance(agent, dataset, episodes: Sequence[Trajectory], config: FidelityConfig, source=None,
+                         executor=None, progress: ProgressFn | None = None) -> dict[int, np.ndarray]:
+    """The faithful reference of the calibration: per tested episode, ΔQ_t = max_a Q - min_a Q of the
+    counterfactual Q (Q-estimator ``rollout``: each action forced at the exact state of step t, then the
+    policy that plays on after a perturbation, its mode, for ``config.reference_horizon`` steps plus
+    gamma^H V). It moves the return by construction: a step where one action changes the return a lot."""
+    from xrl_core.metrics import Scorer
+
+    params = {"horizon": int(config.reference_horizon)}
+    scorer = Scorer(agent, dataset, "rollout", params, executor=executor)
+    if source is not None and hasattr(scorer.estimator, "use_policy_source"):
+        scorer.estimator.use_policy_source(source)  # the same continuation policy as the perturbed rollouts
+    out = {}
+    for i, traj in enumerate(episodes):
+        out[traj.episode_id] = np.asarray(scorer.score_trajectory(traj, "classic").importance, np.float64)
+        if progress is not None:
+            progress(i + 1, len(episodes))
+    return out
 
 
 def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
@@ -836,7 +1058,7 @@ def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str,
     rec = {
         "test": p.test, "metric": p.metric, "condition": p.condition, "episode_id": int(p.episode_id),
         "seed": int(traj.seed), "rng_seed": [int(x) for x in p.rng_seed],
-        "frac": p.frac, "t0": int(p.t0), "t1": int(p.t1), "branch_step": int(p.spec.step),
+        "frac": p.frac, "t0": int(p.t0), "t1": int(p.t1), "control": int(p.control), "branch_step": int(p.spec.step),
         "window_length": int(p.t1 - p.t0 + 1) if p.test == "window" else len(forced),
         "forced_steps": [int(s) for s, _ in forced], "forced_actions": [int(k) for _, k in forced],
         "original_return": float(R), "original_length": int(L),
@@ -874,21 +1096,7 @@ def summarize(records: Sequence[Mapping], labels: Sequence[str], config: Fidelit
         sub = df[df["metric"] == label] if len(df) else df
         win = sub[sub["test"] == "window"] if len(sub) else sub
         if len(win):
-            piv = win.pivot(index="episode_id", columns="condition", values="score").reindex(episode_ids)
-            change = {}
-            for cond in WINDOW_CONDITIONS:
-                c = win[win["condition"] == cond].set_index("episode_id").reindex(episode_ids)
-                change[cond] = bootstrap_mean(np.abs(c["perturbed_return"] - c["original_return"]).to_numpy()
-                                              / r_range, **boot).to_dict()
-            lengths = win[win["condition"] == "metric"].set_index("episode_id").reindex(episode_ids)
-            m["window"] = {
-                "score": {cond: bootstrap_mean(piv[cond].to_numpy(), **boot).to_dict() for cond in WINDOW_CONDITIONS},
-                "change": change,
-                "vs_random": _paired(piv["metric"].to_numpy(), piv["random"].to_numpy(), boot),
-                "vs_least": _paired(piv["metric"].to_numpy(), piv["least"].to_numpy(), boot),
-                "window_length": float(lengths["window_length"].mean()),
-                "window_share": float((lengths["window_length"] / lengths["original_length"]).mean()),
-            }
+            m["window"] = _window_summary(win, episode_ids, r_range, boot)
         dele = sub[sub["test"] == "deletion"] if len(sub) else sub
         if len(dele):
             fr = [float(f) for f in config.fractions]
@@ -904,9 +1112,11 @@ def summarize(records: Sequence[Mapping], labels: Sequence[str], config: Fidelit
                 curves[order] = mat
             m["deletion"] = {
                 "fractions": fr,
-                "metric": [bootstrap_mean(curves["metric"][:, j], **boot).to_dict() for j in range(len(fr))],
-                "random": [bootstrap_mean(curves["random"][:, j], **boot).to_dict() for j in range(len(fr))],
+                **{order: [bootstrap_mean(curves[order][:, j], **boot).to_dict() for j in range(len(fr))]
+                   for order in DELETION_ORDERS},
                 "area": bootstrap_mean(curve_area(fr, curves["metric"], curves["random"]), **boot).to_dict(),
+                # The one to read: the control shares the metric's positions in the episode.
+                "area_position": bootstrap_mean(curve_area(fr, curves["metric"], curves["position"]), **boot).to_dict(),
             }
         wr = sub[sub["test"] == "worse_rate"] if len(sub) else sub
         if len(wr):
@@ -920,18 +1130,47 @@ def summarize(records: Sequence[Mapping], labels: Sequence[str], config: Fidelit
     return out
 
 
-def _paired(metric: np.ndarray, control: np.ndarray, boot: dict) -> dict:
-    """How often and by how much the metric's window scores lower (better) than the control's."""
-    ok = ~(np.isnan(metric) | np.isnan(control))
-    metric, control = metric[ok], control[ok]
-    n = int(ok.sum())
-    return {"beats": float(np.mean(metric < control)) if n else 0.0,
-            "ties": float(np.mean(metric == control)) if n else 0.0,
-            "difference": bootstrap_mean(control - metric, **boot).to_dict()}
+def _window_summary(win, episode_ids: Sequence[int], r_range: float, boot: dict) -> dict:
+    """The window test of one metric from its records: per episode the share of the K random windows whose
+    |dR| the critical window exceeds (ties half), its mean over episodes with a bootstrap interval; the
+    same against the least-important window; the StateMask score's median and the share of windows that
+    changed nothing, per condition."""
+    win = win.assign(change=np.abs(win["perturbed_return"] - win["original_return"]) / r_range)
+    crit = win[win["condition"] == "metric"].set_index("episode_id").reindex(episode_ids)
+    least = win[win["condition"] == "least"].set_index("episode_id").reindex(episode_ids)
+    rand = win[win["condition"] == "random"]
+    controls = int(rand["control"].max()) + 1 if len(rand) else 0
+    k_mat = (rand.pivot(index="episode_id", columns="control", values="change").reindex(episode_ids)
+             .reindex(columns=range(controls)).to_numpy() if controls else np.full((len(episode_ids), 1), np.nan))
+    c = crit["change"].to_numpy()
+    s_random = exceed_share(c, k_mat)
+    s_least = exceed_share(c, least["change"].to_numpy()[:, None])
+    statemask = {"median": {}, "zero_change": {}}
+    change = {}
+    for cond in WINDOW_CONDITIONS:
+        rows = win[win["condition"] == cond]
+        statemask["median"][cond] = float(np.median(rows["score"])) if len(rows) else None
+        statemask["zero_change"][cond] = float(np.mean(rows["change"] == 0)) if len(rows) else None
+        # Per episode first (the mean over its controls), so each episode weighs the same.
+        per_episode = rows.groupby("episode_id")["change"].mean().reindex(episode_ids).to_numpy()
+        change[cond] = bootstrap_mean(per_episode[~np.isnan(per_episode)], **boot).to_dict()
+    ok = ~np.isnan(s_random)
+    return {
+        "controls": controls,
+        "vs_random": {"share": bootstrap_mean(s_random[ok], **boot).to_dict(),
+                      "ties": float(np.mean([np.mean(k_mat[i][~np.isnan(k_mat[i])] == c[i]) for i in np.flatnonzero(ok)]))
+                      if ok.any() else 0.0},
+        "vs_least": {"share": bootstrap_mean(s_least[~np.isnan(s_least)], **boot).to_dict(),
+                     "ties": float(np.mean(least["change"].to_numpy() == c)) if len(c) else 0.0},
+        "statemask": statemask,
+        "change": change,
+        "window_length": float(crit["window_length"].mean()),
+        "window_share": float((crit["window_length"] / crit["original_length"]).mean()),
+    }
 
 
 # -- records: Parquet out, replay ------------------------------------------------------------------
-RECORD_COLUMNS = ("test", "metric", "condition", "episode_id", "seed", "rng_seed", "frac", "t0", "t1",
+RECORD_COLUMNS = ("test", "metric", "condition", "episode_id", "seed", "rng_seed", "frac", "t0", "t1", "control",
                   "branch_step", "window_length", "forced_steps", "forced_actions", "original_return",
                   "original_length", "perturbed_return", "perturbed_length", "terminated", "truncated", "score",
                   "policy", "actions")
@@ -1084,7 +1323,7 @@ def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequ
     # Resolved, so "the defaults" and the defaults written out give the same key.
     q = resolve_params(Q_ESTIMATORS[q_estimator].PARAMS, q_params, f"Q-estimator {q_estimator!r}")
     q = {k: list(v) if isinstance(v, tuple) else v for k, v in q.items()}
-    return content_key("fidelity-v1", __version__, agent_sha256, dataset_content_key, [str(m) for m in metrics],
+    return content_key("fidelity-v2", __version__, agent_sha256, dataset_content_key, [str(m) for m in metrics],
                        config.to_dict(), policy, q_estimator, q)
 
 
@@ -1112,8 +1351,12 @@ def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key
         if dataset_content_key is not None and d.get("dataset", {}).get("content_key") != dataset_content_key:
             continue
         # The numbers are stored; the sentences are written by the code as it is now.
+        calibration = d.get("calibration") or {}
+        if calibration:
+            calibration.update(power_check((calibration.get("reference") or {}).get("window", {}).get("vs_random", {}).get("share"),
+                                           (calibration.get("random") or {}).get("window", {}).get("vs_random", {}).get("share")))
         for label, m in d.get("metrics", {}).items():
-            m["verdict"] = verdict(label, m)
+            m["verdict"] = verdict(label, m, calibration)
         return d
     return None
 
@@ -1138,7 +1381,9 @@ def known_fidelity(agent_sha256: str | None, dataset, metric_label: str, policy:
     if payload is None or metric_label not in payload.get("metrics", {}):
         return None
     m = payload["metrics"][metric_label]
-    return {"verdict": m["verdict"], "rows": table_records({metric_label: m}), "kind": verdict_kind(m),
+    calibration = payload.get("calibration")
+    return {"verdict": m["verdict"], "rows": table_records({metric_label: m}), "kind": verdict_kind(m, calibration),
+            "power": (calibration or {}).get("line"),
             "origin": "shipped with the bundled data" if is_shipped(key) else "computed before"}
 
 

@@ -20,16 +20,25 @@ from xrl_core.cli.common import (
 
 
 def register(sub) -> None:
-    from xrl_core.fidelity import DEFAULT_EPISODES, DEFAULT_FRAC, TESTS
+    from xrl_core.fidelity import (
+        DEFAULT_CONTROLS,
+        DEFAULT_EPISODES,
+        DEFAULT_FRAC,
+        DEFAULT_REFERENCE_HORIZON,
+        REFERENCES,
+        TESTS,
+    )
 
     p = sub.add_parser(
         "fidelity",
         help="test whether a metric's critical steps matter: randomize them and compare with controls",
-        description="For each metric: randomize the actions of its critical window (the longest run among the"
-        " top --frac of steps by importance) and let the policy play on; compare the change of return with a"
-        " window at a random position and the least-important window of the same length (fidelity score, lower"
-        " is better), the deletion curve, the counterfactual worse-rate and the ranking's top-k against chance"
-        " and oracle. See docs/FIDELITY.md.",
+        description="For each metric: replace the actions of its critical window (the longest run among the"
+        " top --frac of steps by importance) by other actions and let the policy play on; per episode, the share"
+        " of --controls random windows of the same length whose change of return it exceeds (0.5 is chance, 95%"
+        " bootstrap interval), the least-important window, the deletion curve against random and"
+        " position-matched steps, the counterfactual worse-rate and the ranking's top-k against chance and oracle."
+        " Every run also scores a faithful reference (counterfactual ΔQ) and a random importance and says whether"
+        " the test had the power to tell them apart. See docs/FIDELITY.md.",
     )
     add_env_options(p)
     p.add_argument("--metrics", required=True, metavar="M1,M2",
@@ -43,6 +52,14 @@ def register(sub) -> None:
     add_metric_options(p, metric=False)
     p.add_argument("--tests", default=",".join(TESTS), metavar="T1,T2",
                    help=f"which tests to run (default all: {','.join(TESTS)})")
+    p.add_argument("--controls", type=int, default=DEFAULT_CONTROLS, metavar="K",
+                   help=f"random control windows per episode (default {DEFAULT_CONTROLS})")
+    p.add_argument("--reference", default="rollout", choices=REFERENCES,
+                   help="the faithful reference scored beside the metrics to measure the test's power: the"
+                        " counterfactual ΔQ (rollout, default), or none (no power line)")
+    p.add_argument("--reference-horizon", type=int, default=DEFAULT_REFERENCE_HORIZON, metavar="H",
+                   help=f"the reference's rollout horizon in steps, then gamma^H V (default {DEFAULT_REFERENCE_HORIZON};"
+                        " 0: to the episode's end)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="top-k trajectories for the worse-rate and ranking")
     p.add_argument("--top-m", type=int, default=5, metavar="M", help="critical steps per trajectory for the worse-rate")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
@@ -60,7 +77,8 @@ def _config(args):
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1; got {args.workers}")
     return FidelityConfig(frac=args.frac, episodes=args.episodes, seed=args.seed, top_k=args.top_k,
-                          top_m=args.top_m, tests=tests).validate()
+                          top_m=args.top_m, tests=tests, controls=args.controls, reference=args.reference,
+                          reference_horizon=args.reference_horizon).validate()
 
 
 def cmd_fidelity(args) -> int:
@@ -114,26 +132,33 @@ def _print(result, short: int) -> None:
 
     cfg = result.config
     print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
-          f" (frac {cfg['frac']:g}, seed {cfg['seed']}; {short} {'episode' if short == 1 else 'episodes'} of the"
-          f" dataset too short or without a seed, left out); {result.branches} distinct perturbed rollouts in"
-          f" {result.elapsed_s:.1f} s")
+          f" (frac {cfg['frac']:g}, {cfg['controls']} random control windows each, seed {cfg['seed']}; {short}"
+          f" {'episode' if short == 1 else 'episodes'} of the dataset too short or without a seed, left out);"
+          f" {result.branches} distinct perturbed rollouts in {result.elapsed_s:.1f} s")
     print(result.policy["description"])
+    cal = result.calibration or {}
+    if cal.get("line"):
+        print(f"\npower: {cal['line']}")
     rows = result.table_rows()
     w = max([16, *(len(r["metric"]) for r in rows)])  # v_goal:final=last_nonterminal is 29 characters
-    if any("score_metric" in r for r in rows):
-        print("\nwindow test: fidelity score, mean [95% interval], lower is better")
-        print(f"{'metric':<{w}} {'critical window':>22} {'random window':>22} {'least-important':>22}"
-              f" {'beats random':>12} {'beats least':>11}")
+    if any("share_random" in r for r in rows):
+        print("\nwindow test: share of comparisons where the critical window changes the return more than a random"
+              " window of the same length (ties half; 0.5 is chance), mean [95% interval]; StateMask's score"
+              " (median, lower is better) and the share of critical windows that changed nothing")
+        print(f"{'metric':<{w}} {'vs random windows':>22} {'vs least-important':>22} {'StateMask':>10}"
+              f" {'no change':>10}")
         for r in rows:
-            if "score_metric" in r:
-                print(f"{r['metric']:<{w}} {_iv(r['score_metric']):>22} {_iv(r['score_random']):>22}"
-                      f" {_iv(r['score_least']):>22} {format_share(r['beats_random']):>12}"
-                      f" {format_share(r['beats_least']):>11}")
+            if "share_random" in r:
+                sm = r["statemask_median_metric"]
+                print(f"{r['metric']:<{w}} {_iv(r['share_random']):>22} {_iv(r['share_least']):>22}"
+                      f" {'n/a' if sm is None else f'{sm:.2f}':>10} {format_share(r['zero_change_metric']):>10}")
     if any("deletion_area" in r for r in rows):
-        print("\ndeletion curve: area between metric-order and random-order return drops (x return range)")
+        print("\ndeletion curve: area between the metric-order return drop and the controls' (x return range);"
+              " read the position-matched one")
+        print(f"{'metric':<{w}} {'vs position-matched':>26} {'vs random steps':>26}")
         for r in rows:
             if "deletion_area" in r:
-                print(f"{r['metric']:<{w}} {_iv(r['deletion_area'], 3)}")
+                print(f"{r['metric']:<{w}} {_iv(r['deletion_area_position'], 3):>26} {_iv(r['deletion_area'], 3):>26}")
     if any("worse_top_steps" in r for r in rows):
         print("\ncounterfactual worse-rate: share of single-step alternatives that end worse")
         print(f"{'metric':<{w}} {'top-M of top-k':>22} {'random steps':>22} {'random trajectories':>22}")
@@ -148,8 +173,8 @@ def _print(result, short: int) -> None:
             print(f"{r['metric']:<{w}} {b['top_k_successes']}/{b['k']}   chance {b['chance_successes']:.2f}"
                   f"   oracle {b['oracle_successes']}/{b['k']} (top {b['k']} by {b['oracle_by']})")
     print()
-    for r in rows:
-        print(f"[{r['metric']}] {r['verdict']}")
-    sentence = overall_sentence(result.metrics)
+    for label, m in result.metrics.items():
+        print(f"[{label}] {m['verdict']}")
+    sentence = overall_sentence(result.metrics, cal)
     if sentence:
         print(sentence)
