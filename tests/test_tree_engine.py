@@ -539,3 +539,39 @@ def test_a_command_line_run_leaves_no_walker_waiting(lander, tmp_path, monkeypat
                  "--engine", "tree", "--no-branch-importance", "--json"]) == 0
     assert rs._standby is not None
     rs.drop_standby()
+
+
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_branches_with_a_stop_step_are_the_same_on_every_engine_and_a_prefix_of_the_full_branch(lander, stochastic,
+                                                                                              monkeypatch):
+    """A horizon (``BranchSpec.stop``, the rollout Q-estimator's) on the inline, tree and server engines:
+    bit for bit the same, each branch the first ``stop - step`` steps of the one played to the end
+    (same noise), ending neither terminated nor truncated unless the episode ended first. The server
+    runs with few slots, so that slots of stopped branches are used again (their processes must exit)."""
+    import xrl_core.rollouts as rollouts
+
+    monkeypatch.setattr(rollouts, "SERVER_SLOTS", 3)
+    agent, traj = lander
+    full = [BranchSpec.hold(t, k, hold, s) for t in range(0, traj.length, 5) for k in (0, 2) for hold in (1, 2)
+            for s in range(1 + stochastic) if t + hold <= traj.length]
+    cut = [dataclasses.replace(sp, stop=sp.step + h) for sp, h in zip(full, [2, 7, 30, 400] * len(full))]
+    inline = run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="inline", workers=1)
+    assert choose_engine(agent, cut, "tree", stochastic=stochastic) == "tree"
+    _same(inline, run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="tree"))
+    _same(inline, run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="server"))
+    whole = run_branches(agent, traj, full, stochastic=stochastic, seed=4, engine="inline", workers=1)
+    assert any(b.stopped for b in inline) and any(not b.stopped for b in inline)
+    for b, w in zip(inline, whole):
+        n = b.length
+        assert n == min(b.spec.stop - b.spec.step, w.length)
+        assert b.stopped == (n < w.length) and (b.terminated, b.truncated) == ((w.terminated, w.truncated) if n == w.length else (False, False))
+        assert np.array_equal(b.actions, w.actions[:n]) and np.array_equal(b.rewards, w.rewards[:n])
+        assert np.array_equal(b.observations, w.observations[:n])
+
+
+def test_a_stop_step_must_follow_the_branch_step_and_its_forced_steps():
+    with pytest.raises(ValueError, match="stop"):
+        BranchSpec.hold(5, 0, hold=3, stop=7)
+    with pytest.raises(ValueError, match="stop"):
+        BranchSpec(5, (), stop=5)
+    assert BranchSpec.hold(5, 0, hold=3, stop=8).stop_at == 8 and BranchSpec(5).stop_at == float("inf")

@@ -113,8 +113,11 @@ class Codec:
         return bytes([STOP]) + bytes(self.action.size - 1)
 
 
-def _slot_loop(env, go_fd: int, done_fd: int, codec: Codec) -> None:  # pragma: no cover - slot process
-    code = 0
+def _slot_loop(env, go_fd: int, done_fd: int, codec: Codec, budget: int = 0) -> None:  # pragma: no cover - slot process
+    """Step ``env`` with the actions the engine writes until the episode ends, or after ``budget``
+    steps where that is not 0 (a branch with a stop step): either way it exits right after its last
+    reply, so the engine can reuse the slot once it has read it."""
+    code, steps = 0, 0
     try:
         while True:
             data = _read_exact(go_fd, codec.action.size)
@@ -131,7 +134,8 @@ def _slot_loop(env, go_fd: int, done_fd: int, codec: Codec) -> None:  # pragma: 
                 out = codec.result.pack(0.0, False, False, True, *([0.0] * codec.obs_dim))
                 code = 1
             _write_all(done_fd, out)
-            if code or terminated or truncated:
+            steps += 1
+            if code or terminated or truncated or steps == budget:
                 break
     finally:
         os._exit(code)
@@ -193,7 +197,7 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
         msg = read_message(cmd_in)
         if msg is None or msg[0] == "stop":
             return
-        for slot, step in msg[1]:
+        for slot, step, *budget in msg[1]:
             while ok and t < step:
                 obs, *_ = env.step(prefix[t])
                 t += 1
@@ -201,7 +205,7 @@ def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker p
             if not ok:
                 break
             if os.fork() == 0:
-                _slot_loop(env, go[slot], done[slot], codec)
+                _slot_loop(env, go[slot], done[slot], codec, *budget)
         write_message(cmd_out, ("ok", None) if ok else ("mismatch", t))
 
 
@@ -226,8 +230,10 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
     net_of = [g[3] for g in group]
     rngs = [np.random.default_rng(g[4]) if g[4] is not None else None for g in group]  # the inline engine's draws
     # gymnasium's TimeLimit is played here: each row steps the env inside it and ends where the wrapper
-    # would truncate it (its step count is at most ``deadline``), one Python call fewer a step.
-    step_of, deadline = [], []
+    # would truncate it (its step count is at most ``deadline``), one Python call fewer a step. A row
+    # also ends at its branch's stop step (``end_at``: the earlier of the two), neither terminated nor
+    # truncated unless the env says so there.
+    step_of, deadline, end_at = [], [], []
     for i, env in enumerate(envs[:n]):
         if type(env) is TimeLimit:
             step_of.append(env.env.step)
@@ -235,6 +241,8 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
         else:
             step_of.append(env.step)
             deadline.append(float("inf"))
+        stop = group[i][5] if len(group[i]) > 5 else None
+        end_at.append(deadline[i] if stop is None else min(deadline[i], stop))
     cur = [observations[s] for s in t]
     acts: list[list] = [[] for _ in range(n)]
     rews: list[list] = [[] for _ in range(n)]
@@ -288,7 +296,7 @@ def _play_group(envs, group, setup, nets, ask) -> list:  # pragma: no cover - ru
             obs_l[i].append(obs)
             cur[i] = obs
             t[i] = ti = t[i] + 1
-            if terminated or truncated or ti >= deadline[i]:
+            if terminated or truncated or ti >= end_at[i]:
                 ends[i] = (bool(terminated), bool(truncated) or ti >= deadline[i])
             else:
                 still.append(i)
@@ -651,7 +659,7 @@ def _check_step_order(groups: list) -> None:
 class TreeServer(_WalkerClient):
     """The engine's side of the tree engine: start the walker, answer the copies' questions, collect.
 
-    ``groups``: lists of ``(index, step, forced, net, noise seed or None)``, consecutive runs of the
+    ``groups``: lists of ``(index, step, forced, net, noise seed or None, stop step or None)``, consecutive runs of the
     branches sorted by step (each group's last step at most the next group's first: the walker's
     envs only step forward); ``nets``: the :class:`xrl_core.greedy_net.GreedyNet` of each acting
     policy; ``answer(net, obs, u)``: torch's actions for rows a copy is not certain about (``u``: their
@@ -750,6 +758,7 @@ class RolloutServer(_WalkerClient):
         self.codec = Codec(obs_dim, act_dim, discrete)
         self.capacity = capacity
         self.live: set[int] = set()
+        self.budget: dict[int, int] = {}  # slot -> steps its process still plays (branches with a stop step)
         self._start(capacity, lambda go, done: {
             "env_id": env_id, "seed": int(traj.seed), "actions": np.asarray(traj.actions),
             "observations": traj.observations, "discrete": discrete, "obs_dim": obs_dim, "act_dim": act_dim,
@@ -768,13 +777,15 @@ class RolloutServer(_WalkerClient):
             raise RuntimeError(f"the rollout walker answered {msg[0]!r}")
         return msg
 
-    def fork(self, requests: list[tuple[int, int]]) -> int | None:
-        """Fork a slot per (slot, step); returns the step whose replay did not match, else None."""
+    def fork(self, requests: list[tuple]) -> int | None:
+        """Fork a slot per (slot, step) or (slot, step, budget: the steps it plays at most, 0 for no
+        limit); returns the step whose replay did not match, else None."""
         write_message(self.cmd_w, ("fork", requests))
         kind, payload = self._expect("ok")
         if kind == "mismatch":
             return int(payload)
-        self.live.update(slot for slot, _ in requests)
+        self.live.update(slot for slot, *_ in requests)
+        self.budget.update((slot, rest[0]) for slot, _, *rest in requests if rest and rest[0])
         return None
 
     def step(self, actions: dict[int, object]) -> dict[int, tuple]:
@@ -800,8 +811,11 @@ class RolloutServer(_WalkerClient):
                     self.live.discard(slot)
                     raise RuntimeError(f"the env raised an error while stepping the branch in slot {slot}")
                 out[slot] = (np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated))
-                if terminated or truncated:
+                if slot in self.budget:
+                    self.budget[slot] -= 1
+                if terminated or truncated or self.budget.get(slot) == 0:  # its process has exited
                     self.live.discard(slot)
+                    self.budget.pop(slot, None)
         return out
 
     def close(self) -> None:

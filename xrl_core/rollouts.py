@@ -2,7 +2,8 @@
 
 A :class:`BranchSpec` restores the exact state at ``step`` of a trajectory (through
 :mod:`xrl_core.replay`, checked against the recorded observation), then plays to the end of the
-episode (termination, or the env's time limit counted from the episode's start): at each
+episode (termination, or the env's time limit counted from the episode's start), or to its
+``stop`` step where it has one (a horizon, e.g. the ``rollout`` Q-estimator's): at each
 absolute step listed in ``forced`` it takes that action (or grid) index, elsewhere the policy's
 action. Counterfactuals force one action (held for some steps); fidelity tests force windows of
 random actions or scattered steps.
@@ -51,21 +52,33 @@ ENGINES = ("auto", "inline", "server", "tree")
 
 @dataclass(frozen=True)
 class BranchSpec:
-    """Restore step ``step``; force ``forced`` ((absolute step, action index) pairs, sorted); then the policy."""
+    """Restore step ``step``; force ``forced`` ((absolute step, action index) pairs, sorted); then the policy.
+
+    ``stop``: the absolute step at which the branch stops (it plays steps ``step .. stop - 1``, ending
+    neither terminated nor truncated unless the env ended it there); None: to the episode's end. A
+    stopped branch is the first ``stop - step`` steps of the same branch played on (same noise seed)."""
 
     step: int
     forced: tuple[tuple[int, int], ...] = ()
     sample: int = 0  # index of the stochastic sample (its noise seed); 0 when deterministic
+    stop: int | None = None
 
     def __post_init__(self) -> None:
         steps = [s for s, _ in self.forced]
         if steps != sorted(set(steps)) or (steps and steps[0] < self.step):
             raise ValueError(f"forced steps {steps} must be distinct, sorted and at or after step {self.step}")
+        if self.stop is not None and (self.stop <= self.step or (steps and steps[-1] >= self.stop)):
+            raise ValueError(f"stop {self.stop} must come after step {self.step} and every forced step {steps}")
 
     @classmethod
-    def hold(cls, step: int, action_index: int, hold: int = 1, sample: int = 0) -> BranchSpec:
+    def hold(cls, step: int, action_index: int, hold: int = 1, sample: int = 0, stop: int | None = None) -> BranchSpec:
         """Force ``action_index`` for ``hold`` steps from ``step`` (a counterfactual branch)."""
-        return cls(step, tuple((step + i, int(action_index)) for i in range(hold)), sample)
+        return cls(step, tuple((step + i, int(action_index)) for i in range(hold)), sample, stop)
+
+    @property
+    def stop_at(self) -> float:
+        """``stop``, or infinity for a branch played to the episode's end."""
+        return float("inf") if self.stop is None else self.stop
 
     @property
     def first_forced(self) -> int:
@@ -86,6 +99,11 @@ class BranchRollout:
     @property
     def length(self) -> int:
         return int(len(self.actions))
+
+    @property
+    def stopped(self) -> bool:
+        """Cut at ``spec.stop`` with the episode still going (neither terminated nor truncated)."""
+        return not (self.terminated or self.truncated)
 
 
 class _StepPolicies:
@@ -122,9 +140,11 @@ class LiveRollout:
     obs_l: list = field(default_factory=list)
     next_action: object = None
     t: int = field(init=False)
+    stop: float = field(init=False)  # the step it stops at (``spec.stop``), else infinity
 
     def __post_init__(self) -> None:
         self.t = self.spec.step + len(self.acts)
+        self.stop = self.spec.stop_at
 
     def record(self, action, reward: float, obs) -> None:
         """One step taken: what it did, and the step it is at now."""
@@ -214,7 +234,7 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
                 action = b.next_action if k is None else env_action(k)
                 obs, reward, terminated, truncated, _ = b.env.step(action)
                 b.record(action, float(reward), obs)
-                if terminated or truncated:
+                if terminated or truncated or b.t >= b.stop:
                     b.env.close()
                     out.append((b, bool(terminated), bool(truncated)))
                     done += 1
@@ -270,7 +290,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
                 live[slot] = LiveRollout(index, spec, policies.for_step(spec.step), None, traj.observations[spec.step],
                                    dict(spec.forced),
                                    np.random.default_rng(_noise_seed(seed, spec)) if stochastic else None)
-                requests.append((slot, spec.step))
+                requests.append((slot, spec.step, 0 if spec.stop is None else spec.stop - spec.step))
             if requests and (bad := server.fork(requests)) is not None:
                 raise ReplayMismatchError(
                     f"replay of episode {traj.episode_id} of {spec_env.id} gave a different observation than recorded"
@@ -286,7 +306,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
             for slot, (obs, reward, terminated, truncated) in server.step(actions).items():
                 b = live[slot]
                 b.record(actions[slot], reward, obs)
-                if terminated or truncated:
+                if terminated or truncated or b.t >= b.stop:
                     out.append((b.index, BranchRollout(b.spec, np.asarray(b.acts), np.asarray(b.rews, dtype=np.float64),
                                                        np.asarray(b.obs_l, dtype=np.float32), terminated, truncated)))
                     del live[slot]
@@ -402,7 +422,7 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
     net_index = {k: i for i, k in enumerate(order)}
     specs = dict(items)
     groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))],
-                _noise_seed(seed, spec) if stochastic else None) for index, spec in g]
+                _noise_seed(seed, spec) if stochastic else None, spec.stop) for index, spec in g]
               for g in tree_groups(items, *tree_shape(spec_env))]
 
     def answer(net: int, obs: np.ndarray, u: np.ndarray | None) -> list:
