@@ -249,5 +249,53 @@ def test_actor_critic_acts_with_the_bits_of_sb3s_distribution(env_id):
                 assert np.array_equal(agent.act(x.numpy()).view(np.uint32), expected.view(np.uint32))
             else:
                 probs = dist.probs.numpy().astype(np.float64)
-                assert np.array_equal(agent.action_probs(x.numpy()).view(np.uint64), probs.view(np.uint64))
+                acting = agent.kind._probs(x).numpy().astype(np.float64)  # what act() samples from
+                assert np.array_equal(acting.view(np.uint64), probs.view(np.uint64))
                 assert np.array_equal(agent.act(x.numpy()), probs.argmax(axis=1))
+
+
+def _numpy_mlp(layers, x):
+    """A Sequential of Linear and Tanh/ReLU layers evaluated in numpy float64: the reference."""
+    import torch
+
+    for layer in layers:
+        if isinstance(layer, torch.nn.Linear):
+            x = x @ layer.weight.detach().numpy().astype(np.float64).T + layer.bias.detach().numpy().astype(np.float64)
+        elif isinstance(layer, torch.nn.Tanh):
+            x = np.tanh(x)
+        elif isinstance(layer, torch.nn.ReLU):
+            x = np.maximum(x, 0.0)
+        else:
+            raise AssertionError(f"unexpected layer {layer}")
+    return x
+
+
+@pytest.mark.parametrize("env_id", ["LunarLander-v3", "Acrobot-v1"])
+def test_analysis_evaluates_the_networks_in_float64(env_id):
+    """V and pi (what is scored and ranked) come from a float64 copy of the weights on float64 inputs:
+    they equal a numpy float64 evaluation to float64 rounding, far nearer than float32's (~1e-7),
+    while the acting path keeps the agent's float32 network, and the copy follows a change of weights."""
+    import torch
+
+    from xrl_core.assets import bundled
+    from xrl_core.dataset import load_dataset
+
+    b = bundled(env_id)
+    agent = load_agent(b.agent, env_id)
+    obs = np.concatenate([t.observations for t in load_dataset(b.dataset("frozen"), env_id=env_id).trajectories])[:3000]
+    policy = agent.model.policy
+    x = obs.astype(np.float64)
+    value = (_numpy_mlp([policy.value_net], _numpy_mlp(policy.mlp_extractor.value_net, x))).reshape(-1)
+    logits = _numpy_mlp([policy.action_net], _numpy_mlp(policy.mlp_extractor.policy_net, x))
+    probs = np.exp(logits - logits.max(axis=1, keepdims=True))
+    probs /= probs.sum(axis=1, keepdims=True)
+    v = agent.values(obs)
+    np.testing.assert_allclose(v, value, rtol=1e-12, atol=1e-12 * np.abs(value).max())
+    np.testing.assert_allclose(agent.action_probs(obs), probs, rtol=1e-10, atol=1e-14)
+    with torch.no_grad():
+        v32 = policy.predict_values(torch.as_tensor(obs)).numpy().reshape(-1).astype(np.float64)
+    assert np.abs(v32 - value).max() > 1e3 * np.abs(v - value).max()  # float32 is visibly coarser
+    assert all(p.dtype == torch.float32 for p in policy.parameters())  # acting is untouched
+    with torch.no_grad():  # weights written in place: the float64 copy is made again
+        policy.value_net.bias.add_(1.0)
+    np.testing.assert_allclose(agent.values(obs), v + 1.0, rtol=1e-12)

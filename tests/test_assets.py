@@ -104,4 +104,10 @@ def test_shipped_rankings_are_current(env_id, kind):
     assert shipped.exists(), "stale shipped rankings: run `python assets/build.py --rankings`"
     stored = json.loads(shipped.read_text())
     assert [r["episode_id"] for r in stored["rows"]] == [r["episode_id"] for r in fresh["rows"]]
-    assert np.allclose([r["importance"] for r in stored["rows"]], [r["importance"] for r in fresh["rows"]])
+    # V and pi are evaluated in float64 (xrl_core/agents.py), so another CPU, BLAS or thread count moves
+    # the importance by float64 rounding carried through the metric, ~1e-13 relative as measured across
+    # kernels and threads (docs/METRICS.md, "Precision"); 1e-9 leaves room for that and still fails at
+    # float32's ~1e-5, the difference this test saw between machines before (2529.0736 against 2529.1321).
+    stored_imp = np.array([r["importance"] for r in stored["rows"]], dtype=np.float64)
+    fresh_imp = np.array([r["importance"] for r in fresh["rows"]], dtype=np.float64)
+    np.testing.assert_allclose(stored_imp, fresh_imp, rtol=1e-9, atol=1e-9 * np.abs(fresh_imp).max(initial=0.0))

@@ -99,7 +99,7 @@ def test_actions_through_the_folder_equal_sb3_predict_on_normalized_observations
 
     with torch.no_grad():
         v = model.policy.predict_values(torch.as_tensor(normalized)).flatten().numpy().astype(np.float64)
-    assert np.array_equal(agent.values(raw), v)
+    np.testing.assert_allclose(agent.values(raw), v, rtol=1e-5, atol=1e-6)  # V in float64, here float32
     # Without the statistics the same weights act otherwise on some observation: the normalization is live.
     bare = load_agent(folder / f"{ENV}.zip", ENV, algorithm="PPO")  # inside the folder: still normalized
     assert bare.normalizer is not None

@@ -15,8 +15,9 @@ kind                        algorithms    V(o), pi(.|o), Q(o, .)
                                           the actor's action; the first critic at the grid points
 ==========================  ============  ===========================================================
 
-Every method takes a float32 tensor of (already normalized) observations, shape (N, d), and
-returns numpy arrays; rows are independent of each other, so a batch padded to a fixed size
+Every method takes a tensor of (already normalized) observations, shape (N, d), and returns numpy
+arrays: float32 for acting, float64 for V, pi and Q, which :class:`~xrl_core.agents.Agent` asks of
+the same kind made over a float64 copy of the model (the agents module doc says why); rows are independent of each other, so a batch padded to a fixed size
 gives the same rows as the batch alone (the rollout engine relies on it for bit-identity).
 
 Which Q for SAC and TD3: the critic each actor is trained to maximize. SB3's SAC actor loss uses
@@ -156,7 +157,7 @@ class GaussianActorCritic(DiscreteActorCritic):
         import torch
 
         dist = self.policy.get_distribution(obs_t)
-        grid = torch.as_tensor(self.spec.action_grid, device=obs_t.device)
+        grid = torch.as_tensor(self.spec.action_grid, device=obs_t.device, dtype=obs_t.dtype)
         n = obs_t.shape[0]
         logp = np.stack([dist.log_prob(grid[k].expand(n, -1)).cpu().numpy().astype(np.float64)
                          for k in range(grid.shape[0])], axis=1)
@@ -226,7 +227,7 @@ class ActorQ(AgentKind):
         import torch
 
         n, k = obs_t.shape[0], self.scaled_grid.shape[0]
-        grid = torch.as_tensor(self.scaled_grid, device=obs_t.device)
+        grid = torch.as_tensor(self.scaled_grid, device=obs_t.device, dtype=obs_t.dtype)
         per = max(1, CRITIC_ROWS // k)
         out = []
         for i in range(0, n, per):
@@ -271,7 +272,10 @@ class SquashedGaussianActorQ(ActorQ):
 
         dist = self._dist(obs_t)
         n = obs_t.shape[0]
-        grid = torch.as_tensor(self.scaled_grid, device=obs_t.device)
+        # SB3 takes a point on the bounds float32's eps inside them (TanhBijector.inverse, eps of the
+        # dtype); clamped here first, a float64 evaluation reads the density at that same point.
+        inside = 1.0 - float(np.finfo(np.float32).eps)
+        grid = torch.as_tensor(self.scaled_grid, device=obs_t.device, dtype=obs_t.dtype).clamp(-inside, inside)
         logp = np.stack([dist.log_prob(grid[k].expand(n, -1)).cpu().numpy().astype(np.float64)
                          for k in range(grid.shape[0])], axis=1)
         return _normalized_density(logp)

@@ -5,12 +5,20 @@ batch of observations: actions (deterministic or sampled with given noise), ``V(
 over the env's action set or action grid, and, for DQN, SAC and TD3, their own Q-values. What each
 of these is for each kind of agent is in :mod:`xrl_core.agent_kinds`.
 
+Two precisions. Acting (:meth:`Agent.act`, hence the rollout engines, collection and replay) runs the
+agent's own float32 networks, exactly as SB3 does, so that actions are the agent's. The analysis
+(:meth:`Agent.values`, :meth:`Agent.action_probs`, :meth:`Agent.q_values`: everything scored,
+ranked and tabulated) runs a float64 copy of the weights on float64 inputs (normalized in float64),
+so that its figures agree across CPUs, BLAS builds and thread counts to float64 rounding, where
+float32 kernels differ in the fifth digit (docs/METRICS.md, "Precision").
+
 :func:`load_agent` takes a model zip or an RL Zoo run folder (:mod:`xrl_core.zoo`), whose
 ``vecnormalize.pkl`` then normalizes the observations inside the Agent.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -129,6 +137,36 @@ def check_spaces(model_obs, model_act, env, env_id: str, name: str = "the agent"
         )
 
 
+@functools.cache
+def _float64_obs_type():
+    """A Tensor subclass whose ``.float()`` keeps float64: SB3's ``preprocess_obs`` casts Box
+    observations with ``.float()``, which would round the analysis input to float32 and meet float64
+    weights. Ops on it give it again, so the whole forward pass stays float64."""
+    import torch
+
+    class Float64Obs(torch.Tensor):
+        def float(self, *args, **kwargs):
+            return self
+
+    return Float64Obs
+
+
+def float64_model(model):
+    """A shallow copy of an SB3 ``model`` whose policy is a float64 deep copy (and SB3's aliases of
+    the policy's parts, e.g. a DQN's ``q_net``, point into that copy)."""
+    import copy
+
+    import torch
+
+    policy = copy.deepcopy(model.policy).to(torch.float64)
+    clone = copy.copy(model)
+    clone.policy = policy
+    for name in ("q_net", "q_net_target", "actor", "actor_target", "critic", "critic_target"):
+        if name in vars(model) and hasattr(policy, name):
+            setattr(clone, name, getattr(policy, name))
+    return clone
+
+
 class InferenceOnlyOptimizer:
     """Stands in for the policy's optimizer: xrl never trains a loaded agent.
 
@@ -220,17 +258,33 @@ class Agent:
         norm = ", normalized observations" if self.normalizer is not None else ""
         return f"Agent({self.algorithm}, env={self.env_id!r}, path={str(self.path)!r}{norm})"
 
-    def _obs_tensor(self, obs: np.ndarray):
+    def _obs_tensor(self, obs: np.ndarray, dtype=np.float32):
         import torch
 
-        obs = np.asarray(obs, dtype=np.float32)
+        obs = np.asarray(obs, dtype=dtype)
         if obs.ndim == 1:
             obs = obs[None]
         if self.normalizer is not None:
-            obs = self.normalizer(obs)
+            obs = self.normalizer(obs, dtype)
         elif not obs.flags.writeable:  # a read-only view (e.g. of a dataset): torch wants memory it may write
             obs = obs.copy()
         return torch.as_tensor(obs, device=self._policy_device())
+
+    def _analysis(self):
+        """(kind over a float64 copy of the policy, float64 observation tensor maker) for V, pi and Q.
+
+        The copy is made once per policy object and made again if the policy is another object (a
+        checkpoint's) or its weights were written in place (torch counts writes in ``_version``)."""
+        policy = self.model.policy
+        versions = tuple(p._version for p in policy.parameters())
+        held = self.__dict__.get("_analysis_for")
+        if held is None or held[0] is not policy or held[1] != versions:
+            kind = make_kind(float64_model(self.model), self.spec, self.algorithm)
+            held = self.__dict__["_analysis_for"] = (policy, versions, kind)
+        return held[2]
+
+    def _analysis_obs(self, obs: np.ndarray):
+        return self._obs_tensor(obs, np.float64).as_subclass(_float64_obs_type())
 
     def _policy_device(self):
         """The policy's device, looked up once per policy object: SB3's ``policy.device`` walks every
@@ -262,11 +316,13 @@ class Agent:
             return self.kind.act(self._obs_tensor(obs), deterministic, rng, noise)
 
     def values(self, obs: np.ndarray) -> np.ndarray:
-        """V(o) for a batch, shape (N,): the critic; max_a Q for a DQN; max over the grid of Q for SAC, TD3."""
+        """V(o) for a batch, shape (N,): the critic; max_a Q for a DQN; max over the grid of Q for SAC, TD3.
+
+        Like :meth:`action_probs` and :meth:`q_values`, in float64 (module doc)."""
         import torch
 
         with torch.no_grad():
-            return self.kind.values(self._obs_tensor(obs))
+            return self._analysis().values(self._analysis_obs(obs))
 
     def action_probs(self, obs: np.ndarray) -> np.ndarray:
         """pi(.|o) over the env's actions, or over the action grid (density at grid points, normalized).
@@ -276,14 +332,14 @@ class Agent:
         import torch
 
         with torch.no_grad():
-            return self.kind.action_probs(self._obs_tensor(obs))
+            return self._analysis().action_probs(self._analysis_obs(obs))
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """The agent's own Q(o, .) over the actions or grid points, shape (N, K) (DQN, SAC, TD3)."""
         import torch
 
         with torch.no_grad():
-            return self.kind.q_values(self._obs_tensor(obs))
+            return self._analysis().q_values(self._analysis_obs(obs))
 
 
 def load_agent(path: str | os.PathLike, env_id: str, algorithm: str | None = None, trust: bool = False) -> Agent:

@@ -12,8 +12,9 @@ from xrl_core.metrics import (
 )
 from xrl_core.ui_records import ranking_records
 
-# Bumped when the rows of a stored ranking change shape, so rankings stored before are not used.
-RANKING_FORMAT = 2
+# Bumped when the rows of a stored ranking change shape or their figures are computed otherwise, so
+# rankings stored before are not used (3: importance from V and pi evaluated in float64).
+RANKING_FORMAT = 3
 
 
 def ranking_cache_key(agent_sha256: str, dataset_content_key: str, choice: MetricChoice) -> str:

@@ -91,7 +91,8 @@ class VecNormalizeUnpickler(RestrictedUnpickler):
 
 @dataclass(frozen=True, eq=False)
 class ObsNormalizer:
-    """``clip((o - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`` as float32, as VecNormalize does."""
+    """``clip((o - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`` as float32, as VecNormalize does
+    (as ``dtype`` if given: the analysis path asks for float64, :class:`xrl_core.agents.Agent`)."""
 
     mean: np.ndarray = field(repr=False)
     var: np.ndarray = field(repr=False)
@@ -99,10 +100,10 @@ class ObsNormalizer:
     epsilon: float
     sha256: str = ""  # of the file it was read from
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, dtype=np.float32) -> np.ndarray:
         obs = np.asarray(obs)
         return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs,
-                       self.clip_obs).astype(np.float32)
+                       self.clip_obs).astype(dtype)
 
 
 def _state(obj) -> dict:

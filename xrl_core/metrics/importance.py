@@ -398,7 +398,9 @@ class Scorer:
             if sha:
                 from xrl_core.cache import content_key
 
-                cache_key = content_key("agent-outputs", sha, self._dataset_key, self.spec.n_actions,
+                # "float64": V and pi from the float64 copy of the networks (agents module doc); the
+                # float32 ones cached before differ in the fifth digit and are never read.
+                cache_key = content_key("agent-outputs", "float64", sha, self._dataset_key, self.spec.n_actions,
                                         self.spec.action_grid)
             outputs = compute_agent_outputs(agent, dataset.trajectories, cache_key=cache_key)
         elif len(outputs.offsets) != len(dataset.trajectories) + 1:
