@@ -85,22 +85,27 @@ def section(p: dict) -> list[str]:
               f" dataset success rate {format_share(d['success_rate'])}, return range {d['return_range']:.1f};"
               f" {p['branches']:,} perturbed rollouts, {p['env_steps']:,} env steps after the branch points, in"
               f" {p['wall_s']:.0f} s. {p['policy']['description']}", ""]
-    lines += ["| metric | critical window | random window | least-important window | beats random (ties) |"
-              " beats least (ties) | window length | deletion area |",
+    cal = p.get("calibration") or {}
+    lines += [f"**Power.** {cal.get('line', 'not measured')}", ""]
+    allm = fidelity.all_summaries(metrics, cal)
+    lines += ["| importance | beats random windows | beats least-important | StateMask score (median) |"
+              " windows that changed nothing | window length | deletion area vs position-matched |"
+              " deletion area vs random |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for label, m in metrics.items():
-        w, dl = m["window"], m["deletion"]
-        beats = {c: f"{format_share(w[c]['beats'])} ({format_share(w[c]['ties'])})" for c in ("vs_random", "vs_least")}
-        lines.append(f"| {label} | {_iv(w['score']['metric'])} | {_iv(w['score']['random'])} |"
-                     f" {_iv(w['score']['least'])} | {beats['vs_random']} | {beats['vs_least']} |"
-                     f" {w['window_length']:.1f} | {_iv(dl['area'], 3)} |")
+    for label, m in allm.items():
+        w, dl = m["window"], m.get("deletion")
+        sm = w["statemask"]["median"]["metric"]
+        lines.append(f"| {label} | {_share_iv(w['vs_random']['share'])} | {_share_iv(w['vs_least']['share'])} |"
+                     f" {'n/a' if sm is None else f'{sm:.2f}'} | {format_share(w['statemask']['zero_change']['metric'])} |"
+                     f" {w['window_length']:.1f} | {_iv(dl['area_position'], 3) if dl else '-'} |"
+                     f" {_iv(dl['area'], 3) if dl else '-'} |")
     lines += ["", "Deletion curves, mean return drop / return range at 0, 5, 10, 20, 40 % randomized"
-              " (metric order; random order):", "",
-              "| metric | by importance | at random |", "|---|---|---|"]
+              " (metric order; position-matched; anywhere at random):", "",
+              "| metric | by importance | position-matched | at random |", "|---|---|---|---|"]
     for label, m in metrics.items():
         dl = m["deletion"]
-        curve = {order: " / ".join(f"{x['mean']:.3f}" for x in dl[order]) for order in ("metric", "random")}
-        lines.append(f"| {label} | {curve['metric']} | {curve['random']} |")
+        curve = {order: " / ".join(f"{x['mean']:.3f}" for x in dl[order]) for order in fidelity.DELETION_ORDERS}
+        lines.append(f"| {label} | {curve['metric']} | {curve['position']} | {curve['random']} |")
     k = next(iter(metrics.values()))["ranking"]["k"]
     lines += ["", f"Counterfactual worse-rate (every other action once, at the top-{p['config']['top_m']} critical"
               f" steps) and the ranking's top-{k} (chance = {k} x success rate; oracle = the top {k} by"
@@ -113,8 +118,9 @@ def section(p: dict) -> list[str]:
         lines.append(f"| {label} | {_share_iv(wr['top_steps'])} | {_share_iv(wr['random_steps'])} |"
                      f" {_share_iv(wr['random_trajectories'])} | {b['top_k_successes']}/{b['k']} |"
                      f" {b['chance_successes']:.2f} | {b['oracle_successes']}/{b['k']} |")
-    lines += ["", fidelity.overall_sentence(metrics), ""]
-    lines += [f"- **{label}** ({fidelity.verdict_kind(m)}): {fidelity.verdict(label, m)}" for label, m in metrics.items()]
+    lines += ["", fidelity.overall_sentence(metrics, cal), ""]
+    lines += [f"- **{label}** ({fidelity.verdict_kind(m, cal)}): {fidelity.verdict(label, m, cal)}"
+              for label, m in metrics.items()]
     lines += ["", f"Stored as `assets/fidelity/{p['key']}.json`; agent sha256 `{(p['agent_sha256'] or '')[:12]}`,"
                   f" dataset key `{d['content_key']}`.", ""]
     return lines
@@ -138,19 +144,29 @@ def markdown(payloads: list[dict], command: str, total_s: float, reading: str | 
         "  among them the longest run of consecutive steps [t0, t1] (ties: the larger total importance, then the",
         "  earlier; steps tied in importance at the cut are taken earlier first, as `critical_steps` and `top:M`",
         "  take them). Episodes shorter than max(2, ceil(1/frac)) steps (10 at 10 %) are skipped, so the top share",
-        "  holds a whole step. From the exact state at t0 its actions are replaced by random ones (uniform over the action set,",
-        "  or the action grid; seeded per episode; the same draws fill every window of the episode, so the windows",
-        "  differ by position only), then the policy plays on, deterministic, to the end.",
-        "- **Fidelity score** per episode: `log(l/L) - log(|R' - R| / R_range + 1e-12)`, R the recorded return, R'",
-        "  the perturbed one, R_range the dataset's return range; **lower is better**. Mean with a percentile",
-        "  bootstrap 95 % interval (2000 resamples of the episodes).",
-        "- **Controls**, of the same length l: a window at a uniformly random position, and the least-important",
-        "  window (lowest total importance). *Beats*: the share of episodes where the critical window scores",
-        "  strictly lower than the control (a tie, e.g. neither moves the return, is not a win).",
-        "- **Deletion curve**: randomize the top 0, 5, 10, 20, 40 % of the steps by importance, against the same",
-        "  share at random (one branch from the first randomized step, every randomized step forced; steps of",
-        "  equal importance, often the many with dQ = 0, are taken in the random order). The drop is",
-        "  `(R - R') / R_range` (0 at 0 %, by definition); the *area* between the curves (metric minus random,",
+        "  holds a whole step. From the exact state at t0 its actions are replaced by others: at each step one of",
+        "  the actions the agent did not take (the grid cells other than the nearest, for continuous actions),",
+        "  seeded per episode; the same draws fill every window of the episode, so the windows differ by position",
+        "  only. Then the policy plays on, deterministic, to the end.",
+        "- **Controls**, of the same length l and with the same draws: 10 windows at uniformly random positions,",
+        "  and the least-important window (lowest total importance). Per episode, the share of the 10 random",
+        "  windows whose |R' - R| the critical window exceeds (a tie, e.g. neither moved the return, counts one",
+        "  half); **the window fidelity is its mean over episodes**, with a percentile bootstrap 95 % interval",
+        "  (2000 resamples of the episodes); 50 % is chance. The same against the least-important window.",
+        "- **StateMask's score** `log(l/L) - log(|R' - R| / R_range + 1e-12)` (lower is better) is kept as a column,",
+        "  by its median, beside the share of critical windows that changed nothing: a window that changes nothing",
+        "  scores about +27, so the score's mean is driven by those windows and is not reported.",
+        "- **Calibration, in every run**: a faithful reference, ΔQ of the counterfactual Q (`--q-estimator",
+        "  rollout`: each action forced at the exact state of each step, then the policy that plays on after a",
+        "  perturbation, its mode, for 50 steps, plus gamma^50 V), and a random importance (uniform per step, seeded)",
+        "  go through the same window test. The run has **power** when the reference's interval lies above 50 % and",
+        "  random's contains 50 %; without it, the metrics get no verdict.",
+        "- **Deletion curve**: randomize the top 0, 5, 10, 20, 40 % of the steps by importance (one branch from the",
+        "  first randomized step, every randomized step forced; steps of equal importance, often the many with",
+        "  dQ = 0, are taken in the random order), against two controls: the same number of steps drawn within the",
+        "  same tenths of the episode as the metric's (**position-matched**, the one to read: a branch from an",
+        "  earlier step moves the return more, whatever the metric), and the same share drawn anywhere. The drop",
+        "  is `(R - R') / R_range` (0 at 0 %, by definition); the *area* between two curves (metric minus control,",
         "  trapezoids over the share) is positive when the metric's top steps matter more.",
         "- **Worse-rate**: every other action, once, at the top-5 critical steps of the metric's top-5",
         "  trajectories; the share of branches ending worse than the original (a return lower by more than",

@@ -63,13 +63,17 @@ def test_computes_on_demand_with_progress_then_serves_the_cache(assets):
     at.button(key="fid_run").click().run()
     _ok(at)
     words = _text(at)
-    assert "On this data, v_goal's critical windows" in words and "computed just now" in words
+    assert "On this data, its critical window changes the return more" in words and "computed just now" in words
+    # the calibration's line is on the page, above the verdict, whatever it concludes on two episodes
+    assert "power" in words
     played = re.search(r"([\d,]+) perturbed rollouts", words.split("computed just now")[0].split("episodes")[-1])
     assert played and int(played.group(1).replace(",", "")) <= int(planned.group(1).replace(",", "")), words
     table = at.dataframe[0].value
-    assert list(table["metric"]) == ["v_goal", "classic"]  # the sidebar's metric first
-    assert {"critical window", "random window", "least-important window", "beats random", "deletion area",
-            "top-k successes", "chance", "oracle"} <= set(table.columns)
+    # the sidebar's metric first, the calibration's two importances last
+    assert list(table["metric"]) == ["v_goal", "classic", fidelity.REFERENCE_LABEL, fidelity.RANDOM_LABEL]
+    assert {"beats random windows", "beats least-important", "StateMask score (median)", "windows that changed nothing",
+            "deletion area vs position-matched", "deletion area vs random", "top-k successes", "chance",
+            "oracle"} <= set(table.columns)
     assert len(at.get("vega_lite_chart")) == 2  # deletion curves and worse-rate bars
     at.run()  # a rerun finds the stored result: no button, no rollouts
     assert "computed before (cached)" in _text(_ok(at)) and not [b for b in at.button if b.key == "fid_run"]
@@ -81,12 +85,13 @@ def test_shipped_results_for_the_bundled_data_load_without_computing(assets):
 
     agent = load_agent(assets / "agent.zip", "LunarLander-v3")
     ds = load_dataset(assets / "training.parquet", env_id="LunarLander-v3")
-    small = fidelity.FidelityConfig(episodes=2, top_k=2, top_m=1, n_boot=50, tests=("window",))
+    small = fidelity.FidelityConfig(episodes=2, top_k=2, top_m=1, n_boot=50, tests=("window",), reference="none")
     result = fidelity.run_fidelity(agent, ds, "v_goal", small, workers=1)
     # Stored under the key of the page's default settings, as the docs generator stores them.
     key = fidelity.result_key(agent.sha256, ds.content_key(), [m.label for m in report_metrics()],
                               fidelity.FidelityConfig(), fidelity.default_policy_choice(ds))
     fidelity.store_result(result, key, assets.parent / "fidelity")
     at = _ok(_page())
-    assert "shipped with the bundled data" in _text(at) and "On this data, v_goal" in _text(at)
+    assert "shipped with the bundled data" in _text(at) and "On this data, its critical window" in _text(at)
+    assert "power was not measured" in _text(at)  # a result without a reference says so
     assert not [b for b in at.button if b.key == "fid_run"]

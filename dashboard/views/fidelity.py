@@ -12,12 +12,14 @@ from xrl_core import fidelity
 from xrl_core.io import to_json_bytes
 from xrl_core.metrics import report_metrics
 
-KIND_BOX = {"faithful": st.success, "partly": st.info, "unclear": st.warning, "unfaithful": st.error}
+KIND_BOX = {"faithful": st.success, "partly": st.info, "unclear": st.warning, "unfaithful": st.error,
+            "no_power": st.warning}
 
 st.title("Can I trust this metric?")
-st.caption("A metric calls some steps critical. If it is right, replacing the agent's actions there by random ones "
-           "should change the outcome more than doing the same at a random place or at the steps it calls least "
-           "important. This page measures that on the selected data, with 95% intervals (docs/FIDELITY.md).")
+st.caption("A metric calls some steps critical. If it is right, making the agent act otherwise there should change "
+           "the outcome more than doing the same at random places or at the steps it calls least important. This "
+           "page measures that on the selected data, with 95% intervals, and first checks that the test can tell "
+           "a faithful importance from a random one here (docs/FIDELITY.md).")
 
 ctx = context.load_context()
 sel = ctx.selection
@@ -37,14 +39,19 @@ with st.expander("Test settings", expanded=False):
                                            " longest run of consecutive steps."))
     seed = int(cols[2].number_input("Seed", min_value=0, value=0, step=1, key="fid_seed",
                                     help="Seeds the sample of episodes, the random windows and the random actions."))
-    chosen = cols[3].multiselect("Metrics side by side", labels, default=labels, key="fid_metrics")
+    controls = int(cols[3].number_input("Random windows per episode", min_value=1, max_value=100,
+                                        value=fidelity.DEFAULT_CONTROLS, step=1, key="fid_controls",
+                                        help="Control windows of the critical window's length at random positions;"
+                                             " more of them make the per-episode share finer."))
+    chosen = st.multiselect("Metrics side by side", labels, default=labels, key="fid_metrics")
 policy = cf_view.policy_choice(ctx)
 if current not in chosen:
     chosen = [current] + list(chosen)
 chosen = [m for m in labels if m in chosen]
 
 with messages.user_errors():
-    config = fidelity.FidelityConfig(frac=frac, episodes=episodes, seed=seed, top_k=sel.top_k).validate()
+    config = fidelity.FidelityConfig(frac=frac, episodes=episodes, seed=seed, top_k=sel.top_k,
+                                     controls=controls).validate()
     specs, sample, skipped = fidelity.check_inputs(ctx.dataset, chosen, config)
 content_key = ctx.dataset.content_key()
 key = fidelity.result_key(ctx.agent_key, content_key, chosen, config, policy, ctx.choice.q_estimator,
@@ -53,14 +60,17 @@ payload = fidelity.stored_result(key, ctx.agent_key, content_key)
 origin = "shipped with the bundled data" if payload is not None and fidelity.is_shipped(key) else "computed before (cached)"
 
 if payload is None:
-    per_episode = len(chosen) * (3 + 2 * (len(config.fractions) - 1))
+    windows = config.controls + 2
+    per_episode = len(chosen) * (windows + 3 * (len(config.fractions) - 1)) + 2 * windows  # + the calibration
     estimate = len(sample) * per_episode + len(chosen) * 3 * config.top_k * config.top_m * (ctx.spec.n_actions - 1)
+    reference_steps = sum(t.length for t in sample) * ctx.spec.n_actions * max(1, config.reference_horizon)
     # An upper bound: metrics that pick the same windows share their rollouts, which run once (20 Acrobot
     # episodes, 13 metrics: 4,810 planned, 1,017 distinct), so the progress bar's total is often far lower.
     st.info(f"Not computed yet for this selection: at most {estimate:,} perturbed rollouts over {len(sample)} episodes"
             f" and {len(chosen)} metrics; perturbations that several metrics share are played once, so usually"
-            " far fewer (the bundled datasets with the default settings load instantly). The result is cached, so"
-            " this runs once.")
+            " far fewer (the bundled datasets with the default settings load instantly). The calibration's faithful"
+            f" reference first plays every action at every step for {config.reference_horizon} steps: about"
+            f" {reference_steps:,} env steps. The result is cached, so this runs once.")
     if not st.button("Run the fidelity tests", type="primary", key="fid_run", icon=":material/science:"):
         st.stop()
     bar = st.progress(0.0, text="Perturbed rollouts…")
@@ -79,28 +89,33 @@ if payload is None:
     origin = "computed just now (cached)"
 
 metrics = payload["metrics"]
+calibration = payload.get("calibration") or {}
 mine = metrics[current]
 st.subheader(f"{current} on this data")
-KIND_BOX[fidelity.verdict_kind(mine)](mine["verdict"])
+if calibration.get("line"):
+    (st.info if calibration.get("power") else st.warning)(calibration["line"], icon=":material/balance:")
+KIND_BOX[fidelity.verdict_kind(mine, calibration)](mine["verdict"])
 overall = fidelity.overall_sentence(metrics)
 st.caption(f"{overall} {len(payload['episodes'])} episodes of {payload['dataset']['episodes']}"
            f" ({payload['skipped_short']} too short for a window or without a seed skipped), {payload['branches']:,} perturbed rollouts,"
            f" {payload['elapsed_s']:.0f} s; {origin}. {payload['policy']['description']}")
 
 st.subheader("Fidelity table")
-st.caption("Fidelity score per episode: log(l/L) − log(|R′ − R| / R_range), mean [95% bootstrap interval]; lower "
-           "is better (a short window whose randomization moves the return a lot). The two controls have the "
-           "same length as the metric's critical window. 'Beats': share of episodes where the critical window "
-           "scores lower than the control.")
-rows = fidelity.table_records(metrics)
+st.caption(f"'Beats random windows': per episode, the share of {config.controls} random windows of the critical "
+           "window's length whose change of the return it exceeds (ties count half), mean over episodes [95% "
+           "bootstrap interval]; 50% is chance. The last two rows are the calibration: a faithful reference and a "
+           "random importance, tested the same way. StateMask's score log(l/L) − log(|R′ − R| / R_range) is shown "
+           "by its median (lower is better), beside the share of critical windows that changed nothing.")
+rows = fidelity.table_records(metrics, calibration)
 rows = sorted(rows, key=lambda r: r["metric"] != current)
 st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", height=36 * (len(rows) + 1) + 4, column_config={
     "metric": st.column_config.TextColumn("metric", width="medium", pinned=True),
-    "beats random": st.column_config.ProgressColumn("beats random", min_value=0.0, max_value=1.0, format="percent"),
-    "beats least": st.column_config.ProgressColumn("beats least", min_value=0.0, max_value=1.0, format="percent"),
     "window length": st.column_config.NumberColumn("window length", format="%.1f", help="mean steps"),
-    "deletion area": st.column_config.TextColumn(help="area between the deletion curves (metric order minus random"
-                                                      " order); positive: the metric's top steps matter more"),
+    "deletion area vs position-matched": st.column_config.TextColumn(
+        help="area between the deletion curves (metric order minus random steps at the same positions in the"
+             " episode); positive: the metric's top steps matter more than their position alone explains"),
+    "deletion area vs random": st.column_config.TextColumn(
+        help="the same against steps drawn anywhere; early steps move the return more, so read the other one"),
     "chance": st.column_config.TextColumn(help="expected successes among k random episodes: k × success rate"),
     "oracle": st.column_config.TextColumn(help="successes among the k best episodes (by return; by length where"
                                                " shorter is better)"),
@@ -109,12 +124,14 @@ st.dataframe(pd.DataFrame(rows), hide_index=True, key="fid_table", height=36 * (
 curves = pd.DataFrame(fidelity.deletion_records(metrics))
 if len(curves):
     st.subheader("Deletion curves")
-    st.caption("Randomize the top 0, 5, 10, 20, 40% of an episode's steps by importance (blue) or the same share "
-               "at random (grey), let the policy play on; the mean return drop as a share of the dataset's return "
-               "range, with its 95% interval. A faithful metric's curve lies above the random one. Below zero the "
-               "return rose: the policy that plays on can be better than the one that played the episode.")
+    st.caption("Make the agent act otherwise at the top 0, 5, 10, 20, 40% of an episode's steps by importance "
+               "(blue), at as many random steps at the same positions in the episode (orange), or at as many steps "
+               "drawn anywhere (grey); let the policy play on; the mean return drop as a share of the dataset's "
+               "return range, with its 95% interval. A faithful metric's curve lies above the orange one. Below "
+               "zero the return rose: the policy that plays on can be better than the one that played the episode.")
     color = alt.Color("order:N", title=None, legend=alt.Legend(orient="bottom"),
-                      scale=alt.Scale(domain=["by importance", "random"], range=["#1f77b4", "#7f7f7f"]))
+                      scale=alt.Scale(domain=["by importance", "position-matched", "random"],
+                                      range=["#1f77b4", "#ff7f0e", "#7f7f7f"]))
     x = alt.X("share:Q", title="share of steps randomized", axis=alt.Axis(format="%"))
     band = alt.Chart().mark_area(opacity=0.2).encode(x=x, y=alt.Y("low:Q", title="return drop / range"),
                                                      y2="high:Q", color=color)
@@ -151,11 +168,18 @@ st.download_button("Fidelity results (JSON)", to_json_bytes(payload), file_name=
 with st.expander("How this is measured"):
     st.markdown(
         f"- **Critical window**: the top {config.frac:g} of an episode's steps by I(s,a), and among them the longest "
-        "run of consecutive steps [t0, t1]. From the exact state at t0 its actions are replaced by random ones "
-        "(uniform over the actions, seeded per episode, the same draws for every window of the episode); then the "
-        "policy plays on, deterministic, to the end.\n"
-        "- **Controls**, same length: a window at a random position, and the window of lowest total importance.\n"
-        "- **Deletion curve**: one branch from the first randomized step, every randomized step forced.\n"
+        "run of consecutive steps [t0, t1]. From the exact state at t0 its actions are replaced by others (at each "
+        "step one of the actions the agent did not take, seeded per episode, the same draws for every window of the "
+        "episode); then the policy plays on, deterministic, to the end.\n"
+        f"- **Controls**, same length: {config.controls} windows at random positions, and the window of lowest total "
+        "importance. The verdict rests on the share of random windows the critical window beats, per episode, "
+        "averaged over episodes.\n"
+        "- **Calibration**: a faithful reference (the counterfactual ΔQ: each action forced at each step, the policy "
+        f"playing on for {config.reference_horizon} steps) and a random importance go through the same test. If the "
+        "reference does not clear 50% or random does, the page says the test has no power here and gives no "
+        "verdict.\n"
+        "- **Deletion curve**: one branch from the first randomized step, every randomized step forced; the control "
+        "to read draws as many steps within the same tenths of the episode.\n"
         "- **Ranking**: successes among the metric's top-k against chance (k × the success rate) and the oracle.\n"
         "- Every perturbed rollout can be replayed: `xrl fidelity ... --out records.parquet` writes each one with "
         "its window, forced actions, seeds and outcome.")
