@@ -490,6 +490,32 @@ def test_continuous_branches_asked_of_torch_every_tick_are_the_inline_engines(co
     _same(inline, tree)
 
 
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_a_raw_continuous_action_is_forced_as_recorded_on_every_engine(cont_lander, stochastic):
+    """A null branch holds the recorded float action (not its grid point): inline, tree and server play
+    it bit for bit alike, and forcing a_t once is the recorded a_t followed by the branch from t + 1."""
+    agent, traj = cont_lander
+    specs = [BranchSpec.hold_raw(t, traj.actions[t], hold, s) for t in range(0, traj.length, 5) for hold in (1, 3)
+             for s in range(1 + stochastic) if t + hold <= traj.length]
+    specs.append(BranchSpec.hold(3, 4, 2))  # an index beside the raw rows of a group
+    assert specs[0].first_forced == 2 ** 31 and specs[-1].first_forced == 4
+    inline = run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="inline", workers=1)
+    assert choose_engine(agent, specs, "tree") == "tree"
+    _same(inline, run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="tree"))
+    _same(inline, run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="server"))
+    for b in inline[:-1]:
+        hold = len(b.spec.forced)
+        n = min(hold, b.length)
+        assert np.array_equal(b.actions[:n], np.repeat(traj.actions[b.spec.step][None], n, axis=0))
+        assert b.actions[0].tobytes() == np.asarray(traj.actions[b.spec.step], np.float32).tobytes()
+    if not stochastic:  # the mode after the recorded a_t: the branch from t + 1 with nothing forced
+        ones = [(b, sp) for b, sp in zip(inline, specs) if len(sp.forced) == 1 and sp.step + 1 < traj.length][:4]
+        later = run_branches(agent, traj, [BranchSpec(sp.step + 1) for _, sp in ones], engine="inline", workers=1)
+        for (b, sp), c in zip(ones, later):
+            assert b.rewards[0] == traj.rewards[sp.step]
+            assert np.array_equal(b.actions[1:], c.actions) and np.array_equal(b.rewards[1:], c.rewards)
+
+
 def test_tree_jobs_in_worker_processes_leave_no_walker_behind(lander):
     """A worker leaves with os._exit: a walker left waiting there would outlive it (orphaned)."""
     from xrl_core.rollouts import BranchJob, run_branch_jobs

@@ -54,6 +54,9 @@ ENGINES = ("auto", "inline", "server", "tree")
 class BranchSpec:
     """Restore step ``step``; force ``forced`` ((absolute step, action index) pairs, sorted); then the policy.
 
+    A forced action is an action (or grid) index, or, for continuous actions, a raw env action as a tuple
+    of floats (:meth:`hold_raw`: the recorded action of a null branch, played bit for bit, not its grid point).
+
     ``stop``: the absolute step at which the branch stops (it plays steps ``step .. stop - 1``, ending
     neither terminated nor truncated unless the env ended it there); None: to the episode's end. A
     stopped branch is the first ``stop - step`` steps of the same branch played on (same noise seed)."""
@@ -75,6 +78,12 @@ class BranchSpec:
         """Force ``action_index`` for ``hold`` steps from ``step`` (a counterfactual branch)."""
         return cls(step, tuple((step + i, int(action_index)) for i in range(hold)), sample, stop)
 
+    @classmethod
+    def hold_raw(cls, step: int, action, hold: int = 1, sample: int = 0, stop: int | None = None) -> BranchSpec:
+        """Force the raw continuous env action ``action`` for ``hold`` steps from ``step``."""
+        raw = tuple(float(x) for x in np.asarray(action, dtype=np.float32).ravel())
+        return cls(step, tuple((step + i, raw) for i in range(hold)), sample, stop)
+
     @property
     def stop_at(self) -> float:
         """``stop``, or infinity for a branch played to the episode's end."""
@@ -82,7 +91,19 @@ class BranchSpec:
 
     @property
     def first_forced(self) -> int:
-        return self.forced[0][1] if self.forced else -1
+        """The first forced index (its noise seed's part), :data:`RAW_FORCED` for a raw action, -1 for none."""
+        if not self.forced:
+            return -1
+        k = self.forced[0][1]
+        return RAW_FORCED if isinstance(k, tuple) else k
+
+
+RAW_FORCED = 2 ** 31  # BranchSpec.first_forced of a raw forced action (noise seeds are non-negative)
+
+
+def forced_env_action(spec_env, k):
+    """The env action of a forced entry: an index's action, or a raw action (a tuple) as float32."""
+    return np.asarray(k, dtype=np.float32) if isinstance(k, tuple) else spec_env.env_action(k)
 
 
 @dataclass
@@ -220,7 +241,6 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
     pending = list(items)[::-1]
     live: list[LiveRollout] = []
     done = 0
-    env_action = spec_env.env_action
     try:
         while pending or live:
             while pending and len(live) < batch:
@@ -231,7 +251,7 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
             still = []
             for b in live:
                 k = b.forced.pop(b.t, None) if b.forced else None
-                action = b.next_action if k is None else env_action(k)
+                action = b.next_action if k is None else forced_env_action(spec_env, k)
                 obs, reward, terminated, truncated, _ = b.env.step(action)
                 b.record(action, float(reward), obs)
                 if terminated or truncated or b.t >= b.stop:
@@ -302,7 +322,7 @@ def _run_server(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]]
             actions = {}
             for slot, b in live.items():
                 k = b.forced.pop(b.t, None) if b.forced else None
-                actions[slot] = b.next_action if k is None else spec_env.env_action(k)
+                actions[slot] = b.next_action if k is None else forced_env_action(spec_env, k)
             for slot, (obs, reward, terminated, truncated) in server.step(actions).items():
                 b = live[slot]
                 b.record(actions[slot], reward, obs)
@@ -421,7 +441,24 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
     acting = [nets[k][0] for k in order]
     net_index = {k: i for i, k in enumerate(order)}
     specs = dict(items)
-    groups = [[(index, spec.step, spec.forced, net_index[id(policies.for_step(spec.step))],
+    # The copies take forced actions from a table: the action set, then each raw forced action (by index).
+    env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
+    raw_index: dict[tuple, int] = {}
+
+    def table(forced):
+        if not any(isinstance(k, tuple) for _, k in forced):
+            return forced
+        out = []
+        for s, k in forced:
+            if isinstance(k, tuple):
+                if k not in raw_index:
+                    raw_index[k] = len(env_actions)
+                    env_actions.append(forced_env_action(spec_env, k))
+                k = raw_index[k]
+            out.append((s, k))
+        return tuple(out)
+
+    groups = [[(index, spec.step, table(spec.forced), net_index[id(policies.for_step(spec.step))],
                 _noise_seed(seed, spec) if stochastic else None, spec.stop) for index, spec in g]
               for g in tree_groups(items, *tree_shape(spec_env))]
 
@@ -432,7 +469,6 @@ def _run_tree(agent, traj: Trajectory, items: Sequence[tuple[int, BranchSpec]], 
                 for a in act_rows(acting[net], obs[start:start + BATCH], None if u is None else u[start:start + BATCH],
                                   BATCH, spec_env.is_continuous)]
 
-    env_actions = [spec_env.env_action(k) for k in range(spec_env.n_actions)]
     noise_dim = int(spec_env.action_grid.shape[1]) if stochastic and spec_env.is_continuous else None
     server = TreeServer(spec_env.id, traj, groups, [nets[k][1] for k in order], env_actions, slots, noise_dim)
     try:
