@@ -879,7 +879,8 @@ def overall_sentence(metrics: Mapping[str, Mapping], calibration: Mapping | None
 # -- the whole run ---------------------------------------------------------------------------------
 def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfig(), scorer=None,
                  policy: str | None = None, workers: int | None = None, progress: ProgressFn | None = None,
-                 q_estimator: str = "tabular", q_params: Mapping | None = None, executor=None) -> FidelityResult:
+                 q_estimator: str = "tabular", q_params: Mapping | None = None, executor=None,
+                 reference_progress: ProgressFn | None = None) -> FidelityResult:
     """Every fidelity test of ``config.tests`` for every metric of ``metrics`` on ``dataset``.
 
     ``metrics``: names (``"v_goal,classic"``, ``"all"``) or MetricSpecs. ``policy``: who plays after a
@@ -888,6 +889,8 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     episode where the dataset has checkpoints, else the loaded agent). ``progress`` gets
     (branches done, branches in all). ``executor`` (:mod:`xrl_core.executors`; default: local with
     ``workers`` processes) runs the rollouts and the lookahead estimator's branches: same results.
+    ``reference_progress`` gets (branches done, in all) of the calibration's reference (counterfactual ΔQ),
+    which plays first.
     """
     from xrl_core.metrics import Scorer
     from xrl_core.policies import resolve_policy_source
@@ -957,7 +960,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                                          for t in episodes}
         if config.reference == "rollout":
             calibration_imp[REFERENCE_LABEL] = reference_importance(agent, dataset, episodes, config, source,
-                                                                    executor=executor)
+                                                                    executor=executor, progress=reference_progress)
     for traj in episodes:
         for label, imps in calibration_imp.items():
             probes += _window_probes(label, traj, imps[traj.episode_id], config, env.n_actions, own[traj.episode_id])
@@ -1013,21 +1016,25 @@ def calibration_summary(summaries: Mapping[str, Mapping], config: FidelityConfig
 def reference_importance(agent, dataset, episodes: Sequence[Trajectory], config: FidelityConfig, source=None,
                          executor=None, progress: ProgressFn | None = None) -> dict[int, np.ndarray]:
     """The faithful reference of the calibration: per tested episode, ΔQ_t = max_a Q - min_a Q of the
-    counterfactual Q (Q-estimator ``rollout``: each action forced at the exact state of step t, then the
-    policy that plays on after a perturbation, its mode, for ``config.reference_horizon`` steps plus
-    gamma^H V). It moves the return by construction: a step where one action changes the return a lot."""
-    from xrl_core.metrics import Scorer
+    counterfactual Q (Q-estimator ``rollout``: each action forced at the exact state of step t, then
+    ``source``, the policy that plays on after a perturbation, its mode, for ``config.reference_horizon``
+    steps plus gamma^H V). It points where one action changes the return a lot, by construction. All
+    episodes' branches are one engine run; the Q's are cached by content."""
+    from xrl_core.metrics.rollout_q import RolloutQ
 
-    params = {"horizon": int(config.reference_horizon)}
-    scorer = Scorer(agent, dataset, "rollout", params, executor=executor)
-    if source is not None and hasattr(scorer.estimator, "use_policy_source"):
-        scorer.estimator.use_policy_source(source)  # the same continuation policy as the perturbed rollouts
-    out = {}
-    for i, traj in enumerate(episodes):
-        out[traj.episode_id] = np.asarray(scorer.score_trajectory(traj, "classic").importance, np.float64)
-        if progress is not None:
-            progress(i + 1, len(episodes))
-    return out
+    estimator = RolloutQ({"horizon": int(config.reference_horizon)}, policy_source=source)
+    estimator.executor = executor
+    estimator.fit(agent, dataset)
+    qs = estimator.q_trajectories(list(episodes), progress)
+    return {t.episode_id: (q.max(axis=1) - q.min(axis=1)).astype(np.float64) for t, q in zip(episodes, qs)}
+
+
+def reference_cost(episodes: Sequence[Trajectory], n_actions: int, config: FidelityConfig) -> int:
+    """Env steps the reference's branches play at most: every step, every action, ``reference_horizon`` steps
+    each (to the end of the episode where the horizon is 0)."""
+    h = int(config.reference_horizon)
+    return int(sum(sum(min(h, t.length - s) if h else t.length - s for s in range(t.length)) * n_actions
+                   for t in episodes))
 
 
 def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:

@@ -103,9 +103,19 @@ def cmd_fidelity(args) -> int:
     for traj in episodes:
         policy.check(traj)
 
-    with executor_arg(args) as executor, progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:
+    if config.reference == "rollout" and "window" in config.tests:
+        from xrl_core.fidelity import reference_cost
+
+        print(f"calibration: the faithful reference (counterfactual ΔQ, horizon {config.reference_horizon}) plays"
+              f" every action at every step of the {len(episodes)} episodes first, at most"
+              f" {reference_cost(episodes, agent.spec.n_actions, config):,}"
+              " env steps (cached for the next run; --reference none skips it)", file=sys.stderr)
+    with executor_arg(args) as executor, \
+            progress_bar(None, "fidelity: reference ΔQ branches", unit="branch") as ref_update, \
+            progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:
         result = run_fidelity(agent, dataset, specs, config, policy=policy, workers=args.workers, progress=update,
-                              q_estimator=args.q_estimator, q_params=q_params, executor=executor)
+                              q_estimator=args.q_estimator, q_params=q_params, executor=executor,
+                              reference_progress=ref_update)
     if args.out:
         result.write_records(args.out)
         # A record per test, metric and condition; metrics that perturb the same steps share one rollout.
