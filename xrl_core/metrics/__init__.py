@@ -37,6 +37,7 @@ from xrl_core.metrics.q_estimators import (
     agent_gamma,
     make_q_estimator,
 )
+from xrl_core.metrics import rollout_q as _rollout_q  # noqa: F401  (registers the "rollout" Q-estimator)
 from xrl_core.metrics.radical import (
     KL_REFERENCES,
     RADICALS,
