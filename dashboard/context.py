@@ -105,9 +105,17 @@ def load_context() -> Context:
         scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
                                json.dumps(choice.q_params_dict, sort_keys=True))
         scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
-        rows = ui_records.ranking_records(dataset, scores)
+        rows = _ranking_rows(agent_sha, dataset_key, choice, dataset, scores)
         pick = ui_records.pick_record(rows, sel.top_k)
     return Context(sel, choice, agent.spec, agent, dataset, agent_sha, dataset_key, scorer, scores, rows, pick)
+
+
+def _ranking_rows(agent_sha: str, dataset_key: str, choice, dataset, scores) -> list[dict]:
+    """The ranking's rows: the stored ranking's where there is one (shipped or cached, what the Overview
+    shows), so every page shows one I_tau per episode (issue 27); else made from the scores."""
+    key = ranking_store.ranking_cache_key(agent_sha, dataset_key.rsplit(":", 1)[1], choice)
+    stored = _stored_ranking(key)
+    return stored["rows"] if stored and stored.get("rows") else ui_records.ranking_records(dataset, scores)
 
 
 @dataclass

@@ -105,9 +105,10 @@ def test_shipped_rankings_are_current(env_id, kind):
     stored = json.loads(shipped.read_text())
     assert [r["episode_id"] for r in stored["rows"]] == [r["episode_id"] for r in fresh["rows"]]
     # V and pi are evaluated in float64 (xrl_core/agents.py), so another CPU, BLAS or thread count moves
-    # the importance by float64 rounding carried through the metric, ~1e-13 relative as measured across
-    # kernels and threads (docs/METRICS.md, "Precision"); 1e-9 leaves room for that and still fails at
-    # float32's ~1e-5, the difference this test saw between machines before (2529.0736 against 2529.1321).
+    # the importance by float64 rounding carried through the metric: float32's (u = 6e-8) moved it by up
+    # to 1.5e-4 of its scale, so float64's (u = 1.1e-16) moves it by about 3e-13 (docs/METRICS.md,
+    # "Precision"). 1e-9 leaves three orders of room for that and fails at float32's differences, which
+    # this test saw between machines before (2529.0736 against 2529.1321, 2.3e-5).
     stored_imp = np.array([r["importance"] for r in stored["rows"]], dtype=np.float64)
     fresh_imp = np.array([r["importance"] for r in fresh["rows"]], dtype=np.float64)
     np.testing.assert_allclose(stored_imp, fresh_imp, rtol=1e-9, atol=1e-9 * np.abs(fresh_imp).max(initial=0.0))

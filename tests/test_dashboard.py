@@ -307,6 +307,38 @@ def test_one_trajectory_gives_the_outcome_room_to_be_read(lander_assets):
     assert labels[4] == "Outcome" and weights[4] == max(weights) > min(weights), (labels, weights)
 
 
+def test_overview_and_one_trajectory_show_one_i_tau_for_an_episode(lander_assets, tmp_path, monkeypatch):
+    """A shipped ranking (made on another machine) is what the Overview shows; One trajectory shows the
+    same I_tau for the episode, not one computed here. The planted ranking's I_tau are 1.5 times the
+    fresh ones, so a page that computed its own would differ."""
+    import streamlit as st
+
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+    from xrl_core.ranking_store import bundled_ranking
+
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))  # no ranking cached by earlier tests
+    env_id = "LunarLander-v3"
+    key, payload = bundled_ranking(load_agent(lander_assets / "agent.zip", env_id),
+                                   load_dataset(lander_assets / "training.parquet", env_id=env_id))
+    for r in payload["rows"]:
+        r["importance"] *= 1.5
+    (lander_assets.parent / "rankings").mkdir(exist_ok=True)
+    (lander_assets.parent / "rankings" / f"{key}.json").write_text(json.dumps(payload))
+    st.cache_data.clear()
+    try:
+        at = ok(app().run())
+        overview = {r["episode"]: r["I_tau"] for r in _markdown_table(at, "rank")}
+        ok(goto(at, "trajectory"))
+        episode = at.selectbox(key="traj_episode").value
+        shown = next(m.value for m in at.metric if m.label == "I_tau")
+        planted = next(r["importance"] for r in payload["rows"] if r["episode_id"] == int(episode))
+        assert overview[str(episode)] == shown == ui_records.fmt_score(planted)
+    finally:
+        (lander_assets.parent / "rankings" / f"{key}.json").unlink()
+        st.cache_data.clear()
+
+
 def test_one_trajectory_unknown_episode_is_an_error(lander_assets):
     at = app()
     at.query_params["episode"] = "987654"
