@@ -53,7 +53,8 @@ from xrl_core.trajectory import Trajectory
 ProgressFn = Callable[[int, int], None]
 
 DEFAULT_FRAC = 0.1
-DEFAULT_EPISODES = 200
+DEFAULT_EPISODES = 100
+DEFAULT_REFERENCE_EPISODES = 50  # the calibration's share of them: its reference plays every step and action
 DEFAULT_CONTROLS = 10
 DEFAULT_REFERENCE_HORIZON = 50
 DELETION_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.4)
@@ -252,7 +253,7 @@ def power_check(reference: Mapping | None, random: Mapping | None) -> dict:
         return {"power": True, "line": (
             f"The test has the power to tell on this data: the faithful reference (counterfactual ΔQ) beats random"
             f" windows in {text(reference)} of comparisons, clear of 50%, and a random importance in {text(random)},"
-            " not.")}
+            f" not ({reference.get('n', '?')} episodes).")}
     why = []
     if not ref_ok:
         why.append(f"the faithful reference (counterfactual ΔQ) beats random windows in only {text(reference)},"
@@ -260,8 +261,8 @@ def power_check(reference: Mapping | None, random: Mapping | None) -> dict:
     if not random_ok:
         why.append(f"a random importance scores {text(random)}, away from 50%, so the test itself is biased here")
     return {"power": False, "line": (
-        "No power on this data: " + " and ".join(why) + "; so this run gives no verdict on the metrics"
-        " (test more episodes, or longer ones).")}
+        "No power on this data: " + " and ".join(why) + f" ({reference.get('n', '?')} episodes); so this run gives no"
+        " verdict on the metrics (test more episodes, or longer ones).")}
 
 
 def fidelity_score(window_length, episode_length, original_return, perturbed_return, return_range):
@@ -348,10 +349,14 @@ def curve_area(fractions: Sequence[float], metric_drop: np.ndarray, random_drop:
 
 
 def ranking_baselines(importance: np.ndarray, returns: np.ndarray, lengths: np.ndarray, success: np.ndarray,
-                      episode_ids: np.ndarray, k: int, shorter_is_better: bool) -> dict:
+                      episode_ids: np.ndarray, k: int, shorter_is_better: bool, seed: int = 0) -> dict:
     """Successes among the metric's top k, against chance (k x success rate) and the oracle
-    (the top k by return, ties to the shorter; by length where shorter is better, ties to the higher return)."""
+    (the top k by return, ties to the shorter; by length where shorter is better, ties to the higher return);
+    ``chance_band`` and ``against_chance``: the 5-95 % band of k random episodes and P(they do at least as
+    well), from :mod:`xrl_core.metrics.baselines` (``seed``: its Monte-Carlo draws; ``add_holm`` over the
+    metrics adjusts ``p_holm``)."""
     from xrl_core.metrics import rank_order
+    from xrl_core.metrics.baselines import chance_distribution, top_k_figures, versus_chance
 
     success = np.asarray(success, bool)
     n = len(success)
@@ -364,11 +369,14 @@ def ranking_baselines(importance: np.ndarray, returns: np.ndarray, lengths: np.n
     else:
         oracle = np.lexsort((ids, lengths, -returns))[:k]
     rate = float(success.mean()) if n else 0.0
+    chance = chance_distribution(returns, lengths, success, k, seed)
     return {"k": k, "top_k_successes": int(success[top].sum()), "chance_successes": k * rate,
             "oracle_successes": int(success[oracle].sum()), "success_rate": rate,
             "top_k_mean_return": float(returns[top].mean()) if k else None,
             "oracle_mean_return": float(returns[oracle].mean()) if k else None,
-            "oracle_by": "length" if shorter_is_better else "return"}
+            "oracle_by": "length" if shorter_is_better else "return",
+            "chance_band": chance.to_dict(), "against_chance": versus_chance(chance, top_k_figures(returns, lengths,
+                                                                                                  success, top))}
 
 
 # -- configuration ---------------------------------------------------------------------------------
@@ -389,6 +397,7 @@ class FidelityConfig:
     controls: int = DEFAULT_CONTROLS  # random control windows per episode
     reference: str = "rollout"  # the faithful reference scored beside the metrics: rollout ΔQ, or none
     reference_horizon: int = DEFAULT_REFERENCE_HORIZON  # its Q-estimator's horizon H (0: to the episode's end)
+    reference_episodes: int | None = DEFAULT_REFERENCE_EPISODES  # calibrate on a seeded sample of the tested ones
 
     def validate(self) -> "FidelityConfig":
         check_frac(self.frac, "--frac")
@@ -397,6 +406,9 @@ class FidelityConfig:
                                         f" got {self.controls}")
         if self.reference not in REFERENCES:
             raise InvalidParameterError(f"--reference must be one of {', '.join(REFERENCES)}; got {self.reference!r}")
+        if self.reference_episodes is not None and (not isinstance(self.reference_episodes, (int, np.integer))
+                                                    or self.reference_episodes < 2):
+            raise InvalidParameterError(f"--reference-episodes must be at least 2; got {self.reference_episodes}")
         if not isinstance(self.reference_horizon, (int, np.integer)) or not 0 <= self.reference_horizon <= 100_000:
             raise InvalidParameterError(f"--reference-horizon must be a whole number >= 0 (0: to the end); got"
                                         f" {self.reference_horizon}")
@@ -954,14 +966,15 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     # The calibration: a faithful reference (counterfactual ΔQ) and a random importance go through the same
     # window test, so the run can say whether it could tell a faithful importance from a random one.
     calibration_imp: dict[str, dict[int, np.ndarray]] = {}
+    calibrated = calibration_episodes(episodes, config)
     if "window" in config.tests:
         calibration_imp[RANDOM_LABEL] = {t.episode_id: random_importance(t.length, _rng(config.seed, t.episode_id,
                                                                                      _STREAM_RANDOM_IMPORTANCE))
-                                         for t in episodes}
+                                         for t in calibrated}
         if config.reference == "rollout":
-            calibration_imp[REFERENCE_LABEL] = reference_importance(agent, dataset, episodes, config, source,
+            calibration_imp[REFERENCE_LABEL] = reference_importance(agent, dataset, calibrated, config, source,
                                                                     executor=executor, progress=reference_progress)
-    for traj in episodes:
+    for traj in calibrated:
         for label, imps in calibration_imp.items():
             probes += _window_probes(label, traj, imps[traj.episode_id], config, env.n_actions, own[traj.episode_id])
     for label, ds in scores.items():
@@ -973,7 +986,8 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
                        config, env) for p in probes]
     tested = [t.episode_id for t in episodes]
     summaries = summarize(records, list(scores), config, tested, r_range)
-    calibration = calibration_summary(summarize(records, list(calibration_imp), config, tested, r_range), config)
+    calibration = calibration_summary(summarize(records, list(calibration_imp), config,
+                                                [t.episode_id for t in calibrated], r_range), config)
     for label in summaries:
         summaries[label]["ranking"] = ranking[label]
         summaries[label]["verdict"] = verdict(label, summaries[label], calibration)
@@ -1006,11 +1020,23 @@ def calibration_summary(summaries: Mapping[str, Mapping], config: FidelityConfig
     out = power_check(ref["vs_random"]["share"] if ref else None, rnd["vs_random"]["share"] if rnd else None)
     out["reference_q"] = ({"estimator": "rollout", "horizon": int(config.reference_horizon), "metric": "classic"}
                           if config.reference == "rollout" else None)
+    scored = (summaries.get(RANDOM_LABEL) or {}).get("window")
+    out["episodes"] = scored["vs_random"]["share"]["n"] if scored else 0
     if REFERENCE_LABEL in summaries:
         out["reference"] = dict(summaries[REFERENCE_LABEL])
     if RANDOM_LABEL in summaries:
         out["random"] = dict(summaries[RANDOM_LABEL])
     return out
+
+
+def calibration_episodes(episodes: Sequence[Trajectory], config: FidelityConfig) -> list[Trajectory]:
+    """The tested episodes the calibration scores: all of them, or a seeded sample of
+    ``config.reference_episodes`` (the reference plays every action at every step, the costliest part)."""
+    n = config.reference_episodes
+    if n is None or n >= len(episodes):
+        return list(episodes)
+    keep = np.sort(_rng(config.seed, _STREAM_RANDOM_IMPORTANCE).choice(len(episodes), size=int(n), replace=False))
+    return [episodes[i] for i in keep]
 
 
 def reference_importance(agent, dataset, episodes: Sequence[Trajectory], config: FidelityConfig, source=None,

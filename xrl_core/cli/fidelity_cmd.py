@@ -24,6 +24,7 @@ def register(sub) -> None:
         DEFAULT_CONTROLS,
         DEFAULT_EPISODES,
         DEFAULT_FRAC,
+        DEFAULT_REFERENCE_EPISODES,
         DEFAULT_REFERENCE_HORIZON,
         REFERENCES,
         TESTS,
@@ -60,6 +61,9 @@ def register(sub) -> None:
     p.add_argument("--reference-horizon", type=int, default=DEFAULT_REFERENCE_HORIZON, metavar="H",
                    help=f"the reference's rollout horizon in steps, then gamma^H V (default {DEFAULT_REFERENCE_HORIZON};"
                         " 0: to the episode's end)")
+    p.add_argument("--reference-episodes", type=int, default=DEFAULT_REFERENCE_EPISODES, metavar="N",
+                   help=f"how many of the tested episodes (a seeded sample) the calibration scores (default"
+                        f" {DEFAULT_REFERENCE_EPISODES}; its reference plays every action at every step)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="top-k trajectories for the worse-rate and ranking")
     p.add_argument("--top-m", type=int, default=5, metavar="M", help="critical steps per trajectory for the worse-rate")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
@@ -78,7 +82,8 @@ def _config(args):
         raise InvalidParameterError(f"--workers must be at least 1; got {args.workers}")
     return FidelityConfig(frac=args.frac, episodes=args.episodes, seed=args.seed, top_k=args.top_k,
                           top_m=args.top_m, tests=tests, controls=args.controls, reference=args.reference,
-                          reference_horizon=args.reference_horizon).validate()
+                          reference_horizon=args.reference_horizon,
+                          reference_episodes=args.reference_episodes).validate()
 
 
 def cmd_fidelity(args) -> int:
@@ -104,11 +109,12 @@ def cmd_fidelity(args) -> int:
         policy.check(traj)
 
     if config.reference == "rollout" and "window" in config.tests:
-        from xrl_core.fidelity import reference_cost
+        from xrl_core.fidelity import calibration_episodes, reference_cost
 
+        calibrated = calibration_episodes(episodes, config)
         print(f"calibration: the faithful reference (counterfactual ΔQ, horizon {config.reference_horizon}) plays"
-              f" every action at every step of the {len(episodes)} episodes first, at most"
-              f" {reference_cost(episodes, agent.spec.n_actions, config):,}"
+              f" every action at every step of {len(calibrated)} of the {len(episodes)} episodes first, at most"
+              f" {reference_cost(calibrated, agent.spec.n_actions, config):,}"
               " env steps (cached for the next run; --reference none skips it)", file=sys.stderr)
     with executor_arg(args) as executor, \
             progress_bar(None, "fidelity: reference ΔQ branches", unit="branch") as ref_update, \
