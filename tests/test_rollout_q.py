@@ -10,6 +10,7 @@ numbers do not depend on the engine and come from the cache the second time.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -194,3 +195,27 @@ def test_the_cost_counts_steps_actions_samples_and_the_horizon():
     assert c["branch_steps"] == ((1 + 2 + 2) + (1 + 2 * 99)) * 4 * 2
     assert rq.rollout_cost(spec, [3], {"horizon": 0})["branch_steps"] == (1 + 2 + 3) * 4
     assert c["seconds"] == pytest.approx(c["branch_steps"] / c["steps_per_s"])
+
+
+def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_one_line(acrobot, tmp_path, capsys):
+    from xrl_core.cli.main import main
+    from xrl_core.dataset import save_dataset
+
+    agent, ds, _ = acrobot
+    small = Dataset(env_id=ds.env_id, trajectories=sorted(ds.trajectories, key=lambda t: t.length)[:3], kind="frozen",
+                    agent_sha256=ds.agent_sha256)
+    path = tmp_path / "small.parquet"
+    save_dataset(small, path)
+    base = ["--env", "Acrobot-v1", "--dataset", str(path), "--q-estimator", "rollout", "--q-param", "horizon=5"]
+    assert main(["rank", *base, "--json"]) == 0
+    ranked = json.loads(capsys.readouterr().out)
+    assert ranked["q_estimator"]["name"] == "rollout" and ranked["q_estimator"]["params"]["horizon"] == 5
+    assert ranked["q_estimator"]["policy"] == "final"
+    first = ranked["trajectories"][0]["episode_id"]
+    assert main(["inspect", *base, "--trajectory", str(first), "--json"]) == 0
+    steps = json.loads(capsys.readouterr().out)["steps"]
+    want = rq.rollout_importance(agent, small, [first], {"horizon": 5})[first]
+    np.testing.assert_array_equal([s["delta_q"] for s in steps], want)
+    assert main(["rank", *base, "--stream"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "drop --stream" in err and "rollout" in err
