@@ -1,9 +1,9 @@
-"""Benchmark of `xrl reproduce --env ID --draws N`: one env's table with half-sample intervals.
+"""Benchmark of `xrl reproduce --env ID --draws N`: one env's table with bootstrap intervals.
 
 Target (issue 10): `xrl reproduce --draws 20` for one env within 60 s on the project's 2-core
 machine. Times the same work as the command, in process: load the bundled agent and dataset, fit
 the Q-estimator, score every metric of the report, the baselines and diagnostics, then N draws
-(each: half the episodes, the Q-estimator refitted, every metric ranked). Agent outputs come from
+(each: the episodes resampled with replacement, the Q-estimator refitted, every metric ranked). Agent outputs come from
 a private, empty cache, so the first pass is cold as on a fresh machine.
 
     python benchmarks/bench_reproduce.py [--env ID] [--draws N] [--seed S] [--json]

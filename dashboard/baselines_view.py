@@ -1,4 +1,4 @@
-"""Shared by the Overview and the Metric comparison: half-sample intervals on request, and the
+"""Shared by the Overview and the Metric comparison: bootstrap intervals on request, and the
 V(s_final) warning. The computing lives in xrl_core.metrics.intervals and xrl_core.ui_records."""
 
 from __future__ import annotations
@@ -18,11 +18,13 @@ def intervals_controls(prefix: str, key: str, compute: Callable[[int, int, Calla
     session until the selection changes.
     """
     with st.container(border=True):
-        st.markdown("**Intervals** (5-95% over half-samples of the dataset, the Q-estimator refitted on each half)")
+        st.markdown("**Intervals** (bootstrap: 5-95% over resamples of the dataset's episodes with replacement,"
+                    " the Q-estimator refitted on each)")
         cols = st.columns([1, 1, 2], vertical_alignment="bottom")
         draws = int(cols[0].number_input("Draws", min_value=2, max_value=500, value=DEFAULT_DRAWS, step=1,
                                          key=f"{prefix}_draws",
-                                         help="How many times half the episodes are drawn without replacement."))
+                                         help="How many bootstrap resamples: each draws as many episodes as the"
+                                              " dataset holds, with replacement."))
         seed = int(cols[1].number_input("Seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key=f"{prefix}_seed",
                                         help="Same seed, same draws, same numbers."))
         wanted = (key, draws, seed)
@@ -38,9 +40,9 @@ def intervals_controls(prefix: str, key: str, compute: Callable[[int, int, Calla
         stored = st.session_state.get(f"{prefix}_result")
         if stored is not None and stored[0] == wanted:
             iv = stored[1]
-            st.caption(f"Computed: {iv.draws} draws of {iv.half} episodes each (seed {iv.seed}). The figures of a half"
-                       " are those of its own top k, so they need not bracket the whole dataset's figure; compare"
-                       " them with the chance and oracle ranges of the same halves.")
+            st.caption(f"Computed: {iv.draws} draws of {iv.episodes} episodes each (seed {iv.seed}). Each interval"
+                       " contains the dataset's own figure: an interval marked * did not reach it and was widened to"
+                       " it (the figure is biased under resampling).")
             return iv
         st.caption("Not computed for this selection yet.")
         return None

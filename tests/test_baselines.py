@@ -1,4 +1,4 @@
-"""Chance, oracle, percentiles, V(s_final) diagnostics, half-sample intervals and episode filters.
+"""Chance, oracle, percentiles, V(s_final) diagnostics, bootstrap intervals and episode filters.
 
 Known answers on hand-made arrays first; then the Scorer end to end on fakes and on a tiny real run.
 """
@@ -17,7 +17,7 @@ from xrl_core.errors import DatasetError, InvalidParameterError
 from xrl_core.metrics import Scorer, rank_order
 from xrl_core.metrics import baselines as B
 from xrl_core.metrics.agent_outputs import AgentOutputs, compute_agent_outputs
-from xrl_core.metrics.intervals import half_sample_intervals, subset_outputs
+from xrl_core.metrics.intervals import bootstrap_intervals, resample_dataset, subset_outputs
 
 RETURNS = np.array([10.0, 250.0, -50.0, 250.0, 210.0])
 LENGTHS = np.array([100, 300, 80, 200, 400])
@@ -187,7 +187,7 @@ def test_subset_outputs_equal_a_fresh_agent_pass_on_the_subset():
     np.testing.assert_array_equal(sub.observations, fresh.observations)
 
 
-def test_intervals_are_deterministic_given_the_seed_and_refit_on_each_half(monkeypatch):
+def test_intervals_are_deterministic_given_the_seed_and_refit_on_each_resample(monkeypatch):
     from xrl_core.metrics import intervals as I
 
     ds = _lander_dataset(30)
@@ -202,30 +202,56 @@ def test_intervals_are_deterministic_given_the_seed_and_refit_on_each_half(monke
 
     monkeypatch.setattr(I, "Scorer", spy)
     metrics = ["v_goal", "classic", "v_goal:final=median_success"]
-    a = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=4)
-    assert len(fitted_on) == 8 and all(n < ds.total_steps for n in fitted_on)  # a refit on each half
+    a = bootstrap_intervals(scorer, metrics, k=3, draws=8, seed=4)
+    rng = np.random.default_rng(4)  # a refit on each resample: its own transitions, episodes drawn with replacement
+    lengths = ds.lengths()
+    assert fitted_on == [int(lengths[np.sort(rng.integers(0, 30, size=30))].sum()) for _ in range(8)]
     monkeypatch.setattr(I, "Scorer", real_scorer)
-    b = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=4)
-    c = half_sample_intervals(scorer, metrics, k=3, draws=8, seed=5)
+    b = bootstrap_intervals(scorer, metrics, k=3, draws=8, seed=4)
+    c = bootstrap_intervals(scorer, metrics, k=3, draws=8, seed=5)
     assert a.values == b.values
     assert a.values != c.values
-    assert a.half == 15 and set(a.values) == {"chance", "oracle", *metrics}
-    lo, hi = a.range_of("v_goal", "mean_return")
-    assert lo <= hi
+    assert a.episodes == 30 and set(a.values) == {"chance", "oracle", *metrics}
     xs = np.array(a.values["v_goal"]["mean_return"])
-    assert (lo, hi) == pytest.approx(tuple(np.percentile(xs, [5, 95])))
+    assert a.percentiles("v_goal", "mean_return") == pytest.approx(tuple(np.percentile(xs, [5, 95])))
+    for label in a.values:  # each interval holds the full dataset's own figure
+        for figure in B.FIGURES:
+            lo, hi = a.range_of(label, figure)
+            assert lo <= a.points[label][figure] <= hi
     d = a.to_dict()
-    assert d["draws"] == 8 and d["seed"] == 4 and d["ranges"]["oracle"]["success_count"]
+    assert d["method"] == "bootstrap" and d["draws"] == 8 and d["seed"] == 4 and d["ranges"]["oracle"]["success_count"]
+
+
+def test_an_interval_is_widened_to_its_figure_where_the_bootstrap_misses_it():
+    from xrl_core.metrics.intervals import Intervals
+
+    iv = Intervals(draws=3, seed=0, episodes=10, k=2, values={"m": {"mean_return": [1.0, 2.0, 3.0]}},
+                   points={"m": {"mean_return": 5.0}})
+    assert iv.percentiles("m", "mean_return") == pytest.approx((1.1, 2.9))
+    assert iv.range_of("m", "mean_return") == pytest.approx((1.1, 5.0)) and iv.widened("m", "mean_return")
+    iv.points["m"]["mean_return"] = 2.0
+    assert iv.range_of("m", "mean_return") == pytest.approx((1.1, 2.9)) and not iv.widened("m", "mean_return")
+    assert iv.to_dict()["widened"] == {}
+
+
+def test_a_resample_renumbers_repeated_episodes_in_the_order_of_their_ids():
+    ds = _lander_dataset(4)
+    ids = [t.episode_id for t in ds.trajectories]
+    sub = resample_dataset(ds, [3, 1, 1, 0])
+    assert sorted(t.episode_id for t in sub.trajectories) == [0, 1, 2, 3]
+    by_new_id = sorted(sub.trajectories, key=lambda t: t.episode_id)
+    originals = [ids[i] for i in (3, 1, 1, 0)]
+    assert [t.actions.tolist() for t in by_new_id] == [ds.by_id(e).actions.tolist() for e in sorted(originals)]
 
 
 def test_intervals_refuse_bad_input():
     ds = _lander_dataset(4)
     scorer = Scorer(FakeAgent("LunarLander-v3"), ds)
     with pytest.raises(InvalidParameterError, match="draws"):
-        half_sample_intervals(scorer, ["v_goal"], draws=0)
+        bootstrap_intervals(scorer, ["v_goal"], draws=0)
     one = Dataset(env_id="LunarLander-v3", trajectories=ds.trajectories[:1])
     with pytest.raises(InvalidParameterError, match="at least 2 episodes"):
-        half_sample_intervals(Scorer(FakeAgent("LunarLander-v3"), one), ["v_goal"], draws=2)
+        bootstrap_intervals(Scorer(FakeAgent("LunarLander-v3"), one), ["v_goal"], draws=2)
 
 
 # -- episode filters --------------------------------------------------------------------------------
@@ -277,38 +303,42 @@ def test_average_ranks_match_scipys_rankdata_on_ties_and_random_values():
     assert average_ranks([10.0, 20.0, 20.0, 30.0]).tolist() == [1.0, 2.5, 2.5, 4.0]
 
 
-def test_each_draw_is_its_half_ranked_from_scratch():
+def test_each_draw_is_its_resample_ranked_from_scratch():
     """Known answer for the intervals: draw d holds the figures of a Scorer built afresh on exactly the
-    episodes ``default_rng(seed).choice`` drew for it (its own agent pass, Q-table, V range and median
-    |V(o_T)|), ranked by hand; chance and oracle are the half's. A draw that kept anything of the full
-    dataset (its V range for v_norm, its Q-table) ranks some half differently."""
+    episodes ``default_rng(seed).integers`` drew for it, with replacement (its own agent pass, Q-table,
+    V range and median |V(o_T)|), ranked by hand; chance and oracle are the resample's. A draw that kept
+    anything of the full dataset (its V range for v_norm, its Q-table) ranks some resample differently."""
     ds = _lander_dataset(16)
-    # One far-off final observation (V = -2000) sets the full dataset's V range; halves without it have
+    # One far-off final observation (V = -2000) sets the full dataset's V range; resamples without it have
     # their own, so v_norm ranks them otherwise than the full range would.
     obs = ds.trajectories[5].observations.copy()
     obs[-1, 0] = -200.0
     ds.trajectories[5] = replace(ds.trajectories[5], observations=obs)
     agent = FakeAgent("LunarLander-v3")
     metrics = ["classic", "v_norm", "bellman"]
-    iv = half_sample_intervals(Scorer(agent, ds), metrics, k=3, draws=5, seed=11)
-    assert iv.half == 8
+    iv = bootstrap_intervals(Scorer(agent, ds), metrics, k=3, draws=5, seed=11)
+    assert iv.episodes == 16
     rng = np.random.default_rng(11)
+    original_ids = np.array([t.episode_id for t in ds.trajectories])
     for d in range(5):
-        idx = np.sort(rng.choice(16, size=8, replace=False))
-        half = Dataset("LunarLander-v3", [ds.trajectories[i] for i in idx])
+        idx = np.sort(rng.integers(0, 16, size=16))
+        # repeated episodes get new ids 0..15 in the order of their original ids (copies in turn)
+        new_ids = np.empty(16, np.int64)
+        new_ids[np.lexsort((np.arange(16), original_ids[idx]))] = np.arange(16)
+        half = Dataset("LunarLander-v3", [replace(ds.trajectories[i], episode_id=int(e)) for i, e in zip(idx, new_ids)])
         fresh = Scorer(agent, half)
         R, L = half.returns(), half.lengths()
         S = R >= 200
         ids = [t.episode_id for t in half.trajectories]
         for m in metrics:
             imp = fresh.score_dataset(m).importance
-            top = sorted(range(8), key=lambda i: (-imp[i], ids[i]))[:3]
+            top = sorted(range(16), key=lambda i: (-imp[i], ids[i]))[:3]
             got = {f: iv.values[m][f][d] for f in B.FIGURES}
             assert got == pytest.approx({"success_count": S[top].sum(), "mean_return": R[top].mean(),
                                          "mean_length": L[top].mean()}), (d, m)
         assert iv.values["chance"]["success_count"][d] == pytest.approx(3 * S.mean())
         assert iv.values["chance"]["mean_return"][d] == pytest.approx(R.mean())
-        best = sorted(range(8), key=lambda i: (-R[i], L[i], ids[i]))[:3]
+        best = sorted(range(16), key=lambda i: (-R[i], L[i], ids[i]))[:3]
         assert iv.values["oracle"]["mean_return"][d] == pytest.approx(R[best].mean())
         assert iv.values["oracle"]["mean_length"][d] == pytest.approx(L[best].mean())
 

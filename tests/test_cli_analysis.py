@@ -122,9 +122,20 @@ def test_reproduce_env_json_shape(xrl):
         assert row["spearman"] is None or -1.0 <= row["spearman"] <= 1.0
         assert 0.0 <= row["top5_success_rate"] <= 1.0
         assert row["top_k_success_count"] == round(row["top5_success_rate"] * row["top_k"])
+        versus = row["against_chance"]  # P(k random episodes do at least as well), Holm over the table's metrics
+        assert versus["holm_family"] == len(data["metrics"])
+        assert versus["success_count"]["value"] == row["top_k_success_count"]
+        for figure in ("success_count", "mean_return"):
+            v = versus[figure]
+            assert {"value", "expected", "band", "p", "p_holm"} <= set(v)
+            assert 0.0 < v["p"] <= v["p_holm"] <= 1.0 and v["band"][0] <= v["expected"] <= v["band"][1]
     base = data["baselines"]
     assert base["oracle_by"] == "length"  # Acrobot: shorter is better
     assert base["chance"]["success_count"] == pytest.approx(base["k"] * data["dataset"]["success_rate"])
+    band = base["chance_band"]
+    assert band["success_count_method"] == "exact hypergeometric" and band["percentiles"] == [5, 95]
+    for figure in ("success_count", "mean_return", "mean_length"):
+        assert band[figure][0] <= base["chance"][figure] <= band[figure][1]
     assert {"v_final", "v_final_reference", "value_along_successes"} <= set(data["diagnostics"])
 
 
@@ -143,7 +154,8 @@ def test_reproduce_env_with_draws_and_a_filter(xrl):
     code, again, _ = xrl(*argv)
     assert json.loads(again)["metrics"] == data["metrics"]  # same seed, same numbers
     code, text, _ = xrl("reproduce", "--env", ENV, "--draws", "2")
-    assert code == 0 and "chance" in text and "oracle (by length)" in text and "half-samples" in text
+    assert code == 0 and "chance (band)" in text and "oracle (by length)" in text and "bootstrap resamples" in text
+    assert "P(random >= succ.)" in text
 
 
 def test_rank_json_baselines_diagnostics_and_v_final_columns(xrl, bundled):
@@ -165,6 +177,10 @@ def test_rank_json_baselines_diagnostics_and_v_final_columns(xrl, bundled):
     assert (data["warning"] is not None) == all(p <= 5 for p in v["top_k_percentiles"])
     assert data["intervals"] is None
     assert "value_along_successes" in data["diagnostics"]
+    versus = data["against_chance"]  # one metric: nothing to adjust over
+    assert versus["holm_family"] == 1 and versus["success_count"]["value"] == data["top_k"]["success_count"]
+    assert versus["mean_return"]["p"] == versus["mean_return"]["p_holm"]
+    assert data["baselines"]["chance_band"]["success_count"] == versus["success_count"]["band"]
 
 
 def test_rank_draws_are_deterministic_given_the_seed(xrl):
@@ -177,7 +193,7 @@ def test_rank_draws_are_deterministic_given_the_seed(xrl):
     # test_baselines.py shows that it does on varied data.
     a, b = ranges(0), ranges(0)
     assert a == b and a["top_k"] and a["chance"] and a["oracle"]
-    assert a["draws"] == 4 and a["episodes_per_draw"] >= 1 and a["seed"] == 0
+    assert a["draws"] == 4 and a["episodes_per_draw"] >= 1 and a["seed"] == 0 and a["method"] == "bootstrap"
 
 
 def test_rank_filter_ranks_a_subset(xrl, bundled):

@@ -217,12 +217,19 @@ def test_metric_comparison_chance_and_oracle_and_intervals(lander_assets):
     assert chance["top_k_mean_return"] == pytest.approx(ds.returns().mean())
     assert oracle["top_k_mean_return"] == pytest.approx(np.sort(ds.returns())[::-1][:k].mean())
     assert "return_range" not in table.columns
+    metrics = table.iloc[2:]  # P(k random episodes do at least as well), Holm-adjusted over the metrics
+    assert metrics["p_successes"].str.match(r"^(<0\.1|>99\.9|\d+(\.\d)?)%").all()
+    assert metrics["p_return"].str.match(r"^(<0\.1|>99\.9|\d+(\.\d)?)%").all()
+    assert any("random episodes have" in c.value and "chance band" in c.value for c in at.caption)
     at.number_input(key="compare_draws").set_value(3).run()
     at.button(key="compare_intervals").click().run()
     table = ok(at).dataframe[0].value
     assert {"return_range", "length_range", "success_range"} <= set(table.columns)
     assert table["return_range"].notna().all()
     assert any("Computed: 3 draws" in c.value for c in at.caption)
+    for _, row in table.iterrows():  # each interval (chance: its band) holds the figure beside it
+        lo, hi = (float(x) for x in row["return_range"].rstrip("*").split(" – "))
+        assert lo - 0.051 <= row["top_k_mean_return"] <= hi + 0.051
 
 
 def _markdown_table(at, first_header: str) -> list[dict]:
@@ -237,12 +244,19 @@ def test_overview_shows_chance_oracle_and_intervals_on_request(lander_assets):
     at = ok(app().run())
     figures = _markdown_table(at, "figure")
     assert [r["figure"] for r in figures] == ["successes", "mean return", "mean length"]
-    assert {"top 5 by importance", "chance", "oracle"} <= set(figures[0]) and "top 5, 5-95%" not in figures[0]
+    assert {"top 5 by importance", "chance", "oracle"} <= set(figures[0]) and "top 5, bootstrap 5-95%" not in figures[0]
     assert isinstance(float(figures[1]["chance"]), float) and isinstance(float(figures[1]["oracle"]), float)
+    p_column = "P(5 random do at least as well)"
+    assert figures[0][p_column].endswith("%") and figures[1][p_column].endswith("%") and figures[2][p_column] == "—"
+    assert figures[0]["chance band, 5-95%"] not in ("", "n/a")
     at.number_input(key="overview_draws").set_value(2).run()
     at.button(key="overview_intervals").click().run()
     figures = _markdown_table(ok(at), "figure")
-    assert all(r["top 5, 5-95%"] not in ("", "—") and r["oracle, 5-95%"] not in ("", "—") for r in figures)
+    assert all(r["top 5, bootstrap 5-95%"] not in ("", "—") and r["oracle, bootstrap 5-95%"] not in ("", "—")
+               for r in figures)
+    for r in figures:  # each bootstrap interval holds the figure beside it
+        lo, hi = (float(x) for x in r["top 5, bootstrap 5-95%"].rstrip("*").split(" – "))
+        assert lo - 0.051 <= float(r["top 5 by importance"]) <= hi + 0.051
     assert "Spearman(I_tau, 1/|V(s_final)|)" in text(at)
 
 

@@ -243,12 +243,12 @@ def test_ray_draws_and_lookahead_equal_the_local_ones(ray_executor, lander):
     from _metrics_fakes import real_prefix
 
     from xrl_core.metrics import Scorer, make_q_estimator
-    from xrl_core.metrics.intervals import half_sample_intervals
+    from xrl_core.metrics.intervals import bootstrap_intervals
 
     agent, dataset = lander
     scorer = Scorer(agent, dataset)
-    a = half_sample_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2)
-    b = half_sample_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2, executor=ray_executor)
+    a = bootstrap_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2)
+    b = bootstrap_intervals(scorer, ["v_goal", "classic"], k=3, draws=5, seed=2, executor=ray_executor)
     assert a.values == b.values and len(a.values["v_goal"]["success_count"]) == 5
 
     traj = real_prefix("LunarLander-v3", 10)

@@ -182,7 +182,7 @@ def cases() -> list[tuple[str, object]]:
         add(f"reproduce--q={bad!r}", build([*commands["reproduce"], "--q-estimator" if "=" not in bad else "--q-param",
                                             bad]))
 
-    # -- rank and reproduce: episode filters and half-sample intervals --------------------------------------
+    # -- rank and reproduce: episode filters and bootstrap intervals ---------------------------------------
     for cmd in ("rank", "reproduce"):
         for flag, bad in [("--draws", "-1"), ("--draws", "1000000000"), ("--draws", "abc"), ("--seed", "abc"),
                           ("--filter", "bogus=1"), ("--filter", "policy=xyz"), ("--filter", "="), ("--filter", "policy"),

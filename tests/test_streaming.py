@@ -218,7 +218,7 @@ def test_rank_stream_prints_the_in_memory_ranking(capsys):
     whole = _cli_json(capsys, *args)
     streamed = _cli_json(capsys, *args, "--stream", "--chunk-episodes", "3")
     for key in ("env_id", "episodes", "trajectories", "selected", "metric", "q_estimator", "top_k", "baselines",
-                "v_final", "diagnostics", "q_coverage", "warning"):
+                "against_chance", "v_final", "diagnostics", "q_coverage", "warning"):
         assert streamed[key] == whole[key], key
     assert streamed["streamed"] == {"chunk_episodes": 3}
 

@@ -40,9 +40,10 @@ def _csv_value(v):
 
 def ranking_export(scorer: Scorer, scores: DatasetScores, pick_from: int = DEFAULT_TOP_K, top: int = 0,
                    filters: Mapping | None = None, episodes_before_filter: int | None = None,
-                   aggregate: str = "mean", intervals=None) -> dict:
+                   aggregate: str = "mean", intervals=None, seed: int = 0) -> dict:
     """The ranking as ``xrl rank --json`` prints it and the dashboard's download holds it: one
-    function, so the same selection gives the same bytes (:func:`to_json_bytes`) from both."""
+    function, so the same selection gives the same bytes (:func:`to_json_bytes`) from both
+    (``seed``: chance's Monte-Carlo draws, 0 in both by default)."""
     from xrl_core.metrics.report import ranking_summary, v_final_columns
 
     dataset = scorer.dataset
@@ -65,5 +66,5 @@ def ranking_export(scorer: Scorer, scores: DatasetScores, pick_from: int = DEFAU
         "metric": scores.metric.to_dict(),
         "aggregate": aggregate,
         "q_estimator": scorer.estimator.record(),
-        **ranking_summary(scorer, scores, pick_from, intervals),
+        **ranking_summary(scorer, scores, pick_from, intervals, seed=seed),
     }

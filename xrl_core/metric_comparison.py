@@ -66,10 +66,13 @@ class Comparison:
 
 def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str = "mean",
                     progress: ProgressFn | None = None) -> Comparison:
-    """Every metric (kl once per reference) over the scorer's dataset: the paper's top-k table and more."""
-    from xrl_core.metrics.baselines import v_final_abs
+    """Every metric (kl once per reference) over the scorer's dataset: the paper's top-k table and more,
+    each metric's top k against chance (``against_chance``; ``p_successes``, ``p_return`` as text),
+    Holm-adjusted over the metrics."""
+    from xrl_core.metrics.baselines import add_holm, p_text, v_final_abs
     from xrl_core.metrics.report import (
         PAPER_TABLES,
+        chance_of,
         dataset_baselines,
         metric_row,
         v_diagnostics,
@@ -82,9 +85,10 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
     rows, importance = [], {}
     first = None
     v_final = v_final_abs(scorer.outputs)
+    chance = chance_of(scorer, top_k)
     for label, scores in all_scores.items():
         first = first or scores
-        r = metric_row(scores, top_k, v_final)
+        r = metric_row(scores, top_k, v_final, chance)
         row = {
             "metric": label,
             "top_k_mean_length": r.top5_mean_length,
@@ -100,10 +104,15 @@ def compare_metrics(scorer: Scorer, top_k: int = DEFAULT_TOP_K, aggregate: str =
             "chosen_length": r.selected_length,
             "paper_top5_mean_length": None,
             "paper_top5_mean_return": None,
+            "against_chance": r.against_chance,
         }
         if label in paper and top_k == 5:
             row["paper_top5_mean_length"], row["paper_top5_mean_return"] = paper[label]
         rows.append(row)
         importance[label] = scores.importance
+    add_holm({row["metric"]: row["against_chance"] for row in rows})
+    for row in rows:
+        row["p_successes"] = p_text(row["against_chance"].get("success_count"))
+        row["p_return"] = p_text(row["against_chance"].get("mean_return"))
     return Comparison(rows, importance, first.episode_ids, first.returns, first.lengths, top_k, paper_env,
-                      baselines=dataset_baselines(scorer, top_k), diagnostics=v_diagnostics(scorer))
+                      baselines=dataset_baselines(scorer, top_k, chance=chance), diagnostics=v_diagnostics(scorer))

@@ -155,7 +155,8 @@ def report_html(c: ReportContent) -> str:
               f"<p>The top {c.top_k} episodes under {esc(c.metric)} against {c.top_k} episodes drawn at random"
               f" (chance) and the {c.top_k} best by outcome (oracle).</p>",
               _table(c.top_k_table, [("figure", "figure"), ("top_k", f"top {c.top_k}"), ("chance", "chance"),
-                                     ("oracle", "oracle")],
+                                     ("chance_band", "chance band (5-95%)"),
+                                     ("p_chance", f"P({c.top_k} random do at least as well)"), ("oracle", "oracle")],
                      {k: (lambda v: f"{v:.2f}") for k in ("top_k", "chance", "oracle")}),
               _table(c.ranking[: c.top_k], [("rank", "rank"), ("episode_id", "episode"), ("importance", "I_tau"),
                                             ("return", "return"), ("length", "length"), ("outcome", "outcome")],

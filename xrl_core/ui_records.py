@@ -42,9 +42,10 @@ def ranking_records(dataset, scores: DatasetScores) -> list[dict]:
     return rows
 
 
-def top_k_report(spec: EnvSpec, rows: Sequence[dict], top_k: int) -> dict:
-    """From ranking rows alone (no agent): the top-k figures beside chance and oracle, and the
-    V(s_final) diagnostics with their warning (``None`` for rows stored without ``v_final``)."""
+def top_k_report(spec: EnvSpec, rows: Sequence[dict], top_k: int, seed: int = 0) -> dict:
+    """From ranking rows alone (no agent): the top-k figures beside chance (with its band and
+    ``against_chance``, P(k random episodes do at least as well); ``seed``: its Monte-Carlo draws) and
+    oracle, and the V(s_final) diagnostics with their warning (``None`` for rows stored without ``v_final``)."""
     from xrl_core.metrics import baselines as B
 
     returns = np.array([r["return"] for r in rows], np.float64)
@@ -53,8 +54,10 @@ def top_k_report(spec: EnvSpec, rows: Sequence[dict], top_k: int) -> dict:
     ids = np.array([r["episode_id"] for r in rows], np.int64)
     k = min(int(top_k), len(rows))
     top = np.arange(k)  # rows are sorted by importance
-    out = {"top_k": B.top_k_figures(returns, lengths, success, top).to_dict(),
-           "baselines": B.baselines(spec, returns, lengths, success, ids, k), "v_final": None}
+    figures = B.top_k_figures(returns, lengths, success, top)
+    chance = B.chance_distribution(returns, lengths, success, k, seed)
+    out = {"top_k": figures.to_dict(), "baselines": B.baselines(spec, returns, lengths, success, ids, k, chance=chance),
+           "against_chance": B.versus_chance(chance, figures), "v_final": None}
     if rows and all("v_final" in r for r in rows):
         importance = np.array([r["importance"] for r in rows], np.float64)
         out["v_final"] = B.v_final_diagnostics([r["v_final"] for r in rows], importance, top)
@@ -65,16 +68,25 @@ FIGURE_TITLES = {"success_count": "successes", "mean_return": "mean return", "me
 
 
 def top_k_table(report: dict, intervals=None, label: str | None = None) -> list[dict]:
-    """One row per top-k figure: the top k's value, chance, oracle, and the 5-95% ranges if computed."""
+    """One row per top-k figure: the top k's value, chance with its 5-95 % band (``chance_band``), P(k random
+    episodes do at least as well) (``p_chance``, "—" for the mean length), oracle, and, if computed, the
+    bootstrap intervals of the top k and the oracle (``top_k_range``, ``oracle_range``; "*": widened to
+    reach the figure)."""
+    from xrl_core.metrics.baselines import band_text, p_text
+
+    band = base.get("chance_band") or {}
+    versus = report.get("against_chance") or {}
     base = report["baselines"]
     out = []
     for figure, title in FIGURE_TITLES.items():
         row = {"figure": title, "top_k": report["top_k"][figure], "chance": base["chance"][figure],
-               "oracle": base["oracle"][figure]}
+               "chance_band": band_text(band.get(figure), figure), "p_chance": p_text(versus.get(figure))
+               if figure in versus else "—", "oracle": base["oracle"][figure]}
         if intervals is not None:
-            for name, key in ((label, "top_k_range"), ("chance", "chance_range"), ("oracle", "oracle_range")):
+            for name, key in ((label, "top_k_range"), ("oracle", "oracle_range")):
                 r = intervals.range_of(name, figure)
-                row[key] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
+                row[key] = None if r is None else (f"{r[0]:.1f} – {r[1]:.1f}"
+                                                   + ("*" if intervals.widened(name, figure) else ""))
         out.append(row)
     return out
 

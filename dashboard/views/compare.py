@@ -6,6 +6,7 @@ import streamlit as st
 
 from dashboard import baselines_view, context, glossary, loaders, messages
 from xrl_core import charts
+from xrl_core.metrics.baselines import band_text
 
 st.title("Metric comparison")
 ctx = context.load_context()
@@ -22,11 +23,11 @@ for label, warning in comparison.warnings.items():
 
 
 def _intervals(draws: int, seed: int, progress):
-    from xrl_core.metrics.intervals import half_sample_intervals
+    from xrl_core.metrics.intervals import bootstrap_intervals
 
     with messages.user_errors():
-        return half_sample_intervals(ctx.scorer, [r["metric"] for r in comparison.rows], k, draws, seed,
-                                     aggregate=ctx.choice.aggregate, progress=progress)
+        return bootstrap_intervals(ctx.scorer, [r["metric"] for r in comparison.rows], k, draws, seed,
+                                   aggregate=ctx.choice.aggregate, progress=progress)
 
 
 table_slot = st.empty()
@@ -34,26 +35,29 @@ iv_key = f"{ctx.agent_key}:{ctx.dataset_key}:{ctx.choice.q_estimator}:{ctx.q_par
 intervals = baselines_view.intervals_controls("compare", iv_key, _intervals)
 rows = [dict(r) for r in (*comparison.baseline_rows(), *comparison.rows)]
 have_ranges = intervals is not None
-if have_ranges:
+band = comparison.baselines.get("chance_band") or {}
+if have_ranges:  # chance's row: the band of k random episodes; the others: bootstrap intervals ("*": widened)
     names = {r["metric"]: n for r, n in zip(comparison.baseline_rows(), ("chance", "oracle"))}
     for row in rows:
         label = names.get(row["metric"], row["metric"])
         for figure, column in (("mean_return", "return_range"), ("mean_length", "length_range"),
                                ("success_count", "success_range")):
-            r = intervals.range_of(label, figure)
-            row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}"
+            r = band.get(figure) if label == "chance" else intervals.range_of(label, figure)
+            widened = label != "chance" and intervals.widened(label, figure)
+            row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}" + ("*" if widened else "")
 COLUMNS = (
     "metric", "top_k_mean_return", *(("return_range",) if have_ranges else ()), "paper_top5_mean_return",
     "top_k_mean_length", *(("length_range",) if have_ranges else ()), "paper_top5_mean_length",
     "top_k_success_count", *(("success_range",) if have_ranges else ()), "top_k_success_rate",
-    "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
+    "p_successes", "p_return", "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
     "chosen_return")
 # Figures that can be missing (the paper has none for this metric, a baseline explains no episode) are
 # shown as text, "—" when missing: a number column would read "None".
 MAYBE_MISSING = {"paper_top5_mean_return": "{:.2f}", "paper_top5_mean_length": "{:.1f}",
                  "spearman_importance_return": "{:.2f}", "spearman_inverse_v_final": "{:.2f}",
                  "top_k_in_lowest_v_final": "{:.0f}", "chosen_episode": "{:.0f}", "chosen_return": "{:.1f}",
-                 "return_range": "{}", "length_range": "{}", "success_range": "{}"}
+                 "return_range": "{}", "length_range": "{}", "success_range": "{}", "p_successes": "{}",
+                 "p_return": "{}"}
 
 
 def _shown(value, fmt: str) -> str:
@@ -73,6 +77,12 @@ table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, c
         "return_range": st.column_config.TextColumn("return, 5-95%"),
         "length_range": st.column_config.TextColumn("length, 5-95%"),
         "success_range": st.column_config.TextColumn("successes, 5-95%"),
+        "p_successes": st.column_config.TextColumn(
+            f"P({k} random: as many successes)", help=f"The probability that {k} episodes drawn at random have at"
+            f" least as many successes as the top {k} (exact hypergeometric); Holm-adjusted over the metrics in brackets"),
+        "p_return": st.column_config.TextColumn(
+            f"P({k} random: as high a return)", help=f"The probability that {k} episodes drawn at random have at"
+            f" least as high a mean return as the top {k}; Holm-adjusted over the metrics in brackets"),
         "spearman_importance_return": st.column_config.TextColumn(
             "ρ(I_tau, return)", help="Spearman(I_tau, return) over the whole dataset. " + glossary.I_TAU),
         "spearman_inverse_v_final": st.column_config.TextColumn(
@@ -87,7 +97,11 @@ table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, c
     })
 st.caption("The first two rows are baselines for every top-k figure: **chance**, k episodes drawn at random"
            " (k x the success rate, the dataset's mean return and length), and the **oracle**, the k best"
-           f" episodes by {comparison.baselines.get('oracle_by', 'return')}.")
+           f" episodes by {comparison.baselines.get('oracle_by', 'return')}."
+           + (f" At least 90% of {k} random episodes have {band_text(band['success_count'], 'success_count')} successes and a"
+              f" mean return of {band_text(band['mean_return'], 'mean_return')} (chance band, 5-95%; with intervals"
+              " it fills chance's 5-95% cells, the others hold bootstrap intervals, * where widened to reach the"
+              " figure)." if band.get("success_count") else ""))
 if comparison.paper_table:
     st.caption(f"Paper columns: its {comparison.paper_table} results (top-5, its own training run); ours are what "
                "this dataset gives. A difference is reported, not tuned away (docs/RESULTS.md).")

@@ -83,12 +83,12 @@ baselines_view.coverage_warning(ctx.choice.label, ctx.q_coverage)
 
 
 def _intervals(draws: int, seed: int, progress):
-    from xrl_core.metrics.intervals import half_sample_intervals
+    from xrl_core.metrics.intervals import bootstrap_intervals
 
     full = context.load_context()
     with messages.user_errors():
-        return half_sample_intervals(full.scorer, [full.choice.metric], sel.top_k, draws, seed,
-                                     aggregate=full.choice.aggregate, progress=progress)
+        return bootstrap_intervals(full.scorer, [full.choice.metric], sel.top_k, draws, seed,
+                                   aggregate=full.choice.aggregate, progress=progress)
 
 
 iv_key = f"{ctx.content_key}:{loaders.choice_to_json(ctx.choice)}:{sel.top_k}:{sel.env_id}:{sel.source}"
@@ -97,8 +97,10 @@ intervals = baselines_view.intervals_controls("overview", iv_key, _intervals)
 figures = ui_records.top_k_table(report, intervals, ctx.choice.label)
 # Markdown tables, not data grids: this page is the first a relaunched app shows, and a grid costs it
 # pandas (0.35 s) and the grid's element code (0.3 s) for three rows (docs/DASHBOARD.md, measured speed).
-headers = {"figure": "figure", "top_k": f"top {base['k']} by importance", "chance": "chance", "oracle": "oracle",
-           "top_k_range": f"top {base['k']}, 5-95%", "chance_range": "chance, 5-95%", "oracle_range": "oracle, 5-95%"}
+headers = {"figure": "figure", "top_k": f"top {base['k']} by importance", "chance": "chance",
+           "chance_band": "chance band, 5-95%", "p_chance": f"P({base['k']} random do at least as well)",
+           "oracle": "oracle", "top_k_range": f"top {base['k']}, bootstrap 5-95%",
+           "oracle_range": "oracle, bootstrap 5-95%"}
 # Counts of successes are whole for the top k and the oracle; chance's expected count has two decimals.
 # Returns and lengths: one decimal in every column.
 formats = {"successes": {"top_k": "{:.0f}", "chance": "{:.2f}", "oracle": "{:.0f}"}}
@@ -108,7 +110,8 @@ with table_slot.container():
         {headers[k]: formats.get(row["figure"], plain)[k].format(v) if k in plain else v for k, v in row.items()}
         for row in figures]))
     st.caption(f"Chance: {base['k']} episodes drawn at random ({base['k']} x the success rate, the dataset's mean"
-               f" return and length). Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
+               f" return and length), with the band that at least 90% of such draws fall in and the probability that they do"
+               f" at least as well as the top {base['k']}. Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
 vf = report["v_final"]
 if vf is not None:
     rho = vf["spearman_inverse"]

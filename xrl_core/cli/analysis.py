@@ -104,7 +104,7 @@ MAX_CHUNK_EPISODES = 10_000_000  # as --episodes of collect: past that a chunk n
 def cmd_rank(args) -> int:
     from xrl_core.episode_filter import describe, filter_dataset
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics.intervals import half_sample_intervals
+    from xrl_core.metrics.intervals import bootstrap_intervals
     from xrl_core.metrics.report import ranking_summary, v_final_columns
 
     if args.top < 0 or args.pick_from < 1:
@@ -132,15 +132,16 @@ def cmd_rank(args) -> int:
             scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
         intervals = None
         if args.draws:
-            with progress_bar(args.draws, "half-sample draws", unit="draw") as update:
-                intervals = half_sample_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
-                                                  aggregate=args.aggregate, progress=update, executor=executor)
+            with progress_bar(args.draws, "bootstrap draws", unit="draw") as update:
+                intervals = bootstrap_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
+                                                aggregate=args.aggregate, progress=update, executor=executor)
     if args.json:
         from xrl_core.exports import ranking_export
 
-        print_json(ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals))
+        print_json(ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals,
+                                  seed=args.seed))
         return 0
-    summary = ranking_summary(scorer, scores, args.pick_from, intervals)
+    summary = ranking_summary(scorer, scores, args.pick_from, intervals, seed=args.seed)
     ranked = scores.ranking()
     shown = ranked if args.top == 0 else ranked[: args.top]
     pick = scores.select(args.pick_from)
@@ -204,28 +205,45 @@ def _rank_streamed(args, metric, filters) -> int:
     return 0
 
 
-def _interval(ranges: dict | None, figure: str, digits: int = 1) -> str:
+def _interval(ranges: dict | None, figure: str, digits: int = 1, widened: bool = False) -> str:
     r = (ranges or {}).get(figure)
-    return "" if not r else f" [5-95%: {r[0]:.{digits}f} to {r[1]:.{digits}f}]"
+    return "" if not r else f" [bootstrap 5-95%: {r[0]:.{digits}f} to {r[1]:.{digits}f}{'*' if widened else ''}]"
 
 
 def summary_lines(summary: dict) -> list[str]:
     """Plain lines for a ranking's top-k figures, baselines, diagnostics and warning."""
     top, base = summary["top_k"], summary["baselines"]
     chance, oracle = base["chance"], base["oracle"]
+    from xrl_core.metrics.baselines import band_text, chance_sentences
+
     iv = summary.get("intervals") or {}
     k = base["k"]
+    band = base.get("chance_band") or {}
+    widened = set(iv.get("top_k_widened") or ())
+
+    def chance_text(figure: str, digits: int) -> str:
+        text = f"chance {chance[figure]:.{digits}f}"
+        return text + (f", band {band_text(band[figure], figure)}" if band.get(figure) else "")
+
     lines = [
-        f"top {k}: {top['success_count']:.0f} successes{_interval(iv.get('top_k'), 'success_count')}"
-        f" (chance {chance['success_count']:.2f}, oracle {oracle['success_count']:.0f});"
-        f" mean return {top['mean_return']:.1f}{_interval(iv.get('top_k'), 'mean_return')}"
-        f" (chance {chance['mean_return']:.1f}, oracle {oracle['mean_return']:.1f});"
-        f" mean length {top['mean_length']:.1f}{_interval(iv.get('top_k'), 'mean_length')}"
-        f" (chance {chance['mean_length']:.1f}, oracle {oracle['mean_length']:.1f}; oracle = best {k} by {base['oracle_by']})",
+        f"top {k}: {top['success_count']:.0f} successes"
+        f"{_interval(iv.get('top_k'), 'success_count', 0, 'success_count' in widened)}"
+        f" ({chance_text('success_count', 2)}; oracle {oracle['success_count']:.0f});"
+        f" mean return {top['mean_return']:.1f}{_interval(iv.get('top_k'), 'mean_return', 1, 'mean_return' in widened)}"
+        f" ({chance_text('mean_return', 1)}; oracle {oracle['mean_return']:.1f});"
+        f" mean length {top['mean_length']:.1f}{_interval(iv.get('top_k'), 'mean_length', 1, 'mean_length' in widened)}"
+        f" ({chance_text('mean_length', 1)}; oracle {oracle['mean_length']:.1f}, the best {k} by {base['oracle_by']})",
     ]
+    lines += chance_sentences(summary.get("against_chance") or {}, k)
+    if band:
+        how = ("every k-subset" if str(band.get("mean_method", "")).startswith("exact")
+               else f"{band['subsets']:,} random k-subsets, seed {band['seed']}")
+        lines.append(f"chance band: 5-95% of {k} episodes drawn at random (successes exact hypergeometric;"
+                     f" means over {how})")
     if iv:
-        lines.append(f"intervals: {iv['draws']} draws of {iv['episodes_per_draw']} episodes (half, without replacement),"
-                     f" seed {iv['seed']}, Q-estimator refitted on each")
+        lines.append(f"intervals: {iv['draws']} bootstrap resamples of {iv['episodes_per_draw']} episodes (with"
+                     f" replacement), seed {iv['seed']}, Q-estimator refitted on each"
+                     + ("; * widened to reach the figure" if widened else ""))
     vf = summary["v_final"]
     rho = vf["spearman_inverse"]
     lines.append(f"Spearman(I_tau, 1/|V(s_final)|) = {'n/a' if rho is None else f'{rho:.2f}'};"
@@ -454,6 +472,7 @@ def _check_results_path(results: str) -> None:
 
 
 def _print_result(result) -> None:
+    from xrl_core.metrics.baselines import band_text, p_text
     from xrl_core.summary import format_share
 
     d = result.dataset
@@ -468,17 +487,23 @@ def _print_result(result) -> None:
         if iv is not None:
             r = iv.range_of(label, figure)
             if r is not None:
-                text += f" [{r[0]:.{digits}f},{r[1]:.{digits}f}]"
+                text += f" [{r[0]:.{digits}f},{r[1]:.{digits}f}]" + ("*" if iv.widened(label, figure) else "")
         return f"{text:>{width}}"
 
-    w = 24 if iv is not None else 11
-    print(f"{'metric':<30} {f'top{k} length':>{w}} {f'top{k} return':>{w}} {f'top{k} succ.':>{w}} {'spearman':>9}"
-          f" {'rho(1/|V_T|)':>12}  pick")
-    for name in ("chance", "oracle"):
-        f = result.baselines[name]
-        title = name if name == "chance" else f"oracle (by {result.baselines['oracle_by']})"
-        print(f"{title:<30} {cell(f['mean_length'], name, 'mean_length', w)} {cell(f['mean_return'], name, 'mean_return', w)}"
-              f" {cell(f['success_count'], name, 'success_count', w, 2 if name == 'chance' else 0)} {'':>9} {'':>12}")
+    band = result.baselines.get("chance_band") or {}
+
+    def chance_cell(figure: str, width: int, digits: int = 1) -> str:
+        text = f"{result.baselines['chance'][figure]:.{digits}f}"
+        return f"{text + (f' ({band_text(band[figure], figure)})' if band.get(figure) else ''):>{width}}"
+
+    w = 26 if iv is not None else 22
+    print(f"{'metric':<30} {f'top{k} length':>{w}} {f'top{k} return':>{w}} {f'top{k} succ.':>{w}}"
+          f" {'P(random >= succ.)':>18} {'P(random >= return)':>19} {'spearman':>9} {'rho(1/|V_T|)':>12}  pick")
+    print(f"{'chance (band)':<30} {chance_cell('mean_length', w)} {chance_cell('mean_return', w)}"
+          f" {chance_cell('success_count', w, 2)}")
+    f = result.baselines["oracle"]
+    print(f"{'oracle (by ' + result.baselines['oracle_by'] + ')':<30} {cell(f['mean_length'], 'oracle', 'mean_length', w)}"
+          f" {cell(f['mean_return'], 'oracle', 'mean_return', w)} {cell(f['success_count'], 'oracle', 'success_count', w, 0)}")
     for label, row in result.rows.items():
         rho = "n/a" if row.spearman is None else f"{row.spearman:.2f}"
         inv = row.v_final.get("spearman_inverse")
@@ -486,10 +511,16 @@ def _print_result(result) -> None:
         flag = "  !" if row.warning else ""
         print(f"{label:<30} {cell(row.top5_mean_length, label, 'mean_length', w)}"
               f" {cell(row.top5_mean_return, label, 'mean_return', w)}"
-              f" {cell(row.top_k_success_count, label, 'success_count', w, 0)} {rho:>9} {inv:>12}"
-              f"  #{row.selected_episode_id}{flag}")
+              f" {cell(row.top_k_success_count, label, 'success_count', w, 0)}"
+              f" {p_text(row.against_chance.get('success_count')):>18} {p_text(row.against_chance.get('mean_return')):>19}"
+              f" {rho:>9} {inv:>12}  #{row.selected_episode_id}{flag}")
+    family = max((row.against_chance.get("holm_family", 0) for row in result.rows.values()), default=0)
+    print(f"chance (band): expectation and 5-95% band of {k} random episodes; P(random >= ...): the probability that"
+          f" {k} random episodes do at least as well as the top {k}" + (f", Holm-adjusted over {family} metrics in"
+                                                                         " brackets" if family > 1 else ""))
     if iv is not None:
-        print(f"[5-95%] over {iv.draws} half-samples of {iv.half} episodes (seed {iv.seed}), Q-estimator refitted on each")
+        print(f"[5-95%] over {iv.draws} bootstrap resamples of {iv.episodes} episodes (with replacement, seed {iv.seed}),"
+              " Q-estimator refitted on each; * widened to reach the figure")
     trend = result.diagnostics.get("value_along_successes", {})
     if trend.get("episodes"):
         print(f"V along the {trend['episodes']} successful episodes {trend['direction'] or 'n/a'}: mean V at start"

@@ -125,7 +125,7 @@ def policy_source_arg(args, agent, dataset):
 
 
 def add_sample_options(p: argparse.ArgumentParser) -> None:
-    """--filter (which episodes) and --draws/--seed (half-sample intervals), shared by rank and reproduce."""
+    """--filter (which episodes) and --draws/--seed (bootstrap intervals), shared by rank and reproduce."""
     from xrl_core.episode_filter import FILTER_HELP
 
     p.add_argument("--filter", action="append", metavar="NAME=VALUE",
@@ -134,9 +134,10 @@ def add_sample_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy-filter", choices=["stochastic", "deterministic"],
                    help="shorthand for --filter policy=VALUE")
     p.add_argument("--draws", type=int, default=0, metavar="N",
-                   help="half-sample intervals: N draws of half the episodes, Q-estimator refitted on each;"
-                        " 5-95%% ranges of the top-k figures (default 0: none)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws (default 0)")
+                   help="bootstrap intervals: N resamples of the episodes with replacement, Q-estimator refitted"
+                        " on each; 5-95%% intervals of the top-k figures, each containing its figure (default 0: none)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="seed of the draws and of chance's Monte-Carlo draws (default 0)")
 
 
 def sample_filters(args) -> dict:

@@ -1,7 +1,9 @@
 """What a top-k figure should be read against, and what drives V-Goal: pure functions over arrays.
 
 - **Chance**: the expected figures of k episodes drawn at random (without replacement) from the
-  dataset: k x the success rate successes, the dataset's mean return, its mean length.
+  dataset: k x the success rate successes, the dataset's mean return, its mean length; and their
+  distribution (:class:`ChanceDistribution`): the 5-95 % band of each figure and P(k random
+  episodes do at least as well as a ranking's top k), Holm-adjusted where several metrics are compared.
 - **Oracle**: the figures of the k best episodes by outcome: highest return (ties: shorter, then
   lower episode id), or, where shorter is better (Acrobot), shortest length (ties: higher return,
   then lower id).
@@ -14,8 +16,9 @@ Arrays are in dataset order; ``order`` or ``indices`` pick rows of them.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -100,15 +103,253 @@ def oracle_figures(returns, lengths, success, episode_ids, k: int, shorter_is_be
     return top_k_figures(returns, lengths, success, order[: int(k)])
 
 
-def baselines(spec, returns, lengths, success, episode_ids, k: int) -> dict:
-    """``{"k", "chance", "oracle", "oracle_by"}`` for a dataset, the two as :class:`TopKFigures` dicts."""
+def baselines(spec, returns, lengths, success, episode_ids, k: int, seed: int = 0,
+              chance: "ChanceDistribution | None" = None) -> dict:
+    """``{"k", "chance", "chance_band", "oracle", "oracle_by"}`` for a dataset: chance and oracle as
+    :class:`TopKFigures` dicts, ``chance_band`` the 5-95 % band of k random episodes
+    (:meth:`ChanceDistribution.to_dict`; ``chance``, if given, is that distribution, else it is drawn with ``seed``)."""
     k = min(int(k), len(returns))
+    if chance is None:
+        chance = chance_distribution(returns, lengths, success, k, seed)
     return {
         "k": k,
         "chance": chance_figures(returns, lengths, success, k).to_dict(),
+        "chance_band": chance.to_dict(),
         "oracle": oracle_figures(returns, lengths, success, episode_ids, k, spec.shorter_is_better).to_dict(),
         "oracle_by": "length" if spec.shorter_is_better else "return",
     }
+
+
+# -- chance as a distribution -----------------------------------------------------------------------
+CHANCE_LOW, CHANCE_HIGH = 5, 95  # percent: the band's tails
+CHANCE_DRAWS = 20_000  # Monte-Carlo draws of k episodes where C(n, k) is larger; exact enumeration below
+TESTED_FIGURES = ("success_count", "mean_return")  # the figures compared with chance (higher is better)
+
+
+def hypergeom_weights(n: int, successes: int, k: int) -> tuple[np.ndarray, list[int], int]:
+    """The exact distribution of the successes among k of n episodes drawn without replacement, when
+    ``successes`` of the n succeed: (support x, integer weights C(s, x) C(n - s, k - x), total C(n, k)).
+
+    P(X = x) = weight / total, in integers (no rounding); scipy.stats.hypergeom(n, s, k) agrees (a test)."""
+    n, successes, k = int(n), int(successes), int(k)
+    if not 0 <= successes <= n or not 0 <= k <= n:
+        raise ValueError(f"need 0 <= successes, k <= n; got n={n}, successes={successes}, k={k}")
+    xs = np.arange(max(0, k - (n - successes)), min(k, successes) + 1)
+    weights = [math.comb(successes, int(x)) * math.comb(n - successes, k - int(x)) for x in xs]
+    return xs.astype(np.float64), weights, math.comb(n, k)
+
+
+def discrete_band(support, weights, total: int | None = None, expectation: float | None = None,
+                  low: int = CHANCE_LOW, high: int = CHANCE_HIGH) -> tuple[float, float]:
+    """The central band of a discrete distribution (support sorted ascending, integer weights):
+    ``lo`` = the smallest x with P(X <= x) > low %, ``hi`` = the smallest x with P(X <= x) >= high %,
+    so that at most low % lies below ``lo`` and at most 100 - high % above ``hi`` (the band holds at
+    least high - low % of the draws). Where ``expectation`` falls outside, the band is widened to the
+    nearest support point on its side (successes so rare that the band is 0-0 while 0.05 are expected):
+    a band printed beside the expectation contains it."""
+    xs = np.asarray(support, np.float64)
+    cum = np.cumsum(np.asarray(weights, dtype=object))  # Python integers: exact comparisons
+    total = int(cum[-1]) if total is None else int(total)
+    lo = xs[next(i for i, c in enumerate(cum) if 100 * c > low * total)]
+    hi = xs[next(i for i, c in enumerate(cum) if 100 * c >= high * total)]
+    if expectation is not None:
+        e = float(expectation)
+        if e < lo:
+            lo = xs[xs <= e + 1e-12 * max(1.0, abs(e))].max()
+        if e > hi:
+            hi = xs[xs >= e - 1e-12 * max(1.0, abs(e))].min()
+    return float(lo), float(hi)
+
+
+def sample_k_subsets(n: int, k: int, draws: int, rng: np.random.Generator) -> np.ndarray:
+    """``draws`` x ``k`` indices, each row k distinct episodes of n drawn uniformly without replacement.
+
+    Where k is small beside n, rows are drawn with replacement and the rows holding a repeat drawn
+    again (rejection: each accepted row is uniform over the k-subsets, in order); otherwise each row
+    is the k smallest of n uniform keys."""
+    if k * k < n:
+        out = rng.integers(0, n, size=(draws, k))
+        while True:
+            s = np.sort(out, axis=1)
+            bad = np.flatnonzero((s[:, 1:] == s[:, :-1]).any(axis=1))
+            if bad.size == 0:
+                return out
+            out[bad] = rng.integers(0, n, size=(bad.size, k))
+    rows = []
+    for start in range(0, draws, 2048):
+        keys = rng.random((min(2048, draws - start), n))
+        rows.append(np.argpartition(keys, k - 1, axis=1)[:, :k] if k < n else np.tile(np.arange(n), (len(keys), 1)))
+    return np.concatenate(rows)
+
+
+@dataclass(frozen=True)
+class ChanceDistribution:
+    """The top-k figures of k episodes drawn at random without replacement from one dataset.
+
+    Successes: the exact hypergeometric distribution. Mean return and mean length: every one of the
+    C(n, k) k-subsets where C(n, k) <= ``CHANCE_DRAWS`` (``exact``), else ``CHANCE_DRAWS`` subsets
+    drawn with ``numpy.random.default_rng(seed)`` (:func:`sample_k_subsets`); ``means`` holds each
+    figure's values over them, sorted."""
+
+    k: int
+    n: int
+    successes: int
+    expected: dict  # figure -> its expectation (chance_figures)
+    means: dict = field(repr=False)  # "mean_return" / "mean_length" -> sorted values over the subsets
+    exact: bool = True
+    seed: int = 0
+
+    @property
+    def draws(self) -> int:
+        return int(len(self.means["mean_return"]))
+
+    def band(self, figure: str) -> tuple[float, float] | None:
+        """The 5-95 % band of a figure (:func:`discrete_band`), containing its expectation."""
+        if self.k == 0:
+            return None
+        if figure == "success_count":
+            xs, w, total = hypergeom_weights(self.n, self.successes, self.k)
+            return discrete_band(xs, w, total, self.expected[figure])
+        values, counts = np.unique(self.means[figure], return_counts=True)
+        return discrete_band(values, counts.tolist(), expectation=self.expected[figure])
+
+    def p_at_least(self, figure: str, observed: float) -> float | None:
+        """P(k random episodes do at least as well as ``observed``: as many successes or more, as high a
+        mean return or higher). Successes: the exact upper tail. Mean return: the share of all k-subsets
+        (exact), or (1 + the draws at least as high) / (1 + draws) (Monte Carlo: never 0, a valid p-value)."""
+        if self.k == 0:
+            return None
+        x = float(observed)
+        if figure == "success_count":
+            xs, w, total = hypergeom_weights(self.n, self.successes, self.k)
+            return float(sum(wi for xi, wi in zip(xs, w) if xi >= x - 1e-9) / total)
+        values = self.means[figure]
+        # A mean of the same episodes summed in another order differs in the last bits: at least as high
+        # allows for that.
+        at_least = int(values.size - np.searchsorted(values, x - 1e-9 * max(1.0, abs(x)), side="left"))
+        return at_least / values.size if self.exact else (1 + at_least) / (1 + values.size)
+
+    def to_dict(self) -> dict:
+        """``chance_band`` in JSON: each figure's [lo, hi], the percentiles, how it was computed."""
+        return {**{f: (None if (b := self.band(f)) is None else list(b)) for f in FIGURES},
+                "percentiles": [CHANCE_LOW, CHANCE_HIGH], "success_count_method": "exact hypergeometric",
+                "mean_method": "exact: every k-subset" if self.exact else "Monte Carlo",
+                "subsets": self.draws, "seed": None if self.exact else self.seed}
+
+
+def chance_distribution(returns, lengths, success, k: int, seed: int = 0,
+                        draws: int = CHANCE_DRAWS) -> ChanceDistribution:
+    """The :class:`ChanceDistribution` of a dataset's arrays for k episodes."""
+    r = np.asarray(returns, np.float64)
+    ln = np.asarray(lengths, np.float64)
+    s = np.asarray(success, bool)
+    n = len(r)
+    k = min(int(k), n)
+    expected = chance_figures(r, ln, s, k).to_dict()
+    if k == 0:
+        return ChanceDistribution(0, n, int(s.sum()), expected, {"mean_return": np.zeros(0), "mean_length": np.zeros(0)})
+    exact = math.comb(n, k) <= draws
+    if exact:
+        import itertools
+
+        idx = np.array(list(itertools.combinations(range(n), k)), np.int64).reshape(-1, k)
+    else:
+        idx = sample_k_subsets(n, k, int(draws), np.random.default_rng(int(seed)))
+    means = {"mean_return": np.sort(r[idx].mean(axis=1)), "mean_length": np.sort(ln[idx].mean(axis=1))}
+    return ChanceDistribution(k, n, int(s.sum()), expected, means, exact, int(seed))
+
+
+def holm(p) -> np.ndarray:
+    """Holm's step-down adjustment of m p-values (any dependence between the tests).
+
+    Sorted ascending, the i-th smallest (i = 1..m) becomes max over j <= i of (m - j + 1) p_(j), capped
+    at 1: [0.01, 0.04, 0.03] -> [0.03, 0.06, 0.06]."""
+    p = np.asarray(p, np.float64)
+    m = p.size
+    if m == 0:
+        return p.copy()
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out
+
+
+def versus_chance(chance: ChanceDistribution, top: TopKFigures | Mapping) -> dict:
+    """A top k against k random episodes, per tested figure: ``{"value", "expected", "band", "p"}``
+    (``p``: :meth:`ChanceDistribution.p_at_least`), and ``"p_holm": p``, ``"holm_family": 1`` until
+    :func:`add_holm` adjusts a table of them."""
+    top = top.to_dict() if isinstance(top, TopKFigures) else top
+    out = {}
+    for figure in TESTED_FIGURES:
+        band = chance.band(figure)
+        p = chance.p_at_least(figure, top[figure])
+        out[figure] = {"value": float(top[figure]), "expected": float(chance.expected[figure]),
+                       "band": None if band is None else list(band), "p": p, "p_holm": p}
+    out["holm_family"] = 1
+    return out
+
+
+def add_holm(per_metric: Mapping[str, dict]) -> None:
+    """Holm-adjust, in place, the ``p`` of each tested figure over the metrics of one table
+    (``{label: versus_chance(...)}``): ``p_holm`` and ``holm_family`` (the number of metrics adjusted over)."""
+    labels = [label for label, v in per_metric.items() if v]
+    for figure in TESTED_FIGURES:
+        have = [label for label in labels if per_metric[label][figure]["p"] is not None]
+        for label, q in zip(have, holm([per_metric[label][figure]["p"] for label in have])):
+            per_metric[label][figure]["p_holm"] = float(q)
+    for label in labels:
+        per_metric[label]["holm_family"] = len(labels)
+
+
+def _count(x: float) -> str:
+    return f"{x:.0f}" if float(x).is_integer() else f"{x:.2f}"
+
+
+def band_text(band, figure: str, digits: int = 1) -> str:
+    """Chance's band as printed: ``0-4`` successes, ``-90.9 to -86.6`` for a mean."""
+    if not band:
+        return "n/a"
+    if figure == "success_count":
+        return "-".join(_count(b) for b in band)
+    return f"{band[0]:.{digits}f} to {band[1]:.{digits}f}"
+
+
+def p_text(v: dict | None) -> str:
+    """P(k random episodes do at least as well), and Holm's adjustment beside it over several metrics."""
+    from xrl_core.summary import format_share
+
+    if not v or v.get("p") is None:
+        return "n/a"
+    return format_share(v["p"]) + (f" (Holm {format_share(v['p_holm'])})" if v.get("p_holm") != v["p"] else "")
+
+
+def chance_sentences(versus: Mapping, k: int) -> list[str]:
+    """Two plain sentences from :func:`versus_chance` (with :func:`add_holm`'s adjustment where
+    several metrics were compared), e.g. "1 success in the top 5; 5 random episodes do at least as
+    well 88% of the time (chance band 0-4)"."""
+    from xrl_core.summary import format_share
+
+    if not versus:
+        return []
+    m = versus.get("holm_family", 1)
+
+    def tail(v: Mapping, band: str) -> str:
+        holm_text = f"; Holm-adjusted over {m} metrics: {format_share(v['p_holm'])}" if m > 1 else ""
+        return (f"{k} random episodes do at least as well {format_share(v['p'])} of the time"
+                f" (chance band {band}{holm_text})")
+
+    out = []
+    s = versus.get("success_count")
+    if s and s["p"] is not None:
+        n = s["value"]
+        out.append(f"{_count(n)} {'success' if n == 1 else 'successes'} in the top {k};"
+                   f" {tail(s, '-'.join(_count(b) for b in s['band']))}")
+    r = versus.get("mean_return")
+    if r and r["p"] is not None:
+        lo, hi = r["band"]
+        out.append(f"top-{k} mean return {r['value']:.1f}; {tail(r, f'{lo:.1f} to {hi:.1f}')}")
+    return out
 
 
 # -- V(s_final) -------------------------------------------------------------------------------------

@@ -1,18 +1,26 @@
-"""Half-sample intervals of the top-k figures: how much of a table is the luck of one dataset.
+"""Bootstrap intervals of the top-k figures: how much of a table is the luck of one dataset.
 
 What is resampled, exactly, in each of N draws (``numpy.random.default_rng(seed)``, draws in order):
 
-1. floor(n/2) of the dataset's n episodes, drawn without replacement (whole episodes);
-2. the Q-estimator is refitted on that half alone (for ``tabular``: observation ranges from the
-   half's percentiles, a new table from the half's transitions), and the dataset-level constants
-   are recomputed from the half (V range for ``v_norm``, median |V(o_T)| of successes for
+1. n of the dataset's n episodes, drawn with replacement (whole episodes; a repeated episode is
+   renumbered, after the dataset's own ids, so that ties rank as in the dataset);
+2. the Q-estimator is refitted on that resample alone (for ``tabular``: observation ranges from the
+   resample's percentiles, a new table from its transitions), and the dataset-level constants are
+   recomputed from it (V range for ``v_norm``, median |V(o_T)| of successes for
    ``v_goal:final=median_success``);
-3. every metric ranks the half, and its top-k figures (success count, mean return, mean length)
-   are recorded, as are the half's chance and oracle figures.
+3. every metric ranks the resample, and its top-k figures (success count, mean return, mean length)
+   are recorded, as are the resample's chance and oracle figures.
 
 The agent's V(o) and pi(.|o) depend on the observation only, so they are computed once for all
-observations and reused (not resampled). The 5-95 % range of each figure over the N draws is
-reported (``numpy.percentile``, linear interpolation). Same seed, same numbers.
+observations and reused (not resampled). The interval of a figure is the 5-95 % percentile range of
+its N bootstrap values (``numpy.percentile``, linear interpolation), widened to the full dataset's
+own figure where that lies outside (``widened``: the figure is then biased under resampling, and the
+interval reaches just to it), so that an interval printed beside its figure contains it. Same seed,
+same numbers.
+
+Replaces the half-sample ranges of earlier versions: the top k of n/2 episodes is another figure
+than the top k of n (the oracle's best 5 of half the data are below the best 5 of all), so those
+ranges did not bracket the table's own values.
 """
 
 from __future__ import annotations
@@ -24,34 +32,52 @@ import numpy as np
 
 from xrl_core.errors import InvalidParameterError
 from xrl_core.metrics.agent_outputs import AgentOutputs
-from xrl_core.metrics.baselines import FIGURES, baselines, top_k_figures
+from xrl_core.metrics.baselines import FIGURES, chance_figures, oracle_figures, top_k_figures
 from xrl_core.metrics.importance import MetricSpec, Scorer, rank_order, report_metrics
 from xrl_core.metrics.q_estimators import make_q_estimator
 from xrl_core.progress import ProgressFn
 
 LOW, HIGH = 5.0, 95.0
 MAX_DRAWS = 10_000
+METHOD = "bootstrap"
 
 
 @dataclass
 class Intervals:
-    """Per metric label (and ``chance``, ``oracle``) and figure: the values over the draws."""
+    """Per metric label (and ``chance``, ``oracle``) and figure: the bootstrap values over the draws,
+    and the full dataset's own figure (``points``) that each interval is printed beside."""
 
     draws: int
     seed: int
-    half: int  # episodes per draw
+    episodes: int  # episodes per draw: the dataset's n, drawn with replacement
     k: int
     values: dict[str, dict[str, list[float]]] = field(repr=False)
+    points: dict[str, dict[str, float]] = field(default_factory=dict, repr=False)
 
-    def range_of(self, label: str, figure: str) -> tuple[float, float] | None:
+    def percentiles(self, label: str, figure: str) -> tuple[float, float] | None:
+        """The raw 5th and 95th percentiles of a figure's bootstrap values."""
         xs = self.values.get(label, {}).get(figure)
         if not xs:
             return None
         lo, hi = np.percentile(np.asarray(xs, np.float64), [LOW, HIGH])
         return float(lo), float(hi)
 
+    def range_of(self, label: str, figure: str) -> tuple[float, float] | None:
+        """The interval printed beside the figure: the percentiles, widened to the figure if outside."""
+        r = self.percentiles(label, figure)
+        point = self.points.get(label, {}).get(figure)
+        if r is None or point is None:
+            return r
+        return min(r[0], float(point)), max(r[1], float(point))
+
+    def widened(self, label: str, figure: str) -> bool:
+        """Whether the full dataset's figure lies outside its bootstrap percentiles (the interval was widened)."""
+        r = self.percentiles(label, figure)
+        point = self.points.get(label, {}).get(figure)
+        return r is not None and point is not None and not r[0] <= float(point) <= r[1]
+
     def ranges(self, label: str) -> dict[str, list[float]]:
-        """``{figure: [p5, p95]}`` for one metric label (or ``chance``, ``oracle``)."""
+        """``{figure: [lo, hi]}`` for one metric label (or ``chance``, ``oracle``)."""
         out = {}
         for figure in FIGURES:
             r = self.range_of(label, figure)
@@ -59,11 +85,19 @@ class Intervals:
                 out[figure] = list(r)
         return out
 
+    def widened_figures(self) -> dict[str, list[str]]:
+        """``{label: [figure, ...]}`` of the intervals widened to reach their figure."""
+        out = {label: [f for f in FIGURES if self.widened(label, f)] for label in self.values}
+        return {label: figures for label, figures in out.items() if figures}
+
     def to_dict(self) -> dict:
-        return {"draws": self.draws, "seed": self.seed, "episodes_per_draw": self.half, "k": self.k,
-                "percentiles": [LOW, HIGH],
-                "resampled": "half of the episodes without replacement per draw; Q-estimator refitted on the half;"
+        return {"method": METHOD, "draws": self.draws, "seed": self.seed, "episodes_per_draw": self.episodes,
+                "k": self.k, "percentiles": [LOW, HIGH],
+                "resampled": "all n episodes with replacement per draw; Q-estimator refitted on each resample;"
                              " agent V and pi reused",
+                "interval": "5-95% percentiles of the bootstrap values, widened to the full dataset's figure"
+                            " where it lies outside",
+                "widened": self.widened_figures(),
                 "ranges": {label: self.ranges(label) for label in self.values}}
 
 
@@ -86,6 +120,21 @@ def subset_dataset(dataset, indices: Sequence[int]):
                                extra=dict(dataset.extra), metadata=dict(dataset.metadata))
 
 
+def resample_dataset(dataset, indices: Sequence[int]):
+    """:func:`subset_dataset` for indices that may repeat (a bootstrap resample): episode ids are
+    renumbered 0..m-1 in the order of the original ids (copies of one episode in turn), so they stay
+    unique and the ranking's tie rule (lower id first) orders them as the dataset's ids did."""
+    import dataclasses
+
+    trajs = [dataset.trajectories[int(i)] for i in indices]
+    original = np.array([t.episode_id for t in trajs], np.int64)
+    new_id = np.empty(len(trajs), np.int64)
+    new_id[np.lexsort((np.arange(len(trajs)), original))] = np.arange(len(trajs))
+    return dataclasses.replace(dataset, trajectories=[dataclasses.replace(t, episode_id=int(e))
+                                                      for t, e in zip(trajs, new_id)],
+                               extra=dict(dataset.extra), metadata=dict(dataset.metadata))
+
+
 def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
     """An executor task: the figures of each draw of ``task`` ((draw, episode indices), ...)."""
     from xrl_core.envs import get_env_spec
@@ -99,16 +148,15 @@ def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
         def add(label: str, values, figures=figures) -> None:
             figures[label] = {f: float(values[f] if isinstance(values, dict) else getattr(values, f)) for f in FIGURES}
 
-        sub = subset_dataset(dataset, idx)
+        sub = resample_dataset(dataset, idx)
         est = make_q_estimator(est_name, est_params)
         if obs_range is not None:
             est.obs_range = obs_range
         sub_scorer = Scorer(agent, sub, est, outputs=subset_outputs(outputs, idx))
         returns, lengths, ids = sub.returns(), sub.lengths(), np.array([t.episode_id for t in sub.trajectories])
         success = np.array([env.is_success(t.episode_return, t.terminated) for t in sub.trajectories], bool)
-        base = baselines(env, returns, lengths, success, ids, k)
-        add("chance", base["chance"])
-        add("oracle", base["oracle"])
+        add("chance", chance_figures(returns, lengths, success, k))
+        add("oracle", oracle_figures(returns, lengths, success, ids, k, env.shorter_is_better))
         for spec in specs:
             imp = sub_scorer.score_dataset(spec, aggregate=aggregate).importance
             order = rank_order(imp, ids)
@@ -118,10 +166,29 @@ def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
     return out
 
 
-def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int = 5, draws: int = 20,
-                          seed: int = 0, aggregate: str = "mean", progress: ProgressFn | None = None,
-                          executor=None) -> Intervals:
-    """The top-k figures of every metric over ``draws`` half-samples of the scorer's dataset (module doc).
+def full_data_figures(scorer: Scorer, specs: Sequence[MetricSpec], k: int, aggregate: str = "mean") -> dict:
+    """The full dataset's own top-k figures (per metric label, and chance, oracle): the points the
+    intervals are printed beside."""
+    from xrl_core.envs import get_env_spec
+
+    dataset = scorer.dataset
+    env = get_env_spec(dataset.env_id)
+    returns, lengths = dataset.returns(), dataset.lengths()
+    ids = np.array([t.episode_id for t in dataset.trajectories])
+    success = np.array([env.is_success(t.episode_return, t.terminated) for t in dataset.trajectories], bool)
+    points = {"chance": chance_figures(returns, lengths, success, k).to_dict(),
+              "oracle": oracle_figures(returns, lengths, success, ids, k, env.shorter_is_better).to_dict()}
+    for spec in specs:
+        order = rank_order(scorer.score_dataset(spec, aggregate=aggregate).importance, ids)
+        top = top_k_figures(returns, lengths, success, order[:k])
+        points[spec.label] = {f: float(getattr(top, f)) for f in FIGURES}
+    return points
+
+
+def bootstrap_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int = 5, draws: int = 20,
+                        seed: int = 0, aggregate: str = "mean", progress: ProgressFn | None = None,
+                        executor=None) -> Intervals:
+    """The top-k figures of every metric over ``draws`` bootstrap resamples of the scorer's dataset (module doc).
 
     The draws run as chunks on ``executor`` (:mod:`xrl_core.executors`; default: in this process):
     every draw's episodes are drawn here first, in order, so the figures do not depend on the backend.
@@ -135,13 +202,12 @@ def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: in
         raise InvalidParameterError(f"k must be at least 1; got {k}")
     dataset = scorer.dataset
     n = len(dataset)
-    half = n // 2
-    if half < 1:
-        raise InvalidParameterError(f"half-sample intervals need at least 2 episodes; the dataset has {n}")
+    if n < 2:
+        raise InvalidParameterError(f"bootstrap intervals need at least 2 episodes; the dataset has {n}")
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     estimator = scorer.estimator
     rng = np.random.default_rng(seed)
-    samples = [(d, np.sort(rng.choice(n, size=half, replace=False))) for d in range(draws)]
+    samples = [(d, np.sort(rng.integers(0, n, size=n))) for d in range(draws)]
     executor = executor if executor is not None else LocalExecutor(workers=1)
     if executor.remote:
         chunks = chunk_count(executor, draws)
@@ -162,4 +228,5 @@ def half_sample_intervals(scorer: Scorer, metrics: Sequence | None = None, k: in
             slot = values.setdefault(label, {f: [] for f in FIGURES})
             for f in FIGURES:
                 slot[f].append(fs[f])
-    return Intervals(draws=draws, seed=seed, half=half, k=min(k, half), values=values)
+    return Intervals(draws=draws, seed=seed, episodes=n, k=min(k, n), values=values,
+                     points=full_data_figures(scorer, specs, min(k, n), aggregate))

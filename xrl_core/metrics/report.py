@@ -3,7 +3,8 @@
 For every metric on a dataset: the top-5 trajectories' mean length, mean return and success count
 (paper Tables 1 and 2 report the first two), the Spearman rank correlation between I_tau and the
 return over the whole dataset, and the trajectory the paper's selection rule picks. Beside them:
-chance and oracle (:mod:`xrl_core.metrics.baselines`), half-sample intervals on request
+chance and oracle (:mod:`xrl_core.metrics.baselines`) with chance's 5-95 % band and P(k random
+episodes do at least as well), Holm-adjusted over the table's metrics, bootstrap intervals on request
 (:mod:`xrl_core.metrics.intervals`), and the V(s_final) diagnostics.
 :func:`write_results` writes docs/RESULTS.md beside the paper's numbers.
 """
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from xrl_core.metrics import baselines as B
-from xrl_core.metrics.baselines import spearman  # noqa: F401  (re-exported)
+from xrl_core.metrics.baselines import band_text, p_text, spearman  # noqa: F401  (re-exported)
 from xrl_core.metrics.importance import (
     DEFAULT_TOP_K,
     DatasetScores,
@@ -28,7 +29,7 @@ from xrl_core.metrics.importance import (
     Scorer,
     report_metrics,
 )
-from xrl_core.metrics.intervals import Intervals, half_sample_intervals
+from xrl_core.metrics.intervals import Intervals, bootstrap_intervals
 from xrl_core.progress import ProgressFn
 
 # Paper Table 1 (Acrobot-v1) and Table 2 (LunarLander-v2): top-5 (mean length, mean return).
@@ -51,6 +52,8 @@ def paper_table_for(env_id: str) -> str | None:
     return ENVS[env_id].paper_table if env_id in ENVS else None
 
 PAPER_TABLE_NAME = {"Acrobot-v1": "Table 1", "LunarLander-v2": "Table 2"}
+
+SIGNIFICANT = 0.05  # the observations name the metrics whose Holm-adjusted P is below this
 
 READING_START = "<!-- reading:start -->"
 READING_END = "<!-- reading:end -->"
@@ -75,6 +78,7 @@ class MetricRow:
     selected_length: int
     top_k_success_count: int = 0
     v_final: dict = field(default_factory=dict)  # baselines.v_final_diagnostics of this ranking
+    against_chance: dict = field(default_factory=dict)  # baselines.versus_chance (Holm-adjusted by metric_rows)
 
     @property
     def warning(self) -> str | None:
@@ -88,7 +92,7 @@ class MetricRow:
                 "spearman_inverse_v_final": self.v_final.get("spearman_inverse"),
                 "top_k_in_lowest_v_final": self.v_final.get("top_k_in_lowest"),
                 "top_k_v_final_percentiles": self.v_final.get("top_k_percentiles"),
-                "warning": self.warning}
+                "against_chance": self.against_chance or None, "warning": self.warning}
 
 
 def scores_v_final(scores: DatasetScores) -> np.ndarray:
@@ -96,7 +100,9 @@ def scores_v_final(scores: DatasetScores) -> np.ndarray:
     return np.array([abs(float(s.inputs.v_t[-1])) for s in scores.scores], np.float64)
 
 
-def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K, v_final: np.ndarray | None = None) -> MetricRow:
+def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K, v_final: np.ndarray | None = None,
+               chance: B.ChanceDistribution | None = None) -> MetricRow:
+    """One metric's row; with ``chance`` (the dataset's :func:`chance_of`), its top k against chance."""
     top = scores.top(k)
     pick = scores.select(k)
     v_final = scores_v_final(scores) if v_final is None else v_final
@@ -115,19 +121,26 @@ def metric_row(scores: DatasetScores, k: int = DEFAULT_TOP_K, v_final: np.ndarra
         selected_length=pick.length,
         top_k_success_count=int(sum(r.success for r in top)),
         v_final=B.v_final_diagnostics(v_final, scores.importance, top_idx),
+        against_chance={} if chance is None else B.versus_chance(chance, {
+            "success_count": float(sum(r.success for r in top)),
+            "mean_return": float(np.mean([r.episode_return for r in top]))}),
     )
 
 
 def metric_rows(scorer: Scorer, metrics: Sequence | None = None, k: int = DEFAULT_TOP_K,
-                aggregate: str = "mean", progress: ProgressFn | None = None) -> dict[str, MetricRow]:
-    """One :class:`MetricRow` per metric (default: every metric, and kl per reference), by label."""
+                aggregate: str = "mean", progress: ProgressFn | None = None,
+                chance: B.ChanceDistribution | None = None) -> dict[str, MetricRow]:
+    """One :class:`MetricRow` per metric (default: every metric, and kl per reference), by label; each
+    against ``chance`` (default: :func:`chance_of` the scorer's dataset, seed 0), Holm-adjusted over the rows."""
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     rows = {}
     v_final = B.v_final_abs(scorer.outputs)
+    chance = chance_of(scorer, k) if chance is None else chance
     for j, spec in enumerate(specs):
-        rows[spec.label] = metric_row(scorer.score_dataset(spec, aggregate=aggregate), k, v_final)
+        rows[spec.label] = metric_row(scorer.score_dataset(spec, aggregate=aggregate), k, v_final, chance)
         if progress is not None:
             progress(j + 1, len(specs))
+    B.add_holm({label: row.against_chance for label, row in rows.items()})
     return rows
 
 
@@ -187,10 +200,17 @@ def dataset_arrays(scorer: Scorer) -> dict:
             "terminated": [bool(t.terminated) for t in trajs]}
 
 
-def dataset_baselines(scorer: Scorer, k: int = DEFAULT_TOP_K) -> dict:
-    """Chance and oracle of the scorer's dataset for the top k."""
+def chance_of(scorer: Scorer, k: int = DEFAULT_TOP_K, seed: int = 0) -> B.ChanceDistribution:
+    """The figures of k random episodes of the scorer's dataset (:func:`baselines.chance_distribution`)."""
     a = dataset_arrays(scorer)
-    return B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k)
+    return B.chance_distribution(a["returns"], a["lengths"], a["success"], k, seed)
+
+
+def dataset_baselines(scorer: Scorer, k: int = DEFAULT_TOP_K, seed: int = 0,
+                      chance: B.ChanceDistribution | None = None) -> dict:
+    """Chance (with its band) and oracle of the scorer's dataset for the top k."""
+    a = dataset_arrays(scorer)
+    return B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k, seed, chance)
 
 
 def v_diagnostics(scorer: Scorer) -> dict:
@@ -202,17 +222,22 @@ def v_diagnostics(scorer: Scorer) -> dict:
 
 
 def ranking_summary(scorer: Scorer, scores: DatasetScores, k: int = DEFAULT_TOP_K,
-                    intervals: Intervals | None = None) -> dict:
+                    intervals: Intervals | None = None, seed: int = 0) -> dict:
     """What ``xrl rank --json`` says about one ranking beside the list: its top-k figures with
-    chance and oracle, the V(s_final) diagnostics (with the warning), and intervals if given."""
+    chance (its band, ``against_chance``: P(k random episodes do at least as well); ``seed`` for the
+    Monte-Carlo draws) and oracle, the V(s_final) diagnostics (with the warning), and intervals if given."""
     a = dataset_arrays(scorer)
     ranked = scores.ranking()
     index = {int(e): i for i, e in enumerate(scores.episode_ids)}
     top_idx = [index[r.episode_id] for r in ranked[:k]]
     v_final = scores_v_final(scores)
+    top = B.top_k_figures(a["returns"], a["lengths"], a["success"], top_idx)
+    chance = B.chance_distribution(a["returns"], a["lengths"], a["success"], k, seed)
     out = {
-        "top_k": B.top_k_figures(a["returns"], a["lengths"], a["success"], top_idx).to_dict(),
-        "baselines": B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k),
+        "top_k": top.to_dict(),
+        "baselines": B.baselines(scorer.spec, a["returns"], a["lengths"], a["success"], a["episode_ids"], k, seed,
+                                 chance),
+        "against_chance": B.versus_chance(chance, top),
         "v_final": B.v_final_diagnostics(v_final, scores.importance, top_idx),
         "diagnostics": v_diagnostics(scorer),
         "q_coverage": B.dq_coverage(*scores.dq_zero_counts()),
@@ -221,7 +246,8 @@ def ranking_summary(scorer: Scorer, scores: DatasetScores, k: int = DEFAULT_TOP_
     if intervals is not None:
         label = scores.metric.label
         out["intervals"] = {**{key: v for key, v in intervals.to_dict().items() if key != "ranges"},
-                            "top_k": intervals.ranges(label), "chance": intervals.ranges("chance"),
+                            "top_k": intervals.ranges(label), "top_k_widened": intervals.widened_figures().get(label, []),
+                            "chance": intervals.ranges("chance"),
                             "oracle": intervals.ranges("oracle")}
     out["warning"] = out["v_final"]["warning"]
     return out
@@ -237,9 +263,9 @@ def v_final_columns(scores: DatasetScores) -> dict[int, tuple[float, float]]:
 def reproduce(agent, dataset, kind: str = "training", q_estimator: str = "tabular", q_params: Mapping | None = None,
               metrics: Sequence | None = None, k: int = DEFAULT_TOP_K, progress: ProgressFn | None = None,
               draws: int = 0, seed: int = 0, filters: Mapping | None = None, executor=None) -> ReproduceResult:
-    """The table for one agent and dataset; ``draws`` > 0 adds half-sample intervals (``seed``), run on
-    ``executor`` (:mod:`xrl_core.executors`; default: local); ``filters`` (xrl_core.episode_filter)
-    restrict the dataset first."""
+    """The table for one agent and dataset; ``draws`` > 0 adds bootstrap intervals (``seed``, which also
+    seeds chance's Monte-Carlo draws), run on ``executor`` (:mod:`xrl_core.executors`; default: local);
+    ``filters`` (xrl_core.episode_filter) restrict the dataset first."""
     from xrl_core.episode_filter import filter_dataset
 
     start = time.perf_counter()
@@ -247,15 +273,17 @@ def reproduce(agent, dataset, kind: str = "training", q_estimator: str = "tabula
     scorer = Scorer(agent, dataset, q_estimator, q_params, executor=executor)
     specs = [MetricSpec.parse(m) for m in (metrics if metrics is not None else report_metrics())]
     total = len(specs) + max(int(draws), 0)
-    rows = metric_rows(scorer, specs, k, progress=None if progress is None else (lambda j, _n: progress(j, total)))
+    chance = chance_of(scorer, k, seed)
+    rows = metric_rows(scorer, specs, k, progress=None if progress is None else (lambda j, _n: progress(j, total)),
+                       chance=chance)
     intervals = None
     if draws:
-        intervals = half_sample_intervals(
+        intervals = bootstrap_intervals(
             scorer, specs, k, draws, seed, executor=executor,
             progress=None if progress is None else (lambda j, _n: progress(len(specs) + j, total)))
     return ReproduceResult(env_id=dataset.env_id, kind=kind, rows=rows, dataset=dataset_facts(dataset),
                            record=scorer.record(), seconds=time.perf_counter() - start,
-                           baselines=dataset_baselines(scorer, k), diagnostics=v_diagnostics(scorer),
+                           baselines=dataset_baselines(scorer, k, seed, chance), diagnostics=v_diagnostics(scorer),
                            intervals=intervals, filters=dict(filters or {}))
 
 
@@ -264,10 +292,15 @@ def _num(x, digits: int = 1) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
 
 
-def _with_range(value: float, iv: Intervals | None, label: str, figure: str, digits: int = 1) -> str:
+def _with_range(value: float, iv: Intervals | None, label: str, figure: str, digits: int = 1,
+                widened_mark: str = "\\*") -> str:
+    """``value [lo, hi]``: the bootstrap interval, which contains ``value``; ``widened_mark`` after an
+    interval widened to reach it."""
     text = f"{value:.{digits}f}"
     r = iv.range_of(label, figure) if iv is not None else None
-    return text + (f" [{r[0]:.{digits}f}, {r[1]:.{digits}f}]" if r is not None else "")
+    if r is None:
+        return text
+    return text + f" [{r[0]:.{digits}f}, {r[1]:.{digits}f}]" + (widened_mark if iv.widened(label, figure) else "")
 
 
 def _table(result: ReproduceResult) -> list[str]:
@@ -278,29 +311,36 @@ def _table(result: ReproduceResult) -> list[str]:
     iv = result.intervals
     rng = " [5-95%]" if iv is not None else ""
     head = (f"| metric | top-{k} mean length{rng} | top-{k} mean return{rng} | top-{k} successes{rng} |"
+            f" P(random {k} have as many successes) | P(random {k} have as high a mean return) |"
             f" Spearman(I_tau, return) | Spearman(I_tau, 1/\\|V(s_final)\\|) | top {k} in lowest 5% of \\|V(s_final)\\| |"
             " picked (return, length) |")
-    sep = "|---|---:|---:|---:|---:|---:|---:|---|"
+    sep = "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"
     if show_paper:
         head += " paper length | paper return |"
         sep += "---:|---:|"
     lines = [head, sep]
     blank_paper = " | |" if show_paper else ""
-    for name in ("chance", "oracle"):
-        f = result.baselines.get(name)
-        if not f:
-            continue
-        title = "_chance_ (random k)" if name == "chance" else f"_oracle_ (best k by {result.baselines['oracle_by']})"
-        lines.append(f"| {title} | {_with_range(f['mean_length'], iv, name, 'mean_length')} |"
-                     f" {_with_range(f['mean_return'], iv, name, 'mean_return')} |"
-                     f" {_with_range(f['success_count'], iv, name, 'success_count', 2 if name == 'chance' else 0)} |"
-                     f" | | | |{blank_paper}")
+    band = result.baselines.get("chance_band") or {}
+    f = result.baselines.get("chance")
+    if f:  # chance: its expectation and the 5-95 % band of k random episodes (not a bootstrap interval)
+        lines.append(f"| _chance_ (random k; band) | {f['mean_length']:.1f} ({band_text(band.get('mean_length'), 'mean_length')}) |"
+                     f" {f['mean_return']:.1f} ({band_text(band.get('mean_return'), 'mean_return')}) |"
+                     f" {f['success_count']:.2f} ({band_text(band.get('success_count'), 'success_count')}) |"
+                     f" | | | | | |{blank_paper}")
+    f = result.baselines.get("oracle")
+    if f:
+        lines.append(f"| _oracle_ (best k by {result.baselines['oracle_by']}) |"
+                     f" {_with_range(f['mean_length'], iv, 'oracle', 'mean_length')} |"
+                     f" {_with_range(f['mean_return'], iv, 'oracle', 'mean_return')} |"
+                     f" {_with_range(f['success_count'], iv, 'oracle', 'success_count', 0)} |"
+                     f" | | | | | |{blank_paper}")
     for label, row in result.rows.items():
         low = row.v_final.get("top_k_in_lowest")
         flag = f"**{low}/{row.top_k}** (warning)" if row.warning else (f"{low}/{row.top_k}" if low is not None else "n/a")
         line = (f"| {label} | {_with_range(row.top5_mean_length, iv, label, 'mean_length')} |"
                 f" {_with_range(row.top5_mean_return, iv, label, 'mean_return')} |"
                 f" {_with_range(row.top_k_success_count, iv, label, 'success_count', 0)} |"
+                f" {p_text(row.against_chance.get('success_count'))} | {p_text(row.against_chance.get('mean_return'))} |"
                 f" {_num(row.spearman, 2)} | {_num(row.v_final.get('spearman_inverse'), 2)} | {flag} |"
                 f" #{row.selected_episode_id} ({row.selected_return:.1f}, {row.selected_length}) |")
         if show_paper:
@@ -335,11 +375,19 @@ def _diagnostics_lines(result: ReproduceResult) -> list[str]:
         out.append("No successful episode with 3 or more steps: whether V rises toward the goal is not measured.")
     for label, warning in result.warnings.items():
         out.append(f"**Warning, `{label}`:** {warning}.")
+    band = result.baselines.get("chance_band") or {}
+    if band:
+        how = ("every k-subset" if band.get("mean_method", "").startswith("exact") else
+               f"{band['subsets']:,} random k-subsets, seed {band['seed']}")
+        out.append(f"Chance band: 5-95% of k episodes drawn at random without replacement (successes: exact"
+                   f" hypergeometric; means: {how}); P columns: the probability that k random episodes do at least"
+                   f" as well as the metric's top k, Holm-adjusted over the table's metrics in brackets.")
     if result.intervals is not None:
         iv = result.intervals
-        out.append(f"Intervals: 5-95% over {iv.draws} draws (seed {iv.seed}) of {iv.half} episodes each, half the"
-                   " dataset without replacement, the Q-estimator refitted on each half and every metric ranked"
-                   " again; chance and oracle are those of the same halves.")
+        out.append(f"Intervals: 5-95% over {iv.draws} bootstrap resamples (seed {iv.seed}) of the dataset's"
+                   f" {iv.episodes} episodes with replacement, the Q-estimator refitted on each and every metric ranked"
+                   " again; an interval marked * did not reach the full dataset's figure and was widened to it"
+                   " (the figure is biased under resampling).")
     return out
 
 
@@ -377,10 +425,20 @@ def observations(result: ReproduceResult) -> list[str]:
     base = result.baselines
     if "v_goal" in rows and base:
         vg = rows["v_goal"]
-        out.append(f"`v_goal`'s top {vg.top_k}: {vg.top_k_success_count} successes against chance"
-                   f" {base['chance']['success_count']:.2f} and oracle {base['oracle']['success_count']:.0f};"
-                   f" mean return {vg.top5_mean_return:.1f} against chance {base['chance']['mean_return']:.1f}"
-                   f" and oracle {base['oracle']['mean_return']:.1f}.")
+        said = B.chance_sentences(vg.against_chance, vg.top_k)
+        if said:
+            out.append(f"`v_goal`: {said[0]}; oracle {base['oracle']['success_count']:.0f}."
+                       + (f" Its {said[1]}; oracle {base['oracle']['mean_return']:.1f}." if len(said) > 1 else ""))
+    beats = {figure: [f"`{r.metric}`" for r in rows.values() if (r.against_chance.get(figure) or {}).get("p_holm")
+                      is not None and r.against_chance[figure]["p_holm"] < SIGNIFICANT]
+             for figure in B.TESTED_FIGURES}
+    family = max((r.against_chance.get("holm_family", 0) for r in rows.values()), default=0)
+    if family:
+        k = next(iter(rows.values())).top_k
+        out.append(f"Top {k} against {k} random episodes, P Holm-adjusted over {family} metrics: "
+                   + "; ".join(f"{title} {', '.join(names) if names else 'none'} below {SIGNIFICANT:.0%}"
+                               for title, names in (("more successes:", beats["success_count"]),
+                                                    ("higher mean return:", beats["mean_return"]))) + ".")
     if "v_goal" in rows:
         vg = rows["v_goal"].top5_mean_return
         above = sum(r.top5_mean_return > vg for r in rows.values())
@@ -459,8 +517,11 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
         "drawn at random: k x the success rate, the dataset's mean return and length) and _oracle_ (the k",
         "best episodes by return, or by length where shorter is better). The V(s_final) columns show how",
         "much the ranking follows 1/|V(o_T)| and how many of the top 5 lie in the dataset's lowest 5% of",
-        "|V(o_T)|. Ranges in brackets, where shown, are 5-95% over half-samples of the dataset with the",
-        "Q-estimator refitted on each (`--draws`). The paper's numbers (Table 1: Acrobot-v1; Table 2:",
+        "|V(o_T)|. Chance's row gives, in parentheses, the 5-95% band of k random episodes, and the P columns",
+        "the probability that k random episodes do at least as well as each metric's top k (Holm-adjusted",
+        "over the table's metrics in brackets). Intervals in square brackets, where shown, are 5-95% over",
+        "bootstrap resamples of the dataset with the Q-estimator refitted on each (`--draws`); each contains",
+        "its own figure. The paper's numbers (Table 1: Acrobot-v1; Table 2:",
         "LunarLander-v2, continuous actions) stand beside the during-training tables; the paper reports no",
         "frozen-policy tables and no KL rows. Definitions: docs/METRICS.md.",
         "",

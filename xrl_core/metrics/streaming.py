@@ -122,6 +122,8 @@ class StreamedScores:
         top_idx = [index[r.episode_id] for r in ranked[:pick_from]]
         spec = get_env_spec(self.env_id)
         v_diag = B.v_final_diagnostics(self.v_final, self.importance, top_idx)
+        top = B.top_k_figures(self.returns, self.lengths, self.success, top_idx)
+        chance = B.chance_distribution(self.returns, self.lengths, self.success, pick_from)
         return {
             "env_id": self.env_id, "dataset": self.record.get("dataset_path"), "episodes": len(self), "filter": None,
             "episodes_before_filter": len(self),
@@ -130,8 +132,10 @@ class StreamedScores:
             "selected": {**pick.to_dict(), "rule": f"best return, then shortest, among the top {pick_from}"},
             "metric": self.metric.to_dict(), "aggregate": self.aggregate,
             "q_estimator": self.record.get("q_estimator"),
-            "top_k": B.top_k_figures(self.returns, self.lengths, self.success, top_idx).to_dict(),
-            "baselines": B.baselines(spec, self.returns, self.lengths, self.success, self.episode_ids, pick_from),
+            "top_k": top.to_dict(),
+            "baselines": B.baselines(spec, self.returns, self.lengths, self.success, self.episode_ids, pick_from,
+                                     chance=chance),
+            "against_chance": B.versus_chance(chance, top),
             "v_final": v_diag, "diagnostics": self.diagnostics or None,
             "q_coverage": B.dq_coverage(self.dq_zero_steps, self.steps), "intervals": None,
             "warning": v_diag["warning"],
