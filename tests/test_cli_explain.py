@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from xrl_core.cli.main import main
@@ -140,7 +141,7 @@ def test_a_wrong_or_cut_off_policy_file_is_named_with_the_fix(lander_files, tiny
 
 def test_one_branch_reads_as_one(lander_files, capsys):
     code, out, _ = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0", "--actions", "1")
-    assert code == 0 and "  1 branch from 1 step: " in out  # was "1 branches from 1 steps"
+    assert code == 0 and "  1 alternative from 1 step (" in out  # was "1 branches from 1 steps"
 
 
 def test_every_engine_gives_the_same_branches_and_a_bad_one_is_refused_first(lander_files, capsys, monkeypatch):
@@ -155,3 +156,95 @@ def test_every_engine_gives_the_same_branches_and_a_bad_one_is_refused_first(lan
     assert outs["inline"] == outs["tree"] == outs["auto"] and outs["inline"]
     code, _, err = run(capsys, "explain", *lander_files, "--engine", "fast")
     assert code != 0 and "--engine 'fast': choose one of auto, inline, server, tree" in err
+
+
+def _resimulate(env_id, traj, actions, t, hold, policy=None):
+    """Reset with the episode's seed, step the recorded prefix a_0..a_{t-1} and a_t held ``hold`` steps, then
+    (``policy``: its mode, in the engines' padded batch) or the given ``actions`` to the end; the rewards."""
+    from xrl_core.envs import make_env
+    from xrl_core.rollouts import BATCH, act_rows
+
+    env = make_env(env_id)
+    obs, _ = env.reset(seed=int(traj.seed))
+    rewards, k, done = [], 0, False
+    while not done:
+        if k < t:
+            a = traj.actions[k]
+        elif k < t + hold:
+            a = traj.actions[t]
+        elif policy is not None:
+            a = act_rows(policy, np.asarray(obs)[None], None, BATCH, False)[0]
+            assert a == actions[k], f"step {k}: the checkpoint plays {a}, the null branch has {actions[k]}"
+        else:
+            a = actions[k]
+        obs, r, terminated, truncated, _ = env.step(a)
+        rewards.append(float(r))
+        done, k = terminated or truncated, k + 1
+    env.close()
+    return np.asarray(rewards, np.float64)
+
+
+@pytest.mark.parametrize("hold", [1, 3])
+def test_json_has_the_null_branch_per_branch_point_and_the_checkpoint_that_acted_replays_it(tiny_run, capsys, hold):
+    """``branch_points[i].null``: the agent's own action, held as the alternatives are, then the checkpoint
+    that played the episode (its mode here): re-simulated from the seed, the recorded prefix and a_t, with
+    that checkpoint choosing every later action, it gives the action sequence and the return reported."""
+    from xrl_core.agents import load_agent
+    from xrl_core.dataset import load_dataset
+    from xrl_core.policies import resolve_policy_source
+
+    r = tiny_run("LunarLander-v3")
+    ds = load_dataset(r.training_dataset)
+    traj = max(ds.trajectories, key=lambda t: t.length)
+    steps = [1, traj.length // 2, traj.length - 1]
+    code, out, err = run(capsys, "explain", "--env", "LunarLander-v3", "--agent", str(r.agent_path), "--dataset",
+                         str(r.training_dataset), "--trajectory", str(traj.episode_id), "--branch-steps",
+                         ",".join(map(str, steps)), "--hold", str(hold), "--deterministic", "--with-actions", "--json")
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["played_by"]["kind"] == "episode" and "nulls" not in d
+    assert [p["step"] for p in d["branch_points"]] == steps
+    policies = resolve_policy_source(load_agent(r.agent_path, "LunarLander-v3"), ds, "episode").for_trajectory(traj)
+    for p in d["branch_points"]:
+        t, n = p["step"], p["null"]
+        assert (n["hold"], n["policy_from"], n["samples"], n["low"]) == (hold, t + hold, 1, None)
+        assert n["action"] == int(traj.actions[t]) and len(p["alternatives"]) == 3
+        (roll,) = n["rollouts"]
+        rewards = _resimulate("LunarLander-v3", traj, roll["actions"], t, hold, policies.for_step(t))
+        assert len(rewards) == roll["length"] and np.array_equal(rewards, roll["rewards"])
+        assert float(np.sum(rewards)) == roll["return"] == n["return"]
+        for c in p["alternatives"]:  # each alternative against this null, by its own numbers
+            assert c["null_return"] == n["return"] and c["return_change"] == pytest.approx(c["mean_return"] - n["return"])
+    last = d["branch_points"][-1]["null"]["rollouts"][0]  # at T-1: the recorded ending itself
+    assert last["return"] == pytest.approx(traj.episode_return, abs=1e-9) and last["length"] == traj.length
+    s = d["summary"]
+    assert s["against"] == "null" and s["rule"] == "near-tie"
+    assert s["worse"] + s["equal"] + s["better"] == s["total"] == 3 * len(steps)
+    assert "one rollout" in d["verdict"]
+
+
+def test_sampled_episodes_get_sampled_null_branches_with_intervals(tiny_run, capsys):
+    """By default a sampled (training) episode is played on by the sampled policy, 8 times each: the null
+    carries its mean and interval, and each of its rollouts replays from the seed to its return."""
+    from xrl_core.dataset import load_dataset
+
+    r = tiny_run("LunarLander-v3")
+    ds = load_dataset(r.training_dataset)
+    traj = max(ds.trajectories, key=lambda t: t.length)
+    code, out, err = run(capsys, "explain", "--env", "LunarLander-v3", "--agent", str(r.agent_path), "--dataset",
+                         str(r.training_dataset), "--trajectory", str(traj.episode_id), "--branch-steps", "2",
+                         "--with-actions", "--json")
+    assert code == 0, err
+    d = json.loads(out)
+    (p,) = d["branch_points"]
+    n = p["null"]
+    assert d["config"]["stochastic"] is True and n["samples"] == 8 and len(n["rollouts"]) == 8
+    returns = [x["return"] for x in n["rollouts"]]
+    assert n["return"] == pytest.approx(np.mean(returns)) and n["low"] < n["return"] < n["high"]
+    for x in n["rollouts"]:
+        rewards = _resimulate("LunarLander-v3", traj, x["actions"], 2, 1)
+        assert float(np.sum(rewards)) == x["return"]
+    assert d["summary"]["rule"] == "interval" and all(c["low"] is not None for c in p["alternatives"])
+    code, out, _ = run(capsys, "explain", "--env", "LunarLander-v3", "--agent", str(r.agent_path), "--dataset",
+                       str(r.training_dataset), "--trajectory", str(traj.episode_id), "--branch-steps", "2")
+    assert code == 0 and "8 sampled continuations each, 95% interval rule" in out and "[95% " in out

@@ -97,36 +97,129 @@ def test_continuous_grid_excludes_the_nearest_cell():
     assert alternative_indices(get_env_spec("LunarLander-v3"), 2) == [0, 1, 3]
 
 
+def _branch(step, k, ret, length, sample=0, name=None, outcome="goal reached", same=False):
+    rewards = np.full(length, ret / length)
+    return Branch(step=step, action_index=k, action_name=name or f"a{k}", action=k, sample=sample,
+                  actions=np.zeros(length, int), rewards=rewards, terminated=True, truncated=False, outcome=outcome,
+                  success=True, same_as_taken=same)
+
+
+def _judged(env_id, original, branches, nulls, steps, **config):
+    """A hand-built result, judged by this version's rules (comparisons, summary, verdict)."""
+    from xrl_core.counterfactuals import CounterfactualResult, judge
+
+    cfg = {**CounterfactualConfig().to_dict(), **config}
+    result = CounterfactualResult(env_id, 0, 0, original, branches, {}, "", cfg, steps, nulls=nulls)
+    return judge(result, get_env_spec(env_id))
+
+
 def test_summary_counts_on_a_hand_built_case():
-    spec = get_env_spec("Acrobot-v1")
-
-    def branch(ret, length):
-        rewards = np.full(length, ret / length)
-        return Branch(step=0, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(length, int),
-                      rewards=rewards, terminated=True, truncated=False, outcome="goal reached", success=True)
-
-    original = {"return": -80.0, "length": 81}
-    branches = [branch(-100, 101), branch(-80, 81), branch(-60, 61), branch(-120, 121), branch(-80.0000001, 81)]
-    s = contrastive_summary(original, branches, spec)
+    """One rollout each: every alternative against the null branch (here -80 in 81 steps), not the record
+    (-70 in 71 steps, against which the counts would be 4 worse, 0 equal, 1 better), near-ties within 1 %."""
+    original = {"return": -70.0, "length": 71}
+    rets = [(-100, 101), (-80, 81), (-60, 61), (-120, 121), (-80.0000001, 81)]
+    branches = [_branch(0, k, r, n) for k, (r, n) in enumerate(rets)]
+    result = _judged("Acrobot-v1", original, branches, [_branch(0, 9, -80.0, 81)], [0])
+    s = result.summary
     assert (s["worse"], s["equal"], s["better"], s["total"]) == (2, 2, 1, 5)
+    assert s["rule"] == "near-tie" and s["against"] == "null" and s["samples"] == 1
     assert s["by_length"] == {"worse": 2, "equal": 2, "better": 1}
-    text = verdict(original, branches, s, spec)
-    assert "Of 5 alternative paths" in text and "2 (40%) ended worse" in text
+    text = result.verdict
+    assert "Of 5 alternative actions" in text and "2 (40%) ended worse than the agent's own action" in text
+    assert "one rollout each, so each verdict rests on one rollout" in text
+    assert "scored -80.0" in text and "the recorded episode scored -70.0" in text
+    # The best gain, with its own numbers: -60 against -80.
+    assert "forcing 'a2' at step 0 instead, ended 20.0 points higher (-60.0 against -80.0)" in text
     # 2 of 5 worse, 1 better: not "better than most alternatives" (only 40% ended worse).
     assert "better than most" not in text and "not clearly better here" in text
-    mostly_worse = [branches[0], branches[3], branches[2], branches[0], branches[3]]  # 4 worse, 1 better
-    text = verdict(original, mostly_worse, contrastive_summary(original, mostly_worse, spec), spec)
-    assert "better than most alternatives" in text
-    all_worse = contrastive_summary(original, branches[:1] + branches[3:4], spec)
-    text_worse = verdict(original, branches[:1], all_worse, spec)
-    # Only what was tried: "the best available" claimed more than the tests showed.
-    assert "held up against every alternative tested" in text_worse and "best available" not in text_worse
-    # Every alternative tied (MountainCar's time limit from every branch): no claim that the agent chose well.
-    ties = [branches[1], branches[4]]
-    text_ties = verdict(original, ties, contrastive_summary(original, ties, spec), spec)
-    assert "held up" not in text_ties and "every deviation we tried ended about the same" in text_ties
-    assert "played by" not in verdict(original, branches, s, spec)  # nobody named: nothing said
-    assert verdict(original, branches, s, spec, "Branches are played by X.").endswith(" Branches are played by X.")
+    mostly_worse = [_branch(0, k, r, n) for k, (r, n) in enumerate([(-100, 101), (-120, 121), (-60, 61), (-90, 91), (-95, 96)])]
+    assert "better than most alternatives" in _judged("Acrobot-v1", original, mostly_worse, [_branch(0, 9, -80.0, 81)], [0]).verdict
+    all_worse = _judged("Acrobot-v1", original, [branches[0], branches[3]], [_branch(0, 9, -80.0, 81)], [0]).verdict
+    # Only what was tried: "the best available" would claim more than the tests showed; the largest loss named.
+    assert "held up against every alternative tested" in all_worse and "best available" not in all_worse
+    assert "the largest loss: forcing 'a3' at step 0 instead ended 40.0 points lower (-120.0 against -80.0)" in all_worse
+    # Every alternative tied: no claim that the agent chose well.
+    ties = _judged("Acrobot-v1", original, [branches[1], branches[4]], [_branch(0, 9, -80.0, 81)], [0]).verdict
+    assert "held up" not in ties and "every alternative ended about the same as the agent's own action" in ties
+    assert "played by" not in text  # nobody named: nothing said
+    named = _judged("Acrobot-v1", original, branches, [_branch(0, 9, -80.0, 81)], [0])
+    named.played_by = {"description": "Branches are played by X."}
+    from xrl_core.counterfactuals import verdict
+
+    assert verdict(named, get_env_spec("Acrobot-v1")).endswith(" Branches are played by X.")
+
+
+def test_the_interval_rule_on_known_answers():
+    """Welch's 95 % interval of the mean difference (scipy's, for two independent samples): worse or better
+    only where it excludes 0, else no clear difference; one rollout each falls back to the near-tie rule."""
+    from scipy import stats
+
+    from xrl_core.counterfactuals import judge_difference, mean_interval, welch_interval
+
+    rng = np.random.default_rng(0)
+    null = 200 + rng.normal(0, 10, 8)
+    clear_worse, clear_better, overlap = null - 40 + rng.normal(0, 10, 8), null + 30 + rng.normal(0, 5, 8), \
+        200 + rng.normal(0, 10, 8)
+    for alt in (clear_worse, clear_better, overlap, null[:5]):
+        d, lo, hi = welch_interval(alt, null)
+        ci = stats.ttest_ind(alt, null, equal_var=False).confidence_interval(0.95)
+        assert d == pytest.approx(alt.mean() - null.mean()) and (lo, hi) == (pytest.approx(ci.low), pytest.approx(ci.high))
+    assert judge_difference(clear_worse, null, 2.0)["compared"] == "worse"
+    assert judge_difference(clear_better, null, 2.0)["compared"] == "better"
+    j = judge_difference(overlap, null, 2.0)
+    assert j["compared"] == "equal" and j["rule"] == "interval" and j["low"] < 0 < j["high"]
+    # Hand-made: 1,2,3 against 11,12,13 is clearly worse; 1,5,9 against 2,6,10 overlaps.
+    assert judge_difference([1, 2, 3], [11, 12, 13], 0.0)["compared"] == "worse"
+    assert judge_difference([1, 5, 9], [2, 6, 10], 0.0)["compared"] == "equal"
+    # Shorter is better (lengths): fewer steps than the null's is better.
+    assert judge_difference([60, 61, 62], [80, 81, 82], 0.5, higher_is_better=False)["compared"] == "better"
+    # No spread on either side: the difference itself, clear beyond the floor only.
+    assert judge_difference([5.0, 5.0], [5.0, 5.0], 0.0, floor=1e-6)["compared"] == "equal"
+    assert judge_difference([6.0, 6.0], [5.0, 5.0], 0.0, floor=1e-6)["compared"] == "better"
+    # One rollout each: the near-tie rule, no interval.
+    one = judge_difference([296.0], [295.0], 2.95)
+    assert (one["compared"], one["rule"], one["low"]) == ("equal", "near-tie", None)
+    assert judge_difference([280.0], [295.0], 2.95)["compared"] == "worse"
+    m, lo, hi = mean_interval([1.0, 2.0, 3.0])
+    assert m == 2.0 and (lo, hi) == (pytest.approx(2 - stats.t.ppf(0.975, 2) / 3 ** 0.5), pytest.approx(2 + stats.t.ppf(0.975, 2) / 3 ** 0.5))
+    assert mean_interval([4.0])[1:] == (None, None)
+
+
+def test_a_sampled_verdict_agrees_with_its_own_numbers():
+    """8 continuations each: counts by the interval rule, and every number the sentence states is one of
+    its comparisons' (the gain's and the loss's mean difference and interval, the null's mean and interval)."""
+    from xrl_core.sentences import headline_counts, what_if_sentences
+
+    rng = np.random.default_rng(1)
+    null_r = 250 + rng.normal(0, 8, 8)
+    alts = {0: null_r - 40 + rng.normal(0, 8, 8), 1: 250 + rng.normal(0, 8, 8), 2: null_r + 25 + rng.normal(0, 4, 8)}
+    branches = [_branch(4, k, r, 300, sample=i, outcome="landed") for k, rs in alts.items() for i, r in enumerate(rs)]
+    nulls = [_branch(4, 3, r, 300, sample=i, outcome="landed") for i, r in enumerate(null_r)]
+    result = _judged("LunarLander-v3", {"return": 280.0, "length": 300}, branches, nulls, [4], stochastic=True, samples=8)
+    s, by = result.summary, {c["action_index"]: c for c in result.comparisons}
+    assert (s["worse"], s["equal"], s["better"], s["total"], s["branches"]) == (1, 1, 1, 3, 24)
+    assert s["rule"] == "interval" and [by[k]["compared"] for k in (0, 1, 2)] == ["worse", "equal", "better"]
+    text = result.verdict
+    assert "1 (33%) ended worse than the agent's own action played on the same way" in text
+    assert "1 better and 1 showed no clear difference" in text
+    gain, loss = by[2], by[0]
+    assert (f"forcing 'a2' at step 4 instead, ended {gain['return_change']:.1f} points higher on average over 8"
+            f" continuations (95% interval {gain['low']:.1f} to {gain['high']:.1f} higher)") in text
+    assert loss["return_change"] < 0 and gain["low"] > 0 and loss["high"] < 0
+    m, lo, hi = float(np.mean(null_r)), None, None
+    from xrl_core.counterfactuals import mean_interval
+
+    m, lo, hi = mean_interval(null_r)
+    assert f"scored {m:.1f} on average over 8 continuations (95% interval {lo:.1f} to {hi:.1f})" in text
+    assert "the recorded episode scored 280.0" in text
+    assert headline_counts(s) == ("1 of 3 other choices would have ended worse than its own choice played on, 1 better"
+                                  " and 1 showed no clear difference (8 continuations each)")
+    words = what_if_sentences(result, get_env_spec("LunarLander-v3"), 4)
+    assert words[0].startswith("Its own choice, **a3**, played on 8 times") and f"**{m:.0f}** on average" in words[0]
+    assert f"{-loss['return_change']:.0f} points fewer on average" in words[1]
+    assert f"{-loss['high']:.0f} to {-loss['low']:.0f} fewer" in words[1]
+    assert "no clear difference from its own choice played on" in words[2]
+    assert "landed in 8 of 8" in words[3]
 
 
 def test_policy_record_warns_when_the_loaded_agent_branches_a_training_episode(lander):
@@ -214,21 +307,16 @@ def test_the_fork_server_refuses_an_episode_that_does_not_replay(lander):
 def test_near_ties_are_ties_by_a_relative_tolerance():
     from xrl_core.counterfactuals import CounterfactualConfig, equal_tolerance
 
-    spec = get_env_spec("LunarLander-v3")
     cfg = CounterfactualConfig().to_dict()
     assert equal_tolerance(cfg, 295.0) == pytest.approx(2.95)
     assert equal_tolerance(cfg, 0.0) == 1e-6  # the absolute floor
     assert equal_tolerance({**cfg, "equal_rtol": 0.0}, 295.0) == 1e-6
-
-    def branch(ret):
-        return Branch(step=0, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(2, int),
-                      rewards=np.array([ret, 0.0]), terminated=True, truncated=False, outcome="landed", success=True)
-
-    original = {"return": 295.0, "length": 2}
-    branches = [branch(296.0), branch(280.0), branch(310.0)]
-    near = contrastive_summary(original, branches, spec, equal_tolerance(cfg, 295.0))
+    # Relative to the null branch's return (295), not the record's (400).
+    branches = [_branch(0, k, r, 2, outcome="landed") for k, r in enumerate([296.0, 280.0, 310.0])]
+    nulls = [_branch(0, 3, 295.0, 2, outcome="landed")]
+    near = _judged("LunarLander-v3", {"return": 400.0, "length": 2}, branches, nulls, [0]).summary
     assert (near["worse"], near["equal"], near["better"]) == (1, 1, 1)
-    exact = contrastive_summary(original, branches, spec, equal_tolerance({**cfg, "equal_rtol": 0.0}, 295.0))
+    exact = _judged("LunarLander-v3", {"return": 400.0, "length": 2}, branches, nulls, [0], equal_rtol=0.0).summary
     assert (exact["worse"], exact["equal"], exact["better"]) == (1, 0, 2)
     with pytest.raises(InvalidParameterError):
         CounterfactualConfig(equal_rtol=1.0).validate()
@@ -252,36 +340,33 @@ def test_grid_points_that_fire_the_same_engines_are_flagged():
                       outcome="landed", success=False, same_as_taken=same)
 
     left_off, left_zero, main_left = (spec.grid_index(a) for a in ([-1, -1], [0, -1], [1, -1]))
-    result = CounterfactualResult("LunarLanderContinuous-v3", 0, 0, {"return": 0.0, "length": 4}, [
-        branch(left_off, same=True), branch(left_zero), branch(main_left)], {}, "", {}, [3])
+    result = _judged("LunarLanderContinuous-v3", {"return": 0.0, "length": 4}, [
+        branch(left_off, same=True), branch(left_zero), branch(main_left)], [branch(left_off, same=True)], [3])
+    assert isinstance(result, CounterfactualResult)
     notes = branch_notes(result)
     b0, b1, b2 = result.branches
     assert notes[id(b0)].startswith("does what the agent's own action did; acts like")
     assert spec.action_names[left_off] in notes[id(b1)] and id(b2) not in notes
-    assert "fires the same engines as its own choice" in what_if_sentences(result, spec, 3)[0]
+    assert "fires the same engines as its own choice" in what_if_sentences(result, spec, 3)[1]
 
 
 def test_step_statistics_by_hand():
-    """Per branch step: worse/equal/better by return (with the near-tie tolerance of the result's config),
-    the spread, and regret = the original's return minus the alternatives' mean."""
-    from xrl_core.counterfactuals import CounterfactualResult, step_statistics
+    """Per branch step: the null branch's return, worse/equal/better against it (near-tie tolerance of the
+    result's config, relative to the null), the spread, and regret = the null's return minus the alternatives' mean."""
+    branches = [_branch(2, 0, 150.0, 4, outcome="landed"), _branch(2, 1, 201.0, 4, outcome="landed"),
+                _branch(2, 2, 250.0, 4, outcome="landed"), _branch(5, 0, 100.0, 4, outcome="landed")]
+    nulls = [_branch(2, 3, 200.0, 4, outcome="landed"), _branch(5, 3, 180.0, 4, outcome="landed"),
+             _branch(7, 3, 90.0, 4, outcome="landed")]
+    from xrl_core.counterfactuals import step_statistics
 
-    def branch(step, ret):
-        return Branch(step=step, action_index=1, action_name="x", action=1, sample=0, actions=np.zeros(4, int),
-                      rewards=np.array([ret, 0.0, 0.0, 0.0]), terminated=True, truncated=False, outcome="landed",
-                      success=ret >= 200)
-
-    branches = [branch(2, 150.0), branch(2, 201.0), branch(2, 250.0), branch(5, 100.0)]
-    result = CounterfactualResult(env_id="LunarLander-v3", episode_id=0, seed=0, original={"return": 200.0},
-                                  branches=branches, summary={}, verdict="", config=CounterfactualConfig().to_dict(),
-                                  branch_steps=[2, 5, 7])
-    rows = step_statistics(result)
-    assert [r["step"] for r in rows] == [2, 5]  # step 7 has no branch
+    rows = step_statistics(_judged("LunarLander-v3", {"return": 120.0, "length": 4}, branches, nulls, [2, 5, 7]))
+    assert [r["step"] for r in rows] == [2, 5]  # step 7 has no alternative
     # tolerance max(1e-6, 1% of 200) = 2: 201 is equal
     assert {k: rows[0][k] for k in ("worse", "equal", "better")} == {"worse": 1, "equal": 1, "better": 1}
+    assert (rows[0]["null_return"], rows[0]["null_low"]) == (200.0, None)
     assert (rows[0]["min_return"], rows[0]["max_return"]) == (150.0, 250.0)
     assert rows[0]["mean_return"] == pytest.approx(601 / 3) and rows[0]["regret"] == pytest.approx(200 - 601 / 3)
-    assert (rows[1]["worse"], rows[1]["regret"]) == (1, 100.0)
+    assert (rows[1]["worse"], rows[1]["regret"]) == (1, 80.0)
 
 
 def test_a_cached_result_speaks_with_this_versions_words(lander, monkeypatch):
@@ -305,3 +390,84 @@ def test_a_cached_result_speaks_with_this_versions_words(lander, monkeypatch):
     monkeypatch.setattr(cache, "cached_json", doctored)
     again = cf.cached_counterfactuals(agent, traj, cfg, workers=1)
     assert served and again.verdict == fresh.verdict and again.summary == fresh.summary
+
+
+@pytest.fixture(scope="module")
+def sampled_lander(tiny_run):
+    """An episode played with sampled actions, as the training rollouts are."""
+    run = tiny_run("LunarLander-v3")
+    agent = load_agent(run.agent_path, "LunarLander-v3")
+    traj = run_episodes(agent, "LunarLander-v3", seeds=[11], deterministic=False, rng_seed=3)[0]
+    assert traj.policy == "stochastic"
+    return agent, traj
+
+
+def test_every_branch_point_plays_its_null_branch_and_the_counts_use_it(sampled_lander):
+    """The null branch: the recorded prefix and a_t, then the same (here deterministic) policy; at the last
+    step it is the recorded ending itself. The worse/equal/better counts are against it, not the record."""
+    from xrl_core.counterfactuals import equal_tolerance
+
+    agent, traj = sampled_lander
+    steps = (0, traj.length // 2, traj.length - 1)
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=steps, stochastic=False), workers=1)
+    assert res.config["stochastic"] is False and res.config["samples"] == 1
+    assert [n.step for n in res.nulls] == list(steps) and all(n.same_as_taken for n in res.nulls)
+    for n in res.nulls:
+        assert np.array_equal(n.actions[: n.step + 1], traj.actions[: n.step + 1])
+        assert np.array_equal(n.rewards[: n.step + 1], traj.rewards[: n.step + 1])
+    last = res.nulls_at(traj.length - 1)[0]
+    assert np.array_equal(last.rewards, traj.rewards) and (last.terminated, last.truncated) == (traj.terminated, traj.truncated)
+    # A sampled episode played on by the mode differs from its record somewhere.
+    assert any(n.episode_return != traj.episode_return for n in res.nulls)
+    verdicts = []
+    for b in res.branches:
+        null = res.nulls_at(b.step)[0].episode_return
+        d = b.episode_return - null
+        verdicts.append("equal" if abs(d) <= equal_tolerance(res.config, null) else "better" if d > 0 else "worse")
+    s = res.summary
+    assert [verdicts.count(k) for k in ("worse", "equal", "better")] == [s["worse"], s["equal"], s["better"]]
+    assert s["total"] == len(res.branches) == 3 * len(steps)
+    lo, hi = min(n.episode_return for n in res.nulls), max(n.episode_return for n in res.nulls)
+    assert f"scored {lo:.1f} to {hi:.1f} at the 3 decision points" in res.verdict
+    assert "one rollout" in res.verdict and f"the recorded episode scored {traj.episode_return:.1f}" in res.verdict
+
+
+def test_a_sampled_episode_gets_sampled_continuations_by_default(sampled_lander):
+    """stochastic None: as the episode was played (sampled here), 8 continuations per alternative and
+    per null branch, compared by the interval rule; --deterministic keeps one each."""
+    from xrl_core.counterfactuals import DEFAULT_SAMPLES
+
+    agent, traj = sampled_lander
+    assert CounterfactualConfig().resolved(traj).stochastic is True
+    assert CounterfactualConfig().resolved(traj).samples == DEFAULT_SAMPLES == 8
+    import dataclasses
+
+    frozen = dataclasses.replace(traj, policy="deterministic")
+    assert CounterfactualConfig().resolved(frozen).samples == 1
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(2,)), workers=1)
+    assert res.config["stochastic"] is True and res.config["samples"] == 8
+    assert len(res.nulls) == 8 and len(res.branches) == 3 * 8
+    assert sorted(n.sample for n in res.nulls) == list(range(8))
+    assert res.summary["rule"] == "interval" and res.summary["total"] == 3
+    assert all(c["low"] is not None for c in res.comparisons)
+    assert "played on 8 times by the sampled policy" in res.verdict
+
+
+def test_a_held_null_branch_holds_the_recorded_action(tiny_run, acrobot):
+    """hold > 1: the null holds a_t as the alternatives hold theirs: its index for discrete actions, the
+    recorded float action (never its grid point) for continuous ones."""
+    agent, traj = acrobot
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(3,), hold=4), workers=1)
+    (n,) = res.nulls
+    assert np.all(n.actions[3:7] == traj.actions[3]) and np.array_equal(n.actions[:3], traj.actions[:3])
+    env_id = "LunarLanderContinuous-v3"
+    agent = load_agent(tiny_run(env_id).agent_path, env_id)
+    traj = run_episodes(agent, env_id, seeds=[8], deterministic=False)[0]
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(5,), hold=3, stochastic=False),
+                                   workers=1)
+    (n,) = res.nulls
+    assert n.actions.dtype == np.float32
+    assert np.array_equal(n.actions[5:8], np.repeat(traj.actions[5][None], 3, axis=0))
+    grid = agent.spec.env_action(agent.spec.grid_index(traj.actions[5]))
+    assert not np.array_equal(n.actions[6], grid)  # a sampled action is not a grid point
+    assert n.action == [float(x) for x in traj.actions[5]]

@@ -79,7 +79,7 @@ def test_explain_json_names_the_checkpoint_and_its_branches_resimulate(tiny_run,
     traj = max(ds.trajectories, key=lambda t: t.length)
     code, out, err = run(capsys, "explain", "--env", "Acrobot-v1", "--agent", str(run_.agent_path), "--dataset",
                          str(run_.training_dataset), "--trajectory", str(traj.episode_id), "--branch-steps", "0,3",
-                         "--json")
+                         "--deterministic", "--json")  # the checkpoint's mode: one rollout each, replayed below
     assert code == 0, err
     d = json.loads(out)
     played = d["played_by"]

@@ -2,24 +2,65 @@
 
 from __future__ import annotations
 
-from xrl_core.counterfactuals import equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
 
 
-def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
-    """One plain sentence per branch from ``step``, for readers who do not know RL."""
+def _points(diff: float) -> str:
+    points = f"{abs(diff):.0f}"
+    return f"{points} point{'' if points == '1' else 's'}"
+
+
+def null_sentence(result, step: int) -> str | None:
+    """What the agent's own choice at ``step``, played on the same way (the null branch), scored, beside the
+    recorded episode's score: the yardstick of the what-if sentences."""
+    from xrl_core.counterfactuals import null_record
+
+    n = null_record(result, step)
+    if n is None:
+        return None
     orig = float(result.original["return"])
-    out = []
-    for b in result.branches_at(step):
-        diff = b.episode_return - orig
-        if abs(diff) <= equal_tolerance(result.config, orig):
-            change = "exactly the same score"
+    if n["samples"] > 1:
+        ended_as = ", ".join(f"{ended(o, would=True)} in {c} of {n['samples']}" for o, c in n["outcomes"].items())
+        spread = (f" (95% interval of the mean {n['low']:.0f} to {n['high']:.0f})" if n["low"] is not None else "")
+        return (f"Its own choice, **{n['action_name']}**, played on {n['samples']} times by the same (sampled) policy,"
+                f" scored **{n['return']:.0f}** on average{spread}; it would have {ended_as}. The recorded episode"
+                f" scored {orig:.0f}: the comparisons below are with its own choice played on, not with the record.")
+    return (f"Its own choice, **{n['action_name']}**, played on by the same policy, would have"
+            f" **{ended(n['outcome'], would=True)}** ({n['length']:.0f} steps, a score of **{n['return']:.0f}**;"
+            f" the recorded episode scored {orig:.0f}): the comparisons below are with this, one rollout each.")
+
+
+def what_if_sentences(result, spec: EnvSpec, step: int) -> list[str]:
+    """Plain sentences for readers who do not know RL: the null branch at ``step`` (:func:`null_sentence`),
+    then one per alternative tried there, compared with it (its interval where sampled)."""
+    out = [s] if (s := null_sentence(result, step)) else []
+    branches = result.branches_at(step)
+    for c in result.comparisons_at(step):
+        bs = [b for b in branches if b.action_index == c["action_index"]]
+        same = " (which fires the same engines as its own choice)" if c.get("same_as_taken") else ""
+        diff = float(c["return_change"])
+        more = "more" if diff > 0 else "fewer"
+        if c["rule"] == "interval":
+            low, high = (c["low"], c["high"]) if diff > 0 else (-c["high"], -c["low"])
+            interval = f"95% interval of the difference {low:.0f} to {high:.0f} {more}"
+            if c["compared"] == "equal":
+                change = (f"no clear difference from its own choice played on ({c['null_return']:.0f} on average;"
+                          f" 95% interval of the difference {c['low']:+.0f} to {c['high']:+.0f})")
+            else:
+                change = f"{_points(diff)} {more} on average than its own choice played on ({interval})"
+            outcomes: dict[str, int] = {}
+            for b in bs:
+                outcomes[b.outcome] = outcomes.get(b.outcome, 0) + 1
+            ended_as = ", ".join(f"{ended(o, would=True)} in {k} of {len(bs)}" for o, k in outcomes.items())
+            out.append(f"Had it chosen **{c['action_name']}**{same} instead, over {len(bs)} continuations it would have"
+                       f" scored **{c['mean_return']:.0f}** on average (it would have {ended_as}): {change}.")
+            continue
+        if c["compared"] == "equal":
+            change = f"about the same score as its own choice played on ({c['null_return']:.0f})"
         else:
-            points = f"{abs(diff):.0f}"
-            change = (f"{points} point{'' if points == '1' else 's'} {'more' if diff > 0 else 'fewer'}"
-                      " than what really happened")
-        same = " (which fires the same engines as its own choice)" if getattr(b, "same_as_taken", False) else ""
-        out.append(f"Had it chosen **{b.action_name}**{same} instead, the episode would have "
+            change = f"{_points(diff)} {more} than its own choice played on ({c['null_return']:.0f}; one rollout each)"
+        b = bs[0]
+        out.append(f"Had it chosen **{c['action_name']}**{same} instead, the episode would have "
                    f"**{ended(b.outcome, would=True)}** ({b.length} steps, a score of {b.episode_return:.0f}): {change}.")
     return out
 
@@ -56,14 +97,24 @@ def radical_story(name: str, label: str) -> str:
 
 
 def headline_counts(summary: dict) -> str:
-    """``"2 of 3 other choices would have ended worse, 0 the same and 1 better"``; with one alternative
-    (CartPole's two actions), ``"the one other choice would have ended worse"``."""
+    """``"2 of 3 other choices would have ended worse than its own choice played on, 0 the same and 1 better
+    (one rollout each)"``; sampled, ``"... 1 better and 1 showed no clear difference (8 continuations each)"``;
+    with one alternative (CartPole's two actions), ``"the one other choice would have ended worse than ..."``."""
     total = int(summary["total"])
+    sampled = summary.get("rule") == "interval"
+    than = " than its own choice played on"
+    how = f" ({summary['samples']} continuations each)" if sampled else " (one rollout each)"
     if total == 1:
         verdict = next(k for k in ("worse", "equal", "better") if summary[k])
-        return "the one other choice would have ended " + {"equal": "the same"}.get(verdict, verdict)
-    return (f"{summary['worse']} of {total} other choices would have ended worse, {summary['equal']} the same"
-            f" and {summary['better']} better")
+        if verdict == "equal":
+            return ("the one other choice showed no clear difference from its own choice played on" if sampled else
+                    "the one other choice would have ended the same as its own choice played on") + how
+        return f"the one other choice would have ended {verdict}{than}" + how
+    if sampled:
+        return (f"{summary['worse']} of {total} other choices would have ended worse{than}, {summary['better']} better"
+                f" and {summary['equal']} showed no clear difference" + how)
+    return (f"{summary['worse']} of {total} other choices would have ended worse{than}, {summary['equal']} the same"
+            f" and {summary['better']} better" + how)
 
 
 def env_story(env_id: str) -> str:

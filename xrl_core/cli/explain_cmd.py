@@ -42,15 +42,24 @@ def register(sub) -> None:
                    help="action (or grid) indices to force (default all: every action but the one taken; an explicit"
                         " list may include the action taken, a control branch that reproduces the original)")
     p.add_argument("--hold", type=int, default=1, metavar="N", help="hold the forced action for N steps (default 1)")
-    p.add_argument("--stochastic", action="store_true", help="let the policy sample after the forced action")
-    p.add_argument("--samples", type=int, default=1, metavar="N", help="stochastic samples per branch")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--stochastic", action="store_const", const=True, default=None,
+                     help="let the policy sample after the forced action (the default for an episode recorded with"
+                          " sampled actions, e.g. the training rollouts)")
+    how.add_argument("--deterministic", dest="stochastic", action="store_const", const=False,
+                     help="let the policy play its mode after the forced action (the default for other episodes):"
+                          " one rollout per alternative and per null branch, compared by the near-tie rule")
+    p.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="continuations per alternative and per null branch where the policy samples (default 8);"
+                        " an alternative is worse or better only where the 95%% interval of its mean return"
+                        " difference from the null branch excludes 0")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the stochastic samples")
     p.add_argument("--equal-tol", type=float, default=1e-6, metavar="X",
-                   help="returns within X of the original's count as equal (default 1e-6; LunarLander returns"
-                        " of a trained agent often differ by a point or two)")
+                   help="one rollout each (--deterministic): returns within X of the null branch's count as equal"
+                        " (default 1e-6; LunarLander returns of a trained agent often differ by a point or two)")
     p.add_argument("--equal-rtol", type=float, default=0.01, metavar="R",
-                   help="also count as equal a return within R x |original return| (default 0.01: near-ties are"
-                        " ties, e.g. 296 against 295; 0 for the exact comparison)")
+                   help="one rollout each: also count as equal a return within R x |null branch's return| (default"
+                        " 0.01: near-ties are ties, e.g. 296 against 295; 0 for the exact comparison)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     p.add_argument("--engine", default="auto", metavar="auto|inline|tree|server",
@@ -79,9 +88,13 @@ def _config(args):
         if not alternatives:
             raise InvalidParameterError(f"--actions {args.actions!r}: use all or a list of action indices like 0,2")
     for flag, value in (("--hold", args.hold), ("--samples", args.samples), ("--top", args.top)):
-        if value < 1:
+        if value is not None and value < 1:
             raise InvalidParameterError(f"{flag} must be at least 1, got {value}")
-    check_range("--samples", args.samples, 1, MAX_SAMPLES)
+    if args.samples is not None:
+        check_range("--samples", args.samples, 1, MAX_SAMPLES)
+    if args.stochastic is False and args.samples not in (None, 1):
+        raise InvalidParameterError("--samples > 1 needs sampled continuations: drop --deterministic (the mode plays"
+                                    " every continuation alike)")
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1, got {args.workers}")
     if args.workers is not None:
@@ -113,8 +126,8 @@ def _compare_names(text: str) -> list[str]:
     return names
 
 
-def _counts(d: dict) -> str:
-    return f"worse {d['worse']}, equal {d['equal']}, better {d['better']}"
+def _counts(d: dict, sampled: bool = False) -> str:
+    return f"worse {d['worse']}, {'no clear difference' if sampled else 'equal'} {d['equal']}, better {d['better']}"
 
 
 def _public(d: dict, with_actions: bool) -> dict:
@@ -123,7 +136,30 @@ def _public(d: dict, with_actions: bool) -> dict:
     out = dict(d)
     out["branches"] = [{k: b[k] for k in keep + (("actions", "rewards") if with_actions else ()) if k in b}
                        for b in d["branches"]]
+    out.pop("nulls", None)  # each branch point's "null" holds them
     return out
+
+
+def _interval(low, high) -> str:
+    return "" if low is None else f" [95% {low:.1f} .. {high:.1f}]"
+
+
+def _point_lines(result) -> list[str]:
+    """One line per branch point: the null branch's return (its interval where sampled), the alternatives' counts."""
+    from xrl_core.counterfactuals import branch_points
+
+    equal = "no clear difference" if result.summary.get("rule") == "interval" else "equal"
+    lines = []
+    for p in branch_points(result):
+        n, comps = p["null"], p["alternatives"]
+        if n is None:
+            continue
+        over = f" (mean of {n['samples']})" if n["samples"] > 1 else ""
+        counts = {k: sum(c["compared"] == k for c in comps) for k in ("worse", "equal", "better")}
+        lines.append(f"  step {p['step']}: own action '{n['action_name']}' played on {n['return']:.1f}{over}"
+                     f"{_interval(n['low'], n['high'])}; alternatives worse {counts['worse']}, {equal}"
+                     f" {counts['equal']}, better {counts['better']}")
+    return lines
 
 
 def cmd_explain(args) -> int:
@@ -184,8 +220,13 @@ def _explain(args, config, specs, executor) -> int:
         print(f"[{label}] episode {ex.episode_id} (rank {ex.rank}, {ex.to_dict()['selected_by']}): "
               f"return {o['return']:.1f}, length {o['length']}, {o['outcome']}")
         s = r.summary
-        print(f"  {_n(s['total'], 'branch', 'branches')} from {_n(len(r.branch_steps), 'step')}: {_counts(s)}"
-              + (f"; by length {_counts(s['by_length'])}" if "by_length" in s else ""))
+        how = (f"{s['samples']} sampled continuations each, 95% interval rule" if s["rule"] == "interval"
+               else "one rollout each, near-tie rule")
+        print(f"  {_n(s['total'], 'alternative')} from {_n(len(r.branch_steps), 'step')} ({how}) against the null"
+              f" branch: {_counts(s, s['rule'] == 'interval')}"
+              + (f"; by length {_counts(s['by_length'], s['rule'] == 'interval')}" if "by_length" in s else ""))
+        for line in _point_lines(r):
+            print(line)
         if r.branches:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
         print(f"  {r.verdict}")
