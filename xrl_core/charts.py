@@ -9,6 +9,7 @@ ORIGINAL_RED = "#d62728"
 PICK_COLOR = "#ff7f0e"
 TOP_COLOR = "#1f77b4"
 OTHER_COLOR = "#c7c7c7"
+NULL_COLOR = "#555555"  # the null branch: the agent's own action, played on the same way
 TIMELINE_WIDTH = 780  # px; concatenated charts cannot follow the container's width
 
 
@@ -110,21 +111,33 @@ def importance_timeline(steps: list[dict], critical: list[int], selected: int | 
 
 
 def branch_distribution(records: list[dict], field: str, title: str) -> alt.Chart:
-    """One bar per counterfactual branch (or a histogram when there are many), the original as a red line
-    (the paper's Figures 2-4)."""
+    """One bar per counterfactual branch (or a histogram when there are many), the null branches (the agent's
+    own action played on, the yardstick) in grey bars or as a dashed line at their mean, the original as a red
+    line (the paper's Figures 2-4, with the null branch beside what happened)."""
     df = pd.DataFrame(records)
+    if "null" not in df:
+        df["null"] = False
     original = df[df["original"]].iloc[0][field]
     branches = df[~df["original"]].copy()
-    rule = alt.Chart(pd.DataFrame({field: [original], "label": ["original"]})).mark_rule(
+    nulls = branches[branches["null"].astype(bool)]
+    rule = alt.Chart(pd.DataFrame({field: [original], "label": ["original (what happened)"]})).mark_rule(
         color=ORIGINAL_RED, strokeWidth=3).encode(tooltip=["label", alt.Tooltip(f"{field}:Q", format=".1f")])
     if len(branches) <= 40:
         branches["branch"] = branches["path"]
-        bars = alt.Chart(branches).mark_bar(color=TOP_COLOR).encode(
+        branches["kind"] = branches["null"].map({True: "own action, played on", False: "alternative"})
+        bars = alt.Chart(branches).mark_bar().encode(
             x=alt.X("branch:N", title="counterfactual branch", sort=None, axis=alt.Axis(labelAngle=-30, labelLimit=180)),
             y=alt.Y(f"{field}:Q", title=title),
+            color=alt.Color("kind:N", title=None, legend=alt.Legend(orient="bottom"), scale=alt.Scale(
+                domain=["own action, played on", "alternative"], range=[NULL_COLOR, TOP_COLOR])),
             tooltip=["path", alt.Tooltip("return:Q", format=".1f"), "length"],
         )
         return (bars + rule.encode(y=f"{field}:Q")).properties(height=260)
-    bars = alt.Chart(branches).mark_bar(color=TOP_COLOR).encode(
+    bars = alt.Chart(branches[~branches["null"].astype(bool)]).mark_bar(color=TOP_COLOR).encode(
         x=alt.X(f"{field}:Q", bin=alt.Bin(maxbins=30), title=title), y=alt.Y("count():Q", title="branches"))
-    return (bars + rule.encode(x=f"{field}:Q")).properties(height=260)
+    chart = bars + rule.encode(x=f"{field}:Q")
+    if len(nulls):
+        mean = alt.Chart(pd.DataFrame({field: [float(nulls[field].mean())], "label": ["own action, played on (mean)"]}))
+        chart = chart + mean.mark_rule(color=NULL_COLOR, strokeWidth=3, strokeDash=[6, 3]).encode(
+            x=f"{field}:Q", tooltip=["label", alt.Tooltip(f"{field}:Q", format=".1f")])
+    return chart.properties(height=260)

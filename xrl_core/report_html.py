@@ -130,8 +130,16 @@ def report_html(c: ReportContent) -> str:
         f" {esc(', '.join(f'#{i + 1} step {t}' for i, t in enumerate(c.critical)))}.</p>",
         "<div class='charts'>" + _svg(charts.importance_timeline(c.steps, c.critical, c.step)) + "</div>",
         "<h2>3. What would have happened otherwise</h2>",
-        f"<p>From the exact state at step {c.step}, each other action was forced once and the policy played on"
-        " to the end of the episode. First panel: the original; then one panel per alternative.</p>",
+        f"<p>From the exact state at step {c.step}, each other action was forced"
+        + (f" for {int(r.config.get('hold', 1))} steps" if int(r.config.get("hold", 1)) > 1 else " once")
+        + " and the policy played on to the end of the episode; so was the agent's own action (the <i>null"
+        " branch</i>). Each alternative is compared with the null branch, not with the recorded episode: "
+        + (f"each was played on {int(s.get('samples', 1))} times by the sampled policy, and an alternative is worse or"
+           " better only where the 95% interval of its mean return difference from the null branch excludes 0."
+           if s.get("rule") == "interval" else
+           "one deterministic rollout each, so each verdict rests on one rollout (near-ties count as the same).")
+        + " First panel: the original (what happened); then the null branch; then one panel per alternative"
+        + (" (the first of its continuations)." if s.get("rule") == "interval" else ".") + "</p>",
     ]
     if c.video_path is not None:
         data = base64.b64encode(Path(c.video_path).read_bytes()).decode()
@@ -144,11 +152,13 @@ def report_html(c: ReportContent) -> str:
                      f" src='data:video/mp4;base64,{data}'>{track}</video>")
     parts.append("<ul>" + "".join(f"<li>{esc(t.replace('**', ''))}</li>"
                                   for t in sentences.what_if_sentences(r, spec, c.step)) + "</ul>")
-    branch_rows = ui_records.branch_records(r)
-    parts.append(_table(branch_rows, [("step", "branch step"), ("action_name", "forced action"),
-                                      ("return", "return"), ("return_change", "Δ return"), ("length", "length"),
-                                      ("outcome", "outcome"), ("compared", "vs original")],
-                        {"return": lambda v: f"{v:.1f}", "return_change": lambda v: f"{v:+.1f}"}))
+    parts.append(_table(_alternative_rows(r, c.step), [
+        ("action_name", "forced action"), ("samples", "rollouts"), ("mean_return", "return (mean)"),
+        ("null_return", "own action, played on"), ("return_change", "Δ return"), ("interval", "95% interval of Δ"),
+        ("compared", "vs own action played on")],
+        {"mean_return": lambda v: f"{v:.1f}", "null_return": lambda v: f"{v:.1f}", "return_change": lambda v: f"{v:+.1f}"}))
+    parts.append(f"<p class='sub'>What happened: the recorded episode scored {float(orig['return']):.1f}"
+                 f" ({orig['length']} steps, {esc(str(orig['outcome']))}).</p>")
     parts.append("<div class='charts'>" + _svg(charts.branch_distribution(
         ui_records.distribution_records(r), "return", "episode return").properties(width=520)) + "</div>")
     parts += ["<h2>4. Is the ranking better than chance?</h2>",
@@ -176,6 +186,15 @@ def report_html(c: ReportContent) -> str:
               f"<p class='sub'>Agent sha256 {esc((c.agent_sha256 or '')[:16])} · xrl {esc(_version())}</p>",
               "</body></html>"]
     return "\n".join(p for p in parts if p)
+
+
+def _alternative_rows(result, step: int) -> list[dict]:
+    """One row per alternative at ``step``: its mean return beside the null branch's, the difference, its
+    interval where sampled, and the verdict."""
+    sampled = result.summary.get("rule") == "interval"
+    return [{**c, "interval": f"{c['low']:+.1f} .. {c['high']:+.1f}" if c.get("low") is not None else None,
+             "compared": "no clear difference" if sampled and c["compared"] == "equal" else c["compared"]}
+            for c in result.comparisons_at(step)]
 
 
 def _version() -> str:

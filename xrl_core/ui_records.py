@@ -6,7 +6,6 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from xrl_core.counterfactuals import equal_tolerance
 from xrl_core.envs import EnvSpec, get_env_spec
 from xrl_core.metrics import (
     DatasetScores,
@@ -74,9 +73,9 @@ def top_k_table(report: dict, intervals=None, label: str | None = None) -> list[
     reach the figure)."""
     from xrl_core.metrics.baselines import band_text, p_text
 
+    base = report["baselines"]
     band = base.get("chance_band") or {}
     versus = report.get("against_chance") or {}
-    base = report["baselines"]
     out = []
     for figure, title in FIGURE_TITLES.items():
         row = {"figure": title, "top_k": report["top_k"][figure], "chance": base["chance"][figure],
@@ -162,32 +161,37 @@ def step_records(traj: Trajectory, score: TrajectoryScore, spec: EnvSpec, critic
 
 
 # -- counterfactuals ---------------------------------------------------------------------------
-BRANCH_COLUMNS = ("step", "action_name", "note", "sample", "return", "return_change", "length", "length_change", "outcome",
-                  "success", "importance", "compared")
+BRANCH_COLUMNS = ("step", "action_name", "note", "sample", "return", "null_return", "return_change", "length",
+                  "length_change", "outcome", "success", "importance", "compared", "interval")
 
 
 def branch_records(result) -> list[dict]:
-    """One row per branch with its change against the original and worse/equal/better by return."""
-    orig_r = float(result.original["return"])
-    orig_l = int(result.original["length"])
-    tol = equal_tolerance(result.config, float(result.original["return"]))
+    """One row per branch: its return beside the null branch's (the agent's own action played on the same
+    way; the mean over its samples where sampled), the change against it, and the alternative's verdict
+    (worse, equal or "no clear difference", better: by the interval of the alternatives' mean where sampled,
+    then ``interval`` is it; else one rollout each, within the near-tie tolerance)."""
     notes = branch_notes(result)
+    verdicts = {(c["step"], c["action_index"]): c for c in result.comparisons}
     rows = []
     for b in result.branches:
-        diff = b.episode_return - orig_r
+        c = verdicts[(b.step, b.action_index)]
+        null_r, null_l = c["null_return"], float(np.mean([n.length for n in result.nulls_at(b.step)]))
+        sampled = c["rule"] == "interval"
         rows.append({
             "step": b.step,
             "action_name": b.action_name,
             "note": notes.get(id(b)),
             "sample": b.sample,
             "return": b.episode_return,
-            "return_change": diff,
+            "null_return": null_r,
+            "return_change": b.episode_return - null_r,
             "length": b.length,
-            "length_change": b.length - orig_l,
+            "length_change": b.length - null_l,
             "outcome": b.outcome,
             "success": b.success,
             "importance": b.importance,
-            "compared": "equal" if abs(diff) <= tol else ("better" if diff > 0 else "worse"),
+            "compared": "no clear difference" if sampled and c["compared"] == "equal" else c["compared"],
+            "interval": f"{c['low']:+.1f} .. {c['high']:+.1f}" if sampled else None,
         })
     return rows
 
@@ -211,12 +215,19 @@ def branch_notes(result) -> dict[int, str]:
 
 
 def distribution_records(result) -> list[dict]:
-    """Returns and lengths of the original and every branch, long form, for the paper's Figures 2-4."""
+    """Returns and lengths of the original, every branch and every null branch, long form, for the paper's
+    Figures 2-4 (``original`` and ``null`` mark the record and the agent's own actions played on)."""
     out = [{"path": "original", "step": None, "action_name": "as the agent played",
-            "return": float(result.original["return"]), "length": int(result.original["length"]), "original": True}]
+            "return": float(result.original["return"]), "length": int(result.original["length"]), "original": True,
+            "null": False}]
+    for b in result.nulls:
+        out.append({"path": f"step {b.step}: own action, played on" + (f" ({b.sample})" if b.sample else ""),
+                    "step": b.step, "action_name": b.action_name, "return": b.episode_return, "length": b.length,
+                    "original": False, "null": True})
     for b in result.branches:
-        out.append({"path": f"step {b.step}: {b.action_name}", "step": b.step, "action_name": b.action_name,
-                    "return": b.episode_return, "length": b.length, "original": False})
+        out.append({"path": f"step {b.step}: {b.action_name}" + (f" ({b.sample})" if b.sample else ""),
+                    "step": b.step, "action_name": b.action_name, "return": b.episode_return, "length": b.length,
+                    "original": False, "null": False})
     return out
 
 

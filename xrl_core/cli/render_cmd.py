@@ -25,9 +25,11 @@ def register(sub) -> None:
     p = sub.add_parser(
         "render",
         help="render a frame (.png) or the original and its branches side by side (.mp4, .gif)",
-        description="For .png: the frame at step T of the episode. For .mp4/.gif: the original episode and one"
-        " counterfactual branch per chosen action forced at step T (the agent plays on until the episode ends"
-        " or reaches the env's time limit), side by side, starting a few steps before T.",
+        description="For .png: the frame at step T of the episode. For .mp4/.gif: the original episode, its null"
+        " branch (the agent's own action at T, then the same policy playing on: what the verdict compares with)"
+        " and one counterfactual branch per chosen action forced at step T (the agent plays on until the episode"
+        " ends or reaches the env's time limit), side by side, starting a few steps before T; with sampled"
+        " continuations each panel shows the first of them.",
     )
     add_env_options(p)
     add_policy_option(p)
@@ -136,11 +138,14 @@ def cmd_render(args) -> int:
     n_alt = spec.n_actions - 1 if alternatives == "all" else len(alternatives)
     with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
         result = cached_counterfactuals(agent, traj, config, progress=update, policies=policies)
-    n_panels = 1 + len(result.branches_at(step))
+    from xrl_core.render import counterfactual_paths
+
+    n_panels = len(counterfactual_paths(result, traj, step))
     # The video's frame count is known once it is planned; the callback sets it.
     with progress_bar(None, "rendering", unit="frame", quiet=args.quiet) as update:
         out = counterfactual_video(result, traj, step, args.out, fps=args.fps, panel_scale=args.scale,
                                    lead_in=args.lead_in, progress=update)
-    print(f"wrote {out}: {n_panels} panels (original + {n_panels - 1} branch{'' if n_panels == 2 else 'es'} from step {step}). "
-          f"{result.played_by['description']}", file=sys.stderr)
+    shown = n_panels - 2  # the original and the null branch (the agent's own action, played on) come first
+    print(f"wrote {out}: {n_panels} panels (original, own action played on + {shown} branch{'' if shown == 1 else 'es'}"
+          f" from step {step}). {result.verdict}", file=sys.stderr)
     return 0

@@ -124,19 +124,31 @@ def action_label(env_id: str, action) -> str:
     return get_env_spec(env_id).taken_action_name(action)
 
 
+NULL_LABEL = "same action, policy plays on"
+
+
 def counterfactual_paths(result, traj, step: int) -> list[RenderPath]:
-    """The original and its branches from ``step`` out of a counterfactual result, ready to render.
+    """The original, its null branch and its branches from ``step`` out of a counterfactual result, ready to render.
 
     ``result`` is a :class:`xrl_core.counterfactuals.CounterfactualResult` (read by its fields only,
-    so this module does not import the agent stack); each branch is labelled with its forced action
-    and the original with the action the agent took there, so the panels read as the choice they are.
+    so this module does not import the agent stack); the original is labelled with the action the agent
+    took there, the null branch (that action again, then the same policy playing on: the yardstick the
+    verdicts compare with) as such, each branch with its forced action, so the panels read as the choice
+    they are. With sampled continuations one panel per choice shows its first continuation, labelled
+    "1 of N": the verdicts rest on all N, the video would not fit them.
     """
     original = RenderPath.from_trajectory(
         traj, label=f"{ORIGINAL_LABEL}: {action_label(result.env_id, traj.actions[int(step)])}")
     branches = [b for b in result.branches if b.step == int(step)]
-    several = len({b.sample for b in branches}) > 1
+    nulls = [b for b in getattr(result, "nulls", ()) if b.step == int(step)]
+    samples = len({b.sample for b in branches})
+    shown = min({b.sample for b in branches}, default=0)
+    of = f" (1 of {samples})" if samples > 1 else ""
     paths = [original]
+    for b in nulls[:1]:
+        paths.append(RenderPath(NULL_LABEL + of, result.seed, b.actions, b.rewards, b.terminated, b.truncated, int(b.step)))
     for b in branches:
-        label = b.action_name + (f" (sample {b.sample})" if several else "")
-        paths.append(RenderPath(label, result.seed, b.actions, b.rewards, b.terminated, b.truncated, int(b.step)))
+        if b.sample == shown:
+            paths.append(RenderPath(b.action_name + of, result.seed, b.actions, b.rewards, b.terminated, b.truncated,
+                                    int(b.step)))
     return paths
