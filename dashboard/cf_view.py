@@ -144,8 +144,12 @@ def show_video(ctx: context.Context, traj, entry: CFEntry, key: str) -> None:
     st.markdown(f"<style>{CUE_STYLE}</style>", unsafe_allow_html=True)
     st.video(path, format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
              subtitles={"Step, action, importance": subtitles.encode()})
-    st.caption(f"First panel: the original episode; then one panel per alternative action forced at step {step}. "
-               "Each panel shows the step, the return so far and, at the end, how it ended. "
+    sampled = entry.result.summary.get("rule") == "interval"
+    st.caption(f"First panel: the original episode (what happened); then the agent's own action at step {step}"
+               " played on by the same policy (the null branch, what the verdict compares with); then one panel"
+               f" per alternative action forced at step {step}"
+               + (" (each panel the first of its sampled continuations)" if sampled else "")
+               + ". Each panel shows the step, the return so far and, at the end, how it ended. "
                + played_by.get("description", ""))
     st.download_button("Download an offline report (HTML)", data=lambda: report_html_for(ctx, traj, entry, step, path),
                        file_name=f"xrl-report-{ctx.spec.id}-episode{traj.episode_id}-step{step}.html", mime="text/html",
@@ -177,56 +181,98 @@ def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video
     return report_html(content)
 
 
+def null_rows(result) -> list[dict]:
+    """One row per branch point: the null branch's mean return, its interval where sampled, and the record's."""
+    from xrl_core.counterfactuals import null_record
+
+    rows = []
+    for t in result.branch_steps:
+        n = null_record(result, t)
+        if n is not None:
+            rows.append({"branch step": t, "own action": n["action_name"],
+                         "return" + (f" (mean of {n['samples']})" if n["samples"] > 1 else ""): f"{n['return']:.1f}",
+                         "95% interval of the mean": f"{n['low']:.1f} .. {n['high']:.1f}" if n["low"] is not None
+                         else "one rollout", "length": f"{n['length']:.0f}",
+                         "the record's return (what happened)": f"{float(result.original['return']):.1f}"})
+    return rows
+
+
 def show_result(ctx: context.Context, traj, entry: CFEntry, key_prefix: str) -> None:
     """Verdict, video, outcome table and the distributions of branch returns and lengths."""
     result = entry.result
     s = result.summary
+    sampled = s.get("rule") == "interval"
     (st.success if s["better"] == 0 else st.warning)(result.verdict)
-    cols = st.columns(4)
-    cols[0].metric("Alternatives tried", s["total"])
-    cols[1].metric("Ended worse", s["worse"])
-    cols[2].metric("Ended the same", s["equal"])
-    cols[3].metric("Ended better", s["better"])
+    cols = st.columns(5)
+    cols[0].metric("Alternatives tried", s["total"],
+                   help=f"{s['branches']} rollouts: {s['samples']} sampled continuations each" if sampled else
+                   "one deterministic rollout each: each verdict rests on one rollout")
+    cols[1].metric("Ended worse", s["worse"], help=glossary.NULL_BRANCH)
+    cols[2].metric("No clear difference" if sampled else "Ended the same", s["equal"], help=(
+        "the 95% interval of the mean return difference from the null branch includes 0" if sampled else
+        "within the near-tie tolerance of the null branch's return (Options)"))
+    cols[3].metric("Ended better", s["better"], help=glossary.NULL_BRANCH)
+    if s.get("null_return_mean") is not None:
+        cols[4].metric("Own action, played on", f"{s['null_return_mean']:.1f}", help=glossary.NULL_BRANCH,
+                       delta=f"{s['null_return_mean'] - float(result.original['return']):+.1f} vs the record",
+                       delta_color="off")
     if "by_length" in s:
         bl = s["by_length"]
-        st.caption(f"By length (shorter is better here): {bl['worse']} longer, {bl['equal']} as long, "
-                   f"{bl['better']} shorter than the original's {result.original['length']} steps.")
+        st.caption(f"By length (shorter is better here), against the null branch: {bl['worse']} longer, {bl['equal']}"
+                   f" {'with no clear difference' if sampled else 'as long'}, {bl['better']} shorter.")
     show_video(ctx, traj, entry, f"{key_prefix}_video_step")
 
+    st.markdown("**The agent's own action, played on (the null branch):** what every alternative below is compared"
+                " with.", help=glossary.NULL_BRANCH)
+    st.markdown(ui_records.markdown_table(null_rows(result)))
     st.markdown("**Outcome of every alternative path**")
     rows = ui_records.branch_records(result)
     # No constant column: the sample only with several samples, the note only where a branch has one
     # (a grid point that acts like the agent's own action or like another's); a missing note is blank, not "None".
     order = [c for c in ui_records.BRANCH_COLUMNS
              if (c != "sample" or len({r["sample"] for r in rows}) > 1)
-             and (c != "note" or any(r["note"] for r in rows))]
+             and (c != "note" or any(r["note"] for r in rows))
+             and (c != "interval" or sampled)]
     rows = [{**r, "note": r["note"] or ""} for r in rows]
     st.dataframe(rows, hide_index=True, column_order=order, column_config={
         "step": st.column_config.NumberColumn("branch step"),
         "action_name": st.column_config.TextColumn("forced action"),
         "sample": st.column_config.NumberColumn("sample", help="which draw of the stochastic policy after the branch"),
         "return": st.column_config.NumberColumn(format="%.1f"),
+        "null_return": st.column_config.NumberColumn("own action, played on", format="%.1f",
+                                                     help=glossary.NULL_BRANCH),
         "return_change": st.column_config.NumberColumn("Δ return", format="%+.1f",
-                                                       help="the branch's return minus the original's"),
-        "length_change": st.column_config.NumberColumn("Δ length", format="%+d",
-                                                       help="the branch's length minus the original's"),
+                                                       help="the branch's return minus the null branch's (its mean where"
+                                                            " sampled)"),
+        "length_change": st.column_config.NumberColumn("Δ length", format="%+.0f",
+                                                       help="the branch's length minus the null branch's"),
         "importance": st.column_config.NumberColumn("I_tau", format="%.4g", help=glossary.I_TAU),
-        "compared": st.column_config.TextColumn("vs original", help="by return, within the tolerance set in Options"),
+        "compared": st.column_config.TextColumn("vs own action played on", help=(
+            "the alternative's verdict over its continuations: the 95% interval of its mean return difference from"
+            " the null branch" if sampled else "by return, one rollout each, within the tolerance set in Options")),
+        "interval": st.column_config.TextColumn("95% interval of Δ", help="of the alternative's mean return difference"
+                                                " from the null branch (Welch t)"),
     })
-    st.caption(f"Original: return {result.original['return']:.1f}, {result.original['length']} steps, "
-               f"{result.original['outcome']}.")
+    st.caption(f"What happened (the recorded episode): return {result.original['return']:.1f},"
+               f" {result.original['length']} steps, {result.original['outcome']}. The alternatives are compared with"
+               " the agent's own action played on the same way, not with the record.")
     dist = ui_records.distribution_records(result)
     left, right = st.columns(2)
     with left:
-        st.markdown("**Returns** (red: the original)")
+        st.markdown("**Returns** (red: the original; grey: the agent's own action, played on)")
         st.altair_chart(charts.branch_distribution(dist, "return", "episode return"), width="stretch")
     with right:
-        st.markdown("**Lengths** (red: the original)")
+        st.markdown("**Lengths** (red: the original; grey: the agent's own action, played on)")
         st.altair_chart(charts.branch_distribution(dist, "length", "episode length (steps)"), width="stretch")
     if len(result.branch_steps) > 1:
         st.markdown("**Per branch step**")
         st.dataframe(step_statistics(result), hide_index=True, column_config={
             "step": st.column_config.NumberColumn("branch step"),
+            "null_return": st.column_config.NumberColumn("own action, played on", format="%.1f",
+                                                         help=glossary.NULL_BRANCH),
+            "null_low": st.column_config.NumberColumn("its 95% low", format="%.1f"),
+            "null_high": st.column_config.NumberColumn("its 95% high", format="%.1f"),
+            "equal": st.column_config.NumberColumn("no clear difference" if sampled else "equal"),
             "min_return": st.column_config.NumberColumn("lowest return", format="%.1f"),
             "max_return": st.column_config.NumberColumn("highest return", format="%.1f"),
             "mean_return": st.column_config.NumberColumn("mean return", format="%.1f"),

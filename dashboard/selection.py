@@ -148,7 +148,7 @@ def _write_selection_url() -> None:
 # which the shared selection keeps).
 KEPT_WIDGETS = (
     "traj_critical_m", "ranking_top_only", "branch_policy",
-    "cf_scope", "cf_top_m", "cf_hold", "cf_stochastic", "cf_samples", "cf_seed", "cf_equal_tol", "cf_equal_rtol",
+    "cf_scope", "cf_top_m", "cf_hold", "cf_continuation", "cf_samples", "cf_seed", "cf_equal_tol", "cf_equal_rtol",
     "fid_episodes", "fid_frac", "fid_seed", "overview_draws", "overview_seed", "compare_draws", "compare_seed",
     "byo_episodes", "byo_seed", "byo_stochastic",
 )

@@ -382,10 +382,15 @@ def test_counterfactuals_at_a_critical_state(lander_assets):
     ok(at)
     assert len(at.get("video")) == 1
     branches = at.dataframe[0].value
-    assert len(branches) == 3  # every other LunarLander action once
-    assert {"return", "return_change", "length", "outcome", "compared"} <= set(branches.columns)
+    # Every other LunarLander action, 8 sampled continuations each: the training episodes were sampled.
+    assert len(branches) == 3 * 8
+    assert {"return", "null_return", "return_change", "length", "outcome", "compared", "interval"} <= set(branches.columns)
+    assert set(branches["compared"]) <= {"worse", "no clear difference", "better"}
     assert len(at.get("vega_lite_chart")) == 3  # the clickable timeline; returns and lengths, original marked
-    assert any("alternative path" in m.value for m in (*at.success, *at.warning))  # the verdict
+    verdict = next(m.value for m in (*at.success, *at.warning) if "alternative action" in m.value)
+    assert "played on 8 times by the sampled policy" in verdict and "the recorded episode scored" in verdict
+    assert "Own action, played on" in [m.label for m in at.metric]
+    assert "The agent's own action, played on (the null branch)" in text(at) and "95% interval of the mean" in text(at)
     # It stays after a rerun that does not press the button.
     at.run()
     assert len(ok(at).get("video")) == 1
@@ -395,12 +400,12 @@ def test_counterfactuals_say_which_policy_plays_and_the_toggle_switches_it(lande
     at = ok(goto(app().run(), "counterfactuals"))
     assert at.radio(key="branch_policy").value == "episode"  # the training data has checkpoints
     at.button(key="cf_generate").click().run()
-    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative path" in m.value)
+    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative action" in m.value)
     assert "the policy that played this episode: its training checkpoint" in verdict
     assert "Branches played by checkpoint" in text(at)  # beside the video
     at.radio(key="branch_policy").set_value("final").run()
     at.button(key="cf_generate").click().run()
-    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative path" in m.value)
+    verdict = next(m.value for m in (*ok(at).success, *at.warning) if "alternative action" in m.value)
     assert "played by the final agent" in verdict and "improved since" in verdict
     assert "Branches played by the final agent" in text(at)
 
@@ -431,31 +436,36 @@ def test_counterfactuals_at_any_step(lander_assets):
 
 def test_counterfactuals_equal_tolerance_counts_near_ties_as_equal(lander_assets):
     at = ok(goto(app().run(), "counterfactuals"))
+    assert at.number_input(key="cf_equal_tol").proto.disabled  # sampled: the interval rule, not near-ties
+    at.radio(key="cf_continuation").set_value("mode").run()  # one rollout each: the near-tie rule
     at.number_input(key="cf_equal_tol").set_value(1e9).run()
     at.button(key="cf_generate").click().run()
     branches = ok(at).dataframe[0].value
-    assert set(branches["compared"]) == {"equal"}
+    assert set(branches["compared"]) == {"equal"} and len(branches) == 3
+    verdict = next(m.value for m in (*at.success, *at.warning) if "alternative action" in m.value)
+    assert "one rollout each" in verdict
 
 
 @pytest.mark.slow
 def test_counterfactuals_at_the_top_m_critical_steps(lander_assets):
     at = ok(goto(app().run(), "counterfactuals"))
     at.radio(key="cf_scope").set_value("top-M critical steps").run()
-    # 3 steps x 3 alternatives = 9 branches: enough for the engine to fork its workers inside the app.
+    # 3 steps x (3 alternatives + the null branch) x 8 samples: enough for the engine to fork its workers.
     at.number_input(key="cf_top_m").set_value(3).run()
     at.button(key="cf_generate").click().run()
     ok(at)
     branches = at.dataframe[0].value
-    assert len(set(branches["step"])) == 3 and len(branches) == 9
+    assert len(set(branches["step"])) == 3 and len(branches) == 9 * 8
     assert at.selectbox(key="cf_video_step").options  # one video per branch step
     assert len(at.dataframe) == 2  # branches, then per-step statistics
 
 
 def test_counterfactuals_with_a_stochastic_policy_and_samples(lander_assets):
     at = ok(goto(app().run(), "counterfactuals"))
-    at.checkbox(key="cf_stochastic").check().run()
+    at.radio(key="cf_continuation").set_value("sampled").run()
     at.number_input(key="cf_samples").set_value(2).run()
-    assert [m.value for m in ok(at).metric if m.label == "Branches to play"] == ["6"]
+    # 3 alternatives and the null branch, 2 continuations each
+    assert [m.value for m in ok(at).metric if m.label == "Branches to play"] == ["8"]
     at.button(key="cf_generate").click().run()
     assert len(ok(at).dataframe[0].value) == 6
 
@@ -591,8 +601,10 @@ def test_no_raw_json_and_no_constant_sample_column(lander_assets):
     at = ok(app().run())
     assert not at.get("json")
     goto(at, "counterfactuals")
+    at.radio(key="cf_continuation").set_value("mode").run()  # one rollout each: the sample is constant
     at.button(key="cf_generate").click().run()
     assert "sample" not in list(ok(at).dataframe[0].proto.column_order)
+    assert "interval" not in list(at.dataframe[0].proto.column_order)
     # No branch of a discrete env acts like another: no "note" column of empty ("None") cells.
     assert "note" not in list(at.dataframe[0].proto.column_order)
     assert not any(v is None for v in at.dataframe[0].value.get("note", []))
@@ -612,8 +624,8 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     assert "The episode we look at" in words and "the paper's rule picks" in words and "most critical moment" in words
     assert any(i.value.startswith("**In one line:**") for i in at.info)  # the headline before the details
     assert "Before we start" in words and "How far to trust" in words  # who plays, and the metric's fidelity
-    assert "Had it chosen" in words
-    assert any("alternative path" in m.value for m in (*at.success, *at.warning))
+    assert "Had it chosen" in words and "Its own choice" in words and "played on 8 times" in words
+    assert any("alternative action" in m.value for m in (*at.success, *at.warning))
     assert "how close the agent felt to its final outcome (the **v_goal** metric)" in words
 
 
@@ -751,7 +763,8 @@ def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
     result = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=(0,)))
     branch_table = pd.read_csv(io.BytesIO(exports.records_csv(ui_records.branch_records(result), ui_records.BRANCH_COLUMNS)))
     assert list(branch_table.columns) == list(ui_records.BRANCH_COLUMNS)
-    assert len(branch_table) == 3 and set(branch_table["compared"]) <= {"worse", "equal", "better"}
+    # A training episode (sampled): 3 alternatives x 8 continuations, each compared by the interval rule.
+    assert len(branch_table) == 3 * 8 and set(branch_table["compared"]) <= {"worse", "no clear difference", "better"}
 
 
 def test_upload_checks():
@@ -843,7 +856,7 @@ def test_page_widgets_keep_their_values_after_a_visit_to_another_page(lander_ass
     at.radio(key="cf_scope").set_value("top-M critical steps").run()
     at.number_input(key="cf_top_m").set_value(4).run()
     at.number_input(key="cf_hold").set_value(3).run()
-    at.checkbox(key="cf_stochastic").set_value(True).run()
+    at.radio(key="cf_continuation").set_value("sampled").run()
     at.radio(key="branch_policy").set_value("final").run()
     goto(at, "fidelity").number_input(key="fid_episodes").set_value(30).run()
     ok(goto(at, "overview"))
@@ -852,7 +865,7 @@ def test_page_widgets_keep_their_values_after_a_visit_to_another_page(lander_ass
     ok(goto(at, "counterfactuals"))
     assert at.radio(key="cf_scope").value == "top-M critical steps"
     assert at.number_input(key="cf_top_m").value == 4
-    assert at.number_input(key="cf_hold").value == 3 and at.checkbox(key="cf_stochastic").value is True
+    assert at.number_input(key="cf_hold").value == 3 and at.radio(key="cf_continuation").value == "sampled"
     assert at.radio(key="branch_policy").value == "final"
     assert ok(goto(at, "fidelity")).number_input(key="fid_episodes").value == 30
 

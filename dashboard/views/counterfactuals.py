@@ -7,13 +7,17 @@ import streamlit as st
 from dashboard import cf_view, context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
 from xrl_core import ui_records
-from xrl_core.counterfactuals import CounterfactualConfig
+from xrl_core.counterfactuals import DEFAULT_SAMPLES, CounterfactualConfig
 
 CRITICAL_SHOWN = 10
+CONTINUATIONS = {"auto": "as the episode was played ({played})", "mode": "its mode (one rollout each)",
+                 "sampled": "sampled"}
 
 st.title("Counterfactuals")
 st.caption("From a state of the trajectory, every other action is forced once; then the agent plays on to the end "
-           "of the episode. Each branch starts from the exact recorded state (replayed from the episode's seed).")
+           "of the episode. So is its own action (the null branch): the alternatives are compared with it, the"
+           " recorded episode stays what happened. Each branch starts from the exact recorded state (replayed from the"
+           " episode's seed).")
 
 ctx = context.load_context()
 episode = selection.episode_picker(ctx, key="cf_episode")
@@ -72,24 +76,36 @@ with right:
     with st.expander("Options"):
         hold = int(st.number_input("Hold the forced action for n steps", min_value=1, max_value=100, value=1,
                                    step=1, key="cf_hold"))
-        stochastic = st.checkbox("Stochastic policy after the branch", value=False, key="cf_stochastic",
-                                 help="Sample the agent's actions instead of taking the most likely one.")
-        samples = int(st.number_input("Samples per branch", min_value=1, max_value=10, value=1, step=1,
-                                      key="cf_samples", disabled=not stochastic))
+        played = "sampled" if traj.policy == "stochastic" else "its mode"
+        after = st.radio("Policy after the branch", list(CONTINUATIONS), key="cf_continuation",
+                         format_func=lambda k: CONTINUATIONS[k].format(played=played), help=(
+                             "Who plays on after the forced action, for the alternatives and the null branch alike."
+                             " By default as the episode was played: an episode recorded with sampled actions (the"
+                             " training rollouts) is played on by the sampled policy, several times, and the verdicts"
+                             " use intervals; others by the policy's mode, one rollout each."))
+        stochastic = {"auto": traj.policy == "stochastic", "mode": False, "sampled": True}[after]
+        samples = int(st.number_input("Continuations per alternative (sampled)", min_value=2, max_value=50,
+                                      value=DEFAULT_SAMPLES, step=1, key="cf_samples", disabled=not stochastic,
+                                      help="Each alternative and the null branch are played on this many times; an"
+                                           " alternative is worse or better only where the 95% interval of its mean"
+                                           " return difference from the null branch excludes 0."))
         seed = int(st.number_input("Seed for sampling", min_value=0, value=0, step=1, key="cf_seed",
                                    disabled=not stochastic))
         equal_tol = float(st.number_input(
-            "Count returns this close to the original's as equal", min_value=0.0, value=1e-6, step=1.0,
-            format="%g", key="cf_equal_tol",
-            help="Returns within this many points of the original's count as equal."))
+            "One rollout each: count returns this close to the null branch's as equal", min_value=0.0, value=1e-6,
+            step=1.0, format="%g", key="cf_equal_tol", disabled=stochastic,
+            help="Returns within this many points of the null branch's (the agent's own action, played on) count"
+                 " as equal."))
         equal_rtol = float(st.number_input(
-            "… or within this share of the original's return", min_value=0.0, max_value=0.99, value=0.01,
-            step=0.01, format="%g", key="cf_equal_rtol",
-            help="Near-ties are ties: by default a branch within 1% of the original's return (296 against 295)"
-                 " did as well, not better. 0 compares exactly."))
+            "… or within this share of the null branch's return", min_value=0.0, max_value=0.99, value=0.01,
+            step=0.01, format="%g", key="cf_equal_rtol", disabled=stochastic,
+            help="Near-ties are ties: by default a branch within 1% of the null branch's return (296 against 295)"
+                 " did as well, not better. 0 compares exactly. Sampled continuations use the interval instead."))
     n_alt = ctx.spec.n_actions - 1
     n_steps = top_m or 1
-    st.metric("Branches to play", n_alt * min(n_steps, traj.length) * (samples if stochastic else 1))
+    st.metric("Branches to play", (n_alt + 1) * min(n_steps, traj.length) * (samples if stochastic else 1),
+              help="Every alternative and the null branch (the agent's own action, played on) at each branch step,"
+                   " times the continuations when sampled.")
 
 config = CounterfactualConfig(
     branch_steps=f"top:{top_m}" if top_m else (int(step),),
@@ -107,7 +123,8 @@ if clicked:
     entry = cf_view.generate(ctx, traj, config, focus, policy)
 if entry is None:
     st.info("Choose a state and press **Generate counterfactuals**. With the default options at one step this "
-            f"plays {n_alt} alternative paths and renders them side by side.")
+            f"plays {n_alt} alternative paths and the agent's own action"
+            + (f", {samples} times each," if stochastic else "") + " and renders them side by side.")
 else:
     cf_view.show_result(ctx, traj, entry, "cf")
     st.page_link(pages.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",

@@ -35,7 +35,7 @@ if entry is None:
     st.page_link(pages.PAGES["counterfactuals"], label="Go to Counterfactuals", icon=":material/call_split:")
 else:
     result = entry.result
-    st.caption(f"Episode {result.episode_id} of {result.env_id}: {result.summary['total']} branches from "
+    st.caption(f"Episode {result.episode_id} of {result.env_id}: {len(result.branches)} branches and {len(result.nulls)} null branches from "
                f"step{'s' if len(result.branch_steps) > 1 else ''} {', '.join(map(str, result.branch_steps))}. "
                f"{result.verdict}")
     cf_stem = f"{result.env_id}-episode{result.episode_id}-counterfactuals"
