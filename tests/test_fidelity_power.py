@@ -110,3 +110,17 @@ def test_a_run_too_small_to_tell_says_so_instead_of_a_verdict(one_decision):
     assert result.calibration["power"] is False
     assert fid.verdict_kind(result.metrics["classic"], result.calibration) == "no_power"
     assert "no verdict on classic" in result.metrics["classic"]["verdict"]
+
+
+def test_a_rollout_based_metric_is_tested_on_the_tested_episodes_only(one_decision):
+    """A branching estimator scores only the tested episodes when no test needs the whole ranking; ``classic``
+    on the counterfactual Q is the reference itself, so it passes here as the reference does."""
+    agent, ds = one_decision
+    config = fid.FidelityConfig(frac=1 / LENGTH, episodes=20, seed=0, tests=("window",), n_boot=500,
+                                reference_episodes=20, reference_horizon=0)
+    result = fid.run_fidelity(agent, ds, "classic", config, workers=1, q_estimator="rollout",
+                              q_params={"horizon": 0})
+    m = result.metrics["classic"]
+    assert m["ranking"] is None and m["window"]["vs_random"]["share"]["n"] == 20
+    assert m["window"]["vs_random"]["share"] == result.calibration["reference"]["window"]["vs_random"]["share"]
+    assert fid.verdict_kind(m, result.calibration) in ("faithful", "partly")

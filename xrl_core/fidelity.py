@@ -915,10 +915,20 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     source = policy if hasattr(policy, "for_trajectory") else resolve_policy_source(agent, dataset, policy)
     for traj in episodes:
         source.check(traj)  # an episode whose acting policy is unknown fails now, not after hours of rollouts
-    scores = {spec.label: scorer.score_dataset(spec) for spec in specs}
+    # The worse-rate and the ranking need every episode scored; the window and deletion tests only the tested
+    # ones, which is what makes a branching estimator (lookahead, rollout) affordable here.
+    whole = "worse_rate" in config.tests or scorer.estimator.obs_only
+    if whole:
+        scores = {spec.label: scorer.score_dataset(spec) for spec in specs}
+        step_imp = {label: {s.episode_id: np.asarray(s.importance, np.float64) for s in ds.scores}
+                    for label, ds in scores.items()}
+    else:
+        if hasattr(scorer.estimator, "q_trajectories"):
+            scorer.estimator.q_trajectories(list(episodes))  # one engine run for all, then cached per episode
+        scores = {spec.label: None for spec in specs}
+        step_imp = {spec.label: {t.episode_id: np.asarray(scorer.score_trajectory(t, spec).importance, np.float64)
+                                 for t in episodes} for spec in specs}
     by_id = {t.episode_id: t for t in dataset.trajectories}
-    step_imp = {label: {s.episode_id: np.asarray(s.importance, np.float64) for s in ds.scores}
-                for label, ds in scores.items()}
     r_range = return_range(dataset.returns())
 
     from xrl_core.metrics.agent_outputs import action_indices
@@ -978,8 +988,13 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
         for label, imps in calibration_imp.items():
             probes += _window_probes(label, traj, imps[traj.episode_id], config, env.n_actions, own[traj.episode_id])
     for label, ds in scores.items():
+        if ds is None:
+            continue  # only the tested episodes were scored: no ranking of the dataset
         ranking[label] = ranking_baselines(ds.importance, ds.returns, ds.lengths, ds.success, ds.episode_ids,
                                            config.top_k, env.shorter_is_better)
+    from xrl_core.metrics.baselines import add_holm
+
+    add_holm({label: r.get("against_chance") for label, r in ranking.items()})  # over the metrics of this run
 
     outcomes, described = _execute(agent, by_id, probes, source, workers, progress, executor)
     records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
@@ -989,7 +1004,7 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     calibration = calibration_summary(summarize(records, list(calibration_imp), config,
                                                 [t.episode_id for t in calibrated], r_range), config)
     for label in summaries:
-        summaries[label]["ranking"] = ranking[label]
+        summaries[label]["ranking"] = ranking.get(label)
         summaries[label]["verdict"] = verdict(label, summaries[label], calibration)
     distinct = {(o_key[0], o_key[1]) for o_key in outcomes}
     return FidelityResult(

@@ -182,12 +182,18 @@ def _print(result, short: int) -> None:
             if "worse_top_steps" in r:
                 print(f"{r['metric']:<{w}} {_iv(r['worse_top_steps']):>22} {_iv(r['worse_random_steps']):>22}"
                       f" {_iv(r['worse_random_trajectories']):>22}")
-    print("\nranking: successes among the top-k, chance (k x success rate), oracle")
+    from xrl_core.metrics.baselines import band_text, p_text
+
+    print("\nranking: successes among the top-k; chance: k x success rate, the 5-95% band of k random episodes and"
+          " P(k random episodes do at least as well), Holm-adjusted over the metrics; oracle")
     for r in rows:
         b = r.get("ranking")
         if b:
+            versus = (b.get("against_chance") or {}).get("success_count")
+            band = band_text(versus.get("band"), "success_count") if versus else "n/a"
             print(f"{r['metric']:<{w}} {b['top_k_successes']}/{b['k']}   chance {b['chance_successes']:.2f}"
-                  f"   oracle {b['oracle_successes']}/{b['k']} (top {b['k']} by {b['oracle_by']})")
+                  f" (band {band}, P {p_text(versus)})   oracle {b['oracle_successes']}/{b['k']}"
+                  f" (top {b['k']} by {b['oracle_by']})")
     print()
     for label, m in result.metrics.items():
         print(f"[{label}] {m['verdict']}")
