@@ -112,3 +112,22 @@ def test_shipped_rankings_are_current(env_id, kind):
     stored_imp = np.array([r["importance"] for r in stored["rows"]], dtype=np.float64)
     fresh_imp = np.array([r["importance"] for r in fresh["rows"]], dtype=np.float64)
     np.testing.assert_allclose(stored_imp, fresh_imp, rtol=1e-9, atol=1e-9 * np.abs(fresh_imp).max(initial=0.0))
+
+
+def test_shipped_rankings_hold_no_machine_paths():
+    """A path on the machine that built the assets means nothing elsewhere: bundled_ranking clears
+    every one (the record's and the Q-estimator's fitted_on)."""
+    import json
+
+    def paths(value, where=""):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if k.endswith("path") and v is not None:
+                    yield f"{where}.{k}"
+                yield from paths(v, f"{where}.{k}")
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                yield from paths(v, f"{where}[{i}]")
+
+    found = {f.name: list(paths(json.loads(f.read_text()))) for f in (assets_root() / "rankings").glob("*.json")}
+    assert found and not any(found.values()), found

@@ -86,7 +86,12 @@ def bundled_ranking(agent, dataset, choice: "MetricChoice | None" = None) -> tup
     choice = choice or MetricChoice.make()
     scores = score_choice(make_scorer(agent, dataset, choice), choice)
     payload = ranking_payload(dataset, scores)
-    payload["record"]["dataset_path"] = None  # a path on the machine that built it means nothing elsewhere
+    # A path on the machine that built it means nothing elsewhere: the record's, and the Q-estimator's
+    # (a tabular Q records the file it was fitted on).
+    payload["record"]["dataset_path"] = None
+    fitted_on = (payload["record"].get("q_estimator") or {}).get("fitted_on")
+    if isinstance(fitted_on, dict) and "dataset_path" in fitted_on:
+        fitted_on["dataset_path"] = None
     return ranking_cache_key(agent.sha256, dataset.content_key(), choice), payload
 
 
