@@ -52,7 +52,7 @@ def _uptime() -> str:
 def _explain(agent, traj, stride: int, executor) -> tuple[dict, float, int]:
     steps = tuple(range(0, traj.length, stride))
     t0 = time.perf_counter()
-    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=steps), executor=executor)
+    res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=steps, stochastic=False), executor=executor)
     wall = time.perf_counter() - t0
     d = res.to_dict(with_actions=True)
     d.pop("elapsed_s", None)

@@ -157,7 +157,9 @@ def main() -> int:
         raws.append(raw_env_rate(args.env))
         for name in engines:
             started = time.perf_counter()
-            res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps), engine=name)
+            # The mode, as measured before the null branches (which these runs play too: in branch_env_steps).
+            res = generate_counterfactuals(agent, traj, CounterfactualConfig(branch_steps=branch_steps, stochastic=False),
+                                           engine=name)
             walls[name].append(time.perf_counter() - started)
             timed[name] = (res, min(walls[name]))
     raw = max(raws)
