@@ -237,6 +237,12 @@ class Agent:
     sha256: str | None = None
     normalizer: ObsNormalizer | None = None
 
+    def __getstate__(self) -> dict:
+        # The float64 analysis copy and the device lookup are caches of this process, made again on
+        # demand; the copy's tensors are of a local Tensor subclass that does not pickle (worker
+        # processes and Streamlit's caches pickle agents).
+        return {k: v for k, v in self.__dict__.items() if k not in ("_analysis_for", "_device_for")}
+
     def __post_init__(self) -> None:
         self.kind: AgentKind = make_kind(self.model, self.spec, self.algorithm)
 
