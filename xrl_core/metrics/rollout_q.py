@@ -77,7 +77,10 @@ class RolloutQ(QEstimator):
     name = "rollout"
     obs_only = False
     branches = True
-    #: The rollout engine (:data:`xrl_core.rollouts.ENGINES`); the numbers do not depend on it.
+    #: The rollout engine (:data:`xrl_core.rollouts.ENGINES`); the numbers do not depend on it. ``auto``
+    #: takes the tree engine for envs restored by replay (where it can run): every step of an episode
+    #: is a branch point and the branches are short, so the inline engine's prefix replay (O(T^2) a
+    #: trajectory) is most of its work (22 short LunarLander episodes, H = 1: 35 s inline).
     engine = "auto"
     PARAMS = (
         GAMMA_PARAM,
@@ -156,7 +159,10 @@ class RolloutQ(QEstimator):
     def _play(self, trajs: Sequence[Trajectory], progress: ProgressFn | None) -> list[np.ndarray]:
         from xrl_core.rollouts import BranchJob, run_branch_jobs
 
-        jobs = [BranchJob(t, self.specs(t), self.source.for_trajectory(t), self.engine) for t in trajs]
+        engine = self.engine
+        if engine == "auto" and self.spec.state_route == "replay":
+            engine = "tree"  # choose_engine gives the inline one where the tree engine cannot run
+        jobs = [BranchJob(t, self.specs(t), self.source.for_trajectory(t), engine) for t in trajs]
         started = time.perf_counter()
         played = run_branch_jobs(self.agent, jobs, stochastic=self.stochastic, seed=self.params["seed"],
                                  progress=progress, executor=self.executor)
@@ -238,6 +244,17 @@ def rollout_cost(spec, lengths: Sequence[int], params: Mapping | None = None) ->
     rate = MEASURED_RATE.get(spec.id, DEFAULT_RATE.get(spec.id, FALLBACK_RATE))
     return {"branches": int(sum(lengths)) * k * n, "branch_steps": steps, "steps_per_s": rate,
             "seconds": steps / rate, "measured": spec.id in MEASURED_RATE}
+
+
+def rollout_plan(agent, dataset, params: Mapping | None = None, policy=None,
+                 trajectories: Sequence[Trajectory] | None = None) -> tuple[RolloutQ, list[Trajectory], dict]:
+    """What asking for the rollout Q of ``trajectories`` (default: the dataset's) would play: the fitted
+    estimator, the trajectories whose Q is not cached yet, and their :func:`rollout_cost`. A front-end
+    shows the cost, and plays them (``estimator.q_trajectories(todo, progress)``) once the user agrees."""
+    est = RolloutQ(params, policy_source=policy).fit(agent, dataset)
+    trajs = list(dataset.trajectories if trajectories is None else trajectories)
+    todo = [t for t in trajs if t.length and est._cached(est._cache_key(t), t) is None]
+    return est, todo, rollout_cost(est.spec, [t.length for t in todo], est.params)
 
 
 def rollout_importance(agent, dataset, trajectories: Sequence[Trajectory | int] | None = None,
