@@ -328,15 +328,12 @@ def test_worse_means_what_explain_counts_as_worse():
     assert fid._record(p, e, near, 100.0, "final", fid.FidelityConfig(), lander)["score"] == 0.0
     assert fid._record(p, e, far, 100.0, "final", fid.FidelityConfig(), lander)["score"] == 1.0
     assert fid._record(p, e, near, 100.0, "final", fid.FidelityConfig(equal_rtol=0.0), lander)["score"] == 1.0
-    # and xrl explain's summary puts the same two branches the same way
-    from xrl_core.counterfactuals import Branch
+    # and xrl explain's rule for one deterministic rollout puts the same two branches the same way
+    from xrl_core.counterfactuals import equal_tolerance, judge_difference
 
-    def branch(ret):
-        return Branch(step=5, action_index=0, action_name="x", action=0, sample=0, actions=np.zeros(50, int),
-                      rewards=np.full(50, ret / 50), terminated=True, truncated=False, outcome="landed", success=True)
-
-    s = contrastive_summary({"return": 200.0, "length": 50}, [branch(198.5), branch(197.5)], lander, 2.0)
-    assert (s["worse"], s["equal"]) == (1, 1)
+    tol = equal_tolerance(fid.FidelityConfig().to_dict(), 200.0)
+    assert judge_difference([198.5], [200.0], tol)["compared"] == "equal"
+    assert judge_difference([197.5], [200.0], tol)["compared"] == "worse"
     with pytest.raises(InvalidParameterError, match="equal_rtol"):
         fid.FidelityConfig(equal_rtol=1.0).validate()
 
@@ -382,8 +379,10 @@ def test_probes_pick_the_windows_and_steps_of_the_definitions():
     # the worse-rate: every action but the one taken (0 here), once, at each given step
     spec = get_env_spec("LunarLander-v3")
     worse = fid._worse_probes("m", spec, traj, [8, 7], "top_steps", ())
-    assert [(p.spec.step, p.spec.forced) for p in worse] == [
-        (7, ((7, k),)) for k in (1, 2, 3)] + [(8, ((8, k),)) for k in (1, 2, 3)]
+    # ... and each step's null branch: the action taken (0), then the same policy
+    assert [(p.test, p.spec.step, p.spec.forced) for p in worse] == (
+        [("worse_rate", 7, ((7, k),)) for k in (1, 2, 3)] + [("null", 7, ((7, 0),))]
+        + [("worse_rate", 8, ((8, k),)) for k in (1, 2, 3)] + [("null", 8, ((8, 0),))])
 
 
 # -- small real runs -------------------------------------------------------------------------------
@@ -424,7 +423,16 @@ def test_records_describe_every_perturbation(small_run):
     res = small_run
     assert len(res.episodes) == 3 and set(res.metrics) == {"v_goal", "classic"}
     tests = {r["test"] for r in res.records}
-    assert tests == {"window", "deletion", "worse_rate"}
+    assert tests == {"window", "deletion", "worse_rate", "null"}
+    # every worse-rate alternative names the null branch of its step, played from the same step, and is
+    # judged against it: worse means lower than the null's return beyond the near-tie tolerance
+    nulls = {(r["episode_id"], r["t0"]): r for r in res.records if r["test"] == "null"}
+    for r in res.records:
+        if r["test"] == "worse_rate":
+            n = nulls[(r["episode_id"], r["t0"])]
+            assert r["null_return"] == n["perturbed_return"] and r["null_length"] == n["perturbed_length"]
+            tol = max(1e-6, 0.01 * abs(n["perturbed_return"]))
+            assert r["score"] == float(r["perturbed_return"] < n["perturbed_return"] - tol)
     for r in res.records:
         assert r["forced_steps"] == sorted(r["forced_steps"]) and r["forced_steps"][0] == r["branch_step"]
         # The perturbed episode starts with the recorded prefix and takes the forced actions where forced.

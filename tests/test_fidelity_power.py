@@ -10,52 +10,28 @@ A real PPO (trained for a few thousand steps) plays; what it learned does not ma
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
 from xrl_core import fidelity as fid
 
-ENV_ID = "XrlTestOneDecision-v0"
-LENGTH = 30
-
-
-class OneDecision(gym.Env):
-    observation_space = gym.spaces.Box(-1.0, 2.0, (3,), np.float32)
-    action_space = gym.spaces.Discrete(2)
-    metadata = {"render_modes": []}
-
-    def __init__(self, render_mode=None):
-        self.render_mode = render_mode
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        self.d = int(self.np_random.integers(0, LENGTH))
-        self.w = self.np_random.uniform(0.0, 1.0, LENGTH)
-        return self._obs(), {}
-
-    def _obs(self):
-        t = min(self.t, LENGTH - 1)
-        return np.array([self.t / LENGTH, self.w[t], float(self.t == self.d)], np.float32)
-
-    def step(self, action):
-        a = int(action)
-        if self.t == self.d:
-            reward = 10.0 if a == 1 else -10.0
-        else:
-            reward = float(self.w[self.t]) if a == 1 else 0.0
-        self.t += 1
-        return self._obs(), reward, self.t >= LENGTH, False, {}
-
-
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=OneDecision, max_episode_steps=LENGTH)
+from _one_decision_env import ENV_ID, LENGTH
 
 
 @pytest.fixture(scope="module")
 def one_decision(tmp_path_factory):
     from stable_baselines3 import PPO
+
+    from xrl_core.envs import ENV_MODULES_VAR
+
+    # The processes xrl starts import the env's module by name (as --env-module has them do).
+    saved = {k: os.environ.get(k) for k in (ENV_MODULES_VAR, "PYTHONPATH")}
+    os.environ[ENV_MODULES_VAR] = "_one_decision_env"
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).parent), saved["PYTHONPATH"]]))
 
     from xrl_core.agents import load_agent
     from xrl_core.collect import collect
@@ -65,7 +41,12 @@ def one_decision(tmp_path_factory):
     model.learn(1024)
     model.save(path)
     agent = load_agent(path, ENV_ID)
-    return agent, collect(agent, episodes=40, seed=100)
+    yield agent, collect(agent, episodes=40, seed=100)
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def test_the_counterfactual_q_of_the_hand_made_env_is_each_steps_stake(one_decision):

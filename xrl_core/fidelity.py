@@ -75,7 +75,7 @@ CONDITION_LABELS = {
     "top_steps": "top-M critical steps of the top-k", "random_steps": "random steps of the top-k",
     "random_trajectories": "top-M critical steps of k random trajectories",
 }
-RECORDS_FORMAT = 2  # 2: K random control windows (``control``), actions other than the agent's own
+RECORDS_FORMAT = 2  # 2: K random control windows (``control``), actions other than the agent's own, null branches
 
 # Independent random streams per episode, so each draw is the same whatever else is tested.
 _STREAM_WINDOW_ACTIONS = 0
@@ -580,10 +580,15 @@ def _worse_probes(label: str, spec: EnvSpec, traj: Trajectory, steps: Sequence[i
                   rng_seed: tuple) -> list[Probe]:
     from xrl_core.counterfactuals import alternative_indices
 
+    from xrl_core.counterfactuals import null_spec
+
     out = []
     for t in sorted(int(s) for s in steps):
         for k in alternative_indices(spec, traj.actions[t]):
             out.append(Probe("worse_rate", label, condition, traj.episode_id, _branch(t, [(t, k)]), rng_seed, None, t, t))
+        # Each alternative is judged against the null branch (the agent's own action, then the same policy),
+        # not the record: a sampled episode continued by the policy's mode already ends elsewhere.
+        out.append(Probe("null", label, condition, traj.episode_id, null_spec(spec, traj, t), rng_seed, None, t, t))
     return out
 
 
@@ -997,8 +1002,10 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     add_holm({label: r.get("against_chance") for label, r in ranking.items()})  # over the metrics of this run
 
     outcomes, described = _execute(agent, by_id, probes, source, workers, progress, executor)
+    nulls = {(p.episode_id, p.t0): outcomes[(p.episode_id, p.spec)] for p in probes if p.test == "null"}
     records = [_record(p, by_id[p.episode_id], outcomes[(p.episode_id, p.spec)], r_range, described[p.episode_id],
-                       config, env) for p in probes]
+                       config, env, nulls.get((p.episode_id, p.t0)) if p.test == "worse_rate" else None)
+               for p in probes]
     tested = [t.episode_id for t in episodes]
     summaries = summarize(records, list(scores), config, tested, r_range)
     calibration = calibration_summary(summarize(records, list(calibration_imp), config,
@@ -1100,7 +1107,11 @@ def policy_sentence(source, episodes: Sequence[Trajectory]) -> str:
 
 
 def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str, config: FidelityConfig,
-            env: EnvSpec) -> dict:
+            env: EnvSpec, null: Outcome | None = None) -> dict:
+    """One record per probe. A worse-rate alternative is judged against ``null``, the null branch of its step
+    (its return and length are recorded beside it); without one, against the recorded episode."""
+    from xrl_core.rollouts import RAW_FORCED
+
     R, L = traj.episode_return, traj.length
     forced = p.spec.forced
     rec = {
@@ -1108,21 +1119,29 @@ def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str,
         "seed": int(traj.seed), "rng_seed": [int(x) for x in p.rng_seed],
         "frac": p.frac, "t0": int(p.t0), "t1": int(p.t1), "control": int(p.control), "branch_step": int(p.spec.step),
         "window_length": int(p.t1 - p.t0 + 1) if p.test == "window" else len(forced),
-        "forced_steps": [int(s) for s, _ in forced], "forced_actions": [int(k) for _, k in forced],
+        # A raw continuous action (a null branch's recorded one) is written as RAW_FORCED; ``actions`` holds it.
+        "forced_steps": [int(s) for s, _ in forced],
+        "forced_actions": [RAW_FORCED if isinstance(k, tuple) else int(k) for _, k in forced],
         "original_return": float(R), "original_length": int(L),
         "perturbed_return": o.episode_return, "perturbed_length": o.length,
         "terminated": o.terminated, "truncated": o.truncated, "policy": policy, "actions": o.actions,
+        "null_return": None if null is None else float(null.episode_return),
+        "null_length": None if null is None else int(null.length),
     }
-    if p.test == "window":
+    if p.test == "null":
+        rec["score"] = 0.0  # the reference of its step's alternatives, not a test outcome
+    elif p.test == "window":
         rec["score"] = float(fidelity_score(rec["window_length"], L, R, o.episode_return, r_range))
     elif p.test == "deletion":
         rec["score"] = float((R - o.episode_return) / r_range)
     else:
-        # "Worse" as xrl explain counts it (one rule): lower by more than the near-tie tolerance.
-        tol = equal_tolerance({"equal_tol": config.equal_tol, "equal_rtol": config.equal_rtol}, R)
-        worse = o.episode_return < R - tol
-        if env.shorter_is_better and abs(o.episode_return - R) <= tol:
-            worse = o.length > L
+        # "Worse" as xrl explain counts a deterministic rollout (one rule): lower than the null branch's return
+        # by more than the near-tie tolerance; where shorter is better a tie in return goes by length.
+        ref_r, ref_l = (R, L) if null is None else (null.episode_return, null.length)
+        tol = equal_tolerance({"equal_tol": config.equal_tol, "equal_rtol": config.equal_rtol}, ref_r)
+        worse = o.episode_return < ref_r - tol
+        if env.shorter_is_better and abs(o.episode_return - ref_r) <= tol:
+            worse = o.length > ref_l
         rec["score"] = float(worse)
     return rec
 
@@ -1221,7 +1240,7 @@ def _window_summary(win, episode_ids: Sequence[int], r_range: float, boot: dict)
 RECORD_COLUMNS = ("test", "metric", "condition", "episode_id", "seed", "rng_seed", "frac", "t0", "t1", "control",
                   "branch_step", "window_length", "forced_steps", "forced_actions", "original_return",
                   "original_length", "perturbed_return", "perturbed_length", "terminated", "truncated", "score",
-                  "policy", "actions")
+                  "policy", "actions", "null_return", "null_length")
 
 
 def _list_array(values: Sequence, dtype):
@@ -1256,8 +1275,10 @@ def write_records(records: Sequence[Mapping], path: str | os.PathLike, env_id: s
             cols[name] = _list_array(vals, np.float32 if spec.is_continuous else np.int64)
         elif name in ("forced_steps", "forced_actions", "rng_seed"):
             cols[name] = _list_array(vals, np.int64)
-        elif name == "frac":
+        elif name in ("frac", "null_return"):
             cols[name] = pa.array(vals, pa.float64())
+        elif name == "null_length":
+            cols[name] = pa.array(vals, pa.int64())
         else:
             cols[name] = pa.array(vals)
     table = pa.table(cols)
