@@ -21,6 +21,7 @@ from dashboard.loaders import (
 )
 from dashboard.messages import show_error, user_errors
 from dashboard.pages import PAGES
+from dashboard.rollout_gate import ensure_rollout_q
 from dashboard.selection import Selection, selection
 from dashboard.session import agent_trusted, own_data, resolve_paths
 from xrl_core import (
@@ -102,8 +103,9 @@ def load_context() -> Context:
     with user_errors():
         choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
         agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_trusted(agent_sha))
-        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator,
-                               json.dumps(choice.q_params_dict, sort_keys=True))
+        q_params_json = json.dumps(choice.q_params_dict, sort_keys=True)
+        ensure_rollout_q(agent, dataset, choice, f"{agent_sha}:{dataset_key}:{q_params_json}")  # its cost, first
+        scorer = cached_scorer(agent, dataset, agent_sha, dataset_key, choice.q_estimator, q_params_json)
         scores = cached_scores(scorer, agent_sha, dataset_key, choice_to_json(choice))
         rows = _ranking_rows(agent_sha, dataset_key, choice, dataset, scores)
         pick = ui_records.pick_record(rows, sel.top_k)
@@ -167,7 +169,7 @@ def warm_up(sel: Selection) -> None:
     import threading
 
     key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
-    if key in _WARMED:
+    if key in _WARMED or sel.q_estimator == "rollout":  # rollout plays its branches only once asked (rollout_gate)
         return
     _WARMED.add(key)
     trusted = set(st.session_state.get("_trusted_agents", set()))  # the thread has no session state

@@ -244,7 +244,9 @@ def sidebar() -> Selection:
     left_out = "; ".join(f"{n} {why}" for n, why in why_not.items() if why)
     sb.selectbox("Q-estimator", q_names, key="q_estimator",
                  help="tabular: the paper's binned Q-table from the critic; lookahead: exact one-step branching"
-                      " (slow, small datasets only); native: the agent's own Q-network (DQN, SAC, TD3)."
+                      " (slow, small datasets only); native: the agent's own Q-network (DQN, SAC, TD3);"
+                      " rollout: each action forced, then the policy that acted plays on for its horizon"
+                      " (counterfactual; its estimated time is shown before it starts)."
                       + (f" Not offered here: {left_out}." if left_out else ""))
     q_name = st.session_state["q_estimator"]
     q_values = []

@@ -135,12 +135,14 @@ def test_only_q_estimators_that_can_run_are_offered(lander_assets, monkeypatch):
     assert "native needs a DQN" in at.selectbox(key="q_estimator").help
     monkeypatch.setattr(metric_choice, "LOOKAHEAD_STEP_LIMIT", 10)
     at = ok(app().run())
-    assert at.selectbox(key="q_estimator").options == ["tabular"]
+    assert at.selectbox(key="q_estimator").options == ["tabular", "rollout"]  # rollout shows its cost first
 
 
 def test_runnable_q_estimators_say_why_the_others_cannot_run():
-    assert metric_choice.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None}
-    assert "no seed" in metric_choice.runnable_q_estimators("PPO", 100, unreplayable=3)["lookahead"]
+    assert metric_choice.runnable_q_estimators("DQN", 100) == {"tabular": None, "lookahead": None, "native": None,
+                                                                "rollout": None}
+    unreplayable = metric_choice.runnable_q_estimators("PPO", 100, unreplayable=3)
+    assert "no seed" in unreplayable["lookahead"] and "no seed" in unreplayable["rollout"]
     why = metric_choice.runnable_q_estimators("PPO", metric_choice.LOOKAHEAD_STEP_LIMIT + 1)
     assert why["tabular"] is None and "DQN" in why["native"] and "limit" in why["lookahead"]
 

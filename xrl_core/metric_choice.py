@@ -89,7 +89,9 @@ def runnable_q_estimators(algorithm: str, total_steps: int, unreplayable: int = 
 
     ``native`` reads the agent's own Q (DQN, SAC, TD3); ``lookahead`` branches every action at every step, so it
     is refused above :data:`LOOKAHEAD_STEP_LIMIT` steps (as :func:`make_scorer` refuses it) and where
-    ``unreplayable`` episodes have no seed to restore their states from."""
+    ``unreplayable`` episodes have no seed to restore their states from; ``rollout`` too where episodes have
+    no seed (its cost depends on its parameters: a front-end shows it before it runs,
+    :func:`xrl_core.metrics.rollout_q.rollout_plan`)."""
     from xrl_core.agent_kinds import q_network_algorithms
     from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
@@ -100,7 +102,7 @@ def runnable_q_estimators(algorithm: str, total_steps: int, unreplayable: int = 
             reason = f"needs a {', '.join(q_network_algorithms())} agent's own Q-network; this agent is {algorithm}"
         elif name == "lookahead" and total_steps > LOOKAHEAD_STEP_LIMIT:
             reason = f"takes minutes on {total_steps:,} steps (limit {LOOKAHEAD_STEP_LIMIT:,})"
-        elif name == "lookahead" and unreplayable:
+        elif name in ("lookahead", "rollout") and unreplayable:
             reason = f"branches from recorded states, and {unreplayable:,} episodes have no seed to restore them from"
         why[name] = reason
     return why
