@@ -34,6 +34,7 @@ from xrl_core.metrics import Scorer, report_metrics  # noqa: E402
 from xrl_core.metrics.report import existing_reading, reading_block, stale_envs  # noqa: E402
 from xrl_core.summary import format_share  # noqa: E402
 
+ROLLOUT_METRICS = ["classic", "v_goal", "v_norm", "naive"]
 KIND_TITLES = {"training": "episodes recorded during training", "frozen": "episodes of the final (frozen) agent"}
 
 
@@ -71,6 +72,16 @@ def run_one(env_id: str, kind: str, episodes: int, seed: int, assets_dir: Path |
         result.write_records(records_dir / f"{env_id}-{kind}.parquet")
     payload = fidelity.result_payload(result, key)
     payload["kind"] = kind
+    # Rollout-based metrics beside the others: the same tests with the counterfactual Q (the reference's
+    # estimator and horizon, so its Q's are reused from the cache) on the calibration's episodes; no ranking
+    # (that would need every episode's counterfactual Q).
+    calibrated = [t.episode_id for t in fidelity.calibration_episodes(
+        [ds.by_id(i) for i in result.episodes], config)]
+    rollout_config = fidelity.FidelityConfig(episodes=None, seed=seed, tests=("window", "deletion"))
+    rollout_result = fidelity.run_fidelity(
+        agent, ds, ROLLOUT_METRICS, rollout_config, policy=policy, workers=workers, progress=progress,
+        q_estimator="rollout", q_params={"horizon": config.reference_horizon}, episode_ids=calibrated)
+    payload["rollout_metrics"] = fidelity.result_payload(rollout_result, "not stored")
     payload["wall_s"] = time.perf_counter() - started
     print(f"{env_id} {kind}: {result.branches} rollouts in {payload['wall_s']:.0f} s", file=sys.stderr, flush=True)
     return payload
@@ -118,6 +129,16 @@ def section(p: dict) -> list[str]:
         lines.append(f"| {label} | {_share_iv(wr['top_steps'])} | {_share_iv(wr['random_steps'])} |"
                      f" {_share_iv(wr['random_trajectories'])} | {b['top_k_successes']}/{b['k']} |"
                      f" {b['chance_successes']:.2f} | {b['oracle_successes']}/{b['k']} |")
+    rm = p.get("rollout_metrics")
+    if rm:
+        lines += ["", f"With the counterfactual Q (`--q-estimator rollout`, horizon {p['config']['reference_horizon']}) on the"
+                  f" calibration's {len(rm['episodes'])} episodes (window and deletion tests, the same calibration):", "",
+                  "| metric (rollout Q) | beats random windows | beats least-important | windows that changed nothing |"
+                  " deletion area vs position-matched |", "|---|---:|---:|---:|---:|"]
+        for label, m in rm["metrics"].items():
+            w, dl = m["window"], m["deletion"]
+            lines.append(f"| {label} | {_share_iv(w['vs_random']['share'])} | {_share_iv(w['vs_least']['share'])} |"
+                         f" {format_share(w['statemask']['zero_change']['metric'])} | {_iv(dl['area_position'], 3)} |")
     lines += ["", fidelity.overall_sentence(metrics, cal), ""]
     lines += [f"- **{label}** ({fidelity.verdict_kind(m, cal)}): {fidelity.verdict(label, m, cal)}"
               for label, m in metrics.items()]

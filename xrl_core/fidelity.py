@@ -897,7 +897,8 @@ def overall_sentence(metrics: Mapping[str, Mapping], calibration: Mapping | None
 def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfig(), scorer=None,
                  policy: str | None = None, workers: int | None = None, progress: ProgressFn | None = None,
                  q_estimator: str = "tabular", q_params: Mapping | None = None, executor=None,
-                 reference_progress: ProgressFn | None = None) -> FidelityResult:
+                 reference_progress: ProgressFn | None = None,
+                 episode_ids: Sequence[int] | None = None) -> FidelityResult:
     """Every fidelity test of ``config.tests`` for every metric of ``metrics`` on ``dataset``.
 
     ``metrics``: names (``"v_goal,classic"``, ``"all"``) or MetricSpecs. ``policy``: who plays after a
@@ -907,13 +908,24 @@ def run_fidelity(agent, dataset, metrics, config: FidelityConfig = FidelityConfi
     (branches done, branches in all). ``executor`` (:mod:`xrl_core.executors`; default: local with
     ``workers`` processes) runs the rollouts and the lookahead estimator's branches: same results.
     ``reference_progress`` gets (branches done, in all) of the calibration's reference (counterfactual ΔQ),
-    which plays first.
+    which plays first. ``episode_ids``: test exactly these episodes (each must be eligible) instead of
+    ``config.episodes``' seeded sample.
     """
     from xrl_core.metrics import Scorer
     from xrl_core.policies import resolve_policy_source
 
     started = time.perf_counter()
     specs, episodes, short = check_inputs(dataset, metrics, config)
+    if episode_ids is not None:
+        wanted = [int(i) for i in episode_ids]
+        from dataclasses import replace
+
+        eligible = {t.episode_id: t for t in select_episodes(dataset, replace(config, episodes=None))[0]}
+        missing = [i for i in wanted if i not in eligible]
+        if missing:
+            raise InvalidParameterError(f"episode {missing[0]} cannot be tested (not in the dataset, too short or"
+                                        " without a seed)")
+        episodes = [eligible[i] for i in wanted]
     env = get_env_spec(dataset.env_id)
     if scorer is None:
         scorer = Scorer(agent, dataset, q_estimator, q_params, executor=executor)
