@@ -502,7 +502,7 @@ def seeds_markdown(env_id: str, kind: str, summary: dict, seeds: Sequence[int], 
 
 
 def results_markdown(results: Sequence[ReproduceResult], command: str, reading: str | None = None,
-                     across_seeds: Sequence[list[str]] = ()) -> str:
+                     across_seeds: Sequence[list[str]] = (), kept_seeds: str | None = None) -> str:
     """The whole docs/RESULTS.md text."""
     lines = [
         "# Results: the paper's tables, reproduced",
@@ -546,7 +546,34 @@ def results_markdown(results: Sequence[ReproduceResult], command: str, reading: 
                   " --seeds 0,1,2` writes them; those runs are not bundled.", ""]
         for block in across_seeds:
             lines += block
+    elif kept_seeds:
+        lines += [kept_seeds.rstrip(), ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+SEEDS_HEADING = "## Across training seeds"
+KEPT_SEEDS_NOTE = ("> **Kept from an earlier run.** This section was written by the last `xrl reproduce --runs` (the"
+                   " training runs of the other seeds are not bundled) and was not regenerated with the tables above:"
+                   " its figures come from the code of that run, not this one. To regenerate it: `python assets/build.py"
+                   " --seeds 0,1,2`, then `xrl reproduce --draws 20 --seed 0 --runs runs`.")
+
+
+def kept_seed_section(path: str | os.PathLike) -> str | None:
+    """The "Across training seeds" section of an existing results page, marked as kept from an earlier run
+    (a run without ``--runs`` keeps it rather than dropping what it cannot recompute), or None."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    text = path.read_text()
+    at = text.find("\n" + SEEDS_HEADING + "\n")
+    if at < 0:
+        return None
+    section = text[at + 1:]
+    head, _, body = section.partition("\n")
+    body = body.lstrip("\n")
+    if not body.startswith("> **Kept from an earlier run.**"):
+        body = KEPT_SEEDS_NOTE + "\n\n" + body
+    return head + "\n\n" + body
 
 
 def reading_block(reading: str | None, stale: Sequence[str]) -> list[str]:
@@ -586,7 +613,8 @@ def write_results(results: Sequence[ReproduceResult], path: str | os.PathLike, c
     from xrl_core.io import atomic_write_text
 
     path = Path(path)
-    text = results_markdown(results, command, existing_reading(path), across_seeds)
+    text = results_markdown(results, command, existing_reading(path), across_seeds,
+                            None if across_seeds else kept_seed_section(path))
     atomic_write_text(path, text)
     return path
 
