@@ -217,5 +217,6 @@ def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_on
     want = rq.rollout_importance(agent, small, [first], {"horizon": 5})[first]
     np.testing.assert_array_equal([s["delta_q"] for s in steps], want)
     assert main(["rank", *base, "--stream"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "drop --stream" in err and "rollout" in err
+    captured = capsys.readouterr().err
+    assert "drop --stream" in captured.strip().splitlines()[-1] and "rollout" in captured
+    assert "%|" not in captured  # refused before the first pass (no progress drawn)

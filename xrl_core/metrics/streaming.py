@@ -339,6 +339,9 @@ def stream_scores(agent, path: str | os.PathLike, metrics: Sequence = ("v_goal",
     if estimator.name == "native":
         raise InvalidParameterError("the native Q-estimator is not streamed (the DQN is asked about a whole"
                                     " dataset at once); load the dataset whole, or use tabular or lookahead")
+    if estimator.name == "rollout" and getattr(estimator, "source", None) is None:
+        raise InvalidParameterError("the rollout Q-estimator needs the dataset loaded whole (it names the policy that"
+                                    " played each episode); drop --stream, or use --q-estimator tabular or lookahead")
     spec = get_env_spec(stream.env_id)
     tabular = isinstance(estimator, TabularQ)
     need_percentiles = tabular and estimator.obs_range is None
