@@ -4,8 +4,8 @@ The ``rollout`` estimator plays T x K x N branches a trajectory (every step, eve
 whole dataset can take minutes. Before the scorer is made, :func:`ensure_rollout_q` finds the
 trajectories whose rollout Q is not on disk yet, shows what they cost (branches, env steps, seconds
 over the rate measured here or the benchmark's), asks the user to start when that is above
-:data:`CONFIRM_S`, refuses above :data:`LIMIT_S`, and plays them with a progress bar; the scorer then
-reads them from the cache.
+:data:`CONFIRM_S`, refuses above :data:`LIMIT_S`, and plays them with a progress bar (a chunk of
+episodes at a time, each stored as it ends); the scorer then reads them from the cache.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from xrl_core.errors import InvalidParameterError
 
 CONFIRM_S = 5.0  # above this, the user starts it
 LIMIT_S = 30 * 60.0  # above this, it is not started here
-CHUNK_BRANCHES = 20_000  # trajectories played together, then stored (a rerun mid-way keeps what is done)
 _READY: set[str] = set()  # keys whose every Q is on disk (this process): later reruns skip the check
 
 
@@ -45,8 +44,8 @@ def ensure_rollout_q(agent, dataset, choice, key: str) -> None:
             f" {len(todo):,} episodes not computed yet: about {duration(seconds)} at {rate}.")
     if seconds > LIMIT_S:
         show_error(InvalidParameterError(f"{what} That is too long to run here"),
-                   "Lower its horizon (rollout parameters in the sidebar), choose a smaller dataset, or use the"
-                   " tabular estimator to rank and rollout for the episodes you explain.")
+                   "Lower its horizon (rollout parameters in the sidebar), or choose a smaller dataset (collect"
+                   " one on Bring your own).")
         st.stop()
     confirmed = st.session_state.setdefault("_rollout_confirmed", set())
     if seconds > CONFIRM_S and key not in confirmed:
@@ -54,18 +53,10 @@ def ensure_rollout_q(agent, dataset, choice, key: str) -> None:
         if not st.button(f"Compute the rollout Q (about {duration(seconds)})", key="rollout_start", type="primary"):
             st.stop()
         confirmed.add(key)
-    per_step = cost["branches"] // max(1, sum(t.length for t in todo))  # K actions x N samples
-    chunks: list[list] = [[]]
-    for traj in todo:
-        if chunks[-1] and sum(t.length for t in chunks[-1]) * per_step >= CHUNK_BRANCHES:
-            chunks.append([])
-        chunks[-1].append(traj)
     with st.status(f"Playing the rollout Q's branches (about {duration(seconds)})…", expanded=True) as status:
         bar = st.progress(0.0, text=what)
-        done, total = 0, cost["branches"]
-        for chunk in chunks:
-            estimator.q_trajectories(chunk, progress=lambda d, _n, before=done: bar.progress(
-                min(1.0, (before + d) / total), text=f"{before + d:,} of {total:,} branches"))
-            done += sum(t.length for t in chunk) * per_step
+        # Played a chunk of episodes at a time, each stored as it ends: a rerun mid-way keeps what is done.
+        estimator.q_trajectories(todo, progress=lambda d, n: bar.progress(min(1.0, d / max(n, 1)),
+                                                                          text=f"{d:,} of {n:,} branches"))
         _READY.add(key)
         status.update(label=f"Rollout Q computed for {len(todo):,} episodes", state="complete", expanded=False)

@@ -220,3 +220,30 @@ def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_on
     captured = capsys.readouterr().err
     assert "drop --stream" in captured.strip().splitlines()[-1] and "rollout" in captured
     assert "%|" not in captured  # refused before the first pass (no progress drawn)
+
+
+def test_trajectories_play_together_in_chunks_of_bounded_size_and_the_scorer_asks_once(acrobot, monkeypatch):
+    import xrl_core.rollouts as rollouts
+
+    agent, ds, _ = acrobot
+    trajs = sorted(ds.trajectories, key=lambda t: t.length)[:3]
+    small = Dataset(env_id=ds.env_id, trajectories=trajs, kind="frozen", agent_sha256=ds.agent_sha256)
+    monkeypatch.setenv("XRL_NO_CACHE", "1")
+    runs, real = [], rollouts.run_branch_jobs
+    monkeypatch.setattr(rollouts, "run_branch_jobs", lambda agent, jobs, **k: runs.append(len(jobs)) or real(agent, jobs, **k))
+    together = make_q_estimator("rollout", {"horizon": 5}).fit(agent, small).q_trajectories(trajs)
+    assert runs == [3]
+    monkeypatch.setattr(rq, "CHUNK_STEPS", 1)  # every trajectory a chunk of its own
+    seen = []
+    apart = make_q_estimator("rollout", {"horizon": 5}).fit(agent, small).q_trajectories(trajs, lambda d, n: seen.append((d, n)))
+    assert runs == [3, 1, 1, 1]
+    for a, b in zip(together, apart):
+        np.testing.assert_array_equal(a, b)
+    total = sum(t.length for t in trajs) * agent.spec.n_actions
+    assert seen[-1] == (total, total) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+    runs.clear()
+    monkeypatch.setattr(rq, "CHUNK_STEPS", 10**9)
+    scores = Scorer(agent, small, "rollout", {"horizon": 5}).score_dataset("classic")
+    assert runs == [3]  # every trajectory in one engine run, not one run each
+    for s, q in zip(scores.scores, together):
+        np.testing.assert_array_equal(s.inputs.q_t, q)

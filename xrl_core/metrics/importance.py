@@ -481,6 +481,20 @@ class Scorer:
             self._inputs[i] = self._assemble(traj, q_all[start:start + T], out.values[r], out.probs[r][:-1])
             start += T
 
+    def _fill_together(self, progress: ProgressFn | None = None) -> None:
+        """The inputs of every dataset trajectory not built yet, in one call where the estimator plays
+        several trajectories at once (``q_trajectories``: the rollout estimator's branches in one engine
+        run, not one run a trajectory); ``progress`` in trajectories."""
+        many = getattr(self.estimator, "q_trajectories", None)
+        trajs = self.dataset.trajectories
+        todo = [i for i in range(len(trajs)) if i not in self._inputs]
+        if self.estimator.obs_only or many is None or len(todo) < 2:
+            return
+        report = None if progress is None else (lambda d, n: progress(d * len(todo) // max(n, 1), len(trajs)))
+        for i, q in zip(todo, many([trajs[i] for i in todo], report)):
+            rows = self.outputs.rows(i)
+            self._inputs[i] = self._assemble(trajs[i], q, self.outputs.values[rows], self.outputs.probs[rows][:-1])
+
     def _new_inputs(self, traj: Trajectory, progress: ProgressFn | None) -> StepInputs:
         if traj.observations.shape[1:] != self.outputs.observations.shape[1:]:
             raise DatasetError(f"episode {traj.episode_id} has observations of shape {traj.observations.shape[1:]},"
@@ -523,6 +537,7 @@ class Scorer:
         spec = MetricSpec.parse(metric, params)
         trajs = self.dataset.trajectories
         report = progress or self._progress
+        self._fill_together(report)
         scores = []
         for i, traj in enumerate(trajs):
             scores.append(self.score_trajectory(traj, spec, aggregate=aggregate))

@@ -53,6 +53,10 @@ TO_THE_END = ("none", "end", "inf")
 DEFAULT_RATE = {"LunarLander-v3": 60_000.0, "LunarLanderContinuous-v3": 25_000.0, "Acrobot-v1": 40_000.0}
 FALLBACK_RATE = 20_000.0
 MEASURED_RATE: dict[str, float] = {}
+# Branch steps played in one engine run at most (about: estimated by rollout_cost), so that the
+# branches held until their Q is made stay small (about 32 bytes a step for LunarLander's
+# observations: some 60 MB), and each run's Q is stored before the next starts.
+CHUNK_STEPS = 2_000_000
 
 
 def discounted_return(rewards: np.ndarray, gamma: float) -> float:
@@ -104,7 +108,7 @@ class RolloutQ(QEstimator):
             raise InvalidParameterError(f"Q-estimator 'rollout': hold ({self.params['hold']}) is longer than the"
                                         f" horizon ({self.params['horizon']}); hold at most horizon steps")
         self.source = policy_source  # a resolved xrl_core.policies.PolicySource; else made at fit
-        self.last_run: dict = {}
+        self.last_run: dict = {}  # what the last q_trajectories played: trajectories, branches, branch steps, seconds
 
     def fit(self, agent, dataset=None, outputs: AgentOutputs | None = None) -> "RolloutQ":
         super().fit(agent)
@@ -130,7 +134,9 @@ class RolloutQ(QEstimator):
         return self.q_trajectories([traj], progress)[0]
 
     def q_trajectories(self, trajs: Sequence[Trajectory], progress: ProgressFn | None = None) -> list[np.ndarray]:
-        """Q (T, K) of each trajectory; those not cached are played together, in one engine run."""
+        """Q (T, K) of each trajectory; those not cached are played together: one engine run per chunk
+        of at most about :data:`CHUNK_STEPS` branch steps (what the branches hold in memory), each
+        chunk stored as it ends. ``progress(done, total)`` counts branches."""
         self._require_fit()
         out: list[np.ndarray | None] = [None] * len(trajs)
         keys = [self._cache_key(t) for t in trajs]
@@ -142,11 +148,30 @@ class RolloutQ(QEstimator):
                 out[i] = hit
             else:
                 missing.append(i)
-        if missing:
-            for i, q in zip(missing, self._play([trajs[i] for i in missing], progress)):
+        per_step = self.spec.n_actions * self.params["samples"]
+        total = sum(trajs[i].length for i in missing) * per_step
+        self.last_run = {"trajectories": 0, "branches": 0, "branch_steps": 0, "seconds": 0.0}
+        done = 0
+        for chunk in self._chunks([trajs[i] for i in missing], missing):
+            report = None if progress is None else (lambda d, _n, before=done: progress(before + d, total))
+            for i, q in zip(chunk, self._play([trajs[i] for i in chunk], report)):
                 out[i] = q
                 self._store(keys[i], q)
+            done += sum(trajs[i].length for i in chunk) * per_step
         return out  # type: ignore[return-value]
+
+    def _chunks(self, trajs: Sequence[Trajectory], indices: Sequence[int]) -> list[list[int]]:
+        """``indices`` cut, in order, into runs of about :data:`CHUNK_STEPS` expected branch steps (at least one each)."""
+        chunks: list[list[int]] = []
+        load = 0
+        for traj, i in zip(trajs, indices):
+            steps = _branch_steps(traj.length, self.params["horizon"]) * self.spec.n_actions * self.params["samples"]
+            if not chunks or load + steps > CHUNK_STEPS:
+                chunks.append([])
+                load = 0
+            chunks[-1].append(i)
+            load += steps
+        return chunks
 
     def specs(self, traj: Trajectory) -> list:
         """Every branch of ``traj``: step t, action k, sample s, in that order (T x K x N)."""
@@ -168,8 +193,9 @@ class RolloutQ(QEstimator):
                                  progress=progress, executor=self.executor)
         elapsed = time.perf_counter() - started
         steps = sum(r.length for rs in played for r in rs)
-        self.last_run = {"trajectories": len(trajs), "branches": sum(len(rs) for rs in played),
-                         "branch_steps": int(steps), "seconds": elapsed}
+        run = self.last_run
+        run.update(trajectories=run["trajectories"] + len(trajs), branches=run["branches"] + sum(map(len, played)),
+                   branch_steps=run["branch_steps"] + int(steps), seconds=run["seconds"] + elapsed)
         if elapsed > 0.5:  # long enough to be a rate, not start-up
             MEASURED_RATE[self.spec.id] = steps / elapsed
         return [self.q_from_branches(rs, traj.length) for traj, rs in zip(trajs, played)]
@@ -229,6 +255,13 @@ class RolloutQ(QEstimator):
 
 
 # -- what it costs, and the importance it gives ------------------------------------------------
+def _branch_steps(T: int, horizon: int) -> int:
+    """sum over t < T of min(H, T - t) (H = 0: T - t), the steps one action's branches of a T-step episode play."""
+    if not horizon or horizon >= T:
+        return T * (T + 1) // 2
+    return horizon * (horizon + 1) // 2 + (T - horizon) * horizon
+
+
 def rollout_cost(spec, lengths: Sequence[int], params: Mapping | None = None) -> dict:
     """The env steps the branches of trajectories of ``lengths`` take, and the seconds expected.
 
@@ -236,13 +269,10 @@ def rollout_cost(spec, lengths: Sequence[int], params: Mapping | None = None) ->
     T - t, the recorded episode's rest; a branch may end sooner or later). Seconds: over the rate this
     process measured on its last run for this env, else :data:`DEFAULT_RATE`."""
     p = RolloutQ(params).params
-    h, n, k = p["horizon"], p["samples"], spec.n_actions
-    steps = 0
-    for T in lengths:
-        left = np.arange(int(T), 0, -1)
-        steps += int(np.minimum(left, h).sum() if h else left.sum()) * k * n
+    per_step = spec.n_actions * p["samples"]  # branches a step
+    steps = sum(_branch_steps(int(T), p["horizon"]) for T in lengths) * per_step
     rate = MEASURED_RATE.get(spec.id, DEFAULT_RATE.get(spec.id, FALLBACK_RATE))
-    return {"branches": int(sum(lengths)) * k * n, "branch_steps": steps, "steps_per_s": rate,
+    return {"branches": int(sum(lengths)) * per_step, "branch_steps": steps, "steps_per_s": rate,
             "seconds": steps / rate, "measured": spec.id in MEASURED_RATE}
 
 
