@@ -47,11 +47,14 @@ DEFAULT_HORIZON = 50
 POLICY_CHOICES = ("auto", "episode", "final")
 TO_THE_END = ("none", "end", "inf")
 
-# Env steps a second that the branches of one trajectory play on this kind of machine (2 cores,
-# every step branched, default horizon; benchmarks/bench_rollout_q.py), for estimates made before
-# anything ran here; a run replaces its env's figure with what it measured (:data:`MEASURED_RATE`).
-DEFAULT_RATE = {"LunarLander-v3": 60_000.0, "LunarLanderContinuous-v3": 25_000.0, "Acrobot-v1": 40_000.0}
-FALLBACK_RATE = 20_000.0
+# Branch env steps a second on this kind of machine (2 cores, every step branched, H = 50), for the
+# estimates made before anything ran here; a run of over half a second replaces its env's figure with
+# what it measured (:data:`MEASURED_RATE`). LunarLander-v3: 24.5k/s and 20.8k/s measured by
+# benchmarks/bench_rollout_q.py at load 1.5-4; the others on the low side of what a loaded machine
+# gave (Acrobot-v1 7.2k/s, LunarLanderContinuous-v3 4.1k/s at load 9.5): an estimate too long
+# asks the user once more, one too short would not.
+DEFAULT_RATE = {"LunarLander-v3": 20_000.0, "LunarLanderContinuous-v3": 8_000.0, "Acrobot-v1": 15_000.0}
+FALLBACK_RATE = 8_000.0
 MEASURED_RATE: dict[str, float] = {}
 # Branch steps played in one engine run at most (about: estimated by rollout_cost), so that the
 # branches held until their Q is made stay small (about 32 bytes a step for LunarLander's
