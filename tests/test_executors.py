@@ -163,6 +163,45 @@ def test_a_port_that_is_no_ray_head_fails_in_seconds(reply):
             c.close()
 
 
+@needs_ray
+@pytest.mark.parametrize("client_mode", [None, "disabled"])
+def test_a_cluster_token_this_client_lacks_is_one_line_naming_the_variables(client_mode, monkeypatch, capsys):
+    """Ray 2.61 runs every cluster with token auth; its refusal (a paragraph) becomes one line that says
+    which variables to set; a local cluster with an unusable RAY_AUTH_TOKEN_PATH likewise. No cluster is started:
+    ray.init is replaced by one that raises Ray's error; the real refusal is in tests/test_ray_cli.py."""
+    from xrl_core.cli.main import main
+
+    ray = ex.import_ray()
+    if not hasattr(ray.exceptions, "AuthenticationError"):
+        pytest.skip("this Ray (< 2.52) has no token authentication")
+    refusal = ("Token authentication is enabled on this client, but it has no token or the cluster has token"
+               " authentication disabled. To connect to a cluster with token authentication, run ...")
+
+    def init(*args, **kwargs):
+        raise ray.exceptions.AuthenticationError(refusal)
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ex, "check_reachable", lambda address: None)
+    monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
+    if client_mode:
+        monkeypatch.setenv("RAY_AUTH_MODE", client_mode)
+    with pytest.raises(ClusterError) as caught:
+        ex.make_executor("ray", ray_address="10.0.0.5:6379")
+    msg = str(caught.value)
+    assert msg.startswith("--ray-address 10.0.0.5:6379: this client could not authenticate to the Ray cluster"
+                          " (Token authentication is enabled on this client, but it has no token"), msg
+    assert "\n" not in msg and "To connect to" not in msg
+    assert "set RAY_AUTH_TOKEN to the cluster's token, or RAY_AUTH_TOKEN_PATH to a file holding it" in msg
+    assert ("this client has RAY_AUTH_MODE=disabled: unset it" in msg) == (client_mode == "disabled")
+    code = main(["rank", "--env", "LunarLander-v3", "--backend", "ray", "--ray-address", "10.0.0.5:6379"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err == f"error: {msg}"
+    with pytest.raises(ClusterError, match=r"^--backend ray: Ray found no usable authentication token \(Token .*"
+                                           r" point RAY_AUTH_TOKEN_PATH at a file holding a token, or unset it"):
+        ex.make_executor("ray")
+
+
 def test_ray_address_without_the_ray_backend_is_refused():
     with pytest.raises(InvalidParameterError, match="--ray-address needs --backend ray"):
         ex.make_executor("local", ray_address="127.0.0.1:6379")

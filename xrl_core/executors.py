@@ -330,6 +330,29 @@ def _stderr_silenced():
         os.close(devnull)
 
 
+def _auth_error(ray) -> type | tuple:
+    """Ray's token error (Ray >= 2.52; token mode is its default from 2.61), or nothing to match."""
+    return getattr(ray.exceptions, "AuthenticationError", ())
+
+
+def _first_sentence(exc: BaseException) -> str:
+    """The cause in Ray's error, without the paragraph of advice it appends."""
+    text = " ".join(str(getattr(exc, "message", None) or exc).split())
+    return text.split(". ")[0].removeprefix("RPC error: ").rstrip(".")
+
+
+def _token_refused_message(address: str, exc: BaseException) -> str:
+    """One line for a cluster that wants a token this client lacks (or holds another one); Ray's is a paragraph."""
+    fix = ("set RAY_AUTH_TOKEN to the cluster's token, or RAY_AUTH_TOKEN_PATH to a file holding it"
+           " (`ray get-auth-token` on the head prints it")
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":  # then this client sends no token
+        fix = f"this client has RAY_AUTH_MODE=disabled: unset it and {fix})"
+    else:  # Ray's own error cannot tell a missing token from a cluster that runs without tokens
+        fix += "; a cluster started with RAY_AUTH_MODE=disabled needs RAY_AUTH_MODE=disabled here too)"
+    return (f"--ray-address {address}: this client could not authenticate to the Ray cluster ({_first_sentence(exc)});"
+            f" {fix}")
+
+
 def _ray_task(fn, shared, task, user):  # pragma: no cover - runs in a Ray worker
     _load_user_code(user)
     _one_thread()
@@ -365,10 +388,18 @@ class RayExecutor:
                     with _stderr_silenced():
                         ray.init(address=address, **kwargs)
                 except (ConnectionError, RuntimeError) as exc:
+                    if isinstance(exc, _auth_error(ray)):
+                        raise ClusterError(_token_refused_message(address, exc)) from None
                     raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({exc});"
                                        " check the address `ray start --head` printed") from None
             else:
-                ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kwargs)
+                try:  # "local": a new cluster, even where `ray start` runs one (ray.init would join it)
+                    ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1, **kwargs)
+                except _auth_error(ray) as exc:  # e.g. RAY_AUTH_TOKEN_PATH naming a missing file
+                    raise ClusterError("--backend ray: Ray found no usable authentication token"
+                                       f" ({_first_sentence(exc)}); point RAY_AUTH_TOKEN_PATH at a file holding a"
+                                       " token, or unset it (a local cluster then makes its own in ~/.ray/auth_token)"
+                                       ) from None
             self._started = True
         self._ray = ray
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_task)

@@ -234,8 +234,8 @@ def add_backend_options(p: argparse.ArgumentParser) -> None:
                    help="where the parallel work runs: local (this machine's cores, default) or ray (a Ray cluster;"
                         " pip install 'xrl[ray]'); the results are the same")
     p.add_argument("--ray-address", metavar="HOST:PORT",
-                   help="with --backend ray: join the cluster whose head listens there (`ray start --head` prints it);"
-                        " default: start a local cluster")
+                   help="with --backend ray: join the cluster whose head listens there (`ray start --head` prints it;"
+                        " its token in RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH); default: start a local cluster")
 
 
 @contextmanager
