@@ -4,7 +4,7 @@
     python docs/fidelity.py --env Acrobot-v1 --kind frozen --episodes 50 --no-assets   # a quick look
 
 For each bundled dataset: ``xrl_core.fidelity.run_fidelity`` with the dashboard's default settings
-(200 episodes where the data has them, frac 0.1, seed 0, top-k 5, top-M 5, the default policy:
+(50 episodes, frac 0.1, seed 0, top-k 5, top-M 5, the default policy:
 the checkpoint that played each episode where the dataset has checkpoints, else the final agent).
 Each summary is stored content-keyed in ``assets/fidelity/<key>.json``, where the dashboard's
 "Can I trust this metric?" page finds it (``--no-assets`` skips that), and every perturbed
@@ -34,7 +34,8 @@ from xrl_core.metrics import Scorer, report_metrics  # noqa: E402
 from xrl_core.metrics.report import existing_reading, reading_block, stale_envs  # noqa: E402
 from xrl_core.summary import format_share  # noqa: E402
 
-ROLLOUT_METRICS = ["classic", "v_goal", "v_norm", "naive"]
+# classic on the counterfactual Q is the calibration's reference itself; the paper's metric beside it
+ROLLOUT_METRICS = ["v_goal"]
 KIND_TITLES = {"training": "episodes recorded during training", "frozen": "episodes of the final (frozen) agent"}
 
 
@@ -264,7 +265,7 @@ def main() -> int:
     for m in missing:
         print(f"skipped {m}", file=sys.stderr)
     command = "python docs/fidelity.py" + "".join(f" --env {e}" for e in args.env or ()) + "".join(
-        f" --kind {k}" for k in args.kind or ()) + (f" --episodes {args.episodes}" if args.episodes != 200 else "") + (
+        f" --kind {k}" for k in args.kind or ()) + (f" --episodes {args.episodes}" if args.episodes != fidelity.DEFAULT_EPISODES else "") + (
         f" --seed {args.seed}" if args.seed else "")
     out = Path(args.out)
     total = sum(p["wall_s"] for p in payloads) if args.from_stored else time.perf_counter() - started

@@ -53,8 +53,8 @@ from xrl_core.trajectory import Trajectory
 ProgressFn = Callable[[int, int], None]
 
 DEFAULT_FRAC = 0.1
-DEFAULT_EPISODES = 100
-DEFAULT_REFERENCE_EPISODES = 50  # the calibration's share of them: its reference plays every step and action
+DEFAULT_EPISODES = 50  # with 10 controls each: the power 200 episodes and one control did not have
+DEFAULT_REFERENCE_EPISODES = 25  # the calibration's share of them: its reference plays every step and action
 DEFAULT_CONTROLS = 10
 DEFAULT_REFERENCE_HORIZON = 50
 DELETION_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.4)
