@@ -13,7 +13,7 @@ names the command its figures come from:
 - the rankings: ``xrl reproduce --env ENV --json`` on each bundled training dataset, and the tables
   across training seeds in docs/RESULTS.md (those seeds' runs are not bundled, so they are read);
 - the counterfactuals of v_goal's LunarLander-v3 pick: ``xrl explain --env LunarLander-v3 --metric
-  v_goal --json`` with its defaults, and the same with ``--policy final``;
+  v_goal --branch-steps top:5 --json`` with its other defaults, and the same with ``--policy final``;
 - the fidelity test: the results shipped in assets/fidelity/ (``python docs/fidelity.py``), read;
 - the timings: quoted from the doc that measured them, with its date; each is checked to be still
   what that doc says.
@@ -56,7 +56,9 @@ START, END = "<!-- figures:start -->", "<!-- figures:end -->"
 EXPLAIN_ENV = "LunarLander-v3"
 RANKING_ENV = "LunarLanderContinuous-v3"  # the paper's Table 2 env
 SUCCESS_ENV = "Acrobot-v1"  # the paper's Table 1 env
-EXPLAIN = ["explain", "--env", EXPLAIN_ENV, "--metric", "v_goal", "--json"]
+# Its 5 most critical steps (the branches a user looks at first; every step with 8 continuations each took
+# minutes, too long for the test that checks this section in CI).
+EXPLAIN = ["explain", "--env", EXPLAIN_ENV, "--metric", "v_goal", "--branch-steps", "top:5", "--json"]
 RECIPES = {"paper": "the paper's recipe (SB3 PPO defaults, the sampled training rollouts recorded)",
            "zoo": "the RL Zoo's recipe"}
 KIND_WORDS = {"training": "training", "frozen": "frozen agent"}
@@ -400,7 +402,7 @@ def unit_explain(d) -> Unit:
 
     null_mean, final_null = format(s["null_return_mean"], ".1f"), format(f["summary"]["null_return_mean"], ".1f")
     u.template = (
-        f"**Who plays the branches matters.** At every step of `v_goal`'s {EXPLAIN_ENV} pick (episode"
+        f"**Who plays the branches matters.** At the 5 most critical steps of `v_goal`'s {EXPLAIN_ENV} pick (episode"
         f" {u.fig('episode', e['episode_id'])}, return {u.fig('return', format(o['return'], '.1f'))},"
         f" {u.fig('outcome', o['outcome'])}) each alternative action and the agent's own one (the null branch) is {how}"
         f" (`xrl {' '.join(EXPLAIN)}`, its defaults). By the policy that played the episode,"
