@@ -203,7 +203,7 @@ def show_result(ctx: context.Context, traj, entry: CFEntry, key_prefix: str) -> 
     s = result.summary
     sampled = s.get("rule") == "interval"
     (st.success if s["better"] == 0 else st.warning)(result.verdict)
-    cols = st.columns(5)
+    cols = st.columns([1.05, 1, 1.2, 1, 1.4])  # the last label, "Own action, played on", was cut off
     cols[0].metric("Alternatives tried", s["total"],
                    help=f"{s['branches']} rollouts: {s['samples']} sampled continuations each" if sampled else
                    "one deterministic rollout each: each verdict rests on one rollout")
@@ -229,7 +229,9 @@ def show_result(ctx: context.Context, traj, entry: CFEntry, key_prefix: str) -> 
     rows = ui_records.branch_records(result)
     # No constant column: the sample only with several samples, the note only where a branch has one
     # (a grid point that acts like the agent's own action or like another's); a missing note is blank, not "None".
-    order = [c for c in ui_records.BRANCH_COLUMNS
+    # The verdict and its interval next to the forced action: at the end they were off the grid's right edge.
+    first = ("step", "action_name", "note", "compared", "interval")
+    order = [c for c in (*first, *(c for c in ui_records.BRANCH_COLUMNS if c not in first))
              if (c != "sample" or len({r["sample"] for r in rows}) > 1)
              and (c != "note" or any(r["note"] for r in rows))
              and (c != "interval" or sampled)]
