@@ -45,11 +45,12 @@ if have_ranges:  # chance's row: the band of k random episodes; the others: boot
             r = band.get(figure) if label == "chance" else intervals.range_of(label, figure)
             widened = label != "chance" and intervals.widened(label, figure)
             row[column] = None if r is None else f"{r[0]:.1f} – {r[1]:.1f}" + ("*" if widened else "")
+# Each P beside its figure, the successes before the length: at the end they were off the grid's right edge.
 COLUMNS = (
-    "metric", "top_k_mean_return", *(("return_range",) if have_ranges else ()), "paper_top5_mean_return",
+    "metric", "top_k_mean_return", *(("return_range",) if have_ranges else ()), "p_return", "paper_top5_mean_return",
+    "top_k_success_count", *(("success_range",) if have_ranges else ()), "p_successes", "top_k_success_rate",
     "top_k_mean_length", *(("length_range",) if have_ranges else ()), "paper_top5_mean_length",
-    "top_k_success_count", *(("success_range",) if have_ranges else ()), "top_k_success_rate",
-    "p_successes", "p_return", "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
+    "spearman_importance_return", "spearman_inverse_v_final", "top_k_in_lowest_v_final", "chosen_episode",
     "chosen_return")
 # Figures that can be missing (the paper has none for this metric, a baseline explains no episode) are
 # shown as text, "—" when missing: a number column would read "None".
@@ -67,7 +68,7 @@ def _shown(value, fmt: str) -> str:
 table = [{**r, **{c: _shown(r.get(c), f) for c, f in MAYBE_MISSING.items() if c in COLUMNS}} for r in rows]
 table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, column_order=COLUMNS,
     column_config={
-        "metric": st.column_config.TextColumn("metric", width="medium"),
+        "metric": st.column_config.TextColumn("metric", width="medium", pinned=True),
         "top_k_mean_return": st.column_config.NumberColumn(f"top-{k} mean return", format="%.1f"),
         "top_k_mean_length": st.column_config.NumberColumn(f"top-{k} mean length", format="%.1f"),
         "top_k_success_count": st.column_config.NumberColumn(f"top-{k} successes", format="%.2f",
@@ -78,10 +79,10 @@ table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, c
         "length_range": st.column_config.TextColumn("length, 5-95%"),
         "success_range": st.column_config.TextColumn("successes, 5-95%"),
         "p_successes": st.column_config.TextColumn(
-            f"P({k} random: as many successes)", help=f"The probability that {k} episodes drawn at random have at"
+            "P(random ≥ successes)", help=f"The probability that {k} episodes drawn at random have at"
             f" least as many successes as the top {k} (exact hypergeometric); Holm-adjusted over the metrics in brackets"),
         "p_return": st.column_config.TextColumn(
-            f"P({k} random: as high a return)", help=f"The probability that {k} episodes drawn at random have at"
+            "P(random ≥ return)", help=f"The probability that {k} episodes drawn at random have at"
             f" least as high a mean return as the top {k}; Holm-adjusted over the metrics in brackets"),
         "spearman_importance_return": st.column_config.TextColumn(
             "ρ(I_tau, return)", help="Spearman(I_tau, return) over the whole dataset. " + glossary.I_TAU),
@@ -98,7 +99,7 @@ table_slot.dataframe(table, hide_index=True, height=35 * (len(table) + 1) + 3, c
 st.caption("The first two rows are baselines for every top-k figure: **chance**, k episodes drawn at random"
            " (k x the success rate, the dataset's mean return and length), and the **oracle**, the k best"
            f" episodes by {comparison.baselines.get('oracle_by', 'return')}."
-           + (f" At least 90% of {k} random episodes have {band_text(band['success_count'], 'success_count')} successes and a"
+           + (f" At least 90% of draws of {k} random episodes have {band_text(band['success_count'], 'success_count')} successes and a"
               f" mean return of {band_text(band['mean_return'], 'mean_return')} (chance band, 5-95%; with intervals"
               " it fills chance's 5-95% cells, the others hold bootstrap intervals, * where widened to reach the"
               " figure)." if band.get("success_count") else ""))
@@ -127,4 +128,4 @@ st.caption(f"Every episode's return, one row per metric: blue are its top {k}, o
 st.altair_chart(charts.metric_picks(picks, k), width="stretch")
 st.subheader("Trajectory importance against return", help=glossary.I_TAU)
 st.caption("One panel per metric (each with its own I_tau scale).")
-st.altair_chart(charts.importance_vs_return(picks), width="content")
+st.altair_chart(charts.importance_vs_return(picks, columns=3), width="content")  # 4 were wider than the page
