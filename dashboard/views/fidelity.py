@@ -95,7 +95,9 @@ st.subheader(f"{current} on this data")
 if calibration.get("line"):
     (st.info if calibration.get("power") else st.warning)(calibration["line"], icon=":material/balance:")
 KIND_BOX[fidelity.verdict_kind(mine, calibration)](mine["verdict"])
-overall = fidelity.overall_sentence(metrics)
+# The power line is shown above; without power no metric "passes or not" (the sentence would say none did).
+overall = ("" if calibration.get("power") is False
+           else fidelity.overall_sentence(metrics, {**calibration, "line": ""}))
 st.caption(f"{overall} {len(payload['episodes'])} episodes of {payload['dataset']['episodes']}"
            f" ({payload['skipped_short']} too short for a window or without a seed skipped), {payload['branches']:,} perturbed rollouts,"
            f" {payload['elapsed_s']:.0f} s; {origin}. {payload['policy']['description']}")
@@ -147,7 +149,8 @@ worse = pd.DataFrame(fidelity.worse_rate_records(metrics))
 if len(worse):
     st.subheader("Counterfactual worse-rate")
     st.caption(f"Every other action, once, at the top-{config.top_m} critical steps of the top-{config.top_k} "
-               "trajectories: the share of branches that end worse than the original, against random steps of the "
+               "trajectories: the share of branches that end worse than the agent's own action played on from the same"
+               " step (the null branch; one rollout each, near-ties count as equal), against random steps of the "
                "same trajectories and the critical steps of random trajectories (95% Wilson intervals).")
     order = list(fidelity.CONDITION_LABELS[c] for c in fidelity.WORSE_CONDITIONS)
     ccolor = alt.Color("condition:N", title=None, sort=order, legend=alt.Legend(orient="bottom", labelLimit=320),
