@@ -43,7 +43,7 @@ def ensure_rollout_q(agent, dataset, choice, key: str) -> None:
     what = (f"The rollout Q-estimator plays {cost['branches']:,} branches ({cost['branch_steps']:,} env steps) for the"
             f" {len(todo):,} episodes not computed yet: about {duration(seconds)} at {rate}.")
     if seconds > LIMIT_S:
-        show_error(InvalidParameterError(f"{what} That is too long to run here"),
+        show_error(InvalidParameterError(f"{what} That is too long to run here."),
                    "Lower its horizon (rollout parameters in the sidebar), or choose a smaller dataset (collect"
                    " one on Bring your own).")
         st.stop()

@@ -63,7 +63,8 @@ with text:
 config = CounterfactualConfig(branch_steps=(critical_step,))
 sampled_here = config.resolved(traj).stochastic
 st.markdown(f"**4. What would have happened otherwise.** We went back to exactly that moment, made the agent take "
-            f"each of the other {spec.n_actions - 1} actions once, and let it carry on by itself. We did the same with"
+            f"each of the other {spec.n_actions - 1} actions{'' if sampled_here else ' once'}, and let it carry on by"
+            " itself. We did the same with"
             " the action it really took, as the yardstick: the agent playing on from its own choice does not always"
             " redo what the recording shows"
             + (f", since it picks its actions by chance, so each choice was played on {config.resolved(traj).samples}"

@@ -111,7 +111,8 @@ with table_slot.container():
         for row in figures]))
     st.caption(f"Chance: {base['k']} episodes drawn at random ({base['k']} x the success rate, the dataset's mean"
                f" return and length), with the band that at least 90% of such draws fall in and the probability that they do"
-               f" at least as well as the top {base['k']}. Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
+               f" at least as well as the top {base['k']} (P for the successes and the return only)."
+               f" Oracle: the {base['k']} best episodes by {base['oracle_by']}.")
 vf = report["v_final"]
 if vf is not None:
     rho = vf["spearman_inverse"]

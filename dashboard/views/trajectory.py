@@ -72,7 +72,7 @@ with right:
     else:
         st.markdown(f"**Final state** · the episode ended **{row['outcome']}** with return {row['return']:.1f}.")
     branch_step = min(step, traj.length - 1)
-    st.page_link(pages.PAGES["counterfactuals"], label=f"Branch from step {branch_step} on the Counterfactuals page",
+    st.page_link(pages.PAGES["counterfactuals"], label=f"Branch from step {branch_step} (Counterfactuals)",
                  icon=":material/call_split:", query_params=selection.link_params(episode=episode, step=branch_step))
 
 STEP_COLUMNS = {
