@@ -245,3 +245,18 @@ def test_every_interval_printed_beside_a_figure_contains_it(capsys):
         assert not outside, (name, outside, text)
     assert "\\*" in table and "*" in cli  # the widened intervals are marked
     assert "0.04 (0-1)" in table  # chance's band of a rare success reaches past its expectation
+
+
+def test_chance_does_not_depend_on_the_order_the_episodes_come_in():
+    """The Overview passes the episodes ranked, the Metric comparison in dataset order: one band and P for both."""
+    import numpy as np
+
+    from xrl_core.metrics.baselines import chance_distribution
+
+    rng = np.random.default_rng(3)
+    r, ln = rng.normal(0, 100, 300), rng.integers(50, 500, 300).astype(float)
+    s = r > 50
+    a = chance_distribution(r, ln, s, 5, seed=0, draws=2000)
+    perm = rng.permutation(300)
+    b = chance_distribution(r[perm], ln[perm], s[perm], 5, seed=0, draws=2000)
+    assert a.band("mean_return") == b.band("mean_return") and a.p_at_least("mean_return", 60.0) == b.p_at_least("mean_return", 60.0)

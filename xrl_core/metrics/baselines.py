@@ -243,6 +243,10 @@ def chance_distribution(returns, lengths, success, k: int, seed: int = 0,
     r = np.asarray(returns, np.float64)
     ln = np.asarray(lengths, np.float64)
     s = np.asarray(success, bool)
+    # One order whatever order the caller holds the episodes in (the Overview passes them ranked, the
+    # Metric comparison in dataset order): the sampled subsets, and so the band and P, are the same everywhere.
+    order = np.lexsort((s, ln, r))
+    r, ln, s = r[order], ln[order], s[order]
     n = len(r)
     k = min(int(k), n)
     expected = chance_figures(r, ln, s, k).to_dict()
