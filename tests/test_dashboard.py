@@ -83,10 +83,10 @@ def test_default_page_on_the_real_bundled_assets(monkeypatch):
     monkeypatch.delenv("XRL_ASSETS", raising=False)
     at = ok(app().run())
     assert "LunarLander-v3" in text(at) and "v_goal" in text(at)
-    # Scores for people: I_tau 39170 reads "39,170" (as on Ranked trajectories), not "3.917e+04"; whole
+    # Scores for people: I_tau 39180 (float64 analysis; 39170 in float32) reads "39,180", not "3.918e+04"; whole
     # success counts for the top k and the oracle.
     top = next(m.value for m in at.markdown if m.value.startswith("| rank | episode | I_tau |"))
-    assert "e+0" not in top and "39,170" in top, top
+    assert "e+0" not in top and "39,180" in top, top
     figures = next(m.value for m in at.markdown if m.value.startswith("| figure |"))
     successes = next(line for line in figures.splitlines() if line.startswith("| successes |"))
     assert successes.split("|")[2].strip() == "0" and successes.split("|")[4].strip() == "5", successes

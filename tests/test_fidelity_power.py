@@ -65,7 +65,7 @@ def test_the_counterfactual_q_of_the_hand_made_env_is_each_steps_stake(one_decis
 def test_the_reference_passes_and_random_does_not(one_decision):
     agent, ds = one_decision
     config = fid.FidelityConfig(frac=1 / LENGTH, episodes=None, seed=0, tests=("window",), n_boot=1000,
-                                reference_horizon=0)
+                                reference_horizon=0, reference_episodes=None)
     result = fid.run_fidelity(agent, ds, "classic", config, workers=1)
     cal = result.calibration
     ref = cal["reference"]["window"]["vs_random"]["share"]

@@ -98,6 +98,11 @@ class CounterfactualConfig:
         from dataclasses import replace
 
         stochastic = traj.policy == "stochastic" if self.stochastic is None else bool(self.stochastic)
+        if not stochastic and self.samples not in (None, 1):
+            raise InvalidParameterError(
+                f"--samples {self.samples} asks for sampled continuations, but episode {traj.episode_id} was played by"
+                " the policy's mode, so its continuations are the mode too (every sample alike): add --stochastic to"
+                " sample them, or drop --samples")
         samples = self.samples if self.samples is not None else (DEFAULT_SAMPLES if stochastic else 1)
         return replace(self, stochastic=stochastic, samples=int(samples))
 

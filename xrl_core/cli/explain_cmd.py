@@ -198,6 +198,7 @@ def _explain(args, config, specs, executor) -> int:
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
         policy.check(traj)
+        config.resolved(traj)  # --samples on an episode played by the mode fails now, before any scoring
         if isinstance(config.branch_steps, tuple):
             resolve_branch_steps(traj, config.branch_steps)
     explanations = {}
