@@ -89,7 +89,8 @@ def test_default_page_on_the_real_bundled_assets(monkeypatch):
     assert "e+0" not in top and "39,180" in top, top
     figures = next(m.value for m in at.markdown if m.value.startswith("| figure |"))
     successes = next(line for line in figures.splitlines() if line.startswith("| successes |"))
-    assert successes.split("|")[2].strip() == "0" and successes.split("|")[4].strip() == "5", successes
+    # columns: the top k, chance, its band, P(random k do as well), the oracle
+    assert successes.split("|")[2].strip() == "0" and successes.split("|")[6].strip() == "5", successes
 
 
 def test_missing_bundled_assets_are_an_error_with_a_hint(tmp_path, monkeypatch):
