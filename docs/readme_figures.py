@@ -400,7 +400,11 @@ def unit_explain(d) -> Unit:
         return (f"{u.fig(who + ': worse', t['worse'])} end worse than the null branch,"
                 f" {u.fig(who + ': better', t['better'])} better and {u.fig(who + ': ' + same, t['equal'])} {same}")
 
-    null_mean, final_null = format(s["null_return_mean"], ".1f"), format(f["summary"]["null_return_mean"], ".1f")
+    def one(x: float) -> str:  # no "-0.0" for a mean that rounds to zero
+        text = format(x, ".1f")
+        return "0.0" if text == "-0.0" else text
+
+    null_mean, final_null = one(s["null_return_mean"]), one(f["summary"]["null_return_mean"])
     u.template = (
         f"**Who plays the branches matters.** At the 5 most critical steps of `v_goal`'s {EXPLAIN_ENV} pick (episode"
         f" {u.fig('episode', e['episode_id'])}, return {u.fig('return', format(o['return'], '.1f'))},"
