@@ -48,8 +48,10 @@ def env_section(env_id: str, metrics: list[str], kind: str) -> list[str]:
     ds = load_dataset(b.dataset(kind), env_id=env_id)
     scorer = Scorer(agent, ds, "tabular")
     lines = [f"## {env_id}: {KIND_TITLES[kind]}", "", f"{len(ds)} {KIND_TITLES[kind]}; every step of each pick is a branch point,"
-             f" every alternative action ({spec.n_actions - 1} per step) is forced once, then a deterministic"
-             " policy plays to the end of the episode or the time limit: the one named in the second column.", ""]
+             f" every alternative action ({spec.n_actions - 1} per step) and the action taken (the null branch) is"
+             " forced once, then a deterministic policy (its mode) plays to the end of the episode or the time limit:"
+             " the one named in the second column. Worse / equal / better compare each alternative with the null"
+             " branch of its step (one rollout each: exact comparison, no near-tie tolerance).", ""]
     head = ("| metric | branches played by | pick (rank) | original return, length, outcome | branches |"
             " worse / equal / better (return) |")
     sep = "|---|---|---|---|---:|---|"
@@ -63,7 +65,7 @@ def env_section(env_id: str, metrics: list[str], kind: str) -> list[str]:
     choices = ["episode", "final"] if ds.has_checkpoints else ["final"]
     for metric, choice in itertools.product(metrics, choices):
         started = time.perf_counter()
-        ex = explain(scorer, metric, config=CounterfactualConfig(branch_steps="all", equal_rtol=0.0), branch_importance=False,
+        ex = explain(scorer, metric, config=CounterfactualConfig(branch_steps="all", equal_rtol=0.0, stochastic=False), branch_importance=False,
                      policy=resolve_policy_source(agent, ds, choice))
         r = ex.result
         s = r.summary
