@@ -20,15 +20,18 @@ file can opt out (``trust=True``, ``--trust-agent``); then SB3's own loader runs
 from __future__ import annotations
 
 import base64
+import functools
 import importlib
 import io
 import json
 import os
 import pickle
 import re
+import types
 import warnings
 import zipfile
 from pathlib import Path
+from typing import ClassVar
 
 from xrl_core.errors import AgentLoadError, UntrustedAgentError
 
@@ -116,14 +119,48 @@ def resolve_global(module: str, name: str):
     raise UntrustedAgentError(f"{module}.{name}")
 
 
+@functools.cache
+def _build_types() -> tuple[type, ...]:
+    """The classes whose instances a pickle may set state on (BUILD): what an SB3 zip's entries are made of."""
+    import collections
+
+    import gymnasium as gym
+    import numpy as np
+
+    return (gym.spaces.Space, np.ndarray, np.dtype, np.random.BitGenerator, np.random.SeedSequence,
+            np.random.Generator, np.random.RandomState, collections.deque, collections.OrderedDict,
+            collections.defaultdict)
+
+
+# Containers the pickle opcodes that add items (APPEND(S), SETITEM(S), ADDITEMS) may fill.
+_CONTAINER_TYPES = (list, dict, set)
+
+
+def _what(obj) -> str:
+    """How a refusal names the object a pickle tried to change."""
+    if isinstance(obj, type):
+        return f"the class {obj.__qualname__}"
+    if isinstance(obj, types.ModuleType):
+        return f"the module {obj.__name__}"
+    if callable(obj) and hasattr(obj, "__qualname__"):
+        return f"the function {getattr(obj, '__module__', None) or '?'}.{obj.__qualname__}"
+    return f"an object of type {type(obj).__qualname__}"
+
+
 class RestrictedUnpickler(pickle._Unpickler):
     """An unpickler that resolves only allow-listed globals and refuses persistent ids.
 
-    The pure-Python unpickler, so that BUILD can be checked too: applied to a class instead of an
-    instance it would set attributes on that class for the whole process.
+    The pure-Python unpickler, so that the opcodes that change an object can be checked too: BUILD
+    (``__setstate__``, ``__dict__`` and slot updates) only on instances of the classes an agent's
+    entries are made of (:func:`_build_types`; never on a class, a function, a module or an enum member,
+    which are shared by the whole process: BUILD on numpy's ``__generator_ctor`` would set its
+    ``__defaults__`` for every later caller), and APPEND(S)/SETITEM(S)/ADDITEMS only on plain
+    containers and those instances.
     """
 
     dispatch = dict(pickle._Unpickler.dispatch)
+    #: extra classes whose instances BUILD may fill (subclasses widen it, e.g. VecNormalize's stand-ins)
+    extra_build_types: ClassVar[tuple[type, ...]] = ()
 
     def find_class(self, module: str, name: str):
         return resolve_global(module, name)
@@ -131,12 +168,58 @@ class RestrictedUnpickler(pickle._Unpickler):
     def persistent_load(self, pid):
         raise UntrustedAgentError("a persistent id")
 
+    def _may_change(self, obj, containers: bool) -> bool:
+        import enum
+
+        if isinstance(obj, (type, types.ModuleType, types.FunctionType, types.BuiltinFunctionType, types.MethodType,
+                            types.MethodWrapperType, types.WrapperDescriptorType, types.MethodDescriptorType,
+                            functools.partial, enum.Enum)):
+            return False
+        allowed = _build_types() + self.extra_build_types
+        if containers:
+            allowed += _CONTAINER_TYPES
+        return isinstance(obj, allowed)
+
+    def _guard(self, obj, how: str, containers: bool = True) -> None:
+        if not self._may_change(obj, containers):
+            raise UntrustedAgentError(f"{how} {_what(obj)}")
+
     def load_build(self):
-        if isinstance(self.stack[-2], type):
-            raise UntrustedAgentError(f"setting attributes of the class {self.stack[-2].__qualname__}")
+        self._guard(self.stack[-2], "setting attributes of", containers=False)
         super().load_build()
 
+    def load_append(self):
+        self._guard(self.stack[-2], "adding items to")
+        super().load_append()
+
+    def _marked_target(self):
+        """The object under the MARK (what APPENDS, SETITEMS and ADDITEMS change), before they pop it."""
+        if not self.metastack or not self.metastack[-1]:
+            raise pickle.UnpicklingError("an item opcode with nothing to add the items to")
+        return self.metastack[-1][-1]
+
+    def load_appends(self):
+        self._guard(self._marked_target(), "adding items to")
+        super().load_appends()
+
+    def load_setitem(self):
+        self._guard(self.stack[-3], "setting items of")
+        super().load_setitem()
+
+    def load_setitems(self):
+        self._guard(self._marked_target(), "setting items of")
+        super().load_setitems()
+
+    def load_additems(self):
+        self._guard(self._marked_target(), "adding items to")
+        super().load_additems()
+
     dispatch[pickle.BUILD[0]] = load_build
+    dispatch[pickle.APPEND[0]] = load_append
+    dispatch[pickle.APPENDS[0]] = load_appends
+    dispatch[pickle.SETITEM[0]] = load_setitem
+    dispatch[pickle.SETITEMS[0]] = load_setitems
+    dispatch[pickle.ADDITEMS[0]] = load_additems
 
 
 def restricted_loads(raw: bytes):

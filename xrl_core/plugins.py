@@ -57,7 +57,11 @@ def load_plugins() -> list[str]:
                               f" be imported: {exc}; install it or put its folder on PYTHONPATH") from None
         except ValueError as exc:  # a registry refusing a second registration of a name
             raise PluginError(f"plugin {name!r}: {exc}; give what it registers a name of its own") from None
-        except Exception as exc:
-            raise PluginError(f"plugin {name!r} failed while it was imported ({type(exc).__name__}: {exc})") from None
+        except (Exception, SystemExit, KeyboardInterrupt) as exc:  # noqa: BLE001 - whatever the user's module raises
+            # is one line; a plugin that calls sys.exit() or raises KeyboardInterrupt at import must not end the
+            # process silently (exit 0) or with a traceback, as --env-module does not.
+            what = " ".join(str(exc).split())[:200]
+            raise PluginError(f"plugin {name!r} failed while it was imported ({type(exc).__name__}"
+                              f"{': ' + what if what else ''}); fix the module, or drop it from {ENV_VAR}") from None
         _loaded.append(name)
     return list(_loaded)

@@ -81,9 +81,11 @@ def _resolve(module: str, name: str):
 
 
 class VecNormalizeUnpickler(RestrictedUnpickler):
-    """The agent zip's restricted unpickler (no persistent ids, no BUILD on a class), narrowed further."""
+    """The agent zip's restricted unpickler (no persistent ids, state set only on instances of allowed classes),
+    narrowed further; BUILD may also fill the two stand-ins."""
 
     dispatch: ClassVar[dict] = dict(RestrictedUnpickler.dispatch)
+    extra_build_types: ClassVar[tuple[type, ...]] = (PickledVecNormalize, PickledRunningMeanStd)
 
     def find_class(self, module: str, name: str):
         return _resolve(module, name)
