@@ -10,7 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.dataset.checks import check_values, env_space_facts, get_env_obs_dim
+from xrl_core.bounded_json import JSONBoundError
+from xrl_core.bounded_json import loads as bounded_loads
+from xrl_core.dataset.checks import (
+    check_arrow_schema,
+    check_arrow_values,
+    check_episode_scalars,
+    check_values,
+    env_space_facts,
+    get_env_obs_dim,
+)
 from xrl_core.dataset.container import Dataset, library_versions
 from xrl_core.errors import DatasetError
 from xrl_core.io import atomic_path, check_writable
@@ -213,7 +222,10 @@ def read_metadata(path: str | os.PathLike) -> dict:
             f"{path} is a Parquet file but not an xrl dataset (no 'xrl' metadata); write datasets with `xrl collect`"
         )
     try:
-        meta = json.loads(raw)
+        meta = bounded_loads(raw)
+    except JSONBoundError as exc:
+        raise DatasetError(f"{path}: the xrl metadata is refused: {exc}; the file is corrupt or was not written by"
+                           " xrl") from None
     except ValueError:
         raise DatasetError(f"{path}: the xrl metadata is not valid JSON; the file is corrupt") from None
     if not isinstance(meta, dict):
@@ -299,6 +311,8 @@ def read_episode_facts(path: str | os.PathLike, env_id: str | None = None) -> Ep
     the scalar columns (ids unique, lengths non-negative, returns finite)."""
     import pyarrow.parquet as pq
 
+    from xrl_core.envs import get_env_spec
+
     path = Path(path)
     meta, file_env = _checked_header(path, env_id)
     try:
@@ -307,6 +321,8 @@ def read_episode_facts(path: str | os.PathLike, env_id: str | None = None) -> Ep
             missing = [c for c in EPISODE_FACT_COLUMNS if c not in names]
             if missing:
                 raise DatasetError(f"{path} lacks the columns {missing}; it was not written by xrl schema {SCHEMA_VERSION}")
+            # Every column's type, though only the scalars are read: a file is refused by every reader, or by none.
+            check_arrow_schema(path, pf.schema_arrow, get_env_spec(file_env).is_continuous, int(meta["schema_version"]))
             table = pf.read(columns=list(EPISODE_FACT_COLUMNS))
     except DatasetError:
         raise
@@ -314,14 +330,37 @@ def read_episode_facts(path: str | os.PathLike, env_id: str | None = None) -> Ep
         raise DatasetError(f"{path} could not be read whole ({type(exc).__name__}); it is corrupt or truncated") from None
     if table.num_rows == 0:
         raise DatasetError(f"{path} holds no episodes; collect some with `xrl collect`")
-    cols = {c: _np(table.column(c)) for c in EPISODE_FACT_COLUMNS if c != "seed"}
-    cols["seed"] = table.column("seed").to_pylist()
-    cols["terminated"], cols["truncated"] = cols["terminated"].astype(bool), cols["truncated"].astype(bool)
+    check_arrow(path, table, meta, file_env)
+    cols = _scalar_columns(path, table, meta)
     if len(np.unique(cols["episode_id"])) != len(cols["episode_id"]):
         raise DatasetError(f"{path}: episode ids repeat; the file is corrupt")
-    if (cols["length"] < 0).any() or not np.isfinite(cols["return"]).all():
-        raise DatasetError(f"{path}: an episode has a negative length or a non-finite return; the file is corrupt")
+    check_episode_scalars(path, file_env, get_env_spec(file_env), cols)
     return EpisodeFacts(file_env, meta.get("kind", "collected"), meta, path, cols)
+
+
+def check_arrow(path: Path, table, meta: dict, file_env: str) -> None:
+    """Refuse columns of the wrong Arrow type, nulls and integers beyond int64, before any value is converted."""
+    from xrl_core.envs import get_env_spec
+
+    version = int(meta["schema_version"])
+    check_arrow_schema(path, table.schema, get_env_spec(file_env).is_continuous, version)
+    check_arrow_values(path, table)
+
+
+def _scalar_columns(path: Path, table, meta: dict) -> dict:
+    """The per-episode scalar columns of ``table`` (checked by :func:`check_arrow`) as numpy (seed: a list,
+    None where unknown)."""
+    version = int(meta["schema_version"])
+    cols = {c: _np(table.column(c)) for c in EPISODE_FACT_COLUMNS if c != "seed" and c in table.column_names}
+    for c in ("episode_id", "length", "collected_at_timestep"):
+        cols[c] = cols[c].astype(np.int64, copy=False)  # in int64 range: check_arrow_values refused what is not
+    cols["return"] = cols["return"].astype(np.float64, copy=False)
+    seeds = table.column("seed").to_pylist()
+    if version < SEEDLESS_VERSION and None in seeds:
+        raise DatasetError(f"{path}: some episode has no seed, which schema version {version} does not allow;"
+                           " the file is corrupt")
+    cols["seed"] = seeds
+    return cols
 
 
 def load_dataset(path: str | os.PathLike, env_id: str | None = None) -> Dataset:
@@ -378,6 +417,7 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
     expected_obs = get_env_obs_dim(file_env)
     if obs_dim != expected_obs:
         raise DatasetError(f"{path}: observations have {obs_dim} values, {file_env} has {expected_obs}")
+    check_arrow(path, table, meta, file_env)
     try:
         rows_values, ep_offsets = _split_lists(table.column("observations"), n)
         obs_flat = _np(_flat(rows_values)).astype(np.float32, copy=False)
@@ -399,13 +439,7 @@ def decode_episodes(path: Path, table, meta: dict, file_env: str) -> list[Trajec
             act_all = _np(act_values).astype(np.int64)
         rew_values, rew_offsets = _split_lists(table.column("rewards"), n)
         rew_all = _np(rew_values).astype(np.float64)
-        cols = {c: _np(table.column(c)) for c in COLUMNS
-                if c not in ("observations", "actions", "rewards", "seed")}
-        seeds = table.column("seed").to_pylist()
-        if version < SEEDLESS_VERSION and None in seeds:
-            raise DatasetError(f"{path}: some episode has no seed, which schema version {version} does not allow;"
-                               " the file is corrupt")
-        cols["seed"] = seeds
+        cols = _scalar_columns(path, table, meta)
         policies = table.column("policy").to_pylist() if "policy" in table.column_names else ["unknown"] * n
         if version >= 2:
             ckpt_ids = table.column("checkpoint_ids").to_pylist()

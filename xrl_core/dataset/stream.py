@@ -18,6 +18,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from xrl_core.dataset.checks import check_arrow_schema
 from xrl_core.dataset.container import content_hasher, hash_trajectory
 from xrl_core.dataset.parquet import (
     COLUMNS,
@@ -58,10 +59,13 @@ class DatasetStream:
             meta = pq.ParquetFile(self.path).metadata
         except (OSError, ValueError, ArrowException) as exc:
             raise DatasetError(f"{self.path} could not be read ({type(exc).__name__}); it is corrupt or truncated") from None
-        names = set(meta.schema.to_arrow_schema().names)
-        missing = [c for c in COLUMNS if c not in names]
+        schema = meta.schema.to_arrow_schema()
+        missing = [c for c in COLUMNS if c not in schema.names]
         if missing:
             raise DatasetError(f"{self.path} lacks the columns {missing}; it was not written by xrl schema {SCHEMA_VERSION}")
+        # Column types before any episode is read: a stream never yields chunks of a file it then refuses for its types.
+        check_arrow_schema(self.path, schema, get_env_spec(self.env_id).is_continuous,
+                           int(self.metadata["schema_version"]))
         self.num_episodes = int(meta.num_rows)
         self.num_row_groups = int(meta.num_row_groups)
         if self.num_episodes == 0:
