@@ -1312,7 +1312,12 @@ def read_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
     raw = (table.schema.metadata or {}).get(b"xrl_fidelity")
     if raw is None:
         raise DatasetError(f"{path} is not a fidelity record file (written by `xrl fidelity --out`)")
-    return table.to_pylist(), json.loads(raw)
+    from xrl_core.bounded_json import loads as bounded_loads
+
+    try:
+        return table.to_pylist(), bounded_loads(raw)
+    except ValueError as exc:  # JSONBoundError among them: nesting no record file has
+        raise DatasetError(f"{path}: its xrl_fidelity metadata is not readable JSON ({exc}); the file is corrupt") from None
 
 
 def replay_record(record: Mapping, env_id: str, check: bool = True) -> dict:

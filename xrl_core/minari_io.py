@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xrl_core import bounded_json
 from xrl_core.dataset import Dataset, check_values
 from xrl_core.errors import (
     DatasetError,
@@ -47,6 +48,7 @@ READ_FORMATS = ("arrow", "hdf5", "parquet")
 XRL_KEY = "xrl"  # in Minari's dataset metadata and in each episode's metadata
 MAPPING_VERSION = 1  # of what xrl writes under XRL_KEY
 METADATA_LIMIT = 64 * 1024 * 1024  # a metadata.json larger than this is no dataset's
+EPISODE_METADATA_LIMIT = 1024 * 1024  # an episode's own metadata (its seed, xrl's facts): a few hundred bytes
 MAX_EPISODES = 1_000_000
 SEED_MAX = 2**63 - 1
 # Minari's dataset ids: (namespace/)name-vN, with word characters, dashes and slashes only.
@@ -287,9 +289,28 @@ def _read_json(path: Path, what: str) -> object:
     if size > METADATA_LIMIT:
         raise DatasetError(f"{path}: the {what} is {size / 2**20:.0f} MB, more than any dataset's; the file is corrupt")
     try:
-        return json.loads(path.read_bytes())
+        return bounded_json.loads(path.read_bytes(), max_bytes=METADATA_LIMIT)
+    except bounded_json.JSONBoundError as exc:
+        raise DatasetError(f"{path}: the {what} is refused: {exc}; the Minari dataset is corrupt or hostile") from None
     except (ValueError, UnicodeDecodeError):
         raise DatasetError(f"{path}: the {what} is not valid JSON; the Minari dataset is corrupt or truncated") from None
+
+
+def _check_json_file(path: Path, what: str, limit: int) -> None:
+    """Refuse a JSON file that another reader (Minari's) would parse, unless its size and depth are bounded."""
+    try:
+        if not path.is_file():
+            return  # missing: the reader that needs it refuses the dataset
+        size = path.stat().st_size
+        if size > limit:
+            raise DatasetError(f"{path}: the {what} is {size:,} bytes, more than the {limit:,} any dataset's holds;"
+                               " the Minari dataset is corrupt or hostile")
+        bounded_json.check_bounds(path.read_bytes(), max_bytes=limit)
+    except bounded_json.JSONBoundError as exc:
+        raise DatasetError(f"{path}: the {what} is refused: {exc}; the Minari dataset is corrupt or hostile") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: the {what} cannot be read ({type(exc).__name__}); the Minari dataset is"
+                           " incomplete") from None
 
 
 def _space(meta: dict, key: str, where: Path):
@@ -299,6 +320,10 @@ def _space(meta: dict, key: str, where: Path):
     if not isinstance(raw, str):
         raise DatasetError(f"{where}: the metadata has no {key}; xrl reads datasets whose metadata names their spaces"
                            " (Minari 0.4 or later)")
+    try:
+        bounded_json.check_bounds(raw)
+    except bounded_json.JSONBoundError as exc:
+        raise DatasetError(f"{where}: the metadata's {key} is refused: {exc}; the dataset is corrupt or hostile") from None
     try:
         return deserialize_space(raw)
     except Exception:  # noqa: BLE001 - any failure of a reader of untrusted bytes is one refusal
@@ -311,7 +336,9 @@ def _recorded_env(meta: dict, where: Path) -> tuple[str | None, dict]:
     if raw is None:
         return None, {}
     try:
-        spec = json.loads(raw) if isinstance(raw, str) else None
+        spec = bounded_json.loads(raw) if isinstance(raw, str) else None
+    except bounded_json.JSONBoundError as exc:
+        raise DatasetError(f"{where}: the metadata's env_spec is refused: {exc}; the dataset is corrupt or hostile") from None
     except ValueError:
         spec = None
     if not isinstance(spec, dict) or not isinstance(spec.get("id"), str):
@@ -469,7 +496,9 @@ def _xrl_episode(meta: dict, where: str) -> dict:
     if raw is None:
         return {}
     try:
-        facts = json.loads(raw) if isinstance(raw, (str, bytes)) else None
+        facts = bounded_json.loads(raw) if isinstance(raw, (str, bytes)) else None
+    except bounded_json.JSONBoundError as exc:
+        raise DatasetError(f"{where}: its {XRL_KEY} metadata is refused: {exc}; the dataset is corrupt or hostile") from None
     except ValueError:
         facts = None
     ints = ("episode_id", "collected_at_timestep")
@@ -544,6 +573,10 @@ def import_minari(source: str | os.PathLike, env_id: str | None = None, progress
     source_name = str(facts.data_path.parent)
     indices = range(facts.total_episodes)
     trajs = []
+    if facts.data_format == "arrow":  # one metadata.json per episode, which Minari parses with plain json.load
+        for i in indices:
+            _check_json_file(facts.data_path / str(i) / "metadata.json", f"episode {i}'s metadata",
+                             EPISODE_METADATA_LIMIT)
     try:
         metas = list(storage.get_episode_metadata(indices))
         for i, (ep, meta) in enumerate(zip(storage.get_episodes(indices), metas, strict=True)):
