@@ -184,3 +184,244 @@ def test_a_plugin_that_fails_at_import_is_one_line_and_nonzero_in_the_cli(tmp_pa
     assert r.returncode not in (0, None), (case, r.stdout[-300:])
     assert r.stderr.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "bad_xrl_plugin" in r.stderr and "Traceback" not in r.stderr
+
+
+# -- checkpoints: exactly the policy's parameters, finite, float32 --------------------------------------------
+def _write_checkpoints(path: Path, meta: dict, arrays: dict[str, np.ndarray], rehash: bool = True) -> Path:
+    """A checkpoint file written as an attacker would: raw arrays (any dtype), the meta as given, and
+    (``rehash``) checksums recomputed over what is written, so that only the new checks can refuse it."""
+    import json
+
+    from xrl_core.checkpoints import META_ENTRY, weights_sha256
+
+    meta = dict(meta)
+    if rehash:
+        states: dict[int, dict] = {}
+        for key, value in arrays.items():
+            cid, name = key.split("/", 1)
+            states.setdefault(int(cid[1:]), {})[name] = value
+        meta["sha256"] = {str(i): weights_sha256(states.get(i, {})) for i in meta["ids"]}
+    np.savez(path, **{META_ENTRY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, **arrays)
+    return path
+
+
+CKPT_ENVS = ["Acrobot-v1", "LunarLanderContinuous-v3"]  # a discrete and a continuous policy (log_std)
+_BASE: dict = {}
+
+
+def _base(env_id: str):
+    """(agent, meta, arrays) of two of the bundled run's checkpoints."""
+    if env_id not in _BASE:
+        from xrl_core.agents import load_agent
+        from xrl_core.assets import bundled
+        from xrl_core.checkpoints import open_checkpoints
+
+        store = open_checkpoints(bundled(env_id).folder / "checkpoints.npz")
+        ids = store.ids[:2]
+        meta = {**store.meta, "ids": ids, "timesteps": [store.timestep(i) for i in ids]}
+        arrays = {f"c{i}/{k}": v for i in ids for k, v in store.state(i).items()}
+        _BASE[env_id] = (load_agent(bundled(env_id).agent, env_id), meta, arrays)
+    return _BASE[env_id]
+
+
+def _param_names(env_id: str) -> list[str]:
+    from xrl_core.checkpoints import acting_shapes
+
+    return sorted(acting_shapes(_base(env_id)[0].model.policy))
+
+
+def _damaged(env_id: str, param: str, damage: str, path: Path) -> Path:
+    agent, meta, arrays = _base(env_id)
+    meta, arrays = {**meta, "params": dict(meta["params"])}, dict(arrays)
+    ids = meta["ids"]
+    if damage == "missing":
+        del meta["params"][param]
+        for i in ids:
+            del arrays[f"c{i}/{param}"]
+    elif damage == "extra":
+        meta["params"][param + "_extra"] = [3]
+        for i in ids:
+            arrays[f"c{i}/{param}_extra"] = np.zeros(3, np.float32)
+    elif damage in ("nan", "inf", "-inf"):
+        key = f"c{ids[-1]}/{param}"
+        bad = arrays[key].copy()
+        bad.reshape(-1)[len(bad.reshape(-1)) // 2] = float(damage)
+        arrays[key] = bad
+    elif damage == "wrong_shape":  # consistent with the meta: only the policy can tell
+        shape = list(meta["params"][param])
+        shape[0] += 1
+        meta["params"][param] = shape
+        for i in ids:
+            arrays[f"c{i}/{param}"] = np.zeros(shape, np.float32)
+    elif damage == "shape_against_meta":
+        arrays[f"c{ids[0]}/{param}"] = arrays[f"c{ids[0]}/{param}"].reshape(-1)[:-1].copy() \
+            if arrays[f"c{ids[0]}/{param}"].size > 1 else np.zeros((1, 1), np.float32)
+    elif damage in ("float16", "float64", "int32"):
+        for i in ids:
+            arrays[f"c{i}/{param}"] = arrays[f"c{i}/{param}"].astype(damage)
+    else:
+        raise AssertionError(damage)
+    return _write_checkpoints(path, meta, arrays)
+
+
+DAMAGES = {"missing": "lacks the parameter", "extra": "policy lacks", "nan": "NaN or infinite",
+           "inf": "NaN or infinite", "-inf": "NaN or infinite", "wrong_shape": "is of shape",
+           "shape_against_meta": "its meta says", "float16": "wrong dtype", "float64": "wrong dtype",
+           "int32": "wrong dtype"}
+CKPT_CASES = [(e, p, d) for e in CKPT_ENVS for p in _param_names(e) for d in DAMAGES]
+
+
+@pytest.mark.parametrize("env_id,param,damage", CKPT_CASES)
+def test_every_parameter_missing_non_finite_misshapen_or_mistyped_is_refused(tmp_path, env_id, param, damage):
+    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+    from xrl_core.policies import checkpoint_agent
+
+    agent = _base(env_id)[0]
+    path = _damaged(env_id, param, damage, tmp_path / "checkpoints.npz")
+    with pytest.raises(CheckpointError) as err:
+        store = open_checkpoints(path, env_id=env_id)
+        checkpoint_agent(agent, store, store.ids[0])
+    message = str(err.value)
+    assert DAMAGES[damage] in message and "\n" not in message, message
+    if damage in ("float16", "float64", "int32"):
+        assert "shape" not in message  # the dtype is wrong, not the shape
+    if damage not in ("extra",):
+        assert param in message
+
+
+@pytest.mark.parametrize("env_id", CKPT_ENVS)
+def test_the_untouched_checkpoints_still_play(tmp_path, env_id):
+    from xrl_core.checkpoints import open_checkpoints
+    from xrl_core.policies import checkpoint_agent
+
+    agent, meta, arrays = _base(env_id)
+    store = open_checkpoints(_write_checkpoints(tmp_path / "checkpoints.npz", meta, arrays), env_id=env_id)
+    played = checkpoint_agent(agent, store, store.ids[-1])
+    for name, value in store.state(store.ids[-1]).items():
+        assert np.array_equal(played.model.policy.state_dict()[name].numpy(), value)
+
+
+def test_a_checkpoint_file_emptied_of_its_weights_is_refused_by_explain(tmp_path):
+    """The issue's case end to end: every weight gone, checksums recomputed; explain must not say the
+    training checkpoint played the branches (the final agent would have)."""
+    from xrl_core.assets import bundled
+    from xrl_core.cli.main import main
+    from xrl_core.dataset import load_dataset
+
+    b = bundled("Acrobot-v1")
+    _, meta, _ = _base("Acrobot-v1")
+    from xrl_core.checkpoints import open_checkpoints
+
+    full = open_checkpoints(b.folder / "checkpoints.npz")
+    for params in ({}, {"action_net.bias": [3]}):
+        meta = {**full.meta, "params": params}
+        arrays = {f"c{i}/{k}": full.state(i)[k] for i in full.ids for k in params}
+        ck = _write_checkpoints(tmp_path / "checkpoints.npz", meta, arrays)
+        ds = load_dataset(b.dataset("training"))
+        traj = next(t for t in ds.trajectories if t.checkpoint_ids)
+        import contextlib
+        import io
+
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            code = main(["explain", "--env", "Acrobot-v1", "--dataset", str(b.dataset("training")), "--checkpoints",
+                         str(ck), "--trajectory", str(traj.episode_id), "--branch-steps", "0"])
+        text = err.getvalue()
+        assert code == 2 and text.startswith("error: ") and len(text.strip().splitlines()) == 1, text
+        assert "parameter" in text
+
+
+# -- checkpoint meta fields of the wrong type ------------------------------------------------------------------
+WRONG_VALUES = ["154", "", 1.5, None, True, [], {}, [["x"]], -1, 2**64, [[[[[]]]]]]
+META_FIELDS = ["format", "version", "env_id", "algorithm", "run_id", "ids", "timesteps", "params", "sha256"]
+
+
+def _meta_cases():
+    for field in META_FIELDS:
+        for value in WRONG_VALUES:
+            yield field, value
+    for value in ["154", 154.0, None, True, -3, [1], {"t": 1}, 2**64, "1e3"]:  # one element of a list
+        yield "timesteps[0]", value
+        yield "ids[0]", value
+    yield "timesteps", "short"  # one fewer than ids
+    yield "ids", "repeated"
+    for value in ["3", [1.5], [-1], [True], ["x"], [2**40], list(range(9))]:
+        yield "params[first]", value
+    yield "params", {"": [3]}
+    yield "sha256[0]", "zz"
+    yield "sha256[0]", 5
+
+
+@pytest.mark.parametrize("field,value", list(_meta_cases()), ids=lambda v: repr(v)[:30])
+def test_checkpoint_meta_fields_of_the_wrong_type_are_one_line(tmp_path, field, value):
+    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+
+    _, meta, arrays = _base("Acrobot-v1")
+    meta = {**meta, "ids": list(meta["ids"]), "timesteps": list(meta["timesteps"]), "params": dict(meta["params"])}
+    _write_checkpoints(tmp_path / "ok.npz", meta, arrays)
+    meta["sha256"] = dict(open_checkpoints(tmp_path / "ok.npz").meta["sha256"])
+    if field.endswith("[0]"):
+        key = field[:-3]
+        if key == "sha256":
+            meta[key][str(meta["ids"][0])] = value
+        else:
+            meta[key][0] = value
+    elif field == "params[first]":
+        meta["params"][next(iter(meta["params"]))] = value
+    elif value == "short":
+        meta["timesteps"] = meta["timesteps"][:-1]
+    elif value == "repeated":
+        meta["ids"] = [meta["ids"][0]] * len(meta["ids"])
+    else:
+        meta[field] = value
+    path = _write_checkpoints(tmp_path / "checkpoints.npz", meta, arrays, rehash=False)
+    with pytest.raises(CheckpointError) as err:
+        store = open_checkpoints(path, env_id="Acrobot-v1", run_id=_base("Acrobot-v1")[1]["run_id"])
+        [store.timestep(i) for i in store.ids]  # were it accepted, using it must not traceback
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+
+
+# -- agent weights: NaN or infinite anywhere is refused -------------------------------------------------------
+def _agent_with_weight(src: Path, dst: Path, param: str, value: float) -> Path:
+    import io
+
+    import torch
+    from _evil import rewrite_zip
+
+    import zipfile
+
+    with zipfile.ZipFile(src) as zf:
+        state = torch.load(io.BytesIO(zf.read("policy.pth")), map_location="cpu", weights_only=True)
+    flat = state[param].reshape(-1)
+    flat[len(flat) // 2] = value
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return rewrite_zip(src, dst, extra={"policy.pth": buf.getvalue()})
+
+
+def _agent_weight_cases():
+    import io
+    import zipfile
+
+    import torch
+
+    from xrl_core.assets import bundled
+
+    values = [float("nan"), float("inf"), float("-inf")]
+    for env_id in CKPT_ENVS:
+        with zipfile.ZipFile(bundled(env_id).agent) as zf:
+            names = sorted(torch.load(io.BytesIO(zf.read("policy.pth")), map_location="cpu", weights_only=True))
+        for k, name in enumerate(names):
+            yield env_id, name, values[k % 3]
+
+
+@pytest.mark.parametrize("env_id,param,value", list(_agent_weight_cases()))
+def test_an_agent_with_a_non_finite_weight_is_refused(tmp_path, env_id, param, value):
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    bad = _agent_with_weight(bundled(env_id).agent, tmp_path / "agent.zip", param, value)
+    for trust in (False, True):
+        with pytest.raises(AgentLoadError, match=rf"weight {param} holds NaN or infinite") as err:
+            load_agent(bad, env_id, trust=trust)
+        assert "\n" not in str(err.value)

@@ -404,6 +404,17 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
                 f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]}); {fix}"
             ) from None
         check_spaces(model.observation_space, model.action_space, env, env_id, f"the agent {path}")
+        check_finite_weights(model.policy, path)
     finally:
         env.close()
     return model, algo
+
+
+def check_finite_weights(policy, path) -> None:
+    """Refuse a policy with a NaN or infinite weight: every action and value it gives would be garbage."""
+    import torch
+
+    for name, value in policy.state_dict().items():
+        if torch.is_floating_point(value) and not bool(torch.isfinite(value).all()):
+            raise AgentLoadError(f"{path}: its weight {name} holds NaN or infinite values; no agent acts with those:"
+                                 " the file is corrupt or hand-edited, save it again (model.save())")

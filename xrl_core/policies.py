@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from xrl_core.agents import Agent
-from xrl_core.checkpoints import CheckpointError, CheckpointStore, open_checkpoints
+from xrl_core.checkpoints import CheckpointError, CheckpointStore, check_policy, open_checkpoints
 from xrl_core.dataset import Dataset
 from xrl_core.errors import InvalidParameterError
 from xrl_core.trajectory import FROZEN_POLICY, Trajectory
@@ -35,6 +35,8 @@ def checkpoint_agent(agent: Agent, store: CheckpointStore, ckpt_id: int) -> Agen
     import torch
 
     state = store.state(ckpt_id)
+    # every acting parameter, each of its shape: a missing one would leave the loaded agent's weight in place
+    check_policy(store, agent.model.policy, f"the agent {_agent_name(agent)}")
     policy = copy.deepcopy(agent.model.policy)
     try:
         result = policy.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()}, strict=False)
@@ -170,6 +172,7 @@ def resolve_policy_source(agent: Agent, dataset: Dataset, choice: str | None = N
         store = None
         if dataset.has_checkpoints or checkpoints:
             store = _open_store(dataset, checkpoints)
+            check_policy(store, agent.model.policy, f"the agent {_agent_name(agent)}")
         source = PolicySource("episode", agent, dataset.agent_sha256, store=store)
         if store is None and source.recorded_by_another_agent():
             raise CheckpointError(
