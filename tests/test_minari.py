@@ -127,9 +127,10 @@ def test_a_foreign_dataset_by_id_replays_where_it_has_seeds_and_says_where_it_do
 
 
 def test_the_cli_says_in_one_line_what_is_wrong(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()  # not tmp_path itself: an --out inside the source folder is refused first
     cases = [
         (["import-minari", "absent/data-v0", "--out", str(tmp_path / "a.parquet")], "not in the local Minari store"),
-        (["import-minari", str(tmp_path), "--out", str(tmp_path / "a.parquet")], "holds no Minari dataset"),
+        (["import-minari", str(tmp_path / "empty"), "--out", str(tmp_path / "a.parquet")], "holds no Minari dataset"),
         (["import-minari", str(tmp_path / "x.txt"), "--out", str(tmp_path / "a.parquet")], "no such folder"),
     ]
     exported = export_minari(_assets("Acrobot-v1", "frozen", 2), tmp_path / "m")

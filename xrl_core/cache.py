@@ -2,7 +2,9 @@
 
 Pass the inputs themselves (file hashes, dataset content keys, parameter dicts) to
 :func:`content_key`; a changed input gives a new key, so a stale result is never served.
-``XRL_CACHE_DIR`` moves the cache (default ``~/.cache/xrl``); ``XRL_NO_CACHE=1`` turns it off.
+``XRL_CACHE_DIR`` moves the cache (default ``~/.cache/xrl``; set but empty is refused); ``XRL_NO_CACHE=1``
+turns it off: nothing is read from or written into the cache folder (files a caller needs are made in a
+private temp folder removed at exit).
 
 Every entry carries a checksum and a schema check, and is recomputed when either fails, so a
 torn, truncated, edited or foreign file is never served:
@@ -29,8 +31,28 @@ ENTRY_FORMAT = 2  # entries carry a checksum; older entries (format 1, none) are
 _SWEPT: set[str] = set()
 
 
+CACHE_DIR_VAR, NO_CACHE_VAR = "XRL_CACHE_DIR", "XRL_NO_CACHE"
+_OFF, _ON = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+
+
+def check_cache_settings() -> None:
+    """Refuse, before any work, an ``XRL_CACHE_DIR`` that is set but empty (``Path("")`` is the working
+    directory, which the cache would fill) and an ``XRL_NO_CACHE`` that is neither on nor off."""
+    from xrl_core.errors import InvalidParameterError
+
+    root = os.environ.get(CACHE_DIR_VAR)
+    if root is not None and not root.strip():
+        raise InvalidParameterError(f"{CACHE_DIR_VAR} is set but empty, which would put the cache in the working"
+                                    f" directory; unset it (default ~/.cache/xrl) or give a folder")
+    flag = os.environ.get(NO_CACHE_VAR, "").strip().lower()
+    if flag not in _OFF + _ON:
+        raise InvalidParameterError(f"{NO_CACHE_VAR}={os.environ[NO_CACHE_VAR]!r}: use 1 to turn the cache off, or"
+                                    " unset it")
+
+
 def cache_dir() -> Path:
-    root = Path(os.environ.get("XRL_CACHE_DIR", Path.home() / ".cache" / "xrl"))
+    check_cache_settings()
+    root = Path(os.environ.get(CACHE_DIR_VAR) or Path.home() / ".cache" / "xrl")
     root.mkdir(parents=True, exist_ok=True)
     if str(root) not in _SWEPT:  # once per process: temp files of writers that were killed
         _SWEPT.add(str(root))
@@ -40,7 +62,24 @@ def cache_dir() -> Path:
 
 
 def cache_enabled() -> bool:
-    return os.environ.get("XRL_NO_CACHE", "") not in ("1", "true", "yes")
+    # Anything but an explicit "off" value turns the cache off: a typo must not write cache files.
+    return os.environ.get(NO_CACHE_VAR, "").strip().lower() in _ON
+
+
+_SCRATCH: list[Path] = []
+
+
+def scratch_dir() -> Path:
+    """A private temp folder of this process, removed at exit: where files are made when the cache is off
+    (``XRL_NO_CACHE=1`` means nothing is written into the cache folder)."""
+    if not _SCRATCH or not _SCRATCH[0].is_dir():
+        import atexit
+        import shutil
+        import tempfile
+
+        _SCRATCH[:] = [Path(tempfile.mkdtemp(prefix="xrl-nocache-"))]
+        atexit.register(shutil.rmtree, str(_SCRATCH[0]), True)
+    return _SCRATCH[0]
 
 
 def content_key(*parts) -> str:
@@ -99,14 +138,14 @@ def cached_json(namespace: str, key: str, compute: Callable[[], dict],
     makes the entry be recomputed, so a file that passes the checksum but not the schema (written by
     an older xrl, say) never reaches the caller.
     """
+    if not cache_enabled():
+        return compute()
     path = cache_dir() / namespace / f"{key}.json"
-    if cache_enabled():
-        value = read_json_entry(path, namespace, key, validate)
-        if value is not None:
-            return value
+    value = read_json_entry(path, namespace, key, validate)
+    if value is not None:
+        return value
     result = compute()
-    if cache_enabled():
-        write_json_entry(path, namespace, key, result)
+    write_json_entry(path, namespace, key, result)
     return result
 
 
@@ -165,8 +204,14 @@ def cached_file(namespace: str, key: str, suffix: str, produce: Callable[[Path],
     A hit is served only if the file's checksum equals the one recorded when it was made and the
     file looks like its format (and passes ``validate``, if given); otherwise it is made again.
     """
+    if not cache_enabled():  # made outside the cache folder, in this process's scratch folder
+        folder = scratch_dir() / namespace
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(folder / f"{key}{suffix}") as tmp:
+            produce(tmp)
+        return folder / f"{key}{suffix}"
     path = cache_dir() / namespace / f"{key}{suffix}"
-    if cache_enabled() and path.exists() and verified_file(path, namespace, key, validate):
+    if path.exists() and verified_file(path, namespace, key, validate):
         return path
     with atomic_path(path) as tmp:
         produce(tmp)

@@ -1493,11 +1493,14 @@ def result_payload(result: FidelityResult, key: str) -> dict:
     return json.loads(json.dumps(d, default=_json_default))
 
 
-def store_result(result: FidelityResult, key: str, folder: str | os.PathLike | None = None) -> Path:
-    """Write the summary to the cache (or to ``folder``, e.g. assets/fidelity/)."""
-    from xrl_core.cache import cache_dir
+def store_result(result: FidelityResult, key: str, folder: str | os.PathLike | None = None) -> Path | None:
+    """Write the summary to the cache (or to ``folder``, e.g. assets/fidelity/); with the cache off and no
+    ``folder``, nothing (None)."""
+    from xrl_core.cache import cache_dir, cache_enabled
     from xrl_core.io import atomic_write_text
 
+    if folder is None and not cache_enabled():
+        return None
     target = Path(folder) if folder is not None else cache_dir() / "fidelity"
     return atomic_write_text(target / f"{key}.json", json.dumps(result_payload(result, key), separators=(",", ":")))
 

@@ -18,6 +18,7 @@ from xrl_core.cli.common import (
     progress_bar,
     sample_filters,
 )
+from xrl_core.cli.paths import FILE, FOLDER, path_role
 
 
 def register(sub) -> None:
@@ -52,11 +53,12 @@ def register(sub) -> None:
     add_env_options(p, env_required=False)
     add_metric_options(p, metric=False)
     p.add_argument("--top", type=int, default=5, metavar="K", help="size of the top group (default 5, as the paper)")
-    p.add_argument("--results", metavar="FILE.md", help="where to write the results page (default: docs/RESULTS.md)")
+    path_role(p.add_argument("--results", metavar="FILE.md",
+                             help="where to write the results page (default: docs/RESULTS.md)"), "out", FILE)
     p.add_argument("--no-write", action="store_true", help="do not write the results page")
-    p.add_argument("--runs", metavar="DIR",
-                   help="also tabulate every training seed found in DIR/<env>/seed<S>/ (mean and range over seeds;"
-                        " `python assets/build.py --seeds 0,1,2` writes them)")
+    path_role(p.add_argument("--runs", metavar="DIR",
+                             help="also tabulate every training seed found in DIR/<env>/seed<S>/ (mean and range over seeds;"
+                                  " `python assets/build.py --seeds 0,1,2` writes them)"), "in", FOLDER)
     add_sample_options(p)
     add_backend_options(p)
     add_json_option(p)

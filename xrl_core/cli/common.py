@@ -7,6 +7,7 @@ import sys
 from contextlib import contextmanager
 
 from xrl_core.assets import DATASET_KINDS, resolve_agent, resolve_dataset
+from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, path_role
 
 # Seeds are stored as int64 in datasets; numpy and gymnasium take any non-negative int.
 SEED_MAX = 2**63 - 1
@@ -40,11 +41,12 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
     p.add_argument("--env", required=env_required, metavar="ID", help=ENV_HELP)
     add_env_module_option(p)
     if agent:
-        p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help())
+        path_role(p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help()), "in", FILE_OR_FOLDER)
         p.add_argument("--algo", choices=algorithm_names(), help="algorithm of --agent (default: read from the file)")
         add_trust_option(p)
     if dataset:
-        p.add_argument("--dataset", metavar="FILE", help="dataset .parquet (default: the bundled during-training dataset)")
+        path_role(p.add_argument("--dataset", metavar="FILE",
+                                 help="dataset .parquet (default: the bundled during-training dataset)"), "in", FILE)
         p.add_argument("--dataset-kind", choices=list(DATASET_KINDS), default="training",
                        help="which bundled dataset to use when --dataset is not given (default: training)")
 
@@ -105,9 +107,9 @@ def add_metric_options(p, metric: bool = True) -> None:
 def add_policy_option(p: argparse.ArgumentParser) -> None:
     from xrl_core.policies import POLICY_HELP
 
-    p.add_argument("--policy", metavar="episode|final|ZIP", help=POLICY_HELP)
-    p.add_argument("--checkpoints", metavar="FILE",
-                   help="the training run's checkpoints.npz (default: the one the dataset names, beside it)")
+    path_role(p.add_argument("--policy", metavar="episode|final|ZIP", help=POLICY_HELP), "in", FILE_OR_FOLDER)
+    path_role(p.add_argument("--checkpoints", metavar="FILE",
+                             help="the training run's checkpoints.npz (default: the one the dataset names, beside it)"), "in", FILE)
 
 
 def add_pick_options(p: argparse.ArgumentParser, verb: str) -> None:

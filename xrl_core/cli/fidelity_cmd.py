@@ -17,6 +17,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.paths import FILE, path_role
 
 
 def register(sub) -> None:
@@ -68,7 +69,8 @@ def register(sub) -> None:
     p.add_argument("--top-m", type=int, default=5, metavar="M", help="critical steps per trajectory for the worse-rate")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     add_backend_options(p)
-    p.add_argument("--out", metavar="F.parquet", help="write every perturbed rollout (replayable) to this Parquet file")
+    path_role(p.add_argument("--out", metavar="F.parquet",
+                             help="write every perturbed rollout (replayable) to this Parquet file"), "out", FILE)
     add_json_option(p)
     p.set_defaults(func=cmd_fidelity)
 

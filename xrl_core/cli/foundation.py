@@ -17,6 +17,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, FOLDER, path_role
 
 MAX_EPISODES = 1_000_000
 # SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
@@ -36,7 +37,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_envs)
 
     p = sub.add_parser("collect", help="record episodes of an agent into a dataset")
-    p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help())
+    path_role(p.add_argument("--agent", metavar="ZIP|DIR", help=agent_help()), "in", FILE_OR_FOLDER)
     p.add_argument("--algo", choices=algorithm_names(), help="algorithm (default: read from the file)")
     add_trust_option(p)
     p.add_argument("--env", required=True, metavar="ID", help=ENV_HELP)
@@ -44,12 +45,13 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, default=100, metavar="N", help="how many episodes (default 100)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="episode i is reset with seed S+i (default 0)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mode")
-    p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write")
+    path_role(p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write"),
+              "out", FILE)
     p.add_argument("--verify", action="store_true", help="replay every episode after writing and check it")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("info", help="summarize a dataset file, or the bundled assets of an env")
-    p.add_argument("file", nargs="?", metavar="FILE", help="a dataset .parquet")
+    path_role(p.add_argument("file", nargs="?", metavar="FILE", help="a dataset .parquet"), "in", FILE)
     p.add_argument("--env", metavar="ID", help="summarize the bundled agent and datasets of this env")
     add_env_module_option(p)
     add_trust_option(p)
@@ -62,8 +64,8 @@ def register(sub) -> None:
     p.add_argument("--timesteps", type=int, required=True, metavar="N",
                    help="environment steps to train for (PPO rounds up to whole rollouts)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json")
+    path_role(p.add_argument("--out", required=True, metavar="DIR",
+                             help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json"), "out", FOLDER)
     from xrl_core.training import DEFAULT_PRESET, PRESETS
 
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 from xrl_core import __version__
 from xrl_core.errors import XRLError
@@ -60,14 +61,24 @@ def main(argv: list[str] | None = None) -> int:
     from xrl_core.rollout_server import leave_walkers_waiting
 
     waiting = leave_walkers_waiting(False)  # one command: no walker left waiting for a run that never comes
+    held = _HeldWarnings()
     try:
-        from xrl_core.envs import ENV_MODULES_VAR, load_env_modules
+        with held:
+            from xrl_core.cache import check_cache_settings
+            from xrl_core.cli.paths import check_paths
+            from xrl_core.envs import ENV_MODULES_VAR, load_env_modules
 
-        if getattr(args, "env_module", None) or os.environ.get(ENV_MODULES_VAR, "").strip():
-            # Every command, before any work: a bad module in the variable is one line whatever the command
-            # (and whether or not an env spec it would register was derived earlier in this process).
-            load_env_modules(getattr(args, "env_module", None) or ())
-        return int(args.func(args) or 0)
+            # Before any work: no path that is empty, a FIFO or device, or an output over an input; no
+            # cache variable that would write where the user did not mean.
+            check_paths(parser, args)
+            check_cache_settings()
+            if getattr(args, "env_module", None) or os.environ.get(ENV_MODULES_VAR, "").strip():
+                # Every command, before any work: a bad module in the variable is one line whatever the command
+                # (and whether or not an env spec it would register was derived earlier in this process).
+                load_env_modules(getattr(args, "env_module", None) or ())
+            code = int(args.func(args) or 0)
+        held.replay()
+        return code
     except XRLError as exc:
         print(f"error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
@@ -87,6 +98,32 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         leave_walkers_waiting(waiting)
+
+
+class _HeldWarnings:
+    """Python warnings raised while a command runs, held back: shown after a command that succeeds (or
+    fails with a traceback), dropped when it fails with its one ``error:`` line, which is then all stderr
+    says (a library's DeprecationWarning before the error read as part of it)."""
+
+    def __init__(self) -> None:
+        self._catcher = warnings.catch_warnings(record=True)
+        self.caught: list = []
+
+    def __enter__(self):
+        self.caught = self._catcher.__enter__()
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        self._catcher.__exit__(kind, exc, tb)
+        handled = kind is not None and issubclass(kind, (XRLError, KeyboardInterrupt, BrokenPipeError, OSError))
+        if kind is not None and not handled:
+            self.replay()  # a traceback follows: the warnings may explain it
+        return False
+
+    def replay(self) -> None:
+        caught, self.caught = self.caught, []
+        for w in caught:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
 
 
 def _did_you_mean(message: str) -> str:

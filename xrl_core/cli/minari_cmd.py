@@ -10,16 +10,17 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.paths import FILE, FOLDER, path_role
 
 
 def register(sub) -> None:
     from xrl_core.minari_io import EXPORT_FORMATS
 
     p = sub.add_parser("export-minari", help="write a dataset as a Minari dataset folder (seeds kept per episode)")
-    p.add_argument("dataset", metavar="DATASET", help="an xrl dataset .parquet")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="the Minari dataset folder to create (put it under $MINARI_DATASETS_PATH/<id> for"
-                        " minari.load_dataset)")
+    path_role(p.add_argument("dataset", metavar="DATASET", help="an xrl dataset .parquet"), "in", FILE)
+    path_role(p.add_argument("--out", required=True, metavar="DIR",
+                             help="the Minari dataset folder to create (put it under $MINARI_DATASETS_PATH/<id> for"
+                                  " minari.load_dataset)"), "out", FOLDER)
     p.add_argument("--dataset-id", metavar="ID", help="Minari dataset id (default: the folder's path below the local"
                    " Minari store when --out lies there, as Minari reads it; else xrl/<env id>/<file stem>-v0)")
     p.add_argument("--format", choices=list(EXPORT_FORMATS), default=EXPORT_FORMATS[0],
@@ -30,9 +31,11 @@ def register(sub) -> None:
 
     p = sub.add_parser("import-minari", help="read a Minari dataset (a folder, or an id in the local Minari store)"
                                              " into an xrl dataset")
-    p.add_argument("source", metavar="PATH_OR_ID",
-                   help="a Minari dataset folder, or a dataset id found in the local store (never downloaded)")
-    p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write")
+    path_role(p.add_argument("source", metavar="PATH_OR_ID",
+                             help="a Minari dataset folder, or a dataset id found in the local store (never"
+                                  " downloaded)"), "in", FOLDER)
+    path_role(p.add_argument("--out", required=True, metavar="FILE.parquet", help="the dataset file to write"),
+              "out", FILE)
     p.add_argument("--env", metavar="ID", help="the env the episodes are of (default: read from the dataset)")
     add_env_module_option(p)
     p.add_argument("--verify", action="store_true",

@@ -15,6 +15,7 @@ from xrl_core.cli.common import (
     progress_bar,
 )
 from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
+from xrl_core.cli.paths import FILE, path_role
 
 OUTPUT_SUFFIXES = (".mp4", ".gif", ".png")
 MIN_FPS, MAX_FPS = 1.0, 60.0
@@ -45,7 +46,7 @@ def register(sub) -> None:
     p.add_argument("--lead-in", type=int, default=10, metavar="N",
                    help=f"start the video N steps before T, 0..{MAX_LEAD_IN} (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--out", required=True, metavar="FILE.mp4|FILE.gif|FILE.png")
+    path_role(p.add_argument("--out", required=True, metavar="FILE.mp4|FILE.gif|FILE.png"), "out", FILE)
     p.set_defaults(func=cmd_render)
 
 

@@ -15,6 +15,7 @@ from xrl_core.cli.common import (
     policy_source_arg,
     progress_bar,
 )
+from xrl_core.cli.paths import FILE, path_role
 
 
 def register(sub) -> None:
@@ -29,7 +30,7 @@ def register(sub) -> None:
     add_policy_option(p)
     add_pick_options(p, "report")
     p.add_argument("--step", type=int, metavar="T", help="the branch step (default: the most critical step)")
-    p.add_argument("--out", required=True, metavar="FILE.html")
+    path_role(p.add_argument("--out", required=True, metavar="FILE.html"), "out", FILE)
     p.set_defaults(func=cmd_report)
 
 

@@ -142,9 +142,9 @@ def compose_grid_video(
     if out_path is None:
         import tempfile
 
-        from xrl_core.cache import cache_dir
+        from xrl_core.cache import cache_dir, scratch_dir
 
-        folder = cache_dir() / "render"
+        folder = (cache_dir() if cache_enabled() else scratch_dir()) / "render"
         folder.mkdir(parents=True, exist_ok=True)
         fd, name = tempfile.mkstemp(prefix="uncached-", suffix=f".{fmt}", dir=folder)
         os.close(fd)
