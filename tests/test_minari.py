@@ -16,7 +16,7 @@ pytest.importorskip("minari")
 
 from xrl_core.cli.main import main as xrl
 from xrl_core.dataset import Dataset, load_dataset, save_dataset
-from xrl_core.errors import DatasetError, NotReplayableError
+from xrl_core.errors import DatasetError, NotReplayableError, OutputPathError
 from xrl_core.minari_io import EXPORT_FORMATS, export_minari, import_minari
 from xrl_core.replay import verify_replay
 
@@ -213,7 +213,7 @@ def test_export_is_atomic(tmp_path, monkeypatch):
     for cls in storage.MinariStorage.__subclasses__():
         monkeypatch.setattr(cls, "update_episode_metadata", boom)
     monkeypatch.setattr("minari.dataset._storages.hdf5_storage.HDF5Storage.update_episode_metadata", boom)
-    with pytest.raises(OSError):
+    with pytest.raises(OutputPathError, match="disk filled up"):  # one line, not the OSError (issue 30)
         export_minari(ds, tmp_path / "m")
     assert os.listdir(tmp_path) == []  # neither the folder nor its temp copy is left
 

@@ -22,11 +22,11 @@ A round trip xrl -> Minari -> xrl returns the same episodes bit for bit (``Datas
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -181,8 +181,10 @@ def export_minari(dataset: Dataset, out: str | os.PathLike, dataset_id: str | No
         raise DatasetError("refusing to export an empty dataset: collect at least one episode")
     spec = get_env_spec(dataset.env_id)
     obs_space, act_space, env_spec = _spaces(dataset.env_id)
-    # Absolute: Minari joins the storage's own path to paths it globbed under it.
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".tmp", dir=out.resolve().parent))
+    parent = out.resolve().parent  # absolute: Minari joins the storage's own path to paths it globbed under it
+    remove_stale_exports(parent, out.name)
+    check_export_space(dataset, out)
+    tmp, lock = _temp_folder(parent, out.name)
     try:
         storage = MinariStorage.new(tmp / "data", observation_space=obs_space, action_space=act_space,
                                     env_spec=env_spec, data_format=data_format)
@@ -211,10 +213,144 @@ def export_minari(dataset: Dataset, out: str | os.PathLike, dataset_id: str | No
         if out.exists():
             out.rmdir()  # empty (checked above): the rename needs the name free
         os.replace(tmp, out)
+    except OSError as exc:
+        _remove_temp(tmp, lock)
+        raise OutputPathError(_write_failure(out, exc)) from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_temp(tmp, lock)
         raise
+    _remove_temp(None, lock)
     return out
+
+
+# -- the export's temp folder: space checked first, removed on failure, found again after a kill -9 ---------
+_LOCK_SUFFIX = ".xrl-export-lock"
+_TEMP_FOLDER = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[A-Za-z0-9_]{8})\.tmp$")
+# HDF5 needs about 15 KB per episode beside the arrays (groups, chunk indices), the arrow storage about 1 KB;
+# the arrays themselves are written once, uncompressed (float32 observations and actions, float64 rewards).
+EXPORT_BYTES_PER_EPISODE = 32 * 1024
+EXPORT_BYTES_SLACK = 4 * 1024 * 1024
+
+
+def export_size_bound(dataset: Dataset) -> int:
+    """An upper bound of the bytes an export of ``dataset`` writes (measured: at most 0.6 of it, both storages)."""
+    steps = sum(t.length for t in dataset.trajectories)
+    obs = sum(t.observations.shape[0] * max(t.observations.shape[1], 1) for t in dataset.trajectories)
+    actions = sum(int(np.asarray(t.actions).size) for t in dataset.trajectories)
+    return 2 * (4 * obs + 8 * actions + 8 * steps + 2 * steps) + EXPORT_BYTES_PER_EPISODE * len(dataset) + \
+        EXPORT_BYTES_SLACK
+
+
+def check_export_space(dataset: Dataset, out: str | os.PathLike) -> None:
+    """Refuse an export its disk cannot hold before anything is written: HDF5 does not raise on a full disk,
+    it prints errors from its destructors and may crash the process."""
+    out = Path(out)
+    needed = export_size_bound(dataset)
+    try:
+        free = shutil.disk_usage(out.resolve().parent).free
+    except OSError:
+        return  # unknown (a filesystem that does not say): the writer's own errors are caught
+    if free < needed:
+        raise OutputPathError(f"--out {out}: its disk has {free / 2**20:.1f} MB free and the export needs up to"
+                              f" {needed / 2**20:.1f} MB; free some space or choose another --out")
+
+
+def _write_failure(out: Path, exc: OSError) -> str:
+    import errno
+
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return (f"--out {out}: the disk filled up while the Minari dataset was written ({reason}); nothing was"
+                " kept: free some space or choose another --out")
+    return f"--out {out}: the Minari dataset could not be written ({reason}); nothing was kept: choose another --out"
+
+
+def _temp_folder(parent: Path, name: str) -> tuple[Path, object]:
+    """A new temp folder beside the export, with the permissions an ordinary folder gets (``os.mkdir`` applies
+    the umask; ``mkdtemp`` would leave 0700 on the finished export), and a lock held while it is written."""
+    import secrets
+
+    stem = f".{name}.{os.getpid()}."
+    for _ in range(16):
+        token = secrets.token_hex(4)
+        tmp = parent / f"{stem}{token}.tmp"
+        lock = _hold_lock(parent / f"{stem}{token}{_LOCK_SUFFIX}")  # first: a folder with no lock is an orphan
+        try:
+            os.mkdir(tmp, 0o777)
+        except FileExistsError:
+            _remove_temp(None, lock)
+            continue
+        except OSError as exc:
+            _remove_temp(None, lock)
+            raise OutputPathError(_write_failure(parent / name, exc)) from None
+        return tmp, lock
+    raise OutputPathError(f"--out {parent / name}: no free temp name beside it; remove the .{name}.*.tmp folders")
+
+
+def _hold_lock(path: Path):
+    """An open file holding an exclusive lock on ``path`` (None where the OS has no flock)."""
+    try:
+        import fcntl
+    except ImportError:  # no flock: stale folders are told by their writer's pid alone
+        return None
+    try:
+        f = open(path, "a+b")  # noqa: SIM115 - held open for the export
+    except OSError as exc:
+        raise OutputPathError(_write_failure(path.parent / path.name.removesuffix(_LOCK_SUFFIX), exc)) from None
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return f
+
+
+def _remove_temp(tmp: Path | None, lock) -> None:
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if lock is not None:
+        with contextlib.suppress(OSError):
+            os.unlink(lock.name)
+        lock.close()
+
+
+def _writer_gone(lock_path: Path, pid: int) -> bool:
+    """Whether the export that made a temp folder is over: its lock is free (the process is gone, even after
+    kill -9), or, without a lock file (older xrl, or no flock), its pid is no running process."""
+    if lock_path.exists():
+        try:
+            import fcntl
+        except ImportError:
+            fcntl = None
+        if fcntl is not None:
+            try:
+                with open(lock_path, "rb") as f:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    return True
+            except OSError:  # held: the export runs; or unreadable: leave it
+                return False
+    from xrl_core.io import _alive
+
+    return not _alive(pid)
+
+
+def remove_stale_exports(parent: Path, name: str | None = None) -> int:
+    """Remove the temp folders of exports into ``parent`` whose writer is gone (killed mid-export); ``name``
+    also clears that export's folders from before lock files. Returns how many were removed."""
+    removed = 0
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return 0
+    for entry in entries:
+        m = _TEMP_FOLDER.match(entry.name)
+        if m is None or not entry.is_dir(follow_symlinks=False):
+            continue
+        lock_path = Path(parent) / f"{entry.name.removesuffix('.tmp')}{_LOCK_SUFFIX}"
+        if not lock_path.exists() and m.group("name") != name:
+            continue  # another tool's folder, or an older export of another name: not ours to judge
+        if _writer_gone(lock_path, int(m.group("pid"))):
+            shutil.rmtree(entry.path, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                lock_path.unlink()
+            removed += not os.path.exists(entry.path)
+    return removed
 
 
 # -- import ------------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ def cmd_export(args) -> int:
     from xrl_core.minari_io import (
         check_dataset_id,
         check_export_dir,
+        check_export_space,
         export_dataset_id,
         export_minari,
     )
@@ -58,6 +59,7 @@ def cmd_export(args) -> int:
     check_export_dir(args.out)
     ds = load_dataset(args.dataset)
     dataset_id = export_dataset_id(ds, args.out, args.dataset_id)
+    check_export_space(ds, args.out)  # before the bar starts: a disk too small is one line
     with progress_bar(len(ds), "exporting to Minari", unit="episode") as update:
         out = export_minari(ds, args.out, dataset_id=dataset_id, data_format=args.format, progress=update)
     seeded = sum(t.replayable for t in ds)
