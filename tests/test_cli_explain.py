@@ -74,7 +74,7 @@ def test_continuous_actions_are_lists(tiny_run, capsys):
     (["--branch-steps", "0", "--actions", "-1"], "not in LunarLander-v3's action set"),
     (["--hold", "0"], "--hold must be at least 1"),
     (["--samples", "0"], "--samples must be at least 1"),
-    (["--samples", "3"], "needs a stochastic policy"),
+    (["--samples", "3"], "add --stochastic to sample them, or drop --samples"),
     (["--top", "0"], "--top must be at least 1"),
     (["--workers", "0"], "--workers must be at least 1"),
     (["--compare", "v_goal,clasic"], "Did you mean 'classic'"),

@@ -412,7 +412,11 @@ def test_collect_rank_inspect_explain_render(env_id, tiny_run, tmp_path, capsys)
     assert code == 0, err
     explained = json.loads(out)
     assert explained["branch_steps"] == [step] and explained["branches"]
-    assert explained["summary"]["total"] == len(explained["branches"])
+    # one comparison per alternative; with sampled continuations each alternative plays several branches
+    alternatives = {(b["step"], b["action"] if not isinstance(b["action"], list) else tuple(b["action"]))
+                    for b in explained["branches"]}
+    assert explained["summary"]["total"] == len(alternatives)
+    assert explained["summary"]["branches"] == len(explained["branches"])
     endings = {spec.outcome(False, True, 0.0), spec.outcome(True, False, 0.0), spec.outcome(True, False, -100.0)}
     assert {b["outcome"] for b in explained["branches"]} <= endings
 
