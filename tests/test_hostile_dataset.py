@@ -298,3 +298,72 @@ def test_a_seedless_v3_file_may_hold_a_null_typed_seed_column(tmp_path, base_tab
     table = table.set_column(table.column_names.index("seed"), "seed", pa.nulls(table.num_rows))
     pq.write_table(table.replace_schema_metadata({b"xrl": json.dumps(meta).encode()}), tmp_path / "d.parquet")
     assert load_dataset(tmp_path / "d.parquet").unreplayable_ids == [10, 11, 12]
+
+
+# -- the same classes through a Minari import ------------------------------------------------------
+def _minari_with(tmp_path, env_id: str, edit) -> object:
+    """A Minari (hdf5) export of a small dataset whose episode 1 arrays ``edit(group)`` rewrites."""
+    pytest.importorskip("minari")
+    import h5py
+
+    from xrl_core.minari_io import export_minari
+
+    out = export_minari(_dataset(env_id), tmp_path / "m")
+    (path,) = (out / "data").glob("*.hdf5")
+    with h5py.File(path, "a") as f:
+        edit(f["episode_1"])
+    return out
+
+
+def _replace(group, name: str, values) -> None:
+    del group[name]
+    group.create_dataset(name, data=values)
+
+
+MINARI_CASES = {
+    # end flags that only a cast makes booleans
+    **{f"{flag}-{label}": (flag, value) for flag in ("terminations", "truncations")
+       for label, value in (("half", 0.5), ("two", 2), ("nan", float("nan")), ("minus-one", -1))},
+    # discrete actions that are no action
+    **{f"actions-{label}": ("actions", value) for label, value in
+       (("0.7", 0.7), ("nan", float("nan")), ("-1", -1), ("3", 3), ("huge", 2.0**70))},
+    # rewards that overflow any sum
+    **{f"rewards-{label}": ("rewards", value) for label, value in
+       (("1e308", 1e308), ("inf", float("inf")), ("nan", float("nan")), ("over-limit", REWARD_LIMIT * 2))},
+}
+
+
+@pytest.mark.parametrize("case", sorted(MINARI_CASES))
+def test_a_minari_episode_of_coercible_values_is_refused(tmp_path, case):
+    from xrl_core.minari_io import import_minari
+
+    name, value = MINARI_CASES[case]
+
+    def edit(group):
+        arr = np.array(group[name][()], dtype=np.float64)
+        arr[-1 if name != "actions" else 0] = value
+        _replace(group, name, arr)
+
+    out = _minari_with(tmp_path, "Acrobot-v1", edit)
+    with pytest.raises(DatasetError) as exc:
+        import_minari(out)
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("over", [1, 100])
+def test_a_minari_episode_over_the_time_limit_is_refused(tmp_path, over):
+    from xrl_core.minari_io import import_minari
+
+    T = get_env_spec("Acrobot-v1").max_episode_steps + over
+
+    def edit(group):
+        _replace(group, "observations", np.zeros((T + 1, 6), np.float32))
+        _replace(group, "actions", np.zeros(T, np.int64))
+        _replace(group, "rewards", np.full(T, -1.0))
+        _replace(group, "terminations", np.zeros(T, bool))
+        flags = np.zeros(T, bool)
+        flags[-1] = True
+        _replace(group, "truncations", flags)
+
+    with pytest.raises(DatasetError, match=f"{T} steps, more than Acrobot-v1's time limit of 500"):
+        import_minari(_minari_with(tmp_path, "Acrobot-v1", edit))

@@ -661,6 +661,14 @@ def _array(value, dtype, shape_tail: tuple, what: str, where: str) -> np.ndarray
     return arr.astype(dtype, copy=False)
 
 
+def _flags(value, what: str, where: str) -> np.ndarray:
+    """End flags as booleans, refusing what only a cast would make one (0.5, 2, NaN)."""
+    raw = _array(value, np.float64, (), what, where)
+    if not np.isin(raw, (0.0, 1.0)).all():
+        raise DatasetError(f"{where}: its {what} hold values other than true/false (0/1); the dataset is corrupt")
+    return raw.astype(np.bool_)
+
+
 def _trajectory(ep: dict, meta: dict, index: int, spec, obs_dim: int, action_dim: int, source: str) -> Trajectory:
     where = f"{source}: episode {index}"
     obs = _array(ep.get("observations"), np.float32, (obs_dim,), "observations", where)
@@ -674,8 +682,8 @@ def _trajectory(ep: dict, meta: dict, index: int, spec, obs_dim: int, action_dim
         if len(acts) and (acts.min() < 0 or acts.max() >= spec.n_actions):
             raise DatasetError(f"{where}: it has actions outside 0..{spec.n_actions - 1}")
     rewards = _array(ep.get("rewards"), np.float64, (), "rewards", where)
-    term = _array(ep.get("terminations"), np.bool_, (), "terminations", where)
-    trunc = _array(ep.get("truncations"), np.bool_, (), "truncations", where)
+    term = _flags(ep.get("terminations"), "terminations", where)
+    trunc = _flags(ep.get("truncations"), "truncations", where)
     T = len(acts)
     if T < 1:
         raise DatasetError(f"{where}: it has no steps; every episode takes at least one action")
