@@ -425,3 +425,144 @@ def test_an_agent_with_a_non_finite_weight_is_refused(tmp_path, env_id, param, v
         with pytest.raises(AgentLoadError, match=rf"weight {param} holds NaN or infinite") as err:
             load_agent(bad, env_id, trust=trust)
         assert "\n" not in str(err.value)
+
+
+# -- agent zips whose entries are plain JSON, or pickles of the wrong kind ------------------------------------
+def _serialized(obj) -> dict:
+    import base64
+
+    return {":type:": "<class 'object'>", ":serialized:": base64.b64encode(pickle.dumps(obj, protocol=5)).decode()}
+
+
+PLAIN_VALUES = [{"shape": [6], "dtype": "float32"}, [6], "Box(-1.0, 1.0, (6,), float32)", 6, 1.5, None, True]
+WRONG_PICKLES = [{"shape": (6,)}, [6], "Box", 6, None, np.zeros(6, np.float32)]
+SPACE_ENTRIES = ["observation_space", "action_space", "policy_class"]
+
+
+@pytest.mark.parametrize("entry", SPACE_ENTRIES)
+def test_spaces_and_policy_class_that_are_not_pickled_ones_are_one_line(tmp_path, entry):
+    from _evil import rewrite_zip
+
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    src = bundled("Acrobot-v1").agent
+    for k, value in enumerate(PLAIN_VALUES + [_serialized(v) for v in WRONG_PICKLES]):
+        def edit(data, value=value):
+            data[entry] = value
+
+        bad = rewrite_zip(src, tmp_path / f"bad{k}.zip", edit)
+        with pytest.raises(AgentLoadError) as err:
+            load_agent(bad, "Acrobot-v1", algorithm="PPO")
+        message = str(err.value)
+        assert entry in message and "\n" not in message, message
+        assert "KeyError" not in message
+
+
+# -- unbounded work from tiny files: run under a memory and time limit -----------------------------------------
+class _Calls:
+    """Pickles as a call of ``func(*args)`` (REDUCE), without building anything on this side."""
+
+    def __init__(self, func, args) -> None:
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return (self.func, self.args)
+
+
+def _bounded_cases(tmp_path: Path) -> list[tuple[str, str, str]]:
+    """(label, agent zip, what must happen: a phrase of the refusal, or "loads") over widths and shapes."""
+    import torch
+    from _evil import rewrite_zip
+    from gymnasium import spaces
+
+    from xrl_core.assets import bundled
+
+    src = bundled("Acrobot-v1").agent
+    cases = []
+
+    def add(label, edit, expect):
+        cases.append((label, str(rewrite_zip(src, tmp_path / f"{label}.zip", edit)), expect))
+
+    for w in (6000, 50_000, 10**7, 2**40):
+        for form, kwargs in {"list": {"net_arch": [w, w]}, "dict": {"net_arch": {"pi": [w, w], "vf": [64]}},
+                             "old": {"net_arch": [64, {"pi": [w], "vf": [w]}]},
+                             "features": {"features_extractor_kwargs": {"features_dim": w}},
+                             "one_wide": {"net_arch": [w]}}.items():
+            add(f"kwargs_{form}_{w}", lambda d, k=kwargs: d.__setitem__("policy_kwargs", k),
+                "more than the" if w > 6000 else ("could not be loaded" if form == "features" else "needs at least"))
+    for bad in ("64", 64.5, -1, 0, None, [64]):
+        add(f"kwargs_width_{bad!r}", lambda d, b=bad: d.__setitem__("policy_kwargs", {"net_arch": [b, 64]}),
+            "not a positive integer")
+    for n in (2 * 10**7, 2 * 10**8, 10**9):
+        add(f"box_call_{n}", lambda d, n=n: d.__setitem__(
+            "observation_space", _serialized(_Calls(spaces.Box, (0.0, 1.0, (n,), np.dtype("float32"))))), "calling")
+        add(f"array_call_{n}", lambda d, n=n: d.__setitem__(
+            "observation_space", _serialized(_Calls(np.ndarray, ((n,),)))), "an array of shape")
+        add(f"unused_array_{n}", lambda d, n=n: d.__setitem__("_last_obs", _serialized(_Calls(np.ndarray, ((n,),)))),
+            "loads")
+        add(f"seed_pool_{n}", lambda d, n=n: d.__setitem__(
+            "action_space", _serialized(_Calls(np.random.SeedSequence, (1, (), n)))), "SeedSequence")
+        add(f"n_steps_{n}", lambda d, n=n: d.__setitem__("n_steps", n), "loads")
+        add(f"n_envs_{n}", lambda d, n=n: d.__setitem__("n_envs", n), "loads")
+    for size in (1200, 12000):
+        mha = _Calls(torch.nn.MultiheadAttention, (size, 1))
+        add(f"mha_unused_{size}", lambda d, m=mha: d.__setitem__("ep_info_buffer", _serialized(m)), "loads")
+        add(f"mha_kwargs_{size}", lambda d, m=mha: d.__setitem__("policy_kwargs", _serialized({"net_arch": [64, 64],
+                                                                                            "activation_fn": m})),
+            "calling")
+    for bad in ("2048", 2.5, -3, True, None):
+        add(f"n_steps_{bad!r}", lambda d, b=bad: d.__setitem__("n_steps", b), "not a positive integer")
+    return cases
+
+
+_CHILD = r'''
+import json, resource, sys, time
+limit = int(sys.argv[2])
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+from xrl_core.agents import load_agent
+from xrl_core.assets import bundled
+from xrl_core.errors import XRLError
+load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1")  # imports and caches warmed
+def peak():
+    return int(open("/proc/self/status").read().split("VmPeak:")[1].split()[0]) * 1024
+out = []
+for label, path, _ in json.load(open(sys.argv[1])):
+    before, t = peak(), time.perf_counter()
+    try:
+        load_agent(path, "Acrobot-v1")
+        result = "loads"
+    except XRLError as exc:
+        result = "refused: " + str(exc)
+    except BaseException as exc:
+        result = f"CRASH {type(exc).__name__}: {exc}"[:300]
+    out.append((label, result, time.perf_counter() - t, peak() - before))
+json.dump(out, open(sys.argv[1] + ".out", "w"))
+'''
+
+
+def test_tiny_hostile_agent_files_cost_little_memory_and_time(tmp_path):
+    """Every case loads (or is refused in one line) within 5 s and 300 MB more than a plain load, in a
+    child process capped at 3 GB of address space (the issue's cases cost 40 s, 2.4 GB and 2.5 GB)."""
+    import json
+
+    cases = _bounded_cases(tmp_path)
+    spec = tmp_path / "cases.json"
+    spec.write_text(json.dumps(cases))
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(script), str(spec), str(3 * 2**30)], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    results = {label: (result, seconds, grew) for label, result, seconds, grew in json.loads((tmp_path / "cases.json.out").read_text())}
+    for label, _, expect in cases:
+        result, seconds, grew = results[label]
+        assert not result.startswith("CRASH") and "MemoryError" not in result, (label, result)
+        if expect == "loads":
+            assert result == "loads", (label, result)
+        else:
+            assert result.startswith("refused: ") and expect in result and "\n" not in result, (label, result)
+        assert seconds < 5, (label, seconds)
+        assert grew < 300 * 2**20, (label, grew)

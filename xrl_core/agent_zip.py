@@ -20,6 +20,7 @@ file can opt out (``trust=True``, ``--trust-agent``); then SB3's own loader runs
 from __future__ import annotations
 
 import base64
+import copyreg
 import functools
 import importlib
 import io
@@ -132,6 +133,49 @@ def _build_types() -> tuple[type, ...]:
             collections.defaultdict)
 
 
+# An array a pickle asks numpy to allocate before filling it (``ndarray(shape)``, ``_reconstruct``): pickle and
+# cloudpickle make every array as an empty one and fill it from the bytes they hold, so only a hand-made pickle asks
+# for more, and this bounds it.
+MAX_ARRAY_BYTES = 16 * 1024 * 1024
+
+
+@functools.cache
+def _constructed_classes() -> tuple[type, ...]:
+    """Classes a pickle may make instances of only with ``__new__`` and state, never by calling them."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3.common.buffers import BaseBuffer
+    from stable_baselines3.common.policies import BasePolicy
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    return (gym.spaces.Space, torch.nn.Module, torch.optim.Optimizer, BasePolicy, BaseBuffer, BaseFeaturesExtractor)
+
+
+@functools.cache
+def _numpy_reconstruct():
+    import numpy as np
+
+    core = getattr(np, "_core", None) or np.core
+    return core.multiarray._reconstruct
+
+
+def _bounded_array(shape, dtype) -> None:
+    import numpy as np
+
+    dims = (shape,) if isinstance(shape, int) else shape
+    try:
+        dims = tuple(int(d) for d in dims)
+        itemsize = np.dtype(dtype).itemsize
+    except Exception:  # noqa: BLE001 - numpy refuses it itself
+        return
+    n = 1
+    for d in dims:
+        n *= max(d, 0)
+    if n * max(itemsize, 1) > MAX_ARRAY_BYTES:
+        raise UntrustedAgentError(f"an array of shape {dims[:4]}{'...' if len(dims) > 4 else ''} ({n * itemsize} bytes)"
+                                  " allocated before it is filled")
+
+
 # Containers the pickle opcodes that add items (APPEND(S), SETITEM(S), ADDITEMS) may fill.
 _CONTAINER_TYPES = (list, dict, set)
 
@@ -214,6 +258,51 @@ class RestrictedUnpickler(pickle._Unpickler):
         self._guard(self._marked_target(), "adding items to")
         super().load_additems()
 
+    # -- calls: what a pickle may make an allow-listed callable do -------------------------------------
+    def _check_call(self, func, args, kwargs=None, new: bool = False) -> None:
+        """Refuse calls that build, from a few bytes, something unbounded or more than an entry is made of:
+        calling a space, a torch module or optimizer, an SB3 policy, buffer or extractor (its ``__init__``
+        allocates what its arguments say: ``Box(shape=(2e8,))``, ``MultiheadAttention(12000)``; a pickled
+        instance is made with ``__new__`` and its state instead), an array larger than an entry can hold, a
+        SeedSequence with a huge pool, or ``copyreg._reconstructor`` with a base other than ``object``."""
+        import numpy as np
+
+        kwargs = kwargs or {}
+        if isinstance(func, type) and not new and issubclass(func, _constructed_classes()):
+            raise UntrustedAgentError(f"calling {func.__module__}.{func.__qualname__} (a pickled one is never built"
+                                      " by calling its class)")
+        if func is np.ndarray or func is _numpy_reconstruct():
+            shape = (args[1] if len(args) > 1 else None) if func is not np.ndarray else (args[0] if args else ())
+            dtype = (args[1] if len(args) > 1 else kwargs.get("dtype", float)) if func is np.ndarray else np.uint8
+            _bounded_array(shape, dtype)
+        elif func is copyreg._reconstructor:
+            if len(args) != 3 or args[1] is not object:
+                raise UntrustedAgentError("copyreg._reconstructor with a base other than object")
+        elif func is np.random.SeedSequence:
+            pool = kwargs.get("pool_size", args[2] if len(args) > 2 else 4)
+            if not isinstance(pool, int) or isinstance(pool, bool) or not 1 <= pool <= 64:
+                raise UntrustedAgentError(f"a SeedSequence with a pool of {str(pool)[:20]} words")
+
+    def load_reduce(self):
+        self._check_call(self.stack[-2], self.stack[-1] if isinstance(self.stack[-1], tuple) else ())
+        super().load_reduce()
+
+    def load_newobj(self):
+        self._check_call(self.stack[-2], self.stack[-1] if isinstance(self.stack[-1], tuple) else (), new=True)
+        super().load_newobj()
+
+    def load_newobj_ex(self):
+        kwargs = self.stack[-1] if isinstance(self.stack[-1], dict) else {}
+        self._check_call(self.stack[-3], self.stack[-2] if isinstance(self.stack[-2], tuple) else (), kwargs, new=True)
+        super().load_newobj_ex()
+
+    def _instantiate(self, klass, args):
+        self._check_call(klass, tuple(args), new=not args and isinstance(klass, type))
+        super()._instantiate(klass, args)
+
+    dispatch[pickle.REDUCE[0]] = load_reduce
+    dispatch[pickle.NEWOBJ[0]] = load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
     dispatch[pickle.BUILD[0]] = load_build
     dispatch[pickle.APPEND[0]] = load_append
     dispatch[pickle.APPENDS[0]] = load_appends
@@ -277,10 +366,74 @@ def is_serialized(value) -> bool:
     return isinstance(value, dict) and ":serialized:" in value
 
 
-def decode_data(path: str | os.PathLike, data: dict) -> dict:
+# The pickled entries loading an agent for inference needs; the rest (the last rollout's observations,
+# ep_info_buffer, ...) are checked against the allow-list without being built, and stand-ins take their place.
+NEEDED_ENTRIES = ("observation_space", "action_space", "policy_class", "policy_kwargs", "train_freq")
+# Entries SB3 builds buffers from at load; xrl never trains, so its defaults stand in (and never allocate much).
+BUFFER_STAND_INS = {"rollout_buffer_class": None, "rollout_buffer_kwargs": {}, "replay_buffer_class": None,
+                    "replay_buffer_kwargs": {}}
+
+
+def _stand_in(key: str):
+    import collections
+
+    if key in BUFFER_STAND_INS:
+        return BUFFER_STAND_INS[key]
+    return collections.deque(maxlen=100) if key.endswith("_buffer") else None
+
+
+def scan_pickle(raw: bytes) -> None:
+    """Check every global a pickle names against the allow-list without running or building anything.
+
+    A STACK_GLOBAL must take its module and name from the strings (or memoized strings) pushed just
+    before it, as pickle and cloudpickle write them; anything else is refused. A pickle too broken to
+    scan raises :class:`AgentLoadError`.
+    """
+    import pickletools
+
+    memo: dict = {}
+    recent: list = []  # the values of the last few pushes: a str, or None for anything else
+    strings = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
+    try:
+        for op, arg, _ in pickletools.genops(raw):
+            name = op.name
+            if name in ("PERSID", "BINPERSID"):
+                raise UntrustedAgentError("a persistent id")
+            if name in ("GLOBAL", "INST"):
+                module, _, attr = str(arg).partition(" ")
+                resolve_global(module, attr)
+                recent.append(None)
+            elif name == "STACK_GLOBAL":
+                if len(recent) < 2 or not all(isinstance(v, str) for v in recent[-2:]):
+                    raise UntrustedAgentError("a global whose name is computed")
+                resolve_global(recent[-2], recent[-1])
+                recent[-2:] = [None]
+            elif name in strings:
+                recent.append(str(arg))
+            elif name == "MEMOIZE":
+                memo[len(memo)] = recent[-1] if recent else None
+            elif name in ("PUT", "BINPUT", "LONG_BINPUT"):
+                memo[int(arg)] = recent[-1] if recent else None
+            elif name in ("GET", "BINGET", "LONG_BINGET"):
+                recent.append(memo.get(int(arg)))
+            elif name not in ("PROTO", "FRAME", "STOP", "MARK"):
+                recent.append(None)
+            if len(recent) > 8:
+                del recent[:-4]
+    except UntrustedAgentError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a torn or hand-made pickle
+        raise AgentLoadError(f"a pickled entry cannot be read ({type(exc).__name__}: {str(exc)[:120]})") from None
+
+
+def decode_data(path: str | os.PathLike, data: dict, needed: tuple[str, ...] | None = None) -> dict:
     """Every pickled entry of ``data``, decoded with the allow-list; schedules become constants.
 
-    Raises :class:`UntrustedAgentError` (naming the entry and the class) for anything else.
+    With ``needed``, only those entries are built; every other pickled entry is scanned
+    (:func:`scan_pickle`: refused if it names anything outside the allow-list) and a stand-in
+    (``None``, an empty deque for ``*_buffer``, SB3's default buffers) takes its place, so nothing
+    xrl does not use is constructed. Raises :class:`UntrustedAgentError` (naming the entry and the
+    class) for anything else.
     """
     decoded = {}
     for key, value in data.items():
@@ -291,29 +444,41 @@ def decode_data(path: str | os.PathLike, data: dict) -> dict:
             continue
         try:
             raw = base64.b64decode(str(value[":serialized:"]).encode(), validate=False)
-            decoded[key] = restricted_loads(raw)
+            if needed is not None and key not in needed:
+                scan_pickle(raw)
+                decoded[key] = _stand_in(key)
+            else:
+                decoded[key] = restricted_loads(raw)
         except UntrustedAgentError as exc:
             raise UntrustedAgentError(
                 f"{path}: its {key!r} entry needs {exc.args[0]}, which xrl does not unpickle from a file it cannot"
-                f" trust (unpickling it could run code); {TRUST_HINT}"
+                f" trust (unpickling it could run code or build without bound); {TRUST_HINT}"
             ) from None
         except AgentLoadError as exc:
             raise AgentLoadError(f"{path}: its {key!r} entry: {exc}") from None
+    for key in BUFFER_STAND_INS:
+        if needed is not None and key in data:
+            decoded[key] = BUFFER_STAND_INS[key]
     return decoded
 
 
-def check_weights(path: str | os.PathLike) -> None:
-    """Read every ``.pth`` entry with ``torch.load(weights_only=True)``; refuse one that needs more."""
+def check_weights(path: str | os.PathLike) -> int:
+    """Read every ``.pth`` entry with ``torch.load(weights_only=True)``; refuse one that needs more.
+
+    Returns how many numbers the policy's weights (``policy.pth``) hold: what bounds the network
+    ``policy_kwargs`` may ask SB3 to build (:func:`check_policy_size`).
+    """
     import torch
 
     path = Path(path)
+    n_policy = 0
     with _open(path) as zf:
         for name in zf.namelist():
             if os.path.splitext(name)[1] != ".pth":
                 continue
             raw = _read_entry(zf, name, path)
             try:
-                torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+                loaded = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
             except pickle.UnpicklingError as exc:
                 what = re.search(r"GLOBAL ([\w.]+)", str(exc))
                 raise UntrustedAgentError(
@@ -323,3 +488,72 @@ def check_weights(path: str | os.PathLike) -> None:
             except Exception as exc:
                 raise AgentLoadError(f"{path}: its weights {name!r} cannot be read ({type(exc).__name__});"
                                      " the file is corrupt") from None
+            if name == "policy.pth" and isinstance(loaded, dict):
+                n_policy = sum(int(v.numel()) for v in loaded.values() if isinstance(v, torch.Tensor))
+    return n_policy
+
+
+# policy_kwargs: how deep and how many items xrl reads before it is sure the network is bounded.
+MAX_KWARGS_DEPTH = 8
+MAX_KWARGS_ITEMS = 10_000
+
+
+def _kwargs_ints(value, where: str, depth: int = 0, seen: list | None = None) -> list[tuple[str, int]]:
+    """Every integer in ``policy_kwargs`` with where it sits; refuses what is too deep or too many."""
+    seen = [] if seen is None else seen
+    if depth > MAX_KWARGS_DEPTH or len(seen) > MAX_KWARGS_ITEMS:
+        raise AgentLoadError(f"policy_kwargs nests deeper or holds more than an agent's ({where})")
+    if isinstance(value, bool):
+        return seen
+    if isinstance(value, int):
+        seen.append((where, value))
+    elif isinstance(value, dict):
+        for k, v in list(value.items())[:MAX_KWARGS_ITEMS + 1]:
+            _kwargs_ints(v, f"{where}.{k}", depth + 1, seen)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(list(value)[:MAX_KWARGS_ITEMS + 1]):
+            _kwargs_ints(v, f"{where}[{i}]", depth + 1, seen)
+    return seen
+
+
+def _width_lists(net_arch) -> list[list]:
+    """The lists of layer widths ``net_arch`` names (a list, a dict of lists, or SB3's old shared-then-dict form)."""
+    if isinstance(net_arch, dict):
+        return [v for v in net_arch.values() if isinstance(v, (list, tuple))]
+    if isinstance(net_arch, (list, tuple)):
+        shared = [w for w in net_arch if not isinstance(w, dict)]
+        out = [shared]
+        for w in net_arch:
+            if isinstance(w, dict):
+                out += [shared + list(v) for v in w.values() if isinstance(v, (list, tuple))]
+        return out
+    return []
+
+
+def check_policy_size(path, policy_kwargs, n_weights: int, obs_dim: int = 1, act_dim: int = 1) -> None:
+    """Refuse ``policy_kwargs`` that ask for a network larger than the weights the file holds, before SB3
+    builds it: a few edited bytes (``"net_arch": [6000, 6000]``) would cost minutes of CPU and gigabytes.
+
+    Every width must be a positive integer; any integer (a width, ``features_dim``, ``n_critics``) may be
+    no larger than the number of weights (a layer of width w has at least w of them), and the layers each
+    list of widths names (obs -> w1 -> ... -> actions) at least w_i * w_(i+1) weights each.
+    """
+    if not isinstance(policy_kwargs, dict):
+        return
+    budget = max(int(n_weights), 0) + 1024
+    for where, value in _kwargs_ints(policy_kwargs, "policy_kwargs"):
+        if value > budget:
+            raise AgentLoadError(f"{path}: its {where} is {value}, more than the {n_weights} weights its policy.pth holds"
+                                 " could ever fill; the file was edited or is another network's: save it again")
+    net_arch = policy_kwargs.get("net_arch")
+    for widths in _width_lists(net_arch):
+        if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
+            raise AgentLoadError(f"{path}: its policy_kwargs net_arch {str(net_arch)[:80]} has a width that is not a"
+                                 " positive integer; save the agent again")
+        layers = [obs_dim, *widths, act_dim]
+        need = sum(a * b + b for a, b in zip(layers, layers[1:]))
+        if need > budget:
+            raise AgentLoadError(f"{path}: its policy_kwargs net_arch {str(net_arch)[:80]} needs at least {need} weights,"
+                                 f" but its policy.pth holds {n_weights}; the file was edited or is another network's:"
+                                 " save it again")
+

@@ -30,7 +30,9 @@ import numpy as np
 
 from xrl_core.agent_kinds import AgentKind, make_kind
 from xrl_core.agent_zip import (
+    NEEDED_ENTRIES,
     _constant_zero,
+    check_policy_size,
     check_weights,
     decode_data,
     is_serialized,
@@ -116,6 +118,11 @@ def check_spaces(model_obs, model_act, env, env_id: str, name: str = "the agent"
     import gymnasium as gym
 
     env_obs, env_act = env.observation_space, env.action_space
+    for what, space in (("observation", model_obs), ("action", model_act)):
+        if isinstance(space, gym.spaces.Box) and not (
+                np.shape(getattr(space, "low", None)) == np.shape(getattr(space, "high", None)) == space.shape):
+            raise AgentLoadError(f"{name}: its {what} space's bounds do not have its shape {space.shape}; the file was"
+                                 " edited or is damaged: save it again")
     if not isinstance(model_act, (gym.spaces.Discrete, gym.spaces.Box)):
         raise UnsupportedSpaceError(
             f"the agent's action space {_space_summary(model_act)} is not supported; use Discrete or Box actions"
@@ -205,15 +212,50 @@ def _trusted_objects(path: Path) -> dict:
     return {**CUSTOM_OBJECTS, "policy_kwargs": _inference_kwargs((data or {}).get("policy_kwargs"))}
 
 
+# Sizes SB3 allocates buffers from when it loads (a rollout buffer of n_steps x n_envs rows, a replay buffer
+# of buffer_size): xrl never trains, so the model is built with 1 and the file's values put back after.
+SIZE_KEYS = ("n_steps", "buffer_size", "n_envs")
+MAX_SIZE = 2**40
+
+
+def _size_overrides(path: Path, data: dict) -> dict:
+    """``{key: (1, the file's value)}`` for the sizes the file holds; refuses one that is not a positive integer."""
+    out = {}
+    for key in SIZE_KEYS:
+        if key not in data:
+            continue
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_SIZE:
+            raise AgentLoadError(f"{path}: its {key} {str(value)[:40]!r} is not a positive integer; this is not a"
+                                 " stable-baselines3 agent, or it was edited: save it again")
+        out[key] = (1, value)
+    return out
+
+
 def _restricted_objects(path: Path, data: dict) -> dict:
-    """``custom_objects`` holding every pickled entry, decoded by the allow-list (so SB3 unpickles nothing)."""
-    decoded = decode_data(path, data)
-    kwargs = decoded.get("policy_kwargs", data.get("policy_kwargs"))
-    if kwargs is not None and not isinstance(kwargs, dict):
-        raise AgentLoadError(f"{path}: its policy_kwargs entry is not a dict; this is not a stable-baselines3 agent")
+    """``custom_objects`` holding every pickled entry, decoded by the allow-list (so SB3 unpickles nothing);
+    only the entries loading needs are built (:data:`~xrl_core.agent_zip.NEEDED_ENTRIES`)."""
+    import gymnasium as gym
+
     missing = [k for k in ("observation_space", "action_space", "policy_class") if k not in data]
     if missing:
         raise AgentLoadError(f"{path} lacks {', '.join(missing)}; it is not a stable-baselines3 agent")
+    for key in ("observation_space", "action_space", "policy_class"):
+        if not is_serialized(data[key]):
+            raise AgentLoadError(f"{path}: its {key} is plain JSON ({type(data[key]).__name__}), not the pickled"
+                                 f" {'space' if key.endswith('space') else 'class'} model.save() writes; this is not a"
+                                 " stable-baselines3 agent, or it was edited: save it again")
+    decoded = decode_data(path, data, needed=NEEDED_ENTRIES)
+    for key in ("observation_space", "action_space"):
+        if not isinstance(decoded[key], gym.spaces.Space):
+            raise AgentLoadError(f"{path}: its {key} is a {type(decoded[key]).__name__}, not a gymnasium space; this is"
+                                 " not a stable-baselines3 agent, or it was edited: save it again")
+    if not isinstance(decoded["policy_class"], type):
+        raise AgentLoadError(f"{path}: its policy_class is a {type(decoded['policy_class']).__name__}, not a policy"
+                             " class; this is not a stable-baselines3 agent, or it was edited: save it again")
+    kwargs = decoded.get("policy_kwargs", data.get("policy_kwargs"))
+    if kwargs is not None and not isinstance(kwargs, dict):
+        raise AgentLoadError(f"{path}: its policy_kwargs entry is not a dict; this is not a stable-baselines3 agent")
     leftover = [k for k, v in data.items() if is_serialized(v) and k not in decoded]
     if leftover:  # never reached: decode_data covers every pickled entry; SB3 would unpickle these
         raise AgentLoadError(f"{path}: entries {leftover} were not decoded")
@@ -390,7 +432,11 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
             # Refuse another env's agent before building anything from it.
             check_spaces(custom_objects["observation_space"], custom_objects["action_space"], env, env_id,
                          f"the agent {path}")
-            check_weights(path)
+            n_weights = check_weights(path)
+            # Before SB3 builds the network: no wider than the weights the file holds.
+            check_policy_size(path, custom_objects.get("policy_kwargs"), n_weights)
+        sizes = _size_overrides(path, data)
+        custom_objects = {**custom_objects, **{k: small for k, (small, _) in sizes.items()}}
         try:
             model = cls.load(path, device="cpu", custom_objects=custom_objects)
         except Exception as exc:
@@ -403,6 +449,8 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
             raise AgentLoadError(
                 f"{path} could not be loaded as {algo} ({type(exc).__name__}: {str(exc)[:200]}); {fix}"
             ) from None
+        for key, (_, value) in sizes.items():
+            setattr(model, key, value)
         check_spaces(model.observation_space, model.action_space, env, env_id, f"the agent {path}")
         check_finite_weights(model.policy, path)
     finally:
