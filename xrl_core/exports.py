@@ -21,20 +21,37 @@ def records_csv(records: Sequence[Mapping], columns: Sequence[str] | None = None
 
     buf = io.StringIO()
     cols = list(columns) if columns else (list(records[0]) if records else [])
-    writer = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+    # CRLF, as RFC 4180 has it: Python's writer quotes a cell holding any character of the line terminator,
+    # so with "\n" alone a cell holding "\r" went out unquoted and split its row in two.
+    writer = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\r\n")
     writer.writeheader()
     for r in records:
         writer.writerow({k: _csv_value(r.get(k)) for k in cols})
     return buf.getvalue().encode()
 
 
+# A cell a spreadsheet reads as a formula when it starts with one of these (formula injection: a dataset's
+# policy "=HYPERLINK(...)" would run in the Rankings CSV). Such string cells get a leading quote, which
+# spreadsheets show as text; numbers are never strings here, so -1.5 stays a number.
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_text(text: str) -> str:
+    """``text`` as a CSV cell no spreadsheet evaluates: a leading ``'`` where it starts like a formula."""
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
 def _csv_value(v):
     if v is None:
         return ""
+    if isinstance(v, bool):
+        return v
     if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else str(v)
+        return repr(float(v)) if math.isfinite(v) else str(float(v))  # numpy 2 reprs np.float64 as np.float64(x)
     if isinstance(v, (list, tuple, dict)):
-        return json.dumps(v)
+        return csv_text(json.dumps(v))
+    if isinstance(v, str):
+        return csv_text(v)
     return v
 
 
