@@ -566,3 +566,136 @@ def test_tiny_hostile_agent_files_cost_little_memory_and_time(tmp_path):
             assert result.startswith("refused: ") and expect in result and "\n" not in result, (label, result)
         assert seconds < 5, (label, seconds)
         assert grew < 300 * 2**20, (label, grew)
+
+
+# -- RL Zoo: normalize is parsed, never evaluated; frame_stack and norm_obs must be of their types -------------
+def _normalize_valid_cases():
+    """Every subset of VecNormalize's settings, in both forms RL Zoo writes, with True/False and numbers."""
+    import itertools
+
+    bools, floats = ("norm_obs", "norm_reward", "training"), ("clip_obs", "clip_reward", "gamma", "epsilon")
+    rng = np.random.default_rng(30)
+    for r in range(0, 4):
+        for keys in itertools.combinations(bools + floats, r):
+            values = {k: bool(rng.integers(2)) if k in bools else float(rng.choice([10.0, 0.99, 1e-8, 5]))
+                      for k in keys}
+            expect = values.get("norm_obs", True)
+            yield "dict(" + ", ".join(f"{k}={v!r}" for k, v in values.items()) + ")", expect
+            yield "{" + ", ".join(f"'{k}': {v!r}" for k, v in values.items()) + "}", expect
+            yield values, expect
+    for text, expect in (("True", True), ("False", False), ("true", True), ("false", False), (True, True),
+                         (False, False), ("  dict( norm_obs = False , )  ", False), ('{"norm_obs": false}', False)):
+        yield text, expect
+
+
+def _normalize_hostile_cases():
+    """Texts that crash Python's parser (depth, size), code, and well-formed settings of the wrong type."""
+    for depth in (10, 100, 1000, 10**5, 10**6):
+        yield "(" * depth + ")" * depth
+        yield "[" * depth
+        yield "{'norm_obs': " * depth + "True" + "}" * depth
+        yield "dict(norm_obs=" * depth + "True" + ")" * depth
+    for size in (10**3, 10**6):
+        yield "1" * size
+        yield "dict(norm_obs=True, " + "clip_obs=1.0, " * size + ")"
+    yield from ["__import__('os').system('true')", "dict(**{'norm_obs': True})", "lambda: True", "dict(norm_obs=1)",
+                "{'norm_obs': 'no'}", "dict(norm_obs='True')", "{'norm_obs': None}", "dict(unknown=True)",
+                "dict(clip_obs=True)", "dict(clip_obs='ten')", "dict(clip_obs=inf)", "{'norm_obs': True, 'norm_obs': 1}",
+                "dict(norm_obs=True) + dict()", "{norm_obs: True}", "yes", "1", "", "None", "{'norm_obs': [True]}"]
+    yield from [5, 1.5, None, [True], {"norm_obs": "no"}, {"norm_obs": 1}, {"clip_obs": "x"}, {"foo": True},
+                {"norm_obs": None}]
+
+
+@pytest.mark.parametrize("value,expect", list(_normalize_valid_cases()), ids=lambda v: repr(v)[:40])
+def test_every_normalize_form_rl_zoo_writes_is_read(value, expect):
+    from xrl_core.zoo import config_normalizes
+
+    assert config_normalizes({"normalize": value}, Path("config.yml")) is expect
+
+
+@pytest.mark.parametrize("value", list(_normalize_hostile_cases()), ids=lambda v: repr(v)[:40])
+def test_hostile_normalize_settings_are_one_line_and_never_evaluated(value, monkeypatch):
+    import ast
+    import builtins
+
+    from xrl_core.zoo import config_normalizes
+
+    def never(*args, **kwargs):
+        raise AssertionError("normalize was handed to Python's parser")
+
+    monkeypatch.setattr(ast, "parse", never)
+    monkeypatch.setattr(ast, "literal_eval", never)
+    monkeypatch.setattr(builtins, "eval", never)
+    with pytest.raises(AgentLoadError) as err:
+        config_normalizes({"normalize": value}, Path("config.yml"))
+    assert "\n" not in str(err.value) and len(str(err.value)) < 600
+
+
+FRAME_STACKS = [(None, None), (False, None), (0, None), (1, "stacks 1 frames"), (4, "stacks 4 frames"),
+                ("4", "not a number of frames"), ("four", "not a number of frames"), (4.0, "not a number of frames"),
+                (True, "not a number of frames"), (-2, "not a number of frames"), ([4], "not a number of frames"),
+                ({"n": 4}, "not a number of frames")]
+
+
+@pytest.mark.parametrize("value,expect", FRAME_STACKS, ids=lambda v: repr(v)[:20])
+def test_frame_stack_is_honoured_when_an_int_and_refused_otherwise(value, expect):
+    from xrl_core.errors import XRLError
+    from xrl_core.zoo import check_config_applies
+
+    if expect is None:
+        check_config_applies({"frame_stack": value}, Path("config.yml"))
+        return
+    with pytest.raises(XRLError, match=expect) as err:
+        check_config_applies({"frame_stack": value}, Path("config.yml"))
+    assert "\n" not in str(err.value)
+
+
+def _vecnormalize_bytes(norm_obs) -> bytes:
+    """A real SB3 VecNormalize pickle (made without an env) whose norm_obs is ``norm_obs``."""
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    vn = VecNormalize.__new__(VecNormalize)
+    vn.__dict__.update(obs_rms=RunningMeanStd(shape=(6,)), ret_rms=RunningMeanStd(shape=()), clip_obs=10.0,
+                       clip_reward=10.0, epsilon=1e-8, norm_obs=norm_obs, norm_reward=False, gamma=0.99,
+                       training=False, venv=None, class_attributes={}, returns=None)
+    return pickle.dumps(vn)
+
+
+@pytest.mark.parametrize("norm_obs", ["no", "yes", "", "False", 0, 1, 1.0, None, [], [False], np.int64(0)],
+                         ids=lambda v: repr(v)[:20])
+def test_vecnormalize_norm_obs_must_be_a_real_bool(tmp_path, norm_obs):
+    from xrl_core.vecnormalize import read_vecnormalize
+
+    path = tmp_path / "vecnormalize.pkl"
+    path.write_bytes(_vecnormalize_bytes(norm_obs))
+    with pytest.raises(AgentLoadError, match="norm_obs") as err:
+        read_vecnormalize(path, (6,))
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("norm_obs", [True, False, np.bool_(True), np.bool_(False)])
+def test_vecnormalize_real_bools_are_read(tmp_path, norm_obs):
+    from xrl_core.vecnormalize import read_vecnormalize
+
+    path = tmp_path / "vecnormalize.pkl"
+    path.write_bytes(_vecnormalize_bytes(norm_obs))
+    assert (read_vecnormalize(path, (6,)) is not None) == bool(norm_obs)
+
+
+# -- a truncated agent zip is called one ------------------------------------------------------------------------
+def test_a_truncated_agent_zip_is_called_truncated_wherever_it_is_cut(tmp_path):
+    """Cut at every 1.5 KB: as an agent file, or unpacked as the dashboard unpacks a folder's zip, the
+    refusal says the zip is truncated or corrupt (not that a folder "holds no RL Zoo model")."""
+    from xrl_core import uploads
+    from xrl_core.agents import load_agent
+    from xrl_core.assets import bundled
+
+    src = bundled("Acrobot-v1").agent.read_bytes()
+    for k, n in enumerate(range(10, len(src), 1499)):
+        p = tmp_path / f"t{k}.zip"
+        p.write_bytes(src[:n])
+        with pytest.raises(AgentLoadError) as err:
+            load_agent(p if uploads.is_sb3_model_zip(p) else uploads.extract_zip(p, tmp_path / f"x{k}"), "Acrobot-v1")
+        message = str(err.value)
+        assert ("truncated" in message or "corrupt" in message) and "holds no RL Zoo model" not in message, (n, message)

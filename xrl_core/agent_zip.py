@@ -327,6 +327,11 @@ def _open(path: Path) -> zipfile.ZipFile:
     if not path.exists():
         raise AgentLoadError(f"agent file {path} does not exist; check the path")
     if path.is_dir() or not zipfile.is_zipfile(path):
+        if path.is_file():
+            with open(path, "rb") as f:
+                if f.read(4) == b"PK\x03\x04":  # it starts as a zip, but its directory at the end is gone
+                    raise AgentLoadError(f"{path} is a truncated or corrupt zip (it starts as one, but its end is"
+                                         " missing or damaged); copy or save the agent again (model.save())")
         raise AgentLoadError(f"{path} is not a stable-baselines3 agent (not a zip file); save one with model.save()")
     try:
         return zipfile.ZipFile(path)

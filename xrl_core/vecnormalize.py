@@ -126,7 +126,11 @@ def normalizer_from_state(obj, path: Path, obs_shape: tuple | None, sha256: str 
     if kind not in ("VecNormalize", "PickledVecNormalize"):
         raise AgentLoadError(f"{path} holds a {kind}, not a VecNormalize; save it with VecNormalize.save()")
     state = _state(obj)
-    if not state.get("norm_obs", True):
+    norm_obs = state.get("norm_obs", True)
+    if not isinstance(norm_obs, (bool, np.bool_)):
+        raise AgentLoadError(f"{path}: its norm_obs is {str(norm_obs)[:40]!r}, not True or False; this is not a"
+                             " VecNormalize file, or it was edited: save it again with VecNormalize.save()")
+    if not norm_obs:
         return None
     rms = state.get("obs_rms")
     if isinstance(rms, dict):

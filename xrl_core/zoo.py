@@ -18,7 +18,7 @@ in such a folder gets the folder's normalization too, so it is never silently fe
 
 from __future__ import annotations
 
-import ast
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -84,36 +84,86 @@ def read_config(path: str | os.PathLike) -> dict:
     return data
 
 
-def _literal_kwargs(text: str) -> dict | None:
-    """``"dict(norm_obs=True, ...)"`` or ``"{'norm_obs': True}"`` (RL Zoo evaluates these) read as literals only."""
-    try:
-        node = ast.parse(text.strip(), mode="eval").body
-    except SyntaxError:
-        return None
-    try:
-        if isinstance(node, ast.Dict):
-            return ast.literal_eval(node)
-        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
-            return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords if kw.arg}
-    except ValueError:
-        return None
-    return None
+# What RL Zoo's ``normalize`` may set (VecNormalize's keyword arguments xrl understands), by value type.
+NORMALIZE_BOOL_KEYS = ("norm_obs", "norm_reward", "training")
+NORMALIZE_FLOAT_KEYS = ("clip_obs", "clip_reward", "gamma", "epsilon")
+MAX_NORMALIZE_CHARS = 1000
+_NUMBER = re.compile(r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?")
+_BOOLS = {"True": True, "False": False, "true": True, "false": False}
+
+
+def _normalize_value(key: str, value, text) -> bool | float:
+    def refuse(why: str):
+        raise AgentLoadError(f"{why} in the normalize setting {str(text)[:80]!r}; RL Zoo writes true, false or"
+                             " dict(norm_obs=..., norm_reward=...) with True/False and numbers: fix config.yml or pass"
+                             " the model .zip itself")
+
+    if key in NORMALIZE_BOOL_KEYS:
+        if isinstance(value, str):
+            value = _BOOLS.get(value.strip(), value)
+        if not isinstance(value, bool):
+            refuse(f"{key} is {str(value)[:40]!r}, not True or False,")
+        return value
+    if key in NORMALIZE_FLOAT_KEYS:
+        if isinstance(value, str):
+            value = float(value) if _NUMBER.fullmatch(value.strip()) else value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            refuse(f"{key} is {str(value)[:40]!r}, not a number,")
+        return float(value)
+    refuse(f"{str(key)[:40]!r} is not a VecNormalize setting xrl knows ({', '.join(NORMALIZE_BOOL_KEYS + NORMALIZE_FLOAT_KEYS)})")
+
+
+def _parse_normalize_text(text: str) -> bool | dict:
+    """The forms RL Zoo writes for ``normalize``, parsed without evaluating anything as Python: ``true``/``false``
+    (any case of True/False), ``{'norm_obs': True, 'clip_obs': 10.0}`` and ``dict(norm_obs=True, ...)``, flat,
+    with known keys and True/False or number values. Anything else is refused in one line."""
+    def refuse():
+        raise AgentLoadError(f"its normalize setting {text[:80]!r}{'...' if len(text) > 80 else ''} is not a literal dict or"
+                             " bool of the forms RL Zoo writes (true, false, or dict(norm_obs=..., norm_reward=...) with"
+                             " True/False and numbers);"
+                             " fix config.yml or pass the model .zip itself")
+
+    stripped = text.strip()
+    if len(stripped) > MAX_NORMALIZE_CHARS:
+        refuse()
+    if stripped in _BOOLS:
+        return _BOOLS[stripped]
+    m = re.fullmatch(r"\{(.*)\}", stripped, re.S) or re.fullmatch(r"dict\((.*)\)", stripped, re.S)
+    if m is None:
+        refuse()
+    body = m.group(1).strip()
+    out: dict = {}
+    if not body:
+        return out
+    item = (re.compile(r"\s*(['\"])(\w+)\1\s*:\s*([^,:'\"=(){}\[\]]+?)\s*") if stripped.startswith("{")
+            else re.compile(r"\s*()(\w+)\s*=\s*([^,:'\"=(){}\[\]]+?)\s*"))
+    parts = body.split(",")
+    if parts[-1].strip() == "":  # a trailing comma
+        parts = parts[:-1]
+    for part in parts:
+        pm = item.fullmatch(part)
+        if pm is None or pm.group(2) in out:
+            refuse()
+        out[pm.group(2)] = pm.group(3)
+    return out
 
 
 def config_normalizes(config: dict, path: Path) -> bool:
-    """Whether the run normalized observations, from ``normalize`` as RL Zoo reads it (bool, dict or its text)."""
+    """Whether the run normalized observations, from ``normalize`` as RL Zoo writes it (a bool, a dict, or the
+    text of one: never evaluated as Python, :func:`_parse_normalize_text`)."""
     value = config.get("normalize", False)
-    if isinstance(value, str):
-        kwargs = _literal_kwargs(value)
-        if kwargs is None:
-            if value.strip() in ("True", "False"):
-                return value.strip() == "True"
-            raise AgentLoadError(f"{path}: its normalize setting {value!r} is not a literal dict; pass the model"
-                                 " .zip itself")
-        value = kwargs
-    if isinstance(value, dict):
-        return bool(value.get("norm_obs", True))
-    return bool(value)
+    try:
+        if isinstance(value, str):
+            value = _parse_normalize_text(value)
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, dict):
+            settings = {str(k): _normalize_value(str(k), v, config.get("normalize")) for k, v in value.items()}
+            return bool(settings.get("norm_obs", True))
+    except AgentLoadError as exc:
+        raise AgentLoadError(f"{path}: {exc}") from None
+    raise AgentLoadError(f"{path}: its normalize setting {str(value)[:60]!r} is of type {type(value).__name__}, not"
+                         " true, false or a dict of VecNormalize settings; fix config.yml or pass the model .zip itself")
 
 
 def check_config_applies(config: dict, path: Path) -> None:
@@ -121,13 +171,17 @@ def check_config_applies(config: dict, path: Path) -> None:
     wrapper = config.get("env_wrapper")
     if wrapper:
         raise UnsupportedSpaceError(
-            f"{path}: the run wraps its env in {wrapper}, which xrl does not apply (it would run code named by the"
-            " file and change the observations); use an agent trained on the plain env"
+            f"{path}: the run wraps its env in {str(wrapper)[:120]}, which xrl does not apply (it would run code named"
+            " by the file and change the observations); use an agent trained on the plain env"
         )
     stack = config.get("frame_stack")
-    if isinstance(stack, int) and not isinstance(stack, bool) and stack > 0:
-        raise UnsupportedSpaceError(f"{path}: the run stacks {stack} frames, which xrl does not apply; use an agent"
-                                    " trained without frame_stack")
+    if stack is None or stack is False or (isinstance(stack, int) and not isinstance(stack, bool) and stack == 0):
+        return
+    if not isinstance(stack, int) or isinstance(stack, bool) or stack < 0:
+        raise AgentLoadError(f"{path}: its frame_stack {str(stack)[:40]!r} is not a number of frames (RL Zoo writes an"
+                             " integer, or false); fix config.yml or pass the model .zip itself")
+    raise UnsupportedSpaceError(f"{path}: the run stacks {stack} frames, which xrl does not apply; use an agent"
+                                " trained without frame_stack")
 
 
 def _steps(p: Path) -> int:
@@ -147,6 +201,10 @@ def pick_model(folder: Path, env_id: str | None) -> Path:
     others = sorted(p for p in folder.glob("*.zip") if p.is_file())
     if len(others) == 1:
         return others[0]
+    if any((d / "data.pkl").is_file() and ((d / "byteorder").is_file() or (d / ".format_version").is_file()
+                                           or (d / "version").is_file()) for d in (folder, *folder.glob("*/"))):
+        raise AgentLoadError(f"the folder {folder} holds the inside of a PyTorch weights file, not an RL Zoo run: the zip"
+                             " it came from is a truncated or corrupt model .zip; copy or save it again (model.save())")
     listed = ", ".join(p.name for p in others) or "none"
     raise AgentLoadError(f"the folder {folder} holds no RL Zoo model (<env>.zip, best_model.zip or rl_model_*_steps.zip;"
                          f" zips found: {listed}); pass the model .zip itself")
