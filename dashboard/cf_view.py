@@ -125,7 +125,11 @@ def render_video(ctx: context.Context, traj, entry: CFEntry, step: int) -> str:
     return str(path)
 
 
-def show_video(ctx: context.Context, traj, entry: CFEntry, key: str) -> None:
+def show_video(ctx: context.Context, traj, entry: CFEntry, key: str, compact: bool = False,
+               width: int | str | None = None) -> None:
+    """The side-by-side video of the branches at the entry's step, its caption and the report download.
+    ``compact`` (the guided demo): no "played by" line (the page says it in words) and the caption and the
+    download in an expander, so the video sits on the first screen; ``width`` overrides the default."""
     steps = entry.result.branch_steps
     step = entry.focus_step
     if len(steps) > 1:
@@ -133,18 +137,25 @@ def show_video(ctx: context.Context, traj, entry: CFEntry, key: str) -> None:
                             help="Each branch step has its own side-by-side video; it is rendered when first shown.")
     path = render_video(ctx, traj, entry, step)
     played_by = entry.result.played_by or {}
-    if played_by.get("short"):
+    if played_by.get("short") and not compact:
         st.markdown(f":material/smart_toy: **Branches played by {played_by['short']}**")
     from xrl_core.render import counterfactual_subtitles
 
     subtitles = counterfactual_subtitles(entry.result, traj, step, ctx.score_of(traj.episode_id).importance)
     # Nine panels (continuous actions) are too small at the default width: give them the page's.
-    width = VIDEO_WIDTH if len(entry.result.branches_at(step)) <= 3 else "stretch"
+    if width is None:
+        width = VIDEO_WIDTH if len(entry.result.branches_at(step)) <= 3 else "stretch"
     # Browsers draw captions large enough to hide a row of panels; one small line fits the footer strip.
     st.markdown(f"<style>{CUE_STYLE}</style>", unsafe_allow_html=True)
     st.video(path, format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
              subtitles={"Step, action, importance": subtitles.encode()})
     sampled = entry.result.summary.get("rule") == "interval"
+    box = st.expander("About this video") if compact else st.container()
+    with box:
+        _video_notes(ctx, traj, entry, step, key, path, played_by, sampled)
+
+
+def _video_notes(ctx, traj, entry: CFEntry, step: int, key: str, path: str, played_by: dict, sampled: bool) -> None:
     st.caption(f"First panel: the original episode (what happened); then the agent's own action at step {step}"
                " played on by the same policy (the null branch, what the verdict compares with); then one panel"
                f" per alternative action forced at step {step}"
@@ -156,6 +167,34 @@ def show_video(ctx: context.Context, traj, entry: CFEntry, key: str) -> None:
                        key=f"{key}_report", icon=":material/description:", on_click="ignore",
                        help="One file with the video, the charts, the verdict and the commands that reproduce it;"
                             " it opens in any browser with no network.")
+
+
+# Autoplay is asked of the browser (autoplay, muted), which may still leave a video paused at 0:00 (a
+# load racing the element's insertion, a tab in the background): this starts every video on the page when
+# its data has loaded or it comes into view, once per element. Our own script, never user content.
+AUTOPLAY_FALLBACK = """<script>
+(function () {
+  if (window.__xrlAutoplay) { window.__xrlAutoplay(); return; }
+  const start = (v) => { if (v.paused && !v.dataset.xrlUserPaused) { v.muted = true; const p = v.play(); if (p) p.catch(() => {}); } };
+  const hook = (v) => {
+    if (v.dataset.xrlAutoplay) return;
+    v.dataset.xrlAutoplay = "1"; v.muted = true; v.setAttribute("playsinline", "");
+    ["loadeddata", "canplay"].forEach((e) => v.addEventListener(e, () => start(v)));
+    v.addEventListener("pause", () => { if (v.currentTime > 0 && !v.ended) v.dataset.xrlUserPaused = "1"; });
+    v.addEventListener("play", () => { delete v.dataset.xrlUserPaused; });
+    new IntersectionObserver((es) => es.forEach((e) => { if (e.isIntersecting) start(v); }), {threshold: 0.25}).observe(v);
+    start(v);
+  };
+  window.__xrlAutoplay = () => document.querySelectorAll("video").forEach(hook);
+  window.__xrlAutoplay();
+  new MutationObserver(window.__xrlAutoplay).observe(document.body, {childList: true, subtree: true});
+})();
+</script>"""
+
+
+def autoplay_fallback() -> None:
+    """Make the page's videos play (see AUTOPLAY_FALLBACK); call once after the videos."""
+    st.html(AUTOPLAY_FALLBACK, unsafe_allow_javascript=True)
 
 
 def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video_path: str) -> str:

@@ -625,8 +625,14 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     assert len(at.get("video")) == 1
     words = text(at)
     assert "The episode we look at" in words and "the paper's rule picks" in words and "most critical moment" in words
-    assert any(i.value.startswith("**In one line:**") for i in at.info)  # the headline before the details
-    assert "Before we start" in words and "How far to trust" in words  # who plays, and the metric's fidelity
+    # The headline first: how the episode ended, then the other choices against its own choice played on.
+    headline = at.info[0].value
+    assert headline.startswith("The agent **") and "At its most decisive moment, step" in headline, headline
+    assert "over 8 continuations" in headline or "no clear difference" in headline, headline
+    # Who plays the branches, in one line beside the video; the details and the metric's fidelity in expanders.
+    assert "plays on by itself, 8 times per choice" in words
+    labels = [e.label for e in at.expander]
+    assert "Who plays the alternatives" in labels and any(lb.startswith("How far can") for lb in labels), labels
     assert "Had it chosen" in words and "Its own choice" in words and "played on 8 times" in words
     assert any("alternative action" in m.value for m in (*at.success, *at.warning))
     assert "how close the agent felt to its final outcome (the **v_goal** metric)" in words

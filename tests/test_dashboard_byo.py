@@ -224,5 +224,6 @@ def test_an_env_xrl_derives_from_upload_to_counterfactual_video(lander_assets, t
     assert len(ok(at).get("video")) == 1
     # The guided demo's one line reads right with a single alternative (two actions), not "1 of 1 other choices".
     at = ok(goto(at, "guided"))
-    line = next(i.value for i in at.info if i.value.startswith("**In one line:**"))
-    assert "the one other choice would have ended" in line and "of 1 other" not in line, line
+    line = next(i.value for i in at.info if "At its most decisive moment" in i.value)
+    assert ("the one other choice" in line or "forcing **" in line) and "of 1 other" not in line, line
+    assert "of the 1 other" not in line, line

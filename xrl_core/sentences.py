@@ -173,3 +173,56 @@ def pick_story(row: dict, report: dict, n_episodes: int, top_k: int, metric: str
     return [f"Of the agent's {n_episodes} recorded episodes, {how} (a success). {got} of the {k} episodes {metric}"
             f" rates most decisive succeeded: {compare} {k} random episodes would ({chance:.1f} on average; the best"
             f" {k} hold {oracle:.0f}). " + rule]
+
+
+def _clearest(comparisons: list[dict]) -> dict | None:
+    """The alternative whose difference from the null branch is largest among those with a verdict."""
+    decided = [c for c in comparisons if c["compared"] != "equal"]
+    return max(decided, key=lambda c: abs(float(c["return_change"]))) if decided else None
+
+
+def forcing_phrase(c: dict) -> str:
+    """``forcing **X** instead ended 40 points lower than its own choice, on average over 8 continuations (95%
+    25 to 55)``: against the agent's own choice played on (the null branch); one rollout each where not sampled."""
+    diff = float(c["return_change"])
+    way = "higher" if diff > 0 else "lower"
+    if c["rule"] == "interval":
+        low, high = (c["low"], c["high"]) if diff > 0 else (-c["high"], -c["low"])
+        return (f"forcing **{c['action_name']}** instead ended {_points(diff)} {way} than its own choice, on average"
+                f" over {c['samples']} continuations (95% {low:.0f} to {high:.0f})")
+    return f"forcing **{c['action_name']}** instead ended {_points(diff)} {way} than its own choice (one rollout each)"
+
+
+def decisive_headline(result, spec: EnvSpec, step: int) -> str:
+    """The guided demo's first sentence: how the episode ended, then what the other choices at ``step`` did
+    against the agent's own choice played on by the same policy (the null branch), true to the rule used:
+    the 95% interval of the mean difference where sampled ("no clear difference" otherwise), one rollout
+    each where not. Never "worse" for a difference the rule does not count."""
+    orig = result.original
+    what = (f"The agent **{ended(orig['outcome'])}** (a score of {float(orig['return']):.0f} in {orig['length']}"
+            f" steps).")
+    comparisons = result.comparisons_at(step)
+    total = len(comparisons)
+    if not total:
+        return what
+    sampled = any(c["rule"] == "interval" for c in comparisons)
+    worse = sum(c["compared"] == "worse" for c in comparisons)
+    better = sum(c["compared"] == "better" for c in comparisons)
+    same = total - worse - better
+    clearest = _clearest(comparisons)
+    others = "the one other choice" if total == 1 else f"the {total} other choices"
+    if clearest is None:
+        if sampled:
+            tail = (f"none of {others} made a clear difference against its own choice played on (the 95% interval of"
+                    f" each mean difference over {comparisons[0]['samples']} continuations includes 0)")
+        else:
+            tail = f"{others} ended about the same as its own choice played on (one rollout each)"
+        return f"{what} At its most decisive moment, step {step}, {tail}."
+    lower_word = "clearly lower" if sampled else "lower"
+    higher_word = "clearly higher" if sampled else "higher"
+    same_word = "no clear difference" if sampled else "about the same"
+    counts = [f"{n} {w}" for n, w in ((worse, lower_word), (better, higher_word), (same, same_word)) if n]
+    if total == 1:
+        return f"{what} At its most decisive moment, step {step}, {forcing_phrase(clearest)}."
+    return (f"{what} At its most decisive moment, step {step}, {forcing_phrase(clearest)}; of {others}, "
+            + ", ".join(counts) + ".")
