@@ -5,8 +5,8 @@
 
 Starts `streamlit run dashboard/app.py` on a free local port, opens the guided demo by deep link
 (`/guided?env=...&dataset=training&metric=v_goal`), waits for the headline and the video, and
-writes docs/screenshots/guided_<env>.png (1400 px wide, scaled to 3/4 and reduced to 128 colours
-to stay small in git). ``--bring-your-own`` exports the bundled LunarLander-v3 frozen dataset as a
+writes docs/screenshots/guided_<env>.png: the first screen a presenter's 1280x720 window shows, reduced
+to 128 colours to stay small in git. ``--bring-your-own`` exports the bundled LunarLander-v3 frozen dataset as a
 Minari dataset (one episode's seed left out), uploads it zipped on Bring your own and writes
 docs/screenshots/bring_your_own.png (needs `pip install 'xrl[minari]'`).
 """
@@ -37,11 +37,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def shrink(path: Path) -> None:
+def shrink(path: Path, scale: bool = True) -> None:
     from PIL import Image
 
     im = Image.open(path).convert("RGB")
-    im = im.resize((im.width * 3 // 4, im.height * 3 // 4), Image.LANCZOS)
+    if scale:
+        im = im.resize((im.width * 3 // 4, im.height * 3 // 4), Image.LANCZOS)
     im.quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
@@ -106,18 +107,18 @@ def main() -> int:
         OUT.mkdir(parents=True, exist_ok=True)
         with sync_playwright() as p:
             browser = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path="/usr/bin/chromium",
-                                                           headless=True, args=ARGS, viewport={"width": 1400, "height": 2200})
+                                                           headless=True, args=ARGS, viewport={"width": 1280, "height": 720})
             for env_id in envs:
                 page = browser.new_page()
                 page.goto(f"http://127.0.0.1:{port}/guided?env={env_id}&dataset=training&metric=v_goal")
-                expect(page.get_by_text("In one line").first).to_be_visible(timeout=300_000)
+                expect(page.get_by_text("At its most decisive moment").first).to_be_visible(timeout=300_000)
                 expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
                 expect(page.locator("video")).to_be_visible(timeout=300_000)
                 page.wait_for_function("document.querySelector('video').currentTime > 2", timeout=60_000)
                 path = OUT / f"guided_{env_id}.png"
                 page.screenshot(path=str(path))
                 page.close()
-                shrink(path)
+                shrink(path, scale=False)
                 print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
             if byo:
                 shoot_bring_your_own(browser, port, expect)
