@@ -655,8 +655,13 @@ def _vecnormalize_bytes(norm_obs) -> bytes:
     from stable_baselines3.common.running_mean_std import RunningMeanStd
     from stable_baselines3.common.vec_env import VecNormalize
 
+    def rms(shape):  # made without calling the class: another test module patches and restores its __new__
+        out = RunningMeanStd.__new__(RunningMeanStd)
+        out.__dict__.update(mean=np.zeros(shape), var=np.ones(shape), count=1e-4)
+        return out
+
     vn = VecNormalize.__new__(VecNormalize)
-    vn.__dict__.update(obs_rms=RunningMeanStd(shape=(6,)), ret_rms=RunningMeanStd(shape=()), clip_obs=10.0,
+    vn.__dict__.update(obs_rms=rms((6,)), ret_rms=rms(()), clip_obs=10.0,
                        clip_reward=10.0, epsilon=1e-8, norm_obs=norm_obs, norm_reward=False, gamma=0.99,
                        training=False, venv=None, class_attributes={}, returns=None)
     return pickle.dumps(vn)
