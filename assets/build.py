@@ -4,6 +4,7 @@
     python assets/build.py --env Acrobot-v1
     python assets/build.py --seeds 0,1,2 --jobs 2   # three seeds, two trainings at a time; seed 0 is bundled
     python assets/build.py --rankings               # only the shipped rankings (after a change of metric code)
+    python assets/build.py --demo                   # only the shipped guided-demo bundles (assets/demo/)
 
 Each run trains in ``runs/<env>/seed<S>/`` (gitignored) with the settings of ``PLAN`` and, for the
 first seed given, copies ``agent.zip``, ``training.parquet``, ``checkpoints.npz``,
@@ -83,6 +84,26 @@ def build_rankings(env_id: str) -> None:
         print(f"ranking of {env_id} {kind} -> assets/rankings/{key}.json", flush=True)
 
 
+def build_demo(env_id: str) -> None:
+    """The guided demo's bundle of the bundled training dataset under the dashboard's defaults (xrl_core.demo),
+    computed in a scratch cache and copied into assets/demo/: a fresh server shows the demo at once."""
+    import os
+    import tempfile
+
+    sys.path.insert(0, str(ROOT))
+    os.environ["XRL_CACHE_DIR"] = tempfile.mkdtemp(prefix="xrl-demo-build-")
+    from xrl_core.assets import bundled
+    from xrl_core.cli.warm_cmd import warm
+    from xrl_core.demo import copy_demo, shipped_dir
+    from xrl_core.metric_choice import MetricChoice
+
+    b = bundled(env_id)
+    out = warm(b.agent, b.dataset("training"), env_id, MetricChoice.make(), None, 5)
+    shipped = copy_demo(Path(out["demo"]), shipped_dir())
+    print(f"guided demo of {env_id}: episode {out['episode_id']}, step {out['critical_step']} ->"
+          f" assets/demo/{shipped.name}", flush=True)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", choices=list(PLAN), action="append", help="only these envs (repeatable)")
@@ -90,8 +111,16 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=1, help="trainings run at the same time (default 1)")
     p.add_argument("--no-rankings", action="store_true", help="do not rebuild assets/rankings/ after bundling")
     p.add_argument("--rankings", action="store_true", help="only rebuild assets/rankings/ from the bundled files")
+    p.add_argument("--demo", action="store_true", help="only rebuild assets/demo/ (the guided demo's bundles)")
     args = p.parse_args()
     envs = args.env or list(PLAN)
+    if args.demo:
+        if not args.env:  # every env rebuilt: no bundle of an older agent or format stays behind
+            for old in (ROOT / "assets" / "demo").glob("*"):
+                old.unlink()
+        for env_id in envs:
+            build_demo(env_id)
+        return 0
     if args.rankings:
         for old in (ROOT / "assets" / "rankings").glob("*.json"):
             old.unlink()
@@ -112,6 +141,7 @@ def main() -> int:
     if not args.no_rankings:
         for env_id in envs:
             build_rankings(env_id)
+            build_demo(env_id)
     return 0
 
 

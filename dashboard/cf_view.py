@@ -43,12 +43,7 @@ POLICY_HELP = ("A counterfactual asks: had this agent acted otherwise here, woul
 
 def policy_choice(ctx: context.Context) -> str:
     """The toggle of who plays the branches (shared by every page that branches, through its key)."""
-    if not ctx.dataset.has_checkpoints:
-        st.caption(":material/smart_toy: Branches are played by the loaded agent: this dataset names no training"
-                   " checkpoints.")
-        return "final"
-    return st.radio("Branches played by", list(POLICY_LABELS), format_func=POLICY_LABELS.get, horizontal=True,
-                    key="branch_policy", help=POLICY_HELP)
+    return policy_radio(ctx.dataset.has_checkpoints)
 
 
 def run_key(ctx: context.Context, episode_id: int, config: CounterfactualConfig, policy: str = "final") -> str:
@@ -125,6 +120,24 @@ def render_video(ctx: context.Context, traj, entry: CFEntry, step: int) -> str:
     return str(path)
 
 
+def play_video(path: str, subtitles: str, width: int | str = "stretch") -> None:
+    """The MP4 with its subtitles (step, action, importance), autoplaying muted in a loop."""
+    # Browsers draw captions large enough to hide a row of panels; one small line fits the footer strip.
+    st.markdown(f"<style>{CUE_STYLE}</style>", unsafe_allow_html=True)
+    st.video(str(path), format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
+             subtitles={"Step, action, importance": subtitles.encode()})
+
+
+def policy_radio(has_checkpoints: bool) -> str:
+    """:func:`policy_choice` where only whether the dataset names checkpoints is known (no dataset loaded)."""
+    if not has_checkpoints:
+        st.caption(":material/smart_toy: Branches are played by the loaded agent: this dataset names no training"
+                   " checkpoints.")
+        return "final"
+    return st.radio("Branches played by", list(POLICY_LABELS), format_func=POLICY_LABELS.get, horizontal=True,
+                    key="branch_policy", help=POLICY_HELP)
+
+
 def show_video(ctx: context.Context, traj, entry: CFEntry, key: str, compact: bool = False,
                width: int | str | None = None) -> None:
     """The side-by-side video of the branches at the entry's step, its caption and the report download.
@@ -145,10 +158,7 @@ def show_video(ctx: context.Context, traj, entry: CFEntry, key: str, compact: bo
     # Nine panels (continuous actions) are too small at the default width: give them the page's.
     if width is None:
         width = VIDEO_WIDTH if len(entry.result.branches_at(step)) <= 3 else "stretch"
-    # Browsers draw captions large enough to hide a row of panels; one small line fits the footer strip.
-    st.markdown(f"<style>{CUE_STYLE}</style>", unsafe_allow_html=True)
-    st.video(path, format="video/mp4", width=width, autoplay=True, muted=True, loop=True,
-             subtitles={"Step, action, importance": subtitles.encode()})
+    play_video(path, subtitles, width)
     sampled = entry.result.summary.get("rule") == "interval"
     box = st.expander("About this video") if compact else st.container()
     with box:

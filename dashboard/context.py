@@ -70,7 +70,7 @@ class Context:
         return self.dataset.by_id(int(episode_id))
 
 
-def _require_own_data(sel: Selection) -> None:
+def require_own_data(sel: Selection) -> None:
     if sel.source == "own" and own_data(sel.env_id) is None:
         show_error(DatasetError(f"you have no dataset of your own for {sel.env_id} yet"),
                    "Upload an agent and collect a dataset (or upload one) on the Bring your own page.")
@@ -78,7 +78,7 @@ def _require_own_data(sel: Selection) -> None:
         st.stop()
 
 
-def _files(sel: Selection):
+def selection_files(sel: Selection):
     """The validated choice, the file paths and their sha256s."""
     choice = sel.choice()
     agent_path, dataset_path = resolve_paths(sel)
@@ -91,7 +91,7 @@ def _files(sel: Selection):
 
 def _inputs(sel: Selection):
     """The validated choice, the agent's path, what keys it, the dataset (read whole) and what keys it."""
-    choice, agent_path, agent_sha, dataset_path, dataset_sha = _files(sel)
+    choice, agent_path, agent_sha, dataset_path, dataset_sha = selection_files(sel)
     dataset = cached_dataset(dataset_path, sel.env_id, dataset_sha)
     return choice, agent_path, agent_sha, dataset, f"{dataset_path}:{cached_content_key(dataset_path, sel.env_id, dataset_sha)}"
 
@@ -99,7 +99,7 @@ def _inputs(sel: Selection):
 def load_context() -> Context:
     """Agent, dataset and scores for the sidebar selection; a user error is shown and stops the page."""
     sel = selection()
-    _require_own_data(sel)
+    require_own_data(sel)
     with user_errors():
         choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
         agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_trusted(agent_sha))
@@ -142,10 +142,10 @@ def load_ranking() -> RankingView:
     page then calls :func:`warm_up` at its end to load the agent in the background for the next page.
     """
     sel = selection()
-    _require_own_data(sel)
+    require_own_data(sel)
     with user_errors():
         # The episode scalars and the content key only: a stored ranking needs no step decoded.
-        choice, _agent_path, agent_sha, dataset_path, dataset_sha = _files(sel)
+        choice, _agent_path, agent_sha, dataset_path, dataset_sha = selection_files(sel)
         facts = cached_facts(dataset_path, sel.env_id, dataset_sha)
         content = cached_content_key(dataset_path, sel.env_id, dataset_sha)
         key = ranking_store.ranking_cache_key(agent_sha, content, choice)
