@@ -11,11 +11,10 @@ with one ``error:`` line naming the output option, before any work, the input le
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 
 import pytest
-from _cli_paths import ENV, FILE, FOLDER, PATHISH, argv_for, commands, label, path_options
+from _cli_paths import ENV, FILE, FOLDER, PATHISH, argv_for, commands, label, path_options, suffix
 
 from xrl_core.cli.main import main
 
@@ -66,35 +65,28 @@ def test_every_path_option_is_marked_as_input_or_output():
                 assert getattr(a, "xrl_path", None) is not None, f"{name} {label(a)} takes a path but is not marked"
 
 
-def _suffix(action) -> str:
-    """The suffix the output option asks for (FILE.parquet, FILE.mp4|FILE.gif|FILE.png, ...), so the command's
-    own suffix check does not refuse the case first."""
-    m = re.search(r"\.(\w+)", str(action.metavar or ""))
-    return f".{m.group(1)}" if m else ""
-
-
 def _layout(tmp_path: Path, out_action, in_dest: str, relation: str, assets: Path):
     """(values for argv, the input path whose bytes must survive)."""
-    out_dest, out_kind, suffix = out_action.dest, out_action.xrl_path.kind, _suffix(out_action)
-    src = tmp_path / f"src{suffix}"
+    out_dest, out_kind, ext = out_action.dest, out_action.xrl_path.kind, suffix(out_action)  # not refused for its suffix
+    src = tmp_path / f"src{ext}"
     folder = tmp_path / "src_folder"
     folder.mkdir()
-    (folder / f"inside{suffix}").write_bytes(INPUT_BYTES)
+    (folder / f"inside{ext}").write_bytes(INPUT_BYTES)
     src.write_bytes(INPUT_BYTES)
     if relation == "same path":
         return {in_dest: str(src), out_dest: str(src)}, src
     if relation == "symlink to it":
-        (tmp_path / f"link{suffix}").symlink_to(src)
-        return {in_dest: str(src), out_dest: str(tmp_path / f"link{suffix}")}, src
+        (tmp_path / f"link{ext}").symlink_to(src)
+        return {in_dest: str(src), out_dest: str(tmp_path / f"link{ext}")}, src
     if relation == "hard link of it":
-        os.link(src, tmp_path / f"hard{suffix}")
-        return {in_dest: str(src), out_dest: str(tmp_path / f"hard{suffix}")}, src
-    inside = folder / f"inside{suffix}"
+        os.link(src, tmp_path / f"hard{ext}")
+        return {in_dest: str(src), out_dest: str(tmp_path / f"hard{ext}")}, src
+    inside = folder / f"inside{ext}"
     if relation == "folder holding it":
         return {in_dest: str(inside), out_dest: str(folder)}, inside
     if relation == "same folder":
         return {in_dest: str(folder), out_dest: str(folder)}, inside
-    new = "new_folder" if out_kind == FOLDER else f"new{suffix}"
+    new = "new_folder" if out_kind == FOLDER else f"new{ext}"
     if relation == "inside the folder":
         return {in_dest: str(folder), out_dest: str(folder / new)}, inside
     if relation == "inside via a symlinked folder":

@@ -79,6 +79,11 @@ def cmd_warm(args) -> int:
                                q_params=parse_assignments(args.q_param, "--q-param"), aggregate=args.aggregate)
     agent_path = resolve_agent(args.env, args.agent)
     dataset_path = resolve_dataset(args.env, args.dataset, args.dataset_kind)
+    for flag, path in (("--agent", agent_path), ("--dataset", dataset_path)):
+        if not path.exists():  # one line, before the progress bars are drawn
+            from xrl_core.errors import InvalidParameterError
+
+            raise InvalidParameterError(f"{flag} {path} does not exist; give the path of the file")
     with progress_bar(0, "branching", unit="branch") as update, \
             progress_bar(None, "rendering", unit="frame") as render_update:
         out = warm(agent_path, dataset_path, args.env, choice, args.policy, args.top, args.algo, args.trust_agent,
