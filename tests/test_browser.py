@@ -389,12 +389,14 @@ def test_main_flow_to_a_playing_counterfactual_video(chromium_path, tmp_path):
 
 GUIDED_LOADS = 5
 PRESENTER_VIEWPORT = {"width": 1280, "height": 720}
+# Five fresh loads of one env, then one of each other env: each grid (2x2, 2x3, 3x4 panels) must fit.
+GUIDED_PLAN = ["LunarLanderContinuous-v3"] * GUIDED_LOADS + ["Acrobot-v1", "LunarLander-v3"]
 
 
 def test_guided_demo_first_screen_holds_a_playing_video_on_every_fresh_load(chromium_path, tmp_path):
     """A presenter's 1280x720 window on a fresh server (empty cache): the guided demo's first screen holds
     the headline, the whole video and the line saying who plays the branches, and the video plays
-    (currentTime advances) on each of five fresh loads. The browser runs with Chromium's default autoplay
+    (currentTime advances) on each of five fresh loads, and on one load of each other bundled env. The browser runs with Chromium's default autoplay
     policy (no flag), so the page's own fallback is what makes it play where autoplay does not. Seconds
     from each request to a playing video go to benchmarks/out/guided_loads.json (measured, not asserted)."""
     from playwright.sync_api import expect, sync_playwright
@@ -407,10 +409,10 @@ def test_guided_demo_first_screen_holds_a_playing_video_on_every_fresh_load(chro
             executable_path=str(chromium_path), headless=True,
             args=[a for a in CHROMIUM_ARGS if not a.startswith("--autoplay-policy")], viewport=PRESENTER_VIEWPORT)
         url = stack.enter_context(running_server(tmp_path / "streamlit.log", tmp_path / "xrl_cache"))
-        for i in range(GUIDED_LOADS):
+        for i, env_id in enumerate(GUIDED_PLAN):
             page = browser.new_page()
             started = time.perf_counter()
-            page.goto(f"{url}/guided?env=LunarLanderContinuous-v3&dataset=training&metric=v_goal")
+            page.goto(f"{url}/guided?env={env_id}&dataset=training&metric=v_goal")
             headline = page.get_by_text("At its most decisive moment").first
             expect(headline).to_be_visible(timeout=180_000)
             _video_ready(page, 180_000)
@@ -423,15 +425,15 @@ def test_guided_demo_first_screen_holds_a_playing_video_on_every_fresh_load(chro
             for what, locator in (("headline", headline), ("video", page.locator("video").first), ("who plays", who)):
                 box = locator.bounding_box()
                 assert box is not None and box["y"] >= 0 and box["y"] + box["height"] <= PRESENTER_VIEWPORT["height"], \
-                    f"load {i}: the {what} is not on the first screen: {box}"
+                    f"load {i} ({env_id}): the {what} is not on the first screen: {box}"
             if i == 0:
                 _shot(page, "guided_first_screen_1280x720")
-            loads.append(round(playing_s, 2))
+            loads.append([env_id, round(playing_s, 2)])
             page.close()
         browser.close()
     TIMINGS.parent.mkdir(parents=True, exist_ok=True)
     (TIMINGS.parent / "guided_loads.json").write_text(json.dumps(
         {"seconds_to_a_playing_video": loads, "note": "first load on a fresh server with an empty cache, then"
-         " four fresh sessions on the same server", "load_average": list(os.getloadavg())}, indent=1))
+         " fresh sessions on the same server", "load_average": list(os.getloadavg())}, indent=1))
     print("guided demo, seconds to a playing video per fresh load:", loads)
-    assert len(loads) == GUIDED_LOADS
+    assert len(loads) == len(GUIDED_PLAN)

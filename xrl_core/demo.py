@@ -23,7 +23,7 @@ from pathlib import Path
 from xrl_core.cache import cache_dir, cache_enabled, content_key, read_json_entry, write_json_entry
 from xrl_core.io import atomic_write_bytes, content_sha256
 
-DEMO_FORMAT = 1
+DEMO_FORMAT = 2
 NAMESPACE = "demo"
 
 
@@ -56,7 +56,8 @@ def demo_key(agent_sha256: str, dataset_sha256: str, checkpoints: str | None, ch
 
 def _valid(payload) -> bool:
     return (isinstance(payload, dict) and payload.get("format") == DEMO_FORMAT
-            and all(k in payload for k in ("episode_id", "critical_step", "result", "video_sha256", "subtitles")))
+            and all(k in payload for k in ("episode_id", "critical_step", "result", "video_sha256", "subtitles",
+                                           "video_size")))
 
 
 def _video_ok(path: Path, sha256: str) -> bool:
@@ -158,6 +159,10 @@ def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5
     result = explain(scorer, choice.metric, episode_id=traj.episode_id, config=config, top_k=top_k, scores=scores,
                      aggregate=choice.aggregate, progress=progress, policy=source).result
     video = counterfactual_video(result, traj, step, progress=render_progress)
+    from xrl_core.render.paths import counterfactual_paths
+    from xrl_core.render.plan import plan_grid_video
+
+    height, width = plan_grid_video(result.env_id, counterfactual_paths(result, traj, step), step).frame_size
     subtitles = counterfactual_subtitles(result, traj, step, steps.importance)
     trust = known_fidelity(agent.sha256, dataset, choice.label, policy, choice.q_estimator, choice.q_params_dict,
                            top_k)
@@ -168,7 +173,7 @@ def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5
         "metric": choice.label, "q_estimator": choice.q_estimator, "policy": policy, "top_k": int(top_k),
         "stochastic": bool(resolved.stochastic), "samples": int(resolved.samples),
         "pick": pick, "report": ui_records.top_k_report(agent.spec, rows, top_k),
-        "result": _stored(result), "subtitles": subtitles, "trust": trust,
+        "result": _stored(result), "subtitles": subtitles, "trust": trust, "video_size": [int(height), int(width)],
     }
     return _plain(payload), Path(video)
 

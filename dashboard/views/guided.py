@@ -23,6 +23,9 @@ ESTIMATE_WORDS = {
     "rollout": "what the agent itself went on to score after each choice (played out from that very moment)",
 }
 FITTED = "an estimate fitted on the recorded episodes"
+# The tallest the video may be drawn for the whole of it to sit on a 1280x720 first screen under the title
+# and the headline (browser test: tests/test_browser.py).
+VIDEO_MAX_HEIGHT = 390
 
 
 def _find(sel, policy: str, choice, agent_sha: str, dataset_path: str, dataset_sha: str, metadata):
@@ -87,7 +90,8 @@ result = demo.result_of(payload)
 step = int(payload["critical_step"])
 
 with video_col:
-    cf_view.play_video(str(video), payload["subtitles"])
+    height, width = payload["video_size"]
+    cf_view.play_video(str(video), payload["subtitles"], min(VIDEO_MAX_HEIGHT * width // height, 640))
     cf_view.autoplay_fallback()
     with st.expander("About this video"):
         st.caption(f"First panel: the original episode (what happened); then the agent's own action at step {step}"
