@@ -8,7 +8,13 @@ it has one).
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 from xrl_core.cli.main import build_parser
 from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, FOLDER, path_actions
@@ -44,7 +50,7 @@ def _required(a: argparse.Action, out_root: str) -> str:
     return REQUIRED_VALUES[a.dest]  # KeyError: give the new required option or positional a value above
 
 
-def argv_for(name: str, parser: argparse.ArgumentParser, values: dict[str, str], out_root: str = "/nonexistent") -> list[str]:
+def argv_for(name: str, parser: argparse.ArgumentParser, values: dict[str, str], out_root: str) -> list[str]:
     """``xrl NAME ...`` with ``values`` (dest -> value) and every other required option or positional filled
     (a required output with a new path below ``out_root``)."""
     argv = [name]
@@ -76,5 +82,71 @@ def label(action: argparse.Action) -> str:
     return flag(action) or action.metavar or action.dest
 
 
-__all__ = ["ENV", "FILE", "FILE_OR_FOLDER", "FOLDER", "PATHISH", "argv_for", "commands", "flag", "label", "suffix",
-           "path_options"]
+_CHILD = textwrap.dedent("""
+    import contextlib, io, json, resource, signal, sys, traceback
+    resource.setrlimit(resource.RLIMIT_AS, (3 * 2**30, 3 * 2**30))  # /dev/zero read whole: MemoryError, not the OOM killer
+    from xrl_core.cli.main import main
+
+    class Hung(BaseException):
+        pass
+
+    def alarm(*_):
+        raise Hung()
+
+    signal.signal(signal.SIGALRM, alarm)
+    cases, timeout = json.load(open(sys.argv[1])), int(sys.argv[2])
+    for case_id, argv in cases:
+        err = io.StringIO()
+        signal.alarm(timeout)  # a hang in Python code; one in C (open() of a FIFO) the parent sees
+        try:
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                code = main(argv)
+        except Hung:
+            code = "hung"
+        except BaseException as exc:  # noqa: BLE001 - recorded, the test fails on it
+            code = "raised " + "".join(traceback.format_exception_only(type(exc), exc)).strip()
+        finally:
+            signal.alarm(0)
+        print(json.dumps([case_id, {"code": code, "stderr": err.getvalue()}]), file=sys.__stdout__, flush=True)
+""")
+
+
+def run_cases(cases: list, root: Path, timeout: float) -> dict:
+    """Every case's exit code and stderr, run in a child process (restarted past a case that hangs in C code,
+    where no alarm reaches: such a case is recorded as hung)."""
+    import selectors
+
+    results: dict = {}
+    # A warning printed would show in stderr; the cache in the test's folder, whatever a regression writes.
+    env = {**os.environ, "PYTHONWARNINGS": "default", "XRL_CACHE_DIR": str(root / "cache")}
+    todo = list(cases)
+    while todo:
+        (root / "cases.json").write_text(json.dumps(todo))
+        proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(root / "cases.json"), str(int(timeout))],
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+                                cwd=Path(__file__).resolve().parent.parent)
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while True:
+            if not sel.select(timeout * 1.5 + 10):  # no case finished in time: the next one hangs
+                proc.kill()
+                proc.wait()
+                results[todo[0][0]] = {"code": "hung", "stderr": ""}
+                todo = todo[1:]
+                break
+            line = proc.stdout.readline()
+            if not line:  # the child ended (every case done, or it died on one)
+                proc.wait()
+                if todo:
+                    results[todo[0][0]] = {"code": f"child died ({proc.returncode})", "stderr": ""}
+                    todo = todo[1:]
+                break
+            case_id, result = json.loads(line)
+            results[case_id] = result
+            todo = [c for c in todo if c[0] != case_id]
+        proc.stdout.close()
+    return results
+
+
+__all__ = ["ENV", "FILE", "FILE_OR_FOLDER", "FOLDER", "PATHISH", "argv_for", "commands", "flag", "label",
+           "run_cases", "suffix"]

@@ -116,7 +116,7 @@ def test_no_command_writes_over_its_input(command, out_dest, in_dest, relation, 
     work.mkdir()
     values, keep = _layout(work, out_action, in_dest, relation, fake_assets)
     before = sorted(p.name for p in keep.parent.iterdir())
-    code = main(argv_for(command, parser, values))
+    code = main(argv_for(command, parser, values, str(work / "outputs")))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2, err
     assert len(err) == 1 and err[0].startswith("error:") and label(out_action) in err[0] and "its input" in err[0], err

@@ -10,6 +10,7 @@ from xrl_core.cli.common import (
     add_json_option,
     add_metric_options,
     add_sample_options,
+    check_episode_count,
     check_range,
     executor_arg,
     load_agent_arg,
@@ -111,6 +112,8 @@ def cmd_rank(args) -> int:
 
     if args.top < 0 or args.pick_from < 1:
         raise InvalidParameterError("--top must be 0 or more and --pick-from at least 1")
+    check_episode_count("--top", args.top, least=0)
+    check_episode_count("--pick-from", args.pick_from)
     _check_choices(args)
     _check_draws(args)
     filters = sample_filters(args)
@@ -314,6 +317,7 @@ def cmd_reproduce(args) -> int:
 
     if args.top < 1:
         raise InvalidParameterError("--top must be at least 1")
+    check_episode_count("--top", args.top)
     _check_choices(args)
     _check_draws(args)
     filters = sample_filters(args)

@@ -27,6 +27,35 @@ def check_range(flag: str, value, least=None, most=None, why: str = "") -> None:
         raise InvalidParameterError(f"{flag} must be at most {most}, got {value}" + (f" ({why})" if why else ""))
 
 
+# Counts are bounded by what they can mean, and refused in one line before any work (issue 30: --hold
+# 1000000000 allocated until memory ran out). Episodes: as many as a dataset xrl writes can hold (collect's
+# --episodes, the Minari reader's total_episodes); steps: the env's time limit, which no episode passes.
+MAX_EPISODES = 1_000_000
+MAX_WORKERS = 64
+
+
+def episode_limit(env_id: str) -> int:
+    """The env's time limit: the most steps an episode of it has."""
+    from xrl_core.envs import get_env_spec
+
+    return int(get_env_spec(env_id).max_episode_steps)
+
+
+def check_step_count(flag: str, value, env_id: str, least: int = 1) -> None:
+    """A count of steps (``--hold``, ``--top-m``, a horizon): at most the env's time limit."""
+    if value is None:
+        return
+    limit = episode_limit(env_id)
+    check_range(flag, value, least, limit, why=f"{env_id}'s episodes end by step {limit}, its time limit")
+
+
+def check_episode_count(flag: str, value, least: int = 1) -> None:
+    """A count of episodes (``--top``, ``--episodes``): at most what a dataset can hold."""
+    if value is None:
+        return
+    check_range(flag, value, least, MAX_EPISODES, why="no dataset xrl reads holds more episodes")
+
+
 ENV_HELP = ("environment id: a registered one or any id the installed Gymnasium knows (see `xrl envs`, "
             "`xrl envs --all`)")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    MAX_WORKERS,
     SEED_MAX,
     add_backend_options,
     add_env_options,
@@ -12,7 +13,9 @@ from xrl_core.cli.common import (
     add_metric_options,
     add_pick_options,
     add_policy_option,
+    check_episode_count,
     check_range,
+    check_step_count,
     executor_arg,
     load_agent_arg,
     load_dataset_arg,
@@ -23,7 +26,6 @@ from xrl_core.cli.common import (
 )
 
 MAX_SAMPLES = 1000
-MAX_WORKERS = 64
 
 
 def register(sub) -> None:
@@ -110,6 +112,16 @@ def _config(args):
     return config
 
 
+def _check_counts(args, config) -> None:
+    """Counts bounded by what they can mean, before any work: steps by the env's time limit, the top-k by
+    what a dataset holds. (Listed branch steps are checked against their episode.)"""
+    check_step_count("--hold", args.hold, args.env)
+    check_episode_count("--top", args.top)
+    steps = config.branch_steps
+    if isinstance(steps, str) and steps.startswith("top:"):
+        check_step_count("--branch-steps top:M", int(steps[4:]), args.env)
+
+
 def _n(count: int, word: str, plural: str | None = None) -> str:
     return f"{count} {word if count == 1 else plural or word + 's'}"
 
@@ -168,6 +180,7 @@ def cmd_explain(args) -> int:
     from xrl_core.errors import InvalidParameterError
 
     config = _config(args)
+    _check_counts(args, config)
     from xrl_core.rollouts import ENGINES
 
     if args.engine not in ENGINES:

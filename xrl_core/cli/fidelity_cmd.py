@@ -5,11 +5,15 @@ from __future__ import annotations
 import sys
 
 from xrl_core.cli.common import (
+    MAX_WORKERS,
     add_backend_options,
     add_env_options,
     add_json_option,
     add_metric_options,
     add_policy_option,
+    check_episode_count,
+    check_range,
+    check_step_count,
     executor_arg,
     load_agent_arg,
     load_dataset_arg,
@@ -82,6 +86,15 @@ def _config(args):
     tests = tuple(t.strip() for t in args.tests.split(",") if t.strip())
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1; got {args.workers}")
+    if args.workers is not None:
+        check_range("--workers", args.workers, 1, MAX_WORKERS)
+    # Counts bounded by what they can mean, before any work: episodes by what a dataset holds, steps by the
+    # env's time limit (a horizon past it is the same as 0, to the end).
+    for flag, value, least in (("--episodes", args.episodes, 1), ("--top-k", args.top_k, 1),
+                               ("--reference-episodes", args.reference_episodes, 2)):
+        check_episode_count(flag, value, least)
+    check_step_count("--top-m", args.top_m, args.env)
+    check_step_count("--reference-horizon", args.reference_horizon, args.env, least=0)
     return FidelityConfig(frac=args.frac, episodes=args.episodes, seed=args.seed, top_k=args.top_k,
                           top_m=args.top_m, tests=tests, controls=args.controls, reference=args.reference,
                           reference_horizon=args.reference_horizon,

@@ -7,6 +7,7 @@ import warnings
 
 from xrl_core.cli.common import (
     ENV_HELP,
+    MAX_EPISODES,
     SEED_MAX,
     add_env_module_option,
     add_json_option,
@@ -19,7 +20,6 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, FOLDER, path_role
 
-MAX_EPISODES = 1_000_000
 # SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
 TRAIN_SEED_MAX = 2**32 - 1
 MAX_TIMESTEPS = 10**10
@@ -216,7 +216,8 @@ def cmd_train(args) -> int:
     check_replayable(args.env_id)
     for flag, value, least, most in (("--timesteps", args.timesteps, 1, MAX_TIMESTEPS),
                                      ("--seed", args.seed, 0, TRAIN_SEED_MAX),
-                                     ("--record-every", args.record_every, 1, None),
+                                     # a rollout has a step at least: K past --timesteps cannot be meant
+                                     ("--record-every", args.record_every, 1, max(1, args.timesteps)),
                                      ("--frozen-episodes", args.frozen_episodes, 0, MAX_EPISODES),
                                      ("--eval-episodes", args.eval_episodes, 1, MAX_EPISODES)):
         if value < least:

@@ -9,6 +9,7 @@ from xrl_core.cli.common import (
     add_env_options,
     add_policy_option,
     check_range,
+    check_step_count,
     load_agent_arg,
     load_dataset_arg,
     policy_source_arg,
@@ -108,6 +109,7 @@ def cmd_render(args) -> int:
     check_range("--lead-in", args.lead_in, 0, MAX_LEAD_IN)
     if args.hold < 1:
         raise InvalidParameterError(f"--hold must be at least 1, got {args.hold}")
+    check_step_count("--hold", args.hold, args.env)
     if not args.fps > 0:
         raise InvalidParameterError(f"--fps must be positive, got {args.fps}")
     if not MIN_FPS <= args.fps <= MAX_FPS:

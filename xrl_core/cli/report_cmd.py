@@ -9,6 +9,7 @@ from xrl_core.cli.common import (
     add_metric_options,
     add_pick_options,
     add_policy_option,
+    check_episode_count,
     load_agent_arg,
     load_dataset_arg,
     parse_metric,
@@ -52,6 +53,7 @@ def cmd_report(args) -> int:
     check_report_path(args.out)
     if args.top < 1:
         raise InvalidParameterError(f"--top must be at least 1, got {args.top}")
+    check_episode_count("--top", args.top)
     metric = parse_metric(args.metric, args.param)  # as rank and explain: a parameter set twice is refused
     require_report_support()
     require_ffmpeg()
