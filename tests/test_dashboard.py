@@ -624,7 +624,9 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
     assert at.title[0].value == "Why this path and not another?"
     assert len(at.get("video")) == 1
     words = text(at)
-    assert "The episode we look at" in words and "the paper's rule picks" in words and "most critical moment" in words
+    assert "The episode we look at" in words and "the paper's rule picks" in words
+    # Nothing measured passes its fidelity test here, so the moment is the counterfactual Q's, and the page says so.
+    assert "most decisive moment" in words and 'No measure of "decisive" passed its fidelity test' in words
     # The headline first: how the episode ended, then the other choices against its own choice played on.
     headline = at.info[0].value
     assert headline.startswith("The agent **") and "At its most decisive moment, step" in headline, headline

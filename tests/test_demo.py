@@ -139,3 +139,29 @@ def test_warm_without_a_cache_is_one_line(monkeypatch, capsys):
     assert main(["warm", "--env", "Acrobot-v1"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "XRL_NO_CACHE" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("kind,rule", [("faithful", "metric"), ("partly", "metric"), ("no_power", "counterfactual"),
+                                       ("unclear", "counterfactual"), ("unfaithful", "counterfactual"),
+                                       (None, "counterfactual")])
+def test_the_moment_is_the_metrics_only_where_it_passes_its_fidelity_test(monkeypatch, kind, rule):
+    """The rule on known answers: a passing metric keeps its critical step (3); otherwise the step of the
+    largest counterfactual ΔQ (7; the earlier of two equal ones), under the branches' own continuation."""
+    import numpy as np
+
+    from xrl_core.metrics import rollout_q
+
+    seen = {}
+
+    def fake(agent, dataset, trajs, params=None, policy=None, progress=None):
+        seen.update(params)
+        return {trajs[0].episode_id: np.array([0.0, 1.0, 2.0, 5.0, 1.0, 0.0, 2.0, 9.0, 9.0, 1.0])}
+
+    monkeypatch.setattr(rollout_q, "rollout_importance", fake)
+    traj = type("T", (), {"episode_id": 4})()
+    trust = None if kind is None else {"kind": kind}
+    moment = demo.choose_moment(None, None, traj, 3, trust, None, samples=8)
+    assert moment["rule"] == rule and moment["metric_step"] == 3
+    assert moment["step"] == (3 if rule == "metric" else 7)
+    if rule == "counterfactual":
+        assert seen == {"horizon": 50, "samples": 8}

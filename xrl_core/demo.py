@@ -23,7 +23,7 @@ from pathlib import Path
 from xrl_core.cache import cache_dir, cache_enabled, content_key, read_json_entry, write_json_entry
 from xrl_core.io import atomic_write_bytes, content_sha256
 
-DEMO_FORMAT = 2
+DEMO_FORMAT = 3
 NAMESPACE = "demo"
 
 
@@ -57,7 +57,7 @@ def demo_key(agent_sha256: str, dataset_sha256: str, checkpoints: str | None, ch
 def _valid(payload) -> bool:
     return (isinstance(payload, dict) and payload.get("format") == DEMO_FORMAT
             and all(k in payload for k in ("episode_id", "critical_step", "result", "video_sha256", "subtitles",
-                                           "video_size")))
+                                           "video_size", "moment")))
 
 
 def _video_ok(path: Path, sha256: str) -> bool:
@@ -128,10 +128,47 @@ def write_demo(key: str, payload: dict, video: Path, folder: Path | None = None)
     return entry
 
 
+# Fidelity verdicts (xrl_core.fidelity.verdict_kind) under which a metric's critical step is shown as "the
+# decisive moment"; under any other (no power, unclear, unfaithful, never measured) the moment is the
+# counterfactual Q's instead.
+PASSING = ("faithful", "partly")
+
+
+def choose_moment(agent, dataset, traj, metric_step: int, trust: Mapping | None, source, samples: int = 1,
+                  progress=None) -> dict:
+    """Which step of the picked episode the demo calls its most decisive moment, by a fixed rule:
+
+    - the metric's most critical step where the metric passes its fidelity test on this data
+      (:data:`PASSING`);
+    - else the step where the counterfactual Q (estimator ``rollout``: each action forced at the exact
+      state, then the policy that acted plays on for the fidelity reference's horizon, plus gamma^H V)
+      spreads most: ΔQ = max_a Q - min_a Q, the earliest of equal ones. The continuation is the one the
+      demo's branches use: the mode where they play the mode, the mean of ``samples`` sampled ones where
+      they sample (a moment the mode singles out can show no difference once the policy samples). The
+      branches are the evidence there, whatever the metric's fidelity.
+
+    Returns ``{"rule": "metric" | "counterfactual", "step", "metric_step", "delta_q" (per step, or None),
+    "horizon"}``."""
+    import numpy as np
+
+    from xrl_core.fidelity import DEFAULT_REFERENCE_HORIZON
+    from xrl_core.metrics.rollout_q import rollout_importance
+
+    if trust is not None and trust.get("kind") in PASSING:
+        return {"rule": "metric", "step": int(metric_step), "metric_step": int(metric_step), "delta_q": None,
+                "horizon": None}
+    horizon = DEFAULT_REFERENCE_HORIZON
+    dq = rollout_importance(agent, dataset, [traj], params={"horizon": horizon, "samples": int(samples)},
+                            policy=source, progress=progress)[int(traj.episode_id)]
+    return {"rule": "counterfactual", "step": int(np.argmax(dq)), "metric_step": int(metric_step),
+            "delta_q": [float(x) for x in dq], "horizon": int(horizon), "samples": int(samples)}
+
+
 def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5, scorer=None, scores=None,
-               progress=None, render_progress=None) -> tuple[dict, Path]:
+               progress=None, render_progress=None, moment_progress=None) -> tuple[dict, Path]:
     """Compute the guided demo's content for ``dataset`` under ``choice`` (a MetricChoice): the paper's pick
-    under the metric, its most critical step, the branches there (and the null branch) played by
+    under the metric, its most decisive moment (:func:`choose_moment`), the branches there (and the null
+    branch) played by
     ``policy`` (``episode`` / ``final``; None: the dataset's default), the video and its subtitles.
     Returns the payload (without its checksum fields) and the video file."""
     from xrl_core import ui_records
@@ -153,7 +190,12 @@ def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5
     pick = ui_records.pick_record(rows, top_k)
     traj = dataset.by_id(pick["episode_id"])
     steps = scores.by_id(traj.episode_id)
-    step = ui_records.critical_steps(steps, 1)[0]
+    trust = known_fidelity(agent.sha256, dataset, choice.label, policy, choice.q_estimator, choice.q_params_dict,
+                           top_k)
+    resolved = CounterfactualConfig().resolved(traj)  # sampled continuations where the episode was sampled
+    moment = choose_moment(agent, dataset, traj, ui_records.critical_steps(steps, 1)[0], trust, source,
+                           resolved.samples if resolved.stochastic else 1, moment_progress)
+    step = moment["step"]
     step_rows = ui_records.step_records(traj, steps, agent.spec, [step])
     config = CounterfactualConfig(branch_steps=(step,))
     result = explain(scorer, choice.metric, episode_id=traj.episode_id, config=config, top_k=top_k, scores=scores,
@@ -164,8 +206,6 @@ def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5
 
     height, width = plan_grid_video(result.env_id, counterfactual_paths(result, traj, step), step).frame_size
     subtitles = counterfactual_subtitles(result, traj, step, steps.importance)
-    trust = known_fidelity(agent.sha256, dataset, choice.label, policy, choice.q_estimator, choice.q_params_dict,
-                           top_k)
     resolved = config.resolved(traj)
     payload = {
         "env_id": dataset.env_id, "episode_id": int(traj.episode_id), "critical_step": int(step),
@@ -174,6 +214,7 @@ def build_demo(agent, dataset, choice, policy: str | None = None, top_k: int = 5
         "stochastic": bool(resolved.stochastic), "samples": int(resolved.samples),
         "pick": pick, "report": ui_records.top_k_report(agent.spec, rows, top_k),
         "result": _stored(result), "subtitles": subtitles, "trust": trust, "video_size": [int(height), int(width)],
+        "moment": moment,
     }
     return _plain(payload), Path(video)
 

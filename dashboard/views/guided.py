@@ -38,11 +38,16 @@ def _build(key: str, policy: str):
     """Compute the bundle for the selection (agent, scores, branches, video), with progress; store it."""
     ctx = context.load_context()
     with st.status("Preparing the demo: playing the alternatives and rendering the video…", expanded=True) as status:
+        moment = st.progress(0.0, text="Finding the decisive moment: every action played out from every step…")
         bar = st.progress(0.0, text="Playing the alternative paths to the end…")
         frames = st.progress(0.0, text="Rendering the side-by-side video…")
 
         def on_branch(done: int, total: int) -> None:
             bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
+
+        def on_moment(done: int, total: int) -> None:
+            moment.progress(min(1.0, done / max(total, 1)), text=f"Finding the decisive moment: {done} / {total}"
+                            " actions played out")
 
         def on_frame(done: int, total: int) -> None:
             if done == total or done % 20 == 0:
@@ -51,7 +56,7 @@ def _build(key: str, policy: str):
         with messages.user_errors(where=st):
             payload, video = demo.build_demo(ctx.agent, ctx.dataset, ctx.choice, policy, ctx.selection.top_k,
                                              scorer=ctx.scorer, scores=ctx.scores, progress=on_branch,
-                                             render_progress=on_frame)
+                                             render_progress=on_frame, moment_progress=on_moment)
         status.update(label="Demo ready", state="complete", expanded=False)
     if demo.cache_enabled():
         entry = demo.write_demo(key, payload, video)
@@ -108,6 +113,11 @@ who_col.markdown(
     f":material/smart_toy: Each panel forces one choice at step {step}; then {continuing} plays on by"
     + (f" itself, {payload['samples']} times per choice (it picks its actions by chance)." if payload["stochastic"]
        else " itself.") + " The second panel is its own choice played on the same way: the yardstick.")
+chosen_by = payload["moment"]
+if chosen_by["rule"] == "counterfactual":
+    who_col.caption(f"No measure of \"decisive\" passed its fidelity test on this data, so this is the moment the"
+                    f" played-out choices single out (step {step}), not the one {payload['metric']} points at"
+                    f" (step {chosen_by['metric_step']}).")
 
 with story:
     st.markdown(f"**1. The task.** In *{spec.id}*, {sentences.env_story(spec.id)} An AI agent learned this task by "
@@ -117,8 +127,18 @@ with story:
                              payload["metric"], spec)))
     estimate = ESTIMATE_WORDS.get(payload["q_estimator"], FITTED)
     chosen = payload["chosen_action"]
-    st.markdown(f"**3. Its most critical moment** is step **{step}** of {payload['length']}. There, {estimate} of"
-                f" how well things would go depended most on what it did next. It chose **{chosen}**.")
+    if chosen_by["rule"] == "counterfactual":
+        st.markdown(
+            f"**3. Its most decisive moment** is step **{step}** of {payload['length']}. We went back to every step,"
+            f" made the agent take each possible action there and let it play on by itself for"
+            f" {chosen_by['horizon']} steps: at step {step} the outcomes of the different choices lay furthest apart."
+            f" It chose **{chosen}**. (The {payload['metric']} metric, {estimate} weighed as described below, points"
+            f" at step {chosen_by['metric_step']}; but on this data no measure of \"decisive\" passed its fidelity"
+            " test, while these played-out choices are evidence in themselves.)")
+    else:
+        st.markdown(f"**3. Its most critical moment** is step **{step}** of {payload['length']}. There, {estimate}"
+                    f" of how well things would go depended most on what it did next. It chose **{chosen}**. On this"
+                    f" data {payload['metric']} passed its fidelity test.")
     img, text = st.columns([2, 3])
     with img:
         from xrl_core.render import frame_png

@@ -38,7 +38,7 @@ def require_cache() -> None:
 
 
 def warm(agent_path, dataset_path, env_id: str, choice, policy: str | None, top_k: int, algo=None,
-         trust: bool = False, progress=None, render_progress=None) -> dict:
+         trust: bool = False, progress=None, render_progress=None, moment_progress=None) -> dict:
     """Store the ranking and the demo bundle of one selection; returns what was stored."""
     from xrl_core import demo, ranking_store, ui_records
     from xrl_core.agents import load_agent
@@ -58,7 +58,8 @@ def warm(agent_path, dataset_path, env_id: str, choice, policy: str | None, top_
     key = ranking_store.ranking_cache_key(agent_sha, dataset.content_key(), choice)
     ranking_store.cached_ranking(key, lambda: ranking_store.ranking_payload(dataset, scores, rows))
     payload, video = demo.build_demo(agent, dataset, choice, policy, top_k, scorer=scorer, scores=scores,
-                                     progress=progress, render_progress=render_progress)
+                                     progress=progress, render_progress=render_progress,
+                                     moment_progress=moment_progress)
     dkey = demo.demo_key(agent_sha, dataset_sha, demo.checkpoints_sha256(dataset_path, dataset.metadata),
                          choice.to_dict(), policy, top_k)
     entry = demo.write_demo(dkey, payload, video)
@@ -84,10 +85,11 @@ def cmd_warm(args) -> int:
             from xrl_core.errors import InvalidParameterError
 
             raise InvalidParameterError(f"{flag} {path} does not exist; give the path of the file")
-    with progress_bar(0, "branching", unit="branch") as update, \
+    with progress_bar(0, "counterfactual Q (the decisive moment)", unit="branch") as moment_update, \
+            progress_bar(0, "branching", unit="branch") as update, \
             progress_bar(None, "rendering", unit="frame") as render_update:
         out = warm(agent_path, dataset_path, args.env, choice, args.policy, args.top, args.algo, args.trust_agent,
-                   progress=update, render_progress=render_update)
+                   progress=update, render_progress=render_update, moment_progress=moment_update)
     print(f"warm: ranking and guided demo stored (episode {out['episode_id']}, step {out['critical_step']},"
           f" branches played by {out['policy']}): {out['demo']}", file=sys.stderr)
     return 0
