@@ -234,6 +234,16 @@ def print_json(obj) -> None:
     sys.stdout.flush()
 
 
+NON_TTY_INTERVAL_S = 30.0
+
+
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # closed or replaced by a test's capture
+        return False
+
+
 @contextmanager
 def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = False):
     """A tqdm bar on stderr; yields a ``(done, total)`` callback."""
@@ -243,7 +253,11 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = F
     tqdm.monitor_interval = 0
     # tqdm writes the count and the unit together ("0branch" before the total is known): a space between.
     unit = unit if unit == "it" or unit.startswith(" ") else f" {unit}"
-    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True)
+    # Into a log file or a pipe every redraw is a line: hundreds of them for one run (issue 28). There, a
+    # line at most every NON_TTY_INTERVAL_S seconds, and the last one when the bar closes.
+    interval = 0.1 if _is_terminal(sys.stderr) else NON_TTY_INTERVAL_S
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True,
+               mininterval=interval, maxinterval=max(interval, 10.0))
     last = [0]
 
     def update(done: int, total_now: int | None = None) -> None:
