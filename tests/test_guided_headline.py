@@ -57,3 +57,20 @@ def test_one_rollout_says_so(compared, word):
 def test_a_single_alternative_is_not_counted_as_of_one():
     line = sentences.decisive_headline(result(comparison("push right", -9.0, "worse", low=-12.0, high=-6.0)), SPEC, 7)
     assert "of the 1" not in line and "forcing **push right**" in line
+
+
+def test_a_plugin_metric_gets_its_plain_words_from_its_declaration():
+    """A radical term added by a plugin crashed the guided demo ('Registry' object has no attribute 'get')."""
+    import numpy as np
+
+    from xrl_core.metrics.radical import RADICALS, RadicalTerm, register_radical
+
+    name = "test_plugin_surprise"
+    register_radical(RadicalTerm(name, lambda q_t: np.ones(len(q_t)), ("q_t",), title="Surprise",
+                                 formula="1 + surprise"))
+    try:
+        line = sentences.radical_story(name, "**surprise**")
+        assert "R(s,a) = 1 + surprise" in line and "**surprise**" in line
+        assert RADICALS.get("no such term") is None
+    finally:  # other tests enumerate the registry's built-in terms
+        RADICALS._entries.pop(name, None)

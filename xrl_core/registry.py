@@ -30,6 +30,10 @@ class Registry(Generic[T]):
         except KeyError:
             raise UnknownNameError(self.unknown_message(name)) from None
 
+    def get(self, name: str, default: T | None = None) -> T | None:
+        """The entry of ``name``, or ``default`` where none is registered (a dict's ``get``)."""
+        return self._entries.get(name, default)
+
     def unknown_message(self, name: str) -> str:
         valid = ", ".join(self._entries)
         close = difflib.get_close_matches(str(name), list(self._entries), n=1)
