@@ -248,3 +248,13 @@ def test_sampled_episodes_get_sampled_null_branches_with_intervals(tiny_run, cap
     code, out, _ = run(capsys, "explain", "--env", "LunarLander-v3", "--agent", str(r.agent_path), "--dataset",
                        str(r.training_dataset), "--trajectory", str(traj.episode_id), "--branch-steps", "2")
     assert code == 0 and "8 sampled continuations each, 95% interval rule" in out and "[95% " in out
+
+
+def test_a_second_run_says_its_branches_came_from_the_cache(lander_files, capsys, tmp_path, monkeypatch):
+    """A cached result carries the computing run's timing: the CLI says so instead of passing it off as its own."""
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
+    args = ("explain", *lander_files, "--trajectory", "0", "--branch-steps", "0", "--deterministic")
+    code, _, err = run(capsys, *args)
+    assert code == 0 and "s of branching)" in err and "from the cache" not in err, err
+    code, _, err = run(capsys, *args)
+    assert code == 0 and "from the cache: the branches were played earlier" in err, err

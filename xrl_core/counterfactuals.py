@@ -240,6 +240,8 @@ class CounterfactualResult:
     played_by: dict = field(default_factory=dict)  # who played the branches (policy_record)
     nulls: list[Branch] = field(default_factory=list)
     comparisons: list[dict] = field(default_factory=list)
+    #: Served from the disk cache: ``elapsed_s`` and the step counts are then those of the run that computed it.
+    from_cache: bool = False
 
     def to_dict(self, with_actions: bool = False) -> dict:
         return {
@@ -258,6 +260,7 @@ class CounterfactualResult:
             "branch_env_steps": self.branch_env_steps,
             "replay_env_steps": self.replay_env_steps,
             "played_by": self.played_by,
+            "from_cache": self.from_cache,
         }
 
     @classmethod
@@ -761,16 +764,23 @@ def cached_counterfactuals(agent: Agent, traj: Trajectory, config: Counterfactua
         steps = resolve_branch_steps(traj, config.branch_steps, kwargs.get("step_importance"))
         policy_key = [policies.source.kind, sorted({policies.key(t) for t in steps})]
     key = result_cache_key(agent, traj, config, steps_key, metric_key, policy_key)
-    d = cached_json("counterfactuals", key,
-                    lambda: _stored(generate_counterfactuals(agent, traj, config, **kwargs)),
-                    validate=_valid_result(agent.spec, traj))
-    return _current_words(CounterfactualResult.from_dict(d, agent.spec), agent.spec)
+    computed = []
+
+    def compute() -> dict:
+        computed.append(True)
+        return _stored(generate_counterfactuals(agent, traj, config, **kwargs))
+
+    d = cached_json("counterfactuals", key, compute, validate=_valid_result(agent.spec, traj))
+    result = _current_words(CounterfactualResult.from_dict(d, agent.spec), agent.spec)
+    result.from_cache = not computed  # its timing and counts are the computing run's: front-ends say so
+    return result
 
 
 def _stored(result: CounterfactualResult) -> dict:
     """What the cache keeps: the branches and nulls with their actions; the comparisons are made again."""
     d = result.to_dict(with_actions=True)
     d.pop("branch_points")
+    d.pop("from_cache")  # a property of a read, not of the result
     return d
 
 

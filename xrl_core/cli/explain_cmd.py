@@ -244,5 +244,16 @@ def _explain(args, config, specs, executor) -> int:
         if r.branches:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
         print(f"  {r.verdict}")
-    print(f"({sum(ex.result.elapsed_s for ex in explanations.values()):.1f} s of branching)", file=sys.stderr)
+    print(branching_line([ex.result for ex in explanations.values()]), file=sys.stderr)
     return 0
+
+
+def branching_line(results) -> str:
+    """``(3.2 s of branching)``; for results read from the cache, that their time was the computing run's."""
+    seconds = sum(r.elapsed_s for r in results)
+    cached = sum(bool(getattr(r, "from_cache", False)) for r in results)
+    if cached == len(results):
+        return f"(from the cache: the branches were played earlier, in {seconds:.1f} s; none were played now)"
+    if cached:
+        return f"({seconds:.1f} s of branching, {cached} of {len(results)} results from the cache with their own timing)"
+    return f"({seconds:.1f} s of branching)"
