@@ -74,13 +74,15 @@ def build_rankings(env_id: str) -> None:
     from xrl_core.dataset import load_dataset
     from xrl_core.io import atomic_write_text
     from xrl_core.ranking_store import bundled_ranking
+    from xrl_core.shipped import entry_text
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)
     folder = ROOT / "assets" / "rankings"
     for kind in ("training", "frozen"):
         key, payload = bundled_ranking(agent, load_dataset(b.dataset(kind), env_id=env_id))
-        atomic_write_text(folder / f"{key}.json", json.dumps(payload, separators=(",", ":")))
+        # A verified entry (xrl_core.shipped): header with namespace, key, sha256 and size, then the payload.
+        atomic_write_text(folder / f"{key}.json", entry_text("rankings", key, json.dumps(payload, separators=(",", ":")).encode()))
         print(f"ranking of {env_id} {kind} -> assets/rankings/{key}.json", flush=True)
 
 

@@ -224,6 +224,10 @@ def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video
 
     fidelity = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
                               ctx.choice.q_params_dict, ctx.selection.top_k)
+    from xrl_core.shipped import take_problems
+
+    for line in take_problems():
+        st.warning(line)
     content = report_content(ctx.dataset, ctx.scores, ctx.rows, ctx.selection.top_k, traj.episode_id, step,
                              entry.result, video_path, ctx.agent_key, selection.SOURCE_LABELS.get(ctx.selection.source, ""),
                              commands, fidelity)

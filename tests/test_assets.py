@@ -102,7 +102,9 @@ def test_shipped_rankings_are_current(env_id, kind):
     key, fresh = bundled_ranking(load_agent(b.agent, env_id), load_dataset(b.dataset(kind), env_id=env_id))
     shipped = assets_root() / "rankings" / f"{key}.json"
     assert shipped.exists(), "stale shipped rankings: run `python assets/build.py --rankings`"
-    stored = json.loads(shipped.read_text())
+    from xrl_core.shipped import check_entry
+
+    stored = check_entry(shipped.read_bytes(), "rankings", key)
     assert [r["episode_id"] for r in stored["rows"]] == [r["episode_id"] for r in fresh["rows"]]
     # V and pi are evaluated in float64 (xrl_core/agents.py), so another CPU, BLAS or thread count moves
     # the importance by float64 rounding carried through the metric: float32's (u = 6e-8) moved it by up
@@ -129,5 +131,6 @@ def test_shipped_rankings_hold_no_machine_paths():
             for i, v in enumerate(value):
                 yield from paths(v, f"{where}[{i}]")
 
-    found = {f.name: list(paths(json.loads(f.read_text()))) for f in (assets_root() / "rankings").glob("*.json")}
+    found = {f.name: list(paths(json.loads(f.read_bytes().partition(b"\n")[2])))
+             for f in (assets_root() / "rankings").glob("*.json")}
     assert found and not any(found.values()), found

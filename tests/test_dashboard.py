@@ -341,7 +341,9 @@ def test_overview_and_one_trajectory_show_one_i_tau_for_an_episode(lander_assets
     for r in payload["rows"]:
         r["importance"] *= 1.5
     (lander_assets.parent / "rankings").mkdir(exist_ok=True)
-    (lander_assets.parent / "rankings" / f"{key}.json").write_text(json.dumps(payload))
+    from xrl_core.shipped import entry_text
+
+    (lander_assets.parent / "rankings" / f"{key}.json").write_text(entry_text("rankings", key, json.dumps(payload).encode()))
     st.cache_data.clear()
     try:
         at = ok(app().run())

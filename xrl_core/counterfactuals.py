@@ -743,7 +743,14 @@ def _valid_result(spec: EnvSpec, traj: Trajectory):
         result = CounterfactualResult.from_dict(d, spec)
         return (result.env_id == spec.id and result.episode_id == traj.episode_id and isinstance(result.original, dict)
                 and all(b.actions.shape[0] == len(b.rewards) for b in result.branches + result.nulls)
-                and {b.step for b in result.branches} <= {b.step for b in result.nulls})
+                and {b.step for b in result.branches} <= {b.step for b in result.nulls}
+                # A branch shares the episode up to its step, and its figures are finite numbers: an entry
+                # edited (checksum recomputed) to other rewards or returns is recomputed, not served.
+                and all(0 <= b.step < traj.length and np.all(np.isfinite(np.asarray(b.rewards, np.float64)))
+                        and 0 <= b.action_index < spec.n_actions
+                        and np.array_equal(np.asarray(b.rewards[: b.step], np.float64),
+                                           np.asarray(traj.rewards[: b.step], np.float64))
+                        for b in result.branches + result.nulls))
 
     return check
 

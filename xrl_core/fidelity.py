@@ -1413,38 +1413,118 @@ def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequ
                        config.to_dict(), policy, q_estimator, q)
 
 
+NAMESPACE = "fidelity"  # of the cache entries and of the shipped results (assets/fidelity/)
+
+
+def _finite_or_none(x) -> bool:
+    return x is None or (isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x))
+
+
+def _check_numbers(value, where: str = "", share: bool = False, plain_share: bool = False) -> None:
+    """Every number finite (or null); every interval ``{mean, low, high}`` ordered; shares in [0, 1]."""
+    if isinstance(value, dict):
+        if {"mean", "low", "high"} <= value.keys():
+            ends = (value["low"], value["mean"], value["high"])
+            if not all(_finite_or_none(x) for x in ends):
+                raise ValueError(f"{where}: an interval holds a value that is not a finite number")
+            lo, mid, hi = ends
+            if None not in ends and not lo - 1e-9 <= mid <= hi + 1e-9:
+                raise ValueError(f"{where}: its interval is not ordered (low <= mean <= high)")
+            if share and any(x is not None and not -1e-9 <= x <= 1 + 1e-9 for x in ends):
+                raise ValueError(f"{where}: a share outside [0, 1]")
+            n = value.get("n", 0)
+            if not (isinstance(n, int) and not isinstance(n, bool) and n >= 0):
+                raise ValueError(f"{where}: n is not a count")
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ValueError(f"{where}: a key is not a string")
+            _check_numbers(v, f"{where}.{k}", share or k in ("share", "worse_rate"), plain_share or k == "zero_change")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_numbers(v, f"{where}[{i}]", share)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where}: not a finite number")
+    elif plain_share and isinstance(value, (int, float)) and not -1e-9 <= value <= 1 + 1e-9:
+        raise ValueError(f"{where}: a share outside [0, 1]")
+
+
+def check_payload(d, key: str, agent_sha256: str | None = None, dataset_content_key: str | None = None) -> dict:
+    """A stored fidelity result's schema (ValueError naming the first problem): it answers ``key`` (and the
+    agent and dataset, when given), its numbers are finite with ordered intervals and shares in [0, 1], and
+    the sentences and tables this version writes from it can be made."""
+    if not isinstance(d, dict):
+        raise ValueError("the payload is not an object")
+    if d.get("key") != key:
+        raise ValueError("the payload answers another key")
+    if agent_sha256 is not None and d.get("agent_sha256") != agent_sha256:
+        raise ValueError("the payload is of another agent")
+    dataset = d.get("dataset")
+    if not isinstance(dataset, dict) or not isinstance(dataset.get("content_key"), str):
+        raise ValueError("the payload names no dataset")
+    if dataset_content_key is not None and dataset["content_key"] != dataset_content_key:
+        raise ValueError("the payload is of another dataset")
+    metrics, calibration = d.get("metrics"), d.get("calibration")
+    if not isinstance(metrics, dict) or not metrics or not all(isinstance(m, dict) for m in metrics.values()):
+        raise ValueError("the payload holds no metric summaries")
+    if calibration is not None and not isinstance(calibration, dict):
+        raise ValueError("its calibration is not an object")
+    _check_numbers({"metrics": metrics, "calibration": calibration or {}})
+    try:  # what every reader makes of it: the power line, sentences, tables
+        c = dict(calibration or {})
+        if c:
+            c.update(power_check((c.get("reference") or {}).get("window", {}).get("vs_random", {}).get("share"),
+                                 (c.get("random") or {}).get("window", {}).get("vs_random", {}).get("share")))
+        for label, m in metrics.items():
+            verdict(label, m, c), verdict_kind(m, c)
+        table_records(metrics, c), deletion_records(metrics), worse_rate_records(metrics)
+        for label, m in all_summaries(metrics, c).items():
+            summary_row(label, m)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise ValueError(f"its summaries lack a field the report reads ({type(e).__name__}: {str(e)[:60]})") from None
+    return d
+
+
+def _validator(key: str, agent_sha256: str | None, dataset_content_key: str | None):
+    def validate(d) -> bool:
+        check_payload(d, key, agent_sha256, dataset_content_key)
+        return True
+
+    return validate
+
+
+def _shipped_path(key: str) -> Path:
+    from xrl_core.assets import assets_root
+
+    return assets_root() / "fidelity" / f"{key}.json"
+
+
 def stored_result(key: str, agent_sha256: str | None = None, dataset_content_key: str | None = None) -> dict | None:
     """A summary stored under ``key`` (the user's cache first, then ``assets/fidelity/``), or None.
 
-    Verified: the file must name the same key and, when given, the same agent and dataset.
+    Both are verified cache entries (:mod:`xrl_core.cache`: namespace, key, sha256 and size) whose payload
+    passes :func:`check_payload` (the same key and, when given, the same agent and dataset). A cache entry
+    that fails is removed; a shipped one is ignored and reported (:func:`xrl_core.shipped.take_problems`),
+    never removed.
     """
-    from xrl_core.assets import assets_root
-    from xrl_core.cache import cache_dir, cache_enabled
+    from xrl_core.cache import cache_dir, cache_enabled, read_json_entry
+    from xrl_core.shipped import read_shipped
 
-    places = [cache_dir() / "fidelity" / f"{key}.json"] if cache_enabled() else []
-    places.append(assets_root() / "fidelity" / f"{key}.json")
-    for path in places:
-        if not path.exists():
-            continue
-        try:
-            d = json.loads(path.read_text())
-        except ValueError:
-            continue
-        if d.get("key") != key:
-            continue
-        if agent_sha256 is not None and d.get("agent_sha256") != agent_sha256:
-            continue
-        if dataset_content_key is not None and d.get("dataset", {}).get("content_key") != dataset_content_key:
-            continue
-        # The numbers are stored; the sentences are written by the code as it is now.
-        calibration = d.get("calibration") or {}
-        if calibration:
-            calibration.update(power_check((calibration.get("reference") or {}).get("window", {}).get("vs_random", {}).get("share"),
-                                           (calibration.get("random") or {}).get("window", {}).get("vs_random", {}).get("share")))
-        for label, m in d.get("metrics", {}).items():
-            m["verdict"] = verdict(label, m, calibration)
-        return d
-    return None
+    validate = _validator(key, agent_sha256, dataset_content_key)
+    d = None
+    if cache_enabled():
+        d = read_json_entry(cache_dir() / NAMESPACE / f"{key}.json", NAMESPACE, key, validate)
+    if d is None:
+        d = read_shipped(_shipped_path(key), NAMESPACE, key, validate)
+    if d is None:
+        return None
+    # The numbers are stored; the sentences are written by the code as it is now.
+    calibration = d.get("calibration") or {}
+    if calibration:
+        calibration.update(power_check((calibration.get("reference") or {}).get("window", {}).get("vs_random", {}).get("share"),
+                                       (calibration.get("random") or {}).get("window", {}).get("vs_random", {}).get("share")))
+    for label, m in d.get("metrics", {}).items():
+        m["verdict"] = verdict(label, m, calibration)
+    return d
 
 
 def known_fidelity(agent_sha256: str | None, dataset, metric_label: str, policy: str | None = None,
@@ -1479,10 +1559,10 @@ def default_policy_choice(dataset) -> str:
 
 
 def is_shipped(key: str) -> bool:
-    """Whether the result of ``key`` ships with the bundled assets (``assets/fidelity/``)."""
-    from xrl_core.assets import assets_root
+    """Whether a verified result of ``key`` ships with the bundled assets (``assets/fidelity/``)."""
+    from xrl_core.shipped import read_shipped
 
-    return (assets_root() / "fidelity" / f"{key}.json").exists()
+    return read_shipped(_shipped_path(key), NAMESPACE, key, _validator(key, None, None)) is not None
 
 
 def result_payload(result: FidelityResult, key: str) -> dict:
@@ -1494,15 +1574,19 @@ def result_payload(result: FidelityResult, key: str) -> dict:
 
 
 def store_result(result: FidelityResult, key: str, folder: str | os.PathLike | None = None) -> Path | None:
-    """Write the summary to the cache (or to ``folder``, e.g. assets/fidelity/); with the cache off and no
-    ``folder``, nothing (None)."""
+    """Write the summary as a verified entry (:mod:`xrl_core.cache`) to the cache (or to ``folder``, e.g.
+    assets/fidelity/); with the cache off and no ``folder``, nothing (None)."""
     from xrl_core.cache import cache_dir, cache_enabled
     from xrl_core.io import atomic_write_text
+    from xrl_core.shipped import entry_text
 
     if folder is None and not cache_enabled():
         return None
-    target = Path(folder) if folder is not None else cache_dir() / "fidelity"
-    return atomic_write_text(target / f"{key}.json", json.dumps(result_payload(result, key), separators=(",", ":")))
+    payload = result_payload(result, key)
+    check_payload(payload, key)  # never store what would not be served
+    blob = json.dumps(payload, separators=(",", ":")).encode()
+    target = Path(folder) if folder is not None else cache_dir() / NAMESPACE
+    return atomic_write_text(target / f"{key}.json", entry_text(NAMESPACE, key, blob))
 
 
 def _json_default(o):

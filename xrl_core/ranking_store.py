@@ -38,7 +38,8 @@ def dataset_content_key(path, env_id: str, file_sha256: str, load: Callable) -> 
     key = content_key("dataset-content-key", __version__, env_id, file_sha256)
     return cached_json("dataset_content_keys", key, lambda: {"content_key": load().content_key()},
                        validate=lambda v: isinstance(v, dict) and isinstance(v.get("content_key"), str)
-                       and len(v["content_key"]) == 16)["content_key"]
+                       and len(v["content_key"]) == 16
+                       and all(c in "0123456789abcdef" for c in v["content_key"]))["content_key"]
 
 
 def stored_ranking(key: str) -> dict | None:
@@ -50,26 +51,45 @@ def stored_ranking(key: str) -> dict | None:
     """
     from xrl_core.assets import assets_root
     from xrl_core.cache import cache_dir, cache_enabled, read_json_entry
+    from xrl_core.shipped import read_shipped
 
     if cache_enabled():
         value = read_json_entry(cache_dir() / "rankings" / f"{key}.json", "rankings", key, valid_ranking)
         if value is not None:
             return value
-    shipped = assets_root() / "rankings" / f"{key}.json"
-    try:  # shipped files are plain JSON, checked by tests/test_assets.py; here only their shape
-        value = json.loads(shipped.read_text())
-    except (OSError, ValueError):
-        return None
-    return value if valid_ranking(value) else None
+    # Shipped rankings are verified entries too (header, sha256, size, schema); one that fails is
+    # ignored and reported (xrl_core.shipped), never removed.
+    return read_shipped(assets_root() / "rankings" / f"{key}.json", "rankings", key, valid_ranking)
 
 
 _RANKING_ROW_KEYS = ("episode_id", "rank", "importance", "return", "length", "success", "collected_at_timestep")
 
 
+def _number(x, none: bool = False) -> bool:
+    import math
+
+    if x is None:
+        return none
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _valid_row(r) -> bool:
+    return (isinstance(r, dict) and all(k in r for k in _RANKING_ROW_KEYS)
+            and all(isinstance(r[k], int) and not isinstance(r[k], bool) for k in ("episode_id", "rank", "length"))
+            and r["length"] >= 0 and _number(r["importance"], none=True) and _number(r["return"])
+            and isinstance(r["success"], bool))
+
+
 def valid_ranking(value) -> bool:
-    """The schema of a stored ranking: ``{"rows": [...], "record": {...}}`` with every row's fields."""
-    return (isinstance(value, dict) and isinstance(value.get("rows"), list) and isinstance(value.get("record", {}), dict)
-            and all(isinstance(r, dict) and all(k in r for k in _RANKING_ROW_KEYS) for r in value["rows"]))
+    """The schema of a stored ranking: ``{"rows": [...], "record": {...}}`` with every row's fields, of their
+    types (integer ids, ranks and lengths; finite figures; a bool success), ranks 1..n once each and
+    episodes once each."""
+    if not (isinstance(value, dict) and isinstance(value.get("rows"), list) and isinstance(value.get("record", {}), dict)
+            and all(_valid_row(r) for r in value["rows"])):
+        return False
+    rows = value["rows"]
+    return (sorted(r["rank"] for r in rows) == list(range(1, len(rows) + 1))
+            and len({r["episode_id"] for r in rows}) == len(rows))
 
 
 def ranking_payload(dataset, scores: DatasetScores, rows: list[dict] | None = None) -> dict:

@@ -8,7 +8,7 @@ import pandas as pd
 import streamlit as st
 
 from dashboard import cf_view, context, loaders, messages
-from xrl_core import fidelity
+from xrl_core import fidelity, shipped
 from xrl_core.io import to_json_bytes
 from xrl_core.metrics import report_metrics
 
@@ -57,6 +57,8 @@ content_key = ctx.dataset.content_key()
 key = fidelity.result_key(ctx.agent_key, content_key, chosen, config, policy, ctx.choice.q_estimator,
                           ctx.choice.q_params_dict)
 payload = fidelity.stored_result(key, ctx.agent_key, content_key)
+for line in shipped.take_problems():  # ignored, never served: say why the run is offered again
+    st.warning(line)
 origin = "shipped with the bundled data" if payload is not None and fidelity.is_shipped(key) else "computed before (cached)"
 
 if payload is None:

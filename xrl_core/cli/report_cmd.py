@@ -76,6 +76,10 @@ def cmd_report(args) -> int:
                               f"Q-estimator {args.q_estimator!r}")
     trust = known_fidelity(agent.sha256, dataset, metric.label, policy.kind if policy.kind != "file" else None,
                            args.q_estimator, q_params, args.top)
+    from xrl_core.shipped import take_problems
+
+    for line in take_problems():  # a shipped result that fails its check is ignored, and said so
+        print(f"warning: {line}", file=sys.stderr)
     # Two bars: the branches, then the video's frames (seconds for a long episode; it showed nothing).
     with progress_bar(0, "branching", unit="branch") as update, \
             progress_bar(None, "rendering", unit="frame") as render_update:

@@ -103,7 +103,7 @@ def compute_agent_outputs(agent, trajectories, cache_key: str | None = None, bat
 
         path = cached_file("agent_outputs", cache_key, ".npz", produce)
         loaded = load_npz(path, ("values", "probs"))
-        if loaded is None or len(loaded[0]) != len(obs):  # torn or foreign: recompute, never trust it
+        if not _valid_outputs(loaded, len(obs), agent.spec.n_actions):  # torn, foreign or edited: recompute
             values, probs = compute()
         else:
             values, probs = loaded
@@ -112,10 +112,22 @@ def compute_agent_outputs(agent, trajectories, cache_key: str | None = None, bat
     return AgentOutputs(observations=obs, values=values, probs=probs, offsets=offsets)
 
 
+def _valid_outputs(loaded: tuple | None, n: int, n_actions: int) -> bool:
+    """V of shape (n,) and pi of shape (n, K), float, finite, pi a distribution per row."""
+    if loaded is None:
+        return False
+    values, probs = loaded
+    if values.shape != (n,) or probs.shape != (n, n_actions) or values.dtype.kind != "f" or probs.dtype.kind != "f":
+        return False
+    if not (np.all(np.isfinite(values)) and np.all(np.isfinite(probs))):
+        return False
+    return bool(np.all(probs >= -1e-6) and np.allclose(probs.sum(axis=1), 1.0, atol=1e-4)) if n else True
+
+
 def load_npz(path: Path, names: tuple[str, ...]) -> tuple | None:
     """The named arrays of a cached .npz, or None (and the file removed) if it cannot be read."""
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             return tuple(z[n] for n in names)
     except Exception:
         path.unlink(missing_ok=True)

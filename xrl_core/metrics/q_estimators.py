@@ -373,7 +373,10 @@ class LookaheadQ(QEstimator):
             np.savez(tmp, rewards=r, next_obs=o, terminated=term)
 
         loaded = load_npz(cached_file("lookahead", key, ".npz", produce), ("rewards", "next_obs", "terminated"))
-        if loaded is None or loaded[0].shape != (traj.length, spec.n_actions):
+        T, K = traj.length, spec.n_actions
+        if (loaded is None or loaded[0].shape != (T, K) or loaded[1].shape[:2] != (T, K)
+                or loaded[1].shape[2:] != np.asarray(traj.observations).shape[1:] or loaded[2].shape != (T, K)
+                or loaded[2].dtype != np.bool_ or not np.all(np.isfinite(loaded[0])) or not np.all(np.isfinite(loaded[1]))):
             return self._branch_all(traj, progress)
         return loaded
 

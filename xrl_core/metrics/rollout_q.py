@@ -246,7 +246,8 @@ class RolloutQ(QEstimator):
         if not (path.exists() and verified_file(path, "rollout-q", key)):
             return None
         loaded = load_npz(path, ("q",))
-        if loaded is None or loaded[0].shape != (traj.length, self.spec.n_actions):
+        if (loaded is None or loaded[0].shape != (traj.length, self.spec.n_actions) or loaded[0].dtype.kind != "f"
+                or not np.all(np.isfinite(loaded[0]))):
             return None
         return loaded[0]
 
