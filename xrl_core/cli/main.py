@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "xrl_core.cli.fidelity_cmd",
     "xrl_core.cli.minari_cmd",
     "xrl_core.cli.warm_cmd",
+    "xrl_core.cli.drift_cmd",
 ]
 
 

@@ -1,0 +1,185 @@
+"""The same moment, every checkpoint: how the agent's decision at one state changed over training.
+
+From the exact state of step ``t`` of a recorded episode, each chosen training checkpoint (and the
+final agent) is asked what it would do and plays on (METHOD.md, *Across training*):
+
+- the action its mode takes there and that action's probability under it;
+- the counterfactual Q of every action under it: the action forced at the exact state, then that
+  checkpoint's mode plays to the episode's end (horizon 0: no critic involved, so a checkpoint's Q
+  does not borrow the final agent's critic), undiscounted return from ``t``;
+- the outcome of its own continuation: its chosen action, then its mode, to the end.
+
+Every rollout is deterministic (the mode), so re-simulating it from the episode's seed, the recorded
+actions before ``t`` and the rollout's actions gives the same return (tests/test_drift.py). A
+sentence says when the choice at this moment changed and whether the change helped, compared like
+with like: under the checkpoint that changed its mind, its new action against its old one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrl_core.errors import InvalidParameterError
+
+FINAL = "final"
+
+
+@dataclass
+class DriftRow:
+    """One policy at the moment: who, what it chose, its Q per action, where its own continuation led."""
+
+    policy: str  # "checkpoint 12" or "final agent"
+    checkpoint_id: int | None
+    training_step: int | None  # the training timestep of its weights (None: the final agent)
+    action_index: int
+    action_name: str
+    probability: float
+    q: list[float]  # return from t, per action, this policy playing on (to the end)
+    ret: float  # the whole episode's return along its own continuation (recorded prefix + its rollout)
+    length: int
+    outcome: str
+    actions: list = field(default_factory=list, repr=False)  # its rollout's env actions from t on
+
+    def to_dict(self, with_actions: bool = False) -> dict:
+        d = {"policy": self.policy, "checkpoint_id": self.checkpoint_id, "training_step": self.training_step,
+             "action_index": self.action_index, "action_name": self.action_name, "probability": self.probability,
+             "q": self.q, "return": self.ret, "length": self.length, "outcome": self.outcome}
+        if with_actions:
+            d["actions"] = self.actions
+        return d
+
+
+@dataclass
+class DriftResult:
+    env_id: str
+    episode_id: int
+    seed: int | None
+    step: int
+    recorded_action: str
+    rows: list[DriftRow]
+    sentence: str
+    elapsed_s: float = 0.0
+
+    def to_dict(self, with_actions: bool = False) -> dict:
+        return {"env_id": self.env_id, "episode_id": self.episode_id, "seed": self.seed, "step": self.step,
+                "recorded_action": self.recorded_action, "q_continuation": "the policy's mode, to the episode's end",
+                "policies": [r.to_dict(with_actions) for r in self.rows], "sentence": self.sentence,
+                "elapsed_s": self.elapsed_s}
+
+
+def parse_checkpoint_choice(text: str | None, ids: Sequence[int]) -> list[int]:
+    """``all`` (default), ``first,last``, or checkpoint ids ``3,17,40`` (``first``/``last`` may be mixed in)."""
+    ids = sorted(int(i) for i in ids)
+    if not ids:
+        raise InvalidParameterError("this dataset's checkpoints file holds no checkpoint; record the data with"
+                                    " `xrl train`, which saves them")
+    text = "all" if text is None else str(text).strip()
+    if text == "all":
+        return ids
+    out: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if part == "first":
+            out.append(ids[0])
+        elif part == "last":
+            out.append(ids[-1])
+        else:
+            try:
+                value = int(part)
+            except ValueError:
+                raise InvalidParameterError(f"--checkpoints takes all, first, last or checkpoint ids; got {part!r}"
+                                            ) from None
+            if value not in ids:
+                raise InvalidParameterError(f"there is no checkpoint {value}; this run's are {ids[0]}..{ids[-1]}"
+                                            f" ({len(ids)} of them; `xrl info` lists the dataset)")
+            out.append(value)
+    return sorted(set(out))
+
+
+class _OnePolicy:
+    """Every branch of a job played by one policy."""
+
+    def __init__(self, agent) -> None:
+        self.agent = agent
+
+    def for_step(self, t: int):
+        return self.agent
+
+
+def drift(agent, dataset, traj, step: int, checkpoints: str | Sequence[int] | None = None, include_final: bool = True,
+          progress=None, executor=None) -> DriftResult:
+    """Each chosen checkpoint (and the final agent) at the exact state of ``traj``'s step ``step``."""
+    import time
+
+    from xrl_core.policies import checkpoint_agent, resolve_policy_source
+    from xrl_core.replay import check_step
+    from xrl_core.rollouts import BranchJob, BranchSpec, run_branch_jobs
+
+    started = time.perf_counter()
+    spec = agent.spec
+    step = check_step(traj, step)
+    traj.require_seed("replaying a moment for every checkpoint")
+    source = resolve_policy_source(agent, dataset, "episode")
+    store = source.store
+    ids = parse_checkpoint_choice(checkpoints, store.ids) if not isinstance(checkpoints, (list, tuple)) else \
+        parse_checkpoint_choice(",".join(map(str, checkpoints)), store.ids)
+    policies = [(f"checkpoint {i}", i, int(store.timestep(i)), checkpoint_agent(agent, store, i)) for i in ids]
+    if include_final:
+        policies.append(("final agent", None, None, agent))
+    obs = np.asarray(traj.observations[step], np.float32)[None]
+    chosen = []
+    for _, _, _, p in policies:
+        action = p.act(obs, deterministic=True)[0]
+        index = spec.grid_index(action)
+        chosen.append((action, index, float(np.asarray(p.action_probs(obs), np.float64)[0, index])))
+    # One job per policy: every action forced (its mode to the end), then its own choice held raw (for a
+    # continuous env its own action is not a grid point; for a discrete one it repeats its Q branch).
+    jobs = []
+    for (_, _, _, p), (action, _, _) in zip(policies, chosen):
+        specs = [BranchSpec.hold(step, k) for k in range(spec.n_actions)]
+        specs.append(BranchSpec.hold_raw(step, action) if spec.is_continuous else BranchSpec.hold(step, int(action)))
+        jobs.append(BranchJob(traj, specs, _OnePolicy(p)))
+    played = run_branch_jobs(agent, jobs, stochastic=False, progress=progress, executor=executor)
+    prefix = float(np.sum(np.asarray(traj.rewards[:step], np.float64)))
+    rows = []
+    for (name, cid, ts, _), (_, index, prob), rollouts in zip(policies, chosen, played):
+        own = rollouts[-1]
+        rows.append(DriftRow(
+            policy=name, checkpoint_id=cid, training_step=ts, action_index=int(index),
+            action_name=spec.taken_action_name(own.actions[0]) if spec.is_continuous else spec.action_names[index],
+            probability=prob, q=[float(np.sum(r.rewards, dtype=np.float64)) for r in rollouts[:-1]],
+            ret=prefix + float(np.sum(own.rewards, dtype=np.float64)), length=step + own.length,
+            outcome=spec.outcome(own.terminated, own.truncated, float(own.rewards[-1]) if own.length else 0.0),
+            actions=np.asarray(own.actions).tolist()))
+    recorded = spec.taken_action_name(traj.actions[step])
+    return DriftResult(env_id=spec.id, episode_id=int(traj.episode_id), seed=traj.seed, step=int(step),
+                       recorded_action=recorded, rows=rows, sentence=drift_sentence(rows, step),
+                       elapsed_s=round(time.perf_counter() - started, 3))
+
+
+def drift_sentence(rows: Sequence[DriftRow], step: int) -> str:
+    """When the choice at ``step`` changed over training, and whether the last change helped: under the
+    policy that made it, its new action's Q against the action it replaced (both played on by it)."""
+    if not rows:
+        return "No policy was asked."
+    changes = [i for i in range(1, len(rows)) if rows[i].action_index != rows[i - 1].action_index]
+
+    def when(r: DriftRow) -> str:
+        return f"{r.policy} (training step {r.training_step:,})" if r.training_step is not None else r.policy
+
+    first = rows[0]
+    if not changes:
+        return (f"At step {step} every policy asked, from {when(first)} to {when(rows[-1])}, chooses"
+                f" **{first.action_name}**: the agent's choice at this moment did not change over training.")
+    last = changes[-1]
+    new, old = rows[last], rows[last - 1]
+    gain = new.q[new.action_index] - new.q[old.action_index]
+    helped = ("helped" if gain > 0 else "made no difference" if gain == 0 else "did not help")
+    more = f"{abs(gain):.1f} points {'more' if gain > 0 else 'less'}" if gain else "the same"
+    n = len(changes)
+    return (f"At step {step} the choice changed {n} time{'s' if n != 1 else ''} over training; last at"
+            f" {when(new)}, from **{old.action_name}** to **{new.action_name}**. The change {helped}: played on by"
+            f" {new.policy}, its new choice scores {more} from here than the one it replaced"
+            f" ({new.q[new.action_index]:.1f} against {new.q[old.action_index]:.1f}, one rollout each).")
