@@ -23,6 +23,9 @@ ENV = "Acrobot-v1"
 # Values for the required options and positionals that are not paths: enough to reach the path checks.
 REQUIRED_VALUES = {"env": ENV, "env_id": ENV, "timesteps": "64", "metrics": "v_goal", "trajectory": "0", "step": "1",
                    "dataset": f"assets/{ENV}/frozen.parquet", "source": "xrl/absent-v0"}
+# Whatever a regression lets a command do, it must not write into the checkout: reproduce without --env
+# writes docs/RESULTS.md unless told not to.
+SAFE_FLAGS = {"reproduce": ["--no-write"]}
 # What a path option looks like in its help: a test checks that every such option is marked.
 PATHISH = re.compile(r"FILE|DIR|ZIP|PATH|DATASET|\.parquet|\.md|\.html|\.mp4", re.I)
 
@@ -67,6 +70,7 @@ def argv_for(name: str, parser: argparse.ArgumentParser, values: dict[str, str],
             argv += [flag(a), values[a.dest]]
         elif a.required:
             argv += [flag(a), _required(a, out_root)]
+    argv += SAFE_FLAGS.get(name, [])
     # info takes FILE or --env: give it the env only when its FILE is not the option under test
     if name == "info" and "file" not in values and "env" not in values:
         argv += ["--env", ENV]

@@ -21,8 +21,6 @@ CASE_TIMEOUT_S = 30
 LEGITIMATE = {("--seed", 10**9), ("--timesteps", 10**9)}
 # Options whose argv needs a companion to reach the option's own check.
 COMPANIONS = {"--chunk-episodes": ["--stream"]}
-# Whatever a regression does, it must not write into the checkout (reproduce writes docs/RESULTS.md).
-COMMAND_COMPANIONS = {"reproduce": ["--no-write"]}
 
 
 def _int_options():
@@ -39,7 +37,7 @@ def _cases(out_root: str = "/nonexistent"):
             if (flag(a), v) in LEGITIMATE:
                 continue
             argv = argv_for(name, parser, {a.dest: str(v)}, out_root)
-            argv += COMPANIONS.get(flag(a), []) + COMMAND_COMPANIONS.get(name, [])
+            argv += COMPANIONS.get(flag(a), [])
             out.append((f"{name} {flag(a)} {v}", argv))
     return out
 

@@ -49,6 +49,10 @@ def cmd_drift(args) -> int:
     from xrl_core.replay import check_step
 
     check_range("--top", args.top, 1, 10_000)
+    if args.trajectory is None:  # the pick's steps are known only after scoring; none lies past the time limit
+        from xrl_core.cli.common import check_step_count
+
+        check_step_count("--step", args.step, args.env, least=0)
     metric = parse_metric(args.metric, args.param)
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
