@@ -342,6 +342,11 @@ def generate_counterfactuals(
     config = config.resolved(traj)
     config.validate()
     steps = resolve_branch_steps(traj, config.branch_steps, step_importance)
+    # The branches are compared with the file's return and end flags: the original is replayed to its end
+    # once, so an episode edited after the branch step is refused, not compared.
+    from xrl_core.replay import check_recorded_episode
+
+    check_recorded_episode(traj, spec.id)
     specs = [BranchSpec.hold(t, k, config.hold, s)
              for t in steps for k in alternative_indices(spec, traj.actions[t], config.alternatives)
              for s in range(config.samples)]

@@ -332,6 +332,54 @@ def verify_replay(traj: Trajectory, env_id: str) -> None:
         env.close()
 
 
+def check_recorded_episode(traj: Trajectory, env_id: str) -> None:
+    """Replay ``traj`` from its seed with its own actions to its end, once, and raise a one-line
+    :class:`ReplayMismatchError` naming the episode and the first step where the env differs from the file
+    (observation, reward, or where and how the episode ends).
+
+    Branches are compared with the file's return and end flags, while the original is otherwise replayed
+    only to a branch step: an episode edited after that step (an action, a reward, an end flag) would be
+    compared as if the env had played it.
+    """
+    check_replayable(env_id)
+    traj.require_seed("replay")
+    where = f"episode {traj.episode_id}"
+    fix = "; the file's episode is not what the env plays (edited, or recorded with another env version)"
+    env = make_env(env_id)
+    try:
+        obs, _ = env.reset(seed=traj.seed)
+        if not np.array_equal(np.asarray(obs, np.float32), traj.observations[0]):
+            raise ReplayMismatchError(f"{where}: replayed from seed {traj.seed}, the first observation differs from"
+                                      f" the file's{fix}")
+        terminated = truncated = False
+        T = traj.length
+        for t in range(T):
+            if terminated or truncated:
+                raise ReplayMismatchError(f"{where}: replayed to its end, the env ends it after step {t - 1}"
+                                          f" (terminated={bool(terminated)}, truncated={bool(truncated)}) while the"
+                                          f" file goes on to step {T - 1}{fix}")
+            obs, reward, terminated, truncated, _ = env.step(traj.actions[t])
+            if float(reward) != float(traj.rewards[t]):
+                raise ReplayMismatchError(f"{where}: replayed to its end, step {t} gives reward {float(reward):.6g},"
+                                          f" the file {float(traj.rewards[t]):.6g}{fix}")
+            if not np.array_equal(np.asarray(obs, np.float32), traj.observations[t + 1]):
+                raise ReplayMismatchError(f"{where}: replayed to its end, the observation after step {t} differs"
+                                          f" from the file's (its action {_action_text(traj.actions[t])} is not the"
+                                          f" one that led there){fix}")
+        if (bool(terminated), bool(truncated)) != (bool(traj.terminated), bool(traj.truncated)):
+            raise ReplayMismatchError(f"{where}: replayed to its end, its last step {T - 1} ends with"
+                                      f" terminated={bool(terminated)}, truncated={bool(truncated)}, the file"
+                                      f" records terminated={bool(traj.terminated)},"
+                                      f" truncated={bool(traj.truncated)}{fix}")
+    finally:
+        env.close()
+
+
+def _action_text(action) -> str:
+    a = np.asarray(action)
+    return str(a.item()) if a.ndim == 0 else np.array2string(a, precision=3, separator=", ", max_line_width=10 ** 6)
+
+
 def _probe_episode(env_id: str) -> Trajectory:
     """A short episode of seeded random actions (``PROBE_STEPS`` at most), recorded like a dataset's."""
     env = make_env(env_id)
