@@ -43,6 +43,7 @@ def main() -> None:
                 st.Page(P["trajectory"], title="One trajectory", icon=":material/timeline:"),
                 st.Page(P["counterfactuals"], title="Counterfactuals", icon=":material/call_split:"),
                 st.Page(P["fidelity"], title="Can I trust this metric?", icon=":material/verified:"),
+                st.Page(P["training"], title="Across training", icon=":material/history:"),
             ],
             "Your data": [
                 st.Page(P["byo"], title="Bring your own", icon=":material/upload:"),

@@ -10,6 +10,7 @@ PAGES = {
     "trajectory": "views/trajectory.py",
     "counterfactuals": "views/counterfactuals.py",
     "fidelity": "views/fidelity.py",
+    "training": "views/training.py",
     "byo": "views/bring_your_own.py",
     "downloads": "views/downloads.py",
 }

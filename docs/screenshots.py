@@ -2,6 +2,7 @@
 
     python docs/screenshots.py [ENV_ID ...]      # default: the three bundled envs
     python docs/screenshots.py --bring-your-own  # Bring your own, a zipped Minari dataset uploaded
+    python docs/screenshots.py --training        # Across training, a moment replayed by checkpoints
 
 Starts `streamlit run dashboard/app.py` on a free local port, opens the guided demo by deep link
 (`/guided?env=...&dataset=training&metric=v_goal`), waits for the headline and the video, and
@@ -86,11 +87,31 @@ def shoot_bring_your_own(browser, port: int, expect) -> None:
     print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
 
 
+def shoot_training(browser, port: int, expect) -> None:
+    """The "Across training" page on the bundled LunarLander-v3 data, its moment replayed (1280 px wide)."""
+    page = browser.new_page()
+    page.set_viewport_size({"width": 1280, "height": 1400})
+    page.goto(f"http://127.0.0.1:{port}/training?env=LunarLander-v3&dataset=training&metric=v_goal")
+    expect(page.get_by_text("Each point is a recorded episode").first).to_be_visible(timeout=300_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    page.get_by_role("button", name="Replay this moment with these checkpoints").click()
+    expect(page.get_by_text("over training").first).to_be_visible(timeout=300_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    page.wait_for_function("document.querySelector('video') && document.querySelector('video').currentTime > 2",
+                           timeout=60_000)
+    path = OUT / "across_training.png"
+    page.screenshot(path=str(path))
+    page.close()
+    shrink(path, scale=False)
+    print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
+
+
 def main() -> int:
     from playwright.sync_api import expect, sync_playwright
 
     byo = "--bring-your-own" in sys.argv[1:]
-    envs = [a for a in sys.argv[1:] if a != "--bring-your-own"] or ([] if byo else ENVS)
+    training = "--training" in sys.argv[1:]
+    envs = [a for a in sys.argv[1:] if a not in ("--bring-your-own", "--training")] or ([] if byo or training else ENVS)
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(ROOT / "dashboard" / "app.py"),
                              "--server.headless", "true", "--server.address", "127.0.0.1", "--server.port", str(port),
@@ -122,6 +143,8 @@ def main() -> int:
                 print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
             if byo:
                 shoot_bring_your_own(browser, port, expect)
+            if training:
+                shoot_training(browser, port, expect)
             browser.close()
     finally:
         proc.kill()

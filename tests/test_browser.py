@@ -437,3 +437,28 @@ def test_guided_demo_first_screen_holds_a_playing_video_on_every_fresh_load(chro
          " fresh sessions on the same server", "load_average": list(os.getloadavg())}, indent=1))
     print("guided demo, seconds to a playing video per fresh load:", loads)
     assert len(loads) == len(GUIDED_PLAN)
+
+
+def test_across_training_replays_a_moment_in_the_browser(chromium_path, tmp_path):
+    """The "Across training" page on the bundled LunarLander data: the returns over training drawn, the moment
+    replayed by the default strip of checkpoints, its video playing and its table shown, no exception box."""
+    from playwright.sync_api import expect, sync_playwright
+
+    with contextlib.ExitStack() as stack:
+        pw = stack.enter_context(sync_playwright())
+        browser = _browser(pw, chromium_path, tmp_path)
+        url = stack.enter_context(running_server(tmp_path / "streamlit.log", tmp_path / "xrl_cache"))
+        page = browser.new_page()
+        page.goto(f"{url}/training?env=LunarLander-v3&dataset=training&metric=v_goal")
+        expect(page.get_by_role("heading", name="Across training")).to_be_visible(timeout=180_000)
+        _settled(page, expect, 180_000)
+        _charts_drawn(page, expect)
+        page.get_by_role("button", name="Replay this moment with these checkpoints").click()
+        expect(page.get_by_text("over training").first).to_be_visible(timeout=180_000)
+        _settled(page, expect, 180_000)
+        _video_ready(page, 60_000)
+        _play(page)
+        expect(page.get_by_test_id("stException")).to_have_count(0)
+        expect(page.get_by_test_id("stDataFrame")).to_have_count(1)
+        _shot(page, "09_across_training")
+        browser.close()

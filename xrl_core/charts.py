@@ -141,3 +141,28 @@ def branch_distribution(records: list[dict], field: str, title: str) -> alt.Char
         chart = chart + mean.mark_rule(color=NULL_COLOR, strokeWidth=3, strokeDash=[6, 3]).encode(
             x=f"{field}:Q", tooltip=["label", alt.Tooltip(f"{field}:Q", format=".1f")])
     return chart.properties(height=260)
+
+
+def training_returns(rows: list[dict], chosen: int | None, colors: dict[str, str] | None = None) -> alt.LayerChart:
+    """The return of every recorded episode against the training step it began at, coloured by how it
+    ended, the chosen episode ringed; a click on a point selects its episode (selection ``episode_pick``).
+    Episodes of the final agent (``collected_at_timestep`` < 0) are left out: they have no training step."""
+    df = pd.DataFrame([{"episode_id": r["episode_id"], "training step": r["collected_at_timestep"],
+                        "return": r["return"], "outcome": r["outcome"], "length": r["length"]}
+                       for r in rows if r.get("collected_at_timestep", -1) >= 0])
+    if df.empty:
+        df = pd.DataFrame({"episode_id": [], "training step": [], "return": [], "outcome": [], "length": []})
+    pick = alt.selection_point(name="episode_pick", fields=["episode_id"], on="click", nearest=True, empty=False)
+    color = (alt.Color("outcome:N", scale=alt.Scale(domain=list(colors), range=list(colors.values())))
+             if colors else alt.Color("outcome:N"))
+    points = alt.Chart(df).mark_circle(size=28, opacity=0.7).encode(
+        x=alt.X("training step:Q", title="training step the episode began at"),
+        y=alt.Y("return:Q", title="return"), color=color,
+        tooltip=["episode_id", "training step", alt.Tooltip("return:Q", format=".1f"), "outcome", "length"],
+    ).add_params(pick)
+    layers = [points]
+    marked = df[df["episode_id"] == chosen] if chosen is not None else df.iloc[0:0]
+    if not marked.empty:
+        layers.append(alt.Chart(marked).mark_point(size=220, shape="circle", filled=False, color=PICK_COLOR,
+                                                   strokeWidth=3).encode(x="training step:Q", y="return:Q"))
+    return alt.layer(*layers).properties(height=280, width="container")

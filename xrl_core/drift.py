@@ -42,6 +42,9 @@ class DriftRow:
     length: int
     outcome: str
     actions: list = field(default_factory=list, repr=False)  # its rollout's env actions from t on
+    rewards: list = field(default_factory=list, repr=False)  # its rollout's rewards from t on
+    terminated: bool = False
+    truncated: bool = False
 
     def to_dict(self, with_actions: bool = False) -> dict:
         d = {"policy": self.policy, "checkpoint_id": self.checkpoint_id, "training_step": self.training_step,
@@ -152,7 +155,8 @@ def drift(agent, dataset, traj, step: int, checkpoints: str | Sequence[int] | No
             probability=prob, q=[float(np.sum(r.rewards, dtype=np.float64)) for r in rollouts[:-1]],
             ret=prefix + float(np.sum(own.rewards, dtype=np.float64)), length=step + own.length,
             outcome=spec.outcome(own.terminated, own.truncated, float(own.rewards[-1]) if own.length else 0.0),
-            actions=np.asarray(own.actions).tolist()))
+            actions=np.asarray(own.actions).tolist(), rewards=np.asarray(own.rewards, np.float64).tolist(),
+            terminated=bool(own.terminated), truncated=bool(own.truncated)))
     recorded = spec.taken_action_name(traj.actions[step])
     return DriftResult(env_id=spec.id, episode_id=int(traj.episode_id), seed=traj.seed, step=int(step),
                        recorded_action=recorded, rows=rows, sentence=drift_sentence(rows, step),
@@ -183,3 +187,28 @@ def drift_sentence(rows: Sequence[DriftRow], step: int) -> str:
             f" {when(new)}, from **{old.action_name}** to **{new.action_name}**. The change {helped}: played on by"
             f" {new.policy}, its new choice scores {more} from here than the one it replaced"
             f" ({new.q[new.action_index]:.1f} against {new.q[old.action_index]:.1f}, one rollout each).")
+
+
+def drift_paths(result: DriftResult, traj) -> list:
+    """What a video of the moment shows: the original, then each policy's own continuation from the step
+    (the recorded actions before it, then its rollout), labelled with who played it."""
+    from xrl_core.render.paths import RenderPath
+
+    step = result.step
+    paths = [RenderPath.from_trajectory(traj)]
+    for r in result.rows:
+        label = r.policy if r.training_step is None else f"{r.policy} (step {r.training_step:,})"
+        actions = np.concatenate([np.asarray(traj.actions[:step]), np.asarray(r.actions, traj.actions.dtype)])
+        rewards = np.concatenate([np.asarray(traj.rewards[:step], np.float64), np.asarray(r.rewards, np.float64)])
+        paths.append(RenderPath(label, traj.require_seed("rendering"), actions, rewards, r.terminated, r.truncated,
+                                branch_step=step))
+    return paths
+
+
+def drift_video(result: DriftResult, traj, progress=None):
+    """The side-by-side video of :func:`drift_paths` from the moment on (the grid renderer; cached by content)."""
+    from xrl_core.render.video import compose_grid_video
+
+    return compose_grid_video(result.env_id, drift_paths(result, traj), result.step, progress=progress,
+                              title=f"{result.env_id} · episode {result.episode_id} · step {result.step}, every"
+                                    " checkpoint playing on")
