@@ -11,6 +11,7 @@ import streamlit as st
 from xrl_core.errors import (
     DatasetError,
 )
+from xrl_core.uploads import STALE_UPLOAD_DIR_S, UPLOAD_DIR_PREFIX  # noqa: F401 - re-exported
 
 if TYPE_CHECKING:
     from dashboard.selection import Selection
@@ -58,15 +59,6 @@ def resolve_paths(sel: Selection) -> tuple[str, str]:
     return str(assets.agent), str(assets.dataset(sel.source))
 
 
-UPLOAD_DIR_PREFIX = "xrl-dashboard-"
-
-
-STALE_UPLOAD_DIR_S = 24 * 3600  # without a Streamlit runtime to ask, a folder this old is an orphan
-
-
-_OWN_DIRS: list[str] = []
-
-
 def _session_id() -> str | None:
     from streamlit.runtime.scriptrunner import get_script_run_ctx
 
@@ -75,41 +67,18 @@ def _session_id() -> str | None:
 
 
 def remove_ended_session_dirs(root: str | None = None) -> list[str]:
-    """Remove the upload folders of browser sessions that have ended (or, failing that, gone stale).
+    """Remove the upload folders nobody needs (xrl_core.uploads.sweep_session_dirs): this server's of
+    sessions that have ended, and those whose server is gone. Another dashboard's live folders stay.
 
-    Streamlit has no hook for the end of a session, so every new session folder sweeps the others:
-    one whose session the runtime no longer knows is removed, and so is one older than a day when
-    no runtime is there to ask. The folders of this process go when it exits.
+    Streamlit has no hook for the end of a session, so every new session folder sweeps the others.
+    The folders of this process go when it exits.
     """
-    import shutil
-    import time
-
     from streamlit import runtime
 
-    root = Path(root or tempfile.gettempdir())
+    from xrl_core.uploads import sweep_session_dirs
+
     active = runtime.get_instance().is_active_session if runtime.exists() else None
-    removed = []
-    for d in root.glob(f"{UPLOAD_DIR_PREFIX}*"):
-        try:
-            if not d.is_dir():
-                continue
-            sid = (d / ".session").read_text().strip() if (d / ".session").exists() else ""
-            if sid and sid == _session_id():
-                continue
-            ended = (active is not None and sid and not active(sid)) or time.time() - d.stat().st_mtime > STALE_UPLOAD_DIR_S
-            if ended:
-                shutil.rmtree(d, ignore_errors=True)
-                removed.append(str(d))
-        except OSError:
-            continue
-    return removed
-
-
-def _remove_own_dirs() -> None:
-    import shutil
-
-    for d in _OWN_DIRS:
-        shutil.rmtree(d, ignore_errors=True)
+    return sweep_session_dirs(root or tempfile.gettempdir(), active, _session_id())
 
 
 def session_dir() -> Path:
@@ -121,11 +90,15 @@ def session_dir() -> Path:
     if d is None or not Path(d).is_dir():
         import atexit
 
+        from xrl_core.uploads import make_session_dir, remove_own_session_dirs
+
         remove_ended_session_dirs()
-        d = tempfile.mkdtemp(prefix=UPLOAD_DIR_PREFIX)
-        (Path(d) / ".session").write_text(_session_id() or "")
-        if not _OWN_DIRS:
-            atexit.register(_remove_own_dirs)
-        _OWN_DIRS.append(d)
+        if not _EXIT_HOOK:
+            atexit.register(remove_own_session_dirs)
+            _EXIT_HOOK.append(True)
+        d = str(make_session_dir(session_id=_session_id()))
         st.session_state["_session_dir"] = d
     return Path(d)
+
+
+_EXIT_HOOK: list[bool] = []

@@ -172,3 +172,105 @@ def archive_root(folder) -> Path:
     folder = Path(folder)
     inside = list(folder.iterdir())
     return inside[0] if len(inside) == 1 and inside[0].is_dir() else folder
+
+
+# -- the dashboard's per-session upload folders ------------------------------------------------------
+# Two dashboards of one user share the temp dir. A server may only remove the folders it made (its own
+# registry below, once the session has ended) and folders whose server is gone: each folder holds a
+# lock file that its server keeps locked for as long as it runs, so a folder whose lock can be taken,
+# and that is older than the grace, has no live owner. (Asking Streamlit's runtime whether a session
+# is active says nothing of another server's sessions: it deleted their live uploads.)
+UPLOAD_DIR_PREFIX = "xrl-dashboard-"
+STALE_UPLOAD_DIR_S = 24 * 3600  # a folder without a lock file (an older xrl made it): an orphan after a day
+ORPHAN_GRACE_S = 60  # a lock-free folder younger than this may be one being made: left alone
+_LOCK_NAME, _SESSION_NAME = ".lock", ".session"
+_OWN_SESSION_DIRS: dict[str, int] = {}  # folder -> the fd that holds its lock
+
+
+def make_session_dir(root: str | os.PathLike | None = None, session_id: str | None = None) -> Path:
+    """A new private upload folder in ``root`` (the temp dir), locked by this process until it ends."""
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix=UPLOAD_DIR_PREFIX, dir=root))
+    fd = os.open(d / _LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o600)
+    _lock(fd, shared=True)  # held until this process ends (False only where the platform has no flock)
+    _OWN_SESSION_DIRS[str(d)] = fd
+    (d / _SESSION_NAME).write_text(session_id or "")
+    return d
+
+
+def remove_session_dir(d: str | os.PathLike) -> None:
+    import contextlib
+    import shutil
+
+    fd = _OWN_SESSION_DIRS.pop(str(d), None)
+    shutil.rmtree(d, ignore_errors=True)
+    if fd is not None:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+def remove_own_session_dirs() -> None:
+    """This server's folders, at its exit."""
+    for d in list(_OWN_SESSION_DIRS):
+        remove_session_dir(d)
+
+
+def sweep_session_dirs(root: str | os.PathLike, is_active=None, current_session: str | None = None,
+                       now: float | None = None) -> list[str]:
+    """Remove the upload folders in ``root`` that nobody needs: this server's of sessions that have ended
+    (``is_active(session_id)`` False; None: the runtime cannot say, so none), and any server's once no
+    process holds its lock (and it is older than :data:`ORPHAN_GRACE_S`), or, without a lock file, once
+    it is a day old. Returns the folders removed."""
+    import shutil
+    import time
+
+    now = time.time() if now is None else now
+    removed = []
+    for d in Path(root).glob(f"{UPLOAD_DIR_PREFIX}*"):
+        try:
+            if not d.is_dir() or d.is_symlink():
+                continue
+            if str(d) in _OWN_SESSION_DIRS:
+                sid = (d / _SESSION_NAME).read_text().strip() if (d / _SESSION_NAME).exists() else ""
+                if sid and sid != current_session and is_active is not None and not is_active(sid):
+                    remove_session_dir(d)
+                    removed.append(str(d))
+                continue
+            age = now - d.stat().st_mtime
+            lock = d / _LOCK_NAME
+            if lock.exists():
+                if age > ORPHAN_GRACE_S and _owner_gone(lock):
+                    shutil.rmtree(d, ignore_errors=True)
+                    removed.append(str(d))
+            elif age > STALE_UPLOAD_DIR_S:
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(str(d))
+        except OSError:
+            continue
+    return removed
+
+
+def _lock(fd: int, shared: bool) -> bool:
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): nothing is ever taken for an orphan but by age
+        return False
+    try:
+        fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+def _owner_gone(lock: Path) -> bool:
+    """Whether no process holds ``lock`` (taken and released at once to find out)."""
+    try:
+        import fcntl  # noqa: F401
+    except ImportError:
+        return False
+    fd = os.open(lock, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0))
+    try:
+        return _lock(fd, shared=False)
+    finally:
+        os.close(fd)  # releases the lock it may have taken
