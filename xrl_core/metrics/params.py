@@ -31,6 +31,7 @@ class ParamSpec:
     max: float | None = None
     choices: tuple[str, ...] | None = None
     help: str = ""
+    below: str | None = None  # the name of the parameter this one must be strictly below (a low end's high end)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -55,7 +56,7 @@ class ParamSpec:
         if self.kind == "choice":
             value = str(value)
             if value not in self.choices:
-                raise InvalidParameterError(f"{where} must be one of {', '.join(self.choices)}; got {value!r}")
+                raise InvalidParameterError(f"{where} must be one of {', '.join(self.choices)}; got {_shown(value)}")
             return value
         if self.kind == "float_pair":
             if value is None:
@@ -65,7 +66,7 @@ class ParamSpec:
             try:
                 low, high = (float(v) for v in value)
             except (TypeError, ValueError):
-                raise InvalidParameterError(f"{where} must be two numbers 'low,high'; got {value!r}") from None
+                raise InvalidParameterError(f"{where} must be two numbers 'low,high'; got {_shown(value)}") from None
             if not (math.isfinite(low) and math.isfinite(high)) or low >= high:
                 raise InvalidParameterError(f"{where} needs finite low < high; got ({low}, {high})")
             return (low, high)
@@ -76,18 +77,24 @@ class ParamSpec:
         try:
             number = float(value)
         except (TypeError, ValueError):
-            raise InvalidParameterError(f"{where} must be a number; got {value!r}") from None
+            raise InvalidParameterError(f"{where} must be a number; got {_shown(value)}") from None
         if not math.isfinite(number):
-            raise InvalidParameterError(f"{where} must be finite; got {value!r}")
+            raise InvalidParameterError(f"{where} must be finite; got {_shown(value)}")
         if self.kind == "int":
             if number != int(number):
-                raise InvalidParameterError(f"{where} must be a whole number; got {value!r}")
+                raise InvalidParameterError(f"{where} must be a whole number; got {_shown(value)}")
             number = int(number)
         if self.min is not None and number < self.min:
-            raise InvalidParameterError(f"{where} must be at least {self.min}; got {value!r}")
+            raise InvalidParameterError(f"{where} must be at least {self.min}; got {_shown(value)}")
         if self.max is not None and number > self.max:
-            raise InvalidParameterError(f"{where} must be at most {self.max}; got {value!r}")
+            raise InvalidParameterError(f"{where} must be at most {self.max}; got {_shown(value)}")
         return number
+
+
+def _shown(value) -> str:
+    """A given value as an error line quotes it: its repr, cut to 40 characters (a URL or a file may give 10,000)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def resolve_params(specs: Sequence[ParamSpec], given: Mapping | None, owner: str) -> dict:
@@ -97,8 +104,25 @@ def resolve_params(specs: Sequence[ParamSpec], given: Mapping | None, owner: str
     unknown = [k for k in given if k not in names]
     if unknown:
         valid = ", ".join(names) if names else "none"
-        raise InvalidParameterError(f"{owner} has no parameter {unknown[0]!r}; its parameters: {valid}")
-    return {s.name: s.validate(given[s.name], owner) if s.name in given else s.default for s in specs}
+        raise InvalidParameterError(f"{owner} has no parameter {_shown(unknown[0])}; its parameters: {valid}")
+    values = {s.name: s.validate(given[s.name], owner) if s.name in given else s.default for s in specs}
+    check_ordered(specs, values, owner)
+    return values
+
+
+def check_ordered(specs: Sequence[ParamSpec], values: Mapping, owner: str) -> None:
+    """Each declared low end strictly below its high end (``ParamSpec.below``), where both have values: an
+    inverted or empty range (``v_min=5,v_max=1``) is refused in one line, never computed with."""
+    for s in specs:
+        if s.below is None:
+            continue
+        low, high = values.get(s.name), values.get(s.below)
+        if low is None or high is None:
+            continue
+        if not low < high or not math.isfinite(high - low):
+            what = "empty" if low == high else "inverted" if low > high else "too wide to compute with"
+            raise InvalidParameterError(f"{owner}: {s.name}={low!r} and {s.below}={high!r} make an {what} range;"
+                                        f" give {s.name} < {s.below}")
 
 
 def parse_assignments(items: Sequence[str] | None, what: str = "--param") -> dict[str, str]:
@@ -107,7 +131,7 @@ def parse_assignments(items: Sequence[str] | None, what: str = "--param") -> dic
     for item in items or ():
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
-            raise InvalidParameterError(f"{what} takes NAME=VALUE; got {item!r}")
+            raise InvalidParameterError(f"{what} takes NAME=VALUE; got {_shown(item)}")
         if name.strip() in out and out[name.strip()] != value.strip():
             raise InvalidParameterError(f"{what} {name.strip()} is given twice ({out[name.strip()]!r} and"
                                         f" {value.strip()!r}); give it once")

@@ -140,7 +140,8 @@ class TabularQ(QEstimator):
     name = "tabular"
     PARAMS = (
         ParamSpec("bins", "int", 10, min=1, max=100, help="bins per observation dimension"),
-        ParamSpec("percentile_low", "float", 1.0, min=0.0, max=49.0, help="lower end of each dimension's range, as a percentile of the dataset"),
+        ParamSpec("percentile_low", "float", 1.0, min=0.0, max=49.0, help="lower end of each dimension's range, as a percentile of the dataset",
+                  below="percentile_high"),
         ParamSpec("percentile_high", "float", 99.0, min=51.0, max=100.0, help="upper end of each dimension's range, as a percentile of the dataset"),
         ParamSpec("unseen", "choice", "mean_seen", choices=UNSEEN_RULES, help="Q of an action never taken in a cell"),
         GAMMA_PARAM,

@@ -146,7 +146,15 @@ def v_norm(v_t, v_range, v_min: float | None = None, v_max: float | None = None)
     lo = lo_data if v_min is None else float(v_min)
     hi = hi_data if v_max is None else float(v_max)
     width = hi - lo
-    if not width > 0:
+    if (v_min is not None or v_max is not None) and not (width > 0 and math.isfinite(width)):
+        # A range the user gave (one end or both): inverted, empty or overflowing is refused, not R = 1.
+        from xrl_core.errors import InvalidParameterError
+
+        ends = (f"v_min={lo:.6g}{' (given)' if v_min is not None else ' (the data min V)'},"
+                f" v_max={hi:.6g}{' (given)' if v_max is not None else ' (the data max V)'}")
+        raise InvalidParameterError(f"v_norm's V range is {'empty' if width == 0 else 'inverted' if width < 0 else 'unusable'}"
+                                    f" ({ends}); give v_min < v_max")
+    if not width > 0:  # every V of the data equal: the term is constant
         return np.ones(v.shape[0] - 1)
     return (v[:-1] - lo) / width
 
@@ -329,7 +337,8 @@ register_radical(RadicalTerm("entropy", entropy, ("probs_t",), title="Entropy-ba
 register_radical(RadicalTerm(
     "v_norm", v_norm, ("v_t", "v_range"),
     params=(
-        ParamSpec("v_min", "optional_float", None, help="lower end of the V range (default: the dataset's minimum V)"),
+        ParamSpec("v_min", "optional_float", None, help="lower end of the V range (default: the dataset's minimum V)",
+                  below="v_max"),
         ParamSpec("v_max", "optional_float", None, help="upper end of the V range (default: the dataset's maximum V)"),
     ),
     title="V-normalization", formula="(V(s) - V_min) / (V_max - V_min)",
