@@ -258,3 +258,33 @@ def test_a_second_run_says_its_branches_came_from_the_cache(lander_files, capsys
     assert code == 0 and "s of branching)" in err and "from the cache" not in err, err
     code, _, err = run(capsys, *args)
     assert code == 0 and "from the cache: the branches were played earlier" in err, err
+
+
+def test_compare_agent_judges_a_second_agent_on_the_same_states(lander_files, capsys):
+    """--compare-agent: both agents from each branch point by their own choice, the second judged against the
+    first by the null-branch rule; the JSON holds each one's returns, which the verdict is made from."""
+    from xrl_core.assets import bundled
+
+    other = str(bundled("LunarLander-v3").agent)
+    code, out, err = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0,2",
+                         "--deterministic", "--compare-agent", other, "--json")
+    assert code == 0, err
+    rows = json.loads(out)["compare_agent"]["steps"]
+    assert [r["step"] for r in rows] == [0, 2]
+    for r in rows:
+        mine, theirs = r["this agent"]["returns"], r["the other agent"]["returns"]
+        assert len(mine) == len(theirs) == 1 and r["rule"] == "near-tie"
+        assert r["difference"] == pytest.approx(theirs[0] - mine[0])
+        assert r["compared"] in ("better", "worse", "equal")
+    code, out, err = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0",
+                         "--deterministic", "--compare-agent", other)
+    assert code == 0 and "Against agent.zip" in out and "At step 0 the other agent" in out, out
+
+
+def test_compare_agent_for_another_env_fails_before_any_work(lander_files, capsys, monkeypatch):
+    from xrl_core.assets import bundled
+    from xrl_core.metrics import Scorer
+
+    monkeypatch.setattr(Scorer, "score_dataset", lambda *a, **k: pytest.fail("scored before refusing"))
+    code, _, err = run(capsys, "explain", *lander_files, "--compare-agent", str(bundled("Acrobot-v1").agent))
+    assert code == 2 and err.startswith("error:") and "Acrobot" not in err.split("error:")[0], err

@@ -17,7 +17,7 @@ with like: under the checkpoint that changed its mind, its new action against it
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -212,3 +212,59 @@ def drift_video(result: DriftResult, traj, progress=None):
     return compose_grid_video(result.env_id, drift_paths(result, traj), result.step, progress=progress,
                               title=f"{result.env_id} · episode {result.episode_id} · step {result.step}, every"
                                     " checkpoint playing on")
+
+
+def compare_agents(agent, other, traj, steps: Sequence[int], samples: int = 1, seed: int = 0, names=("agent", "other"),
+                   equal_tol: float = 1e-6, equal_rtol: float = 0.01, progress=None, executor=None) -> list[dict]:
+    """Two agents on the same states: from the exact state of each of ``steps``, each agent takes its own
+    (mode) action and plays on to the end, ``samples`` times (sampled continuations where > 1, else its
+    mode, one rollout). Per step, ``other``'s mean return against ``agent``'s by the null-branch rule
+    (``judge_difference``: the 95% interval where sampled, the near-tie rule for one rollout each)."""
+    from xrl_core.counterfactuals import judge_difference
+    from xrl_core.replay import check_step
+    from xrl_core.rollouts import BranchJob, BranchSpec, run_branch_jobs
+
+    if agent.spec.id != other.spec.id:
+        raise InvalidParameterError(f"--compare-agent is an agent for {other.spec.id}, not {agent.spec.id}")
+    spec = agent.spec
+    steps = [check_step(traj, int(t)) for t in steps]
+    traj.require_seed("comparing two agents on its states")
+    jobs, chosen = [], []
+    for p in (agent, other):
+        acts = [p.act(np.asarray(traj.observations[t], np.float32)[None], deterministic=True)[0] for t in steps]
+        chosen.append(acts)
+        specs = [(BranchSpec.hold_raw(t, a, 1, s) if spec.is_continuous else BranchSpec.hold(t, int(a), 1, s))
+                 for t, a in zip(steps, acts) for s in range(samples)]
+        jobs.append(BranchJob(traj, specs, _OnePolicy(p)))
+    played = run_branch_jobs(agent, jobs, stochastic=samples > 1, seed=seed, progress=progress, executor=executor)
+    out = []
+    for j, t in enumerate(steps):
+        prefix = float(np.sum(np.asarray(traj.rewards[:t], np.float64)))
+        mine = [prefix + float(np.sum(r.rewards, dtype=np.float64)) for r in played[0][j * samples:(j + 1) * samples]]
+        theirs = [prefix + float(np.sum(r.rewards, dtype=np.float64)) for r in played[1][j * samples:(j + 1) * samples]]
+        tol = max(equal_tol, equal_rtol * abs(float(np.mean(mine))))
+        verdict = judge_difference(theirs, mine, tol, True, equal_tol)
+        out.append({"step": int(t), "samples": int(samples),
+                    names[0]: {"action": spec.taken_action_name(chosen[0][j]), "return": float(np.mean(mine)),
+                               "returns": mine},
+                    names[1]: {"action": spec.taken_action_name(chosen[1][j]), "return": float(np.mean(theirs)),
+                               "returns": theirs},
+                    "difference": verdict["diff"], "low": verdict["low"], "high": verdict["high"],
+                    "compared": verdict["compared"], "rule": verdict["rule"]})
+    return out
+
+
+def comparison_sentence(row: Mapping, names=("agent", "other")) -> str:
+    """``At step 44 other does clearly better than agent: 12.0 points more on average over 8 continuations
+    (95% 3.0 to 21.0)``, or "no clear difference", or the one-rollout form."""
+    a, b = names
+    how = (f" on average over {row['samples']} continuations (95% {row['low']:.1f} to {row['high']:.1f})"
+           if row["rule"] == "interval" else " (one rollout each)")
+    diff = float(row["difference"])
+    if row["compared"] == "equal":
+        return (f"At step {row['step']} {b} ({row[b]['action']}) and {a} ({row[a]['action']}) show no clear"
+                f" difference: {diff:+.1f} points{how}.")
+    word = "better" if row["compared"] == "better" else "worse"
+    clearly = "clearly " if row["rule"] == "interval" else ""
+    return (f"At step {row['step']} {b} ({row[b]['action']}) does {clearly}{word} than {a} ({row[a]['action']}):"
+            f" {abs(diff):.1f} points {'more' if diff > 0 else 'less'}{how}.")

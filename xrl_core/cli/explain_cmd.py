@@ -24,6 +24,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.paths import FILE_OR_FOLDER, path_role
 
 MAX_SAMPLES = 1000
 
@@ -63,6 +64,10 @@ def register(sub) -> None:
                    help="one rollout each: also count as equal a return within R x |null branch's return| (default"
                         " 0.01: near-ties are ties, e.g. 296 against 295; 0 for the exact comparison)")
     p.add_argument("--compare", metavar="M1,M2", help="explain the pick of each metric side by side (the paper's Figures 2-4)")
+    path_role(p.add_argument("--compare-agent", metavar="ZIP|DIR",
+                             help="a second agent for the same env: from each branch point both agents take their own"
+                                  " action and play on (the same samples as the branches), and the second is judged"
+                                  " against the first by the null-branch rule"), "in", FILE_OR_FOLDER)
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
     p.add_argument("--engine", default="auto", metavar="auto|inline|tree|server",
                    help="how the branches are played, the same branches every way: auto (the default: the tree engine"
@@ -186,6 +191,9 @@ def cmd_explain(args) -> int:
     if args.engine not in ENGINES:
         raise InvalidParameterError(f"--engine {args.engine!r}: choose one of {', '.join(ENGINES)}")
     metrics = _compare_names(args.compare) if args.compare is not None else [args.metric]
+    if args.compare and args.compare_agent:
+        raise InvalidParameterError("--compare-agent compares two agents on one metric's pick; drop --compare (or"
+                                    " run once per metric)")
     if args.compare and args.param:
         raise InvalidParameterError("--param applies to one --metric; with --compare write each metric's"
                                     " parameters into its name, e.g. --compare v_goal:eps=0.01,classic")
@@ -207,6 +215,7 @@ def _explain(args, config, specs, executor) -> int:
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
     policy = policy_source_arg(args, agent, dataset)
+    other = _other_agent(args) if args.compare_agent else None  # a wrong or foreign file fails before any work
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
@@ -224,9 +233,14 @@ def _explain(args, config, specs, executor) -> int:
                          aggregate=args.aggregate, progress=update, policy=policy, executor=executor,
                          engine=args.engine)
         explanations[ex.metric.label] = ex
+    versus = _compare_agent(args, agent, other, dataset, next(iter(explanations.values())), executor) \
+        if other is not None else None
     if args.json:
         payloads = {k: _public(ex.to_dict(with_actions=args.with_actions), args.with_actions) for k, ex in explanations.items()}
-        print_json({"compare": payloads} if args.compare else next(iter(payloads.values())))
+        out = {"compare": payloads} if args.compare else next(iter(payloads.values()))
+        if versus is not None:
+            out["compare_agent"] = versus
+        print_json(out)
         return 0
     for label, ex in explanations.items():
         r = ex.result
@@ -244,8 +258,38 @@ def _explain(args, config, specs, executor) -> int:
         if r.branches:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
         print(f"  {r.verdict}")
+    if versus is not None:
+        from xrl_core.drift import comparison_sentence
+
+        print(f"Against {versus['other']} ({versus['rule_words']}):")
+        for row in versus["steps"]:
+            print("  " + comparison_sentence(row, ("this agent", "the other agent")))
     print(branching_line([ex.result for ex in explanations.values()]), file=sys.stderr)
     return 0
+
+
+def _other_agent(args):
+    from xrl_core.agents import load_agent
+
+    return load_agent(args.compare_agent, args.env, trust=bool(args.trust_agent))
+
+
+def _compare_agent(args, agent, other, dataset, ex, executor) -> dict:
+    """``--compare-agent``: both agents from the explained branch points (xrl_core.drift.compare_agents)."""
+    from pathlib import Path
+
+    from xrl_core.drift import compare_agents
+
+    traj = dataset.by_id(ex.episode_id)
+    samples = int((ex.result.config or {}).get("samples", 1)) if ex.result.summary.get("rule") == "interval" else 1
+    with progress_bar(0, "both agents play on", unit="rollout") as update:
+        rows = compare_agents(agent, other, traj, ex.result.branch_steps, samples=samples,
+                              seed=int((ex.result.config or {}).get("seed", 0)), names=("this agent", "the other agent"),
+                              equal_tol=args.equal_tol, equal_rtol=args.equal_rtol, progress=update, executor=executor)
+    rule = (f"{samples} sampled continuations each, 95% interval rule" if samples > 1
+            else "one rollout each, near-tie rule")
+    return {"other": Path(args.compare_agent).name, "other_sha256": other.sha256, "samples": samples,
+            "rule_words": rule, "steps": rows}
 
 
 def branching_line(results) -> str:
