@@ -92,6 +92,13 @@ URL_WIDGETS = {"env": "env", "dataset": "dataset_source", "metric": "metric"}
 URL_PARAMS = ("env", "dataset", "metric", "episode", "step")
 
 
+def _quoted(value) -> str:
+    """A value from the URL as an error line quotes it: cut to 40 characters, one line (a link can hold
+    10,000 characters or a newline)."""
+    text = repr(str(value))
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _apply_url(options: dict[str, list[str]]) -> None:
     written = st.session_state.setdefault("_url_written", {})
     problems = st.session_state.setdefault("_url_problems", [])
@@ -104,7 +111,7 @@ def _apply_url(options: dict[str, list[str]]) -> None:
             if value in options[param]:
                 st.session_state[URL_WIDGETS[param]] = value
             else:
-                problems.append(f"The link's {param} {value!r} is not one of {', '.join(options[param])};"
+                problems.append(f"The link's {param} {_quoted(value)} is not one of {', '.join(options[param])};"
                                 " the sidebar keeps its choice.")
         elif param == "episode":
             st.session_state["_url_episode"] = value
@@ -113,7 +120,7 @@ def _apply_url(options: dict[str, list[str]]) -> None:
             try:
                 st.session_state["chosen_step"] = int(value)
             except ValueError:
-                problems.append(f"The link's step {value!r} is not a number.")
+                problems.append(f"The link's step {_quoted(value)} is not a number.")
 
 
 def _write_url(param: str, value) -> None:
@@ -310,7 +317,7 @@ def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
             set_chosen_episode(int(wanted), keep_step=True)
             st.session_state.pop(key, None)
         except ValueError:
-            show_error(TrajectoryNotFoundError(f"episode {wanted!r} is not a number"))
+            show_error(TrajectoryNotFoundError(f"episode {_quoted(wanted)} is not a number"))
         except TrajectoryNotFoundError as exc:
             show_error(exc)
     by_id = {r["episode_id"]: r for r in ctx.rows}
