@@ -143,8 +143,10 @@ def train(
     Writes ``agent.zip``, ``training.parquet``, ``checkpoints.npz`` (the weights of every rollout
     a recorded episode was played in), ``frozen.parquet`` and ``manifest.json`` into ``out_dir``.
     ``checkpoint_every`` steps the files written so far are saved (0: only at the end). A folder
-    that already holds a run is refused unless ``overwrite``, which first removes that run's files
-    (so none of them, e.g. an old ``frozen.parquet``, is left beside the new run's).
+    that already holds a run is refused unless ``overwrite``: the new run is then written into a folder
+    beside it and swapped in whole at the end (xrl_core.staged_dir), so a run that fails or is killed
+    leaves the old one intact, and none of the old run's files (e.g. an old ``frozen.parquet``) is left
+    beside the new run's; other files in the folder are kept.
     """
     import uuid
 
@@ -160,9 +162,15 @@ def train(
     out = Path(out_dir)
     check_run_dir(out, overwrite)
     check_writable(out / "manifest.json")
-    if overwrite:
-        for name in RUN_FILES:
-            (out / name).unlink(missing_ok=True)
+    if overwrite and any((out / name).exists() for name in RUN_FILES):
+        # The new run is written beside the old one and swapped in at the end: a run that fails or is
+        # killed leaves the old run as it was (issue 30: --overwrite deleted it first).
+        from xrl_core.staged_dir import staged_replacement
+
+        with staged_replacement(out, RUN_FILES) as stage:
+            result = train(env_id, timesteps, seed, stage, record_every, frozen_episodes, eval_episodes, hyperparams,
+                           progress, checkpoint_every, torch_threads, preset, eval_every, eval_checkpoint_episodes)
+        return _moved(result, out)
     torch.set_num_threads(torch_threads)
     hp = recipe.hyperparams_for(env_id)
     hp.update(hyperparams or {})
@@ -195,6 +203,17 @@ def train(
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return TrainResult(out, run.agent_path, run.training_path, frozen_path, manifest,
                        run.checkpoints_path if sink.episodes else None)
+
+
+def _moved(result: TrainResult, out: Path) -> TrainResult:
+    """``result`` with its paths in ``out``, where its folder was swapped."""
+    from dataclasses import replace
+
+    def here(path):
+        return None if path is None else out / Path(path).name
+
+    return replace(result, out_dir=out, agent_path=here(result.agent_path), training_dataset=here(result.training_dataset),
+                   frozen_dataset=here(result.frozen_dataset), checkpoints=here(result.checkpoints))
 
 
 def _recorded_env(env_id: str, sink: EpisodeSink, seed: int):
