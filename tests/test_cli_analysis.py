@@ -106,7 +106,7 @@ def test_inspect_lookahead_text(xrl, bundled):
     shortest = min(ds.trajectories, key=lambda t: t.length)
     code, out, _ = xrl("inspect", "--env", ENV, "--dataset-kind", "frozen", "--trajectory", str(shortest.episode_id),
                        "--metric", "bellman", "--q-estimator", "lookahead")
-    assert code == 0 and f"episode {shortest.episode_id}" in out and len(out.splitlines()) == shortest.length + 2
+    assert code == 0 and f"episode {shortest.episode_id}" in out and len(out.splitlines()) == shortest.length + 3  # title, Q names, header
 
 
 def test_reproduce_env_json_shape(xrl):
@@ -353,3 +353,14 @@ def test_a_pick_from_larger_than_the_dataset_is_said_as_the_dataset(xrl, stream)
     code, out, _ = xrl("rank", "--env", ENV, "--pick-from", "100000", "--top", "1", *stream)
     n = int(out.split(": ", 1)[1].split(" episodes")[0])
     assert code == 0 and f"best outcome among the top {n})" in out and f"top {n}: " in out
+
+
+def test_inspect_names_the_actions(capsys):
+    """Issue 29: the action column reads "torque +1", not 2, and the Q columns are named."""
+    from xrl_core.cli.main import main
+
+    assert main(["inspect", "--env", "Acrobot-v1", "--trajectory", "2186"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1] == "Q(o_t, .) per action: torque -1 | no torque | torque +1"
+    rows = [line.split() for line in out[3:]]
+    assert rows and all(r[1] == "torque" and r[2] in ("-1", "+1") or r[1:3] == ["no", "torque"] for r in rows)

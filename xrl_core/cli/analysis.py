@@ -302,11 +302,14 @@ def cmd_inspect(args) -> int:
         return 0
     print(f"{dataset.env_id} episode {traj.episode_id}: return {traj.episode_return:.1f}, length {traj.length};"
           f" I_tau ({metric.label}, {args.aggregate}) = {score.trajectory_importance:.5g}")
-    print(f"{'t':>5} {'action':>8} {'reward':>9} {'V(o_t)':>9} {'dQ':>9} {'R':>9} {'I':>10}  Q(o_t, .)")
-    for s in steps:
-        action = s["action"] if isinstance(s["action"], int) else "[" + ",".join(f"{x:+.2f}" for x in s["action"]) + "]"
+    # Actions by name (issue 29): "fire main engine", not 2; a continuous action as what it did.
+    names = [spec.taken_action_name(traj.actions[s["t"]]) for s in steps]
+    width = max([len("action"), *map(len, names)])
+    print(f"Q(o_t, .) per action: {' | '.join(spec.action_names)}")
+    print(f"{'t':>5} {'action':<{width}} {'reward':>9} {'V(o_t)':>9} {'dQ':>9} {'R':>9} {'I':>10}  Q(o_t, .)")
+    for s, name in zip(steps, names):
         q = " ".join(f"{x:.2f}" for x in s["q"])
-        print(f"{s['t']:>5} {action!s:>8} {s['reward']:>9.3f} {s['value']:>9.3f} {s['delta_q']:>9.4f}"
+        print(f"{s['t']:>5} {name:<{width}} {s['reward']:>9.3f} {s['value']:>9.3f} {s['delta_q']:>9.4f}"
               f" {s['radical']:>9.4f} {s['importance']:>10.5f}  {q}")
     return 0
 
