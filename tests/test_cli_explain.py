@@ -288,3 +288,23 @@ def test_compare_agent_for_another_env_fails_before_any_work(lander_files, capsy
     monkeypatch.setattr(Scorer, "score_dataset", lambda *a, **k: pytest.fail("scored before refusing"))
     code, _, err = run(capsys, "explain", *lander_files, "--compare-agent", str(bundled("Acrobot-v1").agent))
     assert code == 2 and err.startswith("error:") and "Acrobot" not in err.split("error:")[0], err
+
+
+def test_text_output_has_a_table_of_alternatives_per_branch_point(lander_files, capsys):
+    """Issue 29: each branch point lists its alternatives: mean return, difference from the null branch, the
+    interval where sampled (here one rollout each) and the verdict, the numbers the JSON holds."""
+    code, out, err = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0,1",
+                         "--deterministic")
+    assert code == 0, err
+    lines = out.splitlines()
+    headers = [i for i, line in enumerate(lines) if line.split()[:3] == ["alternative", "return", "vs"]]
+    assert len(headers) == 2
+    code, js, _ = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0,1",
+                      "--deterministic", "--json")
+    points = json.loads(js)["branch_points"]
+    for h, point in zip(headers, points):
+        rows = lines[h + 1: h + 1 + len(point["alternatives"])]
+        assert all("one rollout" in r for r in rows)
+        for c in point["alternatives"]:
+            assert any(r.split()[-1] == ("equal" if c["compared"] == "equal" else c["compared"])
+                       and f"{c['return_change']:+.1f}" in r for r in rows), (c, rows)

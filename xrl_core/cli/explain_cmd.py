@@ -176,7 +176,23 @@ def _point_lines(result) -> list[str]:
         lines.append(f"  step {p['step']}: own action '{n['action_name']}' played on {n['return']:.1f}{over}"
                      f"{_interval(n['low'], n['high'])}; alternatives worse {counts['worse']}, {equal}"
                      f" {counts['equal']}, better {counts['better']}")
+        lines += _alternatives_table(comps, equal)
     return lines
+
+
+def _alternatives_table(comps: list[dict], equal: str) -> list[str]:
+    """Per branch point (issue 29): each alternative's mean return, its difference from the null branch,
+    the difference's 95% interval where sampled, and the verdict."""
+    if not comps:
+        return []
+    width = max(len("alternative"), *(len(c["action_name"]) for c in comps))
+    rows = [f"    {'alternative':<{width}} {'return':>9} {'vs own':>8} {'95% interval':>17}  verdict"]
+    for c in sorted(comps, key=lambda c: c["return_change"]):
+        iv = f"{c['low']:+.1f} .. {c['high']:+.1f}" if c.get("low") is not None else "one rollout"
+        verdict = equal if c["compared"] == "equal" else c["compared"]
+        rows.append(f"    {c['action_name']:<{width}} {c['mean_return']:>9.1f} {c['return_change']:>+8.1f}"
+                    f" {iv:>17}  {verdict}")
+    return rows
 
 
 def cmd_explain(args) -> int:
