@@ -4,7 +4,8 @@ A generator: value classes (wrong types, huge ints, NaN, unicode, 10,000 charact
 metric and Q parameters spelled into the metric) x every URL parameter the app reads (and some it does
 not), on every page of dashboard/pages.py. No exception box, and every error box is one short line.
 The fast part opens each page once with every parameter hostile at once, and each value class on the
-pages that read episode and step; the full product is @slow.
+pages that read episode and step; every (parameter, value) pair on a page in turn is @slow (the full
+product with XRL_HOSTILE_FULL=1).
 """
 
 from __future__ import annotations
@@ -85,9 +86,19 @@ def test_each_value_class_as_a_choice(lander_assets, param, value):
     _check(_open("overview", {param: VALUES[value]}), f"{param}={value}")
 
 
+def _covering() -> list[tuple[str, str, str]]:
+    """Every (parameter, value class) pair once, on pages taken in turn (so every page meets every
+    parameter), in 135 runs instead of the whole 1,350 (about 30 minutes; XRL_HOSTILE_FULL=1 runs those)."""
+    import os
+
+    pages = list(PAGES)
+    pairs = [(param, value) for param in PARAMS for value in VALUES]
+    if os.environ.get("XRL_HOSTILE_FULL") == "1":
+        return [(page, param, value) for page in pages for param, value in pairs]
+    return [(pages[i % len(pages)], param, value) for i, (param, value) in enumerate(pairs)]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("value", list(VALUES))
-@pytest.mark.parametrize("param", PARAMS)
-@pytest.mark.parametrize("page", list(PAGES))
+@pytest.mark.parametrize("page,param,value", _covering())
 def test_the_whole_product(lander_assets, page, param, value):
     _check(_open(page, {param: VALUES[value]}), f"{page} {param}={value}")
