@@ -82,7 +82,7 @@ def test_render_fps_beyond_its_range(capsys, probe):
 
 @pytest.mark.parametrize("what", ["folder", "binary.md"])
 def test_reproduce_results_checked_before_the_run(capsys, probe, what):
-    refused(capsys, ["reproduce", "--results", probe["root"] / what], "--results" if what != "folder" else "directory")
+    refused(capsys, ["reproduce", "--results", probe["root"] / what], "--results" if what != "folder" else "is a folder, not a regular file")
 
 
 # -- wrong or silent results -----------------------------------------------------------------------------------
