@@ -33,6 +33,7 @@ from their own generator).
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
@@ -114,7 +115,10 @@ def _sizes(tasks: Sequence, sizes: Sequence[int] | None) -> list[int]:
     return [1] * len(tasks) if sizes is None else [int(s) for s in sizes]
 
 
-USER_CODE_VARS = ("XRL_PLUGINS", "XRL_ENV_MODULES")  # modules the user named; a worker imports them too
+# Modules the user named, and where Python finds them: a worker imports them too, and so does any fresh
+# interpreter it starts (the tree engine's walker). A forkserver started earlier in the process has the
+# environment of that moment, so the caller's values are sent with every task.
+USER_CODE_VARS = ("XRL_PLUGINS", "XRL_ENV_MODULES", "PYTHONPATH")
 
 
 def _user_code() -> dict:
@@ -127,6 +131,11 @@ def _load_user_code(names: dict) -> None:
     if not names:
         return
     os.environ.update(names)
+    for entry in filter(None, names.get("PYTHONPATH", "").split(os.pathsep)):
+        if entry not in sys.path:
+            sys.path.append(entry)
+    if not (names.get("XRL_PLUGINS") or names.get("XRL_ENV_MODULES")):
+        return
     from xrl_core.envs import load_env_modules
     from xrl_core.plugins import load_plugins
 
