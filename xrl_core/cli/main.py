@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "xrl_core.cli.minari_cmd",
     "xrl_core.cli.warm_cmd",
     "xrl_core.cli.drift_cmd",
+    "xrl_core.cli.agreement_cmd",
 ]
 
 
