@@ -39,6 +39,7 @@ import numpy as np
 
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import UnsupportedSpaceError
+from xrl_core.registry import Registry
 
 # Grid evaluations of a critic: at most this many (observation, action) rows per forward pass.
 CRITIC_ROWS = 16384
@@ -318,6 +319,11 @@ KINDS: dict[tuple[str, bool], type[AgentKind]] = {
     ("SAC", True): SquashedGaussianActorQ,
     ("TD3", True): DeterministicActorQ,
 }
+
+# The algorithms xrl loads, by name (``--algo``, RL Zoo folders, checkpoint files); each has its kinds in KINDS.
+ALGORITHMS: Registry[str] = Registry("algorithm")
+for _name in ("PPO", "A2C", "DQN", "SAC", "TD3"):
+    ALGORITHMS.register(_name, _name)
 
 
 def make_kind(model, spec: EnvSpec, algorithm: str) -> AgentKind:

@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from xrl_core.agent_kinds import AgentKind, make_kind
+from xrl_core.agent_kinds import ALGORITHMS, AgentKind, make_kind
 from xrl_core.agent_zip import (
     NEEDED_ENTRIES,
     _constant_zero,
@@ -41,12 +41,7 @@ from xrl_core.agent_zip import (
 from xrl_core.envs import EnvSpec, get_env_spec, make_env
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 from xrl_core.io import file_sha256
-from xrl_core.registry import Registry
 from xrl_core.vecnormalize import ObsNormalizer
-
-ALGORITHMS: Registry[str] = Registry("algorithm")
-for _name in ("PPO", "A2C", "DQN", "SAC", "TD3"):
-    ALGORITHMS.register(_name, _name)
 
 
 class Policy(Protocol):

@@ -134,7 +134,7 @@ def _check_meta(path: Path, meta: dict) -> None:
     for field in ("env_id", "algorithm", "run_id"):
         if not isinstance(meta.get(field), str) or not meta[field]:
             bad(field, "a name")
-    from xrl_core.agents import ALGORITHMS
+    from xrl_core.agent_kinds import ALGORITHMS
 
     if meta["algorithm"] not in ALGORITHMS:
         bad("algorithm", f"one of {', '.join(ALGORITHMS.names())}")

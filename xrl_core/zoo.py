@@ -24,6 +24,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from xrl_core.agent_kinds import ALGORITHMS
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 from xrl_core.vecnormalize import ObsNormalizer, read_vecnormalize
 
@@ -252,8 +253,6 @@ def read_zoo_folder(path: str | os.PathLike, env_id: str) -> ZooRun:
 
 
 def _read_run(path: Path, folder: Path, env_id: str) -> ZooRun:
-    from xrl_core.agents import ALGORITHMS
-
     run_env, params = _run_params(folder)
     if run_env is not None and run_env != env_id:
         raise SpaceMismatchError(f"the RL Zoo run {folder} was trained on {run_env}, not {env_id}; pass --env {run_env}")

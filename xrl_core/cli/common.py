@@ -98,7 +98,7 @@ def agent_help() -> str:
 
 
 def algorithm_names() -> list[str]:
-    from xrl_core.agents import ALGORITHMS
+    from xrl_core.agent_kinds import ALGORITHMS
 
     return ALGORITHMS.names()
 
