@@ -33,7 +33,8 @@ from xrl_core.errors import (
     UnsupportedEnvError,
     UnsupportedSpaceError,
 )
-from xrl_core.replay import ROUTES, probe_routes, restore_state, verify_replay
+from xrl_core.replay import restore_state, verify_replay
+from xrl_core.state_routes import ROUTES, probe_routes
 
 ROOT = Path(__file__).resolve().parent.parent
 HAS_MUJOCO = True
@@ -187,7 +188,7 @@ def test_a_route_is_only_offered_where_it_applies():
     assert not ROUTES["mujoco_state"].supports(cart) and ROUTES["replay"].supports(walker)
     cart.close()
     walker.close()
-    assert probe_routes("BipedalWalker-v3") == ("replay", True)
+    assert probe_routes(get_env_spec("BipedalWalker-v3")) == ("replay", True)
 
 
 # -- a user's own env: --env-module, plugins, and a nondeterministic one --------------------------

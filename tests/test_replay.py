@@ -7,7 +7,8 @@ from _metrics_fakes import RandomPolicy
 from xrl_core.collect import run_episodes
 from xrl_core.envs import ENVS, get_env_spec, make_env
 from xrl_core.errors import ReplayMismatchError, StepOutOfRangeError
-from xrl_core.replay import ROUTES, restore_state, verify_replay
+from xrl_core.replay import restore_state, verify_replay
+from xrl_core.state_routes import ROUTES
 from xrl_core.trajectory import Trajectory
 
 

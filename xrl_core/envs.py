@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from xrl_core.registry import Registry
+from xrl_core.state_routes import probe_routes
 
 # Offscreen rendering: pygame must pick the dummy video driver before it is first imported.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -53,7 +54,7 @@ class EnvSpec:
     max_episode_steps: int
     success_threshold: float | None  # a return at or above it is a success
     shorter_is_better: bool  # Acrobot: reaching the goal sooner is better
-    state_route: str  # the fastest exact-state route that works, see xrl_core.replay
+    state_route: str  # the fastest exact-state route that works, see xrl_core.state_routes
     outcome: OutcomeFn = field(repr=False, compare=False)
     action_grid: np.ndarray | None = field(default=None, repr=False, compare=False)
     description: str = ""
@@ -90,6 +91,17 @@ class EnvSpec:
         if rule == "return_at_least" and self.success_threshold is None:
             raise ValueError(f"env {self.id}: success_rule 'return_at_least' needs a success_threshold")
         object.__setattr__(self, "success_rule", rule)
+
+    def make(self, render_mode: str | None = None, checked: bool = True):
+        """A fresh Gymnasium env of this spec (with its standard time limit); see :func:`make_env`."""
+        import gymnasium as gym
+
+        if self.id in gym.registry:
+            _route_mujoco_warnings(gym.registry[self.id].entry_point)
+        try:
+            return gym.make(self.id, render_mode=render_mode, disable_env_checker=not checked, **self.make_kwargs)
+        except gym.error.DependencyNotInstalled as exc:
+            raise _missing_dependency(self.id, exc) from None
 
     @property
     def n_actions(self) -> int:
@@ -214,15 +226,7 @@ def make_env(env_id: str, render_mode: str | None = None, checked: bool = True):
     and step, about spaces and return types): the rollout engine restores an env per branch, from
     an env that was checked when its episode was recorded, and the check cost 0.2 ms a branch.
     """
-    import gymnasium as gym
-
-    spec = get_env_spec(env_id)
-    if env_id in gym.registry:
-        _route_mujoco_warnings(gym.registry[env_id].entry_point)
-    try:
-        return gym.make(spec.id, render_mode=render_mode, disable_env_checker=not checked, **spec.make_kwargs)
-    except gym.error.DependencyNotInstalled as exc:
-        raise _missing_dependency(env_id, exc) from None
+    return get_env_spec(env_id).make(render_mode=render_mode, checked=checked)
 
 
 def _missing_dependency(env_id: str, exc: Exception):
@@ -365,7 +369,7 @@ register_env(
 # observation size from its spaces, the time limit and success threshold from gym.spec(id), and
 # the outcome words from OUTCOMES below where xrl knows the env family (else "terminated" /
 # "time limit"). The exact-state route and whether seed + action replay is exact at all are found
-# by a short probe (xrl_core.replay.probe_routes). docs/ENVS.md lists what works where.
+# by a short probe (xrl_core.state_routes.probe_routes). docs/ENVS.md lists what works where.
 
 ENV_MODULES_VAR = "XRL_ENV_MODULES"
 # Continuous actions are read through a grid of low / middle / high per dimension: the full product
@@ -535,7 +539,7 @@ def derive_env_spec(env_id: str) -> EnvSpec:
     """
     import gymnasium as gym
 
-    from xrl_core.errors import UnknownNameError, UnsupportedEnvError
+    from xrl_core.errors import UnknownNameError, UnsupportedEnvError, XRLError
 
     if not isinstance(env_id, str) or not env_id:
         raise UnknownNameError(f"environment id {env_id!r} is not a name; see `xrl envs`")
@@ -589,25 +593,16 @@ def derive_env_spec(env_id: str) -> EnvSpec:
         outcome_colors={**{o: GOOD for o in decl.good}, **{o: BAD for o in decl.bad}}, derived=True,
         observation_dim=int(obs_space.shape[0]), replay_exact=not gspec.nondeterministic,
     )
-    _DERIVED[env_id] = spec  # provisional: the probe below makes its envs through get_env_spec
     if spec.replay_exact:
-        from xrl_core.errors import XRLError
-        from xrl_core.replay import probe_routes
-
         try:
-            route, exact = probe_routes(env_id)
+            route, exact = probe_routes(spec)  # its envs are made by the spec itself, not through get_env_spec
         except XRLError:
-            _DERIVED.pop(env_id, None)
             raise
         except Exception as exc:  # noqa: BLE001 - the env's own code failed while it was stepped with random actions
-            _DERIVED.pop(env_id, None)
             raise UnsupportedEnvError(f"{env_id} failed while xrl probed it with seeded random actions"
                                       f" ({type(exc).__name__}: {str(exc)[:200]})") from None
-        except BaseException:
-            _DERIVED.pop(env_id, None)
-            raise
         spec = replace(spec, state_route=route, replay_exact=exact)
-        _DERIVED[env_id] = spec
+    _DERIVED[env_id] = spec
     return spec
 
 
