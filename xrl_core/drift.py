@@ -189,19 +189,25 @@ def drift_sentence(rows: Sequence[DriftRow], step: int) -> str:
             f" ({new.q[new.action_index]:.1f} against {new.q[old.action_index]:.1f}, one rollout each).")
 
 
+def continuation_path(traj, step: int, label: str, actions, rewards, terminated: bool, truncated: bool):
+    """A path that follows ``traj``'s recorded actions before ``step``, then a rollout from it."""
+    from xrl_core.render.paths import RenderPath
+
+    acts = np.concatenate([np.asarray(traj.actions[:step]), np.asarray(actions, traj.actions.dtype)])
+    rews = np.concatenate([np.asarray(traj.rewards[:step], np.float64), np.asarray(rewards, np.float64)])
+    return RenderPath(label, traj.require_seed("rendering"), acts, rews, bool(terminated), bool(truncated),
+                      branch_step=step)
+
+
 def drift_paths(result: DriftResult, traj) -> list:
     """What a video of the moment shows: the original, then each policy's own continuation from the step
     (the recorded actions before it, then its rollout), labelled with who played it."""
     from xrl_core.render.paths import RenderPath
 
-    step = result.step
     paths = [RenderPath.from_trajectory(traj)]
     for r in result.rows:
         label = r.policy if r.training_step is None else f"{r.policy} (step {r.training_step:,})"
-        actions = np.concatenate([np.asarray(traj.actions[:step]), np.asarray(r.actions, traj.actions.dtype)])
-        rewards = np.concatenate([np.asarray(traj.rewards[:step], np.float64), np.asarray(r.rewards, np.float64)])
-        paths.append(RenderPath(label, traj.require_seed("rendering"), actions, rewards, r.terminated, r.truncated,
-                                branch_step=step))
+        paths.append(continuation_path(traj, result.step, label, r.actions, r.rewards, r.terminated, r.truncated))
     return paths
 
 
@@ -215,11 +221,14 @@ def drift_video(result: DriftResult, traj, progress=None):
 
 
 def compare_agents(agent, other, traj, steps: Sequence[int], samples: int = 1, seed: int = 0, names=("agent", "other"),
-                   equal_tol: float = 1e-6, equal_rtol: float = 0.01, progress=None, executor=None) -> list[dict]:
+                   equal_tol: float = 1e-6, equal_rtol: float = 0.01, progress=None, executor=None,
+                   keep_rollouts: bool = False) -> list[dict]:
     """Two agents on the same states: from the exact state of each of ``steps``, each agent takes its own
     (mode) action and plays on to the end, ``samples`` times (sampled continuations where > 1, else its
     mode, one rollout). Per step, ``other``'s mean return against ``agent``'s by the null-branch rule
-    (``judge_difference``: the 95% interval where sampled, the near-tie rule for one rollout each)."""
+    (``judge_difference``: the 95% interval where sampled, the near-tie rule for one rollout each).
+    ``keep_rollouts``: each row also holds, under ``"rollouts"``, each agent's first continuation (its env
+    actions and rewards from the step on, how it ended), what :func:`comparison_video` shows."""
     from xrl_core.counterfactuals import judge_difference
     from xrl_core.replay import check_step
     from xrl_core.rollouts import BranchJob, BranchSpec, run_branch_jobs
@@ -244,14 +253,41 @@ def compare_agents(agent, other, traj, steps: Sequence[int], samples: int = 1, s
         theirs = [prefix + float(np.sum(r.rewards, dtype=np.float64)) for r in played[1][j * samples:(j + 1) * samples]]
         tol = max(equal_tol, equal_rtol * abs(float(np.mean(mine))))
         verdict = judge_difference(theirs, mine, tol, True, equal_tol)
-        out.append({"step": int(t), "samples": int(samples),
-                    names[0]: {"action": spec.taken_action_name(chosen[0][j]), "return": float(np.mean(mine)),
-                               "returns": mine},
-                    names[1]: {"action": spec.taken_action_name(chosen[1][j]), "return": float(np.mean(theirs)),
-                               "returns": theirs},
-                    "difference": verdict["diff"], "low": verdict["low"], "high": verdict["high"],
-                    "compared": verdict["compared"], "rule": verdict["rule"]})
+        row = {"step": int(t), "samples": int(samples),
+               names[0]: {"action": spec.taken_action_name(chosen[0][j]), "return": float(np.mean(mine)),
+                          "returns": mine},
+               names[1]: {"action": spec.taken_action_name(chosen[1][j]), "return": float(np.mean(theirs)),
+                          "returns": theirs},
+               "difference": verdict["diff"], "low": verdict["low"], "high": verdict["high"],
+               "compared": verdict["compared"], "rule": verdict["rule"]}
+        if keep_rollouts:
+            row["rollouts"] = {name: _rollout_record(played[k][j * samples]) for k, name in enumerate(names)}
+        out.append(row)
     return out
+
+
+def _rollout_record(r) -> dict:
+    return {"actions": np.asarray(r.actions).tolist(), "rewards": np.asarray(r.rewards, np.float64).tolist(),
+            "terminated": bool(r.terminated), "truncated": bool(r.truncated)}
+
+
+def comparison_paths(row: Mapping, traj, names=("agent", "other")) -> list:
+    """What a video of two agents at one state shows: the original, then each agent's first continuation
+    from the row's step (from :func:`compare_agents` with ``keep_rollouts``), labelled with its name."""
+    from xrl_core.render.paths import RenderPath
+
+    step = int(row["step"])
+    return [RenderPath.from_trajectory(traj)] + [
+        continuation_path(traj, step, f"{name}: {row[name]['action']}", r["actions"], r["rewards"], r["terminated"],
+                          r["truncated"]) for name, r in ((n, row["rollouts"][n]) for n in names)]
+
+
+def comparison_video(env_id: str, row: Mapping, traj, names=("agent", "other"), progress=None):
+    """The side-by-side video of :func:`comparison_paths` from the step on (the grid renderer; cached by content)."""
+    from xrl_core.render.video import compose_grid_video
+
+    return compose_grid_video(env_id, comparison_paths(row, traj, names), int(row["step"]), progress=progress,
+                              title=f"{env_id} · episode {traj.episode_id} · step {row['step']}, two agents playing on")
 
 
 def comparison_sentence(row: Mapping, names=("agent", "other")) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import cf_view, context, glossary, messages, pages, selection
+from dashboard import agent_versus, cf_view, context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
 from xrl_core import ui_records
 from xrl_core.counterfactuals import DEFAULT_SAMPLES, CounterfactualConfig
@@ -129,3 +129,4 @@ else:
     cf_view.show_result(ctx, traj, entry, "cf")
     st.page_link(pages.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",
                  icon=":material/download:")
+agent_versus.show(ctx, traj, focus, samples if stochastic else 1, seed)
