@@ -261,6 +261,22 @@ def subsample(dataset, episodes: int | None, seed: int):
 
 
 # -- the whole job -------------------------------------------------------------------------------
+def agreement_estimate(agent, dataset, choice, asked: int, episodes: int | None = None, seed: int = 0):
+    """What scoring under ``asked`` policies will cost (a :class:`xrl_core.job_cost.JobEstimate`, or None where
+    the Q-estimator makes Q in one batched pass): the rollout Q is played by each policy in turn; the lookahead
+    branches depend on the env alone, so they are played once."""
+    from xrl_core.job_cost import JobEstimate, q_estimate
+
+    one = q_estimate(choice.q_estimator, _q_params(choice), agent, subsample(dataset, episodes, seed))
+    if one is None:
+        return None
+    times = int(asked) if choice.q_estimator == "rollout" else 1
+    what = one.what if times == 1 else f"{one.what}, once under each of the {times} policies"
+    return JobEstimate(what, one.seconds * times, one.basis,
+                       "fewer episodes (--episodes N) or checkpoints (--checkpoints first,last)")
+
+
+
 @dataclass
 class AgreementResult:
     env_id: str

@@ -320,9 +320,13 @@ def generate_counterfactuals(
     policies=None,
     engine: str = "auto",
     executor=None,
+    before_start=None,
 ) -> CounterfactualResult:
     """Play every branch of ``traj`` under ``config``, and the null branch of every branch point, and
     compare each alternative with the null branch (:func:`judge`).
+
+    ``before_start(estimate)``, where given, is shown the :class:`xrl_core.job_cost.JobEstimate` of the
+    branches before any is played (a front-end says it, and may stop the job by raising).
 
     ``step_importance`` (T,) is needed for ``branch_steps="top:M"``; ``importance_fn`` scores a
     branch as a whole trajectory under the chosen metric. ``policies`` (from
@@ -358,6 +362,11 @@ def generate_counterfactuals(
 
         executor = LocalExecutor(workers)
     every = specs + null_specs
+    if before_start is not None:
+        from xrl_core.job_cost import branches_estimate
+
+        before_start(branches_estimate(spec, traj, [b.step for b in every],
+                                       "fewer branch points (--branch-steps top:M), fewer --samples, or --deterministic"))
     engine = choose_engine(agent, every, engine, policies, config.stochastic, executor.remote, slots=executor.slots)
     raw = run_branches(agent, traj, every, policies=policies, stochastic=config.stochastic, seed=config.seed,
                        workers=workers, progress=progress, engine=engine, executor=executor)

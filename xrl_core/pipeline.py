@@ -57,13 +57,15 @@ def explain(
     policy=None,
     executor=None,
     engine: str = "auto",
+    before_start=None,
 ) -> Explanation:
     """Explain ``episode_id`` (default: the paper's pick among the top-k under ``metric``).
 
     ``policy`` (a :class:`xrl_core.policies.PolicySource`) says who plays the branches; None: the
     scorer's agent. ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers``
     processes) runs the branches, on the rollout ``engine`` (:mod:`xrl_core.rollouts`; the same
-    branches on every engine).
+    branches on every engine). ``before_start(estimate)`` is shown the branches' cost before they are
+    played, where they are not cached (:func:`xrl_core.counterfactuals.generate_counterfactuals`).
     """
     spec = MetricSpec.parse(metric)
     scores = scores if scores is not None else scorer.score_dataset(spec, aggregate=aggregate)
@@ -83,6 +85,7 @@ def explain(
         scorer.agent, traj, config, metric_key=metric_key, step_importance=own.importance,
         importance_fn=importance_fn, original_importance=own.trajectory_importance, workers=workers, executor=executor,
         progress=progress, policies=policy.for_trajectory(traj) if policy is not None else None, engine=engine,
+        before_start=before_start,
     )
     return Explanation(metric=spec, scores=scores, episode_id=eid, selected_by_rule=chosen is not None, rank=rank,
                        result=result)

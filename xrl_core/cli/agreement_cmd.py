@@ -17,6 +17,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
 
 
@@ -50,11 +51,12 @@ def register(sub) -> None:
                    help=f"bootstrap resamples of the episodes for the intervals (default {DEFAULT_DRAWS}; 0: none)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sample and the resamples (default 0)")
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_agreement)
 
 
 def cmd_agreement(args) -> int:
-    from xrl_core.agreement import MAX_DRAWS, agreement, check_choice, choose_checkpoints
+    from xrl_core.agreement import MAX_DRAWS, agreement, agreement_estimate, check_choice, choose_checkpoints
     from xrl_core.metric_choice import MetricChoice
     from xrl_core.metrics.params import parse_assignments
     from xrl_core.policies import resolve_policy_source
@@ -79,6 +81,7 @@ def cmd_agreement(args) -> int:
     store = resolve_policy_source(agent, dataset, "episode", args.checkpoints_file).store
     ids = choose_checkpoints(args.checkpoints, store.ids)  # a bad choice fails before any scoring
     n = min(len(dataset), args.episodes or len(dataset))
+    confirm_job(args, agreement_estimate(agent, dataset, choice, len(ids) + 1, args.episodes, args.seed))
     with progress_bar(n * (len(ids) + 1), f"scoring {choice.label} under {len(ids)} checkpoints and the final agent",
                       unit="episode") as update:
         result = agreement(agent, dataset, choice, ids, k=args.top, window=args.window, episodes=args.episodes,

@@ -19,6 +19,7 @@ from xrl_core.cli.common import (
     progress_bar,
     sample_filters,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, FOLDER, path_role
 
 
@@ -35,6 +36,7 @@ def register(sub) -> None:
     add_sample_options(p)
     add_backend_options(p)
     add_json_option(p)
+    add_yes_option(p)
     p.add_argument("--stream", action="store_true",
                    help="score the file a chunk of episodes at a time (for datasets too large to hold; same scores)")
     p.add_argument("--chunk-episodes", type=int, metavar="N",
@@ -46,6 +48,7 @@ def register(sub) -> None:
     p.add_argument("--trajectory", type=int, required=True, metavar="EPISODE_ID", help="episode id in the dataset")
     add_metric_options(p)
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("reproduce", help="the paper's tables: top-5 length, return, success and Spearman per metric",
@@ -63,6 +66,7 @@ def register(sub) -> None:
     add_sample_options(p)
     add_backend_options(p)
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_reproduce)
 
 
@@ -71,6 +75,15 @@ def _scorer(args, agent, dataset, executor=None):
     from xrl_core.metrics.params import parse_assignments
 
     return Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
+
+
+def _confirm_q(args, agent, dataset, trajectories=None) -> None:
+    """The Q-estimator's cost (lookahead, rollout) said before it runs; above the threshold, asked (--yes)."""
+    from xrl_core.job_cost import q_estimate
+    from xrl_core.metrics.params import parse_assignments
+
+    confirm_job(args, q_estimate(args.q_estimator, parse_assignments(args.q_param, "--q-param"), agent, dataset,
+                                 trajectories))
 
 
 def _metric(args):
@@ -131,6 +144,7 @@ def cmd_rank(args) -> int:
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         total = len(dataset)
         dataset = filter_dataset(dataset, filters)
+        _confirm_q(args, agent, dataset)
         scorer = _scorer(args, agent, dataset, executor)
         with progress_bar(len(dataset), f"scoring {metric.label}", unit="episode",
                           quiet=scorer.estimator.obs_only) as update:
@@ -281,6 +295,7 @@ def cmd_inspect(args) -> int:
     metric = _metric(args)
     agent, dataset = load_agent_arg(args), load_dataset_arg(args)
     traj = dataset.by_id(args.trajectory)
+    _confirm_q(args, agent, dataset, [traj])
     scorer = _scorer(args, agent, dataset)
     quiet = scorer.estimator.obs_only
     with progress_bar(traj.length, f"Q for episode {traj.episode_id}", unit="step", quiet=quiet) as update:
@@ -348,6 +363,7 @@ def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
     if args.env is not None:
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         kind = "custom" if args.dataset else args.dataset_kind
+        _confirm_q(args, agent, dataset)
         with progress_bar(0, f"metrics on {args.env} ({kind})", unit="metric") as update:
             result = reproduce(agent, dataset, kind, args.q_estimator, q_params, k=args.top, progress=update, **sample)
         if args.json:

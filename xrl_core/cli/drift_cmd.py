@@ -14,6 +14,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
 
 
@@ -37,6 +38,7 @@ def register(sub) -> None:
     p.add_argument("--top", type=int, default=5, metavar="K", help="top-k of the paper's selection rule (default 5)")
     p.add_argument("--with-actions", action="store_true", help="with --json: each continuation's actions")
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_drift)
 
 
@@ -63,7 +65,11 @@ def cmd_drift(args) -> int:
         if args.step is not None:
             check_step(traj, args.step)
     if args.trajectory is None or args.step is None:
-        scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
+        from xrl_core.job_cost import q_estimate
+
+        q_params = parse_assignments(args.q_param, "--q-param")
+        confirm_job(args, q_estimate(args.q_estimator, q_params, agent, dataset))  # the whole dataset is scored
+        scorer = Scorer(agent, dataset, args.q_estimator, q_params)
         with progress_bar(len(dataset), f"scoring ({metric.label})", unit="episode") as update:
             scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
         if args.trajectory is None:
@@ -71,6 +77,11 @@ def cmd_drift(args) -> int:
         step = args.step if args.step is not None else int(scores.by_id(traj.episode_id).critical_steps(1)[0])
     else:
         step = args.step
+    from xrl_core.job_cost import branches_estimate
+
+    asked = len(parse_checkpoint_choice(args.checkpoints, source.store.ids)) + 1  # and the final agent
+    confirm_job(args, branches_estimate(agent.spec, traj, [step] * asked * (agent.spec.n_actions + 1),
+                                        "fewer checkpoints (--checkpoints first,last or a list of ids)"))
     with progress_bar(0, "every checkpoint plays on", unit="rollout") as update:
         result = drift(agent, dataset, traj, step, args.checkpoints, progress=update)
     if args.json:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from contextlib import ExitStack, contextmanager
 
 from xrl_core.cli.common import (
     MAX_WORKERS,
@@ -24,6 +25,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE_OR_FOLDER, path_role
 
 MAX_SAMPLES = 1000
@@ -77,6 +79,7 @@ def register(sub) -> None:
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
     p.add_argument("--with-actions", action="store_true", help="include every branch's full action sequence in --json")
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_explain)
 
 
@@ -232,6 +235,9 @@ def _explain(args, config, specs, executor) -> int:
     dataset = load_dataset_arg(args)
     policy = policy_source_arg(args, agent, dataset)
     other = _other_agent(args) if args.compare_agent else None  # a wrong or foreign file fails before any work
+    from xrl_core.job_cost import q_estimate
+
+    confirm_job(args, q_estimate(args.q_estimator, parse_assignments(args.q_param, "--q-param"), agent, dataset))
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
     if args.trajectory is not None:
         traj = dataset.by_id(args.trajectory)
@@ -243,11 +249,11 @@ def _explain(args, config, specs, executor) -> int:
     for metric in specs:
         with progress_bar(len(dataset), f"scoring ({metric.label})", unit="episode") as update:
             scores = scorer.score_dataset(metric, aggregate=args.aggregate, progress=update)
-        with progress_bar(0, f"branching ({metric.label})", unit="branch") as update:
+        with _bar_after_start(f"branching ({metric.label})", "branch") as update:
             ex = explain(scorer, metric, episode_id=args.trajectory, config=config, top_k=args.top, scores=scores,
                          branch_importance=False if args.no_branch_importance else None, workers=args.workers,
                          aggregate=args.aggregate, progress=update, policy=policy, executor=executor,
-                         engine=args.engine)
+                         engine=args.engine, before_start=lambda estimate: confirm_job(args, estimate))
         explanations[ex.metric.label] = ex
     versus = _compare_agent(args, agent, other, dataset, next(iter(explanations.values())), executor) \
         if other is not None else None
@@ -282,6 +288,20 @@ def _explain(args, config, specs, executor) -> int:
             print("  " + comparison_sentence(row, ("this agent", "the other agent")))
     print(branching_line([ex.result for ex in explanations.values()]), file=sys.stderr)
     return 0
+
+
+@contextmanager
+def _bar_after_start(desc: str, unit: str):
+    """A progress bar opened at the first report, so the branches' estimate (and its question) comes first."""
+    with ExitStack() as stack:
+        bar = []
+
+        def update(done: int, total: int | None = None) -> None:
+            if not bar:
+                bar.append(stack.enter_context(progress_bar(0, desc, unit=unit)))
+            bar[0](done, total)
+
+        yield update
 
 
 def _other_agent(args):

@@ -21,6 +21,7 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
 
 
@@ -76,6 +77,7 @@ def register(sub) -> None:
     path_role(p.add_argument("--out", metavar="F.parquet",
                              help="write every perturbed rollout (replayable) to this Parquet file"), "out", FILE)
     add_json_option(p)
+    add_yes_option(p)
     p.set_defaults(func=cmd_fidelity)
 
 
@@ -123,6 +125,9 @@ def cmd_fidelity(args) -> int:
     for traj in episodes:
         policy.check(traj)
 
+    from xrl_core.job_cost import combine, q_estimate, rollout_estimate
+
+    reference = None
     if config.reference == "rollout" and "window" in config.tests:
         from xrl_core.fidelity import calibration_episodes, reference_cost
 
@@ -131,6 +136,10 @@ def cmd_fidelity(args) -> int:
               f" every action at every step of {len(calibrated)} of the {len(episodes)} episodes first, at most"
               f" {reference_cost(calibrated, agent.spec.n_actions, config):,}"
               " env steps (cached for the next run; --reference none skips it)", file=sys.stderr)
+        reference = rollout_estimate(agent, dataset, {"horizon": int(config.reference_horizon)}, calibrated, policy,
+                                     what="the calibration's reference ΔQ")
+    # the metrics' own Q where it branches (lookahead, rollout): the tested episodes at least
+    confirm_job(args, combine([reference, q_estimate(args.q_estimator, q_params, agent, dataset, episodes)]))
     with executor_arg(args) as executor, \
             progress_bar(None, "fidelity: reference ΔQ branches", unit="branch") as ref_update, \
             progress_bar(None, "fidelity: perturbed rollouts", unit="rollout") as update:

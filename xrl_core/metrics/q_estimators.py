@@ -360,12 +360,10 @@ class LookaheadQ(QEstimator):
 
     def branches(self, traj: Trajectory, progress=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rewards (T, K), next observations (T, K, d), terminated (T, K)) of every one-step branch."""
-        from xrl_core.cache import cache_enabled, cached_file, content_key
+        from xrl_core.cache import cache_enabled, cached_file
 
         spec = self.spec
-        grid = spec.action_grid if spec.is_continuous else None
-        key = content_key("lookahead-branches", spec.id, traj.require_seed("a lookahead Q-estimator"), np.asarray(traj.actions),
-                          np.asarray(traj.observations), grid)
+        key = self._branch_key(traj)
         if not cache_enabled():
             return self._branch_all(traj, progress)
 
@@ -380,6 +378,26 @@ class LookaheadQ(QEstimator):
                 or loaded[2].dtype != np.bool_ or not np.all(np.isfinite(loaded[0])) or not np.all(np.isfinite(loaded[1]))):
             return self._branch_all(traj, progress)
         return loaded
+
+    def _branch_key(self, traj: Trajectory) -> str:
+        from xrl_core.cache import content_key
+
+        grid = self.spec.action_grid if self.spec.is_continuous else None
+        return content_key("lookahead-branches", self.spec.id, traj.require_seed("a lookahead Q-estimator"),
+                           np.asarray(traj.actions), np.asarray(traj.observations), grid)
+
+    def is_cached(self, traj: Trajectory) -> bool:
+        """Whether the branches of ``traj`` are in the disk cache already (a cost estimate leaves them out)."""
+        from xrl_core.cache import cache_dir, cache_enabled, verified_file
+
+        if not cache_enabled() or traj.length == 0:
+            return traj.length == 0
+        path = cache_dir() / "lookahead" / f"{self._branch_key(traj)}.npz"
+        return path.exists() and verified_file(path, "lookahead", self._branch_key(traj))
+
+    def route(self) -> str:
+        """The route the branches take here (``auto`` resolved): ``fork`` or ``restore``."""
+        return self._route()
 
     def _route(self) -> str:
         route = self.params["route"]
