@@ -3,6 +3,7 @@
     python docs/screenshots.py [ENV_ID ...]      # default: the three bundled envs
     python docs/screenshots.py --bring-your-own  # Bring your own, a zipped Minari dataset uploaded
     python docs/screenshots.py --training        # Across training, a moment replayed by checkpoints
+    python docs/screenshots.py --versus          # Counterfactuals, a training checkpoint beside the agent
 
 Starts `streamlit run dashboard/app.py` on a free local port, opens the guided demo by deep link
 (`/guided?env=...&dataset=training&metric=v_goal`), waits for the headline and the video, and
@@ -106,12 +107,38 @@ def shoot_training(browser, port: int, expect) -> None:
     print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
 
 
+def shoot_versus(browser, port: int, expect) -> None:
+    """The Counterfactuals page's "Compare with another agent" on the bundled LunarLander-v3 data: the first
+    training checkpoint beside the final agent from the default critical state (1280 px wide)."""
+    page = browser.new_page()
+    page.set_viewport_size({"width": 1280, "height": 1100})
+    page.goto(f"http://127.0.0.1:{port}/counterfactuals?env=LunarLander-v3&dataset=training&metric=v_goal")
+    expect(page.get_by_text("Compare with another agent").first).to_be_visible(timeout=300_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    page.locator("summary").filter(has_text="Compare with another agent").click()
+    page.get_by_role("button", name="Play both from step").click(timeout=120_000)
+    expect(page.get_by_text("First panel: the original episode; then this agent").first).to_be_visible(timeout=600_000)
+    expect(page.get_by_test_id("stStatusWidget")).to_have_count(0, timeout=300_000)
+    video = page.locator("video").last
+    video.scroll_into_view_if_needed()
+    page.wait_for_function("[...document.querySelectorAll('video')].some(v => v.currentTime > 2)", timeout=120_000)
+    page.get_by_text("The other agent").first.evaluate("e => e.scrollIntoView({block: 'start'})")
+    page.wait_for_timeout(500)
+    path = OUT / "compare_agents.png"
+    page.screenshot(path=str(path))
+    page.close()
+    shrink(path, scale=False)
+    print(f"wrote {path.relative_to(ROOT)} ({os.path.getsize(path) // 1024} KB)", flush=True)
+
+
 def main() -> int:
     from playwright.sync_api import expect, sync_playwright
 
     byo = "--bring-your-own" in sys.argv[1:]
     training = "--training" in sys.argv[1:]
-    envs = [a for a in sys.argv[1:] if a not in ("--bring-your-own", "--training")] or ([] if byo or training else ENVS)
+    versus = "--versus" in sys.argv[1:]
+    envs = [a for a in sys.argv[1:] if a not in ("--bring-your-own", "--training", "--versus")] or (
+        [] if byo or training or versus else ENVS)
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", str(ROOT / "dashboard" / "app.py"),
                              "--server.headless", "true", "--server.address", "127.0.0.1", "--server.port", str(port),
@@ -145,6 +172,8 @@ def main() -> int:
                 shoot_bring_your_own(browser, port, expect)
             if training:
                 shoot_training(browser, port, expect)
+            if versus:
+                shoot_versus(browser, port, expect)
             browser.close()
     finally:
         proc.kill()
