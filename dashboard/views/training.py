@@ -97,3 +97,7 @@ if result is not None:
                  column_config={"policy": st.column_config.TextColumn(pinned=True)})
     st.caption("Q of an action: the return from the moment with that action forced, then the policy's mode to the"
                " episode's end (no critic). Return: the whole episode along the policy's own continuation.")
+
+from dashboard import agreement_view  # noqa: E402
+
+agreement_view.show(ctx, chosen_ids)
