@@ -9,7 +9,7 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import context, glossary, loaders, messages, selection
+from dashboard import context, glossary, messages, selection
 from xrl_core import charts, ui_records
 from xrl_core.counterfactuals import (
     CounterfactualConfig,
@@ -85,7 +85,7 @@ def generate(ctx: context.Context, traj, config: CounterfactualConfig, focus_ste
             bar.progress(min(1.0, done / max(total, 1)), text=f"Alternative paths played to the end: {done} / {total}")
 
         with messages.user_errors(where=st):
-            source = loaders.policy_source(ctx, policy)
+            source = context.policy_source(ctx, policy)
             result = explain_pipeline(ctx.scorer, ctx.choice.metric, episode_id=traj.episode_id, config=config,
                                       top_k=ctx.selection.top_k, scores=ctx.scores, progress=on_branch,
                                       policy=source).result

@@ -1,4 +1,5 @@
-"""The loaded context an analysis page needs: agent, dataset and scores for the selection, or a stored ranking."""
+"""The loaded context an analysis page needs: agent, dataset and scores for the selection, or a stored ranking;
+the episode a page shows among its ranked ones, and who plays its branches."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from dashboard.loaders import (
     cached_content_key,
     cached_dataset,
     cached_facts,
+    cached_policy_source,
     cached_scorer,
     cached_scores,
     choice_to_json,
@@ -22,8 +24,8 @@ from dashboard.loaders import (
 from dashboard.messages import show_error, user_errors
 from dashboard.pages import PAGES
 from dashboard.rollout_gate import ensure_rollout_q
-from dashboard.selection import Selection, selection
-from dashboard.session import agent_trusted, own_data, resolve_paths
+from dashboard.selection import Selection, quoted, resolve_paths, selection, set_chosen_episode
+from dashboard.session import agent_trusted, own_data
 from xrl_core import (
     metric_choice,
     ranking_store,
@@ -32,6 +34,7 @@ from xrl_core import (
 from xrl_core.envs import EnvSpec, get_env_spec
 from xrl_core.errors import (
     DatasetError,
+    TrajectoryNotFoundError,
 )
 
 if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
@@ -184,3 +187,56 @@ def warm_up(sel: Selection) -> None:
             _WARMED.discard(key)
 
     threading.Thread(target=work, name="xrl-warm-up", daemon=True).start()
+
+
+def policy_source(ctx: Context, choice: str | None):
+    """The checked policy choice for the context's dataset; None: the default (episode where it can)."""
+    from xrl_core.checkpoints import FILE_NAME
+
+    checkpoints_key = "none"
+    if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
+        path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)
+        if path.exists():
+            checkpoints_key = file_sha256(str(path))
+    return cached_policy_source(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key, checkpoints_key,
+                                choice or ("episode" if ctx.dataset.has_checkpoints else "final"))
+
+
+def chosen_episode(ctx: Context) -> int:
+    """The episode the user last picked (on any page), else the paper's pick."""
+    ids = {r["episode_id"] for r in ctx.rows}
+    ep = st.session_state.get("chosen_episode")
+    return int(ep) if ep in ids else int(ctx.pick["episode_id"])
+
+
+def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
+    """A selectbox over the ranked episodes that remembers the choice across pages.
+
+    A deep link ``?episode=ID`` picks an episode too; an id the dataset does not hold is shown as an error.
+    """
+    wanted = st.session_state.pop("_url_episode", None)
+    if wanted is not None:
+        try:
+            ctx.trajectory(int(wanted))
+            set_chosen_episode(int(wanted), keep_step=True)
+            st.session_state.pop(key, None)
+        except ValueError:
+            show_error(TrajectoryNotFoundError(f"episode {quoted(wanted)} is not a number"))
+        except TrajectoryNotFoundError as exc:
+            show_error(exc)
+    by_id = {r["episode_id"]: r for r in ctx.rows}
+    ids = [r["episode_id"] for r in ctx.rows]
+    current = chosen_episode(ctx)
+    if st.session_state.get(key) not in by_id or st.session_state.get(key) != current:
+        st.session_state.pop(key, None)
+
+    def fmt(ep: int) -> str:
+        r = by_id[ep]
+        star = " · paper's pick" if ep == ctx.pick["episode_id"] else ""
+        return f"#{r['rank']}  episode {ep} · return {r['return']:.1f} · {r['length']} steps · {r['outcome']}{star}"
+
+    ep = st.selectbox(label, ids, index=ids.index(current), key=key, format_func=fmt,
+                      on_change=lambda: set_chosen_episode(st.session_state[key]),
+                      help="Ranked by importance (most important first).")
+    set_chosen_episode(ep)
+    return int(ep)

@@ -10,7 +10,6 @@ content key that stands for them.
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING
 
 import streamlit as st
 
@@ -20,8 +19,6 @@ from xrl_core import (
     ranking_store,
 )
 
-if TYPE_CHECKING:
-    from dashboard.context import Context
 
 @st.cache_resource(show_spinner="Loading the agent…", max_entries=8)
 def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
@@ -87,19 +84,6 @@ def cached_policy_source(_agent, _dataset, agent_key: str, dataset_key: str, che
     from xrl_core.policies import resolve_policy_source
 
     return resolve_policy_source(_agent, _dataset, choice)
-
-
-def policy_source(ctx: Context, choice: str | None):
-    """The checked policy choice for the context's dataset; None: the default (episode where it can)."""
-    from xrl_core.checkpoints import FILE_NAME
-
-    checkpoints_key = "none"
-    if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
-        path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)
-        if path.exists():
-            checkpoints_key = file_sha256(str(path))
-    return cached_policy_source(ctx.agent, ctx.dataset, ctx.agent_key, ctx.dataset_key, checkpoints_key,
-                                choice or ("episode" if ctx.dataset.has_checkpoints else "final"))
 
 
 def file_sha256(path: str) -> str:

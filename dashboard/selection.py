@@ -3,26 +3,21 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import streamlit as st
 
 from dashboard import glossary
 from dashboard.loaders import _agent_algorithm, cached_facts, file_sha256
-from dashboard.messages import show_error
-from dashboard.session import resolve_paths
+from dashboard.session import own_data
 from xrl_core import (
     metric_choice,
     metrics,
 )
 from xrl_core.envs import ENVS, get_env_spec
 from xrl_core.errors import (
-    TrajectoryNotFoundError,
+    DatasetError,
     XRLError,
 )
-
-if TYPE_CHECKING:
-    from dashboard.context import Context
 
 DEFAULT_ENV = "LunarLander-v3"
 
@@ -50,6 +45,19 @@ class Selection:
     def choice(self) -> metric_choice.MetricChoice:
         """The validated metric choice; bad parameter values raise InvalidParameterError."""
         return metric_choice.MetricChoice.make(self.metric, _clean(self.metric_values), self.q_estimator, _clean(self.q_values))
+
+
+def resolve_paths(sel: Selection) -> tuple[str, str]:
+    """The agent and dataset files of a selection: the bundled ones, or this session's own."""
+    from xrl_core.assets import bundled
+
+    if sel.source == "own":
+        own = own_data(sel.env_id)
+        if own is None:
+            raise DatasetError(f"you have no dataset of your own for {sel.env_id} yet")
+        return own["agent_path"], own["dataset_path"]
+    assets = bundled(sel.env_id)
+    return str(assets.agent), str(assets.dataset(sel.source))
 
 
 def _clean(values: tuple) -> dict:
@@ -92,7 +100,7 @@ URL_WIDGETS = {"env": "env", "dataset": "dataset_source", "metric": "metric"}
 URL_PARAMS = ("env", "dataset", "metric", "episode", "step")
 
 
-def _quoted(value) -> str:
+def quoted(value) -> str:
     """A value from the URL as an error line quotes it: cut to 40 characters, one line (a link can hold
     10,000 characters or a newline)."""
     text = repr(str(value))
@@ -111,7 +119,7 @@ def _apply_url(options: dict[str, list[str]]) -> None:
             if value in options[param]:
                 st.session_state[URL_WIDGETS[param]] = value
             else:
-                problems.append(f"The link's {param} {_quoted(value)} is not one of {', '.join(options[param])};"
+                problems.append(f"The link's {param} {quoted(value)} is not one of {', '.join(options[param])};"
                                 " the sidebar keeps its choice.")
         elif param == "episode":
             st.session_state["_url_episode"] = value
@@ -120,7 +128,7 @@ def _apply_url(options: dict[str, list[str]]) -> None:
             try:
                 st.session_state["chosen_step"] = int(value)
             except ValueError:
-                problems.append(f"The link's step {_quoted(value)} is not a number.")
+                problems.append(f"The link's step {quoted(value)} is not a number.")
 
 
 def _write_url(param: str, value) -> None:
@@ -278,13 +286,6 @@ def selection() -> Selection:
     return st.session_state["_selection"]
 
 
-def chosen_episode(ctx: Context) -> int:
-    """The episode the user last picked (on any page), else the paper's pick."""
-    ids = {r["episode_id"] for r in ctx.rows}
-    ep = st.session_state.get("chosen_episode")
-    return int(ep) if ep in ids else int(ctx.pick["episode_id"])
-
-
 def set_chosen_episode(episode_id: int, keep_step: bool = False) -> None:
     """The episode every page shows; another episode forgets the chosen step (unless it came with it)."""
     if st.session_state.get("chosen_episode") != int(episode_id) and not keep_step:
@@ -303,36 +304,3 @@ def chosen_step(length: int) -> int | None:
 def set_chosen_step(step: int | None) -> None:
     st.session_state["chosen_step"] = None if step is None else int(step)
     _write_url("step", st.session_state["chosen_step"])
-
-
-def episode_picker(ctx: Context, key: str, label: str = "Trajectory") -> int:
-    """A selectbox over the ranked episodes that remembers the choice across pages.
-
-    A deep link ``?episode=ID`` picks an episode too; an id the dataset does not hold is shown as an error.
-    """
-    wanted = st.session_state.pop("_url_episode", None)
-    if wanted is not None:
-        try:
-            ctx.trajectory(int(wanted))
-            set_chosen_episode(int(wanted), keep_step=True)
-            st.session_state.pop(key, None)
-        except ValueError:
-            show_error(TrajectoryNotFoundError(f"episode {_quoted(wanted)} is not a number"))
-        except TrajectoryNotFoundError as exc:
-            show_error(exc)
-    by_id = {r["episode_id"]: r for r in ctx.rows}
-    ids = [r["episode_id"] for r in ctx.rows]
-    current = chosen_episode(ctx)
-    if st.session_state.get(key) not in by_id or st.session_state.get(key) != current:
-        st.session_state.pop(key, None)
-
-    def fmt(ep: int) -> str:
-        r = by_id[ep]
-        star = " · paper's pick" if ep == ctx.pick["episode_id"] else ""
-        return f"#{r['rank']}  episode {ep} · return {r['return']:.1f} · {r['length']} steps · {r['outcome']}{star}"
-
-    ep = st.selectbox(label, ids, index=ids.index(current), key=key, format_func=fmt,
-                      on_change=lambda: set_chosen_episode(st.session_state[key]),
-                      help="Ranked by importance (most important first).")
-    set_chosen_episode(ep)
-    return int(ep)

@@ -4,17 +4,10 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import streamlit as st
 
-from xrl_core.errors import (
-    DatasetError,
-)
 from xrl_core.uploads import STALE_UPLOAD_DIR_S, UPLOAD_DIR_PREFIX  # noqa: F401 - re-exported
-
-if TYPE_CHECKING:
-    from dashboard.selection import Selection
 
 AGENT_UPLOAD_LIMIT_MB = 50
 
@@ -45,18 +38,6 @@ def set_own_data(env_id: str, agent_path: str, dataset_path: str, label: str) ->
     own = dict(st.session_state.get("own_data", {}))
     own[env_id] = {"agent_path": agent_path, "dataset_path": dataset_path, "label": label}
     st.session_state["own_data"] = own
-
-
-def resolve_paths(sel: Selection) -> tuple[str, str]:
-    from xrl_core.assets import bundled
-
-    if sel.source == "own":
-        own = own_data(sel.env_id)
-        if own is None:
-            raise DatasetError(f"you have no dataset of your own for {sel.env_id} yet")
-        return own["agent_path"], own["dataset_path"]
-    assets = bundled(sel.env_id)
-    return str(assets.agent), str(assets.dataset(sel.source))
 
 
 def _session_id() -> str | None:

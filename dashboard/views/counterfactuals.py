@@ -20,7 +20,7 @@ st.caption("From a state of the trajectory, every other action is forced once; t
            " episode's seed).")
 
 ctx = context.load_context()
-episode = selection.episode_picker(ctx, key="cf_episode")
+episode = context.episode_picker(ctx, key="cf_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
 critical = ui_records.critical_steps(steps, min(CRITICAL_SHOWN, traj.length))

@@ -7,7 +7,7 @@ import altair as alt
 import pandas as pd
 import streamlit as st
 
-from dashboard import cf_view, context, loaders, messages
+from dashboard import cf_view, context, messages
 from xrl_core import fidelity, shipped
 from xrl_core.io import to_json_bytes
 from xrl_core.metrics import report_metrics
@@ -81,7 +81,7 @@ if payload is None:
         bar.progress(min(1.0, done / total) if total else 0.0, text=f"Perturbed rollouts: {done:,} of {total:,}")
 
     with messages.user_errors():
-        source = loaders.policy_source(ctx, policy)
+        source = context.policy_source(ctx, policy)
         result = fidelity.run_fidelity(ctx.agent, ctx.dataset, specs, config, scorer=ctx.scorer, policy=source,
                                        progress=report,
                                        q_estimator=ctx.choice.q_estimator, q_params=ctx.choice.q_params_dict)

@@ -19,7 +19,7 @@ if not ctx.dataset.has_checkpoints:
             " during training.")
     st.stop()
 
-episode = selection.episode_picker(ctx, key="training_episode")
+episode = context.episode_picker(ctx, key="training_episode")
 traj = ctx.trajectory(episode)
 colors = {o: "#{:02x}{:02x}{:02x}".format(*ctx.spec.outcome_color(o)) for o in sorted({r["outcome"] for r in ctx.rows})}
 st.markdown("Each point is a recorded episode: its return against the training step it began at. **Click a point**"

@@ -10,7 +10,7 @@ from xrl_core import ui_records
 
 st.title("One trajectory")
 ctx = context.load_context()
-episode = selection.episode_picker(ctx, key="traj_episode")
+episode = context.episode_picker(ctx, key="traj_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
 row = next(r for r in ctx.rows if r["episode_id"] == episode)
