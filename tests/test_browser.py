@@ -462,3 +462,43 @@ def test_across_training_replays_a_moment_in_the_browser(chromium_path, tmp_path
         expect(page.get_by_test_id("stDataFrame")).to_have_count(1)
         _shot(page, "09_across_training")
         browser.close()
+
+
+def test_one_trajectory_steps_by_keyboard_and_its_video_starts_at_the_step(chromium_path, tmp_path):
+    """One trajectory on the bundled LunarLander data: the → key moves the shared step on by one (the
+    Counterfactuals link follows), and the episode's video, switched on, plays from that step's frame."""
+    import re
+
+    from playwright.sync_api import expect, sync_playwright
+
+    with contextlib.ExitStack() as stack:
+        pw = stack.enter_context(sync_playwright())
+        browser = _browser(pw, chromium_path, tmp_path)
+        url = stack.enter_context(running_server(tmp_path / "streamlit.log", tmp_path / "xrl_cache"))
+        page = browser.new_page()
+        page.goto(f"{url}/trajectory?env=LunarLander-v3&dataset=training&metric=v_goal")
+        expect(page.get_by_role("heading", name="One trajectory")).to_be_visible(timeout=180_000)
+        _settled(page, expect, 180_000)
+
+        def branch_step() -> int:
+            label = page.get_by_role("link", name=re.compile(r"Branch from step \d+")).first.inner_text()
+            return int(re.search(r"step (\d+)", label).group(1))
+
+        before = branch_step()
+        page.get_by_role("heading", name="One trajectory").click()  # the page has the focus, not a widget
+        page.keyboard.press("ArrowRight")
+        expect(page.get_by_role("link", name=f"Branch from step {before + 1} (Counterfactuals)")).to_be_visible(
+            timeout=60_000)
+        _settled(page, expect, 60_000)
+        step = before + 1
+        page.get_by_text("Watch the episode from this step").click()
+        expect(page.get_by_text(f"From step {step} (")).to_be_visible(timeout=180_000)
+        _settled(page, expect, 180_000)
+        _video_ready(page, 60_000)
+        page.wait_for_function(f"() => document.querySelector('video').currentTime >= {step} / 30 - 0.04",
+                               timeout=20_000)
+        now = float(page.evaluate("() => document.querySelector('video').currentTime"))
+        assert step / 30 - 0.04 <= now < step / 30 + 5, (step, now)  # from the step's own frame
+        expect(page.get_by_test_id("stException")).to_have_count(0)
+        _shot(page, "10_trajectory_video")
+        browser.close()

@@ -8,6 +8,20 @@ from dashboard import context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
 from xrl_core import ui_records
 
+# Seek the page's episode video to the chosen step's frame once it can play (re-run with every new step).
+SEEK_SCRIPT = """<script>
+(function () {
+  const t = SECONDS;
+  const seek = (v) => { v.currentTime = t; const p = v.play(); if (p) p.catch(() => {}); };
+  const find = (tries) => {
+    const v = document.querySelector("video");  // the page's only video
+    if (!v) { if (tries > 0) setTimeout(() => find(tries - 1), 100); return; }
+    if (v.readyState >= 1) seek(v); else v.addEventListener("loadedmetadata", () => seek(v), {once: true});
+  };
+  find(50);
+})();
+</script>"""
+
 st.title("One trajectory")
 ctx = context.load_context()
 episode = context.episode_picker(ctx, key="traj_episode")
@@ -44,6 +58,18 @@ if clicked is not None:
 st.session_state["traj_step"] = step  # the shared step: set on this page, on Counterfactuals or by a link
 step = st.slider("Step", 0, traj.length, key="traj_step", help=f"0..{traj.length}; step {traj.length} is the final state.",
                  on_change=lambda: selection.set_chosen_step(st.session_state["traj_step"]))
+
+
+def _step_by(delta: int, length: int) -> None:
+    selection.set_chosen_step(min(max(int(st.session_state["traj_step"]) + delta, 0), length))
+
+
+back, forward, keys = st.columns([1, 1, 3], vertical_alignment="center")
+back.button("Previous step", icon=":material/chevron_left:", key="traj_prev", shortcut="Left", on_click=_step_by,
+            args=(-1, traj.length), disabled=step <= 0, width="stretch")
+forward.button("Next step", icon=":material/chevron_right:", key="traj_next", shortcut="Right", on_click=_step_by,
+               args=(1, traj.length), disabled=step >= traj.length, width="stretch")
+keys.caption("The ← and → keys step through the episode; a click on the chart jumps to a step.")
 # A continuous env's grid points have long names ("main engine off, left booster [+0,-1]"): at 2/5 of the
 # page the Q and π table cut its π column off, so the frame gets half.
 left, right = st.columns([1, 1] if ctx.spec.is_continuous else [3, 2])
@@ -52,6 +78,24 @@ with left:
 
     with messages.user_errors(stop=False):
         st.image(str(frame_png(ctx.spec.id, traj, step, scale=0.8)), caption=f"Episode {episode}, step {step}")
+    if st.toggle("Watch the episode from this step", key="traj_watch",
+                 help="The recorded episode as a video, started at the chosen step: a click on the chart, the"
+                      " slider or the arrow keys move it there."):
+        from xrl_core.render import episode_video
+
+        bar = st.progress(0.0, text="Rendering the episode…")
+
+        def on_frame(done: int, total: int) -> None:
+            if done == total or done % 20 == 0:
+                bar.progress(min(1.0, done / max(total, 1)), text=f"Rendering the episode: frame {done} / {total}")
+
+        with messages.user_errors(stop=False):
+            video, seconds = episode_video(ctx.spec.id, traj, progress=on_frame)
+            bar.empty()
+            # Streamlit seeks to whole seconds (30 steps at 30 fps); the script puts the video on the step's own frame.
+            st.video(str(video), format="video/mp4", start_time=int(seconds[step]), autoplay=True, muted=True)
+            st.html(SEEK_SCRIPT.replace("SECONDS", f"{seconds[step]:.4f}"), unsafe_allow_javascript=True)
+            st.caption(f"From step {step} ({seconds[step]:.1f} s into the episode's video).")
 with right:
     if step < traj.length:
         r = records[step]

@@ -27,11 +27,12 @@ from xrl_core.render.video import (
     compose_grid_video,
     counterfactual_title,
     counterfactual_video,
+    episode_video,
     write_grid_video,
 )
 
 __all__ = [
     "Frame", "GridLayout", "GridPlan", "ORIGINAL_LABEL", "RenderPath", "action_label", "as_render_path",
-    "compose_grid_video", "counterfactual_paths", "counterfactual_subtitles", "counterfactual_title", "counterfactual_video", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
+    "compose_grid_video", "counterfactual_paths", "counterfactual_subtitles", "counterfactual_title", "counterfactual_video", "episode_video", "filmstrip", "filmstrip_image", "frame_png", "grid_frame", "iter_frames_at", "iter_grid_frames",
     "plan_grid_video", "render_frame", "render_frames", "scale_frame", "video_format", "write_grid_video",
 ]

@@ -152,3 +152,22 @@ def compose_grid_video(
     with atomic_path(out_path) as tmp:
         produce(tmp)
     return Path(out_path)
+
+
+def episode_video(env_id: str, traj, fps: float = DEFAULT_FPS, progress: ProgressFn | None = None
+                  ) -> tuple[Path, list[float]]:
+    """The recorded episode alone, one panel, in real time; and for every step 0..T the second of the
+    video at which its frame first shows (what a link to "the video at step t" seeks to)."""
+    from xrl_core.render.paths import RenderPath
+
+    paths = [RenderPath.from_trajectory(traj)]
+    options = {"fps": fps, "lead_in": 0, "hold_split_s": 0.0, "title": f"{env_id} · episode {traj.episode_id}"}
+    plan = plan_grid_video(env_id, paths, 0, **options)
+    first: dict[int, float] = {}
+    for k, t in enumerate(plan.timeline):
+        first.setdefault(int(t), k / plan.fps)
+    seconds, last = [], 0.0
+    for t in range(int(traj.length) + 1):
+        last = first.get(t, last)
+        seconds.append(last)
+    return compose_grid_video(env_id, paths, 0, progress=progress, **options), seconds
