@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from xrl_core.envs import EnvSpec, get_env_spec
+from xrl_core.formatting import fmt_score  # noqa: F401 - the pages write scores as ui_records.fmt_score
 from xrl_core.metrics import (
     DatasetScores,
     RankedTrajectory,
@@ -233,13 +234,6 @@ def distribution_records(result) -> list[dict]:
 
 def frozen_label(collected_at_timestep: int) -> str:
     return "final agent" if collected_at_timestep == FROZEN_POLICY else str(collected_at_timestep)
-
-
-def fmt_score(value: float) -> str:
-    """A score (I, I_tau, R, ΔQ) for people: four significant digits, as the data grids show them, with
-    thousands written out ("39,170" and "13,110", not "3.917e+04" and "1.311e+04")."""
-    v = float(value)
-    return f"{float(f'{v:.4g}'):,.0f}" if 1e3 <= abs(v) < 1e15 else f"{v:.4g}"
 
 
 def markdown_table(rows: Sequence[Mapping]) -> str:

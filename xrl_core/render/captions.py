@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from xrl_core.formatting import fmt_score
 from xrl_core.render.plan import GridPlan, plan_grid_video
 
 
@@ -30,7 +31,6 @@ def webvtt(plan: GridPlan, text_for_step: Callable[[int], str]) -> str:
 def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str]:
     """``s -> "step s · agent: <action> · I = <importance>"`` for an original episode's subtitles."""
     from xrl_core.render.paths import action_label
-    from xrl_core.ui_records import fmt_score
 
     def caption(s: int) -> str:
         if s >= traj.length:

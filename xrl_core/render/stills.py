@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
+from xrl_core.formatting import fmt_score
 from xrl_core.render import layout as L
 from xrl_core.render.frames import iter_frames_at, render_frame
 from xrl_core.render.paths import as_render_path
@@ -89,8 +90,6 @@ def filmstrip_image(env_id: str, traj, steps: Sequence[int], importance: Sequenc
         raise InvalidParameterError(f"{len(steps)} steps for one filmstrip; pass at most {FILMSTRIP_MAX_FRAMES}")
     if importance is not None and len(importance) != len(steps):
         raise InvalidParameterError(f"{len(importance)} importance values for {len(steps)} steps; give one per step")
-    from xrl_core.ui_records import fmt_score
-
     captions = {}
     for j, s in enumerate(steps):
         imp = "" if importance is None else f"I = {fmt_score(importance[j])}"
