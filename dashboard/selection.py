@@ -71,7 +71,7 @@ def _float_step(default) -> float:
 
 
 def param_widget(spec: dict, key: str, where) -> object:
-    """One widget drawn from a parameter declaration (xrl_core.metrics.params.ParamSpec.to_dict())."""
+    """One widget drawn from a parameter declaration (xrl_core.params.ParamSpec.to_dict())."""
     kind, name, help_ = spec["kind"], spec["name"], spec.get("help") or None
     default = spec["default"]
     if kind == "choice":

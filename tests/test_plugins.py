@@ -20,7 +20,7 @@ PLUGIN = textwrap.dedent('''
     import numpy as np
 
     from xrl_core.envs import EnvSpec, register_env
-    from xrl_core.metrics.params import ParamSpec
+    from xrl_core.params import ParamSpec
     from xrl_core.metrics.radical import RadicalTerm, register_radical
 
 

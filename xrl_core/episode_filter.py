@@ -1,6 +1,6 @@
 """Episode filters: rank or tabulate a subset of a dataset (``--filter policy=stochastic``).
 
-Each filter is declared as data (:class:`~xrl_core.metrics.params.ParamSpec`), so the CLI help
+Each filter is declared as data (:class:`~xrl_core.params.ParamSpec`), so the CLI help
 lists them with no per-filter code. Several filters combine with AND. The filtered episodes form
 a dataset of their own: the Q-estimator is fitted on them, and chance, oracle and the dataset-level
 constants are theirs.
@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from xrl_core.errors import DatasetError
-from xrl_core.metrics.params import ParamSpec, parse_assignments, resolve_params
+from xrl_core.params import ParamSpec, parse_assignments, resolve_params
 from xrl_core.trajectory import FROZEN_POLICY
 
 FILTERS: tuple[ParamSpec, ...] = (

@@ -1403,7 +1403,7 @@ def result_key(agent_sha256: str | None, dataset_content_key: str, metrics: Sequ
     """Everything a fidelity result depends on, hashed; the xrl version included."""
     from xrl_core import __version__
     from xrl_core.cache import content_key
-    from xrl_core.metrics.params import resolve_params
+    from xrl_core.params import resolve_params
     from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
     # Resolved, so "the defaults" and the defaults written out give the same key.

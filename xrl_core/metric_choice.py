@@ -40,7 +40,7 @@ class MetricChoice:
              q_estimator: str = DEFAULT_Q_ESTIMATOR, q_params: Mapping | None = None,
              aggregate: str = "mean") -> "MetricChoice":
         """A validated choice: unknown names and out-of-range parameters raise here."""
-        from xrl_core.metrics.params import resolve_params
+        from xrl_core.params import resolve_params
         from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
         spec = MetricSpec.parse(metric, metric_params)

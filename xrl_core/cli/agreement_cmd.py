@@ -58,7 +58,7 @@ def register(sub) -> None:
 def cmd_agreement(args) -> int:
     from xrl_core.agreement import MAX_DRAWS, agreement, agreement_estimate, check_choice, choose_checkpoints
     from xrl_core.metric_choice import MetricChoice
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
     from xrl_core.policies import resolve_policy_source
 
     # Every input a user can get wrong fails here, in one line, before an agent is loaded.

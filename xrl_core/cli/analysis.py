@@ -72,7 +72,7 @@ def register(sub) -> None:
 
 def _scorer(args, agent, dataset, executor=None):
     from xrl_core.metrics import Scorer
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     return Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
 
@@ -80,7 +80,7 @@ def _scorer(args, agent, dataset, executor=None):
 def _confirm_q(args, agent, dataset, trajectories=None) -> None:
     """The Q-estimator's cost (lookahead, rollout) said before it runs; above the threshold, asked (--yes)."""
     from xrl_core.job_cost import q_estimate
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     confirm_job(args, q_estimate(args.q_estimator, parse_assignments(args.q_param, "--q-param"), agent, dataset,
                                  trajectories))
@@ -95,7 +95,7 @@ def _metric(args):
 def _check_choices(args) -> None:
     """Fail on a bad name before loading anything."""
     from xrl_core.metrics import Q_ESTIMATORS
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     Q_ESTIMATORS[args.q_estimator](parse_assignments(args.q_param, "--q-param"))  # validates the parameters
     if getattr(args, "metric", None) is not None:
@@ -185,7 +185,7 @@ def _rank_streamed(args, metric, filters) -> int:
     from xrl_core.assets import resolve_dataset
     from xrl_core.dataset.stream import DatasetStream
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
     from xrl_core.metrics.streaming import stream_scores
 
     from xrl_core.metrics import make_q_estimator
@@ -331,7 +331,7 @@ def cmd_inspect(args) -> int:
 
 def cmd_reproduce(args) -> int:
     from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     if args.top < 1:
         raise InvalidParameterError("--top must be at least 1")

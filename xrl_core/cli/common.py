@@ -184,7 +184,7 @@ def parse_metric(text: str, param_items=None):
     """``--metric NAME[:params]`` plus ``--param NAME=VALUE``; a parameter set in both is refused, not overridden."""
     from xrl_core.errors import InvalidParameterError
     from xrl_core.metrics import RADICALS, MetricSpec
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     params = parse_assignments(param_items, "--param")
     name, _, rest = str(text).partition(":")

@@ -46,7 +46,7 @@ def cmd_drift(args) -> int:
     from xrl_core.cli.common import check_range
     from xrl_core.drift import drift, parse_checkpoint_choice
     from xrl_core.metrics import Scorer
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
     from xrl_core.policies import resolve_policy_source
     from xrl_core.replay import check_step
 

@@ -228,7 +228,7 @@ def cmd_explain(args) -> int:
 def _explain(args, config, specs, executor) -> int:
     from xrl_core.counterfactuals import resolve_branch_steps
     from xrl_core.metrics import Scorer
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
     from xrl_core.pipeline import explain
 
     agent = load_agent_arg(args)

@@ -108,7 +108,7 @@ def cmd_fidelity(args) -> int:
     from xrl_core.fidelity import check_inputs, run_fidelity
     from xrl_core.io import check_writable
     from xrl_core.metrics import Q_ESTIMATORS
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     # Every input a user can get wrong fails here, with one line, before an agent is loaded or a rollout played.
     config = _config(args)

@@ -38,7 +38,7 @@ def register(sub) -> None:
 def cmd_report(args) -> int:
     from xrl_core.errors import InvalidParameterError
     from xrl_core.metrics import Scorer
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
     from xrl_core.render.video import require_ffmpeg
     from xrl_core.replay import check_step
     from xrl_core.report_html import (
@@ -69,7 +69,7 @@ def cmd_report(args) -> int:
         raise InvalidParameterError("--step needs --trajectory (the pick is only known after scoring)")
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
     from xrl_core.fidelity import known_fidelity
-    from xrl_core.metrics.params import resolve_params
+    from xrl_core.params import resolve_params
     from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
     q_params = resolve_params(Q_ESTIMATORS[args.q_estimator].PARAMS, parse_assignments(args.q_param, "--q-param"),

@@ -71,7 +71,7 @@ def cmd_warm(args) -> int:
     from xrl_core.assets import resolve_agent, resolve_dataset
     from xrl_core.cli.common import check_range
     from xrl_core.metric_choice import MetricChoice
-    from xrl_core.metrics.params import parse_assignments
+    from xrl_core.params import parse_assignments
 
     check_range("--top", args.top, 1, 10_000)
     require_cache()  # before any work or progress bar

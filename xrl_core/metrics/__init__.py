@@ -29,7 +29,6 @@ from xrl_core.metrics.importance import (
     select_best,
     trajectory_importance,
 )
-from xrl_core.metrics.params import ParamSpec
 from xrl_core.metrics.q_estimators import (
     Q_ESTIMATORS,
     QEstimator,
@@ -46,6 +45,7 @@ from xrl_core.metrics.radical import (
     get_radical,
     reference_distribution,
 )
+from xrl_core.params import ParamSpec
 
 __all__ = [
     "AGGREGATES", "DEFAULT_METRIC", "DEFAULT_TOP_K", "DatasetScores", "KL_REFERENCES", "MetricSpec", "ParamSpec",

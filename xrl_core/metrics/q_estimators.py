@@ -34,7 +34,7 @@ from xrl_core.metrics.agent_outputs import (  # noqa: F401  (AgentOutputs and th
     load_npz,
 )
 from xrl_core.metrics.lookahead_pool import fork_branches, restore_branches
-from xrl_core.metrics.params import ParamSpec, resolve_params
+from xrl_core.params import ParamSpec, resolve_params
 from xrl_core.registry import Registry
 from xrl_core.trajectory import Trajectory
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xrl_core.metrics.params import ParamSpec, resolve_params
+from xrl_core.params import ParamSpec, resolve_params
 from xrl_core.registry import Registry
 
 # A standard deviation at or below this fraction of the Q scale is float noise, not spread.

@@ -35,8 +35,8 @@ import numpy as np
 
 from xrl_core.errors import InvalidParameterError
 from xrl_core.metrics.agent_outputs import AgentOutputs, check_finite, load_npz
-from xrl_core.metrics.params import ParamSpec
 from xrl_core.metrics.q_estimators import GAMMA_PARAM, QEstimator, register_q_estimator
+from xrl_core.params import ParamSpec
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
 
