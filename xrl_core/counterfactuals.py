@@ -40,7 +40,7 @@ from xrl_core.rollouts import (  # noqa: F401  (re-export)
     tree_replay_steps,
     tree_shape,
 )
-from xrl_core.trajectory import Trajectory
+from xrl_core.trajectory import Trajectory, trajectory_key
 
 ImportanceFn = Callable[[Trajectory], float]
 
@@ -724,17 +724,6 @@ def step_statistics(result: CounterfactualResult) -> list[dict]:
                     **_counts([c["compared"] for c in comps]), "min_return": float(r.min()), "max_return": float(r.max()),
                     "mean_return": float(r.mean()), "regret": float(null["return"] - r.mean())})
     return out
-
-
-def trajectory_key(traj: Trajectory) -> dict:
-    """Every recorded column of ``traj`` that a result can depend on, for cache keys."""
-    return {"seed": None if traj.seed is None else int(traj.seed), "episode_id": int(traj.episode_id),
-            "actions": np.ascontiguousarray(traj.actions), "observations": np.ascontiguousarray(traj.observations),
-            "rewards": np.ascontiguousarray(traj.rewards, dtype=np.float64),
-            "terminated": bool(traj.terminated), "truncated": bool(traj.truncated),
-            "collected_at_timestep": int(traj.collected_at_timestep), "policy": str(traj.policy),
-            "checkpoint_ids": [int(i) for i in getattr(traj, "checkpoint_ids", ())],
-            "checkpoint_starts": [int(i) for i in getattr(traj, "checkpoint_starts", ())]}
 
 
 def result_cache_key(agent: Agent, traj: Trajectory, config: CounterfactualConfig, steps_key, metric_key,

@@ -91,3 +91,14 @@ class Trajectory:
             f"observations={self.observations.shape}, actions={self.actions.shape}, source={self.source!r},"
             f" policy={self.policy!r})"
         )
+
+
+def trajectory_key(traj: Trajectory) -> dict:
+    """Every recorded column of ``traj`` that a result can depend on, for cache keys."""
+    return {"seed": None if traj.seed is None else int(traj.seed), "episode_id": int(traj.episode_id),
+            "actions": np.ascontiguousarray(traj.actions), "observations": np.ascontiguousarray(traj.observations),
+            "rewards": np.ascontiguousarray(traj.rewards, dtype=np.float64),
+            "terminated": bool(traj.terminated), "truncated": bool(traj.truncated),
+            "collected_at_timestep": int(traj.collected_at_timestep), "policy": str(traj.policy),
+            "checkpoint_ids": [int(i) for i in getattr(traj, "checkpoint_ids", ())],
+            "checkpoint_starts": [int(i) for i in getattr(traj, "checkpoint_starts", ())]}

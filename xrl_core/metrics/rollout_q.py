@@ -38,7 +38,7 @@ from xrl_core.metrics.agent_outputs import AgentOutputs, check_finite, load_npz
 from xrl_core.metrics.q_estimators import GAMMA_PARAM, QEstimator, register_q_estimator
 from xrl_core.params import ParamSpec
 from xrl_core.progress import ProgressFn
-from xrl_core.trajectory import Trajectory
+from xrl_core.trajectory import Trajectory, trajectory_key
 
 # The default horizon: 50 steps, then gamma^50 V (0.99^50 = 0.61 of V still counts). One
 # 1000-step LunarLander-v3 episode, every step and action (4,000 branches), takes seconds
@@ -221,7 +221,6 @@ class RolloutQ(QEstimator):
     # -- the cache ------------------------------------------------------------------------------
     def _cache_key(self, traj: Trajectory) -> str | None:
         from xrl_core.cache import cache_enabled, content_key
-        from xrl_core.counterfactuals import trajectory_key
 
         sha = getattr(self.agent, "sha256", None)
         if not sha or not cache_enabled() or traj.length == 0:
