@@ -28,17 +28,16 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Acrobot follows the paper's recipe at its budget (about 317k steps; xrl_core/training.py,
-# PRESETS["paper"]). LunarLanderContinuous follows the same recipe for 2M steps instead of the
-# paper's 837k: at 837k the bundled seed scored 182.9 on unseen seeds (docs/ASSETS.md), short of the
-# 200 that counts as solved; the recipe allows a longer run and nothing else changes. LunarLander-v3 keeps the RL Zoo's tuned values
+# Acrobot and LunarLanderContinuous follow the paper's recipe at its budgets (about 317k and 837k
+# steps; xrl_core/training.py, PRESETS["paper"]). A 2M-step LunarLanderContinuous run was measured and
+# not bundled (docs/ASSETS.md, "Longer training"). LunarLander-v3 keeps the RL Zoo's tuned values
 # (PRESETS["zoo"]), which land reliably within 1M steps, so the two recipes can be compared.
 # record_every counts rollouts: the episodes that begin in every k-th rollout are recorded.
 # multi_seed: whether the seeds after the first are trained too (for the tables across seeds).
 PLAN = {
     "Acrobot-v1": {"preset": "paper", "timesteps": 317_000, "record_every": 3, "multi_seed": True},
     "LunarLander-v3": {"preset": "zoo", "timesteps": 1_000_000, "record_every": 5, "multi_seed": False},
-    "LunarLanderContinuous-v3": {"preset": "paper", "timesteps": 2_000_000, "record_every": 10, "multi_seed": True},
+    "LunarLanderContinuous-v3": {"preset": "paper", "timesteps": 837_000, "record_every": 4, "multi_seed": True},
 }
 FILES = ("agent.zip", "training.parquet", "checkpoints.npz", "frozen.parquet", "manifest.json")
 
