@@ -160,3 +160,41 @@ def test_agreement_with_the_rollout_q_counts_each_policy(capsys, monkeypatch):
     line = err.strip().splitlines()[-1]
     assert code == 2 and "the rollout Q of 1,193 episodes" in line and "each of the 5 policies" in line
     assert "--yes" in line and "--episodes N" in line
+
+
+def test_a_long_training_states_its_time_and_without_a_terminal_is_refused_before_any_work(capsys, monkeypatch,
+                                                                                         tmp_path):
+    monkeypatch.setattr("sys.stdin", Stdin("", tty=False))
+    out = tmp_path / "run"
+    code, _, err = run(capsys, "train", "Acrobot-v1", "--timesteps", 2_000_000, "--out", out)
+    assert code != 0 and err.count("\n") == 1, err
+    assert "not started: training PPO for 2,000,000 steps (paper recipe) would take about" in err
+    assert "add --yes" in err and "fewer --timesteps" in err
+    assert not out.exists() or not any(out.iterdir())  # nothing written: refused before any work
+
+
+def test_training_estimates_follow_the_recipe_rates():
+    paper = job_cost.train_estimate("paper", 600_000)
+    zoo = job_cost.train_estimate("zoo", 2_200_000)
+    assert paper.seconds == pytest.approx(600_000 / job_cost.TRAIN_STEPS_PER_S["paper"])
+    assert zoo.seconds == pytest.approx(2_200_000 / job_cost.TRAIN_STEPS_PER_S["zoo"])
+    assert job_cost.train_estimate("paper", 10_000).seconds < job_cost.CONFIRM_ABOVE_S  # a quick run never asks
+
+
+def test_yes_starts_a_long_training_without_asking(capsys, monkeypatch, tmp_path):
+    from xrl_core.cli import foundation
+
+    monkeypatch.setattr("sys.stdin", Stdin("", tty=False))
+    started = []
+    monkeypatch.setattr("xrl_core.training.train", lambda *a, **k: started.append(a) or pytest.skip("started"))
+    with pytest.raises(pytest.skip.Exception):
+        foundation.cmd_train(foundation_args(tmp_path, yes=True))
+    assert started
+
+
+def foundation_args(tmp_path, yes: bool):
+    import argparse
+
+    return argparse.Namespace(preset="paper", env_id="Acrobot-v1", timesteps=2_000_000, seed=0, record_every=1,
+                              frozen_episodes=100, eval_episodes=20, out=str(tmp_path / "run"), overwrite=False,
+                              yes=yes)

@@ -27,6 +27,10 @@ CONFIRM_ABOVE_S = 300.0  # above this, a front-end asks before starting
 FORK_S = 0.0035  # seconds of wall time a lookahead branch by the fork route, 2 workers
 DIRECT_S = 0.001  # seconds a lookahead branch by a direct state route (Acrobot)
 REPLAY_STEPS_PER_S = 20_000.0  # env steps a second replaying a prefix (TESTING.md: raw env steps, one core)
+# PPO training steps a second by recipe, from the bundled runs' manifests (docs/ASSETS.md; another
+# training beside each): paper (1 env, 10 epochs) 837,632 steps in 1,788 s and 2,000,896 in 3,027 s;
+# zoo (16 envs, 4 epochs) 1,015,808 in 453 s.
+TRAIN_STEPS_PER_S = {"paper": 600.0, "zoo": 2_200.0}
 
 
 @dataclass(frozen=True)
@@ -136,3 +140,12 @@ def branches_estimate(spec, traj, branch_steps: Sequence[int], smaller: str = ""
     rate = MEASURED_RATE.get(spec.id, DEFAULT_RATE.get(spec.id, FALLBACK_RATE))
     return JobEstimate(f"{_n(len(branch_steps), 'branch')} of episode {traj.episode_id} (about {steps:,} branch"
                        " steps)", steps / rate, f"{rate:,.0f} branch steps a second (typical)", smaller)
+
+
+# -- training -------------------------------------------------------------------------------------
+def train_estimate(preset: str, timesteps: int) -> JobEstimate:
+    """``xrl train``: its timesteps over the recipe's measured rate (:data:`TRAIN_STEPS_PER_S`)."""
+    rate = TRAIN_STEPS_PER_S.get(preset, min(TRAIN_STEPS_PER_S.values()))
+    return JobEstimate(f"training PPO for {int(timesteps):,} steps ({preset} recipe)", int(timesteps) / rate,
+                       f"about {rate:,.0f} steps a second, as the bundled runs trained (docs/ASSETS.md)",
+                       "fewer --timesteps")

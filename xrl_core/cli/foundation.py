@@ -18,7 +18,9 @@ from xrl_core.cli.common import (
     print_json,
     progress_bar,
 )
+from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, FOLDER, path_role
+from xrl_core.job_cost import train_estimate
 
 # SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
 TRAIN_SEED_MAX = 2**32 - 1
@@ -77,6 +79,7 @@ def register(sub) -> None:
                    help="episodes of the final agent for frozen.parquet (0: none)")
     p.add_argument("--eval-episodes", type=int, default=20, metavar="N",
                    help="deterministic episodes on unseen seeds for the final evaluation (default 20)")
+    add_yes_option(p)
     p.add_argument("--overwrite", action="store_true",
                    help="replace the training run already in --out (by default such a folder is refused)")
     p.set_defaults(func=cmd_train)
@@ -225,6 +228,7 @@ def cmd_train(args) -> int:
         check_range(flag, value, least, most,
                     why="stable-baselines3 seeds numpy's global generator, which takes 32-bit seeds" if flag == "--seed" else "")
     _check_out_dir(args.out, args.overwrite)
+    confirm_job(args, train_estimate(args.preset, args.timesteps))  # after every check, before any work
     with progress_bar(args.timesteps, f"training PPO on {args.env_id}", unit="step") as update:
         result = train(
             args.env_id, args.timesteps, args.seed, args.out, record_every=args.record_every,
