@@ -140,6 +140,16 @@ def test_the_tanh_allowance_alone_covers_torchs_tanh():
     assert np.all(term >= tanh_error) and tanh_error.max() > 0
 
 
+@pytest.mark.parametrize("activation", ["tanh", "relu", ""])
+def test_the_bound_covers_products_that_underflow(activation):
+    """A product below float32's smallest normal (1.2e-38) is rounded to a multiple of 2**-149 and
+    loses up to 2**-150, which no relative allowance covers: the bound's absolute one must."""
+    net, torch_out = _one_input_net(np.float32(3e-20), 0.0, activation)
+    obs = np.linspace(1e-20, 2e-20, 4096, dtype=np.float32)[:, None]  # products of 3e-40 to 6e-40
+    element, batch, actual = _bound_and_error(net, torch_out, obs)
+    assert actual.max() > 0 and np.all(actual <= element) and np.all(actual <= batch)
+
+
 @pytest.mark.parametrize("activation", ["", "relu"])  # one bound per logit (linear), one per batch (relu)
 def test_the_bound_covers_a_sum_rounded_at_the_bias(activation):
     """x * 1 is exact, x + 1 rounds by up to half an ulp of 1: an error the bias's share of the

@@ -22,7 +22,9 @@ float32 error. Per layer ``z = h W + b`` with ``n`` inputs, where torch's input 
 the exact ``h`` (``e = 0`` for the observation): ``|z_torch - z| <= gamma(n + 1) ((|h| + e) |W| +
 |b|) + e |W|``, with ``gamma(k) = k u / (1 - k u)`` and ``u = 2**-24``: the float32 rounding of any
 order of summation, with or without fused multiply-add. ``tanh`` adds ``ACT_ULPS`` float32 ulps
-of its output (Sleef's, which torch uses, stays within 1), ``ReLU`` nothing. The best action is
+of its output (Sleef's, which torch uses, stays within 1), ``ReLU`` nothing; every layer adds
+``UNDERFLOW``, an absolute allowance for sums and outputs below float32's smallest normal (each such
+product or tanh loses up to ``2**-150``, which no relative allowance covers). The best action is
 certain where it leads every other by more than both their bounds. For an actor-critic the action
 is the argmax of float32 softmax probabilities, which can tie where logits differ by a few ulps,
 so its lead must also exceed ``SOFTMAX_ULPS`` ulps of the logits' scale (4 ulps plus a few suffice:
@@ -39,6 +41,7 @@ import numpy as np
 U = 2.0 ** -24  # float32 unit roundoff
 ACT_ULPS = 4.0  # ulps of error allowed to torch's float32 tanh (Sleef's, which it uses, is within 1)
 SOFTMAX_ULPS = 64.0  # logit margin, in ulps of the logits' scale, below which float32 softmax may tie
+UNDERFLOW = 1e-37  # per layer: far above what n products or tanhs below float32's smallest normal lose (n 2**-150)
 FLOAT32_SAFE = 1e37  # a layer whose sums could come nearer float32's largest value (3.4e38) is never certain
 
 
@@ -104,7 +107,8 @@ class GreedyNet:
             # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
             err = gamma * peak + err * colsum
             if activation == "tanh":
-                err += ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
+                err += ACT_ULPS * 2.0 * U * (1.0 + err)
+            err += UNDERFLOW
             before = activation
         return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
 
@@ -122,7 +126,8 @@ class GreedyNet:
                 peak_c, peak_s = (1.0 + ec) @ absW + absb, es @ absW
             c, s = gamma * peak_c + ec @ absW, gamma * peak_s + es @ absW
             if activation == "tanh":
-                c, s = c + ACT_ULPS * 2.0 * U * (1.0 + c) + 1e-37, s + ACT_ULPS * 2.0 * U * s
+                c, s = c + ACT_ULPS * 2.0 * U * (1.0 + c), s + ACT_ULPS * 2.0 * U * s
+            c = c + UNDERFLOW
         return c * (1.0 + 1e-6), s * (1.0 + 1e-6)
 
     def _worst_case_error(self, mag0: float) -> np.ndarray:
@@ -138,7 +143,8 @@ class GreedyNet:
                 return np.full(absW.shape[1], np.inf)
             err = gamma * peak + e @ absW
             if activation == "tanh":
-                err = err + ACT_ULPS * 2.0 * U * (1.0 + err) + 1e-37
+                err = err + ACT_ULPS * 2.0 * U * (1.0 + err)
+            err = err + UNDERFLOW
             before = activation
         return err * (1.0 + 1e-6)
 
@@ -299,8 +305,8 @@ class GreedyNet:
                 t = np.abs(out)
                 t += new
                 t *= ACT_ULPS * 2.0 * U
-                t += 1e-37
                 new += t
+            new += UNDERFLOW
             err = new
         err *= 1.0 + 1e-6  # and the float64 evaluation's own rounding, many times over
         return err
