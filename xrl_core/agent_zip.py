@@ -344,7 +344,16 @@ def _read_entry(zf: zipfile.ZipFile, name: str, path: Path) -> bytes:
     if info.file_size > MAX_ENTRY_BYTES:
         raise AgentLoadError(f"{path}: entry {name!r} inflates to {info.file_size} bytes; this is not an agent file")
     try:
-        return zf.read(name)
+        # In blocks: zf.read() inflates the whole stream in one call, however small the entry says it is
+        # (a 300 KB entry declaring 10 bytes took 650 MB before its CRC failed); a block read stops at the
+        # declared size.
+        with zf.open(info) as src:
+            chunks, left = [], info.file_size
+            while left > 0 and (block := src.read(min(left, 1 << 20))):
+                chunks.append(block)
+                left -= len(block)
+            src.read(1)  # at the declared end: checks the CRC
+        return b"".join(chunks)
     except Exception as exc:
         raise AgentLoadError(f"{path}: entry {name!r} cannot be read ({type(exc).__name__}); the zip is corrupt") from None
 
