@@ -560,6 +560,10 @@ def read_minari_facts(source: str | os.PathLike, env_id: str | None = None) -> M
         raise DatasetError(f"{data}: the metadata's {XRL_KEY} entry is not an object; the dataset is corrupt")
     recorded, kwargs = _recorded_env(meta, data)
     file_env = xrl.get("env_id") if isinstance(xrl.get("env_id"), str) else recorded
+    if recorded is not None and file_env != recorded:
+        # Read on its xrl entry alone, an env_spec edited to another env passed unseen (issue 30).
+        raise DatasetError(f"{data}: its metadata names two envs ({XRL_KEY}: {file_env}, env_spec: {recorded});"
+                           " the dataset is corrupt or edited: export it again")
     if env_id is None and file_env is None:
         raise DatasetError(f"{data}: the dataset does not say which env it was recorded on (no env_spec); pass --env ID")
     if env_id is not None and file_env is not None and env_id != file_env:
