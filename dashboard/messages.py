@@ -83,6 +83,10 @@ def ui_message(text: str) -> str:
 BYO_HINTS: list[tuple[type, str]] = [
     (SpaceMismatchError, ("Choose the environment the agent was trained on under 'Environment of your agent and"
                           " data' above, then upload it again.")),
+    (uploads.ArchiveError, ("Zip the folder itself again (plain files with relative names, no links) and upload"
+                            " that zip, or upload the model .zip written by model.save().")),
+    (uploads.UploadTooLargeError, "Upload a smaller file: keep fewer episodes, or use the command line (xrl)"
+                                  " for files this large."),
 ]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import streamlit as st
@@ -19,6 +20,26 @@ def remember_upload(path: str, name: str) -> None:
     names = dict(st.session_state.get("_upload_names", {}))
     names[str(path)] = name
     st.session_state["_upload_names"] = names
+
+
+@contextmanager
+def kept_if_accepted():
+    """What an upload adds to this session's folder (the file, its unpacked folder, an imported Parquet)
+    stays only if the block finishes: a refused upload leaves nothing behind (issue 30). Streamlit's
+    rerun and stop are not errors (BaseException), so an accepted upload's files stay through them."""
+    import shutil
+
+    d = session_dir()
+    before = set(d.iterdir())
+    try:
+        yield
+    except Exception:
+        for p in set(d.iterdir()) - before:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        raise  # the upload's names stay remembered: the error shown next names the file by them
 
 
 def trust_agent(sha256: str) -> None:

@@ -51,9 +51,13 @@ def display_name(name: str, limit: int = 80) -> str:
     return base if len(base) <= limit else base[: limit - 1] + "…"
 
 
+class UploadTooLargeError(InvalidParameterError):
+    """An upload over the dashboard's limit for its kind."""
+
+
 def check_upload_size(name: str, n_bytes: int, limit_mb: float) -> None:
     if n_bytes > limit_mb * 1024 * 1024:
-        raise InvalidParameterError(f"{name!r} is {n_bytes / 1024 / 1024:.1f} MB; the limit here is {limit_mb:g} MB")
+        raise UploadTooLargeError(f"{name!r} is {n_bytes / 1024 / 1024:.1f} MB; the limit here is {limit_mb:g} MB")
 
 
 # -- zip archives: an RL Zoo folder or a Minari dataset, uploaded zipped -------------------------
@@ -81,29 +85,87 @@ def is_sb3_model_zip(path) -> bool:
     return not any("/" in n.strip("/") or n.endswith("/") or n.lower().endswith(".zip") for n in names)
 
 
+class ArchiveError(InvalidParameterError):
+    """An uploaded zip that is refused for its structure (names, special files, counts, sizes), not its content."""
+
+
 def _safe_member_path(name: str, what: str) -> tuple[str, ...]:
     """The parts of a member's name, refusing names that would land outside the folder (zip slip)."""
     if "\\" in name or "\0" in name or name.startswith("/") or (len(name) > 1 and name[1] == ":"):
-        raise InvalidParameterError(f"{what} holds a file named {display_name(name)!r} with an absolute or Windows"
-                                    " path; zip the folder itself (files with relative names only)")
+        raise ArchiveError(f"{what} holds a file named {display_name(name)!r} with an absolute or Windows"
+                           " path; zip the folder itself (files with relative names only)")
     parts = tuple(p for p in name.split("/") if p not in ("", "."))
     if any(p == ".." for p in parts):
-        raise InvalidParameterError(f"{what} holds a file named {display_name(name)!r} that climbs out of the folder"
-                                    " (..); refused")
+        raise ArchiveError(f"{what} holds a file named {display_name(name)!r} that climbs out of the folder"
+                           " (..); refused")
     if len(parts) > ZIP_MAX_DEPTH:
-        raise InvalidParameterError(f"{what} nests folders more than {ZIP_MAX_DEPTH} deep; zip the folder itself")
+        raise ArchiveError(f"{what} nests folders more than {ZIP_MAX_DEPTH} deep; zip the folder itself")
     return parts
 
 
-def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILES,
-                max_bytes: int = ZIP_MAX_BYTES):
+def check_members(zf, what: str = "the zip", max_files: int | None = None,
+                  max_bytes: int | None = None) -> list[tuple[tuple[str, ...], bool, object]]:
+    """The members of the open zip ``zf`` as (name parts, is a folder, ZipInfo), refusing, before any byte is
+    inflated: more than ``max_files`` entries, names that would escape a folder (absolute, ``..``, drive
+    letters) or repeat (also by case, or through ``./``), folders nested too deep, encrypted members,
+    symlinks and other special files, more than ``max_bytes`` declared in all, and a member whose
+    compressed data is longer than its declared size allows (its size lies: a bomb that says it is small).
+    The limits are read when called (``None``: :data:`ZIP_MAX_FILES`, :data:`ZIP_MAX_BYTES`)."""
+    max_files = ZIP_MAX_FILES if max_files is None else max_files
+    max_bytes = ZIP_MAX_BYTES if max_bytes is None else max_bytes
+    members = zf.infolist()
+    if len(members) > max_files:
+        raise ArchiveError(f"{what} holds {len(members)} entries, more than the {max_files} accepted")
+    plan, seen, declared = [], set(), 0
+    for m in members:
+        parts = _safe_member_path(m.filename, what)
+        kind = (m.external_attr >> 16) & _S_IFMT
+        if m.flag_bits & 0x1:
+            raise ArchiveError(f"{what} is encrypted ({display_name(m.filename)!r}); upload it unencrypted")
+        if kind not in (0, _S_IFREG, _S_IFDIR):
+            raise ArchiveError(f"{what} holds {display_name(m.filename)!r}, a symlink or special file;"
+                               " only plain files and folders are accepted")
+        # Deflate, bzip2 and LZMA never grow data by more than a small share (stored: not at all).
+        if m.compress_size > m.file_size * 1.01 + 1024:
+            raise ArchiveError(f"{what} holds {display_name(m.filename)!r}, whose declared size ({m.file_size} bytes)"
+                               f" is less than its {m.compress_size} compressed bytes can hold; the archive is corrupt"
+                               " or a zip bomb")
+        declared += m.file_size
+        if declared > max_bytes:
+            raise ArchiveError(f"{what} inflates to more than {max_bytes / 2**20:.0f} MB (as its entries"
+                               " declare); refused")
+        if not parts:
+            continue
+        key = "/".join(parts).lower()
+        if key in seen:
+            raise ArchiveError(f"{what} holds {display_name(m.filename)!r} twice; the archive is corrupt")
+        seen.add(key)
+        plan.append((parts, m.is_dir() or kind == _S_IFDIR, m))
+    return plan
+
+
+def check_model_zip(path, what: str = "the zip") -> None:
+    """An SB3 model zip's members checked as :func:`check_members` does (the loader reads it in place, but the
+    same archive is no more acceptable as an agent); a file that is no readable zip is left to the agent
+    loader, which says what is wrong with it."""
+    import zipfile
+
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return
+    with zf:
+        check_members(zf, what)
+
+
+def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
+                max_bytes: int | None = None):
     """Unpack the zip at ``path`` into the new folder ``dest``, as untrusted input, and return the folder
     the archive is of (its single top folder, if it has one).
 
-    Refused, with one line and nothing left behind: a file that is not a zip, encrypted members,
-    symlinks and other special files, names that would escape ``dest`` (absolute, ``..``, drive
-    letters) or repeat, more than ``max_files`` entries, more than ``max_bytes`` once inflated
-    (counted on the bytes inflated, not on the sizes the archive claims).
+    Refused, with one line and nothing left behind: a file that is not a zip, and everything
+    :func:`check_members` refuses; the bytes actually inflated are counted too (at most ``max_bytes``),
+    whatever the archive claims.
     """
     import lzma
     import shutil
@@ -111,33 +173,16 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
     import zlib
     from pathlib import Path
 
+    max_bytes = ZIP_MAX_BYTES if max_bytes is None else max_bytes
     dest = Path(dest)
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, ValueError):
-        raise InvalidParameterError(f"{what} is not a readable zip file; it may be truncated or another format") from None
+        raise ArchiveError(f"{what} is not a readable zip file; it may be truncated or another format") from None
     with zf:
-        members = zf.infolist()
-        if len(members) > max_files:
-            raise InvalidParameterError(f"{what} holds {len(members)} entries, more than the {max_files} accepted")
-        plan, seen = [], set()
-        for m in members:
-            parts = _safe_member_path(m.filename, what)
-            kind = (m.external_attr >> 16) & _S_IFMT
-            if m.flag_bits & 0x1:
-                raise InvalidParameterError(f"{what} is encrypted ({display_name(m.filename)!r}); upload it unencrypted")
-            if kind not in (0, _S_IFREG, _S_IFDIR):
-                raise InvalidParameterError(f"{what} holds {display_name(m.filename)!r}, a symlink or special file;"
-                                            " only plain files and folders are accepted")
-            if not parts:
-                continue
-            key = "/".join(parts).lower()
-            if key in seen:
-                raise InvalidParameterError(f"{what} holds {display_name(m.filename)!r} twice; the archive is corrupt")
-            seen.add(key)
-            plan.append((parts, m.is_dir() or kind == _S_IFDIR, m))
+        plan = check_members(zf, what, max_files, max_bytes)
         if not any(not is_dir for _, is_dir, _ in plan):
-            raise InvalidParameterError(f"{what} holds no files")
+            raise ArchiveError(f"{what} holds no files")
         dest.mkdir(parents=True, exist_ok=False)
         total = 0
         try:
@@ -152,8 +197,8 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
                     while block := src.read(1 << 20):
                         total += len(block)
                         if total > max_bytes:
-                            raise InvalidParameterError(f"{what} inflates to more than {max_bytes / 2**20:.0f} MB;"
-                                                        " refused")
+                            raise ArchiveError(f"{what} inflates to more than {max_bytes / 2**20:.0f} MB;"
+                                               " refused")
                         out.write(block)
         except InvalidParameterError:
             shutil.rmtree(dest, ignore_errors=True)
@@ -161,8 +206,8 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int = ZIP_MAX_FILE
         except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, zlib.error,
                 lzma.LZMAError) as exc:  # a corrupt deflate/LZMA stream raises its codec's own error
             shutil.rmtree(dest, ignore_errors=True)
-            raise InvalidParameterError(f"{what} could not be unpacked ({type(exc).__name__}); it is corrupt or"
-                                        " truncated") from None
+            raise ArchiveError(f"{what} could not be unpacked ({type(exc).__name__}); it is corrupt or"
+                               " truncated") from None
     return archive_root(dest)
 
 

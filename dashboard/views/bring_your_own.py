@@ -4,6 +4,7 @@ collect a dataset with, or a dataset (Parquet, or a zipped Minari dataset) to ex
 from __future__ import annotations
 
 import hashlib
+from contextlib import contextmanager
 
 import streamlit as st
 
@@ -87,7 +88,11 @@ def _read(upload, name: str, limit_mb: int) -> bytes:
 def _agent_path(name: str, data: bytes) -> str:
     """An SB3 model zip as it is; any other zip is an RL Zoo run folder, unpacked for the core's loader."""
     path = _save(name, data, ".zip")
-    return path if uploads.is_sb3_model_zip(path) else _unpacked(name, path, "an RL Zoo folder")
+    if not uploads.is_sb3_model_zip(path):
+        return _unpacked(name, path, "an RL Zoo folder")
+    # Read in place, but no more acceptable as an agent for that: names that climb out, links, bombs.
+    uploads.check_model_zip(path, what=repr(name))
+    return path
 
 
 def _dataset_path(name: str, data: bytes) -> str:
@@ -97,24 +102,42 @@ def _dataset_path(name: str, data: bytes) -> str:
         return _save(name, data, ".parquet")
     from pathlib import Path
 
-    from xrl_core.dataset import save_dataset
-    from xrl_core.minari_io import find_minari_dataset, import_minari, read_minari_facts
-
     zip_path = _save(name, data, ".zip")
     out = Path(zip_path).with_suffix(".parquet")
     if not out.exists():
-        source = find_minari_dataset(_unpacked(name, zip_path, "a Minari dataset"))
-        facts = read_minari_facts(source)
-        if facts.env_id != env_id:
-            raise DatasetError(f"{name} holds episodes of {facts.env_id}, not {env_id}; choose {facts.env_id} above"
-                               " and upload it again")
-        bar = st.progress(0.0, text="Reading the Minari dataset…")
-        dataset = import_minari(source, progress=lambda done, total: bar.progress(done / max(total, 1),
-                                                                                 text=f"Episodes read: {done} / {total}"))
-        save_dataset(dataset, out)
-        bar.empty()
+        with _named(name):
+            _import_minari(name, zip_path, out)
     session.remember_upload(str(out), name)
     return str(out)
+
+
+@contextmanager
+def _named(name: str):
+    """An error about a file inside the upload (``data/main_data.hdf5 is not ...``) says which upload it is in."""
+    try:
+        yield
+    except DatasetError as exc:
+        text = messages.public_message(str(exc))
+        if name in text:
+            raise
+        raise DatasetError(f"{name}: {text}") from None
+
+
+def _import_minari(name: str, zip_path: str, out) -> None:
+    """The zipped Minari dataset unpacked, checked for this env and imported into the Parquet ``out``."""
+    from xrl_core.dataset import save_dataset
+    from xrl_core.minari_io import find_minari_dataset, import_minari, read_minari_facts
+
+    source = find_minari_dataset(_unpacked(name, zip_path, "a Minari dataset"))
+    facts = read_minari_facts(source)
+    if facts.env_id != env_id:
+        raise DatasetError(f"{name} holds episodes of {facts.env_id}, not {env_id}; choose {facts.env_id} above"
+                           " and upload it again")
+    bar = st.progress(0.0, text="Reading the Minari dataset…")
+    dataset = import_minari(source, progress=lambda done, total: bar.progress(done / max(total, 1),
+                                                                             text=f"Episodes read: {done} / {total}"))
+    save_dataset(dataset, out)
+    bar.empty()
 
 
 tab_agent, tab_dataset = st.tabs(["Upload an agent, collect a dataset", "Upload a dataset"])
@@ -131,7 +154,7 @@ with tab_agent:
     agent = None
     if upload is not None:
         name = uploads.display_name(upload.name)
-        with messages.user_errors(stop=False, hints=messages.BYO_HINTS):
+        with messages.user_errors(stop=False, hints=messages.BYO_HINTS), session.kept_if_accepted():
             data = _read(upload, name, session.AGENT_UPLOAD_LIMIT_MB)
             path = _agent_path(name, data)
             sha = loaders.file_sha256(path)  # what every page keys this agent (and its trust) by
@@ -187,7 +210,7 @@ with tab_dataset:
         st.info(f"There is no bundled agent for {env_id}: upload yours on the first tab, then the dataset here.")
     if d_upload is not None:
         d_name = uploads.display_name(d_upload.name)
-        with messages.user_errors(stop=False):
+        with messages.user_errors(stop=False, hints=messages.BYO_HINTS), session.kept_if_accepted():
             data = _read(d_upload, d_name, session.DATASET_UPLOAD_LIMIT_MB)
             path = _dataset_path(d_name, data)
             from xrl_core.dataset import read_metadata
