@@ -10,6 +10,7 @@ from dashboard import glossary
 from dashboard.loaders import _agent_algorithm, cached_facts, file_sha256
 from dashboard.session import own_data
 from xrl_core import (
+    assets,
     metric_choice,
     metrics,
 )
@@ -208,15 +209,17 @@ def _forget_episode() -> None:
 
 
 def has_bundled(env_id: str) -> bool:
-    """The registered envs come with a bundled agent and datasets; an env chosen on Bring your own does not."""
-    return env_id in ENVS.names()
+    """xrl's own envs come with a bundled agent and datasets; one a plugin registers, or one chosen on
+    Bring your own, does not."""
+    return assets.has_bundled(env_id)
 
 
 def sidebar() -> Selection:
     """Draw the shared selection in the sidebar and return it (called by app.py on every run)."""
     sb = st.sidebar
     # The bundled envs, then any env this session brought its own data for (Bring your own).
-    envs = list(ENVS.names()) + [e for e in st.session_state.get("own_data", {}) if e not in ENVS.names()]
+    bundled = [e for e in ENVS.names() if has_bundled(e)]
+    envs = bundled + [e for e in st.session_state.get("own_data", {}) if e not in bundled]
     decls = {d["name"]: d for d in metric_choice.metric_declarations()}
     names = list(decls)
     _apply_url({"env": envs, "dataset": list(SOURCES), "metric": names})

@@ -76,13 +76,14 @@ def chromium_path() -> Path:
 
 
 @contextlib.contextmanager
-def running_server(log_path: Path, cache_dir: Path, healthy_at: list | None = None):
+def running_server(log_path: Path, cache_dir: Path, healthy_at: list | None = None, env_vars: dict | None = None):
     """`streamlit run dashboard/app.py` on a free port, yielding its URL once healthy; stopped by PID.
 
-    ``healthy_at[0]`` receives the ``time.perf_counter()`` at which the health endpoint said ok."""
+    ``healthy_at[0]`` receives the ``time.perf_counter()`` at which the health endpoint said ok;
+    ``env_vars`` are set in the server's environment (e.g. ``XRL_PLUGINS``)."""
     healthy_at = healthy_at if healthy_at is not None else [None]
     port = _free_port()
-    env = dict(os.environ)
+    env = {**os.environ, **(env_vars or {})}
     env["XRL_CACHE_DIR"] = str(cache_dir)
     env.setdefault("SDL_VIDEODRIVER", "dummy")
     with open(log_path, "w") as log:
@@ -502,3 +503,79 @@ def test_one_trajectory_steps_by_keyboard_and_its_video_starts_at_the_step(chrom
         expect(page.get_by_test_id("stException")).to_have_count(0)
         _shot(page, "10_trajectory_video")
         browser.close()
+
+
+# Each page of dashboard/pages.py: its title in the sidebar and the heading it draws.
+PAGE_TITLES = {
+    "overview": ("Overview", "Know your trajectory"), "guided": ("Guided demo", "Why this path and not another?"),
+    "compare": ("Metric comparison", "Metric comparison"), "ranking": ("Ranked trajectories", "Ranked trajectories"),
+    "trajectory": ("One trajectory", "One trajectory"), "counterfactuals": ("Counterfactuals", "Counterfactuals"),
+    "fidelity": ("Can I trust this metric?", "Can I trust this metric?"),
+    "training": ("Across training", "Across training"), "byo": ("Bring your own", "Bring your own"),
+    "downloads": ("Downloads", "Downloads"),
+}
+
+
+def test_every_page_works_with_a_plugin_metric_and_a_plugin_env(chromium_path, tmp_path):
+    """A newcomer's plugin (tests/test_plugins.py: the metric value_gap and the env CartPole-v1, which
+    has no bundled data) loaded through XRL_PLUGINS: on Bring your own, an agent is uploaded for the
+    plugin's env and a dataset collected with it; then every page opens with the plugin metric chosen,
+    the Counterfactuals page generates its branches, and no page shows an exception."""
+    import stable_baselines3 as sb3
+    from playwright.sync_api import expect, sync_playwright
+    from test_plugins import PLUGIN
+
+    from dashboard.pages import PAGES
+
+    assert set(PAGE_TITLES) == set(PAGES), "a page was added or removed: give it its title and heading here"
+    (tmp_path / "my_xrl_plugin.py").write_text(PLUGIN)
+    env_vars = {"XRL_PLUGINS": "my_xrl_plugin",
+                "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    agent = tmp_path / "cartpole_agent.zip"
+    sb3.PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, device="cpu", seed=0).save(agent)
+    with contextlib.ExitStack() as stack:
+        pw = stack.enter_context(sync_playwright())
+        browser = _browser(pw, chromium_path, tmp_path)
+        url = stack.enter_context(running_server(tmp_path / "streamlit.log", tmp_path / "xrl_cache",
+                                                 env_vars=env_vars))
+        try:
+            page = browser.pages[0] if browser.pages else browser.new_page()
+            page.goto(f"{url}/bring_your_own?metric=value_gap")
+            expect(page.get_by_role("heading", name="Bring your own").first).to_be_visible(timeout=180_000)
+            _settled(page, expect, 180_000)
+            metric = page.get_by_test_id("stSidebar").get_by_role("combobox", name="Metric (radical term R)")
+            expect(metric).to_have_value(re.compile("^value_gap"))
+            env_box = page.get_by_role("combobox", name="Environment of your agent and data")
+            env_box.click()
+            page.keyboard.type("CartPole-v1")
+            page.get_by_role("option", name="CartPole-v1", exact=True).click()
+            _settled(page, expect, 180_000)
+            expect(page.get_by_text("No bundled agent: upload yours below").first).to_be_visible()
+            page.locator("input[type=file]").first.set_input_files(str(agent))
+            expect(page.get_by_text("a PPO agent for CartPole-v1").first).to_be_visible(timeout=180_000)
+            _settled(page, expect, 180_000)
+            page.get_by_role("button", name="Collect dataset").click()
+            expect(page.get_by_text("the sidebar now uses your own dataset").first).to_be_visible(timeout=180_000)
+            _settled(page, expect, 180_000)
+            sidebar = page.get_by_test_id("stSidebar")
+            expect(sidebar.get_by_role("combobox").first).to_have_value("CartPole-v1")
+            _shot(page, "plugin_00_bring_your_own")
+            for key, (title, heading) in PAGE_TITLES.items():
+                sidebar.get_by_test_id("stSidebarNav").get_by_text(title, exact=True).click()
+                expect(page.get_by_role("heading", name=heading).first).to_be_visible(timeout=180_000)
+                _settled(page, expect, 300_000)
+                if key == "counterfactuals":
+                    page.get_by_role("button", name="Generate counterfactuals").click()
+                    expect(page.get_by_text("Outcome of every alternative path")).to_be_visible(timeout=300_000)
+                    _settled(page, expect, 300_000)
+                _charts_drawn(page, expect)
+                expect(metric).to_have_value(re.compile("^value_gap"))
+                expect(sidebar.get_by_role("combobox").first).to_have_value("CartPole-v1")
+                exceptions = page.get_by_test_id("stException")
+                assert exceptions.count() == 0, f"{key}: {exceptions.first.inner_text()[:2000]}"
+                errors = page.get_by_test_id("stAlertContentError")
+                assert errors.count() == 0, f"{key}: {errors.first.inner_text()[:500]}"
+                assert "Traceback" not in page.get_by_test_id("stMain").inner_text(), key
+                _shot(page, f"plugin_{key}")
+        finally:
+            browser.close()

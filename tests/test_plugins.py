@@ -99,3 +99,12 @@ def test_a_plugin_that_cannot_be_imported_is_one_line(plugin_env):
     r = xrl(env, "envs")
     assert r.returncode == 2 and "no_such_plugin_module" in r.stderr and "PYTHONPATH" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_plugin_env_has_no_bundled_data_and_says_what_to_pass(plugin_env):
+    """Registered is not bundled: a plugin's env has no assets, and the commands that would read them
+    say so (the --agent and --dataset to pass), not "rebuild them with assets/build.py"."""
+    for argv in (["info", "--env", "CartPole-v1"], ["rank", "--env", "CartPole-v1"]):
+        r = xrl(plugin_env, *argv)
+        assert r.returncode == 2 and "CartPole-v1 has no bundled agent" in r.stderr and "--agent ZIP" in r.stderr, r.stderr
+        assert "assets/build.py" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -16,6 +16,9 @@ from xrl_core.envs import get_env_spec
 from xrl_core.errors import AssetNotFoundError
 
 DATASET_KINDS = ("training", "frozen")
+# The envs xrl ships an agent and datasets for (assets/build.py builds them). Registered is not bundled:
+# an env a plugin registers (docs/EXTENDING.md) comes with none.
+BUNDLED_ENV_IDS = ("Acrobot-v1", "LunarLander-v3", "LunarLanderContinuous-v3")
 REBUILD_HINT = "rebuild them with `python assets/build.py` (docs/ASSETS.md)"
 
 
@@ -49,12 +52,17 @@ class BundledAssets:
         return path
 
 
-def bundled(env_id: str) -> BundledAssets:
-    if get_env_spec(env_id).derived:
-        from xrl_core.envs import ENVS
+def has_bundled(env_id: str) -> bool:
+    """Whether xrl ships an agent and datasets for ``env_id`` (``BUNDLED_ENV_IDS``); an env a plugin
+    registers, or one derived from Gymnasium, has none."""
+    return env_id in BUNDLED_ENV_IDS
 
+
+def bundled(env_id: str) -> BundledAssets:
+    if not has_bundled(env_id):
+        get_env_spec(env_id)  # an unknown id is refused as such
         raise AssetNotFoundError(
-            f"{env_id} has no bundled agent or datasets (only {', '.join(ENVS.names())} do); pass --agent ZIP and"
+            f"{env_id} has no bundled agent or datasets (only {', '.join(BUNDLED_ENV_IDS)} do); pass --agent ZIP and"
             f" --dataset FILE, e.g. from `xrl train {env_id} --timesteps 50000 --out runs/mine`")
     return BundledAssets(env_id, assets_root() / env_id)
 
