@@ -108,3 +108,44 @@ def test_a_plugin_env_has_no_bundled_data_and_says_what_to_pass(plugin_env):
         r = xrl(plugin_env, *argv)
         assert r.returncode == 2 and "CartPole-v1 has no bundled agent" in r.stderr and "--agent ZIP" in r.stderr, r.stderr
         assert "assets/build.py" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.parametrize("variable", ["XRL_ENV_MODULES", "XRL_PLUGINS"])
+def test_a_users_env_named_once_in_a_variable_is_known_to_every_command(variable, tmp_path):
+    """A module that registers its env with Gymnasium (tests/_one_decision_env.py), named once in the
+    environment, not with --env-module on each command: train, collect, rank, inspect and explain
+    take its id."""
+    from _one_decision_env import ENV_ID
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), str(ROOT), env.get("PYTHONPATH", "")])
+    env.pop("XRL_ENV_MODULES", None)
+    env.pop("XRL_PLUGINS", None)
+    r = xrl(env, "rank", "--env", ENV_ID)
+    assert r.returncode == 2 and "--env-module" in r.stderr, r.stderr  # unknown without the variable
+    env[variable] = "_one_decision_env"
+    run, out = tmp_path / "run", tmp_path / "collected.parquet"
+    files = ["--agent", str(run / "agent.zip"), "--dataset", str(run / "training.parquet")]
+    for argv in (["train", ENV_ID, "--timesteps", "256", "--out", str(run), "--frozen-episodes", "1",
+                  "--eval-episodes", "1"],
+                 ["collect", "--env", ENV_ID, "--agent", str(run / "agent.zip"), "--episodes", "2", "--out", str(out)],
+                 ["rank", "--env", ENV_ID, *files, "--top", "2", "--json"],
+                 ["inspect", "--env", ENV_ID, *files, "--trajectory", "0", "--json"],
+                 ["explain", "--env", ENV_ID, *files, "--json"]):
+        r = xrl(env, *argv)
+        assert r.returncode == 0, (argv[0], r.stderr[-2000:])
+    assert out.exists() and json.loads(r.stdout)
+
+
+def test_plugins_from_entry_points_are_passed_to_the_processes_xrl_starts(tmp_path, monkeypatch):
+    """A lean process (the walkers that fork env copies) imports only the plugins named in XRL_PLUGINS,
+    so load_plugins leaves there those it found through the installed entry points too."""
+    from xrl_core import plugins
+
+    (tmp_path / "xrl_entry_point_plugin.py").write_text("")  # registers nothing: the name is what travels
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("XRL_PLUGINS", "")
+    monkeypatch.setattr(plugins, "plugin_names", lambda: ["xrl_entry_point_plugin"])
+    assert "xrl_entry_point_plugin" in plugins.load_plugins()
+    assert os.environ["XRL_PLUGINS"].split(",")[-1] == "xrl_entry_point_plugin"
+    assert "xrl_entry_point_plugin" in plugins.load_listed_plugins()

@@ -24,8 +24,12 @@ def make_branch_env(env_id: str):
     from gymnasium.wrappers import TimeLimit
 
     from xrl_core.envs import ENVS, load_env_modules, make_env
+    from xrl_core.plugins import load_listed_plugins
 
-    load_env_modules()  # the user's env modules (--env-module), passed down through XRL_ENV_MODULES
+    # The user's plugins and env modules, passed down through XRL_PLUGINS and XRL_ENV_MODULES: either
+    # may register the env.
+    load_listed_plugins()
+    load_env_modules()
     try:
         spec = gym.spec(env_id)
         module_name, _, attr = str(spec.entry_point).partition(":")

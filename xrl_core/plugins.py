@@ -13,6 +13,10 @@ The front-ends load plugins once, before they build their options, from
 
 A plugin is code the user chose to run: naming it in ``XRL_PLUGINS`` or installing a package that
 declares the entry point is the opt-in. Library users import their plugin module themselves.
+
+The processes xrl starts import the same plugins: :func:`load_plugins` leaves every plugin it loaded
+(the entry points' too) in ``XRL_PLUGINS``, and a lean process (the walkers that fork env copies)
+imports just those with :func:`load_listed_plugins`, without a look at the installed entry points.
 docs/EXTENDING.md walks through both newcomer tasks (a metric, an env).
 """
 
@@ -33,9 +37,13 @@ class PluginError(XRLError):
     """A plugin module that cannot be imported, or that registers something twice."""
 
 
+def _listed() -> list[str]:
+    return [n.strip() for n in os.environ.get(ENV_VAR, "").split(",") if n.strip()]
+
+
 def plugin_names() -> list[str]:
     """The plugin modules to load: ``XRL_PLUGINS`` first, then the entry points, without repeats."""
-    names = [n.strip() for n in os.environ.get(ENV_VAR, "").split(",") if n.strip()]
+    names = _listed()
     try:
         from importlib.metadata import entry_points
 
@@ -46,8 +54,25 @@ def plugin_names() -> list[str]:
 
 
 def load_plugins() -> list[str]:
-    """Import every plugin module once; returns the modules loaded so far. A failure is one clear line."""
-    for name in plugin_names():
+    """Import every plugin module once; returns the modules loaded so far. A failure is one clear line.
+
+    Every plugin loaded is left in ``XRL_PLUGINS``, so the processes xrl starts import it too (a plugin
+    may register the env they step)."""
+    _import(plugin_names())
+    listed = _listed()
+    if set(_loaded) - set(listed):
+        os.environ[ENV_VAR] = ",".join(dict.fromkeys(listed + _loaded))
+    return list(_loaded)
+
+
+def load_listed_plugins() -> list[str]:
+    """Import the plugins named in ``XRL_PLUGINS`` only: for a process xrl started, whose parent has
+    put every plugin it loaded there (:func:`load_plugins`)."""
+    return _import(_listed())
+
+
+def _import(names: list[str]) -> list[str]:
+    for name in names:
         if name in _loaded:
             continue
         try:
