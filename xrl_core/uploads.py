@@ -76,6 +76,10 @@ def is_sb3_model_zip(path) -> bool:
     import zipfile
 
     try:
+        check_end_record(path)
+    except ArchiveError:
+        return False  # extract_zip refuses it, in its words
+    try:
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()
     except (zipfile.BadZipFile, OSError, ValueError):
@@ -87,6 +91,45 @@ def is_sb3_model_zip(path) -> bool:
 
 class ArchiveError(InvalidParameterError):
     """An uploaded zip that is refused for its structure (names, special files, counts, sizes), not its content."""
+
+
+_ZIP_END_SEARCH = 22 + 0xFFFF  # the end record and the longest comment it may carry
+ZIP_MAX_CD_BYTES_PER_ENTRY = 4096  # a central directory record: 46 bytes, its name, extra field and comment
+
+
+def check_end_record(path, what: str = "the zip", max_files: int | None = None) -> None:
+    """Refuse a zip whose end record declares more than ``max_files`` entries, or a central directory longer
+    than that many entries can fill, before :mod:`zipfile` reads it: zipfile parses the whole central
+    directory when it opens a file (650k entries fit in 50 MB), so :func:`check_members` comes too late for
+    that. A file without a readable end record is left to the reader that opens it, which says so."""
+    import struct
+
+    max_files = ZIP_MAX_FILES if max_files is None else max_files
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - _ZIP_END_SEARCH))
+            tail = f.read()
+            at = tail.rfind(b"PK\x05\x06")
+            if at < 0 or len(tail) - at < 22:
+                return
+            _, _, _, _, entries, cd_size, _, _ = struct.unpack("<4sHHHHIIH", tail[at:at + 22])
+            locator = tail[at - 20:at] if at >= 20 else b""
+            if locator[:4] == b"PK\x06\x07":  # zip64: the counts are in the zip64 end record
+                (record,) = struct.unpack("<Q", locator[8:16])
+                if record + 56 <= size:
+                    f.seek(record)
+                    z64 = f.read(56)
+                    if z64[:4] == b"PK\x06\x06":
+                        entries, cd_size = struct.unpack("<QQ", z64[32:48])
+    except OSError:
+        return
+    if entries > max_files:
+        raise ArchiveError(f"{what} declares {entries} entries, more than the {max_files} accepted")
+    if cd_size > max_files * ZIP_MAX_CD_BYTES_PER_ENTRY:
+        raise ArchiveError(f"{what} has a {cd_size}-byte directory of entries, more than {max_files} entries can"
+                           " need; the archive is corrupt or built to exhaust the reader")
 
 
 def _safe_member_path(name: str, what: str) -> tuple[str, ...]:
@@ -150,6 +193,7 @@ def check_model_zip(path, what: str = "the zip") -> None:
     loader, which says what is wrong with it."""
     import zipfile
 
+    check_end_record(path, what)
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, ValueError):
@@ -175,6 +219,7 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
 
     max_bytes = ZIP_MAX_BYTES if max_bytes is None else max_bytes
     dest = Path(dest)
+    check_end_record(path, what, max_files)
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, ValueError):
