@@ -208,6 +208,15 @@ def _forget_episode() -> None:
         _write_url(param, None)
 
 
+def _env_changed() -> None:
+    """Another env: its episodes are others, and "your own" data, if the last env had it, is not this
+    one's: left selected, every page said "you have no dataset of your own" instead of showing the bundled."""
+    _forget_episode()
+    env_id = st.session_state.get("env")
+    if st.session_state.get("dataset_source") == "own" and own_data(env_id) is None and has_bundled(env_id):
+        st.session_state["dataset_source"] = SOURCES[0]
+
+
 def has_bundled(env_id: str) -> bool:
     """xrl's own envs come with a bundled agent and datasets; one a plugin registers, or one chosen on
     Bring your own, does not."""
@@ -233,7 +242,7 @@ def sidebar() -> Selection:
         st.session_state.setdefault(key, default)
     for problem in st.session_state.pop("_url_problems", []):
         sb.warning(problem, icon=":material/link_off:")
-    sb.selectbox("Environment", envs, key="env", on_change=_forget_episode,
+    sb.selectbox("Environment", envs, key="env", on_change=_env_changed,
                  help="The Gymnasium environment: the bundled ones (each with an agent and datasets), and any you"
                       " brought your own data for on the Bring your own page.")
     env_id = st.session_state["env"]

@@ -505,6 +505,20 @@ def test_one_trajectory_steps_by_keyboard_and_its_video_starts_at_the_step(chrom
         browser.close()
 
 
+def _quiet(page, expect, quiet_s: float = 3.0, timeout_s: float = 600.0) -> None:
+    """Settled, and still so ``quiet_s`` later: Streamlit shows its running indicator a moment after a run
+    starts, so a page whose heading has drawn may look settled before its work has begun."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _settled(page, expect, int(timeout_s * 1000))
+        calm_until = time.monotonic() + quiet_s
+        while time.monotonic() < calm_until and page.get_by_test_id("stStatusWidget").count() == 0:
+            page.wait_for_timeout(250)  # polling a condition (the indicator stays away), not waiting for content
+        if page.get_by_test_id("stStatusWidget").count() == 0:
+            return
+    raise AssertionError(f"the page was still running after {timeout_s:.0f} s")
+
+
 # Each page of dashboard/pages.py: its title in the sidebar and the heading it draws.
 PAGE_TITLES = {
     "overview": ("Overview", "Know your trajectory"), "guided": ("Guided demo", "Why this path and not another?"),
@@ -520,7 +534,8 @@ def test_every_page_works_with_a_plugin_metric_and_a_plugin_env(chromium_path, t
     """A newcomer's plugin (tests/test_plugins.py: the metric value_gap and the env CartPole-v1, which
     has no bundled data) loaded through XRL_PLUGINS: on Bring your own, an agent is uploaded for the
     plugin's env and a dataset collected with it; then every page opens with the plugin metric chosen,
-    the Counterfactuals page generates its branches, and no page shows an exception."""
+    on that env (where the Counterfactuals page also generates its branches) and on a bundled one, and
+    no page shows an exception or an error box."""
     import stable_baselines3 as sb3
     from playwright.sync_api import expect, sync_playwright
     from test_plugins import PLUGIN
@@ -560,22 +575,34 @@ def test_every_page_works_with_a_plugin_metric_and_a_plugin_env(chromium_path, t
             sidebar = page.get_by_test_id("stSidebar")
             expect(sidebar.get_by_role("combobox").first).to_have_value("CartPole-v1")
             _shot(page, "plugin_00_bring_your_own")
-            for key, (title, heading) in PAGE_TITLES.items():
-                sidebar.get_by_test_id("stSidebarNav").get_by_text(title, exact=True).click()
-                expect(page.get_by_role("heading", name=heading).first).to_be_visible(timeout=180_000)
-                _settled(page, expect, 300_000)
-                if key == "counterfactuals":
-                    page.get_by_role("button", name="Generate counterfactuals").click()
-                    expect(page.get_by_text("Outcome of every alternative path")).to_be_visible(timeout=300_000)
+            env_box = sidebar.get_by_role("combobox").first
+            expect(env_box).to_have_value("CartPole-v1")
+            _shot(page, "plugin_00_bring_your_own")
+            for env_id in ("CartPole-v1", "LunarLander-v3"):  # the plugin's env, then a bundled one
+                if env_box.input_value() != env_id:
+                    env_box.click()
+                    page.get_by_role("option", name=env_id, exact=True).click()
                     _settled(page, expect, 300_000)
-                _charts_drawn(page, expect)
-                expect(metric).to_have_value(re.compile("^value_gap"))
-                expect(sidebar.get_by_role("combobox").first).to_have_value("CartPole-v1")
-                exceptions = page.get_by_test_id("stException")
-                assert exceptions.count() == 0, f"{key}: {exceptions.first.inner_text()[:2000]}"
-                errors = page.get_by_test_id("stAlertContentError")
-                assert errors.count() == 0, f"{key}: {errors.first.inner_text()[:500]}"
-                assert "Traceback" not in page.get_by_test_id("stMain").inner_text(), key
-                _shot(page, f"plugin_{key}")
+                for key, (title, heading) in PAGE_TITLES.items():
+                    sidebar.get_by_test_id("stSidebarNav").get_by_text(title, exact=True).click()
+                    expect(page.get_by_role("heading", name=heading).first).to_be_visible(timeout=180_000)
+                    _quiet(page, expect)
+                    if key == "guided":  # what the page makes: the demo's video
+                        _video_ready(page, 600_000)
+                        _quiet(page, expect)
+                    if key == "counterfactuals" and env_id == "CartPole-v1":
+                        page.get_by_role("button", name="Generate counterfactuals").click()
+                        expect(page.get_by_text("Outcome of every alternative path")).to_be_visible(timeout=300_000)
+                        _settled(page, expect, 300_000)
+                    _charts_drawn(page, expect)
+                    expect(metric).to_have_value(re.compile("^value_gap"))
+                    expect(env_box).to_have_value(env_id)
+                    where = f"{env_id}, {key}"
+                    exceptions = page.get_by_test_id("stException")
+                    assert exceptions.count() == 0, f"{where}: {exceptions.first.inner_text()[:2000]}"
+                    errors = page.get_by_test_id("stAlertContentError")
+                    assert errors.count() == 0, f"{where}: {errors.first.inner_text()[:500]}"
+                    assert "Traceback" not in page.get_by_test_id("stMain").inner_text(), where
+                    _shot(page, f"plugin_{env_id}_{key}")
         finally:
             browser.close()
