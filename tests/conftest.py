@@ -17,6 +17,21 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "xrl_cache"))
 
 
+@pytest.fixture(autouse=True)
+def _plugins_stay_in_their_test(monkeypatch):
+    """What one test loads as a plugin (or names in XRL_PLUGINS / XRL_ENV_MODULES) is forgotten after it:
+    load_plugins writes every module it loaded into XRL_PLUGINS for the processes xrl starts, and a module
+    a test made in its temp dir cannot be imported by a later test's walker."""
+    from xrl_core import plugins
+
+    monkeypatch.setattr(plugins, "_loaded", list(plugins._loaded))
+    for name in (plugins.ENV_VAR, "XRL_ENV_MODULES"):
+        if name in os.environ:
+            monkeypatch.setenv(name, os.environ[name])
+        else:
+            monkeypatch.delenv(name, raising=False)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _sb3_logs_in_tmp(tmp_path_factory):
     """Agents trained by the tests with SB3 directly log into the session's temp dir, not /tmp/SB3-<time>."""

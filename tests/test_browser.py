@@ -574,11 +574,12 @@ def test_every_page_works_with_a_plugin_metric_and_a_plugin_env(chromium_path, t
             _settled(page, expect, 180_000)
             sidebar = page.get_by_test_id("stSidebar")
             expect(sidebar.get_by_role("combobox").first).to_have_value("CartPole-v1")
-            _shot(page, "plugin_00_bring_your_own")
             env_box = sidebar.get_by_role("combobox").first
             expect(env_box).to_have_value("CartPole-v1")
             _shot(page, "plugin_00_bring_your_own")
-            for env_id in ("CartPole-v1", "LunarLander-v3"):  # the plugin's env, then a bundled one
+            # The plugin's env with the plugin's metric; a plugin metric on bundled data is AppTest's
+            # (tests/test_plugins.py), which keeps this test within CI's budget.
+            for env_id in ("CartPole-v1",):
                 if env_box.input_value() != env_id:
                     env_box.click()
                     page.get_by_role("option", name=env_id, exact=True).click()

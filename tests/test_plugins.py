@@ -82,14 +82,24 @@ def test_a_plugin_env_is_listed_with_its_own_success_rule(plugin_env):
         EnvSpec("X-v0", "discrete", ("a",), 10, None, False, "replay", outcome=lambda *a: "", success_rule="maybe")
 
 
-def test_the_dashboard_offers_a_plugin_metric(plugin_env):
+def test_the_dashboard_offers_a_plugin_metric_and_every_page_works_with_it(plugin_env):
     script = textwrap.dedent(f'''
         from streamlit.testing.v1 import AppTest
-        at = AppTest.from_file({str(ROOT / "dashboard" / "app.py")!r}, default_timeout=120).run()
+        from dashboard.pages import PAGES
+        at = AppTest.from_file({str(ROOT / "dashboard" / "app.py")!r}, default_timeout=300).run()
         assert not at.exception, [e.value for e in at.exception]
-        print(any(o.startswith("value_gap") for o in at.selectbox(key="metric").options))
+        offered = any(o.startswith("value_gap") for o in at.selectbox(key="metric").options)
+        at.selectbox(key="metric").set_value(next(o for o in at.selectbox(key="metric").options
+                                                  if o.startswith("value_gap"))).run()
+        for key, page in PAGES.items():  # every page on the bundled LunarLander data, the plugin's metric chosen
+            at.switch_page(page).run()
+            assert not at.exception, (key, [e.value for e in at.exception])
+            assert not at.error, (key, [e.value for e in at.error])
+            assert at.selectbox(key="metric").value.startswith("value_gap"), key
+        print(offered)
     ''')
-    r = subprocess.run([sys.executable, "-c", script], env=plugin_env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", script], env=plugin_env, capture_output=True, text=True, timeout=600,
+                       cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().splitlines()[-1] == "True"
 
