@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import messages
+from dashboard import cf_view, messages
 from dashboard.loaders import cached_agent, file_sha256
 from dashboard.session import agent_trusted, own_data
 
@@ -68,17 +68,7 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
             from xrl_core.drift import compare_agents, comparison_video
 
             with st.status(f"{THIS} and {name} play on from step {step}…", expanded=True) as status:
-                bar = st.progress(0.0, text="Rollouts played: 0")
-
-                def on_rollout(done: int, total: int) -> None:
-                    bar.progress(min(1.0, done / max(total, 1)), text=f"Rollouts played: {done} / {total}")
-
-                frames = st.progress(0.0, text="Rendering the video…")
-
-                def on_frame(done: int, total: int) -> None:
-                    if done == total or done % 20 == 0:
-                        frames.progress(min(1.0, done / max(total, 1)), text=f"Rendering the video: frame {done} / {total}")
-
+                on_rollout, on_frame = cf_view.rollout_and_video_bars()
                 with messages.user_errors(where=st):
                     other, _ = _other_agent(ctx, kind, ref)
                     row = compare_agents(ctx.agent, other, traj, [int(step)], samples=int(samples), seed=int(seed),
@@ -92,7 +82,6 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
 
 
 def _show_result(row: dict, video: str, name: str) -> None:
-    from dashboard import cf_view
     from xrl_core.drift import comparison_sentence
 
     sentence = comparison_sentence(row, (THIS, name))

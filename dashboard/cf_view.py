@@ -202,6 +202,22 @@ AUTOPLAY_FALLBACK = """<script>
 </script>"""
 
 
+def rollout_and_video_bars():
+    """Two progress bars (inside a status): rollouts played, then the video's frames; their callbacks, in
+    the (done, total) form the core's ``progress`` arguments take."""
+    bar = st.progress(0.0, text="Rollouts played: 0")
+    frames = st.progress(0.0, text="Rendering the video…")
+
+    def on_rollout(done: int, total: int) -> None:
+        bar.progress(min(1.0, done / max(total, 1)), text=f"Rollouts played: {done} / {total}")
+
+    def on_frame(done: int, total: int) -> None:
+        if done == total or done % 20 == 0:
+            frames.progress(min(1.0, done / max(total, 1)), text=f"Rendering the video: frame {done} / {total}")
+
+    return on_rollout, on_frame
+
+
 def autoplay_fallback() -> None:
     """Make the page's videos play (see AUTOPLAY_FALLBACK); call once after the videos."""
     st.html(AUTOPLAY_FALLBACK, unsafe_allow_javascript=True)

@@ -184,12 +184,16 @@ def test_training_estimates_follow_the_recipe_rates():
 def test_yes_starts_a_long_training_without_asking(capsys, monkeypatch, tmp_path):
     from xrl_core.cli import foundation
 
+    class Started(Exception):
+        pass
+
+    def started(*args, **kwargs):
+        raise Started
+
     monkeypatch.setattr("sys.stdin", Stdin("", tty=False))
-    started = []
-    monkeypatch.setattr("xrl_core.training.train", lambda *a, **k: started.append(a) or pytest.skip("started"))
-    with pytest.raises(pytest.skip.Exception):
+    monkeypatch.setattr("xrl_core.training.train", started)
+    with pytest.raises(Started):  # past the question, into the training itself
         foundation.cmd_train(foundation_args(tmp_path, yes=True))
-    assert started
 
 
 def foundation_args(tmp_path, yes: bool):

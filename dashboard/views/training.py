@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import context, messages, selection
+from dashboard import cf_view, context, messages, selection
 from xrl_core import charts, ui_records
 
 MAX_PANELS = 8  # checkpoints in one video strip: more panels are too small to read
@@ -58,17 +58,7 @@ if st.button("Replay this moment with these checkpoints", type="primary", key="t
     from xrl_core.drift import drift, drift_video
 
     with st.status("Every checkpoint plays on from the moment…", expanded=True) as status:
-        bar = st.progress(0.0, text="Rollouts played: 0")
-
-        def on_rollout(done: int, total: int) -> None:
-            bar.progress(min(1.0, done / max(total, 1)), text=f"Rollouts played: {done} / {total}")
-
-        frames = st.progress(0.0, text="Rendering the video…")
-
-        def on_frame(done: int, total: int) -> None:
-            if done == total or done % 20 == 0:
-                frames.progress(min(1.0, done / max(total, 1)), text=f"Rendering the video: frame {done} / {total}")
-
+        on_rollout, on_frame = cf_view.rollout_and_video_bars()
         with messages.user_errors(where=st):
             result = drift(ctx.agent, ctx.dataset, traj, int(step), list(chosen_ids), progress=on_rollout)
             video = drift_video(result, traj, progress=on_frame)
@@ -83,8 +73,6 @@ elif result is None:
 if result is not None:
     result, video = result
     st.success(result.sentence)
-    from dashboard import cf_view
-
     cf_view.play_video(video, "WEBVTT\n\n")
     cf_view.autoplay_fallback()
     st.caption("First panel: the original episode; then each policy playing on from the moment by its own choice"
