@@ -132,7 +132,7 @@ def main() -> int:
     p.add_argument("--naive-branches", type=int, default=12, help="branch points sampled for the naive loop")
     p.add_argument("--json", action="store_true")
     p.add_argument("--engine", default="auto",
-                   help="auto, inline, server, tree, or several joined by commas (both: inline,server); default auto")
+                   help="auto, inline, tree, or several joined by commas (both: inline,tree); default auto")
     p.add_argument("--floor", action="store_true", help="also time the env work alone (module doc)")
     p.add_argument("--episode", default=None, help="an episode id of the dataset, or 'longest' (default: the v_goal pick)")
     p.add_argument("--every", type=int, default=1, help="branch every N-th step (default: every step)")
@@ -151,7 +151,7 @@ def main() -> int:
         traj = pick_trajectory(agent, ds, args.metric)
     branch_steps = "all" if args.every == 1 else tuple(range(0, traj.length, args.every))
 
-    engines = ["inline", "server"] if args.engine == "both" else args.engine.split(",")
+    engines = ["inline", "tree"] if args.engine == "both" else args.engine.split(",")
     timed, walls, raws = {}, {name: [] for name in engines}, []
     for _ in range(args.repeat):  # interleaved, so that a noisy spell hits every engine alike
         raws.append(raw_env_rate(args.env))
@@ -204,7 +204,7 @@ def main() -> int:
                     "engine >= 0.75 * raw * cores": engine_rate >= 0.75 * raw * (os.cpu_count() or 1)},
     }
     if args.floor:
-        from xrl_core.rollouts import BATCH
+        from xrl_core.engines import BATCH
 
         floor = env_floor(agent.spec, traj, res, workers, BATCH)
         cap = raw * (os.cpu_count() or 1)

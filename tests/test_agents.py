@@ -232,7 +232,7 @@ def test_actor_critic_acts_with_the_bits_of_sb3s_distribution(env_id):
 
     from xrl_core.assets import bundled
     from xrl_core.dataset import load_dataset
-    from xrl_core.rollouts import BATCH, _pad_rows
+    from xrl_core.engines import BATCH, pad_rows
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)
@@ -242,7 +242,7 @@ def test_actor_critic_acts_with_the_bits_of_sb3s_distribution(env_id):
     policy, space = agent.model.policy, agent.model.action_space
     with torch.no_grad():
         for i in range(0, len(obs), BATCH * 16):  # every 16th batch: 20k observations, all kinds of states
-            x = torch.as_tensor(_pad_rows(np.ascontiguousarray(obs[i:i + BATCH], dtype=np.float32), BATCH))
+            x = torch.as_tensor(pad_rows(np.ascontiguousarray(obs[i:i + BATCH], dtype=np.float32), BATCH))
             dist = policy.get_distribution(x).distribution
             if agent.spec.is_continuous:
                 expected = np.clip(dist.mean.numpy(), space.low, space.high).astype(np.float32)

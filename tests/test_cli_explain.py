@@ -155,14 +155,14 @@ def test_every_engine_gives_the_same_branches_and_a_bad_one_is_refused_first(lan
                         for b in json.loads(out)["branches"]]
     assert outs["inline"] == outs["tree"] == outs["auto"] and outs["inline"]
     code, _, err = run(capsys, "explain", *lander_files, "--engine", "fast")
-    assert code != 0 and "--engine 'fast': choose one of auto, inline, server, tree" in err
+    assert code != 0 and "--engine 'fast': choose one of auto, inline, tree" in err
 
 
 def _resimulate(env_id, traj, actions, t, hold, policy=None):
     """Reset with the episode's seed, step the recorded prefix a_0..a_{t-1} and a_t held ``hold`` steps, then
     (``policy``: its mode, in the engines' padded batch) or the given ``actions`` to the end; the rewards."""
     from xrl_core.envs import make_env
-    from xrl_core.rollouts import BATCH, act_rows
+    from xrl_core.engines import BATCH, act_rows
 
     env = make_env(env_id)
     obs, _ = env.reset(seed=int(traj.seed))

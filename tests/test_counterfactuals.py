@@ -278,30 +278,30 @@ def test_cache_serves_identical_results_and_changes_with_input(lander, monkeypat
 
 @pytest.mark.parametrize("env_id", ["LunarLander-v3", "LunarLanderContinuous-v3"])
 @pytest.mark.parametrize("stochastic", [False, True])
-def test_the_fork_server_engine_gives_the_inline_engines_branches_bit_for_bit(tiny_run, env_id, stochastic):
-    from xrl_core.rollouts import BranchSpec, run_branches
+def test_the_tree_engine_gives_the_inline_engines_branches_bit_for_bit(tiny_run, env_id, stochastic):
+    from xrl_core.engines import BranchSpec, run_branches
 
     agent = load_agent(tiny_run(env_id).agent_path, env_id)
     traj = run_episodes(agent, env_id, seeds=[77])[0]
     steps = sorted({0, 1, traj.length // 2, traj.length - 1})
     specs = [BranchSpec.hold(t, k, 2) for t in steps for k in alternative_indices(agent.spec, traj.actions[t])[:3]]
     inline = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="inline", workers=1)
-    served = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="server")
+    served = run_branches(agent, traj, specs, stochastic=stochastic, seed=5, engine="tree")
     for a, b in zip(inline, served):
         assert a.spec == b.spec and a.terminated == b.terminated and a.truncated == b.truncated
         assert np.array_equal(a.actions, b.actions) and np.array_equal(a.rewards, b.rewards)
         assert np.array_equal(a.observations, b.observations)
 
 
-def test_the_fork_server_refuses_an_episode_that_does_not_replay(lander):
+def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     from _evil import nudged
     from xrl_core.errors import ReplayMismatchError
-    from xrl_core.rollouts import BranchSpec, run_branches
+    from xrl_core.engines import BranchSpec, run_branches
 
     agent, traj = lander
     bad = nudged(traj, 3)
     with pytest.raises(ReplayMismatchError, match="step 3"):
-        run_branches(agent, bad, [BranchSpec.hold(5, 0)], engine="server")
+        run_branches(agent, bad, [BranchSpec.hold(5, 0)], engine="tree")
 
 
 def test_near_ties_are_ties_by_a_relative_tolerance():

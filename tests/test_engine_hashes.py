@@ -29,6 +29,7 @@ RECORDED = {
     "LunarLanderContinuous-v3 inline False": "4e17f89806a53a8f",
     "LunarLanderContinuous-v3 inline True": "d8850bb5989efa90",
     "LunarLanderContinuous-v3 tree False": "4e17f89806a53a8f",
+    "LunarLanderContinuous-v3 tree True": "d8850bb5989efa90",
 }
 
 

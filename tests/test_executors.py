@@ -84,7 +84,7 @@ def test_the_cli_progress_bar_leaves_the_process_single_threaded():
 
 def test_one_worker_default_everywhere():
     from xrl_core.metrics import lookahead_pool
-    from xrl_core.rollouts import default_workers
+    from xrl_core.engines import default_workers
 
     assert default_workers() == ex.default_workers() == max(1, min(2, __import__("os").cpu_count() or 1))
     assert ex.LocalExecutor().workers == ex.default_workers()
@@ -93,7 +93,7 @@ def test_one_worker_default_everywhere():
 
 def test_branches_run_from_a_server_thread_equal_the_inline_ones(lander):
     """The dashboard's case: worker processes from a forkserver (the agent is pickled to them), same branches."""
-    from xrl_core.rollouts import BranchSpec, run_branches
+    from xrl_core.engines import BranchSpec, run_branches
 
     agent, dataset = lander
     traj = min(dataset.trajectories, key=lambda t: t.length)
@@ -259,7 +259,7 @@ def test_ray_map_keeps_order_and_reraises_the_tasks_error(ray_executor):
 @pytest.mark.slow
 def test_ray_branches_and_fidelity_equal_the_local_ones_bit_for_bit(ray_executor, lander):
     from xrl_core.fidelity import FidelityConfig, run_fidelity
-    from xrl_core.rollouts import BranchSpec, run_branches
+    from xrl_core.engines import BranchSpec, run_branches
 
     agent, dataset = lander
     traj = min(dataset.trajectories, key=lambda t: t.length)

@@ -281,9 +281,9 @@ class StandStill:
 
 
 def test_worker_processes_import_the_env_module(env_module):
-    """The fork server's walker is a separate process: it must import the user's module too."""
+    """The tree engine's walker is a separate process: it must import the user's module too."""
     from xrl_core.envs import load_env_modules
-    from xrl_core.rollouts import BranchSpec, choose_engine, run_branches
+    from xrl_core.engines import BranchSpec, choose_engine, run_branches
 
     load_env_modules([env_module])
     env_id = f"{env_module}/ShortWalker-v0"
@@ -292,8 +292,8 @@ def test_worker_processes_import_the_env_module(env_module):
     traj = run_episodes(StandStill(spec), env_id, seeds=[3])[0]
     agent = StandStill(spec)
     specs = [BranchSpec(step=s, forced=((s, k),)) for s in (5, 20) for k in (0, 80)]
-    assert choose_engine(agent, specs, "server") == "server"
-    served = run_branches(agent, traj, specs, engine="server")
+    assert choose_engine(agent, specs, "tree") == "tree"
+    served = run_branches(agent, traj, specs, engine="tree")
     inline = run_branches(agent, traj, specs, engine="inline")
     for a, b in zip(served, inline):
         assert np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
@@ -308,7 +308,7 @@ def test_workers_started_from_a_thread_import_the_env_module(env_module):
 
     from xrl_core.envs import load_env_modules
     from xrl_core.executors import process_context
-    from xrl_core.rollouts import BranchSpec, run_branches
+    from xrl_core.engines import BranchSpec, run_branches
 
     process_context("forkserver")
     forkserver.ensure_running()  # started before the module is named: it does not have it in its environment

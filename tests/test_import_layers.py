@@ -33,8 +33,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "xrl_core.checkpoints", "xrl_core.assets", "xrl_core.shipped",
     ),
     "engines": (
-        "xrl_core.rollouts", "xrl_core.executors", "xrl_core.rollout_server", "xrl_core.lean_env",
-        "xrl_core.greedy_net", "xrl_core.metrics.lookahead_worker", "xrl_core.render", "xrl_core.collect",
+        "xrl_core.engines", "xrl_core.executors", "xrl_core.lean_env", "xrl_core.metrics.lookahead_worker", "xrl_core.render", "xrl_core.collect",
         "xrl_core.training", "xrl_core.training_run",
     ),
     "analysis": (

@@ -71,13 +71,13 @@ def test_the_closer_look_sentence_starts_above_a_quarter_better(n, better, close
     assert ("deserve a closer look" in text) is closer_look, text
 
 
-# The numpy copy's error bound (xrl_core.greedy_net): each term must be needed by some row torch computes.
+# The numpy copy's error bound (xrl_core.engines.numpy_policy): each term must be needed by some row torch computes.
 
 def _one_input_net(w, b, activation: str):
     """One ``Linear(1, 1)`` layer, then ``activation``: as a GreedyNet and as torch computes it."""
     import torch
 
-    from xrl_core.greedy_net import GreedyNet
+    from xrl_core.engines.numpy_policy import GreedyNet
 
     net = GreedyNet(((np.array([[w]], np.float32), np.array([b], np.float32), activation),), softmax=True)
     lin = torch.nn.Linear(1, 1)
@@ -167,7 +167,7 @@ def test_the_bound_carries_a_layers_error_into_the_next():
     allowance, ``gamma(2) (|h| + |b2|)``, is about two thirds of what torch's logit is off by."""
     import torch
 
-    from xrl_core.greedy_net import GreedyNet
+    from xrl_core.engines.numpy_policy import GreedyNet
 
     k = -4
     w, b = np.float32(1 + 2 ** -12), np.float32((2 ** 24 - 1) * 2.0 ** (k - 48))
@@ -200,7 +200,7 @@ def test_a_lead_torchs_two_roundings_can_close_is_never_certain():
     errors (``pair``, and ``err[action] + err[j]`` row by row), not one."""
     import torch
 
-    from xrl_core.greedy_net import GreedyNet
+    from xrl_core.engines.numpy_policy import GreedyNet
 
     k = -4
     w = np.array([[1.5, np.nextafter(np.float32(1.5), np.float32(2))]], np.float32)
@@ -237,7 +237,7 @@ def test_a_draw_between_torchs_boundary_and_the_copys_is_never_certain(case):
     bound on the probabilities' relative error exceeds 1)."""
     import torch
 
-    from xrl_core.greedy_net import GreedyNet
+    from xrl_core.engines.numpy_policy import GreedyNet
 
     rng = np.random.default_rng(0)
     if case == "softmax rounding":

@@ -74,7 +74,7 @@ def kernel_fingerprint(env_id: str) -> str:
     """sha256 (16 hex) of the bundled agent's deterministic float32 actions, bit for bit, on the pinned
     episode's first 64 observations: as one batch, and padded to BATCH rows as the engines act
     (``act_rows``). Machines whose float32 kernels round alike here give the same fingerprint."""
-    from xrl_core.rollouts import BATCH, act_rows
+    from xrl_core.engines import BATCH, act_rows
 
     agent, traj = pinned_episode(env_id)
     obs = np.asarray(traj.observations[:FINGERPRINT_ROWS])

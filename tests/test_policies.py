@@ -14,7 +14,7 @@ from xrl_core.cli.main import main
 from xrl_core.collect import run_episodes
 from xrl_core.dataset import load_dataset, save_dataset
 from xrl_core.policies import checkpoint_agent, resolve_policy_source
-from xrl_core.rollouts import BranchSpec, run_branches
+from xrl_core.engines import BranchSpec, run_branches
 
 
 def run(capsys, *argv):

@@ -21,7 +21,7 @@ from xrl_core.dataset import Dataset, load_dataset
 from xrl_core.errors import InvalidParameterError
 from xrl_core.metrics import Scorer, action_indices, make_q_estimator
 from xrl_core.metrics import rollout_q as rq
-from xrl_core.rollouts import BranchRollout, BranchSpec, run_branches
+from xrl_core.engines import BranchRollout, BranchSpec, run_branches
 
 
 def _return_to_go(traj, gamma: float) -> np.ndarray:
@@ -112,7 +112,7 @@ def test_sampled_continuations_are_the_branches_seeded_as_counterfactuals_are(la
 
 
 def test_the_numbers_do_not_depend_on_the_engine_and_are_cached_by_content(lander, monkeypatch):
-    import xrl_core.rollouts as rollouts
+    import xrl_core.engines as rollouts
 
     agent, ds, traj = lander
     params = {"horizon": 10, "hold": 2}
@@ -223,7 +223,7 @@ def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_on
 
 
 def test_trajectories_play_together_in_chunks_of_bounded_size_and_the_scorer_asks_once(acrobot, monkeypatch):
-    import xrl_core.rollouts as rollouts
+    import xrl_core.engines as rollouts
 
     agent, ds, _ = acrobot
     trajs = sorted(ds.trajectories, key=lambda t: t.length)[:3]

@@ -18,7 +18,7 @@ from _evil import nudged
 from xrl_core.agents import load_agent
 from xrl_core.collect import run_episodes
 from xrl_core.counterfactuals import alternative_indices
-from xrl_core.rollouts import BranchSpec, choose_engine, run_branches, tree_groups, tree_replay_steps
+from xrl_core.engines import BranchSpec, choose_engine, run_branches, tree_groups, tree_replay_steps
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_forced_windows_and_scattered_steps_as_fidelity_forces_them(lander):
 
 def test_rows_the_copy_is_unsure_of_are_answered_by_torch(lander, monkeypatch):
     """With an impossible margin every action comes from the parent's torch policy: still the same."""
-    import xrl_core.greedy_net as gn
+    import xrl_core.engines.numpy_policy as gn
 
     agent, traj = lander
     real = gn.greedy_net
@@ -122,8 +122,7 @@ def test_the_policy_that_acted_plays_its_branches_on_the_tree_engine_too():
 def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkeypatch):
     """Rows of one group on both sides of a checkpoint switch, every row asking torch (an impossible
     margin): a tick asks for each policy's rows, the second question only once the first is answered."""
-    import xrl_core.greedy_net as gn
-    from xrl_core import rollout_server as rs
+    import xrl_core.engines.numpy_policy as gn
     from xrl_core.assets import bundled
     from xrl_core.dataset import load_dataset
     from xrl_core.policies import resolve_policy_source
@@ -142,56 +141,62 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
     _same(run_branches(agent, traj, specs, policies=policies, engine="inline", workers=1),
           run_branches(agent, traj, specs, policies=policies, engine="tree"))
 
-    # The copy's loop itself, in this process: a question is never asked while another waits.
+    # The copy's loop itself (lockstep with the copy-or-ask source), in this process.
+    from xrl_core.engines import BATCH, act_rows
+    from xrl_core.engines.walker import ActionSet, play_group
     from xrl_core.lean_env import make_branch_env
-    from xrl_core.rollouts import BATCH, act_rows
 
     acting = [policies.for_step(specs[0].step), policies.for_step(specs[-1].step)]
-    group = [(i, sp.step, sp.forced, acting.index(policies.for_step(sp.step)), None) for i, sp in enumerate(specs)]
+    group = [(i, sp, acting.index(policies.for_step(sp.step)), None) for i, sp in enumerate(specs)]
     envs = []
-    for _, step, *_ in group:  # env i at row i's step, where the walker takes it
+    for _, sp, *_ in group:  # env i at row i's step, where the walker takes it
         env = make_branch_env("LunarLander-v3")
         env.reset(seed=int(traj.seed))
-        for a in traj.actions[:step]:
+        for a in traj.actions[:sp.step]:
             env.step(int(a))
         envs.append(env)
-    waiting, asked = [False], [0]
+    asked = []
 
     def ask(net, obs, u):
-        assert not waiting[0], "a second question while one waits"
-        waiting[0], asked[0] = True, asked[0] + 1
-        answer = act_rows(acting[net], obs, None, BATCH, False)
+        asked.append(net)
+        return act_rows(acting[net], obs, None, BATCH, False)
 
-        def answers():
-            waiting[0] = False
-            return answer
-        return answers
-
-    setup = {"observations": traj.observations, "prefix": traj.actions.tolist(),
-             "env_actions": [agent.spec.env_action(k) for k in range(agent.spec.n_actions)]}
-    played = rs._play_group(envs, group, setup, [gn.greedy_net(p) for p in acting], ask)
-    inline = run_branches(agent, traj, specs, policies=policies, engine="inline", workers=1)
-    assert asked[0] > 100 and [len(p[1]) for p in played] == [b.length for b in inline]
-    assert all(np.array_equal(p[1], b.actions) for p, b in zip(played, inline))
+    setup = {"observations": traj.observations, "nets": [gn.greedy_net(p) for p in acting], "stochastic": False,
+             "actions": ActionSet(False, None, tuple(agent.spec.env_action(k) for k in range(agent.spec.n_actions)))}
+    played = dict(play_group(envs, group, setup, ask))
+    assert len(asked) > 100 and set(asked) == {0, 1}
+    _same([played[i] for i in range(len(specs))], run_branches(agent, traj, specs, policies=policies, engine="inline",
+                                                              workers=1))
 
 
 def test_groups_that_would_take_an_env_back_are_refused(lander, monkeypatch):
     # tree_groups cuts consecutive runs by step; groups in another order would leave a walker's env past
     # its branch's step: the engine refuses them before it starts, and the walker itself would too,
     # instead of playing a branch from the wrong state.
-    import xrl_core.rollouts as ro
-    from xrl_core import rollout_server as rs
+    import xrl_core.engines.tree as tree
+    from xrl_core.engines.walker import walk
+    from xrl_core.lean_env import make_branch_env
 
     agent, traj = lander
-    real = ro.tree_groups
-    monkeypatch.setattr(ro, "tree_groups", lambda items, *shape: real(items, *shape)[::-1])
+    real = tree.tree_groups
+    monkeypatch.setattr(tree, "tree_groups", lambda items, *shape: real(items, *shape)[::-1])
     specs = [BranchSpec.hold(t, 0) for t in range(0, 60, 2)]  # five groups (within 12 steps each)
     with pytest.raises(RuntimeError, match="out of step order .*rerun with the inline engine"):
         run_branches(agent, traj, specs, engine="tree")
-    # The walker's own check, with the engine's turned off.
-    monkeypatch.setattr(rs, "_check_step_order", lambda groups: None)
+    # The walker's own check, in this process.
+    groups = [[(i, sp, 0, None) for i, sp in g] for g in real(list(enumerate(specs)))[::-1]]
+    setup = {"observations": traj.observations, "prefix": traj.actions.tolist(), "seed": traj.seed, "groups": groups}
+    forked = []
     with pytest.raises(RuntimeError, match="past its next branch's step"):
-        run_branches(agent, traj, specs, engine="tree")
+        walk(setup, [make_branch_env("LunarLander-v3") for _ in range(len(groups[0]))], forked.append)
+    assert len(forked) == 1
+    # In step order it reaches every group's steps, and finds a replay that differs.
+    groups.reverse()
+    assert walk({**setup, "groups": groups}, [make_branch_env("LunarLander-v3") for _ in range(24)], forked.append) is None
+    assert len(forked) == 1 + len(groups)
+    bad = nudged(traj, 4, column=1)
+    late = {**setup, "observations": bad.observations, "groups": [[(0, BranchSpec.hold(8, 0), 0, None)]]}
+    assert walk(late, [make_branch_env("LunarLander-v3")], forked.append) == 4 and len(forked) == 1 + len(groups)
 
 
 
@@ -213,7 +218,7 @@ def _walkers() -> list[int]:
         if pid.isdigit():
             try:
                 with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    if b"xrl_core.rollout_server" in f.read():
+                    if b"-m\x00xrl_core.engines\x00" in f.read():
                         out.append(int(pid))
             except OSError:
                 pass
@@ -236,10 +241,7 @@ def test_an_error_in_the_engine_leaves_no_process_behind(lander):
 
 
 def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_run, monkeypatch):
-    from xrl_core import rollout_server as rs
-
     agent, traj = lander
-    rs.drop_standby()
     big = [BranchSpec.hold(t, k) for t in range(100, 400) for k in range(4)]  # a long episode's late steps
     assert sum(s.step for s in big) >= 6000
     assert choose_engine(agent, big) == "tree"
@@ -248,21 +250,11 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     assert sum(s.step for s in early) >= 6000
     assert choose_engine(agent, early) == "tree"  # alone: the numpy copy pays even where the replay is short
     assert choose_engine(agent, early, alone=False) == "inline"  # one of many jobs: little replay to save each
-    assert choose_engine(agent, big, stochastic=True) == "tree"  # the copy draws as the agent does
     small = [BranchSpec.hold(t, 1) for t in range(10, 30, 4)]
     assert sum(s.step for s in small) < 4000
     assert choose_engine(agent, small) == "inline"  # too little replay to pay for starting a walker
     assert choose_engine(agent, big[:4], alone=False) == "inline"
-    rs.prepare_standby(1)  # with a walker waiting, the tree engine pays from the smallest job
-    assert rs.standby_waiting() and choose_engine(agent, small) == "tree"
-    # ... if it has the slots the run takes: one with fewer would be replaced, started anew.
-    assert not rs.standby_waiting(2) and choose_engine(agent, small, slots=2) == "inline"
-    rs.prepare_standby(2)
-    assert rs.standby_waiting(2) and choose_engine(agent, small, slots=2) == "tree"
-    assert choose_engine(agent, small, alone=False) == "inline"  # several jobs run in workers, without it
-    monkeypatch.setenv("XRL_TEST_OTHER", "1")  # a walker started in another environment is not waiting for us
-    assert not rs.standby_waiting() and choose_engine(agent, small) == "inline"
-    rs.drop_standby()
+    assert choose_engine(agent, small, alone=False) == "inline"
     cont = load_agent(tiny_run("LunarLanderContinuous-v3").agent_path, "LunarLanderContinuous-v3")
     assert choose_engine(cont, big, "tree") == "tree"  # continuous actions: every action asked of torch
     # which pays where the replay is long, or, for a job alone, where the groups are wide: here a mean
@@ -273,7 +265,7 @@ def test_auto_takes_the_tree_engine_only_where_it_applies_and_pays(lander, tiny_
     shallow = [BranchSpec.hold(t, k) for t in range(0, 180) for k in range(4)]  # mean step 89.5
     assert sum(s.step for s in shallow) >= 6000 and choose_engine(cont, shallow) == "inline"
     late = [BranchSpec.hold(t, k) for t in range(400, 900, 5) for k in range(2)]
-    assert choose_engine(cont, late) == "tree" and choose_engine(cont, late, stochastic=True) == "tree"
+    assert choose_engine(cont, late) == "tree"
     acro = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")
     assert choose_engine(acro, big, "tree") == "inline"  # restored directly, nothing to save
 
@@ -299,7 +291,7 @@ def test_groups_cover_every_branch_once_in_step_order():
     assert tree_replay_steps(few, (2, 100)) == 21
 
 
-@pytest.mark.parametrize("engine", ["inline", "tree", "server"])
+@pytest.mark.parametrize("engine", ["inline", "tree"])
 def test_every_engine_refuses_a_step_outside_the_episode_before_any_work(lander, engine):
     from xrl_core.errors import StepOutOfRangeError
 
@@ -374,99 +366,6 @@ def test_an_env_that_raises_in_a_forked_copy_is_reported(lander, tmp_path, monke
         run_branches(agent, traj, specs, engine="tree")
 
 
-def test_a_run_takes_the_walker_left_waiting_by_the_last_one_and_plays_the_same_branches(lander, monkeypatch):
-    from xrl_core import rollout_server as rs
-
-    agent, traj = lander
-    specs = _specs(agent, traj, every=6)
-    taken: list = []
-    take = rs._take_standby
-
-    def spy(slots):
-        taken.append(take(slots))
-        return taken[-1]
-
-    monkeypatch.setattr(rs, "_take_standby", spy)
-    rs.drop_standby()
-    first = run_branches(agent, traj, specs, engine="tree")
-    assert taken == [None]  # nothing was waiting
-    waiting = rs._standby[2].proc
-    assert waiting.poll() is None and rs._standby[0] == os.getpid()
-    _same(first, run_branches(agent, traj, specs, engine="tree"))
-    assert taken[-1] is not None and taken[-1].proc is waiting  # the second run took it
-    assert waiting.wait(timeout=10) == 0  # and it exited with that run, as a walker does
-    # Killed while it waited: the next run starts a walker, without an error.
-    rs._standby[2].proc.kill()
-    rs._standby[2].proc.wait()
-    _same(first, run_branches(agent, traj, specs, engine="tree"))
-    # Started in another environment (a new variable: the walker would see another one): not taken.
-    monkeypatch.setenv("XRL_TEST_OTHER", "1")
-    stale = rs._standby[2].proc
-    _same(first, run_branches(agent, traj, specs, engine="tree"))
-    assert taken[-1] is None and _stopped(stale)
-    # Asked again, it keeps the one waiting; in another environment, it replaces it.
-    last = rs._standby[2].proc
-    rs.prepare_standby(1)
-    assert rs._standby[2].proc is last
-    monkeypatch.setenv("XRL_TEST_OTHER", "2")
-    rs.prepare_standby(1)
-    assert rs._standby[2].proc is not last and _stopped(last)
-    # Dropped: it exits; and none is left waiting when the user says so.
-    last = rs._standby[2].proc
-    rs.drop_standby()
-    assert rs._standby is None and _stopped(last)
-    monkeypatch.setenv(rs.STANDBY_ENV, "0")
-    _same(first, run_branches(agent, traj, specs, engine="tree"))
-    assert rs._standby is None
-
-
-@pytest.mark.parametrize("warm", [("LunarLander-v3", 2), ("LunarLander-v3", 500), ("Acrobot-v1", 3),
-                                  ("NoSuchEnv-v0", 3), ("LunarLander-v3", -1)])
-def test_envs_a_waiting_walker_made_in_advance_play_as_new_ones(lander, warm):
-    """A waiting walker makes the last run's envs while it waits: fewer or more than the run needs,
-    of another env or of none that exists, the run plays the same branches."""
-    from xrl_core import rollout_server as rs
-
-    agent, traj = lander
-    specs = _specs(agent, traj, every=6)
-    rs.drop_standby()
-    first = run_branches(agent, traj, specs, engine="tree")
-    rs.drop_standby()
-    from xrl_core.rollouts import default_workers
-
-    rs.prepare_standby(default_workers(), warm=warm)  # as many slots as the run takes
-    waiting = rs._standby[2].proc
-    _same(first, run_branches(agent, traj, specs, engine="tree"))
-    assert waiting.wait(timeout=10) == 0  # it was the one that played them
-    rs.drop_standby()
-
-
-def _stopped(proc) -> bool:
-    try:
-        proc.wait(timeout=10)
-    except Exception:  # noqa: BLE001
-        return False
-    return proc.poll() is not None
-
-
-def test_a_forked_child_forgets_its_parents_waiting_walker(lander):
-    from xrl_core import rollout_server as rs
-
-    agent, traj = lander
-    run_branches(agent, traj, _specs(agent, traj, every=12), engine="tree")
-    assert rs._standby is not None
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child
-        os.write(write, b"1" if rs._standby is None and rs._take_standby(2) is None else b"0")
-        os._exit(0)
-    os.waitpid(pid, 0)
-    assert os.read(read, 1) == b"1"
-    os.close(read)
-    os.close(write)
-    assert rs._standby is not None and rs._standby[2].proc.poll() is None  # still the parent's
-
-
 @pytest.fixture(scope="module")
 def cont_lander(tiny_run):
     run = tiny_run("LunarLanderContinuous-v3")
@@ -492,7 +391,7 @@ def test_continuous_branches_asked_of_torch_every_tick_are_the_inline_engines(co
 
 @pytest.mark.parametrize("stochastic", [False, True])
 def test_a_raw_continuous_action_is_forced_as_recorded_on_every_engine(cont_lander, stochastic):
-    """A null branch holds the recorded float action (not its grid point): inline, tree and server play
+    """A null branch holds the recorded float action (not its grid point): inline and tree play
     it bit for bit alike, and forcing a_t once is the recorded a_t followed by the branch from t + 1."""
     agent, traj = cont_lander
     specs = [BranchSpec.hold_raw(t, traj.actions[t], hold, s) for t in range(0, traj.length, 5) for hold in (1, 3)
@@ -502,7 +401,6 @@ def test_a_raw_continuous_action_is_forced_as_recorded_on_every_engine(cont_land
     inline = run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="inline", workers=1)
     assert choose_engine(agent, specs, "tree") == "tree"
     _same(inline, run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="tree"))
-    _same(inline, run_branches(agent, traj, specs, stochastic=stochastic, seed=6, engine="server"))
     for b in inline[:-1]:
         hold = len(b.spec.forced)
         n = min(hold, b.length)
@@ -517,8 +415,8 @@ def test_a_raw_continuous_action_is_forced_as_recorded_on_every_engine(cont_land
 
 
 def test_tree_jobs_in_worker_processes_leave_no_walker_behind(lander):
-    """A worker leaves with os._exit: a walker left waiting there would outlive it (orphaned)."""
-    from xrl_core.rollouts import BranchJob, run_branch_jobs
+    """A worker leaves with os._exit: a walker it started must not outlive it (orphaned)."""
+    from xrl_core.engines import BranchJob, run_branch_jobs
 
     agent, traj = lander
     specs = _specs(agent, traj, every=6)
@@ -530,61 +428,29 @@ def test_tree_jobs_in_worker_processes_leave_no_walker_behind(lander):
     assert len(second) == len(specs)
 
 
-def test_a_walker_that_cannot_be_left_waiting_does_not_fail_the_run(lander, monkeypatch):
-    from xrl_core import rollout_server as rs
-
-    agent, traj = lander
-    specs = _specs(agent, traj, every=12)
-    rs.drop_standby()
-    spawn, calls = rs._Walker.spawn, []
-
-    def flaky(slots):
-        calls.append(slots)
-        if len(calls) > 1:  # the run's own walker starts; the one to leave waiting cannot
-            raise OSError(24, "Too many open files")
-        return spawn(slots)
-
-    monkeypatch.setattr(rs._Walker, "spawn", staticmethod(flaky))
-    played = run_branches(agent, traj, specs, engine="tree")
-    assert len(calls) == 2 and rs._standby is None
-    _same(played, run_branches(agent, traj, specs, engine="inline", workers=1))
-
-
-def test_a_command_line_run_leaves_no_walker_waiting(lander, tmp_path, monkeypatch):
-    """One command, one run: a walker left waiting would only cost its start (XRL_WALKER_STANDBY=1 keeps one)."""
-    from xrl_core import rollout_server as rs
+def test_a_command_line_run_on_the_tree_engine_leaves_no_walker_behind(lander, monkeypatch, capsys):
     from xrl_core.cli.main import main
 
-    rs.drop_standby()
     monkeypatch.setenv("XRL_NO_CACHE", "1")
+    before = set(_walkers())
     assert main(["explain", "--env", "LunarLander-v3", "--trajectory", "1610", "--branch-steps", ",".join(map(str, range(0, 131, 2))),
                  "--engine", "tree", "--no-branch-importance", "--json"]) == 0
-    assert rs._standby is None and rs._leave_waiting  # and the setting is back for the next caller
-    monkeypatch.setenv(rs.STANDBY_ENV, "1")
-    assert main(["explain", "--env", "LunarLander-v3", "--trajectory", "1610", "--branch-steps", ",".join(map(str, range(0, 131, 2))),
-                 "--engine", "tree", "--no-branch-importance", "--json"]) == 0
-    assert rs._standby is not None
-    rs.drop_standby()
+    assert not set(_walkers()) - before and "RuntimeWarning" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("stochastic", [False, True])
 def test_branches_with_a_stop_step_are_the_same_on_every_engine_and_a_prefix_of_the_full_branch(lander, stochastic,
                                                                                               monkeypatch):
-    """A horizon (``BranchSpec.stop``, the rollout Q-estimator's) on the inline, tree and server engines:
+    """A horizon (``BranchSpec.stop``, the rollout Q-estimator's) on the inline and tree engines:
     bit for bit the same, each branch the first ``stop - step`` steps of the one played to the end
-    (same noise), ending neither terminated nor truncated unless the episode ended first. The server
-    runs with few slots, so that slots of stopped branches are used again (their processes must exit)."""
-    import xrl_core.rollouts as rollouts
-
-    monkeypatch.setattr(rollouts, "SERVER_SLOTS", 3)
+    (same noise), ending neither terminated nor truncated unless the episode ended first."""
     agent, traj = lander
     full = [BranchSpec.hold(t, k, hold, s) for t in range(0, traj.length, 5) for k in (0, 2) for hold in (1, 2)
             for s in range(1 + stochastic) if t + hold <= traj.length]
     cut = [dataclasses.replace(sp, stop=sp.step + h) for sp, h in zip(full, [2, 7, 30, 400] * len(full))]
     inline = run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="inline", workers=1)
-    assert choose_engine(agent, cut, "tree", stochastic=stochastic) == "tree"
+    assert choose_engine(agent, cut, "tree") == "tree"
     _same(inline, run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="tree"))
-    _same(inline, run_branches(agent, traj, cut, stochastic=stochastic, seed=4, engine="server"))
     whole = run_branches(agent, traj, full, stochastic=stochastic, seed=4, engine="inline", workers=1)
     assert any(b.stopped for b in inline) and any(not b.stopped for b in inline)
     for b, w in zip(inline, whole):

@@ -33,13 +33,13 @@ def run_episodes(
 ) -> list[Trajectory]:
     """Play one episode per seed, ``batch`` envs in lockstep with one policy call per tick.
 
-    The stepping loop is the counterfactual engine's (:func:`xrl_core.rollouts.lockstep`). A sampled
+    The stepping loop is the counterfactual engine's (:func:`xrl_core.engines.lockstep`). A sampled
     episode draws its noise from its own generator (seeded by ``rng_seed``, its seed and its index),
     so it does not depend on the batch or on the other episodes. ``checkpoint_id`` names the training
     checkpoint ``policy`` is, if it is one.
     """
     from xrl_core.envs import get_env_spec
-    from xrl_core.rollouts import BranchSpec, LiveRollout, lockstep
+    from xrl_core.engines import BranchSpec, LiveRollout, lockstep
 
     first_obs: dict[int, np.ndarray] = {}
 

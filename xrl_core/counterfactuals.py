@@ -28,18 +28,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from xrl_core.agents import Agent
+from xrl_core.engines import BranchSpec, default_workers, run_branches  # noqa: F401  (re-export)
 from xrl_core.envs import EnvSpec
 from xrl_core.errors import InvalidParameterError, SpaceMismatchError
 from xrl_core.progress import ProgressFn
 from xrl_core.replay import check_step
-from xrl_core.rollouts import (  # noqa: F401  (re-export)
-    BranchSpec,
-    choose_engine,
-    default_workers,
-    run_branches,
-    tree_replay_steps,
-    tree_shape,
-)
 from xrl_core.trajectory import Trajectory, trajectory_key
 
 ImportanceFn = Callable[[Trajectory], float]
@@ -357,17 +350,12 @@ def generate_counterfactuals(
     # The nulls come after the alternatives: a branch does not depend on what else is played.
     null_specs = [null_spec(spec, traj, t, config.hold, s) for t in steps for s in range(config.samples)]
     started = time.perf_counter()
-    if executor is None:  # made here, as run_branches would, so that the engine is chosen for its slots
-        from xrl_core.executors import LocalExecutor
-
-        executor = LocalExecutor(workers)
     every = specs + null_specs
     if before_start is not None:
         from xrl_core.job_cost import branches_estimate
 
         before_start(branches_estimate(spec, traj, [b.step for b in every],
                                        "fewer branch points (--branch-steps top:M), fewer --samples, or --deterministic"))
-    engine = choose_engine(agent, every, engine, policies, config.stochastic, executor.remote, slots=executor.slots)
     raw = run_branches(agent, traj, every, policies=policies, stochastic=config.stochastic, seed=config.seed,
                        workers=workers, progress=progress, engine=engine, executor=executor)
 
@@ -419,11 +407,9 @@ def generate_counterfactuals(
         env_id=spec.id, episode_id=traj.episode_id, seed=traj.seed, original=original, branches=branches,
         summary={}, verdict="", config=config.to_dict(), branch_steps=steps, elapsed_s=round(elapsed, 3),
         branch_env_steps=int(sum(r.length for r in raw)),
-        # Prefix replay restores states: per branch on the inline engine, once (the walker) on the server,
-        # the walker's envs, each to its branches' steps, on the tree engine.
-        replay_env_steps=(0 if spec.state_route != "replay" else max(steps) if engine == "server"
-                          else tree_replay_steps(list(enumerate(r.spec for r in raw)), tree_shape(spec)) if engine == "tree"
-                          else int(sum(r.spec.step for r in raw))),
+        # Prefix replay restores states: per branch on the inline engine, the walker's envs, each to its
+        # branches' steps, on the tree engine.
+        replay_env_steps=int(raw.replay_steps),
         played_by=played_by, nulls=nulls,
     )
     return judge(result, spec)
@@ -759,26 +745,30 @@ def _valid_result(spec: EnvSpec, traj: Trajectory):
 
 
 def cached_counterfactuals(agent: Agent, traj: Trajectory, config: CounterfactualConfig = CounterfactualConfig(),
-                           metric_key=None, **kwargs) -> CounterfactualResult:
-    """:func:`generate_counterfactuals`, cached on disk by content (agent, trajectory, config, metric)."""
+                           metric_key=None, *, step_importance: np.ndarray | None = None,
+                           importance_fn: ImportanceFn | None = None, original_importance: float | None = None,
+                           workers: int | None = None, progress: ProgressFn | None = None, policies=None,
+                           engine: str = "auto", executor=None, before_start=None) -> CounterfactualResult:
+    """:func:`generate_counterfactuals` (same parameters), cached on disk by content (agent, trajectory,
+    config, metric, who plays the branches); the engine, workers and executor change no result."""
     from xrl_core.cache import cached_json
 
     config.validate()
     config = config.resolved(traj)  # "as the episode was played" and an explicit choice share one entry
-    steps_key = None
-    if kwargs.get("step_importance") is not None:
-        steps_key = np.asarray(kwargs["step_importance"], dtype=np.float64)
-    policies = kwargs.get("policies")
+    steps_key = None if step_importance is None else np.asarray(step_importance, dtype=np.float64)
     policy_key = None
     if policies is not None:
-        steps = resolve_branch_steps(traj, config.branch_steps, kwargs.get("step_importance"))
+        steps = resolve_branch_steps(traj, config.branch_steps, step_importance)
         policy_key = [policies.source.kind, sorted({policies.key(t) for t in steps})]
     key = result_cache_key(agent, traj, config, steps_key, metric_key, policy_key)
     computed = []
 
     def compute() -> dict:
         computed.append(True)
-        return _stored(generate_counterfactuals(agent, traj, config, **kwargs))
+        return _stored(generate_counterfactuals(
+            agent, traj, config, step_importance=step_importance, importance_fn=importance_fn,
+            original_importance=original_importance, workers=workers, progress=progress, policies=policies,
+            engine=engine, executor=executor, before_start=before_start))
 
     d = cached_json("counterfactuals", key, compute, validate=_valid_result(agent.spec, traj))
     result = _current_words(CounterfactualResult.from_dict(d, agent.spec), agent.spec)

@@ -118,7 +118,7 @@ def drift(agent, dataset, traj, step: int, checkpoints: str | Sequence[int] | No
 
     from xrl_core.policies import checkpoint_agent, resolve_policy_source
     from xrl_core.replay import check_step
-    from xrl_core.rollouts import BranchJob, BranchSpec, run_branch_jobs
+    from xrl_core.engines import BranchJob, BranchSpec, run_branch_jobs
 
     started = time.perf_counter()
     spec = agent.spec
@@ -231,7 +231,7 @@ def compare_agents(agent, other, traj, steps: Sequence[int], samples: int = 1, s
     actions and rewards from the step on, how it ended), what :func:`comparison_video` shows."""
     from xrl_core.counterfactuals import judge_difference
     from xrl_core.replay import check_step
-    from xrl_core.rollouts import BranchJob, BranchSpec, run_branch_jobs
+    from xrl_core.engines import BranchJob, BranchSpec, run_branch_jobs
 
     if agent.spec.id != other.spec.id:
         raise InvalidParameterError(f"--compare-agent is an agent for {other.spec.id}, not {agent.spec.id}")

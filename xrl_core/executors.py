@@ -46,7 +46,7 @@ BACKENDS = ("local", "ray")
 MAX_LOCAL_WORKERS = 2  # the default; on a shared machine more processes than cores only add switching
 RAY_CONNECT_TIMEOUT_S = 3.0
 # Modules a forkserver loads once, so its children start without importing them again.
-FORKSERVER_PRELOAD = ("numpy", "torch", "gymnasium", "stable_baselines3", "xrl_core.agents", "xrl_core.rollouts",
+FORKSERVER_PRELOAD = ("numpy", "torch", "gymnasium", "stable_baselines3", "xrl_core.agents", "xrl_core.engines",
                       "xrl_core.metrics.intervals", "xrl_core.render.panels")
 # Ray's environment: no usage-stats upload, nothing that reaches the network.
 RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_DISABLE_DOCKER_CPU_WARNING": "1"}

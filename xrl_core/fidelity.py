@@ -27,7 +27,7 @@ metric". For each tested episode and each metric:
 - **Ranking.** The top-k's success against chance (k x the success rate) and the oracle (the top k
   by return; by length where shorter is better).
 
-Every perturbed rollout goes through :func:`xrl_core.rollouts.run_branches` (exact state, lockstep
+Every perturbed rollout goes through :func:`xrl_core.engines.run_branches` (exact state, lockstep
 policy batches, worker processes; identical whatever the worker count) and is recorded with its
 window, forced actions, seeds and outcome (:meth:`FidelityResult.write_records`), so it can be
 replayed (:func:`replay_record`). The maths are pure functions over arrays at the top of this module.
@@ -504,7 +504,7 @@ class Probe:
     metric: str
     condition: str
     episode_id: int
-    spec: object  # xrl_core.rollouts.BranchSpec
+    spec: object  # xrl_core.engines.BranchSpec
     rng_seed: tuple[int, ...]
     frac: float | None = None
     t0: int = 0
@@ -517,7 +517,7 @@ def _rng(*parts: int) -> np.random.Generator:
 
 
 def _branch(step: int, forced: Sequence[tuple[int, int]]):
-    from xrl_core.rollouts import BranchSpec
+    from xrl_core.engines import BranchSpec
 
     return BranchSpec(step=int(step), forced=tuple((int(s), int(k)) for s, k in sorted(forced)))
 
@@ -607,7 +607,7 @@ class Outcome:
 def _execute(agent, trajs: Mapping[int, Trajectory], probes: Sequence[Probe], policy_source, workers,
              progress: ProgressFn | None, executor=None) -> tuple[dict, dict[int, str]]:
     """Play every distinct branch once, all episodes over one executor; (outcomes by (episode, spec), policy per episode)."""
-    from xrl_core.rollouts import BranchJob, run_branch_jobs
+    from xrl_core.engines import BranchJob, run_branch_jobs
 
     per_episode: dict[int, dict] = {}
     for p in probes:
@@ -1122,7 +1122,7 @@ def _record(p: Probe, traj: Trajectory, o: Outcome, r_range: float, policy: str,
             env: EnvSpec, null: Outcome | None = None) -> dict:
     """One record per probe. A worse-rate alternative is judged against ``null``, the null branch of its step
     (its return and length are recorded beside it); without one, against the recorded episode."""
-    from xrl_core.rollouts import RAW_FORCED
+    from xrl_core.engines import RAW_FORCED
 
     R, L = traj.episode_return, traj.length
     forced = p.spec.forced
@@ -1361,7 +1361,7 @@ def rerun_record(agent, traj: Trajectory, record: Mapping, policy=None) -> dict:
     raises :class:`ReplayMismatchError` (another agent, checkpoint or library version).
     """
     from xrl_core.policies import resolve_policy_source
-    from xrl_core.rollouts import run_branches
+    from xrl_core.engines import run_branches
 
     if int(record["episode_id"]) != traj.episode_id or int(record["seed"]) != traj.seed:
         raise InvalidParameterError(f"the record is of episode {record['episode_id']}, not {traj.episode_id}")

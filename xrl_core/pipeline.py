@@ -63,7 +63,7 @@ def explain(
 
     ``policy`` (a :class:`xrl_core.policies.PolicySource`) says who plays the branches; None: the
     scorer's agent. ``executor`` (:mod:`xrl_core.executors`; default: local with ``workers``
-    processes) runs the branches, on the rollout ``engine`` (:mod:`xrl_core.rollouts`; the same
+    processes) runs the branches, on the rollout ``engine`` (:mod:`xrl_core.engines`; the same
     branches on every engine). ``before_start(estimate)`` is shown the branches' cost before they are
     played, where they are not cached (:func:`xrl_core.counterfactuals.generate_counterfactuals`).
     """

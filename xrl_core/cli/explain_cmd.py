@@ -205,7 +205,7 @@ def cmd_explain(args) -> int:
 
     config = _config(args)
     _check_counts(args, config)
-    from xrl_core.rollouts import ENGINES
+    from xrl_core.engines import ENGINES
 
     if args.engine not in ENGINES:
         raise InvalidParameterError(f"--engine {args.engine!r}: choose one of {', '.join(ENGINES)}")

@@ -61,9 +61,6 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error already printed as one line
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
-    from xrl_core.rollout_server import leave_walkers_waiting
-
-    waiting = leave_walkers_waiting(False)  # one command: no walker left waiting for a run that never comes
     held = _HeldWarnings()
     try:
         with held:
@@ -99,8 +96,6 @@ def main(argv: list[str] | None = None) -> int:
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         print(f"error: {_one_line(f'{exc.strerror or type(exc).__name__}{where}')}", file=sys.stderr)
         return 2
-    finally:
-        leave_walkers_waiting(waiting)
 
 
 class _HeldWarnings:

@@ -17,7 +17,7 @@ episode's own discounted return-to-go (a test).
 Who plays on is the policy that acted (:mod:`xrl_core.policies`): by default the training checkpoint
 that played the episode where the dataset has checkpoints, else the loaded agent (``policy``). V is
 the loaded agent's critic. Every branch of a trajectory is one job of the rollout engine
-(:func:`xrl_core.rollouts.run_branch_jobs`: T x K x N branches), on any engine with the same numbers;
+(:func:`xrl_core.engines.run_branch_jobs`: T x K x N branches), on any engine with the same numbers;
 Q is cached on disk per trajectory by content (agent, acting weights, trajectory, parameters).
 
 Cost: about T x K x N x min(H, steps left) env steps a trajectory (:func:`rollout_cost`); the
@@ -84,7 +84,7 @@ class RolloutQ(QEstimator):
     name = "rollout"
     obs_only = False
     branches = True
-    #: The rollout engine (:data:`xrl_core.rollouts.ENGINES`); the numbers do not depend on it. ``auto``
+    #: The rollout engine (:data:`xrl_core.engines.ENGINES`); the numbers do not depend on it. ``auto``
     #: takes the tree engine for envs restored by replay (where it can run): every step of an episode
     #: is a branch point and the branches are short, so the inline engine's prefix replay (O(T^2) a
     #: trajectory) is most of its work (22 short LunarLander episodes, H = 1: 35 s inline).
@@ -178,14 +178,14 @@ class RolloutQ(QEstimator):
 
     def specs(self, traj: Trajectory) -> list:
         """Every branch of ``traj``: step t, action k, sample s, in that order (T x K x N)."""
-        from xrl_core.rollouts import BranchSpec
+        from xrl_core.engines import BranchSpec
 
         h, hold, n = self.params["horizon"], self.params["hold"], self.params["samples"]
         return [BranchSpec.hold(t, k, hold, s, t + h if h else None)
                 for t in range(traj.length) for k in range(self.spec.n_actions) for s in range(n)]
 
     def _play(self, trajs: Sequence[Trajectory], progress: ProgressFn | None) -> list[np.ndarray]:
-        from xrl_core.rollouts import BranchJob, run_branch_jobs
+        from xrl_core.engines import BranchJob, run_branch_jobs
 
         engine = self.engine
         if engine == "auto" and self.spec.state_route == "replay":

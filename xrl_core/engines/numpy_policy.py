@@ -1,6 +1,6 @@
-"""An agent's greedy action computed in numpy, certified equal to the one torch computes.
+"""An agent's action computed in numpy, certified equal to the one torch computes.
 
-The tree engine (:mod:`xrl_core.rollout_server`) plays branches in processes forked from a lean
+The tree engine (:mod:`xrl_core.engines.walker`) plays branches in processes forked from a lean
 walker that has no torch: there a tick's action comes from this copy of the acting network. Its
 outputs need not round exactly as torch's do (another BLAS, another tanh), so each row carries a
 bound on how far torch's float32 evaluation of the network can be from the exact one
@@ -61,92 +61,19 @@ class GreedyNet:
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
     epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agent_kinds.QNetwork``)
     _f64: tuple = field(init=False, repr=False, compare=False)
-    _affine: tuple | None = field(init=False, repr=False, compare=False)
+    _by_mag: dict | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        # Per layer, in float64: W, b, |W|, |b|, gamma(n + 1), the largest column sum of |W| and the
-        # largest |b| (module doc).
+        # Per layer, in float64: W, b, |W|, |b|, gamma(n + 1) (module doc).
         object.__setattr__(self, "_f64", tuple(
             (W.astype(np.float64), b.astype(np.float64), np.abs(W).astype(np.float64),
-             np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1),
-             float(np.abs(W).astype(np.float64).sum(axis=0).max()), float(np.abs(b).max(initial=0.0)))
-            for W, b, _ in self.layers))
-        # With tanh between every pair of layers, the element-wise bound (torch_error) taken at the
-        # largest inputs every row can have (the batch's largest |observation|, then 1 after each
-        # tanh) is affine in that |observation|, logit by logit, and the largest |logit| is bounded
-        # by a constant: both are precomputed, which spares a tick most of the bound's work. Kept
-        # per logit, not as one number over every unit of every layer (``_batch_error``), it is about
-        # 1.7 times tighter on the bundled agents, and a tick's rows are rarely left in doubt.
-        affine = None
-        if all(a == "tanh" for _, _, a in self.layers[:-1]) and not self.layers[-1][2]:
-            v0, slope = self._worst_case_affine()
-            *_, _, colsum, bmax = self._f64[-1]
-            first_colsum, first_bmax = self._f64[0][5], self._f64[0][6]
-            if np.all(np.isfinite(v0)) and np.all(np.isfinite(slope)):
-                top2 = (lambda v: float(np.sort(v)[-2:].sum())) if len(v0) > 1 else (lambda v: 2.0 * float(v.max()))
-                # Per batch: the largest logit error (max0 + max_slope * mag), and the largest sum of
-                # two logits' errors (pair0 + pair_slope * mag), each at least its every-logit value.
-                affine = (float(v0.max()), float(slope.max()), top2(v0), top2(slope),
-                          colsum + bmax if len(self.layers) > 1 else None, first_colsum, first_bmax)
-        object.__setattr__(self, "_affine", affine)
+             np.abs(b).astype(np.float64), _gamma(W.shape[0] + 1)) for W, b, _ in self.layers))
+        tanh_between = len(self.layers) > 1 and all(a == "tanh" for *_, a in self.layers[:-1]) and not self.layers[-1][2]
+        object.__setattr__(self, "_by_mag", {} if tanh_between else None)
 
     @property
     def n_actions(self) -> int:
         return int(self.layers[-1][0].shape[1])
-
-    def _batch_error(self, mags: list) -> float:
-        """One bound on torch's error for every logit of a batch, from the largest |input| of each
-        layer (``mags``; after a tanh layer it is 1, the bound needs no look at the data). Infinite
-        where a layer's sum could leave float32's range: torch's would overflow where this does not."""
-        err, before = 0.0, ""  # the observation is exact
-        for k, ((_, _, activation), (*_, gamma, colsum, bmax)) in enumerate(zip(self.layers, self._f64)):
-            mag = 1.0 if before == "tanh" else mags[k]
-            peak = (mag + err) * colsum + bmax  # the largest |sum| torch can form in this layer
-            if not peak < FLOAT32_SAFE:
-                return np.inf
-            # torch's |input| is at most mag + err: its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            err = gamma * peak + err * colsum
-            if activation == "tanh":
-                err += ACT_ULPS * 2.0 * U * (1.0 + err)
-            err += UNDERFLOW
-            before = activation
-        return err * (1.0 + 1e-6)  # and the float64 evaluation's own rounding, many times over
-
-    def _worst_case_affine(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(c, s)``: :meth:`_worst_case_error` is ``c + s * mag0``, per logit. Each is carried
-        through the layers on its own (not taken as a difference of two evaluations, whose rounding a
-        huge |observation| would magnify past the bound's slack)."""
-        c = s = None
-        for k, ((_, _, activation), (_, _, absW, absb, gamma, _, _)) in enumerate(zip(self.layers, self._f64)):
-            ec = np.zeros(absW.shape[0]) if c is None else c
-            es = np.zeros(absW.shape[0]) if s is None else s
-            if k == 0:  # the observation, at most mag0 (and exact)
-                peak_c, peak_s = absb, np.ones(absW.shape[0]) @ absW
-            else:  # a tanh's output, at most 1, with its error
-                peak_c, peak_s = (1.0 + ec) @ absW + absb, es @ absW
-            c, s = gamma * peak_c + ec @ absW, gamma * peak_s + es @ absW
-            if activation == "tanh":
-                c, s = c + ACT_ULPS * 2.0 * U * (1.0 + c), s + ACT_ULPS * 2.0 * U * s
-            c = c + UNDERFLOW
-        return c * (1.0 + 1e-6), s * (1.0 + 1e-6)
-
-    def _worst_case_error(self, mag0: float) -> np.ndarray:
-        """:meth:`torch_error` of any row whose |observation| is at most ``mag0`` (every later input
-        at most 1, after a tanh), per logit: the element-wise bound at the largest inputs, which it
-        grows with. Infinite where a layer's sum could leave float32's range."""
-        err, before = None, ""
-        for (_, _, activation), (_, _, absW, absb, gamma, _, _) in zip(self.layers, self._f64):
-            h = np.full(absW.shape[0], 1.0 if before == "tanh" else float(mag0))
-            e = np.zeros(absW.shape[0]) if err is None else err
-            peak = (h + e) @ absW + absb
-            if not np.all(peak < FLOAT32_SAFE):
-                return np.full(absW.shape[1], np.inf)
-            err = gamma * peak + e @ absW
-            if activation == "tanh":
-                err = err + ACT_ULPS * 2.0 * U * (1.0 + err)
-            err = err + UNDERFLOW
-            before = activation
-        return err * (1.0 + 1e-6)
 
     def _forward(self, x: np.ndarray, keep: bool = False):
         """The float64 logits of ``x`` (and, with ``keep``, every layer's input)."""
@@ -168,10 +95,9 @@ class GreedyNet:
         """``(actions, certain)`` for a batch: the argmax per row (int64), and whether it is certain
         to be the action torch computes (module doc).
 
-        The network runs in float64, which is exact to far below float32's rounding. A first bound
-        on torch's error holds for the whole batch (from its largest input; ``|tanh| <= 1``; per
-        logit where every hidden layer is a tanh, else one number); rows it leaves in doubt get the
-        bound element by element (:meth:`torch_error`)."""
+        The network runs in float64, which is exact to far below float32's rounding. The bound taken
+        for the whole batch (:meth:`_logits_and_error`) certifies most rows; rows it leaves in doubt
+        get it element by element (:meth:`torch_error`)."""
         actions, unsure = self._greedy(obs)
         certain = np.ones(len(actions), dtype=bool)
         if unsure is not None:
@@ -194,28 +120,40 @@ class GreedyNet:
         return actions, self._greedy_unsure(logits, inputs, pair, scale, actions)
 
     def _logits_and_error(self, obs):
-        """The batch's float64 logits, bounds on torch's error for all of them (on any one logit, and
-        on the sum of any two logits' errors), and the logits' scale."""
+        """The batch's float64 logits and every layer's input, bounds on torch's error for all of them
+        (on any one logit, and on the sum of any two logits' errors), and the logits' scale.
+
+        The batch's bound is the one bound (:meth:`torch_error`) of a row that holds, unit by unit, the
+        largest |value| of every row: the bound grows with each of them, so it covers every row."""
         x = obs if isinstance(obs, np.ndarray) and obs.dtype == np.float32 else np.asarray(obs, dtype=np.float32)
         if self.normalizer is not None:
             x = self.normalizer(x)
-        if self._affine is None:
-            logits, inputs = self._forward(x, keep=True)
-            mags = [float(np.abs(v).max(initial=0.0)) for v in inputs]
-            err = self._batch_error(mags)
-            pair = 2.0 * err
-            scale = float(np.abs(logits).max(initial=0.0)) + 1.0
+        logits, inputs = self._forward(x, keep=True)
+        if not len(x):
+            return x, logits, inputs, 0.0, 0.0, 1.0
+        # fmax: a NaN row (never certain: its own gap fails every test) must not make every row uncertain.
+        if self._by_mag is not None:
+            worst = self._tanh_net_bound(float(np.fmax.reduce(np.abs(x), axis=None)))
         else:
-            logits, inputs = self._forward(x, keep=True)  # kept for rows in doubt: no second forward
-            max0, max_slope, pair0, pair_slope, top, first_colsum, first_bmax = self._affine
-            mag0 = float(np.abs(x).max(initial=0.0))
-            # Later layers take tanh outputs, at most 1: only the first layer's sums grow with the data.
-            if mag0 * first_colsum + first_bmax < FLOAT32_SAFE:
-                err, pair = max0 + max_slope * mag0, pair0 + pair_slope * mag0
-            else:
-                err = pair = np.inf
-            scale = (top if top is not None else float(np.abs(logits).max(initial=0.0))) + 1.0
-        return x, logits, inputs, err, pair, scale
+            peak = [np.fmax.reduce(np.abs(v), axis=0, keepdims=True) for v in inputs]
+            worst = self.torch_error(peak, np.fmax.reduce(np.abs(logits), axis=0, keepdims=True))[0]
+        top2 = np.sort(worst)[-2:]
+        pair = float(top2.sum()) if len(worst) > 1 else 2.0 * float(worst[0])
+        scale = float(np.fmax.reduce(np.abs(logits), axis=None)) + 1.0
+        return x, logits, inputs, float(worst.max()), pair, scale
+
+    def _tanh_net_bound(self, mag0: float) -> np.ndarray:
+        """The same bound where a tanh is between every two layers: at |observation| ``mag0`` rounded up
+        to the next 2**(k/8) and every later input at its largest, 1; kept per k (the tree engine's
+        copies ask it every tick)."""
+        if not mag0 < FLOAT32_SAFE:
+            return np.full(self.n_actions, np.inf)
+        k = math.ceil(8 * math.log2(mag0)) if mag0 > 0 else None
+        if k not in self._by_mag:
+            m = 0.0 if k is None else max(2.0 ** (k / 8), mag0)
+            peak = [np.full((1, W.shape[0]), 1.0 if i else m) for i, (W, _, _) in enumerate(self.layers)]
+            self._by_mag[k] = self.torch_error(peak, np.ones((1, self.n_actions)))[0]
+        return self._by_mag[k]
 
     def _greedy_unsure(self, logits, inputs, pair, scale, actions) -> np.ndarray | None:
         """The rows where torch's argmax may not be ``actions`` (None: none), certain where the best
@@ -288,7 +226,7 @@ class GreedyNet:
         Written for a tick's few rows in doubt, where each numpy call costs more than its arithmetic:
         in place, about 30 calls for three layers."""
         err = None  # the observation is exact
-        for (_, _, activation), (_, _, absW, b_abs, gamma, _, _), h, out in zip(
+        for (_, _, activation), (_, _, absW, b_abs, gamma), h, out in zip(
                 self.layers, self._f64, inputs, inputs[1:] + [logits]):
             # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
             peak = np.abs(h)
