@@ -161,8 +161,8 @@ def test_the_batch_bound_covers_every_rows_element_wise_bound():
 
 @pytest.mark.parametrize("margin", [0.0, 1e-3, 1e9])
 def test_a_copys_tick_gives_acts_actions_and_rows_in_doubt(margin):
-    """``tick`` (the tree engine's per-tick call) is ``act`` in another form: ints, and the rows that
-    are not certain, or None where every row is."""
+    """``tick`` (the tree engine's per-tick call) is ``act`` in another form: the actions, and the rows
+    that are not certain, or None where every row is."""
     rng = np.random.default_rng(3)
     sizes = [8, 64, 64, 4]
     layers = [(rng.normal(0, 3 / np.sqrt(i), (i, o)), rng.normal(0, 1, o), "tanh" if k < 2 else "")
@@ -171,8 +171,8 @@ def test_a_copys_tick_gives_acts_actions_and_rows_in_doubt(margin):
     obs = rng.normal(0, 2, (40, 8)).astype(np.float32)
     obs[5] = np.nan  # never certain
     actions, certain = net.act(obs)
-    ints, unsure = net.tick(obs)
-    assert ints == actions.tolist() and all(type(a) is int for a in ints)
+    ticked, unsure = net.tick(obs)
+    assert np.array_equal(ticked, actions) and ticked.dtype == np.int64
     assert unsure is not None and unsure.tolist() == np.flatnonzero(~certain).tolist()
     if margin == 0.0:
         assert 5 in unsure.tolist() and len(unsure) < 5

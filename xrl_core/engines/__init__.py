@@ -1,25 +1,18 @@
 """The counterfactual engines: branch specs of recorded episodes in, branch rollouts out.
 
 A :class:`BranchSpec` restores the exact state at ``step`` of a trajectory (checked against the
-recorded observation), then plays to the end of the episode (termination, or the env's time limit
-counted from the episode's start), or to its ``stop`` step: at each absolute step listed in
-``forced`` it takes that action (or grid) index, elsewhere the policy's action. Every branch steps
-through one loop, :func:`lockstep` (all live branches together, one batched call per tick and per
-action source). Two engines, with bit-identical results:
+recording), forces its actions, then lets the policy play to the episode's end or its ``stop`` step.
+The engine is chosen once per job (:func:`plan_engine`); both step through :func:`lockstep`:
 
 - ``inline`` (:mod:`.inline`): each branch restores its state through the env's exact-state route
-  (prefix replay, or a direct route such as Acrobot's); the branches are cut into chunks run by an
-  executor (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
-- ``tree`` (:mod:`.tree`, :mod:`.walker`): for envs restored by replay, a lean walker follows the
-  episode once and forks exact env copies, which play in :func:`lockstep` with the numpy copy of the
-  policy certified equal to torch's (:mod:`.numpy_policy`), asking this process for the rows it
-  cannot certify (for continuous actions every row).
+  (prefix replay, or a direct route such as Acrobot's), in chunks run by an executor
+  (:mod:`xrl_core.executors`: local worker processes, or Ray tasks).
+- ``tree`` (:mod:`.tree`, :mod:`.walker`): for envs restored by replay, a walker follows the episode
+  once and forks exact env copies, which act with the certified numpy copy of the policy
+  (:mod:`.numpy_policy`) and ask this process for the rows it cannot certify.
 
-The engine is chosen once per job, by :func:`plan_engine` (``auto``: the tree engine where it applies
-and pays, see ``TREE_MIN_*``), which also builds the numpy copies once. Results do not depend on the
-engine, the batch or the worker count: batches are padded to a fixed size, sampled branches draw
-their noise from their own generator, and a row the tree engine's copy cannot certify is answered by
-the padded batch the inline engine computes.
+Results do not depend on the engine, the batch or the worker count (padded batches, one noise
+generator per branch, uncertain rows answered as the inline engine computes them).
 """
 
 from __future__ import annotations
@@ -30,28 +23,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from xrl_core.engines.inline import StepPolicies, run_inline
-from xrl_core.engines.lockstep import BATCH, LiveRollout, act_rows, lockstep, pad_rows
-from xrl_core.engines.spec import RAW_FORCED, BranchRollout, BranchSpec, forced_env_action, noise_seed
-from xrl_core.engines.tree import run_tree, tree_groups, tree_nets, tree_replay_steps, tree_shape
+from xrl_core.engines.lockstep import BATCH, LiveRollout, act_rows, lockstep, pad_rows  # noqa: F401
+from xrl_core.engines.spec import RAW_FORCED, BranchRollout, BranchSpec, forced_env_action, noise_seed  # noqa: F401
+from xrl_core.engines.tree import run_tree, tree_groups, tree_nets, tree_replay_steps, tree_shape  # noqa: F401
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
 
-__all__ = ["BATCH", "ENGINES", "RAW_FORCED", "BranchJob", "BranchRollout", "BranchSpec", "LiveRollout", "Played",
-           "act_rows", "choose_engine", "default_workers", "forced_env_action", "lockstep", "noise_seed", "pad_rows",
-           "plan_engine", "run_branch_jobs", "run_branches", "tree_groups", "tree_replay_steps", "tree_shape"]
-
 ENGINES = ("auto", "inline", "tree")
 
-# ``auto``, measured on LunarLander-v3 (docs/COUNTERFACTUALS.md, *Measured*). A job alone (``xrl
-# explain``, the dashboard): starting the walker costs about 0.12 s, which at least this many
-# prefix-replay steps pay for (4,158 tied: 0.65 s against 0.68 s). Several jobs at once (fidelity:
-# one walker a job, in the workers) also need a mean branch step of TREE_MIN_MEAN_STEP: on 60
-# fidelity episodes, the tree engine for every job above 2,000 replay steps took 16 s against 14 s.
-# Continuous actions (every action asked) need a mean branch step of TREE_ASK_MIN_MEAN_STEP (every
-# 25th step of a 1000-step episode, mean 488: 2.00 s against 3.60 s inline), or, for a job alone,
-# TREE_ASK_WIDE_MEAN_STEP with groups of TREE_ASK_WIDE_ROWS rows on average: a question a group a
-# tick costs the same for 8 rows as for 100, so sparse branch points lose (every 16th step of a
-# 601-step episode: 3.51 s against 2.93 s) and dense ones win from a mean step of about 100.
+# ``auto`` (measured on LunarLander-v3, docs/COUNTERFACTUALS.md, *Measured*). A job alone: from
+# TREE_MIN_REPLAY_COLD prefix-replay steps, which pay for starting the walker (about 0.12 s). Several
+# jobs at once (fidelity, a walker a job): TREE_MIN_REPLAY_STEPS and a mean branch step of
+# TREE_MIN_MEAN_STEP. Continuous actions (every action asked): a mean branch step of
+# TREE_ASK_MIN_MEAN_STEP or, for a job alone, TREE_ASK_WIDE_MEAN_STEP with TREE_ASK_WIDE_ROWS rows a group.
 TREE_ASK_MIN_MEAN_STEP = 300
 TREE_ASK_WIDE_MEAN_STEP = 100
 TREE_ASK_WIDE_ROWS = 32

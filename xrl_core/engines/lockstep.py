@@ -36,12 +36,13 @@ class LiveRollout:
     rews: list = field(default_factory=list)
     obs_l: list = field(default_factory=list)
     next_action: object = None
+    deadline: float = float("inf")  # the step ``env``'s time limit truncates at, where the caller unwrapped it
     t: int = field(init=False)
-    stop: float = field(init=False)  # the step it stops at (``spec.stop``), else infinity
+    stop: float = field(init=False)  # the step it stops at (``spec.stop`` or the deadline), else infinity
 
     def __post_init__(self) -> None:
         self.t = self.spec.step + len(self.acts)
-        self.stop = self.spec.stop_at
+        self.stop = min(self.spec.stop_at, self.deadline)
 
     def record(self, action, reward: float, obs) -> None:
         """One step taken: what it did, and the step it is at now."""
@@ -98,16 +99,14 @@ def _choose_actions(rows: list[LiveRollout], spec_env, stochastic: bool, batch: 
 
 def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, progress: ProgressFn | None = None,
              pad: bool = True) -> list[tuple[LiveRollout, bool, bool]]:
-    """Play every item to its end, at most ``batch`` live at once.
+    """Play every item to its end, at most ``batch`` live at once; ``(row, terminated, truncated)`` per
+    item, in the order they ended.
 
-    ``start(item)`` gives the item's :class:`LiveRollout` row (an env in its first state, the action
-    source that plays it, its forced actions and noise generator). ``spec_env`` needs
-    ``is_continuous``, ``action_grid`` and ``env_action(k)``. Each tick, the rows the policy plays get
-    one batched call per action source, then every row steps its env. Returns ``(row, terminated,
-    truncated)`` per item, in the order they ended. Used by the engines (padded batches: a branch does
-    not depend on the others live; a tree copy's numpy source needs none) and by collection
-    (``xrl_core.collect.run_episodes``, ``pad=False``: the recorded datasets, the bundled ones among
-    them, were played with unpadded batches, and stay reproducible).
+    ``start(item)`` gives the item's :class:`LiveRollout`; ``spec_env`` needs ``is_continuous``,
+    ``action_grid`` and ``env_action(k)``. Each tick, the rows the policy plays get one batched call per
+    action source, then every row steps its env. The engines pad their batches (a branch does not
+    depend on the others live; a tree copy's numpy source needs no padding, ``pad=False``), and so
+    does collection not (``xrl_core.collect.run_episodes``: the bundled datasets were played so).
     """
     out: list[tuple[LiveRollout, bool, bool]] = []
     pending = list(items)[::-1]
@@ -127,7 +126,7 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
                 b.record(action, float(reward), obs)
                 if terminated or truncated or b.t >= b.stop:
                     b.env.close()
-                    out.append((b, bool(terminated), bool(truncated)))
+                    out.append((b, bool(terminated), bool(truncated) or b.t >= b.deadline))
                     if progress:
                         progress(len(out), len(items))
                 else:

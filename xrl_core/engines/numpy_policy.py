@@ -1,34 +1,25 @@
 """An agent's action computed in numpy, certified equal to the one torch computes.
 
-The tree engine (:mod:`xrl_core.engines.walker`) plays branches in processes forked from a lean
-walker that has no torch: there a tick's action comes from this copy of the acting network. Its
-outputs need not round exactly as torch's do (another BLAS, another tanh), so each row carries a
-bound on how far torch's float32 evaluation of the network can be from the exact one
-(:meth:`GreedyNet.act`). Where the best action leads the others by more than that, torch picks it
-too, so the row is *certain*; the other rows are answered by the agent itself, in torch, exactly
-as the inline engine would. Actions therefore never differ from the inline engine's: the bound
-makes it so by construction, and the tests check it on the bundled agents.
+The tree engine's copies (:mod:`xrl_core.engines.walker`, no torch) take a tick's actions from this
+copy of the acting network. Its outputs need not round as torch's do, so each row carries a bound on
+how far torch's float32 evaluation can be from the exact one; where the best action leads the others
+by more than that, torch picks it too (the row is *certain*), and the other rows are asked of torch,
+as the inline engine computes them. Sampling (:meth:`GreedyNet.sample`) is certified the same way: a
+draw far enough from every boundary of the cumulative probabilities falls in torch's action.
+Supported: PPO and A2C with a categorical policy, and DQN; a flat observation (with an RL Zoo
+VecNormalize normalizer); ``Linear`` layers with ``Tanh`` or ``ReLU`` between them. :func:`greedy_net`
+gives None for anything else, and the engine takes the inline route.
 
-Sampling (:meth:`GreedyNet.sample`) is certified the same way: a uniform draw far enough from every
-boundary of the cumulative probabilities falls in the action torch's probabilities give.
-
-Supported: PPO and A2C with a categorical policy, and DQN; a flattened 1-D observation (with an
-RL Zoo VecNormalize normalizer, applied by the same numpy code as the agent's); a network of
-``Linear`` layers with ``Tanh`` or ``ReLU`` between them. :func:`greedy_net` gives None for
-anything else, and the engine falls back to the inline route.
-
-The copy runs in float64, exact to far below float32's rounding; what is bounded is torch's
-float32 error. Per layer ``z = h W + b`` with ``n`` inputs, where torch's input is within ``e`` of
-the exact ``h`` (``e = 0`` for the observation): ``|z_torch - z| <= gamma(n + 1) ((|h| + e) |W| +
-|b|) + e |W|``, with ``gamma(k) = k u / (1 - k u)`` and ``u = 2**-24``: the float32 rounding of any
-order of summation, with or without fused multiply-add. ``tanh`` adds ``ACT_ULPS`` float32 ulps
-of its output (Sleef's, which torch uses, stays within 1), ``ReLU`` nothing; every layer adds
-``UNDERFLOW``, an absolute allowance for sums and outputs below float32's smallest normal (each such
-product or tanh loses up to ``2**-150``, which no relative allowance covers). The best action is
-certain where it leads every other by more than both their bounds. For an actor-critic the action
-is the argmax of float32 softmax probabilities, which can tie where logits differ by a few ulps,
-so its lead must also exceed ``SOFTMAX_ULPS`` ulps of the logits' scale (4 ulps plus a few suffice:
-``tests/test_greedy_net.py`` has the derivation).
+The one bound (:meth:`GreedyNet.torch_error`; the copy runs in float64, far below float32's
+rounding). Per layer ``z = h W + b`` with ``n`` inputs, torch's input within ``e`` of the exact ``h``
+(``e = 0`` for the observation): ``|z_torch - z| <= gamma(n + 1) ((|h| + e) |W| + |b|) + e |W|``,
+``gamma(k) = k u / (1 - k u)``, ``u = 2**-24`` (any order of summation, fused multiply-add or not);
+a ``tanh`` adds ``ACT_ULPS`` ulps of its output, ``ReLU`` nothing; every layer adds ``UNDERFLOW``
+(products below float32's smallest normal lose up to ``2**-150`` each). The best action is certain
+where it leads every other by more than both their bounds, and, under softmax (whose float32
+probabilities can tie where logits differ by a few ulps), by ``SOFTMAX_ULPS`` ulps of the logits'
+scale too (``tests/test_greedy_net.py`` has the derivation). Each term has a test that fails without
+it (``tests/test_mutations_caught.py``).
 """
 
 from __future__ import annotations
@@ -104,11 +95,10 @@ class GreedyNet:
             certain[unsure] = False
         return actions, certain
 
-    def tick(self, obs: np.ndarray) -> tuple[list, np.ndarray | None]:
-        """:meth:`act` for a tick of the tree engine's copies: the actions as ints, and the rows that
-        are not certain (None where every row is: the common case, in the fewest numpy calls)."""
-        actions, unsure = self._greedy(obs)
-        return actions.tolist(), unsure
+    def tick(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`act` for a tick of the tree engine's copies: the actions, and the rows that are not
+        certain (None where every row is: the common case, in the fewest numpy calls)."""
+        return self._greedy(obs)
 
     def _greedy(self, obs):
         x, logits, inputs, err, pair, scale = self._logits_and_error(obs)
@@ -170,13 +160,6 @@ class GreedyNet:
         unsure = doubt[~self._bound([v[doubt] for v in inputs], logits[doubt], actions[doubt], margin)]
         return unsure if len(unsure) else None
 
-    def _greedy_certain(self, logits, inputs, pair, scale, actions) -> np.ndarray:
-        certain = np.ones(len(logits), dtype=bool)
-        unsure = self._greedy_unsure(logits, inputs, pair, scale, actions)
-        if unsure is not None:
-            certain[unsure] = False
-        return certain
-
     def sample(self, obs: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(actions, certain)`` sampled with one uniform ``u`` per row, as the agent samples
         (:mod:`xrl_core.agent_kinds`): an actor-critic by inverting the CDF of its float32
@@ -194,11 +177,12 @@ class GreedyNet:
             greedy = logits.argmax(axis=1).astype(np.int64, copy=False)
             explore = u < self.epsilon
             random_action = np.minimum((u / max(self.epsilon, 1e-12) * k).astype(np.int64), k - 1)
-            certain = explore.copy()
+            certain = np.ones(len(u), dtype=bool)  # an exploring row's action does not depend on the network
             if not explore.all():
                 rest = np.flatnonzero(~explore)
-                certain[rest] = self._greedy_certain(logits[rest], [v[rest] for v in inputs], pair, scale,
-                                                     greedy[rest])
+                unsure = self._greedy_unsure(logits[rest], [v[rest] for v in inputs], pair, scale, greedy[rest])
+                if unsure is not None:
+                    certain[rest[unsure]] = False
             return np.where(explore, random_action, greedy), certain
         p = np.exp(logits - logits.max(axis=1, keepdims=True))
         cum = np.cumsum(p / p.sum(axis=1, keepdims=True), axis=1)
@@ -228,15 +212,16 @@ class GreedyNet:
         err = None  # the observation is exact
         for (_, _, activation), (_, _, absW, b_abs, gamma), h, out in zip(
                 self.layers, self._f64, inputs, inputs[1:] + [logits]):
-            # torch's |h| is at most |h| + err; its rounding adds gamma (that |W| + |b|), its input's error err |W|.
-            peak = np.abs(h)
-            if err is not None:
-                peak += err
-            peak = peak @ absW
-            peak += b_abs  # the largest |sum| torch can form
+            # The terms: the summation's rounding of the exact inputs, gamma (|h| |W| + |b|); the input's
+            # error carried through W, err |W|, and rounded with the rest, (1 + gamma) err |W| (together
+            # gamma ((|h| + err) |W| + |b|) + err |W|, the module doc's bound).
+            peak = np.abs(h) @ absW
+            peak += b_abs
             new = peak * gamma
             if err is not None:
-                new += err @ absW
+                carried = err @ absW
+                peak += carried  # the largest |sum| torch can form
+                new += carried * (1.0 + gamma)
             if not peak.max(initial=0.0) < FLOAT32_SAFE:  # torch's would overflow where this does not
                 new[~(peak < FLOAT32_SAFE)] = np.inf
             if activation == "tanh":  # ACT_ULPS ulps of its output, |out| + new at most
@@ -285,7 +270,7 @@ def torch_is_ieee() -> bool:
 
     ``torch.set_float32_matmul_precision("medium")`` (or oneDNN's fp32 precision set to bf16 or tf32)
     lets a CPU with bf16 units compute Linear layers in bfloat16, whose error is far beyond the
-    bound; then the tree engine is not used. Checked when the engine is chosen and again when it runs."""
+    bound; then the tree engine is not used (checked when the engine is chosen, which builds the copy)."""
     import torch
 
     if torch.get_float32_matmul_precision() != "highest":

@@ -1,11 +1,6 @@
-"""The tree engine: the walker's exact env copies play the branches (:mod:`xrl_core.engines.walker`).
-
-For envs restored by replay, the walker follows the episode once and forks a copy per group of
-branches; each copy plays its group in :func:`xrl_core.engines.lockstep.lockstep` with the numpy
-copy of the policy, certified equal to torch's (:mod:`xrl_core.engines.numpy_policy`), and asks
-this process for the rows it cannot certify: for continuous actions, every row, every tick. The
-O(T^2) prefix replay of branching every step becomes O(T).
-"""
+"""The tree engine: the walker's exact env copies play the branches (:mod:`xrl_core.engines.walker`);
+this process starts the walker, answers its copies' questions with torch, and collects. Prefix replay,
+O(T^2) env steps to branch every step of a T-step episode, becomes O(T)."""
 
 from __future__ import annotations
 
@@ -23,15 +18,11 @@ from xrl_core.engines.walker import ActionSet, read_message, write_message
 from xrl_core.progress import ProgressFn
 from xrl_core.trajectory import Trajectory
 
-# The groups: about this many branches per forked copy, from steps at most this far apart (the
-# walker takes each env to its branch's step). A copy's policy call costs about the same for 10
-# rows as for 20, so larger groups spread it thinner. Interleaved runs on the benchmark pick (best
-# of 4): 12/8 took 2.64 s, 24/8 2.49 s, 24/12 2.38 s, 32/16 2.32 s, 18/6 2.57 s.
+# The groups: about this many branches per forked copy, from steps at most this far apart (a copy's
+# policy call costs about the same for 10 rows as for 20). Larger where every action is asked (one
+# padded torch batch a group a tick). Measured: docs/COUNTERFACTUALS.md, *Measured*.
 TREE_GROUP = 24
 TREE_SPAN = 12
-# For continuous actions every row of a tick is a question to this process (one padded torch batch
-# a group a tick), so groups are larger: on the continuous lander's pick, every step branched (2,192
-# branches), 24/12 took 15.5 s, 96/12 10.5 s and 192/24 10.0 s (inline: 12.9 s).
 TREE_ASK_GROUP = 192
 TREE_ASK_SPAN = 24
 ANSWER_TIMEOUT_S = 120.0

@@ -1,21 +1,13 @@
-"""The tree engine's walker: a lean process that follows the episode and forks exact env copies.
+"""The tree engine's walker: a lean process (numpy and gymnasium, no torch; ``python -m
+xrl_core.engines``) that follows the episode and forks exact env copies (Box2D worlds cannot be copied).
 
-Restoring step t by replay costs t env steps, so branching every step of a T-step episode replays
-O(T^2) steps, and Box2D worlds cannot be copied. The walker (numpy and gymnasium, no torch; started
-as ``python -m xrl_core.engines`` by :class:`xrl_core.engines.tree.Walker`) holds one env
-per branch of the largest *group* (branches from nearby steps, :func:`xrl_core.engines.tree.tree_groups`),
-takes env ``i`` to row ``i``'s step along the recorded episode (checking every observation), and
-forks one copy per group, at most one per slot (core) at a time. The copy plays its group in the
-one stepping loop, :func:`xrl_core.engines.lockstep.lockstep`, with :class:`CopyOrAsk` as action
-source: the certified numpy copy of the policy (:mod:`xrl_core.engines.numpy_policy`), and for the
-rows it cannot certify (every row for continuous actions) a question ``("ask", net, obs, noise)``
-on its slot's pipe, answered with torch's actions by the engine's process. It ends with
-``("done", rollouts)`` and exits, which frees its slot.
-
-Each slot has a pair of pipes (``go``: engine to copy, ``done``: copy to engine). Messages are
-length-prefixed pickles (trusted: both ends are this package; nothing from a user's file is
-unpickled here). A process whose engine is gone reads end-of-file (or fails to write) and exits,
-and so does the walker, which kills its copies on the way out.
+It holds one env per row of the largest *group* of branches (:func:`xrl_core.engines.tree.tree_groups`),
+takes env ``i`` to row ``i``'s step along the recording (checking every observation) and forks a copy
+per group, at most one per slot (core) at a time. The copy plays its group in :func:`lockstep` with
+:class:`CopyOrAsk` as action source, asking the engine's process (``("ask", net, obs, noise)`` on its
+slot's pipes) for the rows the numpy copy cannot certify, then writes ``("done", rollouts)`` and exits.
+Messages are length-prefixed pickles between parts of this package (nothing from a user's file). A
+process whose engine is gone reads end-of-file and exits; the walker kills its copies on the way out.
 """
 
 from __future__ import annotations
@@ -90,24 +82,28 @@ class CopyOrAsk:
         if deterministic:
             actions, unsure = self.net.tick(obs)
         else:
-            drawn, certain = self.net.sample(obs, noise)
-            actions, unsure = drawn.tolist(), None if certain.all() else np.flatnonzero(~certain)
+            actions, certain = self.net.sample(obs, noise)
+            unsure = None if certain.all() else np.flatnonzero(~certain)
         if unsure is not None:
-            for j, a in zip(unsure.tolist(), self.ask(self.index, obs[unsure], None if noise is None else noise[unsure])):
-                actions[j] = a
-        return np.asarray(actions)
+            actions[unsure] = self.ask(self.index, obs[unsure], None if noise is None else noise[unsure])
+        return actions
 
 
 def play_group(envs: list, group: list, setup: dict, ask) -> list[tuple[int, BranchRollout]]:
     """Play one group's rows ``(index, spec, net, noise seed or None)`` to their ends in lockstep; env
     ``i`` is at row ``i``'s step. Runs in a forked copy, and in a test's own process."""
+    from gymnasium.wrappers import TimeLimit
+
     sources = [CopyOrAsk(net, k, ask) for k, net in enumerate(setup["nets"])]
     observations = setup["observations"]
 
     def start(item) -> LiveRollout:
         i, (index, spec, net, seed) = item
-        return LiveRollout(index, spec, sources[net], envs[i], observations[spec.step], dict(spec.forced),
-                           None if seed is None else np.random.default_rng(seed))
+        env, deadline = envs[i], float("inf")
+        if type(env) is TimeLimit:  # lockstep plays the time limit: one Python call fewer a step
+            env, deadline = env.env, spec.step + env._max_episode_steps - env._elapsed_steps
+        return LiveRollout(index, spec, sources[net], env, observations[spec.step], dict(spec.forced),
+                           None if seed is None else np.random.default_rng(seed), deadline=deadline)
 
     played = lockstep(list(enumerate(group)), start, setup["actions"], setup["stochastic"], len(group), pad=False)
     return [(b.index, BranchRollout.of(b.spec, b.acts, b.rews, b.obs_l, terminated, truncated))
