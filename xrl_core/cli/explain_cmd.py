@@ -71,10 +71,9 @@ def register(sub) -> None:
                                   " action and play on (the same samples as the branches), and the second is judged"
                                   " against the first by the null-branch rule"), "in", FILE_OR_FOLDER)
     p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: up to 2 cores)")
-    p.add_argument("--engine", default="auto", metavar="auto|inline|tree|server",
+    p.add_argument("--engine", default="auto", metavar="auto|inline|tree",
                    help="how the branches are played, the same branches every way: auto (the default: the tree engine"
-                        " where it applies and pays, else inline), inline, tree or server"
-                        " (docs/COUNTERFACTUALS.md)")
+                        " where it applies and pays, else inline), inline or tree (docs/COUNTERFACTUALS.md)")
     add_backend_options(p)
     p.add_argument("--no-branch-importance", action="store_true", help="skip scoring every branch under the metric")
     p.add_argument("--with-actions", action="store_true", help="include every branch's full action sequence in --json")

@@ -83,12 +83,8 @@ class GreedyNet:
         return (inputs.pop(), inputs) if keep else h
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(actions, certain)`` for a batch: the argmax per row (int64), and whether it is certain
-        to be the action torch computes (module doc).
-
-        The network runs in float64, which is exact to far below float32's rounding. The bound taken
-        for the whole batch (:meth:`_logits_and_error`) certifies most rows; rows it leaves in doubt
-        get it element by element (:meth:`torch_error`)."""
+        """``(actions, certain)`` for a batch: the argmax per row (int64), and whether it is certain to
+        be torch's (the batch's bound certifies most rows; the others get it element by element)."""
         actions, unsure = self._greedy(obs)
         certain = np.ones(len(actions), dtype=bool)
         if unsure is not None:
@@ -207,8 +203,7 @@ class GreedyNet:
         """A bound on ``|torch's logits - logits|``, element by element, from the float64 inputs of
         every layer and the float64 logits (module doc).
 
-        Written for a tick's few rows in doubt, where each numpy call costs more than its arithmetic:
-        in place, about 30 calls for three layers."""
+        In place: written for a tick's few rows in doubt, where each numpy call costs more than its arithmetic."""
         err = None  # the observation is exact
         for (_, _, activation), (_, _, absW, b_abs, gamma), h, out in zip(
                 self.layers, self._f64, inputs, inputs[1:] + [logits]):
