@@ -136,6 +136,58 @@ def set_sizes(data: bytes, entry: str, size: int) -> bytes:
     return bytes(bad)
 
 
+def zip_records(data: bytes) -> list[dict]:
+    """Each entry's central directory record and local header: where they sit and what they say."""
+    eocd = data.rindex(b"PK\x05\x06")
+    n, _, cd_off = struct.unpack("<HII", data[eocd + 10: eocd + 20])
+    out, pos = [], cd_off
+    for _ in range(n):
+        name_len, extra_len, comment_len = struct.unpack("<HHH", data[pos + 28: pos + 34])
+        local = struct.unpack("<I", data[pos + 42: pos + 46])[0]
+        out.append({"cd": pos, "local": local, "name": data[pos + 46: pos + 46 + name_len].decode(errors="replace"),
+                    "name_len": name_len})
+        pos += 46 + name_len + extra_len + comment_len
+    return out
+
+
+# Where each field a central directory record and its local header both hold sits in either: (offset, width).
+CD_LOCAL_FIELDS = {"name_len": ((28, 2), (26, 2)), "name": ((46, 1), (30, 1)), "csize": ((20, 4), (18, 4)),
+                   "usize": ((24, 4), (22, 4)), "crc": ((16, 4), (14, 4)), "method": ((10, 2), (8, 2)),
+                   "flags": ((8, 2), (6, 2))}
+
+
+def _patched(data: bytes, offset: int, width: int, change) -> bytes:
+    bad = bytearray(data)
+    value = int.from_bytes(bad[offset: offset + width], "little")
+    bad[offset: offset + width] = (change(value) % (1 << 8 * width)).to_bytes(width, "little")
+    return bytes(bad)
+
+
+def disagreement_cases(seed: str, data: bytes, filename: str) -> list[Case]:
+    """Every field the central directory and a local header both hold, changed in one of them only (each
+    entry; +1, -1 and every bit flipped), and the directory's local offset moved (by one byte either way, and
+    onto another entry's header): zipfile reads some of these without a word (a name length past the
+    directory's end), so the structure is checked whole. Class ``cd_local_<field>``."""
+    records = zip_records(data)
+    changes = {"plus1": lambda v: v + 1, "minus1": lambda v: v - 1, "flipped": lambda v: v ^ 0xFFFFFFFF}
+    out = []
+    for r in records:
+        for field_name, ((cd_at, cd_w), (local_at, local_w)) in CD_LOCAL_FIELDS.items():
+            for side, at, width in (("cd", r["cd"] + cd_at, cd_w), ("local", r["local"] + local_at, local_w)):
+                if field_name == "name":  # the last byte of the name, changed to another
+                    at += r["name_len"] - 1
+                kinds = {"utf8": lambda v: v ^ 0x800, "descriptor": lambda v: v ^ 0x8} if field_name == "flags" \
+                    else {"deflate_stored": lambda v: 0 if v else 8} if field_name == "method" else changes
+                for how, change in kinds.items():
+                    out.append(Case(seed, f"cd_local_{field_name}", f"{side}_{how}[{r['name']}]",
+                                    _patched(data, at, width, change), filename))
+        for how, change in [("plus1", lambda v: v + 1), ("minus1", lambda v: v - 1)] + [
+                (f"onto[{o['name']}]", lambda v, o=o: o["local"]) for o in records if o is not r][:1]:
+            out.append(Case(seed, "cd_local_offset", f"{how}[{r['name']}]",
+                            _patched(data, r["cd"] + 42, 4, change), filename))
+    return out
+
+
 MAGICS = {"zip": b"PK\x03\x04", "parquet": b"PAR1", "hdf5": b"\x89HDF", "pickle": b"\x80\x04\x95\x00",
           "gzip": b"\x1f\x8b\x08\x00", "zeros": b"\0\0\0\0", "pe": b"MZ\x90\x00"}
 
@@ -154,6 +206,7 @@ def byte_cases(seed: str, data: bytes, filename: str, is_zip: bool) -> list[Case
     if is_zip:
         for name, off, width in zip_fields(data):
             cases.append(Case(seed, "flipped_header", name, flipped(data, off, width), filename))
+        cases += disagreement_cases(seed, data, filename)
     else:  # Parquet: the magics, the footer's length, the footer, the first data page
         footer = int.from_bytes(data[-8:-4], "little")
         for name, off, width in [("head_magic", 0, 4), ("tail_magic", n - 4, 4), ("footer_len", n - 8, 4),
@@ -412,21 +465,13 @@ UNREAD = ("_stable_baselines3_version", "system_info.txt", "extra.pkl", "clip_ra
           "exploration_schedule")
 
 
-# Accepted in the full run and not yet explained: reported by the test, not failed (see the issue).
-KNOWN_OPEN = {"minari-flipped_header-cd_namelen[minari/data/metadata.json]"}
-
-
 def _benign(case: Case, seed_data: bytes) -> bool:
-    if case.id in KNOWN_OPEN:
-        return True
     if case.id == "dataset-wrong_schema-drop[policy]":
         return True  # an optional column: read as "unknown" (docs/SECURITY.md)
-    if case.cls == "path_traversal" and case.detail == "nul":
-        return True  # zipfile cuts the name at NUL before xrl sees it: a plain name inside the folder
-    if case.cls in ("flipped_header", "torn_stream", "pickle_payload"):
-        if any(u in case.detail for u in UNREAD) or case.detail.endswith("/]") or "local_method[" in case.detail \
-                or case.detail == "eocd_count":
-            return True
+    # A zip's structure is checked whole and every entry read within its bounds, unread ones too: a flipped
+    # header byte or a torn stream anywhere is refused. Only pickles never unpickled are left alone.
+    if case.cls == "pickle_payload" and any(u in case.detail for u in UNREAD):
+        return True
     if case.seed == "dataset" and case.cls == "flipped_header":
         import pyarrow.parquet as pq
 
@@ -491,7 +536,7 @@ def open_page() -> AppTest:
 
 # What the error of a class says; the byte-level classes may be refused by any reader, in its words.
 EXPECTED = {
-    "path_traversal": r"climbs out|absolute or Windows|twice",  # zipfile cuts a name at NUL: then a repeat
+    "path_traversal": r"climbs out|absolute or Windows|twice|NUL byte",
     "special_entry": r"symlink or special file",
     "duplicate": r"twice",
     "many_entries": r"entries, more than",
@@ -573,17 +618,52 @@ def test_every_generated_hostile_upload(all_cases, seeds, monkeypatch, record_pr
     assert not failures, "\n".join(failures)
 
 
-def test_an_agent_entry_is_read_in_blocks_up_to_its_declared_size(tmp_path, monkeypatch):
+def test_an_agent_entry_is_read_in_blocks_up_to_its_declared_size(tmp_path):
     """A 300 KB entry declaring 10 bytes was inflated whole in one call (650 MB) before its CRC failed:
-    the agent loader now reads in blocks of at most 1 MB, and stops at the declared size."""
+    the agent loader now inflates in blocks of at most 1 MB, and stops one byte past the declared size."""
+    import tracemalloc
+
     from xrl_core import agent_zip
     from xrl_core.errors import AgentLoadError
 
     path = tmp_path / "bomb.zip"
-    path.write_bytes(set_sizes(build_zip([("data", b"\0" * (8 * 2**20))]), "data", 10))
-    asked = []
-    real_read = zipfile.ZipExtFile.read
-    monkeypatch.setattr(zipfile.ZipExtFile, "read", lambda self, n=-1: asked.append(n) or real_read(self, n))
-    with pytest.raises(AgentLoadError, match="cannot be read"), zipfile.ZipFile(path) as zf:
-        agent_zip._read_entry(zf, "data", path)
-    assert asked and all(0 < n <= 2**20 for n in asked), asked
+    path.write_bytes(set_sizes(build_zip([("data", b"\0" * (64 * 2**20))]), "data", 10))
+    tracemalloc.start()
+    try:
+        with pytest.raises(AgentLoadError, match="cannot be read.*inflates to more than the 10 bytes"), \
+                zipfile.ZipFile(path) as zf:
+            agent_zip._read_entry(zf, "data", path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * 2**20, peak  # zf.read() would hold the whole 64 MB
+
+
+def test_every_directory_and_local_header_disagreement_is_refused_by_the_readers(all_cases, tmp_path):
+    """Every ``cd_local_*`` case (all of them, by default too; the page test above takes one per class), straight
+    to the core readers: the agent loader (CLI and dashboard) for agent zips, extract_zip for Zoo and Minari
+    zips. Each is one line naming what disagrees; nothing is unpacked."""
+    from xrl_core import agent_zip, uploads
+    from xrl_core.errors import AgentLoadError
+
+    cases = [c for c in all_cases if c.cls.startswith("cd_local_")]
+    fields = {c.cls[len("cd_local_"):] for c in cases}
+    assert fields == set(CD_LOCAL_FIELDS) | {"offset"}, fields
+    accepted = []
+    for i, case in enumerate(cases):
+        path = tmp_path / f"{i}.zip"
+        path.write_bytes(case.data)
+        try:
+            if case.seed == "agent":
+                agent_zip.read_zip_data(path)
+                agent_zip.verified_copy(path)
+            else:
+                uploads.extract_zip(path, tmp_path / f"{i}.d", what=repr(case.filename))
+        except (AgentLoadError, uploads.ArchiveError) as exc:
+            text = str(exc)
+            assert "\n" not in text and len(text) <= MAX_ERROR and "Traceback" not in text, (case.id, text)
+            assert not (tmp_path / f"{i}.d").exists(), (case.id, "unpacked though refused")
+            continue
+        accepted.append(case.id)
+    print(f"{len(cases)} directory/local-header disagreements refused")
+    assert not accepted, accepted

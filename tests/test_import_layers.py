@@ -23,8 +23,8 @@ PACKAGES = ("xrl_core", "dashboard")
 LAYERS: dict[str, tuple[str, ...]] = {
     "foundations": (
         "xrl_core.__init__", "xrl_core.errors", "xrl_core.registry", "xrl_core.params", "xrl_core.io",
-        "xrl_core.cache", "xrl_core.plugins", "xrl_core.progress", "xrl_core.bounded_json", "xrl_core.staged_dir",
-        "xrl_core.formatting",
+        "xrl_core.cache", "xrl_core.plugins", "xrl_core.progress", "xrl_core.bounded_json", "xrl_core.bounded_zip",
+        "xrl_core.staged_dir", "xrl_core.formatting",
     ),
     "data": (
         "xrl_core.trajectory", "xrl_core.envs", "xrl_core.state_routes", "xrl_core.replay", "xrl_core.env_catalog",

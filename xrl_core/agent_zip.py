@@ -333,29 +333,69 @@ def _open(path: Path) -> zipfile.ZipFile:
                     raise AgentLoadError(f"{path} is a truncated or corrupt zip (it starts as one, but its end is"
                                          " missing or damaged); copy or save the agent again (model.save())")
         raise AgentLoadError(f"{path} is not a stable-baselines3 agent (not a zip file); save one with model.save()")
+    directory(path)  # its structure whole, before zipfile reads any of it
     try:
         return zipfile.ZipFile(path)
     except Exception as exc:
         raise AgentLoadError(f"{path} is not a readable stable-baselines3 agent ({type(exc).__name__})") from None
 
 
+# An agent's entries in all (stable-baselines3's loader is handed a stored copy of them, read with the bounds).
+MAX_AGENT_BYTES = 512 * 1024 * 1024
+MAX_AGENT_ENTRIES = 2000
+
+
+def directory(path) -> list:
+    """The zip's entries, its whole structure checked (:func:`xrl_core.bounded_zip.read_directory`): a zip whose
+    directory and local headers disagree (names, name lengths, flags, methods, CRCs, sizes, offsets) is refused,
+    so that no reader sees other entries than the checks did."""
+    from xrl_core import bounded_zip
+
+    try:
+        with open(path, "rb") as f:
+            return bounded_zip.read_directory(f, MAX_AGENT_ENTRIES)
+    except bounded_zip.ZipStructureError as exc:
+        raise AgentLoadError(f"{path} is a truncated or corrupt zip: it {exc}; copy or save the agent again"
+                             " (model.save())") from None
+    except OSError as exc:
+        raise AgentLoadError(f"{path} cannot be read ({type(exc).__name__}: {exc.strerror})") from None
+
+
 def _read_entry(zf: zipfile.ZipFile, name: str, path: Path) -> bytes:
+    """One entry, inflated in blocks up to its declared size and no further (zf.read() inflates the whole stream
+    in one call, however small the entry says it is: a 300 KB entry declaring 10 bytes took 650 MB before its
+    CRC failed); its CRC and its stream's end are checked."""
+    from xrl_core import bounded_zip
+
     info = zf.getinfo(name)
     if info.file_size > MAX_ENTRY_BYTES:
         raise AgentLoadError(f"{path}: entry {name!r} inflates to {info.file_size} bytes; this is not an agent file")
+    entry = next((e for e in directory(path) if e.header_offset == info.header_offset and e.name == name), None)
+    if entry is None:
+        raise AgentLoadError(f"{path}: entry {name!r} is not where its directory says; the zip is corrupt")
     try:
-        # In blocks: zf.read() inflates the whole stream in one call, however small the entry says it is
-        # (a 300 KB entry declaring 10 bytes took 650 MB before its CRC failed); a block read stops at the
-        # declared size.
-        with zf.open(info) as src:
-            chunks, left = [], info.file_size
-            while left > 0 and (block := src.read(min(left, 1 << 20))):
-                chunks.append(block)
-                left -= len(block)
-            src.read(1)  # at the declared end: checks the CRC
-        return b"".join(chunks)
-    except Exception as exc:
-        raise AgentLoadError(f"{path}: entry {name!r} cannot be read ({type(exc).__name__}); the zip is corrupt") from None
+        with open(path, "rb") as f:
+            return bounded_zip.read_entry(f, entry, MAX_ENTRY_BYTES)
+    except (bounded_zip.ZipStructureError, OSError) as exc:
+        raise AgentLoadError(f"{path}: entry {name!r} cannot be read (it {str(exc)[:200]}); the zip is corrupt") from None
+
+
+def verified_copy(path) -> io.BytesIO:
+    """The agent zip at ``path`` as an in-memory zip of its entries, each read as :func:`_read_entry` reads one,
+    stored uncompressed: what stable-baselines3's loader (which reads entries with ``ZipFile.read``, without
+    bounds) is handed, trusted or not, so it only ever reads bytes already inflated within the bounds."""
+    from xrl_core import bounded_zip
+
+    entries = directory(path)
+    big = next((e for e in entries if e.file_size > MAX_ENTRY_BYTES), None)
+    if big is not None:
+        raise AgentLoadError(f"{path}: entry {big.name!r} inflates to {big.file_size} bytes; this is not an agent file")
+    try:
+        with open(path, "rb") as f:
+            return bounded_zip.stored_copy(f, entries, MAX_ENTRY_BYTES, MAX_AGENT_BYTES)
+    except (bounded_zip.ZipStructureError, OSError) as exc:
+        raise AgentLoadError(f"{path} cannot be read (it {str(exc)[:200]}); the zip is corrupt: copy or save the"
+                             " agent again (model.save())") from None
 
 
 def read_zip_data(path: str | os.PathLike) -> dict:

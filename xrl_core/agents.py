@@ -37,6 +37,7 @@ from xrl_core.agent_zip import (
     decode_data,
     is_serialized,
     read_zip_data,
+    verified_copy,
 )
 from xrl_core.envs import EnvSpec, get_env_spec, make_env
 from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
@@ -199,11 +200,13 @@ def _inference_kwargs(policy_kwargs) -> dict:
     return policy_kwargs
 
 
-def _trusted_objects(path: Path) -> dict:
-    """``custom_objects`` for a trusted file: SB3 unpickles it; constant schedules, the stand-in optimizer."""
+def _trusted_objects(source) -> dict:
+    """``custom_objects`` for a trusted file: SB3 unpickles it; constant schedules, the stand-in optimizer.
+    ``source``: the file's :func:`~xrl_core.agent_zip.verified_copy` (SB3 reads entries without bounds)."""
     from stable_baselines3.common.save_util import load_from_zip_file
 
-    data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=CUSTOM_OBJECTS, load_data=True)
+    source.seek(0)
+    data, _, _ = load_from_zip_file(source, device="cpu", custom_objects=CUSTOM_OBJECTS, load_data=True)
     return {**CUSTOM_OBJECTS, "policy_kwargs": _inference_kwargs((data or {}).get("policy_kwargs"))}
 
 
@@ -419,9 +422,11 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
     algo = ALGORITHMS[algorithm.upper()] if algorithm else detect_algorithm(data)
     cls = getattr(sb3, algo)
     env = make_env(env_id)
+    # What SB3 reads, trusted or not: the entries inflated within the bounds, never the file itself.
+    source = verified_copy(path)
     try:
         if trust:
-            custom_objects = _trusted_objects(path)
+            custom_objects = _trusted_objects(source)
         else:
             custom_objects = _restricted_objects(path, data)
             # Refuse another env's agent before building anything from it.
@@ -433,7 +438,8 @@ def _load_model(path: Path, spec: EnvSpec, algorithm: str | None, trust: bool):
         sizes = _size_overrides(path, data)
         custom_objects = {**custom_objects, **{k: small for k, (small, _) in sizes.items()}}
         try:
-            model = cls.load(path, device="cpu", custom_objects=custom_objects)
+            source.seek(0)
+            model = cls.load(source, device="cpu", custom_objects=custom_objects)
         except Exception as exc:
             try:
                 said = detect_algorithm(data)

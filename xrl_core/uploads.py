@@ -76,7 +76,7 @@ def is_sb3_model_zip(path) -> bool:
     import zipfile
 
     try:
-        check_end_record(path)
+        check_end_record(path, structure=False)  # a broken structure is refused by check_model_zip, as an agent's
     except ArchiveError:
         return False  # extract_zip refuses it, in its words
     try:
@@ -97,11 +97,12 @@ _ZIP_END_SEARCH = 22 + 0xFFFF  # the end record and the longest comment it may c
 ZIP_MAX_CD_BYTES_PER_ENTRY = 4096  # a central directory record: 46 bytes, its name, extra field and comment
 
 
-def check_end_record(path, what: str = "the zip", max_files: int | None = None) -> None:
+def check_end_record(path, what: str = "the zip", max_files: int | None = None, structure: bool = True) -> None:
     """Refuse a zip whose end record declares more than ``max_files`` entries, or a central directory longer
     than that many entries can fill, before :mod:`zipfile` reads it: zipfile parses the whole central
     directory when it opens a file (650k entries fit in 50 MB), so :func:`check_members` comes too late for
-    that. A file without a readable end record is left to the reader that opens it, which says so."""
+    that. A file without a readable end record is left to the reader that opens it, which says so; one with an
+    end record then has its whole structure checked (:func:`directory`)."""
     import struct
 
     max_files = ZIP_MAX_FILES if max_files is None else max_files
@@ -130,6 +131,24 @@ def check_end_record(path, what: str = "the zip", max_files: int | None = None) 
     if cd_size > max_files * ZIP_MAX_CD_BYTES_PER_ENTRY:
         raise ArchiveError(f"{what} has a {cd_size}-byte directory of entries, more than {max_files} entries can"
                            " need; the archive is corrupt or built to exhaust the reader")
+    if structure:
+        directory(path, what, max_files)
+
+
+def directory(path, what: str = "the zip", max_files: int | None = None) -> list:
+    """The zip's entries as :func:`xrl_core.bounded_zip.read_directory` reads them: its whole structure checked
+    (central directory against local headers: names, name lengths, flags, methods, CRCs, sizes, offsets, no
+    overlaps), so that no reader of it (zipfile, stable-baselines3) sees other entries than the checks did."""
+    from xrl_core import bounded_zip
+
+    max_files = ZIP_MAX_FILES if max_files is None else max_files
+    try:
+        with open(path, "rb") as f:
+            return bounded_zip.read_directory(f, max_files, ZIP_MAX_CD_BYTES_PER_ENTRY)
+    except bounded_zip.ZipStructureError as exc:
+        raise ArchiveError(f"{what} is a corrupt zip: it {exc}; zip it again with a standard tool") from None
+    except OSError as exc:
+        raise ArchiveError(f"{what} cannot be read ({type(exc).__name__})") from None
 
 
 def _safe_member_path(name: str, what: str) -> tuple[str, ...]:
@@ -217,6 +236,8 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
     import zlib
     from pathlib import Path
 
+    from xrl_core import bounded_zip
+
     max_bytes = ZIP_MAX_BYTES if max_bytes is None else max_bytes
     dest = Path(dest)
     check_end_record(path, what, max_files)
@@ -228,6 +249,9 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
         plan = check_members(zf, what, max_files, max_bytes)
         if not any(not is_dir for _, is_dir, _ in plan):
             raise ArchiveError(f"{what} holds no files")
+        # The entries as bounded_zip read them (the same ones: their names and offsets were checked against
+        # each other), each inflated in blocks up to its declared size and no further.
+        by_offset = {e.header_offset: e for e in directory(path, what, max_files)}
         dest.mkdir(parents=True, exist_ok=False)
         total = 0
         try:
@@ -237,9 +261,12 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
                     target.mkdir(parents=True, exist_ok=True)
                     continue
                 target.parent.mkdir(parents=True, exist_ok=True)
+                entry = by_offset.get(m.header_offset)
+                if entry is None or entry.name != m.filename:
+                    raise ArchiveError(f"{what} is a corrupt zip: its entries are not where its directory says")
                 fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
-                with zf.open(m) as src, os.fdopen(fd, "wb") as out:
-                    while block := src.read(1 << 20):
+                with open(path, "rb") as src, os.fdopen(fd, "wb") as out:
+                    for block in bounded_zip.iter_entry(src, entry, max_bytes):
                         total += len(block)
                         if total > max_bytes:
                             raise ArchiveError(f"{what} inflates to more than {max_bytes / 2**20:.0f} MB;"
@@ -248,6 +275,9 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
         except InvalidParameterError:
             shutil.rmtree(dest, ignore_errors=True)
             raise
+        except bounded_zip.ZipStructureError as exc:
+            shutil.rmtree(dest, ignore_errors=True)
+            raise ArchiveError(f"{what} could not be unpacked: it {exc}") from None
         except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, zlib.error,
                 lzma.LZMAError) as exc:  # a corrupt deflate/LZMA stream raises its codec's own error
             shutil.rmtree(dest, ignore_errors=True)
