@@ -32,6 +32,47 @@ def _plugins_stay_in_their_test(monkeypatch):
             monkeypatch.delenv(name, raising=False)
 
 
+# Every test of the hostile-input suites (test_hostile_*.py, test_fuzz_*.py) under a memory bound, beside
+# pytest-timeout's time limit: a case that makes xrl allocate without end fails its test with MemoryError (or
+# torch's "can't allocate memory") instead of taking the machine down. RLIMIT_DATA counts the private writable
+# memory a process maps (heap and anonymous mmaps, what numpy, torch and zlib allocate), not address space
+# merely reserved (torch and glibc reserve gigabytes), so the bound is what the test may use beyond what the
+# process already holds when it starts. Child processes the test starts inherit it.
+HOSTILE_MEMORY_MB = int(os.environ.get("XRL_HOSTILE_MEMORY_MB", "1536"))
+
+
+def _private_data_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmData:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+@pytest.fixture(autouse=True)
+def _hostile_memory_bound(request):
+    name = getattr(request.module, "__name__", "").rsplit(".", 1)[-1]
+    try:
+        import resource
+    except ImportError:  # not on this platform: the time limit still holds
+        resource = None
+    if not name.startswith(("test_hostile_", "test_fuzz_")) or resource is None or HOSTILE_MEMORY_MB <= 0 \
+            or not os.path.exists("/proc/self/status"):
+        yield
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
+    limit = _private_data_bytes() + HOSTILE_MEMORY_MB * 2**20
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    if soft != resource.RLIM_INFINITY:
+        limit = min(limit, soft)
+    resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
+    try:
+        yield limit
+    finally:
+        resource.setrlimit(resource.RLIMIT_DATA, (soft, hard))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _sb3_logs_in_tmp(tmp_path_factory):
     """Agents trained by the tests with SB3 directly log into the session's temp dir, not /tmp/SB3-<time>."""

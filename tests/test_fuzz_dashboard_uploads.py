@@ -226,8 +226,11 @@ def archive_cases(seed: str, data: bytes, filename: str) -> list[Case]:
     out = []
     for detail, name in [("dotdot", "../" + base), ("dotdot_deep", top + "a/../../../" + base),
                          ("absolute", "/tmp/" + base), ("drive", "C:/" + base), ("backslash", "..\\..\\" + base),
-                         ("nul", top + base + "\0.txt")]:
-        out.append(Case(seed, "path_traversal", detail, build_zip(entries + [(name, b"x")]), filename))
+                         ("nul", top + base + "\x7f.txt")]:
+        built = build_zip(entries + [(name, b"x")])
+        if detail == "nul":  # ZipInfo cuts a name at NUL: the byte is put into both headers' names afterwards
+            built = built.replace((base + "\x7f.txt").encode(), (base + "\0.txt").encode())
+        out.append(Case(seed, "path_traversal", detail, built, filename))
     out.append(Case(seed, "path_traversal", "replaced", build_zip([("../" + n, r) for n, r in entries]), filename))
     for detail, mode, target in [("symlink_etc", stat.S_IFLNK | 0o777, b"/etc/passwd"),
                                  ("symlink_up", stat.S_IFLNK | 0o777, b"../../.."),
@@ -301,9 +304,40 @@ def agent_cases(agent: bytes, marker: Path) -> list[Case]:
     cases.append(Case("agent", "data_edited", "nested_json", build_zip(
         [(i.filename, b"[" * 100_000 + b"]" * 100_000 if i.filename == "data" else r) for i, r in entries]),
         "agent.zip"))
+    cases.append(Case("agent", "zip_bomb_real", "2gb[data]", real_bomb(entries, "data"), "agent.zip"))
     cases.append(Case("agent", "over_size_limit", "agent", over_limit(agent), "agent.zip",
                       patches={"dashboard.session.AGENT_UPLOAD_LIMIT_MB": 1}))
     return cases
+
+
+def real_bomb(entries, victim: str, gb: int = 2) -> bytes:
+    """The zip of ``entries`` with ``victim`` replaced by ``gb`` GB of zeros that say so (sizes and CRC true):
+    a 2 MB file, built from one byte-aligned 1 MB deflate segment repeated. Read whole, it needs ``gb`` GB: past
+    the hostile suites' memory bound (conftest), so a size guard made inert fails the test, not the machine."""
+    import zlib
+
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    segment = c.compress(b"\0" * 2**20) + c.flush(zlib.Z_FULL_FLUSH)
+    stream = segment * (gb * 1024) + b"\x03\x00"  # then an empty final block
+    crc = 0
+    for _ in range(gb * 1024):
+        crc = zlib.crc32(b"\0" * 2**20, crc)
+    rows = []
+    for info, raw in entries:
+        n = info.filename
+        if n == victim:
+            rows.append((n, stream, crc, gb * 2**30))
+        else:
+            c = zlib.compressobj(9, zlib.DEFLATED, -15)
+            rows.append((n, c.compress(raw) + c.flush(), zlib.crc32(raw), len(raw)))
+    out, cd = bytearray(), bytearray()
+    for n, data, crc_, size in rows:
+        name = n.encode()
+        cd += struct.pack("<4s4B4HL2L5H2L", b"PK\x01\x02", 20, 3, 20, 0, 0, 8, 0, 33, crc_, len(data), size,
+                          len(name), 0, 0, 0, 0, 0o100644 << 16, len(out)) + name
+        out += struct.pack("<4s2B4HL2L2H", b"PK\x03\x04", 20, 0, 0, 8, 0, 33, crc_, len(data), size, len(name), 0)
+        out += name + data
+    return bytes(out + cd + struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, len(rows), len(rows), len(cd), len(out), 0))
 
 
 def over_limit(data: bytes) -> bytes:
@@ -541,6 +575,7 @@ EXPECTED = {
     "duplicate": r"twice",
     "many_entries": r"entries, more than",
     "zip_bomb": r"inflates to more than|declared size",
+    "zip_bomb_real": r"inflates to more than|declares",
     "deep_nesting": r"nests folders",
     "encrypted": r"encrypted",
     "over_size_limit": r"MB; the limit here is 1 MB",

@@ -704,3 +704,107 @@ def test_a_truncated_agent_zip_is_called_truncated_wherever_it_is_cut(tmp_path):
             load_agent(p if uploads.is_sb3_model_zip(p) else uploads.extract_zip(p, tmp_path / f"x{k}"), "Acrobot-v1")
         message = str(err.value)
         assert ("truncated" in message or "corrupt" in message) and "holds no RL Zoo model" not in message, (n, message)
+
+
+# -- zip bombs in an agent, through the trusted path too -----------------------------------------------------
+def _deflate_segment(raw: bytes) -> bytes:
+    """A byte-aligned, non-final run of deflate blocks holding ``raw``: such runs concatenate into one stream."""
+    import zlib
+
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    return c.compress(raw) + c.flush(zlib.Z_FULL_FLUSH)
+
+
+def _raw_zip(entries) -> bytes:
+    """A zip of (name, method, compressed bytes, declared crc, declared size), the headers as given."""
+    import struct
+
+    out, cd = bytearray(), bytearray()
+    for name, method, data, crc, size in entries:
+        n = name.encode()
+        cd += struct.pack("<4s4B4HL2L5H2L", b"PK\x01\x02", 20, 3, 20, 0, 0, method, 0, 33, crc, len(data), size,
+                          len(n), 0, 0, 0, 0, 0o100644 << 16, len(out)) + n
+        out += struct.pack("<4s2B4HL2L2H", b"PK\x03\x04", 20, 0, 0, method, 0, 33, crc, len(data), size, len(n), 0)
+        out += n + data
+    return bytes(out + cd + struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, len(entries), len(entries), len(cd),
+                                        len(out), 0))
+
+
+BOMB_GB = 2  # what zf.read() would inflate at once: over the child's limit of address space
+
+
+def _bomb_cases(tmp_path):
+    """Every entry of a real agent (and one added), as a deflate stream of its bytes followed by 2 GB of zeros
+    that declares only its own size and CRC (zf.read() inflates it all, then cuts it to the declared size:
+    the CRC passes), or as one that honestly declares 2 GB. Built from repeated 1 MB segments: a 2 MB file."""
+    import zlib
+
+    from xrl_core.assets import bundled
+
+    src = bundled("Acrobot-v1").agent.read_bytes()
+    with __import__("zipfile").ZipFile(__import__("io").BytesIO(src)) as zf:
+        entries = [(i.filename, zf.read(i)) for i in zf.infolist()]
+    zeros = _deflate_segment(b"\0" * 2**20) * (BOMB_GB * 1024)
+    end = b"\x03\x00"  # an empty final block
+    cases = []
+    for victim in [name for name, _ in entries] + ["extra.bin"]:
+        own = dict(entries).get(victim, b"")
+        for kind, declared in (("lies", len(own)), ("declares_huge", BOMB_GB * 2**30)):
+            rows = [(n, 8, _deflate_segment(r) + end, zlib.crc32(r), len(r)) for n, r in entries if n != victim]
+            rows.append((victim, 8, _deflate_segment(own) + zeros + end, zlib.crc32(own), declared))
+            path = tmp_path / f"bomb_{kind}_{victim}.zip"
+            path.write_bytes(_raw_zip(rows))
+            cases.append((f"{kind}[{victim}]", str(path)))
+    return cases
+
+
+_BOMB_CHILD = r'''
+import json, resource, sys, time
+limit = int(sys.argv[2])
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+from xrl_core.agents import load_agent
+from xrl_core.assets import bundled
+from xrl_core.errors import XRLError
+load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1", trust=True)  # imports and caches warmed
+def peak():
+    return int(open("/proc/self/status").read().split("VmPeak:")[1].split()[0]) * 1024
+out = []
+for label, path in json.load(open(sys.argv[1])):
+    for trust in (True, False):
+        before, t = peak(), time.perf_counter()
+        try:
+            load_agent(path, "Acrobot-v1", trust=trust)
+            result = "loads"
+        except XRLError as exc:
+            result = "refused: " + str(exc)
+        except BaseException as exc:
+            result = f"CRASH {type(exc).__name__}: {exc}"[:300]
+        out.append((f"{label} trust={trust}", result, time.perf_counter() - t, peak() - before))
+json.dump(out, open(sys.argv[1] + ".out", "w"))
+'''
+
+
+def test_zip_bombs_in_an_agent_are_refused_within_bounds_even_trusted(tmp_path):
+    """--trust-agent / the dashboard's opt-in hands the file to SB3's loader, which reads entries with zf.read():
+    it is now handed a stored copy of entries inflated within the bounds, so a bomb costs the same as untrusted.
+    Each case is refused in one line, within 5 s and 100 MB more than a plain load, in a child capped at 1.5 GB
+    of address space more than it starts with (a bomb read whole needs 2 GB: MemoryError, a CRASH here)."""
+    import json
+
+    cases = _bomb_cases(tmp_path)
+    spec = tmp_path / "cases.json"
+    spec.write_text(json.dumps(cases))
+    script = tmp_path / "child.py"
+    script.write_text(_BOMB_CHILD)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(script), str(spec), str(3 * 2**30)], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    results = json.loads((tmp_path / "cases.json.out").read_text())
+    assert len(results) == 2 * len(cases)
+    for label, result, seconds, grew in results:
+        assert result.startswith("refused: ") and "\n" not in result, (label, result)
+        assert "inflates to" in result or "declares" in result, (label, result)
+        assert seconds < 5, (label, seconds)
+        assert grew < 100 * 2**20, (label, grew)

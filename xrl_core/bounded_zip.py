@@ -35,6 +35,7 @@ _END_SEARCH = 22 + 0xFFFF  # the end record and the longest comment it may carry
 _FLAGS_COMPARED = 0x0001 | 0x0008 | 0x0040 | 0x0800  # encrypted, data descriptor, strong encryption, UTF-8 names
 BLOCK = 1 << 20
 _CHUNK = 64 * 1024  # compressed bytes fed per call
+MAX_LZMA_DICT = 64 * 2**20  # xz's largest preset (-9) uses 64 MB
 
 
 class ZipStructureError(ValueError):
@@ -159,7 +160,8 @@ def read_directory(f, max_entries: int = 2000, max_cd_bytes_per_entry: int = 409
             raise ZipStructureError(f"has {where} compressed with method {method}, which xrl does not read; zip it"
                                     " again (deflate)")
         if method == STORED and csize != usize and not flags & 0x1:
-            raise ZipStructureError(f"has {where}, stored uncompressed, whose two sizes differ ({csize}, {usize})")
+            raise ZipStructureError(f"has {where}, stored uncompressed, whose declared size ({usize} bytes) is not the"
+                                    f" {csize} bytes it holds (corrupt, or a zip bomb)")
         entries.append((name, raw, flags, method, crc, csize, usize, offset + concat, external))
         pos = end
     if pos != cd_size:
@@ -229,8 +231,13 @@ def _decompressor(f, entry: ZipEntry):
         raise ZipStructureError(f"has entry {_shown(entry.raw_name)!r} whose LZMA header is cut short")
     (n_props,) = struct.unpack("<2xH", head)
     props = _read_at(f, entry.data_offset + 4, n_props)
-    if len(props) != n_props or 4 + n_props > entry.compressed_size:
-        raise ZipStructureError(f"has entry {_shown(entry.raw_name)!r} whose LZMA header is cut short")
+    if len(props) != n_props or 4 + n_props > entry.compressed_size or n_props != 5:
+        raise ZipStructureError(f"has entry {_shown(entry.raw_name)!r} whose LZMA header is cut short or damaged")
+    # The dictionary the decoder allocates is the header's to say (up to 4 GB): bounded before it is made.
+    (dict_size,) = struct.unpack("<I", props[1:5])
+    if dict_size > MAX_LZMA_DICT:
+        raise ZipStructureError(f"has entry {_shown(entry.raw_name)!r} that asks for an LZMA dictionary of {dict_size}"
+                                f" bytes, more than the {MAX_LZMA_DICT // 2**20} MB accepted")
     try:
         filters = [lzma._decode_filter_properties(lzma.FILTER_LZMA1, props)]
         return lzma.LZMADecompressor(lzma.FORMAT_RAW, filters=filters), 4 + n_props
@@ -285,7 +292,7 @@ def iter_entry(f, entry: ZipEntry, max_bytes: int, block: int = BLOCK) -> Iterat
                     yield piece
                 if d.eof:
                     break
-        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:
+        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:  # MemoryError: a crash, never "corrupt"
             if isinstance(exc, ZipStructureError):
                 raise
             raise ZipStructureError(f"has {where} whose compressed data is corrupt ({type(exc).__name__})") from None
@@ -317,6 +324,6 @@ def stored_copy(f, entries: list[ZipEntry], max_entry_bytes: int, max_total_byte
         for e in entries:
             info = zipfile.ZipInfo(e.name, (1980, 1, 1, 0, 0, 0))
             info.external_attr = e.external_attr
-            out.writestr(info, b"" if e.is_dir else read_entry(f, e, max_entry_bytes))
+            out.writestr(info, read_entry(f, e, 0 if e.is_dir else max_entry_bytes))
     buf.seek(0)
     return buf

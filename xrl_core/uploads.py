@@ -76,9 +76,13 @@ def is_sb3_model_zip(path) -> bool:
     import zipfile
 
     try:
-        check_end_record(path, structure=False)  # a broken structure is refused by check_model_zip, as an agent's
+        check_end_record(path, structure=False)
     except ArchiveError:
         return False  # extract_zip refuses it, in its words
+    try:
+        directory(path)
+    except ArchiveError:
+        return True  # a truncated or corrupt zip: the agent loader (check_model_zip first) names what is wrong
     try:
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()
@@ -257,13 +261,15 @@ def extract_zip(path, dest, what: str = "the zip", max_files: int | None = None,
         try:
             for parts, is_dir, m in plan:
                 target = dest.joinpath(*parts)
-                if is_dir:
-                    target.mkdir(parents=True, exist_ok=True)
-                    continue
-                target.parent.mkdir(parents=True, exist_ok=True)
                 entry = by_offset.get(m.header_offset)
                 if entry is None or entry.name != m.filename:
                     raise ArchiveError(f"{what} is a corrupt zip: its entries are not where its directory says")
+                if is_dir:  # a folder holds no bytes, and its (empty) stream must be whole too
+                    with open(path, "rb") as src:
+                        bounded_zip.read_entry(src, entry, 0)
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
                 fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
                 with open(path, "rb") as src, os.fdopen(fd, "wb") as out:
                     for block in bounded_zip.iter_entry(src, entry, max_bytes):
