@@ -808,3 +808,28 @@ def test_zip_bombs_in_an_agent_are_refused_within_bounds_even_trusted(tmp_path):
         assert "inflates to" in result or "declares" in result, (label, result)
         assert seconds < 5, (label, seconds)
         assert grew < 100 * 2**20, (label, grew)
+
+
+def test_a_checkpoint_file_whose_directory_and_local_headers_disagree_is_refused(tmp_path):
+    """Every field a zip's directory record and local header both hold, changed in one of them, for the meta entry
+    and the first and last weights of a real checkpoints.npz: one CheckpointError line, before any weight is used."""
+    from _zip_mutations import zip_records, disagreements
+
+    from xrl_core.assets import bundled
+    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+
+    src = (bundled("LunarLander-v3").folder / "checkpoints.npz").read_bytes()
+    names = [r["name"] for r in zip_records(src)]
+    cases = disagreements(src, only={names[0], names[1], names[-1]})
+    assert len(cases) > 100
+    accepted = []
+    for i, (cls, detail, raw) in enumerate(cases):
+        path = tmp_path / f"{i}.npz"
+        path.write_bytes(raw)
+        try:
+            open_checkpoints(path, "LunarLander-v3")  # every checkpoint is read and checked on open
+        except CheckpointError as exc:
+            assert "\n" not in str(exc), (cls, detail, str(exc))
+            continue
+        accepted.append(f"{cls}-{detail}")
+    assert not accepted, accepted

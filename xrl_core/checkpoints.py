@@ -261,12 +261,31 @@ def check_policy(store: CheckpointStore, policy, agent_name: str = "the agent") 
                               f" {list(want[k])}; {fix}")
 
 
+def _check_structure(path: Path) -> None:
+    """The npz's zip structure checked whole (:func:`xrl_core.bounded_zip.read_directory`: directory records
+    against local headers), so zipfile reads the entries the checks below see; a file that is no zip at all is
+    left to the reader, which says so."""
+    from xrl_core import bounded_zip
+
+    try:
+        with open(path, "rb") as f:
+            if f.read(4) != b"PK\x03\x04":
+                return
+            bounded_zip.read_directory(f, max_entries=10_000_000)
+    except bounded_zip.ZipStructureError as exc:
+        raise CheckpointError(f"{path} is a truncated or corrupt checkpoint file: it {exc}; copy it again from the"
+                              " training run") from None
+    except OSError:
+        return
+
+
 def open_checkpoints(path: str | os.PathLike, env_id: str | None = None, run_id: str | None = None) -> CheckpointStore:
     """Open and check a checkpoint file (format, env, run); refuse anything else whole."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint file {path} does not exist; pass the run's checkpoints.npz with"
                               " --checkpoints FILE, or branch with the loaded agent (--policy final)")
+    _check_structure(path)
     try:
         with zipfile.ZipFile(path) as zf:
             info = zf.getinfo(f"{META_ENTRY}.npy")
