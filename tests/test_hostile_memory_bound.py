@@ -28,9 +28,8 @@ def test_allocating_past_the_bound_is_a_memory_error_not_an_exhausted_machine(_h
 
 
 def test_a_child_process_inherits_the_bound(_hostile_memory_bound):
-    from conftest import HOSTILE_MEMORY_MB
-
-    r = subprocess.run([sys.executable, "-c", f"b = bytearray({(HOSTILE_MEMORY_MB + 2048) * 2**20})"],
+    """The same absolute limit: a child may hold what the test process holds plus its headroom, not more."""
+    r = subprocess.run([sys.executable, "-c", f"b = bytearray({_hostile_memory_bound + 2**28})"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "MemoryError" in r.stderr, (r.returncode, r.stderr[-300:])
 
