@@ -192,8 +192,10 @@ def read_directory(f, max_entries: int = 2000, max_cd_bytes_per_entry: int = 409
         else:
             _extra_fields(l_extra_bytes, where)
         descriptor = bool(flags & 0x8)
-        if not (descriptor and (l_crc, l_csize, l_usize) == (0, 0, 0)) and (l_crc, l_csize, l_usize) != (crc, csize,
-                                                                                                        usize):
+        # With a data descriptor a writer may leave any of them 0 in the local header (the descriptor, checked
+        # below, holds them); otherwise each must be the directory's.
+        if any(local_value != value and not (descriptor and local_value == 0)
+               for local_value, value in ((l_crc, crc), (l_csize, csize), (l_usize, usize))):
             raise ZipStructureError(f"has {where} whose local header and directory record disagree on its CRC or sizes"
                                     f" ({l_crc:#x}/{l_csize}/{l_usize} against {crc:#x}/{csize}/{usize})")
         data = header + 30 + l_name + l_extra
