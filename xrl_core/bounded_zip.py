@@ -214,7 +214,7 @@ def read_directory(f, max_entries: int = 2000, max_cd_bytes_per_entry: int = 409
             raise ZipStructureError(f"has {where} whose data runs past the start of its directory of entries")
         out.append(ZipEntry(name, raw, method, flags, crc, csize, usize, header, data, external))
     spans = sorted((e.header_offset, e) for e in out)
-    for (start_a, a), (start_b, _) in zip(spans, spans[1:]):
+    for (_, a), (start_b, _) in zip(spans, spans[1:]):
         if a.data_offset + a.compressed_size > start_b:
             raise ZipStructureError(f"has entries that overlap ({_shown(a.raw_name)!r} and the next); refused")
     return out
@@ -294,7 +294,8 @@ def iter_entry(f, entry: ZipEntry, max_bytes: int, block: int = BLOCK) -> Iterat
                     yield piece
                 if d.eof:
                     break
-        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:  # MemoryError: a crash, never "corrupt"
+        # (a MemoryError is left a crash: never called "corrupt")
+        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:
             if isinstance(exc, ZipStructureError):
                 raise
             raise ZipStructureError(f"has {where} whose compressed data is corrupt ({type(exc).__name__})") from None
