@@ -45,6 +45,7 @@ import pytest
 
 pytest.importorskip("streamlit")
 from _evil import marker_pickle  # noqa: E402
+from _zip_mutations import CD_LOCAL_FIELDS, disagreements  # noqa: E402
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -136,6 +137,11 @@ def set_sizes(data: bytes, entry: str, size: int) -> bytes:
     return bytes(bad)
 
 
+def disagreement_cases(seed: str, data: bytes, filename: str) -> list[Case]:
+    """tests/_zip_mutations.py's directory/local-header disagreements of ``data``, as cases."""
+    return [Case(seed, cls, detail, raw, filename) for cls, detail, raw in disagreements(data)]
+
+
 MAGICS = {"zip": b"PK\x03\x04", "parquet": b"PAR1", "hdf5": b"\x89HDF", "pickle": b"\x80\x04\x95\x00",
           "gzip": b"\x1f\x8b\x08\x00", "zeros": b"\0\0\0\0", "pe": b"MZ\x90\x00"}
 
@@ -154,6 +160,7 @@ def byte_cases(seed: str, data: bytes, filename: str, is_zip: bool) -> list[Case
     if is_zip:
         for name, off, width in zip_fields(data):
             cases.append(Case(seed, "flipped_header", name, flipped(data, off, width), filename))
+        cases += disagreement_cases(seed, data, filename)
     else:  # Parquet: the magics, the footer's length, the footer, the first data page
         footer = int.from_bytes(data[-8:-4], "little")
         for name, off, width in [("head_magic", 0, 4), ("tail_magic", n - 4, 4), ("footer_len", n - 8, 4),
@@ -173,8 +180,11 @@ def archive_cases(seed: str, data: bytes, filename: str) -> list[Case]:
     out = []
     for detail, name in [("dotdot", "../" + base), ("dotdot_deep", top + "a/../../../" + base),
                          ("absolute", "/tmp/" + base), ("drive", "C:/" + base), ("backslash", "..\\..\\" + base),
-                         ("nul", top + base + "\0.txt")]:
-        out.append(Case(seed, "path_traversal", detail, build_zip(entries + [(name, b"x")]), filename))
+                         ("nul", top + base + "\x7f.txt")]:
+        built = build_zip(entries + [(name, b"x")])
+        if detail == "nul":  # ZipInfo cuts a name at NUL: the byte is put into both headers' names afterwards
+            built = built.replace((base + "\x7f.txt").encode(), (base + "\0.txt").encode())
+        out.append(Case(seed, "path_traversal", detail, built, filename))
     out.append(Case(seed, "path_traversal", "replaced", build_zip([("../" + n, r) for n, r in entries]), filename))
     for detail, mode, target in [("symlink_etc", stat.S_IFLNK | 0o777, b"/etc/passwd"),
                                  ("symlink_up", stat.S_IFLNK | 0o777, b"../../.."),
@@ -248,9 +258,40 @@ def agent_cases(agent: bytes, marker: Path) -> list[Case]:
     cases.append(Case("agent", "data_edited", "nested_json", build_zip(
         [(i.filename, b"[" * 100_000 + b"]" * 100_000 if i.filename == "data" else r) for i, r in entries]),
         "agent.zip"))
+    cases.append(Case("agent", "zip_bomb_real", "2gb[data]", real_bomb(entries, "data"), "agent.zip"))
     cases.append(Case("agent", "over_size_limit", "agent", over_limit(agent), "agent.zip",
                       patches={"dashboard.session.AGENT_UPLOAD_LIMIT_MB": 1}))
     return cases
+
+
+def real_bomb(entries, victim: str, gb: int = 2) -> bytes:
+    """The zip of ``entries`` with ``victim`` replaced by ``gb`` GB of zeros that say so (sizes and CRC true):
+    a 2 MB file, built from one byte-aligned 1 MB deflate segment repeated. Read whole, it needs ``gb`` GB: past
+    the hostile suites' memory bound (conftest), so a size guard made inert fails the test, not the machine."""
+    import zlib
+
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    segment = c.compress(b"\0" * 2**20) + c.flush(zlib.Z_FULL_FLUSH)
+    stream = segment * (gb * 1024) + b"\x03\x00"  # then an empty final block
+    crc = 0
+    for _ in range(gb * 1024):
+        crc = zlib.crc32(b"\0" * 2**20, crc)
+    rows = []
+    for info, raw in entries:
+        n = info.filename
+        if n == victim:
+            rows.append((n, stream, crc, gb * 2**30))
+        else:
+            c = zlib.compressobj(9, zlib.DEFLATED, -15)
+            rows.append((n, c.compress(raw) + c.flush(), zlib.crc32(raw), len(raw)))
+    out, cd = bytearray(), bytearray()
+    for n, data, crc_, size in rows:
+        name = n.encode()
+        cd += struct.pack("<4s4B4HL2L5H2L", b"PK\x01\x02", 20, 3, 20, 0, 0, 8, 0, 33, crc_, len(data), size,
+                          len(name), 0, 0, 0, 0, 0o100644 << 16, len(out)) + name
+        out += struct.pack("<4s2B4HL2L2H", b"PK\x03\x04", 20, 0, 0, 8, 0, 33, crc_, len(data), size, len(name), 0)
+        out += name + data
+    return bytes(out + cd + struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, len(rows), len(rows), len(cd), len(out), 0))
 
 
 def over_limit(data: bytes) -> bytes:
@@ -412,21 +453,13 @@ UNREAD = ("_stable_baselines3_version", "system_info.txt", "extra.pkl", "clip_ra
           "exploration_schedule")
 
 
-# Accepted in the full run and not yet explained: reported by the test, not failed (see the issue).
-KNOWN_OPEN = {"minari-flipped_header-cd_namelen[minari/data/metadata.json]"}
-
-
 def _benign(case: Case, seed_data: bytes) -> bool:
-    if case.id in KNOWN_OPEN:
-        return True
     if case.id == "dataset-wrong_schema-drop[policy]":
         return True  # an optional column: read as "unknown" (docs/SECURITY.md)
-    if case.cls == "path_traversal" and case.detail == "nul":
-        return True  # zipfile cuts the name at NUL before xrl sees it: a plain name inside the folder
-    if case.cls in ("flipped_header", "torn_stream", "pickle_payload"):
-        if any(u in case.detail for u in UNREAD) or case.detail.endswith("/]") or "local_method[" in case.detail \
-                or case.detail == "eocd_count":
-            return True
+    # A zip's structure is checked whole and every entry read within its bounds, unread ones too: a flipped
+    # header byte or a torn stream anywhere is refused. Only pickles never unpickled are left alone.
+    if case.cls == "pickle_payload" and any(u in case.detail for u in UNREAD):
+        return True
     if case.seed == "dataset" and case.cls == "flipped_header":
         import pyarrow.parquet as pq
 
@@ -491,11 +524,12 @@ def open_page() -> AppTest:
 
 # What the error of a class says; the byte-level classes may be refused by any reader, in its words.
 EXPECTED = {
-    "path_traversal": r"climbs out|absolute or Windows|twice",  # zipfile cuts a name at NUL: then a repeat
+    "path_traversal": r"climbs out|absolute or Windows|twice|NUL byte",
     "special_entry": r"symlink or special file",
     "duplicate": r"twice",
     "many_entries": r"entries, more than",
     "zip_bomb": r"inflates to more than|declared size",
+    "zip_bomb_real": r"inflates to more than|declares",
     "deep_nesting": r"nests folders",
     "encrypted": r"encrypted",
     "over_size_limit": r"MB; the limit here is 1 MB",
@@ -573,17 +607,52 @@ def test_every_generated_hostile_upload(all_cases, seeds, monkeypatch, record_pr
     assert not failures, "\n".join(failures)
 
 
-def test_an_agent_entry_is_read_in_blocks_up_to_its_declared_size(tmp_path, monkeypatch):
+def test_an_agent_entry_is_read_in_blocks_up_to_its_declared_size(tmp_path):
     """A 300 KB entry declaring 10 bytes was inflated whole in one call (650 MB) before its CRC failed:
-    the agent loader now reads in blocks of at most 1 MB, and stops at the declared size."""
+    the agent loader now inflates in blocks of at most 1 MB, and stops one byte past the declared size."""
+    import tracemalloc
+
     from xrl_core import agent_zip
     from xrl_core.errors import AgentLoadError
 
     path = tmp_path / "bomb.zip"
-    path.write_bytes(set_sizes(build_zip([("data", b"\0" * (8 * 2**20))]), "data", 10))
-    asked = []
-    real_read = zipfile.ZipExtFile.read
-    monkeypatch.setattr(zipfile.ZipExtFile, "read", lambda self, n=-1: asked.append(n) or real_read(self, n))
-    with pytest.raises(AgentLoadError, match="cannot be read"), zipfile.ZipFile(path) as zf:
-        agent_zip._read_entry(zf, "data", path)
-    assert asked and all(0 < n <= 2**20 for n in asked), asked
+    path.write_bytes(set_sizes(build_zip([("data", b"\0" * (64 * 2**20))]), "data", 10))
+    tracemalloc.start()
+    try:
+        with pytest.raises(AgentLoadError, match="cannot be read.*inflates to more than the 10 bytes"), \
+                zipfile.ZipFile(path) as zf:
+            agent_zip._read_entry(zf, "data", path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * 2**20, peak  # zf.read() would hold the whole 64 MB
+
+
+def test_every_directory_and_local_header_disagreement_is_refused_by_the_readers(all_cases, tmp_path):
+    """Every ``cd_local_*`` case (all of them, by default too; the page test above takes one per class), straight
+    to the core readers: the agent loader (CLI and dashboard) for agent zips, extract_zip for Zoo and Minari
+    zips. Each is one line naming what disagrees; nothing is unpacked."""
+    from xrl_core import agent_zip, uploads
+    from xrl_core.errors import AgentLoadError
+
+    cases = [c for c in all_cases if c.cls.startswith("cd_local_")]
+    fields = {c.cls[len("cd_local_"):] for c in cases}
+    assert fields == set(CD_LOCAL_FIELDS) | {"offset"}, fields
+    accepted = []
+    for i, case in enumerate(cases):
+        path = tmp_path / f"{i}.zip"
+        path.write_bytes(case.data)
+        try:
+            if case.seed == "agent":
+                agent_zip.read_zip_data(path)
+                agent_zip.verified_copy(path)
+            else:
+                uploads.extract_zip(path, tmp_path / f"{i}.d", what=repr(case.filename))
+        except (AgentLoadError, uploads.ArchiveError) as exc:
+            text = str(exc)
+            assert "\n" not in text and len(text) <= MAX_ERROR and "Traceback" not in text, (case.id, text)
+            assert not (tmp_path / f"{i}.d").exists(), (case.id, "unpacked though refused")
+            continue
+        accepted.append(case.id)
+    print(f"{len(cases)} directory/local-header disagreements refused")
+    assert not accepted, accepted
