@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # Acrobot and LunarLanderContinuous follow the paper's recipe at its budgets (about 317k and 837k
-# steps; xrl_core/training.py, PRESETS["paper"]). A 2M-step LunarLanderContinuous run was measured and
+# steps; xrl_core/training/presets.py, PRESETS["paper"]). A 2M-step LunarLanderContinuous run was measured and
 # not bundled (docs/ASSETS.md, "Longer training"). LunarLander-v3 keeps the RL Zoo's tuned values
 # (PRESETS["zoo"]), which land reliably within 1M steps, so the two recipes can be compared.
 # record_every counts rollouts: the episodes that begin in every k-th rollout are recorded.
@@ -70,35 +70,35 @@ def bundle(env_id: str, seed: int) -> None:
 
 def build_rankings(env_id: str) -> None:
     sys.path.insert(0, str(ROOT))
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.io import atomic_write_text
-    from xrl_core.ranking_store import bundled_ranking
-    from xrl_core.shipped import entry_text
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.foundations.io import atomic_write_text
+    from xrl_core.explain.ranking_store import bundled_ranking
+    from xrl_core.data.shipped import entry_text
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)
     folder = ROOT / "assets" / "rankings"
     for kind in ("training", "frozen"):
         key, payload = bundled_ranking(agent, load_dataset(b.dataset(kind), env_id=env_id))
-        # A verified entry (xrl_core.shipped): header with namespace, key, sha256 and size, then the payload.
+        # A verified entry (xrl_core.data.shipped): header with namespace, key, sha256 and size, then the payload.
         atomic_write_text(folder / f"{key}.json", entry_text("rankings", key, json.dumps(payload, separators=(",", ":")).encode()))
         print(f"ranking of {env_id} {kind} -> assets/rankings/{key}.json", flush=True)
 
 
 def build_demo(env_id: str) -> None:
-    """The guided demo's bundle of the bundled training dataset under the dashboard's defaults (xrl_core.demo),
+    """The guided demo's bundle of the bundled training dataset under the dashboard's defaults (xrl_core.explain.demo),
     computed in a scratch cache and copied into assets/demo/: a fresh server shows the demo at once."""
     import os
     import tempfile
 
     sys.path.insert(0, str(ROOT))
     os.environ["XRL_CACHE_DIR"] = tempfile.mkdtemp(prefix="xrl-demo-build-")
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
     from xrl_core.cli.warm_cmd import warm
-    from xrl_core.demo import copy_demo, shipped_dir
-    from xrl_core.metric_choice import MetricChoice
+    from xrl_core.explain.demo import copy_demo, shipped_dir
+    from xrl_core.explain.metric_choice import MetricChoice
 
     b = bundled(env_id)
     out = warm(b.agent, b.dataset("training"), env_id, MetricChoice.make(), None, 5)

@@ -19,12 +19,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.collect import TRAIN_SEED_LIMIT, run_episodes  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.envs import ENVS  # noqa: E402
-from xrl_core.replay import verify_replay  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.training.collect import TRAIN_SEED_LIMIT, run_episodes  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.envs.spec import ENVS  # noqa: E402
+from xrl_core.envs.replay import verify_replay  # noqa: E402
 
 TARGETS = {"Acrobot-v1": -100.0, "LunarLander-v3": 200.0, "LunarLanderContinuous-v3": 200.0}
 SEED_BASE = TRAIN_SEED_LIMIT + 500_000

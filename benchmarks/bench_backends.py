@@ -31,12 +31,12 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 os.environ["XRL_NO_CACHE"] = "1"  # every run computes
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.executors import LocalExecutor, RayExecutor, import_ray  # noqa: E402
-from xrl_core.fidelity import FidelityConfig, run_fidelity  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.engines.executors import LocalExecutor, RayExecutor, import_ray  # noqa: E402
+from xrl_core.explain.fidelity import FidelityConfig, run_fidelity  # noqa: E402
 from xrl_core.metrics import Scorer  # noqa: E402
 
 ENV_ID = "LunarLander-v3"

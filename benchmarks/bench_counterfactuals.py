@@ -42,16 +42,16 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.counterfactuals import (  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.counterfactuals.records import (  # noqa: E402
     CounterfactualConfig,
     alternative_indices,
     default_workers,
     generate_counterfactuals,
 )
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.envs import make_env  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.envs.spec import make_env  # noqa: E402
 
 
 def pick_trajectory(agent, ds, metric: str):
@@ -98,7 +98,7 @@ def naive_rate(agent, traj, branch_steps) -> tuple[float, int]:
 
 def env_floor(spec, traj, res, workers: int, batch: int) -> dict:
     """The env work alone of ``res``'s branches (module doc, ``--floor``), per worker, one core."""
-    from xrl_core.replay import restore_state
+    from xrl_core.envs.replay import restore_state
 
     branches = sorted(res.branches, key=lambda b: (b.step, b.action_index, b.sample))
     restore_s = step_s = 0.0
@@ -204,7 +204,7 @@ def main() -> int:
                     "engine >= 0.75 * raw * cores": engine_rate >= 0.75 * raw * (os.cpu_count() or 1)},
     }
     if args.floor:
-        from xrl_core.engines import BATCH
+        from xrl_core.engines.lockstep import BATCH
 
         floor = env_floor(agent.spec, traj, res, workers, BATCH)
         cap = raw * (os.cpu_count() or 1)

@@ -5,7 +5,7 @@
 The bundled LunarLander-v3 training data, episode 1610 at step 44 (the paper's pick under v_goal and
 its most critical step), 20 checkpoints evenly spaced over training plus the final agent: every policy
 plays every action and its own choice to the episode's end. Prints the best and every wall time of
-`xrl_core.drift.drift` (the agent and dataset loaded once, before timing). Quote it with the machine's
+`xrl_core.explain.drift.drift` (the agent and dataset loaded once, before timing). Quote it with the machine's
 load: these machines are noisy.
 """
 
@@ -21,11 +21,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main() -> int:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.drift import drift
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.drift import drift
+    from xrl_core.counterfactuals.policies import resolve_policy_source
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=3)

@@ -48,13 +48,14 @@ def _cpu() -> float:
 def _child(case: str, engine: str, episode: int) -> dict:
     import numpy as np
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
+    from xrl_core.data.dataset import load_dataset
 
     try:
-        from xrl_core.engines import BranchSpec, run_branches
+        from xrl_core.engines.spec import BranchSpec
+        from xrl_core.engines.jobs import run_branches
     except ImportError:  # the old layout
         from xrl_core.rollouts import BranchSpec, run_branches
 
@@ -90,9 +91,9 @@ def _run(root: str, case: str, engine: str, episode: int) -> dict:
 
 def _episodes() -> dict:
     sys.path.insert(0, ROOT)
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.metrics import Scorer
 
     b = bundled(ENV)

@@ -3,7 +3,7 @@
 On the bundled during-training dataset: a seeded sample of 200 episodes, for each the critical
 window of ``--metric`` (top 10 % of steps), a random window and the least-important window, each
 randomized and played on by the policy (3 rollouts per episode, every one through
-``xrl_core.engines.run_branches``). Target: under 120 s on the 2-core machine.
+``xrl_core.engines.jobs.run_branches``). Target: under 120 s on the 2-core machine.
 
 Usage: python benchmarks/bench_fidelity.py [--env ID] [--metric M] [--episodes N] [--json]
 """
@@ -18,12 +18,12 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.fidelity import FidelityConfig, run_fidelity  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.explain.fidelity import FidelityConfig, run_fidelity  # noqa: E402
 from xrl_core.metrics import Scorer  # noqa: E402
-from xrl_core.engines import default_workers  # noqa: E402
+from xrl_core.engines.jobs import default_workers
 
 TARGET_S = 120.0
 

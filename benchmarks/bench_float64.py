@@ -38,9 +38,9 @@ def _best(fn, repeats: int) -> float:
 def bench(env_id: str, repeats: int) -> dict:
     import torch
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)

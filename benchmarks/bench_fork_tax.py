@@ -23,7 +23,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from xrl_core.envs import make_env  # noqa: E402
+from xrl_core.envs.spec import make_env  # noqa: E402
 
 
 def _fresh(env_id: str, warm_steps: int = 30):

@@ -35,9 +35,9 @@ def _timed(fn):
 
 
 def bench_tabular(env_id: str, agent_path=None, dataset_path=None) -> dict:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import resolve_agent, resolve_dataset
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import resolve_agent, resolve_dataset
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.metrics import Scorer, report_metrics
 
     dataset, t_load = _timed(lambda: load_dataset(resolve_dataset(env_id, dataset_path), env_id=env_id))
@@ -73,10 +73,10 @@ def bench_tabular(env_id: str, agent_path=None, dataset_path=None) -> dict:
 
 
 def bench_lookahead(env_id: str, agent_path=None, dataset_path=None, workers: int = 0) -> dict:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import resolve_agent, resolve_dataset
-    from xrl_core.dataset import load_dataset
-    from xrl_core.executors import default_workers
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import resolve_agent, resolve_dataset
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.engines.executors import default_workers
     from xrl_core.metrics import make_q_estimator
     from xrl_core.metrics.lookahead_pool import close_workers, same_as_earlier
 

@@ -22,13 +22,13 @@ os.environ["XRL_NO_CACHE"] = "1"
 
 
 def measure(env_id: str) -> dict:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.counterfactuals import CounterfactualConfig
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.counterfactuals.records import CounterfactualConfig
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.metrics import Scorer
-    from xrl_core.pipeline import explain
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.explain.pipeline import explain
+    from xrl_core.counterfactuals.policies import resolve_policy_source
     from xrl_core.render.video import counterfactual_video
 
     assets = bundled(env_id)

@@ -32,7 +32,7 @@ def scripted_paths():
     import numpy as np
     from gymnasium.envs.box2d.lunar_lander import heuristic
 
-    from xrl_core.envs import get_env_spec, make_env
+    from xrl_core.envs.spec import get_env_spec, make_env
     from xrl_core.render import RenderPath
 
     spec = get_env_spec(ENV_ID)

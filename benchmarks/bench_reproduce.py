@@ -29,11 +29,11 @@ TARGET_S = 60.0
 
 
 def bench(env_id: str, draws: int, seed: int, kind: str = "training") -> dict:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import resolve_agent, resolve_dataset
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import resolve_agent, resolve_dataset
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.metrics import report_metrics
-    from xrl_core.metrics.report import reproduce
+    from xrl_core.explain.report import reproduce
 
     load_before = os.getloadavg()
     start = time.perf_counter()

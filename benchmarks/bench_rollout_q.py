@@ -25,9 +25,9 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 os.environ["XRL_NO_CACHE"] = "1"  # time the branches, not the cache
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
 from xrl_core.metrics import Scorer  # noqa: E402
 from xrl_core.metrics.rollout_q import DEFAULT_HORIZON, RolloutQ  # noqa: E402
 

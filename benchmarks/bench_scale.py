@@ -2,7 +2,7 @@
 
 The large datasets are **concatenations** of the bundled during-training dataset's real episodes
 (copies with re-numbered episode ids, the last copy cut at an episode boundary), written into a
-temp dir (never committed) in row groups as :func:`xrl_core.dataset.save_dataset` writes them.
+temp dir (never committed) in row groups as :func:`xrl_core.data.dataset.save_dataset` writes them.
 Every size is measured in its own subprocess, so the peak resident memory (``ru_maxrss``) is that
 size's alone; ``baseline_rss_mb`` is the same process after imports and the agent load, before any
 episode is read.
@@ -47,8 +47,8 @@ def make_concatenated(env_id: str, steps: int, out: Path) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from xrl_core.assets import bundled
-    from xrl_core.dataset.parquet import row_group_bounds
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset.parquet import row_group_bounds
 
     source = pq.read_table(bundled(env_id).dataset("training"))
     lengths = source.column("length").to_numpy()
@@ -79,8 +79,8 @@ def _rss_mb() -> float:
 
 def child(mode: str, env_id: str, path: str, chunk: int) -> dict:
     os.environ["XRL_NO_CACHE"] = "1"  # cold: no agent outputs or rankings from an earlier run
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     agent = load_agent(bundled(env_id).agent, env_id)
     base = _rss_mb()
@@ -91,7 +91,7 @@ def child(mode: str, env_id: str, path: str, chunk: int) -> dict:
         scores = next(iter(stream_scores(agent, path, ["v_goal"], chunk_episodes=chunk).values()))
         ranked = scores.ranking()
     else:
-        from xrl_core.dataset import load_dataset
+        from xrl_core.data.dataset import load_dataset
         from xrl_core.metrics import Scorer
 
         scores = Scorer(agent, load_dataset(path, env_id)).score_dataset("v_goal")
@@ -103,10 +103,10 @@ def child(mode: str, env_id: str, path: str, chunk: int) -> dict:
 
 def _overview_visit(visit, timed, agent, env_id, path, choice) -> list:
     """One visit of the Overview page's core calls; returns the ranking rows."""
-    from xrl_core import ranking_store, ui_records
-    from xrl_core.dataset import load_dataset
-    from xrl_core.metric_choice import make_scorer, score_choice
-    from xrl_core.summary import dataset_summary
+    from xrl_core.explain import ranking_store, ui_records
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.metric_choice import make_scorer, score_choice
+    from xrl_core.data.summary import dataset_summary
 
     ds = timed(f"{visit}_read_dataset_s", lambda: load_dataset(path, env_id))
     key = timed(f"{visit}_content_key_s", lambda: ranking_store.ranking_cache_key(agent.sha256, ds.content_key(), choice))
@@ -128,9 +128,9 @@ def dashboard_child(env_id: str, path: str, cache: str) -> dict:
     """The Overview page's core calls (dashboard/state.py: load_ranking, then the page itself), timed."""
     os.environ["XRL_CACHE_DIR"] = cache
     os.environ.pop("XRL_NO_CACHE", None)
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.metric_choice import MetricChoice
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.explain.metric_choice import MetricChoice
 
     t = {}
     choice = MetricChoice.make()
@@ -154,7 +154,7 @@ def dashboard_child(env_id: str, path: str, cache: str) -> dict:
 def apptest_child(env_id: str, path: str, cache: str, root: str) -> dict:
     """The Overview page, then the Ranking page, through Streamlit's AppTest with ``path`` as the
     env's training dataset (an assets root under ``root`` that links the bundled agent)."""
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     folder = Path(root) / env_id
     if not folder.exists():

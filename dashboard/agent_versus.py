@@ -1,4 +1,4 @@
-"""Counterfactuals page: another agent from the same state, side by side (xrl_core.drift.compare_agents).
+"""Counterfactuals page: another agent from the same state, side by side (xrl_core.explain.drift.compare_agents).
 
 The other agent is a training checkpoint of the run that recorded the dataset, or the agent the user
 brought on the Bring your own page. Both play on from the exact state of the chosen step, each by its
@@ -13,6 +13,8 @@ import streamlit as st
 from dashboard import cf_view, messages
 from dashboard.loaders import cached_agent, file_sha256
 from dashboard.session import agent_trusted, own_data
+from xrl_core.counterfactuals.policies import checkpoint_agent, resolve_policy_source
+from xrl_core.explain.drift import compare_agents, comparison_sentence, comparison_video
 
 THIS = "this agent"
 
@@ -32,7 +34,6 @@ def _other_agent(ctx, kind: str, ref):
     if kind == "own":
         sha = file_sha256(ref)
         return cached_agent(ref, ctx.spec.id, sha, agent_trusted(sha)), sha
-    from xrl_core.policies import checkpoint_agent, resolve_policy_source
 
     store = resolve_policy_source(ctx.agent, ctx.dataset, "episode").store
     return checkpoint_agent(ctx.agent, store, int(ref)), f"checkpoint:{int(ref)}"
@@ -50,8 +51,6 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
         kind, ref = options[label]
         name = label
         if kind == "checkpoint":
-            from xrl_core.policies import resolve_policy_source
-
             with messages.user_errors(where=st):
                 store = resolve_policy_source(ctx.agent, ctx.dataset, "episode").store
             ids = list(store.ids)
@@ -65,8 +64,6 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
                int(seed))
         result = st.session_state.get("cf_versus", {}).get(key)
         if st.button(f"Play both from step {step}", key="cf_versus_run", icon=":material/play_arrow:") and result is None:
-            from xrl_core.drift import compare_agents, comparison_video
-
             with st.status(f"{THIS} and {name} play on from step {step}…", expanded=True) as status:
                 on_rollout, on_frame = cf_view.rollout_and_video_bars()
                 with messages.user_errors(where=st):
@@ -82,8 +79,6 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
 
 
 def _show_result(row: dict, video: str, name: str) -> None:
-    from xrl_core.drift import comparison_sentence
-
     sentence = comparison_sentence(row, (THIS, name))
     (st.info if row["compared"] == "equal" else st.success)(sentence)
     cf_view.play_video(video, "WEBVTT\n\n")

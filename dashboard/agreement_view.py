@@ -1,4 +1,4 @@
-"""The "Across training" page's agreement figures (xrl_core.agreement): does the sidebar's metric rank the same
+"""The "Across training" page's agreement figures (xrl_core.explain.agreement): does the sidebar's metric rank the same
 episodes, and point at the same steps, under earlier checkpoints? Computed on demand, kept for the session."""
 
 from __future__ import annotations
@@ -6,6 +6,8 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import messages
+from xrl_core.explain.agreement import DEFAULT_TOP_K, DEFAULT_WINDOW, agreement, agreement_estimate, check_choice
+from xrl_core.foundations.errors import InvalidParameterError
 
 BRANCHING_EPISODES = 10  # default sample where the Q-estimator branches (each checkpoint plays its own)
 
@@ -36,9 +38,6 @@ def _table(rows: list[dict]) -> None:
 
 def show(ctx, checkpoint_ids: list[int]) -> None:
     """The agreement of ``checkpoint_ids`` with the final agent (and with each other) under ``ctx.choice``."""
-    from xrl_core.agreement import DEFAULT_TOP_K, DEFAULT_WINDOW, agreement, agreement_estimate, check_choice
-    from xrl_core.errors import InvalidParameterError
-
     st.subheader("Does the explanation hold across training?")
     st.markdown(f"The episodes scored under **{ctx.choice.label}** with each checkpoint as the agent, against the"
                 " final agent and the next checkpoint: the rank correlation of their importance (Spearman, 95%"

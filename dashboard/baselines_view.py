@@ -1,5 +1,5 @@
 """Shared by the Overview and the Metric comparison: bootstrap intervals on request, and the
-V(s_final) warning. The computing lives in xrl_core.metrics.intervals and xrl_core.ui_records."""
+V(s_final) warning. The computing lives in xrl_core.metrics.intervals and xrl_core.explain.ui_records."""
 
 from __future__ import annotations
 

@@ -10,15 +10,21 @@ from pathlib import Path
 import streamlit as st
 
 from dashboard import context, glossary, messages, selection
-from xrl_core import charts, ui_records
-from xrl_core.counterfactuals import (
+from xrl_core.explain import charts, ui_records
+from xrl_core.counterfactuals.records import (
     CounterfactualConfig,
     CounterfactualResult,
     step_statistics,
 )
-from xrl_core.report_html import (
+from xrl_core.explain.report_html import (
     CUE_STYLE,  # one caption style for the app and the report
 )
+from xrl_core.counterfactuals.records import null_record
+from xrl_core.data.shipped import take_problems
+from xrl_core.explain.fidelity import known_fidelity
+from xrl_core.explain.pipeline import explain as explain_pipeline
+from xrl_core.explain.report_html import report_content, report_html, reproduce_commands
+from xrl_core.render import counterfactual_subtitles, counterfactual_video
 
 VIDEO_WIDTH = 760  # px; the grid video is about 620 px wide, so it is shown near its own size
 
@@ -73,10 +79,8 @@ def last_entry() -> CFEntry | None:
 def generate(ctx: context.Context, traj, config: CounterfactualConfig, focus_step: int, policy: str = "final") -> CFEntry:
     """Play the branches (with a progress bar), then render the video at ``focus_step``.
 
-    Goes through :func:`xrl_core.pipeline.explain`, as ``xrl explain`` does, so both share one disk cache.
+    Goes through :func:`xrl_core.explain.pipeline.explain`, as ``xrl explain`` does, so both share one disk cache.
     """
-    from xrl_core.pipeline import explain as explain_pipeline
-
     started = time.perf_counter()
     with st.status("Generating counterfactuals…", expanded=True) as status:
         bar = st.progress(0.0, text="Playing the alternative paths to the end…")
@@ -105,7 +109,6 @@ def render_video(ctx: context.Context, traj, entry: CFEntry, step: int) -> str:
     """The side-by-side MP4 of the original and its branches from ``step`` (cached on disk by content)."""
     if step in entry.videos and Path(entry.videos[step]).exists():
         return entry.videos[step]
-    from xrl_core.render import counterfactual_video
 
     bar = st.progress(0.0, text="Rendering the side-by-side video…")
 
@@ -152,7 +155,6 @@ def show_video(ctx: context.Context, traj, entry: CFEntry, key: str, compact: bo
     played_by = entry.result.played_by or {}
     if played_by.get("short") and not compact:
         st.markdown(f":material/smart_toy: **Branches played by {played_by['short']}**")
-    from xrl_core.render import counterfactual_subtitles
 
     subtitles = counterfactual_subtitles(entry.result, traj, step, ctx.score_of(traj.episode_id).importance)
     # Nine panels (continuous actions) are too small at the default width: give them the page's.
@@ -224,9 +226,7 @@ def autoplay_fallback() -> None:
 
 
 def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video_path: str) -> str:
-    """The offline report of what this page shows (xrl_core.report_html, the same as `xrl report`)."""
-    from xrl_core.report_html import report_content, report_html, reproduce_commands
-
+    """The offline report of what this page shows (xrl_core.explain.report_html, the same as `xrl report`)."""
     kind = (entry.result.played_by or {}).get("kind")
     policy = kind if kind in ("episode", "final") else None
     own = ctx.selection.source == "own"
@@ -236,11 +236,9 @@ def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video
                     for c in commands]
     elif ctx.selection.source == "frozen":
         commands = [c.replace(f"--env {ctx.spec.id}", f"--env {ctx.spec.id} --dataset-kind frozen") for c in commands]
-    from xrl_core.fidelity import known_fidelity
 
     fidelity = known_fidelity(ctx.agent_key, ctx.dataset, ctx.choice.label, policy, ctx.choice.q_estimator,
                               ctx.choice.q_params_dict, ctx.selection.top_k)
-    from xrl_core.shipped import take_problems
 
     for line in take_problems():
         st.warning(line)
@@ -252,8 +250,6 @@ def report_html_for(ctx: context.Context, traj, entry: CFEntry, step: int, video
 
 def null_rows(result) -> list[dict]:
     """One row per branch point: the null branch's mean return, its interval where sampled, and the record's."""
-    from xrl_core.counterfactuals import null_record
-
     rows = []
     for t in result.branch_steps:
         n = null_record(result, t)

@@ -4,6 +4,7 @@ the episode a page shows among its ranked ones, and who plays its branches."""
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -26,20 +27,14 @@ from dashboard.pages import PAGES
 from dashboard.rollout_gate import ensure_rollout_q
 from dashboard.selection import Selection, quoted, resolve_paths, selection, set_chosen_episode
 from dashboard.session import agent_trusted, own_data
-from xrl_core import (
-    metric_choice,
-    ranking_store,
-    ui_records,
-)
-from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.errors import (
-    DatasetError,
-    TrajectoryNotFoundError,
-)
+from xrl_core.agents.checkpoints import FILE_NAME
+from xrl_core.envs.spec import EnvSpec, get_env_spec
+from xrl_core.explain import metric_choice, ranking_store, ui_records
+from xrl_core.foundations.errors import DatasetError, TrajectoryNotFoundError
 
 if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
-    from xrl_core.agents import Agent
-    from xrl_core.dataset import Dataset, EpisodeFacts
+    from xrl_core.agents.agent import Agent
+    from xrl_core.data.dataset import Dataset, EpisodeFacts
     from xrl_core.metrics import DatasetScores, Scorer
 
 
@@ -169,8 +164,6 @@ _WARMED: set = set()
 
 def warm_up(sel: Selection) -> None:
     """Load the agent and fit the scorer in a background thread (once per selection and process)."""
-    import threading
-
     key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
     if key in _WARMED or sel.q_estimator == "rollout":  # rollout plays its branches only once asked (rollout_gate)
         return
@@ -191,8 +184,6 @@ def warm_up(sel: Selection) -> None:
 
 def policy_source(ctx: Context, choice: str | None):
     """The checked policy choice for the context's dataset; None: the default (episode where it can)."""
-    from xrl_core.checkpoints import FILE_NAME
-
     checkpoints_key = "none"
     if ctx.dataset.has_checkpoints and ctx.dataset.path is not None:
         path = ctx.dataset.path.parent / (ctx.dataset.checkpoints or {}).get("file", FILE_NAME)

@@ -13,11 +13,12 @@ import json
 
 import streamlit as st
 
-from xrl_core import (
-    metric_choice,
-    metric_comparison,
-    ranking_store,
-)
+from xrl_core.agents.agent import algorithm_of, load_agent
+from xrl_core.counterfactuals.policies import resolve_policy_source
+from xrl_core.data.dataset import load_dataset, read_episode_facts
+from xrl_core.explain import metric_choice, metric_comparison, ranking_store
+from xrl_core.explain.ranking_store import dataset_content_key
+from xrl_core.foundations.io import content_sha256
 
 
 @st.cache_resource(show_spinner="Loading the agent…", max_entries=8)
@@ -25,8 +26,6 @@ def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
     """``sha256`` keys the cache by file content, so a re-uploaded file with the same name reloads.
 
     Without ``trust`` the restricted loader reads the file (nothing in it runs)."""
-    from xrl_core.agents import load_agent
-
     return load_agent(path, env_id, trust=trust)
 
 
@@ -35,16 +34,12 @@ def cached_agent(path: str, env_id: str, sha256: str, trust: bool = False):
 @st.cache_resource(show_spinner="Reading the dataset…", max_entries=8)
 def cached_dataset(path: str, env_id: str, sha256: str):
     """``sha256`` (of the file's bytes) keys the cache: a file rewritten in place is read again."""
-    from xrl_core.dataset import load_dataset
-
     return load_dataset(path, env_id)
 
 
 @st.cache_resource(show_spinner=False, max_entries=16)
 def cached_facts(path: str, env_id: str, sha256: str):
-    """The per-episode scalars of a dataset file (xrl_core.dataset.EpisodeFacts): milliseconds, no steps decoded."""
-    from xrl_core.dataset import read_episode_facts
-
+    """The per-episode scalars of a dataset file (xrl_core.data.dataset.EpisodeFacts): milliseconds, no steps decoded."""
     return read_episode_facts(path, env_id)
 
 
@@ -52,8 +47,6 @@ def cached_facts(path: str, env_id: str, sha256: str):
 def cached_content_key(path: str, env_id: str, sha256: str) -> str:
     """The dataset's content key; remembered on disk by the file's sha256 (ranking_store.dataset_content_key),
     so the first page of a relaunched app does not decode the dataset to find its stored ranking."""
-    from xrl_core.ranking_store import dataset_content_key
-
     return dataset_content_key(path, env_id, sha256, lambda: cached_dataset(path, env_id, sha256))
 
 
@@ -80,17 +73,13 @@ def cached_comparison(_scorer, agent_key: str, dataset_key: str, q_estimator: st
 
 @st.cache_resource(show_spinner=False, max_entries=8)
 def cached_policy_source(_agent, _dataset, agent_key: str, dataset_key: str, checkpoints_key: str, choice: str):
-    """Who plays the branches (xrl_core.policies), checked against the dataset once per choice."""
-    from xrl_core.policies import resolve_policy_source
-
+    """Who plays the branches (xrl_core.counterfactuals.policies), checked against the dataset once per choice."""
     return resolve_policy_source(_agent, _dataset, choice)
 
 
 def file_sha256(path: str) -> str:
     """A file's identity is its content: hashed on every run (milliseconds for the bundled files), never
     path + mtime + size, which a rewritten file can keep. A folder (an RL Zoo run) is hashed file by file."""
-    from xrl_core.io import content_sha256
-
     return content_sha256(path)
 
 
@@ -105,8 +94,6 @@ def choice_from_json(text: str) -> metric_choice.MetricChoice:
 @st.cache_data(show_spinner=False, max_entries=16)
 def _agent_algorithm(path: str, sha256: str, env_id: str) -> str:
     """PPO, A2C, DQN, SAC or TD3, of a model zip or an RL Zoo run folder (nothing unpickled, no torch)."""
-    from xrl_core.agents import algorithm_of
-
     return algorithm_of(path, env_id)
 
 

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import os
+import re
 from contextlib import contextmanager
 
 import streamlit as st
 
-from xrl_core import (
-    uploads,
-)
-from xrl_core.checkpoints import CheckpointError
-from xrl_core.errors import (
+from xrl_core.agents.checkpoints import CheckpointError
+from xrl_core.explain import uploads
+from xrl_core.foundations.errors import (
     AgentLoadError,
     AssetNotFoundError,
     DatasetError,
@@ -72,8 +71,6 @@ UI_WORDING: list[tuple[str, str]] = [
 
 def ui_message(text: str) -> str:
     """A core error message in the app's words: no command-line flags (the CLI keeps its own)."""
-    import re
-
     for pattern, repl in UI_WORDING:
         text = re.sub(pattern, repl, text)
     return text

@@ -13,7 +13,8 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard.messages import show_error
-from xrl_core.errors import InvalidParameterError
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.metrics.rollout_q import rollout_plan
 
 CONFIRM_S = 5.0  # above this, the user starts it
 LIMIT_S = 30 * 60.0  # above this, it is not started here
@@ -31,7 +32,6 @@ def ensure_rollout_q(agent, dataset, choice, key: str) -> None:
     Q is not cached, once the user agreed to the estimated time (stops the page until then)."""
     if choice.q_estimator != "rollout" or key in _READY:
         return
-    from xrl_core.metrics.rollout_q import rollout_plan
 
     estimator, todo, cost = rollout_plan(agent, dataset, choice.q_params_dict)
     if not todo:

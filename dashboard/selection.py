@@ -9,16 +9,12 @@ import streamlit as st
 from dashboard import glossary
 from dashboard.loaders import _agent_algorithm, cached_facts, file_sha256
 from dashboard.session import own_data
-from xrl_core import (
-    assets,
-    metric_choice,
-    metrics,
-)
-from xrl_core.envs import ENVS, get_env_spec
-from xrl_core.errors import (
-    DatasetError,
-    XRLError,
-)
+from xrl_core import metrics
+from xrl_core.data import assets
+from xrl_core.data.assets import bundled
+from xrl_core.envs.spec import ENVS, get_env_spec
+from xrl_core.explain import metric_choice
+from xrl_core.foundations.errors import DatasetError, XRLError
 
 DEFAULT_ENV = "LunarLander-v3"
 
@@ -50,8 +46,6 @@ class Selection:
 
 def resolve_paths(sel: Selection) -> tuple[str, str]:
     """The agent and dataset files of a selection: the bundled ones, or this session's own."""
-    from xrl_core.assets import bundled
-
     if sel.source == "own":
         own = own_data(sel.env_id)
         if own is None:
@@ -72,7 +66,7 @@ def _float_step(default) -> float:
 
 
 def param_widget(spec: dict, key: str, where) -> object:
-    """One widget drawn from a parameter declaration (xrl_core.params.ParamSpec.to_dict())."""
+    """One widget drawn from a parameter declaration (xrl_core.foundations.params.ParamSpec.to_dict())."""
     kind, name, help_ = spec["kind"], spec["name"], spec.get("help") or None
     default = spec["default"]
     if kind == "choice":

@@ -8,7 +8,14 @@ from pathlib import Path
 
 import streamlit as st
 
-from xrl_core.uploads import STALE_UPLOAD_DIR_S, UPLOAD_DIR_PREFIX  # noqa: F401 - re-exported
+from xrl_core.explain.uploads import STALE_UPLOAD_DIR_S, UPLOAD_DIR_PREFIX  # noqa: F401 - re-exported
+import atexit
+import shutil
+
+from streamlit import runtime
+from streamlit.runtime.scriptrunner import get_script_run_ctx
+
+from xrl_core.explain.uploads import make_session_dir, remove_own_session_dirs, sweep_session_dirs
 
 AGENT_UPLOAD_LIMIT_MB = 50
 
@@ -27,8 +34,6 @@ def kept_if_accepted():
     """What an upload adds to this session's folder (the file, its unpacked folder, an imported Parquet)
     stays only if the block finishes: a refused upload leaves nothing behind (issue 30). Streamlit's
     rerun and stop are not errors (BaseException), so an accepted upload's files stay through them."""
-    import shutil
-
     d = session_dir()
     before = set(d.iterdir())
     try:
@@ -62,23 +67,17 @@ def set_own_data(env_id: str, agent_path: str, dataset_path: str, label: str) ->
 
 
 def _session_id() -> str | None:
-    from streamlit.runtime.scriptrunner import get_script_run_ctx
-
     ctx = get_script_run_ctx(suppress_warning=True)
     return getattr(ctx, "session_id", None)
 
 
 def remove_ended_session_dirs(root: str | None = None) -> list[str]:
-    """Remove the upload folders nobody needs (xrl_core.uploads.sweep_session_dirs): this server's of
+    """Remove the upload folders nobody needs (xrl_core.explain.uploads.sweep_session_dirs): this server's of
     sessions that have ended, and those whose server is gone. Another dashboard's live folders stay.
 
     Streamlit has no hook for the end of a session, so every new session folder sweeps the others.
     The folders of this process go when it exits.
     """
-    from streamlit import runtime
-
-    from xrl_core.uploads import sweep_session_dirs
-
     active = runtime.get_instance().is_active_session if runtime.exists() else None
     return sweep_session_dirs(root or tempfile.gettempdir(), active, _session_id())
 
@@ -90,10 +89,6 @@ def session_dir() -> Path:
     """
     d = st.session_state.get("_session_dir")
     if d is None or not Path(d).is_dir():
-        import atexit
-
-        from xrl_core.uploads import make_session_dir, remove_own_session_dirs
-
         remove_ended_session_dirs()
         if not _EXIT_HOOK:
             atexit.register(remove_own_session_dirs)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from xrl_core import charts
+from xrl_core.explain import charts
 
 HINT = (":material/ads_click: **Click the chart** (the I row) to choose that step. Orange rules: the critical"
         " states, #1 the most important; hover a rule for its step.")

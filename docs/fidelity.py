@@ -3,13 +3,13 @@
     python docs/fidelity.py                       # all envs, training and frozen data, all 11 metrics
     python docs/fidelity.py --env Acrobot-v1 --kind frozen --episodes 50 --no-assets   # a quick look
 
-For each bundled dataset: ``xrl_core.fidelity.run_fidelity`` with the dashboard's default settings
+For each bundled dataset: ``xrl_core.explain.fidelity.run_fidelity`` with the dashboard's default settings
 (50 episodes, frac 0.1, seed 0, top-k 5, top-M 5, the default policy:
 the checkpoint that played each episode where the dataset has checkpoints, else the final agent).
 Each summary is stored content-keyed in ``assets/fidelity/<key>.json``, where the dashboard's
 "Can I trust this metric?" page finds it (``--no-assets`` skips that), and every perturbed
 rollout goes to ``runs/fidelity/<env>-<kind>.parquet`` (gitignored), replayable with
-``xrl_core.fidelity.replay_record``. The section "Reading" of docs/FIDELITY.md is written by hand
+``xrl_core.explain.fidelity.replay_record``. The section "Reading" of docs/FIDELITY.md is written by hand
 and kept across runs; it is marked stale when a bundled agent changes.
 """
 
@@ -23,16 +23,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from xrl_core import fidelity  # noqa: E402
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.envs import ENVS, get_env_spec  # noqa: E402
-from xrl_core.errors import AssetNotFoundError  # noqa: E402
-from xrl_core.io import atomic_write_text  # noqa: E402
+from xrl_core.explain import fidelity  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.envs.spec import ENVS, get_env_spec  # noqa: E402
+from xrl_core.foundations.errors import AssetNotFoundError  # noqa: E402
+from xrl_core.foundations.io import atomic_write_text  # noqa: E402
 from xrl_core.metrics import Scorer, report_metrics  # noqa: E402
-from xrl_core.metrics.report import existing_reading, reading_block, stale_envs  # noqa: E402
-from xrl_core.summary import format_share  # noqa: E402
+from xrl_core.explain.report import existing_reading, reading_block, stale_envs  # noqa: E402
+from xrl_core.data.summary import format_share  # noqa: E402
 
 # classic on the counterfactual Q is the calibration's reference itself; the paper's metric beside it
 ROLLOUT_METRICS = ["v_goal"]
@@ -160,7 +160,7 @@ def markdown(payloads: list[dict], command: str, total_s: float, reading: str | 
         "",
         "## What is measured",
         "",
-        "Following StateMask (NeurIPS'23) and EDGE (NeurIPS'21); the code is `xrl_core/fidelity.py`.",
+        "Following StateMask (NeurIPS'23) and EDGE (NeurIPS'21); the code is `xrl_core/explain/fidelity.py`.",
         "",
         "- **Critical window**: the top 10 % of an episode's steps by I(s_t, a_t) (ceil(0.1 L), at least one), and",
         "  among them the longest run of consecutive steps [t0, t1] (ties: the larger total importance, then the",
@@ -210,14 +210,14 @@ def markdown(payloads: list[dict], command: str, total_s: float, reading: str | 
     for p in payloads:
         lines += section(p)
     lines += ["Every perturbed rollout of this run is in `runs/fidelity/<env>-<kind>.parquet` (not in git), one row",
-              "per rollout with its window, forced actions, seeds and outcome; `xrl_core.fidelity.replay_record(row,",
+              "per rollout with its window, forced actions, seeds and outcome; `xrl_core.explain.fidelity.replay_record(row,",
               "env_id)` plays it again from its reset seed and checks the recorded return.", ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
 def stored_one(env_id: str, kind: str, episodes: int, seed: int) -> dict:
     """The summary stored in assets/fidelity/ for the bundled data as it is, without running anything."""
-    from xrl_core.io import file_sha256
+    from xrl_core.foundations.io import file_sha256
 
     b = bundled(env_id)
     ds = load_dataset(b.dataset(kind), env_id=env_id)

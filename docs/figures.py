@@ -22,15 +22,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from xrl_core.agents import load_agent  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.counterfactuals import CounterfactualConfig  # noqa: E402
-from xrl_core.dataset import load_dataset  # noqa: E402
-from xrl_core.envs import ENVS, get_env_spec  # noqa: E402
-from xrl_core.io import atomic_write_text  # noqa: E402
+from xrl_core.agents.agent import load_agent  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.counterfactuals.records import CounterfactualConfig  # noqa: E402
+from xrl_core.data.dataset import load_dataset  # noqa: E402
+from xrl_core.envs.spec import ENVS, get_env_spec  # noqa: E402
+from xrl_core.foundations.io import atomic_write_text  # noqa: E402
 from xrl_core.metrics import Scorer  # noqa: E402
-from xrl_core.pipeline import explain  # noqa: E402
-from xrl_core.policies import resolve_policy_source  # noqa: E402
+from xrl_core.explain.pipeline import explain  # noqa: E402
+from xrl_core.counterfactuals.policies import resolve_policy_source  # noqa: E402
 
 
 def quantiles(x) -> str:

@@ -40,14 +40,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from xrl_core import fidelity  # noqa: E402
-from xrl_core.assets import bundled  # noqa: E402
-from xrl_core.envs import ENVS  # noqa: E402
-from xrl_core.errors import AssetNotFoundError, XRLError  # noqa: E402
-from xrl_core.io import atomic_write_text  # noqa: E402
+from xrl_core.explain import fidelity  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
+from xrl_core.envs.spec import ENVS  # noqa: E402
+from xrl_core.foundations.errors import AssetNotFoundError, XRLError  # noqa: E402
+from xrl_core.foundations.io import atomic_write_text  # noqa: E402
 from xrl_core.metrics.baselines import band_text  # noqa: E402
-from xrl_core.metrics.report import PAPER_TABLES, paper_table_for  # noqa: E402
-from xrl_core.summary import format_share  # noqa: E402
+from xrl_core.explain.report import PAPER_TABLES, paper_table_for  # noqa: E402
+from xrl_core.data.summary import format_share  # noqa: E402
 
 README = ROOT / "README.md"
 RESULTS = ROOT / "docs" / "RESULTS.md"

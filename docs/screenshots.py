@@ -54,9 +54,9 @@ def minari_zip(folder: Path) -> Path:
     from dataclasses import replace
 
     sys.path.insert(0, str(ROOT))
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import Dataset, load_dataset
-    from xrl_core.minari_io import export_minari
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import Dataset, load_dataset
+    from xrl_core.data.minari_io import export_minari
 
     ds = load_dataset(bundled("LunarLander-v3").dataset("frozen"))
     trajs = list(ds.trajectories)

@@ -6,9 +6,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from xrl_core.dataset import Dataset
-from xrl_core.envs import get_env_spec
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.dataset import Dataset
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.data.trajectory import Trajectory
 
 
 class FakeAgent:
@@ -42,7 +42,7 @@ class FakeAgent:
         return np.full((len(obs), K), 1.0 / K)
 
     def q_values(self, obs):
-        from xrl_core.errors import UnsupportedSpaceError
+        from xrl_core.foundations.errors import UnsupportedSpaceError
 
         if self.q_fn is None:
             raise UnsupportedSpaceError("no Q-network")
@@ -68,7 +68,7 @@ def tiny_dataset() -> Dataset:
 
 def real_prefix(env_id: str, steps: int, seed: int = 3, policy_seed: int = 0, episode_id: int = 0) -> Trajectory:
     """The first ``steps`` steps of a real episode under a random policy (neither flag set: a cut-off episode)."""
-    from xrl_core.envs import make_env
+    from xrl_core.envs.spec import make_env
 
     spec = get_env_spec(env_id)
     rng = np.random.default_rng(policy_seed)
@@ -95,7 +95,7 @@ def real_prefix(env_id: str, steps: int, seed: int = 3, policy_seed: int = 0, ep
 
 def one_step_q(env_id: str, traj: Trajectory, agent, gamma: float) -> np.ndarray:
     """Lookahead Q computed independently: replay the prefix in a fresh env per branch, step, bootstrap."""
-    from xrl_core.envs import make_env
+    from xrl_core.envs.spec import make_env
 
     spec = get_env_spec(env_id)
     q = np.zeros((traj.length, spec.n_actions))
@@ -116,7 +116,7 @@ class RandomPolicy:
     """A seeded random policy over an env's action space: real short episodes without training."""
 
     def __init__(self, env_id, seed=0):
-        from xrl_core.envs import make_env
+        from xrl_core.envs.spec import make_env
 
         self.space = make_env(env_id).action_space
         self.space.seed(seed)

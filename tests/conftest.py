@@ -8,7 +8,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import pytest
 
-from xrl_core.envs import ENVS
+from xrl_core.envs.spec import ENVS
 
 
 @pytest.fixture(autouse=True)
@@ -22,7 +22,7 @@ def _plugins_stay_in_their_test(monkeypatch):
     """What one test loads as a plugin (or names in XRL_PLUGINS / XRL_ENV_MODULES) is forgotten after it:
     load_plugins writes every module it loaded into XRL_PLUGINS for the processes xrl starts, and a module
     a test made in its temp dir cannot be imported by a later test's walker."""
-    from xrl_core import plugins
+    from xrl_core.foundations import plugins
 
     monkeypatch.setattr(plugins, "_loaded", list(plugins._loaded))
     for name in (plugins.ENV_VAR, "XRL_ENV_MODULES"):
@@ -89,7 +89,7 @@ def tiny_run(tmp_path_factory):
     Trained once per env per session; returns the ``TrainResult`` (agent_path, training_dataset,
     frozen_dataset, manifest).
     """
-    from xrl_core.training import train
+    from xrl_core.training.presets import train
 
     def make(env_id: str):
         if env_id not in _TINY:

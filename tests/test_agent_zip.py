@@ -11,11 +11,11 @@ from _evil import evil_weights_zip, evil_zip, marker_pickle, rewrite_zip
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from xrl_core.agent_zip import resolve_global, restricted_loads
-from xrl_core.agents import load_agent
-from xrl_core.assets import bundled
-from xrl_core.envs import ENVS
-from xrl_core.errors import AgentLoadError, SpaceMismatchError, UntrustedAgentError
+from xrl_core.agents.agent_zip import resolve_global, restricted_loads
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import bundled
+from xrl_core.envs.spec import ENVS
+from xrl_core.foundations.errors import AgentLoadError, SpaceMismatchError, UntrustedAgentError
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
+from xrl_core.agents.agent import load_agent
+from xrl_core.foundations.errors import AgentLoadError, SpaceMismatchError, UnsupportedSpaceError
 
 
 def test_tiny_ppo_loads_with_batched_values_and_probs(tiny_run):
@@ -196,14 +196,14 @@ def test_sac_samples_its_squashed_gaussian_with_the_given_noise(continuous_agent
 
 
 def test_one_implementation_per_kind_chosen_at_construction(continuous_agents, tiny_run):
-    from xrl_core.agent_kinds import (
+    from xrl_core.agents.kinds import (
         KINDS,
         DeterministicActorQ,
         GaussianActorCritic,
         SquashedGaussianActorQ,
         make_kind,
     )
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     assert type(load_agent(continuous_agents["SAC"][0], "LunarLanderContinuous-v3").kind) is SquashedGaussianActorQ
     assert type(load_agent(continuous_agents["TD3"][0], "LunarLanderContinuous-v3").kind) is DeterministicActorQ
@@ -215,7 +215,7 @@ def test_one_implementation_per_kind_chosen_at_construction(continuous_agents, t
 
 
 def test_native_q_is_offered_for_agents_with_their_own_q():
-    from xrl_core.metric_choice import runnable_q_estimators
+    from xrl_core.explain.metric_choice import runnable_q_estimators
 
     for algo in ("DQN", "SAC", "TD3"):
         assert runnable_q_estimators(algo, 10)["native"] is None
@@ -230,9 +230,9 @@ def test_actor_critic_acts_with_the_bits_of_sb3s_distribution(env_id):
     bundled agent, in the padded batches the rollout engine uses."""
     import torch
 
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.engines import BATCH, pad_rows
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.engines.lockstep import BATCH, pad_rows
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)
@@ -277,8 +277,8 @@ def test_analysis_evaluates_the_networks_in_float64(env_id):
     while the acting path keeps the agent's float32 network, and the copy follows a change of weights."""
     import torch
 
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)

@@ -1,4 +1,4 @@
-"""Rank agreement across training (xrl_core.agreement, `xrl agreement`): known answers on hand-made arrays,
+"""Rank agreement across training (xrl_core.explain.agreement, `xrl agreement`): known answers on hand-made arrays,
 and a small real run on the bundled Acrobot-v1 data with two checkpoints."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from xrl_core import agreement as ag
+from xrl_core.explain import agreement as ag
 from xrl_core.cli.main import main
-from xrl_core.errors import InvalidParameterError
-from xrl_core.metric_choice import MetricChoice
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.explain.metric_choice import MetricChoice
 
 
 def run(capsys, *argv):

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.assets import assets_root, bundled
-from xrl_core.dataset import load_dataset
-from xrl_core.envs import ENVS, get_env_spec
-from xrl_core.errors import AssetNotFoundError
-from xrl_core.replay import verify_replay
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import assets_root, bundled
+from xrl_core.data.dataset import load_dataset
+from xrl_core.envs.spec import ENVS, get_env_spec
+from xrl_core.foundations.errors import AssetNotFoundError
+from xrl_core.envs.replay import verify_replay
 
 
 @pytest.mark.parametrize("env_id", ENVS.names())
@@ -47,8 +47,8 @@ def test_training_dataset_spans_training_and_holds_good_and_bad(env_id):
 def test_bundled_training_episodes_are_replayed_by_the_checkpoints_that_played_them(env_id):
     """Every episode names bundled checkpoints; a deterministic one is reproduced exactly by its
     checkpoint's mode, a sampled one's actions are all possible under its checkpoint."""
-    from xrl_core.collect import run_episodes
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.training.collect import run_episodes
+    from xrl_core.counterfactuals.policies import resolve_policy_source
 
     b = bundled(env_id)
     ds = load_dataset(b.dataset("training"), env_id=env_id)
@@ -96,17 +96,17 @@ def test_shipped_rankings_are_current(env_id, kind):
     (else `python assets/build.py --rankings`) and equal a fresh computation."""
     import json
 
-    from xrl_core.ranking_store import bundled_ranking
+    from xrl_core.explain.ranking_store import bundled_ranking
 
     b = bundled(env_id)
     key, fresh = bundled_ranking(load_agent(b.agent, env_id), load_dataset(b.dataset(kind), env_id=env_id))
     shipped = assets_root() / "rankings" / f"{key}.json"
     assert shipped.exists(), "stale shipped rankings: run `python assets/build.py --rankings`"
-    from xrl_core.shipped import check_entry
+    from xrl_core.data.shipped import check_entry
 
     stored = check_entry(shipped.read_bytes(), "rankings", key)
     assert [r["episode_id"] for r in stored["rows"]] == [r["episode_id"] for r in fresh["rows"]]
-    # V and pi are evaluated in float64 (xrl_core/agents.py), so another CPU, BLAS or thread count moves
+    # V and pi are evaluated in float64 (xrl_core/agents/agent.py), so another CPU, BLAS or thread count moves
     # the importance by float64 rounding carried through the metric: float32's (u = 6e-8) moved it by up
     # to 1.5e-4 of its scale, so float64's (u = 1.1e-16) moves it by about 3e-13 (docs/METRICS.md,
     # "Precision"). 1e-9 leaves three orders of room for that and fails at float32's differences, which

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from _metrics_fakes import FakeAgent, make_traj
 
-from xrl_core.dataset import Dataset
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import DatasetError, InvalidParameterError
+from xrl_core.data.dataset import Dataset
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import DatasetError, InvalidParameterError
 from xrl_core.metrics import Scorer, rank_order
 from xrl_core.metrics import baselines as B
 from xrl_core.metrics.agent_outputs import AgentOutputs, compute_agent_outputs
@@ -140,9 +140,9 @@ def _mean_dq_abs_v(scorer: Scorer) -> np.ndarray:
 
 
 def test_a_constant_denominator_ranks_exactly_like_mean_dq_times_abs_v_on_a_real_dataset(tiny_run):
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.metrics.report import spearman
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.report import spearman
 
     run = tiny_run("Acrobot-v1")  # a real PPO and the episodes it played while it learned
     dataset = load_dataset(run.training_dataset)
@@ -158,10 +158,10 @@ def test_a_constant_denominator_ranks_exactly_like_mean_dq_times_abs_v_on_a_real
 
 
 def test_the_same_identity_on_the_bundled_lunarlander_data():
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.errors import AssetNotFoundError
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.foundations.errors import AssetNotFoundError
 
     try:
         b = bundled("LunarLander-v3")
@@ -256,7 +256,7 @@ def test_intervals_refuse_bad_input():
 
 # -- episode filters --------------------------------------------------------------------------------
 def test_episode_filters():
-    from xrl_core.episode_filter import filter_dataset, parse_filters
+    from xrl_core.data.episode_filter import filter_dataset, parse_filters
 
     ds = _lander_dataset()
     kept = filter_dataset(ds, parse_filters(["policy=stochastic"]))
@@ -276,8 +276,8 @@ def test_episode_filters():
 
 
 def test_the_guided_story_says_first_when_the_pick_failed():
-    from xrl_core.envs import get_env_spec
-    from xrl_core.sentences import pick_story
+    from xrl_core.envs.spec import get_env_spec
+    from xrl_core.explain.sentences import pick_story
 
     spec = get_env_spec("LunarLander-v3")
     report = {"top_k": {"success_count": 0.0}, "baselines": {"chance": {"success_count": 0.6},
@@ -374,7 +374,7 @@ def _table_dataset() -> Dataset:
 
 
 def test_the_papers_table_row_and_its_baselines_by_hand():
-    from xrl_core.metrics.report import reproduce
+    from xrl_core.explain.report import reproduce
 
     result = reproduce(FakeAgent(gamma=0.5), _table_dataset(), "training", q_estimator=_FirstDimQ.make(),
                        metrics=["classic"], k=2)
@@ -416,8 +416,8 @@ def test_ranking_summary_counts_dq_zero_steps_by_hand(tmp_path):
     four steps sit in cells L, H, L, L: one step of four has dQ = 0, in memory and streamed."""
     from _metrics_fakes import tiny_dataset
 
-    from xrl_core.dataset import save_dataset
-    from xrl_core.metrics.report import ranking_summary
+    from xrl_core.data.dataset import save_dataset
+    from xrl_core.explain.report import ranking_summary
     from xrl_core.metrics.streaming import stream_scores
 
     ds, agent = tiny_dataset(), FakeAgent("Acrobot-v1")

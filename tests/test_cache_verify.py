@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xrl_core import cache
-from xrl_core.cache import cached_file, cached_json, content_key
+from xrl_core.foundations import cache
+from xrl_core.foundations.cache import cached_file, cached_json, content_key
 
 # -- corruptions ------------------------------------------------------------------------------------------
 
@@ -124,9 +124,9 @@ def test_a_corrupted_file_entry_is_recomputed(isolated_cache, corrupt):
 # -- the real caches --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lander():
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled("LunarLander-v3")
     return load_agent(b.agent, "LunarLander-v3"), load_dataset(b.dataset("frozen"), "LunarLander-v3")
@@ -134,7 +134,7 @@ def lander():
 
 @pytest.mark.parametrize("corrupt", JSON_CORRUPTIONS.values(), ids=JSON_CORRUPTIONS.keys())
 def test_counterfactual_cache(isolated_cache, lander, corrupt):
-    from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
+    from xrl_core.counterfactuals.records import CounterfactualConfig, cached_counterfactuals
 
     agent, ds = lander
     traj = ds.trajectories[0]
@@ -150,7 +150,7 @@ def test_counterfactual_cache(isolated_cache, lander, corrupt):
 def test_counterfactual_key_covers_the_whole_trajectory(lander):
     import dataclasses
 
-    from xrl_core.counterfactuals import CounterfactualConfig, result_cache_key
+    from xrl_core.counterfactuals.records import CounterfactualConfig, result_cache_key
 
     agent, ds = lander
     traj = ds.trajectories[0]
@@ -171,7 +171,7 @@ def test_counterfactual_key_covers_the_whole_trajectory(lander):
 def test_dataset_content_key_covers_rewards_flags_and_all_observations(lander):
     import dataclasses
 
-    from xrl_core.dataset import Dataset
+    from xrl_core.data.dataset import Dataset
 
     _, ds = lander
     base = ds.content_key()
@@ -190,7 +190,7 @@ def test_dataset_content_key_covers_rewards_flags_and_all_observations(lander):
 
 @pytest.mark.parametrize("corrupt", JSON_CORRUPTIONS.values(), ids=JSON_CORRUPTIONS.keys())
 def test_ranking_cache(isolated_cache, corrupt):
-    from xrl_core import ranking_store
+    from xrl_core.explain import ranking_store
 
     payload = {"rows": [{"episode_id": 1, "rank": 1, "importance": 0.5, "return": 10.0, "length": 3, "success": True,
                          "collected_at_timestep": -1}], "record": {}}
@@ -253,7 +253,7 @@ def _dead_pid() -> int:
 
 
 def test_orphan_temp_files_are_removed_by_the_next_write(tmp_path):
-    from xrl_core.io import atomic_write_text
+    from xrl_core.foundations.io import atomic_write_text
 
     orphan = tmp_path / f".result.{_dead_pid()}.abcd1234.tmp.json"
     orphan.write_text("half")
@@ -267,7 +267,7 @@ def test_orphan_temp_files_are_removed_by_the_next_write(tmp_path):
 def test_a_writer_killed_mid_write_leaves_nothing_after_the_next_run(tmp_path):
     script = (
         "import sys, time\n"
-        "from xrl_core.io import atomic_path\n"
+        "from xrl_core.foundations.io import atomic_path\n"
         "with atomic_path(sys.argv[1]) as tmp:\n"
         "    tmp.write_text('partial')\n"
         "    print('ready', flush=True)\n"
@@ -281,7 +281,7 @@ def test_a_writer_killed_mid_write_leaves_nothing_after_the_next_run(tmp_path):
     proc.wait()
     temps = list(tmp_path.glob(".out.*.tmp*"))
     assert temps and not target.exists()  # kill -9: no partial target, but an orphan temp
-    from xrl_core.io import atomic_write_text
+    from xrl_core.foundations.io import atomic_write_text
 
     atomic_write_text(target, "whole")
     assert not list(tmp_path.glob(".out.*.tmp*")) and target.read_text() == "whole"

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from _metrics_fakes import FakeAgent, make_traj
 
-from xrl_core.dataset import Dataset
+from xrl_core.data.dataset import Dataset
 from xrl_core.metrics import baselines as B
 
 
@@ -152,7 +152,7 @@ def test_the_chance_sentences():
 
 
 def test_the_fidelity_ranking_carries_the_chance_band_and_tails():
-    from xrl_core import fidelity
+    from xrl_core.explain import fidelity
 
     importance = np.array([5.0, 4.0, 3.0, 2.0, 1.0])
     returns = np.array([-10.0, 250.0, 220.0, 300.0, 0.0])
@@ -197,7 +197,7 @@ def _printed_intervals(text: str) -> list[tuple[float, float, float]]:
 def _reproduced_with_missed_points():
     """A table whose bootstrap draws all miss the full dataset's figures (the draws are replaced by
     values 10 above each figure), and whose chance band of rare successes needs widening."""
-    from xrl_core.metrics.report import reproduce
+    from xrl_core.explain.report import reproduce
 
     ds = _dataset(120)
     # one landing among 120 episodes, k = 5: P(any in 5 random) = 5/120 < 5 %, so the band alone is 0-0
@@ -213,9 +213,9 @@ def _reproduced_with_missed_points():
 
 
 def test_every_interval_printed_beside_a_figure_contains_it(capsys):
-    from xrl_core import ui_records
+    from xrl_core.explain import ui_records
     from xrl_core.cli.analysis import _print_result, summary_lines
-    from xrl_core.metrics.report import _table
+    from xrl_core.explain.report import _table
 
     result = _reproduced_with_missed_points()
     iv = result.intervals

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.envs import get_env_spec
+from xrl_core.envs.spec import get_env_spec
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +24,7 @@ def _train(algo: str, env_id: str, steps: int, out, **kwargs):
 
     model = getattr(sb3, algo)("MlpPolicy", env_id, seed=0, device="cpu", **copy.deepcopy(kwargs))
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small networks: more threads only contend (as xrl_core.training does)
+    torch.set_num_threads(1)  # small networks: more threads only contend (as xrl_core.training.presets does)
     try:
         model.learn(steps)
     finally:
@@ -71,7 +71,7 @@ def _json(capsys, *argv):
 
 @pytest.mark.parametrize("algo", list(RUNS))
 def test_collected_actions_are_the_agents(trained, algo):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     env_id, _, model, out, _ = trained(algo)
     ds = load_dataset(out / "d.parquet", env_id=env_id)
@@ -83,8 +83,8 @@ def test_collected_actions_are_the_agents(trained, algo):
 
 @pytest.mark.parametrize("algo", list(RUNS))
 def test_rank_inspect_with_the_agents_own_q_where_it_has_one(trained, capsys, algo):
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
 
     env_id, path, _, out, files = trained(algo)
     spec = get_env_spec(env_id)
@@ -126,7 +126,7 @@ def test_explain_and_render(trained, capsys, tmp_path, algo):
 
 
 def test_stochastic_collection_is_reproducible_and_samples(trained, tmp_path):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     env_id, _, _, out, files = trained("SAC")
     base = files[:4]
@@ -140,7 +140,7 @@ def test_stochastic_collection_is_reproducible_and_samples(trained, tmp_path):
 
 
 def test_td3_sampling_is_its_deterministic_policy(trained):
-    from xrl_core.agents import load_agent
+    from xrl_core.agents.agent import load_agent
 
     env_id, path, _, _, _ = trained("TD3")
     agent = load_agent(path, env_id)

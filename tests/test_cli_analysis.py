@@ -40,7 +40,7 @@ def xrl(bundled, monkeypatch, capsys):
 
 
 def _episode_ids(bundled):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     return [t.episode_id for t in load_dataset(bundled / ENV / "training.parquet").trajectories]
 
@@ -100,7 +100,7 @@ def test_inspect_unknown_trajectory(xrl):
 
 
 def test_inspect_lookahead_text(xrl, bundled):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     ds = load_dataset(bundled / ENV / "frozen.parquet")
     shortest = min(ds.trajectories, key=lambda t: t.length)
@@ -197,7 +197,7 @@ def test_rank_draws_are_deterministic_given_the_seed(xrl):
 
 
 def test_rank_filter_ranks_a_subset(xrl, bundled):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     trajs = load_dataset(bundled / ENV / "training.parquet").trajectories
     for policy in ("stochastic", "deterministic"):
@@ -261,7 +261,7 @@ def test_reproduce_agent_without_env_is_an_error(xrl):
 def test_results_page_from_small_data_keeps_the_reading(tmp_path):
     from _metrics_fakes import FakeAgent, tiny_dataset
 
-    from xrl_core.metrics.report import (
+    from xrl_core.explain.report import (
         READING_END,
         READING_START,
         reproduce,
@@ -287,7 +287,7 @@ def test_results_page_from_small_data_keeps_the_reading(tmp_path):
 
 
 def test_spearman_is_never_nan():
-    from xrl_core.metrics.report import spearman
+    from xrl_core.explain.report import spearman
 
     assert spearman(np.array([1.0, 1.0, 1.0]), np.array([1.0, 2.0, 3.0])) is None
     assert spearman(np.array([1.0]), np.array([2.0])) is None
@@ -297,7 +297,7 @@ def test_spearman_is_never_nan():
 
 @pytest.mark.slow
 def test_reproduce_writes_results_for_all_envs(tiny_run, tmp_path, monkeypatch, capsys):
-    from xrl_core.envs import ENVS
+    from xrl_core.envs.spec import ENVS
 
     for env_id in ENVS.names():
         run = tiny_run(env_id)
@@ -318,7 +318,7 @@ def test_reproduce_writes_results_for_all_envs(tiny_run, tmp_path, monkeypatch, 
 def test_results_page_flags_a_reading_written_for_other_agents(tmp_path):
     from _metrics_fakes import FakeAgent, tiny_dataset
 
-    from xrl_core.metrics.report import reproduce, results_markdown
+    from xrl_core.explain.report import reproduce, results_markdown
 
     agent = FakeAgent(gamma=0.5)
     agent.sha256 = "a" * 64
@@ -331,10 +331,10 @@ def test_results_page_flags_a_reading_written_for_other_agents(tmp_path):
 
 def test_rank_json_is_byte_for_byte_the_dashboards_ranking_export(tiny_run, capsysbinary):
     """`xrl rank --top 0 --json` and the dashboard's download call one core function."""
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.exports import ranking_export
-    from xrl_core.io import to_json_bytes
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.exports import ranking_export
+    from xrl_core.foundations.io import to_json_bytes
     from xrl_core.metrics import MetricSpec, Scorer
 
     r = tiny_run("Acrobot-v1")

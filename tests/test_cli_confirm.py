@@ -7,11 +7,11 @@ import io
 
 import pytest
 
-from xrl_core import job_cost
-from xrl_core.assets import bundled
+from xrl_core.counterfactuals import job_cost
+from xrl_core.data.assets import bundled
 from xrl_core.cli import confirm
 from xrl_core.cli.main import main
-from xrl_core.dataset import load_dataset
+from xrl_core.data.dataset import load_dataset
 
 
 class Stdin(io.StringIO):
@@ -34,7 +34,7 @@ def run(capsys, *argv):
 @pytest.fixture
 def small_job_is_heavy(monkeypatch):
     """Every estimate counts as heavy (and is printed), so a small real job goes through the question."""
-    monkeypatch.setattr(job_cost, "CONFIRM_ABOVE_S", 0.0)
+    monkeypatch.setattr(confirm, "CONFIRM_ABOVE_S", 0.0)  # where the question reads it
     monkeypatch.setattr(confirm, "PRINT_ABOVE_S", 0.0)
     monkeypatch.setenv("XRL_NO_CACHE", "1")  # a lookahead cached by another test would cost nothing
 
@@ -57,7 +57,7 @@ def test_durations_as_a_person_reads_them():
 
 
 def test_the_lookahead_estimate_counts_a_branch_per_action_not_taken():
-    from xrl_core.agents import load_agent
+    from xrl_core.agents.agent import load_agent
 
     b = bundled("LunarLander-v3")
     agent = load_agent(b.agent, "LunarLander-v3")
@@ -125,7 +125,7 @@ def test_tabular_has_no_estimate_and_says_nothing(capsys, monkeypatch, small_job
 
 def test_explain_states_its_branches_before_playing_them(capsys, monkeypatch, small_job_is_heavy,
                                                          short_acrobot_episode):
-    from xrl_core import counterfactuals
+    from xrl_core.counterfactuals import records as counterfactuals
 
     monkeypatch.setattr(counterfactuals, "run_branches", lambda *a, **k: pytest.fail("a branch was played"))
     monkeypatch.setattr("sys.stdin", Stdin(tty=False))
@@ -191,7 +191,7 @@ def test_yes_starts_a_long_training_without_asking(capsys, monkeypatch, tmp_path
         raise Started
 
     monkeypatch.setattr("sys.stdin", Stdin("", tty=False))
-    monkeypatch.setattr("xrl_core.training.train", started)
+    monkeypatch.setattr(foundation, "train", started)  # where cmd_train looks it up
     with pytest.raises(Started):  # past the question, into the training itself
         foundation.cmd_train(foundation_args(tmp_path, yes=True))
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from xrl_core.assets import bundled
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import build_parser
-from xrl_core.dataset import load_dataset
-from xrl_core.envs import ENVS
+from xrl_core.data.dataset import load_dataset
+from xrl_core.envs.spec import ENVS
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

@@ -55,8 +55,8 @@ def test_continuous_actions_are_lists(tiny_run, capsys):
     assert code == 0 and len(d["branches"]) == 8
     assert all(isinstance(b["action"], list) and len(b["action"]) == 2 for b in d["branches"])
     # Each branch says whether its grid action does what the agent's own action did (same engines, throttles).
-    from xrl_core.dataset import load_dataset
-    from xrl_core.envs import get_env_spec
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.envs.spec import get_env_spec
 
     taken = load_dataset(r.frozen_dataset).by_id(d["episode_id"]).actions[0]
     spec = get_env_spec("LunarLanderContinuous-v3")
@@ -161,8 +161,8 @@ def test_every_engine_gives_the_same_branches_and_a_bad_one_is_refused_first(lan
 def _resimulate(env_id, traj, actions, t, hold, policy=None):
     """Reset with the episode's seed, step the recorded prefix a_0..a_{t-1} and a_t held ``hold`` steps, then
     (``policy``: its mode, in the engines' padded batch) or the given ``actions`` to the end; the rewards."""
-    from xrl_core.envs import make_env
-    from xrl_core.engines import BATCH, act_rows
+    from xrl_core.envs.spec import make_env
+    from xrl_core.engines.lockstep import BATCH, act_rows
 
     env = make_env(env_id)
     obs, _ = env.reset(seed=int(traj.seed))
@@ -189,9 +189,9 @@ def test_json_has_the_null_branch_per_branch_point_and_the_checkpoint_that_acted
     """``branch_points[i].null``: the agent's own action, held as the alternatives are, then the checkpoint
     that played the episode (its mode here): re-simulated from the seed, the recorded prefix and a_t, with
     that checkpoint choosing every later action, it gives the action sequence and the return reported."""
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.counterfactuals.policies import resolve_policy_source
 
     r = tiny_run("LunarLander-v3")
     ds = load_dataset(r.training_dataset)
@@ -226,7 +226,7 @@ def test_json_has_the_null_branch_per_branch_point_and_the_checkpoint_that_acted
 def test_sampled_episodes_get_sampled_null_branches_with_intervals(tiny_run, capsys):
     """By default a sampled (training) episode is played on by the sampled policy, 8 times each: the null
     carries its mean and interval, and each of its rollouts replays from the seed to its return."""
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     r = tiny_run("LunarLander-v3")
     ds = load_dataset(r.training_dataset)
@@ -263,7 +263,7 @@ def test_a_second_run_says_its_branches_came_from_the_cache(lander_files, capsys
 def test_compare_agent_judges_a_second_agent_on_the_same_states(lander_files, capsys):
     """--compare-agent: both agents from each branch point by their own choice, the second judged against the
     first by the null-branch rule; the JSON holds each one's returns, which the verdict is made from."""
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     other = str(bundled("LunarLander-v3").agent)
     code, out, err = run(capsys, "explain", *lander_files, "--trajectory", "0", "--branch-steps", "0,2",
@@ -282,7 +282,7 @@ def test_compare_agent_judges_a_second_agent_on_the_same_states(lander_files, ca
 
 
 def test_compare_agent_for_another_env_fails_before_any_work(lander_files, capsys, monkeypatch):
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
     from xrl_core.metrics import Scorer
 
     monkeypatch.setattr(Scorer, "score_dataset", lambda *a, **k: pytest.fail("scored before refusing"))

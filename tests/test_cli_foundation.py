@@ -7,8 +7,8 @@ import sys
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.dataset import load_dataset
-from xrl_core.replay import verify_replay
+from xrl_core.data.dataset import load_dataset
+from xrl_core.envs.replay import verify_replay
 
 
 def run(capsys, *argv):
@@ -74,7 +74,7 @@ def test_dataset_for_another_env_via_cli(tiny_run, capsys):
     from argparse import Namespace
 
     from xrl_core.cli.common import load_dataset_arg
-    from xrl_core.errors import DatasetError
+    from xrl_core.foundations.errors import DatasetError
 
     with pytest.raises(DatasetError, match="not LunarLander-v3"):
         load_dataset_arg(Namespace(env="LunarLander-v3", dataset=str(acro.training_dataset), dataset_kind="training"))
@@ -111,7 +111,7 @@ def test_bad_collect_and_train_numbers_fail_before_any_work(tmp_path, capsys, ar
 
 def test_success_rate_reads_100_percent_only_when_every_episode_succeeded():
     # `xrl info --env Acrobot-v1` said "success rate 100% (terminated 1244, truncated 5)": 1244/1249 rounded.
-    from xrl_core.summary import format_share
+    from xrl_core.data.summary import format_share
 
     assert format_share(1244 / 1249) == "99.6%"
     assert format_share(1.0) == "100%" and format_share(0.0) == "0%" and format_share(0.5) == "50%"

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.collect import run_episodes
-from xrl_core.counterfactuals import (
+from xrl_core.agents.agent import load_agent
+from xrl_core.training.collect import run_episodes
+from xrl_core.counterfactuals.records import (
     Branch,
     CounterfactualConfig,
     alternative_indices,
@@ -16,8 +16,8 @@ from xrl_core.counterfactuals import (
     resolve_branch_steps,
     verdict,
 )
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import InvalidParameterError, StepOutOfRangeError
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import InvalidParameterError, StepOutOfRangeError
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def _branch(step, k, ret, length, sample=0, name=None, outcome="goal reached", s
 
 def _judged(env_id, original, branches, nulls, steps, **config):
     """A hand-built result, judged by this version's rules (comparisons, summary, verdict)."""
-    from xrl_core.counterfactuals import CounterfactualResult, judge
+    from xrl_core.counterfactuals.records import CounterfactualResult, judge
 
     cfg = {**CounterfactualConfig().to_dict(), **config}
     result = CounterfactualResult(env_id, 0, 0, original, branches, {}, "", cfg, steps, nulls=nulls)
@@ -144,7 +144,7 @@ def test_summary_counts_on_a_hand_built_case():
     assert "played by" not in text  # nobody named: nothing said
     named = _judged("Acrobot-v1", original, branches, [_branch(0, 9, -80.0, 81)], [0])
     named.played_by = {"description": "Branches are played by X."}
-    from xrl_core.counterfactuals import verdict
+    from xrl_core.counterfactuals.records import verdict
 
     assert verdict(named, get_env_spec("Acrobot-v1")).endswith(" Branches are played by X.")
 
@@ -154,7 +154,7 @@ def test_the_interval_rule_on_known_answers():
     only where it excludes 0, else no clear difference; one rollout each falls back to the near-tie rule."""
     from scipy import stats
 
-    from xrl_core.counterfactuals import judge_difference, mean_interval, welch_interval
+    from xrl_core.counterfactuals.records import judge_difference, mean_interval, welch_interval
 
     rng = np.random.default_rng(0)
     null = 200 + rng.normal(0, 10, 8)
@@ -188,7 +188,7 @@ def test_the_interval_rule_on_known_answers():
 def test_a_sampled_verdict_agrees_with_its_own_numbers():
     """8 continuations each: counts by the interval rule, and every number the sentence states is one of
     its comparisons' (the gain's and the loss's mean difference and interval, the null's mean and interval)."""
-    from xrl_core.sentences import headline_counts, what_if_sentences
+    from xrl_core.explain.sentences import headline_counts, what_if_sentences
 
     rng = np.random.default_rng(1)
     null_r = 250 + rng.normal(0, 8, 8)
@@ -207,7 +207,7 @@ def test_a_sampled_verdict_agrees_with_its_own_numbers():
             f" continuations (95% interval {gain['low']:.1f} to {gain['high']:.1f} higher)") in text
     assert loss["return_change"] < 0 and gain["low"] > 0 and loss["high"] < 0
     m, lo, hi = float(np.mean(null_r)), None, None
-    from xrl_core.counterfactuals import mean_interval
+    from xrl_core.counterfactuals.records import mean_interval
 
     m, lo, hi = mean_interval(null_r)
     assert f"scored {m:.1f} on average over 8 continuations (95% interval {lo:.1f} to {hi:.1f})" in text
@@ -225,7 +225,7 @@ def test_a_sampled_verdict_agrees_with_its_own_numbers():
 def test_policy_record_warns_when_the_loaded_agent_branches_a_training_episode(lander):
     import dataclasses
 
-    from xrl_core.counterfactuals import policy_record
+    from xrl_core.counterfactuals.records import policy_record
 
     _, traj = lander
     assert "improved since" not in policy_record(None, traj, [0])["description"]
@@ -265,7 +265,7 @@ def test_cache_serves_identical_results_and_changes_with_input(lander, monkeypat
     cfg = CounterfactualConfig(branch_steps=(1,))
     a = cached_counterfactuals(agent, traj, cfg, workers=1)
     calls = []
-    import xrl_core.counterfactuals as cf
+    import xrl_core.counterfactuals.records as cf
 
     real = cf.generate_counterfactuals
     monkeypatch.setattr(cf, "generate_counterfactuals", lambda *x, **k: calls.append(1) or real(*x, **k))
@@ -279,7 +279,8 @@ def test_cache_serves_identical_results_and_changes_with_input(lander, monkeypat
 @pytest.mark.parametrize("env_id", ["LunarLander-v3", "LunarLanderContinuous-v3"])
 @pytest.mark.parametrize("stochastic", [False, True])
 def test_the_tree_engine_gives_the_inline_engines_branches_bit_for_bit(tiny_run, env_id, stochastic):
-    from xrl_core.engines import BranchSpec, run_branches
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import run_branches
 
     agent = load_agent(tiny_run(env_id).agent_path, env_id)
     traj = run_episodes(agent, env_id, seeds=[77])[0]
@@ -295,8 +296,9 @@ def test_the_tree_engine_gives_the_inline_engines_branches_bit_for_bit(tiny_run,
 
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
     from _evil import nudged
-    from xrl_core.errors import ReplayMismatchError
-    from xrl_core.engines import BranchSpec, run_branches
+    from xrl_core.foundations.errors import ReplayMismatchError
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import run_branches
 
     agent, traj = lander
     bad = nudged(traj, 3)
@@ -305,7 +307,7 @@ def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
 
 
 def test_near_ties_are_ties_by_a_relative_tolerance():
-    from xrl_core.counterfactuals import CounterfactualConfig, equal_tolerance
+    from xrl_core.counterfactuals.records import CounterfactualConfig, equal_tolerance
 
     cfg = CounterfactualConfig().to_dict()
     assert equal_tolerance(cfg, 295.0) == pytest.approx(2.95)
@@ -325,9 +327,9 @@ def test_near_ties_are_ties_by_a_relative_tolerance():
 def test_grid_points_that_fire_the_same_engines_are_flagged():
     """On the continuous lander a main throttle of -1 or 0 both leave the engine off: such alternatives
     are named as acting alike, and one that does what the agent did is said to."""
-    from xrl_core.counterfactuals import CounterfactualResult
-    from xrl_core.sentences import what_if_sentences
-    from xrl_core.ui_records import branch_notes
+    from xrl_core.counterfactuals.records import CounterfactualResult
+    from xrl_core.explain.sentences import what_if_sentences
+    from xrl_core.explain.ui_records import branch_notes
 
     spec = get_env_spec("LunarLanderContinuous-v3")
     assert spec.same_effect([-1.0, -1.0], [0.0, -1.0]) and spec.same_effect([-0.3, 0.2], [0.0, 0.0])
@@ -357,7 +359,7 @@ def test_step_statistics_by_hand():
                 _branch(2, 2, 250.0, 4, outcome="landed"), _branch(5, 0, 100.0, 4, outcome="landed")]
     nulls = [_branch(2, 3, 200.0, 4, outcome="landed"), _branch(5, 3, 180.0, 4, outcome="landed"),
              _branch(7, 3, 90.0, 4, outcome="landed")]
-    from xrl_core.counterfactuals import step_statistics
+    from xrl_core.counterfactuals.records import step_statistics
 
     rows = step_statistics(_judged("LunarLander-v3", {"return": 120.0, "length": 4}, branches, nulls, [2, 5, 7]))
     assert [r["step"] for r in rows] == [2, 5]  # step 7 has no alternative
@@ -372,8 +374,8 @@ def test_step_statistics_by_hand():
 def test_a_cached_result_speaks_with_this_versions_words(lander, monkeypatch):
     """The cache vouches for the branches; the verdict is made again from them, so a sentence stored
     by an earlier wording (here a doctored one) is not served."""
-    import xrl_core.counterfactuals as cf
-    from xrl_core import cache
+    import xrl_core.counterfactuals.records as cf
+    from xrl_core.foundations import cache
 
     agent, traj = lander
     cfg = CounterfactualConfig(branch_steps=(1,))
@@ -387,7 +389,7 @@ def test_a_cached_result_speaks_with_this_versions_words(lander, monkeypatch):
         d = real(*args, **kwargs)
         return {**d, "verdict": "the agent's path was the best available here.", "summary": {"total": 0}}
 
-    monkeypatch.setattr(cache, "cached_json", doctored)
+    monkeypatch.setattr(cf, "cached_json", doctored)  # where cached_counterfactuals looks it up
     again = cf.cached_counterfactuals(agent, traj, cfg, workers=1)
     assert served and again.verdict == fresh.verdict and again.summary == fresh.summary
 
@@ -405,7 +407,7 @@ def sampled_lander(tiny_run):
 def test_every_branch_point_plays_its_null_branch_and_the_counts_use_it(sampled_lander):
     """The null branch: the recorded prefix and a_t, then the same (here deterministic) policy; at the last
     step it is the recorded ending itself. The worse/equal/better counts are against it, not the record."""
-    from xrl_core.counterfactuals import equal_tolerance
+    from xrl_core.counterfactuals.records import equal_tolerance
 
     agent, traj = sampled_lander
     steps = (0, traj.length // 2, traj.length - 1)
@@ -435,7 +437,7 @@ def test_every_branch_point_plays_its_null_branch_and_the_counts_use_it(sampled_
 def test_a_sampled_episode_gets_sampled_continuations_by_default(sampled_lander):
     """stochastic None: as the episode was played (sampled here), 8 continuations per alternative and
     per null branch, compared by the interval rule; --deterministic keeps one each."""
-    from xrl_core.counterfactuals import DEFAULT_SAMPLES
+    from xrl_core.counterfactuals.records import DEFAULT_SAMPLES
 
     agent, traj = sampled_lander
     assert CounterfactualConfig().resolved(traj).stochastic is True

@@ -10,7 +10,7 @@ import io
 import numpy as np
 import pytest
 
-from xrl_core import exports, ui_records
+from xrl_core.explain import exports, ui_records
 
 LEADS = ["=", "+", "-", "@", "\t", "\r"]
 PAYLOADS = ['HYPERLINK("http://evil.example","x")', "1+1", "cmd|' /C calc'!A0", "SUM(A1:A9)", ""]
@@ -63,10 +63,10 @@ def test_numbers_stay_numbers(value):
 @pytest.mark.parametrize("lead", LEADS, ids=repr)
 def test_a_datasets_policy_reaches_the_rankings_csv_quoted(tmp_path, lead):
     """End to end: a dataset file whose policy cells start like formulas, loaded, ranked, exported."""
-    from xrl_core import metric_choice
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import Dataset, load_dataset, save_dataset
+    from xrl_core.explain import metric_choice
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import Dataset, load_dataset, save_dataset
 
     base = load_dataset(bundled("Acrobot-v1").dataset("frozen"))
     from dataclasses import replace

@@ -18,8 +18,8 @@ import pytest
 pytest.importorskip("streamlit")
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from xrl_core import exports, metric_choice, ui_records, uploads  # noqa: E402
-from xrl_core import io as xrl_io  # noqa: E402
+from xrl_core.explain import exports, metric_choice, ui_records, uploads  # noqa: E402
+from xrl_core.foundations import io as xrl_io  # noqa: E402
 from xrl_core.metrics import RADICALS, report_metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -208,7 +208,7 @@ def test_metric_comparison_has_a_row_per_metric_and_both_charts(lander_assets):
 
 
 def test_metric_comparison_chance_and_oracle_and_intervals(lander_assets):
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     ds = load_dataset(lander_assets / "training.parquet")
     at = ok(goto(app().run(), "compare"))
@@ -330,9 +330,9 @@ def test_overview_and_one_trajectory_show_one_i_tau_for_an_episode(lander_assets
     fresh ones, so a page that computed its own would differ."""
     import streamlit as st
 
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.ranking_store import bundled_ranking
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.ranking_store import bundled_ranking
 
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))  # no ranking cached by earlier tests
     env_id = "LunarLander-v3"
@@ -341,7 +341,7 @@ def test_overview_and_one_trajectory_show_one_i_tau_for_an_episode(lander_assets
     for r in payload["rows"]:
         r["importance"] *= 1.5
     (lander_assets.parent / "rankings").mkdir(exist_ok=True)
-    from xrl_core.shipped import entry_text
+    from xrl_core.data.shipped import entry_text
 
     (lander_assets.parent / "rankings" / f"{key}.json").write_text(entry_text("rankings", key, json.dumps(payload).encode()))
     st.cache_data.clear()
@@ -419,7 +419,7 @@ def test_counterfactuals_offer_an_offline_report_of_what_they_show(lander_assets
     at = ok(goto(app().run(), "counterfactuals"))
     at.button(key="cf_generate").click().run()
     buttons = [b for b in ok(at).get("download_button") if b.proto.label.startswith("Download an offline report")]
-    assert len(buttons) == 1  # its HTML is made on click by xrl_core.report_html, as `xrl report` makes it
+    assert len(buttons) == 1  # its HTML is made on click by xrl_core.explain.report_html, as `xrl report` makes it
 
 
 def test_counterfactuals_on_data_without_checkpoints_name_the_loaded_agent(lander_assets):
@@ -590,7 +590,7 @@ def test_a_click_on_the_timeline_selects_the_step_on_counterfactuals(lander_asse
 
 
 def test_critical_state_labels_never_overlap():
-    from xrl_core import charts
+    from xrl_core.explain import charts
 
     critical = [252, 253, 255, 125, 10, 254, 11, 300]
     rows = charts.critical_label_rows(critical, 320)
@@ -644,7 +644,7 @@ def test_guided_demo_is_one_click_from_the_default_page(lander_assets):
 
 def test_guided_demo_explains_the_chosen_metric_not_always_v_goal(lander_assets):
     """"How we measure critical" described v_goal's weighting for every metric; classic weighs nothing (R = 1)."""
-    from xrl_core import sentences
+    from xrl_core.explain import sentences
 
     assert set(RADICALS) <= set(sentences.RADICAL_STORIES)  # every built-in term has its plain words
     at = ok(app().run())
@@ -758,9 +758,9 @@ def test_downloads_before_and_after_counterfactuals(lander_assets):
 def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
     import pandas as pd
 
-    from xrl_core.agents import load_agent
-    from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
+    from xrl_core.data.dataset import load_dataset
 
     agent = load_agent(lander_assets / "agent.zip", "LunarLander-v3")
     dataset = load_dataset(lander_assets / "training.parquet", "LunarLander-v3")
@@ -781,7 +781,7 @@ def test_exports_are_csv_and_json_a_script_can_read(lander_assets):
 
 
 def test_upload_checks():
-    from xrl_core.errors import DatasetError, InvalidParameterError
+    from xrl_core.foundations.errors import DatasetError, InvalidParameterError
 
     uploads.check_parquet_bytes("a.parquet", b"PAR1" + b"x" * 16 + b"PAR1")
     with pytest.raises(DatasetError, match="Parquet only"):
@@ -836,8 +836,8 @@ def test_counterfactual_video_with_spawned_render_workers(lander_assets, monkeyp
 def test_a_continuous_action_is_named_as_taken_not_as_its_grid_point(tiny_assets, monkeypatch):
     """A recorded main throttle of 0.3 fires the lander's engine at 65%, though its nearest grid point
     [+0,+0] ("main engine off") does not: the pages name what the agent did."""
-    from xrl_core.dataset import load_dataset
-    from xrl_core.envs import get_env_spec
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.envs.spec import get_env_spec
 
     env_id = "LunarLanderContinuous-v3"
     root = tiny_assets(env_id)
@@ -899,8 +899,8 @@ def test_overview_warns_when_dq_is_zero_at_most_steps(monkeypatch):
 def test_every_outcome_word_reads_as_what_the_episode_did():
     """'it crashed', 'it would have fallen': every outcome an env of xrl can report (the bundled envs'
     and every OUTCOMES declaration's, both end flags) has its phrase, none falls back to quoting."""
-    from xrl_core import sentences
-    from xrl_core.envs import ENVS, OUTCOMES, _DeclaredOutcome
+    from xrl_core.explain import sentences
+    from xrl_core.envs.spec import ENVS, OUTCOMES, _DeclaredOutcome
 
     words = set()
     outcome_fns = [ENVS[name].outcome for name in ENVS.names()] + [_DeclaredOutcome(d) for d in OUTCOMES.values()]

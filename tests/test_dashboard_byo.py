@@ -16,9 +16,9 @@ pytest.importorskip("streamlit")
 pytest.importorskip("minari")
 from test_dashboard import app, errors, goto, ok, text
 
-from xrl_core.dataset import Dataset, load_dataset
+from xrl_core.data.dataset import Dataset, load_dataset
 
-HAS_ZOO = importlib.util.find_spec("xrl_core.zoo") is not None  # RL Zoo folders (the agents' branch)
+HAS_ZOO = importlib.util.find_spec("xrl_core.agents.zoo") is not None  # RL Zoo folders (the agents' branch)
 
 
 @pytest.fixture
@@ -48,7 +48,7 @@ def _zip_folder(folder: Path, top: str) -> bytes:
 
 
 def _minari_zip(tmp_path, source: Path, seedless: int | None = None, data_format: str = "hdf5") -> bytes:
-    from xrl_core.minari_io import export_minari
+    from xrl_core.data.minari_io import export_minari
 
     ds = load_dataset(source)
     if seedless is not None:
@@ -122,7 +122,7 @@ def test_bad_uploads_are_one_error_each(lander_assets, tiny_assets, tmp_path, ke
     elif make == "corrupt":
         import h5py
 
-        from xrl_core.minari_io import export_minari
+        from xrl_core.data.minari_io import export_minari
 
         out = export_minari(load_dataset(lander_assets / "frozen.parquet"), tmp_path / "c")
         with h5py.File(out / "data" / "main_data.hdf5", "a") as f:
@@ -137,7 +137,7 @@ def test_bad_uploads_are_one_error_each(lander_assets, tiny_assets, tmp_path, ke
     assert "\n" not in found[0] and "/tmp/" not in found[0]  # one line, the name as uploaded
 
 
-@pytest.mark.skipif(not HAS_ZOO, reason="RL Zoo folders are read by xrl_core.zoo (the agents' branch)")
+@pytest.mark.skipif(not HAS_ZOO, reason="RL Zoo folders are read by xrl_core.agents.zoo (the agents' branch)")
 def test_a_zipped_rl_zoo_folder_loads_and_collects(lander_assets, tmp_path):
     folder = tmp_path / "ppo" / "LunarLander-v3_1"
     (folder / "LunarLander-v3").mkdir(parents=True)
@@ -153,8 +153,8 @@ def test_a_zipped_rl_zoo_folder_loads_and_collects(lander_assets, tmp_path):
 
 
 def test_an_env_without_a_bundled_agent_asks_for_one(lander_assets):
-    from xrl_core.envs import get_env_spec
-    from xrl_core.errors import XRLError
+    from xrl_core.envs.spec import get_env_spec
+    from xrl_core.foundations.errors import XRLError
 
     at = ok(goto(app().run(), "bring_your_own"))
     at.selectbox(key="byo_env").set_value("CartPole-v1").run()
@@ -200,8 +200,8 @@ def test_the_pages_of_an_episode_without_a_seed_show_its_numbers_and_say_why_the
 
 def test_an_env_xrl_derives_from_upload_to_counterfactual_video(lander_assets, tmp_path):
     """CartPole (no bundled assets): pick it, upload a tiny PPO made here, collect, branch; the video renders."""
-    from xrl_core.envs import get_env_spec
-    from xrl_core.errors import XRLError
+    from xrl_core.envs.spec import get_env_spec
+    from xrl_core.foundations.errors import XRLError
 
     try:
         get_env_spec("CartPole-v1")

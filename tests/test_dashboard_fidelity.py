@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("streamlit")
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from xrl_core import fidelity  # noqa: E402
+from xrl_core.explain import fidelity  # noqa: E402
 from xrl_core.metrics import report_metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -80,8 +80,8 @@ def test_computes_on_demand_with_progress_then_serves_the_cache(assets):
 
 
 def test_shipped_results_for_the_bundled_data_load_without_computing(assets):
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
 
     agent = load_agent(assets / "agent.zip", "LunarLander-v3")
     ds = load_dataset(assets / "training.parquet", env_id="LunarLander-v3")

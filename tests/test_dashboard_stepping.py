@@ -46,7 +46,7 @@ def test_the_episode_video_starts_at_the_chosen_step(lander_assets):
 
 def test_episode_video_seconds_follow_the_steps(tiny_run):
     """Known answer: one panel in real time, no lead-in, no hold: step t first shows at t / fps."""
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.render import episode_video
     from xrl_core.render.plan import DEFAULT_FPS
 

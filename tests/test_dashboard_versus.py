@@ -43,10 +43,10 @@ def test_data_without_checkpoints_and_no_own_agent_says_what_to_do(lander_assets
 def test_kept_continuations_resimulate_to_the_compared_returns(tiny_run):
     """One rollout each (mode): each agent's kept continuation, replayed from the seed with the recorded
     prefix, gives exactly the return the verdict compares; the video's paths are those continuations."""
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.drift import compare_agents, comparison_paths
-    from xrl_core.policies import checkpoint_agent, resolve_policy_source
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.drift import compare_agents, comparison_paths
+    from xrl_core.counterfactuals.policies import checkpoint_agent, resolve_policy_source
 
     run = tiny_run("LunarLander-v3")
     agent = load_agent(run.out_dir / "agent.zip", "LunarLander-v3")

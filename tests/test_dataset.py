@@ -8,7 +8,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from xrl_core.dataset import (
+from xrl_core.data.dataset import (
     COLUMNS,
     METADATA_KEY,
     SCHEMA_VERSION,
@@ -16,8 +16,8 @@ from xrl_core.dataset import (
     load_dataset,
     save_dataset,
 )
-from xrl_core.errors import DatasetError, OutputPathError, TrajectoryNotFoundError
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations.errors import DatasetError, OutputPathError, TrajectoryNotFoundError
+from xrl_core.data.trajectory import Trajectory
 
 
 def make_traj(episode_id, T, obs_dim=6, continuous=False, seed=0):
@@ -160,8 +160,8 @@ def _seedless(traj):
 
 
 def test_unknown_seeds_round_trip_as_version_3_and_are_not_replayable(tmp_path):
-    from xrl_core.errors import NotReplayableError
-    from xrl_core.replay import restore_state, verify_replay
+    from xrl_core.foundations.errors import NotReplayableError
+    from xrl_core.envs.replay import restore_state, verify_replay
 
     trajs = [make_traj(0, 4), _seedless(make_traj(1, 3))]
     ds = Dataset("Acrobot-v1", trajs)
@@ -190,9 +190,9 @@ ASSETS = Path(__file__).resolve().parent.parent / "assets"
 def test_episode_facts_summarise_like_the_whole_file_on_every_bundled_dataset():
     import glob
 
-    from xrl_core.dataset import load_dataset as load
-    from xrl_core.dataset import read_episode_facts
-    from xrl_core.summary import dataset_summary
+    from xrl_core.data.dataset import load_dataset as load
+    from xrl_core.data.dataset import read_episode_facts
+    from xrl_core.data.summary import dataset_summary
 
     files = sorted(glob.glob(str(ASSETS / "*" / "*.parquet")))
     assert files
@@ -206,7 +206,7 @@ def test_episode_facts_summarise_like_the_whole_file_on_every_bundled_dataset():
 
 
 def test_episode_facts_refuse_what_load_dataset_refuses(tmp_path):
-    from xrl_core.dataset import read_episode_facts
+    from xrl_core.data.dataset import read_episode_facts
 
     (tmp_path / "junk.parquet").write_bytes(b"PAR1 not really")
     with pytest.raises(DatasetError):
@@ -221,10 +221,10 @@ def test_episode_facts_refuse_what_load_dataset_refuses(tmp_path):
 
 def test_the_content_key_is_remembered_by_the_files_sha256_and_recomputed_when_the_entry_is_tampered(tmp_path,
                                                                                                      monkeypatch):
-    from xrl_core.cache import cache_dir
-    from xrl_core.dataset import load_dataset as load
-    from xrl_core.io import file_sha256
-    from xrl_core.ranking_store import dataset_content_key
+    from xrl_core.foundations.cache import cache_dir
+    from xrl_core.data.dataset import load_dataset as load
+    from xrl_core.foundations.io import file_sha256
+    from xrl_core.explain.ranking_store import dataset_content_key
 
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
     path = ASSETS / "Acrobot-v1" / "frozen.parquet"

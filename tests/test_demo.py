@@ -1,4 +1,4 @@
-"""The guided demo's bundles (xrl_core.demo): keyed by every input, served only when verified, shipped current,
+"""The guided demo's bundles (xrl_core.explain.demo): keyed by every input, served only when verified, shipped current,
 and `xrl warm` stores one a dashboard then serves."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import shutil
 
 import pytest
 
-from xrl_core import demo
-from xrl_core.assets import bundled
+from xrl_core.explain import demo
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import main
-from xrl_core.dataset import read_episode_facts
-from xrl_core.envs import ENVS
-from xrl_core.io import content_sha256
-from xrl_core.metric_choice import MetricChoice
+from xrl_core.data.dataset import read_episode_facts
+from xrl_core.envs.spec import ENVS
+from xrl_core.foundations.io import content_sha256
+from xrl_core.explain.metric_choice import MetricChoice
 
 
 def default_key(env_id: str, policy: str = "episode", top_k: int = 5, choice: MetricChoice | None = None) -> str:
@@ -99,7 +99,7 @@ def test_a_forged_or_torn_bundle_is_never_served(stored, forgery):
     elif forgery == "torn entry":
         entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])
     elif forgery == "re-signed, other video":
-        from xrl_core.cache import write_json_entry
+        from xrl_core.foundations.cache import write_json_entry
 
         head, _, body = entry.read_bytes().partition(b"\n")
         payload = json.loads(body)
@@ -157,7 +157,7 @@ def test_the_moment_is_the_metrics_only_where_it_passes_its_fidelity_test(monkey
         seen.update(params)
         return {trajs[0].episode_id: np.array([0.0, 1.0, 2.0, 5.0, 1.0, 0.0, 2.0, 9.0, 9.0, 1.0])}
 
-    monkeypatch.setattr(rollout_q, "rollout_importance", fake)
+    monkeypatch.setattr(demo, "rollout_importance", fake)  # where choose_moment looks it up
     traj = type("T", (), {"episode_id": 4})()
     trust = None if kind is None else {"kind": kind}
     moment = demo.choose_moment(None, None, traj, 3, trust, None, samples=8)

@@ -8,15 +8,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from xrl_core.assets import bundled
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import main
-from xrl_core.dataset import load_dataset
-from xrl_core.drift import DriftRow, drift_sentence, parse_checkpoint_choice
-from xrl_core.errors import InvalidParameterError
+from xrl_core.data.dataset import load_dataset
+from xrl_core.explain.drift import DriftRow, drift_sentence, parse_checkpoint_choice
+from xrl_core.foundations.errors import InvalidParameterError
 
 
 def bundled_spec(env_id: str):
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     return get_env_spec(env_id)
 

@@ -35,16 +35,17 @@ RECORDED = {
 
 def _engines():
     try:
-        from xrl_core.engines import BranchSpec, run_branches
+        from xrl_core.engines.spec import BranchSpec
+        from xrl_core.engines.jobs import run_branches
     except ImportError:  # the base commit
         from xrl_core.rollouts import BranchSpec, run_branches
     return BranchSpec, run_branches
 
 
 def episode(env_id: str):
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled(env_id)
     trajs = sorted(load_dataset(b.dataset("frozen"), env_id=env_id).trajectories, key=lambda t: t.length)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from xrl_core.envs import ENVS, get_env_spec, make_env
-from xrl_core.errors import UnknownNameError
+from xrl_core.envs.spec import ENVS, get_env_spec, make_env
+from xrl_core.foundations.errors import UnknownNameError
 
 
 def test_unknown_env_lists_supported_ones():

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xrl_core import executors as ex
-from xrl_core.errors import (
+from xrl_core.engines import executors as ex
+from xrl_core.foundations.errors import (
     ClusterError,
     InvalidParameterError,
     MissingDependencyError,
@@ -84,7 +84,7 @@ def test_the_cli_progress_bar_leaves_the_process_single_threaded():
 
 def test_one_worker_default_everywhere():
     from xrl_core.metrics import lookahead_pool
-    from xrl_core.engines import default_workers
+    from xrl_core.engines.jobs import default_workers
 
     assert default_workers() == ex.default_workers() == max(1, min(2, __import__("os").cpu_count() or 1))
     assert ex.LocalExecutor().workers == ex.default_workers()
@@ -93,7 +93,8 @@ def test_one_worker_default_everywhere():
 
 def test_branches_run_from_a_server_thread_equal_the_inline_ones(lander):
     """The dashboard's case: worker processes from a forkserver (the agent is pickled to them), same branches."""
-    from xrl_core.engines import BranchSpec, run_branches
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import run_branches
 
     agent, dataset = lander
     traj = min(dataset.trajectories, key=lambda t: t.length)
@@ -227,8 +228,8 @@ def ray_executor():
 
 @pytest.fixture(scope="module")
 def lander():
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
 
     agent = load_agent(ROOT / "assets/LunarLander-v3/agent.zip", "LunarLander-v3")
     dataset = load_dataset(ROOT / "assets/LunarLander-v3/frozen.parquet", env_id="LunarLander-v3")
@@ -258,8 +259,9 @@ def test_ray_map_keeps_order_and_reraises_the_tasks_error(ray_executor):
 @needs_ray
 @pytest.mark.slow
 def test_ray_branches_and_fidelity_equal_the_local_ones_bit_for_bit(ray_executor, lander):
-    from xrl_core.fidelity import FidelityConfig, run_fidelity
-    from xrl_core.engines import BranchSpec, run_branches
+    from xrl_core.explain.fidelity import FidelityConfig, run_fidelity
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import run_branches
 
     agent, dataset = lander
     traj = min(dataset.trajectories, key=lambda t: t.length)
@@ -309,7 +311,7 @@ def test_ray_draws_and_lookahead_equal_the_local_ones(ray_executor, lander):
 def test_rank_with_lookahead_and_reproduce_draws_on_ray_print_the_local_json(ray_executor, tmp_path, monkeypatch,
                                                                              capsys):
     from xrl_core.cli.main import main
-    from xrl_core.dataset import load_dataset, save_dataset
+    from xrl_core.data.dataset import load_dataset, save_dataset
     from xrl_core.metrics.intervals import subset_dataset
 
     monkeypatch.setenv("XRL_NO_CACHE", "1")  # the second backend computes too

@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
-from xrl_core.errors import ReplayMismatchError
+from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
+from xrl_core.foundations.errors import ReplayMismatchError
 
 ENV = "LunarLander-v3"
 
 
 @pytest.fixture(scope="module")
 def lander(tiny_run):
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
 
     run = tiny_run(ENV)
     ds = load_dataset(run.frozen_dataset, ENV)
@@ -98,8 +98,8 @@ def test_the_genuine_episode_passes(lander):
 
 @pytest.mark.parametrize("edit", list(EDITS))
 def test_xrl_explain_says_so_in_one_line(lander, tmp_path, capsys, monkeypatch, edit):
-    from xrl_core.dataset import Dataset
-    from xrl_core.dataset.parquet import save_dataset
+    from xrl_core.data.dataset import Dataset
+    from xrl_core.data.dataset.parquet import save_dataset
 
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
     run, _, ds, traj = lander

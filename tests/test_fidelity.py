@@ -13,8 +13,8 @@ import re
 import numpy as np
 import pytest
 
-from xrl_core import fidelity as fid
-from xrl_core.errors import (
+from xrl_core.explain import fidelity as fid
+from xrl_core.foundations.errors import (
     DatasetError,
     InvalidParameterError,
     ReplayMismatchError,
@@ -224,7 +224,7 @@ def test_power_line_needs_the_reference_clear_of_chance_and_random_not():
 
 # -- from probes to records to summaries, on hand-made outcomes --------------------------------------
 def _episode(eid: int, length: int, ret: float, seed: int = 0):
-    from xrl_core.trajectory import Trajectory
+    from xrl_core.data.trajectory import Trajectory
 
     return Trajectory(episode_id=eid, seed=seed, observations=np.zeros((length + 1, 6), np.float32),
                       actions=np.zeros(length, np.int64), rewards=np.full(length, ret / length),
@@ -244,7 +244,7 @@ def _outcome(ret: float, length: int):
 def test_records_and_summaries_by_hand():
     """Two episodes with made-up perturbed returns; every figure below is worked out by hand.
     R_range = 100. Episode 10: L = 20, R = 50; episode 11: L = 10, R = 0. Two random controls each."""
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     env = get_env_spec("LunarLander-v3")
     e10, e11 = _episode(10, 20, 50.0), _episode(11, 10, 0.0)
@@ -304,7 +304,7 @@ def test_records_and_summaries_by_hand():
 
 
 def test_worse_breaks_a_tie_in_return_by_length_where_shorter_is_better():
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     acrobot, lander = get_env_spec("Acrobot-v1"), get_env_spec("LunarLander-v3")
     e = _episode(3, 80, -79.0)
@@ -318,8 +318,8 @@ def test_worse_breaks_a_tie_in_return_by_length_where_shorter_is_better():
 def test_worse_means_what_explain_counts_as_worse():
     """One rule for "worse": lower than the original's return by more than max(equal_tol, equal_rtol x |R|),
     as xrl explain's worse/equal/better counts (1% by default); equal_rtol=0 is the exact comparison."""
-    from xrl_core.counterfactuals import contrastive_summary
-    from xrl_core.envs import get_env_spec
+    from xrl_core.counterfactuals.records import contrastive_summary
+    from xrl_core.envs.spec import get_env_spec
 
     lander = get_env_spec("LunarLander-v3")
     e = _episode(4, 50, 200.0)  # the 1% rule: within 2 points is a tie
@@ -329,7 +329,7 @@ def test_worse_means_what_explain_counts_as_worse():
     assert fid._record(p, e, far, 100.0, "final", fid.FidelityConfig(), lander)["score"] == 1.0
     assert fid._record(p, e, near, 100.0, "final", fid.FidelityConfig(equal_rtol=0.0), lander)["score"] == 1.0
     # and xrl explain's rule for one deterministic rollout puts the same two branches the same way
-    from xrl_core.counterfactuals import equal_tolerance, judge_difference
+    from xrl_core.counterfactuals.records import equal_tolerance, judge_difference
 
     tol = equal_tolerance(fid.FidelityConfig().to_dict(), 200.0)
     assert judge_difference([198.5], [200.0], tol)["compared"] == "equal"
@@ -341,7 +341,7 @@ def test_worse_means_what_explain_counts_as_worse():
 def test_probes_pick_the_windows_and_steps_of_the_definitions():
     """The window test's windows, the deletion curve's randomized steps and the worse-rate's branches,
     on a hand-made importance (L = 20, frac 0.1: windows of ceil(2) = 2 steps)."""
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     traj = _episode(4, 20, 10.0, seed=9)
     imp = np.array([5, 1, 1, 1, 0, 0, 0, 9, 8, 1, 1, 0.5, 1, 1, 1, 1, 2, 3, 4, 6], float)
@@ -388,8 +388,8 @@ def test_probes_pick_the_windows_and_steps_of_the_definitions():
 # -- small real runs -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lander(tiny_run):
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.dataset import load_dataset
 
     run = tiny_run("LunarLander-v3")
     return load_agent(run.agent_path, "LunarLander-v3"), load_dataset(run.training_dataset, env_id="LunarLander-v3")
@@ -597,9 +597,9 @@ def test_records_of_continuous_actions_round_trip(tmp_path):
 def test_shipped_fidelity_results_are_current(env_id, kind):
     """The dashboard's fidelity page reads assets/fidelity/ by content key: each bundled dataset must have
     its result for the code and assets as they are (else `python docs/fidelity.py`)."""
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.io import file_sha256
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.foundations.io import file_sha256
     from xrl_core.metrics import report_metrics
 
     b = bundled(env_id)
@@ -612,10 +612,10 @@ def test_shipped_fidelity_results_are_current(env_id, kind):
 
 
 def test_the_shipped_fidelity_of_a_bundled_dataset_is_found_for_the_guided_demo_and_the_report():
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.fidelity import known_fidelity
-    from xrl_core.io import file_sha256
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.explain.fidelity import known_fidelity
+    from xrl_core.foundations.io import file_sha256
 
     b = bundled("LunarLander-v3")
     ds = load_dataset(b.dataset("training"), env_id="LunarLander-v3")
@@ -630,8 +630,8 @@ def test_episodes_without_a_seed_are_skipped_and_a_dataset_of_only_those_is_refu
 
     from _metrics_fakes import make_traj
 
-    from xrl_core.dataset import Dataset
-    from xrl_core.errors import DatasetError
+    from xrl_core.data.dataset import Dataset
+    from xrl_core.foundations.errors import DatasetError
 
     trajs = [make_traj(i, [0.5] * 41, [0] * 40, [1.0] * 40, truncated=True, seed=i) for i in range(3)]
     trajs[1] = replace(trajs[1], seed=None)
@@ -650,8 +650,8 @@ def test_a_worse_rate_trajectory_without_a_seed_is_refused_before_any_rollout_wi
 
     from _metrics_fakes import FakeAgent, make_traj
 
-    from xrl_core.dataset import Dataset
-    from xrl_core.errors import NotReplayableError
+    from xrl_core.data.dataset import Dataset
+    from xrl_core.foundations.errors import NotReplayableError
 
     trajs = [make_traj(i, [0.5] * 41, [0] * 40, [1.0] * 40, truncated=True, seed=i) for i in range(4)]
     trajs[0] = replace(trajs[0], seed=None)  # all tie in importance: episode 0 ranks first

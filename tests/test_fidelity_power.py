@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from xrl_core import fidelity as fid
+from xrl_core.explain import fidelity as fid
 
 from _one_decision_env import ENV_ID, LENGTH
 
@@ -26,15 +26,15 @@ from _one_decision_env import ENV_ID, LENGTH
 def one_decision(tmp_path_factory):
     from stable_baselines3 import PPO
 
-    from xrl_core.envs import ENV_MODULES_VAR
+    from xrl_core.envs.spec import ENV_MODULES_VAR
 
     # The processes xrl starts import the env's module by name (as --env-module has them do).
     saved = {k: os.environ.get(k) for k in (ENV_MODULES_VAR, "PYTHONPATH")}
     os.environ[ENV_MODULES_VAR] = "_one_decision_env"
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).parent), saved["PYTHONPATH"]]))
 
-    from xrl_core.agents import load_agent
-    from xrl_core.collect import collect
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.training.collect import collect
 
     path = tmp_path_factory.mktemp("one_decision") / "agent.zip"
     model = PPO("MlpPolicy", gym.make(ENV_ID), n_steps=256, batch_size=64, n_epochs=2, seed=0, verbose=0)

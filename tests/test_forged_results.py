@@ -21,8 +21,8 @@ from typing import Callable
 
 import pytest
 
-from xrl_core import shipped
-from xrl_core.cache import ENTRY_FORMAT
+from xrl_core.data import shipped
+from xrl_core.foundations.cache import ENTRY_FORMAT
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_FIDELITY = sorted((ROOT / "assets" / "fidelity").glob("*.json"))[0]
@@ -136,11 +136,11 @@ def _install(store: Store, root: Path) -> tuple[Path, str]:
 
 def _read(store: Store, key: str):
     if store.namespace == "fidelity":
-        from xrl_core.fidelity import stored_result
+        from xrl_core.explain.fidelity import stored_result
 
         d = json.loads(_split(SHIPPED_FIDELITY)[1])  # as every caller asks: by key, agent and dataset
         return stored_result(key, d["agent_sha256"], d["dataset"]["content_key"])
-    from xrl_core.ranking_store import stored_ranking
+    from xrl_core.explain.ranking_store import stored_ranking
 
     return stored_ranking(key)
 
@@ -213,8 +213,8 @@ def test_the_plausible_edit_passes_the_schema(places, store):
 
 def test_shipped_files_are_verified_entries_with_the_old_payload_bytes():
     """Every shipped fidelity result and ranking is a verified entry of its namespace, and passes its schema."""
-    from xrl_core.fidelity import check_payload
-    from xrl_core.ranking_store import valid_ranking
+    from xrl_core.explain.fidelity import check_payload
+    from xrl_core.explain.ranking_store import valid_ranking
 
     for folder, validate in (("fidelity", None), ("rankings", valid_ranking)):
         files = sorted((ROOT / "assets" / folder).glob("*.json"))
@@ -228,7 +228,7 @@ def test_shipped_files_are_verified_entries_with_the_old_payload_bytes():
 def test_a_stored_fidelity_result_round_trips_through_the_verified_format(places):
     """store_result writes what stored_result serves (a verified entry), and refuses to store a payload that
     would not be served."""
-    from xrl_core import fidelity
+    from xrl_core.explain import fidelity
 
     _, payload = _split(SHIPPED_FIDELITY)
     d = json.loads(payload)
@@ -277,7 +277,7 @@ CONTENT_KEY_BAD = {"not_hex": lambda d: d.update(content_key="zzzzzzzzzzzzzzzz")
 @pytest.mark.parametrize("how", JSON_FORGERIES)
 @pytest.mark.parametrize("bad", CONTENT_KEY_BAD, ids=list(CONTENT_KEY_BAD))
 def test_dataset_content_keys(places, how, bad):
-    from xrl_core.ranking_store import dataset_content_key
+    from xrl_core.explain.ranking_store import dataset_content_key
 
     calls = []
 
@@ -295,9 +295,9 @@ def test_dataset_content_keys(places, how, bad):
 
 @pytest.fixture(scope="module")
 def lander():
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled("LunarLander-v3")
     ds = load_dataset(b.dataset("frozen"), "LunarLander-v3")
@@ -323,7 +323,7 @@ COUNTERFACTUAL_BAD = {
 @pytest.mark.parametrize("how", JSON_FORGERIES)
 @pytest.mark.parametrize("bad", COUNTERFACTUAL_BAD, ids=list(COUNTERFACTUAL_BAD))
 def test_counterfactual_cache(places, lander, how, bad):
-    from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
+    from xrl_core.counterfactuals.records import CounterfactualConfig, cached_counterfactuals
 
     agent, traj = lander
     config = CounterfactualConfig(branch_steps=(3,), alternatives=(1,))

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from _evil import bad_datasets, evil_weights_zip, evil_zip, rewrite_zip
 
-from xrl_core.assets import bundled
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import main
 
 LL, LLC, ACRO = "LunarLander-v3", "LunarLanderContinuous-v3", "Acrobot-v1"

@@ -200,16 +200,16 @@ def archive_cases(seed: str, data: bytes, filename: str) -> list[Case]:
     limit = 40
     out.append(Case(seed, "many_entries", f"{limit + 1}_over_{limit}",
                     build_zip(entries + [(f"{top}junk/{i}", b"") for i in range(limit + 1)]), filename,
-                    patches={"xrl_core.uploads.ZIP_MAX_FILES": limit}))
+                    patches={"xrl_core.explain.uploads.ZIP_MAX_FILES": limit}))
     bomb = b"\0" * (3 * 1024 * 1024)
     out.append(Case(seed, "zip_bomb", "inflated_over_limit", build_zip(entries + [(top + "bomb.bin", bomb)]), filename,
-                    patches={"xrl_core.uploads.ZIP_MAX_BYTES": 1024 * 1024,
-                             "xrl_core.agent_zip.MAX_ENTRY_BYTES": 1024 * 1024}))
+                    patches={"xrl_core.explain.uploads.ZIP_MAX_BYTES": 1024 * 1024,
+                             "xrl_core.agents.agent_zip.MAX_ENTRY_BYTES": 1024 * 1024}))
     bombed = build_zip(entries + [(top + "bomb.bin", bomb)])
     out.append(Case(seed, "zip_bomb", "declares_huge", set_sizes(bombed, top + "bomb.bin", 0xFFFFFFF0), filename))
     out.append(Case(seed, "zip_bomb", "declares_tiny", set_sizes(bombed, top + "bomb.bin", 10), filename,
-                    patches={"xrl_core.uploads.ZIP_MAX_BYTES": 1024 * 1024,
-                             "xrl_core.agent_zip.MAX_ENTRY_BYTES": 1024 * 1024}))
+                    patches={"xrl_core.explain.uploads.ZIP_MAX_BYTES": 1024 * 1024,
+                             "xrl_core.agents.agent_zip.MAX_ENTRY_BYTES": 1024 * 1024}))
     for name, _, _ in zip_fields(data):
         if name.startswith("cd_size[") and not name.endswith("/]"):
             member = name[len("cd_size["):-1]
@@ -495,8 +495,8 @@ def seeds(tiny_run, tmp_path_factory):
         import h5py  # noqa: F401
     except ImportError:
         return out
-    from xrl_core.dataset import Dataset, load_dataset
-    from xrl_core.minari_io import export_minari
+    from xrl_core.data.dataset import Dataset, load_dataset
+    from xrl_core.data.minari_io import export_minari
 
     ds = load_dataset(run.frozen_dataset)
     out["minari"] = export_minari(Dataset(ds.env_id, ds.trajectories[:2], kind=ds.kind), root / "minari-export")
@@ -612,8 +612,8 @@ def test_an_agent_entry_is_read_in_blocks_up_to_its_declared_size(tmp_path):
     the agent loader now inflates in blocks of at most 1 MB, and stops one byte past the declared size."""
     import tracemalloc
 
-    from xrl_core import agent_zip
-    from xrl_core.errors import AgentLoadError
+    from xrl_core.agents import agent_zip
+    from xrl_core.foundations.errors import AgentLoadError
 
     path = tmp_path / "bomb.zip"
     path.write_bytes(set_sizes(build_zip([("data", b"\0" * (64 * 2**20))]), "data", 10))
@@ -632,8 +632,9 @@ def test_every_directory_and_local_header_disagreement_is_refused_by_the_readers
     """Every ``cd_local_*`` case (all of them, by default too; the page test above takes one per class), straight
     to the core readers: the agent loader (CLI and dashboard) for agent zips, extract_zip for Zoo and Minari
     zips. Each is one line naming what disagrees; nothing is unpacked."""
-    from xrl_core import agent_zip, uploads
-    from xrl_core.errors import AgentLoadError
+    from xrl_core.agents import agent_zip
+    from xrl_core.explain import uploads
+    from xrl_core.foundations.errors import AgentLoadError
 
     cases = [c for c in all_cases if c.cls.startswith("cd_local_")]
     fields = {c.cls[len("cd_local_"):] for c in cases}

@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from xrl_core.dataset import Dataset, load_dataset, save_dataset
-from xrl_core.errors import DatasetError
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.dataset import Dataset, load_dataset, save_dataset
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.data.trajectory import Trajectory
 
 ENVS = {"Acrobot-v1": (6, 3, False), "LunarLanderContinuous-v3": (8, 2, True)}
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 
 pytest.importorskip("minari")
 
-from xrl_core.dataset import Dataset, load_dataset
-from xrl_core.errors import DatasetError
-from xrl_core.minari_io import EXPORT_FORMATS, export_minari, import_minari
+from xrl_core.data.dataset import Dataset, load_dataset
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.data.minari_io import EXPORT_FORMATS, export_minari, import_minari
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 REQUIRED_KEYS = ["observation_space", "action_space", "data_format", "minari_version", "total_episodes"]
@@ -25,7 +25,7 @@ REQUIRED_KEYS = ["observation_space", "action_space", "data_format", "minari_ver
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """One small valid export per storage format (3 Acrobot episodes of the bundled agent)."""
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     ds = load_dataset(bundled("Acrobot-v1").dataset("frozen"))
     ds = Dataset(ds.env_id, ds.trajectories[:3], kind=ds.kind)

@@ -25,9 +25,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from xrl_core.assets import bundled
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import main
-from xrl_core.errors import InvalidParameterError, XRLError
+from xrl_core.foundations.errors import InvalidParameterError, XRLError
 
 LL = "LunarLander-v3"
 FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -153,7 +153,7 @@ def refused(argv, target=None, marker=None) -> str:
 def _unknown(env_id: str) -> bool:
     import gymnasium as gym
 
-    from xrl_core.envs import ENVS
+    from xrl_core.envs.spec import ENVS
 
     return env_id not in ENVS and env_id not in gym.registry and not env_id.startswith("-")
 
@@ -380,7 +380,7 @@ def test_import_minari_of_a_random_folder_is_refused_and_writes_nothing(files, t
 @settings(max_examples=40, deadline=None)
 @given(cut=st.integers(0, 4000), flip=st.integers(0, 4000), byte=st.integers(0, 255))
 def test_a_torn_or_flipped_zip_upload_is_unpacked_whole_or_refused(cut, flip, byte, tmp_path_factory):
-    from xrl_core.uploads import extract_zip
+    from xrl_core.explain.uploads import extract_zip
 
     root = tmp_path_factory.mktemp("torn")
     good = root / "good.zip"
@@ -408,7 +408,7 @@ def test_a_torn_or_flipped_zip_upload_is_unpacked_whole_or_refused(cut, flip, by
 # -- regressions: the bugs this fuzzing found --------------------------------------------------------------
 def test_regression_a_failed_env_module_does_not_stay_in_the_environment(files, monkeypatch):
     """``--env-module xrlfz_raises`` used to leave XRL_ENV_MODULES=xrlfz_raises, so every later call failed too."""
-    from xrl_core.envs import load_env_modules
+    from xrl_core.envs.spec import load_env_modules
 
     monkeypatch.delenv("XRL_ENV_MODULES", raising=False)
     with pytest.raises(XRLError, match="RuntimeError"):
@@ -441,7 +441,7 @@ def test_regression_a_huge_chunk_size_is_refused_before_scoring(files):
 
 def test_regression_an_empty_ray_address_does_not_start_a_local_cluster():
     """``--backend ray --ray-address ''`` was taken as no address: it started a local Ray cluster (5 s, exit 0)."""
-    from xrl_core.executors import make_executor
+    from xrl_core.engines.executors import make_executor
 
     for blank in ("", "   "):
         with pytest.raises(InvalidParameterError, match="empty"):
@@ -450,7 +450,7 @@ def test_regression_an_empty_ray_address_does_not_start_a_local_cluster():
 
 def test_regression_an_overlong_ray_host_is_one_line():
     """``--ray-address xxx...x:6379`` (a 300-character label) raised UnicodeError from the idna codec."""
-    from xrl_core.executors import check_reachable
+    from xrl_core.engines.executors import check_reachable
 
     with pytest.raises(InvalidParameterError, match="not a host name"):
         check_reachable("x" * 300 + ":6379")
@@ -459,7 +459,7 @@ def test_regression_an_overlong_ray_host_is_one_line():
 @pytest.mark.parametrize("address", ["::1", "http://127.0.0.1:6379", "a b:6379", "127.0.0.1:\u0661\u0662"])
 def test_regression_ray_addresses_that_only_failed_at_connect_are_refused_as_malformed(address):
     """Unbracketed IPv6, a scheme, a space or non-ASCII digits went on to a DNS lookup or a connect."""
-    from xrl_core.executors import parse_address
+    from xrl_core.engines.executors import parse_address
 
     with pytest.raises(InvalidParameterError, match="HOST:PORT"):
         parse_address(address)
@@ -469,9 +469,9 @@ def test_regression_ray_addresses_that_only_failed_at_connect_are_refused_as_mal
 
 def test_regression_an_out_folder_that_takes_no_files_is_refused_up_front(tmp_path):
     """``export-minari --out /proc/x``: os.access says yes to root, so it failed after the export started."""
-    from xrl_core.errors import OutputPathError
-    from xrl_core.io import check_writable
-    from xrl_core.minari_io import check_export_dir
+    from xrl_core.foundations.errors import OutputPathError
+    from xrl_core.foundations.io import check_writable
+    from xrl_core.data.minari_io import check_export_dir
 
     if not Path("/proc/self").exists():
         pytest.skip("no /proc")
@@ -515,7 +515,7 @@ def test_regression_envs_all_prints_no_gymnasium_warnings():
 
 def test_regression_a_corrupt_deflate_stream_in_an_upload_is_one_line(tmp_path):
     """A zip whose deflated data had one byte set to 0 (offset 52) raised zlib.error and left a half-unpacked folder."""
-    from xrl_core.uploads import extract_zip
+    from xrl_core.explain.uploads import extract_zip
 
     good = tmp_path / "good.zip"
     with zipfile.ZipFile(good, "w", zipfile.ZIP_DEFLATED) as z:
@@ -542,8 +542,8 @@ def minari_export(files):
 def test_regression_a_torn_hdf5_header_is_one_line(minari_export, tmp_path):
     """A Minari export with one byte of main_data.hdf5 flipped (offset 2484 here) raised h5py's
     RuntimeError 'Link visitation failed' out of import-minari; every flip in the header is now refused or read."""
-    from xrl_core.errors import DatasetError
-    from xrl_core.minari_io import check_hdf5_self_contained
+    from xrl_core.foundations.errors import DatasetError
+    from xrl_core.data.minari_io import check_hdf5_self_contained
 
     raw = (minari_export / "data" / "main_data.hdf5").read_bytes()
     data = tmp_path / "data"

@@ -18,7 +18,7 @@ pytest.importorskip("streamlit")
 from _evil import bad_datasets, evil_weights_zip, evil_zip, rewrite_zip  # noqa: E402
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from xrl_core.assets import bundled  # noqa: E402
+from xrl_core.data.assets import bundled  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 APP = str(ROOT / "dashboard" / "app.py")

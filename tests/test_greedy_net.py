@@ -90,10 +90,10 @@ def test_torch_stays_within_the_bound_and_certain_rows_pick_torchs_action(activa
 
 
 def test_greedy_net_copies_the_bundled_discrete_agents_and_agrees_with_them():
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.engines import BATCH, pad_rows
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.engines.lockstep import BATCH, pad_rows
 
     for env_id in ("LunarLander-v3", "Acrobot-v1"):
         b = bundled(env_id)
@@ -113,8 +113,8 @@ def test_greedy_net_copies_the_bundled_discrete_agents_and_agrees_with_them():
 def test_greedy_net_refuses_what_it_cannot_copy(tmp_path):
     import stable_baselines3 as sb3
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     assert greedy_net(load_agent(bundled("LunarLanderContinuous-v3").agent, "LunarLanderContinuous-v3")) is None
     assert _layers([torch.nn.Linear(2, 2), torch.nn.LayerNorm(2)]) is None  # a module it does not know
@@ -188,7 +188,7 @@ def test_sums_that_could_overflow_float32_are_never_certain():
 
 
 def test_a_normalized_agent_is_copied_with_its_normalizer():
-    from xrl_core.vecnormalize import ObsNormalizer
+    from xrl_core.agents.vecnormalize import ObsNormalizer
 
     rng = np.random.default_rng(7)
     norm = ObsNormalizer(mean=rng.normal(size=3), var=rng.uniform(0.5, 4, 3), clip_obs=5.0, epsilon=1e-8)
@@ -201,14 +201,14 @@ def test_a_normalized_agent_is_copied_with_its_normalizer():
 
 
 def _agent_softmax(logits: np.ndarray) -> np.ndarray:
-    """The actor-critic's probabilities as xrl_core.agent_kinds computes them."""
+    """The actor-critic's probabilities as xrl_core.agents.kinds computes them."""
     t = torch.from_numpy(logits)
     return torch.softmax(t - t.logsumexp(dim=-1, keepdim=True), dim=-1).numpy()
 
 
 def test_reduced_precision_matmuls_turn_the_copy_off():
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     agent = load_agent(bundled("LunarLander-v3").agent, "LunarLander-v3")
     assert greedy_net(agent) is not None
@@ -226,8 +226,8 @@ def test_subclasses_that_may_compute_otherwise_are_not_copied():
 
     from stable_baselines3.common.torch_layers import MlpExtractor
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     class Shifted(MlpExtractor):
         def forward_actor(self, features):
@@ -247,10 +247,10 @@ def test_subclasses_that_may_compute_otherwise_are_not_copied():
 def test_sampled_actions_match_the_agents_own_draws_where_certain(tmp_path):
     import stable_baselines3 as sb3
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.engines import BATCH, pad_rows
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.engines.lockstep import BATCH, pad_rows
 
     sb3.DQN("MlpPolicy", "LunarLander-v3", device="cpu", learning_starts=0, buffer_size=100,
             exploration_final_eps=0.3).save(tmp_path / "q.zip")

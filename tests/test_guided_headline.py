@@ -4,8 +4,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from xrl_core import sentences
-from xrl_core.envs import get_env_spec
+from xrl_core.explain import sentences
+from xrl_core.envs.spec import get_env_spec
 
 SPEC = get_env_spec("LunarLander-v3")
 

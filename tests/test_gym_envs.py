@@ -17,9 +17,9 @@ import pytest
 from _metrics_fakes import RandomPolicy
 
 from xrl_core.cli.main import main
-from xrl_core.collect import run_episodes
-from xrl_core.dataset import load_dataset
-from xrl_core.envs import (
+from xrl_core.training.collect import run_episodes
+from xrl_core.data.dataset import load_dataset
+from xrl_core.envs.spec import (
     ENV_MODULES_VAR,
     MAX_FULL_GRID_DIMS,
     box_action_grid,
@@ -27,14 +27,14 @@ from xrl_core.envs import (
     grid_point_names,
     make_env,
 )
-from xrl_core.errors import (
+from xrl_core.foundations.errors import (
     NondeterministicEnvError,
     UnknownNameError,
     UnsupportedEnvError,
     UnsupportedSpaceError,
 )
-from xrl_core.replay import restore_state, verify_replay
-from xrl_core.state_routes import ROUTES, probe_routes
+from xrl_core.envs.replay import restore_state, verify_replay
+from xrl_core.envs.state_routes import ROUTES, probe_routes
 
 ROOT = Path(__file__).resolve().parent.parent
 HAS_MUJOCO = True
@@ -257,7 +257,7 @@ def test_env_module_makes_a_custom_env_work(env_module, capsys):
     assert code == 0 and row["derived"] and row["max_episode_steps"] == 100 and row["state_route"] == "classic_state"
     assert env_module in os.environ[ENV_MODULES_VAR].split(",")
     # Worker processes see the module through the environment and derive the same spec.
-    script = f"from xrl_core.envs import get_env_spec; print(get_env_spec({env_id!r}).state_route)"
+    script = f"from xrl_core.envs.spec import get_env_spec; print(get_env_spec({env_id!r}).state_route)"
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "classic_state", r.stderr[-500:]
     code, _, err = run(capsys, "envs", env_id, "--env-module", "no_such_env_module_here")
@@ -282,8 +282,9 @@ class StandStill:
 
 def test_worker_processes_import_the_env_module(env_module):
     """The tree engine's walker is a separate process: it must import the user's module too."""
-    from xrl_core.envs import load_env_modules
-    from xrl_core.engines import BranchSpec, choose_engine, run_branches
+    from xrl_core.envs.spec import load_env_modules
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import choose_engine, run_branches
 
     load_env_modules([env_module])
     env_id = f"{env_module}/ShortWalker-v0"
@@ -302,13 +303,14 @@ def test_worker_processes_import_the_env_module(env_module):
 
 def test_workers_started_from_a_thread_import_the_env_module(env_module):
     """From a thread (the dashboard) workers come from a forkserver, which does not share this process's
-    imports: xrl_core.executors passes the env modules down."""
+    imports: xrl_core.engines.executors passes the env modules down."""
     import threading
     from multiprocessing import forkserver
 
-    from xrl_core.envs import load_env_modules
-    from xrl_core.executors import process_context
-    from xrl_core.engines import BranchSpec, run_branches
+    from xrl_core.envs.spec import load_env_modules
+    from xrl_core.engines.executors import process_context
+    from xrl_core.engines.spec import BranchSpec
+    from xrl_core.engines.jobs import run_branches
 
     process_context("forkserver")
     forkserver.ensure_running()  # started before the module is named: it does not have it in its environment
@@ -359,7 +361,7 @@ def test_a_nondeterministic_env_is_refused_by_name(env_module, tmp_path, capsys,
     # dataset of another env version: two fresh replays disagree with each other.
     from dataclasses import replace
 
-    from xrl_core import envs
+    from xrl_core.envs import spec as envs
 
     monkeypatch.setitem(envs._DERIVED, env_id, replace(spec, replay_exact=True))
     with pytest.raises(NondeterministicEnvError, match="two replays of episode 0 from seed 4 part at step"):

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xrl_core.agent_zip import _NUMPY_MODULES, _PLAIN, resolve_global, restricted_loads
-from xrl_core.errors import AgentLoadError, UntrustedAgentError
+from xrl_core.agents.agent_zip import _NUMPY_MODULES, _PLAIN, resolve_global, restricted_loads
+from xrl_core.foundations.errors import AgentLoadError, UntrustedAgentError
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -162,7 +162,7 @@ PLUGIN_BODIES = {
 
 @pytest.mark.parametrize("case", sorted(PLUGIN_BODIES))
 def test_a_plugin_that_fails_at_import_is_a_plugin_error(tmp_path, monkeypatch, case):
-    from xrl_core.plugins import PluginError, load_plugins
+    from xrl_core.foundations.plugins import PluginError, load_plugins
 
     module = f"bad_xrl_plugin_{case}"
     (tmp_path / f"{module}.py").write_text(PLUGIN_BODIES[case] + "\n")
@@ -192,7 +192,7 @@ def _write_checkpoints(path: Path, meta: dict, arrays: dict[str, np.ndarray], re
     (``rehash``) checksums recomputed over what is written, so that only the new checks can refuse it."""
     import json
 
-    from xrl_core.checkpoints import META_ENTRY, weights_sha256
+    from xrl_core.agents.checkpoints import META_ENTRY, weights_sha256
 
     meta = dict(meta)
     if rehash:
@@ -212,9 +212,9 @@ _BASE: dict = {}
 def _base(env_id: str):
     """(agent, meta, arrays) of two of the bundled run's checkpoints."""
     if env_id not in _BASE:
-        from xrl_core.agents import load_agent
-        from xrl_core.assets import bundled
-        from xrl_core.checkpoints import open_checkpoints
+        from xrl_core.agents.agent import load_agent
+        from xrl_core.data.assets import bundled
+        from xrl_core.agents.checkpoints import open_checkpoints
 
         store = open_checkpoints(bundled(env_id).folder / "checkpoints.npz")
         ids = store.ids[:2]
@@ -225,7 +225,7 @@ def _base(env_id: str):
 
 
 def _param_names(env_id: str) -> list[str]:
-    from xrl_core.checkpoints import acting_shapes
+    from xrl_core.agents.checkpoints import acting_shapes
 
     return sorted(acting_shapes(_base(env_id)[0].model.policy))
 
@@ -273,8 +273,8 @@ CKPT_CASES = [(e, p, d) for e in CKPT_ENVS for p in _param_names(e) for d in DAM
 
 @pytest.mark.parametrize("env_id,param,damage", CKPT_CASES)
 def test_every_parameter_missing_non_finite_misshapen_or_mistyped_is_refused(tmp_path, env_id, param, damage):
-    from xrl_core.checkpoints import CheckpointError, open_checkpoints
-    from xrl_core.policies import checkpoint_agent
+    from xrl_core.agents.checkpoints import CheckpointError, open_checkpoints
+    from xrl_core.counterfactuals.policies import checkpoint_agent
 
     agent = _base(env_id)[0]
     path = _damaged(env_id, param, damage, tmp_path / "checkpoints.npz")
@@ -291,8 +291,8 @@ def test_every_parameter_missing_non_finite_misshapen_or_mistyped_is_refused(tmp
 
 @pytest.mark.parametrize("env_id", CKPT_ENVS)
 def test_the_untouched_checkpoints_still_play(tmp_path, env_id):
-    from xrl_core.checkpoints import open_checkpoints
-    from xrl_core.policies import checkpoint_agent
+    from xrl_core.agents.checkpoints import open_checkpoints
+    from xrl_core.counterfactuals.policies import checkpoint_agent
 
     agent, meta, arrays = _base(env_id)
     store = open_checkpoints(_write_checkpoints(tmp_path / "checkpoints.npz", meta, arrays), env_id=env_id)
@@ -304,13 +304,13 @@ def test_the_untouched_checkpoints_still_play(tmp_path, env_id):
 def test_a_checkpoint_file_emptied_of_its_weights_is_refused_by_explain(tmp_path):
     """The issue's case end to end: every weight gone, checksums recomputed; explain must not say the
     training checkpoint played the branches (the final agent would have)."""
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
     from xrl_core.cli.main import main
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled("Acrobot-v1")
     _, meta, _ = _base("Acrobot-v1")
-    from xrl_core.checkpoints import open_checkpoints
+    from xrl_core.agents.checkpoints import open_checkpoints
 
     full = open_checkpoints(b.folder / "checkpoints.npz")
     for params in ({}, {"action_net.bias": [3]}):
@@ -354,7 +354,7 @@ def _meta_cases():
 
 @pytest.mark.parametrize("field,value", list(_meta_cases()), ids=lambda v: repr(v)[:30])
 def test_checkpoint_meta_fields_of_the_wrong_type_are_one_line(tmp_path, field, value):
-    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+    from xrl_core.agents.checkpoints import CheckpointError, open_checkpoints
 
     _, meta, arrays = _base("Acrobot-v1")
     meta = {**meta, "ids": list(meta["ids"]), "timesteps": list(meta["timesteps"]), "params": dict(meta["params"])}
@@ -405,7 +405,7 @@ def _agent_weight_cases():
 
     import torch
 
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     values = [float("nan"), float("inf"), float("-inf")]
     for env_id in CKPT_ENVS:
@@ -417,8 +417,8 @@ def _agent_weight_cases():
 
 @pytest.mark.parametrize("env_id,param,value", list(_agent_weight_cases()))
 def test_an_agent_with_a_non_finite_weight_is_refused(tmp_path, env_id, param, value):
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     bad = _agent_with_weight(bundled(env_id).agent, tmp_path / "agent.zip", param, value)
     for trust in (False, True):
@@ -443,8 +443,8 @@ SPACE_ENTRIES = ["observation_space", "action_space", "policy_class"]
 def test_spaces_and_policy_class_that_are_not_pickled_ones_are_one_line(tmp_path, entry):
     from _evil import rewrite_zip
 
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     src = bundled("Acrobot-v1").agent
     for k, value in enumerate(PLAIN_VALUES + [_serialized(v) for v in WRONG_PICKLES]):
@@ -476,7 +476,7 @@ def _bounded_cases(tmp_path: Path) -> list[tuple[str, str, str]]:
     from _evil import rewrite_zip
     from gymnasium import spaces
 
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     src = bundled("Acrobot-v1").agent
     cases = []
@@ -520,9 +520,9 @@ _CHILD = r'''
 import json, resource, sys, time
 limit = int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-from xrl_core.agents import load_agent
-from xrl_core.assets import bundled
-from xrl_core.errors import XRLError
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import bundled
+from xrl_core.foundations.errors import XRLError
 load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1")  # imports and caches warmed
 def peak():
     return int(open("/proc/self/status").read().split("VmPeak:")[1].split()[0]) * 1024
@@ -608,7 +608,7 @@ def _normalize_hostile_cases():
 
 @pytest.mark.parametrize("value,expect", list(_normalize_valid_cases()), ids=lambda v: repr(v)[:40])
 def test_every_normalize_form_rl_zoo_writes_is_read(value, expect):
-    from xrl_core.zoo import config_normalizes
+    from xrl_core.agents.zoo import config_normalizes
 
     assert config_normalizes({"normalize": value}, Path("config.yml")) is expect
 
@@ -618,7 +618,7 @@ def test_hostile_normalize_settings_are_one_line_and_never_evaluated(value, monk
     import ast
     import builtins
 
-    from xrl_core.zoo import config_normalizes
+    from xrl_core.agents.zoo import config_normalizes
 
     def never(*args, **kwargs):
         raise AssertionError("normalize was handed to Python's parser")
@@ -639,8 +639,8 @@ FRAME_STACKS = [(None, None), (False, None), (0, None), (1, "stacks 1 frames"), 
 
 @pytest.mark.parametrize("value,expect", FRAME_STACKS, ids=lambda v: repr(v)[:20])
 def test_frame_stack_is_honoured_when_an_int_and_refused_otherwise(value, expect):
-    from xrl_core.errors import XRLError
-    from xrl_core.zoo import check_config_applies
+    from xrl_core.foundations.errors import XRLError
+    from xrl_core.agents.zoo import check_config_applies
 
     if expect is None:
         check_config_applies({"frame_stack": value}, Path("config.yml"))
@@ -670,7 +670,7 @@ def _vecnormalize_bytes(norm_obs) -> bytes:
 @pytest.mark.parametrize("norm_obs", ["no", "yes", "", "False", 0, 1, 1.0, None, [], [False], np.int64(0)],
                          ids=lambda v: repr(v)[:20])
 def test_vecnormalize_norm_obs_must_be_a_real_bool(tmp_path, norm_obs):
-    from xrl_core.vecnormalize import read_vecnormalize
+    from xrl_core.agents.vecnormalize import read_vecnormalize
 
     path = tmp_path / "vecnormalize.pkl"
     path.write_bytes(_vecnormalize_bytes(norm_obs))
@@ -681,7 +681,7 @@ def test_vecnormalize_norm_obs_must_be_a_real_bool(tmp_path, norm_obs):
 
 @pytest.mark.parametrize("norm_obs", [True, False, np.bool_(True), np.bool_(False)])
 def test_vecnormalize_real_bools_are_read(tmp_path, norm_obs):
-    from xrl_core.vecnormalize import read_vecnormalize
+    from xrl_core.agents.vecnormalize import read_vecnormalize
 
     path = tmp_path / "vecnormalize.pkl"
     path.write_bytes(_vecnormalize_bytes(norm_obs))
@@ -692,9 +692,9 @@ def test_vecnormalize_real_bools_are_read(tmp_path, norm_obs):
 def test_a_truncated_agent_zip_is_called_truncated_wherever_it_is_cut(tmp_path):
     """Cut at every 1.5 KB: as an agent file, or unpacked as the dashboard unpacks a folder's zip, the
     refusal says the zip is truncated or corrupt (not that a folder "holds no RL Zoo model")."""
-    from xrl_core import uploads
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
+    from xrl_core.explain import uploads
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
 
     src = bundled("Acrobot-v1").agent.read_bytes()
     for k, n in enumerate(range(10, len(src), 1499)):
@@ -739,7 +739,7 @@ def _bomb_cases(tmp_path):
     the CRC passes), or as one that honestly declares 2 GB. Built from repeated 1 MB segments: a 2 MB file."""
     import zlib
 
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     src = bundled("Acrobot-v1").agent.read_bytes()
     with __import__("zipfile").ZipFile(__import__("io").BytesIO(src)) as zf:
@@ -762,9 +762,9 @@ _BOMB_CHILD = r'''
 import json, resource, sys, time
 limit = int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-from xrl_core.agents import load_agent
-from xrl_core.assets import bundled
-from xrl_core.errors import XRLError
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import bundled
+from xrl_core.foundations.errors import XRLError
 load_agent(bundled("Acrobot-v1").agent, "Acrobot-v1", trust=True)  # imports and caches warmed
 def peak():
     return int(open("/proc/self/status").read().split("VmPeak:")[1].split()[0]) * 1024
@@ -815,8 +815,8 @@ def test_a_checkpoint_file_whose_directory_and_local_headers_disagree_is_refused
     and the first and last weights of a real checkpoints.npz: one CheckpointError line, before any weight is used."""
     from _zip_mutations import zip_records, disagreements
 
-    from xrl_core.assets import bundled
-    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+    from xrl_core.data.assets import bundled
+    from xrl_core.agents.checkpoints import CheckpointError, open_checkpoints
 
     src = (bundled("LunarLander-v3").folder / "checkpoints.npz").read_bytes()
     names = [r["name"] for r in zip_records(src)]

@@ -16,12 +16,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from xrl_core.dataset import Dataset, load_dataset, read_episode_facts, save_dataset
-from xrl_core.dataset.checks import REWARD_LIMIT
-from xrl_core.dataset.stream import DatasetStream
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import DatasetError
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.dataset import Dataset, load_dataset, read_episode_facts, save_dataset
+from xrl_core.data.dataset.checks import REWARD_LIMIT
+from xrl_core.data.dataset.stream import DatasetStream
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.data.trajectory import Trajectory
 
 ENVS = {"Acrobot-v1": (6, False), "LunarLanderContinuous-v3": (8, True)}
 
@@ -306,7 +306,7 @@ def _minari_with(tmp_path, env_id: str, edit) -> object:
     pytest.importorskip("minari")
     import h5py
 
-    from xrl_core.minari_io import export_minari
+    from xrl_core.data.minari_io import export_minari
 
     out = export_minari(_dataset(env_id), tmp_path / "m")
     (path,) = (out / "data").glob("*.hdf5")
@@ -335,7 +335,7 @@ MINARI_CASES = {
 
 @pytest.mark.parametrize("case", sorted(MINARI_CASES))
 def test_a_minari_episode_of_coercible_values_is_refused(tmp_path, case):
-    from xrl_core.minari_io import import_minari
+    from xrl_core.data.minari_io import import_minari
 
     name, value = MINARI_CASES[case]
 
@@ -352,7 +352,7 @@ def test_a_minari_episode_of_coercible_values_is_refused(tmp_path, case):
 
 @pytest.mark.parametrize("over", [1, 100])
 def test_a_minari_episode_over_the_time_limit_is_refused(tmp_path, over):
-    from xrl_core.minari_io import import_minari
+    from xrl_core.data.minari_io import import_minari
 
     T = get_env_spec("Acrobot-v1").max_episode_steps + over
 

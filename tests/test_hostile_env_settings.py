@@ -45,7 +45,7 @@ def test_an_empty_cache_dir_is_one_line_for_every_command(command, value, tmp_pa
 
 
 def test_an_unknown_no_cache_value_is_refused_and_turns_the_cache_off(monkeypatch, capsys):
-    from xrl_core.cache import cache_enabled
+    from xrl_core.foundations.cache import cache_enabled
 
     monkeypatch.setenv("XRL_NO_CACHE", "maybe")
     assert not cache_enabled()  # a typo must not write cache files
@@ -56,7 +56,7 @@ def _entry_points(tmp_path: Path):
     """Everything that reads or writes the cache, each called once."""
     import numpy as np
 
-    from xrl_core import cache
+    from xrl_core.foundations import cache
 
     def json_entry():
         assert cache.cached_json("probe", "k1", lambda: {"a": 1}) == {"a": 1}

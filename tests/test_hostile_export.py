@@ -22,11 +22,11 @@ import pytest
 
 pytest.importorskip("minari")
 
-from xrl_core import minari_io  # noqa: E402
-from xrl_core.dataset import Dataset, save_dataset  # noqa: E402
-from xrl_core.errors import OutputPathError  # noqa: E402
-from xrl_core.minari_io import export_minari, export_size_bound, import_minari  # noqa: E402
-from xrl_core.trajectory import Trajectory  # noqa: E402
+from xrl_core.data import minari_io  # noqa: E402
+from xrl_core.data.dataset import Dataset, save_dataset  # noqa: E402
+from xrl_core.foundations.errors import OutputPathError  # noqa: E402
+from xrl_core.data.minari_io import export_minari, export_size_bound, import_minari  # noqa: E402
+from xrl_core.data.trajectory import Trajectory  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

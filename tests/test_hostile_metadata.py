@@ -12,11 +12,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from xrl_core import bounded_json
-from xrl_core.dataset import Dataset, load_dataset, read_episode_facts, save_dataset
-from xrl_core.dataset.stream import DatasetStream
-from xrl_core.errors import DatasetError
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations import bounded_json
+from xrl_core.data.dataset import Dataset, load_dataset, read_episode_facts, save_dataset
+from xrl_core.data.dataset.stream import DatasetStream
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.data.trajectory import Trajectory
 
 OVER = [bounded_json.MAX_DEPTH + 1, 200, 5_000, 200_000]  # 5,000 and up: a RecursionError in json.loads
 SHAPES = ["list", "dict", "mixed"]
@@ -104,7 +104,7 @@ def test_metadata_within_the_bound_still_loads(tmp_path):
 
 @pytest.mark.parametrize("depth", OVER)
 def test_deep_fidelity_record_metadata_is_one_refusal(tmp_path, depth):
-    from xrl_core.fidelity import read_records
+    from xrl_core.explain.fidelity import read_records
 
     path = _with_metadata(_dataset_file(tmp_path), tmp_path / "records.parquet", b"xrl_fidelity",
                           '{"config": ' + deep(depth, "mixed") + "}")
@@ -133,7 +133,7 @@ def _local_minari_store(tmp_path, monkeypatch):
 def exported(tmp_path_factory):
     """A small Minari dataset of each storage, written once; tests copy it."""
     pytest.importorskip("minari")
-    from xrl_core.minari_io import export_minari
+    from xrl_core.data.minari_io import export_minari
 
     root = tmp_path_factory.mktemp("minari_src")
     rng = np.random.default_rng(0)
@@ -195,7 +195,7 @@ MINARI_PLACES = [("hdf5", w) for w in ("metadata_whole", "metadata_extra", "env_
 @pytest.mark.parametrize("depth", OVER)
 @pytest.mark.parametrize(("fmt", "where"), MINARI_PLACES, ids=[f"{f}-{w}" for f, w in MINARI_PLACES])
 def test_deep_minari_metadata_is_one_refusal(tmp_path, exported, fmt, where, depth):
-    from xrl_core.minari_io import import_minari
+    from xrl_core.data.minari_io import import_minari
 
     folder = _copy(exported[fmt], tmp_path / "ds")
     _minari_case(folder, where, deep(depth, "mixed"), fmt)
@@ -208,7 +208,7 @@ def test_the_minari_generator_reaches_every_place_metadata_json_is_read(exported
     """Every json.loads of minari_io, and Minari's own json.load of what it reads for xrl, has a case above."""
     import inspect
 
-    from xrl_core import minari_io
+    from xrl_core.data import minari_io
 
     source = inspect.getsource(minari_io)
     assert "json.loads(" not in source.replace("bounded_json.loads(", "").replace("json.loads(json.dumps(", "")

@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from xrl_core.errors import InvalidParameterError
+from xrl_core.foundations.errors import InvalidParameterError
 from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 from xrl_core.metrics.radical import RADICALS, v_norm
-from xrl_core.params import resolve_params
+from xrl_core.foundations.params import resolve_params
 
 
 def _owners():

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from xrl_core import staged_dir, training
+from xrl_core.foundations import staged_dir
+from xrl_core.training import presets as training
 
 OLD = {name: f"the old run's {name}\n".encode() for name in training.RUN_FILES}
 TINY = {"hyperparams": {"n_steps": 32, "n_epochs": 1, "batch_size": 32}, "frozen_episodes": 1, "eval_episodes": 1}

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import pytest
 
-from xrl_core import uploads
+from xrl_core.explain import uploads
 
 _SERVER = textwrap.dedent("""
     import sys
-    from xrl_core.uploads import make_session_dir
+    from xrl_core.explain.uploads import make_session_dir
     d = make_session_dir(sys.argv[1], sys.argv[2])
     (d / "agent.zip").write_bytes(b"another dashboard's live upload")
     print(d, flush=True)

@@ -18,37 +18,14 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("xrl_core", "dashboard")
 
 # The layers of docs/ARCHITECTURE.md, from the ground up. A module may import modules of its own layer and of the
-# layers below it, never of a layer above. An entry names one module or a package (all the modules in it); a
-# package's own file is ``<package>.__init__``.
+# layers below it, never of a layer above. Every entry but the root's own file is a package (a folder): the folders
+# are the layers, so a new module is placed by the folder it is written in.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "foundations": (
-        "xrl_core.__init__", "xrl_core.errors", "xrl_core.registry", "xrl_core.params", "xrl_core.io",
-        "xrl_core.cache", "xrl_core.plugins", "xrl_core.progress", "xrl_core.bounded_json", "xrl_core.bounded_zip",
-        "xrl_core.staged_dir", "xrl_core.formatting",
-    ),
-    "data": (
-        "xrl_core.trajectory", "xrl_core.envs", "xrl_core.state_routes", "xrl_core.replay", "xrl_core.env_catalog",
-        "xrl_core.dataset", "xrl_core.episode_filter", "xrl_core.summary", "xrl_core.minari_io", "xrl_core.agents",
-        "xrl_core.agent_kinds", "xrl_core.agent_zip", "xrl_core.zoo", "xrl_core.vecnormalize",
-        "xrl_core.checkpoints", "xrl_core.assets", "xrl_core.shipped",
-    ),
-    "engines": (
-        "xrl_core.engines", "xrl_core.executors", "xrl_core.lean_env", "xrl_core.metrics.lookahead_worker", "xrl_core.render", "xrl_core.collect",
-        "xrl_core.training", "xrl_core.training_run",
-    ),
-    "analysis": (
-        "xrl_core.metrics.__init__", "xrl_core.metrics.radical", "xrl_core.metrics.agent_outputs",
-        "xrl_core.metrics.q_estimators", "xrl_core.metrics.rollout_q", "xrl_core.metrics.lookahead_pool",
-        "xrl_core.metrics.importance", "xrl_core.metrics.streaming", "xrl_core.metrics.baselines",
-        "xrl_core.metrics.intervals", "xrl_core.metrics.params", "xrl_core.policies", "xrl_core.counterfactuals",
-        "xrl_core.job_cost",
-    ),
-    "one path in": (
-        "xrl_core.pipeline", "xrl_core.report_html", "xrl_core.metrics.report", "xrl_core.fidelity",
-        "xrl_core.drift", "xrl_core.agreement", "xrl_core.demo", "xrl_core.metric_choice", "xrl_core.ui_records",
-        "xrl_core.ranking_store", "xrl_core.metric_comparison", "xrl_core.sentences", "xrl_core.exports",
-        "xrl_core.uploads", "xrl_core.charts",
-    ),
+    "foundations": ("xrl_core.__init__", "xrl_core.foundations"),
+    "data": ("xrl_core.data", "xrl_core.envs", "xrl_core.agents"),
+    "engines": ("xrl_core.engines", "xrl_core.render", "xrl_core.training"),
+    "analysis": ("xrl_core.metrics", "xrl_core.counterfactuals"),
+    "one path in": ("xrl_core.explain",),
     "front-ends": ("xrl_core.cli", "dashboard"),
 }
 
@@ -199,9 +176,9 @@ def test_the_cycle_finder_names_the_circle():
 def test_the_graph_is_read_whole(graph):
     """Guards the reader against seeing nothing: imports at module level, in functions and for types only."""
     assert sum(len(t) for t in graph.values()) > 300
-    assert "xrl_core.ranking_store" in graph["dashboard.context"]  # at module level
-    assert "xrl_core.agents" in graph["dashboard.loaders"]  # inside a function
-    assert "xrl_core.agents" in graph["dashboard.context"]  # under TYPE_CHECKING
+    assert "xrl_core.explain.ranking_store" in graph["dashboard.context"]  # at module level
+    assert "xrl_core.agents.agent" in graph["dashboard.loaders"]  # inside a function
+    assert "xrl_core.agents.agent" in graph["dashboard.context"]  # under TYPE_CHECKING
 
 
 def test_no_import_circles(graph):
@@ -237,3 +214,81 @@ def test_the_architecture_drawing_names_the_layers_in_order():
     drawing = (ROOT / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8").split("```")[1]
     rows = [line[1:].split("  ")[0] for line in drawing.splitlines() if line[:1] == " " and line[1:2].isalpha()]
     assert rows == list(reversed(LAYERS)), "docs/ARCHITECTURE.md's drawing (top down) and LAYERS (ground up) differ"
+
+
+def drawing_rows() -> dict[str, str]:
+    """Each layer of docs/ARCHITECTURE.md's drawing with the text of its rows (up to the next layer's)."""
+    drawing = (ROOT / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8").split("```")[1]
+    rows: dict[str, str] = {}
+    layer = None
+    for line in drawing.splitlines():
+        if line[:1] == " " and line[1:2].isalpha():
+            layer = line[1:].split("  ")[0]
+            rows[layer] = ""
+        if layer:
+            rows[layer] += line + "\n"
+    return rows
+
+
+def test_the_folders_are_the_layers(graph):
+    """No flat module beside the packages: every module of xrl_core lives in a package LAYERS places whole, and
+    the drawing names each layer's folders in that layer's rows."""
+    flat = sorted(m for m in graph if m.startswith("xrl_core.") and m.count(".") == 1 and m != "xrl_core.__init__")
+    assert not flat, f"modules outside a layer's package (move each into the package of its layer): {', '.join(flat)}"
+    not_folders = [e for entries in LAYERS.values() for e in entries
+                   if e != "xrl_core.__init__" and not (ROOT / e.replace(".", "/") / "__init__.py").is_file()]
+    assert not not_folders, f"LAYERS entries that are not packages: {', '.join(not_folders)}"
+    rows = drawing_rows()
+    unnamed = [f"{e} ({layer})" for layer, entries in LAYERS.items() for e in entries if e != "xrl_core.__init__"
+               and e.removeprefix("xrl_core.") + "/" not in rows.get(layer, "")]
+    assert not unnamed, f"docs/ARCHITECTURE.md's drawing does not name these folders in their layer: {', '.join(unnamed)}"
+
+
+# The lean walker processes import what they need when they need it (their speed); docs/ARCHITECTURE.md says so.
+IMPORTS_WAIT_IN = {"xrl_core/engines/lean_env.py", "xrl_core/engines/lookahead_worker.py"}
+
+
+def imports_inside_functions(path: Path) -> list[tuple[int, str]]:
+    """Every import statement inside a function (or a lambda) of one file, with its line."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            for inner in ast.walk(node):
+                if isinstance(inner, (ast.Import, ast.ImportFrom)):
+                    found.append((inner.lineno, ast.unparse(inner)))
+    return sorted(set(found))
+
+
+def lazy_names(path: Path) -> list[tuple[int, str]]:
+    """The names one file asks ``lazy_import`` for (a name that is not a string literal counts as '?')."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == "lazy_import":
+            arg = node.args[0] if node.args else None
+            out.append((node.lineno, arg.value if isinstance(arg, ast.Constant) and isinstance(arg.value, str) else "?"))
+    return out
+
+
+def test_the_finder_sees_imports_inside_functions_and_lazy_names(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("import os\ndef f():\n    import json\n    g = lambda: __import__('x')\n    class K:\n"
+                 "        def h(self):\n            from a import b\n    return lazy_import('torch'), lazy_import(x)\n")
+    assert imports_inside_functions(f) == [(3, "import json"), (7, "from a import b")]
+    assert lazy_names(f) == [(8, "torch"), (8, "?")]
+
+
+def test_imports_sit_at_the_top_and_only_heavy_ones_wait():
+    """Imports inside functions hide arrows of the graph: only the heavy and optional dependencies wait, through
+    foundations.lazy.lazy_import and for the names its LAZY table lists."""
+    from xrl_core.foundations.lazy import LAZY
+
+    inside, not_lazy = [], []
+    for module, path in sorted(find_modules(ROOT).items()):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel not in IMPORTS_WAIT_IN:
+            inside += [f"{rel}:{line}: {stmt}" for line, stmt in imports_inside_functions(path)]
+        not_lazy += [f"{rel}:{line}: lazy_import({name!r})" for line, name in lazy_names(path)
+                     if name.partition(".")[0] not in LAZY]
+    assert not inside, ("imports inside functions (move them to the top of the module; a heavy or optional dependency "
+                        "goes through xrl_core.foundations.lazy.lazy_import):\n" + "\n".join(inside))
+    assert not not_lazy, "lazy_import of a name LAZY does not list:\n" + "\n".join(not_lazy)

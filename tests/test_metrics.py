@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from xrl_core.errors import InvalidParameterError, UnknownNameError
+from xrl_core.foundations.errors import InvalidParameterError, UnknownNameError
 from xrl_core.metrics import (
     RADICALS,
     MetricSpec,

@@ -15,10 +15,10 @@ import pytest
 pytest.importorskip("minari")
 
 from xrl_core.cli.main import main as xrl
-from xrl_core.dataset import Dataset, load_dataset, save_dataset
-from xrl_core.errors import DatasetError, NotReplayableError, OutputPathError
-from xrl_core.minari_io import EXPORT_FORMATS, export_minari, import_minari
-from xrl_core.replay import verify_replay
+from xrl_core.data.dataset import Dataset, load_dataset, save_dataset
+from xrl_core.foundations.errors import DatasetError, NotReplayableError, OutputPathError
+from xrl_core.data.minari_io import EXPORT_FORMATS, export_minari, import_minari
+from xrl_core.envs.replay import verify_replay
 
 
 @pytest.fixture(autouse=True)
@@ -28,7 +28,7 @@ def _local_minari_store(tmp_path, monkeypatch):
 
 
 def _assets(env_id: str, kind: str, n: int) -> Dataset:
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     ds = load_dataset(bundled(env_id).dataset(kind))
     return Dataset(ds.env_id, ds.trajectories[:n], kind=ds.kind, agent_sha256=ds.agent_sha256, extra=ds.extra,
@@ -105,9 +105,9 @@ def _foreign_dataset(dataset_id: str, seeds, steps: int = 25, data_format: str =
 
 
 def test_a_foreign_dataset_by_id_replays_where_it_has_seeds_and_says_where_it_does_not(tmp_path, capsys):
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
 
     _foreign_dataset("test/acrobot/random-v0", seeds=[True, None, True])
     out = tmp_path / "imported.parquet"
@@ -231,7 +231,7 @@ def _random_play(env_id: str, episodes: int, steps: int) -> Dataset:
     """Episodes of random play, recorded the way xrl records (seed, o_0..o_T, a_0..a_{T-1}, r_0..r_{T-1})."""
     import gymnasium as gym
 
-    from xrl_core.trajectory import Trajectory
+    from xrl_core.data.trajectory import Trajectory
 
     env = gym.make(env_id)
     env.action_space.seed(0)
@@ -252,8 +252,8 @@ def _random_play(env_id: str, episodes: int, steps: int) -> Dataset:
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 def test_round_trip_on_an_env_xrl_derives(tmp_path, env_id):
-    from xrl_core.envs import get_env_spec
-    from xrl_core.errors import XRLError
+    from xrl_core.envs.spec import get_env_spec
+    from xrl_core.foundations.errors import XRLError
 
     try:
         get_env_spec(env_id)

@@ -9,9 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from xrl_core import fidelity as fid
-from xrl_core.assets import bundled
-from xrl_core.envs import get_env_spec
+from xrl_core.explain import fidelity as fid
+from xrl_core.data.assets import bundled
+from xrl_core.envs.spec import get_env_spec
 
 
 def test_a_random_window_lands_on_every_position_the_last_one_too():
@@ -24,7 +24,7 @@ def test_a_random_window_lands_on_every_position_the_last_one_too():
 
 def test_a_checkpoint_weight_changed_under_its_checksum_is_refused(tmp_path):
     """Finite, right shape and dtype, one weight nudged: only the checksum can tell, and it must."""
-    from xrl_core.checkpoints import CheckpointError, open_checkpoints
+    from xrl_core.agents.checkpoints import CheckpointError, open_checkpoints
 
     source = bundled("Acrobot-v1").folder / "checkpoints.npz"
     target = tmp_path / "checkpoints.npz"
@@ -50,7 +50,7 @@ def test_a_checkpoint_weight_changed_under_its_checksum_is_refused(tmp_path):
 
 
 def _verdict(n: int, better: int, worse: int) -> str:
-    from xrl_core.counterfactuals import verdict
+    from xrl_core.counterfactuals.records import verdict
 
     comps = [{"step": 3, "action_index": i, "action_name": f"a{i}", "compared": c, "rule": "near-tie",
               "return_change": {"better": 5.0, "worse": -5.0, "equal": 0.0}[c], "mean_return": 0.0,
@@ -219,7 +219,7 @@ def test_a_lead_torchs_two_roundings_can_close_is_never_certain():
 
 
 def _agent_draws(logits_t, u: np.ndarray) -> np.ndarray:
-    """An actor-critic's sampled actions from torch's float32 logits, as xrl_core.agent_kinds draws them."""
+    """An actor-critic's sampled actions from torch's float32 logits, as xrl_core.agents.kinds draws them."""
     import torch
 
     probs = torch.softmax(logits_t - logits_t.logsumexp(dim=-1, keepdim=True), dim=-1).numpy().astype(np.float64)

@@ -61,9 +61,9 @@ FINGERPRINT_ROWS = 64
 @functools.lru_cache(maxsize=None)
 def pinned_episode(env_id: str):
     """(agent, episode): the bundled agent and its frozen-dataset episode a quarter of the way up by length."""
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     b = bundled(env_id)
     ds = load_dataset(b.dataset("frozen"), env_id=env_id)
@@ -74,7 +74,7 @@ def kernel_fingerprint(env_id: str) -> str:
     """sha256 (16 hex) of the bundled agent's deterministic float32 actions, bit for bit, on the pinned
     episode's first 64 observations: as one batch, and padded to BATCH rows as the engines act
     (``act_rows``). Machines whose float32 kernels round alike here give the same fingerprint."""
-    from xrl_core.engines import BATCH, act_rows
+    from xrl_core.engines.lockstep import BATCH, act_rows
 
     agent, traj = pinned_episode(env_id)
     obs = np.asarray(traj.observations[:FINGERPRINT_ROWS])
@@ -84,7 +84,7 @@ def kernel_fingerprint(env_id: str) -> str:
 
 
 def branch_records(env_id: str, workers: int = 1) -> dict:
-    from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
+    from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
 
     agent, traj = pinned_episode(env_id)
     steps = tuple(int(x) for x in np.linspace(0, traj.length - 1, 3).astype(int))

@@ -19,8 +19,8 @@ PLUGIN = textwrap.dedent('''
     """A newcomer's plugin: one radical term and one environment."""
     import numpy as np
 
-    from xrl_core.envs import EnvSpec, register_env
-    from xrl_core.params import ParamSpec
+    from xrl_core.envs.spec import EnvSpec, register_env
+    from xrl_core.foundations.params import ParamSpec
     from xrl_core.metrics.radical import RadicalTerm, register_radical
 
 
@@ -76,7 +76,7 @@ def test_a_plugin_env_is_listed_with_its_own_success_rule(plugin_env):
     assert r.returncode == 0, r.stderr
     envs = {e["id"]: e for e in json.loads(r.stdout)}
     assert envs["CartPole-v1"]["success_rule"] == "truncated"
-    from xrl_core.envs import EnvSpec
+    from xrl_core.envs.spec import EnvSpec
 
     with pytest.raises(ValueError, match="success_rule"):
         EnvSpec("X-v0", "discrete", ("a",), 10, None, False, "replay", outcome=lambda *a: "", success_rule="maybe")
@@ -150,7 +150,7 @@ def test_a_users_env_named_once_in_a_variable_is_known_to_every_command(variable
 def test_plugins_from_entry_points_are_passed_to_the_processes_xrl_starts(tmp_path, monkeypatch):
     """A lean process (the walkers that fork env copies) imports only the plugins named in XRL_PLUGINS,
     so load_plugins leaves there those it found through the installed entry points too."""
-    from xrl_core import plugins
+    from xrl_core.foundations import plugins
 
     (tmp_path / "xrl_entry_point_plugin.py").write_text("")  # registers nothing: the name is what travels
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -8,13 +8,14 @@ import shutil
 import numpy as np
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.checkpoints import CheckpointError, open_checkpoints
+from xrl_core.agents.agent import load_agent
+from xrl_core.agents.checkpoints import CheckpointError, open_checkpoints
 from xrl_core.cli.main import main
-from xrl_core.collect import run_episodes
-from xrl_core.dataset import load_dataset, save_dataset
-from xrl_core.policies import checkpoint_agent, resolve_policy_source
-from xrl_core.engines import BranchSpec, run_branches
+from xrl_core.training.collect import run_episodes
+from xrl_core.data.dataset import load_dataset, save_dataset
+from xrl_core.counterfactuals.policies import checkpoint_agent, resolve_policy_source
+from xrl_core.engines.spec import BranchSpec
+from xrl_core.engines.jobs import run_branches
 
 
 def run(capsys, *argv):
@@ -26,7 +27,7 @@ def run(capsys, *argv):
 @pytest.fixture(scope="module")
 def zoo_run(tmp_path_factory):
     """A tiny zoo-preset run: sampled rollouts and deterministic checkpoint episodes, 2 envs."""
-    from xrl_core.training import train
+    from xrl_core.training.presets import train
 
     out = tmp_path_factory.mktemp("zoo_run")
     return train("Acrobot-v1", timesteps=2048, seed=3, out_dir=out, frozen_episodes=2, eval_episodes=2,
@@ -106,7 +107,7 @@ def test_branches_follow_the_checkpoint_of_each_branch_step():
     """An episode played across a rollout boundary: each branch step gets the weights that acted there."""
     from dataclasses import replace
 
-    from xrl_core.policies import PolicySource
+    from xrl_core.counterfactuals.policies import PolicySource
 
     class Store:
         ids = [4, 5]
@@ -117,7 +118,7 @@ def test_branches_follow_the_checkpoint_of_each_branch_step():
     traj_like = type("T", (), {})()
     source = PolicySource("episode", agent=None, store=Store())
     source._loaded = {4: "policy-4", 5: "policy-5"}
-    from xrl_core.trajectory import Trajectory
+    from xrl_core.data.trajectory import Trajectory
 
     traj = Trajectory(0, 1, np.zeros((11, 2), np.float32), np.zeros(10, np.int64), np.zeros(10), True, False,
                       collected_at_timestep=4100, checkpoint_ids=(4, 5), checkpoint_starts=(0, 6))
@@ -166,7 +167,7 @@ def test_bad_checkpoint_files_are_refused_in_one_line(tiny_run, tmp_path, capsys
     ck = folder / "checkpoints.npz"
     if damage == "other_run":
         store = open_checkpoints(run_.checkpoints)
-        from xrl_core.checkpoints import save_checkpoints
+        from xrl_core.agents.checkpoints import save_checkpoints
 
         save_checkpoints(ck, "Acrobot-v1", "PPO", "another-run",
                          {i: (store.timestep(i), store.state(i)) for i in store.ids})
@@ -177,7 +178,7 @@ def test_bad_checkpoint_files_are_refused_in_one_line(tiny_run, tmp_path, capsys
     elif damage == "lacks_one":
         ds = load_dataset(run_.training_dataset)
         store = open_checkpoints(run_.checkpoints)
-        from xrl_core.checkpoints import save_checkpoints
+        from xrl_core.agents.checkpoints import save_checkpoints
 
         keep = [i for i in store.ids if i != ds.trajectories[-1].checkpoint_ids[-1]]
         save_checkpoints(ck, "Acrobot-v1", "PPO", ds.checkpoints["run_id"],
@@ -235,7 +236,7 @@ def test_another_agent_file_can_play_the_branches_and_render_names_who_played(ti
 def test_long_episodes_across_many_rollouts_keep_every_checkpoint_they_name(tmp_path):
     """Episodes of 500 steps over 128-step rollouts, every 3rd rollout recorded: an episode names up
     to five checkpoints, and the pruning of unneeded weights keeps all of them."""
-    from xrl_core.training import train
+    from xrl_core.training.presets import train
 
     r = train("Acrobot-v1", timesteps=6000, seed=0, out_dir=tmp_path, record_every=3, frozen_episodes=1,
               eval_episodes=1, hyperparams={"n_steps": 128, "n_epochs": 1}, checkpoint_every=0)
@@ -250,7 +251,7 @@ def test_long_episodes_across_many_rollouts_keep_every_checkpoint_they_name(tmp_
 def test_data_recorded_by_another_agent_is_not_said_to_be_played_by_the_loaded_one(tiny_run, zoo_run):
     # A dataset collected by agent B, explained with --agent A: the verdict said "played by the final agent,
     # which also played this episode", and --policy episode blamed missing training checkpoints.
-    from xrl_core.collect import collect
+    from xrl_core.training.collect import collect
 
     loaded = load_agent(tiny_run("Acrobot-v1").agent_path, "Acrobot-v1")
     recorder = load_agent(zoo_run.agent_path, "Acrobot-v1")
@@ -262,7 +263,7 @@ def test_data_recorded_by_another_agent_is_not_said_to_be_played_by_the_loaded_o
     with pytest.raises(CheckpointError, match="recorded by another agent .*pass the agent that recorded it"):
         resolve_policy_source(loaded, ds, "episode")
     # The fidelity tests say so too (they said "the final agent played every tested episode").
-    from xrl_core.fidelity import policy_sentence
+    from xrl_core.explain.fidelity import policy_sentence
 
     said = policy_sentence(resolve_policy_source(loaded, ds), ds.trajectories)
     assert "played every tested episode" not in said and f"another agent (sha256 {recorder.sha256[:12]})" in said

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from _evil import bad_datasets, evil_zip
 
-from xrl_core.assets import bundled
+from xrl_core.data.assets import bundled
 from xrl_core.cli.main import main
 
 LL, LLC, ACRO = "LunarLander-v3", "LunarLanderContinuous-v3", "Acrobot-v1"

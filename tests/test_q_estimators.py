@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from _metrics_fakes import FakeAgent, make_traj, one_step_q, real_prefix, tiny_dataset
 
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import (
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import (
     InvalidParameterError,
     ReplayMismatchError,
     UnknownNameError,
@@ -16,7 +16,7 @@ from xrl_core.errors import (
 )
 from xrl_core.metrics import Q_ESTIMATORS, action_indices, agent_gamma, make_q_estimator
 from xrl_core.metrics import q_estimators as qe
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.trajectory import Trajectory
 
 UNIT_RANGE = (np.zeros(6), np.ones(6))  # bins of 1/2 on every dim: 0.25 -> bin 0, 0.75 -> bin 1
 
@@ -120,7 +120,7 @@ def test_continuous_tabular_uses_the_grid():
     obs[:, 0] = [0.1, 0.2, 0.3]
     traj = Trajectory(episode_id=0, seed=0, observations=obs, actions=np.array([[0.9, -0.8], [0.1, 0.05]], np.float32),
                       rewards=np.array([1.0, 1.0]), terminated=True, truncated=False)
-    from xrl_core.dataset import Dataset
+    from xrl_core.data.dataset import Dataset
 
     est = qe.TabularQ().fit(agent, Dataset("LunarLanderContinuous-v3", [traj]))
     q = est.q_trajectory(traj, agent.values(obs))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from _metrics_fakes import FakeAgent, make_traj, real_prefix, tiny_dataset
 
-from xrl_core.dataset import Dataset
-from xrl_core.errors import (
+from xrl_core.data.dataset import Dataset
+from xrl_core.foundations.errors import (
     DatasetError,
     InvalidParameterError,
     SpaceMismatchError,
@@ -142,7 +142,7 @@ def test_agent_for_another_env():
 
 
 def test_new_trajectory_of_another_shape(scorer):
-    from xrl_core.trajectory import Trajectory
+    from xrl_core.data.trajectory import Trajectory
 
     bad = Trajectory(episode_id=5, seed=0, observations=np.zeros((2, 8), np.float32), actions=np.array([0]),
                      rewards=np.array([0.0]), terminated=True, truncated=False)
@@ -188,7 +188,7 @@ def test_one_call_helpers_match_the_scorer(scorer):
 
 
 def test_steps_for_inspect(scorer):
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     traj = tiny_dataset().by_id(0)
     steps = scorer.score_trajectory(0, "v_goal").steps(get_env_spec("Acrobot-v1"), traj.actions)
@@ -224,7 +224,7 @@ def test_lookahead_scorer_on_real_acrobot_steps():
 
 
 def test_a_torn_cache_file_is_recomputed_not_trusted(tmp_path, monkeypatch):
-    from xrl_core.cache import cache_dir
+    from xrl_core.foundations.cache import cache_dir
 
     monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
     agent = FakeAgent(gamma=0.5)

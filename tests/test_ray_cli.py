@@ -73,7 +73,7 @@ def ray_head(tmp_path):
 
 
 def _explain(cache: Path, *extra: str, auth: dict | None = None) -> dict:
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     ds = load_dataset(ROOT / "assets/LunarLander-v3/frozen.parquet", env_id="LunarLander-v3")
     shortest = min(ds.trajectories, key=lambda t: t.length)

@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from xrl_core.envs import ENVS, get_env_spec, make_env
-from xrl_core.errors import (
+from xrl_core.envs.spec import ENVS, get_env_spec, make_env
+from xrl_core.foundations.errors import (
     InvalidParameterError,
     MissingDependencyError,
     ReplayMismatchError,
@@ -202,7 +202,7 @@ def test_grid_pixels_labels_borders_badges():
 
 
 def test_parallel_workers_started_from_a_server_thread_give_the_same_frames():
-    """The dashboard renders from a script thread: its workers come from a forkserver (xrl_core.executors)."""
+    """The dashboard renders from a script thread: its workers come from a forkserver (xrl_core.engines.executors)."""
     import threading
 
     paths = acrobot_paths(split=2, lengths=(12, 9))
@@ -337,7 +337,7 @@ def test_cli_render_png_video_and_errors(tiny_run, tmp_path, capsys):
     import imageio_ffmpeg
 
     from xrl_core.cli.main import main
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     run = tiny_run(LANDER)
     ds = load_dataset(run.frozen_dataset, env_id=LANDER)
@@ -377,7 +377,7 @@ def test_subtitles_write_importance_as_the_pages_do():
     import numpy as np
 
     from xrl_core.render.captions import step_caption
-    from xrl_core.trajectory import Trajectory
+    from xrl_core.data.trajectory import Trajectory
 
     traj = Trajectory(episode_id=0, seed=0, observations=np.zeros((3, 8), np.float32), actions=np.array([2, 0]),
                       rewards=np.zeros(2), terminated=True, truncated=False)

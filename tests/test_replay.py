@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from _metrics_fakes import RandomPolicy
 
-from xrl_core.collect import run_episodes
-from xrl_core.envs import ENVS, get_env_spec, make_env
-from xrl_core.errors import ReplayMismatchError, StepOutOfRangeError
-from xrl_core.replay import restore_state, verify_replay
-from xrl_core.state_routes import ROUTES
-from xrl_core.trajectory import Trajectory
+from xrl_core.training.collect import run_episodes
+from xrl_core.envs.spec import ENVS, get_env_spec, make_env
+from xrl_core.foundations.errors import ReplayMismatchError, StepOutOfRangeError
+from xrl_core.envs.replay import restore_state, verify_replay
+from xrl_core.envs.state_routes import ROUTES
+from xrl_core.data.trajectory import Trajectory
 
 
 @pytest.fixture(scope="module", params=ENVS.names())

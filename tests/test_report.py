@@ -43,8 +43,8 @@ def test_report_is_one_self_contained_file_with_the_explained_branches(acrobot_f
 
 
 def test_report_escapes_what_comes_from_data():
-    from xrl_core.counterfactuals import CounterfactualResult
-    from xrl_core.report_html import ReportContent, report_html
+    from xrl_core.counterfactuals.records import CounterfactualResult
+    from xrl_core.explain.report_html import ReportContent, report_html
 
     result = CounterfactualResult("Acrobot-v1", 1, 2, {"return": -5.0, "length": 5, "outcome": "goal reached"}, [],
                                   {"total": 0, "worse": 0, "equal": 0, "better": 0}, "<script>alert(1)</script>", {},
@@ -116,12 +116,12 @@ def test_report_opens_offline_in_chromium_and_its_video_plays(acrobot_files, tmp
 def test_the_cli_and_the_dashboard_path_make_the_same_video_file(acrobot_files, tmp_path, capsys, tiny_run):
     """`xrl render` and the dashboard (pipeline.explain, then render.counterfactual_video) give the
     same bytes for the same selection: one title, one set of labels, one cache key."""
-    from xrl_core.agents import load_agent
-    from xrl_core.counterfactuals import CounterfactualConfig
-    from xrl_core.dataset import load_dataset
+    from xrl_core.agents.agent import load_agent
+    from xrl_core.counterfactuals.records import CounterfactualConfig
+    from xrl_core.data.dataset import load_dataset
     from xrl_core.metrics import Scorer
-    from xrl_core.pipeline import explain
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.explain.pipeline import explain
+    from xrl_core.counterfactuals.policies import resolve_policy_source
     from xrl_core.render import counterfactual_video
 
     r = tiny_run("Acrobot-v1")
@@ -140,7 +140,7 @@ def test_the_cli_and_the_dashboard_path_make_the_same_video_file(acrobot_files, 
 def test_report_warns_when_the_q_estimator_sees_one_action_at_most_steps(tmp_path, capsys):
     """The bundled frozen Acrobot data under tabular Q: dQ = 0 at 88% of its steps; the report says
     so beside its ranking, as `xrl rank` does."""
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     out = tmp_path / "r.html"
     code, _, err = run(capsys, "report", "--env", "Acrobot-v1", "--dataset", str(bundled("Acrobot-v1").dataset("frozen")),
@@ -173,7 +173,7 @@ def test_report_ranks_with_the_options_given_and_its_commands_carry_them(acrobot
 
 
 def test_reproduce_commands_keep_where_the_agent_and_data_came_from():
-    from xrl_core.report_html import reproduce_commands
+    from xrl_core.explain.report_html import reproduce_commands
 
     cmds = reproduce_commands("my/Env-v0", "v_goal", 3, 7, "episode", "a.zip", None, "r.html",
                               source_options=["--env-module", "my_pkg", "--dataset-kind", "frozen"],

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from xrl_core.metrics.report import KEPT_SEEDS_NOTE, SEEDS_HEADING, results_markdown, write_results
+from xrl_core.explain.report import KEPT_SEEDS_NOTE, SEEDS_HEADING, results_markdown, write_results
 
 
 def test_a_run_without_runs_keeps_the_seed_tables_marked_as_kept(tmp_path):

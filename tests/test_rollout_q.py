@@ -15,13 +15,14 @@ import json
 import numpy as np
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.assets import bundled
-from xrl_core.dataset import Dataset, load_dataset
-from xrl_core.errors import InvalidParameterError
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import bundled
+from xrl_core.data.dataset import Dataset, load_dataset
+from xrl_core.foundations.errors import InvalidParameterError
 from xrl_core.metrics import Scorer, action_indices, make_q_estimator
 from xrl_core.metrics import rollout_q as rq
-from xrl_core.engines import BranchRollout, BranchSpec, run_branches
+from xrl_core.engines.spec import BranchRollout, BranchSpec
+from xrl_core.engines.jobs import run_branches
 
 
 def _return_to_go(traj, gamma: float) -> np.ndarray:
@@ -112,7 +113,7 @@ def test_sampled_continuations_are_the_branches_seeded_as_counterfactuals_are(la
 
 
 def test_the_numbers_do_not_depend_on_the_engine_and_are_cached_by_content(lander, monkeypatch):
-    import xrl_core.engines as rollouts
+    import xrl_core.engines.jobs as rollouts
 
     agent, ds, traj = lander
     params = {"horizon": 10, "hold": 2}
@@ -129,7 +130,7 @@ def test_the_numbers_do_not_depend_on_the_engine_and_are_cached_by_content(lande
     def no_play(*a, **k):
         raise AssertionError("played again: the cache was not used")
 
-    monkeypatch.setattr(rollouts, "run_branch_jobs", no_play)
+    monkeypatch.setattr(rq, "run_branch_jobs", no_play)  # where the estimator looks it up
     assert np.array_equal(inline.q_trajectory(traj, None), q_tree)  # the other engine reads the same entry
     with pytest.raises(AssertionError, match="played again"):  # other parameters: another entry
         make_q_estimator("rollout", {**params, "horizon": 11}).fit(agent, ds).q_trajectory(traj, None)
@@ -187,7 +188,7 @@ def test_parameters_and_their_errors():
 
 
 def test_the_cost_counts_steps_actions_samples_and_the_horizon():
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     spec = get_env_spec("LunarLander-v3")
     c = rq.rollout_cost(spec, [3, 100], {"horizon": 2, "samples": 2})
@@ -199,7 +200,7 @@ def test_the_cost_counts_steps_actions_samples_and_the_horizon():
 
 def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_one_line(acrobot, tmp_path, capsys):
     from xrl_core.cli.main import main
-    from xrl_core.dataset import save_dataset
+    from xrl_core.data.dataset import save_dataset
 
     agent, ds, _ = acrobot
     small = Dataset(env_id=ds.env_id, trajectories=sorted(ds.trajectories, key=lambda t: t.length)[:3], kind="frozen",
@@ -223,14 +224,14 @@ def test_rank_and_inspect_take_the_rollout_estimator_and_stream_refuses_it_in_on
 
 
 def test_trajectories_play_together_in_chunks_of_bounded_size_and_the_scorer_asks_once(acrobot, monkeypatch):
-    import xrl_core.engines as rollouts
+    import xrl_core.engines.jobs as rollouts
 
     agent, ds, _ = acrobot
     trajs = sorted(ds.trajectories, key=lambda t: t.length)[:3]
     small = Dataset(env_id=ds.env_id, trajectories=trajs, kind="frozen", agent_sha256=ds.agent_sha256)
     monkeypatch.setenv("XRL_NO_CACHE", "1")
     runs, real = [], rollouts.run_branch_jobs
-    monkeypatch.setattr(rollouts, "run_branch_jobs", lambda agent, jobs, **k: runs.append(len(jobs)) or real(agent, jobs, **k))
+    monkeypatch.setattr(rq, "run_branch_jobs", lambda agent, jobs, **k: runs.append(len(jobs)) or real(agent, jobs, **k))
     together = make_q_estimator("rollout", {"horizon": 5}).fit(agent, small).q_trajectories(trajs)
     assert runs == [3]
     monkeypatch.setattr(rq, "CHUNK_STEPS", 1)  # every trajectory a chunk of its own

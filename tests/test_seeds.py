@@ -7,7 +7,7 @@ import shutil
 import pytest
 
 from xrl_core.cli.main import main
-from xrl_core.metrics.report import (
+from xrl_core.explain.report import (
     MetricRow,
     ReproduceResult,
     seed_summary,

@@ -4,15 +4,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from xrl_core.agents import load_agent
-from xrl_core.assets import bundled
-from xrl_core.dataset import Dataset, load_dataset, save_dataset
-from xrl_core.dataset.parquet import row_group_bounds
-from xrl_core.dataset.stream import DatasetStream
-from xrl_core.errors import DatasetError, InvalidParameterError
+from xrl_core.agents.agent import load_agent
+from xrl_core.data.assets import bundled
+from xrl_core.data.dataset import Dataset, load_dataset, save_dataset
+from xrl_core.data.dataset.parquet import row_group_bounds
+from xrl_core.data.dataset.stream import DatasetStream
+from xrl_core.foundations.errors import DatasetError, InvalidParameterError
 from xrl_core.metrics import Scorer, report_metrics
 from xrl_core.metrics.streaming import _ExactPercentiles, stream_scores
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.trajectory import Trajectory
 
 
 def _bits(x) -> np.ndarray:
@@ -38,7 +38,7 @@ def test_row_groups_close_at_the_step_budget():
 
 
 def test_writer_cuts_row_groups_and_old_readers_read_one_table(tmp_path, monkeypatch):
-    import xrl_core.dataset.parquet as P
+    import xrl_core.data.dataset.parquet as P
 
     monkeypatch.setattr(P, "ROW_GROUP_STEPS", 50)
     rng = np.random.default_rng(0)
@@ -53,7 +53,7 @@ def test_writer_cuts_row_groups_and_old_readers_read_one_table(tmp_path, monkeyp
 
 @pytest.mark.parametrize("chunk", [1, 4, 1000])
 def test_streamed_episodes_are_the_loaded_ones(tmp_path, monkeypatch, chunk):
-    import xrl_core.dataset.parquet as P
+    import xrl_core.data.dataset.parquet as P
 
     monkeypatch.setattr(P, "ROW_GROUP_STEPS", 64)
     rng = np.random.default_rng(1)
@@ -122,7 +122,7 @@ def _in_memory(env_id, path, q_estimator="tabular"):
 
 
 def _check_equal(scorer, streamed, metrics):
-    from xrl_core.metrics.report import v_diagnostics
+    from xrl_core.explain.report import v_diagnostics
 
     record = scorer.record()
     assert next(iter(streamed.values())).diagnostics == v_diagnostics(scorer)
@@ -192,7 +192,7 @@ def test_lookahead_streams_as_it_scores_in_memory(tmp_path):
 
 
 def test_native_and_a_foreign_agent_are_refused():
-    from xrl_core.errors import SpaceMismatchError
+    from xrl_core.foundations.errors import SpaceMismatchError
 
     path = bundled("Acrobot-v1").dataset("frozen")
     agent = load_agent(bundled("LunarLander-v3").agent, "LunarLander-v3")

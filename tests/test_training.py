@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from xrl_core.agents import load_agent
-from xrl_core.collect import TRAIN_SEED_LIMIT, collect
-from xrl_core.dataset import load_dataset
-from xrl_core.replay import verify_replay
+from xrl_core.agents.agent import load_agent
+from xrl_core.training.collect import TRAIN_SEED_LIMIT, collect
+from xrl_core.data.dataset import load_dataset
+from xrl_core.envs.replay import verify_replay
 
 
 def test_tiny_training_run_is_replayable_and_ordered(tiny_run):
@@ -44,7 +44,7 @@ def test_collect_then_replay_every_episode(tiny_run):
 
 
 def test_interrupted_training_keeps_what_it_had(tmp_path, monkeypatch):
-    from xrl_core import training
+    from xrl_core.training import presets as training
 
     calls = {"n": 0}
 
@@ -77,7 +77,7 @@ def test_train_refuses_a_folder_that_holds_a_run_before_any_work(tmp_path, capsy
 
 
 def test_overwrite_replaces_the_whole_run_and_progress_counts_whole_rollouts(tmp_path):
-    from xrl_core import training
+    from xrl_core.training import presets as training
 
     (tmp_path / "frozen.parquet").write_bytes(b"the first run's frozen episodes")
     seen = []

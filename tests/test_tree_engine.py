@@ -15,10 +15,12 @@ import numpy as np
 import pytest
 
 from _evil import nudged
-from xrl_core.agents import load_agent
-from xrl_core.collect import run_episodes
-from xrl_core.counterfactuals import alternative_indices
-from xrl_core.engines import BranchSpec, choose_engine, run_branches, tree_groups, tree_replay_steps
+from xrl_core.agents.agent import load_agent
+from xrl_core.training.collect import run_episodes
+from xrl_core.counterfactuals.records import alternative_indices
+from xrl_core.engines.spec import BranchSpec
+from xrl_core.engines.jobs import choose_engine, run_branches
+from xrl_core.engines.tree import tree_groups, tree_replay_steps
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +55,8 @@ def test_the_tree_engine_plays_the_inline_engines_branches_bit_for_bit(lander, h
 def test_branches_cut_by_the_time_limit_end_as_the_inline_engines_do():
     """The copies play gymnasium's TimeLimit themselves (the env inside it, truncated at its step
     count): the bundled agent hovers for the rest of the 1000 steps in some of these branches."""
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
 
     assets = bundled("LunarLander-v3")
     agent = load_agent(assets.agent, "LunarLander-v3")
@@ -104,9 +106,9 @@ def test_rows_the_copy_is_unsure_of_are_answered_by_torch(lander, monkeypatch):
 
 
 def test_the_policy_that_acted_plays_its_branches_on_the_tree_engine_too():
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.counterfactuals.policies import resolve_policy_source
 
     b = bundled("LunarLander-v3")
     agent = load_agent(b.agent, "LunarLander-v3")
@@ -123,9 +125,9 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
     """Rows of one group on both sides of a checkpoint switch, every row asking torch (an impossible
     margin): a tick asks for each policy's rows, the second question only once the first is answered."""
     import xrl_core.engines.numpy_policy as gn
-    from xrl_core.assets import bundled
-    from xrl_core.dataset import load_dataset
-    from xrl_core.policies import resolve_policy_source
+    from xrl_core.data.assets import bundled
+    from xrl_core.data.dataset import load_dataset
+    from xrl_core.counterfactuals.policies import resolve_policy_source
 
     b = bundled("LunarLander-v3")
     agent = load_agent(b.agent, "LunarLander-v3")
@@ -142,9 +144,9 @@ def test_a_group_whose_rows_two_policies_play_asks_one_question_at_a_time(monkey
           run_branches(agent, traj, specs, policies=policies, engine="tree"))
 
     # The copy's loop itself (lockstep with the copy-or-ask source), in this process.
-    from xrl_core.engines import BATCH, act_rows
+    from xrl_core.engines.lockstep import BATCH, act_rows
     from xrl_core.engines.walker import ActionSet, play_group
-    from xrl_core.lean_env import make_branch_env
+    from xrl_core.engines.lean_env import make_branch_env
 
     acting = [policies.for_step(specs[0].step), policies.for_step(specs[-1].step)]
     group = [(i, sp, acting.index(policies.for_step(sp.step)), None) for i, sp in enumerate(specs)]
@@ -175,7 +177,7 @@ def test_groups_that_would_take_an_env_back_are_refused(lander, monkeypatch):
     # instead of playing a branch from the wrong state.
     import xrl_core.engines.tree as tree
     from xrl_core.engines.walker import walk
-    from xrl_core.lean_env import make_branch_env
+    from xrl_core.engines.lean_env import make_branch_env
 
     agent, traj = lander
     real = tree.tree_groups
@@ -201,7 +203,7 @@ def test_groups_that_would_take_an_env_back_are_refused(lander, monkeypatch):
 
 
 def test_the_tree_engine_refuses_an_episode_that_does_not_replay(lander):
-    from xrl_core.errors import ReplayMismatchError
+    from xrl_core.foundations.errors import ReplayMismatchError
 
     agent, traj = lander
     bad = nudged(traj, 4, column=1)
@@ -293,7 +295,7 @@ def test_groups_cover_every_branch_once_in_step_order():
 
 @pytest.mark.parametrize("engine", ["inline", "tree"])
 def test_every_engine_refuses_a_step_outside_the_episode_before_any_work(lander, engine):
-    from xrl_core.errors import StepOutOfRangeError
+    from xrl_core.foundations.errors import StepOutOfRangeError
 
     agent, traj = lander
     for step in (-1, traj.length + 1):
@@ -347,7 +349,7 @@ class _MainEngineOnly:
 
 
 def test_an_env_that_raises_in_a_forked_copy_is_reported(lander, tmp_path, monkeypatch):
-    from xrl_core.envs import ENV_MODULES_VAR, get_env_spec, load_env_modules
+    from xrl_core.envs.spec import ENV_MODULES_VAR, get_env_spec, load_env_modules
 
     name = f"failing_envs_{os.getpid()}"
     (tmp_path / f"{name}.py").write_text(FAILING_ENV.replace("{name}", name))
@@ -416,7 +418,7 @@ def test_a_raw_continuous_action_is_forced_as_recorded_on_every_engine(cont_land
 
 def test_tree_jobs_in_worker_processes_leave_no_walker_behind(lander):
     """A worker leaves with os._exit: a walker it started must not outlive it (orphaned)."""
-    from xrl_core.engines import BranchJob, run_branch_jobs
+    from xrl_core.engines.jobs import BranchJob, run_branch_jobs
 
     agent, traj = lander
     specs = _specs(agent, traj, every=6)

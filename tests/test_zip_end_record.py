@@ -8,8 +8,8 @@ import zipfile
 
 import pytest
 
-from xrl_core import uploads
-from xrl_core.uploads import ArchiveError, check_end_record, extract_zip
+from xrl_core.explain import uploads
+from xrl_core.explain.uploads import ArchiveError, check_end_record, extract_zip
 
 
 def many_entries(path, n: int) -> None:

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from xrl_core import uploads
-from xrl_core.errors import InvalidParameterError, NotRenderableError
+from xrl_core.explain import uploads
+from xrl_core.foundations.errors import InvalidParameterError, NotRenderableError
 
 
 def _zip(tmp_path, entries, name="u.zip"):
@@ -112,7 +112,7 @@ def test_any_archive_lands_inside_its_folder_or_is_refused(tmp_path, names, cut)
 
 
 def test_an_sb3_model_zip_is_told_from_a_zipped_folder(tmp_path):
-    from xrl_core.assets import bundled
+    from xrl_core.data.assets import bundled
 
     assert uploads.is_sb3_model_zip(bundled("Acrobot-v1").agent)
     assert not uploads.is_sb3_model_zip(_zip(tmp_path, [("ppo/Acrobot-v1_1/Acrobot-v1.zip", b"m")], "z.zip"))
@@ -121,7 +121,7 @@ def test_an_sb3_model_zip_is_told_from_a_zipped_folder(tmp_path):
 
 
 def test_content_sha256_of_a_folder_follows_its_files(tmp_path):
-    from xrl_core.io import content_sha256
+    from xrl_core.foundations.io import content_sha256
 
     (tmp_path / "d" / "sub").mkdir(parents=True)
     (tmp_path / "d" / "sub" / "a").write_bytes(b"1")
@@ -135,9 +135,9 @@ def test_content_sha256_of_a_folder_follows_its_files(tmp_path):
 
 
 def test_the_env_list_offers_what_xrl_handles_and_nothing_else(tmp_path, monkeypatch):
-    from xrl_core import env_catalog
-    from xrl_core.env_catalog import pickable_env_ids
-    from xrl_core.envs import ENVS
+    from xrl_core.envs import catalog as env_catalog
+    from xrl_core.envs.catalog import pickable_env_ids
+    from xrl_core.envs.spec import ENVS
 
     monkeypatch.setattr(env_catalog, "_CHECKED", {})  # look at every env again, here
     monkeypatch.chdir(tmp_path)

@@ -15,15 +15,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_agent_zip import hostile_pickles
 
-from xrl_core.agents import load_agent
-from xrl_core.errors import (
+from xrl_core.agents.agent import load_agent
+from xrl_core.foundations.errors import (
     AgentLoadError,
     SpaceMismatchError,
     UnsupportedSpaceError,
     UntrustedAgentError,
 )
-from xrl_core.vecnormalize import ObsNormalizer, read_vecnormalize
-from xrl_core.zoo import config_normalizes, pick_model, read_config
+from xrl_core.agents.vecnormalize import ObsNormalizer, read_vecnormalize
+from xrl_core.agents.zoo import config_normalizes, pick_model, read_config
 
 ENV = "Acrobot-v1"
 
@@ -123,7 +123,7 @@ def test_the_trusted_path_reads_the_same_statistics(zoo_run):
 def test_collected_observations_stay_raw(zoo_run, tmp_path):
     import gymnasium as gym
 
-    from xrl_core.collect import collect
+    from xrl_core.training.collect import collect
 
     agent = load_agent(zoo_run[0], ENV)
     ds = collect(agent, 2, seed=3)
@@ -252,7 +252,7 @@ def test_stand_ins_never_run_sb3_code_and_class_attributes_cannot_be_set(zoo_run
                                          ("torch.nn.modules.activation", "Tanh"), ("numpy", "load"),
                                          ("gymnasium.spaces", "np"), ("builtins", "bytes")])
 def test_the_vecnormalize_allow_list_is_narrower_than_the_agents(module, name):
-    from xrl_core.vecnormalize import _resolve
+    from xrl_core.agents.vecnormalize import _resolve
 
     with pytest.raises(UntrustedAgentError):
         _resolve(module, name)
@@ -275,7 +275,7 @@ def test_a_zoo_folder_through_the_cli(zoo_run, tmp_path, capsys):
     import json
 
     from xrl_core.cli.main import main
-    from xrl_core.dataset import load_dataset
+    from xrl_core.data.dataset import load_dataset
 
     folder, model, venv = zoo_run
     out = tmp_path / "d.parquet"
@@ -308,7 +308,7 @@ def test_the_algorithm_of_a_zoo_folder_is_read_without_loading_it(zoo_run, tmp_p
     """What the dashboard's sidebar asks to offer the Q-estimators: from the layout, else the model's JSON."""
     import shutil
 
-    from xrl_core.agents import algorithm_of
+    from xrl_core.agents.agent import algorithm_of
 
     folder, _, _ = zoo_run
     assert algorithm_of(folder, ENV) == "PPO"

@@ -5,12 +5,17 @@ from __future__ import annotations
 
 import hashlib
 from contextlib import contextmanager
+from pathlib import Path
 
 import streamlit as st
 
 from dashboard import loaders, messages, pages, selection, session
-from xrl_core import uploads
-from xrl_core.errors import DatasetError
+from xrl_core.data.dataset import save_dataset
+from xrl_core.data.minari_io import find_minari_dataset, import_minari, read_minari_facts
+from xrl_core.envs.catalog import pickable_env_ids
+from xrl_core.explain import uploads
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.foundations.io import atomic_write_bytes
 
 sel = selection.selection()
 
@@ -30,8 +35,6 @@ st.warning(
 
 @st.cache_data(show_spinner="Listing the installed environments…")
 def _env_ids() -> list[str]:
-    from xrl_core.env_catalog import pickable_env_ids
-
     return pickable_env_ids()
 
 
@@ -44,7 +47,7 @@ env_id = st.selectbox(
          " Discrete or Box; type to search. The bundled ones come first.")
 bundled_env = selection.has_bundled(env_id)
 with messages.user_errors():
-    from xrl_core.envs import get_env_spec
+    from xrl_core.envs.spec import get_env_spec
 
     spec = get_env_spec(env_id)
 st.caption(f"{env_id}: {spec.description or spec.action_kind + ' actions'}"
@@ -54,8 +57,6 @@ st.caption(f"{env_id}: {spec.description or spec.action_kind + ' actions'}"
 
 def _save(name: str, data: bytes, suffix: str) -> str:
     """The upload in this session's folder, named by its content hash; errors name it as uploaded."""
-    from xrl_core.io import atomic_write_bytes
-
     digest = hashlib.sha256(data).hexdigest()[:16]
     path = session.session_dir() / f"{digest}{suffix}"
     if not path.exists() or hashlib.sha256(path.read_bytes()).hexdigest()[:16] != digest:
@@ -66,8 +67,6 @@ def _save(name: str, data: bytes, suffix: str) -> str:
 
 def _unpacked(name: str, zip_path: str, what: str) -> str:
     """The zip's folder, unpacked once per content into this session's folder (untrusted: see uploads.extract_zip)."""
-    from pathlib import Path
-
     folder = Path(zip_path).with_suffix(".d")
     # Unpacked on an earlier run when the folder exists: the same content, the same folder.
     root = uploads.archive_root(folder) if folder.exists() else uploads.extract_zip(zip_path, folder,
@@ -100,7 +99,6 @@ def _dataset_path(name: str, data: bytes) -> str:
     if not name.lower().endswith(".zip"):
         uploads.check_parquet_bytes(name, data)
         return _save(name, data, ".parquet")
-    from pathlib import Path
 
     zip_path = _save(name, data, ".zip")
     out = Path(zip_path).with_suffix(".parquet")
@@ -125,9 +123,6 @@ def _named(name: str):
 
 def _import_minari(name: str, zip_path: str, out) -> None:
     """The zipped Minari dataset unpacked, checked for this env and imported into the Parquet ``out``."""
-    from xrl_core.dataset import save_dataset
-    from xrl_core.minari_io import find_minari_dataset, import_minari, read_minari_facts
-
     source = find_minari_dataset(_unpacked(name, zip_path, "a Minari dataset"))
     facts = read_minari_facts(source)
     if facts.env_id != env_id:
@@ -172,8 +167,8 @@ with tab_agent:
                                    help="Episode i is reset with seed + i."))
         stochastic = c3.checkbox("Stochastic policy", value=False, key="byo_stochastic")
         if st.button("Collect dataset", type="primary", key="byo_collect", icon=":material/play_arrow:"):
-            from xrl_core.collect import collect
-            from xrl_core.dataset import save_dataset
+            from xrl_core.training.collect import collect
+            from xrl_core.data.dataset import save_dataset
 
             bar = st.progress(0.0, text="Playing episodes…")
 
@@ -213,7 +208,7 @@ with tab_dataset:
         with messages.user_errors(stop=False, hints=messages.BYO_HINTS), session.kept_if_accepted():
             data = _read(d_upload, d_name, session.DATASET_UPLOAD_LIMIT_MB)
             path = _dataset_path(d_name, data)
-            from xrl_core.dataset import read_metadata
+            from xrl_core.data.dataset import read_metadata
 
             file_env = read_metadata(path).get("env_id")
             if file_env != env_id:
@@ -230,7 +225,7 @@ with tab_dataset:
                 if which == "uploaded" and own_agent:
                     agent_path = own_agent["path"]
                 else:
-                    from xrl_core.assets import bundled
+                    from xrl_core.data.assets import bundled
 
                     agent_path = str(bundled(env_id).agent)
                 agent_sha = loaders.file_sha256(agent_path)

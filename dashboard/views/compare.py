@@ -5,8 +5,9 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import baselines_view, context, glossary, loaders, messages
-from xrl_core import charts
+from xrl_core.explain import charts
 from xrl_core.metrics.baselines import band_text
+from xrl_core.metrics.intervals import bootstrap_intervals
 
 st.title("Metric comparison")
 ctx = context.load_context()
@@ -23,8 +24,6 @@ for label, warning in comparison.warnings.items():
 
 
 def _intervals(draws: int, seed: int, progress):
-    from xrl_core.metrics.intervals import bootstrap_intervals
-
     with messages.user_errors():
         return bootstrap_intervals(ctx.scorer, [r["metric"] for r in comparison.rows], k, draws, seed,
                                    aggregate=ctx.choice.aggregate, progress=progress)

@@ -6,8 +6,8 @@ import streamlit as st
 
 from dashboard import agent_versus, cf_view, context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
-from xrl_core import ui_records
-from xrl_core.counterfactuals import DEFAULT_SAMPLES, CounterfactualConfig
+from xrl_core.explain import ui_records
+from xrl_core.counterfactuals.records import DEFAULT_SAMPLES, CounterfactualConfig
 
 CRITICAL_SHOWN = 10
 CONTINUATIONS = {"auto": "as the episode was played ({played})", "mode": "its mode (one rollout each)",

@@ -7,8 +7,8 @@ from pathlib import Path
 import streamlit as st
 
 from dashboard import cf_view, context, pages
-from xrl_core import exports, ui_records
-from xrl_core import io as xrl_io
+from xrl_core.explain import exports, ui_records
+from xrl_core.foundations import io as xrl_io
 
 st.title("Downloads")
 ctx = context.load_context()

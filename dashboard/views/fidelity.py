@@ -1,5 +1,5 @@
 """Can I trust this metric? Randomize a metric's critical steps and see whether the return moves more
-than when the same number of other steps is randomized (xrl_core.fidelity)."""
+than when the same number of other steps is randomized (xrl_core.explain.fidelity)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import pandas as pd
 import streamlit as st
 
 from dashboard import cf_view, context, messages
-from xrl_core import fidelity, shipped
-from xrl_core.io import to_json_bytes
+from xrl_core.explain import fidelity
+from xrl_core.data import shipped
+from xrl_core.foundations.io import to_json_bytes
 from xrl_core.metrics import report_metrics
 
 KIND_BOX = {"faithful": st.success, "partly": st.info, "unclear": st.warning, "unfaithful": st.error,

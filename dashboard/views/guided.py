@@ -3,7 +3,7 @@ in words for people who do not work on reinforcement learning.
 
 The first screen (1280x720) holds the headline sentence, the video of the branches (playing) and one
 line saying who plays them; the story, the statistics and how far the metric can be trusted follow
-below and in expanders. The page shows a demo bundle (xrl_core.demo): shipped with the bundled data or
+below and in expanders. The page shows a demo bundle (xrl_core.explain.demo): shipped with the bundled data or
 stored by an earlier run or `xrl warm`, it is served without loading the agent; otherwise it is
 computed here (with its progress) and stored for the next visitor."""
 
@@ -14,8 +14,8 @@ import streamlit as st
 from dashboard import cf_view, context, messages, pages, selection
 from dashboard.loaders import cached_dataset, cached_facts
 from dashboard.messages import user_errors
-from xrl_core import demo, sentences
-from xrl_core.envs import get_env_spec
+from xrl_core.explain import demo, sentences
+from xrl_core.envs.spec import get_env_spec
 
 # What the Q of each built-in estimator is, in words: "the agent's own estimate" only where it is the agent's.
 ESTIMATE_WORDS = {

@@ -4,17 +4,10 @@ from __future__ import annotations
 
 import streamlit as st
 
-from dashboard import (
-    baselines_view,
-    context,
-    glossary,
-    loaders,
-    messages,
-    pages,
-    selection,
-)
-from xrl_core import ui_records
-from xrl_core.summary import dataset_summary
+from dashboard import baselines_view, context, glossary, loaders, messages, pages, selection
+from xrl_core.data.summary import dataset_summary
+from xrl_core.explain import ui_records
+from xrl_core.metrics.intervals import bootstrap_intervals
 
 st.title("Know your trajectory")
 st.markdown(
@@ -83,8 +76,6 @@ baselines_view.coverage_warning(ctx.choice.label, ctx.q_coverage)
 
 
 def _intervals(draws: int, seed: int, progress):
-    from xrl_core.metrics.intervals import bootstrap_intervals
-
     full = context.load_context()
     with messages.user_errors():
         return bootstrap_intervals(full.scorer, [full.choice.metric], sel.top_k, draws, seed,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import context, glossary, pages, selection
-from xrl_core import ui_records
+from xrl_core.explain import ui_records
 
 st.title("Ranked trajectories")
 ctx = context.load_ranking()

@@ -1,12 +1,12 @@
 """Across training: every recorded episode against the training step it began at, and one moment replayed
-by a strip of training checkpoints (xrl_core.drift), side by side."""
+by a strip of training checkpoints (xrl_core.explain.drift), side by side."""
 
 from __future__ import annotations
 
 import streamlit as st
 
 from dashboard import cf_view, context, messages, selection
-from xrl_core import charts, ui_records
+from xrl_core.explain import charts, ui_records
 
 MAX_PANELS = 8  # checkpoints in one video strip: more panels are too small to read
 DEFAULT_PANELS = 5
@@ -40,7 +40,7 @@ if st.session_state.get("training_step", 0) > traj.length - 1:  # kept from a lo
 step = st.number_input("Moment (step)", 0, traj.length - 1, int(step), key="training_step",
                        help="The step to replay; by default the episode's most critical step under the metric.")
 
-from xrl_core.policies import resolve_policy_source  # noqa: E402  (the agent is loaded by now)
+from xrl_core.counterfactuals.policies import resolve_policy_source  # noqa: E402  (the agent is loaded by now)
 
 with messages.user_errors():
     store = resolve_policy_source(ctx.agent, ctx.dataset, "episode").store
@@ -55,7 +55,7 @@ key = ("drift", ctx.agent_key, ctx.dataset_key, int(episode), int(step), tuple(s
 result = st.session_state.get("training_drift", {}).get(key)
 if st.button("Replay this moment with these checkpoints", type="primary", key="training_run",
              disabled=not chosen_ids) and result is None:
-    from xrl_core.drift import drift, drift_video
+    from xrl_core.explain.drift import drift, drift_video
 
     with st.status("Every checkpoint plays on from the moment…", expanded=True) as status:
         on_rollout, on_frame = cf_view.rollout_and_video_bars()

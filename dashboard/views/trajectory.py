@@ -6,7 +6,7 @@ import streamlit as st
 
 from dashboard import context, glossary, messages, pages, selection
 from dashboard.timeline import clickable_timeline
-from xrl_core import ui_records
+from xrl_core.explain import ui_records
 
 # Seek the page's episode video to the chosen step's frame once it can play (re-run with every new step).
 SEEK_SCRIPT = """<script>

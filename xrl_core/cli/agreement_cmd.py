@@ -19,11 +19,24 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
+from xrl_core.counterfactuals.policies import resolve_policy_source
+from xrl_core.explain.agreement import (
+    DEFAULT_CHECKPOINTS,
+    DEFAULT_DRAWS,
+    DEFAULT_TOP_K,
+    DEFAULT_WINDOW,
+    MAX_DRAWS,
+    agreement,
+    agreement_estimate,
+    check_choice,
+    choose_checkpoints,
+)
+from xrl_core.explain.metric_choice import MetricChoice
+from xrl_core.foundations.errors import DatasetError
+from xrl_core.foundations.params import parse_assignments
 
 
 def register(sub) -> None:
-    from xrl_core.agreement import DEFAULT_CHECKPOINTS, DEFAULT_DRAWS, DEFAULT_TOP_K, DEFAULT_WINDOW
-
     p = sub.add_parser(
         "agreement",
         help="rank agreement across training: score the episodes with each checkpoint as the agent and compare"
@@ -56,11 +69,6 @@ def register(sub) -> None:
 
 
 def cmd_agreement(args) -> int:
-    from xrl_core.agreement import MAX_DRAWS, agreement, agreement_estimate, check_choice, choose_checkpoints
-    from xrl_core.metric_choice import MetricChoice
-    from xrl_core.params import parse_assignments
-    from xrl_core.policies import resolve_policy_source
-
     # Every input a user can get wrong fails here, in one line, before an agent is loaded.
     check_episode_count("--top", args.top)
     check_range("--window", args.window, 0, 100_000)
@@ -74,8 +82,6 @@ def cmd_agreement(args) -> int:
     dataset = load_dataset_arg(args)
     agent = load_agent_arg(args)
     if not dataset.has_checkpoints and not args.checkpoints_file:
-        from xrl_core.errors import DatasetError
-
         raise DatasetError(f"{dataset.path or 'the dataset'} names no training checkpoints, so there is no training to"
                            " compare across: record the data with `xrl train`, or pass --checkpoints-file")
     store = resolve_policy_source(agent, dataset, "episode", args.checkpoints_file).store

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import re
 import sys
+from argparse import Namespace
+from pathlib import Path
 
+from xrl_core.agents.agent import load_agent
 from xrl_core.cli.common import (
+    SEED_MAX,
     add_backend_options,
     add_env_options,
     add_json_option,
@@ -15,12 +21,37 @@ from xrl_core.cli.common import (
     executor_arg,
     load_agent_arg,
     load_dataset_arg,
+    parse_metric,
     print_json,
     progress_bar,
     sample_filters,
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, FOLDER, path_role
+from xrl_core.counterfactuals.job_cost import q_estimate
+from xrl_core.data.assets import resolve_dataset
+from xrl_core.data.dataset import load_dataset
+from xrl_core.data.dataset.stream import DatasetStream
+from xrl_core.data.episode_filter import describe, filter_dataset
+from xrl_core.data.summary import format_share
+from xrl_core.envs.spec import ENVS, get_env_spec
+from xrl_core.explain.exports import ranking_export
+from xrl_core.explain.report import (
+    default_results_path,
+    ranking_summary,
+    reproduce,
+    seed_summary,
+    seeds_markdown,
+    v_final_columns,
+    write_results,
+)
+from xrl_core.foundations.errors import AssetNotFoundError, DatasetError, InvalidParameterError, OutputPathError
+from xrl_core.foundations.io import check_writable
+from xrl_core.foundations.params import parse_assignments
+from xrl_core.metrics import Q_ESTIMATORS, Scorer, make_q_estimator
+from xrl_core.metrics.baselines import band_text, chance_sentences, p_text
+from xrl_core.metrics.intervals import MAX_DRAWS, bootstrap_intervals
+from xrl_core.metrics.streaming import stream_scores
 
 
 def register(sub) -> None:
@@ -71,44 +102,29 @@ def register(sub) -> None:
 
 
 def _scorer(args, agent, dataset, executor=None):
-    from xrl_core.metrics import Scorer
-    from xrl_core.params import parse_assignments
-
     return Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
 
 
 def _confirm_q(args, agent, dataset, trajectories=None) -> None:
     """The Q-estimator's cost (lookahead, rollout) said before it runs; above the threshold, asked (--yes)."""
-    from xrl_core.job_cost import q_estimate
-    from xrl_core.params import parse_assignments
-
     confirm_job(args, q_estimate(args.q_estimator, parse_assignments(args.q_param, "--q-param"), agent, dataset,
                                  trajectories))
 
 
 def _metric(args):
-    from xrl_core.cli.common import parse_metric
-
     return parse_metric(args.metric, args.param)
 
 
 def _check_choices(args) -> None:
     """Fail on a bad name before loading anything."""
-    from xrl_core.metrics import Q_ESTIMATORS
-    from xrl_core.params import parse_assignments
-
     Q_ESTIMATORS[args.q_estimator](parse_assignments(args.q_param, "--q-param"))  # validates the parameters
     if getattr(args, "metric", None) is not None:
         _metric(args)
 
 
 def _check_draws(args) -> None:
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics.intervals import MAX_DRAWS
-
     if not 0 <= args.draws <= MAX_DRAWS:
         raise InvalidParameterError(f"--draws must be between 0 (no intervals) and {MAX_DRAWS}; got {args.draws}")
-    from xrl_core.cli.common import SEED_MAX, check_range
 
     check_range("--seed", args.seed, 0, SEED_MAX, why="seeds are 64-bit integers")
 
@@ -118,11 +134,6 @@ MAX_CHUNK_EPISODES = 10_000_000  # as --episodes of collect: past that a chunk n
 
 
 def cmd_rank(args) -> int:
-    from xrl_core.episode_filter import describe, filter_dataset
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics.intervals import bootstrap_intervals
-    from xrl_core.metrics.report import ranking_summary, v_final_columns
-
     if args.top < 0 or args.pick_from < 1:
         raise InvalidParameterError("--top must be 0 or more and --pick-from at least 1")
     check_episode_count("--top", args.top, least=0)
@@ -155,8 +166,6 @@ def cmd_rank(args) -> int:
                 intervals = bootstrap_intervals(scorer, [metric], args.pick_from, args.draws, args.seed,
                                                 aggregate=args.aggregate, progress=update, executor=executor)
     if args.json:
-        from xrl_core.exports import ranking_export
-
         print_json(ranking_export(scorer, scores, args.pick_from, args.top, filters, total, args.aggregate, intervals,
                                   seed=args.seed))
         return 0
@@ -182,14 +191,6 @@ def cmd_rank(args) -> int:
 
 def _rank_streamed(args, metric, filters) -> int:
     """``xrl rank --stream``: the ranking of a file read a chunk of episodes at a time."""
-    from xrl_core.assets import resolve_dataset
-    from xrl_core.dataset.stream import DatasetStream
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.params import parse_assignments
-    from xrl_core.metrics.streaming import stream_scores
-
-    from xrl_core.metrics import make_q_estimator
-
     if filters or args.draws:
         raise InvalidParameterError("--stream ranks the whole file: drop --filter/--policy-filter and --draws, or drop --stream")
     estimator = make_q_estimator(args.q_estimator, parse_assignments(args.q_param, "--q-param"))
@@ -233,7 +234,6 @@ def summary_lines(summary: dict) -> list[str]:
     """Plain lines for a ranking's top-k figures, baselines, diagnostics and warning."""
     top, base = summary["top_k"], summary["baselines"]
     chance, oracle = base["chance"], base["oracle"]
-    from xrl_core.metrics.baselines import band_text, chance_sentences
 
     iv = summary.get("intervals") or {}
     k = base["k"]
@@ -289,8 +289,6 @@ def summary_lines(summary: dict) -> list[str]:
 
 
 def cmd_inspect(args) -> int:
-    from xrl_core.envs import get_env_spec
-
     _check_choices(args)
     metric = _metric(args)
     agent, dataset = load_agent_arg(args), load_dataset_arg(args)
@@ -330,9 +328,6 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.params import parse_assignments
-
     if args.top < 1:
         raise InvalidParameterError("--top must be at least 1")
     check_episode_count("--top", args.top)
@@ -356,10 +351,6 @@ def cmd_reproduce(args) -> int:
 
 
 def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
-    from xrl_core.envs import ENVS
-    from xrl_core.errors import AssetNotFoundError, DatasetError
-    from xrl_core.metrics.report import default_results_path, reproduce, write_results
-
     if args.env is not None:
         agent, dataset = load_agent_arg(args), load_dataset_arg(args)
         kind = "custom" if args.dataset else args.dataset_kind
@@ -375,7 +366,6 @@ def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
         return 0
 
     seed_runs = _seed_runs(args.runs) if args.runs else {}
-    from argparse import Namespace
 
     results, missing, emptied = [], [], []
     jobs = [(env_id, kind) for env_id in ENVS.names() for kind in ("training", "frozen")]
@@ -421,10 +411,6 @@ def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
         f" --filter {k}={v}" for k, v in filters.items())
     across = []
     if seed_runs:
-        from xrl_core.agents import load_agent
-        from xrl_core.dataset import load_dataset
-        from xrl_core.metrics.report import seed_summary, seeds_markdown
-
         command += f" --runs {args.runs}"
         todo = [(env, kind, runs) for env, runs in seed_runs.items() for kind in ("training", "frozen")]
         with progress_bar(sum(len(r) for _, _, r in todo), "training seeds", unit="table") as update:
@@ -448,13 +434,6 @@ def _reproduce(args, filters: dict, sample: dict, q_params) -> int:
 
 def _seed_runs(root: str) -> dict:
     """env id -> [(seed, folder, manifest)] of the complete training runs under ``root``, checked up front."""
-    import json
-    import re
-    from pathlib import Path
-
-    from xrl_core.envs import ENVS
-    from xrl_core.errors import InvalidParameterError
-
     base = Path(root)
     if not base.is_dir():
         raise InvalidParameterError(f"--runs {root}: not a folder; give the folder `python assets/build.py --seeds`"
@@ -483,9 +462,6 @@ def _seed_runs(root: str) -> dict:
 
 def _check_results_path(results: str) -> None:
     """``--results FILE.md``, checked before the run: writable, and if it exists, a text page to update."""
-    from xrl_core.errors import OutputPathError
-    from xrl_core.io import check_writable
-
     path = check_writable(results)
     if path.suffix.lower() != ".md":
         raise OutputPathError(f"--results {results}: the results page is Markdown; give a name ending in .md")
@@ -497,9 +473,6 @@ def _check_results_path(results: str) -> None:
 
 
 def _print_result(result) -> None:
-    from xrl_core.metrics.baselines import band_text, p_text
-    from xrl_core.summary import format_share
-
     d = result.dataset
     k = result.baselines.get("k", 5)
     subset = f", filter {', '.join(f'{a}={b}' for a, b in result.filters.items())}" if result.filters else ""

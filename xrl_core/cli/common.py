@@ -3,11 +3,28 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from contextlib import contextmanager
 
-from xrl_core.assets import DATASET_KINDS, resolve_agent, resolve_dataset
+from tqdm import tqdm
+
+from xrl_core.agents.agent import load_agent
+from xrl_core.agents.kinds import ALGORITHMS
 from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, path_role
+from xrl_core.counterfactuals.policies import POLICY_HELP, resolve_policy_source
+from xrl_core.data.assets import DATASET_KINDS, resolve_agent, resolve_dataset
+from xrl_core.data.dataset import load_dataset
+from xrl_core.data.episode_filter import FILTER_HELP, parse_filters
+from xrl_core.engines.executors import BACKENDS, make_executor
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.io import to_json_bytes
+from xrl_core.foundations.params import parse_assignments
+from xrl_core.metrics.importance import AGGREGATES
+from xrl_core.metrics.importance import MetricSpec
+from xrl_core.metrics.q_estimators import Q_ESTIMATORS
+from xrl_core.metrics.radical import RADICALS
 
 # Seeds are stored as int64 in datasets; numpy and gymnasium take any non-negative int.
 SEED_MAX = 2**63 - 1
@@ -15,10 +32,6 @@ SEED_MAX = 2**63 - 1
 
 def check_range(flag: str, value, least=None, most=None, why: str = "") -> None:
     """Refuse ``value`` outside least..most (NaN too) under the option's own name, before any work."""
-    import math
-
-    from xrl_core.errors import InvalidParameterError
-
     if isinstance(value, float) and not math.isfinite(value):
         raise InvalidParameterError(f"{flag} must be a finite number, got {value}")
     if least is not None and not value >= least:
@@ -36,8 +49,6 @@ MAX_WORKERS = 64
 
 def episode_limit(env_id: str) -> int:
     """The env's time limit: the most steps an episode of it has."""
-    from xrl_core.envs import get_env_spec
-
     return int(get_env_spec(env_id).max_episode_steps)
 
 
@@ -82,8 +93,6 @@ def add_env_options(p: argparse.ArgumentParser, agent: bool = True, dataset: boo
 
 def metric_help() -> str:
     """The --metric help, read off the radical terms' parameter declarations (no per-metric text)."""
-    from xrl_core.metrics.radical import RADICALS
-
     parts = []
     for name, term in RADICALS.items():
         params = [p.name + ("=" + "|".join(p.choices) if p.choices else "") for p in term.params]
@@ -98,15 +107,11 @@ def agent_help() -> str:
 
 
 def algorithm_names() -> list[str]:
-    from xrl_core.agent_kinds import ALGORITHMS
-
     return ALGORITHMS.names()
 
 
 def q_estimator_help() -> str:
     """``--q-estimator``'s help, from the registry: a plugin's estimator is listed with its summary."""
-    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
-
     parts = []
     for name, cls in Q_ESTIMATORS.items():
         doc = (cls.__doc__ or "").strip().splitlines()
@@ -121,8 +126,6 @@ def add_trust_option(p: argparse.ArgumentParser) -> None:
 
 
 def add_metric_options(p, metric: bool = True) -> None:
-    from xrl_core.metrics.importance import AGGREGATES
-
     if metric:
         p.add_argument("--metric", default="v_goal", metavar="M", help=metric_help())
         p.add_argument("--param", action="append", metavar="NAME=VALUE", help="a metric parameter (repeatable)")
@@ -134,8 +137,6 @@ def add_metric_options(p, metric: bool = True) -> None:
 
 
 def add_policy_option(p: argparse.ArgumentParser) -> None:
-    from xrl_core.policies import POLICY_HELP
-
     path_role(p.add_argument("--policy", metavar="episode|final|ZIP", help=POLICY_HELP), "in", FILE_OR_FOLDER)
     path_role(p.add_argument("--checkpoints", metavar="FILE",
                              help="the training run's checkpoints.npz (default: the one the dataset names, beside it)"), "in", FILE)
@@ -149,16 +150,12 @@ def add_pick_options(p: argparse.ArgumentParser, verb: str) -> None:
 
 def policy_source_arg(args, agent, dataset):
     """The checked ``--policy`` choice for ``dataset`` (fails before any work)."""
-    from xrl_core.policies import resolve_policy_source
-
     return resolve_policy_source(agent, dataset, getattr(args, "policy", None), getattr(args, "checkpoints", None),
                                  trust=bool(getattr(args, "trust_agent", False)))
 
 
 def add_sample_options(p: argparse.ArgumentParser) -> None:
     """--filter (which episodes) and --draws/--seed (bootstrap intervals), shared by rank and reproduce."""
-    from xrl_core.episode_filter import FILTER_HELP
-
     p.add_argument("--filter", action="append", metavar="NAME=VALUE",
                    help=f"use only the episodes that match (repeatable, all must hold): {FILTER_HELP}."
                         " The Q-estimator is fitted on the episodes kept")
@@ -172,8 +169,6 @@ def add_sample_options(p: argparse.ArgumentParser) -> None:
 
 
 def sample_filters(args) -> dict:
-    from xrl_core.episode_filter import parse_filters
-
     items = list(getattr(args, "filter", None) or [])
     if getattr(args, "policy_filter", None):
         items.append(f"policy={args.policy_filter}")
@@ -182,10 +177,6 @@ def sample_filters(args) -> dict:
 
 def parse_metric(text: str, param_items=None):
     """``--metric NAME[:params]`` plus ``--param NAME=VALUE``; a parameter set in both is refused, not overridden."""
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import RADICALS, MetricSpec
-    from xrl_core.params import parse_assignments
-
     params = parse_assignments(param_items, "--param")
     name, _, rest = str(text).partition(":")
     term = RADICALS[name.strip()]  # an unknown name: the registry's "did you mean" error
@@ -208,22 +199,16 @@ def add_json_option(p: argparse.ArgumentParser) -> None:
 
 
 def load_agent_arg(args):
-    from xrl_core.agents import load_agent
-
     return load_agent(resolve_agent(args.env, getattr(args, "agent", None)), args.env, getattr(args, "algo", None),
                       trust=bool(getattr(args, "trust_agent", False)))
 
 
 def load_dataset_arg(args):
-    from xrl_core.dataset import load_dataset
-
     path = resolve_dataset(args.env, getattr(args, "dataset", None), getattr(args, "dataset_kind", "training"))
     return load_dataset(path, env_id=args.env)
 
 
 def print_json(obj) -> None:
-    from xrl_core.io import to_json_bytes
-
     data = to_json_bytes(obj) + b"\n"
     out = getattr(sys.stdout, "buffer", None)
     if out is None:  # a text-only stream (a caller's StringIO): the same characters
@@ -247,9 +232,7 @@ def _is_terminal(stream) -> bool:
 @contextmanager
 def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = False):
     """A tqdm bar on stderr; yields a ``(done, total)`` callback."""
-    from tqdm import tqdm
-
-    # No monitor thread: the CLI stays single-threaded, so its worker processes may fork (xrl_core.executors).
+    # No monitor thread: the CLI stays single-threaded, so its worker processes may fork (xrl_core.engines.executors).
     tqdm.monitor_interval = 0
     # tqdm writes the count and the unit together ("0branch" before the total is known): a space between.
     unit = unit if unit == "it" or unit.startswith(" ") else f" {unit}"
@@ -273,8 +256,6 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", quiet: bool = F
 
 
 def add_backend_options(p: argparse.ArgumentParser) -> None:
-    from xrl_core.executors import BACKENDS
-
     p.add_argument("--backend", choices=BACKENDS, default="local",
                    help="where the parallel work runs: local (this machine's cores, default) or ray (a Ray cluster;"
                         " pip install 'xrl[ray]'); the results are the same")
@@ -286,8 +267,6 @@ def add_backend_options(p: argparse.ArgumentParser) -> None:
 @contextmanager
 def executor_arg(args):
     """The executor of ``--backend``/``--ray-address`` (and ``--workers``), closed when the command ends."""
-    from xrl_core.executors import make_executor
-
     executor = make_executor(args.backend, getattr(args, "workers", None), args.ray_address)
     try:
         yield executor

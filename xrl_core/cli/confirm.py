@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.errors import XRLError
+from xrl_core.counterfactuals.job_cost import CONFIRM_ABOVE_S, duration
+from xrl_core.foundations.errors import XRLError
 
 PRINT_ABOVE_S = 10.0  # estimates shorter than this are not worth a line
 
@@ -14,8 +15,6 @@ class NotStarted(XRLError):
 
 
 def add_yes_option(p) -> None:
-    from xrl_core.job_cost import CONFIRM_ABOVE_S, duration
-
     p.add_argument("--yes", action="store_true",
                    help=f"start a job estimated above {duration(CONFIRM_ABOVE_S)} without asking (needed where stdin"
                         " is not a terminal: a script, a pipe, CI)")
@@ -29,10 +28,8 @@ def _is_terminal(stream) -> bool:
 
 
 def confirm_job(args, estimate) -> None:
-    """Print ``estimate`` (a :class:`xrl_core.job_cost.JobEstimate`, or None) on stderr; above the threshold,
+    """Print ``estimate`` (a :class:`xrl_core.counterfactuals.job_cost.JobEstimate`, or None) on stderr; above the threshold,
     ask on a terminal and refuse, in one line naming ``--yes``, where stdin is not one."""
-    from xrl_core.job_cost import CONFIRM_ABOVE_S, duration
-
     if estimate is None or estimate.seconds < PRINT_ABOVE_S:
         return
     heavy = estimate.seconds > CONFIRM_ABOVE_S

@@ -8,6 +8,8 @@ from xrl_core.cli.common import (
     add_env_options,
     add_json_option,
     add_metric_options,
+    check_range,
+    check_step_count,
     load_agent_arg,
     load_dataset_arg,
     parse_metric,
@@ -16,6 +18,12 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
+from xrl_core.counterfactuals.job_cost import branches_estimate, q_estimate
+from xrl_core.counterfactuals.policies import resolve_policy_source
+from xrl_core.envs.replay import check_step
+from xrl_core.explain.drift import drift, parse_checkpoint_choice
+from xrl_core.foundations.params import parse_assignments
+from xrl_core.metrics import Scorer
 
 
 def register(sub) -> None:
@@ -43,16 +51,8 @@ def register(sub) -> None:
 
 
 def cmd_drift(args) -> int:
-    from xrl_core.cli.common import check_range
-    from xrl_core.drift import drift, parse_checkpoint_choice
-    from xrl_core.metrics import Scorer
-    from xrl_core.params import parse_assignments
-    from xrl_core.policies import resolve_policy_source
-    from xrl_core.replay import check_step
-
     check_range("--top", args.top, 1, 10_000)
     if args.trajectory is None:  # the pick's steps are known only after scoring; none lies past the time limit
-        from xrl_core.cli.common import check_step_count
 
         check_step_count("--step", args.step, args.env, least=0)
     metric = parse_metric(args.metric, args.param)
@@ -65,8 +65,6 @@ def cmd_drift(args) -> int:
         if args.step is not None:
             check_step(traj, args.step)
     if args.trajectory is None or args.step is None:
-        from xrl_core.job_cost import q_estimate
-
         q_params = parse_assignments(args.q_param, "--q-param")
         confirm_job(args, q_estimate(args.q_estimator, q_params, agent, dataset))  # the whole dataset is scored
         scorer = Scorer(agent, dataset, args.q_estimator, q_params)
@@ -77,7 +75,6 @@ def cmd_drift(args) -> int:
         step = args.step if args.step is not None else int(scores.by_id(traj.episode_id).critical_steps(1)[0])
     else:
         step = args.step
-    from xrl_core.job_cost import branches_estimate
 
     asked = len(parse_checkpoint_choice(args.checkpoints, source.store.ids)) + 1  # and the final agent
     confirm_job(args, branches_estimate(agent.spec, traj, [step] * asked * (agent.spec.n_actions + 1),

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import sys
 from contextlib import ExitStack, contextmanager
+from pathlib import Path
 
+from xrl_core.agents.agent import load_agent
 from xrl_core.cli.common import (
     MAX_WORKERS,
     SEED_MAX,
@@ -27,6 +29,21 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE_OR_FOLDER, path_role
+from xrl_core.counterfactuals.job_cost import q_estimate
+from xrl_core.counterfactuals.records import (
+    CounterfactualConfig,
+    alternative_indices,
+    branch_points,
+    parse_branch_steps,
+    resolve_branch_steps,
+)
+from xrl_core.engines.jobs import ENGINES
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.explain.drift import compare_agents, comparison_sentence
+from xrl_core.explain.pipeline import explain
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.params import parse_assignments
+from xrl_core.metrics import Scorer
 
 MAX_SAMPLES = 1000
 
@@ -83,9 +100,6 @@ def register(sub) -> None:
 
 
 def _config(args):
-    from xrl_core.counterfactuals import CounterfactualConfig, parse_branch_steps
-    from xrl_core.errors import InvalidParameterError
-
     text = args.actions.strip()
     if text == "all":
         alternatives = "all"
@@ -135,8 +149,6 @@ def _n(count: int, word: str, plural: str | None = None) -> str:
 
 def _compare_names(text: str) -> list[str]:
     """``--compare M1,M2``: at least one name, none empty, none twice."""
-    from xrl_core.errors import InvalidParameterError
-
     names = [m.strip() for m in text.split(",")]
     if not text.strip() or any(not m for m in names):
         raise InvalidParameterError(f"--compare {text!r}: give metric names separated by commas, e.g. v_goal,classic")
@@ -165,8 +177,6 @@ def _interval(low, high) -> str:
 
 def _point_lines(result) -> list[str]:
     """One line per branch point: the null branch's return (its interval where sampled), the alternatives' counts."""
-    from xrl_core.counterfactuals import branch_points
-
     equal = "no clear difference" if result.summary.get("rule") == "interval" else "equal"
     lines = []
     for p in branch_points(result):
@@ -198,13 +208,8 @@ def _alternatives_table(comps: list[dict], equal: str) -> list[str]:
 
 
 def cmd_explain(args) -> int:
-    from xrl_core.counterfactuals import alternative_indices
-    from xrl_core.envs import get_env_spec
-    from xrl_core.errors import InvalidParameterError
-
     config = _config(args)
     _check_counts(args, config)
-    from xrl_core.engines import ENGINES
 
     if args.engine not in ENGINES:
         raise InvalidParameterError(f"--engine {args.engine!r}: choose one of {', '.join(ENGINES)}")
@@ -225,16 +230,10 @@ def cmd_explain(args) -> int:
 
 
 def _explain(args, config, specs, executor) -> int:
-    from xrl_core.counterfactuals import resolve_branch_steps
-    from xrl_core.metrics import Scorer
-    from xrl_core.params import parse_assignments
-    from xrl_core.pipeline import explain
-
     agent = load_agent_arg(args)
     dataset = load_dataset_arg(args)
     policy = policy_source_arg(args, agent, dataset)
     other = _other_agent(args) if args.compare_agent else None  # a wrong or foreign file fails before any work
-    from xrl_core.job_cost import q_estimate
 
     confirm_job(args, q_estimate(args.q_estimator, parse_assignments(args.q_param, "--q-param"), agent, dataset))
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"), executor=executor)
@@ -280,8 +279,6 @@ def _explain(args, config, specs, executor) -> int:
             print(f"  branch returns {s['worst_return']:.1f} .. {s['best_return']:.1f} (mean {s['mean_return']:.1f})")
         print(f"  {r.verdict}")
     if versus is not None:
-        from xrl_core.drift import comparison_sentence
-
         print(f"Against {versus['other']} ({versus['rule_words']}):")
         for row in versus["steps"]:
             print("  " + comparison_sentence(row, ("this agent", "the other agent")))
@@ -304,17 +301,11 @@ def _bar_after_start(desc: str, unit: str):
 
 
 def _other_agent(args):
-    from xrl_core.agents import load_agent
-
     return load_agent(args.compare_agent, args.env, trust=bool(args.trust_agent))
 
 
 def _compare_agent(args, agent, other, dataset, ex, executor) -> dict:
-    """``--compare-agent``: both agents from the explained branch points (xrl_core.drift.compare_agents)."""
-    from pathlib import Path
-
-    from xrl_core.drift import compare_agents
-
+    """``--compare-agent``: both agents from the explained branch points (xrl_core.explain.drift.compare_agents)."""
     traj = dataset.by_id(ex.episode_id)
     samples = int((ex.result.config or {}).get("samples", 1)) if ex.result.summary.get("rule") == "interval" else 1
     with progress_bar(0, "both agents play on", unit="rollout") as update:

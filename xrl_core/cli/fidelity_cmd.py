@@ -1,4 +1,4 @@
-"""``xrl fidelity``: does an importance metric point at the steps that matter? (xrl_core.fidelity)"""
+"""``xrl fidelity``: does an importance metric point at the steps that matter? (xrl_core.explain.fidelity)"""
 
 from __future__ import annotations
 
@@ -23,19 +23,31 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, path_role
+from xrl_core.counterfactuals.job_cost import combine, q_estimate, rollout_estimate
+from xrl_core.data.summary import format_share
+from xrl_core.explain.fidelity import (
+    DEFAULT_CONTROLS,
+    DEFAULT_EPISODES,
+    DEFAULT_FRAC,
+    DEFAULT_REFERENCE_EPISODES,
+    DEFAULT_REFERENCE_HORIZON,
+    REFERENCES,
+    TESTS,
+    FidelityConfig,
+    calibration_episodes,
+    check_inputs,
+    overall_sentence,
+    reference_cost,
+    run_fidelity,
+)
+from xrl_core.foundations.errors import InvalidParameterError, UnsupportedFormatError
+from xrl_core.foundations.io import check_writable
+from xrl_core.foundations.params import parse_assignments
+from xrl_core.metrics import Q_ESTIMATORS
+from xrl_core.metrics.baselines import band_text, p_text
 
 
 def register(sub) -> None:
-    from xrl_core.fidelity import (
-        DEFAULT_CONTROLS,
-        DEFAULT_EPISODES,
-        DEFAULT_FRAC,
-        DEFAULT_REFERENCE_EPISODES,
-        DEFAULT_REFERENCE_HORIZON,
-        REFERENCES,
-        TESTS,
-    )
-
     p = sub.add_parser(
         "fidelity",
         help="test whether a metric's critical steps matter: randomize them and compare with controls",
@@ -82,9 +94,6 @@ def register(sub) -> None:
 
 
 def _config(args):
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.fidelity import FidelityConfig
-
     tests = tuple(t.strip() for t in args.tests.split(",") if t.strip())
     if args.workers is not None and args.workers < 1:
         raise InvalidParameterError(f"--workers must be at least 1; got {args.workers}")
@@ -104,12 +113,6 @@ def _config(args):
 
 
 def cmd_fidelity(args) -> int:
-    from xrl_core.errors import UnsupportedFormatError
-    from xrl_core.fidelity import check_inputs, run_fidelity
-    from xrl_core.io import check_writable
-    from xrl_core.metrics import Q_ESTIMATORS
-    from xrl_core.params import parse_assignments
-
     # Every input a user can get wrong fails here, with one line, before an agent is loaded or a rollout played.
     config = _config(args)
     Q_ESTIMATORS[args.q_estimator]
@@ -125,12 +128,8 @@ def cmd_fidelity(args) -> int:
     for traj in episodes:
         policy.check(traj)
 
-    from xrl_core.job_cost import combine, q_estimate, rollout_estimate
-
     reference = None
     if config.reference == "rollout" and "window" in config.tests:
-        from xrl_core.fidelity import calibration_episodes, reference_cost
-
         calibrated = calibration_episodes(episodes, config)
         print(f"calibration: the faithful reference (counterfactual ΔQ, horizon {config.reference_horizon}) plays"
               f" every action at every step of {len(calibrated)} of the {len(episodes)} episodes first, at most"
@@ -167,9 +166,6 @@ def _iv(d: dict, digits: int = 2) -> str:
 
 
 def _print(result, short: int) -> None:
-    from xrl_core.fidelity import overall_sentence
-    from xrl_core.summary import format_share
-
     cfg = result.config
     print(f"{result.env_id}: fidelity of {len(result.metrics)} metric(s) over {len(result.episodes)} episodes"
           f" (frac {cfg['frac']:g}, {cfg['controls']} random control windows each, seed {cfg['seed']}; {short}"
@@ -206,7 +202,6 @@ def _print(result, short: int) -> None:
             if "worse_top_steps" in r:
                 print(f"{r['metric']:<{w}} {_iv(r['worse_top_steps']):>22} {_iv(r['worse_random_steps']):>22}"
                       f" {_iv(r['worse_random_trajectories']):>22}")
-    from xrl_core.metrics.baselines import band_text, p_text
 
     print("\nranking: successes among the top-k; chance: k x success rate, the 5-95% band of k random episodes and"
           " P(k random episodes do at least as well), Holm-adjusted over the metrics; oracle")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import warnings
 
+from xrl_core.agents.agent import load_agent
 from xrl_core.cli.common import (
     ENV_HELP,
     MAX_EPISODES,
@@ -20,7 +21,21 @@ from xrl_core.cli.common import (
 )
 from xrl_core.cli.confirm import add_yes_option, confirm_job
 from xrl_core.cli.paths import FILE, FILE_OR_FOLDER, FOLDER, path_role
-from xrl_core.job_cost import train_estimate
+from xrl_core.counterfactuals.job_cost import train_estimate
+from xrl_core.data.assets import bundled, resolve_agent
+from xrl_core.data.dataset import load_dataset, save_dataset
+from xrl_core.data.summary import dataset_summary, format_summary
+from xrl_core.envs.replay import check_replayable, verify_replay
+from xrl_core.envs.spec import DOCUMENTED_IDS, ENVS, get_env_spec, known_env_ids
+from xrl_core.foundations.errors import (
+    InvalidParameterError,
+    MissingDependencyError,
+    UnsupportedEnvError,
+    UnsupportedSpaceError,
+)
+from xrl_core.foundations.io import check_writable
+from xrl_core.training.collect import collect
+from xrl_core.training.presets import DEFAULT_PRESET, PRESETS, check_run_dir, get_preset, train
 
 # SB3 seeds numpy's global generator (np.random.seed), which takes 32-bit seeds only.
 TRAIN_SEED_MAX = 2**32 - 1
@@ -68,7 +83,6 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training (default 0)")
     path_role(p.add_argument("--out", required=True, metavar="DIR",
                              help="folder for agent.zip, training.parquet, frozen.parquet and manifest.json"), "out", FOLDER)
-    from xrl_core.training import DEFAULT_PRESET, PRESETS
 
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
                    help="training recipe (default: paper): " + "; ".join(f"{k}: {v.description}" for k, v in PRESETS.items()))
@@ -87,23 +101,11 @@ def register(sub) -> None:
 
 def _check_out_dir(out: str, overwrite: bool = False) -> None:
     """``--out DIR`` of train: a new folder (or one that can be made), checked before training starts."""
-    from xrl_core.io import check_writable
-    from xrl_core.training import check_run_dir
-
     check_writable(check_run_dir(out, overwrite) / "manifest.json")
 
 
 def cmd_envs(args) -> int:
-    from xrl_core.envs import DOCUMENTED_IDS, ENVS, get_env_spec, known_env_ids
-    from xrl_core.errors import (
-        MissingDependencyError,
-        UnsupportedEnvError,
-        UnsupportedSpaceError,
-    )
-
     if args.all and args.ids:
-        from xrl_core.errors import InvalidParameterError
-
         raise InvalidParameterError("--all lists every id, so it takes no IDs: drop --all, or drop the IDs")
     if args.all:
         ids = known_env_ids()
@@ -135,14 +137,6 @@ def cmd_envs(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import resolve_agent
-    from xrl_core.collect import collect
-    from xrl_core.dataset import save_dataset
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.io import check_writable
-    from xrl_core.replay import check_replayable, verify_replay
-
     if args.episodes < 1:
         raise InvalidParameterError("--episodes must be at least 1")
     check_range("--episodes", args.episodes, 1, MAX_EPISODES)
@@ -169,18 +163,12 @@ def cmd_collect(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from xrl_core.dataset import load_dataset
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.summary import dataset_summary, format_summary
-
     if not args.file and not args.env:
         raise InvalidParameterError("give a dataset FILE, or --env ID for the bundled assets")
     if args.file:
         s = dataset_summary(load_dataset(args.file, env_id=args.env))  # with --env: refuse another env's file
         print_json(s) if args.json else print(format_summary(s))
         return 0
-    from xrl_core.agents import load_agent
-    from xrl_core.assets import bundled
 
     b = bundled(args.env)
     agent = load_agent(b.agent, args.env, trust=args.trust_agent)
@@ -209,10 +197,6 @@ def cmd_info(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.replay import check_replayable
-    from xrl_core.training import get_preset, train
-
     get_preset(args.preset)
     # Checked before training starts, so a bad value neither wastes a run nor leaves a half-filled --out.
     # The env too: train records datasets, which xrl explains by replaying them.

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
+import re
 import sys
 import warnings
 
 from xrl_core import __version__
-from xrl_core.errors import XRLError
+from xrl_core.cli.paths import check_paths
+from xrl_core.envs.spec import ENV_MODULES_VAR, load_env_modules
+from xrl_core.foundations.cache import check_cache_settings
+from xrl_core.foundations.errors import XRLError
+from xrl_core.foundations.plugins import load_plugins
 
 # Each module defines register(subparsers); each subcommand sets func=callable(args) -> int.
 COMMAND_MODULES = [
@@ -36,8 +42,6 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from xrl_core.plugins import load_plugins
-
     load_plugins()  # before the options: the choices and help texts come from the registries
     parser = OneLineParser(
         prog="xrl",
@@ -64,10 +68,6 @@ def main(argv: list[str] | None = None) -> int:
     held = _HeldWarnings()
     try:
         with held:
-            from xrl_core.cache import check_cache_settings
-            from xrl_core.cli.paths import check_paths
-            from xrl_core.envs import ENV_MODULES_VAR, load_env_modules
-
             # Before any work: no path that is empty, a FIFO or device, or an output over an input; no
             # cache variable that would write where the user did not mean.
             check_paths(parser, args)
@@ -126,9 +126,6 @@ class _HeldWarnings:
 
 def _did_you_mean(message: str) -> str:
     """The choice closest to argparse's "invalid choice: 'rnak' (choose from ...)" ('rank'), as xrl's registries offer."""
-    import difflib
-    import re
-
     m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
     close = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), 1) if m else []
     return close[0] if close else ""

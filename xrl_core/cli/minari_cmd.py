@@ -1,21 +1,28 @@
-"""``xrl export-minari`` and ``xrl import-minari``: datasets to and from Minari (xrl_core.minari_io)."""
+"""``xrl export-minari`` and ``xrl import-minari``: datasets to and from Minari (xrl_core.data.minari_io)."""
 
 from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import (
-    add_env_module_option,
-    add_json_option,
-    print_json,
-    progress_bar,
-)
+from xrl_core.cli.common import add_env_module_option, add_json_option, print_json, progress_bar
 from xrl_core.cli.paths import FILE, FOLDER, path_role
+from xrl_core.data.dataset import load_dataset, save_dataset
+from xrl_core.data.minari_io import (
+    EXPORT_FORMATS,
+    check_dataset_id,
+    check_export_dir,
+    check_export_space,
+    export_dataset_id,
+    export_minari,
+    import_minari,
+    read_minari_facts,
+)
+from xrl_core.envs.replay import verify_replay
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.io import check_writable
 
 
 def register(sub) -> None:
-    from xrl_core.minari_io import EXPORT_FORMATS
-
     p = sub.add_parser("export-minari", help="write a dataset as a Minari dataset folder (seeds kept per episode)")
     path_role(p.add_argument("dataset", metavar="DATASET", help="an xrl dataset .parquet"), "in", FILE)
     path_role(p.add_argument("--out", required=True, metavar="DIR",
@@ -45,15 +52,6 @@ def register(sub) -> None:
 
 
 def cmd_export(args) -> int:
-    from xrl_core.dataset import load_dataset
-    from xrl_core.minari_io import (
-        check_dataset_id,
-        check_export_dir,
-        check_export_space,
-        export_dataset_id,
-        export_minari,
-    )
-
     if args.dataset_id is not None:
         check_dataset_id(args.dataset_id)
     check_export_dir(args.out)
@@ -73,12 +71,6 @@ def cmd_export(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from xrl_core.dataset import save_dataset
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.io import check_writable
-    from xrl_core.minari_io import import_minari, read_minari_facts
-    from xrl_core.replay import verify_replay
-
     if not str(args.out).endswith(".parquet"):
         raise InvalidParameterError(f"--out {args.out}: datasets are Parquet files; give a name ending in .parquet")
     check_writable(args.out)

@@ -23,7 +23,10 @@ import os
 import stat
 from dataclasses import dataclass
 
-from xrl_core.errors import InvalidParameterError, OutputPathError
+from xrl_core.data.assets import assets_root
+from xrl_core.data.minari_io import minari_root
+from xrl_core.envs.spec import ENVS
+from xrl_core.foundations.errors import InvalidParameterError, OutputPathError
 
 FILE, FOLDER, FILE_OR_FOLDER = "file", "folder", "file or folder"
 # Values of a path option that are words, not paths (--policy episode|final).
@@ -147,9 +150,6 @@ def _default_inputs(args) -> list[tuple[str, str]]:
     if not hasattr(args, "dataset_kind"):
         return []
     try:
-        from xrl_core.assets import assets_root
-        from xrl_core.envs import ENVS
-
         env = getattr(args, "env", None)
         envs = [env] if env else list(ENVS.names())
         folders = [assets_root() / e for e in envs if e in ENVS]
@@ -201,8 +201,6 @@ def _flag(args, action: argparse.Action) -> str:
 
 
 def _minari_store_folder(dataset_id: str) -> str | None:
-    from xrl_core.minari_io import minari_root
-
     if not dataset_id.strip() or dataset_id.startswith(("/", ".")) or ".." in dataset_id.split("/"):
         return None
     return str(minari_root() / dataset_id)

@@ -15,8 +15,14 @@ from xrl_core.cli.common import (
     policy_source_arg,
     progress_bar,
 )
-from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
 from xrl_core.cli.paths import FILE, path_role
+from xrl_core.counterfactuals.records import CounterfactualConfig, cached_counterfactuals
+from xrl_core.envs.replay import check_step
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import InvalidParameterError, UnsupportedFormatError
+from xrl_core.foundations.io import check_writable
+from xrl_core.render import counterfactual_paths, counterfactual_video, frame_png
+from xrl_core.render.video import require_ffmpeg
 
 OUTPUT_SUFFIXES = (".mp4", ".gif", ".png")
 MIN_FPS, MAX_FPS = 1.0, 60.0
@@ -95,10 +101,6 @@ def parse_actions(text: str, spec) -> str | tuple[int, ...]:
 
 
 def cmd_render(args) -> int:
-    from xrl_core.envs import get_env_spec
-    from xrl_core.io import check_writable
-    from xrl_core.replay import check_step
-
     kind = output_kind(args.out)
     # Checked before any work, under the option's own name (the renderer would say panel_scale, or
     # write a degenerate 1-pixel PNG for a negative scale, or take 0 as the default).
@@ -120,16 +122,10 @@ def cmd_render(args) -> int:
     traj = dataset.by_id(args.trajectory)
 
     if kind == "png":
-        from xrl_core.render import frame_png
-
         step = check_step(traj, args.step, allow_final=True)
         out = frame_png(args.env, traj, step, args.out, scale=1.0 if args.scale is None else args.scale)
         print(f"wrote {out}: episode {traj.episode_id}, step {step} of {traj.length}", file=sys.stderr)
         return 0
-
-    from xrl_core.counterfactuals import CounterfactualConfig, cached_counterfactuals
-    from xrl_core.render import counterfactual_video
-    from xrl_core.render.video import require_ffmpeg
 
     step = check_step(traj, args.step)
     alternatives = parse_actions(args.actions, spec)
@@ -141,7 +137,6 @@ def cmd_render(args) -> int:
     n_alt = spec.n_actions - 1 if alternatives == "all" else len(alternatives)
     with progress_bar(n_alt, "branches", unit="branch", quiet=args.quiet) as update:
         result = cached_counterfactuals(agent, traj, config, progress=update, policies=policies)
-    from xrl_core.render import counterfactual_paths
 
     n_panels = len(counterfactual_paths(result, traj, step))
     # The video's frame count is known once it is planned; the callback sets it.

@@ -17,6 +17,21 @@ from xrl_core.cli.common import (
     progress_bar,
 )
 from xrl_core.cli.paths import FILE, path_role
+from xrl_core.data.shipped import take_problems
+from xrl_core.envs.replay import check_step
+from xrl_core.explain.fidelity import known_fidelity
+from xrl_core.explain.report_html import (
+    build_report,
+    check_report_path,
+    reproduce_commands,
+    require_report_support,
+    write_report,
+)
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.params import parse_assignments, resolve_params
+from xrl_core.metrics import Scorer
+from xrl_core.metrics.q_estimators import Q_ESTIMATORS
+from xrl_core.render.video import require_ffmpeg
 
 
 def register(sub) -> None:
@@ -36,19 +51,6 @@ def register(sub) -> None:
 
 
 def cmd_report(args) -> int:
-    from xrl_core.errors import InvalidParameterError
-    from xrl_core.metrics import Scorer
-    from xrl_core.params import parse_assignments
-    from xrl_core.render.video import require_ffmpeg
-    from xrl_core.replay import check_step
-    from xrl_core.report_html import (
-        build_report,
-        check_report_path,
-        reproduce_commands,
-        require_report_support,
-        write_report,
-    )
-
     # Everything that can be checked is checked before any scoring or branching.
     check_report_path(args.out)
     if args.top < 1:
@@ -68,15 +70,11 @@ def cmd_report(args) -> int:
     elif args.step is not None:
         raise InvalidParameterError("--step needs --trajectory (the pick is only known after scoring)")
     scorer = Scorer(agent, dataset, args.q_estimator, parse_assignments(args.q_param, "--q-param"))
-    from xrl_core.fidelity import known_fidelity
-    from xrl_core.params import resolve_params
-    from xrl_core.metrics.q_estimators import Q_ESTIMATORS
 
     q_params = resolve_params(Q_ESTIMATORS[args.q_estimator].PARAMS, parse_assignments(args.q_param, "--q-param"),
                               f"Q-estimator {args.q_estimator!r}")
     trust = known_fidelity(agent.sha256, dataset, metric.label, policy.kind if policy.kind != "file" else None,
                            args.q_estimator, q_params, args.top)
-    from xrl_core.shipped import take_problems
 
     for line in take_problems():  # a shipped result that fails its check is ignored, and said so
         print(f"warning: {line}", file=sys.stderr)

@@ -1,7 +1,7 @@
 """``xrl warm``: precompute what the dashboard's first pages need for an agent and a dataset.
 
 It stores, in the verified cache (``XRL_CACHE_DIR``), the ranking the Overview shows and the guided
-demo's bundle (xrl_core.demo: the pick, its critical step, the branches against the null branch, the
+demo's bundle (xrl_core.explain.demo: the pick, its critical step, the branches against the null branch, the
 video), keyed by the agent, dataset and checkpoints files and the settings, so a dashboard started on
 the same cache shows them at once.
 """
@@ -10,7 +10,17 @@ from __future__ import annotations
 
 import sys
 
-from xrl_core.cli.common import add_env_options, add_metric_options, parse_metric, progress_bar
+from xrl_core.agents.agent import load_agent
+from xrl_core.cli.common import add_env_options, add_metric_options, check_range, parse_metric, progress_bar
+from xrl_core.data.assets import resolve_agent, resolve_dataset
+from xrl_core.data.dataset import load_dataset
+from xrl_core.explain import demo, ranking_store, ui_records
+from xrl_core.explain.fidelity import default_policy_choice
+from xrl_core.explain.metric_choice import MetricChoice, make_scorer, score_choice
+from xrl_core.foundations.cache import cache_enabled
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.io import content_sha256
+from xrl_core.foundations.params import parse_assignments
 
 
 def register(sub) -> None:
@@ -30,9 +40,6 @@ def register(sub) -> None:
 
 
 def require_cache() -> None:
-    from xrl_core.cache import cache_enabled
-    from xrl_core.errors import InvalidParameterError
-
     if not cache_enabled():
         raise InvalidParameterError("xrl warm stores into the cache, which XRL_NO_CACHE turns off; unset XRL_NO_CACHE")
 
@@ -40,13 +47,6 @@ def require_cache() -> None:
 def warm(agent_path, dataset_path, env_id: str, choice, policy: str | None, top_k: int, algo=None,
          trust: bool = False, progress=None, render_progress=None, moment_progress=None) -> dict:
     """Store the ranking and the demo bundle of one selection; returns what was stored."""
-    from xrl_core import demo, ranking_store, ui_records
-    from xrl_core.agents import load_agent
-    from xrl_core.dataset import load_dataset
-    from xrl_core.fidelity import default_policy_choice
-    from xrl_core.io import content_sha256
-    from xrl_core.metric_choice import make_scorer, score_choice
-
     require_cache()
     agent = load_agent(agent_path, env_id, algo, trust=trust)
     dataset = load_dataset(dataset_path, env_id=env_id)
@@ -68,11 +68,6 @@ def warm(agent_path, dataset_path, env_id: str, choice, policy: str | None, top_
 
 
 def cmd_warm(args) -> int:
-    from xrl_core.assets import resolve_agent, resolve_dataset
-    from xrl_core.cli.common import check_range
-    from xrl_core.metric_choice import MetricChoice
-    from xrl_core.params import parse_assignments
-
     check_range("--top", args.top, 1, 10_000)
     require_cache()  # before any work or progress bar
     metric = parse_metric(args.metric, args.param)
@@ -82,7 +77,6 @@ def cmd_warm(args) -> int:
     dataset_path = resolve_dataset(args.env, args.dataset, args.dataset_kind)
     for flag, path in (("--agent", agent_path), ("--dataset", dataset_path)):
         if not path.exists():  # one line, before the progress bars are drawn
-            from xrl_core.errors import InvalidParameterError
 
             raise InvalidParameterError(f"{flag} {path} does not exist; give the path of the file")
     with progress_bar(0, "counterfactual Q (the decisive moment)", unit="branch") as moment_update, \

@@ -1,5 +1,5 @@
 """The inline engine: each branch restores its state through the env's exact-state route (prefix
-replay, or a direct route such as Acrobot's, :mod:`xrl_core.replay`), then plays in :func:`lockstep`."""
+replay, or a direct route such as Acrobot's, :mod:`xrl_core.envs.replay`), then plays in :func:`lockstep`."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 
 from xrl_core.engines.lockstep import BATCH, LiveRollout, lockstep
 from xrl_core.engines.spec import BranchRollout, BranchSpec, noise_seed
-from xrl_core.progress import ProgressFn
-from xrl_core.replay import restore_state
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations.progress import ProgressFn
+from xrl_core.envs.replay import restore_state
+from xrl_core.data.trajectory import Trajectory
 
 
 class StepPolicies:

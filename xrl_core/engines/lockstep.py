@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xrl_core.engines.spec import BranchSpec, forced_env_action
-from xrl_core.progress import ProgressFn
+from xrl_core.foundations.progress import ProgressFn
 
 BATCH = 256
 
@@ -106,7 +106,7 @@ def lockstep(items: Sequence, start, spec_env, stochastic: bool, batch: int, pro
     ``action_grid`` and ``env_action(k)``. Each tick, the rows the policy plays get one batched call per
     action source, then every row steps its env. The engines pad their batches (a branch does not
     depend on the others live; a tree copy's numpy source needs no padding, ``pad=False``), and so
-    does collection not (``xrl_core.collect.run_episodes``: the bundled datasets were played so).
+    does collection not (``xrl_core.training.collect.run_episodes``: the bundled datasets were played so).
     """
     out: list[tuple[LiveRollout, bool, bool]] = []
     pending = list(items)[::-1]

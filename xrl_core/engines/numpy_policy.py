@@ -27,7 +27,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
+
+from xrl_core.agents.kinds import DiscreteActorCritic, QNetwork
+from xrl_core.foundations.lazy import lazy_import
 
 U = 2.0 ** -24  # float32 unit roundoff
 ACT_ULPS = 4.0  # ulps of error allowed to torch's float32 tanh (Sleef's, which it uses, is within 1)
@@ -48,9 +52,9 @@ class GreedyNet:
 
     layers: tuple
     softmax: bool
-    normalizer: object = None  # xrl_core.vecnormalize.ObsNormalizer, applied first
+    normalizer: object = None  # xrl_core.agents.vecnormalize.ObsNormalizer, applied first
     margin: float = 0.0  # an extra logit margin a certain row needs (the tests set it high to ask torch everywhere)
-    epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agent_kinds.QNetwork``)
+    epsilon: float = 0.05  # a Q-network's exploration rate when sampled (``xrl_core.agents.kinds.QNetwork``)
     _f64: tuple = field(init=False, repr=False, compare=False)
     _by_mag: dict | None = field(init=False, repr=False, compare=False)
 
@@ -158,7 +162,7 @@ class GreedyNet:
 
     def sample(self, obs: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(actions, certain)`` sampled with one uniform ``u`` per row, as the agent samples
-        (:mod:`xrl_core.agent_kinds`): an actor-critic by inverting the CDF of its float32
+        (:mod:`xrl_core.agents.kinds`): an actor-critic by inverting the CDF of its float32
         probabilities, a Q-network epsilon-greedy. Certain where the agent's own draw cannot differ.
 
         A probability torch computes is within a relative ``rho`` of the exact one, ``rho = exp(2 e)
@@ -242,8 +246,8 @@ class GreedyNet:
 def _layers(modules) -> tuple | None:
     """``Linear`` layers, each followed by at most one ``Tanh`` or ``ReLU`` (those very classes, not
     subclasses that may compute otherwise), in float32; None for anything else."""
-    import torch
-    import torch.nn as nn
+    torch = lazy_import("torch")
+    nn = lazy_import("torch.nn")
 
     out: list = []
     for m in modules:
@@ -266,7 +270,7 @@ def torch_is_ieee() -> bool:
     ``torch.set_float32_matmul_precision("medium")`` (or oneDNN's fp32 precision set to bf16 or tf32)
     lets a CPU with bf16 units compute Linear layers in bfloat16, whose error is far beyond the
     bound; then the tree engine is not used (checked when the engine is chosen, which builds the copy)."""
-    import torch
+    torch = lazy_import("torch")
 
     if torch.get_float32_matmul_precision() != "highest":
         return False
@@ -288,11 +292,9 @@ def greedy_net(agent) -> GreedyNet | None:
 
 
 def _greedy_net(agent) -> GreedyNet | None:
-    import gymnasium as gym
-    from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
-    from stable_baselines3.dqn.policies import QNetwork as SB3QNetwork
-
-    from xrl_core.agent_kinds import DiscreteActorCritic, QNetwork
+    FlattenExtractor = lazy_import("stable_baselines3.common.torch_layers").FlattenExtractor
+    MlpExtractor = lazy_import("stable_baselines3.common.torch_layers").MlpExtractor
+    SB3QNetwork = lazy_import("stable_baselines3.dqn.policies").QNetwork
 
     space, actions = agent.model.observation_space, agent.model.action_space
     if (type(space) is not gym.spaces.Box or len(space.shape) != 1 or type(actions) is not gym.spaces.Discrete

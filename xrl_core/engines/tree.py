@@ -12,11 +12,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from xrl_core.data.trajectory import Trajectory
 from xrl_core.engines.lockstep import BATCH, act_rows
+from xrl_core.engines.numpy_policy import greedy_net
 from xrl_core.engines.spec import BranchRollout, BranchSpec, noise_seed
 from xrl_core.engines.walker import ActionSet, read_message, write_message
-from xrl_core.progress import ProgressFn
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations.errors import ReplayMismatchError
+from xrl_core.foundations.progress import ProgressFn
 
 # The groups: about this many branches per forked copy, from steps at most this far apart (a copy's
 # policy call costs about the same for 10 rows as for 20). Larger where every action is asked (one
@@ -65,8 +67,6 @@ def tree_nets(agent, specs: Sequence[BranchSpec], policies) -> tuple[list, list[
     continuous actions: every row is asked), and each spec's index into them; None where a discrete
     policy cannot be copied (then the tree engine cannot play them). Built once per job, when the
     engine is chosen."""
-    from xrl_core.engines.numpy_policy import greedy_net
-
     nets, net_of, seen = [], [], {}
     for spec in specs:
         p = policies.for_step(spec.step)
@@ -154,8 +154,6 @@ class Walker:
 
     def run(self, answer, total: int, progress: ProgressFn | None = None) -> list[tuple[int, BranchRollout]]:
         """Every branch's ``(index, rollout)``; ``answer(net, obs, noise)``: torch's actions for a question."""
-        from xrl_core.errors import ReplayMismatchError
-
         out: list = []
         finished = False
         watch = {fd: slot for slot, fd in enumerate(self.done)}

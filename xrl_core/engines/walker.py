@@ -20,7 +20,9 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+from gymnasium.wrappers import TimeLimit
 
+from xrl_core.engines.lean_env import make_branch_env
 from xrl_core.engines.lockstep import LiveRollout, lockstep
 from xrl_core.engines.spec import BranchRollout
 
@@ -92,8 +94,6 @@ class CopyOrAsk:
 def play_group(envs: list, group: list, setup: dict, ask) -> list[tuple[int, BranchRollout]]:
     """Play one group's rows ``(index, spec, net, noise seed or None)`` to their ends in lockstep; env
     ``i`` is at row ``i``'s step. Runs in a forked copy, and in a test's own process."""
-    from gymnasium.wrappers import TimeLimit
-
     sources = [CopyOrAsk(net, k, ask) for k, net in enumerate(setup["nets"])]
     observations = setup["observations"]
 
@@ -164,8 +164,6 @@ def walk(setup: dict, envs: list, fork_group, stopped=lambda: False) -> int | No
 def serve(cmd_in: int, cmd_out: int) -> None:  # pragma: no cover - the walker process
     """Read the setup, walk the episode forking a copy per group (at most one per slot at a time),
     report ``finished``, ``mismatch``, ``died`` or ``error`` on ``cmd_out``."""
-    from xrl_core.lean_env import make_branch_env
-
     setup = read_message(cmd_in)
     if setup is None:
         return

@@ -45,7 +45,7 @@ from xrl_core.metrics.radical import (
     get_radical,
     reference_distribution,
 )
-from xrl_core.params import ParamSpec
+from xrl_core.foundations.params import ParamSpec
 
 __all__ = [
     "AGGREGATES", "DEFAULT_METRIC", "DEFAULT_TOP_K", "DatasetScores", "KL_REFERENCES", "MetricSpec", "ParamSpec",

@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.envs import EnvSpec
-from xrl_core.errors import (
-    XRLError,
-)
+from xrl_core.envs.spec import EnvSpec
+from xrl_core.foundations.cache import cached_file
+from xrl_core.foundations.errors import XRLError
 
 DEFAULT_GAMMA = 0.99
 
@@ -95,8 +94,6 @@ def compute_agent_outputs(agent, trajectories, cache_key: str | None = None, bat
     if cache_key is None:
         values, probs = compute()
     else:
-        from xrl_core.cache import cached_file
-
         def produce(tmp: Path) -> None:
             v, p = compute()
             np.savez(tmp, values=v, probs=p)

@@ -16,11 +16,14 @@ Arrays are in dataset order; ``order`` or ``indices`` pick rows of them.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from xrl_core.data.summary import format_share
 
 # The guard of v_goal's default denominator: 1/|V(o_T)| uses the same floor, so it stays finite.
 V_FINAL_EPS = 1e-3
@@ -254,8 +257,6 @@ def chance_distribution(returns, lengths, success, k: int, seed: int = 0,
         return ChanceDistribution(0, n, int(s.sum()), expected, {"mean_return": np.zeros(0), "mean_length": np.zeros(0)})
     exact = math.comb(n, k) <= draws
     if exact:
-        import itertools
-
         idx = np.array(list(itertools.combinations(range(n), k)), np.int64).reshape(-1, k)
     else:
         idx = sample_k_subsets(n, k, int(draws), np.random.default_rng(int(seed)))
@@ -321,8 +322,6 @@ def band_text(band, figure: str, digits: int = 1) -> str:
 
 def p_text(v: dict | None) -> str:
     """P(k random episodes do at least as well), and Holm's adjustment beside it over several metrics."""
-    from xrl_core.summary import format_share
-
     if not v or v.get("p") is None:
         return "n/a"
     return format_share(v["p"]) + (f" (Holm {format_share(v['p_holm'])})" if v.get("p_holm") != v["p"] else "")
@@ -332,8 +331,6 @@ def chance_sentences(versus: Mapping, k: int) -> list[str]:
     """Two plain sentences from :func:`versus_chance` (with :func:`add_holm`'s adjustment where
     several metrics were compared), e.g. "1 success in the top 5; 5 random episodes do at least as
     well 88% of the time (chance band 0-4)"."""
-    from xrl_core.summary import format_share
-
     if not versus:
         return []
     m = versus.get("holm_family", 1)

@@ -15,13 +15,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.errors import (
+from xrl_core.data.trajectory import Trajectory
+from xrl_core.envs.spec import EnvSpec, get_env_spec
+from xrl_core.foundations.cache import content_key
+from xrl_core.foundations.errors import (
     DatasetError,
     InvalidParameterError,
     SpaceMismatchError,
+    TrajectoryNotFoundError,
     XRLError,
 )
+from xrl_core.foundations.progress import ProgressFn
 from xrl_core.metrics.q_estimators import (
     AgentOutputs,
     QEstimator,
@@ -30,8 +34,6 @@ from xrl_core.metrics.q_estimators import (
     make_q_estimator,
 )
 from xrl_core.metrics.radical import RADICALS, RadicalTerm, delta_q
-from xrl_core.progress import ProgressFn
-from xrl_core.trajectory import Trajectory
 
 AGGREGATES = ("mean", "sum", "max")
 DEFAULT_METRIC = "v_goal"
@@ -303,7 +305,6 @@ class DatasetScores:
         for s in self.scores:
             if s.episode_id == int(episode_id):
                 return s
-        from xrl_core.errors import TrajectoryNotFoundError
 
         raise TrajectoryNotFoundError(f"episode {episode_id} is not in these scores ({len(self)} episodes)")
 
@@ -377,7 +378,7 @@ class Scorer:
     instance (fitted here). V and pi of every dataset observation come from one batched agent pass,
     cached on disk per (agent file hash, dataset content key) when the agent has a file hash, or
     are given as ``outputs`` (rows in the dataset's order; the half-sample intervals reuse one pass).
-    ``executor`` (:mod:`xrl_core.executors`) is where a branching estimator runs its branches.
+    ``executor`` (:mod:`xrl_core.engines.executors`) is where a branching estimator runs its branches.
     """
 
     def __init__(self, agent, dataset, q_estimator: "str | QEstimator" = "tabular", q_params: Mapping | None = None,
@@ -396,8 +397,6 @@ class Scorer:
             sha = getattr(agent, "sha256", None)
             cache_key = None
             if sha:
-                from xrl_core.cache import content_key
-
                 # "float64": V and pi from the float64 copy of the networks (agents module doc); the
                 # float32 ones cached before differ in the fifth digit and are never read.
                 cache_key = content_key("agent-outputs", "float64", sha, self._dataset_key, self.spec.n_actions,

@@ -25,17 +25,20 @@ ranges did not bracket the table's own values.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from xrl_core.errors import InvalidParameterError
+from xrl_core.engines.executors import LocalExecutor, chunk_count
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.progress import ProgressFn
 from xrl_core.metrics.agent_outputs import AgentOutputs
 from xrl_core.metrics.baselines import FIGURES, chance_figures, oracle_figures, top_k_figures
 from xrl_core.metrics.importance import MetricSpec, Scorer, rank_order, report_metrics
 from xrl_core.metrics.q_estimators import make_q_estimator
-from xrl_core.progress import ProgressFn
 
 LOW, HIGH = 5.0, 95.0
 MAX_DRAWS = 10_000
@@ -114,8 +117,6 @@ def subset_outputs(outputs: AgentOutputs, indices: Sequence[int]) -> AgentOutput
 
 def subset_dataset(dataset, indices: Sequence[int]):
     """A dataset of the trajectories at ``indices``; every other field (env, metadata, checkpoints) kept."""
-    import dataclasses
-
     return dataclasses.replace(dataset, trajectories=[dataset.trajectories[int(i)] for i in indices],
                                extra=dict(dataset.extra), metadata=dict(dataset.metadata))
 
@@ -124,8 +125,6 @@ def resample_dataset(dataset, indices: Sequence[int]):
     """:func:`subset_dataset` for indices that may repeat (a bootstrap resample): episode ids are
     renumbered 0..m-1 in the order of the original ids (copies of one episode in turn), so they stay
     unique and the ranking's tie rule (lower id first) orders them as the dataset's ids did."""
-    import dataclasses
-
     trajs = [dataset.trajectories[int(i)] for i in indices]
     original = np.array([t.episode_id for t in trajs], np.int64)
     new_id = np.empty(len(trajs), np.int64)
@@ -137,8 +136,6 @@ def resample_dataset(dataset, indices: Sequence[int]):
 
 def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
     """An executor task: the figures of each draw of ``task`` ((draw, episode indices), ...)."""
-    from xrl_core.envs import get_env_spec
-
     agent, dataset, outputs, est_name, est_params, obs_range, specs, k, aggregate = shared
     env = get_env_spec(dataset.env_id)
     out = []
@@ -169,8 +166,6 @@ def _draw_task(shared, task, report) -> list[dict[str, dict[str, float]]]:
 def full_data_figures(scorer: Scorer, specs: Sequence[MetricSpec], k: int, aggregate: str = "mean") -> dict:
     """The full dataset's own top-k figures (per metric label, and chance, oracle): the points the
     intervals are printed beside."""
-    from xrl_core.envs import get_env_spec
-
     dataset = scorer.dataset
     env = get_env_spec(dataset.env_id)
     returns, lengths = dataset.returns(), dataset.lengths()
@@ -190,11 +185,9 @@ def bootstrap_intervals(scorer: Scorer, metrics: Sequence | None = None, k: int 
                         executor=None) -> Intervals:
     """The top-k figures of every metric over ``draws`` bootstrap resamples of the scorer's dataset (module doc).
 
-    The draws run as chunks on ``executor`` (:mod:`xrl_core.executors`; default: in this process):
+    The draws run as chunks on ``executor`` (:mod:`xrl_core.engines.executors`; default: in this process):
     every draw's episodes are drawn here first, in order, so the figures do not depend on the backend.
     """
-    from xrl_core.executors import LocalExecutor, chunk_count
-
     draws, seed, k = int(draws), int(seed), int(k)
     if not 1 <= draws <= MAX_DRAWS:
         raise InvalidParameterError(f"--draws must be between 1 and {MAX_DRAWS}; got {draws}")

@@ -1,7 +1,7 @@
 """Branching for the ``lookahead`` Q-estimator: every action from the exact state of every step.
 
-Two routes: ``restore`` (each branch restored through :mod:`xrl_core.replay`, in this process) and
-``fork`` (a pool of lean walker processes, :mod:`xrl_core.metrics.lookahead_worker`, that replay the
+Two routes: ``restore`` (each branch restored through :mod:`xrl_core.envs.replay`, in this process) and
+``fork`` (a pool of lean walker processes, :mod:`xrl_core.engines.lookahead_worker`, that replay the
 episode once and fork one child per action). The pool is started on first use and stopped at exit.
 """
 
@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.envs import EnvSpec
-from xrl_core.errors import (
-    ReplayMismatchError,
-    XRLError,
-)
-from xrl_core.trajectory import Trajectory
+from xrl_core.data.trajectory import Trajectory
+from xrl_core.engines.executors import default_workers
+from xrl_core.engines.lookahead_worker import read_message, write_message
+from xrl_core.envs.replay import restore_state
+from xrl_core.envs.spec import EnvSpec
+from xrl_core.foundations.errors import ReplayMismatchError, XRLError
 
 
 def branch_env_actions(spec: EnvSpec) -> list:
@@ -55,9 +55,7 @@ def copy_same_branches(same_as: np.ndarray, *arrays: np.ndarray) -> None:
 
 def restore_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, progress=None, start: int = 0,
                      stop: int | None = None):
-    """The branches of steps ``start`` .. ``stop`` - 1 (default: all), each state restored by :mod:`xrl_core.replay`."""
-    from xrl_core.replay import restore_state
-
+    """The branches of steps ``start`` .. ``stop`` - 1 (default: all), each state restored by :mod:`xrl_core.envs.replay`."""
     stop = traj.length if stop is None else stop
     T, K, d = stop - start, spec.n_actions, traj.observations.shape[1]
     rewards = np.zeros((T, K))
@@ -90,7 +88,7 @@ class _Worker:
         # The walker does no linear algebra; BLAS threads would only make each fork heavier.
         env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self.proc = subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name("lookahead_worker.py"))],
+            [sys.executable, str(Path(__file__).resolve().parents[1] / "engines" / "lookahead_worker.py")],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
         )
 
@@ -131,9 +129,6 @@ def fork_branches(spec: EnvSpec, traj: Trajectory, skip: np.ndarray, workers: in
                   stop: int | None = None):
     """Steps ``start`` .. ``stop`` - 1 (default: all) split over ``workers`` walkers (0: the default count);
     (rewards, next observations, terminated, CPU seconds of the walkers)."""
-    from xrl_core.executors import default_workers
-    from xrl_core.metrics.lookahead_worker import read_message, write_message
-
     stop = traj.length if stop is None else stop
     n = workers or default_workers()
     n = max(1, min(n, stop - start))

@@ -19,8 +19,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from xrl_core.envs import EnvSpec, get_env_spec
-from xrl_core.errors import (
+from xrl_core.envs.spec import EnvSpec, get_env_spec
+from xrl_core.foundations.errors import (
     InvalidParameterError,
     UnsupportedSpaceError,
 )
@@ -34,9 +34,13 @@ from xrl_core.metrics.agent_outputs import (  # noqa: F401  (AgentOutputs and th
     load_npz,
 )
 from xrl_core.metrics.lookahead_pool import fork_branches, restore_branches
-from xrl_core.params import ParamSpec, resolve_params
-from xrl_core.registry import Registry
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations.params import ParamSpec, resolve_params
+from xrl_core.foundations.registry import Registry
+from xrl_core.data.trajectory import Trajectory
+from xrl_core.agents.kinds import q_network_algorithms
+from xrl_core.engines.executors import chunk_count
+from xrl_core.foundations.cache import cache_dir, cache_enabled, cached_file, content_key, verified_file
+from xrl_core.metrics.lookahead_pool import branch_range_task
 
 GAMMA_PARAM = ParamSpec("gamma", "optional_float", None, min=0.0, max=1.0,
                         help="discount for r + gamma V(o') and the Bellman term (default: the agent's own gamma, else 0.99)")
@@ -51,7 +55,7 @@ class QEstimator(ABC):
     obs_only: ClassVar[bool] = True
     #: The estimator plays env branches (work a backend can spread), not only the agent's networks.
     branches: ClassVar[bool] = False
-    #: Where an estimator that branches runs its branches (:mod:`xrl_core.executors`); None: locally.
+    #: Where an estimator that branches runs its branches (:mod:`xrl_core.engines.executors`); None: locally.
     executor = None
 
     def __init__(self, params: dict | None = None) -> None:
@@ -276,15 +280,13 @@ class NativeQ(QEstimator):
     """The agent's own Q: a DQN's Q-network, SAC's or TD3's critics at the grid points.
 
     gamma is used only by the ``bellman`` term. SAC's Q is the minimum over its twin critics, TD3's its first critic: the Q each actor is
-    trained to maximize (see :mod:`xrl_core.agent_kinds`).
+    trained to maximize (see :mod:`xrl_core.agents.kinds`).
     """
 
     name = "native"
     PARAMS = (GAMMA_PARAM,)
 
     def fit(self, agent, dataset=None, outputs: AgentOutputs | None = None) -> "NativeQ":
-        from xrl_core.agent_kinds import q_network_algorithms
-
         algo = getattr(agent, "algorithm", None)
         has_q = getattr(agent, "has_q", None)
         if not (has_q if isinstance(has_q, bool) else algo in q_network_algorithms()):
@@ -318,7 +320,7 @@ class LookaheadQ(QEstimator):
     batched agent call.
 
     Routes: ``fork`` (a lean worker process walks the trajectory and forks one child per action at
-    each step; Box2D worlds cannot be copied otherwise), ``restore`` (xrl_core.replay's exact-state
+    each step; Box2D worlds cannot be copied otherwise), ``restore`` (xrl_core.envs.replay's exact-state
     route per branch: Acrobot sets its state directly, other envs replay the action prefix, which
     is O(T^2)). ``auto`` picks ``restore`` where the env has a direct state route (Acrobot), else
     ``fork`` where ``os.fork`` exists, else ``restore``. Every route checks the state
@@ -360,8 +362,6 @@ class LookaheadQ(QEstimator):
 
     def branches(self, traj: Trajectory, progress=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rewards (T, K), next observations (T, K, d), terminated (T, K)) of every one-step branch."""
-        from xrl_core.cache import cache_enabled, cached_file
-
         spec = self.spec
         key = self._branch_key(traj)
         if not cache_enabled():
@@ -380,16 +380,12 @@ class LookaheadQ(QEstimator):
         return loaded
 
     def _branch_key(self, traj: Trajectory) -> str:
-        from xrl_core.cache import content_key
-
         grid = self.spec.action_grid if self.spec.is_continuous else None
         return content_key("lookahead-branches", self.spec.id, traj.require_seed("a lookahead Q-estimator"),
                            np.asarray(traj.actions), np.asarray(traj.observations), grid)
 
     def is_cached(self, traj: Trajectory) -> bool:
         """Whether the branches of ``traj`` are in the disk cache already (a cost estimate leaves them out)."""
-        from xrl_core.cache import cache_dir, cache_enabled, verified_file
-
         if not cache_enabled() or traj.length == 0:
             return traj.length == 0
         path = cache_dir() / "lookahead" / f"{self._branch_key(traj)}.npz"
@@ -428,9 +424,6 @@ class LookaheadQ(QEstimator):
 
     def _branch_remote(self, traj: Trajectory, route: str, progress=None):
         """Step ranges of the trajectory as executor tasks (each worker runs its own walker): same arrays."""
-        from xrl_core.executors import chunk_count
-        from xrl_core.metrics.lookahead_pool import branch_range_task
-
         T = traj.length
         bounds = np.linspace(0, T, chunk_count(self.executor, T) + 1).astype(int)
         tasks = [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]

@@ -30,9 +30,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.special import betainc
 
-from xrl_core.params import ParamSpec, resolve_params
-from xrl_core.registry import Registry
+from xrl_core.foundations.errors import InvalidParameterError, UnknownNameError
+from xrl_core.foundations.params import ParamSpec, resolve_params
+from xrl_core.foundations.registry import Registry
 
 # A standard deviation at or below this fraction of the Q scale is float noise, not spread.
 STD_RELATIVE_TOLERANCE = 1e-9
@@ -148,7 +150,6 @@ def v_norm(v_t, v_range, v_min: float | None = None, v_max: float | None = None)
     width = hi - lo
     if (v_min is not None or v_max is not None) and not (width > 0 and math.isfinite(width)):
         # A range the user gave (one end or both): inverted, empty or overflowing is refused, not R = 1.
-        from xrl_core.errors import InvalidParameterError
 
         ends = (f"v_min={lo:.6g}{' (given)' if v_min is not None else ' (the data min V)'},"
                 f" v_max={hi:.6g}{' (given)' if v_max is not None else ' (the data max V)'}")
@@ -253,8 +254,6 @@ def reference_distribution(name: str, K: int, sigma: float = 1.0, rate: float = 
 @functools.lru_cache(maxsize=256)
 def _reference(name: str, K: int, sigma: float, rate: float, alpha: float, beta_a: float, beta_b: float) -> np.ndarray:
     if name not in KL_REFERENCES:
-        from xrl_core.errors import UnknownNameError
-
         raise UnknownNameError(f"unknown KL reference {name!r}. Valid names: {', '.join(KL_REFERENCES)}.")
     k = np.arange(K, dtype=np.float64)
     if name == "uniform":
@@ -268,8 +267,6 @@ def _reference(name: str, K: int, sigma: float, rate: float, alpha: float, beta_
     elif name == "dirichlet":
         x = alpha + k
     else:
-        from scipy.special import betainc
-
         edges = np.linspace(0.0, 1.0, K + 1)
         x = np.diff(betainc(beta_a, beta_b, edges))
     # Far tails of the gaussian underflow to 0; a floor keeps KL finite and X a distribution.

@@ -14,10 +14,10 @@ counterfactual branches are: ``BranchSpec.sample``) and Q is the mean of the N r
 it plays its mode. For the taken action of a deterministic episode played by that mode, Q is the
 episode's own discounted return-to-go (a test).
 
-Who plays on is the policy that acted (:mod:`xrl_core.policies`): by default the training checkpoint
+Who plays on is the policy that acted (:mod:`xrl_core.counterfactuals.policies`): by default the training checkpoint
 that played the episode where the dataset has checkpoints, else the loaded agent (``policy``). V is
 the loaded agent's critic. Every branch of a trajectory is one job of the rollout engine
-(:func:`xrl_core.engines.run_branch_jobs`: T x K x N branches), on any engine with the same numbers;
+(:func:`xrl_core.engines.jobs.run_branch_jobs`: T x K x N branches), on any engine with the same numbers;
 Q is cached on disk per trajectory by content (agent, acting weights, trajectory, parameters).
 
 Cost: about T x K x N x min(H, steps left) env steps a trajectory (:func:`rollout_cost`); the
@@ -33,12 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
-from xrl_core.errors import InvalidParameterError
+from xrl_core.counterfactuals.policies import resolve_policy_source
+from xrl_core.data.trajectory import Trajectory, trajectory_key
+from xrl_core.engines.jobs import BranchJob, run_branch_jobs
+from xrl_core.engines.spec import BranchSpec
+from xrl_core.foundations.cache import cache_dir, cache_enabled, cached_file, content_key, verified_file
+from xrl_core.foundations.errors import InvalidParameterError
+from xrl_core.foundations.params import ParamSpec
+from xrl_core.foundations.progress import ProgressFn
 from xrl_core.metrics.agent_outputs import AgentOutputs, check_finite, load_npz
 from xrl_core.metrics.q_estimators import GAMMA_PARAM, QEstimator, register_q_estimator
-from xrl_core.params import ParamSpec
-from xrl_core.progress import ProgressFn
-from xrl_core.trajectory import Trajectory, trajectory_key
+from xrl_core.metrics.radical import delta_q
 
 # The default horizon: 50 steps, then gamma^50 V (0.99^50 = 0.61 of V still counts). One
 # 1000-step LunarLander-v3 episode, every step and action (4,000 branches), takes seconds
@@ -84,7 +89,7 @@ class RolloutQ(QEstimator):
     name = "rollout"
     obs_only = False
     branches = True
-    #: The rollout engine (:data:`xrl_core.engines.ENGINES`); the numbers do not depend on it. ``auto``
+    #: The rollout engine (:data:`xrl_core.engines.jobs.ENGINES`); the numbers do not depend on it. ``auto``
     #: takes the tree engine for envs restored by replay (where it can run): every step of an episode
     #: is a branch point and the branches are short, so the inline engine's prefix replay (O(T^2) a
     #: trajectory) is most of its work (22 short LunarLander episodes, H = 1: 35 s inline).
@@ -110,7 +115,7 @@ class RolloutQ(QEstimator):
         if self.params["horizon"] and self.params["hold"] > self.params["horizon"]:
             raise InvalidParameterError(f"Q-estimator 'rollout': hold ({self.params['hold']}) is longer than the"
                                         f" horizon ({self.params['horizon']}); hold at most horizon steps")
-        self.source = policy_source  # a resolved xrl_core.policies.PolicySource; else made at fit
+        self.source = policy_source  # a resolved xrl_core.counterfactuals.policies.PolicySource; else made at fit
         self.last_run: dict = {}  # what the last q_trajectories played: trajectories, branches, branch steps, seconds
 
     def fit(self, agent, dataset=None, outputs: AgentOutputs | None = None) -> "RolloutQ":
@@ -120,7 +125,6 @@ class RolloutQ(QEstimator):
                 raise InvalidParameterError(
                     "the rollout Q-estimator needs the dataset loaded whole (it names the policy that played each"
                     " episode); drop --stream, or use --q-estimator tabular or lookahead")
-            from xrl_core.policies import resolve_policy_source
 
             choice = self.params["policy"]
             self.source = resolve_policy_source(agent, dataset, None if choice == "auto" else choice)
@@ -178,15 +182,11 @@ class RolloutQ(QEstimator):
 
     def specs(self, traj: Trajectory) -> list:
         """Every branch of ``traj``: step t, action k, sample s, in that order (T x K x N)."""
-        from xrl_core.engines import BranchSpec
-
         h, hold, n = self.params["horizon"], self.params["hold"], self.params["samples"]
         return [BranchSpec.hold(t, k, hold, s, t + h if h else None)
                 for t in range(traj.length) for k in range(self.spec.n_actions) for s in range(n)]
 
     def _play(self, trajs: Sequence[Trajectory], progress: ProgressFn | None) -> list[np.ndarray]:
-        from xrl_core.engines import BranchJob, run_branch_jobs
-
         engine = self.engine
         if engine == "auto" and self.spec.state_route == "replay":
             engine = "tree"  # choose_engine gives the inline one where the tree engine cannot run
@@ -220,8 +220,6 @@ class RolloutQ(QEstimator):
 
     # -- the cache ------------------------------------------------------------------------------
     def _cache_key(self, traj: Trajectory) -> str | None:
-        from xrl_core.cache import cache_enabled, content_key
-
         sha = getattr(self.agent, "sha256", None)
         if not sha or not cache_enabled() or traj.length == 0:
             return None
@@ -232,13 +230,9 @@ class RolloutQ(QEstimator):
                            self.source.kind, acting, {**params, "gamma": self.gamma})
 
     def _path(self, key: str) -> Path:
-        from xrl_core.cache import cache_dir
-
         return cache_dir() / "rollout-q" / f"{key}.npz"
 
     def _cached(self, key: str | None, traj: Trajectory) -> np.ndarray | None:
-        from xrl_core.cache import verified_file
-
         if key is None:
             return None
         path = self._path(key)
@@ -251,8 +245,6 @@ class RolloutQ(QEstimator):
         return loaded[0]
 
     def _store(self, key: str | None, q: np.ndarray) -> None:
-        from xrl_core.cache import cached_file
-
         if key is not None:
             cached_file("rollout-q", key, ".npz", lambda tmp: np.savez(tmp, q=q))
 
@@ -297,11 +289,9 @@ def rollout_importance(agent, dataset, trajectories: Sequence[Trajectory | int] 
 
     ``trajectories``: dataset trajectories or episode ids (default: every one); ``params``: the
     estimator's (horizon, hold, samples, seed, gamma, policy); ``policy``: a resolved
-    :class:`xrl_core.policies.PolicySource` (else the ``policy`` parameter resolves one against
+    :class:`xrl_core.counterfactuals.policies.PolicySource` (else the ``policy`` parameter resolves one against
     ``dataset``); ``executor``: where the branches run. Every trajectory's branches go to the engine
     at once; cached per trajectory as the estimator caches."""
-    from xrl_core.metrics.radical import delta_q
-
     est = RolloutQ(params, policy_source=policy)
     if executor is not None:
         est.executor = executor

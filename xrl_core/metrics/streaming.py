@@ -38,10 +38,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xrl_core.dataset.container import content_hasher, hash_trajectory
-from xrl_core.dataset.stream import DEFAULT_CHUNK_EPISODES, DatasetStream
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import InvalidParameterError, SpaceMismatchError
+from xrl_core.data.dataset.container import content_hasher, hash_trajectory
+from xrl_core.data.dataset.stream import DEFAULT_CHUNK_EPISODES, DatasetStream
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import InvalidParameterError, SpaceMismatchError
 from xrl_core.metrics import baselines as B
 from xrl_core.metrics.agent_outputs import check_finite
 from xrl_core.metrics.importance import (
@@ -61,8 +61,8 @@ from xrl_core.metrics.q_estimators import (
     make_q_estimator,
     td_targets,
 )
-from xrl_core.progress import ProgressFn
-from xrl_core.trajectory import Trajectory
+from xrl_core.foundations.progress import ProgressFn
+from xrl_core.data.trajectory import Trajectory
 
 # compute_agent_outputs' batch: the streamed passes call the agent on exactly its batches.
 AGENT_BATCH = 65536
@@ -74,7 +74,7 @@ class StreamedScores:
     """One metric over a whole file: per-trajectory scalars in file order (no per-step arrays).
 
     Answers what :class:`xrl_core.metrics.DatasetScores` answers about a ranking (``ranking``,
-    ``top``, ``select``, the arrays), so :func:`xrl_core.metrics.report.metric_row` reads it too.
+    ``top``, ``select``, the arrays), so :func:`xrl_core.explain.report.metric_row` reads it too.
     """
 
     env_id: str
@@ -88,7 +88,7 @@ class StreamedScores:
     collected_at_timestep: np.ndarray = field(repr=False)
     v_final: np.ndarray = field(repr=False)  # |V(o_T)| per trajectory
     record: dict = field(default_factory=dict, repr=False)
-    diagnostics: dict = field(default_factory=dict, repr=False)  # xrl_core.metrics.report.v_diagnostics
+    diagnostics: dict = field(default_factory=dict, repr=False)  # xrl_core.explain.report.v_diagnostics
     dq_zero_steps: int = 0  # steps with dQ = 0, and all steps (baselines.dq_coverage)
     steps: int = 0
 
@@ -112,7 +112,7 @@ class StreamedScores:
         return select_best(self.ranking(), k)
 
     def export(self, pick_from: int = DEFAULT_TOP_K, top: int = 0, chunk_episodes: int | None = None) -> dict:
-        """``xrl rank --stream --json``: the keys of :func:`xrl_core.exports.ranking_export` that a
+        """``xrl rank --stream --json``: the keys of :func:`xrl_core.explain.exports.ranking_export` that a
         streamed ranking has (no filter, no intervals)."""
         ranked = self.ranking()
         shown = ranked if top == 0 else ranked[:top]

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from xrl_core.formatting import fmt_score
+from xrl_core.foundations.formatting import fmt_score
+from xrl_core.render.paths import action_label, counterfactual_paths
 from xrl_core.render.plan import GridPlan, plan_grid_video
 
 
@@ -30,8 +31,6 @@ def webvtt(plan: GridPlan, text_for_step: Callable[[int], str]) -> str:
 
 def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str]:
     """``s -> "step s · agent: <action> · I = <importance>"`` for an original episode's subtitles."""
-    from xrl_core.render.paths import action_label
-
     def caption(s: int) -> str:
         if s >= traj.length:
             return f"step {s} · the original has ended"
@@ -46,7 +45,5 @@ def step_caption(env_id: str, traj, step_importance=None) -> Callable[[int], str
 def counterfactual_subtitles(result, traj, step: int, step_importance=None, **plan_options) -> str:
     """WebVTT subtitles of the counterfactual video at ``step`` (the same plan as :func:`compose_grid_video`
     with the same options): the step, the original's action and its importance, frame by frame."""
-    from xrl_core.render.paths import counterfactual_paths
-
     plan = plan_grid_video(result.env_id, counterfactual_paths(result, traj, step), step, **plan_options)
     return webvtt(plan, step_caption(result.env_id, traj, step_importance))

@@ -6,8 +6,10 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from xrl_core.envs import get_env_spec
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import StepOutOfRangeError
 from xrl_core.render import layout as L
+from xrl_core.render.frames import render_frame
 from xrl_core.render.panels import _panel_frames
 from xrl_core.render.plan import GridPlan
 
@@ -76,10 +78,7 @@ def iter_grid_frames(plan: GridPlan, workers: int | None = None) -> Iterator[np.
 def grid_frame(plan: GridPlan, k: int) -> np.ndarray:
     """Frame ``k`` of ``plan`` alone (e.g. for a slider), equal to the k-th of :func:`iter_grid_frames`."""
     if not isinstance(k, (int, np.integer)) or not 0 <= k < plan.n_frames:
-        from xrl_core.errors import StepOutOfRangeError
-
         raise StepOutOfRangeError(f"frame {k} is outside the video, which has frames 0..{plan.n_frames - 1}")
-    from xrl_core.render.frames import render_frame
 
     panels = [render_frame(plan.env_id, p, plan.panel_step(i, int(k)), plan.panel_scale) for i, p in enumerate(plan.paths)]
     return _Compositor(plan).frame(int(k), panels)

@@ -15,8 +15,10 @@ from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 
-from xrl_core.envs import make_env
-from xrl_core.errors import ReplayMismatchError
+from xrl_core.envs.replay import check_replayable
+from xrl_core.envs.spec import get_env_spec, make_env
+from xrl_core.foundations.errors import InvalidParameterError, NotRenderableError, ReplayMismatchError
+from xrl_core.foundations.lazy import lazy_import
 from xrl_core.render.paths import RenderPath, as_render_path
 
 Frame = np.ndarray  # H x W x 3, uint8
@@ -46,8 +48,6 @@ SKIP_FRAME_HOOKS: dict[str, Callable] = {"nothing": _nothing, "fade_particles": 
 
 
 def _skip_hook(env_id: str) -> Callable:
-    from xrl_core.envs import get_env_spec
-
     return SKIP_FRAME_HOOKS.get(get_env_spec(env_id).skip_frame or "render", _render_and_drop)
 
 
@@ -56,14 +56,14 @@ def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
 
 
 def _surface_to_array(surface) -> Frame:
-    import pygame
+    pygame = lazy_import("pygame")
 
     w, h = surface.get_size()
     return np.frombuffer(pygame.image.tobytes(surface, "RGB"), dtype=np.uint8).reshape(h, w, 3)
 
 
 def _scale_surface(surface, scale: float):
-    import pygame
+    pygame = lazy_import("pygame")
 
     return pygame.transform.smoothscale(surface, scaled_size(*surface.get_size(), scale))
 
@@ -72,7 +72,7 @@ def scale_frame(frame: Frame, scale: float) -> Frame:
     """``frame`` resized by ``scale``, exactly as the renderer scales panel frames."""
     if scale == 1.0:
         return frame
-    import pygame
+    pygame = lazy_import("pygame")
 
     surface = pygame.surfarray.make_surface(np.ascontiguousarray(np.asarray(frame, np.uint8).transpose(1, 0, 2)))
     return _surface_to_array(_scale_surface(surface, scale))
@@ -92,8 +92,6 @@ def as_rgb_frame(image, env_id: str) -> Frame:
     bytes); other envs may give RGBA (the alpha dropped), a grey H x W image (repeated to three
     channels) or nothing at all, which no video can be made of."""
     if image is None:
-        from xrl_core.errors import NotRenderableError
-
         raise NotRenderableError(f"{env_id} returned no frame from render() in rgb_array mode; videos and frames need"
                                  " an env that renders rgb_array (see its metadata['render_modes'])")
     frame = np.asarray(image)
@@ -102,8 +100,6 @@ def as_rgb_frame(image, env_id: str) -> Frame:
     elif frame.ndim == 3 and frame.shape[2] == 4:
         frame = frame[:, :, :3]
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] < 1 or frame.shape[1] < 1:
-        from xrl_core.errors import NotRenderableError
-
         raise NotRenderableError(f"{env_id}'s rgb_array frame has shape {frame.shape}; a frame is height x width x 3")
     if frame.dtype != np.uint8:
         if frame.dtype.kind == "f" and float(np.nanmax(frame, initial=0.0)) <= 1.0:
@@ -114,8 +110,6 @@ def as_rgb_frame(image, env_id: str) -> Frame:
 
 def grab_frame(env, env_id: str, scale: float = 1.0) -> Frame:
     """The frame of ``env`` (made with render_mode="rgb_array") in its current state, scaled."""
-    from xrl_core.envs import get_env_spec
-
     attr = get_env_spec(env_id).drawn_surface
     if attr is None or scale == 1.0:
         return scale_frame(as_rgb_frame(env.render(), env_id), scale)
@@ -144,8 +138,6 @@ def iter_frames_at(env_id: str, path, steps: Iterable[int], scale: float = 1.0) 
     The replay is checked against the path's rewards and ending; a difference raises
     :class:`ReplayMismatchError`.
     """
-    from xrl_core.replay import check_replayable
-
     check_replayable(env_id)  # an env that does not replay exactly is refused by name, not drawn wrong
     path = as_render_path(path)
     wanted = sorted({path.check_step(int(s)) for s in steps})
@@ -199,8 +191,6 @@ def render_frames(env_id: str, path, start: int = 0, stop: int | None = None, ev
     path.check_step(start)
     stop = path.length + 1 if stop is None else min(int(stop), path.length + 1)
     if every < 1:
-        from xrl_core.errors import InvalidParameterError
-
         raise InvalidParameterError(f"every must be >= 1, got {every}")
     return [frame for _, frame in iter_frames_at(env_id, path, range(start, stop, every), scale)]
 

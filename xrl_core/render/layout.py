@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
 MACRO_BLOCK = 16
 BORDER = 3
@@ -130,8 +131,6 @@ class GridLayout:
 
 @lru_cache(maxsize=8)
 def font(size: int):
-    from PIL import ImageFont
-
     try:
         return ImageFont.load_default(size=size)
     except (TypeError, ValueError, OSError):  # Pillow without FreeType: the fixed bitmap font
@@ -149,8 +148,6 @@ def _fit(draw, text: str, fnt, max_w: int) -> str:
 @lru_cache(maxsize=4096)
 def text_strip(w: int, h: int, bg: tuple, fg: tuple, left: str, right: str = "", size: int = 13) -> np.ndarray:
     """A ``h x w`` strip with ``left`` text left-aligned and ``right`` right-aligned; read-only."""
-    from PIL import Image, ImageDraw
-
     image = Image.new("RGB", (w, h), bg)
     draw = ImageDraw.Draw(image)
     fnt = font(size)
@@ -168,8 +165,6 @@ def text_strip(w: int, h: int, bg: tuple, fg: tuple, left: str, right: str = "",
 
 @lru_cache(maxsize=1024)
 def _glyph(char: str, h: int, bg: tuple, fg: tuple, size: int) -> np.ndarray:
-    from PIL import Image, ImageDraw
-
     fnt = font(size)
     w = max(1, int(round(fnt.getlength(char))))
     image = Image.new("RGB", (w, h), bg)
@@ -202,8 +197,6 @@ def counter_strip(w: int, h: int, bg: tuple, fg: tuple, left: str, right: str = 
 @lru_cache(maxsize=64)
 def badge(text: str, color: tuple, size: int = 16) -> np.ndarray:
     """A filled box with ``text`` in capitals, pasted over a path's last frame once it has ended."""
-    from PIL import Image, ImageDraw
-
     fnt = font(size)
     label = text.upper()
     probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
-import queue as queue_mod
 from collections.abc import Iterator, Sequence
 
+import queue as queue_mod
+
+from xrl_core.engines.executors import process_context
 from xrl_core.render.frames import iter_frames_at
 from xrl_core.render.paths import RenderPath
 from xrl_core.render.plan import GridPlan
@@ -15,7 +17,7 @@ PARALLEL_MIN_FRAMES = 400
 
 
 # Render workers need a second core. Measured on the 2-core reference machine (quiet, 2026-12-13, with
-# the preloaded forkserver of xrl_core.executors): two workers beat one process on every bundled env,
+# the preloaded forkserver of xrl_core.engines.executors): two workers beat one process on every bundled env,
 # 4.3 s against 5.2-5.5 s for the continuous lander's 9 panels, 2.4-2.5 s against 2.7-2.9 s for 4
 # panels (benchmarks/bench_one_step.py; docs/RENDERING.md). Above that, ffmpeg and the main process
 # keep two cores busy, so the workers get the rest.
@@ -95,7 +97,6 @@ def _panel_frames(plan: GridPlan, workers: int | None) -> Iterator[list]:
     if workers == 1:
         yield from _panel_stream(plan.env_id, plan.paths, plan.timeline, plan.panel_scale)
         return
-    from xrl_core.executors import process_context
 
     # The one start-method policy: fork from the single-threaded CLI, a forkserver in the threaded dashboard.
     ctx = process_context()

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import StepOutOfRangeError
+from xrl_core.envs.spec import get_env_spec
+from xrl_core.foundations.errors import StepOutOfRangeError
 
 ORIGINAL_LABEL = "original"
 
@@ -130,7 +130,7 @@ NULL_LABEL = "same action, policy plays on"
 def counterfactual_paths(result, traj, step: int) -> list[RenderPath]:
     """The original, its null branch and its branches from ``step`` out of a counterfactual result, ready to render.
 
-    ``result`` is a :class:`xrl_core.counterfactuals.CounterfactualResult` (read by its fields only,
+    ``result`` is a :class:`xrl_core.counterfactuals.records.CounterfactualResult` (read by its fields only,
     so this module does not import the agent stack); the original is labelled with the action the agent
     took there, the null branch (that action again, then the same policy playing on: the yardstick the
     verdicts compare with) as such, each branch with its forced action, so the panels read as the choice

@@ -19,15 +19,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium
 import numpy as np
+import PIL
 
-from xrl_core.envs import get_env_spec
-from xrl_core.errors import (
-    InvalidParameterError,
-    UnsupportedFormatError,
-)
+from xrl_core import __version__
+from xrl_core.envs.spec import get_env_spec, make_env
+from xrl_core.foundations.errors import InvalidParameterError, UnsupportedFormatError
 from xrl_core.render import layout as L
-from xrl_core.render.frames import scaled_size
+from xrl_core.render.frames import as_rgb_frame, scaled_size
 from xrl_core.render.paths import RenderPath, as_render_path
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -108,11 +108,6 @@ class GridPlan:
         return sorted({min(s, self.paths[i].length) for s in self.timeline})
 
     def cache_parts(self) -> dict:
-        import gymnasium
-        import PIL
-
-        from xrl_core import __version__
-
         return {
             "what": "grid-video-v2",  # v2: the footer strip under the panels
             "xrl": __version__,
@@ -139,12 +134,9 @@ _FRAME_SIZES: dict[str, tuple[int, int]] = {}
 
 
 def _probe_frame_size(env_id: str) -> tuple[int, int]:
-    from xrl_core.envs import make_env
-
     env = make_env(env_id, render_mode="rgb_array")
     try:
         env.reset(seed=0)
-        from xrl_core.render.frames import as_rgb_frame
 
         h, w = as_rgb_frame(env.render(), env_id).shape[:2]
     finally:

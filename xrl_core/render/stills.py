@@ -6,10 +6,16 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import gymnasium
 import numpy as np
+import PIL
+from PIL import Image
 
-from xrl_core.errors import InvalidParameterError, UnsupportedFormatError
-from xrl_core.formatting import fmt_score
+from xrl_core import __version__
+from xrl_core.foundations.cache import cache_enabled, cached_file, content_key
+from xrl_core.foundations.errors import InvalidParameterError, UnsupportedFormatError
+from xrl_core.foundations.formatting import fmt_score
+from xrl_core.foundations.io import atomic_path, check_writable
 from xrl_core.render import layout as L
 from xrl_core.render.frames import iter_frames_at, render_frame
 from xrl_core.render.paths import as_render_path
@@ -28,27 +34,17 @@ def check_png(path: str | os.PathLike) -> Path:
 
 
 def write_png(image: np.ndarray, out: str | os.PathLike) -> Path:
-    from PIL import Image
-
     Image.fromarray(np.ascontiguousarray(image)).save(out, format="PNG")
     return Path(out)
 
 
 def _cache_parts(what: str, env_id: str, path, **options) -> dict:
-    import gymnasium
-    import PIL
-
-    from xrl_core import __version__
-
     return {"what": what, "xrl": __version__, "gymnasium": gymnasium.__version__, "pillow": PIL.__version__,
             "env": env_id, "path": path.fingerprint(), **options}
 
 
 def _deliver(key_parts: dict, out_path, make_image) -> Path:
     """Cache the PNG by content; copy it to ``out_path`` if given, else return the cached file."""
-    from xrl_core.cache import cache_enabled, cached_file, content_key
-    from xrl_core.io import atomic_path, check_writable
-
     if out_path is not None:
         check_png(out_path)
         check_writable(out_path)

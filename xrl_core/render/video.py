@@ -4,16 +4,20 @@ video every front-end makes (:func:`counterfactual_video`). See :mod:`xrl_core.r
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from xrl_core.errors import (
-    InvalidParameterError,
-    MissingDependencyError,
-)
-from xrl_core.progress import ProgressFn
+import imageio.v2 as iio
+
+from xrl_core.foundations.cache import cache_dir, cache_enabled, cached_file, content_key, scratch_dir
+from xrl_core.foundations.errors import InvalidParameterError, MissingDependencyError
+from xrl_core.foundations.io import atomic_path, check_writable
+from xrl_core.foundations.lazy import lazy_import
+from xrl_core.foundations.progress import ProgressFn
 from xrl_core.render import layout as L
 from xrl_core.render.compose import iter_grid_frames
+from xrl_core.render.paths import RenderPath, counterfactual_paths
 from xrl_core.render.plan import (
     DEFAULT_FPS,
     DEFAULT_HOLD_SPLIT_S,
@@ -27,7 +31,7 @@ from xrl_core.render.plan import (
 def require_ffmpeg() -> str:
     """The ffmpeg executable that ships with imageio-ffmpeg, or an error naming the package."""
     try:
-        import imageio_ffmpeg
+        imageio_ffmpeg = lazy_import("imageio_ffmpeg")
 
         return imageio_ffmpeg.get_ffmpeg_exe()
     except (ImportError, RuntimeError) as exc:
@@ -49,15 +53,11 @@ def counterfactual_video(result, traj, step: int, out_path=None, progress: Progr
                          **options) -> Path:
     """The side-by-side video of ``result``'s branches at ``step``: one call for every front-end, so the
     same selection gives the same file (title, labels and cache key included)."""
-    from xrl_core.render.paths import counterfactual_paths
-
     return compose_grid_video(result.env_id, counterfactual_paths(result, traj, step), step, out_path,
                               title=counterfactual_title(result, traj, step), progress=progress, **options)
 
 
 def _open_writer(path: Path, fmt: str, fps: float):
-    import imageio.v2 as iio
-
     if fmt == "mp4":
         require_ffmpeg()
         return iio.get_writer(
@@ -110,9 +110,6 @@ def compose_grid_video(
     the video stays in the render cache and that path is returned (``fmt`` then defaults to mp4).
     The result is cached by content: the same paths and options give the file back at once.
     """
-    from xrl_core.cache import cache_enabled, cached_file, content_key
-    from xrl_core.io import atomic_path, check_writable
-
     if out_path is not None:
         suffix_fmt = video_format(out_path)
         if fmt is not None and video_format(None, fmt) != suffix_fmt:
@@ -140,10 +137,6 @@ def compose_grid_video(
             tmp.write_bytes(cached.read_bytes())
         return Path(out_path)
     if out_path is None:
-        import tempfile
-
-        from xrl_core.cache import cache_dir, scratch_dir
-
         folder = (cache_dir() if cache_enabled() else scratch_dir()) / "render"
         folder.mkdir(parents=True, exist_ok=True)
         fd, name = tempfile.mkstemp(prefix="uncached-", suffix=f".{fmt}", dir=folder)
@@ -158,8 +151,6 @@ def episode_video(env_id: str, traj, fps: float = DEFAULT_FPS, progress: Progres
                   ) -> tuple[Path, list[float]]:
     """The recorded episode alone, one panel, in real time; and for every step 0..T the second of the
     video at which its frame first shows (what a link to "the video at step t" seeks to)."""
-    from xrl_core.render.paths import RenderPath
-
     paths = [RenderPath.from_trajectory(traj)]
     options = {"fps": fps, "lead_in": 0, "hold_split_s": 0.0, "title": f"{env_id} · episode {traj.episode_id}"}
     plan = plan_grid_video(env_id, paths, 0, **options)
