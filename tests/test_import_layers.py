@@ -280,7 +280,7 @@ def test_the_finder_sees_imports_inside_functions_and_lazy_names(tmp_path):
 def test_imports_sit_at_the_top_and_only_heavy_ones_wait():
     """Imports inside functions hide arrows of the graph: only the heavy and optional dependencies wait, through
     foundations.lazy.lazy_import and for the names its LAZY table lists."""
-    from xrl_core.foundations.lazy import LAZY
+    from xrl_core.foundations.lazy import is_lazy
 
     inside, not_lazy = [], []
     for module, path in sorted(find_modules(ROOT).items()):
@@ -288,7 +288,17 @@ def test_imports_sit_at_the_top_and_only_heavy_ones_wait():
         if rel not in IMPORTS_WAIT_IN:
             inside += [f"{rel}:{line}: {stmt}" for line, stmt in imports_inside_functions(path)]
         not_lazy += [f"{rel}:{line}: lazy_import({name!r})" for line, name in lazy_names(path)
-                     if name.partition(".")[0] not in LAZY]
+                     if not is_lazy(name)]
     assert not inside, ("imports inside functions (move them to the top of the module; a heavy or optional dependency "
                         "goes through xrl_core.foundations.lazy.lazy_import):\n" + "\n".join(inside))
     assert not not_lazy, "lazy_import of a name LAZY does not list:\n" + "\n".join(not_lazy)
+
+
+def test_lazy_import_takes_only_the_listed_names():
+    from xrl_core.foundations.lazy import is_lazy, lazy_import
+
+    assert is_lazy("torch") and is_lazy("torch.nn") and is_lazy("gymnasium.envs.mujoco.mujoco_env")
+    assert not is_lazy("gymnasium") and not is_lazy("torchvision") and not is_lazy("xrl_core.engines")
+    assert lazy_import("scipy.special").__name__ == "scipy.special"
+    with pytest.raises(ValueError, match="not a heavy or optional dependency"):
+        lazy_import("json")

@@ -26,7 +26,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
-from scipy import stats
 
 from xrl_core import __version__
 from xrl_core.agents.agent import Agent
@@ -38,6 +37,7 @@ from xrl_core.envs.replay import check_recorded_episode, check_step
 from xrl_core.envs.spec import EnvSpec
 from xrl_core.foundations.cache import cached_json, content_key
 from xrl_core.foundations.errors import InvalidParameterError, SpaceMismatchError
+from xrl_core.foundations.lazy import lazy_import
 from xrl_core.foundations.progress import ProgressFn
 
 ImportanceFn = Callable[[Trajectory], float]
@@ -456,7 +456,7 @@ def welch_interval(a, b, level: float = INTERVAL_LEVEL) -> tuple[float, float, f
     if se2 == 0.0:
         return diff, diff, diff
     df = se2 ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
-    half = float(stats.t.ppf(0.5 + level / 2, df)) * se2 ** 0.5
+    half = float(lazy_import("scipy.stats").t.ppf(0.5 + level / 2, df)) * se2 ** 0.5
     return diff, diff - half, diff + half
 
 
@@ -466,7 +466,7 @@ def mean_interval(values, level: float = INTERVAL_LEVEL) -> tuple[float, float |
     m = float(v.mean())
     if len(v) < 2:
         return m, None, None
-    half = float(stats.t.ppf(0.5 + level / 2, len(v) - 1)) * float(v.std(ddof=1)) / len(v) ** 0.5
+    half = float(lazy_import("scipy.stats").t.ppf(0.5 + level / 2, len(v) - 1)) * float(v.std(ddof=1)) / len(v) ** 0.5
     return m, m - half, m + half
 
 

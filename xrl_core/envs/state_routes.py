@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.wrappers import TimeLimit
 
 from xrl_core.data.trajectory import Trajectory
@@ -186,10 +185,9 @@ class ClassicStateRoute(_RecordedStateRoute):
 
 def _mujoco_env_class():
     try:
-        pass
+        return lazy_import("gymnasium.envs.mujoco.mujoco_env").MujocoEnv
     except Exception:  # noqa: BLE001 - MuJoCo not installed: no env is a MuJoCo env
         return None
-    return MujocoEnv
 
 
 class MujocoStateRoute(_RecordedStateRoute):

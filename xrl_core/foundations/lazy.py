@@ -5,10 +5,10 @@ reader sees (and ``tests/test_import_layers.py`` holds) is the whole graph. Two 
 
 - **heavy**: importing them costs the CLI's start and the dashboard's first page measurable time on
   these 2-core machines (``python -X importtime``): torch 1.4 s, stable-baselines3 1.5 s (torch
-  included), pandas 0.4 s, altair 0.3 s. Most commands and pages never need them: the first page reads
-  stored rankings, not the agent.
+  included), scipy.stats 0.8 s (scipy.special 0.2 s), pandas 0.4 s, altair 0.3 s. Most commands and pages
+  never need them: the first page reads stored rankings, not the agent.
 - **optional**: extras a user may not have installed (``xrl[ray]``, ``xrl[minari]`` with h5py,
-  ``xrl[mujoco]``, the video and chart exporters). Importing them when used lets every other command
+  ``xrl[mujoco]``, and gymnasium's MuJoCo envs, which import it; the video and chart exporters). Importing them when used lets every other command
   work without them, and the caller turns the ImportError into one line that names the extra.
 
 ``lazy_import(name)`` is ``importlib.import_module(name)`` for those names only: asking it for anything
@@ -22,15 +22,20 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-HEAVY = frozenset({"torch", "stable_baselines3", "sb3_contrib", "pandas", "altair"})
-OPTIONAL = frozenset({"ray", "minari", "h5py", "mujoco", "imageio_ffmpeg", "vl_convert", "pygame", "rl_zoo3",
-                      "playwright"})
+HEAVY = frozenset({"torch", "stable_baselines3", "sb3_contrib", "scipy", "pandas", "altair"})
+OPTIONAL = frozenset({"ray", "minari", "h5py", "mujoco", "gymnasium.envs.mujoco", "imageio_ffmpeg", "vl_convert",
+                      "pygame", "rl_zoo3", "playwright"})
 LAZY = HEAVY | OPTIONAL
+
+
+def is_lazy(name: str) -> bool:
+    """Whether ``name`` is one of :data:`LAZY` or a submodule of one."""
+    return any(name == n or name.startswith(n + ".") for n in LAZY)
 
 
 def lazy_import(name: str) -> ModuleType:
     """The module ``name`` (a heavy or optional dependency, or one of their submodules), imported now."""
-    if name.partition(".")[0] not in LAZY:
+    if not is_lazy(name):
         raise ValueError(f"{name!r} is not a heavy or optional dependency; import it at the top of the module "
                          f"(or add it to xrl_core.foundations.lazy.LAZY with the reason)")
     return importlib.import_module(name)

@@ -30,9 +30,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import betainc
 
 from xrl_core.foundations.errors import InvalidParameterError, UnknownNameError
+from xrl_core.foundations.lazy import lazy_import
 from xrl_core.foundations.params import ParamSpec, resolve_params
 from xrl_core.foundations.registry import Registry
 
@@ -268,7 +268,7 @@ def _reference(name: str, K: int, sigma: float, rate: float, alpha: float, beta_
         x = alpha + k
     else:
         edges = np.linspace(0.0, 1.0, K + 1)
-        x = np.diff(betainc(beta_a, beta_b, edges))
+        x = np.diff(lazy_import("scipy.special").betainc(beta_a, beta_b, edges))
     # Far tails of the gaussian underflow to 0; a floor keeps KL finite and X a distribution.
     x = np.maximum(x, 1e-300)
     return x / x.sum()
