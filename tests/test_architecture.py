@@ -15,3 +15,18 @@ def test_xrl_core_never_imports_streamlit():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_cli_and_the_dashboards_first_modules_import_no_heavy_dependency():
+    """What xrl_core.foundations.lazy lists waits until it is used: `xrl --help` and the modules the dashboard's
+    first page imports load none of it (torch and SB3 cost the CLI's start seconds; scipy.stats most of one)."""
+    code = (
+        "import sys\n"
+        "from xrl_core.cli.main import build_parser; build_parser()\n"
+        "import dashboard.selection, dashboard.pages, dashboard.context, dashboard.loaders\n"
+        "from xrl_core.foundations.lazy import HEAVY\n"
+        "heavy = sorted(h for h in HEAVY if any(n == h or n.startswith(h + '.') for n in sys.modules))\n"
+        "print(heavy); sys.exit(1 if heavy else 0)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]

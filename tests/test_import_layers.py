@@ -70,6 +70,9 @@ def imports_of(module: str, path: Path, modules) -> dict[str, int]:
                 base = node.module
             # ``from p import x``: the module p.x when x is one, else p itself.
             targets = [_known(f"{base}.{a.name}", modules) or _longest_known(base, modules) for a in node.names]
+        elif (isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == "lazy_import"
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            targets = [_longest_known(node.args[0].value, modules)]  # an import that waits is still an arrow
         for target in targets:
             if target is not None and target != module:
                 found.setdefault(target, node.lineno)

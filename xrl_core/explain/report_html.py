@@ -28,7 +28,7 @@ from xrl_core import __version__
 from xrl_core.counterfactuals.records import CounterfactualConfig
 from xrl_core.envs.replay import check_step
 from xrl_core.envs.spec import get_env_spec
-from xrl_core.explain import charts, sentences, ui_records
+from xrl_core.explain import sentences, ui_records
 from xrl_core.explain.pipeline import explain as explain_pipeline
 from xrl_core.foundations.errors import MissingDependencyError, UnsupportedFormatError
 from xrl_core.foundations.io import atomic_write_text, check_writable
@@ -107,6 +107,7 @@ video{max-width:100%;border:1px solid #ccc;border-radius:4px} pre{background:#f6
 
 def report_html(c: ReportContent) -> str:
     """The whole report as one HTML string (no external references)."""
+    charts = lazy_import("xrl_core.explain.charts")  # altair and pandas: only when a report is drawn
     spec = get_env_spec(c.env_id)
     r = c.result
     s = r.summary

@@ -22,7 +22,11 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-HEAVY = frozenset({"torch", "stable_baselines3", "sb3_contrib", "scipy", "pandas", "altair"})
+# Two of xrl's own modules import a heavy dependency at module level and are heavy themselves:
+# xrl_core.training.run (its callback subclasses stable-baselines3's BaseCallback) and xrl_core.explain.charts
+# (altair charts of pandas frames; the CLI's report is the only core module that draws them).
+HEAVY = frozenset({"torch", "stable_baselines3", "sb3_contrib", "scipy", "pandas", "altair", "xrl_core.training.run",
+                   "xrl_core.explain.charts"})
 OPTIONAL = frozenset({"ray", "minari", "h5py", "mujoco", "gymnasium.envs.mujoco", "imageio_ffmpeg", "vl_convert",
                       "pygame", "rl_zoo3", "playwright"})
 LAZY = HEAVY | OPTIONAL

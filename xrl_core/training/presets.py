@@ -29,7 +29,6 @@ from xrl_core.foundations.io import atomic_write_text, check_writable, file_sha2
 from xrl_core.foundations.lazy import lazy_import
 from xrl_core.foundations.staged_dir import staged_replacement
 from xrl_core.training.collect import EVAL_SEED_BASE, FROZEN_SEED_BASE, EpisodeSink, make_recorder, run_episodes
-from xrl_core.training.run import RecordingCallback, TrainingRun
 
 PAPER_DEFAULTS = dict(n_steps=2048, batch_size=64, gamma=0.99, gae_lambda=0.95, n_epochs=10, learning_rate=3e-4,
                       ent_coef=0.0, clip_range=0.2)
@@ -150,6 +149,7 @@ def train(
     PPO = lazy_import("stable_baselines3").PPO
     Logger = lazy_import("stable_baselines3.common.logger").Logger
     DummyVecEnv = lazy_import("stable_baselines3.common.vec_env").DummyVecEnv
+    run_module = lazy_import("xrl_core.training.run")  # imports SB3: its callback subclasses SB3's
 
     recipe = get_preset(preset)
     out = Path(out_dir)
@@ -158,7 +158,6 @@ def train(
     if overwrite and any((out / name).exists() for name in RUN_FILES):
         # The new run is written beside the old one and swapped in at the end: a run that fails or is
         # killed leaves the old run as it was (issue 30: --overwrite deleted it first).
-
         with staged_replacement(out, RUN_FILES) as stage:
             result = train(env_id, timesteps, seed, stage, record_every, frozen_episodes, eval_episodes, hyperparams,
                            progress, checkpoint_every, torch_threads, preset, eval_every, eval_checkpoint_episodes)
@@ -173,14 +172,14 @@ def train(
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
     # A logger with no outputs: SB3's default makes a /tmp/SB3-<time> folder on every learn() and leaves it.
     model.set_logger(Logger(folder=None, output_formats=[]))
-    run = TrainingRun(env_id, recipe.name, model, sink,
+    run = run_module.TrainingRun(env_id, recipe.name, model, sink,
                       out, uuid.uuid4().hex, seed,
                       eval_every=recipe.eval_every if eval_every is None else int(eval_every),
                       eval_episodes=recipe.eval_episodes if eval_checkpoint_episodes is None else int(eval_checkpoint_episodes))
     started = time.time()
     interrupted = False
     try:
-        run.model.learn(total_timesteps=timesteps, callback=RecordingCallback(run, timesteps, n_envs, checkpoint_every, progress))
+        run.model.learn(total_timesteps=timesteps, callback=run_module.RecordingCallback(run, timesteps, n_envs, checkpoint_every, progress))
     except KeyboardInterrupt:
         interrupted = True
     wall = time.time() - started
