@@ -136,7 +136,7 @@ def test_a_wrong_or_cut_off_policy_file_is_named_with_the_fix(lander_files, tiny
     cut = tmp_path / "cut.zip"
     cut.write_bytes(acrobot.read_bytes()[:60_000])
     code, _, err = run(capsys, "explain", *lander_files, "--branch-steps", "0", "--policy", str(cut))
-    assert code == 2 and "truncated or damaged" in err and len(err.strip().splitlines()) == 1, err
+    assert code == 2 and "truncated or corrupt zip" in err and "save the agent again" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_one_branch_reads_as_one(lander_files, capsys):
