@@ -77,7 +77,8 @@ def test_an_exception_mid_run_leaves_the_old_run(stop, tmp_path, monkeypatch):
 
 _KILLED = textwrap.dedent("""
     import os, signal, sys
-    from xrl_core import staged_dir, training
+    from xrl_core.foundations import staged_dir
+    from xrl_core.training import presets as training
     stop, out = sys.argv[1], sys.argv[2]
     kill = lambda *_: os.kill(os.getpid(), signal.SIGKILL)
     def progress(done, total):
