@@ -3,14 +3,15 @@
     python assets/build.py                          # all three envs, seed 0
     python assets/build.py --env Acrobot-v1
     python assets/build.py --seeds 0,1,2 --jobs 2   # three seeds, two trainings at a time; seed 0 is bundled
-    python assets/build.py --rankings               # only the shipped rankings (after a change of metric code)
+    python assets/build.py --rankings               # only the shipped rankings and episode inputs (after a change of metric code)
     python assets/build.py --demo                   # only the shipped guided-demo bundles (assets/demo/)
 
 Each run trains in ``runs/<env>/seed<S>/`` (gitignored) with the settings of ``PLAN`` and, for the
 first seed given, copies ``agent.zip``, ``training.parquet``, ``checkpoints.npz``,
 ``frozen.parquet`` and ``manifest.json`` into ``assets/<env>/``, then stores the ranking of each
 bundled dataset under the default metric in ``assets/rankings/`` (keyed by content: the
-dashboard's first page reads it instead of loading torch and the agent). The other seeds stay in
+dashboard's first page reads it instead of loading torch and the agent), and the Q, V and pi of its
+top-ranked episodes in ``assets/episode_inputs/`` (One trajectory draws the paper's pick from them). The other seeds stay in
 ``runs/`` for the tables across seeds (docs/RESULTS.md). Then ``python assets/evaluate.py``
 measures the agents (docs/ASSETS.md), and ``python docs/fidelity.py`` rebuilds the shipped
 fidelity results in ``assets/fidelity/`` with docs/FIDELITY.md (about 21 minutes on 2 cores).
@@ -76,15 +77,26 @@ def build_rankings(env_id: str) -> None:
     from xrl_core.foundations.io import atomic_write_text
     from xrl_core.explain.ranking_store import bundled_ranking
     from xrl_core.data.shipped import entry_text
+    from xrl_core.explain.episode_store import NAMESPACE, bundled_episode_inputs
+    from xrl_core.explain.metric_choice import MetricChoice, make_scorer
 
     b = bundled(env_id)
     agent = load_agent(b.agent, env_id)
     folder = ROOT / "assets" / "rankings"
     for kind in ("training", "frozen"):
-        key, payload = bundled_ranking(agent, load_dataset(b.dataset(kind), env_id=env_id))
+        dataset = load_dataset(b.dataset(kind), env_id=env_id)
+        key, payload = bundled_ranking(agent, dataset)
         # A verified entry (xrl_core.data.shipped): header with namespace, key, sha256 and size, then the payload.
         atomic_write_text(folder / f"{key}.json", entry_text("rankings", key, json.dumps(payload, separators=(",", ":")).encode()))
         print(f"ranking of {env_id} {kind} -> assets/rankings/{key}.json", flush=True)
+        # The top-ranked episodes' Q, V and pi (xrl_core.explain.episode_store): One trajectory draws the
+        # paper's pick on a fresh server without the agent.
+        choice = MetricChoice.make()
+        ikey, inputs = bundled_episode_inputs(make_scorer(agent, dataset, choice), payload["rows"], agent.sha256, choice)
+        (ROOT / "assets" / NAMESPACE).mkdir(exist_ok=True)
+        atomic_write_text(ROOT / "assets" / NAMESPACE / f"{ikey}.json",
+                          entry_text(NAMESPACE, ikey, json.dumps(inputs, separators=(",", ":")).encode()))
+        print(f"episode inputs of {env_id} {kind} -> assets/{NAMESPACE}/{ikey}.json", flush=True)
 
 
 def build_demo(env_id: str) -> None:
@@ -125,7 +137,7 @@ def main() -> int:
             build_demo(env_id)
         return 0
     if args.rankings:
-        for old in (ROOT / "assets" / "rankings").glob("*.json"):
+        for old in [*(ROOT / "assets" / "rankings").glob("*.json"), *(ROOT / "assets" / "episode_inputs").glob("*.json")]:
             old.unlink()
         for env_id in envs:
             build_rankings(env_id)

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import streamlit as st
 
 from dashboard.loaders import (
+    _stored_episode_inputs,
     _stored_ranking,
     cached_agent,
     cached_content_key,
@@ -29,7 +30,8 @@ from dashboard.selection import Selection, quoted, resolve_paths, selection, set
 from dashboard.session import agent_trusted, own_data
 from xrl_core.agents.checkpoints import FILE_NAME
 from xrl_core.envs.spec import EnvSpec, get_env_spec
-from xrl_core.explain import metric_choice, ranking_store, ui_records
+from xrl_core.explain import episode_store, metric_choice, ranking_store, ui_records
+from xrl_core.explain.episode_store import score_step_inputs
 from xrl_core.foundations.errors import DatasetError, TrajectoryNotFoundError
 
 if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
@@ -157,6 +159,84 @@ def load_ranking() -> RankingView:
         pick = ui_records.pick_record(rows, sel.top_k)
     return RankingView(sel, choice, get_env_spec(sel.env_id), facts, rows, pick, stored.get("record", {}), content,
                        stored.get("q_coverage"))
+
+
+class EpisodeContext:
+    """What a page showing one episode needs, without the agent where it can: the ranking's rows (stored),
+    the dataset, and the stored Q, V and pi of the top-ranked episodes (xrl_core.explain.episode_store).
+
+    An episode without stored inputs, or any attribute of :class:`Context` not held here (the agent, the
+    scorer, the scores), loads the full context (:func:`load_context`) on first use: same figures, its
+    usual cost then.
+    """
+
+    def __init__(self, sel: Selection, choice, dataset, agent_key: str, dataset_key: str, rows: list[dict],
+                 pick: dict, stored: dict) -> None:
+        self.selection, self.choice, self.dataset = sel, choice, dataset
+        self.spec = get_env_spec(sel.env_id)
+        self.agent_key, self.dataset_key, self.rows, self.pick = agent_key, dataset_key, rows, pick
+        self._stored = stored
+        self._scores: dict = {}
+        self._full: Context | None = None
+
+    @property
+    def choice_json(self) -> str:
+        return choice_to_json(self.choice)
+
+    @property
+    def q_params_json(self) -> str:
+        return json.dumps(self.choice.q_params_dict, sort_keys=True)
+
+    @property
+    def full(self) -> Context:
+        if self._full is None:
+            self._full = load_context()
+        return self._full
+
+    @property
+    def is_light(self) -> bool:
+        """True while nothing has needed the agent."""
+        return self._full is None
+
+    def __getattr__(self, name: str):  # the agent, the scorer, the scores...: the full context's
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.full, name)
+
+    def trajectory(self, episode_id: int):
+        return self.dataset.by_id(int(episode_id))
+
+    def score_of(self, episode_id: int):
+        """The episode's scores from its stored inputs (the Scorer's bit for bit), else the full context's."""
+        episode_id = int(episode_id)
+        if episode_id not in self._scores:
+            inputs = episode_store.stored_step_inputs(self._stored, self.spec, self.trajectory(episode_id))
+            if inputs is None:
+                return self.full.score_of(episode_id)
+            self._scores[episode_id] = score_step_inputs(inputs, self.choice, self.trajectory(episode_id), self.spec)
+        return self._scores[episode_id]
+
+
+def load_episode_context() -> "EpisodeContext | Context":
+    """The context of a page that shows one episode: light (:class:`EpisodeContext`) where the selection's
+    ranking and the inputs of its pick are stored (the bundled datasets ship both), else :func:`load_context`."""
+    sel = selection()
+    require_own_data(sel)
+    if sel.q_estimator == "rollout":  # its branches are played only once asked (rollout_gate)
+        return load_context()
+    with user_errors():
+        choice, _agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+        content = dataset_key.rsplit(":", 1)[1]
+        stored = _stored_ranking(ranking_store.ranking_cache_key(agent_sha, content, choice))
+        inputs = _stored_episode_inputs(episode_store.episode_inputs_key(agent_sha, content, choice.q_estimator,
+                                                                         choice.q_params_dict))
+    if not stored or not stored.get("rows") or inputs is None:
+        return load_context()
+    rows = stored["rows"]
+    pick = ui_records.pick_record(rows, sel.top_k)
+    if str(int(pick["episode_id"])) not in inputs["episodes"]:
+        return load_context()
+    return EpisodeContext(sel, choice, dataset, agent_sha, dataset_key, rows, pick, inputs)
 
 
 _WARMED: set = set()

@@ -16,7 +16,7 @@ import streamlit as st
 from xrl_core.agents.agent import algorithm_of, load_agent
 from xrl_core.counterfactuals.policies import resolve_policy_source
 from xrl_core.data.dataset import load_dataset, read_episode_facts
-from xrl_core.explain import metric_choice, metric_comparison, ranking_store
+from xrl_core.explain import episode_store, metric_choice, metric_comparison, ranking_store
 from xrl_core.explain.ranking_store import dataset_content_key
 from xrl_core.foundations.io import content_sha256
 
@@ -100,3 +100,9 @@ def _agent_algorithm(path: str, sha256: str, env_id: str) -> str:
 @st.cache_data(show_spinner=False, max_entries=16)
 def _stored_ranking(key: str) -> dict | None:
     return ranking_store.stored_ranking(key)
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def _stored_episode_inputs(key: str) -> dict | None:
+    """The stored Q, V and pi of a dataset's top-ranked episodes (xrl_core.explain.episode_store), or None."""
+    return episode_store.stored_episode_inputs(key)

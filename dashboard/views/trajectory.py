@@ -23,7 +23,9 @@ SEEK_SCRIPT = """<script>
 </script>"""
 
 st.title("One trajectory")
-ctx = context.load_context()
+# The paper's pick is drawn from its stored Q, V and pi (no agent, no pass over the dataset); another episode loads
+# the agent and the scores (context.EpisodeContext), which warm up in the background meanwhile (end of the page).
+ctx = context.load_episode_context()
 episode = context.episode_picker(ctx, key="traj_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
@@ -142,3 +144,6 @@ with st.expander("Filmstrip of the critical states"):
                                importance=[steps.importance[t] for t in sorted(critical)], scale=0.35)))
 with st.expander("Every step"):
     st.dataframe(table, hide_index=True, column_config=STEP_COLUMNS, column_order=tuple(STEP_COLUMNS))
+
+if getattr(ctx, "is_light", False):  # drawn without the agent: load it now for the next episode or page
+    context.warm_up(ctx.selection)

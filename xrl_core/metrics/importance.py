@@ -228,6 +228,19 @@ def score_inputs(inputs: StepInputs, metric: "MetricSpec | str" = DEFAULT_METRIC
     return spec, dq, radical, importance, trajectory_importance(importance, aggregate)
 
 
+def trajectory_score(env_spec: EnvSpec, traj: Trajectory, inputs: StepInputs, metric: "MetricSpec | str" = DEFAULT_METRIC,
+                     params: Mapping | None = None, aggregate: str = "mean") -> TrajectoryScore:
+    """One trajectory's :class:`TrajectoryScore` from its inputs (what :meth:`Scorer.score_trajectory` returns)."""
+    spec, dq, radical, importance, i_tau = score_inputs(inputs, metric, params, aggregate)
+    return TrajectoryScore(
+        episode_id=traj.episode_id, metric=spec, aggregate=aggregate, inputs=inputs, delta_q=dq,
+        radical=radical, importance=importance, trajectory_importance=i_tau,
+        episode_return=traj.episode_return, length=traj.length,
+        success=env_spec.is_success(traj.episode_return, traj.terminated),
+        collected_at_timestep=traj.collected_at_timestep,
+    )
+
+
 # -- ranking ----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RankedTrajectory:
@@ -520,15 +533,7 @@ class Scorer:
             traj_obj = self.dataset.by_id(int(traj))
         else:
             traj_obj = traj
-        inputs = self.inputs(traj_obj, progress=progress)
-        spec, dq, radical, importance, i_tau = score_inputs(inputs, metric, params, aggregate)
-        return TrajectoryScore(
-            episode_id=traj_obj.episode_id, metric=spec, aggregate=aggregate, inputs=inputs, delta_q=dq,
-            radical=radical, importance=importance, trajectory_importance=i_tau,
-            episode_return=traj_obj.episode_return, length=traj_obj.length,
-            success=self.spec.is_success(traj_obj.episode_return, traj_obj.terminated),
-            collected_at_timestep=traj_obj.collected_at_timestep,
-        )
+        return trajectory_score(self.spec, traj_obj, self.inputs(traj_obj, progress=progress), metric, params, aggregate)
 
     def score_dataset(self, metric: "MetricSpec | str" = DEFAULT_METRIC, params: Mapping | None = None,
                       aggregate: str = "mean", progress: ProgressFn | None = None) -> DatasetScores:
