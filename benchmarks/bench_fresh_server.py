@@ -1,13 +1,16 @@
 """Fresh-server timings of the dashboard, as a presenter meets them (issue 26).
 
-    python benchmarks/bench_fresh_server.py [--repeats N]
+    python benchmarks/bench_fresh_server.py [--repeats N] [--pages trajectory,compare] [--no-guided]
+                                            [--compare-assets DIR]
 
 For each bundled env: a new `streamlit run dashboard/app.py` with an empty XRL_CACHE_DIR, then the
 guided demo opened by its URL in a fresh Chromium page (1280x720, the browser's default autoplay
 policy): seconds from the request until its video plays (currentTime > 0.5 s). Then, on another
 fresh server per page, the first view of every other page: seconds until its run has finished
 (Streamlit's running indicator gone). Writes benchmarks/out/fresh_server.json and prints a table.
-Needs Debian's chromium and the playwright package (the test extra). Times are the machine's: run it
+``--compare-assets DIR`` measures each page on a server with ``XRL_ASSETS=DIR`` too (another assets folder,
+say a copy without ``episode_inputs/``), interleaved with the bundled one, fresh server by fresh server, so
+a busy machine's load falls on both alike. Needs Debian's chromium and the playwright package (the test extra). Times are the machine's: run it
 on a quiet machine and say so when quoting.
 """
 
@@ -44,10 +47,12 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def fresh_server():
-    """A new server on a new empty cache; its URL once healthy."""
+def fresh_server(assets: str | None = None):
+    """A new server on a new empty cache (and ``XRL_ASSETS=assets`` if given); its URL once healthy."""
     port = free_port()
     env = dict(os.environ, XRL_CACHE_DIR=tempfile.mkdtemp(prefix="xrl-bench-cache-"), SDL_VIDEODRIVER="dummy")
+    if assets:
+        env["XRL_ASSETS"] = assets
     proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", "dashboard/app.py", "--server.headless", "true",
                              "--server.address", "127.0.0.1", "--server.port", str(port),
                              "--browser.gatherUsageStats", "false", "--server.fileWatcherType", "none"],
@@ -94,23 +99,34 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=1, help="fresh servers per measurement (default 1)")
+    p.add_argument("--pages", help="only these pages, comma-separated (overview, compare, ranking, ...)")
+    p.add_argument("--no-guided", action="store_true", help="skip the guided demo's video timings")
+    p.add_argument("--compare-assets", help="also measure each page with XRL_ASSETS=this folder, interleaved")
     args = p.parse_args()
-    out: dict = {"load_average_before": list(os.getloadavg()), "cpus": os.cpu_count(), "guided_s": {}, "pages_s": {}}
+    pages = {k: v for k, v in PAGES.items() if not args.pages or (k or "overview") in args.pages.split(",")}
+    out: dict = {"load_average_before": list(os.getloadavg()), "cpus": os.cpu_count(), "guided_s": {}, "pages_s": {},
+                 "compare_assets": args.compare_assets, "pages_compare_s": {}}
     with sync_playwright() as pw:
         browser = pw.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path="/usr/bin/chromium",
                                                         headless=True, args=ARGS,
                                                         viewport={"width": 1280, "height": 720})
-        for env_id in ENVS:
+        for env_id in ENVS if not args.no_guided else []:
             for _ in range(args.repeats):
                 with fresh_server() as url:
                     out["guided_s"].setdefault(env_id, []).append(round(guided_seconds(browser, url, env_id, expect), 2))
             print(f"guided demo, {env_id}: {out['guided_s'][env_id]} s", flush=True)
-        for path, text in PAGES.items():
+        for path, text in pages.items():
+            name = path or "overview"
             for _ in range(args.repeats):
                 with fresh_server() as url:
-                    out["pages_s"].setdefault(path or "overview", []).append(
-                        round(page_seconds(browser, url, path, text, expect), 2))
-            print(f"first view of {path or 'overview'}: {out['pages_s'][path or 'overview']} s", flush=True)
+                    out["pages_s"].setdefault(name, []).append(round(page_seconds(browser, url, path, text, expect), 2))
+                if args.compare_assets:
+                    with fresh_server(args.compare_assets) as url:
+                        out["pages_compare_s"].setdefault(name, []).append(
+                            round(page_seconds(browser, url, path, text, expect), 2))
+            print(f"first view of {name}: {out['pages_s'][name]} s"
+                  + (f"; with {args.compare_assets}: {out['pages_compare_s'][name]} s" if args.compare_assets else ""),
+                  flush=True)
         browser.close()
     out["load_average_after"] = list(os.getloadavg())
     OUT.parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ import streamlit as st
 from dashboard import cf_view, messages
 from dashboard.loaders import cached_agent, file_sha256
 from dashboard.session import agent_trusted, own_data
-from xrl_core.counterfactuals.policies import checkpoint_agent, resolve_policy_source
+from xrl_core.counterfactuals.policies import checkpoint_agent, dataset_checkpoints, resolve_policy_source
 from xrl_core.explain.drift import compare_agents, comparison_sentence, comparison_video
 
 THIS = "this agent"
@@ -52,7 +52,9 @@ def show(ctx, traj, step: int, samples: int, seed: int) -> None:
         name = label
         if kind == "checkpoint":
             with messages.user_errors(where=st):
-                store = resolve_policy_source(ctx.agent, ctx.dataset, "episode").store
+                # Listed without the agent (a page drawn from stored inputs has none yet); the checkpoint is
+                # checked against the agent before it plays (_other_agent).
+                store = dataset_checkpoints(ctx.dataset)
             ids = list(store.ids)
             ref = st.selectbox("Checkpoint", ids, index=0, key="cf_other_checkpoint",
                                format_func=lambda i: f"checkpoint {i} (training step {store.timestep(i):,})")

@@ -239,3 +239,49 @@ def test_one_trajectory_draws_the_paper_pick_without_the_agent_then_any_episode(
         inputs_path.unlink()
         st.cache_data.clear()
         st.cache_resource.clear()
+
+
+def test_counterfactuals_draw_the_paper_pick_without_the_agent_and_branch_with_it(lander, monkeypatch, tmp_path):
+    """A fresh cache: the page lists the pick's critical states from the shipped inputs (no full context), the
+    checkpoints to compare with without the agent; Generate loads the agent and plays the branches."""
+    pytest.importorskip("streamlit")
+    import streamlit as st
+    from streamlit.testing.v1 import AppTest
+
+    import dashboard.context as context
+    from xrl_core.explain import ui_records
+
+    root, agent, dataset = lander
+    monkeypatch.setenv("XRL_ASSETS", str(root))
+    monkeypatch.setenv("XRL_CACHE_DIR", str(tmp_path / "cache"))
+    choice = MetricChoice.make()
+    key, ranking = bundled_ranking(agent, dataset, choice)
+    (root / "rankings").mkdir(exist_ok=True)
+    (root / "rankings" / f"{key}.json").write_text(entry_text("rankings", key, json.dumps(ranking).encode()))
+    _ikey, _payload, inputs_path = shipped_file(root, agent, dataset, choice)
+    scores = score_choice(make_scorer(agent, dataset, choice), choice)
+    full_loads = []
+    real = context.load_context
+    monkeypatch.setattr(context, "load_context", lambda: full_loads.append(1) or real())
+    monkeypatch.setattr(context, "warm_up", lambda sel: None)
+    st.cache_data.clear()
+    st.cache_resource.clear()
+    try:
+        at = AppTest.from_file(APP, default_timeout=180).run()
+        at.switch_page("views/counterfactuals.py").run()
+        assert not at.exception and not at.error, [e.value for e in [*at.exception, *at.error]]
+        assert full_loads == []
+        episode = int(at.selectbox(key="cf_episode").value)
+        expected = scores.by_id(episode)
+        assert [o.split(" · the agent")[0] for o in at.selectbox(key="cf_critical").options] == [
+            f"#{i + 1} · step {t} · I = {ui_records.fmt_score(expected.importance[t])}"
+            for i, t in enumerate(expected.critical_steps(min(10, expected.length)))]
+        assert at.selectbox(key="cf_other_checkpoint").options  # the run's checkpoints, listed without the agent
+        at.button(key="cf_generate").click().run()
+        assert not at.exception and not at.error, [e.value for e in [*at.exception, *at.error]]
+        assert full_loads and len(at.get("video")) == 1
+    finally:
+        (root / "rankings" / f"{key}.json").unlink()
+        inputs_path.unlink()
+        st.cache_data.clear()
+        st.cache_resource.clear()

@@ -19,7 +19,9 @@ st.caption("From a state of the trajectory, every other action is forced once; t
            " recorded episode stays what happened. Each branch starts from the exact recorded state (replayed from the"
            " episode's seed).")
 
-ctx = context.load_context()
+# The paper's pick from its stored Q, V and pi (context.EpisodeContext): the agent loads when a branch is played,
+# another episode is chosen, or in the background once the page is drawn.
+ctx = context.load_episode_context()
 episode = context.episode_picker(ctx, key="cf_episode")
 traj = ctx.trajectory(episode)
 steps = ctx.score_of(episode)
@@ -130,3 +132,6 @@ else:
     st.page_link(pages.PAGES["downloads"], label="Download the results (CSV, JSON) and the video (MP4)",
                  icon=":material/download:")
 agent_versus.show(ctx, traj, focus, samples if stochastic else 1, seed)
+
+if getattr(ctx, "is_light", False):  # drawn without the agent: load it now for the branches
+    context.warm_up(ctx.selection)

@@ -203,6 +203,12 @@ def _name(dataset: Dataset) -> str:
     return str(dataset.path) if dataset.path else "this dataset"
 
 
+def dataset_checkpoints(dataset: Dataset, checkpoints: str | os.PathLike | None = None) -> CheckpointStore:
+    """The checkpoint store of a dataset, checked against its episodes (not against an agent: that is
+    :func:`resolve_policy_source`, before a checkpoint plays), e.g. to list its checkpoints without loading one."""
+    return _open_store(dataset, checkpoints)
+
+
 def _open_store(dataset: Dataset, checkpoints) -> CheckpointStore:
     run_id = (dataset.checkpoints or {}).get("run_id")
     if checkpoints:
