@@ -27,6 +27,7 @@ from xrl_core.foundations.cache import ENTRY_FORMAT
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_FIDELITY = sorted((ROOT / "assets" / "fidelity").glob("*.json"))[0]
 SHIPPED_RANKING = sorted((ROOT / "assets" / "rankings").glob("*.json"))[0]
+SHIPPED_INPUTS = sorted((ROOT / "assets" / "episode_inputs").glob("*.json"))[0]
 
 
 def _split(path: Path) -> tuple[dict, bytes]:
@@ -99,6 +100,32 @@ RANKING_BAD = {
 }
 
 
+def _inputs(d):
+    return d["episodes"][next(iter(d["episodes"]))]
+
+
+def _scaled(name: str, factor: float):
+    def edit(d):
+        from xrl_core.explain.episode_store import _decode, _encode
+
+        _inputs(d)[name] = _encode(_decode(_inputs(d)[name]) * factor)
+    return edit
+
+
+INPUTS_PLAUSIBLE = _scaled("q_t", 1.5)  # other Q, still well formed: only the checksum tells
+INPUTS_BAD = {
+    "gamma_nan": lambda d: d.update(gamma=math.nan),
+    "gamma_string": lambda d: d.update(gamma="0.99"),
+    "v_range_short": lambda d: d.update(v_range=[0.0]),
+    "pi_not_a_distribution": _scaled("probs_t", 2.0),
+    "v_one_row_short": lambda d: _inputs(d)["v_t"].update(shape=[_inputs(d)["v_t"]["shape"][0] - 1]),
+    "bytes_not_base64": lambda d: _inputs(d)["q_t"].update(f8="not base64!"),
+    "q_nan": _scaled("q_t", math.nan),
+    "episode_id_not_a_number": lambda d: d["episodes"].update({"one": _inputs(d)}),
+    "episodes_a_list": lambda d: d.update(episodes=[1, 2]),
+}
+
+
 @dataclass
 class Store:
     name: str
@@ -113,7 +140,10 @@ STORES = [
     Store("fidelity-shipped", "fidelity", True, FIDELITY_PLAUSIBLE, FIDELITY_BAD),
     Store("rankings-cache", "rankings", False, RANKING_PLAUSIBLE, RANKING_BAD),
     Store("rankings-shipped", "rankings", True, RANKING_PLAUSIBLE, RANKING_BAD),
+    Store("episode-inputs-cache", "episode_inputs", False, INPUTS_PLAUSIBLE, INPUTS_BAD),
+    Store("episode-inputs-shipped", "episode_inputs", True, INPUTS_PLAUSIBLE, INPUTS_BAD),
 ]
+SHIPPED = {"fidelity": SHIPPED_FIDELITY, "rankings": SHIPPED_RANKING, "episode_inputs": SHIPPED_INPUTS}
 
 
 @pytest.fixture
@@ -127,7 +157,7 @@ def places(tmp_path, monkeypatch):
 
 def _install(store: Store, root: Path) -> tuple[Path, str]:
     """The real shipped entry of ``store``'s namespace, placed where ``store`` reads it."""
-    source = SHIPPED_FIDELITY if store.namespace == "fidelity" else SHIPPED_RANKING
+    source = SHIPPED[store.namespace]
     folder = root / ("assets" if store.shipped else "cache") / store.namespace
     folder.mkdir(parents=True)
     shutil.copy(source, folder / source.name)
@@ -140,6 +170,10 @@ def _read(store: Store, key: str):
 
         d = json.loads(_split(SHIPPED_FIDELITY)[1])  # as every caller asks: by key, agent and dataset
         return stored_result(key, d["agent_sha256"], d["dataset"]["content_key"])
+    if store.namespace == "episode_inputs":
+        from xrl_core.explain.episode_store import stored_episode_inputs
+
+        return stored_episode_inputs(key)
     from xrl_core.explain.ranking_store import stored_ranking
 
     return stored_ranking(key)
@@ -214,9 +248,10 @@ def test_the_plausible_edit_passes_the_schema(places, store):
 def test_shipped_files_are_verified_entries_with_the_old_payload_bytes():
     """Every shipped fidelity result and ranking is a verified entry of its namespace, and passes its schema."""
     from xrl_core.explain.fidelity import check_payload
+    from xrl_core.explain.episode_store import valid_episode_inputs
     from xrl_core.explain.ranking_store import valid_ranking
 
-    for folder, validate in (("fidelity", None), ("rankings", valid_ranking)):
+    for folder, validate in (("fidelity", None), ("rankings", valid_ranking), ("episode_inputs", valid_episode_inputs)):
         files = sorted((ROOT / "assets" / folder).glob("*.json"))
         assert files
         for f in files:
