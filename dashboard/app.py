@@ -13,7 +13,7 @@ from pathlib import Path
 
 import streamlit as st
 
-from dashboard import messages, pages, selection
+from dashboard import context, messages, pages, selection
 from xrl_core.foundations.plugins import load_plugins
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,7 +55,11 @@ def main() -> None:
     st.session_state["_selection"] = selection.sidebar()
     selection.keep_page_widgets()
     loading.empty()
-    navigation.run()
+    context.note_run()  # a background warm-up waits for the runs to go quiet (context.warm_up)
+    try:
+        navigation.run()
+    finally:
+        context.note_run()
 
 
 # Streamlit runs this file as __main__. Worker processes started with "spawn" (xrl_core.engines.executors picks it

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -240,10 +241,32 @@ def load_episode_context() -> "EpisodeContext | Context":
 
 
 _WARMED: set = set()
+# The warm-up waits for the app to be quiet (no script run for WARM_UP_QUIET_S): importing torch holds the
+# interpreter's lock for seconds, and a warm-up started at once slowed the page's own first view in the browser
+# (its media, its chart component and the reruns they ask for are served by the same process): One trajectory
+# 15-24 s with it, 9-11 s without, on a fresh server at load 7-10 (2026-12-22, bench_fresh_server.py).
+WARM_UP_QUIET_S = 2.0
+WARM_UP_MAX_WAIT_S = 30.0
+_LAST_RUN = [0.0]
+
+
+def note_run() -> None:
+    """A script run started or ended (app.py): the warm-up waits until none has for a while."""
+    _LAST_RUN[0] = time.monotonic()
+
+
+def _wait_until_quiet() -> None:
+    started = time.monotonic()
+    while time.monotonic() - started < WARM_UP_MAX_WAIT_S:
+        idle = time.monotonic() - _LAST_RUN[0]
+        if idle >= WARM_UP_QUIET_S:
+            return
+        time.sleep(WARM_UP_QUIET_S - idle)
 
 
 def warm_up(sel: Selection) -> None:
-    """Load the agent and fit the scorer in a background thread (once per selection and process)."""
+    """Load the agent and fit the scorer in a background thread (once per selection and process), once the app
+    has been quiet for :data:`WARM_UP_QUIET_S` (the page that asked has been drawn)."""
     key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
     if key in _WARMED or sel.q_estimator == "rollout":  # rollout plays its branches only once asked (rollout_gate)
         return
@@ -251,6 +274,7 @@ def warm_up(sel: Selection) -> None:
     trusted = set(st.session_state.get("_trusted_agents", set()))  # the thread has no session state
 
     def work() -> None:
+        _wait_until_quiet()
         try:
             choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
             agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_sha in trusted)
@@ -259,6 +283,7 @@ def warm_up(sel: Selection) -> None:
         except Exception:  # the page that needs it will load it again and show the error there
             _WARMED.discard(key)
 
+    note_run()  # the page that asks is still drawing
     threading.Thread(target=work, name="xrl-warm-up", daemon=True).start()
 
 
