@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import streamlit as st
 
 from dashboard.loaders import (
+    _stored_episode_inputs,
     _stored_ranking,
     cached_agent,
     cached_content_key,
@@ -29,7 +31,8 @@ from dashboard.selection import Selection, quoted, resolve_paths, selection, set
 from dashboard.session import agent_trusted, own_data
 from xrl_core.agents.checkpoints import FILE_NAME
 from xrl_core.envs.spec import EnvSpec, get_env_spec
-from xrl_core.explain import metric_choice, ranking_store, ui_records
+from xrl_core.explain import episode_store, metric_choice, ranking_store, ui_records
+from xrl_core.explain.episode_store import score_step_inputs
 from xrl_core.foundations.errors import DatasetError, TrajectoryNotFoundError
 
 if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no agent
@@ -159,11 +162,111 @@ def load_ranking() -> RankingView:
                        stored.get("q_coverage"))
 
 
+class EpisodeContext:
+    """What a page showing one episode needs, without the agent where it can: the ranking's rows (stored),
+    the dataset, and the stored Q, V and pi of the top-ranked episodes (xrl_core.explain.episode_store).
+
+    An episode without stored inputs, or any attribute of :class:`Context` not held here (the agent, the
+    scorer, the scores), loads the full context (:func:`load_context`) on first use: same figures, its
+    usual cost then.
+    """
+
+    def __init__(self, sel: Selection, choice, dataset, agent_key: str, dataset_key: str, rows: list[dict],
+                 pick: dict, stored: dict) -> None:
+        self.selection, self.choice, self.dataset = sel, choice, dataset
+        self.spec = get_env_spec(sel.env_id)
+        self.agent_key, self.dataset_key, self.rows, self.pick = agent_key, dataset_key, rows, pick
+        self._stored = stored
+        self._scores: dict = {}
+        self._full: Context | None = None
+
+    @property
+    def choice_json(self) -> str:
+        return choice_to_json(self.choice)
+
+    @property
+    def q_params_json(self) -> str:
+        return json.dumps(self.choice.q_params_dict, sort_keys=True)
+
+    @property
+    def full(self) -> Context:
+        if self._full is None:
+            self._full = load_context()
+        return self._full
+
+    @property
+    def is_light(self) -> bool:
+        """True while nothing has needed the agent."""
+        return self._full is None
+
+    def __getattr__(self, name: str):  # the agent, the scorer, the scores...: the full context's
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.full, name)
+
+    def trajectory(self, episode_id: int):
+        return self.dataset.by_id(int(episode_id))
+
+    def score_of(self, episode_id: int):
+        """The episode's scores from its stored inputs (the Scorer's bit for bit), else the full context's."""
+        episode_id = int(episode_id)
+        if episode_id not in self._scores:
+            inputs = episode_store.stored_step_inputs(self._stored, self.spec, self.trajectory(episode_id))
+            if inputs is None:
+                return self.full.score_of(episode_id)
+            self._scores[episode_id] = score_step_inputs(inputs, self.choice, self.trajectory(episode_id), self.spec)
+        return self._scores[episode_id]
+
+
+def load_episode_context() -> "EpisodeContext | Context":
+    """The context of a page that shows one episode: light (:class:`EpisodeContext`) where the selection's
+    ranking and the inputs of its pick are stored (the bundled datasets ship both), else :func:`load_context`."""
+    sel = selection()
+    require_own_data(sel)
+    if sel.q_estimator == "rollout":  # its branches are played only once asked (rollout_gate)
+        return load_context()
+    with user_errors():
+        choice, _agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
+        content = dataset_key.rsplit(":", 1)[1]
+        stored = _stored_ranking(ranking_store.ranking_cache_key(agent_sha, content, choice))
+        inputs = _stored_episode_inputs(episode_store.episode_inputs_key(agent_sha, content, choice.q_estimator,
+                                                                         choice.q_params_dict))
+    if not stored or not stored.get("rows") or inputs is None:
+        return load_context()
+    rows = stored["rows"]
+    pick = ui_records.pick_record(rows, sel.top_k)
+    if str(int(pick["episode_id"])) not in inputs["episodes"]:
+        return load_context()
+    return EpisodeContext(sel, choice, dataset, agent_sha, dataset_key, rows, pick, inputs)
+
+
 _WARMED: set = set()
+# The warm-up waits for the app to be quiet (no script run for WARM_UP_QUIET_S): importing torch holds the
+# interpreter's lock for seconds, and a warm-up started at once slowed the page's own first view in the browser
+# (its media, its chart component and the reruns they ask for are served by the same process): One trajectory
+# 15-24 s with it, 9-11 s without, on a fresh server at load 7-10 (2026-12-22, bench_fresh_server.py).
+WARM_UP_QUIET_S = 2.0
+WARM_UP_MAX_WAIT_S = 30.0
+_LAST_RUN = [0.0]
+
+
+def note_run() -> None:
+    """A script run started or ended (app.py): the warm-up waits until none has for a while."""
+    _LAST_RUN[0] = time.monotonic()
+
+
+def _wait_until_quiet() -> None:
+    started = time.monotonic()
+    while time.monotonic() - started < WARM_UP_MAX_WAIT_S:
+        idle = time.monotonic() - _LAST_RUN[0]
+        if idle >= WARM_UP_QUIET_S:
+            return
+        time.sleep(WARM_UP_QUIET_S - idle)
 
 
 def warm_up(sel: Selection) -> None:
-    """Load the agent and fit the scorer in a background thread (once per selection and process)."""
+    """Load the agent and fit the scorer in a background thread (once per selection and process), once the app
+    has been quiet for :data:`WARM_UP_QUIET_S` (the page that asked has been drawn)."""
     key = (sel.env_id, sel.source, sel.q_estimator, sel.q_values)
     if key in _WARMED or sel.q_estimator == "rollout":  # rollout plays its branches only once asked (rollout_gate)
         return
@@ -171,6 +274,7 @@ def warm_up(sel: Selection) -> None:
     trusted = set(st.session_state.get("_trusted_agents", set()))  # the thread has no session state
 
     def work() -> None:
+        _wait_until_quiet()
         try:
             choice, agent_path, agent_sha, dataset, dataset_key = _inputs(sel)
             agent = cached_agent(agent_path, sel.env_id, agent_sha, agent_sha in trusted)
@@ -179,6 +283,7 @@ def warm_up(sel: Selection) -> None:
         except Exception:  # the page that needs it will load it again and show the error there
             _WARMED.discard(key)
 
+    note_run()  # the page that asks is still drawing
     threading.Thread(target=work, name="xrl-warm-up", daemon=True).start()
 
 
