@@ -48,15 +48,18 @@ def _cpu() -> float:
 def _child(case: str, engine: str, episode: int) -> dict:
     import numpy as np
 
-    from xrl_core.agents.agent import load_agent
-    from xrl_core.data.assets import bundled
-    from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
-    from xrl_core.data.dataset import load_dataset
-
-    try:
-        from xrl_core.engines.spec import BranchSpec
+    try:  # the layout of issue 28
+        from xrl_core.agents.agent import load_agent
+        from xrl_core.counterfactuals.records import CounterfactualConfig, generate_counterfactuals
+        from xrl_core.data.assets import bundled
+        from xrl_core.data.dataset import load_dataset
         from xrl_core.engines.jobs import run_branches
-    except ImportError:  # the old layout
+        from xrl_core.engines.spec import BranchSpec
+    except ImportError:  # the flat layout of the base commit
+        from xrl_core.agents import load_agent
+        from xrl_core.assets import bundled
+        from xrl_core.counterfactuals import CounterfactualConfig, generate_counterfactuals
+        from xrl_core.dataset import load_dataset
         from xrl_core.rollouts import BranchSpec, run_branches
 
     b = bundled(ENV)
