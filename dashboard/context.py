@@ -41,8 +41,20 @@ if TYPE_CHECKING:  # torch-free at import: the first page of a relaunch needs no
     from xrl_core.metrics import DatasetScores, Scorer
 
 
+class _ChoiceKeys:
+    """The metric choice as the cache keys of the page loaders take it (shared by both contexts)."""
+
+    @property
+    def choice_json(self) -> str:
+        return choice_to_json(self.choice)
+
+    @property
+    def q_params_json(self) -> str:
+        return json.dumps(self.choice.q_params_dict, sort_keys=True)
+
+
 @dataclass
-class Context:
+class Context(_ChoiceKeys):
     selection: Selection
     choice: metric_choice.MetricChoice
     spec: EnvSpec
@@ -54,14 +66,6 @@ class Context:
     scores: DatasetScores
     rows: list[dict]
     pick: dict
-
-    @property
-    def choice_json(self) -> str:
-        return choice_to_json(self.choice)
-
-    @property
-    def q_params_json(self) -> str:
-        return json.dumps(self.choice.q_params_dict, sort_keys=True)
 
     def score_of(self, episode_id: int):
         """The per-step scores (xrl_core.metrics.TrajectoryScore) of one episode."""
@@ -162,7 +166,7 @@ def load_ranking() -> RankingView:
                        stored.get("q_coverage"))
 
 
-class EpisodeContext:
+class EpisodeContext(_ChoiceKeys):
     """What a page showing one episode needs, without the agent where it can: the ranking's rows (stored),
     the dataset, and the stored Q, V and pi of the top-ranked episodes (xrl_core.explain.episode_store).
 
@@ -179,14 +183,6 @@ class EpisodeContext:
         self._stored = stored
         self._scores: dict = {}
         self._full: Context | None = None
-
-    @property
-    def choice_json(self) -> str:
-        return choice_to_json(self.choice)
-
-    @property
-    def q_params_json(self) -> str:
-        return json.dumps(self.choice.q_params_dict, sort_keys=True)
 
     @property
     def full(self) -> Context:
