@@ -11,11 +11,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import streamlit as st
-
-from dashboard import context, messages, pages, selection
-from xrl_core.foundations.plugins import load_plugins
-
 ROOT = Path(__file__).resolve().parent.parent
 ICON = Path(__file__).resolve().parent / "static" / "icon.svg"
 if str(ROOT) not in sys.path:  # run as a script: make xrl_core and dashboard importable
@@ -23,6 +18,8 @@ if str(ROOT) not in sys.path:  # run as a script: make xrl_core and dashboard im
 
 
 def main() -> None:
+    import streamlit as st
+
     # The icon is a local SVG, sent inline: a :material/...: icon is fetched from a font CDN (fails offline),
     # and an emoji costs the first page 0.3 s (Streamlit loads its whole emoji table to recognise one).
     # A Path, not a str: Streamlit tests every string for being an emoji first.
@@ -30,6 +27,8 @@ def main() -> None:
     loading = st.empty()  # something to read at once on a session's first run: importing the core takes seconds
     if "_selection" not in st.session_state:
         loading.markdown("## Know your trajectory\nLoading xrl…")
+    from dashboard import context, messages, pages, selection
+    from xrl_core.foundations.plugins import load_plugins
 
     with messages.user_errors():
         load_plugins()  # a user's own metrics, estimators and envs (XRL_PLUGINS, entry points)

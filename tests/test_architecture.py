@@ -30,3 +30,17 @@ def test_the_cli_and_the_dashboards_first_modules_import_no_heavy_dependency():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+
+
+def test_the_dashboard_entry_script_runs_without_the_repository_on_the_path(tmp_path):
+    """`streamlit run dashboard/app.py` puts dashboard/ on sys.path, not the repository: the entry script must
+    add the root before it imports `dashboard` or `xrl_core` (an import hoisted above it broke every page)."""
+    import os
+    from pathlib import Path
+
+    app = Path(__file__).resolve().parent.parent / "dashboard" / "app.py"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, str(app)], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env=env)
+    assert "No module named 'dashboard'" not in proc.stderr and "No module named 'xrl_core'" not in proc.stderr, \
+        proc.stderr[-2000:]

@@ -247,8 +247,9 @@ def test_the_folders_are_the_layers(graph):
     assert not unnamed, f"docs/ARCHITECTURE.md's drawing does not name these folders in their layer: {', '.join(unnamed)}"
 
 
-# The lean walker processes import what they need when they need it (their speed); docs/ARCHITECTURE.md says so.
-IMPORTS_WAIT_IN = {"xrl_core/engines/lean_env.py", "xrl_core/engines/lookahead_worker.py"}
+# The lean walker processes import what they need when they need it (their speed), and the dashboard's entry
+# script imports after it has put the repository on sys.path and drawn its title; docs/ARCHITECTURE.md says so.
+IMPORTS_WAIT_IN = {"xrl_core/engines/lean_env.py", "xrl_core/engines/lookahead_worker.py", "dashboard/app.py"}
 
 
 def imports_inside_functions(path: Path) -> list[tuple[int, str]]:
